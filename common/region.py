@@ -1,0 +1,150 @@
+"""The coverage region Ω: a convex polygon in the floor frame (metres).
+
+The chapter assumes Ω is compact and convex; every scheme relies on it (the power and
+AWGV cells are intersections with Ω, and the region constraint (17) shrinks Ω by r_i).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Sequence
+
+import numpy as np
+import shapely
+from shapely.geometry import Polygon
+
+
+class RegionError(ValueError):
+    """The region's vertices do not describe a valid convex polygon."""
+
+
+@dataclass(frozen=True, eq=False)
+class Region:
+    """A validated convex polygon, vertices counter-clockwise, metres in the floor frame."""
+
+    vertices: np.ndarray  # (m, 2), counter-clockwise, not closed
+
+    @cached_property
+    def polygon(self) -> Polygon:
+        poly = Polygon(self.vertices)
+        shapely.prepare(poly)
+        return poly
+
+    @property
+    def area(self) -> float:
+        return float(self.polygon.area)
+
+    @cached_property
+    def diameter(self) -> float:
+        """Largest distance between two vertices (m)."""
+        d = self.vertices[:, None, :] - self.vertices[None, :, :]
+        return float(np.sqrt((d**2).sum(-1)).max())
+
+    @cached_property
+    def bounds(self) -> tuple[float, float, float, float]:
+        return tuple(float(v) for v in self.polygon.bounds)  # type: ignore[return-value]
+
+    def contains(self, point: Sequence[float], tolerance: float = 1e-12) -> bool:
+        """True when the point lies in Ω (boundary included, within tolerance metres)."""
+        return self.signed_distance(point) >= -tolerance
+
+    def signed_distance(self, point: Sequence[float]) -> float:
+        """Distance from the point to ∂Ω, positive inside, negative outside (m)."""
+        x, y = float(point[0]), float(point[1])
+        v = self.vertices
+        e = np.roll(v, -1, axis=0) - v
+        n = np.stack([e[:, 1], -e[:, 0]], axis=1)  # outward normals of a CCW polygon
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        inside_margin = -((np.array([x, y]) - v) * n).sum(axis=1)
+        if (inside_margin >= 0).all():
+            return float(inside_margin.min())
+        return -float(self.polygon.exterior.distance(shapely.Point(x, y)))
+
+    def shrunk(self, margin: float) -> Polygon:
+        """Ω ⊖ disk(0, margin): the region an agent with uncertainty `margin` may occupy (17).
+
+        For a convex polygon the Minkowski difference with a disk is the intersection of the
+        edge half-planes moved inwards by `margin`, so it stays an exact polygon (no arcs)."""
+        if margin <= 0:
+            return self.polygon
+        v = self.vertices
+        e = np.roll(v, -1, axis=0) - v
+        n = np.stack([e[:, 1], -e[:, 0]], axis=1)
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        offset = (v * n).sum(axis=1) - margin  # half-plane n·q <= offset
+        return _halfplane_polygon(n, offset, self.bounds)
+
+
+def _halfplane_polygon(normals: np.ndarray, offsets: np.ndarray, bounds) -> Polygon:
+    """Intersection of half-planes n_k·q <= c_k, clipped from a box around `bounds`."""
+    x0, y0, x1, y1 = bounds
+    pad = 1.0 + (x1 - x0) + (y1 - y0)
+    cur = np.array([[x0 - pad, y0 - pad], [x1 + pad, y0 - pad], [x1 + pad, y1 + pad], [x0 - pad, y1 + pad]])
+    for n, c in zip(normals, offsets):
+        cur = _clip_halfplane(cur, n, c)
+        if len(cur) < 3:
+            return Polygon()
+    return Polygon(cur)
+
+
+def _clip_halfplane(poly: np.ndarray, n: np.ndarray, c: float) -> np.ndarray:
+    """Sutherland–Hodgman clip of a convex polygon by n·q <= c."""
+    s = poly @ n - c
+    out = []
+    m = len(poly)
+    for k in range(m):
+        a, b = poly[k], poly[(k + 1) % m]
+        sa, sb = s[k], s[(k + 1) % m]
+        if sa <= 0:
+            out.append(a)
+        if (sa < 0 < sb) or (sb < 0 < sa):
+            out.append(a + (b - a) * (sa / (sa - sb)))
+    return np.array(out) if out else np.zeros((0, 2))
+
+
+def make_region(vertices: Sequence[Sequence[float]], *, field: str = "region") -> Region:
+    """Validate polygon vertices (either orientation) and return a counter-clockwise Region.
+
+    Raises RegionError naming `field` and the problem: fewer than 3 vertices, non-finite
+    coordinates, repeated vertices, self-intersection, zero area, or non-convexity."""
+    try:
+        v = np.asarray(vertices, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise RegionError(f"{field}: vertices must be a list of [x, y] numbers ({exc})") from None
+    if v.ndim != 2 or v.shape[1] != 2:
+        raise RegionError(f"{field}: vertices must be a list of [x, y] pairs, got shape {v.shape}")
+    if len(v) >= 2 and np.allclose(v[0], v[-1]):
+        v = v[:-1]  # accept an explicitly closed ring
+    if len(v) < 3:
+        raise RegionError(f"{field}: needs at least 3 vertices, got {len(v)}")
+    if not np.isfinite(v).all():
+        raise RegionError(f"{field}: vertices must be finite numbers, got {v.tolist()}")
+    edges = np.roll(v, -1, axis=0) - v
+    if (np.linalg.norm(edges, axis=1) == 0).any():
+        k = int(np.argmin(np.linalg.norm(edges, axis=1)))
+        raise RegionError(f"{field}: vertex {k} {v[k].tolist()} is repeated")
+    poly = Polygon(v)
+    if not poly.is_valid:
+        raise RegionError(f"{field}: the polygon is not simple ({shapely.is_valid_reason(poly)})")
+    signed_area = 0.5 * float(np.sum(v[:, 0] * np.roll(v[:, 1], -1) - np.roll(v[:, 0], -1) * v[:, 1]))
+    scale = max(float(np.ptp(v[:, 0])), float(np.ptp(v[:, 1])), 1e-300)
+    if abs(signed_area) <= 1e-12 * scale**2:
+        raise RegionError(f"{field}: the polygon has zero area")
+    if signed_area < 0:
+        v = v[::-1].copy()
+        edges = np.roll(v, -1, axis=0) - v
+    cross = edges[:, 0] * np.roll(edges[:, 1], -1) - edges[:, 1] * np.roll(edges[:, 0], -1)
+    tol = 1e-12 * scale**2
+    if (cross < -tol).any():
+        k = (int(np.argmax(cross < -tol)) + 1) % len(v)
+        raise RegionError(f"{field}: the polygon is not convex (reflex angle at vertex {v[k].tolist()})")
+    keep = cross > tol  # drop collinear vertices; they carry no information
+    v = v[np.roll(keep, 1)]
+    return Region(vertices=np.ascontiguousarray(v))
+
+
+# The chapter's region (§4 of the spec): convex, area 0.8514 m², diameter 1.2956 m.
+CHAPTER_REGION_VERTICES: list[list[float]] = [
+    [-0.5, -0.43], [-0.5, 0.2], [-0.45, 0.3], [0.4, 0.5], [0.46, 0.44],
+    [0.5, 0.1], [0.48, -0.37], [0.34, -0.47], [-0.05, -0.5],
+]

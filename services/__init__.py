@@ -1,0 +1,1 @@
+"""covfleet's processes: thin loops around common/ that talk over Zenoh, serial ports and cameras."""

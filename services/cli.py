@@ -1,0 +1,56 @@
+"""The `covfleet` command. Each area registers its own subcommands in a light `commands`
+module (heavy imports such as cv2 or zenoh happen inside the handlers), so `covfleet --help`
+stays fast and one area cannot break another's commands."""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# Each module exposes register(subparsers) and sets `func` on its parsers (func(args) -> int).
+COMMAND_MODULES = (
+    "services.coverage_commands",     # evaluate, simulate, studies
+    "services.robot_bridge.commands",  # robot info|drive|emulate, bridge
+    "services.tracker.commands",       # tracker (service) and tracker detect|calibrate-camera|check|render
+    "services.planner.commands",       # planner
+    "services.sim.commands",           # sim
+    "services.recorder.commands",      # recorder, replay, analyze, compare, recover
+    "services.lab.commands",           # router, up, demo
+)
+
+
+class UsageError(Exception):
+    """Bad command-line input or input file; printed without a traceback, exit status 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="covfleet", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name == name:  # area not built yet
+                continue
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except UsageError as exc:
+        print(f"covfleet {args.command}: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

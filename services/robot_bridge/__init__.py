@@ -1,0 +1,1 @@
+"""covfleet robot_bridge service."""

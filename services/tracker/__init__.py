@@ -1,0 +1,1 @@
+"""covfleet tracker service."""
