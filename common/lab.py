@@ -137,6 +137,7 @@ class NetworkSection(_Section):
     tls: TlsSection | None = None
     user: str | None = None
     password: str | None = None
+    config_file: str | None = None       # Zenoh JSON5 base config (e.g. access_control), relative to the lab file
 
 
 class SimSection(_Section):

@@ -1,0 +1,381 @@
+"""The bus: a Zenoh session configured from the lab file, with typed publish and subscribe.
+
+- zenoh_config(network, ...) builds the session config: mode, explicit endpoints only,
+  multicast scouting OFF unless the lab asks for it, gossip OFF, lease, TLS, user/password.
+- open_bus(lab, ...) opens the session (retrying while the router comes up) as a Bus.
+- Bus.publisher(key, Model).put(msg): model -> JSON with encoding `application/json;<Model>`.
+- Bus.subscribe(key, Model, callback): callback(message, key) gets validated models only;
+  malformed payloads are counted per kind, logged once per kind, and dropped. Nothing is
+  ever raised into Zenoh's callback thread.
+- Liveliness tokens and subscribers, a status queryable and a status query.
+
+This module is the I/O shell around common/messages.py and common/keys.py.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any, Generic, TypeVar
+
+import zenoh
+
+from common.keys import KeyFormatError, parse_key
+from common.lab import LabConfig, NetworkSection
+from common.messages import (MAX_PAYLOAD_BYTES, DecodeError, Message, ServiceStatus, decode,
+                             encode, encoding_of)
+
+log = logging.getLogger("covfleet.bus")
+M = TypeVar("M", bound=Message)
+
+_zenoh_log_initialised = False
+
+
+def _init_zenoh_log() -> None:
+    global _zenoh_log_initialised
+    if not _zenoh_log_initialised:
+        zenoh.init_log_from_env_or("error")  # RUST_LOG overrides
+        _zenoh_log_initialised = True
+
+
+class BusError(RuntimeError):
+    """The bus cannot be opened or used; the message says which endpoint and why."""
+
+
+def zenoh_config(network: NetworkSection, *, mode: str | None = None,
+                 connect: list[str] | None = None, listen: list[str] | None = None,
+                 base_dir: str | Path = ".") -> zenoh.Config:
+    """A zenoh.Config from the lab file's [network] section.
+
+    mode/connect/listen override the file. A router listens on `router_listen` and connects
+    to nothing unless `connect` is given; clients never listen; a peer listens only where
+    `listen` says (never on zenoh's default of every interface). Paths of TLS files and of
+    `config_file` (a Zenoh JSON5 file used as the base, e.g. with access_control) are
+    relative to `base_dir` (the lab file's folder).
+    """
+    mode = mode or network.mode
+    if mode not in ("peer", "client", "router"):
+        raise BusError(f"network.mode {mode!r} is not one of peer, client, router")
+    base = Path(base_dir)
+
+    def resolve(p: str) -> str:
+        path = Path(p).expanduser()
+        return str(path if path.is_absolute() else base / path)
+
+    config_file = getattr(network, "config_file", None)
+    if config_file:
+        try:
+            conf = zenoh.Config.from_file(resolve(config_file))
+        except Exception as exc:  # zenoh raises ZError with the parser's reason
+            raise BusError(f"network.config_file {config_file!r}: {exc}") from None
+    else:
+        conf = zenoh.Config()
+
+    if mode == "router":
+        endpoints_listen = list(listen if listen is not None else network.router_listen)
+        endpoints_connect = list(connect) if connect is not None else []
+    else:
+        endpoints_connect = list(connect if connect is not None else network.connect)
+        endpoints_listen = [] if mode == "client" else list(listen if listen is not None else network.listen)
+
+    def put(path: str, value: Any) -> None:
+        try:
+            conf.insert_json5(path, json.dumps(value))
+        except Exception as exc:
+            raise BusError(f"zenoh config {path} = {value!r}: {exc}") from None
+
+    put("mode", mode)
+    put("connect/endpoints", endpoints_connect)
+    put("listen/endpoints", endpoints_listen)
+    put("scouting/multicast/enabled", bool(network.multicast_scouting))
+    put("scouting/gossip/enabled", False)  # lab traffic goes through explicit links only
+    put("transport/link/tx/lease", int(network.lease_ms))
+    if mode != "router":
+        # Fail fast instead of hanging when the router is down; open_bus retries.
+        put("connect/exit_on_failure", True)
+        put("connect/timeout_ms", 2000)
+    if network.tls is not None:
+        tls = network.tls
+        put("transport/link/tls/root_ca_certificate", resolve(tls.root_ca_certificate))
+        put("transport/link/tls/enable_mtls", True)
+        put("transport/link/tls/connect_certificate", resolve(tls.certificate))
+        put("transport/link/tls/connect_private_key", resolve(tls.private_key))
+        if endpoints_listen:
+            put("transport/link/tls/listen_certificate", resolve(tls.certificate))
+            put("transport/link/tls/listen_private_key", resolve(tls.private_key))
+    if network.user is not None or network.password is not None:
+        if network.user is None or network.password is None:
+            raise BusError("network: user and password must be given together")
+        put("transport/auth/usrpwd/user", network.user)
+        put("transport/auth/usrpwd/password", network.password)
+    return conf
+
+
+class DropCounter:
+    """Counts dropped inputs per kind and logs the first of each kind (then every 1000th)."""
+
+    def __init__(self, logger: logging.Logger, what: str) -> None:
+        self.counts: Counter[str] = Counter()
+        self._logger = logger
+        self._what = what
+        self._lock = threading.Lock()
+
+    def drop(self, kind: str, key: str, detail: str) -> None:
+        with self._lock:
+            self.counts[kind] += 1
+            n = self.counts[kind]
+        if n == 1 or n % 1000 == 0:
+            self._logger.warning("%s: dropped %s message #%d on %s: %s", self._what, kind, n, key, detail)
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+
+class TypedPublisher(Generic[M]):
+    """Publishes one model on one key; put(msg) sends its JSON with the model's encoding."""
+
+    def __init__(self, session: zenoh.Session, key: str, model: type[M], *, express: bool = True,
+                 priority: zenoh.Priority | None = None,
+                 congestion_control: zenoh.CongestionControl | None = None) -> None:
+        self.key = key
+        self.model = model
+        self.encoding = zenoh.Encoding(encoding_of(model))
+        kwargs: dict[str, Any] = {"encoding": self.encoding, "express": express}
+        if priority is not None:
+            kwargs["priority"] = priority
+        if congestion_control is not None:
+            kwargs["congestion_control"] = congestion_control
+        self._pub = session.declare_publisher(key, **kwargs)
+        self.sent = 0
+
+    def put(self, message: M) -> None:
+        if not isinstance(message, self.model):
+            raise TypeError(f"publisher on {self.key} sends {self.model.__name__}, got {type(message).__name__}")
+        self._pub.put(encode(message))
+        self.sent += 1
+
+    def put_raw(self, payload: bytes, encoding: str | None = None) -> None:
+        """Send bytes as they are (tests of bad input, replay)."""
+        self._pub.put(payload, encoding=encoding if encoding is not None else self.encoding)
+
+    @property
+    def matching(self) -> bool:
+        """True when at least one subscriber (anywhere on the bus) matches this key."""
+        return bool(self._pub.matching_status.matching)
+
+    def undeclare(self) -> None:
+        self._pub.undeclare()
+
+
+class TypedSubscriber(Generic[M]):
+    """Delivers validated models to callback(message, key); counts what it received and dropped."""
+
+    def __init__(self, session: zenoh.Session, key: str, model: type[M] | None,
+                 callback: Callable[[M, str], None], *, logger: logging.Logger | None = None,
+                 max_bytes: int = MAX_PAYLOAD_BYTES) -> None:
+        self.key = key
+        self.model = model
+        self.received = 0
+        self.handler_errors = 0
+        self.drops = DropCounter(logger or log, f"subscriber {key}")
+        self._callback = callback
+        self._max_bytes = max_bytes
+        self._sub = session.declare_subscriber(key, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        # Runs on Zenoh's callback thread: nothing may escape from here.
+        key = "?"
+        try:
+            key = str(sample.key_expr)
+            if sample.kind != zenoh.SampleKind.PUT:
+                self.drops.drop("delete", key, "DELETE sample ignored")
+                return
+            payload = sample.payload.to_bytes()
+            encoding = str(sample.encoding)
+            try:
+                message = decode(encoding, payload, self.model, max_bytes=self._max_bytes)
+                _check_robot_matches_key(message, key)
+            except DecodeError as exc:
+                self.drops.drop(exc.kind, key, exc.detail)
+                return
+            self.received += 1
+            try:
+                self._callback(message, key)
+            except Exception:
+                self.handler_errors += 1
+                if self.handler_errors == 1 or self.handler_errors % 1000 == 0:
+                    log.exception("subscriber %s: handler failed on %s (#%d)", self.key, key, self.handler_errors)
+        except Exception as exc:  # pragma: no cover - last line of defence
+            self.drops.drop("internal", key, repr(exc))
+
+    def counters(self) -> dict[str, int]:
+        out = {"received": self.received, "handler_errors": self.handler_errors}
+        out.update({f"dropped_{k}": v for k, v in self.drops.counts.items()})
+        return out
+
+    def undeclare(self) -> None:
+        self._sub.undeclare()
+
+
+def _check_robot_matches_key(message: Message, key: str) -> None:
+    robot = getattr(message, "robot", None)
+    if robot is None:
+        return
+    try:
+        info = parse_key(key)
+    except KeyFormatError:
+        return
+    if info.robot is not None and info.robot != robot:
+        raise DecodeError("schema", f"robot {robot!r} in the message does not match robot {info.robot!r} of the key")
+
+
+class Bus:
+    """An open Zenoh session of one lab plus everything declared on it; close() undeclares all."""
+
+    def __init__(self, session: zenoh.Session, lab: str, *, logger: logging.Logger | None = None) -> None:
+        self.session = session
+        self.lab = lab
+        self.log = logger or log
+        self._declared: list[Any] = []
+        self._closed = False
+
+    # -- data ------------------------------------------------------------------
+    def publisher(self, key: str, model: type[M], **kwargs: Any) -> TypedPublisher[M]:
+        pub = TypedPublisher(self.session, key, model, **kwargs)
+        self._declared.append(pub)
+        return pub
+
+    def subscribe(self, key: str, model: type[M] | None, callback: Callable[[M, str], None],
+                  **kwargs: Any) -> TypedSubscriber[M]:
+        sub = TypedSubscriber(self.session, key, model, callback, logger=self.log, **kwargs)
+        self._declared.append(sub)
+        return sub
+
+    def put(self, key: str, message: Message) -> None:
+        """One-off publication (use publisher() for a key written repeatedly)."""
+        self.session.put(key, encode(message), encoding=encoding_of(message))
+
+    # -- liveliness ------------------------------------------------------------
+    def declare_token(self, key: str) -> zenoh.LivelinessToken:
+        token = self.session.liveliness().declare_token(key)
+        self._declared.append(token)
+        return token
+
+    def subscribe_alive(self, key_expr: str, callback: Callable[[str, bool], None], *,
+                        history: bool = True) -> zenoh.Subscriber:
+        """callback(key, alive) for every token that appears (True) or goes (False) under key_expr."""
+
+        def on_change(sample: zenoh.Sample) -> None:
+            try:
+                callback(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+            except Exception:
+                self.log.exception("liveliness handler failed on %s", sample.key_expr)
+
+        sub = self.session.liveliness().declare_subscriber(key_expr, on_change, history=history)
+        self._declared.append(sub)
+        return sub
+
+    def alive_keys(self, key_expr: str, timeout: float = 1.0) -> list[str]:
+        """Keys of the liveliness tokens alive now under key_expr."""
+        return sorted(str(r.ok.key_expr) for r in self.session.liveliness().get(key_expr, timeout=timeout)
+                      if r.ok is not None)
+
+    # -- status ----------------------------------------------------------------
+    def declare_status(self, key: str, provider: Callable[[], ServiceStatus]) -> zenoh.Queryable:
+        """A queryable on `key` answering provider()'s ServiceStatus."""
+        encoding = zenoh.Encoding(encoding_of(ServiceStatus))
+
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                query.reply(key, encode(provider()), encoding=encoding)
+            except Exception as exc:
+                self.log.exception("status query on %s failed", key)
+                try:
+                    query.reply_err(f"status failed: {exc!r}")
+                except Exception:
+                    pass
+
+        qbl = self.session.declare_queryable(key, on_query)
+        self._declared.append(qbl)
+        return qbl
+
+    def query_status(self, selector: str, timeout: float = 2.0) -> list[ServiceStatus]:
+        """Ask every status queryable matching selector; malformed replies are logged and skipped."""
+        out = []
+        for reply in self.session.get(selector, timeout=timeout):
+            if reply.ok is None:
+                self.log.warning("status query %s: error reply %s", selector, reply.err.payload.to_string())
+                continue
+            try:
+                msg = decode(str(reply.ok.encoding), reply.ok.payload.to_bytes(), ServiceStatus)
+            except DecodeError as exc:
+                self.log.warning("status query %s: bad reply from %s: %s", selector, reply.ok.key_expr, exc)
+                continue
+            out.append(msg)  # type: ignore[arg-type]
+        return out
+
+    # -- lifecycle -------------------------------------------------------------
+    def close(self) -> None:
+        """Undeclare everything (newest first) and close the session; safe to call twice."""
+        if self._closed:
+            return
+        self._closed = True
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except Exception:
+                pass
+        self._declared.clear()
+        try:
+            self.session.close()
+        except Exception:
+            pass
+
+    def __enter__(self) -> "Bus":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def open_session(conf: zenoh.Config, *, retry_for: float = 5.0, what: str = "") -> zenoh.Session:
+    """zenoh.open with retries for `retry_for` s (a client fails at once while its router is down)."""
+    _init_zenoh_log()
+    deadline = time.monotonic() + retry_for
+    attempt = 0
+    while True:
+        attempt += 1
+        try:
+            return zenoh.open(conf)
+        except Exception as exc:
+            if time.monotonic() >= deadline:
+                raise BusError(f"cannot open the Zenoh session{what}: {exc}") from None
+            if attempt == 1:
+                log.info("waiting for the router%s: %s", what, exc)
+            time.sleep(0.2)
+
+
+def open_bus(lab: LabConfig, *, mode: str | None = None, connect: list[str] | None = None,
+             listen: list[str] | None = None, retry_for: float = 5.0,
+             logger: logging.Logger | None = None) -> Bus:
+    """Open the lab's bus as configured in its [network] section (overrides as in zenoh_config)."""
+    conf = zenoh_config(lab.network, mode=mode, connect=connect, listen=listen, base_dir=lab.base_dir)
+    eff_mode = mode or lab.network.mode
+    where = listen if eff_mode == "router" else (connect if connect is not None else lab.network.connect)
+    session = open_session(conf, retry_for=retry_for, what=f" ({eff_mode} -> {', '.join(where or []) or 'none'})")
+    return Bus(session, lab.name, logger=logger)
+
+
+def endpoints(values: Iterable[str]) -> list[str]:
+    """Validate endpoint strings (`proto/host:port`), e.g. from the command line."""
+    out = []
+    for v in values:
+        if "/" not in v or ":" not in v.split("/", 1)[1]:
+            raise BusError(f"endpoint {v!r} is not of the form proto/host:port (e.g. tcp/127.0.0.1:7447)")
+        out.append(v)
+    return out

@@ -1,0 +1,309 @@
+"""Wire messages: one pydantic v2 model per message on the bus, and the registry that maps
+a Zenoh encoding string (`application/json;<ModelName>`) to its model and JSON schema.
+
+Conventions shared by every message:
+- `stamp` is the first field: int nanoseconds of `time.time_ns()` (wall clock, UTC epoch),
+  so machines with synchronised clocks agree; the recorder uses it as MCAP publish_time.
+- Positions are metres and angles radians in the lab's floor frame unless a field says
+  otherwise (RobotState's odometry is in the robot's own odometric frame).
+- Every float must be finite, unknown keys are refused, strings and lists are bounded, and a
+  payload larger than MAX_PAYLOAD_BYTES is refused before it is parsed.
+
+Pure: no I/O, no Zenoh.
+"""
+from __future__ import annotations
+
+import time
+from typing import Annotated, Literal
+
+import math
+
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, JsonValue, ValidationError
+
+# A CoverageSnapshot of 256 robots with detailed cells stays well below this.
+MAX_PAYLOAD_BYTES = 1 << 20
+ENCODING_PREFIX = "application/json;"
+
+Id = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")]
+Stamp = Annotated[int, Field(ge=0, description="ns since the UTC epoch (time.time_ns())")]
+Seq = Annotated[int, Field(ge=0)]
+Text = Annotated[str, Field(max_length=256)]
+Point = tuple[float, float]
+Ring = Annotated[list[Point], Field(min_length=3, max_length=4096)]
+
+
+def now_ns() -> int:
+    """Wall-clock stamp for a message: ns since the UTC epoch."""
+    return time.time_ns()
+
+
+class Message(BaseModel):
+    """Base of every wire message: strict (finite floats, no extra keys), immutable."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+
+class RobotPose(Message):
+    """A robot's pose seen by the tracker, floor frame (m, rad), stamped with the frame's capture time."""
+
+    stamp: Stamp                      # capture time of the camera frame
+    seq: Seq                          # tracker frame sequence number
+    robot: Id
+    x: float
+    y: float
+    theta: float                      # heading (rad), counter-clockwise from floor +x
+    uncertainty: float = Field(ge=0)  # r: bound on the position error (m)
+    marker: int = Field(ge=0)         # ArUco id the pose came from
+    quality: float = Field(default=1.0, ge=0, le=1)  # detection score, 1 = best
+    predicted: bool = False           # True when coasted (marker not seen in this frame)
+
+
+class Target(Message):
+    """A planner's target point for one robot (floor frame, m), valid until `valid_until` (ns)."""
+
+    stamp: Stamp
+    seq: Seq                          # plan sequence number (one per planner step)
+    robot: Id
+    x: float
+    y: float
+    valid_until: Stamp
+
+
+CommandReason = Literal[
+    "drive",          # moving toward the target
+    "arrived",        # within tolerance of the target: zero velocity
+    "stale_target",   # newest target older than the target timeout
+    "stale_pose",     # newest pose older than the pose timeout
+    "no_target",      # no target received yet
+    "no_pose",        # no pose received yet
+    "estop",          # fleet e-stop engaged
+    "region",         # command would leave the region
+    "link_lost",      # serial link to the robot lost
+    "connect",        # zero velocity sent first on (re)connect
+    "keepalive",      # repeat of the last command to feed the robot's watchdog
+    "shutdown",       # service stopping
+]
+
+
+class WheelCommand(Message):
+    """The command a bridge sent to its robot (m/s, rad/s) and why."""
+
+    stamp: Stamp
+    robot: Id
+    v: float                          # forward speed (m/s)
+    omega: float                      # turn rate (rad/s), counter-clockwise positive
+    left: float                       # left wheel speed (m/s)
+    right: float                      # right wheel speed (m/s)
+    reason: CommandReason
+    pose_stamp: Stamp | None = None   # capture stamp of the pose this command was computed from
+    target_seq: Seq | None = None     # plan seq of the target this command drives to
+
+
+LinkStatus = Literal["connecting", "up", "lost", "closed"]
+
+
+class RobotState(Message):
+    """A robot's own report (ARCOS SIP) in SI units, plus the bridge's link status and counters."""
+
+    stamp: Stamp
+    robot: Id
+    x: float = 0.0                    # odometric position (m), robot's odometry frame
+    y: float = 0.0
+    theta: float = 0.0                # odometric heading (rad)
+    left_speed: float = 0.0           # measured wheel speeds (m/s)
+    right_speed: float = 0.0
+    battery: float = Field(default=0.0, ge=0)  # volts
+    left_stalled: bool = False
+    right_stalled: bool = False
+    motors_enabled: bool = False
+    sonar: list[Annotated[float, Field(ge=0)]] = Field(default_factory=list, max_length=32)  # m
+    link: LinkStatus = "connecting"
+    sip_count: int = Field(default=0, ge=0)         # SIPs received on this connection
+    bad_packets: int = Field(default=0, ge=0)       # checksum/framing errors
+    reconnects: int = Field(default=0, ge=0)
+    commands_sent: int = Field(default=0, ge=0)
+
+
+class PolygonRings(Message):
+    """One polygon piece: exterior ring and holes, floor frame (m); rings are not closed (last != first)."""
+
+    exterior: Ring
+    holes: list[Ring] = Field(default_factory=list, max_length=64)
+
+
+class RobotCell(Message):
+    """One robot's entry in a CoverageSnapshot."""
+
+    robot: Id
+    cell: list[PolygonRings] = Field(default_factory=list, max_length=64)  # pieces (empty cell allowed)
+    x: float                          # position used for this step (m)
+    y: float
+    guaranteed_radius: float = Field(ge=0)  # radius of the guaranteed sensing disk (m)
+    held: bool = False                # left out of this step (stale pose, no liveliness)
+
+
+class CoverageSnapshot(Message):
+    """The planner's step: every robot's cell and the coverage metrics."""
+
+    stamp: Stamp
+    seq: Seq
+    scheme: Literal["power", "awgv", "anisotropic"]
+    robots: list[RobotCell] = Field(max_length=256)
+    H: float                          # coverage objective
+    Hr: float                         # H normalised by the region's measure
+    Ha: float                         # covered area fraction
+    step_duration: float = Field(ge=0)  # s spent computing this step
+
+
+class EStop(Message):
+    """Fleet emergency stop: engaged=True stops every robot until a release (engaged=False)."""
+
+    stamp: Stamp
+    engaged: bool
+    reason: Text = ""
+    source: Text = ""
+
+
+class TruePose(Message):
+    robot: Id
+    x: float
+    y: float
+    theta: float
+
+
+class TruePoses(Message):
+    """The simulator's ground truth (floor frame), for the synthetic camera and analysis."""
+
+    stamp: Stamp
+    poses: list[TruePose] = Field(max_length=256)
+
+
+def _finite_json(value: JsonValue) -> JsonValue:
+    # pydantic's JsonValue accepts NaN/Infinity in JSON input; the bus does not.
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ValueError(f"{value} is not a finite number")
+    if isinstance(value, dict):
+        for v in value.values():
+            _finite_json(v)
+    elif isinstance(value, list):
+        for v in value:
+            _finite_json(v)
+    return value
+
+
+FiniteJson = Annotated[JsonValue, AfterValidator(_finite_json)]
+
+
+class ServiceStatus(Message):
+    """What a service's status queryable answers."""
+
+    stamp: Stamp
+    service: Id
+    instance: Id
+    version: Text
+    started: Stamp
+    lab: Id = "sim"
+    pid: int = Field(default=0, ge=0)
+    counters: dict[Annotated[str, Field(max_length=64)], int] = Field(default_factory=dict, max_length=256)
+    config: dict[Annotated[str, Field(max_length=64)], FiniteJson] = Field(default_factory=dict, max_length=256)
+
+
+class AliveChange(Message):
+    """A liveliness token appeared (alive=True) or went (alive=False); recorded by the recorder."""
+
+    stamp: Stamp
+    key: Annotated[str, Field(max_length=512)]
+    service: Id | None = None
+    instance: Id | None = None
+    alive: bool
+
+
+MESSAGE_TYPES: dict[str, type[Message]] = {
+    cls.__name__: cls
+    for cls in (RobotPose, Target, WheelCommand, RobotState, CoverageSnapshot, EStop, TruePoses,
+                ServiceStatus, AliveChange)
+}
+
+
+class DecodeError(ValueError):
+    """A payload cannot be used. `kind` is one of not_json | schema | too_large | unknown_type."""
+
+    KINDS = ("not_json", "schema", "too_large", "unknown_type")
+
+    def __init__(self, kind: str, detail: str) -> None:
+        assert kind in self.KINDS, kind
+        super().__init__(f"{kind}: {detail}")
+        self.kind = kind
+        self.detail = detail
+
+
+def encoding_of(model: type[Message] | Message) -> str:
+    """The Zenoh encoding string of a model class or instance: `application/json;<ModelName>`."""
+    cls = model if isinstance(model, type) else type(model)
+    return ENCODING_PREFIX + cls.__name__
+
+
+def model_name_of(encoding: str) -> str | None:
+    """The model name an encoding string carries (`application/json;RobotPose` -> RobotPose), or None."""
+    if encoding.startswith(ENCODING_PREFIX):
+        return encoding[len(ENCODING_PREFIX):] or None
+    return None
+
+
+def model_for_encoding(encoding: str) -> type[Message] | None:
+    """The registered model of an encoding string, or None when it names no known model."""
+    name = model_name_of(encoding)
+    return MESSAGE_TYPES.get(name) if name else None
+
+
+def json_schema(model: type[Message]) -> dict:
+    """The JSON schema (draft 2020-12, pydantic's) used as the MCAP channel schema."""
+    return model.model_json_schema()
+
+
+def encode(message: Message) -> bytes:
+    """JSON bytes of a message (compact, fields in declared order: `stamp` first)."""
+    return message.model_dump_json().encode()
+
+
+def _describe(exc: ValidationError, model: type[Message]) -> str:
+    parts = []
+    for err in exc.errors()[:5]:
+        loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
+        if err["type"] == "missing":
+            parts.append(f"{loc}: {err['msg']}")
+            continue
+        value = err.get("input")
+        shown = repr(value) if not isinstance(value, (dict, list)) else type(value).__name__
+        if len(shown) > 60:
+            shown = shown[:57] + "..."
+        parts.append(f"{loc} = {shown}: {err['msg']}")
+    more = len(exc.errors()) - 5
+    return f"{model.__name__}: " + "; ".join(parts) + (f" (+{more} more)" if more > 0 else "")
+
+
+def decode(encoding: str, payload: bytes | bytearray | memoryview | str,
+           expected: type[Message] | None = None, *, max_bytes: int = MAX_PAYLOAD_BYTES) -> Message:
+    """Parse and validate a payload.
+
+    The model is the one the encoding names; when `expected` is given the encoding must name
+    that model (or be plain `application/json`, which is then read as `expected`).
+    Raises DecodeError with kind too_large, unknown_type, not_json or schema.
+    """
+    size = len(payload)
+    if size > max_bytes:
+        raise DecodeError("too_large", f"payload of {size} bytes exceeds the {max_bytes}-byte limit")
+    model = model_for_encoding(encoding)
+    if expected is not None:
+        if model is None and encoding in ("application/json", ""):
+            model = expected
+        elif model is not expected:
+            raise DecodeError("unknown_type", f"encoding {encoding!r} is not {encoding_of(expected)!r}")
+    if model is None:
+        raise DecodeError("unknown_type", f"encoding {encoding!r} names no known message model")
+    try:
+        return model.model_validate_json(payload)
+    except ValidationError as exc:
+        if any(e["type"] == "json_invalid" for e in exc.errors()):
+            raise DecodeError("not_json", f"{model.__name__}: {exc.errors()[0]['msg']}") from None
+        raise DecodeError("schema", _describe(exc, model)) from None

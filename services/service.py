@@ -1,0 +1,219 @@
+"""The base every covfleet service runs on.
+
+    lab = load_lab_for(args.config)                    # UsageError with the reason on a bad file
+    with Service("planner", "main", lab, config={"scheme": "awgv"}) as svc:
+        svc.bus.subscribe(all_robots_key(lab.name, "pose"), RobotPose, on_pose)
+        svc.run_periodic(0.1, step)                    # until SIGTERM/SIGINT
+    # leaving the block undeclares everything and closes the session
+
+What it does: logging set-up, the bus opened from the lab file, the liveliness token
+covfleet/<lab>/alive/<service>/<instance>, the status queryable
+covfleet/<lab>/svc/<service>/<instance>/status (counters, config, version), SIGTERM and
+SIGINT turned into `stop` (an Event; the default SIGTERM would kill Python without cleanup),
+and a drift-free periodic loop whose overruns are counted.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from typing import Any
+
+from pydantic import JsonValue
+
+from common.bus import Bus, open_bus
+from common.keys import alive_key, check_id, status_key
+from common.lab import LabConfig, LabConfigError, load_lab, parse_lab
+from common.messages import ServiceStatus, now_ns
+
+try:
+    from importlib.metadata import version as _pkg_version
+    VERSION = _pkg_version("covfleet")
+except Exception:  # running from a source tree without installation
+    VERSION = "0.0.0+source"
+
+
+def setup_logging(level: str | int = "INFO") -> None:
+    """One line per record on stderr: time, level, logger, message."""
+    if isinstance(level, str):
+        level = logging.getLevelName(level.upper())
+        if not isinstance(level, int):
+            level = logging.INFO
+    root = logging.getLogger()
+    if not root.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+        root.addHandler(handler)
+    root.setLevel(level)
+
+
+def load_lab_for(path: str | None) -> LabConfig:
+    """The lab file at `path` (or the defaults when None); a bad file -> services.cli.UsageError."""
+    from services.cli import UsageError
+    try:
+        return load_lab(path) if path else parse_lab({}, source="default lab")
+    except LabConfigError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def add_service_arguments(parser: Any) -> None:
+    """--config and --log-level, shared by every service command. (Importing this module loads
+    zenoh; a light commands.py calls this from inside its handler-free register() only if it
+    accepts that, else it repeats these two lines.)"""
+    parser.add_argument("--config", metavar="LAB.toml", help="lab file (default: the loopback lab's defaults)")
+    parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR (default INFO)")
+
+
+class PeriodicLoop:
+    """A drift-free schedule: deadline k is start + k·period (monotonic clock, seconds).
+
+    When a step overruns its deadline the overrun is counted; if whole periods were missed
+    they are skipped (counted in `skipped`) instead of run back to back, so the phase stays
+    anchored to the start.
+    """
+
+    def __init__(self, period: float, *, start: float | None = None) -> None:
+        if not period > 0:
+            raise ValueError(f"period {period!r} s must be > 0")
+        self.period = float(period)
+        self.next_deadline = (time.monotonic() if start is None else start) + self.period
+        self.iterations = 0
+        self.overruns = 0
+        self.skipped = 0
+        self.max_lateness = 0.0  # s by which a step ended after its next deadline
+
+    def wait(self, stop: threading.Event) -> bool:
+        """Sleep until the next deadline; False when `stop` was set meanwhile."""
+        delay = self.next_deadline - time.monotonic()
+        if delay > 0:
+            if stop.wait(delay):
+                return False
+        return not stop.is_set()
+
+    def advance(self) -> None:
+        """Call after each step: moves the deadline on by one period, counting overruns."""
+        self.iterations += 1
+        now = time.monotonic()
+        self.next_deadline += self.period
+        late = now - self.next_deadline
+        if late > 0:
+            self.overruns += 1
+            self.max_lateness = max(self.max_lateness, late)
+            missed = int(late // self.period) + 1
+            self.skipped += missed
+            self.next_deadline += missed * self.period
+
+    def counters(self) -> dict[str, int]:
+        return {"loop_iterations": self.iterations, "loop_overruns": self.overruns,
+                "loop_skipped": self.skipped, "loop_max_lateness_us": int(self.max_lateness * 1e6)}
+
+
+class Service:
+    """One running service instance on the lab's bus (a context manager)."""
+
+    def __init__(self, name: str, instance: str, lab: LabConfig, *,
+                 config: dict[str, JsonValue] | None = None, mode: str | None = None,
+                 connect: list[str] | None = None, listen: list[str] | None = None,
+                 handle_signals: bool = True, open_retry: float = 5.0) -> None:
+        self.name = check_id(name, "service")
+        self.instance = check_id(instance, "instance")
+        self.lab = lab
+        self.log = logging.getLogger(f"covfleet.{name}.{instance}")
+        self.stop = threading.Event()
+        self.counters: Counter[str] = Counter()
+        self.config: dict[str, JsonValue] = dict(config or {})
+        self.started = now_ns()
+        self.loop: PeriodicLoop | None = None
+        self._status_hooks: list[Callable[[], dict[str, int]]] = []
+        self._old_handlers: dict[int, Any] = {}
+        if handle_signals:
+            self._install_signal_handlers()
+        self.bus: Bus = open_bus(lab, mode=mode, connect=connect, listen=listen,
+                                 retry_for=open_retry, logger=self.log)
+        try:
+            self.alive_key = alive_key(lab.name, self.name, self.instance)
+            self.status_key = status_key(lab.name, self.name, self.instance)
+            self.bus.declare_status(self.status_key, self.status)
+            self.bus.declare_token(self.alive_key)
+        except Exception:
+            self.bus.close()
+            raise
+        self.log.info("started (lab %s, pid %d)", lab.name, os.getpid())
+
+    # -- status ----------------------------------------------------------------
+    def add_counters(self, hook: Callable[[], dict[str, int]]) -> None:
+        """Add a source of counters to the status (e.g. a TypedSubscriber.counters)."""
+        self._status_hooks.append(hook)
+
+    def status(self) -> ServiceStatus:
+        counters = dict(self.counters)
+        if self.loop is not None:
+            counters.update(self.loop.counters())
+        for hook in self._status_hooks:
+            try:
+                counters.update(hook())
+            except Exception:
+                self.log.exception("status hook failed")
+        return ServiceStatus(stamp=now_ns(), service=self.name, instance=self.instance, version=VERSION,
+                             started=self.started, lab=self.lab.name, pid=os.getpid(),
+                             counters={k: int(v) for k, v in counters.items()}, config=self.config)
+
+    # -- signals and loops -----------------------------------------------------
+    def _install_signal_handlers(self) -> None:
+        if threading.current_thread() is not threading.main_thread():
+            return  # signal handlers can only be set from the main thread
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            self._old_handlers[sig] = signal.signal(sig, self._on_signal)
+
+    def _on_signal(self, signum: int, _frame: Any) -> None:
+        self.log.info("received %s: stopping", signal.Signals(signum).name)
+        self.stop.set()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Block until stop (True) or timeout (False)."""
+        return self.stop.wait(timeout)
+
+    def run_periodic(self, period: float, step: Callable[[int], None], *,
+                     duration: float | None = None) -> PeriodicLoop:
+        """Call step(k) every `period` s on a drift-free schedule until stop (or `duration` s).
+
+        An exception in step is logged, counted (`step_errors`) and the loop goes on.
+        """
+        loop = PeriodicLoop(period)
+        self.loop = loop
+        end = None if duration is None else time.monotonic() + duration
+        while loop.wait(self.stop):
+            if end is not None and time.monotonic() >= end:
+                break
+            try:
+                step(loop.iterations)
+            except Exception:
+                self.counters["step_errors"] += 1
+                if self.counters["step_errors"] in (1, 10, 100) or self.counters["step_errors"] % 1000 == 0:
+                    self.log.exception("step %d failed (#%d)", loop.iterations, self.counters["step_errors"])
+            loop.advance()
+        return loop
+
+    # -- lifecycle -------------------------------------------------------------
+    def close(self) -> None:
+        """Undeclare everything, close the session, restore the signal handlers."""
+        self.stop.set()
+        self.bus.close()
+        for sig, handler in self._old_handlers.items():
+            try:
+                signal.signal(sig, handler)
+            except (ValueError, TypeError):
+                pass
+        self._old_handlers.clear()
+        self.log.info("stopped")
+
+    def __enter__(self) -> "Service":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
