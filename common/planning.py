@@ -1,0 +1,99 @@
+"""The lab's target protocol (chapter §2.5): coverage laws turned into target points.
+
+Each planning round computes the coverage state from the robots' latest poses, turns each
+robot's law u_i into a target q_i^t = q_i + step·u_i kept inside Ω_i^s (17), and hands the
+targets to the robots' feedback controllers. In the chapter's experiment mode a new round
+starts only when every robot is within d_t of its target; in continuous mode every period.
+
+Pure: positions in the floor frame (m), times in seconds supplied by the caller.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal, Mapping, Sequence
+
+import numpy as np
+
+from common.region import Region
+
+PlanMode = Literal["experiment", "continuous"]
+
+
+@dataclass(frozen=True)
+class PlanSettings:
+    mode: PlanMode = "experiment"
+    tolerance: float = 0.02       # d_t (m): a robot this close to its target has reached it
+    step: float = 0.1             # s of the law integrated into one target
+    max_displacement: float = 0.10  # m: a target is never further than this from its robot
+    replan_timeout: float = 5.0   # s: replan anyway when a robot cannot reach its target
+    converged_displacement: float = 0.003  # m: a round whose targets all move less is "converged"
+
+
+def law_targets(region: Region, positions: np.ndarray, u: np.ndarray, uncertainty: np.ndarray,
+                settings: PlanSettings) -> np.ndarray:
+    """Targets (n,2): q_i + step·u_i, capped at max_displacement, kept in Ω ⊖ disk(r_i).
+
+    The cap keeps the feedback law's straight-line assumption valid; the region constraint
+    is applied last so no target is ever outside Ω_i^s."""
+    disp = settings.step * np.asarray(u, dtype=float)
+    norm = np.linalg.norm(disp, axis=1, keepdims=True)
+    scale = np.minimum(1.0, settings.max_displacement / np.maximum(norm, 1e-300))
+    proposed = np.asarray(positions, dtype=float) + disp * scale
+    return np.array([project_into(region, p, r) for p, r in zip(proposed, uncertainty)])
+
+
+def project_into(region: Region, point: Sequence[float], margin: float) -> np.ndarray:
+    """The point itself if it lies in Ω ⊖ disk(margin), else the nearest point of that set."""
+    from shapely import Point
+    from shapely.ops import nearest_points
+
+    shrunk = region.shrunk(margin)
+    p = Point(float(point[0]), float(point[1]))
+    if shrunk.is_empty:
+        c = region.polygon.centroid
+        return np.array([c.x, c.y])
+    if shrunk.covers(p):
+        return np.array([p.x, p.y])
+    q = nearest_points(shrunk, p)[0]
+    # nudge strictly inside so rounding cannot put it back outside
+    c = shrunk.centroid
+    return np.array([q.x, q.y]) + 1e-9 * (np.array([c.x, c.y]) - np.array([q.x, q.y]))
+
+
+@dataclass
+class TargetProtocol:
+    """Decides when a new planning round starts (stateful, no I/O)."""
+
+    settings: PlanSettings = field(default_factory=PlanSettings)
+    targets: dict[str, np.ndarray] = field(default_factory=dict)
+    round_started: float | None = None
+    rounds: int = 0
+
+    def reached(self, positions: Mapping[str, Sequence[float]]) -> dict[str, bool]:
+        """Per robot with a target: is it within d_t of it?"""
+        out = {}
+        for rid, tgt in self.targets.items():
+            if rid in positions:
+                out[rid] = float(np.hypot(*(np.asarray(positions[rid][:2]) - tgt))) <= self.settings.tolerance
+        return out
+
+    def due(self, positions: Mapping[str, Sequence[float]], now: float) -> bool:
+        """True when a new round should start now for the robots in `positions`."""
+        if self.settings.mode == "continuous" or self.round_started is None:
+            return True
+        if set(positions) != set(self.targets):  # a robot joined or left: replan for the new fleet
+            return True
+        if now - self.round_started >= self.settings.replan_timeout:
+            return True
+        return all(self.reached(positions).values())
+
+    def start_round(self, targets: Mapping[str, Sequence[float]], now: float) -> None:
+        self.targets = {rid: np.asarray(t, dtype=float)[:2] for rid, t in targets.items()}
+        self.round_started = now
+        self.rounds += 1
+
+
+def round_displacement(positions: Mapping[str, Sequence[float]], targets: Mapping[str, Sequence[float]]) -> float:
+    """Largest distance (m) between a robot and its new target: small means converged."""
+    d = [float(np.hypot(*(np.asarray(targets[k][:2]) - np.asarray(positions[k][:2])))) for k in targets if k in positions]
+    return max(d, default=0.0)
