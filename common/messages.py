@@ -153,6 +153,8 @@ class CoverageSnapshot(Message):
     Hr: float                         # H normalised by the region's measure
     Ha: float                         # covered area fraction
     step_duration: float = Field(ge=0)  # s spent computing this step
+    plan_round: int = Field(default=0, ge=0)  # target rounds issued so far (experiment protocol)
+    converged: bool = False           # the last round moved every target less than the convergence step
 
 
 class EStop(Message):
