@@ -1,0 +1,159 @@
+"""The scenario file: one JSON document that says which region, scheme and agents to simulate.
+
+A scenario is what `covfleet evaluate` and `covfleet simulate` read, and what the chapter's
+studies ship as (scenarios/*.json). Units: metres and radians, floor frame for positions and
+the region, body frame for sensing patterns.
+
+    {"description": "...", "scheme": "awgv",
+     "region": [[x, y], ...],
+     "agents": [{"id": "a1", "position": [x, y], "heading": 0.0, "sensing_radius": 0.3,
+                 "uncertainty": 0.03, "pattern": {"kind": "ellipse", "a": 0.3, "b": 0.1},
+                 "gain": 1.0, "rotation_gain": 1.0}, ...],
+     "density": {"kind": "uniform"}, "dt": 0.05, "steps": 300}
+
+A bad file raises ScenarioError naming the field and the value; unknown keys are refused.
+`Scenario.build()` turns the validated model into the core's (Region, [Agent], Density).
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from common.region import Region, RegionError, make_region
+from common.specs import AgentSpec, DensitySpec, DiskPattern, Point, UniformDensity
+
+Scheme = Literal["power", "awgv", "anisotropic"]
+
+
+class ScenarioError(ValueError):
+    """The scenario cannot be used; the message names the file, the field and the value."""
+
+
+class Scenario(BaseModel):
+    """A validated scenario: region Ω, scheme, agents, density φ, integration step and length."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+    description: str = ""
+    region: list[Point] = Field(min_length=3)
+    scheme: Scheme
+    agents: list[AgentSpec] = Field(min_length=1)
+    density: DensitySpec = UniformDensity()
+    dt: float = Field(default=0.05, gt=0)          # s per integration step
+    steps: int = Field(default=200, ge=0)          # maximum number of steps
+    tolerance: float = Field(default=1e-4, ge=0)   # stop when every ‖u_i‖ and |ω_i| is below this
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "Scenario":
+        try:
+            region = make_region(self.region, field="region")
+        except RegionError as exc:
+            raise ValueError(str(exc)) from None
+        seen: set[str] = set()
+        for k, agent in enumerate(self.agents):
+            where = f"agents[{k}] (id {agent.id!r})"
+            if agent.id in seen:
+                raise ValueError(f"{where}: id {agent.id!r} is used by two agents")
+            seen.add(agent.id)
+            if not region.contains(agent.position, tolerance=1e-9):
+                raise ValueError(f"{where}: position {list(agent.position)} is outside the region")
+            if self.scheme != "anisotropic":
+                if agent.pattern is not None and not isinstance(agent.pattern, DiskPattern):
+                    raise ValueError(
+                        f"{where}: pattern kind {agent.pattern.kind!r} needs scheme 'anisotropic', "
+                        f"not {self.scheme!r} (the {self.scheme} scheme uses sensing disks)"
+                    )
+                radius = _disk_radius(agent)
+                if agent.uncertainty >= radius:
+                    raise ValueError(
+                        f"{where}: uncertainty {agent.uncertainty} must be smaller than the sensing radius {radius}"
+                    )
+        return self
+
+    def build(self) -> tuple[Region, list[Any], Any]:
+        """(Region, [common.cells.Agent], common.density.Density) for the core."""
+        # Imported here so a scenario can be validated without loading the geometry core.
+        from common.cells import Agent
+        from common.density import density_from_spec
+        from common.patterns import pattern_from_spec
+
+        region = make_region(self.region, field="region")
+        agents = []
+        for spec in self.agents:
+            if self.scheme == "anisotropic":
+                pattern = pattern_from_spec(spec.pattern) if spec.pattern is not None else None
+                radius = spec.sensing_radius if spec.sensing_radius is not None else pattern.max_radius
+            else:
+                pattern = None
+                radius = _disk_radius(spec)
+            agents.append(Agent(
+                id=spec.id,
+                position=(float(spec.position[0]), float(spec.position[1])),
+                heading=float(spec.heading),
+                sensing_radius=float(radius),
+                uncertainty=float(spec.uncertainty),
+                pattern=pattern,
+                gain=float(spec.gain),
+                rotation_gain=float(spec.rotation_gain),
+            ))
+        return region, agents, density_from_spec(self.density)
+
+
+def _disk_radius(agent: AgentSpec) -> float:
+    """R_i of a disk-scheme agent: sensing_radius, or the radius of its disk pattern (m)."""
+    if agent.sensing_radius is not None:
+        return float(agent.sensing_radius)
+    assert isinstance(agent.pattern, DiskPattern)
+    return float(agent.pattern.radius)
+
+
+def _describe(err: dict) -> str:
+    """One pydantic error as 'field.path: message (got value)'."""
+    loc = ""
+    for part in err.get("loc", ()):
+        if isinstance(part, int):
+            loc += f"[{part}]"
+        elif part in ("disk", "ellipse", "polygon", "uniform", "gaussian"):
+            continue  # discriminated-union tag, not a field the user wrote
+        else:
+            loc += f".{part}" if loc else str(part)
+    msg = err.get("msg", "invalid")
+    if msg.startswith("Value error, "):
+        msg = msg[len("Value error, "):]
+    value = err.get("input")
+    if not loc:  # a whole-document check: its message already names the field and the value
+        return msg
+    if err.get("type") == "missing":
+        return f"{loc}: {msg}"
+    shown = json.dumps(value, default=str)
+    if len(shown) > 120:
+        shown = shown[:117] + "..."
+    return f"{loc}: {msg} (got {shown})"
+
+
+def parse_scenario(data: Any, *, source: str = "scenario") -> Scenario:
+    """Validate a decoded JSON document; ScenarioError names `source`, the field and the value."""
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as exc:
+        lines = [_describe(e) for e in exc.errors()]
+        raise ScenarioError(f"{source}: " + "; ".join(lines)) from None
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario JSON file; ScenarioError on any problem (file, JSON or field)."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ScenarioError(f"{p}: cannot read the scenario file ({exc.strerror or exc})") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ScenarioError(f"{p}: not valid JSON at line {exc.lineno} column {exc.colno} ({exc.msg})") from None
+    if not isinstance(data, dict):
+        raise ScenarioError(f"{p}: a scenario is a JSON object, got {type(data).__name__}")
+    return parse_scenario(data, source=str(p))
