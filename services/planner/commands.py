@@ -1,0 +1,18 @@
+"""`covfleet planner`: the 0.1 s coverage loop as a service."""
+from __future__ import annotations
+
+
+def register(sub) -> None:
+    p = sub.add_parser("planner", help="run the coverage planner (0.1 s loop) on the lab's bus")
+    p.add_argument("--config", metavar="LAB.toml", help="lab file (default: the loopback lab's defaults)")
+    p.add_argument("--log-level", default="INFO")
+    p.add_argument("--scheme", choices=["awgv", "power", "anisotropic"], help="override planner.scheme")
+    p.add_argument("--mode", choices=["experiment", "continuous"], help="override planner.mode")
+    p.add_argument("--no-bridges", action="store_true",
+                   help="plan for robots even when no bridge is alive (tracker-only tests)")
+    p.set_defaults(func=_run)
+
+
+def _run(args) -> int:
+    from services.planner.service import run
+    return run(args)

@@ -1,0 +1,189 @@
+"""The planner: every T_s it takes the latest pose of each robot, computes the coverage cells,
+the laws and the region constraint, and publishes one target per robot plus a snapshot.
+
+Robots with a stale pose (older than planner.pose_timeout) or without a live bridge are held
+(their target is where they are) and left out of the coverage computation, so the others
+keep covering. Target rounds follow the chapter's experiment protocol by default (new
+targets only when every active robot is within d_t of its target), or every period.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from shapely.geometry import MultiPolygon, Polygon
+from shapely.geometry.base import BaseGeometry
+
+from common.keys import all_robots_key, alive_all, cells_key, target_key
+from common.lab import LabConfig, RobotSection
+from common.messages import CoverageSnapshot, PolygonRings, RobotCell, RobotPose, Target, now_ns
+from common.planning import PlanSettings, TargetProtocol, law_targets, round_displacement
+
+MAX_RING_POINTS = 4096
+
+
+def agent_for(robot: RobotSection, x: float, y: float, theta: float):
+    """The core's Agent for a lab robot at a pose (floor frame)."""
+    from common.cells import Agent
+    from common.patterns import pattern_from_spec
+
+    return Agent(id=robot.id, position=(x, y), heading=theta, sensing_radius=robot.sensing_radius,
+                 uncertainty=robot.uncertainty,
+                 pattern=pattern_from_spec(robot.pattern) if robot.pattern is not None else None,
+                 gain=robot.gain, rotation_gain=robot.rotation_gain)
+
+
+def polygon_rings(geom: BaseGeometry) -> list[PolygonRings]:
+    """A cell as wire polygons (each piece: exterior and holes), tiny slivers dropped."""
+    if geom is None or geom.is_empty:
+        return []
+    pieces = [geom] if isinstance(geom, Polygon) else [g for g in getattr(geom, "geoms", []) if isinstance(g, Polygon)]
+    out = []
+    for p in pieces:
+        if p.area <= 1e-12 or len(p.exterior.coords) < 4:
+            continue
+        if len(p.exterior.coords) > MAX_RING_POINTS:
+            p = p.simplify(1e-4)
+        ext = [(float(x), float(y)) for x, y in p.exterior.coords[:-1]]
+        holes = [[(float(x), float(y)) for x, y in h.coords[:-1]] for h in p.interiors if len(h.coords) >= 4]
+        out.append(PolygonRings(exterior=ext, holes=holes[:64]))
+    return out[:64]
+
+
+@dataclass
+class LatestPose:
+    pose: RobotPose
+    received: float  # time.monotonic() at reception
+
+
+class Planner:
+    """The planner's state and one step; the Zenoh wiring is in run()."""
+
+    def __init__(self, lab: LabConfig, *, scheme: str | None = None, mode: str | None = None,
+                 require_bridges: bool = True) -> None:
+        from common.density import UNIFORM
+
+        self.lab = lab
+        self.region = lab.region_polygon()
+        self.scheme = scheme or lab.planner.scheme
+        self.settings = PlanSettings(mode=mode or lab.planner.mode, tolerance=lab.planner.target_tolerance,
+                                     step=lab.planner.step)
+        self.protocol = TargetProtocol(self.settings)
+        self.density = UNIFORM
+        self.robots = {r.id: r for r in lab.robots}
+        self.require_bridges = require_bridges
+        self.latest: dict[str, LatestPose] = {}
+        self.bridges_alive: set[str] = set()
+        self.lock = threading.Lock()
+        self.seq = 0
+        self.converged = False
+        self.counters = {"poses": 0, "poses_unknown_robot": 0, "poses_outside_region": 0, "steps": 0,
+                         "rounds": 0, "held_robot_steps": 0}
+
+    # -- inputs (called from Zenoh's threads) ------------------------------------
+    def on_pose(self, pose: RobotPose, key: str) -> None:
+        if pose.robot not in self.robots:
+            self.counters["poses_unknown_robot"] += 1
+            return
+        if not self.region.contains((pose.x, pose.y), tolerance=0.05):
+            self.counters["poses_outside_region"] += 1
+            return
+        with self.lock:
+            prev = self.latest.get(pose.robot)
+            if prev is None or pose.stamp >= prev.pose.stamp:
+                self.latest[pose.robot] = LatestPose(pose, time.monotonic())
+        self.counters["poses"] += 1
+
+    def on_bridge_alive(self, key: str, alive: bool) -> None:
+        robot = key.rsplit("/", 1)[-1]
+        with self.lock:
+            (self.bridges_alive.add if alive else self.bridges_alive.discard)(robot)
+
+    # -- one period --------------------------------------------------------------
+    def active_and_held(self, now_wall_ns: int) -> tuple[dict[str, RobotPose], dict[str, RobotPose]]:
+        timeout_ns = int(self.lab.planner.pose_timeout * 1e9)
+        with self.lock:
+            latest = {rid: lp.pose for rid, lp in self.latest.items()}
+            alive = set(self.bridges_alive)
+        active, held = {}, {}
+        for rid, pose in latest.items():
+            fresh = now_wall_ns - pose.stamp <= timeout_ns
+            ok = fresh and (rid in alive or not self.require_bridges)
+            (active if ok else held)[rid] = pose
+        return active, held
+
+    def step(self) -> tuple[dict[str, Target], CoverageSnapshot | None]:
+        """Compute this period's targets and snapshot from the latest poses."""
+        from common.laws import coverage_step
+
+        t0 = time.perf_counter()
+        now = now_ns()
+        active, held = self.active_and_held(now)
+        self.counters["steps"] += 1
+        self.counters["held_robot_steps"] += len(held)
+        ids = sorted(active)
+        targets: dict[str, tuple[float, float]] = {}
+        snapshot_cells: list[RobotCell] = []
+        H = Hr = Ha = 0.0
+        if ids:
+            agents = [agent_for(self.robots[i], active[i].x, active[i].y, active[i].theta) for i in ids]
+            state = coverage_step(self.scheme, self.region, agents, self.density)
+            H, Hr, Ha = float(state.H), float(state.Hr), float(state.Ha)
+            positions = {i: (active[i].x, active[i].y) for i in ids}
+            if self.protocol.due(positions, time.monotonic()):
+                pos = np.array([positions[i] for i in ids])
+                unc = np.array([self.robots[i].uncertainty for i in ids])
+                new = law_targets(self.region, pos, state.u, unc, self.settings)
+                new_targets = {i: (float(t[0]), float(t[1])) for i, t in zip(ids, new)}
+                self.converged = round_displacement(positions, new_targets) < self.settings.converged_displacement
+                self.protocol.start_round(new_targets, time.monotonic())
+                self.counters["rounds"] += 1
+            targets = {i: tuple(self.protocol.targets[i]) for i in ids if i in self.protocol.targets}
+            for i, agent, cell in zip(ids, agents, state.cells):
+                snapshot_cells.append(RobotCell(robot=i, cell=polygon_rings(cell), x=active[i].x, y=active[i].y,
+                                                guaranteed_radius=max(0.0, self.robots[i].sensing_radius
+                                                                      - self.robots[i].uncertainty)))
+        for i, pose in held.items():
+            # a held robot is told to stay where it was last seen, never to chase an old target
+            targets[i] = (pose.x, pose.y)
+            self.protocol.targets.pop(i, None)
+            snapshot_cells.append(RobotCell(robot=i, x=pose.x, y=pose.y, held=True,
+                                            guaranteed_radius=max(0.0, self.robots[i].sensing_radius
+                                                                  - self.robots[i].uncertainty)))
+        self.seq += 1
+        valid_until = now + int(self.lab.bridge.target_timeout * 1e9)
+        out = {i: Target(stamp=now, seq=self.seq, robot=i, x=t[0], y=t[1], valid_until=valid_until)
+               for i, t in targets.items()}
+        snapshot = CoverageSnapshot(stamp=now, seq=self.seq, scheme=self.scheme, robots=snapshot_cells,
+                                    H=H, Hr=Hr, Ha=Ha, step_duration=time.perf_counter() - t0,
+                                    plan_round=self.protocol.rounds, converged=self.converged and bool(ids))
+        return out, snapshot
+
+
+def run(args) -> int:
+    from services.service import Service, load_lab_for, setup_logging
+
+    setup_logging(args.log_level)
+    lab = load_lab_for(args.config)
+    planner = Planner(lab, scheme=args.scheme, mode=args.mode, require_bridges=not args.no_bridges)
+    with Service("planner", "main", lab, config={"scheme": planner.scheme, "mode": planner.settings.mode,
+                                                 "period": lab.planner.period}) as svc:
+        bus = svc.bus
+        pubs = {rid: bus.publisher(target_key(lab.name, rid), Target) for rid in planner.robots}
+        cells_pub = bus.publisher(cells_key(lab.name), CoverageSnapshot)
+        poses = bus.subscribe(all_robots_key(lab.name, "pose"), RobotPose, planner.on_pose)
+        bus.subscribe_alive(alive_all(lab.name, "bridge") , planner.on_bridge_alive)
+        svc.add_counters(lambda: dict(planner.counters))
+        svc.add_counters(poses.counters)
+
+        def period(_k: int) -> None:
+            targets, snapshot = planner.step()
+            for rid, tgt in targets.items():
+                pubs[rid].put(tgt)
+            if snapshot is not None:
+                cells_pub.put(snapshot)
+
+        svc.run_periodic(lab.planner.period, period)
+    return 0

@@ -1,0 +1,116 @@
+"""What a bridge commands, and why: the safety rules around the feedback law (pure, no I/O).
+
+Rules, in order (spec system.md "Time and safety rules"):
+1. fleet e-stop engaged                    -> zero, reason "estop"
+2. no pose yet / pose older than pose_timeout (by its capture stamp) -> zero, "no_pose" / "stale_pose"
+3. no target yet / target older than target_timeout or past valid_until -> zero, "no_target" / "stale_target"
+4. target outside the region shrunk by r   -> zero, "region" (the planner never sends one; refuse it)
+5. within the arrival tolerance            -> zero, "arrived"
+6. otherwise the chapter's feedback law; if the next period's motion would take the robot
+   out of Ω (or further out), the forward speed is cut to zero and only turning is kept ("region").
+Times are wall-clock nanoseconds (time.time_ns()), matching the message stamps.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from common.lab import BridgeSection
+from common.messages import EStop, RobotPose, Target
+from common.region import Region
+from services.robot_bridge.feedback import feedback_law
+
+
+@dataclass(frozen=True)
+class DriveDecision:
+    v: float                 # m/s
+    omega: float             # rad/s
+    reason: str              # a common.messages.CommandReason
+    pose_stamp: int | None = None
+    target_seq: int | None = None
+
+
+class BridgeController:
+    """Holds the newest pose, target and e-stop of one robot and decides its command."""
+
+    def __init__(self, robot_id: str, region: Region | None, uncertainty: float,
+                 settings: BridgeSection, *, arrival_tolerance: float = 0.005) -> None:
+        self.robot_id = robot_id
+        self.region = region
+        # targets must lie in Ω ⊖ disk(r) (17); a micrometre of slack absorbs float rounding
+        self.target_area = region.shrunk(uncertainty).buffer(1e-6) if region is not None else None
+        if self.target_area is not None:
+            import shapely
+            shapely.prepare(self.target_area)
+        self.settings = settings
+        self.arrival_tolerance = arrival_tolerance
+        self.pose: RobotPose | None = None
+        self.target: Target | None = None
+        self.estop: EStop | None = None
+        self.rejected = {"pose_wrong_robot": 0, "target_wrong_robot": 0, "pose_old": 0, "target_old": 0,
+                         "target_outside_region": 0}
+
+    def on_pose(self, pose: RobotPose) -> bool:
+        """Keep the pose if it is this robot's and newer than the one held; True if kept."""
+        if pose.robot != self.robot_id:
+            self.rejected["pose_wrong_robot"] += 1
+            return False
+        if self.pose is not None and pose.stamp < self.pose.stamp:
+            self.rejected["pose_old"] += 1
+            return False
+        self.pose = pose
+        return True
+
+    def on_target(self, target: Target) -> bool:
+        if target.robot != self.robot_id:
+            self.rejected["target_wrong_robot"] += 1
+            return False
+        if self.target is not None and target.stamp < self.target.stamp:
+            self.rejected["target_old"] += 1
+            return False
+        self.target = target
+        return True
+
+    def on_estop(self, estop: EStop) -> None:
+        if self.estop is None or estop.stamp >= self.estop.stamp:
+            self.estop = estop
+
+    def decide(self, now_ns: int) -> DriveDecision:
+        pose, target = self.pose, self.target
+        pose_stamp = pose.stamp if pose else None
+        target_seq = target.seq if target else None
+
+        def stop(reason: str) -> DriveDecision:
+            return DriveDecision(0.0, 0.0, reason, pose_stamp, target_seq)
+
+        if self.estop is not None and self.estop.engaged:
+            return stop("estop")
+        if pose is None:
+            return stop("no_pose")
+        if now_ns - pose.stamp > self.settings.pose_timeout * 1e9:
+            return stop("stale_pose")
+        if target is None:
+            return stop("no_target")
+        if now_ns - target.stamp > self.settings.target_timeout * 1e9 or now_ns > target.valid_until:
+            return stop("stale_target")
+        if self.target_area is not None and not self.target_area.covers(_point(target.x, target.y)):
+            self.rejected["target_outside_region"] += 1
+            return stop("region")
+        if math.hypot(target.x - pose.x, target.y - pose.y) <= self.arrival_tolerance:
+            return stop("arrived")
+        v, omega = feedback_law((pose.x, pose.y, pose.theta), (target.x, target.y),
+                                period=self.settings.period, v_max=self.settings.v_max,
+                                omega_max=self.settings.omega_max)
+        if self.region is not None and v != 0.0:
+            now_margin = self.region.signed_distance((pose.x, pose.y))
+            ahead = (pose.x + v * self.settings.period * math.cos(pose.theta),
+                     pose.y + v * self.settings.period * math.sin(pose.theta))
+            next_margin = self.region.signed_distance(ahead)
+            if next_margin < 0 and next_margin < now_margin:
+                return DriveDecision(0.0, omega, "region", pose_stamp, target_seq)
+        return DriveDecision(v, omega, "drive", pose_stamp, target_seq)
+
+
+def _point(x: float, y: float):
+    from shapely import Point
+    return Point(x, y)

@@ -1,0 +1,92 @@
+"""The bridge's safety rules: every stale or bad input ends in zero velocity with its reason."""
+import math
+
+import pytest
+
+from common.lab import BridgeSection
+from common.messages import EStop, RobotPose, Target
+from common.region import CHAPTER_REGION_VERTICES, make_region
+from services.robot_bridge.safety import BridgeController
+
+S = 1_000_000_000
+T0 = 1_700_000_000 * S
+
+
+def pose(t, x=0.0, y=0.0, th=0.0, robot="r1"):
+    return RobotPose(stamp=t, seq=1, robot=robot, x=x, y=y, theta=th, uncertainty=0.032, marker=10)
+
+
+def target(t, x=0.1, y=0.0, seq=1, robot="r1", valid=1.0):
+    return Target(stamp=t, seq=seq, robot=robot, x=x, y=y, valid_until=t + int(valid * S))
+
+
+@pytest.fixture
+def ctl():
+    return BridgeController("r1", make_region(CHAPTER_REGION_VERTICES), 0.032, BridgeSection())
+
+
+def test_drives_toward_a_fresh_target(ctl):
+    ctl.on_pose(pose(T0))
+    ctl.on_target(target(T0))
+    d = ctl.decide(T0 + S // 10)
+    assert d.reason == "drive" and d.v > 0 and abs(d.omega) < 1e-9
+    assert d.pose_stamp == T0 and d.target_seq == 1
+
+
+@pytest.mark.parametrize("setup,now,reason", [
+    ("none", T0, "no_pose"),
+    ("pose", T0, "no_target"),
+    ("both", T0 + int(0.51 * S), "stale_pose"),
+])
+def test_missing_or_stale_inputs_stop(ctl, setup, now, reason):
+    if setup in ("pose", "both"):
+        ctl.on_pose(pose(T0))
+    if setup == "both":
+        ctl.on_target(target(T0 + int(0.5 * S)))
+    d = ctl.decide(now)
+    assert (d.v, d.omega, d.reason) == (0.0, 0.0, reason)
+
+
+def test_stale_target_stops_even_with_fresh_pose(ctl):
+    ctl.on_target(target(T0))
+    ctl.on_pose(pose(T0 + int(1.05 * S)))
+    d = ctl.decide(T0 + int(1.06 * S))
+    assert (d.v, d.omega, d.reason) == (0.0, 0.0, "stale_target")
+
+
+def test_estop_overrides_until_released(ctl):
+    ctl.on_pose(pose(T0))
+    ctl.on_target(target(T0))
+    ctl.on_estop(EStop(stamp=T0, engaged=True, reason="test"))
+    assert ctl.decide(T0 + 1).reason == "estop"
+    ctl.on_estop(EStop(stamp=T0 + 2, engaged=False))
+    assert ctl.decide(T0 + 3).reason == "drive"
+
+
+def test_target_outside_shrunk_region_is_refused(ctl):
+    ctl.on_pose(pose(T0, x=0.4, y=0.0))
+    ctl.on_target(target(T0, x=0.49, y=0.0))  # inside Ω but closer than r to its edge
+    d = ctl.decide(T0 + 1)
+    assert (d.v, d.reason) == (0.0, "region")
+
+
+def test_never_drives_out_of_the_region(ctl):
+    # a robot already at the edge facing out, with a target behind the planner's back
+    ctl.on_pose(pose(T0, x=0.499, y=0.0, th=0.0))
+    ctl.on_target(target(T0, x=0.45, y=0.0))
+    d = ctl.decide(T0 + 1)
+    assert d.v <= 0.0  # backing in or turning, never forward out
+
+
+def test_other_robots_and_older_messages_are_ignored(ctl):
+    assert not ctl.on_pose(pose(T0, robot="r2"))
+    ctl.on_pose(pose(T0 + 10))
+    assert not ctl.on_pose(pose(T0))
+    assert ctl.rejected["pose_wrong_robot"] == 1 and ctl.rejected["pose_old"] == 1
+
+
+def test_arrived_is_zero(ctl):
+    ctl.on_pose(pose(T0, x=0.1))
+    ctl.on_target(target(T0, x=0.101))
+    d = ctl.decide(T0 + 1)
+    assert (d.v, d.omega, d.reason) == (0.0, 0.0, "arrived")
