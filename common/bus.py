@@ -26,7 +26,7 @@ import zenoh
 
 from common.keys import KeyFormatError, parse_key
 from common.lab import LabConfig, NetworkSection
-from common.messages import (MAX_PAYLOAD_BYTES, DecodeError, Message, ServiceStatus, decode,
+from common.messages import (MAX_PAYLOAD_BYTES, DecodeError, EStop, Message, ServiceStatus, decode,
                              encode, encoding_of)
 
 log = logging.getLogger("covfleet.bus")
@@ -136,20 +136,37 @@ class DropCounter:
         return sum(self.counts.values())
 
 
-class TypedPublisher(Generic[M]):
-    """Publishes one model on one key; put(msg) sends its JSON with the model's encoding."""
+def _qos(model: type[Message], priority: zenoh.Priority | None,
+         congestion_control: zenoh.CongestionControl | None) -> dict[str, Any]:
+    # An e-stop must never be dropped by a full queue nor wait behind data traffic.
+    if model is EStop:
+        priority = priority or zenoh.Priority.REAL_TIME
+        congestion_control = congestion_control or zenoh.CongestionControl.BLOCK
+    out: dict[str, Any] = {}
+    if priority is not None:
+        out["priority"] = priority
+    if congestion_control is not None:
+        out["congestion_control"] = congestion_control
+    return out
 
-    def __init__(self, session: zenoh.Session, key: str, model: type[M], *, express: bool = True,
+
+class TypedPublisher(Generic[M]):
+    """Publishes one model on one key; put(msg) sends its JSON with the model's encoding.
+
+    express=False by default: with express every message is its own batch and a burst
+    overflows Zenoh's small per-priority queues (measured: 36 of 100 dropped through a
+    router); batching costs about 8 us. EStop publishers default to REAL_TIME priority and
+    BLOCK congestion control.
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, model: type[M], *, express: bool = False,
                  priority: zenoh.Priority | None = None,
                  congestion_control: zenoh.CongestionControl | None = None) -> None:
         self.key = key
         self.model = model
         self.encoding = zenoh.Encoding(encoding_of(model))
-        kwargs: dict[str, Any] = {"encoding": self.encoding, "express": express}
-        if priority is not None:
-            kwargs["priority"] = priority
-        if congestion_control is not None:
-            kwargs["congestion_control"] = congestion_control
+        kwargs: dict[str, Any] = {"encoding": self.encoding, "express": express,
+                                  **_qos(model, priority, congestion_control)}
         self._pub = session.declare_publisher(key, **kwargs)
         self.sent = 0
 
@@ -256,9 +273,23 @@ class Bus:
         self._declared.append(sub)
         return sub
 
+    def subscribe_raw(self, key: str, callback: Callable[[zenoh.Sample], None]) -> zenoh.Subscriber:
+        """A plain Zenoh subscriber (the recorder); exceptions in callback are logged, never raised."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                callback(sample)
+            except Exception:
+                self.log.exception("raw subscriber %s failed on %s", key, sample.key_expr)
+
+        sub = self.session.declare_subscriber(key, on_sample)
+        self._declared.append(sub)
+        return sub
+
     def put(self, key: str, message: Message) -> None:
         """One-off publication (use publisher() for a key written repeatedly)."""
-        self.session.put(key, encode(message), encoding=encoding_of(message))
+        self.session.put(key, encode(message), encoding=encoding_of(message),
+                         **_qos(type(message), None, None))
 
     # -- liveliness ------------------------------------------------------------
     def declare_token(self, key: str) -> zenoh.LivelinessToken:

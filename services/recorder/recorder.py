@@ -1,0 +1,375 @@
+"""The MCAP recorder: everything under `covfleet/<lab>/**` into MCAP files.
+
+Mapping (one MCAP channel per Zenoh key and encoding):
+- topic = the Zenoh key; channel metadata = {"zenoh_key", "zenoh_encoding"};
+- schema = the JSON schema of the model the encoding names (`application/json;<Model>`),
+  schema encoding "jsonschema", message encoding "json"; an unknown encoding is recorded
+  schemaless (schema id 0);
+- message data = the payload bytes exactly as received;
+- log_time = receive time (time.time_ns()), publish_time = the message's `stamp` when the
+  payload has one, else log_time; sequence = per-channel counter;
+- liveliness changes under `covfleet/<lab>/alive/**` become AliveChange messages on the
+  topic `covfleet/<lab>/alive`.
+
+Files: NAME.mcap.part while open, renamed to NAME.mcap when finished (SIGTERM finishes it).
+Rotation starts NAME-2.mcap, NAME-3.mcap, ... when a segment reaches `rotate_bytes` of
+message payload or `rotate_seconds` of age. Chunks (zstd) are flushed at least every
+`flush_seconds`, so a crash loses at most that window (see `covfleet recover`).
+
+Zenoh's callback thread only appends to a bounded deque; one writer thread owns the files.
+When the queue is full, messages are dropped and counted, never blocking Zenoh.
+"""
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import os
+import re
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import zenoh
+from mcap.writer import CompressionType, Writer
+
+from common.messages import AliveChange, encode, encoding_of, model_for_encoding
+
+log = logging.getLogger("covfleet.recorder")
+
+LIBRARY = "covfleet-recorder"
+# Our models put `stamp` first, so the first match is the top-level stamp.
+_STAMP = re.compile(rb'^\{\s*"stamp"\s*:\s*(\d{1,20})')
+_PUT = zenoh.SampleKind.PUT
+_NAME = re.compile(r"^[A-Za-z0-9_.+-]{1,128}$")
+
+
+class RecorderError(RuntimeError):
+    """The recorder cannot start or write: the message names the path or setting and why."""
+
+
+@dataclass
+class RecorderSettings:
+    """Where and how to record. Sizes in bytes, times in seconds."""
+
+    out_dir: Path
+    name: str
+    rotate_bytes: int = 512 * 1024 * 1024  # message payload bytes per segment
+    rotate_seconds: float = 3600.0
+    flush_seconds: float = 1.0             # chunk flush period: bounds loss on a crash
+    chunk_size: int = 1024 * 1024
+    queue_max: int = 200_000               # messages waiting for the writer before drops
+    compression: str = "zstd"              # zstd | lz4 | none
+    fsync: bool = False                    # fsync after each flush (power-loss safety)
+    metadata: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.out_dir = Path(self.out_dir)
+        if not _NAME.match(self.name):
+            raise RecorderError(f"name {self.name!r}: use 1-128 characters of A-Z a-z 0-9 _ . + -")
+        if self.name.endswith(".mcap"):
+            self.name = self.name[: -len(".mcap")]
+        for fname in ("rotate_bytes", "rotate_seconds", "flush_seconds", "chunk_size", "queue_max"):
+            value = getattr(self, fname)
+            if not value > 0:
+                raise RecorderError(f"{fname} = {value!r}: must be > 0")
+        if self.compression not in ("zstd", "lz4", "none"):
+            raise RecorderError(f"compression {self.compression!r}: use zstd, lz4 or none")
+
+    def segment_path(self, index: int) -> Path:
+        """Finished path of segment `index` (1-based): NAME.mcap, NAME-2.mcap, ..."""
+        stem = self.name if index == 1 else f"{self.name}-{index}"
+        return self.out_dir / f"{stem}.mcap"
+
+
+def segment_paths(directory: str | Path, name: str) -> list[Path]:
+    """The finished segments of one recording, in order (NAME.mcap, NAME-2.mcap, ...)."""
+    directory = Path(directory)
+    out = []
+    first = directory / f"{name}.mcap"
+    if first.exists():
+        out.append(first)
+    rest = []
+    for p in directory.glob(f"{name}-*.mcap"):
+        tail = p.name[len(name) + 1: -len(".mcap")]
+        if tail.isdigit():
+            rest.append((int(tail), p))
+    return out + [p for _, p in sorted(rest)]
+
+
+def stamp_of(payload: bytes, default: int) -> int:
+    """The top-level `stamp` (ns) of a covfleet JSON payload, or `default`."""
+    m = _STAMP.match(payload)
+    return int(m.group(1)) if m else default
+
+
+class _Segment:
+    """One open MCAP file: its writer, channels and schemas. Used only by the writer thread."""
+
+    def __init__(self, settings: RecorderSettings, index: int, base_metadata: dict[str, str]) -> None:
+        self.final_path = settings.segment_path(index)
+        self.part_path = self.final_path.with_name(self.final_path.name + ".part")
+        if self.final_path.exists():
+            raise RecorderError(f"{self.final_path} already exists: choose another --name or --out")
+        self.index = index
+        self.file: BinaryIO = open(self.part_path, "wb")
+        compression = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
+                       "none": CompressionType.NONE}[settings.compression]
+        self.writer = Writer(self.file, chunk_size=settings.chunk_size, compression=compression)
+        self.writer.start(profile="", library=LIBRARY)
+        self.writer.add_metadata("covfleet.recording", {**base_metadata, "segment": str(index),
+                                                        "segment_started_ns": str(time.time_ns())})
+        self.channels: dict[tuple[str, str], int] = {}
+        self.sequences: dict[int, int] = {}
+        self.schemas: dict[str, int] = {}
+        self.opened = time.monotonic()
+        self.payload_bytes = 0
+        self.messages = 0
+
+    def channel(self, topic: str, encoding: str, extra: dict[str, str] | None = None) -> int:
+        cid = self.channels.get((topic, encoding))
+        if cid is not None:
+            return cid
+        model = model_for_encoding(encoding)
+        schema_id = 0
+        if model is not None:
+            schema_id = self.schemas.get(model.__name__, 0)
+            if not schema_id:
+                schema_id = self.writer.register_schema(
+                    name=model.__name__, encoding="jsonschema",
+                    data=json.dumps(model.model_json_schema()).encode())
+                self.schemas[model.__name__] = schema_id
+        message_encoding = "json" if encoding.startswith("application/json") else encoding
+        metadata = {"zenoh_key": topic, "zenoh_encoding": encoding, **(extra or {})}
+        cid = self.writer.register_channel(topic=topic, message_encoding=message_encoding,
+                                           schema_id=schema_id, metadata=metadata)
+        self.channels[(topic, encoding)] = cid
+        self.sequences[cid] = 0
+        return cid
+
+    def write(self, cid: int, payload: bytes, log_time: int) -> None:
+        seq = self.sequences[cid] + 1
+        self.sequences[cid] = seq
+        self.writer.add_message(channel_id=cid, log_time=log_time, data=payload,
+                                publish_time=stamp_of(payload, log_time), sequence=seq)
+        self.payload_bytes += len(payload)
+        self.messages += 1
+
+    def flush(self, fsync: bool) -> None:
+        self.writer.flush()
+        if fsync:
+            os.fsync(self.file.fileno())
+
+    def finish(self) -> Path:
+        try:
+            self.writer.finish()
+            self.file.flush()
+            os.fsync(self.file.fileno())
+        finally:
+            self.file.close()
+        os.replace(self.part_path, self.final_path)
+        return self.final_path
+
+
+# A queued item: (topic, encoding, payload, log_time_ns, extra channel metadata or None)
+_Item = tuple[str, str, bytes, int, "dict[str, str] | None"]
+
+
+class Recorder:
+    """Queue + writer thread + segments. on_sample/on_alive are safe to call from Zenoh's thread."""
+
+    def __init__(self, settings: RecorderSettings, *, lab: str, key_expr: str) -> None:
+        self.settings = settings
+        self.lab = lab
+        self.key_expr = key_expr
+        self.alive_topic = f"covfleet/{lab}/alive"
+        self._queue: collections.deque[_Item] = collections.deque()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._segment: _Segment | None = None
+        self._segment_index = 0
+        self.finished: list[Path] = []
+        self.error: str | None = None
+        # Counters: `received`/`dropped`/`deletes` are bumped on Zenoh's thread only,
+        # the rest on the writer thread only, so no lock is needed.
+        self.received = 0
+        self.dropped = 0
+        self.deletes = 0
+        self.messages = 0
+        self.bytes = 0
+        self.flushes = 0
+        self.write_errors = 0
+        self.queue_high_water = 0
+        self._base_metadata = {"lab": lab, "key_expr": key_expr, "started_ns": str(time.time_ns()),
+                               **settings.metadata}
+        self._alive_encoding = encoding_of(AliveChange)
+
+    # -- producer side (Zenoh threads) -----------------------------------------
+    def on_sample(self, sample: Any) -> None:
+        """Zenoh subscriber callback: enqueue the payload bytes as received."""
+        log_time = time.time_ns()
+        try:
+            if sample.kind != _PUT:  # DELETEs carry no message
+                self.deletes += 1
+                return
+            self.enqueue(str(sample.key_expr), str(sample.encoding), sample.payload.to_bytes(), log_time)
+        except Exception:  # never raise into Zenoh's thread
+            self.dropped += 1
+
+    def on_alive(self, key: str, alive: bool) -> None:
+        """Liveliness callback: record the change as an AliveChange message."""
+        parts = key.split("/")
+        service = parts[3] if len(parts) == 5 else None
+        instance = parts[4] if len(parts) == 5 else None
+        try:
+            msg = AliveChange(stamp=time.time_ns(), key=key, service=service, instance=instance, alive=alive)
+        except Exception:
+            msg = AliveChange(stamp=time.time_ns(), key=key[:512], alive=alive)
+        self.enqueue(self.alive_topic, self._alive_encoding, encode(msg), msg.stamp,
+                     {"zenoh_key": f"covfleet/{self.lab}/alive/**", "source": "liveliness"})
+
+    def enqueue(self, topic: str, encoding: str, payload: bytes, log_time: int,
+                extra: dict[str, str] | None = None) -> bool:
+        self.received += 1
+        depth = len(self._queue)
+        if depth >= self.settings.queue_max or self._stop.is_set():
+            self.dropped += 1
+            return False
+        if depth > self.queue_high_water:
+            self.queue_high_water = depth
+        self._queue.append((topic, encoding, payload, log_time, extra))
+        return True
+
+    # -- writer thread -----------------------------------------------------------
+    def start(self) -> Path:
+        """Create the output folder, open the first segment and start the writer thread."""
+        try:
+            self.settings.out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise RecorderError(f"--out {self.settings.out_dir}: cannot create ({exc.strerror})") from None
+        self._open_next()
+        self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
+        self._thread.start()
+        assert self._segment is not None
+        return self._segment.part_path
+
+    @property
+    def current_path(self) -> Path | None:
+        seg = self._segment
+        return seg.part_path if seg is not None else None
+
+    def _open_next(self) -> None:
+        self._segment_index += 1
+        try:
+            self._segment = _Segment(self.settings, self._segment_index, self._base_metadata)
+        except OSError as exc:
+            raise RecorderError(f"cannot open {self.settings.segment_path(self._segment_index)}.part: "
+                                f"{exc.strerror}") from None
+
+    def _rotate(self) -> None:
+        assert self._segment is not None
+        path = self._segment.finish()
+        self.finished.append(path)
+        log.info("finished segment %s (%d messages); rotating", path, self._segment.messages)
+        self._open_next()
+
+    def _write(self, item: _Item) -> None:
+        seg = self._segment
+        assert seg is not None
+        topic, encoding, payload, log_time, extra = item
+        cid = seg.channel(topic, encoding, extra)
+        seg.write(cid, payload, log_time)
+        self.messages += 1
+        self.bytes += len(payload)
+
+    def _run(self) -> None:
+        s = self.settings
+        queue = self._queue
+        last_flush = time.monotonic()
+        while True:
+            stopping = self._stop.is_set()
+            try:
+                n = 0
+                while queue and n < 4096:
+                    self._write(queue.popleft())
+                    n += 1
+                seg = self._segment
+                assert seg is not None
+                now = time.monotonic()
+                if seg.payload_bytes >= s.rotate_bytes or now - seg.opened >= s.rotate_seconds:
+                    self._rotate()
+                    last_flush = now
+                elif now - last_flush >= s.flush_seconds:
+                    seg.flush(s.fsync)
+                    self.flushes += 1
+                    last_flush = now
+            except Exception as exc:
+                self.write_errors += 1
+                self.error = f"{type(exc).__name__}: {exc}"
+                if self.write_errors in (1, 10, 100) or self.write_errors % 1000 == 0:
+                    log.exception("writing failed (#%d)", self.write_errors)
+                if self._segment is None:
+                    return
+            if stopping and not queue:
+                return
+            if not queue:
+                time.sleep(0.005)  # idle poll; latency does not matter here, the Zenoh thread never waits
+
+    def stop(self) -> list[Path]:
+        """Drain the queue, finish the open segment (rename .part -> .mcap); returns all finished files."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+        if self._segment is not None:
+            seg, self._segment = self._segment, None
+            try:
+                path = seg.finish()
+                self.finished.append(path)
+            except Exception as exc:
+                self.write_errors += 1
+                self.error = f"finishing {seg.part_path}: {exc}"
+                log.exception("cannot finish %s", seg.part_path)
+        return list(self.finished)
+
+    def counters(self) -> dict[str, int]:
+        seg = self._segment
+        return {
+            "received": self.received, "messages": self.messages, "bytes": self.bytes,
+            "dropped": self.dropped, "deletes": self.deletes, "queue_depth": len(self._queue),
+            "queue_high_water": self.queue_high_water, "flushes": self.flushes,
+            "write_errors": self.write_errors, "segments": self._segment_index,
+            "channels": len(seg.channels) if seg is not None else 0,
+            "segment_messages": seg.messages if seg is not None else 0,
+        }
+
+
+def record(lab: Any, settings: RecorderSettings, *, instance: str = "main",
+           duration: float | None = None) -> Recorder:
+    """Run the recorder service on the lab's bus until SIGTERM/SIGINT (or `duration` s)."""
+    from common.keys import alive_all, lab_all
+    from services.service import Service
+
+    key_expr = lab_all(lab.name)
+    recorder = Recorder(settings, lab=lab.name, key_expr=key_expr)
+    config = {"out_dir": str(settings.out_dir), "name": settings.name, "key_expr": key_expr,
+              "rotate_bytes": settings.rotate_bytes, "rotate_seconds": settings.rotate_seconds,
+              "flush_seconds": settings.flush_seconds, "compression": settings.compression}
+    with Service("recorder", instance, lab, config=config) as svc:
+        svc.add_counters(recorder.counters)
+        part = recorder.start()
+        try:
+            svc.bus.subscribe_raw(key_expr, recorder.on_sample)
+            svc.bus.subscribe_alive(alive_all(lab.name), recorder.on_alive, history=True)
+            print(f"covfleet recorder: recording {key_expr} to {part}", flush=True)
+            svc.wait(duration)
+        finally:
+            svc.bus.close()  # no more samples: then drain and finish
+            files = recorder.stop()
+    for p in files:
+        print(f"covfleet recorder: wrote {p}", flush=True)
+    print(f"covfleet recorder: {recorder.messages} messages, {recorder.bytes} bytes, "
+          f"{recorder.dropped} dropped", flush=True)
+    return recorder
