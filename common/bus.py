@@ -317,6 +317,19 @@ class Bus:
                       if r.ok is not None)
 
     # -- status ----------------------------------------------------------------
+    def declare_queryable(self, key: str, handler: Callable[[zenoh.Query], None]) -> zenoh.Queryable:
+        """A plain queryable (e.g. a control endpoint); a failing handler is logged, never raised."""
+
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                handler(query)
+            except Exception:
+                self.log.exception("query handler on %s failed", key)
+
+        qbl = self.session.declare_queryable(key, on_query)
+        self._declared.append(qbl)
+        return qbl
+
     def declare_status(self, key: str, provider: Callable[[], ServiceStatus]) -> zenoh.Queryable:
         """A queryable on `key` answering provider()'s ServiceStatus."""
         encoding = zenoh.Encoding(encoding_of(ServiceStatus))
