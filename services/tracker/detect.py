@@ -1,0 +1,292 @@
+"""Per-frame pipeline: ArUco detection → floor frame from the reference markers → robot
+marker corners mapped onto the plane at the marker height → gated, coasted robot poses.
+
+FloorTracker is what the tracker service, `covfleet tracker detect|check` and the loopback
+lab call. It owns no camera and no network: give it frames with their capture times.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from common.lab import LabConfig, LabConfigError
+from services.tracker.floor import (
+    CalibrationError,
+    CameraIntrinsics,
+    FloorExtrinsics,
+    estimate_extrinsics,
+    load_intrinsics,
+    normalized_plane_homography_inv,
+    reference_corners,
+    robot_pose_from_marker,
+    undistort_normalized,
+    apply_homography,
+    wrap_angle,
+)
+from services.tracker.tracks import Measurement, RobotTracks, TrackedPose
+
+__all__ = ["FloorTracker", "TrackedPose", "make_detector", "CalibrationError"]
+
+log = logging.getLogger("covfleet.tracker")
+
+_REFINEMENT = {
+    "none": cv2.aruco.CORNER_REFINE_NONE,
+    "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
+    "contour": cv2.aruco.CORNER_REFINE_CONTOUR,
+    "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG,
+}
+
+
+def make_detector(dictionary: str, corner_refinement: str = "subpix") -> cv2.aruco.ArucoDetector:
+    """An ArucoDetector for a predefined dictionary name (e.g. "DICT_4X4_50") and refinement
+    ("none", "subpix", "contour", "apriltag")."""
+    if not hasattr(cv2.aruco, dictionary):
+        raise LabConfigError(f"tracker.dictionary = {dictionary!r}: not an OpenCV ArUco dictionary")
+    if corner_refinement not in _REFINEMENT:
+        raise LabConfigError(f"tracker.corner_refinement = {corner_refinement!r}: use one of {', '.join(_REFINEMENT)}")
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = _REFINEMENT[corner_refinement]
+    # SUBPIX window = min(5 px, this x cell size). OpenCV's 0.3 is too small for ~5 px cells
+    # (0.15 m markers at 640x480): 1.35 mm / 1.9° p99 there, 0.35 mm / 0.5° with 0.5 (measured
+    # on rendered frames; 720p improves too).
+    params.relativeCornerRefinmentWinSize = 0.5
+    return cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)), params)
+
+
+@dataclass(frozen=True)
+class FrameReport:
+    """What one frame showed: marker ids found, references used, residual (px)."""
+    seq: int
+    capture_time: float
+    marker_ids: tuple[int, ...]
+    references_seen: tuple[int, ...]
+    residual_px: float | None
+    floor_ok: bool
+
+
+class FloorTracker:
+    """Robot poses in the floor frame from camera frames.
+
+    lab: needs tracker.camera (intrinsics file), tracker.dictionary, marker_size,
+    marker_height, at least one [[tracker.reference]], and [[robots]]; the region, when
+    present, rejects poses outside it.
+    intrinsics: use these instead of reading tracker.camera.
+    max_residual_px: a floor calibration whose reference reprojection rms is larger is refused.
+    moved_threshold_px: references seen this far (rms, px) from where the calibration puts
+        them for `moved_frames` frames in a row mean the camera moved: warn, re-calibrate.
+    refresh_frames: re-solve the floor pose from the averaged reference corners this often.
+
+    Raises LabConfigError (CalibrationError) naming the field when the configuration cannot
+    give floor poses."""
+
+    def __init__(self, lab: LabConfig, *, intrinsics: CameraIntrinsics | None = None,
+                 max_residual_px: float = 2.0, moved_threshold_px: float = 3.0, moved_frames: int = 3,
+                 refresh_frames: int = 15, min_references: int | None = None,
+                 size_tolerance: float = 0.2) -> None:
+        tr = lab.tracker
+        if not tr.reference:
+            raise LabConfigError("tracker.reference: at least one [[tracker.reference]] marker (id, position, size) "
+                                 "is needed to fix the floor frame")
+        if intrinsics is None:
+            if tr.camera is None:
+                raise LabConfigError("tracker.camera: the path of the camera calibration (OpenCV FileStorage YAML "
+                                     "with camera_matrix and distortion_coefficients) is required")
+            intrinsics = load_intrinsics(lab.resolve(tr.camera))
+        self.lab, self.intr = lab, intrinsics
+        self.detector = make_detector(tr.dictionary, tr.corner_refinement)
+        self.marker_height, self.marker_size = tr.marker_height, tr.marker_size
+        self._refs = {r.id: reference_corners(r) for r in tr.reference}
+        n = len(self._refs)
+        self.min_references = min_references if min_references is not None else (n if n < 3 else max(3, (n + 1) // 2))
+        self.robots_by_marker = {r.marker: r for r in lab.robots}
+        region = lab.region_polygon() if lab.region is not None else None
+        self.tracks = RobotTracks(lab.robots, coast_time=tr.coast_time, max_speed=tr.max_speed, region=region)
+        self.max_residual_px, self.moved_threshold_px = max_residual_px, moved_threshold_px
+        self.moved_frames, self.refresh_frames = moved_frames, refresh_frames
+        self.size_tolerance = size_tolerance
+        self.extrinsics: FloorExtrinsics | None = None
+        self._H_inv: np.ndarray | None = None       # normalized image → plane at marker height
+        self._ref_sum: dict[int, np.ndarray] = {}   # running sums of reference corners (px)
+        self._ref_n: dict[int, int] = {}
+        self._since_refresh = 0
+        self._moved_run = 0
+        self._last_time = -math.inf
+        self.last_report: FrameReport | None = None
+        self._c = {"frames": 0, "bad_frames": 0, "stale_frames": 0, "frames_without_floor": 0,
+                   "detections": 0, "unknown_markers": 0, "rejected_size": 0, "duplicate_markers": 0,
+                   "floor_estimates": 0, "floor_rejected": 0, "camera_moved": 0}
+        self._residual: float | None = None
+
+    # -- public --------------------------------------------------------------------------------
+
+    @property
+    def counters(self) -> dict:
+        """Frame, detection and rejection counters plus the latest reference residual (px)."""
+        c = dict(self._c)
+        c.update(self.tracks.counters_dict())
+        c["references_residual_px"] = self._residual
+        c["floor_residual_px"] = self.extrinsics.residual_px if self.extrinsics else None
+        return c
+
+    def process(self, frame: np.ndarray, capture_time: float, seq: int) -> list[TrackedPose]:
+        """Poses of the robots at this frame's capture time (s): measured, or predicted while
+        coasting; absent robots omitted. A frame that cannot be used is counted and logged,
+        never raised."""
+        gray = self._to_gray(frame, seq)
+        if gray is None:
+            return []
+        if capture_time < self._last_time:
+            self._c["stale_frames"] += 1
+            log.warning("frame %d: capture time %.3f s is older than the previous frame's; dropped", seq, capture_time)
+            return []
+        self._last_time = capture_time
+        self._c["frames"] += 1
+        corners, ids, _ = self.detector.detectMarkers(gray)
+        return self.process_detections(corners, ids, capture_time, seq)
+
+    def process_detections(self, corners, ids, capture_time: float, seq: int) -> list[TrackedPose]:
+        """The pipeline after detectMarkers (corners as the detector returns them)."""
+        ids_list = [] if ids is None else [int(i) for i in np.asarray(ids).ravel()]
+        ref_idx = [k for k, i in enumerate(ids_list) if i in self._refs]
+        self._update_floor(corners, ids_list, ref_idx, seq)
+        self.last_report = FrameReport(seq, capture_time, tuple(ids_list), tuple(ids_list[k] for k in ref_idx),
+                                       self._residual, self.extrinsics is not None)
+        measurements = self._measure_robots(corners, ids_list) if self.extrinsics is not None else []
+        if self.extrinsics is None:
+            self._c["frames_without_floor"] += 1
+        return self.tracks.update(capture_time, seq, measurements)
+
+    def poses_dict(self, poses: list[TrackedPose]) -> list[dict]:
+        """The `tracker detect` JSON shape: [{"id", "x", "y", "theta"}]."""
+        return [{"id": p.robot_id, "x": p.x, "y": p.y, "theta": p.theta} for p in poses]
+
+    # -- steps ---------------------------------------------------------------------------------
+
+    def _to_gray(self, frame, seq: int) -> np.ndarray | None:
+        if not isinstance(frame, np.ndarray) or frame.size == 0 or frame.ndim not in (2, 3):
+            self._c["bad_frames"] += 1
+            log.warning("frame %d: not an image (%s); dropped", seq, type(frame).__name__)
+            return None
+        h, w = frame.shape[:2]
+        if (self.intr.width and w != self.intr.width) or (self.intr.height and h != self.intr.height):
+            self._c["bad_frames"] += 1
+            if self._c["bad_frames"] == 1 or self._c["bad_frames"] % 100 == 0:
+                log.warning("frame %d: %dx%d px but the camera calibration is for %dx%d; dropped",
+                            seq, w, h, self.intr.width, self.intr.height)
+            return None
+        if frame.ndim == 2:
+            return frame if frame.dtype == np.uint8 else cv2.convertScaleAbs(frame)
+        code = {3: cv2.COLOR_BGR2GRAY, 4: cv2.COLOR_BGRA2GRAY}.get(frame.shape[2])
+        if code is None:
+            return frame[:, :, 0].copy() if frame.shape[2] == 1 else None
+        return cv2.cvtColor(frame, code)
+
+    def _update_floor(self, corners, ids_list: list[int], ref_idx: list[int], seq: int) -> None:
+        if not ref_idx:
+            self._residual = None
+            return
+        seen = {ids_list[k]: np.asarray(corners[k], dtype=np.float64).reshape(4, 2) for k in ref_idx}
+        if self.extrinsics is not None:
+            self._residual = self._reprojection_rms(seen, self.extrinsics)
+            if self._residual > self.moved_threshold_px:
+                self._moved_run += 1
+                if self._moved_run >= self.moved_frames:
+                    self._c["camera_moved"] += 1
+                    log.warning("frame %d: reference markers are %.1f px (rms) from where the floor calibration "
+                                "puts them for %d frames: the camera seems to have moved; re-calibrating",
+                                seq, self._residual, self._moved_run)
+                    self._ref_sum.clear()
+                    self._ref_n.clear()
+                    self._moved_run = 0
+                    self._try_estimate(seen, seq, replace=True)
+                return  # do not average corners that disagree with the calibration
+            self._moved_run = 0
+        for rid, c in seen.items():  # average reference corners while the camera is still
+            if self._ref_n.get(rid, 0) >= 200:
+                self._ref_sum[rid] *= 199 / 200
+                self._ref_n[rid] = 199
+            self._ref_sum[rid] = self._ref_sum.get(rid, 0) + c
+            self._ref_n[rid] = self._ref_n.get(rid, 0) + 1
+        self._since_refresh += 1
+        if self.extrinsics is None or self._since_refresh >= self.refresh_frames:
+            averaged = {rid: self._ref_sum[rid] / self._ref_n[rid] for rid in self._ref_sum}
+            if self.extrinsics is None:
+                self._try_estimate(seen, seq, replace=True)
+            else:
+                self._try_estimate(averaged, seq, replace=False)
+            self._since_refresh = 0
+
+    def _try_estimate(self, seen: dict[int, np.ndarray], seq: int, *, replace: bool) -> None:
+        if len(seen) < self.min_references:
+            return
+        rids = sorted(seen)
+        obj = np.vstack([self._refs[r] for r in rids])
+        img = np.vstack([seen[r] for r in rids])
+        try:
+            ext = estimate_extrinsics(obj, img, self.intr, len(rids))
+        except (CalibrationError, cv2.error) as exc:
+            self._c["floor_rejected"] += 1
+            log.warning("frame %d: floor calibration failed (%s)", seq, exc)
+            return
+        C = ext.camera_centre
+        if ext.residual_px > self.max_residual_px or C[2] <= self.marker_height:
+            self._c["floor_rejected"] += 1
+            if self._c["floor_rejected"] in (1, 10, 100) or self._c["floor_rejected"] % 1000 == 0:
+                log.warning("frame %d: floor calibration from references %s refused: residual %.2f px "
+                            "(limit %.2f), camera height %.2f m; check the survey in [[tracker.reference]]",
+                            seq, rids, ext.residual_px, self.max_residual_px, C[2])
+            return
+        if replace or self.extrinsics is None or len(rids) >= self.extrinsics.n_references:
+            if self.extrinsics is None:
+                log.info("floor calibrated from references %s: residual %.2f px, camera at (%.2f, %.2f, %.2f) m",
+                         rids, ext.residual_px, *C)
+            self.extrinsics = ext
+            self._H_inv = normalized_plane_homography_inv(ext.R, ext.t, self.marker_height)
+            self._c["floor_estimates"] += 1
+            self._residual = self._reprojection_rms(seen, ext)
+
+    def _reprojection_rms(self, seen: dict[int, np.ndarray], ext: FloorExtrinsics) -> float:
+        obj = np.vstack([self._refs[r] for r in seen])
+        img = np.vstack(list(seen.values()))
+        rvec, _ = cv2.Rodrigues(ext.R)
+        proj, _ = cv2.projectPoints(obj, rvec, ext.t, self.intr.K, self.intr.dist)
+        return float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img) ** 2, axis=1))))
+
+    def _measure_robots(self, corners, ids_list: list[int]) -> list[Measurement]:
+        robot_idx = []
+        for k, i in enumerate(ids_list):
+            if i in self.robots_by_marker:
+                robot_idx.append(k)
+            elif i not in self._refs:
+                self._c["unknown_markers"] += 1
+        if not robot_idx:
+            return []
+        self._c["detections"] += len(robot_idx)
+        px = np.vstack([np.asarray(corners[k], dtype=np.float64).reshape(4, 2) for k in robot_idx])
+        plane = apply_homography(self._H_inv, undistort_normalized(px, self.intr)).reshape(-1, 4, 2)
+        out: list[Measurement] = []
+        seen_markers: set[int] = set()
+        for k, c in zip(robot_idx, plane):
+            marker = ids_list[k]
+            if marker in seen_markers:
+                self._c["duplicate_markers"] += 1
+            seen_markers.add(marker)
+            cx, cy = c.mean(axis=0)
+            # heading from all four edges: the two along +x, and the two along +y turned by -90°
+            ey = (c[0] - c[3]) + (c[1] - c[2])
+            v = (c[1] - c[0]) + (c[2] - c[3]) + np.array([ey[1], -ey[0]])
+            side = float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
+            size_error = abs(side / self.marker_size - 1.0)
+            if size_error > self.size_tolerance:  # wrong height, wrong id, or a misdetection
+                self._c["rejected_size"] += 1
+                continue
+            robot = self.robots_by_marker[marker]
+            x, y, th = robot_pose_from_marker(float(cx), float(cy), wrap_angle(math.atan2(v[1], v[0])),
+                                              robot.offset, robot.yaw)
+            quality = max(0.0, 1.0 - size_error / self.size_tolerance)
+            out.append(Measurement(robot.id, x, y, th, quality))
+        return out
