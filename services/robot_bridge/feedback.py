@@ -1,0 +1,102 @@
+"""The chapter's point-to-point feedback law and the unicycle ↔ differential-drive mapping.
+
+Pure functions, no I/O. Units: metres, radians, seconds; poses (x, y, θ) and targets (x, y) are
+in one common planar frame (the floor frame when fed from the tracker), θ measured from +x,
+counter-clockwise positive.
+
+Feedback law (Papatheodorou & Tzes 2018, §2.5; spec coverage-math §4), with
+dθ = ∠(q_t − q) − θ wrapped to (−π, π]:
+    v = min(‖q_t − q‖ / T_s, v_max) · cos dθ
+    ω = min(|dθ| / T_s, ω_max) · sin dθ
+"""
+from __future__ import annotations
+
+import math
+
+AMIGO_TRACK_M = 2.0 / 0.011 / 1000.0    # effective track of an AmigoBot: 2/DiffConvFactor mm ≈ 0.182 m
+DEFAULT_V_MAX = 1.0                     # m/s (AmigoBot, chapter §2.5)
+DEFAULT_OMEGA_MAX = math.radians(100.0)  # rad/s
+
+
+def _finite(name: str, value: float) -> float:
+    v = float(value)
+    if not math.isfinite(v):
+        raise ValueError(f"{name}: {value!r} is not a finite number")
+    return v
+
+
+def wrap_angle(a: float) -> float:
+    """Angle in radians wrapped to (−π, π]."""
+    a = math.fmod(a + math.pi, 2 * math.pi)
+    if a <= 0:
+        a += 2 * math.pi
+    return a - math.pi
+
+
+def heading_error(pose: tuple[float, float, float], target: tuple[float, float]) -> float:
+    """dθ = ∠(target − position) − θ, wrapped to (−π, π] (rad); 0 when already at the target."""
+    x, y, theta = pose
+    dx, dy = target[0] - x, target[1] - y
+    if dx == 0.0 and dy == 0.0:
+        return 0.0
+    return wrap_angle(math.atan2(dy, dx) - theta)
+
+
+def feedback_law(pose: tuple[float, float, float], target: tuple[float, float], *,
+                 period: float = 0.1, v_max: float = DEFAULT_V_MAX,
+                 omega_max: float = DEFAULT_OMEGA_MAX) -> tuple[float, float]:
+    """(v m/s, ω rad/s) that drive a unicycle at `pose` (x m, y m, θ rad) towards `target` (x, y m).
+
+    `period` is the control period T_s (s). At the target (distance 0) the command is (0, 0).
+    A target straight behind (dθ = π) gives a pure reverse, as the law's cos/sin imply.
+    """
+    x = _finite("pose.x", pose[0])
+    y = _finite("pose.y", pose[1])
+    theta = _finite("pose.theta", pose[2])
+    tx = _finite("target.x", target[0])
+    ty = _finite("target.y", target[1])
+    if not period > 0:
+        raise ValueError(f"period: {period!r} must be > 0 s")
+    if not v_max >= 0:
+        raise ValueError(f"v_max: {v_max!r} must be ≥ 0 m/s")
+    if not omega_max >= 0:
+        raise ValueError(f"omega_max: {omega_max!r} must be ≥ 0 rad/s")
+    distance = math.hypot(tx - x, ty - y)
+    if distance == 0.0:
+        return 0.0, 0.0
+    d_theta = heading_error((x, y, theta), (tx, ty))
+    v = min(distance / period, v_max) * math.cos(d_theta)
+    omega = min(abs(d_theta) / period, omega_max) * math.sin(d_theta)
+    return v, omega
+
+
+def unicycle_to_wheels(v: float, omega: float, track: float = AMIGO_TRACK_M) -> tuple[float, float]:
+    """(left, right) wheel speeds in m/s for body speed v (m/s) and turn rate ω (rad/s, CCW +).
+
+    `track` is the effective wheel separation in metres.
+    """
+    if not track > 0:
+        raise ValueError(f"track: {track!r} must be > 0 m")
+    half = omega * track / 2.0
+    return v - half, v + half
+
+
+def wheels_to_unicycle(left: float, right: float, track: float = AMIGO_TRACK_M) -> tuple[float, float]:
+    """(v m/s, ω rad/s) from wheel speeds (m/s); inverse of unicycle_to_wheels."""
+    if not track > 0:
+        raise ValueError(f"track: {track!r} must be > 0 m")
+    return (left + right) / 2.0, (right - left) / track
+
+
+def clamp_unicycle(v: float, omega: float, v_max: float, omega_max: float) -> tuple[float, float]:
+    """(v, ω) each clamped to ±its limit (m/s, rad/s), as the robot firmware clamps VEL and RVEL."""
+    return max(-v_max, min(v_max, v)), max(-omega_max, min(omega_max, omega))
+
+
+def clamp_wheels(left: float, right: float, wheel_max: float) -> tuple[float, float]:
+    """Wheel speeds (m/s) scaled down together so neither exceeds wheel_max; keeps the turn radius."""
+    peak = max(abs(left), abs(right))
+    if peak <= wheel_max or peak == 0.0:
+        return left, right
+    k = wheel_max / peak
+    return left * k, right * k
