@@ -1,0 +1,295 @@
+"""Cells of the disk schemes: power diagram (5) and AWGV (13), full and r-limited.
+
+Floor frame, metres.  All cells are computed by the polar envelope engine of
+common.geometry: each cell, seen from its own agent q_i, is on every ray one segment
+[t_lo, t_hi] whose bounds are sinusoids in the inverse radius, so corners are found in
+closed form and cell masses / boundary integrals are Gauss sums over angular pieces.
+
+Neighbour pruning: j can change i's r-limited cell only if ‖q_i − q_j‖ < R_i + R_j
+(spec §2); candidate pairs come from a uniform bucket grid (numpy), so one agent's cost
+depends on its neighbours, not on n.  Full cells (before the r-limit) need farther agents;
+they are found with a growing search radius that is verified per cell.
+
+Degenerate cases (each tested against a brute-force grid):
+- coincident agents: the larger (guaranteed) radius wins the whole cell; exact ties go to
+  the lower index, so cells never double count;
+- AWGV |a_ij| ≥ c_ij: a_ij ≥ c_ij > 0 makes H_ij (hence G_i) empty, a_ij ≤ −c_ij makes H_ij
+  the whole plane; a_ij < 0 with |a_ij| < c_ij is the non-convex side of the branch;
+- an agent on ∂Ω, outside Ω or outside its own power cell: the ray segments get a lower
+  bound t_lo > 0 (the cell may not contain q_i), handled by the same engine.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal, Sequence
+
+import numpy as np
+from shapely.geometry.base import BaseGeometry
+
+from common import geometry as geo
+from common.region import Region
+
+_EPS_SLACK = 1e-12     # m: a half-plane through q_i is nudged to pass just outside it
+_EPS_COINCIDENT = 1e-12
+
+
+@dataclass(frozen=True)
+class Agent:
+    """One agent: pose in the floor frame (m, rad), sensing and uncertainty (m), gains."""
+
+    id: str
+    position: tuple[float, float]     # q_i, floor frame, m
+    heading: float = 0.0              # θ_i, rad (anisotropic scheme)
+    sensing_radius: float = 0.3       # R_i, m (disk schemes)
+    uncertainty: float = 0.0          # r_i, m (AWGV); guaranteed_radius = R_i - r_i
+    pattern: object | None = None     # SensingPattern (anisotropic scheme); None -> disk(sensing_radius)
+    gain: float = 1.0                 # α_i (α_{i,u})
+    rotation_gain: float = 1.0        # α_{i,ω}
+
+    @property
+    def guaranteed_radius(self) -> float:
+        """R_i^g = R_i − r_i (m): radius of the disk sensed wherever in U_i the agent really is."""
+        return self.sensing_radius - self.uncertainty
+
+
+DiskScheme = Literal["power", "awgv"]
+
+
+# ---------------------------------------------------------------------------------------
+# Neighbour search
+# ---------------------------------------------------------------------------------------
+def neighbour_pairs(points: np.ndarray, reach: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """All pairs i < j with ‖p_i − p_j‖ < reach_i + reach_j, by bucketing on a square grid of
+    side 2·max(reach) (so only the 3×3 surrounding buckets are searched). O(n + pairs)."""
+    pts = np.asarray(points, float).reshape(-1, 2)
+    reach = np.asarray(reach, float).reshape(-1)
+    n = len(pts)
+    empty = (np.zeros(0, np.int64), np.zeros(0, np.int64))
+    if n < 2 or not np.isfinite(reach).all():
+        if n >= 2:  # infinite reach: every pair
+            i, j = np.triu_indices(n, 1)
+            return i.astype(np.int64), j.astype(np.int64)
+        return empty
+    side = 2.0 * float(reach.max())
+    if side <= 0:
+        return empty
+    key = np.floor((pts - pts.min(axis=0)) / side).astype(np.int64)
+    width = int(key[:, 1].max()) + 3
+    code = (key[:, 0] + 1) * width + (key[:, 1] + 1)
+    order = np.argsort(code, kind="stable")
+    sorted_code = code[order]
+    out_i, out_j = [], []
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            target = code + dx * width + dy
+            lo = np.searchsorted(sorted_code, target, "left")
+            cnt = np.searchsorted(sorted_code, target, "right") - lo
+            total = int(cnt.sum())
+            if total == 0:
+                continue
+            ii = np.repeat(np.arange(n), cnt)
+            offs = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+            jj = order[np.repeat(lo, cnt) + offs]
+            keep = ii < jj
+            ii, jj = ii[keep], jj[keep]
+            d = np.hypot(*(pts[ii] - pts[jj]).T)
+            close = d < reach[ii] + reach[jj]
+            out_i.append(ii[close])
+            out_j.append(jj[close])
+    if not out_i:
+        return empty
+    return np.concatenate(out_i), np.concatenate(out_j)
+
+
+def neighbours_of(n: int, pairs: tuple[np.ndarray, np.ndarray]) -> list[list[int]]:
+    """Adjacency lists (sorted) from undirected pairs."""
+    adj: list[list[int]] = [[] for _ in range(n)]
+    for i, j in zip(pairs[0].tolist(), pairs[1].tolist()):
+        adj[i].append(j)
+        adj[j].append(i)
+    return [sorted(a) for a in adj]
+
+
+# ---------------------------------------------------------------------------------------
+# Constraint tables
+# ---------------------------------------------------------------------------------------
+def _halfplane_rows(owner, normal, slack, kind, other) -> geo.PolarConstraints:
+    """Rows for n·(q − q_owner) ≤ slack: upper (slack > 0) or lower (slack < 0) bounds."""
+    s = np.where(np.abs(slack) < _EPS_SLACK, _EPS_SLACK, slack)
+    return geo.PolarConstraints.make(owner, s < 0, 0.0, normal[:, 0] / s, normal[:, 1] / s, kind, other)
+
+
+def _edge_rows(region: Region, q: np.ndarray, radius: np.ndarray) -> geo.PolarConstraints:
+    """Rows for the region's edges that come within `radius` of each agent (or lie behind it)."""
+    normals, offsets = geo.region_halfplanes(region.vertices)
+    slack = offsets[None, :] - q @ normals.T  # (n, m): distance from q_i to edge line k, + inside
+    ii, kk = np.nonzero(slack < radius[:, None])
+    return _halfplane_rows(ii, normals[kk], slack[ii, kk], geo.EDGE, kk)
+
+
+def _power_rows(q, R, pairs, empty: np.ndarray) -> geo.PolarConstraints:
+    """Power half-planes ‖x−q_i‖² − R_i² ≤ ‖x−q_j‖² − R_j² for both orders of each pair.
+    In x = q − q_i: n·x ≤ (d² + R_i² − R_j²)/(2d), n = (q_j − q_i)/d."""
+    pi, pj = pairs
+    own = np.r_[pi, pj]
+    oth = np.r_[pj, pi]
+    diff = q[oth] - q[own]
+    d = np.hypot(diff[:, 0], diff[:, 1])
+    coincident = d < _EPS_COINCIDENT
+    # Coincident: the larger radius dominates everywhere; ties go to the lower index.
+    loses = coincident & ((R[own] < R[oth]) | ((R[own] == R[oth]) & (own > oth)))
+    empty[own[loses]] = True
+    ok = ~coincident
+    own, oth, diff, d = own[ok], oth[ok], diff[ok], d[ok]
+    slack = (d * d + R[own] ** 2 - R[oth] ** 2) / (2.0 * d)
+    return _halfplane_rows(own, diff / d[:, None], slack, geo.POWER, oth)
+
+
+def awgv_semi_axis(Rg_i, r_i, Rg_j, r_j):
+    """a_ij = (r_i + r_j − R_i^g + R_j^g)/2 (m): ∂H_ij is ‖q−q_j‖ − ‖q−q_i‖ = 2 a_ij."""
+    return 0.5 * (r_i + r_j - Rg_i + Rg_j)
+
+
+def _hyperbola_rows(q, Rg, r, pairs, empty: np.ndarray, reach: np.ndarray) -> geo.PolarConstraints:
+    """Rows for the AWGV half-spaces H_ij (owner i) of both orders of each pair.
+
+    About the focus q_i the branch is t = (c² − a²)/(a + c cos(ψ − ψ_j)), c = ‖q_j − q_i‖/2.
+    Rows whose branch stays beyond `reach` of q_i (closest point c − a) are dropped."""
+    pi, pj = pairs
+    own = np.r_[pi, pj]
+    oth = np.r_[pj, pi]
+    diff = q[oth] - q[own]
+    c = 0.5 * np.hypot(diff[:, 0], diff[:, 1])
+    a = awgv_semi_axis(Rg[own], r[own], Rg[oth], r[oth])
+    p = c * c - a * a
+    # |a| >= c (or a branch so thin it is numerically a ray): H_ij is empty or the whole plane.
+    degenerate = (np.abs(a) >= c) | (p <= 1e-14 * np.maximum(c * c, 1e-300))
+    tie = degenerate & (a == 0.0)
+    loses = degenerate & ((a > 0) | (tie & (own > oth)))
+    empty[own[loses]] = True
+    ok = ~degenerate & (c - a < reach[own])
+    own, oth, diff, a, p = own[ok], oth[ok], diff[ok], a[ok], p[ok]
+    return geo.PolarConstraints.make(own, False, a / p, 0.5 * diff[:, 0] / p, 0.5 * diff[:, 1] / p,
+                                     geo.HYPERBOLA, oth)
+
+
+@dataclass
+class DiskCells:
+    """Result of the disk-scheme cell computation (all agents at once)."""
+
+    scheme: DiskScheme
+    limited: bool                 # True: r-limited cells (P_i^R, G_i^R); False: full cells
+    positions: np.ndarray         # (n, 2) q_i
+    radii: np.ndarray             # (n,) disk radius bounding each cell (R_i, R_i^g, or a far radius)
+    pieces: geo.PolarPieces
+    pairs: tuple[np.ndarray, np.ndarray]
+    empty: np.ndarray             # (n,) bool: cells known empty from degenerate pairs
+
+    @property
+    def n(self) -> int:
+        return len(self.positions)
+
+    def polygons(self, max_step: float = geo.TWO_PI / 96) -> list[BaseGeometry]:
+        return geo.pieces_to_cells(self.pieces, self.positions, self.n, max_step)
+
+    def masses(self, density) -> np.ndarray:
+        return geo.piece_masses(self.pieces, self.positions, self.n, density)
+
+
+def _arrays(agents: Sequence[Agent]):
+    q = np.array([a.position for a in agents], float).reshape(-1, 2)
+    R = np.array([a.sensing_radius for a in agents], float)
+    r = np.array([a.uncertainty for a in agents], float)
+    return q, R, r
+
+
+def disk_cells(scheme: DiskScheme, region: Region, agents: Sequence[Agent], *, limited: bool = True,
+               samples: int = 32) -> DiskCells:
+    """Power (scheme="power") or AWGV (scheme="awgv") cells of all agents.
+
+    limited=True gives P_i^R = P_i ∩ S_i or G_i^R = G_i ∩ S_i^g (what H and the laws use);
+    limited=False gives the full P_i or G_i.  `samples` rays per agent locate the corners
+    (which are then exact); raise it only to resolve cells with many tiny edges."""
+    q, R, r = _arrays(agents)
+    n = len(q)
+    if n == 0:
+        empty_cons = geo.PolarConstraints.make(np.zeros(0, int), False, 0, 0, 0, 0, -1)
+        return DiskCells(scheme, limited, q, R, geo.PolarPieces(*(np.zeros(0, int),) * 5, empty_cons),
+                         (np.zeros(0, int), np.zeros(0, int)), np.zeros(0, bool))
+    Rg = R - r if scheme == "awgv" else R
+    if limited:
+        radius = Rg.copy()
+        pairs = neighbour_pairs(q, R)
+        return _solve(scheme, region, q, R, r, Rg, radius, pairs, samples, limited)
+    # Full cells: bounded by Ω, so a disk past the whole region never binds.
+    far = np.array([region.diameter + max(0.0, -region.signed_distance(p)) for p in q]) * 2.0 + 1.0
+    if n <= 48:
+        return _solve(scheme, region, q, R, r, Rg, far, neighbour_pairs(q, np.full(n, np.inf)), samples, limited)
+    search = 2.5 * np.sqrt(region.area / n) + (Rg.max() - Rg.min()) + 2 * r.max()
+    while True:
+        pairs = neighbour_pairs(q, np.full(n, 0.5 * search))
+        cells = _solve(scheme, region, q, R, r, Rg, far, pairs, samples, limited)
+        rho = _max_reach(cells)
+        # j beyond `search` cannot cut cell i if (power) (d−ρ)² − R_j² ≥ ρ² − R_i², d ≥ ρ,
+        # (AWGV) d − 2ρ ≥ 2 a_ij with 2a_ij ≤ r_i + r_max + R^g_max − R^g_i.
+        if scheme == "power":
+            need = rho + np.sqrt(np.maximum(rho**2 + R.max() ** 2 - R**2, 0.0))
+        else:
+            need = 2 * rho + r + r.max() + Rg.max() - Rg
+        if (need <= search).all() or search > 2 * region.diameter + 2 * float(far.max()):
+            return cells
+        search = float(need.max()) * 1.05
+
+
+def _max_reach(cells: DiskCells) -> np.ndarray:
+    """Largest distance (m) from each q_i to its (full) cell, from the piece end radii."""
+    p = cells.pieces
+    rho = np.zeros(cells.n)
+    if len(p.owner):
+        t0, _ = geo.piece_radii(p, p.psi0[:, None])
+        t1, _ = geo.piece_radii(p, p.psi1[:, None])
+        tm, _ = geo.piece_radii(p, 0.5 * (p.psi0 + p.psi1)[:, None])
+        np.maximum.at(rho, p.owner, np.maximum(np.maximum(t0[:, 0], t1[:, 0]), tm[:, 0]))
+    return rho
+
+
+def _solve(scheme, region, q, R, r, Rg, radius, pairs, samples, limited) -> DiskCells:
+    n = len(q)
+    empty = radius <= 0
+    parts = [_edge_rows(region, q, np.where(empty, 0.0, radius))]
+    if scheme == "power":
+        parts.append(_power_rows(q, R, pairs, empty))
+    elif scheme == "awgv":
+        parts.append(_hyperbola_rows(q, Rg, r, pairs, empty, radius))
+    else:
+        raise ValueError(f"scheme must be 'power' or 'awgv', got {scheme!r}")
+    owners = np.arange(n)
+    parts.append(geo.PolarConstraints.make(owners, False, 1.0 / np.where(radius > 0, radius, 1.0), 0.0, 0.0,
+                                           geo.DISK, -1))
+    cons = geo.PolarConstraints.concat(parts)
+    cons = cons.take(~empty[cons.owner])
+    pieces = geo.polar_envelope(cons, n, samples)
+    return DiskCells(scheme, limited, q, radius, pieces, pairs, empty)
+
+
+# ---------------------------------------------------------------------------------------
+# The interface others call
+# ---------------------------------------------------------------------------------------
+def power_cells(region: Region, agents: Sequence[Agent]) -> list[BaseGeometry]:
+    """Power cells P_i (5): Ω ∩ {‖q−q_i‖² − R_i² ≤ ‖q−q_j‖² − R_j² ∀j}; they tile Ω (polygons, exact)."""
+    return disk_cells("power", region, agents, limited=False).polygons()
+
+
+def power_r_limited_cells(region: Region, agents: Sequence[Agent]) -> list[BaseGeometry]:
+    """r-limited power cells P_i^R = P_i ∩ S_i (arcs inscribed as polygons)."""
+    return disk_cells("power", region, agents, limited=True).polygons()
+
+
+def awgv_cells(region: Region, agents: Sequence[Agent]) -> list[BaseGeometry]:
+    """AWGV cells G_i (13) = Ω ∩ ∩_j H_ij (pairwise disjoint; the rest of Ω is the neutral region)."""
+    return disk_cells("awgv", region, agents, limited=False).polygons()
+
+
+def awgv_r_limited_cells(region: Region, agents: Sequence[Agent]) -> list[BaseGeometry]:
+    """r-limited AWGV cells G_i^R = G_i ∩ disk(q_i, R_i − r_i)."""
+    return disk_cells("awgv", region, agents, limited=True).polygons()

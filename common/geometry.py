@@ -1,0 +1,375 @@
+"""Geometry helpers for the disk schemes: polar cell envelopes, disks, hyperbola branches.
+
+Floor frame, metres, angles in radians (counter-clockwise from +x).
+
+The key fact used by the fast path (derived in this project, checked by the tests):
+every constraint that bounds a power or AWGV cell, written in polar coordinates (t, ψ)
+about the agent's own position q_i, has an *inverse radius* that is linear in cos ψ, sin ψ:
+
+- the sensing disk ‖x‖ ≤ R:                      1/t ≥ 1/R
+- a half-plane n·x ≤ s (x = q − q_i, ‖n‖ = 1):   1/t ≥ (n·u)/s   (s > 0; s < 0 gives 1/t ≤ (n·u)/s)
+- an AWGV half-space H_ij (one hyperbola branch with focus q_i, semi-axes a, c = ‖q_j − q_i‖/2):
+  t ≤ (c² − a²) / (a + c cos(ψ − ψ_j))  ⇔  1/t ≥ (a + c cos(ψ − ψ_j)) / (c² − a²)
+
+with u = (cos ψ, sin ψ).  So on each ray from q_i the cell is one interval [t_lo, t_hi] with
+1/t_hi = max of the "upper" sinusoids and 1/t_lo = min of the "lower" ones, and every corner
+of the cell is where two sinusoids w_A(ψ) = w_B(ψ) cross: A cos ψ + B sin ψ = C, solved in
+closed form.  `polar_envelope` finds the pieces (angular intervals with one active upper and
+one active lower constraint) for many agents at once with numpy, so a cell costs O(its
+constraints), and boundary integrals / masses are Gauss–Legendre sums over the pieces.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+import shapely
+from shapely.geometry import MultiPolygon, Polygon
+from shapely.geometry.base import BaseGeometry
+
+TWO_PI = 2.0 * np.pi
+
+# Constraint kinds (rows of a PolarConstraints table).
+DISK = 0        # sensing (or guaranteed) circle of the agent: moves rigidly with q_i
+EDGE = 1        # an edge of the region Ω: fixed
+POWER = 2       # a power-diagram half-plane against agent `other`
+HYPERBOLA = 3   # an AWGV branch ∂H_ij against agent `other`
+
+
+# ---------------------------------------------------------------------------------------
+# Small shapes
+# ---------------------------------------------------------------------------------------
+@lru_cache(maxsize=32)
+def unit_circle(n: int) -> np.ndarray:
+    """(n, 2) counter-clockwise points on the unit circle, first at angle 0 (cached, read-only)."""
+    a = np.linspace(0.0, TWO_PI, n, endpoint=False)
+    pts = np.stack([np.cos(a), np.sin(a)], axis=1)
+    pts.setflags(write=False)
+    return pts
+
+
+def disk_polygon(center, radius: float, n: int = 128) -> Polygon:
+    """The disk {q : ‖q − center‖ ≤ radius} as an inscribed n-gon (metres). radius ≤ 0 -> empty."""
+    if radius <= 0:
+        return Polygon()
+    return Polygon(np.asarray(center, float) + radius * unit_circle(n))
+
+
+def region_halfplanes(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Outward unit normals (m, 2) and offsets (m,) of a CCW convex polygon: Ω = {n_k·q ≤ c_k}."""
+    v = np.asarray(vertices, float)
+    e = np.roll(v, -1, axis=0) - v
+    normals = np.stack([e[:, 1], -e[:, 0]], axis=1)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    return normals, (normals * v).sum(axis=1)
+
+
+def clip_convex(poly: np.ndarray, normal: np.ndarray, offset: float) -> np.ndarray:
+    """Clip a convex polygon (k, 2) by the half-plane normal·q ≤ offset (Sutherland–Hodgman, numpy).
+
+    Returns the clipped polygon's vertices (possibly fewer than 3 when the result is empty)."""
+    if len(poly) == 0:
+        return poly
+    s = poly @ normal - offset
+    inside = s <= 0
+    if inside.all():
+        return poly
+    if not inside.any():
+        return np.zeros((0, 2))
+    nxt = np.roll(np.arange(len(poly)), -1)
+    crossing = inside != inside[nxt]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        frac = s / (s - s[nxt])
+    cross_pts = poly + (poly[nxt] - poly) * frac[:, None]
+    # Keep each inside vertex, then the crossing point on its outgoing edge if there is one.
+    out = np.empty((2 * len(poly), 2))
+    keep = np.zeros(2 * len(poly), bool)
+    out[0::2], keep[0::2] = poly, inside
+    out[1::2], keep[1::2] = cross_pts, crossing
+    return out[keep]
+
+
+def hyperbola_branch_polygon(q_i, q_j, a: float, reach: float, n: int = 256) -> Polygon:
+    """H_ij = {q : ‖q − q_j‖ − ‖q − q_i‖ ≥ 2a} intersected with the disk(q_i, reach), as a polygon.
+
+    Built in polar coordinates about the focus q_i (H_ij is star-shaped about q_i because
+    ‖q − q_j‖ − ‖q − q_i‖ never increases along a ray from q_i), so it is correct for both
+    signs of a: for a < 0 the polygon is the non-convex side of the branch.  Pick `reach`
+    larger than the distance from q_i to any point of interest (e.g. past the whole region).
+    Degenerate cases: a ≥ c (= ‖q_i − q_j‖/2, a > 0) -> empty; a ≤ −c -> the whole disk;
+    a = c = 0 (coincident identical agents) -> the whole disk.
+    """
+    qi, qj = np.asarray(q_i, float), np.asarray(q_j, float)
+    c = 0.5 * float(np.hypot(*(qj - qi)))
+    if a <= -c or (a == 0.0 and c == 0.0):
+        return disk_polygon(qi, reach, n)
+    if a >= c:
+        return Polygon()
+    psi = np.linspace(0.0, TWO_PI, n, endpoint=False)
+    psi_j = np.arctan2(qj[1] - qi[1], qj[0] - qi[0])
+    den = a + c * np.cos(psi - psi_j)
+    with np.errstate(divide="ignore"):
+        t = np.where(den > 0, (c * c - a * a) / np.maximum(den, 1e-300), np.inf)
+    t = np.minimum(t, reach)
+    pts = qi + t[:, None] * np.stack([np.cos(psi), np.sin(psi)], axis=1)
+    poly = Polygon(pts)
+    return poly if poly.is_valid else shapely.make_valid(poly).buffer(0)
+
+
+# ---------------------------------------------------------------------------------------
+# Polar envelope engine
+# ---------------------------------------------------------------------------------------
+@dataclass
+class PolarConstraints:
+    """Rows of inverse-radius sinusoids w(ψ) = alpha + beta cos ψ + gamma sin ψ (1/m), one per
+    constraint, about the position of agent `owner`.  `lower` rows bound t from below
+    (t ≥ 1/w, infeasible where w ≤ 0); the others bound it from above (t ≤ 1/w where w > 0).
+    Every owner needs at least one upper row (its disk)."""
+
+    owner: np.ndarray   # (C,) int
+    lower: np.ndarray   # (C,) bool
+    alpha: np.ndarray   # (C,) 1/m
+    beta: np.ndarray
+    gamma: np.ndarray
+    kind: np.ndarray    # (C,) int: DISK, EDGE, POWER, HYPERBOLA
+    other: np.ndarray   # (C,) int: the other agent (POWER/HYPERBOLA), edge index (EDGE), -1 (DISK)
+
+    @staticmethod
+    def concat(parts: list["PolarConstraints"]) -> "PolarConstraints":
+        return PolarConstraints(*(np.concatenate([getattr(p, f) for p in parts]) for f in
+                                  ("owner", "lower", "alpha", "beta", "gamma", "kind", "other")))
+
+    @staticmethod
+    def make(owner, lower, alpha, beta, gamma, kind, other) -> "PolarConstraints":
+        k = len(np.atleast_1d(owner))
+        b = lambda x, dt: np.broadcast_to(np.asarray(x, dt), (k,)).copy()  # noqa: E731
+        return PolarConstraints(b(owner, np.int64), b(lower, bool), b(alpha, float), b(beta, float),
+                                b(gamma, float), b(kind, np.int64), b(other, np.int64))
+
+    def take(self, idx) -> "PolarConstraints":
+        return PolarConstraints(*(getattr(self, f)[idx] for f in
+                                  ("owner", "lower", "alpha", "beta", "gamma", "kind", "other")))
+
+    def w(self, rows: np.ndarray, psi: np.ndarray) -> np.ndarray:
+        """Inverse radius of `rows` at angles `psi` (same shape, broadcast)."""
+        return self.alpha[rows] + self.beta[rows] * np.cos(psi) + self.gamma[rows] * np.sin(psi)
+
+
+@dataclass
+class PolarPieces:
+    """The cells as angular pieces: on [psi0, psi1] of agent `owner` the cell is the ray segment
+    t ∈ [1/w_lo, 1/w_hi] with w_hi from row `hi` and w_lo from row `lo` (−1: t_lo = 0).
+    Only feasible pieces (non-empty ray segments) are kept; sorted by (owner, psi0)."""
+
+    owner: np.ndarray
+    psi0: np.ndarray
+    psi1: np.ndarray
+    hi: np.ndarray
+    lo: np.ndarray
+    constraints: PolarConstraints
+
+
+def _pair_roots(cons: PolarConstraints, ra: np.ndarray, rb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Angles in [0, 2π) where rows ra and rb have equal inverse radius (two per pair, NaN if none).
+
+    Solves (α_a − α_b) + (β_a − β_b) cos ψ + (γ_a − γ_b) sin ψ = 0 in closed form."""
+    da = cons.alpha[ra] - cons.alpha[rb]
+    db = cons.beta[ra] - cons.beta[rb]
+    dg = cons.gamma[ra] - cons.gamma[rb]
+    amp = np.hypot(db, dg)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = -da / amp
+    ok = np.isfinite(ratio) & (np.abs(ratio) <= 1.0)
+    base = np.arctan2(dg, db)
+    delta = np.arccos(np.clip(ratio, -1.0, 1.0))
+    r1 = np.where(ok, np.mod(base + delta, TWO_PI), np.nan)
+    r2 = np.where(ok, np.mod(base - delta, TWO_PI), np.nan)
+    return r1, r2
+
+
+def _segments(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For groups of sizes `counts`: (group index, position inside the group) of every element."""
+    total = int(counts.sum())
+    group = np.repeat(np.arange(len(counts)), counts)
+    pos = np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
+    return group, pos
+
+
+def polar_envelope(cons: PolarConstraints, n: int, samples: int = 32) -> PolarPieces:
+    """The pieces of the cells of n agents described by `cons` (see module docstring).
+
+    Exact: every change of the active constraints (a corner of a cell, or an end of a
+    feasible angular window) is a crossing of two of the owner's sinusoids, so all pairwise
+    crossings (closed form) plus `samples` evenly spaced angles cut [0, 2π) into pieces on
+    which the state is constant; it is evaluated at each piece's midpoint.  The even angles
+    only bound the piece width (≤ 2π/samples) for the Gauss sums and the polygons.
+    Cost per agent: O(k²) crossings and O(k·(k² + samples)) evaluations for k constraints."""
+    order = np.argsort(cons.owner, kind="stable")
+    cons = cons.take(order)
+    owner = cons.owner
+    C = len(owner)
+    row_count = np.bincount(owner, minlength=n) if C else np.zeros(n, np.int64)
+    row_start = np.r_[0, np.cumsum(row_count)[:-1]].astype(np.int64)
+    # All pairs of rows of the same owner: a < b.
+    later = (row_start[owner] + row_count[owner] - np.arange(C) - 1) if C else np.zeros(0, np.int64)
+    ra, k = _segments(later)
+    rb = ra + 1 + k
+    r1, r2 = _pair_roots(cons, ra, rb)
+    grid = np.linspace(0.0, TWO_PI, samples + 1)
+    active = np.flatnonzero(row_count > 0)
+    own = np.concatenate([np.repeat(active, samples + 1), owner[ra], owner[ra]])
+    ang = np.concatenate([np.tile(grid, len(active)), r1, r2])
+    good = np.isfinite(ang)
+    own, ang = own[good], ang[good]
+    srt = np.lexsort((ang, own))
+    own, ang = own[srt], ang[srt]
+    same = own[1:] == own[:-1]
+    p_owner, p0, p1 = own[:-1][same], ang[:-1][same], ang[1:][same]
+    wide = p1 - p0 > 1e-12
+    p_owner, p0, p1 = p_owner[wide], p0[wide], p1[wide]
+    # Evaluate every row of the owner at each piece's midpoint (flat, grouped by piece).
+    piece_of, kk = _segments(row_count[p_owner])
+    rows = row_start[p_owner][piece_of] + kk
+    mid = 0.5 * (p0 + p1)[piece_of]
+    w = cons.alpha[rows] + cons.beta[rows] * np.cos(mid) + cons.gamma[rows] * np.sin(mid)
+    low = cons.lower[rows]
+    starts = np.r_[0, np.cumsum(row_count[p_owner])[:-1]].astype(np.int64)
+    if len(p_owner) == 0:
+        empty = np.zeros(0, np.int64)
+        return PolarPieces(empty, np.zeros(0), np.zeros(0), empty, empty, cons)
+    w_up = np.where(low, -np.inf, w)
+    w_hi = np.maximum.reduceat(w_up, starts)
+    big = np.iinfo(np.int64).max
+    hi = np.minimum.reduceat(np.where(w_up == w_hi[piece_of], rows, big), starts)
+    w_dn = np.where(low, w, np.inf)
+    w_lo = np.minimum.reduceat(w_dn, starts)
+    lo = np.minimum.reduceat(np.where(low & (w_dn == w_lo[piece_of]), rows, big), starts)
+    lo = np.where(lo == big, -1, lo)
+    feasible = (w_hi > 0) & (hi != big) & (w_lo > w_hi)
+    return PolarPieces(p_owner[feasible], p0[feasible], p1[feasible], hi[feasible], lo[feasible], cons)
+
+
+# ---------------------------------------------------------------------------------------
+# Quadrature on pieces
+# ---------------------------------------------------------------------------------------
+@lru_cache(maxsize=8)
+def gauss_legendre(k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss–Legendre nodes and weights on [0, 1]."""
+    x, w = np.polynomial.legendre.leggauss(k)
+    return 0.5 * (x + 1.0), 0.5 * w
+
+
+def piece_radii(pieces: PolarPieces, psi: np.ndarray, rows_hi=None, rows_lo=None):
+    """t_hi, t_lo (m) of the pieces at angles psi (P, k)."""
+    cons = pieces.constraints
+    hi = pieces.hi if rows_hi is None else rows_hi
+    lo = pieces.lo if rows_lo is None else rows_lo
+    t_hi = 1.0 / cons.w(hi[:, None], psi)
+    has_lo = lo >= 0
+    w_lo = cons.w(np.where(has_lo, lo, 0)[:, None], psi)
+    t_lo = np.where(has_lo[:, None], 1.0 / np.where(has_lo[:, None], w_lo, 1.0), 0.0)
+    return t_hi, t_lo
+
+
+def piece_masses(pieces: PolarPieces, origins: np.ndarray, n: int, density, nodes: int = 4) -> np.ndarray:
+    """∫ φ over each agent's cell (n,), in (φ units)·m², by Gauss–Legendre in ψ (and in t for
+    non-uniform φ) on every piece: exact up to quadrature error on smooth pieces."""
+    if len(pieces.owner) == 0:
+        return np.zeros(n)
+    x, wq = gauss_legendre(nodes)
+    width = (pieces.psi1 - pieces.psi0)
+    psi = pieces.psi0[:, None] + width[:, None] * x[None, :]
+    t_hi, t_lo = piece_radii(pieces, psi)
+    if getattr(density, "is_uniform", False):
+        value = float(density(np.zeros((1, 2)))[0])
+        per = 0.5 * (t_hi**2 - t_lo**2) @ wq * width * value
+    else:
+        # ∫ dψ ∫_{t_lo}^{t_hi} φ(q_i + t u) t dt, Gauss in t as well.
+        tt = t_lo[:, :, None] + (t_hi - t_lo)[:, :, None] * x[None, None, :]
+        u = np.stack([np.cos(psi), np.sin(psi)], axis=-1)  # (P, k, 2)
+        q = origins[pieces.owner][:, None, None, :] + tt[..., None] * u[:, :, None, :]
+        phi = np.asarray(density(q.reshape(-1, 2)), float).reshape(tt.shape)
+        inner = (phi * tt) @ wq * (t_hi - t_lo)
+        per = inner @ wq * width
+    return np.bincount(pieces.owner, weights=per, minlength=n)
+
+
+def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: float = TWO_PI / 64) -> list[BaseGeometry]:
+    """Polygons (shapely) of the cells: the upper chain of every run of pieces (and the lower
+    chain back, or the agent's position when t_lo = 0).  Curved pieces are subdivided so no
+    vertex gap exceeds `max_step` radians; straight edges are exact, arcs are inscribed."""
+    cells: list[BaseGeometry] = [Polygon() for _ in range(n)]
+    if len(pieces.owner) == 0:
+        return cells
+    cons = pieces.constraints
+    width = pieces.psi1 - pieces.psi0
+    curved = (cons.kind[pieces.hi] != EDGE) & (cons.kind[pieces.hi] != POWER)
+    splits = np.where(curved, np.ceil(width / max_step - 1e-9).astype(int), 1).clip(1)
+    kmax = int(splits.max())
+    frac = np.arange(kmax) / np.maximum(splits[:, None], 1)
+    valid = np.arange(kmax)[None, :] < splits[:, None]
+    psi = pieces.psi0[:, None] + width[:, None] * frac
+    t_hi, t_lo = piece_radii(pieces, psi)
+    # Lower chain points at the piece start only when a lower bound exists (straight edges).
+    u = np.stack([np.cos(psi), np.sin(psi)], axis=-1)
+    hi_pts = origins[pieces.owner][:, None, :] + t_hi[..., None] * u
+    lo_pts = origins[pieces.owner][:, None, :] + t_lo[..., None] * u
+    # Piece end points (for runs ending at a gap).
+    end_u = np.stack([np.cos(pieces.psi1), np.sin(pieces.psi1)], axis=-1)
+    t_hi_end, t_lo_end = piece_radii(pieces, pieces.psi1[:, None])
+    hi_end = origins[pieces.owner] + t_hi_end[:, 0, None] * end_u
+    lo_end = origins[pieces.owner] + t_lo_end[:, 0, None] * end_u
+    bounds = np.flatnonzero(np.r_[True, pieces.owner[1:] != pieces.owner[:-1], True])
+    for s, e in zip(bounds[:-1], bounds[1:]):
+        i = int(pieces.owner[s])
+        p0, p1 = pieces.psi0[s:e], pieces.psi1[s:e]
+        # Runs of contiguous pieces (a gap means an infeasible angular interval).
+        gap = np.flatnonzero(p0[1:] - p1[:-1] > 1e-9) + 1  # tinier gaps are rounding at a vertex
+        runs = np.split(np.arange(s, e), gap)
+        full_turn = len(runs) == 1 and p0[0] <= 1e-12 and p1[-1] >= TWO_PI - 1e-12
+        if len(runs) > 1 and p0[0] <= 1e-12 and p1[-1] >= TWO_PI - 1e-12:
+            runs = [np.r_[runs[-1], runs[0]]] + runs[1:-1]  # the run across ψ = 0 is one run
+        polys = []
+        for run in runs:
+            upper = hi_pts[run][valid[run]]
+            if full_turn and (pieces.lo[run] < 0).all():
+                ring = upper
+            else:
+                upper = np.vstack([upper, hi_end[run[-1]][None]])
+                lower = np.vstack([lo_pts[run][valid[run]], lo_end[run[-1]][None]])[::-1]
+                ring = np.vstack([upper, lower])
+            if len(ring) >= 3:
+                poly = Polygon(ring)
+                if not poly.is_valid:
+                    poly = shapely.make_valid(poly)
+                    poly = shapely.union_all([g for g in getattr(poly, "geoms", [poly]) if g.geom_type in ("Polygon", "MultiPolygon")]) if poly.geom_type == "GeometryCollection" else poly
+                if not poly.is_empty and poly.area > 0:
+                    polys.append(poly)
+        if len(polys) == 1:
+            cells[i] = polys[0]
+        elif polys:
+            merged = shapely.union_all(polys)
+            cells[i] = merged if merged.geom_type in ("Polygon", "MultiPolygon") else MultiPolygon(
+                [g for g in merged.geoms if g.geom_type == "Polygon"])
+    return cells
+
+
+def boundary_nodes(pieces: PolarPieces, origins: np.ndarray, select: np.ndarray, nodes: int = 6):
+    """Gauss nodes on the upper boundary of the selected pieces.
+
+    Returns (piece index (P',), q (P', k, 2) points, u (P', k, 2) ray directions,
+    t (P', k) radii, dt/dψ (P', k), quadrature weights in ψ (P', k) [rad])."""
+    idx = np.flatnonzero(select)
+    x, wq = gauss_legendre(nodes)
+    width = pieces.psi1[idx] - pieces.psi0[idx]
+    psi = pieces.psi0[idx, None] + width[:, None] * x[None, :]
+    cons = pieces.constraints
+    rows = pieces.hi[idx, None]
+    w = cons.w(rows, psi)
+    dw = -cons.beta[rows] * np.sin(psi) + cons.gamma[rows] * np.cos(psi)
+    t = 1.0 / w
+    dt = -dw / (w * w)
+    u = np.stack([np.cos(psi), np.sin(psi)], axis=-1)
+    q = origins[pieces.owner[idx]][:, None, :] + t[..., None] * u
+    return idx, q, u, t, dt, width[:, None] * wq[None, :]
