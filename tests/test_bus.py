@@ -1,0 +1,320 @@
+"""The bus layer on real Zenoh sessions through a real `covfleet router` on 127.0.0.1:
+session config, typed pub/sub with malformed payloads dropped and counted, liveliness,
+the status queryable, the service base's signals and its periodic loop."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+import threading
+import time
+
+import pytest
+import zenoh
+
+from bus_helpers import Proc, free_port, start_router, wait_until, write_lab
+from common.bus import Bus, BusError, TypedSubscriber, open_bus, zenoh_config
+from common.keys import alive_all, alive_key, all_robots_key, estop_key, pose_key, status_key
+from common.lab import load_lab, parse_lab
+from common.messages import EStop, RobotPose, Target, encode, encoding_of, now_ns
+from services.service import PeriodicLoop, Service
+
+PROBE = """
+import sys
+from common.lab import load_lab
+from services.service import Service
+lab = load_lab(sys.argv[1])
+with Service("probe", sys.argv[2], lab, config={"answer": 42, "name": "probe"}) as svc:
+    svc.counters["ticks"] = 3
+    print("ready", flush=True)
+    svc.wait()
+print("closed cleanly", flush=True)
+"""
+
+
+@pytest.fixture(scope="module")
+def lab_file(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("bus")
+    path = write_lab(directory, "bustest", free_port())
+    router = start_router(path)
+    yield path
+    assert router.terminate() == 0
+
+
+@pytest.fixture
+def lab(lab_file):
+    return load_lab(lab_file)
+
+
+@pytest.fixture
+def two_buses(lab):
+    a, b = open_bus(lab), open_bus(lab)
+    yield a, b
+    a.close()
+    b.close()
+
+
+def pose(seq: int, robot: str = "r1") -> RobotPose:
+    return RobotPose(stamp=now_ns(), seq=seq, robot=robot, x=1.0, y=2.0, theta=0.0, uncertainty=0.03, marker=1)
+
+
+# -- config -----------------------------------------------------------------------
+
+def _get(conf: zenoh.Config, path: str):
+    return json.loads(conf.get_json(path))
+
+
+def test_client_config_has_explicit_endpoints_and_no_scouting():
+    net = parse_lab({"network": {"connect": ["tcp/127.0.0.1:7999"], "lease_ms": 1500}}).network
+    conf = zenoh_config(net)
+    assert _get(conf, "mode") == "client"
+    assert _get(conf, "connect/endpoints") == ["tcp/127.0.0.1:7999"]
+    assert _get(conf, "listen/endpoints") == []
+    assert _get(conf, "scouting/multicast/enabled") is False
+    assert _get(conf, "scouting/gossip/enabled") is False
+    assert _get(conf, "transport/link/tx/lease") == 1500
+
+
+def test_router_and_peer_listen_only_where_told():
+    net = parse_lab({"network": {"router_listen": ["tcp/127.0.0.1:7998"]}}).network
+    router = zenoh_config(net, mode="router")
+    assert _get(router, "listen/endpoints") == ["tcp/127.0.0.1:7998"]
+    assert _get(router, "connect/endpoints") == []
+    peer = zenoh_config(net, mode="peer")
+    assert _get(peer, "listen/endpoints") == []  # never zenoh's default of every interface
+
+
+def test_tls_and_user_password_are_configured(tmp_path):
+    net = parse_lab({"network": {"tls": {"root_ca_certificate": "ca.pem", "certificate": "me.pem",
+                                         "private_key": "me.key"},
+                                 "user": "planner", "password": "secret"}}).network
+    conf = zenoh_config(net, mode="router", base_dir=tmp_path)
+    assert _get(conf, "transport/link/tls/root_ca_certificate") == str(tmp_path / "ca.pem")
+    assert _get(conf, "transport/link/tls/connect_certificate") == str(tmp_path / "me.pem")
+    assert _get(conf, "transport/link/tls/listen_private_key") == str(tmp_path / "me.key")
+    assert _get(conf, "transport/link/tls/enable_mtls") is True
+    assert _get(conf, "transport/auth/usrpwd/user") == "planner"
+    assert _get(conf, "transport/auth/usrpwd/password") == "secret"
+
+
+def test_user_without_password_is_refused():
+    net = parse_lab({"network": {"user": "planner"}}).network
+    with pytest.raises(BusError, match="user and password"):
+        zenoh_config(net)
+
+
+def test_bad_base_config_file_is_refused_with_its_name(tmp_path):
+    (tmp_path / "z.json5").write_text("{ mode: 'client', no_such_key: 1 }")
+    net = parse_lab({"network": {"config_file": "z.json5"}}).network
+    with pytest.raises(BusError, match="config_file 'z.json5'"):
+        zenoh_config(net, base_dir=tmp_path)
+
+
+def test_client_without_router_fails_with_the_endpoint_named():
+    lab = parse_lab({"network": {"connect": [f"tcp/127.0.0.1:{free_port()}"]}})
+    t0 = time.monotonic()
+    with pytest.raises(BusError, match="cannot open the Zenoh session .*127.0.0.1"):
+        open_bus(lab, retry_for=0.3)
+    assert time.monotonic() - t0 < 10
+
+
+# -- typed publish / subscribe ------------------------------------------------------
+
+def test_typed_messages_arrive_as_models(two_buses):
+    a, b = two_buses
+    got: list[tuple[RobotPose, str]] = []
+    b.subscribe(all_robots_key(a.lab, "pose"), RobotPose, lambda m, k: got.append((m, k)))
+    pub = a.publisher(pose_key(a.lab, "r1"), RobotPose)
+    assert wait_until(lambda: pub.matching)
+    sent = [pose(i) for i in range(50)]
+    for m in sent:
+        pub.put(m)
+    assert wait_until(lambda: len(got) == 50)
+    assert [m for m, _ in got] == sent
+    assert {k for _, k in got} == {pose_key(a.lab, "r1")}
+    with pytest.raises(TypeError, match="sends RobotPose, got Target"):
+        pub.put(Target(stamp=1, seq=1, robot="r1", x=0, y=0, valid_until=2))
+
+
+def test_malformed_payloads_are_counted_and_dropped_while_good_ones_arrive(two_buses, caplog):
+    a, b = two_buses
+    got: list[RobotPose] = []
+    sub: TypedSubscriber = b.subscribe(all_robots_key(a.lab, "pose"), RobotPose,
+                                       lambda m, k: got.append(m), max_bytes=4096)
+    pub = a.publisher(pose_key(a.lab, "r1"), RobotPose)
+    assert wait_until(lambda: pub.matching)
+    good = encode(pose(0))
+    bad = [
+        (b"{not json", None, "not_json"),
+        (good.replace(b'"x":1.0', b'"x":NaN'), None, "schema"),
+        (good.replace(b'"x":1.0', b'"x":Infinity'), None, "schema"),
+        (good[:-1] + b',"extra":1}', None, "schema"),
+        (b'{"stamp":1}', None, "schema"),
+        (b"[" + b"1," * 3000 + b"1]", None, "too_large"),
+        (encode(Target(stamp=1, seq=1, robot="r1", x=0, y=0, valid_until=2)), encoding_of(Target), "unknown_type"),
+        (good, "application/json;Teleport", "unknown_type"),
+        (encode(pose(0, robot="r2")), None, "schema"),  # robot r2 on r1's key
+    ]
+    for i in range(3):
+        for payload, enc, _ in bad:
+            pub.put_raw(payload, enc)
+        pub.put(pose(i))
+    assert wait_until(lambda: len(got) == 3 and sub.drops.total == 3 * len(bad))
+    assert [m.seq for m in got] == [0, 1, 2]
+    expected: dict[str, int] = {}
+    for _, _, kind in bad:
+        expected[kind] = expected.get(kind, 0) + 3
+    assert dict(sub.drops.counts) == expected
+    assert sub.counters()["received"] == 3 and sub.counters()["dropped_schema"] == expected["schema"]
+    # logged once per kind, not once per message
+    drop_lines = [r for r in caplog.records if "dropped" in r.getMessage()]
+    assert len(drop_lines) == len(expected)
+
+
+def test_a_failing_handler_never_stops_the_subscriber(two_buses):
+    a, b = two_buses
+    seen: list[int] = []
+
+    def handler(m: RobotPose, key: str) -> None:
+        seen.append(m.seq)
+        if m.seq % 2 == 0:
+            raise RuntimeError("handler bug")
+
+    sub = b.subscribe(pose_key(a.lab, "r9"), RobotPose, handler)
+    pub = a.publisher(pose_key(a.lab, "r9"), RobotPose)
+    assert wait_until(lambda: pub.matching)
+    for i in range(6):
+        pub.put(pose(i, robot="r9"))
+    assert wait_until(lambda: len(seen) == 6)
+    assert sub.handler_errors == 3 and sub.received == 6
+
+
+def test_estop_one_off_put_arrives(two_buses):
+    a, b = two_buses
+    got: list[EStop] = []
+    b.subscribe(estop_key(a.lab), EStop, lambda m, k: got.append(m))
+    time.sleep(0.1)  # let the subscription reach the router
+    a.put(estop_key(a.lab), EStop(stamp=now_ns(), engaged=True, reason="test", source="pytest"))
+    assert wait_until(lambda: len(got) == 1)
+    assert got[0].engaged and got[0].source == "pytest"
+
+
+# -- liveliness and status across processes -------------------------------------------
+
+def test_liveliness_token_goes_when_its_process_is_killed(lab_file, lab, two_buses):
+    a, _ = two_buses
+    events: list[tuple[str, bool]] = []
+    a.subscribe_alive(alive_all(lab.name, "probe"), lambda k, alive: events.append((k, alive)))
+    probe = Proc([sys.executable, "-c", PROBE, str(lab_file), "k9"])
+    try:
+        probe.wait_line("ready")
+        key = alive_key(lab.name, "probe", "k9")
+        assert wait_until(lambda: (key, True) in events)
+        assert key in a.alive_keys(alive_all(lab.name))
+        t0 = time.monotonic()
+        probe.popen.send_signal(signal.SIGKILL)
+        probe.popen.wait()
+        # the router sees the TCP link close; the lease (2 s here) bounds a silent cut
+        assert wait_until(lambda: (key, False) in events, timeout=6.0), events
+        gone_after = time.monotonic() - t0
+        assert gone_after < 6.0
+        assert key not in a.alive_keys(alive_all(lab.name))
+    finally:
+        probe.kill()
+
+
+def test_status_queryable_answers_and_sigterm_closes_cleanly(lab_file, lab, two_buses):
+    a, _ = two_buses
+    probe = Proc([sys.executable, "-c", PROBE, str(lab_file), "s1"])
+    try:
+        probe.wait_line("ready")
+        # declarations propagate asynchronously; the token is declared after the queryable
+        assert wait_until(lambda: alive_key(lab.name, "probe", "s1") in a.alive_keys(alive_all(lab.name)))
+        statuses = a.query_status(status_key(lab.name, "probe", "s1"))
+        assert len(statuses) == 1
+        st = statuses[0]
+        assert (st.service, st.instance, st.lab) == ("probe", "s1", lab.name)
+        assert st.pid == probe.popen.pid
+        assert st.counters["ticks"] == 3
+        assert st.config == {"answer": 42, "name": "probe"}
+        assert st.version and st.started <= st.stamp
+        assert probe.terminate() == 0
+        assert any("closed cleanly" in line for line in probe.stdout)
+        assert wait_until(lambda: alive_key(lab.name, "probe", "s1") not in a.alive_keys(alive_all(lab.name)))
+        assert a.query_status(status_key(lab.name, "probe", "s1"), timeout=0.5) == []
+    finally:
+        probe.kill()
+
+
+def test_sigint_also_stops_a_service(lab_file):
+    probe = Proc([sys.executable, "-c", "import signal; signal.signal(signal.SIGINT, signal.default_int_handler)\n"
+                  + PROBE, str(lab_file), "s2"])
+    try:
+        probe.wait_line("ready")
+        probe.popen.send_signal(signal.SIGINT)
+        assert probe.popen.wait(timeout=10) == 0
+        assert any("closed cleanly" in line for line in probe.stdout)
+    finally:
+        probe.kill()
+
+
+def test_service_in_process_declares_token_status_and_counters(lab):
+    with Service("unit", "u1", lab, handle_signals=False, config={"k": 1}) as svc:
+        svc.counters["events"] += 2
+        svc.add_counters(lambda: {"extra": 5})
+        with open_bus(lab) as other:
+            assert wait_until(lambda: alive_key(lab.name, "unit", "u1") in other.alive_keys(alive_all(lab.name)))
+            (st,) = other.query_status(status_key(lab.name, "unit", "u1"))
+            assert st.counters["events"] == 2 and st.counters["extra"] == 5
+
+
+def test_run_periodic_stops_on_the_event_and_counts(lab):
+    with Service("unit", "u2", lab, handle_signals=False) as svc:
+        calls: list[int] = []
+
+        def step(k: int) -> None:
+            calls.append(k)
+            if k == 3:
+                raise ValueError("boom")
+            if k == 5:
+                svc.stop.set()
+
+        loop = svc.run_periodic(0.01, step)
+        assert calls == [0, 1, 2, 3, 4, 5]
+        assert svc.counters["step_errors"] == 1
+        assert svc.status().counters["loop_iterations"] == 6
+
+
+# -- the periodic loop ---------------------------------------------------------------
+
+def test_periodic_loop_deadlines_do_not_drift():
+    start = time.monotonic()
+    loop = PeriodicLoop(0.1, start=start)
+    for _ in range(5):
+        loop.advance()  # steps that take no time: no overrun, deadline k = start + (k+1)·T
+    assert loop.overruns == 0
+    assert loop.next_deadline == pytest.approx(start + 0.6, abs=1e-9)
+
+
+def test_periodic_loop_counts_overruns_and_skips_missed_periods():
+    start = time.monotonic() - 0.35  # as if the first step took 0.35 s with T = 0.1 s
+    loop = PeriodicLoop(0.1, start=start)
+    loop.advance()
+    assert loop.overruns == 1
+    assert loop.skipped == 2  # deadlines at +0.2 and +0.3 were missed
+    assert loop.next_deadline == pytest.approx(start + 0.4, abs=1e-9)  # next grid point after now
+    assert loop.max_lateness >= 0.15
+
+
+def test_periodic_loop_period_is_held_on_a_busy_machine():
+    stop = threading.Event()
+    loop = PeriodicLoop(0.02)
+    t0 = time.monotonic()
+    while loop.iterations < 25 and loop.wait(stop):
+        loop.advance()
+    elapsed = time.monotonic() - t0
+    # 25 periods of 20 ms: never early, and late only by scheduling noise
+    assert 0.49 <= elapsed < 0.49 + 0.5
+    with pytest.raises(ValueError, match="period"):
+        PeriodicLoop(0)
