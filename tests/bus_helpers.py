@@ -95,7 +95,8 @@ class Proc:
 
 
 def covfleet(*args: str) -> list[str]:
-    return [sys.executable, "-m", "services.cli", *args]
+    # Not `-m services.cli`: that would run cli.py as __main__ with a second UsageError class.
+    return [sys.executable, "-c", "import sys; from services.cli import main; sys.exit(main())", *args]
 
 
 def start_router(lab_file: Path) -> Proc:

@@ -1,0 +1,99 @@
+"""`covfleet router` as a subprocess: it routes between sessions that only know it, answers
+its status, stops cleanly on SIGTERM and refuses bad input."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+from bus_helpers import Proc, covfleet, free_port, start_router, wait_until, write_lab
+from common.bus import open_bus
+from common.keys import alive_all, alive_key, pose_key, status_key
+from common.lab import load_lab
+from common.messages import RobotPose, now_ns
+
+PUBLISHER = """
+import sys, time
+from common.bus import open_bus
+from common.keys import pose_key
+from common.lab import load_lab
+from common.messages import RobotPose, now_ns
+lab = load_lab(sys.argv[1])
+with open_bus(lab) as bus:
+    pub = bus.publisher(pose_key(lab.name, "r1"), RobotPose)
+    deadline = time.monotonic() + 10
+    while not pub.matching and time.monotonic() < deadline:
+        time.sleep(0.01)
+    for i in range(20):
+        pub.put(RobotPose(stamp=now_ns(), seq=i, robot="r1", x=i, y=0, theta=0, uncertainty=0.03, marker=1))
+    time.sleep(0.5)
+print("sent", flush=True)
+"""
+
+
+def test_router_routes_between_processes_and_stops_on_sigterm(tmp_path):
+    lab_file = write_lab(tmp_path, "routed", free_port())
+    lab = load_lab(lab_file)
+    router = start_router(lab_file)
+    try:
+        got: list[RobotPose] = []
+        with open_bus(lab) as sub_bus:  # a client: it reaches the publisher only through the router
+            sub_bus.subscribe(pose_key(lab.name, "r1"), RobotPose, lambda m, k: got.append(m))
+            publisher = Proc([sys.executable, "-c", PUBLISHER, str(lab_file)])
+            publisher.wait_line("sent", timeout=20)
+            assert publisher.popen.wait(timeout=10) == 0
+            assert wait_until(lambda: len(got) == 20)
+            assert [m.seq for m in got] == list(range(20))
+
+            # the router is a service like the others: token and status
+            assert alive_key(lab.name, "router", "main") in sub_bus.alive_keys(alive_all(lab.name))
+            (status,) = sub_bus.query_status(status_key(lab.name, "router", "main"))
+            assert status.config["listen"] == lab.network.router_listen
+            assert status.pid == router.popen.pid
+    finally:
+        rc = router.terminate()
+    assert rc == 0
+
+
+def test_sessions_of_two_routers_do_not_meet(tmp_path):
+    """Scouting is off: a session connected to one router never hears another router's traffic."""
+    lab_a = write_lab(tmp_path, "iso", free_port(), filename="a.toml")
+    lab_b = write_lab(tmp_path, "iso", free_port(), filename="b.toml")
+    ra, rb = start_router(lab_a), start_router(lab_b)
+    try:
+        got: list[RobotPose] = []
+        with open_bus(load_lab(lab_a)) as a, open_bus(load_lab(lab_b)) as b:
+            b.subscribe(pose_key("iso", "r1"), RobotPose, lambda m, k: got.append(m))
+            pub = a.publisher(pose_key("iso", "r1"), RobotPose)
+            for i in range(10):
+                pub.put(RobotPose(stamp=now_ns(), seq=i, robot="r1", x=0, y=0, theta=0, uncertainty=0, marker=1))
+            assert not wait_until(lambda: bool(got), timeout=1.0)
+            assert not pub.matching
+    finally:
+        assert ra.terminate() == 0 and rb.terminate() == 0
+
+
+def test_router_refuses_a_bad_endpoint_with_status_2():
+    out = subprocess.run(covfleet("router", "--listen", "127.0.0.1:7447"), capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 2
+    assert "endpoint '127.0.0.1:7447'" in out.stderr and "proto/host:port" in out.stderr
+
+
+def test_router_refuses_a_bad_lab_file_with_the_field(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[network]\nmode = "mesh"\n')
+    out = subprocess.run(covfleet("router", "--config", str(bad)), capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2
+    assert "network.mode" in out.stderr and "'mesh'" in out.stderr
+
+
+def test_router_refuses_a_port_in_use(tmp_path):
+    lab_file = write_lab(tmp_path, "busy", free_port())
+    first = start_router(lab_file)
+    try:
+        out = subprocess.run(covfleet("router", "--config", str(lab_file)), capture_output=True, text=True,
+                             timeout=60)
+        assert out.returncode == 2
+        assert "cannot open the Zenoh session" in out.stderr
+    finally:
+        assert first.terminate() == 0
