@@ -120,6 +120,7 @@ class FloorTracker:
                    "detections": 0, "unknown_markers": 0, "rejected_size": 0, "duplicate_markers": 0,
                    "floor_estimates": 0, "floor_rejected": 0, "camera_moved": 0}
         self._residual: float | None = None
+        self._wrong_size = 0
 
     # -- public --------------------------------------------------------------------------------
 
@@ -174,7 +175,8 @@ class FloorTracker:
         h, w = frame.shape[:2]
         if (self.intr.width and w != self.intr.width) or (self.intr.height and h != self.intr.height):
             self._c["bad_frames"] += 1
-            if self._c["bad_frames"] == 1 or self._c["bad_frames"] % 100 == 0:
+            self._wrong_size += 1
+            if self._wrong_size == 1 or self._wrong_size % 100 == 0:  # say it, but not 30 times a second
                 log.warning("frame %d: %dx%d px but the camera calibration is for %dx%d; dropped",
                             seq, w, h, self.intr.width, self.intr.height)
             return None

@@ -62,8 +62,10 @@ def load_intrinsics(path: str | Path) -> CameraIntrinsics:
         raise CalibrationError(f"tracker.camera: calibration file {str(path)!r} does not exist")
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error as exc:
-        msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else "parse error"
+    except (cv2.error, SystemError) as exc:  # the binding raises SystemError on some parse errors
+        root = exc.__cause__ or exc.__context__ or exc
+        text = str(root).strip()
+        msg = text.splitlines()[-1].strip() if text else "parse error"
         raise CalibrationError(f"tracker.camera: {str(path)!r} is not an OpenCV FileStorage file ({msg})") from None
     try:
         if not fs.isOpened():

@@ -417,3 +417,46 @@ def default_sim_tracker_setup(region_vertices: Sequence[Sequence[float]], robots
                      "tracker": tracker}, source="default_sim_tracker_setup")
     default_camera_pose(lab, intr, width, height)
     return tracker, camera_path
+
+
+# -- scenes for tests, benchmarks and `tracker render` -------------------------------------
+
+NOTES_REGION = [[-1.1, -0.6], [1.1, -0.6], [1.1, 0.6], [-1.1, 0.6]]   # 2.2 x 1.2 m, as in the tracker notes
+
+
+def synthetic_lab(out_dir: str | Path, *, n_robots: int = 8, width: int = 1280, height: int = 720,
+                  marker_size: float = 0.10, marker_height: float = 0.15,
+                  region: Sequence[Sequence[float]] = NOTES_REGION, margin: float = 0.0,
+                  first_marker: int = 10, **tracker: object) -> LabConfig:
+    """A lab with robots r0..r{n-1} (markers first_marker...), the region, reference markers
+    at the region's corners (margin m outside) and a camera.yaml in out_dir. Extra keyword
+    arguments go into [tracker] (e.g. corner_refinement="contour")."""
+    from common.lab import parse_lab
+
+    robots = [{"id": f"r{i}", "marker": first_marker + i} for i in range(n_robots)]
+    tr, _ = default_sim_tracker_setup(region, robots, out_dir, width=width, height=height,
+                                      marker_size=marker_size, marker_height=marker_height, margin=margin)
+    tr.update(tracker)
+    return parse_lab({"region": {"vertices": [list(p) for p in region]}, "robots": robots, "tracker": tr},
+                     source="synthetic_lab", base_dir=out_dir)
+
+
+def random_robot_poses(robot_ids: Sequence[str], bounds: tuple[float, float, float, float],
+                       rng: np.random.Generator, *, min_separation: float = 0.32,
+                       inset: float = 0.1) -> dict[str, tuple[float, float, float]]:
+    """Uniform random poses (m, m, rad) inside bounds (xmin, ymin, xmax, ymax) shrunk by
+    inset, robots at least min_separation apart (chassis must not overlap)."""
+    x0, y0, x1, y1 = bounds[0] + inset, bounds[1] + inset, bounds[2] - inset, bounds[3] - inset
+    for _ in range(100):
+        poses: dict[str, tuple[float, float, float]] = {}
+        for rid in robot_ids:
+            for _ in range(200):
+                p = (float(rng.uniform(x0, x1)), float(rng.uniform(y0, y1)), float(rng.uniform(-math.pi, math.pi)))
+                if all(math.hypot(p[0] - q[0], p[1] - q[1]) >= min_separation for q in poses.values()):
+                    poses[rid] = p
+                    break
+            else:
+                break
+        if len(poses) == len(robot_ids):
+            return poses
+    raise ValueError(f"cannot place {len(robot_ids)} robots {min_separation} m apart in {bounds}")
