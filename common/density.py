@@ -218,7 +218,7 @@ def from_grid(xs: np.ndarray, ys: np.ndarray, values: np.ndarray) -> Density:
         )
     if not np.isfinite(values).all() or (values < 0).any():
         j, i = np.argwhere(~np.isfinite(values) | (values < 0))[0]
-        raise DensityError(f"grid density: values[{j}, {i}] = {values[j, i]!r}; φ must be finite and >= 0")
+        raise DensityError(f"grid density: values[{j}, {i}] = {float(values[j, i])!r}; φ must be finite and >= 0")
     return _Grid(xs, ys, values)
 
 
