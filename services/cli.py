@@ -10,12 +10,14 @@ import sys
 # Each module exposes register(subparsers) and sets `func` on its parsers (func(args) -> int).
 COMMAND_MODULES = (
     "services.coverage_commands",     # evaluate, simulate, studies
-    "services.robot_bridge.commands",  # robot info|drive|emulate, bridge
+    "services.robot_bridge.commands",  # robot info|drive|emulate
+    "services.robot_bridge.bridge_command",  # bridge --robot ID
     "services.tracker.commands",       # tracker (service) and tracker detect|calibrate-camera|check|render
     "services.planner.commands",       # planner
     "services.sim.commands",           # sim
     "services.recorder.commands",      # recorder, replay, analyze, compare, recover
-    "services.lab.commands",           # router, up, demo
+    "services.lab.commands",           # router
+    "services.lab.up_command",         # up, demo
 )
 
 

@@ -1,0 +1,132 @@
+"""Writing lab files: a small TOML emitter for the shapes a lab file has, and the loopback
+lab's generated lab file (the chapter's experiment on emulated robots and a synthetic camera)."""
+from __future__ import annotations
+
+import json
+import math
+import socket
+from pathlib import Path
+from typing import Any
+
+from common.lab import EXPERIMENT_SENSING_RADIUS, EXPERIMENT_UNCERTAINTY, LabConfig, load_lab
+from common.region import CHAPTER_REGION_VERTICES
+
+# The experiment's floor region. The chapter prints neither it nor the start poses. On the
+# studies' region (area 0.85 m²) three guaranteed disks of R - r = 0.268 m cannot lie inside
+# their AWGV cells (that needs centres 2(R - r) + 2r = 0.6 m apart, and the region shrunk by
+# 0.268 m is only 0.39 m across), yet the chapter's robots ended with S_i^g ⊂ G_i and
+# H_a = 98.95 %. So the lab floor must be larger: we use the studies' polygon scaled by 1.6
+# (area 2.18 m², diameter 2.07 m), on which that optimum exists.
+EXPERIMENT_REGION_SCALE = 1.6
+EXPERIMENT_REGION_VERTICES = [[round(x * EXPERIMENT_REGION_SCALE, 6), round(y * EXPERIMENT_REGION_SCALE, 6)]
+                              for x, y in CHAPTER_REGION_VERTICES]
+# Start poses (x m, y m, θ rad): the robots bunched so that H_a starts at 83.5 % (chapter: 83.70 %).
+EXPERIMENT_START = [(-0.277, -0.151, 0.3), (0.151, -0.252, 2.0), (-0.050, 0.202, -1.6)]
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            raise ValueError(f"cannot write {v!r} to TOML")
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)  # a JSON string is a valid TOML basic string
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{json.dumps(str(k))} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def dumps_toml(doc: dict[str, Any]) -> str:
+    """TOML text of a lab document: top-level scalars, tables, and arrays of tables (one level deep)."""
+    lines: list[str] = []
+    tables = []
+    for k, v in doc.items():
+        if isinstance(v, dict):
+            tables.append((k, v))
+        elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+            tables.append((k, v))
+        else:
+            lines.append(f"{k} = {_toml_value(v)}")
+
+    def emit_table(name: str, table: dict, header: str) -> None:
+        lines.append("")
+        lines.append(header)
+        sub = []
+        for k, v in table.items():
+            if isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+                sub.append((k, v))
+            else:
+                lines.append(f"{k} = {_toml_value(v)}")
+        for k, items in sub:
+            for item in items:
+                emit_table(f"{name}.{k}", item, f"[[{name}.{k}]]")
+
+    for name, v in tables:
+        if isinstance(v, dict):
+            emit_table(name, v, f"[{name}]")
+        else:
+            for item in v:
+                emit_table(name, item, f"[[{name}]]")
+    return "\n".join(lines) + "\n"
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_poses(n: int) -> list[tuple[float, float, float]]:
+    """The experiment's start poses for 3 robots; more robots on a ring around the centre."""
+    if n <= len(EXPERIMENT_START):
+        return EXPERIMENT_START[:n]
+    poses = list(EXPERIMENT_START)
+    for k in range(n - len(EXPERIMENT_START)):
+        a = 2 * math.pi * k / (n - len(EXPERIMENT_START))
+        poses.append((0.5 * math.cos(a), 0.5 * math.sin(a), a))
+    return poses
+
+
+def write_sim_lab(out_dir: str | Path, *, robots: int = 3, name: str = "sim", scheme: str = "awgv",
+                  port: int | None = None, sensing_radius: float = EXPERIMENT_SENSING_RADIUS,
+                  uncertainty: float = EXPERIMENT_UNCERTAINTY, width: int = 1280, height: int = 720,
+                  fps: float = 15.0, mode: str = "experiment") -> tuple[Path, LabConfig]:
+    """Write out_dir/lab.toml (+ camera.yaml) for the loopback lab and return (path, parsed lab).
+
+    Everything listens and connects on 127.0.0.1 only, with scouting off; the robots' serial
+    ports are pty symlinks in out_dir/tty that `covfleet sim` creates."""
+    from services.tracker.synthetic import default_sim_tracker_setup
+
+    if robots < 1:
+        raise ValueError(f"robots: {robots} must be at least 1")
+    out = Path(out_dir).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    port = port or free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    robot_list = [{"id": f"r{k + 1}", "marker": 10 + k, "port": str(out / "tty" / f"r{k + 1}"),
+                   "sensing_radius": sensing_radius, "uncertainty": uncertainty} for k in range(robots)]
+    tracker, _camera = default_sim_tracker_setup(EXPERIMENT_REGION_VERTICES, robot_list, out, width=width, height=height)
+    tracker = {**tracker, "fps": fps}
+    doc = {
+        "name": name,
+        "region": {"vertices": EXPERIMENT_REGION_VERTICES},
+        "planner": {"scheme": scheme, "mode": mode},
+        "bridge": {},
+        "tracker": tracker,
+        "network": {"mode": "client", "connect": [endpoint], "router_listen": [endpoint],
+                    "multicast_scouting": False, "lease_ms": 3000},
+        "sim": {"initial_poses": {r["id"]: list(p) for r, p in zip(robot_list, start_poses(robots))}},
+        "recorder": {"directory": str(out)},
+        "robots": robot_list,
+    }
+    doc = {k: v for k, v in doc.items() if v != {}}
+    path = out / "lab.toml"
+    path.write_text("# Generated by `covfleet up --sim`: the loopback lab (127.0.0.1 only).\n" + dumps_toml(doc))
+    return path, load_lab(path)

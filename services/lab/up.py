@@ -1,0 +1,347 @@
+"""`covfleet up --sim`: the whole lab on one machine, every service its own process.
+
+router, sim (emulated AmigoBots on ptys), recorder, tracker (synthetic camera), one bridge
+per robot, planner: started in that order on 127.0.0.1 only, watched while they run, and
+stopped with SIGTERM (planner first, so no new targets; bridges next, so robots get zero and
+a clean CLOSE; the recorder and router last, so the file holds everything). Leaves in DIR:
+lab.toml, camera.yaml, logs/<service>.log, run.mcap, summary.json and figure.png.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+STOP_TIMEOUT = 10.0   # s a service gets to finish after SIGTERM before SIGKILL
+START_TIMEOUT = 30.0  # s for every service to come up
+
+
+class LabStartError(RuntimeError):
+    """A service did not come up; the message names it and quotes its log."""
+
+
+@dataclass
+class Proc:
+    name: str
+    popen: subprocess.Popen
+    log_path: Path
+
+    def log_tail(self, lines: int = 15) -> str:
+        try:
+            text = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join("    " + t for t in text[-lines:])
+
+
+class Fleet:
+    """The lab's processes, started and stopped in order."""
+
+    def __init__(self, lab_path: Path, out_dir: Path) -> None:
+        self.lab_path = lab_path
+        self.logs = out_dir / "logs"
+        self.logs.mkdir(parents=True, exist_ok=True)
+        self.procs: list[Proc] = []
+        self.env = {**os.environ, "PYTHONUNBUFFERED": "1", "RUST_LOG": os.environ.get("RUST_LOG", "error")}
+
+    def start(self, name: str, *args: str) -> Proc:
+        log_path = self.logs / f"{name}.log"
+        log = open(log_path, "wb")
+        cmd = [sys.executable, "-m", "services.cli", *args, "--config", str(self.lab_path)]
+        popen = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=self.env,
+                                 start_new_session=True)  # Ctrl-C in the terminal reaches only `up`
+        log.close()
+        proc = Proc(name, popen, log_path)
+        self.procs.append(proc)
+        return proc
+
+    def get(self, name: str) -> Proc:
+        return next(p for p in self.procs if p.name == name)
+
+    def check(self) -> None:
+        """Raise LabStartError if a service exited."""
+        for p in self.procs:
+            code = p.popen.poll()
+            if code is not None:
+                raise LabStartError(f"{p.name} exited with status {code}; its log ({p.log_path}) ends:\n{p.log_tail()}")
+
+    def stop(self, names: list[str] | None = None) -> dict[str, int | None]:
+        """SIGTERM each named service (default: all, in reverse start order, planner first)."""
+        order = names or [p.name for p in reversed(self.procs)]
+        if names is None and "planner" in order:
+            order.remove("planner")
+            order.insert(0, "planner")
+        codes: dict[str, int | None] = {}
+        for name in order:
+            p = self.get(name)
+            if p.popen.poll() is None:
+                try:
+                    p.popen.send_signal(signal.SIGTERM)
+                    p.popen.wait(STOP_TIMEOUT)
+                except subprocess.TimeoutExpired:
+                    p.popen.kill()
+                    p.popen.wait()
+            codes[name] = p.popen.returncode
+        return codes
+
+
+def wait_for(predicate, timeout: float, what: str, fleet: Fleet) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        fleet.check()
+        if predicate():
+            return
+        time.sleep(0.1)
+    raise LabStartError(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+def port_open(endpoint: str) -> bool:
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    try:
+        with socket.create_connection((host, int(port)), timeout=0.2):
+            return True
+    except OSError:
+        return False
+
+
+class Monitor:
+    """The `up` process's own view of the lab: snapshots, commands and liveliness."""
+
+    def __init__(self, lab) -> None:
+        from common.bus import open_bus
+        from common.keys import alive_all, all_robots_key, cells_key
+        from common.messages import CoverageSnapshot, WheelCommand
+
+        self.bus = open_bus(lab, retry_for=10.0)
+        self.lock = threading.Lock()
+        self.snapshot: CoverageSnapshot | None = None
+        self.first_full: CoverageSnapshot | None = None
+        self.converged_since: float | None = None
+        self.reasons: dict[str, str] = {}
+        self.alive: set[str] = set()
+        self.n_robots = len(lab.robots)
+        self.bus.subscribe(cells_key(lab.name), CoverageSnapshot, self._on_snapshot)
+        self.bus.subscribe(all_robots_key(lab.name, "cmd"), WheelCommand, self._on_cmd)
+        self.bus.subscribe_alive(alive_all(lab.name), self._on_alive)
+
+    def _on_snapshot(self, snap, _key) -> None:
+        with self.lock:
+            self.snapshot = snap
+            active = [r for r in snap.robots if not r.held]
+            if self.first_full is None and len(active) == self.n_robots:
+                self.first_full = snap
+            if snap.converged:
+                self.converged_since = self.converged_since or time.monotonic()
+            else:
+                self.converged_since = None
+
+    def _on_cmd(self, cmd, _key) -> None:
+        with self.lock:
+            self.reasons[cmd.robot] = cmd.reason
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        parts = key.split("/")
+        name = "/".join(parts[-2:])  # service/instance
+        with self.lock:
+            (self.alive.add if alive else self.alive.discard)(name)
+
+    def converged_for(self) -> float:
+        with self.lock:
+            return 0.0 if self.converged_since is None else time.monotonic() - self.converged_since
+
+    def line(self, elapsed: float) -> str:
+        with self.lock:
+            snap = self.snapshot
+            reasons = dict(self.reasons)
+        ha = f"{snap.Ha:6.2f} %" if snap else "   -   "
+        rnd = f"round {snap.plan_round:3d}" if snap else "round   -"
+        robots = "  ".join(f"{rid} {reasons.get(rid, '-'):<12}" for rid in sorted(reasons))
+        return f"{elapsed:6.1f} s  H_a {ha}  {rnd}  {robots}"
+
+    def close(self) -> None:
+        self.bus.close()
+
+
+def run_lab(out_dir: Path, *, robots: int = 3, seconds: float = 60.0, lab_name: str = "sim", scheme: str = "awgv",
+            mode: str = "experiment", settle: float = 1.5, progress=None, stop_event: threading.Event | None = None
+            ) -> dict:
+    """Run the loopback lab until `seconds` pass or the planner has reported convergence for
+    `settle` s; returns the summary (also written to out_dir/summary.json)."""
+    from services.lab.labfile import write_sim_lab
+
+    out_dir = Path(out_dir).resolve()
+    lab_path, lab = write_sim_lab(out_dir, robots=robots, name=lab_name, scheme=scheme, mode=mode)
+    for stale in (out_dir / "run.mcap", out_dir / "run.mcap.part"):
+        stale.unlink(missing_ok=True)
+    fleet = Fleet(lab_path, out_dir)
+    monitor: Monitor | None = None
+    stop_event = stop_event or threading.Event()
+    t_start = time.monotonic()
+    converged = False
+    try:
+        endpoint = lab.network.router_listen[0]
+        fleet.start("router", "router")
+        wait_for(lambda: port_open(endpoint), START_TIMEOUT, f"the router on {endpoint}", fleet)
+        monitor = Monitor(lab)
+        fleet.start("recorder", "recorder", "--out", str(out_dir), "--name", "run")
+        fleet.start("sim", "sim")
+        wait_for(lambda: all(Path(r.port).exists() for r in lab.robots), START_TIMEOUT, "the emulated robots' ptys", fleet)
+        fleet.start("tracker", "tracker")
+        for r in lab.robots:
+            fleet.start(f"bridge-{r.id}", "bridge", "--robot", r.id)
+        needed = {"recorder/main", "sim/main", "tracker/main", *(f"bridge/{r.id}" for r in lab.robots)}
+        wait_for(lambda: needed <= monitor.alive, START_TIMEOUT, "services " + ", ".join(sorted(needed)), fleet)
+        fleet.start("planner", "planner")
+        wait_for(lambda: "planner/main" in monitor.alive, START_TIMEOUT, "the planner", fleet)
+        t_start = time.monotonic()
+        last_print = 0.0
+        while not stop_event.is_set():
+            elapsed = time.monotonic() - t_start
+            if elapsed >= seconds:
+                break
+            fleet.check()
+            if monitor.converged_for() >= settle:
+                converged = True
+                break
+            if progress is not None and elapsed - last_print >= 0.5:
+                progress(monitor.line(elapsed))
+                last_print = elapsed
+            time.sleep(0.05)
+        if progress is not None:
+            progress(monitor.line(time.monotonic() - t_start) + ("  converged" if converged else ""))
+    finally:
+        duration = time.monotonic() - t_start
+        if monitor is not None:
+            monitor.close()
+        codes = fleet.stop()
+    summary = summarise(out_dir, lab, duration=duration, converged=converged, exit_codes=codes)
+    return summary
+
+
+def summarise(out_dir: Path, lab, *, duration: float, converged: bool, exit_codes: dict) -> dict:
+    """summary.json and figure.png from the recorded run (not from the live monitor)."""
+    from services.lab.runfile import load_run
+
+    mcap_path = out_dir / "run.mcap"
+    if not mcap_path.exists():
+        raise LabStartError(f"{mcap_path} was not written (recorder exit status {exit_codes.get('recorder')})")
+    run = load_run(mcap_path)
+    snaps = [s for s in run.snapshots if s.robots and not any(r.held for r in s.robots)]
+    if not snaps:
+        raise LabStartError(f"{mcap_path}: no coverage snapshot with every robot tracked was recorded")
+    first, last = snaps[0], snaps[-1]
+    inside = guaranteed_disks_inside_cells(lab, last)
+    summary = {
+        "Ha_initial": round(first.Ha, 3), "Ha_final": round(last.Ha, 3), "Hr_final": round(last.Hr, 3),
+        "converged": bool(converged), "robots": len(lab.robots), "duration_s": round(duration, 2),
+        "guaranteed_disks_inside_cells": inside, "plan_rounds": last.plan_round,
+        "messages_recorded": run.messages, "exit_codes": exit_codes,
+    }
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    lab_figure(out_dir / "figure.png", lab, run, first, last)
+    return summary
+
+
+def guaranteed_disks_inside_cells(lab, snapshot) -> dict[str, bool]:
+    """Per robot: is S_i^g inside G_i, recomputed with the core from the snapshot's poses (AWGV)."""
+    from common.cells import Agent, awgv_cells
+    from shapely import Point
+
+    region = lab.region_polygon()
+    robots = {r.id: r for r in lab.robots}
+    agents = [Agent(id=c.robot, position=(c.x, c.y), sensing_radius=robots[c.robot].sensing_radius,
+                    uncertainty=robots[c.robot].uncertainty) for c in snapshot.robots]
+    cells = awgv_cells(region, agents)
+    out = {}
+    for a, cell in zip(agents, cells):
+        disk = Point(a.position).buffer(a.sensing_radius - a.uncertainty, quad_segs=64)
+        out[a.id] = bool(disk.difference(cell).area <= 1e-4 * disk.area)
+    return out
+
+
+def _configuration(lab, snap):
+    import numpy as np
+    from shapely import Point
+    from shapely.geometry import MultiPolygon, Polygon
+
+    from services.figures import Configuration
+
+    robots = {r.id: r for r in lab.robots}
+    cells = []
+    for c in snap.robots:
+        polys = [Polygon(p.exterior, p.holes) for p in c.cell]
+        cells.append(MultiPolygon(polys) if len(polys) > 1 else (polys[0] if polys else Polygon()))
+    return Configuration(
+        positions=np.array([[c.x, c.y] for c in snap.robots]),
+        cells=cells,
+        sensing=[Point(c.x, c.y).buffer(robots[c.robot].sensing_radius, quad_segs=32) for c in snap.robots],
+        uncertainty=np.array([robots[c.robot].uncertainty for c in snap.robots]),
+    )
+
+
+def lab_figure(path: Path, lab, run, first, last) -> Path:
+    """The chapter's four panels for a lab run: start, trajectories (tracked poses), end, H_a/H_r."""
+    import numpy as np
+
+    from services.figures import coverage_figure
+
+    ids = [c.robot for c in first.robots]
+    t0 = first.stamp
+    # trajectories sampled on the snapshots' clock from each snapshot's robot positions
+    traj, times, ha, hr = [], [], [], []
+    for s in run.snapshots:
+        if s.stamp < t0:
+            continue
+        pos = {c.robot: (c.x, c.y) for c in s.robots}
+        if all(i in pos for i in ids):
+            traj.append([pos[i] for i in ids])
+        times.append((s.stamp - t0) / 1e9)
+        ha.append(s.Ha)
+        hr.append(s.Hr)
+    return coverage_figure(path, lab.region_polygon(), np.array(traj), _configuration(lab, first),
+                           _configuration(lab, last), np.array(times), np.array(ha), np.array(hr),
+                           title=f"covfleet loopback lab: {len(ids)} robots, {first.scheme}")
+
+
+def up_command(args) -> int:
+    from services.cli import UsageError
+
+    if not args.sim:
+        raise UsageError("only the loopback lab is started by `up` (use --sim); on a real lab run the "
+                         "systemd units of deploy/ on each machine")
+    out = Path(args.out or time.strftime("runs/up-%Y%m%d-%H%M%S", time.gmtime()))
+    tty = sys.stderr.isatty()
+
+    def progress(line: str) -> None:
+        if tty:
+            sys.stderr.write("\r" + line[:200].ljust(120))
+        else:
+            sys.stderr.write(line + "\n")
+        sys.stderr.flush()
+
+    stop = threading.Event()
+    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        print(f"covfleet up: loopback lab with {args.robots} robots in {out} (Ctrl-C stops it)", file=sys.stderr)
+        summary = run_lab(out, robots=args.robots, seconds=args.seconds, lab_name=args.lab, scheme=args.scheme,
+                          mode=args.mode, progress=progress, stop_event=stop)
+    except LabStartError as exc:
+        if tty:
+            sys.stderr.write("\n")
+        print(f"covfleet up: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    if tty:
+        sys.stderr.write("\n")
+    print(json.dumps(summary, indent=2))
+    print(f"covfleet up: wrote {out / 'run.mcap'}, {out / 'summary.json'}, {out / 'figure.png'}", file=sys.stderr)
+    return 0

@@ -1,0 +1,34 @@
+"""`covfleet up` (the loopback lab) and `covfleet demo` (what `make demo` runs)."""
+from __future__ import annotations
+
+
+def register(sub) -> None:
+    p = sub.add_parser("up", help="start the whole lab as separate processes (loopback lab with --sim)")
+    p.add_argument("--sim", action="store_true", help="emulated robots and a synthetic camera on 127.0.0.1")
+    p.add_argument("--robots", type=int, default=3, help="number of robots (default 3, the chapter's experiment)")
+    p.add_argument("--seconds", type=float, default=60.0, help="stop after this long (default 60 s) or on convergence")
+    p.add_argument("--out", metavar="DIR", help="output folder (default runs/up-<UTC time>)")
+    p.add_argument("--lab", default="sim", help="lab name: key prefix covfleet/<lab> (default sim)")
+    p.add_argument("--scheme", choices=["awgv", "power", "anisotropic"], default="awgv")
+    p.add_argument("--mode", choices=["experiment", "continuous"], default="experiment")
+    p.set_defaults(func=_up)
+    d = sub.add_parser("demo", help="the main job: the chapter's experiment in the loopback lab")
+    d.add_argument("--out", metavar="DIR", default="runs/demo", help="output folder (default runs/demo)")
+    d.add_argument("--seconds", type=float, default=60.0)
+    d.set_defaults(func=_demo)
+
+
+def _up(args) -> int:
+    from services.lab.up import up_command
+    if args.robots < 1:
+        from services.cli import UsageError
+        raise UsageError(f"--robots {args.robots}: need at least 1")
+    return up_command(args)
+
+
+def _demo(args) -> int:
+    import argparse
+
+    from services.lab.up import up_command
+    return up_command(argparse.Namespace(sim=True, robots=3, seconds=args.seconds, out=args.out, lab="sim",
+                                         scheme="awgv", mode="experiment"))

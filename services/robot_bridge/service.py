@@ -1,0 +1,175 @@
+"""The bridge: one process per robot, between the bus and the robot's serial port.
+
+Target + pose -> the chapter's feedback law -> ARCOS velocity commands, through AmigoLink,
+which drives a real AmigoBot and the loopback lab's emulator alike. Every command it sends is
+published on robot/<id>/cmd with its reason; the robot's SIP state on robot/<id>/state.
+
+Commands are computed the moment a pose arrives (lowest latency from the camera) and at
+least every bridge.period by a safety tick, so a pose or target that stops arriving turns into
+zero velocity within the timeouts even when nothing else happens. An e-stop is acted on at
+once: E_STOP to the robot, then zero until it is released.
+"""
+from __future__ import annotations
+
+import threading
+import time
+
+from common.keys import cmd_key, estop_key, pose_key, state_key, target_key
+from common.lab import LabConfig, LabConfigError
+from common.messages import EStop, RobotPose, RobotState, Target, WheelCommand, now_ns
+from services.robot_bridge.safety import BridgeController, DriveDecision
+
+CONNECT_RETRY = 1.0  # s between connection attempts while the robot does not answer
+
+
+class Bridge:
+    """The bridge's state machine; run() wires it to Zenoh and the serial link."""
+
+    def __init__(self, lab: LabConfig, robot_id: str, link, publish_cmd, publish_state, log) -> None:
+        self.lab = lab
+        self.robot = lab.robot(robot_id)
+        self.controller = BridgeController(self.robot.id, lab.region_polygon(), self.robot.uncertainty, lab.bridge)
+        self.link = link
+        self.publish_cmd = publish_cmd
+        self.publish_state = publish_state
+        self.log = log
+        self.lock = threading.Lock()
+        self.last_act = 0.0
+        self.estopped = False
+        self.link_status = "connecting"
+        self.closing = False  # set before the link's clean close, whose "down" is not a loss
+        self.counters = {"commands": 0, "commands_not_sent": 0, "poses": 0, "targets": 0, "estops": 0,
+                         "link_losses": 0}
+        self.reasons: dict[str, int] = {}
+
+    # -- inputs ------------------------------------------------------------------
+    def on_pose(self, pose: RobotPose, key: str) -> None:
+        with self.lock:
+            kept = self.controller.on_pose(pose)
+        if kept:
+            self.counters["poses"] += 1
+            self.act()
+
+    def on_target(self, target: Target, key: str) -> None:
+        with self.lock:
+            if self.controller.on_target(target):
+                self.counters["targets"] += 1
+
+    def on_estop(self, estop: EStop, key: str) -> None:
+        with self.lock:
+            self.controller.on_estop(estop)
+        self.act()
+
+    def on_link(self, up: bool, reason: str) -> None:
+        if self.closing:
+            self.link_status = "closed"
+            return
+        self.link_status = "up" if up else "lost"
+        if not up:
+            self.counters["link_losses"] += 1
+            self.log.warning("link to %s lost: %s", self.robot.port, reason)
+            self._publish(DriveDecision(0.0, 0.0, "link_lost"), 0.0, 0.0)
+        else:
+            self.log.info("link to %s up: %s", self.robot.port, reason)
+            # AmigoLink sends zero velocity first on every (re)connect
+            self._publish(DriveDecision(0.0, 0.0, "connect"), 0.0, 0.0)
+
+    # -- output ------------------------------------------------------------------
+    def act(self) -> None:
+        """Decide and send one command now."""
+        with self.lock:
+            decision = self.controller.decide(now_ns())
+            engaged = decision.reason == "estop"
+            if engaged and not self.estopped:
+                self.counters["estops"] += 1
+                self.link.estop()
+            self.estopped = engaged
+            sent = self.link.set_velocity(decision.v, decision.omega)
+            self.last_act = time.monotonic()
+        if sent.sent:
+            self.counters["commands"] += 1
+        else:
+            self.counters["commands_not_sent"] += 1
+        self.reasons[decision.reason] = self.reasons.get(decision.reason, 0) + 1
+        self._publish(decision, sent.left, sent.right, v=sent.v, omega=sent.omega)
+
+    def _publish(self, d: DriveDecision, left: float, right: float, *, v: float | None = None,
+                 omega: float | None = None) -> None:
+        self.publish_cmd(WheelCommand(stamp=now_ns(), robot=self.robot.id, v=d.v if v is None else v,
+                                      omega=d.omega if omega is None else omega, left=left, right=right,
+                                      reason=d.reason, pose_stamp=d.pose_stamp, target_seq=d.target_seq))
+
+    def tick(self) -> None:
+        """Safety tick: act if nothing was sent for a period; publish the robot's state."""
+        if time.monotonic() - self.last_act >= self.lab.bridge.period * 0.9:
+            self.act()
+        self.publish_state(self.state_message())
+
+    def state_message(self) -> RobotState:
+        st = self.link.state
+        c = self.link.counters
+        link = "up" if self.link.link_up else ("connecting" if self.link_status == "connecting" else "lost")
+        common = dict(stamp=now_ns(), robot=self.robot.id, link=link, sip_count=c.sips, bad_packets=c.bad_checksums,
+                      reconnects=c.reconnects, commands_sent=self.counters["commands"])
+        if st is None:
+            return RobotState(**common)
+        sonar = [max(0.0, st.sonar[k]) for k in sorted(st.sonar)][:32]
+        return RobotState(x=st.x, y=st.y, theta=st.theta, left_speed=st.left, right_speed=st.right,
+                          battery=max(0.0, st.battery), left_stalled=st.left_stalled,
+                          right_stalled=st.right_stalled, motors_enabled=st.motors_enabled, sonar=sonar,
+                          **common)
+
+
+def run(args) -> int:
+    from services.cli import UsageError
+    from services.robot_bridge.link import AmigoLink, LinkError
+    from services.service import Service, load_lab_for, setup_logging
+
+    setup_logging(args.log_level)
+    lab = load_lab_for(args.config)
+    try:
+        robot = lab.robot(args.robot)
+        lab.region_polygon()
+    except LabConfigError as exc:
+        raise UsageError(str(exc)) from None
+    port = str(lab.resolve(robot.port))
+    with Service("bridge", robot.id, lab, config={"port": port, "motion": lab.bridge.motion,
+                                                  "v_max": lab.bridge.v_max, "omega_max": lab.bridge.omega_max}) as svc:
+        cmd_pub = svc.bus.publisher(cmd_key(lab.name, robot.id), WheelCommand)
+        state_pub = svc.bus.publisher(state_key(lab.name, robot.id), RobotState)
+        holder: dict[str, Bridge] = {}
+        link = AmigoLink(port, baud=robot.baud, motion=lab.bridge.motion, v_max=lab.bridge.v_max,
+                         omega_max=lab.bridge.omega_max, keepalive=lab.bridge.keepalive,
+                         switch_baud=lab.bridge.switch_baud,
+                         on_link=lambda up, why: holder["b"].on_link(up, why) if "b" in holder else None,
+                         log=lambda msg: svc.log.info("%s", msg))
+        bridge = Bridge(lab, robot.id, link, cmd_pub.put, state_pub.put, svc.log)
+        holder["b"] = bridge
+        svc.add_counters(lambda: {**bridge.counters, **{f"reason_{k}": v for k, v in bridge.reasons.items()},
+                                  **{f"link_{k}": v for k, v in vars(link.counters).items()},
+                                  **{f"rejected_{k}": v for k, v in bridge.controller.rejected.items()}})
+        # connect before listening, so the first command goes to a robot that already got zero
+        while not svc.stop.is_set():
+            try:
+                ident = link.connect()
+                svc.log.info("connected to %s (%s %s) on %s", ident.name, ident.robot_class, ident.subclass, port)
+                bridge.link_status = "up"
+                break
+            except LinkError as exc:
+                svc.counters["connect_failures"] += 1
+                if svc.counters["connect_failures"] in (1, 10) or svc.counters["connect_failures"] % 60 == 0:
+                    svc.log.warning("%s (retrying every %.0f s)", exc, CONNECT_RETRY)
+                state_pub.put(bridge.state_message())
+                svc.stop.wait(CONNECT_RETRY)
+        try:
+            for name, key, model, cb in (("pose", pose_key(lab.name, robot.id), RobotPose, bridge.on_pose),
+                                         ("target", target_key(lab.name, robot.id), Target, bridge.on_target),
+                                         ("estop", estop_key(lab.name), EStop, bridge.on_estop)):
+                sub = svc.bus.subscribe(key, model, cb)
+                svc.add_counters(lambda s=sub, n=name: {f"{n}_{k}": v for k, v in s.counters().items()})
+            svc.run_periodic(lab.bridge.period, lambda _k: bridge.tick())
+        finally:
+            bridge._publish(DriveDecision(0.0, 0.0, "shutdown"), 0.0, 0.0)
+            bridge.closing = True
+            link.close()
+    return 0

@@ -1,0 +1,162 @@
+"""The loopback lab's world: emulated AmigoBots on pseudo-terminals plus their true poses.
+
+Each robot of the lab file gets an AmigoBot emulator on a pty whose path is the robot's
+`port` (all ports must share one folder; the emulator keeps a stable symlink there, as
+/dev/serial/by-id does). The bridges open those ports exactly as they would open a USB
+adapter. The true floor poses are published on covfleet/<lab>/sim/truth for the synthetic
+camera, which is the only way the rest of the system learns where the robots are.
+
+Faults for tests (a queryable on covfleet/<lab>/svc/sim/main/fault, parameters):
+  robot=<id>;silent=<s>      the robot stops answering for s seconds
+  robot=<id>;hide=<s>        its marker is hidden from the camera for s seconds
+  robot=<id>;corrupt=<frac>  corrupt that fraction of serial bytes (0 to stop)
+  robot=<id>;unplug=1|0      the port disappears / comes back
+"""
+from __future__ import annotations
+
+import math
+import os
+import threading
+import time
+
+from common.keys import status_key, truth_key
+from common.lab import LabConfig, LabConfigError
+from common.messages import TruePose, TruePoses, now_ns
+
+TRUTH_PERIOD = 0.02  # s: 50 Hz, faster than any camera the synthetic tracker imitates
+
+
+def initial_poses(lab: LabConfig) -> dict[str, tuple[float, float, float]]:
+    """Start poses: lab.sim.initial_poses, else robots spread on a small circle around Ω's centroid."""
+    region = lab.region_polygon()
+    c = region.polygon.centroid
+    n = max(len(lab.robots), 1)
+    out = {}
+    for k, r in enumerate(lab.robots):
+        if r.id in lab.sim.initial_poses:
+            out[r.id] = tuple(float(v) for v in lab.sim.initial_poses[r.id])
+            continue
+        a = 2 * math.pi * k / n
+        out[r.id] = (c.x + 0.15 * math.cos(a), c.y + 0.15 * math.sin(a), a + math.pi / 2)
+    for rid, (x, y, _) in out.items():
+        if not region.contains((x, y)):
+            raise LabConfigError(f"sim.initial_poses.{rid} = ({x}, {y}) is outside the region")
+    return out
+
+
+def pty_layout(lab: LabConfig) -> tuple[str, dict[str, str]]:
+    """(folder, robot id -> pty name) from the robots' ports; refuses ports in different folders."""
+    folders = {os.path.dirname(os.path.abspath(str(lab.resolve(r.port)))) for r in lab.robots}
+    if len(folders) != 1:
+        raise LabConfigError(f"robots.port: the emulated robots' ports must share one folder, got {sorted(folders)}")
+    names = {r.id: os.path.basename(r.port) for r in lab.robots}
+    if len(set(names.values())) != len(names):
+        raise LabConfigError("robots.port: two robots share a port")
+    return folders.pop(), names
+
+
+class World:
+    """The fleet of emulators and the marker occlusions of the synthetic camera."""
+
+    def __init__(self, lab: LabConfig) -> None:
+        from services.robot_bridge.emulator import EmulatorFleet
+
+        if not lab.robots:
+            raise LabConfigError("robots: the simulator needs at least one [[robots]] entry")
+        self.lab = lab
+        folder, names = pty_layout(lab)
+        os.makedirs(folder, exist_ok=True)
+        poses = initial_poses(lab)
+        self.ids = [r.id for r in lab.robots]
+        self.fleet = EmulatorFleet([poses[i] for i in self.ids], labels=[names[i] for i in self.ids],
+                                   directory=folder, subclass=lab.sim.subclass, wall=lab.region_polygon())
+        self.by_id = dict(zip(self.ids, self.fleet.robots))
+        self.hidden_until: dict[str, float] = {}
+
+    def start(self) -> "World":
+        self.fleet.start()
+        return self
+
+    def stop(self) -> None:
+        self.fleet.stop()
+
+    def truth(self) -> TruePoses:
+        """True poses of every robot whose marker the camera can see now."""
+        now = time.monotonic()
+        poses = []
+        for rid, robot in self.by_id.items():
+            if self.hidden_until.get(rid, 0.0) > now:
+                continue
+            x, y, th = robot.true_pose()
+            poses.append(TruePose(robot=rid, x=x, y=y, theta=th))
+        return TruePoses(stamp=now_ns(), poses=poses)
+
+    def all_true_poses(self) -> dict[str, tuple[float, float, float]]:
+        return {rid: robot.true_pose() for rid, robot in self.by_id.items()}
+
+    def apply_fault(self, params: dict[str, str]) -> str:
+        """Apply one fault request (see the module docstring); returns what was done."""
+        rid = params.get("robot", "")
+        if rid not in self.by_id:
+            raise ValueError(f"robot={rid!r}: no such robot (have {', '.join(self.ids)})")
+        robot = self.by_id[rid]
+        done = []
+        if "silent" in params:
+            robot.silent_for(float(params["silent"]))
+            done.append(f"silent {params['silent']} s")
+        if "hide" in params:
+            self.hidden_until[rid] = time.monotonic() + float(params["hide"])
+            done.append(f"hidden {params['hide']} s")
+        if "corrupt" in params:
+            robot.corrupt_fraction = float(params["corrupt"])
+            done.append(f"corrupt {params['corrupt']}")
+        if "unplug" in params:
+            (robot.disappear if params["unplug"] not in ("0", "false") else robot.reappear)()
+            done.append("unplugged" if params["unplug"] not in ("0", "false") else "plugged in")
+        if not done:
+            raise ValueError("give one of silent=, hide=, corrupt=, unplug=")
+        return f"{rid}: " + ", ".join(done)
+
+
+def run(args) -> int:
+    import zenoh
+
+    from services.service import Service, load_lab_for, setup_logging
+
+    setup_logging(args.log_level)
+    lab = load_lab_for(args.config)
+    try:
+        world = World(lab)
+    except LabConfigError as exc:
+        from services.cli import UsageError
+        raise UsageError(str(exc)) from None
+    world.start()
+    try:
+        with Service("sim", "main", lab, config={"robots": len(world.ids)}) as svc:
+            for rid, robot in world.by_id.items():
+                print(f"robot {rid}: {robot.pty_path} -> {robot.device_path}", flush=True)
+            pub = svc.bus.publisher(truth_key(lab.name), TruePoses)
+            fault_key = status_key(lab.name, "sim", "main").rsplit("/", 1)[0] + "/fault"
+            lock = threading.Lock()
+
+            def on_fault(query: zenoh.Query) -> None:
+                params = dict(query.parameters)
+                try:
+                    with lock:
+                        msg = world.apply_fault(params)
+                    svc.counters["faults"] += 1
+                    svc.log.warning("fault injected: %s", msg)
+                    query.reply(fault_key, msg)
+                except Exception as exc:
+                    query.reply_err(str(exc))
+
+            svc.bus.declare_queryable(fault_key, on_fault)
+
+            def step(_k: int) -> None:
+                pub.put(world.truth())
+                svc.counters["truth_published"] += 1
+
+            svc.run_periodic(TRUTH_PERIOD, step)
+    finally:
+        world.stop()
+    return 0

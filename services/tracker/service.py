@@ -1,0 +1,93 @@
+"""`covfleet tracker`: frames -> ArUco -> robot poses in the floor frame, on the lab's bus.
+
+The frame source is the lab's tracker.source: a V4L2 camera, a video file, an image folder,
+or "synthetic" (the loopback lab: the simulator's true poses rendered through a camera
+model, so this process sees pixels exactly as it would from a webcam). Each pose carries
+the frame's capture time (wall clock, ns), the frame number and the robot's bound r.
+"""
+from __future__ import annotations
+
+import threading
+import time
+
+from common.keys import pose_key, truth_key
+from common.lab import LabConfig, LabConfigError
+from common.messages import RobotPose, TruePoses
+
+
+def wall_clock_of(source_kind: str):
+    """Maps a source's capture time (s) to wall-clock seconds.
+
+    V4L2 and synthetic frames carry time.monotonic(); a recorded video or an image folder has
+    no meaningful capture clock, so its frames are stamped when they are processed."""
+    if source_kind in ("v4l2", "synthetic"):
+        return lambda t: time.time() - (time.monotonic() - t)
+    return lambda t: time.time()
+
+
+def run(args) -> int:
+    from services.cli import UsageError
+    from services.service import Service, load_lab_for, setup_logging
+    from services.tracker.detect import FloorTracker
+    from services.tracker.sources import SourceError, SyntheticSource, open_source
+
+    setup_logging(args.log_level)
+    lab: LabConfig = load_lab_for(args.config)
+    try:
+        tracker = FloorTracker(lab)
+    except LabConfigError as exc:
+        raise UsageError(str(exc)) from None
+    spec = getattr(args, "source", None) or lab.tracker.source
+    with Service("tracker", "main", lab, config={"source": spec, "dictionary": lab.tracker.dictionary,
+                                                 "width": lab.tracker.width, "height": lab.tracker.height}) as svc:
+        pubs = {r.id: svc.bus.publisher(pose_key(lab.name, r.id), RobotPose) for r in lab.robots}
+        truth: dict[str, tuple[float, float, float]] = {}
+        truth_lock = threading.Lock()
+
+        def on_truth(msg: TruePoses, _key: str) -> None:
+            with truth_lock:
+                truth.clear()
+                truth.update({p.robot: (p.x, p.y, p.theta) for p in msg.poses})
+
+        def synthetic():
+            from services.tracker.synthetic import SyntheticCamera
+
+            camera = SyntheticCamera(lab)
+            sub = svc.bus.subscribe(truth_key(lab.name), TruePoses, on_truth)
+            svc.add_counters(lambda: {f"truth_{k}": v for k, v in sub.counters().items()})
+
+            def poses(_t: float):
+                with truth_lock:
+                    return dict(truth)
+            return SyntheticSource(camera, poses, fps=lab.tracker.fps, realtime=True)
+
+        try:
+            source = open_source(spec, width=lab.tracker.width, height=lab.tracker.height, fps=lab.tracker.fps,
+                                 synthetic=synthetic)
+        except SourceError as exc:
+            raise UsageError(str(exc)) from None
+        kind = source.info.get("kind", "")
+        to_wall = wall_clock_of(kind)
+        svc.config.update({k: v for k, v in source.info.items() if isinstance(v, (int, float, str))})
+        svc.add_counters(lambda: {k: int(v) for k, v in tracker.counters.items() if isinstance(v, (int, float))})
+        svc.log.info("frames from %s", source.info)
+        try:
+            while not svc.stop.is_set():
+                frame = source.read(timeout=1.0)
+                if frame is None:
+                    if kind in ("video", "images", "folder"):
+                        svc.log.info("source ended")
+                        break
+                    svc.counters["frame_timeouts"] += 1
+                    continue
+                capture = to_wall(frame.capture_time)
+                stamp = int(capture * 1e9)
+                for p in tracker.process(frame.image, capture, frame.seq):
+                    pubs[p.robot_id].put(RobotPose(stamp=stamp, seq=frame.seq, robot=p.robot_id, x=p.x, y=p.y,
+                                                   theta=p.theta, uncertainty=p.uncertainty, marker=p.marker,
+                                                   quality=min(1.0, max(0.0, p.quality)), predicted=p.predicted))
+                    svc.counters["poses_published"] += 1
+                svc.counters["frames"] += 1
+        finally:
+            source.close()
+    return 0
