@@ -172,10 +172,6 @@ class Disk(Ellipse):
         self.radius = radius
         self.max_radius = radius
 
-    def level(self, xy):
-        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
-        return np.hypot(xy[:, 0], xy[:, 1]) - self.radius   # signed distance, exact
-
     @property
     def inscribed_radius(self) -> float:  # type: ignore[override]
         return self.radius
