@@ -1,11 +1,10 @@
-"""`covfleet robot info|drive|emulate` (and `covfleet bridge` once the bridge service exists).
+"""`covfleet robot info|drive|emulate`.
 
 Light module: serial and emulator code is imported inside the handlers.
 """
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import math
 import signal
 import sys
@@ -48,11 +47,7 @@ def register(subparsers) -> None:
 
     robot.set_defaults(func=lambda args: (robot.print_help(), 2)[1])
 
-    # The Zenoh bridge service is written on top of this package; register it when present.
-    if importlib.util.find_spec("services.robot_bridge.service") is not None:
-        from services.robot_bridge import service
-        if hasattr(service, "register"):
-            service.register(subparsers)
+    # `covfleet bridge` (the Zenoh service) is registered by services/robot_bridge/bridge_command.py.
 
 
 def _sigterm_exits() -> None:

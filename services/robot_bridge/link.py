@@ -145,6 +145,7 @@ class AmigoLink:
         self._counters = LinkCounters()
         self._closing = threading.Event()
         self._thread: threading.Thread | None = None
+        self._last_reconnect_error = ""
 
     # ------------------------------------------------------------ public API
 
@@ -598,9 +599,11 @@ class AmigoLink:
         try:
             identity = self._establish(time.monotonic() + self.connect_timeout)
         except LinkError as exc:
-            if str(exc) != self._down_reason:
+            if str(exc) != self._last_reconnect_error:   # log each new reason once, not every 0.5 s
+                self._last_reconnect_error = str(exc)
                 self._log(f"{self.port}: reconnect failed: {exc}")
             return
+        self._last_reconnect_error = ""
         with self._state_lock:
             self._counters = replace(self._counters, reconnects=self._counters.reconnects + 1)
         self._set_up(True, f"reconnected to {identity.name}")
