@@ -55,4 +55,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # `python -m services.cli`: run the imported module's main so the command modules'
+    # `services.cli.UsageError` is the class caught (this file runs as __main__ here).
+    from services.cli import main as _main
+
+    sys.exit(_main())

@@ -1,0 +1,179 @@
+"""`covfleet evaluate | simulate | studies` through the real command: every shipped scenario,
+the documented output keys, status 2 with the field and value for a bad scenario, and the
+chapter's point of study IV."""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from services.cli import main
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIOS = sorted((ROOT / "scenarios").glob("*.json"))
+IDS = [p.stem for p in SCENARIOS]
+
+
+def _run(capsys, *argv) -> tuple[int, str, str]:
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_scenarios_are_shipped():
+    assert len(SCENARIOS) >= 5
+
+
+@pytest.mark.parametrize("path", SCENARIOS, ids=IDS)
+def test_evaluate_json_on_every_scenario(capsys, path):
+    code, out, err = _run(capsys, "evaluate", str(path), "--json")
+    assert code == 0, err
+    doc = json.loads(out)
+    assert {"H", "Hr", "Ha", "agents"} <= set(doc)
+    scenario = json.loads(path.read_text())
+    assert [a["id"] for a in doc["agents"]] == [a["id"] for a in scenario["agents"]]
+    for a in doc["agents"]:
+        assert set(a) == {"id", "cell_area", "u", "omega"}
+        assert len(a["u"]) == 2 and all(math.isfinite(v) for v in a["u"])
+        assert a["cell_area"] >= 0
+    assert 0 < doc["Hr"] <= 100 + 1e-9 and 0 < doc["Ha"] <= 100 + 1e-9
+    # H is the sum of the cells' φ-weighted areas in the disk schemes (14)(6); anisotropic adds W_c.
+    cells = sum(a["cell_area"] for a in doc["agents"])
+    if scenario["scheme"] == "anisotropic":
+        assert cells <= doc["H"] + 1e-9
+    else:
+        assert cells == pytest.approx(doc["H"], rel=1e-6)
+    if scenario["scheme"] != "anisotropic":
+        assert all(a["omega"] == 0 for a in doc["agents"])
+
+
+def test_evaluate_gains_scale_the_raw_laws(capsys, tmp_path):
+    scenario = json.loads((ROOT / "scenarios" / "study2_awgv.json").read_text())
+    _, out, _ = _run(capsys, "evaluate", str(ROOT / "scenarios" / "study2_awgv.json"), "--json")
+    base = json.loads(out)
+    for a in scenario["agents"]:
+        a["gain"] = 2.5
+    p = tmp_path / "gains.json"
+    p.write_text(json.dumps(scenario))
+    _, out, _ = _run(capsys, "evaluate", str(p), "--json")
+    scaled = json.loads(out)
+    assert scaled["H"] == pytest.approx(base["H"])
+    for a, b in zip(base["agents"], scaled["agents"]):
+        assert b["u"] == pytest.approx([2.5 * v for v in a["u"]], abs=1e-12)
+
+
+def test_evaluate_table(capsys):
+    code, out, _ = _run(capsys, "evaluate", str(ROOT / "scenarios" / "lab_experiment.json"))
+    assert code == 0
+    assert "H_r" in out and "H_a" in out and "robot1" in out and "robot3" in out
+
+
+@pytest.mark.parametrize("path", SCENARIOS, ids=IDS)
+def test_simulate_on_every_scenario(capsys, tmp_path, path):
+    out_dir = tmp_path / "run"
+    code, out, err = _run(capsys, "simulate", str(path), "--out", str(out_dir), "--steps", "6")
+    assert code == 0, err
+    doc = json.loads((out_dir / "metrics.json").read_text())
+    assert doc["steps"] <= 6
+    per = doc["per_step"]
+    assert len(per["H"]) == len(per["Hr"]) == len(per["Ha"]) == len(per["t"]) == doc["steps"] + 1
+    final = doc["final"]
+    assert {"H", "Hr", "Ha", "poses"} <= set(final)
+    assert final["H"] == per["H"][-1] and final["Ha"] == per["Ha"][-1]
+    ids = [a["id"] for a in json.loads(path.read_text())["agents"]]
+    assert [p["id"] for p in final["poses"]] == ids
+    assert all(len(p["position"]) == 2 and math.isfinite(p["heading"]) for p in final["poses"])
+    png = (out_dir / "figure.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000  # four drawn panels, not an empty canvas
+    assert "metrics.json" in out
+
+
+def test_simulate_through_the_installed_command(tmp_path):
+    """The console entry point, as a user runs it (no terminal: no progress bar on stderr)."""
+    exe = Path(sys.executable).parent / "covfleet"
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "services.cli"]
+    proc = subprocess.run(cmd + ["simulate", str(ROOT / "scenarios" / "lab_experiment.json"), "--out",
+                                 str(tmp_path), "--steps", "3"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "\r" not in proc.stderr
+    assert (tmp_path / "metrics.json").exists() and (tmp_path / "figure.png").exists()
+
+
+def test_progress_bar_on_a_terminal():
+    import os
+    import pty
+
+    from services.coverage_commands import ProgressBar
+
+    master, slave = pty.openpty()
+    try:
+        with os.fdopen(slave, "w", closefd=True) as stream:
+            bar = ProgressBar("run", stream=stream)
+            assert bar.enabled
+
+            class S:
+                Ha, Hr = 50.0, 40.0
+            bar(0, 10, S()); bar(10, 10, S()); bar.close()
+        text = os.read(master, 4096).decode()
+    finally:
+        os.close(master)
+    assert "[" + "#" * 30 + "] 10/10" in text and "H_a  50.0 %" in text
+
+
+def _bad(tmp_path, doc) -> Path:
+    p = tmp_path / "bad.json"
+    p.write_text(json.dumps(doc))
+    return p
+
+
+@pytest.mark.parametrize("command", ["evaluate", "simulate"])
+def test_bad_scenario_exits_2_naming_field_and_value(capsys, tmp_path, command):
+    doc = json.loads((ROOT / "scenarios" / "study1_power.json").read_text())
+    doc["agents"][3]["sensing_radius"] = -0.25
+    args = [command, str(_bad(tmp_path, doc))] + (["--out", str(tmp_path / "o")] if command == "simulate" else [])
+    code, out, err = _run(capsys, *args)
+    assert code == 2
+    assert "agents[3].sensing_radius" in err and "-0.25" in err, err
+    assert "Traceback" not in err and out == ""
+    assert not (tmp_path / "o").exists()
+
+
+def test_bad_region_exits_2_with_the_region_problem(capsys, tmp_path):
+    doc = json.loads((ROOT / "scenarios" / "study1_power.json").read_text())
+    doc["region"] = [[0, 0], [1, 0], [0.5, 0.1], [1, 1], [0, 1]]
+    code, _, err = _run(capsys, "evaluate", str(_bad(tmp_path, doc)), "--json")
+    assert code == 2 and "region" in err and "not convex" in err and "[0.5, 0.1]" in err, err
+
+
+def test_unknown_key_exits_2(capsys, tmp_path):
+    doc = json.loads((ROOT / "scenarios" / "study1_power.json").read_text())
+    doc["agnets"] = []
+    code, _, err = _run(capsys, "evaluate", str(_bad(tmp_path, doc)))
+    assert code == 2 and "agnets" in err, err
+
+
+def test_bad_scenario_through_a_subprocess(tmp_path):
+    p = _bad(tmp_path, {"scheme": "awgv", "region": [[0, 0], [1, 0], [0, 1]], "agents": []})
+    proc = subprocess.run([sys.executable, "-m", "services.cli", "evaluate", str(p)],
+                          capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert proc.returncode == 2
+    assert "agents" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_study_four_loses_most_of_study_three_coverage(capsys, tmp_path):
+    """The chapter's point: inscribed circles lose most of the ellipses' coverage (H_r far lower)
+    while using their own (smaller) disks fully (H_a near 100)."""
+    finals = {}
+    for name in ("study3_anisotropic", "study4_inscribed_circles"):
+        code, _, err = _run(capsys, "simulate", str(ROOT / "scenarios" / f"{name}.json"), "--out",
+                            str(tmp_path / name), "--steps", "150", "--no-figure")
+        assert code == 0, err
+        finals[name] = json.loads((tmp_path / name / "metrics.json").read_text())["final"]
+    three, four = finals["study3_anisotropic"], finals["study4_inscribed_circles"]
+    assert four["Hr"] < 0.6 * three["Hr"], (three, four)
+    assert four["Ha"] > 95.0, four
+    assert three["Hr"] > 70.0, three
