@@ -169,60 +169,125 @@ class Monitor:
         self.bus.close()
 
 
+class LoopbackLab:
+    """The loopback lab as an object: tests and `up` start it, poke it and stop it.
+
+        with LoopbackLab(out_dir, robots=3) as lab:   # writes lab.toml, starts every service
+            lab.run(seconds=60)                       # until convergence (or the time is up)
+            lab.fleet.get("bridge-r1").popen.kill()   # faults: kill, restart, query, ...
+        summary = lab.summary                         # after stop(): from the recorded run.mcap
+    """
+
+    def __init__(self, out_dir: str | Path, *, robots: int = 3, lab_name: str = "sim", scheme: str = "awgv",
+                 mode: str = "experiment", **lab_options) -> None:
+        from services.lab.labfile import write_sim_lab
+
+        self.out_dir = Path(out_dir).resolve()
+        self.lab_path, self.lab = write_sim_lab(self.out_dir, robots=robots, name=lab_name, scheme=scheme,
+                                                mode=mode, **lab_options)
+        for stale in (self.out_dir / "run.mcap", self.out_dir / "run.mcap.part"):
+            stale.unlink(missing_ok=True)
+        self.fleet = Fleet(self.lab_path, self.out_dir)
+        self.monitor: Monitor | None = None
+        self.t_start = time.monotonic()
+        self.converged = False
+        self.summary: dict | None = None
+        self.exit_codes: dict[str, int | None] = {}
+
+    # -- life cycle ------------------------------------------------------------
+    def start(self) -> "LoopbackLab":
+        lab, fleet = self.lab, self.fleet
+        endpoint = lab.network.router_listen[0]
+        fleet.start("router", "router")
+        wait_for(lambda: port_open(endpoint), START_TIMEOUT, f"the router on {endpoint}", fleet)
+        self.monitor = Monitor(lab)
+        fleet.start("recorder", "recorder", "--out", str(self.out_dir), "--name", "run")
+        fleet.start("sim", "sim")
+        wait_for(lambda: all(Path(r.port).exists() for r in lab.robots), START_TIMEOUT,
+                 "the emulated robots' ptys", fleet)
+        fleet.start("tracker", "tracker")
+        for r in lab.robots:
+            self.start_service(f"bridge-{r.id}", wait=False)
+        needed = {"recorder/main", "sim/main", "tracker/main", *(f"bridge/{r.id}" for r in lab.robots)}
+        self.wait_alive(needed)
+        self.start_service("planner")
+        self.t_start = time.monotonic()
+        return self
+
+    def start_service(self, name: str, *, wait: bool = True) -> Proc:
+        """(Re)start one service by its process name: planner, tracker, recorder, sim, bridge-<id>."""
+        if name.startswith("bridge-"):
+            args, token = ("bridge", "--robot", name[len("bridge-"):]), f"bridge/{name[len('bridge-'):]}"
+        else:
+            args, token = (name,), f"{name}/main"
+        self.fleet.procs = [p for p in self.fleet.procs if p.name != name or p.popen.poll() is None]
+        proc = self.fleet.start(name, *args)
+        if wait:
+            self.wait_alive({token})
+        return proc
+
+    def wait_alive(self, tokens: set[str], timeout: float = START_TIMEOUT) -> None:
+        assert self.monitor is not None
+        wait_for(lambda: tokens <= self.monitor.alive, timeout, "services " + ", ".join(sorted(tokens)), self.fleet)
+
+    def run(self, seconds: float, *, settle: float = 1.5, progress=None,
+            stop_event: threading.Event | None = None) -> bool:
+        """Watch the lab until the planner has reported convergence for `settle` s (True) or
+        `seconds` pass (False); raises LabStartError if a service dies meanwhile."""
+        assert self.monitor is not None
+        t0 = time.monotonic()
+        last_print = -1.0
+        while not (stop_event is not None and stop_event.is_set()):
+            elapsed = time.monotonic() - t0
+            if elapsed >= seconds:
+                break
+            self.fleet.check()
+            if self.monitor.converged_for() >= settle:
+                self.converged = True
+                break
+            if progress is not None and elapsed - last_print >= 0.5:
+                progress(self.monitor.line(time.monotonic() - self.t_start))
+                last_print = elapsed
+            time.sleep(0.05)
+        if progress is not None:
+            progress(self.monitor.line(time.monotonic() - self.t_start) + ("  converged" if self.converged else ""))
+        return self.converged
+
+    def stop(self) -> dict:
+        """SIGTERM everything (planner first), then summarise the recorded run."""
+        duration = time.monotonic() - self.t_start
+        if self.monitor is not None:
+            self.monitor.close()
+            self.monitor = None
+        self.exit_codes = self.fleet.stop()
+        self.summary = summarise(self.out_dir, self.lab, duration=duration, converged=self.converged,
+                                 exit_codes=self.exit_codes)
+        return self.summary
+
+    def __enter__(self) -> "LoopbackLab":
+        try:
+            return self.start()
+        except BaseException:
+            self.fleet.stop()
+            raise
+
+    def __exit__(self, exc_type, *exc) -> None:
+        if exc_type is None:
+            self.stop()
+        else:  # keep the original error; the processes must still go
+            if self.monitor is not None:
+                self.monitor.close()
+            self.exit_codes = self.fleet.stop()
+
+
 def run_lab(out_dir: Path, *, robots: int = 3, seconds: float = 60.0, lab_name: str = "sim", scheme: str = "awgv",
             mode: str = "experiment", settle: float = 1.5, progress=None, stop_event: threading.Event | None = None
             ) -> dict:
     """Run the loopback lab until `seconds` pass or the planner has reported convergence for
     `settle` s; returns the summary (also written to out_dir/summary.json)."""
-    from services.lab.labfile import write_sim_lab
-
-    out_dir = Path(out_dir).resolve()
-    lab_path, lab = write_sim_lab(out_dir, robots=robots, name=lab_name, scheme=scheme, mode=mode)
-    for stale in (out_dir / "run.mcap", out_dir / "run.mcap.part"):
-        stale.unlink(missing_ok=True)
-    fleet = Fleet(lab_path, out_dir)
-    monitor: Monitor | None = None
-    stop_event = stop_event or threading.Event()
-    t_start = time.monotonic()
-    converged = False
-    try:
-        endpoint = lab.network.router_listen[0]
-        fleet.start("router", "router")
-        wait_for(lambda: port_open(endpoint), START_TIMEOUT, f"the router on {endpoint}", fleet)
-        monitor = Monitor(lab)
-        fleet.start("recorder", "recorder", "--out", str(out_dir), "--name", "run")
-        fleet.start("sim", "sim")
-        wait_for(lambda: all(Path(r.port).exists() for r in lab.robots), START_TIMEOUT, "the emulated robots' ptys", fleet)
-        fleet.start("tracker", "tracker")
-        for r in lab.robots:
-            fleet.start(f"bridge-{r.id}", "bridge", "--robot", r.id)
-        needed = {"recorder/main", "sim/main", "tracker/main", *(f"bridge/{r.id}" for r in lab.robots)}
-        wait_for(lambda: needed <= monitor.alive, START_TIMEOUT, "services " + ", ".join(sorted(needed)), fleet)
-        fleet.start("planner", "planner")
-        wait_for(lambda: "planner/main" in monitor.alive, START_TIMEOUT, "the planner", fleet)
-        t_start = time.monotonic()
-        last_print = 0.0
-        while not stop_event.is_set():
-            elapsed = time.monotonic() - t_start
-            if elapsed >= seconds:
-                break
-            fleet.check()
-            if monitor.converged_for() >= settle:
-                converged = True
-                break
-            if progress is not None and elapsed - last_print >= 0.5:
-                progress(monitor.line(elapsed))
-                last_print = elapsed
-            time.sleep(0.05)
-        if progress is not None:
-            progress(monitor.line(time.monotonic() - t_start) + ("  converged" if converged else ""))
-    finally:
-        duration = time.monotonic() - t_start
-        if monitor is not None:
-            monitor.close()
-        codes = fleet.stop()
-    summary = summarise(out_dir, lab, duration=duration, converged=converged, exit_codes=codes)
-    return summary
+    with LoopbackLab(out_dir, robots=robots, lab_name=lab_name, scheme=scheme, mode=mode) as lab:
+        lab.run(seconds, settle=settle, progress=progress, stop_event=stop_event)
+    return lab.summary
 
 
 def summarise(out_dir: Path, lab, *, duration: float, converged: bool, exit_codes: dict) -> dict:
