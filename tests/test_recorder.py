@@ -1,0 +1,291 @@
+"""The MCAP recorder: in-process (queue, writer thread, segments) and as `covfleet recorder`
+subprocesses on a real router, read back with the mcap library."""
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+from mcap.stream_reader import StreamReader
+from mcap.records import Message as McapMessage
+
+from bus_helpers import Proc, covfleet, free_port, start_router, wait_until, write_lab
+from common.bus import open_bus
+from common.keys import (cells_key, cmd_key, estop_key, lab_prefix, pose_key, state_key, status_key,
+                         target_key, truth_key)
+from common.lab import load_lab
+from common.messages import (MESSAGE_TYPES, CoverageSnapshot, EStop, PolygonRings, RobotCell, RobotPose,
+                             RobotState, Target, TruePose, TruePoses, WheelCommand, encode, encoding_of, now_ns)
+from services.recorder.recorder import Recorder, RecorderError, RecorderSettings, segment_paths, stamp_of
+from services.service import Service
+
+
+def read_mcap(path: Path):
+    """(summary, [(schema, channel, message)]) of a finished file."""
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        return summary, list(reader.iter_messages())
+
+
+def pose(seq: int, robot: str = "r1") -> RobotPose:
+    return RobotPose(stamp=now_ns(), seq=seq, robot=robot, x=0.1 * seq, y=0.5, theta=0.0, uncertainty=0.032,
+                     marker=3)
+
+
+# -- in process (no network) ----------------------------------------------------------
+
+def test_recorder_core_writes_channels_schemas_and_times(tmp_path):
+    rec = Recorder(RecorderSettings(out_dir=tmp_path, name="core", flush_seconds=0.05), lab="sim",
+                   key_expr="covfleet/sim/**")
+    part = rec.start()
+    assert part == tmp_path / "core.mcap.part" and part.exists()
+    messages = [pose(i) for i in range(5)]
+    for m in messages:
+        assert rec.enqueue(pose_key("sim", "r1"), encoding_of(m), encode(m), m.stamp + 1000)
+    rec.enqueue("covfleet/sim/raw", "zenoh/bytes", b"\x00\x01", 123)
+    rec.on_alive("covfleet/sim/alive/bridge/r1", False)
+    files = rec.stop()
+    assert files == [tmp_path / "core.mcap"] and not part.exists()
+    summary, msgs = read_mcap(files[0])
+    assert summary.statistics.message_count == 7
+    by_topic: dict[str, list] = {}
+    for schema, channel, message in msgs:
+        by_topic.setdefault(channel.topic, []).append((schema, channel, message))
+    poses = by_topic[pose_key("sim", "r1")]
+    assert [m.data for _, _, m in poses] == [encode(m) for m in messages]  # bytes as received
+    assert [m.publish_time for _, _, m in poses] == [m.stamp for m in messages]
+    assert [m.log_time - m.publish_time for _, _, m in poses] == [1000] * 5
+    assert [m.sequence for _, _, m in poses] == [1, 2, 3, 4, 5]
+    schema, channel, _ = poses[0]
+    assert schema.name == "RobotPose" and schema.encoding == "jsonschema"
+    assert json.loads(schema.data) == RobotPose.model_json_schema()
+    assert channel.message_encoding == "json"
+    assert channel.metadata == {"zenoh_key": pose_key("sim", "r1"), "zenoh_encoding": encoding_of(RobotPose)}
+    (raw_schema, raw_channel, raw_msg), = by_topic["covfleet/sim/raw"]
+    assert raw_schema is None and raw_channel.schema_id == 0 and raw_msg.publish_time == 123
+    (_, alive_channel, alive_msg), = by_topic["covfleet/sim/alive"]
+    change = MESSAGE_TYPES["AliveChange"].model_validate_json(alive_msg.data)
+    assert (change.service, change.instance, change.alive) == ("bridge", "r1", False)
+    assert alive_channel.metadata["source"] == "liveliness"
+
+
+def test_full_queue_drops_and_counts_instead_of_blocking(tmp_path):
+    rec = Recorder(RecorderSettings(out_dir=tmp_path, name="q", queue_max=10), lab="sim", key_expr="covfleet/sim/**")
+    # not started: nothing drains, so the 11th message must be dropped at once
+    payload = encode(pose(0))
+    t0 = time.perf_counter()
+    results = [rec.enqueue("covfleet/sim/robot/r1/pose", encoding_of(RobotPose), payload, 1) for _ in range(25)]
+    assert time.perf_counter() - t0 < 0.5
+    assert results.count(True) == 10 and rec.dropped == 15 and rec.counters()["dropped"] == 15
+    rec.start()
+    rec.stop()
+    summary, _ = read_mcap(tmp_path / "q.mcap")
+    assert summary.statistics.message_count == 10
+
+
+def test_rotation_by_size_keeps_every_message_in_ordered_segments(tmp_path):
+    rec = Recorder(RecorderSettings(out_dir=tmp_path, name="rot", rotate_bytes=1500), lab="sim",
+                   key_expr="covfleet/sim/**")
+    rec.start()
+    sent = [pose(i) for i in range(60)]
+    for m in sent:
+        rec.enqueue(pose_key("sim", "r1"), encoding_of(m), encode(m), m.stamp)
+        time.sleep(0.001)
+    files = rec.stop()
+    assert len(files) >= 3
+    assert files == segment_paths(tmp_path, "rot")
+    assert files[0].name == "rot.mcap" and files[1].name == "rot-2.mcap"
+    seen = []
+    for f in files:
+        summary, msgs = read_mcap(f)
+        assert summary.schemas and all(s.name == "RobotPose" for s in summary.schemas.values())
+        seen += [RobotPose.model_validate_json(m.data).seq for _, _, m in msgs]
+    assert seen == list(range(60))
+    assert not list(tmp_path.glob("*.part"))
+
+
+def test_settings_are_validated_with_the_field_named(tmp_path):
+    with pytest.raises(RecorderError, match="flush_seconds = 0"):
+        RecorderSettings(out_dir=tmp_path, name="x", flush_seconds=0)
+    with pytest.raises(RecorderError, match="name 'a/b'"):
+        RecorderSettings(out_dir=tmp_path, name="a/b")
+    (tmp_path / "taken.mcap").write_bytes(b"")
+    rec = Recorder(RecorderSettings(out_dir=tmp_path, name="taken"), lab="sim", key_expr="covfleet/sim/**")
+    with pytest.raises(RecorderError, match="taken.mcap already exists"):
+        rec.start()
+
+
+def test_stamp_is_read_from_the_payload_head():
+    m = pose(1)
+    assert stamp_of(encode(m), 7) == m.stamp
+    assert stamp_of(b'{"x":1,"stamp":5}', 7) == 7
+    assert stamp_of(b"garbage", 7) == 7
+
+
+# -- as a service on a real router --------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def router_lab(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("rec")
+    port = free_port()
+    lab_file = write_lab(directory, "rectest", port)
+    other_file = write_lab(directory, "otherlab", port)  # same router, another lab name
+    router = start_router(lab_file)
+    yield lab_file, other_file
+    assert router.terminate() == 0
+
+
+def start_recorder(lab_file: Path, out: Path, name: str, *extra: str) -> Proc:
+    proc = Proc(covfleet("recorder", "--config", str(lab_file), "--out", str(out), "--name", name,
+                         "--log-level", "WARNING", *extra))
+    proc.wait_line("covfleet recorder: recording")
+    return proc
+
+
+def one_of_each(lab: str, seq: int) -> list[tuple[str, object]]:
+    t = now_ns()
+    cell = PolygonRings(exterior=[(0, 0), (1, 0), (1, 1)])
+    return [
+        (pose_key(lab, "r1"), pose(seq)),
+        (target_key(lab, "r1"), Target(stamp=t, seq=seq, robot="r1", x=1, y=1, valid_until=t + 10**9)),
+        (cmd_key(lab, "r1"), WheelCommand(stamp=t, robot="r1", v=0.1, omega=0, left=0.1, right=0.1, reason="drive")),
+        (state_key(lab, "r1"), RobotState(stamp=t, robot="r1", battery=12.5, link="up", sonar=[1.0] * 8)),
+        (cells_key(lab), CoverageSnapshot(stamp=t, seq=seq, scheme="awgv", H=1, Hr=0.5, Ha=0.4, step_duration=0.01,
+                                          robots=[RobotCell(robot="r1", cell=[cell], x=0.3, y=0.3,
+                                                            guaranteed_radius=0.27)])),
+        (truth_key(lab), TruePoses(stamp=t, poses=[TruePose(robot="r1", x=0, y=0, theta=0)])),
+        (estop_key(lab), EStop(stamp=t, engaged=seq % 2 == 0, reason="test", source="pytest")),
+    ]
+
+
+def test_recorder_records_every_model_and_sigterm_finishes_the_file(router_lab, tmp_path):
+    lab_file, other_file = router_lab
+    lab, other = load_lab(lab_file), load_lab(other_file)
+    rec = start_recorder(lab_file, tmp_path, "run", "--flush-seconds", "0.5")
+    try:
+        with Service("pub", "p1", lab, handle_signals=False) as svc, open_bus(other) as other_bus:
+            bus = svc.bus
+            pubs = {key: bus.publisher(key, type(msg)) for key, msg in one_of_each(lab.name, 0)}
+            assert wait_until(lambda: all(p.matching for p in pubs.values()), timeout=10)
+            other_pub = other_bus.publisher(pose_key(other.name, "r1"), RobotPose)
+            raw_pub = bus.publisher(f"{lab_prefix(lab.name)}/debug/raw", RobotPose)
+            assert wait_until(lambda: raw_pub.matching, timeout=10)
+            sent: dict[str, list[bytes]] = {}
+            for seq in range(20):
+                for key, msg in one_of_each(lab.name, seq):
+                    pubs[key].put(msg)
+                    sent.setdefault(key, []).append(encode(msg))
+                other_pub.put(pose(seq))
+                time.sleep(0.002)
+            raw_pub.put_raw(b"\x01\x02binary", "zenoh/bytes")
+            total = 20 * len(pubs) + 1
+
+            def status():
+                found = bus.query_status(status_key(lab.name, "recorder", "main"))
+                return found[0].counters if found else {}
+            assert wait_until(lambda: status().get("messages", 0) >= total, timeout=10), status()
+            counters = status()
+            assert counters["dropped"] == 0 and counters["bytes"] > 0 and counters["write_errors"] == 0
+        assert rec.terminate() == 0
+    finally:
+        rec.kill()
+    assert any("wrote" in line and "run.mcap" in line for line in rec.stdout)
+    path = tmp_path / "run.mcap"
+    assert path.exists() and not (tmp_path / "run.mcap.part").exists()
+
+    summary, msgs = read_mcap(path)
+    topics = {c.topic for c in summary.channels.values()}
+    assert set(sent) <= topics
+    assert not any(other.name in t for t in topics)  # the other lab on the same router is not recorded
+    recorded: dict[str, list[bytes]] = {}
+    for schema, channel, message in msgs:
+        recorded.setdefault(channel.topic, []).append(message.data)
+        if channel.topic.endswith("/debug/raw"):
+            assert schema is None and message.data == b"\x01\x02binary"
+            continue
+        assert schema is not None and schema.encoding == "jsonschema", channel.topic
+        model = MESSAGE_TYPES[schema.name]
+        assert channel.metadata["zenoh_encoding"] == encoding_of(model)
+        decoded = model.model_validate_json(message.data)  # every message validates against its model
+        assert message.publish_time == decoded.stamp
+        assert message.log_time >= message.publish_time - 5 * 10**9
+    for key, payloads in sent.items():
+        assert recorded[key] == payloads, key  # all of them, in order, bytes as sent
+    # the publishing service's liveliness token appeared and went
+    changes = [MESSAGE_TYPES["AliveChange"].model_validate_json(d) for d in recorded[f"{lab_prefix(lab.name)}/alive"]]
+    pub_changes = [c.alive for c in changes if c.service == "pub" and c.instance == "p1"]
+    assert pub_changes == [True, False]
+
+
+def test_recorder_rotates_by_duration(router_lab, tmp_path):
+    lab_file, _ = router_lab
+    lab = load_lab(lab_file)
+    rec = start_recorder(lab_file, tmp_path, "timed", "--rotate-seconds", "0.5", "--flush-seconds", "0.2")
+    try:
+        with open_bus(lab) as bus:
+            pub = bus.publisher(pose_key(lab.name, "r2"), RobotPose)
+            assert wait_until(lambda: pub.matching, timeout=10)
+            t_end = time.monotonic() + 1.8
+            n = 0
+            while time.monotonic() < t_end:
+                pub.put(pose(n, robot="r2"))
+                n += 1
+                time.sleep(0.01)
+            assert wait_until(lambda: sum(
+                s.counters.get("messages", 0) for s in bus.query_status(status_key(lab.name, "recorder", "main"))
+            ) >= n, timeout=10)
+        assert rec.terminate() == 0
+    finally:
+        rec.kill()
+    files = segment_paths(tmp_path, "timed")
+    assert len(files) >= 3
+    seqs = []
+    for f in files:
+        _, msgs = read_mcap(f)
+        seqs += [RobotPose.model_validate_json(m.data).seq for _, c, m in msgs if c.topic.endswith("/pose")]
+    assert seqs == list(range(n))
+
+
+def test_recorder_killed_keeps_what_it_flushed(router_lab, tmp_path):
+    lab_file, _ = router_lab
+    lab = load_lab(lab_file)
+    rec = start_recorder(lab_file, tmp_path, "crash", "--flush-seconds", "0.3")
+    try:
+        with open_bus(lab) as bus:
+            pub = bus.publisher(pose_key(lab.name, "r3"), RobotPose)
+            assert wait_until(lambda: pub.matching, timeout=10)
+            for i in range(200):
+                pub.put(pose(i, robot="r3"))
+            time.sleep(1.0)  # at least two flush periods
+            rec.popen.send_signal(signal.SIGKILL)
+            rec.popen.wait()
+    finally:
+        rec.kill()
+    part = tmp_path / "crash.mcap.part"
+    assert part.exists() and not (tmp_path / "crash.mcap").exists()
+    salvaged = []
+    with open(part, "rb") as f:
+        try:
+            for record in StreamReader(f).records:
+                if isinstance(record, McapMessage):
+                    salvaged.append(record)
+        except Exception:
+            pass  # the torn tail
+    poses = [RobotPose.model_validate_json(m.data) for m in salvaged if m.data.startswith(b'{"stamp"')
+             and b'"robot":"r3"' in m.data]
+    assert [p.seq for p in poses] == list(range(200))
+
+
+def test_recorder_refuses_to_overwrite_a_recording(router_lab, tmp_path):
+    lab_file, _ = router_lab
+    (tmp_path / "exists.mcap").write_bytes(b"precious")
+    out = subprocess.run(covfleet("recorder", "--config", str(lab_file), "--out", str(tmp_path),
+                                  "--name", "exists"), capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2
+    assert "exists.mcap already exists" in out.stderr
+    assert (tmp_path / "exists.mcap").read_bytes() == b"precious"
