@@ -1,0 +1,136 @@
+"""Bare Zenoh put -> callback latency between two processes on 127.0.0.1 (the baseline under
+every covfleet message). One-way times on CLOCK_MONOTONIC (shared by processes on one host),
+one message in flight at a time, warm-up discarded. Prints a table.
+
+    .venv/bin/python bench/latency_zenoh.py [--n 1000] [--size 64]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import zenoh  # noqa: E402
+
+KEY = "bench/latency/ping"
+WARMUP = 100
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def config(mode: str, *, listen: list[str] = (), connect: list[str] = ()) -> zenoh.Config:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    return conf
+
+
+def run_subscriber(args: argparse.Namespace) -> None:
+    """Child: receive n + warm-up pings, print one-way latencies (us) as JSON."""
+    zenoh.init_log_from_env_or("error")
+    if args.mode == "client":
+        conf = config("client", connect=[args.endpoint])
+    else:
+        conf = config("peer", listen=[args.endpoint])
+    latencies: list[float] = []
+    done = threading.Event()
+    total = args.n + WARMUP
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        now = time.monotonic_ns()
+        sent = struct.unpack_from("<q", sample.payload.to_bytes())[0]
+        latencies.append((now - sent) / 1000.0)
+        if len(latencies) >= total:
+            done.set()
+
+    with zenoh.open(conf) as session:
+        session.declare_subscriber(KEY, on_sample)
+        print("ready", flush=True)
+        done.wait(120)
+    print(json.dumps(latencies[WARMUP:]), flush=True)
+
+
+def measure(mode: str, express: bool, n: int, size: int, router_endpoint: str | None) -> list[float]:
+    endpoint = router_endpoint or f"tcp/127.0.0.1:{free_port()}"
+    child = subprocess.Popen([sys.executable, __file__, "--role", "sub", "--mode", mode, "--endpoint", endpoint,
+                              "--n", str(n)], stdout=subprocess.PIPE, text=True)
+    assert child.stdout is not None
+    assert child.stdout.readline().strip() == "ready"
+    conf = config("client" if mode == "client" else "peer", connect=[endpoint])
+    with zenoh.open(conf) as session:
+        pub = session.declare_publisher(KEY, express=express, congestion_control=zenoh.CongestionControl.BLOCK)
+        deadline = time.monotonic() + 10
+        while not pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.2)
+        pad = b"\0" * max(0, size - 8)
+        for _ in range(n + WARMUP):
+            pub.put(struct.pack("<q", time.monotonic_ns()) + pad)
+            time.sleep(0.001)  # one in flight at a time
+        out = child.stdout.readline()
+    child.wait(timeout=30)
+    return json.loads(out)
+
+
+def _version() -> str:
+    from importlib.metadata import version
+    return version("eclipse-zenoh")
+
+
+def pct(values: list[float], q: float) -> float:
+    s = sorted(values)
+    return s[min(len(s) - 1, int(round(q * (len(s) - 1))))]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--role", default="main", choices=("main", "sub"))
+    ap.add_argument("--mode", default="peer")
+    ap.add_argument("--endpoint", default="")
+    ap.add_argument("--n", type=int, default=1000)
+    ap.add_argument("--size", type=int, default=64)
+    args = ap.parse_args()
+    if args.role == "sub":
+        run_subscriber(args)
+        return
+    zenoh.init_log_from_env_or("error")
+
+    rows = []
+    rows.append(("peer -> peer, express", measure("peer", True, args.n, args.size, None)))
+    rows.append(("peer -> peer, batched (bus default)", measure("peer", False, args.n, args.size, None)))
+    # through a router: the way covfleet services run
+    port = free_port()
+    router = zenoh.open(config("router", listen=[f"tcp/127.0.0.1:{port}"]))
+    try:
+        for express in (True, False):
+            rows.append((f"client -> router -> client, {'express' if express else 'batched'}",
+                         measure("client", express, args.n, args.size, f"tcp/127.0.0.1:{port}")))
+    finally:
+        router.close()
+
+    print(f"eclipse-zenoh {_version()} put -> callback, two processes, {args.size}-byte payload, "
+          f"n={args.n}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
+    print(f"| {'path':<38} | {'median us':>9} | {'p90 us':>7} | {'p99 us':>7} | {'max us':>8} |")
+    print(f"|{'-' * 40}|{'-' * 11}|{'-' * 9}|{'-' * 9}|{'-' * 10}|")
+    for name, lat in rows:
+        print(f"| {name:<38} | {pct(lat, .5):9.0f} | {pct(lat, .9):7.0f} | {pct(lat, .99):7.0f} | {max(lat):8.0f} |")
+
+
+if __name__ == "__main__":
+    main()
