@@ -94,6 +94,9 @@ def zenoh_config(network: NetworkSection, *, mode: str | None = None,
     put("scouting/multicast/enabled", bool(network.multicast_scouting))
     put("scouting/gossip/enabled", False)  # lab traffic goes through explicit links only
     put("transport/link/tx/lease", int(network.lease_ms))
+    # Lab messages are small JSON; shared memory only adds watchdog threads that log
+    # "timer overrun" errors on a busy machine.
+    put("transport/shared_memory/enabled", False)
     if mode != "router":
         # Fail fast instead of hanging when the router is down; open_bus retries.
         put("connect/exit_on_failure", True)

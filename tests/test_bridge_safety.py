@@ -90,3 +90,20 @@ def test_arrived_is_zero(ctl):
     ctl.on_target(target(T0, x=0.101))
     d = ctl.decide(T0 + 1)
     assert (d.v, d.omega, d.reason) == (0.0, 0.0, "arrived")
+
+
+def test_pose_is_predicted_to_now_with_the_measured_speed(ctl):
+    from services.robot_bridge.safety import predict_pose
+
+    p = pose(T0, x=0.0, y=0.0, th=0.0)
+    x, y, th = predict_pose(p, T0 + S // 10, (0.5, 0.0), horizon=0.5)
+    assert x == pytest.approx(0.05) and y == pytest.approx(0.0) and th == pytest.approx(0.0)
+    # capped at the horizon, never backwards
+    assert predict_pose(p, T0 + 5 * S, (0.5, 0.0), horizon=0.5)[0] == pytest.approx(0.25)
+    assert predict_pose(p, T0 - S, (0.5, 0.0), horizon=0.5)[0] == 0.0
+    # a robot already moving at the target's distance per period is told to slow down
+    ctl.on_pose(p)
+    ctl.on_target(target(T0, x=0.06))
+    still = ctl.decide(T0 + S // 10)
+    moving = ctl.decide(T0 + S // 10, velocity=(0.5, 0.0))
+    assert moving.v < still.v

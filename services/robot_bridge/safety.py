@@ -6,7 +6,11 @@ Rules, in order (spec system.md "Time and safety rules"):
 3. no target yet / target older than target_timeout or past valid_until -> zero, "no_target" / "stale_target"
 4. target outside the region shrunk by r   -> zero, "region" (the planner never sends one; refuse it)
 5. within the arrival tolerance            -> zero, "arrived"
-6. otherwise the chapter's feedback law; if the next period's motion would take the robot
+6. otherwise the chapter's feedback law, applied to the pose predicted to now: the camera's
+   pose is from its capture time, typically 50-150 ms ago, and the robot has moved since at
+   the speeds its own SIPs report; without this the law, which assumes the robot reaches the
+   target in one period T_s, overshoots by the latency and the robots circle their targets.
+   If the next period's motion would take the robot
    out of Ω (or further out), the forward speed is cut to zero and only turning is kept ("region").
 Times are wall-clock nanoseconds (time.time_ns()), matching the message stamps.
 """
@@ -75,7 +79,9 @@ class BridgeController:
         if self.estop is None or estop.stamp >= self.estop.stamp:
             self.estop = estop
 
-    def decide(self, now_ns: int) -> DriveDecision:
+    def decide(self, now_ns: int, velocity: tuple[float, float] | None = None) -> DriveDecision:
+        """The command for now. velocity: the robot's measured (v m/s, ω rad/s), used to
+        predict the pose from its capture time to now (None: use the pose as it is)."""
         pose, target = self.pose, self.target
         pose_stamp = pose.stamp if pose else None
         target_seq = target.seq if target else None
@@ -96,19 +102,34 @@ class BridgeController:
         if self.target_area is not None and not self.target_area.covers(_point(target.x, target.y)):
             self.rejected["target_outside_region"] += 1
             return stop("region")
-        if math.hypot(target.x - pose.x, target.y - pose.y) <= self.arrival_tolerance:
+        x, y, theta = predict_pose(pose, now_ns, velocity, self.settings.pose_timeout)
+        if math.hypot(target.x - x, target.y - y) <= self.arrival_tolerance:
             return stop("arrived")
-        v, omega = feedback_law((pose.x, pose.y, pose.theta), (target.x, target.y),
+        v, omega = feedback_law((x, y, theta), (target.x, target.y),
                                 period=self.settings.period, v_max=self.settings.v_max,
                                 omega_max=self.settings.omega_max)
         if self.region is not None and v != 0.0:
-            now_margin = self.region.signed_distance((pose.x, pose.y))
-            ahead = (pose.x + v * self.settings.period * math.cos(pose.theta),
-                     pose.y + v * self.settings.period * math.sin(pose.theta))
+            now_margin = self.region.signed_distance((x, y))
+            ahead = (x + v * self.settings.period * math.cos(theta), y + v * self.settings.period * math.sin(theta))
             next_margin = self.region.signed_distance(ahead)
             if next_margin < 0 and next_margin < now_margin:
                 return DriveDecision(0.0, omega, "region", pose_stamp, target_seq)
         return DriveDecision(v, omega, "drive", pose_stamp, target_seq)
+
+
+def predict_pose(pose: RobotPose, now_ns: int, velocity: tuple[float, float] | None,
+                 horizon: float) -> tuple[float, float, float]:
+    """The pose advanced from its capture stamp to now_ns at constant (v, ω) (floor frame, m, rad).
+
+    The prediction spans at most `horizon` s (a pose older than that is stale anyway) and
+    never runs backwards; with no velocity it is the pose itself."""
+    if velocity is None:
+        return pose.x, pose.y, pose.theta
+    dt = min(max((now_ns - pose.stamp) / 1e9, 0.0), horizon)
+    v, omega = velocity
+    heading = pose.theta + 0.5 * omega * dt  # midpoint rule: exact enough over 0.1 s arcs
+    theta = math.atan2(math.sin(pose.theta + omega * dt), math.cos(pose.theta + omega * dt))
+    return pose.x + v * dt * math.cos(heading), pose.y + v * dt * math.sin(heading), theta
 
 
 def _point(x: float, y: float):

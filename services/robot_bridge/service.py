@@ -77,8 +77,10 @@ class Bridge:
     # -- output ------------------------------------------------------------------
     def act(self) -> None:
         """Decide and send one command now."""
+        st = self.link.state
+        fresh = st is not None and self.link.link_up and time.monotonic() - st.received_at < 0.5
         with self.lock:
-            decision = self.controller.decide(now_ns())
+            decision = self.controller.decide(now_ns(), (st.v, st.omega) if fresh else None)
             engaged = decision.reason == "estop"
             if engaged and not self.estopped:
                 self.counters["estops"] += 1
