@@ -317,13 +317,18 @@ def _adaptive_integral(phi: Density, tris: np.ndarray, rtol: float, length_scale
         return 0.0
     coarse = _gauss(phi, tris)
     scale = max(abs(float(coarse.sum())), 1e-300)
+    # Coordinates carry rounding of ~1e-16 of their magnitude, so a sliver's area (and any rule's
+    # value on it) is only known to ~1e-16·extent² per triangle: never refine below that.
+    extent2 = float(np.ptp(tris.reshape(-1, 2), axis=0).max() + np.abs(tris).max()) ** 2
     total = 0.0
     for _ in range(_MAX_LEVELS):
         kids = _split4(tris)
         kid_vals = _gauss(phi, kids).reshape(-1, 4)
         fine = kid_vals.sum(1)
         # Each triangle may spend its share (by area) of the global error budget.
-        budget = rtol * scale * _tri_area(tris) / area_total
+        area_t = _tri_area(tris)
+        mean_phi = np.abs(coarse) / np.maximum(area_t, 1e-300)
+        budget = rtol * scale * area_t / area_total + 1e-13 * extent2 * mean_phi
         done = np.abs(fine - coarse) <= budget
         total += float(fine[done].sum())
         if done.all() or len(kids) > _MAX_TRIANGLES:
