@@ -294,6 +294,24 @@ class Bus:
         self.session.put(key, encode(message), encoding=encoding_of(message),
                          **_qos(type(message), None, None))
 
+    def counters(self) -> dict[str, int]:
+        """Traffic counters of every typed publisher and subscriber on this bus, for a status:
+        `published`, `received`, `dropped` (totals) and, per subscribed key (lab prefix
+        stripped), `<key> received` and `<key> dropped_<kind>`."""
+        prefix = f"covfleet/{self.lab}/"
+        out: dict[str, int] = {"published": 0, "received": 0, "dropped": 0}
+        for entity in self._declared:
+            if isinstance(entity, TypedPublisher):
+                out["published"] += entity.sent
+            elif isinstance(entity, TypedSubscriber):
+                short = entity.key.removeprefix(prefix)[:40]
+                out["received"] += entity.received
+                out["dropped"] += entity.drops.total
+                for name, value in entity.counters().items():
+                    if value or name == "received":
+                        out[f"{short} {name}"] = out.get(f"{short} {name}", 0) + value
+        return out
+
     # -- liveliness ------------------------------------------------------------
     def declare_token(self, key: str) -> zenoh.LivelinessToken:
         token = self.session.liveliness().declare_token(key)

@@ -152,6 +152,7 @@ class Service:
 
     def status(self) -> ServiceStatus:
         counters = dict(self.counters)
+        counters.update(self.bus.counters())
         if self.loop is not None:
             counters.update(self.loop.counters())
         for hook in self._status_hooks:
@@ -161,7 +162,8 @@ class Service:
                 self.log.exception("status hook failed")
         return ServiceStatus(stamp=now_ns(), service=self.name, instance=self.instance, version=VERSION,
                              started=self.started, lab=self.lab.name, pid=os.getpid(),
-                             counters={k: int(v) for k, v in counters.items()}, config=self.config)
+                             counters={k[:64]: int(v) for k, v in list(counters.items())[:256]},
+                             config=self.config)
 
     # -- signals and loops -----------------------------------------------------
     def _install_signal_handlers(self) -> None:

@@ -267,6 +267,18 @@ def test_service_in_process_declares_token_status_and_counters(lab):
             assert wait_until(lambda: alive_key(lab.name, "unit", "u1") in other.alive_keys(alive_all(lab.name)))
             (st,) = other.query_status(status_key(lab.name, "unit", "u1"))
             assert st.counters["events"] == 2 and st.counters["extra"] == 5
+            # the status carries the bus's traffic counters, malformed input included
+            got: list[RobotPose] = []
+            svc.bus.subscribe(pose_key(lab.name, "u"), RobotPose, lambda m, k: got.append(m))
+            pub = other.publisher(pose_key(lab.name, "u"), RobotPose)
+            assert wait_until(lambda: pub.matching)
+            pub.put(pose(1, robot="u"))
+            pub.put_raw(b"{oops")
+            assert wait_until(lambda: len(got) == 1 and svc.bus.counters()["dropped"] == 1)
+            (st,) = other.query_status(status_key(lab.name, "unit", "u1"))
+            assert st.counters["received"] == 1 and st.counters["dropped"] == 1
+            assert st.counters["robot/u/pose dropped_not_json"] == 1
+            assert st.counters["robot/u/pose received"] == 1
 
 
 def test_run_periodic_stops_on_the_event_and_counts(lab):
