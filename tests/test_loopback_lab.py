@@ -1,0 +1,94 @@
+"""The loopback lab end to end: every service its own process on 127.0.0.1, emulated
+AmigoBots on ptys, the synthetic camera, the recorder; checked from the recorded MCAP.
+
+Two labs with different names run side by side on the same machine at the same time: each
+must converge and neither may record (or act on) the other's traffic."""
+import json
+import threading
+
+import pytest
+from mcap.reader import make_reader
+from shapely import Point
+
+from common.messages import MESSAGE_TYPES, TruePoses, decode
+from services.lab.up import LoopbackLab
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def two_labs(tmp_path_factory):
+    alpha = LoopbackLab(tmp_path_factory.mktemp("alpha"), robots=3, lab_name="alpha")
+    beta = LoopbackLab(tmp_path_factory.mktemp("beta"), robots=2, lab_name="beta")
+    with alpha, beta:
+        done = {}
+        t = threading.Thread(target=lambda: done.setdefault("beta", beta.run(90)))
+        t.start()
+        done["alpha"] = alpha.run(90)
+        t.join()
+    return alpha, beta
+
+
+def records(path):
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        msgs = [(schema, channel, message) for schema, channel, message in reader.iter_messages()]
+    return summary, msgs
+
+
+def test_chapter_experiment_converges_to_the_global_optimum(two_labs):
+    alpha, _ = two_labs
+    s = alpha.summary
+    assert s["converged"], s
+    assert s["Ha_initial"] < 90 and s["Ha_final"] >= 95, s   # chapter: 83.70 % -> 98.95 %
+    assert all(s["guaranteed_disks_inside_cells"].values()), s  # S_i^g ⊂ G_i for every robot
+    assert all(code == 0 for code in s["exit_codes"].values()), s  # every service stopped cleanly on SIGTERM
+    assert json.loads((alpha.out_dir / "summary.json").read_text()) == s
+    assert (alpha.out_dir / "figure.png").stat().st_size > 10_000
+
+
+def test_no_robot_ever_leaves_the_region(two_labs):
+    for lab in two_labs:
+        region = lab.lab.region_polygon().polygon
+        _, msgs = records(lab.out_dir / "run.mcap")
+        truths = [decode(ch.metadata["zenoh_encoding"], m.data) for _, ch, m in msgs if ch.topic.endswith("/sim/truth")]
+        assert len(truths) > 100
+        worst = max(region.exterior.distance(Point(p.x, p.y)) if not region.covers(Point(p.x, p.y)) else 0.0
+                    for t in truths for p in t.poses)
+        assert worst == 0.0, f"a robot was {worst:.4f} m outside Ω"
+        assert all(isinstance(t, TruePoses) for t in truths)
+        # the emulator's wall is Ω itself and stalls a robot pushed against it: the true pose
+        # alone cannot show a robot tried to leave, its stall flags can
+        states = [decode(ch.metadata["zenoh_encoding"], m.data) for _, ch, m in msgs if ch.topic.endswith("/state")]
+        assert states and not any(st.left_stalled or st.right_stalled for st in states)
+
+
+def test_recording_has_every_channel_and_every_message_matches_its_schema(two_labs):
+    alpha, _ = two_labs
+    summary, msgs = records(alpha.out_dir / "run.mcap")
+    topics = {ch.topic for ch in summary.channels.values()}
+    for r in alpha.lab.robots:
+        for kind in ("pose", "target", "cmd", "state"):
+            assert f"covfleet/alpha/robot/{r.id}/{kind}" in topics
+    assert "covfleet/alpha/planner/cells" in topics
+    checked = 0
+    for schema, channel, message in msgs:
+        if schema is None:
+            continue
+        model = MESSAGE_TYPES[schema.name]
+        assert schema.encoding == "jsonschema"
+        assert json.loads(schema.data) == model.model_json_schema()
+        model.model_validate_json(message.data)  # raises if the payload breaks its schema
+        checked += 1
+    assert checked == len([m for s, _, m in msgs if s is not None]) > 1000
+
+
+def test_two_labs_on_one_machine_do_not_interfere(two_labs):
+    alpha, beta = two_labs
+    assert beta.summary["converged"] and beta.summary["Ha_final"] >= 95, beta.summary
+    for lab, other in ((alpha, "beta"), (beta, "alpha")):
+        summary, _ = records(lab.out_dir / "run.mcap")
+        topics = {ch.topic for ch in summary.channels.values()}
+        assert topics and all(t.startswith(f"covfleet/{lab.lab.name}/") for t in topics), \
+            sorted(t for t in topics if other in t)[:5]
