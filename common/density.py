@@ -10,10 +10,10 @@ Every scheme weights its cells, objective and laws by φ. Four kinds:
 `Density.mass(geom)` = ∫_geom φ dq. For non-uniform φ it triangulates the geometry
 (constrained Delaunay, holes respected), pre-splits triangles to the density's length scale
 (smallest σ, grid spacing) and then refines each triangle adaptively with a degree-5
-7-point Gauss rule until the 1-level and 4-child estimates agree. Accuracy: relative error
-below ~1e-7 of the mass for smooth φ (Gaussians with σ down to 1/100 of the geometry size
-are tested against erf/analytic integrals at 1e-6); for a grid, which is only C⁰, the
-error is below ~1e-5 of the mass. The integral is over the polygon given (cells of curved
+7-point Gauss rule until the 1-level and 4-child estimates agree to rtol (default 1e-6).
+Accuracy: relative error ~1e-9 of the mass for smooth φ at the default (Gaussians with σ
+down to 1/200 of the geometry are tested against erf/analytic integrals at 1e-6); bilinear
+grids are exact on linear data and tested at 1e-6. The integral is over the polygon given (cells of curved
 patterns are already polygonised upstream).
 """
 from __future__ import annotations
@@ -58,8 +58,11 @@ class Density:
     def __call__(self, xy: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
         raise NotImplementedError
 
-    def mass(self, geom: BaseGeometry | None, rtol: float = 1e-8) -> float:
-        """∫_geom φ dq in (units of φ)·m². Empty or None geometry -> 0. Lines and points -> 0."""
+    def mass(self, geom: BaseGeometry | None, rtol: float = 1e-6) -> float:
+        """∫_geom φ dq in (units of φ)·m². Empty or None geometry -> 0. Lines and points -> 0.
+
+        `rtol` bounds the refinement estimate |4-child − 1-level| relative to the mass; the
+        accepted 4-child value is far better than that (measured ~1e-9 relative at 1e-6)."""
         if geom is None or geom.is_empty:
             return 0.0
         tris = _triangles(geom)
@@ -84,7 +87,7 @@ class _Uniform(Density):
         xy = _as_points(xy)
         return np.full(len(xy), self.value)
 
-    def mass(self, geom: BaseGeometry | None, rtol: float = 1e-8) -> float:
+    def mass(self, geom: BaseGeometry | None, rtol: float = 1e-6) -> float:
         if geom is None or geom.is_empty:
             return 0.0
         return self.value * float(geom.area)

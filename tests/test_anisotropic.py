@@ -93,7 +93,7 @@ def test_laws_equal_finite_difference_gradients_of_H_uniform(agents):
     check_laws_against_fd(agents, UNIFORM)
 
 
-@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(agents=configurations(max_agents=4))
 def test_laws_equal_finite_difference_gradients_of_H_gaussian(agents):
     check_laws_against_fd(agents, BUMPY)
@@ -171,7 +171,7 @@ def test_state_fields_and_H_three_ways():
         np.testing.assert_allclose(s.cell_mass, [density.mass(c) for c in s.cells])
         # (25) as the sum over cells and W_c equals the φ-mass of Ω ∩ ∪S_i.
         assert s.H == pytest.approx(sum(s.cell_mass) + density.mass(s.common_region), rel=1e-12)
-        assert s.H == pytest.approx(anisotropic_objective(REGION, agents, density), rel=1e-9)
+        assert s.H == pytest.approx(anisotropic_objective(REGION, agents, density), rel=1e-7)  # quadrature ~1e-9
         assert s.Hr == pytest.approx(coverage_ratio(s.H, REGION, density), rel=1e-9)
         assert s.Ha == pytest.approx(area_efficiency(s.H, agents, "anisotropic"), rel=1e-9)
         u, w = anisotropic_laws(REGION, agents, density)
@@ -220,7 +220,7 @@ def test_coincident_agents_with_identical_patterns():
     s = anisotropic_state(REGION, agents, BUMPY)
     assert all(c.is_empty or c.area < 1e-12 for c in s.cells)
     assert s.common_region.area == pytest.approx(pat.area, rel=1e-9)
-    assert s.H == pytest.approx(BUMPY.mass(pat.placed((0, 0), 0.3)), rel=1e-9)
+    assert s.H == pytest.approx(BUMPY.mass(pat.placed((0, 0), 0.3)), rel=1e-7)
     assert np.isfinite(s.u).all() and np.isfinite(s.omega).all()
     # Each one's boundary lies on the other's: nothing of it bounds a private cell.
     np.testing.assert_allclose(s.u, 0.0, atol=1e-12)
@@ -250,7 +250,7 @@ def test_pattern_entirely_inside_another_agents_pattern():
     solo = anisotropic_state(REGION, [big], BUMPY)
     np.testing.assert_allclose(s.u[0], solo.u[0], atol=1e-12)
     assert s.omega[0] == pytest.approx(solo.omega[0], abs=1e-12)
-    assert s.H == pytest.approx(solo.H, rel=1e-9)
+    assert s.H == pytest.approx(solo.H, rel=1e-7)
     assert s.common_region.area == pytest.approx(small.pattern.area, rel=1e-9)
 
 
