@@ -121,6 +121,8 @@ class FloorTracker:
                    "floor_estimates": 0, "floor_rejected": 0, "camera_moved": 0}
         self._residual: float | None = None
         self._wrong_size = 0
+        self._rvec_for: FloorExtrinsics | None = None
+        self._rvec = np.zeros(3)
 
     # -- public --------------------------------------------------------------------------------
 
@@ -254,8 +256,10 @@ class FloorTracker:
     def _reprojection_rms(self, seen: dict[int, np.ndarray], ext: FloorExtrinsics) -> float:
         obj = np.vstack([self._refs[r] for r in seen])
         img = np.vstack(list(seen.values()))
-        rvec, _ = cv2.Rodrigues(ext.R)
-        proj, _ = cv2.projectPoints(obj, rvec, ext.t, self.intr.K, self.intr.dist)
+        if self._rvec_for is not ext:
+            self._rvec, _ = cv2.Rodrigues(ext.R)
+            self._rvec_for = ext
+        proj, _ = cv2.projectPoints(obj, self._rvec, ext.t, self.intr.K, self.intr.dist)
         return float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img) ** 2, axis=1))))
 
     def _measure_robots(self, corners, ids_list: list[int]) -> list[Measurement]:
@@ -268,27 +272,26 @@ class FloorTracker:
         if not robot_idx:
             return []
         self._c["detections"] += len(robot_idx)
-        px = np.vstack([np.asarray(corners[k], dtype=np.float64).reshape(4, 2) for k in robot_idx])
-        plane = apply_homography(self._H_inv, undistort_normalized(px, self.intr)).reshape(-1, 4, 2)
+        px = np.concatenate([corners[k] for k in robot_idx], axis=None).reshape(-1, 2)
+        # all markers at once (this runs every frame): corners on the plane at marker height
+        c = apply_homography(self._H_inv, undistort_normalized(px, self.intr)).reshape(-1, 4, 2)
+        centres = c.mean(axis=1)
+        ex = (c[:, 1] - c[:, 0]) + (c[:, 2] - c[:, 3])       # the two edges along the marker's +x
+        ey = (c[:, 0] - c[:, 3]) + (c[:, 1] - c[:, 2])       # the two along +y, turned by -90° below
+        headings = np.arctan2(ex[:, 1] - ey[:, 0], ex[:, 0] + ey[:, 1])
+        sides = np.linalg.norm(c - c[:, [1, 2, 3, 0]], axis=2).mean(axis=1)
+        size_errors = np.abs(sides / self.marker_size - 1.0)
         out: list[Measurement] = []
         seen_markers: set[int] = set()
-        for k, c in zip(robot_idx, plane):
+        for k, (cx, cy), th, size_error in zip(robot_idx, centres.tolist(), headings.tolist(), size_errors.tolist()):
             marker = ids_list[k]
             if marker in seen_markers:
                 self._c["duplicate_markers"] += 1
             seen_markers.add(marker)
-            cx, cy = c.mean(axis=0)
-            # heading from all four edges: the two along +x, and the two along +y turned by -90°
-            ey = (c[0] - c[3]) + (c[1] - c[2])
-            v = (c[1] - c[0]) + (c[2] - c[3]) + np.array([ey[1], -ey[0]])
-            side = float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
-            size_error = abs(side / self.marker_size - 1.0)
             if size_error > self.size_tolerance:  # wrong height, wrong id, or a misdetection
                 self._c["rejected_size"] += 1
                 continue
             robot = self.robots_by_marker[marker]
-            x, y, th = robot_pose_from_marker(float(cx), float(cy), wrap_angle(math.atan2(v[1], v[0])),
-                                              robot.offset, robot.yaw)
-            quality = max(0.0, 1.0 - size_error / self.size_tolerance)
-            out.append(Measurement(robot.id, x, y, th, quality))
+            x, y, theta = robot_pose_from_marker(cx, cy, th, robot.offset, robot.yaw)
+            out.append(Measurement(robot.id, x, y, theta, max(0.0, 1.0 - size_error / self.size_tolerance)))
         return out

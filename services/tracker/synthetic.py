@@ -290,7 +290,18 @@ class SyntheticCamera:
         for p in patches:
             H = plane_homography(self._K_ideal, self.R, self.t, p.height)
             M = A @ H @ _pose_matrix(*p.pose) @ _texture_to_plane(p.texture.shape[0], p.side_m)
-            cv2.warpPerspective(p.texture, M, (canvas.shape[1], canvas.shape[0]), dst=canvas,
+            # warp only into the patch's own bounding box on the canvas (the costly step)
+            n = p.texture.shape[0]
+            quad = np.array([[-0.5, -0.5], [n - 0.5, -0.5], [n - 0.5, n - 0.5], [-0.5, n - 0.5]]) @ M[:2, :2].T + M[:2, 2]
+            quad = quad / (np.array([[-0.5, -0.5, 1], [n - 0.5, -0.5, 1], [n - 0.5, n - 0.5, 1],
+                                     [-0.5, n - 0.5, 1]]) @ M[2])[:, None]
+            bx0, by0 = np.maximum(np.floor(quad.min(axis=0)).astype(int) - 1, 0)
+            bx1, by1 = np.minimum(np.ceil(quad.max(axis=0)).astype(int) + 2, canvas.shape[1::-1])
+            if bx1 <= bx0 or by1 <= by0:
+                continue
+            sub = canvas[by0:by1, bx0:bx1]
+            Ms = np.array([[1, 0, -bx0], [0, 1, -by0], [0, 0, 1.0]]) @ M
+            cv2.warpPerspective(p.texture, Ms, (bx1 - bx0, by1 - by0), dst=sub,
                                 flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_TRANSPARENT)
         albedo[y0:y1, x0:x1] = cv2.resize(canvas, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
         return x0, y0, x1, y1

@@ -29,6 +29,26 @@ def _wrap(theta: float) -> float:
     return math.pi if w == -math.pi else w
 
 
+def _edge_lines(vertices) -> list[tuple[float, float, float]]:
+    """Outward unit normals (nx, ny) and offsets c of a counter-clockwise convex polygon's
+    edges: a point p is inside edge k when nx·px + ny·py <= c."""
+    lines = []
+    n = len(vertices)
+    for k in range(n):
+        (x0, y0), (x1, y1) = (float(v) for v in vertices[k]), (float(v) for v in vertices[(k + 1) % n])
+        nx, ny = y1 - y0, -(x1 - x0)
+        length = math.hypot(nx, ny)
+        nx, ny = nx / length, ny / length
+        lines.append((nx, ny, nx * x0 + ny * y0))
+    return lines
+
+
+def _outside_by(lines, x: float, y: float) -> float:
+    """How far (m) the point is beyond the farthest edge line; <= 0 inside. For a convex
+    polygon this never exceeds the true distance, so gating with it never over-rejects."""
+    return max(nx * x + ny * y - c for nx, ny, c in lines)
+
+
 @dataclass(frozen=True)
 class TrackedPose:
     """A robot's pose in the floor frame at a frame's capture time.
@@ -105,6 +125,8 @@ class RobotTracks:
         self.coast_time, self.max_speed = float(coast_time), float(max_speed)
         self.region, self.jump_margin, self.outside_margin = region, jump_margin, outside_margin
         self.alpha, self.max_omega = velocity_smoothing, max_omega
+        # the region's edges as plain floats: gating runs for every robot in every frame
+        self._edges = [] if region is None else _edge_lines(region.vertices)
         self._tracks: dict[str, _Track] = {}
         self._seen: set[str] = set()
         self.counters = TrackCounters()
@@ -115,7 +137,7 @@ class RobotTracks:
     def gate(self, m: Measurement, t: float) -> str | None:
         """Why the measurement is rejected ("outside", "jump"), or None if it is acceptable."""
         robot = self.robots[m.robot_id]
-        if self.region is not None and self.region.signed_distance((m.x, m.y)) < -(robot.uncertainty + self.outside_margin):
+        if self._edges and _outside_by(self._edges, m.x, m.y) > robot.uncertainty + self.outside_margin:
             return "outside"
         track = self._tracks.get(m.robot_id)
         if track is not None and not self._expired(track, t):
