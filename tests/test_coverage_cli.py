@@ -69,7 +69,7 @@ def test_evaluate_gains_scale_the_raw_laws(capsys, tmp_path):
 def test_evaluate_table(capsys):
     code, out, _ = _run(capsys, "evaluate", str(ROOT / "scenarios" / "lab_experiment.json"))
     assert code == 0
-    assert "H_r" in out and "H_a" in out and "robot1" in out and "robot3" in out
+    assert "H_r" in out and "H_a" in out and "r1" in out and "r3" in out
 
 
 @pytest.mark.parametrize("path", SCENARIOS, ids=IDS)
@@ -177,3 +177,24 @@ def test_study_four_loses_most_of_study_three_coverage(capsys, tmp_path):
     assert four["Hr"] < 0.6 * three["Hr"], (three, four)
     assert four["Ha"] > 95.0, four
     assert three["Hr"] > 70.0, three
+
+
+def test_lab_experiment_reaches_the_chapter_global_optimum(capsys, tmp_path):
+    """The experiment's claim (§2.5): at the end each guaranteed disk S_i^g lies in its AWGV cell,
+    so H_a reaches ~100 % (the chapter's robots reached 98.95 %)."""
+    code, _, err = _run(capsys, "simulate", str(ROOT / "scenarios" / "lab_experiment.json"), "--out",
+                        str(tmp_path), "--no-figure")
+    assert code == 0, err
+    doc = json.loads((tmp_path / "metrics.json").read_text())
+    assert doc["initial"]["Ha"] == pytest.approx(83.7, abs=1.5)
+    assert doc["final"]["Ha"] > 98.95
+    assert doc["converged"]
+    final = {p["id"]: p["position"] for p in doc["final"]["poses"]}
+    scenario = json.loads((ROOT / "scenarios" / "lab_experiment.json").read_text())
+    for a in scenario["agents"]:
+        a["position"] = final[a["id"]]
+    p = tmp_path / "final.json"
+    p.write_text(json.dumps(scenario))
+    _, out, _ = _run(capsys, "evaluate", str(p), "--json")
+    for a in json.loads(out)["agents"]:
+        assert a["cell_area"] == pytest.approx(math.pi * (0.3 - 0.032) ** 2, rel=2e-3)  # S_i^g ⊂ G_i
