@@ -131,17 +131,27 @@ class Service:
         self.loop: PeriodicLoop | None = None
         self._status_hooks: list[Callable[[], dict[str, int]]] = []
         self._old_handlers: dict[int, Any] = {}
+        self.alive_key = alive_key(lab.name, self.name, self.instance)
+        self.status_key = status_key(lab.name, self.name, self.instance)
+        try:
+            ServiceStatus(stamp=0, service=self.name, instance=self.instance, version=VERSION, started=0,
+                          lab=lab.name, config=self.config)
+        except ValueError as exc:  # fail at start, not at the first status query
+            raise ValueError(f"service {name}: config is not a finite JSON object: {exc}") from None
         if handle_signals:
             self._install_signal_handlers()
-        self.bus: Bus = open_bus(lab, mode=mode, connect=connect, listen=listen,
-                                 retry_for=open_retry, logger=self.log)
         try:
-            self.alive_key = alive_key(lab.name, self.name, self.instance)
-            self.status_key = status_key(lab.name, self.name, self.instance)
+            self.bus: Bus = open_bus(lab, mode=mode, connect=connect, listen=listen,
+                                     retry_for=open_retry, logger=self.log)
+        except BaseException:
+            self._restore_signal_handlers()
+            raise
+        try:
             self.bus.declare_status(self.status_key, self.status)
             self.bus.declare_token(self.alive_key)
-        except Exception:
+        except BaseException:
             self.bus.close()
+            self._restore_signal_handlers()
             raise
         self.log.info("started (lab %s, pid %d)", lab.name, os.getpid())
 
@@ -206,13 +216,16 @@ class Service:
         """Undeclare everything, close the session, restore the signal handlers."""
         self.stop.set()
         self.bus.close()
+        self._restore_signal_handlers()
+        self.log.info("stopped")
+
+    def _restore_signal_handlers(self) -> None:
         for sig, handler in self._old_handlers.items():
             try:
                 signal.signal(sig, handler)
             except (ValueError, TypeError):
                 pass
         self._old_handlers.clear()
-        self.log.info("stopped")
 
     def __enter__(self) -> "Service":
         return self

@@ -289,3 +289,31 @@ def test_recorder_refuses_to_overwrite_a_recording(router_lab, tmp_path):
     assert out.returncode == 2
     assert "exists.mcap already exists" in out.stderr
     assert (tmp_path / "exists.mcap").read_bytes() == b"precious"
+
+
+def test_sighup_starts_a_new_segment(router_lab, tmp_path):
+    lab_file, _ = router_lab
+    lab = load_lab(lab_file)
+    rec = start_recorder(lab_file, tmp_path, "hup")
+    try:
+        with open_bus(lab) as bus:
+            pub = bus.publisher(pose_key(lab.name, "r4"), RobotPose)
+            assert wait_until(lambda: pub.matching, timeout=10)
+            for i in range(5):
+                pub.put(pose(i, robot="r4"))
+            assert wait_until(lambda: (tmp_path / "hup.mcap").exists() is False and any(
+                s.counters.get("messages", 0) >= 5
+                for s in bus.query_status(status_key(lab.name, "recorder", "main"))), timeout=10)
+            rec.popen.send_signal(signal.SIGHUP)
+            assert wait_until(lambda: (tmp_path / "hup.mcap").exists(), timeout=10)
+            for i in range(5, 10):
+                pub.put(pose(i, robot="r4"))
+            time.sleep(0.3)
+        assert rec.terminate() == 0
+    finally:
+        rec.kill()
+    files = segment_paths(tmp_path, "hup")
+    assert [f.name for f in files] == ["hup.mcap", "hup-2.mcap"]
+    seqs = [[RobotPose.model_validate_json(m.data).seq for _, c, m in read_mcap(f)[1] if c.topic.endswith("/pose")]
+            for f in files]
+    assert seqs == [[0, 1, 2, 3, 4], [5, 6, 7, 8, 9]]

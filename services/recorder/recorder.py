@@ -13,7 +13,7 @@ Mapping (one MCAP channel per Zenoh key and encoding):
 
 Files: NAME.mcap.part while open, renamed to NAME.mcap when finished (SIGTERM finishes it).
 Rotation starts NAME-2.mcap, NAME-3.mcap, ... when a segment reaches `rotate_bytes` of
-message payload or `rotate_seconds` of age. Chunks (zstd) are flushed at least every
+message payload or `rotate_seconds` of age, or on SIGHUP (logrotate). Chunks (zstd) are flushed at least every
 `flush_seconds`, so a crash loses at most that window (see `covfleet recover`).
 
 Zenoh's callback thread only appends to a bounded deque; one writer thread owns the files.
@@ -26,6 +26,7 @@ import json
 import logging
 import os
 import re
+import signal
 import threading
 import time
 from dataclasses import dataclass, field
@@ -192,6 +193,7 @@ class Recorder:
         self._segment_index = 0
         self.finished: list[Path] = []
         self.error: str | None = None
+        self._rotate_requested = False
         # Counters: `received`/`dropped`/`deletes` are bumped on Zenoh's thread only,
         # the rest on the writer thread only, so no lock is needed.
         self.received = 0
@@ -298,7 +300,9 @@ class Recorder:
                 seg = self._segment
                 assert seg is not None
                 now = time.monotonic()
-                if seg.payload_bytes >= s.rotate_bytes or now - seg.opened >= s.rotate_seconds:
+                if (seg.payload_bytes >= s.rotate_bytes or now - seg.opened >= s.rotate_seconds
+                        or self._rotate_requested):
+                    self._rotate_requested = False
                     self._rotate()
                     last_flush = now
                 elif now - last_flush >= s.flush_seconds:
@@ -316,6 +320,10 @@ class Recorder:
                 return
             if not queue:
                 time.sleep(0.005)  # idle poll; latency does not matter here, the Zenoh thread never waits
+
+    def request_rotation(self) -> None:
+        """Finish the current segment and start the next one soon (SIGHUP, for logrotate)."""
+        self._rotate_requested = True
 
     def stop(self) -> list[Path]:
         """Drain the queue, finish the open segment (rename .part -> .mcap); returns all finished files."""
@@ -359,6 +367,8 @@ def record(lab: Any, settings: RecorderSettings, *, instance: str = "main",
               "flush_seconds": settings.flush_seconds, "compression": settings.compression}
     with Service("recorder", instance, lab, config=config) as svc:
         svc.add_counters(recorder.counters)
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGHUP, lambda *_: recorder.request_rotation())
         part = recorder.start()
         try:
             svc.bus.subscribe_raw(key_expr, recorder.on_sample)
