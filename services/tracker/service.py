@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import deque
+
+import numpy as np
 
 from common.keys import pose_key, truth_key
 from common.lab import LabConfig, LabConfigError
@@ -23,6 +26,46 @@ def wall_clock_of(source_kind: str):
     if source_kind in ("v4l2", "synthetic"):
         return lambda t: time.time() - (time.monotonic() - t)
     return lambda t: time.time()
+
+
+class StageTimes:
+    """Recent durations (s) of the tracker's stages, for the status queryable (µs percentiles)."""
+
+    def __init__(self, keep: int = 2000) -> None:
+        self.samples: dict[str, deque] = {}
+        self.keep = keep
+
+    def add(self, stage: str, seconds: float) -> None:
+        self.samples.setdefault(stage, deque(maxlen=self.keep)).append(seconds)
+
+    def timed(self, stage: str, fn):
+        def wrapper(*a, **kw):
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **kw)
+            finally:
+                self.add(stage, time.perf_counter() - t0)
+        return wrapper
+
+    def counters(self) -> dict[str, int]:
+        out = {}
+        for stage, d in self.samples.items():
+            if d:
+                v = np.asarray(d)
+                out[f"{stage}_us_p50"] = int(np.percentile(v, 50) * 1e6)
+                out[f"{stage}_us_p99"] = int(np.percentile(v, 99) * 1e6)
+        return out
+
+
+class _TimedDetector:
+    """The tracker's ArucoDetector with detectMarkers timed (bare detection vs the pipeline)."""
+
+    def __init__(self, detector, times: StageTimes) -> None:
+        self._detector = detector
+        self.detectMarkers = times.timed("detect", detector.detectMarkers)
+
+    def __getattr__(self, name):
+        return getattr(self._detector, name)
 
 
 def run(args) -> int:
@@ -41,6 +84,9 @@ def run(args) -> int:
     with Service("tracker", "main", lab, config={"source": spec, "dictionary": lab.tracker.dictionary,
                                                  "width": lab.tracker.width, "height": lab.tracker.height}) as svc:
         pubs = {r.id: svc.bus.publisher(pose_key(lab.name, r.id), RobotPose) for r in lab.robots}
+        times = StageTimes()
+        tracker.detector = _TimedDetector(tracker.detector, times)
+        svc.add_counters(times.counters)
         truth: dict[str, tuple[float, float, float]] = {}
         truth_lock = threading.Lock()
 
@@ -53,6 +99,7 @@ def run(args) -> int:
             from services.tracker.synthetic import SyntheticCamera
 
             camera = SyntheticCamera(lab)
+            camera.render = times.timed("render", camera.render)  # the "camera's" own time, not ours
             sub = svc.bus.subscribe(truth_key(lab.name), TruePoses, on_truth)
             svc.add_counters(lambda: {f"truth_{k}": v for k, v in sub.counters().items()})
 
@@ -82,7 +129,10 @@ def run(args) -> int:
                     continue
                 capture = to_wall(frame.capture_time)
                 stamp = int(capture * 1e9)
-                for p in tracker.process(frame.image, capture, frame.seq):
+                t0 = time.perf_counter()
+                poses = tracker.process(frame.image, capture, frame.seq)
+                times.add("process", time.perf_counter() - t0)
+                for p in poses:
                     pubs[p.robot_id].put(RobotPose(stamp=stamp, seq=frame.seq, robot=p.robot_id, x=p.x, y=p.y,
                                                    theta=p.theta, uncertainty=p.uncertainty, marker=p.marker,
                                                    quality=min(1.0, max(0.0, p.quality)), predicted=p.predicted))
