@@ -51,3 +51,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--queue-max", type=int, default=200_000, help="messages buffered before drops (default 200000)")
     p.add_argument("--seconds", type=float, help="stop after this many seconds (default: until SIGTERM)")
     p.set_defaults(func=_recorder)
+
+    # replay, analyze, compare, recover (issue 6): parsers live in their own light module
+    from services.recorder.tool_commands import register_tools
+
+    register_tools(subparsers)
