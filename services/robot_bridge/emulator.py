@@ -327,8 +327,7 @@ class EmulatedRobot:
                 if data:
                     self._receive(data, now)
             with self._lock:
-                self._advance(now)
-                self._check_watchdog(now)
+                self._advance(now)      # also runs the watchdog
             if self._open:
                 if now >= next_sip:
                     self._send_sip()
@@ -484,26 +483,29 @@ class EmulatedRobot:
             driftfactor=0, aux2baud=0, aux3baud=0, ticksmm=33, shutdownvolts=100,
             firmware="covfleet-emulator 1")
 
-    def _check_watchdog(self, now: float) -> None:
-        if self._open and not self.watchdog_tripped \
-                and now - self._last_command > self.flash.watchdog_ms / 1000.0:
-            self.watchdog_tripped = True
-            self._log(f"{self.label}: watchdog: no command for {self.flash.watchdog_ms} ms, stopping")
-
     # ------------------------------------------------------------ physics
 
     def _advance(self, now: float) -> None:
-        """Integrate the true pose from the last physics time to `now` in small sub-steps."""
-        dt_total = now - self._last_physics
+        """Integrate the true pose from the last physics time to `now` in small sub-steps.
+
+        The watchdog is applied per sub-step, so a thread that was starved on a busy machine
+        still stops the drives `watchdog` s after the last command, as the firmware would."""
+        t = self._last_physics
+        dt_total = now - t
         if dt_total <= 0:
             return
         self._last_physics = now
-        driving = self._open and self._motors and not self.watchdog_tripped
-        v_target = self._v_set if driving else 0.0
-        w_target = self._w_set if driving else 0.0
+        watchdog_s = self.flash.watchdog_ms / 1000.0
         steps = max(1, math.ceil(dt_total / PHYSICS_STEP))
         dt = dt_total / steps
         for _ in range(steps):
+            t += dt
+            if self._open and not self.watchdog_tripped and t - self._last_command > watchdog_s:
+                self.watchdog_tripped = True
+                self._log(f"{self.label}: watchdog: no command for {self.flash.watchdog_ms} ms, stopping")
+            driving = self._open and self._motors and not self.watchdog_tripped
+            v_target = self._v_set if driving else 0.0
+            w_target = self._w_set if driving else 0.0
             self._v = _approach(self._v, v_target, self._trans_acc, self._trans_decel, dt)
             self._w = _approach(self._w, w_target, self._rot_acc, self._rot_decel, dt)
             x, y, th = self._pose

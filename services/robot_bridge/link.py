@@ -306,6 +306,10 @@ class AmigoLink:
             raise LinkError(f"{self.port}: cannot open the port ({exc})") from exc
         self._ser = ser
         self._baud = self.start_baud
+        try:
+            ser.reset_input_buffer()   # bytes queued before we opened belong to an older session
+        except Exception:
+            pass
         with self._state_lock:
             self._fold_parser()
             self._parser = arcos.PacketParser()

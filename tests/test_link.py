@@ -1,0 +1,349 @@
+"""AmigoLink (the serial driver) against emulated AmigoBots on real ptys, and the `covfleet robot`
+commands against `covfleet robot emulate` in a subprocess."""
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import tty
+from pathlib import Path
+
+import pytest
+
+from services.robot_bridge import arcos
+from services.robot_bridge.arcos import Cmd
+from services.robot_bridge.emulator import EmulatedRobot
+from services.robot_bridge.link import AmigoLink, LinkError
+
+pytestmark = pytest.mark.timeout(90)
+
+COVFLEET = str(Path(sys.executable).with_name("covfleet"))
+MOTION_CMDS = (Cmd.VEL, Cmd.RVEL, Cmd.VEL2)
+
+
+def wait_until(pred, timeout: float, step: float = 0.02) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(step)
+    return pred()
+
+
+def travelled(robot: EmulatedRobot, start) -> float:
+    x, y, _ = robot.true_pose()
+    return math.hypot(x - start[0], y - start[1])
+
+
+@pytest.fixture
+def robot():
+    r = EmulatedRobot("robot0", (0.2, -0.1, 0.3)).start()
+    yield r
+    r.stop()
+
+
+class Events:
+    def __init__(self):
+        self.link: list[tuple[float, bool, str]] = []
+        self.states = 0
+        self.lock = threading.Lock()
+
+    def on_link(self, up, reason):
+        with self.lock:
+            self.link.append((time.monotonic(), up, reason))
+
+    def on_state(self, status):
+        with self.lock:
+            self.states += 1
+
+
+@pytest.fixture
+def events():
+    return Events()
+
+
+@pytest.fixture
+def link(robot, events):
+    lk = AmigoLink(robot.pty_path, on_link=events.on_link, on_state=events.on_state)
+    yield lk
+    lk.close()
+
+
+def test_connect_reads_identity_config_and_state(robot, link, events):
+    ident = link.connect()
+    assert (ident.name, ident.robot_class, ident.subclass) == ("covfleet-robot0", "Pioneer", "amigo-sh")
+    assert ident.port == robot.pty_path and ident.baud == 9600 and ident.config.watchdog_ms == 2000
+    assert link.link_up and robot.is_open and robot.motors_enabled
+    assert link.state is not None and link.state.battery == pytest.approx(12.6)
+    assert link.limits == (pytest.approx(1.0), pytest.approx(math.radians(100)))
+    assert events.link[-1][1] is True
+    assert wait_until(lambda: events.states >= 5, 1.5)          # on_state at the SIP rate
+    # zero velocity was commanded before anything could move
+    motion = [(c, a) for _, c, a in robot.commands if c in MOTION_CMDS]
+    assert motion and all(a == 0 for _, a in motion)
+
+
+def test_drive_2_s_at_0_2_m_s_moves_about_0_4_m(robot, link):
+    link.connect()
+    start = robot.true_pose()
+    odo_start = link.state
+    sent = link.set_velocity(0.2, 0.0)
+    assert (sent.v, sent.omega, sent.left, sent.right, sent.sent) == (0.2, 0.0, 0.2, 0.2, True)
+    assert sent.packets == arcos.command(Cmd.VEL, 200) + arcos.command(Cmd.RVEL, 0)
+    time.sleep(2.0)
+    link.stop()
+    assert wait_until(lambda: robot.velocity() == (0.0, 0.0), 2.0)
+    d = travelled(robot, start)
+    assert 0.34 < d < 0.46
+    assert robot.true_pose()[2] == pytest.approx(0.3)             # straight, heading unchanged
+    time.sleep(0.25)
+    odo = link.state
+    assert math.hypot(odo.x - odo_start.x, odo.y - odo_start.y) == pytest.approx(d, abs=0.005)
+
+
+def test_keepalive_keeps_the_robot_driving_past_the_watchdog(robot, link):
+    link.connect()
+    link.set_velocity(0.1, 0.0)
+    time.sleep(3.0)                                               # > 2 s watchdog
+    assert not robot.watchdog_tripped and robot.velocity()[0] == pytest.approx(0.1)
+    gaps = [b[0] - a[0] for a, b in zip(robot.commands, list(robot.commands)[1:])]
+    assert max(gaps) < 0.75                                       # a command at least every 0.5 s (+slack)
+
+
+def test_set_velocity_clamps_and_quantises(robot, link):
+    link.connect()
+    sent = link.set_velocity(3.0, -5.0)
+    assert sent.clamped and sent.v == 1.0 and sent.omega == pytest.approx(-math.radians(100))
+    sent = link.set_velocity(0.1234, 0.01)
+    assert sent.v == pytest.approx(0.123) and sent.omega == pytest.approx(math.radians(1))
+    with pytest.raises(ValueError, match="omega: nan"):
+        link.set_velocity(0.0, float("nan"))
+    link.stop()
+
+
+def test_vel2_mode_drives_the_wheels(robot, events):
+    with AmigoLink(robot.pty_path, motion="vel2") as link:
+        sent = link.set_velocity(0.2, 0.5)
+        assert sent.packets[3] == Cmd.VEL2
+        assert (sent.left, sent.right) == (pytest.approx(0.16), pytest.approx(0.24))   # 20 mm/s units
+        assert sent.omega == pytest.approx(0.08 / link.params.track_m)
+        assert wait_until(lambda: robot.velocity()[1] > 0.4, 2.0)
+        link.stop()
+        assert wait_until(lambda: robot.velocity() == (0.0, 0.0), 2.0)
+
+
+def test_amigo_subclass_conversion_factors(events):
+    with EmulatedRobot("old", (0, 0, 0), subclass="amigo") as robot, AmigoLink(robot.pty_path) as link:
+        assert link.identity.subclass == "amigo" and link.params.dist_conv == pytest.approx(0.5083)
+        s0 = link.state
+        link.set_velocity(0.25, 0.0)
+        time.sleep(1.0)
+        link.stop()
+        assert wait_until(lambda: robot.velocity() == (0.0, 0.0), 2.0)
+        time.sleep(0.25)
+        assert link.state.x - s0.x == pytest.approx(robot.true_pose()[0], abs=0.003)
+
+
+def test_handshake_recovers_a_robot_still_open_from_an_earlier_session(robot, events):
+    # an earlier client opened the robot, drove, and died without CLOSE
+    fd = os.open(robot.pty_path, os.O_RDWR | os.O_NOCTTY)
+    tty.setraw(fd)
+    parser = arcos.PacketParser()
+    for cmd, reply in ((Cmd.SYNC0, 0), (Cmd.SYNC1, 1), (Cmd.SYNC2, 2)):
+        os.write(fd, arcos.command(cmd))
+        end = time.monotonic() + 1
+        got = []
+        while not got and time.monotonic() < end:
+            got = [p for p in parser.feed(os.read(fd, 4096)) if p[0] == reply]
+    os.write(fd, arcos.command(Cmd.OPEN, 1) + arcos.command(Cmd.ENABLE, 1) + arcos.command(Cmd.VEL, 300))
+    assert wait_until(lambda: robot.velocity()[0] > 0.2, 2.0)
+    os.close(fd)
+    assert wait_until(lambda: robot.watchdog_tripped, 3.0)          # it stopped by itself...
+    assert wait_until(lambda: robot.velocity()[0] == 0.0, 2.0)
+    before = robot.true_pose()
+    t0 = time.monotonic()
+    link = AmigoLink(robot.pty_path, log=print)
+    try:
+        ident = link.connect()                                       # ...and still sends SIPs
+        assert ident.name == "covfleet-robot0" and link.link_up
+        cmds = [c for _, c, _ in robot.commands_since(t0)]
+        assert Cmd.CLOSE in cmds
+        # the old 0.3 m/s setpoint never came back: zero velocity went out before any SYNC0
+        time.sleep(0.5)
+        assert travelled(robot, before) < 0.005
+    finally:
+        link.close()
+
+
+def test_e_stop_stops_at_once_and_keeps_it_stopped(robot, link):
+    link.connect()
+    link.set_velocity(0.4, 0.3)
+    assert wait_until(lambda: robot.velocity()[0] > 0.39, 2.0)
+    link.estop()
+    assert wait_until(lambda: robot.velocity() == (0.0, 0.0), 0.3)
+    time.sleep(1.2)                                                  # keep-alives go out meanwhile
+    assert robot.velocity() == (0.0, 0.0)
+    assert any(c == Cmd.E_STOP for _, c, _ in robot.commands)
+    link.set_velocity(0.1, 0.0)                                      # a new command drives again
+    assert wait_until(lambda: robot.velocity()[0] > 0.05, 1.5)
+
+
+def test_reconnect_after_the_port_disappears_sends_zero_first(robot, link, events):
+    link.connect()
+    link.set_velocity(0.2, 0.0)
+    assert wait_until(lambda: robot.velocity()[0] > 0.19, 2.0)
+    t_gone = time.monotonic()
+    robot.disappear()
+    assert wait_until(lambda: not link.link_up, 2.0)
+    assert time.monotonic() - t_gone < 1.5
+    assert events.link[-1][1] is False and "port error" in events.link[-1][2]
+    assert link.set_velocity(0.3, 0.0).sent is False                 # not sent, not remembered
+    assert wait_until(lambda: robot.velocity()[0] == 0.0, 4.0)       # robot's own watchdog
+    before = robot.true_pose()
+    t_back = time.monotonic()
+    robot.reappear()
+    assert wait_until(lambda: link.link_up, 8.0)
+    assert events.link[-1][1] is True and link.counters.reconnects == 1
+    motion = [a for _, c, a in robot.commands_since(t_back) if c in MOTION_CMDS]
+    assert motion and all(a == 0 for a in motion)                    # zero velocity first, nothing else
+    time.sleep(0.6)
+    assert travelled(robot, before) < 0.005                          # did not resume 0.2 m/s
+    link.set_velocity(0.1, 0.0)
+    assert wait_until(lambda: robot.velocity()[0] > 0.05, 1.5)
+
+
+def test_robot_that_stops_answering_is_reported_and_reconnected(robot, link, events):
+    link.connect()
+    robot.silent_for(2.0)
+    assert wait_until(lambda: not link.link_up, 2.0)
+    assert "no SIP for 1 s" in link.down_reason
+    assert wait_until(lambda: link.link_up, 8.0)
+    assert link.counters.link_losses == 1 and link.counters.reconnects == 1
+
+
+def test_one_percent_corrupted_bytes_do_not_stop_the_driver(robot, link, events):
+    link.connect()
+    robot.corrupt_fraction = 0.01
+    start = robot.true_pose()
+    link.set_velocity(0.2, 0.0)
+    time.sleep(3.0)
+    link.stop()
+    robot.corrupt_fraction = 0.0
+    c = link.counters
+    assert link.link_up and c.link_losses == 0
+    assert c.bad_checksums > 0 and c.sips >= 15          # ~30 % of 37-byte SIPs carry a bad byte
+    assert wait_until(lambda: robot.velocity() == (0.0, 0.0), 2.5)
+    assert 0.5 < travelled(robot, start) < 0.7                       # 0.2 m/s for ~3 s
+
+
+def test_switch_baud_when_the_robot_offers_autobaud(robot):
+    with AmigoLink(robot.pty_path, switch_baud=True) as link:
+        assert link.identity.baud == 38400 and link.baud == 38400
+        assert any(c == Cmd.HOSTBAUD and a == 2 for _, c, a in robot.commands)
+        assert wait_until(lambda: link.state is not None and link.state.sequence > 3, 1.0)
+
+
+def test_close_disconnects_cleanly(robot, link):
+    link.connect()
+    link.set_velocity(0.2, 0.0)
+    link.close()
+    assert wait_until(lambda: not robot.is_open, 1.0)
+    last = [(c, a) for _, c, a in list(robot.commands)[-4:]]
+    assert last == [(Cmd.VEL, 0), (Cmd.RVEL, 0), (Cmd.ENABLE, 0), (Cmd.CLOSE, 1)]
+    assert not robot.motors_enabled and not link.link_up
+    link.close()                                                     # idempotent
+
+
+def test_connect_to_a_port_nobody_answers_names_port_and_attempts():
+    master, slave = os.openpty()                                     # nobody on the robot side
+    path = os.ttyname(slave)
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(LinkError) as err:
+            AmigoLink(path, connect_timeout=1.5).connect()
+        assert time.monotonic() - t0 < 3.0
+        msg = str(err.value)
+        assert path in msg and "no robot answered within 1.5 s" in msg and "SYNC0 sent" in msg
+        assert "CLOSE at 9600/38400" in msg
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+def test_connect_to_a_missing_port_names_it():
+    with pytest.raises(LinkError, match="/dev/ttyNOPE0: cannot open the port"):
+        AmigoLink("/dev/ttyNOPE0").connect()
+
+
+def test_bad_link_settings_name_the_field():
+    with pytest.raises(ValueError, match="motion: 'tank'"):
+        AmigoLink("/dev/null", motion="tank")
+    with pytest.raises(ValueError, match="baud: 1234"):
+        AmigoLink("/dev/null", baud=1234)
+    with pytest.raises(ValueError, match="keepalive: -1"):
+        AmigoLink("/dev/null", keepalive=-1)
+
+
+# ------------------------------------------------------------------ the commands, end to end
+
+def test_robot_info_on_a_silent_port_fails_within_about_5_s():
+    master, slave = os.openpty()
+    path = os.ttyname(slave)
+    try:
+        t0 = time.monotonic()
+        res = subprocess.run([COVFLEET, "robot", "info", "--port", path], capture_output=True, text=True,
+                             timeout=30)
+        elapsed = time.monotonic() - t0
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert res.returncode == 1 and elapsed < 8.0
+    assert path in res.stderr and "tried:" in res.stderr and "SYNC0 sent" in res.stderr
+
+
+@pytest.fixture
+def emulate_process(tmp_path):
+    proc = subprocess.Popen([COVFLEET, "robot", "emulate", "--robots", "2", "--dir", str(tmp_path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    paths = {}
+    while (line := proc.stdout.readline().strip()) != "ready":
+        assert line, proc.stderr.read()
+        label, path, _ = line.split()
+        paths[label] = path
+    yield paths
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=10) == 0
+
+
+def test_robot_info_and_drive_against_robot_emulate(emulate_process):
+    port = emulate_process["robot1"]
+    res = subprocess.run([COVFLEET, "robot", "info", "--port", port], capture_output=True, text=True, timeout=30)
+    assert res.returncode == 0, res.stderr
+    assert "name:      covfleet-robot1" in res.stdout and "class:     Pioneer" in res.stdout
+    assert "subclass:  amigo-sh" in res.stdout and "battery:   12.6 V" in res.stdout and "pose:" in res.stdout
+    res = subprocess.run([COVFLEET, "robot", "drive", "--port", port, "--v", "0.2", "--w", "0", "--seconds", "1"],
+                         capture_output=True, text=True, timeout=30)
+    assert res.returncode == 0, res.stderr
+    moved = float(res.stdout.split("moved ")[1].split(" m")[0])
+    assert 0.17 < moved < 0.25, res.stdout                          # 0.2 m/s for 1 s plus the ramps
+    # the robot was left closed (clean disconnect): a second info connects without recovery
+    res = subprocess.run([COVFLEET, "robot", "info", "--port", port, "-v"], capture_output=True, text=True,
+                         timeout=30)
+    assert res.returncode == 0 and "still open" not in res.stderr
+
+
+def test_robot_drive_stops_and_closes_on_sigterm(emulate_process):
+    port = emulate_process["robot0"]
+    proc = subprocess.Popen([COVFLEET, "robot", "drive", "--port", port, "--v", "0.2", "--seconds", "30"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert "driving" in proc.stdout.readline()
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=10) == 130
+    res = subprocess.run([COVFLEET, "robot", "info", "--port", port, "-v"], capture_output=True, text=True,
+                         timeout=30)
+    assert res.returncode == 0 and "still open" not in res.stderr    # it had sent CLOSE
