@@ -35,7 +35,7 @@ from shapely.geometry import Polygon
 from shapely.geometry.base import BaseGeometry
 
 from common.density import UNIFORM, Density
-from common.patterns import SensingPattern, disk
+from common.patterns import Ellipse, SensingPattern, disk
 
 if TYPE_CHECKING:  # pragma: no cover
     from common.laws import CoverageState
@@ -62,7 +62,7 @@ class PlacedPatterns:
     positions: np.ndarray      # (n, 2) q_i, floor frame (m)
     headings: np.ndarray       # (n,) θ_i (rad)
     polygons: np.ndarray       # (n,) object array of shapely Polygons S_i, floor frame
-    radii: np.ndarray          # (n,) R_i (m)
+    radii: np.ndarray          # (n,) R_i (m), at least the polygon's farthest vertex
     pairs: np.ndarray          # (p, 2) i < j with S_i ∩ S_j ≠ ∅
     neighbours: list[list[int]]
 
@@ -73,7 +73,8 @@ def place_patterns(agents: Sequence[Any]) -> PlacedPatterns:
     patterns = [agent_pattern(a) for a in agents]
     positions = np.array([[float(a.position[0]), float(a.position[1])] for a in agents], dtype=float).reshape(n, 2)
     headings = np.array([float(getattr(a, "heading", 0.0)) for a in agents], dtype=float)
-    radii = np.array([p.max_radius for p in patterns], dtype=float)
+    # Pruning radius: R_i, or the polygon's farthest vertex when polygonisation pushes it out.
+    radii = np.array([_polygon_radius(p) for p in patterns], dtype=float)
     polygons = _placed_polygons(patterns, positions, headings)
     pairs = _intersecting_pairs(polygons, positions, radii)
     neighbours: list[list[int]] = [[] for _ in range(n)]
@@ -83,6 +84,10 @@ def place_patterns(agents: Sequence[Any]) -> PlacedPatterns:
     for lst in neighbours:
         lst.sort()
     return PlacedPatterns(patterns, positions, headings, polygons, radii, pairs, neighbours)
+
+
+def _polygon_radius(pattern: SensingPattern) -> float:
+    return max(pattern.max_radius, float(np.linalg.norm(pattern.body_vertices, axis=1).max()))
 
 
 def anisotropic_cells(region: "Region", agents: Sequence[Any]) -> tuple[list[BaseGeometry], BaseGeometry]:
@@ -107,15 +112,24 @@ def anisotropic_laws(
     """Raw laws (26), (27) with the agents' gains: u (n, 2) m/s and ω (n,) rad/s."""
     if placed is None:
         placed = place_patterns(agents)
-    n = len(agents)
-    u = np.zeros((n, 2))
-    omega = np.zeros(n)
+    grad_q, grad_theta = _batch_gradients(region, placed, density)
+    gain = np.array([float(getattr(a, "gain", 1.0)) for a in agents])
+    rotation_gain = np.array([float(getattr(a, "rotation_gain", 1.0)) for a in agents])
+    return gain[:, None] * grad_q, rotation_gain * grad_theta
+
+
+def anisotropic_gradients_reference(
+    region: "Region", agents: Sequence[Any], density: Density = UNIFORM
+) -> tuple[np.ndarray, np.ndarray]:
+    """∂H/∂q_i (n,2) and ∂H/∂θ_i (n,) one agent at a time (no gains): the plain version the
+    vectorised laws are checked against."""
+    placed = place_patterns(agents)
     normals, offsets = _region_halfplanes(region)
+    n = len(agents)
+    gq, gt = np.zeros((n, 2)), np.zeros(n)
     for i in range(n):
-        grad_q, grad_theta = _boundary_gradient(i, placed, normals, offsets, density)
-        u[i] = float(getattr(agents[i], "gain", 1.0)) * grad_q
-        omega[i] = float(getattr(agents[i], "rotation_gain", 1.0)) * grad_theta
-    return u, omega
+        gq[i], gt[i] = _boundary_gradient(i, placed, normals, offsets, density)
+    return gq, gt
 
 
 def anisotropic_state(region: "Region", agents: Sequence[Any], density: Density = UNIFORM) -> "CoverageState":
@@ -202,7 +216,12 @@ def _cells(omega_poly: Polygon, placed: PlacedPatterns) -> np.ndarray:
     n = len(placed.patterns)
     if n == 0:
         return np.empty(0, dtype=object)
-    cells = _safe_binary(shapely.intersection, placed.polygons, omega_poly)
+    cells = placed.polygons.copy()
+    # Only patterns that reach ∂Ω need clipping: S_i ⊂ Ω when q_i is R_i deep inside (Ω convex).
+    depth = -(placed.positions @ _omega_normals(omega_poly).T - _omega_offsets(omega_poly)).max(axis=1)
+    reach = np.nonzero(depth <= placed.radii * (1 + 1e-9))[0]
+    if len(reach):
+        cells[reach] = _safe_binary(shapely.intersection, placed.polygons[reach], omega_poly)
     deg = np.array([len(nb) for nb in placed.neighbours])
     max_deg = int(deg.max()) if n else 0
     nbr = np.full((n, max(max_deg, 1)), -1)
@@ -222,7 +241,41 @@ def _common_region(omega_poly: Polygon, placed: PlacedPatterns) -> BaseGeometry:
         return Polygon()
     a, b = placed.pairs[:, 0], placed.pairs[:, 1]
     lenses = _safe_binary(shapely.intersection, placed.polygons[a], placed.polygons[b])
-    return _safe_binary(shapely.intersection, shapely.union_all(lenses), omega_poly)
+    try:
+        # Lenses of far-apart clusters never overlap: union each connected subset on its own.
+        union = shapely.disjoint_subset_union_all(lenses)
+    except (shapely.errors.GEOSException, AttributeError):
+        union = shapely.union_all(lenses, grid_size=1e-9)
+    return _safe_binary(shapely.intersection, union, omega_poly)
+
+
+def _omega_halfplanes(omega_poly: Polygon) -> tuple[np.ndarray, np.ndarray]:
+    hit = _OMEGA_CACHE.get(id(omega_poly))
+    if hit is not None and hit[0] is omega_poly:
+        return hit[1]
+    v = np.asarray(omega_poly.exterior.coords)[:-1]
+    signed = 0.5 * float(np.sum(v[:, 0] * np.roll(v[:, 1], -1) - np.roll(v[:, 0], -1) * v[:, 1]))
+    if signed < 0:
+        v = v[::-1]
+    e = np.roll(v, -1, axis=0) - v
+    n = np.stack([e[:, 1], -e[:, 0]], axis=1)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    out = (n, (n * v).sum(axis=1))
+    if len(_OMEGA_CACHE) > 64:
+        _OMEGA_CACHE.clear()
+    _OMEGA_CACHE[id(omega_poly)] = (omega_poly, out)
+    return out
+
+
+_OMEGA_CACHE: dict[int, tuple[Polygon, tuple[np.ndarray, np.ndarray]]] = {}
+
+
+def _omega_normals(omega_poly: Polygon) -> np.ndarray:
+    return _omega_halfplanes(omega_poly)[0]
+
+
+def _omega_offsets(omega_poly: Polygon) -> np.ndarray:
+    return _omega_halfplanes(omega_poly)[1]
 
 
 @lru_cache(maxsize=64)
@@ -330,3 +383,147 @@ def _boundary_gradient(
     # n·R(π/2)(p − q_i) is rotation invariant: in the body frame it is p_b × n_b.
     grad_theta = float(wphi @ (pts_b[:, 0] * nrm_b[:, 1] - pts_b[:, 1] * nrm_b[:, 0]))
     return grad_q, grad_theta
+
+
+def _batch_gradients(region: "Region", placed: PlacedPatterns, density: Density) -> tuple[np.ndarray, np.ndarray]:
+    """All agents' (∂H/∂q_i, ∂H/∂θ_i) at once; the same arithmetic as _boundary_gradient.
+
+    Agents are grouped by their number of boundary intervals m so each group's boundaries
+    stack into (g, m) arrays; every (agent, constraint) pair is a row of free-ness values.
+    Only the few intervals where some row changes sign need the crossing arithmetic."""
+    n = len(placed.patterns)
+    grad_q = np.zeros((n, 2))
+    grad_theta = np.zeros(n)
+    if n == 0:
+        return grad_q, grad_theta
+    normals, offsets = _region_halfplanes(region)
+    rots = _rotations(placed.headings)
+    ivs = [_intervals(p) for p in placed.patterns]
+    sizes = np.array([len(iv.t0) for iv in ivs])
+    if len(placed.pairs):
+        own = np.concatenate([placed.pairs[:, 0], placed.pairs[:, 1]])
+        oth = np.concatenate([placed.pairs[:, 1], placed.pairs[:, 0]])
+    else:
+        own = oth = np.zeros(0, dtype=int)
+    uniform_value = getattr(density, "value", None) if density.is_uniform else None
+    for m in np.unique(sizes):
+        members = np.nonzero(sizes == m)[0]
+        g = len(members)
+        slot = np.full(n, -1)
+        slot[members] = np.arange(g)
+        R = rots[members]
+        q = placed.positions[members]
+        ends = np.stack([ivs[i].ends for i in members]) @ np.swapaxes(R, 1, 2) + q[:, None, :]   # (g, m, 2)
+        f_region = -(ends @ normals.T - offsets).max(axis=2) - _BLOCK_EPS                      # (g, m)
+        sel = slot[own] >= 0
+        p_own, p_oth = slot[own[sel]], oth[sel]
+        order = np.argsort(p_own, kind="stable")
+        p_own, p_oth = p_own[order], p_oth[order]
+        f_nb = np.empty((len(p_own), m))
+        if len(p_own):
+            _fill_levels(f_nb, ends, p_own, p_oth, placed)
+            f_nb -= _BLOCK_EPS
+        # Rows sorted by owner: agent k's rows are its region row, then its neighbour rows.
+        counts = np.bincount(p_own, minlength=g) + 1
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        rows = np.empty((g + len(p_own), m))
+        region_row = starts
+        rows[region_row] = f_region
+        nb_row = np.ones(len(rows), dtype=bool)
+        nb_row[region_row] = False
+        rows[nb_row] = f_nb
+        row_owner = np.repeat(np.arange(g), counts)
+        blocked = rows <= 0.0
+        blocked_next = np.roll(blocked, -1, axis=1)
+        change = blocked != blocked_next
+        dead = np.logical_or.reduceat(blocked & blocked_next, starts, axis=0)   # a row blocks the whole interval
+        changing = np.logical_or.reduceat(change, starts, axis=0)
+        full = ~dead & ~changing
+        part = ~dead & changing
+        lo = np.zeros((g, m))
+        hi = np.where(full | part, 1.0, 0.0)
+        if part.any():
+            r, k = np.nonzero(change)
+            o = row_owner[r]
+            keep = part[o, k]
+            r, k, o = r[keep], k[keep], o[keep]
+            f0 = rows[r, k]
+            f1 = rows[r, (k + 1) % m]
+            s = np.clip(f0 / (f0 - f1), 0.0, 1.0)
+            start_free = f0 > 0.0
+            flat = o * m + k
+            np.maximum.at(lo.reshape(-1), flat[~start_free], s[~start_free])
+            np.minimum.at(hi.reshape(-1), flat[start_free], s[start_free])
+        frac = np.clip(hi - lo, 0.0, None)
+        use = frac > 0.0
+        if not use.any():
+            continue
+        pts_b = np.stack([ivs[i].mid_pts for i in members])
+        nrm_b = np.stack([ivs[i].mid_nrm for i in members])
+        w = np.where(full, np.stack([ivs[i].mid_w for i in members]), 0.0)
+        partial = use & ~full
+        if partial.any():
+            _fill_partial(pts_b, nrm_b, w, partial, lo, hi, frac, members, ivs, placed.patterns)
+        if uniform_value is not None:
+            wphi = w * uniform_value
+        else:
+            gi, ki = np.nonzero(use)
+            floor_pts = np.einsum("kij,kj->ki", R[gi], pts_b[gi, ki]) + q[gi]
+            wphi = np.zeros_like(w)
+            wphi[gi, ki] = w[gi, ki] * density(floor_pts)
+        body_grad = np.einsum("gm,gmk->gk", wphi, nrm_b)
+        grad_q[members] = np.einsum("gij,gj->gi", R, body_grad)
+        cross = pts_b[..., 0] * nrm_b[..., 1] - pts_b[..., 1] * nrm_b[..., 0]
+        grad_theta[members] = np.einsum("gm,gm->g", wphi, cross)
+    return grad_q, grad_theta
+
+
+def _fill_levels(out: np.ndarray, ends: np.ndarray, own: np.ndarray, oth: np.ndarray, placed: PlacedPatterns) -> None:
+    """out[r] = level of agent oth[r]'s pattern at agent own[r]'s boundary points ends[own[r]].
+
+    Ellipses and disks in one vectorised pass: with M_j = R_j diag(1/a, 1/b) and c_j the scaled
+    centre, level = ‖p M_j − c_j‖² − 1, exactly Ellipse.level of R_j^T (p − q_j)."""
+    patterns = placed.patterns
+    is_ell = np.array([isinstance(patterns[j], Ellipse) for j in oth], dtype=bool)
+    ell = np.nonzero(is_ell)[0]
+    if len(ell):
+        js = oth[ell]
+        inv_a = np.array([1.0 / patterns[j].a for j in js])
+        inv_b = np.array([1.0 / patterns[j].b for j in js])
+        off = np.array([patterns[j].offset for j in js])
+        rj = _rotations(placed.headings[js])                                   # (D, 2, 2)
+        M = rj * np.stack([inv_a, inv_b], axis=1)[:, None, :]                  # R_j diag(1/a, 1/b)
+        c = (np.einsum("dk,dkl->dl", placed.positions[js], rj) + off) * np.stack([inv_a, inv_b], axis=1)
+        z = ends[own[ell]] @ M - c[:, None, :]
+        out[ell] = np.einsum("dmk,dmk->dm", z, z) - 1.0
+    for r in np.nonzero(~is_ell)[0]:
+        j = oth[r]
+        body = (ends[own[r]] - placed.positions[j]) @ _rotations(placed.headings[j : j + 1])[0]
+        out[r] = patterns[j].level(body)
+
+
+def _fill_partial(pts_b, nrm_b, w, partial, lo, hi, frac, members, ivs, patterns) -> None:
+    """Midpoint of each partly free interval's free part: exact point, normal and weight there."""
+    gi, ki = np.nonzero(partial)
+    t0 = np.array([ivs[members[g]].t0 for g in range(len(members))])      # (g, m)
+    dt = np.array([ivs[members[g]].dt for g in range(len(members))])
+    t = t0[gi, ki] + dt[gi, ki] * (lo[gi, ki] + hi[gi, ki]) / 2
+    is_ell = np.array([isinstance(patterns[members[g]], Ellipse) for g in range(len(members))], dtype=bool)
+    e = is_ell[gi]
+    if e.any():
+        pats = [patterns[members[g]] for g in gi[e]]
+        a = np.array([p.a for p in pats])
+        b = np.array([p.b for p in pats])
+        off = np.array([p.offset for p in pats]).reshape(-1, 2)
+        ang = 2 * math.pi * t[e]
+        cs, sn = np.cos(ang), np.sin(ang)
+        gnorm = np.hypot(b * cs, a * sn)
+        pts_b[gi[e], ki[e]] = np.stack([off[:, 0] + a * cs, off[:, 1] + b * sn], axis=1)
+        nrm_b[gi[e], ki[e]] = np.stack([b * cs, a * sn], axis=1) / gnorm[:, None]
+        w[gi[e], ki[e]] = 2 * math.pi * gnorm * dt[gi[e], ki[e]] * frac[gi[e], ki[e]]
+    for g in np.unique(gi[~e]):
+        sel = (gi == g) & ~e
+        p, nrm, spd = patterns[members[g]].boundary_param(t[sel])
+        pts_b[g, ki[sel]] = p
+        nrm_b[g, ki[sel]] = nrm
+        w[g, ki[sel]] = spd * dt[g, ki[sel]] * frac[g, ki[sel]]

@@ -23,7 +23,7 @@ import numpy as np
 import shapely
 from shapely.geometry import Polygon
 
-DEFAULT_RESOLUTION = 96   # polygon vertices of a placed disk/ellipse
+DEFAULT_RESOLUTION = 64   # polygon vertices of a placed disk/ellipse (sagitta 0.12 % of the radius)
 DEFAULT_SAMPLES = 256     # boundary intervals for the laws' boundary integrals
 
 
