@@ -55,7 +55,7 @@ class RobotSection(_Section):
     marker: int = Field(ge=0)
     offset: Point = (0.0, 0.0)          # marker centre → robot point, robot body frame (m)
     yaw: float = 0.0                     # marker +x → robot heading (rad)
-    port: str = "/dev/ttyUSB0"           # serial port of the AmigoBot's USB adapter
+    port: str = Field(default="/dev/ttyUSB0", min_length=1)  # serial port of the AmigoBot's USB adapter
     baud: int = 9600
     sensing_radius: float = Field(default=EXPERIMENT_SENSING_RADIUS, gt=0)
     uncertainty: float = Field(default=EXPERIMENT_UNCERTAINTY, ge=0)

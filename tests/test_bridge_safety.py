@@ -107,3 +107,10 @@ def test_pose_is_predicted_to_now_with_the_measured_speed(ctl):
     still = ctl.decide(T0 + S // 10)
     moving = ctl.decide(T0 + S // 10, velocity=(0.5, 0.0))
     assert moving.v < still.v
+
+
+def test_a_pose_outside_the_region_is_dropped_and_never_moves_the_robot(ctl):
+    ctl.on_target(target(T0, x=0.1))
+    assert not ctl.on_pose(pose(T0, x=3.0, y=0.0))
+    assert ctl.rejected["pose_outside_region"] == 1
+    assert ctl.decide(T0 + 1).reason == "no_pose"

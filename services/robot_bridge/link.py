@@ -127,7 +127,7 @@ class AmigoLink:
 
         self._ser = None                 # serial.Serial while a port is open
         self._baud = baud
-        self._write_lock = threading.Lock()
+        self._write_lock = threading.RLock()   # also guards _setpoint_packets
         self._state_lock = threading.Lock()
         self._parser = arcos.PacketParser()
         self._params: RobotParams = arcos.AMIGO_SH
@@ -181,9 +181,7 @@ class AmigoLink:
         cmd = self._encode(float(v), float(omega))
         if not self._up:
             return replace(cmd, sent=False)
-        self._setpoint_packets = cmd.packets
-        ok = self._write(cmd.packets)
-        return replace(cmd, sent=ok)
+        return replace(cmd, sent=self._send_setpoint(cmd.packets))
 
     def stop(self) -> None:
         """Zero velocity with the robot's normal deceleration (as ARIA's stop(): VEL 0, RVEL 0)."""
@@ -192,10 +190,10 @@ class AmigoLink:
     def estop(self) -> None:
         """Emergency stop: E_STOP (very high deceleration); the setpoint becomes zero, so the
         robot stays stopped until the caller commands a new velocity."""
-        zero = self._encode(0.0, 0.0)
-        self._setpoint_packets = zero.packets
-        if self._up:
-            self._write(arcos.command(Cmd.E_STOP))
+        with self._write_lock:
+            self._setpoint_packets = self._encode_zero()
+            if self._up:
+                self._write(arcos.command(Cmd.E_STOP))
 
     def close(self) -> None:
         """Clean disconnect: zero velocity, ENABLE 0, CLOSE, close the port. Idempotent."""
@@ -328,6 +326,13 @@ class AmigoLink:
                                  bad_checksums=self._counters.bad_checksums + self._parser.bad_checksums,
                                  garbage_bytes=self._counters.garbage_bytes + self._parser.garbage_bytes)
 
+    def _send_setpoint(self, packets: bytes) -> bool:
+        """Make `packets` the active setpoint and send it, atomically with respect to the
+        keep-alive (which must never re-send an older setpoint after a newer one)."""
+        with self._write_lock:
+            self._setpoint_packets = packets
+            return self._write(packets)
+
     def _write(self, data: bytes) -> bool:
         ser = self._ser
         if ser is None:
@@ -425,8 +430,7 @@ class AmigoLink:
             if self.switch_baud:
                 self._maybe_switch_baud(tried)
             self._write(arcos.command(Cmd.ENABLE, 1))
-            self._setpoint_packets = self._encode_zero()
-            self._write(self._setpoint_packets)
+            self._send_setpoint(self._encode_zero())
             if self._wait_for(lambda p: p[0] in arcos.SIP_TYPES, max(0.3, self.sip_timeout)) is None:
                 raise LinkError(f"{self.port}: handshake done but no SIP arrived after OPEN "
                                 f"(tried: {', '.join(tried)})")
@@ -586,15 +590,25 @@ class AmigoLink:
         if now - self._last_sip > self.sip_timeout:
             self._lose(f"no SIP for {self.sip_timeout:g} s")
             return
-        if now - self._last_send >= self.keepalive:
-            if not self._write(self._setpoint_packets or arcos.command(Cmd.PULSE)):
+        if now - self._last_send >= self._keepalive_now():
+            with self._write_lock:
+                ok = self._write(self._setpoint_packets or arcos.command(Cmd.PULSE))
+            if not ok:
                 self._lose("write failed")
+
+    def _keepalive_now(self) -> float:
+        """The keep-alive period: as configured, but at most half the robot's watchdog."""
+        cfg = self._config
+        if cfg is not None and cfg.watchdog_ms:
+            return min(self.keepalive, cfg.watchdog_ms / 2000.0)
+        return self.keepalive
 
     def _lose(self, reason: str) -> None:
         self._close_port()
         with self._state_lock:
             self._counters = replace(self._counters, link_losses=self._counters.link_losses + 1)
-        self._setpoint_packets = self._encode_zero()
+        with self._write_lock:
+            self._setpoint_packets = self._encode_zero()
         self._set_up(False, reason)
 
     def _try_reconnect(self) -> None:

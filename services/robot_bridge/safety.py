@@ -25,6 +25,9 @@ from common.region import Region
 from services.robot_bridge.feedback import feedback_law
 
 
+POSE_OUTSIDE_TOLERANCE = 0.05  # m beyond ∂Ω a reported pose may lie (tracker noise) before it is refused
+
+
 @dataclass(frozen=True)
 class DriveDecision:
     v: float                 # m/s
@@ -52,7 +55,7 @@ class BridgeController:
         self.target: Target | None = None
         self.estop: EStop | None = None
         self.rejected = {"pose_wrong_robot": 0, "target_wrong_robot": 0, "pose_old": 0, "target_old": 0,
-                         "target_outside_region": 0}
+                         "target_outside_region": 0, "pose_outside_region": 0}
 
     def on_pose(self, pose: RobotPose) -> bool:
         """Keep the pose if it is this robot's and newer than the one held; True if kept."""
@@ -61,6 +64,10 @@ class BridgeController:
             return False
         if self.pose is not None and pose.stamp < self.pose.stamp:
             self.rejected["pose_old"] += 1
+            return False
+        if self.region is not None and self.region.signed_distance((pose.x, pose.y)) < -POSE_OUTSIDE_TOLERANCE:
+            # not a place this robot can be: a bad message, never a reason to move
+            self.rejected["pose_outside_region"] += 1
             return False
         self.pose = pose
         return True

@@ -11,6 +11,7 @@ once: E_STOP to the robot, then zero until it is released.
 """
 from __future__ import annotations
 
+import os
 import threading
 import time
 
@@ -135,6 +136,9 @@ def run(args) -> int:
     except LabConfigError as exc:
         raise UsageError(str(exc)) from None
     port = str(lab.resolve(robot.port))
+    if not os.path.exists(port):
+        raise UsageError(f"robots[{robot.id}].port = {robot.port!r}: no such serial port (is the robot's USB "
+                         f"adapter plugged in? `ls /dev/serial/by-id/` lists them)")
     with Service("bridge", robot.id, lab, config={"port": port, "motion": lab.bridge.motion,
                                                   "v_max": lab.bridge.v_max, "omega_max": lab.bridge.omega_max}) as svc:
         cmd_pub = svc.bus.publisher(cmd_key(lab.name, robot.id), WheelCommand)

@@ -1,0 +1,82 @@
+"""Bad lab files are refused at start with the field and the reason; good ones load."""
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from common.lab import LabConfigError, load_lab, parse_lab
+
+ROOT = Path(__file__).resolve().parents[1]
+SQUARE = [[0, 0], [1, 0], [1, 1], [0, 1]]
+
+
+def robot(i, **kw):
+    return {"id": f"r{i}", "marker": 10 + i, **kw}
+
+
+@pytest.mark.parametrize("doc,field,reason", [
+    ({"region": {"vertices": [[0, 0], [1, 0], [0.5, 0.2], [1, 1], [0, 1]]}}, "region.vertices", "not convex"),
+    ({"region": {"vertices": [[0, 0], [1, 1], [1, 0], [0, 1]]}}, "region.vertices", "not simple"),
+    ({"region": {"vertices": [[0, 0], [1, 0], [2, 0]]}}, "region.vertices", "zero area"),
+    ({"robots": [robot(1), {"id": "r1", "marker": 20}]}, "r1", "used twice"),
+    ({"robots": [robot(1), {"id": "r2", "marker": 11}]}, "marker 11", "also robot"),
+    ({"robots": [robot(1, sensing_radius=-0.3)]}, "robots.0.sensing_radius", "greater than 0"),
+    ({"robots": [robot(1, uncertainty=-0.01)]}, "robots.0.uncertainty", "greater than or equal to 0"),
+    ({"robots": [robot(1, sensing_radius=0.3, uncertainty=0.4)]}, "robots.0", "must be smaller than sensing_radius"),
+    ({"robots": [robot(1, port="")]}, "robots.0.port", "at least 1 character"),
+    ({"tracker": {"dictionary": "DICT_9X9_50"}}, "tracker.dictionary", "unknown ArUco dictionary"),
+    ({"tracker": {"reference": [{"id": 11, "position": [0, 0], "size": 0.1}]}, "robots": [robot(1)]},
+     "tracker.reference[0].id 11", "also used"),
+    ({"planner": {"scheme": "voronoi"}}, "planner.scheme", "'power', 'awgv' or 'anisotropic'"),
+    ({"network": {"lease_ms": 0}}, "network.lease_ms", "greater than 0"),
+    ({"bridge": {"v_max": float("nan")}}, "bridge.v_max", "finite"),
+    ({"robots": [robot(1, colour="red")]}, "robots.0.colour", "Extra inputs are not permitted"),
+])
+def test_bad_lab_documents_name_field_and_reason(doc, field, reason):
+    with pytest.raises(LabConfigError) as err:
+        parse_lab(doc, source="lab.toml")
+    msg = str(err.value)
+    assert field in msg and reason in msg, msg
+
+
+def test_shipped_deploy_lab_file_is_valid():
+    lab = load_lab(ROOT / "deploy" / "lab.toml")
+    assert len(lab.robots) == 3 and lab.planner.scheme == "awgv"
+    assert not lab.network.multicast_scouting
+    assert all(r.sensing_radius == 0.3 and r.uncertainty == 0.032 for r in lab.robots)
+
+
+def run_cli(*args, timeout=30):
+    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+def test_services_refuse_a_bad_file_at_start(tmp_path):
+    bad = tmp_path / "lab.toml"
+    bad.write_text('[region]\nvertices = [[0, 0], [1, 0], [0.5, 0.2], [1, 1], [0, 1]]\n')
+    for service in (["planner"], ["bridge", "--robot", "r1"], ["recorder"], ["sim"]):
+        res = run_cli(*service, "--config", str(bad))
+        assert res.returncode == 2, (service, res.stderr)
+        assert "region.vertices" in res.stderr and "not convex" in res.stderr, res.stderr
+        assert "Traceback" not in res.stderr
+
+
+def test_unreadable_and_non_toml_files(tmp_path):
+    res = run_cli("planner", "--config", str(tmp_path / "missing.toml"))
+    assert res.returncode == 2 and "cannot read the lab file" in res.stderr
+    junk = tmp_path / "junk.toml"
+    junk.write_text("this is [not toml")
+    res = run_cli("planner", "--config", str(junk))
+    assert res.returncode == 2 and "not valid TOML" in res.stderr
+
+
+def test_bridge_refuses_a_missing_serial_port(tmp_path):
+    lab = tmp_path / "lab.toml"
+    lab.write_text('[region]\nvertices = [[0, 0], [1, 0], [1, 1], [0, 1]]\n'
+                   '[[robots]]\nid = "r1"\nmarker = 10\nport = "/dev/ttyUSB-covfleet-missing"\n')
+    res = run_cli("bridge", "--robot", "r1", "--config", str(lab))
+    assert res.returncode == 2, res.stderr
+    assert "robots[r1].port" in res.stderr and "no such serial port" in res.stderr
+    res = run_cli("bridge", "--robot", "r9", "--config", str(lab))
+    assert res.returncode == 2 and "no robot with id 'r9'" in res.stderr
