@@ -126,10 +126,12 @@ def make_region(vertices: Sequence[Sequence[float]], *, field: str = "region") -
     signed_area = 0.5 * float(np.sum(v[:, 0] * np.roll(v[:, 1], -1) - np.roll(v[:, 0], -1) * v[:, 1]))
     scale = max(float(np.ptp(v[:, 0])), float(np.ptp(v[:, 1])), 1e-300)
     poly = Polygon(v)
-    if abs(signed_area) <= 1e-12 * scale**2 and abs(poly.area) <= 1e-12 * scale**2:
+    if np.linalg.matrix_rank(v - v[0], tol=1e-12 * scale) < 2:
         raise RegionError(f"{field}: the polygon has zero area (its vertices are collinear)")
     if not poly.is_valid:
         raise RegionError(f"{field}: the polygon is not simple ({shapely.is_valid_reason(poly)})")
+    if abs(signed_area) <= 1e-12 * scale**2:
+        raise RegionError(f"{field}: the polygon has zero area")
     if signed_area < 0:
         v = v[::-1].copy()
         edges = np.roll(v, -1, axis=0) - v
