@@ -42,6 +42,16 @@ def _init_zenoh_log() -> None:
         _zenoh_log_initialised = True
 
 
+_CONFIG_PATH_KEYS = (
+    "transport/auth/usrpwd/dictionary_file",
+    "transport/link/tls/root_ca_certificate",
+    "transport/link/tls/listen_certificate",
+    "transport/link/tls/listen_private_key",
+    "transport/link/tls/connect_certificate",
+    "transport/link/tls/connect_private_key",
+)
+
+
 class BusError(RuntimeError):
     """The bus cannot be opened or used; the message says which endpoint and why."""
 
@@ -72,6 +82,14 @@ def zenoh_config(network: NetworkSection, *, mode: str | None = None,
             conf = zenoh.Config.from_file(resolve(config_file))
         except Exception as exc:  # zenoh raises ZError with the parser's reason
             raise BusError(f"network.config_file {config_file!r}: {exc}") from None
+        # File paths inside the base config are relative to the lab file too.
+        for path_key in _CONFIG_PATH_KEYS:
+            try:
+                value = json.loads(conf.get_json(path_key))
+            except Exception:
+                continue
+            if isinstance(value, str) and value and not Path(value).is_absolute():
+                conf.insert_json5(path_key, json.dumps(resolve(value)))
     else:
         conf = zenoh.Config()
 

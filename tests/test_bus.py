@@ -330,3 +330,98 @@ def test_periodic_loop_period_is_held_on_a_busy_machine():
     assert 0.49 <= elapsed < 0.49 + 0.5
     with pytest.raises(ValueError, match="period"):
         PeriodicLoop(0)
+
+
+# -- TLS and user/password (certificates made here with openssl) -------------------------
+
+def _openssl(*args: str, cwd) -> None:
+    import subprocess
+    subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True)
+
+
+def _make_ca(directory, name: str) -> None:
+    _openssl("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
+             "-keyout", f"{name}.key", "-out", f"{name}.pem", "-days", "2", "-subj", f"/CN={name}", cwd=directory)
+
+
+def _make_cert(directory, name: str, ca: str, cn: str | None = None) -> None:
+    (directory / f"{name}.ext").write_text("subjectAltName=IP:127.0.0.1,DNS:localhost\nbasicConstraints=CA:FALSE\n"
+                                           "keyUsage=digitalSignature\nextendedKeyUsage=serverAuth,clientAuth\n")
+    _openssl("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes", "-keyout", f"{name}.key",
+             "-out", f"{name}.csr", "-subj", f"/CN={cn or name}", cwd=directory)
+    _openssl("x509", "-req", "-in", f"{name}.csr", "-CA", f"{ca}.pem", "-CAkey", f"{ca}.key", "-CAcreateserial",
+             "-out", f"{name}.pem", "-days", "2", "-extfile", f"{name}.ext", cwd=directory)
+
+
+def _tls_lab(directory, name: str, port: int, cert: str, ca: str = "ca") -> str:
+    path = directory / f"{name}.toml"
+    path.write_text(f'name = "tls"\n[network]\nrouter_listen = ["tls/127.0.0.1:{port}"]\n'
+                    f'connect = ["tls/127.0.0.1:{port}"]\n[network.tls]\nroot_ca_certificate = "{ca}.pem"\n'
+                    f'certificate = "{cert}.pem"\nprivate_key = "{cert}.key"\n')
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def tls_dir(tmp_path_factory):
+    import shutil
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed: cannot make test certificates")
+    d = tmp_path_factory.mktemp("tls")
+    _make_ca(d, "ca")
+    _make_ca(d, "rogueca")
+    for name in ("router", "robot1", "planner"):
+        _make_cert(d, name, "ca")
+    _make_cert(d, "rogue", "rogueca", cn="robot1")  # right name, wrong CA
+    return d
+
+
+def test_mutual_tls_lets_certified_sessions_talk_and_refuses_the_others(tls_dir):
+    port = free_port()
+    router = start_router(_tls_lab(tls_dir, "router", port, "router"))
+    try:
+        with open_bus(load_lab(_tls_lab(tls_dir, "robot1", port, "robot1"))) as robot, \
+                open_bus(load_lab(_tls_lab(tls_dir, "planner", port, "planner"))) as planner:
+            got: list[RobotPose] = []
+            planner.subscribe(pose_key("tls", "r1"), RobotPose, lambda m, k: got.append(m))
+            pub = robot.publisher(pose_key("tls", "r1"), RobotPose)
+            assert wait_until(lambda: pub.matching)
+            pub.put(pose(1))
+            assert wait_until(lambda: len(got) == 1)
+        # a certificate from another CA is refused
+        with pytest.raises(BusError, match="tls/127.0.0.1"):
+            open_bus(load_lab(_tls_lab(tls_dir, "rogue", port, "rogue", ca="ca")), retry_for=0)
+        # no client certificate at all is refused
+        plain = zenoh_config(parse_lab({"network": {"connect": [f"tls/127.0.0.1:{port}"]}}).network)
+        plain.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(tls_dir / "ca.pem")))
+        with pytest.raises(BusError):
+            from common.bus import open_session
+            open_session(plain, retry_for=0)
+        # plain TCP to the TLS port gets nowhere
+        with pytest.raises(BusError):
+            open_bus(parse_lab({"network": {"connect": [f"tcp/127.0.0.1:{port}"]}}), retry_for=0)
+    finally:
+        assert router.terminate() == 0
+
+
+def test_user_password_admits_only_listed_users(tmp_path):
+    port = free_port()
+    (tmp_path / "users.txt").write_text("planner:goodpass\n")
+    (tmp_path / "zrouter.json5").write_text('{ transport: { auth: { usrpwd: { dictionary_file: "users.txt" } } } }')
+    router_file = tmp_path / "router.toml"
+    router_file.write_text(f'name = "pw"\n[network]\nrouter_listen = ["tcp/127.0.0.1:{port}"]\nuser = "router"\n'
+                           'password = "routerpass"\nconfig_file = "zrouter.json5"\n')
+    router = start_router(router_file)
+
+    def lab(user_password: str):
+        return parse_lab({"name": "pw", "network": {"connect": [f"tcp/127.0.0.1:{port}"],
+                                                    **({"user": user_password.split(":")[0],
+                                                        "password": user_password.split(":")[1]}
+                                                       if user_password else {})}})
+    try:
+        with open_bus(lab("planner:goodpass")) as bus:
+            assert bus.session.info.routers_zid()
+        for creds in ("planner:wrong", "intruder:goodpass", ""):
+            with pytest.raises(BusError, match="cannot open"):
+                open_bus(lab(creds), retry_for=0)
+    finally:
+        assert router.terminate() == 0
