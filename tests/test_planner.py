@@ -1,0 +1,98 @@
+"""The planner's period, without the bus: latest poses in, targets and a snapshot out."""
+import time
+
+import numpy as np
+import pytest
+from shapely import Point
+
+from common.lab import parse_lab
+from common.messages import RobotPose, now_ns
+from services.lab.labfile import EXPERIMENT_REGION_VERTICES, EXPERIMENT_START
+from services.planner.service import Planner
+
+
+def lab(mode="experiment", scheme="awgv"):
+    return parse_lab({"region": {"vertices": EXPERIMENT_REGION_VERTICES},
+                      "planner": {"mode": mode, "scheme": scheme},
+                      "robots": [{"id": f"r{k}", "marker": 10 + k} for k in range(1, 4)]})
+
+
+def feed(planner, positions, stamp=None):
+    stamp = stamp or now_ns()
+    for rid, (x, y, th) in positions.items():
+        planner.on_pose(RobotPose(stamp=stamp, seq=1, robot=rid, x=x, y=y, theta=th, uncertainty=0.032,
+                                  marker=10), "k")
+    for rid in positions:
+        planner.on_bridge_alive(f"covfleet/sim/alive/bridge/{rid}", True)
+
+
+START = {f"r{k + 1}": p for k, p in enumerate(EXPERIMENT_START)}
+
+
+def test_targets_follow_the_law_and_stay_in_the_shrunk_region():
+    p = Planner(lab())
+    feed(p, START)
+    targets, snap = p.step()
+    assert set(targets) == set(START) and snap.plan_round == 1
+    shrunk = p.region.shrunk(0.032)
+    for rid, t in targets.items():
+        assert shrunk.buffer(1e-9).covers(Point(t.x, t.y))
+        assert 0 < np.hypot(t.x - START[rid][0], t.y - START[rid][1]) <= 0.1 + 1e-9
+    assert 80 < snap.Ha < 87 and len(snap.robots) == 3 and all(r.cell for r in snap.robots)
+
+
+def test_experiment_mode_waits_until_every_robot_reached_its_target():
+    p = Planner(lab("experiment"))
+    feed(p, START)
+    first, _ = p.step()
+    # two robots arrive, one does not: the same targets again
+    moved = {rid: (first[rid].x, first[rid].y, 0.0) for rid in ("r1", "r2")} | {"r3": START["r3"]}
+    feed(p, moved)
+    again, snap = p.step()
+    assert snap.plan_round == 1 and all((again[r].x, again[r].y) == (first[r].x, first[r].y) for r in START)
+    assert again["r1"].seq > first["r1"].seq  # republished every period, fresh stamp
+    # all within d_t = 0.02 m: a new round
+    feed(p, {rid: (first[rid].x + 0.01, first[rid].y, 0.0) for rid in START})
+    _, snap = p.step()
+    assert snap.plan_round == 2
+
+
+def test_continuous_mode_replans_every_period():
+    p = Planner(lab("continuous"))
+    feed(p, START)
+    for k in range(3):
+        _, snap = p.step()
+    assert snap.plan_round == 3
+
+
+def test_stale_or_bridgeless_robots_are_held_where_they_are_and_left_out():
+    p = Planner(lab())
+    feed(p, START)
+    old = now_ns() - int(2e9)
+    p.on_pose(RobotPose(stamp=old, seq=1, robot="r3", x=START["r3"][0], y=START["r3"][1], theta=0.0,
+                        uncertainty=0.032, marker=12), "k")  # older than the one held: ignored
+    p.latest["r3"].pose = p.latest["r3"].pose.model_copy(update={"stamp": old})  # now it goes stale
+    p.on_bridge_alive("covfleet/sim/alive/bridge/r2", False)
+    targets, snap = p.step()
+    held = {c.robot for c in snap.robots if c.held}
+    assert held == {"r2", "r3"}
+    for rid in held:  # told to stay put, never to chase an old target
+        assert (targets[rid].x, targets[rid].y) == pytest.approx(START[rid][:2])
+    assert [c.robot for c in snap.robots if not c.held] == ["r1"]
+
+
+def test_bad_poses_are_counted_and_ignored():
+    p = Planner(lab())
+    p.on_pose(RobotPose(stamp=now_ns(), seq=1, robot="r9", x=0, y=0, theta=0, uncertainty=0.03, marker=19), "k")
+    p.on_pose(RobotPose(stamp=now_ns(), seq=1, robot="r1", x=5, y=0, theta=0, uncertainty=0.03, marker=11), "k")
+    assert p.counters["poses_unknown_robot"] == 1 and p.counters["poses_outside_region"] == 1
+    targets, snap = p.step()
+    assert targets == {} and snap.robots == [] and snap.H == 0
+
+
+@pytest.mark.parametrize("scheme", ["power", "anisotropic"])
+def test_other_schemes_plan_too(scheme):
+    p = Planner(lab(scheme=scheme))
+    feed(p, START)
+    targets, snap = p.step()
+    assert len(targets) == 3 and snap.scheme == scheme and snap.H > 0
