@@ -1,0 +1,99 @@
+"""A simulated run written as MCAP with the same models and channels the lab's recorder writes,
+so `covfleet analyze` and `covfleet compare` treat a `covfleet simulate` run like a lab run.
+
+Per step k of a common.simulate.SimulationResult, on a simulated clock
+stamp_k = start_ns + k·dt (ns):
+- one RobotPose per agent on `covfleet/<lab>/robot/<id>/pose` (floor frame, m, rad;
+  uncertainty = r_i, seq = k);
+- one CoverageSnapshot on `covfleet/<lab>/planner/cells` (cells when the result kept them,
+  H, H_r, H_a of that step; plan_round = k).
+Channels carry {"zenoh_key", "zenoh_encoding"} metadata and the model's JSON schema, as the
+recorder's do; log_time = publish_time = the stamp. A `covfleet.lab` metadata record holds the
+region, the robots' radii, the scheme and dt, so analysis needs no lab file.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from common.keys import cells_key, check_id, pose_key
+from common.messages import CoverageSnapshot, RobotCell, RobotPose, encode, encoding_of
+
+LIBRARY = "covfleet-simulate"
+
+
+def lab_info(result, *, pose_timeout: float | None = None) -> dict:
+    """The `covfleet.lab` metadata document of a SimulationResult (see analyze.RunContext.to_json)."""
+    verts = [(float(x), float(y)) for x, y in result.region.polygon.exterior.coords[:-1]]
+    return {"region": [list(v) for v in verts],
+            "robots": [{"id": a.id, "sensing_radius": float(a.sensing_radius), "uncertainty": float(a.uncertainty)}
+                       for a in result.agents],
+            "scheme": result.scheme, "period": float(result.dt),
+            # a simulated pose is fresh for exactly one step (plus slack for rounding)
+            "pose_timeout": float(pose_timeout if pose_timeout is not None else 1.5 * result.dt)}
+
+
+def write_simulation_mcap(result, path: str | Path, *, lab: str = "sim", start_ns: int = 0,
+                          source: str = "", compression: str = "zstd") -> Path:
+    """Write `result` to `path` as a finished MCAP run (see the module docstring); returns the path."""
+    from mcap.writer import CompressionType, Writer
+
+    from services.planner.service import polygon_rings
+
+    check_id(lab, "lab name")
+    ids = [check_id(str(a.id), "agent id") for a in result.agents]
+    if not result.dt > 0:
+        raise ValueError(f"result.dt {result.dt!r}: must be > 0 s")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    kind = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
+    cells_by_step = dict(zip(result.state_steps, result.states))
+    guaranteed = [max(0.0, float(a.sensing_radius) - (float(a.uncertainty) if result.scheme == "awgv" else 0.0))
+                  for a in result.agents]
+    tmp = path.with_name(path.name + ".part")
+    with open(tmp, "wb") as f:
+        writer = Writer(f, compression=kind)
+        writer.start(profile="", library=LIBRARY)
+        writer.add_metadata("covfleet.lab", {"json": json.dumps(lab_info(result))})
+        writer.add_metadata("covfleet.recording", {"lab": lab, "source": source or "covfleet simulate",
+                                                   "simulated": "true", "start_ns": str(start_ns)})
+        schemas: dict[str, int] = {}
+        sequences: dict[int, int] = {}
+
+        def channel(key: str, model) -> int:
+            if model.__name__ not in schemas:
+                schemas[model.__name__] = writer.register_schema(
+                    name=model.__name__, encoding="jsonschema", data=json.dumps(model.model_json_schema()).encode())
+            cid = writer.register_channel(topic=key, message_encoding="json", schema_id=schemas[model.__name__],
+                                          metadata={"zenoh_key": key, "zenoh_encoding": encoding_of(model)})
+            sequences[cid] = 0
+            return cid
+
+        pose_channels = [channel(pose_key(lab, i), RobotPose) for i in ids]
+        cells_channel = channel(cells_key(lab), CoverageSnapshot)
+
+        def put(cid: int, message, stamp: int) -> None:
+            sequences[cid] += 1
+            writer.add_message(channel_id=cid, log_time=stamp, publish_time=stamp, data=encode(message),
+                               sequence=sequences[cid])
+
+        dt_ns = result.dt * 1e9
+        for k in range(len(result.times)):
+            stamp = int(start_ns + round(k * dt_ns))
+            for n, (rid, a) in enumerate(zip(ids, result.agents)):
+                x, y, theta = (float(v) for v in result.poses[k, n])
+                put(pose_channels[n], RobotPose(stamp=stamp, seq=k, robot=rid, x=x, y=y, theta=theta,
+                                                uncertainty=float(a.uncertainty), marker=n), stamp)
+            state = cells_by_step.get(k)
+            robots = [RobotCell(robot=rid, cell=polygon_rings(state.cells[n]) if state is not None else [],
+                                x=float(result.poses[k, n, 0]), y=float(result.poses[k, n, 1]),
+                                guaranteed_radius=guaranteed[n])
+                      for n, rid in enumerate(ids)]
+            last = k == len(result.times) - 1
+            put(cells_channel, CoverageSnapshot(stamp=stamp, seq=k, scheme=result.scheme, robots=robots,
+                                                H=float(result.H[k]), Hr=float(result.Hr[k]), Ha=float(result.Ha[k]),
+                                                step_duration=0.0, plan_round=k,
+                                                converged=bool(last and result.converged)), stamp)
+        writer.finish()
+    tmp.replace(path)
+    return path
