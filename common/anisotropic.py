@@ -385,6 +385,43 @@ def _boundary_gradient(
     return grad_q, grad_theta
 
 
+@dataclass(frozen=True)
+class _Table:
+    """Body-frame boundary data of distinct patterns with the same interval count m, stacked."""
+
+    t0: np.ndarray        # (U, m)
+    dt: np.ndarray        # (U, m)
+    ends: np.ndarray      # (U, m, 2)
+    mid_pts: np.ndarray   # (U, m, 2)
+    mid_nrm: np.ndarray   # (U, m, 2)
+    mid_w: np.ndarray     # (U, m)
+
+
+_TABLE_CACHE: dict[tuple[int, ...], tuple[list[SensingPattern], _Table]] = {}
+
+
+def _table(patterns: list[SensingPattern]) -> _Table:
+    key = tuple(id(p) for p in patterns)
+    hit = _TABLE_CACHE.get(key)
+    if hit is not None and all(a is b for a, b in zip(hit[0], patterns)):
+        return hit[1]
+    ivs = [_intervals(p) for p in patterns]
+    tab = _Table(*(np.stack([getattr(iv, f) for iv in ivs]) for f in ("t0", "dt", "ends", "mid_pts", "mid_nrm", "mid_w")))
+    if len(_TABLE_CACHE) > 32:
+        _TABLE_CACHE.clear()
+    _TABLE_CACHE[key] = (list(patterns), tab)
+    return tab
+
+
+def _ellipse_params(patterns: list[SensingPattern]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(is_ellipse, a, b, offset (U,2)) of distinct patterns; polygons get is_ellipse False, a = b = 1."""
+    is_ell = np.array([isinstance(p, Ellipse) for p in patterns], dtype=bool)
+    a = np.array([p.a if isinstance(p, Ellipse) else 1.0 for p in patterns])
+    b = np.array([p.b if isinstance(p, Ellipse) else 1.0 for p in patterns])
+    off = np.array([p.offset if isinstance(p, Ellipse) else (0.0, 0.0) for p in patterns], dtype=float).reshape(-1, 2)
+    return is_ell, a, b, off
+
+
 def _batch_gradients(region: "Region", placed: PlacedPatterns, density: Density) -> tuple[np.ndarray, np.ndarray]:
     """All agents' (∂H/∂q_i, ∂H/∂θ_i) at once; the same arithmetic as _boundary_gradient.
 
@@ -398,8 +435,19 @@ def _batch_gradients(region: "Region", placed: PlacedPatterns, density: Density)
         return grad_q, grad_theta
     normals, offsets = _region_halfplanes(region)
     rots = _rotations(placed.headings)
-    ivs = [_intervals(p) for p in placed.patterns]
-    sizes = np.array([len(iv.t0) for iv in ivs])
+    # Distinct patterns (agents usually share a few) and each agent's index among them.
+    index: dict[int, int] = {}
+    distinct: list[SensingPattern] = []
+    pid = np.empty(n, dtype=int)
+    for i, p in enumerate(placed.patterns):
+        k = index.get(id(p))
+        if k is None:
+            k = index[id(p)] = len(distinct)
+            distinct.append(p)
+        pid[i] = k
+    is_ell_u, a_u, b_u, off_u = _ellipse_params(distinct)
+    m_u = np.array([len(p.knots) for p in distinct])
+    sizes = m_u[pid]
     if len(placed.pairs):
         own = np.concatenate([placed.pairs[:, 0], placed.pairs[:, 1]])
         oth = np.concatenate([placed.pairs[:, 1], placed.pairs[:, 0]])
@@ -408,29 +456,34 @@ def _batch_gradients(region: "Region", placed: PlacedPatterns, density: Density)
     uniform_value = getattr(density, "value", None) if density.is_uniform else None
     for m in np.unique(sizes):
         members = np.nonzero(sizes == m)[0]
+        group_u = np.nonzero(m_u == m)[0]
+        local_u = np.full(len(distinct), -1)
+        local_u[group_u] = np.arange(len(group_u))
+        tab = _table([distinct[k] for k in group_u])
+        lp = local_u[pid[members]]                       # each member's row in the table
         g = len(members)
         slot = np.full(n, -1)
         slot[members] = np.arange(g)
         R = rots[members]
         q = placed.positions[members]
-        ends = np.stack([ivs[i].ends for i in members]) @ np.swapaxes(R, 1, 2) + q[:, None, :]   # (g, m, 2)
-        f_region = -(ends @ normals.T - offsets).max(axis=2) - _BLOCK_EPS                      # (g, m)
+        ends = tab.ends[lp] @ np.swapaxes(R, 1, 2) + q[:, None, :]                      # (g, m, 2)
+        f_region = -(ends @ normals.T - offsets).max(axis=2) - _BLOCK_EPS               # (g, m)
         sel = slot[own] >= 0
         p_own, p_oth = slot[own[sel]], oth[sel]
         order = np.argsort(p_own, kind="stable")
         p_own, p_oth = p_own[order], p_oth[order]
         f_nb = np.empty((len(p_own), m))
         if len(p_own):
-            _fill_levels(f_nb, ends, p_own, p_oth, placed)
+            u_oth = pid[p_oth]
+            _fill_levels(f_nb, ends, p_own, p_oth, placed, is_ell_u[u_oth], a_u[u_oth], b_u[u_oth], off_u[u_oth])
             f_nb -= _BLOCK_EPS
         # Rows sorted by owner: agent k's rows are its region row, then its neighbour rows.
         counts = np.bincount(p_own, minlength=g) + 1
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
         rows = np.empty((g + len(p_own), m))
-        region_row = starts
-        rows[region_row] = f_region
+        rows[starts] = f_region
         nb_row = np.ones(len(rows), dtype=bool)
-        nb_row[region_row] = False
+        nb_row[starts] = False
         rows[nb_row] = f_nb
         row_owner = np.repeat(np.arange(g), counts)
         blocked = rows <= 0.0
@@ -458,12 +511,30 @@ def _batch_gradients(region: "Region", placed: PlacedPatterns, density: Density)
         use = frac > 0.0
         if not use.any():
             continue
-        pts_b = np.stack([ivs[i].mid_pts for i in members])
-        nrm_b = np.stack([ivs[i].mid_nrm for i in members])
-        w = np.where(full, np.stack([ivs[i].mid_w for i in members]), 0.0)
+        pts_b = tab.mid_pts[lp]
+        nrm_b = tab.mid_nrm[lp]
+        w = np.where(full, tab.mid_w[lp], 0.0)
         partial = use & ~full
         if partial.any():
-            _fill_partial(pts_b, nrm_b, w, partial, lo, hi, frac, members, ivs, placed.patterns)
+            gi, ki = np.nonzero(partial)
+            t = tab.t0[lp[gi], ki] + tab.dt[lp[gi], ki] * (lo[gi, ki] + hi[gi, ki]) / 2
+            u_g = pid[members[gi]]
+            e = is_ell_u[u_g]
+            if e.any():
+                a, b, off = a_u[u_g[e]], b_u[u_g[e]], off_u[u_g[e]]
+                ang = 2 * math.pi * t[e]
+                cs, sn = np.cos(ang), np.sin(ang)
+                gnorm = np.hypot(b * cs, a * sn)   # as Ellipse.boundary_param
+                pts_b[gi[e], ki[e]] = np.stack([off[:, 0] + a * cs, off[:, 1] + b * sn], axis=1)
+                nrm_b[gi[e], ki[e]] = np.stack([b * cs, a * sn], axis=1) / gnorm[:, None]
+                w[gi[e], ki[e]] = 2 * math.pi * gnorm * tab.dt[lp[gi[e]], ki[e]] * frac[gi[e], ki[e]]
+            for local in np.unique(gi[~e]):
+                sel_p = (gi == local) & ~e
+                p, nrm, spd = placed.patterns[members[local]].boundary_param(t[sel_p])
+                ks = ki[sel_p]
+                pts_b[local, ks] = p
+                nrm_b[local, ks] = nrm
+                w[local, ks] = spd * tab.dt[lp[local], ks] * frac[local, ks]
         if uniform_value is not None:
             wphi = w * uniform_value
         else:
@@ -478,52 +549,21 @@ def _batch_gradients(region: "Region", placed: PlacedPatterns, density: Density)
     return grad_q, grad_theta
 
 
-def _fill_levels(out: np.ndarray, ends: np.ndarray, own: np.ndarray, oth: np.ndarray, placed: PlacedPatterns) -> None:
+def _fill_levels(out, ends, own, oth, placed: PlacedPatterns, is_ell, a, b, off) -> None:
     """out[r] = level of agent oth[r]'s pattern at agent own[r]'s boundary points ends[own[r]].
 
     Ellipses and disks in one vectorised pass: with M_j = R_j diag(1/a, 1/b) and c_j the scaled
     centre, level = ‖p M_j − c_j‖² − 1, exactly Ellipse.level of R_j^T (p − q_j)."""
-    patterns = placed.patterns
-    is_ell = np.array([isinstance(patterns[j], Ellipse) for j in oth], dtype=bool)
     ell = np.nonzero(is_ell)[0]
     if len(ell):
         js = oth[ell]
-        inv_a = np.array([1.0 / patterns[j].a for j in js])
-        inv_b = np.array([1.0 / patterns[j].b for j in js])
-        off = np.array([patterns[j].offset for j in js])
+        inv = np.stack([1.0 / a[ell], 1.0 / b[ell]], axis=1)                    # (D, 2)
         rj = _rotations(placed.headings[js])                                   # (D, 2, 2)
-        M = rj * np.stack([inv_a, inv_b], axis=1)[:, None, :]                  # R_j diag(1/a, 1/b)
-        c = (np.einsum("dk,dkl->dl", placed.positions[js], rj) + off) * np.stack([inv_a, inv_b], axis=1)
+        M = rj * inv[:, None, :]                                               # R_j diag(1/a, 1/b)
+        c = (np.einsum("dk,dkl->dl", placed.positions[js], rj) + off[ell]) * inv
         z = ends[own[ell]] @ M - c[:, None, :]
         out[ell] = np.einsum("dmk,dmk->dm", z, z) - 1.0
     for r in np.nonzero(~is_ell)[0]:
         j = oth[r]
         body = (ends[own[r]] - placed.positions[j]) @ _rotations(placed.headings[j : j + 1])[0]
-        out[r] = patterns[j].level(body)
-
-
-def _fill_partial(pts_b, nrm_b, w, partial, lo, hi, frac, members, ivs, patterns) -> None:
-    """Midpoint of each partly free interval's free part: exact point, normal and weight there."""
-    gi, ki = np.nonzero(partial)
-    t0 = np.array([ivs[members[g]].t0 for g in range(len(members))])      # (g, m)
-    dt = np.array([ivs[members[g]].dt for g in range(len(members))])
-    t = t0[gi, ki] + dt[gi, ki] * (lo[gi, ki] + hi[gi, ki]) / 2
-    is_ell = np.array([isinstance(patterns[members[g]], Ellipse) for g in range(len(members))], dtype=bool)
-    e = is_ell[gi]
-    if e.any():
-        pats = [patterns[members[g]] for g in gi[e]]
-        a = np.array([p.a for p in pats])
-        b = np.array([p.b for p in pats])
-        off = np.array([p.offset for p in pats]).reshape(-1, 2)
-        ang = 2 * math.pi * t[e]
-        cs, sn = np.cos(ang), np.sin(ang)
-        gnorm = np.hypot(b * cs, a * sn)
-        pts_b[gi[e], ki[e]] = np.stack([off[:, 0] + a * cs, off[:, 1] + b * sn], axis=1)
-        nrm_b[gi[e], ki[e]] = np.stack([b * cs, a * sn], axis=1) / gnorm[:, None]
-        w[gi[e], ki[e]] = 2 * math.pi * gnorm * dt[gi[e], ki[e]] * frac[gi[e], ki[e]]
-    for g in np.unique(gi[~e]):
-        sel = (gi == g) & ~e
-        p, nrm, spd = patterns[members[g]].boundary_param(t[sel])
-        pts_b[g, ki[sel]] = p
-        nrm_b[g, ki[sel]] = nrm
-        w[g, ki[sel]] = spd * dt[g, ki[sel]] * frac[g, ki[sel]]
+        out[r] = placed.patterns[j].level(body)
