@@ -97,3 +97,40 @@ def test_router_refuses_a_port_in_use(tmp_path):
         assert "cannot open the Zenoh session" in out.stderr
     finally:
         assert first.terminate() == 0
+
+
+def test_status_lists_the_running_services_and_estop_reaches_subscribers(tmp_path):
+    from common.keys import estop_key
+    from common.messages import EStop
+
+    lab_file = write_lab(tmp_path, "console", free_port())
+    lab = load_lab(lab_file)
+    router = start_router(lab_file)
+    try:
+        out = subprocess.run(covfleet("status", "--config", str(lab_file)), capture_output=True, text=True,
+                             timeout=60)
+        assert out.returncode == 0, out.stderr
+        assert "lab console: 1 service(s) alive" in out.stdout
+        assert f"router/main: pid {router.popen.pid}" in out.stdout
+
+        got: list[EStop] = []
+        with open_bus(lab) as bus:
+            bus.subscribe(estop_key(lab.name), EStop, lambda m, k: got.append(m))
+            out = subprocess.run(covfleet("estop", "--config", str(lab_file), "--reason", "hands up"),
+                                 capture_output=True, text=True, timeout=60)
+            assert out.returncode == 0, out.stderr
+            assert "e-stop ENGAGED" in out.stdout
+            out = subprocess.run(covfleet("estop", "--config", str(lab_file), "--release"),
+                                 capture_output=True, text=True, timeout=60)
+            assert out.returncode == 0, out.stderr
+            assert wait_until(lambda: len(got) == 2)
+        assert [(m.engaged, m.reason) for m in got] == [(True, "hands up"), (False, "operator")]
+        assert got[0].source.startswith("cli@")
+        # nobody listening: the operator is told
+        out = subprocess.run(covfleet("estop", "--config", str(lab_file)), capture_output=True, text=True,
+                             timeout=60)
+        assert out.returncode == 1 and "no subscriber matched" in out.stderr
+    finally:
+        assert router.terminate() == 0
+    out = subprocess.run(covfleet("status", "--config", str(lab_file)), capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "cannot open the Zenoh session" in out.stderr

@@ -1,5 +1,5 @@
-"""Commands of the lab area: `router` (and later `up`, `demo`). Light: heavy imports happen
-inside the handlers."""
+"""Commands of the lab area: `router`, `status`, `estop` (`up` and `demo` are in
+up_command.py). Light: heavy imports happen inside the handlers."""
 from __future__ import annotations
 
 import argparse
@@ -21,6 +21,50 @@ def _router(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from None
 
 
+def _status(args: argparse.Namespace) -> int:
+    import json
+
+    from common.bus import BusError
+    from services.cli import UsageError
+    from services.lab.console import lab_status, print_status
+    from services.service import load_lab_for, setup_logging
+
+    setup_logging(args.log_level)
+    lab = load_lab_for(args.config)
+    try:
+        alive, statuses = lab_status(lab, timeout=args.timeout)
+    except BusError as exc:
+        raise UsageError(str(exc)) from None
+    if args.json:
+        print(json.dumps({"lab": lab.name, "alive": alive,
+                          "status": [s.model_dump(mode="json") for s in statuses]}, indent=2))
+    else:
+        print_status(lab, alive, statuses)
+    return 0 if alive else 1
+
+
+def _estop(args: argparse.Namespace) -> int:
+    import sys
+
+    from common.bus import BusError
+    from services.cli import UsageError
+    from services.lab.console import send_estop
+    from services.service import load_lab_for, setup_logging
+
+    setup_logging(args.log_level)
+    lab = load_lab_for(args.config)
+    engaged = not args.release
+    try:
+        msg, matched = send_estop(lab, engaged=engaged, reason=args.reason)
+    except BusError as exc:
+        raise UsageError(str(exc)) from None
+    print(f"e-stop {'ENGAGED' if engaged else 'released'} on covfleet/{lab.name} ({msg.reason or 'no reason'})")
+    if not matched:
+        print("covfleet estop: no subscriber matched: is any bridge running?", file=sys.stderr)
+        return 1
+    return 0
+
+
 def _service_arguments(p: argparse.ArgumentParser) -> None:
     # Same as services.service.add_service_arguments, repeated to keep this module light.
     p.add_argument("--config", metavar="LAB.toml", help="lab file (default: the loopback lab's defaults)")
@@ -38,3 +82,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="another router to connect to (repeatable)")
     p.add_argument("--id", default="main", help="instance id of this router (default main)")
     p.set_defaults(func=_router)
+
+    p = subparsers.add_parser("status", help="list the lab's running services and their counters",
+                              description="Ask every service of the lab for its status (liveliness "
+                                          "tokens and status queryables). Exit 1 when none is alive.")
+    _service_arguments(p)
+    p.add_argument("--timeout", type=float, default=1.0, help="seconds to wait for replies (default 1)")
+    p.add_argument("--json", action="store_true", help="print the full statuses as JSON")
+    p.set_defaults(func=_status)
+
+    p = subparsers.add_parser("estop", help="engage (or --release) the fleet e-stop",
+                              description="Publish an EStop on covfleet/<lab>/fleet/estop: every bridge "
+                                          "commands zero velocity until it is released. Exit 1 when no "
+                                          "subscriber matched.")
+    _service_arguments(p)
+    p.add_argument("--release", action="store_true", help="release the e-stop instead of engaging it")
+    p.add_argument("--reason", default="operator", help="why (recorded with the message)")
+    p.set_defaults(func=_estop)

@@ -1,0 +1,62 @@
+"""Operator commands on a running lab: `covfleet status` (who is alive, their counters) and
+`covfleet estop` (engage or release the fleet e-stop). Both are short-lived bus clients."""
+from __future__ import annotations
+
+import socket
+import sys
+import time
+
+from common.bus import open_bus
+from common.keys import alive_all, estop_key, parse_key, status_all
+from common.lab import LabConfig
+from common.messages import EStop, ServiceStatus, now_ns
+
+# Counters worth a glance; the full set is in --json.
+_HEADLINE = ("published", "received", "dropped", "loop_overruns", "messages", "bytes", "step_errors",
+             "write_errors")
+
+
+def _age(ns: int) -> str:
+    s = max(0.0, (now_ns() - ns) / 1e9)
+    return f"{s:.0f} s" if s < 120 else f"{s / 60:.0f} min"
+
+
+def lab_status(lab: LabConfig, *, timeout: float = 1.0) -> tuple[list[str], list[ServiceStatus]]:
+    """(alive token keys, status replies) of every service of the lab."""
+    with open_bus(lab, retry_for=2.0) as bus:
+        alive = bus.alive_keys(alive_all(lab.name), timeout=timeout)
+        statuses = bus.query_status(status_all(lab.name), timeout=timeout)
+    return alive, statuses
+
+
+def print_status(lab: LabConfig, alive: list[str], statuses: list[ServiceStatus], out=sys.stdout) -> None:
+    by_id = {(s.service, s.instance): s for s in statuses}
+    print(f"lab {lab.name}: {len(alive)} service(s) alive", file=out)
+    for key in alive:
+        try:
+            info = parse_key(key)
+        except ValueError:
+            print(f"  {key}", file=out)
+            continue
+        st = by_id.get((info.service, info.instance))
+        if st is None:
+            print(f"  {info.service}/{info.instance}: alive, no status reply", file=out)
+            continue
+        shown = ", ".join(f"{k} {st.counters[k]}" for k in _HEADLINE if k in st.counters)
+        print(f"  {info.service}/{info.instance}: pid {st.pid}, up {_age(st.started)}, v{st.version}"
+              + (f"; {shown}" if shown else ""), file=out)
+
+
+def send_estop(lab: LabConfig, *, engaged: bool, reason: str, wait: float = 1.0) -> tuple[EStop, bool]:
+    """Publish an EStop; returns it and whether any subscriber (a bridge) matched."""
+    msg = EStop(stamp=now_ns(), engaged=engaged, reason=reason[:256],
+                source=f"cli@{socket.gethostname()}"[:256])
+    with open_bus(lab, retry_for=2.0) as bus:
+        pub = bus.publisher(estop_key(lab.name), EStop)
+        deadline = time.monotonic() + wait
+        while not pub.matching and time.monotonic() < deadline:
+            time.sleep(0.01)
+        matched = pub.matching
+        pub.put(msg)
+        time.sleep(0.2)  # let it leave before the session closes
+    return msg, matched
