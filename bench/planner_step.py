@@ -230,7 +230,7 @@ def baseline_awgv(region: Region, q, radii, r, agents_subset):
         for jj in np.unique(j_of):
             if jj in u:
                 sel = j_of == jj
-                u[jj] += ((-uk[sel] / grad[sel, None]) * ln[sel, None]).sum(axis=0)
+                u[jj] += ((-uj[sel] / grad[sel, None]) * ln[sel, None]).sum(axis=0)  # ∂f_kj/∂q_j = −u_j
     return cells, u
 
 

@@ -215,8 +215,14 @@ def simulate_command(args) -> int:
     return 0
 
 
-def _fmt(v: float | None, width: int = 7) -> str:
-    return f"{v:>{width}.1f}" if v is not None else f"{'-':>{width}}"
+def _fmt(v: float | None, width: int = 7, digits: int = 1) -> str:
+    if v is None:
+        return f"{'-':>{width}}"
+    text = f"{v:.{digits}f}"
+    if digits > 1:  # the chapter's own precision: 98.95, 90.0
+        text = text.rstrip("0")
+        text = text + "0" if text.endswith(".") else text
+    return f"{text:>{width}}"
 
 
 def studies_command(args) -> int:
@@ -253,7 +259,7 @@ def studies_command(args) -> int:
           f"{'chapter H_a':>11} {'chapter H_r':>11}   {'time (s)':>8}")
     for r in rows:
         print(f"{r['study']:<6} {r['scheme']:<12} {r['agents']:>2} {r['steps']:>6} {_fmt(r['Ha'])} {_fmt(r['Hr'])}   "
-              f"{_fmt(r['chapter_Ha'], 11)} {_fmt(r['chapter_Hr'], 11)}   {r['seconds']:>8.1f}")
+              f"{_fmt(r['chapter_Ha'], 11, 2)} {_fmt(r['chapter_Hr'], 11, 2)}   {r['seconds']:>8.1f}")
     by = {r["study"]: r for r in rows}
     if "III" in by and "IV" in by and by["III"]["Hr"] > 0:
         loss = 100.0 * (1.0 - by["IV"]["Hr"] / by["III"]["Hr"])
