@@ -22,6 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import zenoh  # noqa: E402
 
 KEY = "bench/latency/ping"
+TYPED_KEY = "covfleet/bench/robot/r1/pose"
 WARMUP = 100
 
 
@@ -59,11 +60,49 @@ def run_subscriber(args: argparse.Namespace) -> None:
         if len(latencies) >= total:
             done.set()
 
-    with zenoh.open(conf) as session:
-        session.declare_subscriber(KEY, on_sample)
-        print("ready", flush=True)
-        done.wait(120)
+    def on_pose(message, _key: str) -> None:  # the typed path: decode + validate, then the callback
+        now = time.monotonic_ns()
+        latencies.append((now - message.seq) / 1000.0)  # seq carries the send time in this bench
+        if len(latencies) >= total:
+            done.set()
+
+    if args.typed:
+        from common.bus import Bus, open_session
+        from common.messages import RobotPose
+        with Bus(open_session(conf), "bench") as bus:
+            bus.subscribe(TYPED_KEY, RobotPose, on_pose)
+            print("ready", flush=True)
+            done.wait(120)
+    else:
+        with zenoh.open(conf) as session:
+            session.declare_subscriber(KEY, on_sample)
+            print("ready", flush=True)
+            done.wait(120)
     print(json.dumps(latencies[WARMUP:]), flush=True)
+
+
+def measure_typed(n: int, router_endpoint: str) -> list[float]:
+    """covfleet's own path: TypedPublisher.put(RobotPose) -> router -> TypedSubscriber callback."""
+    from common.bus import Bus, open_session
+    from common.messages import RobotPose
+
+    child = subprocess.Popen([sys.executable, __file__, "--role", "sub", "--mode", "client", "--endpoint",
+                              router_endpoint, "--n", str(n), "--typed"], stdout=subprocess.PIPE, text=True)
+    assert child.stdout is not None
+    assert child.stdout.readline().strip() == "ready"
+    with Bus(open_session(config("client", connect=[router_endpoint])), "bench") as bus:
+        pub = bus.publisher(TYPED_KEY, RobotPose)
+        deadline = time.monotonic() + 10
+        while not pub.matching and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.2)
+        for _ in range(n + WARMUP):
+            pub.put(RobotPose(stamp=time.time_ns(), seq=time.monotonic_ns(), robot="r1", x=1.0, y=2.0, theta=0.5,
+                              uncertainty=0.032, marker=1))
+            time.sleep(0.001)
+        out = child.stdout.readline()
+    child.wait(timeout=30)
+    return json.loads(out)
 
 
 def measure(mode: str, express: bool, n: int, size: int, router_endpoint: str | None) -> list[float]:
@@ -105,6 +144,7 @@ def main() -> None:
     ap.add_argument("--endpoint", default="")
     ap.add_argument("--n", type=int, default=1000)
     ap.add_argument("--size", type=int, default=64)
+    ap.add_argument("--typed", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.role == "sub":
         run_subscriber(args)
@@ -121,15 +161,16 @@ def main() -> None:
         for express in (True, False):
             rows.append((f"client -> router -> client, {'express' if express else 'batched'}",
                          measure("client", express, args.n, args.size, f"tcp/127.0.0.1:{port}")))
+        rows.append(("covfleet bus: RobotPose typed, via router", measure_typed(args.n, f"tcp/127.0.0.1:{port}")))
     finally:
         router.close()
 
     print(f"eclipse-zenoh {_version()} put -> callback, two processes, {args.size}-byte payload, "
           f"n={args.n}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
-    print(f"| {'path':<38} | {'median us':>9} | {'p90 us':>7} | {'p99 us':>7} | {'max us':>8} |")
-    print(f"|{'-' * 40}|{'-' * 11}|{'-' * 9}|{'-' * 9}|{'-' * 10}|")
+    print(f"| {'path':<42} | {'median us':>9} | {'p90 us':>7} | {'p99 us':>7} | {'max us':>8} |")
+    print(f"|{'-' * 44}|{'-' * 11}|{'-' * 9}|{'-' * 9}|{'-' * 10}|")
     for name, lat in rows:
-        print(f"| {name:<38} | {pct(lat, .5):9.0f} | {pct(lat, .9):7.0f} | {pct(lat, .99):7.0f} | {max(lat):8.0f} |")
+        print(f"| {name:<42} | {pct(lat, .5):9.0f} | {pct(lat, .9):7.0f} | {pct(lat, .99):7.0f} | {max(lat):8.0f} |")
 
 
 if __name__ == "__main__":
