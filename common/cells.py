@@ -70,15 +70,29 @@ def neighbour_pairs(points: np.ndarray, reach: np.ndarray) -> tuple[np.ndarray, 
             i, j = np.triu_indices(n, 1)
             return i.astype(np.int64), j.astype(np.int64)
         return empty
-    side = 2.0 * float(reach.max())
+    # Bucket side from the typical reach; the few agents with a much larger reach are
+    # paired with everyone directly (O(n) each) so they cannot coarsen the grid.
+    side = 2.0 * float(np.quantile(reach, 0.9))
     if side <= 0:
-        return empty
+        side = 2.0 * float(reach.max())
+        if side <= 0:
+            return empty
+    big = np.flatnonzero(reach > 0.5 * side)
+    out_i, out_j = [], []
+    for b in big:
+        d = np.hypot(*(pts - pts[b]).T)
+        hit = np.flatnonzero((d < reach[b] + reach) & (np.arange(n) != b))
+        # keep each pair once: skip partners that are also big with a smaller index
+        hit = hit[~(np.isin(hit, big) & (hit < b))]
+        out_i.append(np.minimum(hit, b))
+        out_j.append(np.maximum(hit, b))
+    small_mask = np.ones(n, bool)
+    small_mask[big] = False
     key = np.floor((pts - pts.min(axis=0)) / side).astype(np.int64)
     width = int(key[:, 1].max()) + 3
     code = (key[:, 0] + 1) * width + (key[:, 1] + 1)
     order = np.argsort(code, kind="stable")
     sorted_code = code[order]
-    out_i, out_j = [], []
     for dx in (-1, 0, 1):
         for dy in (-1, 0, 1):
             target = code + dx * width + dy
@@ -90,7 +104,7 @@ def neighbour_pairs(points: np.ndarray, reach: np.ndarray) -> tuple[np.ndarray, 
             ii = np.repeat(np.arange(n), cnt)
             offs = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt)
             jj = order[np.repeat(lo, cnt) + offs]
-            keep = ii < jj
+            keep = (ii < jj) & small_mask[ii] & small_mask[jj]
             ii, jj = ii[keep], jj[keep]
             d = np.hypot(*(pts[ii] - pts[jj]).T)
             close = d < reach[ii] + reach[jj]
@@ -127,12 +141,11 @@ def _edge_rows(region: Region, q: np.ndarray, radius: np.ndarray) -> geo.PolarCo
     return _halfplane_rows(ii, normals[kk], slack[ii, kk], geo.EDGE, kk)
 
 
-def _power_rows(q, R, pairs, empty: np.ndarray) -> geo.PolarConstraints:
+def _power_rows(q, R, pairs, empty: np.ndarray, directed: bool = False) -> geo.PolarConstraints:
     """Power half-planes ‖x−q_i‖² − R_i² ≤ ‖x−q_j‖² − R_j² for both orders of each pair.
     In x = q − q_i: n·x ≤ (d² + R_i² − R_j²)/(2d), n = (q_j − q_i)/d."""
     pi, pj = pairs
-    own = np.r_[pi, pj]
-    oth = np.r_[pj, pi]
+    own, oth = (pi, pj) if directed else (np.r_[pi, pj], np.r_[pj, pi])
     diff = q[oth] - q[own]
     d = np.hypot(diff[:, 0], diff[:, 1])
     coincident = d < _EPS_COINCIDENT
@@ -150,14 +163,13 @@ def awgv_semi_axis(Rg_i, r_i, Rg_j, r_j):
     return 0.5 * (r_i + r_j - Rg_i + Rg_j)
 
 
-def _hyperbola_rows(q, Rg, r, pairs, empty: np.ndarray, reach: np.ndarray) -> geo.PolarConstraints:
+def _hyperbola_rows(q, Rg, r, pairs, empty: np.ndarray, reach: np.ndarray, directed: bool = False) -> geo.PolarConstraints:
     """Rows for the AWGV half-spaces H_ij (owner i) of both orders of each pair.
 
     About the focus q_i the branch is t = (c² − a²)/(a + c cos(ψ − ψ_j)), c = ‖q_j − q_i‖/2.
     Rows whose branch stays beyond `reach` of q_i (closest point c − a) are dropped."""
     pi, pj = pairs
-    own = np.r_[pi, pj]
-    oth = np.r_[pj, pi]
+    own, oth = (pi, pj) if directed else (np.r_[pi, pj], np.r_[pj, pi])
     diff = q[oth] - q[own]
     c = 0.5 * np.hypot(diff[:, 0], diff[:, 1])
     a = awgv_semi_axis(Rg[own], r[own], Rg[oth], r[oth])
@@ -189,7 +201,7 @@ class DiskCells:
     def n(self) -> int:
         return len(self.positions)
 
-    def polygons(self, max_step: float = geo.TWO_PI / 96) -> list[BaseGeometry]:
+    def polygons(self, max_step: float = geo.TWO_PI / 64) -> list[BaseGeometry]:
         return geo.pieces_to_cells(self.pieces, self.positions, self.n, max_step)
 
     def masses(self, density) -> np.ndarray:
@@ -204,7 +216,7 @@ def _arrays(agents: Sequence[Agent]):
 
 
 def disk_cells(scheme: DiskScheme, region: Region, agents: Sequence[Agent], *, limited: bool = True,
-               samples: int = 32) -> DiskCells:
+               samples: int = 8) -> DiskCells:
     """Power (scheme="power") or AWGV (scheme="awgv") cells of all agents.
 
     limited=True gives P_i^R = P_i ∩ S_i or G_i^R = G_i ∩ S_i^g (what H and the laws use);
@@ -221,24 +233,28 @@ def disk_cells(scheme: DiskScheme, region: Region, agents: Sequence[Agent], *, l
         radius = Rg.copy()
         pairs = neighbour_pairs(q, R)
         return _solve(scheme, region, q, R, r, Rg, radius, pairs, samples, limited)
-    # Full cells: bounded by Ω, so a disk past the whole region never binds.
+    # Full cells, in two passes.  Pass 1: the nearest agents only, and a disk past the whole
+    # region (never binds) -> a cell containing the true one, whose farthest point ρ_i from
+    # q_i bounds the true cell.  Pass 2: every agent that could still cut it, i.e.
+    # (power) (d−ρ)² − R_j² < ρ² − R_i²  =>  d < ρ + sqrt(ρ² + R_max² − R_i²),
+    # (AWGV)  d − 2ρ < 2a_ij ≤ r_i + r_max + R^g_max − R^g_i,
+    # with the disk shrunk to ρ_i so far constraints are pruned before any pairing.
     far = np.array([region.diameter + max(0.0, -region.signed_distance(p)) for p in q]) * 2.0 + 1.0
-    if n <= 48:
-        return _solve(scheme, region, q, R, r, Rg, far, neighbour_pairs(q, np.full(n, np.inf)), samples, limited)
-    search = 2.5 * np.sqrt(region.area / n) + (Rg.max() - Rg.min()) + 2 * r.max()
+    reach = np.full(n, 0.75 * np.sqrt(region.area / n) + 0.5 * (Rg.max() - Rg.min()) + r.max())
+    radius = far
     while True:
-        pairs = neighbour_pairs(q, np.full(n, 0.5 * search))
-        cells = _solve(scheme, region, q, R, r, Rg, far, pairs, samples, limited)
-        rho = _max_reach(cells)
-        # j beyond `search` cannot cut cell i if (power) (d−ρ)² − R_j² ≥ ρ² − R_i², d ≥ ρ,
-        # (AWGV) d − 2ρ ≥ 2 a_ij with 2a_ij ≤ r_i + r_max + R^g_max − R^g_i.
+        cells = _solve(scheme, region, q, R, r, Rg, radius, neighbour_pairs(q, reach), samples, limited, reach)
+        rho = _max_reach(cells) * (1.0 + 1e-7) + 1e-12
+        rho[cells.empty] = 0.0
         if scheme == "power":
             need = rho + np.sqrt(np.maximum(rho**2 + R.max() ** 2 - R**2, 0.0))
         else:
             need = 2 * rho + r + r.max() + Rg.max() - Rg
-        if (need <= search).all() or search > 2 * region.diameter + 2 * float(far.max()):
+        grow = need > reach
+        if not grow.any():
             return cells
-        search = float(need.max()) * 1.05
+        reach = np.where(grow, np.minimum(need, 2.0 * reach), reach)
+        radius = np.minimum(radius, np.where(cells.empty, radius, rho))
 
 
 def _max_reach(cells: DiskCells) -> np.ndarray:
@@ -253,14 +269,25 @@ def _max_reach(cells: DiskCells) -> np.ndarray:
     return rho
 
 
-def _solve(scheme, region, q, R, r, Rg, radius, pairs, samples, limited) -> DiskCells:
+def _solve(scheme, region, q, R, r, Rg, radius, pairs, samples, limited, within=None) -> DiskCells:
+    """Cells bounded by disks of `radius` around each q_i, against the agents in `pairs`
+    (for owner i only partners closer than within[i], if given)."""
     n = len(q)
+    if within is not None and len(pairs[0]):
+        d = np.hypot(*(q[pairs[0]] - q[pairs[1]]).T)
+        pairs_i = (pairs[0], pairs[1])
+        keep_fwd = d < within[pairs[0]]
+        keep_bwd = d < within[pairs[1]]
+        pairs = (np.r_[pairs_i[0][keep_fwd], pairs_i[1][keep_bwd]], np.r_[pairs_i[1][keep_fwd], pairs_i[0][keep_bwd]])
+        directed = True
+    else:
+        directed = False
     empty = radius <= 0
     parts = [_edge_rows(region, q, np.where(empty, 0.0, radius))]
     if scheme == "power":
-        parts.append(_power_rows(q, R, pairs, empty))
+        parts.append(_power_rows(q, R, pairs, empty, directed))
     elif scheme == "awgv":
-        parts.append(_hyperbola_rows(q, Rg, r, pairs, empty, radius))
+        parts.append(_hyperbola_rows(q, Rg, r, pairs, empty, radius, directed))
     else:
         raise ValueError(f"scheme must be 'power' or 'awgv', got {scheme!r}")
     owners = np.arange(n)

@@ -29,6 +29,7 @@ from shapely.geometry import MultiPolygon, Polygon
 from shapely.geometry.base import BaseGeometry
 
 TWO_PI = 2.0 * np.pi
+EMPTY = Polygon()  # shared empty cell (shapely geometries are immutable)
 
 # Constraint kinds (rows of a PolarConstraints table).
 DISK = 0        # sensing (or guaranteed) circle of the agent: moves rigidly with q_i
@@ -196,7 +197,7 @@ def _segments(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return group, pos
 
 
-def polar_envelope(cons: PolarConstraints, n: int, samples: int = 32) -> PolarPieces:
+def polar_envelope(cons: PolarConstraints, n: int, samples: int = 8) -> PolarPieces:
     """The pieces of the cells of n agents described by `cons` (see module docstring).
 
     Exact: every change of the active constraints (a corner of a cell, or an end of a
@@ -205,6 +206,7 @@ def polar_envelope(cons: PolarConstraints, n: int, samples: int = 32) -> PolarPi
     which the state is constant; it is evaluated at each piece's midpoint.  The even angles
     only bound the piece width (≤ 2π/samples) for the Gauss sums and the polygons.
     Cost per agent: O(k²) crossings and O(k·(k² + samples)) evaluations for k constraints."""
+    cons = _drop_slack_rows(cons, n)
     order = np.argsort(cons.owner, kind="stable")
     cons = cons.take(order)
     owner = cons.owner
@@ -216,12 +218,18 @@ def polar_envelope(cons: PolarConstraints, n: int, samples: int = 32) -> PolarPi
     ra, k = _segments(later)
     rb = ra + 1 + k
     r1, r2 = _pair_roots(cons, ra, rb)
+    # A crossing matters only where both rows can be on the envelope: w_hi ≥ the owner's
+    # largest constant floor (its disk, 1/R), and w_lo > w_hi there too.
+    floor = np.full(n, -np.inf)
+    up = ~cons.lower
+    np.maximum.at(floor, owner[up], (cons.alpha - np.hypot(cons.beta, cons.gamma))[up])
+    tol = 1e-9 * np.abs(floor[owner[ra]])
+    keep1 = np.isfinite(r1) & (cons.w(ra, r1) >= floor[owner[ra]] - tol)
+    keep2 = np.isfinite(r2) & (cons.w(ra, r2) >= floor[owner[ra]] - tol)
     grid = np.linspace(0.0, TWO_PI, samples + 1)
     active = np.flatnonzero(row_count > 0)
-    own = np.concatenate([np.repeat(active, samples + 1), owner[ra], owner[ra]])
-    ang = np.concatenate([np.tile(grid, len(active)), r1, r2])
-    good = np.isfinite(ang)
-    own, ang = own[good], ang[good]
+    own = np.concatenate([np.repeat(active, samples + 1), owner[ra[keep1]], owner[ra[keep2]]])
+    ang = np.concatenate([np.tile(grid, len(active)), r1[keep1], r2[keep2]])
     srt = np.lexsort((ang, own))
     own, ang = own[srt], ang[srt]
     same = own[1:] == own[:-1]
@@ -231,8 +239,8 @@ def polar_envelope(cons: PolarConstraints, n: int, samples: int = 32) -> PolarPi
     # Evaluate every row of the owner at each piece's midpoint (flat, grouped by piece).
     piece_of, kk = _segments(row_count[p_owner])
     rows = row_start[p_owner][piece_of] + kk
-    mid = 0.5 * (p0 + p1)[piece_of]
-    w = cons.alpha[rows] + cons.beta[rows] * np.cos(mid) + cons.gamma[rows] * np.sin(mid)
+    mid = 0.5 * (p0 + p1)
+    w = cons.alpha[rows] + cons.beta[rows] * np.cos(mid)[piece_of] + cons.gamma[rows] * np.sin(mid)[piece_of]
     low = cons.lower[rows]
     starts = np.r_[0, np.cumsum(row_count[p_owner])[:-1]].astype(np.int64)
     if len(p_owner) == 0:
@@ -247,7 +255,27 @@ def polar_envelope(cons: PolarConstraints, n: int, samples: int = 32) -> PolarPi
     lo = np.minimum.reduceat(np.where(low & (w_dn == w_lo[piece_of]), rows, big), starts)
     lo = np.where(lo == big, -1, lo)
     feasible = (w_hi > 0) & (hi != big) & (w_lo > w_hi)
-    return PolarPieces(p_owner[feasible], p0[feasible], p1[feasible], hi[feasible], lo[feasible], cons)
+    p_owner, p0, p1, hi, lo = p_owner[feasible], p0[feasible], p1[feasible], hi[feasible], lo[feasible]
+    # Merge neighbouring pieces with the same state inside one even-angle bin (fewer Gauss
+    # nodes; bins keep every piece narrower than 2π/samples for the quadrature).
+    bin_ = np.floor(0.5 * (p0 + p1) / (TWO_PI / samples)).astype(np.int64)
+    cont = np.r_[False, (p_owner[1:] == p_owner[:-1]) & (np.abs(p0[1:] - p1[:-1]) <= 1e-12)
+                 & (hi[1:] == hi[:-1]) & (lo[1:] == lo[:-1]) & (bin_[1:] == bin_[:-1])]
+    first = np.flatnonzero(~cont)
+    last = np.r_[first[1:] - 1, len(p_owner) - 1] if len(first) else first
+    return PolarPieces(p_owner[first], p0[first], p1[last], hi[first], lo[first], cons)
+
+
+def _drop_slack_rows(cons: PolarConstraints, n: int) -> PolarConstraints:
+    """Drop upper rows that can never be the largest: max_ψ w ≤ some row's min_ψ w (the disk)."""
+    if len(cons.owner) == 0:
+        return cons
+    amp = np.hypot(cons.beta, cons.gamma)
+    floor = np.full(n, -np.inf)
+    up = ~cons.lower
+    np.maximum.at(floor, cons.owner[up], (cons.alpha - amp)[up])
+    keep = cons.lower | (cons.alpha + amp > floor[cons.owner]) | (cons.kind == DISK)
+    return cons if keep.all() else cons.take(keep)
 
 
 # ---------------------------------------------------------------------------------------
@@ -272,26 +300,110 @@ def piece_radii(pieces: PolarPieces, psi: np.ndarray, rows_hi=None, rows_lo=None
     return t_hi, t_lo
 
 
-def piece_masses(pieces: PolarPieces, origins: np.ndarray, n: int, density, nodes: int = 4) -> np.ndarray:
-    """∫ φ over each agent's cell (n,), in (φ units)·m², by Gauss–Legendre in ψ (and in t for
-    non-uniform φ) on every piece: exact up to quadrature error on smooth pieces."""
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def upper_curve(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray, v: np.ndarray):
+    """Smooth parametrisation of the upper boundary of pieces `idx` by v ∈ [0, 1].
+
+    Returns B (P, k, 2), the boundary point minus q_i (m), and dB/dv (P, k, 2).  Disk arcs
+    are parametrised by angle, straight edges linearly, hyperbola branches by the
+    hyperbolic parameter τ (x = a cosh τ, y = b sinh τ in the pair's frame), which stays
+    smooth near the asymptotes where the angle about the focus does not."""
+    cons = pieces.constraints
+    rows = pieces.hi[idx]
+    kind = cons.kind[rows]
+    psi0, psi1 = pieces.psi0[idx], pieces.psi1[idx]
+    P, k = len(idx), len(v)
+    B = np.zeros((P, k, 2))
+    dB = np.zeros((P, k, 2))
+    # Disk: B = R u(ψ).
+    m = kind == DISK
+    if m.any():
+        R = 1.0 / cons.alpha[rows[m]]
+        psi = psi0[m, None] + (psi1 - psi0)[m, None] * v
+        u = np.stack([np.cos(psi), np.sin(psi)], axis=-1)
+        B[m] = R[:, None, None] * u
+        dB[m] = (R * (psi1 - psi0)[m])[:, None, None] * np.stack([-u[..., 1], u[..., 0]], axis=-1)
+    # Straight edge: chord between the exact end points.
+    m = (kind == EDGE) | (kind == POWER)
+    if m.any():
+        ends = []
+        for ang in (psi0[m], psi1[m]):
+            t = 1.0 / cons.w(rows[m], ang)
+            ends.append(t[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=-1))
+        B[m] = ends[0][:, None, :] + (ends[1] - ends[0])[:, None, :] * v[None, :, None]
+        dB[m] = np.broadcast_to((ends[1] - ends[0])[:, None, :], (int(m.sum()), k, 2))
+    m = kind == HYPERBOLA
+    if m.any():
+        r = rows[m]
+        qi = origins[pieces.owner[idx[m]]]
+        qj = origins[cons.other[r]]
+        d = qi - qj
+        c = 0.5 * np.hypot(d[:, 0], d[:, 1])
+        p = c / np.hypot(cons.beta[r], cons.gamma[r])  # p = c² − a² = b²
+        a = cons.alpha[r] * p
+        b = np.sqrt(p)
+        ex = d / (2.0 * c)[:, None]           # centre -> q_i
+        ey = np.stack([-ex[:, 1], ex[:, 0]], axis=1)
+        centre = 0.5 * (qi + qj)
+        taus = []
+        for ang in (psi0[m], psi1[m]):
+            t = 1.0 / cons.w(r, ang)
+            pt = qi + t[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=-1)
+            taus.append(np.arcsinh(((pt - centre) * ey).sum(axis=1) / b))
+        tau = taus[0][:, None] + (taus[1] - taus[0])[:, None] * v
+        ch, sh = np.cosh(tau), np.sinh(tau)
+        pts = centre[:, None, :] + (a[:, None] * ch)[..., None] * ex[:, None, :] + (b[:, None] * sh)[..., None] * ey[:, None, :]
+        B[m] = pts - qi[:, None, :]
+        dtau = (taus[1] - taus[0])[:, None, None]
+        dB[m] = ((a[:, None] * sh)[..., None] * ex[:, None, :] + (b[:, None] * ch)[..., None] * ey[:, None, :]) * dtau
+    return B, dB
+
+
+def _lower_chord(pieces: PolarPieces, idx: np.ndarray):
+    """End points (P, 2) each, relative to q_i, of the lower (straight) boundary of pieces idx."""
+    cons = pieces.constraints
+    rows = pieces.lo[idx]
+    ends = []
+    for ang in (pieces.psi0[idx], pieces.psi1[idx]):
+        t = 1.0 / cons.w(rows, ang)
+        ends.append(t[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=-1))
+    return ends
+
+
+def _sector_mass(origin: np.ndarray, B: np.ndarray, dB: np.ndarray, wq: np.ndarray, x: np.ndarray, density) -> np.ndarray:
+    """∫ φ over the sectors {q_i + s B(v)}, s, v ∈ [0, 1] (P,): Jacobian s |B × B'|."""
+    jac = np.abs(_cross(B, dB))  # (P, k)
+    if getattr(density, "is_uniform", False):
+        value = float(density(np.zeros((1, 2)))[0])
+        return 0.5 * value * (jac @ wq)
+    pts = origin[:, None, None, :] + x[None, None, :, None] * B[:, :, None, :]  # (P, kv, ks, 2)
+    phi = np.asarray(density(pts.reshape(-1, 2)), float).reshape(pts.shape[:-1])
+    inner = (phi * x[None, None, :]) @ wq  # ∫ φ s ds
+    return (inner * jac) @ wq
+
+
+def piece_masses(pieces: PolarPieces, origins: np.ndarray, n: int, density, nodes: int = 6) -> np.ndarray:
+    """∫ φ over each agent's cell (n,), in (φ units)·m².
+
+    Each piece is the sector under its upper boundary minus the triangle under its lower
+    one (both seen from q_i); sectors are integrated with Gauss–Legendre in the smooth
+    boundary parameter and in s along the rays (Jacobian s |B × B'|).  Exact for uniform φ
+    on edges and arcs up to rounding, and to ~1e-12 relative on hyperbola pieces."""
     if len(pieces.owner) == 0:
         return np.zeros(n)
     x, wq = gauss_legendre(nodes)
-    width = (pieces.psi1 - pieces.psi0)
-    psi = pieces.psi0[:, None] + width[:, None] * x[None, :]
-    t_hi, t_lo = piece_radii(pieces, psi)
-    if getattr(density, "is_uniform", False):
-        value = float(density(np.zeros((1, 2)))[0])
-        per = 0.5 * (t_hi**2 - t_lo**2) @ wq * width * value
-    else:
-        # ∫ dψ ∫_{t_lo}^{t_hi} φ(q_i + t u) t dt, Gauss in t as well.
-        tt = t_lo[:, :, None] + (t_hi - t_lo)[:, :, None] * x[None, None, :]
-        u = np.stack([np.cos(psi), np.sin(psi)], axis=-1)  # (P, k, 2)
-        q = origins[pieces.owner][:, None, None, :] + tt[..., None] * u[:, :, None, :]
-        phi = np.asarray(density(q.reshape(-1, 2)), float).reshape(tt.shape)
-        inner = (phi * tt) @ wq * (t_hi - t_lo)
-        per = inner @ wq * width
+    idx = np.arange(len(pieces.owner))
+    B, dB = upper_curve(pieces, origins, idx, x)
+    per = _sector_mass(origins[pieces.owner], B, dB, wq, x, density)
+    low = np.flatnonzero(pieces.lo >= 0)
+    if len(low):
+        L0, L1 = _lower_chord(pieces, low)
+        Bl = L0[:, None, :] + (L1 - L0)[:, None, :] * x[None, :, None]
+        dBl = np.broadcast_to((L1 - L0)[:, None, :], Bl.shape)
+        per[low] -= _sector_mass(origins[pieces.owner[low]], Bl, dBl, wq, x, density)
     return np.bincount(pieces.owner, weights=per, minlength=n)
 
 
@@ -299,7 +411,7 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     """Polygons (shapely) of the cells: the upper chain of every run of pieces (and the lower
     chain back, or the agent's position when t_lo = 0).  Curved pieces are subdivided so no
     vertex gap exceeds `max_step` radians; straight edges are exact, arcs are inscribed."""
-    cells: list[BaseGeometry] = [Polygon() for _ in range(n)]
+    cells: list[BaseGeometry] = [EMPTY] * n
     if len(pieces.owner) == 0:
         return cells
     cons = pieces.constraints
@@ -321,7 +433,25 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     hi_end = origins[pieces.owner] + t_hi_end[:, 0, None] * end_u
     lo_end = origins[pieces.owner] + t_lo_end[:, 0, None] * end_u
     bounds = np.flatnonzero(np.r_[True, pieces.owner[1:] != pieces.owner[:-1], True])
-    for s, e in zip(bounds[:-1], bounds[1:]):
+    first, stop = bounds[:-1], bounds[1:]
+    own = pieces.owner
+    gap_after = np.r_[(pieces.psi0[1:] - pieces.psi1[:-1] > 1e-9) | (own[1:] != own[:-1]), True]
+    gaps = np.add.reduceat(gap_after.astype(np.int64), first) - 1  # internal gaps per owner
+    lows = np.add.reduceat((pieces.lo >= 0).astype(np.int64), first)
+    simple = (gaps == 0) & (lows == 0) & (pieces.psi0[first] <= 1e-12) & (pieces.psi1[stop - 1] >= TWO_PI - 1e-12)
+    # Star-shaped cells around their agent (the usual case): one ring each, built vectorised.
+    simple_owner = own[first[simple]]
+    if len(simple_owner):
+        take = np.isin(own, simple_owner)
+        pts = hi_pts[take][valid[take]]
+        ring_id = np.repeat(own[take], splits[take])
+        _, ring_index = np.unique(ring_id, return_inverse=True)
+        rings = shapely.linearrings(pts, indices=ring_index)
+        polys = shapely.polygons(rings)
+        ok = shapely.is_valid(polys)
+        for i, poly, good in zip(simple_owner.tolist(), polys, ok):
+            cells[i] = poly if good else _clean(poly)
+    for s, e in zip(first[~simple], stop[~simple]):
         i = int(pieces.owner[s])
         p0, p1 = pieces.psi0[s:e], pieces.psi1[s:e]
         # Runs of contiguous pieces (a gap means an infeasible angular interval).
@@ -340,11 +470,8 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
                 lower = np.vstack([lo_pts[run][valid[run]], lo_end[run[-1]][None]])[::-1]
                 ring = np.vstack([upper, lower])
             if len(ring) >= 3:
-                poly = Polygon(ring)
-                if not poly.is_valid:
-                    poly = shapely.make_valid(poly)
-                    poly = shapely.union_all([g for g in getattr(poly, "geoms", [poly]) if g.geom_type in ("Polygon", "MultiPolygon")]) if poly.geom_type == "GeometryCollection" else poly
-                if not poly.is_empty and poly.area > 0:
+                poly = _clean(Polygon(ring))
+                if not poly.is_empty:
                     polys.append(poly)
         if len(polys) == 1:
             cells[i] = polys[0]
@@ -355,21 +482,34 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     return cells
 
 
+def _clean(poly: Polygon) -> BaseGeometry:
+    """A valid (Multi)Polygon from a ring that may touch itself by rounding where the upper
+    and lower chains meet; slivers below 1e-12 of the largest part are dropped."""
+    if poly.is_valid:
+        return poly if poly.area > 0 else Polygon()
+    fixed = shapely.make_valid(poly)
+    parts = [g for g in shapely.get_parts(fixed) if g.geom_type == "Polygon"]
+    if not parts:
+        return Polygon()
+    biggest = max(g.area for g in parts)
+    parts = [g for g in parts if g.area > 1e-12 * biggest]
+    return parts[0] if len(parts) == 1 else shapely.union_all(parts)
+
+
 def boundary_nodes(pieces: PolarPieces, origins: np.ndarray, select: np.ndarray, nodes: int = 6):
     """Gauss nodes on the upper boundary of the selected pieces.
 
-    Returns (piece index (P',), q (P', k, 2) points, u (P', k, 2) ray directions,
-    t (P', k) radii, dt/dψ (P', k), quadrature weights in ψ (P', k) [rad])."""
+    Returns (piece index (P',), q (P', k, 2) floor points, outward normal × ds weights
+    (P', k, 2) [m], ds weights (P', k) [m]) for ∫ f n ds ≈ Σ f·(n ds) and ∫ f ds ≈ Σ f·ds."""
     idx = np.flatnonzero(select)
     x, wq = gauss_legendre(nodes)
-    width = pieces.psi1[idx] - pieces.psi0[idx]
-    psi = pieces.psi0[idx, None] + width[:, None] * x[None, :]
-    cons = pieces.constraints
-    rows = pieces.hi[idx, None]
-    w = cons.w(rows, psi)
-    dw = -cons.beta[rows] * np.sin(psi) + cons.gamma[rows] * np.cos(psi)
-    t = 1.0 / w
-    dt = -dw / (w * w)
-    u = np.stack([np.cos(psi), np.sin(psi)], axis=-1)
-    q = origins[pieces.owner[idx]][:, None, :] + t[..., None] * u
-    return idx, q, u, t, dt, width[:, None] * wq[None, :]
+    B, dB = upper_curve(pieces, origins, idx, x)
+    q = origins[pieces.owner[idx]][:, None, :] + B
+    # Outward normal of a counter-clockwise (in ψ) boundary is the tangent turned by −90°;
+    # the parameter may run against ψ (hyperbola τ), so orient by the radial direction.
+    nrm = np.stack([dB[..., 1], -dB[..., 0]], axis=-1)
+    flip = np.sign((nrm * B).sum(axis=-1, keepdims=True))
+    flip[flip == 0] = 1.0
+    nds = nrm * flip * wq[None, :, None]
+    ds = np.hypot(dB[..., 0], dB[..., 1]) * wq[None, :]
+    return idx, q, nds, ds

@@ -17,7 +17,8 @@ polar envelope (Gauss–Legendre nodes on every arc / branch piece, φ evaluated
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal, Sequence
+from collections.abc import Sequence
+from typing import Callable, Literal
 
 import numpy as np
 from shapely.geometry.base import BaseGeometry
@@ -38,7 +39,7 @@ class CoverageState:
 
     scheme: Scheme
     cells: list[BaseGeometry]               # per agent: P_i^R (power), G_i^R (awgv), W_i (anisotropic)
-    full_cells: list[BaseGeometry] | None   # P_i or G_i before the r-limit; None for anisotropic
+    full_cells: Sequence[BaseGeometry] | None  # P_i or G_i before the r-limit (computed on first use); None for anisotropic
     common_region: BaseGeometry | None      # W_c for anisotropic, else None
     cell_mass: np.ndarray                   # (n,) ∫_{cells[i]} φ
     u: np.ndarray                           # (n,2) raw law with gains, m/s, no saturation/constraint
@@ -47,6 +48,30 @@ class CoverageState:
     Hr: float
     Ha: float
     neighbours: list[list[int]]
+
+
+class LazyCells(Sequence):
+    """A read-only list of cells computed on first use (the full P_i / G_i are not needed by
+    the laws, so a planner step does not pay for them unless something looks at them)."""
+
+    def __init__(self, compute: Callable[[], list[BaseGeometry]]) -> None:
+        self._compute: Callable[[], list[BaseGeometry]] | None = compute
+        self._cells: list[BaseGeometry] | None = None
+
+    def _get(self) -> list[BaseGeometry]:
+        if self._cells is None:
+            assert self._compute is not None
+            self._cells, self._compute = self._compute(), None
+        return self._cells
+
+    def __getitem__(self, k):
+        return self._get()[k]
+
+    def __len__(self) -> int:
+        return len(self._get())
+
+    def __repr__(self) -> str:
+        return f"LazyCells({'not computed' if self._cells is None else self._cells!r})"
 
 
 def _phi(density: Density, pts: np.ndarray) -> np.ndarray:
@@ -64,24 +89,23 @@ def disk_law(cells: DiskCells, density: Density = UNIFORM, nodes: int = 6) -> np
         return grad
     kind = p.constraints.kind[p.hi]
     q0 = cells.positions
-    # Arc term: on the circle t = R, n ds = R u dψ.
-    idx, q, u, t, _, wpsi = geo.boundary_nodes(p, q0, kind == geo.DISK, nodes)
+    # Arc term: the sensing circle translates with q_i, so its normal speed is n·δ.
+    idx, q, nds, _ = geo.boundary_nodes(p, q0, kind == geo.DISK, nodes)
     if len(idx):
-        f = _phi(density, q) * t * wpsi
-        contrib = (f[..., None] * u).sum(axis=1)
-        np.add.at(grad, p.owner[idx], contrib)
+        np.add.at(grad, p.owner[idx], (_phi(density, q)[..., None] * nds).sum(axis=1))
     if cells.scheme == "awgv":
-        idx, q, u, t, dt, wpsi = geo.boundary_nodes(p, q0, kind == geo.HYPERBOLA, nodes)
+        idx, q, _, ds = geo.boundary_nodes(p, q0, kind == geo.HYPERBOLA, nodes)
         if len(idx):
+            owner = p.owner[idx]
             other = p.constraints.other[p.hi[idx]]
-            ds = np.sqrt(t * t + dt * dt) * wpsi
-            d_other = q - q0[other][:, None, :]
-            e_j = d_other / np.linalg.norm(d_other, axis=-1, keepdims=True)
-            e_i = u
+            d_own = q - q0[owner][:, None, :]
+            d_oth = q - q0[other][:, None, :]
+            e_i = d_own / np.linalg.norm(d_own, axis=-1, keepdims=True)
+            e_j = d_oth / np.linalg.norm(d_oth, axis=-1, keepdims=True)
             gap = np.linalg.norm(e_j - e_i, axis=-1)
             f = _phi(density, q) * ds / np.maximum(gap, 1e-300)
-            np.add.at(grad, p.owner[idx], (f[..., None] * e_i).sum(axis=1))
-            np.add.at(grad, other, -(f[..., None] * e_j).sum(axis=1))
+            np.add.at(grad, owner, (f[..., None] * e_i).sum(axis=1))     # G_i's own branch
+            np.add.at(grad, other, -(f[..., None] * e_j).sum(axis=1))    # moves with q_j too
     return grad
 
 
@@ -90,13 +114,13 @@ def _gains(agents: Sequence[Agent]) -> np.ndarray:
 
 
 def coverage_step(scheme: Scheme, region: Region, agents: Sequence[Agent], density: Density = UNIFORM,
-                  *, full_cells: bool = True, samples: int = 32) -> CoverageState:
+                  *, full_cells: bool = True, samples: int = 8) -> CoverageState:
     """Cells, raw laws, objective and metrics of one iteration of `scheme`.
 
     Disk schemes: cells are the r-limited P_i^R / G_i^R (polygons; arcs inscribed), but
     cell_mass, H and u come from exact quadrature on the true arcs and branches.
-    full_cells=False skips the full P_i / G_i (not needed by the laws; the planner's hot
-    path).  scheme="anisotropic" delegates to common.anisotropic.anisotropic_state."""
+    full_cells: the full P_i / G_i, computed lazily on first access (the laws do not need
+    them); False gives None.  scheme="anisotropic" delegates to common.anisotropic.anisotropic_state."""
     if scheme == "anisotropic":
         from common.anisotropic import anisotropic_state  # imported late: separate module/owner
 
@@ -108,7 +132,8 @@ def coverage_step(scheme: Scheme, region: Region, agents: Sequence[Agent], densi
     mass = limited.masses(density)
     grad = disk_law(limited, density)
     H = float(mass.sum())
-    full = disk_cells(scheme, region, agents, limited=False, samples=samples).polygons() if full_cells and n else None
+    full = LazyCells(lambda: disk_cells(scheme, region, agents, limited=False, samples=samples).polygons()) \
+        if full_cells else None
     return CoverageState(
         scheme=scheme,
         cells=limited.polygons(),
@@ -146,21 +171,24 @@ def constrain_step(region: Region, agents: Sequence[Agent], u: np.ndarray, dt: f
     if not np.isfinite(step).all():
         raise ValueError("u: contains non-finite values")
     normals, offsets = geo.region_halfplanes(region.vertices)
-    out = q.copy()
-    for k, agent in enumerate(agents):
-        r = max(float(agent.uncertainty), 0.0)
-        c = offsets - r  # Ω_i^s = {n_m·x ≤ c_m} (convex Ω: edges moved inwards by r)
-        start = q[k]
-        if (normals @ start - c > 1e-12).any():
-            start = _project_convex(region, r, start)
-            if start is None:
-                continue
-        rate = normals @ step[k]
-        room = np.maximum(c - normals @ start, 0.0)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            limits = np.where(rate > 0, room / rate, np.inf)
-        tau = min(1.0, float(limits.min()))
-        out[k] = start + tau * step[k]
+    r = np.maximum(np.array([a.uncertainty for a in agents], float).reshape(-1), 0.0)
+    limit = offsets[None, :] - r[:, None]          # Ω_i^s = {n_m·x ≤ c_m − r_i} (convex Ω)
+    start = q.copy()
+    outside = ((q @ normals.T) - limit > 1e-12).any(axis=1)
+    stuck = np.zeros(len(q), bool)
+    for k in np.flatnonzero(outside):  # rare: project onto Ω_i^s first
+        p = _project_convex(region, float(r[k]), q[k])
+        if p is None:
+            stuck[k] = True
+        else:
+            start[k] = p
+    rate = step @ normals.T                          # (n, m) outward speed per edge
+    room = np.maximum(limit - start @ normals.T, 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        frac = np.where(rate > 0, room / rate, np.inf)
+    tau = np.minimum(1.0, frac.min(axis=1, initial=np.inf))
+    out = start + tau[:, None] * step
+    out[stuck] = q[stuck]
     return out
 
 
