@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from services.robot_bridge import arcos
 from services.robot_bridge.arcos import (AMIGO, AMIGO_SH, Cmd, Odometry, PacketParser, RobotConfig,
-                                         RobotIdentity, SipRaw)
+                                         SyncIdentity, SipRaw)
 
 H = bytes.fromhex
 
@@ -174,11 +174,11 @@ def test_stale_partial_packet_is_abandoned_after_a_quiet_gap():
 # ------------------------------------------------------------------ SYNC2, CONFIGpac
 
 def test_sync2_reply_round_trip_and_lowercases_subclass():
-    packet = arcos.encode_sync2(RobotIdentity("Alice", "Pioneer", "AMIGO-SH"))
+    packet = arcos.encode_sync2(SyncIdentity("Alice", "Pioneer", "AMIGO-SH"))
     payload = PacketParser().feed(packet)[0]
     assert payload == b"\x02Alice\x00Pioneer\x00AMIGO-SH\x00"
-    assert arcos.decode_sync2(payload) == RobotIdentity("Alice", "Pioneer", "amigo-sh")
-    assert arcos.decode_sync2(b"\x02Bob\x00") == RobotIdentity("Bob", "", "")
+    assert arcos.decode_sync2(payload) == SyncIdentity("Alice", "Pioneer", "amigo-sh")
+    assert arcos.decode_sync2(b"\x02Bob\x00") == SyncIdentity("Bob", "", "")
 
 
 def test_config_round_trip_and_short_packets():

@@ -54,7 +54,7 @@ class RawClient:
                         return p
         raise AssertionError(f"no packet with id {wanted_id:#x} within {timeout} s")
 
-    def handshake(self) -> arcos.RobotIdentity:
+    def handshake(self) -> arcos.SyncIdentity:
         self.send(arcos.command(Cmd.SYNC0))
         self.expect(0)
         self.send(arcos.command(Cmd.SYNC1))
@@ -112,7 +112,7 @@ def test_sync_echoes_are_byte_exact_and_sync2_names_the_robot(robot, client):
     assert client.packets(0.3)[0][1] == b"\x01"
     client.send(bytes.fromhex("FA FB 03 02 00 02"))
     identity = arcos.decode_sync2(client.packets(0.3)[0][1])
-    assert identity == arcos.RobotIdentity("covfleet-robot0", "Pioneer", "amigo-sh")
+    assert identity == arcos.SyncIdentity("covfleet-robot0", "Pioneer", "amigo-sh")
     assert not robot.is_open
     client.send(arcos.command(Cmd.OPEN, 1))
     assert wait_until(lambda: robot.is_open, 1.0)
@@ -287,6 +287,17 @@ def test_corrupted_bytes_are_dropped_by_the_robot(robot, client):
     client.packets(0.3)
     robot.corrupt_fraction = 0.0
     assert robot.bad_checksums > 0 and robot.is_open
+
+
+def test_dropped_bytes_lose_packets_but_not_the_robot(robot, client):
+    client.open_and_enable()
+    robot.drop_fraction = 0.02
+    got = client.packets(2.0)
+    robot.drop_fraction = 0.0
+    sips = [p for _, p in got if p[0] in arcos.SIP_TYPES]
+    assert 3 <= len(sips) <= 17                 # ~47 % of 20 37-byte SIPs survive 2 % byte loss
+    assert client.parser.bad_checksums + client.parser.garbage_bytes > 0
+    assert len([p for _, p in client.packets(0.5) if p[0] in arcos.SIP_TYPES]) >= 4
 
 
 def test_silent_for_sends_nothing_then_resumes(robot, client):

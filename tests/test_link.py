@@ -114,6 +114,32 @@ def test_keepalive_keeps_the_robot_driving_past_the_watchdog(robot, link):
     assert max(gaps) < 0.75                                       # a command at least every 0.5 s (+slack)
 
 
+def test_keepalive_never_resends_an_older_setpoint(robot):
+    """Commands racing the keep-alive thread: once the last command is out, only it is repeated."""
+    with AmigoLink(robot.pty_path, keepalive=0.02) as link:
+        for k in range(150):
+            link.set_velocity(0.001 * (k % 50), 0.0)
+            time.sleep(0.002)
+        link.set_velocity(0.123, 0.0)
+        time.sleep(0.3)
+        vels = [a for _, c, a in robot.commands if c == Cmd.VEL]
+        first_final = vels.index(123)
+        assert set(vels[first_final:]) == {123} and len(vels) - first_final > 5
+        link.stop()
+
+
+def test_sonar_readings_arrive_in_metres():
+    wall = [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)]
+    with EmulatedRobot("s", (0.0, 0.0, 0.0), wall=wall) as robot, AmigoLink(robot.pty_path) as link:
+        assert link.state.sonar == {} and not link.state.sonar_on
+        assert link.set_sonar(True)
+        assert wait_until(lambda: len(link.state.sonar) == 8, 1.0)
+        s = link.state
+        assert s.sonar_on
+        assert s.sonar[2] == pytest.approx((1.0 - 0.144) / math.cos(math.radians(15)), abs=0.002)
+        assert s.sonar[0] == pytest.approx(1.0 - 0.100, abs=0.002)      # disc 0 looks left (+y)
+
+
 def test_set_velocity_clamps_and_quantises(robot, link):
     link.connect()
     sent = link.set_velocity(3.0, -5.0)

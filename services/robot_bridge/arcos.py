@@ -294,7 +294,7 @@ def params_for_subclass(subclass: str) -> RobotParams:
 # ------------------------------------------------------------------ SYNC2 identity
 
 @dataclass(frozen=True)
-class RobotIdentity:
+class SyncIdentity:
     """Who answered the handshake: the three SYNC2 strings (subclass lower-cased)."""
     name: str
     robot_class: str
@@ -314,19 +314,19 @@ def _split_strings(data: bytes, n: int) -> tuple[list[str], int]:
     return out, min(pos, len(data))
 
 
-def encode_sync2(identity: RobotIdentity) -> bytes:
+def encode_sync2(identity: SyncIdentity) -> bytes:
     """Robot-side SYNC2 reply packet: id 0x02 then name, class, subclass as NUL-terminated strings."""
     data = b"".join(s.encode("ascii") + b"\x00" for s in (identity.name, identity.robot_class, identity.subclass))
     return frame(bytes([PacketType.SYNC2]) + data)
 
 
-def decode_sync2(payload: bytes) -> RobotIdentity:
-    """RobotIdentity from a SYNC2 reply payload (missing strings become empty)."""
+def decode_sync2(payload: bytes) -> SyncIdentity:
+    """SyncIdentity from a SYNC2 reply payload (missing strings become empty)."""
     if not payload or payload[0] != PacketType.SYNC2:
         raise ArcosError(f"SYNC2 reply: id {payload[:1].hex() or 'none'} is not 02")
     strings, _ = _split_strings(payload[1:], 3)
     strings += [""] * (3 - len(strings))
-    return RobotIdentity(strings[0], strings[1], strings[2].lower())
+    return SyncIdentity(strings[0], strings[1], strings[2].lower())
 
 
 # ------------------------------------------------------------------ CONFIGpac

@@ -37,7 +37,7 @@ from typing import Callable, Sequence
 
 from common.region import Region, make_region
 from services.robot_bridge import arcos
-from services.robot_bridge.arcos import Cmd, RobotConfig, RobotIdentity, SipRaw
+from services.robot_bridge.arcos import Cmd, RobotConfig, SyncIdentity, SipRaw
 
 PHYSICS_STEP = 0.01          # s, integration sub-step
 SONAR_MAX_RANGE_MM = 5000
@@ -102,7 +102,7 @@ class EmulatedRobot:
         self.label = label
         self.params = arcos.params_for_subclass(subclass)
         self.subclass = self.params.subclass
-        self.identity = RobotIdentity(robot_name or f"covfleet-{label}", "Pioneer", self.subclass)
+        self.identity = SyncIdentity(robot_name or f"covfleet-{label}", "Pioneer", self.subclass)
         self.flash = flash or FlashSettings()
         self.wall: Region | None = None
         if wall is not None:

@@ -195,6 +195,11 @@ class AmigoLink:
             if self._up:
                 self._write(arcos.command(Cmd.E_STOP))
 
+    def set_sonar(self, enabled: bool) -> bool:
+        """Turn the sonar ring on or off (SONAR 1/0); readings then arrive in state.sonar (m).
+        Returns False when the link is down (nothing sent)."""
+        return self._up and self._write(arcos.command(Cmd.SONAR, 1 if enabled else 0))
+
     def close(self) -> None:
         """Clean disconnect: zero velocity, ENABLE 0, CLOSE, close the port. Idempotent."""
         self._closing.set()
@@ -452,7 +457,7 @@ class AmigoLink:
             return arcos.command(Cmd.VEL, 0) + arcos.command(Cmd.RVEL, 0)
         return arcos.command(Cmd.VEL2, 0)
 
-    def _sync(self, deadline: float, tried: list[str]) -> arcos.RobotIdentity:
+    def _sync(self, deadline: float, tried: list[str]) -> arcos.SyncIdentity:
         """SYNC0 → SYNC1 → SYNC2, each sent after the previous echo (ARIA's algorithm)."""
         state = 0
         misses = 0
