@@ -286,7 +286,7 @@ def test_camera_moved_is_detected_and_recalibrated(scene720, caplog):
                                   yaw=math.radians(4))
     bumped = SyntheticCamera(lab, seed=9, camera_pose=(R, t))
     with caplog.at_level(logging.WARNING, logger="covfleet.tracker"):
-        for k in range(3, 8):
+        for k in range(3, 15):   # references are looked at every 5th frame, then every frame
             poses = tracker.process(bumped.render(truth), k * 0.1, k)
     assert tracker.counters["camera_moved"] == 1 and "moved" in caplog.text
     p = [p for p in poses if not p.predicted][0]

@@ -2,7 +2,6 @@
 grab thread on a real VideoCapture, the synthetic source, and open_source's errors."""
 from __future__ import annotations
 
-import math
 import time
 
 import cv2

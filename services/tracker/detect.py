@@ -21,11 +21,9 @@ from services.tracker.floor import (
     estimate_extrinsics,
     load_intrinsics,
     normalized_plane_homography_inv,
+    pixels_to_plane,
     reference_corners,
     robot_pose_from_marker,
-    undistort_normalized,
-    apply_homography,
-    wrap_angle,
 )
 from services.tracker.tracks import Measurement, RobotTracks, TrackedPose
 
@@ -78,14 +76,17 @@ class FloorTracker:
     max_residual_px: a floor calibration whose reference reprojection rms is larger is refused.
     moved_threshold_px: references seen this far (rms, px) from where the calibration puts
         them for `moved_frames` frames in a row mean the camera moved: warn, re-calibrate.
-    refresh_frames: re-solve the floor pose from the averaged reference corners this often.
+    reference_every: once calibrated, look at the references every this many frames (every
+        frame while they disagree with the calibration).
+    refresh_frames: re-solve the floor pose from the averaged reference corners after this
+        many reference looks.
 
     Raises LabConfigError (CalibrationError) naming the field when the configuration cannot
     give floor poses."""
 
     def __init__(self, lab: LabConfig, *, intrinsics: CameraIntrinsics | None = None,
                  max_residual_px: float = 2.0, moved_threshold_px: float = 3.0, moved_frames: int = 3,
-                 refresh_frames: int = 15, min_references: int | None = None,
+                 reference_every: int = 5, refresh_frames: int = 6, min_references: int | None = None,
                  size_tolerance: float = 0.2) -> None:
         tr = lab.tracker
         if not tr.reference:
@@ -107,6 +108,8 @@ class FloorTracker:
         self.tracks = RobotTracks(lab.robots, coast_time=tr.coast_time, max_speed=tr.max_speed, region=region)
         self.max_residual_px, self.moved_threshold_px = max_residual_px, moved_threshold_px
         self.moved_frames, self.refresh_frames = moved_frames, refresh_frames
+        self.reference_every = max(1, int(reference_every))
+        self._ref_frames = 0
         self.size_tolerance = size_tolerance
         self.extrinsics: FloorExtrinsics | None = None
         self._H_inv: np.ndarray | None = None       # normalized image → plane at marker height
@@ -193,6 +196,9 @@ class FloorTracker:
         if not ref_idx:
             self._residual = None
             return
+        self._ref_frames += 1
+        if self.extrinsics is not None and self._moved_run == 0 and self._ref_frames % self.reference_every:
+            return  # the floor is fixed: checking the references every few frames is enough
         seen = {ids_list[k]: np.asarray(corners[k], dtype=np.float64).reshape(4, 2) for k in ref_idx}
         if self.extrinsics is not None:
             self._residual = self._reprojection_rms(seen, self.extrinsics)
@@ -274,12 +280,13 @@ class FloorTracker:
         self._c["detections"] += len(robot_idx)
         px = np.concatenate([corners[k] for k in robot_idx], axis=None).reshape(-1, 2)
         # all markers at once (this runs every frame): corners on the plane at marker height
-        c = apply_homography(self._H_inv, undistort_normalized(px, self.intr)).reshape(-1, 4, 2)
-        centres = c.mean(axis=1)
+        c = pixels_to_plane(px, self.intr, self._H_inv).reshape(-1, 4, 2)
+        centres = c.sum(axis=1) * 0.25
         ex = (c[:, 1] - c[:, 0]) + (c[:, 2] - c[:, 3])       # the two edges along the marker's +x
         ey = (c[:, 0] - c[:, 3]) + (c[:, 1] - c[:, 2])       # the two along +y, turned by -90° below
         headings = np.arctan2(ex[:, 1] - ey[:, 0], ex[:, 0] + ey[:, 1])
-        sides = np.linalg.norm(c - c[:, [1, 2, 3, 0]], axis=2).mean(axis=1)
+        e = c - c[:, [1, 2, 3, 0]]
+        sides = np.sqrt(e[..., 0] ** 2 + e[..., 1] ** 2).sum(axis=1) * 0.25
         size_errors = np.abs(sides / self.marker_size - 1.0)
         out: list[Measurement] = []
         seen_markers: set[int] = set()

@@ -174,6 +174,14 @@ def undistort_normalized(pixels: np.ndarray, intr: CameraIntrinsics) -> np.ndarr
     return cv2.undistortPoints(pts, intr.K, intr.dist, None, None, None, UNDISTORT_CRITERIA).reshape(-1, 2)
 
 
+def pixels_to_plane(pixels: np.ndarray, intr: CameraIntrinsics, H_inv_normalized: np.ndarray) -> np.ndarray:
+    """(N, 2) detected pixels → (N, 2) floor (x, y) m on the plane of H_inv_normalized (from
+    normalized_plane_homography_inv). One OpenCV call: undistortPoints applies its R argument
+    projectively, so undistortion and the plane mapping happen together."""
+    pts = np.ascontiguousarray(pixels, dtype=np.float64).reshape(-1, 1, 2)
+    return cv2.undistortPoints(pts, intr.K, intr.dist, None, H_inv_normalized, None, UNDISTORT_CRITERIA).reshape(-1, 2)
+
+
 def apply_homography(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """(N, 2) points through a 3x3 homography (projective division included)."""
     p = pts @ H[:, :2].T + H[:, 2]
