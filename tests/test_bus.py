@@ -425,3 +425,49 @@ def test_user_password_admits_only_listed_users(tmp_path):
                 open_bus(lab(creds), retry_for=0)
     finally:
         assert router.terminate() == 0
+
+
+PUBLISHING_PROBE = """
+import sys
+from common.keys import pose_key
+from common.lab import load_lab
+from common.messages import RobotPose, now_ns
+from services.service import Service
+lab = load_lab(sys.argv[1])
+with Service("probe", sys.argv[2], lab) as svc:
+    pub = svc.bus.publisher(pose_key(lab.name, "lease"), RobotPose)
+    print("ready", flush=True)
+    i = 0
+    while not svc.stop.is_set():
+        pub.put(RobotPose(stamp=now_ns(), seq=i, robot="lease", x=0, y=0, theta=0, uncertainty=0, marker=1))
+        i += 1
+        svc.wait(0.05)
+"""
+
+
+def test_a_frozen_service_is_declared_gone_within_the_lease_and_rejoins(lab_file, lab, two_buses):
+    """SIGSTOP is a silent cut (no TCP close, no keep-alives): the router expires the link after
+    the lease (2 s in this lab file); after SIGCONT the client reconnects by itself."""
+    a, _ = two_buses
+    key = alive_key(lab.name, "probe", "frozen")
+    events: list[tuple[float, bool]] = []
+    poses: list[float] = []
+    a.subscribe_alive(key, lambda k, alive: events.append((time.monotonic(), alive)))
+    a.subscribe(pose_key(lab.name, "lease"), RobotPose, lambda m, k: poses.append(time.monotonic()))
+    probe = Proc([sys.executable, "-c", PUBLISHING_PROBE, str(lab_file), "frozen"])
+    try:
+        probe.wait_line("ready")
+        assert wait_until(lambda: any(alive for _, alive in events) and poses)
+        t_stop = time.monotonic()
+        probe.popen.send_signal(signal.SIGSTOP)
+        assert wait_until(lambda: any(not alive for _, alive in events), timeout=6.0)
+        gone = next(t for t, alive in events if not alive) - t_stop
+        assert 1.0 < gone < 2.0 + 2.5, gone  # about the lease; never before a keep-alive could be missed
+        t_cont = time.monotonic()
+        probe.popen.send_signal(signal.SIGCONT)
+        assert wait_until(lambda: any(alive and t > t_cont for t, alive in events), timeout=8.0), events
+        assert wait_until(lambda: poses[-1] > t_cont + 0.2, timeout=8.0)  # and its data flows again
+    finally:
+        if probe.popen.poll() is None:
+            probe.popen.send_signal(signal.SIGCONT)
+        probe.terminate()
