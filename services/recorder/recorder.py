@@ -194,8 +194,9 @@ class Recorder:
         self.finished: list[Path] = []
         self.error: str | None = None
         self._rotate_requested = False
-        # Counters: `received`/`dropped`/`deletes` are bumped on Zenoh's thread only,
-        # the rest on the writer thread only, so no lock is needed.
+        # Counters: `received`/`dropped`/`deletes` are bumped on Zenoh's callback threads,
+        # the rest on the writer thread only. No lock: a rare lost increment between the data
+        # and the liveliness callback is acceptable; `messages` (what is in the file) is exact.
         self.received = 0
         self.dropped = 0
         self.deletes = 0
