@@ -188,6 +188,22 @@ def test_acceleration_is_trapezoidal_and_velocity_capped(robot, client):
     assert robot.velocity()[0] < 0.6
 
 
+def test_setv_setrv_cap_later_commands_and_close_restores_flash(robot, client):
+    client.open_and_enable()
+    client.send(arcos.command(Cmd.SETV, 300) + arcos.command(Cmd.SETRV, 45))
+    client.send(arcos.command(Cmd.VEL, 800) + arcos.command(Cmd.RVEL, -90))
+    assert wait_until(lambda: robot.setpoint == (pytest.approx(0.3), pytest.approx(-math.radians(45))), 1.0)
+    client.send(arcos.command(Cmd.SETV, 5000))                # capped at TRANSVELTOP
+    client.send(arcos.command(Cmd.VEL, 5000))
+    assert wait_until(lambda: robot.setpoint[0] == pytest.approx(1.0), 1.0)
+    client.send(arcos.command(Cmd.SETV, 200))
+    client.send(arcos.command(Cmd.CLOSE, 1))                  # back to FLASH values on CLOSE
+    assert wait_until(lambda: not robot.is_open, 1.0)
+    client.handshake()
+    client.send(arcos.command(Cmd.VEL, 800))
+    assert wait_until(lambda: robot.setpoint[0] == pytest.approx(0.8), 1.0)
+
+
 def test_rotation_and_vel2(robot, client):
     client.open_and_enable()
     client.send(arcos.command(Cmd.RVEL, 90))
