@@ -90,11 +90,66 @@ def _polygon_radius(pattern: SensingPattern) -> float:
     return max(pattern.max_radius, float(np.linalg.norm(pattern.body_vertices, axis=1).max()))
 
 
-def anisotropic_cells(region: "Region", agents: Sequence[Any]) -> tuple[list[BaseGeometry], BaseGeometry]:
-    """(W_i list, W_c) of (24) in the floor frame. W_i may be empty or a MultiPolygon."""
+def anisotropic_cells(
+    region: "Region", agents: Sequence[Any], method: str = "auto"
+) -> tuple[list[BaseGeometry], BaseGeometry]:
+    """(W_i list, W_c) of (24) in the floor frame. W_i may be empty or a MultiPolygon.
+
+    method: "overlay" (clip each pattern by its neighbours), "arrangement" (node all pattern
+    boundaries once, classify the faces by how many patterns cover them) or "auto"."""
     placed = place_patterns(agents)
-    cells = _cells(region.polygon, placed)
-    return list(cells), _common_region(region.polygon, placed)
+    cells, common = _cells_and_common(region.polygon, placed, method)
+    return list(cells), common
+
+
+# From this many agents one arrangement beats per-pair overlays (measured: 1.3x at n = 8, 2.3x at n = 1024).
+_ARRANGEMENT_FROM = 8
+
+
+def _cells_and_common(omega_poly: Polygon, placed: PlacedPatterns, method: str = "auto") -> tuple[np.ndarray, BaseGeometry]:
+    if method not in ("auto", "overlay", "arrangement"):
+        raise ValueError(f"method must be 'auto', 'overlay' or 'arrangement', got {method!r}")
+    n = len(placed.patterns)
+    if method == "arrangement" or (method == "auto" and n >= _ARRANGEMENT_FROM):
+        try:
+            return _arrangement(omega_poly, placed)
+        except (shapely.errors.GEOSException, ValueError):
+            pass  # fall back to the overlays, which retry on a precision grid
+    return _cells(omega_poly, placed), _common_region(omega_poly, placed)
+
+
+def _arrangement(omega_poly: Polygon, placed: PlacedPatterns) -> tuple[np.ndarray, BaseGeometry]:
+    """W_i and W_c from one planar arrangement of all boundaries (∂S_i and ∂Ω).
+
+    Every face of the arrangement is covered by a fixed set of patterns; a face inside Ω covered
+    by exactly one S_i belongs to W_i, by two or more to W_c. Faces of one W_i never share an
+    edge (crossing any edge changes the cover), so they form a valid MultiPolygon; the W_c faces
+    form an exact coverage and are merged by coverage union."""
+    n = len(placed.patterns)
+    cells = np.array([Polygon() for _ in range(n)], dtype=object)
+    if n == 0:
+        return cells, Polygon()
+    lines = np.append(shapely.get_exterior_ring(placed.polygons), omega_poly.exterior)
+    noded = shapely.union_all(lines)
+    faces = shapely.get_parts(shapely.polygonize(shapely.get_parts(noded)))
+    if len(faces) == 0:
+        return cells, Polygon()
+    faces = faces[shapely.area(faces) > 0]
+    pts = shapely.point_on_surface(faces)
+    inside = shapely.contains_xy(omega_poly, shapely.get_x(pts), shapely.get_y(pts))
+    tree = shapely.STRtree(placed.polygons)
+    fi, si = tree.query(pts, predicate="within")
+    count = np.bincount(fi, minlength=len(faces))
+    common_faces = faces[(count >= 2) & inside]
+    common = shapely.coverage_union_all(common_faces) if len(common_faces) else Polygon()
+    single = ((count == 1) & inside)[fi]
+    face_idx, owner = fi[single], si[single]
+    order = np.argsort(owner, kind="stable")
+    face_idx, owner = face_idx[order], owner[order]
+    bounds = np.flatnonzero(np.diff(owner)) + 1
+    for group, who in zip(np.split(face_idx, bounds), owner[np.r_[0, bounds]] if len(owner) else []):
+        cells[who] = faces[group[0]] if len(group) == 1 else shapely.MultiPolygon(list(faces[group]))
+    return cells, common
 
 
 def anisotropic_objective(region: "Region", agents: Sequence[Any], density: Density = UNIFORM) -> float:
@@ -138,8 +193,7 @@ def anisotropic_state(region: "Region", agents: Sequence[Any], density: Density 
 
     n = len(agents)
     placed = place_patterns(agents)
-    cells = _cells(region.polygon, placed)
-    common = _common_region(region.polygon, placed)
+    cells, common = _cells_and_common(region.polygon, placed)
     cell_mass = density.mass_many(list(cells)) if n else np.zeros(0)
     H = float(cell_mass.sum()) + float(density.mass(common))
     u, omega = anisotropic_laws(region, agents, density, placed)

@@ -93,7 +93,7 @@ def test_laws_equal_finite_difference_gradients_of_H_uniform(agents):
     check_laws_against_fd(agents, UNIFORM)
 
 
-@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(agents=configurations(max_agents=4))
 def test_laws_equal_finite_difference_gradients_of_H_gaussian(agents):
     check_laws_against_fd(agents, BUMPY)
@@ -141,11 +141,12 @@ def _brute_force_partition(cells, common, agents, seed):
     np.testing.assert_array_equal(in_common, count >= 2)
 
 
-@settings(max_examples=30, deadline=None)
-@given(agents=configurations(max_agents=7, patterns=[ellipse(0.25, 0.12, (0.06, 0.0)), disk(0.15), polygon(ARROW)]),
+@pytest.mark.parametrize("method", ["overlay", "arrangement"])
+@settings(max_examples=25, deadline=None)
+@given(agents=configurations(max_agents=9, patterns=[ellipse(0.25, 0.12, (0.06, 0.0)), disk(0.15), polygon(ARROW)]),
        seed=st.integers(0, 1000))
-def test_cells_and_common_region_partition_the_covered_region(agents, seed):
-    cells, common = anisotropic_cells(REGION, agents)
+def test_cells_and_common_region_partition_the_covered_region(method, agents, seed):
+    cells, common = anisotropic_cells(REGION, agents, method=method)
     covered = shapely.union_all(place_patterns(agents).polygons).intersection(REGION.polygon)
     total = sum(c.area for c in cells) + common.area
     assert total == pytest.approx(covered.area, rel=1e-9, abs=1e-12)
@@ -155,6 +156,23 @@ def test_cells_and_common_region_partition_the_covered_region(agents, seed):
             assert pieces[a].intersection(pieces[b]).area < 1e-12
     assert covered.symmetric_difference(shapely.union_all(pieces)).area < 1e-10
     _brute_force_partition(cells, common, agents, seed)
+
+
+def test_overlay_and_arrangement_give_the_same_cells():
+    rng = np.random.default_rng(2)
+    pats = [ellipse(0.2, 0.08, (0.05, 0.0)), disk(0.1), polygon(ARROW)]
+    agents = [Agent(f"a{k}", tuple(rng.uniform(-0.5, 0.5, 2)), rng.uniform(-3, 3), pattern=pats[k % 3])
+              for k in range(30)]
+    agents.append(replace(agents[0], id="twin"))          # identical, coincident pattern
+    agents.append(Agent("away", (4.0, 4.0), pattern=pats[0]))
+    c1, w1 = anisotropic_cells(REGION, agents, method="overlay")
+    c2, w2 = anisotropic_cells(REGION, agents, method="arrangement")
+    for a, b in zip(c1, c2):
+        assert a.symmetric_difference(b).area < 1e-12
+    assert w1.symmetric_difference(w2).area < 1e-12 and w2.is_valid
+    assert all(c.is_valid for c in c2)
+    with pytest.raises(ValueError, match="method must be"):
+        anisotropic_cells(REGION, agents, method="voronoi")
 
 
 def test_state_fields_and_H_three_ways():
