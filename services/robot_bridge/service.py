@@ -14,6 +14,7 @@ from __future__ import annotations
 import os
 import threading
 import time
+from dataclasses import replace
 
 from common.keys import cmd_key, estop_key, pose_key, state_key, target_key
 from common.lab import LabConfig, LabConfigError
@@ -89,10 +90,13 @@ class Bridge:
             self.estopped = engaged
             sent = self.link.set_velocity(decision.v, decision.omega)
             self.last_act = time.monotonic()
-        if sent.sent:
-            self.counters["commands"] += 1
-        else:
+        if not sent.sent:
+            # nothing reached the robot (link down): report that, never a motion that was not sent
             self.counters["commands_not_sent"] += 1
+            decision = DriveDecision(0.0, 0.0, "link_lost", decision.pose_stamp, decision.target_seq)
+            sent = replace(sent, v=0.0, omega=0.0, left=0.0, right=0.0)
+        else:
+            self.counters["commands"] += 1
         self.reasons[decision.reason] = self.reasons.get(decision.reason, 0) + 1
         self._publish(decision, sent.left, sent.right, v=sent.v, omega=sent.omega)
 
