@@ -55,7 +55,8 @@ def recover(source: str | Path, output: str | Path, *, overwrite: bool = False,
     records = salvage_records(src)
     assert records.salvage is not None
     kind = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
-    tmp = dst.with_name(dst.name + ".part")
+    # not NAME.mcap.part: recovering the recorder's run.mcap.part into run.mcap would write over its source
+    tmp = dst.with_name(dst.name + ".recovering")
     try:
         f = open(tmp, "wb")
     except OSError as exc:
