@@ -198,3 +198,28 @@ def test_lab_experiment_reaches_the_chapter_global_optimum(capsys, tmp_path):
     _, out, _ = _run(capsys, "evaluate", str(p), "--json")
     for a in json.loads(out)["agents"]:
         assert a["cell_area"] == pytest.approx(math.pi * (0.3 - 0.032) ** 2, rel=2e-3)  # S_i^g ⊂ G_i
+
+
+def test_figure_geometry_of_every_cell_shape(tmp_path):
+    """Cells come as polygons with holes, several pieces, collections with stray lines, or empty."""
+    import numpy as np
+    import shapely
+    from matplotlib.path import Path as MplPath
+
+    from common.region import CHAPTER_REGION_VERTICES, make_region
+    from services.figures import Configuration, _rings_path, coverage_figure
+
+    ring = shapely.Point(0, 0).buffer(0.2).difference(shapely.Point(0, 0).buffer(0.05))
+    two = shapely.MultiPolygon([shapely.box(0, 0, 0.1, 0.1), shapely.box(0.2, 0, 0.3, 0.1)])
+    mixed = shapely.GeometryCollection([shapely.box(0, 0, 0.1, 0.1), shapely.LineString([(0, 0), (1, 1)])])
+    moves = lambda g: int((_rings_path(g).codes == MplPath.MOVETO).sum())  # noqa: E731
+    assert moves(ring) == 2 and moves(two) == 2 and moves(mixed) == 1
+    assert _rings_path(shapely.Polygon()) is None
+    region = make_region(CHAPTER_REGION_VERTICES)
+    pos = np.array([[0.0, 0.0], [0.2, 0.05], [-0.3, -0.3]])
+    config = Configuration(positions=pos, cells=[ring, two, shapely.Polygon()],
+                           sensing=[shapely.Point(p).buffer(0.25) for p in pos],
+                           headings=np.zeros(3), uncertainty=np.array([0.02, 0.0, 0.03]))
+    out = coverage_figure(tmp_path / "f.png", region, np.stack([pos, pos + 0.01]), config, config,
+                          np.array([0.0, 0.1]), np.array([50.0, 60.0]), np.array([40.0, 45.0]))
+    assert out.read_bytes()[:4] == b"\x89PNG"

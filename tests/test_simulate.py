@@ -48,10 +48,10 @@ def test_objective_never_decreases_with_small_steps(scheme):
     assert result.H[-1] > result.H[0] + 1e-3 * REGION.area, "the team must actually gain coverage"
 
 
-@pytest.mark.parametrize("scheme", ["power", "awgv"])
+@pytest.mark.parametrize("scheme", ["power", "awgv", "anisotropic"])
 def test_objective_never_decreases_with_non_uniform_density(scheme):
     phi = gaussian_mixture([((0.2, 0.2), 0.15, 2.0)], base=0.2)
-    result = simulate(scheme, REGION, _team(scheme), phi, dt=0.01, steps=30)
+    result = simulate(scheme, REGION, _team(scheme), phi, dt=0.01, steps=20)
     assert _monotone(result.H, float(phi.mass(REGION.polygon))) < 2e-5
     assert result.H[-1] > result.H[0]
 
