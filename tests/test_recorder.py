@@ -317,3 +317,17 @@ def test_sighup_starts_a_new_segment(router_lab, tmp_path):
     seqs = [[RobotPose.model_validate_json(m.data).seq for _, c, m in read_mcap(f)[1] if c.topic.endswith("/pose")]
             for f in files]
     assert seqs == [[0, 1, 2, 3, 4], [5, 6, 7, 8, 9]]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--flush-seconds", "0"], "flush_seconds = 0.0: must be > 0"),
+    (["--rotate-bytes", "-5"], "rotate_bytes = -5: must be > 0"),
+    (["--name", "../escape"], "name '../escape'"),
+    (["--out", "/proc/covfleet-cannot-exist"], "--out /proc/covfleet-cannot-exist: cannot create"),
+])
+def test_recorder_refuses_bad_settings_with_the_field(router_lab, tmp_path, args, message):
+    lab_file, _ = router_lab
+    cmd = covfleet("recorder", "--config", str(lab_file), "--name", "x", "--out", str(tmp_path), *args)
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2, out.stderr
+    assert message in out.stderr

@@ -246,12 +246,19 @@ class Recorder:
         return True
 
     # -- writer thread -----------------------------------------------------------
-    def start(self) -> Path:
-        """Create the output folder, open the first segment and start the writer thread."""
+    def check(self) -> None:
+        """Refuse early (before any bus is opened): the folder cannot be made or the file exists."""
         try:
             self.settings.out_dir.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise RecorderError(f"--out {self.settings.out_dir}: cannot create ({exc.strerror})") from None
+        first = self.settings.segment_path(1)
+        if first.exists():
+            raise RecorderError(f"{first} already exists: choose another --name or --out")
+
+    def start(self) -> Path:
+        """Create the output folder, open the first segment and start the writer thread."""
+        self.check()
         self._open_next()
         self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
         self._thread.start()
@@ -363,6 +370,7 @@ def record(lab: Any, settings: RecorderSettings, *, instance: str = "main",
 
     key_expr = lab_all(lab.name)
     recorder = Recorder(settings, lab=lab.name, key_expr=key_expr)
+    recorder.check()
     config = {"out_dir": str(settings.out_dir), "name": settings.name, "key_expr": key_expr,
               "rotate_bytes": settings.rotate_bytes, "rotate_seconds": settings.rotate_seconds,
               "flush_seconds": settings.flush_seconds, "compression": settings.compression}
