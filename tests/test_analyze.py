@@ -1,0 +1,212 @@
+"""covfleet analyze and compare on a recording the loopback lab makes in the test, and on the same
+experiment simulated by the core and written as MCAP."""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from common.messages import CoverageSnapshot, RobotPose, decode
+from services.lab.runfile import load_run
+from services.recorder.analyze import (AnalysisError, analyze_run, gaps, path_length, percentile, stopped_time,
+                                       summary_stats)
+from services.recorder.compare import compare_runs, final_position_error, match_robots
+from tests.bus_helpers import covfleet
+from tests.run_helpers import lab_recording, sim_recording
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory) -> Path:
+    return lab_recording(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def simulated(tmp_path_factory) -> Path:
+    return sim_recording(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def analysis(recording):
+    return analyze_run(recording)
+
+
+def test_recomputed_Ha_agrees_with_the_planners_snapshots(analysis):
+    report, run, ctx, series = analysis
+    ag = report["agreement"]
+    full = [s for s in run.snapshots if s.robots and not any(c.held for c in s.robots)]
+    assert ag["compared"] == len(run.snapshots) >= 50 and len(full) >= 40
+    # The planner and analysis may pick poses one camera frame apart; H_a moves little in a frame.
+    assert ag["Ha_abs_diff"]["median"] < 0.2, ag["Ha_abs_diff"]
+    assert ag["Ha_abs_diff"]["p90"] < 1.0, ag["Ha_abs_diff"]
+    assert ag["disagreements"] <= 0.1 * ag["compared"], ag["flagged"][:5]
+    by_stamp = dict(zip(series.stamps, series.Ha))
+    assert abs(by_stamp[full[-1].stamp] - full[-1].Ha) < 1.0
+    assert report["coverage"]["Ha_final"] > report["coverage"]["Ha_initial"]
+    assert ctx.source.endswith("lab.toml") and ctx.scheme == "awgv" and len(ctx.robots) == 3
+
+
+def test_a_planner_that_reports_wrong_Ha_is_flagged(recording, analysis, tmp_path):
+    """Rewrite a copy of the run with H_a raised by 7 points in some snapshots: analysis,
+    which recomputes from the poses, must flag exactly those (and keep its own values)."""
+    report, run, _, series = analysis
+    already = {f["seq"] for f in report["agreement"]["flagged"]}
+    candidates = [s.seq for s in run.snapshots if s.robots and not any(c.held for c in s.robots)
+                  and s.seq not in already]
+    tampered = set(candidates[5::9][:6])
+    assert len(tampered) == 6
+    copy = tmp_path / "tampered" / "run.mcap"
+    copy.parent.mkdir()
+    (copy.parent / "lab.toml").write_text((recording.parent / "lab.toml").read_text())
+    with open(recording, "rb") as src, open(copy, "wb") as dst:
+        reader = make_reader(src)
+        summary = reader.get_summary()
+        w = Writer(dst)
+        w.start()
+        sid = {k: w.register_schema(s.name, s.encoding, s.data) for k, s in summary.schemas.items()}
+        cid = {k: w.register_channel(c.topic, c.message_encoding, sid.get(c.schema_id, 0), dict(c.metadata))
+               for k, c in summary.channels.items()}
+        for _, ch, m in reader.iter_messages(log_time_order=True):
+            data = m.data
+            if ch.topic.endswith("/planner/cells"):
+                snap = decode(ch.metadata["zenoh_encoding"], data)
+                if snap.seq in tampered:
+                    data = snap.model_copy(update={"Ha": snap.Ha + 7.0}).model_dump_json().encode()
+            w.add_message(cid[m.channel_id], m.log_time, data, m.publish_time, m.sequence)
+        w.finish()
+    rep2, _, _, series2 = analyze_run(copy)
+    flagged = {f["seq"] for f in rep2["agreement"]["flagged"]}
+    assert tampered <= flagged
+    assert flagged - tampered <= already
+    assert series2.Ha == series.Ha  # recomputed from poses: the planner's numbers do not leak in
+
+
+def test_per_robot_statistics_and_latency(analysis):
+    report, run, ctx, _ = analysis
+    assert set(report["robots"]) == {"r1", "r2", "r3"}
+    for rid, r in report["robots"].items():
+        assert r["poses"] == len(run.poses[rid]) > 50
+        assert 5.0 < r["pose_rate_hz"] < 40.0       # the synthetic camera runs at 15 fps
+        assert r["command_rate_hz"] > 3.0
+        assert 0.0 <= r["distance_m"] < 20.0
+        assert r["time_stopped_s"] >= 0.0 and set(r["stopped_by_reason_s"]) <= set(r["command_reasons"])
+        assert r["command_reasons"].get("drive", 0) + r["command_reasons"].get("arrived", 0) > 0
+        assert r["latency_pose_to_cmd_ms"]["count"] > 0
+    assert sum(r["distance_m"] for r in report["robots"].values()) > 0.05  # somebody moved
+    lat = report["latency_pose_to_cmd_ms"]
+    assert 0.0 < lat["median"] <= lat["p99"] <= lat["max"] < 5000.0
+    loop = report["loop"]
+    assert loop["snapshots"] == len(run.snapshots)
+    assert 80.0 < loop["interval_ms"]["median"] < 130.0   # T_s = 0.1 s on a busy machine
+    assert loop["overruns"] >= 0 and loop["late_periods"] >= 0
+
+
+def test_analyze_command_json_and_figures(recording, tmp_path):
+    out = tmp_path / "analysis"
+    res = subprocess.run(covfleet("analyze", str(recording), "--json", "--out", str(out)), capture_output=True,
+                         text=True, timeout=180)
+    assert res.returncode == 0, res.stderr
+    doc = json.loads(res.stdout)
+    assert doc["complete"] is True and doc["agreement"]["compared"] > 0
+    for name in ("figure.png", "coverage.png", "trajectories.png"):
+        head = (out / name).read_bytes()[:8]
+        assert head == b"\x89PNG\r\n\x1a\n", name
+        assert str(out / name) in doc["figures"]
+    assert json.loads((out / "analysis.json").read_text())["coverage"] == doc["coverage"]
+    text = subprocess.run(covfleet("analyze", str(recording), "--every", "5"), capture_output=True, text=True,
+                          timeout=180)
+    assert text.returncode == 0 and "H_a (recomputed from poses)" in text.stdout and "r3" in text.stdout
+
+
+def test_analyze_accepts_an_unfinished_file_with_a_warning(recording, tmp_path):
+    part = tmp_path / "run.mcap.part"
+    data = recording.read_bytes()
+    part.write_bytes(data[: len(data) // 2])
+    (tmp_path / "lab.toml").write_text((recording.parent / "lab.toml").read_text())
+    res = subprocess.run(covfleet("analyze", str(part), "--json", "--every", "4"), capture_output=True, text=True,
+                         timeout=180)
+    assert res.returncode == 0, res.stderr
+    assert "warning" in res.stderr and "unfinished MCAP file" in res.stderr and "salvaged" in res.stderr
+    doc = json.loads(res.stdout)
+    assert doc["complete"] is False and doc["messages"] > 0 and doc["salvage_warning"]
+
+
+def test_analyze_and_compare_refuse_what_is_not_a_recording(recording, tmp_path):
+    bogus = tmp_path / "run.mcap"
+    bogus.write_text("name = 'a lab file, not a run'\n")
+    for args in (["analyze", str(bogus)], ["compare", str(recording), str(bogus)],
+                 ["analyze", str(tmp_path / "missing.mcap")]):
+        res = subprocess.run(covfleet(*args), capture_output=True, text=True, timeout=120)
+        assert res.returncode == 2, (args, res.stderr)
+        assert "Traceback" not in res.stderr
+        assert (str(bogus) in res.stderr and "not an MCAP file" in res.stderr) or "no such file" in res.stderr
+    lonely = tmp_path / "elsewhere" / "copy.mcap"
+    lonely.parent.mkdir()
+    lonely.write_bytes(recording.read_bytes())  # no lab.toml beside it, no metadata
+    res = subprocess.run(covfleet("analyze", str(lonely)), capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and "--config" in res.stderr and "Traceback" not in res.stderr
+    with pytest.raises(AnalysisError, match="--config"):
+        analyze_run(lonely)
+
+
+def test_simulated_run_as_mcap_is_analysed_like_a_lab_run(simulated):
+    with open(simulated, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        topics = {c.topic for c in summary.channels.values()}
+        for _, ch, m in reader.iter_messages():
+            assert summary.schemas[ch.schema_id].name == ch.metadata["zenoh_encoding"].split(";")[1]
+            decode(ch.metadata["zenoh_encoding"], m.data)
+    assert topics == {"covfleet/sim/planner/cells", *(f"covfleet/sim/robot/r{k}/pose" for k in (1, 2, 3))}
+    run = load_run(simulated)
+    assert len(run.snapshots) == len(run.poses["r1"]) and all(isinstance(p, RobotPose) for p in run.poses["r2"])
+    report, _, ctx, series = analyze_run(simulated)
+    assert ctx.source.endswith("(covfleet.lab metadata)")
+    assert report["agreement"]["agree"] and report["agreement"]["Ha_abs_diff"]["max"] < 1e-6
+    assert isinstance(run.snapshots[-1], CoverageSnapshot) and run.snapshots[-1].Ha == pytest.approx(series.Ha[-1])
+
+
+def test_compare_lab_run_with_simulation_gives_a_finite_percentage(recording, simulated, tmp_path):
+    comparison, a, b = compare_runs(recording, simulated)
+    err = comparison["final_position_error"]
+    assert comparison["pairs"] == [["r1", "r1"], ["r2", "r2"], ["r3", "r3"]] and comparison["same_region"]
+    assert math.isfinite(err["mean_percent_of_diameter"]) and 0.0 <= err["mean_percent_of_diameter"] < 100.0
+    assert err["diameter_m"] == pytest.approx(a[2].region().diameter)
+    # by hand from the two reports' final positions
+    ea, eb = a[0]["robots"], b[0]["robots"]
+    mean = sum(math.dist(ea[i]["end"], eb[i]["end"]) for i in ("r1", "r2", "r3")) / 3
+    assert err["mean_percent_of_diameter"] == pytest.approx(100 * mean / err["diameter_m"], abs=2e-3)
+    same, _, _ = compare_runs(recording, recording)
+    assert same["final_position_error"]["mean_percent_of_diameter"] == 0.0
+    out = tmp_path / "cmp"
+    res = subprocess.run(covfleet("compare", str(recording), str(simulated), "--out", str(out), "--every", "5"),
+                         capture_output=True, text=True, timeout=180)
+    assert res.returncode == 0, res.stderr
+    assert "% of the region's diameter" in res.stdout
+    assert (out / "compare.png").read_bytes()[:4] == b"\x89PNG"
+    assert math.isfinite(json.loads((out / "compare.json").read_text())["final_position_error"]["mean_m"])
+
+
+def test_pure_helpers():
+    assert percentile([1, 2, 3, 4], 50) == 2.5 and math.isnan(percentile([], 50))
+    assert summary_stats([0.001, 0.003], 1e3)["mean"] == 2.0 and summary_stats([])["count"] == 0
+    assert gaps([0, int(1e8), int(9e8), int(1e9)], 0.5, 0) == [(0.1, 0.8)]
+    assert path_length([(0, 0), (3, 4), (3, 0)]) == 9.0
+
+    class Cmd:
+        def __init__(self, t, v, reason):
+            self.stamp, self.v, self.omega, self.reason = int(t * 1e9), v, 0.0, reason
+
+    cmds = [Cmd(0, 0, "no_pose"), Cmd(1, 0.2, "drive"), Cmd(2, 0, "arrived"), Cmd(2.5, 0, "arrived"), Cmd(10, 0, "x")]
+    assert stopped_time(cmds, cap=1.0) == {"arrived": 1.5, "no_pose": 1.0}
+    assert match_robots({"a": (0, 0), "b": (1, 1)}, {"b": (1, 1), "c": (0.1, 0)}) == [("b", "b"), ("a", "c")]
+    e = final_position_error({"a": (0, 0)}, {"a": (0.3, 0.4)}, [("a", "a")], diameter=2.0)
+    assert e["mean_m"] == 0.5 and e["mean_percent_of_diameter"] == 25.0
+    with pytest.raises(AnalysisError):
+        final_position_error({}, {}, [], diameter=1.0)
