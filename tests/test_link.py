@@ -293,9 +293,36 @@ def test_connect_to_a_port_nobody_answers_names_port_and_attempts():
             AmigoLink(path, connect_timeout=1.5).connect()
         assert time.monotonic() - t0 < 3.0
         msg = str(err.value)
-        assert path in msg and "no robot answered within 1.5 s" in msg and "SYNC0 sent" in msg
-        assert "CLOSE at 9600/38400" in msg
+        assert path in msg and "no robot answered within 1.5 s" in msg and "SYNC0/1/2 sent" in msg
+        assert "CLOSE at 9600/38400" in msg and "received nothing" in msg
     finally:
+        os.close(master)
+        os.close(slave)
+
+
+def test_a_talker_at_the_wrong_baud_is_diagnosed():
+    """Bytes that never form a packet (what a robot at another baud looks like) are reported."""
+    master, slave = os.openpty()
+    tty.setraw(master)
+    stop = threading.Event()
+
+    def babble():
+        while not stop.wait(0.02):
+            os.write(master, bytes([0x55, 0xF3, 0x1C] * 5))
+            try:
+                os.read(master, 4096)            # swallow what the driver sends
+            except BlockingIOError:
+                pass
+
+    os.set_blocking(master, False)
+    t = threading.Thread(target=babble, daemon=True)
+    t.start()
+    try:
+        with pytest.raises(LinkError, match="received [0-9]+ bytes but no valid packet: wrong baud"):
+            AmigoLink(os.ttyname(slave), connect_timeout=1.2).connect()
+    finally:
+        stop.set()
+        t.join()
         os.close(master)
         os.close(slave)
 
@@ -328,7 +355,7 @@ def test_robot_info_on_a_silent_port_fails_within_about_5_s():
         os.close(master)
         os.close(slave)
     assert res.returncode == 1 and elapsed < 8.0
-    assert path in res.stderr and "tried:" in res.stderr and "SYNC0 sent" in res.stderr
+    assert path in res.stderr and "tried:" in res.stderr and "SYNC0/1/2 sent" in res.stderr
 
 
 @pytest.fixture

@@ -15,6 +15,10 @@ After connect() a background thread reads SIPs, re-sends the active setpoint at 
 keeps trying to reconnect; on every (re)connect the first thing sent is zero velocity, because
 the robot otherwise resumes its last setpoint, and the setpoint stays zero until the caller
 commands again.
+
+AmigoLink installs no signal handlers: a process that owns one should turn SIGTERM into a normal
+exit (e.g. raise KeyboardInterrupt/SystemExit) so close() runs; an atexit hook also calls
+close() on a normal interpreter exit.
 """
 from __future__ import annotations
 
@@ -463,6 +467,8 @@ class AmigoLink:
         misses = 0
         sent = 0
         closes_for_open_robot = 0
+        furthest = -1                    # highest SYNC echo seen
+        bytes_before = self._counters.bytes_in
         while time.monotonic() < deadline:
             if self._closing.is_set():
                 raise LinkError(f"{self.port}: closed while connecting")
@@ -481,6 +487,7 @@ class AmigoLink:
                 continue
             rid = reply[0]
             if rid == state:
+                furthest = max(furthest, state)
                 state += 1
                 if state == 3:
                     return arcos.decode_sync2(reply)
@@ -494,8 +501,16 @@ class AmigoLink:
                 state = 0
             else:
                 state = 0
-        tried.append(f"SYNC0 sent {sent} times")
-        raise LinkError(f"{self.port}: no robot answered within {self.connect_timeout:g} s "
+        tried.append(f"SYNC0/1/2 sent {sent} times")
+        received = self.counters.bytes_in - bytes_before
+        if furthest >= 0:
+            heard = f"the handshake got as far as the SYNC{furthest} echo"
+        elif received:
+            heard = (f"received {received} bytes but no valid packet: wrong baud rate "
+                     f"(the robot's HOSTBAUD) or not an ARCOS robot?")
+        else:
+            heard = "received nothing: robot off, wrong port, or cable/adapter problem?"
+        raise LinkError(f"{self.port}: no robot answered within {self.connect_timeout:g} s; {heard} "
                         f"(tried: {', '.join(tried)})")
 
     def _close_open_robot(self) -> None:
