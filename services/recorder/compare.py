@@ -89,6 +89,19 @@ def compare_runs(path_a: str | Path, path_b: str | Path, *, config_a: str | None
     return comparison, a, b
 
 
+def _label(path: str) -> str:
+    p = Path(path)
+    return f"{p.parent.name}/{p.name}" if p.parent.name else p.name
+
+
+def aligned_curve(series, n_robots: int) -> tuple[list[float], list[float]]:
+    """(t, H_a) from the first instant where all n_robots had a fresh pose (t = 0 there), so runs
+    that took different times to come up start together."""
+    first = next((k for k, ids in enumerate(series.robots) if len(ids) == n_robots), 0)
+    t0 = series.t[first] if series.t else 0.0
+    return [t - t0 for t in series.t[first:]], list(series.Ha[first:])
+
+
 def write_compare_figure(path: Path, comparison: dict, a, b) -> Path:
     """Two panels: trajectories overlaid on A's region, and both H_a curves."""
     import matplotlib
@@ -117,9 +130,10 @@ def write_compare_figure(path: Path, comparison: dict, a, b) -> Path:
         ax1.set_title(f"Trajectories: A solid, B dashed\nfinal-position error {err['mean_percent_of_diameter']:.2f} % "
                       f"of diam(Ω) = {err['diameter_m']:.3f} m")
         ax1.legend(loc="best", fontsize="x-small", ncol=2)
-        ax2.plot(series_a.t, series_a.Ha, "b-", label=f"H_a A ({Path(comparison['a']).name})")
-        ax2.plot(series_b.t, series_b.Ha, "r--", label=f"H_a B ({Path(comparison['b']).name})")
-        ax2.set_xlabel("t (s)")
+        for series, ctx, style, which in ((series_a, ctx_a, "b-", "a"), (series_b, b[2], "r--", "b")):
+            t, ha = aligned_curve(series, len(ctx.robots))
+            ax2.plot(t, ha, style, label=f"H_a {which.upper()} ({_label(comparison[which])})")
+        ax2.set_xlabel("t (s) from the first instant with every robot tracked")
         ax2.set_ylabel("H_a (%)")
         ax2.grid(True, alpha=0.3)
         ax2.legend(loc="lower right", fontsize="small")
