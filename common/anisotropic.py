@@ -44,6 +44,7 @@ if TYPE_CHECKING:  # pragma: no cover
 # A boundary point whose level is within this of a constraint's boundary counts as blocked, so
 # two identical coincident patterns block each other instead of flipping on rounding noise.
 _BLOCK_EPS = 1e-12
+_EMPTY = Polygon()  # shared immutable empty cell
 
 
 def agent_pattern(agent: Any) -> SensingPattern:
@@ -73,10 +74,11 @@ def place_patterns(agents: Sequence[Any]) -> PlacedPatterns:
     patterns = [agent_pattern(a) for a in agents]
     positions = np.array([[float(a.position[0]), float(a.position[1])] for a in agents], dtype=float).reshape(n, 2)
     headings = np.array([float(getattr(a, "heading", 0.0)) for a in agents], dtype=float)
-    # Pruning radius: R_i, or the polygon's farthest vertex when polygonisation pushes it out.
-    radii = np.array([_polygon_radius(p) for p in patterns], dtype=float)
+    # Pruning radius: R_i, or the polygon's farthest vertex when polygonisation pushes it out;
+    # inner radius: a disk around the agent inside both the exact pattern and its polygon.
+    radii, inner = _pattern_radii(patterns)
     polygons = _placed_polygons(patterns, positions, headings)
-    pairs = _intersecting_pairs(polygons, positions, radii)
+    pairs = _intersecting_pairs(polygons, positions, radii, inner)
     neighbours: list[list[int]] = [[] for _ in range(n)]
     for i, j in pairs.tolist():
         neighbours[i].append(j)
@@ -86,8 +88,25 @@ def place_patterns(agents: Sequence[Any]) -> PlacedPatterns:
     return PlacedPatterns(patterns, positions, headings, polygons, radii, pairs, neighbours)
 
 
-def _polygon_radius(pattern: SensingPattern) -> float:
-    return max(pattern.max_radius, float(np.linalg.norm(pattern.body_vertices, axis=1).max()))
+_RADII_CACHE: dict[int, tuple[SensingPattern, float, float]] = {}
+
+
+def _pattern_radii(patterns: list[SensingPattern]) -> tuple[np.ndarray, np.ndarray]:
+    """(outer, inner) radii per agent: every point of S_i and its polygon is within `outer` of
+    q_i; the disk of radius `inner` about q_i lies inside both."""
+    outer = np.empty(len(patterns))
+    inner = np.empty(len(patterns))
+    for i, p in enumerate(patterns):
+        hit = _RADII_CACHE.get(id(p))
+        if hit is None or hit[0] is not p:
+            poly_r = np.linalg.norm(p.body_vertices, axis=1)
+            poly_inner = float(p.body_polygon.exterior.distance(shapely.Point(0.0, 0.0)))
+            hit = (p, max(p.max_radius, float(poly_r.max())), min(p.inscribed_radius, poly_inner))
+            if len(_RADII_CACHE) > 4096:
+                _RADII_CACHE.clear()
+            _RADII_CACHE[id(p)] = hit
+        outer[i], inner[i] = hit[1], hit[2]
+    return outer, inner
 
 
 def anisotropic_cells(
@@ -126,7 +145,7 @@ def _arrangement(omega_poly: Polygon, placed: PlacedPatterns) -> tuple[np.ndarra
     edge (crossing any edge changes the cover), so they form a valid MultiPolygon; the W_c faces
     form an exact coverage and are merged by coverage union."""
     n = len(placed.patterns)
-    cells = np.array([Polygon() for _ in range(n)], dtype=object)
+    cells = np.full(n, _EMPTY, dtype=object)
     if n == 0:
         return cells, Polygon()
     lines = np.append(shapely.get_exterior_ring(placed.polygons), omega_poly.exterior)
@@ -227,16 +246,25 @@ def _placed_polygons(patterns: list[SensingPattern], positions: np.ndarray, head
     if n == 0:
         return np.empty(0, dtype=object)
     rots = _rotations(headings)
-    rings = [patterns[i].body_vertices @ rots[i].T + positions[i] for i in range(n)]
-    counts = np.array([len(r) for r in rings])
-    coords = np.concatenate(rings)
-    ring_ids = np.repeat(np.arange(n), counts)
-    # Close each ring explicitly (shapely.linearrings with indices closes automatically).
-    lr = shapely.linearrings(coords, indices=ring_ids)
+    counts = np.array([len(p.body_vertices) for p in patterns])
+    offsets = np.concatenate([[0], np.cumsum(counts)])
+    coords = np.empty((int(offsets[-1]), 2))
+    # Agents sharing a pattern are placed in one batched matmul (eq. 20: q_i + R(θ_i) S_i^b).
+    groups: dict[int, list[int]] = {}
+    for i, p in enumerate(patterns):
+        groups.setdefault(id(p), []).append(i)
+    for members in groups.values():
+        body = patterns[members[0]].body_vertices
+        idx = np.asarray(members)
+        placed = body[None, :, :] @ np.swapaxes(rots[idx], 1, 2) + positions[idx][:, None, :]
+        rows = offsets[idx][:, None] + np.arange(len(body))[None, :]
+        coords[rows.ravel()] = placed.reshape(-1, 2)
+    # shapely.linearrings with indices closes each ring itself.
+    lr = shapely.linearrings(coords, indices=np.repeat(np.arange(n), counts))
     return shapely.polygons(lr)
 
 
-def _intersecting_pairs(polygons: np.ndarray, positions: np.ndarray, radii: np.ndarray) -> np.ndarray:
+def _intersecting_pairs(polygons: np.ndarray, positions: np.ndarray, radii: np.ndarray, inner: np.ndarray) -> np.ndarray:
     if len(polygons) < 2:
         return np.zeros((0, 2), dtype=int)
     tree = shapely.STRtree(polygons)
@@ -246,9 +274,12 @@ def _intersecting_pairs(polygons: np.ndarray, positions: np.ndarray, radii: np.n
     d = np.hypot(*(positions[a] - positions[b]).T)
     keep = d < radii[a] + radii[b]         # necessary for S_i ∩ S_j ≠ ∅
     a, b = a[keep], b[keep]
-    if len(a):
-        keep = shapely.intersects(polygons[a], polygons[b])
-        a, b = a[keep], b[keep]
+    # Inner disks overlapping: certainly intersecting. Only the rest needs the exact test.
+    unsure = np.nonzero(d[keep] >= inner[a] + inner[b])[0]
+    if len(unsure):
+        hit = np.ones(len(a), dtype=bool)
+        hit[unsure] = shapely.intersects(polygons[a[unsure]], polygons[b[unsure]])
+        a, b = a[hit], b[hit]
     order = np.lexsort((b, a))
     return np.stack([a[order], b[order]], axis=1).astype(int)
 
