@@ -74,6 +74,14 @@ def place_patterns(agents: Sequence[Any]) -> PlacedPatterns:
     patterns = [agent_pattern(a) for a in agents]
     positions = np.array([[float(a.position[0]), float(a.position[1])] for a in agents], dtype=float).reshape(n, 2)
     headings = np.array([float(getattr(a, "heading", 0.0)) for a in agents], dtype=float)
+    bad = ~(np.isfinite(positions).all(axis=1) & np.isfinite(headings))
+    if bad.any():
+        k = int(np.argmax(bad))
+        a = agents[k]
+        raise ValueError(
+            f"agent {getattr(a, 'id', k)!r}: position {list(a.position)} and heading "
+            f"{getattr(a, 'heading', 0.0)} must be finite numbers (m, rad)"
+        )
     # Pruning radius: R_i, or the polygon's farthest vertex when polygonisation pushes it out;
     # inner radius: a disk around the agent inside both the exact pattern and its polygon.
     radii, inner = _pattern_radii(patterns)

@@ -311,3 +311,11 @@ def test_tangent_and_nearly_identical_patterns_do_not_raise():
         s = anisotropic_state(REGION, agents, BUMPY)
         assert np.isfinite(s.u).all() and np.isfinite(s.omega).all() and np.isfinite(s.H)
         assert s.H == pytest.approx(anisotropic_objective(REGION, agents, BUMPY), rel=1e-6)
+
+
+def test_non_finite_pose_is_refused_naming_the_agent():
+    agents = [Agent("ok", (0.0, 0.0)), Agent("r2", (float("nan"), 0.1), 0.0)]
+    with pytest.raises(ValueError, match=r"agent 'r2': position \[nan, 0.1\] and heading 0.0 must be finite"):
+        anisotropic_state(REGION, agents)
+    with pytest.raises(ValueError, match="agent 'r3'"):
+        anisotropic_laws(REGION, [Agent("r3", (0.0, 0.0), float("inf"))])
