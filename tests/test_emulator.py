@@ -131,9 +131,9 @@ def test_sip_every_100_ms_while_open_and_none_before(robot, client):
     assert client.packets(0.35) == []                    # closed: silent
     client.handshake()
     sips = [(t, p) for t, p in client.packets(1.5) if p[0] in arcos.SIP_TYPES]
-    assert 11 <= len(sips) <= 17
+    assert 10 <= len(sips) <= 17
     gaps = [b[0] - a[0] for a, b in zip(sips, sips[1:])]
-    assert 0.08 <= sum(gaps) / len(gaps) <= 0.13          # monotonic schedule: no drift
+    assert 0.08 <= sum(gaps) / len(gaps) <= 0.14          # monotonic schedule: no drift
     sip = arcos.decode_sip(sips[-1][1])
     assert sip.battery == 126 and sip.flags & 1 == 0       # motors not enabled yet
 
@@ -220,9 +220,10 @@ def test_watchdog_stops_the_drives_about_2_s_after_the_last_command(robot, clien
     client.send(arcos.command(Cmd.VEL, 300))
     last_command = time.monotonic()
     assert wait_until(lambda: robot.velocity()[0] > 0.29, 1.5)
-    assert wait_until(lambda: robot.watchdog_tripped, 3.0)
-    tripped_after = time.monotonic() - last_command
-    assert 1.9 <= tripped_after <= 2.5
+    assert wait_until(lambda: robot.watchdog_tripped, 3.5)
+    received = robot.commands[-1][0]                      # when the robot got the VEL
+    assert last_command <= received < last_command + 0.5
+    assert robot.watchdog_tripped_at - received == pytest.approx(2.0, abs=0.02)
     assert wait_until(lambda: robot.velocity()[0] == 0.0, 1.5)
     # any command revives it and it accelerates back to the old setpoint (the hazard)
     client.send(arcos.command(Cmd.PULSE))

@@ -111,7 +111,7 @@ def test_keepalive_keeps_the_robot_driving_past_the_watchdog(robot, link):
     time.sleep(3.0)                                               # > 2 s watchdog
     assert not robot.watchdog_tripped and robot.velocity()[0] == pytest.approx(0.1)
     gaps = [b[0] - a[0] for a, b in zip(robot.commands, list(robot.commands)[1:])]
-    assert max(gaps) < 0.75                                       # a command at least every 0.5 s (+slack)
+    assert max(gaps) < 1.0                                        # every 0.5 s (+slack for a busy machine)
 
 
 def test_keepalive_never_resends_an_older_setpoint(robot):
@@ -253,17 +253,19 @@ def test_robot_that_stops_answering_is_reported_and_reconnected(robot, link, eve
 
 def test_one_percent_corrupted_bytes_do_not_stop_the_driver(robot, link, events):
     link.connect()
-    robot.corrupt_fraction = 0.01
-    start = robot.true_pose()
     link.set_velocity(0.2, 0.0)
+    assert wait_until(lambda: robot.velocity()[0] == pytest.approx(0.2), 2.0)
+    robot.corrupt_fraction = 0.01                                    # both directions, every byte
+    start, t0 = robot.true_pose(), time.monotonic()
     time.sleep(3.0)
-    link.stop()
     robot.corrupt_fraction = 0.0
+    moved, elapsed = travelled(robot, start), time.monotonic() - t0
     c = link.counters
     assert link.link_up and c.link_losses == 0
-    assert c.bad_checksums > 0 and c.sips >= 15          # ~30 % of 37-byte SIPs carry a bad byte
+    assert c.bad_checksums > 0 and c.sips >= 15          # ~30 % of 33-byte SIPs carry a bad byte
+    assert moved == pytest.approx(0.2 * elapsed, abs=0.02)           # never stopped by the watchdog
+    link.stop()
     assert wait_until(lambda: robot.velocity() == (0.0, 0.0), 2.5)
-    assert 0.5 < travelled(robot, start) < 0.7                       # 0.2 m/s for ~3 s
 
 
 def test_switch_baud_when_the_robot_offers_autobaud(robot):

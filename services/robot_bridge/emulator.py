@@ -130,6 +130,7 @@ class EmulatedRobot:
         self._last_command = self._last_physics
         self.stalled = False
         self.watchdog_tripped = False
+        self.watchdog_tripped_at: float | None = None     # monotonic time of the last trip
         self.commands: collections.deque[tuple[float, int, int | None]] = collections.deque(maxlen=2000)
         self.bad_checksums = 0
         self.sips_sent = 0
@@ -502,6 +503,7 @@ class EmulatedRobot:
             t += dt
             if self._open and not self.watchdog_tripped and t - self._last_command > watchdog_s:
                 self.watchdog_tripped = True
+                self.watchdog_tripped_at = t
                 self._log(f"{self.label}: watchdog: no command for {self.flash.watchdog_ms} ms, stopping")
             driving = self._open and self._motors and not self.watchdog_tripped
             v_target = self._v_set if driving else 0.0
