@@ -225,6 +225,7 @@ def test_sip_decodes_fields_at_the_spec_offsets():
     assert status.battery == pytest.approx(12.6) and status.right_stalled and not status.left_stalled
     assert status.motors_enabled and status.sonar_on and status.sonar == {2: 1.5}
     assert status.received_at == 5.0
+    assert status.pose == (status.x, status.y, status.theta) and status.stalled
 
 
 def test_sip_without_optional_tail_uses_the_battery_byte():

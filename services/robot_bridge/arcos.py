@@ -555,7 +555,13 @@ class RobotStatus:
 
     @property
     def stalled(self) -> bool:
+        """Either wheel stalled (pushing against something)."""
         return self.left_stalled or self.right_stalled
+
+    @property
+    def pose(self) -> tuple[float, float, float]:
+        """(x m, y m, θ rad) in the odometric frame."""
+        return (self.x, self.y, self.theta)
 
 
 def wrap_angle(a: float) -> float:
