@@ -151,6 +151,8 @@ class _Segment:
         return cid
 
     def write(self, cid: int, payload: bytes, log_time: int) -> None:
+        if not self.messages:
+            self.opened = time.monotonic()  # a segment's age counts from its first message
         seq = self.sequences[cid] + 1
         self.sequences[cid] = seq
         self.writer.add_message(channel_id=cid, log_time=log_time, data=payload,
@@ -308,8 +310,11 @@ class Recorder:
                 seg = self._segment
                 assert seg is not None
                 now = time.monotonic()
-                if (seg.payload_bytes >= s.rotate_bytes or now - seg.opened >= s.rotate_seconds
-                        or self._rotate_requested):
+                # never rotate an empty segment: an idle bus would leave a trail of empty files
+                if not seg.messages:
+                    self._rotate_requested = False
+                elif (seg.payload_bytes >= s.rotate_bytes or now - seg.opened >= s.rotate_seconds
+                      or self._rotate_requested):
                     self._rotate_requested = False
                     self._rotate()
                     last_flush = now
@@ -342,6 +347,11 @@ class Recorder:
         if self._segment is not None:
             seg, self._segment = self._segment, None
             try:
+                if seg.messages == 0 and self.finished:
+                    # opened by a rotation just before the end: nothing in it
+                    seg.file.close()
+                    seg.part_path.unlink()
+                    return list(self.finished)
                 path = seg.finish()
                 self.finished.append(path)
             except Exception as exc:
