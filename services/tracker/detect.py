@@ -124,6 +124,7 @@ class FloorTracker:
                    "floor_estimates": 0, "floor_rejected": 0, "camera_moved": 0}
         self._residual: float | None = None
         self._wrong_size = 0
+        self._gray: np.ndarray | None = None
         self._rvec_for: FloorExtrinsics | None = None
         self._rvec = np.zeros(3)
 
@@ -190,7 +191,10 @@ class FloorTracker:
         code = {3: cv2.COLOR_BGR2GRAY, 4: cv2.COLOR_BGRA2GRAY}.get(frame.shape[2])
         if code is None:
             return frame[:, :, 0].copy() if frame.shape[2] == 1 else None
-        return cv2.cvtColor(frame, code)
+        # into a reused buffer: a fresh 0.3-0.9 MB array per frame costs page faults
+        if self._gray is None or self._gray.shape != (h, w):
+            self._gray = np.empty((h, w), np.uint8)
+        return cv2.cvtColor(frame, code, dst=self._gray)
 
     def _update_floor(self, corners, ids_list: list[int], ref_idx: list[int], seq: int) -> None:
         if not ref_idx:
@@ -279,26 +283,30 @@ class FloorTracker:
             return []
         self._c["detections"] += len(robot_idx)
         px = np.concatenate([corners[k] for k in robot_idx], axis=None).reshape(-1, 2)
-        # all markers at once (this runs every frame): corners on the plane at marker height
-        c = pixels_to_plane(px, self.intr, self._H_inv).reshape(-1, 4, 2)
-        centres = c.sum(axis=1) * 0.25
-        ex = (c[:, 1] - c[:, 0]) + (c[:, 2] - c[:, 3])       # the two edges along the marker's +x
-        ey = (c[:, 0] - c[:, 3]) + (c[:, 1] - c[:, 2])       # the two along +y, turned by -90° below
-        headings = np.arctan2(ex[:, 1] - ey[:, 0], ex[:, 0] + ey[:, 1])
-        e = c - c[:, [1, 2, 3, 0]]
-        sides = np.sqrt(e[..., 0] ** 2 + e[..., 1] ** 2).sum(axis=1) * 0.25
-        size_errors = np.abs(sides / self.marker_size - 1.0)
+        # corners on the plane at marker height (one OpenCV call for all markers), then plain
+        # float arithmetic: for a handful of markers it is cheaper than a dozen numpy calls
+        flat = pixels_to_plane(px, self.intr, self._H_inv).ravel().tolist()
         out: list[Measurement] = []
         seen_markers: set[int] = set()
-        for k, (cx, cy), th, size_error in zip(robot_idx, centres.tolist(), headings.tolist(), size_errors.tolist()):
+        size, tol = self.marker_size, self.size_tolerance
+        for n, k in enumerate(robot_idx):
+            x0, y0, x1, y1, x2, y2, x3, y3 = flat[8 * n:8 * n + 8]
             marker = ids_list[k]
             if marker in seen_markers:
                 self._c["duplicate_markers"] += 1
             seen_markers.add(marker)
-            if size_error > self.size_tolerance:  # wrong height, wrong id, or a misdetection
+            side = 0.25 * (math.hypot(x1 - x0, y1 - y0) + math.hypot(x2 - x1, y2 - y1)
+                           + math.hypot(x3 - x2, y3 - y2) + math.hypot(x0 - x3, y0 - y3))
+            size_error = abs(side / size - 1.0)
+            if size_error > tol:  # wrong height, wrong id, or a misdetection
                 self._c["rejected_size"] += 1
                 continue
+            # heading from all four edges: the two along +x, and the two along +y turned by -90°
+            ex, ey = (x1 - x0) + (x2 - x3), (y1 - y0) + (y2 - y3)
+            fx, fy = (x0 - x3) + (x1 - x2), (y0 - y3) + (y1 - y2)
+            theta = math.atan2(ey - fx, ex + fy)
             robot = self.robots_by_marker[marker]
-            x, y, theta = robot_pose_from_marker(cx, cy, th, robot.offset, robot.yaw)
-            out.append(Measurement(robot.id, x, y, theta, max(0.0, 1.0 - size_error / self.size_tolerance)))
+            x, y, th = robot_pose_from_marker(0.25 * (x0 + x1 + x2 + x3), 0.25 * (y0 + y1 + y2 + y3), theta,
+                                              robot.offset, robot.yaw)
+            out.append(Measurement(robot.id, x, y, th, max(0.0, 1.0 - size_error / tol)))
         return out

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Iterable, Sequence
+from typing import Iterable, NamedTuple, Sequence
 
 from common.lab import RobotSection
 from common.region import Region
@@ -49,13 +49,13 @@ def _outside_by(lines, x: float, y: float) -> float:
     return max(nx * x + ny * y - c for nx, ny, c in lines)
 
 
-@dataclass(frozen=True)
-class TrackedPose:
+class TrackedPose(NamedTuple):
     """A robot's pose in the floor frame at a frame's capture time.
 
     x, y (m), theta (rad, (-π, π]); capture_time (s) and seq of the frame it comes from;
     uncertainty: the robot's bound r from the lab (m); quality in [0, 1]; predicted: True
-    when no accepted measurement of the robot was in this frame (coasting)."""
+    when no accepted measurement of the robot was in this frame (coasting).
+    (A NamedTuple: immutable and several times cheaper to build than a frozen dataclass.)"""
 
     robot_id: str
     marker: int
@@ -69,11 +69,10 @@ class TrackedPose:
     predicted: bool
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        return self._asdict()
 
 
-@dataclass(frozen=True)
-class Measurement:
+class Measurement(NamedTuple):
     """One detected robot pose before gating: floor frame (m, rad), quality in [0, 1]."""
 
     robot_id: str
