@@ -20,7 +20,13 @@ is located by linear interpolation (error O(h²)), so each interval's free part 
 sub-interval [lo, hi] and is integrated by the midpoint rule with the exact normal there.
 Only neighbours (patterns that intersect S_i) are consulted, so one agent's cost depends on
 its neighbours, not on n; neighbour pairs come from an STR-tree of the placed polygons, pruned
-by ‖q_i − q_j‖ < R_i + R_j, then an exact polygon intersection test.
+by ‖q_i − q_j‖ < R_i + R_j, then an exact polygon intersection test (skipped when disks inside
+both patterns already overlap). All agents' boundary integrals are evaluated in one vectorised
+pass (`anisotropic_gradients_reference` is the plain per-agent version it is tested against).
+
+Cells use polygonised patterns (`SensingPattern.placed`): for n < 8 each Ω ∩ S_i is clipped by
+its neighbours (overlay); from n = 8 one planar arrangement of all boundaries is built and its
+faces are classified by how many patterns cover them (1 -> W_i, ≥ 2 -> W_c), which is cheaper.
 """
 from __future__ import annotations
 
