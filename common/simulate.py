@@ -45,6 +45,7 @@ class SimulationResult:
     states: list[CoverageState] = field(repr=False)
     state_steps: list[int] = field(default_factory=list)  # step index of each entry of states
     converged: bool = False            # stopped because the laws vanished (or are blocked by ∂Ω_i^s)
+    density: Density = UNIFORM         # φ the run was weighted by
 
     @property
     def steps(self) -> int:
@@ -146,7 +147,7 @@ def simulate(
         scheme=scheme, region=region, agents=list(agents), dt=float(dt),
         times=np.arange(len(poses)) * float(dt), poses=np.stack(poses),
         H=np.asarray(H, dtype=float), Hr=np.asarray(Hr, dtype=float), Ha=np.asarray(Ha, dtype=float),
-        states=states, state_steps=state_steps, converged=converged,
+        states=states, state_steps=state_steps, converged=converged, density=density,
     )
 
 

@@ -101,6 +101,8 @@ def evaluate_command(args) -> int:
         return 0
     print(f"{args.scenario}: scheme {doc['scheme']}, {len(doc['agents'])} agents")
     print(f"H = {doc['H']:.6f}   H_r = {doc['Hr']:.2f} %   H_a = {doc['Ha']:.2f} %")
+    if scenario.density.kind != "uniform":
+        print("(H_a is only meaningful for a uniform density; H and H_r are φ-weighted)")
     print(f"{'agent':<10} {'cell area':>10} {'u_x (m/s)':>11} {'u_y (m/s)':>11} {'omega (rad/s)':>14}")
     for a in doc["agents"]:
         print(f"{a['id']:<10} {a['cell_area']:>10.5f} {a['u'][0]:>11.5f} {a['u'][1]:>11.5f} {a['omega']:>14.5f}")

@@ -107,8 +107,23 @@ def draw_region(ax, region: Region) -> None:
     ax.set_ylabel("y (m)")
 
 
-def draw_configuration(ax, region: Region, config: Configuration, *, title: str = "") -> None:
-    """One configuration panel: filled cells, dashed sensing boundaries, uncertainty circles, poses."""
+def draw_density(ax, region: Region, density, resolution: int = 160) -> None:
+    """φ as grey shading over Ω (darker = more important); nothing for a uniform φ."""
+    if density is None or getattr(density, "is_uniform", False):
+        return
+    x0, y0, x1, y1 = region.bounds
+    xs, ys = np.linspace(x0, x1, resolution), np.linspace(y0, y1, resolution)
+    gx, gy = np.meshgrid(xs, ys)
+    values = np.asarray(density(np.c_[gx.ravel(), gy.ravel()]), dtype=float).reshape(gx.shape)
+    inside = shapely.contains_xy(region.polygon, gx, gy)
+    ax.imshow(np.where(inside, values, np.nan), extent=(x0, x1, y0, y1), origin="lower", cmap="Greys",
+              alpha=0.6, zorder=0, interpolation="bilinear")
+
+
+def draw_configuration(ax, region: Region, config: Configuration, *, title: str = "", density=None) -> None:
+    """One configuration panel: φ shading (non-uniform), filled cells, dashed sensing boundaries,
+    uncertainty circles, poses."""
+    draw_density(ax, region, density)
     n = len(config.positions)
     colours = agent_colours(n)
     if config.common_region is not None:
@@ -184,15 +199,17 @@ def coverage_figure(
     *,
     title: str = "",
     dpi: int = 110,
+    density=None,
 ) -> Path:
     """Write the chapter's four-panel figure to `path` (PNG) and return the path.
 
-    trajectory (T, n, ≥2) positions over time (m); times (T',) s with the metrics Ha, Hr (percent)."""
+    trajectory (T, n, ≥2) positions over time (m); times (T',) s with the metrics Ha, Hr (percent);
+    density: a non-uniform common.density.Density is shaded under the configurations."""
     fig, axes = plt.subplots(2, 2, figsize=(11, 10))
     try:
-        draw_configuration(axes[0, 0], region, initial, title="(a) Initial configuration")
+        draw_configuration(axes[0, 0], region, initial, title="(a) Initial configuration", density=density)
         draw_trajectories(axes[0, 1], region, trajectory, title="(b) Trajectories")
-        draw_configuration(axes[1, 0], region, final, title="(c) Final configuration")
+        draw_configuration(axes[1, 0], region, final, title="(c) Final configuration", density=density)
         draw_metrics(axes[1, 1], times, Ha, Hr, title="(d) H_a and H_r over time")
         if title:
             fig.suptitle(title)
@@ -233,4 +250,4 @@ def simulation_figure(path: str | Path, result, *, title: str = "") -> Path:
     first = configuration_of(result.agents_at(result.state_steps[0]), result.states[0], result.scheme)
     last = configuration_of(result.agents_at(result.state_steps[-1]), result.states[-1], result.scheme)
     return coverage_figure(path, result.region, result.poses, first, last, result.times, result.Ha, result.Hr,
-                           title=title)
+                           title=title, density=getattr(result, "density", None))
