@@ -29,7 +29,7 @@ from shapely.geometry.base import BaseGeometry
 from common import geometry as geo
 from common.region import Region
 
-_EPS_SLACK = 1e-12     # m: a half-plane through q_i is nudged to pass just outside it
+_EPS_SLACK = 1e-9      # m: a half-plane through q_i is moved 1 nm outwards (a sinusoid needs s ≠ 0)
 _EPS_COINCIDENT = 1e-12
 
 

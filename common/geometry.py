@@ -81,7 +81,7 @@ def clip_convex(poly: np.ndarray, normal: np.ndarray, offset: float) -> np.ndarr
     nxt = np.roll(np.arange(len(poly)), -1)
     crossing = inside != inside[nxt]
     with np.errstate(divide="ignore", invalid="ignore"):
-        frac = s / (s - s[nxt])
+        frac = np.where(crossing, s / np.where(crossing, s - s[nxt], 1.0), 0.0)
     cross_pts = poly + (poly[nxt] - poly) * frac[:, None]
     # Keep each inside vertex, then the crossing point on its outgoing edge if there is one.
     out = np.empty((2 * len(poly), 2))
@@ -223,7 +223,8 @@ def polar_envelope(cons: PolarConstraints, n: int, samples: int = 8) -> PolarPie
     floor = np.full(n, -np.inf)
     up = ~cons.lower
     np.maximum.at(floor, owner[up], (cons.alpha - np.hypot(cons.beta, cons.gamma))[up])
-    tol = 1e-9 * np.abs(floor[owner[ra]])
+    # (rounding of w grows with the row's amplitude, e.g. an edge passing 1 nm from q_i)
+    tol = 1e-9 * (np.abs(floor[owner[ra]]) + np.abs(cons.alpha[ra]) + np.hypot(cons.beta[ra], cons.gamma[ra]))
     keep1 = np.isfinite(r1) & (cons.w(ra, r1) >= floor[owner[ra]] - tol)
     keep2 = np.isfinite(r2) & (cons.w(ra, r2) >= floor[owner[ra]] - tol)
     grid = np.linspace(0.0, TWO_PI, samples + 1)
@@ -488,7 +489,7 @@ def _clean(poly: Polygon) -> BaseGeometry:
     if poly.is_valid:
         return poly if poly.area > 0 else Polygon()
     fixed = shapely.make_valid(poly)
-    parts = [g for g in shapely.get_parts(fixed) if g.geom_type == "Polygon"]
+    parts = [g for g in shapely.get_parts(shapely.get_parts(fixed)) if g.geom_type == "Polygon"]
     if not parts:
         return Polygon()
     biggest = max(g.area for g in parts)
