@@ -345,7 +345,10 @@ class EmulatedRobot:
         self.bytes_in += len(data)
         before = self._parser.bad_checksums
         for payload in self._parser.feed(data, now):
-            self._handle(payload, now)
+            try:
+                self._handle(payload, now)
+            except Exception as exc:        # a malformed command is logged and dropped
+                self._log(f"{self.label}: dropped command {payload[:8].hex()}: {exc!r}")
         self.bad_checksums += self._parser.bad_checksums - before
 
     def _apply_faults(self, data: bytes) -> bytes:
