@@ -14,6 +14,7 @@ from mcap.records import Chunk
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.records import Message as McapMessage
 
+from common.messages import RobotPose
 from services.lab.runfile import NotMcapError, RunFile, load_run
 from services.recorder.recover import RecoverError, recover
 from tests.bus_helpers import covfleet
@@ -150,3 +151,49 @@ def test_recover_command_and_its_refusals(recording, tmp_path):
         recover(tmp_path / "missing.mcap", tmp_path / "y.mcap")
     with pytest.raises(RecoverError, match="another file"):
         recover(fixed, fixed, overwrite=True)
+
+
+def test_recorder_killed_mid_run_is_recovered_and_readable(tmp_path):
+    """A real `covfleet recorder` SIGKILLed while recording: its .part is unreadable by
+    make_reader; recover gives back every message it had flushed, in order."""
+    import time
+
+    from common.bus import open_bus
+    from common.keys import pose_key
+    from common.lab import load_lab
+    from tests.bus_helpers import Proc, free_port, start_router, write_lab
+
+    port = free_port()
+    lab_file = write_lab(tmp_path, "crashlab", port)
+    router = start_router(lab_file)
+    try:
+        rec = Proc(covfleet("recorder", "--config", str(lab_file), "--out", str(tmp_path), "--name", "crash",
+                            "--flush-seconds", "0.3", "--log-level", "WARNING"))
+        rec.wait_line("covfleet recorder: recording")
+        bus = open_bus(load_lab(lab_file))
+        try:
+            pub = bus.publisher(pose_key("crashlab", "r1"), RobotPose)
+            time.sleep(0.5)
+            sent = []
+            for seq in range(300):
+                msg = RobotPose(stamp=time.time_ns(), seq=seq, robot="r1", x=0.001 * seq, y=0.0, theta=0.0,
+                                uncertainty=0.03, marker=10)
+                pub.put(msg)
+                sent.append(msg.model_dump_json().encode())
+                time.sleep(0.004)
+            time.sleep(1.2)  # several flush periods with nothing new: all of it is on disk
+            rec.kill()       # SIGKILL: no finish(), no rename
+        finally:
+            bus.close()
+    finally:
+        router.terminate()
+    part = tmp_path / "crash.mcap.part"
+    assert part.exists() and not (tmp_path / "crash.mcap").exists()
+    with pytest.raises(Exception):
+        with open(part, "rb") as f:
+            list(make_reader(f).iter_messages())
+    res = subprocess.run(covfleet("recover", str(part), str(tmp_path / "fixed.mcap")), capture_output=True,
+                         text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    got = [d for topic, _, d in read_back(tmp_path / "fixed.mcap") if topic.endswith("/robot/r1/pose")]
+    assert got == sent

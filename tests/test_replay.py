@@ -151,7 +151,7 @@ def test_replay_refuses_a_lab_whose_bridges_are_alive(recording, router):
         time.sleep(0.3)
         assert col.samples == []  # nothing reached the live lab
         forced = replay(recording, router, "--lab", "livelab", "--speed", "inf", "--topics", "*/planner/cells",
-                        "--end", "2", "--force")
+                        "--force")
         assert forced.returncode == 0, forced.stderr
     finally:
         col.close()
@@ -203,3 +203,55 @@ def test_bad_options_are_refused(recording):
         res = subprocess.run(covfleet("replay", str(recording), "--connect", "tcp/127.0.0.1:9", *args),
                              capture_output=True, text=True, timeout=60)
         assert res.returncode == 2 and needle in res.stderr and "Traceback" not in res.stderr, (args, res.stderr)
+
+
+def test_loop_repeats_until_sigterm(recording, router):
+    cells = [r for r in recorded(recording) if r.topic.endswith("/planner/cells")]
+    col = Collector(router, "covfleet/looped/**")
+    proc = subprocess.Popen(covfleet("replay", str(recording), "--connect", router, "--lab", "looped", "--loop",
+                                     "--speed", "inf", "--topics", "*/planner/cells", "--settle", "1.0"),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 30
+        while len(col.samples) < 2 * len(cells) + 5 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert proc.poll() is None, proc.stderr.read()  # still looping
+        proc.terminate()  # SIGTERM: stop cleanly
+        _, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        col.close()
+    assert proc.returncode == 0, err
+    got = [s[2] for s in col.samples]
+    assert len(got) > 2 * len(cells)
+    one_pass = [r.data for r in cells]
+    assert got[: 2 * len(cells)] == one_pass + one_pass  # the second pass starts again at the beginning
+    assert "published" in err
+
+
+def test_progress_bar_on_a_terminal(recording, router):
+    import os
+    import pty
+
+    master, slave = pty.openpty()
+    try:
+        proc = subprocess.Popen(covfleet("replay", str(recording), "--connect", router, "--lab", "ontty",
+                                         "--speed", "inf", "--topics", "*/planner/cells", "--settle", "0.2"),
+                                stdout=subprocess.DEVNULL, stderr=slave, stdin=subprocess.DEVNULL)
+        os.close(slave)
+        chunks = []
+        while True:
+            try:
+                data = os.read(master, 4096)
+            except OSError:  # EIO: the child closed the terminal
+                break
+            if not data:
+                break
+            chunks.append(data)
+        assert proc.wait(timeout=30) == 0
+    finally:
+        os.close(master)
+    text = b"".join(chunks).decode(errors="replace")
+    n = len([r for r in recorded(recording) if r.topic.endswith("/planner/cells")])
+    assert "\r[" in text and "#" in text and f"{n}/{n} msgs" in text, text[-500:]
