@@ -29,7 +29,7 @@ ARROW = [[0.25, 0.0], [0.0, 0.12], [-0.04, 0.04], [-0.08, 0.08], [-0.08, -0.08],
 
 # Fine patterns for the gradient checks: the FD side differentiates H of the placed polygons,
 # the law side integrates over the exact curve; fine polygons make the two the same function.
-FINE = dict(resolution=720, samples=720)
+FINE = dict(resolution=256, samples=720)
 
 
 def fine_patterns():
@@ -83,17 +83,17 @@ def check_laws_against_fd(agents, density):
     u, omega = anisotropic_laws(REGION, agents, density)
     gq, gt = fd_gradients(agents, density)
     # Absolute tolerance in units of a typical boundary integral (perimeter ~1 m, φ ~1).
-    np.testing.assert_allclose(u, gq, rtol=2e-3, atol=2e-3)
-    np.testing.assert_allclose(omega, gt, rtol=2e-3, atol=5e-4)
+    np.testing.assert_allclose(u, gq, rtol=1e-3, atol=5e-4)
+    np.testing.assert_allclose(omega, gt, rtol=1e-3, atol=1e-4)
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(agents=configurations())
 def test_laws_equal_finite_difference_gradients_of_H_uniform(agents):
     check_laws_against_fd(agents, UNIFORM)
 
 
-@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(agents=configurations(max_agents=4))
 def test_laws_equal_finite_difference_gradients_of_H_gaussian(agents):
     check_laws_against_fd(agents, BUMPY)
