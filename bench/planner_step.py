@@ -325,8 +325,9 @@ def run(schemes, sizes, *, budget, baseline_full, baseline_sample, baseline_max)
                     scale = max(float(np.abs(uc).max()), 1e-12)
                     agree = f"{float(np.abs(ub - uc).max()) / scale:.1e}"
             rows.append((scheme, n, t_core, t_base, note, agree))
-            base_txt = f"{t_base * 1e3:11.2f}" if t_base is not None else f"{'-':>11}"
+            base_txt = f"{t_base * 1e3:13.2f}" if t_base is not None else f"{'-':>13}"
             ratio = f"{t_base / t_core:7.1f}" if t_base is not None else f"{'-':>7}"
+            agree = agree or "-"
             print(f"| {scheme:<11} | {n:>5} | {t_core * 1e3:10.2f} | {base_txt} | {ratio} | {agree:>9} | {note:<11} |",
                   flush=True)
     return rows
@@ -349,10 +350,13 @@ def main(argv=None) -> int:
     for s in schemes:
         if s not in ("power", "awgv", "anisotropic"):
             ap.error(f"--schemes: unknown scheme {s!r}")
+    import os
+
     print(f"planner step = all cells + laws + constraint; median wall time; numpy {np.__version__}, "
-          f"shapely {shapely.__version__}; python {sys.version.split()[0]}")
-    print("| scheme      |     n |  core (ms) | baseline (ms) | ratio | law diff | baseline    |")
-    print("|-------------|------:|-----------:|------------:|--------:|----------:|-------------|")
+          f"shapely {shapely.__version__}; python {sys.version.split()[0]}; {os.cpu_count()} cores, "
+          f"load average {os.getloadavg()[0]:.1f} at the start")
+    print("| scheme      |     n |  core (ms) | baseline (ms) |   ratio |  law diff | baseline    |")
+    print("|-------------|------:|-----------:|--------------:|--------:|----------:|-------------|")
     rows = run(schemes, sizes, budget=budget, baseline_full=args.baseline_full,
                baseline_sample=args.baseline_sample, baseline_max=args.baseline_max)
     targets = {8: 3.0, 100: 10.0, 1000: 100.0, 1024: 100.0}
@@ -367,6 +371,7 @@ def main(argv=None) -> int:
                           f"(target >= 20x) {'met' if ok else 'NOT met'}")
     for c in checks:
         print(c)
+    print(f"load average {os.getloadavg()[0]:.1f} at the end")
     print("law diff = max |u_baseline - u_core| / max |u_core| (gains removed); the baseline's circles "
           f"have {CIRCLE_SEGMENTS} vertices, its hyperbola branches {BRANCH_POINTS}.")
     return 0
