@@ -262,12 +262,37 @@ def disk(radius: float, resolution: int = DEFAULT_RESOLUTION, samples: int = DEF
 
 def ellipse(a: float, b: float, offset: Sequence[float] = (0.0, 0.0),
             resolution: int = DEFAULT_RESOLUTION, samples: int = DEFAULT_SAMPLES) -> Ellipse:
-    """Ellipse with semi-axes a (body +x) and b (body +y) m, centred at `offset` (body frame, m)."""
+    """Ellipse with semi-axes a (body +x) and b (body +y) m, centred at `offset` (body frame, m).
+
+    Equal arguments return the same (immutable) object, so a planner that rebuilds its agents
+    from specs every step keeps the boundary caches warm."""
+    try:
+        key = (float(a), float(b), tuple(float(c) for c in offset), resolution, samples)
+        hash(key)
+    except (TypeError, ValueError):
+        return Ellipse(a, b, offset, resolution, samples)   # let the constructor name the problem
+    return _ellipse_cached(*key)
+
+
+@lru_cache(maxsize=256)
+def _ellipse_cached(a, b, offset, resolution, samples) -> Ellipse:
     return Ellipse(a, b, offset, resolution, samples)
 
 
 def polygon(vertices: Sequence[Sequence[float]], samples: int = DEFAULT_SAMPLES) -> PolygonPattern:
-    """Simple polygon (body frame, m) containing the agent; either orientation accepted."""
+    """Simple polygon (body frame, m) containing the agent; either orientation accepted.
+
+    Equal vertex lists return the same (immutable) object (see `ellipse`)."""
+    try:
+        key = (tuple(tuple(float(c) for c in v) for v in vertices), samples)
+        hash(key)
+    except (TypeError, ValueError):
+        return PolygonPattern(vertices, samples)
+    return _polygon_cached(*key)
+
+
+@lru_cache(maxsize=256)
+def _polygon_cached(vertices, samples) -> PolygonPattern:
     return PolygonPattern(vertices, samples)
 
 

@@ -138,3 +138,12 @@ def test_pattern_from_spec():
     assert e.kind == "ellipse" and e.offset == (0.05, 0.0) and e.area == pytest.approx(math.pi * 0.03)
     p = pattern_from_spec(PolygonPattern(vertices=[(0.2, 0.0), (-0.1, 0.1), (-0.1, -0.1)]))
     assert p.kind == "polygon" and p.area == pytest.approx(0.03)
+
+
+def test_equal_arguments_share_one_pattern_so_caches_stay_warm():
+    assert ellipse(0.2, 0.1) is ellipse(0.2, 0.1, [0.0, 0.0])
+    assert polygon(ARROW) is polygon([tuple(v) for v in ARROW])
+    assert disk(0.3) is disk(0.3)
+    assert ellipse(0.2, 0.1) is not ellipse(0.2, 0.1, (0.01, 0.0))
+    spec = EllipsePattern(a=0.3, b=0.1, offset=(0.05, 0.0))
+    assert pattern_from_spec(spec) is pattern_from_spec(spec)
