@@ -210,3 +210,26 @@ def test_pure_helpers():
     assert e["mean_m"] == 0.5 and e["mean_percent_of_diameter"] == 25.0
     with pytest.raises(AnalysisError):
         final_position_error({}, {}, [], diameter=1.0)
+
+
+@pytest.mark.parametrize("name", ["study1_power.json", "study2_awgv.json", "study3_anisotropic.json"])
+def test_simulated_runs_of_every_scheme_carry_what_analysis_needs(name, tmp_path):
+    """Patterns and φ travel in the file's covfleet.lab metadata: recomputation matches the
+    simulator exactly; without them (disks, φ ≡ 1) an anisotropic or weighted run disagrees."""
+    from common.scenario import load_scenario, parse_scenario
+    from services.coverage_commands import run_scenario
+    from services.recorder.simrun import write_simulation_mcap
+
+    repo = Path(__file__).resolve().parents[1]
+    scenario = load_scenario(repo / "scenarios" / name)
+    if scenario.scheme != "anisotropic":  # give the disk studies a non-uniform φ
+        doc = scenario.model_dump(mode="json")
+        doc["density"] = {"kind": "gaussian", "base": 0.2, "bumps": [{"mean": [0.3, 0.2], "sigma": 0.15, "weight": 3.0}]}
+        scenario = parse_scenario(doc)
+    result = run_scenario(scenario, steps=8)
+    with_specs = write_simulation_mcap(result, tmp_path / "full.mcap", scenario=scenario)
+    report, _, _, _ = analyze_run(with_specs, tolerance=0.01)
+    assert report["agreement"]["agree"] and report["agreement"]["compared"] == result.steps + 1
+    bare = write_simulation_mcap(result, tmp_path / "bare.mcap")  # no scenario: disks and φ ≡ 1
+    report_bare, _, _, _ = analyze_run(bare, tolerance=0.01)
+    assert not report_bare["agreement"]["agree"]

@@ -56,6 +56,12 @@ class RunContext:
     period: float = 0.1          # s, planner period T_s
     pose_timeout: float = 0.5    # s, a pose older than this is stale (robot held)
     source: str = ""             # where this came from (for the report)
+    density_spec: Any = None     # common.specs.DensitySpec; None = φ ≡ 1 (what the lab's planner uses)
+
+    def density(self):
+        from common.density import density_from_spec
+
+        return density_from_spec(self.density_spec)
 
     def region(self):
         from common.region import make_region
@@ -63,10 +69,14 @@ class RunContext:
         return make_region(self.region_vertices)
 
     def to_json(self) -> dict:
-        return {"region": [list(v) for v in self.region_vertices],
-                "robots": [{"id": r.id, "sensing_radius": r.sensing_radius, "uncertainty": r.uncertainty}
-                           for r in self.robots.values()],
-                "scheme": self.scheme, "period": self.period, "pose_timeout": self.pose_timeout}
+        doc = {"region": [list(v) for v in self.region_vertices],
+               "robots": [{"id": r.id, "sensing_radius": r.sensing_radius, "uncertainty": r.uncertainty,
+                           **({"pattern": r.pattern.model_dump(mode="json")} if r.pattern is not None else {})}
+                          for r in self.robots.values()],
+               "scheme": self.scheme, "period": self.period, "pose_timeout": self.pose_timeout}
+        if self.density_spec is not None:
+            doc["density"] = self.density_spec.model_dump(mode="json")
+        return doc
 
 
 def context_from_lab(lab, source: str = "") -> RunContext:
@@ -79,13 +89,20 @@ def context_from_lab(lab, source: str = "") -> RunContext:
 
 def context_from_metadata(info: dict, source: str = "") -> RunContext:
     """A RunContext from the `covfleet.lab` metadata JSON (see RunContext.to_json)."""
+    from pydantic import TypeAdapter
+
+    from common.specs import DensitySpec, SensingPatternSpec
+
     try:
-        robots = {str(r["id"]): RobotInfo(str(r["id"]), float(r["sensing_radius"]), float(r.get("uncertainty", 0.0)))
+        patterns = TypeAdapter(SensingPatternSpec)
+        robots = {str(r["id"]): RobotInfo(str(r["id"]), float(r["sensing_radius"]), float(r.get("uncertainty", 0.0)),
+                                          patterns.validate_python(r["pattern"]) if r.get("pattern") else None)
                   for r in info["robots"]}
+        density = TypeAdapter(DensitySpec).validate_python(info["density"]) if info.get("density") else None
         return RunContext(region_vertices=[(float(x), float(y)) for x, y in info["region"]], robots=robots,
                           scheme=str(info.get("scheme", "awgv")), period=float(info.get("period", 0.1)),
-                          pose_timeout=float(info.get("pose_timeout", 0.5)), source=source)
-    except (KeyError, TypeError, ValueError) as exc:
+                          pose_timeout=float(info.get("pose_timeout", 0.5)), source=source, density_spec=density)
+    except (KeyError, TypeError, ValueError) as exc:  # pydantic's ValidationError is a ValueError
         raise AnalysisError(f"{source}: covfleet.lab metadata is malformed ({exc!r})") from None
 
 
@@ -205,6 +222,7 @@ def recompute_coverage(run: RunRecord, ctx: RunContext, instants_ns: Sequence[in
     from common.laws import coverage_step
 
     region = ctx.region()
+    density = ctx.density()
     series = CoverageSeries()
     for stamp in instants_ns:
         poses = latest_poses_at(run, stamp, ctx.pose_timeout)
@@ -212,7 +230,7 @@ def recompute_coverage(run: RunRecord, ctx: RunContext, instants_ns: Sequence[in
         H = Hr = Ha = 0.0
         if ids:
             agents = [_agent(ctx.robots[i], poses[i]) for i in ids]
-            state = coverage_step(ctx.scheme, region, agents)  # type: ignore[arg-type]
+            state = coverage_step(ctx.scheme, region, agents, density)  # type: ignore[arg-type]
             H, Hr, Ha = float(state.H), float(state.Hr), float(state.Ha)
         series.t.append(round((stamp - t0_ns) / 1e9, 4))
         series.stamps.append(stamp)
@@ -377,7 +395,7 @@ def configuration_at(ctx: RunContext, positions: dict[str, tuple[float, float, f
 
     ids = sorted(positions)
     agents = [_agent(ctx.robots[i], _Pose(*positions[i])) for i in ids]
-    state = coverage_step(ctx.scheme, ctx.region(), agents)  # type: ignore[arg-type]
+    state = coverage_step(ctx.scheme, ctx.region(), agents, ctx.density())  # type: ignore[arg-type]
     return configuration_of(agents, state, ctx.scheme)
 
 

@@ -22,20 +22,35 @@ from common.messages import CoverageSnapshot, RobotCell, RobotPose, encode, enco
 LIBRARY = "covfleet-simulate"
 
 
-def lab_info(result, *, pose_timeout: float | None = None) -> dict:
-    """The `covfleet.lab` metadata document of a SimulationResult (see analyze.RunContext.to_json)."""
+def lab_info(result, *, scenario=None, pose_timeout: float | None = None) -> dict:
+    """The `covfleet.lab` metadata document of a SimulationResult (see analyze.RunContext.to_json).
+
+    With the common.scenario.Scenario it came from, the density φ and each agent's sensing
+    pattern spec are included too, so analysis recomputes with the same φ and patterns."""
     verts = [(float(x), float(y)) for x, y in result.region.polygon.exterior.coords[:-1]]
-    return {"region": [list(v) for v in verts],
-            "robots": [{"id": a.id, "sensing_radius": float(a.sensing_radius), "uncertainty": float(a.uncertainty)}
-                       for a in result.agents],
-            "scheme": result.scheme, "period": float(result.dt),
-            # a simulated pose is fresh for exactly one step (plus slack for rounding)
-            "pose_timeout": float(pose_timeout if pose_timeout is not None else 1.5 * result.dt)}
+    specs = {a.id: a for a in scenario.agents} if scenario is not None else {}
+    robots = []
+    for a in result.agents:
+        entry = {"id": a.id, "sensing_radius": float(a.sensing_radius), "uncertainty": float(a.uncertainty)}
+        spec = specs.get(a.id)
+        if spec is not None and spec.pattern is not None and result.scheme == "anisotropic":
+            entry["pattern"] = spec.pattern.model_dump(mode="json")
+        robots.append(entry)
+    doc = {"region": [list(v) for v in verts], "robots": robots,
+           "scheme": result.scheme, "period": float(result.dt),
+           # a simulated pose is fresh for exactly one step (plus slack for rounding)
+           "pose_timeout": float(pose_timeout if pose_timeout is not None else 1.5 * result.dt)}
+    if scenario is not None:
+        doc["density"] = scenario.density.model_dump(mode="json")
+    return doc
 
 
-def write_simulation_mcap(result, path: str | Path, *, lab: str = "sim", start_ns: int = 0,
+def write_simulation_mcap(result, path: str | Path, *, scenario=None, lab: str = "sim", start_ns: int = 0,
                           source: str = "", compression: str = "zstd") -> Path:
-    """Write `result` to `path` as a finished MCAP run (see the module docstring); returns the path."""
+    """Write `result` to `path` as a finished MCAP run (see the module docstring); returns the path.
+
+    `scenario` (the common.scenario.Scenario simulated) adds φ and the sensing patterns to the
+    file's `covfleet.lab` metadata."""
     from mcap.writer import CompressionType, Writer
 
     from services.planner.service import polygon_rings
@@ -54,7 +69,7 @@ def write_simulation_mcap(result, path: str | Path, *, lab: str = "sim", start_n
     with open(tmp, "wb") as f:
         writer = Writer(f, compression=kind)
         writer.start(profile="", library=LIBRARY)
-        writer.add_metadata("covfleet.lab", {"json": json.dumps(lab_info(result))})
+        writer.add_metadata("covfleet.lab", {"json": json.dumps(lab_info(result, scenario=scenario))})
         writer.add_metadata("covfleet.recording", {"lab": lab, "source": source or "covfleet simulate",
                                                    "simulated": "true", "start_ns": str(start_ns)})
         schemas: dict[str, int] = {}
