@@ -320,3 +320,34 @@ def test_synthetic_render_rejects_unknown_robot(scene720):
     _, cam = scene720
     with pytest.raises(ValueError, match="'nobody' is not in the lab"):
         cam.render({"nobody": (0, 0, 0)})
+
+
+def test_default_sim_tracker_setup_for_the_chapter_region(tmp_path):
+    """What the loopback lab uses: references around the chapter's region with ids the robots
+    do not use, a loadable camera file, and a camera that sees it all from about 2.3 m."""
+    from common.region import CHAPTER_REGION_VERTICES
+    from services.tracker.synthetic import default_sim_tracker_setup
+
+    robots = [{"id": f"r{k}", "marker": k} for k in range(3)]          # markers 0, 1, 2
+    tracker, camera_yaml = default_sim_tracker_setup(CHAPTER_REGION_VERTICES, robots, tmp_path)
+    ref_ids = [r["id"] for r in tracker["reference"]]
+    assert len(ref_ids) == 4 and not set(ref_ids) & {0, 1, 2}
+    assert load_intrinsics(camera_yaml).width == 1280
+    lab = parse_lab({"region": {"vertices": CHAPTER_REGION_VERTICES}, "robots": robots, "tracker": tracker})
+    region = lab.region_polygon()
+    for ref in lab.tracker.reference:                      # outside the region: robots do not cover them
+        assert not region.contains(ref.position)
+    cam = SyntheticCamera(lab, seed=1)
+    assert 2.2 <= cam.camera_centre[2] <= 2.8
+    truth = {"r0": (-0.3, -0.2, 0.5), "r1": (0.2, 0.3, -1.0), "r2": (0.35, -0.3, 3.0)}
+    poses = {p.robot_id: p for p in FloorTracker(lab).process(cam.render(truth), 0.0, 0)}
+    assert set(poses) == set(truth)
+    for rid, (x, y, _) in truth.items():
+        assert math.hypot(poses[rid].x - x, poses[rid].y - y) < 0.005
+
+
+def test_default_sim_tracker_setup_refuses_a_region_too_big_to_see(tmp_path):
+    from services.tracker.synthetic import default_sim_tracker_setup
+
+    with pytest.raises(ValueError, match="does not fit"):
+        default_sim_tracker_setup([[-8, -5], [8, -5], [8, 5], [-8, 5]], [{"id": "a", "marker": 10}], tmp_path)

@@ -242,3 +242,21 @@ def test_calibrate_camera_bad_arguments(tmp_path, capsys):
     assert main(["tracker", "calibrate-camera", str(img), "--board", "7x5", "--square", "0.04",
                  "--marker", "0.03", "--out", str(tmp_path / "c.yaml")]) == 2
     assert "usable views" in capsys.readouterr().err
+
+
+def test_check_on_the_synthetic_source(tmp_path, capsys):
+    lab = synthetic_lab(tmp_path, n_robots=2, width=640, height=480, marker_size=0.15)
+    lab_file = _write_lab(tmp_path / "lab.toml", lab, extra='\n[sim.initial_poses]\nr0 = [0.1, 0.2, 0.3]\n')
+    assert main(["tracker", "check", "--config", str(lab_file), "--source", "synthetic", "--frames", "3"]) == 0
+    out = capsys.readouterr().out
+    assert "'kind': 'synthetic'" in out and "frames=3" in out
+    line = [ln for ln in out.splitlines() if ln.strip().startswith("r0")][-1]
+    assert "x +0.10" in line and "y +0.20" in line
+
+
+def test_tracker_without_subcommand_runs_the_service_or_says_why(tmp_path, capsys):
+    """No subcommand: the service with the group's --config (a lab without references is refused)."""
+    lab_file = tmp_path / "lab.toml"
+    lab_file.write_text('[[robots]]\nid = "a"\nmarker = 3\n')
+    assert main(["tracker", "--config", str(lab_file)]) == 2
+    assert "tracker" in capsys.readouterr().err

@@ -124,7 +124,8 @@ class SyntheticCamera:
     """A rendered overhead webcam for a lab file.
 
     lab: the lab (tracker.dictionary, marker_size, marker_height, reference markers, robots).
-    width, height: image size (px); default the lab's tracker.width/height.
+    width, height: image size (px); default the calibration's size, else the lab's
+        tracker.width/height.
     intrinsics: camera model; default the lab's tracker.camera file if it exists, else a 76°
         HFOV pinhole with mild barrel distortion.
     camera_pose: (R, t) floor → camera; default `default_camera_pose`.
@@ -139,10 +140,14 @@ class SyntheticCamera:
                  jpeg_quality: int | None = 85, gain_range: tuple[float, float] = (0.85, 1.1),
                  supersample: int = 4, chassis_size: float = CHASSIS_SIZE) -> None:
         self.lab = lab
-        self.width = int(width or lab.tracker.width)
-        self.height = int(height or lab.tracker.height)
         if intrinsics is None:
-            intrinsics = self._lab_intrinsics(lab) or default_intrinsics(self.width, self.height)
+            intrinsics = self._lab_intrinsics(lab)
+        # the size: asked for, else the calibration's (the camera is what it is), else the lab's
+        calibrated = (intrinsics.width, intrinsics.height) if intrinsics and intrinsics.width else (None, None)
+        self.width = int(width or calibrated[0] or lab.tracker.width)
+        self.height = int(height or calibrated[1] or lab.tracker.height)
+        if intrinsics is None:
+            intrinsics = default_intrinsics(self.width, self.height)
         if intrinsics.width not in (None, self.width) or intrinsics.height not in (None, self.height):
             raise CalibrationError(
                 f"synthetic camera: calibration is for {intrinsics.width}x{intrinsics.height} px "
