@@ -319,3 +319,25 @@ def test_non_finite_pose_is_refused_naming_the_agent():
         anisotropic_state(REGION, agents)
     with pytest.raises(ValueError, match="agent 'r3'"):
         anisotropic_laws(REGION, [Agent("r3", (0.0, 0.0), float("inf"))])
+
+
+@pytest.mark.parametrize("method", ["overlay", "arrangement"])
+def test_polygon_patterns_with_shared_and_collinear_edges(method):
+    square = polygon([[0.1, 0.1], [-0.1, 0.1], [-0.1, -0.1], [0.1, -0.1]])
+    layouts = [
+        [(0.0, 0.0), (0.2, 0.0)],                 # touching along a whole edge
+        [(0.0, 0.0), (0.1, 0.0)],                 # overlapping, top and bottom edges collinear
+        [(0.0, 0.0), (0.1, 0.0), (0.05, 0.0)],    # three in a row, all collinear
+        [(-0.4, 0.0), (-0.4, 0.0)],               # identical, cut by ∂Ω (x = −0.5)
+    ]
+    for layout in layouts:
+        agents = [Agent(f"s{k}", p, 0.0, pattern=square) for k, p in enumerate(layout)]
+        cells, common = anisotropic_cells(REGION, agents, method=method)
+        covered = shapely.union_all(place_patterns(agents).polygons).intersection(REGION.polygon)
+        assert sum(c.area for c in cells) + common.area == pytest.approx(covered.area, rel=1e-12)
+        assert all(c.is_valid for c in cells) and common.is_valid
+        s = anisotropic_state(REGION, agents, BUMPY)
+        assert np.isfinite(s.u).all() and np.isfinite(s.omega).all()
+    # Side by side: each square's free boundary excludes the shared edge only, so the pair is pushed apart.
+    s = anisotropic_state(REGION, [Agent("l", (0.0, 0.0), pattern=square), Agent("r", (0.2, 0.0), pattern=square)])
+    assert s.u[0, 0] == pytest.approx(-0.2, abs=1e-9) and s.u[1, 0] == pytest.approx(0.2, abs=1e-9)
