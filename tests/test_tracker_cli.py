@@ -260,3 +260,15 @@ def test_tracker_without_subcommand_runs_the_service_or_says_why(tmp_path, capsy
     lab_file.write_text('[[robots]]\nid = "a"\nmarker = 3\n')
     assert main(["tracker", "--config", str(lab_file)]) == 2
     assert "tracker" in capsys.readouterr().err
+
+
+def test_detect_says_why_a_seen_robot_is_left_out(scene, tmp_path, capsys):
+    d, lab, cam, _, _ = scene
+    region = '\n[region]\nvertices = [[-1.1, -0.6], [1.1, -0.6], [1.1, 0.6], [-1.1, 0.6]]\n'
+    lab_file = _write_lab(tmp_path / "lab.toml", lab, camera=str(d / "camera.yaml"), extra=region)
+    img = tmp_path / "out.jpg"
+    img.write_bytes(cam.render_jpeg({"r0": (1.3, 0.0, 0.0), "r1": (0.0, 0.0, 0.0)}))
+    assert main(["tracker", "detect", str(img), "--config", str(lab_file), "--json"]) == 0
+    out, err = capsys.readouterr()
+    assert [p["id"] for p in json.loads(out)] == ["r1"]
+    assert "'r0' (marker 10) seen but rejected: it is outside the region" in err

@@ -133,8 +133,13 @@ def _detect(args) -> int:
         print(f"covfleet tracker detect: no floor frame: {_floor_problem(ft, lab)}", file=sys.stderr)
         return 1
     found = {p.robot_id for p in poses}
+    why = {"size": "its marker's size on the plane does not match tracker.marker_size / marker_height",
+           "outside": "it is outside the region", "jump": "it jumped"}
     for r in lab.robots:
-        if r.id not in found:
+        if r.id in ft.last_report.rejected:
+            print(f"covfleet tracker detect: robot {r.id!r} (marker {r.marker}) seen but rejected: "
+                  f"{why.get(ft.last_report.rejected[r.id], ft.last_report.rejected[r.id])}", file=sys.stderr)
+        elif r.id not in found:
             print(f"covfleet tracker detect: robot {r.id!r} (marker {r.marker}) not found", file=sys.stderr)
     if args.json:
         print(json.dumps(ft.poses_dict(poses)))

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -57,13 +57,16 @@ def make_detector(dictionary: str, corner_refinement: str = "subpix") -> cv2.aru
 
 @dataclass(frozen=True)
 class FrameReport:
-    """What one frame showed: marker ids found, references used, residual (px)."""
+    """What one frame showed: marker ids found, references seen, their residual (px, None
+    when not looked at), whether the floor frame is known, and robots whose marker was seen
+    but rejected, with the reason ("size", "jump", "outside")."""
     seq: int
     capture_time: float
     marker_ids: tuple[int, ...]
     references_seen: tuple[int, ...]
     residual_px: float | None
     floor_ok: bool
+    rejected: dict[str, str] = field(default_factory=dict)
 
 
 class FloorTracker:
@@ -123,6 +126,7 @@ class FloorTracker:
                    "detections": 0, "unknown_markers": 0, "rejected_size": 0, "duplicate_markers": 0,
                    "floor_estimates": 0, "floor_rejected": 0, "camera_moved": 0}
         self._residual: float | None = None
+        self._rejected: dict[str, str] = {}
         self._wrong_size = 0
         self._gray: np.ndarray | None = None
         self._rvec_for: FloorExtrinsics | None = None
@@ -160,12 +164,16 @@ class FloorTracker:
         ids_list = [] if ids is None else [int(i) for i in np.asarray(ids).ravel()]
         ref_idx = [k for k, i in enumerate(ids_list) if i in self._refs]
         self._update_floor(corners, ids_list, ref_idx, seq)
-        self.last_report = FrameReport(seq, capture_time, tuple(ids_list), tuple(ids_list[k] for k in ref_idx),
-                                       self._residual, self.extrinsics is not None)
+        self._rejected = {}
         measurements = self._measure_robots(corners, ids_list) if self.extrinsics is not None else []
         if self.extrinsics is None:
             self._c["frames_without_floor"] += 1
-        return self.tracks.update(capture_time, seq, measurements)
+        poses = self.tracks.update(capture_time, seq, measurements)
+        if self.tracks.last_rejected:
+            self._rejected.update(self.tracks.last_rejected)
+        self.last_report = FrameReport(seq, capture_time, tuple(ids_list), tuple(ids_list[k] for k in ref_idx),
+                                       self._residual, self.extrinsics is not None, self._rejected)
+        return poses
 
     def poses_dict(self, poses: list[TrackedPose]) -> list[dict]:
         """The `tracker detect` JSON shape: [{"id", "x", "y", "theta"}]."""
@@ -300,6 +308,7 @@ class FloorTracker:
             size_error = abs(side / size - 1.0)
             if size_error > tol:  # wrong height, wrong id, or a misdetection
                 self._c["rejected_size"] += 1
+                self._rejected[self.robots_by_marker[marker].id] = "size"
                 continue
             # heading from all four edges: the two along +x, and the two along +y turned by -90°
             ex, ey = (x1 - x0) + (x2 - x3), (y1 - y0) + (y2 - y3)

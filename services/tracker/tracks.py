@@ -127,6 +127,7 @@ class RobotTracks:
         # the region's edges as plain floats: gating runs for every robot in every frame
         self._edges = [] if region is None else _edge_lines(region.vertices)
         self._tracks: dict[str, _Track] = {}
+        self.last_rejected: dict[str, str] = {}   # robot id → why, for the last update
         self._seen: set[str] = set()
         self.counters = TrackCounters()
 
@@ -150,11 +151,14 @@ class RobotTracks:
         """Fold one frame's measurements (capture time t, s) in; the robots' poses at t,
         measured or predicted, absent robots omitted, in lab order."""
         measured: dict[str, Measurement] = {}
+        self.last_rejected: dict[str, str] = {}
         for m in measurements:
             if m.robot_id not in self.robots:
                 continue
             self.counters.measurements += 1
             why = self.gate(m, t)
+            if why is not None:
+                self.last_rejected[m.robot_id] = why
             if why == "outside":
                 self.counters.rejected_outside += 1
             elif why == "jump":
