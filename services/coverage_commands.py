@@ -214,7 +214,20 @@ def simulate_command(args) -> int:
           f"{' (converged)' if doc['converged'] else ''}: H_a {doc['initial']['Ha']:.1f} -> {f['Ha']:.1f} %, "
           f"H_r {doc['initial']['Hr']:.1f} -> {f['Hr']:.1f} %")
     print(f"wrote {out / 'metrics.json'}" + ("" if args.no_figure else f" and {out / 'figure.png'}"))
+    _write_run_mcap(result, scenario, out / "run.mcap", source=str(args.scenario))
     return 0
+
+
+def _write_run_mcap(result, scenario, path: Path, *, source: str) -> None:
+    """DIR/run.mcap: the run with the lab's models, for `covfleet analyze` / `covfleet compare` (issue 6)."""
+    from services.recorder.simrun import write_simulation_mcap
+
+    try:
+        write_simulation_mcap(result, path, scenario=scenario, source=source)
+    except ValueError as exc:  # e.g. an agent id that is not a valid bus key chunk
+        print(f"note: {path} not written: {exc}", file=sys.stderr)
+        return
+    print(f"wrote {path} (covfleet analyze / compare)")
 
 
 def _fmt(v: float | None, width: int = 7, digits: int = 1) -> str:

@@ -233,3 +233,19 @@ def test_simulated_runs_of_every_scheme_carry_what_analysis_needs(name, tmp_path
     bare = write_simulation_mcap(result, tmp_path / "bare.mcap")  # no scenario: disks and φ ≡ 1
     report_bare, _, _, _ = analyze_run(bare, tolerance=0.01)
     assert not report_bare["agreement"]["agree"]
+
+
+def test_covfleet_simulate_writes_its_run_as_mcap(tmp_path):
+    repo = Path(__file__).resolve().parents[1]
+    res = subprocess.run(covfleet("simulate", str(repo / "scenarios" / "lab_experiment.json"), "--out", str(tmp_path),
+                                  "--steps", "5", "--no-figure"), capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert str(tmp_path / "run.mcap") in res.stdout
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    report, run, _, _ = analyze_run(tmp_path / "run.mcap")
+    assert len(run.snapshots) == metrics["steps"] + 1
+    assert [s.Ha for s in run.snapshots] == pytest.approx(metrics["per_step"]["Ha"])
+    final = {p["id"]: p["position"] for p in metrics["final"]["poses"]}
+    assert set(report["robots"]) == set(final)
+    for rid, pos in final.items():
+        assert report["robots"][rid]["end"] == pytest.approx(pos, abs=1e-4)
