@@ -397,12 +397,21 @@ def test_silent_robot_link_lost_then_reconnect_with_zero_first(lab):
     wait_until(lambda: any(s.link == "lost" for _, s in watch.states_since(victim, t_lost)), 2.0,
                "state link 'lost'")
     t_conn = wait_until(lambda: watch.first_cmd(victim, t_lost, {"connect"}), 6.0, f"{victim} reconnect")
+    # nothing reaches the silent robot: its own watchdog (2 s) must have stopped it
+    stop = watch.stopped_since(victim, t0, t0 + 3.0)
+    assert stop is not None and stop - t0 <= 2.5, f"{victim} moved on while silent (stopped at {stop})"
     print(f"  reconnected {t_conn - t0:.2f} s after the silence began")
     assert t_conn - t0 >= 2.5, "reconnected while the robot was still silent"
-    seq = [c for _, c in watch.cmds_since(victim, t_lost)]
+    timed = watch.cmds_since(victim, t_lost)
+    seq = [c for _, c in timed]
     first_connect = next(i for i, c in enumerate(seq) if c.reason == "connect")
     assert seq[first_connect].v == 0 and seq[first_connect].omega == 0
-    assert all(c.v == 0 and c.omega == 0 for c in seq[:first_connect]), "motion commanded while the link was lost"
+    # one command may race the detection (computed and written while the reader thread declared
+    # the loss); after one bridge period every command must be zero until the reconnect
+    lost_stamp = next(c.stamp for c in seq if c.reason == "link_lost")
+    moving = [(round(t - t_lost, 3), c.reason, c.v, c.omega) for t, c in timed[:first_connect]
+              if (c.v or c.omega) and c.stamp > lost_stamp + 0.1e9]
+    assert not moving, f"motion commanded while the link was lost: {moving}"
     wait_until(lambda: any(s.link == "up" for _, s in watch.states_since(victim, t_conn)), 2.0, "state link 'up'")
     healthy(lab, timeout=5)
     st = watch.states_since(victim, t_conn)[-1][1]
@@ -416,6 +425,9 @@ def _all_zero_within(lab, t_kill: float, reason: str, bound: float) -> dict[str,
              for r in ids}
     delays = {r: t - t_kill for r, t in first.items()}
     time.sleep(1.0)
+    for r in ids:  # and the robots really stand still (true poses) soon after the zero command
+        stop = watch.stopped_since(r, t_kill, time.monotonic())
+        assert stop is not None and stop - first[r] <= 0.5, f"{r} still moving after {reason} (stopped at {stop})"
     for r in ids:
         after = watch.cmds_since(r, first[r])
         assert after and all(c.reason == reason and c.v == 0 and c.omega == 0 for _, c in after), \

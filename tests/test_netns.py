@@ -121,6 +121,12 @@ class LabNetwork:
         self.made.clear()
 
 
+def addresses_here() -> set[tuple[str, str]]:
+    """(interface, address) of every address in the test's own network namespace."""
+    return {(i["ifname"], a["local"]) for i in json.loads(sh("ip", "-j", "addr", "show").stdout)
+            for a in i.get("addr_info", [])}
+
+
 def namespaces_unavailable() -> str | None:
     if shutil.which("ip") is None:
         return "the `ip` command (iproute2) is not installed"
@@ -187,10 +193,10 @@ def netns_lab(tmp_path):
     logs.mkdir()
     watch = FaultWatch()
     alive: set[str] = set()
-    own_addresses = sh("ip", "-o", "addr", "show").stdout
+    own_addresses = addresses_here()
     try:
         net.create()
-        assert sh("ip", "-o", "addr", "show").stdout == own_addresses, "an address appeared in the test's namespace"
+        assert addresses_here() == own_addresses, "an address appeared in the test's namespace"
 
         def start(name: str, host: str, *args: str, stdout=None) -> Host:
             p = Host(name, net.ns(host), list(args), logs / f"{name}.log", stdout=stdout)
@@ -236,7 +242,7 @@ def netns_lab(tmp_path):
         wait_until(lambda: check() or needed <= alive, 60, "sim, tracker and bridges on the bus")
         cli("planner", "hub", "planner")
         wait_until(lambda: check() or "planner/main" in alive, 30, "the planner")
-        assert sh("ip", "-o", "addr", "show").stdout == own_addresses
+        assert addresses_here() == own_addresses
         yield net, watch, alive, [r.id for r in lab.robots], check
     finally:
         for p in reversed(procs):
