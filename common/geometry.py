@@ -103,9 +103,10 @@ def hyperbola_branch_polygon(q_i, q_j, a: float, reach: float, n: int = 256) -> 
     """
     qi, qj = np.asarray(q_i, float), np.asarray(q_j, float)
     c = 0.5 * float(np.hypot(*(qj - qi)))
-    if a <= -c or (a == 0.0 and c == 0.0):
+    thin = c * c - a * a <= 1e-12 * c * c  # numerically a ray (or the whole plane minus one)
+    if a <= -c or (a == 0.0 and c == 0.0) or (thin and a < 0):
         return disk_polygon(qi, reach, n)
-    if a >= c:
+    if a >= c or thin:
         return Polygon()
     psi = np.linspace(0.0, TWO_PI, n, endpoint=False)
     psi_j = np.arctan2(qj[1] - qi[1], qj[0] - qi[0])
@@ -316,14 +317,16 @@ def upper_curve(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray, v: np
     rows = pieces.hi[idx]
     kind = cons.kind[rows]
     psi0, psi1 = pieces.psi0[idx], pieces.psi1[idx]
-    P, k = len(idx), len(v)
+    v = np.asarray(v, float)
+    P, k = len(idx), v.shape[-1]
+    vs = (lambda m: v[None, :]) if v.ndim == 1 else (lambda m: v[m])  # noqa: E731  (per-piece v)
     B = np.zeros((P, k, 2))
     dB = np.zeros((P, k, 2))
     # Disk: B = R u(ψ).
     m = kind == DISK
     if m.any():
         R = 1.0 / cons.alpha[rows[m]]
-        psi = psi0[m, None] + (psi1 - psi0)[m, None] * v
+        psi = psi0[m, None] + (psi1 - psi0)[m, None] * vs(m)
         u = np.stack([np.cos(psi), np.sin(psi)], axis=-1)
         B[m] = R[:, None, None] * u
         dB[m] = (R * (psi1 - psi0)[m])[:, None, None] * np.stack([-u[..., 1], u[..., 0]], axis=-1)
@@ -334,33 +337,66 @@ def upper_curve(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray, v: np
         for ang in (psi0[m], psi1[m]):
             t = 1.0 / cons.w(rows[m], ang)
             ends.append(t[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=-1))
-        B[m] = ends[0][:, None, :] + (ends[1] - ends[0])[:, None, :] * v[None, :, None]
+        B[m] = ends[0][:, None, :] + (ends[1] - ends[0])[:, None, :] * vs(m)[..., None]
         dB[m] = np.broadcast_to((ends[1] - ends[0])[:, None, :], (int(m.sum()), k, 2))
     m = kind == HYPERBOLA
     if m.any():
-        r = rows[m]
-        qi = origins[pieces.owner[idx[m]]]
-        qj = origins[cons.other[r]]
-        d = qi - qj
-        c = 0.5 * np.hypot(d[:, 0], d[:, 1])
-        p = c / np.hypot(cons.beta[r], cons.gamma[r])  # p = c² − a² = b²
-        a = cons.alpha[r] * p
-        b = np.sqrt(p)
-        ex = d / (2.0 * c)[:, None]           # centre -> q_i
-        ey = np.stack([-ex[:, 1], ex[:, 0]], axis=1)
-        centre = 0.5 * (qi + qj)
-        taus = []
-        for ang in (psi0[m], psi1[m]):
-            t = 1.0 / cons.w(r, ang)
-            pt = qi + t[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=-1)
-            taus.append(np.arcsinh(((pt - centre) * ey).sum(axis=1) / b))
-        tau = taus[0][:, None] + (taus[1] - taus[0])[:, None] * v
+        centre, ex, ey, a, b, tau0, tau1, qi = _branch_frame(pieces, origins, idx[m])
+        tau = tau0[:, None] + (tau1 - tau0)[:, None] * vs(m)
         ch, sh = np.cosh(tau), np.sinh(tau)
         pts = centre[:, None, :] + (a[:, None] * ch)[..., None] * ex[:, None, :] + (b[:, None] * sh)[..., None] * ey[:, None, :]
         B[m] = pts - qi[:, None, :]
-        dtau = (taus[1] - taus[0])[:, None, None]
+        dtau = (tau1 - tau0)[:, None, None]
         dB[m] = ((a[:, None] * sh)[..., None] * ex[:, None, :] + (b[:, None] * ch)[..., None] * ey[:, None, :]) * dtau
     return B, dB
+
+
+def _branch_frame(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray):
+    """Frame of the hyperbola pieces idx: centre (q_i+q_j)/2, ex (towards q_i), ey, signed
+    semi-axis a, b = sqrt(c² − a²), and the τ of the piece ends (x = a cosh τ, y = b sinh τ)."""
+    cons = pieces.constraints
+    r = pieces.hi[idx]
+    qi = origins[pieces.owner[idx]]
+    qj = origins[cons.other[r]]
+    d = qi - qj
+    c = 0.5 * np.hypot(d[:, 0], d[:, 1])
+    p = c / np.hypot(cons.beta[r], cons.gamma[r])  # p = c² − a² = b²
+    a = cons.alpha[r] * p
+    b = np.sqrt(p)
+    ex = d / (2.0 * c)[:, None]
+    ey = np.stack([-ex[:, 1], ex[:, 0]], axis=1)
+    centre = 0.5 * (qi + qj)
+    taus = []
+    for ang in (pieces.psi0[idx], pieces.psi1[idx]):
+        t = 1.0 / cons.w(r, ang)
+        pt = qi + t[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=-1)
+        taus.append(np.arcsinh(((pt - centre) * ey).sum(axis=1) / b))
+    return centre, ex, ey, a, b, taus[0], taus[1], qi
+
+
+_MAX_TAU_STEP = 0.3  # hyperbola pieces are split so each Gauss panel spans at most this Δτ
+
+
+def composite_nodes(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray, nodes: int):
+    """Gauss–Legendre panels on [0, 1] per piece: (v (P, K·nodes), weights (P, K·nodes)).
+
+    Disk arcs and edges get one panel; hyperbola pieces ceil(Δτ / 0.3) panels so long,
+    thin branches (|a| close to c) are integrated as accurately as the rest.  Unused
+    panel slots carry zero weight."""
+    x, wq = gauss_legendre(nodes)
+    if len(idx) == 0:
+        return np.zeros((0, nodes)), np.zeros((0, nodes))
+    panels = np.ones(len(idx), np.int64)
+    hyp = pieces.constraints.kind[pieces.hi[idx]] == HYPERBOLA
+    if hyp.any():
+        _, _, _, _, _, t0, t1, _ = _branch_frame(pieces, origins, idx[hyp])
+        panels[hyp] = np.maximum(1, np.ceil(np.abs(t1 - t0) / _MAX_TAU_STEP)).astype(np.int64)
+    K = int(panels.max()) if len(panels) else 1
+    k = np.arange(K)
+    v = (k[None, :, None] + x[None, None, :]) / panels[:, None, None]
+    w = np.where(k[None, :, None] < panels[:, None, None], wq[None, None, :] / panels[:, None, None], 0.0)
+    v = np.minimum(v, 1.0)
+    return v.reshape(len(idx), -1), w.reshape(len(idx), -1)
 
 
 def _lower_chord(pieces: PolarPieces, idx: np.ndarray):
@@ -374,16 +410,18 @@ def _lower_chord(pieces: PolarPieces, idx: np.ndarray):
     return ends
 
 
-def _sector_mass(origin: np.ndarray, B: np.ndarray, dB: np.ndarray, wq: np.ndarray, x: np.ndarray, density) -> np.ndarray:
-    """∫ φ over the sectors {q_i + s B(v)}, s, v ∈ [0, 1] (P,): Jacobian s |B × B'|."""
+def _sector_mass(origin: np.ndarray, B: np.ndarray, dB: np.ndarray, wv: np.ndarray, x: np.ndarray, ws: np.ndarray,
+                 density) -> np.ndarray:
+    """∫ φ over the sectors {q_i + s B(v)}, s, v ∈ [0, 1] (P,): Jacobian s |B × B'|.
+    wv (P, k): weights of the v nodes; x, ws: Gauss nodes/weights in s."""
     jac = np.abs(_cross(B, dB))  # (P, k)
     if getattr(density, "is_uniform", False):
         value = float(density(np.zeros((1, 2)))[0])
-        return 0.5 * value * (jac @ wq)
+        return 0.5 * value * (jac * wv).sum(axis=1)
     pts = origin[:, None, None, :] + x[None, None, :, None] * B[:, :, None, :]  # (P, kv, ks, 2)
     phi = np.asarray(density(pts.reshape(-1, 2)), float).reshape(pts.shape[:-1])
-    inner = (phi * x[None, None, :]) @ wq  # ∫ φ s ds
-    return (inner * jac) @ wq
+    inner = (phi * x[None, None, :]) @ ws  # ∫ φ s ds
+    return (inner * jac * wv).sum(axis=1)
 
 
 def piece_masses(pieces: PolarPieces, origins: np.ndarray, n: int, density, nodes: int = 6) -> np.ndarray:
@@ -397,14 +435,15 @@ def piece_masses(pieces: PolarPieces, origins: np.ndarray, n: int, density, node
         return np.zeros(n)
     x, wq = gauss_legendre(nodes)
     idx = np.arange(len(pieces.owner))
-    B, dB = upper_curve(pieces, origins, idx, x)
-    per = _sector_mass(origins[pieces.owner], B, dB, wq, x, density)
+    v, wv = composite_nodes(pieces, origins, idx, nodes)
+    B, dB = upper_curve(pieces, origins, idx, v)
+    per = _sector_mass(origins[pieces.owner], B, dB, wv, x, wq, density)
     low = np.flatnonzero(pieces.lo >= 0)
     if len(low):
         L0, L1 = _lower_chord(pieces, low)
         Bl = L0[:, None, :] + (L1 - L0)[:, None, :] * x[None, :, None]
         dBl = np.broadcast_to((L1 - L0)[:, None, :], Bl.shape)
-        per[low] -= _sector_mass(origins[pieces.owner[low]], Bl, dBl, wq, x, density)
+        per[low] -= _sector_mass(origins[pieces.owner[low]], Bl, dBl, np.broadcast_to(wq, (len(low), nodes)), x, wq, density)
     return np.bincount(pieces.owner, weights=per, minlength=n)
 
 
@@ -418,16 +457,40 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     cons = pieces.constraints
     width = pieces.psi1 - pieces.psi0
     curved = (cons.kind[pieces.hi] != EDGE) & (cons.kind[pieces.hi] != POWER)
-    splits = np.where(curved, np.ceil(width / max_step - 1e-9).astype(int), 1).clip(1)
+    # Branches get 4× more vertices: their curvature seen from the focus is much larger than
+    # a circle's, and the chords of a non-convex side cut into the neighbour's cell.
+    step = np.where(cons.kind[pieces.hi] == HYPERBOLA, max_step / 4, max_step)
+    splits = np.where(curved, np.ceil(width / step - 1e-9).astype(int), 1).clip(1)
     kmax = int(splits.max())
-    frac = np.arange(kmax) / np.maximum(splits[:, None], 1)
+    frac = np.arange(kmax + 1) / np.maximum(splits[:, None], 1)  # last column reaches v = 1
+    frac = np.minimum(frac, 1.0)
+    idx = np.arange(len(pieces.owner))
+    B, dB = upper_curve(pieces, origins, idx, frac)
+    base = origins[pieces.owner][:, None, :]
+    hi_pts = base + B[:, :kmax]
+    valid_hi = np.arange(kmax)[None, :] < splits[:, None]
+    # The non-convex side of a branch (a < 0) bulges into this cell: chords would cut into
+    # the neighbour's cell, so use the intersections of consecutive tangents instead (the
+    # polygon then stays inside H_ij).  Chain: P_0, X_0 … X_{m−1}.
+    concave = (cons.kind[pieces.hi] == HYPERBOLA) & (cons.alpha[pieces.hi] < 0) & (splits > 0)
+    if concave.any():
+        c = np.flatnonzero(concave)
+        P0, P1 = B[c, :-1], B[c, 1:]
+        T0, T1 = dB[c, :-1], dB[c, 1:]
+        den = _cross(T0, T1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = _cross(P1 - P0, T1) / den
+        X = P0 + np.where(np.abs(den)[..., None] > 1e-300, s[..., None] * T0, 0.5 * (P1 - P0))
+        chain = np.concatenate([B[c, :1], X], axis=1)  # (c, kmax + 1, 2)
+        hi_pts = np.concatenate([hi_pts, np.full((len(idx), 1, 2), np.nan)], axis=1)
+        valid_hi = np.concatenate([valid_hi, np.zeros((len(idx), 1), bool)], axis=1)
+        hi_pts[c] = base[c] + chain
+        valid_hi[c] = np.arange(kmax + 1)[None, :] <= splits[c, None]
     valid = np.arange(kmax)[None, :] < splits[:, None]
-    psi = pieces.psi0[:, None] + width[:, None] * frac
-    t_hi, t_lo = piece_radii(pieces, psi)
-    # Lower chain points at the piece start only when a lower bound exists (straight edges).
+    psi = pieces.psi0[:, None] + width[:, None] * frac[:, :kmax]
+    _, t_lo = piece_radii(pieces, psi)
     u = np.stack([np.cos(psi), np.sin(psi)], axis=-1)
-    hi_pts = origins[pieces.owner][:, None, :] + t_hi[..., None] * u
-    lo_pts = origins[pieces.owner][:, None, :] + t_lo[..., None] * u
+    lo_pts = base + t_lo[..., None] * u
     # Piece end points (for runs ending at a gap).
     end_u = np.stack([np.cos(pieces.psi1), np.sin(pieces.psi1)], axis=-1)
     t_hi_end, t_lo_end = piece_radii(pieces, pieces.psi1[:, None])
@@ -444,8 +507,8 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     simple_owner = own[first[simple]]
     if len(simple_owner):
         take = np.isin(own, simple_owner)
-        pts = hi_pts[take][valid[take]]
-        ring_id = np.repeat(own[take], splits[take])
+        pts = hi_pts[take][valid_hi[take]]
+        ring_id = np.repeat(own[take], valid_hi[take].sum(axis=1))
         _, ring_index = np.unique(ring_id, return_inverse=True)
         rings = shapely.linearrings(pts, indices=ring_index)
         polys = shapely.polygons(rings)
@@ -463,7 +526,7 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
             runs = [np.r_[runs[-1], runs[0]]] + runs[1:-1]  # the run across ψ = 0 is one run
         polys = []
         for run in runs:
-            upper = hi_pts[run][valid[run]]
+            upper = hi_pts[run][valid_hi[run]]
             if full_turn and (pieces.lo[run] < 0).all():
                 ring = upper
             else:
@@ -503,14 +566,14 @@ def boundary_nodes(pieces: PolarPieces, origins: np.ndarray, select: np.ndarray,
     Returns (piece index (P',), q (P', k, 2) floor points, outward normal × ds weights
     (P', k, 2) [m], ds weights (P', k) [m]) for ∫ f n ds ≈ Σ f·(n ds) and ∫ f ds ≈ Σ f·ds."""
     idx = np.flatnonzero(select)
-    x, wq = gauss_legendre(nodes)
-    B, dB = upper_curve(pieces, origins, idx, x)
+    v, wq = composite_nodes(pieces, origins, idx, nodes)
+    B, dB = upper_curve(pieces, origins, idx, v)
     q = origins[pieces.owner[idx]][:, None, :] + B
     # Outward normal of a counter-clockwise (in ψ) boundary is the tangent turned by −90°;
     # the parameter may run against ψ (hyperbola τ), so orient by the radial direction.
     nrm = np.stack([dB[..., 1], -dB[..., 0]], axis=-1)
     flip = np.sign((nrm * B).sum(axis=-1, keepdims=True))
     flip[flip == 0] = 1.0
-    nds = nrm * flip * wq[None, :, None]
-    ds = np.hypot(dB[..., 0], dB[..., 1]) * wq[None, :]
+    nds = nrm * flip * wq[..., None]
+    ds = np.hypot(dB[..., 0], dB[..., 1]) * wq
     return idx, q, nds, ds
