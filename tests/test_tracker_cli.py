@@ -136,12 +136,14 @@ def test_render_then_detect_round_trip(tmp_path, scene, capsys):
     assert math.hypot(poses["r2"]["x"] + 0.3, poses["r2"]["y"] + 0.1) < 0.005
 
 
-def test_render_bad_pose(scene, capsys):
+def test_render_bad_pose(scene, tmp_path, capsys):
     _, _, _, _, lab_file = scene
-    assert main(["tracker", "render", "--config", str(lab_file), "--out", "/tmp/unused", "--pose", "r0=1,2"]) == 2
+    out = str(tmp_path / "frames")
+    assert main(["tracker", "render", "--config", str(lab_file), "--out", out, "--pose", "r0=1,2"]) == 2
     assert "ID=X,Y,THETA" in capsys.readouterr().err
-    assert main(["tracker", "render", "--config", str(lab_file), "--out", "/tmp/unused", "--pose", "zz=1,2,3"]) == 2
+    assert main(["tracker", "render", "--config", str(lab_file), "--out", out, "--pose", "zz=1,2,3"]) == 2
     assert "'zz'" in capsys.readouterr().err
+    assert not (tmp_path / "frames").exists()
 
 
 def test_check_on_an_image_folder(scene, tmp_path, capsys):
