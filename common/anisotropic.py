@@ -227,8 +227,9 @@ def anisotropic_state(region: "Region", agents: Sequence[Any], density: Density 
     n = len(agents)
     placed = place_patterns(agents)
     cells, common = _cells_and_common(region.polygon, placed)
-    cell_mass = density.mass_many(list(cells)) if n else np.zeros(0)
-    H = float(cell_mass.sum()) + float(density.mass(common))
+    masses = np.asarray(density.mass_many([*cells, common]), dtype=float)   # one quadrature pass
+    cell_mass = masses[:n]
+    H = float(cell_mass.sum()) + float(masses[n])
     u, omega = anisotropic_laws(region, agents, density, placed)
     region_mass = _region_mass(region, density)
     pattern_area = float(sum(p.area for p in placed.patterns))

@@ -65,14 +65,16 @@ class Density:
         accepted 4-child value is far better than that (measured ~1e-9 relative at 1e-6)."""
         if geom is None or geom.is_empty:
             return 0.0
-        tris = _triangles(geom)
+        tris, _ = _triangles_many([geom])
         if len(tris) == 0:
             return 0.0
         return _adaptive_integral(self, tris, rtol, self.length_scale)
 
-    def mass_many(self, geoms: Sequence[BaseGeometry | None]) -> np.ndarray:
-        """Masses of several geometries, (n,) array (vectorised for the uniform density)."""
-        return np.array([self.mass(g) for g in geoms], dtype=float)
+    def mass_many(self, geoms: Sequence[BaseGeometry | None], rtol: float = 1e-6) -> np.ndarray:
+        """Masses of several geometries, (n,) array: one triangulation and one refinement for
+        all, each geometry with its own error budget (same accuracy as mass())."""
+        tris, owner = _triangles_many(geoms)
+        return _adaptive_integrals(self, tris, owner, len(geoms), rtol, self.length_scale)
 
 
 class _Uniform(Density):
@@ -92,7 +94,7 @@ class _Uniform(Density):
             return 0.0
         return self.value * float(geom.area)
 
-    def mass_many(self, geoms: Sequence[BaseGeometry | None]) -> np.ndarray:
+    def mass_many(self, geoms: Sequence[BaseGeometry | None], rtol: float = 1e-6) -> np.ndarray:
         arr = np.array([g if g is not None else shapely.Polygon() for g in geoms], dtype=object)
         if len(arr) == 0:
             return np.zeros(0)
@@ -109,8 +111,11 @@ class _GaussianMixture(Density):
 
     def __call__(self, xy: np.ndarray) -> np.ndarray:
         xy = _as_points(xy)
-        d2 = ((xy[:, None, :] - self.means[None, :, :]) ** 2).sum(-1)  # (k, B)
-        return self.base + (self.weights * np.exp(-d2 / (2.0 * self.sigmas**2))).sum(-1)
+        x, y = xy[:, 0], xy[:, 1]
+        out = np.full(len(xy), self.base)
+        for (mx, my), s, w in zip(self.means, self.sigmas, self.weights):  # few bumps: no (k, B) temporaries
+            out += w * np.exp(((x - mx) ** 2 + (y - my) ** 2) * (-0.5 / (s * s)))
+        return out
 
     def __repr__(self) -> str:
         bumps = [(tuple(m), s, w) for m, s, w in zip(self.means.tolist(), self.sigmas, self.weights)]
@@ -252,17 +257,24 @@ def _as_points(xy: np.ndarray) -> np.ndarray:
     return xy
 
 
-def _triangles(geom: BaseGeometry) -> np.ndarray:
-    """Triangles (k, 3, 2) covering the areal part of geom (holes respected)."""
-    polys = _polygons(geom)
+def _triangles_many(geoms: Sequence[BaseGeometry | None]) -> tuple[np.ndarray, np.ndarray]:
+    """Triangles (k, 3, 2) of several geometries in one vectorised triangulation, and the index
+    (k,) of the geometry each triangle belongs to."""
+    polys, owner = [], []
+    for g_idx, g in enumerate(geoms):
+        if g is None:
+            continue
+        parts = _polygons(g)
+        polys.extend(parts)
+        owner.extend([g_idx] * len(parts))
     if not polys:
-        return np.zeros((0, 3, 2))
+        return np.zeros((0, 3, 2)), np.zeros(0, dtype=int)
     tri_colls = shapely.constrained_delaunay_triangles(np.array(polys, dtype=object))
-    tris = shapely.get_parts(shapely.get_parts(tri_colls))
+    tris, which = shapely.get_parts(tri_colls, return_index=True)
     if len(tris) == 0:
-        return np.zeros((0, 3, 2))
+        return np.zeros((0, 3, 2)), np.zeros(0, dtype=int)
     coords = shapely.get_coordinates(tris)
-    return coords.reshape(len(tris), 4, 2)[:, :3, :]
+    return coords.reshape(len(tris), 4, 2)[:, :3, :], np.asarray(owner, dtype=int)[which]
 
 
 def _polygons(geom: BaseGeometry) -> list:
@@ -300,9 +312,9 @@ def _split4(tris: np.ndarray) -> np.ndarray:
     return kids.reshape(-1, 3, 2)
 
 
-def _presplit(tris: np.ndarray, length_scale: float | None) -> np.ndarray:
+def _presplit(tris: np.ndarray, owner: np.ndarray, length_scale: float | None) -> tuple[np.ndarray, np.ndarray]:
     if length_scale is None:
-        return tris
+        return tris, owner
     target = length_scale  # edges no longer than one feature size: a bump spans >= ~4 triangles
     for _ in range(_MAX_LEVELS):
         edge = np.max(np.linalg.norm(tris - np.roll(tris, 1, axis=1), axis=2), axis=1)
@@ -310,34 +322,43 @@ def _presplit(tris: np.ndarray, length_scale: float | None) -> np.ndarray:
         if not big.any() or len(tris) + 3 * int(big.sum()) > _MAX_TRIANGLES // 8:
             break
         tris = np.concatenate([tris[~big], _split4(tris[big])])
-    return tris
+        owner = np.concatenate([owner[~big], np.repeat(owner[big], 4)])
+    return tris, owner
 
 
 def _adaptive_integral(phi: Density, tris: np.ndarray, rtol: float, length_scale: float | None) -> float:
-    tris = _presplit(tris, length_scale)
-    area_total = float(_tri_area(tris).sum())
-    if area_total == 0.0:
-        return 0.0
+    return float(_adaptive_integrals(phi, tris, np.zeros(len(tris), dtype=int), 1, rtol, length_scale)[0])
+
+
+def _adaptive_integrals(
+    phi: Density, tris: np.ndarray, owner: np.ndarray, n: int, rtol: float, length_scale: float | None
+) -> np.ndarray:
+    """∫ φ over the union of each owner's triangles, (n,): refined together, budget per owner."""
+    totals = np.zeros(n)
+    if len(tris) == 0:
+        return totals
+    tris, owner = _presplit(tris, owner, length_scale)
+    area_owner = np.bincount(owner, weights=_tri_area(tris), minlength=n)
     coarse = _gauss(phi, tris)
-    scale = max(abs(float(coarse.sum())), 1e-300)
+    scale_owner = np.maximum(np.abs(np.bincount(owner, weights=coarse, minlength=n)), 1e-300)
     # Coordinates carry rounding of ~1e-16 of their magnitude, so a sliver's area (and any rule's
     # value on it) is only known to ~1e-16·extent² per triangle: never refine below that.
     extent2 = float(np.ptp(tris.reshape(-1, 2), axis=0).max() + np.abs(tris).max()) ** 2
-    total = 0.0
     for _ in range(_MAX_LEVELS):
         kids = _split4(tris)
         kid_vals = _gauss(phi, kids).reshape(-1, 4)
         fine = kid_vals.sum(1)
-        # Each triangle may spend its share (by area) of the global error budget.
+        # Each triangle may spend its owner's error budget in proportion to its area.
         area_t = _tri_area(tris)
         mean_phi = np.abs(coarse) / np.maximum(area_t, 1e-300)
-        budget = rtol * scale * area_t / area_total + 1e-13 * extent2 * mean_phi
+        share = area_t / np.maximum(area_owner[owner], 1e-300)
+        budget = rtol * scale_owner[owner] * share + 1e-13 * extent2 * mean_phi
         done = np.abs(fine - coarse) <= budget
-        total += float(fine[done].sum())
         if done.all() or len(kids) > _MAX_TRIANGLES:
-            total += float(fine[~done].sum())
-            return total
+            return totals + np.bincount(owner, weights=fine, minlength=n)
+        totals += np.bincount(owner[done], weights=fine[done], minlength=n)
         keep = ~done
         tris = kids.reshape(-1, 4, 3, 2)[keep].reshape(-1, 3, 2)
         coarse = kid_vals[keep].reshape(-1)
-    return total + float(coarse.sum())
+        owner = np.repeat(owner[keep], 4)
+    return totals + np.bincount(owner, weights=coarse, minlength=n)
