@@ -168,3 +168,22 @@ def test_monte_carlo_mass_agrees_with_quadrature():
     samples = np.where(inside, phi(pts), 0.0) * (x1 - x0) * (y1 - y0)
     estimate, stderr = samples.mean(), samples.std() / math.sqrt(len(samples))
     assert abs(phi.mass(region.polygon) - estimate) < 4 * stderr
+
+
+def test_mass_many_matches_mass_one_by_one():
+    phi = gaussian_mixture([((0.1, 0.1), 0.05, 2.0), ((-0.4, 0.2), 0.3, 1.0)], base=0.1)
+    geoms = [
+        shapely.box(0, 0, 0.3, 0.2),
+        None,
+        shapely.Polygon(),
+        shapely.box(-1, -1, 1, 1).difference(shapely.box(-0.2, -0.2, 0.2, 0.2)),
+        shapely.MultiPolygon([shapely.box(2, 2, 3, 3), shapely.box(0.05, 0.05, 0.15, 0.15)]),
+        shapely.GeometryCollection([shapely.box(0, 0, 0.1, 0.1), shapely.LineString([(0, 0), (1, 1)])]),
+        shapely.Point(0.0, 0.0).buffer(1e-6),   # tiny next to large ones: its own error budget
+    ]
+    many = phi.mass_many(geoms)
+    one = [phi.mass(g) for g in geoms]
+    np.testing.assert_allclose(many, one, rtol=1e-7)
+    assert many[1] == 0.0 and many[2] == 0.0
+    assert many[6] == pytest.approx(phi(np.array([[0.0, 0.0]]))[0] * geoms[6].area, rel=1e-6)
+    np.testing.assert_allclose(UNIFORM.mass_many(geoms), [0 if g is None else g.area for g in geoms])
