@@ -41,6 +41,17 @@ class Proc:
         return "\n".join("    " + t for t in text[-lines:])
 
 
+def _die_with_parent() -> None:
+    """In the child before exec: SIGTERM me when `up` dies, even by SIGKILL (Linux), so no
+    service of a dead lab keeps running and holding its robots' ports."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 class Fleet:
     """The lab's processes, started and stopped in order."""
 
@@ -56,7 +67,10 @@ class Fleet:
         log = open(log_path, "wb")
         cmd = [sys.executable, "-m", "services.cli", *args, "--config", str(self.lab_path)]
         popen = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=self.env,
-                                 start_new_session=True)  # Ctrl-C in the terminal reaches only `up`
+                                 start_new_session=True,  # Ctrl-C in the terminal reaches only `up`
+                                 # the death signal follows the spawning *thread*: only tie it to the main one
+                                 preexec_fn=_die_with_parent if threading.current_thread() is threading.main_thread()
+                                 else None)
         log.close()
         proc = Proc(name, popen, log_path)
         self.procs.append(proc)
@@ -185,8 +199,9 @@ class LoopbackLab:
         self.out_dir = Path(out_dir).resolve()
         self.lab_path, self.lab = write_sim_lab(self.out_dir, robots=robots, name=lab_name, scheme=scheme,
                                                 mode=mode, **lab_options)
-        for stale in (self.out_dir / "run.mcap", self.out_dir / "run.mcap.part"):
-            stale.unlink(missing_ok=True)
+        for stale in (self.out_dir / "run.mcap", self.out_dir / "run.mcap.part",
+                      *(Path(r.port) for r in self.lab.robots)):
+            stale.unlink(missing_ok=True)  # a crashed earlier run's file or pty link must not pass for this one's
         self.fleet = Fleet(self.lab_path, self.out_dir)
         self.monitor: Monitor | None = None
         self.t_start = time.monotonic()
