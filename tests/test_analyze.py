@@ -99,6 +99,9 @@ def test_per_robot_statistics_and_latency(analysis):
         assert r["command_reasons"].get("drive", 0) + r["command_reasons"].get("arrived", 0) > 0
         assert r["latency_pose_to_cmd_ms"]["count"] > 0
     assert sum(r["distance_m"] for r in report["robots"].values()) > 0.05  # somebody moved
+    for rid, traj in report["trajectories"].items():
+        assert len(traj) == len(run.poses[rid]) and traj[-1][1:3] == report["robots"][rid]["end"]
+        assert [p[0] for p in traj] == sorted(p[0] for p in traj)
     lat = report["latency_pose_to_cmd_ms"]
     assert 0.0 < lat["median"] <= lat["p99"] <= lat["max"] < 5000.0
     loop = report["loop"]
@@ -173,7 +176,7 @@ def test_simulated_run_as_mcap_is_analysed_like_a_lab_run(simulated):
 
 
 def test_compare_lab_run_with_simulation_gives_a_finite_percentage(recording, simulated, tmp_path):
-    comparison, a, b = compare_runs(recording, simulated)
+    comparison, a, b = compare_runs(recording, simulated, every=4)
     err = comparison["final_position_error"]
     assert comparison["pairs"] == [["r1", "r1"], ["r2", "r2"], ["r3", "r3"]] and comparison["same_region"]
     assert math.isfinite(err["mean_percent_of_diameter"]) and 0.0 <= err["mean_percent_of_diameter"] < 100.0
@@ -182,7 +185,7 @@ def test_compare_lab_run_with_simulation_gives_a_finite_percentage(recording, si
     ea, eb = a[0]["robots"], b[0]["robots"]
     mean = sum(math.dist(ea[i]["end"], eb[i]["end"]) for i in ("r1", "r2", "r3")) / 3
     assert err["mean_percent_of_diameter"] == pytest.approx(100 * mean / err["diameter_m"], abs=2e-3)
-    same, _, _ = compare_runs(recording, recording)
+    same, _, _ = compare_runs(recording, recording, every=10)
     assert same["final_position_error"]["mean_percent_of_diameter"] == 0.0
     out = tmp_path / "cmp"
     res = subprocess.run(covfleet("compare", str(recording), str(simulated), "--out", str(out), "--every", "5"),

@@ -331,6 +331,20 @@ def robot_report(run: RunRecord, rid: str, t0: int, ctx: RunContext) -> dict:
     }
 
 
+def trajectories(run: RunRecord, t0: int, max_points: int = 2000) -> dict[str, list[list[float]]]:
+    """Per robot [[t s, x m, y m, θ rad], ...] of its recorded poses, evenly thinned to at most
+    max_points (the last pose always kept)."""
+    out = {}
+    for rid in sorted(run.poses):
+        poses = run.poses[rid]
+        step = max(1, math.ceil(len(poses) / max_points))
+        picked = poses[::step]
+        if poses and picked[-1] is not poses[-1]:
+            picked.append(poses[-1])
+        out[rid] = [[round((p.stamp - t0) / 1e9, 3), round(p.x, 4), round(p.y, 4), round(p.theta, 4)] for p in picked]
+    return out
+
+
 def loop_report(run: RunRecord, ctx: RunContext) -> dict:
     """The planner's period (from snapshot stamps), its overruns and its step durations."""
     stamps = [s.stamp for s in run.snapshots]
@@ -381,6 +395,7 @@ def analyze_run(path: str | Path, *, config: str | None = None, tolerance: float
         "loop": loop_report(run, ctx) if run.snapshots else None,
         "latency_pose_to_cmd_ms": summary_stats(all_lat, 1e3),
         "latency_capture_to_record_ms": summary_stats(capture_to_record, 1e3),
+        "trajectories": trajectories(run, t0),
     }
     return report, run, ctx, series
 
