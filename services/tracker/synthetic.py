@@ -404,14 +404,19 @@ def default_sim_tracker_setup(region_vertices: Sequence[Sequence[float]], robots
                               margin: float = 0.25) -> tuple[dict, Path]:
     """A [tracker] section and a camera calibration for the loopback lab.
 
-    Four reference markers just outside the region's bounding box corners (margin m), ids the
-    robots do not use; the synthetic camera's calibration is written to out_dir/camera.yaml.
+    Four reference markers level with the region's bounding-box corners and margin m outside
+    it along the image's long side, ids the robots do not use; the synthetic camera's calibration is written to out_dir/camera.yaml.
     The camera itself is the SyntheticCamera default: about 2.3 m up, tilted, aimed at the
     scene centre (raised until everything is in view)."""
     from common.lab import parse_lab
 
     v = np.asarray(region_vertices, dtype=float)
-    lo, hi = v.min(axis=0) - margin, v.max(axis=0) + margin
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    # beside the region along the image's long side, level with its bounding box corners: the
+    # camera then needs no extra height for them (a 1.6 m region stays in view from ~2.3 m)
+    along = 0 if width >= height else 1
+    lo[along] -= margin
+    hi[along] += margin
     used = {int(r["marker"] if isinstance(r, Mapping) else r.marker) for r in robots}
     limit = int(dictionary.rsplit("_", 1)[-1]) if dictionary.rsplit("_", 1)[-1].isdigit() else 50
     ids = _free_ids(used, 4, limit)
