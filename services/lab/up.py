@@ -174,7 +174,8 @@ class Monitor:
         with self.lock:
             snap = self.snapshot
             reasons = dict(self.reasons)
-        ha = f"{snap.Ha:6.2f} %" if snap else "   -   "
+        tracked = snap is not None and any(not r.held for r in snap.robots)
+        ha = f"{snap.Ha:6.2f} %" if tracked else "   -    "
         rnd = f"round {snap.plan_round:3d}" if snap else "round   -"
         robots = "  ".join(f"{rid} {reasons.get(rid, '-'):<12}" for rid in sorted(reasons))
         return f"{elapsed:6.1f} s  H_a {ha}  {rnd}  {robots}"
@@ -393,9 +394,9 @@ def lab_figure(path: Path, lab, run, first, last) -> Path:
 def up_command(args) -> int:
     from services.cli import UsageError
 
-    if not args.sim:
-        raise UsageError("only the loopback lab is started by `up` (use --sim); on a real lab run the "
-                         "systemd units of deploy/ on each machine")
+    if not args.sim:  # the loopback lab is the only lab one process can start; say so, then run it
+        print("covfleet up: starting the loopback lab (--sim); a real lab's services run as the systemd "
+              "units of deploy/ on their machines", file=sys.stderr)
     out = Path(args.out or time.strftime("runs/up-%Y%m%d-%H%M%S", time.gmtime()))
     tty = sys.stderr.isatty()
 

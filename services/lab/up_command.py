@@ -4,7 +4,9 @@ from __future__ import annotations
 
 def register(sub) -> None:
     p = sub.add_parser("up", help="start the whole lab as separate processes (loopback lab with --sim)")
-    p.add_argument("--sim", action="store_true", help="emulated robots and a synthetic camera on 127.0.0.1")
+    p.add_argument("--sim", action="store_true",
+                   help="emulated robots and a synthetic camera on 127.0.0.1 (the only kind `up` starts; "
+                        "with no options: the chapter's experiment, 3 robots, R = 0.3 m, r = 0.032 m)")
     p.add_argument("--robots", type=int, default=3, help="number of robots (default 3, the chapter's experiment)")
     p.add_argument("--seconds", type=float, default=60.0, help="stop after this long (default 60 s) or on convergence")
     p.add_argument("--out", metavar="DIR", help="output folder (default runs/up-<UTC time>)")
