@@ -392,8 +392,6 @@ def lab_figure(path: Path, lab, run, first, last) -> Path:
 
 
 def up_command(args) -> int:
-    from services.cli import UsageError
-
     if not args.sim:  # the loopback lab is the only lab one process can start; say so, then run it
         print("covfleet up: starting the loopback lab (--sim); a real lab's services run as the systemd "
               "units of deploy/ on their machines", file=sys.stderr)
