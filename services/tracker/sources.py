@@ -66,19 +66,48 @@ class LatestFrameGrabber(_Base):
 
     read(timeout) returns the newest frame not returned before (waiting up to timeout s),
     so a slow consumer gets fresh frames instead of a queue of old ones. info["dropped"]
-    counts frames overwritten unread. At end of stream (video files) read returns None."""
+    counts frames overwritten unread.
+
+    live=False (a file): 5 failed grabs in a row end the stream and read returns None.
+    live=True (a camera): failures never end it; it backs off (up to 1 s), logs, and after
+    `reopen_after` failures in a row calls reopen() for a new capture (a replugged camera)."""
 
     def __init__(self, capture: "cv2.VideoCapture", *, clock: Callable[[], float] = time.monotonic,
-                 name: str = "camera") -> None:
+                 name: str = "camera", live: bool = False,
+                 reopen: Callable[[], "cv2.VideoCapture | None"] | None = None, reopen_after: int = 20) -> None:
         self._cap, self._clock = capture, clock
+        self._live, self._reopen, self._reopen_after = live, reopen, reopen_after
         self._cond = threading.Condition()
         self._latest: Frame | None = None
         self._returned_seq = -1
         self._ended = False
         self._stop = threading.Event()
-        self.info = {"name": name, "grabbed": 0, "dropped": 0, "failed_reads": 0}
+        self.info = {"name": name, "grabbed": 0, "dropped": 0, "failed_reads": 0, "reopened": 0}
         self._thread = threading.Thread(target=self._run, name=f"grab-{name}", daemon=True)
         self._thread.start()
+
+    def _failed(self, failures: int) -> bool:
+        """Handle the n-th failed grab in a row; False ends the stream."""
+        self.info["failed_reads"] += 1
+        if not self._live:
+            if failures >= 5:  # end of the file
+                return False
+            time.sleep(0.01)
+            return True
+        if failures in (1, 10) or failures % 100 == 0:
+            log.warning("camera %s: %d failed grabs in a row", self.info["name"], failures)
+        if self._reopen is not None and failures % self._reopen_after == 0:
+            try:
+                cap = self._reopen()
+            except Exception as exc:  # a replug may fail in many ways; keep trying
+                log.warning("camera %s: reopening failed (%s)", self.info["name"], exc)
+                cap = None
+            if cap is not None:
+                self._cap.release()
+                self._cap = cap
+                self.info["reopened"] += 1
+        self._stop.wait(min(1.0, 0.01 * 2 ** min(failures, 7)))
+        return True
 
     def _run(self) -> None:
         seq = 0
@@ -86,15 +115,15 @@ class LatestFrameGrabber(_Base):
         while not self._stop.is_set():
             if not self._cap.grab():
                 failures += 1
-                self.info["failed_reads"] += 1
-                if failures >= 5:  # end of a file, or the camera went away
+                if not self._failed(failures):
                     break
-                time.sleep(0.01)
                 continue
             t = self._clock()
             ok, img = self._cap.retrieve()
             if not ok or img is None:
-                self.info["failed_reads"] += 1
+                failures += 1
+                if not self._failed(failures):
+                    break
                 continue
             failures = 0
             with self._cond:
@@ -132,19 +161,26 @@ def open_v4l2(device: str | int, *, width: int, height: int, fps: float,
     """Open a V4L2 camera: MJPG first, then size and rate (drivers pick modes by format), read
     the values back into info (drivers silently substitute), start the newest-frame thread."""
     dev = int(device) if str(device).isdigit() else str(device)
-    cap = cv2.VideoCapture(dev, cv2.CAP_V4L2)
-    if not cap.isOpened():
+
+    def opened() -> "cv2.VideoCapture | None":
+        cap = cv2.VideoCapture(dev, cv2.CAP_V4L2)
+        if not cap.isOpened():
+            return None
+        cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*fourcc))
+        cap.set(cv2.CAP_PROP_FRAME_WIDTH, width)
+        cap.set(cv2.CAP_PROP_FRAME_HEIGHT, height)
+        cap.set(cv2.CAP_PROP_FPS, fps)
+        cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)
+        cap.set(cv2.CAP_PROP_AUTOFOCUS, 0)           # K is only valid at a fixed focus
+        if exposure is not None:
+            cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 1)   # V4L2 menu value 1 = manual
+            cap.set(cv2.CAP_PROP_EXPOSURE, exposure)
+        return cap
+
+    cap = opened()
+    if cap is None:
         raise SourceError(f"camera {device!r}: cannot open it with V4L2 (does the device exist, is it in use, "
                           "is the user in the 'video' group?)")
-    cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*fourcc))
-    cap.set(cv2.CAP_PROP_FRAME_WIDTH, width)
-    cap.set(cv2.CAP_PROP_FRAME_HEIGHT, height)
-    cap.set(cv2.CAP_PROP_FPS, fps)
-    cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)
-    cap.set(cv2.CAP_PROP_AUTOFOCUS, 0)
-    if exposure is not None:
-        cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 1)   # V4L2 menu value 1 = manual
-        cap.set(cv2.CAP_PROP_EXPOSURE, exposure)
     code = int(cap.get(cv2.CAP_PROP_FOURCC))
     got = {"width": int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), "height": int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)),
            "fps": float(cap.get(cv2.CAP_PROP_FPS)),
@@ -152,7 +188,7 @@ def open_v4l2(device: str | int, *, width: int, height: int, fps: float,
     if (got["width"], got["height"]) != (width, height) or got["fourcc"] != fourcc:
         log.warning("camera %s: asked for %dx%d %s @ %.0f fps, driver gives %dx%d %s @ %.1f fps",
                     device, width, height, fourcc, fps, got["width"], got["height"], got["fourcc"], got["fps"])
-    src = LatestFrameGrabber(cap, name=str(device))
+    src = LatestFrameGrabber(cap, name=str(device), live=True, reopen=opened)
     src.info.update({"kind": "v4l2", "requested": {"width": width, "height": height, "fps": fps, "fourcc": fourcc},
                      **got})
     return src
