@@ -77,11 +77,15 @@ def zenoh_config(network: NetworkSection, *, mode: str | None = None,
         return str(path if path.is_absolute() else base / path)
 
     config_file = getattr(network, "config_file", None)
+    field = "config_file"
+    if mode == "router" and getattr(network, "router_config_file", None):
+        # the router's own base (access control) is never loaded by the clients
+        config_file, field = network.router_config_file, "router_config_file"
     if config_file:
         try:
             conf = zenoh.Config.from_file(resolve(config_file))
         except Exception as exc:  # zenoh raises ZError with the parser's reason
-            raise BusError(f"network.config_file {config_file!r}: {exc}") from None
+            raise BusError(f"network.{field} {config_file!r}: {exc}") from None
         # File paths inside the base config are relative to the lab file too.
         for path_key in _CONFIG_PATH_KEYS:
             try:

@@ -138,6 +138,7 @@ class NetworkSection(_Section):
     user: str | None = None
     password: str | None = None
     config_file: str | None = None       # Zenoh JSON5 base config (e.g. access_control), relative to the lab file
+    router_config_file: str | None = None  # base config of the router only (e.g. deploy/zenoh/router.json5 with access_control); replaces config_file there
 
 
 class SimSection(_Section):
