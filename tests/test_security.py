@@ -1,0 +1,412 @@
+"""Lab security (issue 7, "Security"): deploy/'s Zenoh configuration on 127.0.0.1.
+
+A real `covfleet router` process loads deploy/zenoh/router.json5 (mutual TLS + access control)
+through the lab file's [network] section; certificates are made in the test by
+deploy/make-certs.sh (one CA, one certificate per role, CN = role). Every client is a real
+Zenoh session opened with common.bus.zenoh_config from a [network] section naming that role's
+certificate, as a service on that machine would open it.
+
+What is shown:
+- every allowed flow of the lab's roles arrives (planner -> targets, tracker -> poses, bridge ->
+  its own cmd/state, operator -> e-stop, the recorder sees everything);
+- every denied flow does not (a bridge commanding or reading another robot, anyone but the
+  planner publishing targets, anyone but the tracker publishing poses, a certified machine
+  with an unknown role), checked by observers that would have received it, after a canary
+  sent later by the same session has arrived;
+- status queries and liveliness work through the ACL; a bridge cannot fake another's token;
+- sessions with no certificate, a certificate of another CA, or plain TCP are refused.
+
+Note: a session always receives its own puts locally (that never touches the network), so
+each flow's observers are other sessions.
+"""
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from common.bus import Bus, BusError, open_session, zenoh_config
+from common.lab import NetworkSection, TlsSection, load_lab
+
+pytestmark = pytest.mark.timeout(180)
+
+REPO = Path(__file__).resolve().parents[1]
+MAKE_CERTS = REPO / "deploy" / "make-certs.sh"
+ROUTER_CONFIG = REPO / "deploy" / "zenoh" / "router.json5"
+CLIENT_CONFIG = REPO / "deploy" / "zenoh" / "client.json5"
+LAB = "seclab"
+ROLES = ["router", "planner", "tracker", "recorder", "operator", "sim", "bridge-r1", "bridge-r2", "bridge-r3",
+         "intruder"]  # intruder: a certificate of the lab's CA whose CN has no role in the ACL
+SETTLE = 0.6     # s for declarations to propagate through the router
+DENY_WAIT = 1.0  # s a denied message gets to (not) arrive after its canary arrived
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def make_certs(out: Path, *roles: str) -> None:
+    res = subprocess.run(["sh", str(MAKE_CERTS), "-d", str(out), "-s", "localhost,127.0.0.1", *roles],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+
+
+def role_network(endpoint: str, certs: Path, role: str) -> NetworkSection:
+    return NetworkSection(mode="client", connect=[endpoint], lease_ms=3000,
+                          tls=TlsSection(root_ca_certificate=str(certs / "ca.pem"),
+                                         certificate=str(certs / f"{role}.pem"),
+                                         private_key=str(certs / f"{role}.key")))
+
+
+class Inbox:
+    """Payloads received by one subscriber, with their keys."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.items: list[tuple[str, str]] = []
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        with self.lock:
+            self.items.append((str(sample.key_expr), sample.payload.to_string()))
+
+    def payloads(self) -> set[str]:
+        with self.lock:
+            return {p for _, p in self.items}
+
+
+def wait_until(predicate, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.05)
+    return predicate()
+
+
+class SecureLab:
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        self.certs = root / "certs"
+        self.other_certs = root / "other-ca"
+        make_certs(self.certs, *ROLES)
+        make_certs(self.other_certs, "planner", "bridge-r1")  # a different CA, same role names
+        self.port = _free_port()
+        self.endpoint = f"tls/127.0.0.1:{self.port}"
+        self.lab_path = root / "lab.toml"
+        # The router machine's lab file as deploy/README.md describes it.
+        self.lab_path.write_text(f'''name = "{LAB}"
+[network]
+mode = "client"
+connect = ["{self.endpoint}"]
+router_listen = ["{self.endpoint}"]
+router_config_file = "{ROUTER_CONFIG}"
+lease_ms = 3000
+[network.tls]
+root_ca_certificate = "certs/ca.pem"
+certificate = "certs/router.pem"
+private_key = "certs/router.key"
+''')
+        self.log_path = root / "router.log"
+        self.sessions: dict[str, zenoh.Session] = {}
+        env = {**os.environ, "RUST_LOG": "error", "PYTHONUNBUFFERED": "1"}
+        with open(self.log_path, "wb") as log:
+            self.router = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--config",
+                                            str(self.lab_path)], stdout=log, stderr=subprocess.STDOUT,
+                                           stdin=subprocess.DEVNULL, env=env, cwd=root, start_new_session=True)
+        ok = wait_until(lambda: self.router.poll() is not None or "listening on" in self.log_path.read_text(), 30)
+        assert ok and self.router.poll() is None, f"router did not start:\n{self.log_path.read_text()}"
+
+    def session(self, role: str) -> zenoh.Session:
+        if role not in self.sessions:
+            conf = zenoh_config(role_network(self.endpoint, self.certs, role), base_dir=self.root)
+            self.sessions[role] = open_session(conf, retry_for=5.0, what=f" as {role}")
+        return self.sessions[role]
+
+    def close(self) -> None:
+        for s in self.sessions.values():
+            try:
+                s.close()
+            except Exception:
+                pass
+        self.router.terminate()
+        try:
+            self.router.wait(10)
+        except subprocess.TimeoutExpired:
+            self.router.kill()
+            self.router.wait()
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory):
+    secure = SecureLab(tmp_path_factory.mktemp("security"))
+    try:
+        yield secure
+    finally:
+        secure.close()
+
+
+def k(rest: str) -> str:
+    return f"covfleet/{LAB}/{rest}"
+
+
+# (publisher role, key, subscriber role, subscriber key expression): the lab's normal flows.
+ALLOWED = [
+    ("planner", "robot/r1/target", "bridge-r1", "robot/r1/target"),
+    ("planner", "robot/r2/target", "bridge-r2", "robot/r2/target"),
+    ("planner", "robot/r3/target", "recorder", "**"),
+    ("planner", "planner/cells", "operator", "**"),
+    ("tracker", "robot/r1/pose", "bridge-r1", "robot/r1/pose"),
+    ("tracker", "robot/r3/pose", "bridge-r3", "robot/r3/pose"),
+    ("tracker", "robot/r2/pose", "planner", "robot/*/pose"),
+    ("bridge-r1", "robot/r1/cmd", "recorder", "**"),
+    ("bridge-r1", "robot/r1/state", "operator", "robot/*/state"),
+    ("bridge-r2", "robot/r2/cmd", "operator", "robot/*/cmd"),
+    ("operator", "fleet/estop", "bridge-r1", "fleet/estop"),
+    ("operator", "fleet/estop", "bridge-r3", "fleet/estop"),
+    ("sim", "sim/truth", "tracker", "sim/truth"),
+    ("sim", "sim/truth", "recorder", "**"),
+]
+
+# (publisher role, key): must reach nobody. Observed by the recorder (subscribed to everything)
+# and by every session whose subscription would otherwise match.
+DENIED_PUTS = [
+    ("bridge-r1", "robot/r2/cmd"),       # another robot's command
+    ("bridge-r1", "robot/r2/state"),
+    ("bridge-r1", "robot/r1/target"),    # only the planner sets targets ...
+    ("bridge-r1", "robot/r2/target"),
+    ("bridge-r1", "robot/r1/pose"),      # ... and only the tracker poses
+    ("bridge-r1", "fleet/estop"),        # the e-stop is the operator's (a bridge stops only itself)
+    ("tracker", "robot/r1/target"),
+    ("recorder", "robot/r1/target"),
+    ("operator", "robot/r1/target"),
+    ("sim", "robot/r1/target"),
+    ("planner", "robot/r1/pose"),
+    ("bridge-r2", "robot/r1/pose"),
+    ("operator", "robot/r1/pose"),
+    ("sim", "robot/r2/pose"),
+    ("planner", "robot/r1/cmd"),
+    ("tracker", "robot/r1/cmd"),
+    ("intruder", "robot/r1/target"),     # a valid certificate without a role
+    ("intruder", "robot/r1/pose"),
+    ("intruder", "robot/r1/cmd"),
+    ("intruder", "fleet/estop"),
+]
+
+# (subscriber role, key expression it declares, publisher role, key published): the
+# publication is allowed (the recorder gets it) but must not reach that subscriber.
+DENIED_SUBSCRIPTIONS = [
+    ("bridge-r1", "robot/r2/target", "planner", "robot/r2/target"),
+    ("bridge-r1", "robot/*/target", "planner", "robot/r3/target"),
+    ("bridge-r1", "robot/r2/pose", "tracker", "robot/r2/pose"),
+    ("bridge-r1", "robot/r2/cmd", "bridge-r2", "robot/r2/cmd"),
+    ("bridge-r1", "**", "planner", "planner/cells"),
+    ("bridge-r2", "robot/r1/pose", "tracker", "robot/r1/pose"),
+    ("tracker", "robot/*/target", "planner", "robot/r1/target"),
+    ("planner", "robot/*/cmd", "bridge-r1", "robot/r1/cmd"),
+    ("intruder", "**", "tracker", "robot/r1/pose"),
+    ("intruder", "robot/r1/target", "planner", "robot/r1/target"),
+]
+
+
+def test_router_loads_the_acl_from_the_lab_file(lab):
+    """The router process is up on TLS only, with the lab file's router_config_file."""
+    network = load_lab(lab.lab_path).network
+    assert network.router_config_file == str(ROUTER_CONFIG)
+    conf = zenoh_config(network, mode="router", base_dir=lab.root)
+    assert conf.get_json("access_control/enabled") == "true"
+    assert conf.get_json("access_control/default_permission") == '"deny"'
+    assert conf.get_json("transport/link/tls/enable_mtls") == "true"
+    # clients never load the router's ACL
+    client = zenoh_config(network, mode="client", base_dir=lab.root)
+    assert client.get_json("access_control/enabled") == "false"
+    assert lab.router.poll() is None
+
+
+def test_allowed_flows_arrive(lab):
+    inboxes = []
+    subs = []
+    for pub_role, key, sub_role, sub_expr in ALLOWED:
+        inbox = Inbox()
+        subs.append(lab.session(sub_role).declare_subscriber(k(sub_expr), inbox))
+        inboxes.append(inbox)
+    time.sleep(SETTLE)
+    tokens = []
+    for pub_role, key, _sub_role, _ in ALLOWED:
+        token = f"{pub_role}:{key}:{uuid.uuid4().hex[:8]}"
+        lab.session(pub_role).put(k(key), token)
+        tokens.append(token)
+    wait_until(lambda: all(t in box.payloads() for t, box in zip(tokens, inboxes)), 5.0)
+    missing = [f"{p} -> {key} -> {s} ({e})" for (p, key, s, e), t, box in zip(ALLOWED, tokens, inboxes)
+               if t not in box.payloads()]
+    for sub in subs:
+        sub.undeclare()
+    assert not missing, "allowed flows that did not arrive:\n" + "\n".join(missing)
+
+
+def test_denied_puts_reach_nobody(lab):
+    recorder, operator = Inbox(), Inbox()
+    subs = [lab.session("recorder").declare_subscriber(k("**"), recorder),
+            lab.session("operator").declare_subscriber(k("**"), operator)]
+    # the session each key is meant for, subscribed as the real service would be
+    victims = {}
+    for role, expr in (("bridge-r1", "robot/r1/target"), ("bridge-r1", "robot/r1/pose"),
+                       ("bridge-r1", "fleet/estop"), ("bridge-r2", "robot/r2/target"),
+                       ("bridge-r2", "fleet/estop"), ("planner", "robot/*/pose")):
+        box = Inbox()
+        subs.append(lab.session(role).declare_subscriber(k(expr), box))
+        victims[(role, expr)] = box
+    time.sleep(SETTLE)
+    denied_tokens = {}
+    for role, key in DENIED_PUTS:
+        token = f"DENIED {role}:{key}:{uuid.uuid4().hex[:8]}"
+        lab.session(role).put(k(key), token)
+        denied_tokens[token] = (role, key)
+    # canaries: an allowed put from each publishing session (except the intruder, which has none),
+    # sent after its denied ones, shows its link works and its earlier puts had time to arrive
+    canaries = {"bridge-r1": "robot/r1/cmd", "bridge-r2": "robot/r2/cmd", "tracker": "robot/r1/pose",
+                "planner": "robot/r1/target", "operator": "fleet/estop", "sim": "sim/truth",
+                "recorder": None}
+    canary_tokens = []
+    for role, key in canaries.items():
+        if key is not None:
+            token = f"canary {role} {uuid.uuid4().hex[:8]}"
+            lab.session(role).put(k(key), token)
+            canary_tokens.append(token)
+    assert wait_until(lambda: set(canary_tokens) <= recorder.payloads(), 5.0), \
+        f"canaries missing at the recorder: {set(canary_tokens) - recorder.payloads()}"
+    time.sleep(DENY_WAIT)
+    leaked = []
+    observers = [("recorder", "recorder", recorder), ("operator", "operator", operator),
+                 *((r, f"{r} on {e}", b) for (r, e), b in victims.items())]
+    for observer_role, name, box in observers:
+        for key, payload in box.items:
+            # a session's own put is delivered to its own subscribers locally, never via the router
+            if payload in denied_tokens and denied_tokens[payload][0] != observer_role:
+                leaked.append(f"{denied_tokens[payload]} reached {name} on {key}")
+    for sub in subs:
+        sub.undeclare()
+    assert not leaked, "denied flows that arrived:\n" + "\n".join(leaked)
+    # the victims did get the legitimate messages
+    assert any(p.startswith("canary planner") for p in victims[("bridge-r1", "robot/r1/target")].payloads())
+    assert any(p.startswith("canary operator") for p in victims[("bridge-r2", "fleet/estop")].payloads())
+
+
+def test_denied_subscriptions_receive_nothing(lab):
+    recorder = Inbox()
+    subs = [lab.session("recorder").declare_subscriber(k("**"), recorder)]
+    denied_boxes = []
+    for sub_role, expr, _pub, _key in DENIED_SUBSCRIPTIONS:
+        box = Inbox()
+        subs.append(lab.session(sub_role).declare_subscriber(k(expr), box))
+        denied_boxes.append(box)
+    time.sleep(SETTLE)
+    tokens = []
+    for _sub_role, _expr, pub_role, key in DENIED_SUBSCRIPTIONS:
+        token = f"{pub_role}:{key}:{uuid.uuid4().hex[:8]}"
+        lab.session(pub_role).put(k(key), token)
+        tokens.append(token)
+    # every publication is legitimate: the recorder gets all of them ...
+    assert wait_until(lambda: set(tokens) <= recorder.payloads(), 5.0), \
+        f"allowed publications missing at the recorder: {set(tokens) - recorder.payloads()}"
+    time.sleep(DENY_WAIT)
+    # ... and none of the subscribers that may not read them
+    leaked = [f"{s} subscribed to {e} got {p} -> {key}"
+              for (s, e, p, key), t, box in zip(DENIED_SUBSCRIPTIONS, tokens, denied_boxes) if t in box.payloads()]
+    for sub in subs:
+        sub.undeclare()
+    assert not leaked, "\n".join(leaked)
+
+
+def test_status_queries_and_liveliness_through_the_acl(lab):
+    """A service's status queryable answers the operator; its liveliness token reaches the
+    planner; a bridge cannot declare another robot's token or answer another's status."""
+    from common.keys import alive_all, alive_key, status_all, status_key
+    from common.messages import ServiceStatus, now_ns
+
+    def status(service: str, instance: str) -> ServiceStatus:
+        return ServiceStatus(stamp=now_ns(), service=service, instance=instance, version="test", started=0,
+                             lab=LAB)
+
+    bridge = Bus(lab.session("bridge-r1"), LAB)
+    planner = Bus(lab.session("planner"), LAB)
+    operator = Bus(lab.session("operator"), LAB)
+    seen: list[tuple[str, bool]] = []
+    planner.subscribe_alive(alive_all(LAB, "bridge"), lambda key, alive: seen.append((key, alive)))
+    bridge.declare_status(status_key(LAB, "bridge", "r1"), lambda: status("bridge", "r1"))
+    bridge.declare_token(alive_key(LAB, "bridge", "r1"))
+    # forgeries: the r1 machine claiming to be r2's bridge
+    bridge.declare_status(status_key(LAB, "bridge", "r2"), lambda: status("bridge", "r2"))
+    bridge.declare_token(alive_key(LAB, "bridge", "r2"))
+    time.sleep(SETTLE)
+    assert wait_until(lambda: (alive_key(LAB, "bridge", "r1"), True) in seen, 5.0), seen
+    answers = operator.query_status(status_all(LAB, "bridge"), timeout=2.0)
+    assert [(s.service, s.instance) for s in answers] == [("bridge", "r1")]
+    assert (alive_key(LAB, "bridge", "r2"), True) not in seen
+    # a bridge may not query others' status
+    assert Bus(lab.session("bridge-r2"), LAB).query_status(status_all(LAB), timeout=1.0) == []
+
+
+def _refused(conf: zenoh.Config) -> str:
+    """Open a session that must fail; returns the error text."""
+    with pytest.raises(BusError) as info:
+        session = open_session(conf, retry_for=0.0)
+        session.close()
+    return str(info.value)
+
+
+def test_session_without_a_certificate_is_refused(lab):
+    conf = zenoh_config(NetworkSection(mode="client", connect=[lab.endpoint]))
+    conf.insert_json5("transport/link/tls/root_ca_certificate", f'"{lab.certs / "ca.pem"}"')
+    conf.insert_json5("transport/link/tls/enable_mtls", "false")
+    _refused(conf)
+    assert lab.router.poll() is None
+
+
+def test_certificate_of_another_ca_is_refused(lab):
+    # the client still trusts the lab CA (it can verify the router), but its own certificate,
+    # with a role's CN, is signed by another CA
+    conf = zenoh_config(NetworkSection(mode="client", connect=[lab.endpoint]))
+    for key, value in (("root_ca_certificate", lab.certs / "ca.pem"),
+                       ("connect_certificate", lab.other_certs / "planner.pem"),
+                       ("connect_private_key", lab.other_certs / "planner.key")):
+        conf.insert_json5(f"transport/link/tls/{key}", f'"{value}"')
+    conf.insert_json5("transport/link/tls/enable_mtls", "true")
+    _refused(conf)
+    # and a client that trusts only the other CA does not accept the lab's router either
+    _refused(zenoh_config(role_network(lab.endpoint, lab.other_certs, "bridge-r1")))
+    assert lab.router.poll() is None
+
+
+def test_plain_tcp_to_the_tls_port_is_refused(lab):
+    _refused(zenoh_config(NetworkSection(mode="client", connect=[f"tcp/127.0.0.1:{lab.port}"])))
+    assert lab.router.poll() is None
+
+
+def test_refused_sessions_did_not_get_in(lab):
+    """After the refused attempts the router still serves the lab (and nothing leaked from them)."""
+    box = Inbox()
+    sub = lab.session("bridge-r1").declare_subscriber(k("robot/r1/target"), box)
+    time.sleep(SETTLE)
+    lab.session("planner").put(k("robot/r1/target"), "after")
+    assert wait_until(lambda: "after" in box.payloads(), 5.0)
+    sub.undeclare()
+
+
+def test_router_refuses_a_missing_acl_file(tmp_path):
+    path = tmp_path / "lab.toml"
+    path.write_text(f'name = "{LAB}"\n[network]\nrouter_listen = ["tcp/127.0.0.1:{_free_port()}"]\n'
+                    'router_config_file = "no-such-acl.json5"\n')
+    res = subprocess.run([sys.executable, "-m", "services.cli", "router", "--config", str(path)],
+                         capture_output=True, text=True, timeout=60, env={**os.environ, "RUST_LOG": "error"})
+    assert res.returncode == 2, res.stderr
+    assert "router_config_file" in res.stderr and "no-such-acl.json5" in res.stderr
