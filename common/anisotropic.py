@@ -264,19 +264,36 @@ def _placed_polygons(patterns: list[SensingPattern], positions: np.ndarray, head
     counts = np.array([len(p.body_vertices) for p in patterns])
     offsets = np.concatenate([[0], np.cumsum(counts)])
     coords = np.empty((int(offsets[-1]), 2))
-    # Agents sharing a pattern are placed in one batched matmul (eq. 20: q_i + R(θ_i) S_i^b).
-    groups: dict[int, list[int]] = {}
-    for i, p in enumerate(patterns):
-        groups.setdefault(id(p), []).append(i)
-    for members in groups.values():
-        body = patterns[members[0]].body_vertices
-        idx = np.asarray(members)
-        placed = body[None, :, :] @ np.swapaxes(rots[idx], 1, 2) + positions[idx][:, None, :]
-        rows = offsets[idx][:, None] + np.arange(len(body))[None, :]
+    # Agents whose polygons have the same vertex count are placed in one batched matmul
+    # (eq. 20: q_i + R(θ_i) S_i^b); the stacked body vertices are cached per team.
+    for m in np.unique(counts):
+        idx = np.nonzero(counts == m)[0]
+        body = _stacked_bodies([patterns[i] for i in idx])                    # (k, m, 2)
+        placed = body @ np.swapaxes(rots[idx], 1, 2) + positions[idx][:, None, :]
+        rows = offsets[idx][:, None] + np.arange(m)[None, :]
         coords[rows.ravel()] = placed.reshape(-1, 2)
     # shapely.linearrings with indices closes each ring itself.
     lr = shapely.linearrings(coords, indices=np.repeat(np.arange(n), counts))
     return shapely.polygons(lr)
+
+
+_BODY_CACHE: dict[tuple[int, ...], tuple[list[SensingPattern], np.ndarray]] = {}
+
+
+def _stacked_bodies(patterns: list[SensingPattern]) -> np.ndarray:
+    key = tuple(id(p) for p in patterns)
+    hit = _BODY_CACHE.get(key)
+    if hit is not None and all(a is b for a, b in zip(hit[0], patterns)):
+        return hit[1]
+    first = patterns[0]
+    if all(p is first for p in patterns):
+        stacked = np.broadcast_to(first.body_vertices, (len(patterns), *first.body_vertices.shape))
+    else:
+        stacked = np.stack([p.body_vertices for p in patterns])
+    if len(_BODY_CACHE) > 32:
+        _BODY_CACHE.clear()
+    _BODY_CACHE[key] = (list(patterns), stacked)
+    return stacked
 
 
 def _intersecting_pairs(polygons: np.ndarray, positions: np.ndarray, radii: np.ndarray, inner: np.ndarray) -> np.ndarray:
