@@ -209,3 +209,9 @@ def test_file_capture_ends_after_failures():
     g = LatestFrameGrabber(_FlakyCamera(fail=10**9), name="file", live=False)
     assert g.read(timeout=5.0) is None
     g.close()
+
+
+def test_open_source_relative_to_the_lab_folder(video):
+    src = open_source(video.name, base_dir=video.parent)
+    assert isinstance(src, VideoFileSource) and src.path == video
+    src.close()

@@ -226,10 +226,9 @@ def _check(args) -> int:
         return SyntheticSource(cam, lambda t: poses, fps=lab.tracker.fps, realtime=False)
 
     try:
-        if given is None and spec != "synthetic" and not spec.startswith(("v4l2:", "/dev/")):
-            spec = str(lab.resolve(spec))  # the lab file's paths are relative to the lab file
-        src = open_source(spec, width=lab.tracker.width,
-                          height=lab.tracker.height, fps=lab.tracker.fps, synthetic=synthetic)
+        # the lab file's paths are relative to the lab file, the command line's to the cwd
+        src = open_source(spec, width=lab.tracker.width, height=lab.tracker.height, fps=lab.tracker.fps,
+                          synthetic=synthetic, base_dir=None if given else lab.base_dir)
     except SourceError as exc:
         raise UsageError(str(exc)) from None
     print(f"source: {src.info}")

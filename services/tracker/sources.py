@@ -309,9 +309,11 @@ class SyntheticSource(_Base):
 
 
 def open_source(spec: str, *, width: int = 1280, height: int = 720, fps: float = 30.0,
-                synthetic: Callable[[], FrameSource] | None = None) -> FrameSource:
+                synthetic: Callable[[], FrameSource] | None = None,
+                base_dir: str | Path | None = None) -> FrameSource:
     """A source from its lab-file spelling: "v4l2:/dev/video0" (or "v4l2:0"), a video file,
-    an image folder, or "synthetic" (built by the `synthetic` factory the caller passes)."""
+    an image folder, or "synthetic" (built by the `synthetic` factory the caller passes).
+    base_dir: folder that relative file paths are relative to (the lab file's folder)."""
     if spec == "synthetic":
         if synthetic is None:
             raise SourceError("source 'synthetic': needs the simulator's poses; use SyntheticSource")
@@ -321,6 +323,8 @@ def open_source(spec: str, *, width: int = 1280, height: int = 720, fps: float =
     if spec.startswith("/dev/video"):
         return open_v4l2(spec, width=width, height=height, fps=fps)
     path = Path(spec).expanduser()
+    if base_dir is not None and not path.is_absolute():
+        path = Path(base_dir) / path
     if path.is_dir():
         return ImageFolderSource(path, fps=fps)
     if path.is_file():
