@@ -10,7 +10,9 @@ For each scheme and team size n it times
             agent's polygonised boundary (power half-planes, AWGV hyperbola branches, the other
             anisotropic patterns), then the laws summed over the polygon edges that lie on the
             agent's sensing boundary (and, for AWGV, on the hyperbolic arcs), then the constraint.
-and prints the ratio baseline/core and how far the two agree (H and the laws).
+and prints the fastest of the repeats of each (load on a shared machine only adds time, so the
+minimum estimates the cost; the core's median is printed too), their ratio, and how far the two
+laws agree.
 
 The team: the chapter's region scaled by sqrt(n / 8) so the sensing patterns roughly cover it
 (disks with heterogeneous radii 0.15-0.22 m, uncertainty 0.01-0.03 m for AWGV; ellipses with
@@ -283,8 +285,11 @@ def baseline_step(scheme, region, team, subset):
 # Timing
 # ---------------------------------------------------------------------------------------------
 
-def timed(fn, *, budget: float, min_repeats: int = 1, max_repeats: int = 50) -> float:
-    """Median wall time of fn() in seconds over repeats filling about `budget` seconds."""
+def timed(fn, *, budget: float, min_repeats: int = 3, max_repeats: int = 200) -> tuple[float, float]:
+    """(median, min) wall time of fn() in seconds over repeats filling about `budget` seconds.
+
+    On a shared machine the minimum is the better estimate of the cost itself (load only
+    ever adds time); the median shows what a busy machine gives."""
     times = []
     start = time.perf_counter()
     while len(times) < max_repeats:
@@ -293,7 +298,7 @@ def timed(fn, *, budget: float, min_repeats: int = 1, max_repeats: int = 50) -> 
         times.append(time.perf_counter() - t0)
         if len(times) >= min_repeats and time.perf_counter() - start > budget:
             break
-    return statistics.median(times)
+    return statistics.median(times), min(times)
 
 
 def run(schemes, sizes, *, budget, baseline_full, baseline_sample, baseline_max):
@@ -305,7 +310,7 @@ def run(schemes, sizes, *, budget, baseline_full, baseline_sample, baseline_max)
             region, q, headings, radii, r, ellipses = make_team(n, scheme)
             agents = core_agents(scheme, q, headings, radii, r, ellipses)
             core_step(scheme, region, agents)  # warm-up (imports, caches)
-            t_core = timed(lambda: core_step(scheme, region, agents), budget=budget)
+            t_median, t_core = timed(lambda: core_step(scheme, region, agents), budget=budget)
             state, _ = core_step(scheme, region, agents)
             t_base, note, agree = None, "", ""
             if n <= baseline_max:
@@ -315,7 +320,8 @@ def run(schemes, sizes, *, budget, baseline_full, baseline_sample, baseline_max)
                 team = (q, headings, radii, r, ellipses)
                 # (sampled AWGV rows time the sample's cells and laws; the μ_i^j terms of cells
                 # outside the sample are then missing, a small part of the work)
-                t_one = timed(lambda: baseline_step(scheme, region, team, subset), budget=budget, max_repeats=3)
+                _, t_one = timed(lambda: baseline_step(scheme, region, team, subset), budget=budget,
+                                 min_repeats=2, max_repeats=3)
                 t_base = t_one * (n / len(subset))
                 note = f"sampled {len(subset)}" if sampled else ""
                 if not sampled:
@@ -324,12 +330,12 @@ def run(schemes, sizes, *, budget, baseline_full, baseline_sample, baseline_max)
                     uc = np.asarray(state.u, dtype=float) / np.array([a.gain for a in agents])[:, None]
                     scale = max(float(np.abs(uc).max()), 1e-12)
                     agree = f"{float(np.abs(ub - uc).max()) / scale:.1e}"
-            rows.append((scheme, n, t_core, t_base, note, agree))
+            rows.append((scheme, n, t_core, t_base, note, agree, t_median))
             base_txt = f"{t_base * 1e3:13.2f}" if t_base is not None else f"{'-':>13}"
             ratio = f"{t_base / t_core:7.1f}" if t_base is not None else f"{'-':>7}"
             agree = agree or "-"
-            print(f"| {scheme:<11} | {n:>5} | {t_core * 1e3:10.2f} | {base_txt} | {ratio} | {agree:>9} | {note:<11} |",
-                  flush=True)
+            print(f"| {scheme:<11} | {n:>5} | {t_core * 1e3:10.2f} | {t_median * 1e3:12.2f} | {base_txt} | {ratio} "
+                  f"| {agree:>9} | {note:<11} |", flush=True)
     return rows
 
 
@@ -352,16 +358,16 @@ def main(argv=None) -> int:
             ap.error(f"--schemes: unknown scheme {s!r}")
     import os
 
-    print(f"planner step = all cells + laws + constraint; median wall time; numpy {np.__version__}, "
+    print(f"planner step = all cells + laws + constraint; wall time; numpy {np.__version__}, "
           f"shapely {shapely.__version__}; python {sys.version.split()[0]}; {os.cpu_count()} cores, "
           f"load average {os.getloadavg()[0]:.1f} at the start")
-    print("| scheme      |     n |  core (ms) | baseline (ms) |   ratio |  law diff | baseline    |")
-    print("|-------------|------:|-----------:|--------------:|--------:|----------:|-------------|")
+    print("| scheme      |     n |  core (ms) | core median  | baseline (ms) |   ratio |  law diff | baseline    |")
+    print("|-------------|------:|-----------:|-------------:|--------------:|--------:|----------:|-------------|")
     rows = run(schemes, sizes, budget=budget, baseline_full=args.baseline_full,
                baseline_sample=args.baseline_sample, baseline_max=args.baseline_max)
     targets = {8: 3.0, 100: 10.0, 1000: 100.0, 1024: 100.0}
     checks = []
-    for scheme, n, t_core, t_base, _, _ in rows:
+    for scheme, n, t_core, t_base, *_ in rows:
         if scheme == "awgv" and n in targets:
             ok = t_core * 1e3 < targets[n]
             checks.append(f"AWGV n={n}: {t_core * 1e3:.2f} ms (target < {targets[n]:.0f} ms) {'met' if ok else 'NOT met'}")
@@ -372,6 +378,8 @@ def main(argv=None) -> int:
     for c in checks:
         print(c)
     print(f"load average {os.getloadavg()[0]:.1f} at the end")
+    print("core and baseline = fastest of the repeats, core median = median of the same repeats (ms); "
+          "ratio = baseline / core.")
     print("law diff = max |u_baseline - u_core| / max |u_core| (gains removed); the baseline's circles "
           f"have {CIRCLE_SEGMENTS} vertices, its hyperbola branches {BRANCH_POINTS}.")
     return 0
