@@ -117,7 +117,7 @@ def test_analyze_command_json_and_figures(recording, tmp_path):
     assert res.returncode == 0, res.stderr
     doc = json.loads(res.stdout)
     assert doc["complete"] is True and doc["agreement"]["compared"] > 0
-    for name in ("figure.png", "coverage.png", "trajectories.png"):
+    for name in ("figure.png", "final.png", "coverage.png", "trajectories.png"):
         head = (out / name).read_bytes()[:8]
         assert head == b"\x89PNG\r\n\x1a\n", name
         assert str(out / name) in doc["figures"]

@@ -431,8 +431,8 @@ def trajectory_array(series: CoverageSeries, ids: Sequence[str]):
 
 
 def write_figures(out: Path, report: dict, run: RunRecord, ctx: RunContext, series: CoverageSeries) -> list[Path]:
-    """figure.png (the chapter's four panels), coverage.png (recomputed vs planner H_a, H_r) and
-    trajectories.png (every pose of every robot) in `out`."""
+    """figure.png (the chapter's four panels), final.png (the final configuration alone),
+    coverage.png (recomputed vs planner H_a, H_r) and trajectories.png (every pose) in `out`."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -452,7 +452,26 @@ def write_figures(out: Path, report: dict, run: RunRecord, ctx: RunContext, seri
             out / "figure.png", region, trajectory_array(series, ids),
             configuration_at(ctx, series.positions[first]), configuration_at(ctx, series.positions[last]),
             np.array(series.t), np.array(series.Ha), np.array(series.Hr),
-            title=f"{Path(report['file']).name}: {len(ids)} robots, {ctx.scheme} (recomputed from poses)"))
+            title=f"{Path(report['file']).name}: {len(ids)} robots, {ctx.scheme} (recomputed from poses)",
+            density=ctx.density() if ctx.density_spec is not None else None))
+
+    if full:
+        from services.figures import draw_configuration
+
+        fig, ax = plt.subplots(figsize=(7, 7))
+        try:
+            density = ctx.density() if ctx.density_spec is not None else None
+            draw_configuration(ax, region, configuration_at(ctx, series.positions[full[-1]]), density=density,
+                               title=f"Final configuration (t = {series.t[full[-1]]:.1f} s, "
+                                     f"H_a = {series.Ha[full[-1]]:.2f} %)")
+            ax.set_aspect("equal")
+            ax.set_xlabel("x (m)")
+            ax.set_ylabel("y (m)")
+            fig.tight_layout()
+            fig.savefig(out / "final.png", dpi=110)
+            written.append(out / "final.png")
+        finally:
+            plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(8, 4.5))
     try:

@@ -64,7 +64,7 @@ def register_tools(subparsers: argparse._SubParsersAction) -> None:
                     "metadata, --config, or the lab.toml next to the file.")
     p.add_argument("run", metavar="RUN.mcap")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
-    p.add_argument("--out", metavar="DIR", help="write figure.png, coverage.png, trajectories.png and analysis.json here")
+    p.add_argument("--out", metavar="DIR", help="write figure.png, final.png, coverage.png, trajectories.png and analysis.json here")
     p.add_argument("--config", metavar="LAB.toml", help="the run's lab file (default: metadata or DIR/lab.toml)")
     p.add_argument("--tolerance", type=float, default=1.0,
                    help="percentage points of H_a/H_r beyond which recomputed and planner values disagree (default 1)")
