@@ -170,7 +170,10 @@ def test_bad_frames_are_counted_not_raised(scene720, caplog):
         assert tracker.process(None, 0.0, 0) == []
         assert tracker.process(np.zeros((480, 640), np.uint8), 0.0, 1) == []     # wrong size
         assert tracker.process(np.zeros((0,), np.uint8), 0.0, 2) == []
-    assert tracker.counters["bad_frames"] == 3
+        assert tracker.process(np.zeros((720, 1280, 3), np.float64), 0.0, 3) == []
+        assert tracker.process(np.zeros((720, 1280, 2), np.uint8), 0.0, 4) == []
+        assert tracker.process(np.full((720, 1280), None, object), 0.0, 5) == []
+    assert tracker.counters["bad_frames"] == 6
     assert "1280x720" in caplog.text
 
 

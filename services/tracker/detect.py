@@ -147,7 +147,12 @@ class FloorTracker:
         """Poses of the robots at this frame's capture time (s): measured, or predicted while
         coasting; absent robots omitted. A frame that cannot be used is counted and logged,
         never raised."""
-        gray = self._to_gray(frame, seq)
+        try:
+            gray = self._to_gray(frame, seq)
+        except (cv2.error, TypeError, ValueError) as exc:   # e.g. a float or object array
+            self._c["bad_frames"] += 1
+            log.warning("frame %d: cannot convert it to grey (%s); dropped", seq, str(exc).strip().splitlines()[-1])
+            return []
         if gray is None:
             return []
         if capture_time < self._last_time:
@@ -198,7 +203,11 @@ class FloorTracker:
             return frame if frame.dtype == np.uint8 else cv2.convertScaleAbs(frame)
         code = {3: cv2.COLOR_BGR2GRAY, 4: cv2.COLOR_BGRA2GRAY}.get(frame.shape[2])
         if code is None:
-            return frame[:, :, 0].copy() if frame.shape[2] == 1 else None
+            if frame.shape[2] == 1:
+                return np.ascontiguousarray(frame[:, :, 0])
+            self._c["bad_frames"] += 1
+            log.warning("frame %d: %d channels (expected 1, 3 or 4); dropped", seq, frame.shape[2])
+            return None
         # into a reused buffer: a fresh 0.3-0.9 MB array per frame costs page faults
         if self._gray is None or self._gray.shape != (h, w):
             self._gray = np.empty((h, w), np.uint8)
