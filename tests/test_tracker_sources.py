@@ -87,7 +87,7 @@ def test_latest_frame_grabber_keeps_only_the_newest(video):
             if f is None:
                 break
             seqs.append(f.seq)
-            time.sleep(0.03)   # much slower than decoding a 640x480 MJPG frame
+            time.sleep(0.05)   # much slower than decoding a 640x480 MJPG frame
     finally:
         grabber.close()
     assert seqs == sorted(set(seqs))             # never the same frame twice, never backwards
