@@ -98,6 +98,10 @@ def test_per_robot_statistics_and_latency(analysis):
         assert r["time_stopped_s"] >= 0.0 and set(r["stopped_by_reason_s"]) <= set(r["command_reasons"])
         assert r["command_reasons"].get("drive", 0) + r["command_reasons"].get("arrived", 0) > 0
         assert r["latency_pose_to_cmd_ms"]["count"] > 0
+        # the loopback lab records the simulator's truth: the tracker's error is small, and the
+        # distance from tracked poses is the true one within the tracking noise
+        assert r["tracking_error_mm"]["count"] > 50 and r["tracking_error_mm"]["median"] < 20.0
+        assert abs(r["distance_m"] - r["true_distance_m"]) < 0.1 + 0.2 * r["true_distance_m"]
     assert sum(r["distance_m"] for r in report["robots"].values()) > 0.05  # somebody moved
     for rid, traj in report["trajectories"].items():
         assert len(traj) == len(run.poses[rid]) and traj[-1][1:3] == report["robots"][rid]["end"]

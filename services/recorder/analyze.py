@@ -300,7 +300,39 @@ def analysis_instants(run: RunRecord, ctx: RunContext, every: int = 1) -> list[i
     return list(range(stamps[0], stamps[-1] + 1, step))
 
 
-def robot_report(run: RunRecord, rid: str, t0: int, ctx: RunContext) -> dict:
+def true_tracks(run: RunRecord) -> dict[str, list[tuple[int, float, float]]]:
+    """Per robot (stamp ns, x, y) from the simulator's TruePoses, when the run recorded them."""
+    from common.messages import TruePoses
+
+    out: dict[str, list[tuple[int, float, float]]] = {}
+    for _, msg in run.other:
+        if isinstance(msg, TruePoses):
+            for p in msg.poses:
+                out.setdefault(p.robot, []).append((msg.stamp, p.x, p.y))
+    for track in out.values():
+        track.sort()
+    return out
+
+
+def tracking_errors(poses, truth: list[tuple[int, float, float]]) -> list[float]:
+    """‖pose − truth‖ (m) for each measured (not predicted) pose, truth interpolated linearly
+    at the pose's capture stamp; poses outside the truth's time span are skipped."""
+    if len(truth) < 2:
+        return []
+    stamps = [t for t, _, _ in truth]
+    out = []
+    for p in poses:
+        if p.predicted or not stamps[0] <= p.stamp <= stamps[-1]:
+            continue
+        k = min(max(bisect.bisect_right(stamps, p.stamp) - 1, 0), len(truth) - 2)
+        (ta, xa, ya), (tb, xb, yb) = truth[k], truth[k + 1]
+        w = (p.stamp - ta) / (tb - ta) if tb > ta else 0.0
+        out.append(math.hypot(p.x - (xa + w * (xb - xa)), p.y - (ya + w * (yb - ya))))
+    return out
+
+
+def robot_report(run: RunRecord, rid: str, t0: int, ctx: RunContext,
+                 truth: list[tuple[int, float, float]] | None = None) -> dict:
     poses = run.poses.get(rid, [])
     cmds = run.commands.get(rid, [])
     pose_stamps = [p.stamp for p in poses]
@@ -328,6 +360,9 @@ def robot_report(run: RunRecord, rid: str, t0: int, ctx: RunContext) -> dict:
         "command_gaps": {"count": len(cmd_gaps), "longest_s": max((g[1] for g in cmd_gaps), default=0.0),
                          "first": cmd_gaps[:10]},
         "latency_pose_to_cmd_ms": summary_stats(latency, 1e3),
+        # only for simulated labs (sim/truth recorded): tracker error and the true path length
+        "tracking_error_mm": summary_stats(tracking_errors(poses, truth), 1e3, 2) if truth else None,
+        "true_distance_m": round(path_length([(x, y) for _, x, y in truth]), 4) if truth else None,
     }
 
 
@@ -368,7 +403,8 @@ def analyze_run(path: str | Path, *, config: str | None = None, tolerance: float
         raise AnalysisError(f"{path}: no RobotPose messages recorded; nothing to analyse")
     t0 = run_start_ns(run)
     series = recompute_coverage(run, ctx, analysis_instants(run, ctx, every), t0)
-    robots = {rid: robot_report(run, rid, t0, ctx) for rid in sorted(run.poses)}
+    truth = true_tracks(run)
+    robots = {rid: robot_report(run, rid, t0, ctx, truth.get(rid)) for rid in sorted(run.poses)}
     all_lat = [(c.stamp - c.pose_stamp) / 1e9 for cs in run.commands.values() for c in cs if c.pose_stamp is not None]
     capture_to_record = [(lt - p.stamp) / 1e9 for rid, ps in run.poses.items()
                          for p, lt in zip(ps, run.pose_log_times.get(rid, []))]
@@ -547,6 +583,10 @@ def text_report(report: dict) -> str:
         why = ", ".join(f"{k} {v:.1f} s" for k, v in list(r["stopped_by_reason_s"].items())[:4]) or "-"
         lines.append(f"  {rid:<8}{r['distance_m']:>8.3f}{r['time_stopped_s']:>11.1f}{r['pose_rate_hz']:>9.1f}"
                      f"{r['command_rate_hz']:>8.1f}{r['pose_gaps']['count']:>6d}  {why}")
+    tracked = {rid: r["tracking_error_mm"] for rid, r in report["robots"].items() if r.get("tracking_error_mm")}
+    if tracked:
+        lines.append("  tracker error vs the simulator's truth (mm, median / p99): " + ", ".join(
+            f"{rid} {e['median']} / {e['p99']}" for rid, e in tracked.items() if e["count"]))
     return "\n".join(lines)
 
 
