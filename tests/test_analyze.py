@@ -256,3 +256,32 @@ def test_covfleet_simulate_writes_its_run_as_mcap(tmp_path):
     assert set(report["robots"]) == set(final)
     for rid, pos in final.items():
         assert report["robots"][rid]["end"] == pytest.approx(pos, abs=1e-4)
+
+
+def test_malformed_messages_in_a_recording_are_counted_not_fatal(simulated, tmp_path):
+    """The recorder keeps payloads as received, bad ones too: analysis skips and counts them."""
+    copy = tmp_path / "run.mcap"
+    with open(simulated, "rb") as src, open(copy, "wb") as dst:
+        reader = make_reader(src)
+        summary = reader.get_summary()
+        md = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        w = Writer(dst)
+        w.start()
+        for name, values in md.items():
+            w.add_metadata(name, values)
+        sid = {k: w.register_schema(s.name, s.encoding, s.data) for k, s in summary.schemas.items()}
+        cid = {k: w.register_channel(c.topic, c.message_encoding, sid.get(c.schema_id, 0), dict(c.metadata))
+               for k, c in summary.channels.items()}
+        pose_cid = next(v for k, v in cid.items() if summary.channels[k].topic.endswith("r1/pose"))
+        odd = w.register_channel("covfleet/sim/robot/r1/pose", "application/octet-stream", 0,
+                                 {"zenoh_key": "covfleet/sim/robot/r1/pose", "zenoh_encoding": "application/octet-stream"})
+        for k, (_, ch, m) in enumerate(reader.iter_messages(log_time_order=True)):
+            w.add_message(cid[m.channel_id], m.log_time, m.data, m.publish_time, m.sequence)
+            if k == 10:
+                w.add_message(pose_cid, m.log_time, b'{"stamp": 1, "robot": "r1", "x": "NaN"', m.publish_time, 0)
+                w.add_message(odd, m.log_time, b"\x00\x01\x02", m.publish_time, 0)
+        w.finish()
+    run = load_run(copy)
+    assert run.undecodable == 2
+    report, _, _, _ = analyze_run(copy)
+    assert report["undecodable"] == 2 and report["agreement"]["agree"]

@@ -218,7 +218,6 @@ def latest_poses_at(run: RunRecord, stamp_ns: int, pose_timeout: float) -> dict[
 
 def recompute_coverage(run: RunRecord, ctx: RunContext, instants_ns: Sequence[int], t0_ns: int) -> CoverageSeries:
     """The core's H, H_r, H_a at each instant from the latest fresh recorded poses."""
-    from common.cells import Agent
     from common.laws import coverage_step
 
     region = ctx.region()
