@@ -7,7 +7,8 @@ own render time (it runs at camera rate in the loopback lab).
 
 Times are medians over the frames of the best of --repeat runs (ms); frames/s = 1000 / median of decode + pipeline.
 overhead = pipeline (colour → grey, detect, poses, tracks) over bare detection on the
-already-grey frame, in %.
+already-grey frame, in %. render = the synthetic camera producing the JPEG (median, one run
+per frame).
 """
 from __future__ import annotations
 
@@ -48,9 +49,12 @@ def run_case(size, marker, n_robots, frames, seed=0, repeat=3):
         ids = [r.id for r in lab.robots]
         bounds = (NOTES_REGION[0][0], NOTES_REGION[0][1], NOTES_REGION[2][0], NOTES_REGION[2][1])
         scenes = [random_robot_poses(ids, bounds, rng) for _ in range(frames)]
-        t0 = time.perf_counter()
-        jpegs = [cam.render_jpeg(s) for s in scenes]
-        render_ms = 1000 * (time.perf_counter() - t0) / frames
+        jpegs, render_times = [], []
+        for scene in scenes:
+            t0 = time.perf_counter()
+            jpegs.append(cam.render_jpeg(scene))
+            render_times.append(time.perf_counter() - t0)
+        render_ms = 1000 * statistics.median(render_times)   # render to JPEG bytes, once per frame
         bgr = [cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR) for j in jpegs]
         gray = [cv2.cvtColor(b, cv2.COLOR_BGR2GRAY) for b in bgr]
         tracker = FloorTracker(lab)
