@@ -584,7 +584,12 @@ def _batch_gradients(region: "Region", placed: PlacedPatterns, density: Density)
         R = rots[members]
         q = placed.positions[members]
         ends = tab.ends[lp] @ np.swapaxes(R, 1, 2) + q[:, None, :]                      # (g, m, 2)
-        f_region = -(ends @ normals.T - offsets).max(axis=2) - _BLOCK_EPS               # (g, m)
+        # Ω: only patterns that reach ∂Ω need the test; the rest are free of it everywhere.
+        depth = -(q @ normals.T - offsets).max(axis=1)
+        reach = np.nonzero(depth <= placed.radii[members] * (1 + 1e-9))[0]
+        f_region = np.full((g, m), np.inf)
+        if len(reach):
+            f_region[reach] = -(ends[reach] @ normals.T - offsets).max(axis=2) - _BLOCK_EPS  # (g, m)
         sel = slot[own] >= 0
         p_own, p_oth = slot[own[sel]], oth[sel]
         order = np.argsort(p_own, kind="stable")

@@ -72,10 +72,16 @@ def fd_gradients(agents, density, h=1e-5):
 
 
 def boundaries_apart(agents, gap=1e-3):
-    """False when two sensing boundaries (nearly) coincide: H has a kink there, no gradient."""
-    rings = shapely.boundary(place_patterns(agents).polygons)
-    return all(shapely.hausdorff_distance(rings[i], rings[j]) > gap
-               for i in range(len(rings)) for j in range(i + 1, len(rings)))
+    """False when two boundaries (nearly) coincide or share a segment (collinear polygon edges,
+    or an edge along ∂Ω): H has a kink there and no gradient to compare with."""
+    rings = list(shapely.boundary(place_patterns(agents).polygons))
+    for i in range(len(rings)):
+        if rings[i].intersection(REGION.polygon.exterior).length > 1e-9:
+            return False
+        for j in range(i + 1, len(rings)):
+            if shapely.hausdorff_distance(rings[i], rings[j]) <= gap or rings[i].intersection(rings[j]).length > 1e-9:
+                return False
+    return True
 
 
 def check_laws_against_fd(agents, density):
