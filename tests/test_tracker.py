@@ -354,3 +354,23 @@ def test_default_sim_tracker_setup_refuses_a_region_too_big_to_see(tmp_path):
 
     with pytest.raises(ValueError, match="does not fit"):
         default_sim_tracker_setup([[-8, -5], [8, -5], [8, 5], [-8, 5]], [{"id": "a", "marker": 10}], tmp_path)
+
+
+def test_references_laid_at_any_yaw(tmp_path):
+    """Surveyed yaw is honoured: references turned by 90°, 180° and -45° still fit one camera."""
+    lab = synthetic_lab(tmp_path, n_robots=1)
+    data = lab.model_dump(exclude={"base_dir"})
+    for ref, yaw in zip(data["tracker"]["reference"], (math.pi / 2, math.pi, -math.pi / 4, 0.3)):
+        ref["yaw"] = yaw
+    lab = parse_lab(data, base_dir=lab.base_dir)
+    cam = SyntheticCamera(lab, seed=8)
+    tracker = FloorTracker(lab)
+    (p,) = tracker.process(cam.render({"r0": (0.4, -0.3, 2.0)}), 0.0, 0)
+    assert tracker.counters["floor_residual_px"] < 1.0
+    assert math.hypot(p.x - 0.4, p.y + 0.3) < 0.005
+    # the same frames with the yaws forgotten cannot be fitted: the survey matters
+    for ref in data["tracker"]["reference"]:
+        ref["yaw"] = 0.0
+    wrong = FloorTracker(parse_lab(data, base_dir=lab.base_dir))
+    assert wrong.process(cam.render({"r0": (0.4, -0.3, 2.0)}), 0.0, 0) == []
+    assert wrong.counters["floor_rejected"] == 1
