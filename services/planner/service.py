@@ -8,6 +8,7 @@ targets only when every active robot is within d_t of its target), or every peri
 """
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from dataclasses import dataclass
@@ -83,12 +84,17 @@ class Planner:
                          "rounds": 0, "held_robot_steps": 0}
 
     # -- inputs (called from Zenoh's threads) ------------------------------------
+    def _refuse(self, counter: str, why: str) -> None:
+        self.counters[counter] += 1
+        if self.counters[counter] == 1:  # counted always, logged once per kind
+            logging.getLogger("covfleet.planner").warning("refused %s (logged once; the status counts %s)", why, counter)
+
     def on_pose(self, pose: RobotPose, key: str) -> None:
         if pose.robot not in self.robots:
-            self.counters["poses_unknown_robot"] += 1
+            self._refuse("poses_unknown_robot", f"a pose of robot {pose.robot!r}, which the lab does not have")
             return
         if not self.region.contains((pose.x, pose.y), tolerance=0.05):
-            self.counters["poses_outside_region"] += 1
+            self._refuse("poses_outside_region", f"a pose of {pose.robot} at ({pose.x:.3f}, {pose.y:.3f}) m, outside the region")
             return
         with self.lock:
             prev = self.latest.get(pose.robot)

@@ -43,6 +43,14 @@ class Bridge:
         self.counters = {"commands": 0, "commands_not_sent": 0, "poses": 0, "targets": 0, "estops": 0,
                          "link_losses": 0}
         self.reasons: dict[str, int] = {}
+        self._logged_rejections: set[str] = set()
+
+    def _log_new_rejections(self) -> None:
+        # a well-formed message the safety rules refuse is counted by the controller; say so once per kind
+        for kind, n in self.controller.rejected.items():
+            if n and kind not in self._logged_rejections:
+                self._logged_rejections.add(kind)
+                self.log.warning("refused %s (logged once; the status counts rejected_%s)", kind.replace("_", " "), kind)
 
     # -- inputs ------------------------------------------------------------------
     def on_pose(self, pose: RobotPose, key: str) -> None:
@@ -51,11 +59,15 @@ class Bridge:
         if kept:
             self.counters["poses"] += 1
             self.act()
+        else:
+            self._log_new_rejections()
 
     def on_target(self, target: Target, key: str) -> None:
         with self.lock:
             if self.controller.on_target(target):
                 self.counters["targets"] += 1
+            else:
+                self._log_new_rejections()
 
     def on_estop(self, estop: EStop, key: str) -> None:
         with self.lock:
@@ -83,6 +95,8 @@ class Bridge:
         fresh = st is not None and self.link.link_up and time.monotonic() - st.received_at < 0.5
         with self.lock:
             decision = self.controller.decide(now_ns(), (st.v, st.omega) if fresh else None)
+            if decision.reason == "region":
+                self._log_new_rejections()
             engaged = decision.reason == "estop"
             if engaged and not self.estopped:
                 self.counters["estops"] += 1
