@@ -62,7 +62,7 @@ def make_certs(out: Path, *roles: str) -> None:
 
 
 def role_network(endpoint: str, certs: Path, role: str) -> NetworkSection:
-    return NetworkSection(mode="client", connect=[endpoint], lease_ms=3000,
+    return NetworkSection(mode="client", connect=[endpoint], lease_ms=3000, config_file=str(CLIENT_CONFIG),
                           tls=TlsSection(root_ca_certificate=str(certs / "ca.pem"),
                                          certificate=str(certs / f"{role}.pem"),
                                          private_key=str(certs / f"{role}.key")))
