@@ -110,10 +110,13 @@ class SensingPattern:
     @cached_property
     def inscribed_radius(self) -> float:
         """Largest r with disk(0, r) ⊆ S_i^b (m): distance from the agent to the boundary."""
-        pts = self.boundary(4096)
         if self.kind == "polygon":
             return float(self.body_polygon.exterior.distance(shapely.Point(0.0, 0.0)))
-        return float(np.linalg.norm(pts, axis=1).min())
+        # Curved boundary: coarse sweep, then a fine sweep around the nearest sample.
+        n = 4096
+        k = int(np.argmin(np.linalg.norm(self.boundary(n), axis=1)))
+        t = (k + np.linspace(-1.0, 1.0, 2001)) / n
+        return float(np.linalg.norm(self.boundary_param(np.mod(t, 1.0))[0], axis=1).min())
 
 
 class Ellipse(SensingPattern):
