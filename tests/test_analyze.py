@@ -16,10 +16,19 @@ from services.lab.runfile import load_run
 from services.recorder.analyze import (AnalysisError, analyze_run, gaps, path_length, percentile, stopped_time,
                                        summary_stats)
 from services.recorder.compare import compare_runs, final_position_error, match_robots
+from services.cli import main as covfleet_main
 from tests.bus_helpers import covfleet
 from tests.run_helpers import lab_recording, sim_recording
 
 pytestmark = pytest.mark.slow
+
+
+def cli(capsys, *args: str) -> subprocess.CompletedProcess:
+    """The `covfleet` command run in this process (the same main() the console script calls)."""
+    capsys.readouterr()
+    code = covfleet_main(list(args))
+    out, err = capsys.readouterr()
+    return subprocess.CompletedProcess(list(args), code, out, err)
 
 
 @pytest.fixture(scope="module")
@@ -114,10 +123,9 @@ def test_per_robot_statistics_and_latency(analysis):
     assert loop["overruns"] >= 0 and loop["late_periods"] >= 0
 
 
-def test_analyze_command_json_and_figures(recording, tmp_path):
+def test_analyze_command_json_and_figures(recording, tmp_path, capsys):
     out = tmp_path / "analysis"
-    res = subprocess.run(covfleet("analyze", str(recording), "--json", "--out", str(out)), capture_output=True,
-                         text=True, timeout=180)
+    res = cli(capsys, "analyze", str(recording), "--json", "--out", str(out))
     assert res.returncode == 0, res.stderr
     doc = json.loads(res.stdout)
     assert doc["complete"] is True and doc["agreement"]["compared"] > 0
@@ -126,37 +134,39 @@ def test_analyze_command_json_and_figures(recording, tmp_path):
         assert head == b"\x89PNG\r\n\x1a\n", name
         assert str(out / name) in doc["figures"]
     assert json.loads((out / "analysis.json").read_text())["coverage"] == doc["coverage"]
-    text = subprocess.run(covfleet("analyze", str(recording), "--every", "5"), capture_output=True, text=True,
-                          timeout=180)
+    text = cli(capsys, "analyze", str(recording), "--every", "5")
     assert text.returncode == 0 and "H_a (recomputed from poses)" in text.stdout and "r3" in text.stdout
 
 
-def test_analyze_accepts_an_unfinished_file_with_a_warning(recording, tmp_path):
+def test_analyze_accepts_an_unfinished_file_with_a_warning(recording, tmp_path, capsys):
     part = tmp_path / "run.mcap.part"
     data = recording.read_bytes()
     part.write_bytes(data[: len(data) // 2])
     (tmp_path / "lab.toml").write_text((recording.parent / "lab.toml").read_text())
-    res = subprocess.run(covfleet("analyze", str(part), "--json", "--every", "4"), capture_output=True, text=True,
-                         timeout=180)
+    res = cli(capsys, "analyze", str(part), "--json", "--every", "4")
     assert res.returncode == 0, res.stderr
     assert "warning" in res.stderr and "unfinished MCAP file" in res.stderr and "salvaged" in res.stderr
     doc = json.loads(res.stdout)
     assert doc["complete"] is False and doc["messages"] > 0 and doc["salvage_warning"]
 
 
-def test_analyze_and_compare_refuse_what_is_not_a_recording(recording, tmp_path):
+def test_analyze_and_compare_refuse_what_is_not_a_recording(recording, tmp_path, capsys):
     bogus = tmp_path / "run.mcap"
     bogus.write_text("name = 'a lab file, not a run'\n")
-    for args in (["analyze", str(bogus)], ["compare", str(recording), str(bogus)],
-                 ["analyze", str(tmp_path / "missing.mcap")]):
-        res = subprocess.run(covfleet(*args), capture_output=True, text=True, timeout=120)
+    # as a user runs it: a separate process, exit status 2, one line, no traceback
+    res = subprocess.run(covfleet("analyze", str(bogus)), capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and res.stderr.strip() == (
+        f"covfleet analyze: {bogus}: not an MCAP file (it starts with b\"name = '\", an MCAP file starts "
+        f"with b'\\x89MCAP0\\r\\n')"), res.stderr
+    for args in (["compare", str(recording), str(bogus)], ["analyze", str(tmp_path / "missing.mcap")]):
+        res = cli(capsys, *args)
         assert res.returncode == 2, (args, res.stderr)
         assert "Traceback" not in res.stderr
         assert (str(bogus) in res.stderr and "not an MCAP file" in res.stderr) or "no such file" in res.stderr
     lonely = tmp_path / "elsewhere" / "copy.mcap"
     lonely.parent.mkdir()
     lonely.write_bytes(recording.read_bytes())  # no lab.toml beside it, no metadata
-    res = subprocess.run(covfleet("analyze", str(lonely)), capture_output=True, text=True, timeout=120)
+    res = cli(capsys, "analyze", str(lonely))
     assert res.returncode == 2 and "--config" in res.stderr and "Traceback" not in res.stderr
     with pytest.raises(AnalysisError, match="--config"):
         analyze_run(lonely)
@@ -179,7 +189,7 @@ def test_simulated_run_as_mcap_is_analysed_like_a_lab_run(simulated):
     assert isinstance(run.snapshots[-1], CoverageSnapshot) and run.snapshots[-1].Ha == pytest.approx(series.Ha[-1])
 
 
-def test_compare_lab_run_with_simulation_gives_a_finite_percentage(recording, simulated, tmp_path):
+def test_compare_lab_run_with_simulation_gives_a_finite_percentage(recording, simulated, tmp_path, capsys):
     comparison, a, b = compare_runs(recording, simulated, every=4)
     err = comparison["final_position_error"]
     assert comparison["pairs"] == [["r1", "r1"], ["r2", "r2"], ["r3", "r3"]] and comparison["same_region"]
@@ -192,8 +202,7 @@ def test_compare_lab_run_with_simulation_gives_a_finite_percentage(recording, si
     same, _, _ = compare_runs(recording, recording, every=10)
     assert same["final_position_error"]["mean_percent_of_diameter"] == 0.0
     out = tmp_path / "cmp"
-    res = subprocess.run(covfleet("compare", str(recording), str(simulated), "--out", str(out), "--every", "5"),
-                         capture_output=True, text=True, timeout=180)
+    res = cli(capsys, "compare", str(recording), str(simulated), "--out", str(out), "--every", "5")
     assert res.returncode == 0, res.stderr
     assert "% of the region's diameter" in res.stdout
     assert (out / "compare.png").read_bytes()[:4] == b"\x89PNG"
@@ -242,10 +251,10 @@ def test_simulated_runs_of_every_scheme_carry_what_analysis_needs(name, tmp_path
     assert not report_bare["agreement"]["agree"]
 
 
-def test_covfleet_simulate_writes_its_run_as_mcap(tmp_path):
+def test_covfleet_simulate_writes_its_run_as_mcap(tmp_path, capsys):
     repo = Path(__file__).resolve().parents[1]
-    res = subprocess.run(covfleet("simulate", str(repo / "scenarios" / "lab_experiment.json"), "--out", str(tmp_path),
-                                  "--steps", "5", "--no-figure"), capture_output=True, text=True, timeout=120)
+    res = cli(capsys, "simulate", str(repo / "scenarios" / "lab_experiment.json"), "--out", str(tmp_path),
+              "--steps", "5", "--no-figure")
     assert res.returncode == 0, res.stderr
     assert str(tmp_path / "run.mcap") in res.stdout
     metrics = json.loads((tmp_path / "metrics.json").read_text())

@@ -132,15 +132,17 @@ def test_unfinished_file_is_read_with_a_salvage_warning(recording, tmp_path):
     assert RunFile.open(recording).salvage.warning() is None
 
 
-def test_recover_command_and_its_refusals(recording, tmp_path):
+def test_recover_command_and_its_refusals(recording, tmp_path, capsys):
+    from services.cli import main
+
     broken = tmp_path / "b.mcap.part"
     broken.write_bytes(recording.read_bytes()[:200_000])
     fixed = tmp_path / "f.mcap"
-    ok = subprocess.run(covfleet("recover", str(broken), str(fixed)), capture_output=True, text=True, timeout=60)
-    assert ok.returncode == 0, ok.stderr
-    assert "messages" in ok.stdout and "unfinished" in ok.stdout
-    again = subprocess.run(covfleet("recover", str(broken), str(fixed)), capture_output=True, text=True, timeout=60)
-    assert again.returncode == 2 and "already exists" in again.stderr and "Traceback" not in again.stderr
+    assert main(["recover", str(broken), str(fixed)]) == 0
+    out = capsys.readouterr().out
+    assert "messages" in out and "unfinished" in out
+    assert main(["recover", str(broken), str(fixed)]) == 2
+    assert "already exists" in capsys.readouterr().err
     not_mcap = tmp_path / "notes.mcap"
     not_mcap.write_text("this is a text file\n")
     bad = subprocess.run(covfleet("recover", str(not_mcap), str(tmp_path / "x.mcap")), capture_output=True,
