@@ -223,3 +223,28 @@ def test_figure_geometry_of_every_cell_shape(tmp_path):
     out = coverage_figure(tmp_path / "f.png", region, np.stack([pos, pos + 0.01]), config, config,
                           np.array([0.0, 0.1]), np.array([50.0, 60.0]), np.array([40.0, 45.0]))
     assert out.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_studies_command_table_and_outputs(capsys, tmp_path):
+    """`covfleet studies` on short copies of the shipped studies: every row beside the chapter's."""
+    folder = tmp_path / "short"
+    folder.mkdir()
+    for path in SCENARIOS:
+        doc = json.loads(path.read_text())
+        doc["steps"] = 4
+        (folder / path.name).write_text(json.dumps(doc))
+    code, out, err = _run(capsys, "studies", "--scenarios", str(folder), "--out", str(tmp_path / "out"))
+    assert code == 0, err
+    for study, ha, hr in (("I", "90.0", "88.9"), ("II", "94.0", "70.0"), ("III", "91.3", "93.5"), ("IV", "100.0", "35.2")):
+        row = next(line for line in out.splitlines() if line.split()[:1] == [study])
+        assert ha in row and hr in row, row
+    assert "98.95" in out and "less of the region than study III" in out
+    rows = json.loads((tmp_path / "out" / "studies.json").read_text())
+    assert [r["study"] for r in rows] == ["I", "II", "III", "IV", "lab"]
+    assert all(r["steps"] <= 4 and 0 < r["Hr"] <= 100 for r in rows)
+    assert (tmp_path / "out" / "study3_anisotropic" / "figure.png").exists()
+    code, out, _ = _run(capsys, "studies", "--scenarios", str(folder), "--json")
+    assert code == 0 and json.loads(out)[3]["chapter_Hr"] == 35.2
+    (folder / "study2_awgv.json").unlink()
+    code, _, err = _run(capsys, "studies", "--scenarios", str(folder))
+    assert code == 2 and "study2_awgv.json" in err and "missing" in err
