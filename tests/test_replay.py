@@ -61,6 +61,16 @@ def recorded(path: Path):
     return [r for r in RunFile.open(path).messages() if not is_liveliness_channel(r.topic)]
 
 
+def replay_here(capsys, *args: str) -> subprocess.CompletedProcess:
+    """`covfleet replay ...` in this process, through the same main() the console script runs."""
+    from services.cli import main
+
+    capsys.readouterr()
+    code = main(["replay", *args])
+    out, err = capsys.readouterr()
+    return subprocess.CompletedProcess(args, code, out, err)
+
+
 def replay(path: Path, endpoint: str, *args: str, timeout: float = 120) -> subprocess.CompletedProcess:
     return subprocess.run(covfleet("replay", str(path), "--connect", endpoint, "--settle", "1.0", *args),
                           capture_output=True, text=True, timeout=timeout)
@@ -115,7 +125,7 @@ def test_replay_under_another_lab_name_reproduces_the_sequence(recording, router
     assert elapsed >= duration / 8
 
 
-def test_replay_with_original_keys_topics_and_window(recording, router):
+def test_replay_with_original_keys_topics_and_window(recording, router, capsys):
     recs = recorded(recording)
     t0 = RunFile.open(recording).messages().__next__().log_time  # --start/--end count from the file's first message
     want = [r for r in recs if fnmatch.fnmatchcase(r.topic, "*/robot/r2/*") and 5.0 <= (r.log_time - t0) / 1e9 <= 8.0]
@@ -123,7 +133,8 @@ def test_replay_with_original_keys_topics_and_window(recording, router):
     col = Collector(router, f"covfleet/{LAB_NAME}/**")
     try:
         time.sleep(0.5)
-        res = replay(recording, router, "--topics", "*/robot/r2/*", "--start", "5", "--end", "8", "--speed", "inf")
+        res = replay_here(capsys, str(recording), "--connect", router, "--topics", "*/robot/r2/*", "--start", "5",
+                          "--end", "8", "--speed", "inf", "--settle", "1.0")
         assert res.returncode == 0, res.stderr
         deadline = time.monotonic() + 10
         while len(col.samples) < len(want) and time.monotonic() < deadline:
@@ -159,10 +170,9 @@ def test_replay_refuses_a_lab_whose_bridges_are_alive(recording, router):
         session.close()
 
 
-def test_replay_without_a_router_says_so(recording):
+def test_replay_without_a_router_says_so(recording, capsys):
     port = free_port()  # nothing listens there
-    res = subprocess.run(covfleet("replay", str(recording), "--connect", f"tcp/127.0.0.1:{port}", "--wait", "0.5"),
-                         capture_output=True, text=True, timeout=60)
+    res = replay_here(capsys, str(recording), "--connect", f"tcp/127.0.0.1:{port}", "--wait", "0.5")
     assert res.returncode == 2
     assert "no Zenoh router or listening peer reachable" in res.stderr and f"127.0.0.1:{port}" in res.stderr
     assert "Traceback" not in res.stderr
@@ -177,7 +187,7 @@ def test_replay_of_a_file_that_is_not_mcap(tmp_path):
     assert str(bogus) in res.stderr and "not an MCAP file" in res.stderr and "Traceback" not in res.stderr
 
 
-def test_replay_of_an_unfinished_file_warns_and_publishes_what_was_salvaged(recording, router, tmp_path):
+def test_replay_of_an_unfinished_file_warns_and_publishes_what_was_salvaged(recording, router, tmp_path, capsys):
     data = recording.read_bytes()
     part = tmp_path / "run.mcap.part"
     part.write_bytes(data[: len(data) // 3])
@@ -186,7 +196,7 @@ def test_replay_of_an_unfinished_file_warns_and_publishes_what_was_salvaged(reco
     col = Collector(router, "covfleet/partial/**")
     try:
         time.sleep(0.5)
-        res = replay(part, router, "--lab", "partial", "--speed", "inf")
+        res = replay_here(capsys, str(part), "--connect", router, "--lab", "partial", "--speed", "inf", "--settle", "1.0")
         assert res.returncode == 0, res.stderr
         assert "warning" in res.stderr and "unfinished MCAP file" in res.stderr and "salvaged" in res.stderr
         deadline = time.monotonic() + 10
@@ -197,11 +207,10 @@ def test_replay_of_an_unfinished_file_warns_and_publishes_what_was_salvaged(reco
     assert [s[2] for s in col.samples] == [r.data for r in salvaged]
 
 
-def test_bad_options_are_refused(recording):
+def test_bad_options_are_refused(recording, capsys):
     for args, needle in ((["--speed", "0"], "--speed"), (["--lab", "bad/name"], "--lab"),
                          (["--start", "5", "--end", "1"], "--end")):
-        res = subprocess.run(covfleet("replay", str(recording), "--connect", "tcp/127.0.0.1:9", *args),
-                             capture_output=True, text=True, timeout=60)
+        res = replay_here(capsys, str(recording), "--connect", "tcp/127.0.0.1:9", *args)
         assert res.returncode == 2 and needle in res.stderr and "Traceback" not in res.stderr, (args, res.stderr)
 
 
