@@ -30,7 +30,7 @@ from common import geometry as geo
 from common.region import Region
 
 _EPS_SLACK = 1e-9      # m: a half-plane through q_i is moved 1 nm outwards (a sinusoid needs s ≠ 0)
-_EPS_COINCIDENT = 1e-12
+_EPS_COINCIDENT = 1e-9  # m: agents closer than 1 nm are at the same point
 
 
 @dataclass(frozen=True)
@@ -175,7 +175,9 @@ def _hyperbola_rows(q, Rg, r, pairs, empty: np.ndarray, reach: np.ndarray, direc
     a = awgv_semi_axis(Rg[own], r[own], Rg[oth], r[oth])
     p = c * c - a * a
     # |a| >= c (or a branch so thin it is numerically a ray): H_ij is empty or the whole plane.
-    degenerate = (np.abs(a) >= c) | (p <= 1e-14 * np.maximum(c * c, 1e-300))
+    coincident = 2 * c < _EPS_COINCIDENT
+    a = np.where(coincident & (np.abs(a) < 1e-15), 0.0, a)
+    degenerate = coincident | (np.abs(a) >= c) | (p <= 1e-14 * np.maximum(c * c, 1e-300))
     tie = degenerate & (a == 0.0)
     loses = degenerate & ((a > 0) | (tie & (own > oth)))
     empty[own[loses]] = True
@@ -196,6 +198,7 @@ class DiskCells:
     pieces: geo.PolarPieces
     pairs: tuple[np.ndarray, np.ndarray]
     empty: np.ndarray             # (n,) bool: cells known empty from degenerate pairs
+    uncertainty: np.ndarray       # (n,) r_i (m)
 
     @property
     def n(self) -> int:
@@ -227,7 +230,7 @@ def disk_cells(scheme: DiskScheme, region: Region, agents: Sequence[Agent], *, l
     if n == 0:
         empty_cons = geo.PolarConstraints.make(np.zeros(0, int), False, 0, 0, 0, 0, -1)
         return DiskCells(scheme, limited, q, R, geo.PolarPieces(*(np.zeros(0, int),) * 5, empty_cons),
-                         (np.zeros(0, int), np.zeros(0, int)), np.zeros(0, bool))
+                         (np.zeros(0, int), np.zeros(0, int)), np.zeros(0, bool), r)
     Rg = R - r if scheme == "awgv" else R
     if limited:
         radius = Rg.copy()
@@ -296,7 +299,7 @@ def _solve(scheme, region, q, R, r, Rg, radius, pairs, samples, limited, within=
     cons = geo.PolarConstraints.concat(parts)
     cons = cons.take(~empty[cons.owner])
     pieces = geo.polar_envelope(cons, n, samples)
-    return DiskCells(scheme, limited, q, radius, pieces, pairs, empty)
+    return DiskCells(scheme, limited, q, radius, pieces, pairs, empty, r)
 
 
 # ---------------------------------------------------------------------------------------

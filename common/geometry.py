@@ -437,13 +437,21 @@ def piece_masses(pieces: PolarPieces, origins: np.ndarray, n: int, density, node
     idx = np.arange(len(pieces.owner))
     v, wv = composite_nodes(pieces, origins, idx, nodes)
     B, dB = upper_curve(pieces, origins, idx, v)
+    if not getattr(density, "is_uniform", False):
+        # Radial panels no longer than φ's length scale (σ of its narrowest bump, grid step).
+        reach = float(np.sqrt((B**2).sum(-1)).max()) if B.size else 0.0
+        scale = getattr(density, "length_scale", None) or max(reach, 1e-12) / 2
+        panels = int(min(16, max(2, np.ceil(reach / scale))))
+        x = ((np.arange(panels)[:, None] + x[None, :]) / panels).ravel()
+        wq = np.tile(wq / panels, panels)
     per = _sector_mass(origins[pieces.owner], B, dB, wv, x, wq, density)
     low = np.flatnonzero(pieces.lo >= 0)
     if len(low):
         L0, L1 = _lower_chord(pieces, low)
-        Bl = L0[:, None, :] + (L1 - L0)[:, None, :] * x[None, :, None]
+        xl, wl = gauss_legendre(nodes)
+        Bl = L0[:, None, :] + (L1 - L0)[:, None, :] * xl[None, :, None]
         dBl = np.broadcast_to((L1 - L0)[:, None, :], Bl.shape)
-        per[low] -= _sector_mass(origins[pieces.owner[low]], Bl, dBl, np.broadcast_to(wq, (len(low), nodes)), x, wq, density)
+        per[low] -= _sector_mass(origins[pieces.owner[low]], Bl, dBl, np.broadcast_to(wl, (len(low), nodes)), x, wq, density)
     return np.bincount(pieces.owner, weights=per, minlength=n)
 
 
@@ -506,15 +514,19 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     # Star-shaped cells around their agent (the usual case): one ring each, built vectorised.
     simple_owner = own[first[simple]]
     if len(simple_owner):
+        counts = np.bincount(own, weights=valid_hi.sum(axis=1), minlength=n)
+        simple_owner = simple_owner[counts[simple_owner] >= 3]  # fewer vertices: no area
         take = np.isin(own, simple_owner)
         pts = hi_pts[take][valid_hi[take]]
         ring_id = np.repeat(own[take], valid_hi[take].sum(axis=1))
         _, ring_index = np.unique(ring_id, return_inverse=True)
-        rings = shapely.linearrings(pts, indices=ring_index)
-        polys = shapely.polygons(rings)
-        ok = shapely.is_valid(polys)
-        for i, poly, good in zip(simple_owner.tolist(), polys, ok):
-            cells[i] = poly if good else _clean(poly)
+        try:
+            polys = shapely.polygons(shapely.linearrings(pts, indices=ring_index)) if len(pts) else []
+        except shapely.errors.GEOSException:  # a degenerate ring (all points equal): one by one
+            polys = [Polygon(pts[ring_index == k]) if np.ptp(pts[ring_index == k], axis=0).max() > 0 else EMPTY
+                     for k in range(len(simple_owner))]
+        for i, poly in zip(simple_owner.tolist(), polys):
+            cells[i] = poly if poly.is_valid and poly.area > 0 else _clean(poly)
     for s, e in zip(first[~simple], stop[~simple]):
         i = int(pieces.owner[s])
         p0, p1 = pieces.psi0[s:e], pieces.psi1[s:e]

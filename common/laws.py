@@ -16,6 +16,7 @@ polar envelope (Gauss–Legendre nodes on every arc / branch piece, φ evaluated
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from collections.abc import Sequence
 from typing import Callable, Literal
@@ -94,7 +95,13 @@ def disk_law(cells: DiskCells, density: Density = UNIFORM, nodes: int = 6) -> np
     if len(idx):
         np.add.at(grad, p.owner[idx], (_phi(density, q)[..., None] * nds).sum(axis=1))
     if cells.scheme == "awgv":
-        idx, q, _, ds = geo.boundary_nodes(p, q0, kind == geo.HYPERBOLA, nodes)
+        # When r_i + r_j = 0 the branches ∂H_ij and ∂H_ji coincide (no neutral strip) and the
+        # two terms of the pair cancel exactly; skip them (they grow like 1/‖q_i − q_j‖).
+        r = cells.uncertainty
+        hyp = kind == geo.HYPERBOLA
+        partner = np.where(hyp, p.constraints.other[p.hi], 0)
+        hyp &= r[p.owner] + r[partner] > 0.0
+        idx, q, _, ds = geo.boundary_nodes(p, q0, hyp, nodes)
         if len(idx):
             owner = p.owner[idx]
             other = p.constraints.other[p.hi[idx]]
@@ -109,12 +116,23 @@ def disk_law(cells: DiskCells, density: Density = UNIFORM, nodes: int = 6) -> np
     return grad
 
 
+def angular_samples(density: Density, agents: Sequence[Agent], base: int = 8) -> int:
+    """Even angles per turn for the piece bins: `base` for uniform φ; for non-uniform φ
+    enough that an arc piece is no longer than φ's length scale (σ of its narrowest bump,
+    grid spacing; R/2 when unknown), so each Gauss panel sees a smooth, resolved φ."""
+    if getattr(density, "is_uniform", False) or not len(agents):
+        return base
+    R = max(a.sensing_radius for a in agents)
+    scale = getattr(density, "length_scale", None) or 0.5 * R
+    return int(min(256, max(base, 2 * base, math.ceil(2 * math.pi * R / scale))))
+
+
 def _gains(agents: Sequence[Agent]) -> np.ndarray:
     return np.array([a.gain for a in agents], float).reshape(-1)
 
 
 def coverage_step(scheme: Scheme, region: Region, agents: Sequence[Agent], density: Density = UNIFORM,
-                  *, full_cells: bool = True, samples: int = 8) -> CoverageState:
+                  *, full_cells: bool = True, samples: int | None = None) -> CoverageState:
     """Cells, raw laws, objective and metrics of one iteration of `scheme`.
 
     Disk schemes: cells are the r-limited P_i^R / G_i^R (polygons; arcs inscribed), but
@@ -128,6 +146,7 @@ def coverage_step(scheme: Scheme, region: Region, agents: Sequence[Agent], densi
     if scheme not in ("power", "awgv"):
         raise ValueError(f"scheme must be one of {SCHEMES}, got {scheme!r}")
     n = len(agents)
+    samples = samples or angular_samples(density, agents)
     limited = disk_cells(scheme, region, agents, limited=True, samples=samples)
     mass = limited.masses(density)
     grad = disk_law(limited, density)
@@ -151,7 +170,7 @@ def coverage_step(scheme: Scheme, region: Region, agents: Sequence[Agent], densi
 
 def objective(scheme: Scheme, region: Region, agents: Sequence[Agent], density: Density = UNIFORM) -> float:
     """H of the disk schemes (6)/(14): Σ_i ∫ φ over the r-limited cells (φ units · m²)."""
-    cells = disk_cells(scheme, region, agents, limited=True)  # type: ignore[arg-type]
+    cells = disk_cells(scheme, region, agents, limited=True, samples=angular_samples(density, agents))  # type: ignore[arg-type]
     return float(cells.masses(density).sum())
 
 
@@ -184,7 +203,7 @@ def constrain_step(region: Region, agents: Sequence[Agent], u: np.ndarray, dt: f
             start[k] = p
     rate = step @ normals.T                          # (n, m) outward speed per edge
     room = np.maximum(limit - start @ normals.T, 0.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         frac = np.where(rate > 0, room / rate, np.inf)
     tau = np.minimum(1.0, frac.min(axis=1, initial=np.inf))
     out = start + tau[:, None] * step

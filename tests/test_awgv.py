@@ -5,7 +5,7 @@ import itertools
 
 import numpy as np
 import shapely
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from common.cells import Agent, awgv_cells, awgv_r_limited_cells, awgv_semi_axis, disk_cells
@@ -17,6 +17,7 @@ from tests.disk_reference import (
     awgv_membership,
     disk_team,
     fine_awgv_cell,
+    generic,
     grid_points,
     mismatches_away_from_boundary,
 )
@@ -55,11 +56,14 @@ def test_cells_agree_with_brute_force_grid(agents):
     assert mismatches_away_from_boundary(awgv_r_limited_cells(REGION, agents), limited, pts, tol=1.5e-3) == 0
 
 
-@settings(max_examples=15, deadline=None)
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
 @given(st.one_of(disk_team(min_n=2, max_n=5), strongly_heterogeneous()))
 def test_masses_match_fine_shapely_cells(agents):
     """Masses from the exact quadrature vs shapely cells built from 4096-vertex disks and
-    branches (their error is ~(2π/4096)² relative)."""
+    branches (their error is ~(2π/4096)² relative).  Near |a_ij| = c_ij a branch is a hook
+    thinner than the reference's angular step, so those configurations are left to the
+    grid test."""
+    assume(generic(agents, "awgv"))
     mass = disk_cells("awgv", REGION, agents).masses(UNIFORM)
     for i in range(len(agents)):
         ref = fine_awgv_cell(REGION, agents, i).area
