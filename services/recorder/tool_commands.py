@@ -74,7 +74,7 @@ def register_tools(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "compare", help="two runs side by side: trajectories, H_a curves, final-position error (%% of diam Ω)",
         description="The chapter's experiment-versus-simulation comparison: trajectories overlaid, H_a curves, and "
-                    "the final-position error as a percentage of the region's diameter (the chapter: 9.27 %%). "
+                    "the final-position error as a percentage of the region's diameter (the chapter: 9.27 %). "
                     "Works on a lab run and a `covfleet simulate` run.")
     p.add_argument("a", metavar="A.mcap")
     p.add_argument("b", metavar="B.mcap")
