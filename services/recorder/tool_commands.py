@@ -41,7 +41,7 @@ def register_tools(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--speed", type=float, default=1.0, help="time scale: 2 = twice as fast, inf = no waiting (default 1)")
     p.add_argument("--loop", action="store_true", help="start again at the end (until Ctrl-C)")
     p.add_argument("--topics", action="append", metavar="GLOB",
-                   help="only keys matching this glob, e.g. 'covfleet/*/robot/*/pose' (repeatable, or comma-separated)")
+                   help="only recorded keys matching this glob (before --lab renames them), e.g. 'covfleet/*/robot/*/pose'; repeatable or comma-separated")
     p.add_argument("--lab", metavar="NAME", help="publish under covfleet/NAME/ instead of the recorded lab name")
     p.add_argument("--start", type=float, metavar="T", help="skip the first T s of the recording")
     p.add_argument("--end", type=float, metavar="T", help="stop at T s from the start of the recording")
