@@ -3,7 +3,7 @@ poses, tracks) beside bare `detectMarkers` on the same frames, at 640x480 and 12
 3 and 8 robots, on rendered frames from the synthetic camera. Also the synthetic camera's
 own render time (it runs at camera rate in the loopback lab).
 
-    .venv/bin/python bench/tracker_fps.py [--frames 60] [--threads N]
+    .venv/bin/python bench/tracker_fps.py [--frames 60] [--repeat 3] [--threads N | --cpu-time]
 
 Times are medians over the frames of the best of --repeat runs (ms); frames/s = 1000 / median of decode + pipeline.
 overhead = pipeline (colour → grey, detect, poses, tracks) over bare detection on the
@@ -13,6 +13,7 @@ per frame).
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import tempfile
 import time
@@ -27,6 +28,9 @@ CASES = [((640, 480), 0.15), ((1280, 720), 0.10)]
 ROBOTS = (3, 8)
 
 
+_clock = time.perf_counter
+
+
 def _paired_ms(fns, items, repeat: int) -> list[float]:
     """Median over items of the best of `repeat` runs of each fn, the fns interleaved on
     the same item so a busy machine slows them alike (ms)."""
@@ -34,9 +38,9 @@ def _paired_ms(fns, items, repeat: int) -> list[float]:
     for _ in range(repeat):
         for k, it in enumerate(items):
             for f, fn in enumerate(fns):
-                t0 = time.perf_counter()
+                t0 = _clock()
                 fn(it)
-                best[f][k] = min(best[f][k], time.perf_counter() - t0)
+                best[f][k] = min(best[f][k], _clock() - t0)
     return [1000 * statistics.median(b) for b in best]
 
 
@@ -83,10 +87,19 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--repeat", type=int, default=3, help="runs per frame, the best one counts")
     ap.add_argument("--threads", type=int, help="cv2.setNumThreads (default: OpenCV's choice)")
+    ap.add_argument("--cpu-time", action="store_true",
+                    help="time with this thread's CPU clock and one OpenCV thread: robust to other jobs "
+                         "on the machine (frames/s then means per core)")
     args = ap.parse_args()
-    if args.threads is not None:
+    global _clock
+    if args.cpu_time:
+        cv2.setNumThreads(1)
+        _clock = time.thread_time
+    elif args.threads is not None:
         cv2.setNumThreads(args.threads)
-    print(f"OpenCV {cv2.__version__}, {cv2.getNumThreads()} threads, {args.frames} frames per case\n")
+    clock = "thread CPU time" if args.cpu_time else "wall clock"
+    print(f"OpenCV {cv2.__version__}, {cv2.getNumThreads()} threads, {clock}, {args.frames} frames per case, "
+          f"load average {os.getloadavg()[0]:.1f}\n")
     print("| resolution | marker | robots | render ms | decode ms | bare detect ms | pipeline ms | overhead | "
           "frames/s (decode+pipeline) | frames/s (pipeline) | robots found |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
