@@ -157,10 +157,14 @@ def test_cells_and_common_region_partition_the_covered_region(method, agents, se
     total = sum(c.area for c in cells) + common.area
     assert total == pytest.approx(covered.area, rel=1e-9, abs=1e-12)
     pieces = [*cells, common]
+    # The checks' own overlays run on a 1e-12 m grid: plain GEOS overlays of pieces that share
+    # nearly collinear edges can return garbage (seen: a whole piece as the "intersection").
+    grid = 1e-12
     for a in range(len(pieces)):
         for b in range(a + 1, len(pieces)):
-            assert pieces[a].intersection(pieces[b]).area < 1e-12
-    assert covered.symmetric_difference(shapely.union_all(pieces)).area < 1e-10
+            assert shapely.intersection(pieces[a], pieces[b], grid_size=grid).area < 1e-10
+    union = shapely.union_all(pieces, grid_size=grid)
+    assert shapely.symmetric_difference(covered, union, grid_size=grid).area < 1e-10
     _brute_force_partition(cells, common, agents, seed)
 
 
