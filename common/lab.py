@@ -119,6 +119,10 @@ class BridgeSection(_Section):
     target_timeout: float = Field(default=1.0, gt=0)
     keepalive: float = Field(default=0.5, gt=0)
     switch_baud: bool = False
+    # decelerations the feedback law must respect (m/s², rad/s²); unset: the robot's CONFIGpac
+    # TRANSDECEL/ROTDECEL, else 0.5 m/s² and 300 deg/s² (AmigoBot FLASH defaults)
+    decel: float | None = Field(default=None, gt=0)
+    rot_decel: float | None = Field(default=None, gt=0)
 
 
 class TlsSection(_Section):

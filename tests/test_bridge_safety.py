@@ -114,3 +114,17 @@ def test_a_pose_outside_the_region_is_dropped_and_never_moves_the_robot(ctl):
     assert not ctl.on_pose(pose(T0, x=3.0, y=0.0))
     assert ctl.rejected["pose_outside_region"] == 1
     assert ctl.decide(T0 + 1).reason == "no_pose"
+
+
+def test_speed_is_capped_so_the_robot_can_stop_on_the_target(ctl):
+    from services.robot_bridge.feedback import braking_limit
+
+    assert braking_limit(0.3, 0.0, 0.03, 0.0, decel=0.5, rot_decel=None)[0] == pytest.approx(math.sqrt(0.03))
+    assert braking_limit(0.1, 0.0, 0.03, 0.0, decel=0.5, rot_decel=None)[0] == 0.1  # already slow enough
+    assert braking_limit(0.3, 2.0, 0.03, 0.5, decel=None, rot_decel=1.0) == (0.3, 1.0)
+    ctl.on_pose(pose(T0))
+    ctl.on_target(target(T0, x=0.03))
+    free = ctl.decide(T0 + 1)
+    ctl.decel = 0.5
+    braked = ctl.decide(T0 + 1)
+    assert free.v == pytest.approx(0.3) and braked.v == pytest.approx(math.sqrt(2 * 0.5 * 0.03))

@@ -70,6 +70,24 @@ def feedback_law(pose: tuple[float, float, float], target: tuple[float, float], 
     return v, omega
 
 
+def braking_limit(v: float, omega: float, distance: float, d_theta: float, *,
+                  decel: float | None, rot_decel: float | None) -> tuple[float, float]:
+    """(v, ω) capped so the robot can still stop on the target: |v| ≤ √(2·decel·distance),
+    |ω| ≤ √(2·rot_decel·|dθ|) (decel m/s², rot_decel rad/s²; None = no cap).
+
+    The chapter's law assumes the robot reaches the commanded speed at once and so reaches
+    the target in one period; a real AmigoBot ramps at its FLASH accelerations
+    (TRANSDECEL, ROTDECEL), so at v = d/T_s it needs v²/(2·decel) to stop and overshoots
+    short targets, and the robots circle them. With this cap it arrives and stops."""
+    if decel is not None and decel > 0:
+        cap = math.sqrt(2.0 * decel * max(distance, 0.0))
+        v = max(-cap, min(cap, v))
+    if rot_decel is not None and rot_decel > 0:
+        cap = math.sqrt(2.0 * rot_decel * abs(d_theta))
+        omega = max(-cap, min(cap, omega))
+    return v, omega
+
+
 def unicycle_to_wheels(v: float, omega: float, track: float = AMIGO_TRACK_M) -> tuple[float, float]:
     """(left, right) wheel speeds in m/s for body speed v (m/s) and turn rate ω (rad/s, CCW +).
 

@@ -6,7 +6,8 @@ Rules, in order (spec system.md "Time and safety rules"):
 3. no target yet / target older than target_timeout or past valid_until -> zero, "no_target" / "stale_target"
 4. target outside the region shrunk by r   -> zero, "region" (the planner never sends one; refuse it)
 5. within the arrival tolerance            -> zero, "arrived"
-6. otherwise the chapter's feedback law, applied to the pose predicted to now: the camera's
+6. otherwise the chapter's feedback law, its speeds capped so the robot can stop on the
+   target at its own decelerations, applied to the pose predicted to now: the camera's
    pose is from its capture time, typically 50-150 ms ago, and the robot has moved since at
    the speeds its own SIPs report; without this the law, which assumes the robot reaches the
    target in one period T_s, overshoots by the latency and the robots circle their targets.
@@ -22,7 +23,7 @@ from dataclasses import dataclass
 from common.lab import BridgeSection
 from common.messages import EStop, RobotPose, Target
 from common.region import Region
-from services.robot_bridge.feedback import feedback_law
+from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error
 
 
 POSE_OUTSIDE_TOLERANCE = 0.05  # m beyond ∂Ω a reported pose may lie (tracker noise) before it is refused
@@ -51,6 +52,10 @@ class BridgeController:
             shapely.prepare(self.target_area)
         self.settings = settings
         self.arrival_tolerance = arrival_tolerance
+        # the robot's decelerations (m/s², rad/s²): the law's speed is capped so it can stop on
+        # the target (see feedback.braking_limit); the bridge sets them from the CONFIGpac
+        self.decel: float | None = settings.decel
+        self.rot_decel: float | None = settings.rot_decel
         self.pose: RobotPose | None = None
         self.target: Target | None = None
         self.estop: EStop | None = None
@@ -115,6 +120,9 @@ class BridgeController:
         v, omega = feedback_law((x, y, theta), (target.x, target.y),
                                 period=self.settings.period, v_max=self.settings.v_max,
                                 omega_max=self.settings.omega_max)
+        v, omega = braking_limit(v, omega, math.hypot(target.x - x, target.y - y),
+                                 heading_error((x, y, theta), (target.x, target.y)),
+                                 decel=self.decel, rot_decel=self.rot_decel)
         if self.region is not None and v != 0.0:
             now_margin = self.region.signed_distance((x, y))
             ahead = (x + v * self.settings.period * math.cos(theta), y + v * self.settings.period * math.sin(theta))

@@ -22,6 +22,8 @@ from common.messages import EStop, RobotPose, RobotState, Target, WheelCommand, 
 from services.robot_bridge.safety import BridgeController, DriveDecision
 
 CONNECT_RETRY = 1.0  # s between connection attempts while the robot does not answer
+DEFAULT_DECEL_MM_S2 = 500       # AmigoBot FLASH TRANSDECEL when no CONFIGpac says otherwise
+DEFAULT_ROT_DECEL_DEG_S2 = 300  # AmigoBot FLASH ROTDECEL
 
 
 class Bridge:
@@ -51,6 +53,20 @@ class Bridge:
             if n and kind not in self._logged_rejections:
                 self._logged_rejections.add(kind)
                 self.log.warning("refused %s (logged once; the status counts rejected_%s)", kind.replace("_", " "), kind)
+
+    def set_braking(self, config) -> None:
+        """Decelerations for the feedback law: the lab file's, else the robot's CONFIGpac, else
+        the AmigoBot FLASH defaults."""
+        import math
+
+        ctl = self.controller
+        if self.lab.bridge.decel is None:
+            mm = getattr(config, "transdecel", None) if config is not None else None
+            ctl.decel = (mm or DEFAULT_DECEL_MM_S2) / 1000.0
+        if self.lab.bridge.rot_decel is None:
+            deg = getattr(config, "rotdecel", None) if config is not None else None
+            ctl.rot_decel = math.radians(deg or DEFAULT_ROT_DECEL_DEG_S2)
+        self.log.info("feedback law braking at %.2f m/s², %.0f deg/s²", ctl.decel, math.degrees(ctl.rot_decel))
 
     # -- inputs ------------------------------------------------------------------
     def on_pose(self, pose: RobotPose, key: str) -> None:
@@ -177,6 +193,7 @@ def run(args) -> int:
             try:
                 ident = link.connect()
                 svc.log.info("connected to %s (%s %s) on %s", ident.name, ident.robot_class, ident.subclass, port)
+                bridge.set_braking(ident.config)
                 bridge.link_status = "up"
                 break
             except LinkError as exc:
