@@ -28,6 +28,19 @@ def wall_clock_of(source_kind: str):
     return lambda t: time.time()
 
 
+def status_counters(counters: dict) -> dict[str, int]:
+    """The tracker's counters as the status's integers: floats (residuals in px) in thousandths."""
+    out = {}
+    for k, v in counters.items():
+        if isinstance(v, bool) or v is None:
+            continue
+        if isinstance(v, int):
+            out[k] = v
+        elif isinstance(v, float):
+            out[f"{k}_milli"] = int(round(v * 1000))
+    return out
+
+
 class StageTimes:
     """Recent durations (s) of the tracker's stages, for the status queryable (µs percentiles)."""
 
@@ -110,13 +123,13 @@ def run(args) -> int:
 
         try:
             source = open_source(spec, width=lab.tracker.width, height=lab.tracker.height, fps=lab.tracker.fps,
-                                 synthetic=synthetic)
+                                 synthetic=synthetic, base_dir=lab.base_dir)
         except SourceError as exc:
             raise UsageError(str(exc)) from None
         kind = source.info.get("kind", "")
         to_wall = wall_clock_of(kind)
         svc.config.update({k: v for k, v in source.info.items() if isinstance(v, (int, float, str))})
-        svc.add_counters(lambda: {k: int(v) for k, v in tracker.counters.items() if isinstance(v, (int, float))})
+        svc.add_counters(lambda: status_counters(tracker.counters))
         svc.log.info("frames from %s", source.info)
         try:
             while not svc.stop.is_set():
