@@ -267,6 +267,10 @@ def test_killed_bridge_robot_stops_planner_holds_it_and_it_rejoins(lab):
     print(f"\nkill -9 bridge-{victim} (at {v_before:.3f} m/s): robot truly stopped after {stop - t_kill:.2f} s")
     assert stop - t_kill <= 2.5
 
+    gone = next((t for t, key, up in watch.alive if t >= t_kill and not up and key.endswith(f"bridge/{victim}")),
+                None)
+    assert gone is not None, f"bridge/{victim}'s liveliness token outlived the process"
+    print(f"  its liveliness token went {gone - t_kill:.2f} s after the kill")
     snaps = watch.snaps_since(t_kill, t_end)
     held_at = next((t for t, s in snaps if any(c.robot == victim and c.held for c in s.robots)), None)
     assert held_at is not None, f"the planner never held {victim}"
@@ -325,8 +329,11 @@ def test_estop_stops_every_robot_within_0_2_s_until_released(lab):
         print(f"  {r} truly stopped {stop - t0:.2f} s after the e-stop")
         assert stop - t0 <= 1.0
 
+    # released the way an operator does it: `covfleet estop --release` (a process of its own)
     t_rel = time.monotonic()
-    lab.monitor.bus.put(estop_key(lab.lab.name), EStop(stamp=now_ns(), engaged=False, source="test_faults"))
+    done = subprocess.run([sys.executable, "-m", "services.cli", "estop", "--release", "--config", str(lab.lab_path)],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stdout + done.stderr
     for r in ids:
         wait_until(lambda r=r: watch.first_cmd(r, t_rel, NORMAL), 2.0, f"{r} back under normal control")
     wait_until(lambda: any(watch.true_speed_now(r) > MOVING_V for r in moving), 5.0,

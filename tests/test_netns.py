@@ -127,12 +127,26 @@ def addresses_here() -> set[tuple[str, str]]:
             for a in i.get("addr_info", [])}
 
 
+def remove_leftover_namespaces() -> None:
+    """Namespaces an earlier run of this test left behind (it was killed before its clean-up):
+    removed when the process that made them is gone and nothing runs inside them any more."""
+    import re
+
+    for line in sh("ip", "netns", "list", check=False).stdout.splitlines():
+        name = line.split()[0] if line.split() else ""
+        m = re.fullmatch(r"cf(\d+)(hub|cam|sw|r\d+)", name)
+        if m is None or Path(f"/proc/{m.group(1)}").exists():
+            continue
+        if not sh("ip", "netns", "pids", name, check=False).stdout.strip():
+            sh("ip", "netns", "del", name, check=False)
+
+
 def namespaces_unavailable() -> str | None:
     if shutil.which("ip") is None:
         return "the `ip` command (iproute2) is not installed"
     if os.geteuid() != 0:
         return "network namespaces need root (run as root or in a privileged container)"
-    probe = LabNetwork(f"p{os.getpid() % 10000}")
+    probe = LabNetwork(f"{os.getpid()}probe")
     try:
         sh("ip", "netns", "add", probe.ns("sw"))
         probe.made.append(probe.ns("sw"))
@@ -182,7 +196,8 @@ def netns_lab(tmp_path):
         pytest.skip(f"lab split across network namespaces: {reason}")
     from services.lab.labfile import write_sim_lab
 
-    net = LabNetwork(f"{os.getpid() % 10000}")
+    remove_leftover_namespaces()
+    net = LabNetwork(f"{os.getpid()}")
     procs: list[Host] = []
     lab_path, lab = write_sim_lab(tmp_path, robots=3, name="netns", sensing_radius=SENSING_RADIUS)
     endpoint = f"tcp/{SUBNET}.{HOSTS['hub']}:{PORT}"
