@@ -189,12 +189,14 @@ class Host:
             return ""
 
 
-@pytest.fixture
-def netns_lab(tmp_path):
+@pytest.fixture(scope="module")
+def netns_lab(tmp_path_factory):
     reason = namespaces_unavailable()
     if reason:
         pytest.skip(f"lab split across network namespaces: {reason}")
     from services.lab.labfile import write_sim_lab
+
+    tmp_path = tmp_path_factory.mktemp("netns")
 
     remove_leftover_namespaces()
     net = LabNetwork(f"{os.getpid()}")
@@ -267,14 +269,14 @@ def netns_lab(tmp_path):
         assert f"cf{net.tag}" not in left, f"namespaces left behind: {left}"
 
 
+def healthy(watch, check, robots, timeout):
+    wait_until(lambda: check() or all((c := watch.last_cmd(r)) is not None and c.reason in NORMAL
+                                      for r in robots), timeout, "every robot under normal control")
+
+
 def test_cut_robot_host_stops_that_robot_and_restore_resumes(netns_lab):
     net, watch, alive, ids, check = netns_lab
-
-    def healthy(robots, timeout):
-        wait_until(lambda: check() or all((c := watch.last_cmd(r)) is not None and c.reason in NORMAL
-                                          for r in robots), timeout, "every robot under normal control")
-
-    healthy(ids, 30)
+    healthy(watch, check, ids, 30)
     victim = wait_until(lambda: max(ids, key=watch.true_speed_now) if max(map(watch.true_speed_now, ids)) > MOVING_V
                         else None, 20, "a robot in motion")
     others = [r for r in ids if r != victim]
@@ -312,7 +314,32 @@ def test_cut_robot_host_stops_that_robot_and_restore_resumes(netns_lab):
     rejoined = wait_until(lambda: next((t for t, s in watch.snaps_since(t_restore)
                                         if any(c.robot == victim and not c.held for c in s.robots)), None),
                           10, f"the planner taking {victim} back")
-    healthy(ids, 10)
+    healthy(watch, check, ids, 10)
     print(f"  restored: bridge back after {back - t_restore:.2f} s, planned again after {rejoined - t_restore:.2f} s")
     p0 = watch.true_position(victim)
     wait_until(lambda: check() or math.dist(p0, watch.true_position(victim)) > 0.01, 20, f"{victim} moving again")
+
+
+def test_cut_camera_host_stops_every_robot_and_restore_resumes(netns_lab):
+    net, watch, alive, ids, check = netns_lab
+    healthy(watch, check, ids, 30)
+    t_cut = time.monotonic()
+    net.cut("cam")  # sim (and with it sim/truth) and tracker: no pose reaches anyone
+    time.sleep(LEASE_MS / 1000 + 1.0)
+    t_end = time.monotonic()
+    first = {r: watch.first_cmd(r, t_cut, {"stale_pose"}) for r in ids}
+    assert all(first.values()), f"a bridge never saw its pose go stale: {first}"
+    delays = {r: t - t_cut for r, t in first.items()}
+    print("\ncut the camera host -> stale_pose: " + ", ".join(f"{r} {d:.2f} s" for r, d in delays.items()))
+    assert max(delays.values()) <= 1.0
+    for r in ids:  # the bridges, still on the bus, report zero commands and still wheels
+        after = watch.cmds_since(r, first[r], t_end)
+        assert after and all(c.reason == "stale_pose" and c.v == 0 and c.omega == 0 for _, c in after)
+        assert watch.wheels_stopped(r, first[r] + 0.5, t_end), f"{r}'s wheels turned without a pose"
+    snaps = watch.snaps_since(t_cut + 1.0, t_end)
+    assert snaps and all(all(c.held for c in s.robots) for _, s in snaps), "the planner planned on stale poses"
+
+    t_restore = time.monotonic()
+    net.restore("cam")
+    healthy(watch, check, ids, 20)
+    print(f"  restored: every robot under normal control after {time.monotonic() - t_restore:.2f} s")
