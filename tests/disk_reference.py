@@ -65,7 +65,7 @@ def awgv_membership(pts, agents, limited: bool) -> np.ndarray:
             if i == j:
                 continue
             a = awgv_semi_axis(Rg[i], r[i], Rg[j], r[j])
-            if np.allclose(q[i], q[j], atol=1e-12, rtol=0) and a == 0.0:
+            if np.allclose(q[i], q[j], atol=1e-12, rtol=0) and a == 0.0 and r[i] + r[j] == 0.0:
                 if i > j:
                     member[:, i] = False
                 continue
@@ -105,7 +105,7 @@ def fine_awgv_cell(region, agents, i, limited=True, n=4096) -> Polygon:
         if j == i:
             continue
         a = awgv_semi_axis(Rg[i], r[i], Rg[j], r[j])
-        if np.allclose(q[i], q[j], atol=1e-12, rtol=0) and a == 0.0:
+        if np.allclose(q[i], q[j], atol=1e-12, rtol=0) and a == 0.0 and r[i] + r[j] == 0.0:
             if i > j:
                 return Polygon()
             continue

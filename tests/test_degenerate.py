@@ -165,3 +165,15 @@ def test_many_coincident_and_collinear_agents():
     agents += [Agent(f"l{k}", (-0.4 + 0.1 * k, 0.3), sensing_radius=0.12, uncertainty=0.01) for k in range(8)]
     check_power(agents)
     check_awgv(agents)
+
+
+def test_coincident_with_a_zero_on_one_side_only():
+    """a_21 = 0 but a_12 > 0 (r_1 + r_2 > 0): agent 2 keeps its whole disk, agent 1 loses;
+    no tie-break applies (that needs a_12 = a_21 = 0)."""
+    agents = [Agent("x", (0.3, 0.3), sensing_radius=0.1),
+              Agent("1", (0.0, 0.0), sensing_radius=0.25, uncertainty=0.03125),
+              Agent("2", (0.0, 0.0), sensing_radius=0.25, uncertainty=0.0)]
+    assert awgv_semi_axis(0.25, 0.0, 0.21875, 0.03125) == 0.0
+    state = check_awgv(agents)
+    assert state.cell_mass[1] == 0.0
+    assert abs(state.cell_mass[2] - np.pi * 0.25**2) < 1e-12

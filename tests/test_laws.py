@@ -17,11 +17,11 @@ from tests.disk_reference import REGION, arrays, assume_generic, awgv_membership
 GAUSSIAN = gaussian_mixture([((0.15, 0.1), 0.18, 1.5), ((-0.3, -0.2), 0.12, 0.8)], base=0.2)
 SETTINGS = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 
-# Central differences with ε = 1e-5 m: truncation ε²/6·|∂³H| stays below ~1e-8 away from
-# tangencies (assume_generic keeps every tangency ≥ 2 mm away, where |∂³H| ≲ δ^(-3/2) ≈ 1e4),
-# rounding ~1e-16/ε ≈ 1e-11; the laws' Gauss sums are exact to ~1e-12.  So 2e-6 absolute
-# (φ·m, against |u| of 0.01–1; relative to |u| above 1) is ~100× the worst expected error.
-EPS = 1e-5
+# Central differences with ε = 1e-6 m: truncation ε²/6·|∂³H| stays below ~1e-8 even 2 mm
+# from a tangency or a thin branch hook (assume_generic keeps them that far; there |∂³H| can
+# reach ~1e4), rounding ~1e-16·H/ε ≈ 1e-10; the laws' Gauss sums are exact to ~1e-12.  So
+# 2e-6 (φ·m, against |u| of 0.01–1; relative to |u| above 1) is ~100× the worst expected error.
+EPS = 1e-6
 TOL = 2e-6
 
 
@@ -140,7 +140,10 @@ def test_constrain_step_projects_an_outside_agent_in():
 def test_H_never_decreases_along_a_trajectory(agents, scheme):
     """Gradient ascent with the region constraint: H is non-decreasing for small steps.
     Steps are capped at 2 mm: even an agent with an empty AWGV cell can carve a small,
-    sharply curved neutral hole out of a neighbour's cell, where a long Euler step overshoots."""
+    sharply curved neutral hole out of a neighbour's cell, where a long Euler step overshoots.
+    Starts are generic: at coincident agents with a_ij = 0 < a_ji the AWGV objective itself
+    jumps (G_i is the whole disk at c_ij = 0 and half of it for any c_ij > 0)."""
+    assume_generic(agents, scheme)
     H = []
     for _ in range(30):
         state = coverage_step(scheme, REGION, agents, full_cells=False)
