@@ -363,6 +363,8 @@ def test_hidden_marker_stops_that_robot_only_and_it_resumes(lab):
     assert held and all(any(c.robot == victim and c.held for c in s.robots) for s in held)
     t_back = wait_until(lambda: watch.first_cmd(victim, t_seen, NORMAL), 3.0, f"{victim} resuming")
     print(f"  seen again: normal control after {t_back - t_seen:.2f} s")
+    wait_until(lambda: any(not c.held for _, s in watch.snaps_since(t_seen) for c in s.robots if c.robot == victim),
+               3.0, f"the planner taking {victim} back")
 
 
 def test_corrupted_serial_bytes_are_counted_and_driving_goes_on(lab):

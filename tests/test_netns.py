@@ -46,7 +46,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 LEASE_MS = 2000
 SUBNET = "10.199.0"
 HOSTS = {"hub": 1, "cam": 2, "r1": 11, "r2": 12, "r3": 13}
-PORT = 7447
+PORT = 7447  # fixed: the router's namespace is this run's own, so parallel runs cannot clash
 
 OBSERVER = r"""
 import json, sys, time
