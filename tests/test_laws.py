@@ -135,17 +135,34 @@ def test_constrain_step_projects_an_outside_agent_in():
     assert abs(np.linalg.norm(new[0] - [0.9, 0.0]) - shrunk.distance(shapely.Point(0.9, 0.0))) < 1e-9
 
 
+def _hook_signs(agents):
+    """sign(c_ij − |a_ij|) for every ordered pair (AWGV: where H_ij stops being the plane)."""
+    q, R, r = arrays(agents)
+    Rg = R - r
+    out = []
+    for i in range(len(agents)):
+        for j in range(len(agents)):
+            if i != j:
+                a = 0.5 * (r[i] + r[j] - Rg[i] + Rg[j])
+                out.append(np.sign(0.5 * np.linalg.norm(q[i] - q[j]) - abs(a)))
+    return np.array(out)
+
+
 @settings(max_examples=6, deadline=None)
 @given(disk_team(min_n=3, max_n=6), st.sampled_from(["power", "awgv"]))
 def test_H_never_decreases_along_a_trajectory(agents, scheme):
-    """Gradient ascent with the region constraint: H is non-decreasing for small steps.
-    Steps are capped at 2 mm: even an agent with an empty AWGV cell can carve a small,
-    sharply curved neutral hole out of a neighbour's cell, where a long Euler step overshoots.
-    Starts are generic: at coincident agents with a_ij = 0 < a_ji the AWGV objective itself
-    jumps (G_i is the whole disk at c_ij = 0 and half of it for any c_ij > 0)."""
+    """Gradient ascent with the region constraint: H is non-decreasing for small steps
+    (capped at 2 mm).  Starts are generic: at coincident agents with a_ij = 0 < a_ji the
+    AWGV objective itself jumps.  An AWGV run is cut where some pair crosses c_ij = |a_ij|:
+    there the neighbour's neutral hole appears with unbounded slope (its width grows like
+    sqrt(c − |a|)), so H is not Lipschitz and any finite step across it loses a little H
+    (in continuous time the law stops the agent on that boundary instead)."""
     assume_generic(agents, scheme)
     H = []
+    signs = _hook_signs(agents)
     for _ in range(30):
+        if scheme == "awgv" and (_hook_signs(agents) != signs).any():
+            break
         state = coverage_step(scheme, REGION, agents, full_cells=False)
         H.append(state.H)
         speed = float(np.abs(state.u).max())
