@@ -18,6 +18,9 @@ parameter intervals (cached in the body frame). For every constraint (Ω and eac
 the smooth level function is evaluated at the interval ends; where it changes sign the crossing
 is located by linear interpolation (error O(h²)), so each interval's free part is an exact
 sub-interval [lo, hi] and is integrated by the midpoint rule with the exact normal there.
+Corners (of a neighbour's polygon, or of Ω) near ∂S_i can poke across it between two samples
+and put a kink in a level function; the few intervals next to such a corner that are not
+plainly free or blocked are re-integrated with 64 sub-intervals (tested against FD gradients).
 Only neighbours (patterns that intersect S_i) are consulted, so one agent's cost depends on
 its neighbours, not on n; neighbour pairs come from an STR-tree of the placed polygons, pruned
 by ‖q_i − q_j‖ < R_i + R_j, then an exact polygon intersection test (skipped when disks inside
@@ -201,6 +204,7 @@ def anisotropic_laws(
     if placed is None:
         placed = place_patterns(agents)
     grad_q, grad_theta = _batch_gradients(region, placed, density)
+    _poke_corrections(region, placed, density, grad_q, grad_theta)
     gain = np.array([float(getattr(a, "gain", 1.0)) for a in agents])
     rotation_gain = np.array([float(getattr(a, "rotation_gain", 1.0)) for a in agents])
     return gain[:, None] * grad_q, rotation_gain * grad_theta
@@ -217,6 +221,7 @@ def anisotropic_gradients_reference(
     gq, gt = np.zeros((n, 2)), np.zeros(n)
     for i in range(n):
         gq[i], gt[i] = _boundary_gradient(i, placed, normals, offsets, density)
+    _poke_corrections(region, placed, density, gq, gt)
     return gq, gt
 
 
@@ -500,6 +505,105 @@ def _boundary_gradient(
     # n·R(π/2)(p − q_i) is rotation invariant: in the body frame it is p_b × n_b.
     grad_theta = float(wphi @ (pts_b[:, 0] * nrm_b[:, 1] - pts_b[:, 1] * nrm_b[:, 0]))
     return grad_q, grad_theta
+
+
+def _arc_gradient(
+    i: int, placed: PlacedPatterns, normals: np.ndarray, offsets: np.ndarray, density: Density,
+    t_start: np.ndarray, t_end: np.ndarray, free_only: bool = False,
+):
+    """The boundary integrals restricted to parameter intervals [t_start, t_end] of ∂S_i, with the
+    same arithmetic as the full sweep (free part by level interpolation, midpoint rule).
+    free_only: return just the free fraction of each interval."""
+    pattern = placed.patterns[i]
+    q = placed.positions[i]
+    rot = _rotations(placed.headings[i : i + 1])[0]
+    p0 = pattern.boundary_param(t_start)[0] @ rot.T + q
+    p1 = pattern.boundary_param(t_end)[0] @ rot.T + q
+    nb = placed.neighbours[i]
+    f0 = np.empty((1 + len(nb), len(t_start)))
+    f1 = np.empty_like(f0)
+    f0[0] = -(p0 @ normals.T - offsets).max(axis=1) - _BLOCK_EPS
+    f1[0] = -(p1 @ normals.T - offsets).max(axis=1) - _BLOCK_EPS
+    for r, j in enumerate(nb):
+        rot_j = _rotations(placed.headings[j : j + 1])[0]
+        f0[1 + r] = placed.patterns[j].level((p0 - placed.positions[j]) @ rot_j) - _BLOCK_EPS
+        f1[1 + r] = placed.patterns[j].level((p1 - placed.positions[j]) @ rot_j) - _BLOCK_EPS
+    free0, free1 = f0 > 0, f1 > 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.clip(np.where(free0 != free1, f0 / (f0 - f1), 0.0), 0.0, 1.0)
+    lo = np.where(free0, 0.0, np.where(free1, s, 1.0)).max(axis=0)
+    hi = np.where(free1, 1.0, np.where(free0, s, 0.0)).min(axis=0)
+    frac = hi - lo
+    if free_only:
+        return np.clip(frac, 0.0, 1.0)
+    use = frac > 0
+    if not use.any():
+        return np.zeros(2), 0.0
+    dt = (t_end - t_start)[use]
+    t = t_start[use] + dt * (lo[use] + hi[use]) / 2
+    pts_b, nrm_b, spd = pattern.boundary_param(t)
+    wphi = spd * dt * frac[use] * density(pts_b @ rot.T + q)
+    grad_q = rot @ (wphi @ nrm_b)
+    grad_theta = float(wphi @ (pts_b[:, 0] * nrm_b[:, 1] - pts_b[:, 1] * nrm_b[:, 0]))
+    return grad_q, grad_theta
+
+
+# Sub-intervals per interval where a corner may poke through the sampled boundary.
+_POKE_REFINE = 64
+
+
+def _poke_corrections(
+    region: "Region", placed: PlacedPatterns, density: Density, grad_q: np.ndarray, grad_theta: np.ndarray
+) -> None:
+    """Re-integrate, finely, the intervals of ∂S_i near a corner of a neighbour's polygon or of Ω.
+
+    A corner can poke across ∂S_i between two samples (both free, middle blocked, or the other
+    way round for a corner of Ω) and a level function has a kink there, so linear interpolation
+    would be first-order only. Those few intervals are split into _POKE_REFINE parts; the
+    coarse contribution is replaced by the fine one. Smooth patterns need no correction."""
+    normals, offsets = _region_halfplanes(region)
+    region_vertices = np.asarray(region.vertices, dtype=float)
+    depth = -(placed.positions @ normals.T - offsets).max(axis=1)
+    for i, pattern in enumerate(placed.patterns):
+        corners = [placed.patterns[j].body_vertices @ _rotations(placed.headings[j : j + 1])[0].T + placed.positions[j]
+                   for j in placed.neighbours[i] if placed.patterns[j].kind == "polygon"]
+        if depth[i] <= placed.radii[i] * (1 + 1e-9):
+            corners.append(region_vertices)
+        if not corners:
+            continue
+        iv = _intervals(pattern)
+        rot = _rotations(placed.headings[i : i + 1])[0]
+        body = (np.concatenate(corners) - placed.positions[i]) @ rot                  # corners in i's frame
+        if not len(body):
+            continue
+        chord = np.linalg.norm(np.roll(iv.ends, -1, axis=0) - iv.ends, axis=1)     # (m,)
+        d = np.linalg.norm(body[:, None, :] - iv.mid_pts[None, :, :], axis=2)      # (corners, m)
+        k = np.argmin(d, axis=1)
+        near = d[np.arange(len(k)), k] < 3.0 * chord[k]
+        if not near.any():
+            continue
+        m = len(iv.t0)
+        ks = np.unique(np.concatenate([(k[near] + off) % m for off in (-1, 0, 1)]))
+        sub = np.arange(_POKE_REFINE) / _POKE_REFINE
+
+        def split(ks):
+            fs = (iv.t0[ks][:, None] + iv.dt[ks][:, None] * sub[None, :]).ravel()
+            return fs, fs + np.repeat(iv.dt[ks] / _POKE_REFINE, _POKE_REFINE)
+
+        # Leave alone the intervals free (or blocked) throughout at both resolutions: no poke, no
+        # crossing, and there the coarse midpoint rule is already the more accurate one.
+        coarse_free = _arc_gradient(i, placed, normals, offsets, density, iv.t0[ks], iv.t0[ks] + iv.dt[ks], True)
+        fine_free = _arc_gradient(i, placed, normals, offsets, density, *split(ks), True).reshape(len(ks), -1)
+        all_free = (coarse_free >= 1.0) & (fine_free >= 1.0).all(axis=1)
+        all_blocked = (coarse_free <= 0.0) & (fine_free <= 0.0).all(axis=1)
+        ks = ks[~all_free & ~all_blocked]
+        if not len(ks):
+            continue
+        t0, dt = iv.t0[ks], iv.dt[ks]
+        coarse_q, coarse_t = _arc_gradient(i, placed, normals, offsets, density, t0, t0 + dt)
+        fine_q, fine_t = _arc_gradient(i, placed, normals, offsets, density, *split(ks))
+        grad_q[i] += fine_q - coarse_q
+        grad_theta[i] += fine_t - coarse_t
 
 
 @dataclass(frozen=True)

@@ -71,15 +71,24 @@ def fd_gradients(agents, density, h=1e-5):
     return gq, gt
 
 
-def boundaries_apart(agents, gap=1e-3):
-    """False when two boundaries (nearly) coincide or share a segment (collinear polygon edges,
-    or an edge along ∂Ω): H has a kink there and no gradient to compare with."""
-    rings = list(shapely.boundary(place_patterns(agents).polygons))
+def boundaries_apart(agents, gap=1e-3, sliver=2e-5):
+    """False where H is not smooth enough for central differences to check its gradient:
+    two boundaries that (nearly) coincide or share a segment (collinear polygon edges, an edge
+    along ∂Ω) make a kink; two boundaries (or a boundary and ∂Ω) that nearly touch make a
+    lens growing like d^(3/2), whose finite difference is off by O(√h)."""
+    polys = list(place_patterns(agents).polygons)
+    rings = [p.exterior for p in polys]
+    omega = REGION.polygon
     for i in range(len(rings)):
-        if rings[i].intersection(REGION.polygon.exterior).length > 1e-9:
+        if rings[i].intersection(omega.exterior).length > 1e-9:
+            return False
+        if rings[i].distance(omega.exterior) < gap and min(polys[i].difference(omega).area,
+                                                           polys[i].intersection(omega).area) < sliver:
             return False
         for j in range(i + 1, len(rings)):
             if shapely.hausdorff_distance(rings[i], rings[j]) <= gap or rings[i].intersection(rings[j]).length > 1e-9:
+                return False
+            if rings[i].distance(rings[j]) < gap and polys[i].intersection(polys[j]).area < sliver:
                 return False
     return True
 
@@ -351,3 +360,24 @@ def test_polygon_patterns_with_shared_and_collinear_edges(method):
     # Side by side: each square's free boundary excludes the shared edge only, so the pair is pushed apart.
     s = anisotropic_state(REGION, [Agent("l", (0.0, 0.0), pattern=square), Agent("r", (0.2, 0.0), pattern=square)])
     assert s.u[0, 0] == pytest.approx(-0.2, abs=1e-9) and s.u[1, 0] == pytest.approx(0.2, abs=1e-9)
+
+
+def test_a_corner_poking_between_boundary_samples_is_integrated(monkeypatch):
+    # Coarse sampling (64 intervals, ~2 cm apart) and a polygon's sharp tip poking 3 mm out of
+    # the ellipse midway between two samples: the blocked arc (~1 mm) contains no sample.
+    coarse = ellipse(0.3, 0.2, resolution=2048, samples=64)
+    spike = polygon([[0.0, -0.02], [0.1, 0.0], [0.0, 0.02], [-0.05, 0.0]], samples=64)
+    p, n, _ = coarse.boundary_param(np.array([0.5 / 64]))
+    tip = p[0] + 0.003 * n[0]
+    agents = [Agent("e", (0.0, 0.0), 0.0, pattern=coarse),
+              Agent("p", tuple(tip - 0.1 * n[0]), math.atan2(n[0, 1], n[0, 0]), pattern=spike)]
+    gq, gt = fd_gradients(agents, UNIFORM)
+    u, omega = anisotropic_laws(REGION, agents)
+    np.testing.assert_allclose(u[0], gq[0], atol=5e-5)          # the poke itself is ~1.2e-3
+    assert omega[0] == pytest.approx(gt[0], abs=3e-6)
+    ref_q, ref_t = anisotropic_gradients_reference(REGION, agents)
+    np.testing.assert_allclose(ref_q, u, atol=1e-12)
+    # Without the corner refinement the sampled integral misses the poke entirely.
+    import common.anisotropic as aniso
+    monkeypatch.setattr(aniso, "_poke_corrections", lambda *args: None)
+    assert np.abs(anisotropic_laws(REGION, agents)[0][0] - gq[0]).max() > 5e-4
