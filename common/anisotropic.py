@@ -44,7 +44,7 @@ from shapely.geometry import Polygon
 from shapely.geometry.base import BaseGeometry
 
 from common.density import UNIFORM, Density
-from common.patterns import Ellipse, SensingPattern, disk
+from common.patterns import Ellipse, SensingPattern, disk, rotation
 
 if TYPE_CHECKING:  # pragma: no cover
     from common.laws import CoverageState
@@ -428,6 +428,7 @@ class _Intervals:
     mid_pts: np.ndarray   # (m, 2) exact boundary at interval midpoints
     mid_nrm: np.ndarray   # (m, 2) outward unit normals there
     mid_w: np.ndarray     # (m,) speed * dt: arc length of the whole interval (midpoint rule)
+    chord: np.ndarray     # (m,) |ends[k+1] − ends[k]| (m)
 
 
 _INTERVAL_CACHE: dict[int, tuple[SensingPattern, _Intervals]] = {}
@@ -441,7 +442,7 @@ def _intervals(pattern: SensingPattern) -> _Intervals:
     dt = np.diff(np.append(t0, 1.0 + t0[0]))
     ends = pattern.boundary_param(t0)[0]
     mp, mn, ms = pattern.boundary_param(t0 + dt / 2)
-    iv = _Intervals(t0, dt, ends, mp, mn, ms * dt)
+    iv = _Intervals(t0, dt, ends, mp, mn, ms * dt, np.linalg.norm(np.roll(ends, -1, axis=0) - ends, axis=1))
     if len(_INTERVAL_CACHE) > 4096:
         _INTERVAL_CACHE.clear()
     _INTERVAL_CACHE[id(pattern)] = (pattern, iv)
@@ -507,45 +508,43 @@ def _boundary_gradient(
     return grad_q, grad_theta
 
 
-def _arc_gradient(
+def _arc_contributions(
     i: int, placed: PlacedPatterns, normals: np.ndarray, offsets: np.ndarray, density: Density,
-    t_start: np.ndarray, t_end: np.ndarray, free_only: bool = False,
-):
-    """The boundary integrals restricted to parameter intervals [t_start, t_end] of ∂S_i, with the
-    same arithmetic as the full sweep (free part by level interpolation, midpoint rule).
-    free_only: return just the free fraction of each interval."""
+    t_start: np.ndarray, t_end: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per parameter interval [t_start, t_end] of ∂S_i: its contributions to ∂H/∂q_i (k, 2) and
+    ∂H/∂θ_i (k,), and its free fraction (k,), with the same arithmetic as the full sweep (free
+    part by level interpolation, midpoint rule on the free part)."""
     pattern = placed.patterns[i]
     q = placed.positions[i]
     rot = _rotations(placed.headings[i : i + 1])[0]
+    k = len(t_start)
     p0 = pattern.boundary_param(t_start)[0] @ rot.T + q
     p1 = pattern.boundary_param(t_end)[0] @ rot.T + q
+    both = np.concatenate([p0, p1])
     nb = placed.neighbours[i]
-    f0 = np.empty((1 + len(nb), len(t_start)))
-    f1 = np.empty_like(f0)
-    f0[0] = -(p0 @ normals.T - offsets).max(axis=1) - _BLOCK_EPS
-    f1[0] = -(p1 @ normals.T - offsets).max(axis=1) - _BLOCK_EPS
+    f = np.empty((1 + len(nb), 2 * k))
+    f[0] = -(both @ normals.T - offsets).max(axis=1) - _BLOCK_EPS
     for r, j in enumerate(nb):
         rot_j = _rotations(placed.headings[j : j + 1])[0]
-        f0[1 + r] = placed.patterns[j].level((p0 - placed.positions[j]) @ rot_j) - _BLOCK_EPS
-        f1[1 + r] = placed.patterns[j].level((p1 - placed.positions[j]) @ rot_j) - _BLOCK_EPS
+        f[1 + r] = placed.patterns[j].level((both - placed.positions[j]) @ rot_j) - _BLOCK_EPS
+    f0, f1 = f[:, :k], f[:, k:]
     free0, free1 = f0 > 0, f1 > 0
     with np.errstate(divide="ignore", invalid="ignore"):
         s = np.clip(np.where(free0 != free1, f0 / (f0 - f1), 0.0), 0.0, 1.0)
     lo = np.where(free0, 0.0, np.where(free1, s, 1.0)).max(axis=0)
     hi = np.where(free1, 1.0, np.where(free0, s, 0.0)).min(axis=0)
-    frac = hi - lo
-    if free_only:
-        return np.clip(frac, 0.0, 1.0)
+    frac = np.clip(hi - lo, 0.0, 1.0)
+    cq, ct = np.zeros((k, 2)), np.zeros(k)
     use = frac > 0
-    if not use.any():
-        return np.zeros(2), 0.0
-    dt = (t_end - t_start)[use]
-    t = t_start[use] + dt * (lo[use] + hi[use]) / 2
-    pts_b, nrm_b, spd = pattern.boundary_param(t)
-    wphi = spd * dt * frac[use] * density(pts_b @ rot.T + q)
-    grad_q = rot @ (wphi @ nrm_b)
-    grad_theta = float(wphi @ (pts_b[:, 0] * nrm_b[:, 1] - pts_b[:, 1] * nrm_b[:, 0]))
-    return grad_q, grad_theta
+    if use.any():
+        dt = (t_end - t_start)[use]
+        t = t_start[use] + dt * (lo[use] + hi[use]) / 2
+        pts_b, nrm_b, spd = pattern.boundary_param(t)
+        wphi = spd * dt * frac[use] * density(pts_b @ rot.T + q)
+        cq[use] = (wphi[:, None] * nrm_b) @ rot.T
+        ct[use] = wphi * (pts_b[:, 0] * nrm_b[:, 1] - pts_b[:, 1] * nrm_b[:, 0])
+    return cq, ct, frac
 
 
 # Sub-intervals per interval where a corner may poke through the sampled boundary.
@@ -559,51 +558,50 @@ def _poke_corrections(
 
     A corner can poke across ∂S_i between two samples (both free, middle blocked, or the other
     way round for a corner of Ω) and a level function has a kink there, so linear interpolation
-    would be first-order only. Those few intervals are split into _POKE_REFINE parts; the
-    coarse contribution is replaced by the fine one. Smooth patterns need no correction."""
+    would be first-order only. Those few intervals are split into _POKE_REFINE parts and, unless
+    they are plainly free (or blocked) at both resolutions, the coarse contribution is replaced
+    by the fine one. Smooth patterns away from corners need no correction."""
     normals, offsets = _region_halfplanes(region)
     region_vertices = np.asarray(region.vertices, dtype=float)
     depth = -(placed.positions @ normals.T - offsets).max(axis=1)
+    reach = depth <= placed.radii * (1 + 1e-9)
+    has_poly = np.array([p.kind == "polygon" for p in placed.patterns], dtype=bool)
+    sub = np.arange(_POKE_REFINE) / _POKE_REFINE
     for i, pattern in enumerate(placed.patterns):
-        corners = [placed.patterns[j].body_vertices @ _rotations(placed.headings[j : j + 1])[0].T + placed.positions[j]
-                   for j in placed.neighbours[i] if placed.patterns[j].kind == "polygon"]
-        if depth[i] <= placed.radii[i] * (1 + 1e-9):
+        poly_nb = [j for j in placed.neighbours[i] if has_poly[j]]
+        if not (reach[i] or poly_nb):
+            continue
+        corners = [placed.patterns[j].body_vertices @ rotation(placed.headings[j]).T + placed.positions[j]
+                   for j in poly_nb]
+        if reach[i]:
             corners.append(region_vertices)
-        if not corners:
-            continue
         iv = _intervals(pattern)
-        rot = _rotations(placed.headings[i : i + 1])[0]
-        body = (np.concatenate(corners) - placed.positions[i]) @ rot                  # corners in i's frame
-        if not len(body):
-            continue
-        chord = np.linalg.norm(np.roll(iv.ends, -1, axis=0) - iv.ends, axis=1)     # (m,)
-        d = np.linalg.norm(body[:, None, :] - iv.mid_pts[None, :, :], axis=2)      # (corners, m)
-        k = np.argmin(d, axis=1)
-        near = d[np.arange(len(k)), k] < 3.0 * chord[k]
+        body = ((corners[0] if len(corners) == 1 else np.concatenate(corners)) - placed.positions[i]) @ rotation(
+            placed.headings[i])                                                    # corners in i's frame
+        diff = body[:, None, :] - iv.mid_pts[None, :, :]
+        d2 = np.einsum("cmk,cmk->cm", diff, diff)                                  # (corners, m)
+        k = np.argmin(d2, axis=1)
+        near = d2[np.arange(len(k)), k] < (3.0 * iv.chord[k]) ** 2
         if not near.any():
             continue
         m = len(iv.t0)
         ks = np.unique(np.concatenate([(k[near] + off) % m for off in (-1, 0, 1)]))
-        sub = np.arange(_POKE_REFINE) / _POKE_REFINE
-
-        def split(ks):
-            fs = (iv.t0[ks][:, None] + iv.dt[ks][:, None] * sub[None, :]).ravel()
-            return fs, fs + np.repeat(iv.dt[ks] / _POKE_REFINE, _POKE_REFINE)
-
-        # Leave alone the intervals free (or blocked) throughout at both resolutions: no poke, no
-        # crossing, and there the coarse midpoint rule is already the more accurate one.
-        coarse_free = _arc_gradient(i, placed, normals, offsets, density, iv.t0[ks], iv.t0[ks] + iv.dt[ks], True)
-        fine_free = _arc_gradient(i, placed, normals, offsets, density, *split(ks), True).reshape(len(ks), -1)
-        all_free = (coarse_free >= 1.0) & (fine_free >= 1.0).all(axis=1)
-        all_blocked = (coarse_free <= 0.0) & (fine_free <= 0.0).all(axis=1)
-        ks = ks[~all_free & ~all_blocked]
-        if not len(ks):
-            continue
         t0, dt = iv.t0[ks], iv.dt[ks]
-        coarse_q, coarse_t = _arc_gradient(i, placed, normals, offsets, density, t0, t0 + dt)
-        fine_q, fine_t = _arc_gradient(i, placed, normals, offsets, density, *split(ks))
-        grad_q[i] += fine_q - coarse_q
-        grad_theta[i] += fine_t - coarse_t
+        fs = (t0[:, None] + dt[:, None] * sub[None, :]).ravel()
+        fe = fs + np.repeat(dt / _POKE_REFINE, _POKE_REFINE)
+        # One evaluation for the coarse intervals and their fine parts together.
+        cq, ct, frac = _arc_contributions(i, placed, normals, offsets, density,
+                                          np.concatenate([t0, fs]), np.concatenate([t0 + dt, fe]))
+        nk = len(ks)
+        fine_frac = frac[nk:].reshape(nk, -1)
+        plain = ((frac[:nk] >= 1.0) & (fine_frac >= 1.0).all(axis=1)) | ((frac[:nk] <= 0.0) & (fine_frac <= 0.0).all(axis=1))
+        redo = ~plain
+        if not redo.any():
+            continue
+        fine_q = cq[nk:].reshape(nk, -1, 2)[redo].sum(axis=(0, 1))
+        fine_t = ct[nk:].reshape(nk, -1)[redo].sum()
+        grad_q[i] += fine_q - cq[:nk][redo].sum(axis=0)
+        grad_theta[i] += fine_t - ct[:nk][redo].sum()
 
 
 @dataclass(frozen=True)
