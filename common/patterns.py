@@ -91,7 +91,9 @@ class SensingPattern:
         return out
 
     def boundary(self, n: int | None = None) -> np.ndarray:
-        """(m,2) CCW points on the exact body-frame boundary (n points; default: the polygon's vertices)."""
+        """(m,2) CCW body-frame boundary points: n points on the exact curve, or by default the
+        vertices of the polygon `placed` uses (for curved patterns scaled so its area is exact,
+        i.e. up to ~0.2 % of the radius outside the curve at 64 vertices)."""
         if n is None:
             return np.array(self.body_vertices)
         if n < 3:
