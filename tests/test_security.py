@@ -410,3 +410,63 @@ def test_router_refuses_a_missing_acl_file(tmp_path):
                          capture_output=True, text=True, timeout=60, env={**os.environ, "RUST_LOG": "error"})
     assert res.returncode == 2, res.stderr
     assert "router_config_file" in res.stderr and "no-such-acl.json5" in res.stderr
+
+
+# ----------------------------------------------------------------------------- the whole lab
+LAB_ROLES = {"router": "router", "recorder": "recorder", "sim": "sim", "tracker": "tracker",
+             "planner": "planner", "monitor": "operator"}  # process -> certificate; bridge-<id> -> bridge-<id>
+
+
+def role_lab_files(lab_path: Path, certs: Path, roles: set[str]) -> dict[str, Path]:
+    """One lab file per role from the loopback lab's file: TLS endpoints, deploy/'s Zenoh
+    configs (the router's ACL, the clients' TLS policy) and that role's own certificate."""
+    text = lab_path.read_text()
+    assert "tcp/127.0.0.1:" in text and "\n[network]\n" in text
+    text = text.replace("tcp/127.0.0.1:", "tls/127.0.0.1:")
+    text = text.replace("\n[network]\n", f'\n[network]\nrouter_config_file = "{ROUTER_CONFIG}"\n'
+                                         f'config_file = "{CLIENT_CONFIG}"\n', 1)
+    out = {}
+    for role in roles:
+        path = lab_path.with_name(f"lab-{role}.toml")
+        path.write_text(text + f'\n[network.tls]\nroot_ca_certificate = "{certs / "ca.pem"}"\n'
+                               f'certificate = "{certs / f"{role}.pem"}"\nprivate_key = "{certs / f"{role}.key"}"\n')
+        out[role] = path
+    return out
+
+
+@pytest.mark.slow
+def test_the_loopback_lab_runs_under_mtls_and_the_acl(tmp_path):
+    """Every service of the loopback lab, each with its own role certificate, through a router
+    with deploy/zenoh/router.json5: the robots are driven, the planner sees every robot, every
+    service answers the operator's status query and the recorder records them all."""
+    from services.lab.up import Fleet, LoopbackLab
+
+    lab = LoopbackLab(tmp_path, robots=3, lab_name="tlslab")
+    bridges = {f"bridge-{r.id}" for r in lab.lab.robots}
+    make_certs(tmp_path / "certs", *LAB_ROLES.values(), *bridges)
+    files = role_lab_files(lab.lab_path, tmp_path / "certs", set(LAB_ROLES.values()) | bridges)
+
+    class RoleFleet(Fleet):
+        def start(self, name: str, *args: str):
+            self.lab_path = files[LAB_ROLES.get(name, name)]
+            return super().start(name, *args)
+
+    lab.fleet = RoleFleet(files["router"], lab.out_dir)
+    lab.lab = load_lab(files["operator"])  # the test's own monitor is the operator's console
+    assert lab.lab.network.tls is not None and lab.lab.network.connect[0].startswith("tls/")
+    with lab:
+        lab.run(25.0, settle=0.5)
+        snap = lab.monitor.snapshot
+        assert snap is not None, "no coverage snapshot reached the operator"
+        assert sorted(c.robot for c in snap.robots if not c.held) == ["r1", "r2", "r3"], snap.robots
+        statuses = {(s.service, s.instance): s for s in lab.monitor.bus.query_status(f"covfleet/tlslab/svc/*/*/status")}
+        assert set(statuses) >= {("router", "main"), ("recorder", "main"), ("sim", "main"), ("tracker", "main"),
+                                 ("planner", "main"), ("bridge", "r1"), ("bridge", "r2"), ("bridge", "r3")}
+        for rid in ("r1", "r2", "r3"):
+            bridge = statuses[("bridge", rid)].counters
+            assert bridge.get("target_received", 0) > 0 and bridge.get("pose_received", 0) > 0, bridge
+            assert bridge.get("reason_drive", 0) > 0, f"bridge {rid} never drove: {bridge}"
+        assert statuses[("planner", "main")].counters.get("poses", 0) > 0
+        assert statuses[("tracker", "main")].counters.get("truth_received", 0) > 0
+    assert lab.summary["messages_recorded"] > 100, lab.summary
+    assert all(code == 0 for code in lab.exit_codes.values()), lab.exit_codes
