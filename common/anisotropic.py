@@ -295,7 +295,7 @@ def _stacked_bodies(patterns: list[SensingPattern]) -> np.ndarray:
         stacked = np.broadcast_to(first.body_vertices, (len(patterns), *first.body_vertices.shape))
     else:
         stacked = np.stack([p.body_vertices for p in patterns])
-    if len(_BODY_CACHE) > 32:
+    if len(_BODY_CACHE) > 8:
         _BODY_CACHE.clear()
     _BODY_CACHE[key] = (list(patterns), stacked)
     return stacked
@@ -626,7 +626,7 @@ def _table(patterns: list[SensingPattern]) -> _Table:
         return hit[1]
     ivs = [_intervals(p) for p in patterns]
     tab = _Table(*(np.stack([getattr(iv, f) for iv in ivs]) for f in ("t0", "dt", "ends", "mid_pts", "mid_nrm", "mid_w")))
-    if len(_TABLE_CACHE) > 32:
+    if len(_TABLE_CACHE) > 8:  # a few teams; each entry can be MBs at n = 1000
         _TABLE_CACHE.clear()
     _TABLE_CACHE[key] = (list(patterns), tab)
     return tab
