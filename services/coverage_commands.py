@@ -8,7 +8,6 @@ Light module: numpy, shapely and matplotlib are imported inside the handlers.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
