@@ -178,8 +178,9 @@ def _hyperbola_rows(q, Rg, r, pairs, empty: np.ndarray, reach: np.ndarray, direc
     coincident = 2 * c < _EPS_COINCIDENT
     a = np.where(coincident & (np.abs(a) < 1e-15), 0.0, a)
     degenerate = coincident | (np.abs(a) >= c) | (p <= 1e-14 * np.maximum(c * c, 1e-300))
-    # an exact tie needs a_ij = a_ji = 0, i.e. also r_i + r_j = 0 (a_ij + a_ji = r_i + r_j)
-    tie = degenerate & (a == 0.0) & (r[own] + r[oth] == 0.0)
+    # an exact tie needs a_ij = a_ji = 0, i.e. also r_i + r_j = 0 (a_ij + a_ji = r_i + r_j);
+    # below 1e-15 m both count as zero
+    tie = degenerate & (a == 0.0) & (r[own] + r[oth] < 1e-15)
     loses = degenerate & ((a > 0) | (tie & (own > oth)))
     empty[own[loses]] = True
     ok = ~degenerate & (c - a < reach[own])

@@ -100,7 +100,7 @@ def disk_law(cells: DiskCells, density: Density = UNIFORM, nodes: int = 6) -> np
         r = cells.uncertainty
         hyp = kind == geo.HYPERBOLA
         partner = np.where(hyp, p.constraints.other[p.hi], 0)
-        hyp &= r[p.owner] + r[partner] > 0.0
+        hyp &= r[p.owner] + r[partner] >= 1e-15
         idx, q, _, ds = geo.boundary_nodes(p, q0, hyp, nodes)
         if len(idx):
             owner = p.owner[idx]

@@ -19,6 +19,7 @@ from common.geometry import clip_convex, disk_polygon, hyperbola_branch_polygon
 from common.region import CHAPTER_REGION_VERTICES, make_region
 
 REGION = make_region(CHAPTER_REGION_VERTICES)
+COINCIDENT = 1e-9  # m: closer agents are one point (the convention of common.cells)
 
 
 def arrays(agents):
@@ -40,6 +41,10 @@ def power_owner(pts: np.ndarray, agents) -> np.ndarray:
     """Index of the power cell (5) holding each point: argmin ‖x−q_j‖² − R_j² (ties: lowest index)."""
     q, R, _ = arrays(agents)
     power = ((pts[:, None, :] - q[None]) ** 2).sum(-1) - R[None] ** 2
+    for i in range(len(agents)):  # coincident agents (< 1 nm): the smaller radius, or the later index, loses
+        for j in range(len(agents)):
+            if i != j and np.linalg.norm(q[i] - q[j]) < COINCIDENT and (R[i] < R[j] or (R[i] == R[j] and i > j)):
+                power[:, i] = np.inf
     return np.argmin(power, axis=1)
 
 
@@ -54,7 +59,7 @@ def power_limited_owner(pts, agents) -> np.ndarray:
 def awgv_membership(pts, agents, limited: bool) -> np.ndarray:
     """(k, n) bool: point in G_i (13) (∩ disk(q_i, R_i − r_i) if limited), from the definition
     ‖x−q_j‖ − ‖x−q_i‖ ≥ 2 a_ij for all j ≠ i.  Coincident exact ties (a_ij = 0 = c_ij) go to
-    the lower index, the convention of common.cells."""
+    the lower index, and agents closer than 1 nm are coincident: the conventions of common.cells."""
     q, R, r = arrays(agents)
     Rg = R - r
     dist = np.linalg.norm(pts[:, None, :] - q[None], axis=-1)  # (k, n)
@@ -65,7 +70,7 @@ def awgv_membership(pts, agents, limited: bool) -> np.ndarray:
             if i == j:
                 continue
             a = awgv_semi_axis(Rg[i], r[i], Rg[j], r[j])
-            if np.allclose(q[i], q[j], atol=1e-12, rtol=0) and a == 0.0 and r[i] + r[j] == 0.0:
+            if np.linalg.norm(q[i] - q[j]) < COINCIDENT and abs(a) < 1e-15 and r[i] + r[j] < 1e-15:
                 if i > j:
                     member[:, i] = False
                 continue
@@ -83,7 +88,7 @@ def exact_power_cell(region, agents, i) -> Polygon:
         if j == i:
             continue
         d = q[j] - q[i]
-        if np.hypot(*d) < 1e-12:
+        if np.hypot(*d) < COINCIDENT:
             if R[i] < R[j] or (R[i] == R[j] and i > j):
                 return Polygon()
             continue
@@ -105,7 +110,7 @@ def fine_awgv_cell(region, agents, i, limited=True, n=4096) -> Polygon:
         if j == i:
             continue
         a = awgv_semi_axis(Rg[i], r[i], Rg[j], r[j])
-        if np.allclose(q[i], q[j], atol=1e-12, rtol=0) and a == 0.0 and r[i] + r[j] == 0.0:
+        if np.linalg.norm(q[i] - q[j]) < COINCIDENT and abs(a) < 1e-15 and r[i] + r[j] < 1e-15:
             if i > j:
                 return Polygon()
             continue

@@ -67,7 +67,9 @@ def test_masses_match_fine_shapely_cells(agents):
     mass = disk_cells("awgv", REGION, agents).masses(UNIFORM)
     for i in range(len(agents)):
         ref = fine_awgv_cell(REGION, agents, i).area
-        assert abs(mass[i] - ref) <= 2e-6 * max(ref, 1e-3), (i, mass[i], ref)
+        # + 1e-7 m²: the 4096-vertex branch polygons (angle steps about a focus) lose up to
+        # ~1e-7 m² where a cell hugs a strongly curved branch; they converge to the masses
+        assert abs(mass[i] - ref) <= 2e-6 * max(ref, 1e-3) + 1e-7, (i, mass[i], ref)
 
 
 @settings(max_examples=60, deadline=None)
