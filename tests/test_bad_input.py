@@ -447,3 +447,27 @@ def test_planner_publishes_no_target_from_garbage_poses(lab):
         time.sleep(0.2)
     assert [c for c in lab.observer.drives_since(t1) if c.reason == "drive"], "the robots did not drive again"
     assert {g.robot for g in lab.observer.targets_since(t1)} <= set(ROBOTS)
+
+
+def test_the_recorder_kept_the_garbage_readable(lab):
+    """The recorder records what was on the bus, garbage included (that is the evidence), and
+    its file stays a valid MCAP the mcap library reads back."""
+    from mcap.reader import make_reader
+
+    recorder = lab.status("recorder", "main")
+    assert recorder.get("write_errors", 0) == 0 and recorder.get("deletes", 0) > 0, recorder
+    codes = lab.lab.fleet.stop(["recorder"])
+    assert codes == {"recorder": 0}, codes
+    path = lab.lab.out_dir / "run.mcap"
+    per_topic: Counter = Counter()
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        for _schema, channel, message in reader.iter_messages():
+            topic = channel.topic.lstrip("/")
+            per_topic[topic] += 1
+            assert len(message.data) <= 2 * MAX_PAYLOAD_BYTES
+    key = target_key(LAB, "r1")
+    sent_puts = sum(n for kind, n in lab.sent[key].items() if kind != "delete")
+    assert per_topic[key] >= sent_puts, (per_topic[key], sent_puts)
+    assert per_topic[target_key(LAB, "r9")] >= 2  # a robot the lab does not have: recorded, not acted on
+    assert per_topic[truth_key(LAB)] > 0 and per_topic[cells_key(LAB)] > 0

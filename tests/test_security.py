@@ -470,3 +470,34 @@ def test_the_loopback_lab_runs_under_mtls_and_the_acl(tmp_path):
         assert statuses[("tracker", "main")].counters.get("truth_received", 0) > 0
     assert lab.summary["messages_recorded"] > 100, lab.summary
     assert all(code == 0 for code in lab.exit_codes.values()), lab.exit_codes
+
+
+# ----------------------------------------------------------------------------- make-certs.sh
+def _x509(path: Path, *args: str) -> str:
+    return subprocess.run(["openssl", "x509", "-in", str(path), "-noout", *args], capture_output=True, text=True,
+                          check=True).stdout
+
+
+def test_make_certs_one_certificate_per_role_cn_is_the_role(tmp_path):
+    make_certs(tmp_path, "router", "bridge-r7")
+    for role in ("router", "bridge-r7"):
+        assert _x509(tmp_path / f"{role}.pem", "-subject", "-nameopt", "sep_comma_plus_space").strip().endswith(f"CN={role}")
+        verify = subprocess.run(["openssl", "verify", "-CAfile", str(tmp_path / "ca.pem"), str(tmp_path / f"{role}.pem")],
+                                capture_output=True, text=True)
+        assert verify.returncode == 0, verify.stdout + verify.stderr
+        assert (tmp_path / f"{role}.key").stat().st_mode & 0o777 == 0o640
+    san = _x509(tmp_path / "router.pem", "-ext", "subjectAltName")
+    assert "DNS:localhost" in san and "IP Address:127.0.0.1" in san
+    # a later run adds a role with the same CA: the earlier certificates stay valid
+    ca_before = (tmp_path / "ca.pem").read_bytes()
+    make_certs(tmp_path, "bridge-r8")
+    assert (tmp_path / "ca.pem").read_bytes() == ca_before
+    verify = subprocess.run(["openssl", "verify", "-CAfile", str(tmp_path / "ca.pem"), str(tmp_path / "bridge-r7.pem"),
+                             str(tmp_path / "bridge-r8.pem")], capture_output=True, text=True)
+    assert verify.returncode == 0, verify.stdout + verify.stderr
+
+
+def test_make_certs_refuses_a_bad_role_name(tmp_path):
+    res = subprocess.run(["sh", str(MAKE_CERTS), "-d", str(tmp_path), "bridge r1"], capture_output=True, text=True)
+    assert res.returncode == 2 and "bridge r1" in res.stderr
+    assert not (tmp_path / "ca.pem").exists()
