@@ -148,7 +148,7 @@ def _hook_signs(agents):
     return np.array(out)
 
 
-@settings(max_examples=6, deadline=None)
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
 @given(disk_team(min_n=3, max_n=6), st.sampled_from(["power", "awgv"]))
 def test_H_never_decreases_along_a_trajectory(agents, scheme):
     """Gradient ascent with the region constraint: H is non-decreasing for small steps
@@ -157,6 +157,10 @@ def test_H_never_decreases_along_a_trajectory(agents, scheme):
     there the neighbour's neutral hole appears with unbounded slope (its width grows like
     sqrt(c − |a|)), so H is not Lipschitz and any finite step across it loses a little H
     (in continuous time the law stops the agent on that boundary instead)."""
+    # start inside Ω_i^s: projecting an agent in is a jump, not a small step
+    start = constrain_step(REGION, agents, np.zeros((len(agents), 2)), 0.0)
+    agents = [Agent(a.id, (float(p[0]), float(p[1])), sensing_radius=a.sensing_radius, uncertainty=a.uncertainty)
+              for a, p in zip(agents, start)]
     assume_generic(agents, scheme)
     H = []
     signs = _hook_signs(agents)
