@@ -116,11 +116,12 @@ class ProgressBar:
         self.enabled = bool(getattr(self.stream, "isatty", lambda: False)())
         self.label, self.width, self._last = label, width, 0.0
 
-    def __call__(self, k: int, total: int, state) -> None:
+    def __call__(self, k: int, total: int, state, *, force: bool = False) -> None:
         if not self.enabled:
             return
+        self._latest = (k, total, state)
         now = time.monotonic()
-        if k not in (0, total) and now - self._last < 0.1:
+        if not force and k not in (0, total) and now - self._last < 0.1:
             return  # redraw at most ten times a second
         self._last = now
         frac = k / total if total else 1.0
@@ -129,9 +130,11 @@ class ProgressBar:
         self.stream.write(f"\r{self.label} [{bar}] {k}/{total}  H_a {state.Ha:5.1f} %  H_r {state.Hr:5.1f} %")
         self.stream.flush()
 
-    def close(self) -> None:
+    def close(self, note: str = "") -> None:
         if self.enabled:
-            self.stream.write("\n")
+            if getattr(self, "_latest", None) is not None:
+                self(*self._latest, force=True)  # the last step, even if it came within 0.1 s
+            self.stream.write(f"  {note}\n" if note else "\n")
             self.stream.flush()
 
 
@@ -201,10 +204,11 @@ def simulate_command(args) -> int:
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out} exists and is not a directory")
     bar = ProgressBar(Path(args.scenario).stem)
+    result = None
     try:
         result = run_scenario(scenario, steps=args.steps, dt=args.dt, on_step=bar)
     finally:
-        bar.close()
+        bar.close("converged: the laws vanished" if result is not None and result.converged else "")
     title = f"{Path(args.scenario).stem} ({scenario.scheme})"
     doc = write_run(result, out, source=str(args.scenario), description=scenario.description, title=title,
                     figure=not args.no_figure)
@@ -251,10 +255,11 @@ def studies_command(args) -> int:
         scenario = _load(str(path))
         bar = ProgressBar(f"study {name}")
         started = time.perf_counter()
+        result = None
         try:
             result = run_scenario(scenario, on_step=bar)
         finally:
-            bar.close()
+            bar.close("converged" if result is not None and result.converged else "")
         elapsed = time.perf_counter() - started
         if args.out:
             write_run(result, Path(args.out) / path.stem, source=str(path), description=scenario.description,

@@ -118,10 +118,21 @@ def test_progress_bar_on_a_terminal():
             class S:
                 Ha, Hr = 50.0, 40.0
             bar(0, 10, S()); bar(10, 10, S()); bar.close()
-        text = os.read(master, 4096).decode()
+        import select
+
+        chunks = []
+        while select.select([master], [], [], 0.5)[0]:
+            try:
+                data = os.read(master, 4096)
+            except OSError:  # the slave side is closed: everything has been read
+                break
+            if not data:
+                break
+            chunks.append(data)
+        text = b"".join(chunks).decode()
     finally:
         os.close(master)
-    assert "[" + "#" * 30 + "] 10/10" in text and "H_a  50.0 %" in text
+    assert "[" + "#" * 30 + "] 10/10" in text and "H_a  50.0 %" in text, text
 
 
 def _bad(tmp_path, doc) -> Path:
