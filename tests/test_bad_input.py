@@ -408,6 +408,26 @@ def test_every_service_still_answers_with_its_drop_counts(lab):
     lab.assert_alive()
 
 
+def test_bogus_liveliness_tokens_and_queries_crash_nothing(lab):
+    """Liveliness tokens no service declares (a robot the lab does not have, odd chunks) and
+    status queries with garbage parameters and payloads: every service still answers, and the
+    planner (started in the next test) sees the bogus bridge token without acting on it."""
+    prefix = f"covfleet/{LAB}/alive"
+    lab.tokens = [lab.session.liveliness().declare_token(f"{prefix}/{tail}")
+                  for tail in ("bridge/r9", "bridge/x y", "bridge/ü", "a/b/c/d", "bridge", "planner/fake")]
+    replies = list(lab.session.get(f"covfleet/{LAB}/svc/*/*/status?evil=1;x=%00", payload=b"\xff{not json",
+                                   timeout=3.0))
+    services = set()
+    for reply in replies:
+        assert reply.ok is not None, reply.err.payload.to_string()
+        services.add(str(reply.ok.key_expr).split("/")[3])
+    assert services >= {"bridge", "tracker", "sim", "recorder", "router"}, services
+    time.sleep(1.0)
+    for robot in ROBOTS:
+        lab.status("bridge", robot)
+    lab.assert_alive()
+
+
 def test_planner_publishes_no_target_from_garbage_poses(lab):
     """The planner, started again with the tracker stopped (no valid pose anywhere), gets every
     kind of bad pose: it drops and counts them and publishes no target; then the tracker comes
