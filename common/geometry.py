@@ -377,6 +377,103 @@ def _branch_frame(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray):
 _MAX_TAU_STEP = 0.3  # hyperbola pieces are split so each Gauss panel spans at most this Δτ
 
 
+def piece_panels(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray, nodes: int):
+    """Gauss–Legendre panels on the pieces idx: (piece of each panel (Q,), v nodes (Q, nodes),
+    weights (Q, nodes)) with v ∈ [0, 1] the piece's own parameter.
+
+    Disk arcs and edges get one panel; a hyperbola piece gets ceil(Δτ / 0.3) panels so long,
+    thin branches (|a| close to c) are integrated as accurately as the rest.  Panels are a
+    flat list, so one thin branch does not widen the arrays of every other piece."""
+    x, wq = gauss_legendre(nodes)
+    idx = np.asarray(idx, np.int64)
+    panels = np.ones(len(idx), np.int64)
+    if len(idx):
+        hyp = pieces.constraints.kind[pieces.hi[idx]] == HYPERBOLA
+        if hyp.any():
+            _, _, _, _, _, t0, t1, _ = _branch_frame(pieces, origins, idx[hyp])
+            panels[hyp] = np.maximum(1, np.ceil(np.abs(t1 - t0) / _MAX_TAU_STEP)).astype(np.int64)
+    which, k = _segments(panels)
+    K = panels[which].astype(float)
+    v = (k[:, None] + x[None, :]) / K[:, None]
+    w = np.broadcast_to(wq, v.shape) / K[:, None]
+    return idx[which], v, w
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def upper_curve(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray, v: np.ndarray):
+    """Smooth parametrisation of the upper boundary of pieces `idx` by v ∈ [0, 1].
+
+    Returns B (P, k, 2), the boundary point minus q_i (m), and dB/dv (P, k, 2).  Disk arcs
+    are parametrised by angle, straight edges linearly, hyperbola branches by the
+    hyperbolic parameter τ (x = a cosh τ, y = b sinh τ in the pair's frame), which stays
+    smooth near the asymptotes where the angle about the focus does not."""
+    cons = pieces.constraints
+    rows = pieces.hi[idx]
+    kind = cons.kind[rows]
+    psi0, psi1 = pieces.psi0[idx], pieces.psi1[idx]
+    v = np.asarray(v, float)
+    P, k = len(idx), v.shape[-1]
+    vs = (lambda m: v[None, :]) if v.ndim == 1 else (lambda m: v[m])  # noqa: E731  (per-piece v)
+    B = np.zeros((P, k, 2))
+    dB = np.zeros((P, k, 2))
+    # Disk: B = R u(ψ).
+    m = kind == DISK
+    if m.any():
+        R = 1.0 / cons.alpha[rows[m]]
+        psi = psi0[m, None] + (psi1 - psi0)[m, None] * vs(m)
+        u = np.stack([np.cos(psi), np.sin(psi)], axis=-1)
+        B[m] = R[:, None, None] * u
+        dB[m] = (R * (psi1 - psi0)[m])[:, None, None] * np.stack([-u[..., 1], u[..., 0]], axis=-1)
+    # Straight edge: chord between the exact end points.
+    m = (kind == EDGE) | (kind == POWER)
+    if m.any():
+        ends = []
+        for ang in (psi0[m], psi1[m]):
+            t = 1.0 / cons.w(rows[m], ang)
+            ends.append(t[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=-1))
+        B[m] = ends[0][:, None, :] + (ends[1] - ends[0])[:, None, :] * vs(m)[..., None]
+        dB[m] = np.broadcast_to((ends[1] - ends[0])[:, None, :], (int(m.sum()), k, 2))
+    m = kind == HYPERBOLA
+    if m.any():
+        centre, ex, ey, a, b, tau0, tau1, qi = _branch_frame(pieces, origins, idx[m])
+        tau = tau0[:, None] + (tau1 - tau0)[:, None] * vs(m)
+        ch, sh = np.cosh(tau), np.sinh(tau)
+        pts = centre[:, None, :] + (a[:, None] * ch)[..., None] * ex[:, None, :] + (b[:, None] * sh)[..., None] * ey[:, None, :]
+        B[m] = pts - qi[:, None, :]
+        dtau = (tau1 - tau0)[:, None, None]
+        dB[m] = ((a[:, None] * sh)[..., None] * ex[:, None, :] + (b[:, None] * ch)[..., None] * ey[:, None, :]) * dtau
+    return B, dB
+
+
+def _branch_frame(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray):
+    """Frame of the hyperbola pieces idx: centre (q_i+q_j)/2, ex (towards q_i), ey, signed
+    semi-axis a, b = sqrt(c² − a²), and the τ of the piece ends (x = a cosh τ, y = b sinh τ)."""
+    cons = pieces.constraints
+    r = pieces.hi[idx]
+    qi = origins[pieces.owner[idx]]
+    qj = origins[cons.other[r]]
+    d = qi - qj
+    c = 0.5 * np.hypot(d[:, 0], d[:, 1])
+    p = c / np.hypot(cons.beta[r], cons.gamma[r])  # p = c² − a² = b²
+    a = cons.alpha[r] * p
+    b = np.sqrt(p)
+    ex = d / (2.0 * c)[:, None]
+    ey = np.stack([-ex[:, 1], ex[:, 0]], axis=1)
+    centre = 0.5 * (qi + qj)
+    taus = []
+    for ang in (pieces.psi0[idx], pieces.psi1[idx]):
+        t = 1.0 / cons.w(r, ang)
+        pt = qi + t[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=-1)
+        taus.append(np.arcsinh(((pt - centre) * ey).sum(axis=1) / b))
+    return centre, ex, ey, a, b, taus[0], taus[1], qi
+
+
+_MAX_TAU_STEP = 0.3  # hyperbola pieces are split so each Gauss panel spans at most this Δτ
+
+
 def composite_nodes(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray, nodes: int):
     """Gauss–Legendre panels on [0, 1] per piece: (v (P, K·nodes), weights (P, K·nodes)).
 
@@ -434,9 +531,8 @@ def piece_masses(pieces: PolarPieces, origins: np.ndarray, n: int, density, node
     if len(pieces.owner) == 0:
         return np.zeros(n)
     x, wq = gauss_legendre(nodes)
-    idx = np.arange(len(pieces.owner))
-    v, wv = composite_nodes(pieces, origins, idx, nodes)
-    B, dB = upper_curve(pieces, origins, idx, v)
+    piece, v, wv = piece_panels(pieces, origins, np.arange(len(pieces.owner)), nodes)
+    B, dB = upper_curve(pieces, origins, piece, v)
     if not getattr(density, "is_uniform", False):
         # Radial panels no longer than φ's length scale (σ of its narrowest bump, grid step).
         reach = float(np.sqrt((B**2).sum(-1)).max()) if B.size else 0.0
@@ -444,7 +540,8 @@ def piece_masses(pieces: PolarPieces, origins: np.ndarray, n: int, density, node
         panels = int(min(16, max(2, np.ceil(reach / scale))))
         x = ((np.arange(panels)[:, None] + x[None, :]) / panels).ravel()
         wq = np.tile(wq / panels, panels)
-    per = _sector_mass(origins[pieces.owner], B, dB, wv, x, wq, density)
+    per_panel = _sector_mass(origins[pieces.owner[piece]], B, dB, wv, x, wq, density)
+    per = np.bincount(piece, weights=per_panel, minlength=len(pieces.owner))
     low = np.flatnonzero(pieces.lo >= 0)
     if len(low):
         L0, L1 = _lower_chord(pieces, low)
@@ -455,55 +552,60 @@ def piece_masses(pieces: PolarPieces, origins: np.ndarray, n: int, density, node
     return np.bincount(pieces.owner, weights=per, minlength=n)
 
 
+_POLY_TAU_STEP = 0.08  # hyperbola pieces: polygon vertices at most this Δτ apart
+
+
 def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: float = TWO_PI / 64) -> list[BaseGeometry]:
     """Polygons (shapely) of the cells: the upper chain of every run of pieces (and the lower
-    chain back, or the agent's position when t_lo = 0).  Curved pieces are subdivided so no
-    vertex gap exceeds `max_step` radians; straight edges are exact, arcs are inscribed."""
+    chain back, or the agent's position when t_lo = 0).  Straight edges are exact; arcs are
+    inscribed with vertices at most `max_step` rad apart; branches get vertices every
+    Δτ = 0.08 — as chords on their convex side, and as intersections of consecutive tangents
+    on the non-convex side (a < 0), so the polygon never cuts into the neighbour's cell."""
     cells: list[BaseGeometry] = [EMPTY] * n
-    if len(pieces.owner) == 0:
+    P = len(pieces.owner)
+    if P == 0:
         return cells
     cons = pieces.constraints
-    width = pieces.psi1 - pieces.psi0
-    curved = (cons.kind[pieces.hi] != EDGE) & (cons.kind[pieces.hi] != POWER)
-    # Branches get 4× more vertices: their curvature seen from the focus is much larger than
-    # a circle's, and the chords of a non-convex side cut into the neighbour's cell.
-    step = np.where(cons.kind[pieces.hi] == HYPERBOLA, max_step / 4, max_step)
-    splits = np.where(curved, np.ceil(width / step - 1e-9).astype(int), 1).clip(1)
-    kmax = int(splits.max())
-    frac = np.arange(kmax + 1) / np.maximum(splits[:, None], 1)  # last column reaches v = 1
-    frac = np.minimum(frac, 1.0)
-    idx = np.arange(len(pieces.owner))
-    B, dB = upper_curve(pieces, origins, idx, frac)
-    base = origins[pieces.owner][:, None, :]
-    hi_pts = base + B[:, :kmax]
-    valid_hi = np.arange(kmax)[None, :] < splits[:, None]
-    # The non-convex side of a branch (a < 0) bulges into this cell: chords would cut into
-    # the neighbour's cell, so use the intersections of consecutive tangents instead (the
-    # polygon then stays inside H_ij).  Chain: P_0, X_0 … X_{m−1}.
-    concave = (cons.kind[pieces.hi] == HYPERBOLA) & (cons.alpha[pieces.hi] < 0) & (splits > 0)
+    kind = cons.kind[pieces.hi]
+    hyp = kind == HYPERBOLA
+    splits = np.ones(P, np.int64)
+    disk = kind == DISK
+    splits[disk] = np.ceil((pieces.psi1 - pieces.psi0)[disk] / max_step - 1e-9).astype(np.int64).clip(1)
+    if hyp.any():
+        _, _, _, _, _, t0, t1, _ = _branch_frame(pieces, origins, np.flatnonzero(hyp))
+        splits[hyp] = np.ceil(np.abs(t1 - t0) / _POLY_TAU_STEP).astype(np.int64).clip(1)
+    concave = hyp & (cons.alpha[pieces.hi] < 0)
+    # Flat samples: v = k/m for k < m (k ≤ m on concave pieces, whose chain needs the end tangent).
+    samples = splits + concave
+    which, k = _segments(samples)
+    v = (k / splits[which])[:, None]
+    B, dB = upper_curve(pieces, origins, which, v)
+    B, dB = B[:, 0], dB[:, 0]
+    verts = origins[pieces.owner[which]] + B
     if concave.any():
-        c = np.flatnonzero(concave)
-        P0, P1 = B[c, :-1], B[c, 1:]
-        T0, T1 = dB[c, :-1], dB[c, 1:]
+        # on concave pieces vertex k (k ≥ 1) is the meeting point of the tangents at k−1 and k
+        nxt = np.r_[np.arange(1, len(which)), len(which) - 1]
+        inner = concave[which] & (k < splits[which])  # sample k with a successor in its piece
+        a, b = np.flatnonzero(inner), nxt[inner]
+        T0, T1 = dB[a], dB[b]
         den = _cross(T0, T1)
         with np.errstate(divide="ignore", invalid="ignore"):
-            s = _cross(P1 - P0, T1) / den
-        X = P0 + np.where(np.abs(den)[..., None] > 1e-300, s[..., None] * T0, 0.5 * (P1 - P0))
-        chain = np.concatenate([B[c, :1], X], axis=1)  # (c, kmax + 1, 2)
-        hi_pts = np.concatenate([hi_pts, np.full((len(idx), 1, 2), np.nan)], axis=1)
-        valid_hi = np.concatenate([valid_hi, np.zeros((len(idx), 1), bool)], axis=1)
-        hi_pts[c] = base[c] + chain
-        valid_hi[c] = np.arange(kmax + 1)[None, :] <= splits[c, None]
-    valid = np.arange(kmax)[None, :] < splits[:, None]
-    psi = pieces.psi0[:, None] + width[:, None] * frac[:, :kmax]
-    _, t_lo = piece_radii(pieces, psi)
-    u = np.stack([np.cos(psi), np.sin(psi)], axis=-1)
-    lo_pts = base + t_lo[..., None] * u
-    # Piece end points (for runs ending at a gap).
-    end_u = np.stack([np.cos(pieces.psi1), np.sin(pieces.psi1)], axis=-1)
-    t_hi_end, t_lo_end = piece_radii(pieces, pieces.psi1[:, None])
-    hi_end = origins[pieces.owner] + t_hi_end[:, 0, None] * end_u
-    lo_end = origins[pieces.owner] + t_lo_end[:, 0, None] * end_u
+            s = _cross(B[b] - B[a], T1) / den
+        X = np.where((np.abs(den) > 1e-300)[:, None] & np.isfinite(s)[:, None], B[a] + s[:, None] * T0, 0.5 * (B[a] + B[b]))
+        verts[b] = origins[pieces.owner[which[b]]] + X
+    vstart = np.r_[0, np.cumsum(samples)[:-1]]
+    # Lower chain (straight within a piece): its points at the piece starts and ends.
+    lo_start_t, _ = piece_radii(pieces, pieces.psi0[:, None])
+    _, lo0 = piece_radii(pieces, pieces.psi0[:, None])
+    _, lo1 = piece_radii(pieces, pieces.psi1[:, None])
+    u0 = np.stack([np.cos(pieces.psi0), np.sin(pieces.psi0)], axis=-1)
+    u1 = np.stack([np.cos(pieces.psi1), np.sin(pieces.psi1)], axis=-1)
+    q0 = origins[pieces.owner]
+    lo_start, lo_end = q0 + lo0[:, :1] * u0, q0 + lo1[:, :1] * u1
+    t_hi_end, _ = piece_radii(pieces, pieces.psi1[:, None])
+    hi_end = q0 + t_hi_end[:, :1] * u1
+    del lo_start_t
+
     bounds = np.flatnonzero(np.r_[True, pieces.owner[1:] != pieces.owner[:-1], True])
     first, stop = bounds[:-1], bounds[1:]
     own = pieces.owner
@@ -512,19 +614,18 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     lows = np.add.reduceat((pieces.lo >= 0).astype(np.int64), first)
     simple = (gaps == 0) & (lows == 0) & (pieces.psi0[first] <= 1e-12) & (pieces.psi1[stop - 1] >= TWO_PI - 1e-12)
     # Star-shaped cells around their agent (the usual case): one ring each, built vectorised.
+    vcount = np.add.reduceat(samples, first)
+    simple &= vcount >= 3  # fewer vertices: no area
     simple_owner = own[first[simple]]
     if len(simple_owner):
-        counts = np.bincount(own, weights=valid_hi.sum(axis=1), minlength=n)
-        simple_owner = simple_owner[counts[simple_owner] >= 3]  # fewer vertices: no area
-        take = np.isin(own, simple_owner)
-        pts = hi_pts[take][valid_hi[take]]
-        ring_id = np.repeat(own[take], valid_hi[take].sum(axis=1))
-        _, ring_index = np.unique(ring_id, return_inverse=True)
+        take = np.isin(own[which], simple_owner)
+        pts = verts[take]
+        _, ring_index = np.unique(own[which][take], return_inverse=True)
         try:
-            polys = shapely.polygons(shapely.linearrings(pts, indices=ring_index)) if len(pts) else []
+            polys = shapely.polygons(shapely.linearrings(pts, indices=ring_index))
         except shapely.errors.GEOSException:  # a degenerate ring (all points equal): one by one
-            polys = [Polygon(pts[ring_index == k]) if np.ptp(pts[ring_index == k], axis=0).max() > 0 else EMPTY
-                     for k in range(len(simple_owner))]
+            polys = [Polygon(pts[ring_index == j]) if np.ptp(pts[ring_index == j], axis=0).max() > 0 else EMPTY
+                     for j in range(len(simple_owner))]
         for i, poly in zip(simple_owner.tolist(), polys):
             cells[i] = poly if poly.is_valid and poly.area > 0 else _clean(poly)
     for s, e in zip(first[~simple], stop[~simple]):
@@ -538,12 +639,12 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
             runs = [np.r_[runs[-1], runs[0]]] + runs[1:-1]  # the run across ψ = 0 is one run
         polys = []
         for run in runs:
-            upper = hi_pts[run][valid_hi[run]]
+            upper = np.concatenate([verts[vstart[j]:vstart[j] + samples[j]] for j in run])
             if full_turn and (pieces.lo[run] < 0).all():
                 ring = upper
             else:
                 upper = np.vstack([upper, hi_end[run[-1]][None]])
-                lower = np.vstack([lo_pts[run][valid[run]], lo_end[run[-1]][None]])[::-1]
+                lower = np.vstack([lo_start[run], lo_end[run[-1]][None]])[::-1]
                 ring = np.vstack([upper, lower])
             if len(ring) >= 3:
                 poly = _clean(Polygon(ring))
@@ -573,14 +674,13 @@ def _clean(poly: Polygon) -> BaseGeometry:
 
 
 def boundary_nodes(pieces: PolarPieces, origins: np.ndarray, select: np.ndarray, nodes: int = 6):
-    """Gauss nodes on the upper boundary of the selected pieces.
+    """Gauss nodes on the upper boundary of the selected pieces, in panels.
 
-    Returns (piece index (P',), q (P', k, 2) floor points, outward normal × ds weights
-    (P', k, 2) [m], ds weights (P', k) [m]) for ∫ f n ds ≈ Σ f·(n ds) and ∫ f ds ≈ Σ f·ds."""
-    idx = np.flatnonzero(select)
-    v, wq = composite_nodes(pieces, origins, idx, nodes)
-    B, dB = upper_curve(pieces, origins, idx, v)
-    q = origins[pieces.owner[idx]][:, None, :] + B
+    Returns (piece of each panel (Q,), q (Q, k, 2) floor points, outward normal × ds
+    weights (Q, k, 2) [m], ds weights (Q, k) [m]) for ∫ f n ds ≈ Σ f·(n ds), ∫ f ds ≈ Σ f·ds."""
+    piece, v, wq = piece_panels(pieces, origins, np.flatnonzero(select), nodes)
+    B, dB = upper_curve(pieces, origins, piece, v)
+    q = origins[pieces.owner[piece]][:, None, :] + B
     # Outward normal of a counter-clockwise (in ψ) boundary is the tangent turned by −90°;
     # the parameter may run against ψ (hyperbola τ), so orient by the radial direction.
     nrm = np.stack([dB[..., 1], -dB[..., 0]], axis=-1)
@@ -588,4 +688,4 @@ def boundary_nodes(pieces: PolarPieces, origins: np.ndarray, select: np.ndarray,
     flip[flip == 0] = 1.0
     nds = nrm * flip * wq[..., None]
     ds = np.hypot(dB[..., 0], dB[..., 1]) * wq
-    return idx, q, nds, ds
+    return piece, q, nds, ds
