@@ -353,7 +353,20 @@ def upper_curve(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray, v: np
 
 def _branch_frame(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray):
     """Frame of the hyperbola pieces idx: centre (q_i+q_j)/2, ex (towards q_i), ey, signed
-    semi-axis a, b = sqrt(c² − a²), and the τ of the piece ends (x = a cosh τ, y = b sinh τ)."""
+    semi-axis a, b = sqrt(c² − a²), and the τ of the piece ends (x = a cosh τ, y = b sinh τ).
+    Computed once for all hyperbola pieces and cached on `pieces` (for these origins)."""
+    cache = getattr(pieces, "_frames", None)
+    if cache is None or cache[0] is not origins:
+        every = np.flatnonzero(pieces.constraints.kind[pieces.hi] == HYPERBOLA)
+        slot = np.full(len(pieces.owner), -1, np.int64)
+        slot[every] = np.arange(len(every))
+        cache = (origins, slot, _branch_frame_uncached(pieces, origins, every))
+        pieces._frames = cache  # type: ignore[attr-defined]
+    slot = cache[1][idx]
+    return tuple(part[slot] for part in cache[2])
+
+
+def _branch_frame_uncached(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray):
     cons = pieces.constraints
     r = pieces.hi[idx]
     qi = origins[pieces.owner[idx]]
@@ -397,103 +410,6 @@ def piece_panels(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray, node
     v = (k[:, None] + x[None, :]) / K[:, None]
     w = np.broadcast_to(wq, v.shape) / K[:, None]
     return idx[which], v, w
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-
-
-def upper_curve(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray, v: np.ndarray):
-    """Smooth parametrisation of the upper boundary of pieces `idx` by v ∈ [0, 1].
-
-    Returns B (P, k, 2), the boundary point minus q_i (m), and dB/dv (P, k, 2).  Disk arcs
-    are parametrised by angle, straight edges linearly, hyperbola branches by the
-    hyperbolic parameter τ (x = a cosh τ, y = b sinh τ in the pair's frame), which stays
-    smooth near the asymptotes where the angle about the focus does not."""
-    cons = pieces.constraints
-    rows = pieces.hi[idx]
-    kind = cons.kind[rows]
-    psi0, psi1 = pieces.psi0[idx], pieces.psi1[idx]
-    v = np.asarray(v, float)
-    P, k = len(idx), v.shape[-1]
-    vs = (lambda m: v[None, :]) if v.ndim == 1 else (lambda m: v[m])  # noqa: E731  (per-piece v)
-    B = np.zeros((P, k, 2))
-    dB = np.zeros((P, k, 2))
-    # Disk: B = R u(ψ).
-    m = kind == DISK
-    if m.any():
-        R = 1.0 / cons.alpha[rows[m]]
-        psi = psi0[m, None] + (psi1 - psi0)[m, None] * vs(m)
-        u = np.stack([np.cos(psi), np.sin(psi)], axis=-1)
-        B[m] = R[:, None, None] * u
-        dB[m] = (R * (psi1 - psi0)[m])[:, None, None] * np.stack([-u[..., 1], u[..., 0]], axis=-1)
-    # Straight edge: chord between the exact end points.
-    m = (kind == EDGE) | (kind == POWER)
-    if m.any():
-        ends = []
-        for ang in (psi0[m], psi1[m]):
-            t = 1.0 / cons.w(rows[m], ang)
-            ends.append(t[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=-1))
-        B[m] = ends[0][:, None, :] + (ends[1] - ends[0])[:, None, :] * vs(m)[..., None]
-        dB[m] = np.broadcast_to((ends[1] - ends[0])[:, None, :], (int(m.sum()), k, 2))
-    m = kind == HYPERBOLA
-    if m.any():
-        centre, ex, ey, a, b, tau0, tau1, qi = _branch_frame(pieces, origins, idx[m])
-        tau = tau0[:, None] + (tau1 - tau0)[:, None] * vs(m)
-        ch, sh = np.cosh(tau), np.sinh(tau)
-        pts = centre[:, None, :] + (a[:, None] * ch)[..., None] * ex[:, None, :] + (b[:, None] * sh)[..., None] * ey[:, None, :]
-        B[m] = pts - qi[:, None, :]
-        dtau = (tau1 - tau0)[:, None, None]
-        dB[m] = ((a[:, None] * sh)[..., None] * ex[:, None, :] + (b[:, None] * ch)[..., None] * ey[:, None, :]) * dtau
-    return B, dB
-
-
-def _branch_frame(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray):
-    """Frame of the hyperbola pieces idx: centre (q_i+q_j)/2, ex (towards q_i), ey, signed
-    semi-axis a, b = sqrt(c² − a²), and the τ of the piece ends (x = a cosh τ, y = b sinh τ)."""
-    cons = pieces.constraints
-    r = pieces.hi[idx]
-    qi = origins[pieces.owner[idx]]
-    qj = origins[cons.other[r]]
-    d = qi - qj
-    c = 0.5 * np.hypot(d[:, 0], d[:, 1])
-    p = c / np.hypot(cons.beta[r], cons.gamma[r])  # p = c² − a² = b²
-    a = cons.alpha[r] * p
-    b = np.sqrt(p)
-    ex = d / (2.0 * c)[:, None]
-    ey = np.stack([-ex[:, 1], ex[:, 0]], axis=1)
-    centre = 0.5 * (qi + qj)
-    taus = []
-    for ang in (pieces.psi0[idx], pieces.psi1[idx]):
-        t = 1.0 / cons.w(r, ang)
-        pt = qi + t[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=-1)
-        taus.append(np.arcsinh(((pt - centre) * ey).sum(axis=1) / b))
-    return centre, ex, ey, a, b, taus[0], taus[1], qi
-
-
-_MAX_TAU_STEP = 0.3  # hyperbola pieces are split so each Gauss panel spans at most this Δτ
-
-
-def composite_nodes(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray, nodes: int):
-    """Gauss–Legendre panels on [0, 1] per piece: (v (P, K·nodes), weights (P, K·nodes)).
-
-    Disk arcs and edges get one panel; hyperbola pieces ceil(Δτ / 0.3) panels so long,
-    thin branches (|a| close to c) are integrated as accurately as the rest.  Unused
-    panel slots carry zero weight."""
-    x, wq = gauss_legendre(nodes)
-    if len(idx) == 0:
-        return np.zeros((0, nodes)), np.zeros((0, nodes))
-    panels = np.ones(len(idx), np.int64)
-    hyp = pieces.constraints.kind[pieces.hi[idx]] == HYPERBOLA
-    if hyp.any():
-        _, _, _, _, _, t0, t1, _ = _branch_frame(pieces, origins, idx[hyp])
-        panels[hyp] = np.maximum(1, np.ceil(np.abs(t1 - t0) / _MAX_TAU_STEP)).astype(np.int64)
-    K = int(panels.max()) if len(panels) else 1
-    k = np.arange(K)
-    v = (k[None, :, None] + x[None, None, :]) / panels[:, None, None]
-    w = np.where(k[None, :, None] < panels[:, None, None], wq[None, None, :] / panels[:, None, None], 0.0)
-    v = np.minimum(v, 1.0)
-    return v.reshape(len(idx), -1), w.reshape(len(idx), -1)
 
 
 def _lower_chord(pieces: PolarPieces, idx: np.ndarray):
