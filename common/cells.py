@@ -72,7 +72,9 @@ def neighbour_pairs(points: np.ndarray, reach: np.ndarray) -> tuple[np.ndarray, 
         return empty
     # Bucket side from the typical reach; the few agents with a much larger reach are
     # paired with everyone directly (O(n) each) so they cannot coarsen the grid.
-    side = 2.0 * float(np.quantile(reach, 0.9))
+    top = float(reach.max())
+    typical = float(np.quantile(reach, 0.98))
+    side = 2.0 * (top if top <= 2.0 * typical else typical)
     if side <= 0:
         side = 2.0 * float(reach.max())
         if side <= 0:

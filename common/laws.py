@@ -81,7 +81,7 @@ def _phi(density: Density, pts: np.ndarray) -> np.ndarray:
     return np.asarray(density(flat), float).reshape(pts.shape[:-1])
 
 
-def disk_law(cells: DiskCells, density: Density = UNIFORM, nodes: int = 6) -> np.ndarray:
+def disk_law(cells: DiskCells, density: Density = UNIFORM, nodes: int = 5) -> np.ndarray:
     """∂H/∂q_i (n, 2) for the power (7) or AWGV (15) scheme, without gains (φ·m)."""
     p = cells.pieces
     n = cells.n
