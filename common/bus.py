@@ -447,10 +447,38 @@ def open_session(conf: zenoh.Config, *, retry_for: float = 5.0, what: str = "") 
             time.sleep(0.2)
 
 
+def check_tls_files(network: NetworkSection, *, mode: str, endpoints: list[str],
+                    base_dir: str | Path = ".") -> None:
+    """BusError naming the field when [network.tls] names a file that is missing or unreadable,
+    or when a tls/ endpoint is used with no certificate configured (Zenoh itself would only
+    time out, or name no field)."""
+    import os
+
+    tls = network.tls
+    if tls is not None:
+        for field in ("root_ca_certificate", "certificate", "private_key"):
+            value = getattr(tls, field)
+            path = Path(value).expanduser()
+            path = path if path.is_absolute() else Path(base_dir) / path
+            if not path.is_file():
+                raise BusError(f"network.tls.{field} = {value!r}: no such file ({path})")
+            if not os.access(path, os.R_OK):
+                raise BusError(f"network.tls.{field} = {value!r}: not readable by this user ({path})")
+    elif any(e.startswith("tls/") for e in endpoints) and not (network.config_file or
+                                                               (mode == "router" and network.router_config_file)):
+        tls_ep = next(e for e in endpoints if e.startswith("tls/"))
+        raise BusError(f"network: endpoint {tls_ep!r} is TLS but the lab file has no [network.tls] "
+                       "(root_ca_certificate, certificate, private_key of this machine)")
+
+
 def open_bus(lab: LabConfig, *, mode: str | None = None, connect: list[str] | None = None,
              listen: list[str] | None = None, retry_for: float = 5.0,
              logger: logging.Logger | None = None) -> Bus:
     """Open the lab's bus as configured in its [network] section (overrides as in zenoh_config)."""
+    eff = mode or lab.network.mode
+    used = (list(listen if listen is not None else lab.network.router_listen) + list(connect or [])
+            if eff == "router" else list(connect if connect is not None else lab.network.connect))
+    check_tls_files(lab.network, mode=eff, endpoints=used, base_dir=lab.base_dir)
     conf = zenoh_config(lab.network, mode=mode, connect=connect, listen=listen, base_dir=lab.base_dir)
     eff_mode = mode or lab.network.mode
     where = listen if eff_mode == "router" else (connect if connect is not None else lab.network.connect)
