@@ -501,3 +501,29 @@ def test_make_certs_refuses_a_bad_role_name(tmp_path):
     res = subprocess.run(["sh", str(MAKE_CERTS), "-d", str(tmp_path), "bridge r1"], capture_output=True, text=True)
     assert res.returncode == 2 and "bridge r1" in res.stderr
     assert not (tmp_path / "ca.pem").exists()
+
+
+@pytest.mark.parametrize("field", ["root_ca_certificate", "certificate", "private_key"])
+def test_a_missing_certificate_file_is_refused_naming_the_field(tmp_path, field):
+    make_certs(tmp_path / "certs", "router")
+    tls = {"root_ca_certificate": "certs/ca.pem", "certificate": "certs/router.pem", "private_key": "certs/router.key"}
+    tls[field] = "certs/missing.pem"
+    path = tmp_path / "lab.toml"
+    port = _free_port()
+    path.write_text(f'name = "{LAB}"\n[network]\nrouter_listen = ["tls/127.0.0.1:{port}"]\n'
+                    f'connect = ["tls/127.0.0.1:{port}"]\n[network.tls]\n'
+                    + "".join(f'{k} = "{v}"\n' for k, v in tls.items()))
+    for command in (["router"], ["status", "--timeout", "0.5"]):
+        res = subprocess.run([sys.executable, "-m", "services.cli", *command, "--config", str(path)],
+                             capture_output=True, text=True, timeout=60, env={**os.environ, "RUST_LOG": "error"})
+        assert res.returncode == 2, (command, res.stderr)
+        assert f"network.tls.{field}" in res.stderr and "certs/missing.pem" in res.stderr, res.stderr
+
+
+def test_a_tls_endpoint_without_certificates_is_refused_with_the_reason(tmp_path):
+    path = tmp_path / "lab.toml"
+    path.write_text(f'name = "{LAB}"\n[network]\nconnect = ["tls/127.0.0.1:{_free_port()}"]\n')
+    res = subprocess.run([sys.executable, "-m", "services.cli", "status", "--config", str(path)],
+                         capture_output=True, text=True, timeout=60, env={**os.environ, "RUST_LOG": "error"})
+    assert res.returncode == 2, res.stderr
+    assert "[network.tls]" in res.stderr and "is TLS" in res.stderr, res.stderr
