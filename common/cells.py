@@ -11,12 +11,19 @@ depends on its neighbours, not on n.  Full cells (before the r-limit) need farth
 they are found with a growing search radius that is verified per cell.
 
 Degenerate cases (each tested against a brute-force grid):
-- coincident agents: the larger (guaranteed) radius wins the whole cell; exact ties go to
-  the lower index, so cells never double count;
+- coincident agents (closer than 1 nm): the larger (guaranteed) radius wins the whole
+  cell; exact ties (equal radii and r_i + r_j = 0) go to the lower index, so cells never
+  double count;
 - AWGV |a_ij| ≥ c_ij: a_ij ≥ c_ij > 0 makes H_ij (hence G_i) empty, a_ij ≤ −c_ij makes H_ij
   the whole plane; a_ij < 0 with |a_ij| < c_ij is the non-convex side of the branch;
 - an agent on ∂Ω, outside Ω or outside its own power cell: the ray segments get a lower
-  bound t_lo > 0 (the cell may not contain q_i), handled by the same engine.
+  bound t_lo > 0 (the cell may not contain q_i), handled by the same engine; such cells
+  can come in several pieces (MultiPolygon).  An agent exactly on an edge line sees that
+  line moved 1 nm outwards.
+
+The polygons returned are for display, clipping and tests: straight edges exact, arcs
+inscribed, branches polygonised from the correct side.  Masses, H and the laws never use
+them (DiskCells.masses and common.laws integrate on the exact curves).
 """
 from __future__ import annotations
 

@@ -512,7 +512,6 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
         verts[b] = origins[pieces.owner[which[b]]] + X
     vstart = np.r_[0, np.cumsum(samples)[:-1]]
     # Lower chain (straight within a piece): its points at the piece starts and ends.
-    lo_start_t, _ = piece_radii(pieces, pieces.psi0[:, None])
     _, lo0 = piece_radii(pieces, pieces.psi0[:, None])
     _, lo1 = piece_radii(pieces, pieces.psi1[:, None])
     u0 = np.stack([np.cos(pieces.psi0), np.sin(pieces.psi0)], axis=-1)
@@ -521,7 +520,6 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     lo_start, lo_end = q0 + lo0[:, :1] * u0, q0 + lo1[:, :1] * u1
     t_hi_end, _ = piece_radii(pieces, pieces.psi1[:, None])
     hi_end = q0 + t_hi_end[:, :1] * u1
-    del lo_start_t
 
     bounds = np.flatnonzero(np.r_[True, pieces.owner[1:] != pieces.owner[:-1], True])
     first, stop = bounds[:-1], bounds[1:]
