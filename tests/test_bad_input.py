@@ -428,6 +428,50 @@ def test_bogus_liveliness_tokens_and_queries_crash_nothing(lab):
     lab.assert_alive()
 
 
+def test_covfleet_status_survives_garbage_status_replies(lab):
+    """`covfleet status` (the operator's view) with bogus tokens alive and queryables answering
+    garbage, an error, a NaN counter and another model: it still lists the real services."""
+    import subprocess
+    import sys
+
+    from common.messages import ServiceStatus
+
+    def replier(payload: bytes | None, encoding: str):
+        def on_query(query: zenoh.Query) -> None:
+            if payload is None:
+                query.reply_err("evil error")
+            else:
+                query.reply(query.key_expr, payload, encoding=encoding)
+        return on_query
+
+    good = {"stamp": now_ns(), "service": "evil", "instance": "x", "version": "1", "started": 0, "lab": LAB}
+    status_enc = encoding_of(ServiceStatus)
+    replies = {"not-json": (b"{]", status_enc), "error": (None, status_enc),
+               "nan": (json.dumps({**good, "counters": {"x": 1}}).replace('"x": 1', '"x": NaN').encode(), status_enc),
+               "huge": (b" " * (MAX_PAYLOAD_BYTES + 10), status_enc),
+               "wrong-model": (json.dumps(_valid("target")).encode(), encoding_of(Target))}
+    queryables = [lab.session.declare_queryable(status_key(LAB, "evil", name), replier(payload, enc))
+                  for name, (payload, enc) in replies.items()]
+    try:
+        time.sleep(0.5)
+        res = subprocess.run([sys.executable, "-m", "services.cli", "status", "--config", str(lab.lab.lab_path),
+                              "--json", "--timeout", "2"], capture_output=True, text=True, timeout=60)
+        assert res.returncode == 0, res.stderr
+        out = json.loads(res.stdout)
+        listed = {(s["service"], s["instance"]) for s in out["status"]}
+        assert {("bridge", "r1"), ("bridge", "r2"), ("tracker", "main"), ("recorder", "main")} <= listed
+        assert not [s for s in listed if s[0] == "evil"], listed
+        # the human-readable listing copes with the bogus tokens too
+        res = subprocess.run([sys.executable, "-m", "services.cli", "status", "--config", str(lab.lab.lab_path),
+                              "--timeout", "2"], capture_output=True, text=True, timeout=60)
+        assert res.returncode == 0, res.stderr
+        assert "bridge/r1: pid" in res.stdout and "a/b/c/d" in res.stdout, res.stdout
+    finally:
+        for q in queryables:
+            q.undeclare()
+    lab.assert_alive()
+
+
 def test_planner_publishes_no_target_from_garbage_poses(lab):
     """The planner, started again with the tracker stopped (no valid pose anywhere), gets every
     kind of bad pose: it drops and counts them and publishes no target; then the tracker comes
