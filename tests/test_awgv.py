@@ -5,6 +5,7 @@ import itertools
 
 import numpy as np
 import shapely
+import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
@@ -116,3 +117,55 @@ def test_zero_uncertainty_covers_like_the_power_diagram():
     pw = coverage_step("power", REGION, agents)
     assert abs(aw.H - pw.H) < 1e-9
     assert np.allclose(aw.u, pw.u, atol=1e-8)
+
+
+@pytest.mark.parametrize("scheme", ["power", "awgv"])
+def test_neighbour_pruning_changes_nothing(scheme, monkeypatch):
+    """A 150-agent team: cells, masses and laws with the bucket-grid pruning (only pairs with
+    ‖q_i − q_j‖ < R_i + R_j) equal those computed against every other agent."""
+    import common.cells as cells_mod
+    from common.region import make_region
+
+    region = make_region((np.asarray(REGION.vertices) * 4.0).tolist())
+    rng = np.random.default_rng(21)
+    pts = []
+    while len(pts) < 150:
+        p = rng.uniform(-2, 2, 2)
+        if region.contains(p):
+            pts.append(p)
+    agents = [Agent(f"a{k}", tuple(p), sensing_radius=float(rng.uniform(0.15, 0.3)),
+                    uncertainty=float(rng.uniform(0, 0.03))) for k, p in enumerate(pts)]
+    pruned = coverage_step(scheme, region, agents, full_cells=False)
+    assert max(len(nb) for nb in pruned.neighbours) < 20  # the grid really prunes
+    real = cells_mod.neighbour_pairs
+    monkeypatch.setattr(cells_mod, "neighbour_pairs", lambda q, reach: real(q, np.full(len(q), np.inf)))
+    everyone = coverage_step(scheme, region, agents, full_cells=False)
+    assert np.allclose(pruned.cell_mass, everyone.cell_mass, atol=1e-14)
+    assert np.allclose(pruned.u, everyone.u, atol=1e-12)
+
+
+@pytest.mark.parametrize("scheme", ["power", "awgv"])
+def test_full_cells_search_finds_every_cutting_agent(scheme, monkeypatch):
+    """Full cells P_i / G_i of a 90-agent team (clustered, so some cells reach far): the
+    growing, verified neighbour search gives the same cells as using every pair."""
+    import common.cells as cells_mod
+    from common.cells import disk_cells
+    from common.region import make_region
+
+    region = make_region((np.asarray(REGION.vertices) * 3.0).tolist())
+    rng = np.random.default_rng(5)
+    pts = []
+    while len(pts) < 90:
+        p = rng.normal(0, 0.35, 2) if len(pts) < 70 else rng.uniform(-1.5, 1.5, 2)
+        if region.contains(p):
+            pts.append(p)
+    agents = [Agent(f"a{k}", tuple(p), sensing_radius=float(rng.uniform(0.1, 0.3)),
+                    uncertainty=float(rng.uniform(0, 0.03))) for k, p in enumerate(pts)]
+    searched = disk_cells(scheme, region, agents, limited=False).polygons()
+    real = cells_mod.neighbour_pairs
+    monkeypatch.setattr(cells_mod, "neighbour_pairs", lambda q, reach: real(q, np.full(len(q), np.inf)))
+    everyone = disk_cells(scheme, region, agents, limited=False).polygons()
+    for a, b in zip(searched, everyone):
+        assert a.symmetric_difference(b).area < 1e-9
+    if scheme == "power":
+        assert abs(sum(c.area for c in searched) - region.area) < 1e-7
