@@ -177,3 +177,20 @@ def test_coincident_with_a_zero_on_one_side_only():
     state = check_awgv(agents)
     assert state.cell_mass[1] == 0.0
     assert abs(state.cell_mass[2] - np.pi * 0.25**2) < 1e-12
+
+
+@pytest.mark.parametrize("scheme, agents", [
+    ("power", [Agent("j", (0.1, 0.0), sensing_radius=0.3), Agent("i", (0.2, 0.0), sensing_radius=0.25)]),
+    ("awgv", [Agent("out", (0.15, -0.5596), sensing_radius=0.3), Agent("in", (0.15, -0.4796), sensing_radius=0.24)]),
+    ("awgv", [Agent("out", (0.62, 0.05), sensing_radius=0.3, uncertainty=0.02), Agent("in", (0.3, 0.0), sensing_radius=0.2, uncertainty=0.01)]),
+])
+def test_laws_are_gradients_when_agents_are_outside_their_cells(scheme, agents):
+    """Cells that do not contain their agent (lower ray bounds, several pieces): the laws
+    are still ∂H/∂q_i (central differences, ε = 1e-6 m)."""
+    from tests.test_laws import finite_difference
+    from common.density import UNIFORM
+
+    state = coverage_step(scheme, REGION, agents)
+    fd = finite_difference(scheme, agents, UNIFORM)
+    assert np.abs(state.u - fd).max() < 2e-6 * max(1.0, float(np.abs(fd).max()))
+    assert np.abs(fd).max() > 1e-3
