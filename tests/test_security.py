@@ -21,6 +21,7 @@ each flow's observers are other sessions.
 """
 from __future__ import annotations
 
+import json
 import os
 import socket
 import subprocess
@@ -468,6 +469,37 @@ def test_the_loopback_lab_runs_under_mtls_and_the_acl(tmp_path):
             assert bridge.get("reason_drive", 0) > 0, f"bridge {rid} never drove: {bridge}"
         assert statuses[("planner", "main")].counters.get("poses", 0) > 0
         assert statuses[("tracker", "main")].counters.get("truth_received", 0) > 0
+
+        # the operator's console through the ACL: `covfleet status` sees every token, and
+        # `covfleet estop` stops every robot; the same command from a bridge's machine is denied
+        from common.keys import all_robots_key
+        from common.messages import WheelCommand
+        reasons: list[tuple[float, str, str]] = []
+        lab.monitor.bus.subscribe(all_robots_key("tlslab", "cmd"), WheelCommand,
+                                  lambda c, _k: reasons.append((time.monotonic(), c.robot, c.reason)))
+
+        def cli(*args: str, role: str = "operator") -> subprocess.CompletedProcess:
+            return subprocess.run([sys.executable, "-m", "services.cli", *args, "--config", str(files[role])],
+                                  capture_output=True, text=True, timeout=60, env={**os.environ, "RUST_LOG": "error"})
+
+        def estopped_since(t0: float) -> set[str]:
+            return {r for t, r, why in list(reasons) if t >= t0 and why == "estop"}
+
+        out = cli("status", "--json", "--timeout", "2")
+        assert out.returncode == 0, out.stderr
+        alive = {"/".join(key.split("/")[-2:]) for key in json.loads(out.stdout)["alive"]}
+        assert alive >= {"router/main", "recorder/main", "sim/main", "tracker/main", "planner/main",
+                         "bridge/r1", "bridge/r2", "bridge/r3"}, alive
+        t_spoof = time.monotonic()
+        spoof = cli("estop", "--reason", "spoofed", role="bridge-r2")
+        print(f"\n`covfleet estop` with bridge-r2's certificate: exit {spoof.returncode}, {spoof.stdout.strip()!r}")
+        time.sleep(1.5)
+        assert estopped_since(t_spoof) == set(), "an e-stop from a bridge's certificate reached the bridges"
+        t_stop = time.monotonic()
+        out = cli("estop", "--reason", "operator test")
+        assert out.returncode == 0, out.stderr
+        assert wait_until(lambda: estopped_since(t_stop) == {"r1", "r2", "r3"}, 5.0), estopped_since(t_stop)
+        assert cli("estop", "--release").returncode == 0
     assert lab.summary["messages_recorded"] > 100, lab.summary
     assert all(code == 0 for code in lab.exit_codes.values()), lab.exit_codes
 
