@@ -559,3 +559,63 @@ def test_a_tls_endpoint_without_certificates_is_refused_with_the_reason(tmp_path
                          capture_output=True, text=True, timeout=60, env={**os.environ, "RUST_LOG": "error"})
     assert res.returncode == 2, res.stderr
     assert "[network.tls]" in res.stderr and "is TLS" in res.stderr, res.stderr
+
+
+# ----------------------------------------------------------------------------- the ACL file itself
+def _grants() -> list[tuple[str, str, str, str]]:
+    """(certificate CN, flow, message, key expression) of every allow rule of router.json5."""
+    import json as _json
+    acl = _json.loads(zenoh.Config.from_file(str(ROUTER_CONFIG)).get_json("access_control"))
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+    rules = {r["id"]: r for r in acl["rules"]}
+    cns = {s["id"]: s["cert_common_names"] for s in acl["subjects"]}
+    for s in acl["subjects"]:  # roles are certificate names only, never unauthenticated zids/interfaces
+        assert not s.get("zids") and not s.get("interfaces") and not s.get("usernames"), s
+    out = []
+    for policy in acl["policies"]:
+        for rule_id in policy["rules"]:
+            rule = rules[rule_id]
+            assert rule["permission"] == "allow", rule
+            for subject in policy["subjects"]:
+                for cn in cns[subject]:
+                    for flow in rule["flows"]:
+                        for message in rule["messages"]:
+                            for ke in rule["key_exprs"]:
+                                out.append((cn, flow, message, ke))
+    return out
+
+
+def _touches(ke: str, concrete: str) -> bool:
+    return zenoh.KeyExpr(ke).intersects(zenoh.KeyExpr(concrete))
+
+
+def test_the_acl_file_grants_each_key_only_to_its_role():
+    """Static check of deploy/zenoh/router.json5 (guards later edits such as adding a robot):
+    who may put targets, poses, the e-stop and each robot's cmd/state, and what a bridge may receive."""
+    lab_robots = [r.id for r in load_lab(REPO / "deploy" / "lab.toml").robots]
+    grants = _grants()
+    puts = [(cn, ke) for cn, flow, msg, ke in grants if flow == "ingress" and msg in ("put", "delete")]
+    for cn, ke in puts:
+        if _touches(ke, "covfleet/lab/robot/*/target"):
+            assert cn == "planner", (cn, ke)
+        if _touches(ke, "covfleet/lab/robot/*/pose"):
+            assert cn == "tracker", (cn, ke)
+        if _touches(ke, "covfleet/lab/fleet/estop"):
+            assert cn == "operator", (cn, ke)
+        for kind in ("cmd", "state"):
+            for rid in lab_robots + ["r99"]:
+                if _touches(ke, f"covfleet/lab/robot/{rid}/{kind}"):
+                    assert cn == f"bridge-{rid}", (cn, ke)
+    for rid in lab_robots:  # every robot of the lab file has a bridge role that may drive it
+        assert (f"bridge-{rid}", f"covfleet/*/robot/{rid}/cmd") in puts, f"no bridge-{rid} rules in router.json5"
+    receives = [(cn, ke) for cn, flow, msg, ke in grants if flow == "egress" and msg == "put"]
+    for cn, ke in receives:
+        if cn.startswith("bridge-"):
+            rid = cn.removeprefix("bridge-")
+            allowed = [f"covfleet/*/robot/{rid}/target", f"covfleet/*/robot/{rid}/pose", "covfleet/*/fleet/estop"]
+            assert ke in allowed, (cn, ke)
+    subscriptions = [(cn, ke) for cn, flow, msg, ke in grants if flow == "ingress" and msg == "declare_subscriber"]
+    for cn, ke in subscriptions:
+        if cn.startswith("bridge-"):
+            rid = cn.removeprefix("bridge-")
+            assert ke in (f"covfleet/*/robot/{rid}/target", f"covfleet/*/robot/{rid}/pose", "covfleet/*/fleet/estop")
