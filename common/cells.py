@@ -309,8 +309,131 @@ def _solve(scheme, region, q, R, r, Rg, radius, pairs, samples, limited, within=
                                            geo.DISK, -1))
     cons = geo.PolarConstraints.concat(parts)
     cons = cons.take(~empty[cons.owner])
+    cons = _shrink_crowded(cons, n, samples)
     pieces = geo.polar_envelope(cons, n, samples)
     return DiskCells(scheme, limited, q, radius, pieces, pairs, empty, r)
+
+
+_CROWDED = 32   # constraints per agent beyond which a bounding pass runs first
+_NEAREST = 12   # upper constraints kept per agent in that pass
+
+
+def _shrink_crowded(cons: geo.PolarConstraints, n: int, samples: int) -> geo.PolarConstraints:
+    """Keep the envelope's O(k²) crossings affordable for agents with very many constraints
+    (a dense cluster): solve their cells first with only the disk, the lower rows and the
+    _NEAREST upper rows that come closest to q_i.  That cell contains the true one, so its
+    farthest point ρ_i bounds it; the disk row is shrunk to ρ_i (it then never binds) and
+    every row that cannot come within ρ_i is pruned before the real pass."""
+    count = np.bincount(cons.owner, minlength=n)
+    if len(count) == 0 or count.max() <= _CROWDED:
+        return cons
+    crowded = count > _CROWDED
+    if not (cons.kind == geo.HYPERBOLA).any():
+        return _polygon_edges_only(cons, n, crowded)
+    amp = np.hypot(cons.beta, cons.gamma)
+    closest = 1.0 / np.maximum(cons.alpha + amp, 1e-300)  # nearest approach of each row (m)
+    upper = ~cons.lower & (cons.kind != geo.DISK)
+    order = np.lexsort((closest, ~upper, cons.owner))  # per owner: upper rows nearest first
+    rank = np.empty(len(order), np.int64)
+    starts = np.r_[0, np.cumsum(count)[:-1]]
+    rank[order] = np.arange(len(order)) - starts[cons.owner[order]]
+    keep = ~upper | (rank < _NEAREST) | ~crowded[cons.owner]
+    first = geo.polar_envelope(cons.take(keep), n, samples)
+    rho = np.zeros(n)
+    if len(first.owner):
+        for ang in (first.psi0, first.psi1):
+            t, _ = geo.piece_radii(first, ang[:, None])
+            np.maximum.at(rho, first.owner, t[:, 0])
+    # a crowded agent whose bounding cell is already empty has an empty cell: drop its rows
+    gone = crowded & (rho <= 0)
+    shrink = crowded & (rho > 0)
+    disk = cons.kind == geo.DISK
+    limit = 1.0 / (rho * (1.0 + 1e-7) + 1e-12)
+    alpha = cons.alpha.copy()
+    sel = disk & shrink[cons.owner]
+    alpha[sel] = np.maximum(alpha[sel], limit[cons.owner[sel]])
+    out = geo.PolarConstraints(cons.owner, cons.lower, alpha, cons.beta, cons.gamma, cons.kind, cons.other)
+    if gone.any():
+        out = out.take(~gone[out.owner])
+    out = geo._drop_slack_rows(out, n)
+    count = np.bincount(out.owner, minlength=n)
+    if count.max() > _CROWDED:
+        out = _active_rows_only(out, n, count > _CROWDED)
+    return out
+
+
+def _polygon_edges_only(cons: geo.PolarConstraints, n: int, crowded: np.ndarray) -> geo.PolarConstraints:
+    """Power cells of crowded agents: P_i ∩ box(S_i) is a convex polygon, so clip it exactly
+    (numpy Sutherland–Hodgman over the owner's half-planes) and keep only the half-planes
+    that carry one of its edges (and the disk).  Exact, and the envelope then sees ≤ ~10 rows."""
+    keep = ~crowded[cons.owner]
+    keep |= cons.kind == geo.DISK
+    order = np.flatnonzero(crowded[cons.owner])
+    order = order[np.argsort(cons.owner[order], kind="stable")]
+    owners = cons.owner[order]
+    bounds = np.flatnonzero(np.r_[True, owners[1:] != owners[:-1], True])
+    empty = np.zeros(n, bool)
+    for s, e in zip(bounds[:-1], bounds[1:]):
+        rows = order[s:e]
+        disk = rows[cons.kind[rows] == geo.DISK]
+        planes = rows[cons.kind[rows] != geo.DISK]
+        R = 1.0 / cons.alpha[disk[0]] if len(disk) else 1.0
+        amp = np.hypot(cons.beta[planes], cons.gamma[planes])
+        slack = np.where(cons.lower[planes], -1.0, 1.0) / amp           # s of n·x ≤ s (x = q − q_i)
+        normal = np.stack([cons.beta[planes], cons.gamma[planes]], 1) * slack[:, None]
+        poly = np.array([[-R, -R], [R, -R], [R, R], [-R, R]]) * 1.001
+        for nrm, off in zip(normal, slack):
+            poly = geo.clip_convex(poly, nrm, off)
+            if len(poly) < 3:
+                break
+        if len(poly) < 3:
+            empty[owners[s]] = True  # P_i misses the disk's box: the cell is empty
+            continue
+        resid = np.abs(poly @ normal.T - slack[None, :])                 # (vertices, planes)
+        on_edge = (resid <= 1e-9 * (1.0 + np.abs(slack))[None, :]).sum(axis=0) >= 2
+        keep[planes[on_edge]] = True
+    keep &= ~empty[cons.owner]  # no rows at all: no pieces, an empty cell
+    return cons.take(keep)
+
+
+_ACTIVE_SAMPLES = 256  # rays per agent when a still-crowded agent's rows are screened
+
+
+def _active_rows_only(cons: geo.PolarConstraints, n: int, crowded: np.ndarray) -> geo.PolarConstraints:
+    """For agents that still have more than _CROWDED constraints (the dominant agent of a
+    tight cluster), keep only the rows that are the active upper or lower bound on at
+    least one of 256 rays.  This bounds the crossing count; a constraint active only inside
+    a window narrower than 2π/256 (about 1.4°) between two rays is lost for those agents,
+    which is the price of not letting a pathological cluster exhaust memory."""
+    rows = np.flatnonzero(crowded[cons.owner])
+    rows = rows[np.argsort(cons.owner[rows], kind="stable")]
+    keep = np.ones(len(cons.owner), bool)
+    keep[rows] = False
+    psi = np.linspace(0.0, geo.TWO_PI, _ACTIVE_SAMPLES, endpoint=False)
+    cos_p, sin_p = np.cos(psi), np.sin(psi)
+    owners = cons.owner[rows]
+    bounds = np.flatnonzero(np.r_[True, owners[1:] != owners[:-1], True])
+    # chunks of whole owners, about 2 M values each
+    chunk_rows = max(1, 2_000_000 // _ACTIVE_SAMPLES)
+    s = 0
+    while s < len(bounds) - 1:
+        e = s + 1
+        while e < len(bounds) - 1 and bounds[e + 1] - bounds[s] <= chunk_rows:
+            e += 1
+        sel = rows[bounds[s]:bounds[e]]
+        own = cons.owner[sel]
+        w = cons.alpha[sel, None] + cons.beta[sel, None] * cos_p + cons.gamma[sel, None] * sin_p
+        low = cons.lower[sel]
+        starts = np.flatnonzero(np.r_[True, own[1:] != own[:-1]])
+        group = np.cumsum(np.r_[False, own[1:] != own[:-1]])
+        w_up = np.where(low[:, None], -np.inf, w)
+        top = np.maximum.reduceat(w_up, starts, axis=0)[group]
+        w_dn = np.where(low[:, None], w, np.inf)
+        bottom = np.minimum.reduceat(w_dn, starts, axis=0)[group]
+        active = ((w_up == top) & ~low[:, None]).any(axis=1) | ((w_dn == bottom) & low[:, None]).any(axis=1)
+        keep[sel] = active | (cons.kind[sel] == geo.DISK)
+        s = e
+    return cons.take(keep)
 
 
 # ---------------------------------------------------------------------------------------

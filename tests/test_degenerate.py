@@ -194,3 +194,20 @@ def test_laws_are_gradients_when_agents_are_outside_their_cells(scheme, agents):
     fd = finite_difference(scheme, agents, UNIFORM)
     assert np.abs(state.u - fd).max() < 2e-6 * max(1.0, float(np.abs(fd).max()))
     assert np.abs(fd).max() > 1e-3
+
+
+def test_dense_cluster_stays_cheap_and_correct():
+    """120 agents within a few centimetres (unphysical for robots, but a tracker glitch can
+    report it): the crowded-agent passes keep the per-agent work bounded, the power H is
+    still the area of Ω ∩ ∪S_i, and the AWGV cells still match the definition."""
+    rng = np.random.default_rng(3)
+    agents = [Agent(f"a{k}", tuple(rng.normal(0, 0.03, 2)), sensing_radius=float(rng.uniform(0.15, 0.3)),
+                    uncertainty=float(rng.uniform(0, 0.003))) for k in range(120)]
+    power = coverage_step("power", REGION, agents, full_cells=False)
+    union = shapely.union_all([shapely.Point(a.position).buffer(a.sensing_radius, 2048) for a in agents])
+    assert abs(power.H - union.intersection(REGION.polygon).area) < 1e-6
+    limited = awgv_r_limited_cells(REGION, agents)
+    pts = grid_points(REGION, 0.02)
+    assert mismatches_away_from_boundary(limited, awgv_membership(pts, agents, True), pts, tol=1.5e-3) == 0
+    awgv = coverage_step("awgv", REGION, agents, full_cells=False)
+    assert np.isfinite(awgv.u).all() and awgv.H > 0
