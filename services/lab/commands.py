@@ -55,10 +55,19 @@ def _estop(args: argparse.Namespace) -> int:
     lab = load_lab_for(args.config)
     engaged = not args.release
     try:
-        msg, matched = send_estop(lab, engaged=engaged, reason=args.reason)
+        msg, matched, bridges, confirmed = send_estop(lab, engaged=engaged, reason=args.reason)
     except BusError as exc:
         raise UsageError(str(exc)) from None
-    print(f"e-stop {'ENGAGED' if engaged else 'released'} on covfleet/{lab.name} ({msg.reason or 'no reason'})")
+    print(f"e-stop {'ENGAGED' if engaged else 'released'} on covfleet/{lab.name} ({msg.reason or 'no reason'})"
+          + (f"; confirmed by {', '.join(sorted(confirmed))}" if confirmed else ""))
+    missing = [b for b in bridges if b not in confirmed]
+    if missing:
+        print(f"covfleet estop: WARNING: no confirmation within 1 s from the bridge of {', '.join(missing)} "
+              "(not allowed to publish the e-stop, or the bridge is hung): check those robots", file=sys.stderr)
+        return 1
+    if not bridges and matched:
+        print("covfleet estop: note: no bridge is visible from here to confirm it (none running, or this "
+              "machine's certificate may not see them): check the robots", file=sys.stderr)
     if not matched:
         print("covfleet estop: no subscriber matched: is any bridge running?", file=sys.stderr)
         return 1

@@ -47,16 +47,36 @@ def print_status(lab: LabConfig, alive: list[str], statuses: list[ServiceStatus]
               + (f"; {shown}" if shown else ""), file=out)
 
 
-def send_estop(lab: LabConfig, *, engaged: bool, reason: str, wait: float = 1.0) -> tuple[EStop, bool]:
-    """Publish an EStop; returns it and whether any subscriber (a bridge) matched."""
+def send_estop(lab: LabConfig, *, engaged: bool, reason: str, wait: float = 1.0
+               ) -> tuple[EStop, bool, list[str], set[str]]:
+    """Publish an EStop and wait up to `wait` s for every live bridge to confirm it.
+
+    Returns (message, whether any subscriber matched, the robots whose bridge is alive, the
+    robots whose bridge confirmed: a `cmd` with reason "estop" after an engage, any other
+    reason after a release). A publication the router's access control drops still
+    "matches" (the recorder subscribes), so only the bridges' own commands are proof."""
+    from common.keys import all_robots_key
+    from common.messages import WheelCommand
+
     msg = EStop(stamp=now_ns(), engaged=engaged, reason=reason[:256],
                 source=f"cli@{socket.gethostname()}"[:256])
+    confirmed: set[str] = set()
+
+    def on_cmd(cmd: WheelCommand, _key: str) -> None:
+        if cmd.stamp >= msg.stamp and (cmd.reason == "estop") == engaged:
+            confirmed.add(cmd.robot)
+
     with open_bus(lab, retry_for=2.0) as bus:
+        bridges = sorted(parse_key(k).instance for k in bus.alive_keys(alive_all(lab.name, "bridge"), timeout=0.5))
+        bus.subscribe(all_robots_key(lab.name, "cmd"), WheelCommand, on_cmd)
         pub = bus.publisher(estop_key(lab.name), EStop)
         deadline = time.monotonic() + wait
         while not pub.matching and time.monotonic() < deadline:
             time.sleep(0.01)
         matched = pub.matching
         pub.put(msg)
-        time.sleep(0.2)  # let it leave before the session closes
-    return msg, matched
+        deadline = time.monotonic() + wait
+        while time.monotonic() < deadline and not set(bridges) <= confirmed:
+            time.sleep(0.02)
+        time.sleep(0.05)  # let it leave before the session closes
+    return msg, matched, bridges, confirmed
