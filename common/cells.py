@@ -223,9 +223,26 @@ class DiskCells:
 
 
 def _arrays(agents: Sequence[Agent]):
-    q = np.array([a.position for a in agents], float).reshape(-1, 2)
-    R = np.array([a.sensing_radius for a in agents], float)
-    r = np.array([a.uncertainty for a in agents], float)
+    """Positions (n, 2), radii and uncertainties (n,), validated: a bad agent raises
+    ValueError naming the agent, the field and the value."""
+    try:
+        q = np.array([a.position for a in agents], float).reshape(-1, 2)
+        R = np.array([a.sensing_radius for a in agents], float)
+        r = np.array([a.uncertainty for a in agents], float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"agents: positions must be (x, y) pairs and radii numbers ({exc})") from None
+    bad = ~np.isfinite(q).all(axis=1)
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise ValueError(f"agent {agents[k].id!r}: position must be finite, got {agents[k].position!r}")
+    bad = ~np.isfinite(R) | (R <= 0)
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise ValueError(f"agent {agents[k].id!r}: sensing_radius must be a positive number, got {agents[k].sensing_radius!r}")
+    bad = ~np.isfinite(r) | (r < 0)
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise ValueError(f"agent {agents[k].id!r}: uncertainty must be >= 0, got {agents[k].uncertainty!r}")
     return q, R, r
 
 

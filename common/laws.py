@@ -128,7 +128,12 @@ def angular_samples(density: Density, agents: Sequence[Agent], base: int = 8) ->
 
 
 def _gains(agents: Sequence[Agent]) -> np.ndarray:
-    return np.array([a.gain for a in agents], float).reshape(-1)
+    gains = np.array([a.gain for a in agents], float).reshape(-1)
+    bad = ~np.isfinite(gains)
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise ValueError(f"agent {agents[k].id!r}: gain must be finite, got {agents[k].gain!r}")
+    return gains
 
 
 def coverage_step(scheme: Scheme, region: Region, agents: Sequence[Agent], density: Density = UNIFORM,

@@ -211,3 +211,20 @@ def test_dense_cluster_stays_cheap_and_correct():
     assert mismatches_away_from_boundary(limited, awgv_membership(pts, agents, True), pts, tol=1.5e-3) == 0
     awgv = coverage_step("awgv", REGION, agents, full_cells=False)
     assert np.isfinite(awgv.u).all() and awgv.H > 0
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("position", (float("nan"), 0.0), "position must be finite"),
+    ("sensing_radius", 0.0, "sensing_radius must be a positive number"),
+    ("sensing_radius", float("inf"), "sensing_radius must be a positive number"),
+    ("uncertainty", -0.01, "uncertainty must be >= 0"),
+    ("gain", float("nan"), "gain must be finite"),
+])
+def test_bad_agents_are_refused_with_the_field_and_value(field, value, message):
+    good = Agent("ok", (0.0, 0.0), sensing_radius=0.2)
+    fields = {"position": (0.1, 0.1), "sensing_radius": 0.2, field: value}
+    bad = Agent("r7", **fields)
+    for scheme in ("power", "awgv"):
+        with pytest.raises(ValueError, match=message) as info:
+            coverage_step(scheme, REGION, [good, bad])
+        assert "'r7'" in str(info.value) and repr(value) in str(info.value)
