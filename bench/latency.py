@@ -65,6 +65,10 @@ def main() -> None:
     print(f"| synthetic render (the camera's time) | {med_r:.2f} | {ms('render_us_p99'):.2f} |")
     print(f"| ArUco detectMarkers | {med_d:.2f} | {ms('detect_us_p99'):.2f} |")
     print(f"| tracker pipeline per frame (detection + floor mapping + tracks) | {ms('process_us_p50'):.2f} | {ms('process_us_p99'):.2f} |")
+    print(f"| capture stamp -> last pose of the frame published (tracker) | {ms('capture_to_published_us_p50'):.2f} | "
+          f"{ms('capture_to_published_us_p99'):.2f} |")
+    print(f"| pose published -> command bytes written (Zenoh hop + bridge), by difference of medians | "
+          f"{statistics.median(total) - ms('capture_to_published_us_p50'):.2f} | |")
     print(f"| ours: whole-path median - render median - detection median | "
           f"{statistics.median(total) - med_r - med_d:.2f} | |")
     print()

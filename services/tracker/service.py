@@ -150,6 +150,7 @@ def run(args) -> int:
                                                    theta=p.theta, uncertainty=p.uncertainty, marker=p.marker,
                                                    quality=min(1.0, max(0.0, p.quality)), predicted=p.predicted))
                     svc.counters["poses_published"] += 1
+                times.add("capture_to_published", time.time() - capture)
                 svc.counters["frames"] += 1
         finally:
             source.close()
