@@ -116,7 +116,9 @@ class BridgeSection(_Section):
     omega_max: float = Field(default=math.radians(100), gt=0)    # rad/s
     period: float = Field(default=0.1, gt=0)
     pose_timeout: float = Field(default=0.5, gt=0)
-    target_timeout: float = Field(default=1.0, gt=0)
+    # s: older target -> zero. 0.9, not 1.0: the newest target can be one planner period old when
+    # the planner dies, and a dead planner must have every robot stopped within 1 s
+    target_timeout: float = Field(default=0.9, gt=0)
     keepalive: float = Field(default=0.5, gt=0)
     switch_baud: bool = False
     # decelerations the feedback law must respect (m/s², rad/s²); unset: the robot's CONFIGpac

@@ -449,8 +449,9 @@ def test_killed_planner_every_bridge_zero_within_1_s_and_restart_resumes(lab):
     t_kill = kill9(lab, "planner")
     delays = _all_zero_within(lab, t_kill, "stale_target", 1.0)
     print("\nkill -9 planner -> stale_target: " + ", ".join(f"{r} {d:.2f} s" for r, d in delays.items()))
-    # the last target was at most one planner period old at the kill; one bridge tick to notice
-    assert max(delays.values()) <= 1.0 + 0.1 + 0.2, delays
+    # target_timeout 0.9 s + the newest target's age at the kill (<= one 0.1 s period, so it
+    # goes stale <= 0.9 s after the kill) + one bridge tick to notice: within the 1 s
+    assert max(delays.values()) <= 1.0, delays
     t_restart = time.monotonic()
     lab.start_service("planner")
     wait_until(lambda: len(lab.watch.snaps_since(t_restart)) >= 5, 10, "snapshots from the new planner")
