@@ -14,22 +14,23 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from shapely.geometry import MultiPolygon, Polygon
+from shapely.geometry import Polygon
 from shapely.geometry.base import BaseGeometry
 
+from common.cells import Agent
+from common.density import UNIFORM
 from common.keys import all_robots_key, alive_all, cells_key, target_key
+from common.laws import coverage_step
 from common.lab import LabConfig, RobotSection
 from common.messages import CoverageSnapshot, PolygonRings, RobotCell, RobotPose, Target, now_ns
+from common.patterns import pattern_from_spec
 from common.planning import PlanSettings, TargetProtocol, law_targets, round_displacement
 
 MAX_RING_POINTS = 4096
 
 
-def agent_for(robot: RobotSection, x: float, y: float, theta: float):
+def agent_for(robot: RobotSection, x: float, y: float, theta: float) -> Agent:
     """The core's Agent for a lab robot at a pose (floor frame)."""
-    from common.cells import Agent
-    from common.patterns import pattern_from_spec
-
     return Agent(id=robot.id, position=(x, y), heading=theta, sensing_radius=robot.sensing_radius,
                  uncertainty=robot.uncertainty,
                  pattern=pattern_from_spec(robot.pattern) if robot.pattern is not None else None,
@@ -64,8 +65,6 @@ class Planner:
 
     def __init__(self, lab: LabConfig, *, scheme: str | None = None, mode: str | None = None,
                  require_bridges: bool = True) -> None:
-        from common.density import UNIFORM
-
         self.lab = lab
         self.region = lab.region_polygon()
         self.scheme = scheme or lab.planner.scheme
@@ -122,8 +121,6 @@ class Planner:
 
     def step(self) -> tuple[dict[str, Target], CoverageSnapshot | None]:
         """Compute this period's targets and snapshot from the latest poses."""
-        from common.laws import coverage_step
-
         t0 = time.perf_counter()
         now = now_ns()
         active, held = self.active_and_held(now)
@@ -180,7 +177,7 @@ def run(args) -> int:
         pubs = {rid: bus.publisher(target_key(lab.name, rid), Target) for rid in planner.robots}
         cells_pub = bus.publisher(cells_key(lab.name), CoverageSnapshot)
         poses = bus.subscribe(all_robots_key(lab.name, "pose"), RobotPose, planner.on_pose)
-        bus.subscribe_alive(alive_all(lab.name, "bridge") , planner.on_bridge_alive)
+        bus.subscribe_alive(alive_all(lab.name, "bridge"), planner.on_bridge_alive)
         svc.add_counters(lambda: dict(planner.counters))
         svc.add_counters(poses.counters)
 
