@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
@@ -20,6 +21,18 @@ from typing import Iterator
 from common.messages import CoverageSnapshot, DecodeError, Message, RobotPose, WheelCommand, decode
 
 log = logging.getLogger("covfleet.runfile")
+
+
+@contextmanager
+def caller_prints_salvage_warnings():
+    """Silence this module's salvage warnings while a command prints them itself, once
+    (only this logger, and only meanwhile: nothing else's logging changes)."""
+    old = log.level
+    log.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        log.setLevel(old)
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 

@@ -590,11 +590,16 @@ def text_report(report: dict) -> str:
 
 
 def analyze_command(args) -> int:
+    from services.lab.runfile import caller_prints_salvage_warnings
+
+    with caller_prints_salvage_warnings():  # printed below, once
+        return _analyze_command(args)
+
+
+def _analyze_command(args) -> int:
     from services.cli import UsageError
     from services.lab.runfile import NotMcapError, RunFile
-    from services.service import setup_logging
 
-    setup_logging("ERROR")  # the salvage warning is printed below, once
     try:
         salvage = RunFile.open(args.run).salvage
         if salvage.warning():

@@ -147,11 +147,16 @@ def write_compare_figure(path: Path, comparison: dict, a, b) -> Path:
 
 
 def compare_command(args) -> int:
+    from services.lab.runfile import caller_prints_salvage_warnings
+
+    with caller_prints_salvage_warnings():  # printed below, once
+        return _compare_command(args)
+
+
+def _compare_command(args) -> int:
     from services.cli import UsageError
     from services.lab.runfile import NotMcapError, RunFile
-    from services.service import setup_logging
 
-    setup_logging("ERROR")
     try:
         for p in (args.a, args.b):
             warning = RunFile.open(p).salvage.warning()
