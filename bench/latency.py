@@ -8,9 +8,11 @@ A bridge computes a command the moment a pose arrives and stamps its `cmd` messa
 after the bytes are written to the pty; that message carries the capture stamp of the pose it
 came from (pose_stamp). So cmd.stamp - pose_stamp, read from the recording, is the whole path:
 render (synthetic camera) + ArUco detection + floor mapping + Zenoh pose hop + bridge
-(prediction, feedback law, encoding, write). The tracker times its render and detectMarkers calls
-in the same run (its status queryable reports their percentiles), and "ours" = total -
-render - detect is what the services add (Zenoh hop included). The planner's step is not on this path: targets are
+(prediction, feedback law, encoding, write). The tracker times its render, detectMarkers, the rest of
+its pipeline and its publishing per frame, and a bridge times each pose from reception to
+the command bytes written, all in the same run (their status queryables report the
+percentiles); "ours" is the sum of the medians of what the services add: floor mapping and
+tracks after detection, publishing, the Zenoh hop, and the bridge. The planner's step is not on this path: targets are
 updated every period, commands follow each pose.
 """
 from __future__ import annotations
@@ -41,10 +43,13 @@ def lab_path_latency(seconds: float, robots: int):
     with LoopbackLab(out, robots=robots, lab_name="latency", mode="continuous") as lab:
         lab.run(seconds, settle=1e9)  # continuous mode keeps the robots moving: no early stop
         status = lab.monitor.bus.query_status(status_key("latency", "tracker", "main"))
+        bridge = lab.monitor.bus.query_status(status_key("latency", "bridge", lab.lab.robots[0].id))
     run = load_run(out / "run.mcap")
     lat = [(c.stamp - c.pose_stamp) / 1e6 for cmds in run.commands.values() for c in cmds
            if c.pose_stamp is not None and c.reason in ("drive", "arrived")]
-    return lat, (status[0].counters if status else {}), lab
+    counters = {**(status[0].counters if status else {}),
+                **{f"bridge_{k}": v for k, v in (bridge[0].counters if bridge else {}).items()}}
+    return lat, counters, lab
 
 
 def main() -> None:
@@ -67,9 +72,18 @@ def main() -> None:
     print(f"| tracker pipeline per frame (detection + floor mapping + tracks) | {ms('process_us_p50'):.2f} | {ms('process_us_p99'):.2f} |")
     print(f"| capture stamp -> last pose of the frame published (tracker) | {ms('capture_to_published_us_p50'):.2f} | "
           f"{ms('capture_to_published_us_p99'):.2f} |")
-    print(f"| pose published -> command bytes written (Zenoh hop + bridge), by difference of medians | "
-          f"{statistics.median(total) - ms('capture_to_published_us_p50'):.2f} | |")
-    print(f"| ours: whole-path median - render median - detection median | "
+    print(f"| tracker: publishing the frame's poses | {ms('publish_us_p50'):.2f} | {ms('publish_us_p99'):.2f} |")
+    print(f"| tracker: per frame, capture to published minus render, processing, publishing | "
+          f"{ms('unaccounted_us_p50'):.2f} | {ms('unaccounted_us_p99'):.2f} |")
+    print(f"| capture stamp -> pose received by a bridge | {ms('bridge_capture_to_received_us_p50'):.2f} | "
+          f"{ms('bridge_capture_to_received_us_p99'):.2f} |")
+    print(f"| bridge: pose received -> command bytes written | {ms('bridge_received_to_written_us_p50'):.2f} | "
+          f"{ms('bridge_received_to_written_us_p99'):.2f} |")
+    hop = ms("bridge_capture_to_received_us_p50") - ms("capture_to_published_us_p50")
+    ours = (ms("process_us_p50") - med_d) + ms("publish_us_p50") + hop + ms("bridge_received_to_written_us_p50")
+    print(f"| Zenoh hop tracker -> router -> bridge (difference of the two medians above) | {hop:.2f} | |")
+    print(f"| **ours: floor mapping + tracks, publishing, hop, bridge (sum of medians)** | **{ours:.2f}** | |")
+    print(f"| whole path - render - detection (difference of medians, for comparison) | "
           f"{statistics.median(total) - med_r - med_d:.2f} | |")
     print()
     print("bare Zenoh put -> callback between two processes: run bench/latency_zenoh.py")

@@ -20,6 +20,7 @@ from common.keys import cmd_key, estop_key, pose_key, state_key, target_key
 from common.lab import LabConfig, LabConfigError
 from common.messages import EStop, RobotPose, RobotState, Target, WheelCommand, now_ns
 from services.robot_bridge.safety import BridgeController, DriveDecision
+from services.stage_times import StageTimes
 
 CONNECT_RETRY = 1.0  # s between connection attempts while the robot does not answer
 DEFAULT_DECEL_MM_S2 = 500       # AmigoBot FLASH TRANSDECEL when no CONFIGpac says otherwise
@@ -45,6 +46,7 @@ class Bridge:
         self.counters = {"commands": 0, "commands_not_sent": 0, "poses": 0, "targets": 0, "estops": 0,
                          "link_losses": 0}
         self.reasons: dict[str, int] = {}
+        self.times = StageTimes()  # pose -> command latency parts, on the status (bench/latency.py)
         self._logged_rejections: set[str] = set()
 
     def _log_new_rejections(self) -> None:
@@ -70,11 +72,14 @@ class Bridge:
 
     # -- inputs ------------------------------------------------------------------
     def on_pose(self, pose: RobotPose, key: str) -> None:
+        received = time.perf_counter()
+        self.times.add("capture_to_received", max(0.0, time.time() - pose.stamp / 1e9))
         with self.lock:
             kept = self.controller.on_pose(pose)
         if kept:
             self.counters["poses"] += 1
             self.act()
+            self.times.add("received_to_written", time.perf_counter() - received)
         else:
             self._log_new_rejections()
 
@@ -185,6 +190,7 @@ def run(args) -> int:
                          log=lambda msg: svc.log.info("%s", msg))
         bridge = Bridge(lab, robot.id, link, cmd_pub.put, state_pub.put, svc.log)
         holder["b"] = bridge
+        svc.add_counters(bridge.times.counters)
         svc.add_counters(lambda: {**bridge.counters, **{f"reason_{k}": v for k, v in bridge.reasons.items()},
                                   **{f"link_{k}": v for k, v in vars(link.counters).items()},
                                   **{f"rejected_{k}": v for k, v in bridge.controller.rejected.items()}})

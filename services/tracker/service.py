@@ -9,13 +9,11 @@ from __future__ import annotations
 
 import threading
 import time
-from collections import deque
-
-import numpy as np
 
 from common.keys import pose_key, truth_key
 from common.lab import LabConfig, LabConfigError
 from common.messages import RobotPose, TruePoses
+from services.stage_times import StageTimes
 
 
 def wall_clock_of(source_kind: str):
@@ -39,35 +37,6 @@ def status_counters(counters: dict) -> dict[str, int]:
         elif isinstance(v, float):
             out[f"{k}_milli"] = int(round(v * 1000))
     return out
-
-
-class StageTimes:
-    """Recent durations (s) of the tracker's stages, for the status queryable (µs percentiles)."""
-
-    def __init__(self, keep: int = 2000) -> None:
-        self.samples: dict[str, deque] = {}
-        self.keep = keep
-
-    def add(self, stage: str, seconds: float) -> None:
-        self.samples.setdefault(stage, deque(maxlen=self.keep)).append(seconds)
-
-    def timed(self, stage: str, fn):
-        def wrapper(*a, **kw):
-            t0 = time.perf_counter()
-            try:
-                return fn(*a, **kw)
-            finally:
-                self.add(stage, time.perf_counter() - t0)
-        return wrapper
-
-    def counters(self) -> dict[str, int]:
-        out = {}
-        for stage, d in self.samples.items():
-            if d:
-                v = np.asarray(d)
-                out[f"{stage}_us_p50"] = int(np.percentile(v, 50) * 1e6)
-                out[f"{stage}_us_p99"] = int(np.percentile(v, 99) * 1e6)
-        return out
 
 
 class _TimedDetector:
@@ -144,13 +113,21 @@ def run(args) -> int:
                 stamp = int(capture * 1e9)
                 t0 = time.perf_counter()
                 poses = tracker.process(frame.image, capture, frame.seq)
-                times.add("process", time.perf_counter() - t0)
+                t1 = time.perf_counter()
+                times.add("process", t1 - t0)
                 for p in poses:
                     pubs[p.robot_id].put(RobotPose(stamp=stamp, seq=frame.seq, robot=p.robot_id, x=p.x, y=p.y,
                                                    theta=p.theta, uncertainty=p.uncertainty, marker=p.marker,
                                                    quality=min(1.0, max(0.0, p.quality)), predicted=p.predicted))
                     svc.counters["poses_published"] += 1
-                times.add("capture_to_published", time.time() - capture)
+                t2 = time.perf_counter()
+                times.add("publish", t2 - t1)
+                total = time.time() - capture
+                times.add("capture_to_published", total)
+                # what the frame spent outside the camera's render and our processing and
+                # publishing: the source's own overhead and waiting for the CPU
+                render = times.latest("render") if kind == "synthetic" else 0.0
+                times.add("unaccounted", total - render - (t2 - t0))
                 svc.counters["frames"] += 1
         finally:
             source.close()
