@@ -3,6 +3,7 @@ experiment simulated by the core and written as MCAP."""
 from __future__ import annotations
 
 import json
+import logging
 import math
 import subprocess
 from pathlib import Path
@@ -138,16 +139,25 @@ def test_analyze_command_json_and_figures(recording, tmp_path, capsys):
     assert text.returncode == 0 and "H_a (recomputed from poses)" in text.stdout and "r3" in text.stdout
 
 
-def test_analyze_accepts_an_unfinished_file_with_a_warning(recording, tmp_path, capsys):
+def test_analyze_accepts_an_unfinished_file_with_a_warning(recording, simulated, tmp_path, capsys, caplog):
     part = tmp_path / "run.mcap.part"
     data = recording.read_bytes()
     part.write_bytes(data[: len(data) // 2])
     (tmp_path / "lab.toml").write_text((recording.parent / "lab.toml").read_text())
+    caplog.set_level(logging.WARNING)
     res = cli(capsys, "analyze", str(part), "--json", "--every", "4")
     assert res.returncode == 0, res.stderr
     assert "warning" in res.stderr and "unfinished MCAP file" in res.stderr and "salvaged" in res.stderr
+    # said once: printed by the command, not also logged by the reader
+    assert res.stderr.count("unfinished MCAP file") == 1, res.stderr
+    assert not [r for r in caplog.records if "unfinished MCAP file" in r.getMessage()]
     doc = json.loads(res.stdout)
     assert doc["complete"] is False and doc["messages"] > 0 and doc["salvage_warning"]
+    res = cli(capsys, "compare", str(part), str(simulated), "--json", "--every", "8")
+    assert res.returncode == 0, res.stderr
+    assert res.stderr.count("unfinished MCAP file") == 1 and f"covfleet compare: warning: {part}" in res.stderr
+    assert not [r for r in caplog.records if "unfinished MCAP file" in r.getMessage()]
+    assert json.loads(res.stdout)["complete"] == {"a": False, "b": True}
 
 
 def test_analyze_and_compare_refuse_what_is_not_a_recording(recording, tmp_path, capsys):

@@ -13,7 +13,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
@@ -22,17 +21,6 @@ from common.messages import CoverageSnapshot, DecodeError, Message, RobotPose, W
 
 log = logging.getLogger("covfleet.runfile")
 
-
-@contextmanager
-def caller_prints_salvage_warnings():
-    """Silence this module's salvage warnings while a command prints them itself, once
-    (only this logger, and only meanwhile: nothing else's logging changes)."""
-    old = log.level
-    log.setLevel(logging.ERROR)
-    try:
-        yield
-    finally:
-        log.setLevel(old)
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
@@ -222,46 +210,6 @@ class RunFile:
                 out[md.name] = dict(md.metadata)
         return out
 
-    def message_count(self) -> int:
-        if self._records is not None:
-            return len(self._records.messages)
-        from mcap.reader import make_reader
-
-        with open(self.path, "rb") as f:
-            summary = make_reader(f).get_summary()
-        if summary is not None and summary.statistics is not None:
-            return int(summary.statistics.message_count)
-        return sum(1 for _ in self.messages())
-
-
-def iter_recorded(path: str | Path) -> Iterator[RecordedMessage]:
-    """Every message of an MCAP file in log-time order, with its Zenoh encoding.
-
-    An unfinished file is salvaged (with a logged warning); NotMcapError if it is not MCAP."""
-    run = RunFile.open(path)
-    warning = run.salvage.warning()
-    if warning:
-        log.warning("%s", warning)
-    yield from run.messages()
-
-
-def decoded(path: str | Path) -> Iterator[tuple[RecordedMessage, Message]]:
-    """(record, model) for every message whose payload decodes; others are skipped."""
-    for rec in iter_recorded(path):
-        try:
-            yield rec, decode(rec.encoding, rec.data)
-        except DecodeError:
-            continue
-
-
-def decoded_records(records) -> Iterator[tuple[RecordedMessage, Message]]:
-    """decoded() over already-read RecordedMessages."""
-    for rec in records:
-        try:
-            yield rec, decode(rec.encoding, rec.data)
-        except DecodeError:
-            continue
-
 
 @dataclass
 class RunRecord:
@@ -282,11 +230,14 @@ class RunRecord:
     salvage: Salvage | None = None
 
 
-def load_run(path: str | Path) -> RunRecord:
-    """The decoded run of a recorded file (finished or salvaged; NotMcapError if not MCAP)."""
+def load_run(path: str | Path, *, log_salvage: bool = True) -> RunRecord:
+    """The decoded run of a recorded file (finished or salvaged; NotMcapError if not MCAP).
+
+    An unfinished file's salvage warning is logged, unless log_salvage=False: a command that
+    prints `run.salvage.warning()` itself then says it once."""
     run_file = RunFile.open(path)
     warning = run_file.salvage.warning()
-    if warning:
+    if warning and log_salvage:
         log.warning("%s", warning)
     run = RunRecord(metadata=run_file.metadata(), salvage=run_file.salvage)
     for rec in run_file.messages():

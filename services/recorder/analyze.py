@@ -590,26 +590,19 @@ def text_report(report: dict) -> str:
 
 
 def analyze_command(args) -> int:
-    from services.lab.runfile import caller_prints_salvage_warnings
-
-    with caller_prints_salvage_warnings():  # printed below, once
-        return _analyze_command(args)
-
-
-def _analyze_command(args) -> int:
     from services.cli import UsageError
-    from services.lab.runfile import NotMcapError, RunFile
+    from services.lab.runfile import NotMcapError
 
+    if args.tolerance is not None and not args.tolerance >= 0:
+        raise UsageError(f"--tolerance {args.tolerance}: must be >= 0 percentage points")
+    if args.every < 1:
+        raise UsageError(f"--every {args.every}: must be >= 1")
     try:
-        salvage = RunFile.open(args.run).salvage
-        if salvage.warning():
-            print(f"covfleet analyze: warning: {salvage.warning()}", file=sys.stderr)
-        if args.tolerance is not None and not args.tolerance >= 0:
-            raise UsageError(f"--tolerance {args.tolerance}: must be >= 0 percentage points")
-        if args.every < 1:
-            raise UsageError(f"--every {args.every}: must be >= 1")
+        loaded = load_run(args.run, log_salvage=False)  # its warning is printed here, once
+        if loaded.salvage is not None and loaded.salvage.warning():
+            print(f"covfleet analyze: warning: {loaded.salvage.warning()}", file=sys.stderr)
         report, run, ctx, series = analyze_run(args.run, config=args.config, tolerance=args.tolerance,
-                                               every=args.every)
+                                               every=args.every, run=loaded)
     except (NotMcapError, AnalysisError) as exc:
         raise UsageError(str(exc)) from None
     if args.out:

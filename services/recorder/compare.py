@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
+from services.lab.runfile import RunRecord
 from services.recorder.analyze import AnalysisError, analyze_run
 
 
@@ -65,10 +66,12 @@ def final_position_error(a_end: dict[str, tuple[float, float]], b_end: dict[str,
 
 
 def compare_runs(path_a: str | Path, path_b: str | Path, *, config_a: str | None = None,
-                 config_b: str | None = None, every: int = 1):
-    """(comparison dict, (report, run, ctx, series) of A, same of B)."""
-    a = analyze_run(path_a, config=config_a, every=every)
-    b = analyze_run(path_b, config=config_b, every=every)
+                 config_b: str | None = None, every: int = 1, runs: tuple[RunRecord, RunRecord] | None = None):
+    """(comparison dict, (report, run, ctx, series) of A, same of B). `runs`: both files already
+    read with services.lab.runfile.load_run (else they are read here)."""
+    run_a, run_b = runs if runs is not None else (None, None)
+    a = analyze_run(path_a, config=config_a, every=every, run=run_a)
+    b = analyze_run(path_b, config=config_b, every=every, run=run_b)
     rep_a, ctx_a = a[0], a[2]
     rep_b = b[0]
     pairs = match_robots(start_positions(rep_a), start_positions(rep_b))
@@ -147,23 +150,18 @@ def write_compare_figure(path: Path, comparison: dict, a, b) -> Path:
 
 
 def compare_command(args) -> int:
-    from services.lab.runfile import caller_prints_salvage_warnings
-
-    with caller_prints_salvage_warnings():  # printed below, once
-        return _compare_command(args)
-
-
-def _compare_command(args) -> int:
     from services.cli import UsageError
-    from services.lab.runfile import NotMcapError, RunFile
+    from services.lab.runfile import NotMcapError, load_run
 
     try:
+        runs = []
         for p in (args.a, args.b):
-            warning = RunFile.open(p).salvage.warning()
+            runs.append(load_run(p, log_salvage=False))  # its warning is printed here, once
+            warning = runs[-1].salvage.warning() if runs[-1].salvage is not None else None
             if warning:
                 print(f"covfleet compare: warning: {warning}", file=sys.stderr)
         comparison, a, b = compare_runs(args.a, args.b, config_a=args.config_a, config_b=args.config_b,
-                                        every=args.every)
+                                        every=args.every, runs=(runs[0], runs[1]))
     except (NotMcapError, AnalysisError) as exc:
         raise UsageError(str(exc)) from None
     if args.out:
