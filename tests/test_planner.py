@@ -1,5 +1,4 @@
 """The planner's period, without the bus: latest poses in, targets and a snapshot out."""
-import time
 
 import numpy as np
 import pytest
@@ -71,7 +70,7 @@ def test_stale_or_bridgeless_robots_are_held_where_they_are_and_left_out():
     old = now_ns() - int(2e9)
     p.on_pose(RobotPose(stamp=old, seq=1, robot="r3", x=START["r3"][0], y=START["r3"][1], theta=0.0,
                         uncertainty=0.032, marker=12), "k")  # older than the one held: ignored
-    p.latest["r3"].pose = p.latest["r3"].pose.model_copy(update={"stamp": old})  # now it goes stale
+    p.latest["r3"] = p.latest["r3"].model_copy(update={"stamp": old})  # now it goes stale
     p.on_bridge_alive("covfleet/sim/alive/bridge/r2", False)
     targets, snap = p.step()
     held = {c.robot for c in snap.robots if c.held}

@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import replace
 
 import numpy as np
 from shapely.geometry import Polygon
@@ -29,8 +29,8 @@ from common.planning import PlanSettings, TargetProtocol, law_targets, round_dis
 MAX_RING_POINTS = 4096
 
 
-def agent_for(robot: RobotSection, x: float, y: float, theta: float) -> Agent:
-    """The core's Agent for a lab robot at a pose (floor frame)."""
+def agent_for(robot: RobotSection, x: float = 0.0, y: float = 0.0, theta: float = 0.0) -> Agent:
+    """The core's Agent for a lab robot at a pose (floor frame, m, rad)."""
     return Agent(id=robot.id, position=(x, y), heading=theta, sensing_radius=robot.sensing_radius,
                  uncertainty=robot.uncertainty,
                  pattern=pattern_from_spec(robot.pattern) if robot.pattern is not None else None,
@@ -54,12 +54,6 @@ def polygon_rings(geom: BaseGeometry) -> list[PolygonRings]:
     return out[:64]
 
 
-@dataclass
-class LatestPose:
-    pose: RobotPose
-    received: float  # time.monotonic() at reception
-
-
 class Planner:
     """The planner's state and one step; the Zenoh wiring is in run()."""
 
@@ -73,8 +67,10 @@ class Planner:
         self.protocol = TargetProtocol(self.settings)
         self.density = UNIFORM
         self.robots = {r.id: r for r in lab.robots}
+        # each robot's Agent (pattern built once); a period only moves it to the newest pose
+        self.agents = {r.id: agent_for(r) for r in lab.robots}
         self.require_bridges = require_bridges
-        self.latest: dict[str, LatestPose] = {}
+        self.latest: dict[str, RobotPose] = {}  # newest pose per robot, by capture stamp
         self.bridges_alive: set[str] = set()
         self.lock = threading.Lock()
         self.seq = 0
@@ -97,8 +93,8 @@ class Planner:
             return
         with self.lock:
             prev = self.latest.get(pose.robot)
-            if prev is None or pose.stamp >= prev.pose.stamp:
-                self.latest[pose.robot] = LatestPose(pose, time.monotonic())
+            if prev is None or pose.stamp >= prev.stamp:
+                self.latest[pose.robot] = pose
         self.counters["poses"] += 1
 
     def on_bridge_alive(self, key: str, alive: bool) -> None:
@@ -110,7 +106,7 @@ class Planner:
     def active_and_held(self, now_wall_ns: int) -> tuple[dict[str, RobotPose], dict[str, RobotPose]]:
         timeout_ns = int(self.lab.planner.pose_timeout * 1e9)
         with self.lock:
-            latest = {rid: lp.pose for rid, lp in self.latest.items()}
+            latest = dict(self.latest)
             alive = set(self.bridges_alive)
         active, held = {}, {}
         for rid, pose in latest.items():
@@ -119,7 +115,7 @@ class Planner:
             (active if ok else held)[rid] = pose
         return active, held
 
-    def step(self) -> tuple[dict[str, Target], CoverageSnapshot | None]:
+    def step(self) -> tuple[dict[str, Target], CoverageSnapshot]:
         """Compute this period's targets and snapshot from the latest poses."""
         t0 = time.perf_counter()
         now = now_ns()
@@ -131,7 +127,8 @@ class Planner:
         snapshot_cells: list[RobotCell] = []
         H = Hr = Ha = 0.0
         if ids:
-            agents = [agent_for(self.robots[i], active[i].x, active[i].y, active[i].theta) for i in ids]
+            agents = [replace(self.agents[i], position=(active[i].x, active[i].y), heading=active[i].theta)
+                      for i in ids]
             state = coverage_step(self.scheme, self.region, agents, self.density)
             H, Hr, Ha = float(state.H), float(state.Hr), float(state.Ha)
             positions = {i: (active[i].x, active[i].y) for i in ids}
@@ -146,15 +143,13 @@ class Planner:
             targets = {i: tuple(self.protocol.targets[i]) for i in ids if i in self.protocol.targets}
             for i, agent, cell in zip(ids, agents, state.cells):
                 snapshot_cells.append(RobotCell(robot=i, cell=polygon_rings(cell), x=active[i].x, y=active[i].y,
-                                                guaranteed_radius=max(0.0, self.robots[i].sensing_radius
-                                                                      - self.robots[i].uncertainty)))
+                                                guaranteed_radius=agent.guaranteed_radius))
         for i, pose in held.items():
             # a held robot is told to stay where it was last seen, never to chase an old target
             targets[i] = (pose.x, pose.y)
             self.protocol.targets.pop(i, None)
             snapshot_cells.append(RobotCell(robot=i, x=pose.x, y=pose.y, held=True,
-                                            guaranteed_radius=max(0.0, self.robots[i].sensing_radius
-                                                                  - self.robots[i].uncertainty)))
+                                            guaranteed_radius=self.agents[i].guaranteed_radius))
         self.seq += 1
         valid_until = now + int(self.lab.bridge.target_timeout * 1e9)
         out = {i: Target(stamp=now, seq=self.seq, robot=i, x=t[0], y=t[1], valid_until=valid_until)
@@ -185,8 +180,7 @@ def run(args) -> int:
             targets, snapshot = planner.step()
             for rid, tgt in targets.items():
                 pubs[rid].put(tgt)
-            if snapshot is not None:
-                cells_pub.put(snapshot)
+            cells_pub.put(snapshot)
 
         svc.run_periodic(lab.planner.period, period)
     return 0
