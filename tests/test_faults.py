@@ -19,7 +19,6 @@ so it is conservative.
 from __future__ import annotations
 
 import math
-import os
 import signal
 import subprocess
 import sys

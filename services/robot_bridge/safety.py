@@ -20,6 +20,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import shapely
+
 from common.lab import BridgeSection
 from common.messages import EStop, RobotPose, Target
 from common.region import Region
@@ -48,8 +50,7 @@ class BridgeController:
         # targets must lie in Ω ⊖ disk(r) (17); a micrometre of slack absorbs float rounding
         self.target_area = region.shrunk(uncertainty).buffer(1e-6) if region is not None else None
         if self.target_area is not None:
-            import shapely
-            shapely.prepare(self.target_area)
+            shapely.prepare(self.target_area)  # one covers() per command
         self.settings = settings
         self.arrival_tolerance = arrival_tolerance
         # the robot's decelerations (m/s², rad/s²): the law's speed is capped so it can stop on
@@ -111,7 +112,7 @@ class BridgeController:
             return stop("no_target")
         if now_ns - target.stamp > self.settings.target_timeout * 1e9 or now_ns > target.valid_until:
             return stop("stale_target")
-        if self.target_area is not None and not self.target_area.covers(_point(target.x, target.y)):
+        if self.target_area is not None and not self.target_area.covers(shapely.Point(target.x, target.y)):
             self.rejected["target_outside_region"] += 1
             return stop("region")
         x, y, theta = predict_pose(pose, now_ns, velocity, self.settings.pose_timeout)
@@ -145,8 +146,3 @@ def predict_pose(pose: RobotPose, now_ns: int, velocity: tuple[float, float] | N
     heading = pose.theta + 0.5 * omega * dt  # midpoint rule: exact enough over 0.1 s arcs
     theta = math.atan2(math.sin(pose.theta + omega * dt), math.cos(pose.theta + omega * dt))
     return pose.x + v * dt * math.cos(heading), pose.y + v * dt * math.sin(heading), theta
-
-
-def _point(x: float, y: float):
-    from shapely import Point
-    return Point(x, y)

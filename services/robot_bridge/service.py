@@ -11,6 +11,7 @@ once: E_STOP to the robot, then zero until it is released.
 """
 from __future__ import annotations
 
+import math
 import os
 import threading
 import time
@@ -59,8 +60,6 @@ class Bridge:
     def set_braking(self, config) -> None:
         """Decelerations for the feedback law: the lab file's, else the robot's CONFIGpac, else
         the AmigoBot FLASH defaults."""
-        import math
-
         ctl = self.controller
         if self.lab.bridge.decel is None:
             mm = getattr(config, "transdecel", None) if config is not None else None
@@ -105,8 +104,7 @@ class Bridge:
             self.log.warning("link to %s lost: %s", self.robot.port, reason)
             self._publish(DriveDecision(0.0, 0.0, "link_lost"), 0.0, 0.0)
         else:
-            self.log.info("link to %s up: %s", self.robot.port, reason)
-            # AmigoLink sends zero velocity first on every (re)connect
+            # the link has logged it; AmigoLink sends zero velocity first on every (re)connect
             self._publish(DriveDecision(0.0, 0.0, "connect"), 0.0, 0.0)
 
     # -- output ------------------------------------------------------------------
@@ -197,10 +195,8 @@ def run(args) -> int:
         # connect before listening, so the first command goes to a robot that already got zero
         while not svc.stop.is_set():
             try:
-                ident = link.connect()
-                svc.log.info("connected to %s (%s %s) on %s", ident.name, ident.robot_class, ident.subclass, port)
+                ident = link.connect()  # on_link has set link_status and the link logged who answered
                 bridge.set_braking(ident.config)
-                bridge.link_status = "up"
                 break
             except LinkError as exc:
                 svc.counters["connect_failures"] += 1
