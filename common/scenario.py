@@ -126,8 +126,8 @@ def _describe(err: dict) -> str:
     value = err.get("input")
     if not loc:  # a whole-document check: its message already names the field and the value
         return msg
-    if err.get("type") == "missing":
-        return f"{loc}: {msg}"
+    if err.get("type") == "missing" or isinstance(value, dict):
+        return f"{loc}: {msg}"  # a whole-object check names its own values; the object would be noise
     shown = json.dumps(value, default=str)
     if len(shown) > 120:
         shown = shown[:117] + "..."

@@ -46,6 +46,20 @@ class PolygonPattern(_Strict):
     kind: Literal["polygon"] = "polygon"
     vertices: list[Point] = Field(min_length=3)
 
+    @model_validator(mode="after")
+    def _simple_around_agent(self) -> "PolygonPattern":
+        # The checks live in common.patterns (simple, non-zero area, origin strictly inside);
+        # running them here makes a bad file fail validation, naming the field, instead of
+        # failing later when a service builds the pattern. Built patterns are cached, so the
+        # later build costs nothing.
+        from common.patterns import PatternError, polygon
+
+        try:
+            polygon(self.vertices)
+        except PatternError as exc:
+            raise ValueError(str(exc).removeprefix("polygon: ")) from None
+        return self
+
 
 SensingPatternSpec = Annotated[Union[DiskPattern, EllipsePattern, PolygonPattern], Field(discriminator="kind")]
 

@@ -160,6 +160,15 @@ def test_bad_region_exits_2_with_the_region_problem(capsys, tmp_path):
     assert code == 2 and "region" in err and "not convex" in err and "[0.5, 0.1]" in err, err
 
 
+def test_polygon_pattern_without_its_agent_exits_2(capsys, tmp_path):
+    # used to escape as a PatternError traceback from Scenario.build (status 1)
+    doc = json.loads((ROOT / "scenarios" / "study3_anisotropic.json").read_text())
+    doc["agents"][2]["pattern"] = {"kind": "polygon", "vertices": [[1, 1], [2, 1], [2, 2]]}
+    code, out, err = _run(capsys, "evaluate", str(_bad(tmp_path, doc)), "--json")
+    assert code == 2 and out == "", (code, out)
+    assert "agents[2].pattern" in err and "strictly inside" in err, err
+
+
 def test_unknown_key_exits_2(capsys, tmp_path):
     doc = json.loads((ROOT / "scenarios" / "study1_power.json").read_text())
     doc["agnets"] = []

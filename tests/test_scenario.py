@@ -154,3 +154,22 @@ def test_load_scenario_file_errors(tmp_path):
     nan.write_text(json.dumps(_doc(dt=float("nan"))), encoding="utf-8")
     with pytest.raises(ScenarioError, match="dt"):
         load_scenario(nan)
+
+
+@pytest.mark.parametrize("vertices, reason", [
+    ([[0.1, 0.1], [0.2, 0.1], [0.2, 0.2]], "strictly inside"),              # agent outside its own pattern
+    ([[-0.1, -0.1], [0.1, 0.1], [0.1, -0.1], [-0.1, 0.1]], "not form a simple polygon"),  # bow tie
+])
+def test_bad_polygon_pattern_is_refused_when_the_file_is_read(vertices, reason):
+    doc = _doc(scheme="anisotropic")
+    doc["agents"][0]["pattern"] = {"kind": "polygon", "vertices": vertices}
+    msg = _error(doc)
+    assert "agents[0].pattern" in msg and reason in msg, msg
+
+
+def test_whole_agent_check_does_not_repeat_the_agent_object():
+    doc = _doc()
+    doc["agents"][0]["uncertainty"] = 0.5
+    msg = _error(doc)
+    assert "agents[0]: uncertainty 0.5 must be smaller than sensing_radius 0.2" in msg, msg
+    assert "got {" not in msg, msg
