@@ -80,3 +80,18 @@ def test_bridge_refuses_a_missing_serial_port(tmp_path):
     assert "robots[r1].port" in res.stderr and "no such serial port" in res.stderr
     res = run_cli("bridge", "--robot", "r9", "--config", str(lab))
     assert res.returncode == 2 and "no robot with id 'r9'" in res.stderr
+
+
+@pytest.mark.parametrize("args,says", [
+    (["up", "--robots", "0"], "--robots 0: need at least 1"),
+    (["up", "--seconds", "0"], "--seconds 0.0: must be more than 0"),
+    (["up", "--seconds", "nan"], "--seconds nan: must be more than 0"),
+    (["up", "--lab", "a b"], "--lab: name = 'a b'"),
+    (["demo", "--seconds", "-1"], "--seconds -1.0: must be more than 0"),
+])
+def test_up_refuses_bad_arguments_before_starting_anything(tmp_path, args, says):
+    out = tmp_path / "run"
+    res = run_cli(*args, "--out", str(out))
+    assert res.returncode == 2, res.stderr
+    assert says in res.stderr and "Traceback" not in res.stderr, res.stderr
+    assert not out.exists()  # no lab was written or started

@@ -20,11 +20,23 @@ def register(sub) -> None:
     d.set_defaults(func=_demo)
 
 
+def _check_seconds(seconds: float) -> None:
+    from services.cli import UsageError
+    if not seconds > 0:  # also refuses nan; before anything starts, not after an empty run
+        raise UsageError(f"--seconds {seconds}: must be more than 0")
+
+
 def _up(args) -> int:
+    from common.lab import LabConfigError, parse_lab
+    from services.cli import UsageError
     from services.lab.up import up_command
     if args.robots < 1:
-        from services.cli import UsageError
         raise UsageError(f"--robots {args.robots}: need at least 1")
+    _check_seconds(args.seconds)
+    try:  # the lab file's own rule for names, before a lab is written and started
+        parse_lab({"name": args.lab}, source="--lab")
+    except LabConfigError as exc:
+        raise UsageError(str(exc)) from None
     return up_command(args)
 
 
@@ -32,5 +44,6 @@ def _demo(args) -> int:
     import argparse
 
     from services.lab.up import up_command
+    _check_seconds(args.seconds)
     return up_command(argparse.Namespace(sim=True, robots=3, seconds=args.seconds, out=args.out, lab="sim",
                                          scheme="awgv", mode="experiment"))
