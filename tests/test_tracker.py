@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from common.lab import LabConfigError, parse_lab
-from services.tracker.detect import FloorTracker
+from services.tracker.detect import FloorTracker, make_detector
 from services.tracker.floor import CalibrationError, camera_pose_looking_at, load_intrinsics
 from services.tracker.synthetic import SyntheticCamera, random_robot_poses, synthetic_lab
 
@@ -86,7 +86,7 @@ def test_floor_and_heading_conventions():
     R, t = camera_pose_looking_at((0.0, 0.0), 2.0)
     cam = SyntheticCamera(lab, width=640, height=480, camera_pose=(R, t), jpeg_quality=None, noise_sigma=0)
     gray = cv2.cvtColor(cam.render({"a": (-0.5, 0.0, math.pi / 2)}), cv2.COLOR_BGR2GRAY)
-    corners, ids, _ = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)).detectMarkers(gray)
+    corners, ids, _ = make_detector("DICT_4X4_50", "none").detectMarkers(gray)
     by_id = {int(i): c.reshape(4, 2) for i, c in zip(ids.ravel(), corners)}
     ref = by_id[1]
     assert ref[0][0] < ref[1][0] and ref[0][1] < ref[3][1]          # TL left of TR, above BL

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from services.cli import main
-from services.tracker.floor import load_intrinsics
+from services.tracker.cvcompat import charuco_board, charuco_board_image, predefined_dictionary, undistort_points
+from services.tracker.floor import UNDISTORT_CRITERIA, load_intrinsics
 from services.tracker.synthetic import SyntheticCamera, default_intrinsics, synthetic_lab
 
 TRUTH = {"r0": (0.25, -0.15, 0.8), "r1": (-0.6, 0.3, -2.9), "r2": (0.7, 0.35, 3.1)}
@@ -183,13 +184,13 @@ def _charuco_views(board, intr, n, rng):
     sx, sy = board.getChessboardSize()
     side = board.getSquareLength()
     ppm = 2000                                  # printed-board pixels per metre
-    printed = board.generateImage((int(sx * side * ppm), int(sy * side * ppm)), marginSize=0)
+    printed = charuco_board_image(board, (int(sx * side * ppm), int(sy * side * ppm)))
     ph, pw = printed.shape
     # board pixel (u, v) -> board point (X, Y, 0) with OpenCV's ChArUco convention (y down the print)
     T = np.array([[1 / ppm, 0, 0.5 / ppm], [0, 1 / ppm, 0.5 / ppm], [0, 0, 1]])
     u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
     pts = np.stack([u.ravel(), v.ravel()], 1).reshape(-1, 1, 2)
-    ideal = cv2.undistortPoints(pts, intr.K, intr.dist, None, None, intr.K).reshape(h, w, 2)
+    ideal = undistort_points(pts, intr.K, intr.dist, None, intr.K, UNDISTORT_CRITERIA).reshape(h, w, 2)
     views = []
     centre = np.array([sx * side / 2, sy * side / 2, 0])
     for _ in range(n):
@@ -210,8 +211,7 @@ def _charuco_views(board, intr, n, rng):
 
 def test_calibrate_camera_from_charuco_views(tmp_path, capsys):
     intr = default_intrinsics(640, 480)
-    dic = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_5X5_100)
-    board = cv2.aruco.CharucoBoard((7, 5), 0.04, 0.03, dic)
+    board = charuco_board((7, 5), 0.04, 0.03, predefined_dictionary("DICT_5X5_100"))
     paths = []
     for k, img in enumerate(_charuco_views(board, intr, 12, np.random.default_rng(1))):
         p = tmp_path / f"view{k:02d}.png"

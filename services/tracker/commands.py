@@ -158,6 +158,7 @@ def _calibrate(args) -> int:
     import cv2
     import numpy as np
 
+    from services.tracker.cvcompat import CharucoFinder, charuco_board, predefined_dictionary
     from services.tracker.floor import CameraIntrinsics, write_intrinsics
     from services.tracker.sources import SourceError, read_image
 
@@ -169,13 +170,15 @@ def _calibrate(args) -> int:
         raise UsageError(f"--board {args.board!r}: needs at least 2x2 squares")
     if not 0 < args.marker < args.square:
         raise UsageError(f"--marker {args.marker}: must be positive and smaller than --square {args.square}")
-    if not hasattr(cv2.aruco, args.dictionary):
-        raise UsageError(f"--dictionary {args.dictionary!r}: not an OpenCV ArUco dictionary")
-    dic = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, args.dictionary))
-    board = cv2.aruco.CharucoBoard((sx, sy), args.square, args.marker, dic)
-    if args.legacy_pattern:
-        board.setLegacyPattern(True)
-    cdet = cv2.aruco.CharucoDetector(board)
+    try:
+        dictionary = predefined_dictionary(args.dictionary)
+    except ValueError as exc:
+        raise UsageError(f"--dictionary: {exc}") from None
+    try:
+        board = charuco_board((sx, sy), args.square, args.marker, dictionary, legacy_pattern=args.legacy_pattern)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    finder = CharucoFinder(board)
     objs, imgs, size, used = [], [], None, 0
     for path in args.images:
         try:
@@ -188,12 +191,11 @@ def _calibrate(args) -> int:
             size = gray.shape[::-1]
         elif gray.shape[::-1] != size:
             raise UsageError(f"image {path!r} is {gray.shape[1]}x{gray.shape[0]} px, the first was {size[0]}x{size[1]}")
-        ch_corners, ch_ids, _, _ = cdet.detectBoard(gray)
-        n = 0 if ch_ids is None else len(ch_ids)
+        o, i = finder.find(gray)
+        n = len(o)
         if n < args.min_corners:
             print(f"{path}: {n} ChArUco corners (< {args.min_corners}); skipped", file=sys.stderr)
             continue
-        o, i = board.matchImagePoints(ch_corners, ch_ids)
         objs.append(o)
         imgs.append(i)
         used += 1

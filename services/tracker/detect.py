@@ -14,6 +14,13 @@ import cv2
 import numpy as np
 
 from common.lab import LabConfig, LabConfigError
+from services.tracker.cvcompat import (
+    PER_MARKER_SUBPIX_WINDOW,
+    MarkerDetector,
+    detector_parameters,
+    marker_detector,
+    predefined_dictionary,
+)
 from services.tracker.floor import (
     CalibrationError,
     CameraIntrinsics,
@@ -39,20 +46,31 @@ _REFINEMENT = {
 }
 
 
-def make_detector(dictionary: str, corner_refinement: str = "subpix") -> cv2.aruco.ArucoDetector:
-    """An ArucoDetector for a predefined dictionary name (e.g. "DICT_4X4_50") and refinement
-    ("none", "subpix", "contour", "apriltag")."""
-    if not hasattr(cv2.aruco, dictionary):
-        raise LabConfigError(f"tracker.dictionary = {dictionary!r}: not an OpenCV ArUco dictionary")
+def make_detector(dictionary: str, corner_refinement: str = "subpix") -> MarkerDetector:
+    """A marker detector (detectMarkers(gray) -> corners, ids, rejected) for a predefined
+    dictionary name (e.g. "DICT_4X4_50") and refinement ("none", "subpix", "contour",
+    "apriltag"), on either OpenCV ArUco API (services.tracker.cvcompat).
+
+    On OpenCV < 4.9 "subpix" becomes CONTOUR: its fixed SUBPIX window spans several cells of
+    a small marker (4.6 at 640x480: 2.4 mm / 3.1° against CONTOUR's 0.46 mm, tracker notes)."""
+    try:
+        dic = predefined_dictionary(dictionary)
+    except ValueError as exc:
+        raise LabConfigError(f"tracker.dictionary: {exc}") from None
     if corner_refinement not in _REFINEMENT:
         raise LabConfigError(f"tracker.corner_refinement = {corner_refinement!r}: use one of {', '.join(_REFINEMENT)}")
-    params = cv2.aruco.DetectorParameters()
+    params = detector_parameters()
+    if PER_MARKER_SUBPIX_WINDOW:
+        # SUBPIX window = min(5 px, this x cell size). OpenCV's 0.3 is too small for ~5 px cells
+        # (0.15 m markers at 640x480): 1.35 mm / 1.9° p99 there, 0.35 mm / 0.5° with 0.5 (measured
+        # on rendered frames; 720p improves too).
+        params.relativeCornerRefinmentWinSize = 0.5
+    elif corner_refinement == "subpix":
+        log.info("OpenCV %s has a fixed SUBPIX window (too big for small markers): "
+                 "tracker.corner_refinement subpix uses CONTOUR instead", cv2.__version__)
+        corner_refinement = "contour"
     params.cornerRefinementMethod = _REFINEMENT[corner_refinement]
-    # SUBPIX window = min(5 px, this x cell size). OpenCV's 0.3 is too small for ~5 px cells
-    # (0.15 m markers at 640x480): 1.35 mm / 1.9° p99 there, 0.35 mm / 0.5° with 0.5 (measured
-    # on rendered frames; 720p improves too).
-    params.relativeCornerRefinmentWinSize = 0.5
-    return cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)), params)
+    return marker_detector(dic, params)
 
 
 @dataclass(frozen=True)

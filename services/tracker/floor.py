@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from common.lab import LabConfigError, ReferenceMarker
+from services.tracker.cvcompat import undistort_points
 
 
 class CalibrationError(LabConfigError):
@@ -171,7 +172,7 @@ def undistort_normalized(pixels: np.ndarray, intr: CameraIntrinsics) -> np.ndarr
     """(N, 2) detected pixels → (N, 2) undistorted normalized coordinates (x/z, y/z)."""
     pts = np.ascontiguousarray(pixels, dtype=np.float64).reshape(-1, 1, 2)
     # The default is a fixed 5 iterations, which leaves a bias near the image corners.
-    return cv2.undistortPoints(pts, intr.K, intr.dist, None, None, None, UNDISTORT_CRITERIA).reshape(-1, 2)
+    return undistort_points(pts, intr.K, intr.dist, None, None, UNDISTORT_CRITERIA).reshape(-1, 2)
 
 
 def pixels_to_plane(pixels: np.ndarray, intr: CameraIntrinsics, H_inv_normalized: np.ndarray) -> np.ndarray:
@@ -179,7 +180,7 @@ def pixels_to_plane(pixels: np.ndarray, intr: CameraIntrinsics, H_inv_normalized
     normalized_plane_homography_inv). One OpenCV call: undistortPoints applies its R argument
     projectively, so undistortion and the plane mapping happen together."""
     pts = np.ascontiguousarray(pixels, dtype=np.float64).reshape(-1, 1, 2)
-    return cv2.undistortPoints(pts, intr.K, intr.dist, None, H_inv_normalized, None, UNDISTORT_CRITERIA).reshape(-1, 2)
+    return undistort_points(pts, intr.K, intr.dist, H_inv_normalized, None, UNDISTORT_CRITERIA).reshape(-1, 2)
 
 
 def apply_homography(H: np.ndarray, pts: np.ndarray) -> np.ndarray:

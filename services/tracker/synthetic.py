@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 
 from common.lab import LabConfig, RobotSection
+from services.tracker.cvcompat import marker_image, predefined_dictionary, undistort_points
 from services.tracker.floor import (
     CameraIntrinsics,
     CalibrationError,
@@ -94,7 +95,7 @@ def default_camera_pose(lab: LabConfig, intr: CameraIntrinsics, width: int, heig
 def _marker_texture(dictionary, marker_id: int, cell_px: int = TEXTURE_CELL_PX) -> np.ndarray:
     """Marker as printed with a one-cell white quiet zone; uint8, (n+2) cells square."""
     cells = dictionary.markerSize + 2                       # data bits plus the black border
-    img = cv2.aruco.generateImageMarker(dictionary, int(marker_id), cells * cell_px, borderBits=1)
+    img = marker_image(dictionary, marker_id, cells * cell_px, border_bits=1)
     return cv2.copyMakeBorder(img, cell_px, cell_px, cell_px, cell_px, cv2.BORDER_CONSTANT, value=255)
 
 
@@ -161,7 +162,7 @@ class SyntheticCamera:
         self.jpeg_quality, self.gain_range = jpeg_quality, gain_range
         self.ss = int(supersample)
         self.chassis_size = chassis_size
-        self.dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, lab.tracker.dictionary))
+        self.dictionary = predefined_dictionary(lab.tracker.dictionary)
         self._robots: dict[str, RobotSection] = {r.id: r for r in lab.robots}
         self._textures: dict[int, np.ndarray] = {}
         self._build_distortion_maps()
@@ -198,8 +199,8 @@ class SyntheticCamera:
         w, h = self.width, self.height
         u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
         px = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
-        ideal = cv2.undistortPoints(px, self._intr.K, self._intr.dist, None, None, self._intr.K,
-                                    UNDISTORT_CRITERIA).reshape(h, w, 2)
+        ideal = undistort_points(px, self._intr.K, self._intr.dist, None, self._intr.K,
+                                 UNDISTORT_CRITERIA).reshape(h, w, 2)
         lo = np.floor(ideal.reshape(-1, 2).min(axis=0)) - 4
         hi = np.ceil(ideal.reshape(-1, 2).max(axis=0)) + 4
         self._pad = (int(-min(lo[0], 0)), int(-min(lo[1], 0)))
