@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import re
 import threading
 import time
 from collections import Counter
@@ -25,7 +27,7 @@ from typing import Any, Generic, TypeVar
 import zenoh
 
 from common.keys import KeyFormatError, parse_key
-from common.lab import LabConfig, NetworkSection
+from common.lab import LabConfig, NetworkSection, check_endpoint
 from common.messages import (MAX_PAYLOAD_BYTES, DecodeError, EStop, Message, ServiceStatus, decode,
                              encode, encoding_of)
 
@@ -56,6 +58,17 @@ class BusError(RuntimeError):
     """The bus cannot be opened or used; the message says which endpoint and why."""
 
 
+def _resolve(path: str, base_dir: str | Path) -> Path:
+    """A path from the lab file, relative to the lab file's folder `base_dir`."""
+    p = Path(path).expanduser()
+    return p if p.is_absolute() else Path(base_dir) / p
+
+
+def _zenoh_reason(exc: Exception) -> str:
+    """Zenoh's error text without the Rust source locations it appends (` at /root/.cargo/...rs:86.`)."""
+    return re.sub(r" at \S+\.rs:\d+\.?", "", str(exc)).strip()
+
+
 def zenoh_config(network: NetworkSection, *, mode: str | None = None,
                  connect: list[str] | None = None, listen: list[str] | None = None,
                  base_dir: str | Path = ".") -> zenoh.Config:
@@ -70,22 +83,19 @@ def zenoh_config(network: NetworkSection, *, mode: str | None = None,
     mode = mode or network.mode
     if mode not in ("peer", "client", "router"):
         raise BusError(f"network.mode {mode!r} is not one of peer, client, router")
-    base = Path(base_dir)
 
     def resolve(p: str) -> str:
-        path = Path(p).expanduser()
-        return str(path if path.is_absolute() else base / path)
+        return str(_resolve(p, base_dir))
 
-    config_file = getattr(network, "config_file", None)
-    field = "config_file"
-    if mode == "router" and getattr(network, "router_config_file", None):
+    config_file, field = network.config_file, "config_file"
+    if mode == "router" and network.router_config_file:
         # the router's own base (access control) is never loaded by the clients
         config_file, field = network.router_config_file, "router_config_file"
     if config_file:
         try:
             conf = zenoh.Config.from_file(resolve(config_file))
         except Exception as exc:  # zenoh raises ZError with the parser's reason
-            raise BusError(f"network.{field} {config_file!r}: {exc}") from None
+            raise BusError(f"network.{field} {config_file!r}: {_zenoh_reason(exc)}") from None
         # File paths inside the base config are relative to the lab file too.
         for path_key in _CONFIG_PATH_KEYS:
             try:
@@ -108,7 +118,7 @@ def zenoh_config(network: NetworkSection, *, mode: str | None = None,
         try:
             conf.insert_json5(path, json.dumps(value))
         except Exception as exc:
-            raise BusError(f"zenoh config {path} = {value!r}: {exc}") from None
+            raise BusError(f"zenoh config {path} = {value!r}: {_zenoh_reason(exc)}") from None
 
     put("mode", mode)
     put("connect/endpoints", endpoints_connect)
@@ -132,9 +142,7 @@ def zenoh_config(network: NetworkSection, *, mode: str | None = None,
         if endpoints_listen:
             put("transport/link/tls/listen_certificate", resolve(tls.certificate))
             put("transport/link/tls/listen_private_key", resolve(tls.private_key))
-    if network.user is not None or network.password is not None:
-        if network.user is None or network.password is None:
-            raise BusError("network: user and password must be given together")
+    if network.user is not None:  # the lab file gives user and password together
         put("transport/auth/usrpwd/user", network.user)
         put("transport/auth/usrpwd/password", network.password)
     return conf
@@ -441,7 +449,7 @@ def open_session(conf: zenoh.Config, *, retry_for: float = 5.0, what: str = "") 
             return zenoh.open(conf)
         except Exception as exc:
             if time.monotonic() >= deadline:
-                raise BusError(f"cannot open the Zenoh session{what}: {exc}") from None
+                raise BusError(f"cannot open the Zenoh session{what}: {_zenoh_reason(exc)}") from None
             if attempt == 1:
                 log.info("waiting for the router%s: %s", what, exc)
             time.sleep(0.2)
@@ -452,14 +460,11 @@ def check_tls_files(network: NetworkSection, *, mode: str, endpoints: list[str],
     """BusError naming the field when [network.tls] names a file that is missing or unreadable,
     or when a tls/ endpoint is used with no certificate configured (Zenoh itself would only
     time out, or name no field)."""
-    import os
-
     tls = network.tls
     if tls is not None:
         for field in ("root_ca_certificate", "certificate", "private_key"):
             value = getattr(tls, field)
-            path = Path(value).expanduser()
-            path = path if path.is_absolute() else Path(base_dir) / path
+            path = _resolve(value, base_dir)
             if not path.is_file():
                 raise BusError(f"network.tls.{field} = {value!r}: no such file ({path})")
             if not os.access(path, os.R_OK):
@@ -475,22 +480,21 @@ def open_bus(lab: LabConfig, *, mode: str | None = None, connect: list[str] | No
              listen: list[str] | None = None, retry_for: float = 5.0,
              logger: logging.Logger | None = None) -> Bus:
     """Open the lab's bus as configured in its [network] section (overrides as in zenoh_config)."""
-    eff = mode or lab.network.mode
-    used = (list(listen if listen is not None else lab.network.router_listen) + list(connect or [])
-            if eff == "router" else list(connect if connect is not None else lab.network.connect))
-    check_tls_files(lab.network, mode=eff, endpoints=used, base_dir=lab.base_dir)
+    mode = mode or lab.network.mode
+    if mode == "router":
+        where = list(listen if listen is not None else lab.network.router_listen)  # it listens there
+        used = where + list(connect or [])
+    else:
+        where = used = list(connect if connect is not None else lab.network.connect)
+    check_tls_files(lab.network, mode=mode, endpoints=used, base_dir=lab.base_dir)
     conf = zenoh_config(lab.network, mode=mode, connect=connect, listen=listen, base_dir=lab.base_dir)
-    eff_mode = mode or lab.network.mode
-    where = listen if eff_mode == "router" else (connect if connect is not None else lab.network.connect)
-    session = open_session(conf, retry_for=retry_for, what=f" ({eff_mode} -> {', '.join(where or []) or 'none'})")
+    session = open_session(conf, retry_for=retry_for, what=f" ({mode} -> {', '.join(where) or 'none'})")
     return Bus(session, lab.name, logger=logger)
 
 
 def endpoints(values: Iterable[str]) -> list[str]:
-    """Validate endpoint strings (`proto/host:port`), e.g. from the command line."""
-    out = []
-    for v in values:
-        if "/" not in v or ":" not in v.split("/", 1)[1]:
-            raise BusError(f"endpoint {v!r} is not of the form proto/host:port (e.g. tcp/127.0.0.1:7447)")
-        out.append(v)
-    return out
+    """Validate endpoint strings (`proto/host:port`, as the lab file's), e.g. from the command line."""
+    try:
+        return [check_endpoint(v) for v in values]
+    except ValueError as exc:
+        raise BusError(str(exc)) from None

@@ -133,7 +133,26 @@ class TlsSection(_Section):
     private_key: str
 
 
+# Zenoh locators whose address is host:port (a unix socket's is a path).
+_HOST_PORT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+
+
+def check_endpoint(value: str) -> str:
+    """`value` if it is a Zenoh endpoint `proto/address` (host:port for tcp, udp, tls, quic,
+    ws); ValueError naming the value otherwise (Zenoh's own error names no field)."""
+    proto, _, address = str(value).partition("/")
+    address = address.split("?", 1)[0].split("#", 1)[0]
+    host, _, port = address.rpartition(":")
+    ok = bool(proto and address) and (proto not in _HOST_PORT_PROTOCOLS or
+                                      (bool(host) and port.isdigit() and int(port) <= 65535))
+    if not ok:
+        raise ValueError(f"endpoint {value!r} is not of the form proto/host:port (e.g. tcp/127.0.0.1:7447)")
+    return value
+
+
 class NetworkSection(_Section):
+    """How this machine joins the lab's Zenoh bus (see common/bus.py zenoh_config)."""
+
     mode: Literal["peer", "client", "router"] = "client"
     connect: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     listen: list[str] = Field(default_factory=list)
@@ -145,6 +164,17 @@ class NetworkSection(_Section):
     password: str | None = None
     config_file: str | None = None       # Zenoh JSON5 base config (e.g. access_control), relative to the lab file
     router_config_file: str | None = None  # base config of the router only (e.g. deploy/zenoh/router.json5 with access_control); replaces config_file there
+
+    @field_validator("connect", "listen", "router_listen")
+    @classmethod
+    def _endpoints(cls, v: list[str]) -> list[str]:
+        return [check_endpoint(e) for e in v]
+
+    @model_validator(mode="after")
+    def _user_with_password(self) -> "NetworkSection":
+        if (self.user is None) != (self.password is None):
+            raise ValueError("user and password must be given together")
+        return self
 
 
 class SimSection(_Section):

@@ -14,9 +14,9 @@ import pytest
 import zenoh
 
 from bus_helpers import Proc, free_port, start_router, wait_until, write_lab
-from common.bus import Bus, BusError, TypedSubscriber, open_bus, zenoh_config
+from common.bus import Bus, BusError, TypedSubscriber, endpoints, open_bus, zenoh_config
 from common.keys import alive_all, alive_key, all_robots_key, estop_key, pose_key, status_key
-from common.lab import load_lab, parse_lab
+from common.lab import LabConfigError, load_lab, parse_lab
 from common.messages import EStop, RobotPose, Target, encode, encoding_of, now_ns
 from services.service import PeriodicLoop, Service
 
@@ -99,9 +99,29 @@ def test_tls_and_user_password_are_configured(tmp_path):
 
 
 def test_user_without_password_is_refused():
-    net = parse_lab({"network": {"user": "planner"}}).network
-    with pytest.raises(BusError, match="user and password"):
-        zenoh_config(net)
+    # refused when the lab file is loaded (naming the section), before any service opens a bus
+    for network in ({"user": "planner"}, {"password": "secret"}):
+        with pytest.raises(LabConfigError, match="lab file: network: user and password must be given together"):
+            parse_lab({"network": network})
+
+
+@pytest.mark.parametrize("field,value", [("connect", "127.0.0.1:7447"), ("connect", "tcp/127.0.0.1"),
+                                         ("listen", "tcp/127.0.0.1:port"), ("router_listen", "tcp/:7447"),
+                                         ("connect", "tcp/127.0.0.1:70000"), ("connect", "7447")])
+def test_a_malformed_endpoint_in_the_lab_file_is_refused_with_the_field(field, value):
+    with pytest.raises(LabConfigError) as err:
+        parse_lab({"network": {field: [value]}})
+    assert f"network.{field}" in str(err.value) and f"endpoint {value!r}" in str(err.value)
+    assert "proto/host:port" in str(err.value)
+    with pytest.raises(BusError, match="proto/host:port"):  # the command line's --connect/--listen too
+        endpoints([value])
+
+
+def test_well_formed_endpoints_are_accepted():
+    good = ["tcp/127.0.0.1:7447", "tls/router.lab:7448", "udp/[::1]:7447", "tcp/10.0.0.2:7447#iface=eth0",
+            "unixsock-stream/tmp/zenoh.sock"]
+    assert parse_lab({"network": {"connect": good}}).network.connect == good
+    assert endpoints(good) == good
 
 
 def test_bad_base_config_file_is_refused_with_its_name(tmp_path):
@@ -114,8 +134,9 @@ def test_bad_base_config_file_is_refused_with_its_name(tmp_path):
 def test_client_without_router_fails_with_the_endpoint_named():
     lab = parse_lab({"network": {"connect": [f"tcp/127.0.0.1:{free_port()}"]}})
     t0 = time.monotonic()
-    with pytest.raises(BusError, match="cannot open the Zenoh session .*127.0.0.1"):
+    with pytest.raises(BusError, match="cannot open the Zenoh session .*127.0.0.1") as err:
         open_bus(lab, retry_for=0.3)
+    assert ".rs:" not in str(err.value), err.value  # Zenoh's Rust source locations are not the user's business
     assert time.monotonic() - t0 < 10
 
 
