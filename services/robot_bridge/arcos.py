@@ -73,7 +73,6 @@ SIP_TYPES = (PacketType.SIP_STOPPED, PacketType.SIP_MOVING)
 
 # HOSTBAUD codes (0=9600 ... 4=115200).
 BAUD_CODES = {9600: 0, 19200: 1, 38400: 2, 57600: 3, 115200: 4}
-BAUD_OF_CODE = {code: baud for baud, code in BAUD_CODES.items()}
 
 
 class ArcosError(ValueError):
@@ -278,7 +277,6 @@ class RobotParams:
 
 AMIGO = RobotParams("amigo", dist_conv=0.5083, vel_conv=0.6154)
 AMIGO_SH = RobotParams("amigo-sh", dist_conv=1.0, vel_conv=1.0)
-KNOWN_SUBCLASSES = {"amigo": AMIGO, "amigo-sh": AMIGO_SH}
 
 
 def params_for_subclass(subclass: str) -> RobotParams:
