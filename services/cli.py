@@ -25,6 +25,23 @@ class UsageError(Exception):
     """Bad command-line input or input file; printed without a traceback, exit status 2."""
 
 
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
+
+
+def log_level(value: str) -> str:
+    """argparse type of --log-level: one of LOG_LEVELS, any case (a typo is refused, not ignored)."""
+    if value.upper() not in LOG_LEVELS:
+        raise argparse.ArgumentTypeError(f"{value!r} is not one of {', '.join(LOG_LEVELS)}")
+    return value.upper()
+
+
+def add_service_arguments(parser: argparse.ArgumentParser, *, log_default: str = "INFO") -> None:
+    """--config and --log-level, shared by every command that joins the lab's bus."""
+    parser.add_argument("--config", metavar="LAB.toml", help="lab file (default: the loopback lab's defaults)")
+    parser.add_argument("--log-level", type=log_level, default=log_default,
+                        help=f"{', '.join(LOG_LEVELS)} (default {log_default})")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="covfleet", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")

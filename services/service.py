@@ -61,13 +61,6 @@ def load_lab_for(path: str | None) -> LabConfig:
         raise UsageError(str(exc)) from None
 
 
-def add_service_arguments(parser: Any) -> None:
-    """--config and --log-level, shared by every service command. Importing this module loads
-    zenoh, so a light commands.py repeats these two lines in register() instead of importing."""
-    parser.add_argument("--config", metavar="LAB.toml", help="lab file (default: the loopback lab's defaults)")
-    parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR (default INFO)")
-
-
 class PeriodicLoop:
     """A drift-free schedule: deadline k is start + k·period (monotonic clock, seconds).
 

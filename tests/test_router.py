@@ -5,11 +5,14 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import pytest
+
 from bus_helpers import Proc, covfleet, free_port, start_router, wait_until, write_lab
 from common.bus import open_bus
 from common.keys import alive_all, alive_key, pose_key, status_key
 from common.lab import load_lab
 from common.messages import RobotPose, now_ns
+from services.cli import build_parser
 
 PUBLISHER = """
 import sys, time
@@ -77,6 +80,18 @@ def test_router_refuses_a_bad_endpoint_with_status_2():
                          timeout=60)
     assert out.returncode == 2
     assert "endpoint '127.0.0.1:7447'" in out.stderr and "proto/host:port" in out.stderr
+
+
+def test_a_misspelt_log_level_is_refused_with_status_2(capsys):
+    from services.cli import main
+
+    for command in (["router"], ["status"], ["estop"], ["recorder"], ["replay", "run.mcap"]):
+        with pytest.raises(SystemExit) as exit_:
+            main([*command, "--log-level", "verbose"])
+        err = capsys.readouterr().err
+        assert exit_.value.code == 2 and "--log-level: 'verbose' is not one of DEBUG, INFO, WARNING, ERROR" in err, err
+        args = build_parser().parse_args([*command, "--log-level", "debug"])
+        assert args.log_level == "DEBUG"
 
 
 def test_router_refuses_a_bad_lab_file_with_the_field(tmp_path):

@@ -74,17 +74,13 @@ def _estop(args: argparse.Namespace) -> int:
     return 0
 
 
-def _service_arguments(p: argparse.ArgumentParser) -> None:
-    # Same as services.service.add_service_arguments, repeated to keep this module light.
-    p.add_argument("--config", metavar="LAB.toml", help="lab file (default: the loopback lab's defaults)")
-    p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR (default INFO)")
-
-
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from services.cli import add_service_arguments
+
     p = subparsers.add_parser("router", help="run a Zenoh router for the lab (until SIGTERM)",
                               description="A Zenoh router in a Python process: listens on the lab "
                                           "file's network.router_listen (or --listen), scouting off.")
-    _service_arguments(p)
+    add_service_arguments(p)
     p.add_argument("--listen", action="append", metavar="ENDPOINT",
                    help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
@@ -95,7 +91,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("status", help="list the lab's running services and their counters",
                               description="Ask every service of the lab for its status (liveliness "
                                           "tokens and status queryables). Exit 1 when none is alive.")
-    _service_arguments(p)
+    add_service_arguments(p)
     p.add_argument("--timeout", type=float, default=1.0, help="seconds to wait for replies (default 1)")
     p.add_argument("--json", action="store_true", help="print the full statuses as JSON")
     p.set_defaults(func=_status)
@@ -104,7 +100,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                               description="Publish an EStop on covfleet/<lab>/fleet/estop: every bridge "
                                           "commands zero velocity until it is released. Exit 1 when no "
                                           "subscriber matched.")
-    _service_arguments(p)
+    add_service_arguments(p)
     p.add_argument("--release", action="store_true", help="release the e-stop instead of engaging it")
     p.add_argument("--reason", default="operator", help="why (recorded with the message)")
     p.set_defaults(func=_estop)

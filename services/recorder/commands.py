@@ -1,5 +1,5 @@
-"""Commands of the recorder area: `recorder` (replay, analyze, compare, recover are added here
-later). Light: heavy imports happen inside the handlers."""
+"""Commands of the recorder area: `recorder` here, and `replay`, `analyze`, `compare`, `recover`
+from tool_commands.py. Light: heavy imports happen inside the handlers."""
 from __future__ import annotations
 
 import argparse
@@ -34,12 +34,13 @@ def _recorder(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from services.cli import add_service_arguments
+
     p = subparsers.add_parser(
         "recorder", help="record everything on the lab's bus to MCAP (until SIGTERM)",
         description="Subscribe to covfleet/<lab>/** and write OUT/NAME.mcap (NAME.mcap.part while "
                     "recording; rotated segments NAME-2.mcap, ...). SIGTERM or Ctrl-C finishes the file.")
-    p.add_argument("--config", metavar="LAB.toml", help="lab file (default: the loopback lab's defaults)")
-    p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR (default INFO)")
+    add_service_arguments(p)
     p.add_argument("--out", metavar="DIR", help="output folder (default: the lab file's recorder.directory)")
     p.add_argument("--name", help="file name without .mcap (default run-<UTC time>)")
     p.add_argument("--id", default="main", help="instance id (liveliness and status keys; default main)")

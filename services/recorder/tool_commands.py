@@ -30,6 +30,8 @@ def _recover(args: argparse.Namespace) -> int:
 
 
 def register_tools(subparsers: argparse._SubParsersAction) -> None:
+    from services.cli import add_service_arguments
+
     p = subparsers.add_parser(
         "replay", help="republish a recorded run on Zenoh with its original keys, encodings and timing",
         description="Publish every recorded message on its key with its encoding and payload bytes, spaced as "
@@ -49,11 +51,10 @@ def register_tools(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="router or peer to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; default: the lab file's)")
     p.add_argument("--mode", choices=("client", "peer"), help="Zenoh mode (default: the lab file's, client)")
-    p.add_argument("--config", metavar="LAB.toml", help="lab file for the network settings")
+    add_service_arguments(p, log_default="WARNING")
     p.add_argument("--wait", type=float, default=3.0, help="s to retry reaching the router (default 3)")
     p.add_argument("--settle", type=float, default=0.5, help="s to wait after connecting before publishing (default 0.5)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--log-level", default="WARNING", help="DEBUG, INFO, WARNING, ERROR (default WARNING)")
     p.set_defaults(func=_replay)
 
     p = subparsers.add_parser(
