@@ -36,7 +36,9 @@ from typing import Any, BinaryIO
 import zenoh
 from mcap.writer import CompressionType, Writer
 
-from common.messages import AliveChange, encode, encoding_of, model_for_encoding
+from common.keys import KeyFormatError, parse_key
+from common.lab import LabConfig
+from common.messages import AliveChange, encode, encoding_of, json_schema, model_for_encoding
 
 log = logging.getLogger("covfleet.recorder")
 
@@ -140,7 +142,7 @@ class _Segment:
             if not schema_id:
                 schema_id = self.writer.register_schema(
                     name=model.__name__, encoding="jsonschema",
-                    data=json.dumps(model.model_json_schema()).encode())
+                    data=json.dumps(json_schema(model)).encode())
                 self.schemas[model.__name__] = schema_id
         message_encoding = "json" if encoding.startswith("application/json") else encoding
         metadata = {"zenoh_key": topic, "zenoh_encoding": encoding, **(extra or {})}
@@ -225,9 +227,11 @@ class Recorder:
 
     def on_alive(self, key: str, alive: bool) -> None:
         """Liveliness callback: record the change as an AliveChange message."""
-        parts = key.split("/")
-        service = parts[3] if len(parts) == 5 else None
-        instance = parts[4] if len(parts) == 5 else None
+        try:
+            info = parse_key(key)  # covfleet/<lab>/alive/<service>/<instance>
+            service, instance = info.service, info.instance
+        except KeyFormatError:
+            service = instance = None
         try:
             msg = AliveChange(stamp=time.time_ns(), key=key, service=service, instance=instance, alive=alive)
         except Exception:
@@ -372,7 +376,7 @@ class Recorder:
         }
 
 
-def record(lab: Any, settings: RecorderSettings, *, instance: str = "main",
+def record(lab: LabConfig, settings: RecorderSettings, *, instance: str = "main",
            duration: float | None = None) -> Recorder:
     """Run the recorder service on the lab's bus until SIGTERM/SIGINT (or `duration` s)."""
     from common.keys import alive_all, lab_all
