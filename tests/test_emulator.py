@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from bus_helpers import wait_until
 from services.robot_bridge import arcos
 from services.robot_bridge.arcos import Cmd, PacketParser
 from services.robot_bridge.emulator import EmulatedRobot, EmulatorFleet, FlashSettings
@@ -85,15 +86,6 @@ def client(robot):
     c = RawClient(robot.pty_path)
     yield c
     c.close()
-
-
-def wait_until(pred, timeout: float, step: float = 0.02) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(step)
-    return pred()
 
 
 def test_pty_path_is_a_raw_tty(robot):
@@ -299,8 +291,11 @@ def test_stall_against_the_wall():
 def test_corrupted_bytes_are_dropped_by_the_robot(robot, client):
     client.open_and_enable()
     robot.corrupt_fraction = 0.3
-    for _ in range(20):
-        client.send(arcos.command(Cmd.PULSE))
+    pulses = arcos.command(Cmd.PULSE) * 20
+    received_before = robot.bytes_in
+    client.send(pulses)
+    # corruption stays on until the robot has read every byte (a busy machine may take a while)
+    assert wait_until(lambda: robot.bytes_in >= received_before + len(pulses), 5.0)
     client.packets(0.3)
     robot.corrupt_fraction = 0.0
     assert robot.bad_checksums > 0 and robot.is_open

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 
+from bus_helpers import wait_until
 from services.robot_bridge import arcos
 from services.robot_bridge.arcos import Cmd
 from services.robot_bridge.emulator import EmulatedRobot
@@ -23,15 +24,6 @@ pytestmark = pytest.mark.timeout(90)
 
 COVFLEET = str(Path(sys.executable).with_name("covfleet"))
 MOTION_CMDS = (Cmd.VEL, Cmd.RVEL, Cmd.VEL2)
-
-
-def wait_until(pred, timeout: float, step: float = 0.02) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(step)
-    return pred()
 
 
 def travelled(robot: EmulatedRobot, start) -> float:
@@ -344,6 +336,19 @@ def test_bad_link_settings_name_the_field():
 
 
 # ------------------------------------------------------------------ the commands, end to end
+
+@pytest.mark.parametrize("args,says", [
+    (["info", "--timeout", "0"], "--timeout: 0.0 must be a positive number"),
+    (["info", "--baud", "1234"], "--baud: 1234 is not one of"),
+    (["drive", "--v", "0.1", "--seconds", "1", "--v-max", "-1"], "--v-max: -1.0 must be a positive number"),
+    (["drive", "--v", "nan", "--seconds", "1"], "--v: nan is not a finite number"),
+    (["drive", "--v", "0.1", "--seconds", "-1"], "--seconds: -1.0 must be ≥ 0"),
+])
+def test_robot_commands_name_the_option_they_refuse(args, says):
+    res = subprocess.run([COVFLEET, "robot", *args, "--port", "/dev/ttyNOPE0"], capture_output=True, text=True,
+                         timeout=30)
+    assert res.returncode == 2 and says in res.stderr and "Traceback" not in res.stderr, res.stderr
+
 
 def test_robot_info_on_a_silent_port_fails_within_about_5_s():
     master, slave = os.openpty()

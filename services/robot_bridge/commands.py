@@ -63,6 +63,11 @@ def _log(args):
     return None
 
 
+# AmigoLink's parameter names -> the options that set them, so a refusal names the option typed
+_OPTION_OF = {"baud": "--baud", "connect_timeout": "--timeout", "v_max": "--v-max", "omega_max": "--w-max",
+              "motion": "--motion"}
+
+
 def _make_link(args, **kw):
     from services.cli import UsageError
     from services.robot_bridge.link import AmigoLink
@@ -71,18 +76,26 @@ def _make_link(args, **kw):
         return AmigoLink(args.port, baud=args.baud, connect_timeout=args.timeout,
                          switch_baud=args.switch_baud, log=_log(args), **kw)
     except ValueError as exc:
-        raise UsageError(str(exc)) from exc
+        param, _, why = str(exc).partition(": ")
+        raise UsageError(f"{_OPTION_OF[param]}: {why}" if param in _OPTION_OF else str(exc)) from exc
+
+
+def _connect(link, action: str):
+    """The robot's identity, or None after saying on stderr why no robot answered."""
+    from services.robot_bridge.link import LinkError
+
+    try:
+        return link.connect()
+    except LinkError as exc:
+        print(f"covfleet robot {action}: {exc}", file=sys.stderr)
+        return None
 
 
 def _info(args) -> int:
-    from services.robot_bridge.link import LinkError
-
     _sigterm_exits()
     link = _make_link(args)
-    try:
-        identity = link.connect()
-    except LinkError as exc:
-        print(f"covfleet robot info: {exc}", file=sys.stderr)
+    identity = _connect(link, "info")
+    if identity is None:
         return 1
     try:
         status = link.state
@@ -111,7 +124,6 @@ def _drive(args) -> int:
     import time
 
     from services.cli import UsageError
-    from services.robot_bridge.link import LinkError
 
     for name, value in (("--v", args.v), ("--w", args.w), ("--seconds", args.seconds)):
         if not math.isfinite(value):
@@ -120,10 +132,8 @@ def _drive(args) -> int:
         raise UsageError(f"--seconds: {args.seconds!r} must be ≥ 0")
     _sigterm_exits()
     link = _make_link(args, motion=args.motion, v_max=args.v_max, omega_max=args.w_max)
-    try:
-        identity = link.connect()
-    except LinkError as exc:
-        print(f"covfleet robot drive: {exc}", file=sys.stderr)
+    identity = _connect(link, "drive")
+    if identity is None:
         return 1
     try:
         start = link.state
@@ -185,7 +195,7 @@ def _emulate(args) -> int:
         raise UsageError(f"--pose: given {len(poses)} times for --robots {args.robots}")
     if not poses:
         poses = [(0.5 * k, 0.0, 0.0) for k in range(args.robots)]
-    log = (lambda msg: print(msg, file=sys.stderr, flush=True)) if args.verbose else None
+    log = _log(args)
     if args.dir:
         import os
         os.makedirs(args.dir, exist_ok=True)
