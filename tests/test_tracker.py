@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from common.lab import LabConfigError, parse_lab
+from services.tracker.cvcompat import PER_MARKER_SUBPIX_WINDOW
 from services.tracker.detect import FloorTracker, make_detector
 from services.tracker.floor import CalibrationError, camera_pose_looking_at, load_intrinsics
 from services.tracker.synthetic import SyntheticCamera, random_robot_poses, synthetic_lab
@@ -66,6 +67,24 @@ def test_accuracy_on_rendered_frames(tmp_path, res):
     assert math.degrees(np.percentile(head, 99)) <= 1.0, f"p99 heading {math.degrees(np.percentile(head, 99)):.2f}°"
     c = tracker.counters
     assert c["frames"] == 15 and c["floor_estimates"] >= 1 and c["references_residual_px"] < 1.5
+
+
+def test_subpix_window_suits_the_markers_on_either_opencv(scene720):
+    """OpenCV 4.9+ sizes the SUBPIX window per marker (relative 0.5 of a cell). Older ones (the
+    ODROID's Debian 4.6.0) have one window: CONTOUR until the floor is known, then SUBPIX with
+    half a robot-marker cell (0.10 m markers 2.15 m below a 1280-px camera: 3 px)."""
+    lab, cam = scene720
+    tracker = FloorTracker(lab)
+    params = tracker.detector.getDetectorParameters()
+    if PER_MARKER_SUBPIX_WINDOW:
+        assert params.cornerRefinementMethod == cv2.aruco.CORNER_REFINE_SUBPIX
+        assert params.relativeCornerRefinmentWinSize == pytest.approx(0.5)
+    else:
+        assert params.cornerRefinementMethod == cv2.aruco.CORNER_REFINE_CONTOUR
+    tracker.process(cam.render({"r0": (0.0, 0.0, 0.0)}), 0.0, 0)
+    params = tracker.detector.getDetectorParameters()
+    assert tracker.extrinsics is not None and params.cornerRefinementMethod == cv2.aruco.CORNER_REFINE_SUBPIX
+    assert params.cornerRefinementWinSize == (5 if PER_MARKER_SUBPIX_WINDOW else 3)
 
 
 def test_height_correction_is_what_makes_it_accurate(tmp_path, scene720):

@@ -253,7 +253,10 @@ def test_check_on_the_synthetic_source(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "'kind': 'synthetic'" in out and "frames=3" in out
     line = [ln for ln in out.splitlines() if ln.strip().startswith("r0")][-1]
-    assert "x +0.10" in line and "y +0.20" in line
+    # "x +0.0998" is as right as "x +0.1002": compare the numbers, not their printed digits
+    words = line.split()
+    x, y = float(words[words.index("x") + 1]), float(words[words.index("y") + 1])
+    assert abs(x - 0.10) < 0.005 and abs(y - 0.20) < 0.005, line
 
 
 def test_tracker_without_subcommand_runs_the_service_or_says_why(tmp_path, capsys):

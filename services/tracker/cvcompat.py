@@ -42,10 +42,13 @@ PER_MARKER_SUBPIX_WINDOW: bool = hasattr(detector_parameters(), "relativeCornerR
 
 
 class MarkerDetector(Protocol):
-    """What the tracker needs of a detector: corners (tuple of (1, 4, 2) float32, TL, TR, BR,
+    """What the tracker needs of a detector (ArucoDetector's names): detectMarkers gives corners (tuple of (1, 4, 2) float32, TL, TR, BR,
     BL as printed, px), ids ((N, 1) int32 or None) and the rejected candidates."""
 
     def detectMarkers(self, image: np.ndarray): ...
+    def getDictionary(self): ...
+    def getDetectorParameters(self): ...
+    def setDetectorParameters(self, parameters) -> None: ...
 
 
 class _LegacyArucoDetector:
@@ -56,6 +59,15 @@ class _LegacyArucoDetector:
 
     def detectMarkers(self, image: np.ndarray):
         return cv2.aruco.detectMarkers(image, self.dictionary, parameters=self.parameters)
+
+    def getDictionary(self):
+        return self.dictionary
+
+    def getDetectorParameters(self):
+        return self.parameters
+
+    def setDetectorParameters(self, parameters) -> None:
+        self.parameters = parameters
 
 
 def predefined_dictionary(name: str):

@@ -51,8 +51,9 @@ def make_detector(dictionary: str, corner_refinement: str = "subpix") -> MarkerD
     dictionary name (e.g. "DICT_4X4_50") and refinement ("none", "subpix", "contour",
     "apriltag"), on either OpenCV ArUco API (services.tracker.cvcompat).
 
-    On OpenCV < 4.9 "subpix" becomes CONTOUR: its fixed SUBPIX window spans several cells of
-    a small marker (4.6 at 640x480: 2.4 mm / 3.1° against CONTOUR's 0.46 mm, tracker notes)."""
+    On OpenCV < 4.9 "subpix" starts as CONTOUR: its one fixed SUBPIX window (5 px) spans
+    several cells of a small marker (4.6 at 640x480: 5.4 mm mean, CONTOUR 0.43 mm); FloorTracker
+    switches to SUBPIX with a window sized to the markers once it knows the floor."""
     try:
         dic = predefined_dictionary(dictionary)
     except ValueError as exc:
@@ -66,8 +67,6 @@ def make_detector(dictionary: str, corner_refinement: str = "subpix") -> MarkerD
         # on rendered frames; 720p improves too).
         params.relativeCornerRefinmentWinSize = 0.5
     elif corner_refinement == "subpix":
-        log.info("OpenCV %s has a fixed SUBPIX window (too big for small markers): "
-                 "tracker.corner_refinement subpix uses CONTOUR instead", cv2.__version__)
         corner_refinement = "contour"
     params.cornerRefinementMethod = _REFINEMENT[corner_refinement]
     return marker_detector(dic, params)
@@ -120,6 +119,8 @@ class FloorTracker:
             intrinsics = load_intrinsics(lab.resolve(tr.camera))
         self.lab, self.intr = lab, intrinsics
         self.detector = make_detector(tr.dictionary, tr.corner_refinement)
+        # OpenCV < 4.9: SUBPIX has one window for every marker, sized once the floor is known
+        self._size_subpix = tr.corner_refinement == "subpix" and not PER_MARKER_SUBPIX_WINDOW
         self.marker_height, self.marker_size = tr.marker_height, tr.marker_size
         self._refs = {r.id: reference_corners(r) for r in tr.reference}
         n = len(self._refs)
@@ -295,8 +296,22 @@ class FloorTracker:
                          rids, ext.residual_px, *C)
             self.extrinsics = ext
             self._H_inv = normalized_plane_homography_inv(ext.R, ext.t, self.marker_height)
+            if self._size_subpix:
+                self._size_subpix_window(C[2])
             self._c["floor_estimates"] += 1
             self._residual = self._reprojection_rms(seen, ext)
+
+    def _size_subpix_window(self, camera_height: float) -> None:
+        """OpenCV < 4.9: SUBPIX with the window 4.9+ would pick per marker, half a cell of a
+        robot marker seen from the camera height (m) above the floor; CONTOUR until the floor
+        is known. At 640x480 with 0.15 m markers on 4.6 this gave 0.39 mm / 0.41° p99 heading
+        against CONTOUR's 0.43 mm / 1.01° and a 5 px window's 5.4 mm."""
+        cell_m = self.marker_size / (self.detector.getDictionary().markerSize + 2)
+        cell_px = self.intr.K[0, 0] * cell_m / max(camera_height - self.marker_height, 1e-3)
+        params = self.detector.getDetectorParameters()
+        params.cornerRefinementWinSize = int(max(1, min(5, round(0.5 * cell_px))))
+        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+        self.detector.setDetectorParameters(params)
 
     def _reprojection_rms(self, seen: dict[int, np.ndarray], ext: FloorExtrinsics) -> float:
         obj = np.vstack([self._refs[r] for r in seen])
