@@ -78,6 +78,30 @@ def test_never_drives_out_of_the_region(ctl):
     assert d.v <= 0.0  # backing in or turning, never forward out
 
 
+def test_a_step_that_would_leave_the_region_keeps_only_the_turn(ctl):
+    # at the right edge heading +y, where the edge bends inwards; the target is inside Ω ⊖ r and
+    # the law alone would drive at 0.9 m/s, whose next period ends outside Ω
+    ctl.on_pose(pose(T0, x=0.499, y=0.1, th=math.pi / 2))
+    ctl.on_target(target(T0, x=0.40, y=0.3))
+    unbounded = BridgeController("r1", None, 0.032, BridgeSection())
+    unbounded.on_pose(pose(T0, x=0.499, y=0.1, th=math.pi / 2))
+    unbounded.on_target(target(T0, x=0.40, y=0.3))
+    free, d = unbounded.decide(T0 + 1), ctl.decide(T0 + 1)
+    assert free.reason == "drive" and free.v > 0.1
+    assert (d.v, d.reason) == (0.0, "region") and d.omega == pytest.approx(free.omega) and d.omega > 0
+
+
+def test_target_timeout_stops_even_while_the_target_is_valid(ctl):
+    # valid_until 5 s ahead, but a target older than bridge.target_timeout (0.9 s) is stale:
+    # a dead planner stops every robot within 1 s
+    ctl.on_target(target(T0, x=0.1, valid=5.0))
+    ctl.on_pose(pose(T0 + int(0.85 * S)))
+    assert ctl.decide(T0 + int(0.86 * S)).reason == "drive"
+    ctl.on_pose(pose(T0 + int(0.95 * S)))
+    d = ctl.decide(T0 + int(0.96 * S))
+    assert (d.v, d.omega, d.reason) == (0.0, 0.0, "stale_target")
+
+
 def test_other_robots_and_older_messages_are_ignored(ctl):
     assert not ctl.on_pose(pose(T0, robot="r2"))
     ctl.on_pose(pose(T0 + 10))
