@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import lru_cache
 from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
@@ -43,7 +42,9 @@ import shapely
 from shapely.geometry import Polygon
 from shapely.geometry.base import BaseGeometry
 
+from common.cells import neighbours_of
 from common.density import UNIFORM, Density
+from common.metrics import area_efficiency, coverage_ratio
 from common.patterns import Ellipse, SensingPattern, disk, rotation
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -96,12 +97,7 @@ def place_patterns(agents: Sequence[Any]) -> PlacedPatterns:
     radii, inner = _pattern_radii(patterns)
     polygons = _placed_polygons(patterns, positions, headings)
     pairs = _intersecting_pairs(polygons, positions, radii, inner)
-    neighbours: list[list[int]] = [[] for _ in range(n)]
-    for i, j in pairs.tolist():
-        neighbours[i].append(j)
-        neighbours[j].append(i)
-    for lst in neighbours:
-        lst.sort()
+    neighbours = neighbours_of(n, (pairs[:, 0], pairs[:, 1]))
     return PlacedPatterns(patterns, positions, headings, polygons, radii, pairs, neighbours)
 
 
@@ -134,7 +130,7 @@ def anisotropic_cells(
     method: "overlay" (clip each pattern by its neighbours), "arrangement" (node all pattern
     boundaries once, classify the faces by how many patterns cover them) or "auto"."""
     placed = place_patterns(agents)
-    cells, common = _cells_and_common(region.polygon, placed, method)
+    cells, common = _cells_and_common(region, placed, method)
     return list(cells), common
 
 
@@ -142,16 +138,16 @@ def anisotropic_cells(
 _ARRANGEMENT_FROM = 8
 
 
-def _cells_and_common(omega_poly: Polygon, placed: PlacedPatterns, method: str = "auto") -> tuple[np.ndarray, BaseGeometry]:
+def _cells_and_common(region: "Region", placed: PlacedPatterns, method: str = "auto") -> tuple[np.ndarray, BaseGeometry]:
     if method not in ("auto", "overlay", "arrangement"):
         raise ValueError(f"method must be 'auto', 'overlay' or 'arrangement', got {method!r}")
     n = len(placed.patterns)
     if method == "arrangement" or (method == "auto" and n >= _ARRANGEMENT_FROM):
         try:
-            return _arrangement(omega_poly, placed)
+            return _arrangement(region.polygon, placed)
         except (shapely.errors.GEOSException, ValueError):
             pass  # fall back to the overlays, which retry on a precision grid
-    return _cells(omega_poly, placed), _common_region(omega_poly, placed)
+    return _cells(region, placed), _common_region(region.polygon, placed)
 
 
 def _arrangement(omega_poly: Polygon, placed: PlacedPatterns) -> tuple[np.ndarray, BaseGeometry]:
@@ -216,7 +212,7 @@ def anisotropic_gradients_reference(
     """∂H/∂q_i (n,2) and ∂H/∂θ_i (n,) one agent at a time (no gains): the plain version the
     vectorised laws are checked against."""
     placed = place_patterns(agents)
-    normals, offsets = _region_halfplanes(region)
+    normals, offsets = region.halfplanes
     n = len(agents)
     gq, gt = np.zeros((n, 2)), np.zeros(n)
     for i in range(n):
@@ -231,13 +227,11 @@ def anisotropic_state(region: "Region", agents: Sequence[Any], density: Density 
 
     n = len(agents)
     placed = place_patterns(agents)
-    cells, common = _cells_and_common(region.polygon, placed)
+    cells, common = _cells_and_common(region, placed)
     masses = np.asarray(density.mass_many([*cells, common]), dtype=float)   # one quadrature pass
     cell_mass = masses[:n]
     H = float(cell_mass.sum()) + float(masses[n])
     u, omega = anisotropic_laws(region, agents, density, placed)
-    region_mass = _region_mass(region, density)
-    pattern_area = float(sum(p.area for p in placed.patterns))
     return CoverageState(
         scheme="anisotropic",
         cells=list(cells),
@@ -247,8 +241,8 @@ def anisotropic_state(region: "Region", agents: Sequence[Any], density: Density 
         u=u,
         omega=omega,
         H=H,
-        Hr=100.0 * H / region_mass if region_mass > 0 else 0.0,
-        Ha=100.0 * H / pattern_area if pattern_area > 0 else 0.0,
+        Hr=coverage_ratio(H, region, density),
+        Ha=area_efficiency(H, agents, "anisotropic"),
         neighbours=placed.neighbours,
     )
 
@@ -333,17 +327,18 @@ def _safe_binary(op, a, b):
         return op(shapely.make_valid(a), shapely.make_valid(b), grid_size=1e-7)
 
 
-def _cells(omega_poly: Polygon, placed: PlacedPatterns) -> np.ndarray:
+def _cells(region: "Region", placed: PlacedPatterns) -> np.ndarray:
     """W_i = (Ω ∩ S_i) minus each neighbour's S_j, one vectorised round per neighbour rank."""
     n = len(placed.patterns)
     if n == 0:
         return np.empty(0, dtype=object)
     cells = placed.polygons.copy()
     # Only patterns that reach ∂Ω need clipping: S_i ⊂ Ω when q_i is R_i deep inside (Ω convex).
-    depth = -(placed.positions @ _omega_normals(omega_poly).T - _omega_offsets(omega_poly)).max(axis=1)
+    normals, offsets = region.halfplanes
+    depth = -(placed.positions @ normals.T - offsets).max(axis=1)
     reach = np.nonzero(depth <= placed.radii * (1 + 1e-9))[0]
     if len(reach):
-        cells[reach] = _safe_binary(shapely.intersection, placed.polygons[reach], omega_poly)
+        cells[reach] = _safe_binary(shapely.intersection, placed.polygons[reach], region.polygon)
     deg = np.array([len(nb) for nb in placed.neighbours])
     max_deg = int(deg.max()) if n else 0
     nbr = np.full((n, max(max_deg, 1)), -1)
@@ -369,50 +364,6 @@ def _common_region(omega_poly: Polygon, placed: PlacedPatterns) -> BaseGeometry:
     except (shapely.errors.GEOSException, AttributeError):
         union = shapely.union_all(lenses, grid_size=1e-9)
     return _safe_binary(shapely.intersection, union, omega_poly)
-
-
-def _omega_halfplanes(omega_poly: Polygon) -> tuple[np.ndarray, np.ndarray]:
-    hit = _OMEGA_CACHE.get(id(omega_poly))
-    if hit is not None and hit[0] is omega_poly:
-        return hit[1]
-    v = np.asarray(omega_poly.exterior.coords)[:-1]
-    signed = 0.5 * float(np.sum(v[:, 0] * np.roll(v[:, 1], -1) - np.roll(v[:, 0], -1) * v[:, 1]))
-    if signed < 0:
-        v = v[::-1]
-    e = np.roll(v, -1, axis=0) - v
-    n = np.stack([e[:, 1], -e[:, 0]], axis=1)
-    n /= np.linalg.norm(n, axis=1, keepdims=True)
-    out = (n, (n * v).sum(axis=1))
-    if len(_OMEGA_CACHE) > 64:
-        _OMEGA_CACHE.clear()
-    _OMEGA_CACHE[id(omega_poly)] = (omega_poly, out)
-    return out
-
-
-_OMEGA_CACHE: dict[int, tuple[Polygon, tuple[np.ndarray, np.ndarray]]] = {}
-
-
-def _omega_normals(omega_poly: Polygon) -> np.ndarray:
-    return _omega_halfplanes(omega_poly)[0]
-
-
-def _omega_offsets(omega_poly: Polygon) -> np.ndarray:
-    return _omega_halfplanes(omega_poly)[1]
-
-
-@lru_cache(maxsize=64)
-def _region_halfplanes(region: "Region") -> tuple[np.ndarray, np.ndarray]:
-    """Outward unit normals n_k and offsets c_k with Ω = {q : n_k·q <= c_k ∀k} (Ω convex, CCW)."""
-    v = np.asarray(region.vertices, dtype=float)
-    e = np.roll(v, -1, axis=0) - v
-    n = np.stack([e[:, 1], -e[:, 0]], axis=1)
-    n /= np.linalg.norm(n, axis=1, keepdims=True)
-    return n, (n * v).sum(axis=1)
-
-
-@lru_cache(maxsize=64)
-def _region_mass(region: "Region", density: Density) -> float:
-    return float(density.mass(region.polygon))
 
 
 # ---------------------------------------------------------------------------------------
@@ -561,7 +512,7 @@ def _poke_corrections(
     would be first-order only. Those few intervals are split into _POKE_REFINE parts and, unless
     they are plainly free (or blocked) at both resolutions, the coarse contribution is replaced
     by the fine one. Smooth patterns away from corners need no correction."""
-    normals, offsets = _region_halfplanes(region)
+    normals, offsets = region.halfplanes
     region_vertices = np.asarray(region.vertices, dtype=float)
     depth = -(placed.positions @ normals.T - offsets).max(axis=1)
     reach = depth <= placed.radii * (1 + 1e-9)
@@ -652,7 +603,7 @@ def _batch_gradients(region: "Region", placed: PlacedPatterns, density: Density)
     grad_theta = np.zeros(n)
     if n == 0:
         return grad_q, grad_theta
-    normals, offsets = _region_halfplanes(region)
+    normals, offsets = region.halfplanes
     rots = _rotations(placed.headings)
     # Distinct patterns (agents usually share a few) and each agent's index among them.
     index: dict[int, int] = {}

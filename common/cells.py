@@ -144,7 +144,7 @@ def _halfplane_rows(owner, normal, slack, kind, other) -> geo.PolarConstraints:
 
 def _edge_rows(region: Region, q: np.ndarray, radius: np.ndarray) -> geo.PolarConstraints:
     """Rows for the region's edges that come within `radius` of each agent (or lie behind it)."""
-    normals, offsets = geo.region_halfplanes(region.vertices)
+    normals, offsets = region.halfplanes
     slack = offsets[None, :] - q @ normals.T  # (n, m): distance from q_i to edge line k, + inside
     ii, kk = np.nonzero(slack < radius[:, None])
     return _halfplane_rows(ii, normals[kk], slack[ii, kk], geo.EDGE, kk)

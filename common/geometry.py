@@ -57,15 +57,6 @@ def disk_polygon(center, radius: float, n: int = 128) -> Polygon:
     return Polygon(np.asarray(center, float) + radius * unit_circle(n))
 
 
-def region_halfplanes(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Outward unit normals (m, 2) and offsets (m,) of a CCW convex polygon: Ω = {n_k·q ≤ c_k}."""
-    v = np.asarray(vertices, float)
-    e = np.roll(v, -1, axis=0) - v
-    normals = np.stack([e[:, 1], -e[:, 0]], axis=1)
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    return normals, (normals * v).sum(axis=1)
-
-
 def clip_convex(poly: np.ndarray, normal: np.ndarray, offset: float) -> np.ndarray:
     """Clip a convex polygon (k, 2) by the half-plane normal·q ≤ offset (Sutherland–Hodgman, numpy).
 

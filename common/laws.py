@@ -194,14 +194,14 @@ def constrain_step(region: Region, agents: Sequence[Agent], u: np.ndarray, dt: f
         raise ValueError(f"u: expected shape {q.shape}, got {np.asarray(u).shape}")
     if not np.isfinite(step).all():
         raise ValueError("u: contains non-finite values")
-    normals, offsets = geo.region_halfplanes(region.vertices)
+    normals, offsets = region.halfplanes
     r = np.maximum(np.array([a.uncertainty for a in agents], float).reshape(-1), 0.0)
     limit = offsets[None, :] - r[:, None]          # Ω_i^s = {n_m·x ≤ c_m − r_i} (convex Ω)
     start = q.copy()
     outside = ((q @ normals.T) - limit > 1e-12).any(axis=1)
     stuck = np.zeros(len(q), bool)
     for k in np.flatnonzero(outside):  # rare: project onto Ω_i^s first
-        p = _project_convex(region, float(r[k]), q[k])
+        p = region.nearest_point(q[k], float(r[k]))
         if p is None:
             stuck[k] = True
         else:
@@ -214,17 +214,3 @@ def constrain_step(region: Region, agents: Sequence[Agent], u: np.ndarray, dt: f
     out = start + tau[:, None] * step
     out[stuck] = q[stuck]
     return out
-
-
-def _project_convex(region: Region, margin: float, point: np.ndarray) -> np.ndarray | None:
-    """Nearest point of Ω ⊖ disk(margin) to `point` (None if that set is empty)."""
-    import shapely
-
-    poly = region.shrunk(margin)
-    if poly.is_empty:
-        return None
-    p = shapely.Point(point)
-    if poly.covers(p):
-        return np.asarray(point, float)
-    nearest = poly.exterior.interpolate(poly.exterior.project(p))
-    return np.array([nearest.x, nearest.y])

@@ -43,21 +43,17 @@ def law_targets(region: Region, positions: np.ndarray, u: np.ndarray, uncertaint
 
 
 def project_into(region: Region, point: Sequence[float], margin: float) -> np.ndarray:
-    """The point itself if it lies in Ω ⊖ disk(margin), else the nearest point of that set."""
-    from shapely import Point
-    from shapely.ops import nearest_points
-
-    shrunk = region.shrunk(margin)
-    p = Point(float(point[0]), float(point[1]))
-    if shrunk.is_empty:
+    """The point itself if it lies in Ω ⊖ disk(margin), else the nearest point of that set,
+    nudged 1 nm inwards so rounding cannot put it back outside (m). Ω's centroid when the
+    set is empty (margin beyond Ω's inradius)."""
+    nearest = region.nearest_point(point, margin)
+    if nearest is None:
         c = region.polygon.centroid
         return np.array([c.x, c.y])
-    if shrunk.covers(p):
-        return np.array([p.x, p.y])
-    q = nearest_points(shrunk, p)[0]
-    # nudge strictly inside so rounding cannot put it back outside
-    c = shrunk.centroid
-    return np.array([q.x, q.y]) + 1e-9 * (np.array([c.x, c.y]) - np.array([q.x, q.y]))
+    if nearest[0] == float(point[0]) and nearest[1] == float(point[1]):
+        return nearest
+    c = region.shrunk(margin).centroid
+    return nearest + 1e-9 * (np.array([c.x, c.y]) - nearest)
 
 
 @dataclass

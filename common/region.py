@@ -13,6 +13,8 @@ import numpy as np
 import shapely
 from shapely.geometry import Polygon
 
+from common.geometry import clip_convex
+
 
 class RegionError(ValueError):
     """The region's vertices do not describe a valid convex polygon."""
@@ -44,6 +46,20 @@ class Region:
     def bounds(self) -> tuple[float, float, float, float]:
         return tuple(float(v) for v in self.polygon.bounds)  # type: ignore[return-value]
 
+    @cached_property
+    def halfplanes(self) -> tuple[np.ndarray, np.ndarray]:
+        """Outward unit normals n_k (m, 2) and offsets c_k (m,) (metres): Ω = {q : n_k·q ≤ c_k ∀k}.
+
+        Read-only; the one place the core gets Ω's edge lines from (cells, laws, constraint)."""
+        v = self.vertices
+        e = np.roll(v, -1, axis=0) - v
+        normals = np.stack([e[:, 1], -e[:, 0]], axis=1)  # outward for a CCW polygon
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+        offsets = (normals * v).sum(axis=1)
+        normals.setflags(write=False)
+        offsets.setflags(write=False)
+        return normals, offsets
+
     def contains(self, point: Sequence[float], tolerance: float = 1e-12) -> bool:
         """True when the point lies in Ω (boundary included, within tolerance metres)."""
         return self.signed_distance(point) >= -tolerance
@@ -51,28 +67,46 @@ class Region:
     def signed_distance(self, point: Sequence[float]) -> float:
         """Distance from the point to ∂Ω, positive inside, negative outside (m)."""
         x, y = float(point[0]), float(point[1])
-        v = self.vertices
-        e = np.roll(v, -1, axis=0) - v
-        n = np.stack([e[:, 1], -e[:, 0]], axis=1)  # outward normals of a CCW polygon
-        n /= np.linalg.norm(n, axis=1, keepdims=True)
-        inside_margin = -((np.array([x, y]) - v) * n).sum(axis=1)
+        normals, offsets = self.halfplanes
+        inside_margin = offsets - normals @ np.array([x, y])
         if (inside_margin >= 0).all():
             return float(inside_margin.min())
         return -float(self.polygon.exterior.distance(shapely.Point(x, y)))
 
+    @cached_property
+    def _shrunk_by(self) -> dict[float, Polygon]:
+        return {}
+
     def shrunk(self, margin: float) -> Polygon:
-        """Ω ⊖ disk(0, margin): the region an agent with uncertainty `margin` may occupy (17).
+        """Ω ⊖ disk(0, margin): the region an agent with uncertainty `margin` (m) may occupy (17).
 
         For a convex polygon the Minkowski difference with a disk is the intersection of the
-        edge half-planes moved inwards by `margin`, so it stays an exact polygon (no arcs)."""
+        edge half-planes moved inwards by `margin`, so it stays an exact polygon (no arcs).
+        Remembered per margin: a planner asks for the same few margins every period."""
         if margin <= 0:
             return self.polygon
-        v = self.vertices
-        e = np.roll(v, -1, axis=0) - v
-        n = np.stack([e[:, 1], -e[:, 0]], axis=1)
-        n /= np.linalg.norm(n, axis=1, keepdims=True)
-        offset = (v * n).sum(axis=1) - margin  # half-plane n·q <= offset
-        return _halfplane_polygon(n, offset, self.bounds)
+        cache = self._shrunk_by
+        hit = cache.get(margin)
+        if hit is None:
+            if len(cache) >= 64:  # many distinct margins (tests, sweeps): start over
+                cache.clear()
+            normals, offsets = self.halfplanes
+            hit = cache[margin] = _halfplane_polygon(normals, offsets - margin, self.bounds)
+            shapely.prepare(hit)
+        return hit
+
+    def nearest_point(self, point: Sequence[float], margin: float = 0.0) -> np.ndarray | None:
+        """The point of Ω ⊖ disk(margin) nearest to `point` (the point itself when inside), in
+        metres; None when that set is empty (margin beyond Ω's inradius)."""
+        allowed = self.shrunk(margin)
+        if allowed.is_empty:
+            return None
+        p = shapely.Point(float(point[0]), float(point[1]))
+        if allowed.covers(p):
+            return np.array([p.x, p.y])
+        ring = allowed.exterior
+        nearest = ring.interpolate(ring.project(p))
+        return np.array([nearest.x, nearest.y])
 
 
 def _halfplane_polygon(normals: np.ndarray, offsets: np.ndarray, bounds) -> Polygon:
@@ -81,25 +115,10 @@ def _halfplane_polygon(normals: np.ndarray, offsets: np.ndarray, bounds) -> Poly
     pad = 1.0 + (x1 - x0) + (y1 - y0)
     cur = np.array([[x0 - pad, y0 - pad], [x1 + pad, y0 - pad], [x1 + pad, y1 + pad], [x0 - pad, y1 + pad]])
     for n, c in zip(normals, offsets):
-        cur = _clip_halfplane(cur, n, c)
+        cur = clip_convex(cur, n, c)
         if len(cur) < 3:
             return Polygon()
     return Polygon(cur)
-
-
-def _clip_halfplane(poly: np.ndarray, n: np.ndarray, c: float) -> np.ndarray:
-    """Sutherland–Hodgman clip of a convex polygon by n·q <= c."""
-    s = poly @ n - c
-    out = []
-    m = len(poly)
-    for k in range(m):
-        a, b = poly[k], poly[(k + 1) % m]
-        sa, sb = s[k], s[(k + 1) % m]
-        if sa <= 0:
-            out.append(a)
-        if (sa < 0 < sb) or (sb < 0 < sa):
-            out.append(a + (b - a) * (sa / (sa - sb)))
-    return np.array(out) if out else np.zeros((0, 2))
 
 
 def make_region(vertices: Sequence[Sequence[float]], *, field: str = "region") -> Region:
