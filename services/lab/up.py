@@ -342,7 +342,7 @@ def guaranteed_disks_inside_cells(lab, snapshot) -> dict[str, bool]:
     cells = awgv_cells(region, agents)
     out = {}
     for a, cell in zip(agents, cells):
-        disk = Point(a.position).buffer(a.sensing_radius - a.uncertainty, quad_segs=64)
+        disk = Point(a.position).buffer(a.guaranteed_radius, quad_segs=64)
         out[a.id] = bool(disk.difference(cell).area <= 1e-4 * disk.area)
     return out
 

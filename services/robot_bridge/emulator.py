@@ -541,9 +541,9 @@ class EmulatedRobot:
     def _sonar_ranges(self) -> tuple[tuple[int, int], ...]:
         poses = SONAR_POSES_MM_DEG[self.subclass]
         x, y, th = self._pose
+        c, s = math.cos(th), math.sin(th)
         out = []
         for disc, (sx, sy, sdeg) in enumerate(poses):
-            c, s = math.cos(th), math.sin(th)
             px = x + (c * sx - s * sy) / 1000.0
             py = y + (s * sx + c * sy) / 1000.0
             heading = th + math.radians(sdeg)

@@ -91,9 +91,6 @@ class World:
             poses.append(TruePose(robot=rid, x=x, y=y, theta=th))
         return TruePoses(stamp=now_ns(), poses=poses)
 
-    def all_true_poses(self) -> dict[str, tuple[float, float, float]]:
-        return {rid: robot.true_pose() for rid, robot in self.by_id.items()}
-
     def apply_fault(self, params: dict[str, str]) -> str:
         """Apply one fault request (see the module docstring); returns what was done."""
         rid = params.get("robot", "")
