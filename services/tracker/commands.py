@@ -6,8 +6,6 @@ Light module: cv2 and the pipeline are imported inside the handlers."""
 from __future__ import annotations
 
 import argparse
-import importlib
-import importlib.util
 import json
 import math
 import sys
@@ -91,11 +89,8 @@ def _tracker(lab):
 
 
 def _service(args) -> int:
-    if importlib.util.find_spec("services.tracker.service") is None:
-        print("covfleet tracker: the tracker service is not built yet; use a subcommand "
-              "(detect, calibrate-camera, check, render)", file=sys.stderr)
-        return 2
-    return int(importlib.import_module("services.tracker.service").run(args) or 0)
+    from services.tracker.service import run
+    return int(run(args) or 0)
 
 
 def _floor_problem(ft, lab) -> str:

@@ -22,11 +22,7 @@ from typing import Iterable, NamedTuple, Sequence
 
 from common.lab import RobotSection
 from common.region import Region
-
-
-def _wrap(theta: float) -> float:
-    w = math.remainder(theta, 2 * math.pi)
-    return math.pi if w == -math.pi else w
+from services.tracker.floor import wrap_angle
 
 
 def _edge_lines(vertices) -> list[tuple[float, float, float]]:
@@ -68,9 +64,6 @@ class TrackedPose(NamedTuple):
     quality: float
     predicted: bool
 
-    def to_dict(self) -> dict:
-        return self._asdict()
-
 
 class Measurement(NamedTuple):
     """One detected robot pose before gating: floor frame (m, rad), quality in [0, 1]."""
@@ -95,7 +88,7 @@ class _Track:
 
     def predict(self, t: float) -> tuple[float, float, float]:
         dt = t - self.t
-        return self.x + self.vx * dt, self.y + self.vy * dt, _wrap(self.theta + self.omega * dt)
+        return self.x + self.vx * dt, self.y + self.vy * dt, wrap_angle(self.theta + self.omega * dt)
 
 
 @dataclass
@@ -172,7 +165,7 @@ class RobotTracks:
             if m is not None:
                 self.counters.accepted += 1
                 self._accept(rid, m, t, track)
-                out.append(TrackedPose(rid, robot.marker, m.x, m.y, _wrap(m.theta), t, seq,
+                out.append(TrackedPose(rid, robot.marker, m.x, m.y, wrap_angle(m.theta), t, seq,
                                        robot.uncertainty, m.quality, False))
             elif track is not None:
                 if self._expired(track, t):
@@ -199,7 +192,7 @@ class RobotTracks:
         if dt > 1e-6:
             a = self.alpha
             vx, vy = (m.x - track.x) / dt, (m.y - track.y) / dt
-            w = _wrap(m.theta - track.theta) / dt
+            w = wrap_angle(m.theta - track.theta) / dt
             track.vx, track.vy = (1 - a) * track.vx + a * vx, (1 - a) * track.vy + a * vy
             track.omega = (1 - a) * track.omega + a * w
             speed = math.hypot(track.vx, track.vy)
