@@ -232,7 +232,8 @@ def test_liveliness_token_goes_when_its_process_is_killed(lab_file, lab, two_bus
         probe.wait_line("ready")
         key = alive_key(lab.name, "probe", "k9")
         assert wait_until(lambda: (key, True) in events)
-        assert key in a.alive_keys(alive_all(lab.name))
+        # the liveliness query goes through the router, which may learn of the token a little later
+        assert wait_until(lambda: key in a.alive_keys(alive_all(lab.name)))
         t0 = time.monotonic()
         probe.popen.send_signal(signal.SIGKILL)
         probe.popen.wait()
