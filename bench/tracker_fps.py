@@ -63,7 +63,7 @@ def run_case(size, marker, n_robots, frames, seed=0, repeat=3):
         gray = [cv2.cvtColor(b, cv2.COLOR_BGR2GRAY) for b in bgr]
         tracker = FloorTracker(lab)
         det = tracker.detector
-        det.detectMarkers(gray[0])                       # warm-up
+        tracker.process(bgr[0], -1.0, 0)   # warm-up; fixes the floor (on OpenCV < 4.9 also the SUBPIX window)
         clock = iter(range(10**9))
 
         def pipeline(img):
