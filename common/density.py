@@ -63,12 +63,7 @@ class Density:
 
         `rtol` bounds the refinement estimate |4-child − 1-level| relative to the mass; the
         accepted 4-child value is far better than that (measured ~1e-9 relative at 1e-6)."""
-        if geom is None or geom.is_empty:
-            return 0.0
-        tris, _ = _triangles_many([geom])
-        if len(tris) == 0:
-            return 0.0
-        return _adaptive_integral(self, tris, rtol, self.length_scale)
+        return float(self.mass_many([geom], rtol)[0])
 
     def mass_many(self, geoms: Sequence[BaseGeometry | None], rtol: float = 1e-6) -> np.ndarray:
         """Masses of several geometries, (n,) array: one triangulation and one refinement for
@@ -324,10 +319,6 @@ def _presplit(tris: np.ndarray, owner: np.ndarray, length_scale: float | None) -
         tris = np.concatenate([tris[~big], _split4(tris[big])])
         owner = np.concatenate([owner[~big], np.repeat(owner[big], 4)])
     return tris, owner
-
-
-def _adaptive_integral(phi: Density, tris: np.ndarray, rtol: float, length_scale: float | None) -> float:
-    return float(_adaptive_integrals(phi, tris, np.zeros(len(tris), dtype=int), 1, rtol, length_scale)[0])
 
 
 def _adaptive_integrals(

@@ -85,15 +85,11 @@ def euler_step(
     """One forward-Euler step of dt seconds from `state` (the laws at `agents`): new agents.
 
     Positions follow (17) through constrain_step; headings move only in the anisotropic scheme."""
-    new_positions = constrain_step(region, agents, np.asarray(state.u, dtype=float), dt)
-    moved = []
-    for k, agent in enumerate(agents):
-        heading = agent.heading
-        if scheme == "anisotropic":
-            heading = wrap_angle(agent.heading + dt * float(state.omega[k]))
-        moved.append(dataclasses.replace(
-            agent, position=(float(new_positions[k, 0]), float(new_positions[k, 1])), heading=heading))
-    return moved
+    positions = constrain_step(region, agents, np.asarray(state.u, dtype=float), dt)
+    headings = np.array([a.heading for a in agents], dtype=float)
+    if scheme == "anisotropic":
+        headings = np.array([wrap_angle(h + dt * float(w)) for h, w in zip(headings, state.omega)])
+    return agents_with_poses(agents, np.column_stack([positions, headings]))
 
 
 def simulate(
@@ -129,7 +125,7 @@ def simulate(
     for k in range(1, steps + 1):
         moved = euler_step(scheme, region, current, state, dt)
         speed = np.linalg.norm(_poses(moved)[:, :2] - poses[-1][:, :2], axis=1) / dt
-        turning = np.abs(np.asarray(state.omega, dtype=float)) if scheme == "anisotropic" else np.zeros(len(moved))
+        turning = np.abs(np.asarray(state.omega, dtype=float))  # zeros in the disk schemes
         current = moved
         state = coverage_step(scheme, region, current, density)
         poses.append(_poses(current))

@@ -34,10 +34,9 @@ class EllipsePattern(_Strict):
 
     @model_validator(mode="after")
     def _agent_inside(self) -> "EllipsePattern":
-        dx, dy = self.offset
-        if (dx / self.a) ** 2 + (dy / self.b) ** 2 >= 1.0:
-            raise ValueError(f"offset {list(self.offset)} puts the agent outside its own ellipse (a={self.a}, b={self.b})")
-        return self
+        from common.patterns import ellipse  # the geometry core, loaded only when a file has patterns
+
+        return _checked_by_patterns(self, ellipse, self.a, self.b, self.offset)
 
 
 class PolygonPattern(_Strict):
@@ -48,17 +47,22 @@ class PolygonPattern(_Strict):
 
     @model_validator(mode="after")
     def _simple_around_agent(self) -> "PolygonPattern":
-        # The checks live in common.patterns (simple, non-zero area, origin strictly inside);
-        # running them here makes a bad file fail validation, naming the field, instead of
-        # failing later when a service builds the pattern. Built patterns are cached, so the
-        # later build costs nothing.
-        from common.patterns import PatternError, polygon
+        from common.patterns import polygon
 
-        try:
-            polygon(self.vertices)
-        except PatternError as exc:
-            raise ValueError(str(exc).removeprefix("polygon: ")) from None
-        return self
+        return _checked_by_patterns(self, polygon, self.vertices)
+
+
+def _checked_by_patterns(spec, build, *args):
+    """Run common.patterns' own checks by building the pattern (the agent inside it; a simple
+    polygon), so a bad file fails validation naming the field, not later when a service builds
+    the pattern. Built patterns are cached, so that later build is free."""
+    from common.patterns import PatternError
+
+    try:
+        build(*args)
+    except PatternError as exc:
+        raise ValueError(str(exc).removeprefix(f"{spec.kind}: ")) from None
+    return spec
 
 
 SensingPatternSpec = Annotated[Union[DiskPattern, EllipsePattern, PolygonPattern], Field(discriminator="kind")]

@@ -173,3 +173,10 @@ def test_whole_agent_check_does_not_repeat_the_agent_object():
     msg = _error(doc)
     assert "agents[0]: uncertainty 0.5 must be smaller than sensing_radius 0.2" in msg, msg
     assert "got {" not in msg, msg
+
+
+def test_ellipse_that_leaves_its_agent_outside_is_refused():
+    doc = _doc(scheme="anisotropic")
+    doc["agents"][1]["pattern"] = {"kind": "ellipse", "a": 0.2, "b": 0.1, "offset": [0.25, 0.0]}
+    msg = _error(doc)
+    assert "agents[1].pattern" in msg and "[0.25, 0.0] puts the agent outside its own ellipse" in msg, msg
