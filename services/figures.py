@@ -26,6 +26,7 @@ from matplotlib.patches import Circle, PathPatch  # noqa: E402
 from matplotlib.path import Path as MplPath  # noqa: E402
 from shapely.geometry.base import BaseGeometry  # noqa: E402
 
+from common.geometry import disk_polygon  # noqa: E402
 from common.region import Region  # noqa: E402
 
 
@@ -229,7 +230,7 @@ def sensing_shapes(agents: Sequence, scheme: str) -> list[BaseGeometry]:
         if scheme == "anisotropic" and getattr(agent, "pattern", None) is not None:
             shapes.append(agent.pattern.placed(agent.position, agent.heading))
         else:
-            shapes.append(shapely.Point(agent.position).buffer(agent.sensing_radius, quad_segs=32))
+            shapes.append(disk_polygon(agent.position, agent.sensing_radius))
     return shapes
 
 
@@ -250,4 +251,4 @@ def simulation_figure(path: str | Path, result, *, title: str = "") -> Path:
     first = configuration_of(result.agents_at(result.state_steps[0]), result.states[0], result.scheme)
     last = configuration_of(result.agents_at(result.state_steps[-1]), result.states[-1], result.scheme)
     return coverage_figure(path, result.region, result.poses, first, last, result.times, result.Ha, result.Hr,
-                           title=title, density=getattr(result, "density", None))
+                           title=title, density=result.density)
