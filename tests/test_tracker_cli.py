@@ -137,6 +137,22 @@ def test_render_then_detect_round_trip(tmp_path, scene, capsys):
     assert math.hypot(poses["r2"]["x"] + 0.3, poses["r2"]["y"] + 0.1) < 0.005
 
 
+def test_render_never_writes_a_synthetic_calibration_for_a_real_camera(tmp_path, scene, capsys):
+    """A lab whose source is a real camera: its missing tracker.camera is left for
+    calibrate-camera (the real tracker would load a synthetic one without a word)."""
+    _, lab, _, _, _ = scene
+    lab_file = _write_lab(tmp_path / "lab.toml", lab, camera="cam/camera.yaml")
+    lab_file.write_text(lab_file.read_text().replace("[tracker]\n", '[tracker]\nsource = "v4l2:/dev/video0"\n', 1))
+    assert main(["tracker", "render", "--config", str(lab_file), "--out", str(tmp_path / "frames")]) == 0
+    out, err = capsys.readouterr()
+    assert not (tmp_path / "cam" / "camera.yaml").exists()
+    assert "not writing" in err and "v4l2:/dev/video0" in err and "calibrate-camera" in err
+    assert "only the references" in out and (tmp_path / "frames" / "frame_0000.jpg").is_file()
+    assert main(["tracker", "render", "--config", str(lab_file), "--out", str(tmp_path / "frames"),
+                 "--camera-out", str(tmp_path / "synthetic.yaml")]) == 0
+    assert (tmp_path / "synthetic.yaml").is_file() and not (tmp_path / "cam" / "camera.yaml").exists()
+
+
 def test_render_bad_pose(scene, tmp_path, capsys):
     _, _, _, _, lab_file = scene
     out = str(tmp_path / "frames")

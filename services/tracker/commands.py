@@ -65,7 +65,8 @@ def register(subparsers) -> None:
     r.add_argument("--hide-reference", type=int, action="append", default=[], metavar="ID",
                    help="leave this reference marker out (as if occluded); repeatable")
     r.add_argument("--camera-out", help="also write the rendered camera's calibration here "
-                                        "(default: the lab's tracker.camera when that file does not exist)")
+                                        "(default: the lab's tracker.camera when that file does not exist and "
+                                        "tracker.source is synthetic)")
     r.set_defaults(func=_render)
 
 
@@ -302,7 +303,15 @@ def _render(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     camera_out = args.camera_out
     if camera_out is None and lab.tracker.camera is not None and not lab.resolve(lab.tracker.camera).is_file():
-        camera_out = str(lab.resolve(lab.tracker.camera))
+        # a real camera's calibration must come from calibrate-camera: a synthetic one there
+        # would be loaded by the real tracker without a word
+        if lab.tracker.source == "synthetic":
+            camera_out = str(lab.resolve(lab.tracker.camera))
+        else:
+            print(f"tracker.camera {str(lab.resolve(lab.tracker.camera))!r} does not exist; not writing the synthetic "
+                  f"camera's calibration there because tracker.source is {lab.tracker.source!r} (calibrate that "
+                  "camera with `covfleet tracker calibrate-camera`; --camera-out FILE writes the synthetic one)",
+                  file=sys.stderr)
     if camera_out:
         cam.write_calibration(camera_out)
         print(f"camera calibration written to {camera_out}")
@@ -311,5 +320,6 @@ def _render(args) -> int:
         path.write_bytes(cam.render_jpeg(poses, hidden_references=args.hide_reference))
     C = cam.camera_centre
     print(f"{args.frames} frame(s) of {cam.width}x{cam.height} written to {out}; camera at "
-          f"({C[0]:.2f}, {C[1]:.2f}, {C[2]:.2f}) m; robots {sorted(poses)}")
+          f"({C[0]:.2f}, {C[1]:.2f}, {C[2]:.2f}) m; robots {sorted(poses)}"
+          + ("" if poses else " (no --pose given and the lab has no [sim.initial_poses]: only the references)"))
     return 0
