@@ -161,7 +161,7 @@ def coverage_step(scheme: Scheme, region: Region, agents: Sequence[Agent], densi
     return CoverageState(
         scheme=scheme,
         cells=limited.polygons(),
-        full_cells=full if full_cells else None,
+        full_cells=full,
         common_region=None,
         cell_mass=mass,
         u=grad * _gains(agents)[:, None] if n else np.zeros((0, 2)),

@@ -115,6 +115,7 @@ class ProgressBar:
         self.stream = stream or sys.stderr
         self.enabled = bool(getattr(self.stream, "isatty", lambda: False)())
         self.label, self.width, self._last = label, width, 0.0
+        self._latest: tuple | None = None  # the newest step, drawn by close() if it was skipped
 
     def __call__(self, k: int, total: int, state, *, force: bool = False) -> None:
         if not self.enabled:
@@ -132,7 +133,7 @@ class ProgressBar:
 
     def close(self, note: str = "") -> None:
         if self.enabled:
-            if getattr(self, "_latest", None) is not None:
+            if self._latest is not None:
                 self(*self._latest, force=True)  # the last step, even if it came within 0.1 s
             self.stream.write(f"  {note}\n" if note else "\n")
             self.stream.flush()
