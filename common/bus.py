@@ -13,6 +13,7 @@ This module is the I/O shell around common/messages.py and common/keys.py.
 """
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import os
@@ -272,16 +273,23 @@ class TypedSubscriber(Generic[M]):
         self._sub.undeclare()
 
 
+@functools.lru_cache(maxsize=1024)
+def _robot_of_key(key: str) -> str | None:
+    """The robot id a key names (robot/<id>/...), None for other keys. Cached: a subscriber sees
+    the same few keys at every message, and this runs on Zenoh's callback thread."""
+    try:
+        return parse_key(key).robot
+    except KeyFormatError:
+        return None
+
+
 def _check_robot_matches_key(message: Message, key: str) -> None:
     robot = getattr(message, "robot", None)
     if robot is None:
         return
-    try:
-        info = parse_key(key)
-    except KeyFormatError:
-        return
-    if info.robot is not None and info.robot != robot:
-        raise DecodeError("schema", f"robot {robot!r} in the message does not match robot {info.robot!r} of the key")
+    key_robot = _robot_of_key(key)
+    if key_robot is not None and key_robot != robot:
+        raise DecodeError("schema", f"robot {robot!r} in the message does not match robot {key_robot!r} of the key")
 
 
 class Bus:

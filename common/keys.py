@@ -58,10 +58,15 @@ def lab_all(lab: str) -> str:
     return f"{lab_prefix(lab)}/**"
 
 
-def robot_key(lab: str, robot: str, kind: str) -> str:
-    """`covfleet/<lab>/robot/<id>/<kind>`; kind is pose, target, cmd or state."""
+def _check_robot_kind(kind: str) -> str:
     if kind not in ROBOT_KINDS:
         raise KeyFormatError(f"robot key kind {kind!r} is not one of {', '.join(ROBOT_KINDS)}")
+    return kind
+
+
+def robot_key(lab: str, robot: str, kind: str) -> str:
+    """`covfleet/<lab>/robot/<id>/<kind>`; kind is pose, target, cmd or state."""
+    _check_robot_kind(kind)
     return f"{lab_prefix(lab)}/robot/{check_id(robot, 'robot id')}/{kind}"
 
 
@@ -83,8 +88,7 @@ def state_key(lab: str, robot: str) -> str:
 
 def all_robots_key(lab: str, kind: str) -> str:
     """Wildcard over every robot's key of one kind: `covfleet/<lab>/robot/*/<kind>`."""
-    if kind not in ROBOT_KINDS:
-        raise KeyFormatError(f"robot key kind {kind!r} is not one of {', '.join(ROBOT_KINDS)}")
+    _check_robot_kind(kind)
     return f"{lab_prefix(lab)}/robot/*/{kind}"
 
 
