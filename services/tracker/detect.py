@@ -27,6 +27,7 @@ from services.tracker.floor import (
     FloorExtrinsics,
     estimate_extrinsics,
     load_intrinsics,
+    marker_pose_from_plane_corners,
     normalized_plane_homography_inv,
     pixels_to_plane,
     reference_corners,
@@ -262,13 +263,14 @@ class FloorTracker:
             self._ref_sum[rid] = self._ref_sum.get(rid, 0) + c
             self._ref_n[rid] = self._ref_n.get(rid, 0) + 1
         self._since_refresh += 1
-        if self.extrinsics is None or self._since_refresh >= self.refresh_frames:
+        if self.extrinsics is None:
+            self._try_estimate(seen, seq, replace=True)
+        elif self._since_refresh >= self.refresh_frames:
             averaged = {rid: self._ref_sum[rid] / self._ref_n[rid] for rid in self._ref_sum}
-            if self.extrinsics is None:
-                self._try_estimate(seen, seq, replace=True)
-            else:
-                self._try_estimate(averaged, seq, replace=False)
-            self._since_refresh = 0
+            self._try_estimate(averaged, seq, replace=False)
+        else:
+            return
+        self._since_refresh = 0
 
     def _try_estimate(self, seen: dict[int, np.ndarray], seq: int, *, replace: bool) -> None:
         if len(seen) < self.min_references:
@@ -333,31 +335,23 @@ class FloorTracker:
             return []
         self._c["detections"] += len(robot_idx)
         px = np.concatenate([corners[k] for k in robot_idx], axis=None).reshape(-1, 2)
-        # corners on the plane at marker height (one OpenCV call for all markers), then plain
-        # float arithmetic: for a handful of markers it is cheaper than a dozen numpy calls
+        # corners on the plane at marker height: one OpenCV call for all markers
         flat = pixels_to_plane(px, self.intr, self._H_inv).ravel().tolist()
         out: list[Measurement] = []
         seen_markers: set[int] = set()
         size, tol = self.marker_size, self.size_tolerance
         for n, k in enumerate(robot_idx):
-            x0, y0, x1, y1, x2, y2, x3, y3 = flat[8 * n:8 * n + 8]
             marker = ids_list[k]
             if marker in seen_markers:
                 self._c["duplicate_markers"] += 1
             seen_markers.add(marker)
-            side = 0.25 * (math.hypot(x1 - x0, y1 - y0) + math.hypot(x2 - x1, y2 - y1)
-                           + math.hypot(x3 - x2, y3 - y2) + math.hypot(x0 - x3, y0 - y3))
+            cx, cy, theta, side = marker_pose_from_plane_corners(flat[8 * n:8 * n + 8])
             size_error = abs(side / size - 1.0)
             if size_error > tol:  # wrong height, wrong id, or a misdetection
                 self._c["rejected_size"] += 1
                 self._rejected[self.robots_by_marker[marker].id] = "size"
                 continue
-            # heading from all four edges: the two along +x, and the two along +y turned by -90°
-            ex, ey = (x1 - x0) + (x2 - x3), (y1 - y0) + (y2 - y3)
-            fx, fy = (x0 - x3) + (x1 - x2), (y0 - y3) + (y1 - y2)
-            theta = math.atan2(ey - fx, ex + fy)
             robot = self.robots_by_marker[marker]
-            x, y, th = robot_pose_from_marker(0.25 * (x0 + x1 + x2 + x3), 0.25 * (y0 + y1 + y2 + y3), theta,
-                                              robot.offset, robot.yaw)
+            x, y, th = robot_pose_from_marker(cx, cy, theta, robot.offset, robot.yaw)
             out.append(Measurement(robot.id, x, y, th, max(0.0, 1.0 - size_error / tol)))
         return out

@@ -60,7 +60,8 @@ def load_intrinsics(path: str | Path) -> CameraIntrinsics:
     Raises CalibrationError naming the file and the problem (missing, unparsable, bad matrix)."""
     path = Path(path)
     if not path.is_file():
-        raise CalibrationError(f"tracker.camera: calibration file {str(path)!r} does not exist")
+        raise CalibrationError(f"tracker.camera: calibration file {str(path)!r} does not exist "
+                               "(make it with `covfleet tracker calibrate-camera`)")
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
     except (cv2.error, SystemError) as exc:  # the binding raises SystemError on some parse errors
@@ -189,17 +190,21 @@ def apply_homography(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return p[:, :2] / p[:, 2:3]
 
 
-def marker_pose_from_plane_corners(corners_xy: np.ndarray) -> tuple[float, float, float, float]:
+def marker_pose_from_plane_corners(corners) -> tuple[float, float, float, float]:
     """Marker centre (m), heading of its +x axis (rad, (-π, π]) and mean side (m) from its
-    four corners mapped onto its plane, detector order TL, TR, BR, BL."""
-    c = corners_xy.reshape(4, 2)
-    cx, cy = c.mean(axis=0)
+    four corners mapped onto its plane, detector order TL, TR, BR, BL: a (4, 2) array or the
+    8 floats x0, y0, ..., x3, y3. Plain float arithmetic: it runs for every robot marker of
+    every frame, where a dozen small numpy calls would cost more than the maths."""
+    if isinstance(corners, np.ndarray):
+        corners = corners.ravel().tolist()
+    x0, y0, x1, y1, x2, y2, x3, y3 = corners
     # the two edges along the marker's +x, plus the two along +y turned by -90°
-    ey = (c[0] - c[3]) + (c[1] - c[2])
-    v = (c[1] - c[0]) + (c[2] - c[3]) + np.array([ey[1], -ey[0]])
-    theta = wrap_angle(math.atan2(v[1], v[0]))
-    side = float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
-    return float(cx), float(cy), theta, side
+    ex, ey = (x1 - x0) + (x2 - x3), (y1 - y0) + (y2 - y3)
+    fx, fy = (x0 - x3) + (x1 - x2), (y0 - y3) + (y1 - y2)
+    theta = wrap_angle(math.atan2(ey - fx, ex + fy))
+    side = 0.25 * (math.hypot(x1 - x0, y1 - y0) + math.hypot(x2 - x1, y2 - y1)
+                   + math.hypot(x3 - x2, y3 - y2) + math.hypot(x0 - x3, y0 - y3))
+    return 0.25 * (x0 + x1 + x2 + x3), 0.25 * (y0 + y1 + y2 + y3), theta, side
 
 
 def robot_pose_from_marker(cx: float, cy: float, marker_theta: float,
