@@ -275,7 +275,7 @@ def disk_cells(scheme: DiskScheme, region: Region, agents: Sequence[Agent], *, l
     radius = far
     while True:
         cells = _solve(scheme, region, q, R, r, Rg, radius, neighbour_pairs(q, reach), samples, limited, reach)
-        rho = _max_reach(cells) * (1.0 + 1e-7) + 1e-12
+        rho = farthest_reach(cells.pieces, n) * (1.0 + 1e-7) + 1e-12
         rho[cells.empty] = 0.0
         if scheme == "power":
             need = rho + np.sqrt(np.maximum(rho**2 + R.max() ** 2 - R**2, 0.0))
@@ -288,15 +288,17 @@ def disk_cells(scheme: DiskScheme, region: Region, agents: Sequence[Agent], *, l
         radius = np.minimum(radius, np.where(cells.empty, radius, rho))
 
 
-def _max_reach(cells: DiskCells) -> np.ndarray:
-    """Largest distance (m) from each q_i to its (full) cell, from the piece end radii."""
-    p = cells.pieces
-    rho = np.zeros(cells.n)
-    if len(p.owner):
-        t0, _ = geo.piece_radii(p, p.psi0[:, None])
-        t1, _ = geo.piece_radii(p, p.psi1[:, None])
-        tm, _ = geo.piece_radii(p, 0.5 * (p.psi0 + p.psi1)[:, None])
-        np.maximum.at(rho, p.owner, np.maximum(np.maximum(t0[:, 0], t1[:, 0]), tm[:, 0]))
+def farthest_reach(pieces: geo.PolarPieces, n: int) -> np.ndarray:
+    """Largest distance (m) from each q_i to its cell (n,), 0 for an empty cell.
+
+    On a piece the upper boundary is a disk arc (constant t), an edge or a hyperbola branch,
+    whose distance from q_i is monotone away from its closest point, so the largest t is at
+    an end of the piece; the midpoint is sampled as well, as a margin."""
+    rho = np.zeros(n)
+    if len(pieces.owner):
+        for psi in (pieces.psi0, pieces.psi1, 0.5 * (pieces.psi0 + pieces.psi1)):
+            t, _ = geo.piece_radii(pieces, psi[:, None])
+            np.maximum.at(rho, pieces.owner, t[:, 0])
     return rho
 
 
@@ -356,11 +358,7 @@ def _shrink_crowded(cons: geo.PolarConstraints, n: int, samples: int) -> geo.Pol
     rank[order] = np.arange(len(order)) - starts[cons.owner[order]]
     keep = ~upper | (rank < _NEAREST) | ~crowded[cons.owner]
     first = geo.polar_envelope(cons.take(keep), n, samples)
-    rho = np.zeros(n)
-    if len(first.owner):
-        for ang in (first.psi0, first.psi1):
-            t, _ = geo.piece_radii(first, ang[:, None])
-            np.maximum.at(rho, first.owner, t[:, 0])
+    rho = farthest_reach(first, n)
     # a crowded agent whose bounding cell is already empty has an empty cell: drop its rows
     gone = crowded & (rho <= 0)
     shrink = crowded & (rho > 0)

@@ -281,11 +281,10 @@ def gauss_legendre(k: int) -> tuple[np.ndarray, np.ndarray]:
     return 0.5 * (x + 1.0), 0.5 * w
 
 
-def piece_radii(pieces: PolarPieces, psi: np.ndarray, rows_hi=None, rows_lo=None):
-    """t_hi, t_lo (m) of the pieces at angles psi (P, k)."""
+def piece_radii(pieces: PolarPieces, psi: np.ndarray):
+    """t_hi, t_lo (m) of the pieces at angles psi (P, k); t_lo = 0 where there is no lower row."""
     cons = pieces.constraints
-    hi = pieces.hi if rows_hi is None else rows_hi
-    lo = pieces.lo if rows_lo is None else rows_lo
+    hi, lo = pieces.hi, pieces.lo
     t_hi = 1.0 / cons.w(hi[:, None], psi)
     has_lo = lo >= 0
     w_lo = cons.w(np.where(has_lo, lo, 0)[:, None], psi)
@@ -504,12 +503,11 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     vstart = np.r_[0, np.cumsum(samples)[:-1]]
     # Lower chain (straight within a piece): its points at the piece starts and ends.
     _, lo0 = piece_radii(pieces, pieces.psi0[:, None])
-    _, lo1 = piece_radii(pieces, pieces.psi1[:, None])
+    t_hi_end, lo1 = piece_radii(pieces, pieces.psi1[:, None])
     u0 = np.stack([np.cos(pieces.psi0), np.sin(pieces.psi0)], axis=-1)
     u1 = np.stack([np.cos(pieces.psi1), np.sin(pieces.psi1)], axis=-1)
     q0 = origins[pieces.owner]
     lo_start, lo_end = q0 + lo0[:, :1] * u0, q0 + lo1[:, :1] * u1
-    t_hi_end, _ = piece_radii(pieces, pieces.psi1[:, None])
     hi_end = q0 + t_hi_end[:, :1] * u1
 
     bounds = np.flatnonzero(np.r_[True, pieces.owner[1:] != pieces.owner[:-1], True])
