@@ -474,37 +474,37 @@ def write_figures(out: Path, report: dict, run: RunRecord, ctx: RunContext, seri
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from services.figures import agent_colours, coverage_figure, draw_region
+    from services.figures import agent_colours, coverage_figure, draw_configuration, draw_region
 
     out.mkdir(parents=True, exist_ok=True)
-    written = []
+    written: list[Path] = []
+
+    def save(fig, name: str) -> None:
+        fig.tight_layout()
+        fig.savefig(out / name, dpi=110)
+        written.append(out / name)
+
     ids = sorted(ctx.robots)
     full = [k for k, r in enumerate(series.robots) if r == ids]
     region = ctx.region()
     if full:
         first, last = full[0], full[-1]
+        density = ctx.density() if ctx.density_spec is not None else None
+        final = configuration_at(ctx, series.positions[last])  # the core's cells: computed once for both figures
         written.append(coverage_figure(
             out / "figure.png", region, trajectory_array(series, ids),
-            configuration_at(ctx, series.positions[first]), configuration_at(ctx, series.positions[last]),
+            configuration_at(ctx, series.positions[first]), final,
             np.array(series.t), np.array(series.Ha), np.array(series.Hr),
             title=f"{Path(report['file']).name}: {len(ids)} robots, {ctx.scheme} (recomputed from poses)",
-            density=ctx.density() if ctx.density_spec is not None else None))
-
-    if full:
-        from services.figures import draw_configuration
-
+            density=density))
         fig, ax = plt.subplots(figsize=(7, 7))
         try:
-            density = ctx.density() if ctx.density_spec is not None else None
-            draw_configuration(ax, region, configuration_at(ctx, series.positions[full[-1]]), density=density,
-                               title=f"Final configuration (t = {series.t[full[-1]]:.1f} s, "
-                                     f"H_a = {series.Ha[full[-1]]:.2f} %)")
+            draw_configuration(ax, region, final, density=density,
+                               title=f"Final configuration (t = {series.t[last]:.1f} s, H_a = {series.Ha[last]:.2f} %)")
             ax.set_aspect("equal")
             ax.set_xlabel("x (m)")
             ax.set_ylabel("y (m)")
-            fig.tight_layout()
-            fig.savefig(out / "final.png", dpi=110)
-            written.append(out / "final.png")
+            save(fig, "final.png")
         finally:
             plt.close(fig)
 
@@ -527,9 +527,7 @@ def write_figures(out: Path, report: dict, run: RunRecord, ctx: RunContext, seri
         ax.grid(True, alpha=0.3)
         ax.legend(loc="lower right", fontsize="small")
         ax.set_title("Coverage over time")
-        fig.tight_layout()
-        fig.savefig(out / "coverage.png", dpi=110)
-        written.append(out / "coverage.png")
+        save(fig, "coverage.png")
     finally:
         plt.close(fig)
 
@@ -545,9 +543,7 @@ def write_figures(out: Path, report: dict, run: RunRecord, ctx: RunContext, seri
         ax.set_aspect("equal")
         ax.legend(loc="best", fontsize="small")
         ax.set_title("Trajectories (every recorded pose)")
-        fig.tight_layout()
-        fig.savefig(out / "trajectories.png", dpi=110)
-        written.append(out / "trajectories.png")
+        save(fig, "trajectories.png")
     finally:
         plt.close(fig)
     return written
