@@ -155,8 +155,10 @@ def test_open_source_dispatch_and_errors(scene, video, tmp_path):
 
 
 def test_v4l2_missing_device_is_a_clear_error():
-    with pytest.raises(SourceError, match="/dev/video97.*cannot open"):
+    with pytest.raises(SourceError, match="/dev/video97.*cannot open.*no such device"):
         open_source("v4l2:/dev/video97")
+    with pytest.raises(SourceError, match="/dev/video96.*cannot open.*no such device"):
+        open_source("/dev/video96")
 
 
 def test_read_image_errors(tmp_path):

@@ -177,6 +177,9 @@ def open_v4l2(device: str | int, *, width: int, height: int, fps: float,
             cap.set(cv2.CAP_PROP_EXPOSURE, exposure)
         return cap
 
+    if isinstance(dev, str) and not Path(dev).exists():   # say so before OpenCV's own warning
+        raise SourceError(f"camera {device!r}: cannot open it: no such device (is it plugged in? "
+                          "`ls /dev/video*` lists the cameras)")
     cap = opened()
     if cap is None:
         raise SourceError(f"camera {device!r}: cannot open it with V4L2 (does the device exist, is it in use, "
