@@ -101,25 +101,10 @@ def place_patterns(agents: Sequence[Any]) -> PlacedPatterns:
     return PlacedPatterns(patterns, positions, headings, polygons, radii, pairs, neighbours)
 
 
-_RADII_CACHE: dict[int, tuple[SensingPattern, float, float]] = {}
-
-
 def _pattern_radii(patterns: list[SensingPattern]) -> tuple[np.ndarray, np.ndarray]:
-    """(outer, inner) radii per agent: every point of S_i and its polygon is within `outer` of
-    q_i; the disk of radius `inner` about q_i lies inside both."""
-    outer = np.empty(len(patterns))
-    inner = np.empty(len(patterns))
-    for i, p in enumerate(patterns):
-        hit = _RADII_CACHE.get(id(p))
-        if hit is None or hit[0] is not p:
-            poly_r = np.linalg.norm(p.body_vertices, axis=1)
-            poly_inner = float(p.body_polygon.exterior.distance(shapely.Point(0.0, 0.0)))
-            hit = (p, max(p.max_radius, float(poly_r.max())), min(p.inscribed_radius, poly_inner))
-            if len(_RADII_CACHE) > 4096:
-                _RADII_CACHE.clear()
-            _RADII_CACHE[id(p)] = hit
-        outer[i], inner[i] = hit[1], hit[2]
-    return outer, inner
+    """(outer, inner) radii per agent (m), from each pattern's cached pruning_radii."""
+    radii = np.array([p.pruning_radii for p in patterns], dtype=float).reshape(-1, 2)
+    return radii[:, 0], radii[:, 1]
 
 
 def anisotropic_cells(

@@ -110,6 +110,15 @@ class SensingPattern:
         return self.level(np.asarray(xy, dtype=float).reshape(-1, 2)) <= 0.0
 
     @cached_property
+    def pruning_radii(self) -> tuple[float, float]:
+        """(outer, inner) in metres: every point of S_i^b and of its polygon lies within `outer`
+        of the agent, and the disk of radius `inner` about it lies inside both (the neighbour
+        search prunes by the first and accepts overlaps by the second)."""
+        polygon_outer = float(np.linalg.norm(self.body_vertices, axis=1).max())
+        polygon_inner = float(self.body_polygon.exterior.distance(shapely.Point(0.0, 0.0)))
+        return max(self.max_radius, polygon_outer), min(self.inscribed_radius, polygon_inner)
+
+    @cached_property
     def inscribed_radius(self) -> float:
         """Largest r with disk(0, r) ⊆ S_i^b (m): distance from the agent to the boundary."""
         if self.kind == "polygon":

@@ -147,3 +147,14 @@ def test_equal_arguments_share_one_pattern_so_caches_stay_warm():
     assert ellipse(0.2, 0.1) is not ellipse(0.2, 0.1, (0.01, 0.0))
     spec = EllipsePattern(a=0.3, b=0.1, offset=(0.05, 0.0))
     assert pattern_from_spec(spec) is pattern_from_spec(spec)
+
+
+@pytest.mark.parametrize("pattern", patterns(), ids=repr)
+def test_pruning_radii_bound_the_exact_pattern_and_its_polygon(pattern):
+    outer, inner = pattern.pruning_radii
+    exact = pattern.boundary(4096)
+    assert np.linalg.norm(exact, axis=1).max() <= outer + 1e-9
+    assert np.linalg.norm(pattern.body_vertices, axis=1).max() <= outer + 1e-12
+    assert 0 < inner <= np.linalg.norm(exact, axis=1).min() + 1e-9
+    circle = shapely.Point(0.0, 0.0).buffer(inner * (1 - 1e-9), 256)
+    assert pattern.body_polygon.covers(circle)
