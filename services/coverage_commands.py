@@ -9,6 +9,7 @@ Light module: numpy, shapely and matplotlib are imported inside the handlers.
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -199,11 +200,9 @@ def simulate_command(args) -> int:
     scenario = _load(args.scenario)
     if args.steps is not None and args.steps < 0:
         raise UsageError(f"--steps must be >= 0, got {args.steps}")
-    if args.dt is not None and not args.dt > 0:
+    if args.dt is not None and not (math.isfinite(args.dt) and args.dt > 0):
         raise UsageError(f"--dt must be a positive number of seconds, got {args.dt}")
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out {out} exists and is not a directory")
+    out = _output_dir(args.out, "--out")
     bar = ProgressBar(Path(args.scenario).stem)
     result = None
     try:
@@ -220,6 +219,18 @@ def simulate_command(args) -> int:
     print(f"wrote {out / 'metrics.json'}" + ("" if args.no_figure else f" and {out / 'figure.png'}"))
     _write_run_mcap(result, scenario, out / "run.mcap", source=str(args.scenario))
     return 0
+
+
+def _output_dir(path: str, option: str) -> Path:
+    """Create the output directory before any long run, so a bad path fails at once."""
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"{option} {out} exists and is not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"{option} {out}: cannot create the directory ({exc.strerror or exc})") from None
+    return out
 
 
 def _write_run_mcap(result, scenario, path: Path, *, source: str) -> None:
@@ -248,6 +259,8 @@ def studies_command(args) -> int:
     folder = Path(args.scenarios) if args.scenarios else default_scenario_dir()
     if not folder.is_dir():
         raise UsageError(f"--scenarios {folder} is not a directory")
+    if args.out:
+        _output_dir(args.out, "--out")
     rows = []
     for name, filename, chapter_ha, chapter_hr in STUDIES:
         path = folder / filename

@@ -268,3 +268,25 @@ def test_studies_command_table_and_outputs(capsys, tmp_path):
     (folder / "study2_awgv.json").unlink()
     code, _, err = _run(capsys, "studies", "--scenarios", str(folder))
     assert code == 2 and "study2_awgv.json" in err and "missing" in err
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--dt", "inf"], "--dt must be a positive number of seconds, got inf"),
+    (["--dt", "0"], "--dt must be a positive number of seconds, got 0.0"),
+    (["--steps", "-1"], "--steps must be >= 0, got -1"),
+])
+def test_simulate_refuses_bad_overrides(capsys, tmp_path, extra, message):
+    code, out, err = _run(capsys, "simulate", str(ROOT / "scenarios" / "lab_experiment.json"),
+                          "--out", str(tmp_path / "o"), *extra)
+    assert code == 2 and message in err and "Traceback" not in err, err
+    assert not (tmp_path / "o").exists()
+
+
+def test_simulate_and_studies_refuse_an_output_they_cannot_create(capsys, tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    code, _, err = _run(capsys, "simulate", str(ROOT / "scenarios" / "lab_experiment.json"),
+                        "--out", str(blocker / "run"))
+    assert code == 2 and "cannot create the directory" in err and str(blocker / "run") in err, err
+    code, _, err = _run(capsys, "studies", "--out", str(blocker))
+    assert code == 2 and "exists and is not a directory" in err, err
