@@ -7,9 +7,9 @@ import sys
 import time
 
 from common.bus import open_bus
-from common.keys import alive_all, estop_key, parse_key, status_all
+from common.keys import alive_all, all_robots_key, estop_key, parse_key, status_all
 from common.lab import LabConfig
-from common.messages import EStop, ServiceStatus, now_ns
+from common.messages import EStop, ServiceStatus, WheelCommand, now_ns
 
 # Counters worth a glance; the full set is in --json.
 _HEADLINE = ("published", "received", "dropped", "loop_overruns", "messages", "bytes", "step_errors",
@@ -55,9 +55,6 @@ def send_estop(lab: LabConfig, *, engaged: bool, reason: str, wait: float = 1.0
     robots whose bridge confirmed: a `cmd` with reason "estop" after an engage, any other
     reason after a release). A publication the router's access control drops still
     "matches" (the recorder subscribes), so only the bridges' own commands are proof."""
-    from common.keys import all_robots_key
-    from common.messages import WheelCommand
-
     msg = EStop(stamp=now_ns(), engaged=engaged, reason=reason[:256],
                 source=f"cli@{socket.gethostname()}"[:256])
     confirmed: set[str] = set()

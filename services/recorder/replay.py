@@ -223,9 +223,8 @@ def replay_command(args) -> int:
     except BusError as exc:
         raise UsageError(str(exc)) from None
     where = ", ".join(connect or lab.network.connect)
-    mode = args.mode
     try:
-        bus = open_bus(lab, mode=mode, connect=connect, retry_for=args.wait)
+        bus = open_bus(lab, mode=args.mode, connect=connect, retry_for=args.wait)
     except BusError as exc:
         raise UsageError(f"no Zenoh router or listening peer reachable at {where} ({exc}); start "
                          f"`covfleet router` (or the lab) there, or pass --connect tcp/HOST:PORT") from None
