@@ -61,8 +61,8 @@ def register_tools(subparsers: argparse._SubParsersAction) -> None:
         "analyze", help="coverage over time recomputed from the recorded poses, per-robot and loop statistics, figures",
         description="Recompute H, H_r, H_a from the recorded poses with the core and flag where they disagree with "
                     "the planner's snapshots; per robot distance, time stopped and why, rates and gaps; planner "
-                    "loop overruns; pose->command latency. The region and robots come from the file's covfleet.lab "
-                    "metadata, --config, or the lab.toml next to the file.")
+                    "loop overruns; pose->command latency. The region and robots come from --config, else the file's "
+                    "covfleet.lab metadata, else the lab.toml next to the file.")
     p.add_argument("run", metavar="RUN.mcap")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("--out", metavar="DIR", help="write figure.png, final.png, coverage.png, trajectories.png and analysis.json here")
