@@ -385,13 +385,14 @@ def _intervals(pattern: SensingPattern) -> _Intervals:
     return iv
 
 
-def _free_parts(f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """f (C, m): free-ness of each constraint at each interval start (> 0 free).
+def _free_parts(f0: np.ndarray, f1: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """f0, f1 (C, m): free-ness of each constraint at each interval's start and end (> 0 free);
+    without f1 the intervals close the boundary, so each ends where the next starts.
 
     Returns (lo, hi) (m,) fractions of each interval that are free of every constraint,
-    the crossing of each sign change located by linear interpolation of f."""
-    f0 = f
-    f1 = np.roll(f, -1, axis=1)
+    the crossing of each sign change located by linear interpolation."""
+    if f1 is None:
+        f1 = np.roll(f0, -1, axis=1)
     free0, free1 = f0 > 0, f1 > 0
     with np.errstate(divide="ignore", invalid="ignore"):
         s = np.clip(np.where(free0 != free1, f0 / (f0 - f1), 0.0), 0.0, 1.0)
@@ -464,12 +465,7 @@ def _arc_contributions(
     for r, j in enumerate(nb):
         rot_j = _rotations(placed.headings[j : j + 1])[0]
         f[1 + r] = placed.patterns[j].level((both - placed.positions[j]) @ rot_j) - _BLOCK_EPS
-    f0, f1 = f[:, :k], f[:, k:]
-    free0, free1 = f0 > 0, f1 > 0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s = np.clip(np.where(free0 != free1, f0 / (f0 - f1), 0.0), 0.0, 1.0)
-    lo = np.where(free0, 0.0, np.where(free1, s, 1.0)).max(axis=0)
-    hi = np.where(free1, 1.0, np.where(free0, s, 0.0)).min(axis=0)
+    lo, hi = _free_parts(f[:, :k], f[:, k:])
     frac = np.clip(hi - lo, 0.0, 1.0)
     cq, ct = np.zeros((k, 2)), np.zeros(k)
     use = frac > 0
