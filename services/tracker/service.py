@@ -17,13 +17,26 @@ from services.stage_times import StageTimes
 
 
 def wall_clock_of(source_kind: str):
-    """Maps a source's capture time (s) to wall-clock seconds.
+    """Maps a source's capture time (s) to wall-clock seconds (the pose stamp's clock).
 
-    V4L2 and synthetic frames carry time.monotonic(); a recorded video or an image folder has
-    no meaningful capture clock, so its frames are stamped when they are processed."""
+    V4L2 and synthetic frames carry time.monotonic(). A recorded video or an image folder
+    carries its media time (s from its first frame): it is replayed at its recorded pace, so
+    the call waits until the frame is due, and the frame is stamped with that moment. (Stamped
+    when processed, a 20 fps video read at 200 fps made the robots move 10x too fast for the
+    tracks' velocities and everyone downstream.)"""
     if source_kind in ("v4l2", "synthetic"):
         return lambda t: time.time() - (time.monotonic() - t)
-    return lambda t: time.time()
+    origin: list[float] = []
+
+    def paced(t: float) -> float:
+        if not origin:
+            origin.append(time.time() - t)
+        due = origin[0] + t
+        delay = due - time.time()
+        if delay > 0:
+            time.sleep(delay)
+        return due
+    return paced
 
 
 def status_counters(counters: dict) -> dict[str, int]:
