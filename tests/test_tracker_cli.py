@@ -280,7 +280,7 @@ def test_tracker_without_subcommand_runs_the_service_or_says_why(tmp_path, capsy
     lab_file = tmp_path / "lab.toml"
     lab_file.write_text('[[robots]]\nid = "a"\nmarker = 3\n')
     assert main(["tracker", "--config", str(lab_file)]) == 2
-    assert "tracker" in capsys.readouterr().err
+    assert "tracker.reference: at least one [[tracker.reference]]" in capsys.readouterr().err
 
 
 def test_detect_says_why_a_seen_robot_is_left_out(scene, tmp_path, capsys):

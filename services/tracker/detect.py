@@ -101,6 +101,10 @@ class FloorTracker:
         frame while they disagree with the calibration).
     refresh_frames: re-solve the floor pose from the averaged reference corners after this
         many reference looks.
+    min_references: reference markers a floor calibration needs (default: all of 1 or 2, else
+        half of them and at least 3).
+    size_tolerance: a robot marker whose mean side on its plane is off tracker.marker_size by
+        more than this fraction is rejected ("size": wrong height, wrong id or a misdetection).
 
     Raises LabConfigError (CalibrationError) naming the field when the configuration cannot
     give floor poses."""

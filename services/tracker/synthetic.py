@@ -419,8 +419,7 @@ def default_sim_tracker_setup(region_vertices: Sequence[Sequence[float]], robots
     lo[along] -= margin
     hi[along] += margin
     used = {int(r["marker"] if isinstance(r, Mapping) else r.marker) for r in robots}
-    limit = int(dictionary.rsplit("_", 1)[-1]) if dictionary.rsplit("_", 1)[-1].isdigit() else 50
-    ids = _free_ids(used, 4, limit)
+    ids = _free_ids(used, 4, len(predefined_dictionary(dictionary).bytesList))
     corners = [(lo[0], lo[1]), (hi[0], lo[1]), (hi[0], hi[1]), (lo[0], hi[1])]
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
