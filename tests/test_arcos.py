@@ -6,7 +6,7 @@ import math
 import struct
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from services.robot_bridge import arcos
@@ -136,13 +136,25 @@ def test_packets_behind_false_headers_and_truncations_are_found(packets, junk, d
             parts.append(b"\xfa\xfb" + bytes([data.draw(st.integers(3, 255))]))
         elif kind == "truncated-before":
             other = arcos.frame(data.draw(payloads))
-            parts.append(other[:data.draw(st.integers(1, len(other) - 1))])
+            fragment = other[:data.draw(st.integers(1, len(other) - 1))]
+            # the next packet's first bytes may complete the cut one exactly (FA FB 03 FA 00 | FA:
+            # the checksum of payload FA ends in FA); then the stream really holds `other` there
+            assume(not (fragment + wire).startswith(other))
+            parts.append(fragment)
         parts.append(wire)
     stream = junk + b"".join(parts)
     parser = PacketParser()
     found = parser.feed(stream) + parser.flush()
     it = iter(found)
     assert all(any(f == p for f in it) for p in packets), (packets, found)
+
+
+def test_a_cut_packet_completed_by_the_next_packets_bytes_is_that_packet():
+    # why the property above assumes this case away: FA FB 03 FA 00 + FA FB 03 00 00 00 holds
+    # the valid packet FA FB 03 FA 00 FA; no parser can tell it from a cut one
+    stream = arcos.frame(b"\xfa")[:5] + arcos.frame(b"\x00")
+    parser = PacketParser()
+    assert parser.feed(stream) + parser.flush() == [b"\xfa"] and parser.bad_checksums == 0
 
 
 def test_truncated_packet_completes_when_the_rest_arrives():
