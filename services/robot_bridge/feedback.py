@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import math
 
+from services.robot_bridge.arcos import wrap_angle  # one (−π, π] wrap for SIP headings and the law
+
 AMIGO_TRACK_M = 2.0 / 0.011 / 1000.0    # effective track of an AmigoBot: 2/DiffConvFactor mm ≈ 0.182 m
 DEFAULT_V_MAX = 1.0                     # m/s (AmigoBot, chapter §2.5)
 DEFAULT_OMEGA_MAX = math.radians(100.0)  # rad/s
@@ -23,14 +25,6 @@ def _finite(name: str, value: float) -> float:
     if not math.isfinite(v):
         raise ValueError(f"{name}: {value!r} is not a finite number")
     return v
-
-
-def wrap_angle(a: float) -> float:
-    """Angle in radians wrapped to (−π, π]."""
-    a = math.fmod(a + math.pi, 2 * math.pi)
-    if a <= 0:
-        a += 2 * math.pi
-    return a - math.pi
 
 
 def heading_error(pose: tuple[float, float, float], target: tuple[float, float]) -> float:

@@ -215,7 +215,7 @@ class AmigoLink:
         except Exception:
             pass
         if self._ser is not None and self._up:
-            self._write(self._encode(0.0, 0.0).packets)
+            self._write(self._encode_zero())
             self._write(arcos.command(Cmd.ENABLE, 0))
             time.sleep(0.1)
             self._write(arcos.command(Cmd.CLOSE, 1))
@@ -457,9 +457,8 @@ class AmigoLink:
         return self._identity
 
     def _encode_zero(self) -> bytes:
-        if self.motion == "vel_rvel":
-            return arcos.command(Cmd.VEL, 0) + arcos.command(Cmd.RVEL, 0)
-        return arcos.command(Cmd.VEL2, 0)
+        """Zero velocity in the configured motion mode (VEL 0 + RVEL 0, or VEL2 0)."""
+        return self._encode(0.0, 0.0).packets
 
     def _sync(self, deadline: float, tried: list[str]) -> arcos.SyncIdentity:
         """SYNC0 → SYNC1 → SYNC2, each sent after the previous echo (ARIA's algorithm)."""

@@ -25,7 +25,7 @@ import shapely
 from common.lab import BridgeSection
 from common.messages import EStop, RobotPose, Target
 from common.region import Region
-from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error
+from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error, wrap_angle
 
 
 POSE_OUTSIDE_TOLERANCE = 0.05  # m beyond ∂Ω a reported pose may lie (tracker noise) before it is refused
@@ -144,5 +144,4 @@ def predict_pose(pose: RobotPose, now_ns: int, velocity: tuple[float, float] | N
     dt = min(max((now_ns - pose.stamp) / 1e9, 0.0), horizon)
     v, omega = velocity
     heading = pose.theta + 0.5 * omega * dt  # midpoint rule: exact enough over 0.1 s arcs
-    theta = math.atan2(math.sin(pose.theta + omega * dt), math.cos(pose.theta + omega * dt))
-    return pose.x + v * dt * math.cos(heading), pose.y + v * dt * math.sin(heading), theta
+    return pose.x + v * dt * math.cos(heading), pose.y + v * dt * math.sin(heading), wrap_angle(pose.theta + omega * dt)

@@ -26,6 +26,7 @@ from services.stage_times import StageTimes
 CONNECT_RETRY = 1.0  # s between connection attempts while the robot does not answer
 DEFAULT_DECEL_MM_S2 = 500       # AmigoBot FLASH TRANSDECEL when no CONFIGpac says otherwise
 DEFAULT_ROT_DECEL_DEG_S2 = 300  # AmigoBot FLASH ROTDECEL
+SIP_SPEED_FRESH = 0.5  # s: a SIP older than this says nothing about the robot's speed now (no prediction)
 
 
 class Bridge:
@@ -44,8 +45,8 @@ class Bridge:
         self.estopped = False
         self.link_status = "connecting"
         self.closing = False  # set before the link's clean close, whose "down" is not a loss
-        self.counters = {"commands": 0, "commands_not_sent": 0, "poses": 0, "targets": 0, "estops": 0,
-                         "link_losses": 0}
+        # link losses and reconnects are the link's own counters (link_* in the status)
+        self.counters = {"commands": 0, "commands_not_sent": 0, "poses": 0, "targets": 0, "estops": 0}
         self.reasons: dict[str, int] = {}
         self.times = StageTimes()  # pose -> command latency parts, on the status (bench/latency.py)
         self._logged_rejections: set[str] = set()
@@ -100,7 +101,6 @@ class Bridge:
             return
         self.link_status = "up" if up else "lost"
         if not up:
-            self.counters["link_losses"] += 1
             self.log.warning("link to %s lost: %s", self.robot.port, reason)
             self._publish(DriveDecision(0.0, 0.0, "link_lost"), 0.0, 0.0)
         else:
@@ -111,7 +111,7 @@ class Bridge:
     def act(self) -> None:
         """Decide and send one command now."""
         st = self.link.state
-        fresh = st is not None and self.link.link_up and time.monotonic() - st.received_at < 0.5
+        fresh = st is not None and self.link.link_up and time.monotonic() - st.received_at < SIP_SPEED_FRESH
         with self.lock:
             decision = self.controller.decide(now_ns(), (st.v, st.omega) if fresh else None)
             if decision.reason == "region":
