@@ -19,6 +19,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from common.keys import parse_key
+
 STOP_TIMEOUT = 10.0   # s a service gets to finish after SIGTERM before SIGKILL
 START_TIMEOUT = 30.0  # s for every service to come up
 
@@ -136,11 +138,9 @@ class Monitor:
         self.bus = open_bus(lab, retry_for=10.0)
         self.lock = threading.Lock()
         self.snapshot: CoverageSnapshot | None = None
-        self.first_full: CoverageSnapshot | None = None
         self.converged_since: float | None = None
         self.reasons: dict[str, str] = {}
-        self.alive: set[str] = set()
-        self.n_robots = len(lab.robots)
+        self.alive: set[str] = set()  # "service/instance" of every live token
         self.bus.subscribe(cells_key(lab.name), CoverageSnapshot, self._on_snapshot)
         self.bus.subscribe(all_robots_key(lab.name, "cmd"), WheelCommand, self._on_cmd)
         self.bus.subscribe_alive(alive_all(lab.name), self._on_alive)
@@ -148,9 +148,6 @@ class Monitor:
     def _on_snapshot(self, snap, _key) -> None:
         with self.lock:
             self.snapshot = snap
-            active = [r for r in snap.robots if not r.held]
-            if self.first_full is None and len(active) == self.n_robots:
-                self.first_full = snap
             if snap.converged:
                 self.converged_since = self.converged_since or time.monotonic()
             else:
@@ -161,8 +158,8 @@ class Monitor:
             self.reasons[cmd.robot] = cmd.reason
 
     def _on_alive(self, key: str, alive: bool) -> None:
-        parts = key.split("/")
-        name = "/".join(parts[-2:])  # service/instance
+        info = parse_key(key)
+        name = f"{info.service}/{info.instance}"
         with self.lock:
             (self.alive.add if alive else self.alive.discard)(name)
 

@@ -19,7 +19,7 @@ from shapely.geometry.base import BaseGeometry
 
 from common.cells import Agent
 from common.density import UNIFORM
-from common.keys import all_robots_key, alive_all, cells_key, target_key
+from common.keys import all_robots_key, alive_all, cells_key, parse_key, target_key
 from common.laws import coverage_step
 from common.lab import LabConfig, RobotSection
 from common.messages import CoverageSnapshot, PolygonRings, RobotCell, RobotPose, Target, now_ns
@@ -98,7 +98,7 @@ class Planner:
         self.counters["poses"] += 1
 
     def on_bridge_alive(self, key: str, alive: bool) -> None:
-        robot = key.rsplit("/", 1)[-1]
+        robot = parse_key(key).instance  # covfleet/<lab>/alive/bridge/<robot id>
         with self.lock:
             (self.bridges_alive.add if alive else self.bridges_alive.discard)(robot)
 
