@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import select
 import subprocess
 import sys
@@ -393,3 +394,26 @@ def test_emulate_command_rejects_a_bad_pose():
     res = subprocess.run([COVFLEET, "robot", "emulate", "--pose", "1,2"],
                          capture_output=True, text=True, timeout=30)
     assert res.returncode == 2 and "--pose: '1,2'" in res.stderr
+
+
+def test_sim_fault_requests_name_a_bad_parameter(tmp_path):
+    from common.lab import parse_lab
+    from services.sim.service import World
+
+    lab = parse_lab({"region": {"vertices": [[-1, -1], [1, -1], [1, 1], [-1, 1]]},
+                     "robots": [{"id": "r1", "marker": 10, "port": str(tmp_path / "r1")}]})
+    world = World(lab).start()
+    try:
+        assert os.path.islink(tmp_path / "r1")  # the robot's port, as the bridge would open it
+        for params, says in (({"robot": "r1", "silent": "abc"}, "silent='abc': not a number"),
+                             ({"robot": "r1", "corrupt": "2"}, "corrupt='2': must be between 0 and 1"),
+                             ({"robot": "r1", "hide": "nan"}, "hide='nan': must be between 0 and inf"),
+                             ({"robot": "r9", "hide": "1"}, "robot='r9': no such robot"),
+                             ({"robot": "r1"}, "give one of")):
+            with pytest.raises(ValueError, match=re.escape(says)):
+                world.apply_fault(params)
+        assert world.by_id["r1"].corrupt_fraction == 0.0  # nothing refused was applied
+        assert world.apply_fault({"robot": "r1", "corrupt": "0.01"}) == "r1: corrupt 0.01"
+        assert world.by_id["r1"].corrupt_fraction == 0.01
+    finally:
+        world.stop()

@@ -99,13 +99,13 @@ class World:
         robot = self.by_id[rid]
         done = []
         if "silent" in params:
-            robot.silent_for(float(params["silent"]))
+            robot.silent_for(_fault_number(params, "silent", 0.0, math.inf))
             done.append(f"silent {params['silent']} s")
         if "hide" in params:
-            self.hidden_until[rid] = time.monotonic() + float(params["hide"])
+            self.hidden_until[rid] = time.monotonic() + _fault_number(params, "hide", 0.0, math.inf)
             done.append(f"hidden {params['hide']} s")
         if "corrupt" in params:
-            robot.corrupt_fraction = float(params["corrupt"])
+            robot.corrupt_fraction = _fault_number(params, "corrupt", 0.0, 1.0)
             done.append(f"corrupt {params['corrupt']}")
         if "unplug" in params:
             (robot.disappear if params["unplug"] not in ("0", "false") else robot.reappear)()
@@ -113,6 +113,17 @@ class World:
         if not done:
             raise ValueError("give one of silent=, hide=, corrupt=, unplug=")
         return f"{rid}: " + ", ".join(done)
+
+
+def _fault_number(params: dict[str, str], name: str, low: float, high: float) -> float:
+    """The fault parameter `name` as a number in [low, high]; ValueError naming it otherwise."""
+    try:
+        value = float(params[name])
+    except ValueError:
+        raise ValueError(f"{name}={params[name]!r}: not a number") from None
+    if not low <= value <= high:  # also refuses nan
+        raise ValueError(f"{name}={params[name]!r}: must be between {low:g} and {high:g}")
+    return value
 
 
 def run(args) -> int:
