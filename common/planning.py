@@ -21,6 +21,8 @@ PlanMode = Literal["experiment", "continuous"]
 
 @dataclass(frozen=True)
 class PlanSettings:
+    """How laws become targets (chapter §2.5): metres and seconds; the lab file's [planner]."""
+
     mode: PlanMode = "experiment"
     tolerance: float = 0.02       # d_t (m): a robot this close to its target has reached it
     step: float = 0.1             # s of the law integrated into one target
