@@ -409,10 +409,12 @@ def test_sim_fault_requests_name_a_bad_parameter(tmp_path):
                              ({"robot": "r1", "corrupt": "2"}, "corrupt='2': must be between 0 and 1"),
                              ({"robot": "r1", "hide": "nan"}, "hide='nan': must be between 0 and inf"),
                              ({"robot": "r9", "hide": "1"}, "robot='r9': no such robot"),
-                             ({"robot": "r1"}, "give one of")):
+                             ({"robot": "r1"}, "give one of"),
+                             ({"robot": "r1", "silent": "3", "corrupt": "-1"}, "corrupt='-1'")):
             with pytest.raises(ValueError, match=re.escape(says)):
                 world.apply_fault(params)
-        assert world.by_id["r1"].corrupt_fraction == 0.0  # nothing refused was applied
+        # nothing of a refused request was applied (not even its valid silent=3)
+        assert world.by_id["r1"].corrupt_fraction == 0.0 and world.by_id["r1"]._silent_until == 0.0
         assert world.apply_fault({"robot": "r1", "corrupt": "0.01"}) == "r1: corrupt 0.01"
         assert world.by_id["r1"].corrupt_fraction == 0.01
     finally:

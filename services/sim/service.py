@@ -97,21 +97,25 @@ class World:
         if rid not in self.by_id:
             raise ValueError(f"robot={rid!r}: no such robot (have {', '.join(self.ids)})")
         robot = self.by_id[rid]
-        done = []
-        if "silent" in params:
-            robot.silent_for(_fault_number(params, "silent", 0.0, math.inf))
-            done.append(f"silent {params['silent']} s")
-        if "hide" in params:
-            self.hidden_until[rid] = time.monotonic() + _fault_number(params, "hide", 0.0, math.inf)
-            done.append(f"hidden {params['hide']} s")
-        if "corrupt" in params:
-            robot.corrupt_fraction = _fault_number(params, "corrupt", 0.0, 1.0)
-            done.append(f"corrupt {params['corrupt']}")
-        if "unplug" in params:
-            (robot.disappear if params["unplug"] not in ("0", "false") else robot.reappear)()
-            done.append("unplugged" if params["unplug"] not in ("0", "false") else "plugged in")
-        if not done:
+        # every value checked before any is applied: a refused request changes nothing
+        limits = {"silent": math.inf, "hide": math.inf, "corrupt": 1.0}
+        value = {name: _fault_number(params, name, 0.0, high) for name, high in limits.items() if name in params}
+        unplug = params["unplug"] not in ("0", "false") if "unplug" in params else None
+        if not value and unplug is None:
             raise ValueError("give one of silent=, hide=, corrupt=, unplug=")
+        done = []
+        if "silent" in value:
+            robot.silent_for(value["silent"])
+            done.append(f"silent {params['silent']} s")
+        if "hide" in value:
+            self.hidden_until[rid] = time.monotonic() + value["hide"]
+            done.append(f"hidden {params['hide']} s")
+        if "corrupt" in value:
+            robot.corrupt_fraction = value["corrupt"]
+            done.append(f"corrupt {params['corrupt']}")
+        if unplug is not None:
+            (robot.disappear if unplug else robot.reappear)()
+            done.append("unplugged" if unplug else "plugged in")
         return f"{rid}: " + ", ".join(done)
 
 
