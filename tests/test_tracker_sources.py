@@ -170,45 +170,26 @@ def test_read_image_errors(tmp_path):
     assert read_image(tmp_path / "x.png", strict=False) is None
 
 
-class _FlakyCamera:
-    """A capture that fails `fail` grabs in a row, then delivers frames (a camera on a bad
-    USB cable); stands in for a V4L2 device, which this machine does not have."""
-
-    def __init__(self, fail: int, frames: int = 3) -> None:
-        self.fail, self.frames, self.released = fail, frames, False
-
-    def grab(self) -> bool:
-        if self.fail > 0:
-            self.fail -= 1
-            return False
-        if self.frames <= 0:
-            time.sleep(0.01)
-            return False
-        self.frames -= 1
-        return True
-
-    def retrieve(self):
-        return True, np.zeros((4, 4, 3), np.uint8)
-
-    def release(self) -> None:
-        self.released = True
-
-
-def test_live_camera_survives_failed_grabs_and_is_reopened():
-    first = _FlakyCamera(fail=10**9)            # never recovers by itself
-    second = _FlakyCamera(fail=2)
-    g = LatestFrameGrabber(first, name="flaky", live=True, reopen=lambda: second, reopen_after=3)
+def test_live_camera_survives_failed_grabs_and_is_reopened(video):
+    """A camera whose grabs start failing (unplugged; here a real capture played to its end)
+    is backed off, reopened after `reopen_after` failures in a row, and frames flow again from
+    the new capture (here the same real video opened afresh)."""
+    first = cv2.VideoCapture(str(video))
+    while first.grab():             # every further grab fails, as on a dead camera
+        pass
+    g = LatestFrameGrabber(first, name="flaky", live=True, reopen=lambda: cv2.VideoCapture(str(video)),
+                           reopen_after=5)
     try:
         f = g.read(timeout=5.0)
-        assert f is not None and f.image.shape == (4, 4, 3)
-        assert g.info["reopened"] == 1 and first.released
+        assert f is not None and f.image.shape == (480, 640, 3)
+        assert g.info["reopened"] == 1 and not first.isOpened()     # the dead capture was released
         assert g.info["failed_reads"] >= 5
     finally:
         g.close()
 
 
-def test_file_capture_ends_after_failures():
-    g = LatestFrameGrabber(_FlakyCamera(fail=10**9), name="file", live=False)
+def test_file_capture_ends_after_failures(tmp_path):
+    g = LatestFrameGrabber(cv2.VideoCapture(str(tmp_path / "gone.avi")), name="file", live=False)
     assert g.read(timeout=5.0) is None
     g.close()
 
