@@ -82,14 +82,6 @@ class SensingPattern:
         k.setflags(write=False)
         return k
 
-    @cached_property
-    def knot_geometry(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """boundary_param at the knots, cached (points, normals, speeds)."""
-        out = self.boundary_param(self.knots)
-        for a in out:
-            a.setflags(write=False)
-        return out
-
     def boundary(self, n: int | None = None) -> np.ndarray:
         """(m,2) CCW body-frame boundary points: n points on the exact curve, or by default the
         vertices of the polygon `placed` uses (for curved patterns scaled so its area is exact,
