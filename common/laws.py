@@ -119,12 +119,13 @@ def disk_law(cells: DiskCells, density: Density = UNIFORM, nodes: int = 5) -> np
 def angular_samples(density: Density, agents: Sequence[Agent], base: int = 8) -> int:
     """Even angles per turn for the piece bins: `base` for uniform φ; for non-uniform φ
     enough that an arc piece is no longer than φ's length scale (σ of its narrowest bump,
-    grid spacing; R/2 when unknown), so each Gauss panel sees a smooth, resolved φ."""
+    grid spacing; R/2 when unknown), at least 2·base and at most 256, so each Gauss panel
+    sees a smooth, resolved φ."""
     if getattr(density, "is_uniform", False) or not len(agents):
         return base
     R = max(a.sensing_radius for a in agents)
     scale = getattr(density, "length_scale", None) or 0.5 * R
-    return int(min(256, max(base, 2 * base, math.ceil(2 * math.pi * R / scale))))
+    return int(min(256, max(2 * base, math.ceil(2 * math.pi * R / scale))))
 
 
 def _gains(agents: Sequence[Agent]) -> np.ndarray:
