@@ -95,3 +95,28 @@ def test_up_refuses_bad_arguments_before_starting_anything(tmp_path, args, says)
     assert res.returncode == 2, res.stderr
     assert says in res.stderr and "Traceback" not in res.stderr, res.stderr
     assert not out.exists()  # no lab was written or started
+
+
+def test_systemd_units_run_real_commands_and_keep_retrying():
+    import configparser
+    import shlex
+
+    from services.cli import build_parser
+
+    units = sorted((ROOT / "deploy" / "systemd").glob("*.service"))
+    assert {u.name for u in units} >= {"covfleet-router.service", "covfleet-planner.service", "covfleet-recorder.service",
+                                      "covfleet-tracker.service", "covfleet-bridge@.service"}
+    for unit in units:
+        ini = configparser.ConfigParser(interpolation=None, strict=False)
+        ini.optionxform = str  # systemd keys are case-sensitive
+        ini.read(unit)
+        service = ini["Service"]
+        argv = shlex.split(service["ExecStart"].replace("%i", "r1"))
+        assert argv[0] == "/opt/covfleet/.venv/bin/covfleet", unit.name
+        args = build_parser().parse_args(argv[1:])  # SystemExit on a renamed command or option
+        assert args.config == "/etc/covfleet/lab.toml" and getattr(args, "func", None), unit.name
+        assert unit.name.removeprefix("covfleet-").split("@")[0].split(".")[0] == argv[1], unit.name
+        assert service["KillSignal"] == "SIGTERM" and service["Restart"] == "on-failure", unit.name
+        assert ini["Unit"]["StartLimitIntervalSec"] == "0", unit.name
+    bridge = (ROOT / "deploy" / "systemd" / "covfleet-bridge@.service").read_text()
+    assert "--robot %i" in bridge and "dialout" in bridge
