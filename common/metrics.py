@@ -13,26 +13,9 @@ from common.density import Density
 from common.region import Region
 
 
-_REGION_MASS: dict[tuple[int, int], tuple[Region, Density, float]] = {}
-
-
-def region_mass(region: Region, density: Density) -> float:
-    """∫_Ω φ, remembered for the last few (region, density) pairs: both are immutable and a
-    planner asks for the same pair every period (the non-uniform quadrature is not free)."""
-    key = (id(region), id(density))
-    hit = _REGION_MASS.get(key)
-    if hit is not None and hit[0] is region and hit[1] is density:
-        return hit[2]
-    total = float(density.mass(region.polygon))
-    if len(_REGION_MASS) > 16:
-        _REGION_MASS.clear()
-    _REGION_MASS[key] = (region, density, total)
-    return total
-
-
 def coverage_ratio(H: float, region: Region, density: Density) -> float:
     """H_r = 100 H / ∫_Ω φ (percent). 0 when Ω carries no mass."""
-    total = region_mass(region, density)
+    total = region.mass(density)
     return 100.0 * H / total if total > 0 else 0.0
 
 

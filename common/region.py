@@ -77,6 +77,21 @@ class Region:
     def _shrunk_by(self) -> dict[float, Polygon]:
         return {}
 
+    @cached_property
+    def _mass_by(self) -> dict[object, float]:
+        return {}
+
+    def mass(self, density) -> float:
+        """∫_Ω φ for a common.density.Density (φ units · m²), remembered per density: both are
+        immutable and the planner's H_r needs it every period (non-uniform quadrature is not free)."""
+        cache = self._mass_by
+        total = cache.get(density)
+        if total is None:
+            if len(cache) >= 16:
+                cache.clear()
+            total = cache[density] = float(density.mass(self.polygon))
+        return total
+
     def shrunk(self, margin: float) -> Polygon:
         """Ω ⊖ disk(0, margin): the region an agent with uncertainty `margin` (m) may occupy (17).
 

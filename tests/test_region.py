@@ -59,3 +59,20 @@ def test_signed_distance_matches_shapely(x, y):
     d = REGION.polygon.exterior.distance(p)
     expected = d if REGION.polygon.covers(p) else -d
     assert REGION.signed_distance((x, y)) == pytest.approx(expected, abs=1e-12)
+
+
+def test_mass_is_the_density_integral_and_is_remembered():
+    from common.density import from_callable, uniform
+
+    calls = []
+
+    def phi(xy):
+        calls.append(len(xy))
+        return 1.0 + xy[:, 0] ** 2
+
+    density = from_callable(phi)
+    total = REGION.mass(density)
+    assert total == pytest.approx(density.mass(REGION.polygon), rel=1e-12)
+    seen = len(calls)
+    assert REGION.mass(density) == total and len(calls) == seen  # no second quadrature
+    assert REGION.mass(uniform(2.0)) == pytest.approx(2.0 * REGION.area)
