@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 import shapely
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -133,6 +134,18 @@ def test_constrain_step_projects_an_outside_agent_in():
     shrunk = REGION.shrunk(0.05)
     assert shrunk.distance(shapely.Point(new[0])) < 1e-12
     assert abs(np.linalg.norm(new[0] - [0.9, 0.0]) - shrunk.distance(shapely.Point(0.9, 0.0))) < 1e-9
+
+
+def test_constrain_step_holds_an_agent_with_no_room():
+    # r_i beyond Ω's inradius (about 0.45 m): Ω_i^s is empty, so the agent stays where it is,
+    # inside Ω or not, while an ordinary agent beside it still moves.
+    agents = [Agent("big", (0.0, 0.0), sensing_radius=0.9, uncertainty=0.6),
+              Agent("big-out", (0.9, 0.0), sensing_radius=0.9, uncertainty=0.6),
+              Agent("ok", (-0.2, -0.2), sensing_radius=0.2)]
+    assert REGION.shrunk(0.6).is_empty
+    new = constrain_step(REGION, agents, np.ones((3, 2)), 0.05)
+    assert new[0] == pytest.approx([0.0, 0.0]) and new[1] == pytest.approx([0.9, 0.0])
+    assert new[2] == pytest.approx([-0.15, -0.15])
 
 
 def _hook_signs(agents):
