@@ -1,4 +1,5 @@
 """Bad lab files are refused at start with the field and the reason; good ones load."""
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -120,3 +121,40 @@ def test_systemd_units_run_real_commands_and_keep_retrying():
         assert ini["Unit"]["StartLimitIntervalSec"] == "0", unit.name
     bridge = (ROOT / "deploy" / "systemd" / "covfleet-bridge@.service").read_text()
     assert "--robot %i" in bridge and "dialout" in bridge
+
+
+def test_dumps_toml_round_trips_the_shapes_a_lab_file_has():
+    import tomllib
+
+    from services.lab.labfile import dumps_toml
+
+    doc = {"name": 'lab "7"', "region": {"vertices": [[0.0, 0.0], [1.5, 0.0], [1.0, 1.0]]},
+           "bridge": {"switch_baud": True, "v_max": 0.25, "keepalive": 1},
+           "sim": {"initial_poses": {"r1": [0.1, 0.2, -1.5]}},
+           "tracker": {"dictionary": "DICT_4X4_50", "reference": [{"id": 0, "position": [0, 0], "size": 0.15},
+                                                                   {"id": 1, "position": [1, 0], "size": 0.15}]},
+           "robots": [{"id": "r1", "marker": 10}, {"id": "r2", "marker": 11, "port": "/dev/serial/by-id/a b"}]}
+    assert tomllib.loads(dumps_toml(doc)) == doc
+    with pytest.raises(ValueError, match="nan"):
+        dumps_toml({"bridge": {"v_max": math.nan}})
+
+
+@pytest.mark.parametrize("robots", [1, 3, 8])
+def test_the_generated_loopback_lab_is_the_experiment_on_127_0_0_1(tmp_path, robots):
+    from shapely import Point
+
+    from services.lab.labfile import EXPERIMENT_START, write_sim_lab
+
+    path, lab = write_sim_lab(tmp_path, robots=robots)
+    assert load_lab(path) == lab and [r.id for r in lab.robots] == [f"r{k}" for k in range(1, robots + 1)]
+    assert all(e.startswith("tcp/127.0.0.1:") for e in lab.network.connect + lab.network.router_listen)
+    assert not lab.network.multicast_scouting
+    assert all((r.sensing_radius, r.uncertainty) == (0.3, 0.032) for r in lab.robots)
+    poses = [lab.sim.initial_poses[r.id] for r in lab.robots]
+    assert [tuple(p) for p in poses[:3]] == EXPERIMENT_START[:robots]
+    region = lab.region_polygon().shrunk(0.032)
+    assert all(region.covers(Point(p[0], p[1])) for p in poses)
+    assert all(math.dist(p[:2], q[:2]) > 0.15 for i, p in enumerate(poses) for q in poses[i + 1:])
+    assert all(str(tmp_path.resolve() / "tty") == str(Path(r.port).parent) for r in lab.robots)
+    with pytest.raises(ValueError, match="robots: 0"):
+        write_sim_lab(tmp_path, robots=0)
