@@ -153,6 +153,21 @@ def test_render_never_writes_a_synthetic_calibration_for_a_real_camera(tmp_path,
     assert (tmp_path / "synthetic.yaml").is_file() and not (tmp_path / "cam" / "camera.yaml").exists()
 
 
+@pytest.mark.parametrize("argv, message", [
+    (["render", "--out", "frames", "--frames", "0"], "--frames 0: must be positive"),
+    (["render", "--out", "frames", "--width", "-640"], "--width -640: must be positive"),
+    (["check", "--frames", "-3"], "--frames -3: must be positive"),
+    (["check", "--duration", "nan"], "--duration nan: must be positive"),
+    (["check", "--every", "0"], "--every 0.0: must be positive"),
+])
+def test_numeric_options_must_be_positive(scene, tmp_path, capsys, argv, message):
+    _, _, _, _, lab_file = scene
+    argv = [a if a != "frames" else str(tmp_path / "frames") for a in argv]
+    assert main(["tracker", argv[0], "--config", str(lab_file), *argv[1:]]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "frames").exists()
+
+
 def test_render_bad_pose(scene, tmp_path, capsys):
     _, _, _, _, lab_file = scene
     out = str(tmp_path / "frames")

@@ -80,6 +80,14 @@ def _lab(path: str):
         raise UsageError(str(exc)) from None
 
 
+def _positive(args, *options: str) -> None:
+    """Refuse a zero, negative or non-finite value of these numeric options, naming it."""
+    for opt in options:
+        v = getattr(args, opt)
+        if v is not None and not (math.isfinite(v) and v > 0):
+            raise UsageError(f"--{opt.replace('_', '-')} {v}: must be positive")
+
+
 def _tracker(lab):
     from common.lab import LabConfigError
     from services.tracker.detect import FloorTracker
@@ -212,6 +220,7 @@ def _calibrate(args) -> int:
 def _check(args) -> int:
     from services.tracker.sources import SourceError, SyntheticSource, open_source
 
+    _positive(args, "frames", "duration", "every")
     lab = _lab(args.config)
     ft = _tracker(lab)
     given = getattr(args, "source", None)
@@ -289,6 +298,7 @@ def _render(args) -> int:
     from common.lab import LabConfigError
     from services.tracker.synthetic import SyntheticCamera
 
+    _positive(args, "frames", "width", "height")
     lab = _lab(args.config)
     poses = dict(_parse_pose(p) for p in args.pose) if args.pose else dict(lab.sim.initial_poses)
     known = {r.id for r in lab.robots}
