@@ -17,7 +17,7 @@ import json
 from pathlib import Path
 
 from common.keys import cells_key, check_id, pose_key
-from common.messages import CoverageSnapshot, RobotCell, RobotPose, encode, encoding_of
+from common.messages import CoverageSnapshot, RobotCell, RobotPose, encode, encoding_of, json_schema
 
 LIBRARY = "covfleet-simulate"
 
@@ -78,7 +78,7 @@ def write_simulation_mcap(result, path: str | Path, *, scenario=None, lab: str =
         def channel(key: str, model) -> int:
             if model.__name__ not in schemas:
                 schemas[model.__name__] = writer.register_schema(
-                    name=model.__name__, encoding="jsonschema", data=json.dumps(model.model_json_schema()).encode())
+                    name=model.__name__, encoding="jsonschema", data=json.dumps(json_schema(model)).encode())
             cid = writer.register_channel(topic=key, message_encoding="json", schema_id=schemas[model.__name__],
                                           metadata={"zenoh_key": key, "zenoh_encoding": encoding_of(model)})
             sequences[cid] = 0
