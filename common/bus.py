@@ -459,7 +459,7 @@ def open_session(conf: zenoh.Config, *, retry_for: float = 5.0, what: str = "") 
             if time.monotonic() >= deadline:
                 raise BusError(f"cannot open the Zenoh session{what}: {_zenoh_reason(exc)}") from None
             if attempt == 1:
-                log.info("waiting for the router%s: %s", what, exc)
+                log.info("waiting for the router%s: %s", what, _zenoh_reason(exc))
             time.sleep(0.2)
 
 

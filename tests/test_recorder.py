@@ -320,8 +320,9 @@ def test_sighup_starts_a_new_segment(router_lab, tmp_path):
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--flush-seconds", "0"], "flush_seconds = 0.0: must be > 0"),
-    (["--rotate-bytes", "-5"], "rotate_bytes = -5: must be > 0"),
+    (["--flush-seconds", "0"], "flush_seconds = 0.0: must be > 0 (option --flush-seconds)"),
+    (["--rotate-bytes", "-5"], "rotate_bytes = -5: must be > 0 (option --rotate-bytes)"),
+    (["--queue-max", "0"], "queue_max = 0: must be > 0 (option --queue-max)"),
     (["--name", "../escape"], "name '../escape'"),
     (["--out", "/proc/covfleet-cannot-exist"], "--out /proc/covfleet-cannot-exist: cannot create"),
 ])

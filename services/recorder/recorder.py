@@ -77,7 +77,8 @@ class RecorderSettings:
         for fname in ("rotate_bytes", "rotate_seconds", "flush_seconds", "chunk_size", "queue_max"):
             value = getattr(self, fname)
             if not value > 0:
-                raise RecorderError(f"{fname} = {value!r}: must be > 0")
+                option = "" if fname == "chunk_size" else f" (option --{fname.replace('_', '-')})"
+                raise RecorderError(f"{fname} = {value!r}: must be > 0{option}")
         if self.compression not in ("zstd", "lz4", "none"):
             raise RecorderError(f"compression {self.compression!r}: use zstd, lz4 or none")
 
