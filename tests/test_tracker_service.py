@@ -4,14 +4,15 @@ from __future__ import annotations
 
 import statistics
 import threading
+import time
 
 import cv2
 
 from bus_helpers import Proc, covfleet, free_port, start_router, wait_until, write_lab
 from common.bus import open_bus
-from common.keys import pose_key
+from common.keys import pose_key, status_key, truth_key
 from common.lab import load_lab
-from common.messages import RobotPose
+from common.messages import RobotPose, TruePose, TruePoses
 from services.tracker.synthetic import SyntheticCamera, synthetic_lab
 
 FPS = 20.0
@@ -74,3 +75,39 @@ def test_a_recorded_video_is_replayed_at_its_own_pace(tmp_path):
     by_seq = {p.seq: p for p in measured}
     for seq, p in by_seq.items():
         assert abs(p.x - truth_x[seq]) < 0.005 and abs(p.y - 0.1) < 0.005, (seq, p.x, p.y)
+
+
+def test_sim_truth_with_a_robot_the_lab_does_not_list_is_not_fatal(tmp_path):
+    """The synthetic source draws the simulator's truth; a robot in it that the lab file does
+    not list (a sim started with another lab file) is dropped and counted, and the tracker
+    keeps publishing the robots it knows."""
+    lab = synthetic_lab(tmp_path, n_robots=1, width=640, height=480, marker_size=0.15)
+    port = free_port()
+    lab_file = write_lab(tmp_path, "trk2", port, extra=_tracker_lab_toml(lab, "synthetic"))
+    router = start_router(lab_file)
+    poses: list[RobotPose] = []
+    bus = open_bus(load_lab(lab_file))
+    tracker = None
+    try:
+        bus.subscribe(pose_key("trk2", "r0"), RobotPose, lambda msg, _k: poses.append(msg))
+        truth_pub = bus.publisher(truth_key("trk2"), TruePoses)
+        tracker = Proc(covfleet("tracker", "--config", str(lab_file), "--log-level", "INFO"))
+
+        def publish_and_see_pose() -> bool:
+            truth_pub.put(TruePoses(stamp=time.time_ns(), poses=[
+                TruePose(robot="r0", x=0.2, y=-0.1, theta=0.5), TruePose(robot="ghost", x=0.0, y=0.0, theta=0.0)]))
+            return any(not p.predicted for p in poses)
+
+        assert wait_until(publish_and_see_pose, timeout=30, interval=0.1), "".join(tracker.stderr)[-2000:]
+        time.sleep(0.5)
+        assert tracker.popen.poll() is None, "".join(tracker.stderr)[-2000:]
+        status = bus.query_status(status_key("trk2", "tracker", "main"))
+        assert status and status[0].counters["truth_unknown_robots"] >= 1
+        assert "'ghost'" in "".join(tracker.stderr)
+    finally:
+        if tracker is not None:
+            tracker.terminate()
+        bus.close()
+        router.terminate()
+    seen = [p for p in poses if not p.predicted]
+    assert abs(seen[-1].x - 0.2) < 0.005 and abs(seen[-1].y + 0.1) < 0.005

@@ -85,10 +85,23 @@ def run(args) -> int:
         truth: dict[str, tuple[float, float, float]] = {}
         truth_lock = threading.Lock()
 
+        known = {r.id for r in lab.robots}
+        unknown_named: set[str] = set()
+
         def on_truth(msg: TruePoses, _key: str) -> None:
+            # a robot the lab file does not list cannot be drawn (no marker): drop it here, or
+            # the camera's render would raise in the frame loop and end the service
+            poses = {p.robot: (p.x, p.y, p.theta) for p in msg.poses if p.robot in known}
+            if len(poses) < len(msg.poses):
+                svc.counters["truth_unknown_robots"] += 1
+                new = {p.robot for p in msg.poses} - known - unknown_named
+                if new:
+                    unknown_named.update(new)
+                    svc.log.warning("sim truth has robots %s that the lab's [[robots]] does not list; "
+                                    "not drawn", sorted(new))
             with truth_lock:
                 truth.clear()
-                truth.update({p.robot: (p.x, p.y, p.theta) for p in msg.poses})
+                truth.update(poses)
 
         def synthetic():
             from services.tracker.synthetic import SyntheticCamera
