@@ -156,5 +156,7 @@ def test_the_generated_loopback_lab_is_the_experiment_on_127_0_0_1(tmp_path, rob
     assert all(region.covers(Point(p[0], p[1])) for p in poses)
     assert all(math.dist(p[:2], q[:2]) > 0.15 for i, p in enumerate(poses) for q in poses[i + 1:])
     assert all(str(tmp_path.resolve() / "tty") == str(Path(r.port).parent) for r in lab.robots)
+    _, fixed = write_sim_lab(tmp_path / "fixed", robots=robots, router_port=47999)
+    assert fixed.network.connect == fixed.network.router_listen == ["tcp/127.0.0.1:47999"]
     with pytest.raises(ValueError, match="robots: 0"):
         write_sim_lab(tmp_path, robots=0)

@@ -95,21 +95,21 @@ def start_poses(n: int) -> list[tuple[float, float, float]]:
 
 
 def write_sim_lab(out_dir: str | Path, *, robots: int = 3, name: str = "sim", scheme: str = "awgv",
-                  port: int | None = None, sensing_radius: float = EXPERIMENT_SENSING_RADIUS,
+                  router_port: int | None = None, sensing_radius: float = EXPERIMENT_SENSING_RADIUS,
                   uncertainty: float = EXPERIMENT_UNCERTAINTY, width: int = 1280, height: int = 720,
                   fps: float = 15.0, mode: str = "experiment") -> tuple[Path, LabConfig]:
     """Write out_dir/lab.toml (+ camera.yaml) for the loopback lab and return (path, parsed lab).
 
-    Everything listens and connects on 127.0.0.1 only, with scouting off; the robots' serial
-    ports are pty symlinks in out_dir/tty that `covfleet sim` creates."""
+    Everything listens and connects on 127.0.0.1 only (the router on `router_port`, default a
+    free one), with scouting off; the robots' serial ports are pty symlinks in out_dir/tty
+    that `covfleet sim` creates."""
     from services.tracker.synthetic import default_sim_tracker_setup
 
     if robots < 1:
         raise ValueError(f"robots: {robots} must be at least 1")
     out = Path(out_dir).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    port = port or free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"tcp/127.0.0.1:{router_port or free_port()}"
     robot_list = [{"id": f"r{k + 1}", "marker": 10 + k, "port": str(out / "tty" / f"r{k + 1}"),
                    "sensing_radius": sensing_radius, "uncertainty": uncertainty} for k in range(robots)]
     tracker, _camera = default_sim_tracker_setup(EXPERIMENT_REGION_VERTICES, robot_list, out, width=width, height=height)
