@@ -79,14 +79,19 @@ def boundaries_apart(agents, gap=1e-3, sliver=2e-5):
     polys = list(place_patterns(agents).polygons)
     rings = [p.exterior for p in polys]
     omega = REGION.polygon
+
+    def share_segment(ring, other):
+        # within 1 nm rather than exactly: rounded poses make collinear edges cross at a point
+        return ring.intersection(other.buffer(1e-9)).length > 1e-6
+
     for i in range(len(rings)):
-        if rings[i].intersection(omega.exterior).length > 1e-9:
+        if share_segment(rings[i], omega.exterior):
             return False
         if rings[i].distance(omega.exterior) < gap and min(polys[i].difference(omega).area,
                                                            polys[i].intersection(omega).area) < sliver:
             return False
         for j in range(i + 1, len(rings)):
-            if shapely.hausdorff_distance(rings[i], rings[j]) <= gap or rings[i].intersection(rings[j]).length > 1e-9:
+            if shapely.hausdorff_distance(rings[i], rings[j]) <= gap or share_segment(rings[i], rings[j]):
                 return False
             if rings[i].distance(rings[j]) < gap and polys[i].intersection(polys[j]).area < sliver:
                 return False
