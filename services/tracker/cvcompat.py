@@ -42,8 +42,9 @@ PER_MARKER_SUBPIX_WINDOW: bool = hasattr(detector_parameters(), "relativeCornerR
 
 
 class MarkerDetector(Protocol):
-    """What the tracker needs of a detector (ArucoDetector's names): detectMarkers gives corners (tuple of (1, 4, 2) float32, TL, TR, BR,
-    BL as printed, px), ids ((N, 1) int32 or None) and the rejected candidates."""
+    """What the tracker needs of a detector, by ArucoDetector's names. detectMarkers(gray)
+    gives corners (tuple of (1, 4, 2) float32 px, TL, TR, BR, BL as printed), ids ((N, 1)
+    int32, or None) and the rejected candidates."""
 
     def detectMarkers(self, image: np.ndarray): ...
     def getDictionary(self): ...
@@ -52,7 +53,7 @@ class MarkerDetector(Protocol):
 
 
 class _LegacyArucoDetector:
-    """The functional API of OpenCV <= 4.6 behind ArucoDetector's detectMarkers(image)."""
+    """The functional API of OpenCV <= 4.6 behind ArucoDetector's methods."""
 
     def __init__(self, dictionary, parameters) -> None:
         self.dictionary, self.parameters = dictionary, parameters

@@ -53,7 +53,8 @@ def status_counters(counters: dict) -> dict[str, int]:
 
 
 class _TimedDetector:
-    """The tracker's ArucoDetector with detectMarkers timed (bare detection vs the pipeline)."""
+    """The tracker's marker detector (either OpenCV API) with detectMarkers timed (bare detection vs
+    the pipeline); everything else, e.g. get/setDetectorParameters, goes to the detector."""
 
     def __init__(self, detector, times: StageTimes) -> None:
         self._detector = detector
