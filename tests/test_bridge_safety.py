@@ -152,3 +152,25 @@ def test_speed_is_capped_so_the_robot_can_stop_on_the_target(ctl):
     ctl.decel = 0.5
     braked = ctl.decide(T0 + 1)
     assert free.v == pytest.approx(0.3) and braked.v == pytest.approx(math.sqrt(2 * 0.5 * 0.03))
+
+
+@pytest.mark.parametrize("bridge_section,config,decel,rot_decel_deg", [
+    ({}, None, 0.5, 300),                                        # no CONFIGpac: AmigoBot FLASH defaults
+    ({}, {"transdecel": 800, "rotdecel": 200}, 0.8, 200),        # the robot's own
+    ({}, {"transdecel": 0, "rotdecel": None}, 0.5, 300),         # unknown fields: defaults
+    ({"decel": 0.3, "rot_decel": 1.0}, {"transdecel": 800, "rotdecel": 200}, 0.3, math.degrees(1.0)),  # lab file wins
+])
+def test_bridge_brakes_at_the_lab_files_then_the_robots_then_the_default_deceleration(
+        bridge_section, config, decel, rot_decel_deg):
+    import logging
+
+    from common.lab import parse_lab
+    from services.robot_bridge.arcos import RobotConfig
+    from services.robot_bridge.service import Bridge
+
+    lab = parse_lab({"region": {"vertices": CHAPTER_REGION_VERTICES}, "bridge": bridge_section,
+                     "robots": [{"id": "r1", "marker": 10}]})
+    bridge = Bridge(lab, "r1", link=None, publish_cmd=None, publish_state=None, log=logging.getLogger("test"))
+    bridge.set_braking(RobotConfig(**config) if config is not None else None)
+    assert bridge.controller.decel == pytest.approx(decel)
+    assert math.degrees(bridge.controller.rot_decel) == pytest.approx(rot_decel_deg)

@@ -20,6 +20,7 @@ from dataclasses import replace
 from common.keys import cmd_key, estop_key, pose_key, state_key, target_key
 from common.lab import LabConfig, LabConfigError
 from common.messages import EStop, RobotPose, RobotState, Target, WheelCommand, now_ns
+from services.robot_bridge.arcos import RobotConfig
 from services.robot_bridge.safety import BridgeController, DriveDecision
 from services.stage_times import StageTimes
 
@@ -58,16 +59,14 @@ class Bridge:
                 self._logged_rejections.add(kind)
                 self.log.warning("refused %s (logged once; the status counts rejected_%s)", kind.replace("_", " "), kind)
 
-    def set_braking(self, config) -> None:
-        """Decelerations for the feedback law: the lab file's, else the robot's CONFIGpac, else
-        the AmigoBot FLASH defaults."""
+    def set_braking(self, config: RobotConfig | None) -> None:
+        """Decelerations for the feedback law (m/s², rad/s²): the lab file's, else the robot's
+        CONFIGpac (mm/s², deg/s²; 0 or no CONFIGpac: unknown), else the AmigoBot FLASH defaults."""
         ctl = self.controller
         if self.lab.bridge.decel is None:
-            mm = getattr(config, "transdecel", None) if config is not None else None
-            ctl.decel = (mm or DEFAULT_DECEL_MM_S2) / 1000.0
+            ctl.decel = ((config and config.transdecel) or DEFAULT_DECEL_MM_S2) / 1000.0
         if self.lab.bridge.rot_decel is None:
-            deg = getattr(config, "rotdecel", None) if config is not None else None
-            ctl.rot_decel = math.radians(deg or DEFAULT_ROT_DECEL_DEG_S2)
+            ctl.rot_decel = math.radians((config and config.rotdecel) or DEFAULT_ROT_DECEL_DEG_S2)
         self.log.info("feedback law braking at %.2f m/s², %.0f deg/s²", ctl.decel, math.degrees(ctl.rot_decel))
 
     # -- inputs ------------------------------------------------------------------
