@@ -182,6 +182,18 @@ def test_analyze_and_compare_refuse_what_is_not_a_recording(recording, tmp_path,
         analyze_run(lonely)
 
 
+def test_bad_every_and_tolerance_are_refused_by_both_commands_before_reading(tmp_path, capsys, simulated):
+    missing = str(tmp_path / "not-read.mcap")  # refused on the option, so the file is never opened
+    for args, needle in ((["analyze", missing, "--every", "0"], "--every 0: must be >= 1"),
+                         (["analyze", missing, "--tolerance", "nan"], "--tolerance nan: must be >= 0"),
+                         (["analyze", missing, "--tolerance", "-1"], "--tolerance -1.0: must be >= 0"),
+                         (["compare", missing, missing, "--every", "-2"], "--every -2: must be >= 1")):
+        res = cli(capsys, *args)
+        assert res.returncode == 2 and needle in res.stderr and "Traceback" not in res.stderr, (args, res.stderr)
+    with pytest.raises(AnalysisError, match="--every 0"):
+        analyze_run(simulated, every=0)
+
+
 def test_simulated_run_as_mcap_is_analysed_like_a_lab_run(simulated):
     with open(simulated, "rb") as f:
         reader = make_reader(f)

@@ -393,9 +393,19 @@ def loop_report(run: RunRecord, ctx: RunContext) -> dict:
             "step_duration_ms": summary_stats(steps, 1e3)}
 
 
+def check_options(*, tolerance: float = DEFAULT_TOLERANCE, every: int = 1) -> None:
+    """AnalysisError unless tolerance (percentage points) >= 0 and every (planner steps) >= 1;
+    commands call it before reading a file, analyze_run again for API callers."""
+    if not tolerance >= 0:  # also refuses nan
+        raise AnalysisError(f"--tolerance {tolerance}: must be >= 0 percentage points")
+    if every < 1:
+        raise AnalysisError(f"--every {every}: must be >= 1")
+
+
 def analyze_run(path: str | Path, *, config: str | None = None, tolerance: float = DEFAULT_TOLERANCE,
                 every: int = 1, run: RunRecord | None = None) -> tuple[dict, RunRecord, RunContext, CoverageSeries]:
     """The full report (a JSON-able dict) of one recorded file, plus what the figures need."""
+    check_options(tolerance=tolerance, every=every)
     run = run if run is not None else load_run(path)
     ctx = find_context(path, run, config)
     if not run.poses:
@@ -589,11 +599,8 @@ def analyze_command(args) -> int:
     from services.cli import UsageError
     from services.lab.runfile import NotMcapError
 
-    if args.tolerance is not None and not args.tolerance >= 0:
-        raise UsageError(f"--tolerance {args.tolerance}: must be >= 0 percentage points")
-    if args.every < 1:
-        raise UsageError(f"--every {args.every}: must be >= 1")
     try:
+        check_options(tolerance=args.tolerance, every=args.every)
         loaded = load_run(args.run, log_salvage=False)  # its warning is printed here, once
         if loaded.salvage is not None and loaded.salvage.warning():
             print(f"covfleet analyze: warning: {loaded.salvage.warning()}", file=sys.stderr)

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Sequence
 
 from services.lab.runfile import RunRecord
-from services.recorder.analyze import AnalysisError, analyze_run
+from services.recorder.analyze import AnalysisError, analyze_run, check_options
 
 
 def final_positions(report: dict) -> dict[str, tuple[float, float]]:
@@ -154,6 +154,7 @@ def compare_command(args) -> int:
     from services.lab.runfile import NotMcapError, load_run
 
     try:
+        check_options(every=args.every)  # before reading two files
         runs = []
         for p in (args.a, args.b):
             runs.append(load_run(p, log_salvage=False))  # its warning is printed here, once
