@@ -42,7 +42,9 @@ def test_a_recorded_video_is_replayed_at_its_own_pace(tmp_path):
         writer.write(cam.render({"r0": (x, 0.1, 0.0)}))
     writer.release()
     port = free_port()
-    lab_file = write_lab(tmp_path, "trk", port, extra=_tracker_lab_toml(lab, video))
+    # the lab file in its own folder, the video named on the command line relative to the cwd
+    (tmp_path / "lab").mkdir()
+    lab_file = write_lab(tmp_path / "lab", "trk", port, extra=_tracker_lab_toml(lab, "synthetic"))
     router = start_router(lab_file)
     poses: list[RobotPose] = []
     lock = threading.Lock()
@@ -55,7 +57,8 @@ def test_a_recorded_video_is_replayed_at_its_own_pace(tmp_path):
     tracker = None
     try:
         bus.subscribe(pose_key("trk", "r0"), RobotPose, on_pose)
-        tracker = Proc(covfleet("tracker", "--config", str(lab_file), "--log-level", "INFO"))
+        tracker = Proc(covfleet("tracker", "--config", str(lab_file), "--source", video.name, "--log-level", "INFO"),
+                       cwd=tmp_path)
         assert wait_until(lambda: tracker.popen.poll() is not None, timeout=60), "tracker did not end with its video"
         assert tracker.popen.returncode == 0, "".join(tracker.stderr)[-2000:]
         assert wait_until(lambda: len(poses) >= FRAMES - 1, timeout=5)

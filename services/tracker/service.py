@@ -118,8 +118,10 @@ def run(args) -> int:
             return SyntheticSource(camera, poses, fps=lab.tracker.fps, realtime=True)
 
         try:
+            # the lab file's paths are relative to the lab file, the command line's to the cwd
+            base_dir = None if getattr(args, "source", None) else lab.base_dir
             source = open_source(spec, width=lab.tracker.width, height=lab.tracker.height, fps=lab.tracker.fps,
-                                 synthetic=synthetic, base_dir=lab.base_dir)
+                                 synthetic=synthetic, base_dir=base_dir)
         except SourceError as exc:
             raise UsageError(str(exc)) from None
         kind = source.info.get("kind", "")
