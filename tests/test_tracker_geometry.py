@@ -20,6 +20,7 @@ from services.tracker.floor import (
     marker_pose_from_plane_corners,
     marker_pose_from_robot,
     normalized_plane_homography_inv,
+    pixels_to_plane,
     plane_homography,
     robot_pose_from_marker,
     undistort_normalized,
@@ -94,6 +95,9 @@ def test_plane_homography_matches_projection(x, y, h):
     back = apply_homography(normalized_plane_homography_inv(R, T, h),
                             undistort_normalized(_project([[x, y, h]]), INTR))[0]
     assert back == pytest.approx([x, y], abs=1e-6)                # through the lens distortion too
+    # the pipeline's one-call path (undistortion and plane mapping in one undistortPoints)
+    one_call = pixels_to_plane(_project([[x, y, h]]), INTR, normalized_plane_homography_inv(R, T, h))[0]
+    assert one_call == pytest.approx([x, y], abs=1e-6)
 
 
 def test_floor_homography_misplaces_tall_markers_and_height_correction_fixes_it():
