@@ -708,17 +708,17 @@ def _batch_gradients(region: "Region", placed: PlacedPatterns, density: Density)
 def _fill_levels(out, ends, own, oth, placed: PlacedPatterns, is_ell, a, b, off) -> None:
     """out[r] = level of agent oth[r]'s pattern at agent own[r]'s boundary points ends[own[r]].
 
-    Ellipses and disks in one vectorised pass: with M_j = R_j diag(1/a, 1/b) and c_j the scaled
-    centre, level = ‖p M_j − c_j‖² − 1, exactly Ellipse.level of R_j^T (p − q_j)."""
+    Ellipses and disks in one vectorised pass, in Ellipse.level's own order of operations on
+    R_j^T (p − q_j): near-coincident boundaries make the crossings ill-conditioned, and the
+    same rounding keeps these laws equal to anisotropic_gradients_reference there too."""
     ell = np.nonzero(is_ell)[0]
     if len(ell):
         js = oth[ell]
-        inv = np.stack([1.0 / a[ell], 1.0 / b[ell]], axis=1)                    # (D, 2)
         rj = _rotations(placed.headings[js])                                   # (D, 2, 2)
-        M = rj * inv[:, None, :]                                               # R_j diag(1/a, 1/b)
-        c = (np.einsum("dk,dkl->dl", placed.positions[js], rj) + off[ell]) * inv
-        z = ends[own[ell]] @ M - c[:, None, :]
-        out[ell] = np.einsum("dmk,dmk->dm", z, z) - 1.0
+        body = (ends[own[ell]] - placed.positions[js][:, None, :]) @ rj        # R_j^T (p − q_j), row-wise
+        u = (body[..., 0] - off[ell, 0][:, None]) / a[ell][:, None]
+        v = (body[..., 1] - off[ell, 1][:, None]) / b[ell][:, None]
+        out[ell] = u * u + v * v - 1.0
     for r in np.nonzero(~is_ell)[0]:
         j = oth[r]
         body = (ends[own[r]] - placed.positions[j]) @ _rotations(placed.headings[j : j + 1])[0]
