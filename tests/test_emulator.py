@@ -401,10 +401,10 @@ def test_sim_fault_requests_name_a_bad_parameter(tmp_path):
     from services.sim.service import World
 
     lab = parse_lab({"region": {"vertices": [[-1, -1], [1, -1], [1, 1], [-1, 1]]},
-                     "robots": [{"id": "r1", "marker": 10, "port": str(tmp_path / "r1")}]})
+                     "robots": [{"id": "r1", "marker": 10, "port": str(tmp_path / "tty" / "r1")}]})
     world = World(lab).start()
     try:
-        assert os.path.islink(tmp_path / "r1")  # the robot's port, as the bridge would open it
+        assert os.path.islink(tmp_path / "tty" / "r1")  # the robot's port, as the bridge would open it
         for params, says in (({"robot": "r1", "silent": "abc"}, "silent='abc': not a number"),
                              ({"robot": "r1", "corrupt": "2"}, "corrupt='2': must be between 0 and 1"),
                              ({"robot": "r1", "hide": "nan"}, "hide='nan': must be between 0 and inf"),
@@ -419,3 +419,4 @@ def test_sim_fault_requests_name_a_bad_parameter(tmp_path):
         assert world.by_id["r1"].corrupt_fraction == 0.01
     finally:
         world.stop()
+    assert not (tmp_path / "tty").exists()  # the folder it made for the ports went with them

@@ -65,6 +65,7 @@ class World:
             raise LabConfigError("robots: the simulator needs at least one [[robots]] entry")
         self.lab = lab
         folder, names = pty_layout(lab)
+        self._made_folder = folder if not os.path.isdir(folder) else None  # removed again by stop()
         os.makedirs(folder, exist_ok=True)
         poses = initial_poses(lab)
         self.ids = [r.id for r in lab.robots]
@@ -79,6 +80,11 @@ class World:
 
     def stop(self) -> None:
         self.fleet.stop()
+        if self._made_folder is not None:
+            try:
+                os.rmdir(self._made_folder)  # only if empty: the symlinks went with the emulators
+            except OSError:
+                pass
 
     def truth(self) -> TruePoses:
         """True poses of every robot whose marker the camera can see now."""
