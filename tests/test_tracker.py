@@ -205,6 +205,14 @@ def test_wrong_dictionary_finds_nothing(scene720):
     assert wrong.extrinsics is None and wrong.counters["detections"] == 0
 
 
+def test_make_detector_refuses_names_that_are_not_dictionaries():
+    for name in ("ArucoDetector", "DICT_4X4_51", "CORNER_REFINE_SUBPIX"):
+        with pytest.raises(LabConfigError, match=f"tracker.dictionary: '{name}' is not an OpenCV ArUco dictionary"):
+            make_detector(name)
+    with pytest.raises(LabConfigError, match="tracker.corner_refinement = 'lines'"):
+        make_detector("DICT_4X4_50", "lines")
+
+
 def test_calibration_file_problems(tmp_path, scene720):
     lab, _ = scene720
     data = lab.model_dump(exclude={"base_dir"})

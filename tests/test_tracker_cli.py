@@ -89,6 +89,17 @@ def test_detect_wrong_dictionary(scene, tmp_path, capsys):
     assert out == "" and "DICT_5X5_100" in err and "tracker.dictionary" in err
 
 
+@pytest.mark.parametrize("name", ["DICT_4X4_51", "ArucoDetector", "4x4"])
+def test_detect_dictionary_that_does_not_exist(scene, tmp_path, capsys, name):
+    """Not a predefined dictionary: status 2 naming the field and the value (the lab file
+    refuses it; FloorTracker and calibrate-camera check it again for callers without one)."""
+    d, lab, _, image, _ = scene
+    lab_file = _write_lab(tmp_path / "lab.toml", lab, dictionary=name, camera=str(d / "camera.yaml"))
+    assert main(["tracker", "detect", str(image), "--config", str(lab_file), "--json"]) == 2
+    err = capsys.readouterr().err
+    assert "tracker.dictionary" in err and repr(name) in err and "DICT_4X4_50" in err
+
+
 def test_detect_unparsable_calibration(scene, tmp_path, capsys):
     _, lab, _, image, _ = scene
     (tmp_path / "camera.yaml").write_text("%YAML:1.0\ncamera_matrix: !!opencv-matrix\n   rows: [3\n")
