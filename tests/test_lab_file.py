@@ -89,13 +89,18 @@ def test_bridge_refuses_a_missing_serial_port(tmp_path):
     (["up", "--seconds", "nan"], "--seconds nan: must be more than 0"),
     (["up", "--lab", "a b"], "--lab: name = 'a b'"),
     (["demo", "--seconds", "-1"], "--seconds -1.0: must be more than 0"),
+    (["up", "--out", "{file}/run"], "cannot make the output folder (Not a directory)"),
+    (["demo", "--out", "{file}"], "cannot make the output folder (File exists)"),
 ])
 def test_up_refuses_bad_arguments_before_starting_anything(tmp_path, args, says):
     out = tmp_path / "run"
-    res = run_cli(*args, "--out", str(out))
+    a_file = tmp_path / "a-file"
+    a_file.write_text("not a folder")
+    args = [a.format(file=a_file) for a in args]
+    res = run_cli(*args, *(() if "--out" in args else ("--out", str(out))))
     assert res.returncode == 2, res.stderr
     assert says in res.stderr and "Traceback" not in res.stderr, res.stderr
-    assert not out.exists()  # no lab was written or started
+    assert not out.exists() and a_file.read_text() == "not a folder"  # no lab was written or started
 
 
 def test_systemd_units_run_real_commands_and_keep_retrying():

@@ -392,7 +392,13 @@ def up_command(args) -> int:
     if not args.sim:  # the loopback lab is the only lab one process can start; say so, then run it
         print("covfleet up: starting the loopback lab (--sim); a real lab's services run as the systemd "
               "units of deploy/ on their machines", file=sys.stderr)
+    from services.cli import UsageError
+
     out = Path(args.out or time.strftime("runs/up-%Y%m%d-%H%M%S", time.gmtime()))
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:  # before anything starts, not a traceback from the lab file writer
+        raise UsageError(f"--out {out}: cannot make the output folder ({exc.strerror})") from None
     tty = sys.stderr.isatty()
 
     def progress(line: str) -> None:
