@@ -46,13 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="covfleet", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name == name:  # area not built yet
-                continue
-            raise
-        module.register(sub)
+        importlib.import_module(name).register(sub)
     return parser
 
 
@@ -73,6 +67,14 @@ def main(argv: list[str] | None = None) -> int:
         import os
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141
+    except Exception as exc:
+        # a router that cannot be reached is an operational condition, not a bug: say so
+        # plainly and exit non-zero (systemd's Restart=on-failure tries again)
+        from common.bus import BusError
+        if not isinstance(exc, BusError):
+            raise
+        print(f"covfleet {args.command}: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":
