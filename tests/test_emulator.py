@@ -292,14 +292,17 @@ def test_stall_against_the_wall():
 def test_corrupted_bytes_are_dropped_by_the_robot(robot, client):
     client.open_and_enable()
     robot.corrupt_fraction = 0.3
-    pulses = arcos.command(Cmd.PULSE) * 20
+    pulses = arcos.command(Cmd.PULSE) * 60  # 20 left no bad checksum in ~0.3 % of runs
     received_before = robot.bytes_in
     client.send(pulses)
     # corruption stays on until the robot has read every byte (a busy machine may take a while)
     assert wait_until(lambda: robot.bytes_in >= received_before + len(pulses), 5.0)
-    client.packets(0.3)
     robot.corrupt_fraction = 0.0
-    assert robot.bad_checksums > 0 and robot.is_open
+    # a corrupted COUNT makes the parser wait for bytes that never come; the next clean bytes,
+    # more than its 0.1 s stale time later, make it give that candidate up and check the rest
+    client.packets(0.3)
+    client.send(arcos.command(Cmd.PULSE))
+    assert wait_until(lambda: robot.bad_checksums > 0, 1.0) and robot.is_open
 
 
 def test_dropped_bytes_lose_packets_but_not_the_robot(robot, client):
