@@ -104,6 +104,8 @@ class Planner:
 
     # -- one period --------------------------------------------------------------
     def active_and_held(self, now_wall_ns: int) -> tuple[dict[str, RobotPose], dict[str, RobotPose]]:
+        """(active, held) newest poses by robot: active ones are younger than planner.pose_timeout
+        (by capture stamp, wall-clock ns) and, unless require_bridges is off, have a live bridge."""
         timeout_ns = int(self.lab.planner.pose_timeout * 1e9)
         with self.lock:
             latest = dict(self.latest)
@@ -116,7 +118,8 @@ class Planner:
         return active, held
 
     def step(self) -> tuple[dict[str, Target], CoverageSnapshot]:
-        """Compute this period's targets and snapshot from the latest poses."""
+        """This period's targets (floor frame, m; held robots: where they were last seen) and
+        coverage snapshot (cells, H, H_r, H_a) from the latest poses."""
         t0 = time.perf_counter()
         now = now_ns()
         active, held = self.active_and_held(now)
