@@ -1,11 +1,12 @@
 """`covfleet planner`: the 0.1 s coverage loop as a service."""
 from __future__ import annotations
 
+from services.cli import add_service_arguments
+
 
 def register(sub) -> None:
     p = sub.add_parser("planner", help="run the coverage planner (0.1 s loop) on the lab's bus")
-    p.add_argument("--config", metavar="LAB.toml", help="lab file (default: the loopback lab's defaults)")
-    p.add_argument("--log-level", default="INFO")
+    add_service_arguments(p)
     p.add_argument("--scheme", choices=["awgv", "power", "anisotropic"], help="override planner.scheme")
     p.add_argument("--mode", choices=["experiment", "continuous"], help="override planner.mode")
     p.add_argument("--no-bridges", action="store_true",

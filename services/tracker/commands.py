@@ -12,14 +12,13 @@ import sys
 import time
 from pathlib import Path
 
-from services.cli import UsageError
+from services.cli import UsageError, add_service_arguments
 
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("tracker", help="ArUco tracker: the service, or detect|calibrate-camera|check|render",
                               description="Without a subcommand: run the tracker service for a lab file.")
-    p.add_argument("--config", metavar="LAB.toml", help="lab file (default: the loopback lab's defaults)")
-    p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR (default INFO)")
+    add_service_arguments(p)
     p.add_argument("--source", help="override tracker.source: v4l2:/dev/video0, a video file, an image folder, "
                                     "or synthetic")
     p.set_defaults(func=_service)
