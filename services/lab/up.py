@@ -62,6 +62,7 @@ class Fleet:
         self.logs = out_dir / "logs"
         self.logs.mkdir(parents=True, exist_ok=True)
         self.procs: list[Proc] = []
+        self.interrupted = threading.Event()  # set by Ctrl-C/SIGTERM: waits give up at once
         self.env = {**os.environ, "PYTHONUNBUFFERED": "1", "RUST_LOG": os.environ.get("RUST_LOG", "error")}
 
     def start(self, name: str, *args: str) -> Proc:
@@ -111,6 +112,8 @@ class Fleet:
 def wait_for(predicate, timeout: float, what: str, fleet: Fleet) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
+        if fleet.interrupted.is_set():
+            raise LabStartError(f"interrupted while waiting for {what}")
         fleet.check()
         if predicate():
             return
@@ -281,7 +284,10 @@ class LoopbackLab:
         try:
             return self.start()
         except BaseException:
-            self.fleet.stop()
+            if self.monitor is not None:  # an open Zenoh session would keep the process alive
+                self.monitor.close()
+                self.monitor = None
+            self.exit_codes = self.fleet.stop()
             raise
 
     def __exit__(self, exc_type, *exc) -> None:
@@ -298,7 +304,10 @@ def run_lab(out_dir: Path, *, robots: int = 3, seconds: float = 60.0, lab_name: 
             ) -> dict:
     """Run the loopback lab until `seconds` pass or the planner has reported convergence for
     `settle` s; returns the summary (also written to out_dir/summary.json)."""
-    with LoopbackLab(out_dir, robots=robots, lab_name=lab_name, scheme=scheme, mode=mode) as lab:
+    lab = LoopbackLab(out_dir, robots=robots, lab_name=lab_name, scheme=scheme, mode=mode)
+    if stop_event is not None:
+        lab.fleet.interrupted = stop_event  # Ctrl-C during start-up stops the waits too
+    with lab:
         lab.run(seconds, settle=settle, progress=progress, stop_event=stop_event)
     return lab.summary
 
