@@ -18,6 +18,10 @@ from common.region import Region
 
 PlanMode = Literal["experiment", "continuous"]
 
+# m: a bridge commands zero within this distance of its target ("arrived"); the planner's
+# convergence test uses the same distance, since smaller target moves move no robot
+ARRIVAL_TOLERANCE = 0.005
+
 
 @dataclass(frozen=True)
 class PlanSettings:
@@ -28,7 +32,9 @@ class PlanSettings:
     step: float = 0.1             # s of the law integrated into one target
     max_displacement: float = 0.10  # m: a target is never further than this from its robot
     replan_timeout: float = 5.0   # s: replan anyway when a robot cannot reach its target
-    converged_displacement: float = 0.003  # m: a round whose targets all move less is "converged"
+    # m: a round whose targets all lie this close to their robots is "converged": no robot
+    # will move for it (a bridge calls a target this close "arrived"), so the run is at rest
+    converged_displacement: float = ARRIVAL_TOLERANCE
 
 
 def law_targets(region: Region, positions: np.ndarray, u: np.ndarray, uncertainty: np.ndarray,

@@ -196,7 +196,8 @@ def test_replay_of_an_unfinished_file_warns_and_publishes_what_was_salvaged(reco
     col = Collector(router, "covfleet/partial/**")
     try:
         time.sleep(0.5)
-        res = replay_here(capsys, str(part), "--connect", router, "--lab", "partial", "--speed", "inf", "--settle", "1.0")
+        # settle long enough for a loaded router to deliver the burst before the session closes
+        res = replay_here(capsys, str(part), "--connect", router, "--lab", "partial", "--speed", "inf", "--settle", "3.0")
         assert res.returncode == 0, res.stderr
         assert "warning" in res.stderr and "unfinished MCAP file" in res.stderr and "salvaged" in res.stderr
         deadline = time.monotonic() + 10

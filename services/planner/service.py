@@ -140,7 +140,7 @@ class Planner:
                 unc = np.array([self.robots[i].uncertainty for i in ids])
                 new = law_targets(self.region, pos, state.u, unc, self.settings)
                 new_targets = {i: (float(t[0]), float(t[1])) for i, t in zip(ids, new)}
-                self.converged = round_displacement(positions, new_targets) < self.settings.converged_displacement
+                self.converged = round_displacement(positions, new_targets) <= self.settings.converged_displacement
                 self.protocol.start_round(new_targets, time.monotonic())
                 self.counters["rounds"] += 1
             targets = {i: tuple(self.protocol.targets[i]) for i in ids if i in self.protocol.targets}

@@ -24,6 +24,7 @@ import shapely
 
 from common.lab import BridgeSection
 from common.messages import EStop, RobotPose, Target
+from common.planning import ARRIVAL_TOLERANCE
 from common.region import Region
 from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error, wrap_angle
 
@@ -44,7 +45,7 @@ class BridgeController:
     """Holds the newest pose, target and e-stop of one robot and decides its command."""
 
     def __init__(self, robot_id: str, region: Region | None, uncertainty: float,
-                 settings: BridgeSection, *, arrival_tolerance: float = 0.005) -> None:
+                 settings: BridgeSection, *, arrival_tolerance: float = ARRIVAL_TOLERANCE) -> None:
         self.robot_id = robot_id
         self.region = region
         # targets must lie in Ω ⊖ disk(r) (17); a micrometre of slack absorbs float rounding
