@@ -20,6 +20,7 @@ constraints), and boundary integrals / masses are Gauss–Legendre sums over the
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -30,6 +31,14 @@ from shapely.geometry.base import BaseGeometry
 
 TWO_PI = 2.0 * np.pi
 EMPTY = Polygon()  # shared empty cell (shapely geometries are immutable)
+
+
+def wrap_angle(theta: float) -> float:
+    """An angle wrapped to (−π, π] (rad): the one wrap of headings used by the core, the
+    tracker and the robot driver."""
+    w = math.remainder(theta, 2 * math.pi)   # in [−π, π]
+    return math.pi if w == -math.pi else w
+
 
 # Constraint kinds (rows of a PolarConstraints table).
 DISK = 0        # sensing (or guaranteed) circle of the agent: moves rigidly with q_i

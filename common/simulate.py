@@ -18,6 +18,7 @@ import numpy as np
 
 from common.cells import Agent
 from common.density import UNIFORM, Density
+from common.geometry import wrap_angle
 from common.laws import CoverageState, Scheme, constrain_step, coverage_step
 from common.region import Region
 
@@ -71,12 +72,6 @@ def agents_with_poses(agents: Sequence[Agent], poses: np.ndarray) -> list[Agent]
         heading = float(pose[2]) if len(pose) > 2 else agent.heading
         out.append(dataclasses.replace(agent, position=(float(pose[0]), float(pose[1])), heading=heading))
     return out
-
-
-def wrap_angle(theta: float) -> float:
-    """θ wrapped to (−π, π] (rad)."""
-    wrapped = math.atan2(math.sin(theta), math.cos(theta))
-    return math.pi if wrapped == -math.pi else wrapped
 
 
 def euler_step(

@@ -19,6 +19,8 @@ import struct
 from dataclasses import dataclass, field
 from enum import IntEnum
 
+from common.geometry import wrap_angle  # noqa: F401  (the driver's headings use the core's wrap)
+
 HEADER = b"\xfa\xfb"
 MAX_SEND_PACKET = 200          # bytes on the wire; the manuals' limit for what we send
 MIN_COUNT = 3                  # an id byte plus two checksum bytes
@@ -560,14 +562,6 @@ class RobotStatus:
     def pose(self) -> tuple[float, float, float]:
         """(x m, y m, θ rad) in the odometric frame."""
         return (self.x, self.y, self.theta)
-
-
-def wrap_angle(a: float) -> float:
-    """Angle in radians wrapped to (-π, π]."""
-    a = math.fmod(a + math.pi, 2 * math.pi)
-    if a <= 0:
-        a += 2 * math.pi
-    return a - math.pi
 
 
 WRAP_15 = 0x8000

@@ -19,6 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from common.geometry import wrap_angle  # noqa: F401  (re-exported for the tracker's modules)
 from common.lab import LabConfigError, ReferenceMarker
 from services.tracker.cvcompat import undistort_points
 
@@ -116,12 +117,6 @@ def rot2(theta: float) -> np.ndarray:
     """2-D rotation matrix by theta (rad)."""
     c, s = math.cos(theta), math.sin(theta)
     return np.array([[c, -s], [s, c]])
-
-
-def wrap_angle(theta: float) -> float:
-    """Angle wrapped to (-π, π] (rad)."""
-    w = math.remainder(theta, 2 * math.pi)   # [-π, π]
-    return math.pi if w == -math.pi else w
 
 
 def marker_corners_local(size: float) -> np.ndarray:
