@@ -46,6 +46,7 @@ class Bridge:
         self.estopped = False
         self.link_status = "connecting"
         self.closing = False  # set before the link's clean close, whose "down" is not a loss
+        self.status_lock = threading.Lock()  # link_status and its connect record change together
         # link losses and reconnects are the link's own counters (link_* in the status)
         self.counters = {"commands": 0, "commands_not_sent": 0, "poses": 0, "targets": 0, "estops": 0}
         self.reasons: dict[str, int] = {}
@@ -98,17 +99,29 @@ class Bridge:
         if self.closing:
             self.link_status = "closed"
             return
-        self.link_status = "up" if up else "lost"
         if not up:
+            with self.status_lock:
+                self.link_status = "lost"
             self.log.warning("link to %s lost: %s", self.robot.port, reason)
             self._publish(DriveDecision(0.0, 0.0, "link_lost"), 0.0, 0.0)
         else:
-            # the link has logged it; AmigoLink sends zero velocity first on every (re)connect
+            self._note_reconnect()
+
+    def _note_reconnect(self) -> None:
+        """Publish the `connect` record (AmigoLink has sent zero velocity first) once per
+        reconnect, before any command computed on the new link: a pose can reach act() between
+        the link coming up and its on_link callback, and the record must not trail that command."""
+        with self.status_lock:
+            if self.link_status == "up":
+                return
+            self.link_status = "up"
             self._publish(DriveDecision(0.0, 0.0, "connect"), 0.0, 0.0)
 
     # -- output ------------------------------------------------------------------
     def act(self) -> None:
         """Decide and send one command now."""
+        if self.link.link_up and self.link_status == "lost":
+            self._note_reconnect()
         st = self.link.state
         fresh = st is not None and self.link.link_up and time.monotonic() - st.received_at < SIP_SPEED_FRESH
         with self.lock:
