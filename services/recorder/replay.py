@@ -248,6 +248,8 @@ def replay_command(args) -> int:
               f" at x{args.speed:g}{' (looping)' if args.loop else ''}", file=sys.stderr, flush=True)
         time.sleep(args.settle)  # let the router learn our publishers' routes before the first put
         total = replayer.run(loop=args.loop)
+        # closing the session drops what is still queued: give a burst (--speed inf) time to leave
+        time.sleep(args.settle)
         if tty:
             sys.stderr.write("\n")
         print(f"covfleet replay: published {total} messages (max lag {replayer.late_max * 1e3:.1f} ms)",

@@ -53,7 +53,8 @@ def register_tools(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--mode", choices=("client", "peer"), help="Zenoh mode (default: the lab file's, client)")
     add_service_arguments(p, log_default="WARNING")
     p.add_argument("--wait", type=float, default=3.0, help="s to retry reaching the router (default 3)")
-    p.add_argument("--settle", type=float, default=0.5, help="s to wait after connecting before publishing (default 0.5)")
+    p.add_argument("--settle", type=float, default=0.5, help="s to wait after connecting before publishing, and after the last message before "
+                        "closing (default 0.5)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_replay)
 
