@@ -21,6 +21,8 @@ PlanMode = Literal["experiment", "continuous"]
 # m: a bridge commands zero within this distance of its target ("arrived"); the planner's
 # convergence test uses the same distance, since smaller target moves move no robot
 ARRIVAL_TOLERANCE = 0.005
+# m beyond ∂Ω a reported pose may lie (tracker noise) before planner and bridges refuse it
+POSE_OUTSIDE_TOLERANCE = 0.05
 
 
 @dataclass(frozen=True)

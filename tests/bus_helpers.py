@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 import queue
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -13,13 +12,9 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from services.lab.labfile import free_port  # noqa: F401  (re-exported for the tests)
+
 REPO = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def write_lab(directory: Path, name: str, port: int, extra: str = "", filename: str | None = None) -> Path:

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -36,6 +35,7 @@ import zenoh
 
 from common.bus import Bus, BusError, open_session, zenoh_config
 from common.lab import NetworkSection, TlsSection, load_lab
+from services.lab.labfile import free_port
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -48,12 +48,6 @@ ROLES = ["router", "planner", "tracker", "recorder", "operator", "sim", "bridge-
          "intruder"]  # intruder: a certificate of the lab's CA whose CN has no role in the ACL
 SETTLE = 0.6     # s for declarations to propagate through the router
 DENY_WAIT = 1.0  # s a denied message gets to (not) arrive after its canary arrived
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def make_certs(out: Path, *roles: str) -> None:
@@ -101,7 +95,7 @@ class SecureLab:
         self.other_certs = root / "other-ca"
         make_certs(self.certs, *ROLES)
         make_certs(self.other_certs, "planner", "bridge-r1")  # a different CA, same role names
-        self.port = _free_port()
+        self.port = free_port()
         self.endpoint = f"tls/127.0.0.1:{self.port}"
         self.lab_path = root / "lab.toml"
         # The router machine's lab file as deploy/README.md describes it.
@@ -405,7 +399,7 @@ def test_refused_sessions_did_not_get_in(lab):
 
 def test_router_refuses_a_missing_acl_file(tmp_path):
     path = tmp_path / "lab.toml"
-    path.write_text(f'name = "{LAB}"\n[network]\nrouter_listen = ["tcp/127.0.0.1:{_free_port()}"]\n'
+    path.write_text(f'name = "{LAB}"\n[network]\nrouter_listen = ["tcp/127.0.0.1:{free_port()}"]\n'
                     'router_config_file = "no-such-acl.json5"\n')
     res = subprocess.run([sys.executable, "-m", "services.cli", "router", "--config", str(path)],
                          capture_output=True, text=True, timeout=60, env={**os.environ, "RUST_LOG": "error"})
@@ -541,7 +535,7 @@ def test_a_missing_certificate_file_is_refused_naming_the_field(tmp_path, field)
     tls = {"root_ca_certificate": "certs/ca.pem", "certificate": "certs/router.pem", "private_key": "certs/router.key"}
     tls[field] = "certs/missing.pem"
     path = tmp_path / "lab.toml"
-    port = _free_port()
+    port = free_port()
     path.write_text(f'name = "{LAB}"\n[network]\nrouter_listen = ["tls/127.0.0.1:{port}"]\n'
                     f'connect = ["tls/127.0.0.1:{port}"]\n[network.tls]\n'
                     + "".join(f'{k} = "{v}"\n' for k, v in tls.items()))
@@ -554,7 +548,7 @@ def test_a_missing_certificate_file_is_refused_naming_the_field(tmp_path, field)
 
 def test_a_tls_endpoint_without_certificates_is_refused_with_the_reason(tmp_path):
     path = tmp_path / "lab.toml"
-    path.write_text(f'name = "{LAB}"\n[network]\nconnect = ["tls/127.0.0.1:{_free_port()}"]\n')
+    path.write_text(f'name = "{LAB}"\n[network]\nconnect = ["tls/127.0.0.1:{free_port()}"]\n')
     res = subprocess.run([sys.executable, "-m", "services.cli", "status", "--config", str(path)],
                          capture_output=True, text=True, timeout=60, env={**os.environ, "RUST_LOG": "error"})
     assert res.returncode == 2, res.stderr

@@ -24,7 +24,7 @@ from common.laws import coverage_step
 from common.lab import LabConfig, RobotSection
 from common.messages import CoverageSnapshot, PolygonRings, RobotCell, RobotPose, Target, now_ns
 from common.patterns import pattern_from_spec
-from common.planning import PlanSettings, TargetProtocol, law_targets, round_displacement
+from common.planning import POSE_OUTSIDE_TOLERANCE, PlanSettings, TargetProtocol, law_targets, round_displacement
 
 MAX_RING_POINTS = 4096
 
@@ -88,7 +88,7 @@ class Planner:
         if pose.robot not in self.robots:
             self._refuse("poses_unknown_robot", f"a pose of robot {pose.robot!r}, which the lab does not have")
             return
-        if not self.region.contains((pose.x, pose.y), tolerance=0.05):
+        if not self.region.contains((pose.x, pose.y), tolerance=POSE_OUTSIDE_TOLERANCE):
             self._refuse("poses_outside_region", f"a pose of {pose.robot} at ({pose.x:.3f}, {pose.y:.3f}) m, outside the region")
             return
         with self.lock:

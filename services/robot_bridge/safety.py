@@ -24,12 +24,9 @@ import shapely
 
 from common.lab import BridgeSection
 from common.messages import EStop, RobotPose, Target
-from common.planning import ARRIVAL_TOLERANCE
+from common.planning import ARRIVAL_TOLERANCE, POSE_OUTSIDE_TOLERANCE
 from common.region import Region
 from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error, wrap_angle
-
-
-POSE_OUTSIDE_TOLERANCE = 0.05  # m beyond ∂Ω a reported pose may lie (tracker noise) before it is refused
 
 
 @dataclass(frozen=True)
