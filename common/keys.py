@@ -4,6 +4,7 @@
     planner/cells                              CoverageSnapshot
     sim/truth                                  TruePoses
     fleet/estop                                EStop
+    camera/frame                               CameraFrame (low-rate JPEG + detections)
     alive/<service>/<instance>                 liveliness tokens (no payload)
     svc/<service>/<instance>/status            status queryable -> ServiceStatus
 
@@ -15,7 +16,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-from common.messages import (AliveChange, CoverageSnapshot, EStop, Message, RobotPose, RobotState,
+from common.messages import (AliveChange, CameraFrame, CoverageSnapshot, EStop, Message, RobotPose, RobotState,
                              ServiceStatus, Target, TruePoses, WheelCommand)
 
 ROOT = "covfleet"
@@ -34,6 +35,7 @@ MODEL_FOR_KIND: dict[str, type[Message]] = {
     "estop": EStop,
     "status": ServiceStatus,
     "alive": AliveChange,  # only as the recorder's liveliness channel
+    "frame": CameraFrame,
 }
 
 
@@ -104,6 +106,11 @@ def estop_key(lab: str) -> str:
     return f"{lab_prefix(lab)}/fleet/estop"
 
 
+def camera_frame_key(lab: str) -> str:
+    """The tracker's low-rate camera frames: `covfleet/<lab>/camera/frame`."""
+    return f"{lab_prefix(lab)}/camera/frame"
+
+
 def alive_key(lab: str, service: str, instance: str) -> str:
     """Liveliness token of one service instance: `covfleet/<lab>/alive/<service>/<instance>`."""
     return f"{lab_prefix(lab)}/alive/{check_id(service, 'service')}/{check_id(instance, 'instance')}"
@@ -163,6 +170,8 @@ def parse_key(key: str) -> KeyInfo:
             return KeyInfo(lab, "truth")
         case ["fleet", "estop"]:
             return KeyInfo(lab, "estop")
+        case ["camera", "frame"]:
+            return KeyInfo(lab, "frame")
         case ["alive", service, instance]:
             return KeyInfo(lab, "alive", service=service, instance=instance)
         case ["svc", service, instance, "status"]:

@@ -189,6 +189,16 @@ class RecorderSection(_Section):
     flush_seconds: float = Field(default=1.0, gt=0)
 
 
+class ViewSection(_Section):
+    """The live Foxglove view (`covfleet view`) and the tracker's frames for it."""
+
+    host: str = "127.0.0.1"               # anything else exposes the view to the lab network
+    port: int = Field(default=8765, ge=0, le=65535)
+    camera_rate: float = Field(default=2.0, ge=0)      # Hz of JPEG frames on the bus (0: none)
+    camera_width: int = Field(default=0, ge=0, le=8192)  # px; 0 = the camera's own width
+    jpeg_quality: int = Field(default=80, ge=10, le=100)
+
+
 class LabConfig(_Section):
     name: str = Field(default="sim", pattern=r"^[A-Za-z0-9_-]+$")
     region: RegionSection | None = None
@@ -199,6 +209,7 @@ class LabConfig(_Section):
     network: NetworkSection = Field(default_factory=NetworkSection)
     sim: SimSection = Field(default_factory=SimSection)
     recorder: RecorderSection = Field(default_factory=RecorderSection)
+    view: ViewSection = Field(default_factory=ViewSection)
     base_dir: str = "."  # folder of the lab file; relative paths in it are resolved from here
 
     @model_validator(mode="after")

@@ -309,3 +309,38 @@ def decode(encoding: str, payload: bytes | bytearray | memoryview | str,
         if any(e["type"] == "json_invalid" for e in exc.errors()):
             raise DecodeError("not_json", f"{model.__name__}: {exc.errors()[0]['msg']}") from None
         raise DecodeError("schema", _describe(exc, model)) from None
+
+
+# -- camera frames (issue 13): the tracker's low-rate JPEGs for the live view and the recording --
+MAX_FRAME_JPEG_BYTES = 600_000  # base64 in JSON: ~800 kB, under MAX_PAYLOAD_BYTES
+
+
+class MarkerDetection(Message):
+    """One ArUco marker found in a CameraFrame: its id and corners (px of that frame's image,
+    OpenCV order: top-left, top-right, bottom-right, bottom-left of the marker)."""
+
+    id: int = Field(ge=0)
+    corners: Annotated[list[Point], Field(min_length=4, max_length=4)]
+    role: Literal["reference", "robot", "unknown"] = "unknown"
+    robot: Id | None = None
+
+
+class CameraFrame(Message):
+    """A tracker frame as JPEG (downscaled to width x height px) with the markers detected in
+    it and the camera intrinsics scaled to that size (K row-major 3x3 px, D OpenCV plumb_bob
+    or rational coefficients). In JSON `jpeg` is base64."""
+
+    model_config = ConfigDict(ser_json_bytes="base64", val_json_bytes="base64")
+
+    stamp: Stamp                      # capture time of the frame
+    seq: Seq                          # tracker frame number
+    width: int = Field(gt=0, le=8192)
+    height: int = Field(gt=0, le=8192)
+    jpeg: bytes = Field(max_length=MAX_FRAME_JPEG_BYTES)
+    markers: list[MarkerDetection] = Field(default_factory=list, max_length=256)
+    K: Annotated[list[float], Field(min_length=9, max_length=9)] | None = None
+    D: list[float] = Field(default_factory=list, max_length=14)
+    floor_ok: bool = False            # the tracker had a floor calibration for this frame
+
+
+MESSAGE_TYPES[CameraFrame.__name__] = CameraFrame

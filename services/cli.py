@@ -18,6 +18,7 @@ COMMAND_MODULES = (
     "services.recorder.commands",      # recorder, replay, analyze, compare, recover
     "services.lab.commands",           # router
     "services.lab.up_command",         # up, demo
+    "services.view.commands",          # view (Foxglove live view)
 )
 
 

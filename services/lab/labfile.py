@@ -97,7 +97,7 @@ def start_poses(n: int) -> list[tuple[float, float, float]]:
 def write_sim_lab(out_dir: str | Path, *, robots: int = 3, name: str = "sim", scheme: str = "awgv",
                   router_port: int | None = None, sensing_radius: float = EXPERIMENT_SENSING_RADIUS,
                   uncertainty: float = EXPERIMENT_UNCERTAINTY, width: int = 1280, height: int = 720,
-                  fps: float = 15.0, mode: str = "experiment") -> tuple[Path, LabConfig]:
+                  fps: float = 15.0, mode: str = "experiment", view: dict | None = None) -> tuple[Path, LabConfig]:
     """Write out_dir/lab.toml (+ camera.yaml) for the loopback lab and return (path, parsed lab).
 
     Everything listens and connects on 127.0.0.1 only (the router on `router_port`, default a
@@ -124,6 +124,7 @@ def write_sim_lab(out_dir: str | Path, *, robots: int = 3, name: str = "sim", sc
                     "multicast_scouting": False, "lease_ms": 3000},
         "sim": {"initial_poses": {r["id"]: list(p) for r, p in zip(robot_list, start_poses(robots))}},
         "recorder": {"directory": str(out)},
+        "view": view or {},
         "robots": robot_list,
     }
     doc = {k: v for k, v in doc.items() if v != {}}

@@ -241,6 +241,8 @@ def load_run(path: str | Path, *, log_salvage: bool = True) -> RunRecord:
         log.warning("%s", warning)
     run = RunRecord(metadata=run_file.metadata(), salvage=run_file.salvage)
     for rec in run_file.messages():
+        if rec.topic.startswith("/"):  # the Foxglove view channels derived from these (services.view)
+            continue
         try:
             msg = decode(rec.encoding, rec.data)
         except DecodeError:

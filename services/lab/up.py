@@ -194,7 +194,7 @@ class LoopbackLab:
     """
 
     def __init__(self, out_dir: str | Path, *, robots: int = 3, lab_name: str = "sim", scheme: str = "awgv",
-                 mode: str = "experiment", **lab_options) -> None:
+                 mode: str = "experiment", view_port: int | None = None, **lab_options) -> None:
         from services.lab.labfile import write_sim_lab
 
         self.out_dir = Path(out_dir).resolve()
@@ -209,6 +209,7 @@ class LoopbackLab:
         self.converged = False
         self.summary: dict | None = None
         self.exit_codes: dict[str, int | None] = {}
+        self.view_port = view_port  # None: no `covfleet view`; 0: a free port
 
     # -- life cycle ------------------------------------------------------------
     def start(self) -> "LoopbackLab":
@@ -225,6 +226,11 @@ class LoopbackLab:
         for r in lab.robots:
             self.start_service(f"bridge-{r.id}", wait=False)
         needed = {"recorder/main", "sim/main", "tracker/main", *(f"bridge/{r.id}" for r in lab.robots)}
+        if self.view_port is not None:
+            from services.lab.labfile import free_port
+            self.view_port = self.view_port or free_port()
+            fleet.start("view", "view", "--port", str(self.view_port))
+            needed.add("view/main")
         self.wait_alive(needed)
         self.start_service("planner")
         self.t_start = time.monotonic()
@@ -300,14 +306,17 @@ class LoopbackLab:
 
 
 def run_lab(out_dir: Path, *, robots: int = 3, seconds: float = 60.0, lab_name: str = "sim", scheme: str = "awgv",
-            mode: str = "experiment", settle: float = 1.5, progress=None, stop_event: threading.Event | None = None
-            ) -> dict:
+            mode: str = "experiment", settle: float = 1.5, progress=None, stop_event: threading.Event | None = None,
+            view_port: int | None = None) -> dict:
     """Run the loopback lab until `seconds` pass or the planner has reported convergence for
     `settle` s; returns the summary (also written to out_dir/summary.json)."""
-    lab = LoopbackLab(out_dir, robots=robots, lab_name=lab_name, scheme=scheme, mode=mode)
+    lab = LoopbackLab(out_dir, robots=robots, lab_name=lab_name, scheme=scheme, mode=mode, view_port=view_port)
     if stop_event is not None:
         lab.fleet.interrupted = stop_event  # Ctrl-C during start-up stops the waits too
     with lab:
+        if lab.view_port is not None and progress is not None:
+            print(f"\ncovfleet up: Foxglove view at ws://127.0.0.1:{lab.view_port} (Foxglove: Open connection -> "
+                  "Foxglove WebSocket; layout deploy/foxglove/covfleet-layout.json)", file=sys.stderr, flush=True)
         lab.run(seconds, settle=settle, progress=progress, stop_event=stop_event)
     return lab.summary
 
@@ -422,7 +431,8 @@ def up_command(args) -> int:
     try:
         print(f"covfleet up: loopback lab with {args.robots} robots in {out} (Ctrl-C stops it)", file=sys.stderr)
         summary = run_lab(out, robots=args.robots, seconds=args.seconds, lab_name=args.lab, scheme=args.scheme,
-                          mode=args.mode, progress=progress, stop_event=stop)
+                          mode=args.mode, progress=progress, stop_event=stop,
+                          view_port=getattr(args, "view_port", None))
     except LabStartError as exc:
         if tty:
             sys.stderr.write("\n")

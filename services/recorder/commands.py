@@ -27,7 +27,7 @@ def _recorder(args: argparse.Namespace) -> int:
             flush_seconds=args.flush_seconds if args.flush_seconds is not None else rec.flush_seconds,
             compression=args.compression, fsync=args.fsync,
             queue_max=args.queue_max)
-        recorder = record(lab, settings, instance=args.id, duration=args.seconds)
+        recorder = record(lab, settings, instance=args.id, duration=args.seconds, lab_path=args.config)
     except (RecorderError, BusError) as exc:
         raise UsageError(str(exc)) from None
     return 1 if recorder.write_errors else 0

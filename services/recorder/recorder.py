@@ -31,7 +31,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, Callable
 
 import zenoh
 from mcap.writer import CompressionType, Writer
@@ -67,6 +67,8 @@ class RecorderSettings:
     compression: str = "zstd"              # zstd | lz4 | none
     fsync: bool = False                    # fsync after each flush (power-loss safety)
     metadata: dict[str, str] = field(default_factory=dict)
+    # called with each new segment's writer: the lab's metadata and attachments (services.view.record)
+    on_segment: Callable[[Writer], None] | None = None
 
     def __post_init__(self) -> None:
         self.out_dir = Path(self.out_dir)
@@ -125,6 +127,8 @@ class _Segment:
         self.writer.start(profile="", library=LIBRARY)
         self.writer.add_metadata("covfleet.recording", {**base_metadata, "segment": str(index),
                                                         "segment_started_ns": str(time.time_ns())})
+        if settings.on_segment is not None:
+            settings.on_segment(self.writer)
         self.channels: dict[tuple[str, str], int] = {}
         self.sequences: dict[int, int] = {}
         self.schemas: dict[str, int] = {}
@@ -213,6 +217,8 @@ class Recorder:
         self._base_metadata = {"lab": lab, "key_expr": key_expr, "started_ns": str(time.time_ns()),
                                **settings.metadata}
         self._alive_encoding = encoding_of(AliveChange)
+        # derive(writer, topic, encoding, payload, log_time): the view channels (services.view.record); never raises
+        self.derive: Callable[[Writer, str, str, bytes, int], None] | None = None
 
     # -- producer side (Zenoh threads) -----------------------------------------
     def on_sample(self, sample: Any) -> None:
@@ -300,6 +306,8 @@ class Recorder:
         seg.write(cid, payload, log_time)
         self.messages += 1
         self.bytes += len(payload)
+        if self.derive is not None:
+            self.derive(seg.writer, topic, encoding, payload, log_time)
 
     def _run(self) -> None:
         s = self.settings
@@ -378,7 +386,7 @@ class Recorder:
 
 
 def record(lab: LabConfig, settings: RecorderSettings, *, instance: str = "main",
-           duration: float | None = None) -> Recorder:
+           duration: float | None = None, lab_path: str | None = None) -> Recorder:
     """Run the recorder service on the lab's bus until SIGTERM/SIGINT (or `duration` s)."""
     from common.keys import alive_all, lab_all
     from services.service import Service
@@ -386,6 +394,8 @@ def record(lab: LabConfig, settings: RecorderSettings, *, instance: str = "main"
     key_expr = lab_all(lab.name)
     recorder = Recorder(settings, lab=lab.name, key_expr=key_expr)
     recorder.check()
+    from services.view.record import describe_recording
+    describe_recording(recorder, lab, lab_path)  # metadata, attachments, view channels
     config = {"out_dir": str(settings.out_dir), "name": settings.name, "key_expr": key_expr,
               "rotate_bytes": settings.rotate_bytes, "rotate_seconds": settings.rotate_seconds,
               "flush_seconds": settings.flush_seconds, "compression": settings.compression}

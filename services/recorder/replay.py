@@ -80,7 +80,8 @@ def plan_replay(records: Iterable[RecordedMessage], *, topics: Sequence[str] | N
             continue
         if end is not None and t > end:
             break
-        if is_liveliness_channel(r.topic) or not matches(r.topic, topics):
+        # view channels (/floor, ...) are derived from the covfleet ones and no Zenoh key
+        if is_liveliness_channel(r.topic) or r.topic.startswith("/") or not matches(r.topic, topics):
             continue
         chosen.append((t, r))
     if not chosen:

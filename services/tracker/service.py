@@ -83,6 +83,12 @@ def run(args) -> int:
         times = StageTimes()
         tracker.detector = _TimedDetector(tracker.detector, times)
         svc.add_counters(times.counters)
+        from common.keys import camera_frame_key
+        from common.messages import CameraFrame
+        from services.tracker.frames import tap_for
+        tap = tap_for(lab, tracker, svc.bus.publisher(camera_frame_key(lab.name), CameraFrame).put)
+        tracker.detector = tap.watch(tracker.detector)  # low-rate JPEG + detections for the view
+        svc.add_counters(lambda: dict(tap.counters))
         truth: dict[str, tuple[float, float, float]] = {}
         truth_lock = threading.Lock()
 
@@ -149,6 +155,7 @@ def run(args) -> int:
                                                    theta=p.theta, uncertainty=p.uncertainty, marker=p.marker,
                                                    quality=min(1.0, max(0.0, p.quality)), predicted=p.predicted))
                     svc.counters["poses_published"] += 1
+                tap.offer(frame.image, stamp, frame.seq, tracker.extrinsics is not None)
                 t2 = time.perf_counter()
                 times.add("publish", t2 - t1)
                 total = time.time() - capture
@@ -159,5 +166,6 @@ def run(args) -> int:
                 times.add("unaccounted", total - render - (t2 - t0))
                 svc.counters["frames"] += 1
         finally:
+            tap.close()
             source.close()
     return 0

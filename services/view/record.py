@@ -1,0 +1,78 @@
+"""The recorder's view channels: each recorded covfleet message also goes through the
+SceneBuilder, and what it gives is written beside the raw channels (services.view.scene), so a
+recording opened in Foxglove shows the floor, the robots and the camera with no conversion.
+
+ViewDeriver is called by the recorder's writer thread with the open writer of the current
+segment; it never raises (a message it cannot use is counted and dropped)."""
+from __future__ import annotations
+
+import logging
+
+from common.messages import DecodeError, decode, model_for_encoding
+from services.view.codec import encode_view, schema_of
+from services.view.scene import SceneBuilder, view_key
+
+log = logging.getLogger("covfleet.recorder.view")
+
+
+class ViewDeriver:
+    def __init__(self, info: dict) -> None:
+        self.builder = SceneBuilder(info)
+        self._writer = None
+        self._channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
+        self._sequence: dict[int, int] = {}
+        self.written = 0
+        self.errors = 0
+
+    def _channel(self, writer, topic: str, message) -> int:
+        if writer is not self._writer:  # a new segment: its own schemas and channels
+            self._writer, self._channels, self._schemas, self._sequence = writer, {}, {}, {}
+        cid = self._channels.get(topic)
+        if cid is None:
+            s = schema_of(message)
+            sid = self._schemas.get(s.name)
+            if sid is None:
+                sid = self._schemas[s.name] = writer.register_schema(name=s.name, encoding=s.encoding, data=s.data)
+            cid = self._channels[topic] = writer.register_channel(
+                topic=topic, message_encoding=s.message_encoding, schema_id=sid, metadata={"source": "covfleet view"})
+            self._sequence[cid] = 0
+        return cid
+
+    def __call__(self, writer, topic: str, encoding: str, payload: bytes, log_time: int) -> None:
+        try:
+            if not view_key(topic) or model_for_encoding(encoding) is None:
+                return
+            try:
+                message = decode(encoding, payload)
+            except DecodeError:
+                return  # the raw channel has it; nothing to draw
+            for out_topic, out in self.builder.feed(topic, message, log_time):
+                cid = self._channel(writer, out_topic, out)
+                self._sequence[cid] += 1
+                writer.add_message(channel_id=cid, log_time=log_time, publish_time=log_time, data=encode_view(out),
+                                   sequence=self._sequence[cid])
+                self.written += 1
+        except Exception:
+            self.errors += 1
+            if self.errors in (1, 10, 100) or self.errors % 1000 == 0:
+                log.exception("view channels: cannot derive from %s (#%d)", topic, self.errors)
+
+
+def describe_recording(recorder, lab, lab_path) -> None:
+    """Make a Recorder's files self-describing: every segment gets the lab's `covfleet.lab`
+    metadata and the lab file and calibration as attachments, and the view channels."""
+    from services.view.labinfo import describe, lab_info, write_description
+
+    metadata, attachments = describe(lab, lab_path)
+    previous = recorder.settings.on_segment
+
+    def on_segment(writer) -> None:
+        if previous is not None:
+            previous(writer)
+        write_description(writer, metadata, attachments)
+
+    recorder.settings.on_segment = on_segment
+    info = lab_info(lab)
+    if info is not None:
+        recorder.derive = ViewDeriver(info)
