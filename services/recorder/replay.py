@@ -112,6 +112,7 @@ class Replayer:
         self.progress = progress
         self.published = 0
         self.late_max = 0.0          # s: the largest lag behind schedule
+        self.on_publish: Callable[[ReplayItem], None] | None = None  # e.g. the view's feed
         self._publishers: dict[tuple[str, str], object] = {}
 
     def _publisher(self, key: str, encoding: str):
@@ -144,6 +145,8 @@ class Replayer:
                 else:
                     self.late_max = max(self.late_max, -wait)
             self._publisher(item.key, item.encoding).put(item.data)
+            if self.on_publish is not None:
+                self.on_publish(item)
             sent += 1
             self.published += 1
             now = time.monotonic()
@@ -231,7 +234,7 @@ def replay_command(args) -> int:
                          f"`covfleet router` (or the lab) there, or pass --connect tcp/HOST:PORT") from None
     stop = threading.Event()
     old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-    replayer = None
+    replayer = view = None
     try:
         if target_lab is not None and not args.force:
             alive = live_bridges(bus, target_lab)
@@ -245,6 +248,9 @@ def replay_command(args) -> int:
             sys.stderr.flush()
 
         replayer = Replayer(bus.session, items, speed=args.speed, stop=stop, progress=progress if tty else None)
+        if getattr(args, "view_port", None) is not None:
+            from services.view.replay import start_replay_view
+            view = start_replay_view(args, run, lab, replayer)
         print(f"covfleet replay: {len(items)} messages from {args.run} onto covfleet/{target_lab}/ via {where}"
               f" at x{args.speed:g}{' (looping)' if args.loop else ''}", file=sys.stderr, flush=True)
         time.sleep(args.settle)  # let the router learn our publishers' routes before the first put
@@ -260,5 +266,7 @@ def replay_command(args) -> int:
             signal.signal(s, h)
         if replayer is not None:
             replayer.close()
+        if view is not None:
+            view.close()
         bus.close()
     return 0

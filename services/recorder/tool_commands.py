@@ -56,6 +56,9 @@ def register_tools(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--settle", type=float, default=0.5, help="s to wait after connecting before publishing, and after the last message before "
                         "closing (default 0.5)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--view", nargs="?", type=int, const=8765, default=None, metavar="PORT", dest="view_port",
+                   help="also serve the replay to Foxglove (WebSocket on 127.0.0.1:PORT, default 8765)")
+    p.add_argument("--view-host", default="127.0.0.1", help="address the view listens on (default 127.0.0.1)")
     p.set_defaults(func=_replay)
 
     p = subparsers.add_parser(

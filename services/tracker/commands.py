@@ -44,9 +44,10 @@ def register(subparsers) -> None:
     c.set_defaults(func=_calibrate)
 
     k = sub.add_parser("check", help="run the pipeline on live or recorded frames; print residual, poses, rate")
-    k.add_argument("--config", required=True, help="lab file", **cfg)
-    k.add_argument("--source", help="v4l2:/dev/video0, a video file, an image folder or 'synthetic' "
-                                    "(default: the lab's tracker.source)", **cfg)
+    k.add_argument("--config", help="lab file (required unless --source is a recording with its lab file attached)",
+                   **cfg)
+    k.add_argument("--source", help="v4l2:/dev/video0, a video file, an image folder, 'synthetic', or a recorded "
+                                    "RUN.mcap (its camera frames re-detected; default: the lab's tracker.source)", **cfg)
     k.add_argument("--frames", type=int, help="stop after this many frames")
     k.add_argument("--duration", type=float, help="stop after this many seconds")
     k.add_argument("--every", type=float, default=1.0, help="seconds between status lines (default 1)")
@@ -220,6 +221,12 @@ def _check(args) -> int:
     from services.tracker.sources import SourceError, SyntheticSource, open_source
 
     _positive(args, "frames", "duration", "every")
+    given = getattr(args, "source", None)
+    if given and given.endswith((".mcap", ".mcap.part")):
+        from services.tracker.recorded import check_recording
+        return check_recording(args, given)
+    if not getattr(args, "config", None):
+        raise UsageError("--config LAB.toml is required (unless --source is a recorded RUN.mcap)")
     lab = _lab(args.config)
     ft = _tracker(lab)
     given = getattr(args, "source", None)
