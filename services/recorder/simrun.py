@@ -72,8 +72,14 @@ def write_simulation_mcap(result, path: str | Path, *, scenario=None, lab: str =
         writer.add_metadata("covfleet.lab", {"json": json.dumps(lab_info(result, scenario=scenario))})
         writer.add_metadata("covfleet.recording", {"lab": lab, "source": source or "covfleet simulate",
                                                    "simulated": "true", "start_ns": str(start_ns)})
+        if source and Path(source).is_file():  # the run's "lab file": the scenario, byte for byte
+            writer.add_attachment(create_time=start_ns, log_time=start_ns, name=Path(source).name,
+                                  media_type="application/json", data=Path(source).read_bytes())
+        from services.view.record import ViewDeriver
+        derive = ViewDeriver(lab_info(result, scenario=scenario))  # the Foxglove view channels
         schemas: dict[str, int] = {}
         sequences: dict[int, int] = {}
+        topics: dict[int, str] = {}
 
         def channel(key: str, model) -> int:
             if model.__name__ not in schemas:
@@ -82,6 +88,7 @@ def write_simulation_mcap(result, path: str | Path, *, scenario=None, lab: str =
             cid = writer.register_channel(topic=key, message_encoding="json", schema_id=schemas[model.__name__],
                                           metadata={"zenoh_key": key, "zenoh_encoding": encoding_of(model)})
             sequences[cid] = 0
+            topics[cid] = key
             return cid
 
         pose_channels = [channel(pose_key(lab, i), RobotPose) for i in ids]
@@ -89,8 +96,10 @@ def write_simulation_mcap(result, path: str | Path, *, scenario=None, lab: str =
 
         def put(cid: int, message, stamp: int) -> None:
             sequences[cid] += 1
-            writer.add_message(channel_id=cid, log_time=stamp, publish_time=stamp, data=encode(message),
+            data = encode(message)
+            writer.add_message(channel_id=cid, log_time=stamp, publish_time=stamp, data=data,
                                sequence=sequences[cid])
+            derive(writer, topics[cid], encoding_of(message), data, stamp)
 
         dt_ns = result.dt * 1e9
         for k in range(len(result.times)):
