@@ -21,6 +21,7 @@ class Redetection:
     frames: int = 0
     floor_frames: int = 0
     found: dict[str, int] = field(default_factory=dict)              # robot -> frames it was found in
+    seen: dict[str, int] = field(default_factory=dict)               # robot -> frames the live tracker saw it in
     errors_m: dict[str, list[float]] = field(default_factory=dict)    # robot -> |re-detected - recorded| (m)
 
 
@@ -61,6 +62,9 @@ def redetect(lab, frames: list[CameraFrame], poses: dict) -> Redetection:
         found = tracker.process(img, f.stamp / 1e9, f.seq)
         out.frames += 1
         out.floor_frames += tracker.extrinsics is not None
+        for m in f.markers:
+            if m.robot:
+                out.seen[m.robot] = out.seen.get(m.robot, 0) + 1
         for p in found:
             if p.predicted:
                 continue
@@ -105,7 +109,8 @@ def check_recording(args, path: str) -> int:
         errs = result.errors_m.get(r.id, [])
         detail = (f"median {statistics.median(errs) * 1e3:.1f} mm, max {max(errs) * 1e3:.1f} mm from the recorded "
                   f"poses ({len(errs)} compared)") if errs else "no recorded pose at those stamps"
-        print(f"    {r.id:>12}  found in {result.found.get(r.id, 0)}/{result.frames} frames; {detail}")
+        print(f"    {r.id:>12}  found in {result.found.get(r.id, 0)} of the {result.seen.get(r.id, 0)} frames where the "
+              f"tracker saw its marker (of {result.frames}); {detail}")
     if result.floor_frames == 0:
         print("covfleet tracker check: no floor frame from the recorded frames", file=sys.stderr)
         return 1

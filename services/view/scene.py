@@ -318,7 +318,10 @@ class SceneBuilder:
                                       color=_rgba(0.85, 0, 0) if label != rid else _rgba(0, 0, 0), text=label))
         return fg.SceneEntity(timestamp=ts, frame_id=FLOOR, id=f"robot/{rid}", lines=lines, triangles=tris,
                               spheres=spheres, texts=texts,
-                              metadata=[fg.KeyValuePair(key="reason", value=r.reason)])
+                              metadata=[fg.KeyValuePair(key="reason", value=r.reason),
+                                        fg.KeyValuePair(key="x", value=f"{cx:.4f}"),
+                                        fg.KeyValuePair(key="y", value=f"{cy:.4f}"),
+                                        fg.KeyValuePair(key="held", value=str(bool(cell is not None and cell.held)))])
 
     def _body_entity(self, rid: str, r: _Robot, ts: fg.Timestamp) -> fg.SceneEntity:
         """The robot's body and heading arrow in its own frame, so it moves with /tf at pose rate."""
