@@ -195,7 +195,7 @@ class ViewSection(_Section):
     host: str = "127.0.0.1"               # anything else exposes the view to the lab network
     port: int = Field(default=8765, ge=0, le=65535)
     camera_rate: float = Field(default=2.0, ge=0)      # Hz of JPEG frames on the bus (0: none)
-    camera_width: int = Field(default=0, ge=0, le=8192)  # px; 0 = the camera's own width
+    camera_width: int = Field(default=640, ge=0, le=8192)  # px of the JPEGs; 0 = the camera's own width
     jpeg_quality: int = Field(default=80, ge=10, le=100)
 
 

@@ -59,7 +59,8 @@ def test_recomputed_Ha_agrees_with_the_planners_snapshots(analysis):
     by_stamp = dict(zip(series.stamps, series.Ha))
     assert abs(by_stamp[full[-1].stamp] - full[-1].Ha) < 1.0
     assert report["coverage"]["Ha_final"] > report["coverage"]["Ha_initial"]
-    assert ctx.source.endswith("lab.toml") and ctx.scheme == "awgv" and len(ctx.robots) == 3
+    # the recording carries its lab (issue 13), so the lab.toml beside it is not needed
+    assert ctx.source.endswith("(covfleet.lab metadata)") and ctx.scheme == "awgv" and len(ctx.robots) == 3
 
 
 def test_a_planner_that_reports_wrong_Ha_is_flagged(recording, analysis, tmp_path):
@@ -95,6 +96,21 @@ def test_a_planner_that_reports_wrong_Ha_is_flagged(recording, analysis, tmp_pat
     assert tampered <= flagged
     assert flagged - tampered <= already
     assert series2.Ha == series.Ha  # recomputed from poses: the planner's numbers do not leak in
+
+
+def strip_lab(src_path: Path, dst_path: Path) -> None:
+    """A copy of a recording with its messages only (as recordings were before they carried their lab)."""
+    with open(src_path, "rb") as src, open(dst_path, "wb") as dst:
+        reader = make_reader(src)
+        summary = reader.get_summary()
+        w = Writer(dst)
+        w.start()
+        sid = {k: w.register_schema(s.name, s.encoding, s.data) for k, s in summary.schemas.items()}
+        cid = {k: w.register_channel(c.topic, c.message_encoding, sid.get(c.schema_id, 0), dict(c.metadata))
+               for k, c in summary.channels.items()}
+        for _, ch, m in reader.iter_messages(log_time_order=True):
+            w.add_message(cid[m.channel_id], m.log_time, m.data, m.publish_time, m.sequence)
+        w.finish()
 
 
 def test_per_robot_statistics_and_latency(analysis):
@@ -175,7 +191,7 @@ def test_analyze_and_compare_refuse_what_is_not_a_recording(recording, tmp_path,
         assert (str(bogus) in res.stderr and "not an MCAP file" in res.stderr) or "no such file" in res.stderr
     lonely = tmp_path / "elsewhere" / "copy.mcap"
     lonely.parent.mkdir()
-    lonely.write_bytes(recording.read_bytes())  # no lab.toml beside it, no metadata
+    strip_lab(recording, lonely)  # no lab.toml beside it, no covfleet.lab metadata, no attachments
     res = cli(capsys, "analyze", str(lonely))
     assert res.returncode == 2 and "--config" in res.stderr and "Traceback" not in res.stderr
     with pytest.raises(AnalysisError, match="--config"):
@@ -198,8 +214,10 @@ def test_simulated_run_as_mcap_is_analysed_like_a_lab_run(simulated):
     with open(simulated, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
-        topics = {c.topic for c in summary.channels.values()}
-        for _, ch, m in reader.iter_messages():
+        topics = {c.topic for c in summary.channels.values() if not c.topic.startswith("/")}
+        view = {c.topic for c in summary.channels.values() if c.topic.startswith("/")}  # Foxglove's (test_view.py)
+        assert {"/floor", "/tf", "/coverage", "/robots/r1/pose"} <= view
+        for _, ch, m in reader.iter_messages(topics=sorted(topics)):
             assert summary.schemas[ch.schema_id].name == ch.metadata["zenoh_encoding"].split(";")[1]
             decode(ch.metadata["zenoh_encoding"], m.data)
     assert topics == {"covfleet/sim/planner/cells", *(f"covfleet/sim/robot/r{k}/pose" for k in (1, 2, 3))}

@@ -73,6 +73,7 @@ def test_recording_has_every_channel_and_every_message_matches_its_schema(two_la
             assert f"covfleet/alpha/robot/{r.id}/{kind}" in topics
     assert "covfleet/alpha/planner/cells" in topics
     checked = 0
+    msgs = [(s, ch, m) for s, ch, m in msgs if not ch.topic.startswith("/")]  # Foxglove view channels: test_view.py
     for schema, channel, message in msgs:
         if schema is None:
             continue
@@ -92,6 +93,6 @@ def test_two_labs_on_one_machine_do_not_interfere(two_labs):
     assert beta.summary["Ha_final"] >= 95 and beta.summary["Ha_final"] > beta.summary["Ha_initial"], beta.summary
     for lab, other in ((alpha, "beta"), (beta, "alpha")):
         summary, _ = records(lab.out_dir / "run.mcap")
-        topics = {ch.topic for ch in summary.channels.values()}
+        topics = {ch.topic for ch in summary.channels.values() if not ch.topic.startswith("/")}  # view channels
         assert topics and all(t.startswith(f"covfleet/{lab.lab.name}/") for t in topics), \
             sorted(t for t in topics if other in t)[:5]

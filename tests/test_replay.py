@@ -58,7 +58,9 @@ class Collector:
 
 
 def recorded(path: Path):
-    return [r for r in RunFile.open(path).messages() if not is_liveliness_channel(r.topic)]
+    """What a replay publishes: every covfleet message but the recorder's liveliness channel (the Foxglove
+    view channels, /floor etc., are derived from these and are no Zenoh keys)."""
+    return [r for r in RunFile.open(path).messages() if not is_liveliness_channel(r.topic) and not r.topic.startswith("/")]
 
 
 def replay_here(capsys, *args: str) -> subprocess.CompletedProcess:
@@ -79,7 +81,7 @@ def replay(path: Path, endpoint: str, *args: str, timeout: float = 120) -> subpr
 def test_plan_renames_filters_and_keeps_order_and_bytes(recording):
     recs = list(RunFile.open(recording).messages())
     items = plan_replay(recs, lab="elsewhere")
-    kept = [r for r in recs if not is_liveliness_channel(r.topic)]
+    kept = recorded(recording)
     assert len(items) == len(kept) > 1000
     assert [i.key for i in items] == [rename_lab(r.topic, "elsewhere") for r in kept]
     assert all(i.key.startswith("covfleet/elsewhere/") for i in items)
@@ -191,7 +193,7 @@ def test_replay_of_an_unfinished_file_warns_and_publishes_what_was_salvaged(reco
     data = recording.read_bytes()
     part = tmp_path / "run.mcap.part"
     part.write_bytes(data[: len(data) // 3])
-    salvaged = [r for r in RunFile.open(part).messages() if not is_liveliness_channel(r.topic)]
+    salvaged = recorded(part)
     assert 0 < len(salvaged) < len(recorded(recording))
     col = Collector(router, "covfleet/partial/**")
     try:

@@ -26,7 +26,8 @@ from foxglove_helpers import collect
 
 REPO = Path(__file__).resolve().parents[1]
 LAB_NAME = "v13"
-CAMERA_WIDTH = 640  # the view's configured JPEG width (the synthetic camera renders 1280x720)
+CAMERA_WIDTH = 800  # the view's configured JPEG width (default 640; the synthetic camera renders 1280x720)
+CAMERA_HEIGHT = 450
 WELL_KNOWN = {"/floor": "foxglove.SceneUpdate", "/tf": "foxglove.FrameTransforms",
               "/camera/image": "foxglove.CompressedImage", "/camera/markers": "foxglove.ImageAnnotations",
               "/camera/calibration": "foxglove.CameraCalibration", "/coverage": "covfleet.CoverageView"}
@@ -99,9 +100,9 @@ def test_view_serves_the_floor_and_the_camera_to_a_foxglove_client(viewed_lab):
     image = got["messages"]["/camera/image"][-1]
     assert image.format == "jpeg"
     img = cv2.imdecode(np.frombuffer(image.data, np.uint8), cv2.IMREAD_COLOR)
-    assert img is not None and img.shape[:2] == (CAMERA_WIDTH * 720 // 1280, CAMERA_WIDTH)
+    assert img is not None and img.shape[:2] == (CAMERA_HEIGHT, CAMERA_WIDTH)
     cal = got["messages"]["/camera/calibration"][-1]
-    assert (cal.width, cal.height) == (CAMERA_WIDTH, 360) and cal.K[0] > 0
+    assert (cal.width, cal.height) == (CAMERA_WIDTH, CAMERA_HEIGHT) and cal.K[0] > 0
     labels = {t.text for t in got["messages"]["/camera/markers"][-1].texts}
     assert {f"{r.id} ({r.marker})" for r in lab.lab.robots} <= labels
     assert {str(ref.id) for ref in lab.lab.tracker.reference} <= labels
@@ -179,7 +180,7 @@ def test_tracker_check_redetects_the_recorded_frames(viewed_lab, moved):
     m = re.search(r"(\d+) recorded frames of (\d+)x(\d+), floor frame in (\d+)", res.stdout)
     assert m, res.stdout
     frames, w, h, floor = map(int, m.groups())
-    assert (w, h) == (CAMERA_WIDTH, 360) and frames >= 5 and floor == frames
+    assert (w, h) == (CAMERA_WIDTH, CAMERA_HEIGHT) and frames >= 5 and floor == frames
     bound_mm = viewed_lab["lab"].lab.robots[0].uncertainty * 1e3
     for r in viewed_lab["lab"].lab.robots:
         line = re.search(rf"{r.id}\s+found in (\d+) of the (\d+) frames where the tracker saw its marker \(of (\d+)\); "
