@@ -1,0 +1,177 @@
+"""The view's parts without a lab: the pure mapping to Foxglove messages, the tracker's frame
+tap (bounded, drops instead of waiting), and a LiveView fed garbage (never dies), checked
+through a real Foxglove WebSocket client."""
+from __future__ import annotations
+
+import asyncio
+import json
+import threading
+import time
+
+import cv2
+import numpy as np
+import pytest
+from shapely.geometry import Point, Polygon
+
+from common.messages import (MAX_FRAME_JPEG_BYTES, CameraFrame, CoverageSnapshot, MarkerDetection, PolygonRings,
+                             RobotCell, RobotPose, Target, WheelCommand, encode, encoding_of)
+from foxglove_helpers import collect, protobuf_class
+from services.tracker.frames import FrameTap, encode_jpeg, scaled_intrinsics
+from services.view.codec import encode_view, schema_of
+from services.view.scene import SceneBuilder, camera_messages
+
+INFO = {"region": [[-1, -1], [1, -1], [1, 1], [-1, 1]], "scheme": "awgv",
+        "robots": [{"id": "r1", "sensing_radius": 0.3, "uncertainty": 0.03},
+                   {"id": "r2", "sensing_radius": 0.3, "uncertainty": 0.03}]}
+CELL1 = [PolygonRings(exterior=[(-1, -1), (0, -1), (0, 1), (-1, 1)])]
+CELL2 = [PolygonRings(exterior=[(0, -1), (1, -1), (1, 1), (0, 1)], holes=[[(0.4, -0.1), (0.6, -0.1), (0.6, 0.1)]])]
+
+
+def decoded(message):
+    """Encode a view message and decode it again with its own schema, as a Foxglove client would."""
+    s = schema_of(message)
+    if s.message_encoding == "json":
+        return json.loads(encode_view(message))
+    return protobuf_class(s.name, s.data).FromString(encode_view(message))
+
+
+def snapshot(held_r2: bool = False) -> CoverageSnapshot:
+    return CoverageSnapshot(stamp=2_000_000_000, seq=3, scheme="awgv", H=0.5, Hr=40.0, Ha=90.0, step_duration=0.01,
+                            plan_round=4, robots=[RobotCell(robot="r1", cell=CELL1, x=-0.5, y=0.0, guaranteed_radius=0.27),
+                                                  RobotCell(robot="r2", cell=CELL2, x=0.5, y=0.5, guaranteed_radius=0.27,
+                                                            held=held_r2)])
+
+
+def test_a_planner_step_becomes_the_floor_scene_and_the_coverage_row():
+    b = SceneBuilder(INFO)
+    for k in range(5):  # poses along a line: a trail
+        b.feed("", RobotPose(stamp=1_000_000_000 + k * 100_000_000, seq=k, robot="r1", x=-0.5 + 0.02 * k, y=0.0,
+                             theta=0.1, uncertainty=0.03, marker=10), 1_000_000_000 + k * 100_000_000)
+    b.feed("", Target(stamp=1, seq=1, robot="r1", x=-0.4, y=0.2, valid_until=5), 1)
+    b.feed("", WheelCommand(stamp=1, robot="r2", v=0, omega=0, left=0, right=0, reason="stale_pose"), 1)
+    out = dict(b.feed("", snapshot(held_r2=True), 2_000_000_000))
+    floor = decoded(out["/floor"])
+    ents = {e.id: e for e in floor.entities}
+    assert {"region", "robot/r1", "robot/r2", "body/r1"} <= set(ents)
+    r1, r2 = ents["robot/r1"], ents["robot/r2"]
+    for e, pieces in ((r1, CELL1), (r2, CELL2)):
+        pts = [(p.x, p.y) for p in e.triangles[0].points]
+        area = sum(Polygon(pts[k:k + 3]).area for k in range(0, len(pts), 3))
+        truth = Polygon(pieces[0].exterior, pieces[0].holes)
+        assert area == pytest.approx(truth.area, rel=1e-9)  # the fill is the cell, hole left out
+        assert all(truth.buffer(1e-9).covers(Point(pts[k])) for k in range(len(pts)))
+    assert r2.triangles[0].color.a < 0.5 and r2.triangles[0].color.r == pytest.approx(0.6)  # held: grey
+    assert "held" in r2.texts[0].text and "stopped: stale_pose" in r2.texts[0].text
+    assert r1.texts[0].text == "r1"
+    trail = [l for l in r1.lines if len(l.colors) == 5]
+    assert trail and trail[0].colors[0].a < trail[0].colors[-1].a  # fading: oldest faint
+    assert len(r1.spheres) == 1 and r1.spheres[0].pose.position.x == pytest.approx(-0.4)  # the target
+    body = ents["body/r1"]
+    assert body.frame_id == "robot/r1" and body.frame_locked and body.cylinders
+    cov = out["/coverage"]
+    assert (cov.Ha, cov.Hr, cov.plan_round) == (90.0, 40.0, 4)
+    rows = {r.id: r for r in cov.robots}
+    assert rows["r2"].held and rows["r2"].reason == "stale_pose" and rows["r1"].target_distance > 0
+
+
+def test_poses_become_transforms_and_poses_in_the_floor_frame():
+    b = SceneBuilder(INFO)
+    out = b.feed("", RobotPose(stamp=1_500_000_000, seq=1, robot="r2", x=0.25, y=-0.5, theta=np.pi / 2,
+                               uncertainty=0.03, marker=11), 1_500_000_000)
+    topics = dict(out)
+    tf = decoded(topics["/tf"]).transforms[0]
+    assert (tf.parent_frame_id, tf.child_frame_id) == ("floor", "robot/r2")
+    assert (tf.translation.x, tf.translation.y) == (0.25, -0.5)
+    assert tf.rotation.z == pytest.approx(np.sin(np.pi / 4)) and tf.rotation.w == pytest.approx(np.cos(np.pi / 4))
+    assert tf.timestamp.seconds == 1 and tf.timestamp.nanos == 500_000_000
+    pose = decoded(topics["/robots/r2/pose"])
+    assert pose.frame_id == "floor" and pose.pose.position.x == 0.25
+
+
+def test_a_camera_frame_becomes_image_annotations_and_calibration():
+    K = [500.0, 0, 319.5, 0, 500.0, 179.5, 0, 0, 1.0]
+    frame = CameraFrame(stamp=7, seq=1, width=640, height=360, jpeg=b"\xff\xd8jpeg", K=K, D=[0.1, 0.01, 0, 0, 0],
+                        markers=[MarkerDetection(id=10, corners=[(10, 10), (20, 10), (20, 20), (10, 20)], role="robot",
+                                                 robot="r1"),
+                                 MarkerDetection(id=1, corners=[(50, 50), (60, 50), (60, 60), (50, 60)], role="reference")])
+    out = dict(camera_messages(frame))
+    img = decoded(out["/camera/image"])
+    assert img.format == "jpeg" and img.data == b"\xff\xd8jpeg" and img.frame_id == "camera"
+    ann = decoded(out["/camera/markers"])
+    assert [t.text for t in ann.texts] == ["r1 (10)", "1"]
+    loop = ann.points[0]
+    assert [(p.x, p.y) for p in loop.points] == [(10.5, 10.5), (20.5, 10.5), (20.5, 20.5), (10.5, 20.5)]
+    assert ann.points[0].outline_color.g > ann.points[0].outline_color.r  # robots green
+    cal = decoded(out["/camera/calibration"])
+    assert list(cal.K) == K and (cal.width, cal.height) == (640, 360) and cal.distortion_model == "plumb_bob"
+
+
+def test_scaled_intrinsics_keep_pixel_centres():
+    K = np.array([[1000.0, 0, 639.5], [0, 1000.0, 359.5], [0, 0, 1]])
+    K2 = scaled_intrinsics(K, 0.5)
+    assert K2[0] == 500.0 and K2[2] == pytest.approx(319.5) and K2[5] == pytest.approx(179.5)
+
+
+def test_frame_tap_is_bounded_and_drops_instead_of_waiting():
+    rng = np.random.default_rng(1)
+    noise = rng.integers(0, 256, (720, 1280, 3), dtype=np.uint8)  # incompressible: the worst JPEG
+    data = encode_jpeg(noise, 100)
+    assert data is not None and len(data) <= MAX_FRAME_JPEG_BYTES
+    frame = FrameTap(lambda f: None, rate=0, width=0, quality=100).frame(noise, 1, 1, False, None)
+    assert len(encode(frame)) < (1 << 20)  # fits the bus's payload limit as JSON
+
+    release = threading.Event()
+    published = []
+
+    def slow_publish(f):  # a bus that blocks: the tap must not pass the wait on to the frame loop
+        release.wait(5)
+        published.append(f)
+
+    tap = FrameTap(slow_publish, rate=1000, width=320, quality=70)
+    img = cv2.cvtColor(noise[:240, :320], cv2.COLOR_BGR2GRAY)
+    try:
+        t0 = time.perf_counter()
+        for k in range(200):
+            tap.offer(img, k, k, True)
+            time.sleep(0.002)
+        per_offer = (time.perf_counter() - t0) / 200 - 0.002
+        assert per_offer < 0.002, per_offer  # the loop never waited for the encoder or the bus
+        assert tap.counters["frames_dropped_busy"] > 150
+    finally:
+        release.set()
+        time.sleep(0.2)
+        tap.close()
+    assert published and published[0].width == 320 and published[0].height == 240
+
+
+def test_live_view_survives_garbage_and_still_serves(tmp_path):
+    from services.lab.labfile import free_port
+    from services.view.server import LiveView, ViewError
+
+    port = free_port()
+    view = LiveView(INFO, port=port)
+    try:
+        with pytest.raises(ViewError, match="in use"):
+            LiveView(INFO, port=port)
+        key = "covfleet/t/robot/r1/pose"
+        garbage = [(key, encoding_of(RobotPose), b"{not json"), (key, encoding_of(RobotPose), b'{"stamp": -1}'),
+                   (key, "application/octet-stream", b"\x00\x01"), ("covfleet/t/planner/cells", encoding_of(CoverageSnapshot),
+                                                                      b'{"stamp": 1, "robots": "x"}'),
+                   ("/floor", "application/protobuf", b"\x08\x01"), ("not/a/covfleet/key", encoding_of(RobotPose), b"{}")]
+        for k, e, p in garbage:
+            view.feed(k, e, p)
+
+        async def client():
+            task = asyncio.create_task(collect(view.url, ["/floor", "/coverage"], want={"/floor": 1, "/coverage": 1},
+                                               timeout=15))
+            await asyncio.sleep(1.0)
+            view.feed("covfleet/t/planner/cells", encoding_of(CoverageSnapshot), encode(snapshot()))
+            return await task
+        got = asyncio.run(client())
+        assert view.counters["undecodable"] >= 2 and view._thread.is_alive()
+        ids = {e.id for e in got["messages"]["/floor"][0].entities}
+        assert {"region", "robot/r1", "robot/r2"} <= ids
+        assert got["messages"]["/coverage"][0]["Ha"] == 90.0
+        assert got["channels"]["covfleet/t/robot/r1/pose"]["schemaName"] == "RobotPose"  # garbage did not unmake it
+    finally:
+        view.close()
