@@ -91,7 +91,7 @@ def test_plan_renames_filters_and_keeps_order_and_bytes(recording):
     first_pose = min((r.log_time - t0) / 1e9 for r in recs if r.topic.endswith("/pose"))
     start, end = first_pose + 1.0, first_pose + 4.0
     poses = plan_replay(recs, topics=["*/pose"], start=start, end=end)
-    want = [r for r in recs if r.topic.endswith("/pose") and start <= (r.log_time - t0) / 1e9 <= end]
+    want = [r for r in recorded(recording) if r.topic.endswith("/pose") and start <= (r.log_time - t0) / 1e9 <= end]
     assert len(poses) == len(want) > 20 and [i.data for i in poses] == [r.data for r in want]
     assert poses[0].offset == 0.0 and 2.5 < poses[-1].offset <= 3.0 + 1e-9  # the 3 s window, re-based
     assert rename_lab("covfleet/a/robot/r1/pose", "b") == "covfleet/b/robot/r1/pose"
