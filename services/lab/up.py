@@ -253,9 +253,10 @@ class LoopbackLab:
         wait_for(lambda: tokens <= self.monitor.alive, timeout, "services " + ", ".join(sorted(tokens)), self.fleet)
 
     def run(self, seconds: float, *, settle: float = 1.5, progress=None,
-            stop_event: threading.Event | None = None) -> bool:
+            stop_event: threading.Event | None = None, stop_on_convergence: bool = True) -> bool:
         """Watch the lab until the planner has reported convergence for `settle` s (True) or
-        `seconds` pass (False); raises LabStartError if a service dies meanwhile."""
+        `seconds` pass (False); raises LabStartError if a service dies meanwhile. stop_on_convergence=False
+        (`up --view`): note the convergence but keep watching until `seconds`."""
         assert self.monitor is not None
         t0 = time.monotonic()
         last_print = -1.0
@@ -266,7 +267,8 @@ class LoopbackLab:
             self.fleet.check()
             if self.monitor.converged_for() >= settle:
                 self.converged = True
-                break
+                if stop_on_convergence:
+                    break
             if progress is not None and elapsed - last_print >= 0.5:
                 progress(self.monitor.line(time.monotonic() - self.t_start))
                 last_print = elapsed
@@ -317,7 +319,9 @@ def run_lab(out_dir: Path, *, robots: int = 3, seconds: float = 60.0, lab_name: 
         if lab.view_port is not None and progress is not None:
             print(f"\ncovfleet up: Foxglove view at ws://127.0.0.1:{lab.view_port} (Foxglove: Open connection -> "
                   "Foxglove WebSocket; layout deploy/foxglove/covfleet-layout.json)", file=sys.stderr, flush=True)
-        lab.run(seconds, settle=settle, progress=progress, stop_event=stop_event)
+        # with a view someone is watching: keep the lab up until --seconds or Ctrl-C
+        lab.run(seconds, settle=settle, progress=progress, stop_event=stop_event,
+                stop_on_convergence=view_port is None)
     return lab.summary
 
 

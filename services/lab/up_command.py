@@ -14,7 +14,8 @@ def register(sub) -> None:
     p.add_argument("--scheme", choices=["awgv", "power", "anisotropic"], default="awgv")
     p.add_argument("--mode", choices=["experiment", "continuous"], default="experiment")
     p.add_argument("--view", nargs="?", type=int, const=8765, default=None, metavar="PORT", dest="view_port",
-                   help="also start `covfleet view` (Foxglove WebSocket on 127.0.0.1:PORT, default 8765)")
+                   help="also start `covfleet view` (Foxglove WebSocket on 127.0.0.1:PORT, default 8765); the lab then "
+                        "runs until --seconds or Ctrl-C, not only until convergence")
     p.set_defaults(func=_up)
     d = sub.add_parser("demo", help="the main job: the chapter's experiment in the loopback lab")
     d.add_argument("--out", metavar="DIR", default="runs/demo", help="output folder (default runs/demo)")
