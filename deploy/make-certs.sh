@@ -9,7 +9,7 @@
 #            clients' `tls/HOST:PORT` endpoint (default: localhost,127.0.0.1). Clients verify
 #            the router's certificate against HOST.
 #   -D DAYS  validity of the role certificates (default 825).
-#   ROLE     common names to certify (default: router planner tracker recorder operator sim
+#   ROLE     common names to certify (default: router planner tracker recorder operator view sim
 #            bridge-r1 bridge-r2 bridge-r3). The access-control file deploy/zenoh/router.json5
 #            maps roles to permissions by exactly these CNs (cert_common_names).
 #
@@ -31,7 +31,7 @@ while getopts "d:s:D:h" opt; do
     esac
 done
 shift $((OPTIND - 1))
-[ $# -gt 0 ] || set -- router planner tracker recorder operator sim bridge-r1 bridge-r2 bridge-r3
+[ $# -gt 0 ] || set -- router planner tracker recorder operator view sim bridge-r1 bridge-r2 bridge-r3
 
 command -v openssl >/dev/null 2>&1 || { echo "make-certs: openssl is not installed" >&2; exit 1; }
 for role in "$@"; do
