@@ -175,3 +175,29 @@ def test_live_view_survives_garbage_and_still_serves(tmp_path):
         assert got["channels"]["covfleet/t/robot/r1/pose"]["schemaName"] == "RobotPose"  # garbage did not unmake it
     finally:
         view.close()
+
+
+def test_a_simulated_run_carries_its_scenario_and_the_view_channels(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    repo = Path(__file__).resolve().parents[1]
+    scenario = repo / "scenarios" / "lab_experiment.json"
+    res = subprocess.run([sys.executable, "-m", "services.cli", "simulate", str(scenario), "--out", str(tmp_path)],
+                         capture_output=True, text=True, timeout=300, cwd=repo)
+    assert res.returncode == 0, res.stderr
+    with open(tmp_path / "run.mcap", "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        attachments = {a.name: bytes(a.data) for a in reader.iter_attachments()}
+        metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        floors = [m for _, _, _, m in reader.iter_decoded_messages(topics=["/floor"])]
+        snaps = [m for _, ch, m in reader.iter_messages(topics=["covfleet/sim/planner/cells"])]
+    assert attachments == {scenario.name: scenario.read_bytes()}
+    assert json.loads(metadata["covfleet.lab"]["json"])["scheme"] == "awgv"
+    assert len(snaps) <= len(floors) <= len(snaps) + 1 and len(snaps) > 10  # a scene per step (+ the first poses)
+    ids = {e.id for e in floors[-1].entities}
+    assert {"region", "robot/r1", "robot/r2", "robot/r3"} <= ids
