@@ -612,7 +612,7 @@ def analyze_command(args) -> int:
         out = Path(args.out)
         written = write_figures(out, report, run, ctx, series)
         (out / "analysis.json").write_text(json.dumps(report, indent=2) + "\n")
-        from services.recorder.report import write_report
+        from services.recorder.report_page import write_report
         written.append(write_report(out, report, run, written))  # report.html, figures embedded
         report["figures"] = [str(p) for p in written]
     if args.json:
