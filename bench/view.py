@@ -48,8 +48,8 @@ def main() -> None:
         image = cam.render({r.id: p for r, p in zip(lab.robots, start_poses(3))})
         for width in (0, 800, 640, 320):
             tap = FrameTap(lambda f: None, rate=0, width=width, quality=80, intrinsics=(cam.intrinsics[0], cam.intrinsics[1]))
-            frame = tap.frame(image, 1, 1, True, None)
-            ms = median_ms(lambda: encode(tap.frame(image, 1, 1, True, None)), args.repeat)
+            frame = tap.frame(image, 1, 1, None, None)
+            ms = median_ms(lambda: encode(tap.frame(image, 1, 1, None, None)), args.repeat)
             label = f"width {width or image.shape[1]} px" + (" (width 0)" if not width else "")
             print(f"{label:<28}{ms:>8.2f}{len(frame.jpeg) / 1e3:>10.1f}"
                   f"{len(encode(frame)) / 1e3:>10.1f}")

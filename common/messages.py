@@ -341,6 +341,9 @@ class CameraFrame(Message):
     K: Annotated[list[float], Field(min_length=9, max_length=9)] | None = None
     D: list[float] = Field(default_factory=list, max_length=14)
     floor_ok: bool = False            # the tracker had a floor calibration for this frame
+    # the camera's optical frame (+x right, +y down, +z forward) in the floor frame, from the
+    # floor calibration: x, y, z (m), qx, qy, qz, qw; None without a floor calibration
+    camera_pose: Annotated[list[float], Field(min_length=7, max_length=7)] | None = None
 
 
 MESSAGE_TYPES[CameraFrame.__name__] = CameraFrame

@@ -117,7 +117,7 @@ def test_frame_tap_is_bounded_and_drops_instead_of_waiting():
     noise = rng.integers(0, 256, (720, 1280, 3), dtype=np.uint8)  # incompressible: the worst JPEG
     data = encode_jpeg(noise, 100)
     assert data is not None and len(data) <= MAX_FRAME_JPEG_BYTES
-    frame = FrameTap(lambda f: None, rate=0, width=0, quality=100).frame(noise, 1, 1, False, None)
+    frame = FrameTap(lambda f: None, rate=0, width=0, quality=100).frame(noise, 1, 1, None, None)
     assert len(encode(frame)) < (1 << 20)  # fits the bus's payload limit as JSON
 
     release = threading.Event()
@@ -132,7 +132,7 @@ def test_frame_tap_is_bounded_and_drops_instead_of_waiting():
     try:
         t0 = time.perf_counter()
         for k in range(200):
-            tap.offer(img, k, k, True)
+            tap.offer(img, k, k, None)
             time.sleep(0.002)
         per_offer = (time.perf_counter() - t0) / 200 - 0.002
         assert per_offer < 0.002, per_offer  # the loop never waited for the encoder or the bus
@@ -201,3 +201,43 @@ def test_a_simulated_run_carries_its_scenario_and_the_view_channels(tmp_path):
     assert len(snaps) <= len(floors) <= len(snaps) + 1 and len(snaps) > 10  # a scene per step (+ the first poses)
     ids = {e.id for e in floors[-1].entities}
     assert {"region", "robot/r1", "robot/r2", "robot/r3"} <= ids
+
+
+def test_the_camera_pose_and_calibration_put_the_floor_where_the_image_shows_it(tmp_path):
+    """What Foxglove does with /tf (floor -> camera) and /camera/calibration: project floor points into
+    the image. The reference markers' surveyed corners must land on the corners the tracker detected."""
+    from services.lab.labfile import start_poses, write_sim_lab
+    from services.tracker.detect import FloorTracker
+    from services.tracker.floor import reference_corners
+    from services.tracker.synthetic import SyntheticCamera
+
+    _, lab = write_sim_lab(tmp_path, robots=3)
+    cam = SyntheticCamera(lab)
+    image = cam.render({r.id: p for r, p in zip(lab.robots, start_poses(3))})
+    tracker = FloorTracker(lab)
+    tap = FrameTap(lambda f: None, rate=0, width=640, quality=90, intrinsics=(tracker.intr.K, tracker.intr.dist),
+                   roles={ref.id: ("reference", None) for ref in lab.tracker.reference})
+    tracker.detector = tap.watch(tracker.detector)
+    tracker.process(image, 0.0, 0)
+    assert tracker.extrinsics is not None
+    frame = tap.frame(image, 5, 0, tracker.extrinsics, tap._last_detection)
+    out = dict(camera_messages(frame))
+    tf = decoded(out["/tf"]).transforms[0]
+    cal = decoded(out["/camera/calibration"])
+    assert (tf.parent_frame_id, tf.child_frame_id) == ("floor", "camera")
+    C = np.array([tf.translation.x, tf.translation.y, tf.translation.z])
+    qx, qy, qz, qw = tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w
+    R_fc = np.array([[1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
+                     [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)],
+                     [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)]])
+    assert C[2] > 1.5  # overhead
+    R = R_fc.T
+    rvec, _ = cv2.Rodrigues(R)
+    K = np.array(cal.K).reshape(3, 3)
+    detected = {m.id: np.array(m.corners) for m in frame.markers if m.role == "reference"}
+    assert len(detected) == len(lab.tracker.reference)
+    for ref in lab.tracker.reference:
+        floor_pts = reference_corners(ref)  # (4, 3) m, same corner order as the detector's
+        px, _ = cv2.projectPoints(np.asarray(floor_pts, dtype=float), rvec, -R @ C, K, np.array(cal.D))
+        err = np.linalg.norm(px.reshape(4, 2) - detected[ref.id], axis=1)
+        assert err.max() < 1.5, (ref.id, err)  # px of the 640-wide image

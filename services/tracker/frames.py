@@ -49,6 +49,28 @@ def scaled_intrinsics(K: np.ndarray, scale: float) -> list[float]:
     return [float(v) for v in K2.ravel()]
 
 
+def camera_pose(R: np.ndarray, t: np.ndarray) -> list[float]:
+    """The camera in the floor frame from x_cam = R X + t: centre C = -Rᵀ t (m) and the quaternion
+    (x, y, z, w) of Rᵀ (the camera's axes in floor coordinates)."""
+    Rf = np.asarray(R, dtype=float).T
+    C = -Rf @ np.asarray(t, dtype=float).ravel()
+    tr = Rf[0, 0] + Rf[1, 1] + Rf[2, 2]
+    if tr > 0:
+        s = 2.0 * np.sqrt(tr + 1.0)
+        q = (Rf[2, 1] - Rf[1, 2]) / s, (Rf[0, 2] - Rf[2, 0]) / s, (Rf[1, 0] - Rf[0, 1]) / s, 0.25 * s
+    else:  # the largest diagonal element picks the stable formula
+        i = int(np.argmax(np.diag(Rf)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * np.sqrt(1.0 + Rf[i, i] - Rf[j, j] - Rf[k, k])
+        v = [0.0, 0.0, 0.0]
+        v[i] = 0.25 * s
+        v[j] = (Rf[j, i] + Rf[i, j]) / s
+        v[k] = (Rf[k, i] + Rf[i, k]) / s
+        q = v[0], v[1], v[2], (Rf[k, j] - Rf[j, k]) / s
+    n = float(np.linalg.norm(q))
+    return [float(C[0]), float(C[1]), float(C[2])] + [float(c) / n for c in q]
+
+
 def encode_jpeg(image: np.ndarray, quality: int, limit: int = MAX_FRAME_JPEG_BYTES) -> bytes | None:
     """JPEG bytes of `image` at `quality`, lowered in steps until they fit `limit` (None if never)."""
     q = quality
@@ -89,7 +111,7 @@ class FrameTap:
     def watch(self, detector):
         return _WatchedDetector(detector, self)
 
-    def offer(self, image: np.ndarray, stamp_ns: int, seq: int, floor_ok: bool) -> None:
+    def offer(self, image: np.ndarray, stamp_ns: int, seq: int, extrinsics=None) -> None:
         """From the frame loop, after detection: cheap (a reference under a lock), never waits."""
         if self._thread is None:
             return
@@ -101,7 +123,7 @@ class FrameTap:
             if self._slot is not None:  # the encoder has not taken the previous frame yet
                 self.counters["frames_dropped_busy"] += 1
                 return
-            self._slot = (image, stamp_ns, seq, floor_ok, detection)
+            self._slot = (image, stamp_ns, seq, extrinsics, detection)
             self._next_due = now + self.period
             self._cond.notify()
 
@@ -126,8 +148,9 @@ class FrameTap:
                 with self._cond:
                     self._slot = None  # only now may the loop hand over the next frame
 
-    def frame(self, image: np.ndarray, stamp_ns: int, seq: int, floor_ok: bool, detection) -> CameraFrame | None:
-        """The CameraFrame of one frame (pure apart from the JPEG encoder)."""
+    def frame(self, image: np.ndarray, stamp_ns: int, seq: int, extrinsics, detection) -> CameraFrame | None:
+        """The CameraFrame of one frame (pure apart from the JPEG encoder); extrinsics: the tracker's
+        FloorExtrinsics (R, t) or None."""
         h, w = image.shape[:2]
         scale = self.width / w if self.width and self.width != w else 1.0
         if scale != 1.0:
@@ -151,8 +174,9 @@ class FrameTap:
         if self.intrinsics is not None:
             K = scaled_intrinsics(self.intrinsics[0], scale)
             D = [float(v) for v in np.asarray(self.intrinsics[1]).ravel()][:14]
+        pose = camera_pose(extrinsics.R, extrinsics.t) if extrinsics is not None else None
         return CameraFrame(stamp=stamp_ns, seq=seq, width=out_w, height=out_h, jpeg=data, markers=markers[:256],
-                           K=K, D=D or [], floor_ok=floor_ok)
+                           K=K, D=D or [], floor_ok=extrinsics is not None, camera_pose=pose)
 
     def close(self) -> None:
         with self._cond:

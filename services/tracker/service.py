@@ -155,7 +155,7 @@ def run(args) -> int:
                                                    theta=p.theta, uncertainty=p.uncertainty, marker=p.marker,
                                                    quality=min(1.0, max(0.0, p.quality)), predicted=p.predicted))
                     svc.counters["poses_published"] += 1
-                tap.offer(frame.image, stamp, frame.seq, tracker.extrinsics is not None)
+                tap.offer(frame.image, stamp, frame.seq, tracker.extrinsics)
                 t2 = time.perf_counter()
                 times.add("publish", t2 - t1)
                 total = time.time() - capture

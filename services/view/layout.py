@@ -27,7 +27,9 @@ def layout() -> fl.Layout:
         camera_state=fl.ThreeDeeCameraState(perspective=False, distance=4.0, phi=0.0, theta_offset=0.0,
                                             target=(0.0, 0.0, 0.0), target_offset=(0.0, 0.0, 0.0)),
         topics={scene.FLOOR_TOPIC: fl.BaseRendererSceneUpdateTopicSettings(visible=True, show_outlines=True)}))
-    image = fl.ImagePanel(title="Camera", config=fl.ImageConfig(image_mode=fl.ImageModeConfig(
+    image = fl.ImagePanel(title="Camera", config=fl.ImageConfig(
+        topics={scene.FLOOR_TOPIC: fl.BaseRendererSceneUpdateTopicSettings(visible=True)},  # the cells on the image
+        image_mode=fl.ImageModeConfig(
         image_topic=scene.IMAGE_TOPIC, calibration_topic=scene.CALIBRATION_TOPIC,
         annotations={scene.MARKERS_TOPIC: fl.ImageAnnotationSettings(visible=True)})))
     plot = fl.PlotPanel(title="Coverage", config=fl.PlotConfig(

@@ -7,7 +7,8 @@ tracked pose), `camera` (the overhead camera's optical frame):
     /floor                SceneUpdate   region outline; per robot its cell filled in its colour,
                                         sensing and guaranteed circles, target, fading trail,
                                         a held/stopped label; robot bodies follow /tf
-    /tf                   FrameTransforms  floor -> robot/<id> for every tracked pose
+    /tf                   FrameTransforms  floor -> robot/<id> for every tracked pose, and
+                                        floor -> camera from the tracker's floor calibration
     /robots/<id>/pose     PoseInFrame   the tracked pose in `floor`
     /coverage             JSON (CoverageView)  H, H_r, H_a, plan round, and per robot its last
                                         command reason (for the Plot and Table panels)
@@ -365,6 +366,11 @@ def camera_messages(frame: CameraFrame) -> list[tuple[str, Any]]:
         texts.append(fg.TextAnnotation(timestamp=ts, position=fg.Point2(x=cx, y=cy), text=label, font_size=14,
                                        text_color=_rgba(1, 1, 1), background_color=_rgba(*rgb, 0.8)))
     out.append((MARKERS_TOPIC, fg.ImageAnnotations(points=points, texts=texts)))
+    if frame.camera_pose is not None:  # floor -> camera: the 3D panel shows the camera, the Image panel the floor
+        x, y, z, qx, qy, qz, qw = frame.camera_pose
+        out.append((TF_TOPIC, fg.FrameTransforms(transforms=[fg.FrameTransform(
+            timestamp=ts, parent_frame_id=FLOOR, child_frame_id=CAMERA, translation=fg.Vector3(x=x, y=y, z=z),
+            rotation=fg.Quaternion(x=qx, y=qy, z=qz, w=qw))])))
     if frame.K is not None:
         K = [float(v) for v in frame.K]
         D = [float(v) for v in frame.D]
