@@ -195,8 +195,12 @@ class LoopbackLab:
 
     def __init__(self, out_dir: str | Path, *, robots: int = 3, lab_name: str = "sim", scheme: str = "awgv",
                  mode: str = "experiment", view_port: int | None = None, **lab_options) -> None:
-        from services.lab.labfile import write_sim_lab
+        from services.lab.labfile import free_port, write_sim_lab
 
+        # view_port: None = no `covfleet view`, 0 = a free port; in the lab file, so a restart keeps it
+        self.view_port = None if view_port is None else (view_port or free_port())
+        if self.view_port is not None:
+            lab_options["view"] = {**lab_options.get("view", {}), "port": self.view_port}
         self.out_dir = Path(out_dir).resolve()
         self.lab_path, self.lab = write_sim_lab(self.out_dir, robots=robots, name=lab_name, scheme=scheme,
                                                 mode=mode, **lab_options)
@@ -209,7 +213,6 @@ class LoopbackLab:
         self.converged = False
         self.summary: dict | None = None
         self.exit_codes: dict[str, int | None] = {}
-        self.view_port = view_port  # None: no `covfleet view`; 0: a free port
 
     # -- life cycle ------------------------------------------------------------
     def start(self) -> "LoopbackLab":
@@ -227,9 +230,7 @@ class LoopbackLab:
             self.start_service(f"bridge-{r.id}", wait=False)
         needed = {"recorder/main", "sim/main", "tracker/main", *(f"bridge/{r.id}" for r in lab.robots)}
         if self.view_port is not None:
-            from services.lab.labfile import free_port
-            self.view_port = self.view_port or free_port()
-            fleet.start("view", "view", "--port", str(self.view_port))
+            fleet.start("view", "view")  # host and port from the lab file's [view]
             needed.add("view/main")
         self.wait_alive(needed)
         self.start_service("planner")
