@@ -35,8 +35,8 @@ def percentile(values, q):
 
 def lab_path_latency(seconds: float, robots: int):
     """(whole-path latencies ms, tracker status counters, lab) from one loopback-lab run."""
-    from common.keys import status_key
-    from services.lab.runfile import load_run
+    from common.wire.keys import status_key
+    from common.runs import load_run
     from services.lab.up import LoopbackLab
 
     out = Path(tempfile.mkdtemp(prefix="covfleet-latency-"))

@@ -68,7 +68,7 @@ def run_subscriber(args: argparse.Namespace) -> None:
 
     if args.typed:
         from common.bus import Bus, open_session
-        from common.messages import RobotPose
+        from common.wire.messages import RobotPose
         with Bus(open_session(conf), "bench") as bus:
             bus.subscribe(TYPED_KEY, RobotPose, on_pose)
             print("ready", flush=True)
@@ -84,7 +84,7 @@ def run_subscriber(args: argparse.Namespace) -> None:
 def measure_typed(n: int, router_endpoint: str) -> list[float]:
     """covfleet's own path: TypedPublisher.put(RobotPose) -> router -> TypedSubscriber callback."""
     from common.bus import Bus, open_session
-    from common.messages import RobotPose
+    from common.wire.messages import RobotPose
 
     child = subprocess.Popen([sys.executable, __file__, "--role", "sub", "--mode", "client", "--endpoint",
                               router_endpoint, "--n", str(n), "--typed"], stdout=subprocess.PIPE, text=True)

@@ -5,7 +5,7 @@
     .venv/bin/python bench/planner_step.py --quick    # smoke run: small n, few repeats
 
 For each scheme and team size n it times
-  core      common.laws.coverage_step + common.laws.constrain_step (neighbour pruning, exact arcs)
+  core      common.coverage.laws.coverage_step + common.coverage.laws.constrain_step (neighbour pruning, exact arcs)
   baseline  the chapter authors' method: every cell clipped with shapely against every other
             agent's polygonised boundary (power half-planes, AWGV hyperbola branches, the other
             anisotropic patterns), then the laws summed over the polygon edges that lie on the
@@ -38,7 +38,7 @@ from shapely.geometry import Polygon
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from common.region import CHAPTER_REGION_VERTICES, Region, make_region  # noqa: E402
+from common.coverage.region import CHAPTER_REGION_VERTICES, Region, make_region  # noqa: E402
 
 CIRCLE_SEGMENTS = 64      # vertices of a polygonised sensing circle in the baseline
 BRANCH_POINTS = 64        # vertices of a polygonised hyperbola branch in the baseline
@@ -69,8 +69,8 @@ def make_team(n: int, scheme: str, seed: int = 7):
 
 
 def core_agents(scheme, positions, headings, radii, uncertainty, ellipses):
-    from common.cells import Agent
-    from common.patterns import ellipse
+    from common.coverage.disk.cells import Agent
+    from common.coverage.patterns import ellipse
 
     agents = []
     for k in range(len(positions)):
@@ -83,7 +83,7 @@ def core_agents(scheme, positions, headings, radii, uncertainty, ellipses):
 
 def core_step(scheme, region, agents, dt=0.05):
     """One planner step with the core: cells, laws, objective, then the constraint (17)."""
-    from common.laws import constrain_step, coverage_step
+    from common.coverage.laws import constrain_step, coverage_step
 
     state = coverage_step(scheme, region, agents)
     new_positions = constrain_step(region, agents, np.asarray(state.u), dt)

@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from mcap.writer import CompressionType, Writer  # noqa: E402
 
-from common.messages import RobotPose, Target, WheelCommand, encode, encoding_of  # noqa: E402
+from common.wire.messages import RobotPose, Target, WheelCommand, encode, encoding_of  # noqa: E402
 
 ROBOTS = [f"r{i}" for i in range(1, 9)]
 
@@ -123,8 +123,8 @@ def bench_end_to_end(messages, directory: Path, rates: list[int], seconds: float
     import zenoh
 
     from common.bus import open_bus
-    from common.keys import status_key
-    from common.lab import load_lab
+    from common.wire.keys import status_key
+    from common.files.lab import load_lab
 
     port = free_port()
     lab_file = directory / "bench.toml"

@@ -28,8 +28,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import zenoh  # noqa: E402
 from mcap.writer import Writer  # noqa: E402
 
-from common.messages import RobotPose, encoding_of  # noqa: E402
-from services.lab.runfile import RunFile  # noqa: E402
+from common.wire.messages import RobotPose, encoding_of  # noqa: E402
+from common.runs import RunFile  # noqa: E402
 from services.recorder.recover import recover  # noqa: E402
 from services.recorder.replay import Replayer, plan_replay  # noqa: E402
 

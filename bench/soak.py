@@ -50,7 +50,7 @@ class Tally:
 
 def statuses(lab) -> dict[str, dict[str, int]]:
     """name -> counters of every service of the lab (router, recorder, sim, tracker, planner, bridge-<id>)."""
-    from common.keys import status_all
+    from common.wire.keys import status_all
 
     out = {}
     for st in lab.monitor.bus.query_status(status_all(lab.lab.name), timeout=3.0):
@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.minutes <= 0 or args.robots < 1 or args.interval <= 0:
         ap.error("--minutes and --interval must be > 0 and --robots >= 1")
 
-    from common.keys import alive_all
+    from common.wire.keys import alive_all
     from services.lab.up import LoopbackLab
 
     out = Path(args.out or tempfile.mkdtemp(prefix="covfleet-soak-"))

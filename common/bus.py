@@ -9,7 +9,7 @@
   ever raised into Zenoh's callback thread.
 - Liveliness tokens and subscribers, a status queryable and a status query.
 
-This module is the I/O shell around common/messages.py and common/keys.py.
+This module is the I/O shell around common/wire/messages.py and common/wire/keys.py.
 """
 from __future__ import annotations
 
@@ -27,9 +27,9 @@ from typing import Any, Generic, TypeVar
 
 import zenoh
 
-from common.keys import KeyFormatError, parse_key
-from common.lab import LabConfig, NetworkSection, check_endpoint
-from common.messages import (MAX_PAYLOAD_BYTES, DecodeError, EStop, Message, ServiceStatus, decode,
+from common.wire.keys import KeyFormatError, parse_key
+from common.files.lab import LabConfig, NetworkSection, check_endpoint
+from common.wire.messages import (MAX_PAYLOAD_BYTES, DecodeError, EStop, Message, ServiceStatus, decode,
                              encode, encoding_of)
 
 log = logging.getLogger("covfleet.bus")

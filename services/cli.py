@@ -9,7 +9,7 @@ import sys
 
 # Each module exposes register(subparsers) and sets `func` on its parsers (func(args) -> int).
 COMMAND_MODULES = (
-    "services.coverage_commands",     # evaluate, simulate, studies
+    "services.coverage.commands",     # evaluate, simulate, studies
     "services.robot_bridge.commands",  # robot info|drive|emulate
     "services.robot_bridge.bridge_command",  # bridge --robot ID
     "services.tracker.commands",       # tracker (service) and tracker detect|calibrate-camera|check|render

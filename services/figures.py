@@ -26,8 +26,8 @@ from matplotlib.patches import Circle, PathPatch  # noqa: E402
 from matplotlib.path import Path as MplPath  # noqa: E402
 from shapely.geometry.base import BaseGeometry  # noqa: E402
 
-from common.geometry import disk_polygon  # noqa: E402
-from common.region import Region  # noqa: E402
+from common.coverage.disk.envelope import disk_polygon  # noqa: E402
+from common.coverage.region import Region  # noqa: E402
 
 
 @dataclass
@@ -205,7 +205,7 @@ def coverage_figure(
     """Write the chapter's four-panel figure to `path` (PNG) and return the path.
 
     trajectory (T, n, ≥2) positions over time (m); times (T',) s with the metrics Ha, Hr (percent);
-    density: a non-uniform common.density.Density is shaded under the configurations."""
+    density: a non-uniform common.coverage.density.Density is shaded under the configurations."""
     fig, axes = plt.subplots(2, 2, figsize=(11, 10))
     try:
         draw_configuration(axes[0, 0], region, initial, title="(a) Initial configuration", density=density)
@@ -224,7 +224,7 @@ def coverage_figure(
 
 
 def sensing_shapes(agents: Sequence, scheme: str) -> list[BaseGeometry]:
-    """The placed sensing pattern S_i of each common.cells.Agent (disk of R_i, or its pattern)."""
+    """The placed sensing pattern S_i of each common.coverage.disk.cells.Agent (disk of R_i, or its pattern)."""
     shapes = []
     for agent in agents:
         if scheme == "anisotropic" and getattr(agent, "pattern", None) is not None:
@@ -235,7 +235,7 @@ def sensing_shapes(agents: Sequence, scheme: str) -> list[BaseGeometry]:
 
 
 def configuration_of(agents: Sequence, state, scheme: str) -> Configuration:
-    """A Configuration from common.cells.Agent objects and their common.laws.CoverageState."""
+    """A Configuration from common.coverage.disk.cells.Agent objects and their common.coverage.laws.CoverageState."""
     return Configuration(
         positions=np.array([a.position for a in agents], dtype=float).reshape(-1, 2),
         cells=list(state.cells),
@@ -247,7 +247,7 @@ def configuration_of(agents: Sequence, state, scheme: str) -> Configuration:
 
 
 def simulation_figure(path: str | Path, result, *, title: str = "") -> Path:
-    """The four-panel figure of a common.simulate.SimulationResult."""
+    """The four-panel figure of a common.coverage.simulate.SimulationResult."""
     first = configuration_of(result.agents_at(result.state_steps[0]), result.states[0], result.scheme)
     last = configuration_of(result.agents_at(result.state_steps[-1]), result.states[-1], result.scheme)
     return coverage_figure(path, result.region, result.poses, first, last, result.times, result.Ha, result.Hr,

@@ -27,9 +27,9 @@ from typing import Any
 from pydantic import JsonValue
 
 from common.bus import Bus, open_bus
-from common.keys import alive_key, check_id, status_key
-from common.lab import LabConfig, LabConfigError, load_lab, parse_lab
-from common.messages import ServiceStatus, now_ns
+from common.wire.keys import alive_key, check_id, status_key
+from common.files.lab import LabConfig, LabConfigError, load_lab, parse_lab
+from common.wire.messages import ServiceStatus, now_ns
 
 try:
     from importlib.metadata import version as _pkg_version

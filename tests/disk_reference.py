@@ -1,6 +1,6 @@
 """Independent references for the disk schemes, used by the power/AWGV/law tests.
 
-Nothing here uses the polar envelope engine of common.geometry: membership is classified
+Nothing here uses the polar envelope engine of common.coverage.disk.envelope: membership is classified
 point by point straight from the definitions (5) and (13), and reference cells are built
 with shapely from finely polygonised disks and hyperbola branches.
 """
@@ -14,12 +14,12 @@ from hypothesis import assume
 from hypothesis import strategies as st
 from shapely.geometry import Polygon
 
-from common.cells import Agent, awgv_semi_axis
-from common.geometry import clip_convex, disk_polygon, hyperbola_branch_polygon
-from common.region import CHAPTER_REGION_VERTICES, make_region
+from common.coverage.disk.cells import Agent, awgv_semi_axis
+from common.coverage.disk.envelope import clip_convex, disk_polygon, hyperbola_branch_polygon
+from common.coverage.region import CHAPTER_REGION_VERTICES, make_region
 
 REGION = make_region(CHAPTER_REGION_VERTICES)
-COINCIDENT = 1e-9  # m: closer agents are one point (the convention of common.cells)
+COINCIDENT = 1e-9  # m: closer agents are one point (the convention of common.coverage.disk.cells)
 
 
 def arrays(agents):
@@ -59,7 +59,7 @@ def power_limited_owner(pts, agents) -> np.ndarray:
 def awgv_membership(pts, agents, limited: bool) -> np.ndarray:
     """(k, n) bool: point in G_i (13) (∩ disk(q_i, R_i − r_i) if limited), from the definition
     ‖x−q_j‖ − ‖x−q_i‖ ≥ 2 a_ij for all j ≠ i.  Coincident exact ties (a_ij = 0 = c_ij) go to
-    the lower index, and agents closer than 1 nm are coincident: the conventions of common.cells."""
+    the lower index, and agents closer than 1 nm are coincident: the conventions of common.coverage.disk.cells."""
     q, R, r = arrays(agents)
     Rg = R - r
     dist = np.linalg.norm(pts[:, None, :] - q[None], axis=-1)  # (k, n)

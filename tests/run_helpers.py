@@ -29,9 +29,9 @@ def lab_recording(tmp_path_factory) -> Path:
 def sim_recording(tmp_path_factory) -> Path:
     """run.mcap of scenarios/lab_experiment.json simulated by the core (same region and starts)."""
     if "sim" not in _cache:
-        from common.scenario import load_scenario
-        from services.coverage_commands import run_scenario
-        from services.recorder.simrun import write_simulation_mcap
+        from common.files.scenario import load_scenario
+        from services.coverage.commands import run_scenario
+        from services.coverage.simrun import write_simulation_mcap
 
         repo = Path(__file__).resolve().parents[1]
         result = run_scenario(load_scenario(str(repo / "scenarios" / "lab_experiment.json")))

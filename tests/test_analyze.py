@@ -12,8 +12,8 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from common.messages import CoverageSnapshot, RobotPose, decode
-from services.lab.runfile import load_run
+from common.wire.messages import CoverageSnapshot, RobotPose, decode
+from common.runs import load_run
 from services.recorder.analyze import (AnalysisError, analyze_run, gaps, path_length, percentile, stopped_time,
                                        summary_stats)
 from services.recorder.compare import compare_runs, final_position_error, match_robots
@@ -254,9 +254,9 @@ def test_pure_helpers():
 def test_simulated_runs_of_every_scheme_carry_what_analysis_needs(name, tmp_path):
     """Patterns and φ travel in the file's covfleet.lab metadata: recomputation matches the
     simulator exactly; without them (disks, φ ≡ 1) an anisotropic or weighted run disagrees."""
-    from common.scenario import load_scenario, parse_scenario
-    from services.coverage_commands import run_scenario
-    from services.recorder.simrun import write_simulation_mcap
+    from common.files.scenario import load_scenario, parse_scenario
+    from services.coverage.commands import run_scenario
+    from services.coverage.simrun import write_simulation_mcap
 
     repo = Path(__file__).resolve().parents[1]
     scenario = load_scenario(repo / "scenarios" / name)

@@ -9,7 +9,7 @@ import pytest
 import shapely
 from hypothesis import HealthCheck, assume, given, settings, strategies as st
 
-from common.anisotropic import (
+from common.coverage.anisotropic import (
     anisotropic_cells,
     anisotropic_gradients_reference,
     anisotropic_laws,
@@ -17,11 +17,11 @@ from common.anisotropic import (
     anisotropic_state,
     place_patterns,
 )
-from common.cells import Agent
-from common.density import UNIFORM, gaussian_mixture
-from common.metrics import area_efficiency, coverage_ratio
-from common.patterns import disk, ellipse, polygon
-from common.region import CHAPTER_REGION_VERTICES, make_region
+from common.coverage.disk.cells import Agent
+from common.coverage.density import UNIFORM, gaussian_mixture
+from common.coverage.metrics import area_efficiency, coverage_ratio
+from common.coverage.patterns import disk, ellipse, polygon
+from common.coverage.region import CHAPTER_REGION_VERTICES, make_region
 
 REGION = make_region(CHAPTER_REGION_VERTICES)
 BUMPY = gaussian_mixture([((0.15, 0.1), 0.15, 2.0), ((-0.3, -0.25), 0.25, 1.0)], base=0.3)
@@ -383,6 +383,6 @@ def test_a_corner_poking_between_boundary_samples_is_integrated(monkeypatch):
     ref_q, ref_t = anisotropic_gradients_reference(REGION, agents)
     np.testing.assert_allclose(ref_q, u, atol=1e-12)
     # Without the corner refinement the sampled integral misses the poke entirely.
-    import common.anisotropic as aniso
+    import common.coverage.anisotropic as aniso
     monkeypatch.setattr(aniso, "_poke_corrections", lambda *args: None)
     assert np.abs(anisotropic_laws(REGION, agents)[0][0] - gq[0]).max() > 5e-4

@@ -9,10 +9,10 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from common.cells import Agent, awgv_cells, awgv_r_limited_cells, awgv_semi_axis, disk_cells
-from common.density import UNIFORM
-from common.geometry import hyperbola_branch_polygon
-from common.laws import coverage_step
+from common.coverage.disk.cells import Agent, awgv_cells, awgv_r_limited_cells, awgv_semi_axis, disk_cells
+from common.coverage.density import UNIFORM
+from common.coverage.disk.envelope import hyperbola_branch_polygon
+from common.coverage.laws import coverage_step
 from tests.disk_reference import (
     REGION,
     awgv_membership,
@@ -123,8 +123,8 @@ def test_zero_uncertainty_covers_like_the_power_diagram():
 def test_neighbour_pruning_changes_nothing(scheme, monkeypatch):
     """A 150-agent team: cells, masses and laws with the bucket-grid pruning (only pairs with
     ‖q_i − q_j‖ < R_i + R_j) equal those computed against every other agent."""
-    import common.cells as cells_mod
-    from common.region import make_region
+    import common.coverage.disk.cells as cells_mod
+    from common.coverage.region import make_region
 
     region = make_region((np.asarray(REGION.vertices) * 4.0).tolist())
     rng = np.random.default_rng(21)
@@ -148,9 +148,9 @@ def test_neighbour_pruning_changes_nothing(scheme, monkeypatch):
 def test_full_cells_search_finds_every_cutting_agent(scheme, monkeypatch):
     """Full cells P_i / G_i of a 90-agent team (clustered, so some cells reach far): the
     growing, verified neighbour search gives the same cells as using every pair."""
-    import common.cells as cells_mod
-    from common.cells import disk_cells
-    from common.region import make_region
+    import common.coverage.disk.cells as cells_mod
+    from common.coverage.disk.cells import disk_cells
+    from common.coverage.region import make_region
 
     region = make_region((np.asarray(REGION.vertices) * 3.0).tolist())
     rng = np.random.default_rng(5)

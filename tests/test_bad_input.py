@@ -37,8 +37,8 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from common.keys import all_robots_key, cells_key, estop_key, pose_key, status_key, target_key, truth_key
-from common.messages import (MAX_PAYLOAD_BYTES, CoverageSnapshot, EStop, RobotPose, RobotState, Target,
+from common.wire.keys import all_robots_key, cells_key, estop_key, pose_key, status_key, target_key, truth_key
+from common.wire.messages import (MAX_PAYLOAD_BYTES, CoverageSnapshot, EStop, RobotPose, RobotState, Target,
                              TruePoses, WheelCommand, encoding_of, now_ns)
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
@@ -434,7 +434,7 @@ def test_covfleet_status_survives_garbage_status_replies(lab):
     import subprocess
     import sys
 
-    from common.messages import ServiceStatus
+    from common.wire.messages import ServiceStatus
 
     def replier(payload: bytes | None, encoding: str):
         def on_query(query: zenoh.Query) -> None:

@@ -3,9 +3,9 @@ import math
 
 import pytest
 
-from common.lab import BridgeSection
-from common.messages import EStop, RobotPose, Target
-from common.region import CHAPTER_REGION_VERTICES, make_region
+from common.files.lab import BridgeSection
+from common.wire.messages import EStop, RobotPose, Target
+from common.coverage.region import CHAPTER_REGION_VERTICES, make_region
 from services.robot_bridge.safety import BridgeController
 
 S = 1_000_000_000
@@ -164,7 +164,7 @@ def test_bridge_brakes_at_the_lab_files_then_the_robots_then_the_default_deceler
         bridge_section, config, decel, rot_decel_deg):
     import logging
 
-    from common.lab import parse_lab
+    from common.files.lab import parse_lab
     from services.robot_bridge.arcos import RobotConfig
     from services.robot_bridge.service import Bridge
 

@@ -15,14 +15,14 @@ import zenoh
 
 from bus_helpers import Proc, free_port, start_router, wait_until, write_lab
 from common.bus import Bus, BusError, TypedSubscriber, endpoints, open_bus, zenoh_config
-from common.keys import alive_all, alive_key, all_robots_key, estop_key, pose_key, status_key
-from common.lab import LabConfigError, load_lab, parse_lab
-from common.messages import EStop, RobotPose, Target, encode, encoding_of, now_ns
+from common.wire.keys import alive_all, alive_key, all_robots_key, estop_key, pose_key, status_key
+from common.files.lab import LabConfigError, load_lab, parse_lab
+from common.wire.messages import EStop, RobotPose, Target, encode, encoding_of, now_ns
 from services.service import PeriodicLoop, Service
 
 PROBE = """
 import sys
-from common.lab import load_lab
+from common.files.lab import load_lab
 from services.service import Service
 lab = load_lab(sys.argv[1])
 with Service("probe", sys.argv[2], lab, config={"answer": 42, "name": "probe"}) as svc:
@@ -451,9 +451,9 @@ def test_user_password_admits_only_listed_users(tmp_path):
 
 PUBLISHING_PROBE = """
 import sys
-from common.keys import pose_key
-from common.lab import load_lab
-from common.messages import RobotPose, now_ns
+from common.wire.keys import pose_key
+from common.files.lab import load_lab
+from common.wire.messages import RobotPose, now_ns
 from services.service import Service
 lab = load_lab(sys.argv[1])
 with Service("probe", sys.argv[2], lab) as svc:

@@ -107,7 +107,7 @@ def test_progress_bar_on_a_terminal():
     import os
     import pty
 
-    from services.coverage_commands import ProgressBar
+    from services.coverage.commands import ProgressBar
 
     master, slave = pty.openpty()
     try:
@@ -226,7 +226,7 @@ def test_figure_geometry_of_every_cell_shape(tmp_path):
     import shapely
     from matplotlib.path import Path as MplPath
 
-    from common.region import CHAPTER_REGION_VERTICES, make_region
+    from common.coverage.region import CHAPTER_REGION_VERTICES, make_region
     from services.figures import Configuration, _rings_path, coverage_figure
 
     ring = shapely.Point(0, 0).buffer(0.2).difference(shapely.Point(0, 0).buffer(0.05))

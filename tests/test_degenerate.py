@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import shapely
 
-from common.cells import Agent, awgv_cells, awgv_r_limited_cells, awgv_semi_axis, power_cells, power_r_limited_cells
-from common.laws import coverage_step
+from common.coverage.disk.cells import Agent, awgv_cells, awgv_r_limited_cells, awgv_semi_axis, power_cells, power_r_limited_cells
+from common.coverage.laws import coverage_step
 from tests.disk_reference import (
     REGION,
     awgv_membership,
@@ -188,7 +188,7 @@ def test_laws_are_gradients_when_agents_are_outside_their_cells(scheme, agents):
     """Cells that do not contain their agent (lower ray bounds, several pieces): the laws
     are still ∂H/∂q_i (central differences, ε = 1e-6 m)."""
     from tests.test_laws import finite_difference
-    from common.density import UNIFORM
+    from common.coverage.density import UNIFORM
 
     state = coverage_step(scheme, REGION, agents)
     fd = finite_difference(scheme, agents, UNIFORM)

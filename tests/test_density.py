@@ -9,7 +9,7 @@ import shapely
 from hypothesis import given, settings, strategies as st
 from shapely import affinity
 
-from common.density import (
+from common.coverage.density import (
     UNIFORM,
     DensityError,
     density_from_spec,
@@ -18,8 +18,8 @@ from common.density import (
     gaussian_mixture,
     uniform,
 )
-from common.region import CHAPTER_REGION_VERTICES, make_region
-from common.specs import GaussianBump, GaussianDensity, UniformDensity
+from common.coverage.region import CHAPTER_REGION_VERTICES, make_region
+from common.files.specs import GaussianBump, GaussianDensity, UniformDensity
 
 
 def gaussian_box_mass(mean, sigma, weight, box):

@@ -400,7 +400,7 @@ def test_emulate_command_rejects_a_bad_pose():
 
 
 def test_sim_fault_requests_name_a_bad_parameter(tmp_path):
-    from common.lab import parse_lab
+    from common.files.lab import parse_lab
     from services.sim.service import World
 
     lab = parse_lab({"region": {"vertices": [[-1, -1], [1, -1], [1, 1], [-1, 1]]},

@@ -30,8 +30,8 @@ from pathlib import Path
 
 import pytest
 
-from common.keys import all_robots_key, alive_all, cells_key, estop_key, status_key, truth_key
-from common.messages import CoverageSnapshot, EStop, RobotState, TruePoses, WheelCommand, now_ns
+from common.wire.keys import all_robots_key, alive_all, cells_key, estop_key, status_key, truth_key
+from common.wire.messages import CoverageSnapshot, EStop, RobotState, TruePoses, WheelCommand, now_ns
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 
@@ -187,7 +187,7 @@ def slow_lab_file(path: Path, *, bridge: dict | None = None, network: dict | Non
 
 @pytest.fixture(scope="module")
 def lab(tmp_path_factory):
-    from common.lab import load_lab
+    from common.files.lab import load_lab
     from services.lab.up import LoopbackLab
 
     out = tmp_path_factory.mktemp("faults")
@@ -471,7 +471,7 @@ def test_killed_tracker_every_bridge_zero_within_1_s_and_restart_resumes(lab):
 
 # ----------------------------------------------------------------------------- the recorder (last)
 def test_killed_recorder_file_recoverable_up_to_last_flush(lab):
-    from services.lab.runfile import load_run
+    from common.runs import load_run
 
     healthy(lab)
     time.sleep(3.0)  # let it record a few flush periods of normal traffic

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from common.lab import LabConfigError, load_lab, parse_lab
+from common.files.lab import LabConfigError, load_lab, parse_lab
 
 ROOT = Path(__file__).resolve().parents[1]
 SQUARE = [[0, 0], [1, 0], [1, 1], [0, 1]]

@@ -10,9 +10,9 @@ import shapely
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from common.cells import Agent
-from common.density import UNIFORM, gaussian_mixture
-from common.laws import constrain_step, coverage_step, objective
+from common.coverage.disk.cells import Agent
+from common.coverage.density import UNIFORM, gaussian_mixture
+from common.coverage.laws import constrain_step, coverage_step, objective
 from tests.disk_reference import REGION, arrays, assume_generic, awgv_membership, disk_team, moved
 
 GAUSSIAN = gaussian_mixture([((0.15, 0.1), 0.18, 1.5), ((-0.3, -0.2), 0.12, 0.8)], base=0.2)
@@ -192,8 +192,8 @@ def test_H_never_decreases_along_a_trajectory(agents, scheme):
 
 
 def test_anisotropic_dispatch_delegates():
-    from common.anisotropic import anisotropic_state
-    from common.patterns import ellipse
+    from common.coverage.anisotropic import anisotropic_state
+    from common.coverage.patterns import ellipse
 
     agents = [Agent("a", (-0.1, 0.0), heading=0.3, pattern=ellipse(0.3, 0.1)),
               Agent("b", (0.2, 0.1), heading=-1.0, pattern=ellipse(0.25, 0.12))]

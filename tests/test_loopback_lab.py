@@ -10,7 +10,7 @@ import pytest
 from mcap.reader import make_reader
 from shapely import Point
 
-from common.messages import MESSAGE_TYPES, TruePoses, decode
+from common.wire.messages import MESSAGE_TYPES, TruePoses, decode
 from services.lab.up import LoopbackLab
 
 pytestmark = pytest.mark.slow

@@ -8,8 +8,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common import keys
-from common.messages import (MAX_PAYLOAD_BYTES, MESSAGE_TYPES, AliveChange, CoverageSnapshot, DecodeError,
+from common.wire import keys
+from common.wire.messages import (MAX_PAYLOAD_BYTES, MESSAGE_TYPES, AliveChange, CoverageSnapshot, DecodeError,
                              EStop, PolygonRings, RobotCell, RobotPose, RobotState, ServiceStatus, Target,
                              TruePose, TruePoses, WheelCommand, decode, encode, encoding_of, json_schema,
                              model_for_encoding, model_name_of, now_ns)

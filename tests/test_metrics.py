@@ -6,12 +6,12 @@ import math
 import numpy as np
 import pytest
 
-from common.cells import Agent
-from common.density import UNIFORM, gaussian_mixture, uniform
-from common.laws import coverage_step
-from common.metrics import area_efficiency, coverage_ratio, sensed_area
-from common.patterns import ellipse
-from common.region import CHAPTER_REGION_VERTICES, make_region
+from common.coverage.disk.cells import Agent
+from common.coverage.density import UNIFORM, gaussian_mixture, uniform
+from common.coverage.laws import coverage_step
+from common.coverage.metrics import area_efficiency, coverage_ratio, sensed_area
+from common.coverage.patterns import ellipse
+from common.coverage.region import CHAPTER_REGION_VERTICES, make_region
 
 REGION = make_region(CHAPTER_REGION_VERTICES)
 

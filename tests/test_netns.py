@@ -33,7 +33,7 @@ from pathlib import Path
 
 import pytest
 
-from common.messages import CoverageSnapshot, RobotState, TruePoses, WheelCommand
+from common.wire.messages import CoverageSnapshot, RobotState, TruePoses, WheelCommand
 from test_faults import MOVING_V, NORMAL, SENSING_RADIUS, SLOW_V_MAX, FaultWatch, slow_lab_file, wait_until
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
@@ -51,9 +51,9 @@ PORT = 7447  # fixed: the router's namespace is this run's own, so parallel runs
 OBSERVER = r"""
 import json, sys, time
 from common.bus import open_bus
-from common.keys import all_robots_key, alive_all, cells_key, truth_key
-from common.lab import load_lab
-from common.messages import CoverageSnapshot, RobotState, TruePoses, WheelCommand
+from common.wire.keys import all_robots_key, alive_all, cells_key, truth_key
+from common.files.lab import load_lab
+from common.wire.messages import CoverageSnapshot, RobotState, TruePoses, WheelCommand
 
 lab = load_lab(sys.argv[1])
 bus = open_bus(lab, retry_for=20.0)

@@ -8,8 +8,8 @@ import pytest
 import shapely
 from hypothesis import given, settings, strategies as st
 
-from common.patterns import PatternError, disk, ellipse, pattern_from_spec, polygon, rotation
-from common.specs import DiskPattern, EllipsePattern, PolygonPattern
+from common.coverage.patterns import PatternError, disk, ellipse, pattern_from_spec, polygon, rotation
+from common.files.specs import DiskPattern, EllipsePattern, PolygonPattern
 
 ARROW = [[0.3, 0.0], [0.0, 0.15], [-0.05, 0.05], [-0.1, 0.1], [-0.1, -0.1], [0.0, -0.15]]  # non-convex
 

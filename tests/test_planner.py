@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from shapely import Point
 
-from common.lab import parse_lab
-from common.messages import RobotPose, now_ns
+from common.files.lab import parse_lab
+from common.wire.messages import RobotPose, now_ns
 from services.lab.labfile import EXPERIMENT_REGION_VERTICES, EXPERIMENT_START
 from services.planner.service import Planner
 

@@ -1,4 +1,4 @@
-"""The target protocol's pure parts (common.planning): law targets capped and kept in
+"""The target protocol's pure parts (common.coverage.planning): law targets capped and kept in
 Ω ⊖ disk(r_i), the projection behind them, and when a new round starts."""
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import shapely
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.planning import PlanSettings, TargetProtocol, law_targets, project_into, round_displacement
-from common.region import CHAPTER_REGION_VERTICES, make_region
+from common.coverage.planning import PlanSettings, TargetProtocol, law_targets, project_into, round_displacement
+from common.coverage.region import CHAPTER_REGION_VERTICES, make_region
 
 REGION = make_region(CHAPTER_REGION_VERTICES)
 

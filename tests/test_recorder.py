@@ -15,10 +15,10 @@ from mcap.records import Message as McapMessage
 
 from bus_helpers import Proc, covfleet, free_port, start_router, wait_until, write_lab
 from common.bus import open_bus
-from common.keys import (cells_key, cmd_key, estop_key, lab_prefix, pose_key, state_key, status_key,
+from common.wire.keys import (cells_key, cmd_key, estop_key, lab_prefix, pose_key, state_key, status_key,
                          target_key, truth_key)
-from common.lab import load_lab
-from common.messages import (MESSAGE_TYPES, CoverageSnapshot, EStop, PolygonRings, RobotCell, RobotPose,
+from common.files.lab import load_lab
+from common.wire.messages import (MESSAGE_TYPES, CoverageSnapshot, EStop, PolygonRings, RobotCell, RobotPose,
                              RobotState, Target, TruePose, TruePoses, WheelCommand, encode, encoding_of, now_ns)
 from services.recorder.recorder import Recorder, RecorderError, RecorderSettings, segment_paths, stamp_of
 from services.service import Service

@@ -14,8 +14,8 @@ from mcap.records import Chunk
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.records import Message as McapMessage
 
-from common.messages import RobotPose
-from services.lab.runfile import NotMcapError, RunFile, load_run
+from common.wire.messages import RobotPose
+from common.runs import NotMcapError, RunFile, load_run
 from services.recorder.recover import RecoverError, recover
 from tests.bus_helpers import covfleet
 from tests.run_helpers import lab_recording
@@ -161,8 +161,8 @@ def test_recorder_killed_mid_run_is_recovered_and_readable(tmp_path):
     import time
 
     from common.bus import open_bus
-    from common.keys import pose_key
-    from common.lab import load_lab
+    from common.wire.keys import pose_key
+    from common.files.lab import load_lab
     from tests.bus_helpers import Proc, free_port, start_router, write_lab
 
     port = free_port()

@@ -8,7 +8,7 @@ import shapely
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.region import CHAPTER_REGION_VERTICES, make_region
+from common.coverage.region import CHAPTER_REGION_VERTICES, make_region
 
 REGION = make_region(CHAPTER_REGION_VERTICES)
 
@@ -62,7 +62,7 @@ def test_signed_distance_matches_shapely(x, y):
 
 
 def test_mass_is_the_density_integral_and_is_remembered():
-    from common.density import from_callable, uniform
+    from common.coverage.density import from_callable, uniform
 
     calls = []
 

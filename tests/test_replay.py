@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from services.lab.runfile import RunFile
+from common.runs import RunFile
 from services.recorder.replay import is_liveliness_channel, matches, plan_replay, rename_lab
 from tests.bus_helpers import covfleet, free_port, start_router, write_lab
 from tests.run_helpers import LAB_NAME, lab_recording

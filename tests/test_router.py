@@ -9,17 +9,17 @@ import pytest
 
 from bus_helpers import Proc, covfleet, free_port, start_router, wait_until, write_lab
 from common.bus import open_bus
-from common.keys import alive_all, alive_key, pose_key, status_key
-from common.lab import load_lab
-from common.messages import RobotPose, now_ns
+from common.wire.keys import alive_all, alive_key, pose_key, status_key
+from common.files.lab import load_lab
+from common.wire.messages import RobotPose, now_ns
 from services.cli import build_parser
 
 PUBLISHER = """
 import sys, time
 from common.bus import open_bus
-from common.keys import pose_key
-from common.lab import load_lab
-from common.messages import RobotPose, now_ns
+from common.wire.keys import pose_key
+from common.files.lab import load_lab
+from common.wire.messages import RobotPose, now_ns
 lab = load_lab(sys.argv[1])
 with open_bus(lab) as bus:
     pub = bus.publisher(pose_key(lab.name, "r1"), RobotPose)
@@ -115,8 +115,8 @@ def test_router_refuses_a_port_in_use(tmp_path):
 
 
 def test_status_lists_the_running_services_and_estop_reaches_subscribers(tmp_path):
-    from common.keys import estop_key
-    from common.messages import EStop
+    from common.wire.keys import estop_key
+    from common.wire.messages import EStop
 
     lab_file = write_lab(tmp_path, "console", free_port())
     lab = load_lab(lab_file)

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from common.region import CHAPTER_REGION_VERTICES
-from common.scenario import ScenarioError, load_scenario, parse_scenario
+from common.coverage.region import CHAPTER_REGION_VERTICES
+from common.files.scenario import ScenarioError, load_scenario, parse_scenario
 
 SCENARIOS = sorted((Path(__file__).resolve().parent.parent / "scenarios").glob("*.json"))
 

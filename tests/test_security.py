@@ -34,7 +34,7 @@ import pytest
 import zenoh
 
 from common.bus import Bus, BusError, open_session, zenoh_config
-from common.lab import NetworkSection, TlsSection, load_lab
+from common.files.lab import NetworkSection, TlsSection, load_lab
 from services.lab.labfile import free_port
 
 pytestmark = pytest.mark.timeout(180)
@@ -325,8 +325,8 @@ def test_denied_subscriptions_receive_nothing(lab):
 def test_status_queries_and_liveliness_through_the_acl(lab):
     """A service's status queryable answers the operator; its liveliness token reaches the
     planner; a bridge cannot declare another robot's token or answer another's status."""
-    from common.keys import alive_all, alive_key, status_all, status_key
-    from common.messages import ServiceStatus, now_ns
+    from common.wire.keys import alive_all, alive_key, status_all, status_key
+    from common.wire.messages import ServiceStatus, now_ns
 
     def status(service: str, instance: str) -> ServiceStatus:
         return ServiceStatus(stamp=now_ns(), service=service, instance=instance, version="test", started=0,
@@ -466,8 +466,8 @@ def test_the_loopback_lab_runs_under_mtls_and_the_acl(tmp_path):
 
         # the operator's console through the ACL: `covfleet status` sees every token, and
         # `covfleet estop` stops every robot; the same command from a bridge's machine is denied
-        from common.keys import all_robots_key
-        from common.messages import WheelCommand
+        from common.wire.keys import all_robots_key
+        from common.wire.messages import WheelCommand
         reasons: list[tuple[float, str, str]] = []
         lab.monitor.bus.subscribe(all_robots_key("tlslab", "cmd"), WheelCommand,
                                   lambda c, _k: reasons.append((time.monotonic(), c.robot, c.reason)))

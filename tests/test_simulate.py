@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import shapely
 
-from common.cells import Agent
-from common.density import UNIFORM, gaussian_mixture
-from common.patterns import disk, ellipse
-from common.region import CHAPTER_REGION_VERTICES, make_region
-from common.simulate import agents_with_poses, simulate, wrap_angle
+from common.coverage.disk.cells import Agent
+from common.coverage.density import UNIFORM, gaussian_mixture
+from common.coverage.patterns import disk, ellipse
+from common.coverage.region import CHAPTER_REGION_VERTICES, make_region
+from common.coverage.simulate import agents_with_poses, simulate, wrap_angle
 
 REGION = make_region(CHAPTER_REGION_VERTICES)
 
@@ -77,7 +77,7 @@ def test_records_are_consistent():
     assert np.allclose(np.diff(result.times), 0.02)
     assert len(result.states) == T and result.state_steps == list(range(T))
     # the recorded metrics are the ones of the recorded poses
-    from common.laws import coverage_step
+    from common.coverage.laws import coverage_step
     k = 7
     again = coverage_step("awgv", REGION, result.agents_at(k))
     assert again.H == pytest.approx(result.H[k], rel=1e-9)

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
-from common.lab import LabConfigError, parse_lab
+from common.files.lab import LabConfigError, parse_lab
 from services.tracker.cvcompat import PER_MARKER_SUBPIX_WINDOW
 from services.tracker.detect import FloorTracker, make_detector
 from services.tracker.floor import CalibrationError, camera_pose_looking_at, load_intrinsics
@@ -355,7 +355,7 @@ def test_synthetic_render_rejects_unknown_robot(scene720):
 def test_default_sim_tracker_setup_for_the_chapter_region(tmp_path):
     """What the loopback lab uses: references around the chapter's region with ids the robots
     do not use, a loadable camera file, and a camera that sees it all from about 2.3 m."""
-    from common.region import CHAPTER_REGION_VERTICES
+    from common.coverage.region import CHAPTER_REGION_VERTICES
     from services.tracker.synthetic import default_sim_tracker_setup
 
     robots = [{"id": f"r{k}", "marker": k} for k in range(3)]          # markers 0, 1, 2

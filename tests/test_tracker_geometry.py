@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from common.lab import RobotSection
-from common.region import make_region
+from common.files.lab import RobotSection
+from common.coverage.region import make_region
 from services.tracker.floor import (
     CameraIntrinsics,
     apply_homography,

@@ -10,9 +10,9 @@ import cv2
 
 from bus_helpers import Proc, covfleet, free_port, start_router, wait_until, write_lab
 from common.bus import open_bus
-from common.keys import pose_key, status_key, truth_key
-from common.lab import load_lab
-from common.messages import RobotPose, TruePose, TruePoses
+from common.wire.keys import pose_key, status_key, truth_key
+from common.files.lab import load_lab
+from common.wire.messages import RobotPose, TruePose, TruePoses
 from services.tracker.synthetic import SyntheticCamera, synthetic_lab
 
 FPS = 20.0

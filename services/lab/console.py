@@ -7,9 +7,9 @@ import sys
 import time
 
 from common.bus import open_bus
-from common.keys import alive_all, all_robots_key, estop_key, parse_key, status_all
-from common.lab import LabConfig
-from common.messages import EStop, ServiceStatus, WheelCommand, now_ns
+from common.wire.keys import alive_all, all_robots_key, estop_key, parse_key, status_all
+from common.files.lab import LabConfig
+from common.wire.messages import EStop, ServiceStatus, WheelCommand, now_ns
 
 # Counters worth a glance; the full set is in --json.
 _HEADLINE = ("published", "received", "dropped", "loop_overruns", "messages", "bytes", "step_errors",

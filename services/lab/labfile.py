@@ -8,8 +8,8 @@ import socket
 from pathlib import Path
 from typing import Any
 
-from common.lab import EXPERIMENT_SENSING_RADIUS, EXPERIMENT_UNCERTAINTY, LabConfig, load_lab
-from common.region import CHAPTER_REGION_VERTICES
+from common.files.lab import EXPERIMENT_SENSING_RADIUS, EXPERIMENT_UNCERTAINTY, LabConfig, load_lab
+from common.coverage.region import CHAPTER_REGION_VERTICES
 
 # The experiment's floor region. The chapter prints neither it nor the start poses. On the
 # studies' region (area 0.85 m²) three guaranteed disks of R - r = 0.268 m cannot lie inside

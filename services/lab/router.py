@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import sys
 
-from common.lab import LabConfig
+from common.files.lab import LabConfig
 from services.service import Service
 
 

@@ -19,7 +19,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from common.keys import parse_key
+from common.wire.keys import parse_key
 
 STOP_TIMEOUT = 10.0   # s a service gets to finish after SIGTERM before SIGKILL
 START_TIMEOUT = 30.0  # s for every service to come up
@@ -135,8 +135,8 @@ class Monitor:
 
     def __init__(self, lab) -> None:
         from common.bus import open_bus
-        from common.keys import alive_all, all_robots_key, cells_key
-        from common.messages import CoverageSnapshot, WheelCommand
+        from common.wire.keys import alive_all, all_robots_key, cells_key
+        from common.wire.messages import CoverageSnapshot, WheelCommand
 
         self.bus = open_bus(lab, retry_for=10.0)
         self.lock = threading.Lock()
@@ -314,7 +314,7 @@ def run_lab(out_dir: Path, *, robots: int = 3, seconds: float = 60.0, lab_name: 
 
 def summarise(out_dir: Path, lab, *, duration: float, converged: bool, exit_codes: dict) -> dict:
     """summary.json and figure.png from the recorded run (not from the live monitor)."""
-    from services.lab.runfile import load_run
+    from common.runs import load_run
 
     mcap_path = out_dir / "run.mcap"
     if not mcap_path.exists():
@@ -338,7 +338,7 @@ def summarise(out_dir: Path, lab, *, duration: float, converged: bool, exit_code
 
 def guaranteed_disks_inside_cells(lab, snapshot) -> dict[str, bool]:
     """Per robot: is S_i^g inside G_i, recomputed with the core from the snapshot's poses (AWGV)."""
-    from common.cells import Agent, awgv_cells
+    from common.coverage.disk.cells import Agent, awgv_cells
     from shapely import Point
 
     region = lab.region_polygon()

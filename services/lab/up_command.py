@@ -27,7 +27,7 @@ def _check_seconds(seconds: float) -> None:
 
 
 def _up(args) -> int:
-    from common.lab import LabConfigError, parse_lab
+    from common.files.lab import LabConfigError, parse_lab
     from services.cli import UsageError
     from services.lab.up import up_command
     if args.robots < 1:

@@ -17,14 +17,14 @@ import numpy as np
 from shapely.geometry import Polygon
 from shapely.geometry.base import BaseGeometry
 
-from common.cells import Agent
-from common.density import UNIFORM
-from common.keys import all_robots_key, alive_all, cells_key, parse_key, target_key
-from common.laws import coverage_step
-from common.lab import LabConfig, RobotSection
-from common.messages import CoverageSnapshot, PolygonRings, RobotCell, RobotPose, Target, now_ns
-from common.patterns import pattern_from_spec
-from common.planning import POSE_OUTSIDE_TOLERANCE, PlanSettings, TargetProtocol, law_targets, round_displacement
+from common.coverage.disk.cells import Agent
+from common.coverage.density import UNIFORM
+from common.wire.keys import all_robots_key, alive_all, cells_key, parse_key, target_key
+from common.coverage.laws import coverage_step
+from common.files.lab import LabConfig, RobotSection
+from common.wire.messages import CoverageSnapshot, PolygonRings, RobotCell, RobotPose, Target, now_ns
+from common.coverage.patterns import pattern_from_spec
+from common.coverage.planning import POSE_OUTSIDE_TOLERANCE, PlanSettings, TargetProtocol, law_targets, round_displacement
 
 MAX_RING_POINTS = 4096
 

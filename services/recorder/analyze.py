@@ -1,6 +1,6 @@
 """`covfleet analyze RUN.mcap`: what happened in a recorded run, recomputed from its poses.
 
-- H, H_r, H_a over time recomputed with the core (common.laws.coverage_step) from the recorded
+- H, H_r, H_a over time recomputed with the core (common.coverage.laws.coverage_step) from the recorded
   RobotPose messages, independently of the planner's CoverageSnapshots, and compared with them:
   every instant where they differ by more than a tolerance is flagged.
 - trajectories and the final configuration, drawn in the chapter's style (services.figures);
@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
-from services.lab.runfile import RunRecord, lab_info_metadata, load_run
+from common.runs import RunRecord, lab_info_metadata, load_run
 
 DEFAULT_TOLERANCE = 1.0   # percentage points of H_a / H_r before a disagreement is flagged
 STOP_SPEED = 1e-9         # |v|, |ω| below this: the command is a stop
@@ -43,7 +43,7 @@ class RobotInfo:
     id: str
     sensing_radius: float
     uncertainty: float
-    pattern: Any = None        # common.specs pattern spec (anisotropic scheme) or None
+    pattern: Any = None        # common.files.specs pattern spec (anisotropic scheme) or None
 
 
 @dataclass
@@ -56,15 +56,15 @@ class RunContext:
     period: float = 0.1          # s, planner period T_s
     pose_timeout: float = 0.5    # s, a pose older than this is stale (robot held)
     source: str = ""             # where this came from (for the report)
-    density_spec: Any = None     # common.specs.DensitySpec; None = φ ≡ 1 (what the lab's planner uses)
+    density_spec: Any = None     # common.files.specs.DensitySpec; None = φ ≡ 1 (what the lab's planner uses)
 
     def density(self):
-        from common.density import density_from_spec
+        from common.coverage.density import density_from_spec
 
         return density_from_spec(self.density_spec)
 
     def region(self):
-        from common.region import make_region
+        from common.coverage.region import make_region
 
         return make_region(self.region_vertices)
 
@@ -80,7 +80,7 @@ class RunContext:
 
 
 def context_from_lab(lab, source: str = "") -> RunContext:
-    """A RunContext from a common.lab.LabConfig."""
+    """A RunContext from a common.files.lab.LabConfig."""
     robots = {r.id: RobotInfo(r.id, r.sensing_radius, r.uncertainty, r.pattern) for r in lab.robots}
     return RunContext(region_vertices=[tuple(v) for v in lab.region_polygon().polygon.exterior.coords[:-1]],
                       robots=robots, scheme=lab.planner.scheme, period=lab.planner.period,
@@ -91,7 +91,7 @@ def context_from_metadata(info: dict, source: str = "") -> RunContext:
     """A RunContext from the `covfleet.lab` metadata JSON (see RunContext.to_json)."""
     from pydantic import TypeAdapter
 
-    from common.specs import DensitySpec, SensingPatternSpec
+    from common.files.specs import DensitySpec, SensingPatternSpec
 
     try:
         patterns = TypeAdapter(SensingPatternSpec)
@@ -108,7 +108,7 @@ def context_from_metadata(info: dict, source: str = "") -> RunContext:
 
 def find_context(path: str | Path, run: RunRecord, config: str | None = None) -> RunContext:
     """The run's context: --config, else the file's covfleet.lab metadata, else lab.toml beside it."""
-    from common.lab import LabConfigError, load_lab
+    from common.files.lab import LabConfigError, load_lab
 
     if config:
         try:
@@ -218,7 +218,7 @@ def latest_poses_at(run: RunRecord, stamp_ns: int, pose_timeout: float) -> dict[
 
 def recompute_coverage(run: RunRecord, ctx: RunContext, instants_ns: Sequence[int], t0_ns: int) -> CoverageSeries:
     """The core's H, H_r, H_a at each instant from the latest fresh recorded poses."""
-    from common.laws import coverage_step
+    from common.coverage.laws import coverage_step
 
     region = ctx.region()
     density = ctx.density()
@@ -242,11 +242,11 @@ def recompute_coverage(run: RunRecord, ctx: RunContext, instants_ns: Sequence[in
 
 
 def _agent(info: RobotInfo, pose):
-    from common.cells import Agent
+    from common.coverage.disk.cells import Agent
 
     pattern = None
     if info.pattern is not None:
-        from common.patterns import pattern_from_spec
+        from common.coverage.patterns import pattern_from_spec
 
         pattern = pattern_from_spec(info.pattern)
     return Agent(id=info.id, position=(pose.x, pose.y), heading=pose.theta, sensing_radius=info.sensing_radius,
@@ -301,7 +301,7 @@ def analysis_instants(run: RunRecord, ctx: RunContext, every: int = 1) -> list[i
 
 def true_tracks(run: RunRecord) -> dict[str, list[tuple[int, float, float]]]:
     """Per robot (stamp ns, x, y) from the simulator's TruePoses, when the run recorded them."""
-    from common.messages import TruePoses
+    from common.wire.messages import TruePoses
 
     out: dict[str, list[tuple[int, float, float]]] = {}
     for _, msg in run.other:
@@ -450,7 +450,7 @@ def analyze_run(path: str | Path, *, config: str | None = None, tolerance: float
 # ---------------------------------------------------------------------------------------------
 def configuration_at(ctx: RunContext, positions: dict[str, tuple[float, float, float]]):
     """services.figures.Configuration of the robots at `positions`, cells recomputed by the core."""
-    from common.laws import coverage_step
+    from common.coverage.laws import coverage_step
     from services.figures import configuration_of
 
     ids = sorted(positions)
@@ -597,7 +597,7 @@ def text_report(report: dict) -> str:
 
 def analyze_command(args) -> int:
     from services.cli import UsageError
-    from services.lab.runfile import NotMcapError
+    from common.runs import NotMcapError
 
     try:
         check_options(tolerance=args.tolerance, every=args.every)

@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from services.lab.runfile import RunRecord
+from common.runs import RunRecord
 from services.recorder.analyze import AnalysisError, analyze_run, check_options
 
 
@@ -68,7 +68,7 @@ def final_position_error(a_end: dict[str, tuple[float, float]], b_end: dict[str,
 def compare_runs(path_a: str | Path, path_b: str | Path, *, config_a: str | None = None,
                  config_b: str | None = None, every: int = 1, runs: tuple[RunRecord, RunRecord] | None = None):
     """(comparison dict, (report, run, ctx, series) of A, same of B). `runs`: both files already
-    read with services.lab.runfile.load_run (else they are read here)."""
+    read with common.runs.load_run (else they are read here)."""
     run_a, run_b = runs if runs is not None else (None, None)
     a = analyze_run(path_a, config=config_a, every=every, run=run_a)
     b = analyze_run(path_b, config=config_b, every=every, run=run_b)
@@ -151,7 +151,7 @@ def write_compare_figure(path: Path, comparison: dict, a, b) -> Path:
 
 def compare_command(args) -> int:
     from services.cli import UsageError
-    from services.lab.runfile import NotMcapError, load_run
+    from common.runs import NotMcapError, load_run
 
     try:
         check_options(every=args.every)  # before reading two files

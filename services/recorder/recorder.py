@@ -36,9 +36,9 @@ from typing import Any, BinaryIO
 import zenoh
 from mcap.writer import CompressionType, Writer
 
-from common.keys import KeyFormatError, parse_key
-from common.lab import LabConfig
-from common.messages import AliveChange, encode, encoding_of, json_schema, model_for_encoding
+from common.wire.keys import KeyFormatError, parse_key
+from common.files.lab import LabConfig
+from common.wire.messages import AliveChange, encode, encoding_of, json_schema, model_for_encoding
 
 log = logging.getLogger("covfleet.recorder")
 
@@ -380,7 +380,7 @@ class Recorder:
 def record(lab: LabConfig, settings: RecorderSettings, *, instance: str = "main",
            duration: float | None = None) -> Recorder:
     """Run the recorder service on the lab's bus until SIGTERM/SIGINT (or `duration` s)."""
-    from common.keys import alive_all, lab_all
+    from common.wire.keys import alive_all, lab_all
     from services.service import Service
 
     key_expr = lab_all(lab.name)

@@ -13,7 +13,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from services.lab.runfile import NotMcapError, Salvage, check_mcap, salvage_records
+from common.runs import NotMcapError, Salvage, check_mcap, salvage_records
 
 
 class RecoverError(RuntimeError):

@@ -22,7 +22,7 @@ import time
 from dataclasses import dataclass
 from typing import Callable, Iterable, Sequence
 
-from services.lab.runfile import RecordedMessage
+from common.runs import RecordedMessage
 
 
 class ReplayError(RuntimeError):
@@ -169,7 +169,7 @@ class Replayer:
 
 def live_bridges(bus, lab: str, timeout: float = 1.0) -> list[str]:
     """Liveliness keys of the bridges of `lab` alive on the bus now."""
-    from common.keys import alive_all
+    from common.wire.keys import alive_all
 
     return bus.alive_keys(alive_all(lab, "bridge"), timeout=timeout)
 
@@ -187,9 +187,9 @@ def replay_command(args) -> int:
     import signal
 
     from common.bus import BusError, endpoints, open_bus
-    from common.keys import KeyFormatError, check_id
+    from common.wire.keys import KeyFormatError, check_id
     from services.cli import UsageError
-    from services.lab.runfile import NotMcapError, RunFile
+    from common.runs import NotMcapError, RunFile
     from services.service import load_lab_for, setup_logging
 
     setup_logging(args.log_level)

@@ -35,7 +35,7 @@ import tty
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
-from common.region import Region, make_region
+from common.coverage.region import Region, make_region
 from services.robot_bridge import arcos
 from services.robot_bridge.arcos import Cmd, RobotConfig, SyncIdentity, SipRaw
 

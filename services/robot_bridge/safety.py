@@ -22,10 +22,10 @@ from dataclasses import dataclass
 
 import shapely
 
-from common.lab import BridgeSection
-from common.messages import EStop, RobotPose, Target
-from common.planning import ARRIVAL_TOLERANCE, POSE_OUTSIDE_TOLERANCE
-from common.region import Region
+from common.files.lab import BridgeSection
+from common.wire.messages import EStop, RobotPose, Target
+from common.coverage.planning import ARRIVAL_TOLERANCE, POSE_OUTSIDE_TOLERANCE
+from common.coverage.region import Region
 from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error, wrap_angle
 
 
@@ -33,7 +33,7 @@ from services.robot_bridge.feedback import braking_limit, feedback_law, heading_
 class DriveDecision:
     v: float                 # m/s
     omega: float             # rad/s
-    reason: str              # a common.messages.CommandReason
+    reason: str              # a common.wire.messages.CommandReason
     pose_stamp: int | None = None
     target_seq: int | None = None
 

@@ -17,9 +17,9 @@ import threading
 import time
 from dataclasses import replace
 
-from common.keys import cmd_key, estop_key, pose_key, state_key, target_key
-from common.lab import LabConfig, LabConfigError
-from common.messages import EStop, RobotPose, RobotState, Target, WheelCommand, now_ns
+from common.wire.keys import cmd_key, estop_key, pose_key, state_key, target_key
+from common.files.lab import LabConfig, LabConfigError
+from common.wire.messages import EStop, RobotPose, RobotState, Target, WheelCommand, now_ns
 from services.robot_bridge.arcos import RobotConfig
 from services.robot_bridge.safety import BridgeController, DriveDecision
 from services.stage_times import StageTimes

@@ -19,9 +19,9 @@ import os
 import threading
 import time
 
-from common.keys import status_key, truth_key
-from common.lab import LabConfig, LabConfigError
-from common.messages import TruePose, TruePoses, now_ns
+from common.wire.keys import status_key, truth_key
+from common.files.lab import LabConfig, LabConfigError
+from common.wire.messages import TruePose, TruePoses, now_ns
 
 TRUTH_PERIOD = 0.02  # s: 50 Hz, faster than any camera the synthetic tracker imitates
 

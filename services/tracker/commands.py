@@ -72,7 +72,7 @@ def register(subparsers) -> None:
 # -- helpers ---------------------------------------------------------------------------------
 
 def _lab(path: str):
-    from common.lab import LabConfigError, load_lab
+    from common.files.lab import LabConfigError, load_lab
     try:
         return load_lab(path)
     except LabConfigError as exc:
@@ -88,7 +88,7 @@ def _positive(args, *options: str) -> None:
 
 
 def _tracker(lab):
-    from common.lab import LabConfigError
+    from common.files.lab import LabConfigError
     from services.tracker.detect import FloorTracker
     try:
         return FloorTracker(lab)
@@ -294,7 +294,7 @@ def _parse_pose(text: str) -> tuple[str, tuple[float, float, float]]:
 
 
 def _render(args) -> int:
-    from common.lab import LabConfigError
+    from common.files.lab import LabConfigError
     from services.tracker.synthetic import SyntheticCamera
 
     _positive(args, "frames", "width", "height")

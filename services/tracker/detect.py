@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from common.lab import LabConfig, LabConfigError
+from common.files.lab import LabConfig, LabConfigError
 from services.tracker.cvcompat import (
     PER_MARKER_SUBPIX_WINDOW,
     MarkerDetector,

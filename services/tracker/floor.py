@@ -19,8 +19,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from common.geometry import wrap_angle  # noqa: F401  (re-exported for the tracker's modules)
-from common.lab import LabConfigError, ReferenceMarker
+from common.coverage.disk.envelope import wrap_angle  # noqa: F401  (re-exported for the tracker's modules)
+from common.files.lab import LabConfigError, ReferenceMarker
 from services.tracker.cvcompat import undistort_points
 
 

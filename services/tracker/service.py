@@ -10,9 +10,9 @@ from __future__ import annotations
 import threading
 import time
 
-from common.keys import pose_key, truth_key
-from common.lab import LabConfig, LabConfigError
-from common.messages import RobotPose, TruePoses
+from common.wire.keys import pose_key, truth_key
+from common.files.lab import LabConfig, LabConfigError
+from common.wire.messages import RobotPose, TruePoses
 from services.stage_times import StageTimes
 
 

@@ -26,7 +26,7 @@ from typing import Iterable, Mapping, Sequence
 import cv2
 import numpy as np
 
-from common.lab import LabConfig, RobotSection
+from common.files.lab import LabConfig, RobotSection
 from services.tracker.cvcompat import marker_image, predefined_dictionary, undistort_points
 from services.tracker.floor import (
     CameraIntrinsics,
@@ -409,7 +409,7 @@ def default_sim_tracker_setup(region_vertices: Sequence[Sequence[float]], robots
     it along the image's long side, ids the robots do not use; the synthetic camera's calibration is written to out_dir/camera.yaml.
     The camera itself is the SyntheticCamera default: about 2.3 m up, tilted, aimed at the
     scene centre (raised until everything is in view)."""
-    from common.lab import parse_lab
+    from common.files.lab import parse_lab
 
     v = np.asarray(region_vertices, dtype=float)
     lo, hi = v.min(axis=0), v.max(axis=0)
@@ -452,7 +452,7 @@ def synthetic_lab(out_dir: str | Path, *, n_robots: int = 8, width: int = 1280, 
     """A lab with robots r0..r{n-1} (markers first_marker...), the region, reference markers
     at the region's corners (margin m outside) and a camera.yaml in out_dir. Extra keyword
     arguments go into [tracker] (e.g. corner_refinement="contour")."""
-    from common.lab import parse_lab
+    from common.files.lab import parse_lab
 
     robots = [{"id": f"r{i}", "marker": first_marker + i} for i in range(n_robots)]
     tr, _ = default_sim_tracker_setup(region, robots, out_dir, width=width, height=height,

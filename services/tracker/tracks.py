@@ -20,8 +20,8 @@ import math
 from dataclasses import asdict, dataclass
 from typing import Iterable, NamedTuple, Sequence
 
-from common.lab import RobotSection
-from common.region import Region
+from common.files.lab import RobotSection
+from common.coverage.region import Region
 from services.tracker.floor import wrap_angle
 
 

@@ -9,8 +9,8 @@ from __future__ import annotations
 import math
 from typing import Sequence
 
-from common.density import Density
-from common.region import Region
+from common.coverage.density import Density
+from common.coverage.region import Region
 
 
 def coverage_ratio(H: float, region: Region, density: Density) -> float:

@@ -22,8 +22,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from common.region import Region, RegionError, make_region
-from common.specs import AgentSpec, DensitySpec, DiskPattern, Point, UniformDensity
+from common.coverage.region import Region, RegionError, make_region
+from common.files.specs import AgentSpec, DensitySpec, DiskPattern, Point, UniformDensity
 
 Scheme = Literal["power", "awgv", "anisotropic"]
 
@@ -74,11 +74,11 @@ class Scenario(BaseModel):
         return self
 
     def build(self) -> tuple[Region, list[Any], Any]:
-        """(Region, [common.cells.Agent], common.density.Density) for the core."""
+        """(Region, [common.coverage.disk.cells.Agent], common.coverage.density.Density) for the core."""
         # Imported here so a scenario can be validated without loading the geometry core.
-        from common.cells import Agent
-        from common.density import density_from_spec
-        from common.patterns import pattern_from_spec
+        from common.coverage.disk.cells import Agent
+        from common.coverage.density import density_from_spec
+        from common.coverage.patterns import pattern_from_spec
 
         region = make_region(self.region, field="region")
         agents = []

@@ -1,7 +1,7 @@
 """A simulated run written as MCAP with the same models and channels the lab's recorder writes,
 so `covfleet analyze` and `covfleet compare` treat a `covfleet simulate` run like a lab run.
 
-Per step k of a common.simulate.SimulationResult, on a simulated clock
+Per step k of a common.coverage.simulate.SimulationResult, on a simulated clock
 stamp_k = start_ns + k·dt (ns):
 - one RobotPose per agent on `covfleet/<lab>/robot/<id>/pose` (floor frame, m, rad;
   uncertainty = r_i, seq = k);
@@ -16,8 +16,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from common.keys import cells_key, check_id, pose_key
-from common.messages import CoverageSnapshot, RobotCell, RobotPose, encode, encoding_of, json_schema
+from common.wire.keys import cells_key, check_id, pose_key
+from common.wire.messages import CoverageSnapshot, RobotCell, RobotPose, encode, encoding_of, json_schema
 
 LIBRARY = "covfleet-simulate"
 
@@ -25,7 +25,7 @@ LIBRARY = "covfleet-simulate"
 def lab_info(result, *, scenario=None, pose_timeout: float | None = None) -> dict:
     """The `covfleet.lab` metadata document of a SimulationResult (see analyze.RunContext.to_json).
 
-    With the common.scenario.Scenario it came from, the density φ and each agent's sensing
+    With the common.files.scenario.Scenario it came from, the density φ and each agent's sensing
     pattern spec are included too, so analysis recomputes with the same φ and patterns."""
     verts = [(float(x), float(y)) for x, y in result.region.polygon.exterior.coords[:-1]]
     specs = {a.id: a for a in scenario.agents} if scenario is not None else {}
@@ -49,7 +49,7 @@ def write_simulation_mcap(result, path: str | Path, *, scenario=None, lab: str =
                           source: str = "", compression: str = "zstd") -> Path:
     """Write `result` to `path` as a finished MCAP run (see the module docstring); returns the path.
 
-    `scenario` (the common.scenario.Scenario simulated) adds φ and the sensing patterns to the
+    `scenario` (the common.files.scenario.Scenario simulated) adds φ and the sensing patterns to the
     file's `covfleet.lab` metadata."""
     from mcap.writer import CompressionType, Writer
 

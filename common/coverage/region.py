@@ -13,7 +13,7 @@ import numpy as np
 import shapely
 from shapely.geometry import Polygon
 
-from common.geometry import clip_convex
+from common.coverage.disk.envelope import clip_convex
 
 
 class RegionError(ValueError):
@@ -82,7 +82,7 @@ class Region:
         return {}
 
     def mass(self, density) -> float:
-        """∫_Ω φ for a common.density.Density (φ units · m²), remembered per density: both are
+        """∫_Ω φ for a common.coverage.density.Density (φ units · m²), remembered per density: both are
         immutable and the planner's H_r needs it every period (non-uniform quadrature is not free)."""
         cache = self._mass_by
         total = cache.get(density)

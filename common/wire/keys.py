@@ -15,7 +15,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-from common.messages import (AliveChange, CoverageSnapshot, EStop, Message, RobotPose, RobotState,
+from common.wire.messages import (AliveChange, CoverageSnapshot, EStop, Message, RobotPose, RobotState,
                              ServiceStatus, Target, TruePoses, WheelCommand)
 
 ROOT = "covfleet"

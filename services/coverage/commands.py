@@ -29,7 +29,7 @@ STUDIES: list[tuple[str, str, float | None, float | None]] = [
 
 def default_scenario_dir() -> Path:
     """scenarios/ of the source tree (the package is installed editable)."""
-    return Path(__file__).resolve().parent.parent / "scenarios"
+    return Path(__file__).resolve().parents[2] / "scenarios"
 
 
 def register(subparsers) -> None:
@@ -61,7 +61,7 @@ def register(subparsers) -> None:
 
 
 def _load(path: str):
-    from common.scenario import ScenarioError, load_scenario
+    from common.files.scenario import ScenarioError, load_scenario
 
     try:
         scenario = load_scenario(path)
@@ -72,7 +72,7 @@ def _load(path: str):
 
 def evaluate_scenario(scenario) -> dict:
     """The `evaluate --json` document of a validated scenario (pure apart from the core's maths)."""
-    from common.laws import coverage_step
+    from common.coverage.laws import coverage_step
 
     region, agents, density = scenario.build()
     state = coverage_step(scenario.scheme, region, agents, density)
@@ -141,8 +141,8 @@ class ProgressBar:
 
 
 def run_scenario(scenario, *, steps: int | None = None, dt: float | None = None, on_step=None):
-    """Simulate a validated scenario; returns common.simulate.SimulationResult."""
-    from common.simulate import simulate
+    """Simulate a validated scenario; returns common.coverage.simulate.SimulationResult."""
+    from common.coverage.simulate import simulate
 
     region, agents, density = scenario.build()
     return simulate(scenario.scheme, region, agents, density,
@@ -235,7 +235,7 @@ def _output_dir(path: str, option: str) -> Path:
 
 def _write_run_mcap(result, scenario, path: Path, *, source: str) -> None:
     """DIR/run.mcap: the run with the lab's models, for `covfleet analyze` / `covfleet compare` (issue 6)."""
-    from services.recorder.simrun import write_simulation_mcap
+    from services.coverage.simrun import write_simulation_mcap
 
     try:
         write_simulation_mcap(result, path, scenario=scenario, source=source)

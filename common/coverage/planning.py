@@ -14,7 +14,7 @@ from typing import Literal, Mapping, Sequence
 
 import numpy as np
 
-from common.region import Region
+from common.coverage.region import Region
 
 PlanMode = Literal["experiment", "continuous"]
 

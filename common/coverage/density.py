@@ -226,7 +226,7 @@ def from_grid(xs: np.ndarray, ys: np.ndarray, values: np.ndarray) -> Density:
 
 
 def density_from_spec(spec) -> Density:
-    """Build φ from a common.specs.DensitySpec (UniformDensity | GaussianDensity) or None (uniform)."""
+    """Build φ from a common.files.specs.DensitySpec (UniformDensity | GaussianDensity) or None (uniform)."""
     if spec is None:
         return UNIFORM
     kind = getattr(spec, "kind", None)

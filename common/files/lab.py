@@ -16,8 +16,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from common.region import Region, RegionError, make_region
-from common.specs import Point, SensingPatternSpec
+from common.coverage.region import Region, RegionError, make_region
+from common.files.specs import Point, SensingPatternSpec
 
 # The chapter's experiment (§2.5): common sensing radius and the measured ArUco error bound.
 EXPERIMENT_SENSING_RADIUS = 0.3

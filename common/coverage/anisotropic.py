@@ -42,14 +42,14 @@ import shapely
 from shapely.geometry import Polygon
 from shapely.geometry.base import BaseGeometry
 
-from common.cells import neighbours_of
-from common.density import UNIFORM, Density
-from common.metrics import area_efficiency, coverage_ratio
-from common.patterns import Ellipse, SensingPattern, disk, rotation
+from common.coverage.disk.cells import neighbours_of
+from common.coverage.density import UNIFORM, Density
+from common.coverage.metrics import area_efficiency, coverage_ratio
+from common.coverage.patterns import Ellipse, SensingPattern, disk, rotation
 
 if TYPE_CHECKING:  # pragma: no cover
-    from common.laws import CoverageState
-    from common.region import Region
+    from common.coverage.laws import CoverageState
+    from common.coverage.region import Region
 
 # A boundary point whose level is within this of a constraint's boundary counts as blocked, so
 # two identical coincident patterns block each other instead of flipping on rounding noise.
@@ -208,7 +208,7 @@ def anisotropic_gradients_reference(
 
 def anisotropic_state(region: "Region", agents: Sequence[Any], density: Density = UNIFORM) -> "CoverageState":
     """Cells W_i and W_c (24), laws (26)(27) and H (25), H_r, H_a (8) as a CoverageState."""
-    from common.laws import CoverageState  # lazy: laws.py builds on this module
+    from common.coverage.laws import CoverageState  # lazy: laws.py builds on this module
 
     n = len(agents)
     placed = place_patterns(agents)

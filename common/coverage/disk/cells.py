@@ -1,7 +1,7 @@
 """Cells of the disk schemes: power diagram (5) and AWGV (13), full and r-limited.
 
 Floor frame, metres.  All cells are computed by the polar envelope engine of
-common.geometry: each cell, seen from its own agent q_i, is on every ray one segment
+common.coverage.disk.envelope: each cell, seen from its own agent q_i, is on every ray one segment
 [t_lo, t_hi] whose bounds are sinusoids in the inverse radius, so corners are found in
 closed form and cell masses / boundary integrals are Gauss sums over angular pieces.
 
@@ -23,7 +23,7 @@ Degenerate cases (each tested against a brute-force grid):
 
 The polygons returned are for display, clipping and tests: straight edges exact, arcs
 inscribed, branches polygonised from the correct side.  Masses, H and the laws never use
-them (DiskCells.masses and common.laws integrate on the exact curves).
+them (DiskCells.masses and common.coverage.laws integrate on the exact curves).
 """
 from __future__ import annotations
 
@@ -33,8 +33,8 @@ from typing import Literal, Sequence
 import numpy as np
 from shapely.geometry.base import BaseGeometry
 
-from common import geometry as geo
-from common.region import Region
+from common.coverage.disk import envelope as geo
+from common.coverage.region import Region
 
 _EPS_SLACK = 1e-9      # m: a half-plane through q_i is moved 1 nm outwards (a sinusoid needs s ≠ 0)
 _EPS_COINCIDENT = 1e-9  # m: agents closer than 1 nm are at the same point

@@ -1,7 +1,7 @@
 """Control laws of the disk schemes (7), (15), the dispatch for all three schemes, and the
 region constraint (17).  Floor frame; positions in metres, u in m/s (per unit gain α_i).
 
-Both laws are boundary integrals over the exact cell boundaries found by common.geometry's
+Both laws are boundary integrals over the exact cell boundaries found by common.coverage.disk.envelope's
 polar envelope (Gauss–Legendre nodes on every arc / branch piece, φ evaluated there):
 
 - (7) power:  u_i = α_i ∫_{∂P_i^R ∩ ∂S_i} n_i φ ds.
@@ -24,11 +24,11 @@ from typing import Callable, Literal
 import numpy as np
 from shapely.geometry.base import BaseGeometry
 
-from common import geometry as geo
-from common.cells import Agent, DiskCells, disk_cells, neighbours_of
-from common.density import UNIFORM, Density
-from common.metrics import area_efficiency, coverage_ratio
-from common.region import Region
+from common.coverage.disk import envelope as geo
+from common.coverage.disk.cells import Agent, DiskCells, disk_cells, neighbours_of
+from common.coverage.density import UNIFORM, Density
+from common.coverage.metrics import area_efficiency, coverage_ratio
+from common.coverage.region import Region
 
 Scheme = Literal["power", "awgv", "anisotropic"]
 SCHEMES: tuple[str, ...] = ("power", "awgv", "anisotropic")
@@ -144,9 +144,9 @@ def coverage_step(scheme: Scheme, region: Region, agents: Sequence[Agent], densi
     Disk schemes: cells are the r-limited P_i^R / G_i^R (polygons; arcs inscribed), but
     cell_mass, H and u come from exact quadrature on the true arcs and branches.
     full_cells: the full P_i / G_i, computed lazily on first access (the laws do not need
-    them); False gives None.  scheme="anisotropic" delegates to common.anisotropic.anisotropic_state."""
+    them); False gives None.  scheme="anisotropic" delegates to common.coverage.anisotropic.anisotropic_state."""
     if scheme == "anisotropic":
-        from common.anisotropic import anisotropic_state  # imported late: separate module/owner
+        from common.coverage.anisotropic import anisotropic_state  # imported late: separate module/owner
 
         return anisotropic_state(region, agents, density)
     if scheme not in ("power", "awgv"):

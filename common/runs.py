@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
 
-from common.messages import CoverageSnapshot, DecodeError, Message, RobotPose, WheelCommand, decode
+from common.wire.messages import CoverageSnapshot, DecodeError, Message, RobotPose, WheelCommand, decode
 
 log = logging.getLogger("covfleet.runfile")
 

@@ -303,7 +303,7 @@ def _polygon_cached(vertices, samples) -> PolygonPattern:
 
 
 def pattern_from_spec(spec) -> SensingPattern:
-    """Build a pattern from a common.specs.SensingPatternSpec (DiskPattern | EllipsePattern | PolygonPattern)."""
+    """Build a pattern from a common.files.specs.SensingPatternSpec (DiskPattern | EllipsePattern | PolygonPattern)."""
     kind = getattr(spec, "kind", None)
     if kind == "disk":
         return disk(float(spec.radius))

@@ -1,6 +1,6 @@
 """Pydantic models of the things a user writes in files: sensing patterns, agents, density.
 
-Shared by the scenario file (common/scenario.py) and the lab file (common/lab.py), so the
+Shared by the scenario file (common/files/scenario.py) and the lab file (common/files/lab.py), so the
 two spell a sensing pattern the same way. Units: metres, radians, floor or body frame as stated.
 """
 from __future__ import annotations
@@ -34,7 +34,7 @@ class EllipsePattern(_Strict):
 
     @model_validator(mode="after")
     def _agent_inside(self) -> "EllipsePattern":
-        from common.patterns import ellipse  # the geometry core, loaded only when a file has patterns
+        from common.coverage.patterns import ellipse  # the geometry core, loaded only when a file has patterns
 
         return _checked_by_patterns(self, ellipse, self.a, self.b, self.offset)
 
@@ -47,16 +47,16 @@ class PolygonPattern(_Strict):
 
     @model_validator(mode="after")
     def _simple_around_agent(self) -> "PolygonPattern":
-        from common.patterns import polygon
+        from common.coverage.patterns import polygon
 
         return _checked_by_patterns(self, polygon, self.vertices)
 
 
 def _checked_by_patterns(spec, build, *args):
-    """Run common.patterns' own checks by building the pattern (the agent inside it; a simple
+    """Run common.coverage.patterns' own checks by building the pattern (the agent inside it; a simple
     polygon), so a bad file fails validation naming the field, not later when a service builds
     the pattern. Built patterns are cached, so that later build is free."""
-    from common.patterns import PatternError
+    from common.coverage.patterns import PatternError
 
     try:
         build(*args)

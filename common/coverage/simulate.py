@@ -2,7 +2,7 @@
 
 Kinematics: q̇_i = u_i (1) for the disk schemes, and q̇_i = u_i, θ̇_i = ω_i (18)-(19) for the
 anisotropic one, integrated with forward Euler steps of dt seconds. Positions go through
-common.laws.constrain_step so each agent stays in Ω_i^s = Ω ⊖ disk(r_i) (17); headings move by
+common.coverage.laws.constrain_step so each agent stays in Ω_i^s = Ω ⊖ disk(r_i) (17); headings move by
 dt·ω_i and are wrapped to (−π, π]. Units: metres, radians, seconds, floor frame.
 
 Pure: no files, no printing. Progress goes through an optional per-step callback.
@@ -16,11 +16,11 @@ from typing import Callable, Literal, Sequence
 
 import numpy as np
 
-from common.cells import Agent
-from common.density import UNIFORM, Density
-from common.geometry import wrap_angle
-from common.laws import CoverageState, Scheme, constrain_step, coverage_step
-from common.region import Region
+from common.coverage.disk.cells import Agent
+from common.coverage.density import UNIFORM, Density
+from common.coverage.disk.envelope import wrap_angle
+from common.coverage.laws import CoverageState, Scheme, constrain_step, coverage_step
+from common.coverage.region import Region
 
 StepCallback = Callable[[int, int, CoverageState], None]
 """on_step(step_index, max_steps, state): called after the state of each recorded pose is known."""

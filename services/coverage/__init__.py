@@ -1,0 +1,1 @@
+"""`covfleet evaluate | simulate | studies`: the coverage core run in-process."""
