@@ -39,6 +39,7 @@ from shapely.geometry import Polygon
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from common.coverage.region import CHAPTER_REGION_VERTICES, Region, make_region  # noqa: E402
+from common.coverage.types import SCHEMES  # noqa: E402
 
 CIRCLE_SEGMENTS = 64      # vertices of a polygonised sensing circle in the baseline
 BRANCH_POINTS = 64        # vertices of a polygonised hyperbola branch in the baseline
@@ -69,7 +70,7 @@ def make_team(n: int, scheme: str, seed: int = 7):
 
 
 def core_agents(scheme, positions, headings, radii, uncertainty, ellipses):
-    from common.coverage.disk.cells import Agent
+    from common.coverage.types import Agent
     from common.coverage.patterns import ellipse
 
     agents = []
@@ -354,7 +355,7 @@ def main(argv=None) -> int:
     budget = args.budget if args.budget is not None else (0.2 if args.quick else 1.0)
     schemes = [s.strip() for s in args.schemes.split(",") if s.strip()]
     for s in schemes:
-        if s not in ("power", "awgv", "anisotropic"):
+        if s not in SCHEMES:
             ap.error(f"--schemes: unknown scheme {s!r}")
     import os
 

@@ -26,7 +26,7 @@ from matplotlib.patches import Circle, PathPatch  # noqa: E402
 from matplotlib.path import Path as MplPath  # noqa: E402
 from shapely.geometry.base import BaseGeometry  # noqa: E402
 
-from common.coverage.disk.envelope import disk_polygon  # noqa: E402
+from common.coverage.disk import disk_polygon  # noqa: E402
 from common.coverage.region import Region  # noqa: E402
 
 
@@ -224,7 +224,7 @@ def coverage_figure(
 
 
 def sensing_shapes(agents: Sequence, scheme: str) -> list[BaseGeometry]:
-    """The placed sensing pattern S_i of each common.coverage.disk.cells.Agent (disk of R_i, or its pattern)."""
+    """The placed sensing pattern S_i of each common.coverage.types.Agent (disk of R_i, or its pattern)."""
     shapes = []
     for agent in agents:
         if scheme == "anisotropic" and getattr(agent, "pattern", None) is not None:
@@ -235,7 +235,7 @@ def sensing_shapes(agents: Sequence, scheme: str) -> list[BaseGeometry]:
 
 
 def configuration_of(agents: Sequence, state, scheme: str) -> Configuration:
-    """A Configuration from common.coverage.disk.cells.Agent objects and their common.coverage.laws.CoverageState."""
+    """A Configuration from common.coverage.types.Agent objects and their common.coverage.laws.CoverageState."""
     return Configuration(
         positions=np.array([a.position for a in agents], dtype=float).reshape(-1, 2),
         cells=list(state.cells),

@@ -14,8 +14,10 @@ from hypothesis import assume
 from hypothesis import strategies as st
 from shapely.geometry import Polygon
 
-from common.coverage.disk.cells import Agent, awgv_semi_axis
-from common.coverage.disk.envelope import clip_convex, disk_polygon, hyperbola_branch_polygon
+from common.coverage.disk.cells import awgv_semi_axis
+from common.coverage.types import Agent
+from common.coverage.disk.envelope import disk_polygon, hyperbola_branch_polygon
+from common.coverage.region import clip_convex
 from common.coverage.region import CHAPTER_REGION_VERTICES, make_region
 
 REGION = make_region(CHAPTER_REGION_VERTICES)

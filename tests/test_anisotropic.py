@@ -17,7 +17,7 @@ from common.coverage.anisotropic import (
     anisotropic_state,
     place_patterns,
 )
-from common.coverage.disk.cells import Agent
+from common.coverage.types import Agent
 from common.coverage.density import UNIFORM, gaussian_mixture
 from common.coverage.metrics import area_efficiency, coverage_ratio
 from common.coverage.patterns import disk, ellipse, polygon

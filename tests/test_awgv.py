@@ -9,7 +9,8 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from common.coverage.disk.cells import Agent, awgv_cells, awgv_r_limited_cells, awgv_semi_axis, disk_cells
+from common.coverage.disk.cells import awgv_cells, awgv_r_limited_cells, awgv_semi_axis, disk_cells
+from common.coverage.types import Agent
 from common.coverage.density import UNIFORM
 from common.coverage.disk.envelope import hyperbola_branch_polygon
 from common.coverage.laws import coverage_step

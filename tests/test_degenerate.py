@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import shapely
 
-from common.coverage.disk.cells import Agent, awgv_cells, awgv_r_limited_cells, awgv_semi_axis, power_cells, power_r_limited_cells
+from common.coverage.disk.cells import awgv_cells, awgv_r_limited_cells, awgv_semi_axis, power_cells, power_r_limited_cells
+from common.coverage.types import Agent
 from common.coverage.laws import coverage_step
 from tests.disk_reference import (
     REGION,

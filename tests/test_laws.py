@@ -10,9 +10,10 @@ import shapely
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from common.coverage.disk.cells import Agent
+from common.coverage.types import Agent
 from common.coverage.density import UNIFORM, gaussian_mixture
-from common.coverage.laws import constrain_step, coverage_step, objective
+from common.coverage.disk import objective
+from common.coverage.laws import constrain_step, coverage_step
 from tests.disk_reference import REGION, arrays, assume_generic, awgv_membership, disk_team, moved
 
 GAUSSIAN = gaussian_mixture([((0.15, 0.1), 0.18, 1.5), ((-0.3, -0.2), 0.12, 0.8)], base=0.2)

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from common.coverage.disk.cells import Agent
+from common.coverage.types import Agent
 from common.coverage.density import UNIFORM, gaussian_mixture, uniform
 from common.coverage.laws import coverage_step
 from common.coverage.metrics import area_efficiency, coverage_ratio, sensed_area

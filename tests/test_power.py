@@ -7,7 +7,8 @@ import numpy as np
 import shapely
 from hypothesis import HealthCheck, given, settings
 
-from common.coverage.disk.cells import Agent, disk_cells, neighbour_pairs, power_cells, power_r_limited_cells
+from common.coverage.disk.cells import disk_cells, neighbour_pairs, power_cells, power_r_limited_cells
+from common.coverage.types import Agent
 from common.coverage.density import UNIFORM, gaussian_mixture
 from common.coverage.disk.envelope import disk_polygon
 from tests.disk_reference import (

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import shapely
 
-from common.coverage.disk.cells import Agent
+from common.coverage.types import Agent
 from common.coverage.density import UNIFORM, gaussian_mixture
 from common.coverage.patterns import disk, ellipse
 from common.coverage.region import CHAPTER_REGION_VERTICES, make_region

@@ -35,20 +35,21 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 import shapely
 from shapely.geometry import Polygon
 from shapely.geometry.base import BaseGeometry
 
-from common.coverage.disk.cells import neighbours_of
+from common.angles import rotation
 from common.coverage.density import UNIFORM, Density
 from common.coverage.metrics import area_efficiency, coverage_ratio
-from common.coverage.patterns import Ellipse, SensingPattern, disk, rotation
+from common.coverage.neighbours import neighbours_of
+from common.coverage.patterns import Ellipse, SensingPattern, disk
+from common.coverage.types import Agent, CoverageState
 
 if TYPE_CHECKING:  # pragma: no cover
-    from common.coverage.laws import CoverageState
     from common.coverage.region import Region
 
 # A boundary point whose level is within this of a constraint's boundary counts as blocked, so
@@ -57,12 +58,11 @@ _BLOCK_EPS = 1e-12
 _EMPTY = Polygon()  # shared immutable empty cell
 
 
-def agent_pattern(agent: Any) -> SensingPattern:
+def agent_pattern(agent: Agent) -> SensingPattern:
     """The agent's sensing pattern; agents without one sense a disk of their sensing_radius."""
-    pattern = getattr(agent, "pattern", None)
-    if pattern is not None:
-        return pattern
-    return disk(float(getattr(agent, "sensing_radius", 0.3)))
+    if agent.pattern is not None:
+        return agent.pattern
+    return disk(float(agent.sensing_radius))
 
 
 @dataclass(frozen=True)
@@ -78,19 +78,19 @@ class PlacedPatterns:
     neighbours: list[list[int]]
 
 
-def place_patterns(agents: Sequence[Any]) -> PlacedPatterns:
+def place_patterns(agents: Sequence[Agent]) -> PlacedPatterns:
     """Place every agent's pattern and find the intersecting pairs (pruned, then exact)."""
     n = len(agents)
     patterns = [agent_pattern(a) for a in agents]
     positions = np.array([[float(a.position[0]), float(a.position[1])] for a in agents], dtype=float).reshape(n, 2)
-    headings = np.array([float(getattr(a, "heading", 0.0)) for a in agents], dtype=float)
+    headings = np.array([float(a.heading) for a in agents], dtype=float)
     bad = ~(np.isfinite(positions).all(axis=1) & np.isfinite(headings))
     if bad.any():
         k = int(np.argmax(bad))
         a = agents[k]
         raise ValueError(
-            f"agent {getattr(a, 'id', k)!r}: position {list(a.position)} and heading "
-            f"{getattr(a, 'heading', 0.0)} must be finite numbers (m, rad)"
+            f"agent {a.id!r}: position {list(a.position)} and heading "
+            f"{a.heading} must be finite numbers (m, rad)"
         )
     # Pruning radius: R_i, or the polygon's farthest vertex when polygonisation pushes it out;
     # inner radius: a disk around the agent inside both the exact pattern and its polygon.
@@ -108,7 +108,7 @@ def _pattern_radii(patterns: list[SensingPattern]) -> tuple[np.ndarray, np.ndarr
 
 
 def anisotropic_cells(
-    region: "Region", agents: Sequence[Any], method: str = "auto"
+    region: "Region", agents: Sequence[Agent], method: str = "auto"
 ) -> tuple[list[BaseGeometry], BaseGeometry]:
     """(W_i list, W_c) of (24) in the floor frame. W_i may be empty or a MultiPolygon.
 
@@ -169,7 +169,7 @@ def _arrangement(omega_poly: Polygon, placed: PlacedPatterns) -> tuple[np.ndarra
     return cells, common
 
 
-def anisotropic_objective(region: "Region", agents: Sequence[Any], density: Density = UNIFORM) -> float:
+def anisotropic_objective(region: "Region", agents: Sequence[Agent], density: Density = UNIFORM) -> float:
     """H (25) computed directly as ∫_{Ω ∩ ∪S_i} φ (independent of the cells; for checks)."""
     if len(agents) == 0:
         return 0.0
@@ -179,20 +179,20 @@ def anisotropic_objective(region: "Region", agents: Sequence[Any], density: Dens
 
 
 def anisotropic_laws(
-    region: "Region", agents: Sequence[Any], density: Density = UNIFORM, placed: PlacedPatterns | None = None
+    region: "Region", agents: Sequence[Agent], density: Density = UNIFORM, placed: PlacedPatterns | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Raw laws (26), (27) with the agents' gains: u (n, 2) m/s and ω (n,) rad/s."""
     if placed is None:
         placed = place_patterns(agents)
     grad_q, grad_theta = _batch_gradients(region, placed, density)
     _poke_corrections(region, placed, density, grad_q, grad_theta)
-    gain = np.array([float(getattr(a, "gain", 1.0)) for a in agents])
-    rotation_gain = np.array([float(getattr(a, "rotation_gain", 1.0)) for a in agents])
+    gain = np.array([float(a.gain) for a in agents])
+    rotation_gain = np.array([float(a.rotation_gain) for a in agents])
     return gain[:, None] * grad_q, rotation_gain * grad_theta
 
 
 def anisotropic_gradients_reference(
-    region: "Region", agents: Sequence[Any], density: Density = UNIFORM
+    region: "Region", agents: Sequence[Agent], density: Density = UNIFORM
 ) -> tuple[np.ndarray, np.ndarray]:
     """∂H/∂q_i (n,2) and ∂H/∂θ_i (n,) one agent at a time (no gains): the plain version the
     vectorised laws are checked against."""
@@ -206,10 +206,8 @@ def anisotropic_gradients_reference(
     return gq, gt
 
 
-def anisotropic_state(region: "Region", agents: Sequence[Any], density: Density = UNIFORM) -> "CoverageState":
+def anisotropic_state(region: "Region", agents: Sequence[Agent], density: Density = UNIFORM) -> CoverageState:
     """Cells W_i and W_c (24), laws (26)(27) and H (25), H_r, H_a (8) as a CoverageState."""
-    from common.coverage.laws import CoverageState  # lazy: laws.py builds on this module
-
     n = len(agents)
     placed = place_patterns(agents)
     cells, common = _cells_and_common(region, placed)

@@ -1,140 +1,21 @@
-"""Control laws of the disk schemes (7), (15), the dispatch for all three schemes, and the
-region constraint (17).  Floor frame; positions in metres, u in m/s (per unit gain α_i).
+"""One coverage iteration of any scheme (the dispatch), and the region constraint (17).
+Floor frame; positions in metres, u in m/s (per unit gain α_i).
 
-Both laws are boundary integrals over the exact cell boundaries found by common.coverage.disk.envelope's
-polar envelope (Gauss–Legendre nodes on every arc / branch piece, φ evaluated there):
-
-- (7) power:  u_i = α_i ∫_{∂P_i^R ∩ ∂S_i} n_i φ ds.
-- (15) AWGV:  u_i = α_i [ ∫_{∂G_i^R ∩ ∂S_i^g} n_i φ ds
-                       + Σ_j ∫_{∂G_i^R ∩ ∂H_ij} φ e_i / ‖e_j − e_i‖ ds
-                       − Σ_j ∫_{∂G_j^R ∩ ∂H_ji} φ e_i / ‖e_i − e_j‖ ds ],
-  e_k = (q − q_k)/‖q − q_k‖.  Derivation: on ∂H_ij, f = ‖q−q_j‖ − ‖q−q_i‖ − 2a_ij = 0 with
-  ∇_q f = e_j − e_i and ∂f/∂q_i = e_i, so a motion δ of q_i moves the branch along G_i's
-  outward normal −∇f/‖∇f‖ by e_i·δ/‖e_j − e_i‖; on G_j's branch ∂H_ji (g = ‖q−q_i‖ −
-  ‖q−q_j‖ − 2a_ji, ∂g/∂q_i = −e_i) it moves G_j's boundary by −e_i·δ/‖e_i − e_j‖.
-  Both equal α_i ∂H/∂q_i (checked against finite differences in tests/test_laws.py).
+coverage_step hands the disk schemes to common.coverage.disk (cells and laws (7), (15) by the
+polar envelope engine) and the anisotropic one to common.coverage.anisotropic (laws (26)-(27));
+both return the CoverageState of common.coverage.types.
 """
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
 from collections.abc import Sequence
-from typing import Callable, Literal
 
 import numpy as np
-from shapely.geometry.base import BaseGeometry
 
-from common.coverage.disk import envelope as geo
-from common.coverage.disk.cells import Agent, DiskCells, disk_cells, neighbours_of
+from common.coverage.anisotropic import anisotropic_state
 from common.coverage.density import UNIFORM, Density
-from common.coverage.metrics import area_efficiency, coverage_ratio
+from common.coverage.disk import disk_state
 from common.coverage.region import Region
-
-Scheme = Literal["power", "awgv", "anisotropic"]
-SCHEMES: tuple[str, ...] = ("power", "awgv", "anisotropic")
-
-
-@dataclass
-class CoverageState:
-    """Everything one coverage iteration computes (see coverage_step)."""
-
-    scheme: Scheme
-    cells: list[BaseGeometry]               # per agent: P_i^R (power), G_i^R (awgv), W_i (anisotropic)
-    full_cells: Sequence[BaseGeometry] | None  # P_i or G_i before the r-limit (computed on first use); None for anisotropic
-    common_region: BaseGeometry | None      # W_c for anisotropic, else None
-    cell_mass: np.ndarray                   # (n,) ∫_{cells[i]} φ
-    u: np.ndarray                           # (n,2) raw law with gains, m/s, no saturation/constraint
-    omega: np.ndarray                       # (n,) rad/s; zeros for disk schemes
-    H: float
-    Hr: float
-    Ha: float
-    neighbours: list[list[int]]
-
-
-class LazyCells(Sequence):
-    """A read-only list of cells computed on first use (the full P_i / G_i are not needed by
-    the laws, so a planner step does not pay for them unless something looks at them)."""
-
-    def __init__(self, compute: Callable[[], list[BaseGeometry]]) -> None:
-        self._compute: Callable[[], list[BaseGeometry]] | None = compute
-        self._cells: list[BaseGeometry] | None = None
-
-    def _get(self) -> list[BaseGeometry]:
-        if self._cells is None:
-            assert self._compute is not None
-            self._cells, self._compute = self._compute(), None
-        return self._cells
-
-    def __getitem__(self, k):
-        return self._get()[k]
-
-    def __len__(self) -> int:
-        return len(self._get())
-
-    def __repr__(self) -> str:
-        return f"LazyCells({'not computed' if self._cells is None else self._cells!r})"
-
-
-def _phi(density: Density, pts: np.ndarray) -> np.ndarray:
-    """φ at points of any leading shape (..., 2)."""
-    flat = pts.reshape(-1, 2)
-    return np.asarray(density(flat), float).reshape(pts.shape[:-1])
-
-
-def disk_law(cells: DiskCells, density: Density = UNIFORM, nodes: int = 5) -> np.ndarray:
-    """∂H/∂q_i (n, 2) for the power (7) or AWGV (15) scheme, without gains (φ·m)."""
-    p = cells.pieces
-    n = cells.n
-    grad = np.zeros((n, 2))
-    if len(p.owner) == 0:
-        return grad
-    kind = p.constraints.kind[p.hi]
-    q0 = cells.positions
-    # Arc term: the sensing circle translates with q_i, so its normal speed is n·δ.
-    idx, q, nds, _ = geo.boundary_nodes(p, q0, kind == geo.DISK, nodes)
-    if len(idx):
-        np.add.at(grad, p.owner[idx], (_phi(density, q)[..., None] * nds).sum(axis=1))
-    if cells.scheme == "awgv":
-        # When r_i + r_j = 0 the branches ∂H_ij and ∂H_ji coincide (no neutral strip) and the
-        # two terms of the pair cancel exactly; skip them (they grow like 1/‖q_i − q_j‖).
-        r = cells.uncertainty
-        hyp = kind == geo.HYPERBOLA
-        partner = np.where(hyp, p.constraints.other[p.hi], 0)
-        hyp &= r[p.owner] + r[partner] >= 1e-15
-        idx, q, _, ds = geo.boundary_nodes(p, q0, hyp, nodes)
-        if len(idx):
-            owner = p.owner[idx]
-            other = p.constraints.other[p.hi[idx]]
-            d_own = q - q0[owner][:, None, :]
-            d_oth = q - q0[other][:, None, :]
-            e_i = d_own / np.linalg.norm(d_own, axis=-1, keepdims=True)
-            e_j = d_oth / np.linalg.norm(d_oth, axis=-1, keepdims=True)
-            gap = np.linalg.norm(e_j - e_i, axis=-1)
-            f = _phi(density, q) * ds / np.maximum(gap, 1e-300)
-            np.add.at(grad, owner, (f[..., None] * e_i).sum(axis=1))     # G_i's own branch
-            np.add.at(grad, other, -(f[..., None] * e_j).sum(axis=1))    # moves with q_j too
-    return grad
-
-
-def angular_samples(density: Density, agents: Sequence[Agent], base: int = 8) -> int:
-    """Even angles per turn for the piece bins: `base` for uniform φ; for non-uniform φ
-    enough that an arc piece is no longer than φ's length scale (σ of its narrowest bump,
-    grid spacing; R/2 when unknown), at least 2·base and at most 256, so each Gauss panel
-    sees a smooth, resolved φ."""
-    if getattr(density, "is_uniform", False) or not len(agents):
-        return base
-    R = max(a.sensing_radius for a in agents)
-    scale = getattr(density, "length_scale", None) or 0.5 * R
-    return int(min(256, max(2 * base, math.ceil(2 * math.pi * R / scale))))
-
-
-def _gains(agents: Sequence[Agent]) -> np.ndarray:
-    gains = np.array([a.gain for a in agents], float).reshape(-1)
-    bad = ~np.isfinite(gains)
-    if bad.any():
-        k = int(np.argmax(bad))
-        raise ValueError(f"agent {agents[k].id!r}: gain must be finite, got {agents[k].gain!r}")
-    return gains
+from common.coverage.types import DISK_SCHEMES, SCHEMES, Agent, CoverageState, Scheme  # noqa: F401  (re-exported)
 
 
 def coverage_step(scheme: Scheme, region: Region, agents: Sequence[Agent], density: Density = UNIFORM,
@@ -144,40 +25,13 @@ def coverage_step(scheme: Scheme, region: Region, agents: Sequence[Agent], densi
     Disk schemes: cells are the r-limited P_i^R / G_i^R (polygons; arcs inscribed), but
     cell_mass, H and u come from exact quadrature on the true arcs and branches.
     full_cells: the full P_i / G_i, computed lazily on first access (the laws do not need
-    them); False gives None.  scheme="anisotropic" delegates to common.coverage.anisotropic.anisotropic_state."""
+    them); False gives None.  The disk schemes are common.coverage.disk.disk_state,
+    scheme="anisotropic" is common.coverage.anisotropic.anisotropic_state."""
     if scheme == "anisotropic":
-        from common.coverage.anisotropic import anisotropic_state  # imported late: separate module/owner
-
         return anisotropic_state(region, agents, density)
-    if scheme not in ("power", "awgv"):
+    if scheme not in DISK_SCHEMES:
         raise ValueError(f"scheme must be one of {SCHEMES}, got {scheme!r}")
-    n = len(agents)
-    samples = samples or angular_samples(density, agents)
-    limited = disk_cells(scheme, region, agents, limited=True, samples=samples)
-    mass = limited.masses(density)
-    grad = disk_law(limited, density)
-    H = float(mass.sum())
-    full = LazyCells(lambda: disk_cells(scheme, region, agents, limited=False, samples=samples).polygons()) \
-        if full_cells else None
-    return CoverageState(
-        scheme=scheme,
-        cells=limited.polygons(),
-        full_cells=full,
-        common_region=None,
-        cell_mass=mass,
-        u=grad * _gains(agents)[:, None] if n else np.zeros((0, 2)),
-        omega=np.zeros(n),
-        H=H,
-        Hr=coverage_ratio(H, region, density),
-        Ha=area_efficiency(H, agents, scheme),
-        neighbours=neighbours_of(n, limited.pairs),
-    )
-
-
-def objective(scheme: Scheme, region: Region, agents: Sequence[Agent], density: Density = UNIFORM) -> float:
-    """H of the disk schemes (6)/(14): Σ_i ∫ φ over the r-limited cells (φ units · m²)."""
-    cells = disk_cells(scheme, region, agents, limited=True, samples=angular_samples(density, agents))  # type: ignore[arg-type]
-    return float(cells.masses(density).sum())
+    return disk_state(scheme, region, agents, density, full_cells=full_cells, samples=samples)
 
 
 # ---------------------------------------------------------------------------------------

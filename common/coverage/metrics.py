@@ -11,6 +11,7 @@ from typing import Sequence
 
 from common.coverage.density import Density
 from common.coverage.region import Region
+from common.coverage.types import Agent
 
 
 def coverage_ratio(H: float, region: Region, density: Density) -> float:
@@ -19,10 +20,10 @@ def coverage_ratio(H: float, region: Region, density: Density) -> float:
     return 100.0 * H / total if total > 0 else 0.0
 
 
-def sensed_area(agent, scheme: str) -> float:
+def sensed_area(agent: Agent, scheme: str) -> float:
     """|S_i^g| (m²): πR_i² (power), π(R_i − r_i)² (AWGV), the pattern's area (anisotropic)."""
     if scheme == "anisotropic":
-        pattern = getattr(agent, "pattern", None)
+        pattern = agent.pattern
         if pattern is not None:
             area = getattr(pattern, "area", None)
             return float(area) if area is not None else float(pattern.placed((0.0, 0.0), 0.0).area)
@@ -31,7 +32,7 @@ def sensed_area(agent, scheme: str) -> float:
     return math.pi * max(radius, 0.0) ** 2
 
 
-def area_efficiency(H: float, agents: Sequence, scheme: str) -> float:
+def area_efficiency(H: float, agents: Sequence[Agent], scheme: str) -> float:
     """H_a = 100 H / Σ_i |S_i^g| (percent; |S_i| when there is no uncertainty). 0 with no agents."""
     total = sum(sensed_area(a, scheme) for a in agents)
     return 100.0 * H / total if total > 0 else 0.0

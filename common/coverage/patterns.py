@@ -23,18 +23,14 @@ import numpy as np
 import shapely
 from shapely.geometry import Polygon
 
+from common.angles import rotation
+
 DEFAULT_RESOLUTION = 64   # polygon vertices of a placed disk/ellipse (sagitta 0.12 % of the radius)
 DEFAULT_SAMPLES = 256     # boundary intervals for the laws' boundary integrals
 
 
 class PatternError(ValueError):
     """A sensing pattern was specified with invalid values; the message names the field and value."""
-
-
-def rotation(theta: float) -> np.ndarray:
-    """R(θ) = [[cos θ, −sin θ], [sin θ, cos θ]] (θ in radians, counter-clockwise)."""
-    c, s = math.cos(theta), math.sin(theta)
-    return np.array([[c, -s], [s, c]])
 
 
 class SensingPattern:

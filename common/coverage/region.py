@@ -13,7 +13,31 @@ import numpy as np
 import shapely
 from shapely.geometry import Polygon
 
-from common.coverage.disk.envelope import clip_convex
+
+
+def clip_convex(poly: np.ndarray, normal: np.ndarray, offset: float) -> np.ndarray:
+    """Clip a convex polygon (k, 2) by the half-plane normal·q ≤ offset (Sutherland–Hodgman, numpy).
+
+    Returns the clipped polygon's vertices (possibly fewer than 3 when the result is empty)."""
+    if len(poly) == 0:
+        return poly
+    s = poly @ normal - offset
+    inside = s <= 0
+    if inside.all():
+        return poly
+    if not inside.any():
+        return np.zeros((0, 2))
+    nxt = np.roll(np.arange(len(poly)), -1)
+    crossing = inside != inside[nxt]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        frac = np.where(crossing, s / np.where(crossing, s - s[nxt], 1.0), 0.0)
+    cross_pts = poly + (poly[nxt] - poly) * frac[:, None]
+    # Keep each inside vertex, then the crossing point on its outgoing edge if there is one.
+    out = np.empty((2 * len(poly), 2))
+    keep = np.zeros(2 * len(poly), bool)
+    out[0::2], keep[0::2] = poly, inside
+    out[1::2], keep[1::2] = cross_pts, crossing
+    return out[keep]
 
 
 class RegionError(ValueError):

@@ -16,11 +16,11 @@ from typing import Callable, Literal, Sequence
 
 import numpy as np
 
-from common.coverage.disk.cells import Agent
+from common.angles import wrap_angle
 from common.coverage.density import UNIFORM, Density
-from common.coverage.disk.envelope import wrap_angle
-from common.coverage.laws import CoverageState, Scheme, constrain_step, coverage_step
+from common.coverage.laws import constrain_step, coverage_step
 from common.coverage.region import Region
+from common.coverage.types import Agent, CoverageState, Scheme
 
 StepCallback = Callable[[int, int, CoverageState], None]
 """on_step(step_index, max_steps, state): called after the state of each recorded pose is known."""

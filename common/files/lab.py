@@ -17,6 +17,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from common.coverage.region import Region, RegionError, make_region
+from common.coverage.types import Scheme
 from common.files.specs import Point, SensingPatternSpec
 
 # The chapter's experiment (§2.5): common sensing radius and the measured ArUco error bound.
@@ -102,7 +103,7 @@ class TrackerSection(_Section):
 
 
 class PlannerSection(_Section):
-    scheme: Literal["power", "awgv", "anisotropic"] = "awgv"
+    scheme: Scheme = "awgv"
     period: float = Field(default=0.1, gt=0)          # T_s (s)
     target_tolerance: float = Field(default=0.02, gt=0)  # d_t (m)
     mode: Literal["experiment", "continuous"] = "experiment"

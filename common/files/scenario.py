@@ -18,14 +18,14 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from common.coverage.region import Region, RegionError, make_region
+from common.coverage.types import Scheme
 from common.files.specs import AgentSpec, DensitySpec, DiskPattern, Point, UniformDensity
 
-Scheme = Literal["power", "awgv", "anisotropic"]
 
 
 class ScenarioError(ValueError):
@@ -74,9 +74,9 @@ class Scenario(BaseModel):
         return self
 
     def build(self) -> tuple[Region, list[Any], Any]:
-        """(Region, [common.coverage.disk.cells.Agent], common.coverage.density.Density) for the core."""
+        """(Region, [common.coverage.types.Agent], common.coverage.density.Density) for the core."""
         # Imported here so a scenario can be validated without loading the geometry core.
-        from common.coverage.disk.cells import Agent
+        from common.coverage.types import Agent
         from common.coverage.density import density_from_spec
         from common.coverage.patterns import pattern_from_spec
 

@@ -20,6 +20,8 @@ import math
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, JsonValue, ValidationError
 
+from common.coverage.types import Scheme
+
 # A CoverageSnapshot of 256 robots with detailed cells stays well below this.
 MAX_PAYLOAD_BYTES = 1 << 20
 ENCODING_PREFIX = "application/json;"
@@ -147,7 +149,7 @@ class CoverageSnapshot(Message):
 
     stamp: Stamp
     seq: Seq
-    scheme: Literal["power", "awgv", "anisotropic"]
+    scheme: Scheme
     robots: list[RobotCell] = Field(max_length=256)
     H: float                          # coverage objective
     Hr: float                         # H normalised by the region's measure

@@ -338,7 +338,8 @@ def summarise(out_dir: Path, lab, *, duration: float, converged: bool, exit_code
 
 def guaranteed_disks_inside_cells(lab, snapshot) -> dict[str, bool]:
     """Per robot: is S_i^g inside G_i, recomputed with the core from the snapshot's poses (AWGV)."""
-    from common.coverage.disk.cells import Agent, awgv_cells
+    from common.coverage.disk.cells import awgv_cells
+    from common.coverage.types import Agent
     from shapely import Point
 
     region = lab.region_polygon()

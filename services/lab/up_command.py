@@ -1,6 +1,8 @@
 """`covfleet up` (the loopback lab) and `covfleet demo` (what `make demo` runs)."""
 from __future__ import annotations
 
+from common.coverage.types import SCHEMES
+
 
 def register(sub) -> None:
     p = sub.add_parser("up", help="start the whole lab as separate processes (loopback lab with --sim)")
@@ -11,7 +13,7 @@ def register(sub) -> None:
     p.add_argument("--seconds", type=float, default=60.0, help="stop after this long (default 60 s) or on convergence")
     p.add_argument("--out", metavar="DIR", help="output folder (default runs/up-<UTC time>)")
     p.add_argument("--lab", default="sim", help="lab name: key prefix covfleet/<lab> (default sim)")
-    p.add_argument("--scheme", choices=["awgv", "power", "anisotropic"], default="awgv")
+    p.add_argument("--scheme", choices=SCHEMES, default="awgv")
     p.add_argument("--mode", choices=["experiment", "continuous"], default="experiment")
     p.set_defaults(func=_up)
     d = sub.add_parser("demo", help="the main job: the chapter's experiment in the loopback lab")

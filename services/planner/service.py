@@ -17,7 +17,7 @@ import numpy as np
 from shapely.geometry import Polygon
 from shapely.geometry.base import BaseGeometry
 
-from common.coverage.disk.cells import Agent
+from common.coverage.types import Agent
 from common.coverage.density import UNIFORM
 from common.wire.keys import all_robots_key, alive_all, cells_key, parse_key, target_key
 from common.coverage.laws import coverage_step

@@ -242,7 +242,7 @@ def recompute_coverage(run: RunRecord, ctx: RunContext, instants_ns: Sequence[in
 
 
 def _agent(info: RobotInfo, pose):
-    from common.coverage.disk.cells import Agent
+    from common.coverage.types import Agent
 
     pattern = None
     if info.pattern is not None:

@@ -19,7 +19,7 @@ import struct
 from dataclasses import dataclass, field
 from enum import IntEnum
 
-from common.coverage.disk.envelope import wrap_angle  # noqa: F401  (the driver's headings use the core's wrap)
+from common.angles import wrap_angle  # noqa: F401  (the driver's headings use the core's wrap)
 
 HEADER = b"\xfa\xfb"
 MAX_SEND_PACKET = 200          # bytes on the wire; the manuals' limit for what we send

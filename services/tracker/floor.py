@@ -19,7 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from common.coverage.disk.envelope import wrap_angle  # noqa: F401  (re-exported for the tracker's modules)
+from common.angles import rotation, wrap_angle  # noqa: F401  (wrap_angle re-exported for the tracker's modules)
 from common.files.lab import LabConfigError, ReferenceMarker
 from services.tracker.cvcompat import undistort_points
 
@@ -113,12 +113,6 @@ UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 30, 1e-6)
 
 # -- geometry ---------------------------------------------------------------------------------
 
-def rot2(theta: float) -> np.ndarray:
-    """2-D rotation matrix by theta (rad)."""
-    c, s = math.cos(theta), math.sin(theta)
-    return np.array([[c, -s], [s, c]])
-
-
 def marker_corners_local(size: float) -> np.ndarray:
     """(4, 2) corners of a square marker of side `size` (m) in its own frame, in the detector's
     order: top-left, top-right, bottom-right, bottom-left as printed (+x right, +y up)."""
@@ -128,7 +122,7 @@ def marker_corners_local(size: float) -> np.ndarray:
 
 def marker_corners_floor(x: float, y: float, yaw: float, size: float) -> np.ndarray:
     """(4, 2) floor-frame corners (m) of a marker centred at (x, y) with its +x at `yaw` (rad)."""
-    return marker_corners_local(size) @ rot2(yaw).T + np.array([x, y])
+    return marker_corners_local(size) @ rotation(yaw).T + np.array([x, y])
 
 
 def reference_corners(ref: ReferenceMarker) -> np.ndarray:

@@ -28,109 +28,18 @@ them (DiskCells.masses and common.coverage.laws integrate on the exact curves).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal, Sequence
+from typing import Sequence
 
 import numpy as np
 from shapely.geometry.base import BaseGeometry
 
 from common.coverage.disk import envelope as geo
-from common.coverage.region import Region
+from common.coverage.neighbours import neighbour_pairs, neighbours_of  # noqa: F401  (neighbours_of: the cells' own)
+from common.coverage.region import Region, clip_convex
+from common.coverage.types import Agent, DiskScheme
 
 _EPS_SLACK = 1e-9      # m: a half-plane through q_i is moved 1 nm outwards (a sinusoid needs s ≠ 0)
 _EPS_COINCIDENT = 1e-9  # m: agents closer than 1 nm are at the same point
-
-
-@dataclass(frozen=True)
-class Agent:
-    """One agent: pose in the floor frame (m, rad), sensing and uncertainty (m), gains."""
-
-    id: str
-    position: tuple[float, float]     # q_i, floor frame, m
-    heading: float = 0.0              # θ_i, rad (anisotropic scheme)
-    sensing_radius: float = 0.3       # R_i, m (disk schemes)
-    uncertainty: float = 0.0          # r_i, m (AWGV); guaranteed_radius = R_i - r_i
-    pattern: object | None = None     # SensingPattern (anisotropic scheme); None -> disk(sensing_radius)
-    gain: float = 1.0                 # α_i (α_{i,u})
-    rotation_gain: float = 1.0        # α_{i,ω}
-
-    @property
-    def guaranteed_radius(self) -> float:
-        """R_i^g = R_i − r_i (m): radius of the disk sensed wherever in U_i the agent really is."""
-        return self.sensing_radius - self.uncertainty
-
-
-DiskScheme = Literal["power", "awgv"]
-
-
-# ---------------------------------------------------------------------------------------
-# Neighbour search
-# ---------------------------------------------------------------------------------------
-def neighbour_pairs(points: np.ndarray, reach: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """All pairs i < j with ‖p_i − p_j‖ < reach_i + reach_j, by bucketing on a square grid of
-    side 2·max(reach) (so only the 3×3 surrounding buckets are searched). O(n + pairs)."""
-    pts = np.asarray(points, float).reshape(-1, 2)
-    reach = np.asarray(reach, float).reshape(-1)
-    n = len(pts)
-    empty = (np.zeros(0, np.int64), np.zeros(0, np.int64))
-    if n < 2 or not np.isfinite(reach).all():
-        if n >= 2:  # infinite reach: every pair
-            i, j = np.triu_indices(n, 1)
-            return i.astype(np.int64), j.astype(np.int64)
-        return empty
-    # Bucket side from the typical reach; the few agents with a much larger reach are
-    # paired with everyone directly (O(n) each) so they cannot coarsen the grid.
-    top = float(reach.max())
-    typical = float(np.quantile(reach, 0.98))
-    side = 2.0 * (top if top <= 2.0 * typical else typical)
-    if side <= 0:
-        side = 2.0 * float(reach.max())
-        if side <= 0:
-            return empty
-    big = np.flatnonzero(reach > 0.5 * side)
-    out_i, out_j = [], []
-    for b in big:
-        d = np.hypot(*(pts - pts[b]).T)
-        hit = np.flatnonzero((d < reach[b] + reach) & (np.arange(n) != b))
-        # keep each pair once: skip partners that are also big with a smaller index
-        hit = hit[~(np.isin(hit, big) & (hit < b))]
-        out_i.append(np.minimum(hit, b))
-        out_j.append(np.maximum(hit, b))
-    small_mask = np.ones(n, bool)
-    small_mask[big] = False
-    key = np.floor((pts - pts.min(axis=0)) / side).astype(np.int64)
-    width = int(key[:, 1].max()) + 3
-    code = (key[:, 0] + 1) * width + (key[:, 1] + 1)
-    order = np.argsort(code, kind="stable")
-    sorted_code = code[order]
-    for dx in (-1, 0, 1):
-        for dy in (-1, 0, 1):
-            target = code + dx * width + dy
-            lo = np.searchsorted(sorted_code, target, "left")
-            cnt = np.searchsorted(sorted_code, target, "right") - lo
-            total = int(cnt.sum())
-            if total == 0:
-                continue
-            ii = np.repeat(np.arange(n), cnt)
-            offs = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-            jj = order[np.repeat(lo, cnt) + offs]
-            keep = (ii < jj) & small_mask[ii] & small_mask[jj]
-            ii, jj = ii[keep], jj[keep]
-            d = np.hypot(*(pts[ii] - pts[jj]).T)
-            close = d < reach[ii] + reach[jj]
-            out_i.append(ii[close])
-            out_j.append(jj[close])
-    if not out_i:
-        return empty
-    return np.concatenate(out_i), np.concatenate(out_j)
-
-
-def neighbours_of(n: int, pairs: tuple[np.ndarray, np.ndarray]) -> list[list[int]]:
-    """Adjacency lists (sorted) from undirected pairs."""
-    adj: list[list[int]] = [[] for _ in range(n)]
-    for i, j in zip(pairs[0].tolist(), pairs[1].tolist()):
-        adj[i].append(j)
-        adj[j].append(i)
-    return [sorted(a) for a in adj]
 
 
 # ---------------------------------------------------------------------------------------
@@ -370,7 +279,7 @@ def _shrink_crowded(cons: geo.PolarConstraints, n: int, samples: int) -> geo.Pol
     out = geo.PolarConstraints(cons.owner, cons.lower, alpha, cons.beta, cons.gamma, cons.kind, cons.other)
     if gone.any():
         out = out.take(~gone[out.owner])
-    out = geo._drop_slack_rows(out, n)
+    out = geo.drop_slack_rows(out, n)
     count = np.bincount(out.owner, minlength=n)
     if count.max() > _CROWDED:
         out = _active_rows_only(out, n, count > _CROWDED)
@@ -398,7 +307,7 @@ def _polygon_edges_only(cons: geo.PolarConstraints, n: int, crowded: np.ndarray)
         normal = np.stack([cons.beta[planes], cons.gamma[planes]], 1) * slack[:, None]
         poly = np.array([[-R, -R], [R, -R], [R, R], [-R, R]]) * 1.001
         for nrm, off in zip(normal, slack):
-            poly = geo.clip_convex(poly, nrm, off)
+            poly = clip_convex(poly, nrm, off)
             if len(poly) < 3:
                 break
         if len(poly) < 3:

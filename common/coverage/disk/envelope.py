@@ -20,7 +20,6 @@ constraints), and boundary integrals / masses are Gauss–Legendre sums over the
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -31,13 +30,6 @@ from shapely.geometry.base import BaseGeometry
 
 TWO_PI = 2.0 * np.pi
 EMPTY = Polygon()  # shared empty cell (shapely geometries are immutable)
-
-
-def wrap_angle(theta: float) -> float:
-    """An angle wrapped to (−π, π] (rad): the one wrap of headings used by the core, the
-    tracker and the robot driver."""
-    w = math.remainder(theta, 2 * math.pi)   # in [−π, π]
-    return math.pi if w == -math.pi else w
 
 
 # Constraint kinds (rows of a PolarConstraints table).
@@ -64,31 +56,6 @@ def disk_polygon(center, radius: float, n: int = 128) -> Polygon:
     if radius <= 0:
         return Polygon()
     return Polygon(np.asarray(center, float) + radius * unit_circle(n))
-
-
-def clip_convex(poly: np.ndarray, normal: np.ndarray, offset: float) -> np.ndarray:
-    """Clip a convex polygon (k, 2) by the half-plane normal·q ≤ offset (Sutherland–Hodgman, numpy).
-
-    Returns the clipped polygon's vertices (possibly fewer than 3 when the result is empty)."""
-    if len(poly) == 0:
-        return poly
-    s = poly @ normal - offset
-    inside = s <= 0
-    if inside.all():
-        return poly
-    if not inside.any():
-        return np.zeros((0, 2))
-    nxt = np.roll(np.arange(len(poly)), -1)
-    crossing = inside != inside[nxt]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        frac = np.where(crossing, s / np.where(crossing, s - s[nxt], 1.0), 0.0)
-    cross_pts = poly + (poly[nxt] - poly) * frac[:, None]
-    # Keep each inside vertex, then the crossing point on its outgoing edge if there is one.
-    out = np.empty((2 * len(poly), 2))
-    keep = np.zeros(2 * len(poly), bool)
-    out[0::2], keep[0::2] = poly, inside
-    out[1::2], keep[1::2] = cross_pts, crossing
-    return out[keep]
 
 
 def hyperbola_branch_polygon(q_i, q_j, a: float, reach: float, n: int = 256) -> Polygon:
@@ -207,7 +174,7 @@ def polar_envelope(cons: PolarConstraints, n: int, samples: int = 8) -> PolarPie
     which the state is constant; it is evaluated at each piece's midpoint.  The even angles
     only bound the piece width (≤ 2π/samples) for the Gauss sums and the polygons.
     Cost per agent: O(k²) crossings and O(k·(k² + samples)) evaluations for k constraints."""
-    cons = _drop_slack_rows(cons, n)
+    cons = drop_slack_rows(cons, n)
     order = np.argsort(cons.owner, kind="stable")
     cons = cons.take(order)
     owner = cons.owner
@@ -268,7 +235,7 @@ def polar_envelope(cons: PolarConstraints, n: int, samples: int = 8) -> PolarPie
     return PolarPieces(p_owner[first], p0[first], p1[last], hi[first], lo[first], cons)
 
 
-def _drop_slack_rows(cons: PolarConstraints, n: int) -> PolarConstraints:
+def drop_slack_rows(cons: PolarConstraints, n: int) -> PolarConstraints:
     """Drop upper rows that can never be the largest: max_ψ w ≤ some row's min_ψ w (the disk)."""
     if len(cons.owner) == 0:
         return cons
