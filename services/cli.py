@@ -16,8 +16,7 @@ COMMAND_MODULES = (
     "services.planner.commands",       # planner
     "services.sim.commands",           # sim
     "services.recorder.commands",      # recorder, replay, analyze, compare, recover
-    "services.lab.commands",           # router
-    "services.lab.up_command",         # up, demo
+    "services.lab.commands",           # router, status, estop, up, demo
 )
 
 

@@ -76,29 +76,11 @@ class Scenario(BaseModel):
     def build(self) -> tuple[Region, list[Any], Any]:
         """(Region, [common.coverage.types.Agent], common.coverage.density.Density) for the core."""
         # Imported here so a scenario can be validated without loading the geometry core.
-        from common.coverage.types import Agent
         from common.coverage.density import density_from_spec
-        from common.coverage.patterns import pattern_from_spec
+        from common.files.agents import build_agent
 
         region = make_region(self.region, field="region")
-        agents = []
-        for spec in self.agents:
-            if self.scheme == "anisotropic":
-                pattern = pattern_from_spec(spec.pattern) if spec.pattern is not None else None
-                radius = spec.sensing_radius if spec.sensing_radius is not None else pattern.max_radius
-            else:
-                pattern = None
-                radius = _disk_radius(spec)
-            agents.append(Agent(
-                id=spec.id,
-                position=(float(spec.position[0]), float(spec.position[1])),
-                heading=float(spec.heading),
-                sensing_radius=float(radius),
-                uncertainty=float(spec.uncertainty),
-                pattern=pattern,
-                gain=float(spec.gain),
-                rotation_gain=float(spec.rotation_gain),
-            ))
+        agents = [build_agent(spec, self.scheme, spec.position, spec.heading) for spec in self.agents]
         return region, agents, density_from_spec(self.density)
 
 

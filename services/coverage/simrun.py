@@ -53,7 +53,7 @@ def write_simulation_mcap(result, path: str | Path, *, scenario=None, lab: str =
     file's `covfleet.lab` metadata."""
     from mcap.writer import CompressionType, Writer
 
-    from services.planner.service import polygon_rings
+    from common.wire.rings import polygon_rings
 
     check_id(lab, "lab name")
     ids = [check_id(str(a.id), "agent id") for a in result.agents]

@@ -1,8 +1,10 @@
-"""Commands of the lab area: `router`, `status`, `estop` (`up` and `demo` are in
-up_command.py). Light: heavy imports happen inside the handlers."""
+"""Commands of the lab area: `router`, `status`, `estop`, `up` and `demo` (what `make demo`
+runs). Light: heavy imports happen inside the handlers."""
 from __future__ import annotations
 
 import argparse
+
+from common.coverage.types import SCHEMES
 
 
 def _router(args: argparse.Namespace) -> int:
@@ -104,3 +106,100 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--release", action="store_true", help="release the e-stop instead of engaging it")
     p.add_argument("--reason", default="operator", help="why (recorded with the message)")
     p.set_defaults(func=_estop)
+
+    _register_up(subparsers)
+
+
+def _register_up(sub) -> None:
+    p = sub.add_parser("up", help="start the whole lab as separate processes (loopback lab with --sim)")
+    p.add_argument("--sim", action="store_true",
+                   help="emulated robots and a synthetic camera on 127.0.0.1 (the only kind `up` starts; "
+                        "with no options: the chapter's experiment, 3 robots, R = 0.3 m, r = 0.032 m)")
+    p.add_argument("--robots", type=int, default=3, help="number of robots (default 3, the chapter's experiment)")
+    p.add_argument("--seconds", type=float, default=60.0, help="stop after this long (default 60 s) or on convergence")
+    p.add_argument("--out", metavar="DIR", help="output folder (default runs/up-<UTC time>)")
+    p.add_argument("--lab", default="sim", help="lab name: key prefix covfleet/<lab> (default sim)")
+    p.add_argument("--scheme", choices=SCHEMES, default="awgv")
+    p.add_argument("--mode", choices=["experiment", "continuous"], default="experiment")
+    p.set_defaults(func=_up)
+    d = sub.add_parser("demo", help="the main job: the chapter's experiment in the loopback lab")
+    d.add_argument("--out", metavar="DIR", default="runs/demo", help="output folder (default runs/demo)")
+    d.add_argument("--seconds", type=float, default=60.0)
+    d.set_defaults(func=_demo)
+
+
+def _check_seconds(seconds: float) -> None:
+    from services.cli import UsageError
+    if not seconds > 0:  # also refuses nan; before anything starts, not after an empty run
+        raise UsageError(f"--seconds {seconds}: must be more than 0")
+
+
+def _up(args) -> int:
+    from common.files.lab import LabConfigError, parse_lab
+    from services.cli import UsageError
+    if args.robots < 1:
+        raise UsageError(f"--robots {args.robots}: need at least 1")
+    _check_seconds(args.seconds)
+    try:  # the lab file's own rule for names, before a lab is written and started
+        parse_lab({"name": args.lab}, source="--lab")
+    except LabConfigError as exc:
+        raise UsageError(str(exc)) from None
+    return _up_command(args)
+
+
+def _demo(args) -> int:
+    _check_seconds(args.seconds)
+    return _up_command(argparse.Namespace(sim=True, robots=3, seconds=args.seconds, out=args.out, lab="sim",
+                                         scheme="awgv", mode="experiment"))
+
+
+def _up_command(args) -> int:
+    """Run the loopback lab for `covfleet up` / `covfleet demo`: progress on stderr, summary on stdout."""
+    import json
+    import signal
+    import sys
+    import threading
+    import time
+    from pathlib import Path
+
+    from services.lab.supervisor import LabStartError
+    from services.lab.up import run_lab
+
+    if not args.sim:  # the loopback lab is the only lab one process can start; say so, then run it
+        print("covfleet up: starting the loopback lab (--sim); a real lab's services run as the systemd "
+              "units of deploy/ on their machines", file=sys.stderr)
+    from services.cli import UsageError
+
+    out = Path(args.out or time.strftime("runs/up-%Y%m%d-%H%M%S", time.gmtime()))
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:  # before anything starts, not a traceback from the lab file writer
+        raise UsageError(f"--out {out}: cannot make the output folder ({exc.strerror})") from None
+    tty = sys.stderr.isatty()
+
+    def progress(line: str) -> None:
+        if tty:
+            sys.stderr.write("\r" + line[:200].ljust(120))
+        else:
+            sys.stderr.write(line + "\n")
+        sys.stderr.flush()
+
+    stop = threading.Event()
+    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        print(f"covfleet up: loopback lab with {args.robots} robots in {out} (Ctrl-C stops it)", file=sys.stderr)
+        summary = run_lab(out, robots=args.robots, seconds=args.seconds, lab_name=args.lab, scheme=args.scheme,
+                          mode=args.mode, progress=progress, stop_event=stop)
+    except LabStartError as exc:
+        if tty:
+            sys.stderr.write("\n")
+        print(f"covfleet up: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    if tty:
+        sys.stderr.write("\n")
+    print(json.dumps(summary, indent=2))
+    print(f"covfleet up: wrote {out / 'run.mcap'}, {out / 'summary.json'}, {out / 'figure.png'}", file=sys.stderr)
+    return 0

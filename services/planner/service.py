@@ -14,45 +14,15 @@ import time
 from dataclasses import replace
 
 import numpy as np
-from shapely.geometry import Polygon
-from shapely.geometry.base import BaseGeometry
 
-from common.coverage.types import Agent
 from common.coverage.density import UNIFORM
 from common.wire.keys import all_robots_key, alive_all, cells_key, parse_key, target_key
 from common.coverage.laws import coverage_step
-from common.files.lab import LabConfig, RobotSection
-from common.wire.messages import CoverageSnapshot, PolygonRings, RobotCell, RobotPose, Target, now_ns
-from common.coverage.patterns import pattern_from_spec
+from common.files.lab import LabConfig
+from common.files.agents import build_agent
+from common.wire.messages import CoverageSnapshot, RobotCell, RobotPose, Target, now_ns
+from common.wire.rings import polygon_rings
 from common.coverage.planning import POSE_OUTSIDE_TOLERANCE, PlanSettings, TargetProtocol, law_targets, round_displacement
-
-MAX_RING_POINTS = 4096
-
-
-def agent_for(robot: RobotSection, x: float = 0.0, y: float = 0.0, theta: float = 0.0) -> Agent:
-    """The core's Agent for a lab robot at a pose (floor frame, m, rad)."""
-    return Agent(id=robot.id, position=(x, y), heading=theta, sensing_radius=robot.sensing_radius,
-                 uncertainty=robot.uncertainty,
-                 pattern=pattern_from_spec(robot.pattern) if robot.pattern is not None else None,
-                 gain=robot.gain, rotation_gain=robot.rotation_gain)
-
-
-def polygon_rings(geom: BaseGeometry) -> list[PolygonRings]:
-    """A cell as wire polygons (each piece: exterior and holes), tiny slivers dropped."""
-    if geom is None or geom.is_empty:
-        return []
-    pieces = [geom] if isinstance(geom, Polygon) else [g for g in getattr(geom, "geoms", []) if isinstance(g, Polygon)]
-    out = []
-    for p in pieces:
-        if p.area <= 1e-12 or len(p.exterior.coords) < 4:
-            continue
-        if len(p.exterior.coords) > MAX_RING_POINTS:
-            p = p.simplify(1e-4)
-        ext = [(float(x), float(y)) for x, y in p.exterior.coords[:-1]]
-        holes = [[(float(x), float(y)) for x, y in h.coords[:-1]] for h in p.interiors if len(h.coords) >= 4]
-        out.append(PolygonRings(exterior=ext, holes=holes[:64]))
-    return out[:64]
-
 
 class Planner:
     """The planner's state and one step; the Zenoh wiring is in run()."""
@@ -68,7 +38,7 @@ class Planner:
         self.density = UNIFORM
         self.robots = {r.id: r for r in lab.robots}
         # each robot's Agent (pattern built once); a period only moves it to the newest pose
-        self.agents = {r.id: agent_for(r) for r in lab.robots}
+        self.agents = {r.id: build_agent(r, self.scheme) for r in lab.robots}
         self.require_bridges = require_bridges
         self.latest: dict[str, RobotPose] = {}  # newest pose per robot, by capture stamp
         self.bridges_alive: set[str] = set()

@@ -38,12 +38,14 @@ class AnalysisError(ValueError):
 
 @dataclass(frozen=True)
 class RobotInfo:
-    """A robot as analysis needs it: sensing radius R and uncertainty r (m)."""
+    """A robot as analysis needs it: sensing radius R and uncertainty r (m), pattern, gains."""
 
     id: str
     sensing_radius: float
     uncertainty: float
     pattern: Any = None        # common.files.specs pattern spec (anisotropic scheme) or None
+    gain: float = 1.0
+    rotation_gain: float = 1.0
 
 
 @dataclass
@@ -81,7 +83,8 @@ class RunContext:
 
 def context_from_lab(lab, source: str = "") -> RunContext:
     """A RunContext from a common.files.lab.LabConfig."""
-    robots = {r.id: RobotInfo(r.id, r.sensing_radius, r.uncertainty, r.pattern) for r in lab.robots}
+    robots = {r.id: RobotInfo(r.id, r.sensing_radius, r.uncertainty, r.pattern, r.gain, r.rotation_gain)
+              for r in lab.robots}
     return RunContext(region_vertices=[tuple(v) for v in lab.region_polygon().polygon.exterior.coords[:-1]],
                       robots=robots, scheme=lab.planner.scheme, period=lab.planner.period,
                       pose_timeout=lab.planner.pose_timeout, source=source)
@@ -228,7 +231,7 @@ def recompute_coverage(run: RunRecord, ctx: RunContext, instants_ns: Sequence[in
         ids = sorted(i for i in poses if i in ctx.robots)
         H = Hr = Ha = 0.0
         if ids:
-            agents = [_agent(ctx.robots[i], poses[i]) for i in ids]
+            agents = [_agent(ctx.robots[i], poses[i], ctx.scheme) for i in ids]
             state = coverage_step(ctx.scheme, region, agents, density)  # type: ignore[arg-type]
             H, Hr, Ha = float(state.H), float(state.Hr), float(state.Ha)
         series.t.append(round((stamp - t0_ns) / 1e9, 4))
@@ -241,16 +244,10 @@ def recompute_coverage(run: RunRecord, ctx: RunContext, instants_ns: Sequence[in
     return series
 
 
-def _agent(info: RobotInfo, pose):
-    from common.coverage.types import Agent
+def _agent(info: RobotInfo, pose, scheme: str):
+    from common.files.agents import build_agent
 
-    pattern = None
-    if info.pattern is not None:
-        from common.coverage.patterns import pattern_from_spec
-
-        pattern = pattern_from_spec(info.pattern)
-    return Agent(id=info.id, position=(pose.x, pose.y), heading=pose.theta, sensing_radius=info.sensing_radius,
-                 uncertainty=info.uncertainty, pattern=pattern)
+    return build_agent(info, scheme, (pose.x, pose.y), pose.theta)  # type: ignore[arg-type]
 
 
 def agreement(series: CoverageSeries, run: RunRecord, tolerance: float) -> dict:
@@ -454,7 +451,7 @@ def configuration_at(ctx: RunContext, positions: dict[str, tuple[float, float, f
     from services.figures import configuration_of
 
     ids = sorted(positions)
-    agents = [_agent(ctx.robots[i], _Pose(*positions[i])) for i in ids]
+    agents = [_agent(ctx.robots[i], _Pose(*positions[i]), ctx.scheme) for i in ids]
     state = coverage_step(ctx.scheme, ctx.region(), agents, ctx.density())  # type: ignore[arg-type]
     return configuration_of(agents, state, ctx.scheme)
 

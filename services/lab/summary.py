@@ -1,0 +1,105 @@
+"""After a loopback run: summary.json (with the post-run check of the cells) and figure.png,
+both from the recorded run.mcap, not from the live monitor."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from services.lab.supervisor import LabStartError
+
+
+def summarise(out_dir: Path, lab, *, duration: float, converged: bool, exit_codes: dict) -> dict:
+    """summary.json and figure.png from the recorded run (not from the live monitor)."""
+    from common.runs import load_run
+
+    mcap_path = out_dir / "run.mcap"
+    if not mcap_path.exists():
+        raise LabStartError(f"{mcap_path} was not written (recorder exit status {exit_codes.get('recorder')})")
+    run = load_run(mcap_path)
+    snaps = [s for s in run.snapshots if s.robots and not any(r.held for r in s.robots)]
+    if not snaps:
+        raise LabStartError(f"{mcap_path}: no coverage snapshot with every robot tracked was recorded")
+    first, last = snaps[0], snaps[-1]
+    # each robot's heading at the last snapshot: its newest pose captured by then
+    headings = {rid: next((p.theta for p in reversed(poses) if p.stamp <= last.stamp), poses[0].theta)
+                for rid, poses in run.poses.items() if poses}
+    inside = guaranteed_disks_inside_cells(lab, last, headings)
+    summary = {
+        "Ha_initial": round(first.Ha, 3), "Ha_final": round(last.Ha, 3), "Hr_final": round(last.Hr, 3),
+        "converged": bool(converged), "robots": len(lab.robots), "duration_s": round(duration, 2),
+        "guaranteed_disks_inside_cells": inside, "plan_rounds": last.plan_round,
+        "messages_recorded": run.messages, "exit_codes": exit_codes,
+    }
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    lab_figure(out_dir / "figure.png", lab, run, first, last)
+    return summary
+
+
+def guaranteed_disks_inside_cells(lab, snapshot, headings: dict[str, float] | None = None) -> dict[str, bool]:
+    """Per robot: does the region it is sure to sense lie in its own cell, recomputed with the
+    core from the snapshot's poses under the snapshot's scheme? AWGV: the guaranteed disk
+    S_i^g (radius R_i − r_i) in G_i; power: the sensing disk S_i in P_i; anisotropic: the
+    placed pattern S_i in W_i (sensed by i alone), at `headings` (rad; the snapshot has none).
+    The summary key keeps its first (AWGV) name."""
+    from shapely import Point
+
+    from common.coverage.laws import coverage_step
+    from common.files.agents import build_agent
+
+    region = lab.region_polygon()
+    robots = {r.id: r for r in lab.robots}
+    scheme = snapshot.scheme
+    headings = headings or {}
+    agents = [build_agent(robots[c.robot], scheme, (c.x, c.y), headings.get(c.robot, 0.0)) for c in snapshot.robots]
+    state = coverage_step(scheme, region, agents)
+    out = {}
+    for k, a in enumerate(agents):
+        if scheme == "anisotropic" and a.pattern is not None:
+            sensed, cell = a.pattern.placed(a.position, a.heading), state.cells[k]
+        elif scheme == "anisotropic":
+            sensed, cell = Point(a.position).buffer(a.sensing_radius, quad_segs=64), state.cells[k]
+        else:
+            radius = a.guaranteed_radius if scheme == "awgv" else a.sensing_radius
+            sensed, cell = Point(a.position).buffer(radius, quad_segs=64), state.full_cells[k]
+        out[a.id] = bool(sensed.difference(cell).area <= 1e-4 * sensed.area)
+    return out
+
+
+def _configuration(lab, snap):
+    import numpy as np
+    from shapely import Point
+
+    from common.wire.rings import rings_polygon
+    from services.figures import Configuration
+
+    robots = {r.id: r for r in lab.robots}
+    return Configuration(
+        positions=np.array([[c.x, c.y] for c in snap.robots]),
+        cells=[rings_polygon(c.cell) for c in snap.robots],
+        sensing=[Point(c.x, c.y).buffer(robots[c.robot].sensing_radius, quad_segs=32) for c in snap.robots],
+        uncertainty=np.array([robots[c.robot].uncertainty for c in snap.robots]),
+    )
+
+
+def lab_figure(path: Path, lab, run, first, last) -> Path:
+    """The chapter's four panels for a lab run: start, trajectories (tracked poses), end, H_a/H_r."""
+    import numpy as np
+
+    from services.figures import coverage_figure
+
+    ids = [c.robot for c in first.robots]
+    t0 = first.stamp
+    # trajectories sampled on the snapshots' clock from each snapshot's robot positions
+    traj, times, ha, hr = [], [], [], []
+    for s in run.snapshots:
+        if s.stamp < t0:
+            continue
+        pos = {c.robot: (c.x, c.y) for c in s.robots}
+        if all(i in pos for i in ids):
+            traj.append([pos[i] for i in ids])
+        times.append((s.stamp - t0) / 1e9)
+        ha.append(s.Ha)
+        hr.append(s.Hr)
+    return coverage_figure(path, lab.region_polygon(), np.array(traj), _configuration(lab, first),
+                           _configuration(lab, last), np.array(times), np.array(ha), np.array(hr),
+                           title=f"covfleet loopback lab: {len(ids)} robots, {first.scheme}")

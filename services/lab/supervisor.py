@@ -1,0 +1,121 @@
+"""The loopback lab's process supervisor: starts each service as `python -m services.cli ...`
+with its log file, checks that none has exited, and stops them in order (SIGTERM, then SIGKILL)."""
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+STOP_TIMEOUT = 10.0   # s a service gets to finish after SIGTERM before SIGKILL
+START_TIMEOUT = 30.0  # s for every service to come up
+
+
+class LabStartError(RuntimeError):
+    """A service did not come up; the message names it and quotes its log."""
+
+
+@dataclass
+class Proc:
+    name: str
+    popen: subprocess.Popen
+    log_path: Path
+
+    def log_tail(self, lines: int = 15) -> str:
+        try:
+            text = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join("    " + t for t in text[-lines:])
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: SIGTERM me when `up` dies, even by SIGKILL (Linux), so no
+    service of a dead lab keeps running and holding its robots' ports."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+class Fleet:
+    """The lab's processes, started and stopped in order."""
+
+    def __init__(self, lab_path: Path, out_dir: Path) -> None:
+        self.lab_path = lab_path
+        self.logs = out_dir / "logs"
+        self.logs.mkdir(parents=True, exist_ok=True)
+        self.procs: list[Proc] = []
+        self.interrupted = threading.Event()  # set by Ctrl-C/SIGTERM: waits give up at once
+        self.env = {**os.environ, "PYTHONUNBUFFERED": "1", "RUST_LOG": os.environ.get("RUST_LOG", "error")}
+
+    def start(self, name: str, *args: str) -> Proc:
+        log_path = self.logs / f"{name}.log"
+        log = open(log_path, "wb")
+        cmd = [sys.executable, "-m", "services.cli", *args, "--config", str(self.lab_path)]
+        popen = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=self.env,
+                                 start_new_session=True,  # Ctrl-C in the terminal reaches only `up`
+                                 # the death signal follows the spawning *thread*: only tie it to the main one
+                                 preexec_fn=_die_with_parent if threading.current_thread() is threading.main_thread()
+                                 else None)
+        log.close()
+        proc = Proc(name, popen, log_path)
+        self.procs.append(proc)
+        return proc
+
+    def get(self, name: str) -> Proc:
+        return next(p for p in self.procs if p.name == name)
+
+    def check(self) -> None:
+        """Raise LabStartError if a service exited."""
+        for p in self.procs:
+            code = p.popen.poll()
+            if code is not None:
+                raise LabStartError(f"{p.name} exited with status {code}; its log ({p.log_path}) ends:\n{p.log_tail()}")
+
+    def stop(self, names: list[str] | None = None) -> dict[str, int | None]:
+        """SIGTERM each named service (default: all, in reverse start order, planner first)."""
+        order = names or [p.name for p in reversed(self.procs)]
+        if names is None and "planner" in order:
+            order.remove("planner")
+            order.insert(0, "planner")
+        codes: dict[str, int | None] = {}
+        for name in order:
+            p = self.get(name)
+            if p.popen.poll() is None:
+                try:
+                    p.popen.send_signal(signal.SIGTERM)
+                    p.popen.wait(STOP_TIMEOUT)
+                except subprocess.TimeoutExpired:
+                    p.popen.kill()
+                    p.popen.wait()
+            codes[name] = p.popen.returncode
+        return codes
+
+
+def wait_for(predicate, timeout: float, what: str, fleet: Fleet) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if fleet.interrupted.is_set():
+            raise LabStartError(f"interrupted while waiting for {what}")
+        fleet.check()
+        if predicate():
+            return
+        time.sleep(0.1)
+    raise LabStartError(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+def port_open(endpoint: str) -> bool:
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    try:
+        with socket.create_connection((host, int(port)), timeout=0.2):
+            return True
+    except OSError:
+        return False
