@@ -27,6 +27,7 @@ from typing import Any, Generic, TypeVar
 
 import zenoh
 
+from common.errors import CovfleetError
 from common.wire.keys import KeyFormatError, parse_key
 from common.files.lab import LabConfig, NetworkSection, check_endpoint
 from common.wire.messages import (MAX_PAYLOAD_BYTES, DecodeError, EStop, Message, ServiceStatus, decode,
@@ -55,8 +56,10 @@ _CONFIG_PATH_KEYS = (
 )
 
 
-class BusError(RuntimeError):
+class BusError(CovfleetError, RuntimeError):
     """The bus cannot be opened or used; the message says which endpoint and why."""
+
+    exit_status = 1  # an operational condition (cannot reach it), not bad input
 
 
 def _resolve(path: str, base_dir: str | Path) -> Path:

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
 
+from common.errors import CovfleetError
 from common.wire.messages import CoverageSnapshot, DecodeError, Message, RobotPose, WheelCommand, decode
 
 log = logging.getLogger("covfleet.runfile")
@@ -25,7 +26,7 @@ log = logging.getLogger("covfleet.runfile")
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
-class NotMcapError(ValueError):
+class NotMcapError(CovfleetError, ValueError):
     """The file is missing, unreadable or not an MCAP file; the message names the file."""
 
 

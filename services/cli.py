@@ -1,44 +1,25 @@
-"""The `covfleet` command. Each area registers its own subcommands in a light `commands`
-module (heavy imports such as cv2 or zenoh happen inside the handlers), so `covfleet --help`
-stays fast and one area cannot break another's commands."""
+"""The `covfleet` command. Each area registers its own subcommands in the `commands.py` of
+its folder (heavy imports such as cv2 or zenoh happen inside the handlers), so `covfleet
+--help` stays fast and one area cannot break another's commands. This module only
+dispatches, and turns a CovfleetError into its message and exit status, in one place."""
 from __future__ import annotations
 
 import argparse
 import importlib
 import sys
 
+from common.errors import CovfleetError
+
 # Each module exposes register(subparsers) and sets `func` on its parsers (func(args) -> int).
 COMMAND_MODULES = (
-    "services.coverage.commands",     # evaluate, simulate, studies
-    "services.robot_bridge.commands",  # robot info|drive|emulate
-    "services.robot_bridge.bridge_command",  # bridge --robot ID
+    "services.coverage.commands",      # evaluate, simulate, studies
+    "services.robot_bridge.commands",  # robot info|drive|emulate, bridge --robot ID
     "services.tracker.commands",       # tracker (service) and tracker detect|calibrate-camera|check|render
     "services.planner.commands",       # planner
     "services.sim.commands",           # sim
     "services.recorder.commands",      # recorder, replay, analyze, compare, recover
     "services.lab.commands",           # router, status, estop, up, demo
 )
-
-
-class UsageError(Exception):
-    """Bad command-line input or input file; printed without a traceback, exit status 2."""
-
-
-LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
-
-
-def log_level(value: str) -> str:
-    """argparse type of --log-level: one of LOG_LEVELS, any case (a typo is refused, not ignored)."""
-    if value.upper() not in LOG_LEVELS:
-        raise argparse.ArgumentTypeError(f"{value!r} is not one of {', '.join(LOG_LEVELS)}")
-    return value.upper()
-
-
-def add_service_arguments(parser: argparse.ArgumentParser, *, log_default: str = "INFO") -> None:
-    """--config and --log-level, shared by every command that joins the lab's bus."""
-    parser.add_argument("--config", metavar="LAB.toml", help="lab file (default: the loopback lab's defaults)")
-    parser.add_argument("--log-level", type=log_level, default=log_default,
-                        help=f"{', '.join(LOG_LEVELS)} (default {log_default})")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -57,28 +38,18 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args) or 0)
-    except UsageError as exc:
+    except CovfleetError as exc:
+        # bad input: 2; an unreachable router or robot is an operational condition, not a bug:
+        # said plainly with status 1 (systemd's Restart=on-failure tries again)
         print(f"covfleet {args.command}: {exc}", file=sys.stderr)
-        return 2
+        return exc.exit_status
     except KeyboardInterrupt:
         return 130
     except BrokenPipeError:  # `covfleet ... | head`: the reader left; not an error of ours
         import os
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141
-    except Exception as exc:
-        # a router that cannot be reached is an operational condition, not a bug: say so
-        # plainly and exit non-zero (systemd's Restart=on-failure tries again)
-        from common.bus import BusError
-        if not isinstance(exc, BusError):
-            raise
-        print(f"covfleet {args.command}: {exc}", file=sys.stderr)
-        return 1
 
 
 if __name__ == "__main__":
-    # `python -m services.cli`: run the imported module's main so the command modules'
-    # `services.cli.UsageError` is the class caught (this file runs as __main__ here).
-    from services.cli import main as _main
-
-    sys.exit(_main())
+    sys.exit(main())

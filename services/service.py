@@ -1,6 +1,6 @@
 """The base every covfleet service runs on.
 
-    lab = load_lab_for(args.config)                    # UsageError with the reason on a bad file
+    lab = load_lab_for(args.config)                    # LabConfigError with the reason on a bad file
     with Service("planner", "main", lab, config={"scheme": "awgv"}) as svc:
         svc.bus.subscribe(all_robots_key(lab.name, "pose"), RobotPose, on_pose)
         svc.run_periodic(0.1, step)                    # until SIGTERM/SIGINT
@@ -28,7 +28,7 @@ from pydantic import JsonValue
 
 from common.bus import Bus, open_bus
 from common.wire.keys import alive_key, check_id, status_key
-from common.files.lab import LabConfig, LabConfigError, load_lab, parse_lab
+from common.files.lab import LabConfig, load_lab, parse_lab
 from common.wire.messages import ServiceStatus, now_ns
 
 try:
@@ -53,12 +53,9 @@ def setup_logging(level: str | int = "INFO") -> None:
 
 
 def load_lab_for(path: str | None) -> LabConfig:
-    """The lab file at `path` (or the defaults when None); a bad file -> services.cli.UsageError."""
-    from services.cli import UsageError
-    try:
-        return load_lab(path) if path else parse_lab({}, source="default lab")
-    except LabConfigError as exc:
-        raise UsageError(str(exc)) from None
+    """The lab file at `path` (or the defaults when None); a bad file raises LabConfigError (a CovfleetError: the CLI prints it, exit 2)."""
+    from common.errors import UsageError
+    return load_lab(path) if path else parse_lab({}, source="default lab")
 
 
 class PeriodicLoop:

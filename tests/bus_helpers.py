@@ -90,7 +90,7 @@ class Proc:
 
 
 def covfleet(*args: str) -> list[str]:
-    # Not `-m services.cli`: that would run cli.py as __main__ with a second UsageError class.
+    # the installed entry point's own call (services.cli:main), without needing the script on PATH
     return [sys.executable, "-c", "import sys; from services.cli import main; sys.exit(main())", *args]
 
 

@@ -14,7 +14,7 @@ import pytest
 import zenoh
 
 from bus_helpers import Proc, free_port, start_router, wait_until, write_lab
-from common.bus import Bus, BusError, TypedSubscriber, endpoints, open_bus, zenoh_config
+from common.bus import BusError, TypedSubscriber, endpoints, open_bus, zenoh_config
 from common.wire.keys import alive_all, alive_key, all_robots_key, estop_key, pose_key, status_key
 from common.files.lab import LabConfigError, load_lab, parse_lab
 from common.wire.messages import EStop, RobotPose, Target, encode, encoding_of, now_ns

@@ -25,6 +25,8 @@ import numpy as np
 import shapely
 from shapely.geometry.base import BaseGeometry
 
+from common.errors import CovfleetError
+
 # Degree-5 Gauss rule on a triangle (Strang & Fix / Dunavant 7 points): barycentric
 # coordinates and weights summing to 1 (multiply by the triangle area).
 _A1, _B1 = 0.059715871789770, 0.470142064105115
@@ -43,7 +45,7 @@ _MAX_LEVELS = 12
 _MAX_TRIANGLES = 400_000  # refinement budget per mass() call; beyond it the estimate is accepted
 
 
-class DensityError(ValueError):
+class DensityError(CovfleetError, ValueError):
     """A density was specified with invalid values; the message names the field and value."""
 
 

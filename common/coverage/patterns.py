@@ -23,13 +23,14 @@ import numpy as np
 import shapely
 from shapely.geometry import Polygon
 
+from common.errors import CovfleetError
 from common.angles import rotation
 
 DEFAULT_RESOLUTION = 64   # polygon vertices of a placed disk/ellipse (sagitta 0.12 % of the radius)
 DEFAULT_SAMPLES = 256     # boundary intervals for the laws' boundary integrals
 
 
-class PatternError(ValueError):
+class PatternError(CovfleetError, ValueError):
     """A sensing pattern was specified with invalid values; the message names the field and value."""
 
 

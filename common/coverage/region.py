@@ -13,6 +13,8 @@ import numpy as np
 import shapely
 from shapely.geometry import Polygon
 
+from common.errors import CovfleetError
+
 
 
 def clip_convex(poly: np.ndarray, normal: np.ndarray, offset: float) -> np.ndarray:
@@ -40,7 +42,7 @@ def clip_convex(poly: np.ndarray, normal: np.ndarray, offset: float) -> np.ndarr
     return out[keep]
 
 
-class RegionError(ValueError):
+class RegionError(CovfleetError, ValueError):
     """The region's vertices do not describe a valid convex polygon."""
 
 

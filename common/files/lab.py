@@ -16,6 +16,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from common.errors import CovfleetError
 from common.coverage.region import Region, RegionError, make_region
 from common.coverage.types import Scheme
 from common.files.specs import Point, SensingPatternSpec
@@ -30,7 +31,7 @@ ARUCO_DICTIONARIES = tuple(
      "DICT_APRILTAG_36h11", "DICT_ARUCO_MIP_36h12")
 
 
-class LabConfigError(ValueError):
+class LabConfigError(CovfleetError, ValueError):
     """The lab file cannot be used; the message names the file, the field and the reason."""
 
 

@@ -22,13 +22,14 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from common.errors import CovfleetError
 from common.coverage.region import Region, RegionError, make_region
 from common.coverage.types import Scheme
 from common.files.specs import AgentSpec, DensitySpec, DiskPattern, Point, UniformDensity
 
 
 
-class ScenarioError(ValueError):
+class ScenarioError(CovfleetError, ValueError):
     """The scenario cannot be used; the message names the file, the field and the value."""
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+from common.errors import CovfleetError
 from common.wire.messages import (AliveChange, CoverageSnapshot, EStop, Message, RobotPose, RobotState,
                              ServiceStatus, Target, TruePoses, WheelCommand)
 
@@ -37,7 +38,7 @@ MODEL_FOR_KIND: dict[str, type[Message]] = {
 }
 
 
-class KeyFormatError(ValueError):
+class KeyFormatError(CovfleetError, ValueError):
     """An id or key does not fit the layout; the message names the field and the value."""
 
 

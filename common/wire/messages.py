@@ -20,6 +20,7 @@ import math
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, JsonValue, ValidationError
 
+from common.errors import CovfleetError
 from common.coverage.types import Scheme
 
 # A CoverageSnapshot of 256 robots with detailed cells stays well below this.
@@ -229,7 +230,7 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
 }
 
 
-class DecodeError(ValueError):
+class DecodeError(CovfleetError, ValueError):
     """A payload cannot be used. `kind` is one of not_json | schema | too_large | unknown_type."""
 
     KINDS = ("not_json", "schema", "too_large", "unknown_type")

@@ -14,7 +14,7 @@ import sys
 import time
 from pathlib import Path
 
-from services.cli import UsageError
+from common.errors import UsageError
 
 # The shipped studies and what the chapter reports for them (final H_a, H_r in percent).
 # The lab experiment's H_a is the experiment's (98.95 %); the chapter prints no H_r for it.
@@ -61,12 +61,9 @@ def register(subparsers) -> None:
 
 
 def _load(path: str):
-    from common.files.scenario import ScenarioError, load_scenario
+    from common.files.scenario import load_scenario
 
-    try:
-        scenario = load_scenario(path)
-    except ScenarioError as exc:
-        raise UsageError(str(exc)) from None
+    scenario = load_scenario(path)
     return scenario
 
 

@@ -9,7 +9,7 @@ from common.coverage.types import SCHEMES
 
 def _router(args: argparse.Namespace) -> int:
     from common.bus import BusError, endpoints
-    from services.cli import UsageError
+    from common.errors import UsageError
     from services.lab.router import run_router
     from services.service import load_lab_for, setup_logging
 
@@ -27,7 +27,7 @@ def _status(args: argparse.Namespace) -> int:
     import json
 
     from common.bus import BusError
-    from services.cli import UsageError
+    from common.errors import UsageError
     from services.lab.console import lab_status, print_status
     from services.service import load_lab_for, setup_logging
 
@@ -49,7 +49,7 @@ def _estop(args: argparse.Namespace) -> int:
     import sys
 
     from common.bus import BusError
-    from services.cli import UsageError
+    from common.errors import UsageError
     from services.lab.console import send_estop
     from services.service import load_lab_for, setup_logging
 
@@ -77,7 +77,7 @@ def _estop(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from services.cli import add_service_arguments
+    from services.arguments import add_service_arguments
 
     p = subparsers.add_parser("router", help="run a Zenoh router for the lab (until SIGTERM)",
                               description="A Zenoh router in a Python process: listens on the lab "
@@ -129,21 +129,18 @@ def _register_up(sub) -> None:
 
 
 def _check_seconds(seconds: float) -> None:
-    from services.cli import UsageError
+    from common.errors import UsageError
     if not seconds > 0:  # also refuses nan; before anything starts, not after an empty run
         raise UsageError(f"--seconds {seconds}: must be more than 0")
 
 
 def _up(args) -> int:
-    from common.files.lab import LabConfigError, parse_lab
-    from services.cli import UsageError
+    from common.files.lab import parse_lab
+    from common.errors import UsageError
     if args.robots < 1:
         raise UsageError(f"--robots {args.robots}: need at least 1")
     _check_seconds(args.seconds)
-    try:  # the lab file's own rule for names, before a lab is written and started
-        parse_lab({"name": args.lab}, source="--lab")
-    except LabConfigError as exc:
-        raise UsageError(str(exc)) from None
+    parse_lab({"name": args.lab}, source="--lab")
     return _up_command(args)
 
 
@@ -168,7 +165,7 @@ def _up_command(args) -> int:
     if not args.sim:  # the loopback lab is the only lab one process can start; say so, then run it
         print("covfleet up: starting the loopback lab (--sim); a real lab's services run as the systemd "
               "units of deploy/ on their machines", file=sys.stderr)
-    from services.cli import UsageError
+    from common.errors import UsageError
 
     out = Path(args.out or time.strftime("runs/up-%Y%m%d-%H%M%S", time.gmtime()))
     try:

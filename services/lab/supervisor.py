@@ -12,12 +12,16 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from common.errors import CovfleetError
+
 STOP_TIMEOUT = 10.0   # s a service gets to finish after SIGTERM before SIGKILL
 START_TIMEOUT = 30.0  # s for every service to come up
 
 
-class LabStartError(RuntimeError):
+class LabStartError(CovfleetError, RuntimeError):
     """A service did not come up; the message names it and quotes its log."""
+
+    exit_status = 1  # an operational condition (cannot reach it), not bad input
 
 
 @dataclass

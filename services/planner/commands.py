@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from common.coverage.types import SCHEMES
-from services.cli import add_service_arguments
+from services.arguments import add_service_arguments
 
 
 def register(sub) -> None:

@@ -26,13 +26,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
+from common.errors import CovfleetError
 from common.runs import RunRecord, lab_info_metadata, load_run
 
 DEFAULT_TOLERANCE = 1.0   # percentage points of H_a / H_r before a disagreement is flagged
 STOP_SPEED = 1e-9         # |v|, |ω| below this: the command is a stop
 
 
-class AnalysisError(ValueError):
+class AnalysisError(CovfleetError, ValueError):
     """The run cannot be analysed (no region, no poses); the message says what is missing."""
 
 
@@ -593,18 +594,12 @@ def text_report(report: dict) -> str:
 
 
 def analyze_command(args) -> int:
-    from services.cli import UsageError
-    from common.runs import NotMcapError
-
-    try:
-        check_options(tolerance=args.tolerance, every=args.every)
-        loaded = load_run(args.run, log_salvage=False)  # its warning is printed here, once
-        if loaded.salvage is not None and loaded.salvage.warning():
-            print(f"covfleet analyze: warning: {loaded.salvage.warning()}", file=sys.stderr)
-        report, run, ctx, series = analyze_run(args.run, config=args.config, tolerance=args.tolerance,
-                                               every=args.every, run=loaded)
-    except (NotMcapError, AnalysisError) as exc:
-        raise UsageError(str(exc)) from None
+    check_options(tolerance=args.tolerance, every=args.every)
+    loaded = load_run(args.run, log_salvage=False)  # its warning is printed here, once
+    if loaded.salvage is not None and loaded.salvage.warning():
+        print(f"covfleet analyze: warning: {loaded.salvage.warning()}", file=sys.stderr)
+    report, run, ctx, series = analyze_run(args.run, config=args.config, tolerance=args.tolerance,
+                                           every=args.every, run=loaded)
     if args.out:
         out = Path(args.out)
         written = write_figures(out, report, run, ctx, series)

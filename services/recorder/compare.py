@@ -150,21 +150,17 @@ def write_compare_figure(path: Path, comparison: dict, a, b) -> Path:
 
 
 def compare_command(args) -> int:
-    from services.cli import UsageError
-    from common.runs import NotMcapError, load_run
+    from common.runs import load_run
 
-    try:
-        check_options(every=args.every)  # before reading two files
-        runs = []
-        for p in (args.a, args.b):
-            runs.append(load_run(p, log_salvage=False))  # its warning is printed here, once
-            warning = runs[-1].salvage.warning() if runs[-1].salvage is not None else None
-            if warning:
-                print(f"covfleet compare: warning: {warning}", file=sys.stderr)
-        comparison, a, b = compare_runs(args.a, args.b, config_a=args.config_a, config_b=args.config_b,
-                                        every=args.every, runs=(runs[0], runs[1]))
-    except (NotMcapError, AnalysisError) as exc:
-        raise UsageError(str(exc)) from None
+    check_options(every=args.every)  # before reading two files
+    runs = []
+    for p in (args.a, args.b):
+        runs.append(load_run(p, log_salvage=False))  # its warning is printed here, once
+        warning = runs[-1].salvage.warning() if runs[-1].salvage is not None else None
+        if warning:
+            print(f"covfleet compare: warning: {warning}", file=sys.stderr)
+    comparison, a, b = compare_runs(args.a, args.b, config_a=args.config_a, config_b=args.config_b,
+                                    every=args.every, runs=(runs[0], runs[1]))
     if args.out:
         out = Path(args.out)
         comparison["figure"] = str(write_compare_figure(out / "compare.png", comparison, a, b))

@@ -36,6 +36,7 @@ from typing import Any, BinaryIO
 import zenoh
 from mcap.writer import CompressionType, Writer
 
+from common.errors import CovfleetError
 from common.wire.keys import KeyFormatError, parse_key
 from common.files.lab import LabConfig
 from common.wire.messages import AliveChange, encode, encoding_of, json_schema, model_for_encoding
@@ -49,7 +50,7 @@ _PUT = zenoh.SampleKind.PUT
 _NAME = re.compile(r"^[A-Za-z0-9_.+-]{1,128}$")
 
 
-class RecorderError(RuntimeError):
+class RecorderError(CovfleetError, RuntimeError):
     """The recorder cannot start or write: the message names the path or setting and why."""
 
 

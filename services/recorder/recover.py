@@ -13,10 +13,11 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from common.errors import CovfleetError
 from common.runs import NotMcapError, Salvage, check_mcap, salvage_records
 
 
-class RecoverError(RuntimeError):
+class RecoverError(CovfleetError, RuntimeError):
     """recover cannot write its output; the message names the path and why."""
 
 
@@ -97,11 +98,7 @@ def recover(source: str | Path, output: str | Path, *, overwrite: bool = False,
 
 
 def recover_command(args) -> int:
-    from services.cli import UsageError
 
-    try:
-        report = recover(args.broken, args.fixed, overwrite=args.force)
-    except (NotMcapError, RecoverError) as exc:
-        raise UsageError(str(exc)) from None
+    report = recover(args.broken, args.fixed, overwrite=args.force)
     print(report.line())
     return 0

@@ -22,10 +22,11 @@ import time
 from dataclasses import dataclass
 from typing import Callable, Iterable, Sequence
 
+from common.errors import CovfleetError
 from common.runs import RecordedMessage
 
 
-class ReplayError(RuntimeError):
+class ReplayError(CovfleetError, RuntimeError):
     """The replay cannot start; the message says why (no router, live bridges, bad option)."""
 
 
@@ -187,16 +188,13 @@ def replay_command(args) -> int:
     import signal
 
     from common.bus import BusError, endpoints, open_bus
-    from common.wire.keys import KeyFormatError, check_id
-    from services.cli import UsageError
-    from common.runs import NotMcapError, RunFile
+    from common.wire.keys import check_id
+    from common.errors import UsageError
+    from common.runs import RunFile
     from services.service import load_lab_for, setup_logging
 
     setup_logging(args.log_level)
-    try:
-        run = RunFile.open(args.run)
-    except NotMcapError as exc:
-        raise UsageError(str(exc)) from None
+    run = RunFile.open(args.run)
     warning = run.salvage.warning()
     if warning:
         print(f"covfleet replay: warning: {warning}", file=sys.stderr)
@@ -205,10 +203,7 @@ def replay_command(args) -> int:
     if args.start is not None and args.end is not None and args.end < args.start:
         raise UsageError(f"--end {args.end} is before --start {args.start}")
     if args.lab is not None:
-        try:
-            check_id(args.lab, "--lab")
-        except KeyFormatError as exc:
-            raise UsageError(str(exc)) from None
+        check_id(args.lab, "--lab")
     records = list(run.messages())
     source_lab = recorded_lab(records)
     target_lab = args.lab or source_lab

@@ -19,6 +19,7 @@ import struct
 from dataclasses import dataclass, field
 from enum import IntEnum
 
+from common.errors import CovfleetError
 from common.angles import wrap_angle  # noqa: F401  (the driver's headings use the core's wrap)
 
 HEADER = b"\xfa\xfb"
@@ -77,7 +78,7 @@ SIP_TYPES = (PacketType.SIP_STOPPED, PacketType.SIP_MOVING)
 BAUD_CODES = {9600: 0, 19200: 1, 38400: 2, 57600: 3, 115200: 4}
 
 
-class ArcosError(ValueError):
+class ArcosError(CovfleetError, ValueError):
     """A packet or argument that cannot be encoded/decoded; the message names the field and value."""
 
 

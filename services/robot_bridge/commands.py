@@ -1,6 +1,7 @@
-"""`covfleet robot info|drive|emulate`.
+"""`covfleet robot info|drive|emulate` and `covfleet bridge --robot ID` (one robot's bridge
+service: target + pose -> ARCOS commands).
 
-Light module: serial and emulator code is imported inside the handlers.
+Light module: serial, emulator and Zenoh code is imported inside the handlers.
 """
 from __future__ import annotations
 
@@ -8,6 +9,8 @@ import argparse
 import math
 import signal
 import sys
+
+from services.arguments import log_level
 
 
 def register(subparsers) -> None:
@@ -47,7 +50,16 @@ def register(subparsers) -> None:
 
     robot.set_defaults(func=lambda args: (robot.print_help(), 2)[1])
 
-    # `covfleet bridge` (the Zenoh service) is registered by services/robot_bridge/bridge_command.py.
+    p = subparsers.add_parser("bridge", help="drive one robot: target + pose -> feedback law -> ARCOS serial commands")
+    p.add_argument("--robot", required=True, metavar="ID", help="robot id from the lab file's [[robots]]")
+    p.add_argument("--config", metavar="LAB.toml", required=True, help="lab file")
+    p.add_argument("--log-level", type=log_level, default="INFO", help="DEBUG, INFO, WARNING, ERROR (default INFO)")
+    p.set_defaults(func=_bridge)
+
+
+def _bridge(args) -> int:
+    from services.robot_bridge.service import run
+    return run(args)
 
 
 def _sigterm_exits() -> None:
@@ -69,7 +81,7 @@ _OPTION_OF = {"baud": "--baud", "connect_timeout": "--timeout", "v_max": "--v-ma
 
 
 def _make_link(args, **kw):
-    from services.cli import UsageError
+    from common.errors import UsageError
     from services.robot_bridge.link import AmigoLink
 
     try:
@@ -123,7 +135,7 @@ def _info(args) -> int:
 def _drive(args) -> int:
     import time
 
-    from services.cli import UsageError
+    from common.errors import UsageError
 
     for name, value in (("--v", args.v), ("--w", args.w), ("--seconds", args.seconds)):
         if not math.isfinite(value):
@@ -170,7 +182,7 @@ def _drive(args) -> int:
 
 
 def _parse_pose(text: str) -> tuple[float, float, float]:
-    from services.cli import UsageError
+    from common.errors import UsageError
 
     parts = text.split(",")
     try:
@@ -185,7 +197,7 @@ def _parse_pose(text: str) -> tuple[float, float, float]:
 def _emulate(args) -> int:
     import threading
 
-    from services.cli import UsageError
+    from common.errors import UsageError
     from services.robot_bridge.emulator import EmulatorFleet
 
     if args.robots < 1:

@@ -29,6 +29,7 @@ import time
 from dataclasses import dataclass, replace
 from typing import Callable
 
+from common.errors import CovfleetError
 from services.robot_bridge import arcos
 from services.robot_bridge.arcos import Cmd, PacketType, RobotConfig, RobotParams, RobotStatus
 from services.robot_bridge.feedback import clamp_unicycle, clamp_wheels, unicycle_to_wheels, wheels_to_unicycle
@@ -40,9 +41,11 @@ CONFIG_TIMEOUT = 1.0           # s to wait for the CONFIGpac
 OTHER_BAUDS = (9600, 38400, 115200, 19200, 57600)   # where a CLOSE may reach a robot left at another baud
 
 
-class LinkError(Exception):
+class LinkError(CovfleetError):
     """The robot could not be reached or refused the session; the message names the port and
     what was tried."""
+
+    exit_status = 1  # an operational condition (cannot reach it), not bad input
 
 
 @dataclass(frozen=True)

@@ -18,7 +18,7 @@ import time
 from dataclasses import replace
 
 from common.wire.keys import cmd_key, estop_key, pose_key, state_key, target_key
-from common.files.lab import LabConfig, LabConfigError
+from common.files.lab import LabConfig
 from common.wire.messages import EStop, RobotPose, RobotState, Target, WheelCommand, now_ns
 from services.robot_bridge.arcos import RobotConfig
 from services.robot_bridge.safety import BridgeController, DriveDecision
@@ -173,17 +173,14 @@ class Bridge:
 
 
 def run(args) -> int:
-    from services.cli import UsageError
+    from common.errors import UsageError
     from services.robot_bridge.link import AmigoLink, LinkError
     from services.service import Service, load_lab_for, setup_logging
 
     setup_logging(args.log_level)
     lab = load_lab_for(args.config)
-    try:
-        robot = lab.robot(args.robot)
-        lab.region_polygon()
-    except LabConfigError as exc:
-        raise UsageError(str(exc)) from None
+    robot = lab.robot(args.robot)
+    lab.region_polygon()
     port = str(lab.resolve(robot.port))
     if not os.path.exists(port):
         raise UsageError(f"robots[{robot.id}].port = {robot.port!r}: no such serial port (is the robot's USB "

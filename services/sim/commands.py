@@ -1,7 +1,7 @@
 """`covfleet sim`: the loopback lab's emulated robots and their true poses."""
 from __future__ import annotations
 
-from services.cli import log_level
+from services.arguments import log_level
 
 
 def register(sub) -> None:

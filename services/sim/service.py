@@ -143,11 +143,7 @@ def run(args) -> int:
 
     setup_logging(args.log_level)
     lab = load_lab_for(args.config)
-    try:
-        world = World(lab)
-    except LabConfigError as exc:
-        from services.cli import UsageError
-        raise UsageError(str(exc)) from None
+    world = World(lab)
     world.start()
     try:
         with Service("sim", "main", lab, config={"robots": len(world.ids)}) as svc:

@@ -12,7 +12,8 @@ import sys
 import time
 from pathlib import Path
 
-from services.cli import UsageError, add_service_arguments
+from common.errors import UsageError
+from services.arguments import add_service_arguments
 
 
 def register(subparsers) -> None:
@@ -73,10 +74,7 @@ def register(subparsers) -> None:
 
 def _lab(path: str):
     from common.files.lab import LabConfigError, load_lab
-    try:
-        return load_lab(path)
-    except LabConfigError as exc:
-        raise UsageError(str(exc)) from None
+    return load_lab(path)
 
 
 def _positive(args, *options: str) -> None:
@@ -90,10 +88,7 @@ def _positive(args, *options: str) -> None:
 def _tracker(lab):
     from common.files.lab import LabConfigError
     from services.tracker.detect import FloorTracker
-    try:
-        return FloorTracker(lab)
-    except LabConfigError as exc:
-        raise UsageError(str(exc)) from None
+    return FloorTracker(lab)
 
 
 def _service(args) -> int:
@@ -123,10 +118,7 @@ def _detect(args) -> int:
 
     lab = _lab(args.config)
     ft = _tracker(lab)
-    try:
-        img = read_image(args.image)
-    except SourceError as exc:
-        raise UsageError(str(exc)) from None
+    img = read_image(args.image)
     h, w = img.shape[:2]
     if (ft.intr.width and w != ft.intr.width) or (ft.intr.height and h != ft.intr.height):
         raise UsageError(f"image {args.image!r} is {w}x{h} px but the camera calibration "
@@ -231,12 +223,9 @@ def _check(args) -> int:
         poses = {rid: p for rid, p in lab.sim.initial_poses.items() if any(r.id == rid for r in lab.robots)}
         return SyntheticSource(cam, lambda t: poses, fps=lab.tracker.fps, realtime=False)
 
-    try:
-        # the lab file's paths are relative to the lab file, the command line's to the cwd
-        src = open_source(spec, width=lab.tracker.width, height=lab.tracker.height, fps=lab.tracker.fps,
-                          synthetic=synthetic, base_dir=None if given else lab.base_dir)
-    except SourceError as exc:
-        raise UsageError(str(exc)) from None
+    # the lab file's paths are relative to the lab file, the command line's to the cwd
+    src = open_source(spec, width=lab.tracker.width, height=lab.tracker.height, fps=lab.tracker.fps,
+                      synthetic=synthetic, base_dir=None if given else lab.base_dir)
     print(f"source: {src.info}")
     start = last = time.monotonic()
     n = n_last = 0

@@ -11,7 +11,7 @@ import threading
 import time
 
 from common.wire.keys import pose_key, truth_key
-from common.files.lab import LabConfig, LabConfigError
+from common.files.lab import LabConfig
 from common.wire.messages import RobotPose, TruePoses
 from services.stage_times import StageTimes
 
@@ -65,17 +65,13 @@ class _TimedDetector:
 
 
 def run(args) -> int:
-    from services.cli import UsageError
     from services.service import Service, load_lab_for, setup_logging
     from services.tracker.detect import FloorTracker
-    from services.tracker.sources import SourceError, SyntheticSource, open_source
+    from services.tracker.sources import SyntheticSource, open_source
 
     setup_logging(args.log_level)
     lab: LabConfig = load_lab_for(args.config)
-    try:
-        tracker = FloorTracker(lab)
-    except LabConfigError as exc:
-        raise UsageError(str(exc)) from None
+    tracker = FloorTracker(lab)
     spec = getattr(args, "source", None) or lab.tracker.source
     with Service("tracker", "main", lab, config={"source": spec, "dictionary": lab.tracker.dictionary,
                                                  "width": lab.tracker.width, "height": lab.tracker.height}) as svc:
@@ -117,13 +113,10 @@ def run(args) -> int:
                     return dict(truth)
             return SyntheticSource(camera, poses, fps=lab.tracker.fps, realtime=True)
 
-        try:
-            # the lab file's paths are relative to the lab file, the command line's to the cwd
-            base_dir = None if getattr(args, "source", None) else lab.base_dir
-            source = open_source(spec, width=lab.tracker.width, height=lab.tracker.height, fps=lab.tracker.fps,
-                                 synthetic=synthetic, base_dir=base_dir)
-        except SourceError as exc:
-            raise UsageError(str(exc)) from None
+        # the lab file's paths are relative to the lab file, the command line's to the cwd
+        base_dir = None if getattr(args, "source", None) else lab.base_dir
+        source = open_source(spec, width=lab.tracker.width, height=lab.tracker.height, fps=lab.tracker.fps,
+                             synthetic=synthetic, base_dir=base_dir)
         kind = source.info.get("kind", "")
         to_wall = wall_clock_of(kind)
         svc.config.update({k: v for k, v in source.info.items() if isinstance(v, (int, float, str))})

@@ -17,13 +17,15 @@ from typing import Callable, Iterator, Mapping, Protocol, Sequence
 import cv2
 import numpy as np
 
+from common.errors import CovfleetError
+
 log = logging.getLogger("covfleet.tracker.sources")
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".webp")
 VIDEO_SUFFIXES = (".avi", ".mp4", ".mkv", ".mov", ".mjpg", ".mjpeg", ".webm")
 
 
-class SourceError(RuntimeError):
+class SourceError(CovfleetError, RuntimeError):
     """A frame source cannot be opened; the message says which and why."""
 
 
