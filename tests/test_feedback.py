@@ -7,9 +7,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.robot_bridge.feedback import (AMIGO_TRACK_M, DEFAULT_OMEGA_MAX, clamp_unicycle, clamp_wheels,
-                                            feedback_law, heading_error, unicycle_to_wheels,
-                                            wheels_to_unicycle)
+from services.robot_bridge.feedback import feedback_law, heading_error
+from services.robot_bridge.robot import (AMIGO_TRACK_M, DEFAULT_OMEGA_MAX, clamp_unicycle, clamp_wheels,
+                                         unicycle_to_wheels, wheels_to_unicycle)
 
 coord = st.floats(-5, 5, allow_nan=False)
 angle = st.floats(-10, 10, allow_nan=False)

@@ -35,6 +35,7 @@ import tty
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
+from common.angles import wrap_angle
 from common.coverage.region import Region, make_region
 from services.robot_bridge import arcos
 from services.robot_bridge.arcos import Cmd, RobotConfig, SyncIdentity, SipRaw
@@ -121,8 +122,8 @@ class EmulatedRobot:
 
         self._lock = threading.RLock()
         x, y, th = (float(v) for v in initial_pose)
-        self._pose = [x, y, arcos.wrap_angle(th)]
-        self._odom_origin = (x, y, arcos.wrap_angle(th))
+        self._pose = [x, y, wrap_angle(th)]
+        self._odom_origin = (x, y, wrap_angle(th))
         self._v = 0.0          # actual translational speed, m/s
         self._w = 0.0          # actual turn rate, rad/s
         self._reset_session()
@@ -523,7 +524,7 @@ class EmulatedRobot:
                 nx, ny = x, y
             elif self.stalled and (self._v != 0.0 or v_target == 0.0):
                 self.stalled = False
-            self._pose = [nx, ny, arcos.wrap_angle(th + self._w * dt)]
+            self._pose = [nx, ny, wrap_angle(th + self._w * dt)]
 
     def _blocked(self, x: float, y: float, nx: float, ny: float) -> bool:
         assert self.wall is not None
@@ -536,7 +537,7 @@ class EmulatedRobot:
         ox, oy, oth = self._odom_origin
         dx, dy = self._pose[0] - ox, self._pose[1] - oy
         c, s = math.cos(oth), math.sin(oth)
-        return (c * dx + s * dy, -s * dx + c * dy, arcos.wrap_angle(self._pose[2] - oth))
+        return (c * dx + s * dy, -s * dx + c * dy, wrap_angle(self._pose[2] - oth))
 
     def _sonar_ranges(self) -> tuple[tuple[int, int], ...]:
         poses = SONAR_POSES_MM_DEG[self.subclass]

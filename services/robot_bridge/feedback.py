@@ -1,4 +1,4 @@
-"""The chapter's point-to-point feedback law and the unicycle ↔ differential-drive mapping.
+"""The chapter's point-to-point feedback law and the braking cap the bridge puts on it.
 
 Pure functions, no I/O. Units: metres, radians, seconds; poses (x, y, θ) and targets (x, y) are
 in one common planar frame (the floor frame when fed from the tracker), θ measured from +x,
@@ -13,11 +13,8 @@ from __future__ import annotations
 
 import math
 
-from services.robot_bridge.arcos import wrap_angle  # one (−π, π] wrap for SIP headings and the law
-
-AMIGO_TRACK_M = 2.0 / 0.011 / 1000.0    # effective track of an AmigoBot: 2/DiffConvFactor mm ≈ 0.182 m
-DEFAULT_V_MAX = 1.0                     # m/s (AmigoBot, chapter §2.5)
-DEFAULT_OMEGA_MAX = math.radians(100.0)  # rad/s
+from common.angles import wrap_angle  # the one (−π, π] wrap, as the driver's SIP headings
+from services.robot_bridge.robot import DEFAULT_OMEGA_MAX, DEFAULT_V_MAX
 
 
 def _finite(name: str, value: float) -> float:
@@ -80,35 +77,3 @@ def braking_limit(v: float, omega: float, distance: float, d_theta: float, *,
         cap = math.sqrt(2.0 * rot_decel * abs(d_theta))
         omega = max(-cap, min(cap, omega))
     return v, omega
-
-
-def unicycle_to_wheels(v: float, omega: float, track: float = AMIGO_TRACK_M) -> tuple[float, float]:
-    """(left, right) wheel speeds in m/s for body speed v (m/s) and turn rate ω (rad/s, CCW +).
-
-    `track` is the effective wheel separation in metres.
-    """
-    if not track > 0:
-        raise ValueError(f"track: {track!r} must be > 0 m")
-    half = omega * track / 2.0
-    return v - half, v + half
-
-
-def wheels_to_unicycle(left: float, right: float, track: float = AMIGO_TRACK_M) -> tuple[float, float]:
-    """(v m/s, ω rad/s) from wheel speeds (m/s); inverse of unicycle_to_wheels."""
-    if not track > 0:
-        raise ValueError(f"track: {track!r} must be > 0 m")
-    return (left + right) / 2.0, (right - left) / track
-
-
-def clamp_unicycle(v: float, omega: float, v_max: float, omega_max: float) -> tuple[float, float]:
-    """(v, ω) each clamped to ±its limit (m/s, rad/s), as the robot firmware clamps VEL and RVEL."""
-    return max(-v_max, min(v_max, v)), max(-omega_max, min(omega_max, omega))
-
-
-def clamp_wheels(left: float, right: float, wheel_max: float) -> tuple[float, float]:
-    """Wheel speeds (m/s) scaled down together so neither exceeds wheel_max; keeps the turn radius."""
-    peak = max(abs(left), abs(right))
-    if peak <= wheel_max or peak == 0.0:
-        return left, right
-    k = wheel_max / peak
-    return left * k, right * k

@@ -32,7 +32,7 @@ from typing import Callable
 from common.errors import CovfleetError
 from services.robot_bridge import arcos
 from services.robot_bridge.arcos import Cmd, PacketType, RobotConfig, RobotParams, RobotStatus
-from services.robot_bridge.feedback import clamp_unicycle, clamp_wheels, unicycle_to_wheels, wheels_to_unicycle
+from services.robot_bridge.robot import SentCommand, clamp_unicycle, clamp_wheels, unicycle_to_wheels, wheels_to_unicycle
 
 MOTION_MODES = ("vel_rvel", "vel2")
 READ_TIMEOUT = 0.05            # s, one blocking read (select inside pyserial)
@@ -57,19 +57,6 @@ class RobotIdentity:
     port: str
     baud: int
     config: RobotConfig | None = None
-
-
-@dataclass(frozen=True)
-class WheelCommand:
-    """What set_velocity sent: quantised (v m/s, ω rad/s), wheel speeds (left, right m/s), the
-    bytes written, whether the request was clamped, and whether it went out (False: link down)."""
-    v: float
-    omega: float
-    left: float
-    right: float
-    packets: bytes
-    clamped: bool
-    sent: bool
 
 
 @dataclass(frozen=True)
@@ -174,7 +161,7 @@ class AmigoLink:
         atexit.register(self.close)
         return identity
 
-    def set_velocity(self, v: float, omega: float) -> WheelCommand:
+    def set_velocity(self, v: float, omega: float) -> SentCommand:
         """Command body speed v (m/s, + forward) and turn rate ω (rad/s, + counter-clockwise).
 
         Clamped to the limits (requested and the robot's), quantised to the protocol's units
@@ -282,7 +269,7 @@ class AmigoLink:
 
     # ------------------------------------------------------------ encoding
 
-    def _encode(self, v: float, omega: float) -> WheelCommand:
+    def _encode(self, v: float, omega: float) -> SentCommand:
         track = self._params.track_m
         cv, cw = clamp_unicycle(v, omega, self._v_limit, self._omega_limit)
         clamped = (cv, cw) != (v, omega)
@@ -300,7 +287,7 @@ class AmigoLink:
             lq, rq = arcos.decode_vel2(arg, self._params.vel2_divisor)
             left, right = lq / 1000.0, rq / 1000.0
             sv, sw = wheels_to_unicycle(left, right, track)
-        return WheelCommand(sv, sw, left, right, packets, clamped, True)
+        return SentCommand(sv, sw, left, right, packets, clamped, True)
 
     # ------------------------------------------------------------ port I/O
 

@@ -26,7 +26,8 @@ from common.files.lab import BridgeSection
 from common.wire.messages import EStop, RobotPose, Target
 from common.coverage.planning import ARRIVAL_TOLERANCE, POSE_OUTSIDE_TOLERANCE
 from common.coverage.region import Region
-from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error, wrap_angle
+from common.angles import wrap_angle
+from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error
 
 
 @dataclass(frozen=True)

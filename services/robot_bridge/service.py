@@ -21,6 +21,7 @@ from common.wire.keys import cmd_key, estop_key, pose_key, state_key, target_key
 from common.files.lab import LabConfig
 from common.wire.messages import EStop, RobotPose, RobotState, Target, WheelCommand, now_ns
 from services.robot_bridge.arcos import RobotConfig
+from services.robot_bridge.robot import RobotLink
 from services.robot_bridge.safety import BridgeController, DriveDecision
 from services.stage_times import StageTimes
 
@@ -33,7 +34,7 @@ SIP_SPEED_FRESH = 0.5  # s: a SIP older than this says nothing about the robot's
 class Bridge:
     """The bridge's state machine; run() wires it to Zenoh and the serial link."""
 
-    def __init__(self, lab: LabConfig, robot_id: str, link, publish_cmd, publish_state, log) -> None:
+    def __init__(self, lab: LabConfig, robot_id: str, link: RobotLink, publish_cmd, publish_state, log) -> None:
         self.lab = lab
         self.robot = lab.robot(robot_id)
         self.controller = BridgeController(self.robot.id, lab.region_polygon(), self.robot.uncertainty, lab.bridge)

@@ -19,7 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from common.angles import rotation, wrap_angle  # noqa: F401  (wrap_angle re-exported for the tracker's modules)
+from common.angles import rotation, wrap_angle
 from common.files.lab import LabConfigError, ReferenceMarker
 from services.tracker.cvcompat import undistort_points
 

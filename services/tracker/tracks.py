@@ -22,7 +22,7 @@ from typing import Iterable, NamedTuple, Sequence
 
 from common.files.lab import RobotSection
 from common.coverage.region import Region
-from services.tracker.floor import wrap_angle
+from common.angles import wrap_angle
 
 
 def _edge_lines(vertices) -> list[tuple[float, float, float]]:
