@@ -1,6 +1,8 @@
-"""Reading a recorded run back: the messages of an MCAP file as typed models, in log-time order.
+"""The run file (MCAP): writing a recording and reading it back as typed models, in log-time order.
 
-Used by `covfleet up` for its summary and figure, and by replay, analyze, compare and recover.
+Written by the recorder, `covfleet simulate` and recover (RunWriter: one channel per key and
+encoding with the message model's JSON schema, per-channel sequences, the compression names);
+read by `covfleet up` for its summary and figure, and by replay, analyze, compare and recover.
 
 - A finished file (summary and footer present) is read with the mcap library's seeking reader.
 - An unfinished file (the recorder's NAME.mcap.part after a crash, or a truncated copy) cannot be
@@ -17,13 +19,88 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
 
+from typing import BinaryIO
+
 from common.errors import CovfleetError
-from common.wire.messages import CoverageSnapshot, DecodeError, Message, RobotPose, WheelCommand, decode
+from common.wire.messages import (CoverageSnapshot, DecodeError, Message, RobotPose, WheelCommand, decode, json_schema,
+                                  model_for_encoding)
 
 log = logging.getLogger("covfleet.runfile")
 
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+COMPRESSIONS = ("zstd", "lz4", "none")  # chunk compression of a written run (the recorder's --compression)
+
+
+def compression_type(name: str):
+    """The mcap CompressionType of a name of COMPRESSIONS (ValueError naming the value otherwise)."""
+    from mcap.writer import CompressionType
+
+    kinds = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+    if name not in kinds:
+        raise ValueError(f"compression {name!r}: use {', '.join(COMPRESSIONS)}")
+    return kinds[name]
+
+
+class RunWriter:
+    """A run file being written: channels registered on first use (one per key and encoding,
+    schema = the message model's JSON schema, as the bus carries it), sequences counted per channel.
+
+        w = RunWriter(file, library="covfleet-simulate", compression="zstd")
+        cid = w.channel("covfleet/sim/robot/r1/pose", encoding_of(RobotPose))
+        w.write(cid, encode(pose), log_time=stamp, publish_time=stamp)
+        w.finish()
+    """
+
+    def __init__(self, file: BinaryIO, *, library: str, compression: str = "zstd", chunk_size: int | None = None,
+                 profile: str = "") -> None:
+        from mcap.writer import Writer
+
+        kw = {"chunk_size": chunk_size} if chunk_size is not None else {}
+        self.writer = Writer(file, compression=compression_type(compression), **kw)
+        self.writer.start(profile=profile, library=library)
+        self.channels: dict[tuple[str, str], int] = {}
+        self.sequences: dict[int, int] = {}
+        self.schemas: dict[str, int] = {}
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        self.writer.add_metadata(name, data)
+
+    def channel(self, topic: str, encoding: str, extra: dict[str, str] | None = None) -> int:
+        """The channel id of (key, Zenoh encoding), registered with its schema the first time."""
+        cid = self.channels.get((topic, encoding))
+        if cid is not None:
+            return cid
+        model = model_for_encoding(encoding)
+        schema_id = 0
+        if model is not None:
+            schema_id = self.schemas.get(model.__name__, 0)
+            if not schema_id:
+                schema_id = self.writer.register_schema(
+                    name=model.__name__, encoding="jsonschema", data=json.dumps(json_schema(model)).encode())
+                self.schemas[model.__name__] = schema_id
+        message_encoding = "json" if encoding.startswith("application/json") else encoding
+        metadata = {"zenoh_key": topic, "zenoh_encoding": encoding, **(extra or {})}
+        cid = self.writer.register_channel(topic=topic, message_encoding=message_encoding,
+                                           schema_id=schema_id, metadata=metadata)
+        self.channels[(topic, encoding)] = cid
+        self.sequences[cid] = 0
+        return cid
+
+    def write(self, cid: int, payload: bytes, *, log_time: int, publish_time: int) -> None:
+        """One message on channel `cid` (times in ns), with the channel's next sequence number."""
+        seq = self.sequences[cid] + 1
+        self.sequences[cid] = seq
+        self.writer.add_message(channel_id=cid, log_time=log_time, data=payload, publish_time=publish_time,
+                                sequence=seq)
+
+    def flush(self) -> None:
+        self.writer.flush()
+
+    def finish(self) -> None:
+        self.writer.finish()
 
 
 class NotMcapError(CovfleetError, ValueError):

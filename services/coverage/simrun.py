@@ -17,7 +17,7 @@ import json
 from pathlib import Path
 
 from common.wire.keys import cells_key, check_id, pose_key
-from common.wire.messages import CoverageSnapshot, RobotCell, RobotPose, encode, encoding_of, json_schema
+from common.wire.messages import CoverageSnapshot, RobotCell, RobotPose, encode, encoding_of
 
 LIBRARY = "covfleet-simulate"
 
@@ -51,8 +51,7 @@ def write_simulation_mcap(result, path: str | Path, *, scenario=None, lab: str =
 
     `scenario` (the common.files.scenario.Scenario simulated) adds φ and the sensing patterns to the
     file's `covfleet.lab` metadata."""
-    from mcap.writer import CompressionType, Writer
-
+    from common.runs import RunWriter
     from common.wire.rings import polygon_rings
 
     check_id(lab, "lab name")
@@ -61,36 +60,20 @@ def write_simulation_mcap(result, path: str | Path, *, scenario=None, lab: str =
         raise ValueError(f"result.dt {result.dt!r}: must be > 0 s")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    kind = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
     cells_by_step = dict(zip(result.state_steps, result.states))
     guaranteed = [max(0.0, float(a.sensing_radius) - (float(a.uncertainty) if result.scheme == "awgv" else 0.0))
                   for a in result.agents]
     tmp = path.with_name(path.name + ".part")
     with open(tmp, "wb") as f:
-        writer = Writer(f, compression=kind)
-        writer.start(profile="", library=LIBRARY)
+        writer = RunWriter(f, library=LIBRARY, compression=compression)
         writer.add_metadata("covfleet.lab", {"json": json.dumps(lab_info(result, scenario=scenario))})
         writer.add_metadata("covfleet.recording", {"lab": lab, "source": source or "covfleet simulate",
                                                    "simulated": "true", "start_ns": str(start_ns)})
-        schemas: dict[str, int] = {}
-        sequences: dict[int, int] = {}
-
-        def channel(key: str, model) -> int:
-            if model.__name__ not in schemas:
-                schemas[model.__name__] = writer.register_schema(
-                    name=model.__name__, encoding="jsonschema", data=json.dumps(json_schema(model)).encode())
-            cid = writer.register_channel(topic=key, message_encoding="json", schema_id=schemas[model.__name__],
-                                          metadata={"zenoh_key": key, "zenoh_encoding": encoding_of(model)})
-            sequences[cid] = 0
-            return cid
-
-        pose_channels = [channel(pose_key(lab, i), RobotPose) for i in ids]
-        cells_channel = channel(cells_key(lab), CoverageSnapshot)
+        pose_channels = [writer.channel(pose_key(lab, i), encoding_of(RobotPose)) for i in ids]
+        cells_channel = writer.channel(cells_key(lab), encoding_of(CoverageSnapshot))
 
         def put(cid: int, message, stamp: int) -> None:
-            sequences[cid] += 1
-            writer.add_message(channel_id=cid, log_time=stamp, publish_time=stamp, data=encode(message),
-                               sequence=sequences[cid])
+            writer.write(cid, encode(message), log_time=stamp, publish_time=stamp)
 
         dt_ns = result.dt * 1e9
         for k in range(len(result.times)):

@@ -34,12 +34,12 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 import zenoh
-from mcap.writer import CompressionType, Writer
 
 from common.errors import CovfleetError
 from common.wire.keys import KeyFormatError, parse_key
 from common.files.lab import LabConfig
-from common.wire.messages import AliveChange, encode, encoding_of, json_schema, model_for_encoding
+from common.runs import COMPRESSIONS, RunWriter
+from common.wire.messages import AliveChange, encode, encoding_of
 
 log = logging.getLogger("covfleet.recorder")
 
@@ -80,8 +80,8 @@ class RecorderSettings:
             if not value > 0:
                 option = "" if fname == "chunk_size" else f" (option --{fname.replace('_', '-')})"
                 raise RecorderError(f"{fname} = {value!r}: must be > 0{option}")
-        if self.compression not in ("zstd", "lz4", "none"):
-            raise RecorderError(f"compression {self.compression!r}: use zstd, lz4 or none")
+        if self.compression not in COMPRESSIONS:
+            raise RecorderError(f"compression {self.compression!r}: use {', '.join(COMPRESSIONS)}")
 
     def segment_path(self, index: int) -> Path:
         """Finished path of segment `index` (1-based): NAME.mcap, NAME-2.mcap, ..."""
@@ -120,47 +120,22 @@ class _Segment:
             raise RecorderError(f"{self.final_path} already exists: choose another --name or --out")
         self.index = index
         self.file: BinaryIO = open(self.part_path, "wb")
-        compression = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
-                       "none": CompressionType.NONE}[settings.compression]
-        self.writer = Writer(self.file, chunk_size=settings.chunk_size, compression=compression)
-        self.writer.start(profile="", library=LIBRARY)
-        self.writer.add_metadata("covfleet.recording", {**base_metadata, "segment": str(index),
-                                                        "segment_started_ns": str(time.time_ns())})
-        self.channels: dict[tuple[str, str], int] = {}
-        self.sequences: dict[int, int] = {}
-        self.schemas: dict[str, int] = {}
+        self.run = RunWriter(self.file, library=LIBRARY, compression=settings.compression,
+                             chunk_size=settings.chunk_size)
+        self.writer = self.run.writer
+        self.run.add_metadata("covfleet.recording", {**base_metadata, "segment": str(index),
+                                                     "segment_started_ns": str(time.time_ns())})
         self.opened = time.monotonic()
         self.payload_bytes = 0
         self.messages = 0
 
     def channel(self, topic: str, encoding: str, extra: dict[str, str] | None = None) -> int:
-        cid = self.channels.get((topic, encoding))
-        if cid is not None:
-            return cid
-        model = model_for_encoding(encoding)
-        schema_id = 0
-        if model is not None:
-            schema_id = self.schemas.get(model.__name__, 0)
-            if not schema_id:
-                schema_id = self.writer.register_schema(
-                    name=model.__name__, encoding="jsonschema",
-                    data=json.dumps(json_schema(model)).encode())
-                self.schemas[model.__name__] = schema_id
-        message_encoding = "json" if encoding.startswith("application/json") else encoding
-        metadata = {"zenoh_key": topic, "zenoh_encoding": encoding, **(extra or {})}
-        cid = self.writer.register_channel(topic=topic, message_encoding=message_encoding,
-                                           schema_id=schema_id, metadata=metadata)
-        self.channels[(topic, encoding)] = cid
-        self.sequences[cid] = 0
-        return cid
+        return self.run.channel(topic, encoding, extra)
 
     def write(self, cid: int, payload: bytes, log_time: int) -> None:
         if not self.messages:
             self.opened = time.monotonic()  # a segment's age counts from its first message
-        seq = self.sequences[cid] + 1
-        self.sequences[cid] = seq
-        self.writer.add_message(channel_id=cid, log_time=log_time, data=payload,
-                                publish_time=stamp_of(payload, log_time), sequence=seq)
+        self.run.write(cid, payload, log_time=log_time, publish_time=stamp_of(payload, log_time))
         self.payload_bytes += len(payload)
         self.messages += 1
 
@@ -373,7 +348,7 @@ class Recorder:
             "dropped": self.dropped, "deletes": self.deletes, "queue_depth": len(self._queue),
             "queue_high_water": self.queue_high_water, "flushes": self.flushes,
             "write_errors": self.write_errors, "segments": self._segment_index,
-            "channels": len(seg.channels) if seg is not None else 0,
+            "channels": len(seg.run.channels) if seg is not None else 0,
             "segment_messages": seg.messages if seg is not None else 0,
         }
 

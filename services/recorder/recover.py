@@ -45,7 +45,9 @@ def recover(source: str | Path, output: str | Path, *, overwrite: bool = False,
 
     Messages keep their channel, sequence, log_time, publish_time and payload bytes and are
     written in log-time order. Raises NotMcapError (source not MCAP) or RecoverError."""
-    from mcap.writer import CompressionType, Writer
+    from mcap.writer import Writer
+
+    from common.runs import compression_type
 
     src = check_mcap(source)
     dst = Path(output)
@@ -55,7 +57,7 @@ def recover(source: str | Path, output: str | Path, *, overwrite: bool = False,
         raise RecoverError(f"{dst} already exists (pass --force to overwrite it)")
     records = salvage_records(src)
     assert records.salvage is not None
-    kind = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
+    kind = compression_type(compression)
     # not NAME.mcap.part: recovering the recorder's run.mcap.part into run.mcap would write over its source
     tmp = dst.with_name(dst.name + ".recovering")
     try:
