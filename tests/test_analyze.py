@@ -14,8 +14,9 @@ from mcap.writer import Writer
 
 from common.wire.messages import CoverageSnapshot, RobotPose, decode
 from common.runs import load_run
-from services.recorder.analyze import (AnalysisError, analyze_run, gaps, path_length, percentile, stopped_time,
-                                       summary_stats)
+from services.recorder.analyze import analyze_run
+from services.recorder.context import AnalysisError
+from services.recorder.stats import gaps, path_length, percentile, stopped_time, summary_stats
 from services.recorder.compare import compare_runs, final_position_error, match_robots
 from services.cli import main as covfleet_main
 from tests.bus_helpers import covfleet

@@ -23,7 +23,7 @@ LIBRARY = "covfleet-simulate"
 
 
 def lab_info(result, *, scenario=None, pose_timeout: float | None = None) -> dict:
-    """The `covfleet.lab` metadata document of a SimulationResult (see analyze.RunContext.to_json).
+    """The `covfleet.lab` metadata document of a SimulationResult (see services.recorder.context.RunContext.to_json).
 
     With the common.files.scenario.Scenario it came from, the density φ and each agent's sensing
     pattern spec are included too, so analysis recomputes with the same φ and patterns."""

@@ -17,7 +17,8 @@ from pathlib import Path
 from typing import Sequence
 
 from common.runs import RunRecord
-from services.recorder.analyze import AnalysisError, analyze_run, check_options
+from services.recorder.analyze import analyze_run, check_options
+from services.recorder.context import AnalysisError
 
 
 def final_positions(report: dict) -> dict[str, tuple[float, float]]:
