@@ -22,17 +22,17 @@ def robot(i, **kw):
     ({"region": {"vertices": [[0, 0], [1, 0], [2, 0]]}}, "region.vertices", "zero area"),
     ({"robots": [robot(1), {"id": "r1", "marker": 20}]}, "r1", "used twice"),
     ({"robots": [robot(1), {"id": "r2", "marker": 11}]}, "marker 11", "also robot"),
-    ({"robots": [robot(1, sensing_radius=-0.3)]}, "robots.0.sensing_radius", "greater than 0"),
-    ({"robots": [robot(1, uncertainty=-0.01)]}, "robots.0.uncertainty", "greater than or equal to 0"),
-    ({"robots": [robot(1, sensing_radius=0.3, uncertainty=0.4)]}, "robots.0", "must be smaller than sensing_radius"),
-    ({"robots": [robot(1, port="")]}, "robots.0.port", "at least 1 character"),
+    ({"robots": [robot(1, sensing_radius=-0.3)]}, "robots[0].sensing_radius", "greater than 0"),
+    ({"robots": [robot(1, uncertainty=-0.01)]}, "robots[0].uncertainty", "greater than or equal to 0"),
+    ({"robots": [robot(1, sensing_radius=0.3, uncertainty=0.4)]}, "robots[0]", "must be smaller than sensing_radius"),
+    ({"robots": [robot(1, port="")]}, "robots[0].port", "at least 1 character"),
     ({"tracker": {"dictionary": "DICT_9X9_50"}}, "tracker.dictionary", "unknown ArUco dictionary"),
     ({"tracker": {"reference": [{"id": 11, "position": [0, 0], "size": 0.1}]}, "robots": [robot(1)]},
      "tracker.reference[0].id 11", "also used"),
     ({"planner": {"scheme": "voronoi"}}, "planner.scheme", "'power', 'awgv' or 'anisotropic'"),
     ({"network": {"lease_ms": 0}}, "network.lease_ms", "greater than 0"),
     ({"bridge": {"v_max": float("nan")}}, "bridge.v_max", "finite"),
-    ({"robots": [robot(1, colour="red")]}, "robots.0.colour", "Extra inputs are not permitted"),
+    ({"robots": [robot(1, colour="red")]}, "robots[0].colour", "Extra inputs are not permitted"),
 ])
 def test_bad_lab_documents_name_field_and_reason(doc, field, reason):
     with pytest.raises(LabConfigError) as err:

@@ -16,10 +16,10 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from common.errors import CovfleetError
+from common.errors import CovfleetError, describe_field_errors
 from common.coverage.region import Region, RegionError, make_region
 from common.coverage.types import Scheme
-from common.files.specs import Point, SensingPatternSpec
+from common.files.specs import UNION_TAGS, Point, SensingPatternSpec
 
 # The chapter's experiment (§2.5): common sensing radius and the measured ArUco error bound.
 EXPERIMENT_SENSING_RADIUS = 0.3
@@ -242,15 +242,7 @@ class LabConfig(_Section):
 
 
 def _format_errors(source: str, exc: ValidationError) -> str:
-    lines = []
-    for err in exc.errors():
-        loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
-        msg = err["msg"].removeprefix("Value error, ")
-        if "input" in err and err["type"] not in ("missing",) and not isinstance(err["input"], dict):
-            lines.append(f"{source}: {loc} = {err['input']!r}: {msg}")
-        else:
-            lines.append(f"{source}: {loc}: {msg}")
-    return "\n".join(lines)
+    return "\n".join(f"{source}: {line}" for line in describe_field_errors(exc.errors(), skip=UNION_TAGS))
 
 
 def parse_lab(data: dict, *, source: str = "lab file", base_dir: str | Path = ".") -> LabConfig:

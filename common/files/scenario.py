@@ -22,10 +22,10 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from common.errors import CovfleetError
+from common.errors import CovfleetError, describe_field_errors
 from common.coverage.region import Region, RegionError, make_region
 from common.coverage.types import Scheme
-from common.files.specs import AgentSpec, DensitySpec, DiskPattern, Point, UniformDensity
+from common.files.specs import UNION_TAGS, AgentSpec, DensitySpec, DiskPattern, Point, UniformDensity
 
 
 
@@ -93,37 +93,13 @@ def _disk_radius(agent: AgentSpec) -> float:
     return float(agent.pattern.radius)
 
 
-def _describe(err: dict) -> str:
-    """One pydantic error as 'field.path: message (got value)'."""
-    loc = ""
-    for part in err.get("loc", ()):
-        if isinstance(part, int):
-            loc += f"[{part}]"
-        elif part in ("disk", "ellipse", "polygon", "uniform", "gaussian"):
-            continue  # discriminated-union tag, not a field the user wrote
-        else:
-            loc += f".{part}" if loc else str(part)
-    msg = err.get("msg", "invalid")
-    if msg.startswith("Value error, "):
-        msg = msg[len("Value error, "):]
-    value = err.get("input")
-    if not loc:  # a whole-document check: its message already names the field and the value
-        return msg
-    if err.get("type") == "missing" or isinstance(value, dict):
-        return f"{loc}: {msg}"  # a whole-object check names its own values; the object would be noise
-    shown = json.dumps(value, default=str)
-    if len(shown) > 120:
-        shown = shown[:117] + "..."
-    return f"{loc}: {msg} (got {shown})"
-
-
 def parse_scenario(data: Any, *, source: str = "scenario") -> Scenario:
     """Validate a decoded JSON document; ScenarioError names `source`, the field and the value."""
     try:
         return Scenario.model_validate(data)
     except ValidationError as exc:
-        lines = [_describe(e) for e in exc.errors()]
-        raise ScenarioError(f"{source}: " + "; ".join(lines)) from None
+        lines = describe_field_errors(exc.errors(), skip=UNION_TAGS)
+        raise ScenarioError("\n".join(f"{source}: {line}" for line in lines)) from None
 
 
 def load_scenario(path: str | Path) -> Scenario:

@@ -90,6 +90,10 @@ class GaussianDensity(_Strict):
 
 DensitySpec = Annotated[Union[UniformDensity, GaussianDensity], Field(discriminator="kind")]
 
+# the `kind` tags of the unions above: pydantic puts them in an error's field path, the user did not write them
+UNION_TAGS = frozenset(m.model_fields["kind"].default for m in (DiskPattern, EllipsePattern, PolygonPattern,
+                                                                 UniformDensity, GaussianDensity))
+
 
 class AgentSpec(_Strict):
     """One agent (robot) of a scenario: pose in the floor frame, sensing, uncertainty, gains."""

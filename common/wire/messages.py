@@ -20,7 +20,7 @@ import math
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, JsonValue, ValidationError
 
-from common.errors import CovfleetError
+from common.errors import CovfleetError, describe_field_errors
 from common.coverage.types import Scheme
 
 # A CoverageSnapshot of 256 robots with detailed cells stays well below this.
@@ -272,19 +272,7 @@ def encode(message: Message) -> bytes:
 
 
 def _describe(exc: ValidationError, model: type[Message]) -> str:
-    parts = []
-    for err in exc.errors()[:5]:
-        loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
-        if err["type"] == "missing":
-            parts.append(f"{loc}: {err['msg']}")
-            continue
-        value = err.get("input")
-        shown = repr(value) if not isinstance(value, (dict, list)) else type(value).__name__
-        if len(shown) > 60:
-            shown = shown[:57] + "..."
-        parts.append(f"{loc} = {shown}: {err['msg']}")
-    more = len(exc.errors()) - 5
-    return f"{model.__name__}: " + "; ".join(parts) + (f" (+{more} more)" if more > 0 else "")
+    return f"{model.__name__}: " + "; ".join(describe_field_errors(exc.errors(), width=60, limit=5))
 
 
 def decode(encoding: str, payload: bytes | bytearray | memoryview | str,
