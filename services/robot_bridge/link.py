@@ -32,7 +32,8 @@ from typing import Callable
 from common.errors import CovfleetError
 from services.robot_bridge import arcos
 from services.robot_bridge.arcos import Cmd, PacketType, RobotConfig, RobotParams, RobotStatus
-from services.robot_bridge.robot import SentCommand, clamp_unicycle, clamp_wheels, unicycle_to_wheels, wheels_to_unicycle
+from services.robot_bridge.robot import (LinkCounters, RobotIdentity, SentCommand, clamp_unicycle, clamp_wheels,  # noqa: F401
+                                         unicycle_to_wheels, wheels_to_unicycle)
 
 MOTION_MODES = ("vel_rvel", "vel2")
 READ_TIMEOUT = 0.05            # s, one blocking read (select inside pyserial)
@@ -46,30 +47,6 @@ class LinkError(CovfleetError):
     what was tried."""
 
     exit_status = 1  # an operational condition (cannot reach it), not bad input
-
-
-@dataclass(frozen=True)
-class RobotIdentity:
-    """Who answered: SYNC2 strings, the port and baud in use, and the CONFIGpac if one came."""
-    name: str
-    robot_class: str
-    subclass: str
-    port: str
-    baud: int
-    config: RobotConfig | None = None
-
-
-@dataclass(frozen=True)
-class LinkCounters:
-    """Traffic and health counters since the AmigoLink was created."""
-    bytes_in: int = 0
-    bytes_out: int = 0
-    packets_in: int = 0
-    sips: int = 0
-    bad_checksums: int = 0
-    garbage_bytes: int = 0
-    link_losses: int = 0
-    reconnects: int = 0
 
 
 class AmigoLink:

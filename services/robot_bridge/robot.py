@@ -16,7 +16,6 @@ from typing import TYPE_CHECKING, Protocol
 
 if TYPE_CHECKING:  # pragma: no cover
     from services.robot_bridge.arcos import RobotConfig, RobotStatus
-    from services.robot_bridge.link import LinkCounters, RobotIdentity
 
 AMIGO_TRACK_M = 2.0 / 0.011 / 1000.0    # effective track of an AmigoBot: 2/DiffConvFactor mm ≈ 0.182 m
 DEFAULT_V_MAX = 1.0                     # m/s (AmigoBot, chapter §2.5)
@@ -69,10 +68,34 @@ class SentCommand:
     sent: bool
 
 
+@dataclass(frozen=True)
+class RobotIdentity:
+    """Who answered: SYNC2 strings, the port and baud in use, and the CONFIGpac if one came."""
+    name: str
+    robot_class: str
+    subclass: str
+    port: str
+    baud: int
+    config: RobotConfig | None = None
+
+
+@dataclass(frozen=True)
+class LinkCounters:
+    """Traffic and health counters since the AmigoLink was created."""
+    bytes_in: int = 0
+    bytes_out: int = 0
+    packets_in: int = 0
+    sips: int = 0
+    bad_checksums: int = 0
+    garbage_bytes: int = 0
+    link_losses: int = 0
+    reconnects: int = 0
+
+
 class RobotLink(Protocol):
     """One robot's connection as the bridge uses it (AmigoLink is the implementation)."""
 
-    def connect(self) -> "RobotIdentity":
+    def connect(self) -> RobotIdentity:
         """Open the session (raises LinkError, a CovfleetError, naming the port and what was tried)."""
 
     def set_velocity(self, v: float, omega: float) -> SentCommand:
@@ -97,5 +120,5 @@ class RobotLink(Protocol):
         """The robot's configuration from the last connect, if it sent one."""
 
     @property
-    def counters(self) -> "LinkCounters":
+    def counters(self) -> LinkCounters:
         """Traffic and health counters."""
