@@ -19,7 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from common.errors import CovfleetError, describe_field_errors
 from common.coverage.region import Region, RegionError, make_region
 from common.coverage.types import Scheme
-from common.files.specs import UNION_TAGS, Point, SensingPatternSpec
+from common.files.specs import UNION_TAGS, Point, SensingPatternSpec, read_file_text
 
 # The chapter's experiment (§2.5): common sensing radius and the measured ArUco error bound.
 EXPERIMENT_SENSING_RADIUS = 0.3
@@ -256,10 +256,7 @@ def parse_lab(data: dict, *, source: str = "lab file", base_dir: str | Path = ".
 def load_lab(path: str | Path) -> LabConfig:
     """Read and validate a lab TOML file."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise LabConfigError(f"{path}: cannot read the lab file ({exc.strerror or exc})") from None
+    text = read_file_text(path, "lab file", LabConfigError)
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

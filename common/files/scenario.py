@@ -25,7 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from common.errors import CovfleetError, describe_field_errors
 from common.coverage.region import Region, RegionError, make_region
 from common.coverage.types import Scheme
-from common.files.specs import UNION_TAGS, AgentSpec, DensitySpec, DiskPattern, Point, UniformDensity
+from common.files.specs import UNION_TAGS, AgentSpec, DensitySpec, DiskPattern, Point, UniformDensity, read_file_text
 
 
 
@@ -105,10 +105,7 @@ def parse_scenario(data: Any, *, source: str = "scenario") -> Scenario:
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario JSON file; ScenarioError on any problem (file, JSON or field)."""
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ScenarioError(f"{p}: cannot read the scenario file ({exc.strerror or exc})") from None
+    text = read_file_text(p, "scenario file", ScenarioError)
     try:
         data = json.loads(text)
     except json.JSONDecodeError as exc:

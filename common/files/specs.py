@@ -6,6 +6,7 @@ two spell a sensing pattern the same way. Units: metres, radians, floor or body 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Annotated, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -121,3 +122,11 @@ class AgentSpec(_Strict):
     @classmethod
     def _wrap(cls, v: float) -> float:
         return math.atan2(math.sin(v), math.cos(v))
+
+
+def read_file_text(path: Path, what: str, error: type[Exception]) -> str:
+    """The UTF-8 text of a user's file, or `error` naming the file and why it cannot be read."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise error(f"{path}: cannot read the {what} ({exc.strerror or exc})") from None
