@@ -1,2 +1,3 @@
-"""covfleet's pure core: geometry, coverage cells, control laws, metrics, and the
-models of files and messages. Nothing in here opens a socket, a serial port or a camera."""
+"""covfleet's shared library: the pure coverage maths (common.coverage), the wire models
+(common.wire), the files a user writes (common.files), the bus (common.bus) and the run file
+(common.runs). Only bus.py opens sockets and only runs.py writes files; the maths does no I/O."""
