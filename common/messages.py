@@ -8,6 +8,11 @@ Conventions shared by every message:
   otherwise (RobotState's odometry is in the robot's own odometric frame).
 - Every float must be finite, unknown keys are refused, strings and lists are bounded, and a
   payload larger than MAX_PAYLOAD_BYTES is refused before it is parsed.
+- Every number has a range the JSON schema states (`minimum`/`maximum`): stamps are int64 ns
+  within the years 2000..2200, counters and sequence numbers fit int64, positions lie within
+  COORD_LIMIT of the floor origin, speeds, angles, radii and durations within physical limits.
+  A value outside is refused like any other schema error, so no receiver (the recorder's MCAP
+  writer packs stamps into 64 bits) ever sees 10^20.
 
 Pure: no I/O, no Zenoh.
 """
@@ -24,11 +29,37 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, JsonValue, Va
 MAX_PAYLOAD_BYTES = 1 << 20
 ENCODING_PREFIX = "application/json;"
 
+INT64_MAX = 2**63 - 1
+INT64_MIN = -(2**63)
+# 2000-01-01 and 2200-01-01 UTC in ns: a wall-clock stamp outside is a broken clock or a forgery.
+STAMP_MIN = 946_684_800 * 10**9
+STAMP_MAX = 7_258_118_400 * 10**9
+# m: every position (floor frame) within 10 km of the origin; lab and scenario files are held to
+# the same limit, so a valid file can only produce valid messages.
+COORD_LIMIT = 1e4
+ODOMETRY_LIMIT = 1e6        # m: odometric position (a robot's own frame drifts with distance driven)
+ANGLE_LIMIT = 2 * math.pi   # rad: headings are wrapped to (−π, π]; one turn either way is accepted
+SPEED_LIMIT = 10.0          # m/s: ten times an AmigoBot's top speed
+TURN_RATE_LIMIT = 50.0      # rad/s
+DURATION_LIMIT = 3600.0     # s: a planner step or a measured duration
+RADIUS_LIMIT = COORD_LIMIT  # m: sensing and uncertainty radii
+MARKER_MAX = 999            # largest id of the largest ArUco dictionary (DICT_*_1000)
+PID_MAX = 2**22             # Linux pid_max limit
+
 Id = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")]
-Stamp = Annotated[int, Field(ge=0, description="ns since the UTC epoch (time.time_ns())")]
-Seq = Annotated[int, Field(ge=0)]
+Stamp = Annotated[int, Field(ge=STAMP_MIN, le=STAMP_MAX,
+                             description="ns since the UTC epoch (time.time_ns()), years 2000..2200")]
+Seq = Annotated[int, Field(ge=0, le=INT64_MAX)]
+Count = Annotated[int, Field(ge=0, le=INT64_MAX)]
 Text = Annotated[str, Field(max_length=256)]
-Point = tuple[float, float]
+Coord = Annotated[float, Field(ge=-COORD_LIMIT, le=COORD_LIMIT, description="m, floor frame")]
+Odometry = Annotated[float, Field(ge=-ODOMETRY_LIMIT, le=ODOMETRY_LIMIT, description="m, odometric frame")]
+Angle = Annotated[float, Field(ge=-ANGLE_LIMIT, le=ANGLE_LIMIT, description="rad")]
+Speed = Annotated[float, Field(ge=-SPEED_LIMIT, le=SPEED_LIMIT, description="m/s")]
+TurnRate = Annotated[float, Field(ge=-TURN_RATE_LIMIT, le=TURN_RATE_LIMIT, description="rad/s")]
+Radius = Annotated[float, Field(ge=0, le=RADIUS_LIMIT, description="m")]
+Percent = Annotated[float, Field(ge=0, le=1e9, description="percent (above 100 only with a density > 1)")]
+Point = tuple[Coord, Coord]
 Ring = Annotated[list[Point], Field(min_length=3, max_length=4096)]
 
 
@@ -49,11 +80,11 @@ class RobotPose(Message):
     stamp: Stamp                      # capture time of the camera frame
     seq: Seq                          # tracker frame sequence number
     robot: Id
-    x: float
-    y: float
-    theta: float                      # heading (rad), counter-clockwise from floor +x
-    uncertainty: float = Field(ge=0)  # r: bound on the position error (m)
-    marker: int = Field(ge=0)         # ArUco id the pose came from
+    x: Coord
+    y: Coord
+    theta: Angle                      # heading (rad), counter-clockwise from floor +x
+    uncertainty: Radius               # r: bound on the position error (m)
+    marker: int = Field(ge=0, le=MARKER_MAX)  # ArUco id the pose came from
     quality: float = Field(default=1.0, ge=0, le=1)  # detection score, 1 = best
     predicted: bool = False           # True when coasted (marker not seen in this frame)
 
@@ -64,8 +95,8 @@ class Target(Message):
     stamp: Stamp
     seq: Seq                          # plan sequence number (one per planner step)
     robot: Id
-    x: float
-    y: float
+    x: Coord
+    y: Coord
     valid_until: Stamp
 
 
@@ -90,10 +121,10 @@ class WheelCommand(Message):
 
     stamp: Stamp
     robot: Id
-    v: float                          # forward speed (m/s)
-    omega: float                      # turn rate (rad/s), counter-clockwise positive
-    left: float                       # left wheel speed (m/s)
-    right: float                      # right wheel speed (m/s)
+    v: Speed                          # forward speed (m/s)
+    omega: TurnRate                   # turn rate (rad/s), counter-clockwise positive
+    left: Speed                       # left wheel speed (m/s)
+    right: Speed                      # right wheel speed (m/s)
     reason: CommandReason
     pose_stamp: Stamp | None = None   # capture stamp of the pose this command was computed from
     target_seq: Seq | None = None     # plan seq of the target this command drives to
@@ -107,21 +138,21 @@ class RobotState(Message):
 
     stamp: Stamp
     robot: Id
-    x: float = 0.0                    # odometric position (m), robot's odometry frame
-    y: float = 0.0
-    theta: float = 0.0                # odometric heading (rad)
-    left_speed: float = 0.0           # measured wheel speeds (m/s)
-    right_speed: float = 0.0
-    battery: float = Field(default=0.0, ge=0)  # volts
+    x: Odometry = 0.0                 # odometric position (m), robot's odometry frame
+    y: Odometry = 0.0
+    theta: Angle = 0.0                # odometric heading (rad)
+    left_speed: Speed = 0.0           # measured wheel speeds (m/s)
+    right_speed: Speed = 0.0
+    battery: float = Field(default=0.0, ge=0, le=100)  # volts
     left_stalled: bool = False
     right_stalled: bool = False
     motors_enabled: bool = False
-    sonar: list[Annotated[float, Field(ge=0)]] = Field(default_factory=list, max_length=32)  # m
+    sonar: list[Annotated[float, Field(ge=0, le=100)]] = Field(default_factory=list, max_length=32)  # m
     link: LinkStatus = "connecting"
-    sip_count: int = Field(default=0, ge=0)         # SIPs received on this connection
-    bad_packets: int = Field(default=0, ge=0)       # checksum/framing errors
-    reconnects: int = Field(default=0, ge=0)
-    commands_sent: int = Field(default=0, ge=0)
+    sip_count: Count = 0              # SIPs received on this connection
+    bad_packets: Count = 0            # checksum/framing errors
+    reconnects: Count = 0
+    commands_sent: Count = 0
 
 
 class PolygonRings(Message):
@@ -136,9 +167,9 @@ class RobotCell(Message):
 
     robot: Id
     cell: list[PolygonRings] = Field(default_factory=list, max_length=64)  # pieces (empty cell allowed)
-    x: float                          # position used for this step (m)
-    y: float
-    guaranteed_radius: float = Field(ge=0)  # radius of the guaranteed sensing disk (m)
+    x: Coord                          # position used for this step (m)
+    y: Coord
+    guaranteed_radius: Radius         # radius of the guaranteed sensing disk (m)
     held: bool = False                # left out of this step (stale pose, no liveliness)
 
 
@@ -149,11 +180,11 @@ class CoverageSnapshot(Message):
     seq: Seq
     scheme: Literal["power", "awgv", "anisotropic"]
     robots: list[RobotCell] = Field(max_length=256)
-    H: float                          # coverage objective
-    Hr: float                         # H normalised by the region's measure
-    Ha: float                         # covered area fraction
-    step_duration: float = Field(ge=0)  # s spent computing this step
-    plan_round: int = Field(default=0, ge=0)  # target rounds issued so far (experiment protocol)
+    H: float = Field(ge=0, le=1e12)   # coverage objective (φ units · m²)
+    Hr: Percent                       # H normalised by the region's measure (%)
+    Ha: Percent                       # covered area fraction (%)
+    step_duration: float = Field(ge=0, le=DURATION_LIMIT)  # s spent computing this step
+    plan_round: Count = 0             # target rounds issued so far (experiment protocol)
     converged: bool = False           # the last round moved every target less than the convergence step
 
 
@@ -168,9 +199,9 @@ class EStop(Message):
 
 class TruePose(Message):
     robot: Id
-    x: float
-    y: float
-    theta: float
+    x: Coord
+    y: Coord
+    theta: Angle
 
 
 class TruePoses(Message):
@@ -184,6 +215,8 @@ def _finite_json(value: JsonValue) -> JsonValue:
     # pydantic's JsonValue accepts NaN/Infinity in JSON input; the bus does not.
     if isinstance(value, float) and not math.isfinite(value):
         raise ValueError(f"{value} is not a finite number")
+    if isinstance(value, int) and not isinstance(value, bool) and not INT64_MIN <= value <= INT64_MAX:
+        raise ValueError(f"{value} is outside the int64 range")
     if isinstance(value, dict):
         for v in value.values():
             _finite_json(v)
@@ -205,8 +238,10 @@ class ServiceStatus(Message):
     version: Text
     started: Stamp
     lab: Id = "sim"
-    pid: int = Field(default=0, ge=0)
-    counters: dict[Annotated[str, Field(max_length=64)], int] = Field(default_factory=dict, max_length=256)
+    pid: int = Field(default=0, ge=0, le=PID_MAX)
+    # int64 either way: a counter may be a signed estimate (a clock offset in ns)
+    counters: dict[Annotated[str, Field(max_length=64)], Annotated[int, Field(ge=INT64_MIN, le=INT64_MAX)]] = \
+        Field(default_factory=dict, max_length=256)
     config: dict[Annotated[str, Field(max_length=64)], FiniteJson] = Field(default_factory=dict, max_length=256)
 
 

@@ -126,7 +126,7 @@ class Service:
         self.alive_key = alive_key(lab.name, self.name, self.instance)
         self.status_key = status_key(lab.name, self.name, self.instance)
         try:
-            ServiceStatus(stamp=0, service=self.name, instance=self.instance, version=VERSION, started=0,
+            ServiceStatus(stamp=self.started, service=self.name, instance=self.instance, version=VERSION, started=self.started,
                           lab=lab.name, config=self.config)
         except ValueError as exc:  # fail at start, not at the first status query
             raise ValueError(f"service {name}: config is not a finite JSON object: {exc}") from None

@@ -155,7 +155,7 @@ def test_typed_messages_arrive_as_models(two_buses):
     assert [m for m, _ in got] == sent
     assert {k for _, k in got} == {pose_key(a.lab, "r1")}
     with pytest.raises(TypeError, match="sends RobotPose, got Target"):
-        pub.put(Target(stamp=1, seq=1, robot="r1", x=0, y=0, valid_until=2))
+        pub.put(Target(stamp=now_ns(), seq=1, robot="r1", x=0, y=0, valid_until=now_ns()))
 
 
 def test_malformed_payloads_are_counted_and_dropped_while_good_ones_arrive(two_buses, caplog):
@@ -173,7 +173,7 @@ def test_malformed_payloads_are_counted_and_dropped_while_good_ones_arrive(two_b
         (good[:-1] + b',"extra":1}', None, "schema"),
         (b'{"stamp":1}', None, "schema"),
         (b"[" + b"1," * 3000 + b"1]", None, "too_large"),
-        (encode(Target(stamp=1, seq=1, robot="r1", x=0, y=0, valid_until=2)), encoding_of(Target), "unknown_type"),
+        (encode(Target(stamp=now_ns(), seq=1, robot="r1", x=0, y=0, valid_until=now_ns())), encoding_of(Target), "unknown_type"),
         (good, "application/json;Teleport", "unknown_type"),
         (encode(pose(0, robot="r2")), None, "schema"),  # robot r2 on r1's key
     ]

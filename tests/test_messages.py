@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from common import keys
-from common.messages import (MAX_PAYLOAD_BYTES, MESSAGE_TYPES, AliveChange, CoverageSnapshot, DecodeError,
+from common.messages import (ANGLE_LIMIT, COORD_LIMIT, STAMP_MAX, STAMP_MIN, MAX_PAYLOAD_BYTES, MESSAGE_TYPES, AliveChange, CoverageSnapshot, DecodeError,
                              EStop, PolygonRings, RobotCell, RobotPose, RobotState, ServiceStatus, Target,
                              TruePose, TruePoses, WheelCommand, decode, encode, encoding_of, json_schema,
                              model_for_encoding, model_name_of, now_ns)
@@ -144,14 +144,96 @@ def test_plain_json_is_read_as_the_expected_model():
         decode("application/json", encode(pose))
 
 
-finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
+coord = st.floats(-COORD_LIMIT, COORD_LIMIT)
+angle = st.floats(-ANGLE_LIMIT, ANGLE_LIMIT)
 
 
 @settings(max_examples=200, deadline=None)
-@given(x=finite, y=finite, theta=finite, r=st.floats(0, 10), seq=st.integers(0, 2**63), stamp=st.integers(0, 2**63))
-def test_any_finite_pose_round_trips_exactly(x, y, theta, r, seq, stamp):
+@given(x=coord, y=coord, theta=angle, r=st.floats(0, 10), seq=st.integers(0, 2**63 - 1),
+       stamp=st.integers(STAMP_MIN, STAMP_MAX))
+def test_any_in_range_pose_round_trips_exactly(x, y, theta, r, seq, stamp):
     pose = RobotPose(stamp=stamp, seq=seq, robot="r1", x=x, y=y, theta=theta, uncertainty=r, marker=1)
     assert decode(encoding_of(pose), encode(pose)) == pose
+
+
+def _numeric_leaves(schema: dict, node: dict, path: str):
+    """(path, schema node) of every integer/number in a JSON schema, following $refs."""
+    if "$ref" in node:
+        name = node["$ref"].rsplit("/", 1)[-1]
+        yield from _numeric_leaves(schema, schema["$defs"][name], path)
+        return
+    kinds = node.get("type")
+    if kinds in ("integer", "number"):
+        yield path, node
+    for key in ("anyOf", "oneOf", "allOf", "prefixItems"):
+        for k, sub in enumerate(node.get(key, [])):
+            yield from _numeric_leaves(schema, sub, f"{path}[{k}]")
+    if isinstance(node.get("items"), dict):
+        yield from _numeric_leaves(schema, node["items"], path + "[]")
+    if isinstance(node.get("additionalProperties"), dict):
+        yield from _numeric_leaves(schema, node["additionalProperties"], path + "{}")
+    for name, sub in node.get("properties", {}).items():
+        yield from _numeric_leaves(schema, sub, f"{path}.{name}")
+
+
+@pytest.mark.parametrize("model", list(MESSAGE_TYPES.values()), ids=lambda m: m.__name__)
+def test_every_number_of_every_model_has_a_range_in_its_schema(model):
+    schema = json_schema(model)
+    leaves = list(_numeric_leaves(schema, schema, model.__name__))
+    assert leaves, model.__name__
+    for path, node in leaves:
+        lo = node.get("minimum", node.get("exclusiveMinimum"))
+        hi = node.get("maximum", node.get("exclusiveMaximum"))
+        assert lo is not None and hi is not None, f"{path} has no stated range: {node}"
+        if node["type"] == "integer":  # fits int64, so every receiver can pack it
+            assert -(2**63) <= lo and hi <= 2**63 - 1, path
+        if path.endswith(".stamp") or path.endswith(".valid_until") or path.endswith(".started"):
+            assert (lo, hi) == (STAMP_MIN, STAMP_MAX), path
+
+
+def test_stamp_window_is_years_2000_to_2200_in_int64():
+    import datetime
+    utc = datetime.timezone.utc
+    assert datetime.datetime.fromtimestamp(STAMP_MIN / 1e9, utc).year == 2000
+    assert datetime.datetime.fromtimestamp(STAMP_MAX / 1e9, utc).year == 2200
+    assert STAMP_MAX < 2**63 - 1
+
+
+@pytest.mark.parametrize("stamp", [10**20, 99999999999999999999, 2**63, -1, 0, 1, 10**15, STAMP_MAX + 1])
+def test_a_stamp_outside_the_window_is_refused_naming_the_field(stamp):
+    payload = b'{"stamp":%d,"seq":1,"robot":"r1","x":1.0,"y":1.0,"valid_until":%d}' % (stamp, T0)
+    with pytest.raises(DecodeError) as err:
+        decode(encoding_of(Target), payload)
+    assert err.value.kind == "schema" and f"stamp = {stamp}" in str(err.value)
+    with pytest.raises(ValueError, match="stamp"):
+        Target(stamp=stamp, seq=0, robot="r1", x=0, y=0, valid_until=T0)
+    assert decode(encoding_of(Target), payload.replace(b"%d" % stamp, b"%d" % STAMP_MAX, 1)).stamp == STAMP_MAX
+
+
+@pytest.mark.parametrize("field, value", [("x", 1e300), ("y", -1e5), ("theta", 7.0), ("uncertainty", 1e308),
+                                          ("marker", 10**20), ("marker", 1000), ("seq", 2**63)])
+def test_pose_fields_out_of_physical_range_are_refused(field, value):
+    payload = json.loads(encode(samples()[0]))
+    payload[field] = value
+    with pytest.raises(DecodeError) as err:
+        decode(encoding_of(RobotPose), json.dumps(payload).encode())
+    assert f"{field} = " in str(err.value)
+
+
+@pytest.mark.parametrize("field, value", [("v", 1000.0), ("omega", -1e6), ("left", 11.0)])
+def test_command_speeds_out_of_range_are_refused(field, value):
+    payload = json.loads(encode(samples()[2]))
+    payload[field] = value
+    with pytest.raises(DecodeError, match=f"{field} = "):
+        decode(encoding_of(WheelCommand), json.dumps(payload).encode())
+
+
+def test_status_counters_and_free_form_ints_fit_int64():
+    ServiceStatus(stamp=T0, service="a", instance="b", version="v", started=T0, counters={"offset": -5 * 10**9})
+    with pytest.raises(ValueError, match="counters"):
+        ServiceStatus(stamp=T0, service="a", instance="b", version="v", started=T0, counters={"n": 2**63})
+    with pytest.raises(ValueError, match="int64"):
+        ServiceStatus(stamp=T0, service="a", instance="b", version="v", started=T0, config={"n": [10**20]})
 
 
 def test_now_ns_is_wall_clock_nanoseconds():

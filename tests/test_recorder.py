@@ -125,6 +125,7 @@ def test_stamp_is_read_from_the_payload_head():
     assert stamp_of(encode(m), 7) == m.stamp
     assert stamp_of(b'{"x":1,"stamp":5}', 7) == 7
     assert stamp_of(b"garbage", 7) == 7
+    assert stamp_of(BAD_STAMP, 7) == 7 and stamp_of(b'{"stamp":5}', 7) == 7  # outside the wire's window
 
 
 # -- as a service on a real router --------------------------------------------------------
@@ -220,6 +221,72 @@ def test_recorder_records_every_model_and_sigterm_finishes_the_file(router_lab, 
     changes = [MESSAGE_TYPES["AliveChange"].model_validate_json(d) for d in recorded[f"{lab_prefix(lab.name)}/alive"]]
     pub_changes = [c.alive for c in changes if c.service == "pub" and c.instance == "p1"]
     assert pub_changes == [True, False]
+
+
+BAD_STAMP = b'{"stamp": 99999999999999999999, "x": 1}'  # > 2^64: MCAP cannot hold it as publish_time
+
+
+def test_recorder_survives_a_stamp_beyond_64_bits_and_loses_nothing_after_it(router_lab, tmp_path):
+    """Issue 10 point 2: the put that made the recorder fail with struct.error mid-record."""
+    lab_file, _ = router_lab
+    lab = load_lab(lab_file)
+    rec = start_recorder(lab_file, tmp_path, "bad", "--flush-seconds", "0.2")
+    try:
+        with Service("pub", "p2", lab, handle_signals=False) as svc:
+            bus = svc.bus
+            pose_pub = bus.publisher(pose_key(lab.name, "r1"), RobotPose)
+            other_pub = bus.publisher(f"{lab_prefix(lab.name)}/anything/here", RobotPose)
+            assert wait_until(lambda: pose_pub.matching and other_pub.matching, timeout=10)
+            sent = []
+            for seq in range(20):
+                pose_pub.put(m := pose(seq))
+                sent.append(encode(m))
+            pose_pub.put_raw(BAD_STAMP)                                # its own key, its model's encoding
+            other_pub.put_raw(BAD_STAMP, "application/json")           # any key under the lab
+            other_pub.put_raw(b'{"stamp": 10000000000000000000000000000, "x": 1}', "text/plain")  # 29 digits
+            for seq in range(20, 60):
+                pose_pub.put(m := pose(seq))
+                sent.append(encode(m))
+                time.sleep(0.002)
+
+            def status():
+                found = bus.query_status(status_key(lab.name, "recorder", "main"))
+                return found[0].counters if found else {}
+            assert wait_until(lambda: status().get("messages", 0) >= 63, timeout=10), status()
+            counters = status()
+            assert counters["bad_stamps"] == 3, counters
+            assert counters["refused"] == 0 and counters["write_errors"] == 0, counters
+        assert rec.terminate() == 0
+    finally:
+        rec.kill()
+    summary, msgs = read_mcap(tmp_path / "bad.mcap")
+    poses = [m.data for _, c, m in msgs if c.topic == pose_key(lab.name, "r1")]
+    assert poses == sent[:20] + [BAD_STAMP] + sent[20:]  # nothing lost after the bad message
+    bad = [m for _, c, m in msgs if m.data == BAD_STAMP]
+    assert len(bad) == 2
+    t_first = min(m.log_time for _, _, m in msgs)
+    for m in bad:  # recorded with the recorder's own clock for both times
+        assert m.publish_time == m.log_time and abs(m.log_time - t_first) < 60 * 10**9
+    # the file's own statistics agree with what reads back
+    assert summary.statistics.message_count == len(msgs)
+
+
+def test_a_sample_that_cannot_be_written_is_refused_and_the_next_is_written(tmp_path):
+    rec = Recorder(RecorderSettings(out_dir=tmp_path, name="refuse"), lab="sim", key_expr="covfleet/sim/**")
+    rec.start()
+    good = encode(pose(1))
+    rec.enqueue("covfleet/sim/robot/r1/pose", encoding_of(RobotPose), good, now_ns())
+    rec.enqueue("covfleet/sim/robot/r1/pose", encoding_of(RobotPose), "not bytes", now_ns())  # type: ignore[arg-type]
+    rec.enqueue("covfleet/sim/robot/r1/pose", encoding_of(RobotPose), good, -5)  # a log time MCAP cannot hold
+    rec.enqueue("covfleet/sim/robot/r1/pose", encoding_of(RobotPose), BAD_STAMP, now_ns())
+    rec.enqueue("covfleet/sim/robot/r1/pose", encoding_of(RobotPose), good, now_ns())
+    files = rec.stop()
+    counters = rec.counters()
+    assert counters["refused"] == 2 and counters["bad_stamps"] == 1 and counters["messages"] == 3
+    assert counters["write_errors"] == 0
+    summary, msgs = read_mcap(files[0])
+    assert [m.data for _, _, m in msgs] == [good, BAD_STAMP, good]
+    assert summary.statistics.message_count == 3
 
 
 def test_recorder_rotates_by_duration(router_lab, tmp_path):

@@ -7,7 +7,13 @@ Mapping (one MCAP channel per Zenoh key and encoding):
   schemaless (schema id 0);
 - message data = the payload bytes exactly as received;
 - log_time = receive time (time.time_ns()), publish_time = the message's `stamp` when the
-  payload has one, else log_time; sequence = per-channel counter;
+  payload has one within the wire's stamp window (years 2000..2200, common.messages), else
+  log_time; sequence = per-channel counter (mod 2^32, MCAP's width);
+- no payload can stop the recording: a stamp outside the window (10^20, which MCAP's 64-bit
+  field cannot hold) is recorded with publish_time = log_time and counted (`bad_stamps`); a
+  sample that cannot be written at all is counted as `refused` and the next one is written.
+  Every field of a record is checked before the MCAP writer sees it, so a refusal never leaves
+  half a record in a chunk;
 - liveliness changes under `covfleet/<lab>/alive/**` become AliveChange messages on the
   topic `covfleet/<lab>/alive`.
 
@@ -38,13 +44,14 @@ from mcap.writer import CompressionType, Writer
 
 from common.keys import KeyFormatError, parse_key
 from common.lab import LabConfig
-from common.messages import AliveChange, encode, encoding_of, json_schema, model_for_encoding
+from common.messages import (STAMP_MAX, STAMP_MIN, AliveChange, encode, encoding_of, json_schema,
+                             model_for_encoding)
 
 log = logging.getLogger("covfleet.recorder")
 
 LIBRARY = "covfleet-recorder"
 # Our models put `stamp` first, so the first match is the top-level stamp.
-_STAMP = re.compile(rb'^\{\s*"stamp"\s*:\s*(\d{1,20})')
+_STAMP = re.compile(rb'^\{\s*"stamp"\s*:\s*(-?\d+)\s*[,}]')
 _PUT = zenoh.SampleKind.PUT
 _NAME = re.compile(r"^[A-Za-z0-9_.+-]{1,128}$")
 
@@ -104,9 +111,27 @@ def segment_paths(directory: str | Path, name: str) -> list[Path]:
 
 
 def stamp_of(payload: bytes, default: int) -> int:
-    """The top-level `stamp` (ns) of a covfleet JSON payload, or `default`."""
+    """The top-level `stamp` (ns) of a covfleet JSON payload, or `default` (also when the
+    stamp is outside the wire's window STAMP_MIN..STAMP_MAX: see checked_stamp)."""
+    stamp, _bad = checked_stamp(payload)
+    return default if stamp is None else stamp
+
+
+def checked_stamp(payload: bytes) -> tuple[int | None, bool]:
+    """(the payload's leading `stamp` in ns or None, True when it has one outside the wire's
+    window: years 2000..2200, so a usable stamp always fits MCAP's unsigned 64 bits)."""
     m = _STAMP.match(payload)
-    return int(m.group(1)) if m else default
+    if not m:
+        return None, False
+    digits = m.group(1)
+    if len(digits) > 20:  # far outside; and int() of thousands of digits is slow or refused
+        return None, True
+    stamp = int(digits)
+    return (stamp, False) if STAMP_MIN <= stamp <= STAMP_MAX else (None, True)
+
+
+_U32 = 1 << 32
+_U64 = 1 << 64
 
 
 class _Segment:
@@ -153,13 +178,20 @@ class _Segment:
         self.sequences[cid] = 0
         return cid
 
-    def write(self, cid: int, payload: bytes, log_time: int) -> None:
+    def write(self, cid: int, payload: bytes, log_time: int, publish_time: int) -> None:
+        """Append one message. Every field is checked first: the MCAP writer counts a message
+        in its statistics before packing it, so a packing error would leave the file's
+        statistics and half a record in the chunk disagreeing with what can be read back."""
+        if not isinstance(payload, (bytes, bytearray)):
+            raise TypeError(f"payload is {type(payload).__name__}, not bytes")
+        if not (0 <= log_time < _U64 and 0 <= publish_time < _U64):
+            raise ValueError(f"log_time {log_time} / publish_time {publish_time} outside MCAP's 64 bits")
         if not self.messages:
             self.opened = time.monotonic()  # a segment's age counts from its first message
-        seq = self.sequences[cid] + 1
+        seq = (self.sequences[cid] + 1) % _U32
         self.sequences[cid] = seq
-        self.writer.add_message(channel_id=cid, log_time=log_time, data=payload,
-                                publish_time=stamp_of(payload, log_time), sequence=seq)
+        self.writer.add_message(channel_id=cid, log_time=log_time, data=bytes(payload),
+                                publish_time=publish_time, sequence=seq)
         self.payload_bytes += len(payload)
         self.messages += 1
 
@@ -209,6 +241,8 @@ class Recorder:
         self.bytes = 0
         self.flushes = 0
         self.write_errors = 0
+        self.bad_stamps = 0   # recorded, but with publish_time = log_time: stamp outside the window
+        self.refused = 0      # not recorded: the sample could not be written (counted, logged)
         self.queue_high_water = 0
         self._base_metadata = {"lab": lab, "key_expr": key_expr, "started_ns": str(time.time_ns()),
                                **settings.metadata}
@@ -296,8 +330,22 @@ class Recorder:
         seg = self._segment
         assert seg is not None
         topic, encoding, payload, log_time, extra = item
-        cid = seg.channel(topic, encoding, extra)
-        seg.write(cid, payload, log_time)
+        try:
+            stamp, bad = checked_stamp(payload)
+            if bad:
+                self.bad_stamps += 1
+                if self.bad_stamps in (1, 10, 100) or self.bad_stamps % 1000 == 0:
+                    log.warning("%s: stamp outside %d..%d ns; recorded with the receive time (#%d)",
+                                topic, STAMP_MIN, STAMP_MAX, self.bad_stamps)
+            publish_time = log_time if stamp is None else stamp
+            cid = seg.channel(topic, encoding, extra)
+            seg.write(cid, payload, log_time, publish_time)
+        except (TypeError, ValueError, OverflowError, UnicodeError) as exc:
+            # one sample's own fault (checked before the writer saw it): refuse it, keep going
+            self.refused += 1
+            if self.refused in (1, 10, 100) or self.refused % 1000 == 0:
+                log.warning("%s: sample refused (%s: %s) (#%d)", topic[:200], type(exc).__name__, exc, self.refused)
+            return
         self.messages += 1
         self.bytes += len(payload)
 
@@ -371,7 +419,8 @@ class Recorder:
             "received": self.received, "messages": self.messages, "bytes": self.bytes,
             "dropped": self.dropped, "deletes": self.deletes, "queue_depth": len(self._queue),
             "queue_high_water": self.queue_high_water, "flushes": self.flushes,
-            "write_errors": self.write_errors, "segments": self._segment_index,
+            "write_errors": self.write_errors, "bad_stamps": self.bad_stamps, "refused": self.refused,
+            "segments": self._segment_index,
             "channels": len(seg.channels) if seg is not None else 0,
             "segment_messages": seg.messages if seg is not None else 0,
         }
