@@ -6,6 +6,11 @@ Every section but the ones a command needs is optional: `covfleet tracker detect
 [tracker] and [[robots]]; the planner also needs [region].
 
 A bad file is refused with the field and the reason (LabConfigError), never half-loaded.
+Every number has a strict type and physical bounds (common.specs): sizes, speeds, rates and
+timeouts are held to what keeps a robot safe (pose and target timeouts of at most
+MAX_STALE_TIMEOUT s, a keep-alive well inside the AmigoBot's 2 s watchdog), marker ids to the
+dictionary, start poses to Ω, patterns to what the scheme can use, robots to what the
+planner's snapshot carries.
 """
 from __future__ import annotations
 
@@ -16,8 +21,9 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from common.region import Region, RegionError, make_region
-from common.specs import Point, SensingPatternSpec
+from common.region import Region, make_region
+from common.specs import (MAX_AGENTS, MAX_VERTICES, Angle, DiskPattern, Int, Point, Real, SensingPatternSpec,
+                          file_region)
 
 # The chapter's experiment (§2.5): common sensing radius and the measured ArUco error bound.
 EXPERIMENT_SENSING_RADIUS = 0.3
@@ -27,6 +33,20 @@ ARUCO_DICTIONARIES = tuple(
     f"DICT_{s}_{n}" for s in ("4X4", "5X5", "6X6", "7X7") for n in (50, 100, 250, 1000)
 ) + ("DICT_ARUCO_ORIGINAL", "DICT_APRILTAG_16h5", "DICT_APRILTAG_25h9", "DICT_APRILTAG_36h10",
      "DICT_APRILTAG_36h11", "DICT_ARUCO_MIP_36h12")
+# Markers each dictionary has (ids 0 .. n-1), as OpenCV's predefined dictionaries define them.
+DICTIONARY_SIZES = {**{f"DICT_{s}_{n}": n for s in ("4X4", "5X5", "6X6", "7X7") for n in (50, 100, 250, 1000)},
+                    "DICT_ARUCO_ORIGINAL": 1024, "DICT_APRILTAG_16h5": 30, "DICT_APRILTAG_25h9": 35,
+                    "DICT_APRILTAG_36h10": 2320, "DICT_APRILTAG_36h11": 587, "DICT_ARUCO_MIP_36h12": 250}
+
+# Safety bounds (s). The AmigoBot's watchdog stops it 2 s after its last command: a keep-alive
+# of at most half that still feeds it when one command is lost. A stale pose or target must
+# stop a robot within a few seconds, or "stale" means nothing.
+ROBOT_WATCHDOG = 2.0
+MAX_KEEPALIVE = ROBOT_WATCHDOG / 2
+MAX_STALE_TIMEOUT = 3.0
+MIN_PERIOD = 0.01       # s: 100 Hz; a control period below the serial link's round trip is noise
+MAX_PERIOD = 1.0
+AMIGOBOT_BAUDS = (9600, 19200, 38400, 57600, 115200)
 
 
 class LabConfigError(ValueError):
@@ -38,30 +58,34 @@ class _Section(BaseModel):
 
 
 class RegionSection(_Section):
-    vertices: list[Point] = Field(min_length=3)
+    vertices: list[Point] = Field(min_length=3, max_length=MAX_VERTICES)
 
     @field_validator("vertices")
     @classmethod
     def _convex(cls, v: list[Point]) -> list[Point]:
-        try:
-            make_region(v, field="vertices")
-        except RegionError as exc:
-            raise ValueError(str(exc)) from None
+        file_region(v, field="vertices")
         return v
 
 
 class RobotSection(_Section):
-    id: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_-]+$")
-    marker: int = Field(ge=0)
-    offset: Point = (0.0, 0.0)          # marker centre → robot point, robot body frame (m)
-    yaw: float = 0.0                     # marker +x → robot heading (rad)
-    port: str = Field(default="/dev/ttyUSB0", min_length=1)  # serial port of the AmigoBot's USB adapter
-    baud: int = 9600
-    sensing_radius: float = Field(default=EXPERIMENT_SENSING_RADIUS, gt=0)
-    uncertainty: float = Field(default=EXPERIMENT_UNCERTAINTY, ge=0)
+    id: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
+    marker: Int = Field(ge=0)            # within tracker.dictionary (checked by LabConfig)
+    offset: tuple[Real, Real] = (0.0, 0.0)  # marker centre → robot point, robot body frame (m)
+    yaw: Angle = 0.0                     # marker +x → robot heading (rad)
+    port: str = Field(default="/dev/ttyUSB0", min_length=1, max_length=4096)  # serial port of the AmigoBot's USB adapter
+    baud: Literal[AMIGOBOT_BAUDS] = 9600  # type: ignore[valid-type]
+    sensing_radius: Real = Field(default=EXPERIMENT_SENSING_RADIUS, gt=0, le=100.0)  # m
+    uncertainty: Real = Field(default=EXPERIMENT_UNCERTAINTY, ge=0, le=100.0)        # m
     pattern: SensingPatternSpec | None = None
-    gain: float = Field(default=1.0, gt=0)
-    rotation_gain: float = Field(default=1.0, ge=0)
+    gain: Real = Field(default=1.0, gt=0, le=1e3)
+    rotation_gain: Real = Field(default=1.0, ge=0, le=1e3)
+
+    @field_validator("offset")
+    @classmethod
+    def _offset_on_the_robot(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if math.hypot(*v) > 2.0:
+            raise ValueError(f"offset {list(v)} m: the marker must be on the robot (within 2 m of it)")
+        return v
 
     @model_validator(mode="after")
     def _uncertainty_below_radius(self) -> "RobotSection":
@@ -73,25 +97,25 @@ class RobotSection(_Section):
 
 
 class ReferenceMarker(_Section):
-    id: int = Field(ge=0)
+    id: Int = Field(ge=0)                 # within tracker.dictionary (checked by LabConfig)
     position: Point                       # marker centre on the floor (m)
-    size: float = Field(gt=0)             # side of the black square (m)
-    yaw: float = 0.0                      # rad; 0 = marker +x along floor +x
+    size: Real = Field(gt=0, le=10.0)     # side of the black square (m)
+    yaw: Angle = 0.0                      # rad; 0 = marker +x along floor +x
 
 
 class TrackerSection(_Section):
     dictionary: str = "DICT_4X4_50"
     camera: str | None = None             # FileStorage YAML, relative to the lab file
-    marker_size: float = Field(default=0.10, gt=0)
-    marker_height: float = Field(default=0.15, ge=0)
+    marker_size: Real = Field(default=0.10, gt=0, le=2.0)    # m
+    marker_height: Real = Field(default=0.15, ge=0, le=5.0)  # m
     corner_refinement: Literal["none", "subpix", "contour", "apriltag"] = "subpix"
     source: str = "synthetic"             # "synthetic" | "v4l2:/dev/video0" | video file | image folder
-    width: int = Field(default=1280, gt=0)
-    height: int = Field(default=720, gt=0)
-    fps: float = Field(default=30.0, gt=0)
-    coast_time: float = Field(default=0.3, ge=0)     # s a lost marker is predicted before it is absent
-    max_speed: float = Field(default=1.5, gt=0)      # m/s; faster jumps are rejected
-    reference: list[ReferenceMarker] = Field(default_factory=list)
+    width: Int = Field(default=1280, ge=16, le=16384)        # px
+    height: Int = Field(default=720, ge=16, le=16384)        # px
+    fps: Real = Field(default=30.0, ge=0.5, le=1000.0)
+    coast_time: Real = Field(default=0.3, ge=0, le=MAX_STALE_TIMEOUT)  # s a lost marker is predicted before it is absent
+    max_speed: Real = Field(default=1.5, gt=0, le=10.0)      # m/s; faster jumps are rejected
+    reference: list[ReferenceMarker] = Field(default_factory=list, max_length=64)
 
     @field_validator("dictionary")
     @classmethod
@@ -103,28 +127,28 @@ class TrackerSection(_Section):
 
 class PlannerSection(_Section):
     scheme: Literal["power", "awgv", "anisotropic"] = "awgv"
-    period: float = Field(default=0.1, gt=0)          # T_s (s)
-    target_tolerance: float = Field(default=0.02, gt=0)  # d_t (m)
+    period: Real = Field(default=0.1, ge=MIN_PERIOD, le=MAX_PERIOD)  # T_s (s)
+    target_tolerance: Real = Field(default=0.02, gt=0, le=1.0)      # d_t (m)
     mode: Literal["experiment", "continuous"] = "experiment"
-    step: float = Field(default=0.1, gt=0)            # s of law integrated per target
-    pose_timeout: float = Field(default=0.5, gt=0)
+    step: Real = Field(default=0.1, gt=0, le=10.0)                  # s of law integrated per target
+    pose_timeout: Real = Field(default=0.5, gt=0, le=MAX_STALE_TIMEOUT)
 
 
 class BridgeSection(_Section):
     motion: Literal["vel_rvel", "vel2"] = "vel_rvel"
-    v_max: float = Field(default=1.0, gt=0)                      # m/s
-    omega_max: float = Field(default=math.radians(100), gt=0)    # rad/s
-    period: float = Field(default=0.1, gt=0)
-    pose_timeout: float = Field(default=0.5, gt=0)
+    v_max: Real = Field(default=1.0, gt=0, le=1.0)                      # m/s: the AmigoBot's top speed
+    omega_max: Real = Field(default=math.radians(100), gt=0, le=math.radians(360))  # rad/s
+    period: Real = Field(default=0.1, ge=MIN_PERIOD, le=MAX_PERIOD)
+    pose_timeout: Real = Field(default=0.5, gt=0, le=MAX_STALE_TIMEOUT)
     # s: older target -> zero. 0.9, not 1.0: the newest target can be one planner period old when
     # the planner dies, and a dead planner must have every robot stopped within 1 s
-    target_timeout: float = Field(default=0.9, gt=0)
-    keepalive: float = Field(default=0.5, gt=0)
+    target_timeout: Real = Field(default=0.9, gt=0, le=MAX_STALE_TIMEOUT)
+    keepalive: Real = Field(default=0.5, ge=MIN_PERIOD, le=MAX_KEEPALIVE)  # s, below the 2 s watchdog
     switch_baud: bool = False
     # decelerations the feedback law must respect (m/s², rad/s²); unset: the robot's CONFIGpac
     # TRANSDECEL/ROTDECEL, else 0.5 m/s² and 300 deg/s² (AmigoBot FLASH defaults)
-    decel: float | None = Field(default=None, gt=0)
-    rot_decel: float | None = Field(default=None, gt=0)
+    decel: Real | None = Field(default=None, gt=0, le=20.0)
+    rot_decel: Real | None = Field(default=None, gt=0, le=100.0)
 
 
 class TlsSection(_Section):
@@ -158,7 +182,7 @@ class NetworkSection(_Section):
     listen: list[str] = Field(default_factory=list)
     router_listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     multicast_scouting: bool = False
-    lease_ms: int = Field(default=3000, gt=0)
+    lease_ms: Int = Field(default=3000, ge=100, le=600_000)
     tls: TlsSection | None = None
     user: str | None = None
     password: str | None = None
@@ -178,21 +202,21 @@ class NetworkSection(_Section):
 
 
 class SimSection(_Section):
-    initial_poses: dict[str, tuple[float, float, float]] = Field(default_factory=dict)  # id → x, y, θ
+    initial_poses: dict[str, tuple[Real, Real, Angle]] = Field(default_factory=dict, max_length=MAX_AGENTS)  # id → x, y, θ
     subclass: Literal["amigo", "amigo-sh"] = "amigo-sh"
 
 
 class RecorderSection(_Section):
     directory: str = "runs"
-    rotate_bytes: int = Field(default=512 * 1024 * 1024, gt=0)
-    rotate_seconds: float = Field(default=3600.0, gt=0)
-    flush_seconds: float = Field(default=1.0, gt=0)
+    rotate_bytes: Int = Field(default=512 * 1024 * 1024, ge=1024, le=1 << 40)
+    rotate_seconds: Real = Field(default=3600.0, ge=1.0, le=7 * 86400.0)
+    flush_seconds: Real = Field(default=1.0, ge=0.01, le=60.0)
 
 
 class LabConfig(_Section):
-    name: str = Field(default="sim", pattern=r"^[A-Za-z0-9_-]+$")
+    name: str = Field(default="sim", max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
     region: RegionSection | None = None
-    robots: list[RobotSection] = Field(default_factory=list)
+    robots: list[RobotSection] = Field(default_factory=list, max_length=MAX_AGENTS)  # the snapshot's limit
     tracker: TrackerSection = Field(default_factory=TrackerSection)
     planner: PlannerSection = Field(default_factory=PlannerSection)
     bridge: BridgeSection = Field(default_factory=BridgeSection)
@@ -217,6 +241,43 @@ class LabConfig(_Section):
             if ref.id in markers:
                 raise ValueError(f"tracker.reference[{k}].id {ref.id} is also used by {markers[ref.id]}")
             markers[ref.id] = f"tracker.reference[{k}]"
+        return self
+
+    @model_validator(mode="after")
+    def _markers_in_dictionary(self) -> "LabConfig":
+        size = DICTIONARY_SIZES[self.tracker.dictionary]
+        for where, marker in ([(f"robots[{k}].marker", r.marker) for k, r in enumerate(self.robots)]
+                              + [(f"tracker.reference[{k}].id", m.id) for k, m in enumerate(self.tracker.reference)]):
+            if marker >= size:
+                raise ValueError(f"{where} = {marker}: {self.tracker.dictionary} has markers 0..{size - 1} only")
+        return self
+
+    @model_validator(mode="after")
+    def _patterns_the_scheme_uses(self) -> "LabConfig":
+        scheme = self.planner.scheme
+        for k, r in enumerate(self.robots):
+            if scheme != "anisotropic" and r.pattern is not None and not isinstance(r.pattern, DiskPattern):
+                raise ValueError(f"robots[{k}].pattern: kind {r.pattern.kind!r} needs planner.scheme 'anisotropic', "
+                                 f"not {scheme!r} (the {scheme} scheme uses sensing disks)")
+        return self
+
+    @model_validator(mode="after")
+    def _timing(self) -> "LabConfig":
+        # a planner slower than the bridges' target timeout would have every target stale on arrival
+        if self.planner.period >= self.bridge.target_timeout:
+            raise ValueError(f"planner.period = {self.planner.period}: must be shorter than bridge.target_timeout "
+                             f"({self.bridge.target_timeout} s), or every target is stale when it arrives")
+        return self
+
+    @model_validator(mode="after")
+    def _start_poses_inside(self) -> "LabConfig":
+        ids = {r.id for r in self.robots}
+        region = make_region(self.region.vertices) if self.region is not None else None
+        for rid, (x, y, _theta) in self.sim.initial_poses.items():
+            if ids and rid not in ids:
+                raise ValueError(f"sim.initial_poses.{rid}: no robot with this id (known: {', '.join(sorted(ids))})")
+            if region is not None and not region.contains((x, y), tolerance=1e-9):
+                raise ValueError(f"sim.initial_poses.{rid} = ({x}, {y}): outside the region")
         return self
 
     # -- helpers services use -------------------------------------------------

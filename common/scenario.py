@@ -22,8 +22,11 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from common.region import Region, RegionError, make_region
-from common.specs import AgentSpec, DensitySpec, DiskPattern, Point, UniformDensity
+from common.region import Region, make_region
+from common.specs import (MAX_AGENTS, MAX_VERTICES, AgentSpec, DensitySpec, DiskPattern, Int, Point, Real,
+                          UniformDensity, file_region)
+
+MAX_STEPS = 100_000   # a few minutes of the core at most; 10^12 would run for ever
 
 Scheme = Literal["power", "awgv", "anisotropic"]
 
@@ -37,21 +40,18 @@ class Scenario(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
 
-    description: str = ""
-    region: list[Point] = Field(min_length=3)
+    description: str = Field(default="", max_length=10_000)
+    region: list[Point] = Field(min_length=3, max_length=MAX_VERTICES)
     scheme: Scheme
-    agents: list[AgentSpec] = Field(min_length=1)
+    agents: list[AgentSpec] = Field(min_length=1, max_length=MAX_AGENTS)
     density: DensitySpec = UniformDensity()
-    dt: float = Field(default=0.05, gt=0)          # s per integration step
-    steps: int = Field(default=200, ge=0)          # maximum number of steps
-    tolerance: float = Field(default=1e-4, ge=0)   # stop when every ‖u_i‖ and |ω_i| is below this
+    dt: Real = Field(default=0.05, ge=1e-6, le=10.0)          # s per integration step
+    steps: Int = Field(default=200, ge=0, le=MAX_STEPS)       # maximum number of steps
+    tolerance: Real = Field(default=1e-4, ge=0, le=1e3)       # stop when every ‖u_i‖ and |ω_i| is below this
 
     @model_validator(mode="after")
     def _consistent(self) -> "Scenario":
-        try:
-            region = make_region(self.region, field="region")
-        except RegionError as exc:
-            raise ValueError(str(exc)) from None
+        region = file_region(self.region, field="region")
         seen: set[str] = set()
         for k, agent in enumerate(self.agents):
             where = f"agents[{k}] (id {agent.id!r})"

@@ -2,6 +2,10 @@
 
 Shared by the scenario file (common/scenario.py) and the lab file (common/lab.py), so the
 two spell a sensing pattern the same way. Units: metres, radians, floor or body frame as stated.
+
+Every number a user writes has physical bounds and a strict type (the string "0.2" is not a
+number, true is not 1), so a file that validates can only produce valid wire messages
+(common.messages' ranges) and finite geometry: no 1e300 coordinate reaches the core.
 """
 from __future__ import annotations
 
@@ -10,7 +14,33 @@ from typing import Annotated, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-Point = tuple[float, float]
+from common.messages import ANGLE_LIMIT, COORD_LIMIT, RADIUS_LIMIT
+
+# Strict numbers: an int is a float, a string or a bool is neither.
+Real = Annotated[float, Field(strict=True)]
+Int = Annotated[int, Field(strict=True)]
+Coord = Annotated[float, Field(strict=True, ge=-COORD_LIMIT, le=COORD_LIMIT)]  # m
+Angle = Annotated[float, Field(strict=True, ge=-ANGLE_LIMIT, le=ANGLE_LIMIT)]  # rad, one turn either way
+Length = Annotated[float, Field(strict=True, gt=0, le=RADIUS_LIMIT)]           # m, a radius or semi-axis
+Point = tuple[Coord, Coord]
+MAX_VERTICES = 4096             # per polygon (the wire's Ring limit)
+MAX_AGENTS = 256                # robots of a lab, agents of a scenario: the CoverageSnapshot's limit
+MIN_REGION_AREA = 1e-4          # m²: 1 cm²; smaller is a typo (mm for m) and degenerates the cells
+MIN_REGION_WIDTH = 1e-3         # m: area / diameter, so a 1 µm sliver is refused too
+
+
+def file_region(vertices, *, field: str):
+    """make_region plus the size bounds of a file's region; ValueError naming `field`."""
+    from common.region import RegionError, make_region
+
+    try:
+        region = make_region(vertices, field=field)
+    except RegionError as exc:
+        raise ValueError(str(exc)) from None
+    if region.area < MIN_REGION_AREA or region.area / region.diameter < MIN_REGION_WIDTH:
+        raise ValueError(f"{field}: the region ({region.area:.3g} m², {region.diameter:.3g} m across) is too "
+                         f"small: at least {MIN_REGION_AREA} m² and {MIN_REGION_WIDTH} m wide (units are metres)")
+    return region
 
 
 class _Strict(BaseModel):
@@ -21,15 +51,15 @@ class DiskPattern(_Strict):
     """A sensing disk of `radius` metres centred on the agent."""
 
     kind: Literal["disk"] = "disk"
-    radius: float = Field(gt=0)
+    radius: Length
 
 
 class EllipsePattern(_Strict):
     """An ellipse with semi-axes a (along body +x) and b (body +y), centred at `offset` in the body frame."""
 
     kind: Literal["ellipse"] = "ellipse"
-    a: float = Field(gt=0)
-    b: float = Field(gt=0)
+    a: Length
+    b: Length
     offset: Point = (0.0, 0.0)
 
     @model_validator(mode="after")
@@ -43,7 +73,7 @@ class PolygonPattern(_Strict):
     """A convex or non-convex simple polygon in the body frame with the agent (origin) inside."""
 
     kind: Literal["polygon"] = "polygon"
-    vertices: list[Point] = Field(min_length=3)
+    vertices: list[Point] = Field(min_length=3, max_length=MAX_VERTICES)
 
     @model_validator(mode="after")
     def _simple_around_agent(self) -> "PolygonPattern":
@@ -72,8 +102,8 @@ class GaussianBump(_Strict):
     """One term w·exp(−‖q − mean‖² / (2σ²)) of a Gaussian-mixture density."""
 
     mean: Point
-    sigma: float = Field(gt=0)
-    weight: float = Field(default=1.0, gt=0)
+    sigma: Real = Field(ge=1e-6, le=RADIUS_LIMIT)    # m
+    weight: Real = Field(default=1.0, gt=0, le=1e6)
 
 
 class UniformDensity(_Strict):
@@ -84,8 +114,8 @@ class GaussianDensity(_Strict):
     """φ(q) = base + Σ_k w_k exp(−‖q − μ_k‖² / (2σ_k²))."""
 
     kind: Literal["gaussian"] = "gaussian"
-    base: float = Field(default=0.0, ge=0)
-    bumps: list[GaussianBump] = Field(min_length=1)
+    base: Real = Field(default=0.0, ge=0, le=1e6)
+    bumps: list[GaussianBump] = Field(min_length=1, max_length=64)
 
 
 DensitySpec = Annotated[Union[UniformDensity, GaussianDensity], Field(discriminator="kind")]
@@ -94,14 +124,15 @@ DensitySpec = Annotated[Union[UniformDensity, GaussianDensity], Field(discrimina
 class AgentSpec(_Strict):
     """One agent (robot) of a scenario: pose in the floor frame, sensing, uncertainty, gains."""
 
-    id: str = Field(min_length=1)
+    # the wire's Id: every agent becomes a robot key and a RobotPose (`covfleet simulate` records them)
+    id: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
     position: Point
-    heading: float = 0.0
-    sensing_radius: float | None = Field(default=None, gt=0)
-    uncertainty: float = Field(default=0.0, ge=0)
+    heading: Angle = 0.0
+    sensing_radius: Length | None = None
+    uncertainty: Real = Field(default=0.0, ge=0, le=RADIUS_LIMIT)
     pattern: SensingPatternSpec | None = None
-    gain: float = Field(default=1.0, gt=0)
-    rotation_gain: float = Field(default=1.0, ge=0)
+    gain: Real = Field(default=1.0, gt=0, le=1e3)
+    rotation_gain: Real = Field(default=1.0, ge=0, le=1e3)
 
     @model_validator(mode="after")
     def _radius_known(self) -> "AgentSpec":

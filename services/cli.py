@@ -71,6 +71,11 @@ def main(argv: list[str] | None = None) -> int:
         # a router that cannot be reached is an operational condition, not a bug: say so
         # plainly and exit non-zero (systemd's Restart=on-failure tries again)
         from common.bus import BusError
+        from common.lab import LabConfigError
+        from common.scenario import ScenarioError
+        if isinstance(exc, (LabConfigError, ScenarioError)):  # a file a command needed more of (e.g. [region])
+            print(f"covfleet {args.command}: {exc}", file=sys.stderr)
+            return 2
         if not isinstance(exc, BusError):
             raise
         print(f"covfleet {args.command}: {exc}", file=sys.stderr)

@@ -198,10 +198,11 @@ def write_run(result, out: Path, *, source: str, description: str, title: str, f
 
 def simulate_command(args) -> int:
     scenario = _load(args.scenario)
-    if args.steps is not None and args.steps < 0:
-        raise UsageError(f"--steps must be >= 0, got {args.steps}")
-    if args.dt is not None and not (math.isfinite(args.dt) and args.dt > 0):
-        raise UsageError(f"--dt must be a positive number of seconds, got {args.dt}")
+    from common.scenario import MAX_STEPS
+    if args.steps is not None and not 0 <= args.steps <= MAX_STEPS:
+        raise UsageError(f"--steps must be in 0..{MAX_STEPS}, got {args.steps}")
+    if args.dt is not None and not (math.isfinite(args.dt) and 1e-6 <= args.dt <= 10.0):
+        raise UsageError(f"--dt must be a number of seconds in 1e-6..10, got {args.dt}")
     out = _output_dir(args.out, "--out")
     bar = ProgressBar(Path(args.scenario).stem)
     result = None
@@ -239,9 +240,8 @@ def _write_run_mcap(result, scenario, path: Path, *, source: str) -> None:
 
     try:
         write_simulation_mcap(result, path, scenario=scenario, source=source)
-    except ValueError as exc:  # e.g. an agent id that is not a valid bus key chunk
-        print(f"note: {path} not written: {exc}", file=sys.stderr)
-        return
+    except ValueError as exc:  # the scenario's bounds should make this impossible: never exit 0 without it
+        raise UsageError(f"{path} not written: {exc}") from None
     print(f"wrote {path} (covfleet analyze / compare)")
 
 

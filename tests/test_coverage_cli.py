@@ -271,9 +271,10 @@ def test_studies_command_table_and_outputs(capsys, tmp_path):
 
 
 @pytest.mark.parametrize("extra, message", [
-    (["--dt", "inf"], "--dt must be a positive number of seconds, got inf"),
-    (["--dt", "0"], "--dt must be a positive number of seconds, got 0.0"),
-    (["--steps", "-1"], "--steps must be >= 0, got -1"),
+    (["--dt", "inf"], "--dt must be a number of seconds in 1e-6..10, got inf"),
+    (["--dt", "0"], "--dt must be a number of seconds in 1e-6..10, got 0.0"),
+    (["--steps", "-1"], "--steps must be in 0..100000, got -1"),
+    (["--steps", str(10**12)], "--steps must be in 0..100000, got 1000000000000"),
 ])
 def test_simulate_refuses_bad_overrides(capsys, tmp_path, extra, message):
     code, out, err = _run(capsys, "simulate", str(ROOT / "scenarios" / "lab_experiment.json"),

@@ -30,7 +30,7 @@ def robot(i, **kw):
     ({"tracker": {"reference": [{"id": 11, "position": [0, 0], "size": 0.1}]}, "robots": [robot(1)]},
      "tracker.reference[0].id 11", "also used"),
     ({"planner": {"scheme": "voronoi"}}, "planner.scheme", "'power', 'awgv' or 'anisotropic'"),
-    ({"network": {"lease_ms": 0}}, "network.lease_ms", "greater than 0"),
+    ({"network": {"lease_ms": 0}}, "network.lease_ms", "greater than or equal to 100"),
     ({"bridge": {"v_max": float("nan")}}, "bridge.v_max", "finite"),
     ({"robots": [robot(1, colour="red")]}, "robots.0.colour", "Extra inputs are not permitted"),
 ])

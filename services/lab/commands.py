@@ -74,6 +74,27 @@ def _estop(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check(args: argparse.Namespace) -> int:
+    """Validate a lab file the way every service loads it, plus what the services need of it;
+    print a JSON summary. Exit 0, or 2 with the field and the value. Opens no network."""
+    import json
+
+    from common.lab import LabConfigError, load_lab
+    from services.cli import UsageError
+
+    try:
+        lab = load_lab(args.config)
+        region = lab.region_polygon()  # planner, bridges, sim and analyze need it
+    except LabConfigError as exc:
+        raise UsageError(str(exc)) from None
+    if not lab.robots:
+        raise UsageError(f"{args.config}: robots: the lab needs at least one [[robots]] entry")
+    print(json.dumps({"lab": lab.name, "robots": [r.id for r in lab.robots], "scheme": lab.planner.scheme,
+                      "region_area_m2": round(region.area, 6), "region_diameter_m": round(region.diameter, 6),
+                      "endpoints": lab.network.connect}, indent=2))
+    return 0
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     from services.cli import add_service_arguments
 
@@ -104,3 +125,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--release", action="store_true", help="release the e-stop instead of engaging it")
     p.add_argument("--reason", default="operator", help="why (recorded with the message)")
     p.set_defaults(func=_estop)
+
+    p = subparsers.add_parser("check", help="validate a lab file (no network): exit 0, or 2 naming the field",
+                              description="Load LAB.toml as every service does, check that it has what the "
+                                          "services need ([region], [[robots]]) and print a JSON summary.")
+    p.add_argument("--config", metavar="LAB.toml", required=True, help="lab file to check")
+    p.set_defaults(func=_check)

@@ -2,7 +2,8 @@
 so `covfleet analyze` and `covfleet compare` treat a `covfleet simulate` run like a lab run.
 
 Per step k of a common.simulate.SimulationResult, on a simulated clock
-stamp_k = start_ns + k·dt (ns):
+stamp_k = start_ns + k·dt (ns), start_ns by default the wire's first valid stamp
+(2000-01-01T00:00Z: a simulated clock, deterministic, and inside every message's stamp window):
 - one RobotPose per agent on `covfleet/<lab>/robot/<id>/pose` (floor frame, m, rad;
   uncertainty = r_i, seq = k);
 - one CoverageSnapshot on `covfleet/<lab>/planner/cells` (cells when the result kept them,
@@ -17,9 +18,10 @@ import json
 from pathlib import Path
 
 from common.keys import cells_key, check_id, pose_key
-from common.messages import CoverageSnapshot, RobotCell, RobotPose, encode, encoding_of, json_schema
+from common.messages import STAMP_MIN, CoverageSnapshot, RobotCell, RobotPose, encode, encoding_of, json_schema
 
 LIBRARY = "covfleet-simulate"
+SIM_START_NS = STAMP_MIN
 
 
 def lab_info(result, *, scenario=None, pose_timeout: float | None = None) -> dict:
@@ -45,15 +47,13 @@ def lab_info(result, *, scenario=None, pose_timeout: float | None = None) -> dic
     return doc
 
 
-def write_simulation_mcap(result, path: str | Path, *, scenario=None, lab: str = "sim", start_ns: int = 0,
-                          source: str = "", compression: str = "zstd") -> Path:
+def write_simulation_mcap(result, path: str | Path, *, scenario=None, lab: str = "sim",
+                          start_ns: int = SIM_START_NS, source: str = "", compression: str = "zstd") -> Path:
     """Write `result` to `path` as a finished MCAP run (see the module docstring); returns the path.
 
     `scenario` (the common.scenario.Scenario simulated) adds φ and the sensing patterns to the
     file's `covfleet.lab` metadata."""
-    from mcap.writer import CompressionType, Writer
-
-    from services.planner.service import polygon_rings
+    from mcap.writer import CompressionType
 
     check_id(lab, "lab name")
     ids = [check_id(str(a.id), "agent id") for a in result.agents]
@@ -66,6 +66,20 @@ def write_simulation_mcap(result, path: str | Path, *, scenario=None, lab: str =
     guaranteed = [max(0.0, float(a.sensing_radius) - (float(a.uncertainty) if result.scheme == "awgv" else 0.0))
                   for a in result.agents]
     tmp = path.with_name(path.name + ".part")
+    try:
+        _write(tmp, result, kind, cells_by_step, guaranteed, ids, lab, scenario, source, start_ns)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # no half file left behind to pass for a run
+        raise
+    tmp.replace(path)
+    return path
+
+
+def _write(tmp, result, kind, cells_by_step, guaranteed, ids, lab, scenario, source, start_ns) -> None:
+    from mcap.writer import Writer
+
+    from services.planner.service import polygon_rings
+
     with open(tmp, "wb") as f:
         writer = Writer(f, compression=kind)
         writer.start(profile="", library=LIBRARY)
@@ -110,5 +124,3 @@ def write_simulation_mcap(result, path: str | Path, *, scenario=None, lab: str =
                                                 step_duration=0.0, plan_round=k,
                                                 converged=bool(last and result.converged)), stamp)
         writer.finish()
-    tmp.replace(path)
-    return path
