@@ -303,9 +303,11 @@ class LabConfig(_Section):
 def _format_errors(source: str, exc: ValidationError) -> str:
     lines = []
     for err in exc.errors():
-        loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
+        loc = ".".join(str(p) for p in err["loc"])
         msg = err["msg"].removeprefix("Value error, ")
-        if "input" in err and err["type"] not in ("missing",) and not isinstance(err["input"], dict):
+        if not loc:  # a whole-file check: its message names the field and the value itself
+            lines.append(f"{source}: {msg}")
+        elif "input" in err and err["type"] not in ("missing",) and not isinstance(err["input"], dict):
             lines.append(f"{source}: {loc} = {err['input']!r}: {msg}")
         else:
             lines.append(f"{source}: {loc}: {msg}")

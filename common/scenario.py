@@ -128,7 +128,7 @@ def _describe(err: dict) -> str:
         return msg
     if err.get("type") == "missing" or isinstance(value, dict):
         return f"{loc}: {msg}"  # a whole-object check names its own values; the object would be noise
-    shown = json.dumps(value, default=str)
+    shown = json.dumps(value, default=str, ensure_ascii=False)
     if len(shown) > 120:
         shown = shown[:117] + "..."
     return f"{loc}: {msg} (got {shown})"
