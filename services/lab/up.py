@@ -5,6 +5,13 @@ per robot, planner: started in that order on 127.0.0.1 only, watched while they 
 stopped with SIGTERM (planner first, so no new targets; bridges next, so robots get zero and
 a clean CLOSE; the recorder and router last, so the file holds everything). Leaves in DIR:
 lab.toml, camera.yaml, logs/<service>.log, run.mcap, summary.json and figure.png.
+
+Supervision, as the lab's systemd units (Restart=on-failure) do: once the lab is up, a service
+that exits is started again (said in the progress, counted in summary.json's `restarts`); the
+run ends only on its time, convergence, Ctrl-C, or a service that keeps failing (more than
+RESTART_BURST restarts within RESTART_INTERVAL s, like systemd's StartLimitBurst). A restarted
+recorder first turns the killed one's run.mcap.part into run.mcap (`covfleet recover`), then
+records to run-restart<k>.mcap.
 """
 from __future__ import annotations
 
@@ -23,6 +30,8 @@ from common.keys import parse_key
 
 STOP_TIMEOUT = 10.0   # s a service gets to finish after SIGTERM before SIGKILL
 START_TIMEOUT = 30.0  # s for every service to come up
+RESTART_BURST = 5       # restarts of one service ...
+RESTART_INTERVAL = 30.0  # ... within this many s: it keeps failing, the run ends
 
 
 class LabStartError(RuntimeError):
@@ -34,6 +43,7 @@ class Proc:
     name: str
     popen: subprocess.Popen
     log_path: Path
+    args: tuple[str, ...] = ()
 
     def log_tail(self, lines: int = 15) -> str:
         try:
@@ -65,9 +75,9 @@ class Fleet:
         self.interrupted = threading.Event()  # set by Ctrl-C/SIGTERM: waits give up at once
         self.env = {**os.environ, "PYTHONUNBUFFERED": "1", "RUST_LOG": os.environ.get("RUST_LOG", "error")}
 
-    def start(self, name: str, *args: str) -> Proc:
+    def start(self, name: str, *args: str, append: bool = False) -> Proc:
         log_path = self.logs / f"{name}.log"
-        log = open(log_path, "wb")
+        log = open(log_path, "ab" if append else "wb")  # a restart keeps the crash in the log
         cmd = [sys.executable, "-m", "services.cli", *args, "--config", str(self.lab_path)]
         popen = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=self.env,
                                  start_new_session=True,  # Ctrl-C in the terminal reaches only `up`
@@ -75,7 +85,7 @@ class Fleet:
                                  preexec_fn=_die_with_parent if threading.current_thread() is threading.main_thread()
                                  else None)
         log.close()
-        proc = Proc(name, popen, log_path)
+        proc = Proc(name, popen, log_path, tuple(args))
         self.procs.append(proc)
         return proc
 
@@ -201,7 +211,7 @@ class LoopbackLab:
         self.lab_path, self.lab = write_sim_lab(self.out_dir, robots=robots, name=lab_name, scheme=scheme,
                                                 mode=mode, **lab_options)
         for stale in (self.out_dir / "run.mcap", self.out_dir / "run.mcap.part",
-                      *(Path(r.port) for r in self.lab.robots)):
+                      *self.out_dir.glob("run-restart*.mcap*"), *(Path(r.port) for r in self.lab.robots)):
             stale.unlink(missing_ok=True)  # a crashed earlier run's file or pty link must not pass for this one's
         self.fleet = Fleet(self.lab_path, self.out_dir)
         self.monitor: Monitor | None = None
@@ -209,6 +219,9 @@ class LoopbackLab:
         self.converged = False
         self.summary: dict | None = None
         self.exit_codes: dict[str, int | None] = {}
+        self.restarts: dict[str, int] = {}          # service -> times restarted
+        self.restart_events: list[dict] = []        # {"service", "status", "t_s"} in order
+        self._restart_times: dict[str, list[float]] = {}
 
     # -- life cycle ------------------------------------------------------------
     def start(self) -> "LoopbackLab":
@@ -242,14 +255,59 @@ class LoopbackLab:
             self.wait_alive({token})
         return proc
 
+    def supervise(self, notice=None) -> list[str]:
+        """Restart every service that exited (Restart=on-failure); returns their names. Raises
+        LabStartError when one has been restarted RESTART_BURST times within RESTART_INTERVAL s."""
+        restarted = []
+        for proc in list(self.fleet.procs):
+            code = proc.popen.poll()
+            if code is None:
+                continue
+            now = time.monotonic()
+            recent = [t for t in self._restart_times.get(proc.name, []) if now - t < RESTART_INTERVAL]
+            if len(recent) >= RESTART_BURST:
+                raise LabStartError(f"{proc.name} keeps failing: exited with status {code} after {len(recent)} "
+                                    f"restarts within {RESTART_INTERVAL:.0f} s; its log ({proc.log_path}) ends:\n"
+                                    f"{proc.log_tail()}")
+            self._restart_times[proc.name] = recent + [now]
+            count = self.restarts[proc.name] = self.restarts.get(proc.name, 0) + 1
+            self.restart_events.append({"service": proc.name, "status": code, "t_s": round(now - self.t_start, 2)})
+            if notice is not None:
+                notice(f"{proc.name} exited with status {code}: restarting it (restart {count})")
+            self._restart(proc)
+            restarted.append(proc.name)
+        return restarted
+
+    def _restart(self, proc: Proc) -> Proc:
+        args = proc.args
+        if proc.name == "recorder":
+            self._recover_recording()
+            args = ("recorder", "--out", str(self.out_dir), "--name", f"run-restart{self.restarts['recorder']}")
+        self.fleet.procs = [p for p in self.fleet.procs if p is not proc]
+        return self.fleet.start(proc.name, *args, append=True)
+
+    def _recover_recording(self) -> None:
+        """The killed recorder's NAME.mcap.part -> NAME.mcap (what `covfleet recover` does)."""
+        from services.recorder.recover import recover
+
+        for part in sorted(self.out_dir.glob("run*.mcap.part")):
+            final = part.with_name(part.name[: -len(".part")])
+            try:
+                recover(part, final)
+                part.unlink()
+            except Exception as exc:  # an unreadable part: keep it for `covfleet recover` by hand
+                print(f"covfleet up: could not recover {part}: {exc}", file=sys.stderr)
+
     def wait_alive(self, tokens: set[str], timeout: float = START_TIMEOUT) -> None:
         assert self.monitor is not None
         wait_for(lambda: tokens <= self.monitor.alive, timeout, "services " + ", ".join(sorted(tokens)), self.fleet)
 
-    def run(self, seconds: float, *, settle: float = 1.5, progress=None,
+    def run(self, seconds: float, *, settle: float = 1.5, progress=None, notice=None,
             stop_event: threading.Event | None = None) -> bool:
         """Watch the lab until the planner has reported convergence for `settle` s (True) or
-        `seconds` pass (False); raises LabStartError if a service dies meanwhile."""
+        `seconds` pass (False), restarting a service that dies (see supervise; `notice` gets
+        one line per restart, default: `progress`); raises LabStartError if one keeps failing."""
+        notice = notice or progress
         assert self.monitor is not None
         t0 = time.monotonic()
         last_print = -1.0
@@ -257,7 +315,9 @@ class LoopbackLab:
             elapsed = time.monotonic() - t0
             if elapsed >= seconds:
                 break
-            self.fleet.check()
+            if self.supervise(notice):
+                with self.monitor.lock:  # convergence is judged again after a restart
+                    self.monitor.converged_since = None
             if self.monitor.converged_for() >= settle:
                 self.converged = True
                 break
@@ -276,8 +336,11 @@ class LoopbackLab:
             self.monitor.close()
             self.monitor = None
         self.exit_codes = self.fleet.stop()
+        recordings = ["run.mcap"] + sorted(p.name for p in self.out_dir.glob("run-restart*.mcap"))
         self.summary = summarise(self.out_dir, self.lab, duration=duration, converged=self.converged,
-                                 exit_codes=self.exit_codes)
+                                 exit_codes=self.exit_codes, restarts=dict(self.restarts),
+                                 restart_events=list(self.restart_events),
+                                 recordings=recordings)
         return self.summary
 
     def __enter__(self) -> "LoopbackLab":
@@ -300,19 +363,21 @@ class LoopbackLab:
 
 
 def run_lab(out_dir: Path, *, robots: int = 3, seconds: float = 60.0, lab_name: str = "sim", scheme: str = "awgv",
-            mode: str = "experiment", settle: float = 1.5, progress=None, stop_event: threading.Event | None = None
-            ) -> dict:
+            mode: str = "experiment", settle: float = 1.5, progress=None, notice=None,
+            stop_event: threading.Event | None = None) -> dict:
     """Run the loopback lab until `seconds` pass or the planner has reported convergence for
     `settle` s; returns the summary (also written to out_dir/summary.json)."""
     lab = LoopbackLab(out_dir, robots=robots, lab_name=lab_name, scheme=scheme, mode=mode)
     if stop_event is not None:
         lab.fleet.interrupted = stop_event  # Ctrl-C during start-up stops the waits too
     with lab:
-        lab.run(seconds, settle=settle, progress=progress, stop_event=stop_event)
+        lab.run(seconds, settle=settle, progress=progress, notice=notice, stop_event=stop_event)
     return lab.summary
 
 
-def summarise(out_dir: Path, lab, *, duration: float, converged: bool, exit_codes: dict) -> dict:
+def summarise(out_dir: Path, lab, *, duration: float, converged: bool, exit_codes: dict,
+              restarts: dict[str, int] | None = None, restart_events: list[dict] | None = None,
+              recordings: list[str] | None = None) -> dict:
     """summary.json and figure.png from the recorded run (not from the live monitor)."""
     from services.lab.runfile import load_run
 
@@ -330,7 +395,10 @@ def summarise(out_dir: Path, lab, *, duration: float, converged: bool, exit_code
         "converged": bool(converged), "robots": len(lab.robots), "duration_s": round(duration, 2),
         "guaranteed_disks_inside_cells": inside, "plan_rounds": last.plan_round,
         "messages_recorded": run.messages, "exit_codes": exit_codes,
+        "restarts": dict(restarts or {}), "restart_events": list(restart_events or []),
     }
+    if recordings and len(recordings) > 1:  # a restarted recorder: the run continues in these files
+        summary["recordings"] = recordings
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     lab_figure(out_dir / "figure.png", lab, run, first, last)
     return summary
@@ -417,12 +485,16 @@ def up_command(args) -> int:
             sys.stderr.write(line + "\n")
         sys.stderr.flush()
 
+    def notice(line: str) -> None:  # a line of its own, kept on screen above the progress line
+        sys.stderr.write(("\n" if tty else "") + "covfleet up: " + line + "\n")
+        sys.stderr.flush()
+
     stop = threading.Event()
     old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         print(f"covfleet up: loopback lab with {args.robots} robots in {out} (Ctrl-C stops it)", file=sys.stderr)
         summary = run_lab(out, robots=args.robots, seconds=args.seconds, lab_name=args.lab, scheme=args.scheme,
-                          mode=args.mode, progress=progress, stop_event=stop)
+                          mode=args.mode, progress=progress, notice=notice, stop_event=stop)
     except LabStartError as exc:
         if tty:
             sys.stderr.write("\n")
