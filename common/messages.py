@@ -40,6 +40,7 @@ COORD_LIMIT = 1e4
 ODOMETRY_LIMIT = 1e6        # m: odometric position (a robot's own frame drifts with distance driven)
 ANGLE_LIMIT = 2 * math.pi   # rad: headings are wrapped to (−π, π]; one turn either way is accepted
 SPEED_LIMIT = 10.0          # m/s: ten times an AmigoBot's top speed
+SIP_SPEED_LIMIT = 32.768    # m/s: an ARCOS SIP's int16 mm/s
 TURN_RATE_LIMIT = 50.0      # rad/s
 DURATION_LIMIT = 3600.0     # s: a planner step or a measured duration
 RADIUS_LIMIT = COORD_LIMIT  # m: sensing and uncertainty radii
@@ -141,9 +142,11 @@ class RobotState(Message):
     x: Odometry = 0.0                 # odometric position (m), robot's odometry frame
     y: Odometry = 0.0
     theta: Angle = 0.0                # odometric heading (rad)
-    left_speed: Speed = 0.0           # measured wheel speeds (m/s)
-    right_speed: Speed = 0.0
-    battery: float = Field(default=0.0, ge=0, le=100)  # volts
+    # measured wheel speeds (m/s): whatever a SIP's int16 mm/s can carry, so a glitching robot's
+    # report is still published (and recorded) rather than failing the bridge's state tick
+    left_speed: float = Field(default=0.0, ge=-SIP_SPEED_LIMIT, le=SIP_SPEED_LIMIT)
+    right_speed: float = Field(default=0.0, ge=-SIP_SPEED_LIMIT, le=SIP_SPEED_LIMIT)
+    battery: float = Field(default=0.0, ge=0, le=100)  # volts (a SIP's byte of 0.1 V: at most 25.5)
     left_stalled: bool = False
     right_stalled: bool = False
     motors_enabled: bool = False
