@@ -145,9 +145,15 @@ def run(args) -> int:
                 t1 = time.perf_counter()
                 times.add("process", t1 - t0)
                 for p in poses:
-                    pubs[p.robot_id].put(RobotPose(stamp=stamp, seq=frame.seq, robot=p.robot_id, x=p.x, y=p.y,
-                                                   theta=p.theta, uncertainty=p.uncertainty, marker=p.marker,
-                                                   quality=min(1.0, max(0.0, p.quality)), predicted=p.predicted))
+                    try:
+                        pose = RobotPose(stamp=stamp, seq=frame.seq, robot=p.robot_id, x=p.x, y=p.y,
+                                         theta=p.theta, uncertainty=p.uncertainty, marker=p.marker,
+                                         quality=min(1.0, max(0.0, p.quality)), predicted=p.predicted)
+                    except ValueError as exc:  # outside the wire's bounds (a pose at the horizon): drop, count
+                        svc.counters["poses_out_of_range"] += 1
+                        svc.log.debug("pose of %s dropped: %s", p.robot_id, exc)
+                        continue
+                    pubs[p.robot_id].put(pose)
                     svc.counters["poses_published"] += 1
                 t2 = time.perf_counter()
                 times.add("publish", t2 - t1)
