@@ -329,7 +329,7 @@ def test_status_queries_and_liveliness_through_the_acl(lab):
     from common.messages import ServiceStatus, now_ns
 
     def status(service: str, instance: str) -> ServiceStatus:
-        return ServiceStatus(stamp=now_ns(), service=service, instance=instance, version="test", started=0,
+        return ServiceStatus(stamp=now_ns(), service=service, instance=instance, version="test", started=now_ns(),
                              lab=LAB)
 
     bridge = Bus(lab.session("bridge-r1"), LAB)
