@@ -308,7 +308,10 @@ def _format_errors(source: str, exc: ValidationError) -> str:
         if not loc:  # a whole-file check: its message names the field and the value itself
             lines.append(f"{source}: {msg}")
         elif "input" in err and err["type"] not in ("missing",) and not isinstance(err["input"], dict):
-            lines.append(f"{source}: {loc} = {err['input']!r}: {msg}")
+            shown = repr(err["input"])
+            if len(shown) > 120:  # a 10 000-robot list is not a message
+                shown = shown[:117] + "..."
+            lines.append(f"{source}: {loc} = {shown}: {msg}")
         else:
             lines.append(f"{source}: {loc}: {msg}")
     return "\n".join(lines)

@@ -112,7 +112,10 @@ def write_sim_lab(out_dir: str | Path, *, robots: int = 3, name: str = "sim", sc
     endpoint = f"tcp/127.0.0.1:{router_port or free_port()}"
     robot_list = [{"id": f"r{k + 1}", "marker": 10 + k, "port": str(out / "tty" / f"r{k + 1}"),
                    "sensing_radius": sensing_radius, "uncertainty": uncertainty} for k in range(robots)]
-    tracker, _camera = default_sim_tracker_setup(EXPERIMENT_REGION_VERTICES, robot_list, out, width=width, height=height)
+    # robots wear markers 10, 11, ...: past DICT_4X4_50's ids 0..49, the same 4x4 markers of a larger dictionary
+    dictionary = "DICT_4X4_50" if 10 + robots <= 50 else "DICT_4X4_1000"
+    tracker, _camera = default_sim_tracker_setup(EXPERIMENT_REGION_VERTICES, robot_list, out, width=width, height=height,
+                                                 dictionary=dictionary)
     tracker = {**tracker, "fps": fps}
     doc = {
         "name": name,

@@ -30,8 +30,9 @@ def _up(args) -> int:
     from common.lab import LabConfigError, parse_lab
     from services.cli import UsageError
     from services.lab.up import up_command
-    if args.robots < 1:
-        raise UsageError(f"--robots {args.robots}: need at least 1")
+    from common.specs import MAX_AGENTS
+    if not 1 <= args.robots <= MAX_AGENTS:
+        raise UsageError(f"--robots {args.robots}: need 1..{MAX_AGENTS} (what the planner's snapshot carries)")
     _check_seconds(args.seconds)
     try:  # the lab file's own rule for names, before a lab is written and started
         parse_lab({"name": args.lab}, source="--lab")
