@@ -84,7 +84,8 @@ def test_bridge_refuses_a_missing_serial_port(tmp_path):
 
 
 @pytest.mark.parametrize("args,says", [
-    (["up", "--robots", "0"], "--robots 0: need at least 1"),
+    (["up", "--robots", "0"], "--robots 0: need 1..256"),
+    (["up", "--robots", "257"], "--robots 257: need 1..256"),
     (["up", "--seconds", "0"], "--seconds 0.0: must be more than 0"),
     (["up", "--seconds", "nan"], "--seconds nan: must be more than 0"),
     (["up", "--lab", "a b"], "--lab: name = 'a b'"),
