@@ -29,6 +29,17 @@ ARUCO_DICTIONARIES = tuple(
      "DICT_APRILTAG_36h11", "DICT_ARUCO_MIP_36h12")
 
 
+# s an AmigoBot may take to act on a command (its servo/SIP cycle is 100 ms)
+ROBOT_CYCLE = 0.1
+
+
+def stop_margin(lab: "LabConfig") -> float:
+    """s left to brake when the planner dies: stop_bound minus the newest target's age (a planner
+    period), target_timeout, one bridge period to notice and one robot cycle to act."""
+    b = lab.bridge
+    return b.stop_bound - b.target_timeout - lab.planner.period - b.period - ROBOT_CYCLE
+
+
 class LabConfigError(ValueError):
     """The lab file cannot be used; the message names the file, the field and the reason."""
 
@@ -108,6 +119,10 @@ class PlannerSection(_Section):
     mode: Literal["experiment", "continuous"] = "experiment"
     step: float = Field(default=0.1, gt=0)            # s of law integrated per target
     pose_timeout: float = Field(default=0.5, gt=0)
+    # time and trust (common/clock.py, docs/time-and-trust.md): a stamp further ahead of this
+    # machine's clock than future_tolerance s is refused; senders' offsets over clock_window s
+    future_tolerance: float = Field(default=3.0, gt=0, le=60)
+    clock_window: float = Field(default=5.0, ge=0.5, le=60)
 
 
 class BridgeSection(_Section):
@@ -116,15 +131,25 @@ class BridgeSection(_Section):
     omega_max: float = Field(default=math.radians(100), gt=0)    # rad/s
     period: float = Field(default=0.1, gt=0)
     pose_timeout: float = Field(default=0.5, gt=0)
-    # s: older target -> zero. 0.9, not 1.0: the newest target can be one planner period old when
-    # the planner dies, and a dead planner must have every robot stopped within 1 s
-    target_timeout: float = Field(default=0.9, gt=0)
+    # s: older target -> zero. A dead planner must have every robot truly still within
+    # stop_bound: its newest target may be a planner period old, the bridge notices within a
+    # period, the robot takes up to a cycle to act and then brakes (the speed cap below)
+    target_timeout: float = Field(default=0.5, gt=0)
     keepalive: float = Field(default=0.5, gt=0)
     switch_baud: bool = False
     # decelerations the feedback law must respect (m/s², rad/s²); unset: the robot's CONFIGpac
     # TRANSDECEL/ROTDECEL, else 0.5 m/s² and 300 deg/s² (AmigoBot FLASH defaults)
     decel: float | None = Field(default=None, gt=0)
     rot_decel: float | None = Field(default=None, gt=0)
+    # time and trust (common/clock.py, docs/time-and-trust.md)
+    future_tolerance: float = Field(default=3.0, gt=0, le=60)   # s a stamp may be ahead of this clock
+    clock_window: float = Field(default=5.0, ge=0.5, le=60)     # s of offset history per sender
+    clock_bound: float = Field(default=0.1, gt=0, le=1.0)       # s: larger offset spread -> "clock_offset"
+    latency_floor: float = Field(default=0.05, ge=0, le=0.5)    # s of fastest camera->bridge delay the pose rule leaves
+    # s from the planner's death to every robot truly still: caps the forward speed at
+    # decel * (stop_bound - target_timeout - planner.period - period - ROBOT_CYCLE)
+    stop_bound: float = Field(default=1.0, gt=0, le=10)
+    serial_share: float = Field(default=0.8, gt=0, le=1.0)      # share of the link's bytes/s commands may use
 
 
 class TlsSection(_Section):
@@ -217,6 +242,19 @@ class LabConfig(_Section):
             if ref.id in markers:
                 raise ValueError(f"tracker.reference[{k}].id {ref.id} is also used by {markers[ref.id]}")
             markers[ref.id] = f"tracker.reference[{k}]"
+        return self
+
+    @model_validator(mode="after")
+    def _time_bounds(self) -> "LabConfig":
+        b = self.bridge
+        margin = stop_margin(self)
+        if margin <= 0:
+            raise ValueError(
+                f"bridge.stop_bound {b.stop_bound} s leaves no time to brake: it must exceed bridge.target_timeout "
+                f"{b.target_timeout} + planner.period {self.planner.period} + bridge.period {b.period} + "
+                f"{ROBOT_CYCLE} s (the robot's cycle)")
+        if b.latency_floor >= b.pose_timeout:
+            raise ValueError(f"bridge.latency_floor {b.latency_floor} s must be below bridge.pose_timeout {b.pose_timeout} s")
         return self
 
     # -- helpers services use -------------------------------------------------

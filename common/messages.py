@@ -74,6 +74,7 @@ CommandReason = Literal[
     "arrived",        # within tolerance of the target: zero velocity
     "stale_target",   # newest target older than the target timeout
     "stale_pose",     # newest pose older than the pose timeout
+    "clock_offset",   # the pose sender's clock offset cannot be bounded well enough (common/clock.py)
     "no_target",      # no target received yet
     "no_pose",        # no pose received yet
     "estop",          # fleet e-stop engaged

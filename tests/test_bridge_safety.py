@@ -92,13 +92,13 @@ def test_a_step_that_would_leave_the_region_keeps_only_the_turn(ctl):
 
 
 def test_target_timeout_stops_even_while_the_target_is_valid(ctl):
-    # valid_until 5 s ahead, but a target older than bridge.target_timeout (0.9 s) is stale:
-    # a dead planner stops every robot within 1 s
+    # valid_until 5 s ahead, but a target older than bridge.target_timeout (0.5 s) is stale:
+    # a dead planner stops every robot within bridge.stop_bound (1 s)
     ctl.on_target(target(T0, x=0.1, valid=5.0))
-    ctl.on_pose(pose(T0 + int(0.85 * S)))
-    assert ctl.decide(T0 + int(0.86 * S)).reason == "drive"
-    ctl.on_pose(pose(T0 + int(0.95 * S)))
-    d = ctl.decide(T0 + int(0.96 * S))
+    ctl.on_pose(pose(T0 + int(0.45 * S)))
+    assert ctl.decide(T0 + int(0.46 * S)).reason == "drive"
+    ctl.on_pose(pose(T0 + int(0.55 * S)))
+    d = ctl.decide(T0 + int(0.56 * S))
     assert (d.v, d.omega, d.reason) == (0.0, 0.0, "stale_target")
 
 
@@ -174,3 +174,118 @@ def test_bridge_brakes_at_the_lab_files_then_the_robots_then_the_default_deceler
     bridge.set_braking(RobotConfig(**config) if config is not None else None)
     assert bridge.controller.decel == pytest.approx(decel)
     assert math.degrees(bridge.controller.rot_decel) == pytest.approx(rot_decel_deg)
+
+
+# ----------------------------------------------------------------------------- time and trust (issue 10)
+FAR = 10**15  # ns: the issue's rogue stamps, 11.6 days ahead
+
+
+def test_future_and_out_of_range_stamps_are_refused_and_counted(ctl):
+    now = T0
+    assert not ctl.on_target(target(now + FAR), receive_ns=now)
+    assert not ctl.on_pose(pose(now + FAR), receive_ns=now)
+    assert not ctl.on_estop(EStop(stamp=now + FAR, engaged=False), receive_ns=now)
+    assert ctl.rejected["target_stamp_future"] == ctl.rejected["pose_stamp_future"] == 1
+    assert ctl.rejected["estop_stamp_future"] == 1
+    # a stamp the receiver's int64 cannot hold (the model itself allows any int >= 0)
+    big = RobotPose.model_construct(stamp=2**64, seq=1, robot="r1", x=0.0, y=0.0, theta=0.0, uncertainty=0.0,
+                                    marker=1, quality=1.0, predicted=False)
+    assert not ctl.on_pose(big, receive_ns=now)
+    assert ctl.rejected["pose_stamp_out_of_range"] == 1
+    # the planner's next, honest target and pose are taken and drive the robot
+    assert ctl.on_target(target(now), receive_ns=now + 1_000_000)
+    assert ctl.on_pose(pose(now), receive_ns=now + 1_000_000)
+    assert ctl.decide(now + 2_000_000).reason == "drive"
+
+
+def test_a_future_stamp_within_tolerance_ages_from_its_arrival(ctl):
+    # a target 2 s ahead (inside the 3 s tolerance) is never fresh for longer than target_timeout
+    ctl.on_pose(pose(T0), receive_ns=T0)
+    assert ctl.on_target(target(T0 + 2 * S, valid=10.0), receive_ns=T0)
+    for k in range(1, 6):
+        ctl.on_pose(pose(T0 + k * S // 10), receive_ns=T0 + k * S // 10)
+    assert ctl.decide(T0 + int(0.45 * S)).reason == "drive"
+    ctl.on_pose(pose(T0 + int(0.55 * S)), receive_ns=T0 + int(0.55 * S))
+    assert ctl.decide(T0 + int(0.56 * S)).reason == "stale_target"
+
+
+@pytest.mark.parametrize("shift", [-2.0, +2.0])
+def test_a_shifted_sender_clock_neither_stops_nor_keeps_old_poses_alive(ctl, shift):
+    """The tracker's and planner's clocks off by ±2 s: driving goes on with fresh poses, and no
+    pose truly older than pose_timeout (0.5 s) is driven on."""
+    off = int(shift * S)  # sender clock - this clock
+    latency = 20_000_000
+    t = T0
+    for k in range(30):  # 3 s of 10 Hz poses and targets, 20 ms delivery
+        t = T0 + k * S // 10
+        assert ctl.on_pose(pose(t + off), receive_ns=t + latency)
+        assert ctl.on_target(target(t + off, x=0.3, valid=1.0), receive_ns=t + latency)
+        assert ctl.decide(t + latency + 1).reason == "drive"
+    # the camera freezes: its last pose was captured at t (true); the planner keeps sending
+    last = t
+    for k in range(1, 10):
+        now = last + k * S // 20
+        ctl.on_target(target(now + off, x=0.3, valid=1.0), receive_ns=now + latency)
+        reason = ctl.decide(now + latency).reason
+        true_age = (now + latency - last) / S
+        # judged age = true age - the fastest delivery (20 ms <= latency_floor): never drives on a
+        # pose truly older than pose_timeout, stops as soon as the judged age passes 0.45 s
+        assert reason in ("drive", "stale_pose")
+        assert reason == "stale_pose" if true_age > 0.45 + 0.02 + 1e-9 else reason == "drive", (true_age, reason)
+        assert reason != "drive" or true_age <= 0.5
+
+
+def test_estop_engage_wins_and_release_needs_an_engaged_newer_state(ctl):
+    ctl.on_pose(pose(T0), receive_ns=T0)
+    ctl.on_target(target(T0), receive_ns=T0)
+    # a release 2 s ahead (inside the tolerance) with nothing engaged: no state to release
+    assert not ctl.on_estop(EStop(stamp=T0 + 2 * S, engaged=False, source="rogue"), receive_ns=T0)
+    assert ctl.rejected["estop_release_not_engaged"] == 1
+    # a later engage from another source wins regardless of the stamps
+    assert ctl.on_estop(EStop(stamp=T0 + S // 10, engaged=True, source="cli"), receive_ns=T0 + S // 10)
+    assert ctl.decide(T0 + S // 5).reason == "estop"
+    # the rogue's future-stamped release again: its origin (by this clock) is not after the engage
+    assert not ctl.on_estop(EStop(stamp=T0 + 2 * S, engaged=False, source="rogue"), receive_ns=T0 + S // 5)
+    assert ctl.rejected["estop_release_not_newer"] == 1
+    assert ctl.decide(T0 + S // 4).reason == "estop"
+    # a release made (and received) after the engage releases
+    assert ctl.on_estop(EStop(stamp=T0 + S // 2, engaged=False, source="cli"), receive_ns=T0 + S // 2 + 1000)
+    ctl.on_pose(pose(T0 + S // 2), receive_ns=T0 + S // 2)
+    ctl.on_target(target(T0 + S // 2), receive_ns=T0 + S // 2)
+    assert ctl.decide(T0 + S // 2 + 2000).reason == "drive"
+
+
+def test_a_pose_sender_whose_clock_steps_is_refused_with_clock_offset(ctl):
+    for k in range(20):
+        t = T0 + k * S // 10
+        ctl.on_pose(pose(t), receive_ns=t + 10_000_000)
+        ctl.on_target(target(t), receive_ns=t)
+    assert ctl.decide(T0 + 19 * S // 10 + 20_000_000).reason == "drive"
+    # the tracker's clock jumps 1 s ahead: the envelope moves by 1 s inside the window
+    t = T0 + 2 * S
+    ctl.on_pose(pose(t + S), receive_ns=t)
+    ctl.on_target(target(t), receive_ns=t)
+    d = ctl.decide(t + 1000)
+    assert d.reason == "clock_offset" and d.v == 0 and d.omega == 0
+
+
+def test_at_most_one_pose_per_frame_period_is_taken():
+    ctl = BridgeController("r1", make_region(CHAPTER_REGION_VERTICES), 0.032, BridgeSection(), frame_period=1 / 30)
+    taken = sum(ctl.on_pose(pose(T0 + k * 100_000), receive_ns=T0 + k * 100_000, mono_s=k * 1e-4)
+                for k in range(10_000))  # 10 000 poses in 1 s
+    assert taken <= 30 + 2 and ctl.rejected["pose_rate"] == 10_000 - taken
+
+
+def test_speed_is_capped_so_a_dead_planner_leaves_the_robot_still_in_time():
+    from common.lab import parse_lab, stop_margin
+
+    lab = parse_lab({"region": {"vertices": CHAPTER_REGION_VERTICES}, "robots": [{"id": "r1", "marker": 10}]})
+    margin = stop_margin(lab)
+    assert margin == pytest.approx(0.2)
+    ctl = BridgeController("r1", make_region(CHAPTER_REGION_VERTICES), 0.032, lab.bridge, stop_margin=margin)
+    ctl.decel = 0.5
+    ctl.on_pose(pose(T0))
+    ctl.on_target(target(T0, x=0.4))
+    assert ctl.decide(T0 + 1).v == pytest.approx(0.5 * margin)
+    with pytest.raises(Exception, match="stop_bound"):
+        parse_lab({"bridge": {"stop_bound": 0.7}})

@@ -2,7 +2,9 @@
 
 Rules, in order (spec system.md "Time and safety rules"):
 1. fleet e-stop engaged                    -> zero, reason "estop"
-2. no pose yet / pose older than pose_timeout (by its capture stamp) -> zero, "no_pose" / "stale_pose"
+2. no pose yet / pose older than pose_timeout - latency_floor (aged by this clock, see
+   common/clock.py) -> zero, "no_pose" / "stale_pose"; the pose sender's clock offset not
+   bounded (its spread above clock_bound) -> zero, "clock_offset"
 3. no target yet / target older than target_timeout or past valid_until -> zero, "no_target" / "stale_target"
 4. target outside the region shrunk by r   -> zero, "region" (the planner never sends one; refuse it)
 5. within the arrival tolerance            -> zero, "arrived"
@@ -13,7 +15,10 @@ Rules, in order (spec system.md "Time and safety rules"):
    target in one period T_s, overshoots by the latency and the robots circle their targets.
    If the next period's motion would take the robot
    out of Ω (or further out), the forward speed is cut to zero and only turning is kept ("region").
-Times are wall-clock nanoseconds (time.time_ns()), matching the message stamps.
+Times are wall-clock nanoseconds of THIS machine (time.time_ns()); message stamps are their
+senders' clocks, turned into this one by common.clock (docs/time-and-trust.md).
+The forward speed is also capped at decel * stop_margin, so a robot whose planner dies is
+truly still within bridge.stop_bound.
 """
 from __future__ import annotations
 
@@ -22,9 +27,11 @@ from dataclasses import dataclass
 
 import shapely
 
+from common.acceptance import PoseIntake
+from common.clock import EStopLatch, OffsetEstimate, StampChannel, age_s, check_stamp, origin_ns
 from common.lab import BridgeSection
 from common.messages import EStop, RobotPose, Target
-from common.planning import ARRIVAL_TOLERANCE, POSE_OUTSIDE_TOLERANCE
+from common.planning import ARRIVAL_TOLERANCE
 from common.region import Region
 from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error, wrap_angle
 
@@ -39,10 +46,15 @@ class DriveDecision:
 
 
 class BridgeController:
-    """Holds the newest pose, target and e-stop of one robot and decides its command."""
+    """Holds the newest pose, target and e-stop of one robot and decides its command.
+
+    Every input carries its receive time by this machine's clock (receive_ns; None: the stamp
+    itself, i.e. a sender on this clock with no delay, as in unit tests). Stamps are judged by
+    common.clock: refused when out of range or too far ahead, aged by the receiver's clock."""
 
     def __init__(self, robot_id: str, region: Region | None, uncertainty: float,
-                 settings: BridgeSection, *, arrival_tolerance: float = ARRIVAL_TOLERANCE) -> None:
+                 settings: BridgeSection, *, arrival_tolerance: float = ARRIVAL_TOLERANCE,
+                 frame_period: float | None = None, stop_margin: float | None = None) -> None:
         self.robot_id = robot_id
         self.region = region
         # targets must lie in Ω ⊖ disk(r) (17); a micrometre of slack absorbs float rounding
@@ -55,44 +67,90 @@ class BridgeController:
         # the target (see feedback.braking_limit); the bridge sets them from the CONFIGpac
         self.decel: float | None = settings.decel
         self.rot_decel: float | None = settings.rot_decel
-        self.pose: RobotPose | None = None
+        # s left to brake after a dead planner's target goes stale (common.lab.stop_margin):
+        # the forward speed is capped at decel * stop_margin so the robot is still in time
+        self.stop_margin = stop_margin
+        self.poses = PoseIntake([robot_id], region, future_tolerance=settings.future_tolerance,
+                                clock_window=settings.clock_window, frame_period=frame_period)
+        self.target_channel = StampChannel(settings.future_tolerance, settings.clock_window)
         self.target: Target | None = None
-        self.estop: EStop | None = None
+        self.target_received: int = 0
+        self.estop_channels: dict[str, StampChannel] = {}  # per EStop.source, newest last
+        self.latch = EStopLatch()
+        self.estop: EStop | None = None  # the last e-stop that changed the latch
         self.rejected = {"pose_wrong_robot": 0, "target_wrong_robot": 0, "pose_old": 0, "target_old": 0,
-                         "target_outside_region": 0, "pose_outside_region": 0}
+                         "target_outside_region": 0, "pose_outside_region": 0, "pose_rate": 0,
+                         "pose_stamp_future": 0, "pose_stamp_out_of_range": 0,
+                         "target_stamp_future": 0, "target_stamp_out_of_range": 0,
+                         "estop_stamp_future": 0, "estop_stamp_out_of_range": 0,
+                         "estop_release_not_engaged": 0, "estop_release_not_newer": 0}
 
-    def on_pose(self, pose: RobotPose) -> bool:
-        """Keep the pose if it is this robot's and newer than the one held; True if kept."""
-        if pose.robot != self.robot_id:
-            self.rejected["pose_wrong_robot"] += 1
-            return False
-        if self.pose is not None and pose.stamp < self.pose.stamp:
-            self.rejected["pose_old"] += 1
-            return False
-        if self.region is not None and self.region.signed_distance((pose.x, pose.y)) < -POSE_OUTSIDE_TOLERANCE:
-            # not a place this robot can be: a bad message, never a reason to move
-            self.rejected["pose_outside_region"] += 1
-            return False
-        self.pose = pose
-        return True
+    @property
+    def pose(self) -> RobotPose | None:
+        held = self.poses.held.get(self.robot_id)
+        return held.pose if held else None
 
-    def on_target(self, target: Target) -> bool:
+    def on_pose(self, pose: RobotPose, receive_ns: int | None = None, mono_s: float | None = None) -> bool:
+        """Keep the pose if common.acceptance takes it (this robot's, in Ω, within the frame
+        rate, a usable stamp, not older than the one held); True if kept."""
+        receive = pose.stamp if receive_ns is None else receive_ns
+        why = self.poses.refusal(pose, receive, receive / 1e9 if mono_s is None else mono_s)
+        if why is None:
+            return True
+        self.rejected["pose_wrong_robot" if why == "unknown_robot" else f"pose_{why}"] += 1
+        return False
+
+    def on_target(self, target: Target, receive_ns: int | None = None) -> bool:
+        receive = target.stamp if receive_ns is None else receive_ns
         if target.robot != self.robot_id:
             self.rejected["target_wrong_robot"] += 1
             return False
-        if self.target is not None and target.stamp < self.target.stamp:
+        why = self.target_channel.accept(target.stamp, receive) or check_stamp(target.valid_until, receive, 1e9)
+        if why is not None:
+            self.rejected[f"target_{why}"] += 1
+            return False
+        ch = self.target_channel
+        if self.target is not None and (ch.origin(target.stamp, receive, receive)
+                                        < ch.origin(self.target.stamp, self.target_received, receive)):
             self.rejected["target_old"] += 1
             return False
-        self.target = target
+        self.target, self.target_received = target, receive
         return True
 
-    def on_estop(self, estop: EStop) -> None:
-        if self.estop is None or estop.stamp >= self.estop.stamp:
+    def on_estop(self, estop: EStop, receive_ns: int | None = None) -> bool:
+        """Engage always wins; a release needs an engaged latch and must have been made after the
+        engage arrived (by this clock). True when the latch changed."""
+        receive = estop.stamp if receive_ns is None else receive_ns
+        ch = self.estop_channels.pop(estop.source, None) or StampChannel(self.settings.future_tolerance,
+                                                                          self.settings.clock_window)
+        self.estop_channels[estop.source] = ch
+        while len(self.estop_channels) > 32:  # a flood of invented sources costs no memory
+            self.estop_channels.pop(next(iter(self.estop_channels)))
+        why = ch.accept(estop.stamp, receive)
+        if why is not None:
+            self.rejected[f"estop_{why}"] += 1
+            return False
+        was = self.latch.engaged
+        if estop.engaged:
+            self.latch.on_engage(receive)
+        else:
+            why = self.latch.on_release(ch.origin(estop.stamp, receive, receive))
+            if why is not None:
+                self.rejected[f"estop_{why}"] += 1
+                return False
+        if self.latch.engaged != was:
             self.estop = estop
+            return True
+        return False
+
+    def pose_offset(self, now_ns: int) -> OffsetEstimate:
+        """The pose sender's clock offset as seen here (common.clock.OffsetEstimate)."""
+        return self.poses.channels[self.robot_id].estimate(now_ns)
 
     def decide(self, now_ns: int, velocity: tuple[float, float] | None = None) -> DriveDecision:
-        """The command for now. velocity: the robot's measured (v m/s, ω rad/s), used to
-        predict the pose from its capture time to now (None: use the pose as it is)."""
+        """The command for now (this machine's wall clock, ns). velocity: the robot's measured
+        (v m/s, ω rad/s), used to predict the pose from its capture time to now (None: use the
+        pose as it is)."""
         pose, target = self.pose, self.target
         pose_stamp = pose.stamp if pose else None
         target_seq = target.seq if target else None
@@ -100,20 +158,27 @@ class BridgeController:
         def stop(reason: str) -> DriveDecision:
             return DriveDecision(0.0, 0.0, reason, pose_stamp, target_seq)
 
-        if self.estop is not None and self.estop.engaged:
+        if self.latch.engaged:
             return stop("estop")
         if pose is None:
             return stop("no_pose")
-        if now_ns - pose.stamp > self.settings.pose_timeout * 1e9:
+        origin = self.poses.origin(self.robot_id, now_ns)
+        # the age by this clock can be short of the true one by the fastest delivery: leave it
+        if age_s(now_ns, origin) > self.settings.pose_timeout - self.settings.latency_floor:
             return stop("stale_pose")
+        if not self.pose_offset(now_ns).bounded(self.settings.clock_bound, 1):
+            return stop("clock_offset")
         if target is None:
             return stop("no_target")
-        if now_ns - target.stamp > self.settings.target_timeout * 1e9 or now_ns > target.valid_until:
+        t_est = self.target_channel.estimate(now_ns)
+        t_origin = origin_ns(target.stamp, self.target_received, t_est.offset)
+        valid_until = target.valid_until + (t_est.offset or 0)  # the planner's clock -> this one
+        if age_s(now_ns, t_origin) > self.settings.target_timeout or now_ns > valid_until:
             return stop("stale_target")
         if self.target_area is not None and not self.target_area.covers(shapely.Point(target.x, target.y)):
             self.rejected["target_outside_region"] += 1
             return stop("region")
-        x, y, theta = predict_pose(pose, now_ns, velocity, self.settings.pose_timeout)
+        x, y, theta = predict_pose(pose, now_ns, velocity, self.settings.pose_timeout, origin=origin)
         if math.hypot(target.x - x, target.y - y) <= self.arrival_tolerance:
             return stop("arrived")
         v, omega = feedback_law((x, y, theta), (target.x, target.y),
@@ -122,6 +187,9 @@ class BridgeController:
         v, omega = braking_limit(v, omega, math.hypot(target.x - x, target.y - y),
                                  heading_error((x, y, theta), (target.x, target.y)),
                                  decel=self.decel, rot_decel=self.rot_decel)
+        if self.stop_margin is not None and self.decel:
+            cap = self.decel * self.stop_margin
+            v = max(-cap, min(cap, v))
         if self.region is not None and v != 0.0:
             now_margin = self.region.signed_distance((x, y))
             ahead = (x + v * self.settings.period * math.cos(theta), y + v * self.settings.period * math.sin(theta))
@@ -132,14 +200,15 @@ class BridgeController:
 
 
 def predict_pose(pose: RobotPose, now_ns: int, velocity: tuple[float, float] | None,
-                 horizon: float) -> tuple[float, float, float]:
+                 horizon: float, *, origin: int | None = None) -> tuple[float, float, float]:
     """The pose advanced from its capture stamp to now_ns at constant (v, ω) (floor frame, m, rad).
 
     The prediction spans at most `horizon` s (a pose older than that is stale anyway) and
-    never runs backwards; with no velocity it is the pose itself."""
+    never runs backwards; with no velocity it is the pose itself. origin: the capture time by
+    this clock (common.clock.origin_ns; None: the stamp)."""
     if velocity is None:
         return pose.x, pose.y, pose.theta
-    dt = min(max((now_ns - pose.stamp) / 1e9, 0.0), horizon)
+    dt = min(max((now_ns - (pose.stamp if origin is None else origin)) / 1e9, 0.0), horizon)
     v, omega = velocity
     heading = pose.theta + 0.5 * omega * dt  # midpoint rule: exact enough over 0.1 s arcs
     return pose.x + v * dt * math.cos(heading), pose.y + v * dt * math.sin(heading), wrap_angle(pose.theta + omega * dt)

@@ -18,7 +18,8 @@ import time
 from dataclasses import replace
 
 from common.keys import cmd_key, estop_key, pose_key, state_key, target_key
-from common.lab import LabConfig, LabConfigError
+from common.clock import ByteBudget, link_bytes_per_s
+from common.lab import LabConfig, LabConfigError, stop_margin
 from common.messages import EStop, RobotPose, RobotState, Target, WheelCommand, now_ns
 from services.robot_bridge.arcos import RobotConfig
 from services.robot_bridge.safety import BridgeController, DriveDecision
@@ -27,6 +28,10 @@ from services.stage_times import StageTimes
 CONNECT_RETRY = 1.0  # s between connection attempts while the robot does not answer
 DEFAULT_DECEL_MM_S2 = 500       # AmigoBot FLASH TRANSDECEL when no CONFIGpac says otherwise
 DEFAULT_ROT_DECEL_DEG_S2 = 300  # AmigoBot FLASH ROTDECEL
+# bytes on the wire of one velocity command (ARCOS: 3 header + id + argtype + 2 + 2 checksum):
+# VEL + RVEL, or one VEL2; and of E_STOP (no argument)
+CMD_BYTES = {"vel_rvel": 18, "vel2": 9}
+ESTOP_BYTES = 6
 SIP_SPEED_FRESH = 0.5  # s: a SIP older than this says nothing about the robot's speed now (no prediction)
 
 
@@ -36,7 +41,12 @@ class Bridge:
     def __init__(self, lab: LabConfig, robot_id: str, link, publish_cmd, publish_state, log) -> None:
         self.lab = lab
         self.robot = lab.robot(robot_id)
-        self.controller = BridgeController(self.robot.id, lab.region_polygon(), self.robot.uncertainty, lab.bridge)
+        self.controller = BridgeController(self.robot.id, lab.region_polygon(), self.robot.uncertainty, lab.bridge,
+                                           frame_period=1.0 / lab.tracker.fps, stop_margin=stop_margin(lab))
+        # the serial link's budget: what 8N1 at the robot's baud carries, a share of it for commands
+        self.cmd_bytes = CMD_BYTES[lab.bridge.motion]
+        self.budget = ByteBudget(lab.bridge.serial_share * link_bytes_per_s(self.robot.baud), 4 * self.cmd_bytes)
+        self.last_sent_moving = False
         self.link = link
         self.publish_cmd = publish_cmd
         self.publish_state = publish_state
@@ -48,7 +58,8 @@ class Bridge:
         self.closing = False  # set before the link's clean close, whose "down" is not a loss
         self.status_lock = threading.Lock()  # link_status and its connect record change together
         # link losses and reconnects are the link's own counters (link_* in the status)
-        self.counters = {"commands": 0, "commands_not_sent": 0, "poses": 0, "targets": 0, "estops": 0}
+        self.counters = {"commands": 0, "commands_not_sent": 0, "commands_throttled": 0, "poses": 0, "targets": 0,
+                         "estops": 0}
         self.reasons: dict[str, int] = {}
         self.times = StageTimes()  # pose -> command latency parts, on the status (bench/latency.py)
         self._logged_rejections: set[str] = set()
@@ -73,10 +84,13 @@ class Bridge:
     # -- inputs ------------------------------------------------------------------
     def on_pose(self, pose: RobotPose, key: str) -> None:
         received = time.perf_counter()
-        self.times.add("capture_to_received", max(0.0, time.time() - pose.stamp / 1e9))
+        receive_ns = now_ns()
         with self.lock:
-            kept = self.controller.on_pose(pose)
+            kept = self.controller.on_pose(pose, receive_ns, time.monotonic())
         if kept:
+            # capture -> here, by this clock (the sender's offset estimated, common/clock.py)
+            origin = self.controller.poses.origin(self.robot.id, receive_ns)
+            self.times.add("capture_to_received", max(0.0, (receive_ns - origin) / 1e9))
             self.counters["poses"] += 1
             self.act()
             self.times.add("received_to_written", time.perf_counter() - received)
@@ -85,15 +99,18 @@ class Bridge:
 
     def on_target(self, target: Target, key: str) -> None:
         with self.lock:
-            if self.controller.on_target(target):
+            if self.controller.on_target(target, now_ns()):
                 self.counters["targets"] += 1
             else:
                 self._log_new_rejections()
 
     def on_estop(self, estop: EStop, key: str) -> None:
         with self.lock:
-            self.controller.on_estop(estop)
-        self.act()
+            changed = self.controller.on_estop(estop, now_ns())
+        if changed:  # only a change is acted on: a flood of e-stops never floods the serial port
+            self.act()
+        else:
+            self._log_new_rejections()
 
     def on_link(self, up: bool, reason: str) -> None:
         if self.closing:
@@ -129,12 +146,22 @@ class Bridge:
             if decision.reason == "region":
                 self._log_new_rejections()
             engaged = decision.reason == "estop"
+            mono = time.monotonic()
+            moving = decision.v != 0.0 or decision.omega != 0.0
             if engaged and not self.estopped:
                 self.counters["estops"] += 1
                 self.link.estop()
+                self.budget.spend(mono, ESTOP_BYTES)
+            elif not self.budget.allows(mono, self.cmd_bytes) and (moving or not self.last_sent_moving):
+                # the link carries no more: this command waits for the next pose or tick (a stop
+                # that follows motion always goes, borrowing from the budget)
+                self.counters["commands_throttled"] += 1
+                return
             self.estopped = engaged
             sent = self.link.set_velocity(decision.v, decision.omega)
-            self.last_act = time.monotonic()
+            self.budget.spend(mono, self.cmd_bytes)
+            self.last_sent_moving = moving and sent.sent
+            self.last_act = mono
         if not sent.sent:
             # nothing reached the robot (link down): report that, never a motion that was not sent
             self.counters["commands_not_sent"] += 1
@@ -156,6 +183,17 @@ class Bridge:
         if time.monotonic() - self.last_act >= self.lab.bridge.period * 0.9:
             self.act()
         self.publish_state(self.state_message())
+
+    def clock_counters(self) -> dict[str, int]:
+        """The pose and target senders' clock offsets as seen here (µs; common/clock.py)."""
+        now = now_ns()
+        out = {}
+        for name, est in (("pose", self.controller.pose_offset(now)),
+                          ("target", self.controller.target_channel.estimate(now))):
+            if est.offset is not None:
+                out[f"clock_offset_{name}_us"] = est.offset // 1000
+                out[f"clock_spread_{name}_us"] = (est.spread or 0) // 1000
+        return out
 
     def state_message(self) -> RobotState:
         st = self.link.state
@@ -203,7 +241,8 @@ def run(args) -> int:
         svc.add_counters(bridge.times.counters)
         svc.add_counters(lambda: {**bridge.counters, **{f"reason_{k}": v for k, v in bridge.reasons.items()},
                                   **{f"link_{k}": v for k, v in vars(link.counters).items()},
-                                  **{f"rejected_{k}": v for k, v in bridge.controller.rejected.items()}})
+                                  **{f"rejected_{k}": v for k, v in bridge.controller.rejected.items()},
+                                  **bridge.clock_counters()})
         # connect before listening, so the first command goes to a robot that already got zero
         while not svc.stop.is_set():
             try:

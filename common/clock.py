@@ -1,0 +1,224 @@
+"""Time and trust: how a receiver judges the stamps of what it is sent (pure, no I/O).
+
+Every stamp is ns since the UTC epoch by the SENDER's wall clock; every `receive_ns` and
+`now_ns` below is ns by the RECEIVER's wall clock. The two clocks may differ by an unknown
+offset δ = receiver clock − sender clock (a camera computer that runs 2 s fast has δ = −2 s).
+
+The rules (docs/time-and-trust.md):
+
+1. `check_stamp`: a stamp outside the int64 ns range, or further in the future than
+   `future_tolerance` s by the receiver's clock, is refused.
+2. `OffsetEstimator`: per sender, δ̂ = the lower envelope of (receive − stamp) over a window.
+   As receive − stamp = δ + delivery delay, δ̂ = δ + the window's fastest delivery ≥ δ. How well
+   δ̂ is known (`spread`): the range of the envelope across the window's sub-windows (a clock
+   that steps, drifts or whose fastest delivery wanders moves it); too few samples or too
+   large a spread: the offset is not bounded.
+3. `origin_ns`: when a message was made, by the receiver's clock: stamp + δ̂, never later than
+   its receive time. Age = now − origin: it grows with the receiver's clock from the moment the
+   message arrived, whatever the stamp said, so a future stamp is never fresh for ever, and
+   neither a fast nor a slow sender's clock keeps old data alive. Because δ̂ includes the
+   fastest delivery, this age can be short of the true age by that delivery delay; the
+   bridge's pose rule leaves `latency_floor` for it.
+4. `EStopLatch`: engage always wins; a release needs an engaged state and an origin (by the
+   receiver's clock) after the engage's arrival.
+5. `RateGate`: at most one message per period on average (a token bucket of `burst`).
+6. `ByteBudget`: bytes per second a serial link carries (8N1: baud/10), as a token bucket.
+"""
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+NS_PER_S = 1_000_000_000
+INT64_MIN = -(1 << 63)
+INT64_MAX = (1 << 63) - 1
+
+# Refusal kinds of check_stamp (the services count them as `refused_<kind>_<message>`).
+OUT_OF_RANGE = "stamp_out_of_range"
+FUTURE = "stamp_future"
+
+
+def check_stamp(stamp: int, receive_ns: int, future_tolerance: float) -> str | None:
+    """None if `stamp` (sender ns) is usable at `receive_ns` (receiver ns), else why not:
+    OUT_OF_RANGE (outside int64 ns) or FUTURE (more than `future_tolerance` s ahead)."""
+    if not isinstance(stamp, int) or isinstance(stamp, bool) or not INT64_MIN <= stamp <= INT64_MAX:
+        return OUT_OF_RANGE
+    if stamp - receive_ns > future_tolerance * NS_PER_S:
+        return FUTURE
+    return None
+
+
+@dataclass(frozen=True)
+class OffsetEstimate:
+    """A sender's clock offset as the receiver sees it (ns; None: no sample yet).
+
+    offset: δ̂ = lower envelope of receive − stamp (receiver clock − sender clock + fastest delivery).
+    spread: how far the envelope moved across the window's sub-windows (None: no sample).
+    samples: how many samples the window holds."""
+
+    offset: int | None
+    spread: int | None
+    samples: int
+
+    def bounded(self, max_spread: float, min_samples: int) -> bool:
+        """True when the estimate is good enough to judge ages: enough samples, spread ≤ max_spread s."""
+        return (self.offset is not None and self.samples >= min_samples
+                and self.spread is not None and self.spread <= max_spread * NS_PER_S)
+
+
+class OffsetEstimator:
+    """Lower envelope of receive − stamp over the last `window` s, in `buckets` sub-windows.
+
+    O(1) per sample and O(buckets) memory: each sub-window keeps its minimum and count only,
+    so a flood costs nothing but the additions."""
+
+    def __init__(self, window: float = 10.0, buckets: int = 5) -> None:
+        if not window > 0 or buckets < 2:
+            raise ValueError(f"window {window!r} s must be > 0 and buckets {buckets!r} >= 2")
+        self.bucket_ns = max(1, int(window * NS_PER_S / buckets))
+        self.buckets = buckets
+        self._b: deque[list[int]] = deque()  # [bucket index, min delta, count], oldest first
+
+    def add(self, receive_ns: int, stamp: int) -> None:
+        """One message of this sender received at receive_ns (receiver ns) with `stamp` (sender ns)."""
+        delta = receive_ns - stamp
+        idx = receive_ns // self.bucket_ns
+        b = self._b
+        if b and b[-1][0] == idx:
+            last = b[-1]
+            if delta < last[1]:
+                last[1] = delta
+            last[2] += 1
+        elif not b or idx > b[-1][0]:
+            b.append([idx, delta, 1])
+        else:  # the receiver's clock went back: start again rather than keep a wrong envelope
+            b.clear()
+            b.append([idx, delta, 1])
+        self._expire(idx)
+
+    def _expire(self, idx: int) -> None:
+        while self._b and self._b[0][0] <= idx - self.buckets:
+            self._b.popleft()
+
+    def estimate(self, now_ns: int) -> OffsetEstimate:
+        self._expire(now_ns // self.bucket_ns)
+        if not self._b:
+            return OffsetEstimate(None, None, 0)
+        mins = [m for _, m, _ in self._b]
+        spread = max(mins) - min(mins)  # 0 with one sub-window: the envelope has not been seen to move
+        return OffsetEstimate(min(mins), spread, sum(c for _, _, c in self._b))
+
+
+def origin_ns(stamp: int, receive_ns: int, offset: int | None) -> int:
+    """When the message was made, by the receiver's clock (ns): stamp + δ̂, never after receipt.
+    Without an offset estimate: the receive time (the message is at least that old)."""
+    if offset is None:
+        return receive_ns
+    return min(receive_ns, stamp + offset)
+
+
+def age_s(now_ns: int, origin: int) -> float:
+    """Seconds since `origin` (receiver ns); never negative."""
+    return max(0, now_ns - origin) / NS_PER_S
+
+
+class EStopLatch:
+    """The fleet e-stop by the receiver's clock.
+
+    on_engage: always engages (engaged_at = its arrival). on_release(origin): releases only an
+    engaged latch, and only when the release was made after the engage arrived; otherwise
+    returns why not (`release_not_engaged`, `release_not_newer`)."""
+
+    def __init__(self) -> None:
+        self.engaged = False
+        self.engaged_at: int | None = None  # receiver ns of the engage's arrival
+
+    def on_engage(self, receive_ns: int) -> None:
+        if not self.engaged:
+            self.engaged_at = receive_ns
+        self.engaged = True
+
+    def on_release(self, origin: int) -> str | None:
+        if not self.engaged:
+            return "release_not_engaged"
+        if self.engaged_at is not None and origin <= self.engaged_at:
+            return "release_not_newer"
+        self.engaged = False
+        return None
+
+
+class RateGate:
+    """Admit at most one event per `period` s on average, `burst` in a row (token bucket; times
+    in s of any monotonic clock)."""
+
+    def __init__(self, period: float, burst: float = 2.0) -> None:
+        if not period > 0 or burst < 1:
+            raise ValueError(f"period {period!r} s must be > 0 and burst {burst!r} >= 1")
+        self.period = float(period)
+        self.burst = float(burst)
+        self._tokens = float(burst)
+        self._t: float | None = None
+
+    def admit(self, now: float) -> bool:
+        if self._t is not None:
+            self._tokens = min(self.burst, self._tokens + max(0.0, now - self._t) / self.period)
+        self._t = now
+        if self._tokens >= 1.0:
+            self._tokens -= 1.0
+            return True
+        return False
+
+
+def link_bytes_per_s(baud: int) -> float:
+    """Bytes per second an 8N1 serial link carries (10 bits per byte)."""
+    return baud / 10.0
+
+
+class ByteBudget:
+    """Bytes a link may be given: `rate` B/s with `capacity` B of burst (times in s, monotonic)."""
+
+    def __init__(self, rate: float, capacity: float) -> None:
+        if not rate > 0 or not capacity > 0:
+            raise ValueError(f"rate {rate!r} B/s and capacity {capacity!r} B must be > 0")
+        self.rate = float(rate)
+        self.capacity = float(capacity)
+        self._tokens = float(capacity)
+        self._t: float | None = None
+
+    def _refill(self, now: float) -> None:
+        if self._t is not None:
+            self._tokens = min(self.capacity, self._tokens + max(0.0, now - self._t) * self.rate)
+        self._t = now
+
+    def allows(self, now: float, nbytes: int) -> bool:
+        """Whether nbytes can be written now without exceeding the budget (nothing is spent)."""
+        self._refill(now)
+        return self._tokens >= nbytes
+
+    def spend(self, now: float, nbytes: int) -> None:
+        """Account for nbytes written (may go negative: a must-send stop borrows from the future)."""
+        self._refill(now)
+        self._tokens -= nbytes
+
+
+class StampChannel:
+    """One sender's stream as a receiver judges it: stamp checks, then its offset estimate.
+
+    accept() refuses an unusable stamp (check_stamp) and feeds the estimator with the others;
+    origin() is when a message of this stream was made, by the receiver's clock."""
+
+    def __init__(self, future_tolerance: float = 1.0, window: float = 5.0, buckets: int = 10) -> None:
+        self.future_tolerance = float(future_tolerance)
+        self.estimator = OffsetEstimator(window, buckets)
+
+    def accept(self, stamp: int, receive_ns: int) -> str | None:
+        why = check_stamp(stamp, receive_ns, self.future_tolerance)
+        if why is None:
+            self.estimator.add(receive_ns, stamp)
+        return why
+
+    def estimate(self, now_ns: int) -> OffsetEstimate:
+        return self.estimator.estimate(now_ns)
+
+    def origin(self, stamp: int, receive_ns: int, now_ns: int) -> int:
+        return origin_ns(stamp, receive_ns, self.estimate(now_ns).offset)

@@ -1,0 +1,79 @@
+"""common/clock.py: stamp checks, the offset estimator, origins, the e-stop latch, gates."""
+import pytest
+
+from common.clock import (FUTURE, INT64_MAX, OUT_OF_RANGE, ByteBudget, EStopLatch, OffsetEstimator, RateGate,
+                          StampChannel, age_s, check_stamp, origin_ns)
+
+S = 1_000_000_000
+T0 = 1_700_000_000 * S
+
+
+def test_check_stamp():
+    assert check_stamp(T0, T0, 1.0) is None
+    assert check_stamp(T0 + S, T0, 1.0) is None
+    assert check_stamp(T0 + S + 1, T0, 1.0) == FUTURE
+    assert check_stamp(INT64_MAX + 1, T0, 1.0) == OUT_OF_RANGE
+    assert check_stamp(99999999999999999999, T0, 1.0) == OUT_OF_RANGE
+    assert check_stamp(0, T0, 1.0) is None  # old is not refused here: the age rules stop it
+
+
+@pytest.mark.parametrize("offset", [-2 * S, 0, 2 * S])
+def test_offset_is_the_lower_envelope_and_its_spread_is_small_when_steady(offset):
+    est = OffsetEstimator(window=5.0, buckets=10)
+    for k in range(100):  # 10 s of 10 Hz, delays 10..14 ms
+        r = T0 + k * S // 10
+        est.add(r, r - offset - (10 + (7 * k) % 5) * 1_000_000)
+    e = est.estimate(T0 + 10 * S)
+    assert e.offset == offset + 10_000_000
+    assert e.spread is not None and e.spread <= 2_000_000
+    assert 40 <= e.samples <= 60 and e.bounded(0.1, 1)
+
+
+def test_offset_spread_shows_a_clock_step_and_the_window_forgets_it():
+    est = OffsetEstimator(window=5.0, buckets=10)
+    for k in range(30):
+        est.add(T0 + k * S // 10, T0 + k * S // 10)
+    for k in range(30, 40):
+        est.add(T0 + k * S // 10, T0 + k * S // 10 + S)  # sender jumps 1 s ahead
+    e = est.estimate(T0 + 4 * S)
+    assert e.offset == -S and e.spread == S and not e.bounded(0.1, 1)
+    for k in range(40, 100):
+        est.add(T0 + k * S // 10, T0 + k * S // 10 + S)
+    e = est.estimate(T0 + 10 * S)
+    assert e.offset == -S and e.spread == 0 and e.bounded(0.1, 1)
+    assert est.estimate(T0 + 100 * S).offset is None  # nothing in the window
+
+
+def test_origin_never_after_receipt_and_age_grows_from_arrival():
+    assert origin_ns(T0 + 10 * S, T0, -S) == T0      # future stamp: aged from its arrival
+    assert origin_ns(T0 - S, T0, S // 2) == T0 - S // 2
+    assert origin_ns(T0 + 5 * S, T0, None) == T0
+    assert age_s(T0 + S, T0) == 1.0 and age_s(T0, T0 + S) == 0.0
+    ch = StampChannel(future_tolerance=3.0)
+    assert ch.accept(T0 + 2 * S, T0) is None           # a +2 s sender, 0 delay
+    assert ch.origin(T0 + 2 * S, T0, T0) == T0
+    assert ch.accept(T0 + 10 * S, T0) == FUTURE
+
+
+def test_estop_latch():
+    latch = EStopLatch()
+    assert latch.on_release(T0) == "release_not_engaged"
+    latch.on_engage(T0)
+    assert latch.on_release(T0) == "release_not_newer"
+    latch.on_engage(T0 + 5)  # engaged again: the first engage's time stays
+    assert latch.engaged_at == T0
+    assert latch.on_release(T0 + 1) is None and not latch.engaged
+
+
+def test_rate_gate_and_byte_budget():
+    gate = RateGate(0.1, burst=2)
+    assert [gate.admit(0.0), gate.admit(0.0), gate.admit(0.0)] == [True, True, False]
+    assert gate.admit(0.1) and not gate.admit(0.1)
+    b = ByteBudget(960 * 0.8, 72)
+    written = 0
+    for k in range(10_000):  # 10 000 commands of 18 bytes asked for in 10 s
+        now = k * 1e-3
+        if b.allows(now, 18):
+            b.spend(now, 18)
+            written += 18
+    assert written <= 960 * 0.8 * 10 + 72
