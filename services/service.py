@@ -52,9 +52,39 @@ def setup_logging(level: str | int = "INFO") -> None:
     root.setLevel(level)
 
 
+# Test-only: a service whose wall clock is this many seconds off (e.g. "+2.0"), to show that the
+# time rules (common/clock.py) hold with unsynchronised clocks. Read here and nowhere else.
+TEST_CLOCK_OFFSET_ENV = "COVFLEET_TEST_CLOCK_OFFSET"
+_clock_shift_s: float | None = None
+
+
+def apply_test_clock_offset() -> float:
+    """Shift this process's wall clock (time.time, time.time_ns) by $COVFLEET_TEST_CLOCK_OFFSET s,
+    as a machine whose clock is off would; monotonic time is untouched. Returns the shift (0: none)."""
+    global _clock_shift_s
+    if _clock_shift_s is not None:
+        return _clock_shift_s
+    raw = os.environ.get(TEST_CLOCK_OFFSET_ENV, "")
+    try:
+        shift = float(raw) if raw else 0.0
+    except ValueError:
+        shift = 0.0
+    if not (abs(shift) <= 3600.0):
+        shift = 0.0
+    _clock_shift_s = shift
+    if shift:
+        real_time, real_time_ns, shift_ns = time.time, time.time_ns, int(shift * 1e9)
+        time.time = lambda: real_time() + shift  # type: ignore[assignment]
+        time.time_ns = lambda: real_time_ns() + shift_ns  # type: ignore[assignment]
+        logging.getLogger("covfleet").warning("TEST: this process's wall clock is shifted by %+.3f s (%s)",
+                                              shift, TEST_CLOCK_OFFSET_ENV)
+    return shift
+
+
 def load_lab_for(path: str | None) -> LabConfig:
     """The lab file at `path` (or the defaults when None); a bad file -> services.cli.UsageError."""
     from services.cli import UsageError
+    apply_test_clock_offset()
     try:
         return load_lab(path) if path else parse_lab({}, source="default lab")
     except LabConfigError as exc:
@@ -112,6 +142,7 @@ class Service:
                  config: dict[str, JsonValue] | None = None, mode: str | None = None,
                  connect: list[str] | None = None, listen: list[str] | None = None,
                  handle_signals: bool = True, open_retry: float = 5.0) -> None:
+        shift = apply_test_clock_offset()
         self.name = check_id(name, "service")
         self.instance = check_id(instance, "instance")
         self.lab = lab
@@ -119,6 +150,8 @@ class Service:
         self.stop = threading.Event()
         self.counters: Counter[str] = Counter()
         self.config: dict[str, JsonValue] = dict(config or {})
+        if shift:
+            self.config["test_clock_offset_s"] = shift  # said in the status: this clock is off on purpose
         self.started = now_ns()
         self.loop: PeriodicLoop | None = None
         self._status_hooks: list[Callable[[], dict[str, int]]] = []

@@ -66,11 +66,15 @@ def test_continuous_mode_replans_every_period():
 
 def test_stale_or_bridgeless_robots_are_held_where_they_are_and_left_out():
     p = Planner(lab())
-    feed(p, START)
     old = now_ns() - int(2e9)
+    # r3's newest pose arrived 2 s ago: stale by this clock
     p.on_pose(RobotPose(stamp=old, seq=1, robot="r3", x=START["r3"][0], y=START["r3"][1], theta=0.0,
-                        uncertainty=0.032, marker=12), "k")  # older than the one held: ignored
-    p.latest["r3"] = p.latest["r3"].model_copy(update={"stamp": old})  # now it goes stale
+                        uncertainty=0.032, marker=12), "k", receive_ns=old)
+    feed(p, {r: START[r] for r in ("r1", "r2")})
+    p.on_bridge_alive("covfleet/sim/alive/bridge/r3", True)
+    p.on_pose(RobotPose(stamp=old - 10**9, seq=1, robot="r3", x=0.0, y=0.0, theta=0.0,
+                        uncertainty=0.032, marker=12), "k", receive_ns=old)  # older than the one held: ignored
+    assert p.counters["poses_old"] == 1
     p.on_bridge_alive("covfleet/sim/alive/bridge/r2", False)
     targets, snap = p.step()
     held = {c.robot for c in snap.robots if c.held}
@@ -95,3 +99,17 @@ def test_other_schemes_plan_too(scheme):
     feed(p, START)
     targets, snap = p.step()
     assert len(targets) == 3 and snap.scheme == scheme and snap.H > 0
+
+
+def test_a_future_stamped_pose_is_refused_and_a_near_future_one_ages_from_its_arrival():
+    p = Planner(lab())
+    now = now_ns()
+    p.on_pose(RobotPose(stamp=now + 10**15, seq=1, robot="r1", x=START["r1"][0], y=START["r1"][1], theta=0.0,
+                        uncertainty=0.032, marker=11), "k", receive_ns=now)
+    assert p.counters["poses_stamp_future"] == 1 and p.latest == {}
+    # 2 s ahead (inside planner.future_tolerance): taken, but stale 0.5 s after it arrived
+    p.on_pose(RobotPose(stamp=now + 2 * 10**9, seq=1, robot="r1", x=START["r1"][0], y=START["r1"][1], theta=0.0,
+                        uncertainty=0.032, marker=11), "k", receive_ns=now - 6 * 10**8)
+    p.on_bridge_alive("covfleet/sim/alive/bridge/r1", True)
+    active, held = p.active_and_held(now)
+    assert "r1" in held and not active

@@ -26,20 +26,25 @@ def _status(args: argparse.Namespace) -> int:
 
     from common.bus import BusError
     from services.cli import UsageError
-    from services.lab.console import lab_status, print_status
+    from services.lab.console import clock_warnings, lab_status, print_status
     from services.service import load_lab_for, setup_logging
 
     setup_logging(args.log_level)
     lab = load_lab_for(args.config)
+    offsets: dict[tuple[str, str], tuple[float, float]] = {}
     try:
-        alive, statuses = lab_status(lab, timeout=args.timeout)
+        alive, statuses = lab_status(lab, timeout=args.timeout, offsets=offsets)
     except BusError as exc:
         raise UsageError(str(exc)) from None
     if args.json:
-        print(json.dumps({"lab": lab.name, "alive": alive,
-                          "status": [s.model_dump(mode="json") for s in statuses]}, indent=2))
+        def with_clock(s):
+            off = offsets.get((s.service, s.instance))
+            extra = {"clock_offset_s": round(off[0], 6), "clock_offset_bound_s": round(off[1], 6)} if off else {}
+            return {**s.model_dump(mode="json"), **extra}
+        print(json.dumps({"lab": lab.name, "alive": alive, "status": [with_clock(s) for s in statuses],
+                          "warnings": clock_warnings(offsets)}, indent=2))
     else:
-        print_status(lab, alive, statuses)
+        print_status(lab, alive, statuses, offsets=offsets)
     return 0 if alive else 1
 
 

@@ -9,7 +9,7 @@ import time
 from common.bus import open_bus
 from common.keys import alive_all, all_robots_key, estop_key, parse_key, status_all
 from common.lab import LabConfig
-from common.messages import EStop, ServiceStatus, WheelCommand, now_ns
+from common.messages import DecodeError, EStop, ServiceStatus, WheelCommand, decode, now_ns
 
 # Counters worth a glance; the full set is in --json.
 _HEADLINE = ("published", "received", "dropped", "loop_overruns", "messages", "bytes", "step_errors",
@@ -21,15 +21,44 @@ def _age(ns: int) -> str:
     return f"{s:.0f} s" if s < 120 else f"{s / 60:.0f} min"
 
 
-def lab_status(lab: LabConfig, *, timeout: float = 1.0) -> tuple[list[str], list[ServiceStatus]]:
-    """(alive token keys, status replies) of every service of the lab."""
+# s: a service whose clock is further off than this from the operator's gets a warning
+CLOCK_WARN = 0.05
+
+
+def lab_status(lab: LabConfig, *, timeout: float = 1.0,
+               offsets: dict[tuple[str, str], tuple[float, float]] | None = None
+               ) -> tuple[list[str], list[ServiceStatus]]:
+    """(alive token keys, status replies) of every service of the lab. When `offsets` is given it
+    is filled with each service's clock offset from this machine's, (offset s, ± bound s): the
+    reply's stamp against the query's round trip (service clock - this clock)."""
     with open_bus(lab, retry_for=2.0) as bus:
         alive = bus.alive_keys(alive_all(lab.name), timeout=timeout)
-        statuses = bus.query_status(status_all(lab.name), timeout=timeout)
+        if offsets is None:
+            return alive, bus.query_status(status_all(lab.name), timeout=timeout)
+        statuses = []
+        sent = time.time_ns()
+        for reply in bus.session.get(status_all(lab.name), timeout=timeout):
+            arrived = time.time_ns()
+            if reply.ok is None:
+                continue
+            try:
+                st = decode(str(reply.ok.encoding), reply.ok.payload.to_bytes(), ServiceStatus)
+            except DecodeError:
+                continue
+            statuses.append(st)
+            offsets[(st.service, st.instance)] = ((st.stamp - (sent + arrived) / 2) / 1e9, (arrived - sent) / 2e9)
     return alive, statuses
 
 
-def print_status(lab: LabConfig, alive: list[str], statuses: list[ServiceStatus], out=sys.stdout) -> None:
+def clock_warnings(offsets: dict[tuple[str, str], tuple[float, float]], limit: float = CLOCK_WARN) -> list[str]:
+    """One line per service whose clock is surely more than `limit` s off this machine's."""
+    return [f"{svc}/{inst}: clock {off:+.3f} s (±{bound * 1e3:.0f} ms) off this machine's; keep the lab's clocks "
+            f"synchronised (docs/time-and-trust.md)"
+            for (svc, inst), (off, bound) in sorted(offsets.items()) if abs(off) - bound > limit]
+
+
+def print_status(lab: LabConfig, alive: list[str], statuses: list[ServiceStatus], out=sys.stdout,
+                 offsets: dict[tuple[str, str], tuple[float, float]] | None = None) -> None:
     by_id = {(s.service, s.instance): s for s in statuses}
     print(f"lab {lab.name}: {len(alive)} service(s) alive", file=out)
     for key in alive:
@@ -43,8 +72,14 @@ def print_status(lab: LabConfig, alive: list[str], statuses: list[ServiceStatus]
             print(f"  {info.service}/{info.instance}: alive, no status reply", file=out)
             continue
         shown = ", ".join(f"{k} {st.counters[k]}" for k in _HEADLINE if k in st.counters)
-        print(f"  {info.service}/{info.instance}: pid {st.pid}, up {_age(st.started)}, v{st.version}"
+        clock = ""
+        if offsets and (info.service, info.instance) in offsets:
+            off, bound = offsets[(info.service, info.instance)]
+            clock = f", clock {off:+.3f} s ±{bound * 1e3:.0f} ms"
+        print(f"  {info.service}/{info.instance}: pid {st.pid}, up {_age(st.started)}, v{st.version}{clock}"
               + (f"; {shown}" if shown else ""), file=out)
+    for line in clock_warnings(offsets or {}):
+        print(f"WARNING {line}", file=out)
 
 
 def send_estop(lab: LabConfig, *, engaged: bool, reason: str, wait: float = 1.0

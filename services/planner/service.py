@@ -24,7 +24,9 @@ from common.laws import coverage_step
 from common.lab import LabConfig, RobotSection
 from common.messages import CoverageSnapshot, PolygonRings, RobotCell, RobotPose, Target, now_ns
 from common.patterns import pattern_from_spec
-from common.planning import POSE_OUTSIDE_TOLERANCE, PlanSettings, TargetProtocol, law_targets, round_displacement
+from common.acceptance import PoseIntake
+from common.clock import age_s
+from common.planning import PlanSettings, TargetProtocol, law_targets, round_displacement
 
 MAX_RING_POINTS = 4096
 
@@ -70,12 +72,15 @@ class Planner:
         # each robot's Agent (pattern built once); a period only moves it to the newest pose
         self.agents = {r.id: agent_for(r) for r in lab.robots}
         self.require_bridges = require_bridges
-        self.latest: dict[str, RobotPose] = {}  # newest pose per robot, by capture stamp
+        # newest pose per robot, by capture time on this clock; the same checks as the bridges'
+        self.intake = PoseIntake(self.robots, self.region, future_tolerance=lab.planner.future_tolerance,
+                                 clock_window=lab.planner.clock_window)
         self.bridges_alive: set[str] = set()
         self.lock = threading.Lock()
         self.seq = 0
         self.converged = False
-        self.counters = {"poses": 0, "poses_unknown_robot": 0, "poses_outside_region": 0, "steps": 0,
+        self.counters = {"poses": 0, "poses_unknown_robot": 0, "poses_outside_region": 0, "poses_old": 0,
+                         "poses_stamp_future": 0, "poses_stamp_out_of_range": 0, "steps": 0,
                          "rounds": 0, "held_robot_steps": 0}
 
     # -- inputs (called from Zenoh's threads) ------------------------------------
@@ -84,18 +89,23 @@ class Planner:
         if self.counters[counter] == 1:  # counted always, logged once per kind
             logging.getLogger("covfleet.planner").warning("refused %s (logged once; the status counts %s)", why, counter)
 
-    def on_pose(self, pose: RobotPose, key: str) -> None:
-        if pose.robot not in self.robots:
-            self._refuse("poses_unknown_robot", f"a pose of robot {pose.robot!r}, which the lab does not have")
-            return
-        if not self.region.contains((pose.x, pose.y), tolerance=POSE_OUTSIDE_TOLERANCE):
-            self._refuse("poses_outside_region", f"a pose of {pose.robot} at ({pose.x:.3f}, {pose.y:.3f}) m, outside the region")
-            return
+    def on_pose(self, pose: RobotPose, key: str, receive_ns: int | None = None) -> None:
+        receive = now_ns() if receive_ns is None else receive_ns
         with self.lock:
-            prev = self.latest.get(pose.robot)
-            if prev is None or pose.stamp >= prev.stamp:
-                self.latest[pose.robot] = pose
-        self.counters["poses"] += 1
+            why = self.intake.refusal(pose, receive, receive / 1e9)
+        if why is None:
+            self.counters["poses"] += 1
+        elif why == "unknown_robot":
+            self._refuse("poses_unknown_robot", f"a pose of robot {pose.robot!r}, which the lab does not have")
+        elif why == "outside_region":
+            self._refuse("poses_outside_region", f"a pose of {pose.robot} at ({pose.x:.3f}, {pose.y:.3f}) m, outside the region")
+        else:
+            self._refuse(f"poses_{why}", f"a pose of {pose.robot}: {why.replace('_', ' ')} (stamp {pose.stamp})")
+
+    @property
+    def latest(self) -> dict[str, RobotPose]:
+        with self.lock:
+            return {r: h.pose for r, h in self.intake.held.items()}
 
     def on_bridge_alive(self, key: str, alive: bool) -> None:
         robot = parse_key(key).instance  # covfleet/<lab>/alive/bridge/<robot id>
@@ -105,14 +115,14 @@ class Planner:
     # -- one period --------------------------------------------------------------
     def active_and_held(self, now_wall_ns: int) -> tuple[dict[str, RobotPose], dict[str, RobotPose]]:
         """(active, held) newest poses by robot: active ones are younger than planner.pose_timeout
-        (by capture stamp, wall-clock ns) and, unless require_bridges is off, have a live bridge."""
-        timeout_ns = int(self.lab.planner.pose_timeout * 1e9)
+        (capture time by this clock, wall-clock ns) and, unless require_bridges is off, have a live bridge."""
         with self.lock:
-            latest = dict(self.latest)
+            latest = {r: (h.pose, self.intake.origin(r, now_wall_ns)) for r, h in self.intake.held.items()}
             alive = set(self.bridges_alive)
         active, held = {}, {}
-        for rid, pose in latest.items():
-            fresh = now_wall_ns - pose.stamp <= timeout_ns
+        for rid, (pose, origin) in latest.items():
+            # aged by this clock from when it was captured (common/clock.py), never by its stamp alone
+            fresh = age_s(now_wall_ns, origin) <= self.lab.planner.pose_timeout
             ok = fresh and (rid in alive or not self.require_bridges)
             (active if ok else held)[rid] = pose
         return active, held
@@ -178,6 +188,16 @@ def run(args) -> int:
         bus.subscribe_alive(alive_all(lab.name, "bridge"), planner.on_bridge_alive)
         svc.add_counters(lambda: dict(planner.counters))
         svc.add_counters(poses.counters)
+
+        def clock_counters() -> dict[str, int]:
+            now = now_ns()
+            out = {}
+            for rid, ch in planner.intake.channels.items():
+                est = ch.estimate(now)
+                if est.offset is not None:
+                    out[f"clock_offset_pose_{rid}_us"] = est.offset // 1000
+            return out
+        svc.add_counters(clock_counters)
 
         def period(_k: int) -> None:
             targets, snapshot = planner.step()
