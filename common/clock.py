@@ -53,7 +53,7 @@ class OffsetEstimate:
     """A sender's clock offset as the receiver sees it (ns; None: no sample yet).
 
     offset: δ̂ = lower envelope of receive − stamp (receiver clock − sender clock + fastest delivery).
-    spread: how far the envelope moved across the window's sub-windows (None: no sample).
+    spread: how far the envelope lies below the median sub-window minimum (None: no sample).
     samples: how many samples the window holds."""
 
     offset: int | None
@@ -104,9 +104,12 @@ class OffsetEstimator:
         self._expire(now_ns // self.bucket_ns)
         if not self._b:
             return OffsetEstimate(None, None, 0)
-        mins = [m for _, m, _ in self._b]
-        spread = max(mins) - min(mins)  # 0 with one sub-window: the envelope has not been seen to move
-        return OffsetEstimate(min(mins), spread, sum(c for _, _, c in self._b))
+        mins = sorted(m for _, m, _ in self._b)
+        # how far the envelope sits below the typical sub-window's: a sender whose clock stepped
+        # (or a stream someone fed a forged stamp) shows here until most of the window agrees;
+        # a few congested sub-windows (higher minima) do not
+        spread = mins[(len(mins) - 1) // 2] - mins[0]
+        return OffsetEstimate(mins[0], spread, sum(c for _, _, c in self._b))
 
 
 def origin_ns(stamp: int, receive_ns: int, offset: int | None) -> int:

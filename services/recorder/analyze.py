@@ -57,6 +57,10 @@ class RunContext:
     pose_timeout: float = 0.5    # s, a pose older than this is stale (robot held)
     source: str = ""             # where this came from (for the report)
     density_spec: Any = None     # common.specs.DensitySpec; None = φ ≡ 1 (what the lab's planner uses)
+    # the bridges' acceptance rules (common.acceptance): poses they would have refused are dropped
+    future_tolerance: float = 3.0  # s
+    clock_window: float = 5.0      # s
+    frame_period: float = 1 / 30   # s, at most one pose per robot per frame period
 
     def density(self):
         from common.density import density_from_spec
@@ -84,7 +88,9 @@ def context_from_lab(lab, source: str = "") -> RunContext:
     robots = {r.id: RobotInfo(r.id, r.sensing_radius, r.uncertainty, r.pattern) for r in lab.robots}
     return RunContext(region_vertices=[tuple(v) for v in lab.region_polygon().polygon.exterior.coords[:-1]],
                       robots=robots, scheme=lab.planner.scheme, period=lab.planner.period,
-                      pose_timeout=lab.planner.pose_timeout, source=source)
+                      pose_timeout=lab.planner.pose_timeout, source=source,
+                      future_tolerance=lab.bridge.future_tolerance, clock_window=lab.bridge.clock_window,
+                      frame_period=1.0 / lab.tracker.fps)
 
 
 def context_from_metadata(info: dict, source: str = "") -> RunContext:
@@ -126,6 +132,69 @@ def find_context(path: str | Path, run: RunRecord, config: str | None = None) ->
             raise AnalysisError(f"{exc} (pass --config LAB.toml to use another lab file)") from None
     raise AnalysisError(f"{path}: the recording does not say which region and robots it ran on; pass "
                         f"--config LAB.toml (the lab file of the run)")
+
+
+# ---------------------------------------------------------------------------------------------
+# What the services would have accepted, and whether the file agrees with itself
+# ---------------------------------------------------------------------------------------------
+def accepted_poses(run: RunRecord, ctx: RunContext) -> tuple[RunRecord, dict[str, int]]:
+    """The run with only the poses a bridge would have taken (common.acceptance.PoseIntake, the
+    recorder's receive time as the receive time), and the refused ones counted by kind."""
+    from dataclasses import replace
+
+    from common.acceptance import PoseIntake
+
+    intake = PoseIntake(ctx.robots, ctx.region(), future_tolerance=ctx.future_tolerance,
+                        clock_window=ctx.clock_window, frame_period=ctx.frame_period)
+    merged = sorted(((lt, k, p) for rid, ps in run.poses.items()
+                     for k, (p, lt) in enumerate(zip(ps, run.pose_log_times.get(rid, [])))),
+                    key=lambda e: (e[0], e[1]))
+    poses: dict[str, list] = {}
+    times: dict[str, list[int]] = {}
+    for lt, _k, p in merged:
+        if intake.refusal(p, lt, lt / 1e9) is None:
+            poses.setdefault(p.robot, []).append(p)
+            times.setdefault(p.robot, []).append(lt)
+    dropped = {k: v for k, v in intake.refused.items() if v}
+    return replace(run, poses=poses, pose_log_times=times), dropped
+
+
+def statistics_warnings(path: str | Path, run: RunRecord) -> list[str]:
+    """Where the file's own MCAP statistics (message count, per-channel counts, time span) and the
+    messages it holds disagree. A salvaged file has no statistics: nothing to compare."""
+    if run.salvage is not None and not run.salvage.complete:
+        return []
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            counts: dict[int, int] = {}
+            first = last = None
+            for _schema, channel, message in reader.iter_messages():
+                counts[channel.id] = counts.get(channel.id, 0) + 1
+                first = message.log_time if first is None else min(first, message.log_time)
+                last = message.log_time if last is None else max(last, message.log_time)
+    except Exception as exc:  # the file read before; a summary the library cannot parse is itself a finding
+        return [f"cannot compare the file's statistics with its messages: {exc}"]
+    st = summary.statistics if summary is not None else None
+    if st is None:
+        return ["the file has no statistics record"]
+    out = []
+    total = sum(counts.values())
+    if st.message_count != total:
+        out.append(f"statistics say {st.message_count} messages, the file holds {total}")
+    if run.messages + run.undecodable != total:
+        out.append(f"{total} messages in the file, {run.messages + run.undecodable} read back")
+    topics = {cid: ch.topic for cid, ch in summary.channels.items()}
+    for cid in sorted(set(st.channel_message_counts) | set(counts)):
+        said, held = st.channel_message_counts.get(cid, 0), counts.get(cid, 0)
+        if said != held:
+            out.append(f"channel {topics.get(cid, cid)}: statistics say {said} messages, the file holds {held}")
+    if total and (st.message_start_time != first or st.message_end_time != last):
+        out.append(f"statistics span {st.message_start_time}..{st.message_end_time} ns, the messages {first}..{last} ns")
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -408,6 +477,9 @@ def analyze_run(path: str | Path, *, config: str | None = None, tolerance: float
     check_options(tolerance=tolerance, every=every)
     run = run if run is not None else load_run(path)
     ctx = find_context(path, run, config)
+    recorded_poses = sum(len(p) for p in run.poses.values())
+    run, dropped = accepted_poses(run, ctx)
+    warnings = statistics_warnings(path, run)
     if not run.poses:
         raise AnalysisError(f"{path}: no RobotPose messages recorded; nothing to analyse")
     t0 = run_start_ns(run)
@@ -425,6 +497,9 @@ def analyze_run(path: str | Path, *, config: str | None = None, tolerance: float
         "salvage_warning": salvage.warning() if salvage else None,
         "context": {**ctx.to_json(), "source": ctx.source},
         "messages": run.messages, "undecodable": run.undecodable, "topics": sorted(run.topics),
+        # poses the services would have refused (common.acceptance), left out of everything below
+        "poses_recorded": recorded_poses, "poses_dropped": dropped,
+        "warnings": warnings,
         "duration_s": round(max(series.t, default=0.0), 3),
         "coverage": {
             "instants": len(series.t),
@@ -580,6 +655,11 @@ def text_report(report: dict) -> str:
         lines.append(f"  planner loop: {lp['snapshots']} steps, interval median {fmt(lp['interval_ms']['median'])} ms "
                      f"p99 {fmt(lp['interval_ms']['p99'])} ms, overruns {lp['overruns']}, late periods "
                      f"{lp['late_periods']}, step median {fmt(lp['step_duration_ms']['median'])} ms")
+    if report.get("poses_dropped"):
+        lines.append(f"  poses dropped as the services would (of {report['poses_recorded']}): "
+                     + ", ".join(f"{k} {v}" for k, v in report["poses_dropped"].items()))
+    for w in report.get("warnings") or []:
+        lines.append(f"  WARNING: {w}")
     lat = report["latency_pose_to_cmd_ms"]
     lines.append(f"  latency pose capture -> cmd: median {fmt(lat['median'])} ms, p99 {fmt(lat['p99'])} ms, "
                  f"max {fmt(lat['max'])} ms ({lat['count']} commands)")
