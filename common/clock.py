@@ -10,9 +10,9 @@ The rules (docs/time-and-trust.md):
    `future_tolerance` s by the receiver's clock, is refused.
 2. `OffsetEstimator`: per sender, δ̂ = the lower envelope of (receive − stamp) over a window.
    As receive − stamp = δ + delivery delay, δ̂ = δ + the window's fastest delivery ≥ δ. How well
-   δ̂ is known (`spread`): the range of the envelope across the window's sub-windows (a clock
-   that steps, drifts or whose fastest delivery wanders moves it); too few samples or too
-   large a spread: the offset is not bounded.
+   δ̂ is known (`spread`): how far the envelope lies below the median sub-window's minimum (a
+   clock that steps, or a forged stamp, shows there until most of the window agrees; a few
+   congested sub-windows do not); no sample or too large a spread: the offset is not bounded.
 3. `origin_ns`: when a message was made, by the receiver's clock: stamp + δ̂, never later than
    its receive time. Age = now − origin: it grows with the receiver's clock from the moment the
    message arrived, whatever the stamp said, so a future stamp is never fresh for ever, and

@@ -427,7 +427,8 @@ def test_silent_robot_link_lost_then_reconnect_with_zero_first(lab):
 
 
 # ----------------------------------------------------------------------------- killed services
-def _all_zero_within(lab, t_kill: float, reason: str, bound: float) -> dict[str, float]:
+def _all_zero_within(lab, t_kill: float, reason: str, bound: float,
+                     still: dict[str, float] | None = None) -> dict[str, float]:
     watch, ids = lab.watch, robot_ids(lab)
     first = {r: wait_until(lambda r=r: watch.first_cmd(r, t_kill, {reason}), bound + 2.0, f"{r} {reason}")
              for r in ids}
@@ -436,6 +437,8 @@ def _all_zero_within(lab, t_kill: float, reason: str, bound: float) -> dict[str,
     for r in ids:  # and the robots really stand still (true poses) soon after the zero command
         stop = watch.stopped_since(r, t_kill, time.monotonic())
         assert stop is not None and stop - first[r] <= 0.5, f"{r} still moving after {reason} (stopped at {stop})"
+        if still is not None:
+            still[r] = stop - t_kill
     for r in ids:
         after = watch.cmds_since(r, first[r])
         assert after and all(c.reason == reason and c.v == 0 and c.omega == 0 for _, c in after), \
@@ -446,11 +449,15 @@ def _all_zero_within(lab, t_kill: float, reason: str, bound: float) -> dict[str,
 def test_killed_planner_every_bridge_zero_within_1_s_and_restart_resumes(lab):
     healthy(lab)
     t_kill = kill9(lab, "planner")
-    delays = _all_zero_within(lab, t_kill, "stale_target", 1.0)
-    print("\nkill -9 planner -> stale_target: " + ", ".join(f"{r} {d:.2f} s" for r, d in delays.items()))
-    # target_timeout 0.9 s + the newest target's age at the kill (<= one 0.1 s period, so it
-    # goes stale <= 0.9 s after the kill) + one bridge tick to notice: within the issue's 1 s
-    assert max(delays.values()) <= 1.0, delays
+    still: dict[str, float] = {}
+    delays = _all_zero_within(lab, t_kill, "stale_target", 1.0, still)
+    print("\nkill -9 planner -> stale_target: " + ", ".join(f"{r} {d:.2f} s" for r, d in delays.items())
+          + "; truly still (sim/truth): " + ", ".join(f"{r} {d:.2f} s" for r, d in still.items()))
+    # target_timeout 0.5 s + the newest target's age at the kill (<= one 0.1 s period) + one
+    # bridge tick to notice, then braking from at most decel * stop_margin: truly still within
+    # bridge.stop_bound (1 s, issue 10)
+    assert max(delays.values()) <= 0.8, delays
+    assert max(still.values()) <= 1.0, still
     t_restart = time.monotonic()
     lab.start_service("planner")
     wait_until(lambda: len(lab.watch.snaps_since(t_restart)) >= 5, 10, "snapshots from the new planner")

@@ -1,0 +1,334 @@
+"""Time and trust (issue 10, points 1, 3, 4, 5) against the real loopback lab.
+
+One lab (3 emulated robots; router, recorder, sim, tracker, bridges and planner as separate
+processes on 127.0.0.1, scouting off) in continuous mode is shared by the module. A rogue Zenoh
+client (its own session on the lab's router, like any other computer of the lab) sends what the
+issue's outside test sent. Everything is judged from the simulator's TRUE poses (sim/truth), the
+bridges' commands and status, and at the end from the recording read back with the mcap library.
+"""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from common.bus import open_bus
+from common.keys import estop_key, pose_key, status_key, target_key
+from common.messages import EStop, RobotPose, Target, encode, encoding_of, now_ns
+from test_faults import MOVING_V, NORMAL, SENSING_RADIUS, FaultWatch, wait_until
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
+
+FAR = 10**15          # ns ahead: the issue's rogue stamp (11.6 days)
+SHIFT = 2.0           # s: the tracker's clock runs this much ahead, the planner's this much behind
+FLOOD_RATE = 10_000   # messages/s
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory):
+    from services.lab.up import LoopbackLab
+
+    out = tmp_path_factory.mktemp("trust")
+    lab = LoopbackLab(out, robots=3, lab_name="trust", mode="continuous", sensing_radius=SENSING_RADIUS)
+    lab.watch = FaultWatch()
+    try:
+        lab.start()
+        lab.watch.attach(lab.monitor.bus, lab.lab.name)
+        lab.rogue = open_bus(lab.lab, retry_for=10.0)  # an independent client on the lab's router
+        yield lab
+    finally:
+        if getattr(lab, "rogue", None) is not None:
+            lab.rogue.close()
+        if lab.monitor is not None:
+            lab.monitor.close()
+            lab.monitor = None
+        lab.exit_codes = lab.fleet.stop()
+
+
+def ids(lab) -> list[str]:
+    return [r.id for r in lab.lab.robots]
+
+
+def status(lab, service: str, instance: str = "main") -> dict[str, int]:
+    got = lab.monitor.bus.query_status(status_key(lab.lab.name, service, instance), timeout=3.0)
+    assert got, f"no status from {service}/{instance}"
+    return dict(got[0].counters)
+
+
+def healthy(lab, timeout: float = 30.0) -> None:
+    def ok() -> bool:
+        lab.fleet.check()
+        return all((c := lab.watch.last_cmd(r)) is not None and c.reason in NORMAL for r in ids(lab))
+    wait_until(ok, timeout, "every robot under normal control")
+
+
+def restart(lab, name: str, shift: float = 0.0) -> None:
+    """(Re)start one service, its wall clock shifted by `shift` s (the test-only setting)."""
+    p = next((p for p in lab.fleet.procs if p.name == name), None)
+    if p is not None and p.popen.poll() is None:
+        lab.fleet.stop([name])
+    saved = lab.fleet.env
+    lab.fleet.env = {**saved, "COVFLEET_TEST_CLOCK_OFFSET": str(shift)} if shift else saved
+    try:
+        lab.start_service(name)
+    finally:
+        lab.fleet.env = saved
+
+
+def kill9(lab, name: str) -> float:
+    p = lab.fleet.get(name)
+    t = time.monotonic()
+    p.popen.kill()
+    p.popen.wait(10)
+    return t
+
+
+def put(lab, key: str, msg) -> None:
+    lab.rogue.session.put(key, encode(msg), encoding=encoding_of(msg))
+
+
+def true_pose(lab, robot: str) -> tuple[float, float, float]:
+    with lab.watch.lock:
+        _, _, x, y, th = lab.watch.truth[robot][-1]
+    return x, y, th
+
+
+def rogue_pose(lab, robot: str, stamp: int, x: float, y: float) -> RobotPose:
+    return RobotPose(stamp=stamp, seq=1, robot=robot, x=x, y=y, theta=0.0, uncertainty=0.032,
+                     marker=lab.lab.robot(robot).marker)
+
+
+# ----------------------------------------------------------------------------- 1. clocks ±2 s
+def test_shifted_clocks_no_false_stop_and_no_driving_on_a_pose_truly_older_than_0_5_s(lab):
+    watch = lab.watch
+    healthy(lab)
+    restart(lab, "tracker", +SHIFT)
+    restart(lab, "planner", -SHIFT)
+    healthy(lab)
+    t0 = time.monotonic()
+    time.sleep(5.0)
+    t1 = time.monotonic()
+    for r in ids(lab):
+        cmds = watch.cmds_since(r, t0, t1)
+        reasons = {c.reason for _, c in cmds}
+        print(f"\n{r} with tracker +{SHIFT} s, planner -{SHIFT} s: {len(cmds)} cmds, reasons {sorted(reasons)}")
+        assert reasons <= NORMAL, f"{r}: false stop with shifted clocks: {reasons}"
+        assert sum(c.reason == "drive" for _, c in cmds) >= 10
+    assert any(watch.true_speed_now(r, span=5.0) > MOVING_V for r in ids(lab)), "nobody moved"
+
+    # each service's offset, as `covfleet status` sees it, and its warning
+    res = subprocess.run([sys.executable, "-m", "services.cli", "status", "--config", str(lab.lab_path), "--json",
+                          "--timeout", "2"], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    doc = json.loads(res.stdout)
+    offs = {(s["service"], s["instance"]): s.get("clock_offset_s") for s in doc["status"]}
+    print(f"  covfleet status offsets: { {f'{k[0]}/{k[1]}': v for k, v in offs.items()} }")
+    assert offs[("tracker", "main")] == pytest.approx(SHIFT, abs=0.1)
+    assert offs[("planner", "main")] == pytest.approx(-SHIFT, abs=0.1)
+    assert offs[("bridge", "r1")] == pytest.approx(0.0, abs=0.1)
+    assert any(w.startswith("tracker/main") for w in doc["warnings"]) and \
+        any(w.startswith("planner/main") for w in doc["warnings"])
+    assert not any(w.startswith("bridge/") for w in doc["warnings"]), doc["warnings"]
+    human = subprocess.run([sys.executable, "-m", "services.cli", "status", "--config", str(lab.lab_path),
+                            "--timeout", "2"], capture_output=True, text=True, timeout=60).stdout
+    assert "WARNING tracker/main: clock +2.0" in human, human
+    # and each bridge's own estimate of its senders' clocks (bridge - sender, µs)
+    b = status(lab, "bridge", "r1")
+    print(f"  bridge r1 sees: pose sender {b['clock_offset_pose_us'] / 1e6:+.3f} s "
+          f"(spread {b['clock_spread_pose_us'] / 1e3:.1f} ms), target sender {b['clock_offset_target_us'] / 1e6:+.3f} s")
+    assert b["clock_offset_pose_us"] == pytest.approx(-SHIFT * 1e6, abs=0.2e6)
+    assert b["clock_offset_target_us"] == pytest.approx(SHIFT * 1e6, abs=0.2e6)
+
+    # the camera freezes (tracker killed): no drive on a pose truly older than 0.5 s
+    t_kill = kill9(lab, "tracker")
+    wait_until(lambda: all(watch.first_cmd(r, t_kill, {"stale_pose"}) for r in ids(lab)), 3.0, "stale_pose everywhere")
+    time.sleep(0.5)
+    worst = 0.0
+    for r in ids(lab):
+        for _, c in watch.cmds_since(r, t_kill - 1.0):
+            if c.reason == "drive" and c.pose_stamp is not None:
+                true_age = (c.stamp - (c.pose_stamp - int(SHIFT * 1e9))) / 1e9  # bridges run on true time
+                worst = max(worst, true_age)
+                assert true_age <= 0.5, f"{r} drove on a pose truly {true_age:.3f} s old"
+        first = watch.first_cmd(r, t_kill, {"stale_pose"})
+        print(f"  {r}: stale_pose {first - t_kill:.2f} s after the camera froze")
+    print(f"  oldest pose (true age) any drive command used around the freeze: {worst:.3f} s")
+    restart(lab, "tracker")
+    restart(lab, "planner")
+    healthy(lab)
+
+
+# ----------------------------------------------------------------------------- 1. future stamps
+def test_future_stamps_are_refused_counted_and_estop_still_works(lab):
+    watch = lab.watch
+    healthy(lab)
+    before = status(lab, "bridge", "r1")
+    x, y, _ = true_pose(lab, "r1")
+    now = now_ns()
+    put(lab, target_key(lab.lab.name, "r1"), Target(stamp=now + FAR, seq=10**9, robot="r1", x=x, y=y + 0.3,
+                                                    valid_until=now + 2 * FAR))
+    put(lab, pose_key(lab.lab.name, "r1"), rogue_pose(lab, "r1", now + FAR, x + 0.3, y))
+    put(lab, estop_key(lab.lab.name), EStop(stamp=now + FAR, engaged=False, source="rogue"))
+    put(lab, estop_key(lab.lab.name), EStop(stamp=now + 2 * 10**9, engaged=False, source="rogue"))  # inside tolerance
+    time.sleep(1.0)
+    after = status(lab, "bridge", "r1")
+    diff = {k: after.get(k, 0) - before.get(k, 0) for k in ("rejected_target_stamp_future", "rejected_pose_stamp_future",
+                                                            "rejected_estop_stamp_future",
+                                                            "rejected_estop_release_not_engaged")}
+    print(f"\nrefused by bridge r1: {diff}")
+    assert diff == {k: 1 for k in diff}, diff
+    assert status(lab, "planner").get("poses_stamp_future", 0) >= 1
+    # the planner's honest targets still drive r1
+    t0 = time.monotonic()
+    wait_until(lambda: watch.first_cmd("r1", t0, {"drive", "arrived"}), 3.0, "r1 still under the planner")
+    # an engage by the operator's CLI wins over the rogue's release
+    t_e = time.monotonic()
+    done = subprocess.run([sys.executable, "-m", "services.cli", "estop", "--config", str(lab.lab_path)],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stdout + done.stderr
+    for r in ids(lab):
+        wait_until(lambda r=r: watch.first_cmd(r, t_e, {"estop"}), 3.0, f"{r} estop")
+    time.sleep(1.0)
+    for r in ids(lab):
+        stop = watch.stopped_since(r, t_e, time.monotonic(), hold=0.5)
+        assert stop is not None, f"{r} still moving after the CLI's e-stop"
+    # the rogue's release again (2 s ahead, made before nothing by this clock) does not release
+    t_r = time.monotonic()
+    put(lab, estop_key(lab.lab.name), EStop(stamp=now_ns() + 2 * 10**9, engaged=False, source="rogue"))
+    time.sleep(0.5)
+    for r in ids(lab):
+        assert all(c.reason == "estop" for _, c in watch.cmds_since(r, t_r)), f"{r} released by the rogue"
+    t_rel = time.monotonic()
+    done = subprocess.run([sys.executable, "-m", "services.cli", "estop", "--release", "--config", str(lab.lab_path)],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stdout + done.stderr
+    for r in ids(lab):
+        wait_until(lambda r=r: watch.first_cmd(r, t_rel, NORMAL), 3.0, f"{r} released")
+    print(f"  estop engage/release by the CLI worked; counters: "
+          f"{ {k: v for k, v in status(lab, 'bridge', 'r1').items() if k.startswith('rejected_estop')} }")
+
+
+# ----------------------------------------------------------------------------- 4. flood + e-stop
+def test_estop_under_a_10k_per_s_pose_flood_and_the_serial_budget(lab):
+    watch = lab.watch
+    healthy(lab)
+    wait_until(lambda: any(watch.true_speed_now(r) > MOVING_V for r in ids(lab)), 20, "a robot in motion")
+    x, y, th = true_pose(lab, "r1")
+    key = pose_key(lab.lab.name, "r1")
+    pub = lab.rogue.session.declare_publisher(key, encoding=encoding_of(RobotPose))
+    stop_flood = threading.Event()
+    sent = [0]
+
+    def flood() -> None:
+        t_start = time.monotonic()
+        while not stop_flood.is_set():
+            due = int((time.monotonic() - t_start) * FLOOD_RATE)
+            while sent[0] < due:
+                pub.put(encode(RobotPose(stamp=now_ns(), seq=sent[0], robot="r1", x=x, y=y, theta=th,
+                                         uncertainty=0.032, marker=lab.lab.robot("r1").marker)))
+                sent[0] += 1
+            time.sleep(0.001)
+
+    before = status(lab, "bridge", "r1")
+    thread = threading.Thread(target=flood, daemon=True)
+    t_flood = time.monotonic()
+    thread.start()
+    try:
+        time.sleep(2.0)
+        moving = [r for r in ids(lab) if watch.true_speed_now(r) > MOVING_V]
+        t0 = time.monotonic()
+        lab.monitor.bus.put(estop_key(lab.lab.name), EStop(stamp=now_ns(), engaged=True, reason="flood test",
+                                                          source="test_time_trust"))
+        first = {r: wait_until(lambda r=r: watch.first_cmd(r, t0, {"estop"}), 3.0, f"{r} estop cmd") for r in ids(lab)}
+        time.sleep(1.5)
+    finally:
+        stop_flood.set()
+        thread.join(5)
+    t_end = time.monotonic()
+    pub.undeclare()
+    rate = sent[0] / (t_end - t_flood)
+    after = status(lab, "bridge", "r1")
+    delays = {r: first[r] - t0 for r in ids(lab)}
+    print(f"\nflood of {sent[0]} poses on {key} in {t_end - t_flood:.1f} s ({rate:.0f}/s): e-stop -> estop cmd "
+          + ", ".join(f"{r} {d * 1e3:.0f} ms" for r, d in delays.items()))
+    assert rate >= 0.8 * FLOOD_RATE, f"the flood reached only {rate:.0f} msg/s"
+    assert max(delays.values()) <= 0.3, delays
+    for r in moving:
+        stop = watch.stopped_since(r, t0, t_end, hold=0.5)
+        assert stop is not None, f"{r} still moving after the e-stop under the flood"
+        print(f"  {r} truly still {stop - t0:.2f} s after the e-stop")
+        assert stop - t0 <= 0.3
+    received = after["pose_received"] - before["pose_received"]
+    rated = after["rejected_pose_rate"] - before["rejected_pose_rate"]
+    taken = after["poses"] - before["poses"]
+    out_bytes = after["link_bytes_out"] - before["link_bytes_out"]
+    span = t_end - t_flood
+    capacity = lab.lab.robot("r1").baud / 10 * span
+    print(f"  bridge r1: {received} poses received, {taken} taken ({taken / span:.1f}/s), {rated} dropped by the "
+          f"frame-rate gate; {out_bytes} bytes to the serial port in {span:.1f} s (the link carries {capacity:.0f})")
+    assert taken <= span * lab.lab.tracker.fps + 2
+    assert rated >= received - taken - 5
+    assert out_bytes <= capacity
+    lab.monitor.bus.put(estop_key(lab.lab.name), EStop(stamp=now_ns(), engaged=False, reason="flood test over",
+                                                      source="test_time_trust"))
+    healthy(lab)
+
+
+# ----------------------------------------------------------------------------- 3. dead planner
+def test_dead_planner_every_robot_truly_still_within_1_s_even_after_a_future_target(lab):
+    watch = lab.watch
+    healthy(lab)
+    wait_until(lambda: any(watch.true_speed_now(r) > MOVING_V for r in ids(lab)), 20, "a robot in motion")
+    x, y, _ = true_pose(lab, "r1")
+    now = now_ns()
+    put(lab, target_key(lab.lab.name, "r1"), Target(stamp=now + FAR, seq=10**9, robot="r1", x=x + 0.3, y=y,
+                                                    valid_until=now + 2 * FAR))
+    put(lab, pose_key(lab.lab.name, "r1"), rogue_pose(lab, "r1", now + FAR, x, y))
+    time.sleep(0.3)
+    speeds = {r: watch.true_speed_now(r) for r in ids(lab)}
+    t_kill = kill9(lab, "planner")
+    time.sleep(2.5)
+    t_end = time.monotonic()
+    stops = {}
+    for r in ids(lab):
+        stop = watch.stopped_since(r, t_kill, t_end)
+        assert stop is not None, f"{r} still moving 2.5 s after the planner died"
+        stops[r] = stop - t_kill
+    print("\nkill -9 planner -> truly still (sim/truth): "
+          + ", ".join(f"{r} {stops[r]:.2f} s (was at {speeds[r]:.3f} m/s)" for r in ids(lab)))
+    assert max(stops.values()) <= 1.0, stops
+    restart(lab, "planner")
+    healthy(lab)
+
+
+# ----------------------------------------------------------------------------- 5. analysis
+def test_analyze_uses_only_what_the_services_accepted(lab):
+    from services.recorder.analyze import analyze_run
+
+    healthy(lab)
+    x, y, _ = true_pose(lab, "r1")
+    corners = [(-0.4, -0.4), (0.4, 0.4)]
+    n_future = 100
+    for k in range(n_future):  # refused by every service: far in the future, and far apart
+        cx, cy = corners[k % 2]
+        put(lab, pose_key(lab.lab.name, "r1"), rogue_pose(lab, "r1", now_ns() + FAR, cx, cy))
+        time.sleep(0.002)
+    for k in range(20):  # outside Ω
+        put(lab, pose_key(lab.lab.name, "r1"), rogue_pose(lab, "r1", now_ns(), 50.0, -3.0))
+    time.sleep(1.0)
+    codes = lab.fleet.stop(["recorder"])
+    assert codes == {"recorder": 0}, codes
+    report, *_ = analyze_run(lab.out_dir / "run.mcap", config=str(lab.lab_path))
+    r1 = report["robots"]["r1"]
+    print(f"\nanalyze: dropped {report['poses_dropped']} of {report['poses_recorded']} recorded poses; "
+          f"r1 travelled {r1['distance_m']:.3f} m by the accepted poses, {r1['true_distance_m']:.3f} m truly; "
+          f"warnings {report['warnings']}")
+    assert report["poses_dropped"].get("stamp_future", 0) >= n_future
+    assert report["poses_dropped"].get("outside_region", 0) >= 20
+    assert abs(r1["distance_m"] - r1["true_distance_m"]) <= 0.1 * r1["true_distance_m"] + 0.1
+    assert report["warnings"] == [], report["warnings"]
