@@ -57,7 +57,7 @@ class PoseIntake:
         if gate is not None and not gate.admit(mono_s):
             return "rate"
         channel = self.channels[pose.robot]
-        why = channel.accept(pose.stamp, receive_ns)
+        why = channel.accept(pose.stamp, receive_ns, pose.sent)
         if why is not None:
             return why
         held = self.held.get(pose.robot)

@@ -18,7 +18,9 @@ The rules (docs/time-and-trust.md):
    message arrived, whatever the stamp said, so a future stamp is never fresh for ever, and
    neither a fast nor a slow sender's clock keeps old data alive. Because δ̂ includes the
    fastest delivery, this age can be short of the true age by that delivery delay; the
-   bridge's pose rule leaves `latency_floor` for it.
+   bridge's pose rule leaves `latency_floor` for it. A sender that also says when it SENT a
+   message (RobotPose.sent) has its offset taken from that: its delivery floor is the bus
+   alone (well under a millisecond on loopback), not the camera pipeline's 0.1 s.
 4. `EStopLatch`: engage always wins; a release needs an engaged state and an origin (by the
    receiver's clock) after the engage's arrival.
 5. `RateGate`: at most one message per period on average (a token bucket of `burst`).
@@ -214,10 +216,15 @@ class StampChannel:
         self.future_tolerance = float(future_tolerance)
         self.estimator = OffsetEstimator(window, buckets)
 
-    def accept(self, stamp: int, receive_ns: int) -> str | None:
+    def accept(self, stamp: int, receive_ns: int, sent: int | None = None) -> str | None:
+        """Refusal kind or None. sent: when the sender says it sent the message (its clock; None:
+        the stamp is the send time), checked too and used for the offset: its delivery floor is
+        the transport alone, not whatever happened between the stamp and the sending."""
         why = check_stamp(stamp, receive_ns, self.future_tolerance)
+        if why is None and sent is not None:
+            why = check_stamp(sent, receive_ns, self.future_tolerance)
         if why is None:
-            self.estimator.add(receive_ns, stamp)
+            self.estimator.add(receive_ns, stamp if sent is None else sent)
         return why
 
     def estimate(self, now_ns: int) -> OffsetEstimate:

@@ -121,7 +121,7 @@ class PlannerSection(_Section):
     pose_timeout: float = Field(default=0.5, gt=0)
     # time and trust (common/clock.py, docs/time-and-trust.md): a stamp further ahead of this
     # machine's clock than future_tolerance s is refused; senders' offsets over clock_window s
-    future_tolerance: float = Field(default=3.0, gt=0, le=60)
+    future_tolerance: float = Field(default=5.0, gt=0, le=60)
     clock_window: float = Field(default=5.0, ge=0.5, le=60)
 
 
@@ -142,7 +142,7 @@ class BridgeSection(_Section):
     decel: float | None = Field(default=None, gt=0)
     rot_decel: float | None = Field(default=None, gt=0)
     # time and trust (common/clock.py, docs/time-and-trust.md)
-    future_tolerance: float = Field(default=3.0, gt=0, le=60)   # s a stamp may be ahead of this clock
+    future_tolerance: float = Field(default=5.0, gt=0, le=60)   # s a stamp may be ahead of this clock
     clock_window: float = Field(default=5.0, ge=0.5, le=60)     # s of offset history per sender
     clock_bound: float = Field(default=0.1, gt=0, le=1.0)       # s: larger offset spread -> "clock_offset"
     latency_floor: float = Field(default=0.05, ge=0, le=0.5)    # s of fastest camera->bridge delay the pose rule leaves

@@ -56,6 +56,9 @@ class RobotPose(Message):
     marker: int = Field(ge=0)         # ArUco id the pose came from
     quality: float = Field(default=1.0, ge=0, le=1)  # detection score, 1 = best
     predicted: bool = False           # True when coasted (marker not seen in this frame)
+    # when the tracker published it (its clock, ns): receivers estimate its clock offset from
+    # this, whose delivery floor is the bus alone, not the camera pipeline (common/clock.py)
+    sent: Stamp | None = None
 
 
 class Target(Message):

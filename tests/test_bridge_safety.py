@@ -199,7 +199,7 @@ def test_future_and_out_of_range_stamps_are_refused_and_counted(ctl):
 
 
 def test_a_future_stamp_within_tolerance_ages_from_its_arrival(ctl):
-    # a target 2 s ahead (inside the 3 s tolerance) is never fresh for longer than target_timeout
+    # a target 2 s ahead (inside the 5 s tolerance) is never fresh for longer than target_timeout
     ctl.on_pose(pose(T0), receive_ns=T0)
     assert ctl.on_target(target(T0 + 2 * S, valid=10.0), receive_ns=T0)
     for k in range(1, 6):

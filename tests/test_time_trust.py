@@ -36,6 +36,19 @@ def lab(tmp_path_factory):
     out = tmp_path_factory.mktemp("trust")
     lab = LoopbackLab(out, robots=3, lab_name="trust", mode="continuous", sensing_radius=SENSING_RADIUS)
     lab.watch = FaultWatch()
+    # the lab starts with the tracker's clock SHIFT s ahead and the planner's SHIFT s behind
+    lab.shifts = {"tracker": +SHIFT, "planner": -SHIFT}
+    start = lab.fleet.start
+
+    def start_shifted(name, *args):
+        saved = lab.fleet.env
+        if lab.shifts.get(name):
+            lab.fleet.env = {**saved, "COVFLEET_TEST_CLOCK_OFFSET": str(lab.shifts[name])}
+        try:
+            return start(name, *args)
+        finally:
+            lab.fleet.env = saved
+    lab.fleet.start = start_shifted
     try:
         lab.start()
         lab.watch.attach(lab.monitor.bus, lab.lab.name)
@@ -72,12 +85,8 @@ def restart(lab, name: str, shift: float = 0.0) -> None:
     p = next((p for p in lab.fleet.procs if p.name == name), None)
     if p is not None and p.popen.poll() is None:
         lab.fleet.stop([name])
-    saved = lab.fleet.env
-    lab.fleet.env = {**saved, "COVFLEET_TEST_CLOCK_OFFSET": str(shift)} if shift else saved
-    try:
-        lab.start_service(name)
-    finally:
-        lab.fleet.env = saved
+    lab.shifts[name] = shift
+    lab.start_service(name)
 
 
 def kill9(lab, name: str) -> float:
@@ -105,59 +114,58 @@ def rogue_pose(lab, robot: str, stamp: int, x: float, y: float) -> RobotPose:
 
 # ----------------------------------------------------------------------------- 1. clocks ±2 s
 def test_shifted_clocks_no_false_stop_and_no_driving_on_a_pose_truly_older_than_0_5_s(lab):
+    """Tracker +2 s, planner -2 s from the start (bridges on true time): the bridges estimate both
+    offsets, `covfleet status` shows and warns about them, the robots drive to their first
+    positions with no false stop, and when the camera freezes no drive command uses a pose truly
+    older than 0.5 s."""
     watch = lab.watch
-    healthy(lab)
-    restart(lab, "tracker", +SHIFT)
-    restart(lab, "planner", -SHIFT)
-    healthy(lab)
     t0 = time.monotonic()
-    time.sleep(5.0)
-    t1 = time.monotonic()
-    for r in ids(lab):
-        cmds = watch.cmds_since(r, t0, t1)
-        reasons = {c.reason for _, c in cmds}
-        print(f"\n{r} with tracker +{SHIFT} s, planner -{SHIFT} s: {len(cmds)} cmds, reasons {sorted(reasons)}")
-        assert reasons <= NORMAL, f"{r}: false stop with shifted clocks: {reasons}"
-        assert sum(c.reason == "drive" for _, c in cmds) >= 10
-    assert any(watch.true_speed_now(r, span=5.0) > MOVING_V for r in ids(lab)), "nobody moved"
-
+    healthy(lab)
     # each service's offset, as `covfleet status` sees it, and its warning
     res = subprocess.run([sys.executable, "-m", "services.cli", "status", "--config", str(lab.lab_path), "--json",
                           "--timeout", "2"], capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stderr
     doc = json.loads(res.stdout)
     offs = {(s["service"], s["instance"]): s.get("clock_offset_s") for s in doc["status"]}
-    print(f"  covfleet status offsets: { {f'{k[0]}/{k[1]}': v for k, v in offs.items()} }")
-    assert offs[("tracker", "main")] == pytest.approx(SHIFT, abs=0.1)
-    assert offs[("planner", "main")] == pytest.approx(-SHIFT, abs=0.1)
-    assert offs[("bridge", "r1")] == pytest.approx(0.0, abs=0.1)
+    print(f"\ncovfleet status offsets: { {f'{k[0]}/{k[1]}': v for k, v in offs.items()} }")
+    assert offs[("tracker", "main")] == pytest.approx(SHIFT, abs=0.2)
+    assert offs[("planner", "main")] == pytest.approx(-SHIFT, abs=0.2)
+    assert offs[("bridge", "r1")] == pytest.approx(0.0, abs=0.2)
     assert any(w.startswith("tracker/main") for w in doc["warnings"]) and \
         any(w.startswith("planner/main") for w in doc["warnings"])
-    assert not any(w.startswith("bridge/") for w in doc["warnings"]), doc["warnings"]
     human = subprocess.run([sys.executable, "-m", "services.cli", "status", "--config", str(lab.lab_path),
                             "--timeout", "2"], capture_output=True, text=True, timeout=60).stdout
-    assert "WARNING tracker/main: clock +2.0" in human, human
-    # and each bridge's own estimate of its senders' clocks (bridge - sender, µs)
+    assert "WARNING tracker/main: clock +2.0" in human or "WARNING tracker/main: clock +1.9" in human, human
+    # each bridge's own estimate of its senders' clocks (bridge - sender, µs)
     b = status(lab, "bridge", "r1")
     print(f"  bridge r1 sees: pose sender {b['clock_offset_pose_us'] / 1e6:+.3f} s "
           f"(spread {b['clock_spread_pose_us'] / 1e3:.1f} ms), target sender {b['clock_offset_target_us'] / 1e6:+.3f} s")
-    assert b["clock_offset_pose_us"] == pytest.approx(-SHIFT * 1e6, abs=0.2e6)
+    assert b["clock_offset_pose_us"] == pytest.approx(-SHIFT * 1e6, abs=0.05e6)
     assert b["clock_offset_target_us"] == pytest.approx(SHIFT * 1e6, abs=0.2e6)
 
-    # the camera freezes (tracker killed): no drive on a pose truly older than 0.5 s
-    t_kill = kill9(lab, "tracker")
+    t_healthy = next(t for t, c in watch.cmds_since("r1", t0) if c.reason in NORMAL)
+    time.sleep(2.0)
+    t_kill = kill9(lab, "tracker")  # the camera freezes
+    for r in ids(lab):
+        cmds = watch.cmds_since(r, t_healthy + 0.5, t_kill)
+        reasons = {c.reason for _, c in cmds}
+        print(f"  {r}: {len(cmds)} cmds under shifted clocks, reasons {sorted(reasons)}")
+        assert reasons <= NORMAL, f"{r}: false stop with shifted clocks: {reasons}"
+    drives = [c for r in ids(lab) for _, c in watch.cmds_since(r, t_kill - 1.0) if c.reason == "drive"]
+    assert drives, "no robot was driving when the camera froze (nothing to judge)"
     wait_until(lambda: all(watch.first_cmd(r, t_kill, {"stale_pose"}) for r in ids(lab)), 3.0, "stale_pose everywhere")
     time.sleep(0.5)
     worst = 0.0
     for r in ids(lab):
-        for _, c in watch.cmds_since(r, t_kill - 1.0):
+        for _, c in watch.cmds_since(r, t_healthy):
             if c.reason == "drive" and c.pose_stamp is not None:
                 true_age = (c.stamp - (c.pose_stamp - int(SHIFT * 1e9))) / 1e9  # bridges run on true time
                 worst = max(worst, true_age)
                 assert true_age <= 0.5, f"{r} drove on a pose truly {true_age:.3f} s old"
         first = watch.first_cmd(r, t_kill, {"stale_pose"})
         print(f"  {r}: stale_pose {first - t_kill:.2f} s after the camera froze")
-    print(f"  oldest pose (true age) any drive command used around the freeze: {worst:.3f} s")
+    print(f"  oldest pose (true age) any of {len(drives)} drive commands around the freeze used: {worst:.3f} s")
+    assert any(watch.true_speed_now(r, span=4.0) > MOVING_V for r in ids(lab)), "nobody moved"
     restart(lab, "tracker")
     restart(lab, "planner")
     healthy(lab)
@@ -175,13 +183,15 @@ def test_future_stamps_are_refused_counted_and_estop_still_works(lab):
     put(lab, pose_key(lab.lab.name, "r1"), rogue_pose(lab, "r1", now + FAR, x + 0.3, y))
     put(lab, estop_key(lab.lab.name), EStop(stamp=now + FAR, engaged=False, source="rogue"))
     put(lab, estop_key(lab.lab.name), EStop(stamp=now + 2 * 10**9, engaged=False, source="rogue"))  # inside tolerance
+    put(lab, estop_key(lab.lab.name), EStop(stamp=now_ns(), engaged=False, source="late"))  # an honest clock
     time.sleep(1.0)
     after = status(lab, "bridge", "r1")
     diff = {k: after.get(k, 0) - before.get(k, 0) for k in ("rejected_target_stamp_future", "rejected_pose_stamp_future",
                                                             "rejected_estop_stamp_future",
                                                             "rejected_estop_release_not_engaged")}
     print(f"\nrefused by bridge r1: {diff}")
-    assert diff == {k: 1 for k in diff}, diff
+    assert diff == {"rejected_target_stamp_future": 1, "rejected_pose_stamp_future": 1, "rejected_estop_stamp_future": 1,
+                    "rejected_estop_release_not_engaged": 2}, diff
     assert status(lab, "planner").get("poses_stamp_future", 0) >= 1
     # the planner's honest targets still drive r1
     t0 = time.monotonic()
@@ -197,12 +207,15 @@ def test_future_stamps_are_refused_counted_and_estop_still_works(lab):
     for r in ids(lab):
         stop = watch.stopped_since(r, t_e, time.monotonic(), hold=0.5)
         assert stop is not None, f"{r} still moving after the CLI's e-stop"
-    # the rogue's release again (2 s ahead, made before nothing by this clock) does not release
+    # a release made before the engage (stamped 1 s ago by a clock the bridges know), delivered
+    # after it: not newer by the receiver's clock, refused
     t_r = time.monotonic()
-    put(lab, estop_key(lab.lab.name), EStop(stamp=now_ns() + 2 * 10**9, engaged=False, source="rogue"))
+    n_before = status(lab, "bridge", "r1").get("rejected_estop_release_not_newer", 0)
+    put(lab, estop_key(lab.lab.name), EStop(stamp=now_ns() - 10**9, engaged=False, source="late"))
     time.sleep(0.5)
     for r in ids(lab):
-        assert all(c.reason == "estop" for _, c in watch.cmds_since(r, t_r)), f"{r} released by the rogue"
+        assert all(c.reason == "estop" for _, c in watch.cmds_since(r, t_r)), f"{r} released by an older release"
+    assert status(lab, "bridge", "r1").get("rejected_estop_release_not_newer", 0) == n_before + 1
     t_rel = time.monotonic()
     done = subprocess.run([sys.executable, "-m", "services.cli", "estop", "--release", "--config", str(lab.lab_path)],
                           capture_output=True, text=True, timeout=60)

@@ -58,7 +58,7 @@ class RunContext:
     source: str = ""             # where this came from (for the report)
     density_spec: Any = None     # common.specs.DensitySpec; None = φ ≡ 1 (what the lab's planner uses)
     # the bridges' acceptance rules (common.acceptance): poses they would have refused are dropped
-    future_tolerance: float = 3.0  # s
+    future_tolerance: float = 5.0  # s
     clock_window: float = 5.0      # s
     frame_period: float = 1 / 30   # s, at most one pose per robot per frame period
 

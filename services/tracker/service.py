@@ -147,7 +147,8 @@ def run(args) -> int:
                 for p in poses:
                     pubs[p.robot_id].put(RobotPose(stamp=stamp, seq=frame.seq, robot=p.robot_id, x=p.x, y=p.y,
                                                    theta=p.theta, uncertainty=p.uncertainty, marker=p.marker,
-                                                   quality=min(1.0, max(0.0, p.quality)), predicted=p.predicted))
+                                                   quality=min(1.0, max(0.0, p.quality)), predicted=p.predicted,
+                                                   sent=time.time_ns()))
                     svc.counters["poses_published"] += 1
                 t2 = time.perf_counter()
                 times.add("publish", t2 - t1)
