@@ -60,7 +60,7 @@ class RunContext:
     # the bridges' acceptance rules (common.acceptance): poses they would have refused are dropped
     future_tolerance: float = 5.0  # s
     clock_window: float = 5.0      # s
-    frame_period: float = 1 / 30   # s, at most one pose per robot per frame period
+    frame_period: float | None = None  # s, at most one pose per robot per frame period (a lab's tracker)
 
     def density(self):
         from common.density import density_from_spec
