@@ -239,6 +239,9 @@ def test_future_stamps_are_refused_counted_and_estop_still_works(lab):
     # newer by the receiver's clock, refused
     t_r = time.monotonic()
     n_before = status(lab, "bridge", "r1").get("rejected_estop_release_not_newer", 0)
+    # (the source's clock is known from its engage just now: engaged already, it changes nothing)
+    put(lab, estop_key(lab.lab.name), EStop(stamp=now_ns(), engaged=True, source="late"))
+    time.sleep(0.1)
     put(lab, estop_key(lab.lab.name), EStop(stamp=ns_e - 10**9 // 2, engaged=False, source="late"))
     time.sleep(0.5)
     for r in ids(lab):
@@ -305,15 +308,18 @@ def test_estop_under_a_10k_per_s_pose_flood_and_the_serial_budget(lab):
         print(f"  {r} truly still {stop - t0:.2f} s after the e-stop")
         assert stop - t0 <= 0.3
     received = after["pose_received"] - before["pose_received"]
+    cut = after.get("pose_dropped_rate", 0) - before.get("pose_dropped_rate", 0)  # before decoding
     rated = after["rejected_pose_rate"] - before["rejected_pose_rate"]
     taken = after["poses"] - before["poses"]
     out_bytes = after["link_bytes_out"] - before["link_bytes_out"]
     span = t_end - t_flood
     capacity = lab.lab.robot("r1").baud / 10 * span
-    print(f"  bridge r1: {received} poses received, {taken} taken ({taken / span:.1f}/s), {rated} dropped by the "
-          f"frame-rate gate; {out_bytes} bytes to the serial port in {span:.1f} s (the link carries {capacity:.0f})")
+    print(f"  bridge r1: {cut} poses cut before decoding, {received} decoded, {taken} taken ({taken / span:.1f}/s), "
+          f"{rated} dropped by the frame-rate gate; {out_bytes} bytes to the serial port in {span:.1f} s "
+          f"(the link carries {capacity:.0f})")
     assert taken <= span * lab.lab.tracker.fps + 2
-    assert rated >= received - taken - 5
+    assert cut + received >= 0.8 * sent[0] * (t_end - t_flood - 0.5) / (t_end - t_flood), "the flood did not arrive"
+    assert rated >= received - taken - 64
     assert out_bytes <= capacity
     lab.monitor.bus.put(estop_key(lab.lab.name), EStop(stamp=now_ns(), engaged=False, reason="flood test over",
                                                       source="test_time_trust"))

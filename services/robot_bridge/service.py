@@ -18,7 +18,7 @@ import time
 from dataclasses import replace
 
 from common.keys import cmd_key, estop_key, pose_key, state_key, target_key
-from common.clock import ByteBudget, link_bytes_per_s
+from common.clock import ByteBudget, RateGate, link_bytes_per_s
 from common.lab import LabConfig, LabConfigError, stop_margin
 from common.messages import EStop, RobotPose, RobotState, Target, WheelCommand, now_ns
 from services.robot_bridge.arcos import RobotConfig
@@ -256,10 +256,18 @@ def run(args) -> int:
                 state_pub.put(bridge.state_message())
                 svc.stop.wait(CONNECT_RETRY)
         try:
+            # a flood on the pose or target key is cut before decoding (counted `<name>_dropped_rate`)
+            # so the e-stop never waits behind it: poses at 10x the camera's rate, targets at 10x the
+            # planner's, each with a burst of 64 (what is cut could only have been dropped later).
+            # E-stops are never cut: any one of them may be the engage
+            admit = {"pose": RateGate(0.1 / lab.tracker.fps, burst=64),
+                     "target": RateGate(0.1 * lab.planner.period, burst=64), "estop": None}
             for name, key, model, cb in (("pose", pose_key(lab.name, robot.id), RobotPose, bridge.on_pose),
                                          ("target", target_key(lab.name, robot.id), Target, bridge.on_target),
                                          ("estop", estop_key(lab.name), EStop, bridge.on_estop)):
-                sub = svc.bus.subscribe(key, model, cb)
+                gate = admit[name]
+                sub = svc.bus.subscribe(key, model, cb,
+                                        admit=None if gate is None else (lambda g=gate: g.admit(time.monotonic())))
                 svc.add_counters(lambda s=sub, n=name: {f"{n}_{k}": v for k, v in s.counters().items()})
             svc.run_periodic(lab.bridge.period, lambda _k: bridge.tick())
         finally:
