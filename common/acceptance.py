@@ -3,8 +3,8 @@
 
 A pose is refused, in this order, when it names a robot the receiver does not handle
 (`unknown_robot`), lies outside Ω by more than POSE_OUTSIDE_TOLERANCE (`outside_region`),
-comes sooner than one per frame period would allow (`rate`, when a gate is set), has a stamp
-outside int64 ns or too far in the future (`stamp_out_of_range`, `stamp_future`), or was made
+has a stamp outside int64 ns or too far in the future (`stamp_out_of_range`, `stamp_future`),
+comes sooner than one per frame period would allow (`rate`, when a gate is set), or was made
 (by the receiver's clock, common.clock.origin_ns) before the pose already held (`old`).
 Times: receive_ns is the receiver's wall clock (ns), mono_s any monotonic clock (s).
 """
@@ -17,7 +17,7 @@ from common.clock import RateGate, StampChannel
 from common.messages import RobotPose
 from common.planning import POSE_OUTSIDE_TOLERANCE
 
-POSE_REFUSALS = ("unknown_robot", "outside_region", "rate", "stamp_out_of_range", "stamp_future", "old")
+POSE_REFUSALS = ("unknown_robot", "outside_region", "stamp_out_of_range", "stamp_future", "rate", "old")
 
 
 @dataclass
@@ -53,13 +53,13 @@ class PoseIntake:
             return "unknown_robot"
         if self.region is not None and self.region.signed_distance((pose.x, pose.y)) < -POSE_OUTSIDE_TOLERANCE:
             return "outside_region"  # not a place this robot can be: a bad message, never a reason to move
-        gate = self.gates.get(pose.robot)
-        if gate is not None and not gate.admit(mono_s):
-            return "rate"
         channel = self.channels[pose.robot]
         why = channel.accept(pose.stamp, receive_ns, pose.sent)
         if why is not None:
             return why
+        gate = self.gates.get(pose.robot)
+        if gate is not None and not gate.admit(mono_s):
+            return "rate"
         held = self.held.get(pose.robot)
         if held is not None and (channel.origin(pose.stamp, receive_ns, receive_ns)
                                  < channel.origin(held.pose.stamp, held.receive_ns, receive_ns)):

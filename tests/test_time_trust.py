@@ -268,15 +268,21 @@ def test_estop_under_a_10k_per_s_pose_flood_and_the_serial_budget(lab):
     stop_flood = threading.Event()
     sent = [0]
 
+    # valid poses of r1 where it truly is, stamped now (the JSON a RobotPose encodes to, built
+    # cheaply so that this process keeps up 10 000/s on a loaded machine)
+    template = encode(RobotPose(stamp=1, seq=2, robot="r1", x=x, y=y, theta=th, uncertainty=0.032,
+                                marker=lab.lab.robot("r1").marker)).replace(b'"stamp":1,"seq":2,', b'"stamp":%d,"seq":%d,')
+    assert b"%d" in template
+
     def flood() -> None:
         t_start = time.monotonic()
         while not stop_flood.is_set():
             due = int((time.monotonic() - t_start) * FLOOD_RATE)
+            now = now_ns()
             while sent[0] < due:
-                pub.put(encode(RobotPose(stamp=now_ns(), seq=sent[0], robot="r1", x=x, y=y, theta=th,
-                                         uncertainty=0.032, marker=lab.lab.robot("r1").marker)))
+                pub.put(template % (now, sent[0]))
                 sent[0] += 1
-            time.sleep(0.001)
+            time.sleep(0.0005)
 
     before = status(lab, "bridge", "r1")
     thread = threading.Thread(target=flood, daemon=True)
