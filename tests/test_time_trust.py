@@ -9,7 +9,6 @@ bridges' commands and status, and at the end from the recording read back with t
 from __future__ import annotations
 
 import json
-import math
 import subprocess
 import sys
 import threading
