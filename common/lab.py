@@ -49,6 +49,17 @@ MAX_PERIOD = 1.0
 AMIGOBOT_BAUDS = (9600, 19200, 38400, 57600, 115200)
 
 
+# s an AmigoBot may take to act on a command (its servo/SIP cycle is 100 ms)
+ROBOT_CYCLE = 0.1
+
+
+def stop_margin(lab: "LabConfig") -> float:
+    """s left to brake when the planner dies: stop_bound minus the newest target's age (a planner
+    period), target_timeout, one bridge period to notice and one robot cycle to act."""
+    b = lab.bridge
+    return b.stop_bound - b.target_timeout - lab.planner.period - b.period - ROBOT_CYCLE
+
+
 class LabConfigError(ValueError):
     """The lab file cannot be used; the message names the file, the field and the reason."""
 
@@ -132,6 +143,10 @@ class PlannerSection(_Section):
     mode: Literal["experiment", "continuous"] = "experiment"
     step: Real = Field(default=0.1, gt=0, le=10.0)                  # s of law integrated per target
     pose_timeout: Real = Field(default=0.5, gt=0, le=MAX_STALE_TIMEOUT)
+    # time and trust (common/clock.py, docs/time-and-trust.md): a stamp further ahead of this
+    # machine's clock than future_tolerance s is refused; senders' offsets over clock_window s
+    future_tolerance: Real = Field(default=5.0, gt=0, le=60)
+    clock_window: Real = Field(default=5.0, ge=0.5, le=60)
 
 
 class BridgeSection(_Section):
@@ -140,15 +155,25 @@ class BridgeSection(_Section):
     omega_max: Real = Field(default=math.radians(100), gt=0, le=math.radians(360))  # rad/s
     period: Real = Field(default=0.1, ge=MIN_PERIOD, le=MAX_PERIOD)
     pose_timeout: Real = Field(default=0.5, gt=0, le=MAX_STALE_TIMEOUT)
-    # s: older target -> zero. 0.9, not 1.0: the newest target can be one planner period old when
-    # the planner dies, and a dead planner must have every robot stopped within 1 s
-    target_timeout: Real = Field(default=0.9, gt=0, le=MAX_STALE_TIMEOUT)
+    # s: older target -> zero. A dead planner must have every robot truly still within
+    # stop_bound: its newest target may be a planner period old, the bridge notices within a
+    # period, the robot takes up to a cycle to act and then brakes (the speed cap below)
+    target_timeout: Real = Field(default=0.5, gt=0, le=MAX_STALE_TIMEOUT)
     keepalive: Real = Field(default=0.5, ge=MIN_PERIOD, le=MAX_KEEPALIVE)  # s, below the 2 s watchdog
     switch_baud: bool = False
     # decelerations the feedback law must respect (m/s², rad/s²); unset: the robot's CONFIGpac
     # TRANSDECEL/ROTDECEL, else 0.5 m/s² and 300 deg/s² (AmigoBot FLASH defaults)
     decel: Real | None = Field(default=None, gt=0, le=20.0)
     rot_decel: Real | None = Field(default=None, gt=0, le=100.0)
+    # time and trust (common/clock.py, docs/time-and-trust.md)
+    future_tolerance: Real = Field(default=5.0, gt=0, le=60)   # s a stamp may be ahead of this clock
+    clock_window: Real = Field(default=5.0, ge=0.5, le=60)     # s of offset history per sender
+    clock_bound: Real = Field(default=0.1, gt=0, le=1.0)       # s: larger offset spread -> "clock_offset"
+    latency_floor: Real = Field(default=0.05, ge=0, le=0.5)    # s of fastest camera->bridge delay the pose rule leaves
+    # s from the planner's death to every robot truly still: caps the forward speed at
+    # decel * (stop_bound - target_timeout - planner.period - period - ROBOT_CYCLE)
+    stop_bound: Real = Field(default=1.0, gt=0, le=10)
+    serial_share: Real = Field(default=0.8, gt=0, le=1.0)      # share of the link's bytes/s commands may use
 
 
 class TlsSection(_Section):
@@ -278,6 +303,19 @@ class LabConfig(_Section):
                 raise ValueError(f"sim.initial_poses.{rid}: no robot with this id (known: {', '.join(sorted(ids))})")
             if region is not None and not region.contains((x, y), tolerance=1e-9):
                 raise ValueError(f"sim.initial_poses.{rid} = ({x}, {y}): outside the region")
+        return self
+
+    @model_validator(mode="after")
+    def _time_bounds(self) -> "LabConfig":
+        b = self.bridge
+        margin = stop_margin(self)
+        if margin <= 0:
+            raise ValueError(
+                f"bridge.stop_bound {b.stop_bound} s leaves no time to brake: it must exceed bridge.target_timeout "
+                f"{b.target_timeout} + planner.period {self.planner.period} + bridge.period {b.period} + "
+                f"{ROBOT_CYCLE} s (the robot's cycle)")
+        if b.latency_floor >= b.pose_timeout:
+            raise ValueError(f"bridge.latency_floor {b.latency_floor} s must be below bridge.pose_timeout {b.pose_timeout} s")
         return self
 
     # -- helpers services use -------------------------------------------------

@@ -88,6 +88,9 @@ class RobotPose(Message):
     marker: int = Field(ge=0, le=MARKER_MAX)  # ArUco id the pose came from
     quality: float = Field(default=1.0, ge=0, le=1)  # detection score, 1 = best
     predicted: bool = False           # True when coasted (marker not seen in this frame)
+    # when the tracker published it (its clock, ns): receivers estimate its clock offset from
+    # this, whose delivery floor is the bus alone, not the camera pipeline (common/clock.py)
+    sent: Stamp | None = None
 
 
 class Target(Message):
@@ -106,6 +109,7 @@ CommandReason = Literal[
     "arrived",        # within tolerance of the target: zero velocity
     "stale_target",   # newest target older than the target timeout
     "stale_pose",     # newest pose older than the pose timeout
+    "clock_offset",   # the pose sender's clock offset cannot be bounded well enough (common/clock.py)
     "no_target",      # no target received yet
     "no_pose",        # no pose received yet
     "estop",          # fleet e-stop engaged
