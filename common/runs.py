@@ -31,6 +31,8 @@ log = logging.getLogger("covfleet.runfile")
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
+_U32 = 1 << 32
+_U64 = 1 << 64
 COMPRESSIONS = ("zstd", "lz4", "none")  # chunk compression of a written run (the recorder's --compression)
 
 
@@ -90,10 +92,17 @@ class RunWriter:
         return cid
 
     def write(self, cid: int, payload: bytes, *, log_time: int, publish_time: int) -> None:
-        """One message on channel `cid` (times in ns), with the channel's next sequence number."""
-        seq = self.sequences[cid] + 1
+        """One message on channel `cid` (times in ns), with the channel's next sequence number
+        (mod 2^32, MCAP's width). Every field is checked first: the MCAP writer counts a message
+        in its statistics before packing it, so a packing error would leave the file's
+        statistics and half a record in the chunk disagreeing with what can be read back."""
+        if not isinstance(payload, (bytes, bytearray)):
+            raise TypeError(f"payload is {type(payload).__name__}, not bytes")
+        if not (0 <= log_time < _U64 and 0 <= publish_time < _U64):
+            raise ValueError(f"log_time {log_time} / publish_time {publish_time} outside MCAP's 64 bits")
+        seq = (self.sequences[cid] + 1) % _U32
         self.sequences[cid] = seq
-        self.writer.add_message(channel_id=cid, log_time=log_time, data=payload, publish_time=publish_time,
+        self.writer.add_message(channel_id=cid, log_time=log_time, data=bytes(payload), publish_time=publish_time,
                                 sequence=seq)
 
     def flush(self) -> None:

@@ -8,7 +8,9 @@ from pathlib import Path
 from services.lab.supervisor import LabStartError
 
 
-def summarise(out_dir: Path, lab, *, duration: float, converged: bool, exit_codes: dict) -> dict:
+def summarise(out_dir: Path, lab, *, duration: float, converged: bool, exit_codes: dict,
+              restarts: dict[str, int] | None = None, restart_events: list[dict] | None = None,
+              recordings: list[str] | None = None) -> dict:
     """summary.json and figure.png from the recorded run (not from the live monitor)."""
     from common.runs import load_run
 
@@ -29,7 +31,10 @@ def summarise(out_dir: Path, lab, *, duration: float, converged: bool, exit_code
         "converged": bool(converged), "robots": len(lab.robots), "duration_s": round(duration, 2),
         "guaranteed_disks_inside_cells": inside, "plan_rounds": last.plan_round,
         "messages_recorded": run.messages, "exit_codes": exit_codes,
+        "restarts": dict(restarts or {}), "restart_events": list(restart_events or []),
     }
+    if recordings and len(recordings) > 1:  # a restarted recorder: the run continues in these files
+        summary["recordings"] = recordings
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     lab_figure(out_dir / "figure.png", lab, run, first, last)
     return summary

@@ -29,6 +29,7 @@ class Proc:
     name: str
     popen: subprocess.Popen
     log_path: Path
+    args: tuple[str, ...] = ()
 
     def log_tail(self, lines: int = 15) -> str:
         try:
@@ -60,9 +61,9 @@ class Fleet:
         self.interrupted = threading.Event()  # set by Ctrl-C/SIGTERM: waits give up at once
         self.env = {**os.environ, "PYTHONUNBUFFERED": "1", "RUST_LOG": os.environ.get("RUST_LOG", "error")}
 
-    def start(self, name: str, *args: str) -> Proc:
+    def start(self, name: str, *args: str, append: bool = False) -> Proc:
         log_path = self.logs / f"{name}.log"
-        log = open(log_path, "wb")
+        log = open(log_path, "ab" if append else "wb")  # a restart keeps the crash in the log
         cmd = [sys.executable, "-m", "services.cli", *args, "--config", str(self.lab_path)]
         popen = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=self.env,
                                  start_new_session=True,  # Ctrl-C in the terminal reaches only `up`
@@ -70,7 +71,7 @@ class Fleet:
                                  preexec_fn=_die_with_parent if threading.current_thread() is threading.main_thread()
                                  else None)
         log.close()
-        proc = Proc(name, popen, log_path)
+        proc = Proc(name, popen, log_path, tuple(args))
         self.procs.append(proc)
         return proc
 

@@ -15,7 +15,8 @@ The region and the robots' radii come from the run's own `covfleet.lab` metadata
 Times in the report are seconds from the first recorded message unless a name says otherwise;
 positions are metres in the floor frame.
 
-The jobs: context.py (which region and robots), stats.py (small statistics), recompute.py
+The jobs: context.py (which region and robots), checks.py (what the services would have
+accepted, whether the file agrees with itself), stats.py (small statistics), recompute.py
 (coverage from the poses, agreement, tracking error), report.py (figures and text); this module
 puts the report together and is the command's handler.
 """
@@ -28,6 +29,7 @@ import sys
 from pathlib import Path
 
 from common.runs import RunRecord, load_run
+from services.recorder.checks import accepted_poses, statistics_warnings
 from services.recorder.context import AnalysisError, RunContext, find_context
 from services.recorder.recompute import (CoverageSeries, agreement, analysis_instants, recompute_coverage, run_start_ns,
                                          tracking_errors, true_tracks)
@@ -115,6 +117,9 @@ def analyze_run(path: str | Path, *, config: str | None = None, tolerance: float
     check_options(tolerance=tolerance, every=every)
     run = run if run is not None else load_run(path)
     ctx = find_context(path, run, config)
+    recorded_poses = sum(len(p) for p in run.poses.values())
+    run, dropped = accepted_poses(run, ctx)
+    warnings = statistics_warnings(path, run)
     if not run.poses:
         raise AnalysisError(f"{path}: no RobotPose messages recorded; nothing to analyse")
     t0 = run_start_ns(run)
@@ -132,6 +137,9 @@ def analyze_run(path: str | Path, *, config: str | None = None, tolerance: float
         "salvage_warning": salvage.warning() if salvage else None,
         "context": {**ctx.to_json(), "source": ctx.source},
         "messages": run.messages, "undecodable": run.undecodable, "topics": sorted(run.topics),
+        # poses the services would have refused (common.trust.acceptance), left out of everything below
+        "poses_recorded": recorded_poses, "poses_dropped": dropped,
+        "warnings": warnings,
         "duration_s": round(max(series.t, default=0.0), 3),
         "coverage": {
             "instants": len(series.t),

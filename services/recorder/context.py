@@ -37,6 +37,10 @@ class RunContext:
     pose_timeout: float = 0.5    # s, a pose older than this is stale (robot held)
     source: str = ""             # where this came from (for the report)
     density_spec: Any = None     # common.files.specs.DensitySpec; None = φ ≡ 1 (what the lab's planner uses)
+    # the bridges' acceptance rules (common.trust.acceptance): poses they would have refused are dropped
+    future_tolerance: float = 5.0  # s
+    clock_window: float = 5.0      # s
+    frame_period: float | None = None  # s, at most one pose per robot per frame period (a lab's tracker)
 
     def density(self):
         from common.coverage.density import density_from_spec
@@ -65,7 +69,9 @@ def context_from_lab(lab, source: str = "") -> RunContext:
               for r in lab.robots}
     return RunContext(region_vertices=[tuple(v) for v in lab.region_polygon().polygon.exterior.coords[:-1]],
                       robots=robots, scheme=lab.planner.scheme, period=lab.planner.period,
-                      pose_timeout=lab.planner.pose_timeout, source=source)
+                      pose_timeout=lab.planner.pose_timeout, source=source,
+                      future_tolerance=lab.bridge.future_tolerance, clock_window=lab.bridge.clock_window,
+                      frame_period=1.0 / lab.tracker.fps)
 
 
 def context_from_metadata(info: dict, source: str = "") -> RunContext:

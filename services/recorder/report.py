@@ -142,6 +142,11 @@ def text_report(report: dict) -> str:
         lines.append(f"  planner loop: {lp['snapshots']} steps, interval median {fmt(lp['interval_ms']['median'])} ms "
                      f"p99 {fmt(lp['interval_ms']['p99'])} ms, overruns {lp['overruns']}, late periods "
                      f"{lp['late_periods']}, step median {fmt(lp['step_duration_ms']['median'])} ms")
+    if report.get("poses_dropped"):
+        lines.append(f"  poses dropped as the services would (of {report['poses_recorded']}): "
+                     + ", ".join(f"{k} {v}" for k, v in report["poses_dropped"].items()))
+    for w in report.get("warnings") or []:
+        lines.append(f"  WARNING: {w}")
     lat = report["latency_pose_to_cmd_ms"]
     lines.append(f"  latency pose capture -> cmd: median {fmt(lat['median'])} ms, p99 {fmt(lat['p99'])} ms, "
                  f"max {fmt(lat['max'])} ms ({lat['count']} commands)")

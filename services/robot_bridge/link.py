@@ -26,7 +26,7 @@ import atexit
 import math
 import threading
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import Callable
 
 from common.errors import CovfleetError
