@@ -18,7 +18,9 @@ def lab_recording(tmp_path_factory) -> Path:
 
         out = tmp_path_factory.mktemp("labrun")
         with LoopbackLab(out, robots=3, lab_name=LAB_NAME) as lab:
-            lab.run(LAB_SECONDS, settle=1.0)
+            # keep recording 3 s past convergence: the analysis tests need >= 50 planner steps, and
+            # the lab now converges in 4-6 s (it ended 0.1 s x 41..53 steps in with settle=1.0)
+            lab.run(LAB_SECONDS, settle=3.0)
         assert lab.summary is not None
         path = out / "run.mcap"
         assert path.exists(), "the loopback lab did not leave run.mcap"

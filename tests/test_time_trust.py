@@ -18,7 +18,7 @@ import pytest
 
 from common.bus import open_bus
 from common.wire.keys import estop_key, pose_key, status_key, target_key
-from common.wire.messages import EStop, RobotPose, Target, encode, encoding_of, now_ns
+from common.wire.messages import STAMP_MIN, EStop, RobotPose, Target, encode, encoding_of, now_ns
 from test_faults import MOVING_V, NORMAL, SENSING_RADIUS, FaultWatch, wait_until
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
@@ -269,8 +269,9 @@ def test_estop_under_a_10k_per_s_pose_flood_and_the_serial_budget(lab):
 
     # valid poses of r1 where it truly is, stamped now (the JSON a RobotPose encodes to, built
     # cheaply so that this process keeps up 10 000/s on a loaded machine)
-    template = encode(RobotPose(stamp=1, seq=2, robot="r1", x=x, y=y, theta=th, uncertainty=0.032,
-                                marker=lab.lab.robot("r1").marker)).replace(b'"stamp":1,"seq":2,', b'"stamp":%d,"seq":%d,')
+    template = encode(RobotPose(stamp=STAMP_MIN, seq=2, robot="r1", x=x, y=y, theta=th, uncertainty=0.032,
+                                marker=lab.lab.robot("r1").marker)).replace(b'"stamp":%d,"seq":2,' % STAMP_MIN,
+                                                                            b'"stamp":%d,"seq":%d,')
     assert b"%d" in template
 
     def flood() -> None:
