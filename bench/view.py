@@ -16,11 +16,12 @@ import statistics
 import tempfile
 import time
 
-from common.cells import Agent, awgv_cells
-from common.messages import CoverageSnapshot, RobotCell, RobotPose, encode
-from common.region import make_region
+from common.coverage.disk.cells import awgv_cells
+from common.coverage.types import Agent
+from common.wire.messages import CoverageSnapshot, RobotCell, RobotPose, encode
+from common.coverage.region import make_region
 from services.lab.labfile import EXPERIMENT_REGION_VERTICES, start_poses, write_sim_lab
-from services.planner.service import polygon_rings
+from common.wire.rings import polygon_rings
 from services.tracker.frames import FrameTap
 from services.tracker.synthetic import SyntheticCamera
 from services.view.codec import encode_view

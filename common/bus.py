@@ -9,7 +9,7 @@
   ever raised into Zenoh's callback thread.
 - Liveliness tokens and subscribers, a status queryable and a status query.
 
-This module is the I/O shell around common/messages.py and common/keys.py.
+This module is the I/O shell around common/wire/messages.py and common/wire/keys.py.
 """
 from __future__ import annotations
 
@@ -27,9 +27,10 @@ from typing import Any, Generic, TypeVar
 
 import zenoh
 
-from common.keys import KeyFormatError, parse_key
-from common.lab import LabConfig, NetworkSection, check_endpoint
-from common.messages import (MAX_PAYLOAD_BYTES, DecodeError, EStop, Message, ServiceStatus, decode,
+from common.errors import CovfleetError
+from common.wire.keys import KeyFormatError, parse_key
+from common.files.lab import LabConfig, NetworkSection, check_endpoint
+from common.wire.messages import (MAX_PAYLOAD_BYTES, DecodeError, EStop, Message, ServiceStatus, decode,
                              encode, encoding_of)
 
 log = logging.getLogger("covfleet.bus")
@@ -55,8 +56,10 @@ _CONFIG_PATH_KEYS = (
 )
 
 
-class BusError(RuntimeError):
+class BusError(CovfleetError, RuntimeError):
     """The bus cannot be opened or used; the message says which endpoint and why."""
+
+    exit_status = 1  # an operational condition (cannot reach it), not bad input
 
 
 def _resolve(path: str, base_dir: str | Path) -> Path:
@@ -228,8 +231,11 @@ class TypedSubscriber(Generic[M]):
 
     def __init__(self, session: zenoh.Session, key: str, model: type[M] | None,
                  callback: Callable[[M, str], None], *, logger: logging.Logger | None = None,
-                 max_bytes: int = MAX_PAYLOAD_BYTES) -> None:
+                 max_bytes: int = MAX_PAYLOAD_BYTES, admit: Callable[[], bool] | None = None) -> None:
         self.key = key
+        # admit(): False drops a sample before it is even decoded (counted as `rate`): a flood on
+        # the key then costs its receiver next to nothing, and Zenoh's thread never backs up
+        self._admit = admit
         self.model = model
         self.received = 0
         self.handler_errors = 0
@@ -243,6 +249,9 @@ class TypedSubscriber(Generic[M]):
         key = "?"
         try:
             key = str(sample.key_expr)
+            if self._admit is not None and not self._admit():
+                self.drops.drop("rate", key, "more than this subscriber takes per second")
+                return
             if sample.kind != zenoh.SampleKind.PUT:
                 self.drops.drop("delete", key, "DELETE sample ignored")
                 return

@@ -1,6 +1,6 @@
 """The base every covfleet service runs on.
 
-    lab = load_lab_for(args.config)                    # UsageError with the reason on a bad file
+    lab = load_lab_for(args.config)                    # LabConfigError with the reason on a bad file
     with Service("planner", "main", lab, config={"scheme": "awgv"}) as svc:
         svc.bus.subscribe(all_robots_key(lab.name, "pose"), RobotPose, on_pose)
         svc.run_periodic(0.1, step)                    # until SIGTERM/SIGINT
@@ -27,9 +27,9 @@ from typing import Any
 from pydantic import JsonValue
 
 from common.bus import Bus, open_bus
-from common.keys import alive_key, check_id, status_key
-from common.lab import LabConfig, LabConfigError, load_lab, parse_lab
-from common.messages import ServiceStatus, now_ns
+from common.wire.keys import alive_key, check_id, status_key
+from common.files.lab import LabConfig, load_lab, parse_lab
+from common.wire.messages import ServiceStatus, now_ns
 
 try:
     from importlib.metadata import version as _pkg_version
@@ -52,13 +52,39 @@ def setup_logging(level: str | int = "INFO") -> None:
     root.setLevel(level)
 
 
-def load_lab_for(path: str | None) -> LabConfig:
-    """The lab file at `path` (or the defaults when None); a bad file -> services.cli.UsageError."""
-    from services.cli import UsageError
+# Test-only: a service whose wall clock is this many seconds off (e.g. "+2.0"), to show that the
+# time rules (common/trust/clock.py) hold with unsynchronised clocks. Read here and nowhere else.
+TEST_CLOCK_OFFSET_ENV = "COVFLEET_TEST_CLOCK_OFFSET"
+_clock_shift_s: float | None = None
+
+
+def apply_test_clock_offset() -> float:
+    """Shift this process's wall clock (time.time, time.time_ns) by $COVFLEET_TEST_CLOCK_OFFSET s,
+    as a machine whose clock is off would; monotonic time is untouched. Returns the shift (0: none)."""
+    global _clock_shift_s
+    if _clock_shift_s is not None:
+        return _clock_shift_s
+    raw = os.environ.get(TEST_CLOCK_OFFSET_ENV, "")
     try:
-        return load_lab(path) if path else parse_lab({}, source="default lab")
-    except LabConfigError as exc:
-        raise UsageError(str(exc)) from None
+        shift = float(raw) if raw else 0.0
+    except ValueError:
+        shift = 0.0
+    if not (abs(shift) <= 3600.0):
+        shift = 0.0
+    _clock_shift_s = shift
+    if shift:
+        real_time, real_time_ns, shift_ns = time.time, time.time_ns, int(shift * 1e9)
+        time.time = lambda: real_time() + shift  # type: ignore[assignment]
+        time.time_ns = lambda: real_time_ns() + shift_ns  # type: ignore[assignment]
+        logging.getLogger("covfleet").warning("TEST: this process's wall clock is shifted by %+.3f s (%s)",
+                                              shift, TEST_CLOCK_OFFSET_ENV)
+    return shift
+
+
+def load_lab_for(path: str | None) -> LabConfig:
+    """The lab file at `path` (or the defaults when None); a bad file raises LabConfigError (a CovfleetError: the CLI prints it, exit 2)."""
+    apply_test_clock_offset()
+    return load_lab(path) if path else parse_lab({}, source="default lab")
 
 
 class PeriodicLoop:
@@ -112,6 +138,7 @@ class Service:
                  config: dict[str, JsonValue] | None = None, mode: str | None = None,
                  connect: list[str] | None = None, listen: list[str] | None = None,
                  handle_signals: bool = True, open_retry: float = 5.0) -> None:
+        shift = apply_test_clock_offset()
         self.name = check_id(name, "service")
         self.instance = check_id(instance, "instance")
         self.lab = lab
@@ -119,6 +146,8 @@ class Service:
         self.stop = threading.Event()
         self.counters: Counter[str] = Counter()
         self.config: dict[str, JsonValue] = dict(config or {})
+        if shift:
+            self.config["test_clock_offset_s"] = shift  # said in the status: this clock is off on purpose
         self.started = now_ns()
         self.loop: PeriodicLoop | None = None
         self._status_hooks: list[Callable[[], dict[str, int]]] = []
@@ -126,7 +155,7 @@ class Service:
         self.alive_key = alive_key(lab.name, self.name, self.instance)
         self.status_key = status_key(lab.name, self.name, self.instance)
         try:
-            ServiceStatus(stamp=0, service=self.name, instance=self.instance, version=VERSION, started=0,
+            ServiceStatus(stamp=self.started, service=self.name, instance=self.instance, version=VERSION, started=self.started,
                           lab=lab.name, config=self.config)
         except ValueError as exc:  # fail at start, not at the first status query
             raise ValueError(f"service {name}: config is not a finite JSON object: {exc}") from None

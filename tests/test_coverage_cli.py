@@ -107,7 +107,7 @@ def test_progress_bar_on_a_terminal():
     import os
     import pty
 
-    from services.coverage_commands import ProgressBar
+    from services.coverage.commands import ProgressBar
 
     master, slave = pty.openpty()
     try:
@@ -226,7 +226,7 @@ def test_figure_geometry_of_every_cell_shape(tmp_path):
     import shapely
     from matplotlib.path import Path as MplPath
 
-    from common.region import CHAPTER_REGION_VERTICES, make_region
+    from common.coverage.region import CHAPTER_REGION_VERTICES, make_region
     from services.figures import Configuration, _rings_path, coverage_figure
 
     ring = shapely.Point(0, 0).buffer(0.2).difference(shapely.Point(0, 0).buffer(0.05))
@@ -271,9 +271,10 @@ def test_studies_command_table_and_outputs(capsys, tmp_path):
 
 
 @pytest.mark.parametrize("extra, message", [
-    (["--dt", "inf"], "--dt must be a positive number of seconds, got inf"),
-    (["--dt", "0"], "--dt must be a positive number of seconds, got 0.0"),
-    (["--steps", "-1"], "--steps must be >= 0, got -1"),
+    (["--dt", "inf"], "--dt must be a number of seconds in 1e-6..10, got inf"),
+    (["--dt", "0"], "--dt must be a number of seconds in 1e-6..10, got 0.0"),
+    (["--steps", "-1"], "--steps must be in 0..100000, got -1"),
+    (["--steps", str(10**12)], "--steps must be in 0..100000, got 1000000000000"),
 ])
 def test_simulate_refuses_bad_overrides(capsys, tmp_path, extra, message):
     code, out, err = _run(capsys, "simulate", str(ROOT / "scenarios" / "lab_experiment.json"),

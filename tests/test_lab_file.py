@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from common.lab import LabConfigError, load_lab, parse_lab
+from common.files.lab import LabConfigError, load_lab, parse_lab
 
 ROOT = Path(__file__).resolve().parents[1]
 SQUARE = [[0, 0], [1, 0], [1, 1], [0, 1]]
@@ -22,17 +22,17 @@ def robot(i, **kw):
     ({"region": {"vertices": [[0, 0], [1, 0], [2, 0]]}}, "region.vertices", "zero area"),
     ({"robots": [robot(1), {"id": "r1", "marker": 20}]}, "r1", "used twice"),
     ({"robots": [robot(1), {"id": "r2", "marker": 11}]}, "marker 11", "also robot"),
-    ({"robots": [robot(1, sensing_radius=-0.3)]}, "robots.0.sensing_radius", "greater than 0"),
-    ({"robots": [robot(1, uncertainty=-0.01)]}, "robots.0.uncertainty", "greater than or equal to 0"),
-    ({"robots": [robot(1, sensing_radius=0.3, uncertainty=0.4)]}, "robots.0", "must be smaller than sensing_radius"),
-    ({"robots": [robot(1, port="")]}, "robots.0.port", "at least 1 character"),
+    ({"robots": [robot(1, sensing_radius=-0.3)]}, "robots[0].sensing_radius", "greater than 0"),
+    ({"robots": [robot(1, uncertainty=-0.01)]}, "robots[0].uncertainty", "greater than or equal to 0"),
+    ({"robots": [robot(1, sensing_radius=0.3, uncertainty=0.4)]}, "robots[0]", "must be smaller than sensing_radius"),
+    ({"robots": [robot(1, port="")]}, "robots[0].port", "at least 1 character"),
     ({"tracker": {"dictionary": "DICT_9X9_50"}}, "tracker.dictionary", "unknown ArUco dictionary"),
     ({"tracker": {"reference": [{"id": 11, "position": [0, 0], "size": 0.1}]}, "robots": [robot(1)]},
      "tracker.reference[0].id 11", "also used"),
     ({"planner": {"scheme": "voronoi"}}, "planner.scheme", "'power', 'awgv' or 'anisotropic'"),
-    ({"network": {"lease_ms": 0}}, "network.lease_ms", "greater than 0"),
+    ({"network": {"lease_ms": 0}}, "network.lease_ms", "greater than or equal to 100"),
     ({"bridge": {"v_max": float("nan")}}, "bridge.v_max", "finite"),
-    ({"robots": [robot(1, colour="red")]}, "robots.0.colour", "Extra inputs are not permitted"),
+    ({"robots": [robot(1, colour="red")]}, "robots[0].colour", "Extra inputs are not permitted"),
 ])
 def test_bad_lab_documents_name_field_and_reason(doc, field, reason):
     with pytest.raises(LabConfigError) as err:
@@ -84,7 +84,8 @@ def test_bridge_refuses_a_missing_serial_port(tmp_path):
 
 
 @pytest.mark.parametrize("args,says", [
-    (["up", "--robots", "0"], "--robots 0: need at least 1"),
+    (["up", "--robots", "0"], "--robots 0: need 1..256"),
+    (["up", "--robots", "257"], "--robots 257: need 1..256"),
     (["up", "--seconds", "0"], "--seconds 0.0: must be more than 0"),
     (["up", "--seconds", "nan"], "--seconds nan: must be more than 0"),
     (["up", "--lab", "a b"], "--lab: name = 'a b'"),

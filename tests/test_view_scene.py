@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from shapely.geometry import Point, Polygon
 
-from common.messages import (MAX_FRAME_JPEG_BYTES, CameraFrame, CoverageSnapshot, MarkerDetection, PolygonRings,
+from common.wire.messages import (MAX_FRAME_JPEG_BYTES, CameraFrame, CoverageSnapshot, MarkerDetection, PolygonRings,
                              RobotCell, RobotPose, Target, WheelCommand, encode, encoding_of)
 from foxglove_helpers import collect, protobuf_class
 from services.tracker.frames import FrameTap, encode_jpeg, scaled_intrinsics

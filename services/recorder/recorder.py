@@ -7,7 +7,13 @@ Mapping (one MCAP channel per Zenoh key and encoding):
   schemaless (schema id 0);
 - message data = the payload bytes exactly as received;
 - log_time = receive time (time.time_ns()), publish_time = the message's `stamp` when the
-  payload has one, else log_time; sequence = per-channel counter;
+  payload has one within the wire's stamp window (years 2000..2200, common.wire.messages), else
+  log_time; sequence = per-channel counter (mod 2^32, MCAP's width);
+- no payload can stop the recording: a stamp outside the window (10^20, which MCAP's 64-bit
+  field cannot hold) is recorded with publish_time = log_time and counted (`bad_stamps`); a
+  sample that cannot be written at all is counted as `refused` and the next one is written.
+  Every field of a record is checked before the MCAP writer sees it, so a refusal never leaves
+  half a record in a chunk;
 - liveliness changes under `covfleet/<lab>/alive/**` become AliveChange messages on the
   topic `covfleet/<lab>/alive`.
 
@@ -34,22 +40,23 @@ from pathlib import Path
 from typing import Any, BinaryIO, Callable
 
 import zenoh
-from mcap.writer import CompressionType, Writer
 
-from common.keys import KeyFormatError, parse_key
-from common.lab import LabConfig
-from common.messages import AliveChange, encode, encoding_of, json_schema, model_for_encoding
+from common.errors import CovfleetError
+from common.files.lab import LabConfig
+from common.runs import COMPRESSIONS, RunWriter
+from common.wire.keys import KeyFormatError, parse_key
+from common.wire.messages import STAMP_MAX, STAMP_MIN, AliveChange, encode, encoding_of
 
 log = logging.getLogger("covfleet.recorder")
 
 LIBRARY = "covfleet-recorder"
 # Our models put `stamp` first, so the first match is the top-level stamp.
-_STAMP = re.compile(rb'^\{\s*"stamp"\s*:\s*(\d{1,20})')
+_STAMP = re.compile(rb'^\{\s*"stamp"\s*:\s*(-?\d+)\s*[,}]')
 _PUT = zenoh.SampleKind.PUT
 _NAME = re.compile(r"^[A-Za-z0-9_.+-]{1,128}$")
 
 
-class RecorderError(RuntimeError):
+class RecorderError(CovfleetError, RuntimeError):
     """The recorder cannot start or write: the message names the path or setting and why."""
 
 
@@ -68,7 +75,7 @@ class RecorderSettings:
     fsync: bool = False                    # fsync after each flush (power-loss safety)
     metadata: dict[str, str] = field(default_factory=dict)
     # called with each new segment's writer: the lab's metadata and attachments (services.view.record)
-    on_segment: Callable[[Writer], None] | None = None
+    on_segment: Callable[[Any], None] | None = None  # gets the mcap Writer
 
     def __post_init__(self) -> None:
         self.out_dir = Path(self.out_dir)
@@ -81,8 +88,8 @@ class RecorderSettings:
             if not value > 0:
                 option = "" if fname == "chunk_size" else f" (option --{fname.replace('_', '-')})"
                 raise RecorderError(f"{fname} = {value!r}: must be > 0{option}")
-        if self.compression not in ("zstd", "lz4", "none"):
-            raise RecorderError(f"compression {self.compression!r}: use zstd, lz4 or none")
+        if self.compression not in COMPRESSIONS:
+            raise RecorderError(f"compression {self.compression!r}: use {', '.join(COMPRESSIONS)}")
 
     def segment_path(self, index: int) -> Path:
         """Finished path of segment `index` (1-based): NAME.mcap, NAME-2.mcap, ..."""
@@ -106,9 +113,25 @@ def segment_paths(directory: str | Path, name: str) -> list[Path]:
 
 
 def stamp_of(payload: bytes, default: int) -> int:
-    """The top-level `stamp` (ns) of a covfleet JSON payload, or `default`."""
+    """The top-level `stamp` (ns) of a covfleet JSON payload, or `default` (also when the
+    stamp is outside the wire's window STAMP_MIN..STAMP_MAX: see checked_stamp)."""
+    stamp, _bad = checked_stamp(payload)
+    return default if stamp is None else stamp
+
+
+def checked_stamp(payload: bytes) -> tuple[int | None, bool]:
+    """(the payload's leading `stamp` in ns or None, True when it has one outside the wire's
+    window: years 2000..2200, so a usable stamp always fits MCAP's unsigned 64 bits)."""
     m = _STAMP.match(payload)
-    return int(m.group(1)) if m else default
+    if not m:
+        return None, False
+    digits = m.group(1)
+    if len(digits) > 20:  # far outside; and int() of thousands of digits is slow or refused
+        return None, True
+    stamp = int(digits)
+    return (stamp, False) if STAMP_MIN <= stamp <= STAMP_MAX else (None, True)
+
+
 
 
 class _Segment:
@@ -121,49 +144,25 @@ class _Segment:
             raise RecorderError(f"{self.final_path} already exists: choose another --name or --out")
         self.index = index
         self.file: BinaryIO = open(self.part_path, "wb")
-        compression = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
-                       "none": CompressionType.NONE}[settings.compression]
-        self.writer = Writer(self.file, chunk_size=settings.chunk_size, compression=compression)
-        self.writer.start(profile="", library=LIBRARY)
-        self.writer.add_metadata("covfleet.recording", {**base_metadata, "segment": str(index),
-                                                        "segment_started_ns": str(time.time_ns())})
+        self.run = RunWriter(self.file, library=LIBRARY, compression=settings.compression,
+                             chunk_size=settings.chunk_size)
+        self.writer = self.run.writer
+        self.run.add_metadata("covfleet.recording", {**base_metadata, "segment": str(index),
+                                                     "segment_started_ns": str(time.time_ns())})
         if settings.on_segment is not None:
             settings.on_segment(self.writer)
-        self.channels: dict[tuple[str, str], int] = {}
-        self.sequences: dict[int, int] = {}
-        self.schemas: dict[str, int] = {}
         self.opened = time.monotonic()
         self.payload_bytes = 0
         self.messages = 0
 
     def channel(self, topic: str, encoding: str, extra: dict[str, str] | None = None) -> int:
-        cid = self.channels.get((topic, encoding))
-        if cid is not None:
-            return cid
-        model = model_for_encoding(encoding)
-        schema_id = 0
-        if model is not None:
-            schema_id = self.schemas.get(model.__name__, 0)
-            if not schema_id:
-                schema_id = self.writer.register_schema(
-                    name=model.__name__, encoding="jsonschema",
-                    data=json.dumps(json_schema(model)).encode())
-                self.schemas[model.__name__] = schema_id
-        message_encoding = "json" if encoding.startswith("application/json") else encoding
-        metadata = {"zenoh_key": topic, "zenoh_encoding": encoding, **(extra or {})}
-        cid = self.writer.register_channel(topic=topic, message_encoding=message_encoding,
-                                           schema_id=schema_id, metadata=metadata)
-        self.channels[(topic, encoding)] = cid
-        self.sequences[cid] = 0
-        return cid
+        return self.run.channel(topic, encoding, extra)
 
-    def write(self, cid: int, payload: bytes, log_time: int) -> None:
+    def write(self, cid: int, payload: bytes, log_time: int, publish_time: int) -> None:
+        """Append one message (RunWriter checks every field before the MCAP writer counts it)."""
         if not self.messages:
             self.opened = time.monotonic()  # a segment's age counts from its first message
-        seq = self.sequences[cid] + 1
-        self.sequences[cid] = seq
-        self.writer.add_message(channel_id=cid, log_time=log_time, data=payload,
-                                publish_time=stamp_of(payload, log_time), sequence=seq)
+        self.run.write(cid, payload, log_time=log_time, publish_time=publish_time)
         self.payload_bytes += len(payload)
         self.messages += 1
 
@@ -213,12 +212,14 @@ class Recorder:
         self.bytes = 0
         self.flushes = 0
         self.write_errors = 0
+        self.bad_stamps = 0   # recorded, but with publish_time = log_time: stamp outside the window
+        self.refused = 0      # not recorded: the sample could not be written (counted, logged)
         self.queue_high_water = 0
         self._base_metadata = {"lab": lab, "key_expr": key_expr, "started_ns": str(time.time_ns()),
                                **settings.metadata}
         self._alive_encoding = encoding_of(AliveChange)
         # derive(writer, topic, encoding, payload, log_time): the view channels (services.view.record); never raises
-        self.derive: Callable[[Writer, str, str, bytes, int], None] | None = None
+        self.derive: Callable[[Any, str, str, bytes, int], None] | None = None
 
     # -- producer side (Zenoh threads) -----------------------------------------
     def on_sample(self, sample: Any) -> None:
@@ -302,8 +303,22 @@ class Recorder:
         seg = self._segment
         assert seg is not None
         topic, encoding, payload, log_time, extra = item
-        cid = seg.channel(topic, encoding, extra)
-        seg.write(cid, payload, log_time)
+        try:
+            stamp, bad = checked_stamp(payload)
+            if bad:
+                self.bad_stamps += 1
+                if self.bad_stamps in (1, 10, 100) or self.bad_stamps % 1000 == 0:
+                    log.warning("%s: stamp outside %d..%d ns; recorded with the receive time (#%d)",
+                                topic, STAMP_MIN, STAMP_MAX, self.bad_stamps)
+            publish_time = log_time if stamp is None else stamp
+            cid = seg.channel(topic, encoding, extra)
+            seg.write(cid, payload, log_time, publish_time)
+        except (TypeError, ValueError, OverflowError, UnicodeError) as exc:
+            # one sample's own fault (checked before the writer saw it): refuse it, keep going
+            self.refused += 1
+            if self.refused in (1, 10, 100) or self.refused % 1000 == 0:
+                log.warning("%s: sample refused (%s: %s) (#%d)", topic[:200], type(exc).__name__, exc, self.refused)
+            return
         self.messages += 1
         self.bytes += len(payload)
         if self.derive is not None:
@@ -379,8 +394,9 @@ class Recorder:
             "received": self.received, "messages": self.messages, "bytes": self.bytes,
             "dropped": self.dropped, "deletes": self.deletes, "queue_depth": len(self._queue),
             "queue_high_water": self.queue_high_water, "flushes": self.flushes,
-            "write_errors": self.write_errors, "segments": self._segment_index,
-            "channels": len(seg.channels) if seg is not None else 0,
+            "write_errors": self.write_errors, "bad_stamps": self.bad_stamps, "refused": self.refused,
+            "segments": self._segment_index,
+            "channels": len(seg.run.channels) if seg is not None else 0,
             "segment_messages": seg.messages if seg is not None else 0,
         }
 
@@ -388,7 +404,7 @@ class Recorder:
 def record(lab: LabConfig, settings: RecorderSettings, *, instance: str = "main",
            duration: float | None = None, lab_path: str | None = None) -> Recorder:
     """Run the recorder service on the lab's bus until SIGTERM/SIGINT (or `duration` s)."""
-    from common.keys import alive_all, lab_all
+    from common.wire.keys import alive_all, lab_all
     from services.service import Service
 
     key_expr = lab_all(lab.name)

@@ -13,7 +13,7 @@ import html
 from pathlib import Path
 from typing import Any
 
-from common.messages import RobotState
+from common.wire.messages import RobotState
 
 # stops that mean something went wrong (no_pose/no_target before the planner's first round and
 # stale_target after it stopped are how every run starts and ends)

@@ -26,12 +26,14 @@ import atexit
 import math
 import threading
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import Callable
 
+from common.errors import CovfleetError
 from services.robot_bridge import arcos
 from services.robot_bridge.arcos import Cmd, PacketType, RobotConfig, RobotParams, RobotStatus
-from services.robot_bridge.feedback import clamp_unicycle, clamp_wheels, unicycle_to_wheels, wheels_to_unicycle
+from services.robot_bridge.robot import (LinkCounters, RobotIdentity, SentCommand, clamp_unicycle, clamp_wheels,  # noqa: F401
+                                         unicycle_to_wheels, wheels_to_unicycle)
 
 MOTION_MODES = ("vel_rvel", "vel2")
 READ_TIMEOUT = 0.05            # s, one blocking read (select inside pyserial)
@@ -40,46 +42,11 @@ CONFIG_TIMEOUT = 1.0           # s to wait for the CONFIGpac
 OTHER_BAUDS = (9600, 38400, 115200, 19200, 57600)   # where a CLOSE may reach a robot left at another baud
 
 
-class LinkError(Exception):
+class LinkError(CovfleetError):
     """The robot could not be reached or refused the session; the message names the port and
     what was tried."""
 
-
-@dataclass(frozen=True)
-class RobotIdentity:
-    """Who answered: SYNC2 strings, the port and baud in use, and the CONFIGpac if one came."""
-    name: str
-    robot_class: str
-    subclass: str
-    port: str
-    baud: int
-    config: RobotConfig | None = None
-
-
-@dataclass(frozen=True)
-class WheelCommand:
-    """What set_velocity sent: quantised (v m/s, ω rad/s), wheel speeds (left, right m/s), the
-    bytes written, whether the request was clamped, and whether it went out (False: link down)."""
-    v: float
-    omega: float
-    left: float
-    right: float
-    packets: bytes
-    clamped: bool
-    sent: bool
-
-
-@dataclass(frozen=True)
-class LinkCounters:
-    """Traffic and health counters since the AmigoLink was created."""
-    bytes_in: int = 0
-    bytes_out: int = 0
-    packets_in: int = 0
-    sips: int = 0
-    bad_checksums: int = 0
-    garbage_bytes: int = 0
-    link_losses: int = 0
-    reconnects: int = 0
+    exit_status = 1  # an operational condition (cannot reach it), not bad input
 
 
 class AmigoLink:
@@ -171,7 +138,7 @@ class AmigoLink:
         atexit.register(self.close)
         return identity
 
-    def set_velocity(self, v: float, omega: float) -> WheelCommand:
+    def set_velocity(self, v: float, omega: float) -> SentCommand:
         """Command body speed v (m/s, + forward) and turn rate ω (rad/s, + counter-clockwise).
 
         Clamped to the limits (requested and the robot's), quantised to the protocol's units
@@ -279,7 +246,7 @@ class AmigoLink:
 
     # ------------------------------------------------------------ encoding
 
-    def _encode(self, v: float, omega: float) -> WheelCommand:
+    def _encode(self, v: float, omega: float) -> SentCommand:
         track = self._params.track_m
         cv, cw = clamp_unicycle(v, omega, self._v_limit, self._omega_limit)
         clamped = (cv, cw) != (v, omega)
@@ -297,7 +264,7 @@ class AmigoLink:
             lq, rq = arcos.decode_vel2(arg, self._params.vel2_divisor)
             left, right = lq / 1000.0, rq / 1000.0
             sv, sw = wheels_to_unicycle(left, right, track)
-        return WheelCommand(sv, sw, left, right, packets, clamped, True)
+        return SentCommand(sv, sw, left, right, packets, clamped, True)
 
     # ------------------------------------------------------------ port I/O
 

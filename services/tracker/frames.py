@@ -17,7 +17,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from common.messages import MAX_FRAME_JPEG_BYTES, CameraFrame, MarkerDetection
+from common.wire.messages import MAX_FRAME_JPEG_BYTES, CameraFrame, MarkerDetection
 
 log = logging.getLogger("covfleet.tracker.frames")
 

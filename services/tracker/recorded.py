@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from common.messages import CameraFrame, DecodeError, RobotPose, decode
+from common.wire.messages import CameraFrame, DecodeError, RobotPose, decode
 
 
 @dataclass
@@ -27,7 +27,7 @@ class Redetection:
 
 def recorded_frames(path):
     """(CameraFrames in log order, {(robot, stamp): RobotPose}) of a recording."""
-    from services.lab.runfile import RunFile
+    from common.runs import RunFile
 
     frames, poses = [], {}
     for rec in RunFile.open(path).messages():
@@ -76,9 +76,9 @@ def redetect(lab, frames: list[CameraFrame], poses: dict) -> Redetection:
 
 
 def check_recording(args, path: str) -> int:
-    from common.lab import LabConfigError, load_lab
-    from services.cli import UsageError
-    from services.lab.runfile import NotMcapError
+    from common.files.lab import LabConfigError, load_lab
+    from common.errors import UsageError
+    from common.runs import NotMcapError
     from services.view.labinfo import attached_lab
 
     try:

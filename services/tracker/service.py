@@ -10,9 +10,9 @@ from __future__ import annotations
 import threading
 import time
 
-from common.keys import pose_key, truth_key
-from common.lab import LabConfig, LabConfigError
-from common.messages import RobotPose, TruePoses
+from common.wire.keys import pose_key, truth_key
+from common.files.lab import LabConfig
+from common.wire.messages import RobotPose, TruePoses
 from services.stage_times import StageTimes
 
 
@@ -65,17 +65,13 @@ class _TimedDetector:
 
 
 def run(args) -> int:
-    from services.cli import UsageError
     from services.service import Service, load_lab_for, setup_logging
     from services.tracker.detect import FloorTracker
-    from services.tracker.sources import SourceError, SyntheticSource, open_source
+    from services.tracker.sources import SyntheticSource, open_source
 
     setup_logging(args.log_level)
     lab: LabConfig = load_lab_for(args.config)
-    try:
-        tracker = FloorTracker(lab)
-    except LabConfigError as exc:
-        raise UsageError(str(exc)) from None
+    tracker = FloorTracker(lab)
     spec = getattr(args, "source", None) or lab.tracker.source
     with Service("tracker", "main", lab, config={"source": spec, "dictionary": lab.tracker.dictionary,
                                                  "width": lab.tracker.width, "height": lab.tracker.height}) as svc:
@@ -83,8 +79,8 @@ def run(args) -> int:
         times = StageTimes()
         tracker.detector = _TimedDetector(tracker.detector, times)
         svc.add_counters(times.counters)
-        from common.keys import camera_frame_key
-        from common.messages import CameraFrame
+        from common.wire.keys import camera_frame_key
+        from common.wire.messages import CameraFrame
         from services.tracker.frames import tap_for
         tap = tap_for(lab, tracker, svc.bus.publisher(camera_frame_key(lab.name), CameraFrame).put)
         tracker.detector = tap.watch(tracker.detector)  # low-rate JPEG + detections for the view
@@ -123,13 +119,10 @@ def run(args) -> int:
                     return dict(truth)
             return SyntheticSource(camera, poses, fps=lab.tracker.fps, realtime=True)
 
-        try:
-            # the lab file's paths are relative to the lab file, the command line's to the cwd
-            base_dir = None if getattr(args, "source", None) else lab.base_dir
-            source = open_source(spec, width=lab.tracker.width, height=lab.tracker.height, fps=lab.tracker.fps,
-                                 synthetic=synthetic, base_dir=base_dir)
-        except SourceError as exc:
-            raise UsageError(str(exc)) from None
+        # the lab file's paths are relative to the lab file, the command line's to the cwd
+        base_dir = None if getattr(args, "source", None) else lab.base_dir
+        source = open_source(spec, width=lab.tracker.width, height=lab.tracker.height, fps=lab.tracker.fps,
+                             synthetic=synthetic, base_dir=base_dir)
         kind = source.info.get("kind", "")
         to_wall = wall_clock_of(kind)
         svc.config.update({k: v for k, v in source.info.items() if isinstance(v, (int, float, str))})
@@ -151,9 +144,16 @@ def run(args) -> int:
                 t1 = time.perf_counter()
                 times.add("process", t1 - t0)
                 for p in poses:
-                    pubs[p.robot_id].put(RobotPose(stamp=stamp, seq=frame.seq, robot=p.robot_id, x=p.x, y=p.y,
-                                                   theta=p.theta, uncertainty=p.uncertainty, marker=p.marker,
-                                                   quality=min(1.0, max(0.0, p.quality)), predicted=p.predicted))
+                    try:
+                        pose = RobotPose(stamp=stamp, seq=frame.seq, robot=p.robot_id, x=p.x, y=p.y,
+                                         theta=p.theta, uncertainty=p.uncertainty, marker=p.marker,
+                                         quality=min(1.0, max(0.0, p.quality)), predicted=p.predicted,
+                                         sent=time.time_ns())
+                    except ValueError as exc:  # outside the wire's bounds (a pose at the horizon): drop, count
+                        svc.counters["poses_out_of_range"] += 1
+                        svc.log.debug("pose of %s dropped: %s", p.robot_id, exc)
+                        continue
+                    pubs[p.robot_id].put(pose)
                     svc.counters["poses_published"] += 1
                 tap.offer(frame.image, stamp, frame.seq, tracker.extrinsics)
                 t2 = time.perf_counter()

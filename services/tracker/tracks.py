@@ -20,9 +20,9 @@ import math
 from dataclasses import asdict, dataclass
 from typing import Iterable, NamedTuple, Sequence
 
-from common.lab import RobotSection
-from common.region import Region
-from services.tracker.floor import wrap_angle
+from common.files.lab import RobotSection
+from common.coverage.region import Region
+from common.angles import wrap_angle
 
 
 def _edge_lines(vertices) -> list[tuple[float, float, float]]:

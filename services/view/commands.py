@@ -5,7 +5,7 @@ import argparse
 
 
 def register(subparsers) -> None:
-    from services.cli import add_service_arguments
+    from services.arguments import add_service_arguments
 
     p = subparsers.add_parser(
         "view", help="serve the lab live to Foxglove (WebSocket, 127.0.0.1:8765 by default)",
@@ -23,7 +23,7 @@ def register(subparsers) -> None:
 
 def _view(args: argparse.Namespace) -> int:
     from common.bus import BusError
-    from services.cli import UsageError
+    from common.errors import UsageError
     from services.service import load_lab_for, setup_logging
     from services.view.server import ViewError, serve
 

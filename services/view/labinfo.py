@@ -1,7 +1,7 @@
 """What a recording says about its lab, so a file moved anywhere still analyses and renders:
 
 - metadata `covfleet.lab`: {"json": the region, robots (R, r, pattern), scheme, period and
-  pose timeout (services.recorder.analyze.RunContext.to_json), "scheme", "robots", "region"};
+  pose timeout (services.recorder.context.RunContext.to_json), "scheme", "robots", "region"};
 - attachments: the lab file (`lab.toml`) and the camera calibration (`tracker.camera`'s file
   name), byte for byte.
 
@@ -30,7 +30,7 @@ def lab_info(lab) -> dict | None:
     """The `covfleet.lab` document of a LabConfig (None when it has no [region])."""
     if lab.region is None:
         return None
-    from services.recorder.analyze import context_from_lab
+    from services.recorder.context import context_from_lab
 
     return context_from_lab(lab).to_json()
 
@@ -64,7 +64,7 @@ def write_description(writer, metadata: dict[str, dict[str, str]], attachments: 
 
 def read_attachments(path: str | Path) -> dict[str, bytes]:
     """name -> bytes of a recording's attachments (finished or salvaged file)."""
-    from services.lab.runfile import is_finished, salvage_records
+    from common.runs import is_finished, salvage_records
 
     if is_finished(path):
         from mcap.reader import make_reader
@@ -88,7 +88,7 @@ def run_lab_info(path: str | Path, metadata: dict[str, dict[str, str]]) -> dict 
 
 def attached_lab(path: str | Path):
     """The LabConfig of the recording's attached lab file, or None (base_dir: the file's folder)."""
-    from common.lab import LabConfigError, parse_lab
+    from common.files.lab import LabConfigError, parse_lab
 
     data = read_attachments(path).get(LAB_ATTACHMENT)
     if data is None:

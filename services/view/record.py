@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import logging
 
-from common.messages import DecodeError, decode, model_for_encoding
+from common.wire.messages import DecodeError, decode, model_for_encoding
 from services.view.codec import encode_view, schema_of
 from services.view.scene import SceneBuilder, view_key
 

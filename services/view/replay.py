@@ -7,7 +7,7 @@ import sys
 
 
 def start_replay_view(args, run_file, lab, replayer):
-    from services.cli import UsageError
+    from common.errors import UsageError
     from services.view.labinfo import lab_info, run_lab_info
     from services.view.server import LiveView, ViewError
 

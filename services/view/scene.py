@@ -32,8 +32,8 @@ from foxglove import messages as fg
 from pydantic import BaseModel, ConfigDict, Field
 from shapely.geometry import Polygon
 
-from common.keys import KeyFormatError, parse_key
-from common.messages import (CameraFrame, CoverageSnapshot, EStop, Message, PolygonRings, RobotPose, Target,
+from common.wire.keys import KeyFormatError, parse_key
+from common.wire.messages import (CameraFrame, CoverageSnapshot, EStop, Message, PolygonRings, RobotPose, Target,
                              WheelCommand)
 
 FLOOR = "floor"

@@ -16,7 +16,8 @@ import time
 
 import foxglove
 
-from common.messages import DecodeError, decode, json_schema, model_for_encoding
+from common.errors import CovfleetError
+from common.wire.messages import DecodeError, decode, json_schema, model_for_encoding
 from services.view import scene
 from services.view.codec import encode_view, schema_of_type
 
@@ -25,7 +26,7 @@ log = logging.getLogger("covfleet.view")
 QUEUE_MAX = 20_000
 
 
-class ViewError(RuntimeError):
+class ViewError(CovfleetError, RuntimeError):
     """The view cannot start (port in use, bad host); the message says which and why."""
 
 
@@ -144,7 +145,7 @@ class LiveView:
 
 def serve(lab, *, lab_path: str | None, host: str, port: int, duration: float | None = None) -> int:
     """The `covfleet view` service: a LiveView fed by everything under covfleet/<lab>/**."""
-    from common.keys import lab_all
+    from common.wire.keys import lab_all
     from services.service import Service
     from services.view.labinfo import lab_info
 

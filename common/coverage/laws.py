@@ -1,0 +1,71 @@
+"""One coverage iteration of any scheme (the dispatch), and the region constraint (17).
+Floor frame; positions in metres, u in m/s (per unit gain α_i).
+
+coverage_step hands the disk schemes to common.coverage.disk (cells and laws (7), (15) by the
+polar envelope engine) and the anisotropic one to common.coverage.anisotropic (laws (26)-(27));
+both return the CoverageState of common.coverage.types.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from common.coverage.anisotropic import anisotropic_state
+from common.coverage.density import UNIFORM, Density
+from common.coverage.disk import disk_state
+from common.coverage.region import Region
+from common.coverage.types import DISK_SCHEMES, SCHEMES, Agent, CoverageState, Scheme  # noqa: F401  (re-exported)
+
+
+def coverage_step(scheme: Scheme, region: Region, agents: Sequence[Agent], density: Density = UNIFORM,
+                  *, full_cells: bool = True, samples: int | None = None) -> CoverageState:
+    """Cells, raw laws, objective and metrics of one iteration of `scheme`.
+
+    Disk schemes: cells are the r-limited P_i^R / G_i^R (polygons; arcs inscribed), but
+    cell_mass, H and u come from exact quadrature on the true arcs and branches.
+    full_cells: the full P_i / G_i, computed lazily on first access (the laws do not need
+    them); False gives None.  The disk schemes are common.coverage.disk.disk_state,
+    scheme="anisotropic" is common.coverage.anisotropic.anisotropic_state."""
+    if scheme == "anisotropic":
+        return anisotropic_state(region, agents, density)
+    if scheme not in DISK_SCHEMES:
+        raise ValueError(f"scheme must be one of {SCHEMES}, got {scheme!r}")
+    return disk_state(scheme, region, agents, density, full_cells=full_cells, samples=samples)
+
+
+# ---------------------------------------------------------------------------------------
+# Region constraint (17)
+# ---------------------------------------------------------------------------------------
+def constrain_step(region: Region, agents: Sequence[Agent], u: np.ndarray, dt: float) -> np.ndarray:
+    """(17): new positions (n, 2) = q_i + dt·u_i kept inside Ω_i^s = Ω ⊖ disk(r_i) (metres).
+
+    An agent inside Ω_i^s moves along its step and stops where it would cross ∂Ω_i^s; an
+    agent already outside is first projected onto Ω_i^s (nearest point).  If Ω_i^s is
+    empty (r_i larger than Ω's inradius) the agent stays where it is."""
+    q = np.array([a.position for a in agents], float).reshape(-1, 2)
+    step = dt * np.asarray(u, float).reshape(-1, 2)
+    if step.shape != q.shape:
+        raise ValueError(f"u: expected shape {q.shape}, got {np.asarray(u).shape}")
+    if not np.isfinite(step).all():
+        raise ValueError("u: contains non-finite values")
+    normals, offsets = region.halfplanes
+    r = np.maximum(np.array([a.uncertainty for a in agents], float).reshape(-1), 0.0)
+    limit = offsets[None, :] - r[:, None]          # Ω_i^s = {n_m·x ≤ c_m − r_i} (convex Ω)
+    start = q.copy()
+    outside = ((q @ normals.T) - limit > 1e-12).any(axis=1)
+    stuck = np.zeros(len(q), bool)
+    for k in np.flatnonzero(outside):  # rare: project onto Ω_i^s first
+        p = region.nearest_point(q[k], float(r[k]))
+        if p is None:
+            stuck[k] = True
+        else:
+            start[k] = p
+    rate = step @ normals.T                          # (n, m) outward speed per edge
+    room = np.maximum(limit - start @ normals.T, 0.0)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        frac = np.where(rate > 0, room / rate, np.inf)
+    tau = np.minimum(1.0, frac.min(axis=1, initial=np.inf))
+    out = start + tau[:, None] * step
+    out[stuck] = q[stuck]
+    return out
