@@ -28,6 +28,8 @@ from services.view.codec import encode_view
 from services.view.labinfo import lab_info
 from services.view.scene import SceneBuilder
 
+T0 = 1_797_000_000_000_000_000  # ns: stamps must lie in the wire's window
+
 
 def median_ms(fn, repeat: int) -> float:
     out = []
@@ -49,8 +51,8 @@ def main() -> None:
         image = cam.render({r.id: p for r, p in zip(lab.robots, start_poses(3))})
         for width in (0, 800, 640, 320):
             tap = FrameTap(lambda f: None, rate=0, width=width, quality=80, intrinsics=(cam.intrinsics[0], cam.intrinsics[1]))
-            frame = tap.frame(image, 1, 1, None, None)
-            ms = median_ms(lambda: encode(tap.frame(image, 1, 1, None, None)), args.repeat)
+            frame = tap.frame(image, T0, 1, None, None)
+            ms = median_ms(lambda: encode(tap.frame(image, T0, 1, None, None)), args.repeat)
             label = f"width {width or image.shape[1]} px" + (" (width 0)" if not width else "")
             print(f"{label:<28}{ms:>8.2f}{len(frame.jpeg) / 1e3:>10.1f}"
                   f"{len(encode(frame)) / 1e3:>10.1f}")
@@ -61,16 +63,16 @@ def main() -> None:
             agents = [Agent(id=r.id, position=p[:2], sensing_radius=r.sensing_radius, uncertainty=r.uncertainty)
                       for r, p in zip(lab.robots, start_poses(n))]
             cells = awgv_cells(region, agents)
-            snap = CoverageSnapshot(stamp=1, seq=1, scheme="awgv", H=1.0, Hr=50.0, Ha=90.0, step_duration=0.01,
+            snap = CoverageSnapshot(stamp=T0, seq=1, scheme="awgv", H=1.0, Hr=50.0, Ha=90.0, step_duration=0.01,
                                     robots=[RobotCell(robot=a.id, cell=polygon_rings(c), x=a.position[0],
                                                       y=a.position[1], guaranteed_radius=a.guaranteed_radius)
                                             for a, c in zip(agents, cells)])
             builder = SceneBuilder(lab_info(lab))
             for k, a in enumerate(agents):
-                builder.feed("", RobotPose(stamp=1, seq=1, robot=a.id, x=a.position[0], y=a.position[1], theta=0.0,
-                                           uncertainty=a.uncertainty, marker=10 + k), 1)
-            ms = median_ms(lambda: [encode_view(m) for _, m in builder.feed("", snap, 2)], args.repeat)
-            size = len(encode_view(builder.floor(2)))
+                builder.feed("", RobotPose(stamp=T0, seq=1, robot=a.id, x=a.position[0], y=a.position[1], theta=0.0,
+                                           uncertainty=a.uncertainty, marker=10 + k), T0)
+            ms = median_ms(lambda: [encode_view(m) for _, m in builder.feed("", snap, T0 + 2)], args.repeat)
+            size = len(encode_view(builder.floor(T0 + 2)))
             print(f"{f'{n} robots (AWGV cells)':<28}{ms:>8.2f}{size:>10d}")
 
 

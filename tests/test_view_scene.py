@@ -20,6 +20,7 @@ from services.tracker.frames import FrameTap, encode_jpeg, scaled_intrinsics
 from services.view.codec import encode_view, schema_of
 from services.view.scene import SceneBuilder, camera_messages
 
+T0 = 1_797_000_000_000_000_000  # ns, 2026-12: stamps must lie in the wire's window (common.wire.messages)
 INFO = {"region": [[-1, -1], [1, -1], [1, 1], [-1, 1]], "scheme": "awgv",
         "robots": [{"id": "r1", "sensing_radius": 0.3, "uncertainty": 0.03},
                    {"id": "r2", "sensing_radius": 0.3, "uncertainty": 0.03}]}
@@ -36,7 +37,7 @@ def decoded(message):
 
 
 def snapshot(held_r2: bool = False) -> CoverageSnapshot:
-    return CoverageSnapshot(stamp=2_000_000_000, seq=3, scheme="awgv", H=0.5, Hr=40.0, Ha=90.0, step_duration=0.01,
+    return CoverageSnapshot(stamp=T0 + 2_000_000_000, seq=3, scheme="awgv", H=0.5, Hr=40.0, Ha=90.0, step_duration=0.01,
                             plan_round=4, robots=[RobotCell(robot="r1", cell=CELL1, x=-0.5, y=0.0, guaranteed_radius=0.27),
                                                   RobotCell(robot="r2", cell=CELL2, x=0.5, y=0.5, guaranteed_radius=0.27,
                                                             held=held_r2)])
@@ -45,11 +46,11 @@ def snapshot(held_r2: bool = False) -> CoverageSnapshot:
 def test_a_planner_step_becomes_the_floor_scene_and_the_coverage_row():
     b = SceneBuilder(INFO)
     for k in range(5):  # poses along a line: a trail
-        b.feed("", RobotPose(stamp=1_000_000_000 + k * 100_000_000, seq=k, robot="r1", x=-0.5 + 0.02 * k, y=0.0,
-                             theta=0.1, uncertainty=0.03, marker=10), 1_000_000_000 + k * 100_000_000)
-    b.feed("", Target(stamp=1, seq=1, robot="r1", x=-0.4, y=0.2, valid_until=5), 1)
-    b.feed("", WheelCommand(stamp=1, robot="r2", v=0, omega=0, left=0, right=0, reason="stale_pose"), 1)
-    out = dict(b.feed("", snapshot(held_r2=True), 2_000_000_000))
+        b.feed("", RobotPose(stamp=T0 + 1_000_000_000 + k * 100_000_000, seq=k, robot="r1", x=-0.5 + 0.02 * k, y=0.0,
+                             theta=0.1, uncertainty=0.03, marker=10), T0 + 1_000_000_000 + k * 100_000_000)
+    b.feed("", Target(stamp=T0, seq=1, robot="r1", x=-0.4, y=0.2, valid_until=T0 + 5), T0)
+    b.feed("", WheelCommand(stamp=T0, robot="r2", v=0, omega=0, left=0, right=0, reason="stale_pose"), T0)
+    out = dict(b.feed("", snapshot(held_r2=True), T0 + 2_000_000_000))
     floor = decoded(out["/floor"])
     ents = {e.id: e for e in floor.entities}
     assert {"region", "robot/r1", "robot/r2", "body/r1"} <= set(ents)
@@ -76,21 +77,21 @@ def test_a_planner_step_becomes_the_floor_scene_and_the_coverage_row():
 
 def test_poses_become_transforms_and_poses_in_the_floor_frame():
     b = SceneBuilder(INFO)
-    out = b.feed("", RobotPose(stamp=1_500_000_000, seq=1, robot="r2", x=0.25, y=-0.5, theta=np.pi / 2,
+    out = b.feed("", RobotPose(stamp=T0 + 1_500_000_000, seq=1, robot="r2", x=0.25, y=-0.5, theta=np.pi / 2,
                                uncertainty=0.03, marker=11), 1_500_000_000)
     topics = dict(out)
     tf = decoded(topics["/tf"]).transforms[0]
     assert (tf.parent_frame_id, tf.child_frame_id) == ("floor", "robot/r2")
     assert (tf.translation.x, tf.translation.y) == (0.25, -0.5)
     assert tf.rotation.z == pytest.approx(np.sin(np.pi / 4)) and tf.rotation.w == pytest.approx(np.cos(np.pi / 4))
-    assert tf.timestamp.seconds == 1 and tf.timestamp.nanos == 500_000_000
+    assert tf.timestamp.seconds == T0 // 10**9 + 1 and tf.timestamp.nanos == 500_000_000
     pose = decoded(topics["/robots/r2/pose"])
     assert pose.frame_id == "floor" and pose.pose.position.x == 0.25
 
 
 def test_a_camera_frame_becomes_image_annotations_and_calibration():
     K = [500.0, 0, 319.5, 0, 500.0, 179.5, 0, 0, 1.0]
-    frame = CameraFrame(stamp=7, seq=1, width=640, height=360, jpeg=b"\xff\xd8jpeg", K=K, D=[0.1, 0.01, 0, 0, 0],
+    frame = CameraFrame(stamp=T0 + 7, seq=1, width=640, height=360, jpeg=b"\xff\xd8jpeg", K=K, D=[0.1, 0.01, 0, 0, 0],
                         markers=[MarkerDetection(id=10, corners=[(10, 10), (20, 10), (20, 20), (10, 20)], role="robot",
                                                  robot="r1"),
                                  MarkerDetection(id=1, corners=[(50, 50), (60, 50), (60, 60), (50, 60)], role="reference")])
@@ -117,7 +118,7 @@ def test_frame_tap_is_bounded_and_drops_instead_of_waiting():
     noise = rng.integers(0, 256, (720, 1280, 3), dtype=np.uint8)  # incompressible: the worst JPEG
     data = encode_jpeg(noise, 100)
     assert data is not None and len(data) <= MAX_FRAME_JPEG_BYTES
-    frame = FrameTap(lambda f: None, rate=0, width=0, quality=100).frame(noise, 1, 1, None, None)
+    frame = FrameTap(lambda f: None, rate=0, width=0, quality=100).frame(noise, T0, 1, None, None)
     assert len(encode(frame)) < (1 << 20)  # fits the bus's payload limit as JSON
 
     release = threading.Event()
@@ -132,7 +133,7 @@ def test_frame_tap_is_bounded_and_drops_instead_of_waiting():
     try:
         t0 = time.perf_counter()
         for k in range(200):
-            tap.offer(img, k, k, None)
+            tap.offer(img, T0 + k, k, None)
             time.sleep(0.002)
         per_offer = (time.perf_counter() - t0) / 200 - 0.002
         assert per_offer < 0.002, per_offer  # the loop never waited for the encoder or the bus
@@ -220,7 +221,7 @@ def test_the_camera_pose_and_calibration_put_the_floor_where_the_image_shows_it(
     tracker.detector = tap.watch(tracker.detector)
     tracker.process(image, 0.0, 0)
     assert tracker.extrinsics is not None
-    frame = tap.frame(image, 5, 0, tracker.extrinsics, tap._last_detection)
+    frame = tap.frame(image, T0, 0, tracker.extrinsics, tap._last_detection)
     out = dict(camera_messages(frame))
     tf = decoded(out["/tf"]).transforms[0]
     cal = decoded(out["/camera/calibration"])

@@ -346,14 +346,17 @@ def decode(encoding: str, payload: bytes | bytearray | memoryview | str,
 
 # -- camera frames (issue 13): the tracker's low-rate JPEGs for the live view and the recording --
 MAX_FRAME_JPEG_BYTES = 600_000  # base64 in JSON: ~800 kB, under MAX_PAYLOAD_BYTES
+Pixel = Annotated[float, Field(ge=-1e5, le=1e5, description="px, OpenCV convention (pixel centres at integers)")]
+CameraMatrixEntry = Annotated[float, Field(ge=-1e7, le=1e7, description="px (K) or 1 (distortion)")]
+PoseEntry = Annotated[float, Field(ge=-1e6, le=1e6, description="m (position) or 1 (quaternion)")]
 
 
 class MarkerDetection(Message):
     """One ArUco marker found in a CameraFrame: its id and corners (px of that frame's image,
     OpenCV order: top-left, top-right, bottom-right, bottom-left of the marker)."""
 
-    id: int = Field(ge=0)
-    corners: Annotated[list[Point], Field(min_length=4, max_length=4)]
+    id: int = Field(ge=0, le=65535)
+    corners: Annotated[list[tuple[Pixel, Pixel]], Field(min_length=4, max_length=4)]
     role: Literal["reference", "robot", "unknown"] = "unknown"
     robot: Id | None = None
 
@@ -371,12 +374,12 @@ class CameraFrame(Message):
     height: int = Field(gt=0, le=8192)
     jpeg: bytes = Field(max_length=MAX_FRAME_JPEG_BYTES)
     markers: list[MarkerDetection] = Field(default_factory=list, max_length=256)
-    K: Annotated[list[float], Field(min_length=9, max_length=9)] | None = None
-    D: list[float] = Field(default_factory=list, max_length=14)
+    K: Annotated[list[CameraMatrixEntry], Field(min_length=9, max_length=9)] | None = None
+    D: list[CameraMatrixEntry] = Field(default_factory=list, max_length=14)
     floor_ok: bool = False            # the tracker had a floor calibration for this frame
     # the camera's optical frame (+x right, +y down, +z forward) in the floor frame, from the
     # floor calibration: x, y, z (m), qx, qy, qz, qw; None without a floor calibration
-    camera_pose: Annotated[list[float], Field(min_length=7, max_length=7)] | None = None
+    camera_pose: Annotated[list[PoseEntry], Field(min_length=7, max_length=7)] | None = None
 
 
 MESSAGE_TYPES[CameraFrame.__name__] = CameraFrame
