@@ -168,6 +168,7 @@ def test_analyze_and_compare_on_a_moved_copy_give_the_same_answer(viewed_lab, mo
     a, b = json.loads(beside.stdout), json.loads(alone.stdout)
     assert b["context"]["source"].endswith("(covfleet.lab metadata)")
     assert a["coverage"] == b["coverage"] and a["coverage"]["Ha_final"] >= 95
+    assert a["agreement"] == b["agreement"] and a["robots"] == b["robots"] and a["loop"] == b["loop"]
     assert b["undecodable"] == 0  # the view channels are not mistaken for covfleet messages
     cmp = covfleet("compare", str(moved), str(viewed_lab["out"] / "run.mcap"), "--json", cwd=moved.parent)
     assert cmp.returncode == 0, cmp.stderr

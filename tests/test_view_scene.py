@@ -242,3 +242,17 @@ def test_the_camera_pose_and_calibration_put_the_floor_where_the_image_shows_it(
         px, _ = cv2.projectPoints(np.asarray(floor_pts, dtype=float), rvec, -R @ C, K, np.array(cal.D))
         err = np.linalg.norm(px.reshape(4, 2) - detected[ref.id], axis=1)
         assert err.max() < 1.5, (ref.id, err)  # px of the 640-wide image
+
+
+def test_the_recordings_lab_document_analyses_as_the_lab_file_does(tmp_path):
+    """The covfleet.lab metadata a recording carries gives the same analysis context as its lab file
+    (region, radii, gains, scheme, period, pose timeout and the acceptance rules)."""
+    from services.lab.labfile import write_sim_lab
+    from services.recorder.context import context_from_lab, context_from_metadata
+    from services.view.labinfo import lab_info
+
+    _, lab = write_sim_lab(tmp_path, robots=3)
+    from_file = context_from_lab(lab)
+    from_metadata = context_from_metadata(json.loads(json.dumps(lab_info(lab))))
+    from_file.source = from_metadata.source = ""
+    assert from_metadata == from_file

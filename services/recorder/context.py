@@ -55,9 +55,14 @@ class RunContext:
     def to_json(self) -> dict:
         doc = {"region": [list(v) for v in self.region_vertices],
                "robots": [{"id": r.id, "sensing_radius": r.sensing_radius, "uncertainty": r.uncertainty,
+                           "gain": r.gain, "rotation_gain": r.rotation_gain,
                            **({"pattern": r.pattern.model_dump(mode="json")} if r.pattern is not None else {})}
                           for r in self.robots.values()],
-               "scheme": self.scheme, "period": self.period, "pose_timeout": self.pose_timeout}
+               "scheme": self.scheme, "period": self.period, "pose_timeout": self.pose_timeout,
+               # the acceptance rules too: a recording's metadata must analyse as its lab file does
+               "future_tolerance": self.future_tolerance, "clock_window": self.clock_window}
+        if self.frame_period is not None:
+            doc["frame_period"] = self.frame_period
         if self.density_spec is not None:
             doc["density"] = self.density_spec.model_dump(mode="json")
         return doc
@@ -83,12 +88,16 @@ def context_from_metadata(info: dict, source: str = "") -> RunContext:
     try:
         patterns = TypeAdapter(SensingPatternSpec)
         robots = {str(r["id"]): RobotInfo(str(r["id"]), float(r["sensing_radius"]), float(r.get("uncertainty", 0.0)),
-                                          patterns.validate_python(r["pattern"]) if r.get("pattern") else None)
+                                          patterns.validate_python(r["pattern"]) if r.get("pattern") else None,
+                                          float(r.get("gain", 1.0)), float(r.get("rotation_gain", 1.0)))
                   for r in info["robots"]}
         density = TypeAdapter(DensitySpec).validate_python(info["density"]) if info.get("density") else None
         return RunContext(region_vertices=[(float(x), float(y)) for x, y in info["region"]], robots=robots,
                           scheme=str(info.get("scheme", "awgv")), period=float(info.get("period", 0.1)),
-                          pose_timeout=float(info.get("pose_timeout", 0.5)), source=source, density_spec=density)
+                          pose_timeout=float(info.get("pose_timeout", 0.5)), source=source, density_spec=density,
+                          future_tolerance=float(info.get("future_tolerance", 5.0)),
+                          clock_window=float(info.get("clock_window", 5.0)),
+                          frame_period=float(info["frame_period"]) if info.get("frame_period") is not None else None)
     except (KeyError, TypeError, ValueError) as exc:  # pydantic's ValidationError is a ValueError
         raise AnalysisError(f"{source}: covfleet.lab metadata is malformed ({exc!r})") from None
 
