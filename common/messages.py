@@ -18,7 +18,7 @@ from typing import Annotated, Literal
 
 import math
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, JsonValue, ValidationError
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, JsonValue, ValidationError, model_validator
 
 # A CoverageSnapshot of 256 robots with detailed cells stays well below this.
 MAX_PAYLOAD_BYTES = 1 << 20
@@ -59,7 +59,11 @@ class RobotPose(Message):
 
 
 class Target(Message):
-    """A planner's target point for one robot (floor frame, m), valid until `valid_until` (ns)."""
+    """A planner's target for one robot (floor frame, m), valid until `valid_until` (ns).
+
+    With `heading` (rad, floor frame, CCW from +x) it is a pose target: the robot turns to it
+    once at the point, and has arrived when within `heading_tolerance` (rad) of it too. Both
+    are given together or not at all; without them the target is a point, as in the chapter."""
 
     stamp: Stamp
     seq: Seq                          # plan sequence number (one per planner step)
@@ -67,10 +71,19 @@ class Target(Message):
     x: float
     y: float
     valid_until: Stamp
+    heading: float | None = None      # rad, floor frame; None: any heading will do
+    heading_tolerance: float | None = Field(default=None, gt=0, le=math.pi)  # rad
+
+    @model_validator(mode="after")
+    def _heading_with_tolerance(self) -> "Target":
+        if (self.heading is None) != (self.heading_tolerance is None):
+            raise ValueError("heading and heading_tolerance must be given together")
+        return self
 
 
 CommandReason = Literal[
     "drive",          # moving toward the target
+    "turn",           # at the target point, turning in place to the target's heading
     "arrived",        # within tolerance of the target: zero velocity
     "stale_target",   # newest target older than the target timeout
     "stale_pose",     # newest pose older than the pose timeout

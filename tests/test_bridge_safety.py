@@ -174,3 +174,80 @@ def test_bridge_brakes_at_the_lab_files_then_the_robots_then_the_default_deceler
     bridge.set_braking(RobotConfig(**config) if config is not None else None)
     assert bridge.controller.decel == pytest.approx(decel)
     assert math.degrees(bridge.controller.rot_decel) == pytest.approx(rot_decel_deg)
+
+
+# -- pose targets (a heading with its own tolerance) ------------------------------------------
+def pose_target(t, x=0.1, y=0.0, heading=1.0, tol=0.03, seq=1, valid=1.0):
+    return Target(stamp=t, seq=seq, robot="r1", x=x, y=y, valid_until=t + int(valid * S), heading=heading,
+                  heading_tolerance=tol)
+
+
+def test_a_pose_target_drives_to_the_point_then_turns_then_arrives(ctl):
+    ctl.decel, ctl.rot_decel = 0.5, math.radians(300)
+    ctl.on_pose(pose(T0, x=0.0, th=0.0))
+    ctl.on_target(pose_target(T0, x=0.1, heading=1.0))
+    d = ctl.decide(T0 + 1)
+    assert d.reason == "drive" and d.v > 0
+    ctl.on_pose(pose(T0 + 2, x=0.098, th=0.0))
+    d = ctl.decide(T0 + 3)
+    assert d.reason == "turn" and d.v == 0.0 and d.omega > 0 and d.target_seq == 1
+    ctl.on_pose(pose(T0 + 4, x=0.108, th=0.5))  # 8 mm off while turning: tracker noise, keep turning
+    assert ctl.decide(T0 + 5).reason == "turn"
+    ctl.on_pose(pose(T0 + 6, x=0.099, th=0.98))
+    d = ctl.decide(T0 + 7)
+    assert (d.v, d.omega, d.reason) == (0.0, 0.0, "arrived")
+    ctl.on_pose(pose(T0 + 8, x=0.099, th=0.90))  # off the heading again (pushed): turns back
+    d = ctl.decide(T0 + 9)
+    assert d.reason == "turn" and d.omega > 0
+    ctl.on_pose(pose(T0 + 10, x=0.13, th=0.98))  # pushed 3 cm away: drives back to the point
+    assert ctl.decide(T0 + 11).reason == "drive"
+
+
+@pytest.mark.parametrize("heading,tol", [(float("nan"), 0.03), (float("inf"), 0.03), (-float("inf"), 0.03),
+                                         (1.0, 0.0), (1.0, -0.1), (1.0, float("nan")), (1.0, None)])
+def test_a_pose_target_with_a_bad_heading_is_refused_and_counted(ctl, heading, tol):
+    # the wire model refuses these when decoding (tests/test_heading.py sends them to a real
+    # bridge); a Target built without validation must be refused by the controller as well
+    with pytest.raises(ValueError):
+        pose_target(T0, heading=heading, tol=tol)
+    ctl.on_pose(pose(T0))
+    assert ctl.on_target(target(T0, x=0.0))  # a good target the robot has arrived at
+    bad = Target.model_construct(stamp=T0 + 1, seq=2, robot="r1", x=0.3, y=0.0, valid_until=T0 + S,
+                                 heading=heading, heading_tolerance=tol)
+    assert not ctl.on_target(bad)
+    assert ctl.rejected["target_bad_heading"] == 1
+    d = ctl.decide(T0 + 2)
+    assert (d.v, d.omega, d.reason, d.target_seq) == (0.0, 0.0, "arrived", 1)
+
+
+def test_a_pose_target_keeps_the_region_rule(ctl):
+    ctl.on_pose(pose(T0, x=0.499, y=0.1, th=math.pi / 2))
+    ctl.on_target(pose_target(T0, x=0.40, y=0.3, heading=0.0))
+    d = ctl.decide(T0 + 1)
+    assert (d.v, d.reason) == (0.0, "region") and d.omega > 0
+    ctl.on_target(pose_target(T0 + 1, x=5.0, y=5.0, heading=0.0))  # outside Ω ⊖ r: refused
+    assert ctl.decide(T0 + 2).reason == "region" and ctl.rejected["target_outside_region"] >= 1
+
+
+def test_a_target_without_heading_drives_exactly_as_before(ctl):
+    """The point target's command is the chapter's law with the braking caps, bit for bit, on a
+    grid of poses and targets (what the bridge computed before pose targets existed)."""
+    from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error
+
+    ctl.decel, ctl.rot_decel = 0.5, math.radians(300)
+    n = 0
+    for k, (x, y, th) in enumerate([(0.0, 0.0, 0.0), (-0.2, 0.1, 2.5), (0.1, -0.3, -1.0), (0.3, 0.2, 3.1)]):
+        for tx, ty in [(0.0, 0.004), (0.05, 0.0), (-0.1, 0.1), (0.2, -0.2), (-0.3, -0.25)]:
+            ctl.on_pose(pose(T0 + 2 * n, x=x, y=y, th=th))
+            ctl.on_target(target(T0 + 2 * n, x=tx, y=ty, seq=n))
+            d = ctl.decide(T0 + 2 * n + 1)
+            dist = math.hypot(tx - x, ty - y)
+            if dist <= 0.005:
+                assert (d.v, d.omega, d.reason) == (0.0, 0.0, "arrived")
+            else:
+                want = braking_limit(*feedback_law((x, y, th), (tx, ty)), dist, heading_error((x, y, th), (tx, ty)),
+                                     decel=0.5, rot_decel=math.radians(300))
+                assert d.reason in ("drive", "region") and d.omega == want[1]
+                assert d.v == (want[0] if d.reason == "drive" else 0.0)
+            n += 1
+    assert n == 20

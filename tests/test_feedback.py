@@ -116,3 +116,81 @@ def test_clamps():
     left, right = clamp_wheels(1.5, 0.5, 1.0)
     assert (left, right) == (pytest.approx(1.0), pytest.approx(1 / 3))   # same turn radius
     assert clamp_wheels(0.2, -0.1, 1.0) == (0.2, -0.1)
+
+
+# -- pose targets: drive to the point, then turn in place to the heading ----------------------
+from services.robot_bridge.feedback import RESUME_FACTOR, braking_limit, pose_target_law, turn_error, turn_law  # noqa: E402
+
+
+def test_turn_law_takes_the_shorter_way_and_respects_omega_max():
+    assert turn_law(3.0, -3.0) > 0            # +0.28 rad across ±π, not −6 rad
+    assert turn_law(-3.0, 3.0) < 0
+    assert turn_law(0.0, 0.05) == pytest.approx(0.5)            # |e| / T_s
+    assert turn_law(0.0, 2.0) == pytest.approx(DEFAULT_OMEGA_MAX)  # capped
+    assert turn_law(1.0, 1.0) == 0.0
+    assert turn_error(3.0, -3.0) == pytest.approx(2 * math.pi - 6.0)
+
+
+def test_pose_target_phases():
+    kw = dict(position_tolerance=0.005, heading_tolerance=0.03)
+    v, w, phase = pose_target_law((0.0, 0.0, 0.0), (0.2, 0.0), 1.5, **kw)
+    assert phase == "drive" and v > 0 and w == pytest.approx(0.0)   # the point first, heading ignored
+    v, w, phase = pose_target_law((0.199, 0.0, 0.0), (0.2, 0.0), 1.5, **kw)
+    assert phase == "turn" and v == 0.0 and w == pytest.approx(DEFAULT_OMEGA_MAX)
+    v, w, phase = pose_target_law((0.199, 0.0, 1.49), (0.2, 0.0), 1.5, **kw)
+    assert (v, w, phase) == (0.0, 0.0, "arrived")
+    # at the point, a drift below RESUME_FACTOR · tolerance keeps turning, beyond it drives again
+    off = (0.2 + 0.8 * RESUME_FACTOR * 0.005, 0.0, 0.0)
+    assert pose_target_law(off, (0.2, 0.0), 1.5, **kw)[2] == "drive"
+    assert pose_target_law(off, (0.2, 0.0), 1.5, at_point=True, **kw)[2] == "turn"
+    far = (0.2 + 1.2 * RESUME_FACTOR * 0.005, 0.0, 0.0)
+    assert pose_target_law(far, (0.2, 0.0), 1.5, at_point=True, **kw)[2] == "drive"
+
+
+def test_pose_target_turn_is_braked_like_the_drive():
+    # 0.1 rad to go at 300 deg/s² can stop from at most sqrt(2·5.24·0.1) = 1.02 rad/s
+    _, w, phase = pose_target_law((0, 0, 0), (0, 0), 0.1, position_tolerance=0.005, heading_tolerance=0.01,
+                                  rot_decel=math.radians(300))
+    assert phase == "turn" and w == pytest.approx(min(1.0, math.sqrt(2 * math.radians(300) * 0.1)))
+    v, w, phase = pose_target_law((0, 0, 0), (0.3, 0.0), 0.0, position_tolerance=0.005, heading_tolerance=0.01,
+                                  decel=0.5, rot_decel=5.0)
+    assert phase == "drive" and (v, w) == braking_limit(*feedback_law((0, 0, 0), (0.3, 0.0)), 0.3, 0.0,
+                                                        decel=0.5, rot_decel=5.0)
+
+
+def test_pose_target_bad_tolerances_name_the_field():
+    for tol in (0.0, -0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="heading_tolerance"):
+            pose_target_law((0, 0, 0), (1, 1), 0.0, position_tolerance=0.005, heading_tolerance=tol)
+    with pytest.raises(ValueError, match="heading: nan"):
+        pose_target_law((0, 0, 0), (0, 0), float("nan"), position_tolerance=0.005, heading_tolerance=0.1)
+
+
+def _ramp(current: float, wanted: float, acc: float, dt: float) -> float:
+    step = acc * dt
+    return wanted if abs(wanted - current) <= step else current + math.copysign(step, wanted - current)
+
+
+@settings(max_examples=50, deadline=None)
+@given(coord, coord, angle, coord, coord, angle)
+def test_closed_loop_reaches_point_and_heading_on_a_ramping_robot(x, y, th, tx, ty, heading):
+    """A unicycle that ramps to its commands at the AmigoBot's 0.5 m/s², 300 deg/s² (as the
+    emulator and the real robot do), commanded every T_s = 0.1 s with the braking caps, ends
+    within both tolerances and at rest."""
+    acc, rot = 0.5, math.radians(300)
+    px, py, pth, v, w = x, y, th, 0.0, 0.0
+    at_point, phase = False, "drive"
+    for _ in range(1200):
+        cv, cw, phase = pose_target_law((px, py, pth), (tx, ty), heading, position_tolerance=0.005,
+                                        heading_tolerance=0.03, at_point=at_point, decel=acc, rot_decel=rot)
+        at_point = phase != "drive"
+        if phase == "arrived" and abs(v) < 1e-9 and abs(w) < 1e-9:
+            break
+        for _ in range(10):
+            v, w = _ramp(v, cv, acc, 0.01), _ramp(w, cw, rot, 0.01)
+            pth += w * 0.01
+            px += v * math.cos(pth) * 0.01
+            py += v * math.sin(pth) * 0.01
+    assert phase == "arrived"
+    assert math.hypot(tx - px, ty - py) <= RESUME_FACTOR * 0.005
+    assert abs(turn_error(pth, heading)) <= 0.03

@@ -112,3 +112,67 @@ def clamp_wheels(left: float, right: float, wheel_max: float) -> tuple[float, fl
         return left, right
     k = wheel_max / peak
     return left * k, right * k
+
+
+# -- pose targets (anisotropic scheme): the point, then the heading --------------------------
+# A pose target is reached in two phases: the chapter's law above drives to the point (it
+# turns the robot to face the point, so it cannot also hold a heading), then the robot turns
+# in place to the target heading. Turning in place keeps the robot point where it is, so the
+# position stays reached. Once the point is reached the robot counts as "at the point" until
+# it drifts RESUME_FACTOR times the position tolerance away (tracker noise must not send a
+# robot that is turning back to drive, which would turn it to face the point again).
+RESUME_FACTOR = 2.0
+
+PosePhase = str  # "drive" | "turn" | "arrived"
+
+
+def turn_error(theta: float, heading: float) -> float:
+    """heading − θ wrapped to (−π, π] (rad): the signed turn that brings θ to `heading`."""
+    return wrap_angle(_finite("heading", heading) - _finite("pose.theta", theta))
+
+
+def turn_law(theta: float, heading: float, *, period: float = 0.1,
+             omega_max: float = DEFAULT_OMEGA_MAX) -> float:
+    """ω (rad/s) of a turn in place from θ to `heading` (rad): the rotational half of the
+    chapter's law with the robot at its point, ω = sign(e)·min(|e| / T_s, ω_max),
+    e = heading − θ wrapped to (−π, π]; the shorter way round."""
+    if not period > 0:
+        raise ValueError(f"period: {period!r} must be > 0 s")
+    if not omega_max >= 0:
+        raise ValueError(f"omega_max: {omega_max!r} must be ≥ 0 rad/s")
+    e = turn_error(theta, heading)
+    return math.copysign(min(abs(e) / period, omega_max), e) if e != 0.0 else 0.0
+
+
+def pose_target_law(pose: tuple[float, float, float], target: tuple[float, float], heading: float, *,
+                    position_tolerance: float, heading_tolerance: float, at_point: bool = False,
+                    period: float = 0.1, v_max: float = DEFAULT_V_MAX, omega_max: float = DEFAULT_OMEGA_MAX,
+                    decel: float | None = None, rot_decel: float | None = None
+                    ) -> tuple[float, float, PosePhase]:
+    """(v m/s, ω rad/s, phase) that bring a unicycle at `pose` (x m, y m, θ rad, floor frame)
+    to the pose target (x, y m; `heading` rad).
+
+    phase "drive": farther than position_tolerance (m) from the point (or, with at_point, than
+    RESUME_FACTOR times it): feedback_law, capped by braking_limit, as for a point target.
+    phase "turn": at the point, more than heading_tolerance (rad) off the heading: v = 0 and
+    turn_law, capped by braking_limit so the turn stops on the heading (rot_decel rad/s²).
+    phase "arrived": both within tolerance: (0, 0)."""
+    if not (position_tolerance > 0 and math.isfinite(position_tolerance)):
+        raise ValueError(f"position_tolerance: {position_tolerance!r} must be a finite number > 0 m")
+    if not (heading_tolerance > 0 and math.isfinite(heading_tolerance)):
+        raise ValueError(f"heading_tolerance: {heading_tolerance!r} must be a finite number > 0 rad")
+    x, y, theta = (_finite("pose.x", pose[0]), _finite("pose.y", pose[1]), _finite("pose.theta", pose[2]))
+    tx, ty = _finite("target.x", target[0]), _finite("target.y", target[1])
+    distance = math.hypot(tx - x, ty - y)
+    reach = position_tolerance * (RESUME_FACTOR if at_point else 1.0)
+    if distance > reach:
+        v, omega = feedback_law((x, y, theta), (tx, ty), period=period, v_max=v_max, omega_max=omega_max)
+        v, omega = braking_limit(v, omega, distance, heading_error((x, y, theta), (tx, ty)),
+                                 decel=decel, rot_decel=rot_decel)
+        return v, omega, "drive"
+    e = turn_error(theta, heading)
+    if abs(e) <= heading_tolerance:
+        return 0.0, 0.0, "arrived"
+    omega = turn_law(theta, heading, period=period, omega_max=omega_max)
+    _, omega = braking_limit(0.0, omega, 0.0, e, decel=decel, rot_decel=rot_decel)
+    return 0.0, omega, "turn"

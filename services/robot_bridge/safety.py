@@ -5,7 +5,8 @@ Rules, in order (spec system.md "Time and safety rules"):
 2. no pose yet / pose older than pose_timeout (by its capture stamp) -> zero, "no_pose" / "stale_pose"
 3. no target yet / target older than target_timeout or past valid_until -> zero, "no_target" / "stale_target"
 4. target outside the region shrunk by r   -> zero, "region" (the planner never sends one; refuse it)
-5. within the arrival tolerance            -> zero, "arrived"
+5. within the arrival tolerance            -> zero, "arrived" (a pose target, one with a heading:
+   within its heading_tolerance too; at the point but off the heading -> turn in place, "turn")
 6. otherwise the chapter's feedback law, its speeds capped so the robot can stop on the
    target at its own decelerations, applied to the pose predicted to now: the camera's
    pose is from its capture time, typically 50-150 ms ago, and the robot has moved since at
@@ -26,7 +27,7 @@ from common.lab import BridgeSection
 from common.messages import EStop, RobotPose, Target
 from common.planning import ARRIVAL_TOLERANCE, POSE_OUTSIDE_TOLERANCE
 from common.region import Region
-from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error, wrap_angle
+from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error, pose_target_law, wrap_angle
 
 
 @dataclass(frozen=True)
@@ -59,7 +60,8 @@ class BridgeController:
         self.target: Target | None = None
         self.estop: EStop | None = None
         self.rejected = {"pose_wrong_robot": 0, "target_wrong_robot": 0, "pose_old": 0, "target_old": 0,
-                         "target_outside_region": 0, "pose_outside_region": 0}
+                         "target_outside_region": 0, "pose_outside_region": 0, "target_bad_heading": 0}
+        self._at_point: tuple[float, float] | None = None  # pose target whose point was reached (x, y)
 
     def on_pose(self, pose: RobotPose) -> bool:
         """Keep the pose if it is this robot's and newer than the one held; True if kept."""
@@ -82,6 +84,10 @@ class BridgeController:
             return False
         if self.target is not None and target.stamp < self.target.stamp:
             self.rejected["target_old"] += 1
+            return False
+        if target.heading is not None and not _usable_heading(target):
+            # the wire model refuses these; a target built in-process without validation must not drive
+            self.rejected["target_bad_heading"] += 1
             return False
         self.target = target
         return True
@@ -114,21 +120,45 @@ class BridgeController:
             self.rejected["target_outside_region"] += 1
             return stop("region")
         x, y, theta = predict_pose(pose, now_ns, velocity, self.settings.pose_timeout)
-        if math.hypot(target.x - x, target.y - y) <= self.arrival_tolerance:
-            return stop("arrived")
-        v, omega = feedback_law((x, y, theta), (target.x, target.y),
-                                period=self.settings.period, v_max=self.settings.v_max,
-                                omega_max=self.settings.omega_max)
-        v, omega = braking_limit(v, omega, math.hypot(target.x - x, target.y - y),
-                                 heading_error((x, y, theta), (target.x, target.y)),
-                                 decel=self.decel, rot_decel=self.rot_decel)
+        reason = "drive"
+        if target.heading is not None:
+            v, omega, reason = self._pose_target(target, (x, y, theta))
+            if reason == "arrived":
+                return stop("arrived")
+        else:  # a point target: the chapter's law, exactly as before headings existed
+            if math.hypot(target.x - x, target.y - y) <= self.arrival_tolerance:
+                return stop("arrived")
+            v, omega = feedback_law((x, y, theta), (target.x, target.y),
+                                    period=self.settings.period, v_max=self.settings.v_max,
+                                    omega_max=self.settings.omega_max)
+            v, omega = braking_limit(v, omega, math.hypot(target.x - x, target.y - y),
+                                     heading_error((x, y, theta), (target.x, target.y)),
+                                     decel=self.decel, rot_decel=self.rot_decel)
         if self.region is not None and v != 0.0:
             now_margin = self.region.signed_distance((x, y))
             ahead = (x + v * self.settings.period * math.cos(theta), y + v * self.settings.period * math.sin(theta))
             next_margin = self.region.signed_distance(ahead)
             if next_margin < 0 and next_margin < now_margin:
                 return DriveDecision(0.0, omega, "region", pose_stamp, target_seq)
-        return DriveDecision(v, omega, "drive", pose_stamp, target_seq)
+        return DriveDecision(v, omega, reason, pose_stamp, target_seq)
+
+    def _pose_target(self, target: Target, pose: tuple[float, float, float]) -> tuple[float, float, str]:
+        """(v, ω, "drive" | "turn" | "arrived") towards a pose target (feedback.pose_target_law),
+        remembering that its point was reached so the turn is not undone by tracker noise."""
+        point = (target.x, target.y)
+        v, omega, phase = pose_target_law(
+            pose, point, target.heading, position_tolerance=self.arrival_tolerance,
+            heading_tolerance=target.heading_tolerance, at_point=self._at_point == point,
+            period=self.settings.period, v_max=self.settings.v_max, omega_max=self.settings.omega_max,
+            decel=self.decel, rot_decel=self.rot_decel)
+        self._at_point = point if phase != "drive" else None
+        return v, omega, phase
+
+
+def _usable_heading(target: Target) -> bool:
+    tol = target.heading_tolerance
+    return (isinstance(target.heading, (int, float)) and math.isfinite(target.heading)
+            and isinstance(tol, (int, float)) and math.isfinite(tol) and 0 < tol <= math.pi)
 
 
 def predict_pose(pose: RobotPose, now_ns: int, velocity: tuple[float, float] | None,
