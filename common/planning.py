@@ -5,7 +5,11 @@ robot's law u_i into a target q_i^t = q_i + step·u_i kept inside Ω_i^s (17), a
 targets to the robots' feedback controllers. In the chapter's experiment mode a new round
 starts only when every robot is within d_t of its target; in continuous mode every period.
 
-Pure: positions in the floor frame (m), times in seconds supplied by the caller.
+Schemes with a rotation law (the anisotropic one, (27)) also give each robot a target heading
+θ_i^t = θ_i + step·ω_i, capped at max_rotation like the position at max_displacement; a round
+is then reached when every robot is within d_t of its point and d_θ of its heading.
+
+Pure: positions in the floor frame (m), headings in rad, times in seconds supplied by the caller.
 """
 from __future__ import annotations
 
@@ -14,13 +18,19 @@ from typing import Literal, Mapping, Sequence
 
 import numpy as np
 
+from common.geometry import wrap_angle
 from common.region import Region
 
 PlanMode = Literal["experiment", "continuous"]
+# schemes whose law also turns the robots (ω_i, law (27)): their targets carry a heading
+ROTATION_SCHEMES = ("anisotropic",)
 
 # m: a bridge commands zero within this distance of its target ("arrived"); the planner's
 # convergence test uses the same distance, since smaller target moves move no robot
 ARRIVAL_TOLERANCE = 0.005
+# rad: a bridge stops turning within this of a target heading (the Target's heading_tolerance);
+# the convergence test uses it too. About 2°: above the synthetic camera's heading noise.
+HEADING_ARRIVAL_TOLERANCE = 0.035
 # m beyond ∂Ω a reported pose may lie (tracker noise) before planner and bridges refuse it
 POSE_OUTSIDE_TOLERANCE = 0.05
 
@@ -37,6 +47,18 @@ class PlanSettings:
     # m: a round whose targets all lie this close to their robots is "converged": no robot
     # will move for it (a bridge calls a target this close "arrived"), so the run is at rest
     converged_displacement: float = ARRIVAL_TOLERANCE
+    heading_tolerance: float = 0.05   # d_θ (rad): a robot this close to its target heading has reached it
+    max_rotation: float = 0.5         # rad: a target heading is never further than this from the robot's
+    converged_rotation: float = HEADING_ARRIVAL_TOLERANCE  # rad, as converged_displacement
+
+
+def heading_targets(headings: np.ndarray, omega: np.ndarray, settings: PlanSettings) -> np.ndarray:
+    """Target headings (n,) in (−π, π]: θ_i + step·ω_i with the turn capped at ±max_rotation (rad).
+
+    The cap plays the role of max_displacement: a round asks for a turn the robot finishes
+    quickly, and the next round's law is evaluated at the heading actually reached."""
+    turn = np.clip(settings.step * np.asarray(omega, dtype=float), -settings.max_rotation, settings.max_rotation)
+    return np.array([wrap_angle(float(h) + float(t)) for h, t in zip(np.asarray(headings, dtype=float), turn)])
 
 
 def law_targets(region: Region, positions: np.ndarray, u: np.ndarray, uncertainty: np.ndarray,
@@ -72,15 +94,21 @@ class TargetProtocol:
 
     settings: PlanSettings = field(default_factory=PlanSettings)
     targets: dict[str, np.ndarray] = field(default_factory=dict)
+    headings: dict[str, float] = field(default_factory=dict)  # target headings (rad) of pose targets
     round_started: float | None = None
     rounds: int = 0
 
     def reached(self, positions: Mapping[str, Sequence[float]]) -> dict[str, bool]:
-        """Per robot with a target: is it within d_t of it?"""
+        """Per robot with a target: is it within d_t of it (and, for a pose target, within d_θ
+        of its heading)? positions: (x, y) or (x, y, θ); a pose target needs θ."""
         out = {}
         for rid, tgt in self.targets.items():
             if rid in positions:
-                out[rid] = float(np.hypot(*(np.asarray(positions[rid][:2]) - tgt))) <= self.settings.tolerance
+                ok = float(np.hypot(*(np.asarray(positions[rid][:2]) - tgt))) <= self.settings.tolerance
+                if ok and rid in self.headings:
+                    p = positions[rid]
+                    ok = len(p) > 2 and abs(wrap_angle(self.headings[rid] - float(p[2]))) <= self.settings.heading_tolerance
+                out[rid] = ok
         return out
 
     def due(self, positions: Mapping[str, Sequence[float]], now: float) -> bool:
@@ -93,8 +121,10 @@ class TargetProtocol:
             return True
         return all(self.reached(positions).values())
 
-    def start_round(self, targets: Mapping[str, Sequence[float]], now: float) -> None:
+    def start_round(self, targets: Mapping[str, Sequence[float]], now: float,
+                    headings: Mapping[str, float] | None = None) -> None:
         self.targets = {rid: np.asarray(t, dtype=float)[:2] for rid, t in targets.items()}
+        self.headings = {rid: float(h) for rid, h in (headings or {}).items()}
         self.round_started = now
         self.rounds += 1
 
@@ -103,3 +133,8 @@ def round_displacement(positions: Mapping[str, Sequence[float]], targets: Mappin
     """Largest distance (m) between a robot and its new target: small means converged."""
     d = [float(np.hypot(*(np.asarray(targets[k][:2]) - np.asarray(positions[k][:2])))) for k in targets if k in positions]
     return max(d, default=0.0)
+
+
+def round_rotation(headings: Mapping[str, float], targets: Mapping[str, float]) -> float:
+    """Largest turn (rad) between a robot's heading and its new target heading: small means converged."""
+    return max((abs(wrap_angle(targets[k] - headings[k])) for k in targets if k in headings), default=0.0)

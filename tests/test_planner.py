@@ -95,3 +95,41 @@ def test_other_schemes_plan_too(scheme):
     feed(p, START)
     targets, snap = p.step()
     assert len(targets) == 3 and snap.scheme == scheme and snap.H > 0
+
+
+def test_anisotropic_targets_carry_the_rotation_laws_heading_and_disk_targets_none():
+    from common.geometry import wrap_angle
+    from common.laws import coverage_step
+    from common.planning import HEADING_ARRIVAL_TOLERANCE
+    from services.planner.service import agent_for
+
+    lab_ = parse_lab({"region": {"vertices": EXPERIMENT_REGION_VERTICES}, "planner": {"scheme": "anisotropic"},
+                      "robots": [{"id": f"r{k}", "marker": 10 + k, "rotation_gain": 20.0,
+                                  "pattern": {"kind": "ellipse", "a": 0.45, "b": 0.18, "offset": [0.3, 0.0]}}
+                                 for k in range(1, 4)]})
+    starts = {"r1": (-0.277, -0.151, -0.6), "r2": (0.151, -0.252, 2.0), "r3": (-0.05, 0.202, -1.2)}
+    p = Planner(lab_)
+    feed(p, starts)
+    targets, _ = p.step()
+    agents = [agent_for(lab_.robot(i), *starts[i]) for i in sorted(starts)]
+    omega = coverage_step("anisotropic", p.region, agents).omega
+    for i, w in zip(sorted(starts), omega):
+        t = targets[i]
+        assert abs(w) > 0.5  # these starts matter: every robot's law turns it
+        assert t.heading == pytest.approx(wrap_angle(starts[i][2] + float(np.clip(0.1 * w, -0.5, 0.5))))
+        assert t.heading_tolerance == HEADING_ARRIVAL_TOLERANCE
+    # a round is reached only when the headings are too
+    feed(p, {i: (targets[i].x, targets[i].y, starts[i][2]) for i in starts})
+    _, snap = p.step()
+    assert snap.plan_round == 1
+    feed(p, {i: (targets[i].x, targets[i].y, targets[i].heading) for i in starts})
+    _, snap = p.step()
+    assert snap.plan_round == 2
+    # a held robot is told to stay where it is, with no heading to turn to
+    p.on_bridge_alive("covfleet/sim/alive/bridge/r2", False)
+    targets, _ = p.step()
+    assert targets["r2"].heading is None and targets["r1"].heading is not None
+    # disks: no rotation law, no heading
+    q = Planner(lab())
+    feed(q, START)
+    assert all(t.heading is None and t.heading_tolerance is None for t in q.step()[0].values())

@@ -56,3 +56,25 @@ def test_experiment_rounds_wait_for_every_robot():
 def test_round_displacement_is_the_largest_move():
     assert round_displacement({"a": (0, 0), "b": (1, 1)}, {"a": (0.003, 0.004), "b": (1, 1), "c": (9, 9)}) \
         == pytest.approx(0.005)
+
+
+def test_heading_targets_integrate_the_rotation_law_capped_and_wrapped():
+    from common.planning import heading_targets
+
+    s = PlanSettings(step=0.1, max_rotation=0.5)
+    out = heading_targets(np.array([0.0, 1.0, 3.1, -3.1]), np.array([2.0, -30.0, 1.0, 0.0]), s)
+    assert out[0] == pytest.approx(0.2)                   # θ + step·ω
+    assert out[1] == pytest.approx(0.5)                   # capped at max_rotation
+    assert out[2] == pytest.approx(3.2 - 2 * np.pi)       # wrapped to (−π, π]
+    assert out[3] == pytest.approx(-3.1)
+
+
+def test_a_pose_target_round_waits_for_the_heading_too():
+    from common.planning import round_rotation
+
+    proto = TargetProtocol(PlanSettings(mode="experiment", tolerance=0.02, heading_tolerance=0.05))
+    proto.start_round({"a": (0.1, 0.0), "b": (0.0, 0.1)}, now=0.0, headings={"a": 3.1})
+    assert not proto.due({"a": (0.1, 0.0, 2.9), "b": (0.0, 0.1, 0.0)}, now=1.0)   # a is 0.2 rad short
+    assert not proto.due({"a": (0.1, 0.0), "b": (0.0, 0.1)}, now=1.0)             # a's heading unknown
+    assert proto.due({"a": (0.1, 0.0, -3.14), "b": (0.0, 0.1, 2.0)}, now=1.0)     # within d_θ across ±π
+    assert round_rotation({"a": 3.1, "b": 0.0}, {"a": -3.1, "b": 0.01}) == pytest.approx(2 * np.pi - 6.2)

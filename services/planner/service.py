@@ -24,7 +24,8 @@ from common.laws import coverage_step
 from common.lab import LabConfig, RobotSection
 from common.messages import CoverageSnapshot, PolygonRings, RobotCell, RobotPose, Target, now_ns
 from common.patterns import pattern_from_spec
-from common.planning import POSE_OUTSIDE_TOLERANCE, PlanSettings, TargetProtocol, law_targets, round_displacement
+from common.planning import (HEADING_ARRIVAL_TOLERANCE, POSE_OUTSIDE_TOLERANCE, ROTATION_SCHEMES, PlanSettings,
+                             TargetProtocol, heading_targets, law_targets, round_displacement, round_rotation)
 
 MAX_RING_POINTS = 4096
 
@@ -134,14 +135,20 @@ class Planner:
                       for i in ids]
             state = coverage_step(self.scheme, self.region, agents, self.density)
             H, Hr, Ha = float(state.H), float(state.Hr), float(state.Ha)
-            positions = {i: (active[i].x, active[i].y) for i in ids}
+            positions = {i: (active[i].x, active[i].y, active[i].theta) for i in ids}
             if self.protocol.due(positions, time.monotonic()):
-                pos = np.array([positions[i] for i in ids])
+                pos = np.array([positions[i][:2] for i in ids])
                 unc = np.array([self.robots[i].uncertainty for i in ids])
                 new = law_targets(self.region, pos, state.u, unc, self.settings)
                 new_targets = {i: (float(t[0]), float(t[1])) for i, t in zip(ids, new)}
                 self.converged = round_displacement(positions, new_targets) <= self.settings.converged_displacement
-                self.protocol.start_round(new_targets, time.monotonic())
+                new_headings = None
+                if self.scheme in ROTATION_SCHEMES:  # the rotation law's turn becomes a target heading
+                    hs = heading_targets(np.array([active[i].theta for i in ids]), state.omega, self.settings)
+                    new_headings = {i: float(h) for i, h in zip(ids, hs)}
+                    self.converged = self.converged and round_rotation(
+                        {i: active[i].theta for i in ids}, new_headings) <= self.settings.converged_rotation
+                self.protocol.start_round(new_targets, time.monotonic(), new_headings)
                 self.counters["rounds"] += 1
             targets = {i: tuple(self.protocol.targets[i]) for i in ids if i in self.protocol.targets}
             for i, agent, cell in zip(ids, agents, state.cells):
@@ -151,11 +158,14 @@ class Planner:
             # a held robot is told to stay where it was last seen, never to chase an old target
             targets[i] = (pose.x, pose.y)
             self.protocol.targets.pop(i, None)
+            self.protocol.headings.pop(i, None)
             snapshot_cells.append(RobotCell(robot=i, x=pose.x, y=pose.y, held=True,
                                             guaranteed_radius=self.agents[i].guaranteed_radius))
         self.seq += 1
         valid_until = now + int(self.lab.bridge.target_timeout * 1e9)
-        out = {i: Target(stamp=now, seq=self.seq, robot=i, x=t[0], y=t[1], valid_until=valid_until)
+        headings = {i: self.protocol.headings[i] for i in targets if i in self.protocol.headings and i not in held}
+        out = {i: Target(stamp=now, seq=self.seq, robot=i, x=t[0], y=t[1], valid_until=valid_until,
+                         heading=headings.get(i), heading_tolerance=HEADING_ARRIVAL_TOLERANCE if i in headings else None)
                for i, t in targets.items()}
         snapshot = CoverageSnapshot(stamp=now, seq=self.seq, scheme=self.scheme, robots=snapshot_cells,
                                     H=H, Hr=Hr, Ha=Ha, step_duration=time.perf_counter() - t0,
