@@ -83,7 +83,7 @@ class Target(Message):
 
 CommandReason = Literal[
     "drive",          # moving toward the target
-    "turn",           # at the target point, turning in place to the target's heading
+    "turn",           # turning in place: to face a pose target's point, or at it to its heading
     "arrived",        # within tolerance of the target: zero velocity
     "stale_target",   # newest target older than the target timeout
     "stale_pose",     # newest pose older than the pose timeout

@@ -199,8 +199,12 @@ def test_a_pose_target_drives_to_the_point_then_turns_then_arrives(ctl):
     ctl.on_pose(pose(T0 + 8, x=0.099, th=0.90))  # off the heading again (pushed): turns back
     d = ctl.decide(T0 + 9)
     assert d.reason == "turn" and d.omega > 0
-    ctl.on_pose(pose(T0 + 10, x=0.13, th=0.98))  # pushed 3 cm away: drives back to the point
-    assert ctl.decide(T0 + 11).reason == "drive"
+    ctl.on_pose(pose(T0 + 10, x=0.13, th=0.98))  # pushed 3 cm away: faces the point (rear first) ...
+    d = ctl.decide(T0 + 11)
+    assert (d.v, d.reason) == (0.0, "turn") and d.omega < 0
+    ctl.on_pose(pose(T0 + 12, x=0.13, th=0.05))  # ... and backs up to it
+    d = ctl.decide(T0 + 13)
+    assert d.reason == "drive" and d.v < 0
 
 
 @pytest.mark.parametrize("heading,tol", [(float("nan"), 0.03), (float("inf"), 0.03), (-float("inf"), 0.03),
@@ -221,8 +225,10 @@ def test_a_pose_target_with_a_bad_heading_is_refused_and_counted(ctl, heading, t
 
 
 def test_a_pose_target_keeps_the_region_rule(ctl):
-    ctl.on_pose(pose(T0, x=0.499, y=0.1, th=math.pi / 2))
-    ctl.on_target(pose_target(T0, x=0.40, y=0.3, heading=0.0))
+    # 1 cm outside the right edge (a pose within the tracker's tolerance), facing the point
+    # 11° to its left: the law's next period would end further outside Ω
+    ctl.on_pose(pose(T0, x=0.51, y=0.1, th=1.65))
+    ctl.on_target(pose_target(T0, x=0.428, y=0.389, heading=0.0))
     d = ctl.decide(T0 + 1)
     assert (d.v, d.reason) == (0.0, "region") and d.omega > 0
     ctl.on_target(pose_target(T0 + 1, x=5.0, y=5.0, heading=0.0))  # outside Ω ⊖ r: refused

@@ -119,7 +119,8 @@ def test_clamps():
 
 
 # -- pose targets: drive to the point, then turn in place to the heading ----------------------
-from services.robot_bridge.feedback import RESUME_FACTOR, braking_limit, pose_target_law, turn_error, turn_law  # noqa: E402
+from services.robot_bridge.feedback import (RESUME_FACTOR, braking_limit, period_braking_cap, pose_target_law,  # noqa: E402
+                                            turn_error, turn_law)
 
 
 def test_turn_law_takes_the_shorter_way_and_respects_omega_max():
@@ -147,15 +148,36 @@ def test_pose_target_phases():
     assert pose_target_law(far, (0.2, 0.0), 1.5, at_point=True, **kw)[2] == "drive"
 
 
-def test_pose_target_turn_is_braked_like_the_drive():
-    # 0.1 rad to go at 300 deg/s² can stop from at most sqrt(2·5.24·0.1) = 1.02 rad/s
+def test_pose_target_turn_is_braked_to_stop_on_the_heading():
+    # 0.1 rad to go at 300 deg/s², holding the command for T_s = 0.1 s first:
+    # s·0.1 + s²/(2·5.24) = 0.1  ->  s = 0.63 rad/s (the plain cap sqrt(2·5.24·0.1) = 1.02 overshoots)
+    a = math.radians(300)
     _, w, phase = pose_target_law((0, 0, 0), (0, 0), 0.1, position_tolerance=0.005, heading_tolerance=0.01,
-                                  rot_decel=math.radians(300))
-    assert phase == "turn" and w == pytest.approx(min(1.0, math.sqrt(2 * math.radians(300) * 0.1)))
+                                  rot_decel=a)
+    assert phase == "turn" and w == pytest.approx(period_braking_cap(0.1, a, 0.1))
+    assert w * 0.1 + w * w / (2 * a) == pytest.approx(0.1) and w < math.sqrt(2 * a * 0.1)
+    assert period_braking_cap(0.1, None, 0.1) == math.inf
+    # facing the point: the chapter's law with the point target's braking caps, v also within
+    # the period cap (0.3 m at 0.5 m/s²: 0.5 m/s, where the plain cap allows 0.548 m/s)
     v, w, phase = pose_target_law((0, 0, 0), (0.3, 0.0), 0.0, position_tolerance=0.005, heading_tolerance=0.01,
                                   decel=0.5, rot_decel=5.0)
-    assert phase == "drive" and (v, w) == braking_limit(*feedback_law((0, 0, 0), (0.3, 0.0)), 0.3, 0.0,
-                                                        decel=0.5, rot_decel=5.0)
+    plain = braking_limit(*feedback_law((0, 0, 0), (0.3, 0.0)), 0.3, 0.0, decel=0.5, rot_decel=5.0)
+    assert phase == "drive" and w == plain[1] and v == pytest.approx(period_braking_cap(0.3, 0.5, 0.1))
+    assert v < plain[0]
+
+
+def test_pose_target_faces_the_point_first_and_backs_up_to_a_point_behind():
+    kw = dict(position_tolerance=0.005, heading_tolerance=0.03)
+    v, w, phase = pose_target_law((0, 0, 0), (0.0, 0.05), 0.0, **kw)      # abeam: turn to face it
+    assert (v, phase) == (0.0, "align") and w > 0
+    v, w, phase = pose_target_law((0, 0, 0), (-0.05, 0.001), 0.0, **kw)   # behind: reverse to it
+    assert phase == "drive" and v < 0
+    v, w, phase = pose_target_law((0, 0, 0), (-0.05, -0.03), 0.0, **kw)   # behind, 31° off the rear axis
+    assert (v, phase) == (0.0, "align") and w > 0                          # turns the rear towards it
+    # reversing is the chapter's law for the robot's rear: mirror of the forward command
+    vf, wf, _ = pose_target_law((0, 0, math.pi), (-0.05, 0.01), 0.0, **kw)
+    vr, wr, _ = pose_target_law((0, 0, 0), (-0.05, 0.01), 0.0, **kw)
+    assert vr == pytest.approx(-vf) and wr == pytest.approx(wf)
 
 
 def test_pose_target_bad_tolerances_name_the_field():
@@ -171,26 +193,33 @@ def _ramp(current: float, wanted: float, acc: float, dt: float) -> float:
     return wanted if abs(wanted - current) <= step else current + math.copysign(step, wanted - current)
 
 
-@settings(max_examples=50, deadline=None)
+@settings(max_examples=60, deadline=None)
 @given(coord, coord, angle, coord, coord, angle)
-def test_closed_loop_reaches_point_and_heading_on_a_ramping_robot(x, y, th, tx, ty, heading):
+def test_closed_loop_reaches_point_and_heading_on_a_ramping_robot_seen_late(x, y, th, tx, ty, heading):
     """A unicycle that ramps to its commands at the AmigoBot's 0.5 m/s², 300 deg/s² (as the
-    emulator and the real robot do), commanded every T_s = 0.1 s with the braking caps, ends
-    within both tolerances and at rest."""
-    acc, rot = 0.5, math.radians(300)
+    emulator and the real robot do), commanded every T_s = 0.1 s from a pose 0.1 s old
+    predicted to now at its measured speeds (as the bridge does), ends within both tolerances
+    and at rest, in simulated time near the robot's limits: turning π at 100°/s alone takes 1.9 s."""
+    acc, rot, lag = 0.5, math.radians(300), 10   # lag in 10 ms steps
     px, py, pth, v, w = x, y, th, 0.0, 0.0
-    at_point, phase = False, "drive"
-    for _ in range(1200):
-        cv, cw, phase = pose_target_law((px, py, pth), (tx, ty), heading, position_tolerance=0.005,
-                                        heading_tolerance=0.03, at_point=at_point, decel=acc, rot_decel=rot)
-        at_point = phase != "drive"
-        if phase == "arrived" and abs(v) < 1e-9 and abs(w) < 1e-9:
-            break
-        for _ in range(10):
-            v, w = _ramp(v, cv, acc, 0.01), _ramp(w, cw, rot, 0.01)
-            pth += w * 0.01
-            px += v * math.cos(pth) * 0.01
-            py += v * math.sin(pth) * 0.01
-    assert phase == "arrived"
+    seen = [(px, py, pth)] * (lag + 1)
+    at_point, phase, k = False, "drive", 0
+    for k in range(2000):
+        if k % 10 == 0:
+            ox, oy, oth = seen[-1 - lag]
+            mid = oth + 0.5 * w * lag * 0.01
+            now = (ox + v * lag * 0.01 * math.cos(mid), oy + v * lag * 0.01 * math.sin(mid), oth + w * lag * 0.01)
+            cv, cw, phase = pose_target_law(now, (tx, ty), heading, position_tolerance=0.005,
+                                            heading_tolerance=0.035, at_point=at_point, decel=acc, rot_decel=rot)
+            at_point = phase in ("turn", "arrived")
+            if phase == "arrived" and abs(v) < 1e-9 and abs(w) < 1e-9:
+                break
+        v, w = _ramp(v, cv, acc, 0.01), _ramp(w, cw, rot, 0.01)
+        pth += w * 0.01
+        px += v * math.cos(pth) * 0.01
+        py += v * math.sin(pth) * 0.01
+        seen.append((px, py, pth))
+    assert phase == "arrived" and abs(v) < 1e-9 and abs(w) < 1e-9
     assert math.hypot(tx - px, ty - py) <= RESUME_FACTOR * 0.005
-    assert abs(turn_error(pth, heading)) <= 0.03
+    assert abs(turn_error(pth, heading)) <= 0.035 + 0.02   # + what the ramp-down turns after "arrived"
+    assert k * 0.01 <= 2.0 + 1.5 * math.hypot(tx - x, ty - y) / 0.5 + 2.5, f"took {k * 0.01:.1f} s"

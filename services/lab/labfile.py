@@ -23,6 +23,17 @@ EXPERIMENT_REGION_VERTICES = [[round(x * EXPERIMENT_REGION_SCALE, 6), round(y * 
 # Start poses (x m, y m, θ rad): the robots bunched so that H_a starts at 83.5 % (chapter: 83.70 %).
 EXPERIMENT_START = [(-0.277, -0.151, 0.3), (0.151, -0.252, 2.0), (-0.050, 0.202, -1.6)]
 
+# The anisotropic run (chapter §2.4 on the lab's robots): a forward-looking footprint, an
+# ellipse 0.9 m × 0.36 m whose centre is 0.3 m ahead of the robot, so turning a robot swings
+# its footprint round it and the rotation law (27) matters as much as (26). The start poses
+# are the experiment's positions with headings that point the footprints into each other, so
+# every robot's ω_i is large (|ω_i| > 1 rad/s with the gain below) and H rises by turning.
+# rotation_gain 20 makes one planner step (0.1 s) turn a robot by up to ~0.3 rad, comparable
+# to how far it moves; scenarios/lab_anisotropic.json simulates the same run.
+ANISOTROPIC_PATTERN = {"kind": "ellipse", "a": 0.45, "b": 0.18, "offset": [0.3, 0.0]}
+ANISOTROPIC_ROTATION_GAIN = 20.0
+ANISOTROPIC_START = [(-0.277, -0.151, -0.6), (0.151, -0.252, 2.0), (-0.050, 0.202, -1.2)]
+
 
 def _toml_value(v: Any) -> str:
     if isinstance(v, bool):
@@ -83,11 +94,13 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_poses(n: int) -> list[tuple[float, float, float]]:
-    """The experiment's start poses for 3 robots; more robots on a ring around the centre."""
-    if n <= len(EXPERIMENT_START):
-        return EXPERIMENT_START[:n]
-    poses = list(EXPERIMENT_START)
+def start_poses(n: int, scheme: str = "awgv") -> list[tuple[float, float, float]]:
+    """The experiment's start poses for 3 robots (the anisotropic run's headings for that
+    scheme); more robots on a ring around the centre."""
+    first = ANISOTROPIC_START if scheme == "anisotropic" else EXPERIMENT_START
+    if n <= len(first):
+        return first[:n]
+    poses = list(first)
     for k in range(n - len(EXPERIMENT_START)):
         a = 2 * math.pi * k / (n - len(EXPERIMENT_START))
         poses.append((0.5 * math.cos(a), 0.5 * math.sin(a), a))
@@ -112,6 +125,9 @@ def write_sim_lab(out_dir: str | Path, *, robots: int = 3, name: str = "sim", sc
     endpoint = f"tcp/127.0.0.1:{router_port or free_port()}"
     robot_list = [{"id": f"r{k + 1}", "marker": 10 + k, "port": str(out / "tty" / f"r{k + 1}"),
                    "sensing_radius": sensing_radius, "uncertainty": uncertainty} for k in range(robots)]
+    if scheme == "anisotropic":  # the disk problem otherwise: give the rotation law something to turn
+        for r in robot_list:
+            r.update(pattern=dict(ANISOTROPIC_PATTERN), rotation_gain=ANISOTROPIC_ROTATION_GAIN)
     tracker, _camera = default_sim_tracker_setup(EXPERIMENT_REGION_VERTICES, robot_list, out, width=width, height=height)
     tracker = {**tracker, "fps": fps}
     doc = {
@@ -122,7 +138,7 @@ def write_sim_lab(out_dir: str | Path, *, robots: int = 3, name: str = "sim", sc
         "tracker": tracker,
         "network": {"mode": "client", "connect": [endpoint], "router_listen": [endpoint],
                     "multicast_scouting": False, "lease_ms": 3000},
-        "sim": {"initial_poses": {r["id"]: list(p) for r, p in zip(robot_list, start_poses(robots))}},
+        "sim": {"initial_poses": {r["id"]: list(p) for r, p in zip(robot_list, start_poses(robots, scheme))}},
         "recorder": {"directory": str(out)},
         "robots": robot_list,
     }

@@ -118,12 +118,25 @@ def clamp_wheels(left: float, right: float, wheel_max: float) -> tuple[float, fl
 # A pose target is reached in two phases: the chapter's law above drives to the point (it
 # turns the robot to face the point, so it cannot also hold a heading), then the robot turns
 # in place to the target heading. Turning in place keeps the robot point where it is, so the
-# position stays reached. Once the point is reached the robot counts as "at the point" until
-# it drifts RESUME_FACTOR times the position tolerance away (tracker noise must not send a
-# robot that is turning back to drive, which would turn it to face the point again).
-RESUME_FACTOR = 2.0
+# position stays reached. Three things the point-target law never meets need care:
+# - the next round's point lies at any bearing from the heading just turned to, often abeam,
+#   and there the chapter's law orbits a near point (ω saturates at ω_max while
+#   v = d/T_s·cos dθ keeps the turn radius near d: measured in the loopback lab, 5 s circling
+#   at 3-4 cm). So while the point is more than ALIGN_ANGLE off the robot's axis, the robot
+#   first turns in place to face it ("align");
+# - a point behind the robot is driven to in reverse (the chapter's law applied to the
+#   robot's rear, as the AmigoBot backs up as well as it drives), so no align turn exceeds π/2
+#   and a small overshoot of the point does not cost a half turn;
+# - turns and the drive are braked with the command period in the stopping distance
+#   (period_braking_cap): the plain cap √(2·α·d) assumes the command changes the moment it
+#   is needed, but it holds for T_s, and the robot overshot by ω·T_s (v·T_s) and came back.
+# Once the point is reached the robot counts as "at the point" until it drifts RESUME_FACTOR
+# times the position tolerance away (tracker noise must not send a robot that is turning
+# back to drive, which would turn it away from its heading again).
+RESUME_FACTOR = 3.0
+ALIGN_ANGLE = math.radians(15)
 
-PosePhase = str  # "drive" | "turn" | "arrived"
+PosePhase = str  # "align" | "drive" | "turn" | "arrived"
 
 
 def turn_error(theta: float, heading: float) -> float:
@@ -131,17 +144,29 @@ def turn_error(theta: float, heading: float) -> float:
     return wrap_angle(_finite("heading", heading) - _finite("pose.theta", theta))
 
 
-def turn_law(theta: float, heading: float, *, period: float = 0.1,
-             omega_max: float = DEFAULT_OMEGA_MAX) -> float:
+def period_braking_cap(remaining: float, decel: float | None, period: float) -> float:
+    """Largest speed (m/s or rad/s) from which the robot, holding it for one command period
+    (s) and then decelerating at `decel` (m/s² or rad/s²), stops within `remaining` (m or rad):
+    s·T + s²/(2·decel) ≤ remaining. Infinite when decel is None (no cap)."""
+    if decel is None or not decel > 0:
+        return math.inf
+    a, r = decel, max(remaining, 0.0)
+    return a * (math.sqrt(period * period + 2.0 * r / a) - period)
+
+
+def turn_law(theta: float, heading: float, *, period: float = 0.1, omega_max: float = DEFAULT_OMEGA_MAX,
+             rot_decel: float | None = None) -> float:
     """ω (rad/s) of a turn in place from θ to `heading` (rad): the rotational half of the
-    chapter's law with the robot at its point, ω = sign(e)·min(|e| / T_s, ω_max),
-    e = heading − θ wrapped to (−π, π]; the shorter way round."""
+    chapter's law with the robot at its point, ω = sign(e)·min(|e| / T_s, ω_max,
+    period_braking_cap(|e|)), e = heading − θ wrapped to (−π, π]; the shorter way round."""
     if not period > 0:
         raise ValueError(f"period: {period!r} must be > 0 s")
     if not omega_max >= 0:
         raise ValueError(f"omega_max: {omega_max!r} must be ≥ 0 rad/s")
     e = turn_error(theta, heading)
-    return math.copysign(min(abs(e) / period, omega_max), e) if e != 0.0 else 0.0
+    if e == 0.0:
+        return 0.0
+    return math.copysign(min(abs(e) / period, omega_max, period_braking_cap(abs(e), rot_decel, period)), e)
 
 
 def pose_target_law(pose: tuple[float, float, float], target: tuple[float, float], heading: float, *,
@@ -152,11 +177,15 @@ def pose_target_law(pose: tuple[float, float, float], target: tuple[float, float
     """(v m/s, ω rad/s, phase) that bring a unicycle at `pose` (x m, y m, θ rad, floor frame)
     to the pose target (x, y m; `heading` rad).
 
-    phase "drive": farther than position_tolerance (m) from the point (or, with at_point, than
-    RESUME_FACTOR times it): feedback_law, capped by braking_limit, as for a point target.
-    phase "turn": at the point, more than heading_tolerance (rad) off the heading: v = 0 and
-    turn_law, capped by braking_limit so the turn stops on the heading (rot_decel rad/s²).
-    phase "arrived": both within tolerance: (0, 0)."""
+    Away from the point (farther than position_tolerance m, or with at_point than
+    RESUME_FACTOR times it), with dθ the point's bearing from the robot's front, or from its
+    rear when the point is behind (|dθ| > π/2):
+    phase "align": |dθ| > ALIGN_ANGLE: v = 0, turn_law to face the point (front or rear);
+    phase "drive": feedback_law capped by braking_limit, as for a point target, and v by
+    period_braking_cap (in reverse: the law for the robot's rear, v negated).
+    At the point: phase "turn" while more than heading_tolerance (rad) off the heading: v = 0
+    and turn_law to it; phase "arrived" within it: (0, 0). decel, rot_decel: the robot's
+    decelerations (m/s², rad/s²; None = no cap)."""
     if not (position_tolerance > 0 and math.isfinite(position_tolerance)):
         raise ValueError(f"position_tolerance: {position_tolerance!r} must be a finite number > 0 m")
     if not (heading_tolerance > 0 and math.isfinite(heading_tolerance)):
@@ -166,13 +195,17 @@ def pose_target_law(pose: tuple[float, float, float], target: tuple[float, float
     distance = math.hypot(tx - x, ty - y)
     reach = position_tolerance * (RESUME_FACTOR if at_point else 1.0)
     if distance > reach:
-        v, omega = feedback_law((x, y, theta), (tx, ty), period=period, v_max=v_max, omega_max=omega_max)
-        v, omega = braking_limit(v, omega, distance, heading_error((x, y, theta), (tx, ty)),
-                                 decel=decel, rot_decel=rot_decel)
-        return v, omega, "drive"
+        bearing = heading_error((x, y, theta), (tx, ty))
+        reverse = abs(bearing) > math.pi / 2
+        front = wrap_angle(theta + math.pi) if reverse else theta  # the end of the robot that leads
+        off = wrap_angle(bearing - math.pi) if reverse else bearing
+        if abs(off) > ALIGN_ANGLE:
+            return 0.0, turn_law(front, front + off, period=period, omega_max=omega_max, rot_decel=rot_decel), "align"
+        v, omega = feedback_law((x, y, front), (tx, ty), period=period, v_max=v_max, omega_max=omega_max)
+        v, omega = braking_limit(v, omega, distance, off, decel=decel, rot_decel=rot_decel)
+        v = math.copysign(min(abs(v), period_braking_cap(distance, decel, period)), v)
+        return (-v if reverse else v), omega, "drive"
     e = turn_error(theta, heading)
     if abs(e) <= heading_tolerance:
         return 0.0, 0.0, "arrived"
-    omega = turn_law(theta, heading, period=period, omega_max=omega_max)
-    _, omega = braking_limit(0.0, omega, 0.0, e, decel=decel, rot_decel=rot_decel)
-    return 0.0, omega, "turn"
+    return 0.0, turn_law(theta, heading, period=period, omega_max=omega_max, rot_decel=rot_decel), "turn"

@@ -143,7 +143,7 @@ class BridgeController:
         return DriveDecision(v, omega, reason, pose_stamp, target_seq)
 
     def _pose_target(self, target: Target, pose: tuple[float, float, float]) -> tuple[float, float, str]:
-        """(v, ω, "drive" | "turn" | "arrived") towards a pose target (feedback.pose_target_law),
+        """(v, ω, reason "drive" | "turn" | "arrived") towards a pose target (feedback.pose_target_law),
         remembering that its point was reached so the turn is not undone by tracker noise."""
         point = (target.x, target.y)
         v, omega, phase = pose_target_law(
@@ -151,8 +151,8 @@ class BridgeController:
             heading_tolerance=target.heading_tolerance, at_point=self._at_point == point,
             period=self.settings.period, v_max=self.settings.v_max, omega_max=self.settings.omega_max,
             decel=self.decel, rot_decel=self.rot_decel)
-        self._at_point = point if phase != "drive" else None
-        return v, omega, phase
+        self._at_point = point if phase in ("turn", "arrived") else None
+        return v, omega, "turn" if phase == "align" else phase  # facing the point is a turn in place too
 
 
 def _usable_heading(target: Target) -> bool:
