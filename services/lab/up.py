@@ -324,16 +324,52 @@ def summarise(out_dir: Path, lab, *, duration: float, converged: bool, exit_code
     if not snaps:
         raise LabStartError(f"{mcap_path}: no coverage snapshot with every robot tracked was recorded")
     first, last = snaps[0], snaps[-1]
-    inside = guaranteed_disks_inside_cells(lab, last)
     summary = {
         "Ha_initial": round(first.Ha, 3), "Ha_final": round(last.Ha, 3), "Hr_final": round(last.Hr, 3),
         "converged": bool(converged), "robots": len(lab.robots), "duration_s": round(duration, 2),
-        "guaranteed_disks_inside_cells": inside, "plan_rounds": last.plan_round,
-        "messages_recorded": run.messages, "exit_codes": exit_codes,
+        "plan_rounds": last.plan_round, "messages_recorded": run.messages, "exit_codes": exit_codes,
     }
+    if first.scheme == "anisotropic":  # the robots turn: where they pointed, and where they were told to
+        summary["scheme"] = first.scheme
+        summary["Hr_initial"] = round(first.Hr, 3)
+        summary["headings_deg"] = heading_summary(run, first, last)
+    else:
+        summary["guaranteed_disks_inside_cells"] = guaranteed_disks_inside_cells(lab, last)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     lab_figure(out_dir / "figure.png", lab, run, first, last)
     return summary
+
+
+def pose_at(run, robot: str, stamp: int):
+    """The robot's newest recorded pose captured at or before `stamp` (ns), else its first."""
+    import bisect
+
+    poses = run.poses.get(robot) or []
+    if not poses:
+        return None
+    k = bisect.bisect_right([p.stamp for p in poses], stamp) - 1
+    return poses[max(k, 0)]
+
+
+def heading_summary(run, first, last) -> dict[str, dict[str, float | None]]:
+    """Per robot, degrees in the floor frame: tracked heading at the first and last snapshot,
+    and the heading of the planner's last target (None for a point target)."""
+    import math
+
+    from common.messages import Target
+
+    targets = {}
+    for _rec, msg in run.other:
+        if isinstance(msg, Target):
+            targets[msg.robot] = msg
+    out = {}
+    for c in last.robots:
+        start, end = pose_at(run, c.robot, first.stamp), pose_at(run, c.robot, last.stamp)
+        t = targets.get(c.robot)
+        deg = lambda a: None if a is None else round(math.degrees(a), 2)  # noqa: E731
+        out[c.robot] = {"start": deg(start.theta if start else None), "end": deg(end.theta if end else None),
+                        "target": deg(t.heading if t is not None else None)}
+    return out
 
 
 def guaranteed_disks_inside_cells(lab, snapshot) -> dict[str, bool]:
@@ -353,7 +389,7 @@ def guaranteed_disks_inside_cells(lab, snapshot) -> dict[str, bool]:
     return out
 
 
-def _configuration(lab, snap):
+def _configuration(lab, snap, run=None):
     import numpy as np
     from shapely import Point
     from shapely.geometry import MultiPolygon, Polygon
@@ -365,6 +401,17 @@ def _configuration(lab, snap):
     for c in snap.robots:
         polys = [Polygon(p.exterior, p.holes) for p in c.cell]
         cells.append(MultiPolygon(polys) if len(polys) > 1 else (polys[0] if polys else Polygon()))
+    if snap.scheme == "anisotropic" and run is not None:
+        # the patterns placed at the tracked headings, with arrows: what the rotation law turns
+        from common.patterns import disk, pattern_from_spec
+
+        def pattern(r):
+            return pattern_from_spec(r.pattern) if r.pattern is not None else disk(r.sensing_radius)
+
+        headings = np.array([getattr(pose_at(run, c.robot, snap.stamp), "theta", 0.0) for c in snap.robots])
+        sensing = [pattern(robots[c.robot]).placed((c.x, c.y), h) for c, h in zip(snap.robots, headings)]
+        return Configuration(positions=np.array([[c.x, c.y] for c in snap.robots]), cells=cells, sensing=sensing,
+                             headings=headings)
     return Configuration(
         positions=np.array([[c.x, c.y] for c in snap.robots]),
         cells=cells,
@@ -392,8 +439,8 @@ def lab_figure(path: Path, lab, run, first, last) -> Path:
         times.append((s.stamp - t0) / 1e9)
         ha.append(s.Ha)
         hr.append(s.Hr)
-    return coverage_figure(path, lab.region_polygon(), np.array(traj), _configuration(lab, first),
-                           _configuration(lab, last), np.array(times), np.array(ha), np.array(hr),
+    return coverage_figure(path, lab.region_polygon(), np.array(traj), _configuration(lab, first, run),
+                           _configuration(lab, last, run), np.array(times), np.array(ha), np.array(hr),
                            title=f"covfleet loopback lab: {len(ids)} robots, {first.scheme}")
 
 

@@ -6,7 +6,9 @@ Both runs are analysed (services.recorder.analyze: coverage recomputed from the 
 - the final-position error: per robot ‖q_i^A − q_i^B‖ at the end of each run, and their mean as a
   percentage of the region's diameter (the chapter reports 9.27 % between its experiment and
   its simulation). Robots are matched by id; runs with different ids are matched by start
-  position (nearest first) and the pairing is reported.
+  position (nearest first) and the pairing is reported;
+- for schemes that turn the robots (anisotropic), the final-heading error beside it: per robot
+  |θ_i^A − θ_i^B| wrapped to [0°, 180°] from each run's last recorded pose, and the mean and max.
 """
 from __future__ import annotations
 
@@ -65,6 +67,25 @@ def final_position_error(a_end: dict[str, tuple[float, float]], b_end: dict[str,
             "rms_percent_of_diameter": round(100.0 * rms / diameter, 3)}
 
 
+def final_headings(run: RunRecord) -> dict[str, float]:
+    """Each robot's last recorded heading (rad, floor frame) in a run."""
+    return {rid: poses[-1].theta for rid, poses in run.poses.items() if poses}
+
+
+def final_heading_error(a_end: dict[str, float], b_end: dict[str, float],
+                        pairs: Sequence[tuple[str, str]]) -> dict:
+    """Per pair the angle (degrees, 0-180) between the final headings (rad), and its mean and max."""
+    from common.geometry import wrap_angle
+
+    errors = {f"{i}~{j}" if i != j else i: abs(math.degrees(wrap_angle(a_end[i] - b_end[j])))
+              for i, j in pairs if i in a_end and j in b_end}
+    if not errors:
+        raise AnalysisError("the two runs have no robot headings in common to compare")
+    values = list(errors.values())
+    return {"per_robot_deg": {k: round(v, 3) for k, v in errors.items()},
+            "mean_deg": round(sum(values) / len(values), 3), "max_deg": round(max(values), 3)}
+
+
 def compare_runs(path_a: str | Path, path_b: str | Path, *, config_a: str | None = None,
                  config_b: str | None = None, every: int = 1, runs: tuple[RunRecord, RunRecord] | None = None):
     """(comparison dict, (report, run, ctx, series) of A, same of B). `runs`: both files already
@@ -77,6 +98,8 @@ def compare_runs(path_a: str | Path, path_b: str | Path, *, config_a: str | None
     pairs = match_robots(start_positions(rep_a), start_positions(rep_b))
     region = ctx_a.region()
     error = final_position_error(final_positions(rep_a), final_positions(rep_b), pairs, region.diameter)
+    turning = "anisotropic" in (ctx_a.scheme, b[2].scheme)  # a rotation law: headings are part of the result
+    heading_error = final_heading_error(final_headings(a[1]), final_headings(b[1]), pairs) if turning else None
     region_b = b[2].region()
     same_region = region.polygon.symmetric_difference(region_b.polygon).area <= 1e-6 * region.area
     comparison = {
@@ -84,6 +107,7 @@ def compare_runs(path_a: str | Path, path_b: str | Path, *, config_a: str | None
         "pairs": [list(p) for p in pairs],
         "same_region": bool(same_region),
         "final_position_error": error,
+        "final_heading_error": heading_error,
         "Ha_final": {"a": rep_a["coverage"]["Ha_final"], "b": rep_b["coverage"]["Ha_final"]},
         "Ha_initial": {"a": rep_a["coverage"]["Ha_initial"], "b": rep_b["coverage"]["Ha_initial"]},
         "duration_s": {"a": rep_a["duration_s"], "b": rep_b["duration_s"]},
@@ -128,10 +152,16 @@ def write_compare_figure(path: Path, comparison: dict, a, b) -> Path:
             ax1.plot(pb[:, 0], pb[:, 1], "--", color=colour, lw=1.5, label=f"{j} (B)")
             ax1.plot(pa[-1, 0], pa[-1, 1], "o", mfc="none", mec="k", ms=9)
             ax1.plot(pb[-1, 0], pb[-1, 1], "s", mfc="none", mec="k", ms=7)
+            if comparison["final_heading_error"] is not None:  # final headings: A solid, B hollow arrows
+                for p, fill in ((run_a.poses[i][-1], colour), (run_b.poses[j][-1], "none")):
+                    ax1.arrow(p.x, p.y, 0.12 * math.cos(p.theta), 0.12 * math.sin(p.theta), width=0.008,
+                              length_includes_head=True, fc=fill, ec=colour)
         ax1.set_aspect("equal")
         err = comparison["final_position_error"]
+        herr = comparison["final_heading_error"]
         ax1.set_title(f"Trajectories: A solid, B dashed\nfinal-position error {err['mean_percent_of_diameter']:.2f} % "
-                      f"of diam(Ω) = {err['diameter_m']:.3f} m")
+                      f"of diam(Ω) = {err['diameter_m']:.3f} m"
+                      + (f", final-heading error {herr['mean_deg']:.1f}°" if herr is not None else ""))
         ax1.legend(loc="best", fontsize="x-small", ncol=2)
         for series, ctx, style, which in ((series_a, ctx_a, "b-", "a"), (series_b, b[2], "r--", "b")):
             t, ha = aligned_curve(series, len(ctx.robots))
@@ -177,8 +207,11 @@ def compare_command(args) -> int:
         print(f"  final-position error: mean {err['mean_m']:.4f} m = {err['mean_percent_of_diameter']:.2f} % of the "
               f"region's diameter ({err['diameter_m']:.3f} m); max {err['max_percent_of_diameter']:.2f} %  "
               f"(chapter: 9.27 %)")
+        herr = comparison["final_heading_error"]
+        if herr is not None:
+            print(f"  final-heading error: mean {herr['mean_deg']:.2f}°, max {herr['max_deg']:.2f}°")
         for k, v in err["per_robot_m"].items():
-            print(f"    {k:<10}{v:.4f} m")
+            print(f"    {k:<10}{v:.4f} m" + (f"  {herr['per_robot_deg'][k]:7.2f}°" if herr is not None else ""))
         ha_f, ha_i = comparison["Ha_final"], comparison["Ha_initial"]
         print(f"  H_a: A {ha_i['a']} -> {ha_f['a']} %, B {ha_i['b']} -> {ha_f['b']} %")
         if not comparison["same_region"]:
