@@ -52,6 +52,24 @@ class PlanSettings:
     converged_rotation: float = HEADING_ARRIVAL_TOLERANCE  # rad, as converged_displacement
 
 
+def reference_headings(measured: Mapping[str, float], commanded: Mapping[str, float],
+                       tolerance: float) -> dict[str, float]:
+    """The heading (rad) at which each robot's rotation law is evaluated for its next target:
+    the measured one, except while the robot is more than `tolerance` (rad) away from the
+    heading it was last sent; then that one.
+
+    In the chapter's kinematics θ̇_i = ω_i only the law turns an agent. A unicycle also turns
+    to face each point it drives to, and a round can start mid-manoeuvre (a replan timeout, or
+    robots held for a moment and released); a law evaluated at such a passing heading, and a
+    target heading built on it, would make the robots' headings wander with their driving
+    (seen in the loopback lab: one robot ended 128° off the simulation's heading)."""
+    out = {}
+    for rid, theta in measured.items():
+        sent = commanded.get(rid)
+        out[rid] = float(sent) if sent is not None and abs(wrap_angle(theta - sent)) > tolerance else float(theta)
+    return out
+
+
 def heading_targets(headings: np.ndarray, omega: np.ndarray, settings: PlanSettings) -> np.ndarray:
     """Target headings (n,) in (−π, π]: θ_i + step·ω_i with the turn capped at ±max_rotation (rad).
 

@@ -133,3 +133,29 @@ def test_anisotropic_targets_carry_the_rotation_laws_heading_and_disk_targets_no
     q = Planner(lab())
     feed(q, START)
     assert all(t.heading is None and t.heading_tolerance is None for t in q.step()[0].values())
+
+
+def test_a_robot_released_mid_turn_gets_its_next_heading_from_the_one_it_was_sent():
+    lab_ = parse_lab({"region": {"vertices": EXPERIMENT_REGION_VERTICES}, "planner": {"scheme": "anisotropic"},
+                      "robots": [{"id": f"r{k}", "marker": 10 + k, "rotation_gain": 20.0,
+                                  "pattern": {"kind": "ellipse", "a": 0.45, "b": 0.18, "offset": [0.3, 0.0]}}
+                                 for k in range(1, 4)]})
+    starts = {"r1": (-0.277, -0.151, -0.6), "r2": (0.151, -0.252, 2.0), "r3": (-0.05, 0.202, -1.2)}
+    p = Planner(lab_)
+    feed(p, starts)
+    first, _ = p.step()
+    # every robot held for a moment (stale poses) while r1 had turned 90° aside to face its point
+    for rid in starts:
+        p.on_bridge_alive(f"covfleet/sim/alive/bridge/{rid}", False)
+    held, _ = p.step()
+    assert all(t.heading is None for t in held.values())
+    aside = {i: (first[i].x, first[i].y, first[i].heading) for i in starts}
+    aside["r1"] = (first["r1"].x, first["r1"].y, first["r1"].heading + 1.5)
+    feed(p, aside)
+    again, _ = p.step()
+    # r1's law was evaluated at the heading it is turning to, not at the one it passed through
+    ref = Planner(lab_)
+    feed(ref, {i: (first[i].x, first[i].y, first[i].heading) for i in starts})
+    expected, _ = ref.step()
+    assert again["r1"].heading == pytest.approx(expected["r1"].heading, abs=1e-9)
+    assert abs(again["r1"].heading - aside["r1"][2]) > 1.0

@@ -78,3 +78,13 @@ def test_a_pose_target_round_waits_for_the_heading_too():
     assert not proto.due({"a": (0.1, 0.0), "b": (0.0, 0.1)}, now=1.0)             # a's heading unknown
     assert proto.due({"a": (0.1, 0.0, -3.14), "b": (0.0, 0.1, 2.0)}, now=1.0)     # within d_θ across ±π
     assert round_rotation({"a": 3.1, "b": 0.0}, {"a": -3.1, "b": 0.01}) == pytest.approx(2 * np.pi - 6.2)
+
+
+def test_the_rotation_law_is_evaluated_at_the_sent_heading_while_a_robot_is_still_turning():
+    from common.planning import reference_headings
+
+    ref = reference_headings({"a": 1.0, "b": 0.5, "c": 3.12, "d": 0.2}, {"a": 1.02, "b": -0.7, "c": -3.14}, 0.05)
+    assert ref["a"] == 1.0            # within d_θ of what it was sent: as measured
+    assert ref["b"] == -0.7           # 1.2 rad off (turned aside to drive): the heading it is going to
+    assert ref["c"] == 3.12           # 0.023 rad away across ±π: as measured
+    assert ref["d"] == 0.2            # never sent one

@@ -25,7 +25,8 @@ from common.lab import LabConfig, RobotSection
 from common.messages import CoverageSnapshot, PolygonRings, RobotCell, RobotPose, Target, now_ns
 from common.patterns import pattern_from_spec
 from common.planning import (HEADING_ARRIVAL_TOLERANCE, POSE_OUTSIDE_TOLERANCE, ROTATION_SCHEMES, PlanSettings,
-                             TargetProtocol, heading_targets, law_targets, round_displacement, round_rotation)
+                             TargetProtocol, heading_targets, law_targets, reference_headings, round_displacement,
+                             round_rotation)
 
 MAX_RING_POINTS = 4096
 
@@ -76,6 +77,7 @@ class Planner:
         self.lock = threading.Lock()
         self.seq = 0
         self.converged = False
+        self.sent_headings: dict[str, float] = {}  # last target heading per robot (kept while it is held)
         self.counters = {"poses": 0, "poses_unknown_robot": 0, "poses_outside_region": 0, "steps": 0,
                          "rounds": 0, "held_robot_steps": 0}
 
@@ -144,10 +146,17 @@ class Planner:
                 self.converged = round_displacement(positions, new_targets) <= self.settings.converged_displacement
                 new_headings = None
                 if self.scheme in ROTATION_SCHEMES:  # the rotation law's turn becomes a target heading
-                    hs = heading_targets(np.array([active[i].theta for i in ids]), state.omega, self.settings)
+                    measured = {i: active[i].theta for i in ids}
+                    ref = reference_headings(measured, self.sent_headings, self.settings.heading_tolerance)
+                    omega = state.omega
+                    if any(ref[i] != measured[i] for i in ids):  # mid-turn robots: the law at their sent heading
+                        omega = coverage_step(self.scheme, self.region, [replace(a, heading=ref[i]) for i, a in
+                                                                         zip(ids, agents)], self.density).omega
+                    hs = heading_targets(np.array([ref[i] for i in ids]), omega, self.settings)
                     new_headings = {i: float(h) for i, h in zip(ids, hs)}
-                    self.converged = self.converged and round_rotation(
-                        {i: active[i].theta for i in ids}, new_headings) <= self.settings.converged_rotation
+                    self.sent_headings.update(new_headings)
+                    self.converged = self.converged and round_rotation(measured, new_headings) \
+                        <= self.settings.converged_rotation
                 self.protocol.start_round(new_targets, time.monotonic(), new_headings)
                 self.counters["rounds"] += 1
             targets = {i: tuple(self.protocol.targets[i]) for i in ids if i in self.protocol.targets}

@@ -1,0 +1,213 @@
+"""The anisotropic scheme on robots (issue 17), end to end on the loopback lab: every service its
+own process on 127.0.0.1, emulated AmigoBots on ptys, the synthetic camera, the recorder.
+
+One 3-robot run of `covfleet up --sim --scheme anisotropic`'s lab (forward-footprint patterns,
+start headings that point the footprints into each other) is shared by the file. After it has
+converged the planner is stopped (so no valid target is left) and pose targets with a bad
+heading are sent to a bridge over Zenoh, with one good pose target as the control; then the lab
+is stopped and everything is checked from the recorded MCAP, the bridges' status queryables,
+`covfleet simulate` and `covfleet compare` run as commands.
+"""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from common.geometry import wrap_angle
+from common.keys import pose_key, status_key, target_key
+from common.messages import RobotPose, Target, TruePoses, encoding_of, now_ns
+from services.lab.labfile import ANISOTROPIC_PATTERN, ANISOTROPIC_ROTATION_GAIN, ANISOTROPIC_START
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
+
+LAB = "hdg"
+REPO = Path(__file__).resolve().parents[1]
+CONTROL_SEQ = 10**9   # seq of the test's own good target (the planner's seqs stay far below)
+
+
+def bad_heading_targets(x: float, y: float) -> list[tuple[str, bytes]]:
+    """Pose targets for r1 at its own position whose heading part is unusable."""
+    now = now_ns()
+    body = {"stamp": now, "seq": CONTROL_SEQ, "robot": "r1", "x": x, "y": y, "valid_until": now + 5 * 10**9,
+            "heading": 0.5, "heading_tolerance": 0.035}
+    text = json.dumps(body)
+    out = []
+    for label, field, literal in (("NaN heading", "heading", "NaN"), ("infinite heading", "heading", "Infinity"),
+                                  ("-infinite heading", "heading", "-Infinity"), ("overflowing heading", "heading", "1e999"),
+                                  ("NaN tolerance", "heading_tolerance", "NaN"),
+                                  ("zero tolerance", "heading_tolerance", "0.0"),
+                                  ("negative tolerance", "heading_tolerance", "-0.1"),
+                                  ("infinite tolerance", "heading_tolerance", "Infinity")):
+        out.append((label, text.replace(f'"{field}": {body[field]}', f'"{field}": {literal}').encode()))
+    out.append(("heading without tolerance", json.dumps({k: v for k, v in body.items()
+                                                         if k != "heading_tolerance"}).encode()))
+    for label, payload in out:
+        assert payload != text.encode(), label
+    return out
+
+
+def bridge_status(bus, robot: str) -> dict[str, int]:
+    answers = bus.query_status(status_key(LAB, "bridge", robot), timeout=2.0)
+    assert answers, f"bridge {robot} does not answer its status query"
+    return dict(answers[0].counters)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    from services.lab.up import LoopbackLab
+
+    out = tmp_path_factory.mktemp("heading")
+    result: dict = {"out": out}
+    with LoopbackLab(out, robots=3, lab_name=LAB, scheme="anisotropic") as lab:
+        result["converged"] = lab.run(150, settle=1.5)
+        result["lab"] = lab.lab
+        lab.fleet.stop(["planner"])
+        time.sleep(1.5)  # the last target goes stale (0.9 s): from here nothing valid drives r1
+        bus = lab.monitor.bus
+        before = bridge_status(bus, "r1")
+        seen: list[RobotPose] = []  # r1 as the tracker sees it: what its bridge acts on
+        bus.subscribe(pose_key(LAB, "r1"), RobotPose, lambda m, _k: seen.append(m))
+        deadline = time.monotonic() + 5
+        while not seen and time.monotonic() < deadline:
+            time.sleep(0.05)
+        r1 = seen[-1]
+        pub = bus.publisher(target_key(LAB, "r1"), Target)
+        t_bad = now_ns()
+        sent = bad_heading_targets(r1.x, r1.y)
+        for _ in range(2):
+            for _label, payload in sent:
+                pub.put_raw(payload, encoding_of(Target))
+                time.sleep(0.01)
+        time.sleep(1.0)
+        result["bad_sent"] = 2 * len(sent)
+        result["t_bad"] = t_bad
+        # the control: the same pose target with a good heading is taken, at the robot's own pose
+        t_good = now_ns()
+        pub.put(Target(stamp=t_good, seq=CONTROL_SEQ, robot="r1", x=r1.x, y=r1.y, valid_until=t_good + 3 * 10**9,
+                       heading=wrap_angle(r1.theta), heading_tolerance=0.2))
+        time.sleep(1.0)
+        result["t_good"] = t_good
+        result["status_before"], result["status_after"] = before, bridge_status(bus, "r1")
+        result["bridge_log"] = (out / "logs" / "bridge-r1.log").read_text(errors="replace")
+    result["summary"] = lab.summary
+    from services.lab.runfile import load_run
+
+    result["record"] = load_run(out / "run.mcap")
+    return result
+
+
+def _truths(record) -> list[TruePoses]:
+    return [m for _rec, m in record.other if isinstance(m, TruePoses)]
+
+
+def _planner_targets(record) -> dict[str, Target]:
+    last: dict[str, Target] = {}
+    for _rec, m in record.other:
+        if isinstance(m, Target) and m.seq != CONTROL_SEQ:
+            last[m.robot] = m
+    return last
+
+
+def _true_at(truths: list[TruePoses], stamp: int) -> dict:
+    """The simulator's true poses at the last truth message at or before `stamp` (ns)."""
+    chosen = truths[0]
+    for t in truths:
+        if t.stamp <= stamp:
+            chosen = t
+    return {p.robot: p for p in chosen.poses}
+
+
+def test_the_lab_file_and_the_scenario_are_the_same_anisotropic_run(run):
+    lab = run["lab"]
+    scenario = json.loads((REPO / "scenarios" / "lab_anisotropic.json").read_text())
+    assert scenario["scheme"] == "anisotropic" == lab.planner.scheme
+    assert [list(v) for v in lab.region.vertices] == scenario["region"]
+    assert scenario["dt"] == lab.planner.step  # one simulated step = one planning round
+    for robot, agent, start in zip(lab.robots, scenario["agents"], ANISOTROPIC_START):
+        assert robot.pattern.model_dump(mode="json") == agent["pattern"] == ANISOTROPIC_PATTERN
+        assert robot.rotation_gain == agent["rotation_gain"] == ANISOTROPIC_ROTATION_GAIN
+        assert robot.uncertainty == agent["uncertainty"]
+        assert tuple(lab.sim.initial_poses[robot.id]) == (*agent["position"], agent["heading"]) == start
+
+
+def test_coverage_rises_and_every_robot_turns_the_way_its_rotation_law_says(run):
+    from common.laws import coverage_step
+    from services.planner.service import agent_for
+
+    s = run["summary"]
+    assert run["converged"], s
+    assert s["Hr_final"] > s["Hr_initial"] + 8 and s["Ha_final"] > s["Ha_initial"] + 20, s
+    assert s["exit_codes"]["planner"] == 0 and all(c == 0 for c in s["exit_codes"].values()), s
+    lab = run["lab"]
+    truths = _truths(run["record"])
+    start = {p.robot: p for p in truths[0].poses}
+    end = _true_at(truths, run["t_bad"])
+    ids = [r.id for r in lab.robots]
+    agents = [agent_for(lab.robot(i), start[i].x, start[i].y, start[i].theta) for i in ids]
+    omega = coverage_step("anisotropic", lab.region_polygon(), agents).omega
+    for i, w in zip(ids, omega):
+        turned = math.degrees(wrap_angle(end[i].theta - start[i].theta))
+        assert abs(w) > 0.5, f"{i}: ω = {w:.3f} rad/s at the start; the start headings should matter"
+        assert math.copysign(1, turned) == math.copysign(1, w) and abs(turned) >= 5.0, \
+            f"{i} turned {turned:+.1f}° while its rotation law at the start said ω = {w:+.2f} rad/s"
+    # the summary and the figure show it
+    for i in ids:
+        h = s["headings_deg"][i]
+        assert h["target"] is not None and abs(h["end"] - h["start"]) >= 5.0, s["headings_deg"]
+    assert (run["out"] / "figure.png").stat().st_size > 10_000
+
+
+def test_final_true_headings_are_within_10_degrees_of_the_planners_last_targets(run):
+    targets = _planner_targets(run["record"])
+    end = _true_at(_truths(run["record"]), run["t_bad"])
+    assert set(targets) == set(end) == {"r1", "r2", "r3"}
+    errors = {i: abs(math.degrees(wrap_angle(end[i].theta - t.heading))) for i, t in targets.items()}
+    assert all(t.heading_tolerance == pytest.approx(0.035) for t in targets.values())
+    assert max(errors.values()) <= 10.0, errors
+    # and the points: within the planner's d_t
+    assert max(math.hypot(end[i].x - t.x, end[i].y - t.y) for i, t in targets.items()) <= 0.02
+
+
+def test_covfleet_compare_with_covfleet_simulate_reports_heading_and_position_error(run, tmp_path):
+    sim_dir = tmp_path / "sim"
+    cli = [sys.executable, "-m", "services.cli"]
+    res = subprocess.run([*cli, "simulate", str(REPO / "scenarios" / "lab_anisotropic.json"), "--out", str(sim_dir),
+                          "--no-figure"], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    res = subprocess.run([*cli, "compare", str(run["out"] / "run.mcap"), str(sim_dir / "run.mcap"), "--json",
+                          "--every", "4"], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    doc = json.loads(res.stdout)
+    heading, position = doc["final_heading_error"], doc["final_position_error"]
+    assert set(heading["per_robot_deg"]) == {"r1", "r2", "r3"}
+    assert heading["max_deg"] <= 15.0, heading
+    assert position["mean_percent_of_diameter"] <= 9.27, position   # the chapter's experiment vs simulation
+    # the text report says it too
+    res = subprocess.run([*cli, "compare", str(run["out"] / "run.mcap"), str(sim_dir / "run.mcap"), "--every", "8"],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0 and "final-heading error: mean" in res.stdout, res.stdout + res.stderr
+
+
+def test_pose_targets_with_a_bad_heading_are_refused_at_the_bridge_and_counted(run):
+    before, after = run["status_before"], run["status_after"]
+    dropped = after.get("target_dropped_schema", 0) - before.get("target_dropped_schema", 0)
+    assert dropped == run["bad_sent"], (before, after)
+    # the control was taken: one more target received than the garbage
+    assert after["targets"] - before["targets"] == 1, (before, after)
+    # logged once, naming the field and the value
+    log = run["bridge_log"]
+    assert "dropped schema message #1" in log and "#2 " not in log
+    assert "heading = nan" in log or "heading = inf" in log, log[-2000:]
+    # never a motion: between the garbage and the control, only stops
+    cmds = [c for c in run["record"].commands["r1"] if run["t_bad"] <= c.stamp < run["t_good"]]
+    assert cmds and all(c.v == 0.0 and c.omega == 0.0 for c in cmds), cmds[:3]
+    assert {c.reason for c in cmds} <= {"stale_target", "keepalive"}, {c.reason for c in cmds}
+    # the good pose target at the robot's own pose: "arrived", nothing else
+    good = [c for c in run["record"].commands["r1"] if c.stamp >= run["t_good"] and c.target_seq == CONTROL_SEQ]
+    assert good and {c.reason for c in good} == {"arrived"}, {c.reason for c in good}
