@@ -17,6 +17,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from common.geometry import wrap_angle
@@ -102,6 +103,16 @@ def run(tmp_path_factory):
     return result
 
 
+@pytest.fixture(scope="module")
+def simulated(tmp_path_factory) -> Path:
+    """`covfleet simulate scenarios/lab_anisotropic.json`: the same run under the ideal laws; its run.mcap."""
+    out = tmp_path_factory.mktemp("heading-sim")
+    res = subprocess.run([sys.executable, "-m", "services.cli", "simulate", str(REPO / "scenarios" / "lab_anisotropic.json"),
+                          "--out", str(out), "--no-figure"], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    return out / "run.mcap"
+
+
 def _truths(record) -> list[TruePoses]:
     return [m for _rec, m in record.other if isinstance(m, TruePoses)]
 
@@ -136,26 +147,39 @@ def test_the_lab_file_and_the_scenario_are_the_same_anisotropic_run(run):
         assert tuple(lab.sim.initial_poses[robot.id]) == (*agent["position"], agent["heading"]) == start
 
 
-def test_coverage_rises_and_every_robot_turns_the_way_its_rotation_law_says(run):
+def test_coverage_rises_and_every_robot_turns_the_way_its_rotation_law_says(run, simulated):
     from common.laws import coverage_step
+    from common.planning import PlanSettings, heading_targets
+    from services.lab.runfile import load_run
     from services.planner.service import agent_for
 
     s = run["summary"]
     assert run["converged"], s
     assert s["Hr_final"] > s["Hr_initial"] + 8 and s["Ha_final"] > s["Ha_initial"] + 20, s
     assert s["exit_codes"]["planner"] == 0 and all(c == 0 for c in s["exit_codes"].values()), s
-    lab = run["lab"]
-    truths = _truths(run["record"])
-    start = {p.robot: p for p in truths[0].poses}
-    end = _true_at(truths, run["t_bad"])
+    lab, record = run["lab"], run["record"]
     ids = [r.id for r in lab.robots]
-    agents = [agent_for(lab.robot(i), start[i].x, start[i].y, start[i].theta) for i in ids]
+    # the first round: each robot's target heading is its rotation law's turn from where it stands
+    first_seen = {i: record.poses[i][0] for i in ids}
+    agents = [agent_for(lab.robot(i), first_seen[i].x, first_seen[i].y, first_seen[i].theta) for i in ids]
     omega = coverage_step("anisotropic", lab.region_polygon(), agents).omega
-    for i, w in zip(ids, omega):
-        turned = math.degrees(wrap_angle(end[i].theta - start[i].theta))
+    law = heading_targets(np.array([first_seen[i].theta for i in ids]), omega, PlanSettings(step=lab.planner.step))
+    first_target = {}
+    for _rec, m in record.other:
+        if isinstance(m, Target) and m.heading is not None:
+            first_target.setdefault(m.robot, m)
+    for i, w, h in zip(ids, omega, law):
         assert abs(w) > 0.5, f"{i}: ω = {w:.3f} rad/s at the start; the start headings should matter"
-        assert math.copysign(1, turned) == math.copysign(1, w) and abs(turned) >= 5.0, \
-            f"{i} turned {turned:+.1f}° while its rotation law at the start said ω = {w:+.2f} rad/s"
+        assert abs(wrap_angle(first_target[i].heading - h)) < math.radians(2), (i, first_target[i], h)
+    # over the run: every robot turns, the way the ideal laws (covfleet simulate) turn it
+    truths = _truths(record)
+    start, end = {p.robot: p for p in truths[0].poses}, _true_at(truths, run["t_bad"])
+    sim = load_run(simulated).poses
+    for i in ids:
+        turned = math.degrees(wrap_angle(end[i].theta - start[i].theta))
+        sim_turned = math.degrees(wrap_angle(sim[i][-1].theta - sim[i][0].theta))
+        assert abs(turned) >= 5.0 and math.copysign(1, turned) == math.copysign(1, sim_turned), \
+            f"{i} turned {turned:+.1f}°, the simulation {sim_turned:+.1f}°"
     # the summary and the figure show it
     for i in ids:
         h = s["headings_deg"][i]
@@ -174,13 +198,9 @@ def test_final_true_headings_are_within_10_degrees_of_the_planners_last_targets(
     assert max(math.hypot(end[i].x - t.x, end[i].y - t.y) for i, t in targets.items()) <= 0.02
 
 
-def test_covfleet_compare_with_covfleet_simulate_reports_heading_and_position_error(run, tmp_path):
-    sim_dir = tmp_path / "sim"
+def test_covfleet_compare_with_covfleet_simulate_reports_heading_and_position_error(run, simulated):
     cli = [sys.executable, "-m", "services.cli"]
-    res = subprocess.run([*cli, "simulate", str(REPO / "scenarios" / "lab_anisotropic.json"), "--out", str(sim_dir),
-                          "--no-figure"], capture_output=True, text=True, timeout=120)
-    assert res.returncode == 0, res.stderr
-    res = subprocess.run([*cli, "compare", str(run["out"] / "run.mcap"), str(sim_dir / "run.mcap"), "--json",
+    res = subprocess.run([*cli, "compare", str(run["out"] / "run.mcap"), str(simulated), "--json",
                           "--every", "4"], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     doc = json.loads(res.stdout)
@@ -189,7 +209,7 @@ def test_covfleet_compare_with_covfleet_simulate_reports_heading_and_position_er
     assert heading["max_deg"] <= 15.0, heading
     assert position["mean_percent_of_diameter"] <= 9.27, position   # the chapter's experiment vs simulation
     # the text report says it too
-    res = subprocess.run([*cli, "compare", str(run["out"] / "run.mcap"), str(sim_dir / "run.mcap"), "--every", "8"],
+    res = subprocess.run([*cli, "compare", str(run["out"] / "run.mcap"), str(simulated), "--every", "8"],
                          capture_output=True, text=True, timeout=300)
     assert res.returncode == 0 and "final-heading error: mean" in res.stdout, res.stdout + res.stderr
 
@@ -209,5 +229,6 @@ def test_pose_targets_with_a_bad_heading_are_refused_at_the_bridge_and_counted(r
     assert cmds and all(c.v == 0.0 and c.omega == 0.0 for c in cmds), cmds[:3]
     assert {c.reason for c in cmds} <= {"stale_target", "keepalive"}, {c.reason for c in cmds}
     # the good pose target at the robot's own pose: "arrived", nothing else
-    good = [c for c in run["record"].commands["r1"] if c.stamp >= run["t_good"] and c.target_seq == CONTROL_SEQ]
+    good = [c for c in run["record"].commands["r1"]  # until it goes stale (bridge.target_timeout 0.9 s)
+            if run["t_good"] <= c.stamp < run["t_good"] + 8 * 10**8 and c.target_seq == CONTROL_SEQ]
     assert good and {c.reason for c in good} == {"arrived"}, {c.reason for c in good}
