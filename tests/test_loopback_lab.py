@@ -95,3 +95,18 @@ def test_two_labs_on_one_machine_do_not_interfere(two_labs):
         topics = {ch.topic for ch in summary.channels.values()}
         assert topics and all(t.startswith(f"covfleet/{lab.lab.name}/") for t in topics), \
             sorted(t for t in topics if other in t)[:5]
+
+
+def test_point_targets_drive_as_before_pose_targets_existed(two_labs):
+    """The AWGV experiment's targets are points: no heading on the wire, no robot turned to one."""
+    from common.messages import Target, WheelCommand
+
+    for lab in two_labs:
+        _, msgs = records(lab.out_dir / "run.mcap")
+        decoded = [decode(ch.metadata["zenoh_encoding"], m.data) for _, ch, m in msgs
+                   if ch.topic.endswith("/target") or ch.topic.endswith("/cmd")]
+        targets = [d for d in decoded if isinstance(d, Target)]
+        cmds = [d for d in decoded if isinstance(d, WheelCommand)]
+        assert len(targets) > 100 and len(cmds) > 100
+        assert all(t.heading is None and t.heading_tolerance is None for t in targets)
+        assert "turn" not in {c.reason for c in cmds}
