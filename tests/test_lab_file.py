@@ -165,3 +165,26 @@ def test_the_generated_loopback_lab_is_the_experiment_on_127_0_0_1(tmp_path, rob
     assert fixed.network.connect == fixed.network.router_listen == ["tcp/127.0.0.1:47999"]
     with pytest.raises(ValueError, match="robots: 0"):
         write_sim_lab(tmp_path, robots=0)
+
+
+@pytest.mark.parametrize("pattern,field,reason", [
+    ({"kind": "ellipse", "a": 0.2, "b": 0.1, "offset": [0.3, 0.0]}, "robots.0.pattern.ellipse", "outside its own ellipse"),
+    ({"kind": "ellipse", "a": -0.2, "b": 0.1}, "robots.0.pattern.ellipse.a", "greater than 0"),
+    ({"kind": "cone", "a": 0.2}, "robots.0.pattern", "cone"),
+])
+def test_a_bad_sensing_pattern_is_refused_naming_the_field(pattern, field, reason):
+    with pytest.raises(LabConfigError) as err:
+        parse_lab({"robots": [robot(1, pattern=pattern)]})
+    assert field in str(err.value) and reason in str(err.value), str(err.value)
+
+
+def test_the_generated_anisotropic_lab_gives_every_robot_its_pattern_and_start_heading(tmp_path):
+    from services.lab.labfile import ANISOTROPIC_PATTERN, ANISOTROPIC_START, write_sim_lab
+
+    _, lab = write_sim_lab(tmp_path, scheme="anisotropic")
+    assert lab.planner.scheme == "anisotropic"
+    for r, start in zip(lab.robots, ANISOTROPIC_START):
+        assert r.pattern.model_dump(mode="json") == ANISOTROPIC_PATTERN and r.rotation_gain > 1
+        assert tuple(lab.sim.initial_poses[r.id]) == start
+    _, disks = write_sim_lab(tmp_path / "awgv")
+    assert all(r.pattern is None and r.rotation_gain == 1.0 for r in disks.robots)
