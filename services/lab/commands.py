@@ -26,20 +26,25 @@ def _status(args: argparse.Namespace) -> int:
 
     from common.bus import BusError
     from services.cli import UsageError
-    from services.lab.console import lab_status, print_status
+    from services.lab.console import clock_warnings, lab_status, print_status
     from services.service import load_lab_for, setup_logging
 
     setup_logging(args.log_level)
     lab = load_lab_for(args.config)
+    offsets: dict[tuple[str, str], tuple[float, float]] = {}
     try:
-        alive, statuses = lab_status(lab, timeout=args.timeout)
+        alive, statuses = lab_status(lab, timeout=args.timeout, offsets=offsets)
     except BusError as exc:
         raise UsageError(str(exc)) from None
     if args.json:
-        print(json.dumps({"lab": lab.name, "alive": alive,
-                          "status": [s.model_dump(mode="json") for s in statuses]}, indent=2))
+        def with_clock(s):
+            off = offsets.get((s.service, s.instance))
+            extra = {"clock_offset_s": round(off[0], 6), "clock_offset_bound_s": round(off[1], 6)} if off else {}
+            return {**s.model_dump(mode="json"), **extra}
+        print(json.dumps({"lab": lab.name, "alive": alive, "status": [with_clock(s) for s in statuses],
+                          "warnings": clock_warnings(offsets)}, indent=2))
     else:
-        print_status(lab, alive, statuses)
+        print_status(lab, alive, statuses, offsets=offsets)
     return 0 if alive else 1
 
 
@@ -74,6 +79,27 @@ def _estop(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check(args: argparse.Namespace) -> int:
+    """Validate a lab file the way every service loads it, plus what the services need of it;
+    print a JSON summary. Exit 0, or 2 with the field and the value. Opens no network."""
+    import json
+
+    from common.lab import LabConfigError, load_lab
+    from services.cli import UsageError
+
+    try:
+        lab = load_lab(args.config)
+        region = lab.region_polygon()  # planner, bridges, sim and analyze need it
+    except LabConfigError as exc:
+        raise UsageError(str(exc)) from None
+    if not lab.robots:
+        raise UsageError(f"{args.config}: robots: the lab needs at least one [[robots]] entry")
+    print(json.dumps({"lab": lab.name, "robots": [r.id for r in lab.robots], "scheme": lab.planner.scheme,
+                      "region_area_m2": round(region.area, 6), "region_diameter_m": round(region.diameter, 6),
+                      "endpoints": lab.network.connect}, indent=2))
+    return 0
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     from services.cli import add_service_arguments
 
@@ -104,3 +130,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--release", action="store_true", help="release the e-stop instead of engaging it")
     p.add_argument("--reason", default="operator", help="why (recorded with the message)")
     p.set_defaults(func=_estop)
+
+    p = subparsers.add_parser("check", help="validate a lab file (no network): exit 0, or 2 naming the field",
+                              description="Load LAB.toml as every service does, check that it has what the "
+                                          "services need ([region], [[robots]]) and print a JSON summary.")
+    p.add_argument("--config", metavar="LAB.toml", required=True, help="lab file to check")
+    p.set_defaults(func=_check)

@@ -1,0 +1,386 @@
+"""Time and trust (issue 10, points 1, 3, 4, 5) against the real loopback lab.
+
+One lab (3 emulated robots; router, recorder, sim, tracker, bridges and planner as separate
+processes on 127.0.0.1, scouting off) in continuous mode is shared by the module. A rogue Zenoh
+client (its own session on the lab's router, like any other computer of the lab) sends what the
+issue's outside test sent. Everything is judged from the simulator's TRUE poses (sim/truth), the
+bridges' commands and status, and at the end from the recording read back with the mcap library.
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from common.bus import open_bus
+from common.keys import estop_key, pose_key, status_key, target_key
+from common.messages import EStop, RobotPose, Target, encode, encoding_of, now_ns
+from test_faults import MOVING_V, NORMAL, SENSING_RADIUS, FaultWatch, wait_until
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
+
+FAR = 10**15          # ns ahead: the issue's rogue stamp (11.6 days)
+SHIFT = 2.0           # s: the tracker's clock runs this much ahead, the planner's this much behind
+FLOOD_RATE = 10_000   # messages/s
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory):
+    from services.lab.up import LoopbackLab
+
+    out = tmp_path_factory.mktemp("trust")
+    lab = LoopbackLab(out, robots=3, lab_name="trust", mode="continuous", sensing_radius=SENSING_RADIUS)
+    lab.watch = FaultWatch()
+    # the lab starts with the tracker's clock SHIFT s ahead and the planner's SHIFT s behind
+    lab.shifts = {"tracker": +SHIFT, "planner": -SHIFT}
+    start = lab.fleet.start
+
+    def start_shifted(name, *args):
+        saved = lab.fleet.env
+        if lab.shifts.get(name):
+            lab.fleet.env = {**saved, "COVFLEET_TEST_CLOCK_OFFSET": str(lab.shifts[name])}
+        try:
+            return start(name, *args)
+        finally:
+            lab.fleet.env = saved
+    lab.fleet.start = start_shifted
+    try:
+        lab.start()
+        lab.watch.attach(lab.monitor.bus, lab.lab.name)
+        lab.rogue = open_bus(lab.lab, retry_for=10.0)  # an independent client on the lab's router
+        yield lab
+    finally:
+        if getattr(lab, "rogue", None) is not None:
+            lab.rogue.close()
+        if lab.monitor is not None:
+            lab.monitor.close()
+            lab.monitor = None
+        lab.exit_codes = lab.fleet.stop()
+
+
+def ids(lab) -> list[str]:
+    return [r.id for r in lab.lab.robots]
+
+
+def status(lab, service: str, instance: str = "main") -> dict[str, int]:
+    got = lab.monitor.bus.query_status(status_key(lab.lab.name, service, instance), timeout=3.0)
+    assert got, f"no status from {service}/{instance}"
+    return dict(got[0].counters)
+
+
+def healthy(lab, timeout: float = 30.0) -> None:
+    def ok() -> bool:
+        lab.fleet.check()
+        return all((c := lab.watch.last_cmd(r)) is not None and c.reason in NORMAL for r in ids(lab))
+    wait_until(ok, timeout, "every robot under normal control")
+
+
+def restart(lab, name: str, shift: float = 0.0) -> None:
+    """(Re)start one service, its wall clock shifted by `shift` s (the test-only setting)."""
+    p = next((p for p in lab.fleet.procs if p.name == name), None)
+    if p is not None and p.popen.poll() is None:
+        lab.fleet.stop([name])
+    lab.shifts[name] = shift
+    lab.start_service(name)
+
+
+def stir(lab) -> None:
+    """Make the robots move again: the planner restarted with another sensing radius has
+    another optimum (the lab file is only read at start, so nothing else changes)."""
+    import tomllib
+
+    from services.lab.labfile import dumps_toml
+
+    doc = tomllib.loads(lab.lab_path.read_text())
+    radius = 0.6 if doc["robots"][0].get("sensing_radius", SENSING_RADIUS) != 0.6 else SENSING_RADIUS
+    for r in doc["robots"]:
+        r["sensing_radius"] = radius
+    lab.lab_path.write_text(dumps_toml(doc))
+    restart(lab, "planner")
+    wait_until(lambda: any(lab.watch.true_speed_now(r) > MOVING_V for r in ids(lab)), 20, "a robot in motion")
+
+
+def kill9(lab, name: str) -> float:
+    p = lab.fleet.get(name)
+    t = time.monotonic()
+    p.popen.kill()
+    p.popen.wait(10)
+    return t
+
+
+def put(lab, key: str, msg) -> None:
+    lab.rogue.session.put(key, encode(msg), encoding=encoding_of(msg))
+
+
+def true_pose(lab, robot: str) -> tuple[float, float, float]:
+    with lab.watch.lock:
+        _, _, x, y, th = lab.watch.truth[robot][-1]
+    return x, y, th
+
+
+def rogue_pose(lab, robot: str, stamp: int, x: float, y: float) -> RobotPose:
+    return RobotPose(stamp=stamp, seq=1, robot=robot, x=x, y=y, theta=0.0, uncertainty=0.032,
+                     marker=lab.lab.robot(robot).marker)
+
+
+# ----------------------------------------------------------------------------- 1. clocks ±2 s
+def test_shifted_clocks_no_false_stop_and_no_driving_on_a_pose_truly_older_than_0_5_s(lab):
+    """Tracker +2 s, planner -2 s from the start (bridges on true time): the robots drive to
+    their first positions with no false stop, when the camera freezes no drive command uses a
+    pose truly older than 0.5 s, and the bridges and `covfleet status` see both offsets."""
+    watch = lab.watch
+    t0 = time.monotonic()
+    healthy(lab)
+    t_healthy = next(t for t, c in watch.cmds_since("r1", t0) if c.reason in NORMAL)
+    time.sleep(1.5)
+    t_kill = kill9(lab, "tracker")  # the camera freezes while the robots travel
+    shift_ns = int(SHIFT * 1e9)
+    print()
+    for r in ids(lab):
+        cmds = watch.cmds_since(r, t_healthy + 0.5, t_kill)
+        reasons = {c.reason for _, c in cmds}
+        # a stop is false unless its pose was truly older than the pose rule allows (a loaded
+        # machine's tracker does fall behind now and then): judged by the true clock
+        stops = [(c.stamp - (c.pose_stamp - shift_ns)) / 1e9 for _, c in cmds
+                 if c.reason == "stale_pose" and c.pose_stamp is not None]
+        false = [c.reason for _, c in cmds if c.reason not in NORMAL and c.reason != "stale_pose"]
+        print(f"  {r}: {len(cmds)} cmds under shifted clocks, reasons {sorted(reasons)}"
+              + (f"; stale_pose with true pose ages {min(stops):.3f}..{max(stops):.3f} s" if stops else ""))
+        assert not false, f"{r}: false stops with shifted clocks: {false}"
+        assert all(a >= 0.45 - 0.01 for a in stops), f"{r}: stale_pose on a pose truly only {min(stops):.3f} s old"
+    drives = [c for r in ids(lab) for _, c in watch.cmds_since(r, t_kill - 1.0) if c.reason == "drive"]
+    assert drives, "no robot was driving when the camera froze (nothing to judge)"
+    wait_until(lambda: all(watch.first_cmd(r, t_kill, {"stale_pose"}) for r in ids(lab)), 3.0, "stale_pose everywhere")
+    time.sleep(0.5)
+    worst = 0.0
+    for r in ids(lab):
+        for _, c in watch.cmds_since(r, t_healthy):
+            if c.reason == "drive" and c.pose_stamp is not None:
+                true_age = (c.stamp - (c.pose_stamp - shift_ns)) / 1e9  # bridges run on true time
+                worst = max(worst, true_age)
+                assert true_age <= 0.5, f"{r} drove on a pose truly {true_age:.3f} s old"
+        first = watch.first_cmd(r, t_kill, {"stale_pose"})
+        print(f"  {r}: stale_pose {first - t_kill:.2f} s after the camera froze")
+    print(f"  oldest pose (true age) of any drive command: {worst:.3f} s ({len(drives)} drive commands in the "
+          f"last second before the freeze)")
+
+    restart(lab, "tracker", +SHIFT)
+    healthy(lab)
+    # each service's offset, as `covfleet status` sees it, and its warning
+    res = subprocess.run([sys.executable, "-m", "services.cli", "status", "--config", str(lab.lab_path), "--json",
+                          "--timeout", "2"], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    doc = json.loads(res.stdout)
+    offs = {(s["service"], s["instance"]): (s.get("clock_offset_s"), s.get("clock_offset_bound_s"))
+            for s in doc["status"]}
+    print("  covfleet status offsets: " + ", ".join(f"{k[0]}/{k[1]} {v[0]:+.3f} ± {v[1]:.3f} s"
+                                                    for k, v in sorted(offs.items())))
+    assert offs[("tracker", "main")][0] == pytest.approx(SHIFT, abs=0.2)
+    assert offs[("planner", "main")][0] == pytest.approx(-SHIFT, abs=0.2)
+    assert offs[("bridge", "r1")][0] == pytest.approx(0.0, abs=0.2)
+    assert any(w.startswith("tracker/main") for w in doc["warnings"]) and \
+        any(w.startswith("planner/main") for w in doc["warnings"])
+    human = subprocess.run([sys.executable, "-m", "services.cli", "status", "--config", str(lab.lab_path),
+                            "--timeout", "2"], capture_output=True, text=True, timeout=60).stdout
+    assert "WARNING tracker/main: clock +2.0" in human or "WARNING tracker/main: clock +1.9" in human, human
+    # each bridge's own estimate of its senders' clocks (bridge - sender, µs)
+    b = status(lab, "bridge", "r1")
+    print(f"  bridge r1 sees: pose sender {b['clock_offset_pose_us'] / 1e6:+.4f} s "
+          f"(spread {b['clock_spread_pose_us'] / 1e3:.1f} ms), target sender {b['clock_offset_target_us'] / 1e6:+.4f} s")
+    assert b["clock_offset_pose_us"] == pytest.approx(-SHIFT * 1e6, abs=0.05e6)
+    assert b["clock_offset_target_us"] == pytest.approx(SHIFT * 1e6, abs=0.2e6)
+    restart(lab, "tracker")
+    restart(lab, "planner")
+    healthy(lab)
+
+
+# ----------------------------------------------------------------------------- 1. future stamps
+def test_future_stamps_are_refused_counted_and_estop_still_works(lab):
+    watch = lab.watch
+    healthy(lab)
+    before = status(lab, "bridge", "r1")
+    x, y, _ = true_pose(lab, "r1")
+    now = now_ns()
+    put(lab, target_key(lab.lab.name, "r1"), Target(stamp=now + FAR, seq=10**9, robot="r1", x=x, y=y + 0.3,
+                                                    valid_until=now + 2 * FAR))
+    put(lab, pose_key(lab.lab.name, "r1"), rogue_pose(lab, "r1", now + FAR, x + 0.3, y))
+    put(lab, estop_key(lab.lab.name), EStop(stamp=now + FAR, engaged=False, source="rogue"))
+    put(lab, estop_key(lab.lab.name), EStop(stamp=now + 2 * 10**9, engaged=False, source="rogue"))  # inside tolerance
+    put(lab, estop_key(lab.lab.name), EStop(stamp=now_ns(), engaged=False, source="late"))  # an honest clock
+    time.sleep(1.0)
+    after = status(lab, "bridge", "r1")
+    diff = {k: after.get(k, 0) - before.get(k, 0) for k in ("rejected_target_stamp_future", "rejected_pose_stamp_future",
+                                                            "rejected_estop_stamp_future",
+                                                            "rejected_estop_release_not_engaged")}
+    print(f"\nrefused by bridge r1: {diff}")
+    assert diff == {"rejected_target_stamp_future": 1, "rejected_pose_stamp_future": 1, "rejected_estop_stamp_future": 1,
+                    "rejected_estop_release_not_engaged": 2}, diff
+    assert status(lab, "planner").get("poses_stamp_future", 0) >= 1
+    # the planner's honest targets still drive r1
+    t0 = time.monotonic()
+    wait_until(lambda: watch.first_cmd("r1", t0, {"drive", "arrived"}), 3.0, "r1 still under the planner")
+    # an engage by the operator's CLI wins over the rogue's release
+    t_e, ns_e = time.monotonic(), now_ns()
+    done = subprocess.run([sys.executable, "-m", "services.cli", "estop", "--config", str(lab.lab_path)],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stdout + done.stderr
+    for r in ids(lab):
+        wait_until(lambda r=r: watch.first_cmd(r, t_e, {"estop"}), 3.0, f"{r} estop")
+    time.sleep(1.0)
+    for r in ids(lab):
+        stop = watch.stopped_since(r, t_e, time.monotonic(), hold=0.5)
+        assert stop is not None, f"{r} still moving after the CLI's e-stop"
+    # a release made before the engage (by a clock the bridges know), delivered after it: not
+    # newer by the receiver's clock, refused
+    t_r = time.monotonic()
+    n_before = status(lab, "bridge", "r1").get("rejected_estop_release_not_newer", 0)
+    # (the source's clock is known from its engage just now: engaged already, it changes nothing)
+    put(lab, estop_key(lab.lab.name), EStop(stamp=now_ns(), engaged=True, source="late"))
+    time.sleep(0.1)
+    put(lab, estop_key(lab.lab.name), EStop(stamp=ns_e - 10**9 // 2, engaged=False, source="late"))
+    time.sleep(0.5)
+    for r in ids(lab):
+        assert all(c.reason == "estop" for _, c in watch.cmds_since(r, t_r)), f"{r} released by an older release"
+    assert status(lab, "bridge", "r1").get("rejected_estop_release_not_newer", 0) == n_before + 1
+    t_rel = time.monotonic()
+    done = subprocess.run([sys.executable, "-m", "services.cli", "estop", "--release", "--config", str(lab.lab_path)],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stdout + done.stderr
+    for r in ids(lab):
+        wait_until(lambda r=r: watch.first_cmd(r, t_rel, NORMAL), 3.0, f"{r} released")
+    print(f"  estop engage/release by the CLI worked; counters: "
+          f"{ {k: v for k, v in status(lab, 'bridge', 'r1').items() if k.startswith('rejected_estop')} }")
+
+
+# ----------------------------------------------------------------------------- 4. flood + e-stop
+def test_estop_under_a_10k_per_s_pose_flood_and_the_serial_budget(lab):
+    watch = lab.watch
+    healthy(lab)
+    stir(lab)
+    x, y, th = true_pose(lab, "r1")
+    key = pose_key(lab.lab.name, "r1")
+    pub = lab.rogue.session.declare_publisher(key, encoding=encoding_of(RobotPose))
+    stop_flood = threading.Event()
+    sent = [0]
+
+    # valid poses of r1 where it truly is, stamped now (the JSON a RobotPose encodes to, built
+    # cheaply so that this process keeps up 10 000/s on a loaded machine)
+    template = encode(RobotPose(stamp=1, seq=2, robot="r1", x=x, y=y, theta=th, uncertainty=0.032,
+                                marker=lab.lab.robot("r1").marker)).replace(b'"stamp":1,"seq":2,', b'"stamp":%d,"seq":%d,')
+    assert b"%d" in template
+
+    def flood() -> None:
+        t_start = time.monotonic()
+        while not stop_flood.is_set():
+            due = int((time.monotonic() - t_start) * FLOOD_RATE)
+            now = now_ns()
+            while sent[0] < due:
+                pub.put(template % (now, sent[0]))
+                sent[0] += 1
+            time.sleep(0.0005)
+
+    before = status(lab, "bridge", "r1")
+    thread = threading.Thread(target=flood, daemon=True)
+    t_flood = time.monotonic()
+    thread.start()
+    try:
+        time.sleep(2.0)
+        moving = [r for r in ids(lab) if watch.true_speed_now(r) > MOVING_V]
+        t0 = time.monotonic()
+        lab.monitor.bus.put(estop_key(lab.lab.name), EStop(stamp=now_ns(), engaged=True, reason="flood test",
+                                                          source="test_time_trust"))
+        first = {r: wait_until(lambda r=r: watch.first_cmd(r, t0, {"estop"}), 3.0, f"{r} estop cmd") for r in ids(lab)}
+        time.sleep(1.5)
+    finally:
+        stop_flood.set()
+        thread.join(5)
+    t_end = time.monotonic()
+    pub.undeclare()
+    rate = sent[0] / (t_end - t_flood)
+    after = status(lab, "bridge", "r1")
+    delays = {r: first[r] - t0 for r in ids(lab)}
+    print(f"\nflood of {sent[0]} poses on {key} in {t_end - t_flood:.1f} s ({rate:.0f}/s): e-stop -> estop cmd "
+          + ", ".join(f"{r} {d * 1e3:.0f} ms" for r, d in delays.items()))
+    assert rate >= 0.8 * FLOOD_RATE, f"the flood reached only {rate:.0f} msg/s"
+    assert max(delays.values()) <= 0.3, delays
+    for r in moving:
+        stop = watch.stopped_since(r, t0, t_end, hold=0.5)
+        assert stop is not None, f"{r} still moving after the e-stop under the flood"
+        print(f"  {r} truly still {stop - t0:.2f} s after the e-stop")
+        assert stop - t0 <= 0.3
+    received = after["pose_received"] - before["pose_received"]
+    cut = after.get("pose_dropped_rate", 0) - before.get("pose_dropped_rate", 0)  # before decoding
+    rated = after["rejected_pose_rate"] - before["rejected_pose_rate"]
+    taken = after["poses"] - before["poses"]
+    out_bytes = after["link_bytes_out"] - before["link_bytes_out"]
+    span = t_end - t_flood
+    capacity = lab.lab.robot("r1").baud / 10 * span
+    print(f"  bridge r1: {cut} poses cut before decoding, {received} decoded, {taken} taken ({taken / span:.1f}/s), "
+          f"{rated} dropped by the frame-rate gate; {out_bytes} bytes to the serial port in {span:.1f} s "
+          f"(the link carries {capacity:.0f})")
+    assert taken <= span * lab.lab.tracker.fps + 2
+    assert cut + received >= 0.8 * sent[0] * (t_end - t_flood - 0.5) / (t_end - t_flood), "the flood did not arrive"
+    assert rated >= received - taken - 64
+    assert out_bytes <= capacity
+    lab.monitor.bus.put(estop_key(lab.lab.name), EStop(stamp=now_ns(), engaged=False, reason="flood test over",
+                                                      source="test_time_trust"))
+    healthy(lab)
+
+
+# ----------------------------------------------------------------------------- 3. dead planner
+def test_dead_planner_every_robot_truly_still_within_1_s_even_after_a_future_target(lab):
+    watch = lab.watch
+    healthy(lab)
+    stir(lab)
+    x, y, _ = true_pose(lab, "r1")
+    now = now_ns()
+    put(lab, target_key(lab.lab.name, "r1"), Target(stamp=now + FAR, seq=10**9, robot="r1", x=x + 0.3, y=y,
+                                                    valid_until=now + 2 * FAR))
+    put(lab, pose_key(lab.lab.name, "r1"), rogue_pose(lab, "r1", now + FAR, x, y))
+    time.sleep(0.3)
+    speeds = {r: watch.true_speed_now(r) for r in ids(lab)}
+    t_kill = kill9(lab, "planner")
+    time.sleep(2.5)
+    t_end = time.monotonic()
+    stops = {}
+    for r in ids(lab):
+        stop = watch.stopped_since(r, t_kill, t_end)
+        assert stop is not None, f"{r} still moving 2.5 s after the planner died"
+        stops[r] = stop - t_kill
+    print("\nkill -9 planner -> truly still (sim/truth): "
+          + ", ".join(f"{r} {stops[r]:.2f} s (was at {speeds[r]:.3f} m/s)" for r in ids(lab)))
+    assert max(stops.values()) <= 1.0, stops
+    restart(lab, "planner")
+    healthy(lab)
+
+
+# ----------------------------------------------------------------------------- 5. analysis
+def test_analyze_uses_only_what_the_services_accepted(lab):
+    from services.recorder.analyze import analyze_run
+
+    healthy(lab)
+    x, y, _ = true_pose(lab, "r1")
+    corners = [(-0.4, -0.4), (0.4, 0.4)]
+    n_future = 100
+    for k in range(n_future):  # refused by every service: far in the future, and far apart
+        cx, cy = corners[k % 2]
+        put(lab, pose_key(lab.lab.name, "r1"), rogue_pose(lab, "r1", now_ns() + FAR, cx, cy))
+        time.sleep(0.002)
+    for k in range(20):  # outside Ω
+        put(lab, pose_key(lab.lab.name, "r1"), rogue_pose(lab, "r1", now_ns(), 50.0, -3.0))
+    time.sleep(1.0)
+    codes = lab.fleet.stop(["recorder"])
+    assert codes == {"recorder": 0}, codes
+    report, *_ = analyze_run(lab.out_dir / "run.mcap", config=str(lab.lab_path))
+    r1 = report["robots"]["r1"]
+    print(f"\nanalyze: dropped {report['poses_dropped']} of {report['poses_recorded']} recorded poses; "
+          f"r1 travelled {r1['distance_m']:.3f} m by the accepted poses, {r1['true_distance_m']:.3f} m truly; "
+          f"warnings {report['warnings']}")
+    assert report["poses_dropped"].get("stamp_future", 0) >= n_future
+    assert report["poses_dropped"].get("outside_region", 0) >= 20
+    assert abs(r1["distance_m"] - r1["true_distance_m"]) <= 0.1 * r1["true_distance_m"] + 0.1
+    assert report["warnings"] == [], report["warnings"]
