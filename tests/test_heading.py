@@ -229,8 +229,9 @@ def test_pose_targets_with_a_bad_heading_are_refused_at_the_bridge_and_counted(r
     assert cmds and all(c.v == 0.0 and c.omega == 0.0 for c in cmds), cmds[:3]
     assert {c.reason for c in cmds} <= {"stale_target", "stale_pose", "keepalive"}, {c.reason for c in cmds}
     # the good pose target at the robot's own pose: "arrived", nothing else
-    good = [c for c in run["record"].commands["r1"]  # until it goes stale (bridge.target_timeout 0.9 s)
-            if run["t_good"] <= c.stamp < run["t_good"] + 8 * 10**8 and c.target_seq == CONTROL_SEQ]
+    stale = int(0.9 * run["lab"].bridge.target_timeout * 1e9)  # until it goes stale
+    good = [c for c in run["record"].commands["r1"]
+            if run["t_good"] <= c.stamp < run["t_good"] + stale and c.target_seq == CONTROL_SEQ]
     # (a safety stop for a pose the loaded machine delivered late may come between)
     assert good and "arrived" in {c.reason for c in good}, {c.reason for c in good}
     assert {c.reason for c in good} <= {"arrived", "stale_pose", "keepalive"} and all(
