@@ -9,7 +9,7 @@
   ever raised into Zenoh's callback thread.
 - Liveliness tokens and subscribers, a status queryable and a status query.
 
-This module is the I/O shell around common/messages.py and common/keys.py.
+This module is the I/O shell around common/wire/messages.py and common/wire/keys.py.
 """
 from __future__ import annotations
 
@@ -27,9 +27,10 @@ from typing import Any, Generic, TypeVar
 
 import zenoh
 
-from common.keys import KeyFormatError, parse_key
-from common.lab import LabConfig, NetworkSection, check_endpoint
-from common.messages import (MAX_PAYLOAD_BYTES, DecodeError, EStop, Message, ServiceStatus, decode,
+from common.errors import CovfleetError
+from common.wire.keys import KeyFormatError, parse_key
+from common.files.lab import LabConfig, NetworkSection, check_endpoint
+from common.wire.messages import (MAX_PAYLOAD_BYTES, DecodeError, EStop, Message, ServiceStatus, decode,
                              encode, encoding_of)
 
 log = logging.getLogger("covfleet.bus")
@@ -55,8 +56,10 @@ _CONFIG_PATH_KEYS = (
 )
 
 
-class BusError(RuntimeError):
+class BusError(CovfleetError, RuntimeError):
     """The bus cannot be opened or used; the message says which endpoint and why."""
+
+    exit_status = 1  # an operational condition (cannot reach it), not bad input
 
 
 def _resolve(path: str, base_dir: str | Path) -> Path:

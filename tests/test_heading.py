@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.geometry import wrap_angle
-from common.keys import pose_key, status_key, target_key
-from common.messages import RobotPose, Target, TruePoses, encoding_of, now_ns
+from common.angles import wrap_angle
+from common.wire.keys import pose_key, status_key, target_key
+from common.wire.messages import RobotPose, Target, TruePoses, encoding_of, now_ns
 from services.lab.labfile import ANISOTROPIC_PATTERN, ANISOTROPIC_ROTATION_GAIN, ANISOTROPIC_START
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
@@ -97,7 +97,7 @@ def run(tmp_path_factory):
         result["status_before"], result["status_after"] = before, bridge_status(bus, "r1")
         result["bridge_log"] = (out / "logs" / "bridge-r1.log").read_text(errors="replace")
     result["summary"] = lab.summary
-    from services.lab.runfile import load_run
+    from common.runs import load_run
 
     result["record"] = load_run(out / "run.mcap")
     return result
@@ -148,10 +148,10 @@ def test_the_lab_file_and_the_scenario_are_the_same_anisotropic_run(run):
 
 
 def test_coverage_rises_and_every_robot_turns_the_way_its_rotation_law_says(run, simulated):
-    from common.laws import coverage_step
-    from common.planning import PlanSettings, heading_targets
-    from services.lab.runfile import load_run
-    from services.planner.service import agent_for
+    from common.coverage.laws import coverage_step
+    from common.coverage.planning import PlanSettings, heading_targets
+    from common.runs import load_run
+    from common.files.agents import build_agent
 
     s = run["summary"]
     assert run["converged"], s
@@ -161,7 +161,8 @@ def test_coverage_rises_and_every_robot_turns_the_way_its_rotation_law_says(run,
     ids = [r.id for r in lab.robots]
     # the first round: each robot's target heading is its rotation law's turn from where it stands
     first_seen = {i: record.poses[i][0] for i in ids}
-    agents = [agent_for(lab.robot(i), first_seen[i].x, first_seen[i].y, first_seen[i].theta) for i in ids]
+    agents = [build_agent(lab.robot(i), "anisotropic", (first_seen[i].x, first_seen[i].y), first_seen[i].theta)
+              for i in ids]
     omega = coverage_step("anisotropic", lab.region_polygon(), agents).omega
     law = heading_targets(np.array([first_seen[i].theta for i in ids]), omega, PlanSettings(step=lab.planner.step))
     first_target = {}

@@ -10,7 +10,7 @@ import pytest
 from mcap.reader import make_reader
 from shapely import Point
 
-from common.messages import MESSAGE_TYPES, TruePoses, decode
+from common.wire.messages import MESSAGE_TYPES, TruePoses, decode
 from services.lab.up import LoopbackLab
 
 pytestmark = pytest.mark.slow
@@ -99,7 +99,7 @@ def test_two_labs_on_one_machine_do_not_interfere(two_labs):
 
 def test_point_targets_drive_as_before_pose_targets_existed(two_labs):
     """The AWGV experiment's targets are points: no heading on the wire, no robot turned to one."""
-    from common.messages import Target, WheelCommand
+    from common.wire.messages import Target, WheelCommand
 
     for lab in two_labs:
         _, msgs = records(lab.out_dir / "run.mcap")

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from shapely import Point
 
-from common.lab import parse_lab
-from common.messages import RobotPose, now_ns
+from common.files.lab import parse_lab
+from common.wire.messages import RobotPose, now_ns
 from services.lab.labfile import EXPERIMENT_REGION_VERTICES, EXPERIMENT_START
 from services.planner.service import Planner
 
@@ -102,10 +102,10 @@ def test_other_schemes_plan_too(scheme):
 
 
 def test_anisotropic_targets_carry_the_rotation_laws_heading_and_disk_targets_none():
-    from common.geometry import wrap_angle
-    from common.laws import coverage_step
-    from common.planning import HEADING_ARRIVAL_TOLERANCE
-    from services.planner.service import agent_for
+    from common.angles import wrap_angle
+    from common.coverage.laws import coverage_step
+    from common.coverage.planning import HEADING_ARRIVAL_TOLERANCE
+    from common.files.agents import build_agent
 
     lab_ = parse_lab({"region": {"vertices": EXPERIMENT_REGION_VERTICES}, "planner": {"scheme": "anisotropic"},
                       "robots": [{"id": f"r{k}", "marker": 10 + k, "rotation_gain": 20.0,
@@ -115,7 +115,7 @@ def test_anisotropic_targets_carry_the_rotation_laws_heading_and_disk_targets_no
     p = Planner(lab_)
     feed(p, starts)
     targets, _ = p.step()
-    agents = [agent_for(lab_.robot(i), *starts[i]) for i in sorted(starts)]
+    agents = [build_agent(lab_.robot(i), "anisotropic", starts[i][:2], starts[i][2]) for i in sorted(starts)]
     omega = coverage_step("anisotropic", p.region, agents).omega
     for i, w in zip(sorted(starts), omega):
         t = targets[i]

@@ -1,4 +1,4 @@
-"""The target protocol's pure parts (common.planning): law targets capped and kept in
+"""The target protocol's pure parts (common.coverage.planning): law targets capped and kept in
 Ω ⊖ disk(r_i), the projection behind them, and when a new round starts."""
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import shapely
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.planning import PlanSettings, TargetProtocol, law_targets, project_into, round_displacement
-from common.region import CHAPTER_REGION_VERTICES, make_region
+from common.coverage.planning import PlanSettings, TargetProtocol, law_targets, project_into, round_displacement
+from common.coverage.region import CHAPTER_REGION_VERTICES, make_region
 
 REGION = make_region(CHAPTER_REGION_VERTICES)
 
@@ -59,7 +59,7 @@ def test_round_displacement_is_the_largest_move():
 
 
 def test_heading_targets_integrate_the_rotation_law_capped_and_wrapped():
-    from common.planning import heading_targets
+    from common.coverage.planning import heading_targets
 
     s = PlanSettings(step=0.1, max_rotation=0.5)
     out = heading_targets(np.array([0.0, 1.0, 3.1, -3.1]), np.array([2.0, -30.0, 1.0, 0.0]), s)
@@ -70,7 +70,7 @@ def test_heading_targets_integrate_the_rotation_law_capped_and_wrapped():
 
 
 def test_a_pose_target_round_waits_for_the_heading_too():
-    from common.planning import round_rotation
+    from common.coverage.planning import round_rotation
 
     proto = TargetProtocol(PlanSettings(mode="experiment", tolerance=0.02, heading_tolerance=0.05))
     proto.start_round({"a": (0.1, 0.0), "b": (0.0, 0.1)}, now=0.0, headings={"a": 3.1})
@@ -81,7 +81,7 @@ def test_a_pose_target_round_waits_for_the_heading_too():
 
 
 def test_the_rotation_law_is_evaluated_at_the_sent_heading_while_a_robot_is_still_turning():
-    from common.planning import reference_headings
+    from common.coverage.planning import reference_headings
 
     ref = reference_headings({"a": 1.0, "b": 0.5, "c": 3.12, "d": 0.2}, {"a": 1.02, "b": -0.7, "c": -3.14}, 0.05)
     assert ref["a"] == 1.0            # within d_θ of what it was sent: as measured

@@ -1,0 +1,383 @@
+"""Cells of the disk schemes: power diagram (5) and AWGV (13), full and r-limited.
+
+Floor frame, metres.  All cells are computed by the polar envelope engine of
+common.coverage.disk.envelope: each cell, seen from its own agent q_i, is on every ray one segment
+[t_lo, t_hi] whose bounds are sinusoids in the inverse radius, so corners are found in
+closed form and cell masses / boundary integrals are Gauss sums over angular pieces.
+
+Neighbour pruning: j can change i's r-limited cell only if ‖q_i − q_j‖ < R_i + R_j
+(spec §2); candidate pairs come from a uniform bucket grid (numpy), so one agent's cost
+depends on its neighbours, not on n.  Full cells (before the r-limit) need farther agents;
+they are found with a growing search radius that is verified per cell.
+
+Degenerate cases (each tested against a brute-force grid):
+- coincident agents (closer than 1 nm): the larger (guaranteed) radius wins the whole
+  cell; exact ties (equal radii and r_i + r_j = 0) go to the lower index, so cells never
+  double count;
+- AWGV |a_ij| ≥ c_ij: a_ij ≥ c_ij > 0 makes H_ij (hence G_i) empty, a_ij ≤ −c_ij makes H_ij
+  the whole plane; a_ij < 0 with |a_ij| < c_ij is the non-convex side of the branch;
+- an agent on ∂Ω, outside Ω or outside its own power cell: the ray segments get a lower
+  bound t_lo > 0 (the cell may not contain q_i), handled by the same engine; such cells
+  can come in several pieces (MultiPolygon).  An agent exactly on an edge line sees that
+  line moved 1 nm outwards.
+
+The polygons returned are for display, clipping and tests: straight edges exact, arcs
+inscribed, branches polygonised from the correct side.  Masses, H and the laws never use
+them (DiskCells.masses and common.coverage.laws integrate on the exact curves).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+from shapely.geometry.base import BaseGeometry
+
+from common.coverage.disk import envelope as geo
+from common.coverage.neighbours import neighbour_pairs, neighbours_of  # noqa: F401  (neighbours_of: the cells' own)
+from common.coverage.region import Region, clip_convex
+from common.coverage.types import Agent, DiskScheme
+
+_EPS_SLACK = 1e-9      # m: a half-plane through q_i is moved 1 nm outwards (a sinusoid needs s ≠ 0)
+_EPS_COINCIDENT = 1e-9  # m: agents closer than 1 nm are at the same point
+
+
+# ---------------------------------------------------------------------------------------
+# Constraint tables
+# ---------------------------------------------------------------------------------------
+def _halfplane_rows(owner, normal, slack, kind, other) -> geo.PolarConstraints:
+    """Rows for n·(q − q_owner) ≤ slack: upper (slack > 0) or lower (slack < 0) bounds."""
+    s = np.where(np.abs(slack) < _EPS_SLACK, _EPS_SLACK, slack)
+    return geo.PolarConstraints.make(owner, s < 0, 0.0, normal[:, 0] / s, normal[:, 1] / s, kind, other)
+
+
+def _edge_rows(region: Region, q: np.ndarray, radius: np.ndarray) -> geo.PolarConstraints:
+    """Rows for the region's edges that come within `radius` of each agent (or lie behind it)."""
+    normals, offsets = region.halfplanes
+    slack = offsets[None, :] - q @ normals.T  # (n, m): distance from q_i to edge line k, + inside
+    ii, kk = np.nonzero(slack < radius[:, None])
+    return _halfplane_rows(ii, normals[kk], slack[ii, kk], geo.EDGE, kk)
+
+
+def _power_rows(q, R, pairs, empty: np.ndarray, directed: bool = False) -> geo.PolarConstraints:
+    """Power half-planes ‖x−q_i‖² − R_i² ≤ ‖x−q_j‖² − R_j² for both orders of each pair.
+    In x = q − q_i: n·x ≤ (d² + R_i² − R_j²)/(2d), n = (q_j − q_i)/d."""
+    pi, pj = pairs
+    own, oth = (pi, pj) if directed else (np.r_[pi, pj], np.r_[pj, pi])
+    diff = q[oth] - q[own]
+    d = np.hypot(diff[:, 0], diff[:, 1])
+    coincident = d < _EPS_COINCIDENT
+    # Coincident: the larger radius dominates everywhere; ties go to the lower index.
+    loses = coincident & ((R[own] < R[oth]) | ((R[own] == R[oth]) & (own > oth)))
+    empty[own[loses]] = True
+    ok = ~coincident
+    own, oth, diff, d = own[ok], oth[ok], diff[ok], d[ok]
+    slack = (d * d + R[own] ** 2 - R[oth] ** 2) / (2.0 * d)
+    return _halfplane_rows(own, diff / d[:, None], slack, geo.POWER, oth)
+
+
+def awgv_semi_axis(Rg_i, r_i, Rg_j, r_j):
+    """a_ij = (r_i + r_j − R_i^g + R_j^g)/2 (m): ∂H_ij is ‖q−q_j‖ − ‖q−q_i‖ = 2 a_ij."""
+    return 0.5 * (r_i + r_j - Rg_i + Rg_j)
+
+
+def _hyperbola_rows(q, Rg, r, pairs, empty: np.ndarray, reach: np.ndarray, directed: bool = False) -> geo.PolarConstraints:
+    """Rows for the AWGV half-spaces H_ij (owner i) of both orders of each pair.
+
+    About the focus q_i the branch is t = (c² − a²)/(a + c cos(ψ − ψ_j)), c = ‖q_j − q_i‖/2.
+    Rows whose branch stays beyond `reach` of q_i (closest point c − a) are dropped."""
+    pi, pj = pairs
+    own, oth = (pi, pj) if directed else (np.r_[pi, pj], np.r_[pj, pi])
+    diff = q[oth] - q[own]
+    c = 0.5 * np.hypot(diff[:, 0], diff[:, 1])
+    a = awgv_semi_axis(Rg[own], r[own], Rg[oth], r[oth])
+    p = c * c - a * a
+    # |a| >= c (or a branch so thin it is numerically a ray): H_ij is empty or the whole plane.
+    coincident = 2 * c < _EPS_COINCIDENT
+    a = np.where(coincident & (np.abs(a) < 1e-15), 0.0, a)
+    degenerate = coincident | (np.abs(a) >= c) | (p <= 1e-14 * np.maximum(c * c, 1e-300))
+    # an exact tie needs a_ij = a_ji = 0, i.e. also r_i + r_j = 0 (a_ij + a_ji = r_i + r_j);
+    # below 1e-15 m both count as zero
+    tie = degenerate & (a == 0.0) & (r[own] + r[oth] < 1e-15)
+    loses = degenerate & ((a > 0) | (tie & (own > oth)))
+    empty[own[loses]] = True
+    ok = ~degenerate & (c - a < reach[own])
+    own, oth, diff, a, p = own[ok], oth[ok], diff[ok], a[ok], p[ok]
+    return geo.PolarConstraints.make(own, False, a / p, 0.5 * diff[:, 0] / p, 0.5 * diff[:, 1] / p,
+                                     geo.HYPERBOLA, oth)
+
+
+@dataclass
+class DiskCells:
+    """Result of the disk-scheme cell computation (all agents at once)."""
+
+    scheme: DiskScheme
+    limited: bool                 # True: r-limited cells (P_i^R, G_i^R); False: full cells
+    positions: np.ndarray         # (n, 2) q_i
+    radii: np.ndarray             # (n,) disk radius bounding each cell (R_i, R_i^g, or a far radius)
+    pieces: geo.PolarPieces
+    pairs: tuple[np.ndarray, np.ndarray]
+    empty: np.ndarray             # (n,) bool: cells known empty from degenerate pairs
+    uncertainty: np.ndarray       # (n,) r_i (m)
+
+    @property
+    def n(self) -> int:
+        return len(self.positions)
+
+    def polygons(self, max_step: float = geo.TWO_PI / 64) -> list[BaseGeometry]:
+        return geo.pieces_to_cells(self.pieces, self.positions, self.n, max_step)
+
+    def masses(self, density) -> np.ndarray:
+        return geo.piece_masses(self.pieces, self.positions, self.n, density)
+
+
+def _arrays(agents: Sequence[Agent]):
+    """Positions (n, 2), radii and uncertainties (n,), validated: a bad agent raises
+    ValueError naming the agent, the field and the value."""
+    try:
+        q = np.array([a.position for a in agents], float).reshape(-1, 2)
+        R = np.array([a.sensing_radius for a in agents], float)
+        r = np.array([a.uncertainty for a in agents], float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"agents: positions must be (x, y) pairs and radii numbers ({exc})") from None
+    bad = ~np.isfinite(q).all(axis=1)
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise ValueError(f"agent {agents[k].id!r}: position must be finite, got {agents[k].position!r}")
+    bad = ~np.isfinite(R) | (R <= 0)
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise ValueError(f"agent {agents[k].id!r}: sensing_radius must be a positive number, got {agents[k].sensing_radius!r}")
+    bad = ~np.isfinite(r) | (r < 0)
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise ValueError(f"agent {agents[k].id!r}: uncertainty must be >= 0, got {agents[k].uncertainty!r}")
+    return q, R, r
+
+
+def disk_cells(scheme: DiskScheme, region: Region, agents: Sequence[Agent], *, limited: bool = True,
+               samples: int = 8) -> DiskCells:
+    """Power (scheme="power") or AWGV (scheme="awgv") cells of all agents.
+
+    limited=True gives P_i^R = P_i ∩ S_i or G_i^R = G_i ∩ S_i^g (what H and the laws use);
+    limited=False gives the full P_i or G_i.  `samples` rays per agent locate the corners
+    (which are then exact); raise it only to resolve cells with many tiny edges."""
+    q, R, r = _arrays(agents)
+    n = len(q)
+    if n == 0:
+        empty_cons = geo.PolarConstraints.make(np.zeros(0, int), False, 0, 0, 0, 0, -1)
+        return DiskCells(scheme, limited, q, R, geo.PolarPieces(*(np.zeros(0, int),) * 5, empty_cons),
+                         (np.zeros(0, int), np.zeros(0, int)), np.zeros(0, bool), r)
+    Rg = R - r if scheme == "awgv" else R
+    if limited:
+        radius = Rg.copy()
+        pairs = neighbour_pairs(q, R)
+        return _solve(scheme, region, q, R, r, Rg, radius, pairs, samples, limited)
+    # Full cells, in two passes.  Pass 1: the nearest agents only, and a disk past the whole
+    # region (never binds) -> a cell containing the true one, whose farthest point ρ_i from
+    # q_i bounds the true cell.  Pass 2: every agent that could still cut it, i.e.
+    # (power) (d−ρ)² − R_j² < ρ² − R_i²  =>  d < ρ + sqrt(ρ² + R_max² − R_i²),
+    # (AWGV)  d − 2ρ < 2a_ij ≤ r_i + r_max + R^g_max − R^g_i,
+    # with the disk shrunk to ρ_i so far constraints are pruned before any pairing.
+    far = np.array([region.diameter + max(0.0, -region.signed_distance(p)) for p in q]) * 2.0 + 1.0
+    reach = np.full(n, 0.75 * np.sqrt(region.area / n) + 0.5 * (Rg.max() - Rg.min()) + r.max())
+    radius = far
+    while True:
+        cells = _solve(scheme, region, q, R, r, Rg, radius, neighbour_pairs(q, reach), samples, limited, reach)
+        rho = farthest_reach(cells.pieces, n) * (1.0 + 1e-7) + 1e-12
+        rho[cells.empty] = 0.0
+        if scheme == "power":
+            need = rho + np.sqrt(np.maximum(rho**2 + R.max() ** 2 - R**2, 0.0))
+        else:
+            need = 2 * rho + r + r.max() + Rg.max() - Rg
+        grow = need > reach
+        if not grow.any():
+            return cells
+        reach = np.where(grow, np.minimum(need, 2.0 * reach), reach)
+        radius = np.minimum(radius, np.where(cells.empty, radius, rho))
+
+
+def farthest_reach(pieces: geo.PolarPieces, n: int) -> np.ndarray:
+    """Largest distance (m) from each q_i to its cell (n,), 0 for an empty cell.
+
+    On a piece the upper boundary is a disk arc (constant t), an edge or a hyperbola branch,
+    whose distance from q_i is monotone away from its closest point, so the largest t is at
+    an end of the piece; the midpoint is sampled as well, as a margin."""
+    rho = np.zeros(n)
+    if len(pieces.owner):
+        for psi in (pieces.psi0, pieces.psi1, 0.5 * (pieces.psi0 + pieces.psi1)):
+            t, _ = geo.piece_radii(pieces, psi[:, None])
+            np.maximum.at(rho, pieces.owner, t[:, 0])
+    return rho
+
+
+def _solve(scheme, region, q, R, r, Rg, radius, pairs, samples, limited, within=None) -> DiskCells:
+    """Cells bounded by disks of `radius` around each q_i, against the agents in `pairs`
+    (for owner i only partners closer than within[i], if given)."""
+    n = len(q)
+    if within is not None and len(pairs[0]):
+        d = np.hypot(*(q[pairs[0]] - q[pairs[1]]).T)
+        pairs_i = (pairs[0], pairs[1])
+        keep_fwd = d < within[pairs[0]]
+        keep_bwd = d < within[pairs[1]]
+        pairs = (np.r_[pairs_i[0][keep_fwd], pairs_i[1][keep_bwd]], np.r_[pairs_i[1][keep_fwd], pairs_i[0][keep_bwd]])
+        directed = True
+    else:
+        directed = False
+    empty = radius <= 0
+    parts = [_edge_rows(region, q, np.where(empty, 0.0, radius))]
+    if scheme == "power":
+        parts.append(_power_rows(q, R, pairs, empty, directed))
+    elif scheme == "awgv":
+        parts.append(_hyperbola_rows(q, Rg, r, pairs, empty, radius, directed))
+    else:
+        raise ValueError(f"scheme must be 'power' or 'awgv', got {scheme!r}")
+    owners = np.arange(n)
+    parts.append(geo.PolarConstraints.make(owners, False, 1.0 / np.where(radius > 0, radius, 1.0), 0.0, 0.0,
+                                           geo.DISK, -1))
+    cons = geo.PolarConstraints.concat(parts)
+    cons = cons.take(~empty[cons.owner])
+    cons = _shrink_crowded(cons, n, samples)
+    pieces = geo.polar_envelope(cons, n, samples)
+    return DiskCells(scheme, limited, q, radius, pieces, pairs, empty, r)
+
+
+_CROWDED = 32   # constraints per agent beyond which a bounding pass runs first
+_NEAREST = 12   # upper constraints kept per agent in that pass
+
+
+def _shrink_crowded(cons: geo.PolarConstraints, n: int, samples: int) -> geo.PolarConstraints:
+    """Keep the envelope's O(k²) crossings affordable for agents with very many constraints
+    (a dense cluster): solve their cells first with only the disk, the lower rows and the
+    _NEAREST upper rows that come closest to q_i.  That cell contains the true one, so its
+    farthest point ρ_i bounds it; the disk row is shrunk to ρ_i (it then never binds) and
+    every row that cannot come within ρ_i is pruned before the real pass."""
+    count = np.bincount(cons.owner, minlength=n)
+    if len(count) == 0 or count.max() <= _CROWDED:
+        return cons
+    crowded = count > _CROWDED
+    if not (cons.kind == geo.HYPERBOLA).any():
+        return _polygon_edges_only(cons, n, crowded)
+    amp = np.hypot(cons.beta, cons.gamma)
+    closest = 1.0 / np.maximum(cons.alpha + amp, 1e-300)  # nearest approach of each row (m)
+    upper = ~cons.lower & (cons.kind != geo.DISK)
+    order = np.lexsort((closest, ~upper, cons.owner))  # per owner: upper rows nearest first
+    rank = np.empty(len(order), np.int64)
+    starts = np.r_[0, np.cumsum(count)[:-1]]
+    rank[order] = np.arange(len(order)) - starts[cons.owner[order]]
+    keep = ~upper | (rank < _NEAREST) | ~crowded[cons.owner]
+    first = geo.polar_envelope(cons.take(keep), n, samples)
+    rho = farthest_reach(first, n)
+    # a crowded agent whose bounding cell is already empty has an empty cell: drop its rows
+    gone = crowded & (rho <= 0)
+    shrink = crowded & (rho > 0)
+    disk = cons.kind == geo.DISK
+    limit = 1.0 / (rho * (1.0 + 1e-7) + 1e-12)
+    alpha = cons.alpha.copy()
+    sel = disk & shrink[cons.owner]
+    alpha[sel] = np.maximum(alpha[sel], limit[cons.owner[sel]])
+    out = geo.PolarConstraints(cons.owner, cons.lower, alpha, cons.beta, cons.gamma, cons.kind, cons.other)
+    if gone.any():
+        out = out.take(~gone[out.owner])
+    out = geo.drop_slack_rows(out, n)
+    count = np.bincount(out.owner, minlength=n)
+    if count.max() > _CROWDED:
+        out = _active_rows_only(out, n, count > _CROWDED)
+    return out
+
+
+def _polygon_edges_only(cons: geo.PolarConstraints, n: int, crowded: np.ndarray) -> geo.PolarConstraints:
+    """Power cells of crowded agents: P_i ∩ box(S_i) is a convex polygon, so clip it exactly
+    (numpy Sutherland–Hodgman over the owner's half-planes) and keep only the half-planes
+    that carry one of its edges (and the disk).  Exact, and the envelope then sees ≤ ~10 rows."""
+    keep = ~crowded[cons.owner]
+    keep |= cons.kind == geo.DISK
+    order = np.flatnonzero(crowded[cons.owner])
+    order = order[np.argsort(cons.owner[order], kind="stable")]
+    owners = cons.owner[order]
+    bounds = np.flatnonzero(np.r_[True, owners[1:] != owners[:-1], True])
+    empty = np.zeros(n, bool)
+    for s, e in zip(bounds[:-1], bounds[1:]):
+        rows = order[s:e]
+        disk = rows[cons.kind[rows] == geo.DISK]
+        planes = rows[cons.kind[rows] != geo.DISK]
+        R = 1.0 / cons.alpha[disk[0]] if len(disk) else 1.0
+        amp = np.hypot(cons.beta[planes], cons.gamma[planes])
+        slack = np.where(cons.lower[planes], -1.0, 1.0) / amp           # s of n·x ≤ s (x = q − q_i)
+        normal = np.stack([cons.beta[planes], cons.gamma[planes]], 1) * slack[:, None]
+        poly = np.array([[-R, -R], [R, -R], [R, R], [-R, R]]) * 1.001
+        for nrm, off in zip(normal, slack):
+            poly = clip_convex(poly, nrm, off)
+            if len(poly) < 3:
+                break
+        if len(poly) < 3:
+            empty[owners[s]] = True  # P_i misses the disk's box: the cell is empty
+            continue
+        resid = np.abs(poly @ normal.T - slack[None, :])                 # (vertices, planes)
+        on_edge = (resid <= 1e-9 * (1.0 + np.abs(slack))[None, :]).sum(axis=0) >= 2
+        keep[planes[on_edge]] = True
+    keep &= ~empty[cons.owner]  # no rows at all: no pieces, an empty cell
+    return cons.take(keep)
+
+
+_ACTIVE_SAMPLES = 256  # rays per agent when a still-crowded agent's rows are screened
+
+
+def _active_rows_only(cons: geo.PolarConstraints, n: int, crowded: np.ndarray) -> geo.PolarConstraints:
+    """For agents that still have more than _CROWDED constraints (the dominant agent of a
+    tight cluster), keep only the rows that are the active upper or lower bound on at
+    least one of 256 rays.  This bounds the crossing count; a constraint active only inside
+    a window narrower than 2π/256 (about 1.4°) between two rays is lost for those agents,
+    which is the price of not letting a pathological cluster exhaust memory."""
+    rows = np.flatnonzero(crowded[cons.owner])
+    rows = rows[np.argsort(cons.owner[rows], kind="stable")]
+    keep = np.ones(len(cons.owner), bool)
+    keep[rows] = False
+    psi = np.linspace(0.0, geo.TWO_PI, _ACTIVE_SAMPLES, endpoint=False)
+    cos_p, sin_p = np.cos(psi), np.sin(psi)
+    owners = cons.owner[rows]
+    bounds = np.flatnonzero(np.r_[True, owners[1:] != owners[:-1], True])
+    # chunks of whole owners, about 2 M values each
+    chunk_rows = max(1, 2_000_000 // _ACTIVE_SAMPLES)
+    s = 0
+    while s < len(bounds) - 1:
+        e = s + 1
+        while e < len(bounds) - 1 and bounds[e + 1] - bounds[s] <= chunk_rows:
+            e += 1
+        sel = rows[bounds[s]:bounds[e]]
+        own = cons.owner[sel]
+        w = cons.alpha[sel, None] + cons.beta[sel, None] * cos_p + cons.gamma[sel, None] * sin_p
+        low = cons.lower[sel]
+        starts = np.flatnonzero(np.r_[True, own[1:] != own[:-1]])
+        group = np.cumsum(np.r_[False, own[1:] != own[:-1]])
+        w_up = np.where(low[:, None], -np.inf, w)
+        top = np.maximum.reduceat(w_up, starts, axis=0)[group]
+        w_dn = np.where(low[:, None], w, np.inf)
+        bottom = np.minimum.reduceat(w_dn, starts, axis=0)[group]
+        active = ((w_up == top) & ~low[:, None]).any(axis=1) | ((w_dn == bottom) & low[:, None]).any(axis=1)
+        keep[sel] = active | (cons.kind[sel] == geo.DISK)
+        s = e
+    return cons.take(keep)
+
+
+# ---------------------------------------------------------------------------------------
+# The interface others call
+# ---------------------------------------------------------------------------------------
+def power_cells(region: Region, agents: Sequence[Agent]) -> list[BaseGeometry]:
+    """Power cells P_i (5): Ω ∩ {‖q−q_i‖² − R_i² ≤ ‖q−q_j‖² − R_j² ∀j}; they tile Ω (polygons, exact)."""
+    return disk_cells("power", region, agents, limited=False).polygons()
+
+
+def power_r_limited_cells(region: Region, agents: Sequence[Agent]) -> list[BaseGeometry]:
+    """r-limited power cells P_i^R = P_i ∩ S_i (arcs inscribed as polygons)."""
+    return disk_cells("power", region, agents, limited=True).polygons()
+
+
+def awgv_cells(region: Region, agents: Sequence[Agent]) -> list[BaseGeometry]:
+    """AWGV cells G_i (13) = Ω ∩ ∩_j H_ij (pairwise disjoint; the rest of Ω is the neutral region)."""
+    return disk_cells("awgv", region, agents, limited=False).polygons()
+
+
+def awgv_r_limited_cells(region: Region, agents: Sequence[Agent]) -> list[BaseGeometry]:
+    """r-limited AWGV cells G_i^R = G_i ∩ disk(q_i, R_i − r_i)."""
+    return disk_cells("awgv", region, agents, limited=True).polygons()
