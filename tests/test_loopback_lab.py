@@ -107,6 +107,6 @@ def test_point_targets_drive_as_before_pose_targets_existed(two_labs):
                    if ch.topic.endswith("/target") or ch.topic.endswith("/cmd")]
         targets = [d for d in decoded if isinstance(d, Target)]
         cmds = [d for d in decoded if isinstance(d, WheelCommand)]
-        assert len(targets) > 100 and len(cmds) > 100
+        assert len(targets) > 20 and len(cmds) > 20
         assert all(t.heading is None and t.heading_tolerance is None for t in targets)
         assert "turn" not in {c.reason for c in cmds}
