@@ -222,4 +222,19 @@ def test_closed_loop_reaches_point_and_heading_on_a_ramping_robot_seen_late(x, y
     assert phase == "arrived" and abs(v) < 1e-9 and abs(w) < 1e-9
     assert math.hypot(tx - px, ty - py) <= RESUME_FACTOR * 0.005
     assert abs(turn_error(pth, heading)) <= 0.035 + 0.02   # + what the ramp-down turns after "arrived"
-    assert k * 0.01 <= 2.0 + 1.5 * math.hypot(tx - x, ty - y) / 0.5 + 2.5, f"took {k * 0.01:.1f} s"
+    # within twice what the robot's limits allow for the turns and the drive it needs, plus 1 s
+    # (the chapter's law alone took a median 7.7 s for 1-10 cm targets: bench/pose_targets.py)
+    d = math.hypot(tx - x, ty - y)
+    bearing = turn_error(th, math.atan2(ty - y, tx - x)) if d > 0.005 else 0.0
+    off = turn_error(0.0, bearing - math.pi) if abs(bearing) > math.pi / 2 else bearing
+    least = (_least_time(abs(off) if abs(off) > math.radians(15) else 0.0, DEFAULT_OMEGA_MAX, rot)
+             + _least_time(d if d > 0.005 else 0.0, 1.0, acc)
+             + _least_time(abs(turn_error(th + off, heading)), DEFAULT_OMEGA_MAX, rot))
+    assert k * 0.01 <= 2.0 * least + 1.0, f"took {k * 0.01:.1f} s; the limits allow {least:.2f} s"
+
+
+def _least_time(distance: float, top: float, acc: float) -> float:
+    """Shortest time (s) to cover `distance` from rest to rest at speed ≤ top and acceleration ≤ acc."""
+    if distance <= top * top / acc:
+        return 2.0 * math.sqrt(distance / acc)
+    return distance / top + top / acc
