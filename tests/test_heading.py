@@ -157,6 +157,7 @@ def test_coverage_rises_and_every_robot_turns_the_way_its_rotation_law_says(run,
     assert run["converged"], s
     assert s["Hr_final"] > s["Hr_initial"] + 8 and s["Ha_final"] > s["Ha_initial"] + 20, s
     assert s["exit_codes"]["planner"] == 0 and all(c == 0 for c in s["exit_codes"].values()), s
+    assert all(s["guaranteed_disks_inside_cells"].values()), s  # every placed pattern in its own W_i at the end
     lab, record = run["lab"], run["record"]
     ids = [r.id for r in lab.robots]
     # the first round: each robot's target heading is its rotation law's turn from where it stands
