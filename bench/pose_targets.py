@@ -21,8 +21,8 @@ import math
 import random
 import statistics
 
-from services.robot_bridge.feedback import (DEFAULT_OMEGA_MAX, braking_limit, feedback_law, heading_error,
-                                            pose_target_law, turn_error)
+from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error, pose_target_law, turn_error
+from services.robot_bridge.robot import DEFAULT_OMEGA_MAX
 
 ACC, ROT = 0.5, math.radians(300)
 POS_TOL, HEAD_TOL = 0.005, 0.035
