@@ -101,6 +101,70 @@ def test_other_schemes_plan_too(scheme):
     assert len(targets) == 3 and snap.scheme == scheme and snap.H > 0
 
 
+def test_anisotropic_targets_carry_the_rotation_laws_heading_and_disk_targets_none():
+    from common.angles import wrap_angle
+    from common.coverage.laws import coverage_step
+    from common.coverage.planning import HEADING_ARRIVAL_TOLERANCE
+    from common.files.agents import build_agent
+
+    lab_ = parse_lab({"region": {"vertices": EXPERIMENT_REGION_VERTICES}, "planner": {"scheme": "anisotropic"},
+                      "robots": [{"id": f"r{k}", "marker": 10 + k, "rotation_gain": 20.0,
+                                  "pattern": {"kind": "ellipse", "a": 0.45, "b": 0.18, "offset": [0.3, 0.0]}}
+                                 for k in range(1, 4)]})
+    starts = {"r1": (-0.277, -0.151, -0.6), "r2": (0.151, -0.252, 2.0), "r3": (-0.05, 0.202, -1.2)}
+    p = Planner(lab_)
+    feed(p, starts)
+    targets, _ = p.step()
+    agents = [build_agent(lab_.robot(i), "anisotropic", starts[i][:2], starts[i][2]) for i in sorted(starts)]
+    omega = coverage_step("anisotropic", p.region, agents).omega
+    for i, w in zip(sorted(starts), omega):
+        t = targets[i]
+        assert abs(w) > 0.5  # these starts matter: every robot's law turns it
+        assert t.heading == pytest.approx(wrap_angle(starts[i][2] + float(np.clip(0.1 * w, -0.5, 0.5))))
+        assert t.heading_tolerance == HEADING_ARRIVAL_TOLERANCE
+    # a round is reached only when the headings are too
+    feed(p, {i: (targets[i].x, targets[i].y, starts[i][2]) for i in starts})
+    _, snap = p.step()
+    assert snap.plan_round == 1
+    feed(p, {i: (targets[i].x, targets[i].y, targets[i].heading) for i in starts})
+    _, snap = p.step()
+    assert snap.plan_round == 2
+    # a held robot is told to stay where it is, with no heading to turn to
+    p.on_bridge_alive("covfleet/sim/alive/bridge/r2", False)
+    targets, _ = p.step()
+    assert targets["r2"].heading is None and targets["r1"].heading is not None
+    # disks: no rotation law, no heading
+    q = Planner(lab())
+    feed(q, START)
+    assert all(t.heading is None and t.heading_tolerance is None for t in q.step()[0].values())
+
+
+def test_a_robot_released_mid_turn_gets_its_next_heading_from_the_one_it_was_sent():
+    lab_ = parse_lab({"region": {"vertices": EXPERIMENT_REGION_VERTICES}, "planner": {"scheme": "anisotropic"},
+                      "robots": [{"id": f"r{k}", "marker": 10 + k, "rotation_gain": 20.0,
+                                  "pattern": {"kind": "ellipse", "a": 0.45, "b": 0.18, "offset": [0.3, 0.0]}}
+                                 for k in range(1, 4)]})
+    starts = {"r1": (-0.277, -0.151, -0.6), "r2": (0.151, -0.252, 2.0), "r3": (-0.05, 0.202, -1.2)}
+    p = Planner(lab_)
+    feed(p, starts)
+    first, _ = p.step()
+    # every robot held for a moment (stale poses) while r1 had turned 90° aside to face its point
+    for rid in starts:
+        p.on_bridge_alive(f"covfleet/sim/alive/bridge/{rid}", False)
+    held, _ = p.step()
+    assert all(t.heading is None for t in held.values())
+    aside = {i: (first[i].x, first[i].y, first[i].heading) for i in starts}
+    aside["r1"] = (first["r1"].x, first["r1"].y, first["r1"].heading + 1.5)
+    feed(p, aside)
+    again, _ = p.step()
+    # r1's law was evaluated at the heading it is turning to, not at the one it passed through
+    ref = Planner(lab_)
+    feed(ref, {i: (first[i].x, first[i].y, first[i].heading) for i in starts})
+    expected, _ = ref.step()
+    assert again["r1"].heading == pytest.approx(expected["r1"].heading, abs=1e-9)
+    assert abs(again["r1"].heading - aside["r1"][2]) > 1.0
+
+
 def test_a_future_stamped_pose_is_refused_and_a_near_future_one_ages_from_its_arrival():
     p = Planner(lab())
     now = now_ns()

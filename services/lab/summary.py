@@ -35,9 +35,45 @@ def summarise(out_dir: Path, lab, *, duration: float, converged: bool, exit_code
     }
     if recordings and len(recordings) > 1:  # a restarted recorder: the run continues in these files
         summary["recordings"] = recordings
+    if first.scheme == "anisotropic":  # the robots turn: where they pointed, and where they were told to
+        summary["scheme"] = first.scheme
+        summary["Hr_initial"] = round(first.Hr, 3)
+        summary["headings_deg"] = heading_summary(run, first, last)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     lab_figure(out_dir / "figure.png", lab, run, first, last)
     return summary
+
+
+def pose_at(run, robot: str, stamp: int):
+    """The robot's newest recorded pose captured at or before `stamp` (ns), else its first."""
+    import bisect
+
+    poses = run.poses.get(robot) or []
+    if not poses:
+        return None
+    k = bisect.bisect_right([p.stamp for p in poses], stamp) - 1
+    return poses[max(k, 0)]
+
+
+def heading_summary(run, first, last) -> dict[str, dict[str, float | None]]:
+    """Per robot, degrees in the floor frame: tracked heading at the first and last snapshot,
+    and the heading of the planner's last target (None for a point target)."""
+    import math
+
+    from common.wire.messages import Target
+
+    targets = {}
+    for _rec, msg in run.other:
+        if isinstance(msg, Target):
+            targets[msg.robot] = msg
+    out = {}
+    for c in last.robots:
+        start, end = pose_at(run, c.robot, first.stamp), pose_at(run, c.robot, last.stamp)
+        t = targets.get(c.robot)
+        deg = lambda a: None if a is None else round(math.degrees(a), 2)  # noqa: E731
+        out[c.robot] = {"start": deg(start.theta if start else None), "end": deg(end.theta if end else None),
+                        "target": deg(t.heading if t is not None else None)}
+    return out
 
 
 def guaranteed_disks_inside_cells(lab, snapshot, headings: dict[str, float] | None = None) -> dict[str, bool]:
@@ -70,7 +106,7 @@ def guaranteed_disks_inside_cells(lab, snapshot, headings: dict[str, float] | No
     return out
 
 
-def _configuration(lab, snap):
+def _configuration(lab, snap, run=None):
     import numpy as np
     from shapely import Point
 
@@ -78,6 +114,17 @@ def _configuration(lab, snap):
     from services.figures import Configuration
 
     robots = {r.id: r for r in lab.robots}
+    if snap.scheme == "anisotropic" and run is not None:
+        # the patterns placed at the tracked headings, with arrows: what the rotation law turns
+        from common.files.agents import build_agent
+
+        headings = np.array([getattr(pose_at(run, c.robot, snap.stamp), "theta", 0.0) for c in snap.robots])
+        agents = [build_agent(robots[c.robot], snap.scheme, (c.x, c.y), h) for c, h in zip(snap.robots, headings)]
+        return Configuration(positions=np.array([[c.x, c.y] for c in snap.robots]),
+                             cells=[rings_polygon(c.cell) for c in snap.robots],
+                             sensing=[a.pattern.placed(a.position, a.heading) if a.pattern is not None
+                                      else Point(a.position).buffer(a.sensing_radius, quad_segs=32) for a in agents],
+                             headings=headings)
     return Configuration(
         positions=np.array([[c.x, c.y] for c in snap.robots]),
         cells=[rings_polygon(c.cell) for c in snap.robots],
@@ -105,6 +152,6 @@ def lab_figure(path: Path, lab, run, first, last) -> Path:
         times.append((s.stamp - t0) / 1e9)
         ha.append(s.Ha)
         hr.append(s.Hr)
-    return coverage_figure(path, lab.region_polygon(), np.array(traj), _configuration(lab, first),
-                           _configuration(lab, last), np.array(times), np.array(ha), np.array(hr),
+    return coverage_figure(path, lab.region_polygon(), np.array(traj), _configuration(lab, first, run),
+                           _configuration(lab, last, run), np.array(times), np.array(ha), np.array(hr),
                            title=f"covfleet loopback lab: {len(ids)} robots, {first.scheme}")

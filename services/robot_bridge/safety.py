@@ -7,7 +7,8 @@ Rules, in order (spec system.md "Time and safety rules"):
    bounded (its spread above clock_bound) -> zero, "clock_offset"
 3. no target yet / target older than target_timeout or past valid_until -> zero, "no_target" / "stale_target"
 4. target outside the region shrunk by r   -> zero, "region" (the planner never sends one; refuse it)
-5. within the arrival tolerance            -> zero, "arrived"
+5. within the arrival tolerance            -> zero, "arrived" (a pose target, one with a heading:
+   within its heading_tolerance too; at the point but off the heading -> turn in place, "turn")
 6. otherwise the chapter's feedback law, its speeds capped so the robot can stop on the
    target at its own decelerations, applied to the pose predicted to now: the camera's
    pose is from its capture time, typically 50-150 ms ago, and the robot has moved since at
@@ -34,7 +35,7 @@ from common.files.lab import BridgeSection
 from common.trust.acceptance import PoseIntake
 from common.trust.clock import EStopLatch, OffsetEstimate, StampChannel, age_s, check_stamp, origin_ns
 from common.wire.messages import EStop, RobotPose, Target
-from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error
+from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error, pose_target_law
 
 
 @dataclass(frozen=True)
@@ -84,7 +85,8 @@ class BridgeController:
                          "pose_stamp_future": 0, "pose_stamp_out_of_range": 0,
                          "target_stamp_future": 0, "target_stamp_out_of_range": 0,
                          "estop_stamp_future": 0, "estop_stamp_out_of_range": 0,
-                         "estop_release_not_engaged": 0, "estop_release_not_newer": 0}
+                         "estop_release_not_engaged": 0, "estop_release_not_newer": 0, "target_bad_heading": 0}
+        self._at_point: tuple[float, float] | None = None  # pose target whose point was reached (x, y)
 
     @property
     def pose(self) -> RobotPose | None:
@@ -105,6 +107,10 @@ class BridgeController:
         receive = target.stamp if receive_ns is None else receive_ns
         if target.robot != self.robot_id:
             self.rejected["target_wrong_robot"] += 1
+            return False
+        if target.heading is not None and not _usable_heading(target):
+            # the wire model refuses these; a target built in-process without validation must not drive
+            self.rejected["target_bad_heading"] += 1
             return False
         why = self.target_channel.accept(target.stamp, receive) or check_stamp(target.valid_until, receive, 1e9)
         if why is not None:
@@ -180,14 +186,20 @@ class BridgeController:
             self.rejected["target_outside_region"] += 1
             return stop("region")
         x, y, theta = predict_pose(pose, now_ns, velocity, self.settings.pose_timeout, origin=origin)
-        if math.hypot(target.x - x, target.y - y) <= self.arrival_tolerance:
-            return stop("arrived")
-        v, omega = feedback_law((x, y, theta), (target.x, target.y),
-                                period=self.settings.period, v_max=self.settings.v_max,
-                                omega_max=self.settings.omega_max)
-        v, omega = braking_limit(v, omega, math.hypot(target.x - x, target.y - y),
-                                 heading_error((x, y, theta), (target.x, target.y)),
-                                 decel=self.decel, rot_decel=self.rot_decel)
+        reason = "drive"
+        if target.heading is not None:
+            v, omega, reason = self._pose_target(target, (x, y, theta))
+            if reason == "arrived":
+                return stop("arrived")
+        else:  # a point target: the chapter's law, exactly as before headings existed
+            if math.hypot(target.x - x, target.y - y) <= self.arrival_tolerance:
+                return stop("arrived")
+            v, omega = feedback_law((x, y, theta), (target.x, target.y),
+                                    period=self.settings.period, v_max=self.settings.v_max,
+                                    omega_max=self.settings.omega_max)
+            v, omega = braking_limit(v, omega, math.hypot(target.x - x, target.y - y),
+                                     heading_error((x, y, theta), (target.x, target.y)),
+                                     decel=self.decel, rot_decel=self.rot_decel)
         if self.stop_margin is not None and self.decel:
             cap = self.decel * self.stop_margin
             v = max(-cap, min(cap, v))
@@ -197,7 +209,25 @@ class BridgeController:
             next_margin = self.region.signed_distance(ahead)
             if next_margin < 0 and next_margin < now_margin:
                 return DriveDecision(0.0, omega, "region", pose_stamp, target_seq)
-        return DriveDecision(v, omega, "drive", pose_stamp, target_seq)
+        return DriveDecision(v, omega, reason, pose_stamp, target_seq)
+
+    def _pose_target(self, target: Target, pose: tuple[float, float, float]) -> tuple[float, float, str]:
+        """(v, ω, reason "drive" | "turn" | "arrived") towards a pose target (feedback.pose_target_law),
+        remembering that its point was reached so the turn is not undone by tracker noise."""
+        point = (target.x, target.y)
+        v, omega, phase = pose_target_law(
+            pose, point, target.heading, position_tolerance=self.arrival_tolerance,
+            heading_tolerance=target.heading_tolerance, at_point=self._at_point == point,
+            period=self.settings.period, v_max=self.settings.v_max, omega_max=self.settings.omega_max,
+            decel=self.decel, rot_decel=self.rot_decel)
+        self._at_point = point if phase in ("turn", "arrived") else None
+        return v, omega, "turn" if phase == "align" else phase  # facing the point is a turn in place too
+
+
+def _usable_heading(target: Target) -> bool:
+    tol = target.heading_tolerance
+    return (isinstance(target.heading, (int, float)) and math.isfinite(target.heading)
+            and isinstance(tol, (int, float)) and math.isfinite(tol) and 0 < tol <= math.pi)
 
 
 def predict_pose(pose: RobotPose, now_ns: int, velocity: tuple[float, float] | None,
