@@ -57,9 +57,11 @@ def statistics_warnings(path: str | Path, run: RunRecord) -> list[str]:
     total = sum(counts.values())
     if st.message_count != total:
         out.append(f"statistics say {st.message_count} messages, the file holds {total}")
-    if run.messages + run.undecodable != total:
-        out.append(f"{total} messages in the file, {run.messages + run.undecodable} read back")
     topics = {cid: ch.topic for cid, ch in summary.channels.items()}
+    # the Foxglove view channels (/floor, ...) are derived from the covfleet ones; load_run skips them
+    covfleet = sum(n for cid, n in counts.items() if not topics.get(cid, "").startswith("/"))
+    if run.messages + run.undecodable != covfleet:
+        out.append(f"{covfleet} covfleet messages in the file, {run.messages + run.undecodable} read back")
     for cid in sorted(set(st.channel_message_counts) | set(counts)):
         said, held = st.channel_message_counts.get(cid, 0), counts.get(cid, 0)
         if said != held:
