@@ -62,9 +62,19 @@ class BusError(CovfleetError, RuntimeError):
     exit_status = 1  # an operational condition (cannot reach it), not bad input
 
 
-def _resolve(path: str, base_dir: str | Path) -> Path:
-    """A path from the lab file, relative to the lab file's folder `base_dir`."""
-    p = Path(path).expanduser()
+ROLE_PLACEHOLDER = "{role}"
+
+
+def tls_role(role: str | None = None) -> str:
+    """The certificate role for `{role}` in the lab file's paths (one lab file for every machine:
+    `certificate = "certs/{role}.pem"`): `role` (a Service passes its own: planner, bridge-r1, ...),
+    else $COVFLEET_ROLE (a console command run on another role's machine), else `operator`."""
+    return role or os.environ.get("COVFLEET_ROLE") or "operator"
+
+
+def _resolve(path: str, base_dir: str | Path, role: str | None = None) -> Path:
+    """A path from the lab file, relative to the lab file's folder `base_dir`; `{role}` -> tls_role(role)."""
+    p = Path(str(path).replace(ROLE_PLACEHOLDER, tls_role(role))).expanduser()
     return p if p.is_absolute() else Path(base_dir) / p
 
 
@@ -75,7 +85,7 @@ def _zenoh_reason(exc: Exception) -> str:
 
 def zenoh_config(network: NetworkSection, *, mode: str | None = None,
                  connect: list[str] | None = None, listen: list[str] | None = None,
-                 base_dir: str | Path = ".") -> zenoh.Config:
+                 base_dir: str | Path = ".", role: str | None = None) -> zenoh.Config:
     """A zenoh.Config from the lab file's [network] section.
 
     mode/connect/listen override the file. A router listens on `router_listen` and connects
@@ -89,7 +99,7 @@ def zenoh_config(network: NetworkSection, *, mode: str | None = None,
         raise BusError(f"network.mode {mode!r} is not one of peer, client, router")
 
     def resolve(p: str) -> str:
-        return str(_resolve(p, base_dir))
+        return str(_resolve(p, base_dir, role))
 
     config_file, field = network.config_file, "config_file"
     if mode == "router" and network.router_config_file:
@@ -473,7 +483,7 @@ def open_session(conf: zenoh.Config, *, retry_for: float = 5.0, what: str = "") 
 
 
 def check_tls_files(network: NetworkSection, *, mode: str, endpoints: list[str],
-                    base_dir: str | Path = ".") -> None:
+                    base_dir: str | Path = ".", role: str | None = None) -> None:
     """BusError naming the field when [network.tls] names a file that is missing or unreadable,
     or when a tls/ endpoint is used with no certificate configured (Zenoh itself would only
     time out, or name no field)."""
@@ -481,7 +491,7 @@ def check_tls_files(network: NetworkSection, *, mode: str, endpoints: list[str],
     if tls is not None:
         for field in ("root_ca_certificate", "certificate", "private_key"):
             value = getattr(tls, field)
-            path = _resolve(value, base_dir)
+            path = _resolve(value, base_dir, role)
             if not path.is_file():
                 raise BusError(f"network.tls.{field} = {value!r}: no such file ({path})")
             if not os.access(path, os.R_OK):
@@ -495,16 +505,17 @@ def check_tls_files(network: NetworkSection, *, mode: str, endpoints: list[str],
 
 def open_bus(lab: LabConfig, *, mode: str | None = None, connect: list[str] | None = None,
              listen: list[str] | None = None, retry_for: float = 5.0,
-             logger: logging.Logger | None = None) -> Bus:
-    """Open the lab's bus as configured in its [network] section (overrides as in zenoh_config)."""
+             logger: logging.Logger | None = None, role: str | None = None) -> Bus:
+    """Open the lab's bus as configured in its [network] section (overrides as in zenoh_config);
+    `role` is this process's certificate role for `{role}` in the TLS paths (tls_role)."""
     mode = mode or lab.network.mode
     if mode == "router":
         where = list(listen if listen is not None else lab.network.router_listen)  # it listens there
         used = where + list(connect or [])
     else:
         where = used = list(connect if connect is not None else lab.network.connect)
-    check_tls_files(lab.network, mode=mode, endpoints=used, base_dir=lab.base_dir)
-    conf = zenoh_config(lab.network, mode=mode, connect=connect, listen=listen, base_dir=lab.base_dir)
+    check_tls_files(lab.network, mode=mode, endpoints=used, base_dir=lab.base_dir, role=role)
+    conf = zenoh_config(lab.network, mode=mode, connect=connect, listen=listen, base_dir=lab.base_dir, role=role)
     session = open_session(conf, retry_for=retry_for, what=f" ({mode} -> {', '.join(where) or 'none'})")
     return Bus(session, lab.name, logger=logger)
 

@@ -9,9 +9,11 @@
 #            clients' `tls/HOST:PORT` endpoint (default: localhost,127.0.0.1). Clients verify
 #            the router's certificate against HOST.
 #   -D DAYS  validity of the role certificates (default 825).
-#   ROLE     common names to certify (default: router planner tracker recorder operator sim
-#            bridge-r1 bridge-r2 bridge-r3). The access-control file deploy/zenoh/router.json5
-#            maps roles to permissions by exactly these CNs (cert_common_names).
+#   ROLE     common names to certify (default: router planner tracker recorder operator
+#            bridge-r1 bridge-r2 bridge-r3; never `sim`, which only the loopback lab uses: name
+#            it to get it). The router's ACL (`covfleet acl`) maps roles to permissions by exactly
+#            these CNs. Prefer `covfleet certs --config LAB.toml`: it takes the roles (one
+#            bridge-<id> per robot) and the router's names from the lab file.
 #
 # Writes DIR/<role>.pem (certificate) and DIR/<role>.key (private key, mode 0640) per role.
 # Copy ca.pem plus one role's .pem/.key to that role's machine; ca.key stays on the machine
@@ -31,7 +33,7 @@ while getopts "d:s:D:h" opt; do
     esac
 done
 shift $((OPTIND - 1))
-[ $# -gt 0 ] || set -- router planner tracker recorder operator sim bridge-r1 bridge-r2 bridge-r3
+[ $# -gt 0 ] || set -- router planner tracker recorder operator bridge-r1 bridge-r2 bridge-r3
 
 command -v openssl >/dev/null 2>&1 || { echo "make-certs: openssl is not installed" >&2; exit 1; }
 for role in "$@"; do

@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "services.sim.commands",           # sim
     "services.recorder.commands",      # recorder, replay, analyze, compare, recover
     "services.lab.commands",           # router, status, estop, up, demo
+    "services.lab.deploy_commands",    # acl, certs, doctor (deploy/)
 )
 
 
@@ -43,6 +44,12 @@ def main(argv: list[str] | None = None) -> int:
         # said plainly with status 1 (systemd's Restart=on-failure tries again)
         print(f"covfleet {args.command}: {exc}", file=sys.stderr)
         return exc.exit_status
+    except ModuleNotFoundError as exc:  # an optional extra this machine's role did not install
+        from services.lab.extras import missing_extra_message
+        if (message := missing_extra_message(exc)) is None:
+            raise
+        print(f"covfleet {args.command}: {message}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         return 130
     except BrokenPipeError:  # `covfleet ... | head`: the reader left; not an error of ours

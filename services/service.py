@@ -163,7 +163,9 @@ class Service:
             self._install_signal_handlers()
         try:
             self.bus: Bus = open_bus(lab, mode=mode, connect=connect, listen=listen,
-                                     retry_for=open_retry, logger=self.log)
+                                     retry_for=open_retry, logger=self.log,
+                                     # certificate role for {role} in the lab file's TLS paths
+                                     role=f"bridge-{self.instance}" if self.name == "bridge" else self.name)
         except BaseException:
             self._restore_signal_handlers()
             raise

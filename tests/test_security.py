@@ -1,18 +1,20 @@
-"""Lab security (issue 7, "Security"): deploy/'s Zenoh configuration on 127.0.0.1.
+"""Lab security (issues 7 and 15): the generated Zenoh configuration on 127.0.0.1.
 
-A real `covfleet router` process loads deploy/zenoh/router.json5 (mutual TLS + access control)
-through the lab file's [network] section; certificates are made in the test by
-deploy/make-certs.sh (one CA, one certificate per role, CN = role). Every client is a real
+A real `covfleet router` process loads the ACL that `covfleet acl --config LAB.toml` wrote from
+the test's lab file (mutual TLS + access control), through the lab file's [network] section;
+certificates are made by `covfleet certs --config LAB.toml` (one CA, one certificate per role,
+CN = role; the extra "intruder" by deploy/make-certs.sh with the same CA). Every client is a real
 Zenoh session opened with common.bus.zenoh_config from a [network] section naming that role's
 certificate, as a service on that machine would open it.
 
 What is shown:
 - every allowed flow of the lab's roles arrives (planner -> targets, tracker -> poses, bridge ->
   its own cmd/state, operator -> e-stop, the recorder sees everything);
-- every denied flow does not (a bridge commanding or reading another robot, anyone but the
-  planner publishing targets, anyone but the tracker publishing poses, a certified machine
-  with an unknown role), checked by observers that would have received it, after a canary
-  sent later by the same session has arrived;
+- every denied flow does not (a bridge commanding another robot, anyone but the planner
+  publishing targets, anyone but the tracker publishing poses, a certified machine with an
+  unknown role publishing or reading anything), checked by observers that would have received
+  it, after a canary sent later by the same session has arrived;
+- every role of the lab may subscribe to everything (a bridge reads other robots' poses);
 - status queries and liveliness work through the ACL; a bridge cannot fake another's token;
 - sessions with no certificate, a certificate of another CA, or plain TCP are refused.
 
@@ -44,8 +46,8 @@ MAKE_CERTS = REPO / "deploy" / "make-certs.sh"
 ROUTER_CONFIG = REPO / "deploy" / "zenoh" / "router.json5"
 CLIENT_CONFIG = REPO / "deploy" / "zenoh" / "client.json5"
 LAB = "seclab"
-ROLES = ["router", "planner", "tracker", "recorder", "operator", "sim", "bridge-r1", "bridge-r2", "bridge-r3",
-         "intruder"]  # intruder: a certificate of the lab's CA whose CN has no role in the ACL
+ROLES = ["router", "planner", "tracker", "recorder", "operator", "sim", "bridge-r1", "bridge-r2", "bridge-r3"]
+INTRUDER = "intruder"  # a certificate of the lab's CA whose CN has no role in the ACL
 SETTLE = 0.6     # s for declarations to propagate through the router
 DENY_WAIT = 1.0  # s a denied message gets to (not) arrive after its canary arrived
 
@@ -53,6 +55,19 @@ DENY_WAIT = 1.0  # s a denied message gets to (not) arrive after its canary arri
 def make_certs(out: Path, *roles: str) -> None:
     res = subprocess.run(["sh", str(MAKE_CERTS), "-d", str(out), "-s", "localhost,127.0.0.1", *roles],
                          capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+
+
+def cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True,
+                          timeout=60, cwd=cwd or REPO, env={**os.environ, "RUST_LOG": "error"})
+
+
+def generate(lab_path: Path, certs: Path, acl: Path) -> None:
+    """`covfleet certs` and `covfleet acl` (with the loopback lab's sim role) from a lab file."""
+    res = cli("certs", "--config", str(lab_path), "--out", str(certs), "--sim")
+    assert res.returncode == 0, res.stderr
+    res = cli("acl", "--config", str(lab_path), "--sim", "--out", str(acl))
     assert res.returncode == 0, res.stderr
 
 
@@ -93,31 +108,44 @@ class SecureLab:
         self.root = root
         self.certs = root / "certs"
         self.other_certs = root / "other-ca"
-        make_certs(self.certs, *ROLES)
-        make_certs(self.other_certs, "planner", "bridge-r1")  # a different CA, same role names
         self.port = free_port()
         self.endpoint = f"tls/127.0.0.1:{self.port}"
         self.lab_path = root / "lab.toml"
-        # The router machine's lab file as deploy/README.md describes it.
+        self.acl_path = root / "router.json5"
+        # The router machine's lab file as deploy/README.md describes it (the shared lab file;
+        # {role} is `router` for the router process).
         self.lab_path.write_text(f'''name = "{LAB}"
+[[robots]]
+id = "r1"
+marker = 10
+[[robots]]
+id = "r2"
+marker = 11
+[[robots]]
+id = "r3"
+marker = 12
 [network]
 mode = "client"
 connect = ["{self.endpoint}"]
 router_listen = ["{self.endpoint}"]
-router_config_file = "{ROUTER_CONFIG}"
+router_config_file = "router.json5"
 lease_ms = 3000
 [network.tls]
 root_ca_certificate = "certs/ca.pem"
-certificate = "certs/router.pem"
-private_key = "certs/router.key"
+certificate = "certs/{{role}}.pem"
+private_key = "certs/{{role}}.key"
 ''')
+        generate(self.lab_path, self.certs, self.acl_path)
+        assert sorted(p.stem for p in self.certs.glob("*.pem")) == sorted(["ca", *ROLES])
+        make_certs(self.certs, INTRUDER)  # same CA (make-certs.sh keeps DIR/ca.*), a CN without a role
+        make_certs(self.other_certs, "planner", "bridge-r1")  # a different CA, same role names
         self.log_path = root / "router.log"
         self.sessions: dict[str, zenoh.Session] = {}
-        env = {**os.environ, "RUST_LOG": "error", "PYTHONUNBUFFERED": "1"}
+        env = {**os.environ, "RUST_LOG": "error", "PYTHONUNBUFFERED": "1", "COVFLEET_ROLE": "router"}
         with open(self.log_path, "wb") as log:
             self.router = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--config",
                                             str(self.lab_path)], stdout=log, stderr=subprocess.STDOUT,
-                                           stdin=subprocess.DEVNULL, env=env, cwd=root, start_new_session=True)
+                                           stdin=subprocess.DEVNULL, env=env, cwd=REPO, start_new_session=True)
         ok = wait_until(lambda: self.router.poll() is not None or "listening on" in self.log_path.read_text(), 30)
         assert ok and self.router.poll() is None, f"router did not start:\n{self.log_path.read_text()}"
 
@@ -170,6 +198,13 @@ ALLOWED = [
     ("operator", "fleet/estop", "bridge-r3", "fleet/estop"),
     ("sim", "sim/truth", "tracker", "sim/truth"),
     ("sim", "sim/truth", "recorder", "**"),
+    # every role of the lab may subscribe to everything
+    ("planner", "robot/r2/target", "bridge-r1", "robot/r2/target"),
+    ("tracker", "robot/r2/pose", "bridge-r1", "robot/*/pose"),
+    ("bridge-r2", "robot/r2/cmd", "bridge-r1", "robot/r2/cmd"),
+    ("planner", "planner/cells", "bridge-r3", "**"),
+    ("bridge-r1", "robot/r1/state", "tracker", "robot/*/state"),
+    ("planner", "robot/r1/target", "router", "robot/*/target"),
 ]
 
 # (publisher role, key): must reach nobody. Observed by the recorder (subscribed to everything)
@@ -200,23 +235,17 @@ DENIED_PUTS = [
 # (subscriber role, key expression it declares, publisher role, key published): the
 # publication is allowed (the recorder gets it) but must not reach that subscriber.
 DENIED_SUBSCRIPTIONS = [
-    ("bridge-r1", "robot/r2/target", "planner", "robot/r2/target"),
-    ("bridge-r1", "robot/*/target", "planner", "robot/r3/target"),
-    ("bridge-r1", "robot/r2/pose", "tracker", "robot/r2/pose"),
-    ("bridge-r1", "robot/r2/cmd", "bridge-r2", "robot/r2/cmd"),
-    ("bridge-r1", "**", "planner", "planner/cells"),
-    ("bridge-r2", "robot/r1/pose", "tracker", "robot/r1/pose"),
-    ("tracker", "robot/*/target", "planner", "robot/r1/target"),
-    ("planner", "robot/*/cmd", "bridge-r1", "robot/r1/cmd"),
     ("intruder", "**", "tracker", "robot/r1/pose"),
     ("intruder", "robot/r1/target", "planner", "robot/r1/target"),
+    ("intruder", "robot/*/cmd", "bridge-r1", "robot/r1/cmd"),
+    ("intruder", "fleet/estop", "operator", "fleet/estop"),
 ]
 
 
 def test_router_loads_the_acl_from_the_lab_file(lab):
     """The router process is up on TLS only, with the lab file's router_config_file."""
     network = load_lab(lab.lab_path).network
-    assert network.router_config_file == str(ROUTER_CONFIG)
+    assert network.router_config_file == "router.json5"
     conf = zenoh_config(network, mode="router", base_dir=lab.root)
     assert conf.get_json("access_control/enabled") == "true"
     assert conf.get_json("access_control/default_permission") == '"deny"'
@@ -408,46 +437,33 @@ def test_router_refuses_a_missing_acl_file(tmp_path):
 
 
 # ----------------------------------------------------------------------------- the whole lab
-LAB_ROLES = {"router": "router", "recorder": "recorder", "sim": "sim", "tracker": "tracker",
-             "planner": "planner", "monitor": "operator"}  # process -> certificate; bridge-<id> -> bridge-<id>
-
-
-def role_lab_files(lab_path: Path, certs: Path, roles: set[str]) -> dict[str, Path]:
-    """One lab file per role from the loopback lab's file: TLS endpoints, deploy/'s Zenoh
-    configs (the router's ACL, the clients' TLS policy) and that role's own certificate."""
+def tls_lab_file(lab_path: Path) -> Path:
+    """The loopback lab's file made secure as deploy/lab.toml is: TLS endpoints, the clients'
+    TLS policy, the router's generated ACL, and `certs/{role}.pem` (one file for every process)."""
     text = lab_path.read_text()
     assert "tcp/127.0.0.1:" in text and "\n[network]\n" in text
     text = text.replace("tcp/127.0.0.1:", "tls/127.0.0.1:")
-    text = text.replace("\n[network]\n", f'\n[network]\nrouter_config_file = "{ROUTER_CONFIG}"\n'
+    text = text.replace("\n[network]\n", f'\n[network]\nrouter_config_file = "router.json5"\n'
                                          f'config_file = "{CLIENT_CONFIG}"\n', 1)
-    out = {}
-    for role in roles:
-        path = lab_path.with_name(f"lab-{role}.toml")
-        path.write_text(text + f'\n[network.tls]\nroot_ca_certificate = "{certs / "ca.pem"}"\n'
-                               f'certificate = "{certs / f"{role}.pem"}"\nprivate_key = "{certs / f"{role}.key"}"\n')
-        out[role] = path
-    return out
+    path = lab_path.with_name("lab-tls.toml")
+    path.write_text(text + '\n[network.tls]\nroot_ca_certificate = "certs/ca.pem"\n'
+                           'certificate = "certs/{role}.pem"\nprivate_key = "certs/{role}.key"\n')
+    return path
 
 
 @pytest.mark.slow
 def test_the_loopback_lab_runs_under_mtls_and_the_acl(tmp_path):
-    """Every service of the loopback lab, each with its own role certificate, through a router
-    with deploy/zenoh/router.json5: the robots are driven, the planner sees every robot, every
-    service answers the operator's status query and the recorder records them all."""
+    """Every service of the loopback lab, each with its own role certificate (`{role}` in one lab
+    file), through a router with the ACL `covfleet acl` generated: the robots are driven, the
+    planner sees every robot, every service answers the operator's status query and the
+    recorder records them all."""
     from services.lab.up import Fleet, LoopbackLab
 
     lab = LoopbackLab(tmp_path, robots=3, lab_name="tlslab")
-    bridges = {f"bridge-{r.id}" for r in lab.lab.robots}
-    make_certs(tmp_path / "certs", *LAB_ROLES.values(), *bridges)
-    files = role_lab_files(lab.lab_path, tmp_path / "certs", set(LAB_ROLES.values()) | bridges)
-
-    class RoleFleet(Fleet):
-        def start(self, name: str, *args: str):
-            self.lab_path = files[LAB_ROLES.get(name, name)]
-            return super().start(name, *args)
-
-    lab.fleet = RoleFleet(files["router"], lab.out_dir)
-    lab.lab = load_lab(files["operator"])  # the test's own monitor is the operator's console
+    path = tls_lab_file(lab.lab_path)
+    generate(path, path.parent / "certs", path.parent / "router.json5")
+    lab.fleet = Fleet(path, lab.out_dir)
+    lab.lab = load_lab(path)  # the test's own monitor is the operator's console ({role} = operator)
     assert lab.lab.network.tls is not None and lab.lab.network.connect[0].startswith("tls/")
     with lab:
         lab.run(25.0, settle=0.5)
@@ -473,8 +489,9 @@ def test_the_loopback_lab_runs_under_mtls_and_the_acl(tmp_path):
                                   lambda c, _k: reasons.append((time.monotonic(), c.robot, c.reason)))
 
         def cli(*args: str, role: str = "operator") -> subprocess.CompletedProcess:
-            return subprocess.run([sys.executable, "-m", "services.cli", *args, "--config", str(files[role])],
-                                  capture_output=True, text=True, timeout=60, env={**os.environ, "RUST_LOG": "error"})
+            return subprocess.run([sys.executable, "-m", "services.cli", *args, "--config", str(path)],
+                                  capture_output=True, text=True, timeout=60,
+                                  env={**os.environ, "RUST_LOG": "error", "COVFLEET_ROLE": role})
 
         def estopped_since(t0: float) -> set[str]:
             return {r for t, r, why in list(reasons) if t >= t0 and why == "estop"}
@@ -555,11 +572,15 @@ def test_a_tls_endpoint_without_certificates_is_refused_with_the_reason(tmp_path
     assert "[network.tls]" in res.stderr and "is TLS" in res.stderr, res.stderr
 
 
-# ----------------------------------------------------------------------------- the ACL file itself
-def _grants() -> list[tuple[str, str, str, str]]:
-    """(certificate CN, flow, message, key expression) of every allow rule of router.json5."""
+# ----------------------------------------------------------------------------- the generated ACL itself
+def _grants(config: dict | None = None) -> list[tuple[str, str, str, str]]:
+    """(certificate CN, flow, message, key expression) of every allow rule of a router config
+    (default: the shipped deploy/zenoh/router.json5)."""
     import json as _json
-    acl = _json.loads(zenoh.Config.from_file(str(ROUTER_CONFIG)).get_json("access_control"))
+    if config is None:
+        acl = _json.loads(zenoh.Config.from_file(str(ROUTER_CONFIG)).get_json("access_control"))
+    else:
+        acl = config["access_control"]
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
     rules = {r["id"]: r for r in acl["rules"]}
     cns = {s["id"]: s["cert_common_names"] for s in acl["subjects"]}
@@ -583,33 +604,45 @@ def _touches(ke: str, concrete: str) -> bool:
     return zenoh.KeyExpr(ke).intersects(zenoh.KeyExpr(concrete))
 
 
-def test_the_acl_file_grants_each_key_only_to_its_role():
-    """Static check of deploy/zenoh/router.json5 (guards later edits such as adding a robot):
-    who may put targets, poses, the e-stop and each robot's cmd/state, and what a bridge may receive."""
-    lab_robots = [r.id for r in load_lab(REPO / "deploy" / "lab.toml").robots]
-    grants = _grants()
+def test_the_shipped_router_config_is_the_one_generated_from_the_shipped_lab_file():
+    res = cli("acl", "--config", str(REPO / "deploy" / "lab.toml"))
+    assert res.returncode == 0, res.stderr
+    assert ROUTER_CONFIG.read_text() == res.stdout, \
+        "deploy/zenoh/router.json5 is stale: covfleet acl --config deploy/lab.toml --out deploy/zenoh/router.json5"
+
+
+@pytest.mark.parametrize("robots", [["r1", "r2", "r3"], ["a", "b", "r1", "r10", "x_7"]])
+def test_the_generated_acl_grants_each_key_only_to_its_role(robots):
+    """Static check of the ACL for a lab file's robots: who may put targets, poses, the e-stop and
+    each robot's cmd/state; every role of the lab may subscribe; no sim role unless asked."""
+    from common.lab import parse_lab
+    from services.lab.acl import router_config
+
+    lab = parse_lab({"name": "lab", "robots": [{"id": r, "marker": 10 + k} for k, r in enumerate(robots)]})
+    config = router_config(lab)
+    assert config["scouting"] == {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
+    grants = _grants(config)
+    cns = {cn for cn, *_ in grants}
+    assert cns == {"router", "planner", "tracker", "recorder", "operator", *(f"bridge-{r}" for r in robots)}
+    assert "sim" in {cn for cn, *_ in _grants(router_config(lab, sim=True))}
     puts = [(cn, ke) for cn, flow, msg, ke in grants if flow == "ingress" and msg in ("put", "delete")]
     for cn, ke in puts:
-        if _touches(ke, "covfleet/lab/robot/*/target"):
+        assert ke.startswith("covfleet/lab/"), ke
+        if _touches(ke, "covfleet/lab/robot/*/target") or _touches(ke, "covfleet/lab/planner/cells"):
             assert cn == "planner", (cn, ke)
         if _touches(ke, "covfleet/lab/robot/*/pose"):
             assert cn == "tracker", (cn, ke)
         if _touches(ke, "covfleet/lab/fleet/estop"):
             assert cn == "operator", (cn, ke)
         for kind in ("cmd", "state"):
-            for rid in lab_robots + ["r99"]:
+            for rid in robots + ["r99"]:
                 if _touches(ke, f"covfleet/lab/robot/{rid}/{kind}"):
                     assert cn == f"bridge-{rid}", (cn, ke)
-    for rid in lab_robots:  # every robot of the lab file has a bridge role that may drive it
-        assert (f"bridge-{rid}", f"covfleet/*/robot/{rid}/cmd") in puts, f"no bridge-{rid} rules in router.json5"
-    receives = [(cn, ke) for cn, flow, msg, ke in grants if flow == "egress" and msg == "put"]
-    for cn, ke in receives:
-        if cn.startswith("bridge-"):
-            rid = cn.removeprefix("bridge-")
-            allowed = [f"covfleet/*/robot/{rid}/target", f"covfleet/*/robot/{rid}/pose", "covfleet/*/fleet/estop"]
-            assert ke in allowed, (cn, ke)
-    subscriptions = [(cn, ke) for cn, flow, msg, ke in grants if flow == "ingress" and msg == "declare_subscriber"]
-    for cn, ke in subscriptions:
-        if cn.startswith("bridge-"):
-            rid = cn.removeprefix("bridge-")
-            assert ke in (f"covfleet/*/robot/{rid}/target", f"covfleet/*/robot/{rid}/pose", "covfleet/*/fleet/estop")
+    for rid in robots:  # every robot of the lab file has a bridge role that may drive it
+        assert (f"bridge-{rid}", f"covfleet/lab/robot/{rid}/cmd") in puts
+        assert (f"bridge-{rid}", f"covfleet/lab/robot/{rid}/state") in puts
+    for cn in cns:  # everyone may subscribe to and receive everything of the lab
+        assert (cn, "ingress", "declare_subscriber", "covfleet/lab/**") in grants
+        assert (cn, "egress", "put", "covfleet/lab/**") in grants
+    queries = {cn for cn, flow, msg, _ke in grants if flow == "ingress" and msg == "query"}
+    assert queries == {"operator"}
