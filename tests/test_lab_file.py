@@ -119,12 +119,13 @@ def test_systemd_units_run_real_commands_and_keep_retrying():
         ini.read(unit)
         service = ini["Service"]
         argv = shlex.split(service["ExecStart"].replace("%i", "r1"))
-        assert argv[0] == "/opt/covfleet/.venv/bin/covfleet", unit.name
+        assert argv[0] == "/opt/covfleet/venv/bin/covfleet", unit.name  # deploy/install.sh's venv
         args = build_parser().parse_args(argv[1:])  # SystemExit on a renamed command or option
         assert args.config == "/etc/covfleet/lab.toml" and getattr(args, "func", None), unit.name
         assert unit.name.removeprefix("covfleet-").split("@")[0].split(".")[0] == argv[1], unit.name
         assert service["KillSignal"] == "SIGTERM" and service["Restart"] == "on-failure", unit.name
-        assert ini["Unit"]["StartLimitIntervalSec"] == "0", unit.name
+        # a bad lab file (exit 2) stops the unit; other failures retry (tests/test_deploy.py)
+        assert service["RestartPreventExitStatus"] == "2", unit.name
     bridge = (ROOT / "deploy" / "systemd" / "covfleet-bridge@.service").read_text()
     assert "--robot %i" in bridge and "dialout" in bridge
 
