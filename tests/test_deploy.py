@@ -115,3 +115,117 @@ def test_units_verify_clean(tmp_path):
     bad.write_text((tmp_path / "covfleet-planner.service").read_text().replace("StartLimitBurst", "StartLimitBursts"))
     res = subprocess.run([SYSTEMD_ANALYZE, "verify", str(bad)], capture_output=True, text=True, timeout=60)
     assert "StartLimitBursts" in res.stderr
+
+
+# ----------------------------------------------------------------------------- deploy/install.sh
+INSTALL = REPO / "deploy" / "install.sh"
+
+
+def install(root: Path, *args: str) -> subprocess.CompletedProcess:
+    res = subprocess.run(["bash", str(INSTALL), *args, "--root", str(root)], capture_output=True, text=True,
+                         timeout=600)
+    return res
+
+
+def tree(root: Path) -> dict[str, tuple[int, str]]:
+    """path -> (mode, content or link target) of everything install.sh writes outside the venv."""
+    import hashlib
+    out = {}
+    for p in sorted(root.rglob("*")):
+        rel = str(p.relative_to(root))
+        if rel.startswith("opt/covfleet/venv"):
+            continue
+        st = p.lstat()
+        if p.is_symlink():
+            out[rel] = (st.st_mode, "-> " + str(p.readlink()))
+        elif p.is_file():
+            out[rel] = (st.st_mode, hashlib.sha256(p.read_bytes()).hexdigest())
+        else:
+            out[rel] = (st.st_mode, "dir")
+    return out
+
+
+def throwaway_root(tmp_path: Path) -> Path:
+    """A root with this host's account files (useradd/groupadd --prefix edit these copies)."""
+    root = tmp_path / "root"
+    (root / "etc").mkdir(parents=True)
+    for name in ("passwd", "group", "shadow", "gshadow", "login.defs"):
+        if Path("/etc", name).exists():
+            shutil.copy2(Path("/etc", name), root / "etc" / name)
+    return root
+
+
+def test_install_refuses_a_bad_role_and_bad_options(tmp_path):
+    root = throwaway_root(tmp_path)
+    for args, says in ((["robot"], "ROLE 'robot' is not one of"),
+                       (["robot-host"], "say which robots"),
+                       (["robot-host", "--robot", "r 1"], "not a robot id"),
+                       (["camera", "--camera", str(tmp_path / "none.yaml")], "no such file"),
+                       (["router", "--certs", str(tmp_path)], "no ca.pem")):
+        res = install(root, *args)
+        assert res.returncode == 2 and says in res.stderr, (args, res.stderr)
+    assert not (root / "opt").exists() and "covfleet" not in (root / "etc" / "passwd").read_text()
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("useradd") is None or shutil.which("systemctl") is None,
+                    reason="needs useradd (passwd) and systemctl (systemd)")
+def test_install_sh_twice_in_a_throwaway_root(tmp_path):
+    """A robot host that is also the lab's router: the user with dialout, the venv with the
+    bridge extra only (no OpenCV, no matplotlib), /etc/covfleet with the lab file, the router's
+    ACL generated from it, the certificates of its roles only, the units enabled and none
+    started. The second run changes nothing, and keeps an operator's edit of the lab file."""
+    import os
+    import tomllib
+
+    root = throwaway_root(tmp_path)
+    lab = tmp_path / "lab.toml"
+    lab.write_text((REPO / "deploy" / "lab.toml").read_text().replace(
+        '[[robots]]\nid = "r3"', '[[robots]]\nid = "r4"\nmarker = 13\n[[robots]]\nid = "r3"'))
+    certs = tmp_path / "certs"
+    res = subprocess.run([sys.executable, "-m", "services.cli", "certs", "--config", str(lab), "--out", str(certs)],
+                         capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert res.returncode == 0, res.stderr
+    assert not (certs / "sim.pem").exists() and (certs / "bridge-r4.pem").exists()
+
+    def both() -> None:
+        for args in (["robot-host", "--robot", "r1", "--robot", "r4"], ["router"]):
+            res = install(root, *args, "--lab", str(lab), "--certs", str(certs))
+            assert res.returncode == 0, res.stdout + res.stderr
+            assert "found numpy" in res.stdout, res.stdout
+
+    both()
+    first = tree(root)
+    passwd = (root / "etc" / "passwd").read_text()
+    assert passwd.count("\ncovfleet:") + passwd.startswith("covfleet:") == 1
+    group = {line.split(":")[0]: line.strip().split(":")[3].split(",") for line in (root / "etc" / "group").open()}
+    assert "covfleet" in group["dialout"] and "covfleet" not in group.get("video", [])
+    etc = root / "etc" / "covfleet"
+    assert (etc / "lab.toml").read_text() == lab.read_text()
+    assert sorted(p.name for p in (etc / "certs").iterdir()) == sorted(
+        ["ca.pem", "router.pem", "router.key", "bridge-r1.pem", "bridge-r1.key", "bridge-r4.pem", "bridge-r4.key"])
+    assert (etc / "certs" / "bridge-r1.key").stat().st_mode & 0o777 == 0o640
+    assert not (etc / "certs" / "ca.key").exists()
+    acl = (etc / "zenoh" / "router.json5").read_text()
+    assert '"bridge-r4"' in acl and "covfleet acl" in acl
+    wants = root / "etc" / "systemd" / "system" / "multi-user.target.wants"
+    assert sorted(p.name for p in wants.iterdir()) == ["covfleet-bridge@r1.service", "covfleet-bridge@r4.service",
+                                                       "covfleet-router.service"]
+    # the venv has the bridge's extra and not the camera's or the desk's
+    venv_py = root / "opt" / "covfleet" / "venv" / "bin" / "python"
+    probe = subprocess.run([str(venv_py), "-c", "import importlib.util as u; print([m for m in "
+                            "('serial', 'cv2', 'matplotlib', 'mcap', 'zenoh') if u.find_spec(m)])"],
+                           capture_output=True, text=True, check=True)
+    assert probe.stdout.strip() == "['serial', 'zenoh']", probe.stdout
+    assert tomllib.loads((etc / "lab.toml").read_text())["network"]["connect"] == ["tls/127.0.0.1:7447"]
+
+    both()  # again: nothing changes
+    assert tree(root) == first
+    assert (root / "etc" / "passwd").read_text() == passwd
+
+    edited = (etc / "lab.toml").read_text() + "\n# operator's note\n"
+    (etc / "lab.toml").write_text(edited)
+    res = install(root, "router", "--lab", str(lab), "--certs", str(certs))
+    assert res.returncode == 0 and "kept the existing" in res.stdout, res.stdout
+    assert (etc / "lab.toml").read_text() == edited and (etc / "lab.toml.new").read_text() == lab.read_text()
+    assert os.access(venv_py, os.X_OK)
