@@ -644,5 +644,6 @@ def test_the_generated_acl_grants_each_key_only_to_its_role(robots):
     for cn in cns:  # everyone may subscribe to and receive everything of the lab
         assert (cn, "ingress", "declare_subscriber", "covfleet/lab/**") in grants
         assert (cn, "egress", "put", "covfleet/lab/**") in grants
-    queries = {cn for cn, flow, msg, _ke in grants if flow == "ingress" and msg == "query"}
+    queries = {cn for cn, flow, msg, ke in grants if flow == "ingress" and msg == "query"
+               and ke != "covfleet/lab/svc/router/*/status"}  # everyone: the router's (doctor's clock check)
     assert queries == {"operator"}

@@ -9,7 +9,8 @@ recorder, operator, bridge-<robot id> for every robot of the lab file, and sim o
   declaration, see liveliness, declare its own liveliness token and status queryable;
 - publishing is per role: the planner targets and cells, the tracker poses and camera data,
   each bridge only its own robot's cmd and state, the operator the e-stop (+ trials and
-  teleop: OPERATOR_PUBLISHES), the simulator its truth; only the operator queries status;
+  teleop: OPERATOR_PUBLISHES), the simulator its truth; only the operator queries the
+  services' status (everyone may query the router's: `covfleet doctor`'s clock offset);
 - a certificate of the lab's CA with any other CN connects but can do nothing (default deny);
   a session without one never connects (enable_mtls).
 
@@ -83,6 +84,8 @@ def router_config(lab: LabConfig, *, sim: bool = False) -> dict[str, Any]:
              keys("**")),
         rule("replies_reach_askers", "egress", ["reply"], keys("**")),  # liveliness and status replies
         rule("status_queries_reach_services", "egress", ["query"], keys("svc/**")),
+        # the router's status: `covfleet doctor` measures each machine's clock offset with it
+        rule("query_router_status", "ingress", ["query"], keys("svc/router/*/status")),
     ]
     policies.append({"id": "every_role", "subjects": list(roles), "rules": common})
 

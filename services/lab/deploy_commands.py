@@ -54,7 +54,7 @@ def _certs(args: argparse.Namespace) -> int:
 def _doctor(args: argparse.Namespace) -> int:
     from services.lab.doctor import run_doctor
 
-    return run_doctor(args.config, args.role, robot=args.robot, timeout=args.timeout)
+    return run_doctor(args.config, args.role, robot=args.robot, timeout=args.timeout, user=args.user)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -91,4 +91,5 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--robot", action="append", metavar="ID",
                    help="robot-host: the robots this host drives (default: every robot of the lab file)")
     p.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for the router (default 3)")
+    p.add_argument("--user", help="check device and file permissions for this user (default covfleet, the units' user)")
     p.set_defaults(func=_doctor)
