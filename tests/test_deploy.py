@@ -229,3 +229,98 @@ def test_install_sh_twice_in_a_throwaway_root(tmp_path):
     assert res.returncode == 0 and "kept the existing" in res.stdout, res.stdout
     assert (etc / "lab.toml").read_text() == edited and (etc / "lab.toml.new").read_text() == lab.read_text()
     assert os.access(venv_py, os.X_OK)
+
+
+# ----------------------------------------------------------------------------- extras per role
+# What each process of the lab may NOT import: the packages of the extras its machine's role
+# does not install (pyproject.toml; services/lab/extras.py ROLE_EXTRAS).
+NOT_ON_THE_ROLE = {
+    "router": {"cv2", "matplotlib", "mcap", "serial"},
+    "planner": {"cv2", "matplotlib", "mcap", "serial"},
+    "recorder": {"cv2", "matplotlib", "serial"},
+    "tracker": {"matplotlib", "mcap", "serial"},
+    "bridge": {"cv2", "matplotlib", "mcap"},
+}
+SITECUSTOMIZE = '''
+import os, sys
+_blocked = {m for m in os.environ.get("COVFLEET_TEST_BLOCK", "").split(",") if m}
+class _NotInstalled:
+    """As if the package were not installed: its import raises ModuleNotFoundError."""
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in _blocked:
+            raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+        return None
+sys.meta_path.insert(0, _NotInstalled())
+'''
+
+
+def blocking_env(tmp_path: Path, blocked: set[str]) -> dict[str, str]:
+    import os
+    site = tmp_path / "block-site"
+    site.mkdir(exist_ok=True)
+    (site / "sitecustomize.py").write_text(SITECUSTOMIZE)
+    return {**os.environ, "PYTHONPATH": f"{site}{os.pathsep}{REPO}", "COVFLEET_TEST_BLOCK": ",".join(sorted(blocked)),
+            "RUST_LOG": "error", "PYTHONUNBUFFERED": "1"}
+
+
+def test_pyproject_has_one_extra_per_role_and_doctor_asks_for_its_pins():
+    import tomllib
+
+    from services.lab.doctor import MIN_VERSIONS
+    from services.lab.extras import EXTRA_FOR_MODULE, ROLE_EXTRAS
+
+    project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    base = {re.split(r"[<>=]", d)[0]: d for d in project["dependencies"]}
+    assert set(base) == {"numpy", "shapely", "pydantic", "eclipse-zenoh"}  # no OpenCV, matplotlib, mcap, pyserial
+    extras = project["optional-dependencies"]
+    for role, names in ROLE_EXTRAS.items():
+        assert all(n in extras for n in names), role
+    for module, (extra, dist) in EXTRA_FOR_MODULE.items():
+        assert any(d.startswith(dist) for d in extras[extra]), (module, extra)
+    pins = {**base, **{re.split(r"[<>=]", d)[0]: d for e in ("bridge", "tracker", "recorder") for d in extras[e]}}
+    names = {"zenoh": "eclipse-zenoh", "cv2": "opencv-python-headless", "serial": "pyserial"}
+    for module, minimum in MIN_VERSIONS.items():
+        assert f">={minimum}" in pins[names.get(module, module)], (module, pins[names.get(module, module)])
+
+
+def test_a_command_without_its_extra_names_the_extra_to_install(tmp_path):
+    env = blocking_env(tmp_path, {"cv2", "matplotlib", "mcap"})  # a robot host: the bridge extra only
+    run = lambda *a: subprocess.run([sys.executable, "-m", "services.cli", *a], capture_output=True, text=True,
+                                    timeout=60, cwd=tmp_path, env=env)
+    assert run("--help").returncode == 0  # every command is listed, none is imported
+    lab = tmp_path / "lab.toml"
+    lab.write_text((REPO / "deploy" / "lab.toml").read_text())
+    res = run("tracker", "render", "--config", str(lab), "--out", str(tmp_path / "x.png"))
+    assert res.returncode == 2 and "covfleet[tracker]" in res.stderr and "Traceback" not in res.stderr, res.stderr
+    (tmp_path / "run.mcap").write_bytes(b"\x89MCAP0\r\n")
+    res = run("analyze", str(tmp_path / "run.mcap"))
+    assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr
+    assert "covfleet[recorder]" in res.stderr or "covfleet[analysis]" in res.stderr, res.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_each_role_runs_the_lab_with_only_its_extras(tmp_path):
+    """The loopback lab with every process unable to import what its machine would not have
+    (a robot host's bridge without OpenCV, matplotlib or mcap; the planner without any extra):
+    the robots are driven and the recorder records, so the role extras are enough."""
+    from services.lab.up import Fleet, LoopbackLab
+
+    class RoleFleet(Fleet):
+        def start(self, name: str, *args: str):
+            role = "bridge" if name.startswith("bridge") else name
+            self.env = blocking_env(tmp_path, NOT_ON_THE_ROLE.get(role, set()))  # sim: the loopback world
+            return super().start(name, *args)
+
+    lab = LoopbackLab(tmp_path / "lab", robots=2, lab_name="roles")
+    lab.fleet = RoleFleet(lab.lab_path, lab.out_dir)
+    with lab:
+        lab.run(15.0, settle=0.5)
+        statuses = {(s.service, s.instance): s for s in lab.monitor.bus.query_status("covfleet/roles/svc/*/*/status")}
+        for rid in ("r1", "r2"):
+            assert statuses[("bridge", rid)].counters.get("reason_drive", 0) > 0, statuses[("bridge", rid)].counters
+        assert statuses[("tracker", "main")].counters.get("truth_received", 0) > 0
+    assert lab.summary["messages_recorded"] > 100, lab.summary
+    assert all(code == 0 for code in lab.exit_codes.values()), lab.exit_codes
+    for log in (lab.out_dir / "logs").glob("*.log"):
+        assert "ModuleNotFoundError" not in log.read_text(), log.name
