@@ -20,7 +20,8 @@
 # the `covfleet` system user with the groups the role needs (dialout, video); a venv at
 # /opt/covfleet/venv with covfleet and only this role's extras (pyproject.toml); /etc/covfleet
 # with the lab file, zenoh/*.json5 (the router's from `covfleet acl`), certs/ and camera.yaml;
-# the role's systemd units, enabled but NOT started (deploy/README.md says in which order).
+# the role's systemd units, enabled but NOT started (deploy/README.md says in which order); the
+# planner's unit is installed but never enabled: robots move only when an operator starts a trial.
 set -euo pipefail
 
 usage() { sed -n '2,22p' "$0" >&2; exit 2; }
@@ -31,7 +32,8 @@ say() { echo "install.sh: $*"; }
 role=$1; shift
 case "$role" in
     router) extras=""; units="covfleet-router.service"; groups=""; cert_roles="router" ;;
-    planner) extras="recorder"; units="covfleet-planner.service covfleet-recorder.service"; groups="";
+    # the planner is what makes robots move: installed, never enabled (a trial starts it)
+    planner) extras="recorder"; units="covfleet-recorder.service"; manual="covfleet-planner.service"; groups="";
              cert_roles="planner recorder" ;;
     camera) extras="tracker"; units="covfleet-tracker.service"; groups="video"; cert_roles="tracker" ;;
     robot-host) extras="bridge"; units=""; groups="dialout"; cert_roles="" ;;
@@ -39,6 +41,7 @@ case "$role" in
     *) die "ROLE '$role' is not one of router, planner, camera, robot-host" ;;
 esac
 
+manual=${manual:-}
 src=$(cd "$(dirname "$0")/.." && pwd)
 root=/ certs="" lab="$src/deploy/lab.toml" camera="" debian="" robots=""
 while [ $# -gt 0 ]; do
@@ -177,7 +180,7 @@ fi
 
 # -- 4. systemd units: installed and enabled, not started ----------------------------------------
 install -d -m 0755 "$R/etc/systemd/system"
-for unit in $units; do
+for unit in $units $manual; do
     file=${unit/@*./@.}
     install -m 0644 "$src/deploy/systemd/$file" "$R/etc/systemd/system/$file"
 done
@@ -190,4 +193,5 @@ if [ -n "$units" ]; then
     fi
     say "enabled (not started): $units"
 fi
+[ -z "$manual" ] || say "installed, NOT enabled (it moves the robots; start it for a trial): $manual"
 say "done: $role. Check it: $R/opt/covfleet/venv/bin/covfleet doctor --config /etc/covfleet/lab.toml --role $role"

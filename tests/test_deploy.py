@@ -171,10 +171,11 @@ def test_install_refuses_a_bad_role_and_bad_options(tmp_path):
 @pytest.mark.skipif(shutil.which("useradd") is None or shutil.which("systemctl") is None,
                     reason="needs useradd (passwd) and systemctl (systemd)")
 def test_install_sh_twice_in_a_throwaway_root(tmp_path):
-    """A robot host that is also the lab's router: the user with dialout, the venv with the
-    bridge extra only (no OpenCV, no matplotlib), /etc/covfleet with the lab file, the router's
-    ACL generated from it, the certificates of its roles only, the units enabled and none
-    started. The second run changes nothing, and keeps an operator's edit of the lab file."""
+    """A robot host that is also the lab's router and planner computer (a small lab): the user
+    with dialout, the venv with the bridge and recorder extras only (no OpenCV, no matplotlib),
+    /etc/covfleet with the lab file, the router's ACL generated from it, the certificates of its
+    roles only, the units enabled and none started, the planner's not even enabled (it moves
+    the robots). The second run changes nothing, and keeps an operator's edit of the lab file."""
     import os
     import tomllib
 
@@ -189,7 +190,7 @@ def test_install_sh_twice_in_a_throwaway_root(tmp_path):
     assert not (certs / "sim.pem").exists() and (certs / "bridge-r4.pem").exists()
 
     def both() -> None:
-        for args in (["robot-host", "--robot", "r1", "--robot", "r4"], ["router"]):
+        for args in (["robot-host", "--robot", "r1", "--robot", "r4"], ["router"], ["planner"]):
             res = install(root, *args, "--lab", str(lab), "--certs", str(certs))
             assert res.returncode == 0, res.stdout + res.stderr
             assert "found numpy" in res.stdout, res.stdout
@@ -203,20 +204,22 @@ def test_install_sh_twice_in_a_throwaway_root(tmp_path):
     etc = root / "etc" / "covfleet"
     assert (etc / "lab.toml").read_text() == lab.read_text()
     assert sorted(p.name for p in (etc / "certs").iterdir()) == sorted(
-        ["ca.pem", "router.pem", "router.key", "bridge-r1.pem", "bridge-r1.key", "bridge-r4.pem", "bridge-r4.key"])
+        ["ca.pem", "router.pem", "router.key", "bridge-r1.pem", "bridge-r1.key", "bridge-r4.pem", "bridge-r4.key",
+         "planner.pem", "planner.key", "recorder.pem", "recorder.key"])
     assert (etc / "certs" / "bridge-r1.key").stat().st_mode & 0o777 == 0o640
     assert not (etc / "certs" / "ca.key").exists()
     acl = (etc / "zenoh" / "router.json5").read_text()
     assert '"bridge-r4"' in acl and "covfleet acl" in acl
     wants = root / "etc" / "systemd" / "system" / "multi-user.target.wants"
     assert sorted(p.name for p in wants.iterdir()) == ["covfleet-bridge@r1.service", "covfleet-bridge@r4.service",
-                                                       "covfleet-router.service"]
+                                                       "covfleet-recorder.service", "covfleet-router.service"]
+    assert (root / "etc" / "systemd" / "system" / "covfleet-planner.service").is_file()
     # the venv has the bridge's extra and not the camera's or the desk's
     venv_py = root / "opt" / "covfleet" / "venv" / "bin" / "python"
     probe = subprocess.run([str(venv_py), "-c", "import importlib.util as u; print([m for m in "
                             "('serial', 'cv2', 'matplotlib', 'mcap', 'zenoh') if u.find_spec(m)])"],
                            capture_output=True, text=True, check=True)
-    assert probe.stdout.strip() == "['serial', 'zenoh']", probe.stdout
+    assert probe.stdout.strip() == "['serial', 'mcap', 'zenoh']", probe.stdout
     assert tomllib.loads((etc / "lab.toml").read_text())["network"]["connect"] == ["tls/127.0.0.1:7447"]
 
     both()  # again: nothing changes
