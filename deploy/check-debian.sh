@@ -6,8 +6,9 @@
 #      a compiler, for shapely 2), as the ODROID-XU4 (armhf) gets them: PyPI has no armv7 wheels
 #      of numpy, opencv or shapely;
 #   2. a venv made by Debian's /usr/bin/python3 with --system-site-packages, and pip for the rest
-#      exactly as install.sh does it: shapely 2 built from source against Debian's GEOS
-#      (--no-binary shapely; Debian's python3-shapely is 1.8.5, covfleet needs shapely 2's API),
+#      exactly as install.sh does it: Debian's numpy pinned (a constraint), shapely 2.0/2.1 built
+#      from source against Debian's GEOS (--no-binary shapely; Debian's python3-shapely is 1.8.5
+#      and covfleet needs shapely 2's API; shapely 2.2 needs numpy >= 1.26),
 #      pydantic 2, eclipse-zenoh, mcap (wheels; pydantic-core and zenoh have armv7 wheels);
 #   3. prints where every package comes from and its version, checks cv2 and numpy are Debian's;
 #   4. runs the tracker tests and a loopback lab (`covfleet up --sim`) against Debian's OpenCV.
@@ -24,13 +25,17 @@ DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recomme
     python3-venv python3-opencv python3-numpy python3-serial python3-matplotlib libgeos-dev python3-dev build-essential >/dev/null
 dpkg-query -W -f='   debian ${Package} ${Version}\n' python3 python3-opencv python3-numpy python3-serial python3-matplotlib libgeos-dev
 
-[ -x "$venv/bin/python" ] || /usr/bin/python3 -m venv --system-site-packages "$venv"
+rm -rf "$venv"   # a fresh venv every time: what pip put there before must not hide Debian's packages
+/usr/bin/python3 -m venv --system-site-packages "$venv"
 py="$venv/bin/python"
-"$py" -m pip install -q --disable-pip-version-check --upgrade pip
-# the camera role's install (install.sh --debian): no [tracker] extra, cv2 is Debian's
-"$py" -m pip install -q --disable-pip-version-check --no-binary shapely -e .
+# the camera role's install, as install.sh --debian does it: no [tracker] extra (cv2 is Debian's),
+# Debian's numpy pinned, shapely 2 (< 2.2, which needs numpy >= 1.26) built against Debian's GEOS
+constraints="$venv/constraints.txt"
+printf 'numpy==%s\nshapely>=2.0,<2.2\n' "$(/usr/bin/python3 -c 'import numpy; print(numpy.__version__)')" > "$constraints"
+"$py" -m pip install -q --disable-pip-version-check --no-binary shapely --constraint "$constraints" -e .
 # for this check only: the loopback lab's other roles and the test runner
-"$py" -m pip install -q --disable-pip-version-check "mcap>=1.2" "pytest>=8" "hypothesis>=6.100" "pytest-timeout>=2.3"
+"$py" -m pip install -q --disable-pip-version-check --constraint "$constraints" "mcap>=1.2" "pytest>=8" \
+    "hypothesis>=6.100" "pytest-timeout>=2.3"
 
 "$py" - <<'PY'
 import sys

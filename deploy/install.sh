@@ -109,7 +109,12 @@ if [ -n "$debian" ]; then
     python=/usr/bin/python3
     venv_opts=--system-site-packages
     pip_extras=${extras/tracker/}   # cv2 is Debian's python3-opencv, not a wheel
-    pip_opts=(--no-binary shapely)
+    # keep Debian's numpy (pip must fail rather than build another one), and a shapely 2 that
+    # supports it (shapely 2.2 needs numpy >= 1.26; 2.0 and 2.1 run on Debian 12's 1.24)
+    constraints=$(mktemp); trap 'rm -f "$constraints"' EXIT
+    debian_numpy=$(/usr/bin/python3 -c 'import numpy; print(numpy.__version__)' 2>/dev/null || true)
+    { [ -z "$debian_numpy" ] || echo "numpy==$debian_numpy"; echo "shapely>=2.0,<2.2"; } > "$constraints"
+    pip_opts=(--no-binary shapely --constraint "$constraints")
 else
     python=$(command -v python3)
     venv_opts=""

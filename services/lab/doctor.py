@@ -326,7 +326,10 @@ def check_router_acl(report: Report, lab) -> None:
         report.fail(f"network.router_config_file {path}: {exc}", "covfleet acl --config LAB.toml --out FILE")
         return
     want = router_config(lab)["access_control"]
-    have_subjects = sorted(s["id"] for s in acl.get("subjects", []))
+    have_subjects = sorted(s["id"] for s in acl.get("subjects", []) if s["id"] != "sim")
+    if any(s["id"] == "sim" for s in acl.get("subjects", [])):
+        report.warn(f"{path} admits the loopback lab's simulator (role sim): a real lab must not",
+                    f"covfleet acl --config LAB.toml --out {path} (without --sim)")
     if not acl.get("enabled") or acl.get("default_permission") != "deny":
         report.fail(f"{path}: access control is not enabled with default deny", "covfleet acl --config LAB.toml --out FILE")
     elif have_subjects != sorted(s["id"] for s in want["subjects"]):
