@@ -327,3 +327,104 @@ def test_each_role_runs_the_lab_with_only_its_extras(tmp_path):
     assert all(code == 0 for code in lab.exit_codes.values()), lab.exit_codes
     for log in (lab.out_dir / "logs").glob("*.log"):
         assert "ModuleNotFoundError" not in log.read_text(), log.name
+
+
+# ----------------------------------------------------------------------------- shipped files
+LOOPBACK_HOSTS = ("127.", "localhost", "[::1]", "::1")
+
+
+def test_every_shipped_lab_file_is_loopback_only():
+    """deploy/lab.toml (and any lab file in the repository) connects and listens on loopback only:
+    anything run with it on a laptop or in CI talks to no network."""
+    from common.lab import load_lab
+
+    files = [p for p in REPO.rglob("*.toml") if p.name != "pyproject.toml"
+             and not any(part in (".venv", "build") for part in p.parts)]
+    assert REPO / "deploy" / "lab.toml" in files
+    for path in files:
+        network = load_lab(path).network
+        for endpoint in network.connect + network.listen + network.router_listen:
+            host = endpoint.split("/", 1)[1].rsplit(":", 1)[0]
+            assert host.startswith(LOOPBACK_HOSTS), f"{path.name}: {endpoint} is not loopback"
+        assert not network.multicast_scouting, path
+
+
+def test_the_sample_lab_file_is_tls_with_client_certificates_by_default():
+    from common.lab import load_lab
+
+    lab = load_lab(REPO / "deploy" / "lab.toml")
+    assert all(e.startswith("tls/") for e in lab.network.connect + lab.network.router_listen)
+    assert lab.network.tls is not None and "{role}" in lab.network.tls.certificate
+    assert lab.resolve(lab.network.config_file) == REPO / "deploy" / "zenoh" / "client.json5"
+    assert lab.resolve(lab.network.router_config_file) == REPO / "deploy" / "zenoh" / "router.json5"
+
+
+@pytest.mark.parametrize("name", ["client.json5", "router.json5"])
+def test_every_shipped_zenoh_config_turns_scouting_and_gossip_off(name):
+    import zenoh
+
+    conf = zenoh.Config.from_file(str(REPO / "deploy" / "zenoh" / name))
+    assert conf.get_json("scouting/multicast/enabled") == "false"
+    assert conf.get_json("scouting/gossip/enabled") == "false"
+    assert conf.get_json("transport/link/tls/enable_mtls") == "true"
+
+
+def test_tls_paths_name_this_process_role(tmp_path, monkeypatch):
+    """`{role}` in [network.tls]: a Service's own role, else $COVFLEET_ROLE, else operator."""
+    from common.bus import zenoh_config
+    from common.lab import NetworkSection, TlsSection
+
+    net = NetworkSection(connect=["tls/127.0.0.1:7447"], tls=TlsSection(
+        root_ca_certificate="certs/ca.pem", certificate="certs/{role}.pem", private_key="certs/{role}.key"))
+    get = lambda conf: conf.get_json("transport/link/tls/connect_certificate")  # noqa: E731
+    monkeypatch.delenv("COVFLEET_ROLE", raising=False)
+    assert get(zenoh_config(net, base_dir=tmp_path)) == f'"{tmp_path}/certs/operator.pem"'
+    assert get(zenoh_config(net, base_dir=tmp_path, role="bridge-r2")) == f'"{tmp_path}/certs/bridge-r2.pem"'
+    monkeypatch.setenv("COVFLEET_ROLE", "planner")
+    assert get(zenoh_config(net, base_dir=tmp_path)) == f'"{tmp_path}/certs/planner.pem"'
+    assert get(zenoh_config(net, base_dir=tmp_path, role="tracker")) == f'"{tmp_path}/certs/tracker.pem"'
+
+
+# ----------------------------------------------------------------------------- covfleet certs
+def _x509(path: Path, *args: str) -> str:
+    return subprocess.run(["openssl", "x509", "-in", str(path), "-noout", *args], capture_output=True, text=True,
+                          check=True).stdout
+
+
+def test_covfleet_certs_one_per_role_of_the_lab_file_no_sim_unless_asked(tmp_path):
+    lab = tmp_path / "lab.toml"
+    robots = '[[robots]]\nid = "a"\nmarker = 10\n[[robots]]\nid = "b"\nmarker = 11\n'
+    lab.write_text(f'name = "c"\n{robots}[network]\nconnect = ["tls/localhost:7447", "tls/127.0.0.2:7447"]\n')
+    out = tmp_path / "certs"
+    cmd = [sys.executable, "-m", "services.cli", "certs", "--config", str(lab), "--out", str(out)]
+    run = lambda *a: subprocess.run([*cmd, *a], capture_output=True, text=True, timeout=120, cwd=REPO)  # noqa: E731
+    res = run("--name", "planner.lab")
+    assert res.returncode == 0, res.stderr
+    roles = ["router", "planner", "tracker", "recorder", "operator", "bridge-a", "bridge-b"]
+    assert sorted(p.stem for p in out.glob("*.pem")) == sorted(["ca", *roles])
+    for role in roles:
+        assert _x509(out / f"{role}.pem", "-subject", "-nameopt", "sep_comma_plus_space").strip().endswith(f"CN={role}")
+        assert (out / f"{role}.key").stat().st_mode & 0o777 == 0o640
+    assert (out / "ca.key").stat().st_mode & 0o777 == 0o600
+    san = _x509(out / "router.pem", "-ext", "subjectAltName")
+    assert "DNS:localhost" in san and "IP Address:127.0.0.2" in san and "DNS:planner.lab" in san
+    verify = subprocess.run(["openssl", "verify", "-CAfile", str(out / "ca.pem"), *(str(out / f"{r}.pem") for r in roles)],
+                            capture_output=True, text=True)
+    assert verify.returncode == 0, verify.stdout + verify.stderr
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    # again: nothing re-issued; a robot added: only its bridge
+    lab.write_text(lab.read_text().replace("[network]", '[[robots]]\nid = "c"\nmarker = 12\n[network]'))
+    res = run()
+    assert res.returncode == 0 and "issued" in res.stdout and "kept" in res.stdout, res.stdout
+    after = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert set(after) - set(before) == {"bridge-c.pem", "bridge-c.key"}
+    assert all(after[name] == data for name, data in before.items())
+    assert run("--sim").returncode == 0 and (out / "sim.pem").exists()
+    assert run("--renew").returncode == 0 and (out / "planner.pem").read_bytes() != before["planner.pem"]
+    assert (out / "ca.pem").read_bytes() == before["ca.pem"]
+    # a lab file with no tls/ endpoint: the router's certificate would name nobody
+    plain = tmp_path / "plain.toml"
+    plain.write_text('[network]\nconnect = ["tcp/127.0.0.1:7447"]\n')
+    res = subprocess.run([sys.executable, "-m", "services.cli", "certs", "--config", str(plain), "--out",
+                          str(tmp_path / "x")], capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert res.returncode == 2 and "tls/HOST:PORT" in res.stderr, res.stderr
