@@ -72,10 +72,13 @@ def tls_role(role: str | None = None) -> str:
     return role or os.environ.get("COVFLEET_ROLE") or "operator"
 
 
-def _resolve(path: str, base_dir: str | Path, role: str | None = None) -> Path:
+def lab_path(path: str, base_dir: str | Path, role: str | None = None) -> Path:
     """A path from the lab file, relative to the lab file's folder `base_dir`; `{role}` -> tls_role(role)."""
     p = Path(str(path).replace(ROLE_PLACEHOLDER, tls_role(role))).expanduser()
     return p if p.is_absolute() else Path(base_dir) / p
+
+
+_resolve = lab_path
 
 
 def _zenoh_reason(exc: Exception) -> str:

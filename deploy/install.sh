@@ -24,7 +24,7 @@
 # planner's unit is installed but never enabled: robots move only when an operator starts a trial.
 set -euo pipefail
 
-usage() { sed -n '2,22p' "$0" >&2; exit 2; }
+usage() { sed -n '2,/^set -euo/p' "$0" | sed '$d' >&2; exit 2; }
 die() { echo "install.sh: $*" >&2; exit 2; }
 say() { echo "install.sh: $*"; }
 
@@ -37,7 +37,7 @@ case "$role" in
              cert_roles="planner recorder" ;;
     camera) extras="tracker"; units="covfleet-tracker.service"; groups="video"; cert_roles="tracker" ;;
     robot-host) extras="bridge"; units=""; groups="dialout"; cert_roles="" ;;
-    -h|--help) usage ;;
+    -h|--help) sed -n "2,/^set -euo/p" "$0" | sed "\$d"; exit 0 ;;
     *) die "ROLE '$role' is not one of router, planner, camera, robot-host" ;;
 esac
 

@@ -295,10 +295,10 @@ def run_doctor(config: str, role: str, *, robot: list[str] | None = None, timeou
                 report.warn("network: plain TCP between machines: anyone on the network can publish targets",
                             "use tls/ endpoints and [network.tls] (covfleet certs, covfleet acl)")
         else:
-            from common.bus import _resolve
+            from common.bus import lab_path
             for r in roles:
                 for f in ("root_ca_certificate", "certificate", "private_key"):
-                    check_readable(report, f"network.tls.{f} ({r})", _resolve(getattr(tls, f), lab.base_dir, r),
+                    check_readable(report, f"network.tls.{f} ({r})", lab_path(getattr(tls, f), lab.base_dir, r),
                                    unit_user, f"covfleet certs --config LAB.toml --out DIR on the CA machine, then "
                                               f"deploy/install.sh {role} --certs DIR")
         if role == "router" and lab.network.router_config_file:
