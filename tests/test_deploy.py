@@ -336,7 +336,7 @@ LOOPBACK_HOSTS = ("127.", "localhost", "[::1]", "::1")
 def test_every_shipped_lab_file_is_loopback_only():
     """deploy/lab.toml (and any lab file in the repository) connects and listens on loopback only:
     anything run with it on a laptop or in CI talks to no network."""
-    from common.lab import load_lab
+    from common.files.lab import load_lab
 
     files = [p for p in REPO.rglob("*.toml") if p.name != "pyproject.toml"
              and not any(part in (".venv", "build") for part in p.parts)]
@@ -350,7 +350,7 @@ def test_every_shipped_lab_file_is_loopback_only():
 
 
 def test_the_sample_lab_file_is_tls_with_client_certificates_by_default():
-    from common.lab import load_lab
+    from common.files.lab import load_lab
 
     lab = load_lab(REPO / "deploy" / "lab.toml")
     assert all(e.startswith("tls/") for e in lab.network.connect + lab.network.router_listen)
@@ -372,7 +372,7 @@ def test_every_shipped_zenoh_config_turns_scouting_and_gossip_off(name):
 def test_tls_paths_name_this_process_role(tmp_path, monkeypatch):
     """`{role}` in [network.tls]: a Service's own role, else $COVFLEET_ROLE, else operator."""
     from common.bus import zenoh_config
-    from common.lab import NetworkSection, TlsSection
+    from common.files.lab import NetworkSection, TlsSection
 
     net = NetworkSection(connect=["tls/127.0.0.1:7447"], tls=TlsSection(
         root_ca_certificate="certs/ca.pem", certificate="certs/{role}.pem", private_key="certs/{role}.key"))

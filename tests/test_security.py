@@ -615,7 +615,7 @@ def test_the_shipped_router_config_is_the_one_generated_from_the_shipped_lab_fil
 def test_the_generated_acl_grants_each_key_only_to_its_role(robots):
     """Static check of the ACL for a lab file's robots: who may put targets, poses, the e-stop and
     each robot's cmd/state; every role of the lab may subscribe; no sim role unless asked."""
-    from common.lab import parse_lab
+    from common.files.lab import parse_lab
     from services.lab.acl import router_config
 
     lab = parse_lab({"name": "lab", "robots": [{"id": r, "marker": 10 + k} for k, r in enumerate(robots)]})

@@ -21,8 +21,8 @@ from __future__ import annotations
 import json
 from typing import Any
 
-from common.keys import check_id
-from common.lab import LabConfig
+from common.wire.keys import check_id
+from common.files.lab import LabConfig
 
 # Key expressions below are relative to covfleet/<lab>/ (common/keys.py's layout).
 PLANNER_PUBLISHES = ("robot/*/target", "planner/cells")

@@ -19,13 +19,14 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from common.lab import LabConfig
+from common.errors import CovfleetError
+from common.files.lab import LabConfig
 from services.lab.acl import lab_roles
 
 CA_DAYS = 3650
 
 
-class CertError(RuntimeError):
+class CertError(CovfleetError, RuntimeError):
     """Certificates cannot be made; the message says why."""
 
 

@@ -10,7 +10,7 @@ DOCTOR_ROLES = ("router", "planner", "camera", "robot-host", "operator")
 def _acl(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from services.cli import UsageError
+    from common.errors import UsageError
     from services.lab.acl import router_config_text
     from services.service import load_lab_for
 
@@ -30,17 +30,14 @@ def _acl(args: argparse.Namespace) -> int:
 
 
 def _certs(args: argparse.Namespace) -> int:
-    from services.cli import UsageError
-    from services.lab.certs import CertError, make_certs
+    from common.errors import UsageError
+    from services.lab.certs import make_certs
     from services.service import load_lab_for
 
     if not args.config:
         raise UsageError("--config LAB.toml is required: certificates are issued for the lab file's roles")
     lab = load_lab_for(args.config)
-    try:
-        res = make_certs(lab, args.out, sim=args.sim, extra_names=args.name, days=args.days, renew=args.renew)
-    except CertError as exc:
-        raise UsageError(str(exc)) from None
+    res = make_certs(lab, args.out, sim=args.sim, extra_names=args.name, days=args.days, renew=args.renew)  # CertError: exit 2
     if res.ca_created:
         print(f"covfleet certs: new CA {args.out}/ca.pem (keep {args.out}/ca.key offline: it can mint any role)")
     for role in res.issued:

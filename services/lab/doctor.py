@@ -199,7 +199,7 @@ def cert_roles(role: str, robots: list[str]) -> list[str]:
 def check_router(report: Report, lab, tls_role: str, timeout: float) -> None:
     """Open a client session to the router as `tls_role`; measure the clock offset to it."""
     from common.bus import BusError, open_bus
-    from common.keys import status_all
+    from common.wire.keys import status_all
 
     where = ", ".join(lab.network.connect)
     try:
@@ -241,7 +241,7 @@ def check_router(report: Report, lab, tls_role: str, timeout: float) -> None:
 
 def run_doctor(config: str, role: str, *, robot: list[str] | None = None, timeout: float = 3.0,
                user: str | None = None) -> int:
-    from common.lab import LabConfigError, load_lab
+    from common.files.lab import LabConfigError, load_lab
 
     report = Report()
     print(f"covfleet doctor: role {role}, lab file {config}")
