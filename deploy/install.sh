@@ -190,8 +190,9 @@ for unit in $units $manual; do
     install -m 0644 "$src/deploy/systemd/$file" "$R/etc/systemd/system/$file"
 done
 if [ -n "$units" ]; then
-    if [ -n "$R" ]; then
-        systemctl --root="$R" enable $units >/dev/null 2>&1 || systemctl --root="$R" enable $units
+    if [ -n "$R" ] || [ ! -d /run/systemd/system ]; then
+        # a throwaway root, or a machine not booted with systemd (an image being built): offline
+        systemctl --root="${R:-/}" enable $units >/dev/null 2>&1 || systemctl --root="${R:-/}" enable $units
     else
         systemctl daemon-reload
         systemctl enable $units
