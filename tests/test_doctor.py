@@ -135,9 +135,7 @@ def test_doctor_names_a_missing_lab_file(tmp_path):
     line_of(res.stdout, "FAIL", "lab file", "cannot read the lab file")
 
 
-@pytest.fixture
-def tls_router(tmp_path):
-    """The lab's router over mutual TLS with the generated ACL, as the router machine runs it."""
+def start_tls_router(tmp_path: Path, env: dict[str, str] = ENV):
     port = free_port()
     lab = lab_file(tmp_path / "lab.toml", port=port, tls=True)
     for args in (("certs", "--config", str(lab), "--out", str(tmp_path / "certs")),
@@ -146,15 +144,40 @@ def tls_router(tmp_path):
         assert res.returncode == 0, res.stderr
     log = open(tmp_path / "router.log", "wb")
     router = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--config", str(lab)], stdout=log,
-                              stderr=subprocess.STDOUT, env=ENV, cwd=REPO, start_new_session=True)
+                              stderr=subprocess.STDOUT, env=env, cwd=REPO, start_new_session=True)
     deadline = time.monotonic() + 30
     while "listening on" not in (tmp_path / "router.log").read_text():
         assert router.poll() is None and time.monotonic() < deadline, (tmp_path / "router.log").read_text()
         time.sleep(0.1)
-    yield lab
+    return lab, router, log
+
+
+def stop(router, log) -> None:
     router.terminate()
     router.wait(10)
     log.close()
+
+
+@pytest.fixture
+def tls_router(tmp_path):
+    """The lab's router over mutual TLS with the generated ACL, as the router machine runs it."""
+    lab, router, log = start_tls_router(tmp_path)
+    yield lab
+    stop(router, log)
+
+
+def test_doctor_names_a_clock_off_from_the_routers(tmp_path):
+    """The router's machine 0.3 s ahead (trust's test-only clock shift of that process)."""
+    lab, router, log = start_tls_router(tmp_path, {**ENV, "COVFLEET_TEST_CLOCK_OFFSET": "+0.3"})
+    try:
+        res = doctor(lab, "planner")
+    finally:
+        stop(router, log)
+    assert res.returncode == 1
+    line = line_of(res.stdout, "FAIL", "clock offset to the router", "more than 50 ms")
+    offset_ms = float(line.split("router ")[1].split(" ms")[0])
+    assert 250 < offset_ms < 350, line
+    assert "chronyc tracking" in res.stdout
 
 
 def test_doctor_passes_a_good_planner_machine_through_the_tls_router(tls_router):

@@ -25,11 +25,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from services.lab.acl import bridge_role
+from services.lab.console import CLOCK_WARN
 
-# |clock offset| to the router above this FAILs: the services judge stamps (staleness, age of a
-# pose) across machines, and 0.5 s pose / 0.9 s target timeouts must not be eaten by skew;
-# chrony or systemd-timesyncd on a lab LAN keeps it well under 1 ms.
-MAX_CLOCK_OFFSET_S = 0.02
+# |clock offset| to the router above this FAILs, the bound at which `covfleet status` warns. The
+# receivers estimate each sender's offset (docs/time-and-trust.md), but an unsynchronised clock
+# still shows in every recording's stamps and wastes the bridges' clock_bound; chrony or
+# systemd-timesyncd on a lab LAN keeps it well under 1 ms.
+MAX_CLOCK_OFFSET_S = CLOCK_WARN
 # Minimum versions, as pyproject.toml's pins (tests/test_deploy.py checks they agree).
 MIN_VERSIONS = {"numpy": "1.24", "shapely": "2.0", "pydantic": "2.6", "zenoh": "1.10", "cv2": "4.6",
                 "serial": "3.5", "mcap": "1.2"}
