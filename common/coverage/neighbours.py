@@ -4,7 +4,22 @@ Floor frame, metres. Pairs come from a uniform bucket grid (numpy), so one agent
 on its neighbours, not on n."""
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
+
+
+_ALL_PAIRS_BELOW = 48  # up to this many agents every pair is tested directly (about the grid's cost at 48)
+
+
+@lru_cache(maxsize=64)
+def _upper_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """All i < j of n (int64, cached, read-only)."""
+    i, j = np.triu_indices(n, 1)
+    i, j = i.astype(np.int64), j.astype(np.int64)
+    i.setflags(write=False)
+    j.setflags(write=False)
+    return i, j
 
 
 def neighbour_pairs(points: np.ndarray, reach: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -19,6 +34,12 @@ def neighbour_pairs(points: np.ndarray, reach: np.ndarray) -> tuple[np.ndarray, 
             i, j = np.triu_indices(n, 1)
             return i.astype(np.int64), j.astype(np.int64)
         return empty
+    if n <= _ALL_PAIRS_BELOW:
+        # few agents: testing all n(n−1)/2 pairs is a handful of numpy calls, the grid dozens
+        i, j = _upper_pairs(n)
+        d = np.hypot(pts[i, 0] - pts[j, 0], pts[i, 1] - pts[j, 1])
+        close = d < reach[i] + reach[j]
+        return i[close], j[close]
     # Bucket side from the typical reach; the few agents with a much larger reach are
     # paired with everyone directly (O(n) each) so they cannot coarsen the grid.
     top = float(reach.max())

@@ -112,7 +112,10 @@ class PolarConstraints:
     @staticmethod
     def make(owner, lower, alpha, beta, gamma, kind, other) -> "PolarConstraints":
         k = len(np.atleast_1d(owner))
-        b = lambda x, dt: np.broadcast_to(np.asarray(x, dt), (k,)).copy()  # noqa: E731
+
+        def b(x, dt):  # a fresh (k,) array of dtype dt; scalars are filled (cheaper than broadcast_to)
+            x = np.asarray(x, dt)
+            return np.full(k, x, dt) if x.ndim == 0 else (x.copy() if x.shape == (k,) else np.broadcast_to(x, (k,)).copy())
         return PolarConstraints(b(owner, np.int64), b(lower, bool), b(alpha, float), b(beta, float),
                                 b(gamma, float), b(kind, np.int64), b(other, np.int64))
 
@@ -414,8 +417,7 @@ def piece_masses(pieces: PolarPieces, origins: np.ndarray, n: int, density, node
     if len(pieces.owner) == 0:
         return np.zeros(n)
     x, wq = gauss_legendre(nodes)
-    piece, v, wv = piece_panels(pieces, origins, np.arange(len(pieces.owner)), nodes)
-    B, dB = upper_curve(pieces, origins, piece, v)
+    piece, v, wv, B, dB = upper_nodes(pieces, origins, nodes)
     if not getattr(density, "is_uniform", False):
         # Radial panels no longer than φ's length scale (σ of its narrowest bump, grid step).
         reach = float(np.sqrt((B**2).sum(-1)).max()) if B.size else 0.0
@@ -477,19 +479,11 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
         X = np.where((np.abs(den) > 1e-300)[:, None] & np.isfinite(s)[:, None], B[a] + s[:, None] * T0, 0.5 * (B[a] + B[b]))
         verts[b] = origins[pieces.owner[which[b]]] + X
     vstart = np.r_[0, np.cumsum(samples)[:-1]]
-    # Lower chain (straight within a piece): its points at the piece starts and ends.
-    _, lo0 = piece_radii(pieces, pieces.psi0[:, None])
-    t_hi_end, lo1 = piece_radii(pieces, pieces.psi1[:, None])
-    u0 = np.stack([np.cos(pieces.psi0), np.sin(pieces.psi0)], axis=-1)
-    u1 = np.stack([np.cos(pieces.psi1), np.sin(pieces.psi1)], axis=-1)
-    q0 = origins[pieces.owner]
-    lo_start, lo_end = q0 + lo0[:, :1] * u0, q0 + lo1[:, :1] * u1
-    hi_end = q0 + t_hi_end[:, :1] * u1
-
-    bounds = np.flatnonzero(np.r_[True, pieces.owner[1:] != pieces.owner[:-1], True])
-    first, stop = bounds[:-1], bounds[1:]
     own = pieces.owner
-    gap_after = np.r_[(pieces.psi0[1:] - pieces.psi1[:-1] > 1e-9) | (own[1:] != own[:-1]), True]
+    change = own[1:] != own[:-1]
+    bounds = np.flatnonzero(np.r_[True, change, True])
+    first, stop = bounds[:-1], bounds[1:]
+    gap_after = np.r_[(pieces.psi0[1:] - pieces.psi1[:-1] > 1e-9) | change, True]
     gaps = np.add.reduceat(gap_after.astype(np.int64), first) - 1  # internal gaps per owner
     lows = np.add.reduceat((pieces.lo >= 0).astype(np.int64), first)
     simple = (gaps == 0) & (lows == 0) & (pieces.psi0[first] <= 1e-12) & (pieces.psi1[stop - 1] >= TWO_PI - 1e-12)
@@ -498,16 +492,31 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     simple &= vcount >= 3  # fewer vertices: no area
     simple_owner = own[first[simple]]
     if len(simple_owner):
-        take = np.isin(own[which], simple_owner)
-        pts = verts[take]
-        _, ring_index = np.unique(own[which][take], return_inverse=True)
+        if simple.all():  # every piece's owner is simple: rings are the owner runs in order
+            pts = verts
+            ring_index = np.cumsum(np.r_[False, change])[which]
+        else:
+            take = np.isin(own[which], simple_owner)
+            pts = verts[take]
+            _, ring_index = np.unique(own[which][take], return_inverse=True)
         try:
             polys = shapely.polygons(shapely.linearrings(pts, indices=ring_index))
         except shapely.errors.GEOSException:  # a degenerate ring (all points equal): one by one
-            polys = [Polygon(pts[ring_index == j]) if np.ptp(pts[ring_index == j], axis=0).max() > 0 else EMPTY
-                     for j in range(len(simple_owner))]
-        for i, poly in zip(simple_owner.tolist(), polys):
-            cells[i] = poly if poly.is_valid and poly.area > 0 else _clean(poly)
+            polys = np.array([Polygon(pts[ring_index == j]) if np.ptp(pts[ring_index == j], axis=0).max() > 0 else EMPTY
+                              for j in range(len(simple_owner))], dtype=object)
+        good = shapely.is_valid(polys) & (shapely.area(polys) > 0)
+        for i, poly, ok in zip(simple_owner.tolist(), polys, good.tolist()):
+            cells[i] = poly if ok else _clean(poly)
+    if simple.all():
+        return cells
+    # Lower chain (straight within a piece): its points at the piece starts and ends.
+    _, lo0 = piece_radii(pieces, pieces.psi0[:, None])
+    t_hi_end, lo1 = piece_radii(pieces, pieces.psi1[:, None])
+    u0 = np.stack([np.cos(pieces.psi0), np.sin(pieces.psi0)], axis=-1)
+    u1 = np.stack([np.cos(pieces.psi1), np.sin(pieces.psi1)], axis=-1)
+    q0 = origins[pieces.owner]
+    lo_start, lo_end = q0 + lo0[:, :1] * u0, q0 + lo1[:, :1] * u1
+    hi_end = q0 + t_hi_end[:, :1] * u1
     for s, e in zip(first[~simple], stop[~simple]):
         i = int(pieces.owner[s])
         p0, p1 = pieces.psi0[s:e], pieces.psi1[s:e]
@@ -553,13 +562,32 @@ def _clean(poly: Polygon) -> BaseGeometry:
     return parts[0] if len(parts) == 1 else shapely.union_all(parts)
 
 
+def upper_nodes(pieces: PolarPieces, origins: np.ndarray, nodes: int = 5):
+    """Gauss panels on the upper boundary of every piece: (piece of each panel (Q,), v (Q, k),
+    weights (Q, k), B (Q, k, 2), dB (Q, k, 2)), see piece_panels and upper_curve.
+
+    Computed once per pieces, origins and node count and cached on `pieces`: the masses and
+    both terms of the laws integrate over the same nodes, so one step evaluates the curves once
+    (at small n the cost of a step is the number of numpy calls, not their size)."""
+    cache = getattr(pieces, "_nodes", None)
+    if cache is not None and cache[0] is origins and cache[1] == nodes:
+        return cache[2]
+    piece, v, wq = piece_panels(pieces, origins, np.arange(len(pieces.owner)), nodes)
+    B, dB = upper_curve(pieces, origins, piece, v)
+    out = (piece, v, wq, B, dB)
+    pieces._nodes = (origins, nodes, out)  # type: ignore[attr-defined]
+    return out
+
+
 def boundary_nodes(pieces: PolarPieces, origins: np.ndarray, select: np.ndarray, nodes: int = 5):
     """Gauss nodes on the upper boundary of the selected pieces, in panels.
 
     Returns (piece of each panel (Q,), q (Q, k, 2) floor points, outward normal × ds
     weights (Q, k, 2) [m], ds weights (Q, k) [m]) for ∫ f n ds ≈ Σ f·(n ds), ∫ f ds ≈ Σ f·ds."""
-    piece, v, wq = piece_panels(pieces, origins, np.flatnonzero(select), nodes)
-    B, dB = upper_curve(pieces, origins, piece, v)
+    piece, _, wq, B, dB = upper_nodes(pieces, origins, nodes)
+    keep = np.asarray(select, bool)[piece]
+    if not keep.all():
+        piece, wq, B, dB = piece[keep], wq[keep], B[keep], dB[keep]
     q = origins[pieces.owner[piece]][:, None, :] + B
     # Outward normal of a counter-clockwise (in ψ) boundary is the tangent turned by −90°;
     # the parameter may run against ψ (hyperbola τ), so orient by the radial direction.
