@@ -88,6 +88,7 @@ def core_step(scheme, region, agents, dt=0.05):
 
     state = coverage_step(scheme, region, agents)
     new_positions = constrain_step(region, agents, np.asarray(state.u), dt)
+    len(state.cells)  # the polygons, which the planner publishes every step (disk schemes build them on demand)
     return state, new_positions
 
 

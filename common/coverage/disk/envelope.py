@@ -183,7 +183,7 @@ def polar_envelope(cons: PolarConstraints, n: int, samples: int = 8) -> PolarPie
     owner = cons.owner
     C = len(owner)
     row_count = np.bincount(owner, minlength=n) if C else np.zeros(n, np.int64)
-    row_start = np.r_[0, np.cumsum(row_count)[:-1]].astype(np.int64)
+    row_start = (np.cumsum(row_count) - row_count).astype(np.int64)
     # All pairs of rows of the same owner: a < b.
     later = (row_start[owner] + row_count[owner] - np.arange(C) - 1) if C else np.zeros(0, np.int64)
     ra, k = _segments(later)
@@ -214,7 +214,8 @@ def polar_envelope(cons: PolarConstraints, n: int, samples: int = 8) -> PolarPie
     mid = 0.5 * (p0 + p1)
     w = cons.alpha[rows] + cons.beta[rows] * np.cos(mid)[piece_of] + cons.gamma[rows] * np.sin(mid)[piece_of]
     low = cons.lower[rows]
-    starts = np.r_[0, np.cumsum(row_count[p_owner])[:-1]].astype(np.int64)
+    per_piece = row_count[p_owner]
+    starts = (np.cumsum(per_piece) - per_piece).astype(np.int64)
     if len(p_owner) == 0:
         empty = np.zeros(0, np.int64)
         return PolarPieces(empty, np.zeros(0), np.zeros(0), empty, empty, cons)
@@ -231,10 +232,10 @@ def polar_envelope(cons: PolarConstraints, n: int, samples: int = 8) -> PolarPie
     # Merge neighbouring pieces with the same state inside one even-angle bin (fewer Gauss
     # nodes; bins keep every piece narrower than 2π/samples for the quadrature).
     bin_ = np.floor(0.5 * (p0 + p1) / (TWO_PI / samples)).astype(np.int64)
-    cont = np.r_[False, (p_owner[1:] == p_owner[:-1]) & (np.abs(p0[1:] - p1[:-1]) <= 1e-12)
-                 & (hi[1:] == hi[:-1]) & (lo[1:] == lo[:-1]) & (bin_[1:] == bin_[:-1])]
+    cont = np.concatenate(([False], (p_owner[1:] == p_owner[:-1]) & (np.abs(p0[1:] - p1[:-1]) <= 1e-12)
+                           & (hi[1:] == hi[:-1]) & (lo[1:] == lo[:-1]) & (bin_[1:] == bin_[:-1])))
     first = np.flatnonzero(~cont)
-    last = np.r_[first[1:] - 1, len(p_owner) - 1] if len(first) else first
+    last = np.concatenate((first[1:] - 1, [len(p_owner) - 1])) if len(first) else first
     return PolarPieces(p_owner[first], p0[first], p1[last], hi[first], lo[first], cons)
 
 
@@ -271,6 +272,18 @@ def piece_radii(pieces: PolarPieces, psi: np.ndarray):
     return t_hi, t_lo
 
 
+_TURN = np.array([-1.0, 1.0])       # (y, x) * _TURN = (−y, x): a vector turned by +90°
+_TURN_BACK = np.array([1.0, -1.0])  # (y, x) * _TURN_BACK = (y, −x): turned by −90°
+
+
+def _unit(ang: np.ndarray) -> np.ndarray:
+    """(cos ψ, sin ψ) stacked on a new last axis (fewer numpy calls than np.stack)."""
+    out = np.empty(np.shape(ang) + (2,))
+    np.cos(ang, out=out[..., 0])
+    np.sin(ang, out=out[..., 1])
+    return out
+
+
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
@@ -296,16 +309,16 @@ def upper_curve(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray, v: np
     if m.any():
         R = 1.0 / cons.alpha[rows[m]]
         psi = psi0[m, None] + (psi1 - psi0)[m, None] * vs(m)
-        u = np.stack([np.cos(psi), np.sin(psi)], axis=-1)
+        u = _unit(psi)
         B[m] = R[:, None, None] * u
-        dB[m] = (R * (psi1 - psi0)[m])[:, None, None] * np.stack([-u[..., 1], u[..., 0]], axis=-1)
+        dB[m] = (R * (psi1 - psi0)[m])[:, None, None] * u[..., ::-1] * _TURN
     # Straight edge: chord between the exact end points.
     m = (kind == EDGE) | (kind == POWER)
     if m.any():
         ends = []
         for ang in (psi0[m], psi1[m]):
             t = 1.0 / cons.w(rows[m], ang)
-            ends.append(t[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=-1))
+            ends.append(t[:, None] * _unit(ang))
         B[m] = ends[0][:, None, :] + (ends[1] - ends[0])[:, None, :] * vs(m)[..., None]
         dB[m] = np.broadcast_to((ends[1] - ends[0])[:, None, :], (int(m.sum()), k, 2))
     m = kind == HYPERBOLA
@@ -351,7 +364,7 @@ def _branch_frame_uncached(pieces: PolarPieces, origins: np.ndarray, idx: np.nda
     taus = []
     for ang in (pieces.psi0[idx], pieces.psi1[idx]):
         t = 1.0 / cons.w(r, ang)
-        pt = qi + t[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=-1)
+        pt = qi + t[:, None] * _unit(ang)
         taus.append(np.arcsinh(((pt - centre) * ey).sum(axis=1) / b))
     return centre, ex, ey, a, b, taus[0], taus[1], qi
 
@@ -389,7 +402,7 @@ def _lower_chord(pieces: PolarPieces, idx: np.ndarray):
     ends = []
     for ang in (pieces.psi0[idx], pieces.psi1[idx]):
         t = 1.0 / cons.w(rows, ang)
-        ends.append(t[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=-1))
+        ends.append(t[:, None] * _unit(ang))
     return ends
 
 
@@ -478,12 +491,12 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
             s = _cross(B[b] - B[a], T1) / den
         X = np.where((np.abs(den) > 1e-300)[:, None] & np.isfinite(s)[:, None], B[a] + s[:, None] * T0, 0.5 * (B[a] + B[b]))
         verts[b] = origins[pieces.owner[which[b]]] + X
-    vstart = np.r_[0, np.cumsum(samples)[:-1]]
+    vstart = np.cumsum(samples) - samples
     own = pieces.owner
     change = own[1:] != own[:-1]
-    bounds = np.flatnonzero(np.r_[True, change, True])
+    bounds = np.flatnonzero(np.concatenate(([True], change, [True])))
     first, stop = bounds[:-1], bounds[1:]
-    gap_after = np.r_[(pieces.psi0[1:] - pieces.psi1[:-1] > 1e-9) | change, True]
+    gap_after = np.concatenate(((pieces.psi0[1:] - pieces.psi1[:-1] > 1e-9) | change, [True]))
     gaps = np.add.reduceat(gap_after.astype(np.int64), first) - 1  # internal gaps per owner
     lows = np.add.reduceat((pieces.lo >= 0).astype(np.int64), first)
     simple = (gaps == 0) & (lows == 0) & (pieces.psi0[first] <= 1e-12) & (pieces.psi1[stop - 1] >= TWO_PI - 1e-12)
@@ -494,7 +507,7 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     if len(simple_owner):
         if simple.all():  # every piece's owner is simple: rings are the owner runs in order
             pts = verts
-            ring_index = np.cumsum(np.r_[False, change])[which]
+            ring_index = np.concatenate(([0], np.cumsum(change)))[which]
         else:
             take = np.isin(own[which], simple_owner)
             pts = verts[take]
@@ -591,7 +604,7 @@ def boundary_nodes(pieces: PolarPieces, origins: np.ndarray, select: np.ndarray,
     q = origins[pieces.owner[piece]][:, None, :] + B
     # Outward normal of a counter-clockwise (in ψ) boundary is the tangent turned by −90°;
     # the parameter may run against ψ (hyperbola τ), so orient by the radial direction.
-    nrm = np.stack([dB[..., 1], -dB[..., 0]], axis=-1)
+    nrm = dB[..., ::-1] * _TURN_BACK
     flip = np.sign((nrm * B).sum(axis=-1, keepdims=True))
     flip[flip == 0] = 1.0
     nds = nrm * flip * wq[..., None]

@@ -33,8 +33,9 @@ from common.coverage.types import Agent, CoverageState, DiskScheme
 
 
 class LazyCells(Sequence):
-    """A read-only list of cells computed on first use (the full P_i / G_i are not needed by
-    the laws, so a planner step does not pay for them unless something looks at them)."""
+    """A read-only list of cells computed on first use.  The laws and H never use the polygons
+    (they integrate on the exact curves), so a step that only needs u and H (a simulation, a
+    sweep) does not pay for them; the planner, which publishes the cells, computes them once."""
 
     def __init__(self, compute: Callable[[], list[BaseGeometry]]) -> None:
         self._compute: Callable[[], list[BaseGeometry]] | None = compute
@@ -51,6 +52,11 @@ class LazyCells(Sequence):
 
     def __len__(self) -> int:
         return len(self._get())
+
+    def __eq__(self, other) -> bool:
+        return list(self._get()) == list(other) if isinstance(other, Sequence) else NotImplemented
+
+    __hash__ = None  # type: ignore[assignment]  (mutable-looking sequence, like list)
 
     def __repr__(self) -> str:
         return f"LazyCells({'not computed' if self._cells is None else self._cells!r})"
@@ -135,7 +141,7 @@ def disk_state(scheme: DiskScheme, region: Region, agents: Sequence[Agent], dens
         if full_cells else None
     return CoverageState(
         scheme=scheme,
-        cells=limited.polygons(),
+        cells=LazyCells(limited.polygons),  # type: ignore[arg-type]
         full_cells=full,
         common_region=None,
         cell_mass=mass,
