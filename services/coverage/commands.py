@@ -3,6 +3,7 @@
     covfleet evaluate SCENARIO.json [--json]      H, H_r, H_a and each agent's cell and raw laws
     covfleet simulate SCENARIO.json --out DIR     DIR/metrics.json and DIR/figure.png (four panels)
     covfleet studies [--out DIR]                  the chapter's studies beside its numbers
+    covfleet sweep SWEEP.toml --out DIR [--jobs N] a parameter study: runs.csv and summary.png
 
 Light module: numpy, shapely and matplotlib are imported inside the handlers.
 """
@@ -58,6 +59,24 @@ def register(subparsers) -> None:
     p.add_argument("--scenarios", default=None, help="directory of the study files (default: the shipped scenarios/)")
     p.add_argument("--json", action="store_true", help="print the comparison as JSON")
     p.set_defaults(func=studies_command)
+
+    p = subparsers.add_parser("sweep", help="simulate every combination of a sweep file's parameters, in parallel",
+                              description="Run a base scenario once per combination of the sweep file's varied "
+                                          "parameters (radii, uncertainties, gains, start-position seeds, scheme) "
+                                          "on --jobs processes; write DIR/runs.csv (one row per run, written as "
+                                          "each finishes) and DIR/summary.png. Run it again to resume: rows "
+                                          "already in runs.csv are skipped. See docs/coverage.md.")
+    p.add_argument("sweep", help="sweep TOML file")
+    p.add_argument("--out", required=True, help="output directory (created if missing)")
+    p.add_argument("--jobs", type=int, default=None, help="worker processes (default: the CPU count)")
+    p.add_argument("--no-figure", action="store_true", help="write runs.csv only")
+    p.set_defaults(func=_sweep_command)
+
+
+def _sweep_command(args) -> int:
+    from services.coverage.sweep import sweep_command
+
+    return sweep_command(args)
 
 
 def _load(path: str):
