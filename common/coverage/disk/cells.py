@@ -236,7 +236,8 @@ def _solve(scheme, region, q, R, r, Rg, radius, pairs, samples, limited, within=
     parts.append(geo.PolarConstraints.make(owners, False, 1.0 / np.where(radius > 0, radius, 1.0), 0.0, 0.0,
                                            geo.DISK, -1))
     cons = geo.PolarConstraints.concat(parts)
-    cons = cons.take(~empty[cons.owner])
+    if empty.any():
+        cons = cons.take(~empty[cons.owner])
     cons = _shrink_crowded(cons, n, samples)
     pieces = geo.polar_envelope(cons, n, samples)
     return DiskCells(scheme, limited, q, radius, pieces, pairs, empty, r)

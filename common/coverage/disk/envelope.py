@@ -178,8 +178,8 @@ def polar_envelope(cons: PolarConstraints, n: int, samples: int = 8) -> PolarPie
     only bound the piece width (≤ 2π/samples) for the Gauss sums and the polygons.
     Cost per agent: O(k²) crossings and O(k·(k² + samples)) evaluations for k constraints."""
     cons = drop_slack_rows(cons, n)
-    order = np.argsort(cons.owner, kind="stable")
-    cons = cons.take(order)
+    if len(cons.owner) > 1 and (cons.owner[1:] < cons.owner[:-1]).any():
+        cons = cons.take(np.argsort(cons.owner, kind="stable"))
     owner = cons.owner
     C = len(owner)
     row_count = np.bincount(owner, minlength=n) if C else np.zeros(n, np.int64)
@@ -342,8 +342,11 @@ def _branch_frame(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray):
         every = np.flatnonzero(pieces.constraints.kind[pieces.hi] == HYPERBOLA)
         slot = np.full(len(pieces.owner), -1, np.int64)
         slot[every] = np.arange(len(every))
-        cache = (origins, slot, _branch_frame_uncached(pieces, origins, every))
+        cache = (origins, slot, _branch_frame_uncached(pieces, origins, every), every)
         pieces._frames = cache  # type: ignore[attr-defined]
+    every = cache[3]
+    if len(idx) == len(every) and (idx == every).all():
+        return cache[2]  # all the hyperbola pieces, in order (the usual call): no gathers
     slot = cache[1][idx]
     return tuple(part[slot] for part in cache[2])
 
@@ -382,12 +385,12 @@ def piece_panels(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray, node
     flat list, so one thin branch does not widen the arrays of every other piece."""
     x, wq = gauss_legendre(nodes)
     idx = np.asarray(idx, np.int64)
+    hyp = pieces.constraints.kind[pieces.hi[idx]] == HYPERBOLA
+    if not hyp.any():  # one panel per piece (power cells, or no branch on the boundary)
+        return idx, np.broadcast_to(x, (len(idx), nodes)), np.broadcast_to(wq, (len(idx), nodes))
     panels = np.ones(len(idx), np.int64)
-    if len(idx):
-        hyp = pieces.constraints.kind[pieces.hi[idx]] == HYPERBOLA
-        if hyp.any():
-            _, _, _, _, _, t0, t1, _ = _branch_frame(pieces, origins, idx[hyp])
-            panels[hyp] = np.maximum(1, np.ceil(np.abs(t1 - t0) / _MAX_TAU_STEP)).astype(np.int64)
+    _, _, _, _, _, t0, t1, _ = _branch_frame(pieces, origins, idx[hyp])
+    panels[hyp] = np.maximum(1, np.ceil(np.abs(t1 - t0) / _MAX_TAU_STEP)).astype(np.int64)
     which, k = _segments(panels)
     K = panels[which].astype(float)
     v = (k[:, None] + x[None, :]) / K[:, None]

@@ -62,8 +62,10 @@ class LazyCells(Sequence):
         return f"LazyCells({'not computed' if self._cells is None else self._cells!r})"
 
 
-def _phi(density: Density, pts: np.ndarray) -> np.ndarray:
-    """φ at points of any leading shape (..., 2)."""
+def _phi(density: Density, pts: np.ndarray) -> np.ndarray | float:
+    """φ at points of any leading shape (..., 2); a constant φ as one float (broadcasts)."""
+    if getattr(density, "is_uniform", False):
+        return float(density(pts.reshape(-1, 2)[:1])[0]) if pts.size else 0.0
     flat = pts.reshape(-1, 2)
     return np.asarray(density(flat), float).reshape(pts.shape[:-1])
 
@@ -80,7 +82,7 @@ def disk_law(cells: DiskCells, density: Density = UNIFORM, nodes: int = 5) -> np
     # Arc term: the sensing circle translates with q_i, so its normal speed is n·δ.
     idx, q, nds, _ = geo.boundary_nodes(p, q0, kind == geo.DISK, nodes)
     if len(idx):
-        np.add.at(grad, p.owner[idx], (_phi(density, q)[..., None] * nds).sum(axis=1))
+        np.add.at(grad, p.owner[idx], (np.asarray(_phi(density, q))[..., None] * nds).sum(axis=1))
     if cells.scheme == "awgv":
         # When r_i + r_j = 0 the branches ∂H_ij and ∂H_ji coincide (no neutral strip) and the
         # two terms of the pair cancel exactly; skip them (they grow like 1/‖q_i − q_j‖).
