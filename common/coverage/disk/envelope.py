@@ -423,6 +423,76 @@ def _sector_mass(origin: np.ndarray, B: np.ndarray, dB: np.ndarray, wv: np.ndarr
     return (inner * jac * wv).sum(axis=1)
 
 
+def piece_areas(pieces: PolarPieces, origins: np.ndarray) -> np.ndarray:
+    """Area (m²) of every piece in closed form: the sector under its upper boundary seen from
+    q_i minus the triangle under its lower one.  Sectors: a disk arc ½R²Δψ; a straight edge
+    ½|E0 × E1| (its end points from q_i); a hyperbola branch, with P(τ) = centre + a cosh τ ex +
+    b sinh τ ey and the focus q_i = centre + c ex, ½|∫(P − q_i) × P' dτ| = ½|ab Δτ − bc Δsinh τ|
+    (the integrand b(a − c cosh τ) never changes sign, as c > |a|)."""
+    cons = pieces.constraints
+    hi = pieces.hi
+    kind = cons.kind[hi]
+    psi0, psi1 = pieces.psi0, pieces.psi1
+    area = np.empty(len(hi))
+    disk = kind == DISK
+    area[disk] = 0.5 * (psi1 - psi0)[disk] / cons.alpha[hi[disk]] ** 2
+    flat = (kind == EDGE) | (kind == POWER)
+    if flat.any():
+        e0, e1 = _chord_ends(cons, hi[flat], psi0[flat], psi1[flat])
+        area[flat] = 0.5 * np.abs(_cross(e0, e1))
+    hyp = kind == HYPERBOLA
+    if hyp.any():
+        _, _, _, a, b, tau0, tau1, _ = _branch_frame(pieces, origins, np.flatnonzero(hyp))
+        c = np.sqrt(a * a + b * b)
+        area[hyp] = 0.5 * np.abs(a * b * (tau1 - tau0) - b * c * (np.sinh(tau1) - np.sinh(tau0)))
+    low = pieces.lo >= 0
+    if low.any():
+        l0, l1 = _chord_ends(cons, pieces.lo[low], psi0[low], psi1[low])
+        area[low] -= 0.5 * np.abs(_cross(l0, l1))
+    return area
+
+
+def _sinh_minus_x(x: np.ndarray) -> np.ndarray:
+    """sinh x − x without cancellation for small |x|."""
+    x2 = x * x
+    series = x * x2 / 6.0 * (1.0 + x2 / 20.0 * (1.0 + x2 / 42.0 * (1.0 + x2 / 72.0)))
+    return np.where(np.abs(x) < 0.5, series, np.sinh(x) - x)
+
+
+def branch_flux(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """∫ e_i / ‖e_j − e_i‖ ds and ∫ e_j / ‖e_j − e_i‖ ds (m, floor frame, (k, 2) each) over the
+    hyperbola pieces idx (∂H_ij, owner i, other j), in closed form (the constant-φ laws).
+
+    In the pair's frame (centre (q_i + q_j)/2, ex towards q_i = centre + c ex) the branch is
+    P(τ) = (a cosh τ, b sinh τ) with b² = c² − a², so d_i = ‖P − q_i‖ = c cosh τ − a,
+    d_j = c cosh τ + a, ds = √(d_i d_j) dτ and ‖e_j − e_i‖ = 2b / √(d_i d_j): the weight
+    ds / ‖e_j − e_i‖ is d_i d_j / (2b) dτ and
+      e_i ds/‖·‖ = ((ac sinh²τ − b² cosh τ) / (2b),  (c sinh τ cosh τ + a sinh τ) / 2) dτ,
+      e_j ds/‖·‖ = ((ac sinh²τ + b² cosh τ) / (2b),  (c sinh τ cosh τ − a sinh τ) / 2) dτ,
+    integrated over τ in increasing order (ds > 0), with differences written without cancellation."""
+    centre, ex, ey, a, b, tau0, tau1, _ = _branch_frame(pieces, origins, idx)
+    lo, hi = np.minimum(tau0, tau1), np.maximum(tau0, tau1)
+    half, mean = 0.5 * (hi - lo), 0.5 * (hi + lo)
+    sh_half = np.sinh(half)
+    d_sinh = 2.0 * np.cosh(mean) * sh_half                 # sinh hi − sinh lo
+    d_cosh = 2.0 * np.sinh(mean) * sh_half                 # cosh hi − cosh lo
+    d_sinh2 = d_sinh * (np.sinh(hi) + np.sinh(lo))         # sinh² hi − sinh² lo
+    # ∫ sinh² dτ = ½[sinh τ cosh τ − τ] = ½[cosh 2m sinh 2h − 2h] = ½[(sinh 2h − 2h) + 2 sinh 2h sinh² m]
+    two_h = 2.0 * half
+    d_sq = 0.5 * (_sinh_minus_x(two_h) + 2.0 * np.sinh(two_h) * np.sinh(mean) ** 2)
+    c = np.sqrt(a * a + b * b)
+    common_x = a * c * d_sq / (2.0 * b)
+    y_c = 0.25 * c * d_sinh2                                # ∫ c sinh cosh / 2 = c Δ(sinh²)/4
+    ti = (common_x - 0.5 * b * d_sinh)[:, None] * ex + (y_c + 0.5 * a * d_cosh)[:, None] * ey
+    tj = (common_x + 0.5 * b * d_sinh)[:, None] * ex + (y_c - 0.5 * a * d_cosh)[:, None] * ey
+    return ti, tj
+
+
+def _chord_ends(cons: PolarConstraints, rows: np.ndarray, psi0: np.ndarray, psi1: np.ndarray):
+    """End points (relative to q_i) of the straight rows `rows` at angles psi0 and psi1."""
+    return ((1.0 / cons.w(rows, psi0))[:, None] * _unit(psi0), (1.0 / cons.w(rows, psi1))[:, None] * _unit(psi1))
+
+
 def piece_masses(pieces: PolarPieces, origins: np.ndarray, n: int, density, nodes: int = 5) -> np.ndarray:
     """∫ φ over each agent's cell (n,), in (φ units)·m².
 
@@ -432,6 +502,9 @@ def piece_masses(pieces: PolarPieces, origins: np.ndarray, n: int, density, node
     on edges and arcs up to rounding, and to ~1e-12 relative on hyperbola pieces."""
     if len(pieces.owner) == 0:
         return np.zeros(n)
+    if getattr(density, "is_uniform", False):
+        value = float(density(np.zeros((1, 2)))[0])
+        return value * np.bincount(pieces.owner, weights=piece_areas(pieces, origins), minlength=n)
     x, wq = gauss_legendre(nodes)
     piece, v, wv, B, dB = upper_nodes(pieces, origins, nodes)
     if not getattr(density, "is_uniform", False):
@@ -600,10 +673,15 @@ def boundary_nodes(pieces: PolarPieces, origins: np.ndarray, select: np.ndarray,
 
     Returns (piece of each panel (Q,), q (Q, k, 2) floor points, outward normal × ds
     weights (Q, k, 2) [m], ds weights (Q, k) [m]) for ∫ f n ds ≈ Σ f·(n ds), ∫ f ds ≈ Σ f·ds."""
-    piece, _, wq, B, dB = upper_nodes(pieces, origins, nodes)
-    keep = np.asarray(select, bool)[piece]
-    if not keep.all():
-        piece, wq, B, dB = piece[keep], wq[keep], B[keep], dB[keep]
+    cache = getattr(pieces, "_nodes", None)
+    if cache is not None and cache[0] is origins and cache[1] == nodes:
+        piece, _, wq, B, dB = cache[2]  # the masses' nodes (non-uniform φ): take the selected ones
+        keep = np.asarray(select, bool)[piece]
+        if not keep.all():
+            piece, wq, B, dB = piece[keep], wq[keep], B[keep], dB[keep]
+    else:
+        piece, v, wq = piece_panels(pieces, origins, np.flatnonzero(select), nodes)
+        B, dB = upper_curve(pieces, origins, piece, v)
     q = origins[pieces.owner[piece]][:, None, :] + B
     # Outward normal of a counter-clockwise (in ψ) boundary is the tangent turned by −90°;
     # the parameter may run against ψ (hyperbola τ), so orient by the radial direction.

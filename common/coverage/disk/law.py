@@ -80,9 +80,21 @@ def disk_law(cells: DiskCells, density: Density = UNIFORM, nodes: int = 5) -> np
     kind = p.constraints.kind[p.hi]
     q0 = cells.positions
     # Arc term: the sensing circle translates with q_i, so its normal speed is n·δ.
-    idx, q, nds, _ = geo.boundary_nodes(p, q0, kind == geo.DISK, nodes)
-    if len(idx):
-        np.add.at(grad, p.owner[idx], (np.asarray(_phi(density, q))[..., None] * nds).sum(axis=1))
+    if getattr(density, "is_uniform", False):
+        # constant φ: ∫ n ds over an arc of radius R from ψ0 to ψ1 is R (sin ψ1 − sin ψ0, cos ψ0 − cos ψ1)
+        arcs = np.flatnonzero(kind == geo.DISK)
+        if len(arcs):
+            value = float(density(np.zeros((1, 2)))[0])
+            R = value / p.constraints.alpha[p.hi[arcs]]
+            psi0, psi1 = p.psi0[arcs], p.psi1[arcs]
+            arc = np.empty((len(arcs), 2))
+            arc[:, 0] = R * (np.sin(psi1) - np.sin(psi0))
+            arc[:, 1] = R * (np.cos(psi0) - np.cos(psi1))
+            np.add.at(grad, p.owner[arcs], arc)
+    else:
+        idx, q, nds, _ = geo.boundary_nodes(p, q0, kind == geo.DISK, nodes)
+        if len(idx):
+            np.add.at(grad, p.owner[idx], (np.asarray(_phi(density, q))[..., None] * nds).sum(axis=1))
     if cells.scheme == "awgv":
         # When r_i + r_j = 0 the branches ∂H_ij and ∂H_ji coincide (no neutral strip) and the
         # two terms of the pair cancel exactly; skip them (they grow like 1/‖q_i − q_j‖).
@@ -90,6 +102,14 @@ def disk_law(cells: DiskCells, density: Density = UNIFORM, nodes: int = 5) -> np
         hyp = kind == geo.HYPERBOLA
         partner = np.where(hyp, p.constraints.other[p.hi], 0)
         hyp &= r[p.owner] + r[partner] >= 1e-15
+        if getattr(density, "is_uniform", False):
+            idx = np.flatnonzero(hyp)
+            if len(idx):
+                value = float(density(np.zeros((1, 2)))[0])
+                ti, tj = geo.branch_flux(p, q0, idx)
+                np.add.at(grad, p.owner[idx], value * ti)                       # G_i's own branch
+                np.add.at(grad, p.constraints.other[p.hi[idx]], -value * tj)    # moves with q_j too
+            return grad
         idx, q, _, ds = geo.boundary_nodes(p, q0, hyp, nodes)
         if len(idx):
             owner = p.owner[idx]
