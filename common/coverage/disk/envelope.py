@@ -497,9 +497,9 @@ def piece_masses(pieces: PolarPieces, origins: np.ndarray, n: int, density, node
     """∫ φ over each agent's cell (n,), in (φ units)·m².
 
     Each piece is the sector under its upper boundary minus the triangle under its lower
-    one (both seen from q_i); sectors are integrated with Gauss–Legendre in the smooth
-    boundary parameter and in s along the rays (Jacobian s |B × B'|).  Exact for uniform φ
-    on edges and arcs up to rounding, and to ~1e-12 relative on hyperbola pieces."""
+    one (both seen from q_i).  Constant φ: φ times the closed-form areas of piece_areas.
+    Otherwise sectors are integrated with Gauss–Legendre in the smooth boundary parameter and
+    in s along the rays (Jacobian s |B × B'|)."""
     if len(pieces.owner) == 0:
         return np.zeros(n)
     if getattr(density, "is_uniform", False):

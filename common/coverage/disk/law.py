@@ -2,7 +2,8 @@
 in metres, u in m/s (per unit gain α_i).
 
 Both laws are boundary integrals over the exact cell boundaries found by common.coverage.disk.envelope's
-polar envelope (Gauss–Legendre nodes on every arc / branch piece, φ evaluated there):
+polar envelope: in closed form for a constant φ (envelope.branch_flux for the branches), else
+with Gauss–Legendre nodes on every arc / branch piece, φ evaluated there:
 
 - (7) power:  u_i = α_i ∫_{∂P_i^R ∩ ∂S_i} n_i φ ds.
 - (15) AWGV:  u_i = α_i [ ∫_{∂G_i^R ∩ ∂S_i^g} n_i φ ds
