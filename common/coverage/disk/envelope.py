@@ -168,6 +168,14 @@ def _segments(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return group, pos
 
 
+@lru_cache(maxsize=64)
+def _even_angles(samples: int, agents: int) -> np.ndarray:
+    """The even angles 0, 2π/samples, ..., 2π repeated for `agents` agents (cached, read-only)."""
+    out = np.tile(np.linspace(0.0, TWO_PI, samples + 1), agents)
+    out.setflags(write=False)
+    return out
+
+
 def polar_envelope(cons: PolarConstraints, n: int, samples: int = 8) -> PolarPieces:
     """The pieces of the cells of n agents described by `cons` (see module docstring).
 
@@ -198,10 +206,9 @@ def polar_envelope(cons: PolarConstraints, n: int, samples: int = 8) -> PolarPie
     tol = 1e-9 * (np.abs(floor[owner[ra]]) + np.abs(cons.alpha[ra]) + np.hypot(cons.beta[ra], cons.gamma[ra]))
     keep1 = np.isfinite(r1) & (cons.w(ra, r1) >= floor[owner[ra]] - tol)
     keep2 = np.isfinite(r2) & (cons.w(ra, r2) >= floor[owner[ra]] - tol)
-    grid = np.linspace(0.0, TWO_PI, samples + 1)
     active = np.flatnonzero(row_count > 0)
     own = np.concatenate([np.repeat(active, samples + 1), owner[ra[keep1]], owner[ra[keep2]]])
-    ang = np.concatenate([np.tile(grid, len(active)), r1[keep1], r2[keep2]])
+    ang = np.concatenate([_even_angles(samples, len(active)), r1[keep1], r2[keep2]])
     srt = np.lexsort((ang, own))
     own, ang = own[srt], ang[srt]
     same = own[1:] == own[:-1]
