@@ -4,7 +4,7 @@
     planner/cells                              CoverageSnapshot
     sim/truth                                  TruePoses
     fleet/estop                                EStop
-    camera/frame                               CameraFrame (low-rate JPEG + detections)
+    tracker/frame                               CameraFrame (low-rate JPEG + detections)
     alive/<service>/<instance>                 liveliness tokens (no payload)
     svc/<service>/<instance>/status            status queryable -> ServiceStatus
 
@@ -108,8 +108,8 @@ def estop_key(lab: str) -> str:
 
 
 def camera_frame_key(lab: str) -> str:
-    """The tracker's low-rate camera frames: `covfleet/<lab>/camera/frame`."""
-    return f"{lab_prefix(lab)}/camera/frame"
+    """The tracker's low-rate camera frames: `covfleet/<lab>/tracker/frame`."""
+    return f"{lab_prefix(lab)}/tracker/frame"
 
 
 def alive_key(lab: str, service: str, instance: str) -> str:
@@ -171,7 +171,7 @@ def parse_key(key: str) -> KeyInfo:
             return KeyInfo(lab, "truth")
         case ["fleet", "estop"]:
             return KeyInfo(lab, "estop")
-        case ["camera", "frame"]:
+        case ["tracker", "frame"]:
             return KeyInfo(lab, "frame")
         case ["alive", service, instance]:
             return KeyInfo(lab, "alive", service=service, instance=instance)

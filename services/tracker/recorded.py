@@ -1,5 +1,5 @@
 """`covfleet tracker check --source RUN.mcap`: the camera frames a run recorded
-(covfleet/<lab>/camera/frame, CameraFrame JPEGs at the view's low rate) detected again with
+(covfleet/<lab>/tracker/frame, CameraFrame JPEGs at the view's low rate) detected again with
 the tracker's pipeline, and the poses found compared with the poses the tracker published
 then (same capture stamp). The lab comes from --config or the recording's attached lab file;
 the intrinsics from the frames themselves (scaled to the recorded JPEG size)."""
@@ -31,7 +31,7 @@ def recorded_frames(path):
 
     frames, poses = [], {}
     for rec in RunFile.open(path).messages():
-        if rec.topic.endswith("/camera/frame"):
+        if rec.topic.endswith("/tracker/frame"):
             try:
                 m = decode(rec.encoding, rec.data, CameraFrame)
             except DecodeError:
@@ -97,7 +97,7 @@ def check_recording(args, path: str) -> int:
     if args.frames is not None:
         frames = frames[:args.frames]
     if not frames or all(f.K is None for f in frames):
-        raise UsageError(f"{path}: no camera frames with intrinsics recorded (covfleet/<lab>/camera/frame; the "
+        raise UsageError(f"{path}: no camera frames with intrinsics recorded (covfleet/<lab>/tracker/frame; the "
                          "lab's view.camera_rate must be > 0 while recording)")
     try:
         result = redetect(lab, frames, poses)

@@ -112,7 +112,10 @@ class PolarConstraints:
     @staticmethod
     def make(owner, lower, alpha, beta, gamma, kind, other) -> "PolarConstraints":
         k = len(np.atleast_1d(owner))
-        b = lambda x, dt: np.broadcast_to(np.asarray(x, dt), (k,)).copy()  # noqa: E731
+
+        def b(x, dt):  # a fresh (k,) array of dtype dt; scalars are filled (cheaper than broadcast_to)
+            x = np.asarray(x, dt)
+            return np.full(k, x, dt) if x.ndim == 0 else (x.copy() if x.shape == (k,) else np.broadcast_to(x, (k,)).copy())
         return PolarConstraints(b(owner, np.int64), b(lower, bool), b(alpha, float), b(beta, float),
                                 b(gamma, float), b(kind, np.int64), b(other, np.int64))
 
@@ -165,6 +168,14 @@ def _segments(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return group, pos
 
 
+@lru_cache(maxsize=64)
+def _even_angles(samples: int, agents: int) -> np.ndarray:
+    """The even angles 0, 2π/samples, ..., 2π repeated for `agents` agents (cached, read-only)."""
+    out = np.tile(np.linspace(0.0, TWO_PI, samples + 1), agents)
+    out.setflags(write=False)
+    return out
+
+
 def polar_envelope(cons: PolarConstraints, n: int, samples: int = 8) -> PolarPieces:
     """The pieces of the cells of n agents described by `cons` (see module docstring).
 
@@ -175,12 +186,12 @@ def polar_envelope(cons: PolarConstraints, n: int, samples: int = 8) -> PolarPie
     only bound the piece width (≤ 2π/samples) for the Gauss sums and the polygons.
     Cost per agent: O(k²) crossings and O(k·(k² + samples)) evaluations for k constraints."""
     cons = drop_slack_rows(cons, n)
-    order = np.argsort(cons.owner, kind="stable")
-    cons = cons.take(order)
+    if len(cons.owner) > 1 and (cons.owner[1:] < cons.owner[:-1]).any():
+        cons = cons.take(np.argsort(cons.owner, kind="stable"))
     owner = cons.owner
     C = len(owner)
     row_count = np.bincount(owner, minlength=n) if C else np.zeros(n, np.int64)
-    row_start = np.r_[0, np.cumsum(row_count)[:-1]].astype(np.int64)
+    row_start = (np.cumsum(row_count) - row_count).astype(np.int64)
     # All pairs of rows of the same owner: a < b.
     later = (row_start[owner] + row_count[owner] - np.arange(C) - 1) if C else np.zeros(0, np.int64)
     ra, k = _segments(later)
@@ -195,10 +206,9 @@ def polar_envelope(cons: PolarConstraints, n: int, samples: int = 8) -> PolarPie
     tol = 1e-9 * (np.abs(floor[owner[ra]]) + np.abs(cons.alpha[ra]) + np.hypot(cons.beta[ra], cons.gamma[ra]))
     keep1 = np.isfinite(r1) & (cons.w(ra, r1) >= floor[owner[ra]] - tol)
     keep2 = np.isfinite(r2) & (cons.w(ra, r2) >= floor[owner[ra]] - tol)
-    grid = np.linspace(0.0, TWO_PI, samples + 1)
     active = np.flatnonzero(row_count > 0)
     own = np.concatenate([np.repeat(active, samples + 1), owner[ra[keep1]], owner[ra[keep2]]])
-    ang = np.concatenate([np.tile(grid, len(active)), r1[keep1], r2[keep2]])
+    ang = np.concatenate([_even_angles(samples, len(active)), r1[keep1], r2[keep2]])
     srt = np.lexsort((ang, own))
     own, ang = own[srt], ang[srt]
     same = own[1:] == own[:-1]
@@ -211,7 +221,8 @@ def polar_envelope(cons: PolarConstraints, n: int, samples: int = 8) -> PolarPie
     mid = 0.5 * (p0 + p1)
     w = cons.alpha[rows] + cons.beta[rows] * np.cos(mid)[piece_of] + cons.gamma[rows] * np.sin(mid)[piece_of]
     low = cons.lower[rows]
-    starts = np.r_[0, np.cumsum(row_count[p_owner])[:-1]].astype(np.int64)
+    per_piece = row_count[p_owner]
+    starts = (np.cumsum(per_piece) - per_piece).astype(np.int64)
     if len(p_owner) == 0:
         empty = np.zeros(0, np.int64)
         return PolarPieces(empty, np.zeros(0), np.zeros(0), empty, empty, cons)
@@ -228,10 +239,10 @@ def polar_envelope(cons: PolarConstraints, n: int, samples: int = 8) -> PolarPie
     # Merge neighbouring pieces with the same state inside one even-angle bin (fewer Gauss
     # nodes; bins keep every piece narrower than 2π/samples for the quadrature).
     bin_ = np.floor(0.5 * (p0 + p1) / (TWO_PI / samples)).astype(np.int64)
-    cont = np.r_[False, (p_owner[1:] == p_owner[:-1]) & (np.abs(p0[1:] - p1[:-1]) <= 1e-12)
-                 & (hi[1:] == hi[:-1]) & (lo[1:] == lo[:-1]) & (bin_[1:] == bin_[:-1])]
+    cont = np.concatenate(([False], (p_owner[1:] == p_owner[:-1]) & (np.abs(p0[1:] - p1[:-1]) <= 1e-12)
+                           & (hi[1:] == hi[:-1]) & (lo[1:] == lo[:-1]) & (bin_[1:] == bin_[:-1])))
     first = np.flatnonzero(~cont)
-    last = np.r_[first[1:] - 1, len(p_owner) - 1] if len(first) else first
+    last = np.concatenate((first[1:] - 1, [len(p_owner) - 1])) if len(first) else first
     return PolarPieces(p_owner[first], p0[first], p1[last], hi[first], lo[first], cons)
 
 
@@ -268,6 +279,18 @@ def piece_radii(pieces: PolarPieces, psi: np.ndarray):
     return t_hi, t_lo
 
 
+_TURN = np.array([-1.0, 1.0])       # (y, x) * _TURN = (−y, x): a vector turned by +90°
+_TURN_BACK = np.array([1.0, -1.0])  # (y, x) * _TURN_BACK = (y, −x): turned by −90°
+
+
+def _unit(ang: np.ndarray) -> np.ndarray:
+    """(cos ψ, sin ψ) stacked on a new last axis (fewer numpy calls than np.stack)."""
+    out = np.empty(np.shape(ang) + (2,))
+    np.cos(ang, out=out[..., 0])
+    np.sin(ang, out=out[..., 1])
+    return out
+
+
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
@@ -293,16 +316,16 @@ def upper_curve(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray, v: np
     if m.any():
         R = 1.0 / cons.alpha[rows[m]]
         psi = psi0[m, None] + (psi1 - psi0)[m, None] * vs(m)
-        u = np.stack([np.cos(psi), np.sin(psi)], axis=-1)
+        u = _unit(psi)
         B[m] = R[:, None, None] * u
-        dB[m] = (R * (psi1 - psi0)[m])[:, None, None] * np.stack([-u[..., 1], u[..., 0]], axis=-1)
+        dB[m] = (R * (psi1 - psi0)[m])[:, None, None] * u[..., ::-1] * _TURN
     # Straight edge: chord between the exact end points.
     m = (kind == EDGE) | (kind == POWER)
     if m.any():
         ends = []
         for ang in (psi0[m], psi1[m]):
             t = 1.0 / cons.w(rows[m], ang)
-            ends.append(t[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=-1))
+            ends.append(t[:, None] * _unit(ang))
         B[m] = ends[0][:, None, :] + (ends[1] - ends[0])[:, None, :] * vs(m)[..., None]
         dB[m] = np.broadcast_to((ends[1] - ends[0])[:, None, :], (int(m.sum()), k, 2))
     m = kind == HYPERBOLA
@@ -326,8 +349,11 @@ def _branch_frame(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray):
         every = np.flatnonzero(pieces.constraints.kind[pieces.hi] == HYPERBOLA)
         slot = np.full(len(pieces.owner), -1, np.int64)
         slot[every] = np.arange(len(every))
-        cache = (origins, slot, _branch_frame_uncached(pieces, origins, every))
+        cache = (origins, slot, _branch_frame_uncached(pieces, origins, every), every)
         pieces._frames = cache  # type: ignore[attr-defined]
+    every = cache[3]
+    if len(idx) == len(every) and (idx == every).all():
+        return cache[2]  # all the hyperbola pieces, in order (the usual call): no gathers
     slot = cache[1][idx]
     return tuple(part[slot] for part in cache[2])
 
@@ -348,7 +374,7 @@ def _branch_frame_uncached(pieces: PolarPieces, origins: np.ndarray, idx: np.nda
     taus = []
     for ang in (pieces.psi0[idx], pieces.psi1[idx]):
         t = 1.0 / cons.w(r, ang)
-        pt = qi + t[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=-1)
+        pt = qi + t[:, None] * _unit(ang)
         taus.append(np.arcsinh(((pt - centre) * ey).sum(axis=1) / b))
     return centre, ex, ey, a, b, taus[0], taus[1], qi
 
@@ -366,12 +392,12 @@ def piece_panels(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray, node
     flat list, so one thin branch does not widen the arrays of every other piece."""
     x, wq = gauss_legendre(nodes)
     idx = np.asarray(idx, np.int64)
+    hyp = pieces.constraints.kind[pieces.hi[idx]] == HYPERBOLA
+    if not hyp.any():  # one panel per piece (power cells, or no branch on the boundary)
+        return idx, np.broadcast_to(x, (len(idx), nodes)), np.broadcast_to(wq, (len(idx), nodes))
     panels = np.ones(len(idx), np.int64)
-    if len(idx):
-        hyp = pieces.constraints.kind[pieces.hi[idx]] == HYPERBOLA
-        if hyp.any():
-            _, _, _, _, _, t0, t1, _ = _branch_frame(pieces, origins, idx[hyp])
-            panels[hyp] = np.maximum(1, np.ceil(np.abs(t1 - t0) / _MAX_TAU_STEP)).astype(np.int64)
+    _, _, _, _, _, t0, t1, _ = _branch_frame(pieces, origins, idx[hyp])
+    panels[hyp] = np.maximum(1, np.ceil(np.abs(t1 - t0) / _MAX_TAU_STEP)).astype(np.int64)
     which, k = _segments(panels)
     K = panels[which].astype(float)
     v = (k[:, None] + x[None, :]) / K[:, None]
@@ -386,7 +412,7 @@ def _lower_chord(pieces: PolarPieces, idx: np.ndarray):
     ends = []
     for ang in (pieces.psi0[idx], pieces.psi1[idx]):
         t = 1.0 / cons.w(rows, ang)
-        ends.append(t[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=-1))
+        ends.append(t[:, None] * _unit(ang))
     return ends
 
 
@@ -404,18 +430,90 @@ def _sector_mass(origin: np.ndarray, B: np.ndarray, dB: np.ndarray, wv: np.ndarr
     return (inner * jac * wv).sum(axis=1)
 
 
+def piece_areas(pieces: PolarPieces, origins: np.ndarray) -> np.ndarray:
+    """Area (m²) of every piece in closed form: the sector under its upper boundary seen from
+    q_i minus the triangle under its lower one.  Sectors: a disk arc ½R²Δψ; a straight edge
+    ½|E0 × E1| (its end points from q_i); a hyperbola branch, with P(τ) = centre + a cosh τ ex +
+    b sinh τ ey and the focus q_i = centre + c ex, ½|∫(P − q_i) × P' dτ| = ½|ab Δτ − bc Δsinh τ|
+    (the integrand b(a − c cosh τ) never changes sign, as c > |a|)."""
+    cons = pieces.constraints
+    hi = pieces.hi
+    kind = cons.kind[hi]
+    psi0, psi1 = pieces.psi0, pieces.psi1
+    area = np.empty(len(hi))
+    disk = kind == DISK
+    area[disk] = 0.5 * (psi1 - psi0)[disk] / cons.alpha[hi[disk]] ** 2
+    flat = (kind == EDGE) | (kind == POWER)
+    if flat.any():
+        e0, e1 = _chord_ends(cons, hi[flat], psi0[flat], psi1[flat])
+        area[flat] = 0.5 * np.abs(_cross(e0, e1))
+    hyp = kind == HYPERBOLA
+    if hyp.any():
+        _, _, _, a, b, tau0, tau1, _ = _branch_frame(pieces, origins, np.flatnonzero(hyp))
+        c = np.sqrt(a * a + b * b)
+        area[hyp] = 0.5 * np.abs(a * b * (tau1 - tau0) - b * c * (np.sinh(tau1) - np.sinh(tau0)))
+    low = pieces.lo >= 0
+    if low.any():
+        l0, l1 = _chord_ends(cons, pieces.lo[low], psi0[low], psi1[low])
+        area[low] -= 0.5 * np.abs(_cross(l0, l1))
+    return area
+
+
+def _sinh_minus_x(x: np.ndarray) -> np.ndarray:
+    """sinh x − x without cancellation for small |x|."""
+    x2 = x * x
+    series = x * x2 / 6.0 * (1.0 + x2 / 20.0 * (1.0 + x2 / 42.0 * (1.0 + x2 / 72.0)))
+    return np.where(np.abs(x) < 0.5, series, np.sinh(x) - x)
+
+
+def branch_flux(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """∫ e_i / ‖e_j − e_i‖ ds and ∫ e_j / ‖e_j − e_i‖ ds (m, floor frame, (k, 2) each) over the
+    hyperbola pieces idx (∂H_ij, owner i, other j), in closed form (the constant-φ laws).
+
+    In the pair's frame (centre (q_i + q_j)/2, ex towards q_i = centre + c ex) the branch is
+    P(τ) = (a cosh τ, b sinh τ) with b² = c² − a², so d_i = ‖P − q_i‖ = c cosh τ − a,
+    d_j = c cosh τ + a, ds = √(d_i d_j) dτ and ‖e_j − e_i‖ = 2b / √(d_i d_j): the weight
+    ds / ‖e_j − e_i‖ is d_i d_j / (2b) dτ and
+      e_i ds/‖·‖ = ((ac sinh²τ − b² cosh τ) / (2b),  (c sinh τ cosh τ + a sinh τ) / 2) dτ,
+      e_j ds/‖·‖ = ((ac sinh²τ + b² cosh τ) / (2b),  (c sinh τ cosh τ − a sinh τ) / 2) dτ,
+    integrated over τ in increasing order (ds > 0), with differences written without cancellation."""
+    centre, ex, ey, a, b, tau0, tau1, _ = _branch_frame(pieces, origins, idx)
+    lo, hi = np.minimum(tau0, tau1), np.maximum(tau0, tau1)
+    half, mean = 0.5 * (hi - lo), 0.5 * (hi + lo)
+    sh_half = np.sinh(half)
+    d_sinh = 2.0 * np.cosh(mean) * sh_half                 # sinh hi − sinh lo
+    d_cosh = 2.0 * np.sinh(mean) * sh_half                 # cosh hi − cosh lo
+    d_sinh2 = d_sinh * (np.sinh(hi) + np.sinh(lo))         # sinh² hi − sinh² lo
+    # ∫ sinh² dτ = ½[sinh τ cosh τ − τ] = ½[cosh 2m sinh 2h − 2h] = ½[(sinh 2h − 2h) + 2 sinh 2h sinh² m]
+    two_h = 2.0 * half
+    d_sq = 0.5 * (_sinh_minus_x(two_h) + 2.0 * np.sinh(two_h) * np.sinh(mean) ** 2)
+    c = np.sqrt(a * a + b * b)
+    common_x = a * c * d_sq / (2.0 * b)
+    y_c = 0.25 * c * d_sinh2                                # ∫ c sinh cosh / 2 = c Δ(sinh²)/4
+    ti = (common_x - 0.5 * b * d_sinh)[:, None] * ex + (y_c + 0.5 * a * d_cosh)[:, None] * ey
+    tj = (common_x + 0.5 * b * d_sinh)[:, None] * ex + (y_c - 0.5 * a * d_cosh)[:, None] * ey
+    return ti, tj
+
+
+def _chord_ends(cons: PolarConstraints, rows: np.ndarray, psi0: np.ndarray, psi1: np.ndarray):
+    """End points (relative to q_i) of the straight rows `rows` at angles psi0 and psi1."""
+    return ((1.0 / cons.w(rows, psi0))[:, None] * _unit(psi0), (1.0 / cons.w(rows, psi1))[:, None] * _unit(psi1))
+
+
 def piece_masses(pieces: PolarPieces, origins: np.ndarray, n: int, density, nodes: int = 5) -> np.ndarray:
     """∫ φ over each agent's cell (n,), in (φ units)·m².
 
     Each piece is the sector under its upper boundary minus the triangle under its lower
-    one (both seen from q_i); sectors are integrated with Gauss–Legendre in the smooth
-    boundary parameter and in s along the rays (Jacobian s |B × B'|).  Exact for uniform φ
-    on edges and arcs up to rounding, and to ~1e-12 relative on hyperbola pieces."""
+    one (both seen from q_i).  Constant φ: φ times the closed-form areas of piece_areas.
+    Otherwise sectors are integrated with Gauss–Legendre in the smooth boundary parameter and
+    in s along the rays (Jacobian s |B × B'|)."""
     if len(pieces.owner) == 0:
         return np.zeros(n)
+    if getattr(density, "is_uniform", False):
+        value = float(density(np.zeros((1, 2)))[0])
+        return value * np.bincount(pieces.owner, weights=piece_areas(pieces, origins), minlength=n)
     x, wq = gauss_legendre(nodes)
-    piece, v, wv = piece_panels(pieces, origins, np.arange(len(pieces.owner)), nodes)
-    B, dB = upper_curve(pieces, origins, piece, v)
+    piece, v, wv, B, dB = upper_nodes(pieces, origins, nodes)
     if not getattr(density, "is_uniform", False):
         # Radial panels no longer than φ's length scale (σ of its narrowest bump, grid step).
         reach = float(np.sqrt((B**2).sum(-1)).max()) if B.size else 0.0
@@ -476,20 +574,12 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
             s = _cross(B[b] - B[a], T1) / den
         X = np.where((np.abs(den) > 1e-300)[:, None] & np.isfinite(s)[:, None], B[a] + s[:, None] * T0, 0.5 * (B[a] + B[b]))
         verts[b] = origins[pieces.owner[which[b]]] + X
-    vstart = np.r_[0, np.cumsum(samples)[:-1]]
-    # Lower chain (straight within a piece): its points at the piece starts and ends.
-    _, lo0 = piece_radii(pieces, pieces.psi0[:, None])
-    t_hi_end, lo1 = piece_radii(pieces, pieces.psi1[:, None])
-    u0 = np.stack([np.cos(pieces.psi0), np.sin(pieces.psi0)], axis=-1)
-    u1 = np.stack([np.cos(pieces.psi1), np.sin(pieces.psi1)], axis=-1)
-    q0 = origins[pieces.owner]
-    lo_start, lo_end = q0 + lo0[:, :1] * u0, q0 + lo1[:, :1] * u1
-    hi_end = q0 + t_hi_end[:, :1] * u1
-
-    bounds = np.flatnonzero(np.r_[True, pieces.owner[1:] != pieces.owner[:-1], True])
-    first, stop = bounds[:-1], bounds[1:]
+    vstart = np.cumsum(samples) - samples
     own = pieces.owner
-    gap_after = np.r_[(pieces.psi0[1:] - pieces.psi1[:-1] > 1e-9) | (own[1:] != own[:-1]), True]
+    change = own[1:] != own[:-1]
+    bounds = np.flatnonzero(np.concatenate(([True], change, [True])))
+    first, stop = bounds[:-1], bounds[1:]
+    gap_after = np.concatenate(((pieces.psi0[1:] - pieces.psi1[:-1] > 1e-9) | change, [True]))
     gaps = np.add.reduceat(gap_after.astype(np.int64), first) - 1  # internal gaps per owner
     lows = np.add.reduceat((pieces.lo >= 0).astype(np.int64), first)
     simple = (gaps == 0) & (lows == 0) & (pieces.psi0[first] <= 1e-12) & (pieces.psi1[stop - 1] >= TWO_PI - 1e-12)
@@ -498,16 +588,31 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     simple &= vcount >= 3  # fewer vertices: no area
     simple_owner = own[first[simple]]
     if len(simple_owner):
-        take = np.isin(own[which], simple_owner)
-        pts = verts[take]
-        _, ring_index = np.unique(own[which][take], return_inverse=True)
+        if simple.all():  # every piece's owner is simple: rings are the owner runs in order
+            pts = verts
+            ring_index = np.concatenate(([0], np.cumsum(change)))[which]
+        else:
+            take = np.isin(own[which], simple_owner)
+            pts = verts[take]
+            _, ring_index = np.unique(own[which][take], return_inverse=True)
         try:
             polys = shapely.polygons(shapely.linearrings(pts, indices=ring_index))
         except shapely.errors.GEOSException:  # a degenerate ring (all points equal): one by one
-            polys = [Polygon(pts[ring_index == j]) if np.ptp(pts[ring_index == j], axis=0).max() > 0 else EMPTY
-                     for j in range(len(simple_owner))]
-        for i, poly in zip(simple_owner.tolist(), polys):
-            cells[i] = poly if poly.is_valid and poly.area > 0 else _clean(poly)
+            polys = np.array([Polygon(pts[ring_index == j]) if np.ptp(pts[ring_index == j], axis=0).max() > 0 else EMPTY
+                              for j in range(len(simple_owner))], dtype=object)
+        good = shapely.is_valid(polys) & (shapely.area(polys) > 0)
+        for i, poly, ok in zip(simple_owner.tolist(), polys, good.tolist()):
+            cells[i] = poly if ok else _clean(poly)
+    if simple.all():
+        return cells
+    # Lower chain (straight within a piece): its points at the piece starts and ends.
+    _, lo0 = piece_radii(pieces, pieces.psi0[:, None])
+    t_hi_end, lo1 = piece_radii(pieces, pieces.psi1[:, None])
+    u0 = np.stack([np.cos(pieces.psi0), np.sin(pieces.psi0)], axis=-1)
+    u1 = np.stack([np.cos(pieces.psi1), np.sin(pieces.psi1)], axis=-1)
+    q0 = origins[pieces.owner]
+    lo_start, lo_end = q0 + lo0[:, :1] * u0, q0 + lo1[:, :1] * u1
+    hi_end = q0 + t_hi_end[:, :1] * u1
     for s, e in zip(first[~simple], stop[~simple]):
         i = int(pieces.owner[s])
         p0, p1 = pieces.psi0[s:e], pieces.psi1[s:e]
@@ -553,17 +658,41 @@ def _clean(poly: Polygon) -> BaseGeometry:
     return parts[0] if len(parts) == 1 else shapely.union_all(parts)
 
 
+def upper_nodes(pieces: PolarPieces, origins: np.ndarray, nodes: int = 5):
+    """Gauss panels on the upper boundary of every piece: (piece of each panel (Q,), v (Q, k),
+    weights (Q, k), B (Q, k, 2), dB (Q, k, 2)), see piece_panels and upper_curve.
+
+    Computed once per pieces, origins and node count and cached on `pieces`: the masses and
+    both terms of the laws integrate over the same nodes, so one step evaluates the curves once
+    (at small n the cost of a step is the number of numpy calls, not their size)."""
+    cache = getattr(pieces, "_nodes", None)
+    if cache is not None and cache[0] is origins and cache[1] == nodes:
+        return cache[2]
+    piece, v, wq = piece_panels(pieces, origins, np.arange(len(pieces.owner)), nodes)
+    B, dB = upper_curve(pieces, origins, piece, v)
+    out = (piece, v, wq, B, dB)
+    pieces._nodes = (origins, nodes, out)  # type: ignore[attr-defined]
+    return out
+
+
 def boundary_nodes(pieces: PolarPieces, origins: np.ndarray, select: np.ndarray, nodes: int = 5):
     """Gauss nodes on the upper boundary of the selected pieces, in panels.
 
     Returns (piece of each panel (Q,), q (Q, k, 2) floor points, outward normal × ds
     weights (Q, k, 2) [m], ds weights (Q, k) [m]) for ∫ f n ds ≈ Σ f·(n ds), ∫ f ds ≈ Σ f·ds."""
-    piece, v, wq = piece_panels(pieces, origins, np.flatnonzero(select), nodes)
-    B, dB = upper_curve(pieces, origins, piece, v)
+    cache = getattr(pieces, "_nodes", None)
+    if cache is not None and cache[0] is origins and cache[1] == nodes:
+        piece, _, wq, B, dB = cache[2]  # the masses' nodes (non-uniform φ): take the selected ones
+        keep = np.asarray(select, bool)[piece]
+        if not keep.all():
+            piece, wq, B, dB = piece[keep], wq[keep], B[keep], dB[keep]
+    else:
+        piece, v, wq = piece_panels(pieces, origins, np.flatnonzero(select), nodes)
+        B, dB = upper_curve(pieces, origins, piece, v)
     q = origins[pieces.owner[piece]][:, None, :] + B
     # Outward normal of a counter-clockwise (in ψ) boundary is the tangent turned by −90°;
     # the parameter may run against ψ (hyperbola τ), so orient by the radial direction.
-    nrm = np.stack([dB[..., 1], -dB[..., 0]], axis=-1)
+    nrm = dB[..., ::-1] * _TURN_BACK
     flip = np.sign((nrm * B).sum(axis=-1, keepdims=True))
     flip[flip == 0] = 1.0
     nds = nrm * flip * wq[..., None]
