@@ -3,6 +3,7 @@
     robot/<id>/pose | target | cmd | state     RobotPose | Target | WheelCommand | RobotState
     planner/cells                              CoverageSnapshot
     sim/truth                                  TruePoses
+    sim/contact                                Contact
     fleet/estop                                EStop
     alive/<service>/<instance>                 liveliness tokens (no payload)
     svc/<service>/<instance>/status            status queryable -> ServiceStatus
@@ -15,7 +16,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-from common.messages import (AliveChange, CoverageSnapshot, EStop, Message, RobotPose, RobotState,
+from common.messages import (AliveChange, Contact, CoverageSnapshot, EStop, Message, RobotPose, RobotState,
                              ServiceStatus, Target, TruePoses, WheelCommand)
 
 ROOT = "covfleet"
@@ -31,6 +32,7 @@ MODEL_FOR_KIND: dict[str, type[Message]] = {
     "state": RobotState,
     "cells": CoverageSnapshot,
     "truth": TruePoses,
+    "contact": Contact,
     "estop": EStop,
     "status": ServiceStatus,
     "alive": AliveChange,  # only as the recorder's liveliness channel
@@ -100,6 +102,10 @@ def truth_key(lab: str) -> str:
     return f"{lab_prefix(lab)}/sim/truth"
 
 
+def contact_key(lab: str) -> str:
+    return f"{lab_prefix(lab)}/sim/contact"
+
+
 def estop_key(lab: str) -> str:
     return f"{lab_prefix(lab)}/fleet/estop"
 
@@ -161,6 +167,8 @@ def parse_key(key: str) -> KeyInfo:
             return KeyInfo(lab, "cells")
         case ["sim", "truth"]:
             return KeyInfo(lab, "truth")
+        case ["sim", "contact"]:
+            return KeyInfo(lab, "contact")
         case ["fleet", "estop"]:
             return KeyInfo(lab, "estop")
         case ["alive", service, instance]:

@@ -16,6 +16,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from common.bodies import BodySpec
 from common.region import Region, RegionError, make_region
 from common.specs import Point, SensingPatternSpec
 
@@ -62,6 +63,7 @@ class RobotSection(_Section):
     pattern: SensingPatternSpec | None = None
     gain: float = Field(default=1.0, gt=0)
     rotation_gain: float = Field(default=1.0, ge=0)
+    body: BodySpec = Field(default_factory=BodySpec)  # footprint about the robot point; default AmigoBot
 
     @model_validator(mode="after")
     def _uncertainty_below_radius(self) -> "RobotSection":
@@ -125,6 +127,9 @@ class BridgeSection(_Section):
     # TRANSDECEL/ROTDECEL, else 0.5 m/s² and 300 deg/s² (AmigoBot FLASH defaults)
     decel: float | None = Field(default=None, gt=0)
     rot_decel: float | None = Field(default=None, gt=0)
+    # filter every command so no body reaches another or the wall (common/guard.py); false: the
+    # chapter's bare law, for experiments (the simulator still counts every contact)
+    collision_guard: bool = True
 
 
 class TlsSection(_Section):
@@ -217,6 +222,19 @@ class LabConfig(_Section):
             if ref.id in markers:
                 raise ValueError(f"tracker.reference[{k}].id {ref.id} is also used by {markers[ref.id]}")
             markers[ref.id] = f"tracker.reference[{k}]"
+        return self
+
+    @model_validator(mode="after")
+    def _start_poses_apart(self) -> "LabConfig":
+        if self.region is None or not self.sim.initial_poses:
+            return self
+        from common.bodies import pose_problems
+
+        robots = {r.id: r for r in self.robots}
+        poses = {rid: p for rid, p in self.sim.initial_poses.items() if rid in robots}
+        problems = pose_problems(poses, {rid: robots[rid].body.body() for rid in poses}, self.region_polygon())
+        if problems:
+            raise ValueError("sim.initial_poses: " + "; ".join(problems))
         return self
 
     # -- helpers services use -------------------------------------------------

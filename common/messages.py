@@ -78,6 +78,7 @@ CommandReason = Literal[
     "no_pose",        # no pose received yet
     "estop",          # fleet e-stop engaged
     "region",         # command would leave the region
+    "collision_guard",  # no command keeps the body off the other robots and the wall: stopped
     "link_lost",      # serial link to the robot lost
     "connect",        # zero velocity sent first on (re)connect
     "keepalive",      # repeat of the last command to feed the robot's watchdog
@@ -180,6 +181,22 @@ class TruePoses(Message):
     poses: list[TruePose] = Field(max_length=256)
 
 
+class Contact(Message):
+    """One contact the simulator saw between two bodies, or a body and the wall (floor frame, m):
+    published when it starts, while it lasts (every 0.5 s) and when it ends."""
+
+    stamp: Stamp
+    a: Id                              # robot
+    b: Id                              # the other robot, or "wall"
+    x: float                           # where: the middle of the touching region
+    y: float
+    depth: float = Field(ge=0)         # deepest penetration so far (m); 0 = touching, pushed back
+    duration: float = Field(ge=0)      # s since it started
+    started: Stamp
+    ended: bool = False
+    count: int = Field(default=0, ge=0)  # contacts seen so far in this simulator run
+
+
 def _finite_json(value: JsonValue) -> JsonValue:
     # pydantic's JsonValue accepts NaN/Infinity in JSON input; the bus does not.
     if isinstance(value, float) and not math.isfinite(value):
@@ -223,7 +240,7 @@ class AliveChange(Message):
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.__name__: cls
     for cls in (RobotPose, Target, WheelCommand, RobotState, CoverageSnapshot, EStop, TruePoses,
-                ServiceStatus, AliveChange)
+                ServiceStatus, AliveChange, Contact)
 }
 
 

@@ -21,7 +21,9 @@ EXPERIMENT_REGION_SCALE = 1.6
 EXPERIMENT_REGION_VERTICES = [[round(x * EXPERIMENT_REGION_SCALE, 6), round(y * EXPERIMENT_REGION_SCALE, 6)]
                               for x, y in CHAPTER_REGION_VERTICES]
 # Start poses (x m, y m, θ rad): the robots bunched so that H_a starts at 83.5 % (chapter: 83.70 %).
-EXPERIMENT_START = [(-0.277, -0.151, 0.3), (0.151, -0.252, 2.0), (-0.050, 0.202, -1.6)]
+# The headings are the ones (on a 10° grid) that leave the most floor between the AmigoBot
+# bodies: 0.12 m, beyond the collision guard's margins (positions alone set H_a).
+EXPERIMENT_START = [(-0.277, -0.151, -0.524), (0.151, -0.252, 1.047), (-0.050, 0.202, -2.094)]
 
 
 def _toml_value(v: Any) -> str:
@@ -84,14 +86,16 @@ def free_port() -> int:
 
 
 def start_poses(n: int) -> list[tuple[float, float, float]]:
-    """The experiment's start poses for 3 robots; more robots on a ring around the centre."""
+    """The experiment's start poses for 3 robots; more robots (AmigoBot bodies) bunched about
+    the centre on a hexagonal grid, no two in contact and none across the wall; ValueError
+    naming the number when the floor cannot hold that many."""
     if n <= len(EXPERIMENT_START):
         return EXPERIMENT_START[:n]
-    poses = list(EXPERIMENT_START)
-    for k in range(n - len(EXPERIMENT_START)):
-        a = 2 * math.pi * k / (n - len(EXPERIMENT_START))
-        poses.append((0.5 * math.cos(a), 0.5 * math.sin(a), a))
-    return poses
+    from common.bodies import AMIGO_FOOTPRINT, Body, spread_start_poses
+    from common.region import make_region
+
+    body = Body(AMIGO_FOOTPRINT)
+    return spread_start_poses(make_region(EXPERIMENT_REGION_VERTICES), [body] * n, first=EXPERIMENT_START)
 
 
 def write_sim_lab(out_dir: str | Path, *, robots: int = 3, name: str = "sim", scheme: str = "awgv",

@@ -92,13 +92,16 @@ class EmulatedRobot:
         directory: where the pty symlink is created (default: a new temp dir).
         robot_name: the NAME string in SYNC2 / CONFIGpac (default "covfleet-<label>").
         seed: random seed for the byte faults.
+        contact: optional contact model (services/sim/contact.ContactModel, or anything with
+            set_pose(label, pose) and blocked(label, old, new, t)); with it, bodies stop on
+            other bodies and on the wall (the model's), and the wheels stall there.
     """
 
     def __init__(self, label: str = "robot0", initial_pose: tuple[float, float, float] = (0.0, 0.0, 0.0), *,
                  subclass: str = "amigo-sh", wall: Region | Sequence[Sequence[float]] | None = None,
                  body_radius: float = 0.0, directory: str | None = None, robot_name: str | None = None,
                  battery_volts: float = 12.6, flash: FlashSettings | None = None, seed: int | None = None,
-                 log: Callable[[str], None] | None = None) -> None:
+                 log: Callable[[str], None] | None = None, contact=None) -> None:
         self.label = label
         self.params = arcos.params_for_subclass(subclass)
         self.subclass = self.params.subclass
@@ -122,6 +125,9 @@ class EmulatedRobot:
         self._lock = threading.RLock()
         x, y, th = (float(v) for v in initial_pose)
         self._pose = [x, y, arcos.wrap_angle(th)]
+        self.contact = contact
+        if contact is not None:
+            contact.set_pose(label, self._pose)
         self._odom_origin = (x, y, arcos.wrap_angle(th))
         self._v = 0.0          # actual translational speed, m/s
         self._w = 0.0          # actual turn rate, rad/s
@@ -517,13 +523,24 @@ class EmulatedRobot:
             th_mid = th + self._w * dt / 2.0
             nx = x + self._v * math.cos(th_mid) * dt
             ny = y + self._v * math.sin(th_mid) * dt
-            if self.wall is not None and self._v != 0.0 and self._blocked(x, y, nx, ny):
+            nth = arcos.wrap_angle(th + self._w * dt)
+            if self.contact is not None:
+                # bodies: a step into another body or across the wall is not taken; wheels stall
+                if (self._v != 0.0 or self._w != 0.0) and self.contact.blocked(self.label, (x, y, th), (nx, ny, nth), t):
+                    self.stalled = True
+                    self._v = self._w = 0.0
+                    nx, ny, nth = x, y, th
+                elif self.stalled and (self._v != 0.0 or self._w != 0.0 or (v_target == 0.0 and w_target == 0.0)):
+                    self.stalled = False
+            elif self.wall is not None and self._v != 0.0 and self._blocked(x, y, nx, ny):
                 self.stalled = True
                 self._v = 0.0
                 nx, ny = x, y
             elif self.stalled and (self._v != 0.0 or v_target == 0.0):
                 self.stalled = False
-            self._pose = [nx, ny, arcos.wrap_angle(th + self._w * dt)]
+            self._pose = [nx, ny, nth]
+            if self.contact is not None:
+                self.contact.set_pose(self.label, self._pose)
 
     def _blocked(self, x: float, y: float, nx: float, ny: float) -> bool:
         assert self.wall is not None

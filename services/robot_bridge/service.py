@@ -17,10 +17,11 @@ import threading
 import time
 from dataclasses import replace
 
-from common.keys import cmd_key, estop_key, pose_key, state_key, target_key
+from common.keys import all_robots_key, cmd_key, estop_key, pose_key, state_key, target_key
 from common.lab import LabConfig, LabConfigError
 from common.messages import EStop, RobotPose, RobotState, Target, WheelCommand, now_ns
 from services.robot_bridge.arcos import RobotConfig
+from services.robot_bridge.guard import BridgeGuard
 from services.robot_bridge.safety import BridgeController, DriveDecision
 from services.stage_times import StageTimes
 
@@ -52,6 +53,8 @@ class Bridge:
         self.reasons: dict[str, int] = {}
         self.times = StageTimes()  # pose -> command latency parts, on the status (bench/latency.py)
         self._logged_rejections: set[str] = set()
+        # bodies: every driving command kept off the other robots and the wall
+        self.guard = BridgeGuard(lab, robot_id) if lab.bridge.collision_guard else None
 
     def _log_new_rejections(self) -> None:
         # a well-formed message the safety rules refuse is counted by the controller; say so once per kind
@@ -69,6 +72,8 @@ class Bridge:
         if self.lab.bridge.rot_decel is None:
             ctl.rot_decel = math.radians((config and config.rotdecel) or DEFAULT_ROT_DECEL_DEG_S2)
         self.log.info("feedback law braking at %.2f m/s², %.0f deg/s²", ctl.decel, math.degrees(ctl.rot_decel))
+        if self.guard is not None:
+            self.guard.set_decel(ctl.decel)
 
     # -- inputs ------------------------------------------------------------------
     def on_pose(self, pose: RobotPose, key: str) -> None:
@@ -125,7 +130,10 @@ class Bridge:
         st = self.link.state
         fresh = st is not None and self.link.link_up and time.monotonic() - st.received_at < SIP_SPEED_FRESH
         with self.lock:
-            decision = self.controller.decide(now_ns(), (st.v, st.omega) if fresh else None)
+            now, velocity = now_ns(), ((st.v, st.omega) if fresh else None)
+            decision = self.controller.decide(now, velocity)
+            if self.guard is not None:
+                decision = self.guard.apply(decision, self.controller, now, velocity)
             if decision.reason == "region":
                 self._log_new_rejections()
             engaged = decision.reason == "estop"
@@ -204,6 +212,8 @@ def run(args) -> int:
         svc.add_counters(lambda: {**bridge.counters, **{f"reason_{k}": v for k, v in bridge.reasons.items()},
                                   **{f"link_{k}": v for k, v in vars(link.counters).items()},
                                   **{f"rejected_{k}": v for k, v in bridge.controller.rejected.items()}})
+        if bridge.guard is not None:
+            svc.add_counters(bridge.guard.status_counters)
         # connect before listening, so the first command goes to a robot that already got zero
         while not svc.stop.is_set():
             try:
@@ -222,6 +232,8 @@ def run(args) -> int:
                                          ("estop", estop_key(lab.name), EStop, bridge.on_estop)):
                 sub = svc.bus.subscribe(key, model, cb)
                 svc.add_counters(lambda s=sub, n=name: {f"{n}_{k}": v for k, v in s.counters().items()})
+            if bridge.guard is not None:  # the other robots' poses, for the collision guard
+                svc.bus.subscribe(all_robots_key(lab.name, "pose"), RobotPose, bridge.guard.on_pose)
             svc.run_periodic(lab.bridge.period, lambda _k: bridge.tick())
         finally:
             bridge._publish(DriveDecision(0.0, 0.0, "shutdown"), 0.0, 0.0)

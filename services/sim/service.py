@@ -19,29 +19,39 @@ import os
 import threading
 import time
 
-from common.keys import status_key, truth_key
+from common.keys import contact_key, status_key, truth_key
 from common.lab import LabConfig, LabConfigError
-from common.messages import TruePose, TruePoses, now_ns
+from common.messages import Contact, TruePose, TruePoses, now_ns
 
 TRUTH_PERIOD = 0.02  # s: 50 Hz, faster than any camera the synthetic tracker imitates
 
 
 def initial_poses(lab: LabConfig) -> dict[str, tuple[float, float, float]]:
-    """Start poses: lab.sim.initial_poses, else robots spread on a small circle around Ω's centroid."""
+    """Start poses: lab.sim.initial_poses, the others bunched about Ω's centroid with no two
+    bodies in contact and none across the wall (common.bodies.spread_start_poses)."""
+    from common.bodies import pose_problems, spread_start_poses
+
     region = lab.region_polygon()
-    c = region.polygon.centroid
-    n = max(len(lab.robots), 1)
     out = {}
-    for k, r in enumerate(lab.robots):
+    for r in lab.robots:
         if r.id in lab.sim.initial_poses:
             out[r.id] = tuple(float(v) for v in lab.sim.initial_poses[r.id])
-            continue
-        a = 2 * math.pi * k / n
-        out[r.id] = (c.x + 0.15 * math.cos(a), c.y + 0.15 * math.sin(a), a + math.pi / 2)
     for rid, (x, y, _) in out.items():
         if not region.contains((x, y)):
             raise LabConfigError(f"sim.initial_poses.{rid} = ({x}, {y}) is outside the region")
-    return out
+    bodies = {r.id: r.body.body() for r in lab.robots}
+    problems = pose_problems(out, bodies, region)
+    if problems:
+        raise LabConfigError("sim.initial_poses: " + "; ".join(problems))
+    rest = [r.id for r in lab.robots if r.id not in out]
+    if rest:
+        given = list(out)
+        try:
+            spread = spread_start_poses(region, [bodies[i] for i in given + rest], first=[out[i] for i in given])
+        except ValueError as exc:
+            raise LabConfigError(str(exc)) from None
+        out.update(zip(rest, spread[len(given):]))
+    return {r.id: out[r.id] for r in lab.robots}
 
 
 def pty_layout(lab: LabConfig) -> tuple[str, dict[str, str]]:
@@ -69,8 +79,14 @@ class World:
         os.makedirs(folder, exist_ok=True)
         poses = initial_poses(lab)
         self.ids = [r.id for r in lab.robots]
+        from services.sim.contact import ContactModel
+
+        # every body on the floor, robots and wall, checked at each integration step
+        self.contacts = ContactModel({names[r.id]: r.body.body() for r in lab.robots},
+                                     {names[r.id]: r.id for r in lab.robots}, lab.region_polygon())
         self.fleet = EmulatorFleet([poses[i] for i in self.ids], labels=[names[i] for i in self.ids],
-                                   directory=folder, subclass=lab.sim.subclass, wall=lab.region_polygon())
+                                   directory=folder, subclass=lab.sim.subclass, wall=lab.region_polygon(),
+                                   contact=self.contacts)
         self.by_id = dict(zip(self.ids, self.fleet.robots))
         self.hidden_until: dict[str, float] = {}
 
@@ -170,9 +186,18 @@ def run(args) -> int:
 
             svc.bus.declare_queryable(fault_key, on_fault)
 
+            contact_pub = svc.bus.publisher(contact_key(lab.name), Contact)
+            svc.add_counters(lambda: {"contacts": world.contacts.count, "contacts_open": world.contacts.open_contacts,
+                                      "contact_refused_steps": world.contacts.refused_steps})
+
             def step(_k: int) -> None:
                 pub.put(world.truth())
                 svc.counters["truth_published"] += 1
+                for c in world.contacts.drain(time.monotonic()):
+                    contact_pub.put(c)
+                    if c.duration == 0.0 or (not c.ended and c.duration < 0.5):
+                        svc.log.warning("contact %d: %s and %s at (%.3f, %.3f) m, depth %.4f m", c.count, c.a, c.b,
+                                        c.x, c.y, c.depth)
 
             svc.run_periodic(TRUTH_PERIOD, step)
     finally:

@@ -1,0 +1,117 @@
+"""The bridge's collision guard: the other robots' newest poses, and every driving command
+filtered by common/guard.py before it reaches the robot.
+
+Neighbours come from the tracker's poses of every robot (robot/*/pose). Each is inflated by its
+uncertainty bound r_j and by how far it can have moved since its capture stamp: from its speed
+over its recent poses, accelerating at most at NEIGHBOUR_ACCEL and never faster than v_max. A
+stale pose keeps growing that way (the worst case: nothing says it stopped), and a robot of the
+lab never seen at all could be anywhere: the guard then lets nothing drive ("collision_guard").
+Times are wall-clock ns, as the message stamps.
+"""
+from __future__ import annotations
+
+import collections
+import math
+from dataclasses import replace
+
+from common.guard import CollisionGuard, GuardLimits, Neighbour
+from common.lab import LabConfig
+from common.messages import RobotPose
+from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error
+from services.robot_bridge.safety import BridgeController, DriveDecision, predict_pose
+
+# m/s²: how fast a neighbour may speed up beyond its measured speed. The AmigoBot's FLASH
+# TRANSACC is 500 mm/s² (the bridges never raise it); twice that, for margin.
+NEIGHBOUR_ACCEL = 1.0
+SPEED_BASELINE = 0.2      # s of poses a neighbour's speed is measured over (tracker noise averages out)
+HISTORY = 16              # poses kept per neighbour
+GUARDED_REASONS = ("drive", "region")
+
+
+class BridgeGuard:
+    """One bridge's view of the other robots and its guard (see the module docstring)."""
+
+    def __init__(self, lab: LabConfig, robot_id: str) -> None:
+        me = lab.robot(robot_id)
+        self.robot_id = robot_id
+        self.uncertainty = me.uncertainty
+        self.v_max = lab.bridge.v_max
+        self.settings = lab.bridge
+        self.others = {r.id: (r.body.body(), r.uncertainty) for r in lab.robots if r.id != robot_id}
+        self.history: dict[str, collections.deque[RobotPose]] = {rid: collections.deque(maxlen=HISTORY)
+                                                                  for rid in self.others}
+        decel = lab.bridge.decel or 0.5
+        self.core = CollisionGuard(robot_id, me.body.body(), lab.region_polygon(),
+                                   GuardLimits(lab.bridge.v_max, lab.bridge.omega_max, lab.bridge.period, decel))
+        self.counters = {"guard_absent_neighbour": 0, "guard_neighbour_poses": 0}
+        self.closest = math.inf  # m: smallest margin the guard has seen (status, in mm)
+
+    def set_decel(self, decel: float | None) -> None:
+        if decel:
+            self.core.limits = replace(self.core.limits, decel=decel)
+
+    def on_pose(self, pose: RobotPose, _key: str = "") -> None:
+        h = self.history.get(pose.robot)
+        if h is None:
+            return  # our own pose (the controller has it) or a robot the lab does not have
+        if h and pose.stamp <= h[-1].stamp:
+            return
+        h.append(pose)
+        self.counters["guard_neighbour_poses"] += 1
+
+    def _speed(self, h: collections.deque[RobotPose]) -> float:
+        newest = h[-1]
+        older = next((p for p in reversed(h) if newest.stamp - p.stamp >= SPEED_BASELINE * 1e9), None)
+        if older is None:
+            older = h[0]
+        dt = (newest.stamp - older.stamp) / 1e9
+        if dt <= 0:
+            return self.v_max  # one pose: nothing says it is slow
+        return min(self.v_max, math.hypot(newest.x - older.x, newest.y - older.y) / dt)
+
+    def neighbours(self, now_ns: int) -> list[Neighbour] | None:
+        """The other robots as the guard must assume them now; None when one was never seen."""
+        out = []
+        for rid, (body, unc) in self.others.items():
+            h = self.history[rid]
+            if not h:
+                return None
+            p = h[-1]
+            age = max(0.0, (now_ns - p.stamp) / 1e9)
+            speed = self._speed(h)
+            travel = min(self.v_max * age, speed * age + 0.5 * NEIGHBOUR_ACCEL * age * age)
+            out.append(Neighbour(rid, body, (p.x, p.y, p.theta), max(unc, p.uncertainty) + travel, speed))
+        return out
+
+    def apply(self, decision: DriveDecision, controller: BridgeController, now_ns: int,
+              velocity: tuple[float, float] | None) -> DriveDecision:
+        """The decision with its (v, ω) filtered; a stop with reason collision_guard when no
+        motion is safe. Stops of the safety rules pass unchanged (zero is always allowed)."""
+        if decision.reason not in GUARDED_REASONS or (decision.v == 0.0 and decision.omega == 0.0):
+            return decision
+        pose, target = controller.pose, controller.target
+        if pose is None or target is None:
+            return decision
+        neighbours = self.neighbours(now_ns)
+        if neighbours is None:
+            self.counters["guard_absent_neighbour"] += 1
+            return DriveDecision(0.0, 0.0, "collision_guard", decision.pose_stamp, decision.target_seq)
+        q = predict_pose(pose, now_ns, velocity, self.settings.pose_timeout)
+        s = self.settings
+
+        def law(p, t):
+            v, w = feedback_law(p, t, period=s.period, v_max=s.v_max, omega_max=s.omega_max)
+            return braking_limit(v, w, math.hypot(t[0] - p[0], t[1] - p[1]), heading_error(p, t),
+                                 decel=controller.decel, rot_decel=controller.rot_decel)
+
+        res = self.core.command(now_ns / 1e9, q, max(self.uncertainty, pose.uncertainty),
+                                (decision.v, decision.omega), neighbours, (target.x, target.y), law)
+        self.closest = min(self.closest, res.closest)
+        if res.status in ("stopped", "infeasible"):
+            return DriveDecision(0.0, res.omega if res.status == "stopped" else 0.0, "collision_guard",
+                                 decision.pose_stamp, decision.target_seq)
+        return replace(decision, v=res.v, omega=res.omega)
+
+    def status_counters(self) -> dict[str, int]:
+        closest_mm = int(round(self.closest * 1000)) if math.isfinite(self.closest) else -1
+        return {**self.counters, **self.core.counters, "guard_closest_margin_mm": closest_mm}
