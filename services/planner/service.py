@@ -17,6 +17,7 @@ import numpy as np
 from shapely.geometry import Polygon
 from shapely.geometry.base import BaseGeometry
 
+from common.bodies import separate_targets
 from common.cells import Agent
 from common.density import UNIFORM
 from common.keys import all_robots_key, alive_all, cells_key, parse_key, target_key
@@ -76,7 +77,10 @@ class Planner:
         self.seq = 0
         self.converged = False
         self.counters = {"poses": 0, "poses_unknown_robot": 0, "poses_outside_region": 0, "steps": 0,
-                         "rounds": 0, "held_robot_steps": 0}
+                         "rounds": 0, "held_robot_steps": 0, "targets_limited_by_bodies": 0}
+        # bodies: a robot on its target sweeps a disc of its reach turning in place
+        self.reach = {r.id: r.body.body().reach for r in lab.robots}
+        self.unc = {r.id: r.uncertainty for r in lab.robots}
 
     # -- inputs (called from Zenoh's threads) ------------------------------------
     def _refuse(self, counter: str, why: str) -> None:
@@ -117,6 +121,20 @@ class Planner:
             (active if ok else held)[rid] = pose
         return active, held
 
+    def _apart(self, targets: dict[str, tuple[float, float]], held: dict[str, RobotPose]) -> dict[str, tuple[float, float]]:
+        """The round's targets moved the least so no two bodies standing on them touch and none
+        crosses the wall (held robots stand where they were seen); says so once when the bodies
+        keep the fleet from the coverage optimum (counter targets_limited_by_bodies)."""
+        points = {**targets, **{i: (p.x, p.y) for i, p in held.items()}}
+        moved, limited = separate_targets(self.region, points, self.reach, self.unc, fixed=held)
+        if limited:
+            self.counters["targets_limited_by_bodies"] += 1
+            if self.counters["targets_limited_by_bodies"] == 1:
+                logging.getLogger("covfleet.planner").warning(
+                    "the coverage optimum cannot be reached: the robots' bodies keep their targets apart "
+                    "(targets moved; the status counts targets_limited_by_bodies)")
+        return {i: (float(moved[i][0]), float(moved[i][1])) for i in targets}
+
     def step(self) -> tuple[dict[str, Target], CoverageSnapshot]:
         """This period's targets (floor frame, m; held robots: where they were last seen) and
         coverage snapshot (cells, H, H_r, H_a) from the latest poses."""
@@ -139,7 +157,7 @@ class Planner:
                 pos = np.array([positions[i] for i in ids])
                 unc = np.array([self.robots[i].uncertainty for i in ids])
                 new = law_targets(self.region, pos, state.u, unc, self.settings)
-                new_targets = {i: (float(t[0]), float(t[1])) for i, t in zip(ids, new)}
+                new_targets = self._apart({i: (float(t[0]), float(t[1])) for i, t in zip(ids, new)}, held)
                 self.converged = round_displacement(positions, new_targets) <= self.settings.converged_displacement
                 self.protocol.start_round(new_targets, time.monotonic())
                 self.counters["rounds"] += 1

@@ -1,0 +1,179 @@
+"""A loopback lab for the bodies tests: router, recorder, sim, tracker and bridges as real
+processes on 127.0.0.1, the robots placed where a test wants them, targets published by the
+test itself (no planner unless asked), and everything judged from the simulator's true poses
+(sim/truth) and its contacts (sim/contact)."""
+from __future__ import annotations
+
+import math
+import threading
+import time
+import tomllib
+from collections import defaultdict
+from pathlib import Path
+
+from common.bodies import Body, body_gap, wall_depth
+from common.keys import all_robots_key, contact_key, status_key, target_key, truth_key
+from common.messages import Contact, Target, TruePoses, WheelCommand, now_ns
+
+
+class BodiesLab:
+    """with BodiesLab(tmp, poses={...}, guard=True) as lab: lab.drive({...}); lab.wait_arrived(...)"""
+
+    def __init__(self, out: Path, poses: dict[str, tuple[float, float, float]], *, robots: int | None = None,
+                 guard: bool = True, name: str = "bodies", planner: bool = False, bridge: dict | None = None,
+                 **lab_options) -> None:
+        from common.lab import load_lab
+        from services.lab.labfile import dumps_toml
+        from services.lab.up import LoopbackLab
+
+        self.loop = LoopbackLab(out, robots=robots or len(poses), lab_name=name, **lab_options)
+        doc = tomllib.loads(self.loop.lab_path.read_text())
+        ids = [r["id"] for r in doc["robots"]]
+        if poses:
+            doc["sim"] = {**doc.get("sim", {}), "initial_poses": {rid: list(poses[rid]) for rid in ids if rid in poses}}
+        doc["bridge"] = {**doc.get("bridge", {}), "collision_guard": guard, **(bridge or {})}
+        self.loop.lab_path.write_text("# covfleet bodies tests\n" + dumps_toml(doc))
+        self.loop.lab = load_lab(self.loop.lab_path)
+        self.lab = self.loop.lab
+        self.ids = ids
+        self.bodies = {r.id: r.body.body() for r in self.lab.robots}
+        self.region = self.lab.region_polygon()
+        self.planner = planner
+        self.lock = threading.Lock()
+        self.truth: list[tuple[float, dict[str, tuple[float, float, float]]]] = []
+        self.contacts: list[Contact] = []
+        self.cmds: dict[str, list[WheelCommand]] = defaultdict(list)
+        self.targets: dict[str, tuple[float, float]] = {}
+        self.closest = math.inf          # m: smallest gap between two true bodies
+        self.closest_pair: tuple[str, str] | None = None
+        self.wall_closest = math.inf     # m: smallest clearance of a true body from the wall
+        self._stop = threading.Event()
+        self.killed: set[str] = set()
+
+    # -- life cycle ------------------------------------------------------------
+    def __enter__(self) -> "BodiesLab":
+        loop, lab = self.loop, self.lab
+        fleet = loop.fleet
+        from services.lab.up import START_TIMEOUT, Monitor, port_open, wait_for
+
+        endpoint = lab.network.router_listen[0]
+        try:
+            fleet.start("router", "router")
+            wait_for(lambda: port_open(endpoint), START_TIMEOUT, f"the router on {endpoint}", fleet)
+            loop.monitor = Monitor(lab)
+            bus = loop.monitor.bus
+            bus.subscribe(truth_key(lab.name), TruePoses, self._on_truth)
+            bus.subscribe(contact_key(lab.name), Contact, self._on_contact)
+            bus.subscribe(all_robots_key(lab.name, "cmd"), WheelCommand, self._on_cmd)
+            self.pubs = {rid: bus.publisher(target_key(lab.name, rid), Target) for rid in self.ids}
+            fleet.start("recorder", "recorder", "--out", str(loop.out_dir), "--name", "run")
+            fleet.start("sim", "sim")
+            wait_for(lambda: all(Path(r.port).exists() for r in lab.robots), START_TIMEOUT, "the ptys", fleet)
+            fleet.start("tracker", "tracker")
+            for rid in self.ids:
+                loop.start_service(f"bridge-{rid}", wait=False)
+            loop.wait_alive({"recorder/main", "sim/main", "tracker/main", *(f"bridge/{r}" for r in self.ids)})
+            if self.planner:
+                loop.start_service("planner")
+            threading.Thread(target=self._publish_targets, daemon=True).start()
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        if self.loop.monitor is not None:
+            self.loop.monitor.close()
+            self.loop.monitor = None
+        self.loop.exit_codes = self.loop.fleet.stop()
+
+    # -- feeding -------------------------------------------------------------------
+    def _on_truth(self, msg: TruePoses, _key: str) -> None:
+        poses = {p.robot: (p.x, p.y, p.theta) for p in msg.poses}
+        ids = sorted(poses)
+        with self.lock:
+            self.truth.append((time.monotonic(), poses))
+            for k, a in enumerate(ids):
+                w = -wall_depth(self.bodies[a], poses[a], self.region)
+                self.wall_closest = min(self.wall_closest, w)
+                for b in ids[k + 1:]:
+                    if math.dist(poses[a][:2], poses[b][:2]) > self.bodies[a].reach + self.bodies[b].reach + 0.5:
+                        continue
+                    g = body_gap(self.bodies[a], poses[a], self.bodies[b], poses[b])
+                    if g < self.closest:
+                        self.closest, self.closest_pair = g, (a, b)
+
+    def _on_contact(self, msg: Contact, _key: str) -> None:
+        with self.lock:
+            self.contacts.append(msg)
+
+    def _on_cmd(self, msg: WheelCommand, _key: str) -> None:
+        with self.lock:
+            self.cmds[msg.robot].append(msg)
+
+    def _publish_targets(self) -> None:
+        seq = 0
+        while not self._stop.wait(0.1):
+            with self.lock:
+                targets = dict(self.targets)
+            seq += 1
+            now = now_ns()
+            for rid, (x, y) in targets.items():
+                self.pubs[rid].put(Target(stamp=now, seq=seq, robot=rid, x=x, y=y, valid_until=now + 900_000_000))
+
+    # -- use -------------------------------------------------------------------------
+    def drive(self, targets: dict[str, tuple[float, float]]) -> None:
+        with self.lock:
+            self.targets.update(targets)
+
+    def wait_tracked(self, timeout: float = 20.0) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self.lock:
+                if self.truth and set(self.truth[-1][1]) >= set(self.ids):
+                    return
+            time.sleep(0.05)
+        raise AssertionError("the simulator's true poses did not arrive")
+
+    def pose(self, rid: str) -> tuple[float, float, float]:
+        with self.lock:
+            return self.truth[-1][1][rid]
+
+    def distance_to_target(self, rid: str) -> float:
+        x, y, _ = self.pose(rid)
+        tx, ty = self.targets[rid]
+        return math.hypot(tx - x, ty - y)
+
+    def wait_arrived(self, rids, tolerance: float, timeout: float) -> dict[str, float | None]:
+        """Seconds until each robot was within `tolerance` m of its target (None: never)."""
+        t0 = time.monotonic()
+        arrived: dict[str, float | None] = {r: None for r in rids}
+        while time.monotonic() - t0 < timeout and any(v is None for v in arrived.values()):
+            self.check()
+            for r in rids:
+                if arrived[r] is None and self.distance_to_target(r) <= tolerance:
+                    arrived[r] = time.monotonic() - t0
+            time.sleep(0.05)
+        return arrived
+
+    def check(self) -> None:
+        """Every service still runs (but the ones a test killed)."""
+        for p in self.loop.fleet.procs:
+            if p.name not in self.killed and p.popen.poll() is not None:
+                raise AssertionError(f"{p.name} exited with status {p.popen.returncode}: {p.log_tail()}")
+
+    def kill(self, name: str) -> None:
+        self.killed.add(name)
+        p = self.loop.fleet.get(name)
+        p.popen.kill()
+        p.popen.wait(10)
+
+    def status(self, service: str, instance: str = "main"):
+        got = self.loop.monitor.bus.query_status(status_key(self.lab.name, service, instance), timeout=3.0)
+        assert got, f"no status from {service}/{instance}"
+        return got[0]
+
+    def contact_count(self) -> int:
+        """Contacts the simulator counted (its status), which every Contact message also carries."""
+        return int(self.status("sim").counters.get("contacts", 0))
