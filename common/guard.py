@@ -68,6 +68,9 @@ class GuardLimits:
     period: float           # s: how long one command holds (the bridge period)
     decel: float            # m/s²: the robot's braking deceleration
     margin: float = GUARD_MARGIN
+    # s: the camera-to-wheels delay and the robot's speed ramp, during which the old command
+    # still acts; added to the period in σ
+    latency: float = 0.1
 
 
 @dataclass
@@ -124,43 +127,48 @@ def closest_on_outline(points: np.ndarray, polygons: np.ndarray) -> tuple[np.nda
 
 
 DETOUR_RANGE = 0.6          # m of gap: a neighbour in the way this close is passed by a detour point
-DETOUR_CLEARANCE = 0.06     # m beyond the bodies, inflations and margin at which the detour passes
+DETOUR_CLEARANCE = 0.03     # m beyond the bodies, inflations and margin at which the detour passes
 
 
 def detour_point(pose: Sequence[float], target: Sequence[float], reach: float, neighbours: Sequence[Neighbour],
-                 region: Region | None, margin: float = GUARD_MARGIN) -> tuple[float, float] | None:
+                 region: Region | None, margin: float = GUARD_MARGIN, half_width: float | None = None
+                 ) -> tuple[float, float] | None:
     """Where to aim instead of `target` (floor frame, m) when the nearest neighbour lies in the
-    straight way to it: beside that neighbour on its right-hand side as seen from this robot
-    (keep right, so two robots meeting head on both swerve to their own right and pass), on its
-    left only when the right side is outside Ω. None when the way is free."""
+    straight way to it: along the tangent that passes it on this robot's right-hand side at the
+    clearance its body needs (keep right: two robots meeting head on both swerve to their own
+    right and pass; a parked robot is gone round), the left tangent only when the right one
+    leaves Ω. None when the way is free."""
     q = np.asarray(pose[:2], dtype=float)
     to_t = np.asarray(target[:2], dtype=float) - q
     dist_t = float(np.hypot(*to_t))
     if dist_t < 1e-9:
         return None
     ahead = to_t / dist_t
+    side_extent = reach if half_width is None else half_width
     best = None
     for nb in neighbours:
         u = np.asarray(nb.pose[:2], dtype=float) - q
         d = float(np.hypot(*u))
         along = float(u @ ahead)
-        width = reach + nb.body.reach + nb.inflation + margin
+        width = side_extent + nb.body.reach + nb.inflation + margin + DETOUR_CLEARANCE
         if along <= 0 or along > dist_t + nb.body.reach or d - width > DETOUR_RANGE:
             continue
         if abs(float(ahead[0] * u[1] - ahead[1] * u[0])) >= width:
             continue  # beside the way, not in it
         if best is None or d < best[0]:
-            best = (d, u, nb, width)
+            best = (d, u, width)
     if best is None:
         return None
-    d, u, nb, width = best
-    side = np.array([u[1], -u[0]]) / max(d, 1e-9)   # right of the line robot -> neighbour
-    c = np.asarray(nb.pose[:2], dtype=float)
-    for sign in (1.0, -1.0):
-        w = c + sign * (width + DETOUR_CLEARANCE) * side
+    d, u, width = best
+    sight = math.atan2(u[1], u[0])
+    alpha = math.asin(min(1.0, width / max(d, 1e-9)))
+    step = max(0.05, min(dist_t, d * math.cos(alpha)))
+    for sign in (-1.0, 1.0):  # right tangent first
+        a = sight + sign * alpha
+        w = q + step * np.array([math.cos(a), math.sin(a)])
         if region is None or region.signed_distance(w) >= reach + margin:
             return float(w[0]), float(w[1])
-    return None
+    return None  # no room on either side: the guard alone (and the priority rule) decide
 
 
 def filter_command(body: Body, pose: Sequence[float], uncertainty: float, nominal: tuple[float, float],
@@ -172,7 +180,7 @@ def filter_command(body: Body, pose: Sequence[float], uncertainty: float, nomina
     q = np.array([x, y])
     e = np.array([math.cos(th), math.sin(th)])
     v_d, w_d = float(nominal[0]), float(nominal[1])
-    T, dec, margin = limits.period, limits.decel, limits.margin
+    T, dec, margin = limits.period + limits.latency, limits.decel, limits.margin
     reach = body.reach
     fastest = limits.v_max + limits.omega_max * reach   # m/s: no point of the body moves faster
     rows: list[np.ndarray] = []
@@ -265,12 +273,16 @@ def filter_command(body: Body, pose: Sequence[float], uncertainty: float, nomina
     return GuardResult(v, w, "filtered", len(lo), closest)
 
 
-YIELD_RANGE = 0.1          # m of gap inside which a robot makes way for a moving robot of higher priority
+# m of gap inside which a robot makes way for a MOVING robot of higher priority before a jam forms;
+# 0 = off: measured worse than the tangent detour alone (two-robot swap, four-way crossing)
+YIELD_RANGE = 0.0
 MOVING = 0.02              # m/s: a neighbour faster than this is moving
 YIELD_SIDESTEP = math.radians(60)  # the way made is away from it, turned this much to the right
 USE_DETOUR = True
 KEEP_RIGHT = False        # the in-QP veer (superseded by detour_point; kept switchable for experiments)
-STUCK_AFTER = 1.0          # s the guard has held a robot that wants to move before it counts as stuck
+HELD_V = 0.02              # m/s: slower than this, a robot that wants to travel is held
+YIELD_COOLDOWN = 8.0       # s before it makes way for the same robot again (a parked one is gone round)
+STUCK_AFTER = 1.5          # s the guard has held a robot that wants to move before it counts as stuck
 YIELD_FOR = 2.0            # s a stuck robot backs away from the higher-priority robots near it
 YIELD_SPEED = 0.15         # m/s of that retreat
 
@@ -290,6 +302,8 @@ class CollisionGuard:
         self.held_since: float | None = None
         self.yield_until = -math.inf
         self.yield_from: tuple[str, ...] = ()
+        self.half_width = float(np.abs(body.array[:, 1]).max())  # m: its extent to the side of travel
+        self.yielded_to: dict[str, float] = {}  # neighbour -> when this robot last made way for it
         self.counters = {"guard_filtered": 0, "guard_stopped": 0, "guard_infeasible": 0, "guard_yields": 0,
                          "guard_yield_commands": 0, "guard_detours": 0}
 
@@ -300,13 +314,14 @@ class CollisionGuard:
         point -> (v, ω)) a neighbour in the way is passed through detour_point."""
         nominal = (float(nominal[0]), float(nominal[1]))
         if target is not None and law is not None and USE_DETOUR:
-            w = detour_point(pose, target, self.body.reach, neighbours, self.region, self.limits.margin)
+            w = detour_point(pose, target, self.body.reach, neighbours, self.region, self.limits.margin,
+                             self.half_width)
             if w is not None:
                 nominal = law(pose, w)
                 self.counters["guard_detours"] += 1
         if now >= self.yield_until:
             # make way for a moving robot of higher priority before a jam forms
-            self.yield_from = self._priority_near(pose, neighbours, moving=True)
+            self.yield_from = self._priority_near(pose, neighbours, moving=True) if YIELD_RANGE > 0 else ()
         res = None
         if self.yield_from:
             retreat = self._retreat(pose, neighbours)
@@ -322,18 +337,17 @@ class CollisionGuard:
                     return res
         res = filter_command(self.body, pose, uncertainty, nominal, neighbours, self.region, self.limits,
                              keep_right=KEEP_RIGHT)
-        # held: the guard took more than half of the motion the robot wanted (body-point speeds)
-        reach = self.body.reach
-        wanted = math.hypot(nominal[0], nominal[1] * reach)
-        lost = math.hypot(res.v - nominal[0], (res.omega - nominal[1]) * reach)
-        held = wanted > 10 * STOPPED_V and lost > 0.5 * wanted
+        # held: it wants to travel and the guard lets it barely creep
+        held = abs(nominal[0]) > 10 * STOPPED_V and abs(res.v) < HELD_V
         if not held:
             self.held_since = None
         elif self.held_since is None:
             self.held_since = now
         elif now - self.held_since >= STUCK_AFTER and now >= self.yield_until:
-            ahead = self._priority_near(pose, neighbours, moving=False)
+            ahead = tuple(i for i in self._priority_near(pose, neighbours, moving=False)
+                          if now >= self.yielded_to.get(i, -math.inf) + YIELD_COOLDOWN)
             if ahead:
+                self.yielded_to.update({i: now for i in ahead})
                 self.yield_from = ahead
                 self.yield_until = now + YIELD_FOR
                 self.held_since = None

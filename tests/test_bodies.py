@@ -173,3 +173,101 @@ def test_a_symmetric_swap_does_not_deadlock_and_no_body_touches():
 def test_a_target_beyond_the_wall_for_the_body_stops_the_body_inside():
     poses, _, _, wall = _unicycles([(0.0, 0.0, 0.0)], [(0.74, 0.0)], 200)
     assert wall >= 0 and poses[0][0] > 0.5
+
+
+# ----------------------------------------------------------------------------- loopback lab (real processes)
+from tests.bodies_lab import BodiesLab  # noqa: E402
+
+SWAP = {"r1": (-0.45, 0.0, 0.0), "r2": (0.45, 0.0, math.pi)}
+SWAP_TARGETS = {"r1": (0.45, 0.0), "r2": (-0.45, 0.0)}
+
+
+def _report(lab: BodiesLab, what: str) -> None:
+    print(f"\n{what}: contacts {lab.contact_count()}, closest approach {lab.closest:.3f} m "
+          f"({lab.closest_pair}), closest to the wall {lab.wall_closest:.3f} m")
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_two_robots_swap_places_without_contact_and_both_arrive(tmp_path):
+    with BodiesLab(tmp_path, SWAP, name="swap") as lab:
+        lab.wait_tracked()
+        lab.drive(SWAP_TARGETS)
+        arrived = lab.wait_arrived(SWAP_TARGETS, D_T, 60.0)
+        _report(lab, f"swap with the guard, arrived after {arrived} s")
+        assert all(t is not None for t in arrived.values()), f"not every robot arrived within 60 s: {arrived}"
+        assert lab.contact_count() == 0 and not lab.contacts
+        assert lab.closest > 0 and lab.wall_closest > 0
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_without_the_guard_the_swap_ends_in_recorded_contacts(tmp_path):
+    with BodiesLab(tmp_path, SWAP, name="swapoff", guard=False) as lab:
+        lab.wait_tracked()
+        lab.drive(SWAP_TARGETS)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not lab.contacts:
+            time.sleep(0.1)
+        time.sleep(1.0)
+        _report(lab, "swap without the guard")
+        assert lab.contacts, "the simulator published no contact"
+        c = lab.contacts[0]
+        assert {c.a, c.b} == {"r1", "r2"} and abs(c.x) < 0.2 and abs(c.y) < 0.2
+        assert lab.contact_count() >= 1
+        # pushing: the wheels stall, as the motor current would say
+        states = lab.status("bridge", "r1").counters
+        assert states.get("reason_drive", 0) > 0
+    from services.lab.runfile import load_run  # recorded: the contact is in the run's MCAP
+    from mcap.reader import make_reader
+    with open(tmp_path / "run.mcap", "rb") as f:
+        topics = {ch.topic for _s, ch, _m in make_reader(f).iter_messages()}
+    assert "covfleet/swapoff/sim/contact" in topics
+
+
+CROSS = {"r1": (-0.45, 0.0, 0.0), "r2": (0.45, 0.0, math.pi), "r3": (0.0, -0.42, math.pi / 2), "r4": (0.0, 0.40, -math.pi / 2)}
+CROSS_TARGETS = {"r1": (0.45, 0.0), "r2": (-0.45, 0.0), "r3": (0.0, 0.40), "r4": (0.0, -0.42)}
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_four_robots_cross_through_the_centre_without_contact_and_all_arrive(tmp_path):
+    with BodiesLab(tmp_path, CROSS, name="cross") as lab:
+        lab.wait_tracked()
+        lab.drive(CROSS_TARGETS)
+        arrived = lab.wait_arrived(CROSS_TARGETS, D_T, 120.0)
+        _report(lab, f"four-way crossing, arrived after {arrived} s")
+        assert lab.contact_count() == 0 and not lab.contacts
+        assert lab.closest > 0
+        assert all(t is not None for t in arrived.values()), f"not every robot arrived: {arrived}"
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_a_robot_whose_bridge_is_killed_is_driven_round_without_contact(tmp_path):
+    poses = {"r1": (-0.45, 0.0, 0.0), "r2": (0.0, 0.0, math.pi / 2)}
+    with BodiesLab(tmp_path, poses, name="killed") as lab:
+        lab.wait_tracked()
+        lab.kill("bridge-r2")          # r2 stands in the middle, nobody drives it any more
+        lab.drive({"r1": (0.45, 0.0)})
+        arrived = lab.wait_arrived(["r1"], D_T, 60.0)
+        _report(lab, f"round a robot without a bridge, arrived after {arrived} s")
+        assert lab.contact_count() == 0 and not lab.contacts
+        assert arrived["r1"] is not None, "r1 was stuck behind the robot without a bridge"
+        x, y, _ = lab.pose("r2")
+        assert math.hypot(x, y) < 0.01, "r2 (no bridge) was pushed"
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_a_robot_sent_at_the_wall_stops_with_its_body_inside(tmp_path):
+    with BodiesLab(tmp_path, {"r1": (0.0, 0.0, 0.0)}, name="wall") as lab:
+        lab.wait_tracked()
+        lab.drive({"r1": (0.74, 0.0)})   # in Ω ⊖ r, but the body (0.16 m ahead of the axle) is not
+        time.sleep(12.0)
+        x0 = lab.pose("r1")[0]
+        time.sleep(2.0)
+        _report(lab, f"pushed to the wall, stopped at x = {x0:.3f} m")
+        assert lab.contact_count() == 0 and not lab.contacts
+        assert lab.wall_closest >= 0, "the body crossed the wall"
+        assert abs(lab.pose("r1")[0] - x0) < 0.005 and x0 > 0.5, "it did not stop at the wall"
