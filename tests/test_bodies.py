@@ -182,8 +182,9 @@ SWAP = {"r1": (-0.45, 0.0, 0.0), "r2": (0.45, 0.0, math.pi)}
 SWAP_TARGETS = {"r1": (0.45, 0.0), "r2": (-0.45, 0.0)}
 
 
-def _report(lab: BodiesLab, what: str) -> None:
-    print(f"\n{what}: contacts {lab.contact_count()}, closest approach {lab.closest:.3f} m "
+def _report(lab: BodiesLab, what: str, contacts: int | None = None) -> None:
+    contacts = lab.contact_count() if contacts is None else contacts
+    print(f"\n{what}: contacts {contacts}, closest approach {lab.closest:.3f} m "
           f"({lab.closest_pair}), closest to the wall {lab.wall_closest:.3f} m")
 
 
@@ -223,6 +224,10 @@ def test_without_the_guard_the_swap_ends_in_recorded_contacts(tmp_path):
     with open(tmp_path / "run.mcap", "rb") as f:
         topics = {ch.topic for _s, ch, _m in make_reader(f).iter_messages()}
     assert "covfleet/swapoff/sim/contact" in topics
+    from services.recorder.analyze import analyze_run
+    report, *_ = analyze_run(tmp_path / "run.mcap", config=str(tmp_path / "lab.toml"))
+    assert report["bodies"]["contacts"] >= 1 and report["bodies"]["poses"] == "true poses"
+    assert report["bodies"]["closest_approach_m"] <= 1e-3 and report["bodies"]["closest_pair"] == "r1-r2"
 
 
 CROSS = {"r1": (-0.45, 0.0, 0.0), "r2": (0.45, 0.0, math.pi), "r3": (0.0, -0.42, math.pi / 2), "r4": (0.0, 0.40, -math.pi / 2)}
@@ -271,3 +276,49 @@ def test_a_robot_sent_at_the_wall_stops_with_its_body_inside(tmp_path):
         assert lab.contact_count() == 0 and not lab.contacts
         assert lab.wall_closest >= 0, "the body crossed the wall"
         assert abs(lab.pose("r1")[0] - x0) < 0.005 and x0 > 0.5, "it did not stop at the wall"
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(400)
+def test_the_chapters_experiment_with_bodies_converges_without_contact(tmp_path):
+    from services.lab.up import summarise
+
+    with BodiesLab(tmp_path, {}, robots=3, name="demo", planner=True) as lab:
+        lab.wait_tracked()
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 120 and lab.loop.monitor.converged_for() < 2.0:
+            lab.check()
+            time.sleep(0.2)
+        converged = lab.loop.monitor.converged_for() >= 2.0
+        contacts = lab.contact_count()
+        limited = lab.status("planner").counters.get("targets_limited_by_bodies")
+        duration = time.monotonic() - t0
+    summary = summarise(tmp_path, lab.lab, duration=duration, converged=converged, exit_codes=lab.loop.exit_codes)
+    _report(lab, f"the chapter's experiment: {summary['Ha_initial']} -> {summary['Ha_final']} % in {duration:.0f} s, "
+                 f"converged {converged}, rounds limited by bodies {limited}", contacts)
+    assert contacts == 0 and not lab.contacts
+    assert summary["Ha_final"] >= 95.0
+    assert all(summary["guaranteed_disks_inside_cells"].values()), summary["guaranteed_disks_inside_cells"]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(400)
+def test_eight_robots_from_a_bunched_start_under_awgv_never_touch(tmp_path):
+    from services.recorder.analyze import analyze_run
+
+    with BodiesLab(tmp_path, {}, robots=8, name="eight", planner=True) as lab:
+        lab.wait_tracked()
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 60:
+            lab.check()
+            time.sleep(0.5)
+        contacts = lab.contact_count()
+        reasons = {rid: {c.reason for c in cs} for rid, cs in lab.cmds.items()}
+    _report(lab, f"eight robots, 60 s of AWGV, reasons {reasons}", contacts)
+    assert contacts == 0 and not lab.contacts
+    assert lab.closest > 0
+    report, *_ = analyze_run(tmp_path / "run.mcap", config=str(tmp_path / "lab.toml"))
+    b = report["bodies"]
+    print(f"  covfleet analyze: closest approach {b['closest_approach_m']} m ({b['closest_pair']}), contacts {b['contacts']}")
+    assert b["contacts"] == 0 and b["poses"] == "true poses" and len(b["closest_by_pair_m"]) == 28
+    assert b["closest_approach_m"] == pytest.approx(lab.closest, abs=0.02)

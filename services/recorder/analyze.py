@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from services.lab.runfile import RunRecord, lab_info_metadata, load_run
+from services.recorder.contacts import bodies_report, text_lines as body_lines
 
 DEFAULT_TOLERANCE = 1.0   # percentage points of H_a / H_r before a disagreement is flagged
 STOP_SPEED = 1e-9         # |v|, |ω| below this: the command is a stop
@@ -57,6 +58,7 @@ class RunContext:
     pose_timeout: float = 0.5    # s, a pose older than this is stale (robot held)
     source: str = ""             # where this came from (for the report)
     density_spec: Any = None     # common.specs.DensitySpec; None = φ ≡ 1 (what the lab's planner uses)
+    bodies: dict | None = None   # robot id -> common.bodies.Body (lab file); None: the AmigoBot's
 
     def density(self):
         from common.density import density_from_spec
@@ -84,7 +86,8 @@ def context_from_lab(lab, source: str = "") -> RunContext:
     robots = {r.id: RobotInfo(r.id, r.sensing_radius, r.uncertainty, r.pattern) for r in lab.robots}
     return RunContext(region_vertices=[tuple(v) for v in lab.region_polygon().polygon.exterior.coords[:-1]],
                       robots=robots, scheme=lab.planner.scheme, period=lab.planner.period,
-                      pose_timeout=lab.planner.pose_timeout, source=source)
+                      pose_timeout=lab.planner.pose_timeout, source=source,
+                      bodies={r.id: r.body.body() for r in lab.robots})
 
 
 def context_from_metadata(info: dict, source: str = "") -> RunContext:
@@ -441,6 +444,7 @@ def analyze_run(path: str | Path, *, config: str | None = None, tolerance: float
         "latency_pose_to_cmd_ms": summary_stats(all_lat, 1e3),
         "latency_capture_to_record_ms": summary_stats(capture_to_record, 1e3),
         "trajectories": trajectories(run, t0),
+        "bodies": bodies_report(run, ctx.bodies),
     }
     return report, run, ctx, series
 
@@ -592,6 +596,8 @@ def text_report(report: dict) -> str:
     if tracked:
         lines.append("  tracker error vs the simulator's truth (mm, median / p99): " + ", ".join(
             f"{rid} {e['median']} / {e['p99']}" for rid, e in tracked.items() if e["count"]))
+    if report.get("bodies"):
+        lines.extend(body_lines(report["bodies"]))
     return "\n".join(lines)
 
 
