@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Iterable, Mapping, Sequence
 
 import numpy as np
@@ -87,11 +88,13 @@ class Body:
         a = 2 * math.pi * (k + 0.5) / RADIUS_SIDES
         return cls(tuple((float(r * math.cos(t)), float(r * math.sin(t))) for t in a))
 
-    @property
+    @cached_property
     def array(self) -> np.ndarray:
-        return np.asarray(self.vertices, dtype=float)
+        a = np.asarray(self.vertices, dtype=float)
+        a.setflags(write=False)
+        return a
 
-    @property
+    @cached_property
     def reach(self) -> float:
         """Largest distance (m) from the robot point to the body: the radius it sweeps turning in place."""
         return float(np.hypot(*self.array.T).max())
@@ -106,6 +109,17 @@ class Body:
     def polygon(self, pose: Sequence[float]) -> shapely.Polygon:
         """The body on the floor at `pose` as a shapely polygon (floor frame, m)."""
         return shapely.Polygon(self.corners(pose))
+
+
+def corners_many(bodies: Sequence[Body], poses: np.ndarray) -> list[np.ndarray] | np.ndarray:
+    """Floor-frame footprints of many bodies at poses (n, 3): one (n, k, 2) array when they share
+    one footprint (the usual fleet), else a list of (k_i, 2) arrays."""
+    poses = np.asarray(poses, dtype=float)
+    if all(b.vertices == bodies[0].vertices for b in bodies[1:]):
+        v = bodies[0].array                                   # (k, 2)
+        c, s = np.cos(poses[:, 2])[:, None], np.sin(poses[:, 2])[:, None]
+        return np.stack([poses[:, :1] + c * v[:, 0] - s * v[:, 1], poses[:, 1:2] + s * v[:, 0] + c * v[:, 1]], axis=-1)
+    return [b.corners(p) for b, p in zip(bodies, poses)]
 
 
 def body_gap(a: Body, pose_a: Sequence[float], b: Body, pose_b: Sequence[float]) -> float:

@@ -38,7 +38,7 @@ from typing import Callable, Sequence
 import daqp
 import numpy as np
 
-from common.bodies import Body
+from common.bodies import Body, corners_many
 from common.region import Region
 
 GUARD_MARGIN = 0.02        # m of floor kept free beyond every uncertainty and travel bound
@@ -100,6 +100,11 @@ def _rows_for_points(points: np.ndarray, q: np.ndarray, e: np.ndarray, normals: 
     return np.column_stack([normals @ e, np.einsum("ij,ij->i", normals, perp)])
 
 
+def _pad(polygon: np.ndarray, k: int) -> np.ndarray:
+    """A (j, 2) polygon as k ≥ j vertices: its last vertex repeated (a zero-length edge)."""
+    return polygon if len(polygon) >= k else np.vstack([polygon, np.repeat(polygon[-1:], k - len(polygon), 0)])
+
+
 def _stack(polygons: list[np.ndarray]) -> np.ndarray:
     """Polygons of different vertex counts as one (N, k, 2) array: the short ones repeat their
     last vertex (a zero-length edge changes neither outline nor inside test)."""
@@ -121,8 +126,9 @@ def closest_on_outline(points: np.ndarray, polygons: np.ndarray) -> tuple[np.nda
     j = dist2.argmin(axis=2)
     cross = seg[:, None, :, 0] * rel[..., 1] - seg[:, None, :, 1] * rel[..., 0]
     inside = (cross >= 0).all(axis=2)
-    d = np.sqrt(np.take_along_axis(dist2, j[..., None], 2)[..., 0])
-    best = np.take_along_axis(foot, j[..., None, None], 2)[:, :, 0, :]
+    n_idx, p_idx = np.indices(j.shape)
+    d = np.sqrt(dist2[n_idx, p_idx, j])
+    best = foot[n_idx, p_idx, j]
     return best, np.where(inside, -d, d)
 
 
@@ -211,17 +217,23 @@ def filter_command(body: Body, pose: Sequence[float], uncertainty: float, nomina
         h_lb = np.hypot(*(centres - q).T) - reach - reach_j - infl
         idx = np.nonzero(sigma(h_lb / 2.0, T, dec) < fastest)[0]
         if idx.size:
-            others = _stack([neighbours[k].body.corners(neighbours[k].pose) for k in idx])
-            own = np.broadcast_to(corners, (len(idx),) + corners.shape)
+            sel = [neighbours[k] for k in idx]
+            others = corners_many([nb.body for nb in sel], np.array([nb.pose for nb in sel], dtype=float))
+            if isinstance(others, list):
+                others = _stack(others)
+            k = max(len(corners), others.shape[1])
+            if others.shape[1] < k:
+                others = np.stack([_pad(o, k) for o in others])
+            own = np.broadcast_to(_pad(corners, k), others.shape)
             # own corners against each neighbour's outline, and each neighbour's corners against
-            # the own outline: every extreme point of both bodies is watched, so a turn that
-            # swings another corner closer is caught too
-            b1, d1 = closest_on_outline(own, others)
-            a2, d2 = closest_on_outline(others, own)
-            a = np.concatenate([own.reshape(-1, 2), a2.reshape(-1, 2)])
-            b = np.concatenate([b1.reshape(-1, 2), others.reshape(-1, 2)])
-            d = np.concatenate([d1.ravel(), d2.ravel()])
-            owner = np.concatenate([np.repeat(idx, own.shape[1]), np.repeat(idx, others.shape[1])])
+            # the own outline (one batch): every extreme point of both bodies is watched, so a
+            # turn that swings another corner closer is caught too
+            m = len(idx)
+            foot, dist = closest_on_outline(np.concatenate([own, others]), np.concatenate([others, own]))
+            a = np.concatenate([own.reshape(-1, 2), foot[m:].reshape(-1, 2)])
+            b = np.concatenate([foot[:m].reshape(-1, 2), others.reshape(-1, 2)])
+            d = dist.ravel()
+            owner = np.tile(np.repeat(idx, others.shape[1]), 2)
             diff = a - b
             norm = np.hypot(*diff.T)
             n = np.where(norm[:, None] > 1e-9, diff / np.maximum(norm, 1e-12)[:, None],

@@ -147,6 +147,14 @@ class Monitor:
         self.bus.subscribe(cells_key(lab.name), CoverageSnapshot, self._on_snapshot)
         self.bus.subscribe(all_robots_key(lab.name, "cmd"), WheelCommand, self._on_cmd)
         self.bus.subscribe_alive(alive_all(lab.name), self._on_alive)
+        from common.keys import contact_key
+        from common.messages import Contact
+        self.contacts = 0  # bodies that touched, as the simulator counts them
+        self.bus.subscribe(contact_key(lab.name), Contact, self._on_contact)
+
+    def _on_contact(self, msg, _key) -> None:
+        with self.lock:
+            self.contacts = max(self.contacts, msg.count)
 
     def _on_snapshot(self, snap, _key) -> None:
         with self.lock:
@@ -178,7 +186,7 @@ class Monitor:
         ha = f"{snap.Ha:6.2f} %" if tracked else "   -    "
         rnd = f"round {snap.plan_round:3d}" if snap else "round   -"
         robots = "  ".join(f"{rid} {reasons.get(rid, '-'):<12}" for rid in sorted(reasons))
-        return f"{elapsed:6.1f} s  H_a {ha}  {rnd}  {robots}"
+        return f"{elapsed:6.1f} s  H_a {ha}  {rnd}  contacts {self.contacts}  {robots}"
 
     def close(self) -> None:
         self.bus.close()
@@ -331,6 +339,10 @@ def summarise(out_dir: Path, lab, *, duration: float, converged: bool, exit_code
         "guaranteed_disks_inside_cells": inside, "plan_rounds": last.plan_round,
         "messages_recorded": run.messages, "exit_codes": exit_codes,
     }
+    from services.recorder.contacts import bodies_report
+    bodies = bodies_report(run, {r.id: r.body.body() for r in lab.robots})
+    summary["contacts"] = bodies["contacts"]
+    summary["closest_approach_m"] = bodies["closest_approach_m"]
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     lab_figure(out_dir / "figure.png", lab, run, first, last)
     return summary

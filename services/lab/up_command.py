@@ -32,6 +32,11 @@ def _up(args) -> int:
     from services.lab.up import up_command
     if args.robots < 1:
         raise UsageError(f"--robots {args.robots}: need at least 1")
+    from services.lab.labfile import start_poses
+    try:  # bodies: the floor must hold that many robots without contact
+        start_poses(args.robots)
+    except ValueError as exc:
+        raise UsageError(f"--robots {args.robots}: {exc}") from None
     _check_seconds(args.seconds)
     try:  # the lab file's own rule for names, before a lab is written and started
         parse_lab({"name": args.lab}, source="--lab")
