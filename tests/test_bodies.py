@@ -101,6 +101,59 @@ def test_targets_are_moved_apart_and_off_the_wall_and_that_is_reported():
     assert not limited and tuple(far["a"]) == (-0.3, 0)
 
 
+def test_the_emulators_stop_and_stall_where_bodies_meet_and_the_contact_is_an_event():
+    from services.robot_bridge.emulator import EmulatedRobot
+    from services.sim.contact import ContactModel
+
+    model = ContactModel({"a": AMIGO, "b": AMIGO}, {"a": "r1", "b": "r2"}, REGION)
+    a = EmulatedRobot("a", (-0.3, 0.0, 0.0), contact=model, directory="/tmp")
+    b = EmulatedRobot("b", (0.3, 0.0, math.pi), contact=model, directory="/tmp")
+    for r in (a, b):  # an open session driving forward, as after the handshake and VEL 300
+        r._open = r._motors = True
+        r._v_set = 0.3
+    t = a._last_physics
+    for k in range(300):
+        t += 0.01
+        for r in (a, b):
+            r._last_command = t
+            with r._lock:
+                r._advance(t)
+    assert a.stalled and b.stalled and a._v == 0.0          # the SIP reports stall flags 0x0101
+    gap = body_gap(AMIGO, a._pose, AMIGO, b._pose)
+    assert 0 <= gap < 0.01, gap                              # they stopped where they met, not through
+    events = model.drain(t)
+    assert [(c.a, c.b) for c in events] == [("r1", "r2")] and not events[0].ended
+    assert abs(events[0].x) < 0.02 and events[0].depth < 0.01
+    for r in (a, b):
+        r._v_set = -0.1                                      # backing off is allowed
+    for k in range(100):
+        t += 0.01
+        for r in (a, b):
+            r._last_command = t
+            with r._lock:
+                r._advance(t)
+    assert not a.stalled and body_gap(AMIGO, a._pose, AMIGO, b._pose) > 0.05
+    ended = model.drain(t)
+    assert ended and ended[-1].ended and ended[-1].duration > 0 and model.count == 1
+
+
+def test_the_contact_channel_is_in_the_key_layout():
+    from common.keys import MODEL_FOR_KIND, contact_key, parse_key
+    from common.messages import Contact, MESSAGE_TYPES
+
+    info = parse_key(contact_key("lab1"))
+    assert info.kind == "contact" and info.model is Contact and MODEL_FOR_KIND["contact"] is Contact
+    assert MESSAGE_TYPES["Contact"] is Contact
+
+
+def test_up_refuses_more_robots_than_the_floor_holds():
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, "-m", "services.cli", "up", "--robots", "12", "--seconds", "1"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "--robots 12" in out.stderr and "holds only 8 of 12" in out.stderr
+
+
 # ----------------------------------------------------------------------------- the guard (pure)
 def test_sigma_is_the_braking_bound():
     s = sigma(0.1, 0.1, 0.5)
