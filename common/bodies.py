@@ -33,8 +33,9 @@ AMIGO_FOOTPRINT: tuple[tuple[float, float], ...] = (
     (AMIGO_LENGTH_FRONT, AMIGO_WIDTH / 2), (-AMIGO_LENGTH_REAR, AMIGO_WIDTH / 2),
 )
 RADIUS_SIDES = 16          # a radius body is the regular 16-gon circumscribing that circle
-# m: targets and start poses keep this much floor between bodies (beyond the uncertainty bounds)
-BODY_CLEARANCE = 0.02
+# m: targets keep this much floor between bodies (beyond the uncertainty bounds): more than the
+# guard's margin plus a neighbour's travel over a pose age, so the guard never holds a robot short of one
+BODY_CLEARANCE = 0.06
 
 
 class BodySpec(BaseModel):
@@ -222,7 +223,7 @@ def spread_start_poses(region: Region, bodies: Sequence[Body], *, first: Sequenc
 
 def separate_targets(region: Region, targets: Mapping[str, Sequence[float]], reach: Mapping[str, float],
                      uncertainty: Mapping[str, float], *, clearance: float = BODY_CLEARANCE,
-                     fixed: Iterable[str] = (), iterations: int = 20) -> tuple[dict[str, np.ndarray], bool]:
+                     fixed: Iterable[str] = (), iterations: int = 60) -> tuple[dict[str, np.ndarray], bool]:
     """Targets (floor frame, m) moved the least so that a robot standing on its target, in any
     heading, keeps its body `clearance` + its uncertainty bound away from the wall and from
     every other robot standing on its target (bodies taken as discs of their `reach` m).
@@ -260,7 +261,7 @@ def separate_targets(region: Region, targets: Mapping[str, Sequence[float]], rea
                 if not free:
                     continue
                 direction = d / dist if dist > 1e-9 else np.array([1.0, 0.0])
-                push = (need - dist) / len(free) + 1e-6
+                push = (need - dist) / len(free) + 1e-4
                 if a in free:
                     out[a] = out[a] + push * direction
                 if b in free:

@@ -95,8 +95,8 @@ def test_targets_are_moved_apart_and_off_the_wall_and_that_is_reported():
     unc = {"a": 0.032, "b": 0.032, "c": 0.032}
     out, limited = separate_targets(REGION, {"a": (0, 0), "b": (0.1, 0), "c": (0.75, 0)}, reach, unc, fixed={"a"})
     assert limited and tuple(out["a"]) == (0, 0)
-    assert math.dist(out["a"], out["b"]) >= 2 * AMIGO.reach + 0.064 + 0.02 - 1e-6
-    assert REGION.signed_distance(out["c"]) >= AMIGO.reach + 0.032 + 0.02 - 1e-6
+    assert math.dist(out["a"], out["b"]) >= 2 * AMIGO.reach + 0.064 + 0.06 - 1e-6
+    assert REGION.signed_distance(out["c"]) >= AMIGO.reach + 0.032 + 0.06 - 1e-6
     far, limited = separate_targets(REGION, {"a": (-0.3, 0), "b": (0.3, 0)}, reach, unc)
     assert not limited and tuple(far["a"]) == (-0.3, 0)
 
