@@ -190,14 +190,21 @@ def run(args) -> int:
             svc.add_counters(lambda: {"contacts": world.contacts.count, "contacts_open": world.contacts.open_contacts,
                                       "contact_refused_steps": world.contacts.refused_steps})
 
+            logged: set[tuple[str, str, int]] = set()
+
             def step(_k: int) -> None:
                 pub.put(world.truth())
                 svc.counters["truth_published"] += 1
                 for c in world.contacts.drain(time.monotonic()):
                     contact_pub.put(c)
-                    if c.duration == 0.0 or (not c.ended and c.duration < 0.5):
-                        svc.log.warning("contact %d: %s and %s at (%.3f, %.3f) m, depth %.4f m", c.count, c.a, c.b,
-                                        c.x, c.y, c.depth)
+                    key = (c.a, c.b, c.started)
+                    if key not in logged:  # once when it starts, once when it ends
+                        logged.add(key)
+                        svc.log.warning("contact: %s and %s touch at (%.3f, %.3f) m", c.a, c.b, c.x, c.y)
+                    if c.ended:
+                        logged.discard(key)
+                        svc.log.warning("contact: %s and %s apart again after %.2f s, deepest %.4f m", c.a, c.b,
+                                        c.duration, c.depth)
 
             svc.run_periodic(TRUTH_PERIOD, step)
     finally:
