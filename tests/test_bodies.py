@@ -173,6 +173,35 @@ def test_the_guard_slows_a_head_on_approach_and_stops_when_nothing_is_safe():
     assert res.status in ("stopped", "infeasible") and res.v == 0.0
 
 
+def test_the_bridge_guard_assumes_the_worst_of_absent_and_stale_neighbours():
+    from common.messages import RobotPose, Target
+    from services.robot_bridge.guard import BridgeGuard
+    from services.robot_bridge.safety import BridgeController
+
+    lab = parse_lab({"region": {"vertices": EXPERIMENT_REGION_VERTICES},
+                     "robots": [{"id": "r1", "marker": 1}, {"id": "r2", "marker": 2}]})
+    ctl = BridgeController("r1", lab.region_polygon(), 0.032, lab.bridge)
+    guard = BridgeGuard(lab, "r1")
+    now = time.time_ns()
+    ctl.on_pose(RobotPose(stamp=now, seq=1, robot="r1", x=-0.4, y=0.0, theta=0.0, uncertainty=0.032, marker=1))
+    ctl.on_target(Target(stamp=now, seq=1, robot="r1", x=0.4, y=0.0, valid_until=now + 900_000_000))
+    d = ctl.decide(now)
+    assert d.reason == "drive" and d.v > 0
+    absent = guard.apply(d, ctl, now, None)        # r2 never seen: it could be anywhere
+    assert (absent.reason, absent.v, absent.omega) == ("collision_guard", 0.0, 0.0)
+    guard.on_pose(RobotPose(stamp=now, seq=1, robot="r2", x=0.4, y=0.6, theta=0.0, uncertainty=0.032, marker=2))
+    fresh = guard.apply(d, ctl, now, None)
+    assert fresh.reason == "drive" and fresh.v > 0
+    # the same pose 3 s later (marker hidden): r2 may have come 1 m closer since; nothing drives towards it
+    late = now + 3_000_000_000
+    (nb,) = guard.neighbours(late)
+    assert nb.inflation >= 0.032 + min(1.0 * 3.0, 0.5 * 1.0 * 9.0) - 1e-9
+    ctl.on_pose(RobotPose(stamp=late, seq=2, robot="r1", x=-0.4, y=0.0, theta=0.0, uncertainty=0.032, marker=1))
+    ctl.on_target(Target(stamp=late, seq=2, robot="r1", x=0.4, y=0.0, valid_until=late + 900_000_000))
+    stale = guard.apply(ctl.decide(late), ctl, late, None)
+    assert stale.reason == "collision_guard" or stale.v < 0.25 * d.v
+
+
 def _unicycles(poses, targets, steps, *, guard=True, speeds=None):
     """A pure simulation of unicycles under the feedback law (and the guard), 10 ms steps, 0.1 s
     commands; returns (final poses, arrival times, smallest body gap, smallest wall clearance)."""
