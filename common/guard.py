@@ -41,6 +41,7 @@ import numpy as np
 from common.bodies import Body, corners_many
 from common.region import Region
 
+DEEP_INSIDE = 0.12         # m: h below −this is beyond every margin (0.1 m here): only a neighbour's unknown travel explains it
 GUARD_MARGIN = 0.02        # m of floor kept free beyond every uncertainty and travel bound
 OMEGA_WEIGHT = 0.5         # W = diag(1, this) (m² per rad²): the keep-right turn must outweigh the braking it costs
 KEEP_RIGHT_RANGE = 0.35    # m: a neighbour this close ahead makes the robot veer right
@@ -240,6 +241,10 @@ def filter_command(body: Body, pose: Sequence[float], uncertainty: float, nomina
                          (q - centres[owner]) / np.maximum(np.hypot(*(q - centres[owner]).T), 1e-9)[:, None])
             n = np.where((d < 0)[:, None], -n, n)             # a point inside: its way out is the other way
             h = d - infl[owner]
+            if float(h.min()) < -DEEP_INSIDE:
+                # its worst-case reach covers this body (a stale or fast neighbour): no motion
+                # is known to be safe, opening the gap included
+                return GuardResult(0.0, 0.0, "infeasible", 0, float(h.min()), "inside a neighbour's worst-case reach")
             rows.append(_rows_for_points(a, q, e, n))
             lower.append(-sigma(h / 2.0, T, dec))
             closest = min(closest, float(h.min()))

@@ -199,7 +199,7 @@ def test_the_bridge_guard_assumes_the_worst_of_absent_and_stale_neighbours():
     ctl.on_pose(RobotPose(stamp=late, seq=2, robot="r1", x=-0.4, y=0.0, theta=0.0, uncertainty=0.032, marker=1))
     ctl.on_target(Target(stamp=late, seq=2, robot="r1", x=0.4, y=0.0, valid_until=late + 900_000_000))
     stale = guard.apply(ctl.decide(late), ctl, late, None)
-    assert stale.reason == "collision_guard" or stale.v < 0.25 * d.v
+    assert (stale.reason, stale.v, stale.omega) == ("collision_guard", 0.0, 0.0)
 
 
 def _unicycles(poses, targets, steps, *, guard=True, speeds=None):
