@@ -189,16 +189,21 @@ def test_the_bridge_guard_assumes_the_worst_of_absent_and_stale_neighbours():
     assert d.reason == "drive" and d.v > 0
     absent = guard.apply(d, ctl, now, None)        # r2 never seen: it could be anywhere
     assert (absent.reason, absent.v, absent.omega) == ("collision_guard", 0.0, 0.0)
-    guard.on_pose(RobotPose(stamp=now, seq=1, robot="r2", x=0.4, y=0.6, theta=0.0, uncertainty=0.032, marker=2))
+    for k in (3, 0):  # at rest for 0.3 s (one pose alone would say nothing about its speed: v_max)
+        guard.on_pose(RobotPose(stamp=now - k * 100_000_000, seq=1, robot="r2", x=0.4, y=0.6, theta=0.0,
+                                uncertainty=0.032, marker=2))
     fresh = guard.apply(d, ctl, now, None)
     assert fresh.reason == "drive" and fresh.v > 0
-    # the same pose 3 s later (marker hidden): r2 may have come 1 m closer since; nothing drives towards it
+    # the same pose 3 s later (marker hidden): r2, at rest, may have sped up at 1 m/s² for the
+    # 0.5 s until its bridge found its pose stale, then braked at 0.5 m/s²: 0.125 + 0.25 m
+    (nb,) = guard.neighbours(now + 3_000_000_000)
+    assert nb.inflation == pytest.approx(0.032 + 0.125 + 0.25)
+    assert guard.neighbours(now + 30_000_000_000)[0].inflation == pytest.approx(nb.inflation)  # bounded
+    guard.on_pose(RobotPose(stamp=now + 1, seq=2, robot="r2", x=-0.1, y=0.3, theta=0.0, uncertainty=0.032, marker=2))
     late = now + 3_000_000_000
-    (nb,) = guard.neighbours(late)
-    assert nb.inflation >= 0.032 + min(1.0 * 3.0, 0.5 * 1.0 * 9.0) - 1e-9
     ctl.on_pose(RobotPose(stamp=late, seq=2, robot="r1", x=-0.4, y=0.0, theta=0.0, uncertainty=0.032, marker=1))
     ctl.on_target(Target(stamp=late, seq=2, robot="r1", x=0.4, y=0.0, valid_until=late + 900_000_000))
-    stale = guard.apply(ctl.decide(late), ctl, late, None)
+    stale = guard.apply(ctl.decide(late), ctl, late, None)   # its worst-case reach now covers r1's body
     assert (stale.reason, stale.v, stale.omega) == ("collision_guard", 0.0, 0.0)
 
 

@@ -3,9 +3,10 @@ filtered by common/guard.py before it reaches the robot.
 
 Neighbours come from the tracker's poses of every robot (robot/*/pose). Each is inflated by its
 uncertainty bound r_j and by how far it can have moved since its capture stamp: from its speed
-over its recent poses, accelerating at most at NEIGHBOUR_ACCEL and never faster than v_max. A
-stale pose keeps growing that way (the worst case: nothing says it stopped), and a robot of the
-lab never seen at all could be anywhere: the guard then lets nothing drive ("collision_guard").
+over its recent poses, accelerating at most at NEIGHBOUR_ACCEL and never faster than v_max,
+until its own bridge finds that pose stale (bridge.pose_timeout, the stale-pose rule) and brakes
+it at the AmigoBot's deceleration (neighbour_travel). A robot of the lab never seen at all could
+be anywhere: the guard then lets nothing drive ("collision_guard").
 Times are wall-clock ns, as the message stamps.
 """
 from __future__ import annotations
@@ -28,6 +29,19 @@ HISTORY = 16              # poses kept per neighbour
 GUARDED_REASONS = ("drive", "region")
 
 
+def neighbour_travel(age: float, speed: float, v_max: float, pose_timeout: float, decel: float) -> float:
+    """How far (m) a neighbour can be from its pose `age` s after its capture: it speeds up from
+    `speed` at NEIGHBOUR_ACCEL up to v_max until its own bridge finds that pose stale
+    (pose_timeout, the stale-pose rule every bridge applies) and then brakes at `decel` m/s²."""
+    moving = min(age, pose_timeout)
+    v_end = min(v_max, speed + NEIGHBOUR_ACCEL * moving)
+    reach = min(v_max * moving, speed * moving + 0.5 * NEIGHBOUR_ACCEL * moving * moving)
+    if age > pose_timeout:
+        braking = age - pose_timeout
+        reach += min(v_end * v_end / (2.0 * decel), v_end * braking)
+    return reach
+
+
 class BridgeGuard:
     """One bridge's view of the other robots and its guard (see the module docstring)."""
 
@@ -41,6 +55,7 @@ class BridgeGuard:
         self.history: dict[str, collections.deque[RobotPose]] = {rid: collections.deque(maxlen=HISTORY)
                                                                   for rid in self.others}
         decel = lab.bridge.decel or 0.5
+        self.neighbour_decel = decel
         self.core = CollisionGuard(robot_id, me.body.body(), lab.region_polygon(),
                                    GuardLimits(lab.bridge.v_max, lab.bridge.omega_max, lab.bridge.period, decel))
         self.counters = {"guard_absent_neighbour": 0, "guard_neighbour_poses": 0}
@@ -79,7 +94,7 @@ class BridgeGuard:
             p = h[-1]
             age = max(0.0, (now_ns - p.stamp) / 1e9)
             speed = self._speed(h)
-            travel = min(self.v_max * age, speed * age + 0.5 * NEIGHBOUR_ACCEL * age * age)
+            travel = neighbour_travel(age, speed, self.v_max, self.settings.pose_timeout, self.neighbour_decel)
             out.append(Neighbour(rid, body, (p.x, p.y, p.theta), max(unc, p.uncertainty) + travel, speed))
         return out
 
