@@ -101,7 +101,8 @@ class BridgeGuard:
     def apply(self, decision: DriveDecision, controller: BridgeController, now_ns: int,
               velocity: tuple[float, float] | None) -> DriveDecision:
         """The decision with its (v, ω) filtered; a stop with reason collision_guard when no
-        motion is safe. Stops of the safety rules pass unchanged (zero is always allowed)."""
+        command is known to be safe (QP infeasible, a neighbour never seen, or this body inside
+        a neighbour's worst-case reach). Stops of the safety rules pass unchanged."""
         if decision.reason not in GUARDED_REASONS or (decision.v == 0.0 and decision.omega == 0.0):
             return decision
         pose, target = controller.pose, controller.target
@@ -122,9 +123,10 @@ class BridgeGuard:
         res = self.core.command(now_ns / 1e9, q, max(self.uncertainty, pose.uncertainty),
                                 (decision.v, decision.omega), neighbours, (target.x, target.y), law)
         self.closest = min(self.closest, res.closest)
-        if res.status in ("stopped", "infeasible"):
-            return DriveDecision(0.0, res.omega if res.status == "stopped" else 0.0, "collision_guard",
-                                 decision.pose_stamp, decision.target_seq)
+        if res.status == "infeasible":
+            return DriveDecision(0.0, 0.0, "collision_guard", decision.pose_stamp, decision.target_seq)
+        # a safe command exists, also when it is (almost) zero: the law's reason stands and the
+        # status counts guard_filtered / guard_stopped (the robot waits, it is not in a fault)
         return replace(decision, v=res.v, omega=res.omega)
 
     def status_counters(self) -> dict[str, int]:
