@@ -78,7 +78,7 @@ CommandReason = Literal[
     "no_pose",        # no pose received yet
     "estop",          # fleet e-stop engaged
     "region",         # command would leave the region
-    "collision_guard",  # no command keeps the body off the other robots and the wall: stopped
+    "collision_guard",  # no command is known to keep the body off the other robots and the wall: stopped
     "link_lost",      # serial link to the robot lost
     "connect",        # zero velocity sent first on (re)connect
     "keepalive",      # repeat of the last command to feed the robot's watchdog
