@@ -42,6 +42,8 @@ from common.bodies import Body, corners_many
 from common.region import Region
 
 DEEP_INSIDE = 0.12         # m: h below −this is beyond every margin (0.1 m here): only a neighbour's unknown travel explains it
+CREEP = 0.01               # m/s a corner may still approach at the margin (see sigma)
+CREEP_BAND = 0.015         # m of the margin across which that creep fades to zero (< GUARD_MARGIN)
 GUARD_MARGIN = 0.02        # m of floor kept free beyond every uncertainty and travel bound
 OMEGA_WEIGHT = 0.5         # W = diag(1, this) (m² per rad²): the keep-right turn must outweigh the braking it costs
 KEEP_RIGHT_RANGE = 0.35    # m: a neighbour this close ahead makes the robot veer right
@@ -90,8 +92,12 @@ def sigma(h: np.ndarray | float, period: float, decel: float) -> np.ndarray:
     `decel` m/s² and stop within h; 0 for h ≤ 0."""
     h = np.asarray(h, dtype=float)
     hp = np.maximum(h, 0.0)
-    # inside the margin (h < 0) the gap must open again, at up to |h| per two periods
-    return np.where(h >= 0, decel * (np.sqrt(period * period + 2.0 * hp / decel) - period), h / (2.0 * period))
+    brake = decel * (np.sqrt(period * period + 2.0 * hp / decel) - period)
+    # at the margin a corner may still creep closer (CREEP m/s, fading to 0 across the outer
+    # CREEP_BAND of the margin), so a body wedged between a wall and a robot can still turn and
+    # slide out; deeper inside, the gap must open again, at up to |h| per two periods
+    creep = CREEP * np.clip(1.0 + h / CREEP_BAND, 0.0, 1.0)
+    return np.where(h >= 0, np.maximum(brake, CREEP), np.where(h > -CREEP_BAND, creep, h / (2.0 * period)))
 
 
 def _rows_for_points(points: np.ndarray, q: np.ndarray, e: np.ndarray, normals: np.ndarray) -> np.ndarray:
@@ -301,6 +307,8 @@ HELD_V = 0.02              # m/s: slower than this, a robot that wants to travel
 YIELD_COOLDOWN = 8.0       # s before it makes way for the same robot again (a parked one is gone round)
 STUCK_AFTER = 1.5          # s the guard has held a robot that wants to move before it counts as stuck
 YIELD_FOR = 2.0            # s a stuck robot backs away from the higher-priority robots near it
+WALL = "wall"              # yield_from entry: backing off from the wall
+WALL_NEAR = 0.1            # m of body clearance from the wall within which a held robot backs off it
 YIELD_SPEED = 0.15         # m/s of that retreat
 
 
@@ -345,7 +353,7 @@ class CollisionGuard:
             if retreat is not None:
                 res = filter_command(self.body, pose, uncertainty, retreat, neighbours, self.region, self.limits,
                                      keep_right=False)
-                if abs(res.v) < 0.2 * abs(retreat[0]):  # no room to make way: carry on instead
+                if abs(res.v) < 0.2 * abs(retreat[0]) and abs(res.omega) < 0.2 * abs(retreat[1]):  # no room: carry on
                     res = None
                     self.yield_until = now
                     self.yield_from = ()
@@ -363,6 +371,8 @@ class CollisionGuard:
         elif now - self.held_since >= STUCK_AFTER and now >= self.yield_until:
             ahead = tuple(i for i in self._priority_near(pose, neighbours, moving=False)
                           if now >= self.yielded_to.get(i, -math.inf) + YIELD_COOLDOWN)
+            if not ahead and self._near_wall(pose) and now >= self.yielded_to.get(WALL, -math.inf) + YIELD_COOLDOWN:
+                ahead = (WALL,)  # held against the wall (turning would swing a corner into it): back off
             if ahead:
                 self.yielded_to.update({i: now for i in ahead})
                 self.yield_from = ahead
@@ -381,17 +391,33 @@ class CollisionGuard:
         return tuple(nb.id for nb in neighbours if nb.id < self.robot_id and (not moving or nb.speed > MOVING) and
                      math.dist(nb.pose[:2], pose[:2]) - reach - nb.body.reach - nb.inflation < limit)
 
+    def _near_wall(self, pose: Sequence[float]) -> bool:
+        if self.region is None:
+            return False
+        from common.bodies import wall_depth
+        return -wall_depth(self.body, pose, self.region) < WALL_NEAR
+
     def _retreat(self, pose: Sequence[float], neighbours: Sequence[Neighbour]) -> tuple[float, float] | None:
         """(v, ω) backing away from the neighbours yielded to: along the away direction, forwards
         or backwards, whichever needs the smaller turn."""
         away = np.zeros(2)
+        wedged = WALL in self.yield_from
+        if wedged and self.region is not None:
+            normals, offsets = self.region.halfplanes
+            clear = (offsets[None, :] - self.body.corners(pose) @ normals.T).min(axis=0)   # per edge
+            for k in np.nonzero(clear < WALL_NEAR)[0]:
+                away -= normals[k]                                        # inwards from every near edge
+        reach = self.body.reach
         for nb in neighbours:
-            if nb.id in self.yield_from:
+            # wedged against the wall: away from every robot near too; else from those yielded to
+            near = math.dist(nb.pose[:2], pose[:2]) - reach - nb.body.reach - nb.inflation < KEEP_RIGHT_RANGE
+            if nb.id in self.yield_from or (wedged and near):
                 d = np.asarray(pose[:2], dtype=float) - np.asarray(nb.pose[:2], dtype=float)
                 away += d / max(float(np.hypot(*d)), 1e-9)
         if not away.any():
             return None
-        phi = math.atan2(away[1], away[0]) - YIELD_SIDESTEP - float(pose[2])
+        side = YIELD_SIDESTEP if WALL not in self.yield_from else 0.0
+        phi = math.atan2(away[1], away[0]) - side - float(pose[2])
         phi = math.atan2(math.sin(phi), math.cos(phi))
         sign = 1.0
         if abs(phi) > math.pi / 2:  # backwards is closer

@@ -158,7 +158,8 @@ def test_up_refuses_more_robots_than_the_floor_holds():
 def test_sigma_is_the_braking_bound():
     s = sigma(0.1, 0.1, 0.5)
     assert s * 0.1 + s * s / (2 * 0.5) == pytest.approx(0.1)
-    assert sigma(0.0, 0.1, 0.5) == 0.0 and sigma(-0.01, 0.1, 0.5) < 0
+    assert sigma(0.0, 0.1, 0.5) == pytest.approx(0.01) and 0 < sigma(-0.005, 0.1, 0.5) < 0.01
+    assert sigma(-0.015, 0.1, 0.5) == 0.0 and sigma(-0.03, 0.1, 0.5) < 0
 
 
 def test_the_guard_slows_a_head_on_approach_and_stops_when_nothing_is_safe():
