@@ -97,7 +97,7 @@ def sigma(h: np.ndarray | float, period: float, decel: float) -> np.ndarray:
     # CREEP_BAND of the margin), so a body wedged between a wall and a robot can still turn and
     # slide out; deeper inside, the gap must open again, at up to |h| per two periods
     creep = CREEP * np.clip(1.0 + h / CREEP_BAND, 0.0, 1.0)
-    return np.where(h >= 0, np.maximum(brake, CREEP), np.where(h > -CREEP_BAND, creep, h / (2.0 * period)))
+    return np.where(h >= 0, np.maximum(brake, CREEP), np.where(h > -CREEP_BAND, creep, (h + CREEP_BAND) / (2.0 * period)))
 
 
 def _rows_for_points(points: np.ndarray, q: np.ndarray, e: np.ndarray, normals: np.ndarray) -> np.ndarray:
