@@ -28,8 +28,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from common.lab import parse_lab  # noqa: E402
-from common.messages import RobotPose, Target, now_ns  # noqa: E402
+from common.files.lab import parse_lab  # noqa: E402
+from common.wire.messages import RobotPose, Target, now_ns  # noqa: E402
 from services.robot_bridge.guard import BridgeGuard  # noqa: E402
 from services.robot_bridge.safety import BridgeController  # noqa: E402
 

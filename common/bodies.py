@@ -22,7 +22,7 @@ import numpy as np
 import shapely
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from common.region import Region
+from common.coverage.region import Region
 
 # ARIA params/amigo.p: RobotLengthFront 160, RobotLengthRear 170, RobotWidth 279 (mm)
 AMIGO_LENGTH_FRONT = 0.160

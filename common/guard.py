@@ -39,7 +39,7 @@ import daqp
 import numpy as np
 
 from common.bodies import Body, corners_many
-from common.region import Region
+from common.coverage.region import Region
 
 DEEP_INSIDE = 0.12         # m: h below −this is beyond every margin (0.1 m here): only a neighbour's unknown travel explains it
 CREEP = 0.01               # m/s a corner may still approach at the margin (see sigma)

@@ -12,8 +12,8 @@ from collections import defaultdict
 from pathlib import Path
 
 from common.bodies import Body, body_gap, wall_depth
-from common.keys import all_robots_key, contact_key, status_key, target_key, truth_key
-from common.messages import Contact, Target, TruePoses, WheelCommand, now_ns
+from common.wire.keys import all_robots_key, contact_key, status_key, target_key, truth_key
+from common.wire.messages import Contact, Target, TruePoses, WheelCommand, now_ns
 
 
 class BodiesLab:
@@ -22,7 +22,7 @@ class BodiesLab:
     def __init__(self, out: Path, poses: dict[str, tuple[float, float, float]], *, robots: int | None = None,
                  guard: bool = True, name: str = "bodies", planner: bool = False, bridge: dict | None = None,
                  **lab_options) -> None:
-        from common.lab import load_lab
+        from common.files.lab import load_lab
         from services.lab.labfile import dumps_toml
         from services.lab.up import LoopbackLab
 

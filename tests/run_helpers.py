@@ -18,7 +18,9 @@ def lab_recording(tmp_path_factory) -> Path:
 
         out = tmp_path_factory.mktemp("labrun")
         with LoopbackLab(out, robots=3, lab_name=LAB_NAME) as lab:
-            lab.run(LAB_SECONDS, settle=1.0)
+            # keep recording 3 s past convergence: the analysis tests need >= 50 planner steps, and
+            # the lab now converges in 4-6 s (it ended 0.1 s x 41..53 steps in with settle=1.0)
+            lab.run(LAB_SECONDS, settle=3.0)
         assert lab.summary is not None
         path = out / "run.mcap"
         assert path.exists(), "the loopback lab did not leave run.mcap"
@@ -29,9 +31,9 @@ def lab_recording(tmp_path_factory) -> Path:
 def sim_recording(tmp_path_factory) -> Path:
     """run.mcap of scenarios/lab_experiment.json simulated by the core (same region and starts)."""
     if "sim" not in _cache:
-        from common.scenario import load_scenario
-        from services.coverage_commands import run_scenario
-        from services.recorder.simrun import write_simulation_mcap
+        from common.files.scenario import load_scenario
+        from services.coverage.commands import run_scenario
+        from services.coverage.simrun import write_simulation_mcap
 
         repo = Path(__file__).resolve().parents[1]
         result = run_scenario(load_scenario(str(repo / "scenarios" / "lab_experiment.json")))

@@ -13,8 +13,8 @@ import shapely
 from common.bodies import (AMIGO_FOOTPRINT, Body, BodySpec, body_gap, penetration_depth, pose_problems,
                            separate_targets, spread_start_poses, wall_depth)
 from common.guard import CollisionGuard, GuardLimits, Neighbour, filter_command, sigma
-from common.lab import LabConfigError, parse_lab
-from common.region import make_region
+from common.files.lab import LabConfigError, parse_lab
+from common.coverage.region import make_region
 from services.lab.labfile import EXPERIMENT_REGION_VERTICES, EXPERIMENT_START, start_poses
 from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error
 
@@ -44,7 +44,7 @@ def test_a_bad_body_is_refused_naming_the_field(body, says):
     doc = {"robots": [{"id": "r1", "marker": 1, "body": body}]}
     with pytest.raises(LabConfigError, match=says) as err:
         parse_lab(doc)
-    assert "robots.0.body" in str(err.value)
+    assert "robots[0].body" in str(err.value)
 
 
 def _lab_doc(poses):
@@ -138,8 +138,8 @@ def test_the_emulators_stop_and_stall_where_bodies_meet_and_the_contact_is_an_ev
 
 
 def test_the_contact_channel_is_in_the_key_layout():
-    from common.keys import MODEL_FOR_KIND, contact_key, parse_key
-    from common.messages import Contact, MESSAGE_TYPES
+    from common.wire.keys import MODEL_FOR_KIND, contact_key, parse_key
+    from common.wire.messages import Contact, MESSAGE_TYPES
 
     info = parse_key(contact_key("lab1"))
     assert info.kind == "contact" and info.model is Contact and MODEL_FOR_KIND["contact"] is Contact
@@ -175,7 +175,7 @@ def test_the_guard_slows_a_head_on_approach_and_stops_when_nothing_is_safe():
 
 
 def test_the_bridge_guard_assumes_the_worst_of_absent_and_stale_neighbours():
-    from common.messages import RobotPose, Target
+    from common.wire.messages import RobotPose, Target
     from services.robot_bridge.guard import BridgeGuard
     from services.robot_bridge.safety import BridgeController
 
@@ -307,7 +307,7 @@ def test_without_the_guard_the_swap_ends_in_recorded_contacts(tmp_path):
         # pushing: the wheels stall, as the motor current would say
         states = lab.status("bridge", "r1").counters
         assert states.get("reason_drive", 0) > 0
-    from services.lab.runfile import load_run  # recorded: the contact is in the run's MCAP
+    from common.runs import load_run  # recorded: the contact is in the run's MCAP
     from mcap.reader import make_reader
     with open(tmp_path / "run.mcap", "rb") as f:
         topics = {ch.topic for _s, ch, _m in make_reader(f).iter_messages()}

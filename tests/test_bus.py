@@ -14,15 +14,15 @@ import pytest
 import zenoh
 
 from bus_helpers import Proc, free_port, start_router, wait_until, write_lab
-from common.bus import Bus, BusError, TypedSubscriber, endpoints, open_bus, zenoh_config
-from common.keys import alive_all, alive_key, all_robots_key, estop_key, pose_key, status_key
-from common.lab import LabConfigError, load_lab, parse_lab
-from common.messages import EStop, RobotPose, Target, encode, encoding_of, now_ns
+from common.bus import BusError, TypedSubscriber, endpoints, open_bus, zenoh_config
+from common.wire.keys import alive_all, alive_key, all_robots_key, estop_key, pose_key, status_key
+from common.files.lab import LabConfigError, load_lab, parse_lab
+from common.wire.messages import EStop, RobotPose, Target, encode, encoding_of, now_ns
 from services.service import PeriodicLoop, Service
 
 PROBE = """
 import sys
-from common.lab import load_lab
+from common.files.lab import load_lab
 from services.service import Service
 lab = load_lab(sys.argv[1])
 with Service("probe", sys.argv[2], lab, config={"answer": 42, "name": "probe"}) as svc:
@@ -155,7 +155,7 @@ def test_typed_messages_arrive_as_models(two_buses):
     assert [m for m, _ in got] == sent
     assert {k for _, k in got} == {pose_key(a.lab, "r1")}
     with pytest.raises(TypeError, match="sends RobotPose, got Target"):
-        pub.put(Target(stamp=1, seq=1, robot="r1", x=0, y=0, valid_until=2))
+        pub.put(Target(stamp=now_ns(), seq=1, robot="r1", x=0, y=0, valid_until=now_ns()))
 
 
 def test_malformed_payloads_are_counted_and_dropped_while_good_ones_arrive(two_buses, caplog):
@@ -173,7 +173,7 @@ def test_malformed_payloads_are_counted_and_dropped_while_good_ones_arrive(two_b
         (good[:-1] + b',"extra":1}', None, "schema"),
         (b'{"stamp":1}', None, "schema"),
         (b"[" + b"1," * 3000 + b"1]", None, "too_large"),
-        (encode(Target(stamp=1, seq=1, robot="r1", x=0, y=0, valid_until=2)), encoding_of(Target), "unknown_type"),
+        (encode(Target(stamp=now_ns(), seq=1, robot="r1", x=0, y=0, valid_until=now_ns())), encoding_of(Target), "unknown_type"),
         (good, "application/json;Teleport", "unknown_type"),
         (encode(pose(0, robot="r2")), None, "schema"),  # robot r2 on r1's key
     ]
@@ -451,9 +451,9 @@ def test_user_password_admits_only_listed_users(tmp_path):
 
 PUBLISHING_PROBE = """
 import sys
-from common.keys import pose_key
-from common.lab import load_lab
-from common.messages import RobotPose, now_ns
+from common.wire.keys import pose_key
+from common.files.lab import load_lab
+from common.wire.messages import RobotPose, now_ns
 from services.service import Service
 lab = load_lab(sys.argv[1])
 with Service("probe", sys.argv[2], lab) as svc:

@@ -11,7 +11,7 @@ SAMPLE_PERIOD = 0.1  # s between the instants compared (the poses come at 15-50 
 
 
 def _series(run) -> tuple[str, list[tuple[int, dict[str, tuple[float, float, float]]]]]:
-    from common.messages import TruePoses
+    from common.wire.messages import TruePoses
 
     truth = [(m.stamp, {p.robot: (p.x, p.y, p.theta) for p in m.poses}) for _, m in run.other
              if isinstance(m, TruePoses)]
@@ -27,7 +27,7 @@ def _series(run) -> tuple[str, list[tuple[int, dict[str, tuple[float, float, flo
 
 def bodies_report(run, bodies: dict[str, Body] | None = None) -> dict:
     """{contacts, contact list, closest approach per pair and overall, source of the poses}."""
-    from common.messages import Contact
+    from common.wire.messages import Contact
 
     series_source, series = _series(run)
     default = Body(AMIGO_FOOTPRINT)

@@ -35,7 +35,8 @@ import tty
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
-from common.region import Region, make_region
+from common.angles import wrap_angle
+from common.coverage.region import Region, make_region
 from services.robot_bridge import arcos
 from services.robot_bridge.arcos import Cmd, RobotConfig, SyncIdentity, SipRaw
 
@@ -124,11 +125,11 @@ class EmulatedRobot:
 
         self._lock = threading.RLock()
         x, y, th = (float(v) for v in initial_pose)
-        self._pose = [x, y, arcos.wrap_angle(th)]
+        self._pose = [x, y, wrap_angle(th)]
         self.contact = contact
         if contact is not None:
             contact.set_pose(label, self._pose)
-        self._odom_origin = (x, y, arcos.wrap_angle(th))
+        self._odom_origin = (x, y, wrap_angle(th))
         self._v = 0.0          # actual translational speed, m/s
         self._w = 0.0          # actual turn rate, rad/s
         self._reset_session()
@@ -523,7 +524,7 @@ class EmulatedRobot:
             th_mid = th + self._w * dt / 2.0
             nx = x + self._v * math.cos(th_mid) * dt
             ny = y + self._v * math.sin(th_mid) * dt
-            nth = arcos.wrap_angle(th + self._w * dt)
+            nth = wrap_angle(th + self._w * dt)
             if self.contact is not None:
                 # bodies: a step into another body or across the wall is not taken; wheels stall
                 if (self._v != 0.0 or self._w != 0.0) and self.contact.blocked(self.label, (x, y, th), (nx, ny, nth), t):
@@ -553,7 +554,7 @@ class EmulatedRobot:
         ox, oy, oth = self._odom_origin
         dx, dy = self._pose[0] - ox, self._pose[1] - oy
         c, s = math.cos(oth), math.sin(oth)
-        return (c * dx + s * dy, -s * dx + c * dy, arcos.wrap_angle(self._pose[2] - oth))
+        return (c * dx + s * dy, -s * dx + c * dy, wrap_angle(self._pose[2] - oth))
 
     def _sonar_ranges(self) -> tuple[tuple[int, int], ...]:
         poses = SONAR_POSES_MM_DEG[self.subclass]

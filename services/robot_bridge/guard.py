@@ -16,8 +16,8 @@ import math
 from dataclasses import replace
 
 from common.guard import CollisionGuard, GuardLimits, Neighbour
-from common.lab import LabConfig
-from common.messages import RobotPose
+from common.files.lab import LabConfig
+from common.wire.messages import RobotPose
 from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error
 from services.robot_bridge.safety import BridgeController, DriveDecision, predict_pose
 
@@ -84,15 +84,17 @@ class BridgeGuard:
             return self.v_max  # one pose: nothing says it is slow
         return min(self.v_max, math.hypot(newest.x - older.x, newest.y - older.y) / dt)
 
-    def neighbours(self, now_ns: int) -> list[Neighbour] | None:
-        """The other robots as the guard must assume them now; None when one was never seen."""
+    def neighbours(self, now_ns: int, offset_ns: int = 0) -> list[Neighbour] | None:
+        """The other robots as the guard must assume them now; None when one was never seen.
+        offset_ns: the camera clock -> this clock (the own pose's, common.trust.clock): every
+        pose comes from the same tracker."""
         out = []
         for rid, (body, unc) in self.others.items():
             h = self.history[rid]
             if not h:
                 return None
             p = h[-1]
-            age = max(0.0, (now_ns - p.stamp) / 1e9)
+            age = max(0.0, (now_ns - p.stamp - offset_ns) / 1e9)
             speed = self._speed(h)
             travel = neighbour_travel(age, speed, self.v_max, self.settings.pose_timeout, self.neighbour_decel)
             out.append(Neighbour(rid, body, (p.x, p.y, p.theta), max(unc, p.uncertainty) + travel, speed))
@@ -108,17 +110,25 @@ class BridgeGuard:
         pose, target = controller.pose, controller.target
         if pose is None or target is None:
             return decision
-        neighbours = self.neighbours(now_ns)
+        origin = controller.poses.origin(controller.robot_id, now_ns)  # capture time by this clock
+        neighbours = self.neighbours(now_ns, origin - pose.stamp)
         if neighbours is None:
             self.counters["guard_absent_neighbour"] += 1
             return DriveDecision(0.0, 0.0, "collision_guard", decision.pose_stamp, decision.target_seq)
-        q = predict_pose(pose, now_ns, velocity, self.settings.pose_timeout)
+        q = predict_pose(pose, now_ns, velocity, self.settings.pose_timeout, origin=origin)
         s = self.settings
+        # the dead-planner speed cap of the safety rules holds for the guarded command too
+        cap = s.v_max
+        if controller.stop_margin is not None and controller.decel:
+            cap = min(cap, controller.decel * controller.stop_margin)
+        if cap != self.core.limits.v_max:
+            self.core.limits = replace(self.core.limits, v_max=cap)
 
         def law(p, t):
-            v, w = feedback_law(p, t, period=s.period, v_max=s.v_max, omega_max=s.omega_max)
-            return braking_limit(v, w, math.hypot(t[0] - p[0], t[1] - p[1]), heading_error(p, t),
+            v, w = feedback_law(p, t, period=s.period, v_max=cap, omega_max=s.omega_max)
+            v, w = braking_limit(v, w, math.hypot(t[0] - p[0], t[1] - p[1]), heading_error(p, t),
                                  decel=controller.decel, rot_decel=controller.rot_decel)
+            return max(-cap, min(cap, v)), w
 
         res = self.core.command(now_ns / 1e9, q, max(self.uncertainty, pose.uncertainty),
                                 (decision.v, decision.omega), neighbours, (target.x, target.y), law)

@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
 from common.bodies import Body, body_gap, wall_depth
-from common.messages import Contact, now_ns
-from common.region import Region
+from common.wire.messages import Contact, now_ns
+from common.coverage.region import Region
 
 CONTACT_GAP = 1e-4          # m: bodies closer than this touch
 CONTACT_HOLD = 0.25         # s without a refused step or a touch before a contact counts as over

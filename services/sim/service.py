@@ -19,9 +19,9 @@ import os
 import threading
 import time
 
-from common.keys import contact_key, status_key, truth_key
-from common.lab import LabConfig, LabConfigError
-from common.messages import Contact, TruePose, TruePoses, now_ns
+from common.wire.keys import contact_key, status_key, truth_key
+from common.files.lab import LabConfig, LabConfigError
+from common.wire.messages import Contact, TruePose, TruePoses, now_ns
 
 TRUTH_PERIOD = 0.02  # s: 50 Hz, faster than any camera the synthetic tracker imitates
 
@@ -159,11 +159,7 @@ def run(args) -> int:
 
     setup_logging(args.log_level)
     lab = load_lab_for(args.config)
-    try:
-        world = World(lab)
-    except LabConfigError as exc:
-        from services.cli import UsageError
-        raise UsageError(str(exc)) from None
+    world = World(lab)
     world.start()
     try:
         with Service("sim", "main", lab, config={"robots": len(world.ids)}) as svc:
