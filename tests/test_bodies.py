@@ -357,7 +357,7 @@ def test_a_robot_sent_at_the_wall_stops_with_its_body_inside(tmp_path):
     with BodiesLab(tmp_path, {"r1": (0.0, 0.0, 0.0)}, name="wall") as lab:
         lab.wait_tracked()
         lab.drive({"r1": (0.74, 0.0)})   # in Ω ⊖ r, but the body (0.16 m ahead of the axle) is not
-        time.sleep(12.0)
+        time.sleep(20.0)  # at the wall margin the guard lets a corner creep (1 cm/s, fading) for a while
         x0 = lab.pose("r1")[0]
         time.sleep(2.0)
         _report(lab, f"pushed to the wall, stopped at x = {x0:.3f} m")
