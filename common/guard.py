@@ -371,8 +371,11 @@ class CollisionGuard:
         elif now - self.held_since >= STUCK_AFTER and now >= self.yield_until:
             ahead = tuple(i for i in self._priority_near(pose, neighbours, moving=False)
                           if now >= self.yielded_to.get(i, -math.inf) + YIELD_COOLDOWN)
-            if not ahead and self._near_wall(pose) and now >= self.yielded_to.get(WALL, -math.inf) + YIELD_COOLDOWN:
-                ahead = (WALL,)  # held against the wall (turning would swing a corner into it): back off
+            wedged = self._near_wall(pose) and any(
+                math.dist(nb.pose[:2], pose[:2]) - self.body.reach - nb.body.reach - nb.inflation < KEEP_RIGHT_RANGE
+                for nb in neighbours)
+            if not ahead and wedged and now >= self.yielded_to.get(WALL, -math.inf) + YIELD_COOLDOWN:
+                ahead = (WALL,)  # wedged between the wall and a robot (no turn is free): back off both
             if ahead:
                 self.yielded_to.update({i: now for i in ahead})
                 self.yield_from = ahead
