@@ -119,12 +119,13 @@ def test_systemd_units_run_real_commands_and_keep_retrying():
         ini.read(unit)
         service = ini["Service"]
         argv = shlex.split(service["ExecStart"].replace("%i", "r1"))
-        assert argv[0] == "/opt/covfleet/.venv/bin/covfleet", unit.name
+        assert argv[0] == "/opt/covfleet/venv/bin/covfleet", unit.name  # deploy/install.sh's venv
         args = build_parser().parse_args(argv[1:])  # SystemExit on a renamed command or option
         assert args.config == "/etc/covfleet/lab.toml" and getattr(args, "func", None), unit.name
         assert unit.name.removeprefix("covfleet-").split("@")[0].split(".")[0] == argv[1], unit.name
         assert service["KillSignal"] == "SIGTERM" and service["Restart"] == "on-failure", unit.name
-        assert ini["Unit"]["StartLimitIntervalSec"] == "0", unit.name
+        # a bad lab file (exit 2) stops the unit; other failures retry (tests/test_deploy.py)
+        assert service["RestartPreventExitStatus"] == "2", unit.name
     bridge = (ROOT / "deploy" / "systemd" / "covfleet-bridge@.service").read_text()
     assert "--robot %i" in bridge and "dialout" in bridge
 
@@ -166,3 +167,27 @@ def test_the_generated_loopback_lab_is_the_experiment_on_127_0_0_1(tmp_path, rob
     assert fixed.network.connect == fixed.network.router_listen == ["tcp/127.0.0.1:47999"]
     with pytest.raises(ValueError, match="robots: 0"):
         write_sim_lab(tmp_path, robots=0)
+
+
+@pytest.mark.parametrize("pattern,field,reason", [
+    ({"kind": "ellipse", "a": 0.2, "b": 0.1, "offset": [0.3, 0.0]}, "pattern", "outside its own ellipse"),
+    ({"kind": "ellipse", "a": -0.2, "b": 0.1}, "pattern.a = -0.2", "greater than 0"),
+    ({"kind": "cone", "a": 0.2}, "pattern", "cone"),
+])
+def test_a_bad_sensing_pattern_is_refused_naming_the_field(pattern, field, reason):
+    with pytest.raises(LabConfigError) as err:
+        parse_lab({"planner": {"scheme": "anisotropic"}, "robots": [robot(1, pattern=pattern)]})
+    msg = str(err.value)
+    assert "robots[0]." + field in msg and reason in msg, msg
+
+
+def test_the_generated_anisotropic_lab_gives_every_robot_its_pattern_and_start_heading(tmp_path):
+    from services.lab.labfile import ANISOTROPIC_PATTERN, ANISOTROPIC_START, write_sim_lab
+
+    _, lab = write_sim_lab(tmp_path, scheme="anisotropic")
+    assert lab.planner.scheme == "anisotropic"
+    for r, start in zip(lab.robots, ANISOTROPIC_START):
+        assert r.pattern.model_dump(mode="json") == ANISOTROPIC_PATTERN and r.rotation_gain > 1
+        assert tuple(lab.sim.initial_poses[r.id]) == start
+    _, disks = write_sim_lab(tmp_path / "awgv")
+    assert all(r.pattern is None and r.rotation_gain == 1.0 for r in disks.robots)

@@ -26,7 +26,7 @@ from services.robot_bridge.safety import BridgeController, DriveDecision, predic
 NEIGHBOUR_ACCEL = 1.0
 SPEED_BASELINE = 0.2      # s of poses a neighbour's speed is measured over (tracker noise averages out)
 HISTORY = 16              # poses kept per neighbour
-GUARDED_REASONS = ("drive", "region")
+GUARDED_REASONS = ("drive", "turn", "region")  # every command that moves the robot (a turn swings its corners)
 
 
 def neighbour_travel(age: float, speed: float, v_max: float, pose_timeout: float, decel: float) -> float:
@@ -130,8 +130,11 @@ class BridgeGuard:
                                  decel=controller.decel, rot_decel=controller.rot_decel)
             return max(-cap, min(cap, v)), w
 
+        # a detour only replaces driving to a point; a turn in place (heading) or a region cut is only filtered
+        driving = decision.reason == "drive"
         res = self.core.command(now_ns / 1e9, q, max(self.uncertainty, pose.uncertainty),
-                                (decision.v, decision.omega), neighbours, (target.x, target.y), law)
+                                (decision.v, decision.omega), neighbours,
+                                (target.x, target.y) if driving else None, law if driving else None)
         self.closest = min(self.closest, res.closest)
         if res.status == "infeasible":
             return DriveDecision(0.0, 0.0, "collision_guard", decision.pose_stamp, decision.target_seq)
