@@ -2,7 +2,8 @@
 in metres, u in m/s (per unit gain α_i).
 
 Both laws are boundary integrals over the exact cell boundaries found by common.coverage.disk.envelope's
-polar envelope (Gauss–Legendre nodes on every arc / branch piece, φ evaluated there):
+polar envelope: in closed form for a constant φ (envelope.branch_flux for the branches), else
+with Gauss–Legendre nodes on every arc / branch piece, φ evaluated there:
 
 - (7) power:  u_i = α_i ∫_{∂P_i^R ∩ ∂S_i} n_i φ ds.
 - (15) AWGV:  u_i = α_i [ ∫_{∂G_i^R ∩ ∂S_i^g} n_i φ ds
@@ -33,8 +34,9 @@ from common.coverage.types import Agent, CoverageState, DiskScheme
 
 
 class LazyCells(Sequence):
-    """A read-only list of cells computed on first use (the full P_i / G_i are not needed by
-    the laws, so a planner step does not pay for them unless something looks at them)."""
+    """A read-only list of cells computed on first use.  The laws and H never use the polygons
+    (they integrate on the exact curves), so a step that only needs u and H (a simulation, a
+    sweep) does not pay for them; the planner, which publishes the cells, computes them once."""
 
     def __init__(self, compute: Callable[[], list[BaseGeometry]]) -> None:
         self._compute: Callable[[], list[BaseGeometry]] | None = compute
@@ -52,12 +54,19 @@ class LazyCells(Sequence):
     def __len__(self) -> int:
         return len(self._get())
 
+    def __eq__(self, other) -> bool:
+        return list(self._get()) == list(other) if isinstance(other, Sequence) else NotImplemented
+
+    __hash__ = None  # type: ignore[assignment]  (mutable-looking sequence, like list)
+
     def __repr__(self) -> str:
         return f"LazyCells({'not computed' if self._cells is None else self._cells!r})"
 
 
-def _phi(density: Density, pts: np.ndarray) -> np.ndarray:
-    """φ at points of any leading shape (..., 2)."""
+def _phi(density: Density, pts: np.ndarray) -> np.ndarray | float:
+    """φ at points of any leading shape (..., 2); a constant φ as one float (broadcasts)."""
+    if getattr(density, "is_uniform", False):
+        return float(density(pts.reshape(-1, 2)[:1])[0]) if pts.size else 0.0
     flat = pts.reshape(-1, 2)
     return np.asarray(density(flat), float).reshape(pts.shape[:-1])
 
@@ -72,9 +81,21 @@ def disk_law(cells: DiskCells, density: Density = UNIFORM, nodes: int = 5) -> np
     kind = p.constraints.kind[p.hi]
     q0 = cells.positions
     # Arc term: the sensing circle translates with q_i, so its normal speed is n·δ.
-    idx, q, nds, _ = geo.boundary_nodes(p, q0, kind == geo.DISK, nodes)
-    if len(idx):
-        np.add.at(grad, p.owner[idx], (_phi(density, q)[..., None] * nds).sum(axis=1))
+    if getattr(density, "is_uniform", False):
+        # constant φ: ∫ n ds over an arc of radius R from ψ0 to ψ1 is R (sin ψ1 − sin ψ0, cos ψ0 − cos ψ1)
+        arcs = np.flatnonzero(kind == geo.DISK)
+        if len(arcs):
+            value = float(density(np.zeros((1, 2)))[0])
+            R = value / p.constraints.alpha[p.hi[arcs]]
+            psi0, psi1 = p.psi0[arcs], p.psi1[arcs]
+            arc = np.empty((len(arcs), 2))
+            arc[:, 0] = R * (np.sin(psi1) - np.sin(psi0))
+            arc[:, 1] = R * (np.cos(psi0) - np.cos(psi1))
+            np.add.at(grad, p.owner[arcs], arc)
+    else:
+        idx, q, nds, _ = geo.boundary_nodes(p, q0, kind == geo.DISK, nodes)
+        if len(idx):
+            np.add.at(grad, p.owner[idx], (np.asarray(_phi(density, q))[..., None] * nds).sum(axis=1))
     if cells.scheme == "awgv":
         # When r_i + r_j = 0 the branches ∂H_ij and ∂H_ji coincide (no neutral strip) and the
         # two terms of the pair cancel exactly; skip them (they grow like 1/‖q_i − q_j‖).
@@ -82,6 +103,14 @@ def disk_law(cells: DiskCells, density: Density = UNIFORM, nodes: int = 5) -> np
         hyp = kind == geo.HYPERBOLA
         partner = np.where(hyp, p.constraints.other[p.hi], 0)
         hyp &= r[p.owner] + r[partner] >= 1e-15
+        if getattr(density, "is_uniform", False):
+            idx = np.flatnonzero(hyp)
+            if len(idx):
+                value = float(density(np.zeros((1, 2)))[0])
+                ti, tj = geo.branch_flux(p, q0, idx)
+                np.add.at(grad, p.owner[idx], value * ti)                       # G_i's own branch
+                np.add.at(grad, p.constraints.other[p.hi[idx]], -value * tj)    # moves with q_j too
+            return grad
         idx, q, _, ds = geo.boundary_nodes(p, q0, hyp, nodes)
         if len(idx):
             owner = p.owner[idx]
@@ -135,7 +164,7 @@ def disk_state(scheme: DiskScheme, region: Region, agents: Sequence[Agent], dens
         if full_cells else None
     return CoverageState(
         scheme=scheme,
-        cells=limited.polygons(),
+        cells=LazyCells(limited.polygons),  # type: ignore[arg-type]
         full_cells=full,
         common_region=None,
         cell_mass=mass,
