@@ -21,6 +21,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from common.bodies import BodySpec
 from common.errors import CovfleetError, describe_field_errors
 from common.coverage.region import Region, make_region
 from common.coverage.types import Scheme
@@ -92,6 +93,7 @@ class RobotSection(_Section):
     pattern: SensingPatternSpec | None = None
     gain: Real = Field(default=1.0, gt=0, le=1e3)
     rotation_gain: Real = Field(default=1.0, ge=0, le=1e3)
+    body: BodySpec = Field(default_factory=BodySpec)  # footprint about the robot point; default AmigoBot
 
     @field_validator("offset")
     @classmethod
@@ -167,6 +169,9 @@ class BridgeSection(_Section):
     # TRANSDECEL/ROTDECEL, else 0.5 m/s² and 300 deg/s² (AmigoBot FLASH defaults)
     decel: Real | None = Field(default=None, gt=0, le=20.0)
     rot_decel: Real | None = Field(default=None, gt=0, le=100.0)
+    # filter every command so no body reaches another or the wall (common/guard.py); false: the
+    # chapter's bare law, for experiments (the simulator still counts every contact)
+    collision_guard: bool = True
     # time and trust (common/trust/clock.py, docs/time-and-trust.md)
     future_tolerance: Real = Field(default=5.0, gt=0, le=60)   # s a stamp may be ahead of this clock
     clock_window: Real = Field(default=5.0, ge=0.5, le=60)     # s of offset history per sender
@@ -316,6 +321,14 @@ class LabConfig(_Section):
                 raise ValueError(f"sim.initial_poses.{rid}: no robot with this id (known: {', '.join(sorted(ids))})")
             if region is not None and not region.contains((x, y), tolerance=1e-9):
                 raise ValueError(f"sim.initial_poses.{rid} = ({x}, {y}): outside the region")
+        if region is not None and self.sim.initial_poses:
+            from common.bodies import pose_problems  # bodies: no two in contact, none across the wall
+
+            robots = {r.id: r for r in self.robots}
+            poses = {rid: p for rid, p in self.sim.initial_poses.items() if rid in robots}
+            problems = pose_problems(poses, {rid: robots[rid].body.body() for rid in poses}, region)
+            if problems:
+                raise ValueError("sim.initial_poses: " + "; ".join(problems))
         return self
 
     @model_validator(mode="after")

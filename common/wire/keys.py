@@ -3,6 +3,7 @@
     robot/<id>/pose | target | cmd | state     RobotPose | Target | WheelCommand | RobotState
     planner/cells                              CoverageSnapshot
     sim/truth                                  TruePoses
+    sim/contact                                Contact
     fleet/estop                                EStop
     tracker/frame                               CameraFrame (low-rate JPEG + detections)
     alive/<service>/<instance>                 liveliness tokens (no payload)
@@ -17,7 +18,7 @@ import re
 from dataclasses import dataclass
 
 from common.errors import CovfleetError
-from common.wire.messages import (AliveChange, CameraFrame, CoverageSnapshot, EStop, Message, RobotPose, RobotState,
+from common.wire.messages import (AliveChange, CameraFrame, Contact, CoverageSnapshot, EStop, Message, RobotPose, RobotState,
                              ServiceStatus, Target, TruePoses, WheelCommand)
 
 ROOT = "covfleet"
@@ -33,6 +34,7 @@ MODEL_FOR_KIND: dict[str, type[Message]] = {
     "state": RobotState,
     "cells": CoverageSnapshot,
     "truth": TruePoses,
+    "contact": Contact,
     "estop": EStop,
     "status": ServiceStatus,
     "alive": AliveChange,  # only as the recorder's liveliness channel
@@ -103,6 +105,10 @@ def truth_key(lab: str) -> str:
     return f"{lab_prefix(lab)}/sim/truth"
 
 
+def contact_key(lab: str) -> str:
+    return f"{lab_prefix(lab)}/sim/contact"
+
+
 def estop_key(lab: str) -> str:
     return f"{lab_prefix(lab)}/fleet/estop"
 
@@ -169,6 +175,8 @@ def parse_key(key: str) -> KeyInfo:
             return KeyInfo(lab, "cells")
         case ["sim", "truth"]:
             return KeyInfo(lab, "truth")
+        case ["sim", "contact"]:
+            return KeyInfo(lab, "contact")
         case ["fleet", "estop"]:
             return KeyInfo(lab, "estop")
         case ["tracker", "frame"]:

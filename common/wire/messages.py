@@ -130,6 +130,7 @@ CommandReason = Literal[
     "no_pose",        # no pose received yet
     "estop",          # fleet e-stop engaged
     "region",         # command would leave the region
+    "collision_guard",  # no command is known to keep the body off the other robots and the wall: stopped
     "link_lost",      # serial link to the robot lost
     "connect",        # zero velocity sent first on (re)connect
     "keepalive",      # repeat of the last command to feed the robot's watchdog
@@ -234,6 +235,22 @@ class TruePoses(Message):
     poses: list[TruePose] = Field(max_length=256)
 
 
+class Contact(Message):
+    """One contact the simulator saw between two bodies, or a body and the wall (floor frame, m):
+    published when it starts, while it lasts (every 0.5 s) and when it ends."""
+
+    stamp: Stamp
+    a: Id                              # robot
+    b: Id                              # the other robot, or "wall"
+    x: Coord                           # where: the middle of the touching region
+    y: Coord
+    depth: Radius                      # deepest penetration so far (m); 0 = touching, pushed back
+    duration: float = Field(ge=0, le=1e9, description="s")  # since it started
+    started: Stamp
+    ended: bool = False
+    count: Count = 0                   # contacts seen so far in this simulator run
+
+
 def _finite_json(value: JsonValue) -> JsonValue:
     # pydantic's JsonValue accepts NaN/Infinity in JSON input; the bus does not.
     if isinstance(value, float) and not math.isfinite(value):
@@ -281,7 +298,7 @@ class AliveChange(Message):
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.__name__: cls
     for cls in (RobotPose, Target, WheelCommand, RobotState, CoverageSnapshot, EStop, TruePoses,
-                ServiceStatus, AliveChange)
+                ServiceStatus, AliveChange, Contact)
 }
 
 

@@ -172,6 +172,11 @@ def _up(args) -> int:
     from common.files.specs import MAX_AGENTS
     if not 1 <= args.robots <= MAX_AGENTS:
         raise UsageError(f"--robots {args.robots}: need 1..{MAX_AGENTS} (what the planner's snapshot carries)")
+    from services.lab.labfile import start_poses
+    try:  # bodies: the floor must hold that many robots without contact
+        start_poses(args.robots)
+    except ValueError as exc:
+        raise UsageError(f"--robots {args.robots}: {exc}") from None
     _check_seconds(args.seconds)
     parse_lab({"name": args.lab}, source="--lab")
     return _up_command(args)

@@ -10,6 +10,7 @@ from __future__ import annotations
 EXTRA_FOR_MODULE: dict[str, tuple[str, str]] = {
     "cv2": ("tracker", "opencv-python-headless"),
     "serial": ("bridge", "pyserial"),
+    "daqp": ("bridge", "daqp"),
     "mcap": ("recorder", "mcap"),
     "matplotlib": ("analysis", "matplotlib"),
     "foxglove": ("view", "foxglove-sdk"),

@@ -13,8 +13,8 @@ class Monitor:
 
     def __init__(self, lab) -> None:
         from common.bus import open_bus
-        from common.wire.keys import alive_all, all_robots_key, cells_key
-        from common.wire.messages import CoverageSnapshot, WheelCommand
+        from common.wire.keys import alive_all, all_robots_key, cells_key, contact_key
+        from common.wire.messages import Contact, CoverageSnapshot, WheelCommand
 
         self.bus = open_bus(lab, retry_for=10.0)
         self.lock = threading.Lock()
@@ -25,6 +25,12 @@ class Monitor:
         self.bus.subscribe(cells_key(lab.name), CoverageSnapshot, self._on_snapshot)
         self.bus.subscribe(all_robots_key(lab.name, "cmd"), WheelCommand, self._on_cmd)
         self.bus.subscribe_alive(alive_all(lab.name), self._on_alive)
+        self.contacts = 0  # bodies that touched, as the simulator counts them
+        self.bus.subscribe(contact_key(lab.name), Contact, self._on_contact)
+
+    def _on_contact(self, msg, _key) -> None:
+        with self.lock:
+            self.contacts = max(self.contacts, msg.count)
 
     def _on_snapshot(self, snap, _key) -> None:
         with self.lock:
@@ -56,7 +62,7 @@ class Monitor:
         ha = f"{snap.Ha:6.2f} %" if tracked else "   -    "
         rnd = f"round {snap.plan_round:3d}" if snap else "round   -"
         robots = "  ".join(f"{rid} {reasons.get(rid, '-'):<12}" for rid in sorted(reasons))
-        return f"{elapsed:6.1f} s  H_a {ha}  {rnd}  {robots}"
+        return f"{elapsed:6.1f} s  H_a {ha}  {rnd}  contacts {self.contacts}  {robots}"
 
     def close(self) -> None:
         self.bus.close()

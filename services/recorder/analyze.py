@@ -30,6 +30,7 @@ from pathlib import Path
 
 from common.runs import RunRecord, load_run
 from services.recorder.checks import accepted_poses, statistics_warnings
+from services.recorder.contacts import bodies_report
 from services.recorder.context import AnalysisError, RunContext, find_context
 from services.recorder.recompute import (CoverageSeries, agreement, analysis_instants, recompute_coverage, run_start_ns,
                                          tracking_errors, true_tracks)
@@ -156,6 +157,7 @@ def analyze_run(path: str | Path, *, config: str | None = None, tolerance: float
         "latency_pose_to_cmd_ms": summary_stats(all_lat, 1e3),
         "latency_capture_to_record_ms": summary_stats(capture_to_record, 1e3),
         "trajectories": trajectories(run, t0),
+        "bodies": bodies_report(run, ctx.bodies),
     }
     return report, run, ctx, series
 

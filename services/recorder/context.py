@@ -37,6 +37,7 @@ class RunContext:
     pose_timeout: float = 0.5    # s, a pose older than this is stale (robot held)
     source: str = ""             # where this came from (for the report)
     density_spec: Any = None     # common.files.specs.DensitySpec; None = φ ≡ 1 (what the lab's planner uses)
+    bodies: dict | None = None   # robot id -> common.bodies.Body (lab file); None: the AmigoBot's
     # the bridges' acceptance rules (common.trust.acceptance): poses they would have refused are dropped
     future_tolerance: float = 5.0  # s
     clock_window: float = 5.0      # s
@@ -76,7 +77,7 @@ def context_from_lab(lab, source: str = "") -> RunContext:
                       robots=robots, scheme=lab.planner.scheme, period=lab.planner.period,
                       pose_timeout=lab.planner.pose_timeout, source=source,
                       future_tolerance=lab.bridge.future_tolerance, clock_window=lab.bridge.clock_window,
-                      frame_period=1.0 / lab.tracker.fps)
+                      frame_period=1.0 / lab.tracker.fps, bodies={r.id: r.body.body() for r in lab.robots})
 
 
 def context_from_metadata(info: dict, source: str = "") -> RunContext:

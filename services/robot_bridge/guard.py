@@ -1,0 +1,147 @@
+"""The bridge's collision guard: the other robots' newest poses, and every driving command
+filtered by common/guard.py before it reaches the robot.
+
+Neighbours come from the tracker's poses of every robot (robot/*/pose). Each is inflated by its
+uncertainty bound r_j and by how far it can have moved since its capture stamp: from its speed
+over its recent poses, accelerating at most at NEIGHBOUR_ACCEL and never faster than v_max,
+until its own bridge finds that pose stale (bridge.pose_timeout, the stale-pose rule) and brakes
+it at the AmigoBot's deceleration (neighbour_travel). A robot of the lab never seen at all could
+be anywhere: the guard then lets nothing drive ("collision_guard").
+Times are wall-clock ns, as the message stamps.
+"""
+from __future__ import annotations
+
+import collections
+import math
+from dataclasses import replace
+
+from common.guard import CollisionGuard, GuardLimits, Neighbour
+from common.files.lab import LabConfig
+from common.wire.messages import RobotPose
+from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error
+from services.robot_bridge.safety import BridgeController, DriveDecision, predict_pose
+
+# m/s²: how fast a neighbour may speed up beyond its measured speed. The AmigoBot's FLASH
+# TRANSACC is 500 mm/s² (the bridges never raise it); twice that, for margin.
+NEIGHBOUR_ACCEL = 1.0
+SPEED_BASELINE = 0.2      # s of poses a neighbour's speed is measured over (tracker noise averages out)
+HISTORY = 16              # poses kept per neighbour
+GUARDED_REASONS = ("drive", "turn", "region")  # every command that moves the robot (a turn swings its corners)
+
+
+def neighbour_travel(age: float, speed: float, v_max: float, pose_timeout: float, decel: float) -> float:
+    """How far (m) a neighbour can be from its pose `age` s after its capture: it speeds up from
+    `speed` at NEIGHBOUR_ACCEL up to v_max until its own bridge finds that pose stale
+    (pose_timeout, the stale-pose rule every bridge applies) and then brakes at `decel` m/s²."""
+    moving = min(age, pose_timeout)
+    v_end = min(v_max, speed + NEIGHBOUR_ACCEL * moving)
+    reach = min(v_max * moving, speed * moving + 0.5 * NEIGHBOUR_ACCEL * moving * moving)
+    if age > pose_timeout:
+        braking = age - pose_timeout
+        reach += min(v_end * v_end / (2.0 * decel), v_end * braking)
+    return reach
+
+
+class BridgeGuard:
+    """One bridge's view of the other robots and its guard (see the module docstring)."""
+
+    def __init__(self, lab: LabConfig, robot_id: str) -> None:
+        me = lab.robot(robot_id)
+        self.robot_id = robot_id
+        self.uncertainty = me.uncertainty
+        self.v_max = lab.bridge.v_max
+        self.settings = lab.bridge
+        self.others = {r.id: (r.body.body(), r.uncertainty) for r in lab.robots if r.id != robot_id}
+        self.history: dict[str, collections.deque[RobotPose]] = {rid: collections.deque(maxlen=HISTORY)
+                                                                  for rid in self.others}
+        decel = lab.bridge.decel or 0.5
+        self.neighbour_decel = decel
+        self.core = CollisionGuard(robot_id, me.body.body(), lab.region_polygon(),
+                                   GuardLimits(lab.bridge.v_max, lab.bridge.omega_max, lab.bridge.period, decel))
+        self.counters = {"guard_absent_neighbour": 0, "guard_neighbour_poses": 0}
+        self.closest = math.inf  # m: smallest margin the guard has seen (status, in mm)
+
+    def set_decel(self, decel: float | None) -> None:
+        if decel:
+            self.core.limits = replace(self.core.limits, decel=decel)
+
+    def on_pose(self, pose: RobotPose, _key: str = "") -> None:
+        h = self.history.get(pose.robot)
+        if h is None:
+            return  # our own pose (the controller has it) or a robot the lab does not have
+        if h and pose.stamp <= h[-1].stamp:
+            return
+        h.append(pose)
+        self.counters["guard_neighbour_poses"] += 1
+
+    def _speed(self, h: collections.deque[RobotPose]) -> float:
+        newest = h[-1]
+        older = next((p for p in reversed(h) if newest.stamp - p.stamp >= SPEED_BASELINE * 1e9), None)
+        if older is None:
+            older = h[0]
+        dt = (newest.stamp - older.stamp) / 1e9
+        if dt <= 0:
+            return self.v_max  # one pose: nothing says it is slow
+        return min(self.v_max, math.hypot(newest.x - older.x, newest.y - older.y) / dt)
+
+    def neighbours(self, now_ns: int, offset_ns: int = 0) -> list[Neighbour] | None:
+        """The other robots as the guard must assume them now; None when one was never seen.
+        offset_ns: the camera clock -> this clock (the own pose's, common.trust.clock): every
+        pose comes from the same tracker."""
+        out = []
+        for rid, (body, unc) in self.others.items():
+            h = self.history[rid]
+            if not h:
+                return None
+            p = h[-1]
+            age = max(0.0, (now_ns - p.stamp - offset_ns) / 1e9)
+            speed = self._speed(h)
+            travel = neighbour_travel(age, speed, self.v_max, self.settings.pose_timeout, self.neighbour_decel)
+            out.append(Neighbour(rid, body, (p.x, p.y, p.theta), max(unc, p.uncertainty) + travel, speed))
+        return out
+
+    def apply(self, decision: DriveDecision, controller: BridgeController, now_ns: int,
+              velocity: tuple[float, float] | None) -> DriveDecision:
+        """The decision with its (v, ω) filtered; a stop with reason collision_guard when no
+        command is known to be safe (QP infeasible, a neighbour never seen, or this body inside
+        a neighbour's worst-case reach). Stops of the safety rules pass unchanged."""
+        if decision.reason not in GUARDED_REASONS or (decision.v == 0.0 and decision.omega == 0.0):
+            return decision
+        pose, target = controller.pose, controller.target
+        if pose is None or target is None:
+            return decision
+        origin = controller.poses.origin(controller.robot_id, now_ns)  # capture time by this clock
+        neighbours = self.neighbours(now_ns, origin - pose.stamp)
+        if neighbours is None:
+            self.counters["guard_absent_neighbour"] += 1
+            return DriveDecision(0.0, 0.0, "collision_guard", decision.pose_stamp, decision.target_seq)
+        q = predict_pose(pose, now_ns, velocity, self.settings.pose_timeout, origin=origin)
+        s = self.settings
+        # the dead-planner speed cap of the safety rules holds for the guarded command too
+        cap = s.v_max
+        if controller.stop_margin is not None and controller.decel:
+            cap = min(cap, controller.decel * controller.stop_margin)
+        if cap != self.core.limits.v_max:
+            self.core.limits = replace(self.core.limits, v_max=cap)
+
+        def law(p, t):
+            v, w = feedback_law(p, t, period=s.period, v_max=cap, omega_max=s.omega_max)
+            v, w = braking_limit(v, w, math.hypot(t[0] - p[0], t[1] - p[1]), heading_error(p, t),
+                                 decel=controller.decel, rot_decel=controller.rot_decel)
+            return max(-cap, min(cap, v)), w
+
+        # a detour only replaces driving to a point; a turn in place (heading) or a region cut is only filtered
+        driving = decision.reason == "drive"
+        res = self.core.command(now_ns / 1e9, q, max(self.uncertainty, pose.uncertainty),
+                                (decision.v, decision.omega), neighbours,
+                                (target.x, target.y) if driving else None, law if driving else None)
+        self.closest = min(self.closest, res.closest)
+        if res.status == "infeasible":
+            return DriveDecision(0.0, 0.0, "collision_guard", decision.pose_stamp, decision.target_seq)
+        # a safe command exists, also when it is (almost) zero: the law's reason stands and the
+        # status counts guard_filtered / guard_stopped (the robot waits, it is not in a fault)
+        return replace(decision, v=res.v, omega=res.omega)
+
+    def status_counters(self) -> dict[str, int]:
+        closest_mm = int(round(self.closest * 1000)) if math.isfinite(self.closest) else -1
+        return {**self.counters, **self.core.counters, "guard_closest_margin_mm": closest_mm}

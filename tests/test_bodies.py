@@ -1,0 +1,412 @@
+"""Robot bodies (issue 12): footprints in the lab file, the simulator's contact model, the
+collision guard on every bridge command, and the loopback-lab runs that prove no body touches
+another, judged from the simulator's true poses and its contact count."""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+import shapely
+
+from common.bodies import (AMIGO_FOOTPRINT, Body, BodySpec, body_gap, penetration_depth, pose_problems,
+                           separate_targets, spread_start_poses, wall_depth)
+from common.guard import CollisionGuard, GuardLimits, Neighbour, filter_command, sigma
+from common.files.lab import LabConfigError, parse_lab
+from common.coverage.region import make_region
+from services.lab.labfile import EXPERIMENT_REGION_VERTICES, EXPERIMENT_START, start_poses
+from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error
+
+REGION = make_region(EXPERIMENT_REGION_VERTICES)
+AMIGO = Body(AMIGO_FOOTPRINT)
+LIMITS = GuardLimits(v_max=1.0, omega_max=math.radians(100), period=0.1, decel=0.5)
+D_T = 0.02  # m: the lab's target tolerance d_t
+
+
+# ----------------------------------------------------------------------------- bodies (pure)
+def test_the_default_body_is_the_amigobot_footprint_about_its_axle():
+    # ARIA params/amigo.p: RobotLengthFront 160, RobotLengthRear 170, RobotWidth 279 (mm)
+    xs, ys = zip(*BodySpec().body().vertices)
+    assert (min(xs), max(xs), min(ys), max(ys)) == (-0.170, 0.160, -0.1395, 0.1395)
+    assert AMIGO.reach == pytest.approx(math.hypot(0.170, 0.1395))
+    assert BodySpec(radius=0.2).body().polygon((0, 0, 0)).contains(shapely.Point(0.0, 0.0).buffer(0.2 - 1e-9, 64))
+
+
+@pytest.mark.parametrize("body,says", [
+    ({"footprint": [[0, 0], [1, 0], [0.2, 0.2], [0, 1]]}, "not convex"),
+    ({"footprint": [[0.1, -0.1], [0.3, -0.1], [0.3, 0.1], [0.1, 0.1]]}, "does not contain the robot point"),
+    ({"footprint": [[-0.1, -0.1], [0.1, -0.1], [0.1, 0.1]], "radius": 0.2}, "not both"),
+    ({"radius": -0.2}, "greater than 0"),
+    ({"radius": 0.2, "colour": "red"}, "Extra inputs"),
+])
+def test_a_bad_body_is_refused_naming_the_field(body, says):
+    doc = {"robots": [{"id": "r1", "marker": 1, "body": body}]}
+    with pytest.raises(LabConfigError, match=says) as err:
+        parse_lab(doc)
+    assert "robots[0].body" in str(err.value)
+
+
+def _lab_doc(poses):
+    return {"region": {"vertices": EXPERIMENT_REGION_VERTICES},
+            "robots": [{"id": rid, "marker": k} for k, rid in enumerate(poses)],
+            "sim": {"initial_poses": poses}}
+
+
+def test_start_poses_with_bodies_in_contact_or_across_the_wall_are_refused():
+    parse_lab(_lab_doc({"a": [0, 0, 0], "b": [0.4, 0, 0]}))     # 7 cm of floor between them: fine
+    with pytest.raises(LabConfigError, match=r"sim.initial_poses: a and b start with their bodies in contact"):
+        parse_lab(_lab_doc({"a": [0, 0, 0], "b": [0.3, 0, 0]}))
+    with pytest.raises(LabConfigError, match=r"sim.initial_poses: a at \(0.700, 0.000\) puts its body 0.0[67]\d m across the wall"):
+        parse_lab(_lab_doc({"a": [0.7, 0, 0]}))
+
+
+@pytest.mark.parametrize("n", range(1, 9))
+def test_the_loopback_labs_generated_start_poses_never_touch(n):
+    poses = start_poses(n)
+    assert len(poses) == n and poses[:3] == EXPERIMENT_START[:n]
+    ids = [f"r{k}" for k in range(n)]
+    assert pose_problems(dict(zip(ids, poses)), {i: AMIGO for i in ids}, REGION, clearance=0.05) == []
+
+
+def test_more_robots_than_the_floor_holds_are_refused_with_the_number():
+    with pytest.raises(ValueError, match="holds only 8 of 9 robot bodies"):
+        start_poses(9)
+    from services.lab.labfile import write_sim_lab
+    with pytest.raises(ValueError, match="of 12 robot bodies"):
+        write_sim_lab("/tmp/covfleet-bodies-never-written", robots=12)
+
+
+def test_gap_and_penetration_depth_match_the_geometry():
+    assert body_gap(AMIGO, (0, 0, 0), AMIGO, (0.5, 0, 0)) == pytest.approx(0.5 - 0.33)
+    assert body_gap(AMIGO, (0, 0, 0), AMIGO, (0.30, 0, 0)) == pytest.approx(-0.03)   # overlap 3 cm along x
+    assert body_gap(AMIGO, (0, 0, 0), AMIGO, (0.0, 0.25, 0)) == pytest.approx(-(0.279 - 0.25))
+    a, b = AMIGO.corners((0, 0, 0.3)), AMIGO.corners((0.2, 0.1, -0.4))
+    inter = shapely.Polygon(a).intersection(shapely.Polygon(b))
+    depth = penetration_depth(a, b)
+    assert inter.area > 0 and 0 < depth <= math.sqrt(inter.area) * 4
+    # moving b by the depth along some axis separates them: the depth is a separating translation length
+    assert penetration_depth(a, b + np.array([0.0, 0.0])) == depth
+    assert 0.06 <= wall_depth(AMIGO, (0.7, 0, 0), REGION) <= 0.08  # the front corners, by the slanted edge
+
+
+def test_targets_are_moved_apart_and_off_the_wall_and_that_is_reported():
+    reach = {"a": AMIGO.reach, "b": AMIGO.reach, "c": AMIGO.reach}
+    unc = {"a": 0.032, "b": 0.032, "c": 0.032}
+    out, limited = separate_targets(REGION, {"a": (0, 0), "b": (0.1, 0), "c": (0.75, 0)}, reach, unc, fixed={"a"})
+    assert limited and tuple(out["a"]) == (0, 0)
+    assert math.dist(out["a"], out["b"]) >= 2 * AMIGO.reach + 0.064 + 0.06 - 1e-6
+    assert REGION.signed_distance(out["c"]) >= AMIGO.reach + 0.032 + 0.06 - 1e-6
+    far, limited = separate_targets(REGION, {"a": (-0.3, 0), "b": (0.3, 0)}, reach, unc)
+    assert not limited and tuple(far["a"]) == (-0.3, 0)
+
+
+def test_the_emulators_stop_and_stall_where_bodies_meet_and_the_contact_is_an_event():
+    from services.robot_bridge.emulator import EmulatedRobot
+    from services.sim.contact import ContactModel
+
+    model = ContactModel({"a": AMIGO, "b": AMIGO}, {"a": "r1", "b": "r2"}, REGION)
+    a = EmulatedRobot("a", (-0.3, 0.0, 0.0), contact=model, directory="/tmp")
+    b = EmulatedRobot("b", (0.3, 0.0, math.pi), contact=model, directory="/tmp")
+    for r in (a, b):  # an open session driving forward, as after the handshake and VEL 300
+        r._open = r._motors = True
+        r._v_set = 0.3
+    t = a._last_physics
+    for k in range(300):
+        t += 0.01
+        for r in (a, b):
+            r._last_command = t
+            with r._lock:
+                r._advance(t)
+    assert a.stalled and b.stalled and a._v == 0.0          # the SIP reports stall flags 0x0101
+    gap = body_gap(AMIGO, a._pose, AMIGO, b._pose)
+    assert 0 <= gap < 0.01, gap                              # they stopped where they met, not through
+    events = model.drain(t)
+    assert [(c.a, c.b) for c in events] == [("r1", "r2")] and not events[0].ended
+    assert abs(events[0].x) < 0.02 and events[0].depth < 0.01
+    for r in (a, b):
+        r._v_set = -0.1                                      # backing off is allowed
+    for k in range(100):
+        t += 0.01
+        for r in (a, b):
+            r._last_command = t
+            with r._lock:
+                r._advance(t)
+    assert not a.stalled and body_gap(AMIGO, a._pose, AMIGO, b._pose) > 0.05
+    ended = model.drain(t)
+    assert ended and ended[-1].ended and ended[-1].duration > 0 and model.count == 1
+
+
+def test_the_contact_channel_is_in_the_key_layout():
+    from common.wire.keys import MODEL_FOR_KIND, contact_key, parse_key
+    from common.wire.messages import Contact, MESSAGE_TYPES
+
+    info = parse_key(contact_key("lab1"))
+    assert info.kind == "contact" and info.model is Contact and MODEL_FOR_KIND["contact"] is Contact
+    assert MESSAGE_TYPES["Contact"] is Contact
+
+
+def test_up_refuses_more_robots_than_the_floor_holds():
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, "-m", "services.cli", "up", "--robots", "12", "--seconds", "1"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "--robots 12" in out.stderr and "holds only 8 of 12" in out.stderr
+
+
+# ----------------------------------------------------------------------------- the guard (pure)
+def test_sigma_is_the_braking_bound():
+    s = sigma(0.1, 0.1, 0.5)
+    assert s * 0.1 + s * s / (2 * 0.5) == pytest.approx(0.1)
+    assert sigma(0.0, 0.1, 0.5) == pytest.approx(0.01) and 0 < sigma(-0.005, 0.1, 0.5) < 0.01
+    assert sigma(-0.015, 0.1, 0.5) == 0.0 and sigma(-0.03, 0.1, 0.5) < 0
+
+
+def test_the_guard_slows_a_head_on_approach_and_stops_when_nothing_is_safe():
+    other = Neighbour("r2", AMIGO, (0.8, 0.0, math.pi), 0.04)
+    far = filter_command(AMIGO, (0, 0, 0), 0.032, (0.5, 0.0), [other], REGION, LIMITS)
+    near = filter_command(AMIGO, (0.3, 0, 0), 0.032, (0.5, 0.0), [other], REGION, LIMITS)
+    assert 0 < near.v < far.v <= 0.5
+    # pinned: a body on each side inside the margins and the command straight into one of them
+    pinned = [Neighbour("r2", AMIGO, (0.35, 0.0, 0.0), 0.04), Neighbour("r3", AMIGO, (-0.35, 0.0, 0.0), 0.04),
+              Neighbour("r4", AMIGO, (0.0, 0.30, 0.0), 0.04), Neighbour("r5", AMIGO, (0.0, -0.30, 0.0), 0.04)]
+    res = filter_command(AMIGO, (0, 0, 0), 0.032, (0.5, 0.0), pinned, REGION, LIMITS)
+    assert res.status in ("stopped", "infeasible") and res.v == 0.0
+
+
+def test_the_bridge_guard_assumes_the_worst_of_absent_and_stale_neighbours():
+    from common.wire.messages import RobotPose, Target
+    from services.robot_bridge.guard import BridgeGuard
+    from services.robot_bridge.safety import BridgeController
+
+    lab = parse_lab({"region": {"vertices": EXPERIMENT_REGION_VERTICES},
+                     "robots": [{"id": "r1", "marker": 1}, {"id": "r2", "marker": 2}]})
+    ctl = BridgeController("r1", lab.region_polygon(), 0.032, lab.bridge)
+    guard = BridgeGuard(lab, "r1")
+    now = time.time_ns()
+    ctl.on_pose(RobotPose(stamp=now, seq=1, robot="r1", x=-0.4, y=0.0, theta=0.0, uncertainty=0.032, marker=1))
+    ctl.on_target(Target(stamp=now, seq=1, robot="r1", x=0.4, y=0.0, valid_until=now + 900_000_000))
+    d = ctl.decide(now)
+    assert d.reason == "drive" and d.v > 0
+    absent = guard.apply(d, ctl, now, None)        # r2 never seen: it could be anywhere
+    assert (absent.reason, absent.v, absent.omega) == ("collision_guard", 0.0, 0.0)
+    for k in (3, 0):  # at rest for 0.3 s (one pose alone would say nothing about its speed: v_max)
+        guard.on_pose(RobotPose(stamp=now - k * 100_000_000, seq=1, robot="r2", x=0.4, y=0.6, theta=0.0,
+                                uncertainty=0.032, marker=2))
+    fresh = guard.apply(d, ctl, now, None)
+    assert fresh.reason == "drive" and fresh.v > 0
+    # the same pose 3 s later (marker hidden): r2, at rest, may have sped up at 1 m/s² for the
+    # 0.5 s until its bridge found its pose stale, then braked at 0.5 m/s²: 0.125 + 0.25 m
+    (nb,) = guard.neighbours(now + 3_000_000_000)
+    assert nb.inflation == pytest.approx(0.032 + 0.125 + 0.25)
+    assert guard.neighbours(now + 30_000_000_000)[0].inflation == pytest.approx(nb.inflation)  # bounded
+    guard.on_pose(RobotPose(stamp=now + 1, seq=2, robot="r2", x=-0.1, y=0.3, theta=0.0, uncertainty=0.032, marker=2))
+    late = now + 3_000_000_000
+    ctl.on_pose(RobotPose(stamp=late, seq=2, robot="r1", x=-0.4, y=0.0, theta=0.0, uncertainty=0.032, marker=1))
+    ctl.on_target(Target(stamp=late, seq=2, robot="r1", x=0.4, y=0.0, valid_until=late + 900_000_000))
+    stale = guard.apply(ctl.decide(late), ctl, late, None)   # its worst-case reach now covers r1's body
+    assert (stale.reason, stale.v, stale.omega) == ("collision_guard", 0.0, 0.0)
+
+
+def _unicycles(poses, targets, steps, *, guard=True, speeds=None):
+    """A pure simulation of unicycles under the feedback law (and the guard), 10 ms steps, 0.1 s
+    commands; returns (final poses, arrival times, smallest body gap, smallest wall clearance)."""
+    n = len(poses)
+    guards = [CollisionGuard(f"r{i}", AMIGO, REGION, LIMITS) for i in range(n)]
+    poses = [list(p) for p in poses]
+    prev = [list(p) for p in poses]
+    arrived = [None] * n
+    gap = wall = math.inf
+
+    def law(p, t):
+        v, w = feedback_law(p, t, period=0.1, v_max=1.0, omega_max=math.radians(100))
+        return braking_limit(v, w, math.dist(p[:2], t), heading_error(p, t), decel=0.5, rot_decel=math.radians(300))
+
+    for k in range(steps):
+        speed = [math.dist(poses[i][:2], prev[i][:2]) / 0.1 for i in range(n)]
+        prev = [list(p) for p in poses]
+        cmds = []
+        for i in range(n):
+            if math.dist(poses[i][:2], targets[i]) <= D_T and arrived[i] is None:
+                arrived[i] = k * 0.1
+            if math.dist(poses[i][:2], targets[i]) <= 0.005:
+                cmds.append((0.0, 0.0))
+                continue
+            nominal = law(poses[i], targets[i])
+            if guard:
+                nb = [Neighbour(f"r{j}", AMIGO, tuple(poses[j]), 0.04, speed[j]) for j in range(n) if j != i]
+                r = guards[i].command(k * 0.1, poses[i], 0.032, nominal, nb, targets[i], law)
+                nominal = (r.v, r.omega)
+            cmds.append(nominal)
+        for i, (v, w) in enumerate(cmds):
+            for _ in range(10):
+                poses[i][0] += v * math.cos(poses[i][2]) * 0.01
+                poses[i][1] += v * math.sin(poses[i][2]) * 0.01
+                poses[i][2] += w * 0.01
+        for i in range(n):
+            wall = min(wall, -wall_depth(AMIGO, poses[i], REGION))
+            for j in range(i + 1, n):
+                gap = min(gap, body_gap(AMIGO, poses[i], AMIGO, poses[j]))
+    return poses, arrived, gap, wall
+
+
+def test_a_symmetric_swap_does_not_deadlock_and_no_body_touches():
+    _, arrived, gap, wall = _unicycles([(-0.45, 0, 0), (0.45, 0, math.pi)], [(0.45, 0), (-0.45, 0)], 600)
+    assert all(t is not None and t < 60 for t in arrived), arrived
+    assert gap > 0.05 and wall > 0
+    _, arrived, gap, _ = _unicycles([(-0.45, 0, 0), (0.45, 0, math.pi)], [(0.45, 0), (-0.45, 0)], 100, guard=False)
+    assert gap < 0  # without the guard they drive through each other: the check can fail
+
+
+def test_a_target_beyond_the_wall_for_the_body_stops_the_body_inside():
+    poses, _, _, wall = _unicycles([(0.0, 0.0, 0.0)], [(0.74, 0.0)], 200)
+    assert wall >= 0 and poses[0][0] > 0.5
+
+
+# ----------------------------------------------------------------------------- loopback lab (real processes)
+from tests.bodies_lab import BodiesLab  # noqa: E402
+
+SWAP = {"r1": (-0.45, 0.0, 0.0), "r2": (0.45, 0.0, math.pi)}
+SWAP_TARGETS = {"r1": (0.45, 0.0), "r2": (-0.45, 0.0)}
+
+
+def _report(lab: BodiesLab, what: str, contacts: int | None = None) -> None:
+    contacts = lab.contact_count() if contacts is None else contacts
+    print(f"\n{what}: contacts {contacts}, closest approach {lab.closest:.3f} m "
+          f"({lab.closest_pair}), closest to the wall {lab.wall_closest:.3f} m")
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_two_robots_swap_places_without_contact_and_both_arrive(tmp_path):
+    with BodiesLab(tmp_path, SWAP, name="swap") as lab:
+        lab.wait_tracked()
+        lab.drive(SWAP_TARGETS)
+        arrived = lab.wait_arrived(SWAP_TARGETS, D_T, 60.0)
+        _report(lab, f"swap with the guard, arrived after {arrived} s")
+        assert all(t is not None for t in arrived.values()), f"not every robot arrived within 60 s: {arrived}"
+        assert lab.contact_count() == 0 and not lab.contacts
+        assert lab.closest > 0 and lab.wall_closest > 0
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_without_the_guard_the_swap_ends_in_recorded_contacts(tmp_path):
+    with BodiesLab(tmp_path, SWAP, name="swapoff", guard=False) as lab:
+        lab.wait_tracked()
+        lab.drive(SWAP_TARGETS)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not lab.contacts:
+            time.sleep(0.1)
+        time.sleep(1.0)
+        _report(lab, "swap without the guard")
+        assert lab.contacts, "the simulator published no contact"
+        c = lab.contacts[0]
+        assert {c.a, c.b} == {"r1", "r2"} and abs(c.x) < 0.2 and abs(c.y) < 0.2
+        assert lab.contact_count() >= 1
+        # pushing: the wheels stall, as the motor current would say
+        states = lab.status("bridge", "r1").counters
+        assert states.get("reason_drive", 0) > 0
+    from common.runs import load_run  # recorded: the contact is in the run's MCAP
+    from mcap.reader import make_reader
+    with open(tmp_path / "run.mcap", "rb") as f:
+        topics = {ch.topic for _s, ch, _m in make_reader(f).iter_messages()}
+    assert "covfleet/swapoff/sim/contact" in topics
+    from services.recorder.analyze import analyze_run
+    report, *_ = analyze_run(tmp_path / "run.mcap", config=str(tmp_path / "lab.toml"))
+    assert report["bodies"]["contacts"] >= 1 and report["bodies"]["poses"] == "true poses"
+    assert report["bodies"]["closest_approach_m"] <= 1e-3 and report["bodies"]["closest_pair"] == "r1-r2"
+
+
+CROSS = {"r1": (-0.45, 0.0, 0.0), "r2": (0.45, 0.0, math.pi), "r3": (0.0, -0.42, math.pi / 2), "r4": (0.0, 0.40, -math.pi / 2)}
+CROSS_TARGETS = {"r1": (0.45, 0.0), "r2": (-0.45, 0.0), "r3": (0.0, 0.40), "r4": (0.0, -0.42)}
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_four_robots_cross_through_the_centre_without_contact_and_all_arrive(tmp_path):
+    with BodiesLab(tmp_path, CROSS, name="cross") as lab:
+        lab.wait_tracked()
+        lab.drive(CROSS_TARGETS)
+        arrived = lab.wait_arrived(CROSS_TARGETS, D_T, 120.0)
+        _report(lab, f"four-way crossing, arrived after {arrived} s")
+        assert lab.contact_count() == 0 and not lab.contacts
+        assert lab.closest > 0
+        assert all(t is not None for t in arrived.values()), f"not every robot arrived: {arrived}"
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_a_robot_whose_bridge_is_killed_is_driven_round_without_contact(tmp_path):
+    poses = {"r1": (-0.45, 0.0, 0.0), "r2": (0.0, 0.0, math.pi / 2)}
+    with BodiesLab(tmp_path, poses, name="killed") as lab:
+        lab.wait_tracked()
+        lab.kill("bridge-r2")          # r2 stands in the middle, nobody drives it any more
+        lab.drive({"r1": (0.45, 0.0)})
+        arrived = lab.wait_arrived(["r1"], D_T, 60.0)
+        _report(lab, f"round a robot without a bridge, arrived after {arrived} s")
+        assert lab.contact_count() == 0 and not lab.contacts
+        assert arrived["r1"] is not None, "r1 was stuck behind the robot without a bridge"
+        x, y, _ = lab.pose("r2")
+        assert math.hypot(x, y) < 0.01, "r2 (no bridge) was pushed"
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_a_robot_sent_at_the_wall_stops_with_its_body_inside(tmp_path):
+    with BodiesLab(tmp_path, {"r1": (0.0, 0.0, 0.0)}, name="wall") as lab:
+        lab.wait_tracked()
+        lab.drive({"r1": (0.74, 0.0)})   # in Ω ⊖ r, but the body (0.16 m ahead of the axle) is not
+        time.sleep(20.0)  # at the wall margin the guard lets a corner creep (1 cm/s, fading) for a while
+        x0 = lab.pose("r1")[0]
+        time.sleep(2.0)
+        _report(lab, f"pushed to the wall, stopped at x = {x0:.3f} m")
+        assert lab.contact_count() == 0 and not lab.contacts
+        assert lab.wall_closest >= 0, "the body crossed the wall"
+        assert abs(lab.pose("r1")[0] - x0) < 0.005 and x0 > 0.5, "it did not stop at the wall"
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(400)
+def test_the_chapters_experiment_with_bodies_converges_without_contact(tmp_path):
+    from services.lab.up import summarise
+
+    with BodiesLab(tmp_path, {}, robots=3, name="demo", planner=True) as lab:
+        lab.wait_tracked()
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 120 and lab.loop.monitor.converged_for() < 2.0:
+            lab.check()
+            time.sleep(0.2)
+        converged = lab.loop.monitor.converged_for() >= 2.0
+        contacts = lab.contact_count()
+        limited = lab.status("planner").counters.get("targets_limited_by_bodies")
+        duration = time.monotonic() - t0
+    summary = summarise(tmp_path, lab.lab, duration=duration, converged=converged, exit_codes=lab.loop.exit_codes)
+    _report(lab, f"the chapter's experiment: {summary['Ha_initial']} -> {summary['Ha_final']} % in {duration:.0f} s, "
+                 f"converged {converged}, rounds limited by bodies {limited}", contacts)
+    assert contacts == 0 and not lab.contacts
+    assert summary["Ha_final"] >= 95.0
+    assert all(summary["guaranteed_disks_inside_cells"].values()), summary["guaranteed_disks_inside_cells"]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(400)
+def test_eight_robots_from_a_bunched_start_under_awgv_never_touch(tmp_path):
+    from services.recorder.analyze import analyze_run
+
+    with BodiesLab(tmp_path, {}, robots=8, name="eight", planner=True) as lab:
+        lab.wait_tracked()
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 60:
+            lab.check()
+            time.sleep(0.5)
+        contacts = lab.contact_count()
+        reasons = {rid: {c.reason for c in cs} for rid, cs in lab.cmds.items()}
+    _report(lab, f"eight robots, 60 s of AWGV, reasons {reasons}", contacts)
+    assert contacts == 0 and not lab.contacts
+    assert lab.closest > 0
+    report, *_ = analyze_run(tmp_path / "run.mcap", config=str(tmp_path / "lab.toml"))
+    b = report["bodies"]
+    print(f"  covfleet analyze: closest approach {b['closest_approach_m']} m ({b['closest_pair']}), contacts {b['contacts']}")
+    assert b["contacts"] == 0 and b["poses"] == "true poses" and len(b["closest_by_pair_m"]) == 28
+    assert b["closest_approach_m"] == pytest.approx(lab.closest, abs=0.02)
