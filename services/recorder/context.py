@@ -57,6 +57,8 @@ class RunContext:
         doc = {"region": [list(v) for v in self.region_vertices],
                "robots": [{"id": r.id, "sensing_radius": r.sensing_radius, "uncertainty": r.uncertainty,
                            "gain": r.gain, "rotation_gain": r.rotation_gain,
+                           **({"body": [list(v) for v in self.bodies[r.id].vertices]}
+                              if self.bodies and r.id in self.bodies else {}),
                            **({"pattern": r.pattern.model_dump(mode="json")} if r.pattern is not None else {})}
                           for r in self.robots.values()],
                "scheme": self.scheme, "period": self.period, "pose_timeout": self.pose_timeout,
@@ -80,6 +82,15 @@ def context_from_lab(lab, source: str = "") -> RunContext:
                       frame_period=1.0 / lab.tracker.fps, bodies={r.id: r.body.body() for r in lab.robots})
 
 
+def _bodies(robots: list[dict]) -> dict | None:
+    """The robots' footprints of a covfleet.lab document (None unless every robot has one)."""
+    if not robots or not all(r.get("body") for r in robots):
+        return None
+    from common.bodies import Body
+
+    return {str(r["id"]): Body(tuple((float(x), float(y)) for x, y in r["body"])) for r in robots}
+
+
 def context_from_metadata(info: dict, source: str = "") -> RunContext:
     """A RunContext from the `covfleet.lab` metadata JSON (see RunContext.to_json)."""
     from pydantic import TypeAdapter
@@ -98,7 +109,8 @@ def context_from_metadata(info: dict, source: str = "") -> RunContext:
                           pose_timeout=float(info.get("pose_timeout", 0.5)), source=source, density_spec=density,
                           future_tolerance=float(info.get("future_tolerance", 5.0)),
                           clock_window=float(info.get("clock_window", 5.0)),
-                          frame_period=float(info["frame_period"]) if info.get("frame_period") is not None else None)
+                          frame_period=float(info["frame_period"]) if info.get("frame_period") is not None else None,
+                          bodies=_bodies(info["robots"]))
     except (KeyError, TypeError, ValueError) as exc:  # pydantic's ValidationError is a ValueError
         raise AnalysisError(f"{source}: covfleet.lab metadata is malformed ({exc!r})") from None
 
