@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test install bench clean check-debian
+.PHONY: demo test install bench clean check-debian check-deploy
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -19,8 +19,13 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/covfleet demo
 
+# the deploy tests (install.sh twice, the operator's page on namespaces: about 7 min) run in
+# check-deploy, so make test stays within its 15 min on two cores
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -m "not deploy"
+
+check-deploy: $(STAMP)
+	$(PY) -m pytest -q -m deploy
 
 bench: $(STAMP)
 	$(PY) bench/planner_step.py

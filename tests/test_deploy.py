@@ -168,6 +168,7 @@ def test_install_refuses_a_bad_role_and_bad_options(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.deploy
 @pytest.mark.skipif(shutil.which("useradd") is None or shutil.which("systemctl") is None,
                     reason="needs useradd (passwd) and systemctl (systemd)")
 def test_install_sh_twice_in_a_throwaway_root(tmp_path):

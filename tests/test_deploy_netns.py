@@ -85,6 +85,7 @@ class Machine:
         return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-15:])
 
 
+@pytest.mark.deploy
 def test_the_operators_page_on_network_namespaces(tmp_path):
     reason = namespaces_unavailable()
     if reason:
