@@ -256,3 +256,25 @@ def test_the_recordings_lab_document_analyses_as_the_lab_file_does(tmp_path):
     from_metadata = context_from_metadata(json.loads(json.dumps(lab_info(lab))))
     from_file.source = from_metadata.source = ""
     assert from_metadata == from_file
+
+
+def test_an_anisotropic_pattern_is_drawn_in_the_robots_frame_at_its_heading():
+    """The body entity is frame-locked to robot/<id> (which /tf turns to the robot's heading), so
+    the pattern's body-frame outline is drawn there: an offset ellipse ahead of the axle."""
+    info = {**INFO, "scheme": "anisotropic",
+            "robots": [{"id": "r1", "sensing_radius": 0.5, "uncertainty": 0.0,
+                        "pattern": {"kind": "ellipse", "a": 0.45, "b": 0.18, "offset": [0.3, 0.0]}},
+                       {"id": "r2", "sensing_radius": 0.3, "uncertainty": 0.03}]}
+    b = SceneBuilder(info)
+    b.feed("", RobotPose(stamp=T0, seq=1, robot="r1", x=0.1, y=0.2, theta=1.0, uncertainty=0.0, marker=10), 10**9)
+    b.feed("", RobotPose(stamp=T0, seq=1, robot="r2", x=0.5, y=0.2, theta=0.0, uncertainty=0.03, marker=11), 10**9)
+    bodies = {e.id: e for e in decoded(b.floor(T0)).entities if e.id.startswith("body/")}
+    r1 = bodies["body/r1"]
+    assert r1.frame_id == "robot/r1" and r1.frame_locked
+    (outline,) = r1.lines
+    xs = np.array([p.x for p in outline.points])
+    ys = np.array([p.y for p in outline.points])
+    # body frame: the ellipse x in 0.3 ± 0.45, y in ± 0.18 (not rotated by the heading here)
+    assert xs.min() == pytest.approx(-0.15, abs=1e-3) and xs.max() == pytest.approx(0.75, abs=1e-3)
+    assert ys.max() == pytest.approx(0.18, abs=1e-3) and ys.min() == pytest.approx(-0.18, abs=1e-3)
+    assert not bodies["body/r2"].lines  # a disk robot's circle is the floor entity's sensing circle

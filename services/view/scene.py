@@ -29,9 +29,11 @@ from typing import Any
 
 import shapely
 from foxglove import messages as fg
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
 from shapely.geometry import Polygon
 
+from common.coverage.patterns import pattern_from_spec
+from common.files.specs import SensingPatternSpec
 from common.wire.keys import KeyFormatError, parse_key
 from common.wire.messages import (CameraFrame, CoverageSnapshot, EStop, Message, PolygonRings, RobotPose, Target,
                              WheelCommand)
@@ -148,6 +150,15 @@ def triangles(pieces: list[PolygonRings]) -> list[tuple[float, float]]:
     return out
 
 
+def pattern_outline(spec: dict | None, n: int = CIRCLE_POINTS) -> list[tuple[float, float]] | None:
+    """Body-frame outline (m, counter-clockwise) of a lab robot's sensing pattern given as its
+    JSON spec; None for no pattern or a disk (drawn as the sensing circle in the floor frame)."""
+    if not spec or spec.get("kind") == "disk":
+        return None
+    pattern = pattern_from_spec(TypeAdapter(SensingPatternSpec).validate_python(spec))
+    return [(float(x), float(y)) for x, y in pattern.boundary(n)]
+
+
 def robot_index(info: dict) -> dict[str, int]:
     """Each robot's colour index: its place in the lab's robot list."""
     return {str(r["id"]): k for k, r in enumerate(info.get("robots", []))}
@@ -162,6 +173,7 @@ class _Robot:
     target: Target | None = None
     reason: str = ""
     trail: collections.deque = field(default_factory=collections.deque)  # (stamp ns, x, y)
+    pattern_outline: list[tuple[float, float]] | None = None  # body frame (m): a non-disk sensing pattern
 
 
 class SceneBuilder:
@@ -177,7 +189,8 @@ class SceneBuilder:
         self.trail_ns = int(trail_seconds * 1e9)
         self.robots: dict[str, _Robot] = {}
         for k, r in enumerate(info.get("robots", [])):
-            self.robots[str(r["id"])] = _Robot(k, float(r.get("sensing_radius", 0.0)), float(r.get("uncertainty", 0.0)))
+            self.robots[str(r["id"])] = _Robot(k, float(r.get("sensing_radius", 0.0)), float(r.get("uncertainty", 0.0)),
+                                               pattern_outline=pattern_outline(r.get("pattern")))
         self.snapshot: CoverageSnapshot | None = None
         self.estop = False
         self._last_floor = -math.inf
@@ -330,8 +343,10 @@ class SceneBuilder:
             return fg.SceneEntity(timestamp=ts, frame_id=robot_frame(rid), id=f"body/{rid}", frame_locked=True)
         stopped = r.reason in STOP_REASONS
         body = _rgba(0.85, 0.1, 0.1, 0.9) if stopped else colour(r.index, 0.9)
+        # an anisotropic pattern turns with the robot: drawn in its frame, at its heading
+        lines = [] if r.pattern_outline is None else [_loop(r.pattern_outline, colour(r.index), 0.006, 0.004)]
         return fg.SceneEntity(
-            timestamp=ts, frame_id=robot_frame(rid), id=f"body/{rid}", frame_locked=True,
+            timestamp=ts, frame_id=robot_frame(rid), id=f"body/{rid}", frame_locked=True, lines=lines,
             cylinders=[fg.CylinderPrimitive(pose=_pose(0, 0, 0.05),
                                             size=fg.Vector3(x=2 * ROBOT_RADIUS, y=2 * ROBOT_RADIUS, z=0.1),
                                             bottom_scale=1.0, top_scale=1.0, color=body)],
