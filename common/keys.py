@@ -5,6 +5,9 @@
     sim/truth                                  TruePoses
     fleet/estop                                EStop
     alive/<service>/<instance>                 liveliness tokens (no payload)
+    robot/<id>/teleop                          TeleopCommand (covfleet teleop -> that bridge)
+    trial/event | summary                      TrialEvent | TrialSummary (the planner)
+    trial/control                              trial queryable of the planner: TrialRequest -> TrialReply
     svc/<service>/<instance>/status            status queryable -> ServiceStatus
 
 Build keys with the functions below (they validate every id) and read a received key back
@@ -16,12 +19,13 @@ import re
 from dataclasses import dataclass
 
 from common.messages import (AliveChange, CoverageSnapshot, EStop, Message, RobotPose, RobotState,
-                             ServiceStatus, Target, TruePoses, WheelCommand)
+                             ServiceStatus, Target, TeleopCommand, TrialEvent, TrialReply, TrialSummary,
+                             TruePoses, WheelCommand)
 
 ROOT = "covfleet"
 _ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
-ROBOT_KINDS = ("pose", "target", "cmd", "state")
+ROBOT_KINDS = ("pose", "target", "cmd", "state", "teleop")
 
 # The model each kind of key carries; a payload of another model on that key is dropped.
 MODEL_FOR_KIND: dict[str, type[Message]] = {
@@ -34,6 +38,10 @@ MODEL_FOR_KIND: dict[str, type[Message]] = {
     "estop": EStop,
     "status": ServiceStatus,
     "alive": AliveChange,  # only as the recorder's liveliness channel
+    "teleop": TeleopCommand,
+    "trial_event": TrialEvent,
+    "trial_summary": TrialSummary,
+    "trial_control": TrialReply,  # what the queryable answers
 }
 
 
@@ -127,6 +135,23 @@ def status_all(lab: str, service: str | None = None) -> str:
     return f"{lab_prefix(lab)}/svc/{svc}/*/status"
 
 
+def teleop_key(lab: str, robot: str) -> str:
+    return robot_key(lab, robot, "teleop")
+
+
+def trial_event_key(lab: str) -> str:
+    return f"{lab_prefix(lab)}/trial/event"
+
+
+def trial_summary_key(lab: str) -> str:
+    return f"{lab_prefix(lab)}/trial/summary"
+
+
+def trial_control_key(lab: str) -> str:
+    """The planner's trial queryable (start, stop, home, state)."""
+    return f"{lab_prefix(lab)}/trial/control"
+
+
 @dataclass(frozen=True)
 class KeyInfo:
     """A parsed key: its lab, its kind (pose, target, cmd, state, cells, truth, estop, alive,
@@ -163,6 +188,8 @@ def parse_key(key: str) -> KeyInfo:
             return KeyInfo(lab, "truth")
         case ["fleet", "estop"]:
             return KeyInfo(lab, "estop")
+        case ["trial", ("event" | "summary" | "control") as what]:
+            return KeyInfo(lab, f"trial_{what}")
         case ["alive", service, instance]:
             return KeyInfo(lab, "alive", service=service, instance=instance)
         case ["svc", service, instance, "status"]:

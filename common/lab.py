@@ -125,6 +125,17 @@ class BridgeSection(_Section):
     # TRANSDECEL/ROTDECEL, else 0.5 m/s² and 300 deg/s² (AmigoBot FLASH defaults)
     decel: float | None = Field(default=None, gt=0)
     rot_decel: float | None = Field(default=None, gt=0)
+    # battery thresholds (V): below warn the status and `up` say so; below stop the bridge
+    # commands zero ("battery_low") until the battery is back above warn. Unset: the robot's
+    # CONFIGpac LOWBATTERY / SHUTDOWNVOLTS, else services/robot_bridge/guard.py's defaults
+    battery_warn: float | None = Field(default=None, gt=0)
+    battery_stop: float | None = Field(default=None, gt=0)
+
+    @model_validator(mode="after")
+    def _battery_order(self) -> "BridgeSection":
+        if self.battery_warn is not None and self.battery_stop is not None and self.battery_stop >= self.battery_warn:
+            raise ValueError(f"battery_stop {self.battery_stop} V must be below battery_warn {self.battery_warn} V")
+        return self
 
 
 class TlsSection(_Section):
@@ -189,6 +200,14 @@ class RecorderSection(_Section):
     flush_seconds: float = Field(default=1.0, gt=0)
 
 
+class TrialSection(_Section):
+    """Trials (services/planner/trial.py): a real lab's planner starts idle until `covfleet
+    trial start`; the generated loopback lab starts its trial by itself (autostart)."""
+
+    autostart: bool = False
+    name: str = Field(default="trial", min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.+-]+$")
+
+
 class LabConfig(_Section):
     name: str = Field(default="sim", pattern=r"^[A-Za-z0-9_-]+$")
     region: RegionSection | None = None
@@ -199,6 +218,7 @@ class LabConfig(_Section):
     network: NetworkSection = Field(default_factory=NetworkSection)
     sim: SimSection = Field(default_factory=SimSection)
     recorder: RecorderSection = Field(default_factory=RecorderSection)
+    trial: TrialSection = Field(default_factory=TrialSection)
     base_dir: str = "."  # folder of the lab file; relative paths in it are resolved from here
 
     @model_validator(mode="after")

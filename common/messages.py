@@ -82,6 +82,12 @@ CommandReason = Literal[
     "connect",        # zero velocity sent first on (re)connect
     "keepalive",      # repeat of the last command to feed the robot's watchdog
     "shutdown",       # service stopping
+    # robot health and teleop (services/robot_bridge/guard.py)
+    "battery_low",    # battery below the stop threshold (until it is back above the warn threshold)
+    "stalled",        # a wheel reported stalled (pushing against something): zero for a hold time
+    "motors_disabled",  # the robot's motors are off (Motors button): zero, so it cannot lurch on re-enable
+    "teleop",         # driven by `covfleet teleop` (through the same safety rules)
+    "teleop_deadman",  # teleop: no key for the dead-man time -> zero
 ]
 
 
@@ -122,6 +128,10 @@ class RobotState(Message):
     bad_packets: int = Field(default=0, ge=0)       # checksum/framing errors
     reconnects: int = Field(default=0, ge=0)
     commands_sent: int = Field(default=0, ge=0)
+    # the bridge's reading of the robot's health (services/robot_bridge/guard.py) and its battery thresholds (V)
+    health: Literal["unknown", "ok", "battery_warn", "battery_low", "stalled", "motors_disabled"] = "unknown"
+    battery_warn: float | None = Field(default=None, ge=0)
+    battery_stop: float | None = Field(default=None, ge=0)
 
 
 class PolygonRings(Message):
@@ -220,10 +230,99 @@ class AliveChange(Message):
     alive: bool
 
 
+# -- lab sessions: trials and teleop (issue 14) -----------------------------------------------
+TrialName = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.+-]+$")]
+TrialEventKind = Literal[
+    "start",    # a trial opened: the fleet is armed, start poses recorded
+    "stop",     # the trial closed: every robot holds where it is
+    "home",     # driving every robot back to the start poses
+    "homed",    # every robot is within d_t of its start pose, holding there
+]
+
+
+class TrialEvent(Message):
+    """A trial marker on covfleet/<lab>/trial/event (recorded like any message): the trial's
+    metadata travels with its start marker. Poses in the floor frame (m, rad)."""
+
+    stamp: Stamp
+    trial: TrialName
+    event: TrialEventKind
+    who: Text = ""                    # user@host of whoever asked (or "planner" for autostart)
+    lab_file: Text = ""               # path of the lab file the planner runs
+    lab: Id = "sim"
+    robots: list[Id] = Field(default_factory=list, max_length=256)  # robots in the trial
+    poses: list[TruePose] = Field(default_factory=list, max_length=256)  # start poses, or home targets
+    reason: Text = ""
+
+
+class RobotTrialStats(Message):
+    """One robot's part of a TrialSummary: how often and why its bridge commanded zero."""
+
+    robot: Id
+    stops: dict[Annotated[str, Field(max_length=32)], int] = Field(default_factory=dict, max_length=32)
+    contacts: int = Field(default=0, ge=0)  # stall episodes reported by the robot (SIP stall bits)
+    min_battery: float | None = Field(default=None, ge=0)  # V
+
+
+class TrialSummary(Message):
+    """Published when a trial closes (covfleet/<lab>/trial/summary): H_a start -> end (%),
+    duration (s), stops by reason (bridge commands that entered a stop reason) and contacts."""
+
+    stamp: Stamp
+    trial: TrialName
+    started: Stamp
+    ended: Stamp
+    duration: float = Field(ge=0)
+    Ha_start: float | None = None
+    Ha_end: float | None = None
+    plan_rounds: int = Field(default=0, ge=0)
+    robots: list[RobotTrialStats] = Field(default_factory=list, max_length=256)
+    reason: Text = ""                 # why it closed (operator stop, planner shutdown, ...)
+
+
+TrialAction = Literal["start", "stop", "home", "state"]
+
+
+class TrialRequest(Message):
+    """A request to the planner's trial queryable (covfleet/<lab>/trial/control)."""
+
+    stamp: Stamp
+    action: TrialAction
+    name: TrialName | None = None
+    who: Text = ""
+    allow_missing: bool = False       # start/home: robots without a bridge or pose are left out
+
+
+class TrialReply(Message):
+    """The planner's answer to a TrialRequest: accepted or refused, with the reason."""
+
+    stamp: Stamp
+    ok: bool
+    state: Literal["idle", "running", "holding", "homing", "homed"]
+    trial: TrialName | None = None
+    reason: Text = ""
+    robots: list[Id] = Field(default_factory=list, max_length=256)
+    poses: list[TruePose] = Field(default_factory=list, max_length=256)
+
+
+class TeleopCommand(Message):
+    """`covfleet teleop` -> one bridge (covfleet/<lab>/robot/<id>/teleop): drive at (v m/s,
+    omega rad/s). The bridge applies its safety rules and a dead-man: no command for 0.3 s ->
+    zero. release=True hands the robot back to its targets at once."""
+
+    stamp: Stamp
+    robot: Id
+    seq: Seq = 0
+    v: float = Field(default=0.0, ge=-2.0, le=2.0)
+    omega: float = Field(default=0.0, ge=-10.0, le=10.0)
+    release: bool = False
+    source: Text = ""
+
+
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.__name__: cls
     for cls in (RobotPose, Target, WheelCommand, RobotState, CoverageSnapshot, EStop, TruePoses,
-                ServiceStatus, AliveChange)
+                ServiceStatus, AliveChange, TrialEvent, TrialSummary, TrialRequest, TrialReply, TeleopCommand)
 }
 
 

@@ -18,7 +18,17 @@ COMMAND_MODULES = (
     "services.recorder.commands",      # recorder, replay, analyze, compare, recover
     "services.lab.commands",           # router
     "services.lab.up_command",         # up, demo
+    "services.ops.commands",           # topics, echo, hz, trial, teleop
 )
+
+
+def package_version() -> str:
+    """The installed covfleet's version (what every service's status reports too)."""
+    try:
+        from importlib.metadata import version
+        return version("covfleet")
+    except Exception:  # running from a source tree without installation
+        return "0.0.0+source"
 
 
 class UsageError(Exception):
@@ -44,6 +54,7 @@ def add_service_arguments(parser: argparse.ArgumentParser, *, log_default: str =
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="covfleet", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--version", action="version", version=f"covfleet {package_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)

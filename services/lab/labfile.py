@@ -124,6 +124,7 @@ def write_sim_lab(out_dir: str | Path, *, robots: int = 3, name: str = "sim", sc
                     "multicast_scouting": False, "lease_ms": 3000},
         "sim": {"initial_poses": {r["id"]: list(p) for r, p in zip(robot_list, start_poses(robots))}},
         "recorder": {"directory": str(out)},
+        "trial": {"autostart": True, "name": "sim"},  # no one to type `covfleet trial start` here
         "robots": robot_list,
     }
     doc = {k: v for k, v in doc.items() if v != {}}

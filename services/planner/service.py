@@ -164,6 +164,7 @@ class Planner:
 
 
 def run(args) -> int:
+    from services.planner.trial import attach as attach_trials
     from services.service import Service, load_lab_for, setup_logging
 
     setup_logging(args.log_level)
@@ -178,12 +179,16 @@ def run(args) -> int:
         bus.subscribe_alive(alive_all(lab.name, "bridge"), planner.on_bridge_alive)
         svc.add_counters(lambda: dict(planner.counters))
         svc.add_counters(poses.counters)
+        # idle until `covfleet trial start` (or trial.autostart): services/planner/trial.py
+        trials = attach_trials(bus, lab, planner, lab_file=str(args.config or ""))
+        svc.add_counters(trials.status)
 
         def period(_k: int) -> None:
             targets, snapshot = planner.step()
-            for rid, tgt in targets.items():
+            for rid, tgt in trials.gate(targets, snapshot).items():
                 pubs[rid].put(tgt)
             cells_pub.put(snapshot)
 
         svc.run_periodic(lab.planner.period, period)
+        trials.close()
     return 0

@@ -17,10 +17,11 @@ import threading
 import time
 from dataclasses import replace
 
-from common.keys import cmd_key, estop_key, pose_key, state_key, target_key
+from common.keys import cmd_key, estop_key, pose_key, state_key, target_key, teleop_key
 from common.lab import LabConfig, LabConfigError
-from common.messages import EStop, RobotPose, RobotState, Target, WheelCommand, now_ns
+from common.messages import EStop, RobotPose, RobotState, Target, TeleopCommand, WheelCommand, now_ns
 from services.robot_bridge.arcos import RobotConfig
+from services.robot_bridge.guard import RobotGuard
 from services.robot_bridge.safety import BridgeController, DriveDecision
 from services.stage_times import StageTimes
 
@@ -52,6 +53,7 @@ class Bridge:
         self.reasons: dict[str, int] = {}
         self.times = StageTimes()  # pose -> command latency parts, on the status (bench/latency.py)
         self._logged_rejections: set[str] = set()
+        self.guard = RobotGuard(self.robot.id, lab.bridge)  # battery, stall, motors, teleop
 
     def _log_new_rejections(self) -> None:
         # a well-formed message the safety rules refuse is counted by the controller; say so once per kind
@@ -95,6 +97,9 @@ class Bridge:
             self.controller.on_estop(estop)
         self.act()
 
+    def on_teleop(self, cmd: TeleopCommand, key: str) -> None:
+        self.guard.on_teleop(cmd, time.monotonic(), now_ns())
+
     def on_link(self, up: bool, reason: str) -> None:
         if self.closing:
             self.link_status = "closed"
@@ -125,7 +130,9 @@ class Bridge:
         st = self.link.state
         fresh = st is not None and self.link.link_up and time.monotonic() - st.received_at < SIP_SPEED_FRESH
         with self.lock:
-            decision = self.controller.decide(now_ns(), (st.v, st.omega) if fresh else None)
+            now, velocity = now_ns(), ((st.v, st.omega) if fresh else None)
+            decision = self.guard.apply(self.controller.decide(now, velocity), self.controller,
+                                        st if fresh else None, now, time.monotonic(), velocity)
             if decision.reason == "region":
                 self._log_new_rejections()
             engaged = decision.reason == "estop"
@@ -155,7 +162,7 @@ class Bridge:
         """Safety tick: act if nothing was sent for a period; publish the robot's state."""
         if time.monotonic() - self.last_act >= self.lab.bridge.period * 0.9:
             self.act()
-        self.publish_state(self.state_message())
+        self.publish_state(self.state_message().model_copy(update=self.guard.health_fields()))
 
     def state_message(self) -> RobotState:
         st = self.link.state
@@ -204,11 +211,14 @@ def run(args) -> int:
         svc.add_counters(lambda: {**bridge.counters, **{f"reason_{k}": v for k, v in bridge.reasons.items()},
                                   **{f"link_{k}": v for k, v in vars(link.counters).items()},
                                   **{f"rejected_{k}": v for k, v in bridge.controller.rejected.items()}})
+        svc.add_counters(bridge.guard.counters)
         # connect before listening, so the first command goes to a robot that already got zero
         while not svc.stop.is_set():
             try:
                 ident = link.connect()  # on_link has set link_status and the link logged who answered
                 bridge.set_braking(ident.config)
+                th = bridge.guard.health.configure(ident.config)
+                svc.log.info("battery thresholds: warn %.1f V, stop %.1f V (%s)", th.warn, th.stop, th.source)
                 break
             except LinkError as exc:
                 svc.counters["connect_failures"] += 1
@@ -219,7 +229,8 @@ def run(args) -> int:
         try:
             for name, key, model, cb in (("pose", pose_key(lab.name, robot.id), RobotPose, bridge.on_pose),
                                          ("target", target_key(lab.name, robot.id), Target, bridge.on_target),
-                                         ("estop", estop_key(lab.name), EStop, bridge.on_estop)):
+                                         ("estop", estop_key(lab.name), EStop, bridge.on_estop),
+                                         ("teleop", teleop_key(lab.name, robot.id), TeleopCommand, bridge.on_teleop)):
                 sub = svc.bus.subscribe(key, model, cb)
                 svc.add_counters(lambda s=sub, n=name: {f"{n}_{k}": v for k, v in s.counters().items()})
             svc.run_periodic(lab.bridge.period, lambda _k: bridge.tick())

@@ -11,6 +11,7 @@ Faults for tests (a queryable on covfleet/<lab>/svc/sim/main/fault, parameters):
   robot=<id>;hide=<s>        its marker is hidden from the camera for s seconds
   robot=<id>;corrupt=<frac>  corrupt that fraction of serial bytes (0 to stop)
   robot=<id>;unplug=1|0      the port disappears / comes back
+  robot=<id>;battery=<V>     its SIPs report this battery voltage from now on (0 to 25.5 V)
 """
 from __future__ import annotations
 
@@ -104,11 +105,11 @@ class World:
             raise ValueError(f"robot={rid!r}: no such robot (have {', '.join(self.ids)})")
         robot = self.by_id[rid]
         # every value checked before any is applied: a refused request changes nothing
-        limits = {"silent": math.inf, "hide": math.inf, "corrupt": 1.0}
+        limits = {"silent": math.inf, "hide": math.inf, "corrupt": 1.0, "battery": 25.5}  # SIP byte: 0.1 V
         value = {name: _fault_number(params, name, 0.0, high) for name, high in limits.items() if name in params}
         unplug = params["unplug"] not in ("0", "false") if "unplug" in params else None
         if not value and unplug is None:
-            raise ValueError("give one of silent=, hide=, corrupt=, unplug=")
+            raise ValueError("give one of silent=, hide=, corrupt=, unplug=, battery=")
         done = []
         if "silent" in value:
             robot.silent_for(value["silent"])
@@ -119,6 +120,9 @@ class World:
         if "corrupt" in value:
             robot.corrupt_fraction = value["corrupt"]
             done.append(f"corrupt {params['corrupt']}")
+        if "battery" in value:  # volts the robot's SIPs report from now on
+            robot.battery_volts = value["battery"]
+            done.append(f"battery {params['battery']} V")
         if unplug is not None:
             (robot.disappear if unplug else robot.reappear)()
             done.append("unplugged" if unplug else "plugged in")

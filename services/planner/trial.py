@@ -1,0 +1,346 @@
+"""Trials: when the planner's targets reach the robots, and what a trial leaves in the recording.
+
+States of the fleet (the planner computes and publishes cells in every state):
+
+    idle     no trial yet: no target is published, so every bridge commands zero ("no_target")
+    running  a trial is open: the coverage targets go out as computed
+    holding  the trial was stopped: every robot's target is where it was at the stop
+    homing   driving every robot back to the start poses (targets = those points, through the
+             bridges' safety rules like any target); -> homed when all are within d_t
+    homed    holding at the start poses
+
+`covfleet trial start|stop|home` ask the planner through its queryable
+covfleet/<lab>/trial/control (TrialRequest -> TrialReply). Arming is refused, with the reason,
+while the e-stop is engaged (seen on fleet/estop or in a bridge's last command), a robot's pose
+is stale or a bridge is missing (unless allow_missing: those robots are left out). A trial
+publishes TrialEvent markers (start with its metadata: name, who, lab file, start poses; stop;
+home; homed) and, when it closes, a TrialSummary (H_a start -> end, duration, stops by reason,
+stall contacts, lowest battery), all recorded with everything else.
+
+With the lab file's trial.autostart (the generated loopback lab), the planner opens its trial
+by itself at once; its start marker goes out when every robot has a pose.
+
+Thread-safety: inputs arrive on Zenoh threads, gate() runs on the planner's loop; one lock.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import socket
+import threading
+import time
+from dataclasses import dataclass, field
+
+from common.lab import LabConfig
+from common.messages import (CoverageSnapshot, EStop, RobotState, RobotTrialStats, Target, TrialEvent, TrialReply,
+                             TrialRequest, TrialSummary, TruePose, WheelCommand, now_ns)
+from common.planning import project_into
+
+log = logging.getLogger("covfleet.planner.trial")
+
+# Reasons of a bridge command that mean "this robot was made to stop" (a trial's stops).
+STOP_REASONS = frozenset({"stale_target", "stale_pose", "no_pose", "estop", "link_lost", "battery_low",
+                          "stalled", "motors_disabled", "teleop_deadman", "shutdown"})
+
+
+@dataclass
+class _Stats:
+    stops: dict[str, int] = field(default_factory=dict)
+    contacts: int = 0
+    min_battery: float | None = None
+    last_reason: str = ""
+    stalled: bool = False
+
+
+class TrialManager:
+    """The trial state of one planner; see the module docstring."""
+
+    def __init__(self, lab: LabConfig, planner, *, lab_file: str = "", publish_event=None,
+                 publish_summary=None) -> None:
+        self.lab = lab
+        self.planner = planner
+        self.lab_file = lab_file
+        self.publish_event = publish_event or (lambda _e: None)
+        self.publish_summary = publish_summary or (lambda _s: None)
+        self.lock = threading.Lock()
+        self.state = "idle"
+        self.trial: str | None = None
+        self.used_names: set[str] = set()
+        self.robots: list[str] = []           # robots in the current/last trial
+        self.start_poses: dict[str, tuple[float, float, float]] = {}
+        self.hold: dict[str, tuple[float, float]] = {}
+        self.started_ns = 0
+        self.who = ""
+        self.marker_sent = False
+        self.Ha_start: float | None = None
+        self.Ha_end: float | None = None
+        self.rounds_at_start = 0
+        self.rounds_now = 0
+        self.stats: dict[str, _Stats] = {}
+        self.estop: EStop | None = None
+        self.last_reason: dict[str, str] = {}   # newest bridge command reason per robot
+        self.counters = {"trials_started": 0, "trials_refused": 0, "trial_requests": 0}
+        if lab.trial.autostart:
+            self._open(lab.trial.name, who="planner (trial.autostart)", robots=[r.id for r in lab.robots],
+                       poses={})
+
+    # -- inputs (Zenoh threads) ------------------------------------------------------
+    def on_estop(self, msg: EStop, _key: str = "") -> None:
+        with self.lock:
+            if self.estop is None or msg.stamp >= self.estop.stamp:
+                self.estop = msg
+
+    def on_cmd(self, cmd: WheelCommand, _key: str = "") -> None:
+        with self.lock:
+            prev = self.last_reason.get(cmd.robot)
+            self.last_reason[cmd.robot] = cmd.reason
+            if self.state == "running" and cmd.robot in self.stats and cmd.reason in STOP_REASONS and prev != cmd.reason:
+                s = self.stats[cmd.robot].stops
+                s[cmd.reason] = s.get(cmd.reason, 0) + 1
+
+    def on_state(self, st: RobotState, _key: str = "") -> None:
+        with self.lock:
+            s = self.stats.get(st.robot)
+            if s is None or self.state != "running":
+                return
+            stalled = st.left_stalled or st.right_stalled
+            if stalled and not s.stalled:
+                s.contacts += 1
+            s.stalled = stalled
+            if st.battery > 0:
+                s.min_battery = st.battery if s.min_battery is None else min(s.min_battery, st.battery)
+
+    # -- requests (the queryable) ----------------------------------------------------
+    def handle(self, req: TrialRequest) -> TrialReply:
+        with self.lock:
+            self.counters["trial_requests"] += 1
+            try:
+                if req.action == "start":
+                    return self._start(req)
+                if req.action == "stop":
+                    return self._stop(req.who or "operator")
+                if req.action == "home":
+                    return self._home(req)
+                return self._reply(True)
+            except _Refused as exc:
+                self.counters["trials_refused"] += 1
+                log.warning("trial %s refused: %s", req.action, exc)
+                return self._reply(False, str(exc))
+
+    def _reply(self, ok: bool, reason: str = "") -> TrialReply:
+        poses = self.start_poses if self.state != "homing" else {}
+        return TrialReply(stamp=now_ns(), ok=ok, state=self.state, trial=self.trial, reason=reason[:256],
+                          robots=list(self.robots),
+                          poses=[TruePose(robot=r, x=p[0], y=p[1], theta=p[2]) for r, p in sorted(poses.items())])
+
+    def _fleet_ready(self, allow_missing: bool) -> tuple[list[str], dict[str, tuple[float, float, float]]]:
+        """(robots that can take part, their current poses); _Refused with the reason otherwise."""
+        engaged = self.estop is not None and self.estop.engaged
+        by_bridge = sorted(r for r, why in self.last_reason.items() if why == "estop")
+        if engaged or by_bridge:
+            src = (f" by {self.estop.source}" if engaged and self.estop.source else "")
+            why = (f" ({self.estop.reason})" if engaged and self.estop.reason else "")
+            seen = f"; bridges of {', '.join(by_bridge)} report it" if by_bridge else ""
+            raise _Refused(f"the e-stop is engaged{src}{why}{seen}: release it first (covfleet estop --release)")
+        active, held = self.planner.active_and_held(now_ns())
+        with self.planner.lock:
+            alive = set(self.planner.bridges_alive)
+        problems, ok = [], []
+        for r in self.lab.robots:
+            if r.id not in alive and self.planner.require_bridges:
+                problems.append(f"{r.id}: no bridge is alive")
+            elif r.id not in active:
+                problems.append(f"{r.id}: pose is stale" if r.id in held else f"{r.id}: no pose yet")
+            else:
+                ok.append(r.id)
+        if problems and not allow_missing:
+            raise _Refused("; ".join(problems) + " (--allow-missing leaves those robots out)")
+        if not ok:
+            raise _Refused("no robot can take part: " + "; ".join(problems))
+        return ok, {rid: (active[rid].x, active[rid].y, active[rid].theta) for rid in ok}
+
+    def _start(self, req: TrialRequest) -> TrialReply:
+        if self.state in ("running",):
+            raise _Refused(f"trial {self.trial!r} is running: stop it first (covfleet trial stop)")
+        name = req.name or time.strftime("trial-%Y%m%d-%H%M%S", time.gmtime())
+        if name in self.used_names:
+            raise _Refused(f"trial name {name!r} was used already in this recording session: choose another --name")
+        robots, poses = self._fleet_ready(req.allow_missing)
+        self._open(name, who=req.who, robots=robots, poses=poses)
+        return self._reply(True)
+
+    def _open(self, name: str, *, who: str, robots: list[str], poses: dict) -> None:
+        self.state = "running"
+        self.trial = name
+        self.used_names.add(name)
+        self.robots = robots
+        self.who = who
+        self.start_poses = dict(poses)
+        self.started_ns = now_ns()
+        self.Ha_start = self.Ha_end = None
+        self.rounds_at_start = self.rounds_now
+        self.stats = {r: _Stats() for r in robots}
+        self.hold = {}
+        self.marker_sent = False
+        self.counters["trials_started"] += 1
+        # the coverage protocol starts a fresh round now, from where the robots are
+        self.planner.protocol.round_started = None
+        if poses:
+            self._send_start()
+        log.info("trial %s started by %s with %s", name, who or "?", ", ".join(robots))
+
+    def _send_start(self) -> None:
+        self.marker_sent = True
+        self.publish_event(TrialEvent(
+            stamp=now_ns(), trial=self.trial, event="start", who=self.who[:256], lab_file=self.lab_file[-256:],
+            lab=self.lab.name, robots=self.robots,
+            poses=[TruePose(robot=r, x=p[0], y=p[1], theta=p[2]) for r, p in sorted(self.start_poses.items())]))
+
+    def _stop(self, why: str) -> TrialReply:
+        if self.state == "idle":
+            raise _Refused("no trial is running")
+        with self.planner.lock:
+            latest = dict(self.planner.latest)
+        self.hold = {r: (latest[r].x, latest[r].y) for r in self.robots if r in latest}
+        was = self.state
+        self.state = "holding"
+        if was == "running":
+            self._close(why)
+        return self._reply(True)
+
+    def _close(self, why: str) -> None:
+        if not self.marker_sent:
+            self._send_start()
+        now = now_ns()
+        self.publish_event(TrialEvent(stamp=now, trial=self.trial, event="stop", who=why[:256], lab=self.lab.name,
+                                      robots=self.robots,
+                                      poses=[TruePose(robot=r, x=x, y=y, theta=0.0) for r, (x, y) in sorted(self.hold.items())],
+                                      reason=why[:256]))
+        self.publish_summary(TrialSummary(
+            stamp=now, trial=self.trial, started=self.started_ns, ended=now,
+            duration=max(0.0, (now - self.started_ns) / 1e9), Ha_start=self.Ha_start, Ha_end=self.Ha_end,
+            plan_rounds=max(0, self.rounds_now - self.rounds_at_start),
+            robots=[RobotTrialStats(robot=r, stops=dict(s.stops), contacts=s.contacts, min_battery=s.min_battery)
+                    for r, s in sorted(self.stats.items())],
+            reason=why[:256]))
+        log.info("trial %s closed (%s): H_a %s -> %s", self.trial, why, self.Ha_start, self.Ha_end)
+
+    def _home(self, req: TrialRequest) -> TrialReply:
+        if self.state == "running":
+            raise _Refused(f"trial {self.trial!r} is running: stop it first (covfleet trial stop)")
+        home = {r: p for r, p in self.start_poses.items()}
+        if not home:  # no trial yet: the lab file's start poses
+            home = {r: tuple(p) for r, p in self.lab.sim.initial_poses.items()}
+        if not home:
+            raise _Refused("no start poses: no trial ran yet and the lab file has no sim.initial_poses")
+        robots, _poses = self._fleet_ready(req.allow_missing)
+        region = self.planner.region
+        targets = {}
+        for r in robots:
+            if r in home:
+                unc = self.planner.robots[r].uncertainty
+                pt = project_into(region, home[r][:2], unc)  # a target the bridges accept (Ω ⊖ r)
+                targets[r] = (float(pt[0]), float(pt[1]))
+        if not targets:
+            raise _Refused("none of the robots that can move has a start pose")
+        self.hold = targets
+        self.state = "homing"
+        self.publish_event(TrialEvent(stamp=now_ns(), trial=self.trial or "lab-file", event="home",
+                                      who=req.who[:256], lab=self.lab.name, robots=sorted(targets),
+                                      poses=[TruePose(robot=r, x=x, y=y, theta=home[r][2])
+                                             for r, (x, y) in sorted(targets.items())]))
+        return self._reply(True)
+
+    # -- the planner's period ------------------------------------------------------------
+    def gate(self, targets: dict[str, Target], snapshot: CoverageSnapshot) -> dict[str, Target]:
+        """The targets to publish this period (see the states in the module docstring)."""
+        with self.lock:
+            self.rounds_now = snapshot.plan_round
+            if self.state == "running":
+                self._track(snapshot)
+                return targets
+            if self.state == "idle":
+                return {}
+            if self.state == "homing":
+                self._check_homed()
+            now = now_ns()
+            until = now + int(self.lab.bridge.target_timeout * 1e9)
+            return {r: Target(stamp=now, seq=snapshot.seq, robot=r, x=x, y=y, valid_until=until)
+                    for r, (x, y) in self.hold.items()}
+
+    def _track(self, snapshot: CoverageSnapshot) -> None:
+        tracked = {c.robot for c in snapshot.robots if not c.held}
+        if not self.marker_sent:  # autostart: the start marker once every robot has a pose
+            with self.planner.lock:
+                latest = dict(self.planner.latest)
+            if all(r in latest for r in self.robots):
+                self.start_poses = {r: (latest[r].x, latest[r].y, latest[r].theta) for r in self.robots}
+                self._send_start()
+        if set(self.robots) <= tracked:
+            if self.Ha_start is None:
+                self.Ha_start = round(snapshot.Ha, 3)
+            self.Ha_end = round(snapshot.Ha, 3)
+
+    def _check_homed(self) -> None:
+        with self.planner.lock:
+            latest = dict(self.planner.latest)
+        tol = self.planner.settings.tolerance
+        if all(r in latest and math.hypot(latest[r].x - x, latest[r].y - y) <= tol for r, (x, y) in self.hold.items()):
+            self.state = "homed"
+            self.publish_event(TrialEvent(stamp=now_ns(), trial=self.trial or "lab-file", event="homed",
+                                          lab=self.lab.name, robots=sorted(self.hold),
+                                          poses=[TruePose(robot=r, x=latest[r].x, y=latest[r].y, theta=latest[r].theta)
+                                                 for r in sorted(self.hold)]))
+            log.info("every robot is back within d_t = %.3f m of its start pose", tol)
+
+    def close(self, why: str = "planner stopped") -> None:
+        """The planner is stopping: close a running trial so its summary is recorded."""
+        with self.lock:
+            if self.state == "running":
+                self._close(why)
+                self.state = "holding"
+
+    def status(self) -> dict[str, int]:
+        with self.lock:
+            states = ("idle", "running", "holding", "homing", "homed")
+            return {**self.counters, "trial_state": states.index(self.state)}
+
+
+class _Refused(Exception):
+    """A trial request the fleet's state does not allow; the message says why."""
+
+
+def who_am_i() -> str:
+    import getpass
+    try:
+        user = getpass.getuser()
+    except Exception:
+        user = "?"
+    return f"{user}@{socket.gethostname()}"
+
+
+def attach(bus, lab: LabConfig, planner, *, lab_file: str = "") -> TrialManager:
+    """A TrialManager wired to the bus: its publishers, its inputs and the trial queryable."""
+    from common.keys import all_robots_key, estop_key, trial_control_key, trial_event_key, trial_summary_key
+    from common.messages import DecodeError, decode, encode, encoding_of
+
+    events = bus.publisher(trial_event_key(lab.name), TrialEvent)
+    summaries = bus.publisher(trial_summary_key(lab.name), TrialSummary)
+    manager = TrialManager(lab, planner, lab_file=lab_file, publish_event=events.put, publish_summary=summaries.put)
+    bus.subscribe(estop_key(lab.name), EStop, manager.on_estop)
+    bus.subscribe(all_robots_key(lab.name, "cmd"), WheelCommand, manager.on_cmd)
+    bus.subscribe(all_robots_key(lab.name, "state"), RobotState, manager.on_state)
+    key = trial_control_key(lab.name)
+
+    def on_query(query) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        try:
+            req = decode(str(query.encoding) if query.encoding is not None else "", payload, TrialRequest)
+        except DecodeError as exc:
+            query.reply_err(f"bad trial request: {exc}")
+            return
+        reply = manager.handle(req)  # type: ignore[arg-type]
+        query.reply(key, encode(reply), encoding=encoding_of(TrialReply))
+
+    bus.declare_queryable(key, on_query)
+    return manager
