@@ -44,7 +44,18 @@ def print_status(lab: LabConfig, alive: list[str], statuses: list[ServiceStatus]
             continue
         shown = ", ".join(f"{k} {st.counters[k]}" for k in _HEADLINE if k in st.counters)
         print(f"  {info.service}/{info.instance}: pid {st.pid}, up {_age(st.started)}, v{st.version}"
-              + (f"; {shown}" if shown else ""), file=out)
+              + (f"; {shown}" if shown else "") + _health(st.counters), file=out)
+
+
+def _health(c: dict[str, int]) -> str:
+    """A bridge's battery and health from its status counters (services/robot_bridge/guard.py)."""
+    if "battery_mv" not in c:
+        return ""
+    volts = f"{c['battery_mv'] / 1000:.1f} V" if c["battery_mv"] else "not reported"
+    level = ("LOW: stopped" if c.get("health_battery_low") else "below warn" if c.get("health_battery_warn")
+             else "ok")
+    return (f"; battery {volts} ({level}; warn {c.get('battery_warn_mv', 0) / 1000:.1f} V, "
+            f"stop {c.get('battery_stop_mv', 0) / 1000:.1f} V)")
 
 
 def send_estop(lab: LabConfig, *, engaged: bool, reason: str, wait: float = 1.0

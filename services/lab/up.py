@@ -144,9 +144,19 @@ class Monitor:
         self.converged_since: float | None = None
         self.reasons: dict[str, str] = {}
         self.alive: set[str] = set()  # "service/instance" of every live token
+        self.health: dict[str, str] = {}  # robot -> RobotState.health when not ok
         self.bus.subscribe(cells_key(lab.name), CoverageSnapshot, self._on_snapshot)
         self.bus.subscribe(all_robots_key(lab.name, "cmd"), WheelCommand, self._on_cmd)
         self.bus.subscribe_alive(alive_all(lab.name), self._on_alive)
+        from common.messages import RobotState
+        self.bus.subscribe(all_robots_key(lab.name, "state"), RobotState, self._on_state)
+
+    def _on_state(self, st, _key) -> None:
+        with self.lock:
+            if st.health in ("ok", "unknown"):
+                self.health.pop(st.robot, None)
+            else:
+                self.health[st.robot] = f"{st.health} {st.battery:.1f} V"
 
     def _on_snapshot(self, snap, _key) -> None:
         with self.lock:
@@ -174,10 +184,12 @@ class Monitor:
         with self.lock:
             snap = self.snapshot
             reasons = dict(self.reasons)
+            health = dict(self.health)
         tracked = snap is not None and any(not r.held for r in snap.robots)
         ha = f"{snap.Ha:6.2f} %" if tracked else "   -    "
         rnd = f"round {snap.plan_round:3d}" if snap else "round   -"
-        robots = "  ".join(f"{rid} {reasons.get(rid, '-'):<12}" for rid in sorted(reasons))
+        robots = "  ".join(f"{rid} {reasons.get(rid, '-'):<12}" + (f" [{health[rid]}]" if rid in health else "")
+                           for rid in sorted(reasons))
         return f"{elapsed:6.1f} s  H_a {ha}  {rnd}  {robots}"
 
     def close(self) -> None:

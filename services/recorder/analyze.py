@@ -598,15 +598,21 @@ def text_report(report: dict) -> str:
 def analyze_command(args) -> int:
     from services.cli import UsageError
     from services.lab.runfile import NotMcapError
+    from services.recorder.trial_window import TrialNotFound, select_trial, trial_text
 
     try:
         check_options(tolerance=args.tolerance, every=args.every)
         loaded = load_run(args.run, log_salvage=False)  # its warning is printed here, once
         if loaded.salvage is not None and loaded.salvage.warning():
             print(f"covfleet analyze: warning: {loaded.salvage.warning()}", file=sys.stderr)
+        trial = None
+        if getattr(args, "trial", None):  # one trial's span only (services/recorder/trial_window.py)
+            loaded, trial = select_trial(loaded, args.trial)
         report, run, ctx, series = analyze_run(args.run, config=args.config, tolerance=args.tolerance,
                                                every=args.every, run=loaded)
-    except (NotMcapError, AnalysisError) as exc:
+        if trial is not None:
+            report["trial"] = trial
+    except (NotMcapError, AnalysisError, TrialNotFound) as exc:
         raise UsageError(str(exc)) from None
     if args.out:
         out = Path(args.out)
@@ -617,6 +623,8 @@ def analyze_command(args) -> int:
         print(json.dumps(report, indent=2))
     else:
         print(text_report(report))
+        if trial is not None:
+            print("  " + trial_text(trial))
         if args.out:
             print(f"  wrote {', '.join(report['figures'])} and {Path(args.out) / 'analysis.json'}")
     return 0

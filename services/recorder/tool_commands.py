@@ -68,6 +68,7 @@ def register_tools(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("--out", metavar="DIR", help="write figure.png, final.png, coverage.png, trajectories.png and analysis.json here")
     p.add_argument("--config", metavar="LAB.toml", help="the run's lab file (default: metadata or DIR/lab.toml)")
+    p.add_argument("--trial", metavar="NAME", help="analyse only this trial's span (covfleet trial start --name NAME)")
     p.add_argument("--tolerance", type=float, default=1.0,
                    help="percentage points of H_a/H_r beyond which recomputed and planner values disagree (default 1)")
     p.add_argument("--every", type=int, default=1, help="recompute at every N-th planner step (default 1)")

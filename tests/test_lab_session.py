@@ -1,0 +1,364 @@
+"""Running real lab sessions (issue 14) against real processes on loopback: trials, teleop,
+robot health and bus introspection.
+
+One loopback lab (2 emulated robots; router, recorder, sim, tracker, bridges and planner as
+separate processes on 127.0.0.1) whose lab file is made a real lab's: trial.autostart off, so
+the planner starts idle. The tests run in file order on it: idle planner, bus introspection,
+arming refused under the e-stop, a trial (markers), stop, home, teleop's dead-man, a second
+trial with a battery below the stop threshold, and at the end the recording is read back
+(markers, metadata, summaries, `analyze --trial`). Each step waits for what it needs, so a
+failure names the step.
+
+"The robot stops" is judged from the simulator's TRUE poses (sim/truth), as in test_faults.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import threading
+import time
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from bus_helpers import covfleet, free_port, write_lab
+from common.keys import all_robots_key, estop_key, trial_event_key, trial_summary_key
+from common.messages import EStop, RobotState, TrialEvent, TrialSummary, WheelCommand, now_ns
+from test_faults import STOP_V, FaultWatch, fault, service_status, wait_until
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
+
+REPO = Path(__file__).resolve().parents[1]
+MOVING_V = 0.02
+
+
+def run_cli(*args: str, timeout: float = 60.0, stdin: str | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run(covfleet(*args), cwd=REPO, capture_output=True, text=True, timeout=timeout, input=stdin,
+                          env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+
+class Trials:
+    """TrialEvents and TrialSummaries seen on the bus."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.events: list[TrialEvent] = []
+        self.summaries: list[TrialSummary] = []
+
+    def on_event(self, e, _k) -> None:
+        with self.lock:
+            self.events.append(e)
+
+    def on_summary(self, s, _k) -> None:
+        with self.lock:
+            self.summaries.append(s)
+
+    def event(self, trial: str, kind: str) -> TrialEvent | None:
+        with self.lock:
+            return next((e for e in self.events if e.trial == trial and e.event == kind), None)
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory):
+    from common.lab import load_lab
+    from services.lab.labfile import dumps_toml
+    from services.lab.up import LoopbackLab
+
+    out = tmp_path_factory.mktemp("session")
+    lab = LoopbackLab(out, robots=2, lab_name="session")
+    doc = tomllib.loads(lab.lab_path.read_text())
+    doc["trial"] = {"autostart": False}  # a real lab's planner: idle until `covfleet trial start`
+    lab.lab_path.write_text("# covfleet session tests: the loopback lab as a real lab (no autostart)\n" + dumps_toml(doc))
+    lab.lab = load_lab(lab.lab_path)
+    lab.watch = FaultWatch()
+    lab.trials = Trials()
+    try:
+        lab.start()
+        bus = lab.monitor.bus
+        lab.watch.attach(bus, lab.lab.name)
+        bus.subscribe(trial_event_key(lab.lab.name), TrialEvent, lab.trials.on_event)
+        bus.subscribe(trial_summary_key(lab.lab.name), TrialSummary, lab.trials.on_summary)
+        yield lab
+    finally:
+        if lab.monitor is not None:
+            lab.monitor.close()
+            lab.monitor = None
+        lab.exit_codes = lab.fleet.stop()
+        for p in lab.fleet.procs:
+            assert p.popen.poll() is not None, f"{p.name} still running"
+
+
+def ids(lab) -> list[str]:
+    return [r.id for r in lab.lab.robots]
+
+
+def cfg(lab) -> str:
+    return str(lab.lab_path)
+
+
+def all_stopped(lab, since: float, hold: float = 0.8) -> bool:
+    now = time.monotonic()
+    return all(max((v for t, v, _ in lab.watch.true_speeds(r, now - hold)), default=1.0) < STOP_V for r in ids(lab)) \
+        and now - since >= hold
+
+
+# ------------------------------------------------------------------------------------ idle
+def test_planner_starts_idle_no_robot_moves(lab):
+    """A real lab's planner computes and publishes cells, but sends no target: every bridge
+    commands zero ("no_target") and no robot moves."""
+    t0 = time.monotonic()
+    wait_until(lambda: len(lab.watch.snaps_since(t0)) >= 10, 20, "10 coverage snapshots")
+    time.sleep(1.5)
+    for r in ids(lab):
+        cmds = lab.watch.cmds_since(r, t0)
+        assert cmds, f"{r}: no command from its bridge"
+        assert {c.reason for _, c in cmds} <= {"no_target", "no_pose", "keepalive", "connect"}, \
+            f"{r}: reasons while idle {sorted({c.reason for _, c in cmds})}"
+        speeds = lab.watch.true_speeds(r, t0)
+        assert speeds and max(v for _, v, _ in speeds) < STOP_V, f"{r} moved while the planner was idle"
+    reply = run_cli("trial", "state", "--config", cfg(lab))
+    assert reply.returncode == 0, reply.stderr
+    assert "idle" in reply.stdout
+
+
+# ------------------------------------------------------------------------------ introspection
+def test_topics_lists_keys_types_rates_and_ages(lab):
+    res = run_cli("topics", "--config", cfg(lab), "--seconds", "2", "--json")
+    assert res.returncode == 0, res.stderr
+    rows = {r["key"]: r for r in json.loads(res.stdout)}
+    p = f"covfleet/{lab.lab.name}"
+    pose = rows[f"{p}/robot/r1/pose"]
+    assert pose["type"] == "RobotPose" and 5.0 < pose["rate_hz"] < 40.0, pose
+    assert 0 <= pose["stamp_age_s"] < 1.0, pose
+    cells = rows[f"{p}/planner/cells"]
+    assert cells["type"] == "CoverageSnapshot" and 6.0 < cells["rate_hz"] < 12.0, cells
+    assert rows[f"{p}/robot/r2/state"]["type"] == "RobotState"
+    assert rows[f"{p}/alive/planner/main"]["type"] == "liveliness"
+    assert f"{p}/robot/r1/target" not in rows  # idle: no target on the bus
+    text = run_cli("topics", "--config", cfg(lab), "--seconds", "1")
+    assert text.returncode == 0 and "KEY" in text.stdout and "RobotPose" in text.stdout, text
+
+
+def test_echo_once_relative_and_glob(lab):
+    res = run_cli("echo", "robot/r1/pose", "--once", "--config", cfg(lab))
+    assert res.returncode == 0, res.stderr
+    item = json.loads(res.stdout)
+    assert item["key"] == f"covfleet/{lab.lab.name}/robot/r1/pose" and item["type"] == "RobotPose"
+    assert item["message"]["robot"] == "r1" and math.isfinite(item["message"]["x"])
+    res = run_cli("echo", f"covfleet/{lab.lab.name}/robot/*/state", "--json", "--count", "6", "--config", cfg(lab))
+    assert res.returncode == 0, res.stderr
+    items = [json.loads(line) for line in res.stdout.splitlines()]
+    assert len(items) == 6 and {i["message"]["robot"] for i in items} == set(ids(lab))
+    pretty = run_cli("echo", "planner/cells", "--count", "1", "--config", cfg(lab))
+    assert pretty.returncode == 0 and "CoverageSnapshot" in pretty.stdout and '"Ha"' in pretty.stdout
+    # a bad key expression is refused naming it
+    bad = run_cli("echo", "robot//pose", "--once", "--config", cfg(lab))
+    assert bad.returncode == 2 and "robot//pose" in bad.stderr
+
+
+def test_hz_measures_the_planner_rate(lab):
+    res = run_cli("hz", "planner/cells", "--seconds", "3", "--json", "--config", cfg(lab))
+    assert res.returncode == 0, res.stderr
+    rows = json.loads(res.stdout[res.stdout.index("["):])
+    assert len(rows) == 1
+    r = rows[0]
+    assert 8.0 < r["rate_hz"] < 11.0, r  # planner.period 0.1 s
+    assert r["window"] >= 20 and 0.0 < r["min_s"] <= 0.1 <= r["max_s"] and r["std_s"] < 0.05, r
+
+
+# ----------------------------------------------------------------------------------- trials
+def set_estop(lab, engaged: bool) -> None:
+    lab.monitor.bus.put(estop_key(lab.lab.name), EStop(stamp=now_ns(), engaged=engaged, reason="session test",
+                                                        source="test_lab_session"))
+
+
+def test_arming_refused_while_estop_engaged(lab):
+    set_estop(lab, True)
+    wait_until(lambda: all((c := lab.watch.last_cmd(r)) is not None and c.reason == "estop" for r in ids(lab)),
+               5, "every bridge commanding estop")
+    res = run_cli("trial", "start", "--name", "refused", "--config", cfg(lab))
+    assert res.returncode == 1, res
+    assert "e-stop is engaged" in res.stderr and "release it first" in res.stderr, res.stderr
+    set_estop(lab, False)
+    wait_until(lambda: all((c := lab.watch.last_cmd(r)) is not None and c.reason != "estop" for r in ids(lab)),
+               5, "the bridges leaving estop")
+    time.sleep(0.3)
+    assert lab.trials.event("refused", "start") is None
+
+
+def test_unknown_robot_bridge_missing_refuses_unless_allowed(lab):
+    """A bridge that is not alive refuses arming (here: r2's bridge stopped), --allow-missing leaves it out."""
+    lab.fleet.stop(["bridge-r2"])
+    try:
+        res = run_cli("trial", "start", "--name", "missing", "--config", cfg(lab))
+        assert res.returncode == 1 and "r2: no bridge is alive" in res.stderr, res
+    finally:
+        lab.start_service("bridge-r2")
+
+
+def test_trial_start_moves_the_fleet_and_stop_holds_it(lab):
+    wait_until(lambda: all(lab.watch.last_cmd(r) is not None and lab.watch.last_cmd(r).reason == "no_target"
+                           for r in ids(lab)), 15, "both bridges back and idle")
+    res = run_cli("trial", "start", "--name", "t1", "--config", cfg(lab))
+    assert res.returncode == 0, res
+    assert "running" in res.stdout and "t1" in res.stdout
+    start = wait_until(lambda: lab.trials.event("t1", "start"), 3, "the t1 start marker")
+    assert sorted(p.robot for p in start.poses) == ids(lab) and start.lab_file.endswith("lab.toml")
+    assert "@" in start.who
+    t0 = time.monotonic()
+    wait_until(lambda: any(lab.watch.true_speed_now(r) > MOVING_V for r in ids(lab)), 10, "a robot moving in t1")
+    again = run_cli("trial", "start", "--name", "t1b", "--config", cfg(lab))
+    assert again.returncode == 1 and "t1" in again.stderr and "running" in again.stderr
+    time.sleep(max(0.0, 6.0 - (time.monotonic() - t0)))
+    t_stop = time.monotonic()
+    res = run_cli("trial", "stop", "--config", cfg(lab))
+    assert res.returncode == 0, res
+    assert "holding" in res.stdout
+    wait_until(lambda: all_stopped(lab, t_stop), 10, "every robot stopped after trial stop")
+    summary = wait_until(lambda: next((s for s in lab.trials.summaries if s.trial == "t1"), None), 3, "t1's summary")
+    assert summary.duration > 5.0 and summary.Ha_start is not None and summary.Ha_end is not None
+    assert summary.Ha_end > summary.Ha_start, summary
+    assert sorted(r.robot for r in summary.robots) == ids(lab)
+
+
+def test_home_brings_robots_back_within_dt(lab):
+    start = lab.trials.event("t1", "start")
+    assert start is not None
+    res = run_cli("trial", "home", "--config", cfg(lab))
+    assert res.returncode == 0, res
+    homed = wait_until(lambda: lab.trials.event("t1", "homed"), 60, "every robot homed")
+    d_t = lab.lab.planner.target_tolerance
+    r_max = max(r.uncertainty for r in lab.lab.robots)
+    for p in start.poses:
+        seen = next(q for q in homed.poses if q.robot == p.robot)
+        assert math.hypot(seen.x - p.x, seen.y - p.y) <= d_t, (p, seen)  # as tracked
+        true = lab.watch.true_position(p.robot)
+        assert math.hypot(true[0] - p.x, true[1] - p.y) <= d_t + r_max, (p, true)  # as it really is
+    t = time.monotonic()
+    wait_until(lambda: all_stopped(lab, t), 10, "the robots stopped at home")
+
+
+# ----------------------------------------------------------------------------------- teleop
+def test_teleop_deadman_stops_the_robot(lab):
+    """`covfleet teleop` fed keys on a pipe: the robot drives, then no key for 0.3 s -> the
+    bridge commands zero ("teleop_deadman") and the robot's true speed falls below STOP_V
+    within 0.5 s of the dead-man time."""
+    proc = subprocess.Popen(covfleet("teleop", "--robot", "r1", "--config", cfg(lab)), cwd=REPO,
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        banner = proc.stderr.readline()
+        assert "driving r1" in banner, banner
+        time.sleep(0.5)  # the bridge's subscriber matching the client's publisher
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 1.5:
+            proc.stdin.write("w")
+            proc.stdin.flush()
+            t_last = time.monotonic()
+            time.sleep(0.1)
+        moving = [c for t, c in lab.watch.cmds_since("r1", t0) if c.reason == "teleop" and c.v > 0]
+        assert moving, f"no teleop command from the bridge: {[c.reason for _, c in lab.watch.cmds_since('r1', t0)][-10:]}"
+        assert max(v for _, v, _ in lab.watch.true_speeds("r1", t0)) > MOVING_V, "r1 did not move under teleop"
+        time.sleep(1.5)
+        t_zero = lab.watch.first_cmd("r1", t_last, {"teleop_deadman"})
+        assert t_zero is not None, "no teleop_deadman command"
+        assert t_zero - t_last <= 0.3 + 0.2, f"dead-man zero {t_zero - t_last:.3f} s after the last key"
+        speeds = lab.watch.true_speeds("r1", t_last + 0.3 + 0.5)
+        assert speeds and max(v for _, v, _ in speeds) < STOP_V, \
+            f"r1 still moving 0.5 s after the dead-man: {max(v for _, v, _ in speeds):.3f} m/s"
+        proc.stdin.write("q")
+        proc.stdin.flush()
+        assert proc.wait(10) == 0, proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    # released: r1 is back on its (hold) targets
+    wait_until(lambda: (c := lab.watch.last_cmd("r1")) is not None and c.reason in ("arrived", "drive"), 5,
+               "r1 back on its targets after teleop")
+
+
+# ----------------------------------------------------------------------------------- health
+def test_battery_below_stop_stops_that_robot(lab):
+    res = run_cli("trial", "start", "--name", "t2", "--config", cfg(lab))
+    assert res.returncode == 0, res
+    t0 = time.monotonic()
+    wait_until(lambda: lab.watch.true_speed_now("r2") > MOVING_V or lab.watch.true_speed_now("r1") > MOVING_V, 10,
+               "a robot moving in t2")
+    assert "battery 9.5 V" in fault(lab, robot="r2", battery=9.5)
+    t_low = time.monotonic()
+    t_cmd = wait_until(lambda: lab.watch.first_cmd("r2", t_low, {"battery_low"}), 3, "r2 commanding battery_low")
+    assert t_cmd - t_low < 0.5
+    wait_until(lambda: any(s.health == "battery_low" for _, s in lab.watch.states_since("r2", t_low)), 3,
+               "r2's state saying battery_low")
+    time.sleep(1.5)
+    speeds = lab.watch.true_speeds("r2", t_low + 1.0)
+    assert speeds and max(v for _, v, _ in speeds) < STOP_V, "r2 still moving with a flat battery"
+    assert {c.reason for _, c in lab.watch.cmds_since("r2", t_low + 0.5)} <= {"battery_low"}
+    st = service_status(lab, "bridge", "r2")
+    from services.cli import package_version
+    assert st.version == package_version()  # every service's status carries the version
+    assert st.counters["health_battery_low"] == 1 and st.counters["battery_mv"] == 9500
+    assert st.counters["battery_stop_mv"] == 10000  # the emulator's CONFIGpac SHUTDOWNVOLTS
+    status = run_cli("status", "--config", cfg(lab))
+    assert "battery 9.5 V (LOW: stopped" in status.stdout, status.stdout
+    assert any(c.reason != "battery_low" for _, c in lab.watch.cmds_since("r1", t_low + 0.5))
+    # a charged battery lets it go on
+    fault(lab, robot="r2", battery=12.6)
+    t_ok = time.monotonic()
+    wait_until(lambda: (c := lab.watch.last_cmd("r2")) is not None and c.reason != "battery_low", 3,
+               "r2 leaving battery_low")
+    res = run_cli("trial", "stop", "--config", cfg(lab))
+    assert res.returncode == 0, res
+    summary = wait_until(lambda: next((s for s in lab.trials.summaries if s.trial == "t2"), None), 3, "t2's summary")
+    r2 = next(r for r in summary.robots if r.robot == "r2")
+    assert r2.stops.get("battery_low", 0) >= 1 and r2.min_battery == pytest.approx(9.5), r2
+    del t0, t_ok
+
+
+# --------------------------------------------------------------------------------- recording
+def test_recording_has_markers_metadata_and_summaries(lab):
+    from services.lab.runfile import load_run
+    from services.recorder.trial_window import trials_in
+
+    lab.fleet.stop(["planner"])
+    lab.fleet.stop(["recorder"])
+    run = load_run(lab.out_dir / "run.mcap")
+    found = trials_in(run)
+    assert set(found) >= {"t1", "t2"} and "refused" not in found and "missing" not in found
+    kinds = [e.event for e in found["t1"]["events"]]
+    assert kinds[:2] == ["start", "stop"] and "home" in kinds and "homed" in kinds, kinds
+    start = found["t1"]["events"][0]
+    assert start.lab_file.endswith("lab.toml") and "@" in start.who and len(start.poses) == 2
+    s1 = found["t1"]["summary"]
+    assert s1 is not None and s1.Ha_end > s1.Ha_start
+
+    res = run_cli("analyze", str(lab.out_dir / "run.mcap"), "--trial", "t1", "--json", "--every", "5", timeout=300)
+    assert res.returncode == 0, res.stderr
+    report = json.loads(res.stdout)
+    assert report["trial"]["name"] == "t1" and report["trial"]["summary"]["trial"] == "t1"
+    assert abs(report["duration_s"] - s1.duration) < 1.0, (report["duration_s"], s1.duration)
+    whole = run_cli("analyze", str(lab.out_dir / "run.mcap"), "--json", "--every", "5", timeout=300)
+    assert whole.returncode == 0 and json.loads(whole.stdout)["duration_s"] > report["duration_s"] + 5
+    missing = run_cli("analyze", str(lab.out_dir / "run.mcap"), "--trial", "nope")
+    assert missing.returncode == 2 and "'nope'" in missing.stderr and "t1" in missing.stderr
+
+
+# --------------------------------------------------------------------------------- no router
+@pytest.mark.parametrize("args", [["topics", "--seconds", "1"], ["echo", "robot/r1/pose", "--once"],
+                                  ["hz", "planner/cells", "--seconds", "1"], ["trial", "start"],
+                                  ["trial", "state"], ["teleop", "--robot", "r1"]])
+def test_no_router_is_a_clear_error_exit_2(tmp_path, args):
+    port = free_port()
+    lab_file = write_lab(tmp_path, "norouter", port, extra='[[robots]]\nid = "r1"\nmarker = 1\n')
+    res = run_cli(*args, "--config", str(lab_file), timeout=30)
+    assert res.returncode == 2, res
+    assert f"127.0.0.1:{port}" in res.stderr and "Traceback" not in res.stderr, res.stderr
+
+
+def test_version():
+    res = run_cli("--version")
+    from services.cli import package_version
+    assert res.returncode == 0 and res.stdout.strip() == f"covfleet {package_version()}"
