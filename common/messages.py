@@ -303,6 +303,11 @@ class TrialReply(Message):
     reason: Text = ""
     robots: list[Id] = Field(default_factory=list, max_length=256)
     poses: list[TruePose] = Field(default_factory=list, max_length=256)
+    teleop: list[Id] = Field(default_factory=list, max_length=256)  # robots taken out by teleop now
+
+
+TELEOP_DEADMAN = 0.3   # s without a TeleopCommand -> the bridge commands zero
+TELEOP_HOLD = 10.0     # s without one -> the robot is back on its targets (and in its trial)
 
 
 class TeleopCommand(Message):

@@ -315,7 +315,46 @@ def test_battery_below_stop_stops_that_robot(lab):
     summary = wait_until(lambda: next((s for s in lab.trials.summaries if s.trial == "t2"), None), 3, "t2's summary")
     r2 = next(r for r in summary.robots if r.robot == "r2")
     assert r2.stops.get("battery_low", 0) >= 1 and r2.min_battery == pytest.approx(9.5), r2
-    del t0, t_ok
+
+
+
+def test_teleop_refused_during_a_trial_unless_take(lab):
+    """Teleop during a trial: refused (exit 2, the reason) unless --take, which takes the robot
+    out of the trial: the planner holds it (cells say held) while the other goes on."""
+    res = run_cli("trial", "start", "--name", "t3", "--config", cfg(lab))
+    assert res.returncode == 0, res
+    refused = run_cli("teleop", "--robot", "r1", "--config", cfg(lab), stdin="")
+    assert refused.returncode == 2 and "t3" in refused.stderr and "--take" in refused.stderr, refused
+    proc = subprocess.Popen(covfleet("teleop", "--robot", "r1", "--take", "--config", cfg(lab)), cwd=REPO,
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert "driving r1" in proc.stderr.readline()
+        time.sleep(0.5)
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 1.0:
+            proc.stdin.write(" ")  # space: zero speed, but the robot is the operator's
+            proc.stdin.flush()
+            time.sleep(0.1)
+
+        def r1_held() -> bool:
+            snaps = lab.watch.snaps_since(t0)
+            return bool(snaps) and any(c.robot == "r1" and c.held for c in snaps[-1][1].robots)
+        wait_until(r1_held, 2, "the planner holding r1 while it is teleoperated")
+        assert any(c.reason == "teleop" for _, c in lab.watch.cmds_since("r1", t0))
+        snaps = lab.watch.snaps_since(t0 + 0.5)
+        assert all(any(c.robot == "r2" and not c.held for c in s.robots) for _, s in snaps), "r2 left the trial too"
+        proc.stdin.write("q")
+        proc.stdin.flush()
+        assert proc.wait(10) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    t_q = time.monotonic()
+    wait_until(lambda: (s := lab.watch.snaps_since(t_q)) and not any(c.held for c in s[-1][1].robots), 3,
+               "r1 back in the trial after teleop quit")
+    res = run_cli("trial", "stop", "--config", cfg(lab))
+    assert res.returncode == 0, res
 
 
 # --------------------------------------------------------------------------------- recording
@@ -327,7 +366,7 @@ def test_recording_has_markers_metadata_and_summaries(lab):
     lab.fleet.stop(["recorder"])
     run = load_run(lab.out_dir / "run.mcap")
     found = trials_in(run)
-    assert set(found) >= {"t1", "t2"} and "refused" not in found and "missing" not in found
+    assert set(found) >= {"t1", "t2", "t3"} and "refused" not in found and "missing" not in found
     kinds = [e.event for e in found["t1"]["events"]]
     assert kinds[:2] == ["start", "stop"] and "home" in kinds and "homed" in kinds, kinds
     start = found["t1"]["events"][0]

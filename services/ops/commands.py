@@ -124,8 +124,9 @@ def _teleop(args) -> int:
         raise UsageError(str(exc)) from None
     try:
         state = _bus_call(lambda: request(lab, "state", timeout=1.0))
-        if state.state == "running" and args.robot in state.robots:
-            raise UsageError(f"trial {state.trial!r} is running with {args.robot}: stop it first (covfleet trial stop)")
+        if state.state == "running" and args.robot in state.robots and not args.take:
+            raise UsageError(f"trial {state.trial!r} is running with {args.robot}: stop it first (covfleet trial "
+                             f"stop), or --take to take {args.robot} out of the trial (the planner holds it)")
     except NoPlannerError:
         pass  # no planner: no trial can be running
     return _bus_call(lambda: run_teleop(lab, args.robot))
@@ -185,9 +186,11 @@ def register(sub) -> None:
     p = sub.add_parser("teleop", help="drive one robot from the terminal (dead-man 0.3 s)",
                        description="Arrows/WASD drive, +/- speed, space stops, q quits. No key for 0.3 s: "
                                    "the bridge commands zero. Every safety rule applies. Refused while a "
-                                   "trial runs with that robot.")
+                                   "trial runs with that robot, unless --take.")
     add_service_arguments(p, log_default="WARNING")
     p.add_argument("--robot", required=True, help="robot id from the lab file")
+    p.add_argument("--take", action="store_true",
+                   help="during a trial: take the robot out of it (the planner holds it until you quit)")
     p.set_defaults(func=_teleop)
 
 

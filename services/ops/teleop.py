@@ -8,7 +8,9 @@ robot going only while the terminal's key repeat sends it (set the repeat delay 
 e.g. `xset r rate 250 30`, or the robot stops briefly after the first press). On exit the
 robot is released back to its targets (none while no trial runs).
 
-Teleop is refused while a trial runs: stop it first (`covfleet trial stop`).
+Teleop is refused while a trial runs with that robot (stop it first, `covfleet trial stop`),
+unless --take: then the robot is out of the trial while you drive it, the planner holds it
+(left out of the coverage) and the others go on; quitting hands it back.
 """
 from __future__ import annotations
 

@@ -72,6 +72,7 @@ class Planner:
         self.require_bridges = require_bridges
         self.latest: dict[str, RobotPose] = {}  # newest pose per robot, by capture stamp
         self.bridges_alive: set[str] = set()
+        self.excluded: set[str] = set()  # taken out of the trial (teleop): held like a stale pose
         self.lock = threading.Lock()
         self.seq = 0
         self.converged = False
@@ -113,7 +114,7 @@ class Planner:
         active, held = {}, {}
         for rid, pose in latest.items():
             fresh = now_wall_ns - pose.stamp <= timeout_ns
-            ok = fresh and (rid in alive or not self.require_bridges)
+            ok = fresh and (rid in alive or not self.require_bridges) and rid not in self.excluded
             (active if ok else held)[rid] = pose
         return active, held
 

@@ -17,6 +17,9 @@ publishes TrialEvent markers (start with its metadata: name, who, lab file, star
 home; homed) and, when it closes, a TrialSummary (H_a start -> end, duration, stops by reason,
 stall contacts, lowest battery), all recorded with everything else.
 
+A robot under `covfleet teleop --take` (TeleopCommands on robot/<id>/teleop) is out of the
+trial: the planner holds it (left out of the coverage, like a stale pose) until it is released.
+
 With the lab file's trial.autostart (the generated loopback lab), the planner opens its trial
 by itself at once; its start marker goes out when every robot has a pose.
 
@@ -32,8 +35,8 @@ import time
 from dataclasses import dataclass, field
 
 from common.lab import LabConfig
-from common.messages import (CoverageSnapshot, EStop, RobotState, RobotTrialStats, Target, TrialEvent, TrialReply,
-                             TrialRequest, TrialSummary, TruePose, WheelCommand, now_ns)
+from common.messages import (TELEOP_HOLD, CoverageSnapshot, EStop, RobotState, RobotTrialStats, Target, TeleopCommand,
+                             TrialEvent, TrialReply, TrialRequest, TrialSummary, TruePose, WheelCommand, now_ns)
 from common.planning import project_into
 
 log = logging.getLogger("covfleet.planner.trial")
@@ -79,6 +82,7 @@ class TrialManager:
         self.stats: dict[str, _Stats] = {}
         self.estop: EStop | None = None
         self.last_reason: dict[str, str] = {}   # newest bridge command reason per robot
+        self.teleop_seen: dict[str, tuple[float, bool]] = {}  # robot -> (monotonic s, released)
         self.counters = {"trials_started": 0, "trials_refused": 0, "trial_requests": 0}
         if lab.trial.autostart:
             self._open(lab.trial.name, who="planner (trial.autostart)", robots=[r.id for r in lab.robots],
@@ -97,6 +101,15 @@ class TrialManager:
             if self.state == "running" and cmd.robot in self.stats and cmd.reason in STOP_REASONS and prev != cmd.reason:
                 s = self.stats[cmd.robot].stops
                 s[cmd.reason] = s.get(cmd.reason, 0) + 1
+
+    def on_teleop(self, cmd: TeleopCommand, _key: str = "") -> None:
+        """A robot under `covfleet teleop` is out of the trial: held (left out of the coverage)
+        until it is released or TELEOP_HOLD s pass without a command, as its bridge does."""
+        with self.lock:
+            self.teleop_seen[cmd.robot] = (time.monotonic(), cmd.release)
+
+    def taken(self, now_mono: float) -> set[str]:
+        return {r for r, (t, released) in self.teleop_seen.items() if not released and now_mono - t < TELEOP_HOLD}
 
     def on_state(self, st: RobotState, _key: str = "") -> None:
         with self.lock:
@@ -130,7 +143,7 @@ class TrialManager:
     def _reply(self, ok: bool, reason: str = "") -> TrialReply:
         poses = self.start_poses if self.state != "homing" else {}
         return TrialReply(stamp=now_ns(), ok=ok, state=self.state, trial=self.trial, reason=reason[:256],
-                          robots=list(self.robots),
+                          robots=list(self.robots), teleop=sorted(self.taken(time.monotonic())),
                           poses=[TruePose(robot=r, x=p[0], y=p[1], theta=p[2]) for r, p in sorted(poses.items())])
 
     def _fleet_ready(self, allow_missing: bool) -> tuple[list[str], dict[str, tuple[float, float, float]]]:
@@ -256,6 +269,7 @@ class TrialManager:
         """The targets to publish this period (see the states in the module docstring)."""
         with self.lock:
             self.rounds_now = snapshot.plan_round
+            self.planner.excluded = self.taken(time.monotonic())  # from the next step on
             if self.state == "running":
                 self._track(snapshot)
                 return targets
@@ -330,6 +344,7 @@ def attach(bus, lab: LabConfig, planner, *, lab_file: str = "") -> TrialManager:
     bus.subscribe(estop_key(lab.name), EStop, manager.on_estop)
     bus.subscribe(all_robots_key(lab.name, "cmd"), WheelCommand, manager.on_cmd)
     bus.subscribe(all_robots_key(lab.name, "state"), RobotState, manager.on_state)
+    bus.subscribe(all_robots_key(lab.name, "teleop"), TeleopCommand, manager.on_teleop)
     key = trial_control_key(lab.name)
 
     def on_query(query) -> None:

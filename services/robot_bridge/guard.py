@@ -29,7 +29,7 @@ import threading
 from dataclasses import dataclass, replace
 
 from common.lab import BridgeSection
-from common.messages import TeleopCommand
+from common.messages import TELEOP_DEADMAN, TELEOP_HOLD, TeleopCommand
 from services.robot_bridge.feedback import clamp_unicycle
 from services.robot_bridge.safety import BridgeController, DriveDecision, predict_pose
 
@@ -39,8 +39,7 @@ DEFAULT_BATTERY_WARN = 11.0
 DEFAULT_BATTERY_STOP = 10.0
 STALL_HOLD = 1.0            # s of zero after the last stalled SIP
 MOTORS_OFF_DEBOUNCE = 0.25  # s: the SIPs around ENABLE 1 at connect may still say "off"
-DEADMAN = 0.3               # s without a teleop command -> zero
-TELEOP_HOLD = 10.0          # s without a teleop command -> the robot goes back to its targets
+DEADMAN = TELEOP_DEADMAN    # s without a teleop command -> zero
 TELEOP_MAX_AGE = DEADMAN    # s: a teleop command stamped longer ago than this is not fresh
 
 STOP_REASONS = frozenset({"battery_low", "motors_disabled", "stalled", "teleop_deadman"})

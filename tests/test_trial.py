@@ -1,0 +1,146 @@
+"""The planner's trial states (services/planner/trial.py) on a real Planner, without a bus:
+idle publishes no target, arming is refused with the reason (e-stop, stale pose, no pose,
+missing bridge), stop holds, home drives to the start poses and reports homed, a closed
+trial's summary counts stops by reason, and teleop takes a robot out."""
+
+import pytest
+
+from common.lab import parse_lab
+from common.messages import EStop, RobotPose, RobotState, TeleopCommand, TrialRequest, WheelCommand, now_ns
+from services.planner.service import Planner
+from services.planner.trial import TrialManager
+
+LAB = {"name": "t", "region": {"vertices": [[-1, -1], [1, -1], [1, 1], [-1, 1]]},
+       "robots": [{"id": "r1", "marker": 1}, {"id": "r2", "marker": 2}],
+       "sim": {"initial_poses": {"r1": [-0.5, 0.0, 0.0], "r2": [0.5, 0.0, 0.0]}}}
+
+
+def make(autostart=False):
+    lab = parse_lab({**LAB, "trial": {"autostart": autostart}})
+    planner = Planner(lab)
+    events, summaries = [], []
+    mgr = TrialManager(lab, planner, lab_file="/x/lab.toml", publish_event=events.append,
+                       publish_summary=summaries.append)
+    return lab, planner, mgr, events, summaries
+
+
+def pose(robot, x, y, stamp=None):
+    return RobotPose(stamp=stamp or now_ns(), seq=1, robot=robot, x=x, y=y, theta=0.0, uncertainty=0.03, marker=1)
+
+
+def feed(planner, positions, alive=("r1", "r2"), stamp=None):
+    for rid, (x, y) in positions.items():
+        planner.on_pose(pose(rid, x, y, stamp), "")
+    for rid in alive:
+        planner.on_bridge_alive(f"covfleet/t/alive/bridge/{rid}", True)
+
+
+def req(action, **kw):
+    return TrialRequest(stamp=now_ns(), action=action, who="tester@here", **kw)
+
+
+def period(planner, mgr):
+    targets, snap = planner.step()
+    return mgr.gate(targets, snap), snap
+
+
+def test_idle_planner_publishes_cells_but_no_target():
+    _lab, planner, mgr, events, _ = make()
+    feed(planner, {"r1": (-0.2, 0.0), "r2": (0.2, 0.0)})
+    out, snap = period(planner, mgr)
+    assert out == {} and len(snap.robots) == 2 and snap.Ha > 0
+    assert mgr.handle(req("state")).state == "idle" and not events
+
+
+@pytest.mark.parametrize("situation,reason", [
+    ("estop", "the e-stop is engaged by op (drill)"),
+    ("estop_by_bridge", "bridges of r2 report it"),
+    ("stale", "r2: pose is stale"),
+    ("nopose", "r2: no pose yet"),
+    ("nobridge", "r2: no bridge is alive"),
+])
+def test_arming_refused_with_the_reason(situation, reason):
+    _lab, planner, mgr, events, _ = make()
+    feed(planner, {"r1": (-0.2, 0.0)}, alive=("r1",) if situation == "nobridge" else ("r1", "r2"))
+    if situation != "nopose":
+        stamp = now_ns() - (2_000_000_000 if situation == "stale" else 0)
+        planner.on_pose(pose("r2", 0.2, 0.0, stamp), "")
+    if situation == "estop":
+        mgr.on_estop(EStop(stamp=now_ns(), engaged=True, reason="drill", source="op"))
+    if situation == "estop_by_bridge":
+        mgr.on_cmd(WheelCommand(stamp=now_ns(), robot="r2", v=0, omega=0, left=0, right=0, reason="estop"))
+    reply = mgr.handle(req("start", name="a"))
+    assert not reply.ok and reason in reply.reason and reply.state == "idle"
+    assert not events
+    if situation in ("stale", "nopose", "nobridge"):  # --allow-missing leaves r2 out
+        reply = mgr.handle(req("start", name="a", allow_missing=True))
+        assert reply.ok and reply.robots == ["r1"]
+
+
+def test_trial_runs_stops_holds_and_homes():
+    _lab, planner, mgr, events, summaries = make()
+    feed(planner, {"r1": (-0.2, 0.0), "r2": (0.2, 0.0)})
+    reply = mgr.handle(req("start", name="one"))
+    assert reply.ok and reply.state == "running" and [p.robot for p in reply.poses] == ["r1", "r2"]
+    assert events[-1].event == "start" and events[-1].who == "tester@here" and events[-1].lab_file == "/x/lab.toml"
+    assert not mgr.handle(req("start", name="two")).ok  # one at a time
+    out, _ = period(planner, mgr)
+    assert set(out) == {"r1", "r2"}
+    mgr.on_cmd(WheelCommand(stamp=now_ns(), robot="r1", v=0, omega=0, left=0, right=0, reason="drive"))
+    mgr.on_cmd(WheelCommand(stamp=now_ns(), robot="r1", v=0, omega=0, left=0, right=0, reason="battery_low"))
+    mgr.on_cmd(WheelCommand(stamp=now_ns(), robot="r1", v=0, omega=0, left=0, right=0, reason="battery_low"))
+    mgr.on_state(RobotState(stamp=now_ns(), robot="r2", left_stalled=True, battery=11.9))
+    mgr.on_state(RobotState(stamp=now_ns(), robot="r2", battery=12.1))
+    feed(planner, {"r1": (-0.1, 0.05), "r2": (0.3, 0.0)})
+    period(planner, mgr)
+    assert mgr.handle(req("stop")).state == "holding"
+    assert [e.event for e in events] == ["start", "stop"]
+    s = summaries[-1]
+    assert s.trial == "one" and s.Ha_start is not None and s.Ha_end is not None
+    stats = {r.robot: r for r in s.robots}
+    assert stats["r1"].stops == {"battery_low": 1} and stats["r2"].contacts == 1 and stats["r2"].min_battery == 11.9
+    out, _ = period(planner, mgr)  # holding: where they were at the stop
+    assert {r: (t.x, t.y) for r, t in out.items()} == {"r1": (-0.1, 0.05), "r2": (0.3, 0.0)}
+    assert not mgr.handle(req("start", name="one")).ok  # the name is taken
+    assert mgr.handle(req("home")).state == "homing"
+    out, _ = period(planner, mgr)
+    assert out["r1"].x == pytest.approx(-0.2) and out["r2"].x == pytest.approx(0.2)
+    feed(planner, {"r1": (-0.19, 0.0), "r2": (0.21, 0.005)})  # within d_t = 0.02 m
+    period(planner, mgr)
+    assert mgr.handle(req("state")).state == "homed" and events[-1].event == "homed"
+
+
+def test_home_without_a_trial_uses_the_lab_files_start_poses():
+    _lab, planner, mgr, _events, _ = make()
+    feed(planner, {"r1": (0.0, 0.5), "r2": (0.0, -0.5)})
+    assert mgr.handle(req("home")).ok
+    out, _ = period(planner, mgr)
+    assert (out["r1"].x, out["r2"].x) == (pytest.approx(-0.5), pytest.approx(0.5))
+
+
+def test_autostart_opens_at_once_and_marks_when_every_robot_is_seen():
+    _lab, planner, mgr, events, _ = make(autostart=True)
+    assert mgr.state == "running" and not events
+    feed(planner, {"r1": (-0.2, 0.0)})
+    period(planner, mgr)
+    assert not events
+    feed(planner, {"r2": (0.2, 0.0)})
+    out, _ = period(planner, mgr)
+    assert events and events[0].event == "start" and events[0].trial == "trial" and len(events[0].poses) == 2
+    assert set(out) == {"r1", "r2"}
+
+
+def test_teleop_takes_a_robot_out_of_the_trial():
+    _lab, planner, mgr, _events, _ = make()
+    feed(planner, {"r1": (-0.2, 0.0), "r2": (0.2, 0.0)})
+    assert mgr.handle(req("start", name="tele")).ok
+    mgr.on_teleop(TeleopCommand(stamp=now_ns(), robot="r1", v=0.1))
+    period(planner, mgr)
+    feed(planner, {"r1": (-0.2, 0.0), "r2": (0.2, 0.0)})
+    _out, snap = period(planner, mgr)
+    assert {c.robot: c.held for c in snap.robots} == {"r1": True, "r2": False}
+    assert mgr.handle(req("state")).teleop == ["r1"]
+    mgr.on_teleop(TeleopCommand(stamp=now_ns(), robot="r1", release=True))
+    period(planner, mgr)
+    _out, snap = period(planner, mgr)
+    assert not any(c.held for c in snap.robots)
