@@ -284,7 +284,6 @@ def test_teleop_deadman_stops_the_robot(lab):
 def test_battery_below_stop_stops_that_robot(lab):
     res = run_cli("trial", "start", "--name", "t2", "--config", cfg(lab))
     assert res.returncode == 0, res
-    t0 = time.monotonic()
     wait_until(lambda: lab.watch.true_speed_now("r2") > MOVING_V or lab.watch.true_speed_now("r1") > MOVING_V, 10,
                "a robot moving in t2")
     assert "battery 9.5 V" in fault(lab, robot="r2", battery=9.5)
@@ -307,7 +306,6 @@ def test_battery_below_stop_stops_that_robot(lab):
     assert any(c.reason != "battery_low" for _, c in lab.watch.cmds_since("r1", t_low + 0.5))
     # a charged battery lets it go on
     fault(lab, robot="r2", battery=12.6)
-    t_ok = time.monotonic()
     wait_until(lambda: (c := lab.watch.last_cmd("r2")) is not None and c.reason != "battery_low", 3,
                "r2 leaving battery_low")
     res = run_cli("trial", "stop", "--config", cfg(lab))
