@@ -170,6 +170,19 @@ def test_hz_measures_the_planner_rate(lab):
 
 
 # ----------------------------------------------------------------------------------- trials
+def start_trial(lab, name: str, *extra: str) -> subprocess.CompletedProcess:
+    """`covfleet trial start --name NAME`, asked again while the only refusal is a stale pose:
+    on a loaded machine the tracker's poses can be late, and arming rightly waits for them."""
+    deadline = time.monotonic() + 30.0
+    while True:
+        res = run_cli("trial", "start", "--name", name, *extra, "--config", cfg(lab))
+        stale_only = res.returncode == 1 and all("pose is stale" in part for part in
+                                                  res.stderr.split("refused: ", 1)[-1].split(" (--allow")[0].split("; "))
+        if not stale_only or time.monotonic() > deadline:
+            return res
+        time.sleep(1.0)
+
+
 def set_estop(lab, engaged: bool) -> None:
     lab.monitor.bus.put(estop_key(lab.lab.name), EStop(stamp=now_ns(), engaged=engaged, reason="session test",
                                                         source="test_lab_session"))
@@ -202,7 +215,7 @@ def test_unknown_robot_bridge_missing_refuses_unless_allowed(lab):
 def test_trial_start_moves_the_fleet_and_stop_holds_it(lab):
     wait_until(lambda: all(lab.watch.last_cmd(r) is not None and lab.watch.last_cmd(r).reason == "no_target"
                            for r in ids(lab)), 15, "both bridges back and idle")
-    res = run_cli("trial", "start", "--name", "t1", "--config", cfg(lab))
+    res = start_trial(lab, "t1")
     assert res.returncode == 0, res
     assert "running" in res.stdout and "t1" in res.stdout
     start = wait_until(lambda: lab.trials.event("t1", "start"), 3, "the t1 start marker")
@@ -282,7 +295,7 @@ def test_teleop_deadman_stops_the_robot(lab):
 
 # ----------------------------------------------------------------------------------- health
 def test_battery_below_stop_stops_that_robot(lab):
-    res = run_cli("trial", "start", "--name", "t2", "--config", cfg(lab))
+    res = start_trial(lab, "t2")
     assert res.returncode == 0, res
     wait_until(lambda: lab.watch.true_speed_now("r2") > MOVING_V or lab.watch.true_speed_now("r1") > MOVING_V, 10,
                "a robot moving in t2")
@@ -319,7 +332,7 @@ def test_battery_below_stop_stops_that_robot(lab):
 def test_teleop_refused_during_a_trial_unless_take(lab):
     """Teleop during a trial: refused (exit 2, the reason) unless --take, which takes the robot
     out of the trial: the planner holds it (cells say held) while the other goes on."""
-    res = run_cli("trial", "start", "--name", "t3", "--config", cfg(lab))
+    res = start_trial(lab, "t3")
     assert res.returncode == 0, res
     refused = run_cli("teleop", "--robot", "r1", "--config", cfg(lab), stdin="")
     assert refused.returncode == 2 and "t3" in refused.stderr and "--take" in refused.stderr, refused
@@ -353,6 +366,45 @@ def test_teleop_refused_during_a_trial_unless_take(lab):
                "r1 back in the trial after teleop quit")
     res = run_cli("trial", "stop", "--config", cfg(lab))
     assert res.returncode == 0, res
+
+
+def test_stall_and_motors_disabled_stop_the_robot(lab):
+    """An obstacle (sim fault: the wheels stall while the robot pushes) under teleop: the SIP's
+    stall bits make the bridge command zero ("stalled"); the Motors button off (sim fault):
+    zero with "motors_disabled" until it is on again."""
+    assert "blocked" in fault(lab, robot="r1", stall=4)
+    proc = subprocess.Popen(covfleet("teleop", "--robot", "r1", "--config", cfg(lab)), cwd=REPO,
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert "driving r1" in proc.stderr.readline()
+        time.sleep(0.5)
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 2.0:
+            proc.stdin.write("w")
+            proc.stdin.flush()
+            time.sleep(0.1)
+        t_stall = lab.watch.first_cmd("r1", t0, {"stalled"})
+        assert t_stall is not None, f"no stalled command: {sorted({c.reason for _, c in lab.watch.cmds_since('r1', t0)})}"
+        assert any(s.left_stalled or s.right_stalled for _, s in lab.watch.states_since("r1", t0))
+        speeds = lab.watch.true_speeds("r1", t0)
+        assert speeds and max(v for _, v, _ in speeds) < MOVING_V, "r1 moved through the obstacle"
+        proc.stdin.write("q")
+        proc.stdin.flush()
+        assert proc.wait(10) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert "motors off" in fault(lab, robot="r2", motors=0)
+    t_off = time.monotonic()
+    t_cmd = wait_until(lambda: lab.watch.first_cmd("r2", t_off, {"motors_disabled"}), 3, "r2 motors_disabled")
+    assert t_cmd - t_off < 0.25 + 0.5  # the debounce plus a SIP and a command period
+    wait_until(lambda: any(s.health == "motors_disabled" for _, s in lab.watch.states_since("r2", t_off)), 3,
+               "r2's state saying motors_disabled")
+    fault(lab, robot="r2", motors=1)
+    t_on = time.monotonic()
+    wait_until(lambda: (c := lab.watch.last_cmd("r2")) is not None and c.reason != "motors_disabled"
+               and c.stamp > 0 and lab.watch.cmds_since("r2", t_on + 0.3), 3, "r2 leaving motors_disabled")
 
 
 # --------------------------------------------------------------------------------- recording

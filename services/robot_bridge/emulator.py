@@ -129,6 +129,7 @@ class EmulatedRobot:
         self._last_physics = time.monotonic()
         self._last_command = self._last_physics
         self.stalled = False
+        self.blocked_until = 0.0  # monotonic s: something in front of the robot until then (sim fault)
         self.watchdog_tripped = False
         self.watchdog_tripped_at: float | None = None     # monotonic time of the last trip
         self.commands: collections.deque[tuple[float, int, int | None]] = collections.deque(maxlen=2000)
@@ -517,13 +518,18 @@ class EmulatedRobot:
             th_mid = th + self._w * dt / 2.0
             nx = x + self._v * math.cos(th_mid) * dt
             ny = y + self._v * math.sin(th_mid) * dt
-            if self.wall is not None and self._v != 0.0 and self._blocked(x, y, nx, ny):
+            if self._v != 0.0 and (t < self.blocked_until or (self.wall is not None and self._blocked(x, y, nx, ny))):
                 self.stalled = True
                 self._v = 0.0
                 nx, ny = x, y
             elif self.stalled and (self._v != 0.0 or v_target == 0.0):
                 self.stalled = False
             self._pose = [nx, ny, arcos.wrap_angle(th + self._w * dt)]
+
+    def set_motors(self, enabled: bool) -> None:
+        """The Motors button: motor power on or off, as ENABLE 1/0 would set it."""
+        with self._lock:
+            self._motors = bool(enabled)
 
     def _blocked(self, x: float, y: float, nx: float, ny: float) -> bool:
         assert self.wall is not None

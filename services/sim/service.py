@@ -12,6 +12,8 @@ Faults for tests (a queryable on covfleet/<lab>/svc/sim/main/fault, parameters):
   robot=<id>;corrupt=<frac>  corrupt that fraction of serial bytes (0 to stop)
   robot=<id>;unplug=1|0      the port disappears / comes back
   robot=<id>;battery=<V>     its SIPs report this battery voltage from now on (0 to 25.5 V)
+  robot=<id>;stall=<s>       an obstacle: its wheels stall whenever it drives, for s seconds
+  robot=<id>;motors=0|1      the Motors button: motor power off / on
 """
 from __future__ import annotations
 
@@ -105,11 +107,13 @@ class World:
             raise ValueError(f"robot={rid!r}: no such robot (have {', '.join(self.ids)})")
         robot = self.by_id[rid]
         # every value checked before any is applied: a refused request changes nothing
-        limits = {"silent": math.inf, "hide": math.inf, "corrupt": 1.0, "battery": 25.5}  # SIP byte: 0.1 V
+        limits = {"silent": math.inf, "hide": math.inf, "corrupt": 1.0, "battery": 25.5,  # SIP byte: 0.1 V
+                  "stall": math.inf}
         value = {name: _fault_number(params, name, 0.0, high) for name, high in limits.items() if name in params}
         unplug = params["unplug"] not in ("0", "false") if "unplug" in params else None
-        if not value and unplug is None:
-            raise ValueError("give one of silent=, hide=, corrupt=, unplug=, battery=")
+        motors = params["motors"] not in ("0", "false") if "motors" in params else None
+        if not value and unplug is None and motors is None:
+            raise ValueError("give one of silent=, hide=, corrupt=, unplug=, battery=, stall=, motors=")
         done = []
         if "silent" in value:
             robot.silent_for(value["silent"])
@@ -123,6 +127,12 @@ class World:
         if "battery" in value:  # volts the robot's SIPs report from now on
             robot.battery_volts = value["battery"]
             done.append(f"battery {params['battery']} V")
+        if "stall" in value:  # an obstacle against the robot: its wheels stall while it pushes
+            robot.blocked_until = time.monotonic() + value["stall"]
+            done.append(f"blocked {params['stall']} s")
+        if motors is not None:
+            robot.set_motors(motors)
+            done.append("motors on" if motors else "motors off")
         if unplug is not None:
             (robot.disappear if unplug else robot.reappear)()
             done.append("unplugged" if unplug else "plugged in")
