@@ -372,12 +372,12 @@ def test_stall_and_motors_disabled_stop_the_robot(lab):
     """An obstacle (sim fault: the wheels stall while the robot pushes) under teleop: the SIP's
     stall bits make the bridge command zero ("stalled"); the Motors button off (sim fault):
     zero with "motors_disabled" until it is on again."""
-    assert "blocked" in fault(lab, robot="r1", stall=4)
     proc = subprocess.Popen(covfleet("teleop", "--robot", "r1", "--config", cfg(lab)), cwd=REPO,
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert "driving r1" in proc.stderr.readline()
         time.sleep(0.5)
+        assert "blocked" in fault(lab, robot="r1", stall=3)
         t0 = time.monotonic()
         while time.monotonic() - t0 < 2.0:
             proc.stdin.write("w")
