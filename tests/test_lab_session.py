@@ -316,6 +316,7 @@ def test_battery_below_stop_stops_that_robot(lab):
     assert st.counters["battery_stop_mv"] == 10000  # the emulator's CONFIGpac SHUTDOWNVOLTS
     status = run_cli("status", "--config", cfg(lab))
     assert "battery 9.5 V (LOW: stopped" in status.stdout, status.stdout
+    assert "planner/main" in status.stdout and "trial running" in status.stdout, status.stdout
     assert any(c.reason != "battery_low" for _, c in lab.watch.cmds_since("r1", t_low + 0.5))
     # a charged battery lets it go on
     fault(lab, robot="r2", battery=12.6)
@@ -451,3 +452,21 @@ def test_version():
     res = run_cli("--version")
     from services.cli import package_version
     assert res.returncode == 0 and res.stdout.strip() == f"covfleet {package_version()}"
+
+
+def test_up_monitor_shows_a_robot_that_is_not_healthy():
+    """`covfleet up`'s progress line adds the health of a robot that is not ok (fed as the
+    monitor's subscriber would be)."""
+    import threading as _threading
+
+    from services.lab.up import Monitor
+
+    m = Monitor.__new__(Monitor)  # its state without a bus: the line is what is tested
+    m.lock, m.snapshot, m.converged_since, m.alive = _threading.Lock(), None, None, set()
+    m.reasons, m.health = {"r1": "battery_low", "r2": "drive"}, {}
+    m._on_state(RobotState(stamp=now_ns(), robot="r1", battery=9.5, health="battery_low"), "")
+    m._on_state(RobotState(stamp=now_ns(), robot="r2", battery=12.5, health="ok"), "")
+    line = m.line(3.0)
+    assert "r1 battery_low" in line and "[battery_low 9.5 V]" in line and "12.5" not in line, line
+    m._on_state(RobotState(stamp=now_ns(), robot="r1", battery=11.5, health="ok"), "")
+    assert "[" not in m.line(3.0)

@@ -47,8 +47,14 @@ def print_status(lab: LabConfig, alive: list[str], statuses: list[ServiceStatus]
               + (f"; {shown}" if shown else "") + _health(st.counters), file=out)
 
 
+TRIAL_STATES = ("idle", "running", "holding", "homing", "homed")  # the planner's trial_state counter
+
+
 def _health(c: dict[str, int]) -> str:
-    """A bridge's battery and health from its status counters (services/robot_bridge/guard.py)."""
+    """A bridge's battery and health (services/robot_bridge/guard.py), the planner's trial state
+    (services/planner/trial.py), from their status counters."""
+    if "trial_state" in c and 0 <= c["trial_state"] < len(TRIAL_STATES):
+        return f"; trial {TRIAL_STATES[c['trial_state']]}"
     if "battery_mv" not in c:
         return ""
     volts = f"{c['battery_mv'] / 1000:.1f} V" if c["battery_mv"] else "not reported"

@@ -41,6 +41,7 @@ from common.planning import project_into
 
 log = logging.getLogger("covfleet.planner.trial")
 
+STATES = ("idle", "running", "holding", "homing", "homed")  # the status counter trial_state is the index
 # Reasons of a bridge command that mean "this robot was made to stop" (a trial's stops).
 STOP_REASONS = frozenset({"stale_target", "stale_pose", "no_pose", "estop", "link_lost", "battery_low",
                           "stalled", "motors_disabled", "teleop_deadman", "shutdown"})
@@ -316,8 +317,7 @@ class TrialManager:
 
     def status(self) -> dict[str, int]:
         with self.lock:
-            states = ("idle", "running", "holding", "homing", "homed")
-            return {**self.counters, "trial_state": states.index(self.state)}
+            return {**self.counters, "trial_state": STATES.index(self.state)}
 
 
 class _Refused(Exception):
