@@ -12,7 +12,8 @@ the feedback law), then RobotGuard.apply() may replace it:
 4. a wheel stalled (SIP stall bits; the simulator's contacts stall too) -> zero, "stalled",
    for STALL_HOLD s after the last stalled SIP
 5. teleop active (a TeleopCommand in the last TELEOP_HOLD s, not released):
-   the controller's pose rules still apply ("no_pose", "stale_pose" win); no key for DEADMAN s
+   the controller's rules before its target rules still apply (e-stop, "no_pose", "stale_pose"
+   win: only a target reason is replaced); no key for DEADMAN s
    -> zero, "teleop_deadman"; else the operator's (v, ω), clamped to the bridge's limits and
    cut to turning only ("region") when the stopping distance would take the robot out of Ω.
    Targets are ignored while teleop is active: the robot is the operator's.
@@ -43,6 +44,9 @@ DEADMAN = TELEOP_DEADMAN    # s without a teleop command -> zero
 TELEOP_MAX_AGE = DEADMAN    # s: a teleop command stamped longer ago than this is not fresh
 
 STOP_REASONS = frozenset({"battery_low", "motors_disabled", "stalled", "teleop_deadman"})
+# the controller's reasons that are about the target only: teleop replaces them; any other
+# (e-stop, no or stale pose, and any rule added before the target rules) stops teleop too
+TARGET_REASONS = frozenset({"no_target", "stale_target", "region", "arrived", "drive"})
 
 
 @dataclass(frozen=True)
@@ -190,7 +194,7 @@ class RobotGuard:
             return replace(base, v=0.0, omega=0.0, reason=why)
         if not self.teleop.active(now_mono):
             return base
-        if base.reason in ("no_pose", "stale_pose"):
+        if base.reason not in TARGET_REASONS:  # a safety stop before the target rules wins over teleop
             return base
         if now_mono - self.teleop.received > DEADMAN:
             return replace(base, v=0.0, omega=0.0, reason="teleop_deadman")
