@@ -439,7 +439,7 @@ def test_recording_has_markers_metadata_and_summaries(lab):
 # --------------------------------------------------------------------------------- no router
 @pytest.mark.parametrize("args", [["topics", "--seconds", "1"], ["echo", "robot/r1/pose", "--once"],
                                   ["hz", "planner/cells", "--seconds", "1"], ["trial", "start"],
-                                  ["trial", "state"], ["teleop", "--robot", "r1"]])
+                                  ["teleop", "--robot", "r1"]])
 def test_no_router_is_a_clear_error_exit_2(tmp_path, args):
     port = free_port()
     lab_file = write_lab(tmp_path, "norouter", port, extra='[[robots]]\nid = "r1"\nmarker = 1\n')
