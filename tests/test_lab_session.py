@@ -256,19 +256,22 @@ def test_home_brings_robots_back_within_dt(lab):
 
 # ----------------------------------------------------------------------------------- teleop
 def test_teleop_deadman_stops_the_robot(lab):
-    """`covfleet teleop` fed keys on a pipe: the robot drives, then no key for 0.3 s -> the
-    bridge commands zero ("teleop_deadman") and the robot's true speed falls below STOP_V
-    within 0.5 s of the dead-man time."""
+    """`covfleet teleop` on a terminal (a pseudo-terminal), arrow-up pressed every 0.1 s: the
+    robot drives; then no key for 0.3 s -> the bridge commands zero ("teleop_deadman") and the
+    robot's true speed falls below STOP_V within 0.5 s of the dead-man time."""
+    import pty
+
+    master, slave = pty.openpty()
     proc = subprocess.Popen(covfleet("teleop", "--robot", "r1", "--config", cfg(lab)), cwd=REPO,
-                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdin=slave, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    os.close(slave)
     try:
         banner = proc.stderr.readline()
         assert "driving r1" in banner, banner
         time.sleep(0.5)  # the bridge's subscriber matching the client's publisher
         t0 = time.monotonic()
         while time.monotonic() - t0 < 1.5:
-            proc.stdin.write("w")
-            proc.stdin.flush()
+            os.write(master, b"\x1b[A")  # arrow up
             t_last = time.monotonic()
             time.sleep(0.1)
         moving = [c for t, c in lab.watch.cmds_since("r1", t0) if c.reason == "teleop" and c.v > 0]
@@ -281,15 +284,15 @@ def test_teleop_deadman_stops_the_robot(lab):
         speeds = lab.watch.true_speeds("r1", t_last + 0.3 + 0.5)
         assert speeds and max(v for _, v, _ in speeds) < STOP_V, \
             f"r1 still moving 0.5 s after the dead-man: {max(v for _, v, _ in speeds):.3f} m/s"
-        proc.stdin.write("q")
-        proc.stdin.flush()
+        os.write(master, b"q")
         assert proc.wait(10) == 0, proc.stderr.read()
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    # released: r1 is back on its (hold) targets
-    wait_until(lambda: (c := lab.watch.last_cmd("r1")) is not None and c.reason in ("arrived", "drive"), 5,
+        os.close(master)
+    # released: r1 is back on its targets (the hold targets after home; none when run alone)
+    wait_until(lambda: (c := lab.watch.last_cmd("r1")) is not None and not c.reason.startswith("teleop"), 5,
                "r1 back on its targets after teleop")
 
 
