@@ -284,6 +284,10 @@ def test_teleop_deadman_stops_the_robot(lab):
         speeds = lab.watch.true_speeds("r1", t_last + 0.3 + 0.5)
         assert speeds and max(v for _, v, _ in speeds) < STOP_V, \
             f"r1 still moving 0.5 s after the dead-man: {max(v for _, v, _ in speeds):.3f} m/s"
+        after = lab.watch.true_speeds("r1", t_last)
+        t_still = next((t for t, v, _ in after if v < STOP_V), None)
+        print(f"\ndead-man: zero command {t_zero - t_last:.3f} s after the last key, true speed below "
+              f"{STOP_V} m/s {t_still - t_last:.3f} s after it (peak {max(v for _, v, _ in after):.3f} m/s)")
         os.write(master, b"q")
         assert proc.wait(10) == 0, proc.stderr.read()
     finally:
