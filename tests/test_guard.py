@@ -121,10 +121,16 @@ def test_teleop_release_and_old_commands(setup):
     guard.on_teleop(teleop(now), 10.0, now)
     guard.on_teleop(teleop(now + 1, release=True, seq=2), 10.05, now + 1)
     assert decide(ctl, guard, 10.1, now=now).reason == "drive"
-    # a command stamped longer ago than the dead-man is not fresh: refused, counted
+    # a command delayed on the way by more than the dead-man is not fresh: refused, counted
+    # (its age by this clock, from the client's offset seen in the commands before it)
     guard = RobotGuard("r1", BridgeSection())
-    assert not guard.on_teleop(teleop(now - int((DEADMAN + 0.1) * S), seq=3), 11.0, now)
+    assert guard.on_teleop(teleop(now, seq=3), 11.0, now)
+    late = now + int((DEADMAN + 0.2) * S)
+    assert not guard.on_teleop(teleop(now + S // 10, seq=4), 11.5, late)
     assert guard.counters()["teleop_refused_old"] == 1
+    # a client whose clock is 5 s behind this one is fine: ages are by this clock
+    guard = RobotGuard("r1", BridgeSection())
+    assert guard.on_teleop(teleop(now - 5 * S, seq=5), 12.0, now)
     assert not guard.on_teleop(TeleopCommand(stamp=now, robot="r2", v=0.1), 11.0, now)
 
 

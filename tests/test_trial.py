@@ -30,7 +30,8 @@ def pose(robot, x, y, stamp=None):
 
 def feed(planner, positions, alive=("r1", "r2"), stamp=None):
     for rid, (x, y) in positions.items():
-        planner.on_pose(pose(rid, x, y, stamp), "")
+        p = pose(rid, x, y, stamp)
+        planner.on_pose(p, "", receive_ns=p.stamp)  # a sender on this clock, no delay
     for rid in alive:
         planner.on_bridge_alive(f"covfleet/t/alive/bridge/{rid}", True)
 
@@ -64,7 +65,7 @@ def test_arming_refused_with_the_reason(situation, reason):
     feed(planner, {"r1": (-0.2, 0.0)}, alive=("r1",) if situation == "nobridge" else ("r1", "r2"))
     if situation != "nopose":
         stamp = now_ns() - (2_000_000_000 if situation == "stale" else 0)
-        planner.on_pose(pose("r2", 0.2, 0.0, stamp), "")
+        planner.on_pose(pose("r2", 0.2, 0.0, stamp), "", receive_ns=stamp)
     if situation == "estop":
         mgr.on_estop(EStop(stamp=now_ns(), engaged=True, reason="drill", source="op"))
     if situation == "estop_by_bridge":

@@ -86,14 +86,14 @@ def _trial(args) -> int:
 
     from pydantic import ValidationError
 
-    from common.messages import TrialRequest
+    from common.messages import TrialRequest, now_ns
     from services.cli import UsageError
 
     lab = _lab_and_bus_errors(args)
     action = args.action
     name = getattr(args, "name", None)
     try:
-        TrialRequest(stamp=0, action=action, name=name)
+        TrialRequest(stamp=now_ns(), action=action, name=name)
     except ValidationError:
         raise UsageError(f"--name {name!r}: use 1-64 characters of A-Z a-z 0-9 _ . + -") from None
     try:

@@ -213,8 +213,7 @@ class TrialManager:
     def _stop(self, why: str) -> TrialReply:
         if self.state == "idle":
             raise _Refused("no trial is running")
-        with self.planner.lock:
-            latest = dict(self.planner.latest)
+        latest = self.planner.latest  # a copy, taken under the planner's lock
         self.hold = {r: (latest[r].x, latest[r].y) for r in self.robots if r in latest}
         was = self.state
         self.state = "holding"
@@ -286,8 +285,7 @@ class TrialManager:
     def _track(self, snapshot: CoverageSnapshot) -> None:
         tracked = {c.robot for c in snapshot.robots if not c.held}
         if not self.marker_sent:  # autostart: the start marker once every robot has a pose
-            with self.planner.lock:
-                latest = dict(self.planner.latest)
+            latest = self.planner.latest
             if all(r in latest for r in self.robots):
                 self.start_poses = {r: (latest[r].x, latest[r].y, latest[r].theta) for r in self.robots}
                 self._send_start()
@@ -297,8 +295,7 @@ class TrialManager:
             self.Ha_end = round(snapshot.Ha, 3)
 
     def _check_homed(self) -> None:
-        with self.planner.lock:
-            latest = dict(self.planner.latest)
+        latest = self.planner.latest  # a copy, taken under the planner's lock
         tol = self.planner.settings.tolerance
         if all(r in latest and math.hypot(latest[r].x - x, latest[r].y - y) <= tol for r, (x, y) in self.hold.items()):
             self.state = "homed"

@@ -29,6 +29,7 @@ import math
 import threading
 from dataclasses import dataclass, replace
 
+from common.clock import StampChannel, age_s
 from common.lab import BridgeSection
 from common.messages import TELEOP_DEADMAN, TELEOP_HOLD, TeleopCommand
 from services.robot_bridge.feedback import clamp_unicycle
@@ -41,7 +42,7 @@ DEFAULT_BATTERY_STOP = 10.0
 STALL_HOLD = 1.0            # s of zero after the last stalled SIP
 MOTORS_OFF_DEBOUNCE = 0.25  # s: the SIPs around ENABLE 1 at connect may still say "off"
 DEADMAN = TELEOP_DEADMAN    # s without a teleop command -> zero
-TELEOP_MAX_AGE = DEADMAN    # s: a teleop command stamped longer ago than this is not fresh
+TELEOP_MAX_AGE = DEADMAN    # s: a teleop command older than this (by this clock, common/clock.py) is not fresh
 
 STOP_REASONS = frozenset({"battery_low", "motors_disabled", "stalled", "teleop_deadman"})
 # the controller's reasons that are about the target only: teleop replaces them; any other
@@ -133,21 +134,29 @@ class HealthGuard:
 class TeleopState:
     """The newest teleop command of one robot and when it arrived (monotonic s)."""
 
-    def __init__(self, robot: str) -> None:
+    def __init__(self, robot: str, settings: BridgeSection | None = None) -> None:
+        settings = settings or BridgeSection()
         self.robot = robot
         self.command: TeleopCommand | None = None
         self.received = -math.inf
         self.commands = 0
         self.refused_old = 0
+        self.refused_stamp = 0
+        # the teleop client's clock as seen here: ages by this clock, whatever its offset
+        self.channel = StampChannel(settings.future_tolerance, settings.clock_window)
 
     def on_command(self, cmd: TeleopCommand, now_mono: float, now_ns: int) -> bool:
-        """Keep a command of this robot, newer than the held one and stamped within
-        TELEOP_MAX_AGE of now; True if kept. A release ends teleop at once."""
+        """Keep a command of this robot with a usable stamp, not older than the held one and
+        made within TELEOP_MAX_AGE of now (by this clock: a command delayed on the way is not
+        taken); True if kept. A release ends teleop at once."""
         if cmd.robot != self.robot:
+            return False
+        if self.channel.accept(cmd.stamp, now_ns) is not None:
+            self.refused_stamp += 1
             return False
         if self.command is not None and cmd.stamp < self.command.stamp:
             return False
-        if now_ns - cmd.stamp > TELEOP_MAX_AGE * 1e9:
+        if age_s(now_ns, self.channel.origin(cmd.stamp, now_ns, now_ns)) > TELEOP_MAX_AGE:
             self.refused_old += 1
             return False
         self.command = cmd
@@ -166,7 +175,7 @@ class RobotGuard:
     def __init__(self, robot: str, settings: BridgeSection) -> None:
         self.settings = settings
         self.health = HealthGuard(settings)
-        self.teleop = TeleopState(robot)
+        self.teleop = TeleopState(robot, settings)
         self.lock = threading.Lock()
         self.last_reason = ""
 
@@ -202,7 +211,8 @@ class RobotGuard:
         assert cmd is not None and ctl.pose is not None
         v, omega = clamp_unicycle(cmd.v, cmd.omega, self.settings.v_max, self.settings.omega_max)
         if ctl.region is not None and v != 0.0:
-            x, y, theta = predict_pose(ctl.pose, now_ns, velocity, self.settings.pose_timeout)
+            x, y, theta = predict_pose(ctl.pose, now_ns, velocity, self.settings.pose_timeout,
+                                       origin=ctl.poses.origin(ctl.robot_id, now_ns))
             # where the robot would come to rest if told to stop after this period
             decel = ctl.decel or 0.5
             reach = abs(v) * self.settings.period + v * v / (2.0 * decel)
@@ -224,7 +234,8 @@ class RobotGuard:
                    "health_battery_warn": int(level == "battery_warn"),
                    "health_battery_low": int(h.battery_low),
                    "stall_episodes": h.stall_episodes,
-                   "teleop_commands": t.commands, "teleop_refused_old": t.refused_old}
+                   "teleop_commands": t.commands, "teleop_refused_old": t.refused_old,
+                   "teleop_refused_stamp": t.refused_stamp}
             return out
 
     def health_fields(self) -> dict:
