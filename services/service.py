@@ -1,6 +1,6 @@
 """The base every covfleet service runs on.
 
-    lab = load_lab_for(args.config)                    # UsageError with the reason on a bad file
+    lab = load_lab_for(args.config)                    # LabConfigError with the reason on a bad file
     with Service("planner", "main", lab, config={"scheme": "awgv"}) as svc:
         svc.bus.subscribe(all_robots_key(lab.name, "pose"), RobotPose, on_pose)
         svc.run_periodic(0.1, step)                    # until SIGTERM/SIGINT
@@ -27,9 +27,9 @@ from typing import Any
 from pydantic import JsonValue
 
 from common.bus import Bus, open_bus
-from common.keys import alive_key, check_id, status_key
-from common.lab import LabConfig, LabConfigError, load_lab, parse_lab
-from common.messages import ServiceStatus, now_ns
+from common.wire.keys import alive_key, check_id, status_key
+from common.files.lab import LabConfig, load_lab, parse_lab
+from common.wire.messages import ServiceStatus, now_ns
 
 try:
     from importlib.metadata import version as _pkg_version
@@ -53,7 +53,7 @@ def setup_logging(level: str | int = "INFO") -> None:
 
 
 # Test-only: a service whose wall clock is this many seconds off (e.g. "+2.0"), to show that the
-# time rules (common/clock.py) hold with unsynchronised clocks. Read here and nowhere else.
+# time rules (common/trust/clock.py) hold with unsynchronised clocks. Read here and nowhere else.
 TEST_CLOCK_OFFSET_ENV = "COVFLEET_TEST_CLOCK_OFFSET"
 _clock_shift_s: float | None = None
 
@@ -82,13 +82,9 @@ def apply_test_clock_offset() -> float:
 
 
 def load_lab_for(path: str | None) -> LabConfig:
-    """The lab file at `path` (or the defaults when None); a bad file -> services.cli.UsageError."""
-    from services.cli import UsageError
+    """The lab file at `path` (or the defaults when None); a bad file raises LabConfigError (a CovfleetError: the CLI prints it, exit 2)."""
     apply_test_clock_offset()
-    try:
-        return load_lab(path) if path else parse_lab({}, source="default lab")
-    except LabConfigError as exc:
-        raise UsageError(str(exc)) from None
+    return load_lab(path) if path else parse_lab({}, source="default lab")
 
 
 class PeriodicLoop:

@@ -1,7 +1,7 @@
-"""common/clock.py: stamp checks, the offset estimator, origins, the e-stop latch, gates."""
+"""common/trust/clock.py: stamp checks, the offset estimator, origins, the e-stop latch, gates."""
 import pytest
 
-from common.clock import (FUTURE, INT64_MAX, OUT_OF_RANGE, ByteBudget, EStopLatch, OffsetEstimator, RateGate,
+from common.trust.clock import (FUTURE, INT64_MAX, OUT_OF_RANGE, ByteBudget, EStopLatch, OffsetEstimator, RateGate,
                           StampChannel, age_s, check_stamp, origin_ns)
 
 S = 1_000_000_000

@@ -74,11 +74,11 @@ LAB_CASES = [
     ("robots.0.marker", 60, ["robots[0].marker = 60", "DICT_4X4_50", "0..49"]),
     ("robots.0.marker", 10**20, ["robots[0].marker = 100000000000000000000", "0..49"]),
     ("robots.1.marker", 10, ["robots[1].marker 10", "also robot"]),
-    ("robots.0.sensing_radius", "0.2", ["robots.0.sensing_radius", "'0.2'", "valid number"]),
-    ("robots.0.sensing_radius", 1e308, ["robots.0.sensing_radius", "1e+308"]),
+    ("robots.0.sensing_radius", "0.2", ["robots[0].sensing_radius", "'0.2'", "valid number"]),
+    ("robots.0.sensing_radius", 1e308, ["robots[0].sensing_radius", "1e+308"]),
     ("robots.0.pattern", {"kind": "ellipse", "a": 0.3, "b": 0.1}, ["robots[0].pattern", "ellipse", "anisotropic"]),
     ("sim.initial_poses.r1", [5.0, 5.0, 0.0], ["sim.initial_poses.r1", "(5.0, 5.0)", "outside the region"]),
-    ("robots.0.baud", 1234, ["robots.0.baud", "1234"]),
+    ("robots.0.baud", 1234, ["robots[0].baud", "1234"]),
     ("tracker.fps", 1e9, ["tracker.fps", "1000000000.0"]),
     ("network.lease_ms", True, ["network.lease_ms", "True"]),
 ]
@@ -117,7 +117,7 @@ def test_tracker_detect_refuses_huge_coordinates(loopback_doc, tmp_path):
     image = tmp_path / "frame.png"
     image.write_bytes(b"")  # never read: the lab file is refused first
     assert_refused(covfleet("tracker", "detect", "--config", str(write_doc(tmp_path, doc)), str(image)),
-                   "tracker.reference.0.position", "1e+300")
+                   "tracker.reference[0].position", "1e+300")
 
 
 # -- scenarios ----------------------------------------------------------------------------
@@ -129,7 +129,7 @@ def scenario(name: str = "study2_awgv.json") -> dict:
 SCENARIO_CASES = [
     ("region", lambda d: d.update(region=[[0, 0], [1e200, 0], [1e200, 1e200], [0, 1e200]]), ["region", "1e+200"]),
     ("radius", lambda d: d["agents"][0].update(sensing_radius=1e308), ["agents[0].sensing_radius", "1e+308"]),
-    ("string", lambda d: d["agents"][0].update(sensing_radius="0.2"), ["agents[0].sensing_radius", '"0.2"']),
+    ("string", lambda d: d["agents"][0].update(sensing_radius="0.2"), ["agents[0].sensing_radius", "'0.2'"]),
     ("steps", lambda d: d.update(steps=10**12), ["steps", "1000000000000"]),
     ("tiny", lambda d: d.update(region=[[0, 0], [1e-6, 0], [1e-6, 1e-6], [0, 1e-6]]), ["region", "too small"]),
     ("ellipse", lambda d: d["agents"][0].update(pattern={"kind": "ellipse", "a": 0.3, "b": 0.1}),
@@ -137,7 +137,7 @@ SCENARIO_CASES = [
     ("ascii", lambda d: d["agents"][0].update(id="robot-é"), ["agents[0].id", "robot-é"]),
     ("many", lambda d: d.update(agents=[{"id": f"a{k}", "position": [0, 0], "sensing_radius": 0.1}
                                         for k in range(10_000)]), ["agents", "at most 256"]),
-    ("heading", lambda d: d["agents"][0].update(position=[0.0, "0.1"]), ["agents[0].position[1]", '"0.1"']),
+    ("heading", lambda d: d["agents"][0].update(position=[0.0, "0.1"]), ["agents[0].position[1]", "'0.1'"]),
 ]
 
 

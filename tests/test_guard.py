@@ -5,9 +5,9 @@ import math
 
 import pytest
 
-from common.lab import BridgeSection, LabConfigError, parse_lab
-from common.messages import EStop, RobotPose, Target, TeleopCommand
-from common.region import CHAPTER_REGION_VERTICES, make_region
+from common.files.lab import BridgeSection, LabConfigError, parse_lab
+from common.wire.messages import EStop, RobotPose, Target, TeleopCommand
+from common.coverage.region import CHAPTER_REGION_VERTICES, make_region
 from services.robot_bridge.arcos import RobotConfig, RobotStatus
 from services.robot_bridge.guard import (DEADMAN, DEFAULT_BATTERY_STOP, DEFAULT_BATTERY_WARN, MOTORS_OFF_DEBOUNCE,
                                          STALL_HOLD, TELEOP_HOLD, RobotGuard, battery_thresholds)

@@ -25,8 +25,8 @@ from pathlib import Path
 import pytest
 
 from bus_helpers import covfleet, free_port, write_lab
-from common.keys import all_robots_key, estop_key, trial_event_key, trial_summary_key
-from common.messages import EStop, RobotState, TrialEvent, TrialSummary, WheelCommand, now_ns
+from common.wire.keys import all_robots_key, estop_key, trial_event_key, trial_summary_key
+from common.wire.messages import EStop, RobotState, TrialEvent, TrialSummary, WheelCommand, now_ns
 from test_faults import STOP_V, FaultWatch, fault, service_status, wait_until
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
@@ -63,7 +63,7 @@ class Trials:
 
 @pytest.fixture(scope="module")
 def lab(tmp_path_factory):
-    from common.lab import load_lab
+    from common.files.lab import load_lab
     from services.lab.labfile import dumps_toml
     from services.lab.up import LoopbackLab
 
@@ -417,7 +417,7 @@ def test_stall_and_motors_disabled_stop_the_robot(lab):
 
 # --------------------------------------------------------------------------------- recording
 def test_recording_has_markers_metadata_and_summaries(lab):
-    from services.lab.runfile import load_run
+    from common.runs import load_run
     from services.recorder.trial_window import trials_in
 
     lab.fleet.stop(["planner"])
@@ -466,7 +466,7 @@ def test_up_monitor_shows_a_robot_that_is_not_healthy():
     monitor's subscriber would be)."""
     import threading as _threading
 
-    from services.lab.up import Monitor
+    from services.lab.monitor import Monitor
 
     m = Monitor.__new__(Monitor)  # its state without a bus: the line is what is tested
     m.lock, m.snapshot, m.converged_since, m.alive = _threading.Lock(), None, None, set()

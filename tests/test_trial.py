@@ -5,8 +5,8 @@ trial's summary counts stops by reason, and teleop takes a robot out."""
 
 import pytest
 
-from common.lab import parse_lab
-from common.messages import EStop, RobotPose, RobotState, TeleopCommand, TrialRequest, WheelCommand, now_ns
+from common.files.lab import parse_lab
+from common.wire.messages import EStop, RobotPose, RobotState, TeleopCommand, TrialRequest, WheelCommand, now_ns
 from services.planner.service import Planner
 from services.planner.trial import TrialManager
 

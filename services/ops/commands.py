@@ -18,7 +18,7 @@ def _lab_and_bus_errors(args):
 def _bus_call(fn):
     """Run fn(); the bus's and the key's errors become UsageError (message, exit 2)."""
     from common.bus import BusError
-    from services.cli import UsageError
+    from common.errors import UsageError
     from services.ops.introspect import IntrospectError
 
     try:
@@ -86,8 +86,8 @@ def _trial(args) -> int:
 
     from pydantic import ValidationError
 
-    from common.messages import TrialRequest, now_ns
-    from services.cli import UsageError
+    from common.wire.messages import TrialRequest, now_ns
+    from common.errors import UsageError
 
     lab = _lab_and_bus_errors(args)
     action = args.action
@@ -112,8 +112,8 @@ def _trial(args) -> int:
 
 
 def _teleop(args) -> int:
-    from common.lab import LabConfigError
-    from services.cli import UsageError
+    from common.files.lab import LabConfigError
+    from common.errors import UsageError
     from services.ops.teleop import run_teleop
     from services.ops.trial_client import NoPlannerError, request
 
@@ -133,7 +133,7 @@ def _teleop(args) -> int:
 
 
 def register(sub) -> None:
-    from services.cli import add_service_arguments
+    from services.arguments import add_service_arguments
 
     p = sub.add_parser("topics", help="every key seen on the lab's bus: type, rate, last stamp age",
                        description="Listen to covfleet/<lab>/** for --seconds and list every key seen "

@@ -20,13 +20,14 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 
-from common.keys import ROOT, lab_all, lab_prefix
-from common.messages import DecodeError, decode, model_name_of, now_ns
+from common.errors import CovfleetError
+from common.wire.keys import ROOT, lab_all, lab_prefix
+from common.wire.messages import DecodeError, decode, model_name_of, now_ns
 
 _STAMP = re.compile(rb'^\{\s*"stamp"\s*:\s*(\d{1,20})')
 
 
-class IntrospectError(ValueError):
+class IntrospectError(CovfleetError, ValueError):
     """A KEY or option that cannot be used; the message names it."""
 
 
@@ -100,7 +101,7 @@ def _open(lab):
 def topics(lab, *, seconds: float = 2.0) -> list[dict]:
     """Every key of the lab seen in `seconds` (plus the liveliness tokens alive now):
     key, type, count, rate (Hz), age of the newest stamp (s)."""
-    from common.keys import alive_all
+    from common.wire.keys import alive_all
 
     stats: dict[str, KeyStats] = {}
     lock = threading.Lock()

@@ -21,8 +21,8 @@ import sys
 import threading
 import time
 
-from common.keys import cmd_key, pose_key, state_key, teleop_key
-from common.messages import RobotPose, RobotState, TeleopCommand, WheelCommand, now_ns
+from common.wire.keys import cmd_key, pose_key, state_key, teleop_key
+from common.wire.messages import RobotPose, RobotState, TeleopCommand, WheelCommand, now_ns
 
 SPEED_STEPS = (0.05, 0.1, 0.15, 0.2, 0.3, 0.5)   # m/s
 TURN_PER_SPEED = 4.0                              # rad/s of turn per m/s of speed step (0.6 rad/s at 0.15)

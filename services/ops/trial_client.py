@@ -1,12 +1,15 @@
 """`covfleet trial start|stop|home|state`: ask the planner's trial queryable and say what it answered."""
 from __future__ import annotations
 
-from common.keys import trial_control_key
-from common.messages import DecodeError, TrialReply, TrialRequest, decode, encode, encoding_of, now_ns
+from common.errors import CovfleetError
+from common.wire.keys import trial_control_key
+from common.wire.messages import DecodeError, TrialReply, TrialRequest, decode, encode, encoding_of, now_ns
 
 
-class NoPlannerError(RuntimeError):
-    """No planner answered the trial request."""
+class NoPlannerError(CovfleetError, RuntimeError):
+    """No planner answered the trial request (an operational condition: exit status 1)."""
+
+    exit_status = 1
 
 
 def request(lab, action: str, *, name: str | None = None, who: str = "", allow_missing: bool = False,

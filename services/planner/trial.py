@@ -34,10 +34,10 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from common.lab import LabConfig
-from common.messages import (TELEOP_HOLD, CoverageSnapshot, EStop, RobotState, RobotTrialStats, Target, TeleopCommand,
+from common.files.lab import LabConfig
+from common.wire.messages import (TELEOP_HOLD, CoverageSnapshot, EStop, RobotState, RobotTrialStats, Target, TeleopCommand,
                              TrialEvent, TrialReply, TrialRequest, TrialSummary, TruePose, WheelCommand, now_ns)
-from common.planning import project_into
+from common.coverage.planning import project_into
 
 log = logging.getLogger("covfleet.planner.trial")
 
@@ -332,8 +332,8 @@ def who_am_i() -> str:
 
 def attach(bus, lab: LabConfig, planner, *, lab_file: str = "") -> TrialManager:
     """A TrialManager wired to the bus: its publishers, its inputs and the trial queryable."""
-    from common.keys import all_robots_key, estop_key, trial_control_key, trial_event_key, trial_summary_key
-    from common.messages import DecodeError, decode, encode, encoding_of
+    from common.wire.keys import all_robots_key, estop_key, trial_control_key, trial_event_key, trial_summary_key
+    from common.wire.messages import DecodeError, decode, encode, encoding_of
 
     events = bus.publisher(trial_event_key(lab.name), TrialEvent)
     summaries = bus.publisher(trial_summary_key(lab.name), TrialSummary)

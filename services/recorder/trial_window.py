@@ -8,10 +8,11 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from common.messages import TrialEvent, TrialSummary
+from common.errors import CovfleetError
+from common.wire.messages import TrialEvent, TrialSummary
 
 
-class TrialNotFound(ValueError):
+class TrialNotFound(CovfleetError, ValueError):
     """The recording has no trial of that name; the message lists the ones it has."""
 
 

@@ -19,7 +19,8 @@ import struct
 from dataclasses import dataclass, field
 from enum import IntEnum
 
-from common.geometry import wrap_angle  # noqa: F401  (the driver's headings use the core's wrap)
+from common.errors import CovfleetError
+from common.angles import wrap_angle  # noqa: F401  (the driver's headings use the core's wrap)
 
 HEADER = b"\xfa\xfb"
 MAX_SEND_PACKET = 200          # bytes on the wire; the manuals' limit for what we send
@@ -77,7 +78,7 @@ SIP_TYPES = (PacketType.SIP_STOPPED, PacketType.SIP_MOVING)
 BAUD_CODES = {9600: 0, 19200: 1, 38400: 2, 57600: 3, 115200: 4}
 
 
-class ArcosError(ValueError):
+class ArcosError(CovfleetError, ValueError):
     """A packet or argument that cannot be encoded/decoded; the message names the field and value."""
 
 

@@ -29,10 +29,10 @@ import math
 import threading
 from dataclasses import dataclass, replace
 
-from common.clock import StampChannel, age_s
-from common.lab import BridgeSection
-from common.messages import TELEOP_DEADMAN, TELEOP_HOLD, TeleopCommand
-from services.robot_bridge.feedback import clamp_unicycle
+from common.trust.clock import StampChannel, age_s
+from common.files.lab import BridgeSection
+from common.wire.messages import TELEOP_DEADMAN, TELEOP_HOLD, TeleopCommand
+from services.robot_bridge.robot import clamp_unicycle
 from services.robot_bridge.safety import BridgeController, DriveDecision, predict_pose
 
 # V: the emulator's CONFIGpac LOWBATTERY (110) and SHUTDOWNVOLTS (100), used when neither the
@@ -42,7 +42,7 @@ DEFAULT_BATTERY_STOP = 10.0
 STALL_HOLD = 1.0            # s of zero after the last stalled SIP
 MOTORS_OFF_DEBOUNCE = 0.25  # s: the SIPs around ENABLE 1 at connect may still say "off"
 DEADMAN = TELEOP_DEADMAN    # s without a teleop command -> zero
-TELEOP_MAX_AGE = DEADMAN    # s: a teleop command older than this (by this clock, common/clock.py) is not fresh
+TELEOP_MAX_AGE = DEADMAN    # s: a teleop command older than this (by this clock, common/trust/clock.py) is not fresh
 
 STOP_REASONS = frozenset({"battery_low", "motors_disabled", "stalled", "teleop_deadman"})
 # the controller's reasons that are about the target only: teleop replaces them; any other

@@ -3,7 +3,7 @@
 Rules, in order (spec system.md "Time and safety rules"):
 1. fleet e-stop engaged                    -> zero, reason "estop"
 2. no pose yet / pose older than pose_timeout - latency_floor (aged by this clock, see
-   common/clock.py) -> zero, "no_pose" / "stale_pose"; the pose sender's clock offset not
+   common/trust/clock.py) -> zero, "no_pose" / "stale_pose"; the pose sender's clock offset not
    bounded (its spread above clock_bound) -> zero, "clock_offset"
 3. no target yet / target older than target_timeout or past valid_until -> zero, "no_target" / "stale_target"
 4. target outside the region shrunk by r   -> zero, "region" (the planner never sends one; refuse it)
@@ -16,7 +16,7 @@ Rules, in order (spec system.md "Time and safety rules"):
    If the next period's motion would take the robot
    out of Ω (or further out), the forward speed is cut to zero and only turning is kept ("region").
 Times are wall-clock nanoseconds of THIS machine (time.time_ns()); message stamps are their
-senders' clocks, turned into this one by common.clock (docs/time-and-trust.md).
+senders' clocks, turned into this one by common.trust.clock (docs/time-and-trust.md).
 The forward speed is also capped at decel * stop_margin, so a robot whose planner dies is
 truly still within bridge.stop_bound.
 """
@@ -27,20 +27,21 @@ from dataclasses import dataclass
 
 import shapely
 
-from common.acceptance import PoseIntake
-from common.clock import EStopLatch, OffsetEstimate, StampChannel, age_s, check_stamp, origin_ns
-from common.lab import BridgeSection
-from common.messages import EStop, RobotPose, Target
-from common.planning import ARRIVAL_TOLERANCE
-from common.region import Region
-from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error, wrap_angle
+from common.angles import wrap_angle
+from common.coverage.planning import ARRIVAL_TOLERANCE
+from common.coverage.region import Region
+from common.files.lab import BridgeSection
+from common.trust.acceptance import PoseIntake
+from common.trust.clock import EStopLatch, OffsetEstimate, StampChannel, age_s, check_stamp, origin_ns
+from common.wire.messages import EStop, RobotPose, Target
+from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error
 
 
 @dataclass(frozen=True)
 class DriveDecision:
     v: float                 # m/s
     omega: float             # rad/s
-    reason: str              # a common.messages.CommandReason
+    reason: str              # a common.wire.messages.CommandReason
     pose_stamp: int | None = None
     target_seq: int | None = None
 
@@ -50,7 +51,7 @@ class BridgeController:
 
     Every input carries its receive time by this machine's clock (receive_ns; None: the stamp
     itself, i.e. a sender on this clock with no delay, as in unit tests). Stamps are judged by
-    common.clock: refused when out of range or too far ahead, aged by the receiver's clock."""
+    common.trust.clock: refused when out of range or too far ahead, aged by the receiver's clock."""
 
     def __init__(self, robot_id: str, region: Region | None, uncertainty: float,
                  settings: BridgeSection, *, arrival_tolerance: float = ARRIVAL_TOLERANCE,
@@ -67,7 +68,7 @@ class BridgeController:
         # the target (see feedback.braking_limit); the bridge sets them from the CONFIGpac
         self.decel: float | None = settings.decel
         self.rot_decel: float | None = settings.rot_decel
-        # s left to brake after a dead planner's target goes stale (common.lab.stop_margin):
+        # s left to brake after a dead planner's target goes stale (common.files.lab.stop_margin):
         # the forward speed is capped at decel * stop_margin so the robot is still in time
         self.stop_margin = stop_margin
         self.poses = PoseIntake([robot_id], region, future_tolerance=settings.future_tolerance,
@@ -91,7 +92,7 @@ class BridgeController:
         return held.pose if held else None
 
     def on_pose(self, pose: RobotPose, receive_ns: int | None = None, mono_s: float | None = None) -> bool:
-        """Keep the pose if common.acceptance takes it (this robot's, in Ω, within the frame
+        """Keep the pose if common.trust.acceptance takes it (this robot's, in Ω, within the frame
         rate, a usable stamp, not older than the one held); True if kept."""
         receive = pose.stamp if receive_ns is None else receive_ns
         why = self.poses.refusal(pose, receive, receive / 1e9 if mono_s is None else mono_s)
@@ -144,7 +145,7 @@ class BridgeController:
         return False
 
     def pose_offset(self, now_ns: int) -> OffsetEstimate:
-        """The pose sender's clock offset as seen here (common.clock.OffsetEstimate)."""
+        """The pose sender's clock offset as seen here (common.trust.clock.OffsetEstimate)."""
         return self.poses.channels[self.robot_id].estimate(now_ns)
 
     def decide(self, now_ns: int, velocity: tuple[float, float] | None = None) -> DriveDecision:
@@ -205,7 +206,7 @@ def predict_pose(pose: RobotPose, now_ns: int, velocity: tuple[float, float] | N
 
     The prediction spans at most `horizon` s (a pose older than that is stale anyway) and
     never runs backwards; with no velocity it is the pose itself. origin: the capture time by
-    this clock (common.clock.origin_ns; None: the stamp)."""
+    this clock (common.trust.clock.origin_ns; None: the stamp)."""
     if velocity is None:
         return pose.x, pose.y, pose.theta
     dt = min(max((now_ns - (pose.stamp if origin is None else origin)) / 1e9, 0.0), horizon)

@@ -17,12 +17,13 @@ import threading
 import time
 from dataclasses import replace
 
-from common.keys import cmd_key, estop_key, pose_key, state_key, target_key, teleop_key
-from common.clock import ByteBudget, RateGate, link_bytes_per_s
-from common.lab import LabConfig, LabConfigError, stop_margin
-from common.messages import EStop, RobotPose, RobotState, Target, TeleopCommand, WheelCommand, now_ns
+from common.files.lab import LabConfig, stop_margin
+from common.trust.clock import ByteBudget, RateGate, link_bytes_per_s
+from common.wire.keys import cmd_key, estop_key, pose_key, state_key, target_key, teleop_key
+from common.wire.messages import EStop, RobotPose, RobotState, Target, TeleopCommand, WheelCommand, now_ns
 from services.robot_bridge.arcos import RobotConfig
 from services.robot_bridge.guard import RobotGuard
+from services.robot_bridge.robot import RobotLink
 from services.robot_bridge.safety import BridgeController, DriveDecision
 from services.stage_times import StageTimes
 
@@ -39,7 +40,7 @@ SIP_SPEED_FRESH = 0.5  # s: a SIP older than this says nothing about the robot's
 class Bridge:
     """The bridge's state machine; run() wires it to Zenoh and the serial link."""
 
-    def __init__(self, lab: LabConfig, robot_id: str, link, publish_cmd, publish_state, log) -> None:
+    def __init__(self, lab: LabConfig, robot_id: str, link: RobotLink, publish_cmd, publish_state, log) -> None:
         self.lab = lab
         self.robot = lab.robot(robot_id)
         self.controller = BridgeController(self.robot.id, lab.region_polygon(), self.robot.uncertainty, lab.bridge,
@@ -90,7 +91,7 @@ class Bridge:
         with self.lock:
             kept = self.controller.on_pose(pose, receive_ns, time.monotonic())
         if kept:
-            # capture -> here, by this clock (the sender's offset estimated, common/clock.py)
+            # capture -> here, by this clock (the sender's offset estimated, common/trust/clock.py)
             origin = self.controller.poses.origin(self.robot.id, receive_ns)
             self.times.add("capture_to_received", max(0.0, (receive_ns - origin) / 1e9))
             self.counters["poses"] += 1
@@ -192,7 +193,7 @@ class Bridge:
         self.publish_state(self.state_message().model_copy(update=self.guard.health_fields()))
 
     def clock_counters(self) -> dict[str, int]:
-        """The pose and target senders' clock offsets as seen here (µs; common/clock.py)."""
+        """The pose and target senders' clock offsets as seen here (µs; common/trust/clock.py)."""
         now = now_ns()
         out = {}
         for name, est in (("pose", self.controller.pose_offset(now)),
@@ -218,17 +219,14 @@ class Bridge:
 
 
 def run(args) -> int:
-    from services.cli import UsageError
+    from common.errors import UsageError
     from services.robot_bridge.link import AmigoLink, LinkError
     from services.service import Service, load_lab_for, setup_logging
 
     setup_logging(args.log_level)
     lab = load_lab_for(args.config)
-    try:
-        robot = lab.robot(args.robot)
-        lab.region_polygon()
-    except LabConfigError as exc:
-        raise UsageError(str(exc)) from None
+    robot = lab.robot(args.robot)
+    lab.region_polygon()
     port = str(lab.resolve(robot.port))
     if not os.path.exists(port):
         raise UsageError(f"robots[{robot.id}].port = {robot.port!r}: no such serial port (is the robot's USB "

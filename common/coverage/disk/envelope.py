@@ -1,0 +1,571 @@
+"""Geometry helpers for the disk schemes: polar cell envelopes, disks, hyperbola branches.
+
+Floor frame, metres, angles in radians (counter-clockwise from +x).
+
+The key fact used by the fast path (derived in this project, checked by the tests):
+every constraint that bounds a power or AWGV cell, written in polar coordinates (t, ψ)
+about the agent's own position q_i, has an *inverse radius* that is linear in cos ψ, sin ψ:
+
+- the sensing disk ‖x‖ ≤ R:                      1/t ≥ 1/R
+- a half-plane n·x ≤ s (x = q − q_i, ‖n‖ = 1):   1/t ≥ (n·u)/s   (s > 0; s < 0 gives 1/t ≤ (n·u)/s)
+- an AWGV half-space H_ij (one hyperbola branch with focus q_i, semi-axes a, c = ‖q_j − q_i‖/2):
+  t ≤ (c² − a²) / (a + c cos(ψ − ψ_j))  ⇔  1/t ≥ (a + c cos(ψ − ψ_j)) / (c² − a²)
+
+with u = (cos ψ, sin ψ).  So on each ray from q_i the cell is one interval [t_lo, t_hi] with
+1/t_hi = max of the "upper" sinusoids and 1/t_lo = min of the "lower" ones, and every corner
+of the cell is where two sinusoids w_A(ψ) = w_B(ψ) cross: A cos ψ + B sin ψ = C, solved in
+closed form.  `polar_envelope` finds the pieces (angular intervals with one active upper and
+one active lower constraint) for many agents at once with numpy, so a cell costs O(its
+constraints), and boundary integrals / masses are Gauss–Legendre sums over the pieces.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+import shapely
+from shapely.geometry import MultiPolygon, Polygon
+from shapely.geometry.base import BaseGeometry
+
+TWO_PI = 2.0 * np.pi
+EMPTY = Polygon()  # shared empty cell (shapely geometries are immutable)
+
+
+# Constraint kinds (rows of a PolarConstraints table).
+DISK = 0        # sensing (or guaranteed) circle of the agent: moves rigidly with q_i
+EDGE = 1        # an edge of the region Ω: fixed
+POWER = 2       # a power-diagram half-plane against agent `other`
+HYPERBOLA = 3   # an AWGV branch ∂H_ij against agent `other`
+
+
+# ---------------------------------------------------------------------------------------
+# Small shapes
+# ---------------------------------------------------------------------------------------
+@lru_cache(maxsize=32)
+def unit_circle(n: int) -> np.ndarray:
+    """(n, 2) counter-clockwise points on the unit circle, first at angle 0 (cached, read-only)."""
+    a = np.linspace(0.0, TWO_PI, n, endpoint=False)
+    pts = np.stack([np.cos(a), np.sin(a)], axis=1)
+    pts.setflags(write=False)
+    return pts
+
+
+def disk_polygon(center, radius: float, n: int = 128) -> Polygon:
+    """The disk {q : ‖q − center‖ ≤ radius} as an inscribed n-gon (metres). radius ≤ 0 -> empty."""
+    if radius <= 0:
+        return Polygon()
+    return Polygon(np.asarray(center, float) + radius * unit_circle(n))
+
+
+def hyperbola_branch_polygon(q_i, q_j, a: float, reach: float, n: int = 256) -> Polygon:
+    """H_ij = {q : ‖q − q_j‖ − ‖q − q_i‖ ≥ 2a} intersected with the disk(q_i, reach), as a polygon.
+
+    Built in polar coordinates about the focus q_i (H_ij is star-shaped about q_i because
+    ‖q − q_j‖ − ‖q − q_i‖ never increases along a ray from q_i), so it is correct for both
+    signs of a: for a < 0 the polygon is the non-convex side of the branch.  Pick `reach`
+    larger than the distance from q_i to any point of interest (e.g. past the whole region).
+    Degenerate cases: a ≥ c (= ‖q_i − q_j‖/2, a > 0) -> empty; a ≤ −c -> the whole disk;
+    a = c = 0 (coincident identical agents) -> the whole disk.
+    """
+    qi, qj = np.asarray(q_i, float), np.asarray(q_j, float)
+    c = 0.5 * float(np.hypot(*(qj - qi)))
+    thin = c * c - a * a <= 1e-12 * c * c  # numerically a ray (or the whole plane minus one)
+    if a <= -c or (a == 0.0 and c == 0.0) or (thin and a < 0):
+        return disk_polygon(qi, reach, n)
+    if a >= c or thin:
+        return Polygon()
+    psi = np.linspace(0.0, TWO_PI, n, endpoint=False)
+    psi_j = np.arctan2(qj[1] - qi[1], qj[0] - qi[0])
+    den = a + c * np.cos(psi - psi_j)
+    with np.errstate(divide="ignore"):
+        t = np.where(den > 0, (c * c - a * a) / np.maximum(den, 1e-300), np.inf)
+    t = np.minimum(t, reach)
+    pts = qi + t[:, None] * np.stack([np.cos(psi), np.sin(psi)], axis=1)
+    poly = Polygon(pts)
+    return poly if poly.is_valid else shapely.make_valid(poly).buffer(0)
+
+
+# ---------------------------------------------------------------------------------------
+# Polar envelope engine
+# ---------------------------------------------------------------------------------------
+@dataclass
+class PolarConstraints:
+    """Rows of inverse-radius sinusoids w(ψ) = alpha + beta cos ψ + gamma sin ψ (1/m), one per
+    constraint, about the position of agent `owner`.  `lower` rows bound t from below
+    (t ≥ 1/w, infeasible where w ≤ 0); the others bound it from above (t ≤ 1/w where w > 0).
+    Every owner needs at least one upper row (its disk)."""
+
+    owner: np.ndarray   # (C,) int
+    lower: np.ndarray   # (C,) bool
+    alpha: np.ndarray   # (C,) 1/m
+    beta: np.ndarray
+    gamma: np.ndarray
+    kind: np.ndarray    # (C,) int: DISK, EDGE, POWER, HYPERBOLA
+    other: np.ndarray   # (C,) int: the other agent (POWER/HYPERBOLA), edge index (EDGE), -1 (DISK)
+
+    @staticmethod
+    def concat(parts: list["PolarConstraints"]) -> "PolarConstraints":
+        return PolarConstraints(*(np.concatenate([getattr(p, f) for p in parts]) for f in
+                                  ("owner", "lower", "alpha", "beta", "gamma", "kind", "other")))
+
+    @staticmethod
+    def make(owner, lower, alpha, beta, gamma, kind, other) -> "PolarConstraints":
+        k = len(np.atleast_1d(owner))
+        b = lambda x, dt: np.broadcast_to(np.asarray(x, dt), (k,)).copy()  # noqa: E731
+        return PolarConstraints(b(owner, np.int64), b(lower, bool), b(alpha, float), b(beta, float),
+                                b(gamma, float), b(kind, np.int64), b(other, np.int64))
+
+    def take(self, idx) -> "PolarConstraints":
+        return PolarConstraints(*(getattr(self, f)[idx] for f in
+                                  ("owner", "lower", "alpha", "beta", "gamma", "kind", "other")))
+
+    def w(self, rows: np.ndarray, psi: np.ndarray) -> np.ndarray:
+        """Inverse radius of `rows` at angles `psi` (same shape, broadcast)."""
+        return self.alpha[rows] + self.beta[rows] * np.cos(psi) + self.gamma[rows] * np.sin(psi)
+
+
+@dataclass
+class PolarPieces:
+    """The cells as angular pieces: on [psi0, psi1] of agent `owner` the cell is the ray segment
+    t ∈ [1/w_lo, 1/w_hi] with w_hi from row `hi` and w_lo from row `lo` (−1: t_lo = 0).
+    Only feasible pieces (non-empty ray segments) are kept; sorted by (owner, psi0)."""
+
+    owner: np.ndarray
+    psi0: np.ndarray
+    psi1: np.ndarray
+    hi: np.ndarray
+    lo: np.ndarray
+    constraints: PolarConstraints
+
+
+def _pair_roots(cons: PolarConstraints, ra: np.ndarray, rb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Angles in [0, 2π) where rows ra and rb have equal inverse radius (two per pair, NaN if none).
+
+    Solves (α_a − α_b) + (β_a − β_b) cos ψ + (γ_a − γ_b) sin ψ = 0 in closed form."""
+    da = cons.alpha[ra] - cons.alpha[rb]
+    db = cons.beta[ra] - cons.beta[rb]
+    dg = cons.gamma[ra] - cons.gamma[rb]
+    amp = np.hypot(db, dg)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = -da / amp
+    ok = np.isfinite(ratio) & (np.abs(ratio) <= 1.0)
+    base = np.arctan2(dg, db)
+    delta = np.arccos(np.clip(ratio, -1.0, 1.0))
+    r1 = np.where(ok, np.mod(base + delta, TWO_PI), np.nan)
+    r2 = np.where(ok, np.mod(base - delta, TWO_PI), np.nan)
+    return r1, r2
+
+
+def _segments(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For groups of sizes `counts`: (group index, position inside the group) of every element."""
+    total = int(counts.sum())
+    group = np.repeat(np.arange(len(counts)), counts)
+    pos = np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
+    return group, pos
+
+
+def polar_envelope(cons: PolarConstraints, n: int, samples: int = 8) -> PolarPieces:
+    """The pieces of the cells of n agents described by `cons` (see module docstring).
+
+    Exact: every change of the active constraints (a corner of a cell, or an end of a
+    feasible angular window) is a crossing of two of the owner's sinusoids, so all pairwise
+    crossings (closed form) plus `samples` evenly spaced angles cut [0, 2π) into pieces on
+    which the state is constant; it is evaluated at each piece's midpoint.  The even angles
+    only bound the piece width (≤ 2π/samples) for the Gauss sums and the polygons.
+    Cost per agent: O(k²) crossings and O(k·(k² + samples)) evaluations for k constraints."""
+    cons = drop_slack_rows(cons, n)
+    order = np.argsort(cons.owner, kind="stable")
+    cons = cons.take(order)
+    owner = cons.owner
+    C = len(owner)
+    row_count = np.bincount(owner, minlength=n) if C else np.zeros(n, np.int64)
+    row_start = np.r_[0, np.cumsum(row_count)[:-1]].astype(np.int64)
+    # All pairs of rows of the same owner: a < b.
+    later = (row_start[owner] + row_count[owner] - np.arange(C) - 1) if C else np.zeros(0, np.int64)
+    ra, k = _segments(later)
+    rb = ra + 1 + k
+    r1, r2 = _pair_roots(cons, ra, rb)
+    # A crossing matters only where both rows can be on the envelope: w_hi ≥ the owner's
+    # largest constant floor (its disk, 1/R), and w_lo > w_hi there too.
+    floor = np.full(n, -np.inf)
+    up = ~cons.lower
+    np.maximum.at(floor, owner[up], (cons.alpha - np.hypot(cons.beta, cons.gamma))[up])
+    # (rounding of w grows with the row's amplitude, e.g. an edge passing 1 nm from q_i)
+    tol = 1e-9 * (np.abs(floor[owner[ra]]) + np.abs(cons.alpha[ra]) + np.hypot(cons.beta[ra], cons.gamma[ra]))
+    keep1 = np.isfinite(r1) & (cons.w(ra, r1) >= floor[owner[ra]] - tol)
+    keep2 = np.isfinite(r2) & (cons.w(ra, r2) >= floor[owner[ra]] - tol)
+    grid = np.linspace(0.0, TWO_PI, samples + 1)
+    active = np.flatnonzero(row_count > 0)
+    own = np.concatenate([np.repeat(active, samples + 1), owner[ra[keep1]], owner[ra[keep2]]])
+    ang = np.concatenate([np.tile(grid, len(active)), r1[keep1], r2[keep2]])
+    srt = np.lexsort((ang, own))
+    own, ang = own[srt], ang[srt]
+    same = own[1:] == own[:-1]
+    p_owner, p0, p1 = own[:-1][same], ang[:-1][same], ang[1:][same]
+    wide = p1 - p0 > 1e-12
+    p_owner, p0, p1 = p_owner[wide], p0[wide], p1[wide]
+    # Evaluate every row of the owner at each piece's midpoint (flat, grouped by piece).
+    piece_of, kk = _segments(row_count[p_owner])
+    rows = row_start[p_owner][piece_of] + kk
+    mid = 0.5 * (p0 + p1)
+    w = cons.alpha[rows] + cons.beta[rows] * np.cos(mid)[piece_of] + cons.gamma[rows] * np.sin(mid)[piece_of]
+    low = cons.lower[rows]
+    starts = np.r_[0, np.cumsum(row_count[p_owner])[:-1]].astype(np.int64)
+    if len(p_owner) == 0:
+        empty = np.zeros(0, np.int64)
+        return PolarPieces(empty, np.zeros(0), np.zeros(0), empty, empty, cons)
+    w_up = np.where(low, -np.inf, w)
+    w_hi = np.maximum.reduceat(w_up, starts)
+    big = np.iinfo(np.int64).max
+    hi = np.minimum.reduceat(np.where(w_up == w_hi[piece_of], rows, big), starts)
+    w_dn = np.where(low, w, np.inf)
+    w_lo = np.minimum.reduceat(w_dn, starts)
+    lo = np.minimum.reduceat(np.where(low & (w_dn == w_lo[piece_of]), rows, big), starts)
+    lo = np.where(lo == big, -1, lo)
+    feasible = (w_hi > 0) & (hi != big) & (w_lo > w_hi)
+    p_owner, p0, p1, hi, lo = p_owner[feasible], p0[feasible], p1[feasible], hi[feasible], lo[feasible]
+    # Merge neighbouring pieces with the same state inside one even-angle bin (fewer Gauss
+    # nodes; bins keep every piece narrower than 2π/samples for the quadrature).
+    bin_ = np.floor(0.5 * (p0 + p1) / (TWO_PI / samples)).astype(np.int64)
+    cont = np.r_[False, (p_owner[1:] == p_owner[:-1]) & (np.abs(p0[1:] - p1[:-1]) <= 1e-12)
+                 & (hi[1:] == hi[:-1]) & (lo[1:] == lo[:-1]) & (bin_[1:] == bin_[:-1])]
+    first = np.flatnonzero(~cont)
+    last = np.r_[first[1:] - 1, len(p_owner) - 1] if len(first) else first
+    return PolarPieces(p_owner[first], p0[first], p1[last], hi[first], lo[first], cons)
+
+
+def drop_slack_rows(cons: PolarConstraints, n: int) -> PolarConstraints:
+    """Drop upper rows that can never be the largest: max_ψ w ≤ some row's min_ψ w (the disk)."""
+    if len(cons.owner) == 0:
+        return cons
+    amp = np.hypot(cons.beta, cons.gamma)
+    floor = np.full(n, -np.inf)
+    up = ~cons.lower
+    np.maximum.at(floor, cons.owner[up], (cons.alpha - amp)[up])
+    keep = cons.lower | (cons.alpha + amp > floor[cons.owner]) | (cons.kind == DISK)
+    return cons if keep.all() else cons.take(keep)
+
+
+# ---------------------------------------------------------------------------------------
+# Quadrature on pieces
+# ---------------------------------------------------------------------------------------
+@lru_cache(maxsize=8)
+def gauss_legendre(k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss–Legendre nodes and weights on [0, 1]."""
+    x, w = np.polynomial.legendre.leggauss(k)
+    return 0.5 * (x + 1.0), 0.5 * w
+
+
+def piece_radii(pieces: PolarPieces, psi: np.ndarray):
+    """t_hi, t_lo (m) of the pieces at angles psi (P, k); t_lo = 0 where there is no lower row."""
+    cons = pieces.constraints
+    hi, lo = pieces.hi, pieces.lo
+    t_hi = 1.0 / cons.w(hi[:, None], psi)
+    has_lo = lo >= 0
+    w_lo = cons.w(np.where(has_lo, lo, 0)[:, None], psi)
+    t_lo = np.where(has_lo[:, None], 1.0 / np.where(has_lo[:, None], w_lo, 1.0), 0.0)
+    return t_hi, t_lo
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def upper_curve(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray, v: np.ndarray):
+    """Smooth parametrisation of the upper boundary of pieces `idx` by v ∈ [0, 1].
+
+    Returns B (P, k, 2), the boundary point minus q_i (m), and dB/dv (P, k, 2).  Disk arcs
+    are parametrised by angle, straight edges linearly, hyperbola branches by the
+    hyperbolic parameter τ (x = a cosh τ, y = b sinh τ in the pair's frame), which stays
+    smooth near the asymptotes where the angle about the focus does not."""
+    cons = pieces.constraints
+    rows = pieces.hi[idx]
+    kind = cons.kind[rows]
+    psi0, psi1 = pieces.psi0[idx], pieces.psi1[idx]
+    v = np.asarray(v, float)
+    P, k = len(idx), v.shape[-1]
+    vs = (lambda m: v[None, :]) if v.ndim == 1 else (lambda m: v[m])  # noqa: E731  (per-piece v)
+    B = np.zeros((P, k, 2))
+    dB = np.zeros((P, k, 2))
+    # Disk: B = R u(ψ).
+    m = kind == DISK
+    if m.any():
+        R = 1.0 / cons.alpha[rows[m]]
+        psi = psi0[m, None] + (psi1 - psi0)[m, None] * vs(m)
+        u = np.stack([np.cos(psi), np.sin(psi)], axis=-1)
+        B[m] = R[:, None, None] * u
+        dB[m] = (R * (psi1 - psi0)[m])[:, None, None] * np.stack([-u[..., 1], u[..., 0]], axis=-1)
+    # Straight edge: chord between the exact end points.
+    m = (kind == EDGE) | (kind == POWER)
+    if m.any():
+        ends = []
+        for ang in (psi0[m], psi1[m]):
+            t = 1.0 / cons.w(rows[m], ang)
+            ends.append(t[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=-1))
+        B[m] = ends[0][:, None, :] + (ends[1] - ends[0])[:, None, :] * vs(m)[..., None]
+        dB[m] = np.broadcast_to((ends[1] - ends[0])[:, None, :], (int(m.sum()), k, 2))
+    m = kind == HYPERBOLA
+    if m.any():
+        centre, ex, ey, a, b, tau0, tau1, qi = _branch_frame(pieces, origins, idx[m])
+        tau = tau0[:, None] + (tau1 - tau0)[:, None] * vs(m)
+        ch, sh = np.cosh(tau), np.sinh(tau)
+        pts = centre[:, None, :] + (a[:, None] * ch)[..., None] * ex[:, None, :] + (b[:, None] * sh)[..., None] * ey[:, None, :]
+        B[m] = pts - qi[:, None, :]
+        dtau = (tau1 - tau0)[:, None, None]
+        dB[m] = ((a[:, None] * sh)[..., None] * ex[:, None, :] + (b[:, None] * ch)[..., None] * ey[:, None, :]) * dtau
+    return B, dB
+
+
+def _branch_frame(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray):
+    """Frame of the hyperbola pieces idx: centre (q_i+q_j)/2, ex (towards q_i), ey, signed
+    semi-axis a, b = sqrt(c² − a²), and the τ of the piece ends (x = a cosh τ, y = b sinh τ).
+    Computed once for all hyperbola pieces and cached on `pieces` (for these origins)."""
+    cache = getattr(pieces, "_frames", None)
+    if cache is None or cache[0] is not origins:
+        every = np.flatnonzero(pieces.constraints.kind[pieces.hi] == HYPERBOLA)
+        slot = np.full(len(pieces.owner), -1, np.int64)
+        slot[every] = np.arange(len(every))
+        cache = (origins, slot, _branch_frame_uncached(pieces, origins, every))
+        pieces._frames = cache  # type: ignore[attr-defined]
+    slot = cache[1][idx]
+    return tuple(part[slot] for part in cache[2])
+
+
+def _branch_frame_uncached(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray):
+    cons = pieces.constraints
+    r = pieces.hi[idx]
+    qi = origins[pieces.owner[idx]]
+    qj = origins[cons.other[r]]
+    d = qi - qj
+    c = 0.5 * np.hypot(d[:, 0], d[:, 1])
+    p = c / np.hypot(cons.beta[r], cons.gamma[r])  # p = c² − a² = b²
+    a = cons.alpha[r] * p
+    b = np.sqrt(p)
+    ex = d / (2.0 * c)[:, None]
+    ey = np.stack([-ex[:, 1], ex[:, 0]], axis=1)
+    centre = 0.5 * (qi + qj)
+    taus = []
+    for ang in (pieces.psi0[idx], pieces.psi1[idx]):
+        t = 1.0 / cons.w(r, ang)
+        pt = qi + t[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=-1)
+        taus.append(np.arcsinh(((pt - centre) * ey).sum(axis=1) / b))
+    return centre, ex, ey, a, b, taus[0], taus[1], qi
+
+
+_MAX_TAU_STEP = 0.6  # hyperbola pieces are split so each Gauss panel spans at most this Δτ (5 nodes: ~1e-12)
+
+
+def piece_panels(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray, nodes: int):
+    """Gauss–Legendre panels on the pieces idx: (piece of each panel (Q,), v nodes (Q, nodes),
+    weights (Q, nodes)) with v ∈ [0, 1] the piece's own parameter.
+
+    Disk arcs and edges get one panel; a hyperbola piece gets ceil(Δτ / 0.3) panels so long,
+    thin branches (|a| close to c) are integrated as accurately as the rest (5 nodes per
+    panel of Δτ ≤ 0.6 reproduce 8-node panels of Δτ ≤ 0.05 to ~1e-12 on the benchmark teams).  Panels are a
+    flat list, so one thin branch does not widen the arrays of every other piece."""
+    x, wq = gauss_legendre(nodes)
+    idx = np.asarray(idx, np.int64)
+    panels = np.ones(len(idx), np.int64)
+    if len(idx):
+        hyp = pieces.constraints.kind[pieces.hi[idx]] == HYPERBOLA
+        if hyp.any():
+            _, _, _, _, _, t0, t1, _ = _branch_frame(pieces, origins, idx[hyp])
+            panels[hyp] = np.maximum(1, np.ceil(np.abs(t1 - t0) / _MAX_TAU_STEP)).astype(np.int64)
+    which, k = _segments(panels)
+    K = panels[which].astype(float)
+    v = (k[:, None] + x[None, :]) / K[:, None]
+    w = np.broadcast_to(wq, v.shape) / K[:, None]
+    return idx[which], v, w
+
+
+def _lower_chord(pieces: PolarPieces, idx: np.ndarray):
+    """End points (P, 2) each, relative to q_i, of the lower (straight) boundary of pieces idx."""
+    cons = pieces.constraints
+    rows = pieces.lo[idx]
+    ends = []
+    for ang in (pieces.psi0[idx], pieces.psi1[idx]):
+        t = 1.0 / cons.w(rows, ang)
+        ends.append(t[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=-1))
+    return ends
+
+
+def _sector_mass(origin: np.ndarray, B: np.ndarray, dB: np.ndarray, wv: np.ndarray, x: np.ndarray, ws: np.ndarray,
+                 density) -> np.ndarray:
+    """∫ φ over the sectors {q_i + s B(v)}, s, v ∈ [0, 1] (P,): Jacobian s |B × B'|.
+    wv (P, k): weights of the v nodes; x, ws: Gauss nodes/weights in s."""
+    jac = np.abs(_cross(B, dB))  # (P, k)
+    if getattr(density, "is_uniform", False):
+        value = float(density(np.zeros((1, 2)))[0])
+        return 0.5 * value * (jac * wv).sum(axis=1)
+    pts = origin[:, None, None, :] + x[None, None, :, None] * B[:, :, None, :]  # (P, kv, ks, 2)
+    phi = np.asarray(density(pts.reshape(-1, 2)), float).reshape(pts.shape[:-1])
+    inner = (phi * x[None, None, :]) @ ws  # ∫ φ s ds
+    return (inner * jac * wv).sum(axis=1)
+
+
+def piece_masses(pieces: PolarPieces, origins: np.ndarray, n: int, density, nodes: int = 5) -> np.ndarray:
+    """∫ φ over each agent's cell (n,), in (φ units)·m².
+
+    Each piece is the sector under its upper boundary minus the triangle under its lower
+    one (both seen from q_i); sectors are integrated with Gauss–Legendre in the smooth
+    boundary parameter and in s along the rays (Jacobian s |B × B'|).  Exact for uniform φ
+    on edges and arcs up to rounding, and to ~1e-12 relative on hyperbola pieces."""
+    if len(pieces.owner) == 0:
+        return np.zeros(n)
+    x, wq = gauss_legendre(nodes)
+    piece, v, wv = piece_panels(pieces, origins, np.arange(len(pieces.owner)), nodes)
+    B, dB = upper_curve(pieces, origins, piece, v)
+    if not getattr(density, "is_uniform", False):
+        # Radial panels no longer than φ's length scale (σ of its narrowest bump, grid step).
+        reach = float(np.sqrt((B**2).sum(-1)).max()) if B.size else 0.0
+        scale = getattr(density, "length_scale", None) or max(reach, 1e-12) / 2
+        panels = int(min(16, max(2, np.ceil(reach / scale))))
+        x = ((np.arange(panels)[:, None] + x[None, :]) / panels).ravel()
+        wq = np.tile(wq / panels, panels)
+    per_panel = _sector_mass(origins[pieces.owner[piece]], B, dB, wv, x, wq, density)
+    per = np.bincount(piece, weights=per_panel, minlength=len(pieces.owner))
+    low = np.flatnonzero(pieces.lo >= 0)
+    if len(low):
+        L0, L1 = _lower_chord(pieces, low)
+        xl, wl = gauss_legendre(nodes)
+        Bl = L0[:, None, :] + (L1 - L0)[:, None, :] * xl[None, :, None]
+        dBl = np.broadcast_to((L1 - L0)[:, None, :], Bl.shape)
+        per[low] -= _sector_mass(origins[pieces.owner[low]], Bl, dBl, np.broadcast_to(wl, (len(low), nodes)), x, wq, density)
+    return np.bincount(pieces.owner, weights=per, minlength=n)
+
+
+_POLY_TAU_STEP = 0.08  # hyperbola pieces: polygon vertices at most this Δτ apart
+
+
+def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: float = TWO_PI / 64) -> list[BaseGeometry]:
+    """Polygons (shapely) of the cells: the upper chain of every run of pieces (and the lower
+    chain back, or the agent's position when t_lo = 0).  Straight edges are exact; arcs are
+    inscribed with vertices at most `max_step` rad apart; branches get vertices every
+    Δτ = 0.08 — as chords on their convex side, and as intersections of consecutive tangents
+    on the non-convex side (a < 0), so the polygon never cuts into the neighbour's cell."""
+    cells: list[BaseGeometry] = [EMPTY] * n
+    P = len(pieces.owner)
+    if P == 0:
+        return cells
+    cons = pieces.constraints
+    kind = cons.kind[pieces.hi]
+    hyp = kind == HYPERBOLA
+    splits = np.ones(P, np.int64)
+    disk = kind == DISK
+    splits[disk] = np.ceil((pieces.psi1 - pieces.psi0)[disk] / max_step - 1e-9).astype(np.int64).clip(1)
+    if hyp.any():
+        _, _, _, _, _, t0, t1, _ = _branch_frame(pieces, origins, np.flatnonzero(hyp))
+        splits[hyp] = np.ceil(np.abs(t1 - t0) / _POLY_TAU_STEP).astype(np.int64).clip(1)
+    concave = hyp & (cons.alpha[pieces.hi] < 0)
+    # Flat samples: v = k/m for k < m (k ≤ m on concave pieces, whose chain needs the end tangent).
+    samples = splits + concave
+    which, k = _segments(samples)
+    v = (k / splits[which])[:, None]
+    B, dB = upper_curve(pieces, origins, which, v)
+    B, dB = B[:, 0], dB[:, 0]
+    verts = origins[pieces.owner[which]] + B
+    if concave.any():
+        # on concave pieces vertex k (k ≥ 1) is the meeting point of the tangents at k−1 and k
+        nxt = np.r_[np.arange(1, len(which)), len(which) - 1]
+        inner = concave[which] & (k < splits[which])  # sample k with a successor in its piece
+        a, b = np.flatnonzero(inner), nxt[inner]
+        T0, T1 = dB[a], dB[b]
+        den = _cross(T0, T1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = _cross(B[b] - B[a], T1) / den
+        X = np.where((np.abs(den) > 1e-300)[:, None] & np.isfinite(s)[:, None], B[a] + s[:, None] * T0, 0.5 * (B[a] + B[b]))
+        verts[b] = origins[pieces.owner[which[b]]] + X
+    vstart = np.r_[0, np.cumsum(samples)[:-1]]
+    # Lower chain (straight within a piece): its points at the piece starts and ends.
+    _, lo0 = piece_radii(pieces, pieces.psi0[:, None])
+    t_hi_end, lo1 = piece_radii(pieces, pieces.psi1[:, None])
+    u0 = np.stack([np.cos(pieces.psi0), np.sin(pieces.psi0)], axis=-1)
+    u1 = np.stack([np.cos(pieces.psi1), np.sin(pieces.psi1)], axis=-1)
+    q0 = origins[pieces.owner]
+    lo_start, lo_end = q0 + lo0[:, :1] * u0, q0 + lo1[:, :1] * u1
+    hi_end = q0 + t_hi_end[:, :1] * u1
+
+    bounds = np.flatnonzero(np.r_[True, pieces.owner[1:] != pieces.owner[:-1], True])
+    first, stop = bounds[:-1], bounds[1:]
+    own = pieces.owner
+    gap_after = np.r_[(pieces.psi0[1:] - pieces.psi1[:-1] > 1e-9) | (own[1:] != own[:-1]), True]
+    gaps = np.add.reduceat(gap_after.astype(np.int64), first) - 1  # internal gaps per owner
+    lows = np.add.reduceat((pieces.lo >= 0).astype(np.int64), first)
+    simple = (gaps == 0) & (lows == 0) & (pieces.psi0[first] <= 1e-12) & (pieces.psi1[stop - 1] >= TWO_PI - 1e-12)
+    # Star-shaped cells around their agent (the usual case): one ring each, built vectorised.
+    vcount = np.add.reduceat(samples, first)
+    simple &= vcount >= 3  # fewer vertices: no area
+    simple_owner = own[first[simple]]
+    if len(simple_owner):
+        take = np.isin(own[which], simple_owner)
+        pts = verts[take]
+        _, ring_index = np.unique(own[which][take], return_inverse=True)
+        try:
+            polys = shapely.polygons(shapely.linearrings(pts, indices=ring_index))
+        except shapely.errors.GEOSException:  # a degenerate ring (all points equal): one by one
+            polys = [Polygon(pts[ring_index == j]) if np.ptp(pts[ring_index == j], axis=0).max() > 0 else EMPTY
+                     for j in range(len(simple_owner))]
+        for i, poly in zip(simple_owner.tolist(), polys):
+            cells[i] = poly if poly.is_valid and poly.area > 0 else _clean(poly)
+    for s, e in zip(first[~simple], stop[~simple]):
+        i = int(pieces.owner[s])
+        p0, p1 = pieces.psi0[s:e], pieces.psi1[s:e]
+        # Runs of contiguous pieces (a gap means an infeasible angular interval).
+        gap = np.flatnonzero(p0[1:] - p1[:-1] > 1e-9) + 1  # tinier gaps are rounding at a vertex
+        runs = np.split(np.arange(s, e), gap)
+        full_turn = len(runs) == 1 and p0[0] <= 1e-12 and p1[-1] >= TWO_PI - 1e-12
+        if len(runs) > 1 and p0[0] <= 1e-12 and p1[-1] >= TWO_PI - 1e-12:
+            runs = [np.r_[runs[-1], runs[0]]] + runs[1:-1]  # the run across ψ = 0 is one run
+        polys = []
+        for run in runs:
+            upper = np.concatenate([verts[vstart[j]:vstart[j] + samples[j]] for j in run])
+            if full_turn and (pieces.lo[run] < 0).all():
+                ring = upper
+            else:
+                upper = np.vstack([upper, hi_end[run[-1]][None]])
+                lower = np.vstack([lo_start[run], lo_end[run[-1]][None]])[::-1]
+                ring = np.vstack([upper, lower])
+            if len(ring) >= 3:
+                poly = _clean(Polygon(ring))
+                if not poly.is_empty:
+                    polys.append(poly)
+        if len(polys) == 1:
+            cells[i] = polys[0]
+        elif polys:
+            merged = shapely.union_all(polys)
+            cells[i] = merged if merged.geom_type in ("Polygon", "MultiPolygon") else MultiPolygon(
+                [g for g in merged.geoms if g.geom_type == "Polygon"])
+    return cells
+
+
+def _clean(poly: Polygon) -> BaseGeometry:
+    """A valid (Multi)Polygon from a ring that may touch itself by rounding where the upper
+    and lower chains meet; slivers below 1e-12 of the largest part are dropped."""
+    if poly.is_valid:
+        return poly if poly.area > 0 else Polygon()
+    fixed = shapely.make_valid(poly)
+    parts = [g for g in shapely.get_parts(shapely.get_parts(fixed)) if g.geom_type == "Polygon"]
+    if not parts:
+        return Polygon()
+    biggest = max(g.area for g in parts)
+    parts = [g for g in parts if g.area > 1e-12 * biggest]
+    return parts[0] if len(parts) == 1 else shapely.union_all(parts)
+
+
+def boundary_nodes(pieces: PolarPieces, origins: np.ndarray, select: np.ndarray, nodes: int = 5):
+    """Gauss nodes on the upper boundary of the selected pieces, in panels.
+
+    Returns (piece of each panel (Q,), q (Q, k, 2) floor points, outward normal × ds
+    weights (Q, k, 2) [m], ds weights (Q, k) [m]) for ∫ f n ds ≈ Σ f·(n ds), ∫ f ds ≈ Σ f·ds."""
+    piece, v, wq = piece_panels(pieces, origins, np.flatnonzero(select), nodes)
+    B, dB = upper_curve(pieces, origins, piece, v)
+    q = origins[pieces.owner[piece]][:, None, :] + B
+    # Outward normal of a counter-clockwise (in ψ) boundary is the tangent turned by −90°;
+    # the parameter may run against ψ (hyperbola τ), so orient by the radial direction.
+    nrm = np.stack([dB[..., 1], -dB[..., 0]], axis=-1)
+    flip = np.sign((nrm * B).sum(axis=-1, keepdims=True))
+    flip[flip == 0] = 1.0
+    nds = nrm * flip * wq[..., None]
+    ds = np.hypot(dB[..., 0], dB[..., 1]) * wq
+    return piece, q, nds, ds
