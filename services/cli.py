@@ -9,6 +9,7 @@ import importlib
 import sys
 
 from common.errors import CovfleetError
+from services.version import package_version
 
 # Each module exposes register(subparsers) and sets `func` on its parsers (func(args) -> int).
 COMMAND_MODULES = (
@@ -21,15 +22,6 @@ COMMAND_MODULES = (
     "services.lab.commands",           # router, status, estop, up, demo
     "services.ops.commands",           # topics, echo, hz, trial, teleop
 )
-
-
-def package_version() -> str:
-    """The installed covfleet's version (what every service's status reports too)."""
-    try:
-        from importlib.metadata import version
-        return version("covfleet")
-    except Exception:  # running from a source tree without installation
-        return "0.0.0+source"
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -27,15 +27,12 @@ from typing import Any
 from pydantic import JsonValue
 
 from common.bus import Bus, open_bus
+from services.version import package_version
 from common.wire.keys import alive_key, check_id, status_key
 from common.files.lab import LabConfig, load_lab, parse_lab
 from common.wire.messages import ServiceStatus, now_ns
 
-try:
-    from importlib.metadata import version as _pkg_version
-    VERSION = _pkg_version("covfleet")
-except Exception:  # running from a source tree without installation
-    VERSION = "0.0.0+source"
+VERSION = package_version()  # in every status; `covfleet --version` says the same
 
 
 def setup_logging(level: str | int = "INFO") -> None:

@@ -317,7 +317,7 @@ def test_battery_below_stop_stops_that_robot(lab):
     assert speeds and max(v for _, v, _ in speeds) < STOP_V, "r2 still moving with a flat battery"
     assert {c.reason for _, c in lab.watch.cmds_since("r2", t_low + 0.5)} <= {"battery_low"}
     st = service_status(lab, "bridge", "r2")
-    from services.cli import package_version
+    from services.version import package_version
     assert st.version == package_version()  # every service's status carries the version
     assert st.counters["health_battery_low"] == 1 and st.counters["battery_mv"] == 9500
     assert st.counters["battery_stop_mv"] == 10000  # the emulator's CONFIGpac SHUTDOWNVOLTS
@@ -457,7 +457,7 @@ def test_no_router_is_a_clear_error_exit_2(tmp_path, args):
 
 def test_version():
     res = run_cli("--version")
-    from services.cli import package_version
+    from services.version import package_version
     assert res.returncode == 0 and res.stdout.strip() == f"covfleet {package_version()}"
 
 
