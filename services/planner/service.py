@@ -17,7 +17,9 @@ import numpy as np
 
 from common.coverage.density import UNIFORM
 from common.coverage.laws import coverage_step
-from common.coverage.planning import PlanSettings, TargetProtocol, law_targets, round_displacement
+from common.coverage.planning import (HEADING_ARRIVAL_TOLERANCE, ROTATION_SCHEMES, PlanSettings, TargetProtocol,
+                                      heading_targets, law_targets, reference_headings, round_displacement,
+                                      round_rotation)
 from common.files.agents import build_agent
 from common.files.lab import LabConfig
 from common.trust.acceptance import PoseIntake
@@ -51,6 +53,7 @@ class Planner:
         self.lock = threading.Lock()
         self.seq = 0
         self.converged = False
+        self.sent_headings: dict[str, float] = {}  # last target heading per robot (kept while it is held)
         self.counters = {"poses": 0, "poses_unknown_robot": 0, "poses_outside_region": 0, "poses_old": 0,
                          "poses_stamp_future": 0, "poses_stamp_out_of_range": 0, "steps": 0,
                          "rounds": 0, "held_robot_steps": 0}
@@ -116,14 +119,27 @@ class Planner:
                       for i in ids]
             state = coverage_step(self.scheme, self.region, agents, self.density)
             H, Hr, Ha = float(state.H), float(state.Hr), float(state.Ha)
-            positions = {i: (active[i].x, active[i].y) for i in ids}
+            positions = {i: (active[i].x, active[i].y, active[i].theta) for i in ids}
             if self.protocol.due(positions, time.monotonic()):
-                pos = np.array([positions[i] for i in ids])
+                pos = np.array([positions[i][:2] for i in ids])
                 unc = np.array([self.robots[i].uncertainty for i in ids])
                 new = law_targets(self.region, pos, state.u, unc, self.settings)
                 new_targets = {i: (float(t[0]), float(t[1])) for i, t in zip(ids, new)}
                 self.converged = round_displacement(positions, new_targets) <= self.settings.converged_displacement
-                self.protocol.start_round(new_targets, time.monotonic())
+                new_headings = None
+                if self.scheme in ROTATION_SCHEMES:  # the rotation law's turn becomes a target heading
+                    measured = {i: active[i].theta for i in ids}
+                    ref = reference_headings(measured, self.sent_headings, self.settings.heading_tolerance)
+                    omega = state.omega
+                    if any(ref[i] != measured[i] for i in ids):  # mid-turn robots: the law at their sent heading
+                        omega = coverage_step(self.scheme, self.region, [replace(a, heading=ref[i]) for i, a in
+                                                                         zip(ids, agents)], self.density).omega
+                    hs = heading_targets(np.array([ref[i] for i in ids]), omega, self.settings)
+                    new_headings = {i: float(h) for i, h in zip(ids, hs)}
+                    self.sent_headings.update(new_headings)
+                    self.converged = self.converged and round_rotation(measured, new_headings) \
+                        <= self.settings.converged_rotation
+                self.protocol.start_round(new_targets, time.monotonic(), new_headings)
                 self.counters["rounds"] += 1
             targets = {i: tuple(self.protocol.targets[i]) for i in ids if i in self.protocol.targets}
             for i, agent, cell in zip(ids, agents, state.cells):
@@ -133,11 +149,14 @@ class Planner:
             # a held robot is told to stay where it was last seen, never to chase an old target
             targets[i] = (pose.x, pose.y)
             self.protocol.targets.pop(i, None)
+            self.protocol.headings.pop(i, None)
             snapshot_cells.append(RobotCell(robot=i, x=pose.x, y=pose.y, held=True,
                                             guaranteed_radius=self.agents[i].guaranteed_radius))
         self.seq += 1
         valid_until = now + int(self.lab.bridge.target_timeout * 1e9)
-        out = {i: Target(stamp=now, seq=self.seq, robot=i, x=t[0], y=t[1], valid_until=valid_until)
+        headings = {i: self.protocol.headings[i] for i in targets if i in self.protocol.headings and i not in held}
+        out = {i: Target(stamp=now, seq=self.seq, robot=i, x=t[0], y=t[1], valid_until=valid_until,
+                         heading=headings.get(i), heading_tolerance=HEADING_ARRIVAL_TOLERANCE if i in headings else None)
                for i, t in targets.items()}
         snapshot = CoverageSnapshot(stamp=now, seq=self.seq, scheme=self.scheme, robots=snapshot_cells,
                                     H=H, Hr=Hr, Ha=Ha, step_duration=time.perf_counter() - t0,
