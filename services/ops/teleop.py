@@ -99,12 +99,16 @@ class TeleopClient:
         return f"{self.robot}  step {self.speed:.2f} m/s  {p}  {c}  {b}"
 
 
-def _read_keys(fd: int, timeout: float) -> list[str]:
-    """Key presses available within `timeout` s (escape sequences of arrows kept whole)."""
+def _read_keys(fd: int, timeout: float) -> list[str] | None:
+    """Key presses available within `timeout` s (escape sequences of arrows kept whole);
+    None at the end of the input (a closed pipe)."""
     r, _, _ = select.select([fd], [], [], timeout)
     if not r:
         return []
-    data = os.read(fd, 64).decode("utf-8", "replace")
+    raw = os.read(fd, 64)
+    if not raw:
+        return None
+    data = raw.decode("utf-8", "replace")
     keys, i = [], 0
     while i < len(data):
         if data[i] == "\x1b" and data[i + 1:i + 2] == "[" and i + 2 < len(data):
@@ -136,8 +140,8 @@ def run_teleop(lab, robot: str, *, keys_from=None, out=sys.stderr) -> int:
             last_draw = 0.0
             while True:
                 keys = _read_keys(fd, 0.05)
-                if not interactive and not keys and select.select([fd], [], [], 0)[0]:
-                    break  # end of a piped key stream
+                if keys is None:
+                    break  # end of the input: quit (and release the robot)
                 if any(not client.key(k) for k in keys):
                     break
                 if time.monotonic() - last_draw > 0.2:
