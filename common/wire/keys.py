@@ -3,6 +3,7 @@
     robot/<id>/pose | target | cmd | state     RobotPose | Target | WheelCommand | RobotState
     planner/cells                              CoverageSnapshot
     sim/truth                                  TruePoses
+    sim/contact                                Contact
     fleet/estop                                EStop
     alive/<service>/<instance>                 liveliness tokens (no payload)
     robot/<id>/teleop                          TeleopCommand (covfleet teleop -> that bridge)
@@ -19,7 +20,7 @@ import re
 from dataclasses import dataclass
 
 from common.errors import CovfleetError
-from common.wire.messages import (AliveChange, CoverageSnapshot, EStop, Message, RobotPose, RobotState,
+from common.wire.messages import (AliveChange, Contact, CoverageSnapshot, EStop, Message, RobotPose, RobotState,
                                   ServiceStatus, Target, TeleopCommand, TrialEvent, TrialReply, TrialSummary,
                                   TruePoses, WheelCommand)
 
@@ -36,6 +37,7 @@ MODEL_FOR_KIND: dict[str, type[Message]] = {
     "state": RobotState,
     "cells": CoverageSnapshot,
     "truth": TruePoses,
+    "contact": Contact,
     "estop": EStop,
     "status": ServiceStatus,
     "alive": AliveChange,  # only as the recorder's liveliness channel
@@ -107,6 +109,10 @@ def cells_key(lab: str) -> str:
 
 def truth_key(lab: str) -> str:
     return f"{lab_prefix(lab)}/sim/truth"
+
+
+def contact_key(lab: str) -> str:
+    return f"{lab_prefix(lab)}/sim/contact"
 
 
 def estop_key(lab: str) -> str:
@@ -187,6 +193,8 @@ def parse_key(key: str) -> KeyInfo:
             return KeyInfo(lab, "cells")
         case ["sim", "truth"]:
             return KeyInfo(lab, "truth")
+        case ["sim", "contact"]:
+            return KeyInfo(lab, "contact")
         case ["fleet", "estop"]:
             return KeyInfo(lab, "estop")
         case ["trial", ("event" | "summary" | "control") as what]:

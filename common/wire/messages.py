@@ -130,11 +130,12 @@ CommandReason = Literal[
     "no_pose",        # no pose received yet
     "estop",          # fleet e-stop engaged
     "region",         # command would leave the region
+    "collision_guard",  # no command is known to keep the body off the other robots and the wall: stopped
     "link_lost",      # serial link to the robot lost
     "connect",        # zero velocity sent first on (re)connect
     "keepalive",      # repeat of the last command to feed the robot's watchdog
     "shutdown",       # service stopping
-    # robot health and teleop (services/robot_bridge/guard.py)
+    # robot health and teleop (services/robot_bridge/health.py)
     "battery_low",    # battery below the stop threshold (until it is back above the warn threshold)
     "stalled",        # a wheel reported stalled (pushing against something): zero for a hold time
     "motors_disabled",  # the robot's motors are off (Motors button): zero, so it cannot lurch on re-enable
@@ -182,7 +183,7 @@ class RobotState(Message):
     bad_packets: Count = 0            # checksum/framing errors
     reconnects: Count = 0
     commands_sent: Count = 0
-    # the bridge's reading of the robot's health (services/robot_bridge/guard.py) and its battery thresholds (V)
+    # the bridge's reading of the robot's health (services/robot_bridge/health.py) and its battery thresholds (V)
     health: Literal["unknown", "ok", "battery_warn", "battery_low", "stalled", "motors_disabled"] = "unknown"
     battery_warn: float | None = Field(default=None, ge=0, le=100)
     battery_stop: float | None = Field(default=None, ge=0, le=100)
@@ -242,6 +243,22 @@ class TruePoses(Message):
 
     stamp: Stamp
     poses: list[TruePose] = Field(max_length=256)
+
+
+class Contact(Message):
+    """One contact the simulator saw between two bodies, or a body and the wall (floor frame, m):
+    published when it starts, while it lasts (every 0.5 s) and when it ends."""
+
+    stamp: Stamp
+    a: Id                              # robot
+    b: Id                              # the other robot, or "wall"
+    x: Coord                           # where: the middle of the touching region
+    y: Coord
+    depth: Radius                      # deepest penetration so far (m); 0 = touching, pushed back
+    duration: float = Field(ge=0, le=1e9, description="s")  # since it started
+    started: Stamp
+    ended: bool = False
+    count: Count = 0                   # contacts seen so far in this simulator run
 
 
 def _finite_json(value: JsonValue) -> JsonValue:
@@ -385,7 +402,8 @@ class TeleopCommand(Message):
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.__name__: cls
     for cls in (RobotPose, Target, WheelCommand, RobotState, CoverageSnapshot, EStop, TruePoses,
-                ServiceStatus, AliveChange, TrialEvent, TrialSummary, TrialRequest, TrialReply, TeleopCommand)
+                ServiceStatus, AliveChange, Contact, TrialEvent, TrialSummary, TrialRequest, TrialReply,
+                TeleopCommand)
 }
 
 

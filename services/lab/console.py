@@ -86,7 +86,7 @@ TRIAL_STATES = ("idle", "running", "holding", "homing", "homed")  # the planner'
 
 
 def _health(c: dict[str, int]) -> str:
-    """A bridge's battery and health (services/robot_bridge/guard.py), the planner's trial state
+    """A bridge's battery and health (services/robot_bridge/health.py), the planner's trial state
     (services/planner/trial.py), from their status counters."""
     if "trial_state" in c and 0 <= c["trial_state"] < len(TRIAL_STATES):
         return f"; trial {TRIAL_STATES[c['trial_state']]}"

@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 from services.lab.supervisor import LabStartError
+from services.recorder.contacts import bodies_report
 
 
 def summarise(out_dir: Path, lab, *, duration: float, converged: bool, exit_codes: dict,
@@ -33,6 +34,9 @@ def summarise(out_dir: Path, lab, *, duration: float, converged: bool, exit_code
         "messages_recorded": run.messages, "exit_codes": exit_codes,
         "restarts": dict(restarts or {}), "restart_events": list(restart_events or []),
     }
+    bodies = bodies_report(run, {r.id: r.body.body() for r in lab.robots})
+    summary["contacts"] = bodies["contacts"]
+    summary["closest_approach_m"] = bodies["closest_approach_m"]
     if recordings and len(recordings) > 1:  # a restarted recorder: the run continues in these files
         summary["recordings"] = recordings
     if first.scheme == "anisotropic":  # the robots turn: where they pointed, and where they were told to

@@ -7,6 +7,7 @@ from typing import Sequence
 
 from common.runs import RunRecord
 
+from services.recorder.contacts import text_lines as body_lines
 from services.recorder.context import RunContext
 from services.recorder.recompute import CoverageSeries, agent_at, run_start_ns
 
@@ -159,4 +160,6 @@ def text_report(report: dict) -> str:
     if tracked:
         lines.append("  tracker error vs the simulator's truth (mm, median / p99): " + ", ".join(
             f"{rid} {e['median']} / {e['p99']}" for rid, e in tracked.items() if e["count"]))
+    if report.get("bodies"):
+        lines.extend(body_lines(report["bodies"]))
     return "\n".join(lines)

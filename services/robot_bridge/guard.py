@@ -1,248 +1,147 @@
-"""Robot health and teleop, applied on top of the bridge's safety rules (pure, no I/O).
+"""The bridge's collision guard: the other robots' newest poses, and every driving command
+filtered by common/guard.py before it reaches the robot.
 
-The bridge asks its BridgeController for the command (e-stop, pose, target, region rules and
-the feedback law), then RobotGuard.apply() may replace it:
-
-1. the controller said "estop"                          -> that, unchanged (e-stop always wins)
-2. battery below the stop threshold                     -> zero, "battery_low"; latched until the
-   battery is back above the warn threshold (a loaded battery's voltage recovers when it rests,
-   and a robot must not creep on by stop-and-go)
-3. motors disabled (SIP flag) for MOTORS_OFF_DEBOUNCE s -> zero, "motors_disabled" (the robot
-   would otherwise lurch to its last setpoint when someone re-enables them)
-4. a wheel stalled (SIP stall bits; the simulator's contacts stall too) -> zero, "stalled",
-   for STALL_HOLD s after the last stalled SIP
-5. teleop active (a TeleopCommand in the last TELEOP_HOLD s, not released):
-   the controller's rules before its target rules still apply (e-stop, "no_pose", "stale_pose"
-   win: only a target reason is replaced); no key for DEADMAN s
-   -> zero, "teleop_deadman"; else the operator's (v, ω), clamped to the bridge's limits and
-   cut to turning only ("region") when the stopping distance would take the robot out of Ω.
-   Targets are ignored while teleop is active: the robot is the operator's.
-6. otherwise the controller's command.
-
-Thresholds (V): the lab file's bridge.battery_warn / battery_stop, else the robot's CONFIGpac
-LOWBATTERY / SHUTDOWNVOLTS (0.1 V units; 0 = not reported), else DEFAULT_BATTERY_*.
-Times: SIP times are the link's monotonic receive times (s); stamps are wall-clock ns.
+Neighbours come from the tracker's poses of every robot (robot/*/pose). Each is inflated by its
+uncertainty bound r_j and by how far it can have moved since its capture stamp: from its speed
+over its recent poses, accelerating at most at NEIGHBOUR_ACCEL and never faster than v_max,
+until its own bridge finds that pose stale (bridge.pose_timeout, the stale-pose rule) and brakes
+it at the AmigoBot's deceleration (neighbour_travel). A robot of the lab never seen at all could
+be anywhere: the guard then lets nothing drive ("collision_guard").
+Times are wall-clock ns, as the message stamps.
 """
 from __future__ import annotations
 
+import collections
 import math
-import threading
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
-from common.trust.clock import StampChannel, age_s
-from common.files.lab import BridgeSection
-from common.wire.messages import TELEOP_DEADMAN, TELEOP_HOLD, TeleopCommand
-from services.robot_bridge.robot import clamp_unicycle
+from common.guard import CollisionGuard, GuardLimits, Neighbour
+from common.files.lab import LabConfig
+from common.wire.messages import RobotPose
+from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error
 from services.robot_bridge.safety import BridgeController, DriveDecision, predict_pose
 
-# V: the emulator's CONFIGpac LOWBATTERY (110) and SHUTDOWNVOLTS (100), used when neither the
-# lab file nor the robot gives thresholds (an AmigoBot's 12 V lead-acid pack)
-DEFAULT_BATTERY_WARN = 11.0
-DEFAULT_BATTERY_STOP = 10.0
-STALL_HOLD = 1.0            # s of zero after the last stalled SIP
-MOTORS_OFF_DEBOUNCE = 0.25  # s: the SIPs around ENABLE 1 at connect may still say "off"
-DEADMAN = TELEOP_DEADMAN    # s without a teleop command -> zero
-TELEOP_MAX_AGE = DEADMAN    # s: a teleop command older than this (by this clock, common/trust/clock.py) is not fresh
-
-STOP_REASONS = frozenset({"battery_low", "motors_disabled", "stalled", "teleop_deadman"})
-# the controller's reasons that are about the target only: teleop replaces them; any other
-# (e-stop, no or stale pose, and any rule added before the target rules) stops teleop too
-TARGET_REASONS = frozenset({"no_target", "stale_target", "region", "arrived", "drive"})
+# m/s²: how fast a neighbour may speed up beyond its measured speed. The AmigoBot's FLASH
+# TRANSACC is 500 mm/s² (the bridges never raise it); twice that, for margin.
+NEIGHBOUR_ACCEL = 1.0
+SPEED_BASELINE = 0.2      # s of poses a neighbour's speed is measured over (tracker noise averages out)
+HISTORY = 16              # poses kept per neighbour
+GUARDED_REASONS = ("drive", "turn", "region", "teleop")  # every command that moves the robot (a turn swings its corners)
 
 
-@dataclass(frozen=True)
-class Thresholds:
-    warn: float   # V
-    stop: float   # V
-    source: str   # "lab file", "CONFIGpac" or "default"
+def neighbour_travel(age: float, speed: float, v_max: float, pose_timeout: float, decel: float) -> float:
+    """How far (m) a neighbour can be from its pose `age` s after its capture: it speeds up from
+    `speed` at NEIGHBOUR_ACCEL up to v_max until its own bridge finds that pose stale
+    (pose_timeout, the stale-pose rule every bridge applies) and then brakes at `decel` m/s²."""
+    moving = min(age, pose_timeout)
+    v_end = min(v_max, speed + NEIGHBOUR_ACCEL * moving)
+    reach = min(v_max * moving, speed * moving + 0.5 * NEIGHBOUR_ACCEL * moving * moving)
+    if age > pose_timeout:
+        braking = age - pose_timeout
+        reach += min(v_end * v_end / (2.0 * decel), v_end * braking)
+    return reach
 
 
-def battery_thresholds(settings: BridgeSection, config=None) -> Thresholds:
-    """(warn, stop) volts: the lab file's, else the CONFIGpac's (LOWBATTERY, SHUTDOWNVOLTS in
-    0.1 V), else the defaults. Each value is taken from the first source that has it."""
-    cfg_warn = (config.lowbattery or 0) / 10.0 if config is not None and config.lowbattery else None
-    cfg_stop = (config.shutdownvolts or 0) / 10.0 if config is not None and config.shutdownvolts else None
-    warn = settings.battery_warn or cfg_warn or DEFAULT_BATTERY_WARN
-    stop = settings.battery_stop or cfg_stop or DEFAULT_BATTERY_STOP
-    if settings.battery_warn is not None or settings.battery_stop is not None:
-        source = "lab file"
-    elif cfg_warn or cfg_stop:
-        source = "CONFIGpac"
-    else:
-        source = "default"
-    if stop >= warn:  # a robot reporting odd values: keep stop, warn a little above it
-        warn = stop + 0.5
-    return Thresholds(warn, stop, source)
+class BridgeGuard:
+    """One bridge's view of the other robots and its guard (see the module docstring)."""
 
+    def __init__(self, lab: LabConfig, robot_id: str) -> None:
+        me = lab.robot(robot_id)
+        self.robot_id = robot_id
+        self.uncertainty = me.uncertainty
+        self.v_max = lab.bridge.v_max
+        self.settings = lab.bridge
+        self.others = {r.id: (r.body.body(), r.uncertainty) for r in lab.robots if r.id != robot_id}
+        self.history: dict[str, collections.deque[RobotPose]] = {rid: collections.deque(maxlen=HISTORY)
+                                                                  for rid in self.others}
+        decel = lab.bridge.decel or 0.5
+        self.neighbour_decel = decel
+        self.core = CollisionGuard(robot_id, me.body.body(), lab.region_polygon(),
+                                   GuardLimits(lab.bridge.v_max, lab.bridge.omega_max, lab.bridge.period, decel))
+        self.counters = {"guard_absent_neighbour": 0, "guard_neighbour_poses": 0}
+        self.closest = math.inf  # m: smallest margin the guard has seen (status, in mm)
 
-class HealthGuard:
-    """Battery, stall and motor state of one robot from its SIPs (RobotStatus objects)."""
+    def set_decel(self, decel: float | None) -> None:
+        if decel:
+            self.core.limits = replace(self.core.limits, decel=decel)
 
-    def __init__(self, settings: BridgeSection) -> None:
-        self.settings = settings
-        self.thresholds = battery_thresholds(settings)
-        self.battery: float | None = None      # V, newest SIP (None: not reported)
-        self.battery_low = False
-        self.stalled_until = -math.inf         # monotonic s
-        self.motors_off_since: float | None = None
-        self.stall_episodes = 0
-        self._was_stalled = False
+    def on_pose(self, pose: RobotPose, _key: str = "") -> None:
+        h = self.history.get(pose.robot)
+        if h is None:
+            return  # our own pose (the controller has it) or a robot the lab does not have
+        if h and pose.stamp <= h[-1].stamp:
+            return
+        h.append(pose)
+        self.counters["guard_neighbour_poses"] += 1
 
-    def configure(self, config) -> Thresholds:
-        """Thresholds from the robot's CONFIGpac (after the handshake)."""
-        self.thresholds = battery_thresholds(self.settings, config)
-        return self.thresholds
+    def _speed(self, h: collections.deque[RobotPose]) -> float:
+        newest = h[-1]
+        older = next((p for p in reversed(h) if newest.stamp - p.stamp >= SPEED_BASELINE * 1e9), None)
+        if older is None:
+            older = h[0]
+        dt = (newest.stamp - older.stamp) / 1e9
+        if dt <= 0:
+            return self.v_max  # one pose: nothing says it is slow
+        return min(self.v_max, math.hypot(newest.x - older.x, newest.y - older.y) / dt)
 
-    def update(self, status) -> None:
-        """Feed the newest fresh RobotStatus (battery V, stall bits, motors flag, received_at s)."""
-        t = status.received_at
-        if status.battery > 0:  # 0: the robot does not report its battery
-            self.battery = status.battery
-            if status.battery < self.thresholds.stop:
-                self.battery_low = True
-            elif status.battery >= self.thresholds.warn:
-                self.battery_low = False
-        stalled = bool(status.left_stalled or status.right_stalled)
-        if stalled:
-            self.stalled_until = t + STALL_HOLD
-            if not self._was_stalled:
-                self.stall_episodes += 1
-        self._was_stalled = stalled
-        if status.motors_enabled:
-            self.motors_off_since = None
-        elif self.motors_off_since is None:
-            self.motors_off_since = t
+    def neighbours(self, now_ns: int, offset_ns: int = 0) -> list[Neighbour] | None:
+        """The other robots as the guard must assume them now; None when one was never seen.
+        offset_ns: the camera clock -> this clock (the own pose's, common.trust.clock): every
+        pose comes from the same tracker."""
+        out = []
+        for rid, (body, unc) in self.others.items():
+            h = self.history[rid]
+            if not h:
+                return None
+            p = h[-1]
+            age = max(0.0, (now_ns - p.stamp - offset_ns) / 1e9)
+            speed = self._speed(h)
+            travel = neighbour_travel(age, speed, self.v_max, self.settings.pose_timeout, self.neighbour_decel)
+            out.append(Neighbour(rid, body, (p.x, p.y, p.theta), max(unc, p.uncertainty) + travel, speed))
+        return out
 
-    def stop_reason(self, now_mono: float) -> str | None:
-        if self.battery_low:
-            return "battery_low"
-        if self.motors_off_since is not None and now_mono - self.motors_off_since >= MOTORS_OFF_DEBOUNCE:
-            return "motors_disabled"
-        if now_mono < self.stalled_until:
-            return "stalled"
-        return None
-
-    def level(self) -> str:
-        """unknown | ok | battery_warn | battery_low (for the status and RobotState.health)."""
-        if self.battery is None:
-            return "unknown"
-        if self.battery_low:
-            return "battery_low"
-        return "battery_warn" if self.battery < self.thresholds.warn else "ok"
-
-
-class TeleopState:
-    """The newest teleop command of one robot and when it arrived (monotonic s)."""
-
-    def __init__(self, robot: str, settings: BridgeSection | None = None) -> None:
-        settings = settings or BridgeSection()
-        self.robot = robot
-        self.command: TeleopCommand | None = None
-        self.received = -math.inf
-        self.commands = 0
-        self.refused_old = 0
-        self.refused_stamp = 0
-        # the teleop client's clock as seen here: ages by this clock, whatever its offset
-        self.channel = StampChannel(settings.future_tolerance, settings.clock_window)
-
-    def on_command(self, cmd: TeleopCommand, now_mono: float, now_ns: int) -> bool:
-        """Keep a command of this robot with a usable stamp, not older than the held one and
-        made within TELEOP_MAX_AGE of now (by this clock: a command delayed on the way is not
-        taken); True if kept. A release ends teleop at once."""
-        if cmd.robot != self.robot:
-            return False
-        if self.channel.accept(cmd.stamp, now_ns) is not None:
-            self.refused_stamp += 1
-            return False
-        if self.command is not None and cmd.stamp < self.command.stamp:
-            return False
-        if age_s(now_ns, self.channel.origin(cmd.stamp, now_ns, now_ns)) > TELEOP_MAX_AGE:
-            self.refused_old += 1
-            return False
-        self.command = cmd
-        self.received = now_mono
-        self.commands += 1
-        return True
-
-    def active(self, now_mono: float) -> bool:
-        return (self.command is not None and not self.command.release
-                and now_mono - self.received < TELEOP_HOLD)
-
-
-class RobotGuard:
-    """Health + teleop of one robot around its BridgeController (see the module docstring)."""
-
-    def __init__(self, robot: str, settings: BridgeSection) -> None:
-        self.settings = settings
-        self.health = HealthGuard(settings)
-        self.teleop = TeleopState(robot, settings)
-        self.lock = threading.Lock()
-        self.last_reason = ""
-
-    def on_teleop(self, cmd: TeleopCommand, now_mono: float, now_ns: int) -> bool:
-        with self.lock:
-            return self.teleop.on_command(cmd, now_mono, now_ns)
-
-    def apply(self, base: DriveDecision, ctl: BridgeController, status, now_ns: int, now_mono: float,
+    def apply(self, decision: DriveDecision, controller: BridgeController, now_ns: int,
               velocity: tuple[float, float] | None) -> DriveDecision:
-        """The command to send, given the controller's `base` decision and the newest fresh
-        RobotStatus (None when there is none)."""
-        with self.lock:
-            if status is not None:
-                self.health.update(status)
-            decision = self._decide(base, ctl, now_ns, now_mono, velocity)
-            self.last_reason = decision.reason
+        """The decision with its (v, ω) filtered; a stop with reason collision_guard when no
+        command is known to be safe (QP infeasible, a neighbour never seen, or this body inside
+        a neighbour's worst-case reach). Stops of the safety rules pass unchanged."""
+        if decision.reason not in GUARDED_REASONS or (decision.v == 0.0 and decision.omega == 0.0):
             return decision
+        pose, target = controller.pose, controller.target
+        if pose is None or target is None:
+            return decision
+        origin = controller.poses.origin(controller.robot_id, now_ns)  # capture time by this clock
+        neighbours = self.neighbours(now_ns, origin - pose.stamp)
+        if neighbours is None:
+            self.counters["guard_absent_neighbour"] += 1
+            return DriveDecision(0.0, 0.0, "collision_guard", decision.pose_stamp, decision.target_seq)
+        q = predict_pose(pose, now_ns, velocity, self.settings.pose_timeout, origin=origin)
+        s = self.settings
+        # the dead-planner speed cap of the safety rules holds for the guarded command too
+        cap = s.v_max
+        if controller.stop_margin is not None and controller.decel:
+            cap = min(cap, controller.decel * controller.stop_margin)
+        if cap != self.core.limits.v_max:
+            self.core.limits = replace(self.core.limits, v_max=cap)
 
-    def _decide(self, base: DriveDecision, ctl: BridgeController, now_ns: int, now_mono: float,
-                velocity: tuple[float, float] | None) -> DriveDecision:
-        if base.reason == "estop":
-            return base
-        why = self.health.stop_reason(now_mono)
-        if why is not None:
-            return replace(base, v=0.0, omega=0.0, reason=why)
-        if not self.teleop.active(now_mono):
-            return base
-        if base.reason not in TARGET_REASONS:  # a safety stop before the target rules wins over teleop
-            return base
-        if now_mono - self.teleop.received > DEADMAN:
-            return replace(base, v=0.0, omega=0.0, reason="teleop_deadman")
-        cmd = self.teleop.command
-        assert cmd is not None and ctl.pose is not None
-        v, omega = clamp_unicycle(cmd.v, cmd.omega, self.settings.v_max, self.settings.omega_max)
-        if ctl.region is not None and v != 0.0:
-            x, y, theta = predict_pose(ctl.pose, now_ns, velocity, self.settings.pose_timeout,
-                                       origin=ctl.poses.origin(ctl.robot_id, now_ns))
-            # where the robot would come to rest if told to stop after this period
-            decel = ctl.decel or 0.5
-            reach = abs(v) * self.settings.period + v * v / (2.0 * decel)
-            sign = 1.0 if v > 0 else -1.0
-            ahead = (x + sign * reach * math.cos(theta), y + sign * reach * math.sin(theta))
-            now_margin = ctl.region.signed_distance((x, y))
-            next_margin = ctl.region.signed_distance(ahead)
-            if next_margin < 0 and next_margin < now_margin:
-                return replace(base, v=0.0, omega=omega, reason="region")
-        return replace(base, v=v, omega=omega, reason="teleop")
+        def law(p, t):
+            v, w = feedback_law(p, t, period=s.period, v_max=cap, omega_max=s.omega_max)
+            v, w = braking_limit(v, w, math.hypot(t[0] - p[0], t[1] - p[1]), heading_error(p, t),
+                                 decel=controller.decel, rot_decel=controller.rot_decel)
+            return max(-cap, min(cap, v)), w
 
-    def counters(self) -> dict[str, int]:
-        with self.lock:
-            h, t = self.health, self.teleop
-            level = h.level()
-            out = {"battery_mv": int(round((h.battery or 0.0) * 1000)),
-                   "battery_warn_mv": int(round(h.thresholds.warn * 1000)),
-                   "battery_stop_mv": int(round(h.thresholds.stop * 1000)),
-                   "health_battery_warn": int(level == "battery_warn"),
-                   "health_battery_low": int(h.battery_low),
-                   "stall_episodes": h.stall_episodes,
-                   "teleop_commands": t.commands, "teleop_refused_old": t.refused_old,
-                   "teleop_refused_stamp": t.refused_stamp}
-            return out
+        # a detour only replaces driving to a point; a turn in place (heading) or a region cut is only filtered
+        driving = decision.reason == "drive"
+        res = self.core.command(now_ns / 1e9, q, max(self.uncertainty, pose.uncertainty),
+                                (decision.v, decision.omega), neighbours,
+                                (target.x, target.y) if driving else None, law if driving else None)
+        self.closest = min(self.closest, res.closest)
+        if res.status == "infeasible":
+            return DriveDecision(0.0, 0.0, "collision_guard", decision.pose_stamp, decision.target_seq)
+        # a safe command exists, also when it is (almost) zero: the law's reason stands and the
+        # status counts guard_filtered / guard_stopped (the robot waits, it is not in a fault)
+        return replace(decision, v=res.v, omega=res.omega)
 
-    def health_fields(self) -> dict:
-        """Fields for RobotState: health and the battery thresholds (V)."""
-        with self.lock:
-            level = self.health.level()
-            if self.last_reason in ("motors_disabled", "stalled"):  # what the robot is stopped for now
-                level = self.last_reason
-            return {"health": level, "battery_warn": self.health.thresholds.warn,
-                    "battery_stop": self.health.thresholds.stop}
+    def status_counters(self) -> dict[str, int]:
+        closest_mm = int(round(self.closest * 1000)) if math.isfinite(self.closest) else -1
+        return {**self.counters, **self.core.counters, "guard_closest_margin_mm": closest_mm}

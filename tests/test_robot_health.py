@@ -1,4 +1,4 @@
-"""Robot health and teleop rules on top of the bridge's safety rules (services/robot_bridge/guard.py):
+"""Robot health and teleop rules on top of the bridge's safety rules (services/robot_bridge/health.py):
 battery thresholds and their sources, stall and motors-disabled stops, the teleop dead-man and
 the region wall for teleop. Pure: the real BridgeController, no bus."""
 import math
@@ -9,7 +9,7 @@ from common.files.lab import BridgeSection, LabConfigError, parse_lab
 from common.wire.messages import EStop, RobotPose, Target, TeleopCommand
 from common.coverage.region import CHAPTER_REGION_VERTICES, make_region
 from services.robot_bridge.arcos import RobotConfig, RobotStatus
-from services.robot_bridge.guard import (DEADMAN, DEFAULT_BATTERY_STOP, DEFAULT_BATTERY_WARN, MOTORS_OFF_DEBOUNCE,
+from services.robot_bridge.health import (DEADMAN, DEFAULT_BATTERY_STOP, DEFAULT_BATTERY_WARN, MOTORS_OFF_DEBOUNCE,
                                          STALL_HOLD, TELEOP_HOLD, RobotGuard, battery_thresholds)
 from services.robot_bridge.safety import BridgeController
 
