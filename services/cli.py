@@ -9,6 +9,7 @@ import importlib
 import sys
 
 from common.errors import CovfleetError
+from services.version import package_version
 
 # Each module exposes register(subparsers) and sets `func` on its parsers (func(args) -> int).
 COMMAND_MODULES = (
@@ -21,11 +22,13 @@ COMMAND_MODULES = (
     "services.lab.commands",           # router, status, estop, up, demo
     "services.lab.deploy_commands",    # acl, certs, doctor (deploy/)
     "services.view.commands",          # view (Foxglove live view)
+    "services.ops.commands",           # topics, echo, hz, trial, teleop
 )
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="covfleet", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--version", action="version", version=f"covfleet {package_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)

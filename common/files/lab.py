@@ -181,6 +181,17 @@ class BridgeSection(_Section):
     # decel * (stop_bound - target_timeout - planner.period - period - ROBOT_CYCLE)
     stop_bound: Real = Field(default=1.0, gt=0, le=10)
     serial_share: Real = Field(default=0.8, gt=0, le=1.0)      # share of the link's bytes/s commands may use
+    # battery thresholds (V): below warn the status and `up` say so; below stop the bridge
+    # commands zero ("battery_low") until the battery is back above warn. Unset: the robot's
+    # CONFIGpac LOWBATTERY / SHUTDOWNVOLTS, else services/robot_bridge/health.py's defaults
+    battery_warn: Real | None = Field(default=None, gt=0, le=100)
+    battery_stop: Real | None = Field(default=None, gt=0, le=100)
+
+    @model_validator(mode="after")
+    def _battery_order(self) -> "BridgeSection":
+        if self.battery_warn is not None and self.battery_stop is not None and self.battery_stop >= self.battery_warn:
+            raise ValueError(f"battery_stop {self.battery_stop} V must be below battery_warn {self.battery_warn} V")
+        return self
 
 
 class TlsSection(_Section):
@@ -255,6 +266,14 @@ class ViewSection(_Section):
     jpeg_quality: int = Field(default=80, ge=10, le=100)
 
 
+class TrialSection(_Section):
+    """Trials (services/planner/trial.py): a real lab's planner starts idle until `covfleet
+    trial start`; the generated loopback lab starts its trial by itself (autostart)."""
+
+    autostart: bool = False
+    name: str = Field(default="trial", min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.+-]+$")
+
+
 class LabConfig(_Section):
     name: str = Field(default="sim", max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
     region: RegionSection | None = None
@@ -266,6 +285,7 @@ class LabConfig(_Section):
     sim: SimSection = Field(default_factory=SimSection)
     recorder: RecorderSection = Field(default_factory=RecorderSection)
     view: ViewSection = Field(default_factory=ViewSection)
+    trial: TrialSection = Field(default_factory=TrialSection)
     base_dir: str = "."  # folder of the lab file; relative paths in it are resolved from here
 
     @model_validator(mode="after")

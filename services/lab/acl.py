@@ -25,13 +25,13 @@ from common.wire.keys import check_id
 from common.files.lab import LabConfig
 
 # Key expressions below are relative to covfleet/<lab>/ (common/keys.py's layout).
-PLANNER_PUBLISHES = ("robot/*/target", "planner/cells")
+PLANNER_PUBLISHES = ("robot/*/target", "planner/cells", "trial/event", "trial/summary")
 # tracker/**: camera frames, detections and calibration data of the tracker (view, issue 13)
 TRACKER_PUBLISHES = ("robot/*/pose", "tracker/**")
-# The operator's console. Trials and teleop keys (ops, issue 14) go HERE, and nowhere else:
-# e.g. "fleet/trial/**", "robot/*/teleop" once common/keys.py has them.
-OPERATOR_PUBLISHES = ("fleet/estop",)
-OPERATOR_QUERIES = ("svc/**",)
+# The operator's console: the e-stop, teleop (covfleet teleop), and trial requests to the
+# planner's queryable (covfleet trial start|stop|home, docs/lab-sessions.md)
+OPERATOR_PUBLISHES = ("fleet/estop", "robot/*/teleop")
+OPERATOR_QUERIES = ("svc/**", "trial/control")
 SIM_PUBLISHES = ("sim/truth",)
 BRIDGE_PUBLISHES = ("robot/{robot}/cmd", "robot/{robot}/state")
 
@@ -84,6 +84,7 @@ def router_config(lab: LabConfig, *, sim: bool = False) -> dict[str, Any]:
              keys("**")),
         rule("replies_reach_askers", "egress", ["reply"], keys("**")),  # liveliness and status replies
         rule("status_queries_reach_services", "egress", ["query"], keys("svc/**")),
+        rule("trial_requests_reach_planner", "egress", ["query"], keys("trial/control")),
         # the router's status: `covfleet doctor` measures each machine's clock offset with it
         rule("query_router_status", "ingress", ["query"], keys("svc/router/*/status")),
     ]
@@ -109,6 +110,8 @@ def router_config(lab: LabConfig, *, sim: bool = False) -> dict[str, Any]:
                         keys(f"svc/{service}/{instance}/status")))
         if role == "operator":
             own.append(rule("operator_queries", "ingress", ["query"], keys(*OPERATOR_QUERIES)))
+        if role == "planner":  # its trial queryable (services/planner/trial.py)
+            own.append(rule("planner_trials", "ingress", ["declare_queryable", "reply"], keys("trial/control")))
         if role == "sim":  # the simulator's fault-injection queryable (tests only)
             own.append(rule("sim_faults", "ingress", ["declare_queryable", "reply"], keys("svc/sim/**")))
         policies.append({"id": role, "subjects": [role], "rules": own})

@@ -77,9 +77,26 @@ def print_status(lab: LabConfig, alive: list[str], statuses: list[ServiceStatus]
             off, bound = offsets[(info.service, info.instance)]
             clock = f", clock {off:+.3f} s ±{bound * 1e3:.0f} ms"
         print(f"  {info.service}/{info.instance}: pid {st.pid}, up {_age(st.started)}, v{st.version}{clock}"
-              + (f"; {shown}" if shown else ""), file=out)
+              + (f"; {shown}" if shown else "") + _health(st.counters), file=out)
     for line in clock_warnings(offsets or {}):
         print(f"WARNING {line}", file=out)
+
+
+TRIAL_STATES = ("idle", "running", "holding", "homing", "homed")  # the planner's trial_state counter
+
+
+def _health(c: dict[str, int]) -> str:
+    """A bridge's battery and health (services/robot_bridge/health.py), the planner's trial state
+    (services/planner/trial.py), from their status counters."""
+    if "trial_state" in c and 0 <= c["trial_state"] < len(TRIAL_STATES):
+        return f"; trial {TRIAL_STATES[c['trial_state']]}"
+    if "battery_mv" not in c:
+        return ""
+    volts = f"{c['battery_mv'] / 1000:.1f} V" if c["battery_mv"] else "not reported"
+    level = ("LOW: stopped" if c.get("health_battery_low") else "below warn" if c.get("health_battery_warn")
+             else "ok")
+    return (f"; battery {volts} ({level}; warn {c.get('battery_warn_mv', 0) / 1000:.1f} V, "
+            f"stop {c.get('battery_stop_mv', 0) / 1000:.1f} V)")
 
 
 def send_estop(lab: LabConfig, *, engaged: bool, reason: str, wait: float = 1.0

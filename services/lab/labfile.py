@@ -147,6 +147,7 @@ def write_sim_lab(out_dir: str | Path, *, robots: int = 3, name: str = "sim", sc
         "sim": {"initial_poses": {r["id"]: list(p) for r, p in zip(robot_list, start_poses(robots, scheme))}},
         "recorder": {"directory": str(out)},
         "view": view or {},
+        "trial": {"autostart": True, "name": "sim"},  # no one to type `covfleet trial start` here
         "robots": robot_list,
     }
     doc = {k: v for k, v in doc.items() if v != {}}

@@ -50,6 +50,7 @@ class Planner:
         self.intake = PoseIntake(self.robots, self.region, future_tolerance=lab.planner.future_tolerance,
                                  clock_window=lab.planner.clock_window)
         self.bridges_alive: set[str] = set()
+        self.excluded: set[str] = set()  # taken out of the trial (teleop): held like a stale pose
         self.lock = threading.Lock()
         self.seq = 0
         self.converged = False
@@ -101,7 +102,7 @@ class Planner:
         for rid, (pose, origin) in latest.items():
             # aged by this clock from when it was captured (common/trust/clock.py), never by its stamp alone
             fresh = age_s(now_wall_ns, origin) <= self.lab.planner.pose_timeout
-            ok = fresh and (rid in alive or not self.require_bridges)
+            ok = fresh and (rid in alive or not self.require_bridges) and rid not in self.excluded
             (active if ok else held)[rid] = pose
         return active, held
 
@@ -182,6 +183,7 @@ class Planner:
 
 
 def run(args) -> int:
+    from services.planner.trial import attach as attach_trials
     from services.service import Service, load_lab_for, setup_logging
 
     setup_logging(args.log_level)
@@ -196,6 +198,9 @@ def run(args) -> int:
         bus.subscribe_alive(alive_all(lab.name, "bridge"), planner.on_bridge_alive)
         svc.add_counters(lambda: dict(planner.counters))
         svc.add_counters(poses.counters)
+        # idle until `covfleet trial start` (or trial.autostart): services/planner/trial.py
+        trials = attach_trials(bus, lab, planner, lab_file=str(args.config or ""))
+        svc.add_counters(trials.status)
 
         def clock_counters() -> dict[str, int]:
             now = now_ns()
@@ -209,9 +214,10 @@ def run(args) -> int:
 
         def period(_k: int) -> None:
             targets, snapshot = planner.step()
-            for rid, tgt in targets.items():
+            for rid, tgt in trials.gate(targets, snapshot).items():
                 pubs[rid].put(tgt)
             cells_pub.put(snapshot)
 
         svc.run_periodic(lab.planner.period, period)
+        trials.close()
     return 0

@@ -163,12 +163,19 @@ def analyze_run(path: str | Path, *, config: str | None = None, tolerance: float
 
 
 def analyze_command(args) -> int:
+    from services.recorder.trial_window import select_trial, trial_text
+
     check_options(tolerance=args.tolerance, every=args.every)
     loaded = load_run(args.run, log_salvage=False)  # its warning is printed here, once
     if loaded.salvage is not None and loaded.salvage.warning():
         print(f"covfleet analyze: warning: {loaded.salvage.warning()}", file=sys.stderr)
+    trial = None
+    if getattr(args, "trial", None):  # one trial's span only (services/recorder/trial_window.py)
+        loaded, trial = select_trial(loaded, args.trial)
     report, run, ctx, series = analyze_run(args.run, config=args.config, tolerance=args.tolerance,
                                            every=args.every, run=loaded)
+    if trial is not None:
+        report["trial"] = trial
     if args.out:
         out = Path(args.out)
         written = write_figures(out, report, run, ctx, series)
@@ -180,6 +187,8 @@ def analyze_command(args) -> int:
         print(json.dumps(report, indent=2))
     else:
         print(text_report(report))
+        if trial is not None:
+            print("  " + trial_text(trial))
         if args.out:
             print(f"  wrote {', '.join(report['figures'])} and {Path(args.out) / 'analysis.json'}")
     return 0

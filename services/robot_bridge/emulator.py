@@ -136,6 +136,7 @@ class EmulatedRobot:
         self._last_physics = time.monotonic()
         self._last_command = self._last_physics
         self.stalled = False
+        self.blocked_until = 0.0  # monotonic s: something in front of the robot until then (sim fault)
         self.watchdog_tripped = False
         self.watchdog_tripped_at: float | None = None     # monotonic time of the last trip
         self.commands: collections.deque[tuple[float, int, int | None]] = collections.deque(maxlen=2000)
@@ -525,7 +526,11 @@ class EmulatedRobot:
             nx = x + self._v * math.cos(th_mid) * dt
             ny = y + self._v * math.sin(th_mid) * dt
             nth = wrap_angle(th + self._w * dt)
-            if self.contact is not None:
+            if self._v != 0.0 and t < self.blocked_until:  # an obstacle (sim fault stall=): the wheels stall
+                self.stalled = True
+                self._v = 0.0
+                nx, ny, nth = x, y, th
+            elif self.contact is not None:
                 # bodies: a step into another body or across the wall is not taken; wheels stall
                 if (self._v != 0.0 or self._w != 0.0) and self.contact.blocked(self.label, (x, y, th), (nx, ny, nth), t):
                     self.stalled = True
@@ -542,6 +547,11 @@ class EmulatedRobot:
             self._pose = [nx, ny, nth]
             if self.contact is not None:
                 self.contact.set_pose(self.label, self._pose)
+
+    def set_motors(self, enabled: bool) -> None:
+        """The Motors button: motor power on or off, as ENABLE 1/0 would set it."""
+        with self._lock:
+            self._motors = bool(enabled)
 
     def _blocked(self, x: float, y: float, nx: float, ny: float) -> bool:
         assert self.wall is not None

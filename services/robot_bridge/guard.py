@@ -26,7 +26,7 @@ from services.robot_bridge.safety import BridgeController, DriveDecision, predic
 NEIGHBOUR_ACCEL = 1.0
 SPEED_BASELINE = 0.2      # s of poses a neighbour's speed is measured over (tracker noise averages out)
 HISTORY = 16              # poses kept per neighbour
-GUARDED_REASONS = ("drive", "turn", "region")  # every command that moves the robot (a turn swings its corners)
+GUARDED_REASONS = ("drive", "turn", "region", "teleop")  # every command that moves the robot (a turn swings its corners)
 
 
 def neighbour_travel(age: float, speed: float, v_max: float, pose_timeout: float, decel: float) -> float:

@@ -19,10 +19,11 @@ from dataclasses import replace
 
 from common.files.lab import LabConfig, stop_margin
 from common.trust.clock import ByteBudget, RateGate, link_bytes_per_s
-from common.wire.keys import all_robots_key, cmd_key, estop_key, pose_key, state_key, target_key
-from common.wire.messages import EStop, RobotPose, RobotState, Target, WheelCommand, now_ns
+from common.wire.keys import all_robots_key, cmd_key, estop_key, pose_key, state_key, target_key, teleop_key
+from common.wire.messages import EStop, RobotPose, RobotState, Target, TeleopCommand, WheelCommand, now_ns
 from services.robot_bridge.arcos import RobotConfig
 from services.robot_bridge.guard import BridgeGuard
+from services.robot_bridge.health import RobotGuard
 from services.robot_bridge.robot import RobotLink
 from services.robot_bridge.safety import BridgeController, DriveDecision
 from services.stage_times import StageTimes
@@ -65,6 +66,7 @@ class Bridge:
         self.reasons: dict[str, int] = {}
         self.times = StageTimes()  # pose -> command latency parts, on the status (bench/latency.py)
         self._logged_rejections: set[str] = set()
+        self.health = RobotGuard(self.robot.id, lab.bridge)  # battery, stall, motors, teleop
         # bodies: every driving command kept off the other robots and the wall
         self.guard = BridgeGuard(lab, robot_id) if lab.bridge.collision_guard else None
 
@@ -118,6 +120,9 @@ class Bridge:
         else:
             self._log_new_rejections()
 
+    def on_teleop(self, cmd: TeleopCommand, key: str) -> None:
+        self.health.on_teleop(cmd, time.monotonic(), now_ns())
+
     def on_link(self, up: bool, reason: str) -> None:
         if self.closing:
             self.link_status = "closed"
@@ -149,7 +154,9 @@ class Bridge:
         fresh = st is not None and self.link.link_up and time.monotonic() - st.received_at < SIP_SPEED_FRESH
         with self.lock:
             now, velocity = now_ns(), ((st.v, st.omega) if fresh else None)
-            decision = self.controller.decide(now, velocity)
+            # health and teleop first, so a teleop command goes through the collision guard too
+            decision = self.health.apply(self.controller.decide(now, velocity), self.controller,
+                                         st if fresh else None, now, time.monotonic(), velocity)
             if self.guard is not None:
                 decision = self.guard.apply(decision, self.controller, now, velocity)
             if decision.reason == "region":
@@ -191,7 +198,7 @@ class Bridge:
         """Safety tick: act if nothing was sent for a period; publish the robot's state."""
         if time.monotonic() - self.last_act >= self.lab.bridge.period * 0.9:
             self.act()
-        self.publish_state(self.state_message())
+        self.publish_state(self.state_message().model_copy(update=self.health.health_fields()))
 
     def clock_counters(self) -> dict[str, int]:
         """The pose and target senders' clock offsets as seen here (µs; common/trust/clock.py)."""
@@ -249,6 +256,7 @@ def run(args) -> int:
                                   **{f"link_{k}": v for k, v in vars(link.counters).items()},
                                   **{f"rejected_{k}": v for k, v in bridge.controller.rejected.items()},
                                   **bridge.clock_counters()})
+        svc.add_counters(bridge.health.counters)
         if bridge.guard is not None:
             svc.add_counters(bridge.guard.status_counters)
         # connect before listening, so the first command goes to a robot that already got zero
@@ -256,6 +264,8 @@ def run(args) -> int:
             try:
                 ident = link.connect()  # on_link has set link_status and the link logged who answered
                 bridge.set_braking(ident.config)
+                th = bridge.health.health.configure(ident.config)
+                svc.log.info("battery thresholds: warn %.1f V, stop %.1f V (%s)", th.warn, th.stop, th.source)
                 break
             except LinkError as exc:
                 svc.counters["connect_failures"] += 1
@@ -269,10 +279,12 @@ def run(args) -> int:
             # planner's, each with a burst of 64 (what is cut could only have been dropped later).
             # E-stops are never cut: any one of them may be the engage
             admit = {"pose": RateGate(0.1 / lab.tracker.fps, burst=64),
-                     "target": RateGate(0.1 * lab.planner.period, burst=64), "estop": None}
+                     "target": RateGate(0.1 * lab.planner.period, burst=64), "estop": None,
+                     "teleop": RateGate(0.02, burst=16)}  # a key repeat is 30 Hz at most
             for name, key, model, cb in (("pose", pose_key(lab.name, robot.id), RobotPose, bridge.on_pose),
                                          ("target", target_key(lab.name, robot.id), Target, bridge.on_target),
-                                         ("estop", estop_key(lab.name), EStop, bridge.on_estop)):
+                                         ("estop", estop_key(lab.name), EStop, bridge.on_estop),
+                                         ("teleop", teleop_key(lab.name, robot.id), TeleopCommand, bridge.on_teleop)):
                 gate = admit[name]
                 sub = svc.bus.subscribe(key, model, cb,
                                         admit=None if gate is None else (lambda g=gate: g.admit(time.monotonic())))
