@@ -223,10 +223,19 @@ def spread_start_poses(region: Region, bodies: Sequence[Body], *, first: Sequenc
 
 def separate_targets(region: Region, targets: Mapping[str, Sequence[float]], reach: Mapping[str, float],
                      uncertainty: Mapping[str, float], *, clearance: float = BODY_CLEARANCE,
-                     fixed: Iterable[str] = (), iterations: int = 60) -> tuple[dict[str, np.ndarray], bool]:
-    """Targets (floor frame, m) moved the least so that a robot standing on its target, in any
-    heading, keeps its body `clearance` + its uncertainty bound away from the wall and from
-    every other robot standing on its target (bodies taken as discs of their `reach` m).
+                     fixed: Iterable[str] = (), iterations: int = 60,
+                     headings: Mapping[str, float] | None = None,
+                     bodies: Mapping[str, Body] | None = None) -> tuple[dict[str, np.ndarray], bool]:
+    """Targets (floor frame, m) moved the least so that a robot standing on its target keeps its
+    body `clearance` + its uncertainty bound (m) away from the wall and from every other robot
+    standing on its target.
+
+    A point target (no entry in `headings`) may be stood on in any heading, so its body is the
+    disc of its `reach` (m). A pose target (`headings[k]`, rad, floor frame, with `bodies[k]`)
+    is stood on in that heading, so its body is its footprint there: the anisotropic optimum
+    puts robots side by side closer than two reach discs allow. Against the wall every body is
+    still its reach disc (it turns on the way to its heading). A pair too close is pushed apart
+    along the line between the targets by the gap's deficit, split between the free ones.
 
     `fixed` robots (held ones, standing where they are) are never moved. Returns (targets,
     limited): limited is True when some target had to move, i.e. the bodies keep the fleet from
@@ -234,6 +243,10 @@ def separate_targets(region: Region, targets: Mapping[str, Sequence[float]], rea
     fixed = set(fixed)
     out = {k: np.array(v[:2], dtype=float) for k, v in targets.items()}
     ids = sorted(out)
+    posed = {k: float(h) for k, h in (headings or {}).items() if k in out}
+    missing = sorted(k for k in posed if bodies is None or k not in bodies)
+    if missing:
+        raise ValueError(f"bodies: no body for the heading targets of {missing}")
     limited = False
 
     def into_region(k: str) -> bool:
@@ -245,6 +258,25 @@ def separate_targets(region: Region, targets: Mapping[str, Sequence[float]], rea
         out[k] = nearest + 1e-9 * (np.array([c.x, c.y]) - nearest)
         return True
 
+    def shape(k: str) -> shapely.Geometry:
+        """k's body on its target: the footprint at its heading, or the target point (its disc's centre)."""
+        if k in posed:
+            return bodies[k].polygon((out[k][0], out[k][1], posed[k]))  # type: ignore[index]
+        return shapely.Point(out[k][0], out[k][1])
+
+    def gap(a: str, b: str, dist: float) -> float:
+        """Signed floor (m) between a's and b's bodies on their targets (< 0: overlapping)."""
+        if a not in posed and b not in posed:
+            return dist - reach[a] - reach[b]
+        if a in posed and b in posed:
+            return body_gap(bodies[a], (*out[a], posed[a]), bodies[b], (*out[b], posed[b]))  # type: ignore[index]
+        p, q = (a, b) if a in posed else (b, a)   # p: the posed one, q: a disc
+        poly, point = shape(p), shape(q)
+        d = float(shapely.distance(poly, point))
+        if d == 0.0:  # the disc's centre inside the footprint: minus its depth there
+            d = -float(shapely.distance(poly.exterior, point))
+        return d - reach[q]
+
     for k in ids:
         if k not in fixed:
             limited |= into_region(k)
@@ -252,16 +284,19 @@ def separate_targets(region: Region, targets: Mapping[str, Sequence[float]], rea
         moved = False
         for a_i, a in enumerate(ids):
             for b in ids[a_i + 1:]:
-                need = reach[a] + reach[b] + uncertainty[a] + uncertainty[b] + clearance
+                need = uncertainty[a] + uncertainty[b] + clearance
                 d = out[a] - out[b]
                 dist = float(np.hypot(*d))
-                if dist >= need - 1e-9:
+                if dist >= reach[a] + reach[b] + need - 1e-9:
+                    continue  # apart in any headings
+                deficit = need - gap(a, b, dist)
+                if deficit <= 1e-9:
                     continue
                 free = [k for k in (a, b) if k not in fixed]
                 if not free:
                     continue
                 direction = d / dist if dist > 1e-9 else np.array([1.0, 0.0])
-                push = (need - dist) / len(free) + 1e-4
+                push = deficit / len(free) + 1e-4
                 if a in free:
                     out[a] = out[a] + push * direction
                 if b in free:

@@ -101,6 +101,32 @@ def test_targets_are_moved_apart_and_off_the_wall_and_that_is_reported():
     assert not limited and tuple(far["a"]) == (-0.3, 0)
 
 
+def test_heading_targets_are_kept_apart_by_their_footprints_and_point_targets_by_their_reach():
+    # the anisotropic optimum (test_heading): two AmigoBots side by side 0.447 m axle to axle
+    reach, unc, bodies = {"a": AMIGO.reach, "b": AMIGO.reach}, {"a": 0.032, "b": 0.032}, {"a": AMIGO, "b": AMIGO}
+    need = 0.032 + 0.032 + 0.06
+    side = {"a": (0.0, -0.2235), "b": (0.0, 0.2235)}
+    out, limited = separate_targets(REGION, side, reach, unc, headings={"a": 0.0, "b": 0.0}, bodies=bodies)
+    assert not limited and tuple(out["a"]) == side["a"] and tuple(out["b"]) == side["b"]
+    # the same two as point targets may turn there: the reach discs move them
+    out, limited = separate_targets(REGION, side, reach, unc)
+    assert limited and math.dist(out["a"], out["b"]) >= 2 * AMIGO.reach + need - 1e-6
+    # end to end 0.30 m apart the footprints overlap by 3 cm: pushed along the centre line until clear
+    ends = {"a": (-0.15, 0.0), "b": (0.15, 0.0)}
+    assert body_gap(AMIGO, (*ends["a"], 0.0), AMIGO, (*ends["b"], 0.0)) < 0
+    out, limited = separate_targets(REGION, ends, reach, unc, headings={"a": 0.0, "b": 0.0}, bodies=bodies)
+    assert limited and abs(out["a"][1]) < 1e-9 and abs(out["b"][1]) < 1e-9 and out["a"][0] < -0.15 < 0.15 < out["b"][0]
+    gap = body_gap(AMIGO, (*out["a"], 0.0), AMIGO, (*out["b"], 0.0))
+    assert need - 1e-6 <= gap <= need + 0.01  # moved the least: no further than the clearance asks
+    assert math.dist(out["a"], out["b"]) < 2 * AMIGO.reach + need  # nearer than the discs would allow
+    # one heading target, one point target: the footprint against the other's reach disc
+    out, limited = separate_targets(REGION, side, reach, unc, headings={"a": 0.0}, bodies=bodies)
+    assert limited
+    assert shapely.distance(AMIGO.polygon((*out["a"], 0.0)), shapely.Point(*out["b"])) >= AMIGO.reach + need - 1e-6
+    with pytest.raises(ValueError, match="bodies"):
+        separate_targets(REGION, side, reach, unc, headings={"a": 0.0})
+
+
 def test_the_emulators_stop_and_stall_where_bodies_meet_and_the_contact_is_an_event():
     from services.robot_bridge.emulator import EmulatedRobot
     from services.sim.contact import ContactModel

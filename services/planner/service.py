@@ -58,7 +58,8 @@ class Planner:
                          "poses_stamp_future": 0, "poses_stamp_out_of_range": 0, "steps": 0,
                          "rounds": 0, "held_robot_steps": 0, "targets_limited_by_bodies": 0}
         # bodies: a robot on its target sweeps a disc of its reach turning in place
-        self.reach = {r.id: r.body.body().reach for r in lab.robots}
+        self.bodies = {r.id: r.body.body() for r in lab.robots}
+        self.reach = {i: b.reach for i, b in self.bodies.items()}
         self.unc = {r.id: r.uncertainty for r in lab.robots}
 
     # -- inputs (called from Zenoh's threads) ------------------------------------
@@ -105,12 +106,15 @@ class Planner:
             (active if ok else held)[rid] = pose
         return active, held
 
-    def _apart(self, targets: dict[str, tuple[float, float]], held: dict[str, RobotPose]) -> dict[str, tuple[float, float]]:
+    def _apart(self, targets: dict[str, tuple[float, float]], held: dict[str, RobotPose],
+               headings: dict[str, float]) -> dict[str, tuple[float, float]]:
         """The round's targets moved the least so no two bodies standing on them touch and none
-        crosses the wall (held robots stand where they were seen); says so once when the bodies
-        keep the fleet from the coverage optimum (counter targets_limited_by_bodies)."""
+        crosses the wall (held robots stand where they were seen; a robot with a target heading
+        (rad) stands in it, the others in any heading); says so once when the bodies keep the
+        fleet from the coverage optimum (counter targets_limited_by_bodies)."""
         points = {**targets, **{i: (p.x, p.y) for i, p in held.items()}}
-        moved, limited = separate_targets(self.region, points, self.reach, self.unc, fixed=held)
+        moved, limited = separate_targets(self.region, points, self.reach, self.unc, fixed=held,
+                                          headings=headings, bodies=self.bodies)
         if limited:
             self.counters["targets_limited_by_bodies"] += 1
             if self.counters["targets_limited_by_bodies"] == 1:
@@ -141,8 +145,6 @@ class Planner:
                 pos = np.array([positions[i][:2] for i in ids])
                 unc = np.array([self.robots[i].uncertainty for i in ids])
                 new = law_targets(self.region, pos, state.u, unc, self.settings)
-                new_targets = self._apart({i: (float(t[0]), float(t[1])) for i, t in zip(ids, new)}, held)
-                self.converged = round_displacement(positions, new_targets) <= self.settings.converged_displacement
                 new_headings = None
                 if self.scheme in ROTATION_SCHEMES:  # the rotation law's turn becomes a target heading
                     measured = {i: active[i].theta for i in ids}
@@ -154,6 +156,11 @@ class Planner:
                     hs = heading_targets(np.array([ref[i] for i in ids]), omega, self.settings)
                     new_headings = {i: float(h) for i, h in zip(ids, hs)}
                     self.sent_headings.update(new_headings)
+                # headings first: robots with one are kept apart by their footprints at it
+                new_targets = self._apart({i: (float(t[0]), float(t[1])) for i, t in zip(ids, new)}, held,
+                                          new_headings or {})
+                self.converged = round_displacement(positions, new_targets) <= self.settings.converged_displacement
+                if new_headings is not None:
                     self.converged = self.converged and round_rotation(measured, new_headings) \
                         <= self.settings.converged_rotation
                 self.protocol.start_round(new_targets, time.monotonic(), new_headings)
