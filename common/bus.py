@@ -244,10 +244,10 @@ class TypedSubscriber(Generic[M]):
 
     def __init__(self, session: zenoh.Session, key: str, model: type[M] | None,
                  callback: Callable[[M, str], None], *, logger: logging.Logger | None = None,
-                 max_bytes: int = MAX_PAYLOAD_BYTES, admit: Callable[[], bool] | None = None) -> None:
+                 max_bytes: int = MAX_PAYLOAD_BYTES, admit: Callable[[str], bool] | None = None) -> None:
         self.key = key
-        # admit(): False drops a sample before it is even decoded (counted as `rate`): a flood on
-        # the key then costs its receiver next to nothing, and Zenoh's thread never backs up
+        # admit(key): False drops a sample before it is even decoded (counted as `rate`): a flood
+        # on the key then costs its receiver next to nothing, and Zenoh's thread never backs up
         self._admit = admit
         self.model = model
         self.received = 0
@@ -262,7 +262,7 @@ class TypedSubscriber(Generic[M]):
         key = "?"
         try:
             key = str(sample.key_expr)
-            if self._admit is not None and not self._admit():
+            if self._admit is not None and not self._admit(key):
                 self.drops.drop("rate", key, "more than this subscriber takes per second")
                 return
             if sample.kind != zenoh.SampleKind.PUT:

@@ -1,7 +1,7 @@
 """common/trust/clock.py: stamp checks, the offset estimator, origins, the e-stop latch, gates."""
 import pytest
 
-from common.trust.clock import (FUTURE, INT64_MAX, OUT_OF_RANGE, ByteBudget, EStopLatch, OffsetEstimator, RateGate,
+from common.trust.clock import (FUTURE, INT64_MAX, OUT_OF_RANGE, ByteBudget, EStopLatch, KeyedRateGate, OffsetEstimator, RateGate,
                           StampChannel, age_s, check_stamp, origin_ns)
 
 S = 1_000_000_000
@@ -77,3 +77,12 @@ def test_rate_gate_and_byte_budget():
             b.spend(now, 18)
             written += 18
     assert written <= 960 * 0.8 * 10 + 72
+
+
+def test_keyed_rate_gate_keeps_a_flood_on_one_key_from_starving_the_others():
+    gate = KeyedRateGate(0.1, burst=2, max_keys=2)
+    flood = [gate.admit("r1", 0.0) for _ in range(1000)]
+    assert sum(flood) == 2  # r1's burst, then nothing more at t = 0
+    assert gate.admit("r2", 0.0) and gate.admit("r2", 0.0)  # r2 has its own budget
+    assert not gate.admit("r3", 0.0)  # a key beyond max_keys is not a robot of the lab
+    assert gate.admit("r1", 0.1)

@@ -285,6 +285,7 @@ def test_estop_under_a_10k_per_s_pose_flood_and_the_serial_budget(lab):
             time.sleep(0.0005)
 
     before = status(lab, "bridge", "r1")
+    before_r2 = status(lab, "bridge", "r2")
     thread = threading.Thread(target=flood, daemon=True)
     t_flood = time.monotonic()
     thread.start()
@@ -301,10 +302,22 @@ def test_estop_under_a_10k_per_s_pose_flood_and_the_serial_budget(lab):
         thread.join(5)
     t_end = time.monotonic()
     pub.undeclare()
-    rate = sent[0] / (t_end - t_flood)
+    try:
+        check_flood(lab, sent[0], t_flood, t_end, t0, first, moving, before, before_r2)
+    finally:  # the next tests start from a released lab, also when a check failed
+        lab.monitor.bus.put(estop_key(lab.lab.name), EStop(stamp=now_ns(), engaged=False, reason="flood test over",
+                                                          source="test_time_trust"))
+    healthy(lab)
+
+
+def check_flood(lab, sent: int, t_flood: float, t_end: float, t0: float, first: dict, moving: list,
+                before: dict, before_r2: dict) -> None:
+    watch = lab.watch
+    key = pose_key(lab.lab.name, "r1")
     after = status(lab, "bridge", "r1")
+    rate = sent / (t_end - t_flood)
     delays = {r: first[r] - t0 for r in ids(lab)}
-    print(f"\nflood of {sent[0]} poses on {key} in {t_end - t_flood:.1f} s ({rate:.0f}/s): e-stop -> estop cmd "
+    print(f"\nflood of {sent} poses on {key} in {t_end - t_flood:.1f} s ({rate:.0f}/s): e-stop -> estop cmd "
           + ", ".join(f"{r} {d * 1e3:.0f} ms" for r, d in delays.items()))
     assert rate >= 0.8 * FLOOD_RATE, f"the flood reached only {rate:.0f} msg/s"
     assert max(delays.values()) <= 0.3, delays
@@ -324,12 +337,14 @@ def test_estop_under_a_10k_per_s_pose_flood_and_the_serial_budget(lab):
           f"{rated} dropped by the frame-rate gate; {out_bytes} bytes to the serial port in {span:.1f} s "
           f"(the link carries {capacity:.0f})")
     assert taken <= span * lab.lab.tracker.fps + 2
-    assert cut + received >= 0.8 * sent[0] * (t_end - t_flood - 0.5) / (t_end - t_flood), "the flood did not arrive"
+    assert cut + received >= 0.8 * sent * (t_end - t_flood - 0.5) / (t_end - t_flood), "the flood did not arrive"
     assert rated >= received - taken - 64
     assert out_bytes <= capacity
-    lab.monitor.bus.put(estop_key(lab.lab.name), EStop(stamp=now_ns(), engaged=False, reason="flood test over",
-                                                      source="test_time_trust"))
-    healthy(lab)
+    # r2's collision guard listens to r1's poses too: it cuts the flood before decoding as well
+    after_r2 = status(lab, "bridge", "r2")
+    cut_r2 = after_r2.get("neighbour_pose_dropped_rate", 0) - before_r2.get("neighbour_pose_dropped_rate", 0)
+    print(f"  bridge r2 (a neighbour): {cut_r2} of r1's poses cut before decoding")
+    assert cut_r2 >= 0.5 * sent, "a neighbour's bridge decoded the flood"
 
 
 # ----------------------------------------------------------------------------- 3. dead planner

@@ -174,6 +174,25 @@ class RateGate:
         return False
 
 
+class KeyedRateGate:
+    """One RateGate per key (a wildcard subscription's robots), so that a flood on one key never
+    starves the others; at most `max_keys` keys are tracked and a key beyond them is refused
+    (an unknown key is not a robot of the lab)."""
+
+    def __init__(self, period: float, burst: float = 2.0, max_keys: int = 256) -> None:
+        RateGate(period, burst)  # the same arguments' checks
+        self.period, self.burst, self.max_keys = period, burst, max_keys
+        self._gates: dict[str, RateGate] = {}
+
+    def admit(self, key: str, now: float) -> bool:
+        gate = self._gates.get(key)
+        if gate is None:
+            if len(self._gates) >= self.max_keys:
+                return False
+            gate = self._gates[key] = RateGate(self.period, self.burst)
+        return gate.admit(now)
+
+
 def link_bytes_per_s(baud: int) -> float:
     """Bytes per second an 8N1 serial link carries (10 bits per byte)."""
     return baud / 10.0

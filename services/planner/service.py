@@ -24,7 +24,7 @@ from common.coverage.planning import (HEADING_ARRIVAL_TOLERANCE, ROTATION_SCHEME
 from common.files.agents import build_agent
 from common.files.lab import LabConfig
 from common.trust.acceptance import PoseIntake
-from common.trust.clock import age_s
+from common.trust.clock import KeyedRateGate, age_s
 from common.wire.keys import all_robots_key, alive_all, cells_key, parse_key, target_key
 from common.wire.messages import CoverageSnapshot, RobotCell, RobotPose, Target, now_ns
 from common.wire.rings import polygon_rings
@@ -201,7 +201,11 @@ def run(args) -> int:
         bus = svc.bus
         pubs = {rid: bus.publisher(target_key(lab.name, rid), Target) for rid in planner.robots}
         cells_pub = bus.publisher(cells_key(lab.name), CoverageSnapshot)
-        poses = bus.subscribe(all_robots_key(lab.name, "pose"), RobotPose, planner.on_pose)
+        # each robot's poses at most 10x the camera's rate, cut before decoding: a flood on one
+        # robot's pose key neither starves the others nor the 0.1 s step
+        gate = KeyedRateGate(0.1 / lab.tracker.fps, burst=64, max_keys=len(lab.robots))
+        poses = bus.subscribe(all_robots_key(lab.name, "pose"), RobotPose, planner.on_pose,
+                              admit=lambda key: gate.admit(key, time.monotonic()))
         bus.subscribe_alive(alive_all(lab.name, "bridge"), planner.on_bridge_alive)
         svc.add_counters(lambda: dict(planner.counters))
         svc.add_counters(poses.counters)

@@ -18,7 +18,7 @@ import time
 from dataclasses import replace
 
 from common.files.lab import LabConfig, stop_margin
-from common.trust.clock import ByteBudget, RateGate, link_bytes_per_s
+from common.trust.clock import ByteBudget, KeyedRateGate, RateGate, link_bytes_per_s
 from common.wire.keys import all_robots_key, cmd_key, estop_key, pose_key, state_key, target_key, teleop_key
 from common.wire.messages import EStop, RobotPose, RobotState, Target, TeleopCommand, WheelCommand, now_ns
 from services.robot_bridge.arcos import RobotConfig
@@ -287,10 +287,15 @@ def run(args) -> int:
                                          ("teleop", teleop_key(lab.name, robot.id), TeleopCommand, bridge.on_teleop)):
                 gate = admit[name]
                 sub = svc.bus.subscribe(key, model, cb,
-                                        admit=None if gate is None else (lambda g=gate: g.admit(time.monotonic())))
+                                        admit=None if gate is None else (lambda _key, g=gate: g.admit(time.monotonic())))
                 svc.add_counters(lambda s=sub, n=name: {f"{n}_{k}": v for k, v in s.counters().items()})
-            if bridge.guard is not None:  # the other robots' poses, for the collision guard
-                svc.bus.subscribe(all_robots_key(lab.name, "pose"), RobotPose, bridge.guard.on_pose)
+            if bridge.guard is not None:
+                # the other robots' poses, for the collision guard, gated per robot as our own
+                # pose: a flood on any robot's pose key is cut before decoding in every bridge
+                neighbour_gate = KeyedRateGate(0.1 / lab.tracker.fps, burst=64, max_keys=len(lab.robots))
+                sub = svc.bus.subscribe(all_robots_key(lab.name, "pose"), RobotPose, bridge.guard.on_pose,
+                                        admit=lambda key: neighbour_gate.admit(key, time.monotonic()))
+                svc.add_counters(lambda: {f"neighbour_pose_{k}": v for k, v in sub.counters().items()})
             svc.run_periodic(lab.bridge.period, lambda _k: bridge.tick())
         finally:
             bridge._publish(DriveDecision(0.0, 0.0, "shutdown"), 0.0, 0.0)
