@@ -74,12 +74,15 @@ def test_recording_has_every_channel_and_every_message_matches_its_schema(two_la
     assert "covfleet/alpha/planner/cells" in topics
     checked = 0
     msgs = [(s, ch, m) for s, ch, m in msgs if not ch.topic.startswith("/")]  # Foxglove view channels: test_view.py
+    schemas_checked: set[int] = set()
     for schema, channel, message in msgs:
         if schema is None:
             continue
         model = MESSAGE_TYPES[schema.name]
-        assert schema.encoding == "jsonschema"
-        assert json.loads(schema.data) == model.model_json_schema()
+        if schema.id not in schemas_checked:  # each schema record once (model_json_schema() costs ms)
+            assert schema.encoding == "jsonschema"
+            assert json.loads(schema.data) == model.model_json_schema()
+            schemas_checked.add(schema.id)
         model.model_validate_json(message.data)  # raises if the payload breaks its schema
         checked += 1
     assert checked == len([m for s, _, m in msgs if s is not None]) > 1000

@@ -466,7 +466,7 @@ def test_the_loopback_lab_runs_under_mtls_and_the_acl(tmp_path):
     lab.lab = load_lab(path)  # the test's own monitor is the operator's console ({role} = operator)
     assert lab.lab.network.tls is not None and lab.lab.network.connect[0].startswith("tls/")
     with lab:
-        lab.run(25.0, settle=0.5)
+        lab.run(12.0, settle=0.5)  # driven and seen by all, not converged: the demo's test checks that
         snap = lab.monitor.snapshot
         assert snap is not None, "no coverage snapshot reached the operator"
         assert sorted(c.robot for c in snap.robots if not c.held) == ["r1", "r2", "r3"], snap.robots
