@@ -401,3 +401,32 @@ def test_references_laid_at_any_yaw(tmp_path):
     wrong = FloorTracker(parse_lab(data, base_dir=lab.base_dir))
     assert wrong.process(cam.render({"r0": (0.4, -0.3, 2.0)}), 0.0, 0) == []
     assert wrong.counters["floor_rejected"] == 1
+
+
+def test_grey_frames_are_the_colour_frames_converted_and_give_the_same_poses(scene720):
+    """The service's synthetic source hands the tracker grey frames (no colour planes to convert
+    back): the same pixels as the BGR frame converted, so the same poses, each handed to emit as
+    soon as it is known, in the order process returns them."""
+    lab, _ = scene720
+    truth = random_robot_poses([r.id for r in lab.robots], BOUNDS, np.random.default_rng(3))
+    colour_cam, grey_cam = SyntheticCamera(lab, seed=11), SyntheticCamera(lab, seed=11)
+    colour, grey = colour_cam.render(truth), grey_cam.render(truth, grey=True)
+    assert colour.ndim == 3 and grey.ndim == 2 and grey.dtype == np.uint8
+    assert np.array_equal(cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY), grey)
+    emitted = []
+    from_grey = FloorTracker(lab).process(grey, 0.0, 0, emitted.append)
+    assert from_grey == FloorTracker(lab).process(colour, 0.0, 0) == emitted
+    assert len(from_grey) == len(lab.robots)
+
+
+def test_synthetic_source_grey_frames():
+    from services.tracker.sources import SyntheticSource
+
+    class Camera:
+        width, height = 4, 3
+
+        def render(self, poses, grey=False):
+            return np.zeros((3, 4) if grey else (3, 4, 3), np.uint8)
+
+    assert SyntheticSource(Camera(), lambda t: {}, realtime=False, grey=True).read().image.shape == (3, 4)
+    assert SyntheticSource(Camera(), lambda t: {}, realtime=False).read().image.shape == (3, 4, 3)

@@ -162,3 +162,46 @@ def test_best_quality_measurement_wins_and_unknown_ids_ignored():
     out = tr.update(0.0, 0, [Measurement("a", 0.1, 0, 0, 0.4), Measurement("a", 0.2, 0, 0, 0.9),
                              Measurement("zz", 0, 0, 0)])
     assert [(p.robot_id, p.x) for p in out] == [("a", 0.2)]
+
+
+def _scripted_frames():
+    """Frames that exercise every branch of update: accept, jump and outside rejections,
+    coasting, expiry (lost), re-acquisition, both robots at once."""
+    a, b = "a", "b"
+    return [(0.00, [Measurement(a, 0.0, 0.0, 0.0), Measurement(b, 0.5, 0.5, 1.0, 0.7)]),
+            (0.05, [Measurement(a, 0.02, 0.0, 0.1)]),                        # b coasts
+            (0.10, [Measurement(a, 0.9, 0.0, 0.1), Measurement(b, 0.5, 0.52, 1.1)]),   # a jumps: rejected
+            (0.20, [Measurement(b, -3.0, 0.5, 1.0)]),                         # b outside: rejected
+            (0.70, []),                                                      # both expire: lost
+            (0.75, [Measurement(a, 0.3, 0.3, -3.0)]),                         # a re-acquired
+            (0.80, [Measurement(a, 0.31, 0.3, 3.1), Measurement(b, 0.6, 0.6, 0.0)])]
+
+
+def test_emit_gets_each_pose_in_order_and_the_tracks_end_up_the_same():
+    """update(emit=...) hands over every pose as update returns them, in the same order, while the
+    bookkeeping moved after the poses leaves the tracks and counters exactly as without emit."""
+    region = make_region([[-1, -1], [1, -1], [1, 1], [-1, 1]])
+    plain, emitting = (RobotTracks(ROBOTS, region=region, coast_time=0.3, max_speed=1.0) for _ in range(2))
+    for k, (t, ms) in enumerate(_scripted_frames()):
+        emitted = []
+        expected = plain.update(t, k, ms)
+        got = emitting.update(t, k, ms, emitted.append)
+        assert got == expected == emitted
+        assert emitting.last_rejected == plain.last_rejected
+        assert emitting.counters_dict() == plain.counters_dict()
+        assert {r: vars(tk) for r, tk in emitting._tracks.items()} == {r: vars(tk) for r, tk in plain._tracks.items()}
+    c = plain.counters_dict()
+    assert c["rejected_jump"] == 1 and c["rejected_outside"] == 1 and c["lost"] == 2 and c["reacquired"] == 2
+    assert c["predicted"] >= 2
+
+
+def test_emit_runs_before_the_frames_bookkeeping():
+    """A pose is handed over before the track it came from is updated: the first robot's pose leaves
+    while the tracks still hold the previous frame (nothing on the bus waits for the bookkeeping)."""
+    tr = RobotTracks(ROBOTS, coast_time=1.0, jump_margin=1.0)
+    tr.update(0.0, 0, [Measurement("a", 0.0, 0.0, 0.0), Measurement("b", 0.1, 0.0, 0.0)])
+    seen = []
+    tr.update(0.1, 1, [Measurement("a", 0.05, 0.0, 0.0), Measurement("b", 0.15, 0.0, 0.0)],
+              lambda p: seen.append((p.robot_id, tr._tracks["a"].t, tr.counters.accepted)))
+    assert seen == [("a", 0.0, 2), ("b", 0.0, 2)]
+    assert tr._tracks["a"].t == 0.1 and tr.counters.accepted == 4

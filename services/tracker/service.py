@@ -64,6 +64,43 @@ class _TimedDetector:
         return getattr(self._detector, name)
 
 
+class PosePublisher:
+    """The frame loop's emit(pose): each TrackedPose as a RobotPose on its robot's key, at once.
+
+    Per frame (begin) it keeps when each pose was put (wall clock, s) and the time spent
+    building, encoding and putting them (s), for the stage times. A pose outside the wire's
+    bounds (e.g. at the horizon) is dropped and counted (poses_out_of_range)."""
+
+    def __init__(self, pubs: dict, counters, log) -> None:
+        self.pubs, self.counters, self.log = pubs, counters, log
+        self.begin(0, 0)
+
+    def begin(self, stamp: int, seq: int) -> None:
+        self.stamp, self.seq = stamp, seq
+        self.sent: list[float] = []
+        self.last: float | None = None
+        self.publishing = 0.0
+
+    def emit(self, p) -> None:
+        t0 = time.perf_counter()
+        try:
+            sent = time.time_ns()
+            # validated: about 8 us, cheaper than RobotPose.model_construct on pydantic 2.14 (16 us), and
+            # the check that keeps an out-of-range pose off the wire
+            pose = RobotPose(stamp=self.stamp, seq=self.seq, robot=p.robot_id, x=p.x, y=p.y, theta=p.theta,
+                             uncertainty=p.uncertainty, marker=p.marker, quality=min(1.0, max(0.0, p.quality)),
+                             predicted=p.predicted, sent=sent)
+        except ValueError as exc:  # outside the wire's bounds (a pose at the horizon): drop, count
+            self.counters["poses_out_of_range"] += 1
+            self.log.debug("pose of %s dropped: %s", p.robot_id, exc)
+        else:
+            self.pubs[p.robot_id].put(pose)
+            self.counters["poses_published"] += 1
+            self.last = time.time()  # this pose is on the bus
+            self.sent.append(self.last)
+        self.publishing += time.perf_counter() - t0
+
+
 def run(args) -> int:
     from services.service import Service, load_lab_for, setup_logging
     from services.tracker.detect import FloorTracker
@@ -88,6 +125,7 @@ def run(args) -> int:
         truth: dict[str, tuple[float, float, float]] = {}
         truth_lock = threading.Lock()
 
+        out = PosePublisher(pubs, svc.counters, svc.log)
         known = {r.id for r in lab.robots}
         unknown_named: set[str] = set()
 
@@ -117,7 +155,7 @@ def run(args) -> int:
             def poses(_t: float):
                 with truth_lock:
                     return dict(truth)
-            return SyntheticSource(camera, poses, fps=lab.tracker.fps, realtime=True)
+            return SyntheticSource(camera, poses, fps=lab.tracker.fps, realtime=True, grey=True)
 
         # the lab file's paths are relative to the lab file, the command line's to the cwd
         base_dir = None if getattr(args, "source", None) else lab.base_dir
@@ -139,31 +177,26 @@ def run(args) -> int:
                     continue
                 capture = to_wall(frame.capture_time)
                 stamp = int(capture * 1e9)
+                out.begin(stamp, frame.seq)
                 t0 = time.perf_counter()
-                poses = tracker.process(frame.image, capture, frame.seq)
+                tracker.process(frame.image, capture, frame.seq, out.emit)  # each pose leaves as it is known
                 t1 = time.perf_counter()
-                times.add("process", t1 - t0)
-                for p in poses:
-                    try:
-                        pose = RobotPose(stamp=stamp, seq=frame.seq, robot=p.robot_id, x=p.x, y=p.y,
-                                         theta=p.theta, uncertainty=p.uncertainty, marker=p.marker,
-                                         quality=min(1.0, max(0.0, p.quality)), predicted=p.predicted,
-                                         sent=time.time_ns())
-                    except ValueError as exc:  # outside the wire's bounds (a pose at the horizon): drop, count
-                        svc.counters["poses_out_of_range"] += 1
-                        svc.log.debug("pose of %s dropped: %s", p.robot_id, exc)
-                        continue
-                    pubs[p.robot_id].put(pose)
-                    svc.counters["poses_published"] += 1
+                # off the control path from here on: the poses are out
                 tap.offer(frame.image, stamp, frame.seq, tracker.extrinsics)
-                t2 = time.perf_counter()
-                times.add("publish", t2 - t1)
-                total = time.time() - capture
-                times.add("capture_to_published", total)
+                times.add("process", t1 - t0 - out.publishing)  # detection, floor mapping, tracks
+                times.add("publish", out.publishing)            # building, encoding and putting the poses
+                render = times.latest("render") if kind == "synthetic" else 0.0
+                if out.last is not None:
+                    # capture -> each pose put on the bus, and what of it was neither the camera's
+                    # render nor detection: the services' share before the hop (bench/latency.py)
+                    detect = times.latest("detect")
+                    for sent in out.sent:
+                        times.add("capture_to_sent", sent - capture)
+                        times.add("ours_to_sent", sent - capture - render - detect)
+                    times.add("capture_to_published", out.last - capture)
                 # what the frame spent outside the camera's render and our processing and
                 # publishing: the source's own overhead and waiting for the CPU
-                render = times.latest("render") if kind == "synthetic" else 0.0
-                times.add("unaccounted", total - render - (t2 - t0))
+                times.add("unaccounted", time.time() - capture - render - (time.perf_counter() - t0))
                 svc.counters["frames"] += 1
         finally:
             tap.close()

@@ -380,15 +380,18 @@ class SyntheticCamera:
             raise RuntimeError("synthetic camera: JPEG encoding failed")
         return buf.tobytes()
 
-    def render(self, robot_poses: Mapping[str, Sequence[float]] = {}, **kw) -> np.ndarray:
-        """BGR frame with each robot (id → (x, y, θ) floor frame, m, rad) and the references.
+    def render(self, robot_poses: Mapping[str, Sequence[float]] = {}, *, grey: bool = False, **kw) -> np.ndarray:
+        """BGR frame with each robot (id → (x, y, θ) floor frame, m, rad) and the references;
+        with grey=True the same frame as one channel (the camera is a grey one: its JPEG decoded
+        straight to grey, no colour planes that the tracker would only convert back).
 
         Keyword options: hidden_references (ids left out, as if occluded), extra_markers
         ((marker_id, x, y, θ) of loose markers on robot tops)."""
         if self.jpeg_quality is None:
-            return cv2.cvtColor(self.render_gray(robot_poses, **kw), cv2.COLOR_GRAY2BGR)
+            img = self.render_gray(robot_poses, **kw)
+            return img if grey else cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
         buf = np.frombuffer(self.render_jpeg(robot_poses, **kw), np.uint8)
-        return cv2.imdecode(buf, cv2.IMREAD_COLOR)
+        return cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE if grey else cv2.IMREAD_COLOR)
 
 
 def _free_ids(used: set[int], n: int, limit: int) -> list[int]:

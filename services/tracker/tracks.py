@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Iterable, NamedTuple, Sequence
+from typing import Callable, Iterable, NamedTuple, Sequence
 
 from common.files.lab import RobotSection
 from common.coverage.region import Region
@@ -140,43 +140,59 @@ class RobotTracks:
                 return "jump"
         return None
 
-    def update(self, t: float, seq: int, measurements: Iterable[Measurement]) -> list[TrackedPose]:
+    def update(self, t: float, seq: int, measurements: Iterable[Measurement],
+               emit: Callable[[TrackedPose], None] | None = None) -> list[TrackedPose]:
         """Fold one frame's measurements (capture time t, s) in; the robots' poses at t,
-        measured or predicted, absent robots omitted, in lab order."""
+        measured or predicted, absent robots omitted, in lab order.
+
+        emit(pose), when given, is called with each pose the moment it is known, in the same
+        order: the tracker publishes it then, and the tracks' own bookkeeping (velocities,
+        expiry, counters) waits until every pose of the frame is out."""
         measured: dict[str, Measurement] = {}
         self.last_rejected: dict[str, str] = {}
+        counters = self.counters
         for m in measurements:
             if m.robot_id not in self.robots:
                 continue
-            self.counters.measurements += 1
+            counters.measurements += 1
             why = self.gate(m, t)
             if why is not None:
                 self.last_rejected[m.robot_id] = why
             if why == "outside":
-                self.counters.rejected_outside += 1
+                counters.rejected_outside += 1
             elif why == "jump":
-                self.counters.rejected_jump += 1
+                counters.rejected_jump += 1
             elif m.robot_id not in measured or m.quality > measured[m.robot_id].quality:
                 measured[m.robot_id] = m
         out: list[TrackedPose] = []
+        expired: list[str] = []
         for rid, robot in self.robots.items():
             m = measured.get(rid)
-            track = self._tracks.get(rid)
             if m is not None:
-                self.counters.accepted += 1
-                self._accept(rid, m, t, track)
-                out.append(TrackedPose(rid, robot.marker, m.x, m.y, wrap_angle(m.theta), t, seq,
-                                       robot.uncertainty, m.quality, False))
-            elif track is not None:
+                pose = TrackedPose(rid, robot.marker, m.x, m.y, wrap_angle(m.theta), t, seq,
+                                   robot.uncertainty, m.quality, False)
+            else:
+                track = self._tracks.get(rid)
+                if track is None:
+                    continue
                 if self._expired(track, t):
-                    del self._tracks[rid]
-                    self.counters.lost += 1
+                    expired.append(rid)
                     continue
                 x, y, th = track.predict(t)
                 fade = max(0.0, 1.0 - (t - track.t) / self.coast_time) if self.coast_time > 0 else 0.0
-                self.counters.predicted += 1
-                out.append(TrackedPose(rid, robot.marker, x, y, th, t, seq, robot.uncertainty,
-                                       track.quality * fade, True))
+                pose = TrackedPose(rid, robot.marker, x, y, th, t, seq, robot.uncertainty,
+                                   track.quality * fade, True)
+            out.append(pose)
+            if emit is not None:
+                emit(pose)
+        # bookkeeping, after the poses are out: nothing above depends on it within this frame
+        for rid in expired:
+            del self._tracks[rid]
+            counters.lost += 1
+        counters.predicted += len(out) - len(measured)
+        counters.accepted += len(measured)
+        for rid, m in measured.items():
+            self._accept(rid, m, t, self._tracks.get(rid))
         return out
 
     def _accept(self, rid: str, m: Measurement, t: float, track: _Track | None) -> None:
