@@ -106,6 +106,12 @@ def test_sim_truth_with_a_robot_the_lab_does_not_list_is_not_fatal(tmp_path):
         assert tracker.popen.poll() is None, "".join(tracker.stderr)[-2000:]
         status = bus.query_status(status_key("trk2", "tracker", "main"))
         assert status and status[0].counters["truth_unknown_robots"] >= 1
+        # the stage times bench/latency.py reads: each pose's capture -> put, and that less the
+        # frame's render and detection (the tracker's own share of the control path)
+        c = status[0].counters
+        assert c["poses_published"] >= 1
+        assert 0 <= c["ours_to_sent_us_p50"] <= c["capture_to_sent_us_p50"] <= c["capture_to_sent_us_p99"]
+        assert c["render_us_p50"] + c["detect_us_p50"] <= c["capture_to_sent_us_p99"]
         assert "'ghost'" in "".join(tracker.stderr)
     finally:
         if tracker is not None:
@@ -114,3 +120,42 @@ def test_sim_truth_with_a_robot_the_lab_does_not_list_is_not_fatal(tmp_path):
         router.terminate()
     seen = [p for p in poses if not p.predicted]
     assert abs(seen[-1].x - 0.2) < 0.005 and abs(seen[-1].y + 0.1) < 0.005
+    assert all(p.sent is not None and p.sent >= p.stamp for p in poses)  # put after the frame's capture
+
+
+def test_pose_publisher_puts_each_pose_as_the_wire_encodes_it_and_drops_out_of_range_ones():
+    """PosePublisher (the frame loop's emit) on a real Zenoh session: the bytes on the bus are
+    encode(RobotPose(...)) of the pose, and a pose outside the wire's bounds is counted, not sent."""
+    import json
+    from collections import Counter
+    import logging
+
+    import zenoh
+
+    from common.bus import Bus, open_session
+    from common.wire.messages import COORD_LIMIT, encode
+    from services.tracker.service import PosePublisher
+    from services.tracker.tracks import TrackedPose
+
+    conf = zenoh.Config()
+    for k, v in (("mode", "peer"), ("listen/endpoints", []), ("connect/endpoints", []),
+                 ("scouting/multicast/enabled", False), ("scouting/gossip/enabled", False)):
+        conf.insert_json5(k, json.dumps(v))
+    got: list[bytes] = []
+    with Bus(open_session(conf), "t") as bus:
+        key = pose_key("t", "r0")
+        bus.session.declare_subscriber(key, lambda sample: got.append(sample.payload.to_bytes()))
+        counters: Counter = Counter()
+        out = PosePublisher({"r0": bus.publisher(key, RobotPose)}, counters, logging.getLogger("test"))
+        stamp = time.time_ns()
+        out.begin(stamp, 7)
+        good = TrackedPose("r0", 3, 0.25, -0.5, 1.0, stamp / 1e9, 7, 0.032, 1.2, False)
+        out.emit(good)
+        out.emit(good._replace(x=2 * COORD_LIMIT))
+        assert wait_until(lambda: len(got) >= 1, timeout=5)
+        time.sleep(0.1)
+    assert counters["poses_published"] == 1 and counters["poses_out_of_range"] == 1
+    assert len(got) == 1 and len(out.sent) == 1 and out.publishing > 0
+    sent = json.loads(got[0])["sent"]
+    assert got[0] == encode(RobotPose(stamp=stamp, seq=7, robot="r0", x=0.25, y=-0.5, theta=1.0, uncertainty=0.032,
+                                      marker=3, quality=1.0, predicted=False, sent=sent))
