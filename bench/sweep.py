@@ -18,6 +18,7 @@ import os
 import statistics
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -25,6 +26,12 @@ sys.path.insert(0, str(ROOT))
 
 from common.files.sweep import load_sweep  # noqa: E402
 from services.coverage.sweep import TABLE, read_table, run_sweep  # noqa: E402
+
+
+def _load() -> str:
+    """The time (UTC) and the three load averages, as `uptime` prints them."""
+    one, five, fifteen = os.getloadavg()
+    return f"{time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime())}, load average {one:.2f}, {five:.2f}, {fifteen:.2f}"
 
 
 def main(argv=None) -> int:
@@ -41,11 +48,15 @@ def main(argv=None) -> int:
                               f"[vary]\nseed = {{start = 0, stop = {args.seeds}}}\n", encoding="utf-8")
         sweep = load_sweep(sweep_file)
         print(f"study II (AWGV, 8 agents, dt {sweep.base.dt} s, at most {sweep.base.steps} steps), "
-              f"{len(sweep.runs)} seeds; {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the start")
-        print("| jobs | wall (s) | runs/min | speed-up | steps per run (median) | s per run (median) |")
-        print("|-----:|---------:|---------:|---------:|-----------------------:|-------------------:|")
+              f"{len(sweep.runs)} seeds; {os.cpu_count()} cores; {_load()} at the start")
+        print("| jobs | wall (s) | runs/min | speed-up | steps per run (median) | s per run (median) | "
+              "s per run (mean: wall x jobs / runs) |")
+        print("|-----:|---------:|---------:|---------:|-----------------------:|-------------------:|"
+              "------------------------------------:|")
         results, first = {}, None
         for j in jobs:
+            if j != jobs[0]:
+                print(f"  ({_load()})", flush=True)
             out = Path(tmp) / f"jobs{j}"
             counts = run_sweep(sweep, out, jobs=j, progress=False)
             rows = read_table(out / TABLE)
@@ -54,10 +65,11 @@ def main(argv=None) -> int:
             first = first or wall
             print(f"| {j:>4} | {wall:8.1f} | {len(rows) / wall * 60:8.1f} | {first / wall:8.2f} | "
                   f"{statistics.median(int(r['steps']) for r in rows):>22} | "
-                  f"{statistics.median(float(r['seconds']) for r in rows):18.2f} |", flush=True)
+                  f"{statistics.median(float(r['seconds']) for r in rows):18.2f} | "
+                  f"{wall * j / len(rows):36.2f} |", flush=True)
         same = all(results[j] == results[jobs[0]] for j in jobs)
         print(f"final H_a of every run identical across the configurations: {'yes' if same else 'NO'}")
-        print(f"load average {os.getloadavg()[0]:.1f} at the end")
+        print(f"{_load()} at the end")
     return 0
 
 
