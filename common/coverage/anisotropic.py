@@ -44,6 +44,7 @@ from shapely.geometry.base import BaseGeometry
 
 from common.angles import rotation
 from common.coverage.density import UNIFORM, Density
+from common.coverage.arrangement import Frames, walk_cells
 from common.coverage.metrics import area_efficiency, coverage_ratio
 from common.coverage.neighbours import neighbours_of
 from common.coverage.patterns import Ellipse, SensingPattern, disk
@@ -76,6 +77,8 @@ class PlacedPatterns:
     radii: np.ndarray          # (n,) R_i (m), at least the polygon's farthest vertex
     pairs: np.ndarray          # (p, 2) i < j with S_i ∩ S_j ≠ ∅
     neighbours: list[list[int]]
+    vertices: np.ndarray       # (T, 2) the polygons' CCW vertices, floor frame, concatenated
+    starts: np.ndarray         # (n + 1,) polygon i is vertices[starts[i]:starts[i + 1]]
 
 
 def place_patterns(agents: Sequence[Agent]) -> PlacedPatterns:
@@ -95,10 +98,10 @@ def place_patterns(agents: Sequence[Agent]) -> PlacedPatterns:
     # Pruning radius: R_i, or the polygon's farthest vertex when polygonisation pushes it out;
     # inner radius: a disk around the agent inside both the exact pattern and its polygon.
     radii, inner = _pattern_radii(patterns)
-    polygons = _placed_polygons(patterns, positions, headings)
+    polygons, vertices, starts = _placed_polygons(patterns, positions, headings)
     pairs = _intersecting_pairs(polygons, positions, radii, inner)
     neighbours = neighbours_of(n, (pairs[:, 0], pairs[:, 1]))
-    return PlacedPatterns(patterns, positions, headings, polygons, radii, pairs, neighbours)
+    return PlacedPatterns(patterns, positions, headings, polygons, radii, pairs, neighbours, vertices, starts)
 
 
 def _pattern_radii(patterns: list[SensingPattern]) -> tuple[np.ndarray, np.ndarray]:
@@ -112,27 +115,83 @@ def anisotropic_cells(
 ) -> tuple[list[BaseGeometry], BaseGeometry]:
     """(W_i list, W_c) of (24) in the floor frame. W_i may be empty or a MultiPolygon.
 
-    method: "overlay" (clip each pattern by its neighbours), "arrangement" (node all pattern
-    boundaries once, classify the faces by how many patterns cover them) or "auto"."""
+    method: "walk" (walk the pattern boundaries in numpy, common.coverage.arrangement),
+    "arrangement" (node all pattern boundaries with GEOS once, classify the faces by how many
+    patterns cover them), "overlay" (clip each pattern by its neighbours) or "auto" (the walk,
+    and where the poses are not in general position the GEOS arrangement)."""
     placed = place_patterns(agents)
-    cells, common = _cells_and_common(region, placed, method)
+    cells, common, _ = _cells_and_common(region, placed, method)
     return list(cells), common
 
 
-# From this many agents one arrangement beats per-pair overlays (measured: 1.3x at n = 8, 2.3x at n = 1024).
-_ARRANGEMENT_FROM = 8
+_METHODS = ("auto", "walk", "overlay", "arrangement")
 
 
-def _cells_and_common(region: "Region", placed: PlacedPatterns, method: str = "auto") -> tuple[np.ndarray, BaseGeometry]:
-    if method not in ("auto", "overlay", "arrangement"):
-        raise ValueError(f"method must be 'auto', 'overlay' or 'arrangement', got {method!r}")
-    n = len(placed.patterns)
-    if method == "arrangement" or (method == "auto" and n >= _ARRANGEMENT_FROM):
+def _cells_and_common(region: "Region", placed: PlacedPatterns,
+                      method: str = "auto") -> tuple[np.ndarray, BaseGeometry, np.ndarray | None]:
+    """(W_i, W_c, areas (n + 1,) of W_i and W_c or None when not at hand)."""
+    if method not in _METHODS:
+        raise ValueError(f"method must be one of {', '.join(repr(m) for m in _METHODS)}, got {method!r}")
+    if len(placed.patterns) == 0:
+        return np.empty(0, dtype=object), Polygon(), np.zeros(1)
+    if method in ("auto", "walk"):
+        walked = walk_cells(placed.vertices, placed.starts, np.asarray(region.vertices, dtype=float),
+                            _reaches_boundary(region, placed), placed.pairs, _frames(placed))
+        if walked is not None:
+            return walked
+        if method == "walk":
+            raise ValueError("walk: the patterns are not in general position (use 'auto')")
+    if method in ("auto", "arrangement"):
         try:
-            return _arrangement(region.polygon, placed)
+            return (*_arrangement(region.polygon, placed), None)
         except (shapely.errors.GEOSException, ValueError):
             pass  # fall back to the overlays, which retry on a precision grid
-    return _cells(region, placed), _common_region(region.polygon, placed)
+    return _cells(region, placed), _common_region(region.polygon, placed), None
+
+
+def _frames(placed: PlacedPatterns) -> Frames:
+    shape = _shape_table(placed.patterns)
+    return Frames(placed.positions, np.cos(placed.headings), np.sin(placed.headings), *shape)
+
+
+_SHAPE_CACHE: dict[tuple[int, ...], tuple[list[SensingPattern], tuple]] = {}
+
+
+def _shape_table(patterns: list[SensingPattern]) -> tuple:
+    """(ellipse (n,), offset (n, 2), scale (n, 2), band (n, 2)) for Frames, cached per team."""
+    key = tuple(id(p) for p in patterns)
+    hit = _SHAPE_CACHE.get(key)
+    if hit is not None and all(a is b for a, b in zip(hit[0], patterns)):
+        return hit[1]
+    n = len(patterns)
+    ell = np.zeros(n, dtype=bool)
+    off = np.zeros((n, 2))
+    scale = np.ones((n, 2))
+    band = np.empty((n, 2))
+    for i, p in enumerate(patterns):
+        # the polygon Ellipse._body_vertices builds: vertex k at offset + s (a, b)·(cos, sin)(2πk/res)
+        if isinstance(p, Ellipse) and type(p)._body_vertices is Ellipse._body_vertices:
+            res = p.resolution
+            s = math.sqrt(2 * math.pi / (res * math.sin(2 * math.pi / res)))
+            ell[i] = True
+            off[i] = p.offset
+            scale[i] = 1.0 / p.a, 1.0 / p.b
+            band[i] = s * math.cos(math.pi / res), s
+        else:
+            outer, inner = p.pruning_radii
+            band[i] = inner, outer
+    table = (ell, off, scale, band)
+    if len(_SHAPE_CACHE) > 8:
+        _SHAPE_CACHE.clear()
+    _SHAPE_CACHE[key] = (list(patterns), table)
+    return table
+
+
+def _reaches_boundary(region: "Region", placed: PlacedPatterns) -> np.ndarray:
+    """(n,) bool: S_i may leave Ω; the others lie strictly inside it (q_i deeper than R_i, Ω convex)."""
+    normals, offsets = region.halfplanes
+    depth = -(placed.positions @ normals.T - offsets).max(axis=1)
+    return depth <= placed.radii * (1 + 1e-9)
 
 
 def _arrangement(omega_poly: Polygon, placed: PlacedPatterns) -> tuple[np.ndarray, BaseGeometry]:
@@ -210,8 +269,12 @@ def anisotropic_state(region: "Region", agents: Sequence[Agent], density: Densit
     """Cells W_i and W_c (24), laws (26)(27) and H (25), H_r, H_a (8) as a CoverageState."""
     n = len(agents)
     placed = place_patterns(agents)
-    cells, common = _cells_and_common(region, placed)
-    masses = np.asarray(density.mass_many([*cells, common]), dtype=float)   # one quadrature pass
+    cells, common, areas = _cells_and_common(region, placed)
+    uniform_value = getattr(density, "value", None) if density.is_uniform else None
+    if areas is not None and uniform_value is not None:
+        masses = uniform_value * areas       # the walk's shoelace areas: no second pass
+    else:
+        masses = np.asarray(density.mass_many([*cells, common]), dtype=float)   # one quadrature pass
     cell_mass = masses[:n]
     H = float(cell_mass.sum()) + float(masses[n])
     u, omega = anisotropic_laws(region, agents, density, placed)
@@ -238,10 +301,12 @@ def _rotations(headings: np.ndarray) -> np.ndarray:
     return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (n, 2, 2)
 
 
-def _placed_polygons(patterns: list[SensingPattern], positions: np.ndarray, headings: np.ndarray) -> np.ndarray:
+def _placed_polygons(patterns: list[SensingPattern], positions: np.ndarray,
+                     headings: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(polygons (n,), their vertices (T, 2) concatenated, offsets (n + 1,))."""
     n = len(patterns)
     if n == 0:
-        return np.empty(0, dtype=object)
+        return np.empty(0, dtype=object), np.zeros((0, 2)), np.zeros(1, dtype=np.int64)
     rots = _rotations(headings)
     counts = np.array([len(p.body_vertices) for p in patterns])
     offsets = np.concatenate([[0], np.cumsum(counts)])
@@ -256,7 +321,7 @@ def _placed_polygons(patterns: list[SensingPattern], positions: np.ndarray, head
         coords[rows.ravel()] = placed.reshape(-1, 2)
     # shapely.linearrings with indices closes each ring itself.
     lr = shapely.linearrings(coords, indices=np.repeat(np.arange(n), counts))
-    return shapely.polygons(lr)
+    return shapely.polygons(lr), coords, offsets.astype(np.int64)
 
 
 _BODY_CACHE: dict[tuple[int, ...], tuple[list[SensingPattern], np.ndarray]] = {}
