@@ -46,7 +46,7 @@ from common.angles import rotation
 from common.coverage.density import UNIFORM, Density
 from common.coverage.arrangement import Frames, walk_cells
 from common.coverage.metrics import area_efficiency, coverage_ratio
-from common.coverage.neighbours import neighbours_of
+from common.coverage.neighbours import neighbour_pairs, neighbours_of
 from common.coverage.patterns import Ellipse, SensingPattern, disk
 from common.coverage.types import Agent, CoverageState
 
@@ -73,6 +73,8 @@ class PlacedPatterns:
     patterns: list[SensingPattern]
     positions: np.ndarray      # (n, 2) q_i, floor frame (m)
     headings: np.ndarray       # (n,) θ_i (rad)
+    cos: np.ndarray            # (n,) cos θ_i, computed once: every path rotates with these
+    sin: np.ndarray            # (n,) sin θ_i
     polygons: np.ndarray       # (n,) object array of shapely Polygons S_i, floor frame
     radii: np.ndarray          # (n,) R_i (m), at least the polygon's farthest vertex
     pairs: np.ndarray          # (p, 2) i < j with S_i ∩ S_j ≠ ∅
@@ -101,7 +103,8 @@ def place_patterns(agents: Sequence[Agent]) -> PlacedPatterns:
     polygons, vertices, starts = _placed_polygons(patterns, positions, headings)
     pairs = _intersecting_pairs(polygons, positions, radii, inner)
     neighbours = neighbours_of(n, (pairs[:, 0], pairs[:, 1]))
-    return PlacedPatterns(patterns, positions, headings, polygons, radii, pairs, neighbours, vertices, starts)
+    return PlacedPatterns(patterns, positions, headings, np.cos(headings), np.sin(headings), polygons, radii,
+                          pairs, neighbours, vertices, starts)
 
 
 def _pattern_radii(patterns: list[SensingPattern]) -> tuple[np.ndarray, np.ndarray]:
@@ -151,14 +154,14 @@ def _cells_and_common(region: "Region", placed: PlacedPatterns,
 
 def _frames(placed: PlacedPatterns) -> Frames:
     shape = _shape_table(placed.patterns)
-    return Frames(placed.positions, np.cos(placed.headings), np.sin(placed.headings), *shape)
+    return Frames(placed.positions, placed.cos, placed.sin, *shape)
 
 
 _SHAPE_CACHE: dict[tuple[int, ...], tuple[list[SensingPattern], tuple]] = {}
 
 
 def _shape_table(patterns: list[SensingPattern]) -> tuple:
-    """(ellipse (n,), offset (n, 2), scale (n, 2), band (n, 2)) for Frames, cached per team."""
+    """(ellipse (n,), offset (n, 2), scale (n, 2), band (n, 2), chord (n,)) for Frames, cached per team."""
     key = tuple(id(p) for p in patterns)
     hit = _SHAPE_CACHE.get(key)
     if hit is not None and all(a is b for a, b in zip(hit[0], patterns)):
@@ -180,7 +183,9 @@ def _shape_table(patterns: list[SensingPattern]) -> tuple:
         else:
             outer, inner = p.pruning_radii
             band[i] = inner, outer
-    table = (ell, off, scale, band)
+    v = [p.body_vertices for p in patterns]
+    chord = np.array([float(np.hypot(*(np.roll(x, -1, axis=0) - x).T).max()) for x in v])
+    table = (ell, off, scale, band, chord)
     if len(_SHAPE_CACHE) > 8:
         _SHAPE_CACHE.clear()
     _SHAPE_CACHE[key] = (list(patterns), table)
@@ -346,15 +351,10 @@ def _stacked_bodies(patterns: list[SensingPattern]) -> np.ndarray:
 def _intersecting_pairs(polygons: np.ndarray, positions: np.ndarray, radii: np.ndarray, inner: np.ndarray) -> np.ndarray:
     if len(polygons) < 2:
         return np.zeros((0, 2), dtype=int)
-    tree = shapely.STRtree(polygons)
-    a, b = tree.query(polygons)            # envelopes overlap
-    keep = a < b
-    a, b = a[keep], b[keep]
-    d = np.hypot(*(positions[a] - positions[b]).T)
-    keep = d < radii[a] + radii[b]         # necessary for S_i ∩ S_j ≠ ∅
-    a, b = a[keep], b[keep]
+    a, b = neighbour_pairs(positions, radii)   # ‖q_i − q_j‖ < R_i + R_j: necessary for S_i ∩ S_j ≠ ∅
+    d = np.hypot(positions[a, 0] - positions[b, 0], positions[a, 1] - positions[b, 1])
     # Inner disks overlapping: certainly intersecting. Only the rest needs the exact test.
-    unsure = np.nonzero(d[keep] >= inner[a] + inner[b])[0]
+    unsure = np.nonzero(d >= inner[a] + inner[b])[0]
     if len(unsure):
         hit = np.ones(len(a), dtype=bool)
         hit[unsure] = shapely.intersects(polygons[a[unsure]], polygons[b[unsure]])
@@ -464,6 +464,30 @@ def _free_parts(f0: np.ndarray, f1: np.ndarray | None = None) -> tuple[np.ndarra
     return lo.max(axis=0), hi.min(axis=0)
 
 
+def _floor_xy(bx, by, qx, qy, c, s):
+    """q + R(θ) b, component-wise (c, s = cos θ, sin θ broadcast against bx): the one rotation
+    into the floor frame of the laws, so the batched and the per-agent paths round alike."""
+    return c * bx - s * by + qx, s * bx + c * by + qy
+
+
+def _body_xy(x, y, qx, qy, c, s):
+    """R(θ)^T (p − q), component-wise: floor points into an agent's body frame."""
+    dx, dy = x - qx, y - qy
+    return c * dx + s * dy, c * dy - s * dx
+
+
+def _region_level(x, y, normals: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Free-ness of floor points with respect to Ω (> 0 strictly inside every edge half-plane)."""
+    f = x[..., None] * normals[:, 0] + y[..., None] * normals[:, 1] - offsets
+    return -f.max(axis=-1) - _BLOCK_EPS
+
+
+def _level_of(placed: PlacedPatterns, j: int, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Level of agent j's pattern at floor points (x, y), minus the blocking margin."""
+    bx, by = _body_xy(x, y, placed.positions[j, 0], placed.positions[j, 1], placed.cos[j], placed.sin[j])
+    return placed.patterns[j].level(np.stack([bx, by], axis=-1)) - _BLOCK_EPS
+
+
 def _boundary_gradient(
     i: int, placed: PlacedPatterns, normals: np.ndarray, offsets: np.ndarray, density: Density
 ) -> tuple[np.ndarray, float]:
@@ -471,16 +495,15 @@ def _boundary_gradient(
     pattern = placed.patterns[i]
     iv = _intervals(pattern)
     q = placed.positions[i]
-    rot = _rotations(placed.headings[i : i + 1])[0]
-    ends = iv.ends @ rot.T + q
+    c, s = placed.cos[i], placed.sin[i]
+    rot = np.array([[c, -s], [s, c]])
+    ex, ey = _floor_xy(iv.ends[:, 0], iv.ends[:, 1], q[0], q[1], c, s)
     nb = placed.neighbours[i]
     f = np.empty((1 + len(nb), len(iv.t0)))
     # Ω: free strictly inside every edge half-plane.
-    f[0] = -(ends @ normals.T - offsets).max(axis=1) - _BLOCK_EPS
+    f[0] = _region_level(ex, ey, normals, offsets)
     for r, j in enumerate(nb):
-        rot_j = _rotations(placed.headings[j : j + 1])[0]
-        body_j = (ends - placed.positions[j]) @ rot_j        # R_j^T (p − q_j), row-wise
-        f[1 + r] = placed.patterns[j].level(body_j) - _BLOCK_EPS
+        f[1 + r] = _level_of(placed, j, ex, ey)
     lo, hi = _free_parts(f)
     frac = hi - lo
     use = frac > 0
@@ -517,17 +540,16 @@ def _arc_contributions(
     part by level interpolation, midpoint rule on the free part)."""
     pattern = placed.patterns[i]
     q = placed.positions[i]
-    rot = _rotations(placed.headings[i : i + 1])[0]
+    c, s = placed.cos[i], placed.sin[i]
+    rot = np.array([[c, -s], [s, c]])
     k = len(t_start)
-    p0 = pattern.boundary_param(t_start)[0] @ rot.T + q
-    p1 = pattern.boundary_param(t_end)[0] @ rot.T + q
-    both = np.concatenate([p0, p1])
+    both = np.concatenate([pattern.boundary_param(t_start)[0], pattern.boundary_param(t_end)[0]])
+    x, y = _floor_xy(both[:, 0], both[:, 1], q[0], q[1], c, s)
     nb = placed.neighbours[i]
     f = np.empty((1 + len(nb), 2 * k))
-    f[0] = -(both @ normals.T - offsets).max(axis=1) - _BLOCK_EPS
+    f[0] = _region_level(x, y, normals, offsets)
     for r, j in enumerate(nb):
-        rot_j = _rotations(placed.headings[j : j + 1])[0]
-        f[1 + r] = placed.patterns[j].level((both - placed.positions[j]) @ rot_j) - _BLOCK_EPS
+        f[1 + r] = _level_of(placed, j, x, y)
     lo, hi = _free_parts(f[:, :k], f[:, k:])
     frac = np.clip(hi - lo, 0.0, 1.0)
     cq, ct = np.zeros((k, 2)), np.zeros(k)
@@ -558,14 +580,32 @@ def _poke_corrections(
     by the fine one. Smooth patterns away from corners need no correction."""
     normals, offsets = region.halfplanes
     region_vertices = np.asarray(region.vertices, dtype=float)
-    depth = -(placed.positions @ normals.T - offsets).max(axis=1)
-    reach = depth <= placed.radii * (1 + 1e-9)
-    has_poly = np.array([p.kind == "polygon" for p in placed.patterns], dtype=bool)
+    reach = _reaches_boundary(region, placed)
+    team = _team(placed.patterns)
+    has_poly = team.is_polygon
+    poly_nb_any = np.zeros(len(reach), dtype=bool)
+    if len(placed.pairs) and has_poly.any():
+        a, b = placed.pairs[:, 0], placed.pairs[:, 1]
+        poly_nb_any[a[has_poly[b]]] = True
+        poly_nb_any[b[has_poly[a]]] = True
+    # An ellipse whose boundary is everywhere farther than 3 chords from every corner of Ω needs
+    # nothing: distance to ∂S_i >= min(a, b)·|ρ − 1| for a corner at normalised radius ρ.
+    cand = np.nonzero(reach | poly_nb_any)[0]
+    test = cand[team.is_ell[cand] & ~poly_nb_any[cand]]
+    if len(test):
+        bx, by = _body_xy(region_vertices[:, 0], region_vertices[:, 1], placed.positions[test, 0:1],
+                          placed.positions[test, 1:2], placed.cos[test, None], placed.sin[test, None])
+        ux = (bx - team.off[test, 0:1]) / team.a[test, None]
+        uy = (by - team.off[test, 1:2]) / team.b[test, None]
+        gap = np.minimum(team.a[test], team.b[test])[:, None] * np.abs(np.hypot(ux, uy) - 1.0)
+        far = (gap >= 3.0 * team.max_chord[test, None] * (1 + 1e-9)).all(axis=1)
+        skip = np.zeros(len(reach), dtype=bool)
+        skip[test[far]] = True
+        cand = cand[~skip[cand]]
     sub = np.arange(_POKE_REFINE) / _POKE_REFINE
-    for i, pattern in enumerate(placed.patterns):
+    for i in cand:
+        pattern = placed.patterns[i]
         poly_nb = [j for j in placed.neighbours[i] if has_poly[j]]
-        if not (reach[i] or poly_nb):
-            continue
         corners = [placed.patterns[j].body_vertices @ rotation(placed.headings[j]).T + placed.positions[j]
                    for j in poly_nb]
         if reach[i]:
@@ -609,180 +649,249 @@ class _Table:
     mid_pts: np.ndarray   # (U, m, 2)
     mid_nrm: np.ndarray   # (U, m, 2)
     mid_w: np.ndarray     # (U, m)
-
-
-_TABLE_CACHE: dict[tuple[int, ...], tuple[list[SensingPattern], _Table]] = {}
+    w_nrm: np.ndarray     # (U, m, 2) a whole interval's ∫ n ds (midpoint rule), body frame
+    w_cross: np.ndarray   # (U, m) its ∫ p × n ds
 
 
 def _table(patterns: list[SensingPattern]) -> _Table:
-    key = tuple(id(p) for p in patterns)
-    hit = _TABLE_CACHE.get(key)
-    if hit is not None and all(a is b for a, b in zip(hit[0], patterns)):
-        return hit[1]
     ivs = [_intervals(p) for p in patterns]
-    tab = _Table(*(np.stack([getattr(iv, f) for iv in ivs]) for f in ("t0", "dt", "ends", "mid_pts", "mid_nrm", "mid_w")))
-    if len(_TABLE_CACHE) > 8:  # a few teams; each entry can be MBs at n = 1000
-        _TABLE_CACHE.clear()
-    _TABLE_CACHE[key] = (list(patterns), tab)
-    return tab
+    t0, dt, ends, mp, mn, mw = (np.stack([getattr(iv, f) for iv in ivs])
+                                for f in ("t0", "dt", "ends", "mid_pts", "mid_nrm", "mid_w"))
+    return _Table(t0, dt, ends, mp, mn, mw, mw[..., None] * mn, mw * (mp[..., 0] * mn[..., 1] - mp[..., 1] * mn[..., 0]))
 
 
-def _ellipse_params(patterns: list[SensingPattern]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(is_ellipse, a, b, offset (U,2)) of distinct patterns; polygons get is_ellipse False, a = b = 1."""
+@dataclass(frozen=True)
+class _TeamTables:
+    """Everything the laws need about a team's patterns, built once per team (not per step)."""
+
+    groups: list[tuple[np.ndarray, np.ndarray, _Table]]   # (members, row of each in table, table) per m
+    is_ell: np.ndarray      # (n,) Ellipse (and Disk) level functions: vectorised
+    is_polygon: np.ndarray  # (n,) polygon patterns (corners that can poke through)
+    a: np.ndarray           # (n,) semi-axes (1 for others)
+    b: np.ndarray
+    off: np.ndarray         # (n, 2) ellipse centre, body frame
+    max_chord: np.ndarray   # (n,) longest interval chord (m)
+
+
+_TEAM_CACHE: dict[tuple[int, ...], tuple[list[SensingPattern], _TeamTables]] = {}
+
+
+def _team(patterns: list[SensingPattern]) -> _TeamTables:
+    key = tuple(id(p) for p in patterns)
+    hit = _TEAM_CACHE.get(key)
+    if hit is not None and all(x is y for x, y in zip(hit[0], patterns)):
+        return hit[1]
+    n = len(patterns)
+    index: dict[int, int] = {}
+    distinct: list[SensingPattern] = []
+    pid = np.empty(n, dtype=int)
+    for i, p in enumerate(patterns):
+        k = index.get(id(p))
+        if k is None:
+            k = index[id(p)] = len(distinct)
+            distinct.append(p)
+        pid[i] = k
+    m_u = np.array([len(p.knots) for p in distinct], dtype=int)
+    groups = []
+    for m in np.unique(m_u):
+        group_u = np.nonzero(m_u == m)[0]
+        local_u = np.full(len(distinct), -1)
+        local_u[group_u] = np.arange(len(group_u))
+        members = np.nonzero(m_u[pid] == m)[0]
+        groups.append((members, local_u[pid[members]], _table([distinct[k] for k in group_u])))
     is_ell = np.array([isinstance(p, Ellipse) for p in patterns], dtype=bool)
     a = np.array([p.a if isinstance(p, Ellipse) else 1.0 for p in patterns])
     b = np.array([p.b if isinstance(p, Ellipse) else 1.0 for p in patterns])
     off = np.array([p.offset if isinstance(p, Ellipse) else (0.0, 0.0) for p in patterns], dtype=float).reshape(-1, 2)
-    return is_ell, a, b, off
+    chord = np.array([float(_intervals(p).chord.max()) for p in distinct])[pid]
+    tables = _TeamTables(groups, is_ell, np.array([p.kind == "polygon" for p in patterns], dtype=bool),
+                         a, b, off, chord)
+    if len(_TEAM_CACHE) > 8:  # a few teams; each entry can be MBs at n = 1000
+        _TEAM_CACHE.clear()
+    _TEAM_CACHE[key] = (list(patterns), tables)
+    return tables
 
 
 def _batch_gradients(region: "Region", placed: PlacedPatterns, density: Density) -> tuple[np.ndarray, np.ndarray]:
     """All agents' (∂H/∂q_i, ∂H/∂θ_i) at once; the same arithmetic as _boundary_gradient.
 
     Agents are grouped by their number of boundary intervals m so each group's boundaries
-    stack into (g, m) arrays; every (agent, constraint) pair is a row of free-ness values.
-    Only the few intervals where some row changes sign need the crossing arithmetic."""
+    stack into (g, m) arrays; every (agent, constraint) pair is a row of free-ness values at the
+    interval ends, each row's constants broadcast along it. A row's state on an interval is
+    0 (free at both ends), 1 (changes: a crossing) or 2 (blocked at both ends); an agent's
+    interval is whole (max over its rows 0), blocked (2) or partly free (1), and only those
+    few get the crossing arithmetic. Whole intervals use the tabulated ∫ n ds and ∫ p × n ds."""
     n = len(placed.patterns)
     grad_q = np.zeros((n, 2))
     grad_theta = np.zeros(n)
     if n == 0:
         return grad_q, grad_theta
     normals, offsets = region.halfplanes
-    rots = _rotations(placed.headings)
-    # Distinct patterns (agents usually share a few) and each agent's index among them.
-    index: dict[int, int] = {}
-    distinct: list[SensingPattern] = []
-    pid = np.empty(n, dtype=int)
-    for i, p in enumerate(placed.patterns):
-        k = index.get(id(p))
-        if k is None:
-            k = index[id(p)] = len(distinct)
-            distinct.append(p)
-        pid[i] = k
-    is_ell_u, a_u, b_u, off_u = _ellipse_params(distinct)
-    m_u = np.array([len(p.knots) for p in distinct])
-    sizes = m_u[pid]
+    team = _team(placed.patterns)
+    reach_all = _reaches_boundary(region, placed)
     if len(placed.pairs):
         own = np.concatenate([placed.pairs[:, 0], placed.pairs[:, 1]])
         oth = np.concatenate([placed.pairs[:, 1], placed.pairs[:, 0]])
+        order = np.argsort(own, kind="stable")
+        own, oth = own[order], oth[order]
     else:
         own = oth = np.zeros(0, dtype=int)
     uniform_value = getattr(density, "value", None) if density.is_uniform else None
-    for m in np.unique(sizes):
-        members = np.nonzero(sizes == m)[0]
-        group_u = np.nonzero(m_u == m)[0]
-        local_u = np.full(len(distinct), -1)
-        local_u[group_u] = np.arange(len(group_u))
-        tab = _table([distinct[k] for k in group_u])
-        lp = local_u[pid[members]]                       # each member's row in the table
+    px, py = placed.positions[:, 0], placed.positions[:, 1]
+    for members, lp, tab in team.groups:
         g = len(members)
+        m = tab.t0.shape[1]
+        c, s = placed.cos[members, None], placed.sin[members, None]
+        ends = tab.ends[lp]
+        ex, ey = _floor_xy(ends[..., 0], ends[..., 1], px[members, None], py[members, None], c, s)   # (g, m)
         slot = np.full(n, -1)
         slot[members] = np.arange(g)
-        R = rots[members]
-        q = placed.positions[members]
-        ends = tab.ends[lp] @ np.swapaxes(R, 1, 2) + q[:, None, :]                      # (g, m, 2)
+        sel = slot[own] >= 0 if g < n else slice(None)
+        po, pj = slot[own[sel]], oth[sel]                 # rows sorted by owner
+        f_nb = np.empty((len(po), m))
+        if len(po):
+            e = team.is_ell[pj]
+            if e.all():
+                _ellipse_levels(f_nb, ex, ey, po, pj, placed, team)
+            else:
+                ie = np.nonzero(e)[0]
+                if len(ie):
+                    out = np.empty((len(ie), m))
+                    _ellipse_levels(out, ex, ey, po[ie], pj[ie], placed, team)
+                    f_nb[ie] = out
+                for r in np.nonzero(~e)[0]:
+                    f_nb[r] = _level_of(placed, pj[r], ex[po[r]], ey[po[r]])
         # Ω: only patterns that reach ∂Ω need the test; the rest are free of it everywhere.
-        depth = -(q @ normals.T - offsets).max(axis=1)
-        reach = np.nonzero(depth <= placed.radii[members] * (1 + 1e-9))[0]
-        f_region = np.full((g, m), np.inf)
-        if len(reach):
-            f_region[reach] = -(ends[reach] @ normals.T - offsets).max(axis=2) - _BLOCK_EPS  # (g, m)
-        sel = slot[own] >= 0
-        p_own, p_oth = slot[own[sel]], oth[sel]
-        order = np.argsort(p_own, kind="stable")
-        p_own, p_oth = p_own[order], p_oth[order]
-        f_nb = np.empty((len(p_own), m))
-        if len(p_own):
-            u_oth = pid[p_oth]
-            _fill_levels(f_nb, ends, p_own, p_oth, placed, is_ell_u[u_oth], a_u[u_oth], b_u[u_oth], off_u[u_oth])
-            f_nb -= _BLOCK_EPS
-        # Rows sorted by owner: agent k's rows are its region row, then its neighbour rows.
-        counts = np.bincount(p_own, minlength=g) + 1
-        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        rows = np.empty((g + len(p_own), m))
-        rows[starts] = f_region
-        nb_row = np.ones(len(rows), dtype=bool)
-        nb_row[starts] = False
-        rows[nb_row] = f_nb
-        row_owner = np.repeat(np.arange(g), counts)
-        blocked = rows <= 0.0
-        blocked_next = np.roll(blocked, -1, axis=1)
-        change = blocked != blocked_next
-        dead = np.logical_or.reduceat(blocked & blocked_next, starts, axis=0)   # a row blocks the whole interval
-        changing = np.logical_or.reduceat(change, starts, axis=0)
-        full = ~dead & ~changing
-        part = ~dead & changing
-        lo = np.zeros((g, m))
-        hi = np.where(full | part, 1.0, 0.0)
+        rr = np.nonzero(reach_all[members])[0]
+        f_reg = _region_level(ex[rr], ey[rr], normals, offsets) if len(rr) else np.zeros((0, m))
+        state = np.zeros((g, m), dtype=np.int8)
+        code_nb = _codes(f_nb)
+        if len(po):
+            first = np.r_[True, po[1:] != po[:-1]]
+            state[po[first]] = np.maximum.reduceat(code_nb, np.nonzero(first)[0], axis=0)
+        code_reg = _codes(f_reg)
+        if len(rr):
+            state[rr] = np.maximum(state[rr], code_reg)
+        full = state == 0
+        part = state == 1
+        lo = hi = None
         if part.any():
-            r, k = np.nonzero(change)
-            o = row_owner[r]
-            keep = part[o, k]
-            r, k, o = r[keep], k[keep], o[keep]
-            f0 = rows[r, k]
-            f1 = rows[r, (k + 1) % m]
-            s = np.clip(f0 / (f0 - f1), 0.0, 1.0)
-            start_free = f0 > 0.0
-            flat = o * m + k
-            np.maximum.at(lo.reshape(-1), flat[~start_free], s[~start_free])
-            np.minimum.at(hi.reshape(-1), flat[start_free], s[start_free])
-        frac = np.clip(hi - lo, 0.0, None)
-        use = frac > 0.0
-        if not use.any():
-            continue
-        pts_b = tab.mid_pts[lp]
-        nrm_b = tab.mid_nrm[lp]
-        w = np.where(full, tab.mid_w[lp], 0.0)
-        partial = use & ~full
-        if partial.any():
-            gi, ki = np.nonzero(partial)
-            t = tab.t0[lp[gi], ki] + tab.dt[lp[gi], ki] * (lo[gi, ki] + hi[gi, ki]) / 2
-            u_g = pid[members[gi]]
-            e = is_ell_u[u_g]
-            if e.any():
-                a, b, off = a_u[u_g[e]], b_u[u_g[e]], off_u[u_g[e]]
-                ang = 2 * math.pi * t[e]
-                cs, sn = np.cos(ang), np.sin(ang)
-                gnorm = np.hypot(b * cs, a * sn)   # as Ellipse.boundary_param
-                pts_b[gi[e], ki[e]] = np.stack([off[:, 0] + a * cs, off[:, 1] + b * sn], axis=1)
-                nrm_b[gi[e], ki[e]] = np.stack([b * cs, a * sn], axis=1) / gnorm[:, None]
-                w[gi[e], ki[e]] = 2 * math.pi * gnorm * tab.dt[lp[gi[e]], ki[e]] * frac[gi[e], ki[e]]
-            for local in np.unique(gi[~e]):
-                sel_p = (gi == local) & ~e
-                p, nrm, spd = placed.patterns[members[local]].boundary_param(t[sel_p])
-                ks = ki[sel_p]
-                pts_b[local, ks] = p
-                nrm_b[local, ks] = nrm
-                w[local, ks] = spd * tab.dt[lp[local], ks] * frac[local, ks]
+            lo = np.zeros((g, m))
+            hi = np.ones((g, m))
+            for rows, owner_of, code in ((f_nb, po, code_nb), (f_reg, rr, code_reg)):
+                r, k = np.nonzero(code == 1)
+                o = owner_of[r]
+                keep = part[o, k]
+                r, k, o = r[keep], k[keep], o[keep]
+                f0 = rows[r, k]
+                f1 = rows[r, (k + 1) % m]
+                sc = np.clip(f0 / (f0 - f1), 0.0, 1.0)
+                start_free = f0 > 0.0
+                flat = o * m + k
+                np.maximum.at(lo.reshape(-1), flat[~start_free], sc[~start_free])
+                np.minimum.at(hi.reshape(-1), flat[start_free], sc[start_free])
+        # whole intervals: tabulated sums
         if uniform_value is not None:
-            wphi = w * uniform_value
+            wf = full.astype(float)
+            body = np.einsum("gm,gmk->gk", wf, tab.w_nrm[lp]) * uniform_value
+            theta = np.einsum("gm,gm->g", wf, tab.w_cross[lp]) * uniform_value
         else:
-            gi, ki = np.nonzero(use)
-            floor_pts = np.einsum("kij,kj->ki", R[gi], pts_b[gi, ki]) + q[gi]
-            wphi = np.zeros_like(w)
-            wphi[gi, ki] = w[gi, ki] * density(floor_pts)
-        body_grad = np.einsum("gm,gmk->gk", wphi, nrm_b)
-        grad_q[members] = np.einsum("gij,gj->gi", R, body_grad)
-        cross = pts_b[..., 0] * nrm_b[..., 1] - pts_b[..., 1] * nrm_b[..., 0]
-        grad_theta[members] = np.einsum("gm,gm->g", wphi, cross)
+            gi, ki = np.nonzero(full)
+            body, theta = _nonuniform_whole(placed, members, lp, tab, gi, ki, density)
+        if lo is not None:
+            frac = np.clip(hi - lo, 0.0, None)
+            gi, ki = np.nonzero(part & (frac > 0.0))
+            if len(gi):
+                t = tab.t0[lp[gi], ki] + tab.dt[lp[gi], ki] * (lo[gi, ki] + hi[gi, ki]) / 2
+                pts_b, nrm_b, spd = _boundary_at(placed, team, members, gi, t)
+                wphi = spd * tab.dt[lp[gi], ki] * frac[gi, ki]
+                if uniform_value is not None:
+                    wphi = wphi * uniform_value
+                else:
+                    fx, fy = _floor_xy(pts_b[:, 0], pts_b[:, 1], px[members[gi]], py[members[gi]],
+                                       placed.cos[members[gi]], placed.sin[members[gi]])
+                    wphi = wphi * density(np.stack([fx, fy], axis=1))
+                body = body + np.stack([np.bincount(gi, wphi * nrm_b[:, 0], g),
+                                        np.bincount(gi, wphi * nrm_b[:, 1], g)], axis=1)
+                theta = theta + np.bincount(gi, wphi * (pts_b[:, 0] * nrm_b[:, 1] - pts_b[:, 1] * nrm_b[:, 0]), g)
+        cg, sg = placed.cos[members], placed.sin[members]
+        grad_q[members, 0] = cg * body[:, 0] - sg * body[:, 1]
+        grad_q[members, 1] = sg * body[:, 0] + cg * body[:, 1]
+        grad_theta[members] = theta
     return grad_q, grad_theta
 
 
-def _fill_levels(out, ends, own, oth, placed: PlacedPatterns, is_ell, a, b, off) -> None:
-    """out[r] = level of agent oth[r]'s pattern at agent own[r]'s boundary points ends[own[r]].
+def _codes(f: np.ndarray) -> np.ndarray:
+    """Per row and interval: blocked at the start + blocked at the end (0, 1 or 2), int8."""
+    blocked = (f <= 0.0).view(np.int8)
+    return blocked + np.roll(blocked, -1, axis=1)
 
-    Ellipses and disks in one vectorised pass, in Ellipse.level's own order of operations on
-    R_j^T (p − q_j): near-coincident boundaries make the crossings ill-conditioned, and the
-    same rounding keeps these laws equal to anisotropic_gradients_reference there too."""
-    ell = np.nonzero(is_ell)[0]
-    if len(ell):
-        js = oth[ell]
-        rj = _rotations(placed.headings[js])                                   # (D, 2, 2)
-        body = (ends[own[ell]] - placed.positions[js][:, None, :]) @ rj        # R_j^T (p − q_j), row-wise
-        u = (body[..., 0] - off[ell, 0][:, None]) / a[ell][:, None]
-        v = (body[..., 1] - off[ell, 1][:, None]) / b[ell][:, None]
-        out[ell] = u * u + v * v - 1.0
-    for r in np.nonzero(~is_ell)[0]:
-        j = oth[r]
-        body = (ends[own[r]] - placed.positions[j]) @ _rotations(placed.headings[j : j + 1])[0]
-        out[r] = placed.patterns[j].level(body)
+
+_BLOCK_ELEMENTS = 16384   # rows per block of the level pass: its temporaries stay in cache
+
+
+def _ellipse_levels(out, ex, ey, rows, js, placed: PlacedPatterns, team: _TeamTables) -> None:
+    """out[r] = level of ellipse js[r] at floor points (ex[rows[r]], ey[rows[r]]) minus the margin,
+    in _level_of's order of operations (R_j^T (p − q_j), then Ellipse.level): the same rounding.
+    In blocks of rows with in-place arithmetic: one pass per operation over cached memory."""
+    m = ex.shape[1]
+    step = max(1, _BLOCK_ELEMENTS // max(m, 1))
+    qx, qy = placed.positions[js, 0:1], placed.positions[js, 1:2]
+    c, s = placed.cos[js, None], placed.sin[js, None]
+    ox, oy = team.off[js, 0:1], team.off[js, 1:2]
+    a, b = team.a[js, None], team.b[js, None]
+    for lo in range(0, len(js), step):
+        sl = slice(lo, lo + step)
+        dx = ex[rows[sl]]
+        dx -= qx[sl]
+        dy = ey[rows[sl]]
+        dy -= qy[sl]
+        u = c[sl] * dx
+        t = s[sl] * dy
+        u += t
+        v = np.multiply(c[sl], dy, out=dy)
+        np.multiply(s[sl], dx, out=t)
+        v -= t
+        u -= ox[sl]
+        u /= a[sl]
+        v -= oy[sl]
+        v /= b[sl]
+        u *= u
+        v *= v
+        u += v
+        u -= 1.0
+        np.subtract(u, _BLOCK_EPS, out=out[sl])
+
+
+def _boundary_at(placed: PlacedPatterns, team: _TeamTables, members, gi, t):
+    """Exact boundary points, normals and speeds of agents members[gi] at parameters t (body frame)."""
+    ag = members[gi]
+    e = team.is_ell[ag]
+    pts = np.empty((len(t), 2))
+    nrm = np.empty((len(t), 2))
+    spd = np.empty(len(t))
+    if e.any():
+        a, b, off = team.a[ag[e]], team.b[ag[e]], team.off[ag[e]]
+        ang = 2 * math.pi * t[e]
+        cs, sn = np.cos(ang), np.sin(ang)
+        gnorm = np.hypot(b * cs, a * sn)   # as Ellipse.boundary_param
+        pts[e] = np.stack([off[:, 0] + a * cs, off[:, 1] + b * sn], axis=1)
+        nrm[e] = np.stack([b * cs, a * sn], axis=1) / gnorm[:, None]
+        spd[e] = 2 * math.pi * gnorm
+    for agent in np.unique(ag[~e]):
+        sel = ag == agent
+        pts[sel], nrm[sel], spd[sel] = placed.patterns[agent].boundary_param(t[sel])
+    return pts, nrm, spd
+
+
+def _nonuniform_whole(placed: PlacedPatterns, members, lp, tab: _Table, gi, ki, density):
+    """∫ φ n ds and ∫ φ p × n ds over the whole intervals (gi, ki), midpoint rule, body frame."""
+    g = len(members)
+    mid_pts, mid_nrm, mid_w = tab.mid_pts[lp[gi], ki], tab.mid_nrm[lp[gi], ki], tab.mid_w[lp[gi], ki]
+    ag = members[gi]
+    fx, fy = _floor_xy(mid_pts[:, 0], mid_pts[:, 1], placed.positions[ag, 0], placed.positions[ag, 1],
+                       placed.cos[ag], placed.sin[ag])
+    wphi = mid_w * density(np.stack([fx, fy], axis=1))
+    body = np.stack([np.bincount(gi, wphi * mid_nrm[:, 0], g), np.bincount(gi, wphi * mid_nrm[:, 1], g)], axis=1)
+    theta = np.bincount(gi, wphi * (mid_pts[:, 0] * mid_nrm[:, 1] - mid_pts[:, 1] * mid_nrm[:, 0]), g)
+    return body, theta

@@ -258,6 +258,7 @@ class Frames:
     offset: np.ndarray      # (n, 2) body-frame centre (0 for other polygons)
     scale: np.ndarray       # (n, 2) 1/a, 1/b (1 for other polygons)
     band: np.ndarray        # (n, 2) inner, outer radius of the polygon's boundary in that frame
+    chord: np.ndarray       # (n,) longest edge of the polygon (m)
 
 
 def _candidate_edges(pts, nxt, starts, T, k, reach, pairs, frames: Frames):
@@ -287,20 +288,28 @@ def _candidate_edges(pts, nxt, starts, T, k, reach, pairs, frames: Frames):
             off, sc = frames.offset[jg], frames.scale[jg]
             ux = (c * dx + sn * dy - off[:, 0:1]) * sc[:, 0:1]  # R_j^T (p − q_j), then normalised
             uy = (c * dy - sn * dx - off[:, 1:2]) * sc[:, 1:2]
-            Bx = np.concatenate([ux[:, 1:], ux[:, :1]], axis=1)
-            By = np.concatenate([uy[:, 1:], uy[:, :1]], axis=1)
-            Dx, Dy = Bx - ux, By - uy
-            dd = Dx * Dx + Dy * Dy
-            with np.errstate(divide="ignore", invalid="ignore"):
-                tt = np.clip((ux * Dx + uy * Dy) / -dd, 0.0, 1.0)
-            tt[~(dd > 0)] = 0.0
-            px, py = ux + tt * Dx, uy + tt * Dy
+            # Stage 1 (every edge, cheap): an edge is within half its length of one of its ends,
+            # so it can meet the band only if min(ρ_A, ρ_B) − L/2 <= ρ_out and max >= ρ_in.
             ra2 = ux * ux + uy * uy
-            rmax2 = np.maximum(ra2, np.concatenate([ra2[:, 1:], ra2[:, :1]], axis=1))
+            rb2 = np.concatenate([ra2[:, 1:], ra2[:, :1]], axis=1)
             band = frames.band[jg]
             lo_r2 = (band[:, 0:1] * (1 - 1e-7)) ** 2
-            hi_r2 = (band[:, 1:2] * (1 + 1e-7)) ** 2
-            pc, kc = np.nonzero((rmax2 >= lo_r2) & (px * px + py * py <= hi_r2))
+            reach_r = band[:, 1:2] * (1 + 1e-7) + 0.5 * frames.chord[ig, None] * frames.scale[jg].max(axis=1)[:, None]
+            pc, kc = np.nonzero((np.maximum(ra2, rb2) >= lo_r2) & (np.minimum(ra2, rb2) <= reach_r * reach_r))
+            # Stage 2 (the few left): the segment's exact distance from the centre.
+            k1 = (kc + 1) % m
+            Ax, Ay = ux[pc, kc], uy[pc, kc]
+            Bx, By = ux[pc, k1], uy[pc, k1]
+            Dx, Dy = Bx - Ax, By - Ay
+            dd = Dx * Dx + Dy * Dy
+            with np.errstate(divide="ignore", invalid="ignore"):
+                tt = np.clip((Ax * Dx + Ay * Dy) / -dd, 0.0, 1.0)
+            tt[~(dd > 0)] = 0.0
+            Px, Py = Ax + tt * Dx, Ay + tt * Dy
+            pmin2 = Px * Px + Py * Py
+            hi_r = band[pc, 1] * (1 + 1e-7)
+            keep = pmin2 <= hi_r * hi_r
+            pc, kc, Ax, Ay, Bx, By, pmin2 = pc[keep], kc[keep], Ax[keep], Ay[keep], Bx[keep], By[keep], pmin2[keep]
             jc = jg[pc]
             m_j = starts[jc + 1] - starts[jc]
             first = np.zeros(len(pc), dtype=np.int64)
@@ -308,16 +317,14 @@ def _candidate_edges(pts, nxt, starts, T, k, reach, pairs, frames: Frames):
             ell = frames.ellipse[jc]
             if ell.any():
                 e = np.nonzero(ell)[0]
-                pe, ke = pc[e], kc[e]
-                ta = np.arctan2(uy[pe, ke], ux[pe, ke])
-                tb = np.arctan2(By[pe, ke], Bx[pe, ke])
+                ta = np.arctan2(Ay[e], Ax[e])
+                tb = np.arctan2(By[e], Bx[e])
                 delta = np.mod(tb - ta + np.pi, 2 * np.pi) - np.pi
                 sector = 2 * np.pi / m_j[e]
                 k0 = np.floor((ta + np.minimum(delta, 0.0)) / sector).astype(np.int64) - 1
                 k1 = np.floor((ta + np.maximum(delta, 0.0)) / sector).astype(np.int64) + 1
                 cnt = k1 - k0 + 1
-                pmin2 = px[pe, ke] ** 2 + py[pe, ke] ** 2
-                full = (pmin2 < 0.25 * lo_r2[pe, 0]) | (cnt >= m_j[e])   # passes near the centre: all edges
+                full = (pmin2[e] < 0.25 * lo_r2[pc[e], 0]) | (cnt >= m_j[e])   # passes near the centre: all edges
                 first[e] = np.where(full, 0, k0)
                 count[e] = np.where(full, m_j[e], cnt)
             ri = np.repeat(np.arange(len(pc)), count)
