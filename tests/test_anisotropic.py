@@ -16,7 +16,9 @@ from common.coverage.anisotropic import (
     anisotropic_objective,
     anisotropic_state,
     place_patterns,
+    _reaches_boundary,
 )
+from common.coverage.arrangement import walk_cells
 from common.coverage.types import Agent
 from common.coverage.density import UNIFORM, gaussian_mixture
 from common.coverage.metrics import area_efficiency, coverage_ratio
@@ -161,7 +163,7 @@ def _brute_force_partition(cells, common, agents, seed):
     np.testing.assert_array_equal(in_common, count >= 2)
 
 
-@pytest.mark.parametrize("method", ["overlay", "arrangement"])
+@pytest.mark.parametrize("method", ["overlay", "arrangement", "auto"])
 @settings(max_examples=25, deadline=None)
 @given(agents=configurations(max_agents=9, patterns=[ellipse(0.25, 0.12, (0.06, 0.0)), disk(0.15), polygon(ARROW)]),
        seed=st.integers(0, 1000))
@@ -182,6 +184,57 @@ def test_cells_and_common_region_partition_the_covered_region(method, agents, se
     _brute_force_partition(cells, common, agents, seed)
 
 
+def _walked(agents):
+    """The boundary walk's (cells, W_c, areas), or None where the poses are not in general position."""
+    placed = place_patterns(agents)
+    return walk_cells(placed.vertices, placed.starts, np.asarray(REGION.vertices, dtype=float),
+                      _reaches_boundary(REGION, placed), placed.pairs, placed.crossings)
+
+
+def _assert_same_partition(walked, agents):
+    cells, common, areas = walked
+    ref_cells, ref_common = anisotropic_cells(REGION, agents, method="arrangement")
+    assert len(cells) == len(ref_cells)
+    for a, b in zip(cells, ref_cells):
+        assert a.is_valid and shapely.symmetric_difference(a, b, grid_size=1e-12).area < 1e-12
+    assert common.is_valid and shapely.symmetric_difference(common, ref_common, grid_size=1e-12).area < 1e-12
+    np.testing.assert_allclose(areas, [*shapely.area(np.asarray(cells, dtype=object)), common.area], atol=1e-15)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(agents=configurations(max_agents=12, patterns=[
+    ellipse(0.25, 0.12, (0.06, 0.0)), disk(0.15), polygon(ARROW), ellipse(0.2, 0.08, resolution=24),
+]))
+def test_boundary_walk_gives_the_geos_arrangement(agents):
+    walked = _walked(agents)
+    assume(walked is not None)      # not in general position: the GEOS arrangement decides (tested above)
+    _assert_same_partition(walked, agents)
+
+
+def test_boundary_walk_applies_in_general_position():
+    # Random poses are in general position: the walk (not the fallback) gives the cells.
+    rng = np.random.default_rng(4)
+    pats = [ellipse(0.2, 0.08, (0.05, 0.0)), disk(0.1), polygon(ARROW), ellipse(0.3, 0.1, resolution=40)]
+    for n in (1, 2, 5, 12, 40):
+        agents = [Agent(f"a{k}", tuple(rng.uniform(-0.6, 0.6, 2)), rng.uniform(-3, 3), pattern=pats[k % 4])
+                  for k in range(n)]
+        walked = _walked(agents)
+        assert walked is not None
+        _assert_same_partition(walked, agents)
+    # A pattern inside another, one around a corner of Ω, one outside Ω, Ω inside a pattern.
+    for agents in ([Agent("big", (0.0, 0.0), 0.2, pattern=ellipse(0.35, 0.25)),
+                    Agent("small", (0.05, 0.02), 1.0, pattern=polygon(ARROW))],
+                   [Agent("corner", (-0.5, -0.45), 0.3, pattern=ellipse(0.2, 0.1)),
+                    Agent("out", (3.0, 3.0), 0.0, pattern=disk(0.1))],
+                   [Agent("all", (0.0, 0.0), 0.0, pattern=disk(2.0)), Agent("in", (0.1, 0.1), 0.5, pattern=disk(0.1))]):
+        walked = _walked(agents)
+        assert walked is not None
+        _assert_same_partition(walked, agents)
+    # Identical coincident patterns are not in general position: the walk declines.
+    pat = ellipse(0.2, 0.1)
+    assert _walked([Agent("a", (0.0, 0.0), 0.3, pattern=pat), Agent("b", (0.0, 0.0), 0.3, pattern=pat)]) is None
+
+
 def test_overlay_and_arrangement_give_the_same_cells():
     rng = np.random.default_rng(2)
     pats = [ellipse(0.2, 0.08, (0.05, 0.0)), disk(0.1), polygon(ARROW)]
@@ -195,6 +248,12 @@ def test_overlay_and_arrangement_give_the_same_cells():
         assert a.symmetric_difference(b).area < 1e-12
     assert w1.symmetric_difference(w2).area < 1e-12 and w2.is_valid
     assert all(c.is_valid for c in c2)
+    c3, w3 = anisotropic_cells(REGION, agents, method="auto")     # the twin: the walk declines, GEOS decides
+    for a, b in zip(c1, c3):
+        assert a.symmetric_difference(b).area < 1e-12
+    assert w1.symmetric_difference(w3).area < 1e-12
+    with pytest.raises(ValueError, match="not in general position"):
+        anisotropic_cells(REGION, agents, method="walk")
     with pytest.raises(ValueError, match="method must be"):
         anisotropic_cells(REGION, agents, method="voronoi")
 
@@ -345,7 +404,7 @@ def test_non_finite_pose_is_refused_naming_the_agent():
         anisotropic_laws(REGION, [Agent("r3", (0.0, 0.0), float("inf"))])
 
 
-@pytest.mark.parametrize("method", ["overlay", "arrangement"])
+@pytest.mark.parametrize("method", ["overlay", "arrangement", "auto"])
 def test_polygon_patterns_with_shared_and_collinear_edges(method):
     square = polygon([[0.1, 0.1], [-0.1, 0.1], [-0.1, -0.1], [0.1, -0.1]])
     layouts = [

@@ -22,19 +22,25 @@ Corners (of a neighbour's polygon, or of Ω) near ∂S_i can poke across it betw
 and put a kink in a level function; the few intervals next to such a corner that are not
 plainly free or blocked are re-integrated with 64 sub-intervals (tested against FD gradients).
 Only neighbours (patterns that intersect S_i) are consulted, so one agent's cost depends on
-its neighbours, not on n; neighbour pairs come from an STR-tree of the placed polygons, pruned
-by ‖q_i − q_j‖ < R_i + R_j, then an exact polygon intersection test (skipped when disks inside
-both patterns already overlap). All agents' boundary integrals are evaluated in one vectorised
-pass (`anisotropic_gradients_reference` is the plain per-agent version it is tested against).
+its neighbours, not on n; neighbour pairs come from a bucket grid pruned by ‖q_i − q_j‖ < R_i + R_j,
+then an exact test on the polygons (inner disks overlapping; else their edges cross — exact
+numpy edge tests, common.coverage.arrangement — or one contains the other; GEOS only for
+polygons that touch). All agents' boundary integrals are evaluated in one vectorised pass over
+(agent, neighbour) rows (`anisotropic_gradients_reference` is the plain per-agent version it is
+tested against; both rotate with the same component-wise helpers, so they round alike).
 
-Cells use polygonised patterns (`SensingPattern.placed`): for n < 8 each Ω ∩ S_i is clipped by
-its neighbours (overlay); from n = 8 one planar arrangement of all boundaries is built and its
-faces are classified by how many patterns cover them (1 -> W_i, ≥ 2 -> W_c), which is cheaper.
+Cells use polygonised patterns (`SensingPattern.placed`): by default the pattern boundaries are
+walked in numpy (common.coverage.arrangement: the crossings found for the neighbour test, the
+cover of each arc between crossings, the arcs linked into rings); where the poses are not in
+general position (touching or collinear edges, coincident patterns) one GEOS arrangement of all
+boundaries is built and its faces are classified by how many patterns cover them (1 -> W_i,
+≥ 2 -> W_c); if GEOS fails, each Ω ∩ S_i is clipped by its neighbours (overlay).
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
@@ -44,7 +50,8 @@ from shapely.geometry.base import BaseGeometry
 
 from common.angles import rotation
 from common.coverage.density import UNIFORM, Density
-from common.coverage.arrangement import Frames, walk_cells
+from common.coverage.arrangement import Crossings, Frames, _inside, _rings as _rings_of, pattern_crossings, \
+    restrict_crossings, walk_cells
 from common.coverage.metrics import area_efficiency, coverage_ratio
 from common.coverage.neighbours import neighbour_pairs, neighbours_of
 from common.coverage.patterns import Ellipse, SensingPattern, disk
@@ -75,12 +82,19 @@ class PlacedPatterns:
     headings: np.ndarray       # (n,) θ_i (rad)
     cos: np.ndarray            # (n,) cos θ_i, computed once: every path rotates with these
     sin: np.ndarray            # (n,) sin θ_i
-    polygons: np.ndarray       # (n,) object array of shapely Polygons S_i, floor frame
     radii: np.ndarray          # (n,) R_i (m), at least the polygon's farthest vertex
     pairs: np.ndarray          # (p, 2) i < j with S_i ∩ S_j ≠ ∅
     neighbours: list[list[int]]
     vertices: np.ndarray       # (T, 2) the polygons' CCW vertices, floor frame, concatenated
     starts: np.ndarray         # (n + 1,) polygon i is vertices[starts[i]:starts[i + 1]]
+    crossings: Crossings       # where the pairs' polygon boundaries cross (for the cells' walk)
+    frames: Frames             # placements and shapes for the crossing search
+
+    @cached_property
+    def polygons(self) -> np.ndarray:
+        """(n,) object array of shapely Polygons S_i, floor frame (built on first use: the walk
+        and the laws work on the vertices)."""
+        return _polygons_of(self.vertices, self.starts)
 
 
 def place_patterns(agents: Sequence[Agent]) -> PlacedPatterns:
@@ -100,11 +114,13 @@ def place_patterns(agents: Sequence[Agent]) -> PlacedPatterns:
     # Pruning radius: R_i, or the polygon's farthest vertex when polygonisation pushes it out;
     # inner radius: a disk around the agent inside both the exact pattern and its polygon.
     radii, inner = _pattern_radii(patterns)
-    polygons, vertices, starts = _placed_polygons(patterns, positions, headings)
-    pairs = _intersecting_pairs(polygons, positions, radii, inner)
+    vertices, starts = _placed_vertices(patterns, positions, headings)
+    cos, sin = np.cos(headings), np.sin(headings)
+    frames = Frames(positions, cos, sin, *_shape_table(patterns))
+    pairs, crossings = _intersecting_pairs(vertices, starts, positions, radii, inner, frames)
     neighbours = neighbours_of(n, (pairs[:, 0], pairs[:, 1]))
-    return PlacedPatterns(patterns, positions, headings, np.cos(headings), np.sin(headings), polygons, radii,
-                          pairs, neighbours, vertices, starts)
+    return PlacedPatterns(patterns, positions, headings, cos, sin, radii, pairs, neighbours, vertices, starts,
+                          crossings, frames)
 
 
 def _pattern_radii(patterns: list[SensingPattern]) -> tuple[np.ndarray, np.ndarray]:
@@ -139,7 +155,7 @@ def _cells_and_common(region: "Region", placed: PlacedPatterns,
         return np.empty(0, dtype=object), Polygon(), np.zeros(1)
     if method in ("auto", "walk"):
         walked = walk_cells(placed.vertices, placed.starts, np.asarray(region.vertices, dtype=float),
-                            _reaches_boundary(region, placed), placed.pairs, _frames(placed))
+                            _reaches_boundary(region, placed), placed.pairs, placed.crossings)
         if walked is not None:
             return walked
         if method == "walk":
@@ -150,11 +166,6 @@ def _cells_and_common(region: "Region", placed: PlacedPatterns,
         except (shapely.errors.GEOSException, ValueError):
             pass  # fall back to the overlays, which retry on a precision grid
     return _cells(region, placed), _common_region(region.polygon, placed), None
-
-
-def _frames(placed: PlacedPatterns) -> Frames:
-    shape = _shape_table(placed.patterns)
-    return Frames(placed.positions, placed.cos, placed.sin, *shape)
 
 
 _SHAPE_CACHE: dict[tuple[int, ...], tuple[list[SensingPattern], tuple]] = {}
@@ -306,12 +317,12 @@ def _rotations(headings: np.ndarray) -> np.ndarray:
     return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (n, 2, 2)
 
 
-def _placed_polygons(patterns: list[SensingPattern], positions: np.ndarray,
-                     headings: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(polygons (n,), their vertices (T, 2) concatenated, offsets (n + 1,))."""
+def _placed_vertices(patterns: list[SensingPattern], positions: np.ndarray,
+                     headings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(the polygons' vertices (T, 2) concatenated, floor frame; offsets (n + 1,))."""
     n = len(patterns)
     if n == 0:
-        return np.empty(0, dtype=object), np.zeros((0, 2)), np.zeros(1, dtype=np.int64)
+        return np.zeros((0, 2)), np.zeros(1, dtype=np.int64)
     rots = _rotations(headings)
     counts = np.array([len(p.body_vertices) for p in patterns])
     offsets = np.concatenate([[0], np.cumsum(counts)])
@@ -324,9 +335,20 @@ def _placed_polygons(patterns: list[SensingPattern], positions: np.ndarray,
         placed = body @ np.swapaxes(rots[idx], 1, 2) + positions[idx][:, None, :]
         rows = offsets[idx][:, None] + np.arange(m)[None, :]
         coords[rows.ravel()] = placed.reshape(-1, 2)
+    return coords, offsets.astype(np.int64)
+
+
+def _polygons_of(vertices: np.ndarray, starts: np.ndarray, which: np.ndarray | None = None) -> np.ndarray:
+    """Shapely Polygons of rings starts[i]:starts[i+1] (all, or those in `which`)."""
+    n = len(starts) - 1
+    if which is None:
+        which = np.arange(n)
+    if len(which) == 0:
+        return np.empty(0, dtype=object)
+    cnt = starts[which + 1] - starts[which]
+    idx = np.repeat(starts[which] - (np.cumsum(cnt) - cnt), cnt) + np.arange(int(cnt.sum()))
     # shapely.linearrings with indices closes each ring itself.
-    lr = shapely.linearrings(coords, indices=np.repeat(np.arange(n), counts))
-    return shapely.polygons(lr), coords, offsets.astype(np.int64)
+    return shapely.polygons(shapely.linearrings(vertices[idx], indices=np.repeat(np.arange(len(which)), cnt)))
 
 
 _BODY_CACHE: dict[tuple[int, ...], tuple[list[SensingPattern], np.ndarray]] = {}
@@ -348,19 +370,42 @@ def _stacked_bodies(patterns: list[SensingPattern]) -> np.ndarray:
     return stacked
 
 
-def _intersecting_pairs(polygons: np.ndarray, positions: np.ndarray, radii: np.ndarray, inner: np.ndarray) -> np.ndarray:
-    if len(polygons) < 2:
-        return np.zeros((0, 2), dtype=int)
-    a, b = neighbour_pairs(positions, radii)   # ‖q_i − q_j‖ < R_i + R_j: necessary for S_i ∩ S_j ≠ ∅
-    d = np.hypot(positions[a, 0] - positions[b, 0], positions[a, 1] - positions[b, 1])
-    # Inner disks overlapping: certainly intersecting. Only the rest needs the exact test.
-    unsure = np.nonzero(d >= inner[a] + inner[b])[0]
-    if len(unsure):
-        hit = np.ones(len(a), dtype=bool)
-        hit[unsure] = shapely.intersects(polygons[a[unsure]], polygons[b[unsure]])
-        a, b = a[hit], b[hit]
+def _intersecting_pairs(vertices, starts, positions, radii, inner, frames) -> tuple[np.ndarray, Crossings]:
+    """(p, 2) pairs i < j whose polygons intersect (as shapely.intersects), and where they cross.
+
+    Pruned by ‖q_i − q_j‖ < R_i + R_j; overlapping inner disks intersect; the rest by the
+    polygons' boundary crossings (exact edge tests), a point-in-polygon test when they do not
+    cross (one inside the other), and GEOS for the few that touch."""
+    n = len(positions)
+    empty = np.zeros((0, 2), dtype=int)
+    z = np.zeros(0)
+    if n < 2:
+        return empty, Crossings(z.astype(int), z.astype(int), z, z, z, False)
+    a, b = neighbour_pairs(positions, radii)
     order = np.lexsort((b, a))
-    return np.stack([a[order], b[order]], axis=1).astype(int)
+    cand = np.stack([a[order], b[order]], axis=1).astype(np.int64)
+    if len(cand) == 0:
+        return empty, Crossings(z.astype(int), z.astype(int), z, z, z, False)
+    crossing, touching, found = pattern_crossings(vertices, starts, cand, frames)
+    a, b = cand[:, 0], cand[:, 1]
+    d = np.hypot(positions[a, 0] - positions[b, 0], positions[a, 1] - positions[b, 1])
+    hit = crossing | (d < inner[a] + inner[b])
+    rest = np.nonzero(~hit & ~touching)[0]
+    if len(rest):
+        # no crossing: intersecting iff one contains the other (test one vertex of each)
+        ring_of, nxt = _rings_of(starts)
+        size = np.diff(starts)
+        pa, pb = a[rest], b[rest]
+        inside = _inside(np.concatenate([vertices[starts[pa]], vertices[starts[pb]]]),
+                         np.concatenate([pb, pa]), vertices, nxt, starts, size)
+        hit[rest] = inside[: len(rest)] | inside[len(rest):]
+    odd = np.nonzero(touching & ~hit)[0]
+    if len(odd):
+        ab = np.unique(np.concatenate([a[odd], b[odd]]))
+        polys = np.empty(n, dtype=object)
+        polys[ab] = _polygons_of(vertices, starts, ab)
+        hit[odd] = shapely.intersects(polys[a[odd]], polys[b[odd]])
+    return cand[hit].astype(int), restrict_crossings(found, hit)
 
 
 def _safe_binary(op, a, b):

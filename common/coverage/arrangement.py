@@ -6,11 +6,14 @@ Floor frame, metres. Input: every agent's placed polygon S_i as a counter-clockw
 vertices (concatenated, `starts` offsets), Ω's counter-clockwise vertices, which patterns may
 reach ∂Ω, and the intersecting pattern pairs.
 
-1. Crossings. The edges of all rings are put in a uniform bucket grid (cell ≈ twice the mean
-   edge extent); edges of different rings sharing a bucket are tested exactly (each pair once,
-   in the first bucket both touch). Ω's few long edges are tested against every edge of the
-   patterns that reach ∂Ω. At a proper crossing of two counter-clockwise rings one of them
-   enters the other and the other one leaves: the sign of the edges' cross product says which.
+1. Crossings. For each candidate pair (pattern_crossings, also the neighbour test of
+   place_patterns), the edges of one polygon that meet the band in which the other polygon's
+   boundary lies (in the other's normalised frame for an ellipse polygon, where it is regular
+   and each edge spans one angular sector: only the sectors an edge spans are tested) are
+   tested exactly against the other's edges. Ω's few long edges are tested against the edges of
+   the patterns that reach ∂Ω whose ends are not strictly on one side of the edge's line. At a
+   proper crossing of two counter-clockwise rings one of them enters the other and the other
+   one leaves: the sign of the edges' cross product says which.
 2. Cover. Along each ring the crossings are sorted; between two consecutive ones (an arc) the
    set of other patterns containing the arc is constant, and changes by one pattern at each
    crossing. It is known at the ring's first vertex: inside S_j if the first crossing with ∂S_j
@@ -44,26 +47,22 @@ _POS_EPS = 1e-9       # two crossings this close along a ring (in edge units): o
 _EMPTY = Polygon()    # shared immutable empty cell
 
 
-def walk_cells(vertices: np.ndarray, starts: np.ndarray, omega: np.ndarray, reach: np.ndarray,
-               pairs: np.ndarray, frames: "Frames") -> tuple[np.ndarray, object, np.ndarray] | None:
-    """(W_i (n,) object array, W_c, areas (n + 1,): |W_i| then |W_c|) or None (not in general
-    position: use the overlay). vertices (T, 2): the patterns' CCW rings, ring i is
-    vertices[starts[i]:starts[i+1]]; omega (k, 2) CCW; reach (n,) bool: S_i may leave Ω (the
-    others lie strictly inside it); pairs (p, 2) i < j with S_i ∩ S_j ≠ ∅; frames: the
-    placements and shapes the crossing search uses."""
-    n = len(starts) - 1
-    T = int(starts[-1])
-    k = len(omega)
-    # Ω is ring n, its vertices after the patterns'.
-    pts = np.concatenate([vertices, omega])
-    starts_all = np.append(starts, T + k)
-    size = np.diff(starts_all)
-    ring_of = np.repeat(np.arange(n + 1), size)
-    nxt = np.arange(1, T + k + 1)
-    nxt[starts_all[1:] - 1] = starts_all[:-1]
+@dataclass(frozen=True)
+class Crossings:
+    """Proper crossings of pattern polygon edges (edge indices into the concatenated vertices)."""
 
-    # --- exact crossing tests
-    ea, eb = _candidate_edges(pts, nxt, starts, T, k, reach, pairs, frames)
+    ea: np.ndarray          # (c,) edge of one ring (from vertex ea to the ring's next vertex)
+    eb: np.ndarray          # (c,) edge of another ring
+    t: np.ndarray           # (c,) crossing at ea's start + t (ea's end − start), 0 < t < 1
+    u: np.ndarray           # (c,) the same along eb
+    d: np.ndarray           # (c,) cross(ea's direction, eb's direction): < 0 where ea enters eb's ring
+    degenerate: bool        # some edge touches another boundary: the walk is not applicable
+
+
+def _exact_tests(pts, nxt, ea, eb):
+    """(proper (q,) bool, degenerate (q,) bool, t, u, d) for candidate edge pairs: proper
+    crossings strictly inside both edges, and degenerate pairs (an end on or within 1e-9 of the
+    other edge, or (nearly) collinear overlapping edges)."""
     p = pts[ea]
     r = pts[nxt[ea]] - p
     s = pts[nxt[eb]] - pts[eb]
@@ -79,20 +78,82 @@ def walk_cells(vertices: np.ndarray, starts: np.ndarray, omega: np.ndarray, reac
     lo, hi = -_T_EPS, 1.0 + _T_EPS
     touch = ~par & (t >= lo) & (t <= hi) & (u >= lo) & (u <= hi)
     proper = touch & (t > _T_EPS) & (t < 1.0 - _T_EPS) & (u > _T_EPS) & (u < 1.0 - _T_EPS)
-    if (touch != proper).any():
-        return None                                     # a vertex on (or next to) another edge
-    if par.any():
+    degenerate = touch != proper                       # a vertex on (or next to) another edge
+    pi = np.nonzero(par & (np.abs(un) <= _PARALLEL * lr * np.maximum(lr, ls)))[0]
+    if len(pi):
         # (Nearly) parallel: degenerate when (nearly) collinear and overlapping.
-        pi = np.nonzero(par & (np.abs(un) <= _PARALLEL * lr * np.maximum(lr, ls)))[0]
-        if len(pi):
-            rr = lr[pi] ** 2
-            t0 = (w[pi, 0] * r[pi, 0] + w[pi, 1] * r[pi, 1]) / rr
-            t1 = t0 + (s[pi, 0] * r[pi, 0] + s[pi, 1] * r[pi, 1]) / rr
-            if (np.maximum(np.minimum(t0, t1), 0.0) <= np.minimum(np.maximum(t0, t1), 1.0) + _T_EPS).any():
-                return None
+        rr = lr[pi] ** 2
+        t0 = (w[pi, 0] * r[pi, 0] + w[pi, 1] * r[pi, 1]) / rr
+        t1 = t0 + (s[pi, 0] * r[pi, 0] + s[pi, 1] * r[pi, 1]) / rr
+        degenerate[pi] |= np.maximum(np.minimum(t0, t1), 0.0) <= np.minimum(np.maximum(t0, t1), 1.0) + _T_EPS
+    return proper, degenerate, t, u, d
+
+
+def _rings(starts: np.ndarray):
+    """(ring of each vertex, next vertex of each vertex) for rings starts[i]:starts[i+1]."""
+    T = int(starts[-1])
+    ring_of = np.repeat(np.arange(len(starts) - 1), np.diff(starts))
+    nxt = np.arange(1, T + 1)
+    nxt[starts[1:] - 1] = starts[:-1]
+    return ring_of, nxt
+
+
+def pattern_crossings(vertices: np.ndarray, starts: np.ndarray, pairs: np.ndarray, frames: "Frames"):
+    """For candidate pairs (p, 2) of patterns, i < j, sorted: (crossing (p,) bool: their
+    polygons' boundaries cross, touching (p,) bool: they touch or nearly do (decide with
+    GEOS), the raw crossings for restrict_crossings).
+
+    Pairs that neither cross nor touch are apart or one polygon contains the other."""
+    T = int(starts[-1])
+    n = len(starts) - 1
+    ring_of, nxt = _rings(starts)
+    ea, eb = _candidate_edges(vertices, nxt, starts, T, 0, np.zeros(n, dtype=bool), pairs, frames)
+    proper, degenerate, t, u, d = _exact_tests(vertices, nxt, ea, eb)
+    keys = pairs[:, 0] * n + pairs[:, 1]
+    ra, rb = ring_of[ea], ring_of[eb]
+    which = np.searchsorted(keys, np.minimum(ra, rb) * n + np.maximum(ra, rb))
+    crossing = np.bincount(which[proper], minlength=len(pairs)) > 0
+    touching = np.bincount(which[degenerate], minlength=len(pairs)) > 0
     c = np.nonzero(proper)[0]
-    ea, eb, t, u, d = ea[c], eb[c], t[c], u[c], d[c]
-    nc = len(c)
+    return crossing, touching, (c, which, degenerate, ea, eb, t, u, d)
+
+
+def restrict_crossings(found, keep_pair: np.ndarray) -> Crossings:
+    """The Crossings of the pairs kept (intersecting), from pattern_crossings' raw result."""
+    c, which, degenerate, ea, eb, t, u, d = found
+    c = c[keep_pair[which[c]]]
+    return Crossings(ea[c], eb[c], t[c], u[c], d[c], bool((degenerate & keep_pair[which]).any()))
+
+
+def walk_cells(vertices: np.ndarray, starts: np.ndarray, omega: np.ndarray, reach: np.ndarray,
+               pairs: np.ndarray, crossings: Crossings) -> tuple[np.ndarray, object, np.ndarray] | None:
+    """(W_i (n,) object array, W_c, areas (n + 1,): |W_i| then |W_c|) or None (not in general
+    position: use the overlay). vertices (T, 2): the patterns' CCW rings, ring i is
+    vertices[starts[i]:starts[i+1]]; omega (k, 2) CCW; reach (n,) bool: S_i may leave Ω (the
+    others lie strictly inside it); pairs (p, 2) i < j with S_i ∩ S_j ≠ ∅; crossings: those
+    pairs' boundary crossings (pattern_crossings)."""
+    if crossings.degenerate:
+        return None
+    n = len(starts) - 1
+    T = int(starts[-1])
+    k = len(omega)
+    # Ω is ring n, its vertices after the patterns'.
+    pts = np.concatenate([vertices, omega])
+    starts_all = np.append(starts, T + k)
+    size = np.diff(starts_all)
+    ring_of, nxt = _rings(starts_all)
+
+    # --- Ω's crossings (exact tests), after the patterns' own
+    ea, eb = _candidate_edges(pts, nxt, starts, T, k, reach, np.zeros((0, 2), dtype=np.int64), None)
+    proper, degenerate, t, u, d = _exact_tests(pts, nxt, ea, eb)
+    if degenerate.any():
+        return None
+    ea = np.concatenate([crossings.ea, ea[proper]])
+    eb = np.concatenate([crossings.eb, eb[proper]])
+    t = np.concatenate([crossings.t, t[proper]])
+    u = np.concatenate([crossings.u, u[proper]])
+    d = np.concatenate([crossings.d, d[proper]])
+    nc = len(ea)
     ra, rb = ring_of[ea], ring_of[eb]
 
     # --- events: each crossing on both rings (node = crossing), by (ring, other ring, position)
