@@ -136,14 +136,20 @@ def anisotropic_cells(
 
     method: "walk" (walk the pattern boundaries in numpy, common.coverage.arrangement),
     "arrangement" (node all pattern boundaries with GEOS once, classify the faces by how many
-    patterns cover them), "overlay" (clip each pattern by its neighbours) or "auto" (the walk,
-    and where the poses are not in general position the GEOS arrangement)."""
+    patterns cover them), "overlay" (clip each pattern by its neighbours) or "auto" (the walk
+    from _WALK_FROM agents; where it declines (poses not in general position), or below, the GEOS arrangement
+    from _ARRANGEMENT_FROM agents, else the overlay)."""
     placed = place_patterns(agents)
     cells, common, _ = _cells_and_common(region, placed, method)
     return list(cells), common
 
 
 _METHODS = ("auto", "walk", "overlay", "arrangement")
+# From this many agents the walk beats the overlays (below, its fixed cost of ~200 numpy calls
+# does not pay: measured 1.3 against 0.7 ms at n = 3, 1.2 against 2.1 ms (GEOS) at n = 8);
+# where the walk declines, one GEOS arrangement beats per-pair overlays from 8 agents.
+_WALK_FROM = 6
+_ARRANGEMENT_FROM = 8
 
 
 def _cells_and_common(region: "Region", placed: PlacedPatterns,
@@ -153,14 +159,14 @@ def _cells_and_common(region: "Region", placed: PlacedPatterns,
         raise ValueError(f"method must be one of {', '.join(repr(m) for m in _METHODS)}, got {method!r}")
     if len(placed.patterns) == 0:
         return np.empty(0, dtype=object), Polygon(), np.zeros(1)
-    if method in ("auto", "walk"):
+    if method == "walk" or (method == "auto" and len(placed.patterns) >= _WALK_FROM):
         walked = walk_cells(placed.vertices, placed.starts, np.asarray(region.vertices, dtype=float),
                             _reaches_boundary(region, placed), placed.pairs, placed.crossings)
         if walked is not None:
             return walked
         if method == "walk":
             raise ValueError("walk: the patterns are not in general position (use 'auto')")
-    if method in ("auto", "arrangement"):
+    if method == "arrangement" or (method == "auto" and len(placed.patterns) >= _ARRANGEMENT_FROM):
         try:
             return (*_arrangement(region.polygon, placed), None)
         except (shapely.errors.GEOSException, ValueError):
@@ -390,15 +396,17 @@ def _intersecting_pairs(vertices, starts, positions, radii, inner, frames) -> tu
     a, b = cand[:, 0], cand[:, 1]
     d = np.hypot(positions[a, 0] - positions[b, 0], positions[a, 1] - positions[b, 1])
     hit = crossing | (d < inner[a] + inner[b])
-    rest = np.nonzero(~hit & ~touching)[0]
-    if len(rest):
-        # no crossing: intersecting iff one contains the other (test one vertex of each)
-        ring_of, nxt = _rings_of(starts)
-        size = np.diff(starts)
-        pa, pb = a[rest], b[rest]
-        inside = _inside(np.concatenate([vertices[starts[pa]], vertices[starts[pb]]]),
-                         np.concatenate([pb, pa]), vertices, nxt, starts, size)
-        hit[rest] = inside[: len(rest)] | inside[len(rest):]
+    # No crossing: intersecting iff one contains the other (test one vertex of it), which
+    # needs its inner disk inside the other: ‖q_a − q_b‖ <= R_b − r_a.
+    rest = ~hit & ~touching
+    ia = np.nonzero(rest & (d <= (radii[b] - inner[a]) * (1 + 1e-9)))[0]      # a inside b?
+    ib = np.nonzero(rest & (d <= (radii[a] - inner[b]) * (1 + 1e-9)))[0]      # b inside a?
+    if len(ia) or len(ib):
+        _, nxt = _rings_of(starts)
+        inside = _inside(np.concatenate([vertices[starts[a[ia]]], vertices[starts[b[ib]]]]),
+                         np.concatenate([b[ia], a[ib]]), vertices, nxt, starts, np.diff(starts))
+        hit[ia] |= inside[: len(ia)]
+        hit[ib] |= inside[len(ia):]
     odd = np.nonzero(touching & ~hit)[0]
     if len(odd):
         ab = np.unique(np.concatenate([a[odd], b[odd]]))
@@ -633,19 +641,25 @@ def _poke_corrections(
         a, b = placed.pairs[:, 0], placed.pairs[:, 1]
         poly_nb_any[a[has_poly[b]]] = True
         poly_nb_any[b[has_poly[a]]] = True
-    # An ellipse whose boundary is everywhere farther than 3 chords from every corner of Ω needs
-    # nothing: distance to ∂S_i >= min(a, b)·|ρ − 1| for a corner at normalised radius ρ.
     cand = np.nonzero(reach | poly_nb_any)[0]
-    test = cand[team.is_ell[cand] & ~poly_nb_any[cand]]
+    # Agents with only Ω's corners to check: skip those with no corner near ∂S_i (the loop's own
+    # criterion, nearest interval midpoint within 3 chords, with a margin), all at once.
+    test = cand[~poly_nb_any[cand]]
     if len(test):
-        bx, by = _body_xy(region_vertices[:, 0], region_vertices[:, 1], placed.positions[test, 0:1],
-                          placed.positions[test, 1:2], placed.cos[test, None], placed.sin[test, None])
-        ux = (bx - team.off[test, 0:1]) / team.a[test, None]
-        uy = (by - team.off[test, 1:2]) / team.b[test, None]
-        gap = np.minimum(team.a[test], team.b[test])[:, None] * np.abs(np.hypot(ux, uy) - 1.0)
-        far = (gap >= 3.0 * team.max_chord[test, None] * (1 + 1e-9)).all(axis=1)
         skip = np.zeros(len(reach), dtype=bool)
-        skip[test[far]] = True
+        for members, lp, tab in team.groups:
+            sel = test[np.isin(test, members)]
+            if len(sel) == 0:
+                continue
+            rows = lp[np.searchsorted(members, sel)]
+            bx, by = _body_xy(region_vertices[:, 0], region_vertices[:, 1], placed.positions[sel, 0:1],
+                              placed.positions[sel, 1:2], placed.cos[sel, None], placed.sin[sel, None])  # (A, C)
+            mid = tab.mid_pts[rows]                                                    # (A, m, 2)
+            d2 = (bx[:, :, None] - mid[:, None, :, 0]) ** 2 + (by[:, :, None] - mid[:, None, :, 1]) ** 2
+            k = np.argmin(d2, axis=2)
+            chord = tab.chord[rows[:, None], k]
+            near = np.take_along_axis(d2, k[..., None], axis=2)[..., 0] < (3.0 * chord) ** 2 * (1 + 1e-6)
+            skip[sel[~near.any(axis=1)]] = True
         cand = cand[~skip[cand]]
     sub = np.arange(_POKE_REFINE) / _POKE_REFINE
     for i in cand:
@@ -694,15 +708,16 @@ class _Table:
     mid_pts: np.ndarray   # (U, m, 2)
     mid_nrm: np.ndarray   # (U, m, 2)
     mid_w: np.ndarray     # (U, m)
+    chord: np.ndarray     # (U, m)
     w_nrm: np.ndarray     # (U, m, 2) a whole interval's ∫ n ds (midpoint rule), body frame
     w_cross: np.ndarray   # (U, m) its ∫ p × n ds
 
 
 def _table(patterns: list[SensingPattern]) -> _Table:
     ivs = [_intervals(p) for p in patterns]
-    t0, dt, ends, mp, mn, mw = (np.stack([getattr(iv, f) for iv in ivs])
-                                for f in ("t0", "dt", "ends", "mid_pts", "mid_nrm", "mid_w"))
-    return _Table(t0, dt, ends, mp, mn, mw, mw[..., None] * mn, mw * (mp[..., 0] * mn[..., 1] - mp[..., 1] * mn[..., 0]))
+    t0, dt, ends, mp, mn, mw, ch = (np.stack([getattr(iv, f) for iv in ivs])
+                                    for f in ("t0", "dt", "ends", "mid_pts", "mid_nrm", "mid_w", "chord"))
+    return _Table(t0, dt, ends, mp, mn, mw, ch, mw[..., None] * mn, mw * (mp[..., 0] * mn[..., 1] - mp[..., 1] * mn[..., 0]))
 
 
 @dataclass(frozen=True)
