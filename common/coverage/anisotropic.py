@@ -379,7 +379,7 @@ def _stacked_bodies(patterns: list[SensingPattern]) -> np.ndarray:
 def _intersecting_pairs(vertices, starts, positions, radii, inner, frames) -> tuple[np.ndarray, Crossings]:
     """(p, 2) pairs i < j whose polygons intersect (as shapely.intersects), and where they cross.
 
-    Pruned by ‖q_i − q_j‖ < R_i + R_j; overlapping inner disks intersect; the rest by the
+    Pruned by ‖q_i − q_j‖ < R_i + R_j and by bounding boxes; overlapping inner disks intersect; the rest by the
     polygons' boundary crossings (exact edge tests), a point-in-polygon test when they do not
     cross (one inside the other), and GEOS for the few that touch."""
     n = len(positions)
@@ -388,6 +388,11 @@ def _intersecting_pairs(vertices, starts, positions, radii, inner, frames) -> tu
     if n < 2:
         return empty, Crossings(z.astype(int), z.astype(int), z, z, z, False)
     a, b = neighbour_pairs(positions, radii)
+    # polygons whose bounding boxes are apart are apart
+    lo = np.minimum.reduceat(vertices, starts[:-1], axis=0)
+    hi = np.maximum.reduceat(vertices, starts[:-1], axis=0)
+    box = (lo[a, 0] <= hi[b, 0]) & (lo[b, 0] <= hi[a, 0]) & (lo[a, 1] <= hi[b, 1]) & (lo[b, 1] <= hi[a, 1])
+    a, b = a[box], b[box]
     order = np.lexsort((b, a))
     cand = np.stack([a[order], b[order]], axis=1).astype(np.int64)
     if len(cand) == 0:
