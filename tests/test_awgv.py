@@ -6,7 +6,7 @@ import itertools
 import numpy as np
 import shapely
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 from common.coverage.disk.cells import awgv_cells, awgv_r_limited_cells, awgv_semi_axis, disk_cells
@@ -47,8 +47,16 @@ def test_cells_are_pairwise_disjoint(agents):
         assert sum(c.area for c in cells) <= REGION.area + 5e-6
 
 
+# Two agents 1e-13 m apart with a_01 = 0 but r_0 + r_1 > 0 (found by hypothesis): ∂H_01 is the
+# bisector of the two points, so G_0 is a half-plane (G_1 is empty, a_10 = r_1 ≥ c), not the
+# whole region as when coincident agents were all treated as one point.
+COINCIDENT_BISECTOR = [Agent("a0", (0.0, 0.0), sensing_radius=0.25, uncertainty=0.0),
+                       Agent("a1", (1e-13, 0.0), sensing_radius=0.25, uncertainty=0.03125)]
+
+
 @SETTINGS
 @given(st.one_of(disk_team(min_n=2, max_n=7), strongly_heterogeneous()))
+@example(COINCIDENT_BISECTOR)
 def test_cells_agree_with_brute_force_grid(agents):
     pts = grid_points(REGION, 0.02)
     full = awgv_membership(pts, agents, limited=False)
@@ -56,6 +64,20 @@ def test_cells_agree_with_brute_force_grid(agents):
     # polygonised arcs and branches (64 vertices per turn) stay within ~1 mm of the truth
     assert mismatches_away_from_boundary(awgv_cells(REGION, agents), full, pts, tol=1.5e-3) == 0
     assert mismatches_away_from_boundary(awgv_r_limited_cells(REGION, agents), limited, pts, tol=1.5e-3) == 0
+
+
+def test_coincident_agents_with_zero_semi_axis_split_by_the_bisector():
+    """a_ij = 0 for agents 1e-13 m apart (r_i = 0, r_j = 1/32, R = 1/4): H_ij is the bisector
+    half-plane, so G_i^R is half of i's disk and G_j^R is empty; the laws stay finite."""
+    agents = COINCIDENT_BISECTOR
+    assert awgv_semi_axis(0.25, 0.0, 0.21875, 0.03125) == 0.0
+    cells = awgv_r_limited_cells(REGION, agents)
+    assert cells[1].is_empty
+    assert abs(cells[0].area - 0.5 * np.pi * 0.25**2) < 2e-3 * 0.5 * np.pi * 0.25**2  # inscribed arcs
+    assert cells[0].bounds[2] <= 1e-8  # the half x ≤ 0 (the bisector, moved out by at most 1 nm)
+    state = coverage_step("awgv", REGION, agents)
+    assert abs(state.cell_mass[0] - 0.5 * np.pi * 0.25**2) < 1e-9 and state.cell_mass[1] == 0.0
+    assert np.isfinite(state.u).all()
 
 
 @settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])

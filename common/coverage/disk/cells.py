@@ -13,7 +13,9 @@ they are found with a growing search radius that is verified per cell.
 Degenerate cases (each tested against a brute-force grid):
 - coincident agents (closer than 1 nm): the larger (guaranteed) radius wins the whole
   cell; exact ties (equal radii and r_i + r_j = 0) go to the lower index, so cells never
-  double count;
+  double count; AWGV a_ij = 0 without a tie (r_i + r_j > 0) keeps the exact answer, the
+  bisector half-plane of the two points (a straight row at slack c_ij), unless they are
+  the same point;
 - AWGV |a_ij| ≥ c_ij: a_ij ≥ c_ij > 0 makes H_ij (hence G_i) empty, a_ij ≤ −c_ij makes H_ij
   the whole plane; a_ij < 0 with |a_ij| < c_ij is the non-convex side of the branch;
 - an agent on ∂Ω, outside Ω or outside its own power cell: the ray segments get a lower
@@ -102,9 +104,19 @@ def _hyperbola_rows(q, Rg, r, pairs, empty: np.ndarray, reach: np.ndarray, direc
     loses = degenerate & ((a > 0) | (tie & (own > oth)))
     empty[own[loses]] = True
     ok = ~degenerate & (c - a < reach[own])
-    own, oth, diff, a, p = own[ok], oth[ok], diff[ok], a[ok], p[ok]
-    return geo.PolarConstraints.make(own, False, a / p, 0.5 * diff[:, 0] / p, 0.5 * diff[:, 1] / p,
-                                     geo.HYPERBOLA, oth)
+    # Coincident agents with a_ij = 0 but no tie (r_i + r_j > 0): ∂H_ij is still the
+    # perpendicular bisector (‖q−q_j‖ = ‖q−q_i‖, a line for every c > 0), so H_ij is the
+    # half-plane n·x ≤ c, n = (q_j − q_i)/2c, not the whole plane: a straight row at slack c
+    # (moved out to 1 nm by _halfplane_rows like any line through q_i).  Its partner row
+    # (a_ji = r_i + r_j > 0 ≥ c) is empty, as above.
+    bisector = coincident & (a == 0.0) & ~tie & (c > 0)
+    rows = geo.PolarConstraints.make(own[ok], False, a[ok] / p[ok], 0.5 * diff[ok, 0] / p[ok],
+                                     0.5 * diff[ok, 1] / p[ok], geo.HYPERBOLA, oth[ok])
+    if not bisector.any():
+        return rows
+    half = _halfplane_rows(own[bisector], diff[bisector] / (2.0 * c[bisector])[:, None], c[bisector],
+                           geo.POWER, oth[bisector])
+    return geo.PolarConstraints.concat([rows, half])
 
 
 @dataclass
