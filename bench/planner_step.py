@@ -88,8 +88,16 @@ def core_step(scheme, region, agents, dt=0.05):
 
     state = coverage_step(scheme, region, agents)
     new_positions = constrain_step(region, agents, np.asarray(state.u), dt)
-    len(state.cells)  # the polygons, which the planner publishes every step (disk schemes build them on demand)
+    cell_geometry(state)
     return state, new_positions
+
+
+def cell_geometry(state):
+    """The cells' geometry the planner publishes every step: the disk schemes' vertex arrays
+    (`cells.rings()`, which the planner sends; shapely polygons only for cells that are not one
+    star-shaped ring), or the shapely cells of the anisotropic scheme."""
+    rings = getattr(state.cells, "rings", None)
+    return rings() if rings is not None else len(state.cells)
 
 
 # ---------------------------------------------------------------------------------------------

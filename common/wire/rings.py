@@ -29,6 +29,29 @@ def polygon_rings(geom: BaseGeometry) -> list[PolygonRings]:
     return out[:64]
 
 
+def cells_rings(cells: Sequence[BaseGeometry]) -> list[list[PolygonRings]]:
+    """Every cell as wire polygons, as polygon_rings gives them.  Cells that carry their own
+    vertex arrays (the disk schemes' lazy cells: `rings()` → per cell [(exterior, holes,
+    area)]) are sent from those, so no shapely geometry is built for a star-shaped cell;
+    any other sequence goes through polygon_rings."""
+    arrays = getattr(cells, "rings", None)
+    if arrays is None:
+        return [polygon_rings(c) for c in cells]
+    out = []
+    for parts in arrays():
+        wire = []
+        for ext, holes, area in parts:
+            if area <= 1e-12 or len(ext) < 3:
+                continue
+            if len(ext) + 1 > MAX_RING_POINTS:  # as polygon_rings: simplified by 0.1 mm
+                wire.extend(polygon_rings(Polygon(ext, holes)))
+                continue
+            wire.append(PolygonRings(exterior=[tuple(v) for v in ext.tolist()],
+                                     holes=[[tuple(v) for v in h.tolist()] for h in holes if len(h) >= 3][:64]))
+        out.append(wire[:64])
+    return out
+
+
 def rings_polygon(rings: Sequence[PolygonRings]) -> BaseGeometry:
     """A recorded cell (its pieces' PolygonRings) as one shapely geometry (empty Polygon if none)."""
     polys = [Polygon(p.exterior, p.holes) for p in rings]

@@ -27,7 +27,7 @@ from common.trust.acceptance import PoseIntake
 from common.trust.clock import KeyedRateGate, age_s
 from common.wire.keys import all_robots_key, alive_all, cells_key, parse_key, target_key
 from common.wire.messages import CoverageSnapshot, RobotCell, RobotPose, Target, now_ns
-from common.wire.rings import polygon_rings
+from common.wire.rings import cells_rings
 
 
 class Planner:
@@ -167,8 +167,9 @@ class Planner:
                 self.protocol.start_round(new_targets, time.monotonic(), new_headings)
                 self.counters["rounds"] += 1
             targets = {i: tuple(self.protocol.targets[i]) for i in ids if i in self.protocol.targets}
-            for i, agent, cell in zip(ids, agents, state.cells):
-                snapshot_cells.append(RobotCell(robot=i, cell=polygon_rings(cell), x=active[i].x, y=active[i].y,
+            # the cells' coordinates, not shapely geometry (star-shaped disk cells skip it)
+            for i, agent, rings in zip(ids, agents, cells_rings(state.cells)):
+                snapshot_cells.append(RobotCell(robot=i, cell=rings, x=active[i].x, y=active[i].y,
                                                 guaranteed_radius=agent.guaranteed_radius))
         for i, pose in held.items():
             # a held robot is told to stay where it was last seen, never to chase an old target

@@ -136,8 +136,19 @@ class DiskCells:
     def n(self) -> int:
         return len(self.positions)
 
-    def polygons(self, max_step: float = geo.TWO_PI / 64) -> list[BaseGeometry]:
-        return geo.pieces_to_cells(self.pieces, self.positions, self.n, max_step)
+    def polygons(self, max_step: float = geo.TWO_PI / 64, owners: Sequence[int] | None = None) -> list[BaseGeometry]:
+        """The cells as shapely polygons (n,); with `owners`, only those agents' (the rest empty)."""
+        pieces = self.pieces
+        if owners is not None:
+            keep = np.isin(pieces.owner, np.asarray(owners, np.int64))
+            pieces = geo.PolarPieces(pieces.owner[keep], pieces.psi0[keep], pieces.psi1[keep], pieces.hi[keep],
+                                     pieces.lo[keep], pieces.constraints)
+        return geo.pieces_to_cells(pieces, self.positions, self.n, max_step)
+
+    def star_rings(self, max_step: float = geo.TWO_PI / 64) -> list:
+        """The cells that are one star-shaped ring about their agent as vertex arrays, without
+        shapely (envelope.pieces_to_rings): (exterior, area), [] if empty, None otherwise."""
+        return geo.pieces_to_rings(self.pieces, self.positions, self.n, max_step)
 
     def masses(self, density) -> np.ndarray:
         return geo.piece_masses(self.pieces, self.positions, self.n, density)

@@ -534,6 +534,84 @@ def piece_masses(pieces: PolarPieces, origins: np.ndarray, n: int, density, node
 
 
 _POLY_TAU_STEP = 0.08  # hyperbola pieces: polygon vertices at most this Δτ apart
+_RING_MERGE = 1e-12    # m: ring vertices closer than this to the next one are one vertex
+
+
+def _upper_vertices(pieces: PolarPieces, origins: np.ndarray, max_step: float):
+    """The cells' upper-chain vertices (floor frame, m) and how they group, shared by
+    pieces_to_cells and pieces_to_rings: (which piece each vertex is on, the vertices (V, 2),
+    the vertices minus their agent's position, vertices per piece, the first / end piece of
+    each owner, whether consecutive owners change, and which owners' cells are one
+    star-shaped ring about the agent: no gap, no lower chain, the full turn, ≥ 3 vertices).
+
+    Arcs and straight edges: vertices on the rays ψ = ψ0 + k Δψ/m (k < m; straight pieces
+    m = 1, their start), at t = 1/w_hi(ψ).  Branches: every Δτ ≤ 0.08 in the hyperbolic
+    parameter, as chords on their convex side and as intersections of consecutive tangents
+    on the non-convex side (a < 0)."""
+    P = len(pieces.owner)
+    cons = pieces.constraints
+    hi = pieces.hi
+    kind = cons.kind[hi]
+    hyp = kind == HYPERBOLA
+    any_hyp = bool(hyp.any())
+    splits = np.ones(P, np.int64)
+    disk = kind == DISK
+    splits[disk] = np.ceil((pieces.psi1 - pieces.psi0)[disk] / max_step - 1e-9).astype(np.int64).clip(1)
+    if any_hyp:
+        hyp_idx = np.flatnonzero(hyp)
+        centre, ex, ey, a, b, t0, t1, qi = _branch_frame(pieces, origins, hyp_idx)
+        splits[hyp_idx] = np.ceil(np.abs(t1 - t0) / _POLY_TAU_STEP).astype(np.int64).clip(1)
+        concave = hyp & (cons.alpha[hi] < 0)
+        samples = splits + concave
+    else:
+        samples = splits
+    which, k = _segments(samples)
+    frac = k / splits[which]
+    # every vertex first as a ray point t = 1/w(ψ) (exact for arcs and edges)
+    psi0 = pieces.psi0[which]
+    psi = psi0 + (pieces.psi1[which] - psi0) * frac
+    cos_p, sin_p = np.cos(psi), np.sin(psi)
+    row = hi[which]
+    t = 1.0 / (cons.alpha[row] + cons.beta[row] * cos_p + cons.gamma[row] * sin_p)
+    rel = np.empty((len(which), 2))
+    rel[:, 0] = t * cos_p
+    rel[:, 1] = t * sin_p
+    if any_hyp:
+        slot = np.full(P, -1, np.int64)
+        slot[hyp_idx] = np.arange(len(hyp_idx))
+        on = np.flatnonzero(hyp[which])
+        f = slot[which[on]]
+        tau = t0[f] + (t1[f] - t0[f]) * frac[on]
+        ch, sh = np.cosh(tau), np.sinh(tau)
+        ach, bsh = (a[f] * ch)[:, None], (b[f] * sh)[:, None]
+        B = (centre[f] - qi[f]) + ach * ex[f] + bsh * ey[f]
+        rel[on] = B
+        cav = concave[which[on]]
+        if cav.any():
+            # on concave pieces vertex k (k ≥ 1) is the meeting point of the tangents at k−1 and k
+            dB = ((a[f] * sh)[:, None] * ex[f] + (b[f] * ch)[:, None] * ey[f]) * (t1[f] - t0[f])[:, None]
+            kk = k[on]
+            inner = np.flatnonzero(cav & (kk < splits[which[on]]))  # sample k with a successor in its piece
+            nxt = inner + 1
+            T0, T1 = dB[inner], dB[nxt]
+            den = _cross(T0, T1)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                s = _cross(B[nxt] - B[inner], T1) / den
+            X = np.where((np.abs(den) > 1e-300)[:, None] & np.isfinite(s)[:, None], B[inner] + s[:, None] * T0,
+                         0.5 * (B[inner] + B[nxt]))
+            rel[on[nxt]] = X
+    own = pieces.owner
+    verts = origins[own[which]] + rel
+    change = own[1:] != own[:-1]
+    bounds = np.flatnonzero(np.concatenate(([True], change, [True])))
+    first, stop = bounds[:-1], bounds[1:]
+    gap_after = np.concatenate(((pieces.psi0[1:] - pieces.psi1[:-1] > 1e-9) | change, [True]))
+    gaps = np.add.reduceat(gap_after.astype(np.int64), first) - 1  # internal gaps per owner
+    lows = np.add.reduceat((pieces.lo >= 0).astype(np.int64), first)
+    simple = (gaps == 0) & (lows == 0) & (pieces.psi0[first] <= 1e-12) & (pieces.psi1[stop - 1] >= TWO_PI - 1e-12)
+    vcount = np.add.reduceat(samples, first)
+    simple &= vcount >= 3  # fewer vertices: no area
+    return which, verts, rel, samples, first, stop, change, simple
 
 
 def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: float = TWO_PI / 64) -> list[BaseGeometry]:
@@ -546,46 +624,10 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     P = len(pieces.owner)
     if P == 0:
         return cells
-    cons = pieces.constraints
-    kind = cons.kind[pieces.hi]
-    hyp = kind == HYPERBOLA
-    splits = np.ones(P, np.int64)
-    disk = kind == DISK
-    splits[disk] = np.ceil((pieces.psi1 - pieces.psi0)[disk] / max_step - 1e-9).astype(np.int64).clip(1)
-    if hyp.any():
-        _, _, _, _, _, t0, t1, _ = _branch_frame(pieces, origins, np.flatnonzero(hyp))
-        splits[hyp] = np.ceil(np.abs(t1 - t0) / _POLY_TAU_STEP).astype(np.int64).clip(1)
-    concave = hyp & (cons.alpha[pieces.hi] < 0)
-    # Flat samples: v = k/m for k < m (k ≤ m on concave pieces, whose chain needs the end tangent).
-    samples = splits + concave
-    which, k = _segments(samples)
-    v = (k / splits[which])[:, None]
-    B, dB = upper_curve(pieces, origins, which, v)
-    B, dB = B[:, 0], dB[:, 0]
-    verts = origins[pieces.owner[which]] + B
-    if concave.any():
-        # on concave pieces vertex k (k ≥ 1) is the meeting point of the tangents at k−1 and k
-        nxt = np.r_[np.arange(1, len(which)), len(which) - 1]
-        inner = concave[which] & (k < splits[which])  # sample k with a successor in its piece
-        a, b = np.flatnonzero(inner), nxt[inner]
-        T0, T1 = dB[a], dB[b]
-        den = _cross(T0, T1)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s = _cross(B[b] - B[a], T1) / den
-        X = np.where((np.abs(den) > 1e-300)[:, None] & np.isfinite(s)[:, None], B[a] + s[:, None] * T0, 0.5 * (B[a] + B[b]))
-        verts[b] = origins[pieces.owner[which[b]]] + X
+    which, verts, _, samples, first, stop, change, simple = _upper_vertices(pieces, origins, max_step)
     vstart = np.cumsum(samples) - samples
     own = pieces.owner
-    change = own[1:] != own[:-1]
-    bounds = np.flatnonzero(np.concatenate(([True], change, [True])))
-    first, stop = bounds[:-1], bounds[1:]
-    gap_after = np.concatenate(((pieces.psi0[1:] - pieces.psi1[:-1] > 1e-9) | change, [True]))
-    gaps = np.add.reduceat(gap_after.astype(np.int64), first) - 1  # internal gaps per owner
-    lows = np.add.reduceat((pieces.lo >= 0).astype(np.int64), first)
-    simple = (gaps == 0) & (lows == 0) & (pieces.psi0[first] <= 1e-12) & (pieces.psi1[stop - 1] >= TWO_PI - 1e-12)
     # Star-shaped cells around their agent (the usual case): one ring each, built vectorised.
-    vcount = np.add.reduceat(samples, first)
-    simple &= vcount >= 3  # fewer vertices: no area
     simple_owner = own[first[simple]]
     if len(simple_owner):
         if simple.all():  # every piece's owner is simple: rings are the owner runs in order
@@ -631,6 +673,11 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
                 upper = np.vstack([upper, hi_end[run[-1]][None]])
                 lower = np.vstack([lo_start[run], lo_end[run[-1]][None]])[::-1]
                 ring = np.vstack([upper, lower])
+                # where the chains meet (t_lo = t_hi at a window's end) their two end points differ
+                # by rounding only; such a 1e-17 m edge makes the ring self-intersect (and
+                # make_valid costs milliseconds), so points that close to the next are dropped
+                step = np.abs(ring - np.roll(ring, -1, axis=0)).max(axis=1)
+                ring = ring[step > _RING_MERGE]
             if len(ring) >= 3:
                 poly = _clean(Polygon(ring))
                 if not poly.is_empty:
@@ -642,6 +689,51 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
             cells[i] = merged if merged.geom_type in ("Polygon", "MultiPolygon") else MultiPolygon(
                 [g for g in merged.geoms if g.geom_type == "Polygon"])
     return cells
+
+
+_STAR_MIN_TURN = 1e-7    # rad: consecutive ring vertices at least this far apart in angle about q_i
+_STAR_MIN_RADIUS = 1e-6  # m: and at least this far from q_i, for a ring to be taken as simple unchecked
+
+
+def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: float = TWO_PI / 64):
+    """The star-shaped cells' boundaries as vertex arrays, without building shapely geometry:
+    a list of n entries, each (exterior (k, 2) counter-clockwise, not closed, floor frame m;
+    area m²) for a cell that is one ring about its agent, [] for an empty cell, or None for a
+    cell that needs pieces_to_cells (gaps, a lower chain, several parts, or a ring this check
+    cannot prove simple).
+
+    The vertices are pieces_to_cells' (so the coordinates equal its polygons' exactly).  The
+    ring is known simple when, seen from q_i, every vertex is ≥ 1 µm away and the polar angle
+    strictly increases from vertex to vertex (by ≥ 1e-7 rad, far above the rounding of the
+    coordinates) through exactly one turn: each edge then lies inside its own wedge, so no
+    two edges can meet except at a shared vertex (a valid polygon, of positive area)."""
+    out: list = [[] for _ in range(n)]
+    if len(pieces.owner) == 0:
+        return out
+    which, verts, rel, samples, first, stop, change, simple = _upper_vertices(pieces, origins, max_step)
+    owners = pieces.owner[first]
+    for i in owners[~simple].tolist():
+        out[i] = None
+    if not simple.any():
+        return out
+    vcount = np.add.reduceat(samples, first)
+    vfirst = np.cumsum(vcount) - vcount
+    if not simple.all():
+        take = np.repeat(simple, vcount)
+        verts, rel, vcount, owners = verts[take], rel[take], vcount[simple], owners[simple]
+        vfirst = np.cumsum(vcount) - vcount
+    nxt = np.arange(1, len(rel) + 1)
+    nxt[vfirst + vcount - 1] = vfirst  # each ring closes on its first vertex
+    x, y = rel[:, 0], rel[:, 1]
+    xn, yn = x[nxt], y[nxt]
+    step = np.arctan2(x * yn - y * xn, x * xn + y * yn)
+    turn = np.add.reduceat(step, vfirst)
+    ok = np.minimum.reduceat(np.minimum(step - _STAR_MIN_TURN, np.hypot(x, y) - _STAR_MIN_RADIUS), vfirst) > 0
+    ok &= np.abs(turn - TWO_PI) < 1e-6
+    area = 0.5 * np.add.reduceat(x * yn - y * xn, vfirst)  # shoelace about q_i (translation-free)
+    for i, good, s, c, a in zip(owners.tolist(), ok.tolist(), vfirst.tolist(), vcount.tolist(), area.tolist()):
+        out[i] = (verts[s:s + c], a) if good else None
+    return out
 
 
 def _clean(poly: Polygon) -> BaseGeometry:

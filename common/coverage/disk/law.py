@@ -36,17 +36,40 @@ from common.coverage.types import Agent, CoverageState, DiskScheme
 class LazyCells(Sequence):
     """A read-only list of cells computed on first use.  The laws and H never use the polygons
     (they integrate on the exact curves), so a step that only needs u and H (a simulation, a
-    sweep) does not pay for them; the planner, which publishes the cells, computes them once."""
+    sweep) does not pay for them; the planner, which publishes the cells, computes them once.
 
-    def __init__(self, compute: Callable[[], list[BaseGeometry]]) -> None:
+    rings(): the same cells as vertex arrays, for a publisher that needs coordinates, not
+    shapely geometry (the planner's snapshot): star-shaped cells (the usual case) come straight
+    from the envelope's vertices, the others from the polygons."""
+
+    def __init__(self, compute: Callable[[], list[BaseGeometry]],
+                 star_rings: Callable[[], list] | None = None,
+                 some: Callable[[list[int]], list[BaseGeometry]] | None = None) -> None:
         self._compute: Callable[[], list[BaseGeometry]] | None = compute
         self._cells: list[BaseGeometry] | None = None
+        self._star_rings = star_rings  # per cell (exterior, area), [] (empty) or None (not one star ring)
+        self._some = some              # the polygons of some cells only (the rest empty)
+        self._rings: list[list[Ring]] | None = None
 
     def _get(self) -> list[BaseGeometry]:
         if self._cells is None:
             assert self._compute is not None
             self._cells, self._compute = self._compute(), None
         return self._cells
+
+    def rings(self) -> list[list[Ring]]:
+        """Per cell, its polygons as (exterior (k, 2), holes [(h, 2)], area m²): rings counter-
+        clockwise as the polygons' (same coordinates), not closed, floor frame (m); [] if empty."""
+        if self._rings is None:
+            fast = self._star_rings() if self._star_rings is not None and self._cells is None else None
+            if fast is None:
+                self._rings = [geometry_rings(c) for c in self._get()]
+            else:
+                rest = [k for k, ring in enumerate(fast) if ring is None]
+                polys = (self._some(rest) if self._some is not None else self._get()) if rest else None
+                self._rings = [[(ring[0], [], ring[1])] if ring else (geometry_rings(polys[k]) if ring is None else [])
+                               for k, ring in enumerate(fast)]
+        return self._rings
 
     def __getitem__(self, k):
         return self._get()[k]
@@ -61,6 +84,18 @@ class LazyCells(Sequence):
 
     def __repr__(self) -> str:
         return f"LazyCells({'not computed' if self._cells is None else self._cells!r})"
+
+
+Ring = tuple  # (exterior (k, 2) ndarray, holes: list of (h, 2) ndarrays, area m²)
+
+
+def geometry_rings(geom: BaseGeometry) -> list[Ring]:
+    """A (Multi)Polygon cell's polygon parts as (exterior, holes, area), rings not closed (m)."""
+    if geom is None or geom.is_empty:
+        return []
+    parts = [geom] if geom.geom_type == "Polygon" else [g for g in getattr(geom, "geoms", []) if g.geom_type == "Polygon"]
+    return [(np.asarray(p.exterior.coords)[:-1], [np.asarray(h.coords)[:-1] for h in p.interiors], float(p.area))
+            for p in parts]
 
 
 def _phi(density: Density, pts: np.ndarray) -> np.ndarray | float:
@@ -164,7 +199,7 @@ def disk_state(scheme: DiskScheme, region: Region, agents: Sequence[Agent], dens
         if full_cells else None
     return CoverageState(
         scheme=scheme,
-        cells=LazyCells(limited.polygons),  # type: ignore[arg-type]
+        cells=LazyCells(limited.polygons, limited.star_rings, lambda owners: limited.polygons(owners=owners)),  # type: ignore[arg-type]
         full_cells=full,
         common_region=None,
         cell_mass=mass,

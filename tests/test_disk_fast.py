@@ -1,0 +1,42 @@
+"""The disk engine's fast paths against its reference paths: what the planner publishes from
+vertex arrays (no shapely geometry for star-shaped cells) equals polygon_rings of the
+shapely cells, coordinate for coordinate."""
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from common.coverage.laws import coverage_step
+from common.coverage.types import Agent
+from common.wire.rings import cells_rings, polygon_rings
+from tests.disk_reference import REGION, disk_team
+
+SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+@SETTINGS
+@given(disk_team(min_n=1, max_n=10), st.sampled_from(["power", "awgv"]))
+def test_published_rings_equal_the_polygons_rings(agents, scheme):
+    fast = coverage_step(scheme, REGION, agents)
+    wire = cells_rings(fast.cells)            # vertex arrays; shapely only for non-star cells
+    reference = [polygon_rings(c) for c in coverage_step(scheme, REGION, agents).cells]
+    assert wire == reference
+
+
+def test_star_check_sends_the_usual_cells_without_shapely():
+    """Spread agents: every cell is one star-shaped ring about its agent, so none is built
+    with shapely; an agent outside its own power cell (a lower chain) is, and still matches."""
+    agents = [Agent("a", (-0.3, -0.2), sensing_radius=0.2), Agent("b", (0.2, 0.25), sensing_radius=0.22),
+              Agent("c", (0.25, -0.3), sensing_radius=0.18)]
+    state = coverage_step("power", REGION, agents)
+    rings = state.cells.rings()
+    assert state.cells._cells is None  # no polygon was built
+    assert [len(parts) for parts in rings] == [1, 1, 1]
+    # b's power half-plane passes 6.25 cm behind a (slack (d² + R_a² − R_b²)/2d < 0): a's cell
+    # is a cap of its disk that misses q_a, with a lower chain, so it is built with shapely
+    crowded = [Agent("a", (0.0, 0.0), sensing_radius=0.2), Agent("b", (0.1, 0.0), sensing_radius=0.25)]
+    state = coverage_step("power", REGION, crowded)
+    assert state.cells._star_rings()[0] is None and state.cells.rings()[0][0][2] > 1e-3
+    assert cells_rings(state.cells) == [polygon_rings(c) for c in coverage_step("power", REGION, crowded).cells]
+    assert np.isfinite(state.u).all()
