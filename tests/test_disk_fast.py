@@ -40,3 +40,27 @@ def test_star_check_sends_the_usual_cells_without_shapely():
     assert state.cells._star_rings()[0] is None and state.cells.rings()[0][0][2] > 1e-3
     assert cells_rings(state.cells) == [polygon_rings(c) for c in coverage_step("power", REGION, crowded).cells]
     assert np.isfinite(state.u).all()
+
+
+@SETTINGS
+@given(disk_team(min_n=1, max_n=12), st.sampled_from(["power", "awgv"]))
+def test_dense_envelope_gives_the_flat_reference_pieces(agents, scheme):
+    """polar_envelope's dense small-n path (every crossing cuts, (n, K) tables) and the flat
+    reference path (pruned crossings, segment bookkeeping) find the same pieces: same owners
+    and rows, corners within 1e-12 rad, so the masses and laws agree to rounding."""
+    from common.coverage.density import UNIFORM
+    from common.coverage.disk import envelope as geo
+    from common.coverage.disk.cells import DiskCells, disk_cells
+    from common.coverage.disk.law import disk_law
+
+    cells = disk_cells(scheme, REGION, agents)
+    n = len(agents)
+    dense = geo.polar_envelope(cells.pieces.constraints, n, 8, dense=True)
+    flat = geo.polar_envelope(cells.pieces.constraints, n, 8, dense=False)
+    for f in ("owner", "hi", "lo"):
+        assert np.array_equal(getattr(dense, f), getattr(flat, f)), f
+    assert np.abs(dense.psi0 - flat.psi0).max(initial=0) <= 1e-12
+    assert np.abs(dense.psi1 - flat.psi1).max(initial=0) <= 1e-12
+    ref = DiskCells(scheme, True, cells.positions, cells.radii, flat, cells.pairs, cells.empty, cells.uncertainty)
+    assert np.allclose(cells.masses(UNIFORM), ref.masses(UNIFORM), rtol=0, atol=1e-13)
+    assert np.allclose(disk_law(cells, UNIFORM), disk_law(ref, UNIFORM), rtol=0, atol=1e-11)

@@ -157,6 +157,12 @@ class DiskCells:
 def _arrays(agents: Sequence[Agent]):
     """Positions (n, 2), radii and uncertainties (n,), validated: a bad agent raises
     ValueError naming the agent, the field and the value."""
+    try:  # one table for the usual, valid team; anything odd is checked field by field below
+        table = np.array([(*a.position, a.sensing_radius, a.uncertainty) for a in agents], float)
+    except (TypeError, ValueError):
+        table = None
+    if table is not None and table.shape == (len(agents), 4) and np.isfinite(table).all() and (table[:, 2] > 0).all() and (table[:, 3] >= 0).all():
+        return table[:, :2].copy(), table[:, 2].copy(), table[:, 3].copy()
     try:
         q = np.array([a.position for a in agents], float).reshape(-1, 2)
         R = np.array([a.sensing_radius for a in agents], float)

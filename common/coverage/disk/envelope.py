@@ -113,9 +113,11 @@ class PolarConstraints:
     def make(owner, lower, alpha, beta, gamma, kind, other) -> "PolarConstraints":
         k = len(np.atleast_1d(owner))
 
-        def b(x, dt):  # a fresh (k,) array of dtype dt; scalars are filled (cheaper than broadcast_to)
+        def b(x, dt):  # a (k,) array of dtype dt; scalars are filled (cheaper than broadcast_to)
+            if type(x) is np.ndarray and x.dtype == dt and x.shape == (k,):
+                return x  # the callers pass freshly computed arrays: no copy
             x = np.asarray(x, dt)
-            return np.full(k, x, dt) if x.ndim == 0 else (x.copy() if x.shape == (k,) else np.broadcast_to(x, (k,)).copy())
+            return np.full(k, x, dt) if x.ndim == 0 else np.broadcast_to(x, (k,)).copy()
         return PolarConstraints(b(owner, np.int64), b(lower, bool), b(alpha, float), b(beta, float),
                                 b(gamma, float), b(kind, np.int64), b(other, np.int64))
 
@@ -176,8 +178,15 @@ def _even_angles(samples: int, agents: int) -> np.ndarray:
     return out
 
 
-def polar_envelope(cons: PolarConstraints, n: int, samples: int = 8) -> PolarPieces:
+_DENSE_AGENTS = 16  # polar_envelope's dense path: at most this many agents ...
+_DENSE_ROWS = 16    # ... with at most this many rows each
+
+
+def polar_envelope(cons: PolarConstraints, n: int, samples: int = 8, dense: bool | None = None) -> PolarPieces:
     """The pieces of the cells of n agents described by `cons` (see module docstring).
+
+    dense: None picks the dense small-n path (_dense_envelope) for at most 16 agents of at most
+    16 rows each, False forces the flat reference path below (what the tests compare with).
 
     Exact: every change of the active constraints (a corner of a cell, or an end of a
     feasible angular window) is a crossing of two of the owner's sinusoids, so all pairwise
@@ -192,6 +201,10 @@ def polar_envelope(cons: PolarConstraints, n: int, samples: int = 8) -> PolarPie
     C = len(owner)
     row_count = np.bincount(owner, minlength=n) if C else np.zeros(n, np.int64)
     row_start = (np.cumsum(row_count) - row_count).astype(np.int64)
+    if dense is not False and C and n <= _DENSE_AGENTS:
+        rows_max = int(row_count.max())
+        if rows_max <= _DENSE_ROWS:
+            return _dense_envelope(cons, n, samples, row_count, row_start, rows_max)
     # All pairs of rows of the same owner: a < b.
     later = (row_start[owner] + row_count[owner] - np.arange(C) - 1) if C else np.zeros(0, np.int64)
     ra, k = _segments(later)
@@ -235,14 +248,80 @@ def polar_envelope(cons: PolarConstraints, n: int, samples: int = 8) -> PolarPie
     lo = np.minimum.reduceat(np.where(low & (w_dn == w_lo[piece_of]), rows, big), starts)
     lo = np.where(lo == big, -1, lo)
     feasible = (w_hi > 0) & (hi != big) & (w_lo > w_hi)
-    p_owner, p0, p1, hi, lo = p_owner[feasible], p0[feasible], p1[feasible], hi[feasible], lo[feasible]
-    # Merge neighbouring pieces with the same state inside one even-angle bin (fewer Gauss
-    # nodes; bins keep every piece narrower than 2π/samples for the quadrature).
+    return _merge_pieces(p_owner[feasible], p0[feasible], p1[feasible], hi[feasible], lo[feasible], cons, samples)
+
+
+@lru_cache(maxsize=64)
+def _row_pairs(k: int) -> tuple[np.ndarray, np.ndarray]:
+    """All column pairs a < b of k columns (cached, read-only)."""
+    a, b = np.triu_indices(k, 1)
+    a.setflags(write=False)
+    b.setflags(write=False)
+    return a, b
+
+
+@lru_cache(maxsize=64)
+def _even_grid(samples: int, agents: int) -> np.ndarray:
+    """The even angles 0, 2π/samples, ..., 2π as an (agents, samples + 1) table (cached, read-only)."""
+    out = np.tile(np.linspace(0.0, TWO_PI, samples + 1), (agents, 1))
+    out.setflags(write=False)
+    return out
+
+
+def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.ndarray, row_start: np.ndarray,
+                    K: int) -> PolarPieces:
+    """polar_envelope for a few agents with few rows: the same pieces from (n, K) tables (rows
+    padded per agent) instead of flat segment bookkeeping, so a step costs a fixed ~90 numpy
+    calls whatever the row counts.  Differences from the flat path, none in the result: every
+    pair's two crossing angles cut (no pruning of crossings that cannot be on the envelope, and
+    pairs with no crossing or with a padding row give harmless extra cuts), since extra cuts
+    only split pieces that the merge below joins again (same rows, same even-angle bin)."""
+    owner = cons.owner
+    col = np.arange(len(owner)) - row_start[owner]
+    # padding rows: upper, w ≡ −1 < 1/R of the disk row every agent with rows has, so never active
+    A = np.full((n, K), -1.0)
+    A[owner, col] = cons.alpha
+    Bc = np.zeros((n, K))
+    Bc[owner, col] = cons.beta
+    Gc = np.zeros((n, K))
+    Gc[owner, col] = cons.gamma
+    low = np.zeros((n, K), bool)
+    low[owner, col] = cons.lower
+    ia, ib = _row_pairs(K)
+    db = Bc[:, ia] - Bc[:, ib]
+    dg = Gc[:, ia] - Gc[:, ib]
+    ratio = (A[:, ib] - A[:, ia]) / np.maximum(np.hypot(db, dg), 1e-250)  # (no overflow for |Δα| < 1e58)
+    base = np.arctan2(dg, db)
+    delta = np.arccos(np.minimum(np.maximum(ratio, -1.0), 1.0))
+    ang = np.concatenate((_even_grid(samples, n), base + delta, base - delta), axis=1)
+    ang[:, samples + 1:] %= TWO_PI
+    ang.sort(axis=1)
+    p0, p1 = ang[:, :-1], ang[:, 1:]
+    mid = 0.5 * (p0 + p1)
+    w = A[:, None, :] + Bc[:, None, :] * np.cos(mid)[:, :, None] + Gc[:, None, :] * np.sin(mid)[:, :, None]
+    low3 = low[:, None, :]
+    w_up = np.where(low3, -np.inf, w)
+    w_dn = np.where(low3, w, np.inf)
+    w_hi, w_lo = w_up.max(axis=2), w_dn.min(axis=2)
+    feasible = (w_hi > 0) & (w_lo > w_hi) & (p1 - p0 > 1e-12)
+    p_owner, m = np.nonzero(feasible)
+    start = row_start[p_owner]
+    hi = start + w_up.argmax(axis=2)[p_owner, m]   # first maximum: the lowest row, as the flat path
+    lo = np.where(w_lo[p_owner, m] < np.inf, start + w_dn.argmin(axis=2)[p_owner, m], -1)
+    return _merge_pieces(p_owner, p0[p_owner, m], p1[p_owner, m], hi, lo, cons, samples)
+
+
+def _merge_pieces(p_owner, p0, p1, hi, lo, cons: PolarConstraints, samples: int) -> PolarPieces:
+    """Merge neighbouring feasible pieces (sorted by owner, angle) with the same rows inside one
+    even-angle bin (fewer Gauss nodes; bins keep every piece narrower than 2π/samples)."""
+    if len(p_owner) == 0:
+        empty = np.zeros(0, np.int64)
+        return PolarPieces(empty, np.zeros(0), np.zeros(0), empty, empty, cons)
     bin_ = np.floor(0.5 * (p0 + p1) / (TWO_PI / samples)).astype(np.int64)
     cont = np.concatenate(([False], (p_owner[1:] == p_owner[:-1]) & (np.abs(p0[1:] - p1[:-1]) <= 1e-12)
                            & (hi[1:] == hi[:-1]) & (lo[1:] == lo[:-1]) & (bin_[1:] == bin_[:-1])))
     first = np.flatnonzero(~cont)
-    last = np.concatenate((first[1:] - 1, [len(p_owner) - 1])) if len(first) else first
+    last = np.concatenate((first[1:] - 1, [len(p_owner) - 1]))
     return PolarPieces(p_owner[first], p0[first], p1[last], hi[first], lo[first], cons)
 
 
@@ -256,6 +335,12 @@ def drop_slack_rows(cons: PolarConstraints, n: int) -> PolarConstraints:
     np.maximum.at(floor, cons.owner[up], (cons.alpha - amp)[up])
     keep = cons.lower | (cons.alpha + amp > floor[cons.owner]) | (cons.kind == DISK)
     return cons if keep.all() else cons.take(keep)
+
+
+def uniform_value(density) -> float:
+    """φ of a uniform density (its `value`, else φ at the origin)."""
+    value = getattr(density, "value", None)
+    return float(value) if isinstance(value, (int, float)) else float(density(np.zeros((1, 2)))[0])
 
 
 # ---------------------------------------------------------------------------------------
@@ -422,7 +507,7 @@ def _sector_mass(origin: np.ndarray, B: np.ndarray, dB: np.ndarray, wv: np.ndarr
     wv (P, k): weights of the v nodes; x, ws: Gauss nodes/weights in s."""
     jac = np.abs(_cross(B, dB))  # (P, k)
     if getattr(density, "is_uniform", False):
-        value = float(density(np.zeros((1, 2)))[0])
+        value = uniform_value(density)
         return 0.5 * value * (jac * wv).sum(axis=1)
     pts = origin[:, None, None, :] + x[None, None, :, None] * B[:, :, None, :]  # (P, kv, ks, 2)
     phi = np.asarray(density(pts.reshape(-1, 2)), float).reshape(pts.shape[:-1])
@@ -510,7 +595,7 @@ def piece_masses(pieces: PolarPieces, origins: np.ndarray, n: int, density, node
     if len(pieces.owner) == 0:
         return np.zeros(n)
     if getattr(density, "is_uniform", False):
-        value = float(density(np.zeros((1, 2)))[0])
+        value = uniform_value(density)
         return value * np.bincount(pieces.owner, weights=piece_areas(pieces, origins), minlength=n)
     x, wq = gauss_legendre(nodes)
     piece, v, wv, B, dB = upper_nodes(pieces, origins, nodes)
@@ -554,13 +639,14 @@ def _upper_vertices(pieces: PolarPieces, origins: np.ndarray, max_step: float):
     kind = cons.kind[hi]
     hyp = kind == HYPERBOLA
     any_hyp = bool(hyp.any())
-    splits = np.ones(P, np.int64)
-    disk = kind == DISK
-    splits[disk] = np.ceil((pieces.psi1 - pieces.psi0)[disk] / max_step - 1e-9).astype(np.int64).clip(1)
+    # vertices per piece: arcs every max_step rad, edges one, branches every Δτ ≤ 0.08
+    span = np.where(kind == DISK, (pieces.psi1 - pieces.psi0) * (1.0 / max_step) - 1e-9, 1.0)
     if any_hyp:
         hyp_idx = np.flatnonzero(hyp)
         centre, ex, ey, a, b, t0, t1, qi = _branch_frame(pieces, origins, hyp_idx)
-        splits[hyp_idx] = np.ceil(np.abs(t1 - t0) / _POLY_TAU_STEP).astype(np.int64).clip(1)
+        span[hyp_idx] = np.abs(t1 - t0) * (1.0 / _POLY_TAU_STEP)
+    splits = np.maximum(np.ceil(span), 1.0).astype(np.int64)
+    if any_hyp:
         concave = hyp & (cons.alpha[hi] < 0)
         samples = splits + concave
     else:

@@ -120,7 +120,7 @@ def disk_law(cells: DiskCells, density: Density = UNIFORM, nodes: int = 5) -> np
         # constant φ: ∫ n ds over an arc of radius R from ψ0 to ψ1 is R (sin ψ1 − sin ψ0, cos ψ0 − cos ψ1)
         arcs = np.flatnonzero(kind == geo.DISK)
         if len(arcs):
-            value = float(density(np.zeros((1, 2)))[0])
+            value = geo.uniform_value(density)
             R = value / p.constraints.alpha[p.hi[arcs]]
             psi0, psi1 = p.psi0[arcs], p.psi1[arcs]
             arc = np.empty((len(arcs), 2))
@@ -141,7 +141,7 @@ def disk_law(cells: DiskCells, density: Density = UNIFORM, nodes: int = 5) -> np
         if getattr(density, "is_uniform", False):
             idx = np.flatnonzero(hyp)
             if len(idx):
-                value = float(density(np.zeros((1, 2)))[0])
+                value = geo.uniform_value(density)
                 ti, tj = geo.branch_flux(p, q0, idx)
                 np.add.at(grad, p.owner[idx], value * ti)                       # G_i's own branch
                 np.add.at(grad, p.constraints.other[p.hi[idx]], -value * tj)    # moves with q_j too
