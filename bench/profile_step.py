@@ -5,10 +5,12 @@
     .venv/bin/python bench/profile_step.py power 8 --sort cumtime --top 40
 
 The step is bench/planner_step.py's core step (coverage_step + constrain_step + the cells'
-polygons, which the planner publishes) on the same team. Stages (disk schemes, each the fastest of
+geometry the planner publishes) on the same team. Stages (disk schemes, each the fastest of
 300 repeats, cumulative): the constraint rows and the polar envelope (cells), + the masses
-(Gauss nodes on every piece), + the laws, + the polygons. Then cProfile over 100 steps, with the
-number of Python-level calls per step: at small n that count, not the arithmetic, is the cost.
+(closed form for uniform φ), + the laws, + the cells' vertex rings the planner publishes (or,
+for comparison, the shapely polygons, which the step no longer builds for star-shaped cells).
+Then cProfile over 100 steps, with the number of Python-level calls per step: at small n that
+count, not the arithmetic, is the cost.
 """
 from __future__ import annotations
 
@@ -57,7 +59,8 @@ def main(argv=None) -> int:
         stages = [("cells (rows + envelope)", lambda: cells()),
                   ("+ masses", lambda: cells().masses(UNIFORM)),
                   ("+ laws", lambda: _laws(cells())),
-                  ("+ polygons", lambda: _laws(cells()).polygons())]
+                  ("+ rings (published)", lambda: _laws(cells()).star_rings()),
+                  ("(+ shapely polygons instead)", lambda: _laws(cells()).polygons())]
         for name, fn in stages:
             print(f"  {name:<26} {fastest(fn):.3f} ms")
     prof = cProfile.Profile()
