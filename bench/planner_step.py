@@ -295,17 +295,23 @@ def baseline_step(scheme, region, team, subset):
 # Timing
 # ---------------------------------------------------------------------------------------------
 
+CLOCK = time.perf_counter  # --clock cpu: time.thread_time (this thread's CPU time, not wall)
+
+
 def timed(fn, *, budget: float, min_repeats: int = 3, max_repeats: int = 200) -> tuple[float, float]:
-    """(median, min) wall time of fn() in seconds over repeats filling about `budget` seconds.
+    """(median, min) time of fn() in seconds (CLOCK) over repeats filling about `budget`
+    wall seconds.
 
     On a shared machine the minimum is the better estimate of the cost itself (load only
-    ever adds time); the median shows what a busy machine gives."""
+    ever adds time); the median shows what a busy machine gives.  With every core taken by
+    other work even the minimum is mostly waiting for a core: --clock cpu then counts only the
+    CPU time this thread got (still somewhat inflated by the contention for caches)."""
     times = []
     start = time.perf_counter()
     while len(times) < max_repeats:
-        t0 = time.perf_counter()
+        t0 = CLOCK()
         fn()
-        times.append(time.perf_counter() - t0)
+        times.append(CLOCK() - t0)
         if len(times) >= min_repeats and time.perf_counter() - start > budget:
             break
     return statistics.median(times), min(times)
@@ -358,7 +364,11 @@ def main(argv=None) -> int:
     ap.add_argument("--baseline-full", type=int, default=128, help="largest n whose baseline clips all n cells")
     ap.add_argument("--baseline-sample", type=int, default=16, help="cells the baseline clips above that n")
     ap.add_argument("--baseline-max", type=int, default=1024, help="no baseline above this n")
+    ap.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                    help="wall time (default), or this thread's CPU time (a machine whose cores are all busy)")
     args = ap.parse_args(argv)
+    global CLOCK
+    CLOCK = time.thread_time if args.clock == "cpu" else time.perf_counter
     sizes = [int(s) for s in args.sizes.split(",")] if args.sizes else \
         ([3, 8, 32] if args.quick else [3, 8, 32, 100, 128, 512, 1024])
     budget = args.budget if args.budget is not None else (0.2 if args.quick else 1.0)
@@ -368,19 +378,19 @@ def main(argv=None) -> int:
             ap.error(f"--schemes: unknown scheme {s!r}")
     import os
 
-    print(f"planner step = all cells + laws + constraint; wall time; numpy {np.__version__}, "
+    print(f"planner step = all cells + laws + constraint; {args.clock} time; numpy {np.__version__}, "
           f"shapely {shapely.__version__}; python {sys.version.split()[0]}; {os.cpu_count()} cores, "
           f"load average {os.getloadavg()[0]:.1f} at the start")
     print("| scheme      |     n |  core (ms) | core median  | baseline (ms) |   ratio |  law diff | baseline    |")
     print("|-------------|------:|-----------:|-------------:|--------------:|--------:|----------:|-------------|")
     rows = run(schemes, sizes, budget=budget, baseline_full=args.baseline_full,
                baseline_sample=args.baseline_sample, baseline_max=args.baseline_max)
-    targets = {8: 3.0, 100: 10.0, 1000: 100.0, 1024: 100.0}
+    targets = {3: 0.5, 8: 1.0, 100: 10.0, 1000: 100.0, 1024: 100.0}  # issue 16, AWGV and power (ms)
     checks = []
     for scheme, n, t_core, t_base, *_ in rows:
-        if scheme == "awgv" and n in targets:
-            ok = t_core * 1e3 < targets[n]
-            checks.append(f"AWGV n={n}: {t_core * 1e3:.2f} ms (target < {targets[n]:.0f} ms) {'met' if ok else 'NOT met'}")
+        if scheme in ("awgv", "power") and n in targets:
+            ok = t_core * 1e3 <= targets[n]
+            checks.append(f"{scheme} n={n}: {t_core * 1e3:.2f} ms (target <= {targets[n]:g} ms) {'met' if ok else 'NOT met'}")
         if n == 128 and t_base is not None:
             ok = t_base / t_core >= 20
             checks.append(f"{scheme} n=128: {t_base / t_core:.1f}x faster than the baseline "
