@@ -756,13 +756,12 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
             if full_turn and (pieces.lo[run] < 0).all():
                 ring = upper
             else:
-                upper = np.vstack([upper, hi_end[run[-1]][None]])
-                lower = np.vstack([lo_start[run], lo_end[run[-1]][None]])[::-1]
-                ring = np.vstack([upper, lower])
+                # upper chain, its end, then the lower chain back (its end, then the piece starts)
+                ring = np.concatenate((upper, hi_end[run[-1:]], lo_end[run[-1:]], lo_start[run[::-1]]))
                 # where the chains meet (t_lo = t_hi at a window's end) their two end points differ
                 # by rounding only; such a 1e-17 m edge makes the ring self-intersect (and
                 # make_valid costs milliseconds), so points that close to the next are dropped
-                step = np.abs(ring - np.roll(ring, -1, axis=0)).max(axis=1)
+                step = np.abs(ring - np.concatenate((ring[1:], ring[:1]))).max(axis=1)
                 ring = ring[step > _RING_MERGE]
             if len(ring) >= 3:
                 poly = _clean(Polygon(ring))
