@@ -13,7 +13,9 @@ they are found with a growing search radius that is verified per cell.
 Degenerate cases (each tested against a brute-force grid):
 - coincident agents (closer than 1 nm): the larger (guaranteed) radius wins the whole
   cell; exact ties (equal radii and r_i + r_j = 0) go to the lower index, so cells never
-  double count;
+  double count; AWGV a_ij = 0 without a tie (r_i + r_j > 0) keeps the exact answer, the
+  bisector half-plane of the two points (a straight row at slack c_ij), unless they are
+  the same point;
 - AWGV |a_ij| ≥ c_ij: a_ij ≥ c_ij > 0 makes H_ij (hence G_i) empty, a_ij ≤ −c_ij makes H_ij
   the whole plane; a_ij < 0 with |a_ij| < c_ij is the non-convex side of the branch;
 - an agent on ∂Ω, outside Ω or outside its own power cell: the ray segments get a lower
@@ -102,9 +104,19 @@ def _hyperbola_rows(q, Rg, r, pairs, empty: np.ndarray, reach: np.ndarray, direc
     loses = degenerate & ((a > 0) | (tie & (own > oth)))
     empty[own[loses]] = True
     ok = ~degenerate & (c - a < reach[own])
-    own, oth, diff, a, p = own[ok], oth[ok], diff[ok], a[ok], p[ok]
-    return geo.PolarConstraints.make(own, False, a / p, 0.5 * diff[:, 0] / p, 0.5 * diff[:, 1] / p,
-                                     geo.HYPERBOLA, oth)
+    # Coincident agents with a_ij = 0 but no tie (r_i + r_j > 0): ∂H_ij is still the
+    # perpendicular bisector (‖q−q_j‖ = ‖q−q_i‖, a line for every c > 0), so H_ij is the
+    # half-plane n·x ≤ c, n = (q_j − q_i)/2c, not the whole plane: a straight row at slack c
+    # (moved out to 1 nm by _halfplane_rows like any line through q_i).  Its partner row
+    # (a_ji = r_i + r_j > 0 ≥ c) is empty, as above.
+    bisector = coincident & (a == 0.0) & ~tie & (c > 0)
+    rows = geo.PolarConstraints.make(own[ok], False, a[ok] / p[ok], 0.5 * diff[ok, 0] / p[ok],
+                                     0.5 * diff[ok, 1] / p[ok], geo.HYPERBOLA, oth[ok])
+    if not bisector.any():
+        return rows
+    half = _halfplane_rows(own[bisector], diff[bisector] / (2.0 * c[bisector])[:, None], c[bisector],
+                           geo.POWER, oth[bisector])
+    return geo.PolarConstraints.concat([rows, half])
 
 
 @dataclass
@@ -124,8 +136,19 @@ class DiskCells:
     def n(self) -> int:
         return len(self.positions)
 
-    def polygons(self, max_step: float = geo.TWO_PI / 64) -> list[BaseGeometry]:
-        return geo.pieces_to_cells(self.pieces, self.positions, self.n, max_step)
+    def polygons(self, max_step: float = geo.TWO_PI / 64, owners: Sequence[int] | None = None) -> list[BaseGeometry]:
+        """The cells as shapely polygons (n,); with `owners`, only those agents' (the rest empty)."""
+        pieces = self.pieces
+        if owners is not None:
+            keep = np.isin(pieces.owner, np.asarray(owners, np.int64))
+            pieces = geo.PolarPieces(pieces.owner[keep], pieces.psi0[keep], pieces.psi1[keep], pieces.hi[keep],
+                                     pieces.lo[keep], pieces.constraints)
+        return geo.pieces_to_cells(pieces, self.positions, self.n, max_step)
+
+    def star_rings(self, max_step: float = geo.TWO_PI / 64) -> list:
+        """The cells that are one star-shaped ring about their agent as vertex arrays, without
+        shapely (envelope.pieces_to_rings): (exterior, area), [] if empty, None otherwise."""
+        return geo.pieces_to_rings(self.pieces, self.positions, self.n, max_step)
 
     def masses(self, density) -> np.ndarray:
         return geo.piece_masses(self.pieces, self.positions, self.n, density)
@@ -134,6 +157,12 @@ class DiskCells:
 def _arrays(agents: Sequence[Agent]):
     """Positions (n, 2), radii and uncertainties (n,), validated: a bad agent raises
     ValueError naming the agent, the field and the value."""
+    try:  # one table for the usual, valid team; anything odd is checked field by field below
+        table = np.array([(*a.position, a.sensing_radius, a.uncertainty) for a in agents], float)
+    except (TypeError, ValueError):
+        table = None
+    if table is not None and table.shape == (len(agents), 4) and np.isfinite(table).all() and (table[:, 2] > 0).all() and (table[:, 3] >= 0).all():
+        return table[:, :2].copy(), table[:, 2].copy(), table[:, 3].copy()
     try:
         q = np.array([a.position for a in agents], float).reshape(-1, 2)
         R = np.array([a.sensing_radius for a in agents], float)

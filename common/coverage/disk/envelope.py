@@ -113,9 +113,11 @@ class PolarConstraints:
     def make(owner, lower, alpha, beta, gamma, kind, other) -> "PolarConstraints":
         k = len(np.atleast_1d(owner))
 
-        def b(x, dt):  # a fresh (k,) array of dtype dt; scalars are filled (cheaper than broadcast_to)
+        def b(x, dt):  # a (k,) array of dtype dt; scalars are filled (cheaper than broadcast_to)
+            if type(x) is np.ndarray and x.dtype == dt and x.shape == (k,):
+                return x  # the callers pass freshly computed arrays: no copy
             x = np.asarray(x, dt)
-            return np.full(k, x, dt) if x.ndim == 0 else (x.copy() if x.shape == (k,) else np.broadcast_to(x, (k,)).copy())
+            return np.full(k, x, dt) if x.ndim == 0 else np.broadcast_to(x, (k,)).copy()
         return PolarConstraints(b(owner, np.int64), b(lower, bool), b(alpha, float), b(beta, float),
                                 b(gamma, float), b(kind, np.int64), b(other, np.int64))
 
@@ -176,8 +178,15 @@ def _even_angles(samples: int, agents: int) -> np.ndarray:
     return out
 
 
-def polar_envelope(cons: PolarConstraints, n: int, samples: int = 8) -> PolarPieces:
+_DENSE_AGENTS = 16  # polar_envelope's dense path: at most this many agents ...
+_DENSE_ROWS = 16    # ... with at most this many rows each
+
+
+def polar_envelope(cons: PolarConstraints, n: int, samples: int = 8, dense: bool | None = None) -> PolarPieces:
     """The pieces of the cells of n agents described by `cons` (see module docstring).
+
+    dense: None picks the dense small-n path (_dense_envelope) for at most 16 agents of at most
+    16 rows each, False forces the flat reference path below (what the tests compare with).
 
     Exact: every change of the active constraints (a corner of a cell, or an end of a
     feasible angular window) is a crossing of two of the owner's sinusoids, so all pairwise
@@ -192,6 +201,10 @@ def polar_envelope(cons: PolarConstraints, n: int, samples: int = 8) -> PolarPie
     C = len(owner)
     row_count = np.bincount(owner, minlength=n) if C else np.zeros(n, np.int64)
     row_start = (np.cumsum(row_count) - row_count).astype(np.int64)
+    if dense is not False and C and n <= _DENSE_AGENTS:
+        rows_max = int(row_count.max())
+        if rows_max <= _DENSE_ROWS:
+            return _dense_envelope(cons, n, samples, row_count, row_start, rows_max)
     # All pairs of rows of the same owner: a < b.
     later = (row_start[owner] + row_count[owner] - np.arange(C) - 1) if C else np.zeros(0, np.int64)
     ra, k = _segments(later)
@@ -235,14 +248,80 @@ def polar_envelope(cons: PolarConstraints, n: int, samples: int = 8) -> PolarPie
     lo = np.minimum.reduceat(np.where(low & (w_dn == w_lo[piece_of]), rows, big), starts)
     lo = np.where(lo == big, -1, lo)
     feasible = (w_hi > 0) & (hi != big) & (w_lo > w_hi)
-    p_owner, p0, p1, hi, lo = p_owner[feasible], p0[feasible], p1[feasible], hi[feasible], lo[feasible]
-    # Merge neighbouring pieces with the same state inside one even-angle bin (fewer Gauss
-    # nodes; bins keep every piece narrower than 2π/samples for the quadrature).
+    return _merge_pieces(p_owner[feasible], p0[feasible], p1[feasible], hi[feasible], lo[feasible], cons, samples)
+
+
+@lru_cache(maxsize=64)
+def _row_pairs(k: int) -> tuple[np.ndarray, np.ndarray]:
+    """All column pairs a < b of k columns (cached, read-only)."""
+    a, b = np.triu_indices(k, 1)
+    a.setflags(write=False)
+    b.setflags(write=False)
+    return a, b
+
+
+@lru_cache(maxsize=64)
+def _even_grid(samples: int, agents: int) -> np.ndarray:
+    """The even angles 0, 2π/samples, ..., 2π as an (agents, samples + 1) table (cached, read-only)."""
+    out = np.tile(np.linspace(0.0, TWO_PI, samples + 1), (agents, 1))
+    out.setflags(write=False)
+    return out
+
+
+def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.ndarray, row_start: np.ndarray,
+                    K: int) -> PolarPieces:
+    """polar_envelope for a few agents with few rows: the same pieces from (n, K) tables (rows
+    padded per agent) instead of flat segment bookkeeping, so a step costs a fixed ~90 numpy
+    calls whatever the row counts.  Differences from the flat path, none in the result: every
+    pair's two crossing angles cut (no pruning of crossings that cannot be on the envelope, and
+    pairs with no crossing or with a padding row give harmless extra cuts), since extra cuts
+    only split pieces that the merge below joins again (same rows, same even-angle bin)."""
+    owner = cons.owner
+    col = np.arange(len(owner)) - row_start[owner]
+    # padding rows: upper, w ≡ −1 < 1/R of the disk row every agent with rows has, so never active
+    A = np.full((n, K), -1.0)
+    A[owner, col] = cons.alpha
+    Bc = np.zeros((n, K))
+    Bc[owner, col] = cons.beta
+    Gc = np.zeros((n, K))
+    Gc[owner, col] = cons.gamma
+    low = np.zeros((n, K), bool)
+    low[owner, col] = cons.lower
+    ia, ib = _row_pairs(K)
+    db = Bc[:, ia] - Bc[:, ib]
+    dg = Gc[:, ia] - Gc[:, ib]
+    ratio = (A[:, ib] - A[:, ia]) / np.maximum(np.hypot(db, dg), 1e-250)  # (no overflow for |Δα| < 1e58)
+    base = np.arctan2(dg, db)
+    delta = np.arccos(np.minimum(np.maximum(ratio, -1.0), 1.0))
+    ang = np.concatenate((_even_grid(samples, n), base + delta, base - delta), axis=1)
+    ang[:, samples + 1:] %= TWO_PI
+    ang.sort(axis=1)
+    p0, p1 = ang[:, :-1], ang[:, 1:]
+    mid = 0.5 * (p0 + p1)
+    w = A[:, None, :] + Bc[:, None, :] * np.cos(mid)[:, :, None] + Gc[:, None, :] * np.sin(mid)[:, :, None]
+    low3 = low[:, None, :]
+    w_up = np.where(low3, -np.inf, w)
+    w_dn = np.where(low3, w, np.inf)
+    w_hi, w_lo = w_up.max(axis=2), w_dn.min(axis=2)
+    feasible = (w_hi > 0) & (w_lo > w_hi) & (p1 - p0 > 1e-12)
+    p_owner, m = np.nonzero(feasible)
+    start = row_start[p_owner]
+    hi = start + w_up.argmax(axis=2)[p_owner, m]   # first maximum: the lowest row, as the flat path
+    lo = np.where(w_lo[p_owner, m] < np.inf, start + w_dn.argmin(axis=2)[p_owner, m], -1)
+    return _merge_pieces(p_owner, p0[p_owner, m], p1[p_owner, m], hi, lo, cons, samples)
+
+
+def _merge_pieces(p_owner, p0, p1, hi, lo, cons: PolarConstraints, samples: int) -> PolarPieces:
+    """Merge neighbouring feasible pieces (sorted by owner, angle) with the same rows inside one
+    even-angle bin (fewer Gauss nodes; bins keep every piece narrower than 2π/samples)."""
+    if len(p_owner) == 0:
+        empty = np.zeros(0, np.int64)
+        return PolarPieces(empty, np.zeros(0), np.zeros(0), empty, empty, cons)
     bin_ = np.floor(0.5 * (p0 + p1) / (TWO_PI / samples)).astype(np.int64)
     cont = np.concatenate(([False], (p_owner[1:] == p_owner[:-1]) & (np.abs(p0[1:] - p1[:-1]) <= 1e-12)
                            & (hi[1:] == hi[:-1]) & (lo[1:] == lo[:-1]) & (bin_[1:] == bin_[:-1])))
     first = np.flatnonzero(~cont)
-    last = np.concatenate((first[1:] - 1, [len(p_owner) - 1])) if len(first) else first
+    last = np.concatenate((first[1:] - 1, [len(p_owner) - 1]))
     return PolarPieces(p_owner[first], p0[first], p1[last], hi[first], lo[first], cons)
 
 
@@ -256,6 +335,12 @@ def drop_slack_rows(cons: PolarConstraints, n: int) -> PolarConstraints:
     np.maximum.at(floor, cons.owner[up], (cons.alpha - amp)[up])
     keep = cons.lower | (cons.alpha + amp > floor[cons.owner]) | (cons.kind == DISK)
     return cons if keep.all() else cons.take(keep)
+
+
+def uniform_value(density) -> float:
+    """φ of a uniform density (its `value`, else φ at the origin)."""
+    value = getattr(density, "value", None)
+    return float(value) if isinstance(value, (int, float)) else float(density(np.zeros((1, 2)))[0])
 
 
 # ---------------------------------------------------------------------------------------
@@ -422,7 +507,7 @@ def _sector_mass(origin: np.ndarray, B: np.ndarray, dB: np.ndarray, wv: np.ndarr
     wv (P, k): weights of the v nodes; x, ws: Gauss nodes/weights in s."""
     jac = np.abs(_cross(B, dB))  # (P, k)
     if getattr(density, "is_uniform", False):
-        value = float(density(np.zeros((1, 2)))[0])
+        value = uniform_value(density)
         return 0.5 * value * (jac * wv).sum(axis=1)
     pts = origin[:, None, None, :] + x[None, None, :, None] * B[:, :, None, :]  # (P, kv, ks, 2)
     phi = np.asarray(density(pts.reshape(-1, 2)), float).reshape(pts.shape[:-1])
@@ -510,7 +595,7 @@ def piece_masses(pieces: PolarPieces, origins: np.ndarray, n: int, density, node
     if len(pieces.owner) == 0:
         return np.zeros(n)
     if getattr(density, "is_uniform", False):
-        value = float(density(np.zeros((1, 2)))[0])
+        value = uniform_value(density)
         return value * np.bincount(pieces.owner, weights=piece_areas(pieces, origins), minlength=n)
     x, wq = gauss_legendre(nodes)
     piece, v, wv, B, dB = upper_nodes(pieces, origins, nodes)
@@ -534,6 +619,85 @@ def piece_masses(pieces: PolarPieces, origins: np.ndarray, n: int, density, node
 
 
 _POLY_TAU_STEP = 0.08  # hyperbola pieces: polygon vertices at most this Δτ apart
+_RING_MERGE = 1e-12    # m: ring vertices closer than this to the next one are one vertex
+
+
+def _upper_vertices(pieces: PolarPieces, origins: np.ndarray, max_step: float):
+    """The cells' upper-chain vertices (floor frame, m) and how they group, shared by
+    pieces_to_cells and pieces_to_rings: (which piece each vertex is on, the vertices (V, 2),
+    the vertices minus their agent's position, vertices per piece, the first / end piece of
+    each owner, whether consecutive owners change, and which owners' cells are one
+    star-shaped ring about the agent: no gap, no lower chain, the full turn, ≥ 3 vertices).
+
+    Arcs and straight edges: vertices on the rays ψ = ψ0 + k Δψ/m (k < m; straight pieces
+    m = 1, their start), at t = 1/w_hi(ψ).  Branches: every Δτ ≤ 0.08 in the hyperbolic
+    parameter, as chords on their convex side and as intersections of consecutive tangents
+    on the non-convex side (a < 0)."""
+    P = len(pieces.owner)
+    cons = pieces.constraints
+    hi = pieces.hi
+    kind = cons.kind[hi]
+    hyp = kind == HYPERBOLA
+    any_hyp = bool(hyp.any())
+    # vertices per piece: arcs every max_step rad, edges one, branches every Δτ ≤ 0.08
+    span = np.where(kind == DISK, (pieces.psi1 - pieces.psi0) * (1.0 / max_step) - 1e-9, 1.0)
+    if any_hyp:
+        hyp_idx = np.flatnonzero(hyp)
+        centre, ex, ey, a, b, t0, t1, qi = _branch_frame(pieces, origins, hyp_idx)
+        span[hyp_idx] = np.abs(t1 - t0) * (1.0 / _POLY_TAU_STEP)
+    splits = np.maximum(np.ceil(span), 1.0).astype(np.int64)
+    if any_hyp:
+        concave = hyp & (cons.alpha[hi] < 0)
+        samples = splits + concave
+    else:
+        samples = splits
+    which, k = _segments(samples)
+    frac = k / splits[which]
+    # every vertex first as a ray point t = 1/w(ψ) (exact for arcs and edges)
+    psi0 = pieces.psi0[which]
+    psi = psi0 + (pieces.psi1[which] - psi0) * frac
+    cos_p, sin_p = np.cos(psi), np.sin(psi)
+    row = hi[which]
+    t = 1.0 / (cons.alpha[row] + cons.beta[row] * cos_p + cons.gamma[row] * sin_p)
+    rel = np.empty((len(which), 2))
+    rel[:, 0] = t * cos_p
+    rel[:, 1] = t * sin_p
+    if any_hyp:
+        slot = np.full(P, -1, np.int64)
+        slot[hyp_idx] = np.arange(len(hyp_idx))
+        on = np.flatnonzero(hyp[which])
+        f = slot[which[on]]
+        tau = t0[f] + (t1[f] - t0[f]) * frac[on]
+        ch, sh = np.cosh(tau), np.sinh(tau)
+        ach, bsh = (a[f] * ch)[:, None], (b[f] * sh)[:, None]
+        B = (centre[f] - qi[f]) + ach * ex[f] + bsh * ey[f]
+        rel[on] = B
+        cav = concave[which[on]]
+        if cav.any():
+            # on concave pieces vertex k (k ≥ 1) is the meeting point of the tangents at k−1 and k
+            dB = ((a[f] * sh)[:, None] * ex[f] + (b[f] * ch)[:, None] * ey[f]) * (t1[f] - t0[f])[:, None]
+            kk = k[on]
+            inner = np.flatnonzero(cav & (kk < splits[which[on]]))  # sample k with a successor in its piece
+            nxt = inner + 1
+            T0, T1 = dB[inner], dB[nxt]
+            den = _cross(T0, T1)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                s = _cross(B[nxt] - B[inner], T1) / den
+            X = np.where((np.abs(den) > 1e-300)[:, None] & np.isfinite(s)[:, None], B[inner] + s[:, None] * T0,
+                         0.5 * (B[inner] + B[nxt]))
+            rel[on[nxt]] = X
+    own = pieces.owner
+    verts = origins[own[which]] + rel
+    change = own[1:] != own[:-1]
+    bounds = np.flatnonzero(np.concatenate(([True], change, [True])))
+    first, stop = bounds[:-1], bounds[1:]
+    gap_after = np.concatenate(((pieces.psi0[1:] - pieces.psi1[:-1] > 1e-9) | change, [True]))
+    gaps = np.add.reduceat(gap_after.astype(np.int64), first) - 1  # internal gaps per owner
+    lows = np.add.reduceat((pieces.lo >= 0).astype(np.int64), first)
+    simple = (gaps == 0) & (lows == 0) & (pieces.psi0[first] <= 1e-12) & (pieces.psi1[stop - 1] >= TWO_PI - 1e-12)
+    vcount = np.add.reduceat(samples, first)
+    simple &= vcount >= 3  # fewer vertices: no area
+    return which, verts, rel, samples, first, stop, change, simple
 
 
 def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: float = TWO_PI / 64) -> list[BaseGeometry]:
@@ -546,46 +710,10 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     P = len(pieces.owner)
     if P == 0:
         return cells
-    cons = pieces.constraints
-    kind = cons.kind[pieces.hi]
-    hyp = kind == HYPERBOLA
-    splits = np.ones(P, np.int64)
-    disk = kind == DISK
-    splits[disk] = np.ceil((pieces.psi1 - pieces.psi0)[disk] / max_step - 1e-9).astype(np.int64).clip(1)
-    if hyp.any():
-        _, _, _, _, _, t0, t1, _ = _branch_frame(pieces, origins, np.flatnonzero(hyp))
-        splits[hyp] = np.ceil(np.abs(t1 - t0) / _POLY_TAU_STEP).astype(np.int64).clip(1)
-    concave = hyp & (cons.alpha[pieces.hi] < 0)
-    # Flat samples: v = k/m for k < m (k ≤ m on concave pieces, whose chain needs the end tangent).
-    samples = splits + concave
-    which, k = _segments(samples)
-    v = (k / splits[which])[:, None]
-    B, dB = upper_curve(pieces, origins, which, v)
-    B, dB = B[:, 0], dB[:, 0]
-    verts = origins[pieces.owner[which]] + B
-    if concave.any():
-        # on concave pieces vertex k (k ≥ 1) is the meeting point of the tangents at k−1 and k
-        nxt = np.r_[np.arange(1, len(which)), len(which) - 1]
-        inner = concave[which] & (k < splits[which])  # sample k with a successor in its piece
-        a, b = np.flatnonzero(inner), nxt[inner]
-        T0, T1 = dB[a], dB[b]
-        den = _cross(T0, T1)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s = _cross(B[b] - B[a], T1) / den
-        X = np.where((np.abs(den) > 1e-300)[:, None] & np.isfinite(s)[:, None], B[a] + s[:, None] * T0, 0.5 * (B[a] + B[b]))
-        verts[b] = origins[pieces.owner[which[b]]] + X
+    which, verts, _, samples, first, stop, change, simple = _upper_vertices(pieces, origins, max_step)
     vstart = np.cumsum(samples) - samples
     own = pieces.owner
-    change = own[1:] != own[:-1]
-    bounds = np.flatnonzero(np.concatenate(([True], change, [True])))
-    first, stop = bounds[:-1], bounds[1:]
-    gap_after = np.concatenate(((pieces.psi0[1:] - pieces.psi1[:-1] > 1e-9) | change, [True]))
-    gaps = np.add.reduceat(gap_after.astype(np.int64), first) - 1  # internal gaps per owner
-    lows = np.add.reduceat((pieces.lo >= 0).astype(np.int64), first)
-    simple = (gaps == 0) & (lows == 0) & (pieces.psi0[first] <= 1e-12) & (pieces.psi1[stop - 1] >= TWO_PI - 1e-12)
     # Star-shaped cells around their agent (the usual case): one ring each, built vectorised.
-    vcount = np.add.reduceat(samples, first)
-    simple &= vcount >= 3  # fewer vertices: no area
     simple_owner = own[first[simple]]
     if len(simple_owner):
         if simple.all():  # every piece's owner is simple: rings are the owner runs in order
@@ -628,9 +756,13 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
             if full_turn and (pieces.lo[run] < 0).all():
                 ring = upper
             else:
-                upper = np.vstack([upper, hi_end[run[-1]][None]])
-                lower = np.vstack([lo_start[run], lo_end[run[-1]][None]])[::-1]
-                ring = np.vstack([upper, lower])
+                # upper chain, its end, then the lower chain back (its end, then the piece starts)
+                ring = np.concatenate((upper, hi_end[run[-1:]], lo_end[run[-1:]], lo_start[run[::-1]]))
+                # where the chains meet (t_lo = t_hi at a window's end) their two end points differ
+                # by rounding only; such a 1e-17 m edge makes the ring self-intersect (and
+                # make_valid costs milliseconds), so points that close to the next are dropped
+                step = np.abs(ring - np.concatenate((ring[1:], ring[:1]))).max(axis=1)
+                ring = ring[step > _RING_MERGE]
             if len(ring) >= 3:
                 poly = _clean(Polygon(ring))
                 if not poly.is_empty:
@@ -642,6 +774,51 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
             cells[i] = merged if merged.geom_type in ("Polygon", "MultiPolygon") else MultiPolygon(
                 [g for g in merged.geoms if g.geom_type == "Polygon"])
     return cells
+
+
+_STAR_MIN_TURN = 1e-7    # rad: consecutive ring vertices at least this far apart in angle about q_i
+_STAR_MIN_RADIUS = 1e-6  # m: and at least this far from q_i, for a ring to be taken as simple unchecked
+
+
+def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: float = TWO_PI / 64):
+    """The star-shaped cells' boundaries as vertex arrays, without building shapely geometry:
+    a list of n entries, each (exterior (k, 2) counter-clockwise, not closed, floor frame m;
+    area m²) for a cell that is one ring about its agent, [] for an empty cell, or None for a
+    cell that needs pieces_to_cells (gaps, a lower chain, several parts, or a ring this check
+    cannot prove simple).
+
+    The vertices are pieces_to_cells' (so the coordinates equal its polygons' exactly).  The
+    ring is known simple when, seen from q_i, every vertex is ≥ 1 µm away and the polar angle
+    strictly increases from vertex to vertex (by ≥ 1e-7 rad, far above the rounding of the
+    coordinates) through exactly one turn: each edge then lies inside its own wedge, so no
+    two edges can meet except at a shared vertex (a valid polygon, of positive area)."""
+    out: list = [[] for _ in range(n)]
+    if len(pieces.owner) == 0:
+        return out
+    which, verts, rel, samples, first, stop, change, simple = _upper_vertices(pieces, origins, max_step)
+    owners = pieces.owner[first]
+    for i in owners[~simple].tolist():
+        out[i] = None
+    if not simple.any():
+        return out
+    vcount = np.add.reduceat(samples, first)
+    vfirst = np.cumsum(vcount) - vcount
+    if not simple.all():
+        take = np.repeat(simple, vcount)
+        verts, rel, vcount, owners = verts[take], rel[take], vcount[simple], owners[simple]
+        vfirst = np.cumsum(vcount) - vcount
+    nxt = np.arange(1, len(rel) + 1)
+    nxt[vfirst + vcount - 1] = vfirst  # each ring closes on its first vertex
+    x, y = rel[:, 0], rel[:, 1]
+    xn, yn = x[nxt], y[nxt]
+    step = np.arctan2(x * yn - y * xn, x * xn + y * yn)
+    turn = np.add.reduceat(step, vfirst)
+    ok = np.minimum.reduceat(np.minimum(step - _STAR_MIN_TURN, np.hypot(x, y) - _STAR_MIN_RADIUS), vfirst) > 0
+    ok &= np.abs(turn - TWO_PI) < 1e-6
+    area = 0.5 * np.add.reduceat(x * yn - y * xn, vfirst)  # shoelace about q_i (translation-free)
+    for i, good, s, c, a in zip(owners.tolist(), ok.tolist(), vfirst.tolist(), vcount.tolist(), area.tolist()):
+        out[i] = (verts[s:s + c], a) if good else None
+    return out
 
 
 def _clean(poly: Polygon) -> BaseGeometry:
