@@ -11,7 +11,7 @@ consumer of planner/cells and robot/*/cmd) on every key that something subscribe
     planner/cells, robot/*/cmd              the monitor (and the recorder records everything)
 
 For each key: malformed JSON, wrong schema (missing, extra and mistyped fields, a negative
-stamp, a top-level array), NaN and infinite numbers, an oversized payload, the wrong message
+stamp, a top-level array, a pose sent before its capture stamp), NaN and infinite numbers, an oversized payload, the wrong message
 type, a DELETE, a message naming another robot on one robot's key, and, where it means
 something, poses outside Ω, targets outside Ω ⊖ r, and keys of robots the lab does not have.
 Every variant is sent twice. What must hold:
@@ -111,6 +111,8 @@ def garbage(kind: str, robot: str = "r1", other_robot: str = "r2") -> list[tuple
         out.append(("too many poses", dumps({**body, "poses": body["poses"] * 300}), enc, "schema"))
     if kind in ("target", "pose", "cmd"):
         out.append(("names another robot", dumps(_valid(kind, other_robot)), enc, "schema"))
+    if kind == "pose":  # published (sent) before its frame was captured (stamp): one clock cannot say that
+        out.append(("sent before its stamp", dumps({**body, "sent": body["stamp"] - 10**6}), enc, "schema"))
     return out
 
 

@@ -220,6 +220,28 @@ def test_pose_fields_out_of_physical_range_are_refused(field, value):
     assert f"{field} = " in str(err.value)
 
 
+@pytest.mark.parametrize("sent", [T0 - 1, T0 - 10**9, STAMP_MIN])
+def test_a_pose_sent_before_its_capture_stamp_is_refused_naming_both(sent):
+    """`sent` (published) and `stamp` (captured) come from the tracker's one clock: a pose
+    published before its frame was taken is refused, naming both fields and both values."""
+    payload = json.loads(encode(samples()[0]))
+    payload["sent"] = sent
+    with pytest.raises(DecodeError) as err:
+        decode(encoding_of(RobotPose), json.dumps(payload).encode())
+    text = str(err.value)
+    assert err.value.kind == "schema"
+    assert f"sent = {sent}" in text and f"stamp = {T0}" in text and "earlier" in text, text
+    with pytest.raises(ValueError, match=f"sent = {sent} is earlier than stamp = {T0}"):
+        RobotPose(**{**samples()[0].model_dump(), "sent": sent})
+
+
+@pytest.mark.parametrize("sent", [None, T0, T0 + 1, T0 + 140_000_000])
+def test_a_pose_sent_at_or_after_its_capture_is_taken(sent):
+    pose = RobotPose(**{**samples()[0].model_dump(), "sent": sent})
+    assert decode(encoding_of(RobotPose), encode(pose)) == pose
+    assert "not earlier than stamp" in json_schema(RobotPose)["properties"]["sent"]["description"]
+
+
 @pytest.mark.parametrize("field, value", [("v", 1000.0), ("omega", -1e6), ("left", 11.0)])
 def test_command_speeds_out_of_range_are_refused(field, value):
     payload = json.loads(encode(samples()[2]))

@@ -13,6 +13,8 @@ Conventions shared by every message:
   COORD_LIMIT of the floor origin, speeds, angles, radii and durations within physical limits.
   A value outside is refused like any other schema error, so no receiver (the recorder's MCAP
   writer packs stamps into 64 bits) ever sees 10^20.
+- Fields that one sender stamps on one clock keep their order: a RobotPose's `sent` (published)
+  is not earlier than its `stamp` (captured), a Target's heading comes with its tolerance.
 
 Pure: no I/O, no Zenoh.
 """
@@ -93,7 +95,17 @@ class RobotPose(Message):
     predicted: bool = False           # True when coasted (marker not seen in this frame)
     # when the tracker published it (its clock, ns): receivers estimate its clock offset from
     # this, whose delivery floor is the bus alone, not the camera pipeline (common/trust/clock.py)
-    sent: Stamp | None = None
+    sent: Stamp | None = Field(default=None, description="ns since the UTC epoch when the tracker published "
+                               "the pose (its clock), not earlier than stamp")
+
+    @model_validator(mode="after")
+    def _sent_not_before_capture(self) -> "RobotPose":
+        # one clock (the tracker's) writes both: a pose published before its frame was captured is
+        # a forgery or a broken clock, and its `sent` would bend the receiver's offset estimate
+        if self.sent is not None and self.sent < self.stamp:
+            raise ValueError(f"sent = {self.sent} is earlier than stamp = {self.stamp} (ns): a pose cannot be "
+                             "published before its frame was captured")
+        return self
 
 
 class Target(Message):
