@@ -80,9 +80,17 @@ def test_rate_gate_and_byte_budget():
 
 
 def test_keyed_rate_gate_keeps_a_flood_on_one_key_from_starving_the_others():
-    gate = KeyedRateGate(0.1, burst=2, max_keys=2)
+    gate = KeyedRateGate(0.1, burst=2, keys=["r1", "r2"])
     flood = [gate.admit("r1", 0.0) for _ in range(1000)]
     assert sum(flood) == 2  # r1's burst, then nothing more at t = 0
     assert gate.admit("r2", 0.0) and gate.admit("r2", 0.0)  # r2 has its own budget
-    assert not gate.admit("r3", 0.0)  # a key beyond max_keys is not a robot of the lab
     assert gate.admit("r1", 0.1)
+
+
+def test_keyed_rate_gate_lets_unknown_keys_share_one_budget_and_never_take_a_robots_place():
+    gate = KeyedRateGate(0.1, burst=2, keys=["r1", "r2"])
+    # a flood over many keys of no known robot, before any real robot was heard from
+    rogue = [gate.admit(f"r{9 + i}", 0.0) for i in range(1000)]
+    assert sum(rogue) == 2  # one shared burst: let through (the receiver counts unknown robots), bounded
+    assert gate.admit("r1", 0.0) and gate.admit("r2", 0.0)  # the lab's robots keep their own budgets
+    assert gate.admit("r77", 0.1) and not gate.admit("r78", 0.1)  # the shared gate refills at one robot's rate

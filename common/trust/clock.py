@@ -28,6 +28,7 @@ The rules (docs/time-and-trust.md):
 """
 from __future__ import annotations
 
+from collections.abc import Iterable
 from collections import deque
 from dataclasses import dataclass
 
@@ -175,22 +176,18 @@ class RateGate:
 
 
 class KeyedRateGate:
-    """One RateGate per key (a wildcard subscription's robots), so that a flood on one key never
-    starves the others; at most `max_keys` keys are tracked and a key beyond them is refused
-    (an unknown key is not a robot of the lab)."""
+    """One RateGate per known key (a wildcard subscription's robots), so that a flood on one key
+    never starves the others. Every other key shares one more gate: what arrives on a key of no
+    known robot is still let through at one robot's rate (its receiver refuses and counts it as
+    an unknown robot), a flood of such keys costs no more than one robot's, and no key can take
+    a known robot's place (a first-come table of keys let a rogue robot id shut a real one out)."""
 
-    def __init__(self, period: float, burst: float = 2.0, max_keys: int = 256) -> None:
-        RateGate(period, burst)  # the same arguments' checks
-        self.period, self.burst, self.max_keys = period, burst, max_keys
-        self._gates: dict[str, RateGate] = {}
+    def __init__(self, period: float, burst: float = 2.0, keys: Iterable[str] = ()) -> None:
+        self._gates = {key: RateGate(period, burst) for key in keys}
+        self._other = RateGate(period, burst)  # also checks the arguments
 
     def admit(self, key: str, now: float) -> bool:
-        gate = self._gates.get(key)
-        if gate is None:
-            if len(self._gates) >= self.max_keys:
-                return False
-            gate = self._gates[key] = RateGate(self.period, self.burst)
-        return gate.admit(now)
+        return self._gates.get(key, self._other).admit(now)
 
 
 def link_bytes_per_s(baud: int) -> float:

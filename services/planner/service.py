@@ -25,7 +25,7 @@ from common.files.agents import build_agent
 from common.files.lab import LabConfig
 from common.trust.acceptance import PoseIntake
 from common.trust.clock import KeyedRateGate, age_s
-from common.wire.keys import all_robots_key, alive_all, cells_key, parse_key, target_key
+from common.wire.keys import all_robots_key, alive_all, cells_key, parse_key, pose_key, target_key
 from common.wire.messages import CoverageSnapshot, RobotCell, RobotPose, Target, now_ns
 from common.wire.rings import polygon_rings
 
@@ -203,7 +203,7 @@ def run(args) -> int:
         cells_pub = bus.publisher(cells_key(lab.name), CoverageSnapshot)
         # each robot's poses at most 10x the camera's rate, cut before decoding: a flood on one
         # robot's pose key neither starves the others nor the 0.1 s step
-        gate = KeyedRateGate(0.1 / lab.tracker.fps, burst=64, max_keys=len(lab.robots))
+        gate = KeyedRateGate(0.1 / lab.tracker.fps, burst=64, keys=[pose_key(lab.name, r) for r in planner.robots])
         poses = bus.subscribe(all_robots_key(lab.name, "pose"), RobotPose, planner.on_pose,
                               admit=lambda key: gate.admit(key, time.monotonic()))
         bus.subscribe_alive(alive_all(lab.name, "bridge"), planner.on_bridge_alive)

@@ -292,7 +292,8 @@ def run(args) -> int:
             if bridge.guard is not None:
                 # the other robots' poses, for the collision guard, gated per robot as our own
                 # pose: a flood on any robot's pose key is cut before decoding in every bridge
-                neighbour_gate = KeyedRateGate(0.1 / lab.tracker.fps, burst=64, max_keys=len(lab.robots))
+                neighbour_gate = KeyedRateGate(0.1 / lab.tracker.fps, burst=64,
+                                               keys=[pose_key(lab.name, r.id) for r in lab.robots])
                 sub = svc.bus.subscribe(all_robots_key(lab.name, "pose"), RobotPose, bridge.guard.on_pose,
                                         admit=lambda key: neighbour_gate.admit(key, time.monotonic()))
                 svc.add_counters(lambda: {f"neighbour_pose_{k}": v for k, v in sub.counters().items()})
