@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -13,7 +14,7 @@ from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 from mcap.records import Message as McapMessage
 
-from bus_helpers import Proc, covfleet, free_port, start_router, wait_until, write_lab
+from bus_helpers import REPO, Proc, covfleet, free_port, start_router, wait_until, write_lab
 from common.bus import open_bus
 from common.wire.keys import (cells_key, cmd_key, estop_key, lab_prefix, pose_key, state_key, status_key,
                          target_key, truth_key)
@@ -399,3 +400,67 @@ def test_recorder_refuses_bad_settings_with_the_field(router_lab, tmp_path, args
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     assert out.returncode == 2, out.stderr
     assert message in out.stderr
+
+
+# -- without foxglove-sdk (an older recorder extra) ------------------------------------------------
+WITHOUT_FOXGLOVE = ("import sys; sys.modules['foxglove'] = None; "  # import foxglove -> ModuleNotFoundError
+                    "from services.cli import main; sys.exit(main())")
+REGION_AND_ROBOT = ('\n[region]\nvertices = [[0, 0], [2, 0], [2, 2], [0, 2]]\n'
+                    '\n[[robots]]\nid = "r1"\nmarker = 3\n')
+
+
+def test_a_recorder_without_foxglove_records_and_names_the_extra(router_lab, tmp_path):
+    """The view channels need foxglove-sdk: a recorder without it still starts, records the raw
+    channels, the lab's metadata and the lab file, and says once (log and status) which extra
+    brings the view; a CovfleetError is not needed since nothing the lab relies on is missing."""
+    import tomllib
+
+    lab_file, _ = router_lab
+    viewed = tmp_path / "lab.toml"
+    viewed.write_text(lab_file.read_text() + REGION_AND_ROBOT)
+    lab = load_lab(viewed)
+    extra = "recorder"
+    assert any(d.startswith("foxglove-sdk") for d in
+               tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["optional-dependencies"][extra])
+    rec = Proc([sys.executable, "-c", WITHOUT_FOXGLOVE, "recorder", "--config", str(viewed), "--out", str(tmp_path),
+                "--name", "nofox", "--log-level", "WARNING"])
+    try:
+        rec.wait_line("covfleet recorder: recording")
+        with Service("pub", "nofox", lab, handle_signals=False) as svc:
+            pub = svc.bus.publisher(pose_key(lab.name, "r1"), RobotPose)
+            assert wait_until(lambda: pub.matching, timeout=10)
+            for seq in range(5):
+                pub.put(pose(seq))
+                time.sleep(0.01)
+            def status():
+                found = svc.bus.query_status(status_key(lab.name, "recorder", "main"))
+                return found[0] if found else None
+            assert wait_until(lambda: (s := status()) is not None and s.counters.get("messages", 0) >= 5, timeout=10)
+            status = status()
+        assert rec.terminate() == 0
+    finally:
+        rec.kill()
+    view = status.config["view_channels"]
+    assert view.startswith("off:") and f"pip install 'covfleet[{extra}]'" in view and "foxglove-sdk" in view, view
+    warnings = [line for line in rec.stderr if "foxglove-sdk is not installed" in line]
+    assert len(warnings) == 1 and f"covfleet[{extra}]" in warnings[0], rec.stderr
+    assert "Traceback" not in "".join(rec.stderr), "".join(rec.stderr)
+    with open(tmp_path / "nofox.mcap", "rb") as f:
+        reader = make_reader(f)
+        topics = {c.topic for c in reader.get_summary().channels.values()}
+        metadata = {m.name for m in reader.iter_metadata()}
+        attachments = {a.name: a.data for a in reader.iter_attachments()}
+        poses = list(reader.iter_messages(topics=[pose_key(lab.name, "r1")]))
+    assert len(poses) == 5
+    assert not [t for t in topics if t.startswith("/")], topics  # no Foxglove view channel
+    assert "covfleet.lab" in metadata and attachments["lab.toml"] == viewed.read_bytes()
+
+
+def test_the_view_modules_load_without_foxglove_until_the_view_is_made():
+    code = ("import sys; sys.modules['foxglove'] = None\n"
+            "import services.view.record as r, services.recorder.recorder, services.coverage.simrun\n"
+            "try:\n    r.view_deriver({}, extra='analysis')\n"
+            "except r.ViewUnavailable as exc:\n    print(exc)\n")
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "pip install 'covfleet[analysis]'" in out.stdout and "foxglove-sdk" in out.stdout, out.stdout

@@ -15,6 +15,7 @@ region, the robots' radii, the scheme and dt, so analysis needs no lab file.
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 
 from common.wire.keys import cells_key, check_id, pose_key
@@ -84,8 +85,12 @@ def _write(tmp, result, compression, cells_by_step, guaranteed, ids, lab, scenar
         if source and Path(source).is_file():  # the run's "lab file": the scenario, byte for byte
             writer.writer.add_attachment(create_time=start_ns, log_time=start_ns, name=Path(source).name,
                                          media_type="application/json", data=Path(source).read_bytes())
-        from services.view.record import ViewDeriver
-        derive = ViewDeriver(lab_info(result, scenario=scenario))  # the Foxglove view channels
+        from services.view.record import ViewUnavailable, view_deriver
+        try:
+            derive = view_deriver(lab_info(result, scenario=scenario), extra="analysis")  # the Foxglove view channels
+        except ViewUnavailable as exc:  # the run itself is written all the same
+            logging.getLogger("covfleet.simulate").warning("%s", exc)
+            derive = None
         pose_channels = [writer.channel(pose_key(lab, i), encoding_of(RobotPose)) for i in ids]
         cells_channel = writer.channel(cells_key(lab), encoding_of(CoverageSnapshot))
         topics = {cid: key for (key, _), cid in writer.channels.items()}
@@ -93,7 +98,8 @@ def _write(tmp, result, compression, cells_by_step, guaranteed, ids, lab, scenar
         def put(cid: int, message, stamp: int) -> None:
             data = encode(message)
             writer.write(cid, data, log_time=stamp, publish_time=stamp)
-            derive(writer.writer, topics[cid], encoding_of(message), data, stamp)
+            if derive is not None:
+                derive(writer.writer, topics[cid], encoding_of(message), data, stamp)
 
         dt_ns = result.dt * 1e9
         for k in range(len(result.times)):

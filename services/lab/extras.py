@@ -25,11 +25,19 @@ ROLE_EXTRAS: dict[str, tuple[str, ...]] = {
 }
 
 
+def install_hint(module: str, extra: str | None = None) -> str:
+    """`pip install 'covfleet[EXTRA]'` for the optional `module`: its own extra (EXTRA_FOR_MODULE),
+    or `extra` when the caller's role has the package in that one (the recorder's foxglove-sdk
+    comes with covfleet[recorder])."""
+    top = module.split(".")[0]
+    return f"pip install 'covfleet[{extra or EXTRA_FOR_MODULE[top][0]}]'"
+
+
 def missing_extra_message(exc: ModuleNotFoundError) -> str | None:
     """'needs X: install covfleet[extra]' for an optional package of an extra, else None."""
     top = (exc.name or "").split(".")[0]
     if top not in EXTRA_FOR_MODULE:
         return None
-    extra, dist = EXTRA_FOR_MODULE[top]
+    _extra, dist = EXTRA_FOR_MODULE[top]
     return (f"this command needs {dist} (module {top}), which this machine's install does not have: "
-            f"pip install 'covfleet[{extra}]' (deploy/install.sh installs only its role's extras)")
+            f"{install_hint(top)} (deploy/install.sh installs only its role's extras)")

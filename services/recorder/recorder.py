@@ -411,8 +411,8 @@ def record(lab: LabConfig, settings: RecorderSettings, *, instance: str = "main"
     recorder = Recorder(settings, lab=lab.name, key_expr=key_expr)
     recorder.check()
     from services.view.record import describe_recording
-    describe_recording(recorder, lab, lab_path)  # metadata, attachments, view channels
-    config = {"out_dir": str(settings.out_dir), "name": settings.name, "key_expr": key_expr,
+    view = describe_recording(recorder, lab, lab_path)  # metadata, attachments, view channels
+    config = {"out_dir": str(settings.out_dir), "name": settings.name, "key_expr": key_expr, "view_channels": view,
               "rotate_bytes": settings.rotate_bytes, "rotate_seconds": settings.rotate_seconds,
               "flush_seconds": settings.flush_seconds, "compression": settings.compression}
     with Service("recorder", instance, lab, config=config) as svc:

@@ -3,21 +3,46 @@ SceneBuilder, and what it gives is written beside the raw channels (services.vie
 recording opened in Foxglove shows the floor, the robots and the camera with no conversion.
 
 ViewDeriver is called by the recorder's writer thread with the open writer of the current
-segment; it never raises (a message it cannot use is counted and dropped)."""
+segment; it never raises (a message it cannot use is counted and dropped).
+
+The view channels need foxglove-sdk, imported only when they are made (view_deriver): an
+install without it (an older recorder extra) still records the raw channels, the metadata and
+the attachments, and says once in its log and in its status which extra brings the view."""
 from __future__ import annotations
 
 import logging
 
 from common.wire.messages import DecodeError, decode, model_for_encoding
 from services.view.codec import encode_view, schema_of
-from services.view.scene import SceneBuilder, view_key
 
 log = logging.getLogger("covfleet.recorder.view")
 
 
+class ViewUnavailable(Exception):
+    """foxglove-sdk is not installed: no view channels. The message names the extra to install."""
+
+
+def view_deriver(info: dict, *, extra: str) -> "ViewDeriver":
+    """A ViewDeriver for the lab `info`; ViewUnavailable (naming `extra`, the caller's role's
+    extra that brings foxglove-sdk) when foxglove-sdk cannot be imported."""
+    from services.lab.extras import install_hint
+
+    try:
+        return ViewDeriver(info)
+    except ModuleNotFoundError as exc:
+        if (exc.name or "").split(".")[0] != "foxglove":
+            raise
+        raise ViewUnavailable(f"no Foxglove view channels: foxglove-sdk is not installed "
+                              f"({install_hint('foxglove', extra)} brings them); the raw channels are "
+                              "recorded all the same") from None
+
+
 class ViewDeriver:
     def __init__(self, info: dict) -> None:
+        from services.view.scene import SceneBuilder, view_key  # foxglove-sdk: ModuleNotFoundError without it
+
         self.builder = SceneBuilder(info)
+        self._view_key = view_key
         self._writer = None
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
@@ -41,7 +66,7 @@ class ViewDeriver:
 
     def __call__(self, writer, topic: str, encoding: str, payload: bytes, log_time: int) -> None:
         try:
-            if not view_key(topic) or model_for_encoding(encoding) is None:
+            if not self._view_key(topic) or model_for_encoding(encoding) is None:
                 return
             try:
                 message = decode(encoding, payload)
@@ -59,9 +84,10 @@ class ViewDeriver:
                 log.exception("view channels: cannot derive from %s (#%d)", topic, self.errors)
 
 
-def describe_recording(recorder, lab, lab_path) -> None:
+def describe_recording(recorder, lab, lab_path) -> str:
     """Make a Recorder's files self-describing: every segment gets the lab's `covfleet.lab`
-    metadata and the lab file and calibration as attachments, and the view channels."""
+    metadata and the lab file and calibration as attachments, and the view channels. Returns
+    what became of the view channels, for the recorder's status: "on", or why they are off."""
     from services.view.labinfo import describe, lab_info, write_description
 
     metadata, attachments = describe(lab, lab_path)
@@ -74,5 +100,11 @@ def describe_recording(recorder, lab, lab_path) -> None:
 
     recorder.settings.on_segment = on_segment
     info = lab_info(lab)
-    if info is not None:
-        recorder.derive = ViewDeriver(info)
+    if info is None:
+        return "off: the lab has no region to draw"
+    try:
+        recorder.derive = view_deriver(info, extra="recorder")
+    except ViewUnavailable as exc:
+        log.warning("%s", exc)
+        return f"off: {exc}"
+    return "on"
