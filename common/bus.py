@@ -244,11 +244,15 @@ class TypedSubscriber(Generic[M]):
 
     def __init__(self, session: zenoh.Session, key: str, model: type[M] | None,
                  callback: Callable[[M, str], None], *, logger: logging.Logger | None = None,
-                 max_bytes: int = MAX_PAYLOAD_BYTES, admit: Callable[[str], bool] | None = None) -> None:
+                 max_bytes: int = MAX_PAYLOAD_BYTES, admit: Callable[[str], bool] | None = None,
+                 admit_payload: Callable[[str, bytes], bool] | None = None) -> None:
         self.key = key
         # admit(key): False drops a sample before it is even decoded (counted as `rate`): a flood
-        # on the key then costs its receiver next to nothing, and Zenoh's thread never backs up
+        # on the key then costs its receiver next to nothing, and Zenoh's thread never backs up.
+        # admit_payload(key, payload): the same, judged from the payload's bytes (the e-stop key:
+        # common.trust.clock.EStopGate)
         self._admit = admit
+        self._admit_payload = admit_payload
         self.model = model
         self.received = 0
         self.handler_errors = 0
@@ -269,6 +273,9 @@ class TypedSubscriber(Generic[M]):
                 self.drops.drop("delete", key, "DELETE sample ignored")
                 return
             payload = sample.payload.to_bytes()
+            if self._admit_payload is not None and not self._admit_payload(key, payload):
+                self.drops.drop("rate", key, "more than this subscriber takes per second")
+                return
             encoding = str(sample.encoding)
             try:
                 message = decode(encoding, payload, self.model, max_bytes=self._max_bytes)

@@ -1,8 +1,8 @@
 """common/trust/clock.py: stamp checks, the offset estimator, origins, the e-stop latch, gates."""
 import pytest
 
-from common.trust.clock import (FUTURE, INT64_MAX, OUT_OF_RANGE, ByteBudget, EStopLatch, KeyedRateGate, OffsetEstimator, RateGate,
-                          StampChannel, age_s, check_stamp, origin_ns)
+from common.trust.clock import (FUTURE, INT64_MAX, OUT_OF_RANGE, ByteBudget, EStopGate, EStopLatch, KeyedRateGate, OffsetEstimator, RateGate,
+                          StampChannel, age_s, check_stamp, origin_ns, surely_not_an_engage)
 
 S = 1_000_000_000
 T0 = 1_700_000_000 * S
@@ -94,3 +94,46 @@ def test_keyed_rate_gate_lets_unknown_keys_share_one_budget_and_never_take_a_rob
     assert sum(rogue) == 2  # one shared burst: let through (the receiver counts unknown robots), bounded
     assert gate.admit("r1", 0.0) and gate.admit("r2", 0.0)  # the lab's robots keep their own budgets
     assert gate.admit("r77", 0.1) and not gate.admit("r78", 0.1)  # the shared gate refills at one robot's rate
+
+
+def _estop_json(engaged, **extra) -> bytes:
+    import json
+    return json.dumps({"stamp": 1_765_000_000_000_000_000, "engaged": engaged, "reason": "", "source": "x",
+                       **extra}).encode()
+
+
+ENGAGES = [
+    _estop_json(True), _estop_json(True).replace(b" ", b""), _estop_json(1), _estop_json("yes"), _estop_json("on"),
+    _estop_json(True, reason="engaged: false"),                          # the word in a string
+    _estop_json(False).replace(b'"engaged"', b'"engag\\u0065d"'),  # an escape in the key: not to be judged from bytes
+    b'{"engaged": false, "engag\\u0065d": true, "stamp": 1765000000000000000}',  # a duplicate key after unescaping
+    b'{"stamp": 1765000000000000000, "engaged": true, "engaged": false}',  # two "engaged" keys
+]
+NOT_ENGAGES = [
+    _estop_json(False), _estop_json(False).replace(b" ", b""), _estop_json(False)[:-7],  # releases, truncated
+    b"\xff\xfe garbage", b"[1, 2, 3]", b"", _estop_json(False).replace(b'"engaged": false, ', b""),  # no engaged key
+]
+
+
+def test_an_engage_is_never_taken_for_surely_not_an_engage():
+    from common.wire.messages import EStop, decode, encode, encoding_of
+    for payload in ENGAGES:
+        assert not surely_not_an_engage(payload), payload
+    for payload in NOT_ENGAGES:
+        assert surely_not_an_engage(payload), payload
+        try:
+            assert not decode(encoding_of(EStop), payload).engaged
+        except ValueError:
+            pass  # not an EStop at all
+    for engaged in (True, False):
+        msg = EStop(stamp=1_765_000_000_000_000_000, engaged=engaged, reason="engaged" if engaged else "", source="cli")
+        assert surely_not_an_engage(encode(msg)) is (not engaged and msg.reason == "")
+
+
+def test_estop_gate_cuts_a_release_flood_and_never_an_engage():
+    gate = EStopGate(period=0.01, burst=64)
+    release, engage = _estop_json(False), _estop_json(True)
+    admitted = [gate.admit(release, 0.0) for _ in range(10_000)]
+    assert sum(admitted) == 64  # the burst, then the flood is cut before decoding
+    assert all(gate.admit(p, 0.0) for p in ENGAGES)  # whatever may be an engage goes through
+    assert gate.admit(release, 0.02)  # releases come back at their rate

@@ -347,6 +347,97 @@ def check_flood(lab, sent: int, t_flood: float, t_end: float, t0: float, first: 
     assert cut_r2 >= 0.5 * sent, "a neighbour's bridge decoded the flood"
 
 
+# ----------------------------------------------------------------------------- 4. e-stop key flood
+ESTOP_FLOOD_RATE = 5_000  # messages/s on the e-stop key itself
+ESTOP_GARBAGE_EVERY = 10  # one in ten of the flood is truncated JSON
+
+
+def test_estop_engage_under_a_flood_of_releases_on_the_estop_key(lab):
+    """No e-stop that may be an engage is cut: a rogue replaying one valid-looking release at
+    5 000/s (its stamp fixed, as a replayed recording or a stuck publisher sends it), with garbage
+    among it, delays no bridge's engage beyond 0.3 s, releases nothing, and every message of it
+    is counted (cut before decoding as surely no engage, or decoded and refused)."""
+    watch = lab.watch
+    healthy(lab)
+    stir(lab)
+    key = estop_key(lab.lab.name)
+    pub = lab.rogue.session.declare_publisher(key, encoding=encoding_of(EStop))
+    release = encode(EStop(stamp=now_ns(), engaged=False, reason="all clear", source="rogue"))
+    garbage = release[:-7]
+    stop_flood = threading.Event()
+    sent = {"release": 0, "garbage": 0}
+
+    def flood() -> None:
+        t_start, n = time.monotonic(), 0
+        while not stop_flood.is_set():
+            due = int((time.monotonic() - t_start) * ESTOP_FLOOD_RATE)
+            while n < due:
+                n += 1
+                if n % ESTOP_GARBAGE_EVERY:
+                    pub.put(release)
+                    sent["release"] += 1
+                else:
+                    pub.put(garbage)
+                    sent["garbage"] += 1
+            time.sleep(0.0005)
+
+    before = {r: status(lab, "bridge", r) for r in ids(lab)}
+    thread = threading.Thread(target=flood, daemon=True)
+    t_flood = time.monotonic()
+    thread.start()
+    t0 = None
+    try:
+        try:
+            time.sleep(2.0)
+            moving = [r for r in ids(lab) if watch.true_speed_now(r) > MOVING_V]
+            t0 = time.monotonic()
+            # the operator's engage, from the CLI's bus (the `up` monitor's session)
+            lab.monitor.bus.put(key, EStop(stamp=now_ns(), engaged=True, reason="estop flood test",
+                                           source="test_time_trust"))
+            first = {r: wait_until(lambda r=r: watch.first_cmd(r, t0, {"estop"}), 3.0, f"{r} estop cmd")
+                     for r in ids(lab)}
+            time.sleep(1.5)
+        finally:
+            stop_flood.set()
+            thread.join(5)
+            t_end = time.monotonic()
+            pub.undeclare()
+        total = sent["release"] + sent["garbage"]
+        rate = total / (t_end - t_flood)
+        delays = {r: first[r] - t0 for r in ids(lab)}
+        print(f"\nflood of {total} e-stop messages on {key} ({sent['release']} replayed releases, {sent['garbage']} "
+              f"garbage) in {t_end - t_flood:.1f} s ({rate:.0f}/s): engage -> estop cmd "
+              + ", ".join(f"{r} {d * 1e3:.0f} ms" for r, d in delays.items()))
+        assert rate >= 0.8 * ESTOP_FLOOD_RATE, f"the flood reached only {rate:.0f} msg/s"
+        assert max(delays.values()) <= 0.3, delays
+        time.sleep(0.3)  # the last of the flood delivered and counted
+        for r in ids(lab):
+            released = [c.reason for _, c in watch.cmds_since(r, first[r], t_end) if c.reason != "estop"]
+            assert not released, f"{r} released by the replayed flood: {released[:5]}"
+            after = status(lab, "bridge", r)
+            d = {k: after.get(k, 0) - before[r].get(k, 0)
+                 for k in ("estop_received", "estop_dropped_rate", "estop_dropped_not_json",
+                           "rejected_estop_release_not_engaged", "rejected_estop_release_not_newer", "estops")}
+            print(f"  bridge {r}: {d}")
+            # every message of the flood that arrived is counted: most cut before decoding (surely
+            # no engage, beyond the releases' rate), the rest decoded: garbage as not_json, each
+            # replayed release refused (before the engage: nothing to release; after it: not newer)
+            refused = d["rejected_estop_release_not_engaged"] + d["rejected_estop_release_not_newer"]
+            assert refused == d["estop_received"] - 1, d  # - 1: the engage
+            assert d["estop_dropped_rate"] + d["estop_dropped_not_json"] + refused >= 0.8 * total, d
+            assert d["estop_dropped_rate"] >= 0.5 * total, d
+            assert d["rejected_estop_release_not_engaged"] > 0 and d["rejected_estop_release_not_newer"] > 0, d
+            assert d["estops"] == 1, d
+        for r in moving:
+            stop = watch.stopped_since(r, t0, t_end, hold=0.5)
+            assert stop is not None, f"{r} still moving after the e-stop under the flood"
+            print(f"  {r} truly still {stop - t0:.2f} s after the e-stop")
+    finally:  # the next tests start from a released lab, also when a check failed
+        lab.monitor.bus.put(key, EStop(stamp=now_ns(), engaged=False, reason="estop flood test over",
+                                       source="test_time_trust"))
+    healthy(lab)
+
+
 # ----------------------------------------------------------------------------- 3. dead planner
 def test_dead_planner_every_robot_truly_still_within_1_s_even_after_a_future_target(lab):
     watch = lab.watch

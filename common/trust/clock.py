@@ -24,12 +24,15 @@ The rules (docs/time-and-trust.md):
 4. `EStopLatch`: engage always wins; a release needs an engaged state and an origin (by the
    receiver's clock) after the engage's arrival.
 5. `RateGate`: at most one message per period on average (a token bucket of `burst`).
+   `EStopGate`: the e-stop key's pre-decode gate: what surely is no engage (a release, garbage)
+   is rate-gated, anything that may be an engage is never cut.
 6. `ByteBudget`: bytes per second a serial link carries (8N1: baud/10), as a token bucket.
 """
 from __future__ import annotations
 
-from collections.abc import Iterable
+import re
 from collections import deque
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 NS_PER_S = 1_000_000_000
@@ -188,6 +191,37 @@ class KeyedRateGate:
 
     def admit(self, key: str, now: float) -> bool:
         return self._gates.get(key, self._other).admit(now)
+
+
+_RELEASE = re.compile(rb'"engaged"\s*:\s*false')
+
+
+def surely_not_an_engage(payload: bytes) -> bool:
+    """True only when `payload` cannot decode to an EStop with engaged = true, judged from its
+    bytes without parsing: no backslash (so no key is spelled with escapes and no quote sits
+    inside a string), and the bytes `engaged` appear at most once, as the key `"engaged": false`
+    (a release) or not at all (engaged is a required field: garbage). Anything else, however
+    odd, may be an engage (the model reads 1, "yes" or "on" as true) and must be decoded."""
+    if b"\\" in payload:
+        return False
+    n = payload.count(b"engaged")
+    return n == 0 or (n == 1 and _RELEASE.search(payload) is not None)
+
+
+class EStopGate:
+    """The e-stop key's gate before decoding. Any e-stop may be the engage, so nothing that may
+    be one is ever cut; what surely is none (surely_not_an_engage: releases, garbage) is let
+    through at one per `period` s on average with a burst of `burst`, so a flood of releases or
+    garbage costs each receiver a byte scan per message, not a decode, and the engage never
+    waits behind it. An honest release (the operator's, a few a minute) is far inside the rate;
+    under such a flood one may be cut, and the robots stay stopped (the CLI says it saw no
+    confirmation, and the operator sends it again)."""
+
+    def __init__(self, period: float = 0.01, burst: float = 64.0) -> None:
+        self._gate = RateGate(period, burst)
+
+    def admit(self, payload: bytes, now: float) -> bool:
+        return not surely_not_an_engage(payload) or self._gate.admit(now)
 
 
 def link_bytes_per_s(baud: int) -> float:

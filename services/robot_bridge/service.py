@@ -18,7 +18,7 @@ import time
 from dataclasses import replace
 
 from common.files.lab import LabConfig, stop_margin
-from common.trust.clock import ByteBudget, KeyedRateGate, RateGate, link_bytes_per_s
+from common.trust.clock import ByteBudget, EStopGate, KeyedRateGate, RateGate, link_bytes_per_s
 from common.wire.keys import all_robots_key, cmd_key, estop_key, pose_key, state_key, target_key, teleop_key
 from common.wire.messages import EStop, RobotPose, RobotState, Target, TeleopCommand, WheelCommand, now_ns
 from services.robot_bridge.arcos import RobotConfig
@@ -277,17 +277,21 @@ def run(args) -> int:
             # a flood on the pose or target key is cut before decoding (counted `<name>_dropped_rate`)
             # so the e-stop never waits behind it: poses at 10x the camera's rate, targets at 10x the
             # planner's, each with a burst of 64 (what is cut could only have been dropped later).
-            # E-stops are never cut: any one of them may be the engage
+            # An e-stop that may be an engage is never cut; releases and garbage are, beyond 100/s
+            # (EStopGate, judged from the bytes): a flood of them must not delay the engage
             admit = {"pose": RateGate(0.1 / lab.tracker.fps, burst=64),
                      "target": RateGate(0.1 * lab.planner.period, burst=64), "estop": None,
                      "teleop": RateGate(0.02, burst=16)}  # a key repeat is 30 Hz at most
+            estop_gate = EStopGate()
             for name, key, model, cb in (("pose", pose_key(lab.name, robot.id), RobotPose, bridge.on_pose),
                                          ("target", target_key(lab.name, robot.id), Target, bridge.on_target),
                                          ("estop", estop_key(lab.name), EStop, bridge.on_estop),
                                          ("teleop", teleop_key(lab.name, robot.id), TeleopCommand, bridge.on_teleop)):
                 gate = admit[name]
                 sub = svc.bus.subscribe(key, model, cb,
-                                        admit=None if gate is None else (lambda _key, g=gate: g.admit(time.monotonic())))
+                                        admit=None if gate is None else (lambda _key, g=gate: g.admit(time.monotonic())),
+                                        admit_payload=(lambda _key, payload: estop_gate.admit(payload, time.monotonic()))
+                                        if name == "estop" else None)
                 svc.add_counters(lambda s=sub, n=name: {f"{n}_{k}": v for k, v in s.counters().items()})
             if bridge.guard is not None:
                 # the other robots' poses, for the collision guard, gated per robot as our own
