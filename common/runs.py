@@ -285,17 +285,17 @@ class RunFile:
 
     def metadata(self) -> dict[str, dict[str, str]]:
         """The file's metadata records by name (a later record of the same name wins)."""
-        out: dict[str, dict[str, str]] = {}
+        return dict(self.metadata_records())
+
+    def metadata_records(self) -> list[tuple[str, dict[str, str]]]:
+        """Every metadata record as (name, map), in file order: several may share a name (one
+        `covfleet.trial` record per trial)."""
         if self._records is None:
             from mcap.reader import make_reader
 
             with open(self.path, "rb") as f:
-                for md in make_reader(f).iter_metadata():
-                    out[md.name] = dict(md.metadata)
-        else:
-            for md in self._records.metadata:
-                out[md.name] = dict(md.metadata)
-        return out
+                return [(md.name, dict(md.metadata)) for md in make_reader(f).iter_metadata()]
+        return [(md.name, dict(md.metadata)) for md in self._records.metadata]
 
 
 @dataclass
@@ -314,6 +314,7 @@ class RunRecord:
     other: list[tuple[RecordedMessage, Message]] = field(default_factory=list)  # targets, states, ...
     undecodable: int = 0
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    metadata_records: list[tuple[str, dict[str, str]]] = field(default_factory=list)  # all, in file order
     salvage: Salvage | None = None
 
 
@@ -326,7 +327,8 @@ def load_run(path: str | Path, *, log_salvage: bool = True) -> RunRecord:
     warning = run_file.salvage.warning()
     if warning and log_salvage:
         log.warning("%s", warning)
-    run = RunRecord(metadata=run_file.metadata(), salvage=run_file.salvage)
+    records = run_file.metadata_records()
+    run = RunRecord(metadata=dict(records), metadata_records=records, salvage=run_file.salvage)
     for rec in run_file.messages():
         if rec.topic.startswith("/"):  # the Foxglove view channels derived from these (services.view)
             continue

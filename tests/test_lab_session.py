@@ -431,14 +431,29 @@ def test_recording_has_markers_metadata_and_summaries(lab):
     assert start.lab_file.endswith("lab.toml") and "@" in start.who and len(start.poses) == 2
     s1 = found["t1"]["summary"]
     assert s1 is not None and s1.Ha_end > s1.Ha_start
+    # one covfleet.trial metadata record per trial beside its markers, read with the mcap library
+    from mcap.reader import make_reader
+    with open(lab.out_dir / "run.mcap", "rb") as f:
+        meta = {m.metadata["trial"]: dict(m.metadata) for m in make_reader(f).iter_metadata()
+                if m.name == "covfleet.trial"}
+    assert set(meta) >= {"t1", "t2", "t3"} and "refused" not in meta, sorted(meta)
+    m1, stop1 = meta["t1"], next(e for e in found["t1"]["events"] if e.event == "stop")
+    assert (m1["outcome"], int(m1["start_ns"]), int(m1["stop_ns"])) == ("closed", start.stamp, stop1.stamp), m1
+    assert m1["scenario"].endswith("lab.toml") and m1["who"] == start.who and m1["robots"] == ",".join(ids(lab)), m1
+    assert (float(m1["Ha_start"]), float(m1["Ha_end"])) == (s1.Ha_start, s1.Ha_end), m1
+    assert all(m["outcome"] in ("closed", "open") for m in meta.values()), meta
+    listed = run_cli("replay", str(lab.out_dir / "run.mcap"), "--list-trials")
+    assert listed.returncode == 0 and "trial t1: closed" in listed.stdout and "trial t3:" in listed.stdout, listed
 
     res = run_cli("analyze", str(lab.out_dir / "run.mcap"), "--trial", "t1", "--json", "--every", "5", timeout=300)
     assert res.returncode == 0, res.stderr
     report = json.loads(res.stdout)
     assert report["trial"]["name"] == "t1" and report["trial"]["summary"]["trial"] == "t1"
     assert abs(report["duration_s"] - s1.duration) < 1.0, (report["duration_s"], s1.duration)
+    assert report["trial"]["metadata"]["outcome"] == "closed"
     whole = run_cli("analyze", str(lab.out_dir / "run.mcap"), "--json", "--every", "5", timeout=300)
     assert whole.returncode == 0 and json.loads(whole.stdout)["duration_s"] > report["duration_s"] + 5
+    assert [t["trial"] for t in json.loads(whole.stdout)["trials"]][:3] == ["t1", "t2", "t3"]
     missing = run_cli("analyze", str(lab.out_dir / "run.mcap"), "--trial", "nope")
     assert missing.returncode == 2 and "'nope'" in missing.stderr and "t1" in missing.stderr
 

@@ -464,3 +464,57 @@ def test_the_view_modules_load_without_foxglove_until_the_view_is_made():
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert "pip install 'covfleet[analysis]'" in out.stdout and "foxglove-sdk" in out.stdout, out.stdout
+
+
+# -- trial metadata (issue 14): one covfleet.trial record per trial ---------------------------------
+def test_each_trial_gets_a_covfleet_trial_metadata_record(tmp_path):
+    """The recorder follows the trial markers it writes: a trial that closed (its summary) gets
+    its record as it closes, one still open when the recording ends gets one with outcome
+    "open"; the mcap library reads them back, and so do load_run and `covfleet replay --list-trials`."""
+    from common.runs import load_run
+    from common.wire.keys import trial_event_key, trial_summary_key
+    from common.wire.messages import RobotTrialStats, TrialEvent, TrialSummary, TruePose
+    from services.recorder.trial_meta import TRIAL_METADATA, trials_from_metadata
+
+    rec = Recorder(RecorderSettings(out_dir=tmp_path, name="trials", flush_seconds=0.05), lab="sim",
+                   key_expr="covfleet/sim/**")
+    rec.trials.scheme, rec.trials.lab_file = "awgv", "/etc/covfleet/lab.toml"
+    t0 = now_ns()
+    poses = [TruePose(robot="r1", x=0.1, y=0.2, theta=0.3), TruePose(robot="r2", x=1.0, y=1.0, theta=0.0)]
+    markers = [
+        (trial_event_key("sim"), TrialEvent(stamp=t0, trial="t1", event="start", who="ann@lab", lab_file="lab.toml",
+                                            lab="sim", robots=["r1", "r2"], poses=poses)),
+        (pose_key("sim", "r1"), pose(1)),
+        (trial_event_key("sim"), TrialEvent(stamp=t0 + 6 * 10**9, trial="t1", event="stop", who="ann@lab",
+                                            lab="sim", robots=["r1", "r2"], reason="ann@lab")),
+        (trial_summary_key("sim"), TrialSummary(stamp=t0 + 6 * 10**9, trial="t1", started=t0, ended=t0 + 6 * 10**9,
+                                                duration=6.0, Ha_start=80.5, Ha_end=97.25, plan_rounds=4,
+                                                robots=[RobotTrialStats(robot="r1", stops={"estop": 1})],
+                                                reason="ann@lab")),
+        (trial_event_key("sim"), TrialEvent(stamp=t0 + 7 * 10**9, trial="t2", event="start", who="bob@lab",
+                                            lab="sim", robots=["r1"], poses=poses[:1])),
+    ]
+    rec.start()
+    for key, msg in markers:
+        assert rec.enqueue(key, encoding_of(msg), encode(msg), msg.stamp)
+    files = rec.stop()
+    with open(files[0], "rb") as f:
+        records = [(m.name, dict(m.metadata)) for m in make_reader(f).iter_metadata() if m.name == TRIAL_METADATA]
+    assert [r["trial"] for _, r in records] == ["t1", "t2"]
+    t1, t2 = (r for _, r in records)
+    assert (t1["outcome"], t1["reason"], t1["start_ns"], t1["stop_ns"], t1["duration_s"]) == \
+        ("closed", "ann@lab", str(t0), str(t0 + 6 * 10**9), "6.0")
+    assert (t1["scenario"], t1["lab"], t1["scheme"], t1["who"], t1["robots"]) == ("lab.toml", "sim", "awgv", "ann@lab", "r1,r2")
+    assert (t1["Ha_start"], t1["Ha_end"], t1["plan_rounds"]) == ("80.5", "97.25", "4")
+    assert json.loads(t1["json"])["start_poses"]["r1"] == [0.1, 0.2, 0.3]
+    assert json.loads(t1["json"])["stops"] == {"r1": {"estop": 1}}
+    # the recording ended with t2 running; its scenario is the recorder's lab file (the marker named none)
+    assert (t2["outcome"], t2["stop_ns"], t2["duration_s"], t2["scenario"]) == ("open", "", "", "/etc/covfleet/lab.toml")
+    trials = trials_from_metadata(load_run(files[0]).metadata_records)
+    assert [(t["trial"], t["outcome"], t["start_ns"]) for t in trials] == [("t1", "closed", t0), ("t2", "open", t0 + 7 * 10**9)]
+    listed = subprocess.run(covfleet("replay", str(files[0]), "--list-trials"), capture_output=True, text=True,
+                            timeout=60)
+    assert listed.returncode == 0, listed.stderr
+    lines = listed.stdout.splitlines()
+    assert len(lines) == 2 and lines[0].startswith("trial t1: closed (ann@lab), 6.0 s, H_a 80.5 -> 97.25 %"), lines
+    assert lines[1].startswith("trial t2: open, no stop"), lines

@@ -35,6 +35,7 @@ from services.recorder.context import AnalysisError, RunContext, find_context
 from services.recorder.recompute import (CoverageSeries, agreement, analysis_instants, recompute_coverage, run_start_ns,
                                          tracking_errors, true_tracks)
 from services.recorder.report import text_report, write_figures
+from services.recorder.trial_meta import trials_from_metadata
 from services.recorder.stats import gaps, path_length, rate_hz, stopped_time, summary_stats
 
 DEFAULT_TOLERANCE = 1.0   # percentage points of H_a / H_r before a disagreement is flagged
@@ -158,6 +159,7 @@ def analyze_run(path: str | Path, *, config: str | None = None, tolerance: float
         "latency_capture_to_record_ms": summary_stats(capture_to_record, 1e3),
         "trajectories": trajectories(run, t0),
         "bodies": bodies_report(run, ctx.bodies),
+        "trials": trials_from_metadata(run.metadata_records),  # one covfleet.trial record per trial
     }
     return report, run, ctx, series
 

@@ -97,6 +97,8 @@ def _register_tools(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--start", type=float, metavar="T", help="skip the first T s of the recording")
     p.add_argument("--end", type=float, metavar="T", help="stop at T s from the start of the recording")
     p.add_argument("--force", action="store_true", help="replay even onto a lab whose bridges are alive")
+    p.add_argument("--list-trials", action="store_true",
+                   help="print the trials the recording holds (its covfleet.trial metadata) and exit")
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="router or peer to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; default: the lab file's)")
     p.add_argument("--mode", choices=("client", "peer"), help="Zenoh mode (default: the lab file's, client)")

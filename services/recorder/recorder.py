@@ -15,7 +15,9 @@ Mapping (one MCAP channel per Zenoh key and encoding):
   Every field of a record is checked before the MCAP writer sees it, so a refusal never leaves
   half a record in a chunk;
 - liveliness changes under `covfleet/<lab>/alive/**` become AliveChange messages on the
-  topic `covfleet/<lab>/alive`.
+  topic `covfleet/<lab>/alive`;
+- one `covfleet.trial` metadata record per trial, when it closes or when the recording ends
+  with it open (services/recorder/trial_meta.py), beside the trial's markers.
 
 Files: NAME.mcap.part while open, renamed to NAME.mcap when finished (SIGTERM finishes it).
 Rotation starts NAME-2.mcap, NAME-3.mcap, ... when a segment reaches `rotate_bytes` of
@@ -46,6 +48,7 @@ from common.files.lab import LabConfig
 from common.runs import COMPRESSIONS, RunWriter
 from common.wire.keys import KeyFormatError, parse_key
 from common.wire.messages import STAMP_MAX, STAMP_MIN, AliveChange, encode, encoding_of
+from services.recorder.trial_meta import TRIAL_METADATA, TrialRecords
 
 log = logging.getLogger("covfleet.recorder")
 
@@ -220,6 +223,8 @@ class Recorder:
         self._alive_encoding = encoding_of(AliveChange)
         # derive(writer, topic, encoding, payload, log_time): the view channels (services.view.record); never raises
         self.derive: Callable[[Any, str, str, bytes, int], None] | None = None
+        # one `covfleet.trial` metadata record per trial (services/recorder/trial_meta.py)
+        self.trials = TrialRecords(lab)
 
     # -- producer side (Zenoh threads) -----------------------------------------
     def on_sample(self, sample: Any) -> None:
@@ -323,6 +328,8 @@ class Recorder:
         self.bytes += len(payload)
         if self.derive is not None:
             self.derive(seg.writer, topic, encoding, payload, log_time)
+        for record in self.trials.feed(topic, encoding, payload):
+            seg.run.add_metadata(TRIAL_METADATA, record)
 
     def _run(self) -> None:
         s = self.settings
@@ -375,7 +382,10 @@ class Recorder:
         if self._segment is not None:
             seg, self._segment = self._segment, None
             try:
-                if seg.messages == 0 and self.finished:
+                open_trials = self.trials.unfinished()  # trials still open as the recording ends
+                for record in open_trials:
+                    seg.run.add_metadata(TRIAL_METADATA, record)
+                if seg.messages == 0 and self.finished and not open_trials:
                     # opened by a rotation just before the end: nothing in it
                     seg.file.close()
                     seg.part_path.unlink()
@@ -412,6 +422,7 @@ def record(lab: LabConfig, settings: RecorderSettings, *, instance: str = "main"
     recorder.check()
     from services.view.record import describe_recording
     view = describe_recording(recorder, lab, lab_path)  # metadata, attachments, view channels
+    recorder.trials.scheme, recorder.trials.lab_file = lab.planner.scheme, str(lab_path or "")
     config = {"out_dir": str(settings.out_dir), "name": settings.name, "key_expr": key_expr, "view_channels": view,
               "rotate_bytes": settings.rotate_bytes, "rotate_seconds": settings.rotate_seconds,
               "flush_seconds": settings.flush_seconds, "compression": settings.compression}

@@ -202,6 +202,13 @@ def replay_command(args) -> int:
     warning = run.salvage.warning()
     if warning:
         print(f"covfleet replay: warning: {warning}", file=sys.stderr)
+    from services.recorder.trial_meta import trials_from_metadata, trials_text
+    trial_lines = trials_text(trials_from_metadata(run.metadata_records()))  # its covfleet.trial records
+    if getattr(args, "list_trials", False):
+        print("\n".join(trial_lines) if trial_lines else f"{args.run}: no trial recorded")
+        return 0
+    for line in trial_lines:
+        print(f"covfleet replay: {line}", file=sys.stderr)
     if not (args.speed > 0):
         raise UsageError(f"--speed {args.speed}: must be > 0 (inf replays as fast as possible)")
     if args.start is not None and args.end is not None and args.end < args.start:

@@ -162,4 +162,7 @@ def text_report(report: dict) -> str:
             f"{rid} {e['median']} / {e['p99']}" for rid, e in tracked.items() if e["count"]))
     if report.get("bodies"):
         lines.extend(body_lines(report["bodies"]))
+    if report.get("trials"):  # the file's covfleet.trial metadata (services/recorder/trial_meta.py)
+        from services.recorder.trial_meta import trials_text
+        lines.extend("  " + line for line in trials_text(report["trials"]))
     return "\n".join(lines)

@@ -28,14 +28,27 @@ def trials_in(run) -> dict[str, dict]:
 
 
 def select_trial(run, name: str):
-    """(the run cut to trial `name`'s span, a JSON-able description of the trial)."""
+    """(the run cut to trial `name`'s span, a JSON-able description of the trial). The span comes
+    from the trial's markers, else from its `covfleet.trial` metadata record."""
+    from services.recorder.trial_meta import trials_from_metadata
+
     found = trials_in(run)
-    info = found.get(name)
-    starts = [e for e in (info or {}).get("events", []) if e.event == "start"]
-    if not starts:
-        have = ", ".join(sorted(n for n, i in found.items() if any(e.event == "start" for e in i["events"]))) or "none"
-        raise TrialNotFound(f"--trial {name!r}: no such trial in the recording (trials: {have})")
-    start = starts[-1]
+    meta = [t for t in trials_from_metadata(getattr(run, "metadata_records", [])) if t.get("trial") == name]
+    info = found.get(name) or {"events": [], "summary": None}
+    starts = [e for e in info["events"] if e.event == "start"]
+    if starts:
+        start = starts[-1]
+    elif meta and meta[-1].get("start_ns") is not None:  # markers lost (a cut or salvaged file): the record's span
+        m = meta[-1]
+        start = TrialEvent(stamp=m["start_ns"], trial=name, event="start", who=m.get("who", "")[:256],
+                           lab_file=m.get("scenario", "")[-256:], robots=[r for r in m.get("robots", []) if r])
+        if m.get("stop_ns") is not None:
+            info["events"] = [start, TrialEvent(stamp=m["stop_ns"], trial=name, event="stop", reason=m.get("reason", ""))]
+    else:
+        have = {n for n, i in found.items() if any(e.event == "start" for e in i["events"])}
+        have |= {t.get("trial") for t in trials_from_metadata(getattr(run, "metadata_records", []))}
+        raise TrialNotFound(f"--trial {name!r}: no such trial in the recording "
+                            f"(trials: {', '.join(sorted(have)) or 'none'})")
     stops = [e for e in info["events"] if e.event == "stop" and e.stamp >= start.stamp]
     t0 = start.stamp
     t1 = stops[0].stamp if stops else None
@@ -65,6 +78,7 @@ def select_trial(run, name: str):
         "start_poses": {p.robot: [p.x, p.y, p.theta] for p in start.poses},
         "events": [{"event": e.event, "stamp": e.stamp, "reason": e.reason} for e in info["events"]],
         "summary": summary.model_dump(mode="json") if summary is not None else None,
+        "metadata": meta[-1] if meta else None,  # its covfleet.trial record
     }
     return cut, description
 
