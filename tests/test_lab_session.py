@@ -25,6 +25,7 @@ from pathlib import Path
 import pytest
 
 from bus_helpers import covfleet, free_port, write_lab
+from common.angles import wrap_angle
 from common.wire.keys import all_robots_key, estop_key, trial_event_key, trial_summary_key
 from common.wire.messages import EStop, RobotState, TrialEvent, TrialSummary, WheelCommand, now_ns
 from test_faults import STOP_V, FaultWatch, fault, service_status, wait_until
@@ -245,11 +246,18 @@ def test_home_brings_robots_back_within_dt(lab):
     homed = wait_until(lambda: lab.trials.event("t1", "homed"), 60, "every robot homed")
     d_t = lab.lab.planner.target_tolerance
     r_max = max(r.uncertainty for r in lab.lab.robots)
+    d_theta = 0.05  # rad: the planner's heading_tolerance (PlanSettings)
+    home = [e for e in lab.trials.events if e.trial == "t1" and e.event == "home"][-1]
+    assert [(q.robot, q.theta) for q in home.poses] == [(p.robot, p.theta) for p in start.poses]  # pose targets
     for p in start.poses:
         seen = next(q for q in homed.poses if q.robot == p.robot)
         assert math.hypot(seen.x - p.x, seen.y - p.y) <= d_t, (p, seen)  # as tracked
+        assert abs(wrap_angle(seen.theta - p.theta)) <= d_theta, (p, seen)  # the start heading restored
         true = lab.watch.true_position(p.robot)
         assert math.hypot(true[0] - p.x, true[1] - p.y) <= d_t + r_max, (p, true)  # as it really is
+        with lab.watch.lock:
+            true_theta = lab.watch.truth[p.robot][-1][4]
+        assert abs(wrap_angle(true_theta - p.theta)) <= d_theta + 0.1, (p, true_theta)
     t = time.monotonic()
     wait_until(lambda: all_stopped(lab, t), 10, "the robots stopped at home")
 

@@ -24,13 +24,14 @@ def make(autostart=False):
     return lab, planner, mgr, events, summaries
 
 
-def pose(robot, x, y, stamp=None):
-    return RobotPose(stamp=stamp or now_ns(), seq=1, robot=robot, x=x, y=y, theta=0.0, uncertainty=0.03, marker=1)
+def pose(robot, x, y, stamp=None, theta=0.0):
+    return RobotPose(stamp=stamp or now_ns(), seq=1, robot=robot, x=x, y=y, theta=theta, uncertainty=0.03, marker=1)
 
 
 def feed(planner, positions, alive=("r1", "r2"), stamp=None):
-    for rid, (x, y) in positions.items():
-        p = pose(rid, x, y, stamp)
+    """positions: robot -> (x, y) or (x, y, theta)."""
+    for rid, (x, y, *theta) in positions.items():
+        p = pose(rid, x, y, stamp, *theta)
         planner.on_pose(p, "", receive_ns=p.stamp)  # a sender on this clock, no delay
     for rid in alive:
         planner.on_bridge_alive(f"covfleet/t/alive/bridge/{rid}", True)
@@ -117,6 +118,36 @@ def test_home_without_a_trial_uses_the_lab_files_start_poses():
     assert mgr.handle(req("home")).ok
     out, _ = period(planner, mgr)
     assert (out["r1"].x, out["r2"].x) == (pytest.approx(-0.5), pytest.approx(0.5))
+    assert (out["r1"].heading, out["r2"].heading) == (0.0, 0.0)  # the lab file's start headings
+
+
+def test_home_restores_the_start_headings_with_pose_targets():
+    """Home sends pose targets: the start point and the start heading, and is homed only when
+    every robot is within d_t of its point and d_θ of its heading; holding after a stop has none."""
+    from common.coverage.planning import HEADING_ARRIVAL_TOLERANCE
+
+    _lab, planner, mgr, events, _ = make()
+    feed(planner, {"r1": (-0.2, 0.0, 0.7), "r2": (0.2, 0.0, -2.0)})
+    assert mgr.handle(req("start", name="turned")).ok
+    period(planner, mgr)
+    feed(planner, {"r1": (-0.1, 0.05, 0.0), "r2": (0.3, 0.0, 1.5)})
+    period(planner, mgr)
+    assert mgr.handle(req("stop")).ok
+    out, _ = period(planner, mgr)
+    assert all(t.heading is None and t.heading_tolerance is None for t in out.values())  # holding: any heading
+    assert mgr.handle(req("home")).state == "homing"
+    assert [(p.robot, p.theta) for p in events[-1].poses] == [("r1", 0.7), ("r2", -2.0)]  # the home marker says so
+    out, _ = period(planner, mgr)
+    assert {r: (t.x, t.y, t.heading, t.heading_tolerance) for r, t in out.items()} == {
+        "r1": (pytest.approx(-0.2), pytest.approx(0.0), pytest.approx(0.7), HEADING_ARRIVAL_TOLERANCE),
+        "r2": (pytest.approx(0.2), pytest.approx(0.0), pytest.approx(-2.0), HEADING_ARRIVAL_TOLERANCE)}
+    feed(planner, {"r1": (-0.2, 0.0, 0.7), "r2": (0.2, 0.0, 1.0)})  # r2 at its point, not yet turned
+    period(planner, mgr)
+    assert mgr.handle(req("state")).state == "homing"
+    feed(planner, {"r1": (-0.2, 0.0, 0.7), "r2": (0.2, 0.0, -2.0 + 0.03)})  # within d_θ = 0.05 rad
+    out, _ = period(planner, mgr)
+    assert mgr.handle(req("state")).state == "homed" and events[-1].event == "homed"
+    assert out["r2"].heading == pytest.approx(-2.0)  # homed: held at the start pose, heading included
 
 
 def test_autostart_opens_at_once_and_marks_when_every_robot_is_seen():

@@ -5,8 +5,9 @@ States of the fleet (the planner computes and publishes cells in every state):
     idle     no trial yet: no target is published, so every bridge commands zero ("no_target")
     running  a trial is open: the coverage targets go out as computed
     holding  the trial was stopped: every robot's target is where it was at the stop
-    homing   driving every robot back to the start poses (targets = those points, through the
-             bridges' safety rules like any target); -> homed when all are within d_t
+    homing   driving every robot back to the start poses (pose targets: the start point and
+             heading, through the bridges' safety rules like any target); -> homed when all are
+             within d_t of their points and d_θ of their headings
     homed    holding at the start poses
 
 `covfleet trial start|stop|home` ask the planner through its queryable
@@ -37,7 +38,8 @@ from dataclasses import dataclass, field
 from common.files.lab import LabConfig
 from common.wire.messages import (TELEOP_HOLD, CoverageSnapshot, EStop, RobotState, RobotTrialStats, Target, TeleopCommand,
                              TrialEvent, TrialReply, TrialRequest, TrialSummary, TruePose, WheelCommand, now_ns)
-from common.coverage.planning import project_into
+from common.angles import wrap_angle
+from common.coverage.planning import HEADING_ARRIVAL_TOLERANCE, project_into
 
 log = logging.getLogger("covfleet.planner.trial")
 
@@ -73,6 +75,10 @@ class TrialManager:
         self.robots: list[str] = []           # robots in the current/last trial
         self.start_poses: dict[str, tuple[float, float, float]] = {}
         self.hold: dict[str, tuple[float, float]] = {}
+        # headings (rad) of the hold targets: the start headings while homing; none while holding
+        # after a stop (any heading will do there). Every robot the bridge drives (a unicycle: the
+        # AmigoBot) turns in place to a pose target's heading, so home restores them all
+        self.hold_headings: dict[str, float] = {}
         self.started_ns = 0
         self.who = ""
         self.marker_sent = False
@@ -195,6 +201,7 @@ class TrialManager:
         self.rounds_at_start = self.rounds_now
         self.stats = {r: _Stats() for r in robots}
         self.hold = {}
+        self.hold_headings = {}
         self.marker_sent = False
         self.counters["trials_started"] += 1
         # the coverage protocol starts a fresh round now, from where the robots are
@@ -215,6 +222,7 @@ class TrialManager:
             raise _Refused("no trial is running")
         latest = self.planner.latest  # a copy, taken under the planner's lock
         self.hold = {r: (latest[r].x, latest[r].y) for r in self.robots if r in latest}
+        self.hold_headings = {}
         was = self.state
         self.state = "holding"
         if was == "running":
@@ -257,6 +265,7 @@ class TrialManager:
         if not targets:
             raise _Refused("none of the robots that can move has a start pose")
         self.hold = targets
+        self.hold_headings = {r: wrap_angle(float(home[r][2])) for r in targets if len(home[r]) > 2}
         self.state = "homing"
         self.publish_event(TrialEvent(stamp=now_ns(), trial=self.trial or "lab-file", event="home",
                                       who=req.who[:256], lab=self.lab.name, robots=sorted(targets),
@@ -279,7 +288,9 @@ class TrialManager:
                 self._check_homed()
             now = now_ns()
             until = now + int(self.lab.bridge.target_timeout * 1e9)
-            return {r: Target(stamp=now, seq=snapshot.seq, robot=r, x=x, y=y, valid_until=until)
+            return {r: Target(stamp=now, seq=snapshot.seq, robot=r, x=x, y=y, valid_until=until,
+                              heading=self.hold_headings.get(r),
+                              heading_tolerance=HEADING_ARRIVAL_TOLERANCE if r in self.hold_headings else None)
                     for r, (x, y) in self.hold.items()}
 
     def _track(self, snapshot: CoverageSnapshot) -> None:
@@ -296,14 +307,20 @@ class TrialManager:
 
     def _check_homed(self) -> None:
         latest = self.planner.latest  # a copy, taken under the planner's lock
-        tol = self.planner.settings.tolerance
-        if all(r in latest and math.hypot(latest[r].x - x, latest[r].y - y) <= tol for r, (x, y) in self.hold.items()):
+        tol, tol_heading = self.planner.settings.tolerance, self.planner.settings.heading_tolerance
+
+        def home(r: str, x: float, y: float) -> bool:
+            if r not in latest or math.hypot(latest[r].x - x, latest[r].y - y) > tol:
+                return False
+            h = self.hold_headings.get(r)
+            return h is None or abs(wrap_angle(latest[r].theta - h)) <= tol_heading
+        if all(home(r, x, y) for r, (x, y) in self.hold.items()):
             self.state = "homed"
             self.publish_event(TrialEvent(stamp=now_ns(), trial=self.trial or "lab-file", event="homed",
                                           lab=self.lab.name, robots=sorted(self.hold),
                                           poses=[TruePose(robot=r, x=latest[r].x, y=latest[r].y, theta=latest[r].theta)
                                                  for r in sorted(self.hold)]))
-            log.info("every robot is back within d_t = %.3f m of its start pose", tol)
+            log.info("every robot is back within d_t = %.3f m and d_θ = %.3f rad of its start pose", tol, tol_heading)
 
     def close(self, why: str = "planner stopped") -> None:
         """The planner is stopping: close a running trial so its summary is recorded."""
