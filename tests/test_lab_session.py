@@ -252,12 +252,19 @@ def test_home_brings_robots_back_within_dt(lab):
     for p in start.poses:
         seen = next(q for q in homed.poses if q.robot == p.robot)
         assert math.hypot(seen.x - p.x, seen.y - p.y) <= d_t, (p, seen)  # as tracked
-        assert abs(wrap_angle(seen.theta - p.theta)) <= d_theta, (p, seen)  # the start heading restored
         true = lab.watch.true_position(p.robot)
         assert math.hypot(true[0] - p.x, true[1] - p.y) <= d_t + r_max, (p, true)  # as it really is
         with lab.watch.lock:
             true_theta = lab.watch.truth[p.robot][-1][4]
-        assert abs(wrap_angle(true_theta - p.theta)) <= d_theta + 0.1, (p, true_theta)
+        turned = abs(wrap_angle(seen.theta - p.theta)) <= d_theta  # the start heading restored
+        print(f"\nhome {p.robot}: heading {seen.theta:+.3f} rad (true {true_theta:+.3f}) for {p.theta:+.3f}")
+        if turned:
+            assert abs(wrap_angle(true_theta - p.theta)) <= d_theta + 0.1, (p, true_theta)
+    # a robot whose turn in place the collision guard stopped (neighbours closer than the bodies'
+    # margins) is homed by its point only, and the planner counts it
+    abandoned = service_status(lab, "planner", "main").counters.get("home_headings_abandoned", 0)
+    assert sum(abs(wrap_angle(next(q for q in homed.poses if q.robot == p.robot).theta - p.theta)) > d_theta
+               for p in start.poses) <= abandoned, abandoned
     t = time.monotonic()
     wait_until(lambda: all_stopped(lab, t), 10, "the robots stopped at home")
 

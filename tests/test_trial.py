@@ -118,12 +118,22 @@ def test_home_without_a_trial_uses_the_lab_files_start_poses():
     assert mgr.handle(req("home")).ok
     out, _ = period(planner, mgr)
     assert (out["r1"].x, out["r2"].x) == (pytest.approx(-0.5), pytest.approx(0.5))
-    assert (out["r1"].heading, out["r2"].heading) == (0.0, 0.0)  # the lab file's start headings
+    feed(planner, {"r1": (-0.5, 0.0, 1.0), "r2": (0.5, 0.0, 1.0)})  # at the points: turn to the lab file's headings
+    arrived(mgr, "r1", "r2")
+    period(planner, mgr)
+    out, _ = period(planner, mgr)
+    assert (out["r1"].heading, out["r2"].heading) == (0.0, 0.0)
+
+
+def arrived(mgr, *robots):
+    for r in robots:  # the bridge's command: stopped at its (point) target
+        mgr.on_cmd(WheelCommand(stamp=now_ns(), robot=r, v=0, omega=0, left=0, right=0, reason="arrived"))
 
 
 def test_home_restores_the_start_headings_with_pose_targets():
-    """Home sends pose targets: the start point and the start heading, and is homed only when
-    every robot is within d_t of its point and d_θ of its heading; holding after a stop has none."""
+    """Home drives each robot to its start point, then, once its bridge stopped there, sends it a
+    pose target (the point and the start heading) to turn in place; homed only when every robot
+    is within d_t of its point and d_θ of its heading. Holding after a stop has no heading."""
     from common.coverage.planning import HEADING_ARRIVAL_TOLERANCE
 
     _lab, planner, mgr, events, _ = make()
@@ -137,17 +147,48 @@ def test_home_restores_the_start_headings_with_pose_targets():
     assert all(t.heading is None and t.heading_tolerance is None for t in out.values())  # holding: any heading
     assert mgr.handle(req("home")).state == "homing"
     assert [(p.robot, p.theta) for p in events[-1].poses] == [("r1", 0.7), ("r2", -2.0)]  # the home marker says so
+    out, _ = period(planner, mgr)  # on the way: the start points, driven to as any point target
+    assert {r: (t.x, t.y, t.heading) for r, t in out.items()} == {
+        "r1": (pytest.approx(-0.2), pytest.approx(0.0), None), "r2": (pytest.approx(0.2), pytest.approx(0.0), None)}
+    feed(planner, {"r1": (-0.2, 0.0, 0.0), "r2": (0.2, 0.0, 1.0)})  # both at their points, r1's bridge stopped
+    arrived(mgr, "r1")
+    out, _ = period(planner, mgr)
+    assert (out["r1"].heading, out["r1"].heading_tolerance) == (pytest.approx(0.7), HEADING_ARRIVAL_TOLERANCE)
+    assert out["r2"].heading is None and mgr.handle(req("state")).state == "homing"
+    feed(planner, {"r1": (-0.2, 0.0, 0.7), "r2": (0.2, 0.0, 1.0)})  # r1 turned; r2 stopped at its point, not turned
+    arrived(mgr, "r2")
     out, _ = period(planner, mgr)
     assert {r: (t.x, t.y, t.heading, t.heading_tolerance) for r, t in out.items()} == {
         "r1": (pytest.approx(-0.2), pytest.approx(0.0), pytest.approx(0.7), HEADING_ARRIVAL_TOLERANCE),
         "r2": (pytest.approx(0.2), pytest.approx(0.0), pytest.approx(-2.0), HEADING_ARRIVAL_TOLERANCE)}
-    feed(planner, {"r1": (-0.2, 0.0, 0.7), "r2": (0.2, 0.0, 1.0)})  # r2 at its point, not yet turned
-    period(planner, mgr)
     assert mgr.handle(req("state")).state == "homing"
     feed(planner, {"r1": (-0.2, 0.0, 0.7), "r2": (0.2, 0.0, -2.0 + 0.03)})  # within d_θ = 0.05 rad
     out, _ = period(planner, mgr)
     assert mgr.handle(req("state")).state == "homed" and events[-1].event == "homed"
     assert out["r2"].heading == pytest.approx(-2.0)  # homed: held at the start pose, heading included
+    assert mgr.status()["home_headings_abandoned"] == 0
+
+
+def test_a_robot_pushed_off_its_point_while_turning_is_homed_by_its_point():
+    """The collision guard may find a turn in place unsafe (a neighbour closer than the bodies'
+    margins) and move the robot: pushed off its point while turning, it is homed by the point only."""
+    _lab, planner, mgr, events, _ = make()
+    feed(planner, {"r1": (-0.2, 0.0, 0.7), "r2": (0.2, 0.0, -2.0)})
+    assert mgr.handle(req("start", name="pushed")).ok
+    period(planner, mgr)
+    assert mgr.handle(req("stop")).ok and mgr.handle(req("home")).ok
+    feed(planner, {"r1": (-0.2, 0.0, 0.0), "r2": (0.2, 0.0, 0.0)})
+    arrived(mgr, "r1", "r2")
+    out, _ = period(planner, mgr)
+    assert out["r2"].heading == pytest.approx(-2.0)  # turning at its point
+    feed(planner, {"r1": (-0.2, 0.0, 0.7), "r2": (0.2, 0.07, -1.0)})  # r2 pushed 7 cm (> 3 d_t) mid-turn
+    out, _ = period(planner, mgr)
+    assert out["r2"].heading is None and out["r1"].heading == pytest.approx(0.7)
+    assert mgr.status()["home_headings_abandoned"] == 1
+    feed(planner, {"r1": (-0.2, 0.0, 0.7), "r2": (0.2, 0.01, -1.0)})
+    arrived(mgr, "r2")
+    out, _ = period(planner, mgr)
+    assert mgr.handle(req("state")).state == "homed" and out["r2"].heading is None
 
 
 def test_autostart_opens_at_once_and_marks_when_every_robot_is_seen():
@@ -176,3 +217,28 @@ def test_teleop_takes_a_robot_out_of_the_trial():
     period(planner, mgr)
     _out, snap = period(planner, mgr)
     assert not any(c.held for c in snap.robots)
+
+
+def test_a_robot_whose_turn_makes_no_progress_is_homed_by_its_point(monkeypatch):
+    """A turn in place the collision guard filters to nothing: no progress towards the start
+    heading for TURN_STALL s, and the robot is homed by its point only."""
+    import services.planner.trial as trial
+
+    clock = [1000.0]
+    monkeypatch.setattr(trial.time, "monotonic", lambda: clock[0])
+    _lab, planner, mgr, events, _ = make()
+    feed(planner, {"r1": (-0.2, 0.0, 0.7), "r2": (0.2, 0.0, -2.0)})
+    assert mgr.handle(req("start", name="stuck")).ok
+    period(planner, mgr)
+    assert mgr.handle(req("stop")).ok and mgr.handle(req("home")).ok
+    feed(planner, {"r1": (-0.2, 0.0, 0.7), "r2": (0.2, 0.0, 0.0)})
+    arrived(mgr, "r1", "r2")
+    for _ in range(3):  # r2 turning, its heading stuck 2 rad off
+        period(planner, mgr)
+        clock[0] += trial.TURN_STALL / 2 - 0.1
+        feed(planner, {"r1": (-0.2, 0.0, 0.7), "r2": (0.2, 0.0, 0.0)})
+        assert mgr.handle(req("state")).state == "homing"
+    clock[0] += 0.5
+    out, _ = period(planner, mgr)
+    assert mgr.handle(req("state")).state == "homed" and mgr.status()["home_headings_abandoned"] == 1
+    assert out["r2"].heading is None and out["r1"].heading == pytest.approx(0.7)

@@ -5,9 +5,11 @@ States of the fleet (the planner computes and publishes cells in every state):
     idle     no trial yet: no target is published, so every bridge commands zero ("no_target")
     running  a trial is open: the coverage targets go out as computed
     holding  the trial was stopped: every robot's target is where it was at the stop
-    homing   driving every robot back to the start poses (pose targets: the start point and
-             heading, through the bridges' safety rules like any target); -> homed when all are
-             within d_t of their points and d_θ of their headings
+    homing   driving every robot back to the start poses, through the bridges' safety rules
+             like any target: its start point, then, once its bridge has stopped there
+             ("arrived", within d_t), a pose target (the point and the start heading) so it
+             turns in place; -> homed when all are within d_t of their points and d_θ of their
+             headings
     homed    holding at the start poses
 
 `covfleet trial start|stop|home` ask the planner through its queryable
@@ -43,6 +45,13 @@ from common.coverage.planning import HEADING_ARRIVAL_TOLERANCE, project_into
 
 log = logging.getLogger("covfleet.planner.trial")
 
+# a homing robot at its point is sent its heading unless it drifts this many d_t away while
+# turning (as the bridge's pose target law keeps a point reached: services/robot_bridge/feedback.py)
+RESUME_FACTOR = 3.0
+# s: a homing robot whose heading error has not shrunk by TURN_PROGRESS rad for this long is held
+# up by the collision guard (a turn in place it filters to nothing): homed by its point only
+TURN_STALL = 5.0
+TURN_PROGRESS = 0.05
 STATES = ("idle", "running", "holding", "homing", "homed")  # the status counter trial_state is the index
 # Reasons of a bridge command that mean "this robot was made to stop" (a trial's stops).
 STOP_REASONS = frozenset({"stale_target", "stale_pose", "no_pose", "estop", "link_lost", "battery_low",
@@ -77,8 +86,12 @@ class TrialManager:
         self.hold: dict[str, tuple[float, float]] = {}
         # headings (rad) of the hold targets: the start headings while homing; none while holding
         # after a stop (any heading will do there). Every robot the bridge drives (a unicycle: the
-        # AmigoBot) turns in place to a pose target's heading, so home restores them all
+        # AmigoBot) turns in place to a pose target's heading, so home restores them all. A robot
+        # is sent its heading only once its bridge has stopped at its point (`turning`): on the
+        # way it drives to the point as to any point target
         self.hold_headings: dict[str, float] = {}
+        self.turning: set[str] = set()
+        self.turn_progress: dict[str, tuple[float, float]] = {}  # robot -> (smallest |heading error|, monotonic s)
         self.started_ns = 0
         self.who = ""
         self.marker_sent = False
@@ -90,7 +103,7 @@ class TrialManager:
         self.estop: EStop | None = None
         self.last_reason: dict[str, str] = {}   # newest bridge command reason per robot
         self.teleop_seen: dict[str, tuple[float, bool]] = {}  # robot -> (monotonic s, released)
-        self.counters = {"trials_started": 0, "trials_refused": 0, "trial_requests": 0}
+        self.counters = {"trials_started": 0, "trials_refused": 0, "trial_requests": 0, "home_headings_abandoned": 0}
         if lab.trial.autostart:
             self._open(lab.trial.name, who="planner (trial.autostart)", robots=[r.id for r in lab.robots],
                        poses={})
@@ -266,6 +279,7 @@ class TrialManager:
             raise _Refused("none of the robots that can move has a start pose")
         self.hold = targets
         self.hold_headings = {r: wrap_angle(float(home[r][2])) for r in targets if len(home[r]) > 2}
+        self.turning, self.turn_progress = set(), {}
         self.state = "homing"
         self.publish_event(TrialEvent(stamp=now_ns(), trial=self.trial or "lab-file", event="home",
                                       who=req.who[:256], lab=self.lab.name, robots=sorted(targets),
@@ -288,9 +302,10 @@ class TrialManager:
                 self._check_homed()
             now = now_ns()
             until = now + int(self.lab.bridge.target_timeout * 1e9)
+            headings = {r: h for r, h in self.hold_headings.items() if r in self.turning}
             return {r: Target(stamp=now, seq=snapshot.seq, robot=r, x=x, y=y, valid_until=until,
-                              heading=self.hold_headings.get(r),
-                              heading_tolerance=HEADING_ARRIVAL_TOLERANCE if r in self.hold_headings else None)
+                              heading=headings.get(r),
+                              heading_tolerance=HEADING_ARRIVAL_TOLERANCE if r in headings else None)
                     for r, (x, y) in self.hold.items()}
 
     def _track(self, snapshot: CoverageSnapshot) -> None:
@@ -310,17 +325,46 @@ class TrialManager:
         tol, tol_heading = self.planner.settings.tolerance, self.planner.settings.heading_tolerance
 
         def home(r: str, x: float, y: float) -> bool:
-            if r not in latest or math.hypot(latest[r].x - x, latest[r].y - y) > tol:
+            d = math.hypot(latest[r].x - x, latest[r].y - y) if r in latest else math.inf
+            if d <= tol and self.last_reason.get(r) == "arrived":
+                # its bridge stopped at the point: from now on the pose target, to turn in place there
+                # (sent while the robot is still on its way, the pose target law's last centimetres
+                # under tracker noise alternate facing the point and driving: seen in the loopback lab)
+                self.turning.add(r)
+            elif d > RESUME_FACTOR * tol and r in self.turning:
+                # pushed off its point while turning: the collision guard found the turn in place
+                # unsafe (its corners swing towards a neighbour closer than the bodies' margins, as
+                # the bunched start poses of the loopback lab are): home it by its point only
+                self._abandon_heading(r, f"pushed {d:.3f} m off its start point while turning")
+            if d > tol:
                 return False
             h = self.hold_headings.get(r)
-            return h is None or abs(wrap_angle(latest[r].theta - h)) <= tol_heading
-        if all(home(r, x, y) for r, (x, y) in self.hold.items()):
+            if h is None:
+                return True
+            error = abs(wrap_angle(latest[r].theta - h))
+            if r in self.turning and error > tol_heading:
+                best, since = self.turn_progress.get(r, (math.inf, now))
+                if error < best - TURN_PROGRESS:
+                    self.turn_progress[r] = (error, now)
+                elif now - since > TURN_STALL:  # the guard filters its turn to nothing
+                    self._abandon_heading(r, f"no turn towards its start heading for {TURN_STALL:.0f} s "
+                                             f"({error:.2f} rad off)")
+                    return True
+            return error <= tol_heading
+        now = time.monotonic()
+        if all([home(r, x, y) for r, (x, y) in self.hold.items()]):  # a list: every robot's turn is updated
             self.state = "homed"
             self.publish_event(TrialEvent(stamp=now_ns(), trial=self.trial or "lab-file", event="homed",
                                           lab=self.lab.name, robots=sorted(self.hold),
                                           poses=[TruePose(robot=r, x=latest[r].x, y=latest[r].y, theta=latest[r].theta)
                                                  for r in sorted(self.hold)]))
             log.info("every robot is back within d_t = %.3f m and d_θ = %.3f rad of its start pose", tol, tol_heading)
+
+    def _abandon_heading(self, r: str, why: str) -> None:
+        self.turning.discard(r)
+        self.hold_headings.pop(r, None)
+        self.counters["home_headings_abandoned"] += 1
+        log.warning("%s: %s (the collision guard holds its turn in place up); homing it by its point only", r, why)
 
     def close(self, why: str = "planner stopped") -> None:
         """The planner is stopping: close a running trial so its summary is recorded."""
