@@ -518,3 +518,31 @@ def test_each_trial_gets_a_covfleet_trial_metadata_record(tmp_path):
     lines = listed.stdout.splitlines()
     assert len(lines) == 2 and lines[0].startswith("trial t1: closed (ann@lab), 6.0 s, H_a 80.5 -> 97.25 %"), lines
     assert lines[1].startswith("trial t2: open, no stop"), lines
+
+
+def test_a_flood_on_a_key_is_thinned_in_the_view_channels_not_in_the_raw_ones(tmp_path):
+    """The recorder derives the Foxglove view channels on its writer thread: a flood (1 000 poses
+    in 1 s, log times 1 ms apart) is thinned there to 100/s per topic, so the writer keeps up
+    with the bus; the raw channel keeps every message."""
+    from services.view.record import describe_recording
+
+    lab_file = tmp_path / "lab.toml"
+    lab_file.write_text('name = "sim"\n' + REGION_AND_ROBOT)
+    lab = load_lab(lab_file)
+    rec = Recorder(RecorderSettings(out_dir=tmp_path, name="flood"), lab="sim", key_expr="covfleet/sim/**")
+    assert describe_recording(rec, lab, str(lab_file)) == "on"
+    rec.start()
+    t0 = now_ns()
+    for seq in range(1000):
+        m = pose(seq)
+        assert rec.enqueue(pose_key("sim", "r1"), encoding_of(m), encode(m), t0 + seq * 1_000_000)
+    files = rec.stop()
+    counters = rec.counters()
+    with open(files[0], "rb") as f:
+        per_topic: dict[str, int] = {}
+        for _s, ch, _m in make_reader(f).iter_messages():
+            per_topic[ch.topic] = per_topic.get(ch.topic, 0) + 1
+    assert per_topic[pose_key("sim", "r1")] == 1000
+    view = {t: n for t, n in per_topic.items() if t.startswith("/")}
+    assert view and max(view.values()) <= 101, view
+    assert counters["view_skipped"] >= 899 and counters["view_written"] == sum(view.values()), counters

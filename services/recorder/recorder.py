@@ -406,6 +406,9 @@ class Recorder:
             "queue_high_water": self.queue_high_water, "flushes": self.flushes,
             "write_errors": self.write_errors, "bad_stamps": self.bad_stamps, "refused": self.refused,
             "segments": self._segment_index,
+            # the view channels (services/view/record.py): written, and skipped by its per-topic rate
+            **({"view_written": d.written, "view_skipped": d.skipped, "view_errors": d.errors}
+               if (d := self.derive) is not None and hasattr(d, "skipped") else {}),
             "channels": len(seg.run.channels) if seg is not None else 0,
             "segment_messages": seg.messages if seg is not None else 0,
         }

@@ -17,18 +17,24 @@ from services.view.codec import encode_view, schema_of
 
 log = logging.getLogger("covfleet.recorder.view")
 
+# ns: the view channels take at most one message per topic this often (100/s): a flood on a key
+# (a rogue's 10 000 poses or e-stops a second) would otherwise cost a decode and a scene each on
+# the recorder's writer thread, which then lags behind the bus and cannot finish its file within
+# its stop time. The raw channels keep every message.
+VIEW_MIN_INTERVAL_NS = 10_000_000
+
 
 class ViewUnavailable(Exception):
     """foxglove-sdk is not installed: no view channels. The message names the extra to install."""
 
 
-def view_deriver(info: dict, *, extra: str) -> "ViewDeriver":
+def view_deriver(info: dict, *, extra: str, min_interval_ns: int = 0) -> "ViewDeriver":
     """A ViewDeriver for the lab `info`; ViewUnavailable (naming `extra`, the caller's role's
     extra that brings foxglove-sdk) when foxglove-sdk cannot be imported."""
     from services.lab.extras import install_hint
 
     try:
-        return ViewDeriver(info)
+        return ViewDeriver(info, min_interval_ns=min_interval_ns)
     except ModuleNotFoundError as exc:
         if (exc.name or "").split(".")[0] != "foxglove":
             raise
@@ -38,7 +44,7 @@ def view_deriver(info: dict, *, extra: str) -> "ViewDeriver":
 
 
 class ViewDeriver:
-    def __init__(self, info: dict) -> None:
+    def __init__(self, info: dict, *, min_interval_ns: int = 0) -> None:
         from services.view.scene import SceneBuilder, view_key  # foxglove-sdk: ModuleNotFoundError without it
 
         self.builder = SceneBuilder(info)
@@ -49,6 +55,9 @@ class ViewDeriver:
         self._sequence: dict[int, int] = {}
         self.written = 0
         self.errors = 0
+        self.skipped = 0  # messages of a topic sooner than VIEW_MIN_INTERVAL_NS after its last one
+        self._last: dict[str, int] = {}
+        self.min_interval_ns = min_interval_ns  # the recorder's VIEW_MIN_INTERVAL_NS; a simulated run's steps all count
 
     def _channel(self, writer, topic: str, message) -> int:
         if writer is not self._writer:  # a new segment: its own schemas and channels
@@ -68,6 +77,11 @@ class ViewDeriver:
         try:
             if not self._view_key(topic) or model_for_encoding(encoding) is None:
                 return
+            last = self._last.get(topic)
+            if last is not None and 0 <= log_time - last < self.min_interval_ns:
+                self.skipped += 1
+                return
+            self._last[topic] = log_time
             try:
                 message = decode(encoding, payload)
             except DecodeError:
@@ -103,7 +117,7 @@ def describe_recording(recorder, lab, lab_path) -> str:
     if info is None:
         return "off: the lab has no region to draw"
     try:
-        recorder.derive = view_deriver(info, extra="recorder")
+        recorder.derive = view_deriver(info, extra="recorder", min_interval_ns=VIEW_MIN_INTERVAL_NS)
     except ViewUnavailable as exc:
         log.warning("%s", exc)
         return f"off: {exc}"
