@@ -20,7 +20,7 @@ from services.recorder.stats import gaps, path_length, percentile, stopped_time,
 from services.recorder.compare import compare_runs, final_position_error, match_robots
 from services.cli import main as covfleet_main
 from tests.bus_helpers import covfleet
-from tests.run_helpers import lab_recording, sim_recording
+from tests.run_helpers import sim_recording
 
 pytestmark = pytest.mark.slow
 
@@ -31,11 +31,6 @@ def cli(capsys, *args: str) -> subprocess.CompletedProcess:
     code = covfleet_main(list(args))
     out, err = capsys.readouterr()
     return subprocess.CompletedProcess(list(args), code, out, err)
-
-
-@pytest.fixture(scope="module")
-def recording(tmp_path_factory) -> Path:
-    return lab_recording(tmp_path_factory)
 
 
 @pytest.fixture(scope="module")
@@ -76,22 +71,14 @@ def test_a_planner_that_reports_wrong_Ha_is_flagged(recording, analysis, tmp_pat
     copy = tmp_path / "tampered" / "run.mcap"
     copy.parent.mkdir()
     (copy.parent / "lab.toml").write_text((recording.parent / "lab.toml").read_text())
-    with open(recording, "rb") as src, open(copy, "wb") as dst:
-        reader = make_reader(src)
-        summary = reader.get_summary()
-        w = Writer(dst)
-        w.start()
-        sid = {k: w.register_schema(s.name, s.encoding, s.data) for k, s in summary.schemas.items()}
-        cid = {k: w.register_channel(c.topic, c.message_encoding, sid.get(c.schema_id, 0), dict(c.metadata))
-               for k, c in summary.channels.items()}
-        for _, ch, m in reader.iter_messages(log_time_order=True):
-            data = m.data
-            if ch.topic.endswith("/planner/cells"):
-                snap = decode(ch.metadata["zenoh_encoding"], data)
-                if snap.seq in tampered:
-                    data = snap.model_copy(update={"Ha": snap.Ha + 7.0}).model_dump_json().encode()
-            w.add_message(cid[m.channel_id], m.log_time, data, m.publish_time, m.sequence)
-        w.finish()
+
+    def raise_Ha(channel, data: bytes) -> bytes:
+        if channel.topic.endswith("/planner/cells"):
+            snap = decode(channel.metadata["zenoh_encoding"], data)
+            if snap.seq in tampered:
+                return snap.model_copy(update={"Ha": snap.Ha + 7.0}).model_dump_json().encode()
+        return data
+    copy_messages(recording, copy, raise_Ha)
     rep2, _, _, series2 = analyze_run(copy)
     flagged = {f["seq"] for f in rep2["agreement"]["flagged"]}
     assert tampered <= flagged
@@ -99,8 +86,9 @@ def test_a_planner_that_reports_wrong_Ha_is_flagged(recording, analysis, tmp_pat
     assert series2.Ha == series.Ha  # recomputed from poses: the planner's numbers do not leak in
 
 
-def strip_lab(src_path: Path, dst_path: Path) -> None:
-    """A copy of a recording with its messages only (as recordings were before they carried their lab)."""
+def copy_messages(src_path: Path, dst_path: Path, edit=None) -> None:
+    """A copy of a recording with its messages only (no metadata or attachments, as recordings
+    were before they carried their lab); edit(channel, data) -> data rewrites a message on the way."""
     with open(src_path, "rb") as src, open(dst_path, "wb") as dst:
         reader = make_reader(src)
         summary = reader.get_summary()
@@ -110,7 +98,8 @@ def strip_lab(src_path: Path, dst_path: Path) -> None:
         cid = {k: w.register_channel(c.topic, c.message_encoding, sid.get(c.schema_id, 0), dict(c.metadata))
                for k, c in summary.channels.items()}
         for _, ch, m in reader.iter_messages(log_time_order=True):
-            w.add_message(cid[m.channel_id], m.log_time, m.data, m.publish_time, m.sequence)
+            data = m.data if edit is None else edit(ch, m.data)
+            w.add_message(cid[m.channel_id], m.log_time, data, m.publish_time, m.sequence)
         w.finish()
 
 
@@ -192,7 +181,7 @@ def test_analyze_and_compare_refuse_what_is_not_a_recording(recording, tmp_path,
         assert (str(bogus) in res.stderr and "not an MCAP file" in res.stderr) or "no such file" in res.stderr
     lonely = tmp_path / "elsewhere" / "copy.mcap"
     lonely.parent.mkdir()
-    strip_lab(recording, lonely)  # no lab.toml beside it, no covfleet.lab metadata, no attachments
+    copy_messages(recording, lonely)  # no lab.toml beside it, no covfleet.lab metadata, no attachments
     res = cli(capsys, "analyze", str(lonely))
     assert res.returncode == 2 and "--config" in res.stderr and "Traceback" not in res.stderr
     with pytest.raises(AnalysisError, match="--config"):

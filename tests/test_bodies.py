@@ -137,13 +137,15 @@ def test_the_emulators_stop_and_stall_where_bodies_meet_and_the_contact_is_an_ev
     for r in (a, b):  # an open session driving forward, as after the handshake and VEL 300
         r._open = r._motors = True
         r._v_set = 0.3
-    t = a._last_physics
-    for k in range(300):
-        t += 0.01
-        for r in (a, b):
-            r._last_command = t
-            with r._lock:
-                r._advance(t)
+    def run(t: float, steps: int) -> float:  # both emulators' physics, 10 ms steps, commands fresh
+        for _ in range(steps):
+            t += 0.01
+            for r in (a, b):
+                r._last_command = t
+                with r._lock:
+                    r._advance(t)
+        return t
+    t = run(a._last_physics, 300)
     assert a.stalled and b.stalled and a._v == 0.0          # the SIP reports stall flags 0x0101
     gap = body_gap(AMIGO, a._pose, AMIGO, b._pose)
     assert 0 <= gap < 0.01, gap                              # they stopped where they met, not through
@@ -152,12 +154,7 @@ def test_the_emulators_stop_and_stall_where_bodies_meet_and_the_contact_is_an_ev
     assert abs(events[0].x) < 0.02 and events[0].depth < 0.01
     for r in (a, b):
         r._v_set = -0.1                                      # backing off is allowed
-    for k in range(100):
-        t += 0.01
-        for r in (a, b):
-            r._last_command = t
-            with r._lock:
-                r._advance(t)
+    t = run(t, 100)
     assert not a.stalled and body_gap(AMIGO, a._pose, AMIGO, b._pose) > 0.05
     ended = model.drain(t)
     assert ended and ended[-1].ended and ended[-1].duration > 0 and model.count == 1
@@ -302,14 +299,30 @@ def _report(lab: BodiesLab, what: str, contacts: int | None = None) -> None:
           f"({lab.closest_pair}), closest to the wall {lab.wall_closest:.3f} m")
 
 
+def _drive_until_arrived(lab: BodiesLab, targets: dict, timeout: float, what: str) -> dict:
+    """Targets straight to the bridges (no planner); robot -> s until it arrived within D_T (None: not)."""
+    lab.wait_tracked()
+    lab.drive(targets)
+    arrived = lab.wait_arrived(targets, D_T, timeout)
+    _report(lab, f"{what}, arrived after {arrived} s")
+    return arrived
+
+
+def _run_planner(lab: BodiesLab, seconds: float, until=None, poll: float = 0.5) -> float:
+    """The planner drives the lab for `seconds` s (or until until() holds); the time it ran (s)."""
+    lab.wait_tracked()
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < seconds and not (until is not None and until()):
+        lab.check()
+        time.sleep(poll)
+    return time.monotonic() - t0
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(240)
 def test_two_robots_swap_places_without_contact_and_both_arrive(tmp_path):
     with BodiesLab(tmp_path, SWAP, name="swap") as lab:
-        lab.wait_tracked()
-        lab.drive(SWAP_TARGETS)
-        arrived = lab.wait_arrived(SWAP_TARGETS, D_T, 60.0)
-        _report(lab, f"swap with the guard, arrived after {arrived} s")
+        arrived = _drive_until_arrived(lab, SWAP_TARGETS, 60.0, "swap with the guard")
         assert all(t is not None for t in arrived.values()), f"not every robot arrived within 60 s: {arrived}"
         assert lab.contact_count() == 0 and not lab.contacts
         assert lab.closest > 0 and lab.wall_closest > 0
@@ -352,10 +365,7 @@ CROSS_TARGETS = {"r1": (0.45, 0.0), "r2": (-0.45, 0.0), "r3": (0.0, 0.40), "r4":
 @pytest.mark.timeout(300)
 def test_four_robots_cross_through_the_centre_without_contact_and_all_arrive(tmp_path):
     with BodiesLab(tmp_path, CROSS, name="cross") as lab:
-        lab.wait_tracked()
-        lab.drive(CROSS_TARGETS)
-        arrived = lab.wait_arrived(CROSS_TARGETS, D_T, 120.0)
-        _report(lab, f"four-way crossing, arrived after {arrived} s")
+        arrived = _drive_until_arrived(lab, CROSS_TARGETS, 120.0, "four-way crossing")
         assert lab.contact_count() == 0 and not lab.contacts
         assert lab.closest > 0
         assert all(t is not None for t in arrived.values()), f"not every robot arrived: {arrived}"
@@ -398,15 +408,10 @@ def test_the_chapters_experiment_with_bodies_converges_without_contact(tmp_path)
     from services.lab.up import summarise
 
     with BodiesLab(tmp_path, {}, robots=3, name="demo", planner=True) as lab:
-        lab.wait_tracked()
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < 120 and lab.loop.monitor.converged_for() < 2.0:
-            lab.check()
-            time.sleep(0.2)
+        duration = _run_planner(lab, 120, until=lambda: lab.loop.monitor.converged_for() >= 2.0, poll=0.2)
         converged = lab.loop.monitor.converged_for() >= 2.0
         contacts = lab.contact_count()
         limited = lab.status("planner").counters.get("targets_limited_by_bodies")
-        duration = time.monotonic() - t0
     summary = summarise(tmp_path, lab.lab, duration=duration, converged=converged, exit_codes=lab.loop.exit_codes)
     _report(lab, f"the chapter's experiment: {summary['Ha_initial']} -> {summary['Ha_final']} % in {duration:.0f} s, "
                  f"converged {converged}, rounds limited by bodies {limited}", contacts)
@@ -421,11 +426,7 @@ def test_eight_robots_from_a_bunched_start_under_awgv_never_touch(tmp_path):
     from services.recorder.analyze import analyze_run
 
     with BodiesLab(tmp_path, {}, robots=8, name="eight", planner=True) as lab:
-        lab.wait_tracked()
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < 60:
-            lab.check()
-            time.sleep(0.5)
+        _run_planner(lab, 60)
         contacts = lab.contact_count()
         reasons = {rid: {c.reason for c in cs} for rid, cs in lab.cmds.items()}
     _report(lab, f"eight robots, 60 s of AWGV, reasons {reasons}", contacts)

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import pytest
 
+from lab_helpers import close_lab
 from common.wire.keys import all_robots_key, alive_all, cells_key, estop_key, status_key, truth_key
 from common.wire.messages import CoverageSnapshot, EStop, RobotState, TruePoses, WheelCommand, now_ns
 
@@ -200,12 +201,7 @@ def lab(tmp_path_factory):
         lab.watch.attach(lab.monitor.bus, lab.lab.name)
         yield lab
     finally:
-        if lab.monitor is not None:
-            lab.monitor.close()
-            lab.monitor = None
-        lab.exit_codes = lab.fleet.stop()
-        for p in lab.fleet.procs:  # nothing may outlive the module
-            assert p.popen.poll() is not None, f"{p.name} still running"
+        close_lab(lab)
 
 
 def robot_ids(lab) -> list[str]:

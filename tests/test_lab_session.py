@@ -13,6 +13,7 @@ failure names the step.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -28,6 +29,7 @@ from bus_helpers import covfleet, free_port, write_lab
 from common.angles import wrap_angle
 from common.wire.keys import all_robots_key, estop_key, trial_event_key, trial_summary_key
 from common.wire.messages import EStop, RobotState, TrialEvent, TrialSummary, WheelCommand, now_ns
+from lab_helpers import close_lab
 from test_faults import STOP_V, FaultWatch, fault, service_status, wait_until
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
@@ -39,6 +41,26 @@ MOVING_V = 0.02
 def run_cli(*args: str, timeout: float = 60.0, stdin: str | None = None) -> subprocess.CompletedProcess:
     return subprocess.run(covfleet(*args), cwd=REPO, capture_output=True, text=True, timeout=timeout, input=stdin,
                           env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+
+@contextlib.contextmanager
+def teleop(lab, *args: str, stdin=subprocess.PIPE):
+    """`covfleet teleop --robot r1 ARGS` as a process (its keys on `stdin`), killed on the way out
+    if a check failed before it quit."""
+    proc = subprocess.Popen(covfleet("teleop", "--robot", "r1", *args, "--config", cfg(lab)), cwd=REPO,
+                            stdin=stdin, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def quit_teleop(proc: subprocess.Popen) -> None:
+    proc.stdin.write("q")
+    proc.stdin.flush()
+    assert proc.wait(10) == 0
 
 
 class Trials:
@@ -84,12 +106,7 @@ def lab(tmp_path_factory):
         bus.subscribe(trial_summary_key(lab.lab.name), TrialSummary, lab.trials.on_summary)
         yield lab
     finally:
-        if lab.monitor is not None:
-            lab.monitor.close()
-            lab.monitor = None
-        lab.exit_codes = lab.fleet.stop()
-        for p in lab.fleet.procs:
-            assert p.popen.poll() is not None, f"{p.name} still running"
+        close_lab(lab)
 
 
 def ids(lab) -> list[str]:
@@ -277,38 +294,34 @@ def test_teleop_deadman_stops_the_robot(lab):
     import pty
 
     master, slave = pty.openpty()
-    proc = subprocess.Popen(covfleet("teleop", "--robot", "r1", "--config", cfg(lab)), cwd=REPO,
-                            stdin=slave, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    os.close(slave)
     try:
-        banner = proc.stderr.readline()
-        assert "driving r1" in banner, banner
-        time.sleep(0.5)  # the bridge's subscriber matching the client's publisher
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < 1.5:
-            os.write(master, b"\x1b[A")  # arrow up
-            t_last = time.monotonic()
-            time.sleep(0.1)
-        moving = [c for t, c in lab.watch.cmds_since("r1", t0) if c.reason == "teleop" and c.v > 0]
-        assert moving, f"no teleop command from the bridge: {[c.reason for _, c in lab.watch.cmds_since('r1', t0)][-10:]}"
-        assert max(v for _, v, _ in lab.watch.true_speeds("r1", t0)) > MOVING_V, "r1 did not move under teleop"
-        time.sleep(1.5)
-        t_zero = lab.watch.first_cmd("r1", t_last, {"teleop_deadman"})
-        assert t_zero is not None, "no teleop_deadman command"
-        assert t_zero - t_last <= 0.3 + 0.2, f"dead-man zero {t_zero - t_last:.3f} s after the last key"
-        speeds = lab.watch.true_speeds("r1", t_last + 0.3 + 0.5)
-        assert speeds and max(v for _, v, _ in speeds) < STOP_V, \
-            f"r1 still moving 0.5 s after the dead-man: {max(v for _, v, _ in speeds):.3f} m/s"
-        after = lab.watch.true_speeds("r1", t_last)
-        t_still = next((t for t, v, _ in after if v < STOP_V), None)
-        print(f"\ndead-man: zero command {t_zero - t_last:.3f} s after the last key, true speed below "
-              f"{STOP_V} m/s {t_still - t_last:.3f} s after it (peak {max(v for _, v, _ in after):.3f} m/s)")
-        os.write(master, b"q")
-        assert proc.wait(10) == 0, proc.stderr.read()
+        with teleop(lab, stdin=slave) as proc:
+            os.close(slave)
+            banner = proc.stderr.readline()
+            assert "driving r1" in banner, banner
+            time.sleep(0.5)  # the bridge's subscriber matching the client's publisher
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 1.5:
+                os.write(master, b"\x1b[A")  # arrow up
+                t_last = time.monotonic()
+                time.sleep(0.1)
+            moving = [c for t, c in lab.watch.cmds_since("r1", t0) if c.reason == "teleop" and c.v > 0]
+            assert moving, f"no teleop command from the bridge: {[c.reason for _, c in lab.watch.cmds_since('r1', t0)][-10:]}"
+            assert max(v for _, v, _ in lab.watch.true_speeds("r1", t0)) > MOVING_V, "r1 did not move under teleop"
+            time.sleep(1.5)
+            t_zero = lab.watch.first_cmd("r1", t_last, {"teleop_deadman"})
+            assert t_zero is not None, "no teleop_deadman command"
+            assert t_zero - t_last <= 0.3 + 0.2, f"dead-man zero {t_zero - t_last:.3f} s after the last key"
+            speeds = lab.watch.true_speeds("r1", t_last + 0.3 + 0.5)
+            assert speeds and max(v for _, v, _ in speeds) < STOP_V, \
+                f"r1 still moving 0.5 s after the dead-man: {max(v for _, v, _ in speeds):.3f} m/s"
+            after = lab.watch.true_speeds("r1", t_last)
+            t_still = next((t for t, v, _ in after if v < STOP_V), None)
+            print(f"\ndead-man: zero command {t_zero - t_last:.3f} s after the last key, true speed below "
+                  f"{STOP_V} m/s {t_still - t_last:.3f} s after it (peak {max(v for _, v, _ in after):.3f} m/s)")
+            os.write(master, b"q")
+            assert proc.wait(10) == 0, proc.stderr.read()
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
         os.close(master)
     # released: r1 is back on its targets (the hold targets after home; none when run alone)
     wait_until(lambda: (c := lab.watch.last_cmd("r1")) is not None and not c.reason.startswith("teleop"), 5,
@@ -359,9 +372,7 @@ def test_teleop_refused_during_a_trial_unless_take(lab):
     assert res.returncode == 0, res
     refused = run_cli("teleop", "--robot", "r1", "--config", cfg(lab), stdin="")
     assert refused.returncode == 2 and "t3" in refused.stderr and "--take" in refused.stderr, refused
-    proc = subprocess.Popen(covfleet("teleop", "--robot", "r1", "--take", "--config", cfg(lab)), cwd=REPO,
-                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
+    with teleop(lab, "--take") as proc:
         assert "driving r1" in proc.stderr.readline()
         time.sleep(0.5)
         t0 = time.monotonic()
@@ -377,13 +388,7 @@ def test_teleop_refused_during_a_trial_unless_take(lab):
         assert any(c.reason == "teleop" for _, c in lab.watch.cmds_since("r1", t0))
         snaps = lab.watch.snaps_since(t0 + 0.5)
         assert all(any(c.robot == "r2" and not c.held for c in s.robots) for _, s in snaps), "r2 left the trial too"
-        proc.stdin.write("q")
-        proc.stdin.flush()
-        assert proc.wait(10) == 0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        quit_teleop(proc)
     t_q = time.monotonic()
     wait_until(lambda: (s := lab.watch.snaps_since(t_q)) and not any(c.held for c in s[-1][1].robots), 3,
                "r1 back in the trial after teleop quit")
@@ -395,9 +400,7 @@ def test_stall_and_motors_disabled_stop_the_robot(lab):
     """An obstacle (sim fault: the wheels stall while the robot pushes) under teleop: the SIP's
     stall bits make the bridge command zero ("stalled"); the Motors button off (sim fault):
     zero with "motors_disabled" until it is on again."""
-    proc = subprocess.Popen(covfleet("teleop", "--robot", "r1", "--config", cfg(lab)), cwd=REPO,
-                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
+    with teleop(lab) as proc:
         assert "driving r1" in proc.stderr.readline()
         time.sleep(0.5)
         assert "blocked" in fault(lab, robot="r1", stall=3)
@@ -411,13 +414,7 @@ def test_stall_and_motors_disabled_stop_the_robot(lab):
         assert any(s.left_stalled or s.right_stalled for _, s in lab.watch.states_since("r1", t0))
         speeds = lab.watch.true_speeds("r1", t0)
         assert speeds and max(v for _, v, _ in speeds) < MOVING_V, "r1 moved through the obstacle"
-        proc.stdin.write("q")
-        proc.stdin.flush()
-        assert proc.wait(10) == 0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        quit_teleop(proc)
     assert "motors off" in fault(lab, robot="r2", motors=0)
     t_off = time.monotonic()
     t_cmd = wait_until(lambda: lab.watch.first_cmd("r2", t_off, {"motors_disabled"}), 3, "r2 motors_disabled")

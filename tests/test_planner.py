@@ -101,17 +101,24 @@ def test_other_schemes_plan_too(scheme):
     assert len(targets) == 3 and snap.scheme == scheme and snap.H > 0
 
 
+# three elliptical sensors whose rotation law turns every one of them from these starts
+ANISOTROPIC_STARTS = {"r1": (-0.277, -0.151, -0.6), "r2": (0.151, -0.252, 2.0), "r3": (-0.05, 0.202, -1.2)}
+
+
+def anisotropic_lab():
+    return parse_lab({"region": {"vertices": EXPERIMENT_REGION_VERTICES}, "planner": {"scheme": "anisotropic"},
+                      "robots": [{"id": f"r{k}", "marker": 10 + k, "rotation_gain": 20.0,
+                                  "pattern": {"kind": "ellipse", "a": 0.45, "b": 0.18, "offset": [0.3, 0.0]}}
+                                 for k in range(1, 4)]})
+
+
 def test_anisotropic_targets_carry_the_rotation_laws_heading_and_disk_targets_none():
     from common.angles import wrap_angle
     from common.coverage.laws import coverage_step
     from common.coverage.planning import HEADING_ARRIVAL_TOLERANCE
     from common.files.agents import build_agent
 
-    lab_ = parse_lab({"region": {"vertices": EXPERIMENT_REGION_VERTICES}, "planner": {"scheme": "anisotropic"},
-                      "robots": [{"id": f"r{k}", "marker": 10 + k, "rotation_gain": 20.0,
-                                  "pattern": {"kind": "ellipse", "a": 0.45, "b": 0.18, "offset": [0.3, 0.0]}}
-                                 for k in range(1, 4)]})
-    starts = {"r1": (-0.277, -0.151, -0.6), "r2": (0.151, -0.252, 2.0), "r3": (-0.05, 0.202, -1.2)}
+    lab_, starts = anisotropic_lab(), dict(ANISOTROPIC_STARTS)
     p = Planner(lab_)
     feed(p, starts)
     targets, _ = p.step()
@@ -140,11 +147,7 @@ def test_anisotropic_targets_carry_the_rotation_laws_heading_and_disk_targets_no
 
 
 def test_a_robot_released_mid_turn_gets_its_next_heading_from_the_one_it_was_sent():
-    lab_ = parse_lab({"region": {"vertices": EXPERIMENT_REGION_VERTICES}, "planner": {"scheme": "anisotropic"},
-                      "robots": [{"id": f"r{k}", "marker": 10 + k, "rotation_gain": 20.0,
-                                  "pattern": {"kind": "ellipse", "a": 0.45, "b": 0.18, "offset": [0.3, 0.0]}}
-                                 for k in range(1, 4)]})
-    starts = {"r1": (-0.277, -0.151, -0.6), "r2": (0.151, -0.252, 2.0), "r3": (-0.05, 0.202, -1.2)}
+    lab_, starts = anisotropic_lab(), dict(ANISOTROPIC_STARTS)
     p = Planner(lab_)
     feed(p, starts)
     first, _ = p.step()

@@ -18,14 +18,8 @@ from common.wire.messages import RobotPose
 from common.runs import NotMcapError, RunFile, load_run
 from services.recorder.recover import RecoverError, recover
 from tests.bus_helpers import covfleet
-from tests.run_helpers import lab_recording
 
 pytestmark = pytest.mark.slow
-
-
-@pytest.fixture(scope="module")
-def recording(tmp_path_factory) -> Path:
-    return lab_recording(tmp_path_factory)
 
 
 def chunk_ends(path: Path) -> list[tuple[int, list[tuple[int, int, bytes]]]]:

@@ -14,14 +14,9 @@ import zenoh
 from common.runs import RunFile
 from services.recorder.replay import is_liveliness_channel, matches, plan_replay, rename_lab
 from tests.bus_helpers import covfleet, free_port, start_router, write_lab
-from tests.run_helpers import LAB_NAME, lab_recording
+from tests.run_helpers import LAB_NAME
 
 pytestmark = pytest.mark.slow
-
-
-@pytest.fixture(scope="module")
-def recording(tmp_path_factory) -> Path:
-    return lab_recording(tmp_path_factory)
 
 
 @pytest.fixture(scope="module")

@@ -19,6 +19,7 @@ import pytest
 from common.bus import open_bus
 from common.wire.keys import estop_key, pose_key, status_key, target_key
 from common.wire.messages import STAMP_MIN, EStop, RobotPose, Target, encode, encoding_of, now_ns
+from lab_helpers import close_lab
 from test_faults import MOVING_V, NORMAL, SENSING_RADIUS, FaultWatch, wait_until
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
@@ -56,10 +57,7 @@ def lab(tmp_path_factory):
     finally:
         if getattr(lab, "rogue", None) is not None:
             lab.rogue.close()
-        if lab.monitor is not None:
-            lab.monitor.close()
-            lab.monitor = None
-        lab.exit_codes = lab.fleet.stop()
+        close_lab(lab, all_ended=False)
 
 
 def ids(lab) -> list[str]:
@@ -257,35 +255,26 @@ def test_future_stamps_are_refused_counted_and_estop_still_works(lab):
 
 
 # ----------------------------------------------------------------------------- 4. flood + e-stop
-def test_estop_under_a_10k_per_s_pose_flood_and_the_serial_budget(lab):
+def flood_and_engage(lab, key: str, encoding: str, payload_of, rate: float, reason: str) -> dict:
+    """From the rogue client, put payload_of(n, now_ns) (n = 0, 1, ...) on `key` at `rate` msg/s;
+    after 2 s engage the e-stop from the operator's side (the `up` monitor's bus), wait for every
+    bridge's estop command, go on 1.5 s, stop. Returns sent, t_flood, t0 (the engage), t_end
+    (monotonic s), first (robot -> its first estop command) and moving (robots moving at t0)."""
     watch = lab.watch
-    healthy(lab)
-    stir(lab)
-    x, y, th = true_pose(lab, "r1")
-    key = pose_key(lab.lab.name, "r1")
-    pub = lab.rogue.session.declare_publisher(key, encoding=encoding_of(RobotPose))
+    pub = lab.rogue.session.declare_publisher(key, encoding=encoding)
     stop_flood = threading.Event()
     sent = [0]
-
-    # valid poses of r1 where it truly is, stamped now (the JSON a RobotPose encodes to, built
-    # cheaply so that this process keeps up 10 000/s on a loaded machine)
-    template = encode(RobotPose(stamp=STAMP_MIN, seq=2, robot="r1", x=x, y=y, theta=th, uncertainty=0.032,
-                                marker=lab.lab.robot("r1").marker)).replace(b'"stamp":%d,"seq":2,' % STAMP_MIN,
-                                                                            b'"stamp":%d,"seq":%d,')
-    assert b"%d" in template
 
     def flood() -> None:
         t_start = time.monotonic()
         while not stop_flood.is_set():
-            due = int((time.monotonic() - t_start) * FLOOD_RATE)
+            due = int((time.monotonic() - t_start) * rate)
             now = now_ns()
             while sent[0] < due:
-                pub.put(template % (now, sent[0]))
+                pub.put(payload_of(sent[0], now))
                 sent[0] += 1
             time.sleep(0.0005)
 
-    before = status(lab, "bridge", "r1")
-    before_r2 = status(lab, "bridge", "r2")
     thread = threading.Thread(target=flood, daemon=True)
     t_flood = time.monotonic()
     thread.start()
@@ -293,20 +282,53 @@ def test_estop_under_a_10k_per_s_pose_flood_and_the_serial_budget(lab):
         time.sleep(2.0)
         moving = [r for r in ids(lab) if watch.true_speed_now(r) > MOVING_V]
         t0 = time.monotonic()
-        lab.monitor.bus.put(estop_key(lab.lab.name), EStop(stamp=now_ns(), engaged=True, reason="flood test",
+        lab.monitor.bus.put(estop_key(lab.lab.name), EStop(stamp=now_ns(), engaged=True, reason=reason,
                                                           source="test_time_trust"))
         first = {r: wait_until(lambda r=r: watch.first_cmd(r, t0, {"estop"}), 3.0, f"{r} estop cmd") for r in ids(lab)}
         time.sleep(1.5)
     finally:
         stop_flood.set()
         thread.join(5)
-    t_end = time.monotonic()
-    pub.undeclare()
-    try:
-        check_flood(lab, sent[0], t_flood, t_end, t0, first, moving, before, before_r2)
-    finally:  # the next tests start from a released lab, also when a check failed
-        lab.monitor.bus.put(estop_key(lab.lab.name), EStop(stamp=now_ns(), engaged=False, reason="flood test over",
+        t_end = time.monotonic()
+        pub.undeclare()
+    return {"sent": sent[0], "t_flood": t_flood, "t0": t0, "t_end": t_end, "first": first, "moving": moving}
+
+
+def release_estop(lab, reason: str, attempts: int = 10) -> None:
+    """Release the e-stop as an operator does under a flood: again until no bridge holds it (a
+    bridge behind on the flood may cut one release with it: common.trust.clock.EStopGate)."""
+    for _ in range(attempts):
+        t = time.monotonic()
+        lab.monitor.bus.put(estop_key(lab.lab.name), EStop(stamp=now_ns(), engaged=False, reason=reason,
                                                           source="test_time_trust"))
+        deadline = t + 1.0
+        while time.monotonic() < deadline:
+            if all((c := lab.watch.last_cmd(r)) is not None and c.reason != "estop" and lab.watch.cmds_since(r, t)
+                   for r in ids(lab)):
+                return
+            time.sleep(0.05)
+
+
+def test_estop_under_a_10k_per_s_pose_flood_and_the_serial_budget(lab):
+    healthy(lab)
+    stir(lab)
+    x, y, th = true_pose(lab, "r1")
+    key = pose_key(lab.lab.name, "r1")
+    # valid poses of r1 where it truly is, stamped now (the JSON a RobotPose encodes to, built
+    # cheaply so that this process keeps up 10 000/s on a loaded machine)
+    template = encode(RobotPose(stamp=STAMP_MIN, seq=2, robot="r1", x=x, y=y, theta=th, uncertainty=0.032,
+                                marker=lab.lab.robot("r1").marker)).replace(b'"stamp":%d,"seq":2,' % STAMP_MIN,
+                                                                            b'"stamp":%d,"seq":%d,')
+    assert b"%d" in template
+    before = status(lab, "bridge", "r1")
+    before_r2 = status(lab, "bridge", "r2")
+    try:  # the next tests start from a released lab, also when a check failed
+        run = flood_and_engage(lab, key, encoding_of(RobotPose), lambda n, now: template % (now, n), FLOOD_RATE,
+                               "flood test")
+        check_flood(lab, run["sent"], run["t_flood"], run["t_end"], run["t0"], run["first"], run["moving"],
+                    before, before_r2)
+    finally:
+        release_estop(lab, "flood test over")
     healthy(lab)
 
 
@@ -361,52 +383,20 @@ def test_estop_engage_under_a_flood_of_releases_on_the_estop_key(lab):
     healthy(lab)
     stir(lab)
     key = estop_key(lab.lab.name)
-    pub = lab.rogue.session.declare_publisher(key, encoding=encoding_of(EStop))
     release = encode(EStop(stamp=now_ns(), engaged=False, reason="all clear", source="rogue"))
     garbage = release[:-7]
-    stop_flood = threading.Event()
-    sent = {"release": 0, "garbage": 0}
-
-    def flood() -> None:
-        t_start, n = time.monotonic(), 0
-        while not stop_flood.is_set():
-            due = int((time.monotonic() - t_start) * ESTOP_FLOOD_RATE)
-            while n < due:
-                n += 1
-                if n % ESTOP_GARBAGE_EVERY:
-                    pub.put(release)
-                    sent["release"] += 1
-                else:
-                    pub.put(garbage)
-                    sent["garbage"] += 1
-            time.sleep(0.0005)
-
     before = {r: status(lab, "bridge", r) for r in ids(lab)}
-    thread = threading.Thread(target=flood, daemon=True)
-    t_flood = time.monotonic()
-    thread.start()
-    t0 = None
-    try:
-        try:
-            time.sleep(2.0)
-            moving = [r for r in ids(lab) if watch.true_speed_now(r) > MOVING_V]
-            t0 = time.monotonic()
-            # the operator's engage, from the CLI's bus (the `up` monitor's session)
-            lab.monitor.bus.put(key, EStop(stamp=now_ns(), engaged=True, reason="estop flood test",
-                                           source="test_time_trust"))
-            first = {r: wait_until(lambda r=r: watch.first_cmd(r, t0, {"estop"}), 3.0, f"{r} estop cmd")
-                     for r in ids(lab)}
-            time.sleep(1.5)
-        finally:
-            stop_flood.set()
-            thread.join(5)
-            t_end = time.monotonic()
-            pub.undeclare()
-        total = sent["release"] + sent["garbage"]
-        rate = total / (t_end - t_flood)
+    try:  # the next tests start from a released lab, also when a check failed
+        run = flood_and_engage(lab, key, encoding_of(EStop),
+                               lambda n, _now: garbage if n % ESTOP_GARBAGE_EVERY == ESTOP_GARBAGE_EVERY - 1 else release,
+                               ESTOP_FLOOD_RATE, "estop flood test")
+        t0, t_end, first, total = run["t0"], run["t_end"], run["first"], run["sent"]
+        sent = {"garbage": total // ESTOP_GARBAGE_EVERY}
+        sent["release"] = total - sent["garbage"]
+        rate = total / (t_end - run["t_flood"])
         delays = {r: first[r] - t0 for r in ids(lab)}
         print(f"\nflood of {total} e-stop messages on {key} ({sent['release']} replayed releases, {sent['garbage']} "
-              f"garbage) in {t_end - t_flood:.1f} s ({rate:.0f}/s): engage -> estop cmd "
+              f"garbage) in {t_end - run['t_flood']:.1f} s ({rate:.0f}/s): engage -> estop cmd "
               + ", ".join(f"{r} {d * 1e3:.0f} ms" for r, d in delays.items()))
         assert rate >= 0.8 * ESTOP_FLOOD_RATE, f"the flood reached only {rate:.0f} msg/s"
         assert max(delays.values()) <= 0.3, delays
@@ -428,13 +418,12 @@ def test_estop_engage_under_a_flood_of_releases_on_the_estop_key(lab):
             assert d["estop_dropped_rate"] >= 0.5 * total, d
             assert d["rejected_estop_release_not_engaged"] > 0 and d["rejected_estop_release_not_newer"] > 0, d
             assert d["estops"] == 1, d
-        for r in moving:
+        for r in run["moving"]:
             stop = watch.stopped_since(r, t0, t_end, hold=0.5)
             assert stop is not None, f"{r} still moving after the e-stop under the flood"
             print(f"  {r} truly still {stop - t0:.2f} s after the e-stop")
-    finally:  # the next tests start from a released lab, also when a check failed
-        lab.monitor.bus.put(key, EStop(stamp=now_ns(), engaged=False, reason="estop flood test over",
-                                       source="test_time_trust"))
+    finally:
+        release_estop(lab, "estop flood test over")
     healthy(lab)
 
 
