@@ -13,6 +13,7 @@ failure names the step.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -25,8 +26,10 @@ from pathlib import Path
 import pytest
 
 from bus_helpers import covfleet, free_port, write_lab
+from common.angles import wrap_angle
 from common.wire.keys import all_robots_key, estop_key, trial_event_key, trial_summary_key
 from common.wire.messages import EStop, RobotState, TrialEvent, TrialSummary, WheelCommand, now_ns
+from lab_helpers import close_lab
 from test_faults import STOP_V, FaultWatch, fault, service_status, wait_until
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
@@ -38,6 +41,26 @@ MOVING_V = 0.02
 def run_cli(*args: str, timeout: float = 60.0, stdin: str | None = None) -> subprocess.CompletedProcess:
     return subprocess.run(covfleet(*args), cwd=REPO, capture_output=True, text=True, timeout=timeout, input=stdin,
                           env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+
+@contextlib.contextmanager
+def teleop(lab, *args: str, stdin=subprocess.PIPE):
+    """`covfleet teleop --robot r1 ARGS` as a process (its keys on `stdin`), killed on the way out
+    if a check failed before it quit."""
+    proc = subprocess.Popen(covfleet("teleop", "--robot", "r1", *args, "--config", cfg(lab)), cwd=REPO,
+                            stdin=stdin, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def quit_teleop(proc: subprocess.Popen) -> None:
+    proc.stdin.write("q")
+    proc.stdin.flush()
+    assert proc.wait(10) == 0
 
 
 class Trials:
@@ -83,12 +106,7 @@ def lab(tmp_path_factory):
         bus.subscribe(trial_summary_key(lab.lab.name), TrialSummary, lab.trials.on_summary)
         yield lab
     finally:
-        if lab.monitor is not None:
-            lab.monitor.close()
-            lab.monitor = None
-        lab.exit_codes = lab.fleet.stop()
-        for p in lab.fleet.procs:
-            assert p.popen.poll() is not None, f"{p.name} still running"
+        close_lab(lab)
 
 
 def ids(lab) -> list[str]:
@@ -245,11 +263,25 @@ def test_home_brings_robots_back_within_dt(lab):
     homed = wait_until(lambda: lab.trials.event("t1", "homed"), 60, "every robot homed")
     d_t = lab.lab.planner.target_tolerance
     r_max = max(r.uncertainty for r in lab.lab.robots)
+    d_theta = 0.05  # rad: the planner's heading_tolerance (PlanSettings)
+    home = [e for e in lab.trials.events if e.trial == "t1" and e.event == "home"][-1]
+    assert [(q.robot, q.theta) for q in home.poses] == [(p.robot, p.theta) for p in start.poses]  # pose targets
     for p in start.poses:
         seen = next(q for q in homed.poses if q.robot == p.robot)
         assert math.hypot(seen.x - p.x, seen.y - p.y) <= d_t, (p, seen)  # as tracked
         true = lab.watch.true_position(p.robot)
         assert math.hypot(true[0] - p.x, true[1] - p.y) <= d_t + r_max, (p, true)  # as it really is
+        with lab.watch.lock:
+            true_theta = lab.watch.truth[p.robot][-1][4]
+        turned = abs(wrap_angle(seen.theta - p.theta)) <= d_theta  # the start heading restored
+        print(f"\nhome {p.robot}: heading {seen.theta:+.3f} rad (true {true_theta:+.3f}) for {p.theta:+.3f}")
+        if turned:
+            assert abs(wrap_angle(true_theta - p.theta)) <= d_theta + 0.1, (p, true_theta)
+    # a robot whose turn in place the collision guard stopped (neighbours closer than the bodies'
+    # margins) is homed by its point only, and the planner counts it
+    abandoned = service_status(lab, "planner", "main").counters.get("home_headings_abandoned", 0)
+    assert sum(abs(wrap_angle(next(q for q in homed.poses if q.robot == p.robot).theta - p.theta)) > d_theta
+               for p in start.poses) <= abandoned, abandoned
     t = time.monotonic()
     wait_until(lambda: all_stopped(lab, t), 10, "the robots stopped at home")
 
@@ -262,38 +294,34 @@ def test_teleop_deadman_stops_the_robot(lab):
     import pty
 
     master, slave = pty.openpty()
-    proc = subprocess.Popen(covfleet("teleop", "--robot", "r1", "--config", cfg(lab)), cwd=REPO,
-                            stdin=slave, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    os.close(slave)
     try:
-        banner = proc.stderr.readline()
-        assert "driving r1" in banner, banner
-        time.sleep(0.5)  # the bridge's subscriber matching the client's publisher
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < 1.5:
-            os.write(master, b"\x1b[A")  # arrow up
-            t_last = time.monotonic()
-            time.sleep(0.1)
-        moving = [c for t, c in lab.watch.cmds_since("r1", t0) if c.reason == "teleop" and c.v > 0]
-        assert moving, f"no teleop command from the bridge: {[c.reason for _, c in lab.watch.cmds_since('r1', t0)][-10:]}"
-        assert max(v for _, v, _ in lab.watch.true_speeds("r1", t0)) > MOVING_V, "r1 did not move under teleop"
-        time.sleep(1.5)
-        t_zero = lab.watch.first_cmd("r1", t_last, {"teleop_deadman"})
-        assert t_zero is not None, "no teleop_deadman command"
-        assert t_zero - t_last <= 0.3 + 0.2, f"dead-man zero {t_zero - t_last:.3f} s after the last key"
-        speeds = lab.watch.true_speeds("r1", t_last + 0.3 + 0.5)
-        assert speeds and max(v for _, v, _ in speeds) < STOP_V, \
-            f"r1 still moving 0.5 s after the dead-man: {max(v for _, v, _ in speeds):.3f} m/s"
-        after = lab.watch.true_speeds("r1", t_last)
-        t_still = next((t for t, v, _ in after if v < STOP_V), None)
-        print(f"\ndead-man: zero command {t_zero - t_last:.3f} s after the last key, true speed below "
-              f"{STOP_V} m/s {t_still - t_last:.3f} s after it (peak {max(v for _, v, _ in after):.3f} m/s)")
-        os.write(master, b"q")
-        assert proc.wait(10) == 0, proc.stderr.read()
+        with teleop(lab, stdin=slave) as proc:
+            os.close(slave)
+            banner = proc.stderr.readline()
+            assert "driving r1" in banner, banner
+            time.sleep(0.5)  # the bridge's subscriber matching the client's publisher
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 1.5:
+                os.write(master, b"\x1b[A")  # arrow up
+                t_last = time.monotonic()
+                time.sleep(0.1)
+            moving = [c for t, c in lab.watch.cmds_since("r1", t0) if c.reason == "teleop" and c.v > 0]
+            assert moving, f"no teleop command from the bridge: {[c.reason for _, c in lab.watch.cmds_since('r1', t0)][-10:]}"
+            assert max(v for _, v, _ in lab.watch.true_speeds("r1", t0)) > MOVING_V, "r1 did not move under teleop"
+            time.sleep(1.5)
+            t_zero = lab.watch.first_cmd("r1", t_last, {"teleop_deadman"})
+            assert t_zero is not None, "no teleop_deadman command"
+            assert t_zero - t_last <= 0.3 + 0.2, f"dead-man zero {t_zero - t_last:.3f} s after the last key"
+            speeds = lab.watch.true_speeds("r1", t_last + 0.3 + 0.5)
+            assert speeds and max(v for _, v, _ in speeds) < STOP_V, \
+                f"r1 still moving 0.5 s after the dead-man: {max(v for _, v, _ in speeds):.3f} m/s"
+            after = lab.watch.true_speeds("r1", t_last)
+            t_still = next((t for t, v, _ in after if v < STOP_V), None)
+            print(f"\ndead-man: zero command {t_zero - t_last:.3f} s after the last key, true speed below "
+                  f"{STOP_V} m/s {t_still - t_last:.3f} s after it (peak {max(v for _, v, _ in after):.3f} m/s)")
+            os.write(master, b"q")
+            assert proc.wait(10) == 0, proc.stderr.read()
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
         os.close(master)
     # released: r1 is back on its targets (the hold targets after home; none when run alone)
     wait_until(lambda: (c := lab.watch.last_cmd("r1")) is not None and not c.reason.startswith("teleop"), 5,
@@ -344,9 +372,7 @@ def test_teleop_refused_during_a_trial_unless_take(lab):
     assert res.returncode == 0, res
     refused = run_cli("teleop", "--robot", "r1", "--config", cfg(lab), stdin="")
     assert refused.returncode == 2 and "t3" in refused.stderr and "--take" in refused.stderr, refused
-    proc = subprocess.Popen(covfleet("teleop", "--robot", "r1", "--take", "--config", cfg(lab)), cwd=REPO,
-                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
+    with teleop(lab, "--take") as proc:
         assert "driving r1" in proc.stderr.readline()
         time.sleep(0.5)
         t0 = time.monotonic()
@@ -362,13 +388,7 @@ def test_teleop_refused_during_a_trial_unless_take(lab):
         assert any(c.reason == "teleop" for _, c in lab.watch.cmds_since("r1", t0))
         snaps = lab.watch.snaps_since(t0 + 0.5)
         assert all(any(c.robot == "r2" and not c.held for c in s.robots) for _, s in snaps), "r2 left the trial too"
-        proc.stdin.write("q")
-        proc.stdin.flush()
-        assert proc.wait(10) == 0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        quit_teleop(proc)
     t_q = time.monotonic()
     wait_until(lambda: (s := lab.watch.snaps_since(t_q)) and not any(c.held for c in s[-1][1].robots), 3,
                "r1 back in the trial after teleop quit")
@@ -380,9 +400,7 @@ def test_stall_and_motors_disabled_stop_the_robot(lab):
     """An obstacle (sim fault: the wheels stall while the robot pushes) under teleop: the SIP's
     stall bits make the bridge command zero ("stalled"); the Motors button off (sim fault):
     zero with "motors_disabled" until it is on again."""
-    proc = subprocess.Popen(covfleet("teleop", "--robot", "r1", "--config", cfg(lab)), cwd=REPO,
-                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
+    with teleop(lab) as proc:
         assert "driving r1" in proc.stderr.readline()
         time.sleep(0.5)
         assert "blocked" in fault(lab, robot="r1", stall=3)
@@ -396,13 +414,7 @@ def test_stall_and_motors_disabled_stop_the_robot(lab):
         assert any(s.left_stalled or s.right_stalled for _, s in lab.watch.states_since("r1", t0))
         speeds = lab.watch.true_speeds("r1", t0)
         assert speeds and max(v for _, v, _ in speeds) < MOVING_V, "r1 moved through the obstacle"
-        proc.stdin.write("q")
-        proc.stdin.flush()
-        assert proc.wait(10) == 0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        quit_teleop(proc)
     assert "motors off" in fault(lab, robot="r2", motors=0)
     t_off = time.monotonic()
     t_cmd = wait_until(lambda: lab.watch.first_cmd("r2", t_off, {"motors_disabled"}), 3, "r2 motors_disabled")
@@ -431,14 +443,29 @@ def test_recording_has_markers_metadata_and_summaries(lab):
     assert start.lab_file.endswith("lab.toml") and "@" in start.who and len(start.poses) == 2
     s1 = found["t1"]["summary"]
     assert s1 is not None and s1.Ha_end > s1.Ha_start
+    # one covfleet.trial metadata record per trial beside its markers, read with the mcap library
+    from mcap.reader import make_reader
+    with open(lab.out_dir / "run.mcap", "rb") as f:
+        meta = {m.metadata["trial"]: dict(m.metadata) for m in make_reader(f).iter_metadata()
+                if m.name == "covfleet.trial"}
+    assert set(meta) >= {"t1", "t2", "t3"} and "refused" not in meta, sorted(meta)
+    m1, stop1 = meta["t1"], next(e for e in found["t1"]["events"] if e.event == "stop")
+    assert (m1["outcome"], int(m1["start_ns"]), int(m1["stop_ns"])) == ("closed", start.stamp, stop1.stamp), m1
+    assert m1["scenario"].endswith("lab.toml") and m1["who"] == start.who and m1["robots"] == ",".join(ids(lab)), m1
+    assert (float(m1["Ha_start"]), float(m1["Ha_end"])) == (s1.Ha_start, s1.Ha_end), m1
+    assert all(m["outcome"] in ("closed", "open") for m in meta.values()), meta
+    listed = run_cli("replay", str(lab.out_dir / "run.mcap"), "--list-trials")
+    assert listed.returncode == 0 and "trial t1: closed" in listed.stdout and "trial t3:" in listed.stdout, listed
 
     res = run_cli("analyze", str(lab.out_dir / "run.mcap"), "--trial", "t1", "--json", "--every", "5", timeout=300)
     assert res.returncode == 0, res.stderr
     report = json.loads(res.stdout)
     assert report["trial"]["name"] == "t1" and report["trial"]["summary"]["trial"] == "t1"
     assert abs(report["duration_s"] - s1.duration) < 1.0, (report["duration_s"], s1.duration)
+    assert report["trial"]["metadata"]["outcome"] == "closed"
     whole = run_cli("analyze", str(lab.out_dir / "run.mcap"), "--json", "--every", "5", timeout=300)
     assert whole.returncode == 0 and json.loads(whole.stdout)["duration_s"] > report["duration_s"] + 5
+    assert [t["trial"] for t in json.loads(whole.stdout)["trials"]][:3] == ["t1", "t2", "t3"]
     missing = run_cli("analyze", str(lab.out_dir / "run.mcap"), "--trial", "nope")
     assert missing.returncode == 2 and "'nope'" in missing.stderr and "t1" in missing.stderr
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -13,7 +14,7 @@ from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 from mcap.records import Message as McapMessage
 
-from bus_helpers import Proc, covfleet, free_port, start_router, wait_until, write_lab
+from bus_helpers import REPO, Proc, covfleet, free_port, start_router, wait_until, write_lab
 from common.bus import open_bus
 from common.wire.keys import (cells_key, cmd_key, estop_key, lab_prefix, pose_key, state_key, status_key,
                          target_key, truth_key)
@@ -399,3 +400,149 @@ def test_recorder_refuses_bad_settings_with_the_field(router_lab, tmp_path, args
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     assert out.returncode == 2, out.stderr
     assert message in out.stderr
+
+
+# -- without foxglove-sdk (an older recorder extra) ------------------------------------------------
+WITHOUT_FOXGLOVE = ("import sys; sys.modules['foxglove'] = None; "  # import foxglove -> ModuleNotFoundError
+                    "from services.cli import main; sys.exit(main())")
+REGION_AND_ROBOT = ('\n[region]\nvertices = [[0, 0], [2, 0], [2, 2], [0, 2]]\n'
+                    '\n[[robots]]\nid = "r1"\nmarker = 3\n')
+
+
+def test_a_recorder_without_foxglove_records_and_names_the_extra(router_lab, tmp_path):
+    """The view channels need foxglove-sdk: a recorder without it still starts, records the raw
+    channels, the lab's metadata and the lab file, and says once (log and status) which extra
+    brings the view; a CovfleetError is not needed since nothing the lab relies on is missing."""
+    import tomllib
+
+    lab_file, _ = router_lab
+    viewed = tmp_path / "lab.toml"
+    viewed.write_text(lab_file.read_text() + REGION_AND_ROBOT)
+    lab = load_lab(viewed)
+    extra = "recorder"
+    assert any(d.startswith("foxglove-sdk") for d in
+               tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["optional-dependencies"][extra])
+    rec = Proc([sys.executable, "-c", WITHOUT_FOXGLOVE, "recorder", "--config", str(viewed), "--out", str(tmp_path),
+                "--name", "nofox", "--log-level", "WARNING"])
+    try:
+        rec.wait_line("covfleet recorder: recording")
+        with Service("pub", "nofox", lab, handle_signals=False) as svc:
+            pub = svc.bus.publisher(pose_key(lab.name, "r1"), RobotPose)
+            assert wait_until(lambda: pub.matching, timeout=10)
+            for seq in range(5):
+                pub.put(pose(seq))
+                time.sleep(0.01)
+            def status():
+                found = svc.bus.query_status(status_key(lab.name, "recorder", "main"))
+                return found[0] if found else None
+            assert wait_until(lambda: (s := status()) is not None and s.counters.get("messages", 0) >= 5, timeout=10)
+            status = status()
+        assert rec.terminate() == 0
+    finally:
+        rec.kill()
+    view = status.config["view_channels"]
+    assert view.startswith("off:") and f"pip install 'covfleet[{extra}]'" in view and "foxglove-sdk" in view, view
+    warnings = [line for line in rec.stderr if "foxglove-sdk is not installed" in line]
+    assert len(warnings) == 1 and f"covfleet[{extra}]" in warnings[0], rec.stderr
+    assert "Traceback" not in "".join(rec.stderr), "".join(rec.stderr)
+    with open(tmp_path / "nofox.mcap", "rb") as f:
+        reader = make_reader(f)
+        topics = {c.topic for c in reader.get_summary().channels.values()}
+        metadata = {m.name for m in reader.iter_metadata()}
+        attachments = {a.name: a.data for a in reader.iter_attachments()}
+        poses = list(reader.iter_messages(topics=[pose_key(lab.name, "r1")]))
+    assert len(poses) == 5
+    assert not [t for t in topics if t.startswith("/")], topics  # no Foxglove view channel
+    assert "covfleet.lab" in metadata and attachments["lab.toml"] == viewed.read_bytes()
+
+
+def test_the_view_modules_load_without_foxglove_until_the_view_is_made():
+    code = ("import sys; sys.modules['foxglove'] = None\n"
+            "import services.view.record as r, services.recorder.recorder, services.coverage.simrun\n"
+            "try:\n    r.view_deriver({}, extra='analysis')\n"
+            "except r.ViewUnavailable as exc:\n    print(exc)\n")
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "pip install 'covfleet[analysis]'" in out.stdout and "foxglove-sdk" in out.stdout, out.stdout
+
+
+# -- trial metadata (issue 14): one covfleet.trial record per trial ---------------------------------
+def test_each_trial_gets_a_covfleet_trial_metadata_record(tmp_path):
+    """The recorder follows the trial markers it writes: a trial that closed (its summary) gets
+    its record as it closes, one still open when the recording ends gets one with outcome
+    "open"; the mcap library reads them back, and so do load_run and `covfleet replay --list-trials`."""
+    from common.runs import load_run
+    from common.wire.keys import trial_event_key, trial_summary_key
+    from common.wire.messages import RobotTrialStats, TrialEvent, TrialSummary, TruePose
+    from services.recorder.trial_meta import TRIAL_METADATA, trials_from_metadata
+
+    rec = Recorder(RecorderSettings(out_dir=tmp_path, name="trials", flush_seconds=0.05), lab="sim",
+                   key_expr="covfleet/sim/**")
+    rec.trials.scheme, rec.trials.lab_file = "awgv", "/etc/covfleet/lab.toml"
+    t0 = now_ns()
+    poses = [TruePose(robot="r1", x=0.1, y=0.2, theta=0.3), TruePose(robot="r2", x=1.0, y=1.0, theta=0.0)]
+    markers = [
+        (trial_event_key("sim"), TrialEvent(stamp=t0, trial="t1", event="start", who="ann@lab", lab_file="lab.toml",
+                                            lab="sim", robots=["r1", "r2"], poses=poses)),
+        (pose_key("sim", "r1"), pose(1)),
+        (trial_event_key("sim"), TrialEvent(stamp=t0 + 6 * 10**9, trial="t1", event="stop", who="ann@lab",
+                                            lab="sim", robots=["r1", "r2"], reason="ann@lab")),
+        (trial_summary_key("sim"), TrialSummary(stamp=t0 + 6 * 10**9, trial="t1", started=t0, ended=t0 + 6 * 10**9,
+                                                duration=6.0, Ha_start=80.5, Ha_end=97.25, plan_rounds=4,
+                                                robots=[RobotTrialStats(robot="r1", stops={"estop": 1})],
+                                                reason="ann@lab")),
+        (trial_event_key("sim"), TrialEvent(stamp=t0 + 7 * 10**9, trial="t2", event="start", who="bob@lab",
+                                            lab="sim", robots=["r1"], poses=poses[:1])),
+    ]
+    rec.start()
+    for key, msg in markers:
+        assert rec.enqueue(key, encoding_of(msg), encode(msg), msg.stamp)
+    files = rec.stop()
+    with open(files[0], "rb") as f:
+        records = [(m.name, dict(m.metadata)) for m in make_reader(f).iter_metadata() if m.name == TRIAL_METADATA]
+    assert [r["trial"] for _, r in records] == ["t1", "t2"]
+    t1, t2 = (r for _, r in records)
+    assert (t1["outcome"], t1["reason"], t1["start_ns"], t1["stop_ns"], t1["duration_s"]) == \
+        ("closed", "ann@lab", str(t0), str(t0 + 6 * 10**9), "6.0")
+    assert (t1["scenario"], t1["lab"], t1["scheme"], t1["who"], t1["robots"]) == ("lab.toml", "sim", "awgv", "ann@lab", "r1,r2")
+    assert (t1["Ha_start"], t1["Ha_end"], t1["plan_rounds"]) == ("80.5", "97.25", "4")
+    assert json.loads(t1["json"])["start_poses"]["r1"] == [0.1, 0.2, 0.3]
+    assert json.loads(t1["json"])["stops"] == {"r1": {"estop": 1}}
+    # the recording ended with t2 running; its scenario is the recorder's lab file (the marker named none)
+    assert (t2["outcome"], t2["stop_ns"], t2["duration_s"], t2["scenario"]) == ("open", "", "", "/etc/covfleet/lab.toml")
+    trials = trials_from_metadata(load_run(files[0]).metadata_records)
+    assert [(t["trial"], t["outcome"], t["start_ns"]) for t in trials] == [("t1", "closed", t0), ("t2", "open", t0 + 7 * 10**9)]
+    listed = subprocess.run(covfleet("replay", str(files[0]), "--list-trials"), capture_output=True, text=True,
+                            timeout=60)
+    assert listed.returncode == 0, listed.stderr
+    lines = listed.stdout.splitlines()
+    assert len(lines) == 2 and lines[0].startswith("trial t1: closed (ann@lab), 6.0 s, H_a 80.5 -> 97.25 %"), lines
+    assert lines[1].startswith("trial t2: open, no stop"), lines
+
+
+def test_a_flood_on_a_key_is_thinned_in_the_view_channels_not_in_the_raw_ones(tmp_path):
+    """The recorder derives the Foxglove view channels on its writer thread: a flood (1 000 poses
+    in 1 s, log times 1 ms apart) is thinned there to 100/s per topic, so the writer keeps up
+    with the bus; the raw channel keeps every message."""
+    from services.view.record import describe_recording
+
+    lab_file = tmp_path / "lab.toml"
+    lab_file.write_text('name = "sim"\n' + REGION_AND_ROBOT)
+    lab = load_lab(lab_file)
+    rec = Recorder(RecorderSettings(out_dir=tmp_path, name="flood"), lab="sim", key_expr="covfleet/sim/**")
+    assert describe_recording(rec, lab, str(lab_file)) == "on"
+    rec.start()
+    t0 = now_ns()
+    for seq in range(1000):
+        m = pose(seq)
+        assert rec.enqueue(pose_key("sim", "r1"), encoding_of(m), encode(m), t0 + seq * 1_000_000)
+    files = rec.stop()
+    counters = rec.counters()
+    with open(files[0], "rb") as f:
+        per_topic: dict[str, int] = {}
+        for _s, ch, _m in make_reader(f).iter_messages():
+            per_topic[ch.topic] = per_topic.get(ch.topic, 0) + 1
+    assert per_topic[pose_key("sim", "r1")] == 1000
+    view = {t: n for t, n in per_topic.items() if t.startswith("/")}
+    assert view and max(view.values()) <= 101, view
+    assert counters["view_skipped"] >= 899 and counters["view_written"] == sum(view.values()), counters

@@ -3,27 +3,61 @@ SceneBuilder, and what it gives is written beside the raw channels (services.vie
 recording opened in Foxglove shows the floor, the robots and the camera with no conversion.
 
 ViewDeriver is called by the recorder's writer thread with the open writer of the current
-segment; it never raises (a message it cannot use is counted and dropped)."""
+segment; it never raises (a message it cannot use is counted and dropped).
+
+The view channels need foxglove-sdk, imported only when they are made (view_deriver): an
+install without it (an older recorder extra) still records the raw channels, the metadata and
+the attachments, and says once in its log and in its status which extra brings the view."""
 from __future__ import annotations
 
 import logging
 
 from common.wire.messages import DecodeError, decode, model_for_encoding
 from services.view.codec import encode_view, schema_of
-from services.view.scene import SceneBuilder, view_key
 
 log = logging.getLogger("covfleet.recorder.view")
 
+# ns: the view channels take at most one message per topic this often (100/s): a flood on a key
+# (a rogue's 10 000 poses or e-stops a second) would otherwise cost a decode and a scene each on
+# the recorder's writer thread, which then lags behind the bus and cannot finish its file within
+# its stop time. The raw channels keep every message.
+VIEW_MIN_INTERVAL_NS = 10_000_000
+
+
+class ViewUnavailable(Exception):
+    """foxglove-sdk is not installed: no view channels. The message names the extra to install."""
+
+
+def view_deriver(info: dict, *, extra: str, min_interval_ns: int = 0) -> "ViewDeriver":
+    """A ViewDeriver for the lab `info`; ViewUnavailable (naming `extra`, the caller's role's
+    extra that brings foxglove-sdk) when foxglove-sdk cannot be imported."""
+    from services.lab.extras import install_hint
+
+    try:
+        return ViewDeriver(info, min_interval_ns=min_interval_ns)
+    except ModuleNotFoundError as exc:
+        if (exc.name or "").split(".")[0] != "foxglove":
+            raise
+        raise ViewUnavailable(f"no Foxglove view channels: foxglove-sdk is not installed "
+                              f"({install_hint('foxglove', extra)} brings them); the raw channels are "
+                              "recorded all the same") from None
+
 
 class ViewDeriver:
-    def __init__(self, info: dict) -> None:
+    def __init__(self, info: dict, *, min_interval_ns: int = 0) -> None:
+        from services.view.scene import SceneBuilder, view_key  # foxglove-sdk: ModuleNotFoundError without it
+
         self.builder = SceneBuilder(info)
+        self._view_key = view_key
         self._writer = None
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
         self._sequence: dict[int, int] = {}
         self.written = 0
         self.errors = 0
+        self.skipped = 0  # messages of a topic sooner than VIEW_MIN_INTERVAL_NS after its last one
+        self._last: dict[str, int] = {}
+        self.min_interval_ns = min_interval_ns  # the recorder's VIEW_MIN_INTERVAL_NS; a simulated run's steps all count
 
     def _channel(self, writer, topic: str, message) -> int:
         if writer is not self._writer:  # a new segment: its own schemas and channels
@@ -41,8 +75,13 @@ class ViewDeriver:
 
     def __call__(self, writer, topic: str, encoding: str, payload: bytes, log_time: int) -> None:
         try:
-            if not view_key(topic) or model_for_encoding(encoding) is None:
+            if not self._view_key(topic) or model_for_encoding(encoding) is None:
                 return
+            last = self._last.get(topic)
+            if last is not None and 0 <= log_time - last < self.min_interval_ns:
+                self.skipped += 1
+                return
+            self._last[topic] = log_time
             try:
                 message = decode(encoding, payload)
             except DecodeError:
@@ -59,9 +98,10 @@ class ViewDeriver:
                 log.exception("view channels: cannot derive from %s (#%d)", topic, self.errors)
 
 
-def describe_recording(recorder, lab, lab_path) -> None:
+def describe_recording(recorder, lab, lab_path) -> str:
     """Make a Recorder's files self-describing: every segment gets the lab's `covfleet.lab`
-    metadata and the lab file and calibration as attachments, and the view channels."""
+    metadata and the lab file and calibration as attachments, and the view channels. Returns
+    what became of the view channels, for the recorder's status: "on", or why they are off."""
     from services.view.labinfo import describe, lab_info, write_description
 
     metadata, attachments = describe(lab, lab_path)
@@ -74,5 +114,11 @@ def describe_recording(recorder, lab, lab_path) -> None:
 
     recorder.settings.on_segment = on_segment
     info = lab_info(lab)
-    if info is not None:
-        recorder.derive = ViewDeriver(info)
+    if info is None:
+        return "off: the lab has no region to draw"
+    try:
+        recorder.derive = view_deriver(info, extra="recorder", min_interval_ns=VIEW_MIN_INTERVAL_NS)
+    except ViewUnavailable as exc:
+        log.warning("%s", exc)
+        return f"off: {exc}"
+    return "on"
