@@ -158,11 +158,12 @@ class Service:
             raise ValueError(f"service {name}: config is not a finite JSON object: {exc}") from None
         if handle_signals:
             self._install_signal_handlers()
+        # certificate role for {role} in the lab file's TLS paths
+        self._bus_args = dict(mode=mode, connect=connect, listen=listen, retry_for=open_retry, logger=self.log,
+                              role=f"bridge-{self.instance}" if self.name == "bridge" else self.name)
+        self._safety_bus: Bus | None = None
         try:
-            self.bus: Bus = open_bus(lab, mode=mode, connect=connect, listen=listen,
-                                     retry_for=open_retry, logger=self.log,
-                                     # certificate role for {role} in the lab file's TLS paths
-                                     role=f"bridge-{self.instance}" if self.name == "bridge" else self.name)
+            self.bus: Bus = open_bus(lab, **self._bus_args)
         except BaseException:
             self._restore_signal_handlers()
             raise
@@ -231,10 +232,22 @@ class Service:
             loop.advance()
         return loop
 
+    def safety_bus(self) -> Bus:
+        """A second session to the same router, for the e-stop alone: its own link and its own
+        receive task, so a flood on any data key (queued on the main session's socket) is never
+        in front of an engage. Opened on first use, closed with the service."""
+        if self._safety_bus is None:
+            if (self._bus_args["mode"] or self.lab.network.mode) == "router":
+                raise ValueError(f"service {self.name}: a router has no second session")
+            self._safety_bus = open_bus(self.lab, **{**self._bus_args, "listen": []})  # it listens nowhere
+        return self._safety_bus
+
     # -- lifecycle -------------------------------------------------------------
     def close(self) -> None:
-        """Undeclare everything, close the session, restore the signal handlers."""
+        """Undeclare everything, close the sessions, restore the signal handlers."""
         self.stop.set()
+        if self._safety_bus is not None:
+            self._safety_bus.close()
         self.bus.close()
         self._restore_signal_handlers()
         self.log.info("stopped")

@@ -320,23 +320,25 @@ def test_estop_under_a_10k_per_s_pose_flood_and_the_serial_budget(lab):
                                 marker=lab.lab.robot("r1").marker)).replace(b'"stamp":%d,"seq":2,' % STAMP_MIN,
                                                                             b'"stamp":%d,"seq":%d,')
     assert b"%d" in template
+    t_before = time.monotonic()  # the counters' window opens here (the query answers within it)
     before = status(lab, "bridge", "r1")
     before_r2 = status(lab, "bridge", "r2")
     try:  # the next tests start from a released lab, also when a check failed
         run = flood_and_engage(lab, key, encoding_of(RobotPose), lambda n, now: template % (now, n), FLOOD_RATE,
                                "flood test")
         check_flood(lab, run["sent"], run["t_flood"], run["t_end"], run["t0"], run["first"], run["moving"],
-                    before, before_r2)
+                    before, before_r2, t_before)
     finally:
         release_estop(lab, "flood test over")
     healthy(lab)
 
 
 def check_flood(lab, sent: int, t_flood: float, t_end: float, t0: float, first: dict, moving: list,
-                before: dict, before_r2: dict) -> None:
+                before: dict, before_r2: dict, t_before: float) -> None:
     watch = lab.watch
     key = pose_key(lab.lab.name, "r1")
     after = status(lab, "bridge", "r1")
+    window = time.monotonic() - t_before  # s between the two counter readings (the tracker's poses count all of it)
     rate = sent / (t_end - t_flood)
     delays = {r: first[r] - t0 for r in ids(lab)}
     print(f"\nflood of {sent} poses on {key} in {t_end - t_flood:.1f} s ({rate:.0f}/s): e-stop -> estop cmd "
@@ -358,7 +360,7 @@ def check_flood(lab, sent: int, t_flood: float, t_end: float, t0: float, first: 
     print(f"  bridge r1: {cut} poses cut before decoding, {received} decoded, {taken} taken ({taken / span:.1f}/s), "
           f"{rated} dropped by the frame-rate gate; {out_bytes} bytes to the serial port in {span:.1f} s "
           f"(the link carries {capacity:.0f})")
-    assert taken <= span * lab.lab.tracker.fps + 2
+    assert taken <= window * lab.lab.tracker.fps + 2, (taken, window)
     assert cut + received >= 0.8 * sent * (t_end - t_flood - 0.5) / (t_end - t_flood), "the flood did not arrive"
     assert rated >= received - taken - 64
     assert out_bytes <= capacity

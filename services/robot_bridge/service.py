@@ -288,7 +288,9 @@ def run(args) -> int:
                                          ("estop", estop_key(lab.name), EStop, bridge.on_estop),
                                          ("teleop", teleop_key(lab.name, robot.id), TeleopCommand, bridge.on_teleop)):
                 gate = admit[name]
-                sub = svc.bus.subscribe(key, model, cb,
+                # the e-stop on its own session: never queued behind a pose or target flood
+                bus = svc.safety_bus() if name == "estop" else svc.bus
+                sub = bus.subscribe(key, model, cb,
                                         admit=None if gate is None else (lambda _key, g=gate: g.admit(time.monotonic())),
                                         admit_payload=(lambda _key, payload: estop_gate.admit(payload, time.monotonic()))
                                         if name == "estop" else None)
