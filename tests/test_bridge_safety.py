@@ -338,6 +338,25 @@ def test_estop_engage_wins_and_release_needs_an_engaged_newer_state(ctl):
     assert ctl.decide(T0 + S // 2 + 2000).reason == "drive"
 
 
+def test_a_replayed_release_is_refused_also_after_the_clock_window(ctl):
+    """A rogue replays one recorded release (a fixed stamp) every 0.5 s for 20 s after an
+    engage: refused as not newer at first, and as too old once the release is older than
+    future_tolerance by this clock, so the offset estimate's window never makes it fresh."""
+    tol = int(ctl.settings.future_tolerance * S)
+    recorded = EStop(stamp=T0, engaged=False, source="cli")
+    assert ctl.on_estop(EStop(stamp=T0 + S, engaged=True, source="cli"), receive_ns=T0 + S)
+    for k in range(40):
+        receive = T0 + S + (k + 1) * S // 2
+        assert not ctl.on_estop(recorded, receive_ns=receive), k
+        assert ctl.latch.engaged
+    assert ctl.rejected["estop_release_too_old"] >= 40 - 2 * tol // S
+    assert ctl.rejected["estop_release_not_newer"] + ctl.rejected["estop_release_too_old"] == 40
+    # a fresh release from the operator still releases
+    now = T0 + 25 * S
+    assert ctl.on_estop(EStop(stamp=now, engaged=False, source="cli"), receive_ns=now + 1000)
+    assert not ctl.latch.engaged
+
+
 def test_a_pose_sender_whose_clock_steps_is_refused_with_clock_offset(ctl):
     for k in range(20):
         t = T0 + k * S // 10

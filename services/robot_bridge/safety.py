@@ -85,7 +85,7 @@ class BridgeController:
                          "pose_stamp_future": 0, "pose_stamp_out_of_range": 0,
                          "target_stamp_future": 0, "target_stamp_out_of_range": 0,
                          "estop_stamp_future": 0, "estop_stamp_out_of_range": 0,
-                         "estop_release_not_engaged": 0, "estop_release_not_newer": 0, "target_bad_heading": 0}
+                         "estop_release_not_engaged": 0, "estop_release_not_newer": 0, "estop_release_too_old": 0, "target_bad_heading": 0}
         self._at_point: tuple[float, float] | None = None  # pose target whose point was reached (x, y)
 
     @property
@@ -125,8 +125,9 @@ class BridgeController:
         return True
 
     def on_estop(self, estop: EStop, receive_ns: int | None = None) -> bool:
-        """Engage always wins; a release needs an engaged latch and must have been made after the
-        engage arrived (by this clock). True when the latch changed."""
+        """Engage always wins; a release needs an engaged latch, must have been made after the
+        engage arrived (by this clock) and be no older than future_tolerance by this clock (a
+        replay). True when the latch changed."""
         receive = estop.stamp if receive_ns is None else receive_ns
         ch = self.estop_channels.pop(estop.source, None) or StampChannel(self.settings.future_tolerance,
                                                                           self.settings.clock_window)
@@ -140,6 +141,12 @@ class BridgeController:
         was = self.latch.engaged
         if estop.engaged:
             self.latch.on_engage(receive)
+        elif receive - estop.stamp > self.settings.future_tolerance * 1e9:
+            # older by this clock than any clock may differ from it (the same bound as a future
+            # stamp's): a replay, which the offset estimate would otherwise come to take as
+            # fresh once its window holds nothing else from that source
+            self.rejected["estop_release_too_old"] += 1
+            return False
         else:
             why = self.latch.on_release(ch.origin(estop.stamp, receive, receive))
             if why is not None:
