@@ -46,6 +46,12 @@ CREEP = 0.01               # m/s a corner may still approach at the margin (see 
 CREEP_BAND = 0.015         # m of the margin across which that creep fades to zero (< GUARD_MARGIN)
 GUARD_MARGIN = 0.02        # m of floor kept free beyond every uncertainty and travel bound
 OMEGA_WEIGHT = 0.5         # W = diag(1, this) (m² per rad²): the keep-right turn must outweigh the braking it costs
+# W's ω weight for a turn in place (nominal v = 0: a pose target's align and turn phases): far
+# below the body's reach² (≈ 0.05 m² for the AmigoBot), so the guard slows the turn rather than
+# adds a drive to it. A robot at its point that the guard made back away while it turned drove
+# back and turned again, round after round (the loopback lab's anisotropic run under load).
+# Only the choice among safe commands changes: a gap that must open still moves the robot.
+TURN_OMEGA_WEIGHT = 1e-3
 KEEP_RIGHT_RANGE = 0.35    # m: a neighbour this close ahead makes the robot veer right
 KEEP_RIGHT_GAIN = 0.6      # fraction of ω_max of that veer at zero gap
 KEEP_RIGHT_CONE = math.radians(70)  # half-angle of "ahead" about the direction of travel
@@ -277,7 +283,7 @@ def filter_command(body: Body, pose: Sequence[float], uncertainty: float, nomina
     lo = np.concatenate(lower)
     if (A @ np.array([v_c, w_c]) >= lo - 1e-12).all() and veer == 0.0:
         return GuardResult(v_c, w_c, "free", len(lo), closest)
-    H = np.diag([1.0, OMEGA_WEIGHT])
+    H = np.diag([1.0, TURN_OMEGA_WEIGHT if v_d == 0.0 else OMEGA_WEIGHT])
     f = -H @ np.array([v_c, w_c])
     upper = np.concatenate([[limits.v_max, limits.omega_max], np.full(len(lo), 1e30)])
     blower = np.concatenate([[-limits.v_max, -limits.omega_max], lo])

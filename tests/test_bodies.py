@@ -200,6 +200,16 @@ def test_the_guard_slows_a_head_on_approach_and_stops_when_nothing_is_safe():
     assert res.status in ("stopped", "infeasible") and res.v == 0.0
 
 
+def test_a_turn_in_place_near_a_neighbour_is_slowed_not_turned_into_a_drive():
+    # an AmigoBot at its pose target turning past a neighbour 0.15 m away: its corners swing
+    # closer, so the guard must cut the approach; it slows the turn and keeps the robot on its
+    # point (a drive off it had the robot drive back and turn again, round after round)
+    other = Neighbour("r2", AMIGO, (0.181, -0.216, math.radians(108.7)), 0.032 + 0.04)
+    limits = GuardLimits(v_max=0.1, omega_max=math.radians(100), period=0.1, decel=0.5)
+    res = filter_command(AMIGO, (-0.338, -0.206, 0.0), 0.032, (0.0, -1.3), [other], REGION, limits)
+    assert res.status == "filtered" and abs(res.v) < 0.01 and -1.3 < res.omega < -0.2
+
+
 def test_the_bridge_guard_assumes_the_worst_of_absent_and_stale_neighbours():
     from common.wire.messages import RobotPose, Target
     from services.robot_bridge.guard import BridgeGuard

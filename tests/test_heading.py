@@ -2,11 +2,13 @@
 own process on 127.0.0.1, emulated AmigoBots on ptys, the synthetic camera, the recorder.
 
 One 3-robot run of `covfleet up --sim --scheme anisotropic`'s lab (forward-footprint patterns,
-start headings that point the footprints into each other) is shared by the file. After it has
+start headings that lay the footprints across each other, AmigoBot bodies) is shared by the file. After it has
 converged the planner is stopped (so no valid target is left) and pose targets with a bad
 heading are sent to a bridge over Zenoh, with one good pose target as the control; then the lab
 is stopped and everything is checked from the recorded MCAP, the bridges' status queryables,
-`covfleet simulate` and `covfleet compare` run as commands.
+`covfleet simulate` and `covfleet compare` run as commands. The simulation is of
+scenarios/lab_anisotropic.json, which has the lab's bodies: its steps follow the planner's step
+rules, the bodies' separation included (common.coverage.planning.BodyRule).
 """
 from __future__ import annotations
 
@@ -23,6 +25,8 @@ import pytest
 from common.angles import wrap_angle
 from common.wire.keys import pose_key, status_key, target_key
 from common.wire.messages import RobotPose, Target, TruePoses, encoding_of, now_ns
+from common.bodies import BODY_CLEARANCE, BodySpec
+from common.files.scenario import parse_scenario
 from services.lab.labfile import ANISOTROPIC_PATTERN, ANISOTROPIC_ROTATION_GAIN, ANISOTROPIC_START
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
@@ -57,15 +61,6 @@ def bridge_status(bus, robot: str) -> dict[str, int]:
     answers = bus.query_status(status_key(LAB, "bridge", robot), timeout=2.0)
     assert answers, f"bridge {robot} does not answer its status query"
     return dict(answers[0].counters)
-
-
-# Open regression (issue 17 after issue 12): with robot bodies the planner keeps the footprints
-# 12 cm apart, closer than the bodies-free optimum `covfleet simulate` reaches (gaps 1-9 cm), so
-# the lab's end headings drift from the simulation's (8-20 deg against the 15 deg bound) and a
-# first-round heading can miss the law by 2.5 deg (bound 2). Not fixed this session; see docs/bodies.md.
-BODIES_VS_BARE_LAW = pytest.mark.xfail(reason="bodies keep the anisotropic targets from the bodies-free optimum "
-                                              "(open: compare against a simulation that knows the bodies)",
-                                       strict=False)
 
 
 @pytest.fixture(scope="module")
@@ -114,7 +109,8 @@ def run(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def simulated(tmp_path_factory) -> Path:
-    """`covfleet simulate scenarios/lab_anisotropic.json`: the same run under the ideal laws; its run.mcap."""
+    """`covfleet simulate scenarios/lab_anisotropic.json`: the same run under the ideal laws, with
+    the same robot bodies kept apart by the planner's own rule (BodyRule); its run.mcap."""
     out = tmp_path_factory.mktemp("heading-sim")
     res = subprocess.run([sys.executable, "-m", "services.cli", "simulate", str(REPO / "scenarios" / "lab_anisotropic.json"),
                           "--out", str(out), "--no-figure"], capture_output=True, text=True, timeout=120)
@@ -154,12 +150,51 @@ def test_the_lab_file_and_the_scenario_are_the_same_anisotropic_run(run):
         assert robot.rotation_gain == agent["rotation_gain"] == ANISOTROPIC_ROTATION_GAIN
         assert robot.uncertainty == agent["uncertainty"]
         assert tuple(lab.sim.initial_poses[robot.id]) == (*agent["position"], agent["heading"]) == start
+        assert robot.body.body() == BodySpec.model_validate(agent["body"]).body()  # the same footprints
+    # the planner keeps its targets apart by the bodies, and the simulation its steps, by one rule
+    assert lab.planner.separate_bodies is True and scenario["separate_bodies"] is True
+    rule = parse_scenario(scenario).body_rule()
+    assert rule is not None and rule.clearance == BODY_CLEARANCE
 
 
-@BODIES_VS_BARE_LAW
+def _first_round(lab, record) -> tuple[dict, dict, dict]:
+    """The first planning round in which every robot was active: the poses the planner planned it
+    from (each robot's recorded pose whose x, y are the ones in that round's first coverage
+    snapshot), the heading each robot had last been sent before it, and its targets."""
+    ids = [r.id for r in lab.robots]
+    previous, start = 0, None
+    for snap in record.snapshots:
+        if snap.plan_round != previous:
+            previous = snap.plan_round
+            if {c.robot for c in snap.robots if not c.held} == set(ids):
+                start = snap
+                break
+    assert start is not None, "no round had every robot active"
+    cells = {c.robot: c for c in start.robots}
+    poses = {}
+    for i in ids:
+        same = [p for p in record.poses[i] if p.x == cells[i].x and p.y == cells[i].y]
+        assert same, f"{i}: no recorded pose at the snapshot's ({cells[i].x}, {cells[i].y})"
+        poses[i] = ([p for p in same if p.stamp <= start.stamp] or same)[-1]
+    round_of = {s.seq: s.plan_round for s in record.snapshots}
+    sent: dict[str, float] = {}
+    targets: dict[str, Target] = {}
+    for _rec, m in record.other:
+        if not isinstance(m, Target) or m.heading is None or m.seq == CONTROL_SEQ:
+            continue
+        r = round_of.get(m.seq)
+        if r is not None and r < start.plan_round:
+            sent[m.robot] = m.heading
+        elif r == start.plan_round:
+            targets.setdefault(m.robot, m)
+    assert set(targets) == set(ids), (start.plan_round, targets)
+    return poses, sent, targets
+
+
 def test_coverage_rises_and_every_robot_turns_the_way_its_rotation_law_says(run, simulated):
     from common.coverage.laws import coverage_step
-    from common.coverage.planning import PlanSettings, heading_targets
+    from common.coverage.planning import (BodyRule, PlanSettings, heading_targets, law_targets,
+                                          reference_headings)
     from common.runs import load_run
     from common.files.agents import build_agent
 
@@ -170,19 +205,30 @@ def test_coverage_rises_and_every_robot_turns_the_way_its_rotation_law_says(run,
     assert all(s["guaranteed_disks_inside_cells"].values()), s  # every placed pattern in its own W_i at the end
     lab, record = run["lab"], run["record"]
     ids = [r.id for r in lab.robots]
-    # the first round: each robot's target heading is its rotation law's turn from where it stands
-    first_seen = {i: record.poses[i][0] for i in ids}
-    agents = [build_agent(lab.robot(i), "anisotropic", (first_seen[i].x, first_seen[i].y), first_seen[i].theta)
-              for i in ids]
-    omega = coverage_step("anisotropic", lab.region_polygon(), agents).omega
-    law = heading_targets(np.array([first_seen[i].theta for i in ids]), omega, PlanSettings(step=lab.planner.step))
-    first_target = {}
-    for _rec, m in record.other:
-        if isinstance(m, Target) and m.heading is not None:
-            first_target.setdefault(m.robot, m)
+    region = lab.region_polygon()
+    settings = PlanSettings(step=lab.planner.step, tolerance=lab.planner.target_tolerance)
+    # the first round: each robot's target heading is its rotation law's turn from where it stood
+    # when the planner planned it (law (27), capped at max_rotation; a robot still turning to the
+    # heading it was sent is planned from that one, `reference_headings`), and its point the law's
+    # step (26) moved apart by the bodies' rule, the one `covfleet simulate` applies: the
+    # documented step rules, recomputed here from the recorded poses
+    poses, sent, first_target = _first_round(lab, record)
+    measured = {i: poses[i].theta for i in ids}
+    ref = reference_headings(measured, sent, settings.heading_tolerance)
+
+    def laws_at(headings):
+        return coverage_step("anisotropic", region, [build_agent(lab.robot(i), "anisotropic", (poses[i].x, poses[i].y),
+                                                                 headings[i]) for i in ids])
+    u, omega = laws_at(measured).u, laws_at(ref).omega
+    law = heading_targets(np.array([ref[i] for i in ids]), omega, settings)
+    points = law_targets(region, np.array([(poses[i].x, poses[i].y) for i in ids]), u,
+                         np.array([lab.robot(i).uncertainty for i in ids]), settings)
+    rule = BodyRule({r.id: r.body.body() for r in lab.robots}, {r.id: r.uncertainty for r in lab.robots})
+    apart, _limited = rule.apply(region, "anisotropic", dict(zip(ids, points)), dict(zip(ids, map(float, law))))
     for i, w, h in zip(ids, omega, law):
         assert abs(w) > 0.5, f"{i}: ω = {w:.3f} rad/s at the start; the start headings should matter"
         assert abs(wrap_angle(first_target[i].heading - h)) < math.radians(2), (i, first_target[i], h)
+        assert math.dist((first_target[i].x, first_target[i].y), apart[i]) < 1e-6, (i, first_target[i], apart[i])
     # over the run: every robot turns, the way the ideal laws (covfleet simulate) turn it
     truths = _truths(record)
     start, end = {p.robot: p for p in truths[0].poses}, _true_at(truths, run["t_bad"])
@@ -210,7 +256,6 @@ def test_final_true_headings_are_within_10_degrees_of_the_planners_last_targets(
     assert max(math.hypot(end[i].x - t.x, end[i].y - t.y) for i, t in targets.items()) <= 0.02
 
 
-@BODIES_VS_BARE_LAW
 def test_covfleet_compare_with_covfleet_simulate_reports_heading_and_position_error(run, simulated):
     cli = [sys.executable, "-m", "services.cli"]
     res = subprocess.run([*cli, "compare", str(run["out"] / "run.mcap"), str(simulated), "--json",

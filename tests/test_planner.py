@@ -1,5 +1,7 @@
 """The planner's period, without the bus: latest poses in, targets and a snapshot out."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from shapely import Point
@@ -145,18 +147,27 @@ def test_a_robot_released_mid_turn_gets_its_next_heading_from_the_one_it_was_sen
                                   "pattern": {"kind": "ellipse", "a": 0.45, "b": 0.18, "offset": [0.3, 0.0]}}
                                  for k in range(1, 4)]})
     starts = {"r1": (-0.277, -0.151, -0.6), "r2": (0.151, -0.252, 2.0), "r3": (-0.05, 0.202, -1.2)}
-    p = Planner(lab_)
-    feed(p, starts)
-    first, _ = p.step()
-    # every robot held for a moment (stale poses) while r1 had turned 90° aside to face its point
-    for rid in starts:
-        p.on_bridge_alive(f"covfleet/sim/alive/bridge/{rid}", False)
-    held, _ = p.step()
-    assert all(t.heading is None for t in held.values())
-    aside = {i: (first[i].x, first[i].y, first[i].heading) for i in starts}
-    aside["r1"] = (first["r1"].x, first["r1"].y, first["r1"].heading + 1.5)
-    feed(p, aside)
-    again, _ = p.step()
+    aside = None
+    for grace in (1.0, 0.0):
+        p = Planner(lab_)
+        # the protocol's hold_grace: 1 s (the default), or 0, a hold as long as that grace or longer
+        p.protocol.settings = replace(p.protocol.settings, hold_grace=grace)
+        feed(p, starts)
+        first, _ = p.step()
+        # every robot held (stale poses) while r1 had turned 90° aside to face its point
+        for rid in starts:
+            p.on_bridge_alive(f"covfleet/sim/alive/bridge/{rid}", False)
+        held, _ = p.step()
+        assert all(t.heading is None for t in held.values())
+        aside = {i: (first[i].x, first[i].y, first[i].heading) for i in starts}
+        aside["r1"] = (first["r1"].x, first["r1"].y, first["r1"].heading + 1.5)
+        feed(p, aside)
+        again, snap = p.step()
+        if grace > 0:  # back within the grace: the same round, every robot sent its round target again
+            assert snap.plan_round == 1
+            assert all((again[i].x, again[i].y, again[i].heading) == (first[i].x, first[i].y, first[i].heading)
+                       for i in starts)
+    assert snap.plan_round == 2  # held as long as the grace: they had left, a new round from where they are
     # r1's law was evaluated at the heading it is turning to, not at the one it passed through
     ref = Planner(lab_)
     feed(ref, {i: (first[i].x, first[i].y, first[i].heading) for i in starts})
@@ -177,3 +188,38 @@ def test_a_future_stamped_pose_is_refused_and_a_near_future_one_ages_from_its_ar
     p.on_bridge_alive("covfleet/sim/alive/bridge/r1", True)
     active, held = p.active_and_held(now)
     assert "r1" in held and not active
+
+
+def test_targets_are_kept_apart_by_the_rule_simulate_applies_unless_the_lab_file_turns_it_off():
+    from common.coverage.laws import coverage_step
+    from common.coverage.planning import BodyRule, PlanSettings, law_targets
+    from common.files.agents import build_agent
+
+    doc = {"region": {"vertices": EXPERIMENT_REGION_VERTICES}, "planner": {"scheme": "anisotropic"},
+           "robots": [{"id": f"r{k}", "marker": 10 + k, "rotation_gain": 20.0,
+                       "pattern": {"kind": "ellipse", "a": 0.45, "b": 0.18, "offset": [0.3, 0.0]}}
+                      for k in range(1, 4)]}
+    starts = {"r1": (-0.277, -0.151, -0.6), "r2": (0.151, -0.252, 2.0), "r3": (-0.05, 0.202, -1.2)}
+    on = parse_lab(doc)
+    off = parse_lab({**doc, "planner": {**doc["planner"], "separate_bodies": False}})
+    assert on.planner.separate_bodies and not off.planner.separate_bodies
+    ids = sorted(starts)
+    agents = [build_agent(on.robot(i), "anisotropic", starts[i][:2], starts[i][2]) for i in ids]
+    state = coverage_step("anisotropic", on.region_polygon(), agents)
+    bare = law_targets(on.region_polygon(), np.array([starts[i][:2] for i in ids]), state.u,
+                       np.full(3, 0.032), PlanSettings())
+    results = {}
+    for name, lab_ in (("on", on), ("off", off)):
+        p = Planner(lab_)
+        feed(p, starts)
+        targets, _ = p.step()
+        results[name] = (p, targets)
+    p, targets = results["off"]
+    assert p.body_rule is None and p.counters["targets_limited_by_bodies"] == 0
+    assert all((targets[i].x, targets[i].y) == pytest.approx(tuple(t), abs=1e-12) for i, t in zip(ids, bare))
+    p, targets = results["on"]
+    rule = BodyRule({r.id: r.body.body() for r in on.robots}, {r.id: r.uncertainty for r in on.robots})
+    apart, limited = rule.apply(on.region_polygon(), "anisotropic", dict(zip(ids, bare)),
+                                {i: targets[i].heading for i in ids})
+    assert limited and p.counters["targets_limited_by_bodies"] == 1
+    assert all((targets[i].x, targets[i].y) == pytest.approx(apart[i], abs=1e-12) for i in ids)

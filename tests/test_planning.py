@@ -48,9 +48,30 @@ def test_experiment_rounds_wait_for_every_robot():
     proto.start_round({"a": (0.1, 0.0), "b": (0.0, 0.1)}, now=0.0)
     assert not proto.due({"a": (0.1, 0.0), "b": (0.0, 0.0)}, now=1.0)   # b is 0.1 m short
     assert proto.due({"a": (0.1, 0.0), "b": (0.0, 0.09)}, now=1.0)      # both within d_t
-    assert proto.due({"a": (0.1, 0.0)}, now=1.0)                        # b left the fleet
+    assert proto.due({"a": (0.1, 0.0), "c": (0.3, 0.0)}, now=1.0)      # c joined the fleet
     assert proto.due({"a": (0.0, 0.0), "b": (0.0, 0.0)}, now=5.0)       # replan timeout
     assert proto.rounds == 1
+
+
+def test_a_robot_held_for_a_moment_is_still_one_of_its_round_and_one_held_longer_has_left():
+    proto = TargetProtocol(PlanSettings(mode="experiment", tolerance=0.02, replan_timeout=5.0, hold_grace=1.0))
+    proto.start_round({"a": (0.1, 0.0), "b": (0.0, 0.1)}, now=0.0)
+    # b held (a stale pose) while a has arrived: the round waits for b, whose target is kept
+    assert not proto.due({"a": (0.1, 0.0)}, now=1.0)
+    assert not proto.due({"a": (0.1, 0.0)}, now=1.9)
+    assert proto.targets["b"].tolist() == [0.0, 0.1]
+    # back within hold_grace, still on its way: the round goes on; arrived: a new round
+    assert not proto.due({"a": (0.1, 0.0), "b": (0.0, 0.0)}, now=1.95)
+    assert proto.due({"a": (0.1, 0.0), "b": (0.0, 0.095)}, now=2.0)
+    # held longer than hold_grace: b has left, and the others' next round is planned without it,
+    # also when it is back by the time the planner looks (seen() is told every period)
+    proto.start_round({"a": (0.1, 0.0), "b": (0.0, 0.1)}, now=2.0)
+    proto.seen(["a"], now=2.5)
+    assert not proto.due({"a": (0.0, 0.0)}, now=2.6)
+    proto.seen([], now=3.5)   # nobody active: nothing to plan, but the absence is counted
+    assert proto.due({"a": (0.0, 0.0), "b": (0.0, 0.0)}, now=3.6)
+    proto.start_round({"a": (0.1, 0.0), "b": (0.0, 0.1)}, now=3.6)
+    assert not proto.due({"a": (0.0, 0.0), "b": (0.0, 0.0)}, now=3.7) and not proto.absent and not proto.left
 
 
 def test_round_displacement_is_the_largest_move():

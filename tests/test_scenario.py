@@ -180,3 +180,49 @@ def test_ellipse_that_leaves_its_agent_outside_is_refused():
     doc["agents"][1]["pattern"] = {"kind": "ellipse", "a": 0.2, "b": 0.1, "offset": [0.25, 0.0]}
     msg = _error(doc)
     assert "agents[1].pattern" in msg and "[0.25, 0.0] puts the agent outside its own ellipse" in msg, msg
+
+
+AMIGO = {"footprint": [[-0.17, -0.1395], [0.16, -0.1395], [0.16, 0.1395], [-0.17, 0.1395]]}
+
+
+def test_bodies_are_every_agents_or_none_and_their_start_keeps_them_apart():
+    from common.bodies import AMIGO_FOOTPRINT, BODY_CLEARANCE, Body
+
+    # the shipped lab run says its bodies, the chapter's studies are points
+    for path in SCENARIOS:
+        scenario = load_scenario(path)
+        if path.stem == "lab_anisotropic":
+            rule = scenario.body_rule()
+            assert scenario.separate_bodies is True and rule is not None and rule.clearance == BODY_CLEARANCE
+            assert all(b == Body(AMIGO_FOOTPRINT) for b in rule.bodies.values())
+            assert rule.uncertainty == {a.id: a.uncertainty for a in scenario.agents}
+        else:
+            assert scenario.body_rule() is None and not scenario.has_bodies, path.name
+    wide = [[x * 2.0, y * 2.0] for x, y in CHAPTER_REGION_VERTICES]
+    doc = _doc(region=wide)
+    for a in doc["agents"]:
+        a["body"] = AMIGO
+    assert parse_scenario(doc).body_rule() is not None            # unset: true with bodies
+    assert parse_scenario({**doc, "separate_bodies": False}).body_rule() is None
+    assert parse_scenario({**doc, "agents": [{**a, "body": {}} for a in doc["agents"]]}).body_rule().bodies["a"] \
+        == Body(AMIGO_FOOTPRINT)                                   # {} is the AmigoBot's, as in a lab file
+    doc["agents"][1].pop("body")
+    msg = _error(doc)
+    assert "agents[1]" in msg and "no body" in msg and "'a'" in msg, msg
+    msg = _error({**_doc(), "separate_bodies": True})
+    assert "separate_bodies" in msg and "body" in msg, msg
+    close = _doc(region=wide)
+    close["agents"][1]["position"] = [-0.05, 0.0]
+    for a in close["agents"]:
+        a["body"] = AMIGO
+    msg = _error(close)
+    assert "a and b start with their bodies in contact" in msg, msg
+    edge = _doc()
+    edge["agents"][0]["position"] = [-0.49, 0.0]
+    for a in edge["agents"]:
+        a["body"] = {"radius": 0.05}
+    assert "across the wall" in _error(edge) or "touching the wall" in _error(edge)
+    bad = _doc(region=wide)
+    bad["agents"][0]["body"] = {"radius": 0.1, "footprint": AMIGO["footprint"]}
+    bad["agents"][1]["body"] = AMIGO
+    assert "agents.0.body" in _error(bad) or "agents[0]" in _error(bad)

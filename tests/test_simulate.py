@@ -122,3 +122,67 @@ def test_helpers():
     moved = agents_with_poses(_team("power")[:2], np.array([[0.1, 0.2], [0.3, 0.4]]))
     assert moved[0].position == (0.1, 0.2) and moved[1].sensing_radius == 0.19
     assert UNIFORM.is_uniform
+
+
+def _amigo_team():
+    """Three AmigoBots with forward ellipses, started with their bodies a few cm apart (the loopback
+    lab's anisotropic start): the law drives them closer than the planner's clearance allows."""
+    from common.bodies import AMIGO_FOOTPRINT, Body
+    from common.coverage.planning import BodyRule
+
+    region = make_region([[x * 1.6, y * 1.6] for x, y in CHAPTER_REGION_VERTICES])
+    pattern = ellipse(0.45, 0.18, offset=(0.3, 0.0))
+    starts = [(-0.277, -0.151, -0.6), (0.151, -0.252, 2.0), (-0.05, 0.202, -1.2)]
+    agents = [Agent(id=f"r{k + 1}", position=(x, y), heading=h, sensing_radius=pattern.max_radius, uncertainty=0.032,
+                    pattern=pattern, rotation_gain=20.0) for k, (x, y, h) in enumerate(starts)]
+    body = Body(AMIGO_FOOTPRINT)
+    rule = BodyRule({a.id: body for a in agents}, {a.id: a.uncertainty for a in agents})
+    return region, agents, rule
+
+
+def test_agents_with_bodies_follow_the_planners_rule_after_every_step():
+    from common.bodies import body_gap, separate_targets
+    from common.coverage.laws import constrain_step, coverage_step
+
+    region, agents, rule = _amigo_team()
+    bare = simulate("anisotropic", region, agents, dt=0.1, steps=12)
+    kept = simulate("anisotropic", region, agents, dt=0.1, steps=12, bodies=rule)
+    assert bare.bodies is None and bare.steps_limited_by_bodies == 0
+    assert kept.bodies is rule and kept.steps_limited_by_bodies >= 1
+    need = rule.clearance + 2 * 0.032
+    ids = [a.id for a in agents]
+    for k in range(1, kept.steps + 1):
+        poses = kept.poses[k]
+        # each step is the bare step moved apart by separate_targets (the planner's rule), in the new headings
+        before = kept.agents_at(k - 1)
+        state = coverage_step("anisotropic", region, before)
+        step = constrain_step(region, before, np.asarray(state.u), 0.1)
+        expected, _ = separate_targets(region, dict(zip(ids, step)), rule.reach, rule.uncertainty,
+                                       headings=dict(zip(ids, poses[:, 2])), bodies=rule.bodies)
+        assert np.allclose(poses[:, :2], [expected[i] for i in ids], atol=1e-12)
+        for a in range(3):
+            wall = region.signed_distance((float(poses[a][0]), float(poses[a][1])))
+            assert wall >= rule.reach[ids[a]] + 0.032 + rule.clearance - 1e-6
+            for b in range(a + 1, 3):
+                assert body_gap(rule.bodies[ids[a]], poses[a], rule.bodies[ids[b]], poses[b]) >= need - 1e-6
+    # without the rule the bodies come closer than that
+    worst = min(body_gap(rule.bodies["r1"], p[a], rule.bodies["r1"], p[b])
+                for p in bare.poses[1:] for a in range(3) for b in range(a + 1, 3))
+    assert worst < need
+
+
+def test_disk_agents_with_bodies_are_kept_apart_by_their_reach_and_every_agent_needs_a_body():
+    from common.bodies import AMIGO_FOOTPRINT, Body
+    from common.coverage.planning import BodyRule
+
+    agents = [Agent(id="a", position=(-0.05, 0.0), sensing_radius=0.3, uncertainty=0.02),
+              Agent(id="b", position=(0.05, 0.0), sensing_radius=0.3, uncertainty=0.02)]
+    region = make_region([[x * 1.6, y * 1.6] for x, y in CHAPTER_REGION_VERTICES])
+    body = Body(AMIGO_FOOTPRINT)
+    rule = BodyRule({"a": body, "b": body}, {"a": 0.02, "b": 0.02})
+    result = simulate("awgv", region, agents, dt=0.05, steps=3, bodies=rule)
+    gap = np.hypot(*(result.poses[1, 0, :2] - result.poses[1, 1, :2]))
+    assert gap >= 2 * body.reach + 0.04 + rule.clearance - 1e-6  # any heading: the reach discs
+    assert np.all(result.poses[:, :, 2] == 0.0)
+    with pytest.raises(ValueError, match="bodies"):
+        simulate("awgv", region, agents, dt=0.05, steps=3, bodies=BodyRule({"a": body}, {"a": 0.02}))

@@ -4,21 +4,33 @@ Each planning round computes the coverage state from the robots' latest poses, t
 robot's law u_i into a target q_i^t = q_i + step·u_i kept inside Ω_i^s (17), and hands the
 targets to the robots' feedback controllers. In the chapter's experiment mode a new round
 starts only when every robot is within d_t of its target; in continuous mode every period.
+A round belongs to the robots it was planned for: one that is held for a moment (a stale pose,
+its bridge's token lost) and back within hold_grace keeps its target and the round goes on; one
+held longer has left, and the others' next round is planned without it (a robot that joins
+starts a round at once).
 
 Schemes with a rotation law (the anisotropic one, (27)) also give each robot a target heading
 θ_i^t = θ_i + step·ω_i, capped at max_rotation like the position at max_displacement; a round
 is then reached when every robot is within d_t of its point and d_θ of its heading.
+
+Robots with bodies (docs/bodies.md) add one step rule, BodyRule, applied last: the round's
+targets are moved the least so that the bodies standing on them keep their clearance apart and
+off the wall (a pose target stood on in its heading). The planner applies it to every round,
+and `covfleet simulate` of a scenario whose agents have bodies applies the same rule to every
+step (common.coverage.simulate), so the lab and its simulation follow the same targets.
 
 Pure: positions in the floor frame (m), headings in rad, times in seconds supplied by the caller.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal, Mapping, Sequence
+from functools import cached_property
+from typing import Iterable, Literal, Mapping, Sequence
 
 import numpy as np
 
 from common.angles import wrap_angle
+from common.bodies import BODY_CLEARANCE, Body, separate_targets
 from common.coverage.region import Region
 
 PlanMode = Literal["experiment", "continuous"]
@@ -44,6 +56,11 @@ class PlanSettings:
     step: float = 0.1             # s of the law integrated into one target
     max_displacement: float = 0.10  # m: a target is never further than this from its robot
     replan_timeout: float = 5.0   # s: replan anyway when a robot cannot reach its target
+    # s a robot of the round may be held (stale pose, no bridge) and still be one of it: back
+    # sooner, the round goes on; held longer, it has left and the next round is planned without
+    # it. A tracker that misses frames under load holds robots for a few tenths of a second; a
+    # round restarted from there would start from wherever the robots were on the way.
+    hold_grace: float = 1.0
     # m: a round whose targets all lie this close to their robots is "converged": no robot
     # will move for it (a bridge calls a target this close "arrived"), so the run is at rest
     converged_displacement: float = ARRIVAL_TOLERANCE
@@ -106,15 +123,49 @@ def project_into(region: Region, point: Sequence[float], margin: float) -> np.nd
     return nearest + 1e-9 * (np.array([c.x, c.y]) - nearest)
 
 
+@dataclass(frozen=True)
+class BodyRule:
+    """The step rule robot bodies add to a round of targets, the same for the lab's planner and
+    for `covfleet simulate` of a scenario whose agents have bodies: every target is moved the
+    least (common.bodies.separate_targets) so that robots standing on their targets keep their
+    bodies `clearance` (m) + their uncertainty bounds (m) apart and off the wall.
+
+    Under a scheme with a rotation law (ROTATION_SCHEMES) a robot's target comes with its heading
+    and is stood on in it, so its body is its footprint there; under a disk scheme it may be stood
+    on in any heading, so its body is the disc of its reach. Against the wall every body is its
+    reach disc. `fixed` robots (the planner's held ones, where they were seen) are never moved."""
+
+    bodies: Mapping[str, Body]
+    uncertainty: Mapping[str, float]   # m, r_i
+    clearance: float = BODY_CLEARANCE  # m of floor between bodies beyond the uncertainty bounds
+
+    @cached_property
+    def reach(self) -> dict[str, float]:
+        return {k: b.reach for k, b in self.bodies.items()}
+
+    def apply(self, region: Region, scheme: str, targets: Mapping[str, Sequence[float]],
+              headings: Mapping[str, float] | None = None,
+              fixed: Iterable[str] = ()) -> tuple[dict[str, tuple[float, float]], bool]:
+        """(targets (m) moved apart, limited): limited is True when some target had to move, i.e.
+        the bodies keep the fleet from the coverage optimum this round. `headings` (rad): the
+        robots' target headings; used only under a scheme with a rotation law."""
+        posed = {k: float(h) for k, h in (headings or {}).items()} if scheme in ROTATION_SCHEMES else {}
+        moved, limited = separate_targets(region, targets, self.reach, self.uncertainty, clearance=self.clearance,
+                                          fixed=fixed, headings=posed, bodies=self.bodies)
+        return {k: (float(v[0]), float(v[1])) for k, v in moved.items()}, limited
+
+
 @dataclass
 class TargetProtocol:
     """Decides when a new planning round starts (stateful, no I/O)."""
 
     settings: PlanSettings = field(default_factory=PlanSettings)
-    targets: dict[str, np.ndarray] = field(default_factory=dict)
+    targets: dict[str, np.ndarray] = field(default_factory=dict)  # the round's robots and their targets
     headings: dict[str, float] = field(default_factory=dict)  # target headings (rad) of pose targets
     round_started: float | None = None
     rounds: int = 0
+    absent: dict[str, float] = field(default_factory=dict)  # robots of the round not active now: since (s)
+    left: bool = False  # a robot of the round was held longer than hold_grace: replan without it
 
     def reached(self, positions: Mapping[str, Sequence[float]]) -> dict[str, bool]:
         """Per robot with a target: is it within d_t of it (and, for a pose target, within d_θ
@@ -129,14 +180,29 @@ class TargetProtocol:
                 out[rid] = ok
         return out
 
+    def seen(self, active: Iterable[str], now: float) -> None:
+        """Which robots are active (not held) at `now` (s): a robot of the round that has been
+        away longer than hold_grace has left it. Called every period, also when none is active."""
+        active = set(active)
+        for rid in self.targets:
+            if rid in active:
+                self.absent.pop(rid, None)
+            else:
+                since = self.absent.setdefault(rid, now)
+                if now - since >= self.settings.hold_grace:
+                    self.left = True
+
     def due(self, positions: Mapping[str, Sequence[float]], now: float) -> bool:
-        """True when a new round should start now for the robots in `positions`."""
+        """True when a new round should start now for the robots in `positions` (the active ones)."""
         if self.settings.mode == "continuous" or self.round_started is None:
             return True
-        if set(positions) != set(self.targets):  # a robot joined or left: replan for the new fleet
+        self.seen(positions, now)
+        if set(positions) - set(self.targets) or self.left:  # a robot joined or left: replan for the new fleet
             return True
         if now - self.round_started >= self.settings.replan_timeout:
             return True
+        if self.absent:  # held for a moment: the round goes on when it is back
+            return False
         return all(self.reached(positions).values())
 
     def start_round(self, targets: Mapping[str, Sequence[float]], now: float,
@@ -145,6 +211,7 @@ class TargetProtocol:
         self.headings = {rid: float(h) for rid, h in (headings or {}).items()}
         self.round_started = now
         self.rounds += 1
+        self.absent, self.left = {}, False
 
 
 def round_displacement(positions: Mapping[str, Sequence[float]], targets: Mapping[str, Sequence[float]]) -> float:

@@ -5,6 +5,11 @@ anisotropic one, integrated with forward Euler steps of dt seconds. Positions go
 common.coverage.laws.constrain_step so each agent stays in Ω_i^s = Ω ⊖ disk(r_i) (17); headings move by
 dt·ω_i and are wrapped to (−π, π]. Units: metres, radians, seconds, floor frame.
 
+Agents with bodies (a common.coverage.planning.BodyRule, from a scenario whose agents have a
+`body`): after each step the new positions are moved apart by the same rule the lab's planner
+applies to each round's targets (the new headings are the pose targets' headings), so a step
+of dt = the planner's step is one planning round of robots that reach their targets.
+
 Pure: no files, no printing. Progress goes through an optional per-step callback.
 """
 from __future__ import annotations
@@ -19,6 +24,7 @@ import numpy as np
 from common.angles import wrap_angle
 from common.coverage.density import UNIFORM, Density
 from common.coverage.laws import constrain_step, coverage_step
+from common.coverage.planning import BodyRule
 from common.coverage.region import Region
 from common.coverage.types import Agent, CoverageState, Scheme
 
@@ -47,6 +53,8 @@ class SimulationResult:
     state_steps: list[int] = field(default_factory=list)  # step index of each entry of states
     converged: bool = False            # stopped because the laws vanished (or are blocked by ∂Ω_i^s)
     density: Density = UNIFORM         # φ the run was weighted by
+    bodies: BodyRule | None = None     # the agents' bodies and the rule that kept them apart, if any
+    steps_limited_by_bodies: int = 0   # steps whose new positions the bodies moved
 
     @property
     def steps(self) -> int:
@@ -75,16 +83,32 @@ def agents_with_poses(agents: Sequence[Agent], poses: np.ndarray) -> list[Agent]
 
 
 def euler_step(
-    scheme: Scheme, region: Region, agents: Sequence[Agent], state: CoverageState, dt: float
+    scheme: Scheme, region: Region, agents: Sequence[Agent], state: CoverageState, dt: float,
+    bodies: BodyRule | None = None,
 ) -> list[Agent]:
     """One forward-Euler step of dt seconds from `state` (the laws at `agents`): new agents.
 
-    Positions follow (17) through constrain_step; headings move only in the anisotropic scheme."""
+    Positions follow (17) through constrain_step; headings move only in the anisotropic scheme;
+    with `bodies`, the new positions are then moved apart by that rule (body_step)."""
+    return body_step(scheme, region, agents, state, dt, bodies)[0]
+
+
+def body_step(
+    scheme: Scheme, region: Region, agents: Sequence[Agent], state: CoverageState, dt: float,
+    bodies: BodyRule | None = None,
+) -> tuple[list[Agent], bool]:
+    """euler_step and whether the bodies moved the new positions (False without bodies)."""
     positions = constrain_step(region, agents, np.asarray(state.u, dtype=float), dt)
     headings = np.array([a.heading for a in agents], dtype=float)
     if scheme == "anisotropic":
         headings = np.array([wrap_angle(h + dt * float(w)) for h, w in zip(headings, state.omega)])
-    return agents_with_poses(agents, np.column_stack([positions, headings]))
+    limited = False
+    if bodies is not None:
+        ids = [a.id for a in agents]
+        apart, limited = bodies.apply(region, scheme, dict(zip(ids, positions)),
+                                      {i: float(h) for i, h in zip(ids, headings)})
+        positions = np.array([apart[i] for i in ids], dtype=float).reshape(-1, 2)
+    return agents_with_poses(agents, np.column_stack([positions, headings])), limited
 
 
 def simulate(
@@ -98,17 +122,27 @@ def simulate(
     tolerance: float = 1e-4,
     on_step: StepCallback | None = None,
     keep: Literal["all", "ends"] = "all",
+    bodies: BodyRule | None = None,
 ) -> SimulationResult:
     """Integrate the coverage law of `scheme` from `agents` for at most `steps` steps of dt s.
 
     Stops early when, for every agent, the speed it actually moves at (‖Δq_i‖/dt after the
-    region constraint, m/s) and |ω_i| (rad/s, anisotropic) are below `tolerance`: the laws have
-    vanished or only push agents against ∂Ω_i^s. keep="ends" stores only the first and last
-    CoverageState (for long runs of many agents); poses and metrics are always kept per step."""
+    region constraint, and the bodies' rule if given, m/s) and |ω_i| (rad/s, anisotropic) are
+    below `tolerance`: the laws have vanished or only push agents against ∂Ω_i^s (or against
+    each other's bodies). keep="ends" stores only the first and last CoverageState (for long
+    runs of many agents); poses and metrics are always kept per step. `bodies`: every agent's
+    body (by id) and the rule that keeps them apart after each step (the lab planner's)."""
     if not dt > 0 or not math.isfinite(dt):
         raise ValueError(f"dt must be a positive number of seconds, got {dt}")
     if steps < 0:
         raise ValueError(f"steps must be >= 0, got {steps}")
+    if bodies is not None:
+        missing = sorted(a.id for a in agents if a.id not in bodies.bodies or a.id not in bodies.uncertainty)
+        if missing:
+            raise ValueError(f"bodies: no body (or uncertainty) for agents {missing}")
+        if len({a.id for a in agents}) != len(agents):
+            raise ValueError("bodies: agent ids must be unique")
+    limited_steps = 0
     current = list(agents)
     state = coverage_step(scheme, region, current, density)
     poses = [_poses(current)]
@@ -118,7 +152,8 @@ def simulate(
         on_step(0, steps, state)
     converged = False
     for k in range(1, steps + 1):
-        moved = euler_step(scheme, region, current, state, dt)
+        moved, limited = body_step(scheme, region, current, state, dt, bodies)
+        limited_steps += limited
         speed = np.linalg.norm(_poses(moved)[:, :2] - poses[-1][:, :2], axis=1) / dt
         turning = np.abs(np.asarray(state.omega, dtype=float))  # zeros in the disk schemes
         current = moved
@@ -139,6 +174,7 @@ def simulate(
         times=np.arange(len(poses)) * float(dt), poses=np.stack(poses),
         H=np.asarray(H, dtype=float), Hr=np.asarray(Hr, dtype=float), Ha=np.asarray(Ha, dtype=float),
         states=states, state_steps=state_steps, converged=converged, density=density,
+        bodies=bodies, steps_limited_by_bodies=limited_steps,
     )
 
 

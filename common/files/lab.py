@@ -146,6 +146,12 @@ class PlannerSection(_Section):
     target_tolerance: Real = Field(default=0.02, gt=0, le=1.0)      # d_t (m)
     mode: Literal["experiment", "continuous"] = "experiment"
     step: Real = Field(default=0.1, gt=0, le=10.0)                  # s of law integrated per target
+    # move each round's targets the least so the robots' bodies standing on them keep
+    # common.bodies.BODY_CLEARANCE + their uncertainty bounds apart and off the wall (the rule
+    # common.coverage.planning.BodyRule, which `covfleet simulate` of a scenario with bodies
+    # applies too: its `separate_bodies`); false: the chapter's bare targets, for experiments
+    # (the collision guard, if on, still keeps the bodies apart on the way)
+    separate_bodies: bool = True
     pose_timeout: Real = Field(default=0.5, gt=0, le=MAX_STALE_TIMEOUT)
     # time and trust (common/trust/clock.py, docs/time-and-trust.md): a stamp further ahead of this
     # machine's clock than future_tolerance s is refused; senders' offsets over clock_window s

@@ -8,11 +8,18 @@ the region, body frame for sensing patterns.
      "region": [[x, y], ...],
      "agents": [{"id": "a1", "position": [x, y], "heading": 0.0, "sensing_radius": 0.3,
                  "uncertainty": 0.03, "pattern": {"kind": "ellipse", "a": 0.3, "b": 0.1},
-                 "gain": 1.0, "rotation_gain": 1.0}, ...],
-     "density": {"kind": "uniform"}, "dt": 0.05, "steps": 300}
+                 "gain": 1.0, "rotation_gain": 1.0, "body": {"radius": 0.2}}, ...],
+     "density": {"kind": "uniform"}, "dt": 0.05, "steps": 300, "separate_bodies": true}
+
+Bodies (docs/bodies.md) are optional: agents without a `body` are the chapter's points; when
+every agent has one (the lab file's `body`: a footprint, a radius, or {} for the AmigoBot),
+the start poses must keep the bodies apart and inside Ω, and `covfleet simulate` keeps them
+apart after every step by the lab planner's own rule (common.coverage.planning.BodyRule), unless
+`separate_bodies` is false, as the lab file's `planner.separate_bodies`.
 
 A bad file raises ScenarioError naming the field and the value; unknown keys are refused.
-`Scenario.build()` turns the validated model into the core's (Region, [Agent], Density).
+`Scenario.build()` turns the validated model into the core's (Region, [Agent], Density),
+`Scenario.body_rule()` gives the bodies' rule (None for point agents).
 """
 from __future__ import annotations
 
@@ -48,6 +55,9 @@ class Scenario(BaseModel):
     dt: Real = Field(default=0.05, ge=1e-6, le=10.0)          # s per integration step
     steps: Int = Field(default=200, ge=0, le=MAX_STEPS)       # maximum number of steps
     tolerance: Real = Field(default=1e-4, ge=0, le=1e3)       # stop when every ‖u_i‖ and |ω_i| is below this
+    # with bodies: keep them apart after every step as the lab's planner keeps its targets apart
+    # (the lab file's planner.separate_bodies); unset: true when the agents have bodies
+    separate_bodies: bool | None = None
 
     @model_validator(mode="after")
     def _consistent(self) -> "Scenario":
@@ -71,7 +81,36 @@ class Scenario(BaseModel):
                     raise ValueError(
                         f"{where}: uncertainty {agent.uncertainty} must be smaller than the sensing radius {radius}"
                     )
+        with_body = [a.id for a in self.agents if a.body is not None]
+        if with_body and len(with_body) != len(self.agents):
+            k, agent = next((k, a) for k, a in enumerate(self.agents) if a.body is None)
+            raise ValueError(f"agents[{k}] (id {agent.id!r}): no body, but agents {with_body} have one "
+                             f"(give every agent a body or none)")
+        if self.separate_bodies and not with_body:
+            raise ValueError("separate_bodies: true needs the agents' bodies (give each agent a body)")
+        if with_body:
+            from common.bodies import pose_problems  # as a lab file's sim.initial_poses
+
+            poses = {a.id: (*a.position, a.heading) for a in self.agents}
+            problems = pose_problems(poses, {a.id: a.body.body() for a in self.agents}, region)
+            if problems:
+                raise ValueError("agents: start poses: " + "; ".join(problems))
         return self
+
+    @property
+    def has_bodies(self) -> bool:
+        return all(a.body is not None for a in self.agents)
+
+    def body_rule(self):
+        """The rule that keeps the agents' bodies apart after every simulated step
+        (common.coverage.planning.BodyRule: the agents' footprints and uncertainty bounds, the
+        planner's clearance), or None: point agents, or separate_bodies is false."""
+        if not self.has_bodies or self.separate_bodies is False:
+            return None
+        from common.coverage.planning import BodyRule
+
+        return BodyRule(bodies={a.id: a.body.body() for a in self.agents},
+                        uncertainty={a.id: float(a.uncertainty) for a in self.agents})
 
     def build(self) -> tuple[Region, list[Any], Any]:
         """(Region, [common.coverage.types.Agent], common.coverage.density.Density) for the core."""

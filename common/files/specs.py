@@ -15,6 +15,7 @@ from typing import Annotated, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from common.bodies import BodySpec
 from common.wire.messages import ANGLE_LIMIT, COORD_LIMIT, RADIUS_LIMIT
 
 # Strict numbers: an int is a float, a string or a bool is neither.
@@ -138,6 +139,9 @@ class AgentSpec(_Strict):
     pattern: SensingPatternSpec | None = None
     gain: Real = Field(default=1.0, gt=0, le=1e3)
     rotation_gain: Real = Field(default=1.0, ge=0, le=1e3)
+    # the robot's body, as a lab file's [[robots]] body ({} is the AmigoBot's footprint); none:
+    # a point agent (the chapter's kinematics). Every agent of a scenario has one or none does.
+    body: BodySpec | None = None
 
     @model_validator(mode="after")
     def _radius_known(self) -> "AgentSpec":

@@ -157,14 +157,17 @@ class ProgressBar:
 
 
 def run_scenario(scenario, *, steps: int | None = None, dt: float | None = None, on_step=None):
-    """Simulate a validated scenario; returns common.coverage.simulate.SimulationResult."""
+    """Simulate a validated scenario; returns common.coverage.simulate.SimulationResult.
+
+    A scenario whose agents have bodies is simulated with them (Scenario.body_rule: the lab
+    planner's rule keeps them apart after every step)."""
     from common.coverage.simulate import simulate
 
     region, agents, density = scenario.build()
     return simulate(scenario.scheme, region, agents, density,
                     dt=scenario.dt if dt is None else dt,
                     steps=scenario.steps if steps is None else steps,
-                    tolerance=scenario.tolerance, on_step=on_step)
+                    tolerance=scenario.tolerance, on_step=on_step, bodies=scenario.body_rule())
 
 
 def metrics_document(result, *, source: str = "", description: str = "") -> dict:
@@ -185,6 +188,9 @@ def metrics_document(result, *, source: str = "", description: str = "") -> dict
             "Ha": [float(v) for v in result.Ha],
         },
         "initial": {"H": float(result.H[0]), "Hr": float(result.Hr[0]), "Ha": float(result.Ha[0])},
+        # with bodies: the rule's clearance and how many steps it moved (docs/bodies.md)
+        "bodies": None if result.bodies is None else {
+            "clearance_m": float(result.bodies.clearance), "steps_limited": int(result.steps_limited_by_bodies)},
         "final": {
             "step": last,
             "t": float(result.times[-1]),
@@ -233,6 +239,9 @@ def simulate_command(args) -> int:
     print(f"{args.scenario}: {doc['steps']} steps of {doc['dt']} s"
           f"{' (converged)' if doc['converged'] else ''}: H_a {doc['initial']['Ha']:.1f} -> {f['Ha']:.1f} %, "
           f"H_r {doc['initial']['Hr']:.1f} -> {f['Hr']:.1f} %")
+    if doc["bodies"] is not None:
+        print(f"bodies kept apart ({doc['bodies']['clearance_m']} m + uncertainty, the lab planner's rule): "
+              f"{doc['bodies']['steps_limited']} of {doc['steps']} steps moved by them")
     print(f"wrote {out / 'metrics.json'}" + ("" if args.no_figure else f" and {out / 'figure.png'}"))
     _write_run_mcap(result, scenario, out / "run.mcap", source=str(args.scenario))
     return 0

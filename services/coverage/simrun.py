@@ -28,7 +28,8 @@ def lab_info(result, *, scenario=None, pose_timeout: float | None = None) -> dic
     """The `covfleet.lab` metadata document of a SimulationResult (see services.recorder.context.RunContext.to_json).
 
     With the common.files.scenario.Scenario it came from, the density φ and each agent's sensing
-    pattern spec are included too, so analysis recomputes with the same φ and patterns."""
+    pattern spec are included too, so analysis recomputes with the same φ and patterns. A run
+    simulated with bodies names each robot's footprint (`body`, as a lab's recorder does)."""
     verts = [(float(x), float(y)) for x, y in result.region.polygon.exterior.coords[:-1]]
     specs = {a.id: a for a in scenario.agents} if scenario is not None else {}
     robots = []
@@ -37,6 +38,9 @@ def lab_info(result, *, scenario=None, pose_timeout: float | None = None) -> dic
         spec = specs.get(a.id)
         if spec is not None and spec.pattern is not None and result.scheme == "anisotropic":
             entry["pattern"] = spec.pattern.model_dump(mode="json")
+        bodies = getattr(result, "bodies", None)
+        if bodies is not None and a.id in bodies.bodies:
+            entry["body"] = [list(v) for v in bodies.bodies[a.id].vertices]
         robots.append(entry)
     doc = {"region": [list(v) for v in verts], "robots": robots,
            "scheme": result.scheme, "period": float(result.dt),

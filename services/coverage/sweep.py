@@ -41,7 +41,8 @@ def run_one(run: SweepRun) -> dict[str, Any]:
     region, agents, density = run.scenario.build()
     started = time.perf_counter()
     result = simulate(run.scenario.scheme, region, agents, density, dt=run.scenario.dt,
-                      steps=run.scenario.steps, tolerance=run.scenario.tolerance, keep="ends")
+                      steps=run.scenario.steps, tolerance=run.scenario.tolerance, keep="ends",
+                      bodies=run.scenario.body_rule())
     seconds = time.perf_counter() - started
     return {"run": run.key, **run.params, "steps": result.steps, "converged": bool(result.converged),
             "H": float(result.H[-1]), "Hr": float(result.Hr[-1]), "Ha": float(result.Ha[-1]),

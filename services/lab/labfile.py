@@ -28,13 +28,18 @@ EXPERIMENT_START = [(-0.277, -0.151, -0.524), (0.151, -0.252, 1.047), (-0.050, 0
 # The anisotropic run (chapter §2.4 on the lab's robots): a forward-looking footprint, an
 # ellipse 0.9 m × 0.36 m whose centre is 0.3 m ahead of the robot, so turning a robot swings
 # its footprint round it and the rotation law (27) matters as much as (26). The start poses
-# are the experiment's positions with headings that point the footprints into each other, so
-# every robot's ω_i is large (|ω_i| > 1 rad/s with the gain below) and H rises by turning.
-# rotation_gain 20 makes one planner step (0.1 s) turn a robot by up to ~0.3 rad, comparable
-# to how far it moves; scenarios/lab_anisotropic.json simulates the same run.
+# are the experiment's positions spread by 1.2 about their centroid, so the AmigoBot bodies
+# start 0.156 m apart (beyond the planner's clearance and the collision guard's margins), with
+# headings that lay the footprints across each other, so every robot's ω_i is large
+# (|ω_i| > 1.9 rad/s with the gain below) and H rises by turning. rotation_gain 20 makes one
+# planner step (0.1 s) turn a robot by up to ~0.3 rad, comparable to how far it moves.
+# The headings were chosen where the run's end is robust: a start that pointed the footprints
+# into each other (-0.6, 2.0, -1.2 rad) ended 60-80° elsewhere for 1 mm and 0.3° of start noise,
+# so no lab run could be expected to end where its simulation does (docs/anisotropic-lab.md).
+# scenarios/lab_anisotropic.json simulates the same run, with the same bodies.
 ANISOTROPIC_PATTERN = {"kind": "ellipse", "a": 0.45, "b": 0.18, "offset": [0.3, 0.0]}
 ANISOTROPIC_ROTATION_GAIN = 20.0
-ANISOTROPIC_START = [(-0.277, -0.151, -0.6), (0.151, -0.252, 2.0), (-0.050, 0.202, -1.2)]
+ANISOTROPIC_START = [(-0.321, -0.168, -0.26), (0.193, -0.289, -2.62), (-0.048, 0.256, -2.09)]
 
 
 def _toml_value(v: Any) -> str:

@@ -4,7 +4,10 @@ the laws and the region constraint, and publishes one target per robot plus a sn
 Robots with a stale pose (older than planner.pose_timeout) or without a live bridge are held
 (their target is where they are) and left out of the coverage computation, so the others
 keep covering. Target rounds follow the chapter's experiment protocol by default (new
-targets only when every active robot is within d_t of its target), or every period.
+targets only when every active robot is within d_t of its target), or every period. A robot
+held for a moment (less than the protocol's hold_grace) is still one of its round: when it is
+back it gets its round target again and the round goes on; held longer, the others' next
+round is planned without it (common/coverage/planning.py).
 """
 from __future__ import annotations
 
@@ -15,12 +18,11 @@ from dataclasses import replace
 
 import numpy as np
 
-from common.bodies import separate_targets
 from common.coverage.density import UNIFORM
 from common.coverage.laws import coverage_step
-from common.coverage.planning import (HEADING_ARRIVAL_TOLERANCE, ROTATION_SCHEMES, PlanSettings, TargetProtocol,
-                                      heading_targets, law_targets, reference_headings, round_displacement,
-                                      round_rotation)
+from common.coverage.planning import (HEADING_ARRIVAL_TOLERANCE, ROTATION_SCHEMES, BodyRule, PlanSettings,
+                                      TargetProtocol, heading_targets, law_targets, reference_headings,
+                                      round_displacement, round_rotation)
 from common.files.agents import build_agent
 from common.files.lab import LabConfig
 from common.trust.acceptance import PoseIntake
@@ -58,10 +60,11 @@ class Planner:
         self.counters = {"poses": 0, "poses_unknown_robot": 0, "poses_outside_region": 0, "poses_old": 0,
                          "poses_stamp_future": 0, "poses_stamp_out_of_range": 0, "steps": 0,
                          "rounds": 0, "held_robot_steps": 0, "targets_limited_by_bodies": 0}
-        # bodies: a robot on its target sweeps a disc of its reach turning in place
-        self.bodies = {r.id: r.body.body() for r in lab.robots}
-        self.reach = {i: b.reach for i, b in self.bodies.items()}
-        self.unc = {r.id: r.uncertainty for r in lab.robots}
+        # bodies: each round's targets kept apart by the rule `covfleet simulate` applies to a
+        # scenario with bodies (common.coverage.planning.BodyRule); off: planner.separate_bodies
+        self.body_rule = BodyRule(bodies={r.id: r.body.body() for r in lab.robots},
+                                  uncertainty={r.id: r.uncertainty for r in lab.robots}) \
+            if lab.planner.separate_bodies else None
 
     # -- inputs (called from Zenoh's threads) ------------------------------------
     def _refuse(self, counter: str, why: str) -> None:
@@ -113,9 +116,10 @@ class Planner:
         crosses the wall (held robots stand where they were seen; a robot with a target heading
         (rad) stands in it, the others in any heading); says so once when the bodies keep the
         fleet from the coverage optimum (counter targets_limited_by_bodies)."""
+        if self.body_rule is None:  # planner.separate_bodies = false: the chapter's bare targets
+            return targets
         points = {**targets, **{i: (p.x, p.y) for i, p in held.items()}}
-        moved, limited = separate_targets(self.region, points, self.reach, self.unc, fixed=held,
-                                          headings=headings, bodies=self.bodies)
+        moved, limited = self.body_rule.apply(self.region, self.scheme, points, headings, fixed=held)
         if limited:
             self.counters["targets_limited_by_bodies"] += 1
             if self.counters["targets_limited_by_bodies"] == 1:
@@ -136,6 +140,7 @@ class Planner:
         targets: dict[str, tuple[float, float]] = {}
         snapshot_cells: list[RobotCell] = []
         H = Hr = Ha = 0.0
+        self.protocol.seen(ids, time.monotonic())  # robots of the round held too long have left it
         if ids:
             agents = [replace(self.agents[i], position=(active[i].x, active[i].y), heading=active[i].theta)
                       for i in ids]
@@ -172,9 +177,8 @@ class Planner:
                                                 guaranteed_radius=agent.guaranteed_radius))
         for i, pose in held.items():
             # a held robot is told to stay where it was last seen, never to chase an old target
+            # (its round target is kept: back within hold_grace, it is sent that one again)
             targets[i] = (pose.x, pose.y)
-            self.protocol.targets.pop(i, None)
-            self.protocol.headings.pop(i, None)
             snapshot_cells.append(RobotCell(robot=i, x=pose.x, y=pose.y, held=True,
                                             guaranteed_radius=self.agents[i].guaranteed_radius))
         self.seq += 1
