@@ -287,6 +287,14 @@ def test_home_brings_robots_back_within_dt(lab):
 
 
 # ----------------------------------------------------------------------------------- teleop
+def facing(lab, robot: str, other: str) -> bool:
+    """True when `other` lies ahead of `robot` (in front of its axle), by the simulator's truth."""
+    with lab.watch.lock:
+        _, _, x, y, th = lab.watch.truth[robot][-1]
+        _, _, ox, oy, _ = lab.watch.truth[other][-1]
+    return (ox - x) * math.cos(th) + (oy - y) * math.sin(th) > 0
+
+
 def test_teleop_deadman_stops_the_robot(lab):
     """`covfleet teleop` on a terminal (a pseudo-terminal), arrow-up pressed every 0.1 s: the
     robot drives; then no key for 0.3 s -> the bridge commands zero ("teleop_deadman") and the
@@ -300,12 +308,16 @@ def test_teleop_deadman_stops_the_robot(lab):
             banner = proc.stderr.readline()
             assert "driving r1" in banner, banner
             time.sleep(0.5)  # the bridge's subscriber matching the client's publisher
+            # drive away from r2: homed at its start heading, r1 may face r2 at less than the
+            # bodies' margins, and the collision guard rightly holds a drive towards it
+            sign = -1.0 if facing(lab, "r1", "r2") else 1.0
+            key = b"\x1b[B" if sign < 0 else b"\x1b[A"  # arrow down (reverse) or up
             t0 = time.monotonic()
             while time.monotonic() - t0 < 1.5:
-                os.write(master, b"\x1b[A")  # arrow up
+                os.write(master, key)
                 t_last = time.monotonic()
                 time.sleep(0.1)
-            moving = [c for t, c in lab.watch.cmds_since("r1", t0) if c.reason == "teleop" and c.v > 0]
+            moving = [c for t, c in lab.watch.cmds_since("r1", t0) if c.reason == "teleop" and sign * c.v > 0]
             assert moving, f"no teleop command from the bridge: {[c.reason for _, c in lab.watch.cmds_since('r1', t0)][-10:]}"
             assert max(v for _, v, _ in lab.watch.true_speeds("r1", t0)) > MOVING_V, "r1 did not move under teleop"
             time.sleep(1.5)
