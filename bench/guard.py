@@ -13,12 +13,16 @@ times, per command, with time.perf_counter_ns:
   guard        BridgeGuard.apply on that decision: neighbours, detour, constraints, DAQP
   decide+guard both, i.e. the bridge's whole decision with the guard
 over a sweep of robot poses and targets (fixed seed), and prints median and p99 (µs). This is a
-script that prints a table, not a test: timings depend on the machine and its load.
+script that prints a table, not a test: timings depend on the machine and its load. On a shared
+machine use --repeat R: the whole sweep runs R times (the counts interleaved) and each cell is
+the median over the R runs of that run's median (p99); the header gives the load average before
+and after (os.getloadavg, what `uptime` prints).
 """
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import platform
 import random
 import statistics
@@ -94,18 +98,31 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="few commands (smoke run)")
     ap.add_argument("--commands", type=int, default=2000)
+    ap.add_argument("--repeat", type=int, default=1, help="runs of the whole sweep; medians over them")
     args = ap.parse_args()
     commands = 100 if args.quick else args.commands
+    counts = (2, 8, 32)
+    load0 = os.getloadavg()
+    cells: dict[int, dict[str, list[float]]] = {n: {} for n in counts}
+    for n in counts:
+        bench(n, 20)  # warm-up (imports, caches)
+    for _ in range(max(1, args.repeat)):
+        for n in counts:
+            t = bench(n, commands)
+            for k, v in t.items():
+                cells[n].setdefault(f"{k} med", []).append(statistics.median(v))
+                cells[n].setdefault(f"{k} p99", []).append(pct(v, 99))
+    load1 = os.getloadavg()
     print(f"# bench/guard.py  {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}  {platform.node()}  "
-          f"{platform.processor() or platform.machine()}  Python {platform.python_version()}  {commands} commands")
+          f"{platform.processor() or platform.machine()} ({os.cpu_count()} cores)  Python {platform.python_version()}  "
+          f"{commands} commands x {max(1, args.repeat)} runs  load average {load0[0]:.1f} {load0[1]:.1f} {load0[2]:.1f} "
+          f"-> {load1[0]:.1f} {load1[1]:.1f} {load1[2]:.1f}")
     print(f"{'neighbours':>10}  {'decide med':>10} {'p99':>8}  {'guard med':>10} {'p99':>8}  "
           f"{'decide+guard med':>16} {'p99':>8}   (µs)")
-    for n in (2, 8, 32):
-        bench(n, 20)  # warm-up (imports, caches)
-        t = bench(n, commands)
-        row = [f"{statistics.median(t[k]):10.1f} {pct(t[k], 99):8.1f}" for k in ("decide", "guard")]
-        print(f"{n:>10}  {row[0]}  {row[1]}  {statistics.median(t['decide+guard']):16.1f} "
-              f"{pct(t['decide+guard'], 99):8.1f}")
+    for n in counts:
+        c = {k: statistics.median(v) for k, v in cells[n].items()}
+        print(f"{n:>10}  {c['decide med']:10.1f} {c['decide p99']:8.1f}  {c['guard med']:10.1f} {c['guard p99']:8.1f}  "
+              f"{c['decide+guard med']:16.1f} {c['decide+guard p99']:8.1f}")
     return 0
 
 

@@ -100,6 +100,31 @@ class Body:
         """Largest distance (m) from the robot point to the body: the radius it sweeps turning in place."""
         return float(np.hypot(*self.array.T).max())
 
+    @cached_property
+    def outline(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The footprint as complex numbers x + iy (body frame, m), the collision guard's table,
+        made once per body: its vertices V (k,), their conjugates, its edges V[i+1] − V[i] (k,),
+        and the edges' squared lengths (k,, at least 1e-18 m², so a zero-length edge divides)."""
+        a = self.array
+        v = a[:, 0] + 1j * a[:, 1]
+        e = np.roll(v, -1) - v
+        e2 = np.maximum(e.real * e.real + e.imag * e.imag, 1e-18)
+        for t in (v, e, e2):
+            t.setflags(write=False)
+        vc = v.conj()
+        vc.setflags(write=False)
+        return v, vc, e, e2
+
+    @cached_property
+    def box(self) -> tuple[float, float, float, float] | None:
+        """(x_min, x_max, y_min, y_max) (body frame, m) when the footprint is a rectangle along
+        the body axes (the AmigoBot's), where the nearest point of it is a clamp; else None."""
+        xs = sorted({float(x) for x, _ in self.vertices})
+        ys = sorted({float(y) for _, y in self.vertices})
+        if len(self.vertices) == 4 and len(xs) == 2 and len(ys) == 2:
+            return xs[0], xs[1], ys[0], ys[1]
+        return None
+
     def corners(self, pose: Sequence[float]) -> np.ndarray:
         """The footprint's vertices (k, 2) in the floor frame for a pose (x m, y m, θ rad)."""
         x, y, th = float(pose[0]), float(pose[1]), float(pose[2])

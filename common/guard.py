@@ -32,13 +32,14 @@ respects the robot's braking distance over one command period, and the swap dead
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from typing import Callable, NamedTuple, Sequence
 
 import daqp
 import numpy as np
 
-from common.bodies import Body, corners_many
+from common.bodies import Body
 from common.coverage.region import Region
 
 DEEP_INSIDE = 0.12         # m: h below −this is beyond every margin (0.1 m here): only a neighbour's unknown travel explains it
@@ -52,10 +53,10 @@ KEEP_RIGHT_CONE = math.radians(70)  # half-angle of "ahead" about the direction 
 STOPPED_V = 1e-3           # m/s: a filtered |v| below this with a moving nominal = stopped by the guard
 
 
-@dataclass(frozen=True)
-class Neighbour:
+class Neighbour(NamedTuple):
     """Another robot as the guard sees it: its body at its newest pose (floor frame) and how far
-    beyond that body it may be now (m): its uncertainty bound plus its travel since capture."""
+    beyond that body it may be now (m): its uncertainty bound plus its travel since capture.
+    Immutable (a named tuple: made for every neighbour on every command, it must be cheap)."""
 
     id: str
     body: Body
@@ -100,47 +101,161 @@ def sigma(h: np.ndarray | float, period: float, decel: float) -> np.ndarray:
     return np.where(h >= 0, np.maximum(brake, CREEP), np.where(h > -CREEP_BAND, creep, (h + CREEP_BAND) / (2.0 * period)))
 
 
-def _rows_for_points(points: np.ndarray, q: np.ndarray, e: np.ndarray, normals: np.ndarray) -> np.ndarray:
-    """Rows r with r·u = n·ẇ for material points w (m, 2) of the body and unit normals n (m, 2)."""
-    lever = points - q                       # w − q
-    perp = np.column_stack([-lever[:, 1], lever[:, 0]])
-    return np.column_stack([normals @ e, np.einsum("ij,ij->i", normals, perp)])
-
-
-def _pad(polygon: np.ndarray, k: int) -> np.ndarray:
-    """A (j, 2) polygon as k ≥ j vertices: its last vertex repeated (a zero-length edge)."""
-    return polygon if len(polygon) >= k else np.vstack([polygon, np.repeat(polygon[-1:], k - len(polygon), 0)])
-
-
-def _stack(polygons: list[np.ndarray]) -> np.ndarray:
-    """Polygons of different vertex counts as one (N, k, 2) array: the short ones repeat their
-    last vertex (a zero-length edge changes neither outline nor inside test)."""
-    k = max(len(p) for p in polygons)
-    return np.stack([p if len(p) == k else np.vstack([p, np.repeat(p[-1:], k - len(p), 0)]) for p in polygons])
-
-
-def closest_on_outline(points: np.ndarray, polygons: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """For points (N, p, 2) and counter-clockwise convex polygons (N, k, 2), pair by pair: the
-    closest point of each polygon's outline to each of its points (N, p, 2) and the signed
-    distance (N, p) (m), negative for a point inside its polygon."""
-    s0 = polygons
-    seg = np.roll(polygons, -1, axis=1) - s0                       # (N, k, 2)
-    rel = points[:, :, None, :] - s0[:, None, :, :]               # (N, p, k, 2)
-    t = np.clip((rel * seg[:, None]).sum(-1) / np.maximum((seg * seg).sum(-1), 1e-18)[:, None], 0.0, 1.0)
-    foot = s0[:, None] + t[..., None] * seg[:, None]               # (N, p, k, 2)
-    off = points[:, :, None, :] - foot
-    dist2 = (off * off).sum(-1)                                    # (N, p, k)
-    j = dist2.argmin(axis=2)
-    cross = seg[:, None, :, 0] * rel[..., 1] - seg[:, None, :, 1] * rel[..., 0]
-    inside = (cross >= 0).all(axis=2)
-    n_idx, p_idx = np.indices(j.shape)
-    d = np.sqrt(dist2[n_idx, p_idx, j])
-    best = foot[n_idx, p_idx, j]
-    return best, np.where(inside, -d, d)
-
-
 DETOUR_RANGE = 0.6          # m of gap: a neighbour in the way this close is passed by a detour point
 DETOUR_CLEARANCE = 0.03     # m beyond the bodies, inflations and margin at which the detour passes
+
+
+def reachable_gap(fastest: float, period: float, decel: float) -> float:
+    """The gap h* (m) below which sigma(h) < `fastest` (m/s), sigma increasing in h: a
+    constraint on a gap of at least h* is kept by every command whose points move no faster
+    than `fastest`, so it constrains nothing (the cheap test before any geometry)."""
+    if fastest > CREEP:
+        return fastest * period + fastest * fastest / (2.0 * decel)   # brake(h*) = fastest
+    return CREEP_BAND * (fastest / CREEP - 1.0)                        # on the creep ramp, h* ≤ 0
+
+
+def _lower(h: np.ndarray, half: bool, period: float, decel: float, h_min: float) -> np.ndarray:
+    """−sigma(h/2) (half) or −sigma(h) for a float array h whose minimum is h_min: the rows'
+    lower bounds, in few numpy operations. The same function as sigma, rearranged:
+    decel·(√(T² + 2h⁺/decel) − T) = √((decel·T)² + 2·decel·h⁺) − decel·T, at least CREEP;
+    the branches for h < 0 only when there is such an h."""
+    td = period * decel
+    s = np.maximum(h, 0.0)
+    s *= decel if half else 2.0 * decel         # 2·decel·(h/2) or 2·decel·h
+    s += td * td
+    np.sqrt(s, out=s)
+    np.subtract(td, s, out=s)
+    np.minimum(s, -CREEP, out=s)
+    if h_min < 0:
+        # inside the margin, x = h + CREEP_BAND: the creep ramp CREEP·x/CREEP_BAND for x > 0
+        # (in (0, CREEP), where sigma's clip does nothing), x/(2·period) for x ≤ 0; both lines
+        # pass through x = 0, so sigma on each side is the smaller (the larger) of the two when
+        # the ramp is the shallower (the steeper), and −sigma the larger (the smaller) of their
+        # negatives. No np.where: it costs five ufuncs.
+        inside = h < 0
+        x = h[inside] * 0.5 + CREEP_BAND if half else h[inside] + CREEP_BAND
+        ramp, deep = x * (-CREEP / CREEP_BAND), x / (-2.0 * period)
+        s[inside] = np.maximum(ramp, deep) if CREEP / CREEP_BAND <= 1.0 / (2.0 * period) else np.minimum(ramp, deep)
+    return s
+
+
+_HALFPLANES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _region_table(region: Region) -> tuple[np.ndarray, np.ndarray, complex, float]:
+    """Once per region: Ω's outward unit normals as complex numbers (m,), their offsets (m,),
+    a point c inside (the vertices' mean) and its distance from the nearest edge line (m), so
+    that every point q has every edge at least that − |q − c| away."""
+    t = _HALFPLANES.get(region)
+    if t is None:
+        normals, offsets = region.halfplanes
+        nc = normals[:, 0] + 1j * normals[:, 1]
+        nc.setflags(write=False)
+        cx, cy = (float(v) for v in region.vertices.mean(axis=0))
+        t = _HALFPLANES[region] = (nc, offsets, complex(cx, cy), float((offsets - normals @ (cx, cy)).min()))
+    return t
+
+
+def _padded(body: Body, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """body.outline as k ≥ its vertex count entries: the last vertex repeated (a zero-length
+    edge changes neither the outline nor the inside test; a repeated corner repeats its rows)."""
+    v, vc, e, e2 = body.outline
+    extra = k - len(v)
+    if extra <= 0:
+        return v, vc, e, e2
+    # the last real edge now ends at the repeated vertex and the padding edges are zero-length,
+    # closing back to the first vertex from the last copy: the same outline
+    v = np.concatenate([v, np.repeat(v[-1:], extra)])
+    ep = np.roll(v, -1) - v
+    return v, v.conj(), ep, np.maximum(ep.real * ep.real + ep.imag * ep.imag, 1e-18)
+
+
+_ARANGE: dict[int, np.ndarray] = {}
+_UPPER: dict[tuple[int, float, float], np.ndarray] = {}
+_SENSE: dict[int, np.ndarray] = {}
+_H = np.diag([1.0, OMEGA_WEIGHT])
+
+
+def _arange(n: int) -> np.ndarray:
+    a = _ARANGE.get(n)
+    if a is None:
+        if len(_ARANGE) > 256:
+            _ARANGE.clear()
+        a = _ARANGE[n] = np.arange(n)
+        a.setflags(write=False)
+    return a
+
+
+def _upper(n: int, v_max: float, w_max: float) -> np.ndarray:
+    """The QP's upper bounds: |v| ≤ v_max, |ω| ≤ ω_max, then none for the n − 2 rows."""
+    u = _UPPER.get((n, v_max, w_max))
+    if u is None:
+        if len(_UPPER) > 256:
+            _UPPER.clear()
+        u = _UPPER[(n, v_max, w_max)] = np.full(n, 1e30)
+        u[0], u[1] = v_max, w_max
+        # DAQP does not write into its inputs (it refuses read-only arrays, so this one stays writable)
+    return u
+
+
+def _sense(n: int) -> np.ndarray:
+    s = _SENSE.get(n)
+    if s is None:
+        if len(_SENSE) > 256:
+            _SENSE.clear()
+        s = _SENSE[n] = np.zeros(n, dtype=np.int32)   # DAQP does not write into it
+    return s
+
+
+class _Table(NamedTuple):
+    """The neighbours of one command as arrays, made once per command: floor-frame centres
+    (complex), headings e^{iθ_j} (complex), own reach + theirs (m), inflation + the own
+    uncertainty + margin (m), and those two summed: the floor two robots' reach discs and
+    margins need; `body`: the one Body they all share, else None."""
+
+    centres: np.ndarray
+    headings: np.ndarray
+    reaches: np.ndarray
+    inflations: np.ndarray
+    clear: np.ndarray
+    body: Body | None
+
+
+def _table(neighbours: Sequence[Neighbour], reach: float, uncertainty: float, margin: float) -> _Table:
+    b0 = neighbours[0].body
+    same = True
+    flat: list[float] = []              # one flat list: numpy makes it an array fastest
+    cos, sin = math.cos, math.sin
+    for _id, b, (x, y, th), inflation, _speed in neighbours:
+        if same and b is not b0 and b.vertices != b0.vertices:
+            same = False
+        r, i = reach + b.reach, inflation + uncertainty + margin
+        flat.extend((x, y, cos(th), sin(th), r, i, r + i))
+    t = np.array(flat, dtype=float).reshape(-1, 7)
+    c = t[:, 0:4].view(complex)        # (n, 2): x + iy, cos θ + i sin θ
+    return _Table(c[:, 0], c[:, 1], t[:, 4], t[:, 5], t[:, 6], b0 if same else None)
+
+
+# per body and batch size: arrays repeated once per row of a batch, so that numpy's operations on
+# them run over one flat array (over a short row at a time, a broadcast costs twice as much)
+_TILES: dict[tuple[int, str, int, int], tuple[Body, object]] = {}
+
+
+def _tiled(body: Body, kind: str, k: int, rows: int):
+    key = (id(body), kind, k, rows)
+    hit = _TILES.get(key)
+    if hit is None or hit[0] is not body:
+        if len(_TILES) > 256:
+            _TILES.clear()
+        if kind == "vertices":      # the footprint padded to k vertices, once per row: (rows·k,) complex
+            t = np.tile(_padded(body, k)[0], rows)
+        elif kind == "conjugates":  # their conjugates
+            t = np.tile(_padded(body, k)[1], rows)
+        else:                       # a rectangle's (x_min, y_min), (x_max, y_max) per corner: (rows, 2k) floats
+            x0, x1, y0, y1 = body.box
+            t = (np.tile([x0, y0], (rows, k)), np.tile([x1, y1], (rows, k)))
+        hit = _TILES[key] = (body, t)
+    return hit[1]
 
 
 def detour_point(pose: Sequence[float], target: Sequence[float], reach: float, neighbours: Sequence[Neighbour],
@@ -151,149 +266,258 @@ def detour_point(pose: Sequence[float], target: Sequence[float], reach: float, n
     clearance its body needs (keep right: two robots meeting head on both swerve to their own
     right and pass; a parked robot is gone round), the left tangent only when the right one
     leaves Ω. None when the way is free."""
-    q = np.asarray(pose[:2], dtype=float)
-    to_t = np.asarray(target[:2], dtype=float) - q
-    dist_t = float(np.hypot(*to_t))
+    qx, qy = float(pose[0]), float(pose[1])
+    tx, ty = float(target[0]) - qx, float(target[1]) - qy
+    dist_t = math.hypot(tx, ty)
     if dist_t < 1e-9:
         return None
-    ahead = to_t / dist_t
+    ax, ay = tx / dist_t, ty / dist_t
     side_extent = reach if half_width is None else half_width
     best = None
-    for nb in neighbours:
-        u = np.asarray(nb.pose[:2], dtype=float) - q
-        d = float(np.hypot(*u))
-        along = float(u @ ahead)
-        width = side_extent + nb.body.reach + nb.inflation + margin + DETOUR_CLEARANCE
-        if along <= 0 or along > dist_t + nb.body.reach or d - width > DETOUR_RANGE:
+    # plain floats: a handful of neighbours, most behind or beside the way, is cheaper so than
+    # as arrays
+    for _id, body, (x, y, _th), inflation, _speed in neighbours:
+        ux, uy = x - qx, y - qy
+        along = ux * ax + uy * ay
+        if along <= 0:
             continue
-        if abs(float(ahead[0] * u[1] - ahead[1] * u[0])) >= width:
+        r_j = body.reach
+        d = math.hypot(ux, uy)
+        width = side_extent + r_j + inflation + margin + DETOUR_CLEARANCE
+        if along > dist_t + r_j or d - width > DETOUR_RANGE:
+            continue
+        if abs(ax * uy - ay * ux) >= width:
             continue  # beside the way, not in it
         if best is None or d < best[0]:
-            best = (d, u, width)
+            best = (d, ux, uy, width)
     if best is None:
         return None
-    d, u, width = best
-    sight = math.atan2(u[1], u[0])
+    d, ux, uy, width = best
+    sight = math.atan2(uy, ux)
     alpha = math.asin(min(1.0, width / max(d, 1e-9)))
     step = max(0.05, min(dist_t, d * math.cos(alpha)))
+    clearance = reach + margin
+    if region is not None:
+        normals, offsets = region.halfplanes
     for sign in (-1.0, 1.0):  # right tangent first
         a = sight + sign * alpha
-        w = q + step * np.array([math.cos(a), math.sin(a)])
-        if region is None or region.signed_distance(w) >= reach + margin:
-            return float(w[0]), float(w[1])
+        wx, wy = qx + step * math.cos(a), qy + step * math.sin(a)
+        # inside Ω ⊖ disc(reach + margin): every edge at least that far (no shapely: a point
+        # outside Ω fails the test whatever its distance)
+        if region is None or (float((offsets - normals @ (wx, wy)).min()) if clearance > 0
+                              else region.signed_distance((wx, wy))) >= clearance:
+            return wx, wy
     return None  # no room on either side: the guard alone (and the priority rule) decide
 
 
 def filter_command(body: Body, pose: Sequence[float], uncertainty: float, nominal: tuple[float, float],
                    neighbours: Sequence[Neighbour], region: Region | None, limits: GuardLimits,
-                   *, keep_right: bool = True) -> GuardResult:
+                   *, keep_right: bool = True, table: _Table | None = None) -> GuardResult:
     """The command closest to `nominal` (v m/s, ω rad/s) that keeps this robot's body out of
-    every neighbour's inflated body and inside Ω (see the module docstring)."""
+    every neighbour's inflated body and inside Ω (see the module docstring). `table`: the
+    neighbours as _table(neighbours, body.reach, uncertainty, limits.margin), when the caller
+    has made it already.
+
+    Computed in the robot's body frame with complex numbers x + iy (a rotation is one
+    multiplication), every neighbour, corner and edge at once, edges on the first axis (numpy
+    reduces over a short last axis slowly): the own corners in each neighbour's frame against
+    its outline and each neighbour's corners in the own frame against the own outline, one
+    batch of point-to-edge distances (for a rectangle along the body axes, the AmigoBot's, the
+    nearest point is a clamp). The row r·u ≥ −σ of a material point a along a unit normal n
+    (both in the body frame) is r = (n_x, a_x·n_y − a_y·n_x): n·ẇ = v·n·e_θ + ω·n·J(w − q).
+    Neighbours and walls out of reach (a gap of at least reachable_gap) are skipped first, from
+    their centres alone. The same commands as the floor-frame implementation it replaced
+    (tests/guard_reference.py, compared in tests/test_bodies.py); docs/bodies.md, Benchmark."""
     x, y, th = float(pose[0]), float(pose[1]), float(pose[2])
-    q = np.array([x, y])
-    e = np.array([math.cos(th), math.sin(th)])
     v_d, w_d = float(nominal[0]), float(nominal[1])
     T, dec, margin = limits.period + limits.latency, limits.decel, limits.margin
+    v_max, w_max = limits.v_max, limits.omega_max
     reach = body.reach
-    fastest = limits.v_max + limits.omega_max * reach   # m/s: no point of the body moves faster
-    rows: list[np.ndarray] = []
+    fastest = v_max + w_max * reach      # m/s: no point of the body moves faster
+    h_far = reachable_gap(fastest, T, dec)
+    q = complex(x, y)
+    back = complex(math.cos(th), -math.sin(th))   # floor -> body frame: times e^{−iθ}
+    own_v = body.outline[0]
+    rows: list[np.ndarray] = []          # complex r_v + i·r_ω per constraint: r·u ≥ lower
     lower: list[np.ndarray] = []
     closest = math.inf
     veer = 0.0
 
-    corners = body.corners((x, y, th))
     if region is not None:
-        normals, offsets = region.halfplanes
-        h = offsets[None, :] - corners @ normals.T - uncertainty - margin      # (k corners, m edges)
-        s = sigma(h, T, dec)
-        near = s < fastest
-        if near.any():
-            ci, ek = np.nonzero(near)
-            r = _rows_for_points(corners[ci], q, e, normals[ek])
-            # a row binds only if some command in the box could break it
-            binds = np.abs(r[:, 0]) * limits.v_max + np.abs(r[:, 1]) * limits.omega_max > s[ci, ek]
-            if binds.any():
-                rows.append(-r[binds])           # n·ċ ≤ σ  ⇔  −n·ċ ≥ −σ
-                lower.append(-s[ci, ek][binds])
-            closest = min(closest, float(h[near].min()))
+        nc, offsets, centre, inradius = _region_table(region)
+        # every corner is at most `reach` nearer to an edge than the robot point: first without
+        # arrays (far from every wall, the usual case in a large room), then edge by edge
+        if inradius - abs(q - centre) - (uncertainty + margin) - reach < h_far:
+            gap = offsets - (nc * q.conjugate()).real - (uncertainty + margin)   # per edge, at the robot point
+            if float(np.minimum.reduce(gap)) - reach < h_far:
+                k_own = len(own_v)
+                nbr = (nc * back).repeat(k_own)              # edge normals in the body frame, once per corner
+                w = nbr * _tiled(body, "conjugates", k_own, len(nc))   # (edges·corners,): Re = n·c, Im = r_ω
+                h = gap.repeat(k_own) - w.real
+                h_min = float(np.minimum.reduce(h))
+                if h_min < h_far:                            # some corner is within reach of a wall
+                    lo = _lower(h, False, T, dec, h_min)
+                    r = np.empty(h.shape, dtype=complex)     # n·ċ ≤ σ  ⇔  −n·ċ ≥ −σ
+                    r.real = -nbr.real
+                    r.imag = -w.imag
+                    # a row binds only if some command in the box could break it
+                    binds = np.abs(r.real) * v_max + np.abs(r.imag) * w_max + lo > 0
+                    rows.append(r[binds])
+                    lower.append(lo[binds])
+                    closest = h_min
 
     if neighbours:
-        centres = np.array([nb.pose[:2] for nb in neighbours], dtype=float)
-        reach_j = np.array([nb.body.reach for nb in neighbours])
-        infl = np.array([nb.inflation for nb in neighbours]) + uncertainty + margin
-        h_lb = np.hypot(*(centres - q).T) - reach - reach_j - infl
-        idx = np.nonzero(sigma(h_lb / 2.0, T, dec) < fastest)[0]
-        if idx.size:
+        tab = _table(neighbours, reach, uncertainty, margin) if table is None else table
+        rel = tab.centres - q                                 # floor frame: to each centre
+        dist = np.abs(rel)
+        h_lb = dist - tab.clear                               # a lower bound of every margin h
+        shared = tab.body
+        reaches, zj, infl = tab.reaches, tab.headings, tab.inflations
+        # σ(h/2) < fastest for some h ≥ h_lb: within reach (h_lb/2 < h_far, exactly h_lb < 2·h_far)
+        if float(np.maximum.reduce(h_lb)) < 2.0 * h_far:
+            sel: Sequence[Neighbour] = neighbours
+        else:
+            idx = np.nonzero(h_lb < 2.0 * h_far)[0]
             sel = [neighbours[k] for k in idx]
-            others = corners_many([nb.body for nb in sel], np.array([nb.pose for nb in sel], dtype=float))
-            if isinstance(others, list):
-                others = _stack(others)
-            k = max(len(corners), others.shape[1])
-            if others.shape[1] < k:
-                others = np.stack([_pad(o, k) for o in others])
-            own = np.broadcast_to(_pad(corners, k), others.shape)
-            # own corners against each neighbour's outline, and each neighbour's corners against
-            # the own outline (one batch): every extreme point of both bodies is watched, so a
-            # turn that swings another corner closer is caught too
-            m = len(idx)
-            foot, dist = closest_on_outline(np.concatenate([own, others]), np.concatenate([others, own]))
-            a = np.concatenate([own.reshape(-1, 2), foot[m:].reshape(-1, 2)])
-            b = np.concatenate([foot[:m].reshape(-1, 2), others.reshape(-1, 2)])
-            d = dist.ravel()
-            owner = np.tile(np.repeat(idx, others.shape[1]), 2)
-            diff = a - b
-            norm = np.hypot(*diff.T)
-            n = np.where(norm[:, None] > 1e-9, diff / np.maximum(norm, 1e-12)[:, None],
-                         (q - centres[owner]) / np.maximum(np.hypot(*(q - centres[owner]).T), 1e-9)[:, None])
-            n = np.where((d < 0)[:, None], -n, n)             # a point inside: its way out is the other way
-            h = d - infl[owner]
-            if float(h.min()) < -DEEP_INSIDE:
+            rel, dist, reaches, zj, infl = rel[idx], dist[idx], reaches[idx], zj[idx], infl[idx]
+            if shared is None and sel:
+                b0 = sel[0].body
+                shared = b0 if all(nb.body is b0 or nb.body.vertices == b0.vertices for nb in sel) else None
+        if sel:
+            m = len(sel)
+            k_nb = len(shared.vertices) if shared is not None else max(len(nb.body.vertices) for nb in sel)
+            k = max(len(own_v), k_nb)
+            mk = m * k
+            z = zj * back                                     # e^{i(θ_j − θ)}
+            zr = z.repeat(k)                                  # per point of each neighbour: flat (m·k,)
+            c = rel * back                                    # centres in the body frame
+            cr = c.repeat(k)
+            ov, _ovc, oe, oe2 = _padded(body, k)
+            # P[:m]: own corners in each neighbour's frame; P[m:]: its corners in the own frame
+            P = np.empty((2 * m, k), dtype=complex)
+            flat = P.reshape(-1)
+            np.multiply(_tiled(body, "vertices", k, m) - cr, zr.conj(), out=flat[:mk])
+            if shared is not None:
+                nv, _nvc, ne, ne2 = _padded(shared, k)
+                np.add(cr, zr * _tiled(shared, "vertices", k, m), out=flat[mk:])
+            else:
+                tabs = [_padded(nb.body, k) for nb in sel]
+                nv = np.stack([t[0] for t in tabs])
+                ne = np.stack([t[2] for t in tabs])
+                ne2 = np.stack([t[3] for t in tabs])
+                np.add(cr, zr * nv.reshape(-1), out=flat[mk:])
+            one = shared is not None and (shared is body or shared.vertices == body.vertices)   # one outline for both halves
+            best = inside = None
+            box = body.box if one else None
+            if box is not None:
+                # a rectangle along the body axes (the AmigoBot's): the nearest point of it is the
+                # point clamped into it, unless the point is on or inside it (then: below)
+                low, high = _tiled(body, "box", k, 2 * m)
+                foot = np.maximum(P.view(np.float64), low)     # x, y of each point, clamped
+                np.minimum(foot, high, out=foot)
+                best = P - foot.view(complex)                  # nearest point -> point
+                d = np.abs(best)
+                d_min = float(np.minimum.reduce(d, axis=None))
+                if d_min <= 1e-9:
+                    best = None
+            if best is None:
+                # polygon tables with the edge on the first axis: (k, 1, 1) shared, (k, 2m, 1) per row
+                if one:
+                    V, E, E2 = ov[:, None, None], oe[:, None, None], oe2[:, None, None]
+                else:
+                    V, E, E2 = (np.concatenate([np.broadcast_to(a_, (m, k)), np.broadcast_to(b_, (m, k))]).T[:, :, None]
+                                for a_, b_ in ((nv, ov), (ne, oe), (ne2, oe2)))
+                # every point against every edge of its outline: the foot, clamped to the edge
+                rel_v = P[None, :, :] - V                     # (k edges, 2m, k points)
+                pr = rel_v * E.conj()                         # Re: along the edge, Im: cross (≥ 0 inside)
+                t = pr.real / E2
+                np.maximum(t, 0.0, out=t)
+                np.minimum(t, 1.0, out=t)
+                off = rel_v - t * E                           # foot -> point
+                span = np.abs(off)
+                j = span.argmin(axis=0)                       # (2m, k): the nearest edge
+                pick = j.ravel() * (2 * m * k) + _arange(2 * m * k)
+                best = off.reshape(-1)[pick].reshape(2 * m, k)   # nearest foot -> point
+                d = np.abs(best)
+                d_min = float(np.minimum.reduce(d, axis=None))
+                if float(np.minimum.reduce(dist - reaches)) <= 1e-9:   # reach discs overlap: a point may be inside the other body
+                    inside = np.minimum.reduce(pr.imag, axis=0) >= 0
+            # the lever of each row, the material point of the own body (body frame): the own
+            # corner for P[:m], the own foot P − best for P[m:]
+            if d_min > 1e-9:
+                # back in the body frame, pointing from the neighbour's body to the own body:
+                # own corner − its foot turned back by e^{iφ}; the own foot − its corner
+                n = best / d
+                nf = n.reshape(-1)
+                nf[:mk] *= zr
+                np.negative(nf[mk:], out=nf[mk:])
+                lever = P   # P[m:]: Im(conj(best)·n) = 0 as n ∥ best, so the corner stands in for the foot
+            else:   # a point on the outline: away from the neighbour's centre
+                turn = np.concatenate([z, -np.ones(m)])
+                n = best * (turn[:, None] / np.maximum(d, 1e-12))
+                away = -c / np.maximum(np.abs(c), 1e-9)
+                n = np.where(d > 1e-9, n, np.concatenate([away, away])[:, None])
+                lever = P - best
+            lever.reshape(-1)[:mk] = _tiled(body, "vertices", k, m)   # P[:m] is not needed any more
+            if inside is not None and float(np.maximum.reduce(inside, axis=None)):
+                d = np.where(inside, -d, d)
+                n = np.where(d < 0, -n, n)                    # a point inside: its way out is the other way
+            h = (d.reshape(2, m, k) - infl[:, None]).reshape(2 * m, k)
+            h_min = float(np.minimum.reduce(h, axis=None))
+            if h_min < -DEEP_INSIDE:
                 # its worst-case reach covers this body (a stale or fast neighbour): no motion
                 # is known to be safe, opening the gap included
-                return GuardResult(0.0, 0.0, "infeasible", 0, float(h.min()), "inside a neighbour's worst-case reach")
-            rows.append(_rows_for_points(a, q, e, n))
-            lower.append(-sigma(h / 2.0, T, dec))
-            closest = min(closest, float(h.min()))
+                return GuardResult(0.0, 0.0, "infeasible", 0, h_min, "inside a neighbour's worst-case reach")
+            r = np.empty((2 * m, k), dtype=complex)
+            r.real = n.real
+            r.imag = (lever.conj() * n).imag                  # a_x·n_y − a_y·n_x
+            rows.append(r.reshape(-1))
+            lower.append(_lower(h, True, T, dec, h_min).reshape(-1))
+            closest = min(closest, h_min)
             # keep right: the nearest neighbour ahead of the direction of travel
             if keep_right and v_d != 0.0:
-                travel = e * math.copysign(1.0, v_d)
-                towards = centres[idx] - q
-                towards /= np.maximum(np.hypot(*towards.T), 1e-9)[:, None]
-                ahead = towards @ travel >= math.cos(KEEP_RIGHT_CONE)
+                sgn = math.copysign(1.0, v_d)
+                towards = c / np.maximum(np.abs(c), 1e-9)
+                ahead = towards.real * sgn >= math.cos(KEEP_RIGHT_CONE)
                 if ahead.any():
-                    h_pair = np.array([h[owner == k].min() for k in idx])  # per neighbour
-                    h_ahead = float(h_pair[ahead].min())
+                    # per neighbour: its rows' smallest margin (points on the first axis, where numpy reduces fast)
+                    h_pair = np.minimum.reduce(np.ascontiguousarray(np.minimum(h[:m], h[m:]).T), axis=0)
+                    h_ahead = float(np.minimum.reduce(h_pair[ahead]))
                     if h_ahead < KEEP_RIGHT_RANGE:
                         veer = min(1.0, 1.0 - h_ahead / KEEP_RIGHT_RANGE)
 
-    v_c = max(-limits.v_max, min(limits.v_max, v_d))
+    v_c = max(-v_max, min(v_max, v_d))
     # the law's turn fades out as the neighbour ahead comes close, the right turn fades in: the
     # law pulling back towards the target must not balance the veer (a deadlock of its own)
-    w_k = (1.0 - veer) * w_d - veer * KEEP_RIGHT_GAIN * limits.omega_max
-    w_c = max(-limits.omega_max, min(limits.omega_max, w_k))
-    if not rows:
+    w_k = (1.0 - veer) * w_d - veer * KEEP_RIGHT_GAIN * w_max
+    w_c = max(-w_max, min(w_max, w_k))
+    rc = rows[0] if len(rows) == 1 else np.concatenate(rows) if rows else None
+    if rc is None or not len(rc):
         return GuardResult(v_c, w_c, "free", 0, closest)
-    A = np.vstack(rows)
-    lo = np.concatenate(lower)
-    if (A @ np.array([v_c, w_c]) >= lo - 1e-12).all() and veer == 0.0:
-        return GuardResult(v_c, w_c, "free", len(lo), closest)
-    H = np.diag([1.0, OMEGA_WEIGHT])
-    f = -H @ np.array([v_c, w_c])
-    upper = np.concatenate([[limits.v_max, limits.omega_max], np.full(len(lo), 1e30)])
-    blower = np.concatenate([[-limits.v_max, -limits.omega_max], lo])
-    sense = np.zeros(len(upper), dtype=np.int32)
-    A = np.ascontiguousarray(A)
-    xstar, _fval, exitflag, _info = daqp.solve(H, f, A, upper, blower, sense)
+    lo = lower[0] if len(lower) == 1 else np.concatenate(lower)
+    A = rc.view(np.float64).reshape(-1, 2)                   # rows (r_v, r_ω), C-contiguous
+    nrow = len(lo)
+    if veer == 0.0:
+        slack = (rc * complex(v_c, -w_c)).real                # r·u = Re(r·conj(u)) for r, u as complex
+        if float(np.minimum.reduce(slack - lo)) >= -1e-12:
+            return GuardResult(v_c, w_c, "free", nrow, closest)
+    f = np.array((-v_c, -OMEGA_WEIGHT * w_c))                  # −H·u_d
+    upper = _upper(nrow + 2, v_max, w_max)
+    blower = np.empty(nrow + 2)
+    blower[0], blower[1] = -v_max, -w_max
+    blower[2:] = lo
+    sense = _sense(nrow + 2)
+    xstar, _fval, exitflag, _info = daqp.solve(_H, f, A, upper, blower, sense)
     if exitflag < 1:
         # cannot open every violated margin at once (pinned): then at least close none of them
-        blower = np.concatenate([[-limits.v_max, -limits.omega_max], np.minimum(lo, 0.0)])
-        xstar, _fval, exitflag, _info = daqp.solve(H, f, A, upper, blower, sense)
-    if exitflag < 1 or not np.all(np.isfinite(xstar)):
-        return GuardResult(0.0, 0.0, "infeasible", len(lo), closest, "no (v, ω) keeps every margin")
+        np.minimum(lo, 0.0, out=blower[2:])
+        xstar, _fval, exitflag, _info = daqp.solve(_H, f, A, upper, blower, sense)
     v, w = float(xstar[0]), float(xstar[1])
+    if exitflag < 1 or not (math.isfinite(v) and math.isfinite(w)):
+        return GuardResult(0.0, 0.0, "infeasible", nrow, closest, "no (v, ω) keeps every margin")
     if abs(v) < STOPPED_V and abs(v_d) > 10 * STOPPED_V:
-        return GuardResult(0.0, w, "stopped", len(lo), closest, "the way ahead is blocked")
-    return GuardResult(v, w, "filtered", len(lo), closest)
+        return GuardResult(0.0, w, "stopped", nrow, closest, "the way ahead is blocked")
+    return GuardResult(v, w, "filtered", nrow, closest)
 
 
 # m of gap inside which a robot makes way for a MOVING robot of higher priority before a jam forms;
@@ -348,11 +572,13 @@ class CollisionGuard:
             # make way for a moving robot of higher priority before a jam forms
             self.yield_from = self._priority_near(pose, neighbours, moving=True) if YIELD_RANGE > 0 else ()
         res = None
+        # the neighbours as arrays once for both filters below
+        table = _table(neighbours, self.body.reach, uncertainty, self.limits.margin) if neighbours else None
         if self.yield_from:
             retreat = self._retreat(pose, neighbours)
             if retreat is not None:
                 res = filter_command(self.body, pose, uncertainty, retreat, neighbours, self.region, self.limits,
-                                     keep_right=False)
+                                     keep_right=False, table=table)
                 if abs(res.v) < 0.2 * abs(retreat[0]) and abs(res.omega) < 0.2 * abs(retreat[1]):  # no room: carry on
                     res = None
                     self.yield_until = now
@@ -361,7 +587,7 @@ class CollisionGuard:
                     self.counters["guard_yield_commands"] += 1
                     return res
         res = filter_command(self.body, pose, uncertainty, nominal, neighbours, self.region, self.limits,
-                             keep_right=KEEP_RIGHT)
+                             keep_right=KEEP_RIGHT, table=table)
         # held: it wants to travel and the guard lets it barely creep
         held = abs(nominal[0]) > 10 * STOPPED_V and abs(res.v) < HELD_V
         if not held:

@@ -41,6 +41,7 @@ class BodiesLab:
         self.planner = planner
         self.lock = threading.Lock()
         self.truth: list[tuple[float, dict[str, tuple[float, float, float]]]] = []
+        self.last: dict[str, tuple[float, float, float]] = {}   # newest true pose per robot
         self.contacts: list[Contact] = []
         self.cmds: dict[str, list[WheelCommand]] = defaultdict(list)
         self.targets: dict[str, tuple[float, float]] = {}
@@ -94,6 +95,7 @@ class BodiesLab:
         ids = sorted(poses)
         with self.lock:
             self.truth.append((time.monotonic(), poses))
+            self.last.update(poses)
             for k, a in enumerate(ids):
                 w = -wall_depth(self.bodies[a], poses[a], self.region)
                 self.wall_closest = min(self.wall_closest, w)
@@ -168,6 +170,29 @@ class BodiesLab:
         p = self.loop.fleet.get(name)
         p.popen.kill()
         p.popen.wait(10)
+
+    def fault(self, **params) -> str:
+        """Ask the simulator's fault queryable (robot=..;hide=.. etc., services/sim/service.py)."""
+        key = status_key(self.lab.name, "sim", "main").rsplit("/", 1)[0] + "/fault"
+        selector = key + "?" + ";".join(f"{k}={v}" for k, v in params.items())
+        replies = list(self.loop.monitor.bus.session.get(selector, timeout=3.0))
+        assert replies, f"no reply from {key}"
+        r = replies[0]
+        if r.ok is None:
+            raise AssertionError(f"fault {params}: {r.err.payload.to_string()}")
+        return r.ok.payload.to_string()
+
+    def last_pose(self, rid: str) -> tuple[float, float, float]:
+        """The newest true pose of a robot, also while its marker is hidden (sim/truth then
+        leaves it out: the camera does not see it)."""
+        with self.lock:
+            return self.last[rid]
+
+    def gap(self, a: str, b: str) -> float:
+        """Floor between the true bodies of robots a and b (m), at their newest true poses."""
+        with self.lock:
+            pa, pb = self.last[a], self.last[b]
+        return body_gap(self.bodies[a], pa, self.bodies[b], pb)
 
     def status(self, service: str, instance: str = "main"):
         got = self.loop.monitor.bus.query_status(status_key(self.lab.name, service, instance), timeout=3.0)

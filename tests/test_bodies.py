@@ -3,16 +3,18 @@ collision guard on every bridge command, and the loopback-lab runs that prove no
 another, judged from the simulator's true poses and its contact count."""
 from __future__ import annotations
 
+import collections
 import math
 import time
 
 import numpy as np
 import pytest
 import shapely
+from hypothesis import HealthCheck, assume, given, settings, strategies as st
 
 from common.bodies import (AMIGO_FOOTPRINT, Body, BodySpec, body_gap, penetration_depth, pose_problems,
                            separate_targets, spread_start_poses, wall_depth)
-from common.guard import CollisionGuard, GuardLimits, Neighbour, filter_command, sigma
+from common.guard import CollisionGuard, GuardLimits, Neighbour, detour_point, filter_command, sigma
 from common.files.lab import LabConfigError, parse_lab
 from common.coverage.region import make_region
 from services.lab.labfile import EXPERIMENT_REGION_VERTICES, EXPERIMENT_START, start_poses
@@ -234,6 +236,15 @@ def test_the_bridge_guard_assumes_the_worst_of_absent_and_stale_neighbours():
     assert (stale.reason, stale.v, stale.omega) == ("collision_guard", 0.0, 0.0)
 
 
+def test_the_bridge_guard_carries_every_field_of_the_decision():
+    """BridgeGuard.apply builds the filtered DriveDecision field by field (no dataclasses.replace
+    in the hot path): a field added to DriveDecision must be carried there too."""
+    import dataclasses
+
+    from services.robot_bridge.safety import DriveDecision
+    assert [f.name for f in dataclasses.fields(DriveDecision)] == ["v", "omega", "reason", "pose_stamp", "target_seq"]
+
+
 def _unicycles(poses, targets, steps, *, guard=True, speeds=None):
     """A pure simulation of unicycles under the feedback law (and the guard), 10 ms steps, 0.1 s
     commands; returns (final poses, arrival times, smallest body gap, smallest wall clearance)."""
@@ -289,7 +300,155 @@ def test_a_target_beyond_the_wall_for_the_body_stops_the_body_inside():
     assert wall >= 0 and poses[0][0] > 0.5
 
 
+# the guard's commands on random scenes: the same as the floor-frame implementation it replaced
+# (tests/guard_reference.py), and every one keeps every barrier constraint, checked from the
+# geometry alone (shapely distances under the exact unicycle motion)
+_BODIES = (AMIGO, Body.disc(0.18), Body(((-0.12, -0.1), (0.2, 0.0), (-0.12, 0.1))))  # 4, 16 and 3 corners
+_LIMITS = (LIMITS, GuardLimits(v_max=0.3, omega_max=1.0, period=0.05, decel=0.3),
+           GuardLimits(v_max=1.0, omega_max=3.0, period=0.2, decel=1.5),
+           GuardLimits(v_max=0.05, omega_max=0.3, period=0.1, decel=0.5))
+
+
+@st.composite
+def _scenes(draw, apart: bool = False):
+    """(body, pose, uncertainty, nominal, neighbours, region, limits); apart: no neighbour's body
+    within 5 mm of the own one (a unique nearest point everywhere, for finite differences)."""
+    fleet = draw(st.booleans())   # one footprint for everyone (the usual batch) or mixed ones
+    pick = (lambda: AMIGO) if fleet else (lambda: draw(st.sampled_from(_BODIES)))
+    body = pick()
+    pose = (draw(st.floats(-0.6, 0.6)), draw(st.floats(-0.6, 0.6)), draw(st.floats(-math.pi, math.pi)))
+    neighbours = []
+    for j in range(draw(st.integers(0, 8))):
+        nb = Neighbour(f"n{j}", pick(), (pose[0] + draw(st.floats(-1.2, 1.2)), pose[1] + draw(st.floats(-1.2, 1.2)),
+                                         draw(st.floats(-math.pi, math.pi))),
+                       draw(st.floats(0.0, 0.2)), draw(st.floats(0.0, 0.5)))
+        if not apart or body_gap(body, pose, nb.body, nb.pose) > 0.005:
+            neighbours.append(nb)
+    nominal = (draw(st.floats(-1.2, 1.2)), draw(st.floats(-2.5, 2.5)))
+    return (body, pose, draw(st.floats(0.0, 0.05)), nominal, neighbours, draw(st.sampled_from([REGION, None])),
+            draw(st.sampled_from(_LIMITS)))
+
+
+def _on_a_knife_edge(body, pose, neighbours, tol: float = 1e-9) -> bool:
+    """A corner of one body within `tol` of the other's outline, or inside it and as near to two
+    of its edges: there the nearest point, or whether the way out is flipped, turns on the sign
+    of a rounding error, and the two implementations round differently (found by hypothesis:
+    AmigoBots at (0, 0, 0) and (0.25, 0, 0), corners exactly on each other's sides)."""
+    for nb in neighbours:
+        for pts, poly in ((body.corners(pose), nb.body.corners(nb.pose)), (nb.body.corners(nb.pose), body.corners(pose))):
+            seg = np.roll(poly, -1, axis=0) - poly
+            for p in pts:
+                rel = p - poly
+                t = np.clip((rel * seg).sum(1) / np.maximum((seg * seg).sum(1), 1e-18), 0.0, 1.0)
+                dist = np.sort(np.hypot(*(rel - t[:, None] * seg).T))
+                inside = (seg[:, 0] * rel[:, 1] - seg[:, 1] * rel[:, 0] >= -tol).all()
+                if dist[0] < tol or (inside and dist[1] - dist[0] < tol):
+                    return True
+    return False
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+@given(_scenes(), st.booleans())
+def test_the_batched_guard_gives_the_same_commands_as_the_reference(scene, keep_right):
+    import tests.guard_reference as reference
+    from common.guard import _table
+
+    body, pose, unc, nominal, neighbours, region, limits = scene
+    assume(not _on_a_knife_edge(body, pose, neighbours))
+    want = reference.filter_command(body, pose, unc, nominal, neighbours, region, limits, keep_right=keep_right)
+    table = _table(neighbours, body.reach, unc, limits.margin) if neighbours else None
+    for got in (filter_command(body, pose, unc, nominal, neighbours, region, limits, keep_right=keep_right),
+                filter_command(body, pose, unc, nominal, neighbours, region, limits, keep_right=keep_right, table=table)):
+        assert (got.status, got.reason, got.active) == (want.status, want.reason, want.active), (got, want)
+        assert got.v == pytest.approx(want.v, abs=1e-9) and got.omega == pytest.approx(want.omega, abs=1e-9), (got, want)
+        assert got.closest == pytest.approx(want.closest, abs=1e-9)
+    target = (pose[0] + nominal[0], pose[1] + nominal[1])
+    got = detour_point(pose, target, body.reach, neighbours, region, limits.margin, 0.1395)
+    want = reference.detour_point(pose, target, body.reach, neighbours, region, limits.margin, 0.1395)
+    assert (got is None) == (want is None) and (got is None or got == pytest.approx(want, abs=1e-12)), (got, want)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.sampled_from([1, 33_333_333, 50_000_000, 199_999_999, 200_000_000, 200_000_001, 310_000_000]),
+                min_size=1, max_size=24), st.integers(0, 10**9))
+def test_a_neighbours_speed_is_measured_over_the_newest_poses_at_least_the_baseline_apart(steps, start):
+    """BridgeGuard measures a neighbour's speed as each pose comes in (a bisection of its
+    history): from the newest pose at least SPEED_BASELINE older than the newest one, else the
+    oldest kept; the same as scanning the history back."""
+    from common.wire.messages import RobotPose
+    from services.robot_bridge.guard import SPEED_BASELINE, BridgeGuard
+
+    lab = parse_lab({"region": {"vertices": EXPERIMENT_REGION_VERTICES},
+                     "robots": [{"id": "r1", "marker": 1}, {"id": "r2", "marker": 2}]})
+    guard = BridgeGuard(lab, "r1")
+    stamp = 1_800_000_000_000_000_000 + start
+    for k, step in enumerate(steps):
+        stamp += step
+        guard.on_pose(RobotPose(stamp=stamp, seq=k, robot="r2", x=0.01 * k * k, y=-0.02 * k, theta=0.0,
+                                uncertainty=0.032, marker=2))
+        h = guard.history["r2"]
+        newest = h[-1]
+        older = next((p for p in reversed(h) if newest.stamp - p.stamp >= SPEED_BASELINE * 1e9), h[0])
+        dt = (newest.stamp - older.stamp) / 1e9
+        want = guard.v_max if dt <= 0 else min(guard.v_max, math.hypot(newest.x - older.x, newest.y - older.y) / dt)
+        assert guard.newest["r2"][-1] == want
+
+
+def _unicycle_at(pose, u, t):
+    x, y, th = pose
+    v, w = u
+    if abs(w) < 1e-12:
+        return x + v * t * math.cos(th), y + v * t * math.sin(th), th
+    return x + v / w * (math.sin(th + w * t) - math.sin(th)), y - v / w * (math.cos(th + w * t) - math.cos(th)), th + w * t
+
+
+def _outside(poly: shapely.Polygon, point) -> float:
+    """Signed distance (m) of a point from a polygon's outline, negative inside."""
+    p = shapely.Point(float(point[0]), float(point[1]))
+    d = poly.exterior.distance(p)
+    return -d if poly.contains(p) else d
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+@given(_scenes(apart=True))
+def test_every_guarded_command_keeps_every_barrier_by_brute_force(scene):
+    """Independent of the guard's maths: for the returned (v, ω), the rate (central difference
+    of shapely distances, exact unicycle motion) at which each own corner nears each neighbour's
+    body, each neighbour's corner nears the own body and each own corner nears each wall is at
+    most σ(h/2) (σ(h) for a wall), or 0 where the pinned fallback relaxed a margin to "close
+    none"; the neighbours stand still (their travel is in their inflation)."""
+    body, pose, unc, nominal, neighbours, region, limits = scene
+    res = filter_command(body, pose, unc, nominal, neighbours, region, limits)
+    assume(res.status != "infeasible")
+    u, dt = (res.v, res.omega), 1e-6
+    T, dec = limits.period + limits.latency, limits.decel
+    tol = 1e-6 + (1.01 * 1e-3 if res.status == "stopped" else 0.0)   # "stopped" zeroes a |v| < 1 mm/s
+    before, now, after = (_unicycle_at(pose, u, t) for t in (-dt, 0.0, dt))
+    own = [body.polygon(p) for p in (before, after)]
+    corners = [body.corners(p) for p in (before, now, after)]
+
+    def bound(h, half):
+        return min(-float(sigma(h / 2 if half else h, T, dec)), 0.0) - tol
+
+    for nb in neighbours:
+        other, infl = nb.body.polygon(nb.pose), nb.inflation + unc + limits.margin
+        for c0, c, c1 in zip(*corners):           # own corners against its body
+            rate = (_outside(other, c1) - _outside(other, c0)) / (2 * dt)
+            assert rate >= bound(_outside(other, c) - infl, True), (nb, c, rate)
+        own_now = body.polygon(now)
+        for c in nb.body.corners(nb.pose):          # its corners against the own (moving) body
+            rate = (_outside(own[1], c) - _outside(own[0], c)) / (2 * dt)
+            assert rate >= bound(_outside(own_now, c) - infl, True), (nb, c, rate)
+    if region is not None:
+        normals, offsets = region.halfplanes
+        for c0, c, c1 in zip(*corners):
+            for n, b in zip(normals, offsets):
+                rate = -float(n @ (c1 - c0)) / (2 * dt)
+                assert rate >= bound(b - float(n @ c) - unc - limits.margin, False), (c, n, rate)
+
+
 # ----------------------------------------------------------------------------- loopback lab (real processes)
+from common.wire.messages import now_ns  # noqa: E402
 from tests.bodies_lab import BodiesLab  # noqa: E402
 
 SWAP = {"r1": (-0.45, 0.0, 0.0), "r2": (0.45, 0.0, math.pi)}
@@ -362,15 +521,47 @@ def test_four_robots_cross_through_the_centre_without_contact_and_all_arrive(tmp
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(300)
 def test_a_robot_whose_bridge_is_killed_is_driven_round_without_contact(tmp_path):
+    """r2's bridge is killed where it stands in r1's way. First the double fault: its marker is
+    hidden too (no poses and no bridge). Its worst-case reach grows from its last pose (at rest:
+    0.125 m speeding up until its pose is stale, 0.25 m braking, plus r = 0.032 m) and soon
+    covers r1's body: r1 must not drive into where r2 could be (it stops: collision_guard).
+    Then r2 is seen again, still without a bridge: r1 goes round it and arrives."""
     poses = {"r1": (-0.45, 0.0, 0.0), "r2": (0.0, 0.0, math.pi / 2)}
     with BodiesLab(tmp_path, poses, name="killed") as lab:
         lab.wait_tracked()
         lab.kill("bridge-r2")          # r2 stands in the middle, nobody drives it any more
+        time.sleep(1.0)                # r1's guard has r2's poses (a robot never seen stops it anyway)
+        lab.fault(robot="r2", hide=60)
+        hidden_at, hidden_ns = time.monotonic(), now_ns()
+        gap0 = lab.gap("r1", "r2")
         lab.drive({"r1": (0.45, 0.0)})
-        arrived = lab.wait_arrived(["r1"], D_T, 60.0)
-        _report(lab, f"round a robot without a bridge, arrived after {arrived} s")
+        gaps, still = [], []
+        while time.monotonic() - hidden_at < 8.0:
+            lab.check()
+            gaps.append(lab.gap("r1", "r2"))
+            if time.monotonic() - hidden_at > 2.0:   # r2's last pose long stale: its reach at its bound (1.5 s)
+                still.append(lab.last_pose("r1"))
+            time.sleep(0.05)
+        with lab.lock:
+            hidden = collections.Counter(c.reason for c in lab.cmds["r1"] if c.stamp >= hidden_ns)
+        moved = math.dist(still[0][:2], still[-1][:2])
+        _report(lab, f"double fault (no bridge, marker hidden): gap {gap0:.3f} m when hidden, smallest "
+                     f"{min(gaps):.3f} m, r1 moved {moved * 1000:.1f} mm once r2's reach was at its bound, "
+                     f"r1's reasons {dict(hidden)}")
+        assert lab.contact_count() == 0 and not lab.contacts
+        # not into where r2 could be: it barely closed in while r2's reach grew, then stood still
+        assert min(gaps) > gap0 - 0.05 and min(gaps) > 0.05, (gap0, min(gaps))
+        assert moved < 0.005, "r1 drove while r2's worst-case reach covered it"
+        assert hidden["collision_guard"] > 0, hidden
+
+        lab.fault(robot="r2", hide=0)   # seen again, still without a bridge
+        seen_ns = now_ns()
+        arrived = lab.wait_arrived(["r1"], D_T, 90.0)
+        with lab.lock:
+            seen = collections.Counter(c.reason for c in lab.cmds["r1"] if c.stamp >= seen_ns)
+        _report(lab, f"round a robot without a bridge, arrived after {arrived} s (r1's reasons {dict(seen)})")
         assert lab.contact_count() == 0 and not lab.contacts
         assert arrived["r1"] is not None, "r1 was stuck behind the robot without a bridge"
         x, y, _ = lab.pose("r2")

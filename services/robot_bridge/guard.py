@@ -11,10 +11,12 @@ Times are wall-clock ns, as the message stamps.
 """
 from __future__ import annotations
 
+import bisect
 import collections
 import math
 from dataclasses import replace
 
+from common.bodies import Body
 from common.guard import CollisionGuard, GuardLimits, Neighbour
 from common.files.lab import LabConfig
 from common.wire.messages import RobotPose
@@ -27,6 +29,8 @@ NEIGHBOUR_ACCEL = 1.0
 SPEED_BASELINE = 0.2      # s of poses a neighbour's speed is measured over (tracker noise averages out)
 HISTORY = 16              # poses kept per neighbour
 GUARDED_REASONS = ("drive", "turn", "region", "teleop")  # every command that moves the robot (a turn swings its corners)
+# ns: stamps (integers) at least SPEED_BASELINE apart are at least this far apart
+_BASELINE_NS = math.ceil(SPEED_BASELINE * 1e9)
 
 
 def neighbour_travel(age: float, speed: float, v_max: float, pose_timeout: float, decel: float) -> float:
@@ -51,12 +55,27 @@ class BridgeGuard:
         self.uncertainty = me.uncertainty
         self.v_max = lab.bridge.v_max
         self.settings = lab.bridge
-        self.others = {r.id: (r.body.body(), r.uncertainty) for r in lab.robots if r.id != robot_id}
+        # one Body object per footprint (the guard's tables are made once per body, and a fleet
+        # of one footprint is one batch)
+        shared: dict[tuple, Body] = {}
+
+        def body_of(robot) -> Body:
+            b = robot.body.body()
+            return shared.setdefault(b.vertices, b)
+
+        own_body = body_of(me)
+        self.others = {r.id: (body_of(r), r.uncertainty) for r in lab.robots if r.id != robot_id}
         self.history: dict[str, collections.deque[RobotPose]] = {rid: collections.deque(maxlen=HISTORY)
                                                                   for rid in self.others}
+        self.stamps: dict[str, collections.deque[int]] = {rid: collections.deque(maxlen=HISTORY)
+                                                          for rid in self.others}   # the history's stamps
+        # per robot, updated as each of its poses comes in (not on every command, which reads one
+        # tuple per robot): its newest pose's stamp, its body, that pose (x, y, θ), its
+        # uncertainty bound (the lab's or the pose's, the larger) and its speed over its history
+        self.newest: dict[str, tuple[int, Body, tuple[float, float, float], float, float]] = {}
         decel = lab.bridge.decel or 0.5
         self.neighbour_decel = decel
-        self.core = CollisionGuard(robot_id, me.body.body(), lab.region_polygon(),
+        self.core = CollisionGuard(robot_id, own_body, lab.region_polygon(),
                                    GuardLimits(lab.bridge.v_max, lab.bridge.omega_max, lab.bridge.period, decel))
         self.counters = {"guard_absent_neighbour": 0, "guard_neighbour_poses": 0}
         self.closest = math.inf  # m: smallest margin the guard has seen (status, in mm)
@@ -72,13 +91,18 @@ class BridgeGuard:
         if h and pose.stamp <= h[-1].stamp:
             return
         h.append(pose)
+        stamps = self.stamps[pose.robot]
+        stamps.append(pose.stamp)
+        body, unc = self.others[pose.robot]
+        self.newest[pose.robot] = (pose.stamp, body, (pose.x, pose.y, pose.theta), max(unc, pose.uncertainty),
+                                   self._speed(h, stamps))
         self.counters["guard_neighbour_poses"] += 1
 
-    def _speed(self, h: collections.deque[RobotPose]) -> float:
+    def _speed(self, h: collections.deque[RobotPose], stamps: collections.deque[int]) -> float:
         newest = h[-1]
-        older = next((p for p in reversed(h) if newest.stamp - p.stamp >= SPEED_BASELINE * 1e9), None)
-        if older is None:
-            older = h[0]
+        # the newest pose at least SPEED_BASELINE older (stamps increase along the history), else the oldest
+        i = bisect.bisect_right(stamps, newest.stamp - _BASELINE_NS) - 1
+        older = h[i] if i >= 0 else h[0]
         dt = (newest.stamp - older.stamp) / 1e9
         if dt <= 0:
             return self.v_max  # one pose: nothing says it is slow
@@ -88,16 +112,15 @@ class BridgeGuard:
         """The other robots as the guard must assume them now; None when one was never seen.
         offset_ns: the camera clock -> this clock (the own pose's, common.trust.clock): every
         pose comes from the same tracker."""
+        newest = self.newest
+        if len(newest) < len(self.others):   # its keys are robots of self.others
+            return None
         out = []
-        for rid, (body, unc) in self.others.items():
-            h = self.history[rid]
-            if not h:
-                return None
-            p = h[-1]
-            age = max(0.0, (now_ns - p.stamp - offset_ns) / 1e9)
-            speed = self._speed(h)
-            travel = neighbour_travel(age, speed, self.v_max, self.settings.pose_timeout, self.neighbour_decel)
-            out.append(Neighbour(rid, body, (p.x, p.y, p.theta), max(unc, p.uncertainty) + travel, speed))
+        v_max, timeout, decel = self.v_max, self.settings.pose_timeout, self.neighbour_decel
+        for rid in self.others:              # the lab's order
+            stamp, body, pose, unc, speed = newest[rid]
+            age = max(0.0, (now_ns - stamp - offset_ns) / 1e9)
+            out.append(Neighbour(rid, body, pose, unc + neighbour_travel(age, speed, v_max, timeout, decel), speed))
         return out
 
     def apply(self, decision: DriveDecision, controller: BridgeController, now_ns: int,
@@ -140,7 +163,9 @@ class BridgeGuard:
             return DriveDecision(0.0, 0.0, "collision_guard", decision.pose_stamp, decision.target_seq)
         # a safe command exists, also when it is (almost) zero: the law's reason stands and the
         # status counts guard_filtered / guard_stopped (the robot waits, it is not in a fault)
-        return replace(decision, v=res.v, omega=res.omega)
+        # field by field, not dataclasses.replace (which costs more than the whole constraint
+        # batch); tests/test_bodies.py checks these are all of DriveDecision's fields
+        return DriveDecision(res.v, res.omega, decision.reason, decision.pose_stamp, decision.target_seq)
 
     def status_counters(self) -> dict[str, int]:
         closest_mm = int(round(self.closest * 1000)) if math.isfinite(self.closest) else -1
