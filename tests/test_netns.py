@@ -230,6 +230,7 @@ def netns_lab(tmp_path_factory):
             for line in observer.popen.stdout:
                 kind, t, body = line.decode().rstrip("\n").split("\t", 2)
                 t = float(t)
+                watch.read_until = max(getattr(watch, "read_until", 0.0), t)
                 if kind == "cmd":
                     watch.on_cmd(WheelCommand.model_validate_json(body), t=t)
                 elif kind == "state":
@@ -269,6 +270,12 @@ def netns_lab(tmp_path_factory):
         assert f"cf{net.tag}" not in left, f"namespaces left behind: {left}"
 
 
+def read_up_to(watch, t: float, timeout: float = 15.0) -> None:
+    """Wait until the observer's lines stamped up to `t` are parsed: on a loaded machine its
+    stream runs seconds behind, and a verdict on what had not been read yet is no verdict."""
+    wait_until(lambda: getattr(watch, "read_until", 0.0) >= t, timeout, "the observer's stream read up to now")
+
+
 def healthy(watch, check, robots, timeout):
     wait_until(lambda: check() or all((c := watch.last_cmd(r)) is not None and c.reason in NORMAL
                                       for r in robots), timeout, "every robot under normal control")
@@ -284,9 +291,17 @@ def test_cut_robot_host_stops_that_robot_and_restore_resumes(netns_lab):
 
     t_cut = time.monotonic()
     net.cut(victim)
+    try:
+        cut_robot_host(net, watch, check, ids, victim, others, v0, t_cut)
+    finally:  # a failed verdict must not leave the host cut for the next test
+        net.restore(victim)
+
+
+def cut_robot_host(net, watch, check, ids, victim, others, v0, t_cut):
     lease = LEASE_MS / 1000
     time.sleep(lease + 2.0)
     t_end = time.monotonic()
+    read_up_to(watch, t_end)
 
     stop = watch.stopped_since(victim, t_cut, t_end)
     assert stop is not None, f"{victim} still moving {t_end - t_cut:.1f} s after its host was cut off"
@@ -298,7 +313,9 @@ def test_cut_robot_host_stops_that_robot_and_restore_resumes(netns_lab):
                 None)
     snaps = watch.snaps_since(t_cut, t_end)
     held_at = next((t for t, s in snaps if any(c.robot == victim and c.held for c in s.robots)), None)
-    assert gone is not None and held_at is not None, f"the planner never left {victim} out"
+    assert gone is not None and held_at is not None, (
+        f"the planner never left {victim} out: token gone after "
+        f"{'never' if gone is None else f'{gone - t_cut:.2f} s'}, {len(snaps)} snapshots in the {t_end - t_cut:.1f} s")
     print(f"  token gone after {gone - t_cut:.2f} s (lease {lease:g} s), planner held it after {held_at - t_cut:.2f} s")
     assert held_at - t_cut <= lease + 1.5
     for o in others:
@@ -325,10 +342,19 @@ def test_cut_camera_host_stops_every_robot_and_restore_resumes(netns_lab):
     healthy(watch, check, ids, 30)
     t_cut = time.monotonic()
     net.cut("cam")  # sim (and with it sim/truth) and tracker: no pose reaches anyone
+    try:
+        cut_camera_host(net, watch, check, ids, t_cut)
+    finally:
+        net.restore("cam")
+
+
+def cut_camera_host(net, watch, check, ids, t_cut):
     time.sleep(LEASE_MS / 1000 + 1.0)
     t_end = time.monotonic()
+    read_up_to(watch, t_end)
     first = {r: watch.first_cmd(r, t_cut, {"stale_pose"}) for r in ids}
-    assert all(first.values()), f"a bridge never saw its pose go stale: {first}"
+    assert all(first.values()), (f"a bridge never saw its pose go stale: {first}; last reasons "
+                                 f"{ {r: [c.reason for _, c in watch.cmds_since(r, t_cut, t_end)][-3:] for r in ids} }")
     delays = {r: t - t_cut for r, t in first.items()}
     print("\ncut the camera host -> stale_pose: " + ", ".join(f"{r} {d:.2f} s" for r, d in delays.items()))
     assert max(delays.values()) <= 1.0
