@@ -64,3 +64,35 @@ def test_dense_envelope_gives_the_flat_reference_pieces(agents, scheme):
     ref = DiskCells(scheme, True, cells.positions, cells.radii, flat, cells.pairs, cells.empty, cells.uncertainty)
     assert np.allclose(cells.masses(UNIFORM), ref.masses(UNIFORM), rtol=0, atol=1e-13)
     assert np.allclose(disk_law(cells, UNIFORM), disk_law(ref, UNIFORM), rtol=0, atol=1e-11)
+
+
+@SETTINGS
+@given(disk_team(min_n=1, max_n=16), st.sampled_from(["power", "awgv"]), st.booleans())
+def test_small_team_rows_give_the_general_paths_cells(agents, scheme, crowd):
+    """disk_cells' small-team path ((n, m + n) row tables) and the general path (pair lists from
+    neighbour_pairs, concatenated and sorted rows) give the same rows in the same order, the
+    same pieces, pairs and empty cells, so the masses and laws agree to rounding.  `crowd`
+    squeezes the team into a 0.2 m square (many binding pairs, AWGV cells emptied by |a| ≥ c)."""
+    from common.coverage.density import UNIFORM
+    from common.coverage.disk.cells import disk_cells
+    from common.coverage.disk.law import disk_law
+
+    if crowd:
+        agents = [Agent(a.id, (0.2 * a.position[0], 0.2 * a.position[1]), sensing_radius=a.sensing_radius,
+                        uncertainty=a.uncertainty) for a in agents]
+    fast = disk_cells(scheme, REGION, agents)
+    ref = disk_cells(scheme, REGION, agents, small=False)
+    for f in ("owner", "lower", "kind", "other"):
+        assert np.array_equal(getattr(fast.pieces.constraints, f), getattr(ref.pieces.constraints, f)), f
+    for f in ("alpha", "beta", "gamma"):
+        a, b = getattr(fast.pieces.constraints, f), getattr(ref.pieces.constraints, f)
+        assert np.allclose(a, b, rtol=1e-12, atol=0), f
+    for f in ("owner", "hi", "lo"):
+        assert np.array_equal(getattr(fast.pieces, f), getattr(ref.pieces, f)), f
+    assert np.abs(fast.pieces.psi0 - ref.pieces.psi0).max(initial=0) <= 1e-12
+    assert np.abs(fast.pieces.psi1 - ref.pieces.psi1).max(initial=0) <= 1e-12
+    for k in (0, 1):
+        assert np.array_equal(fast.pairs[k], ref.pairs[k])
+    assert np.array_equal(fast.empty, ref.empty)
+    assert np.allclose(fast.masses(UNIFORM), ref.masses(UNIFORM), rtol=0, atol=1e-13)
+    assert np.allclose(disk_law(fast, UNIFORM), disk_law(ref, UNIFORM), rtol=0, atol=1e-11)

@@ -30,6 +30,7 @@ them (DiskCells.masses and common.coverage.laws integrate on the exact curves).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Sequence
 
 import numpy as np
@@ -185,12 +186,14 @@ def _arrays(agents: Sequence[Agent]):
 
 
 def disk_cells(scheme: DiskScheme, region: Region, agents: Sequence[Agent], *, limited: bool = True,
-               samples: int = 8) -> DiskCells:
+               samples: int = 8, small: bool | None = None) -> DiskCells:
     """Power (scheme="power") or AWGV (scheme="awgv") cells of all agents.
 
     limited=True gives P_i^R = P_i ∩ S_i or G_i^R = G_i ∩ S_i^g (what H and the laws use);
     limited=False gives the full P_i or G_i.  `samples` rays per agent locate the corners
-    (which are then exact); raise it only to resolve cells with many tiny edges."""
+    (which are then exact); raise it only to resolve cells with many tiny edges.
+    small: None takes the small-team path (_solve_small) for r-limited cells of at most
+    _SMALL_TEAM agents, False forces the general path (what the tests compare with)."""
     q, R, r = _arrays(agents)
     n = len(q)
     if n == 0:
@@ -200,6 +203,10 @@ def disk_cells(scheme: DiskScheme, region: Region, agents: Sequence[Agent], *, l
     Rg = R - r if scheme == "awgv" else R
     if limited:
         radius = Rg.copy()
+        if small is not False and n <= _SMALL_TEAM:
+            cells = _solve_small(scheme, region, q, R, r, Rg, radius, samples)
+            if cells is not None:
+                return cells
         pairs = neighbour_pairs(q, R)
         return _solve(scheme, region, q, R, r, Rg, radius, pairs, samples, limited)
     # Full cells, in two passes.  Pass 1: the nearest agents only, and a disk past the whole
@@ -270,6 +277,108 @@ def _solve(scheme, region, q, R, r, Rg, radius, pairs, samples, limited, within=
     cons = _shrink_crowded(cons, n, samples)
     pieces = geo.polar_envelope(cons, n, samples)
     return DiskCells(scheme, limited, q, radius, pieces, pairs, empty, r)
+
+
+_SMALL_TEAM = 16  # disk_cells' small-team path: at most this many agents (r-limited cells)
+
+
+@lru_cache(maxsize=64)
+def _small_layout(n: int, m: int, pair_kind: int):
+    """Column layout of _solve_small's (n, m + n) row tables (cached, read-only): for owner i
+    the m region edges, then the other agents j > i ascending and j < i ascending (the order
+    the general path gives after its stable sort by owner), then the disk.  Returns
+    (partner (n, n − 1) agent index, kind (m + n,), other (n, m + n), upper (n, n − 1) bool:
+    the partner has a larger index)."""
+    idx = np.arange(n)
+    partner = (idx[:, None] + 1 + np.arange(n - 1)[None, :]) % n
+    kind = np.concatenate((np.full(m, geo.EDGE), np.full(n - 1, pair_kind), [geo.DISK])).astype(np.int64)
+    other = np.concatenate((np.broadcast_to(np.arange(m), (n, m)), partner, np.full((n, 1), -1)), axis=1)
+    upper = partner > idx[:, None]
+    for a in (partner, kind, other, upper):
+        a.setflags(write=False)
+    return partner, kind, other, upper
+
+
+def _solve_small(scheme, region, q, R, r, Rg, radius, samples) -> DiskCells | None:
+    """The r-limited cells of a few agents from (n, m + n) tables: every edge and every other
+    agent is a column of each owner's row table (masked where it cannot bind), so the rows
+    cost a fixed few dozen numpy calls instead of _solve's pair lists, concatenations and sort.
+    The same rows in the same order as _solve with neighbour_pairs (the test compares them).
+    None where the general path is needed: coincident agents (their special rules), or more
+    rows per agent than the dense envelope takes."""
+    n = len(q)
+    normals, offsets = region.halfplanes
+    m = len(offsets)
+    if scheme == "power":
+        pair_kind = geo.POWER
+    elif scheme == "awgv":
+        pair_kind = geo.HYPERBOLA
+    else:
+        raise ValueError(f"scheme must be 'power' or 'awgv', got {scheme!r}")
+    partner, kind_col, other_tab, upper = _small_layout(n, m, pair_kind)
+    qx, qy = q[:, 0], q[:, 1]
+    dx = qx[partner] - qx[:, None]            # (n, n − 1): q_j − q_i, partner j of owner i
+    dy = qy[partner] - qy[:, None]
+    d = np.hypot(dx, dy)
+    if n > 1 and d.min() < _EPS_COINCIDENT:
+        return None
+    close = d < R[:, None] + R[partner]       # neighbour pairs (spec §2)
+    empty = radius <= 0
+    # region edges: n·(q − q_i) ≤ slack, rows only for edges within the disk (or behind q_i)
+    slack = offsets[None, :] - q @ normals.T  # (n, m), + inside
+    edge_ok = slack < radius[:, None]
+    slack = np.where(np.abs(slack) < _EPS_SLACK, _EPS_SLACK, slack)
+    if scheme == "power":
+        # power half-planes n·x ≤ (d² + R_i² − R_j²)/(2d), n = (q_j − q_i)/d
+        R2 = R * R
+        ps = (d * d + R2[:, None] - R2[partner]) / (2.0 * d)
+        ps = np.where(np.abs(ps) < _EPS_SLACK, _EPS_SLACK, ps)
+        scale = 1.0 / (d * ps)
+        pair_alpha = np.zeros_like(d)
+        pair_lower = ps < 0
+        pair_ok = close
+    else:
+        # AWGV branches: 1/t ≥ (a + c cos(ψ − ψ_j))/(c² − a²), c = d/2
+        c = 0.5 * d
+        a = awgv_semi_axis(Rg[:, None], r[:, None], Rg[partner], r[partner])
+        p = c * c - a * a
+        degenerate = (np.abs(a) >= c) | (p <= 1e-14 * np.maximum(c * c, 1e-300))
+        loses = degenerate & (a > 0) & close  # H_ij empty, hence G_i
+        if loses.any():
+            empty = empty | loses.any(axis=1)
+        p = np.where(degenerate, 1.0, p)
+        scale = 0.5 / p
+        pair_alpha = a * (2.0 * scale)
+        pair_lower = np.zeros(d.shape, bool)
+        pair_ok = close & ~degenerate & (c - a < radius[:, None])
+    alpha = np.concatenate((np.zeros((n, m)), pair_alpha, (1.0 / np.where(radius > 0, radius, 1.0))[:, None]), axis=1)
+    beta = np.concatenate((normals[:, 0] / slack, dx * scale, np.zeros((n, 1))), axis=1)
+    gamma = np.concatenate((normals[:, 1] / slack, dy * scale, np.zeros((n, 1))), axis=1)
+    lower = np.concatenate((slack < 0, pair_lower, np.zeros((n, 1), bool)), axis=1)
+    valid = np.concatenate((edge_ok, pair_ok, np.ones((n, 1), bool)), axis=1)
+    # drop_slack_rows: upper rows whose largest w stays below the owner's floor (its disk)
+    amp = np.hypot(beta, gamma)
+    floor = np.where(valid & ~lower, alpha - amp, -np.inf).max(axis=1)
+    valid &= lower | (alpha + amp > floor[:, None])
+    valid[:, -1] = True
+    if empty.any():
+        valid &= ~empty[:, None]
+    ii, jj = np.nonzero(valid)
+    row_count = np.bincount(ii, minlength=n)
+    K = int(row_count.max()) if n else 0
+    if K > geo._DENSE_ROWS:
+        return None
+    cons = geo.PolarConstraints(ii, lower[ii, jj], alpha[ii, jj], beta[ii, jj], gamma[ii, jj], kind_col[jj],
+                                other_tab[ii, jj])
+    row_start = np.cumsum(row_count) - row_count
+    if len(ii):
+        pieces = geo._dense_envelope(cons, n, samples, row_count, row_start, K)
+    else:
+        pieces = geo.polar_envelope(cons, n, samples)
+    pi = np.broadcast_to(np.arange(n)[:, None], partner.shape)
+    up = close & upper
+    pairs = (pi[up], partner[up])
+    return DiskCells(scheme, True, q, radius, pieces, pairs, empty, r)
 
 
 _CROWDED = 32   # constraints per agent beyond which a bounding pass runs first
