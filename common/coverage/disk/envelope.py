@@ -268,10 +268,29 @@ def _even_grid(samples: int, agents: int) -> np.ndarray:
     return out
 
 
+@lru_cache(maxsize=64)
+def _pad_table(n: int, K: int) -> np.ndarray:
+    """(n, 3, K) padding rows α = −1, β = γ = 0 (cached, read-only; copied before filling)."""
+    out = np.zeros((n, 3, K))
+    out[:, 0] = -1.0
+    out.setflags(write=False)
+    return out
+
+
+@lru_cache(maxsize=64)
+def _piece_keys(n: int, K: int, samples: int, cuts: int) -> tuple[np.ndarray, float]:
+    """Per (owner, piece column) the owner's part of _dense_envelope's merge key, and the
+    factor of the even-angle bin (cached, read-only): key = owner·K(K+1)·samples + bin·K(K+1)
+    + (lo + 1)·K + hi, so equal keys mean the same owner, rows and bin."""
+    out = np.broadcast_to((np.arange(n) * (K * (K + 1) * samples))[:, None], (n, cuts - 1)).copy()
+    out.setflags(write=False)
+    return out, float(K * (K + 1))
+
+
 def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.ndarray, row_start: np.ndarray,
                     K: int) -> PolarPieces:
     """polar_envelope for a few agents with few rows: the same pieces from (n, K) tables (rows
-    padded per agent) instead of flat segment bookkeeping, so a step costs a fixed ~90 numpy
+    padded per agent) instead of flat segment bookkeeping, so a step costs a fixed few dozen numpy
     calls whatever the row counts.  Differences from the flat path, none in the result: every
     pair's two crossing angles cut (no pruning of crossings that cannot be on the envelope, and
     pairs with no crossing or with a padding row give harmless extra cuts), since extra cuts
@@ -279,36 +298,81 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     owner = cons.owner
     col = np.arange(len(owner)) - row_start[owner]
     # padding rows: upper, w ≡ −1 < 1/R of the disk row every agent with rows has, so never active
-    A = np.full((n, K), -1.0)
-    A[owner, col] = cons.alpha
-    Bc = np.zeros((n, K))
-    Bc[owner, col] = cons.beta
-    Gc = np.zeros((n, K))
-    Gc[owner, col] = cons.gamma
-    low = np.zeros((n, K), bool)
-    low[owner, col] = cons.lower
+    T = _pad_table(n, K).copy()   # (n, 3, K): α, β, γ of each owner's rows
+    T[owner, 0, col] = cons.alpha
+    T[owner, 1, col] = cons.beta
+    T[owner, 2, col] = cons.gamma
     ia, ib = _row_pairs(K)
-    db = Bc[:, ia] - Bc[:, ib]
-    dg = Gc[:, ia] - Gc[:, ib]
-    ratio = (A[:, ib] - A[:, ia]) / np.maximum(np.hypot(db, dg), 1e-250)  # (no overflow for |Δα| < 1e58)
+    D = T[:, :, ia] - T[:, :, ib]   # (n, 3, pairs): Δα, Δβ, Δγ
+    db, dg = D[:, 1], D[:, 2]
+    amp = np.hypot(db, dg)
+    np.maximum(amp, 1e-250, out=amp)  # (no overflow for |Δα| < 1e58)
+    ratio = np.divide(D[:, 0], amp, out=amp)
+    np.negative(ratio, out=ratio)
+    np.maximum(ratio, -1.0, out=ratio)
+    np.minimum(ratio, 1.0, out=ratio)
+    delta = np.arccos(ratio, out=ratio)
     base = np.arctan2(dg, db)
-    delta = np.arccos(np.minimum(np.maximum(ratio, -1.0), 1.0))
-    ang = np.concatenate((_even_grid(samples, n), base + delta, base - delta), axis=1)
-    ang[:, samples + 1:] %= TWO_PI
+    P = len(ia)
+    S = samples + 1
+    ang = np.empty((n, S + 2 * P))
+    ang[:, :S] = _even_grid(samples, n)
+    cut = ang[:, S:]
+    np.add(base, delta, out=cut[:, :P])
+    np.subtract(base, delta, out=cut[:, P:])
+    np.mod(cut, TWO_PI, out=cut)
     ang.sort(axis=1)
     p0, p1 = ang[:, :-1], ang[:, 1:]
-    mid = 0.5 * (p0 + p1)
-    w = A[:, None, :] + Bc[:, None, :] * np.cos(mid)[:, :, None] + Gc[:, None, :] * np.sin(mid)[:, :, None]
-    low3 = low[:, None, :]
-    w_up = np.where(low3, -np.inf, w)
-    w_dn = np.where(low3, w, np.inf)
-    w_hi, w_lo = w_up.max(axis=2), w_dn.min(axis=2)
-    feasible = (w_hi > 0) & (w_lo > w_hi) & (p1 - p0 > 1e-12)
-    p_owner, m = np.nonzero(feasible)
-    start = row_start[p_owner]
-    hi = start + w_up.argmax(axis=2)[p_owner, m]   # first maximum: the lowest row, as the flat path
-    lo = np.where(w_lo[p_owner, m] < np.inf, start + w_dn.argmin(axis=2)[p_owner, m], -1)
-    return _merge_pieces(p_owner, p0[p_owner, m], p1[p_owner, m], hi, lo, cons, samples)
+    mid = p0 + p1
+    mid *= 0.5
+    A, Bc, Gc = T[:, 0, None, :], T[:, 1, None, :], T[:, 2, None, :]
+    w = A + Bc * np.cos(mid)[:, :, None]   # (n, pieces, K); summed in the flat path's order
+    w += Gc * np.sin(mid)[:, :, None]
+    lower = cons.lower
+    if lower.any():
+        low = np.zeros((n, 1, K), bool)
+        low[owner, 0, col] = lower
+        w_up = np.where(low, -np.inf, w)
+        w_dn = np.where(low, w, np.inf)
+        w_hi, w_lo = w_up.max(axis=2), w_dn.min(axis=2)
+        feasible = (w_hi > 0) & (w_lo > w_hi)
+        hi_col = w_up.argmax(axis=2)   # first maximum: the lowest row, as the flat path
+        lo_col = np.where(w_lo < np.inf, w_dn.argmin(axis=2), -1)
+    else:  # no lower rows (the usual case): t_lo = 0 on every piece
+        w_hi = w.max(axis=2)
+        feasible = w_hi > 0
+        hi_col = w.argmax(axis=2)
+        lo_col = None
+    feasible &= p1 - p0 > 1e-12
+    # Merge neighbouring feasible pieces with the same rows inside one even-angle bin (as
+    # _merge_pieces, on one integer key per piece: owner, bin, lo, hi).
+    base_key, bin_factor = _piece_keys(n, K, samples, ang.shape[1])
+    key = mid * (samples / TWO_PI)   # the bin (mid ≥ 0: truncation is the floor)
+    key = key.astype(np.int64)
+    key *= int(bin_factor)
+    key += hi_col
+    if lo_col is not None:
+        key += (lo_col + 1) * K
+    key += base_key
+    key = key[feasible]
+    L = len(key)
+    if L == 0:
+        empty = np.zeros(0, np.int64)
+        return PolarPieces(empty, np.zeros(0), np.zeros(0), empty, empty, cons)
+    f0, f1 = p0[feasible], p1[feasible]
+    first = np.empty(L, bool)
+    first[0] = True
+    np.not_equal(key[1:], key[:-1], out=first[1:])
+    first[1:] |= np.abs(f0[1:] - f1[:-1]) > 1e-12
+    last = np.empty(L, bool)
+    last[:-1] = first[1:]
+    last[-1] = True
+    p_owner = np.nonzero(feasible)[0][first]
+    hi = row_start[p_owner] + hi_col[feasible][first]
+    lo = np.full(len(p_owner), -1, np.int64) if lo_col is None else lo_col[feasible][first]
+    if lo_col is not None:
+        lo = np.where(lo >= 0, row_start[p_owner] + lo, -1)
+    return PolarPieces(p_owner, f0[first], f1[last], hi, lo, cons)
 
 
 def _merge_pieces(p_owner, p0, p1, hi, lo, cons: PolarConstraints, samples: int) -> PolarPieces:
