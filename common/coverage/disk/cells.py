@@ -288,15 +288,18 @@ def _small_layout(n: int, m: int, pair_kind: int):
     the m region edges, then the other agents j > i ascending and j < i ascending (the order
     the general path gives after its stable sort by owner), then the disk.  Returns
     (partner (n, n − 1) agent index, kind (m + n,), other (n, m + n), upper (n, n − 1) bool:
-    the partner has a larger index)."""
+    the partner has a larger index, owner (n, n − 1): i, template (n, 3, m + n): α, β, γ with
+    the entries no step writes already set: α = 0 on the edges, β = γ = 0 on the disk)."""
     idx = np.arange(n)
     partner = (idx[:, None] + 1 + np.arange(n - 1)[None, :]) % n
     kind = np.concatenate((np.full(m, geo.EDGE), np.full(n - 1, pair_kind), [geo.DISK])).astype(np.int64)
     other = np.concatenate((np.broadcast_to(np.arange(m), (n, m)), partner, np.full((n, 1), -1)), axis=1)
     upper = partner > idx[:, None]
-    for a in (partner, kind, other, upper):
+    owner = np.broadcast_to(idx[:, None], partner.shape).copy()
+    template = np.zeros((n, 3, m + n))
+    for a in (partner, kind, other, upper, owner, template):
         a.setflags(write=False)
-    return partner, kind, other, upper
+    return partner, kind, other, upper, owner, template
 
 
 def _solve_small(scheme, region, q, R, r, Rg, radius, samples) -> DiskCells | None:
@@ -315,28 +318,39 @@ def _solve_small(scheme, region, q, R, r, Rg, radius, samples) -> DiskCells | No
         pair_kind = geo.HYPERBOLA
     else:
         raise ValueError(f"scheme must be 'power' or 'awgv', got {scheme!r}")
-    partner, kind_col, other_tab, upper = _small_layout(n, m, pair_kind)
+    partner, kind_col, other_tab, upper, owner_tab, template = _small_layout(n, m, pair_kind)
     qx, qy = q[:, 0], q[:, 1]
     dx = qx[partner] - qx[:, None]            # (n, n − 1): q_j − q_i, partner j of owner i
     dy = qy[partner] - qy[:, None]
     d = np.hypot(dx, dy)
     if n > 1 and d.min() < _EPS_COINCIDENT:
         return None
-    close = d < R[:, None] + R[partner]       # neighbour pairs (spec §2)
     empty = radius <= 0
-    # region edges: n·(q − q_i) ≤ slack, rows only for edges within the disk (or behind q_i)
+    F = template.copy()                       # (n, 3, m + n): α, β, γ of every candidate row
+    lower = np.zeros((n, m + n), bool)
+    valid = np.empty((n, m + n), bool)
+    E, P = slice(0, m), slice(m, m + n - 1)   # the edge and the partner columns
+    # region edges: n·(q − q_i) ≤ slack, rows for the edges within the disk (or behind q_i)
     slack = offsets[None, :] - q @ normals.T  # (n, m), + inside
-    edge_ok = slack < radius[:, None]
+    np.less(slack, radius[:, None], out=valid[:, E])
     slack = np.where(np.abs(slack) < _EPS_SLACK, _EPS_SLACK, slack)
+    np.divide(normals[:, 0], slack, out=F[:, 1, E])
+    np.divide(normals[:, 1], slack, out=F[:, 2, E])
+    np.less(slack, 0.0, out=lower[:, E])
+    close = d < R[:, None] + R[partner]       # neighbour pairs (spec §2)
     if scheme == "power":
         # power half-planes n·x ≤ (d² + R_i² − R_j²)/(2d), n = (q_j − q_i)/d
         R2 = R * R
         ps = (d * d + R2[:, None] - R2[partner]) / (2.0 * d)
         ps = np.where(np.abs(ps) < _EPS_SLACK, _EPS_SLACK, ps)
-        scale = 1.0 / (d * ps)
-        pair_alpha = np.zeros_like(d)
-        pair_lower = ps < 0
-        pair_ok = close
+        scale = d * ps
+        np.divide(dx, scale, out=F[:, 1, P])
+        np.divide(dy, scale, out=F[:, 2, P])
+        np.less(ps, 0.0, out=lower[:, P])
+        # (a row can bind only where 1/|ps| > 1/R_i: drop_slack_rows' test against the disk,
+        # which is every owner's largest floor: half-planes have α − |(β, γ)| ≤ 0)
+        np.less(ps, radius[:, None], out=valid[:, P])
+        valid[:, P] &= close
     else:
         # AWGV branches: 1/t ≥ (a + c cos(ψ − ψ_j))/(c² − a²), c = d/2
         c = 0.5 * d
@@ -348,18 +362,14 @@ def _solve_small(scheme, region, q, R, r, Rg, radius, samples) -> DiskCells | No
             empty = empty | loses.any(axis=1)
         p = np.where(degenerate, 1.0, p)
         scale = 0.5 / p
-        pair_alpha = a * (2.0 * scale)
-        pair_lower = np.zeros(d.shape, bool)
-        pair_ok = close & ~degenerate & (c - a < radius[:, None])
-    alpha = np.concatenate((np.zeros((n, m)), pair_alpha, (1.0 / np.where(radius > 0, radius, 1.0))[:, None]), axis=1)
-    beta = np.concatenate((normals[:, 0] / slack, dx * scale, np.zeros((n, 1))), axis=1)
-    gamma = np.concatenate((normals[:, 1] / slack, dy * scale, np.zeros((n, 1))), axis=1)
-    lower = np.concatenate((slack < 0, pair_lower, np.zeros((n, 1), bool)), axis=1)
-    valid = np.concatenate((edge_ok, pair_ok, np.ones((n, 1), bool)), axis=1)
-    # drop_slack_rows: upper rows whose largest w stays below the owner's floor (its disk)
-    amp = np.hypot(beta, gamma)
-    floor = np.where(valid & ~lower, alpha - amp, -np.inf).max(axis=1)
-    valid &= lower | (alpha + amp > floor[:, None])
+        np.multiply(a, 2.0 * scale, out=F[:, 0, P])
+        np.multiply(dx, scale, out=F[:, 1, P])
+        np.multiply(dy, scale, out=F[:, 2, P])
+        # c − a < R^g_i: the branch comes inside the disk (_hyperbola_rows' reach test, which is
+        # also drop_slack_rows' test (a + c)/(c² − a²) > 1/R^g_i)
+        np.less(c - a, radius[:, None], out=valid[:, P])
+        valid[:, P] &= close & ~degenerate
+    F[:, 0, -1] = 1.0 / np.where(radius > 0, radius, 1.0)
     valid[:, -1] = True
     if empty.any():
         valid &= ~empty[:, None]
@@ -368,17 +378,15 @@ def _solve_small(scheme, region, q, R, r, Rg, radius, samples) -> DiskCells | No
     K = int(row_count.max()) if n else 0
     if K > geo._DENSE_ROWS:
         return None
-    cons = geo.PolarConstraints(ii, lower[ii, jj], alpha[ii, jj], beta[ii, jj], gamma[ii, jj], kind_col[jj],
-                                other_tab[ii, jj])
+    rows = F[ii, :, jj].T                     # (3, C): α, β, γ of the kept rows, owner-sorted
+    cons = geo.PolarConstraints(ii, lower[ii, jj], rows[0], rows[1], rows[2], kind_col[jj], other_tab[ii, jj])
     row_start = np.cumsum(row_count) - row_count
     if len(ii):
         pieces = geo._dense_envelope(cons, n, samples, row_count, row_start, K)
     else:
         pieces = geo.polar_envelope(cons, n, samples)
-    pi = np.broadcast_to(np.arange(n)[:, None], partner.shape)
     up = close & upper
-    pairs = (pi[up], partner[up])
-    return DiskCells(scheme, True, q, radius, pieces, pairs, empty, r)
+    return DiskCells(scheme, True, q, radius, pieces, (owner_tab[up], partner[up]), empty, r)
 
 
 _CROWDED = 32   # constraints per agent beyond which a bounding pass runs first
