@@ -141,7 +141,9 @@ class DiskCells:
         """The cells as shapely polygons (n,); with `owners`, only those agents' (the rest empty)."""
         pieces = self.pieces
         if owners is not None:
-            keep = np.isin(pieces.owner, np.asarray(owners, np.int64))
+            chosen = np.zeros(self.n, bool)   # (a lookup table: np.isin costs ~20 numpy calls)
+            chosen[np.asarray(owners, np.int64)] = True
+            keep = chosen[pieces.owner]
             pieces = geo.PolarPieces(pieces.owner[keep], pieces.psi0[keep], pieces.psi1[keep], pieces.hi[keep],
                                      pieces.lo[keep], pieces.constraints)
         return geo.pieces_to_cells(pieces, self.positions, self.n, max_step)
@@ -378,11 +380,12 @@ def _solve_small(scheme, region, q, R, r, Rg, radius, samples) -> DiskCells | No
     K = int(row_count.max()) if n else 0
     if K > geo._DENSE_ROWS:
         return None
-    rows = F[ii, :, jj].T                     # (3, C): α, β, γ of the kept rows, owner-sorted
-    cons = geo.PolarConstraints(ii, lower[ii, jj], rows[0], rows[1], rows[2], kind_col[jj], other_tab[ii, jj])
+    rows = F[ii, :, jj]                       # (C, 3): α, β, γ of the kept rows, owner-sorted
+    abc = rows.T.copy()                       # (contiguous fields for the laws' gathers)
+    cons = geo.PolarConstraints(ii, lower[ii, jj], abc[0], abc[1], abc[2], kind_col[jj], other_tab[ii, jj])
     row_start = np.cumsum(row_count) - row_count
     if len(ii):
-        pieces = geo._dense_envelope(cons, n, samples, row_count, row_start, K)
+        pieces = geo._dense_envelope(cons, n, samples, row_count, row_start, K, rows)
     else:
         pieces = geo.polar_envelope(cons, n, samples)
     up = close & upper

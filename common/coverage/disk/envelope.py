@@ -288,20 +288,24 @@ def _piece_keys(n: int, K: int, samples: int, cuts: int) -> tuple[np.ndarray, fl
 
 
 def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.ndarray, row_start: np.ndarray,
-                    K: int) -> PolarPieces:
+                    K: int, rows: np.ndarray | None = None) -> PolarPieces:
     """polar_envelope for a few agents with few rows: the same pieces from (n, K) tables (rows
     padded per agent) instead of flat segment bookkeeping, so a step costs a fixed few dozen numpy
     calls whatever the row counts.  Differences from the flat path, none in the result: every
     pair's two crossing angles cut (no pruning of crossings that cannot be on the envelope, and
     pairs with no crossing or with a padding row give harmless extra cuts), since extra cuts
-    only split pieces that the merge below joins again (same rows, same even-angle bin)."""
+    only split pieces that the merge below joins again (same rows, same even-angle bin).
+    rows: optionally cons' (α, β, γ) as one (C, 3) table (the caller's, saves two scatters)."""
     owner = cons.owner
     col = np.arange(len(owner)) - row_start[owner]
     # padding rows: upper, w ≡ −1 < 1/R of the disk row every agent with rows has, so never active
     T = _pad_table(n, K).copy()   # (n, 3, K): α, β, γ of each owner's rows
-    T[owner, 0, col] = cons.alpha
-    T[owner, 1, col] = cons.beta
-    T[owner, 2, col] = cons.gamma
+    if rows is not None:
+        T[owner, :, col] = rows
+    else:
+        T[owner, 0, col] = cons.alpha
+        T[owner, 1, col] = cons.beta
+        T[owner, 2, col] = cons.gamma
     ia, ib = _row_pairs(K)
     D = T[:, :, ia] - T[:, :, ib]   # (n, 3, pairs): Δα, Δβ, Δγ
     db, dg = D[:, 1], D[:, 2]
