@@ -694,8 +694,9 @@ def _upper_vertices(pieces: PolarPieces, origins: np.ndarray, max_step: float):
     """The cells' upper-chain vertices (floor frame, m) and how they group, shared by
     pieces_to_cells and pieces_to_rings: (which piece each vertex is on, the vertices (V, 2),
     the vertices minus their agent's position, vertices per piece, the first / end piece of
-    each owner, whether consecutive owners change, and which owners' cells are one
-    star-shaped ring about the agent: no gap, no lower chain, the full turn, ≥ 3 vertices).
+    each owner, whether consecutive owners change, which owners' cells are one star-shaped
+    ring about the agent: no gap, no lower chain, the full turn, ≥ 3 vertices, and the
+    vertices per owner).
 
     Arcs and straight edges: vertices on the rays ψ = ψ0 + k Δψ/m (k < m; straight pieces
     m = 1, their start), at t = 1/w_hi(ψ).  Branches: every Δτ ≤ 0.08 in the hyperbolic
@@ -706,46 +707,53 @@ def _upper_vertices(pieces: PolarPieces, origins: np.ndarray, max_step: float):
     hi = pieces.hi
     kind = cons.kind[hi]
     hyp = kind == HYPERBOLA
-    any_hyp = bool(hyp.any())
+    hyp_idx = hyp.nonzero()[0]
+    any_hyp = len(hyp_idx) > 0
+    dpsi = pieces.psi1 - pieces.psi0
     # vertices per piece: arcs every max_step rad, edges one, branches every Δτ ≤ 0.08
-    span = np.where(kind == DISK, (pieces.psi1 - pieces.psi0) * (1.0 / max_step) - 1e-9, 1.0)
+    span = np.where(kind == DISK, dpsi * (1.0 / max_step) - 1e-9, 1.0)
     if any_hyp:
-        hyp_idx = np.flatnonzero(hyp)
         centre, ex, ey, a, b, t0, t1, qi = _branch_frame(pieces, origins, hyp_idx)
-        span[hyp_idx] = np.abs(t1 - t0) * (1.0 / _POLY_TAU_STEP)
-    splits = np.maximum(np.ceil(span), 1.0).astype(np.int64)
+        dtau = t1 - t0
+        span[hyp_idx] = np.abs(dtau) * (1.0 / _POLY_TAU_STEP)
+    np.ceil(span, out=span)
+    np.maximum(span, 1.0, out=span)
+    splits = span.astype(np.int64)
     if any_hyp:
         concave = hyp & (cons.alpha[hi] < 0)
         samples = splits + concave
     else:
         samples = splits
-    which, k = _segments(samples)
+    # (_segments inline) which piece each vertex is on, and its place k in the piece
+    which = np.repeat(np.arange(P), samples)
+    k = np.arange(len(which)) - (np.cumsum(samples) - samples)[which]
     frac = k / splits[which]
     # every vertex first as a ray point t = 1/w(ψ) (exact for arcs and edges)
-    psi0 = pieces.psi0[which]
-    psi = psi0 + (pieces.psi1[which] - psi0) * frac
+    psi = pieces.psi0[which] + dpsi[which] * frac
     cos_p, sin_p = np.cos(psi), np.sin(psi)
     row = hi[which]
     t = 1.0 / (cons.alpha[row] + cons.beta[row] * cos_p + cons.gamma[row] * sin_p)
     rel = np.empty((len(which), 2))
-    rel[:, 0] = t * cos_p
-    rel[:, 1] = t * sin_p
+    np.multiply(t, cos_p, out=rel[:, 0])
+    np.multiply(t, sin_p, out=rel[:, 1])
     if any_hyp:
         slot = np.full(P, -1, np.int64)
         slot[hyp_idx] = np.arange(len(hyp_idx))
-        on = np.flatnonzero(hyp[which])
+        on = hyp[which].nonzero()[0]
         f = slot[which[on]]
-        tau = t0[f] + (t1[f] - t0[f]) * frac[on]
+        dtf = dtau[f]
+        tau = t0[f] + dtf * frac[on]
         ch, sh = np.cosh(tau), np.sinh(tau)
-        ach, bsh = (a[f] * ch)[:, None], (b[f] * sh)[:, None]
-        B = (centre[f] - qi[f]) + ach * ex[f] + bsh * ey[f]
+        af, bf, exf, eyf = a[f], b[f], ex[f], ey[f]
+        ach, bsh = (af * ch)[:, None], (bf * sh)[:, None]
+        B = (centre - qi)[f] + ach * exf + bsh * eyf
         rel[on] = B
         cav = concave[which[on]]
         if cav.any():
             # on concave pieces vertex k (k ≥ 1) is the meeting point of the tangents at k−1 and k
-            dB = ((a[f] * sh)[:, None] * ex[f] + (b[f] * ch)[:, None] * ey[f]) * (t1[f] - t0[f])[:, None]
+            dB = ((af * sh)[:, None] * exf + (bf * ch)[:, None] * eyf) * dtf[:, None]
             kk = k[on]
-            inner = np.flatnonzero(cav & (kk < splits[which[on]]))  # sample k with a successor in its piece
+            inner = (cav & (kk < splits[which[on]])).nonzero()[0]  # sample k with a successor in its piece
             nxt = inner + 1
             T0, T1 = dB[inner], dB[nxt]
             den = _cross(T0, T1)
@@ -757,15 +765,17 @@ def _upper_vertices(pieces: PolarPieces, origins: np.ndarray, max_step: float):
     own = pieces.owner
     verts = origins[own[which]] + rel
     change = own[1:] != own[:-1]
-    bounds = np.flatnonzero(np.concatenate(([True], change, [True])))
+    bounds = np.concatenate(([True], change, [True])).nonzero()[0]
     first, stop = bounds[:-1], bounds[1:]
     gap_after = np.concatenate(((pieces.psi0[1:] - pieces.psi1[:-1] > 1e-9) | change, [True]))
     gaps = np.add.reduceat(gap_after.astype(np.int64), first) - 1  # internal gaps per owner
-    lows = np.add.reduceat((pieces.lo >= 0).astype(np.int64), first)
-    simple = (gaps == 0) & (lows == 0) & (pieces.psi0[first] <= 1e-12) & (pieces.psi1[stop - 1] >= TWO_PI - 1e-12)
+    simple = (gaps == 0) & (pieces.psi0[first] <= 1e-12) & (pieces.psi1[stop - 1] >= TWO_PI - 1e-12)
+    has_lo = pieces.lo >= 0
+    if has_lo.any():
+        simple &= np.add.reduceat(has_lo.astype(np.int64), first) == 0
     vcount = np.add.reduceat(samples, first)
     simple &= vcount >= 3  # fewer vertices: no area
-    return which, verts, rel, samples, first, stop, change, simple
+    return which, verts, rel, samples, first, stop, change, simple, vcount
 
 
 def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: float = TWO_PI / 64) -> list[BaseGeometry]:
@@ -778,7 +788,7 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     P = len(pieces.owner)
     if P == 0:
         return cells
-    which, verts, _, samples, first, stop, change, simple = _upper_vertices(pieces, origins, max_step)
+    which, verts, _, samples, first, stop, change, simple, _ = _upper_vertices(pieces, origins, max_step)
     vstart = np.cumsum(samples) - samples
     own = pieces.owner
     # Star-shaped cells around their agent (the usual case): one ring each, built vectorised.
@@ -863,27 +873,27 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     out: list = [[] for _ in range(n)]
     if len(pieces.owner) == 0:
         return out
-    which, verts, rel, samples, first, stop, change, simple = _upper_vertices(pieces, origins, max_step)
+    which, verts, rel, samples, first, stop, change, simple, vcount = _upper_vertices(pieces, origins, max_step)
     owners = pieces.owner[first]
-    for i in owners[~simple].tolist():
-        out[i] = None
-    if not simple.any():
-        return out
-    vcount = np.add.reduceat(samples, first)
-    vfirst = np.cumsum(vcount) - vcount
     if not simple.all():
+        for i in owners[~simple].tolist():
+            out[i] = None
+        if not simple.any():
+            return out
         take = np.repeat(simple, vcount)
         verts, rel, vcount, owners = verts[take], rel[take], vcount[simple], owners[simple]
-        vfirst = np.cumsum(vcount) - vcount
+    vfirst = np.cumsum(vcount) - vcount
     nxt = np.arange(1, len(rel) + 1)
     nxt[vfirst + vcount - 1] = vfirst  # each ring closes on its first vertex
     x, y = rel[:, 0], rel[:, 1]
-    xn, yn = x[nxt], y[nxt]
-    step = np.arctan2(x * yn - y * xn, x * xn + y * yn)
+    rn = rel[nxt]
+    xn, yn = rn[:, 0], rn[:, 1]
+    cross = x * yn - y * xn
+    step = np.arctan2(cross, x * xn + y * yn)
     turn = np.add.reduceat(step, vfirst)
     ok = np.minimum.reduceat(np.minimum(step - _STAR_MIN_TURN, np.hypot(x, y) - _STAR_MIN_RADIUS), vfirst) > 0
     ok &= np.abs(turn - TWO_PI) < 1e-6
-    area = 0.5 * np.add.reduceat(x * yn - y * xn, vfirst)  # shoelace about q_i (translation-free)
+    area = 0.5 * np.add.reduceat(cross, vfirst)  # shoelace about q_i (translation-free)
     for i, good, s, c, a in zip(owners.tolist(), ok.tolist(), vfirst.tolist(), vcount.tolist(), area.tolist()):
         out[i] = (verts[s:s + c], a) if good else None
     return out
