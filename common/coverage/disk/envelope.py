@@ -755,13 +755,12 @@ def _upper_vertices(pieces: PolarPieces, origins: np.ndarray, max_step: float):
             kk = k[on]
             inner = (cav & (kk < splits[which[on]])).nonzero()[0]  # sample k with a successor in its piece
             nxt = inner + 1
-            T0, T1 = dB[inner], dB[nxt]
+            T0, T1, B0, B1 = dB[inner], dB[nxt], B[inner], B[nxt]
             den = _cross(T0, T1)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                s = _cross(B[nxt] - B[inner], T1) / den
-            X = np.where((np.abs(den) > 1e-300)[:, None] & np.isfinite(s)[:, None], B[inner] + s[:, None] * T0,
-                         0.5 * (B[inner] + B[nxt]))
-            rel[on[nxt]] = X
+            ok = np.abs(den) > 1e-300   # parallel tangents: the chord's midpoint instead
+            s = _cross(B1 - B0, T1) / np.where(ok, den, 1.0)
+            ok &= np.isfinite(s)
+            rel[on[nxt]] = np.where(ok[:, None], B0 + s[:, None] * T0, 0.5 * (B0 + B1))
     own = pieces.owner
     verts = origins[own[which]] + rel
     change = own[1:] != own[:-1]
