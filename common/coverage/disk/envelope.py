@@ -307,7 +307,7 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
         T[owner, 1, col] = cons.beta
         T[owner, 2, col] = cons.gamma
     ia, ib = _row_pairs(K)
-    D = T[:, :, ia] - T[:, :, ib]   # (n, 3, pairs): Δα, Δβ, Δγ
+    D = T.take(ia, axis=2) - T.take(ib, axis=2)   # (n, 3, pairs): Δα, Δβ, Δγ
     db, dg = D[:, 1], D[:, 2]
     amp = np.hypot(db, dg)
     np.maximum(amp, 1e-250, out=amp)  # (no overflow for |Δα| < 1e58)
@@ -329,23 +329,25 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     p0, p1 = ang[:, :-1], ang[:, 1:]
     mid = p0 + p1
     mid *= 0.5
-    A, Bc, Gc = T[:, 0, None, :], T[:, 1, None, :], T[:, 2, None, :]
-    w = A + Bc * np.cos(mid)[:, :, None]   # (n, pieces, K); summed in the flat path's order
-    w += Gc * np.sin(mid)[:, :, None]
+    # w as (n, K, pieces): the reductions over an owner's rows then run along long contiguous
+    # rows of pieces (over a short last axis numpy pays per element of the other two)
+    A, Bc, Gc = T[:, 0, :, None], T[:, 1, :, None], T[:, 2, :, None]
+    w = A + Bc * np.cos(mid)[:, None, :]   # summed in the flat path's order
+    w += Gc * np.sin(mid)[:, None, :]
     lower = cons.lower
     if lower.any():
-        low = np.zeros((n, 1, K), bool)
-        low[owner, 0, col] = lower
+        low = np.zeros((n, K, 1), bool)
+        low[owner, col, 0] = lower
         w_up = np.where(low, -np.inf, w)
         w_dn = np.where(low, w, np.inf)
-        w_hi, w_lo = w_up.max(axis=2), w_dn.min(axis=2)
+        w_hi, w_lo = np.maximum.reduce(w_up, axis=1), np.minimum.reduce(w_dn, axis=1)
         feasible = (w_hi > 0) & (w_lo > w_hi)
-        hi_col = w_up.argmax(axis=2)   # first maximum: the lowest row, as the flat path
-        lo_col = np.where(w_lo < np.inf, w_dn.argmin(axis=2), -1)
+        hi_col = w_up.argmax(axis=1)   # first maximum: the lowest row, as the flat path
+        lo_col = np.where(w_lo < np.inf, w_dn.argmin(axis=1), -1)
     else:  # no lower rows (the usual case): t_lo = 0 on every piece
-        w_hi = w.max(axis=2)
+        w_hi = np.maximum.reduce(w, axis=1)
         feasible = w_hi > 0
-        hi_col = w.argmax(axis=2)
+        hi_col = w.argmax(axis=1)
         lo_col = None
     feasible &= p1 - p0 > 1e-12
     # Merge neighbouring feasible pieces with the same rows inside one even-angle bin (as
@@ -371,7 +373,7 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     last = np.empty(L, bool)
     last[:-1] = first[1:]
     last[-1] = True
-    p_owner = np.nonzero(feasible)[0][first]
+    p_owner = feasible.nonzero()[0][first]
     hi = row_start[p_owner] + hi_col[feasible][first]
     lo = np.full(len(p_owner), -1, np.int64) if lo_col is None else lo_col[feasible][first]
     if lo_col is not None:
