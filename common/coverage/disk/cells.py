@@ -325,7 +325,7 @@ def _solve_small(scheme, region, q, R, r, Rg, radius, samples) -> DiskCells | No
     dx = qx[partner] - qx[:, None]            # (n, n − 1): q_j − q_i, partner j of owner i
     dy = qy[partner] - qy[:, None]
     d = np.hypot(dx, dy)
-    if n > 1 and d.min() < _EPS_COINCIDENT:
+    if n > 1 and np.minimum.reduce(d, axis=None) < _EPS_COINCIDENT:
         return None
     empty = radius <= 0
     F = template.copy()                       # (n, 3, m + n): α, β, γ of every candidate row
@@ -362,7 +362,7 @@ def _solve_small(scheme, region, q, R, r, Rg, radius, samples) -> DiskCells | No
         loses = degenerate & (a > 0) & close  # H_ij empty, hence G_i
         if loses.any():
             empty = empty | loses.any(axis=1)
-        p = np.where(degenerate, 1.0, p)
+        p[degenerate] = 1.0
         scale = 0.5 / p
         np.multiply(a, 2.0 * scale, out=F[:, 0, P])
         np.multiply(dx, scale, out=F[:, 1, P])
@@ -371,19 +371,19 @@ def _solve_small(scheme, region, q, R, r, Rg, radius, samples) -> DiskCells | No
         # also drop_slack_rows' test (a + c)/(c² − a²) > 1/R^g_i)
         np.less(c - a, radius[:, None], out=valid[:, P])
         valid[:, P] &= close & ~degenerate
-    F[:, 0, -1] = 1.0 / np.where(radius > 0, radius, 1.0)
+    np.divide(1.0, radius, out=F[:, 0, -1], where=radius > 0)  # (an empty disk's row is dropped)
     valid[:, -1] = True
     if empty.any():
         valid &= ~empty[:, None]
-    ii, jj = np.nonzero(valid)
+    ii, jj = valid.nonzero()
     row_count = np.bincount(ii, minlength=n)
-    K = int(row_count.max()) if n else 0
+    K = int(np.maximum.reduce(row_count))
     if K > geo._DENSE_ROWS:
         return None
     rows = F[ii, :, jj]                       # (C, 3): α, β, γ of the kept rows, owner-sorted
     abc = rows.T.copy()                       # (contiguous fields for the laws' gathers)
     cons = geo.PolarConstraints(ii, lower[ii, jj], abc[0], abc[1], abc[2], kind_col[jj], other_tab[ii, jj])
-    row_start = np.cumsum(row_count) - row_count
+    row_start = row_count.cumsum() - row_count
     if len(ii):
         pieces = geo._dense_envelope(cons, n, samples, row_count, row_start, K, rows)
     else:
