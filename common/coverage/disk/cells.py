@@ -29,6 +29,7 @@ them (DiskCells.masses and common.coverage.laws integrate on the exact curves).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import Sequence
@@ -164,7 +165,11 @@ def _arrays(agents: Sequence[Agent]):
         table = np.array([(*a.position, a.sensing_radius, a.uncertainty) for a in agents], float)
     except (TypeError, ValueError):
         table = None
-    if table is not None and table.shape == (len(agents), 4) and np.isfinite(table).all() and (table[:, 2] > 0).all() and (table[:, 3] >= 0).all():
+    # (a sum is finite only if every entry is: one reduction instead of isfinite + all; an
+    # overflowing sum of finite values just takes the field-by-field path, which accepts it)
+    if (table is not None and table.shape == (len(agents), 4) and len(agents)
+            and math.isfinite(np.add.reduce(table, axis=None))
+            and np.minimum.reduce(table[:, 2]) > 0 and np.minimum.reduce(table[:, 3]) >= 0):
         return table[:, :2].copy(), table[:, 2].copy(), table[:, 3].copy()
     try:
         q = np.array([a.position for a in agents], float).reshape(-1, 2)
