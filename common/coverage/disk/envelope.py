@@ -812,26 +812,33 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
             cells[i] = poly if ok else _clean(poly)
     if simple.all():
         return cells
-    # Lower chain (straight within a piece): its points at the piece starts and ends.
-    _, lo0 = piece_radii(pieces, pieces.psi0[:, None])
-    t_hi_end, lo1 = piece_radii(pieces, pieces.psi1[:, None])
-    u0 = np.stack([np.cos(pieces.psi0), np.sin(pieces.psi0)], axis=-1)
-    u1 = np.stack([np.cos(pieces.psi1), np.sin(pieces.psi1)], axis=-1)
+    # Lower chain (straight within a piece): its points at the piece starts and ends (both
+    # ends of every piece in one evaluation: column 0 the start ψ0, column 1 the end ψ1).
+    ends = np.empty((P, 2))
+    ends[:, 0] = pieces.psi0
+    ends[:, 1] = pieces.psi1
+    t_hi, t_lo = piece_radii(pieces, ends)
+    u = _unit(ends)                                   # (P, 2 ends, 2)
     q0 = origins[pieces.owner]
-    lo_start, lo_end = q0 + lo0[:, :1] * u0, q0 + lo1[:, :1] * u1
-    hi_end = q0 + t_hi_end[:, :1] * u1
-    for s, e in zip(first[~simple], stop[~simple]):
+    lo_start, lo_end = q0 + t_lo[:, :1] * u[:, 0], q0 + t_lo[:, 1:] * u[:, 1]
+    hi_end = q0 + t_hi[:, 1:] * u[:, 1]
+    for s, e in zip(first[~simple].tolist(), stop[~simple].tolist()):
         i = int(pieces.owner[s])
         p0, p1 = pieces.psi0[s:e], pieces.psi1[s:e]
         # Runs of contiguous pieces (a gap means an infeasible angular interval).
-        gap = np.flatnonzero(p0[1:] - p1[:-1] > 1e-9) + 1  # tinier gaps are rounding at a vertex
-        runs = np.split(np.arange(s, e), gap)
+        gap = (p0[1:] - p1[:-1] > 1e-9).nonzero()[0] + (s + 1)  # tinier gaps are rounding at a vertex
+        cuts = [s, *gap.tolist(), e]
+        runs = [np.arange(a, b) for a, b in zip(cuts[:-1], cuts[1:])]
         full_turn = len(runs) == 1 and p0[0] <= 1e-12 and p1[-1] >= TWO_PI - 1e-12
         if len(runs) > 1 and p0[0] <= 1e-12 and p1[-1] >= TWO_PI - 1e-12:
-            runs = [np.r_[runs[-1], runs[0]]] + runs[1:-1]  # the run across ψ = 0 is one run
+            runs = [np.concatenate((runs[-1], runs[0]))] + runs[1:-1]  # the run across ψ = 0 is one run
         polys = []
         for run in runs:
-            upper = np.concatenate([verts[vstart[j]:vstart[j] + samples[j]] for j in run])
+            a, b = int(run[0]), int(run[-1])
+            if b - a == len(run) - 1:  # consecutive pieces: their vertices are one slice
+                upper = verts[vstart[a]:vstart[b] + samples[b]]
+            else:
+                upper = np.concatenate([verts[vstart[j]:vstart[j] + samples[j]] for j in run])
             if full_turn and (pieces.lo[run] < 0).all():
                 ring = upper
             else:
@@ -843,7 +850,7 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
                 step = np.abs(ring - np.concatenate((ring[1:], ring[:1]))).max(axis=1)
                 ring = ring[step > _RING_MERGE]
             if len(ring) >= 3:
-                poly = _clean(Polygon(ring))
+                poly = _clean(shapely.polygons(ring))  # (as Polygon(ring), without its Python checks)
                 if not poly.is_empty:
                     polys.append(poly)
         if len(polys) == 1:
