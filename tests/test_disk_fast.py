@@ -16,8 +16,12 @@ SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[Healt
 
 
 @SETTINGS
-@given(disk_team(min_n=1, max_n=10), st.sampled_from(["power", "awgv"]))
-def test_published_rings_equal_the_polygons_rings(agents, scheme):
+@given(disk_team(min_n=1, max_n=10), st.sampled_from(["power", "awgv"]), st.sampled_from([1.0, 0.2]))
+def test_published_rings_equal_the_polygons_rings(agents, scheme, squeeze):
+    """squeeze 0.2: the team in a 0.2 m square, where many agents lie outside their own power
+    cell (cells with a lower chain, sent from vertex arrays when provably simple)."""
+    agents = [Agent(a.id, (squeeze * a.position[0], squeeze * a.position[1]), sensing_radius=a.sensing_radius,
+                    uncertainty=a.uncertainty) for a in agents]
     fast = coverage_step(scheme, REGION, agents)
     wire = cells_rings(fast.cells)            # vertex arrays; shapely only for non-star cells
     reference = [polygon_rings(c) for c in coverage_step(scheme, REGION, agents).cells]
@@ -34,10 +38,14 @@ def test_star_check_sends_the_usual_cells_without_shapely():
     assert state.cells._cells is None  # no polygon was built
     assert [len(parts) for parts in rings] == [1, 1, 1]
     # b's power half-plane passes 6.25 cm behind a (slack (d² + R_a² − R_b²)/2d < 0): a's cell
-    # is a cap of its disk that misses q_a, with a lower chain, so it is built with shapely
+    # is a cap of its disk that misses q_a, with a lower chain; one run whose chains provably do
+    # not cross, so it too is sent from the vertex arrays (no shapely), and still matches
     crowded = [Agent("a", (0.0, 0.0), sensing_radius=0.2), Agent("b", (0.1, 0.0), sensing_radius=0.25)]
     state = coverage_step("power", REGION, crowded)
-    assert state.cells._star_rings()[0] is None and state.cells.rings()[0][0][2] > 1e-3
+    ring, area = state.cells._star_rings()[0]
+    assert abs(ring[:, 0].max() + 0.0625) < 1e-12 and area > 1e-3  # the cap x ≤ −6.25 cm
+    assert state.cells.rings()[0][0][2] > 1e-3
+    assert state.cells._cells is None  # no polygon was built
     assert cells_rings(state.cells) == [polygon_rings(c) for c in coverage_step("power", REGION, crowded).cells]
     assert np.isfinite(state.u).all()
 

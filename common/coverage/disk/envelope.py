@@ -884,8 +884,10 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     which, verts, rel, samples, first, stop, change, simple, vcount = _upper_vertices(pieces, origins, max_step)
     owners = pieces.owner[first]
     if not simple.all():
-        for i in owners[~simple].tolist():
-            out[i] = None
+        vstart = vcount.cumsum() - vcount
+        for k in (~simple).nonzero()[0].tolist():
+            out[int(owners[k])] = _lower_chain_ring(pieces, origins, which, verts, rel, int(first[k]), int(stop[k]),
+                                                    int(vstart[k]), int(vcount[k]))
         if not simple.any():
             return out
         take = np.repeat(simple, vcount)
@@ -905,6 +907,72 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     for i, good, s, c, a in zip(owners.tolist(), ok.tolist(), vfirst.tolist(), vcount.tolist(), area.tolist()):
         out[i] = (verts[s:s + c], a) if good else None
     return out
+
+
+_LOWER_MARGIN = 1e-9  # upper vertices at least this far (in w·t) beyond their piece's lower line
+
+
+def _lower_chain_ring(pieces: PolarPieces, origins: np.ndarray, which: np.ndarray, verts: np.ndarray, rel: np.ndarray,
+                      s: int, e: int, v0: int, vn: int):
+    """pieces_to_rings for a cell that is one run of pieces over less than a full turn with a
+    lower row on every piece (an agent outside its own power cell: a cap of its disk beyond a
+    half-plane line): (the ring pieces_to_cells builds, floor frame m; area m²), or None where
+    this check cannot prove the ring simple (pieces_to_cells and shapely decide).
+
+    The ring is the upper chain, then the lower chain back.  It is simple when, seen from q_i,
+    both chains turn strictly one way (each a radial graph over the same angles; every edge
+    lies within one piece's wedge) and every upper vertex but the first lies strictly beyond
+    its piece's lower line (β x + γ y > 1 + 1e-9 about q_i), so each upper edge is beyond the
+    lower segment of its wedge: the chains meet at most at the run's two ends."""
+    p0, p1, lo = pieces.psi0[s:e], pieces.psi1[s:e], pieces.lo[s:e]
+    if np.minimum.reduce(lo) < 0 or (e - s > 1 and np.maximum.reduce(p0[1:] - p1[:-1]) > 1e-9) or (
+            p0[0] <= 1e-12 and p1[-1] >= TWO_PI - 1e-12):
+        return None
+    cons = pieces.constraints
+    hi = pieces.hi[s:e, None]
+    lo = lo[:, None]
+    # piece_radii and _unit at both ends of every piece, as pieces_to_cells (identical values)
+    ends = np.empty((e - s, 2))
+    ends[:, 0] = p0
+    ends[:, 1] = p1
+    cos_e, sin_e = np.cos(ends), np.sin(ends)
+    t_hi = 1.0 / (cons.alpha[hi] + cons.beta[hi] * cos_e + cons.gamma[hi] * sin_e)
+    t_lo = 1.0 / (cons.alpha[lo] + cons.beta[lo] * cos_e + cons.gamma[lo] * sin_e)
+    qi = origins[pieces.owner[s]]
+    n_lo = e - s + 1
+    ring = np.empty((vn + 2 + (e - s), 2))
+    ring[:vn] = verts[v0:v0 + vn]
+    ring[vn, 0] = qi[0] + t_hi[-1, 1] * cos_e[-1, 1]      # hi_end of the last piece
+    ring[vn, 1] = qi[1] + t_hi[-1, 1] * sin_e[-1, 1]
+    low = np.empty((n_lo, 2))                             # lo_start of every piece, lo_end of the last
+    low[:-1, 0] = qi[0] + t_lo[:, 0] * cos_e[:, 0]
+    low[:-1, 1] = qi[1] + t_lo[:, 0] * sin_e[:, 0]
+    low[-1, 0] = qi[0] + t_lo[-1, 1] * cos_e[-1, 1]
+    low[-1, 1] = qi[1] + t_lo[-1, 1] * sin_e[-1, 1]
+    ring[vn + 1:] = low[::-1]
+    step = np.abs(ring - np.concatenate((ring[1:], ring[:1]))).max(axis=1)
+    ring = ring[step > _RING_MERGE]
+    if len(ring) < 3:
+        return None
+    # both chains forwards about q_i: the upper one (to hi_end), then the lower one (to lo_end)
+    chains = np.empty((vn + 1 + n_lo, 2))
+    chains[:vn] = rel[v0:v0 + vn]
+    chains[vn] = (t_hi[-1, 1] * cos_e[-1, 1], t_hi[-1, 1] * sin_e[-1, 1])
+    chains[vn + 1:] = low - qi
+    x, y = chains[:, 0], chains[:, 1]
+    turn = np.arctan2(x[:-1] * y[1:] - y[:-1] * x[1:], x[:-1] * x[1:] + y[:-1] * y[1:])
+    turn[vn] = np.inf  # (from the upper chain's end to the lower chain's start: not an edge)
+    if np.minimum.reduce(turn) <= _STAR_MIN_TURN or np.minimum.reduce(np.hypot(x, y)) <= _STAR_MIN_RADIUS:
+        return None
+    if np.add.reduce(turn[:vn]) >= np.pi or np.add.reduce(turn[vn + 1:]) >= np.pi:
+        return None
+    row = pieces.lo[which[v0 + 1:v0 + vn]]
+    beyond = cons.beta[row] * rel[v0 + 1:v0 + vn, 0] + cons.gamma[row] * rel[v0 + 1:v0 + vn, 1]
+    if vn > 1 and np.minimum.reduce(beyond) <= 1.0 + _LOWER_MARGIN:
+        return None
+    rx, ry = ring[:, 0] - qi[0], ring[:, 1] - qi[1]
+    area = 0.5 * float(np.add.reduce(rx * np.concatenate((ry[1:], ry[:1])) - ry * np.concatenate((rx[1:], rx[:1]))))
+    return (ring, area) if area > 0 else None
 
 
 def _clean(poly: Polygon) -> BaseGeometry:
