@@ -594,13 +594,31 @@ def test_a_robot_sent_at_the_wall_stops_with_its_body_inside(tmp_path):
     with BodiesLab(tmp_path, {"r1": (0.0, 0.0, 0.0)}, name="wall") as lab:
         lab.wait_tracked()
         lab.drive({"r1": (0.74, 0.0)})   # in Ω ⊖ r, but the body (0.16 m ahead of the axle) is not
-        time.sleep(20.0)  # at the wall margin the guard lets a corner creep (1 cm/s, fading) for a while
-        x0 = lab.pose("r1")[0]
-        time.sleep(2.0)
-        _report(lab, f"pushed to the wall, stopped at x = {x0:.3f} m")
+        # at the wall margin the guard lets a corner creep (1 cm/s, fading) for a while: up to
+        # 20 s for it to stop, then 2 s of standing still (the same bound as a fixed 20 s + 2 s
+        # wait, judged as soon as the robot has stood 2 s by the wall)
+        t0 = time.monotonic()
+        while True:
+            x0, x1, spread = _still_window(lab, "r1", 2.0)
+            if (spread < 0.005 and x0 > 0.5) or time.monotonic() - t0 > 22.0:
+                break
+            time.sleep(0.1)
+        _report(lab, f"pushed to the wall, stopped at x = {x0:.3f} m after {time.monotonic() - t0:.1f} s")
         assert lab.contact_count() == 0 and not lab.contacts
         assert lab.wall_closest >= 0, "the body crossed the wall"
-        assert abs(lab.pose("r1")[0] - x0) < 0.005 and x0 > 0.5, "it did not stop at the wall"
+        assert abs(x1 - x0) < 0.005 and x0 > 0.5, "it did not stop at the wall"
+
+
+def _still_window(lab: BodiesLab, rid: str, window: float) -> tuple[float, float, float]:
+    """(x window s ago, x now, largest - smallest x over the window) from the true poses; a
+    spread of inf while the truth does not yet reach back the whole window."""
+    with lab.lock:
+        hist = [(t, p[rid][0]) for t, p in lab.truth if rid in p]
+    now = hist[-1][0]
+    xs = [x for t, x in hist if t >= now - window]
+    if hist[0][0] > now - window:
+        return xs[0], xs[-1], math.inf
+    return xs[0], xs[-1], max(xs) - min(xs)
 
 
 @pytest.mark.slow
@@ -627,10 +645,13 @@ def test_eight_robots_from_a_bunched_start_under_awgv_never_touch(tmp_path):
     from services.recorder.analyze import analyze_run
 
     with BodiesLab(tmp_path, {}, robots=8, name="eight", planner=True) as lab:
-        _run_planner(lab, 60)
+        # up to 60 s, ended once the planner has reported convergence for 2 s (the robots hold
+        # their targets: the spreading from the bunched start, where bodies could meet, is over)
+        duration = _run_planner(lab, 60, until=lambda: lab.loop.monitor.converged_for() >= 2.0, poll=0.2)
+        converged = lab.loop.monitor.converged_for() >= 2.0
         contacts = lab.contact_count()
         reasons = {rid: {c.reason for c in cs} for rid, cs in lab.cmds.items()}
-    _report(lab, f"eight robots, 60 s of AWGV, reasons {reasons}", contacts)
+    _report(lab, f"eight robots, {duration:.0f} s of AWGV (converged {converged}), reasons {reasons}", contacts)
     assert contacts == 0 and not lab.contacts
     assert lab.closest > 0
     report, *_ = analyze_run(tmp_path / "run.mcap", config=str(tmp_path / "lab.toml"))
