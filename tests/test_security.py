@@ -465,14 +465,35 @@ def test_the_loopback_lab_runs_under_mtls_and_the_acl(tmp_path):
     lab.fleet = Fleet(path, lab.out_dir)
     lab.lab = load_lab(path)  # the test's own monitor is the operator's console ({role} = operator)
     assert lab.lab.network.tls is not None and lab.lab.network.connect[0].startswith("tls/")
+    wanted = {("router", "main"), ("recorder", "main"), ("sim", "main"), ("tracker", "main"),
+              ("planner", "main"), ("bridge", "r1"), ("bridge", "r2"), ("bridge", "r3")}
+
+    def seen_and_driven() -> bool:
+        """What the checks below ask of the run, so the run ends as soon as it holds."""
+        snap = lab.monitor.snapshot
+        if snap is None or sorted(c.robot for c in snap.robots if not c.held) != ["r1", "r2", "r3"]:
+            return False
+        got = {(s.service, s.instance): s.counters for s in lab.monitor.bus.query_status("covfleet/tlslab/svc/*/*/status")}
+        return set(got) >= wanted and got[("planner", "main")].get("poses", 0) > 0 \
+            and got[("tracker", "main")].get("truth_received", 0) > 0 \
+            and all(got[("bridge", r)].get(c, 0) > 0 for r in ("r1", "r2", "r3")
+                    for c in ("target_received", "pose_received", "reason_drive"))
+
     with lab:
-        lab.run(12.0, settle=0.5)  # driven and seen by all, not converged: the demo's test checks that
+        # driven and seen by all, not converged (the demo's test checks that): watched (and
+        # supervised) for up to 12 s as before, ended once every check below would pass
+        t_run = time.monotonic()
+        deadline = t_run + 12.0
+        while not lab.converged and time.monotonic() < deadline:
+            lab.run(min(0.5, deadline - time.monotonic()), settle=0.5)
+            if seen_and_driven():
+                break
+        print(f"\nmTLS lab: watched {time.monotonic() - t_run:.1f} s (converged {lab.converged})")
         snap = lab.monitor.snapshot
         assert snap is not None, "no coverage snapshot reached the operator"
         assert sorted(c.robot for c in snap.robots if not c.held) == ["r1", "r2", "r3"], snap.robots
         statuses = {(s.service, s.instance): s for s in lab.monitor.bus.query_status(f"covfleet/tlslab/svc/*/*/status")}
-        assert set(statuses) >= {("router", "main"), ("recorder", "main"), ("sim", "main"), ("tracker", "main"),
-                                 ("planner", "main"), ("bridge", "r1"), ("bridge", "r2"), ("bridge", "r3")}
+        assert set(statuses) >= wanted
         for rid in ("r1", "r2", "r3"):
             bridge = statuses[("bridge", rid)].counters
             assert bridge.get("target_received", 0) > 0 and bridge.get("pose_received", 0) > 0, bridge
