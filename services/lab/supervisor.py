@@ -86,23 +86,44 @@ class Fleet:
                 raise LabStartError(f"{p.name} exited with status {code}; its log ({p.log_path}) ends:\n{p.log_tail()}")
 
     def stop(self, names: list[str] | None = None) -> dict[str, int | None]:
-        """SIGTERM each named service (default: all, in reverse start order, planner first)."""
+        """SIGTERM each named service (default: all, in reverse start order, planner first).
+
+        Neighbours in that order of one kind (the bridges) are stopped together: each has its
+        own robot and nothing between them depends on the order, and one after another cost a
+        lab of eight robots seconds at every stop."""
         order = names or [p.name for p in reversed(self.procs)]
         if names is None and "planner" in order:
             order.remove("planner")
             order.insert(0, "planner")
         codes: dict[str, int | None] = {}
-        for name in order:
-            p = self.get(name)
-            if p.popen.poll() is None:
+        for group in _groups_by_kind(order):
+            procs = [self.get(name) for name in group]
+            running = [p for p in procs if p.popen.poll() is None]
+            for p in running:
+                p.popen.send_signal(signal.SIGTERM)
+            deadline = time.monotonic() + STOP_TIMEOUT
+            for p in running:
                 try:
-                    p.popen.send_signal(signal.SIGTERM)
-                    p.popen.wait(STOP_TIMEOUT)
+                    p.popen.wait(max(0.0, deadline - time.monotonic()))
                 except subprocess.TimeoutExpired:
                     p.popen.kill()
                     p.popen.wait()
-            codes[name] = p.popen.returncode
+            for p in procs:
+                codes[p.name] = p.popen.returncode
         return codes
+
+
+def _groups_by_kind(order: list[str]) -> list[list[str]]:
+    """`order` cut into runs of neighbours of one kind ("bridge-r1", "bridge-r2" -> "bridge");
+    services of other kinds stay one per group, in order."""
+    groups: list[list[str]] = []
+    for name in order:
+        kind = name.split("-", 1)[0] if "-" in name else None
+        if groups and kind is not None and groups[-1][0].split("-", 1)[0] == kind and "-" in groups[-1][0]:
+            groups[-1].append(name)
+        else:
+            groups.append([name])
+    return groups
 
 
 def wait_for(predicate, timeout: float, what: str, fleet: Fleet) -> None:
