@@ -43,29 +43,40 @@ def constrain_step(region: Region, agents: Sequence[Agent], u: np.ndarray, dt: f
     An agent inside Ω_i^s moves along its step and stops where it would cross ∂Ω_i^s; an
     agent already outside is first projected onto Ω_i^s (nearest point).  If Ω_i^s is
     empty (r_i larger than Ω's inradius) the agent stays where it is."""
-    q = np.array([a.position for a in agents], float).reshape(-1, 2)
+    try:  # one (x, y, r) table for the usual team; anything odd is read field by field below
+        table = np.array([(*a.position, a.uncertainty) for a in agents], float)
+    except (TypeError, ValueError):
+        table = None
+    if table is not None and table.shape == (len(agents), 3):
+        q, r = table[:, :2], np.maximum(table[:, 2], 0.0)
+    else:
+        q = np.array([a.position for a in agents], float).reshape(-1, 2)
+        r = np.maximum(np.array([a.uncertainty for a in agents], float).reshape(-1), 0.0)
     step = dt * np.asarray(u, float).reshape(-1, 2)
     if step.shape != q.shape:
         raise ValueError(f"u: expected shape {q.shape}, got {np.asarray(u).shape}")
     if not np.isfinite(step).all():
         raise ValueError("u: contains non-finite values")
     normals, offsets = region.halfplanes
-    r = np.maximum(np.array([a.uncertainty for a in agents], float).reshape(-1), 0.0)
-    limit = offsets[None, :] - r[:, None]          # Ω_i^s = {n_m·x ≤ c_m − r_i} (convex Ω)
-    start = q.copy()
-    outside = ((q @ normals.T) - limit > 1e-12).any(axis=1)
-    stuck = np.zeros(len(q), bool)
-    for k in np.flatnonzero(outside):  # rare: project onto Ω_i^s first
-        p = region.nearest_point(q[k], float(r[k]))
-        if p is None:
-            stuck[k] = True
-        else:
-            start[k] = p
+    limit = offsets - r[:, None]                     # Ω_i^s = {n_m·x ≤ c_m − r_i} (convex Ω)
+    room = limit - q @ normals.T                     # (n, m) distance to each shrunk edge line
+    outside = np.flatnonzero((room < -1e-12).any(axis=1))
+    start, stuck = q, None
+    if len(outside):  # rare: project onto Ω_i^s first
+        start = q.copy()
+        stuck = np.zeros(len(q), bool)
+        for k in outside.tolist():
+            p = region.nearest_point(q[k], float(r[k]))
+            if p is None:
+                stuck[k] = True
+            else:
+                start[k] = p
+        room = limit - start @ normals.T
     rate = step @ normals.T                          # (n, m) outward speed per edge
-    room = np.maximum(limit - start @ normals.T, 0.0)
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        frac = np.where(rate > 0, room / rate, np.inf)
-    tau = np.minimum(1.0, frac.min(axis=1, initial=np.inf))
+    # the fraction of the step to each edge it moves towards (room < 0 is rounding: 0)
+    frac = np.divide(np.maximum(room, 0.0), rate, out=np.full(rate.shape, np.inf), where=rate > 0)
+    tau = frac.min(axis=1, initial=1.0)
     out = start + tau[:, None] * step
-    out[stuck] = q[stuck]
+    if stuck is not None:
+        out[stuck] = q[stuck]
     return out

@@ -444,24 +444,13 @@ def _branch_frame(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray):
 
 
 def _branch_frame_uncached(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray):
+    """_branch_frame without the cache: the pieces' end points, then _frames_from_ends."""
     cons = pieces.constraints
     r = pieces.hi[idx]
-    qi = origins[pieces.owner[idx]]
-    qj = origins[cons.other[r]]
-    d = qi - qj
-    c = 0.5 * np.hypot(d[:, 0], d[:, 1])
-    p = c / np.hypot(cons.beta[r], cons.gamma[r])  # p = c² − a² = b²
-    a = cons.alpha[r] * p
-    b = np.sqrt(p)
-    ex = d / (2.0 * c)[:, None]
-    ey = np.stack([-ex[:, 1], ex[:, 0]], axis=1)
-    centre = 0.5 * (qi + qj)
-    taus = []
-    for ang in (pieces.psi0[idx], pieces.psi1[idx]):
-        t = 1.0 / cons.w(r, ang)
-        pt = qi + t[:, None] * _unit(ang)
-        taus.append(np.arcsinh(((pt - centre) * ey).sum(axis=1) / b))
-    return centre, ex, ey, a, b, taus[0], taus[1], qi
+    psi = np.concatenate((pieces.psi0[idx], pieces.psi1[idx])).reshape(2, len(idx))
+    cs, sn = np.cos(psi), np.sin(psi)
+    w = cons.alpha[r] + cons.beta[r] * cs + cons.gamma[r] * sn
+    return _frames_from_ends(pieces, origins, idx, cs, sn, w)
 
 
 _MAX_TAU_STEP = 0.6  # hyperbola pieces are split so each Gauss panel spans at most this Δτ (5 nodes: ~1e-12)
@@ -562,21 +551,138 @@ def branch_flux(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray) -> tu
       e_i ds/‖·‖ = ((ac sinh²τ − b² cosh τ) / (2b),  (c sinh τ cosh τ + a sinh τ) / 2) dτ,
       e_j ds/‖·‖ = ((ac sinh²τ + b² cosh τ) / (2b),  (c sinh τ cosh τ − a sinh τ) / 2) dτ,
     integrated over τ in increasing order (ds > 0), with differences written without cancellation."""
-    centre, ex, ey, a, b, tau0, tau1, _ = _branch_frame(pieces, origins, idx)
-    lo, hi = np.minimum(tau0, tau1), np.maximum(tau0, tau1)
-    half, mean = 0.5 * (hi - lo), 0.5 * (hi + lo)
+    _, ex, ey, a, b, tau0, tau1, _ = _branch_frame(pieces, origins, idx)
+    return _branch_flux_terms(ex, ey, a, b, np.sqrt(a * a + b * b), tau0, tau1, np.sinh(tau0), np.sinh(tau1))
+
+
+_PAIR_TIE = 1e-15  # m: r_i + r_j below this: the pair's two branch terms cancel (skipped)
+
+
+def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
+                      uncertainty: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The constant-φ (φ ≡ 1) integrals of every cell in one pass over the pieces:
+    (area (n,) in m², flux (n, 2) in m, floor frame).
+
+    area is piece_areas summed per owner.  flux is ∫ n_i ds over the owner's disk arcs, and,
+    with `uncertainty` (the AWGV r_i, m) given, the branch terms of law (15): + branch_flux's
+    ∫ e_i/‖e_j − e_i‖ ds to the owner i and − ∫ e_j/‖e_j − e_i‖ ds to the other agent j for
+    every branch piece whose pair has r_i + r_j ≥ 1e-15 (below, the pair's terms cancel).
+    Without `uncertainty` flux is the arc term only.
+
+    Same closed forms as piece_areas and branch_flux, from one evaluation of the pieces' end
+    points (cos, sin and 1/t at ψ0 and ψ1), and one bincount for all three sums: at small n
+    a step's cost is its number of numpy calls.  Cached on `pieces` (per origins and
+    uncertainty), and so are the branch frames (_branch_frame) it computes."""
+    cache = getattr(pieces, "_uniform", None)
+    if cache is not None and cache[0] is origins and cache[1] is uncertainty:
+        return cache[2]
+    P = len(pieces.owner)
+    if P == 0:
+        out = (np.zeros(n), np.zeros((n, 2)))
+        pieces._uniform = (origins, uncertainty, out)  # type: ignore[attr-defined]
+        return out
+    cons = pieces.constraints
+    hi, lo, owner = pieces.hi, pieces.lo, pieces.owner
+    kind = cons.kind[hi]
+    psi = np.concatenate((pieces.psi0, pieces.psi1)).reshape(2, P)
+    cs, sn = np.cos(psi), np.sin(psi)
+    w = cons.alpha[hi] + cons.beta[hi] * cs + cons.gamma[hi] * sn   # (2, P) 1/t_hi at ψ0, ψ1
+    cos0, cos1, sin0, sin1 = cs[0], cs[1], sn[0], sn[1]
+    disk = kind == DISK
+    # sectors under the upper boundary: a disk arc ½R²Δψ (w0 = w1 = 1/R), a straight edge
+    # ½ t0 t1 sin Δψ; hyperbola pieces are replaced below
+    sin_d = sin1 * cos0 - cos1 * sin0
+    inv = 1.0 / (w[0] * w[1])
+    area = 0.5 * np.where(disk, pieces.psi1 - pieces.psi0, sin_d) * inv
+    # arc term ∫ n ds = R (sin ψ1 − sin ψ0, cos ψ0 − cos ψ1) on disk pieces
+    rad = np.where(disk, 1.0 / w[0], 0.0)
+    vals = np.empty((P, 3))
+    vals[:, 1] = rad * (sin1 - sin0)
+    vals[:, 2] = rad * (cos0 - cos1)
+    hyp = np.flatnonzero(kind == HYPERBOLA)
+    extra = None
+    if len(hyp):
+        frame = _frames_from_ends(pieces, origins, hyp, cs[:, hyp], sn[:, hyp], w[:, hyp])
+        _, ex, ey, a, b, tau0, tau1, _ = frame
+        if getattr(pieces, "_frames", None) is None or pieces._frames[0] is not origins:  # type: ignore[attr-defined]
+            slot = np.full(P, -1, np.int64)
+            slot[hyp] = np.arange(len(hyp))
+            pieces._frames = (origins, slot, frame, hyp)  # type: ignore[attr-defined]
+        c = np.sqrt(a * a + b * b)
+        sinh0, sinh1 = np.sinh(tau0), np.sinh(tau1)
+        area_h = 0.5 * np.abs(a * b * (tau1 - tau0) - b * c * (sinh1 - sinh0))
+        area[hyp] = area_h
+        if uncertainty is not None:
+            other = cons.other[hi[hyp]]
+            on = np.flatnonzero(uncertainty[owner[hyp]] + uncertainty[other] >= _PAIR_TIE)
+            if len(on):
+                ti, tj = _branch_flux_terms(ex[on], ey[on], a[on], b[on], c[on], tau0[on], tau1[on],
+                                            sinh0[on], sinh1[on])
+                vals[hyp[on], 1:] = ti
+                extra = (other[on], -tj)
+    low = np.flatnonzero(lo >= 0)
+    if len(low):  # minus the triangle under the lower (straight) boundary
+        rl = lo[low]
+        c0, c1, s0, s1 = cos0[low], cos1[low], sin0[low], sin1[low]
+        wl0 = cons.alpha[rl] + cons.beta[rl] * c0 + cons.gamma[rl] * s0
+        wl1 = cons.alpha[rl] + cons.beta[rl] * c1 + cons.gamma[rl] * s1
+        area[low] -= 0.5 * np.abs(s1 * c0 - c1 * s0) / (wl0 * wl1)
+    vals[:, 0] = area
+    target = owner
+    if extra is not None:
+        target = np.concatenate((owner, extra[0]))
+        vals = np.concatenate((vals, np.concatenate((np.zeros((len(extra[0]), 1)), extra[1]), axis=1)))
+    idx = (3 * target)[:, None] + _COLUMNS3
+    sums = np.bincount(idx.ravel(), weights=vals.ravel(), minlength=3 * n).reshape(n, 3)
+    out = (sums[:, 0], sums[:, 1:])
+    pieces._uniform = (origins, uncertainty, out)  # type: ignore[attr-defined]
+    return out
+
+
+_COLUMNS3 = np.arange(3)
+_COLUMNS3.setflags(write=False)
+
+
+def _frames_from_ends(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray, cs: np.ndarray, sn: np.ndarray,
+                      w: np.ndarray):
+    """_branch_frame_uncached of the hyperbola pieces idx from their end points already
+    evaluated: cs, sn (2, k) cos, sin of ψ0 (row 0) and ψ1 (row 1), w (2, k) 1/t there.
+
+    With the focus q_i = centre + c ex, a ray point q_i + t u is at (q_i + t u − centre)·ey
+    = t (u·ey) across the axis (ex ⊥ ey), so τ = arcsinh(t (u·ey) / b)."""
+    cons = pieces.constraints
+    r = pieces.hi[idx]
+    qi = origins[pieces.owner[idx]]
+    qj = origins[cons.other[r]]
+    d = qi - qj
+    c = 0.5 * np.hypot(d[:, 0], d[:, 1])
+    p = c / np.hypot(cons.beta[r], cons.gamma[r])  # p = c² − a² = b²
+    a = cons.alpha[r] * p
+    b = np.sqrt(p)
+    ex = d / (2.0 * c)[:, None]
+    ey = np.empty_like(ex)
+    ey[:, 0] = -ex[:, 1]
+    ey[:, 1] = ex[:, 0]
+    across = (ex[:, 0] * sn - ex[:, 1] * cs) / (w * b)  # (2, k): t (u·ey) / b
+    tau = np.arcsinh(across)
+    return 0.5 * (qi + qj), ex, ey, a, b, tau[0], tau[1], qi
+
+
+def _branch_flux_terms(ex, ey, a, b, c, tau0, tau1, sinh0, sinh1):
+    """branch_flux's closed forms (see there) from the frame and sinh of the τ ends."""
+    half, mean = 0.5 * np.abs(tau1 - tau0), 0.5 * (tau0 + tau1)  # over τ in increasing order
     sh_half = np.sinh(half)
     d_sinh = 2.0 * np.cosh(mean) * sh_half                 # sinh hi − sinh lo
-    d_cosh = 2.0 * np.sinh(mean) * sh_half                 # cosh hi − cosh lo
-    d_sinh2 = d_sinh * (np.sinh(hi) + np.sinh(lo))         # sinh² hi − sinh² lo
-    # ∫ sinh² dτ = ½[sinh τ cosh τ − τ] = ½[cosh 2m sinh 2h − 2h] = ½[(sinh 2h − 2h) + 2 sinh 2h sinh² m]
+    sh_mean = np.sinh(mean)
+    d_cosh = 2.0 * sh_mean * sh_half                       # cosh hi − cosh lo
+    d_sinh2 = d_sinh * (sinh0 + sinh1)                     # sinh² hi − sinh² lo
     two_h = 2.0 * half
-    d_sq = 0.5 * (_sinh_minus_x(two_h) + 2.0 * np.sinh(two_h) * np.sinh(mean) ** 2)
-    c = np.sqrt(a * a + b * b)
+    d_sq = 0.5 * (_sinh_minus_x(two_h) + 2.0 * np.sinh(two_h) * sh_mean ** 2)
     common_x = a * c * d_sq / (2.0 * b)
-    y_c = 0.25 * c * d_sinh2                                # ∫ c sinh cosh / 2 = c Δ(sinh²)/4
-    ti = (common_x - 0.5 * b * d_sinh)[:, None] * ex + (y_c + 0.5 * a * d_cosh)[:, None] * ey
-    tj = (common_x + 0.5 * b * d_sinh)[:, None] * ex + (y_c - 0.5 * a * d_cosh)[:, None] * ey
+    y_c = 0.25 * c * d_sinh2
+    bx, ay = 0.5 * b * d_sinh, 0.5 * a * d_cosh
+    ti = (common_x - bx)[:, None] * ex + (y_c + ay)[:, None] * ey
+    tj = (common_x + bx)[:, None] * ex + (y_c - ay)[:, None] * ey
     return ti, tj
 
 
@@ -595,8 +701,9 @@ def piece_masses(pieces: PolarPieces, origins: np.ndarray, n: int, density, node
     if len(pieces.owner) == 0:
         return np.zeros(n)
     if getattr(density, "is_uniform", False):
-        value = uniform_value(density)
-        return value * np.bincount(pieces.owner, weights=piece_areas(pieces, origins), minlength=n)
+        cache = getattr(pieces, "_uniform", None)  # the laws' pass has the areas too
+        area = cache[2][0] if cache is not None and cache[0] is origins else uniform_integrals(pieces, origins, n)[0]
+        return uniform_value(density) * area
     x, wq = gauss_legendre(nodes)
     piece, v, wv, B, dB = upper_nodes(pieces, origins, nodes)
     if not getattr(density, "is_uniform", False):

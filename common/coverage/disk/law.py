@@ -113,39 +113,24 @@ def disk_law(cells: DiskCells, density: Density = UNIFORM, nodes: int = 5) -> np
     grad = np.zeros((n, 2))
     if len(p.owner) == 0:
         return grad
-    kind = p.constraints.kind[p.hi]
     q0 = cells.positions
-    # Arc term: the sensing circle translates with q_i, so its normal speed is n·δ.
     if getattr(density, "is_uniform", False):
-        # constant φ: ∫ n ds over an arc of radius R from ψ0 to ψ1 is R (sin ψ1 − sin ψ0, cos ψ0 − cos ψ1)
-        arcs = np.flatnonzero(kind == geo.DISK)
-        if len(arcs):
-            value = geo.uniform_value(density)
-            R = value / p.constraints.alpha[p.hi[arcs]]
-            psi0, psi1 = p.psi0[arcs], p.psi1[arcs]
-            arc = np.empty((len(arcs), 2))
-            arc[:, 0] = R * (np.sin(psi1) - np.sin(psi0))
-            arc[:, 1] = R * (np.cos(psi0) - np.cos(psi1))
-            np.add.at(grad, p.owner[arcs], arc)
-    else:
-        idx, q, nds, _ = geo.boundary_nodes(p, q0, kind == geo.DISK, nodes)
-        if len(idx):
-            np.add.at(grad, p.owner[idx], (np.asarray(_phi(density, q))[..., None] * nds).sum(axis=1))
+        # constant φ: closed forms (arcs: R (sin ψ1 − sin ψ0, cos ψ0 − cos ψ1); branches:
+        # envelope.branch_flux), with the masses' areas in the same pass
+        r = cells.uncertainty if cells.scheme == "awgv" else None
+        return geo.uniform_value(density) * geo.uniform_integrals(p, q0, n, r)[1]
+    kind = p.constraints.kind[p.hi]
+    # Arc term: the sensing circle translates with q_i, so its normal speed is n·δ.
+    idx, q, nds, _ = geo.boundary_nodes(p, q0, kind == geo.DISK, nodes)
+    if len(idx):
+        np.add.at(grad, p.owner[idx], (np.asarray(_phi(density, q))[..., None] * nds).sum(axis=1))
     if cells.scheme == "awgv":
         # When r_i + r_j = 0 the branches ∂H_ij and ∂H_ji coincide (no neutral strip) and the
         # two terms of the pair cancel exactly; skip them (they grow like 1/‖q_i − q_j‖).
         r = cells.uncertainty
         hyp = kind == geo.HYPERBOLA
         partner = np.where(hyp, p.constraints.other[p.hi], 0)
-        hyp &= r[p.owner] + r[partner] >= 1e-15
-        if getattr(density, "is_uniform", False):
-            idx = np.flatnonzero(hyp)
-            if len(idx):
-                value = geo.uniform_value(density)
-                ti, tj = geo.branch_flux(p, q0, idx)
-                np.add.at(grad, p.owner[idx], value * ti)                       # G_i's own branch
-                np.add.at(grad, p.constraints.other[p.hi[idx]], -value * tj)    # moves with q_j too
-            return grad
+        hyp &= r[p.owner] + r[partner] >= geo._PAIR_TIE
         idx, q, _, ds = geo.boundary_nodes(p, q0, hyp, nodes)
         if len(idx):
             owner = p.owner[idx]
@@ -192,8 +177,8 @@ def disk_state(scheme: DiskScheme, region: Region, agents: Sequence[Agent], dens
     n = len(agents)
     samples = samples or angular_samples(density, agents)
     limited = disk_cells(scheme, region, agents, limited=True, samples=samples)
-    mass = limited.masses(density)
     grad = disk_law(limited, density)
+    mass = limited.masses(density)  # (constant φ: the areas from the laws' pass)
     H = float(mass.sum())
     full = LazyCells(lambda: disk_cells(scheme, region, agents, limited=False, samples=samples).polygons()) \
         if full_cells else None
