@@ -73,8 +73,10 @@ def constrain_step(region: Region, agents: Sequence[Agent], u: np.ndarray, dt: f
                 start[k] = p
         room = limit - start @ normals.T
     rate = step @ normals.T                          # (n, m) outward speed per edge
-    # the fraction of the step to each edge it moves towards (room < 0 is rounding: 0)
-    frac = np.divide(np.maximum(room, 0.0), rate, out=np.full(rate.shape, np.inf), where=rate > 0)
+    # the fraction of the step to each edge it would cross within the step (room < 0 is
+    # rounding: 0); only those (rate > room, so room / rate < 1: no overflow) can shorten it
+    room = np.maximum(room, 0.0)
+    frac = np.divide(room, rate, out=np.full(rate.shape, np.inf), where=rate > room)
     tau = frac.min(axis=1, initial=1.0)
     out = start + tau[:, None] * step
     if stuck is not None:

@@ -450,7 +450,7 @@ def _branch_frame_uncached(pieces: PolarPieces, origins: np.ndarray, idx: np.nda
     psi = np.concatenate((pieces.psi0[idx], pieces.psi1[idx])).reshape(2, len(idx))
     cs, sn = np.cos(psi), np.sin(psi)
     w = cons.alpha[r] + cons.beta[r] * cs + cons.gamma[r] * sn
-    return _frames_from_ends(pieces, origins, idx, cs, sn, w)
+    return _frames_from_ends(pieces, origins, idx, cs, sn, w)[0]
 
 
 _MAX_TAU_STEP = 0.6  # hyperbola pieces are split so each Gauss panel spans at most this Δτ (5 nodes: ~1e-12)
@@ -551,8 +551,10 @@ def branch_flux(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray) -> tu
       e_i ds/‖·‖ = ((ac sinh²τ − b² cosh τ) / (2b),  (c sinh τ cosh τ + a sinh τ) / 2) dτ,
       e_j ds/‖·‖ = ((ac sinh²τ + b² cosh τ) / (2b),  (c sinh τ cosh τ − a sinh τ) / 2) dτ,
     integrated over τ in increasing order (ds > 0), with differences written without cancellation."""
-    _, ex, ey, a, b, tau0, tau1, _ = _branch_frame(pieces, origins, idx)
-    return _branch_flux_terms(ex, ey, a, b, np.sqrt(a * a + b * b), tau0, tau1, np.sinh(tau0), np.sinh(tau1))
+    _, ex, _, a, b, tau0, tau1, _ = _branch_frame(pieces, origins, idx)
+    ti, tj = _branch_flux_terms(np.ascontiguousarray(ex).view(complex)[:, 0], a, b, np.sqrt(a * a + b * b), tau0, tau1,
+                                np.sinh(tau0), np.sinh(tau1))
+    return ti.view(float).reshape(-1, 2), tj.view(float).reshape(-1, 2)
 
 
 _PAIR_TIE = 1e-15  # m: r_i + r_j below this: the pair's two branch terms cancel (skipped)
@@ -584,69 +586,62 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
     cons = pieces.constraints
     hi, lo, owner = pieces.hi, pieces.lo, pieces.owner
     kind = cons.kind[hi]
-    psi = np.concatenate((pieces.psi0, pieces.psi1)).reshape(2, P)
-    cs, sn = np.cos(psi), np.sin(psi)
+    # end points as complex numbers: e = exp(iψ) at ψ0 (row 0) and ψ1 (row 1)
+    e = np.exp(1j * np.concatenate((pieces.psi0, pieces.psi1)).reshape(2, P))
+    cs, sn = e.real, e.imag
     w = cons.alpha[hi] + cons.beta[hi] * cs + cons.gamma[hi] * sn   # (2, P) 1/t_hi at ψ0, ψ1
-    cos0, cos1, sin0, sin1 = cs[0], cs[1], sn[0], sn[1]
     disk = kind == DISK
     # sectors under the upper boundary: a disk arc ½R²Δψ (w0 = w1 = 1/R), a straight edge
-    # ½ t0 t1 sin Δψ; hyperbola pieces are replaced below
-    sin_d = sin1 * cos0 - cos1 * sin0
-    inv = 1.0 / (w[0] * w[1])
-    area = 0.5 * np.where(disk, pieces.psi1 - pieces.psi0, sin_d) * inv
-    # arc term ∫ n ds = R (sin ψ1 − sin ψ0, cos ψ0 − cos ψ1) on disk pieces
-    rad = np.where(disk, 1.0 / w[0], 0.0)
-    vals = np.empty((P, 3))
-    vals[:, 1] = rad * (sin1 - sin0)
-    vals[:, 2] = rad * (cos0 - cos1)
+    # ½ t0 t1 sin Δψ (Im(e1 ē0) = sin Δψ); hyperbola pieces are replaced below
+    sin_d = (e[1] * e[0].conj()).imag
+    area = 0.5 * np.where(disk, pieces.psi1 - pieces.psi0, sin_d) / (w[0] * w[1])
+    # arc term ∫ n ds = R (sin ψ1 − sin ψ0, cos ψ0 − cos ψ1) = −iR (e1 − e0) on disk pieces
+    flux = (e[1] - e[0]) * np.where(disk, -1j / w[0], 0.0)
     hyp = np.flatnonzero(kind == HYPERBOLA)
-    extra = None
+    to_other = None
     if len(hyp):
-        frame = _frames_from_ends(pieces, origins, hyp, cs[:, hyp], sn[:, hyp], w[:, hyp])
-        _, ex, ey, a, b, tau0, tau1, _ = frame
+        frame, c = _frames_from_ends(pieces, origins, hyp, cs[:, hyp], sn[:, hyp], w[:, hyp])
+        _, ex, _, a, b, tau0, tau1, _ = frame
         if getattr(pieces, "_frames", None) is None or pieces._frames[0] is not origins:  # type: ignore[attr-defined]
             slot = np.full(P, -1, np.int64)
             slot[hyp] = np.arange(len(hyp))
             pieces._frames = (origins, slot, frame, hyp)  # type: ignore[attr-defined]
-        c = np.sqrt(a * a + b * b)
         sinh0, sinh1 = np.sinh(tau0), np.sinh(tau1)
-        area_h = 0.5 * np.abs(a * b * (tau1 - tau0) - b * c * (sinh1 - sinh0))
-        area[hyp] = area_h
+        area[hyp] = 0.5 * b * np.abs(a * (tau1 - tau0) - c * (sinh1 - sinh0))
         if uncertainty is not None:
             other = cons.other[hi[hyp]]
-            on = np.flatnonzero(uncertainty[owner[hyp]] + uncertainty[other] >= _PAIR_TIE)
-            if len(on):
-                ti, tj = _branch_flux_terms(ex[on], ey[on], a[on], b[on], c[on], tau0[on], tau1[on],
-                                            sinh0[on], sinh1[on])
-                vals[hyp[on], 1:] = ti
-                extra = (other[on], -tj)
+            on = uncertainty[owner[hyp]] + uncertainty[other] >= _PAIR_TIE
+            if not on.all():
+                on = np.flatnonzero(on)
+                hyp, other, ex, a, b, c, tau0, tau1, sinh0, sinh1 = (
+                    x[on] for x in (hyp, other, ex, a, b, c, tau0, tau1, sinh0, sinh1))
+            if len(hyp):
+                ti, tj = _branch_flux_terms(ex.view(complex)[:, 0], a, b, c, tau0, tau1, sinh0, sinh1)
+                flux[hyp] = ti
+                to_other = (other, -tj)
     low = np.flatnonzero(lo >= 0)
     if len(low):  # minus the triangle under the lower (straight) boundary
         rl = lo[low]
-        c0, c1, s0, s1 = cos0[low], cos1[low], sin0[low], sin1[low]
-        wl0 = cons.alpha[rl] + cons.beta[rl] * c0 + cons.gamma[rl] * s0
-        wl1 = cons.alpha[rl] + cons.beta[rl] * c1 + cons.gamma[rl] * s1
-        area[low] -= 0.5 * np.abs(s1 * c0 - c1 * s0) / (wl0 * wl1)
-    vals[:, 0] = area
-    target = owner
-    if extra is not None:
-        target = np.concatenate((owner, extra[0]))
-        vals = np.concatenate((vals, np.concatenate((np.zeros((len(extra[0]), 1)), extra[1]), axis=1)))
-    idx = (3 * target)[:, None] + _COLUMNS3
-    sums = np.bincount(idx.ravel(), weights=vals.ravel(), minlength=3 * n).reshape(n, 3)
-    out = (sums[:, 0], sums[:, 1:])
+        el = e[:, low]
+        wl = cons.alpha[rl] + cons.beta[rl] * el.real + cons.gamma[rl] * el.imag
+        area[low] -= 0.5 * np.abs((el[1] * el[0].conj()).imag) / (wl[0] * wl[1])
+    if to_other is not None:
+        target, flux = np.concatenate((owner, to_other[0])), np.concatenate((flux, to_other[1]))
+    else:
+        target = owner
+    grad = np.empty((n, 2))
+    grad[:, 0] = np.bincount(target, weights=flux.real, minlength=n)
+    grad[:, 1] = np.bincount(target, weights=flux.imag, minlength=n)
+    out = (np.bincount(owner, weights=area, minlength=n), grad)
     pieces._uniform = (origins, uncertainty, out)  # type: ignore[attr-defined]
     return out
-
-
-_COLUMNS3 = np.arange(3)
-_COLUMNS3.setflags(write=False)
 
 
 def _frames_from_ends(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray, cs: np.ndarray, sn: np.ndarray,
                       w: np.ndarray):
     """_branch_frame_uncached of the hyperbola pieces idx from their end points already
     evaluated: cs, sn (2, k) cos, sin of ψ0 (row 0) and ψ1 (row 1), w (2, k) 1/t there.
+    Returns (the frame, c = ‖q_i − q_j‖/2 (k,) m).
 
     With the focus q_i = centre + c ex, a ray point q_i + t u is at (q_i + t u − centre)·ey
     = t (u·ey) across the axis (ex ⊥ ey), so τ = arcsinh(t (u·ey) / b)."""
@@ -655,35 +650,31 @@ def _frames_from_ends(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray,
     qi = origins[pieces.owner[idx]]
     qj = origins[cons.other[r]]
     d = qi - qj
-    c = 0.5 * np.hypot(d[:, 0], d[:, 1])
+    dist = np.hypot(d[:, 0], d[:, 1])
+    c = 0.5 * dist
     p = c / np.hypot(cons.beta[r], cons.gamma[r])  # p = c² − a² = b²
     a = cons.alpha[r] * p
     b = np.sqrt(p)
-    ex = d / (2.0 * c)[:, None]
-    ey = np.empty_like(ex)
-    ey[:, 0] = -ex[:, 1]
-    ey[:, 1] = ex[:, 0]
-    across = (ex[:, 0] * sn - ex[:, 1] * cs) / (w * b)  # (2, k): t (u·ey) / b
-    tau = np.arcsinh(across)
-    return 0.5 * (qi + qj), ex, ey, a, b, tau[0], tau[1], qi
+    ex = d / dist[:, None]
+    ey = ex[:, ::-1] * _TURN
+    tau = np.arcsinh((ex[:, 0] * sn - ex[:, 1] * cs) / (w * b))  # (2, k): t (u·ey) / b
+    return (0.5 * (qi + qj), ex, ey, a, b, tau[0], tau[1], qi), c
 
 
-def _branch_flux_terms(ex, ey, a, b, c, tau0, tau1, sinh0, sinh1):
-    """branch_flux's closed forms (see there) from the frame and sinh of the τ ends."""
+def _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1):
+    """branch_flux's closed forms (see there) from the frame (ex as complex numbers) and sinh
+    of the τ ends: (∫ e_i/‖e_j − e_i‖ ds, ∫ e_j/‖e_j − e_i‖ ds) as complex numbers x + iy (m)."""
     half, mean = 0.5 * np.abs(tau1 - tau0), 0.5 * (tau0 + tau1)  # over τ in increasing order
     sh_half = np.sinh(half)
     d_sinh = 2.0 * np.cosh(mean) * sh_half                 # sinh hi − sinh lo
     sh_mean = np.sinh(mean)
     d_cosh = 2.0 * sh_mean * sh_half                       # cosh hi − cosh lo
-    d_sinh2 = d_sinh * (sinh0 + sinh1)                     # sinh² hi − sinh² lo
     two_h = 2.0 * half
     d_sq = 0.5 * (_sinh_minus_x(two_h) + 2.0 * np.sinh(two_h) * sh_mean ** 2)
-    common_x = a * c * d_sq / (2.0 * b)
-    y_c = 0.25 * c * d_sinh2
-    bx, ay = 0.5 * b * d_sinh, 0.5 * a * d_cosh
-    ti = (common_x - bx)[:, None] * ex + (y_c + ay)[:, None] * ey
-    tj = (common_x + bx)[:, None] * ex + (y_c - ay)[:, None] * ey
-    return ti, tj
+    # in the frame (ex, ey = i ex): common part ac ∫sinh²/(2b) + i c Δ(sinh²)/4, ± (b Δsinh/2 − i a Δcosh/2)
+    common = (a * c * d_sq / (2.0 * b) + 0.25j * c * d_sinh * (sinh0 + sinh1)) * ex
+    pm = (0.5 * b * d_sinh - 0.5j * a * d_cosh) * ex
+    return common - pm, common + pm
 
 
 def _chord_ends(cons: PolarConstraints, rows: np.ndarray, psi0: np.ndarray, psi1: np.ndarray):

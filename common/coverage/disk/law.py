@@ -159,7 +159,10 @@ def angular_samples(density: Density, agents: Sequence[Agent], base: int = 8) ->
 
 
 def _gains(agents: Sequence[Agent]) -> np.ndarray:
+    """α_i (n,) of the agents; a non-finite gain raises ValueError naming the agent."""
     gains = np.array([a.gain for a in agents], float).reshape(-1)
+    if math.isfinite(gains.sum()):  # (one reduce: a NaN or inf anywhere makes the sum non-finite)
+        return gains
     bad = ~np.isfinite(gains)
     if bad.any():
         k = int(np.argmax(bad))
