@@ -597,7 +597,7 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
     area = 0.5 * np.where(disk, pieces.psi1 - pieces.psi0, sin_d) / (w[0] * w[1])
     # arc term ∫ n ds = R (sin ψ1 − sin ψ0, cos ψ0 − cos ψ1) = −iR (e1 − e0) on disk pieces
     flux = (e[1] - e[0]) * np.where(disk, -1j / w[0], 0.0)
-    hyp = np.flatnonzero(kind == HYPERBOLA)
+    hyp = (kind == HYPERBOLA).nonzero()[0]
     to_other = None
     if len(hyp):
         frame, c = _frames_from_ends(pieces, origins, hyp, cs[:, hyp], sn[:, hyp], w[:, hyp])
@@ -619,7 +619,7 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
                 ti, tj = _branch_flux_terms(ex.view(complex)[:, 0], a, b, c, tau0, tau1, sinh0, sinh1)
                 flux[hyp] = ti
                 to_other = (other, -tj)
-    low = np.flatnonzero(lo >= 0)
+    low = (lo >= 0).nonzero()[0]
     if len(low):  # minus the triangle under the lower (straight) boundary
         rl = lo[low]
         el = e[:, low]
