@@ -761,29 +761,31 @@ def _upper_vertices(pieces: PolarPieces, origins: np.ndarray, max_step: float):
     rel[:, 0] = t * cos_p
     rel[:, 1] = t * sin_p
     if any_hyp:
-        slot = np.full(P, -1, np.int64)
-        slot[hyp_idx] = np.arange(len(hyp_idx))
-        on = np.flatnonzero(hyp[which])
+        slot = pieces._frames[1]  # type: ignore[attr-defined]  (set by _branch_frame above)
+        on = hyp[which].nonzero()[0]
         f = slot[which[on]]
-        tau = t0[f] + (t1[f] - t0[f]) * frac[on]
+        # complex numbers x + iy, ey = i ex: B(τ) = (centre − q_i) + (a cosh τ + i b sinh τ) ex,
+        # per piece first, then gathered per vertex
+        E = np.ascontiguousarray(ex).view(complex)[:, 0]
+        A, Bi = a * E, 1j * b * E
+        dt = t1 - t0
+        tau = t0[f] + dt[f] * frac[on]
         ch, sh = np.cosh(tau), np.sinh(tau)
-        ach, bsh = (a[f] * ch)[:, None], (b[f] * sh)[:, None]
-        B = (centre[f] - qi[f]) + ach * ex[f] + bsh * ey[f]
-        rel[on] = B
+        Z = np.ascontiguousarray(centre - qi).view(complex)[:, 0][f] + A[f] * ch + Bi[f] * sh
+        rel[on] = Z.view(float).reshape(-1, 2)
         cav = concave[which[on]]
         if cav.any():
             # on concave pieces vertex k (k ≥ 1) is the meeting point of the tangents at k−1 and k
-            dB = ((a[f] * sh)[:, None] * ex[f] + (b[f] * ch)[:, None] * ey[f]) * (t1[f] - t0[f])[:, None]
-            kk = k[on]
-            inner = np.flatnonzero(cav & (kk < splits[which[on]]))  # sample k with a successor in its piece
+            dZ = (A[f] * sh + Bi[f] * ch) * dt[f]
+            inner = (cav & (k[on] < splits[which[on]])).nonzero()[0]  # sample k with a successor in its piece
             nxt = inner + 1
-            T0, T1 = dB[inner], dB[nxt]
-            den = _cross(T0, T1)
+            T0, T1 = dZ[inner], dZ[nxt]
+            Zi, Zn = Z[inner], Z[nxt]
+            den = (T0.conj() * T1).imag                  # T0 × T1
             with np.errstate(divide="ignore", invalid="ignore"):
-                s = _cross(B[nxt] - B[inner], T1) / den
-            X = np.where((np.abs(den) > 1e-300)[:, None] & np.isfinite(s)[:, None], B[inner] + s[:, None] * T0,
-                         0.5 * (B[inner] + B[nxt]))
-            rel[on[nxt]] = X
+                s = ((Zn - Zi).conj() * T1).imag / den   # (Zn − Zi) × T1 / (T0 × T1)
+            X = np.where((np.abs(den) > 1e-300) & np.isfinite(s), Zi + s * T0, 0.5 * (Zi + Zn))
+            rel[on[nxt]] = X.view(float).reshape(-1, 2)
     own = pieces.owner
     verts = origins[own[which]] + rel
     change = own[1:] != own[:-1]
