@@ -64,3 +64,39 @@ def test_dense_envelope_gives_the_flat_reference_pieces(agents, scheme):
     ref = DiskCells(scheme, True, cells.positions, cells.radii, flat, cells.pairs, cells.empty, cells.uncertainty)
     assert np.allclose(cells.masses(UNIFORM), ref.masses(UNIFORM), rtol=0, atol=1e-13)
     assert np.allclose(disk_law(cells, UNIFORM), disk_law(ref, UNIFORM), rtol=0, atol=1e-11)
+
+
+@SETTINGS
+@given(disk_team(min_n=1, max_n=10), st.sampled_from(["power", "awgv"]))
+def test_one_pass_uniform_integrals_equal_the_per_piece_references(agents, scheme):
+    """envelope.uniform_integrals (areas, arc and branch fluxes from one evaluation of the
+    pieces' ends, one bincount per sum) gives piece_areas summed per agent and the laws that
+    branch_flux and the arcs' closed form give piece by piece, and the laws the Gauss
+    quadrature gives for the same φ ≡ 1 passed as a non-uniform density."""
+    from common.coverage.density import UNIFORM, from_callable
+    from common.coverage.disk import envelope as geo
+    from common.coverage.disk.cells import disk_cells
+    from common.coverage.disk.law import disk_law
+
+    cells = disk_cells(scheme, REGION, agents)
+    p, q, n = cells.pieces, cells.positions, len(agents)
+    area, flux = geo.uniform_integrals(p, q, n, cells.uncertainty if scheme == "awgv" else None)
+    assert np.allclose(area, np.bincount(p.owner, weights=geo.piece_areas(p, q), minlength=n), rtol=0, atol=1e-13)
+    kind = p.constraints.kind[p.hi]
+    ref = np.zeros((n, 2))
+    arcs = np.flatnonzero(kind == geo.DISK)
+    R = 1.0 / p.constraints.alpha[p.hi[arcs]]
+    np.add.at(ref, p.owner[arcs], R[:, None] * np.stack([np.sin(p.psi1[arcs]) - np.sin(p.psi0[arcs]),
+                                                          np.cos(p.psi0[arcs]) - np.cos(p.psi1[arcs])], axis=1))
+    if scheme == "awgv":
+        other = p.constraints.other[p.hi]
+        hyp = np.flatnonzero((kind == geo.HYPERBOLA) & (cells.uncertainty[p.owner] + cells.uncertainty[np.where(
+            kind == geo.HYPERBOLA, other, 0)] >= 1e-15))
+        if len(hyp):
+            ti, tj = geo.branch_flux(p, q, hyp)
+            np.add.at(ref, p.owner[hyp], ti)
+            np.add.at(ref, other[hyp], -tj)
+    assert np.allclose(flux, ref, rtol=0, atol=1e-12)
+    assert np.allclose(disk_law(cells, UNIFORM), ref, rtol=0, atol=1e-12)
+    quadrature = disk_law(disk_cells(scheme, REGION, agents), from_callable(lambda pts: np.ones(len(pts))))
+    assert np.allclose(flux, quadrature, rtol=0, atol=1e-9), np.abs(flux - quadrature).max()
