@@ -20,6 +20,7 @@ constraints), and boundary integrals / masses are Gauss–Legendre sums over the
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -730,7 +731,19 @@ def _upper_vertices(pieces: PolarPieces, origins: np.ndarray, max_step: float):
     Arcs and straight edges: vertices on the rays ψ = ψ0 + k Δψ/m (k < m; straight pieces
     m = 1, their start), at t = 1/w_hi(ψ).  Branches: every Δτ ≤ 0.08 in the hyperbolic
     parameter, as chords on their convex side and as intersections of consecutive tangents
-    on the non-convex side (a < 0)."""
+    on the non-convex side (a < 0).
+
+    Cached on `pieces` (per origins and max_step; the arrays are read, never written): the
+    rings, the run rings and the polygons of the same step share one pass."""
+    cache = getattr(pieces, "_upper", None)
+    if cache is not None and cache[0] is origins and cache[1] == max_step:
+        return cache[2]
+    out = _upper_vertices_uncached(pieces, origins, max_step)
+    pieces._upper = (origins, max_step, out)  # type: ignore[attr-defined]
+    return out
+
+
+def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step: float):
     P = len(pieces.owner)
     cons = pieces.constraints
     hi = pieces.hi
@@ -919,6 +932,58 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     for i, good, s, c, a in zip(owners.tolist(), ok.tolist(), vfirst.tolist(), vcount.tolist(), area.tolist()):
         out[i] = (verts[s:s + c], a) if good else None
     return out
+
+
+def pieces_to_run_rings(pieces: PolarPieces, origins: np.ndarray, owners: Sequence[int],
+                        max_step: float = TWO_PI / 64) -> list:
+    """For cells that pieces_to_rings leaves to shapely (None there), per owner in `owners`:
+    (exterior (k, 2), area m²) when the cell is one run of pieces (one angular window, e.g.
+    an agent outside its own power cell: a lower chain) whose ring, exactly pieces_to_cells'
+    (upper chain, its end, the lower chain back, points closer than 1e-12 m to the next
+    merged), is provably simple: star-shaped about the mean of its vertices by the check of
+    pieces_to_rings (every vertex ≥ 1 µm from it, polar angle strictly increasing through
+    one turn), which every convex cell (all power cells) passes; else None (pieces_to_cells)."""
+    result: list = [None] * len(owners)
+    if len(pieces.owner) == 0 or not len(owners):
+        return result
+    which, verts, _, samples, first, stop, _, _ = _upper_vertices(pieces, origins, max_step)
+    where = {int(i): k for k, i in enumerate(owners)}
+    # the lower chain's ends exactly as pieces_to_cells computes them (all pieces, same calls)
+    _, lo0 = piece_radii(pieces, pieces.psi0[:, None])
+    t_hi_end, lo1 = piece_radii(pieces, pieces.psi1[:, None])
+    u0 = np.stack([np.cos(pieces.psi0), np.sin(pieces.psi0)], axis=-1)
+    u1 = np.stack([np.cos(pieces.psi1), np.sin(pieces.psi1)], axis=-1)
+    q0 = origins[pieces.owner]
+    lo_start, lo_end = q0 + lo0[:, :1] * u0, q0 + lo1[:, :1] * u1
+    hi_end = q0 + t_hi_end[:, :1] * u1
+    vstart = np.cumsum(samples) - samples
+    for s, e in zip(first.tolist(), stop.tolist()):
+        slot = where.get(int(pieces.owner[s]))
+        if slot is None:
+            continue
+        p0, p1 = pieces.psi0[s:e], pieces.psi1[s:e]
+        gap = np.flatnonzero(p0[1:] - p1[:-1] > 1e-9) + 1
+        runs = np.split(np.arange(s, e), gap)
+        wraps = p0[0] <= 1e-12 and p1[-1] >= TWO_PI - 1e-12
+        if len(runs) == 2 and wraps:
+            runs = [np.r_[runs[1], runs[0]]]  # the run across ψ = 0 is one run
+        elif len(runs) != 1 or wraps:
+            continue  # several parts, or a full turn: pieces_to_cells
+        run = runs[0]
+        upper = np.concatenate([verts[vstart[j]:vstart[j] + samples[j]] for j in run.tolist()])
+        ring = np.concatenate((upper, hi_end[run[-1:]], lo_end[run[-1:]], lo_start[run[::-1]]))
+        step = np.abs(ring - np.concatenate((ring[1:], ring[:1]))).max(axis=1)
+        ring = ring[step > _RING_MERGE]
+        if len(ring) < 3:
+            continue
+        rel = ring - ring.mean(axis=0)
+        nxt = np.concatenate((rel[1:], rel[:1]))
+        cross = rel[:, 0] * nxt[:, 1] - rel[:, 1] * nxt[:, 0]
+        turn = np.arctan2(cross, (rel * nxt).sum(axis=1))
+        if turn.min() > _STAR_MIN_TURN and (rel * rel).sum(axis=1).min() > _STAR_MIN_RADIUS ** 2 \
+                and abs(float(turn.sum()) - TWO_PI) < 1e-6:
+            result[slot] = (ring, 0.5 * float(cross.sum()))
+    return result
 
 
 def _clean(poly: Polygon) -> BaseGeometry:

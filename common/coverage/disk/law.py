@@ -44,11 +44,13 @@ class LazyCells(Sequence):
 
     def __init__(self, compute: Callable[[], list[BaseGeometry]],
                  star_rings: Callable[[], list] | None = None,
-                 some: Callable[[list[int]], list[BaseGeometry]] | None = None) -> None:
+                 some: Callable[[list[int]], list[BaseGeometry]] | None = None,
+                 run_rings: Callable[[list[int]], list] | None = None) -> None:
         self._compute: Callable[[], list[BaseGeometry]] | None = compute
         self._cells: list[BaseGeometry] | None = None
         self._star_rings = star_rings  # per cell (exterior, area), [] (empty) or None (not one star ring)
         self._some = some              # the polygons of some cells only (the rest empty)
+        self._run_rings = run_rings    # per listed cell (exterior, area) of a provably simple one-run ring, or None
         self._rings: list[list[Ring]] | None = None
 
     def _get(self) -> list[BaseGeometry]:
@@ -66,6 +68,11 @@ class LazyCells(Sequence):
                 self._rings = [geometry_rings(c) for c in self._get()]
             else:
                 rest = [k for k, ring in enumerate(fast) if ring is None]
+                if rest and self._run_rings is not None:  # one-run cells (a lower chain) without shapely
+                    fast = list(fast)
+                    for k, ring in zip(rest, self._run_rings(rest)):
+                        fast[k] = ring
+                    rest = [k for k in rest if fast[k] is None]
                 polys = (self._some(rest) if self._some is not None else self._get()) if rest else None
                 self._rings = [[(ring[0], [], ring[1])] if ring else (geometry_rings(polys[k]) if ring is None else [])
                                for k, ring in enumerate(fast)]
@@ -187,7 +194,8 @@ def disk_state(scheme: DiskScheme, region: Region, agents: Sequence[Agent], dens
         if full_cells else None
     return CoverageState(
         scheme=scheme,
-        cells=LazyCells(limited.polygons, limited.star_rings, lambda owners: limited.polygons(owners=owners)),  # type: ignore[arg-type]
+        cells=LazyCells(limited.polygons, limited.star_rings, lambda owners: limited.polygons(owners=owners),  # type: ignore[arg-type]
+                        lambda owners: geo.pieces_to_run_rings(limited.pieces, limited.positions, owners)),
         full_cells=full,
         common_region=None,
         cell_mass=mass,
