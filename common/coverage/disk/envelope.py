@@ -948,30 +948,40 @@ def pieces_to_run_rings(pieces: PolarPieces, origins: np.ndarray, owners: Sequen
         return result
     which, verts, _, samples, first, stop, _, _ = _upper_vertices(pieces, origins, max_step)
     where = {int(i): k for k, i in enumerate(owners)}
-    # the lower chain's ends exactly as pieces_to_cells computes them (all pieces, same calls)
-    _, lo0 = piece_radii(pieces, pieces.psi0[:, None])
-    t_hi_end, lo1 = piece_radii(pieces, pieces.psi1[:, None])
-    u0 = np.stack([np.cos(pieces.psi0), np.sin(pieces.psi0)], axis=-1)
-    u1 = np.stack([np.cos(pieces.psi1), np.sin(pieces.psi1)], axis=-1)
-    q0 = origins[pieces.owner]
+    # the lower chain's ends as pieces_to_cells computes them (there, too, on the pieces of the
+    # cells asked for only: DiskCells.polygons(owners=...))
+    keep = np.isin(pieces.owner, np.fromiter(where, np.int64, len(where)))
+    sub = PolarPieces(pieces.owner[keep], pieces.psi0[keep], pieces.psi1[keep], pieces.hi[keep], pieces.lo[keep],
+                      pieces.constraints)
+    pos = np.cumsum(keep) - 1  # a kept piece's index in sub
+    _, lo0 = piece_radii(sub, sub.psi0[:, None])
+    t_hi_end, lo1 = piece_radii(sub, sub.psi1[:, None])
+    u0 = np.stack([np.cos(sub.psi0), np.sin(sub.psi0)], axis=-1)
+    u1 = np.stack([np.cos(sub.psi1), np.sin(sub.psi1)], axis=-1)
+    q0 = origins[sub.owner]
     lo_start, lo_end = q0 + lo0[:, :1] * u0, q0 + lo1[:, :1] * u1
     hi_end = q0 + t_hi_end[:, :1] * u1
     vstart = np.cumsum(samples) - samples
+    vstop = vstart + samples
     for s, e in zip(first.tolist(), stop.tolist()):
         slot = where.get(int(pieces.owner[s]))
         if slot is None:
             continue
         p0, p1 = pieces.psi0[s:e], pieces.psi1[s:e]
-        gap = np.flatnonzero(p0[1:] - p1[:-1] > 1e-9) + 1
-        runs = np.split(np.arange(s, e), gap)
+        gaps = np.flatnonzero(p0[1:] - p1[:-1] > 1e-9)
         wraps = p0[0] <= 1e-12 and p1[-1] >= TWO_PI - 1e-12
-        if len(runs) == 2 and wraps:
-            runs = [np.r_[runs[1], runs[0]]]  # the run across ψ = 0 is one run
-        elif len(runs) != 1 or wraps:
+        ps, pe = int(pos[s]), int(pos[e - 1]) + 1
+        if len(gaps) == 0 and not wraps:
+            upper = verts[vstart[s]:vstop[e - 1]]
+            end, lower = pe - 1, lo_start[ps:pe][::-1]
+        elif len(gaps) == 1 and wraps:  # the run across ψ = 0 is one run: pieces g..e−1, then s..g−1
+            g = s + int(gaps[0]) + 1
+            pg = int(pos[g])
+            upper = np.concatenate((verts[vstart[g]:vstop[e - 1]], verts[vstart[s]:vstop[g - 1]]))
+            end, lower = pg - 1, np.concatenate((lo_start[ps:pg][::-1], lo_start[pg:pe][::-1]))
+        else:
             continue  # several parts, or a full turn: pieces_to_cells
-        run = runs[0]
-        upper = np.concatenate([verts[vstart[j]:vstart[j] + samples[j]] for j in run.tolist()])
-        ring = np.concatenate((upper, hi_end[run[-1:]], lo_end[run[-1:]], lo_start[run[::-1]]))
+        ring = np.concatenate((upper, hi_end[end:end + 1], lo_end[end:end + 1], lower))
         step = np.abs(ring - np.concatenate((ring[1:], ring[:1]))).max(axis=1)
         ring = ring[step > _RING_MERGE]
         if len(ring) < 3:
