@@ -20,6 +20,7 @@ constraints), and boundary integrals / masses are Gauss–Legendre sums over the
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -514,24 +515,13 @@ def _branch_frame(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray):
 
 
 def _branch_frame_uncached(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray):
+    """_branch_frame without the cache: the pieces' end points, then _frames_from_ends."""
     cons = pieces.constraints
     r = pieces.hi[idx]
-    qi = origins[pieces.owner[idx]]
-    qj = origins[cons.other[r]]
-    d = qi - qj
-    c = 0.5 * np.hypot(d[:, 0], d[:, 1])
-    p = c / np.hypot(cons.beta[r], cons.gamma[r])  # p = c² − a² = b²
-    a = cons.alpha[r] * p
-    b = np.sqrt(p)
-    ex = d / (2.0 * c)[:, None]
-    ey = np.stack([-ex[:, 1], ex[:, 0]], axis=1)
-    centre = 0.5 * (qi + qj)
-    taus = []
-    for ang in (pieces.psi0[idx], pieces.psi1[idx]):
-        t = 1.0 / cons.w(r, ang)
-        pt = qi + t[:, None] * _unit(ang)
-        taus.append(np.arcsinh(((pt - centre) * ey).sum(axis=1) / b))
-    return centre, ex, ey, a, b, taus[0], taus[1], qi
+    psi = np.concatenate((pieces.psi0[idx], pieces.psi1[idx])).reshape(2, len(idx))
+    cs, sn = np.cos(psi), np.sin(psi)
+    w = cons.alpha[r] + cons.beta[r] * cs + cons.gamma[r] * sn
+    return _frames_from_ends(pieces, origins, idx, cs, sn, w)[0]
 
 
 _MAX_TAU_STEP = 0.6  # hyperbola pieces are split so each Gauss panel spans at most this Δτ (5 nodes: ~1e-12)
@@ -632,22 +622,130 @@ def branch_flux(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray) -> tu
       e_i ds/‖·‖ = ((ac sinh²τ − b² cosh τ) / (2b),  (c sinh τ cosh τ + a sinh τ) / 2) dτ,
       e_j ds/‖·‖ = ((ac sinh²τ + b² cosh τ) / (2b),  (c sinh τ cosh τ − a sinh τ) / 2) dτ,
     integrated over τ in increasing order (ds > 0), with differences written without cancellation."""
-    centre, ex, ey, a, b, tau0, tau1, _ = _branch_frame(pieces, origins, idx)
-    lo, hi = np.minimum(tau0, tau1), np.maximum(tau0, tau1)
-    half, mean = 0.5 * (hi - lo), 0.5 * (hi + lo)
+    _, ex, _, a, b, tau0, tau1, _ = _branch_frame(pieces, origins, idx)
+    ti, tj = _branch_flux_terms(np.ascontiguousarray(ex).view(complex)[:, 0], a, b, np.sqrt(a * a + b * b), tau0, tau1,
+                                np.sinh(tau0), np.sinh(tau1))
+    return ti.view(float).reshape(-1, 2), tj.view(float).reshape(-1, 2)
+
+
+_PAIR_TIE = 1e-15  # m: r_i + r_j below this: the pair's two branch terms cancel (skipped)
+
+
+def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
+                      uncertainty: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The constant-φ (φ ≡ 1) integrals of every cell in one pass over the pieces:
+    (area (n,) in m², flux (n, 2) in m, floor frame).
+
+    area is piece_areas summed per owner.  flux is ∫ n_i ds over the owner's disk arcs, and,
+    with `uncertainty` (the AWGV r_i, m) given, the branch terms of law (15): + branch_flux's
+    ∫ e_i/‖e_j − e_i‖ ds to the owner i and − ∫ e_j/‖e_j − e_i‖ ds to the other agent j for
+    every branch piece whose pair has r_i + r_j ≥ 1e-15 (below, the pair's terms cancel).
+    Without `uncertainty` flux is the arc term only.
+
+    Same closed forms as piece_areas and branch_flux, from one evaluation of the pieces' end
+    points (cos, sin and 1/t at ψ0 and ψ1), and one bincount for all three sums: at small n
+    a step's cost is its number of numpy calls.  Cached on `pieces` (per origins and
+    uncertainty), and so are the branch frames (_branch_frame) it computes."""
+    cache = getattr(pieces, "_uniform", None)
+    if cache is not None and cache[0] is origins and cache[1] is uncertainty:
+        return cache[2]
+    P = len(pieces.owner)
+    if P == 0:
+        out = (np.zeros(n), np.zeros((n, 2)))
+        pieces._uniform = (origins, uncertainty, out)  # type: ignore[attr-defined]
+        return out
+    cons = pieces.constraints
+    hi, lo, owner = pieces.hi, pieces.lo, pieces.owner
+    kind = cons.kind[hi]
+    # end points as complex numbers: e = exp(iψ) at ψ0 (row 0) and ψ1 (row 1)
+    e = np.exp(1j * np.concatenate((pieces.psi0, pieces.psi1)).reshape(2, P))
+    cs, sn = e.real, e.imag
+    w = cons.alpha[hi] + cons.beta[hi] * cs + cons.gamma[hi] * sn   # (2, P) 1/t_hi at ψ0, ψ1
+    disk = kind == DISK
+    # sectors under the upper boundary: a disk arc ½R²Δψ (w0 = w1 = 1/R), a straight edge
+    # ½ t0 t1 sin Δψ (Im(e1 ē0) = sin Δψ); hyperbola pieces are replaced below
+    sin_d = (e[1] * e[0].conj()).imag
+    area = 0.5 * np.where(disk, pieces.psi1 - pieces.psi0, sin_d) / (w[0] * w[1])
+    # arc term ∫ n ds = R (sin ψ1 − sin ψ0, cos ψ0 − cos ψ1) = −iR (e1 − e0) on disk pieces
+    flux = (e[1] - e[0]) * np.where(disk, -1j / w[0], 0.0)
+    hyp = (kind == HYPERBOLA).nonzero()[0]
+    to_other = None
+    if len(hyp):
+        frame, c = _frames_from_ends(pieces, origins, hyp, cs[:, hyp], sn[:, hyp], w[:, hyp])
+        _, ex, _, a, b, tau0, tau1, _ = frame
+        if getattr(pieces, "_frames", None) is None or pieces._frames[0] is not origins:  # type: ignore[attr-defined]
+            slot = np.full(P, -1, np.int64)
+            slot[hyp] = np.arange(len(hyp))
+            pieces._frames = (origins, slot, frame, hyp)  # type: ignore[attr-defined]
+        sinh0, sinh1 = np.sinh(tau0), np.sinh(tau1)
+        area[hyp] = 0.5 * b * np.abs(a * (tau1 - tau0) - c * (sinh1 - sinh0))
+        if uncertainty is not None:
+            other = cons.other[hi[hyp]]
+            on = uncertainty[owner[hyp]] + uncertainty[other] >= _PAIR_TIE
+            if not on.all():
+                on = np.flatnonzero(on)
+                hyp, other, ex, a, b, c, tau0, tau1, sinh0, sinh1 = (
+                    x[on] for x in (hyp, other, ex, a, b, c, tau0, tau1, sinh0, sinh1))
+            if len(hyp):
+                ti, tj = _branch_flux_terms(ex.view(complex)[:, 0], a, b, c, tau0, tau1, sinh0, sinh1)
+                flux[hyp] = ti
+                to_other = (other, -tj)
+    low = (lo >= 0).nonzero()[0]
+    if len(low):  # minus the triangle under the lower (straight) boundary
+        rl = lo[low]
+        el = e[:, low]
+        wl = cons.alpha[rl] + cons.beta[rl] * el.real + cons.gamma[rl] * el.imag
+        area[low] -= 0.5 * np.abs((el[1] * el[0].conj()).imag) / (wl[0] * wl[1])
+    if to_other is not None:
+        target, flux = np.concatenate((owner, to_other[0])), np.concatenate((flux, to_other[1]))
+    else:
+        target = owner
+    grad = np.empty((n, 2))
+    grad[:, 0] = np.bincount(target, weights=flux.real, minlength=n)
+    grad[:, 1] = np.bincount(target, weights=flux.imag, minlength=n)
+    out = (np.bincount(owner, weights=area, minlength=n), grad)
+    pieces._uniform = (origins, uncertainty, out)  # type: ignore[attr-defined]
+    return out
+
+
+def _frames_from_ends(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray, cs: np.ndarray, sn: np.ndarray,
+                      w: np.ndarray):
+    """_branch_frame_uncached of the hyperbola pieces idx from their end points already
+    evaluated: cs, sn (2, k) cos, sin of ψ0 (row 0) and ψ1 (row 1), w (2, k) 1/t there.
+    Returns (the frame, c = ‖q_i − q_j‖/2 (k,) m).
+
+    With the focus q_i = centre + c ex, a ray point q_i + t u is at (q_i + t u − centre)·ey
+    = t (u·ey) across the axis (ex ⊥ ey), so τ = arcsinh(t (u·ey) / b)."""
+    cons = pieces.constraints
+    r = pieces.hi[idx]
+    qi = origins[pieces.owner[idx]]
+    qj = origins[cons.other[r]]
+    d = qi - qj
+    dist = np.hypot(d[:, 0], d[:, 1])
+    c = 0.5 * dist
+    p = c / np.hypot(cons.beta[r], cons.gamma[r])  # p = c² − a² = b²
+    a = cons.alpha[r] * p
+    b = np.sqrt(p)
+    ex = d / dist[:, None]
+    ey = ex[:, ::-1] * _TURN
+    tau = np.arcsinh((ex[:, 0] * sn - ex[:, 1] * cs) / (w * b))  # (2, k): t (u·ey) / b
+    return (0.5 * (qi + qj), ex, ey, a, b, tau[0], tau[1], qi), c
+
+
+def _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1):
+    """branch_flux's closed forms (see there) from the frame (ex as complex numbers) and sinh
+    of the τ ends: (∫ e_i/‖e_j − e_i‖ ds, ∫ e_j/‖e_j − e_i‖ ds) as complex numbers x + iy (m)."""
+    half, mean = 0.5 * np.abs(tau1 - tau0), 0.5 * (tau0 + tau1)  # over τ in increasing order
     sh_half = np.sinh(half)
     d_sinh = 2.0 * np.cosh(mean) * sh_half                 # sinh hi − sinh lo
-    d_cosh = 2.0 * np.sinh(mean) * sh_half                 # cosh hi − cosh lo
-    d_sinh2 = d_sinh * (np.sinh(hi) + np.sinh(lo))         # sinh² hi − sinh² lo
-    # ∫ sinh² dτ = ½[sinh τ cosh τ − τ] = ½[cosh 2m sinh 2h − 2h] = ½[(sinh 2h − 2h) + 2 sinh 2h sinh² m]
+    sh_mean = np.sinh(mean)
+    d_cosh = 2.0 * sh_mean * sh_half                       # cosh hi − cosh lo
     two_h = 2.0 * half
-    d_sq = 0.5 * (_sinh_minus_x(two_h) + 2.0 * np.sinh(two_h) * np.sinh(mean) ** 2)
-    c = np.sqrt(a * a + b * b)
-    common_x = a * c * d_sq / (2.0 * b)
-    y_c = 0.25 * c * d_sinh2                                # ∫ c sinh cosh / 2 = c Δ(sinh²)/4
-    ti = (common_x - 0.5 * b * d_sinh)[:, None] * ex + (y_c + 0.5 * a * d_cosh)[:, None] * ey
-    tj = (common_x + 0.5 * b * d_sinh)[:, None] * ex + (y_c - 0.5 * a * d_cosh)[:, None] * ey
-    return ti, tj
+    d_sq = 0.5 * (_sinh_minus_x(two_h) + 2.0 * np.sinh(two_h) * sh_mean ** 2)
+    # in the frame (ex, ey = i ex): common part ac ∫sinh²/(2b) + i c Δ(sinh²)/4, ± (b Δsinh/2 − i a Δcosh/2)
+    common = (a * c * d_sq / (2.0 * b) + 0.25j * c * d_sinh * (sinh0 + sinh1)) * ex
+    pm = (0.5 * b * d_sinh - 0.5j * a * d_cosh) * ex
+    return common - pm, common + pm
 
 
 def _chord_ends(cons: PolarConstraints, rows: np.ndarray, psi0: np.ndarray, psi1: np.ndarray):
@@ -665,8 +763,9 @@ def piece_masses(pieces: PolarPieces, origins: np.ndarray, n: int, density, node
     if len(pieces.owner) == 0:
         return np.zeros(n)
     if getattr(density, "is_uniform", False):
-        value = uniform_value(density)
-        return value * np.bincount(pieces.owner, weights=piece_areas(pieces, origins), minlength=n)
+        cache = getattr(pieces, "_uniform", None)  # the laws' pass has the areas too
+        area = cache[2][0] if cache is not None and cache[0] is origins else uniform_integrals(pieces, origins, n)[0]
+        return uniform_value(density) * area
     x, wq = gauss_legendre(nodes)
     piece, v, wv, B, dB = upper_nodes(pieces, origins, nodes)
     if not getattr(density, "is_uniform", False):
@@ -703,7 +802,19 @@ def _upper_vertices(pieces: PolarPieces, origins: np.ndarray, max_step: float):
     Arcs and straight edges: vertices on the rays ψ = ψ0 + k Δψ/m (k < m; straight pieces
     m = 1, their start), at t = 1/w_hi(ψ).  Branches: every Δτ ≤ 0.08 in the hyperbolic
     parameter, as chords on their convex side and as intersections of consecutive tangents
-    on the non-convex side (a < 0)."""
+    on the non-convex side (a < 0).
+
+    Cached on `pieces` (per origins and max_step; the arrays are read, never written): the
+    rings, the run rings and the polygons of the same step share one pass."""
+    cache = getattr(pieces, "_upper", None)
+    if cache is not None and cache[0] is origins and cache[1] == max_step:
+        return cache[2]
+    out = _upper_vertices_uncached(pieces, origins, max_step)
+    pieces._upper = (origins, max_step, out)  # type: ignore[attr-defined]
+    return out
+
+
+def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step: float):
     P = len(pieces.owner)
     cons = pieces.constraints
     hi = pieces.hi
@@ -739,30 +850,31 @@ def _upper_vertices(pieces: PolarPieces, origins: np.ndarray, max_step: float):
     np.multiply(t, cos_p, out=rel[:, 0])
     np.multiply(t, sin_p, out=rel[:, 1])
     if any_hyp:
-        slot = np.full(P, -1, np.int64)
-        slot[hyp_idx] = np.arange(len(hyp_idx))
+        slot = pieces._frames[1]  # type: ignore[attr-defined]  (set by _branch_frame above)
         on = hyp[which].nonzero()[0]
         f = slot[which[on]]
-        dtf = dtau[f]
-        tau = t0[f] + dtf * frac[on]
+        # complex numbers x + iy, ey = i ex: B(τ) = (centre − q_i) + (a cosh τ + i b sinh τ) ex,
+        # per piece first, then gathered per vertex
+        E = np.ascontiguousarray(ex).view(complex)[:, 0]
+        A, Bi = a * E, 1j * b * E
+        dt = t1 - t0
+        tau = t0[f] + dt[f] * frac[on]
         ch, sh = np.cosh(tau), np.sinh(tau)
-        af, bf, exf, eyf = a[f], b[f], ex[f], ey[f]
-        ach, bsh = (af * ch)[:, None], (bf * sh)[:, None]
-        B = (centre - qi)[f] + ach * exf + bsh * eyf
-        rel[on] = B
+        Z = np.ascontiguousarray(centre - qi).view(complex)[:, 0][f] + A[f] * ch + Bi[f] * sh
+        rel[on] = Z.view(float).reshape(-1, 2)
         cav = concave[which[on]]
         if cav.any():
             # on concave pieces vertex k (k ≥ 1) is the meeting point of the tangents at k−1 and k
-            dB = ((af * sh)[:, None] * exf + (bf * ch)[:, None] * eyf) * dtf[:, None]
-            kk = k[on]
-            inner = (cav & (kk < splits[which[on]])).nonzero()[0]  # sample k with a successor in its piece
+            dZ = (A[f] * sh + Bi[f] * ch) * dt[f]
+            inner = (cav & (k[on] < splits[which[on]])).nonzero()[0]  # sample k with a successor in its piece
             nxt = inner + 1
-            T0, T1, B0, B1 = dB[inner], dB[nxt], B[inner], B[nxt]
-            den = _cross(T0, T1)
-            ok = np.abs(den) > 1e-300   # parallel tangents: the chord's midpoint instead
-            s = _cross(B1 - B0, T1) / np.where(ok, den, 1.0)
-            ok &= np.isfinite(s)
-            rel[on[nxt]] = np.where(ok[:, None], B0 + s[:, None] * T0, 0.5 * (B0 + B1))
+            T0, T1 = dZ[inner], dZ[nxt]
+            Zi, Zn = Z[inner], Z[nxt]
+            den = (T0.conj() * T1).imag                  # T0 × T1
+            with np.errstate(divide="ignore", invalid="ignore"):
+                s = ((Zn - Zi).conj() * T1).imag / den   # (Zn − Zi) × T1 / (T0 × T1)
+            X = np.where((np.abs(den) > 1e-300) & np.isfinite(s), Zi + s * T0, 0.5 * (Zi + Zn))
+            rel[on[nxt]] = X.view(float).reshape(-1, 2)
     own = pieces.owner
     verts = origins[own[which]] + rel
     change = own[1:] != own[:-1]
