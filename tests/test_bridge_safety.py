@@ -357,6 +357,39 @@ def test_a_replayed_release_is_refused_also_after_the_clock_window(ctl):
     assert not ctl.latch.engaged
 
 
+def test_each_estop_gets_a_verdict_the_operator_reads_per_robot(ctl):
+    """The bridge keeps its answer to the newest e-stop of each source (RobotState.estops) and
+    `covfleet estop` turns it into words: a release stamped 7.2 s before the bridge's clock is
+    refused as too old, says by how much and the bound, and the robot stays held."""
+    from services.lab.console import estop_answer
+
+    tol = ctl.settings.future_tolerance
+    assert ctl.on_estop(EStop(stamp=T0, engaged=True, source="cli@op"), receive_ns=T0 + 1000)
+    v = ctl.verdicts["cli@op"]
+    assert (v.estop_stamp, v.engaged, v.latched, v.refused) == (T0, True, True, None)
+    assert estop_answer("r2", v, engaged=True, wait=1.0) == (True, "engaged")
+    late = T0 + 10 * S
+    assert not ctl.on_estop(EStop(stamp=late - int(7.2 * S), engaged=False, source="cli@op"), receive_ns=late)
+    v = ctl.verdicts["cli@op"]
+    assert (v.engaged, v.latched, v.refused) == (False, True, "release_too_old") and v.behind == pytest.approx(7.2)
+    ok, words = estop_answer("r2", v, engaged=False, wait=1.0)
+    assert not ok and words == ("release refused: stamped 7.2 s before r2's clock (future_tolerance "
+                                f"{tol:g} s); check the operator machine's clock"), words
+    # an engage stamped beyond the tolerance ahead is refused too, and said so
+    assert not ctl.on_estop(EStop(stamp=late + 6 * S, engaged=True, source="ahead"), receive_ns=late)
+    ok, words = estop_answer("r2", ctl.verdicts["ahead"], engaged=True, wait=1.0)
+    assert not ok and words.startswith("engage refused: stamped 6.0 s after r2's clock"), words
+    # an honest release releases; the answer for the same source is replaced, newest last
+    assert ctl.on_estop(EStop(stamp=late, engaged=False, source="cli@op"), receive_ns=late + 1000)
+    assert list(ctl.verdicts) == ["ahead", "cli@op"]
+    assert estop_answer("r2", ctl.verdicts["cli@op"], engaged=False, wait=1.0) == (True, "released")
+    assert estop_answer("r2", None, engaged=False, wait=1.0)[0] is False
+    # a flood of invented sources keeps the list within RobotState's bound
+    for k in range(50):
+        ctl.on_estop(EStop(stamp=late, engaged=False, source=f"s{k}"), receive_ns=late)
+    assert len(ctl.verdicts) == 8 and "s49" in ctl.verdicts
+
+
 def test_a_pose_sender_whose_clock_steps_is_refused_with_clock_offset(ctl):
     for k in range(20):
         t = T0 + k * S // 10

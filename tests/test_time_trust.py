@@ -254,6 +254,68 @@ def test_future_stamps_are_refused_counted_and_estop_still_works(lab):
           f"{ {k: v for k, v in status(lab, 'bridge', 'r1').items() if k.startswith('rejected_estop')} }")
 
 
+def test_covfleet_estop_says_per_robot_which_bridge_refused_the_release_and_which_gave_no_answer(lab):
+    """`covfleet estop --release` from an operator machine whose clock runs 7.2 s behind: every
+    bridge refuses it as too old (rejected_estop_release_too_old) and the CLI says so per robot,
+    with the bridge's numbers, and exits 2; a hung bridge (SIGSTOP) is "no answer". The robots
+    stay stopped; an honest release then releases every one, each confirmed."""
+    import os
+    import re
+    import signal
+
+    watch = lab.watch
+    healthy(lab)
+
+    def cli(*args: str, shift: float = 0.0) -> subprocess.CompletedProcess:
+        env = {**os.environ, "COVFLEET_TEST_CLOCK_OFFSET": str(shift)} if shift else None
+        return subprocess.run([sys.executable, "-m", "services.cli", "estop", *args, "--config", str(lab.lab_path),
+                               "--timeout", "3"], capture_output=True, text=True, timeout=60, env=env)
+
+    t_e = time.monotonic()
+    done = cli("--reason", "clock check")
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "e-stop ENGAGED" in done.stdout and "confirmed by r1, r2, r3" in done.stdout, done.stdout
+    assert all(f"  {r}: engaged" in done.stdout for r in ids(lab)), done.stdout
+    for r in ids(lab):
+        wait_until(lambda r=r: watch.first_cmd(r, t_e, {"estop"}), 3.0, f"{r} estop")
+    before = {r: status(lab, "bridge", r).get("rejected_estop_release_too_old", 0) for r in ids(lab)}
+    hung = lab.fleet.get("bridge-r3").popen
+    t_r = time.monotonic()
+    hung.send_signal(signal.SIGSTOP)
+    try:
+        done = cli("--release", shift=-7.2)
+    finally:
+        hung.send_signal(signal.SIGCONT)
+    print(f"\n`covfleet estop --release` 7.2 s behind, bridge r3 stopped: exit {done.returncode}\n{done.stdout}{done.stderr}")
+    assert done.returncode == 2, done.stdout + done.stderr
+    assert "e-stop release sent" in done.stdout and "confirmed by" not in done.stdout, done.stdout
+    for r in ("r1", "r2"):
+        line = (rf"  {r}: release refused: stamped 7\.[2-9] s before {r}'s clock \(future_tolerance 5 s\); "
+                r"check the operator machine's clock")
+        assert re.search(line, done.stdout) and re.search(line, done.stderr), done.stdout + done.stderr
+    assert "  r3: no answer within 3 s" in done.stderr, done.stderr
+    assert "covfleet estop: the release did not take on r1, r2, r3 (they stay stopped):\n" in done.stderr, done.stderr
+    time.sleep(0.5)
+    for r in ("r1", "r2"):
+        assert all(c.reason == "estop" for _, c in watch.cmds_since(r, t_r)), f"{r} released by a too old release"
+        assert status(lab, "bridge", r).get("rejected_estop_release_too_old", 0) == before[r] + 1
+    # r3, running again, lost its serial link while stopped (the robot's watchdog) and holds its
+    # robot still: zero and no release, until its link is back and it commands "estop" again
+    wait_until(lambda: (c := watch.last_cmd("r3")) is not None and c.reason == "estop"
+               and watch.cmds_since("r3", t_r), 20.0, "r3 holding the e-stop again after SIGCONT")
+    assert all(c.v == 0 and c.omega == 0 and c.reason not in NORMAL for _, c in watch.cmds_since("r3", t_r)), \
+        [c.reason for _, c in watch.cmds_since("r3", t_r)]
+    print(f"  r3 after SIGCONT: rejected_estop_release_too_old "
+          f"{status(lab, 'bridge', 'r3').get('rejected_estop_release_too_old', 0) - before['r3']:+d}")
+    t_rel = time.monotonic()
+    done = cli("--release")
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "e-stop released" in done.stdout and "confirmed by r1, r2, r3" in done.stdout, done.stdout
+    assert all(f"  {r}: released" in done.stdout for r in ids(lab)), done.stdout
+    for r in ids(lab):
+        wait_until(lambda r=r: watch.first_cmd(r, t_rel, NORMAL), 3.0, f"{r} released")
+
+
 # ----------------------------------------------------------------------------- 4. flood + e-stop
 def flood_and_engage(lab, key: str, encoding: str, payload_of, rate: float, reason: str) -> dict:
     """From the rogue client, put payload_of(n, now_ns) (n = 0, 1, ...) on `key` at `rate` msg/s;

@@ -173,6 +173,31 @@ class WheelCommand(Message):
 LinkStatus = Literal["connecting", "up", "lost", "closed"]
 
 
+# Why a bridge refused an e-stop (its status counts each as rejected_estop_<kind>; see
+# docs/time-and-trust.md, rule 6): a stamp outside int64 ns or more than future_tolerance ahead of
+# the bridge's clock, a release with nothing engaged, one made before the engage arrived, one
+# stamped more than future_tolerance in the bridge's past (a replay, or the sender's clock behind)
+EStopRefusal = Literal["stamp_out_of_range", "stamp_future", "release_not_engaged", "release_not_newer",
+                       "release_too_old"]
+CLOCK_GAP_LIMIT = 1e10  # s: two stamps of the years 2000..2200 lie at most this far apart
+
+
+class EStopVerdict(Message):
+    """What a bridge made of one e-stop it decoded: the e-stop (its stamp, by its sender's
+    clock, and its source) and the bridge's answer, so the sender learns why a release did not
+    take (`covfleet estop` reports it per robot)."""
+
+    estop_stamp: Stamp                # the EStop's stamp (its sender's clock)
+    source: Text                      # the EStop's source
+    engaged: bool                     # what the EStop asked (True: engage, False: release)
+    latched: bool                     # the bridge's e-stop after it (True: engaged: the robot is held)
+    refused: EStopRefusal | None = None  # None: taken (or an engage while engaged already)
+    # s: receive time by the bridge's clock minus the EStop's stamp (positive: stamped in the
+    # bridge's past, a sender's clock behind; negative: ahead), and the bound it is held to
+    behind: float = Field(ge=-CLOCK_GAP_LIMIT, le=CLOCK_GAP_LIMIT, description="s")
+    future_tolerance: float = Field(ge=0, le=DURATION_LIMIT, description="s")
+
+
 class RobotState(Message):
     """A robot's own report (ARCOS SIP) in SI units, plus the bridge's link status and counters."""
 
@@ -199,6 +224,8 @@ class RobotState(Message):
     health: Literal["unknown", "ok", "battery_warn", "battery_low", "stalled", "motors_disabled"] = "unknown"
     battery_warn: float | None = Field(default=None, ge=0, le=100)
     battery_stop: float | None = Field(default=None, ge=0, le=100)
+    # the bridge's answer to the newest e-stop of each of its last few sources, newest last
+    estops: list[EStopVerdict] = Field(default_factory=list, max_length=8)
 
 
 class PolygonRings(Message):

@@ -55,24 +55,33 @@ def _estop(args: argparse.Namespace) -> int:
 
     from common.bus import BusError
     from common.errors import UsageError
-    from services.lab.console import send_estop
+    from services.lab.console import EStopNotConfirmed, estop_answer, send_estop
     from services.service import load_lab_for, setup_logging
 
     setup_logging(args.log_level)
     lab = load_lab_for(args.config)
     engaged = not args.release
     try:
-        msg, matched, bridges, confirmed = send_estop(lab, engaged=engaged, reason=args.reason)
+        msg, matched, alive, verdicts = send_estop(lab, engaged=engaged, reason=args.reason, wait=args.timeout)
     except BusError as exc:
         raise UsageError(str(exc)) from None
-    print(f"e-stop {'ENGAGED' if engaged else 'released'} on covfleet/{lab.name} ({msg.reason or 'no reason'})"
-          + (f"; confirmed by {', '.join(sorted(confirmed))}" if confirmed else ""))
-    missing = [b for b in bridges if b not in confirmed]
-    if missing:
-        print(f"covfleet estop: WARNING: no confirmation within 1 s from the bridge of {', '.join(missing)} "
-              "(not allowed to publish the e-stop, or the bridge is hung): check those robots", file=sys.stderr)
-        return 1
-    if not bridges and matched:
+    if not alive and not any(verdicts.values()):
+        verdicts = {}  # no bridge at all from here: said below, not per robot
+    answers = {r: estop_answer(r, v, engaged=engaged, wait=args.timeout, alive=r in alive)
+               for r, v in verdicts.items()}
+    confirmed = [r for r, (ok, _) in answers.items() if ok]
+    failed = [r for r, (ok, _) in answers.items() if not ok]
+    done = "ENGAGED" if engaged else "released"
+    print(f"e-stop {done if not failed else ('engage' if engaged else 'release') + ' sent'} on covfleet/{lab.name} "
+          f"({msg.reason or 'no reason'})" + (f"; confirmed by {', '.join(confirmed)}" if confirmed else ""))
+    for robot, (_, words) in answers.items():
+        print(f"  {robot}: {words}")
+    if failed:
+        held = "they may still drive: stop them by hand" if engaged else "they stay stopped"
+        raise EStopNotConfirmed(
+            f"the {'engage' if engaged else 'release'} did not take on {', '.join(failed)} ({held}):\n"
+            + "\n".join(f"  {r}: {answers[r][1]}" for r in failed))
+    if not verdicts and matched:
         print("covfleet estop: note: no bridge is visible from here to confirm it (none running, or this "
               "machine's certificate may not see them): check the robots", file=sys.stderr)
     if not matched:
@@ -123,11 +132,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     p = subparsers.add_parser("estop", help="engage (or --release) the fleet e-stop",
                               description="Publish an EStop on covfleet/<lab>/fleet/estop: every bridge "
-                                          "commands zero velocity until it is released. Exit 1 when no "
-                                          "subscriber matched.")
+                                          "commands zero velocity until it is released. Each live bridge's "
+                                          "answer is printed per robot (engaged / released / refused, with "
+                                          "the bridge's reason / no answer). Exit 2 when any live bridge "
+                                          "did not take it, 1 when no subscriber matched.")
     add_service_arguments(p)
     p.add_argument("--release", action="store_true", help="release the e-stop instead of engaging it")
     p.add_argument("--reason", default="operator", help="why (recorded with the message)")
+    p.add_argument("--timeout", type=float, default=1.0,
+                   help="seconds to wait for every live bridge's answer (default 1)")
     p.set_defaults(func=_estop)
 
     p = subparsers.add_parser("check", help="validate a lab file (no network): exit 0, or 2 naming the field",

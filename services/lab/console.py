@@ -9,7 +9,8 @@ import time
 from common.bus import open_bus
 from common.wire.keys import alive_all, all_robots_key, estop_key, parse_key, status_all
 from common.files.lab import LabConfig
-from common.wire.messages import DecodeError, EStop, ServiceStatus, WheelCommand, decode, now_ns
+from common.errors import CovfleetError
+from common.wire.messages import DecodeError, EStop, EStopVerdict, RobotState, ServiceStatus, decode, now_ns
 
 # Counters worth a glance; the full set is in --json.
 _HEADLINE = ("published", "received", "dropped", "loop_overruns", "messages", "bytes", "step_errors",
@@ -99,25 +100,65 @@ def _health(c: dict[str, int]) -> str:
             f"stop {c.get('battery_stop_mv', 0) / 1000:.1f} V)")
 
 
-def send_estop(lab: LabConfig, *, engaged: bool, reason: str, wait: float = 1.0
-               ) -> tuple[EStop, bool, list[str], set[str]]:
-    """Publish an EStop and wait up to `wait` s for every live bridge to confirm it.
+def estop_answer(robot: str, verdict: EStopVerdict | None, *, engaged: bool, wait: float,
+                 alive: bool = True) -> tuple[bool, str]:
+    """(whether the robot's bridge did what the e-stop asked, the words for the operator) from the
+    verdict its RobotState carried for that e-stop (None: none seen within `wait` s; alive: its
+    bridge's liveliness token was seen)."""
+    what = "engage" if engaged else "release"
+    if verdict is None:
+        if not alive:
+            return False, (f"no answer within {wait:g} s, and no live bridge seen for it (not running or hung, or "
+                           f"this machine's certificate cannot see it): check {robot}")
+        return False, (f"no answer within {wait:g} s (the bridge is hung or cannot hear this machine, or this "
+                       f"machine may not publish the e-stop): check {robot}")
+    clock = f"{robot}'s clock (future_tolerance {verdict.future_tolerance:g} s); check the operator machine's clock"
+    why = verdict.refused
+    if why == "release_too_old":
+        return False, f"release refused: stamped {verdict.behind:.1f} s before {clock}"
+    if why == "stamp_future":
+        return False, f"{what} refused: stamped {-verdict.behind:.1f} s after {clock}"
+    if why == "stamp_out_of_range":
+        return False, f"{what} refused: its stamp is out of range; check the operator machine's clock"
+    if why == "release_not_newer":
+        return False, (f"release refused: made before the engage reached {robot} by {robot}'s clock (stamped "
+                       f"{verdict.behind:.1f} s before it); send it again, and if it is refused again check the "
+                       f"operator machine's clock")
+    if engaged:
+        return (True, "engaged") if verdict.latched else (False, "engage not taken: the robot is not held")
+    if verdict.latched:  # refused for no reason above: still held
+        return False, "release not taken: the robot is still held"
+    return True, "released" if why is None else "released (it was not engaged)"
 
-    Returns (message, whether any subscriber matched, the robots whose bridge is alive, the
-    robots whose bridge confirmed: a `cmd` with reason "estop" after an engage, any other
-    reason after a release). A publication the router's access control drops still
-    "matches" (the recorder subscribes), so only the bridges' own commands are proof."""
+
+class EStopNotConfirmed(CovfleetError):
+    """Some live bridge did not do what `covfleet estop` asked (refused it, or gave no answer)."""
+
+
+def send_estop(lab: LabConfig, *, engaged: bool, reason: str, wait: float = 1.0
+               ) -> tuple[EStop, bool, list[str], dict[str, EStopVerdict | None]]:
+    """Publish an EStop and wait up to `wait` s for every bridge's answer to it.
+
+    Returns (message, whether any subscriber matched, the robots whose bridge's liveliness token
+    was seen, each robot of the lab file (and of a live bridge) -> its bridge's verdict on this
+    message, None when none came). A hung bridge may have no token any more (the liveliness
+    query goes unanswered), so every robot of the lab file is waited for. A bridge answers in its RobotState (`estops`: what it
+    made of the newest e-stop of each source, matched here by stamp and source), so a release
+    it refused (e.g. stamped too long before its clock) is told apart from a bridge that never
+    heard it. A publication the router's access control drops still "matches" (the recorder
+    subscribes), so only the bridges' own answers are proof."""
     msg = EStop(stamp=now_ns(), engaged=engaged, reason=reason[:256],
                 source=f"cli@{socket.gethostname()}"[:256])
-    confirmed: set[str] = set()
+    verdicts: dict[str, EStopVerdict] = {}
 
-    def on_cmd(cmd: WheelCommand, _key: str) -> None:
-        if cmd.stamp >= msg.stamp and (cmd.reason == "estop") == engaged:
-            confirmed.add(cmd.robot)
+    def on_state(st: RobotState, _key: str) -> None:
+        for v in st.estops:
+            if v.estop_stamp == msg.stamp and v.source == msg.source and v.engaged == engaged:
+                verdicts[st.robot] = v
 
     with open_bus(lab, retry_for=2.0) as bus:
         bridges = sorted(parse_key(k).instance for k in bus.alive_keys(alive_all(lab.name, "bridge"), timeout=0.5))
-        bus.subscribe(all_robots_key(lab.name, "cmd"), WheelCommand, on_cmd)
+        bus.subscribe(all_robots_key(lab.name, "state"), RobotState, on_state)
         pub = bus.publisher(estop_key(lab.name), EStop)
         deadline = time.monotonic() + wait
         while not pub.matching and time.monotonic() < deadline:
@@ -125,7 +166,8 @@ def send_estop(lab: LabConfig, *, engaged: bool, reason: str, wait: float = 1.0
         matched = pub.matching
         pub.put(msg)
         deadline = time.monotonic() + wait
-        while time.monotonic() < deadline and not set(bridges) <= confirmed:
+        robots = sorted({r.id for r in lab.robots} | set(bridges))
+        while time.monotonic() < deadline and not set(robots) <= set(verdicts):
             time.sleep(0.02)
         time.sleep(0.05)  # let it leave before the session closes
-    return msg, matched, bridges, confirmed
+    return msg, matched, bridges, {r: verdicts.get(r) for r in robots}

@@ -34,8 +34,11 @@ from common.coverage.region import Region
 from common.files.lab import BridgeSection
 from common.trust.acceptance import PoseIntake
 from common.trust.clock import EStopLatch, OffsetEstimate, StampChannel, age_s, check_stamp, origin_ns
-from common.wire.messages import EStop, RobotPose, Target
+from common.wire.messages import CLOCK_GAP_LIMIT, EStop, EStopVerdict, RobotPose, Target
 from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error, pose_target_law
+
+
+MAX_VERDICTS = 8  # sources whose last e-stop verdict a bridge keeps (RobotState.estops' bound)
 
 
 @dataclass(frozen=True)
@@ -80,6 +83,8 @@ class BridgeController:
         self.estop_channels: dict[str, StampChannel] = {}  # per EStop.source, newest last
         self.latch = EStopLatch()
         self.estop: EStop | None = None  # the last e-stop that changed the latch
+        # the answer to the newest e-stop of each recent source, newest last (RobotState.estops)
+        self.verdicts: dict[str, EStopVerdict] = {}
         self.rejected = {"pose_wrong_robot": 0, "target_wrong_robot": 0, "pose_old": 0, "target_old": 0,
                          "target_outside_region": 0, "pose_outside_region": 0, "pose_rate": 0,
                          "pose_stamp_future": 0, "pose_stamp_out_of_range": 0,
@@ -127,8 +132,26 @@ class BridgeController:
     def on_estop(self, estop: EStop, receive_ns: int | None = None) -> bool:
         """Engage always wins; a release needs an engaged latch, must have been made after the
         engage arrived (by this clock) and be no older than future_tolerance by this clock (a
-        replay). True when the latch changed."""
+        replay). True when the latch changed. The answer is kept for its source (`verdicts`)."""
         receive = estop.stamp if receive_ns is None else receive_ns
+        was = self.latch.engaged
+        why = self._judge_estop(estop, receive)
+        if why is not None:
+            self.rejected[f"estop_{why}"] += 1
+        self.verdicts.pop(estop.source, None)
+        self.verdicts[estop.source] = EStopVerdict(
+            estop_stamp=estop.stamp, source=estop.source, engaged=estop.engaged, latched=self.latch.engaged,
+            refused=why, behind=max(-CLOCK_GAP_LIMIT, min(CLOCK_GAP_LIMIT, (receive - estop.stamp) / 1e9)),
+            future_tolerance=self.settings.future_tolerance)
+        while len(self.verdicts) > MAX_VERDICTS:
+            self.verdicts.pop(next(iter(self.verdicts)))
+        if self.latch.engaged != was:
+            self.estop = estop
+            return True
+        return False
+
+    def _judge_estop(self, estop: EStop, receive: int) -> str | None:
+        """Apply one e-stop to the latch; why it was refused (an EStopRefusal) or None."""
         ch = self.estop_channels.pop(estop.source, None) or StampChannel(self.settings.future_tolerance,
                                                                           self.settings.clock_window)
         self.estop_channels[estop.source] = ch
@@ -136,26 +159,16 @@ class BridgeController:
             self.estop_channels.pop(next(iter(self.estop_channels)))
         why = ch.accept(estop.stamp, receive)
         if why is not None:
-            self.rejected[f"estop_{why}"] += 1
-            return False
-        was = self.latch.engaged
+            return why
         if estop.engaged:
             self.latch.on_engage(receive)
-        elif receive - estop.stamp > self.settings.future_tolerance * 1e9:
+            return None
+        if receive - estop.stamp > self.settings.future_tolerance * 1e9:
             # older by this clock than any clock may differ from it (the same bound as a future
             # stamp's): a replay, which the offset estimate would otherwise come to take as
             # fresh once its window holds nothing else from that source
-            self.rejected["estop_release_too_old"] += 1
-            return False
-        else:
-            why = self.latch.on_release(ch.origin(estop.stamp, receive, receive))
-            if why is not None:
-                self.rejected[f"estop_{why}"] += 1
-                return False
-        if self.latch.engaged != was:
-            self.estop = estop
-            return True
-        return False
+            return "release_too_old"
+        return self.latch.on_release(ch.origin(estop.stamp, receive, receive))
 
     def pose_offset(self, now_ns: int) -> OffsetEstimate:
         """The pose sender's clock offset as seen here (common.trust.clock.OffsetEstimate)."""

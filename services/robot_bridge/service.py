@@ -215,8 +215,11 @@ class Bridge:
         st = self.link.state
         c = self.link.counters
         link = "up" if self.link.link_up else ("connecting" if self.link_status == "connecting" else "lost")
+        with self.lock:  # on_estop changes them on Zenoh's thread
+            verdicts = list(self.controller.verdicts.values())
         common = dict(stamp=now_ns(), robot=self.robot.id, link=link, sip_count=c.sips, bad_packets=c.bad_checksums,
-                      reconnects=c.reconnects, commands_sent=self.counters["commands"])
+                      reconnects=c.reconnects, commands_sent=self.counters["commands"],
+                      estops=verdicts)
         if st is None:
             return RobotState(**common)
         sonar = [max(0.0, st.sonar[k]) for k in sorted(st.sonar)][:32]
