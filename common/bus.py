@@ -30,6 +30,7 @@ import zenoh
 from common.errors import CovfleetError
 from common.wire.keys import KeyFormatError, parse_key
 from common.files.lab import LabConfig, NetworkSection, check_endpoint
+from common.trust.clock import SampleGate
 from common.wire.messages import (MAX_PAYLOAD_BYTES, DecodeError, EStop, Message, ServiceStatus, decode,
                              encode, encoding_of)
 
@@ -244,15 +245,13 @@ class TypedSubscriber(Generic[M]):
 
     def __init__(self, session: zenoh.Session, key: str, model: type[M] | None,
                  callback: Callable[[M, str], None], *, logger: logging.Logger | None = None,
-                 max_bytes: int = MAX_PAYLOAD_BYTES, admit: Callable[[str], bool] | None = None,
-                 admit_payload: Callable[[str, bytes], bool] | None = None) -> None:
+                 max_bytes: int = MAX_PAYLOAD_BYTES, gate: SampleGate | None = None) -> None:
         self.key = key
-        # admit(key): False drops a sample before it is even decoded (counted as `rate`): a flood
-        # on the key then costs its receiver next to nothing, and Zenoh's thread never backs up.
-        # admit_payload(key, payload): the same, judged from the payload's bytes (the e-stop key:
-        # common.trust.clock.EStopGate)
-        self._admit = admit
-        self._admit_payload = admit_payload
+        # gate.admit_sample(key, payload, monotonic s): the one admission hook, before decoding;
+        # False drops the sample (counted as `rate`): a flood on the key then costs its receiver
+        # next to nothing, and Zenoh's thread never backs up (common.trust.clock: RateGate,
+        # KeyedRateGate per robot key, EStopGate from the e-stop's bytes)
+        self._gate = gate
         self.model = model
         self.received = 0
         self.handler_errors = 0
@@ -266,15 +265,12 @@ class TypedSubscriber(Generic[M]):
         key = "?"
         try:
             key = str(sample.key_expr)
-            if self._admit is not None and not self._admit(key):
+            payload = sample.payload.to_bytes()
+            if self._gate is not None and not self._gate.admit_sample(key, payload, time.monotonic()):
                 self.drops.drop("rate", key, "more than this subscriber takes per second")
                 return
             if sample.kind != zenoh.SampleKind.PUT:
                 self.drops.drop("delete", key, "DELETE sample ignored")
-                return
-            payload = sample.payload.to_bytes()
-            if self._admit_payload is not None and not self._admit_payload(key, payload):
-                self.drops.drop("rate", key, "more than this subscriber takes per second")
                 return
             encoding = str(sample.encoding)
             try:

@@ -221,6 +221,47 @@ def test_estop_one_off_put_arrives(two_buses):
     assert got[0].engaged and got[0].source == "pytest"
 
 
+def test_one_gate_hook_judges_key_and_bytes_before_decoding(two_buses):
+    """A subscription has one admission hook (a SampleGate: key, raw payload, monotonic time),
+    called before decoding: a per-key rate gate on a wildcard subscription cuts a flood on one
+    robot's key and not the other's, and the e-stop gate cuts releases (judged from their bytes)
+    but never an engage; what is cut is counted as dropped_rate and never decoded."""
+    from common.trust.clock import EStopGate, KeyedRateGate
+
+    a, b = two_buses
+    seen: list[tuple[str, int]] = []
+    calls: list[tuple[str, bytes]] = []
+
+    class Recording(KeyedRateGate):  # the gate as the bridges use it, plus what it was given
+        def admit_sample(self, key: str, payload: bytes, now: float) -> bool:
+            calls.append((key, payload))
+            return super().admit_sample(key, payload, now)
+
+    gate = Recording(1000.0, burst=3, keys=[pose_key(a.lab, "r7"), pose_key(a.lab, "r8")])
+    sub = b.subscribe(all_robots_key(a.lab, "pose"), RobotPose, lambda m, k: seen.append((m.robot, m.seq)), gate=gate)
+    pubs = {r: a.publisher(pose_key(a.lab, r), RobotPose) for r in ("r7", "r8")}
+    assert wait_until(lambda: all(p.matching for p in pubs.values()))
+    flood = [pose(i, robot="r7") for i in range(20)]
+    for msg in flood:
+        pubs["r7"].put(msg)
+    pubs["r8"].put(pose(100, robot="r8"))
+    assert wait_until(lambda: len(calls) == 21)
+    assert wait_until(lambda: ("r8", 100) in seen)
+    assert sorted(seen) == [("r7", 0), ("r7", 1), ("r7", 2), ("r8", 100)]
+    assert sub.counters()["dropped_rate"] == 17 and sub.received == 4
+    assert calls[0] == (pose_key(a.lab, "r7"), encode(flood[0]))  # the raw bytes, not a model
+
+    got: list[EStop] = []
+    sub = b.subscribe(estop_key(a.lab), EStop, lambda m, k: got.append(m), gate=EStopGate(period=1000.0, burst=2))
+    time.sleep(0.1)  # let the subscription reach the router
+    for i in range(5):
+        a.put(estop_key(a.lab), EStop(stamp=now_ns(), engaged=False, reason=f"r{i}", source="pytest"))
+    a.put(estop_key(a.lab), EStop(stamp=now_ns(), engaged=True, reason="engage", source="pytest"))
+    assert wait_until(lambda: any(m.engaged for m in got))
+    assert [m.reason for m in got] == ["r0", "r1", "engage"]
+    assert sub.counters()["dropped_rate"] == 3
+
+
 # -- liveliness and status across processes -------------------------------------------
 
 def test_liveliness_token_goes_when_its_process_is_killed(lab_file, lab, two_buses):

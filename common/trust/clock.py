@@ -25,7 +25,8 @@ The rules (docs/time-and-trust.md):
    receiver's clock) after the engage's arrival.
 5. `RateGate`: at most one message per period on average (a token bucket of `burst`).
    `EStopGate`: the e-stop key's pre-decode gate: what surely is no engage (a release, garbage)
-   is rate-gated, anything that may be an engage is never cut.
+   is rate-gated, anything that may be an engage is never cut. Every gate a subscription uses is
+   a `SampleGate`: `admit_sample(key, payload, now)`, judged before decoding (common/bus.py).
 6. `ByteBudget`: bytes per second a serial link carries (8N1: baud/10), as a token bucket.
 """
 from __future__ import annotations
@@ -34,6 +35,7 @@ import re
 from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import Protocol
 
 NS_PER_S = 1_000_000_000
 INT64_MIN = -(1 << 63)
@@ -156,9 +158,19 @@ class EStopLatch:
         return None
 
 
+class SampleGate(Protocol):
+    """The one admission hook of a subscription (common.bus.TypedSubscriber's `gate`): called for
+    every sample before it is decoded, with its key, its raw payload bytes and the receiver's
+    monotonic time (s); False drops it (counted `dropped_rate`). A flood then costs the receiver
+    a check, not a decode, and Zenoh's thread, which also delivers the e-stop, never backs up."""
+
+    def admit_sample(self, key: str, payload: bytes, now: float) -> bool: ...
+
+
 class RateGate:
     """Admit at most one event per `period` s on average, `burst` in a row (token bucket; times
-    in s of any monotonic clock)."""
+    in s of any monotonic clock). As a SampleGate: every sample of the subscription, whatever
+    its key and payload."""
 
     def __init__(self, period: float, burst: float = 2.0) -> None:
         if not period > 0 or burst < 1:
@@ -177,6 +189,9 @@ class RateGate:
             return True
         return False
 
+    def admit_sample(self, key: str, payload: bytes, now: float) -> bool:
+        return self.admit(now)
+
 
 class KeyedRateGate:
     """One RateGate per known key (a wildcard subscription's robots), so that a flood on one key
@@ -191,6 +206,9 @@ class KeyedRateGate:
 
     def admit(self, key: str, now: float) -> bool:
         return self._gates.get(key, self._other).admit(now)
+
+    def admit_sample(self, key: str, payload: bytes, now: float) -> bool:
+        return self.admit(key, now)
 
 
 _RELEASE = re.compile(rb'"engaged"\s*:\s*false')
@@ -222,6 +240,9 @@ class EStopGate:
 
     def admit(self, payload: bytes, now: float) -> bool:
         return not surely_not_an_engage(payload) or self._gate.admit(now)
+
+    def admit_sample(self, key: str, payload: bytes, now: float) -> bool:
+        return self.admit(payload, now)
 
 
 def link_bytes_per_s(baud: int) -> float:

@@ -210,7 +210,7 @@ def run(args) -> int:
         # robot's pose key neither starves the others nor the 0.1 s step
         gate = KeyedRateGate(0.1 / lab.tracker.fps, burst=64, keys=[pose_key(lab.name, r) for r in planner.robots])
         poses = bus.subscribe(all_robots_key(lab.name, "pose"), RobotPose, planner.on_pose,
-                              admit=lambda key: gate.admit(key, time.monotonic()))
+                              gate=gate)
         bus.subscribe_alive(alive_all(lab.name, "bridge"), planner.on_bridge_alive)
         svc.add_counters(lambda: dict(planner.counters))
         svc.add_counters(poses.counters)

@@ -282,21 +282,16 @@ def run(args) -> int:
             # planner's, each with a burst of 64 (what is cut could only have been dropped later).
             # An e-stop that may be an engage is never cut; releases and garbage are, beyond 100/s
             # (EStopGate, judged from the bytes): a flood of them must not delay the engage
-            admit = {"pose": RateGate(0.1 / lab.tracker.fps, burst=64),
-                     "target": RateGate(0.1 * lab.planner.period, burst=64), "estop": None,
+            gates = {"pose": RateGate(0.1 / lab.tracker.fps, burst=64),
+                     "target": RateGate(0.1 * lab.planner.period, burst=64), "estop": EStopGate(),
                      "teleop": RateGate(0.02, burst=16)}  # a key repeat is 30 Hz at most
-            estop_gate = EStopGate()
             for name, key, model, cb in (("pose", pose_key(lab.name, robot.id), RobotPose, bridge.on_pose),
                                          ("target", target_key(lab.name, robot.id), Target, bridge.on_target),
                                          ("estop", estop_key(lab.name), EStop, bridge.on_estop),
                                          ("teleop", teleop_key(lab.name, robot.id), TeleopCommand, bridge.on_teleop)):
-                gate = admit[name]
                 # the e-stop on its own session: never queued behind a pose or target flood
                 bus = svc.safety_bus() if name == "estop" else svc.bus
-                sub = bus.subscribe(key, model, cb,
-                                        admit=None if gate is None else (lambda _key, g=gate: g.admit(time.monotonic())),
-                                        admit_payload=(lambda _key, payload: estop_gate.admit(payload, time.monotonic()))
-                                        if name == "estop" else None)
+                sub = bus.subscribe(key, model, cb, gate=gates[name])
                 svc.add_counters(lambda s=sub, n=name: {f"{n}_{k}": v for k, v in s.counters().items()})
             if bridge.guard is not None:
                 # the other robots' poses, for the collision guard, gated per robot as our own
@@ -304,7 +299,7 @@ def run(args) -> int:
                 neighbour_gate = KeyedRateGate(0.1 / lab.tracker.fps, burst=64,
                                                keys=[pose_key(lab.name, r.id) for r in lab.robots])
                 sub = svc.bus.subscribe(all_robots_key(lab.name, "pose"), RobotPose, bridge.guard.on_pose,
-                                        admit=lambda key: neighbour_gate.admit(key, time.monotonic()))
+                                        gate=neighbour_gate)
                 svc.add_counters(lambda: {f"neighbour_pose_{k}": v for k, v in sub.counters().items()})
             svc.run_periodic(lab.bridge.period, lambda _k: bridge.tick())
         finally:
