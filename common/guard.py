@@ -87,7 +87,9 @@ class GuardLimits:
 class GuardResult:
     v: float
     omega: float
-    status: str             # "free" (nothing near), "filtered", "stopped" (no safe motion), "infeasible"
+    # "free" (nothing near), "filtered", "stopped" (no safe motion), "infeasible", "blocked" (held
+    # short of a target within a neighbour's clearance: CollisionGuard, counted guard_target_blocked)
+    status: str
     active: int = 0         # constraints within reach this command
     closest: float = math.inf  # m: smallest margin h over the constraints (negative: already too close)
     reason: str = ""        # for a stop: what blocked it
@@ -109,6 +111,10 @@ def sigma(h: np.ndarray | float, period: float, decel: float) -> np.ndarray:
 
 DETOUR_RANGE = 0.6          # m of gap: a neighbour in the way this close is passed by a detour point
 DETOUR_CLEARANCE = 0.03     # m beyond the bodies, inflations and margin at which the detour passes
+# a robot that has gone this far round a neighbour whose clearance disc holds its target, and
+# come no DETOUR_PROGRESS m nearer the target meanwhile, is orbiting it: its detours are given up
+DETOUR_PROGRESS = 0.01      # m
+ORBIT_SWEEP = math.pi / 2   # rad
 
 
 def reachable_gap(fastest: float, period: float, decel: float) -> float:
@@ -562,8 +568,14 @@ class CollisionGuard:
         self.yield_from: tuple[str, ...] = ()
         self.half_width = float(np.abs(body.array[:, 1]).max())  # m: its extent to the side of travel
         self.yielded_to: dict[str, float] = {}  # neighbour -> when this robot last made way for it
+        # progress towards the current target while detouring (_detour_allowed)
+        self.progress_target: tuple[float, float] | None = None
+        self.nearest = math.inf          # m: the nearest it has been to that target
+        # (neighbour, the robot's bearing from it, rad swept round it since the last progress)
+        self.orbit: tuple[str, float, float] | None = None
+        self.detour_given_up = False
         self.counters = {"guard_filtered": 0, "guard_stopped": 0, "guard_infeasible": 0, "guard_yields": 0,
-                         "guard_yield_commands": 0, "guard_detours": 0}
+                         "guard_yield_commands": 0, "guard_detours": 0, "guard_target_blocked": 0, "guard_detours_given_up": 0}
 
     def command(self, now: float, pose: Sequence[float], uncertainty: float, nominal: tuple[float, float],
                 neighbours: Sequence[Neighbour], target: Sequence[float] | None = None,
@@ -571,7 +583,7 @@ class CollisionGuard:
         """The guarded command for now. With `target` and `law` (the feedback law, pose and
         point -> (v, ω)) a neighbour in the way is passed through detour_point."""
         nominal = (float(nominal[0]), float(nominal[1]))
-        if target is not None and law is not None and USE_DETOUR:
+        if target is not None and law is not None and USE_DETOUR and self._detour_allowed(now, pose, target, neighbours):
             w = detour_point(pose, target, self.body.reach, neighbours, self.region, self.limits.margin,
                              self.half_width)
             if w is not None:
@@ -599,17 +611,28 @@ class CollisionGuard:
                              keep_right=KEEP_RIGHT, table=table)
         # held: it wants to travel and the guard lets it barely creep
         held = abs(nominal[0]) > 10 * STOPPED_V and abs(res.v) < HELD_V
+        # (no safe command at all stays "infeasible": the bridge stops with collision_guard)
+        blocker = (self._blocker(target, neighbours)
+                   if held and target is not None and res.status != "infeasible" else None)
+        if blocker is not None:
+            # its target lies within a neighbour's clearance: it stays as near as the barrier lets
+            # it (creeping on where the footprints allow) and says so, until that neighbour leaves
+            self.counters["guard_target_blocked"] += 1
+            res = GuardResult(res.v, res.omega, "blocked", res.active, res.closest,
+                              f"the target is within {blocker}'s clearance")
         if not held:
             self.held_since = None
         elif self.held_since is None:
             self.held_since = now
         elif now - self.held_since >= STUCK_AFTER and now >= self.yield_until:
+            # never for the neighbour that holds the target: backing off to come back changes
+            # nothing (it made r2 dance in and out by r1 for a minute); it waits, blocked
             ahead = tuple(i for i in self._priority_near(pose, neighbours, moving=False)
-                          if now >= self.yielded_to.get(i, -math.inf) + YIELD_COOLDOWN)
+                          if now >= self.yielded_to.get(i, -math.inf) + YIELD_COOLDOWN and i != blocker)
             wedged = self._near_wall(pose) and any(
                 math.dist(nb.pose[:2], pose[:2]) - self.body.reach - nb.body.reach - nb.inflation < KEEP_RIGHT_RANGE
                 for nb in neighbours)
-            if not ahead and wedged and now >= self.yielded_to.get(WALL, -math.inf) + YIELD_COOLDOWN:
+            if not ahead and wedged and blocker is None and now >= self.yielded_to.get(WALL, -math.inf) + YIELD_COOLDOWN:
                 ahead = (WALL,)  # wedged between the wall and a robot (no turn is free): back off both
             if ahead:
                 self.yielded_to.update({i: now for i in ahead})
@@ -617,9 +640,56 @@ class CollisionGuard:
                 self.yield_until = now + YIELD_FOR
                 self.held_since = None
                 self.counters["guard_yields"] += 1
-        if res.status != "free":
+        if res.status not in ("free", "blocked"):  # blocked: counted above
             self.counters[f"guard_{res.status}"] += 1
         return res
+
+    def _detour_allowed(self, now: float, pose: Sequence[float], target: Sequence[float],
+                        neighbours: Sequence[Neighbour]) -> bool:
+        """False once the robot has gone ORBIT_SWEEP rad round a neighbour whose clearance disc
+        holds its target without coming DETOUR_PROGRESS m nearer to the target than it ever
+        was: detour_point aims along the tangent of that disc, which never reaches a point
+        inside it, so the robot went round and round (r2 circled a parked r1 for 60 s in
+        test_lab_session's `trial home`, its home 7 cm away and 0.44 m from r1's, inside the
+        0.45 m disc). It then goes straight, as near as the barrier allows, until the target
+        changes or no disc holds it (counted guard_detours_given_up). Robots passing each
+        other, or jammed far from their targets, keep their detours."""
+        key = (float(target[0]), float(target[1]))
+        dist = math.hypot(key[0] - float(pose[0]), key[1] - float(pose[1]))
+        blocker = self._blocker(target, neighbours)
+        if key != self.progress_target:
+            self.progress_target, self.nearest, self.detour_given_up = key, dist, False
+            self.orbit = None
+        if dist < self.nearest - DETOUR_PROGRESS:
+            self.nearest, self.orbit = dist, None
+        if blocker is None:
+            self.orbit = None
+            return True
+        nb = next(n for n in neighbours if n.id == blocker)
+        bearing = math.atan2(float(pose[1]) - nb.pose[1], float(pose[0]) - nb.pose[0])
+        if self.orbit is None or self.orbit[0] != blocker:
+            self.orbit = (blocker, bearing, 0.0)
+        else:
+            turn = bearing - self.orbit[1]
+            turn = math.atan2(math.sin(turn), math.cos(turn))
+            self.orbit = (blocker, bearing, self.orbit[2] + turn)
+        if abs(self.orbit[2]) >= ORBIT_SWEEP and not self.detour_given_up:
+            self.detour_given_up = True
+            self.counters["guard_detours_given_up"] += 1
+        return not self.detour_given_up
+
+    def _blocker(self, target: Sequence[float], neighbours: Sequence[Neighbour]) -> str | None:
+        """The nearest neighbour whose clearance disc (the one detour_point goes round: this
+        body's half width, its reach and inflation, the margin and DETOUR_CLEARANCE) holds the
+        target point (floor frame, m), or None."""
+        best = None
+        tx, ty = float(target[0]), float(target[1])
+        for nb in neighbours:
+            d = math.hypot(nb.pose[0] - tx, nb.pose[1] - ty)
+            if d < self.half_width + nb.body.reach + nb.inflation + self.limits.margin + DETOUR_CLEARANCE and (
+                    best is None or d < best[0]):
+                best = (d, nb.id)
+        return None if best is None else best[1]
 
     def _priority_near(self, pose: Sequence[float], neighbours: Sequence[Neighbour], *, moving: bool) -> tuple[str, ...]:
         """Neighbours of higher priority (smaller id) near this robot: within YIELD_RANGE and

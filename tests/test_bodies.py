@@ -307,6 +307,76 @@ def test_a_target_beyond_the_wall_for_the_body_stops_the_body_inside():
     assert wall >= 0 and poses[0][0] > 0.5
 
 
+def _approach(start, target, parked, inflation: float = 0.04, steps: int = 600):
+    """One unicycle under the law and the guard towards `target` past a PARKED neighbour r1 (10 ms
+    steps, 0.1 s commands, the law capped at the dead-planner 0.1 m/s of the lab); returns
+    (arrival time or None, path length m, the last GuardResult, the guard, smallest body gap m)."""
+    guard = CollisionGuard("r2", AMIGO, REGION, LIMITS)
+    p, path, gap, res = list(start), 0.0, math.inf, None
+
+    def law(q, t):
+        v, w = feedback_law(q, t, period=0.1, v_max=0.1, omega_max=math.radians(100))
+        return braking_limit(v, w, math.dist(q[:2], t), heading_error(q, t), decel=0.5, rot_decel=math.radians(300))
+
+    for k in range(steps):
+        if math.dist(p[:2], target) <= D_T:
+            return k * 0.1, path, res, guard, gap
+        res = guard.command(k * 0.1, p, 0.032, law(p, target), [Neighbour("r1", AMIGO, parked, inflation, 0.0)],
+                            target, law)
+        for _ in range(10):
+            p[0] += res.v * math.cos(p[2]) * 0.01
+            p[1] += res.v * math.sin(p[2]) * 0.01
+            p[2] += res.omega * 0.01
+            path += abs(res.v) * 0.01
+        gap = min(gap, body_gap(AMIGO, p, AMIGO, parked))
+    return None, path, res, guard, gap
+
+
+# bearings (deg) from r2's home of starts 7 cm off it whose body is at least 8 cm from r1's (the
+# others, towards r1, start inside the guard's margins)
+@pytest.mark.parametrize("bearing", (0, 30, 60, 90, 240, 270, 300, 330))
+def test_a_target_near_a_parked_robot_is_reached_not_orbited(bearing):
+    """`trial home` in test_lab_session: r1 parked at its start pose, r2 7 cm from its own home,
+    which lies 0.44 m from r1, inside the disc the detour went round (r2's half width, r1's reach,
+    inflation, margin, clearance: 0.45 m). Going round that disc never reaches a point inside it:
+    r2 circled r1 (from 30°, 60° and 300° it ran 3-5 m in 60 s and never arrived). It drives
+    straight in and arrives, or stops near it where the barrier holds its body off r1's (at a
+    heading the footprints do not fit in) and says so: status "blocked", the reason naming r1,
+    guard_target_blocked counting, a detour round r1 given up after a quarter turn without
+    getting nearer (guard_detours_given_up). Its body never touches r1's."""
+    r1, home = EXPERIMENT_START[0], EXPERIMENT_START[1][:2]
+    a = math.radians(bearing)
+    start = (home[0] + 0.07 * math.cos(a), home[1] + 0.07 * math.sin(a), a + math.pi)
+    arrived, path, res, guard, gap = _approach(start, home, r1)
+    print(f"\nfrom {bearing}°: arrived after {arrived} s, path {path:.2f} m, {guard.counters}")
+    assert path < 1.0, (path, guard.counters)  # 7 cm to go: no lap round r1 (it ran 3-5 m)
+    assert gap > 0.05
+    if arrived is None:
+        assert (res.status, res.reason) == ("blocked", "the target is within r1's clearance"), res
+        c = guard.counters
+        assert c["guard_target_blocked"] > 100 and c["guard_detours"] < 100, c  # a lap is some 280 commands
+        assert abs(res.v) < 0.02
+
+
+def test_a_target_within_a_parked_robots_margins_stops_the_robot_and_says_so():
+    """A target the body cannot reach without entering a parked robot's margins (its footprint
+    would overlap r1's): the robot comes as near as the barrier allows and stays there with the
+    status "blocked", the reason naming r1 and guard_target_blocked counting, never orbiting r1
+    (a detour round it is given up after a quarter turn without getting nearer) nor making way
+    for r1 only to come back (the priority rule is for a jam, not for a taken target)."""
+    parked = (0.0, 0.0, 0.0)
+    for target, start in (((0.3, 0.0), (0.45, 0.15, -2.356)), ((0.35, 0.0), (0.45, 0.0, math.pi)),
+                          ((0.0, 0.3), (0.0, 0.5, -math.pi / 2))):
+        arrived, path, res, guard, gap = _approach(start, target, parked)
+        assert arrived is None
+        assert res.status == "blocked" and res.reason == "the target is within r1's clearance", res
+        c = guard.counters
+        assert c["guard_target_blocked"] > 400 and c["guard_yields"] == 0, c
+        assert c["guard_detours"] < 100, c  # a lap round r1 at 0.1 m/s is some 280 commands
+        assert path < 1.0 and gap > 0.05, (path, gap)
+        assert abs(res.v) < 0.02
+
+
 # the guard's commands on random scenes: the same as the floor-frame implementation it replaced
 # (tests/guard_reference.py), and every one keeps every barrier constraint, checked from the
 # geometry alone (shapely distances under the exact unicycle motion)
