@@ -257,8 +257,9 @@ def test_future_stamps_are_refused_counted_and_estop_still_works(lab):
 def test_covfleet_estop_says_per_robot_which_bridge_refused_the_release_and_which_gave_no_answer(lab):
     """`covfleet estop --release` from an operator machine whose clock runs 7.2 s behind: every
     bridge refuses it as too old (rejected_estop_release_too_old) and the CLI says so per robot,
-    with the bridge's numbers, and exits 2; a hung bridge (SIGSTOP) is "no answer". The robots
-    stay stopped; an honest release then releases every one, each confirmed."""
+    with the bridge's numbers, and exits 2; a hung bridge (SIGSTOP) is "no answer", for an
+    engage as for a release. The robots stay stopped; an honest release then releases every
+    one, each confirmed."""
     import os
     import re
     import signal
@@ -271,6 +272,22 @@ def test_covfleet_estop_says_per_robot_which_bridge_refused_the_release_and_whic
         return subprocess.run([sys.executable, "-m", "services.cli", "estop", *args, "--config", str(lab.lab_path),
                                "--timeout", "3"], capture_output=True, text=True, timeout=60, env=env)
 
+    hung = lab.fleet.get("bridge-r3").popen
+    # an engage a hung bridge never answers: said, exit 2 (r3's robot may still drive)
+    hung.send_signal(signal.SIGSTOP)
+    try:
+        done = cli("--reason", "r3 hung")
+    finally:
+        hung.send_signal(signal.SIGCONT)
+    print(f"\n`covfleet estop`, bridge r3 stopped: exit {done.returncode}\n{done.stdout}{done.stderr}")
+    assert done.returncode == 2, done.stdout + done.stderr
+    assert "e-stop engage sent" in done.stdout and "confirmed by r1, r2" in done.stdout, done.stdout
+    assert "  r1: engaged" in done.stdout and "  r3: no answer within 3 s" in done.stdout, done.stdout
+    assert ("covfleet estop: the engage did not take on r3 (they may still drive: stop them by hand):\n"
+            in done.stderr), done.stderr
+    # r3 back (its link too), then every robot engaged by one e-stop, each confirmed
+    wait_until(lambda: (c := watch.last_cmd("r3")) is not None and c.reason in {"estop", *NORMAL}, 20.0,
+               "r3 commanding again after SIGCONT")
     t_e = time.monotonic()
     done = cli("--reason", "clock check")
     assert done.returncode == 0, done.stdout + done.stderr
@@ -279,7 +296,6 @@ def test_covfleet_estop_says_per_robot_which_bridge_refused_the_release_and_whic
     for r in ids(lab):
         wait_until(lambda r=r: watch.first_cmd(r, t_e, {"estop"}), 3.0, f"{r} estop")
     before = {r: status(lab, "bridge", r).get("rejected_estop_release_too_old", 0) for r in ids(lab)}
-    hung = lab.fleet.get("bridge-r3").popen
     t_r = time.monotonic()
     hung.send_signal(signal.SIGSTOP)
     try:
