@@ -14,7 +14,7 @@ agent's body frame. All functions are pure (no I/O) and never raise on degenerat
 (coincident agents, identical patterns, patterns outside Ω or inside another pattern).
 
 How the boundary integral is computed: each pattern's boundary is cut into `samples`
-parameter intervals (cached in the body frame). For every constraint (Ω and each neighbour j)
+parameter intervals (body frame, tabulated once per team in TeamTable). For every constraint (Ω and each neighbour j)
 the smooth level function is evaluated at the interval ends; where it changes sign the crossing
 is located by linear interpolation (error O(h²)), so each interval's free part is an exact
 sub-interval [lo, hi] and is integrated by the midpoint rule with the exact normal there.
@@ -35,12 +35,18 @@ cover of each arc between crossings, the arcs linked into rings); where the pose
 general position (touching or collinear edges, coincident patterns) one GEOS arrangement of all
 boundaries is built and its faces are classified by how many patterns cover them (1 -> W_i,
 ≥ 2 -> W_c); if GEOS fails, each Ω ∩ S_i is clipped by its neighbours (overlay).
+
+Everything that depends on the team's patterns but not on the poses (pruning radii, stacked
+body vertices, the crossing search's frames, the boundary intervals) is one immutable
+TeamTable, valid for exactly those pattern objects in that order; callers may build it once
+(team_table) and pass it in, otherwise it comes from a small lru_cache keyed by the patterns.
+The module keeps no other state.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
@@ -73,6 +79,110 @@ def agent_pattern(agent: Agent) -> SensingPattern:
     return disk(float(agent.sensing_radius))
 
 
+@dataclass(frozen=True, eq=False)
+class TeamTable:
+    """What the cells and the laws need about a team's sensing patterns that does not depend
+    on the poses, in the agents' order: built once per team, not per step (team_table).
+
+    Valid for exactly these pattern objects in this order (patterns are immutable): another
+    pattern object for an agent, another order or another team size needs another table.
+    Poses, the region, the density and the gains never enter it. Arrays are read-only."""
+
+    patterns: tuple[SensingPattern, ...]
+    radii: np.ndarray          # (n,) pruning radius R_i (m): at least the polygon's farthest vertex
+    inner: np.ndarray          # (n,) a disk about the agent inside both the pattern and its polygon (m)
+    starts: np.ndarray         # (n + 1,) int64: polygon i's vertices are [starts[i], starts[i + 1])
+    bodies: tuple              # per vertex count: (agents (k,), body vertices (k, m, 2), their rows (k, m))
+    ellipse: np.ndarray        # (n,) bool: the polygon is Ellipse's regular one (Frames)
+    shape_offset: np.ndarray   # (n, 2) Frames.offset
+    scale: np.ndarray          # (n, 2) Frames.scale
+    band: np.ndarray           # (n, 2) Frames.band
+    edge_chord: np.ndarray     # (n,) the polygon's longest edge (m)
+    intervals: tuple           # (n,) each pattern's _Intervals (shared by agents with one pattern)
+    groups: tuple              # per interval count m: (members (g,), row of each in table (g,), _Table)
+    is_ell: np.ndarray         # (n,) Ellipse (and Disk) level functions: vectorised
+    is_polygon: np.ndarray     # (n,) polygon patterns (corners that can poke through)
+    a: np.ndarray              # (n,) semi-axes (1 for other patterns)
+    b: np.ndarray
+    off: np.ndarray            # (n, 2) ellipse centre, body frame
+    max_chord: np.ndarray      # (n,) longest interval chord (m)
+
+
+def team_table(patterns: Sequence[SensingPattern]) -> TeamTable:
+    """The TeamTable of these patterns (agent order), from a small cache keyed by the pattern
+    objects themselves (identity: patterns are immutable; the cache holds them, so a key cannot
+    be reused by another object). Callers that keep their team may build it once and pass it
+    to place_patterns / anisotropic_state instead."""
+    return _team_table(tuple(patterns))
+
+
+@lru_cache(maxsize=8)   # a few teams; an entry can be MBs at n = 1000
+def _team_table(patterns: tuple[SensingPattern, ...]) -> TeamTable:
+    n = len(patterns)
+    index: dict[int, int] = {}
+    distinct: list[SensingPattern] = []
+    pid = np.empty(n, dtype=np.int64)
+    for i, p in enumerate(patterns):
+        k = index.get(id(p))
+        if k is None:
+            k = index[id(p)] = len(distinct)
+            distinct.append(p)
+        pid[i] = k
+    radii = np.array([p.pruning_radii for p in distinct], dtype=float).reshape(-1, 2)[pid]
+    # Polygons, grouped by vertex count for one batched placement each.
+    counts = np.array([len(p.body_vertices) for p in distinct], dtype=np.int64)[pid]
+    starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    bodies = []
+    for m in np.unique(counts):
+        idx = np.nonzero(counts == m)[0]
+        body = np.stack([distinct[k].body_vertices for k in pid[idx]]) if len(index) > 1 else \
+            np.broadcast_to(distinct[0].body_vertices, (len(idx), int(m), 2))
+        bodies.append((idx, body, starts[idx][:, None] + np.arange(m)[None, :]))
+    # Frames: the annulus each polygon's boundary lies in (common.coverage.arrangement).
+    ell_u = np.zeros(len(distinct), dtype=bool)
+    soff_u = np.zeros((len(distinct), 2))
+    scale_u = np.ones((len(distinct), 2))
+    band_u = np.empty((len(distinct), 2))
+    for k, p in enumerate(distinct):
+        # the polygon Ellipse._body_vertices builds: vertex k at offset + s (a, b)·(cos, sin)(2πk/res)
+        if isinstance(p, Ellipse) and type(p)._body_vertices is Ellipse._body_vertices:
+            res = p.resolution
+            sc = math.sqrt(2 * math.pi / (res * math.sin(2 * math.pi / res)))
+            ell_u[k] = True
+            soff_u[k] = p.offset
+            scale_u[k] = 1.0 / p.a, 1.0 / p.b
+            band_u[k] = sc * math.cos(math.pi / res), sc
+        else:
+            outer, inner = p.pruning_radii
+            band_u[k] = inner, outer
+    edge_chord_u = np.array([float(np.hypot(*(np.roll(v, -1, axis=0) - v).T).max())
+                             for v in (p.body_vertices for p in distinct)])
+    # The laws: boundary intervals, stacked per interval count.
+    ivs = [_intervals(p) for p in distinct]
+    m_u = np.array([len(iv.t0) for iv in ivs], dtype=np.int64)
+    groups = []
+    for m in np.unique(m_u):
+        group_u = np.nonzero(m_u == m)[0]
+        local_u = np.full(len(distinct), -1)
+        local_u[group_u] = np.arange(len(group_u))
+        members = np.nonzero(m_u[pid] == m)[0]
+        groups.append((members, local_u[pid[members]], _table([ivs[k] for k in group_u])))
+    is_ell_u = np.array([isinstance(p, Ellipse) for p in distinct], dtype=bool)
+    a_u = np.array([p.a if isinstance(p, Ellipse) else 1.0 for p in distinct])
+    b_u = np.array([p.b if isinstance(p, Ellipse) else 1.0 for p in distinct])
+    off_u = np.array([p.offset if isinstance(p, Ellipse) else (0.0, 0.0) for p in distinct], dtype=float).reshape(-1, 2)
+    table = TeamTable(
+        patterns=patterns, radii=radii[:, 0], inner=radii[:, 1], starts=starts, bodies=tuple(bodies),
+        ellipse=ell_u[pid], shape_offset=soff_u[pid], scale=scale_u[pid], band=band_u[pid],
+        edge_chord=edge_chord_u[pid], intervals=tuple(ivs[k] for k in pid), groups=tuple(groups),
+        is_ell=is_ell_u[pid], is_polygon=np.array([p.kind == "polygon" for p in distinct], dtype=bool)[pid],
+        a=a_u[pid], b=b_u[pid], off=off_u[pid], max_chord=np.array([float(iv.chord.max()) for iv in ivs])[pid])
+    for f in ("radii", "inner", "starts", "ellipse", "shape_offset", "scale", "band", "edge_chord", "is_ell",
+              "is_polygon", "a", "b", "off", "max_chord"):
+        getattr(table, f).setflags(write=False)
+    return table
+
+
 @dataclass(frozen=True)
 class PlacedPatterns:
     """The agents' patterns placed by pose (eq. 20) and their neighbour structure."""
@@ -89,6 +199,7 @@ class PlacedPatterns:
     starts: np.ndarray         # (n + 1,) polygon i is vertices[starts[i]:starts[i + 1]]
     crossings: Crossings       # where the pairs' polygon boundaries cross (for the cells' walk)
     frames: Frames             # placements and shapes for the crossing search
+    team: "TeamTable"          # the patterns' pose-free tables (team_table)
 
     @cached_property
     def polygons(self) -> np.ndarray:
@@ -97,10 +208,17 @@ class PlacedPatterns:
         return _polygons_of(self.vertices, self.starts)
 
 
-def place_patterns(agents: Sequence[Agent]) -> PlacedPatterns:
-    """Place every agent's pattern and find the intersecting pairs (pruned, then exact)."""
+def place_patterns(agents: Sequence[Agent], team: "TeamTable | None" = None) -> PlacedPatterns:
+    """Place every agent's pattern and find the intersecting pairs (pruned, then exact).
+
+    team: the agents' patterns' TeamTable (team_table); built (or found in its cache) when None."""
     n = len(agents)
     patterns = [agent_pattern(a) for a in agents]
+    if team is None:
+        team = team_table(patterns)
+    elif len(team.patterns) != n or not all(p is q for p, q in zip(team.patterns, patterns)):
+        raise ValueError(f"team: a table of {len(team.patterns)} patterns does not match the {n} agents' "
+                         "patterns (build it with team_table of the agents' patterns, in order)")
     positions = np.array([[float(a.position[0]), float(a.position[1])] for a in agents], dtype=float).reshape(n, 2)
     headings = np.array([float(a.heading) for a in agents], dtype=float)
     bad = ~(np.isfinite(positions).all(axis=1) & np.isfinite(headings))
@@ -111,22 +229,13 @@ def place_patterns(agents: Sequence[Agent]) -> PlacedPatterns:
             f"agent {a.id!r}: position {list(a.position)} and heading "
             f"{a.heading} must be finite numbers (m, rad)"
         )
-    # Pruning radius: R_i, or the polygon's farthest vertex when polygonisation pushes it out;
-    # inner radius: a disk around the agent inside both the exact pattern and its polygon.
-    radii, inner = _pattern_radii(patterns)
-    vertices, starts = _placed_vertices(patterns, positions, headings)
     cos, sin = np.cos(headings), np.sin(headings)
-    frames = Frames(positions, cos, sin, *_shape_table(patterns))
-    pairs, crossings = _intersecting_pairs(vertices, starts, positions, radii, inner, frames)
+    vertices, starts = _placed_vertices(team, positions, cos, sin)
+    frames = Frames(positions, cos, sin, team.ellipse, team.shape_offset, team.scale, team.band, team.edge_chord)
+    pairs, crossings = _intersecting_pairs(vertices, starts, positions, team.radii, team.inner, frames)
     neighbours = neighbours_of(n, (pairs[:, 0], pairs[:, 1]))
-    return PlacedPatterns(patterns, positions, headings, cos, sin, radii, pairs, neighbours, vertices, starts,
-                          crossings, frames)
-
-
-def _pattern_radii(patterns: list[SensingPattern]) -> tuple[np.ndarray, np.ndarray]:
-    """(outer, inner) radii per agent (m), from each pattern's cached pruning_radii."""
-    radii = np.array([p.pruning_radii for p in patterns], dtype=float).reshape(-1, 2)
-    return radii[:, 0], radii[:, 1]
+    return PlacedPatterns(patterns, positions, headings, cos, sin, team.radii, pairs, neighbours, vertices, starts,
+                          crossings, frames, team)
 
 
 def anisotropic_cells(
@@ -172,41 +281,6 @@ def _cells_and_common(region: "Region", placed: PlacedPatterns,
         except (shapely.errors.GEOSException, ValueError):
             pass  # fall back to the overlays, which retry on a precision grid
     return _cells(region, placed), _common_region(region.polygon, placed), None
-
-
-_SHAPE_CACHE: dict[tuple[int, ...], tuple[list[SensingPattern], tuple]] = {}
-
-
-def _shape_table(patterns: list[SensingPattern]) -> tuple:
-    """(ellipse (n,), offset (n, 2), scale (n, 2), band (n, 2), chord (n,)) for Frames, cached per team."""
-    key = tuple(id(p) for p in patterns)
-    hit = _SHAPE_CACHE.get(key)
-    if hit is not None and all(a is b for a, b in zip(hit[0], patterns)):
-        return hit[1]
-    n = len(patterns)
-    ell = np.zeros(n, dtype=bool)
-    off = np.zeros((n, 2))
-    scale = np.ones((n, 2))
-    band = np.empty((n, 2))
-    for i, p in enumerate(patterns):
-        # the polygon Ellipse._body_vertices builds: vertex k at offset + s (a, b)·(cos, sin)(2πk/res)
-        if isinstance(p, Ellipse) and type(p)._body_vertices is Ellipse._body_vertices:
-            res = p.resolution
-            s = math.sqrt(2 * math.pi / (res * math.sin(2 * math.pi / res)))
-            ell[i] = True
-            off[i] = p.offset
-            scale[i] = 1.0 / p.a, 1.0 / p.b
-            band[i] = s * math.cos(math.pi / res), s
-        else:
-            outer, inner = p.pruning_radii
-            band[i] = inner, outer
-    v = [p.body_vertices for p in patterns]
-    chord = np.array([float(np.hypot(*(np.roll(x, -1, axis=0) - x).T).max()) for x in v])
-    table = (ell, off, scale, band, chord)
-    if len(_SHAPE_CACHE) > 8:
-        _SHAPE_CACHE.clear()
-    _SHAPE_CACHE[key] = (list(patterns), table)
-    return table
 
 
 def _reaches_boundary(region: "Region", placed: PlacedPatterns) -> np.ndarray:
@@ -318,30 +392,24 @@ def anisotropic_state(region: "Region", agents: Sequence[Agent], density: Densit
 # ---------------------------------------------------------------------------------------
 # Geometry (vectorised shapely 2).
 
-def _rotations(headings: np.ndarray) -> np.ndarray:
-    c, s = np.cos(headings), np.sin(headings)
-    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (n, 2, 2)
-
-
-def _placed_vertices(patterns: list[SensingPattern], positions: np.ndarray,
-                     headings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _placed_vertices(team: "TeamTable", positions: np.ndarray, cos: np.ndarray,
+                     sin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(the polygons' vertices (T, 2) concatenated, floor frame; offsets (n + 1,))."""
-    n = len(patterns)
-    if n == 0:
-        return np.zeros((0, 2)), np.zeros(1, dtype=np.int64)
-    rots = _rotations(headings)
-    counts = np.array([len(p.body_vertices) for p in patterns])
-    offsets = np.concatenate([[0], np.cumsum(counts)])
-    coords = np.empty((int(offsets[-1]), 2))
-    # Agents whose polygons have the same vertex count are placed in one batched matmul
-    # (eq. 20: q_i + R(θ_i) S_i^b); the stacked body vertices are cached per team.
-    for m in np.unique(counts):
-        idx = np.nonzero(counts == m)[0]
-        body = _stacked_bodies([patterns[i] for i in idx])                    # (k, m, 2)
-        placed = body @ np.swapaxes(rots[idx], 1, 2) + positions[idx][:, None, :]
-        rows = offsets[idx][:, None] + np.arange(m)[None, :]
-        coords[rows.ravel()] = placed.reshape(-1, 2)
-    return coords, offsets.astype(np.int64)
+    starts = team.starts
+    if len(positions) == 0:
+        return np.zeros((0, 2)), starts
+    coords = np.empty((int(starts[-1]), 2))
+    # Agents whose polygons have the same vertex count are placed in one batch (eq. 20:
+    # q_i + R(θ_i) S_i^b, component-wise); the stacked body vertices are the team table's.
+    for idx, body, rows in team.bodies:
+        bx, by = body[..., 0], body[..., 1]
+        c, s = cos[idx, None], sin[idx, None]
+        xy = coords[rows] if len(team.bodies) > 1 else coords.reshape(len(idx), -1, 2)
+        xy[..., 0] = c * bx - s * by + positions[idx, 0:1]
+        xy[..., 1] = s * bx + c * by + positions[idx, 1:2]
+        if len(team.bodies) > 1:
+            coords[rows] = xy
+    return coords, starts
 
 
 def _polygons_of(vertices: np.ndarray, starts: np.ndarray, which: np.ndarray | None = None) -> np.ndarray:
@@ -355,25 +423,6 @@ def _polygons_of(vertices: np.ndarray, starts: np.ndarray, which: np.ndarray | N
     idx = np.repeat(starts[which] - (np.cumsum(cnt) - cnt), cnt) + np.arange(int(cnt.sum()))
     # shapely.linearrings with indices closes each ring itself.
     return shapely.polygons(shapely.linearrings(vertices[idx], indices=np.repeat(np.arange(len(which)), cnt)))
-
-
-_BODY_CACHE: dict[tuple[int, ...], tuple[list[SensingPattern], np.ndarray]] = {}
-
-
-def _stacked_bodies(patterns: list[SensingPattern]) -> np.ndarray:
-    key = tuple(id(p) for p in patterns)
-    hit = _BODY_CACHE.get(key)
-    if hit is not None and all(a is b for a, b in zip(hit[0], patterns)):
-        return hit[1]
-    first = patterns[0]
-    if all(p is first for p in patterns):
-        stacked = np.broadcast_to(first.body_vertices, (len(patterns), *first.body_vertices.shape))
-    else:
-        stacked = np.stack([p.body_vertices for p in patterns])
-    if len(_BODY_CACHE) > 8:
-        _BODY_CACHE.clear()
-    _BODY_CACHE[key] = (list(patterns), stacked)
-    return stacked
 
 
 def _intersecting_pairs(vertices, starts, positions, radii, inner, frames) -> tuple[np.ndarray, Crossings]:
@@ -488,22 +537,13 @@ class _Intervals:
     chord: np.ndarray     # (m,) |ends[k+1] − ends[k]| (m)
 
 
-_INTERVAL_CACHE: dict[int, tuple[SensingPattern, _Intervals]] = {}
-
-
 def _intervals(pattern: SensingPattern) -> _Intervals:
-    hit = _INTERVAL_CACHE.get(id(pattern))
-    if hit is not None and hit[0] is pattern:
-        return hit[1]
+    """The pattern's boundary intervals (built once per team, in team_table)."""
     t0 = np.asarray(pattern.knots, dtype=float)
     dt = np.diff(np.append(t0, 1.0 + t0[0]))
     ends = pattern.boundary_param(t0)[0]
     mp, mn, ms = pattern.boundary_param(t0 + dt / 2)
-    iv = _Intervals(t0, dt, ends, mp, mn, ms * dt, np.linalg.norm(np.roll(ends, -1, axis=0) - ends, axis=1))
-    if len(_INTERVAL_CACHE) > 4096:
-        _INTERVAL_CACHE.clear()
-    _INTERVAL_CACHE[id(pattern)] = (pattern, iv)
-    return iv
+    return _Intervals(t0, dt, ends, mp, mn, ms * dt, np.linalg.norm(np.roll(ends, -1, axis=0) - ends, axis=1))
 
 
 def _free_parts(f0: np.ndarray, f1: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -551,7 +591,7 @@ def _boundary_gradient(
 ) -> tuple[np.ndarray, float]:
     """(∂H/∂q_i (2,), ∂H/∂θ_i) as boundary integrals over the free part of ∂S_i."""
     pattern = placed.patterns[i]
-    iv = _intervals(pattern)
+    iv = placed.team.intervals[i]
     q = placed.positions[i]
     c, s = placed.cos[i], placed.sin[i]
     rot = np.array([[c, -s], [s, c]])
@@ -639,7 +679,7 @@ def _poke_corrections(
     normals, offsets = region.halfplanes
     region_vertices = np.asarray(region.vertices, dtype=float)
     reach = _reaches_boundary(region, placed)
-    team = _team(placed.patterns)
+    team = placed.team
     has_poly = team.is_polygon
     poly_nb_any = np.zeros(len(reach), dtype=bool)
     if len(placed.pairs) and has_poly.any():
@@ -674,7 +714,7 @@ def _poke_corrections(
                    for j in poly_nb]
         if reach[i]:
             corners.append(region_vertices)
-        iv = _intervals(pattern)
+        iv = team.intervals[i]
         body = ((corners[0] if len(corners) == 1 else np.concatenate(corners)) - placed.positions[i]) @ rotation(
             placed.headings[i])                                                    # corners in i's frame
         diff = body[:, None, :] - iv.mid_pts[None, :, :]
@@ -718,63 +758,10 @@ class _Table:
     w_cross: np.ndarray   # (U, m) its ∫ p × n ds
 
 
-def _table(patterns: list[SensingPattern]) -> _Table:
-    ivs = [_intervals(p) for p in patterns]
+def _table(ivs: list[_Intervals]) -> _Table:
     t0, dt, ends, mp, mn, mw, ch = (np.stack([getattr(iv, f) for iv in ivs])
                                     for f in ("t0", "dt", "ends", "mid_pts", "mid_nrm", "mid_w", "chord"))
     return _Table(t0, dt, ends, mp, mn, mw, ch, mw[..., None] * mn, mw * (mp[..., 0] * mn[..., 1] - mp[..., 1] * mn[..., 0]))
-
-
-@dataclass(frozen=True)
-class _TeamTables:
-    """Everything the laws need about a team's patterns, built once per team (not per step)."""
-
-    groups: list[tuple[np.ndarray, np.ndarray, _Table]]   # (members, row of each in table, table) per m
-    is_ell: np.ndarray      # (n,) Ellipse (and Disk) level functions: vectorised
-    is_polygon: np.ndarray  # (n,) polygon patterns (corners that can poke through)
-    a: np.ndarray           # (n,) semi-axes (1 for others)
-    b: np.ndarray
-    off: np.ndarray         # (n, 2) ellipse centre, body frame
-    max_chord: np.ndarray   # (n,) longest interval chord (m)
-
-
-_TEAM_CACHE: dict[tuple[int, ...], tuple[list[SensingPattern], _TeamTables]] = {}
-
-
-def _team(patterns: list[SensingPattern]) -> _TeamTables:
-    key = tuple(id(p) for p in patterns)
-    hit = _TEAM_CACHE.get(key)
-    if hit is not None and all(x is y for x, y in zip(hit[0], patterns)):
-        return hit[1]
-    n = len(patterns)
-    index: dict[int, int] = {}
-    distinct: list[SensingPattern] = []
-    pid = np.empty(n, dtype=int)
-    for i, p in enumerate(patterns):
-        k = index.get(id(p))
-        if k is None:
-            k = index[id(p)] = len(distinct)
-            distinct.append(p)
-        pid[i] = k
-    m_u = np.array([len(p.knots) for p in distinct], dtype=int)
-    groups = []
-    for m in np.unique(m_u):
-        group_u = np.nonzero(m_u == m)[0]
-        local_u = np.full(len(distinct), -1)
-        local_u[group_u] = np.arange(len(group_u))
-        members = np.nonzero(m_u[pid] == m)[0]
-        groups.append((members, local_u[pid[members]], _table([distinct[k] for k in group_u])))
-    is_ell = np.array([isinstance(p, Ellipse) for p in patterns], dtype=bool)
-    a = np.array([p.a if isinstance(p, Ellipse) else 1.0 for p in patterns])
-    b = np.array([p.b if isinstance(p, Ellipse) else 1.0 for p in patterns])
-    off = np.array([p.offset if isinstance(p, Ellipse) else (0.0, 0.0) for p in patterns], dtype=float).reshape(-1, 2)
-    chord = np.array([float(_intervals(p).chord.max()) for p in distinct])[pid]
-    tables = _TeamTables(groups, is_ell, np.array([p.kind == "polygon" for p in patterns], dtype=bool),
-                         a, b, off, chord)
-    if len(_TEAM_CACHE) > 8:  # a few teams; each entry can be MBs at n = 1000
-        _TEAM_CACHE.clear()
-    _TEAM_CACHE[key] = (list(patterns), tables)
-    return tables
 
 
 def _batch_gradients(region: "Region", placed: PlacedPatterns, density: Density) -> tuple[np.ndarray, np.ndarray]:
@@ -792,7 +779,7 @@ def _batch_gradients(region: "Region", placed: PlacedPatterns, density: Density)
     if n == 0:
         return grad_q, grad_theta
     normals, offsets = region.halfplanes
-    team = _team(placed.patterns)
+    team = placed.team
     reach_all = _reaches_boundary(region, placed)
     if len(placed.pairs):
         own = np.concatenate([placed.pairs[:, 0], placed.pairs[:, 1]])
@@ -895,7 +882,7 @@ def _codes(f: np.ndarray) -> np.ndarray:
 _BLOCK_ELEMENTS = 16384   # rows per block of the level pass: its temporaries stay in cache
 
 
-def _ellipse_levels(out, ex, ey, rows, js, placed: PlacedPatterns, team: _TeamTables) -> None:
+def _ellipse_levels(out, ex, ey, rows, js, placed: PlacedPatterns, team: TeamTable) -> None:
     """out[r] = level of ellipse js[r] at floor points (ex[rows[r]], ey[rows[r]]) minus the margin,
     in _level_of's order of operations (R_j^T (p − q_j), then Ellipse.level): the same rounding.
     In blocks of rows with in-place arithmetic: one pass per operation over cached memory."""
@@ -928,7 +915,7 @@ def _ellipse_levels(out, ex, ey, rows, js, placed: PlacedPatterns, team: _TeamTa
         np.subtract(u, _BLOCK_EPS, out=out[sl])
 
 
-def _boundary_at(placed: PlacedPatterns, team: _TeamTables, members, gi, t):
+def _boundary_at(placed: PlacedPatterns, team: TeamTable, members, gi, t):
     """Exact boundary points, normals and speeds of agents members[gi] at parameters t (body frame)."""
     ag = members[gi]
     e = team.is_ell[ag]
