@@ -54,7 +54,6 @@ import shapely
 from shapely.geometry import Polygon
 from shapely.geometry.base import BaseGeometry
 
-from common.angles import rotation
 from common.coverage.density import UNIFORM, Density
 from common.coverage.arrangement import Crossings, Frames, _inside, _rings as _rings_of, pattern_crossings, \
     restrict_crossings, walk_cells
@@ -99,7 +98,8 @@ class TeamTable:
     band: np.ndarray           # (n, 2) Frames.band
     edge_chord: np.ndarray     # (n,) the polygon's longest edge (m)
     intervals: tuple           # (n,) each pattern's _Intervals (shared by agents with one pattern)
-    groups: tuple              # per interval count m: (members (g,), row of each in table (g,), _Table)
+    groups: tuple              # per interval count m: (members (g,), row of each in table (g,), _Table,
+                               #   the members' ends (g, m, 2), w_nrm (g, m, 2), w_cross (g, m))
     is_ell: np.ndarray         # (n,) Ellipse (and Disk) level functions: vectorised
     is_polygon: np.ndarray     # (n,) polygon patterns (corners that can poke through)
     a: np.ndarray              # (n,) semi-axes (1 for other patterns)
@@ -166,7 +166,12 @@ def _team_table(patterns: tuple[SensingPattern, ...]) -> TeamTable:
         local_u = np.full(len(distinct), -1)
         local_u[group_u] = np.arange(len(group_u))
         members = np.nonzero(m_u[pid] == m)[0]
-        groups.append((members, local_u[pid[members]], _table([ivs[k] for k in group_u])))
+        lp = local_u[pid[members]]
+        tab = _table([ivs[k] for k in group_u])
+        # the members' rows, gathered once (one shared pattern: a broadcast view, no copy)
+        rows = tuple(np.broadcast_to(x[0], (len(members), *x.shape[1:])) if len(group_u) == 1 else x[lp]
+                     for x in (tab.ends, tab.w_nrm, tab.w_cross))
+        groups.append((members, lp, tab, *rows))
     is_ell_u = np.array([isinstance(p, Ellipse) for p in distinct], dtype=bool)
     a_u = np.array([p.a if isinstance(p, Ellipse) else 1.0 for p in distinct])
     b_u = np.array([p.b if isinstance(p, Ellipse) else 1.0 for p in distinct])
@@ -261,16 +266,17 @@ _WALK_FROM = 6
 _ARRANGEMENT_FROM = 8
 
 
-def _cells_and_common(region: "Region", placed: PlacedPatterns,
-                      method: str = "auto") -> tuple[np.ndarray, BaseGeometry, np.ndarray | None]:
-    """(W_i, W_c, areas (n + 1,) of W_i and W_c or None when not at hand)."""
+def _cells_and_common(region: "Region", placed: PlacedPatterns, method: str = "auto",
+                      reach: np.ndarray | None = None) -> tuple[np.ndarray, BaseGeometry, np.ndarray | None]:
+    """(W_i, W_c, areas (n + 1,) of W_i and W_c or None when not at hand); reach: _reaches_boundary."""
     if method not in _METHODS:
         raise ValueError(f"method must be one of {', '.join(repr(m) for m in _METHODS)}, got {method!r}")
     if len(placed.patterns) == 0:
         return np.empty(0, dtype=object), Polygon(), np.zeros(1)
     if method == "walk" or (method == "auto" and len(placed.patterns) >= _WALK_FROM):
         walked = walk_cells(placed.vertices, placed.starts, np.asarray(region.vertices, dtype=float),
-                            _reaches_boundary(region, placed), placed.pairs, placed.crossings)
+                            _reaches_boundary(region, placed) if reach is None else reach, placed.pairs,
+                            placed.crossings)
         if walked is not None:
             return walked
         if method == "walk":
@@ -339,8 +345,13 @@ def anisotropic_laws(
     """Raw laws (26), (27) with the agents' gains: u (n, 2) m/s and ω (n,) rad/s."""
     if placed is None:
         placed = place_patterns(agents)
-    grad_q, grad_theta = _batch_gradients(region, placed, density)
-    _poke_corrections(region, placed, density, grad_q, grad_theta)
+    return _laws(region, agents, density, placed, _reaches_boundary(region, placed))
+
+
+def _laws(region: "Region", agents: Sequence[Agent], density: Density, placed: PlacedPatterns,
+          reach: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    grad_q, grad_theta = _batch_gradients(region, placed, density, reach)
+    _poke_corrections(region, placed, density, grad_q, grad_theta, reach)
     gain = np.array([float(a.gain) for a in agents])
     rotation_gain = np.array([float(a.rotation_gain) for a in agents])
     return gain[:, None] * grad_q, rotation_gain * grad_theta
@@ -361,11 +372,15 @@ def anisotropic_gradients_reference(
     return gq, gt
 
 
-def anisotropic_state(region: "Region", agents: Sequence[Agent], density: Density = UNIFORM) -> CoverageState:
-    """Cells W_i and W_c (24), laws (26)(27) and H (25), H_r, H_a (8) as a CoverageState."""
+def anisotropic_state(region: "Region", agents: Sequence[Agent], density: Density = UNIFORM,
+                      team: TeamTable | None = None) -> CoverageState:
+    """Cells W_i and W_c (24), laws (26)(27) and H (25), H_r, H_a (8) as a CoverageState.
+
+    team: the agents' patterns' TeamTable, if the caller keeps one (else team_table's cache)."""
     n = len(agents)
-    placed = place_patterns(agents)
-    cells, common, areas = _cells_and_common(region, placed)
+    placed = place_patterns(agents, team)
+    reach = _reaches_boundary(region, placed)
+    cells, common, areas = _cells_and_common(region, placed, reach=reach)
     uniform_value = getattr(density, "value", None) if density.is_uniform else None
     if areas is not None and uniform_value is not None:
         masses = uniform_value * areas       # the walk's shoelace areas: no second pass
@@ -373,7 +388,7 @@ def anisotropic_state(region: "Region", agents: Sequence[Agent], density: Densit
         masses = np.asarray(density.mass_many([*cells, common]), dtype=float)   # one quadrature pass
     cell_mass = masses[:n]
     H = float(cell_mass.sum()) + float(masses[n])
-    u, omega = anisotropic_laws(region, agents, density, placed)
+    u, omega = _laws(region, agents, density, placed, reach)
     return CoverageState(
         scheme="anisotropic",
         cells=list(cells),
@@ -631,33 +646,54 @@ def _boundary_gradient(
 
 def _arc_contributions(
     i: int, placed: PlacedPatterns, normals: np.ndarray, offsets: np.ndarray, density: Density,
-    t_start: np.ndarray, t_end: np.ndarray,
+    t_start: np.ndarray, t_end: np.ndarray, reach_i: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per parameter interval [t_start, t_end] of ∂S_i: its contributions to ∂H/∂q_i (k, 2) and
     ∂H/∂θ_i (k,), and its free fraction (k,), with the same arithmetic as the full sweep (free
-    part by level interpolation, midpoint rule on the free part)."""
-    pattern = placed.patterns[i]
+    part by level interpolation, midpoint rule on the free part). reach_i False: S_i lies
+    strictly inside Ω (_reaches_boundary), so Ω blocks nothing and is not evaluated."""
+    team = placed.team
     q = placed.positions[i]
     c, s = placed.cos[i], placed.sin[i]
-    rot = np.array([[c, -s], [s, c]])
     k = len(t_start)
-    both = np.concatenate([pattern.boundary_param(t_start)[0], pattern.boundary_param(t_end)[0]])
+    agent = np.full(1, i)
+    both = _boundary_at(placed, team, agent, np.zeros(2 * k, dtype=np.int64), np.concatenate([t_start, t_end]))[0]
     x, y = _floor_xy(both[:, 0], both[:, 1], q[0], q[1], c, s)
-    nb = placed.neighbours[i]
-    f = np.empty((1 + len(nb), 2 * k))
-    f[0] = _region_level(x, y, normals, offsets)
-    for r, j in enumerate(nb):
-        f[1 + r] = _level_of(placed, j, x, y)
-    lo, hi = _free_parts(f[:, :k], f[:, k:])
-    frac = np.clip(hi - lo, 0.0, 1.0)
+    nb = np.asarray(placed.neighbours[i], dtype=np.int64)
+    f = np.empty((int(reach_i) + len(nb), 2 * k))
+    if reach_i:
+        f[0] = _region_level(x, y, normals, offsets)
+    rows = f[int(reach_i):]
+    if len(nb):
+        e = team.is_ell[nb]
+        if e.any():
+            out = rows if e.all() else np.empty((int(e.sum()), 2 * k))
+            _ellipse_levels(out, x[None, :], y[None, :], np.zeros(len(out), dtype=np.int64), nb[e], placed, team)
+            if not e.all():
+                rows[e] = out
+        for r in np.nonzero(~e)[0]:
+            rows[r] = _level_of(placed, int(nb[r]), x, y)
     cq, ct = np.zeros((k, 2)), np.zeros(k)
-    use = frac > 0
-    if use.any():
+    if len(f) == 0:
+        frac = np.ones(k)
+        lo, hi = np.zeros(k), frac
+    else:
+        lo, hi = _free_parts(f[:, :k], f[:, k:])
+        frac = np.clip(hi - lo, 0.0, 1.0)
+    use = np.nonzero(frac > 0)[0]
+    if len(use):
         dt = (t_end - t_start)[use]
         t = t_start[use] + dt * (lo[use] + hi[use]) / 2
-        pts_b, nrm_b, spd = pattern.boundary_param(t)
-        wphi = spd * dt * frac[use] * density(pts_b @ rot.T + q)
-        cq[use] = (wphi[:, None] * nrm_b) @ rot.T
+        pts_b, nrm_b, spd = _boundary_at(placed, team, agent, np.zeros(len(use), dtype=np.int64), t)
+        wphi = spd * dt * frac[use]
+        if density.is_uniform and hasattr(density, "value"):
+            wphi = wphi * density.value
+        else:
+            fx, fy = _floor_xy(pts_b[:, 0], pts_b[:, 1], q[0], q[1], c, s)
+            wphi = wphi * density(np.stack([fx, fy], axis=1))
+        wx, wy = wphi * nrm_b[:, 0], wphi * nrm_b[:, 1]
+        cq[use, 0] = c * wx - s * wy
+        cq[use, 1] = s * wx + c * wy
         ct[use] = wphi * (pts_b[:, 0] * nrm_b[:, 1] - pts_b[:, 1] * nrm_b[:, 0])
     return cq, ct, frac
 
@@ -667,7 +703,8 @@ _POKE_REFINE = 64
 
 
 def _poke_corrections(
-    region: "Region", placed: PlacedPatterns, density: Density, grad_q: np.ndarray, grad_theta: np.ndarray
+    region: "Region", placed: PlacedPatterns, density: Density, grad_q: np.ndarray, grad_theta: np.ndarray,
+    reach: np.ndarray | None = None,
 ) -> None:
     """Re-integrate, finely, the intervals of ∂S_i near a corner of a neighbour's polygon or of Ω.
 
@@ -678,7 +715,8 @@ def _poke_corrections(
     by the fine one. Smooth patterns away from corners need no correction."""
     normals, offsets = region.halfplanes
     region_vertices = np.asarray(region.vertices, dtype=float)
-    reach = _reaches_boundary(region, placed)
+    if reach is None:
+        reach = _reaches_boundary(region, placed)
     team = placed.team
     has_poly = team.is_polygon
     poly_nb_any = np.zeros(len(reach), dtype=bool)
@@ -687,50 +725,50 @@ def _poke_corrections(
         poly_nb_any[a[has_poly[b]]] = True
         poly_nb_any[b[has_poly[a]]] = True
     cand = np.nonzero(reach | poly_nb_any)[0]
-    # Agents with only Ω's corners to check: skip those with no corner near ∂S_i (the loop's own
-    # criterion, nearest interval midpoint within 3 chords, with a margin), all at once.
+    # Agents with only Ω's corners to check: skip, all at once, those whose boundary is plainly
+    # farther than 3 of their longest chords from every corner (the loop's criterion is the
+    # nearest interval midpoint within 3 chords; midpoints lie on the boundary). A point at
+    # normalised radius ρ of an ellipse (centre c, semi-axes a, b) is at least |ρ − 1| min(a, b)
+    # from its boundary (convexity); for other patterns, beyond R_i or inside the inner radius.
     test = cand[~poly_nb_any[cand]]
     if len(test):
-        skip = np.zeros(len(reach), dtype=bool)
-        for members, lp, tab in team.groups:
-            sel = test[np.isin(test, members)]
-            if len(sel) == 0:
-                continue
-            rows = lp[np.searchsorted(members, sel)]
-            bx, by = _body_xy(region_vertices[:, 0], region_vertices[:, 1], placed.positions[sel, 0:1],
-                              placed.positions[sel, 1:2], placed.cos[sel, None], placed.sin[sel, None])  # (A, C)
-            mid = tab.mid_pts[rows]                                                    # (A, m, 2)
-            d2 = (bx[:, :, None] - mid[:, None, :, 0]) ** 2 + (by[:, :, None] - mid[:, None, :, 1]) ** 2
-            k = np.argmin(d2, axis=2)
-            chord = tab.chord[rows[:, None], k]
-            near = np.take_along_axis(d2, k[..., None], axis=2)[..., 0] < (3.0 * chord) ** 2 * (1 + 1e-6)
-            skip[sel[~near.any(axis=1)]] = True
-        cand = cand[~skip[cand]]
+        bx, by = _body_xy(region_vertices[:, 0], region_vertices[:, 1], placed.positions[test, 0:1],
+                          placed.positions[test, 1:2], placed.cos[test, None], placed.sin[test, None])  # (A, C)
+        reach3 = 3.0 * team.max_chord[test] * (1 + 1e-6)
+        e = team.is_ell[test]
+        ea, eb = team.a[test, None], team.b[test, None]
+        rho = np.hypot((bx - team.off[test, 0:1]) / ea, (by - team.off[test, 1:2]) / eb)
+        gap_e = np.abs(rho - 1.0) * np.minimum(ea, eb)
+        d = np.hypot(bx, by)
+        gap_o = np.maximum(d - team.radii[test, None], team.inner[test, None] - d)
+        gap = np.where(e[:, None], gap_e, gap_o).min(axis=1)
+        far = np.zeros(len(reach), dtype=bool)
+        far[test[gap >= reach3]] = True
+        cand = cand[~far[cand]]
     sub = np.arange(_POKE_REFINE) / _POKE_REFINE
     for i in cand:
-        pattern = placed.patterns[i]
         poly_nb = [j for j in placed.neighbours[i] if has_poly[j]]
-        corners = [placed.patterns[j].body_vertices @ rotation(placed.headings[j]).T + placed.positions[j]
-                   for j in poly_nb]
+        corners = [placed.vertices[placed.starts[j]:placed.starts[j + 1]] for j in poly_nb]
         if reach[i]:
             corners.append(region_vertices)
         iv = team.intervals[i]
-        body = ((corners[0] if len(corners) == 1 else np.concatenate(corners)) - placed.positions[i]) @ rotation(
-            placed.headings[i])                                                    # corners in i's frame
-        diff = body[:, None, :] - iv.mid_pts[None, :, :]
-        d2 = np.einsum("cmk,cmk->cm", diff, diff)                                  # (corners, m)
+        xy = corners[0] if len(corners) == 1 else np.concatenate(corners)
+        bx, by = _body_xy(xy[:, 0:1], xy[:, 1:2], placed.positions[i, 0], placed.positions[i, 1],
+                          placed.cos[i], placed.sin[i])                               # corners in i's frame
+        d2 = (bx - iv.mid_pts[:, 0]) ** 2 + (by - iv.mid_pts[:, 1]) ** 2             # (corners, m)
         k = np.argmin(d2, axis=1)
         near = d2[np.arange(len(k)), k] < (3.0 * iv.chord[k]) ** 2
         if not near.any():
             continue
         m = len(iv.t0)
-        ks = np.unique(np.concatenate([(k[near] + off) % m for off in (-1, 0, 1)]))
+        kn = k[near]
+        ks = np.unique(np.concatenate([kn - 1, kn, kn + 1]) % m)
         t0, dt = iv.t0[ks], iv.dt[ks]
         fs = (t0[:, None] + dt[:, None] * sub[None, :]).ravel()
         fe = fs + np.repeat(dt / _POKE_REFINE, _POKE_REFINE)
         # One evaluation for the coarse intervals and their fine parts together.
         cq, ct, frac = _arc_contributions(i, placed, normals, offsets, density,
-                                          np.concatenate([t0, fs]), np.concatenate([t0 + dt, fe]))
+                                          np.concatenate([t0, fs]), np.concatenate([t0 + dt, fe]), bool(reach[i]))
         nk = len(ks)
         fine_frac = frac[nk:].reshape(nk, -1)
         plain = ((frac[:nk] >= 1.0) & (fine_frac >= 1.0).all(axis=1)) | ((frac[:nk] <= 0.0) & (fine_frac <= 0.0).all(axis=1))
@@ -764,7 +802,8 @@ def _table(ivs: list[_Intervals]) -> _Table:
     return _Table(t0, dt, ends, mp, mn, mw, ch, mw[..., None] * mn, mw * (mp[..., 0] * mn[..., 1] - mp[..., 1] * mn[..., 0]))
 
 
-def _batch_gradients(region: "Region", placed: PlacedPatterns, density: Density) -> tuple[np.ndarray, np.ndarray]:
+def _batch_gradients(region: "Region", placed: PlacedPatterns, density: Density,
+                     reach: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """All agents' (∂H/∂q_i, ∂H/∂θ_i) at once; the same arithmetic as _boundary_gradient.
 
     Agents are grouped by their number of boundary intervals m so each group's boundaries
@@ -780,7 +819,7 @@ def _batch_gradients(region: "Region", placed: PlacedPatterns, density: Density)
         return grad_q, grad_theta
     normals, offsets = region.halfplanes
     team = placed.team
-    reach_all = _reaches_boundary(region, placed)
+    reach_all = _reaches_boundary(region, placed) if reach is None else reach
     if len(placed.pairs):
         own = np.concatenate([placed.pairs[:, 0], placed.pairs[:, 1]])
         oth = np.concatenate([placed.pairs[:, 1], placed.pairs[:, 0]])
@@ -790,11 +829,10 @@ def _batch_gradients(region: "Region", placed: PlacedPatterns, density: Density)
         own = oth = np.zeros(0, dtype=int)
     uniform_value = getattr(density, "value", None) if density.is_uniform else None
     px, py = placed.positions[:, 0], placed.positions[:, 1]
-    for members, lp, tab in team.groups:
+    for members, lp, tab, ends, w_nrm, w_cross in team.groups:
         g = len(members)
         m = tab.t0.shape[1]
         c, s = placed.cos[members, None], placed.sin[members, None]
-        ends = tab.ends[lp]
         ex, ey = _floor_xy(ends[..., 0], ends[..., 1], px[members, None], py[members, None], c, s)   # (g, m)
         slot = np.full(n, -1)
         slot[members] = np.arange(g)
@@ -819,7 +857,9 @@ def _batch_gradients(region: "Region", placed: PlacedPatterns, density: Density)
         state = np.zeros((g, m), dtype=np.int8)
         code_nb = _codes(f_nb)
         if len(po):
-            first = np.r_[True, po[1:] != po[:-1]]
+            first = np.empty(len(po), dtype=bool)
+            first[0] = True
+            np.not_equal(po[1:], po[:-1], out=first[1:])
             state[po[first]] = np.maximum.reduceat(code_nb, np.nonzero(first)[0], axis=0)
         code_reg = _codes(f_reg)
         if len(rr):
@@ -845,8 +885,8 @@ def _batch_gradients(region: "Region", placed: PlacedPatterns, density: Density)
         # whole intervals: tabulated sums
         if uniform_value is not None:
             wf = full.astype(float)
-            body = np.einsum("gm,gmk->gk", wf, tab.w_nrm[lp]) * uniform_value
-            theta = np.einsum("gm,gm->g", wf, tab.w_cross[lp]) * uniform_value
+            body = np.einsum("gm,gmk->gk", wf, w_nrm) * uniform_value
+            theta = np.einsum("gm,gm->g", wf, w_cross) * uniform_value
         else:
             gi, ki = np.nonzero(full)
             body, theta = _nonuniform_whole(placed, members, lp, tab, gi, ki, density)
@@ -876,7 +916,10 @@ def _batch_gradients(region: "Region", placed: PlacedPatterns, density: Density)
 def _codes(f: np.ndarray) -> np.ndarray:
     """Per row and interval: blocked at the start + blocked at the end (0, 1 or 2), int8."""
     blocked = (f <= 0.0).view(np.int8)
-    return blocked + np.roll(blocked, -1, axis=1)
+    out = np.empty_like(blocked)
+    np.add(blocked[:, :-1], blocked[:, 1:], out=out[:, :-1])
+    np.add(blocked[:, -1], blocked[:, 0], out=out[:, -1])
+    return out
 
 
 _BLOCK_ELEMENTS = 16384   # rows per block of the level pass: its temporaries stay in cache
@@ -921,6 +964,17 @@ def _boundary_at(placed: PlacedPatterns, team: TeamTable, members, gi, t):
     e = team.is_ell[ag]
     pts = np.empty((len(t), 2))
     nrm = np.empty((len(t), 2))
+    if e.all():   # the same arithmetic as below, without the masks
+        a, b, off = team.a[ag], team.b[ag], team.off[ag]
+        ang = 2 * math.pi * t
+        cs, sn = np.cos(ang), np.sin(ang)
+        gx, gy = b * cs, a * sn
+        gnorm = np.hypot(gx, gy)
+        pts[:, 0] = off[:, 0] + a * cs
+        pts[:, 1] = off[:, 1] + b * sn
+        nrm[:, 0] = gx / gnorm
+        nrm[:, 1] = gy / gnorm
+        return pts, nrm, 2 * math.pi * gnorm
     spd = np.empty(len(t))
     if e.any():
         a, b, off = team.a[ag[e]], team.b[ag[e]], team.off[ag[e]]
