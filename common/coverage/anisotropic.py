@@ -595,6 +595,27 @@ def _region_level(x, y, normals: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     return -f.max(axis=-1) - _BLOCK_EPS
 
 
+def _region_levels_near(x, y, normals: np.ndarray, offsets: np.ndarray, q: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """_region_level of agent r's points (x[r], y[r]) (g, m), all within radii[r] of q[r], with the
+    same values, from the edges that can give the max only. Over S_r an edge's f = n·p − c
+    (unit n) lies within R_r of its value at q_r, so an edge whose highest value there is below
+    the best edge's lowest is never the max (1 µm of slack for rounding: keeping more is safe)."""
+    fq = q[:, 0:1] * normals[:, 0] + q[:, 1:2] * normals[:, 1] - offsets            # (g, E)
+    floor = (fq - radii[:, None]).max(axis=1)
+    keep = fq + radii[:, None] >= floor[:, None] - 1e-6
+    count = keep.sum(axis=1)
+    K = int(count.max())
+    if K == len(offsets):
+        return _region_level(x, y, normals, offsets)
+    order = np.argsort(~keep, axis=1, kind="stable")                               # kept edges first
+    f = None
+    for k in range(K):
+        e = np.where(count > k, order[:, k], order[:, 0])[:, None]                 # repeat one when short
+        fk = x * normals[e, 0] + y * normals[e, 1] - offsets[e]
+        f = fk if f is None else np.maximum(f, fk, out=f)
+    return -f - _BLOCK_EPS
+
+
 def _level_of(placed: PlacedPatterns, j: int, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Level of agent j's pattern at floor points (x, y), minus the blocking margin."""
     bx, by = _body_xy(x, y, placed.positions[j, 0], placed.positions[j, 1], placed.cos[j], placed.sin[j])
@@ -853,7 +874,8 @@ def _batch_gradients(region: "Region", placed: PlacedPatterns, density: Density,
                     f_nb[r] = _level_of(placed, pj[r], ex[po[r]], ey[po[r]])
         # Ω: only patterns that reach ∂Ω need the test; the rest are free of it everywhere.
         rr = np.nonzero(reach_all[members])[0]
-        f_reg = _region_level(ex[rr], ey[rr], normals, offsets) if len(rr) else np.zeros((0, m))
+        f_reg = _region_levels_near(ex[rr], ey[rr], normals, offsets, placed.positions[members[rr]],
+                                    team.radii[members[rr]]) if len(rr) else np.zeros((0, m))
         state = np.zeros((g, m), dtype=np.int8)
         code_nb = _codes(f_nb)
         if len(po):

@@ -72,9 +72,10 @@ def _exact_tests(pts, nxt, ea, eb):
     ls = np.hypot(s[:, 0], s[:, 1])
     un = w[:, 0] * r[:, 1] - w[:, 1] * r[:, 0]
     par = np.abs(d) <= _PARALLEL * lr * ls
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = (w[:, 0] * s[:, 1] - w[:, 1] * s[:, 0]) / d
-        u = un / d
+    # d = 0 only where par: t, u unused there
+    nz = d != 0
+    t = np.divide(w[:, 0] * s[:, 1] - w[:, 1] * s[:, 0], d, out=np.zeros_like(d), where=nz)
+    u = np.divide(un, d, out=np.zeros_like(d), where=nz)
     lo, hi = -_T_EPS, 1.0 + _T_EPS
     touch = ~par & (t >= lo) & (t <= hi) & (u >= lo) & (u <= hi)
     proper = touch & (t > _T_EPS) & (t < 1.0 - _T_EPS) & (u > _T_EPS) & (u < 1.0 - _T_EPS)
@@ -164,8 +165,9 @@ def walk_cells(vertices: np.ndarray, starts: np.ndarray, omega: np.ndarray, reac
     g = np.lexsort((ev_pos, ev_other, ev_ring))
     g_ring, g_other, g_enter = ev_ring[g], ev_other[g], ev_enter[g]
     key = g_ring * (n + 1) + g_other
-    first = np.r_[True, key[1:] != key[:-1]] if nc else np.zeros(0, dtype=bool)
-    if (~first[1:] & (g_enter[1:] == g_enter[:-1])).any() or (np.diff(np.r_[np.nonzero(first)[0], 2 * nc]) % 2).any():
+    first = _run_starts(key)
+    if (~first[1:] & (g_enter[1:] == g_enter[:-1])).any() or \
+            (np.diff(np.concatenate((np.nonzero(first)[0], [2 * nc]))) % 2).any():
         return None                                     # crossings that do not alternate in/out
     has_key = key[first]                                # sorted: the (ring, other) pairs that cross
 
@@ -210,7 +212,7 @@ def walk_cells(vertices: np.ndarray, starts: np.ndarray, omega: np.ndarray, reac
     same = ev_ring[1:] == ev_ring[:-1]
     if (same & (ev_pos[1:] - ev_pos[:-1] < _POS_EPS)).any():
         return None                                     # three boundaries through one point
-    ring_first = np.r_[True, ~same]
+    ring_first = np.concatenate(([True], ~same))
     first_idx = np.maximum.accumulate(np.where(ring_first, np.arange(E), 0))
     step = np.where(ev_enter, 1, -1)
     pat = (ev_other >= 0) & (ev_other < n)
@@ -219,7 +221,7 @@ def walk_cells(vertices: np.ndarray, starts: np.ndarray, omega: np.ndarray, reac
     cs = _segment_cumsum(dc * ev_other, first_idx) + start_s[ev_ring]
     cw = _segment_cumsum(np.where(ev_other == n, step, 0), first_idx) + start_in[ev_ring]
     to_ev = np.arange(1, E + 1)                         # the arc after event e ends at the next one
-    last = np.r_[~same, True]
+    last = np.concatenate((~same, [True]))
     to_ev[last] = first_idx[last]
 
     # --- which arcs bound which cell: forward (left side) and reversed (W_s outside S_r)
@@ -287,8 +289,8 @@ def walk_cells(vertices: np.ndarray, starts: np.ndarray, omega: np.ndarray, reac
     ncyc = int(cyc_of[-1]) + 1
     cyc_cell = np.empty(ncyc, dtype=np.int64)
     cyc_cell[cyc_of] = cell[o]
-    cyc_start = np.r_[0, np.nonzero(cyc[1:] != cyc[:-1])[0] + 1]
-    cyc_len = np.diff(np.r_[cyc_start, len(cyc)])
+    cyc_start = np.nonzero(_run_starts(cyc))[0]
+    cyc_len = np.diff(np.concatenate((cyc_start, [len(cyc)])))
     if (cyc_len < 3).any():
         return None
     # signed area of each ring (shoelace about its first point: no cancellation far from 0)
@@ -337,7 +339,7 @@ def _candidate_edges(pts, nxt, starts, T, k, reach, pairs, frames: Frames):
         i = np.where(swap, b, a)
         j = np.where(swap, a, b)
         m_i = starts[i + 1] - starts[i]
-        sizes = np.unique(m_i)
+        sizes = m_i[:1] if (m_i == m_i[0]).all() else np.unique(m_i)
         for m in sizes:
             ig, jg = (i, j) if len(sizes) == 1 else (i[m_i == m], j[m_i == m])
             idx = starts[ig][:, None] + np.arange(m)            # (P, m) i's vertices
@@ -363,9 +365,8 @@ def _candidate_edges(pts, nxt, starts, T, k, reach, pairs, frames: Frames):
             Bx, By = ux[pc, k1], uy[pc, k1]
             Dx, Dy = Bx - Ax, By - Ay
             dd = Dx * Dx + Dy * Dy
-            with np.errstate(divide="ignore", invalid="ignore"):
-                tt = np.clip((Ax * Dx + Ay * Dy) / -dd, 0.0, 1.0)
-            tt[~(dd > 0)] = 0.0
+            tt = np.divide(Ax * Dx + Ay * Dy, -dd, out=np.zeros_like(dd), where=dd > 0)   # 0: a point
+            np.clip(tt, 0.0, 1.0, out=tt)
             Px, Py = Ax + tt * Dx, Ay + tt * Dy
             pmin2 = Px * Px + Py * Py
             hi_r = band[pc, 1] * (1 + 1e-7)
@@ -395,12 +396,12 @@ def _candidate_edges(pts, nxt, starts, T, k, reach, pairs, frames: Frames):
     r = np.nonzero(reach)[0]
     if len(r) and k:
         omega = pts[T:]
-        d = omega[np.r_[1:k, 0]] - omega
+        d = np.concatenate((omega[1:], omega[:1])) - omega
         nrm = np.stack([d[:, 1], -d[:, 0]], axis=1)
         off = (omega * nrm).sum(axis=1)
         tol = 1e-9 * np.hypot(nrm[:, 0], nrm[:, 1]) * (1.0 + float(np.abs(pts).max()))
         m_r = starts[r + 1] - starts[r]
-        for m in np.unique(m_r):
+        for m in (m_r[:1] if (m_r == m_r[0]).all() else np.unique(m_r)):
             rg = r[m_r == m]
             idx = starts[rg][:, None] + np.arange(m)
             f = pts[idx] @ nrm.T - off                                  # (R, m, k): > 0 outside the line
@@ -412,6 +413,15 @@ def _candidate_edges(pts, nxt, starts, T, k, reach, pairs, frames: Frames):
         z = np.zeros(0, dtype=np.int64)
         return z, z
     return np.concatenate(out_a).astype(np.int64), np.concatenate(out_b).astype(np.int64)
+
+
+def _run_starts(a: np.ndarray) -> np.ndarray:
+    """(len(a),) bool: where a run of equal values starts (np.r_ costs more than the test at small n)."""
+    out = np.empty(len(a), dtype=bool)
+    if len(a):
+        out[0] = True
+        np.not_equal(a[1:], a[:-1], out=out[1:])
+    return out
 
 
 def _ranges(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -437,8 +447,8 @@ def _inside(points: np.ndarray, rings: np.ndarray, pts, nxt, starts_all, size) -
     a, b = pts[e], pts[nxt[e]]
     px, py = points[rep, 0], points[rep, 1]
     straddle = (a[:, 1] > py) != (b[:, 1] > py)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        xcross = a[:, 0] + (py - a[:, 1]) * (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
+    dy = b[:, 1] - a[:, 1]              # 0 only where the edge does not straddle
+    xcross = a[:, 0] + np.divide((py - a[:, 1]) * (b[:, 0] - a[:, 0]), dy, out=np.zeros_like(dy), where=dy != 0)
     hit = straddle & (px < xcross)
     return (np.bincount(rep, weights=hit, minlength=len(rings)) % 2) == 1
 
@@ -507,11 +517,11 @@ def _assemble(rings, ring_cell, area, first_xy, n):
             # the smallest containing shell
             o = np.lexsort((area[shell_idx[cand]], hr))
             hr, cand = hr[o], cand[o]
-            firsts = np.r_[True, hr[1:] != hr[:-1]]
+            firsts = _run_starts(hr)
             owner[multi[hr[firsts]]] = shell_idx[cand[firsts]]
         order = np.lexsort((~shell, owner))             # each shell, then its holes
         own = owner[order]
-        new = np.r_[True, own[1:] != own[:-1]]
+        new = _run_starts(own)
         polys = shapely.polygons(rings[order], indices=np.cumsum(new) - 1)
         poly_cell = ring_cell[own[new]]
     per_cell = np.bincount(poly_cell, minlength=n + 1)
@@ -522,7 +532,7 @@ def _assemble(rings, ring_cell, area, first_xy, n):
         mc = poly_cell[~single]
         o = np.argsort(mc, kind="stable")
         mc = mc[o]
-        new = np.r_[True, mc[1:] != mc[:-1]]
+        new = _run_starts(mc)
         out[mc[new]] = shapely.multipolygons(polys[~single][o], indices=np.cumsum(new) - 1)
     return out[:n], out[n]
 
