@@ -753,8 +753,10 @@ def _poke_corrections(
     # normalised radius ρ of an ellipse (centre c, semi-axes a, b) is at least |ρ − 1| min(a, b)
     # from its boundary (convexity); for other patterns, beyond R_i or inside the inner radius.
     test = cand[~poly_nb_any[cand]]
+    row_in_test = {}
     if len(test):
-        bx, by = _body_xy(region_vertices[:, 0], region_vertices[:, 1], placed.positions[test, 0:1],
+        row_in_test = dict(zip(test.tolist(), range(len(test))))
+        tbx, tby = bx, by = _body_xy(region_vertices[:, 0], region_vertices[:, 1], placed.positions[test, 0:1],
                           placed.positions[test, 1:2], placed.cos[test, None], placed.sin[test, None])  # (A, C)
         reach3 = 3.0 * team.max_chord[test] * (1 + 1e-6)
         e = team.is_ell[test]
@@ -768,18 +770,22 @@ def _poke_corrections(
         far[test[gap >= reach3]] = True
         cand = cand[~far[cand]]
     sub = np.arange(_POKE_REFINE) / _POKE_REFINE
-    for i in cand:
-        poly_nb = [j for j in placed.neighbours[i] if has_poly[j]]
-        corners = [placed.vertices[placed.starts[j]:placed.starts[j + 1]] for j in poly_nb]
-        if reach[i]:
-            corners.append(region_vertices)
+    for i in cand.tolist():
         iv = team.intervals[i]
-        xy = corners[0] if len(corners) == 1 else np.concatenate(corners)
-        bx, by = _body_xy(xy[:, 0:1], xy[:, 1:2], placed.positions[i, 0], placed.positions[i, 1],
-                          placed.cos[i], placed.sin[i])                               # corners in i's frame
+        r = row_in_test.get(i)
+        if r is not None:      # Ω's corners only: in i's frame already (the prefilter's)
+            bx, by = tbx[r, :, None], tby[r, :, None]
+        else:
+            corners = [placed.vertices[placed.starts[j]:placed.starts[j + 1]] for j in placed.neighbours[i]
+                       if has_poly[j]]
+            if reach[i]:
+                corners.append(region_vertices)
+            xy = corners[0] if len(corners) == 1 else np.concatenate(corners)
+            bx, by = _body_xy(xy[:, 0:1], xy[:, 1:2], placed.positions[i, 0], placed.positions[i, 1],
+                              placed.cos[i], placed.sin[i])                           # corners in i's frame
         d2 = (bx - iv.mid_pts[:, 0]) ** 2 + (by - iv.mid_pts[:, 1]) ** 2             # (corners, m)
         k = np.argmin(d2, axis=1)
-        near = d2[np.arange(len(k)), k] < (3.0 * iv.chord[k]) ** 2
+        near = d2.min(axis=1) < (3.0 * iv.chord[k]) ** 2                                # d2 at k
         if not near.any():
             continue
         m = len(iv.t0)
@@ -856,12 +862,20 @@ def _batch_gradients(region: "Region", placed: PlacedPatterns, density: Density,
         m = tab.t0.shape[1]
         c, s = placed.cos[members, None], placed.sin[members, None]
         ex, ey = _floor_xy(ends[..., 0], ends[..., 1], px[members, None], py[members, None], c, s)   # (g, m)
-        slot = np.full(n, -1)
-        slot[members] = np.arange(g)
-        sel = slot[own] >= 0 if g < n else slice(None)
-        po, pj = slot[own[sel]], oth[sel]                 # rows sorted by owner
-        f_nb = np.empty((len(po), m))
-        if len(po):
+        if g < n:
+            slot = np.full(n, -1)
+            slot[members] = np.arange(g)
+            sel = slot[own] >= 0
+            po, pj = slot[own[sel]], oth[sel]             # rows sorted by owner
+        else:
+            po, pj = own, oth
+        # Ω: only patterns that reach ∂Ω need the test; the rest are free of it everywhere.
+        rr = np.nonzero(reach_all[members])[0]
+        # one array of rows: the neighbours' (sorted by owner), then Ω's
+        npo = len(po)
+        f_all = np.empty((npo + len(rr), m))
+        f_nb = f_all[:npo]
+        if npo:
             e = team.is_ell[pj]
             if e.all():
                 _ellipse_levels(f_nb, ex, ey, po, pj, placed, team)
@@ -873,38 +887,35 @@ def _batch_gradients(region: "Region", placed: PlacedPatterns, density: Density,
                     f_nb[ie] = out
                 for r in np.nonzero(~e)[0]:
                     f_nb[r] = _level_of(placed, pj[r], ex[po[r]], ey[po[r]])
-        # Ω: only patterns that reach ∂Ω need the test; the rest are free of it everywhere.
-        rr = np.nonzero(reach_all[members])[0]
-        f_reg = _region_levels_near(ex[rr], ey[rr], normals, offsets, placed.positions[members[rr]],
-                                    team.radii[members[rr]]) if len(rr) else np.zeros((0, m))
+        if len(rr):
+            f_all[npo:] = _region_levels_near(ex[rr], ey[rr], normals, offsets, placed.positions[members[rr]],
+                                              team.radii[members[rr]])
         state = np.zeros((g, m), dtype=np.int8)
-        code_nb = _codes(f_nb)
-        if len(po):
-            first = np.empty(len(po), dtype=bool)
+        code = _codes(f_all)
+        if npo:
+            first = np.empty(npo, dtype=bool)
             first[0] = True
             np.not_equal(po[1:], po[:-1], out=first[1:])
-            state[po[first]] = np.maximum.reduceat(code_nb, np.nonzero(first)[0], axis=0)
-        code_reg = _codes(f_reg)
+            state[po[first]] = np.maximum.reduceat(code[:npo], np.nonzero(first)[0], axis=0)
         if len(rr):
-            state[rr] = np.maximum(state[rr], code_reg)
+            state[rr] = np.maximum(state[rr], code[npo:])
         full = state == 0
         part = state == 1
         lo = hi = None
         if part.any():
             lo = np.zeros((g, m))
             hi = np.ones((g, m))
-            for rows, owner_of, code in ((f_nb, po, code_nb), (f_reg, rr, code_reg)):
-                r, k = np.nonzero(code == 1)
-                o = owner_of[r]
-                keep = part[o, k]
-                r, k, o = r[keep], k[keep], o[keep]
-                f0 = rows[r, k]
-                f1 = rows[r, (k + 1) % m]
-                sc = np.clip(f0 / (f0 - f1), 0.0, 1.0)
-                start_free = f0 > 0.0
-                flat = o * m + k
-                np.maximum.at(lo.reshape(-1), flat[~start_free], sc[~start_free])
-                np.minimum.at(hi.reshape(-1), flat[start_free], sc[start_free])
+            r, k = np.nonzero(code == 1)
+            o = np.concatenate((po, rr))[r]
+            keep = part[o, k]
+            r, k, o = r[keep], k[keep], o[keep]
+            f0 = f_all[r, k]
+            f1 = f_all[r, (k + 1) % m]
+            sc = np.clip(f0 / (f0 - f1), 0.0, 1.0)
+            start_free = f0 > 0.0
+            flat = o * m + k
+            np.maximum.at(lo.reshape(-1), flat[~start_free], sc[~start_free])
+            np.minimum.at(hi.reshape(-1), flat[start_free], sc[start_free])
         # whole intervals: tabulated sums
         if uniform_value is not None:
             wf = full.astype(float)
