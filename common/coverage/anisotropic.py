@@ -570,9 +570,8 @@ def _free_parts(f0: np.ndarray, f1: np.ndarray | None = None) -> tuple[np.ndarra
     if f1 is None:
         f1 = np.roll(f0, -1, axis=1)
     free0, free1 = f0 > 0, f1 > 0
-    change = free0 != free1                 # there f0 − f1 ≠ 0 (the signs differ)
-    s = np.divide(f0, f0 - f1, out=np.zeros_like(f0), where=change)
-    np.clip(s, 0.0, 1.0, out=s)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.clip(np.where(free0 != free1, f0 / (f0 - f1), 0.0), 0.0, 1.0)
     lo = np.where(free0, 0.0, np.where(free1, s, 1.0))
     hi = np.where(free1, 1.0, np.where(free0, s, 0.0))
     return lo.max(axis=0), hi.min(axis=0)

@@ -72,10 +72,9 @@ def _exact_tests(pts, nxt, ea, eb):
     ls = np.hypot(s[:, 0], s[:, 1])
     un = w[:, 0] * r[:, 1] - w[:, 1] * r[:, 0]
     par = np.abs(d) <= _PARALLEL * lr * ls
-    # d = 0 only where par: t, u unused there
-    nz = d != 0
-    t = np.divide(w[:, 0] * s[:, 1] - w[:, 1] * s[:, 0], d, out=np.zeros_like(d), where=nz)
-    u = np.divide(un, d, out=np.zeros_like(d), where=nz)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (w[:, 0] * s[:, 1] - w[:, 1] * s[:, 0]) / d
+        u = un / d
     lo, hi = -_T_EPS, 1.0 + _T_EPS
     touch = ~par & (t >= lo) & (t <= hi) & (u >= lo) & (u <= hi)
     proper = touch & (t > _T_EPS) & (t < 1.0 - _T_EPS) & (u > _T_EPS) & (u < 1.0 - _T_EPS)
@@ -365,8 +364,9 @@ def _candidate_edges(pts, nxt, starts, T, k, reach, pairs, frames: Frames):
             Bx, By = ux[pc, k1], uy[pc, k1]
             Dx, Dy = Bx - Ax, By - Ay
             dd = Dx * Dx + Dy * Dy
-            tt = np.divide(Ax * Dx + Ay * Dy, -dd, out=np.zeros_like(dd), where=dd > 0)   # 0: a point
-            np.clip(tt, 0.0, 1.0, out=tt)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                tt = np.clip((Ax * Dx + Ay * Dy) / -dd, 0.0, 1.0)
+            tt[~(dd > 0)] = 0.0
             Px, Py = Ax + tt * Dx, Ay + tt * Dy
             pmin2 = Px * Px + Py * Py
             hi_r = band[pc, 1] * (1 + 1e-7)
@@ -447,8 +447,8 @@ def _inside(points: np.ndarray, rings: np.ndarray, pts, nxt, starts_all, size) -
     a, b = pts[e], pts[nxt[e]]
     px, py = points[rep, 0], points[rep, 1]
     straddle = (a[:, 1] > py) != (b[:, 1] > py)
-    dy = b[:, 1] - a[:, 1]              # 0 only where the edge does not straddle
-    xcross = a[:, 0] + np.divide((py - a[:, 1]) * (b[:, 0] - a[:, 0]), dy, out=np.zeros_like(dy), where=dy != 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xcross = a[:, 0] + (py - a[:, 1]) * (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
     hit = straddle & (px < xcross)
     return (np.bincount(rep, weights=hit, minlength=len(rings)) % 2) == 1
 
