@@ -16,6 +16,7 @@ from common.coverage.anisotropic import (
     anisotropic_objective,
     anisotropic_state,
     place_patterns,
+    team_table,
     _reaches_boundary,
 )
 from common.coverage.arrangement import walk_cells
@@ -311,6 +312,26 @@ def test_neighbours_are_exactly_the_intersecting_patterns():
     u2, w2 = anisotropic_laws(REGION, [*agents, far])
     np.testing.assert_array_equal(u2[:40], u)
     np.testing.assert_array_equal(w2[:40], w)
+
+
+def test_team_table_is_per_team_and_may_be_passed_in():
+    pats = [ellipse(0.25, 0.12, (0.06, 0.0)), disk(0.15), polygon(ARROW)]
+    agents = [Agent(f"a{k}", (0.3 * k - 0.3, 0.1 * k), 0.4 * k, pattern=pats[k]) for k in range(3)]
+    table = team_table(pats)
+    assert team_table(list(pats)) is table                       # same pattern objects, same order
+    assert team_table(pats[::-1]) is not table                   # another order: another table
+    assert table.radii.flags.writeable is False
+    with pytest.raises(ValueError):
+        table.radii[0] = 1.0
+    given_table = anisotropic_state(REGION, agents, BUMPY, team=table)
+    plain = anisotropic_state(REGION, agents, BUMPY)
+    np.testing.assert_array_equal(given_table.u, plain.u)
+    np.testing.assert_array_equal(given_table.omega, plain.omega)
+    assert given_table.H == plain.H
+    with pytest.raises(ValueError, match="does not match"):
+        place_patterns(agents, team=team_table(pats[::-1]))
+    with pytest.raises(ValueError, match="does not match"):
+        place_patterns(agents[:2], team=table)
 
 
 # --- degenerate poses: valid results, never an exception -------------------------------------
