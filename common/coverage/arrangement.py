@@ -332,6 +332,11 @@ def _candidate_edges(pts, nxt, starts, T, k, reach, pairs, frames: Frames):
     edges. For Ω: the edges of the patterns that reach ∂Ω whose ends are not strictly on one
     side of an edge's line."""
     out_a, out_b = [], []
+    n = len(starts) - 1
+    m0 = int(starts[1] - starts[0]) if n else 0
+    # every polygon with m0 vertices: they are the rows of one (n, m0, 2) view, and a row gather
+    # costs less than an (P, m) fancy index
+    rows = pts[:T].reshape(n, m0, 2) if n and T == n * m0 and (np.diff(starts) == m0).all() else None
     if len(pairs):
         a, b = pairs[:, 0], pairs[:, 1]
         swap = ~frames.ellipse[b] & frames.ellipse[a]        # j: the ellipse when there is one
@@ -341,8 +346,7 @@ def _candidate_edges(pts, nxt, starts, T, k, reach, pairs, frames: Frames):
         sizes = m_i[:1] if (m_i == m_i[0]).all() else np.unique(m_i)
         for m in sizes:
             ig, jg = (i, j) if len(sizes) == 1 else (i[m_i == m], j[m_i == m])
-            idx = starts[ig][:, None] + np.arange(m)            # (P, m) i's vertices
-            xy = pts[idx]
+            xy = rows[ig] if rows is not None else pts[starts[ig][:, None] + np.arange(m)]    # (P, m, 2) i's vertices
             q = frames.positions[jg]
             dx = xy[..., 0] - q[:, 0:1]
             dy = xy[..., 1] - q[:, 1:2]
@@ -391,7 +395,7 @@ def _candidate_edges(pts, nxt, starts, T, k, reach, pairs, frames: Frames):
                 count[e] = np.where(full, m_j[e], cnt)
             ri = np.repeat(np.arange(len(pc)), count)
             kk = np.arange(len(ri)) - np.repeat(np.cumsum(count) - count, count)
-            out_a.append(idx[pc, kc][ri])
+            out_a.append((starts[ig][pc] + kc)[ri])
             out_b.append(starts[jc][ri] + np.mod(first[ri] + kk, m_j[ri]))
     r = np.nonzero(reach)[0]
     if len(r) and k:
@@ -403,11 +407,11 @@ def _candidate_edges(pts, nxt, starts, T, k, reach, pairs, frames: Frames):
         m_r = starts[r + 1] - starts[r]
         for m in (m_r[:1] if (m_r == m_r[0]).all() else np.unique(m_r)):
             rg = r[m_r == m]
-            idx = starts[rg][:, None] + np.arange(m)
-            f = pts[idx] @ nrm.T - off                                  # (R, m, k): > 0 outside the line
+            xy = rows[rg] if rows is not None else pts[starts[rg][:, None] + np.arange(m)]
+            f = xy @ nrm.T - off                                        # (R, m, k): > 0 outside the line
             f1 = np.concatenate([f[:, 1:], f[:, :1]], axis=1)
             rr, kk, mm = np.nonzero((np.minimum(f, f1) <= tol) & (np.maximum(f, f1) >= -tol))
-            out_a.append(idx[rr, kk])
+            out_a.append(starts[rg][rr] + kk)
             out_b.append(T + mm)
     if not out_a:
         z = np.zeros(0, dtype=np.int64)
