@@ -924,12 +924,15 @@ def _batch_gradients(region: "Region", placed: PlacedPatterns, density: Density,
             gi, ki = np.nonzero(full)
             body, theta = _nonuniform_whole(placed, members, lp, tab, gi, ki, density)
         if lo is not None:
-            frac = np.clip(hi - lo, 0.0, None)
-            gi, ki = np.nonzero(part & (frac > 0.0))
+            gi, ki = np.nonzero(part)          # the few partly free intervals only
+            lo_p, hi_p = lo[gi, ki], hi[gi, ki]
+            frac = np.clip(hi_p - lo_p, 0.0, None)
+            use = frac > 0.0
+            gi, ki, lo_p, hi_p, frac = gi[use], ki[use], lo_p[use], hi_p[use], frac[use]
             if len(gi):
-                t = tab.t0[lp[gi], ki] + tab.dt[lp[gi], ki] * (lo[gi, ki] + hi[gi, ki]) / 2
+                t = tab.t0[lp[gi], ki] + tab.dt[lp[gi], ki] * (lo_p + hi_p) / 2
                 pts_b, nrm_b, spd = _boundary_at(placed, team, members, gi, t)
-                wphi = spd * tab.dt[lp[gi], ki] * frac[gi, ki]
+                wphi = spd * tab.dt[lp[gi], ki] * frac
                 if uniform_value is not None:
                     wphi = wphi * uniform_value
                 else:
@@ -974,7 +977,7 @@ def _ellipse_levels(out, ex, ey, rows, js, placed: PlacedPatterns, team: TeamTab
         dx -= qx[sl]
         dy = ey[rows[sl]]
         dy -= qy[sl]
-        u = c[sl] * dx
+        u = np.multiply(c[sl], dx, out=out[sl])   # built in place in the output rows
         t = s[sl] * dy
         u += t
         v = np.multiply(c[sl], dy, out=dy)
@@ -988,7 +991,7 @@ def _ellipse_levels(out, ex, ey, rows, js, placed: PlacedPatterns, team: TeamTab
         v *= v
         u += v
         u -= 1.0
-        np.subtract(u, _BLOCK_EPS, out=out[sl])
+        u -= _BLOCK_EPS
 
 
 def _boundary_at(placed: PlacedPatterns, team: TeamTable, members, gi, t):
