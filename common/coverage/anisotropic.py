@@ -182,9 +182,13 @@ def _team_table(patterns: tuple[SensingPattern, ...]) -> TeamTable:
         edge_chord=edge_chord_u[pid], intervals=tuple(ivs[k] for k in pid), groups=tuple(groups),
         is_ell=is_ell_u[pid], is_polygon=np.array([p.kind == "polygon" for p in distinct], dtype=bool)[pid],
         a=a_u[pid], b=b_u[pid], off=off_u[pid], max_chord=np.array([float(iv.chord.max()) for iv in ivs])[pid])
-    for f in ("radii", "inner", "starts", "ellipse", "shape_offset", "scale", "band", "edge_chord", "is_ell",
-              "is_polygon", "a", "b", "off", "max_chord"):
-        getattr(table, f).setflags(write=False)
+    frozen = [getattr(table, f) for f in ("radii", "inner", "starts", "ellipse", "shape_offset", "scale", "band",
+                                          "edge_chord", "is_ell", "is_polygon", "a", "b", "off", "max_chord")]
+    frozen += [x for entry in (*bodies, *groups) for x in entry if isinstance(x, np.ndarray)]
+    frozen += [getattr(x, f) for x in (*ivs, *(g[2] for g in groups)) for f in x.__dataclass_fields__]
+    for x in frozen:
+        if x.flags.writeable:
+            x.setflags(write=False)
     return table
 
 
