@@ -14,7 +14,7 @@ agent's body frame. All functions are pure (no I/O) and never raise on degenerat
 (coincident agents, identical patterns, patterns outside Ω or inside another pattern).
 
 How the boundary integral is computed: each pattern's boundary is cut into `samples`
-parameter intervals (cached in the body frame). For every constraint (Ω and each neighbour j)
+parameter intervals (body frame, tabulated once per team in TeamTable). For every constraint (Ω and each neighbour j)
 the smooth level function is evaluated at the interval ends; where it changes sign the crossing
 is located by linear interpolation (error O(h²)), so each interval's free part is an exact
 sub-interval [lo, hi] and is integrated by the midpoint rule with the exact normal there.
@@ -35,12 +35,18 @@ cover of each arc between crossings, the arcs linked into rings); where the pose
 general position (touching or collinear edges, coincident patterns) one GEOS arrangement of all
 boundaries is built and its faces are classified by how many patterns cover them (1 -> W_i,
 ≥ 2 -> W_c); if GEOS fails, each Ω ∩ S_i is clipped by its neighbours (overlay).
+
+Everything that depends on the team's patterns but not on the poses (pruning radii, stacked
+body vertices, the crossing search's frames, the boundary intervals) is one immutable
+TeamTable, valid for exactly those pattern objects in that order; callers may build it once
+(team_table) and pass it in, otherwise it comes from a small lru_cache keyed by the patterns.
+The module keeps no other state.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
@@ -48,7 +54,6 @@ import shapely
 from shapely.geometry import Polygon
 from shapely.geometry.base import BaseGeometry
 
-from common.angles import rotation
 from common.coverage.density import UNIFORM, Density
 from common.coverage.arrangement import Crossings, Frames, _inside, _rings as _rings_of, pattern_crossings, \
     restrict_crossings, walk_cells
@@ -73,6 +78,120 @@ def agent_pattern(agent: Agent) -> SensingPattern:
     return disk(float(agent.sensing_radius))
 
 
+@dataclass(frozen=True, eq=False)
+class TeamTable:
+    """What the cells and the laws need about a team's sensing patterns that does not depend
+    on the poses, in the agents' order: built once per team, not per step (team_table).
+
+    Valid for exactly these pattern objects in this order (patterns are immutable): another
+    pattern object for an agent, another order or another team size needs another table.
+    Poses, the region, the density and the gains never enter it. Arrays are read-only."""
+
+    patterns: tuple[SensingPattern, ...]
+    radii: np.ndarray          # (n,) pruning radius R_i (m): at least the polygon's farthest vertex
+    inner: np.ndarray          # (n,) a disk about the agent inside both the pattern and its polygon (m)
+    starts: np.ndarray         # (n + 1,) int64: polygon i's vertices are [starts[i], starts[i + 1])
+    bodies: tuple              # per vertex count: (agents (k,), body vertices (k, m, 2), their rows (k, m))
+    ellipse: np.ndarray        # (n,) bool: the polygon is Ellipse's regular one (Frames)
+    shape_offset: np.ndarray   # (n, 2) Frames.offset
+    scale: np.ndarray          # (n, 2) Frames.scale
+    band: np.ndarray           # (n, 2) Frames.band
+    edge_chord: np.ndarray     # (n,) the polygon's longest edge (m)
+    intervals: tuple           # (n,) each pattern's _Intervals (shared by agents with one pattern)
+    groups: tuple              # per interval count m: (members (g,), row of each in table (g,), _Table,
+                               #   the members' ends (g, m, 2), w_nrm (g, m, 2), w_cross (g, m))
+    is_ell: np.ndarray         # (n,) Ellipse (and Disk) level functions: vectorised
+    is_polygon: np.ndarray     # (n,) polygon patterns (corners that can poke through)
+    a: np.ndarray              # (n,) semi-axes (1 for other patterns)
+    b: np.ndarray
+    off: np.ndarray            # (n, 2) ellipse centre, body frame
+    max_chord: np.ndarray      # (n,) longest interval chord (m)
+
+
+def team_table(patterns: Sequence[SensingPattern]) -> TeamTable:
+    """The TeamTable of these patterns (agent order), from a small cache keyed by the pattern
+    objects themselves (identity: patterns are immutable; the cache holds them, so a key cannot
+    be reused by another object). Callers that keep their team may build it once and pass it
+    to place_patterns / anisotropic_state instead."""
+    return _team_table(tuple(patterns))
+
+
+@lru_cache(maxsize=8)   # a few teams; an entry can be MBs at n = 1000
+def _team_table(patterns: tuple[SensingPattern, ...]) -> TeamTable:
+    n = len(patterns)
+    index: dict[int, int] = {}
+    distinct: list[SensingPattern] = []
+    pid = np.empty(n, dtype=np.int64)
+    for i, p in enumerate(patterns):
+        k = index.get(id(p))
+        if k is None:
+            k = index[id(p)] = len(distinct)
+            distinct.append(p)
+        pid[i] = k
+    radii = np.array([p.pruning_radii for p in distinct], dtype=float).reshape(-1, 2)[pid]
+    # Polygons, grouped by vertex count for one batched placement each.
+    counts = np.array([len(p.body_vertices) for p in distinct], dtype=np.int64)[pid]
+    starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    bodies = []
+    for m in np.unique(counts):
+        idx = np.nonzero(counts == m)[0]
+        body = np.stack([distinct[k].body_vertices for k in pid[idx]]) if len(index) > 1 else \
+            np.broadcast_to(distinct[0].body_vertices, (len(idx), int(m), 2))
+        bodies.append((idx, body, starts[idx][:, None] + np.arange(m)[None, :]))
+    # Frames: the annulus each polygon's boundary lies in (common.coverage.arrangement).
+    ell_u = np.zeros(len(distinct), dtype=bool)
+    soff_u = np.zeros((len(distinct), 2))
+    scale_u = np.ones((len(distinct), 2))
+    band_u = np.empty((len(distinct), 2))
+    for k, p in enumerate(distinct):
+        # the polygon Ellipse._body_vertices builds: vertex k at offset + s (a, b)·(cos, sin)(2πk/res)
+        if isinstance(p, Ellipse) and type(p)._body_vertices is Ellipse._body_vertices:
+            res = p.resolution
+            sc = math.sqrt(2 * math.pi / (res * math.sin(2 * math.pi / res)))
+            ell_u[k] = True
+            soff_u[k] = p.offset
+            scale_u[k] = 1.0 / p.a, 1.0 / p.b
+            band_u[k] = sc * math.cos(math.pi / res), sc
+        else:
+            outer, inner = p.pruning_radii
+            band_u[k] = inner, outer
+    edge_chord_u = np.array([float(np.hypot(*(np.roll(v, -1, axis=0) - v).T).max())
+                             for v in (p.body_vertices for p in distinct)])
+    # The laws: boundary intervals, stacked per interval count.
+    ivs = [_intervals(p) for p in distinct]
+    m_u = np.array([len(iv.t0) for iv in ivs], dtype=np.int64)
+    groups = []
+    for m in np.unique(m_u):
+        group_u = np.nonzero(m_u == m)[0]
+        local_u = np.full(len(distinct), -1)
+        local_u[group_u] = np.arange(len(group_u))
+        members = np.nonzero(m_u[pid] == m)[0]
+        lp = local_u[pid[members]]
+        tab = _table([ivs[k] for k in group_u])
+        # the members' rows, gathered once (one shared pattern: a broadcast view, no copy)
+        rows = tuple(np.broadcast_to(x[0], (len(members), *x.shape[1:])) if len(group_u) == 1 else x[lp]
+                     for x in (tab.ends, tab.w_nrm, tab.w_cross))
+        groups.append((members, lp, tab, *rows))
+    is_ell_u = np.array([isinstance(p, Ellipse) for p in distinct], dtype=bool)
+    a_u = np.array([p.a if isinstance(p, Ellipse) else 1.0 for p in distinct])
+    b_u = np.array([p.b if isinstance(p, Ellipse) else 1.0 for p in distinct])
+    off_u = np.array([p.offset if isinstance(p, Ellipse) else (0.0, 0.0) for p in distinct], dtype=float).reshape(-1, 2)
+    table = TeamTable(
+        patterns=patterns, radii=radii[:, 0], inner=radii[:, 1], starts=starts, bodies=tuple(bodies),
+        ellipse=ell_u[pid], shape_offset=soff_u[pid], scale=scale_u[pid], band=band_u[pid],
+        edge_chord=edge_chord_u[pid], intervals=tuple(ivs[k] for k in pid), groups=tuple(groups),
+        is_ell=is_ell_u[pid], is_polygon=np.array([p.kind == "polygon" for p in distinct], dtype=bool)[pid],
+        a=a_u[pid], b=b_u[pid], off=off_u[pid], max_chord=np.array([float(iv.chord.max()) for iv in ivs])[pid])
+    frozen = [getattr(table, f) for f in ("radii", "inner", "starts", "ellipse", "shape_offset", "scale", "band",
+                                          "edge_chord", "is_ell", "is_polygon", "a", "b", "off", "max_chord")]
+    frozen += [x for entry in (*bodies, *groups) for x in entry if isinstance(x, np.ndarray)]
+    frozen += [getattr(x, f) for x in (*ivs, *(g[2] for g in groups)) for f in x.__dataclass_fields__]
+    for x in frozen:
+        if x.flags.writeable:
+            x.setflags(write=False)
+    return table
+
+
 @dataclass(frozen=True)
 class PlacedPatterns:
     """The agents' patterns placed by pose (eq. 20) and their neighbour structure."""
@@ -89,6 +208,7 @@ class PlacedPatterns:
     starts: np.ndarray         # (n + 1,) polygon i is vertices[starts[i]:starts[i + 1]]
     crossings: Crossings       # where the pairs' polygon boundaries cross (for the cells' walk)
     frames: Frames             # placements and shapes for the crossing search
+    team: "TeamTable"          # the patterns' pose-free tables (team_table)
 
     @cached_property
     def polygons(self) -> np.ndarray:
@@ -97,10 +217,17 @@ class PlacedPatterns:
         return _polygons_of(self.vertices, self.starts)
 
 
-def place_patterns(agents: Sequence[Agent]) -> PlacedPatterns:
-    """Place every agent's pattern and find the intersecting pairs (pruned, then exact)."""
+def place_patterns(agents: Sequence[Agent], team: "TeamTable | None" = None) -> PlacedPatterns:
+    """Place every agent's pattern and find the intersecting pairs (pruned, then exact).
+
+    team: the agents' patterns' TeamTable (team_table); built (or found in its cache) when None."""
     n = len(agents)
     patterns = [agent_pattern(a) for a in agents]
+    if team is None:
+        team = team_table(patterns)
+    elif len(team.patterns) != n or not all(p is q for p, q in zip(team.patterns, patterns)):
+        raise ValueError(f"team: a table of {len(team.patterns)} patterns does not match the {n} agents' "
+                         "patterns (build it with team_table of the agents' patterns, in order)")
     positions = np.array([[float(a.position[0]), float(a.position[1])] for a in agents], dtype=float).reshape(n, 2)
     headings = np.array([float(a.heading) for a in agents], dtype=float)
     bad = ~(np.isfinite(positions).all(axis=1) & np.isfinite(headings))
@@ -111,22 +238,13 @@ def place_patterns(agents: Sequence[Agent]) -> PlacedPatterns:
             f"agent {a.id!r}: position {list(a.position)} and heading "
             f"{a.heading} must be finite numbers (m, rad)"
         )
-    # Pruning radius: R_i, or the polygon's farthest vertex when polygonisation pushes it out;
-    # inner radius: a disk around the agent inside both the exact pattern and its polygon.
-    radii, inner = _pattern_radii(patterns)
-    vertices, starts = _placed_vertices(patterns, positions, headings)
     cos, sin = np.cos(headings), np.sin(headings)
-    frames = Frames(positions, cos, sin, *_shape_table(patterns))
-    pairs, crossings = _intersecting_pairs(vertices, starts, positions, radii, inner, frames)
+    vertices, starts = _placed_vertices(team, positions, cos, sin)
+    frames = Frames(positions, cos, sin, team.ellipse, team.shape_offset, team.scale, team.band, team.edge_chord)
+    pairs, crossings = _intersecting_pairs(vertices, starts, positions, team.radii, team.inner, frames)
     neighbours = neighbours_of(n, (pairs[:, 0], pairs[:, 1]))
-    return PlacedPatterns(patterns, positions, headings, cos, sin, radii, pairs, neighbours, vertices, starts,
-                          crossings, frames)
-
-
-def _pattern_radii(patterns: list[SensingPattern]) -> tuple[np.ndarray, np.ndarray]:
-    """(outer, inner) radii per agent (m), from each pattern's cached pruning_radii."""
-    radii = np.array([p.pruning_radii for p in patterns], dtype=float).reshape(-1, 2)
-    return radii[:, 0], radii[:, 1]
+    return PlacedPatterns(patterns, positions, headings, cos, sin, team.radii, pairs, neighbours, vertices, starts,
+                          crossings, frames, team)
 
 
 def anisotropic_cells(
@@ -152,16 +270,17 @@ _WALK_FROM = 6
 _ARRANGEMENT_FROM = 8
 
 
-def _cells_and_common(region: "Region", placed: PlacedPatterns,
-                      method: str = "auto") -> tuple[np.ndarray, BaseGeometry, np.ndarray | None]:
-    """(W_i, W_c, areas (n + 1,) of W_i and W_c or None when not at hand)."""
+def _cells_and_common(region: "Region", placed: PlacedPatterns, method: str = "auto",
+                      reach: np.ndarray | None = None) -> tuple[np.ndarray, BaseGeometry, np.ndarray | None]:
+    """(W_i, W_c, areas (n + 1,) of W_i and W_c or None when not at hand); reach: _reaches_boundary."""
     if method not in _METHODS:
         raise ValueError(f"method must be one of {', '.join(repr(m) for m in _METHODS)}, got {method!r}")
     if len(placed.patterns) == 0:
         return np.empty(0, dtype=object), Polygon(), np.zeros(1)
     if method == "walk" or (method == "auto" and len(placed.patterns) >= _WALK_FROM):
         walked = walk_cells(placed.vertices, placed.starts, np.asarray(region.vertices, dtype=float),
-                            _reaches_boundary(region, placed), placed.pairs, placed.crossings)
+                            _reaches_boundary(region, placed) if reach is None else reach, placed.pairs,
+                            placed.crossings)
         if walked is not None:
             return walked
         if method == "walk":
@@ -172,41 +291,6 @@ def _cells_and_common(region: "Region", placed: PlacedPatterns,
         except (shapely.errors.GEOSException, ValueError):
             pass  # fall back to the overlays, which retry on a precision grid
     return _cells(region, placed), _common_region(region.polygon, placed), None
-
-
-_SHAPE_CACHE: dict[tuple[int, ...], tuple[list[SensingPattern], tuple]] = {}
-
-
-def _shape_table(patterns: list[SensingPattern]) -> tuple:
-    """(ellipse (n,), offset (n, 2), scale (n, 2), band (n, 2), chord (n,)) for Frames, cached per team."""
-    key = tuple(id(p) for p in patterns)
-    hit = _SHAPE_CACHE.get(key)
-    if hit is not None and all(a is b for a, b in zip(hit[0], patterns)):
-        return hit[1]
-    n = len(patterns)
-    ell = np.zeros(n, dtype=bool)
-    off = np.zeros((n, 2))
-    scale = np.ones((n, 2))
-    band = np.empty((n, 2))
-    for i, p in enumerate(patterns):
-        # the polygon Ellipse._body_vertices builds: vertex k at offset + s (a, b)·(cos, sin)(2πk/res)
-        if isinstance(p, Ellipse) and type(p)._body_vertices is Ellipse._body_vertices:
-            res = p.resolution
-            s = math.sqrt(2 * math.pi / (res * math.sin(2 * math.pi / res)))
-            ell[i] = True
-            off[i] = p.offset
-            scale[i] = 1.0 / p.a, 1.0 / p.b
-            band[i] = s * math.cos(math.pi / res), s
-        else:
-            outer, inner = p.pruning_radii
-            band[i] = inner, outer
-    v = [p.body_vertices for p in patterns]
-    chord = np.array([float(np.hypot(*(np.roll(x, -1, axis=0) - x).T).max()) for x in v])
-    table = (ell, off, scale, band, chord)
-    if len(_SHAPE_CACHE) > 8:
-        _SHAPE_CACHE.clear()
-    _SHAPE_CACHE[key] = (list(patterns), table)
-    return table
 
 
 def _reaches_boundary(region: "Region", placed: PlacedPatterns) -> np.ndarray:
@@ -265,8 +349,13 @@ def anisotropic_laws(
     """Raw laws (26), (27) with the agents' gains: u (n, 2) m/s and ω (n,) rad/s."""
     if placed is None:
         placed = place_patterns(agents)
-    grad_q, grad_theta = _batch_gradients(region, placed, density)
-    _poke_corrections(region, placed, density, grad_q, grad_theta)
+    return _laws(region, agents, density, placed, _reaches_boundary(region, placed))
+
+
+def _laws(region: "Region", agents: Sequence[Agent], density: Density, placed: PlacedPatterns,
+          reach: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    grad_q, grad_theta = _batch_gradients(region, placed, density, reach)
+    _poke_corrections(region, placed, density, grad_q, grad_theta, reach)
     gain = np.array([float(a.gain) for a in agents])
     rotation_gain = np.array([float(a.rotation_gain) for a in agents])
     return gain[:, None] * grad_q, rotation_gain * grad_theta
@@ -287,11 +376,15 @@ def anisotropic_gradients_reference(
     return gq, gt
 
 
-def anisotropic_state(region: "Region", agents: Sequence[Agent], density: Density = UNIFORM) -> CoverageState:
-    """Cells W_i and W_c (24), laws (26)(27) and H (25), H_r, H_a (8) as a CoverageState."""
+def anisotropic_state(region: "Region", agents: Sequence[Agent], density: Density = UNIFORM,
+                      team: TeamTable | None = None) -> CoverageState:
+    """Cells W_i and W_c (24), laws (26)(27) and H (25), H_r, H_a (8) as a CoverageState.
+
+    team: the agents' patterns' TeamTable, if the caller keeps one (else team_table's cache)."""
     n = len(agents)
-    placed = place_patterns(agents)
-    cells, common, areas = _cells_and_common(region, placed)
+    placed = place_patterns(agents, team)
+    reach = _reaches_boundary(region, placed)
+    cells, common, areas = _cells_and_common(region, placed, reach=reach)
     uniform_value = getattr(density, "value", None) if density.is_uniform else None
     if areas is not None and uniform_value is not None:
         masses = uniform_value * areas       # the walk's shoelace areas: no second pass
@@ -299,7 +392,7 @@ def anisotropic_state(region: "Region", agents: Sequence[Agent], density: Densit
         masses = np.asarray(density.mass_many([*cells, common]), dtype=float)   # one quadrature pass
     cell_mass = masses[:n]
     H = float(cell_mass.sum()) + float(masses[n])
-    u, omega = anisotropic_laws(region, agents, density, placed)
+    u, omega = _laws(region, agents, density, placed, reach)
     return CoverageState(
         scheme="anisotropic",
         cells=list(cells),
@@ -318,30 +411,24 @@ def anisotropic_state(region: "Region", agents: Sequence[Agent], density: Densit
 # ---------------------------------------------------------------------------------------
 # Geometry (vectorised shapely 2).
 
-def _rotations(headings: np.ndarray) -> np.ndarray:
-    c, s = np.cos(headings), np.sin(headings)
-    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (n, 2, 2)
-
-
-def _placed_vertices(patterns: list[SensingPattern], positions: np.ndarray,
-                     headings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _placed_vertices(team: "TeamTable", positions: np.ndarray, cos: np.ndarray,
+                     sin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(the polygons' vertices (T, 2) concatenated, floor frame; offsets (n + 1,))."""
-    n = len(patterns)
-    if n == 0:
-        return np.zeros((0, 2)), np.zeros(1, dtype=np.int64)
-    rots = _rotations(headings)
-    counts = np.array([len(p.body_vertices) for p in patterns])
-    offsets = np.concatenate([[0], np.cumsum(counts)])
-    coords = np.empty((int(offsets[-1]), 2))
-    # Agents whose polygons have the same vertex count are placed in one batched matmul
-    # (eq. 20: q_i + R(θ_i) S_i^b); the stacked body vertices are cached per team.
-    for m in np.unique(counts):
-        idx = np.nonzero(counts == m)[0]
-        body = _stacked_bodies([patterns[i] for i in idx])                    # (k, m, 2)
-        placed = body @ np.swapaxes(rots[idx], 1, 2) + positions[idx][:, None, :]
-        rows = offsets[idx][:, None] + np.arange(m)[None, :]
-        coords[rows.ravel()] = placed.reshape(-1, 2)
-    return coords, offsets.astype(np.int64)
+    starts = team.starts
+    if len(positions) == 0:
+        return np.zeros((0, 2)), starts
+    coords = np.empty((int(starts[-1]), 2))
+    # Agents whose polygons have the same vertex count are placed in one batch (eq. 20:
+    # q_i + R(θ_i) S_i^b, component-wise); the stacked body vertices are the team table's.
+    for idx, body, rows in team.bodies:
+        bx, by = body[..., 0], body[..., 1]
+        c, s = cos[idx, None], sin[idx, None]
+        xy = coords[rows] if len(team.bodies) > 1 else coords.reshape(len(idx), -1, 2)
+        xy[..., 0] = c * bx - s * by + positions[idx, 0:1]
+        xy[..., 1] = s * bx + c * by + positions[idx, 1:2]
+        if len(team.bodies) > 1:
+            coords[rows] = xy
+    return coords, starts
 
 
 def _polygons_of(vertices: np.ndarray, starts: np.ndarray, which: np.ndarray | None = None) -> np.ndarray:
@@ -355,25 +442,6 @@ def _polygons_of(vertices: np.ndarray, starts: np.ndarray, which: np.ndarray | N
     idx = np.repeat(starts[which] - (np.cumsum(cnt) - cnt), cnt) + np.arange(int(cnt.sum()))
     # shapely.linearrings with indices closes each ring itself.
     return shapely.polygons(shapely.linearrings(vertices[idx], indices=np.repeat(np.arange(len(which)), cnt)))
-
-
-_BODY_CACHE: dict[tuple[int, ...], tuple[list[SensingPattern], np.ndarray]] = {}
-
-
-def _stacked_bodies(patterns: list[SensingPattern]) -> np.ndarray:
-    key = tuple(id(p) for p in patterns)
-    hit = _BODY_CACHE.get(key)
-    if hit is not None and all(a is b for a, b in zip(hit[0], patterns)):
-        return hit[1]
-    first = patterns[0]
-    if all(p is first for p in patterns):
-        stacked = np.broadcast_to(first.body_vertices, (len(patterns), *first.body_vertices.shape))
-    else:
-        stacked = np.stack([p.body_vertices for p in patterns])
-    if len(_BODY_CACHE) > 8:
-        _BODY_CACHE.clear()
-    _BODY_CACHE[key] = (list(patterns), stacked)
-    return stacked
 
 
 def _intersecting_pairs(vertices, starts, positions, radii, inner, frames) -> tuple[np.ndarray, Crossings]:
@@ -488,22 +556,13 @@ class _Intervals:
     chord: np.ndarray     # (m,) |ends[k+1] − ends[k]| (m)
 
 
-_INTERVAL_CACHE: dict[int, tuple[SensingPattern, _Intervals]] = {}
-
-
 def _intervals(pattern: SensingPattern) -> _Intervals:
-    hit = _INTERVAL_CACHE.get(id(pattern))
-    if hit is not None and hit[0] is pattern:
-        return hit[1]
+    """The pattern's boundary intervals (built once per team, in team_table)."""
     t0 = np.asarray(pattern.knots, dtype=float)
     dt = np.diff(np.append(t0, 1.0 + t0[0]))
     ends = pattern.boundary_param(t0)[0]
     mp, mn, ms = pattern.boundary_param(t0 + dt / 2)
-    iv = _Intervals(t0, dt, ends, mp, mn, ms * dt, np.linalg.norm(np.roll(ends, -1, axis=0) - ends, axis=1))
-    if len(_INTERVAL_CACHE) > 4096:
-        _INTERVAL_CACHE.clear()
-    _INTERVAL_CACHE[id(pattern)] = (pattern, iv)
-    return iv
+    return _Intervals(t0, dt, ends, mp, mn, ms * dt, np.linalg.norm(np.roll(ends, -1, axis=0) - ends, axis=1))
 
 
 def _free_parts(f0: np.ndarray, f1: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -540,6 +599,27 @@ def _region_level(x, y, normals: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     return -f.max(axis=-1) - _BLOCK_EPS
 
 
+def _region_levels_near(x, y, normals: np.ndarray, offsets: np.ndarray, q: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """_region_level of agent r's points (x[r], y[r]) (g, m), all within radii[r] of q[r], with the
+    same values, from the edges that can give the max only. Over S_r an edge's f = n·p − c
+    (unit n) lies within R_r of its value at q_r, so an edge whose highest value there is below
+    the best edge's lowest is never the max (1 µm of slack for rounding: keeping more is safe)."""
+    fq = q[:, 0:1] * normals[:, 0] + q[:, 1:2] * normals[:, 1] - offsets            # (g, E)
+    floor = (fq - radii[:, None]).max(axis=1)
+    keep = fq + radii[:, None] >= floor[:, None] - 1e-6
+    count = keep.sum(axis=1)
+    K = int(count.max())
+    if K == len(offsets):
+        return _region_level(x, y, normals, offsets)
+    order = np.argsort(~keep, axis=1, kind="stable")                               # kept edges first
+    f = None
+    for k in range(K):
+        e = np.where(count > k, order[:, k], order[:, 0])[:, None]                 # repeat one when short
+        fk = x * normals[e, 0] + y * normals[e, 1] - offsets[e]
+        f = fk if f is None else np.maximum(f, fk, out=f)
+    return -f - _BLOCK_EPS
+
+
 def _level_of(placed: PlacedPatterns, j: int, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Level of agent j's pattern at floor points (x, y), minus the blocking margin."""
     bx, by = _body_xy(x, y, placed.positions[j, 0], placed.positions[j, 1], placed.cos[j], placed.sin[j])
@@ -551,7 +631,7 @@ def _boundary_gradient(
 ) -> tuple[np.ndarray, float]:
     """(∂H/∂q_i (2,), ∂H/∂θ_i) as boundary integrals over the free part of ∂S_i."""
     pattern = placed.patterns[i]
-    iv = _intervals(pattern)
+    iv = placed.team.intervals[i]
     q = placed.positions[i]
     c, s = placed.cos[i], placed.sin[i]
     rot = np.array([[c, -s], [s, c]])
@@ -591,33 +671,54 @@ def _boundary_gradient(
 
 def _arc_contributions(
     i: int, placed: PlacedPatterns, normals: np.ndarray, offsets: np.ndarray, density: Density,
-    t_start: np.ndarray, t_end: np.ndarray,
+    t_start: np.ndarray, t_end: np.ndarray, reach_i: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per parameter interval [t_start, t_end] of ∂S_i: its contributions to ∂H/∂q_i (k, 2) and
     ∂H/∂θ_i (k,), and its free fraction (k,), with the same arithmetic as the full sweep (free
-    part by level interpolation, midpoint rule on the free part)."""
-    pattern = placed.patterns[i]
+    part by level interpolation, midpoint rule on the free part). reach_i False: S_i lies
+    strictly inside Ω (_reaches_boundary), so Ω blocks nothing and is not evaluated."""
+    team = placed.team
     q = placed.positions[i]
     c, s = placed.cos[i], placed.sin[i]
-    rot = np.array([[c, -s], [s, c]])
     k = len(t_start)
-    both = np.concatenate([pattern.boundary_param(t_start)[0], pattern.boundary_param(t_end)[0]])
+    agent = np.full(1, i)
+    both = _boundary_at(placed, team, agent, np.zeros(2 * k, dtype=np.int64), np.concatenate([t_start, t_end]))[0]
     x, y = _floor_xy(both[:, 0], both[:, 1], q[0], q[1], c, s)
-    nb = placed.neighbours[i]
-    f = np.empty((1 + len(nb), 2 * k))
-    f[0] = _region_level(x, y, normals, offsets)
-    for r, j in enumerate(nb):
-        f[1 + r] = _level_of(placed, j, x, y)
-    lo, hi = _free_parts(f[:, :k], f[:, k:])
-    frac = np.clip(hi - lo, 0.0, 1.0)
+    nb = np.asarray(placed.neighbours[i], dtype=np.int64)
+    f = np.empty((int(reach_i) + len(nb), 2 * k))
+    if reach_i:
+        f[0] = _region_level(x, y, normals, offsets)
+    rows = f[int(reach_i):]
+    if len(nb):
+        e = team.is_ell[nb]
+        if e.any():
+            out = rows if e.all() else np.empty((int(e.sum()), 2 * k))
+            _ellipse_levels(out, x[None, :], y[None, :], np.zeros(len(out), dtype=np.int64), nb[e], placed, team)
+            if not e.all():
+                rows[e] = out
+        for r in np.nonzero(~e)[0]:
+            rows[r] = _level_of(placed, int(nb[r]), x, y)
     cq, ct = np.zeros((k, 2)), np.zeros(k)
-    use = frac > 0
-    if use.any():
+    if len(f) == 0:
+        frac = np.ones(k)
+        lo, hi = np.zeros(k), frac
+    else:
+        lo, hi = _free_parts(f[:, :k], f[:, k:])
+        frac = np.clip(hi - lo, 0.0, 1.0)
+    use = np.nonzero(frac > 0)[0]
+    if len(use):
         dt = (t_end - t_start)[use]
         t = t_start[use] + dt * (lo[use] + hi[use]) / 2
-        pts_b, nrm_b, spd = pattern.boundary_param(t)
-        wphi = spd * dt * frac[use] * density(pts_b @ rot.T + q)
-        cq[use] = (wphi[:, None] * nrm_b) @ rot.T
+        pts_b, nrm_b, spd = _boundary_at(placed, team, agent, np.zeros(len(use), dtype=np.int64), t)
+        wphi = spd * dt * frac[use]
+        if density.is_uniform and hasattr(density, "value"):
+            wphi = wphi * density.value
+        else:
+            fx, fy = _floor_xy(pts_b[:, 0], pts_b[:, 1], q[0], q[1], c, s)
+            wphi = wphi * density(np.stack([fx, fy], axis=1))
+        wx, wy = wphi * nrm_b[:, 0], wphi * nrm_b[:, 1]
+        cq[use, 0] = c * wx - s * wy
+        cq[use, 1] = s * wx + c * wy
         ct[use] = wphi * (pts_b[:, 0] * nrm_b[:, 1] - pts_b[:, 1] * nrm_b[:, 0])
     return cq, ct, frac
 
@@ -627,7 +728,8 @@ _POKE_REFINE = 64
 
 
 def _poke_corrections(
-    region: "Region", placed: PlacedPatterns, density: Density, grad_q: np.ndarray, grad_theta: np.ndarray
+    region: "Region", placed: PlacedPatterns, density: Density, grad_q: np.ndarray, grad_theta: np.ndarray,
+    reach: np.ndarray | None = None,
 ) -> None:
     """Re-integrate, finely, the intervals of ∂S_i near a corner of a neighbour's polygon or of Ω.
 
@@ -638,8 +740,9 @@ def _poke_corrections(
     by the fine one. Smooth patterns away from corners need no correction."""
     normals, offsets = region.halfplanes
     region_vertices = np.asarray(region.vertices, dtype=float)
-    reach = _reaches_boundary(region, placed)
-    team = _team(placed.patterns)
+    if reach is None:
+        reach = _reaches_boundary(region, placed)
+    team = placed.team
     has_poly = team.is_polygon
     poly_nb_any = np.zeros(len(reach), dtype=bool)
     if len(placed.pairs) and has_poly.any():
@@ -647,50 +750,56 @@ def _poke_corrections(
         poly_nb_any[a[has_poly[b]]] = True
         poly_nb_any[b[has_poly[a]]] = True
     cand = np.nonzero(reach | poly_nb_any)[0]
-    # Agents with only Ω's corners to check: skip those with no corner near ∂S_i (the loop's own
-    # criterion, nearest interval midpoint within 3 chords, with a margin), all at once.
+    # Agents with only Ω's corners to check: skip, all at once, those whose boundary is plainly
+    # farther than 3 of their longest chords from every corner (the loop's criterion is the
+    # nearest interval midpoint within 3 chords; midpoints lie on the boundary). A point at
+    # normalised radius ρ of an ellipse (centre c, semi-axes a, b) is at least |ρ − 1| min(a, b)
+    # from its boundary (convexity); for other patterns, beyond R_i or inside the inner radius.
     test = cand[~poly_nb_any[cand]]
+    row_in_test = {}
     if len(test):
-        skip = np.zeros(len(reach), dtype=bool)
-        for members, lp, tab in team.groups:
-            sel = test[np.isin(test, members)]
-            if len(sel) == 0:
-                continue
-            rows = lp[np.searchsorted(members, sel)]
-            bx, by = _body_xy(region_vertices[:, 0], region_vertices[:, 1], placed.positions[sel, 0:1],
-                              placed.positions[sel, 1:2], placed.cos[sel, None], placed.sin[sel, None])  # (A, C)
-            mid = tab.mid_pts[rows]                                                    # (A, m, 2)
-            d2 = (bx[:, :, None] - mid[:, None, :, 0]) ** 2 + (by[:, :, None] - mid[:, None, :, 1]) ** 2
-            k = np.argmin(d2, axis=2)
-            chord = tab.chord[rows[:, None], k]
-            near = np.take_along_axis(d2, k[..., None], axis=2)[..., 0] < (3.0 * chord) ** 2 * (1 + 1e-6)
-            skip[sel[~near.any(axis=1)]] = True
-        cand = cand[~skip[cand]]
+        row_in_test = dict(zip(test.tolist(), range(len(test))))
+        tbx, tby = bx, by = _body_xy(region_vertices[:, 0], region_vertices[:, 1], placed.positions[test, 0:1],
+                          placed.positions[test, 1:2], placed.cos[test, None], placed.sin[test, None])  # (A, C)
+        reach3 = 3.0 * team.max_chord[test] * (1 + 1e-6)
+        e = team.is_ell[test]
+        ea, eb = team.a[test, None], team.b[test, None]
+        rho = np.hypot((bx - team.off[test, 0:1]) / ea, (by - team.off[test, 1:2]) / eb)
+        gap_e = np.abs(rho - 1.0) * np.minimum(ea, eb)
+        d = np.hypot(bx, by)
+        gap_o = np.maximum(d - team.radii[test, None], team.inner[test, None] - d)
+        gap = np.where(e[:, None], gap_e, gap_o).min(axis=1)
+        far = np.zeros(len(reach), dtype=bool)
+        far[test[gap >= reach3]] = True
+        cand = cand[~far[cand]]
     sub = np.arange(_POKE_REFINE) / _POKE_REFINE
-    for i in cand:
-        pattern = placed.patterns[i]
-        poly_nb = [j for j in placed.neighbours[i] if has_poly[j]]
-        corners = [placed.patterns[j].body_vertices @ rotation(placed.headings[j]).T + placed.positions[j]
-                   for j in poly_nb]
-        if reach[i]:
-            corners.append(region_vertices)
-        iv = _intervals(pattern)
-        body = ((corners[0] if len(corners) == 1 else np.concatenate(corners)) - placed.positions[i]) @ rotation(
-            placed.headings[i])                                                    # corners in i's frame
-        diff = body[:, None, :] - iv.mid_pts[None, :, :]
-        d2 = np.einsum("cmk,cmk->cm", diff, diff)                                  # (corners, m)
+    for i in cand.tolist():
+        iv = team.intervals[i]
+        r = row_in_test.get(i)
+        if r is not None:      # Ω's corners only: in i's frame already (the prefilter's)
+            bx, by = tbx[r, :, None], tby[r, :, None]
+        else:
+            corners = [placed.vertices[placed.starts[j]:placed.starts[j + 1]] for j in placed.neighbours[i]
+                       if has_poly[j]]
+            if reach[i]:
+                corners.append(region_vertices)
+            xy = corners[0] if len(corners) == 1 else np.concatenate(corners)
+            bx, by = _body_xy(xy[:, 0:1], xy[:, 1:2], placed.positions[i, 0], placed.positions[i, 1],
+                              placed.cos[i], placed.sin[i])                           # corners in i's frame
+        d2 = (bx - iv.mid_pts[:, 0]) ** 2 + (by - iv.mid_pts[:, 1]) ** 2             # (corners, m)
         k = np.argmin(d2, axis=1)
-        near = d2[np.arange(len(k)), k] < (3.0 * iv.chord[k]) ** 2
+        near = d2.min(axis=1) < (3.0 * iv.chord[k]) ** 2                                # d2 at k
         if not near.any():
             continue
         m = len(iv.t0)
-        ks = np.unique(np.concatenate([(k[near] + off) % m for off in (-1, 0, 1)]))
+        kn = k[near]
+        ks = np.unique(np.concatenate([kn - 1, kn, kn + 1]) % m)
         t0, dt = iv.t0[ks], iv.dt[ks]
         fs = (t0[:, None] + dt[:, None] * sub[None, :]).ravel()
         fe = fs + np.repeat(dt / _POKE_REFINE, _POKE_REFINE)
         # One evaluation for the coarse intervals and their fine parts together.
         cq, ct, frac = _arc_contributions(i, placed, normals, offsets, density,
-                                          np.concatenate([t0, fs]), np.concatenate([t0 + dt, fe]))
+                                          np.concatenate([t0, fs]), np.concatenate([t0 + dt, fe]), bool(reach[i]))
         nk = len(ks)
         fine_frac = frac[nk:].reshape(nk, -1)
         plain = ((frac[:nk] >= 1.0) & (fine_frac >= 1.0).all(axis=1)) | ((frac[:nk] <= 0.0) & (fine_frac <= 0.0).all(axis=1))
@@ -718,66 +827,14 @@ class _Table:
     w_cross: np.ndarray   # (U, m) its ∫ p × n ds
 
 
-def _table(patterns: list[SensingPattern]) -> _Table:
-    ivs = [_intervals(p) for p in patterns]
+def _table(ivs: list[_Intervals]) -> _Table:
     t0, dt, ends, mp, mn, mw, ch = (np.stack([getattr(iv, f) for iv in ivs])
                                     for f in ("t0", "dt", "ends", "mid_pts", "mid_nrm", "mid_w", "chord"))
     return _Table(t0, dt, ends, mp, mn, mw, ch, mw[..., None] * mn, mw * (mp[..., 0] * mn[..., 1] - mp[..., 1] * mn[..., 0]))
 
 
-@dataclass(frozen=True)
-class _TeamTables:
-    """Everything the laws need about a team's patterns, built once per team (not per step)."""
-
-    groups: list[tuple[np.ndarray, np.ndarray, _Table]]   # (members, row of each in table, table) per m
-    is_ell: np.ndarray      # (n,) Ellipse (and Disk) level functions: vectorised
-    is_polygon: np.ndarray  # (n,) polygon patterns (corners that can poke through)
-    a: np.ndarray           # (n,) semi-axes (1 for others)
-    b: np.ndarray
-    off: np.ndarray         # (n, 2) ellipse centre, body frame
-    max_chord: np.ndarray   # (n,) longest interval chord (m)
-
-
-_TEAM_CACHE: dict[tuple[int, ...], tuple[list[SensingPattern], _TeamTables]] = {}
-
-
-def _team(patterns: list[SensingPattern]) -> _TeamTables:
-    key = tuple(id(p) for p in patterns)
-    hit = _TEAM_CACHE.get(key)
-    if hit is not None and all(x is y for x, y in zip(hit[0], patterns)):
-        return hit[1]
-    n = len(patterns)
-    index: dict[int, int] = {}
-    distinct: list[SensingPattern] = []
-    pid = np.empty(n, dtype=int)
-    for i, p in enumerate(patterns):
-        k = index.get(id(p))
-        if k is None:
-            k = index[id(p)] = len(distinct)
-            distinct.append(p)
-        pid[i] = k
-    m_u = np.array([len(p.knots) for p in distinct], dtype=int)
-    groups = []
-    for m in np.unique(m_u):
-        group_u = np.nonzero(m_u == m)[0]
-        local_u = np.full(len(distinct), -1)
-        local_u[group_u] = np.arange(len(group_u))
-        members = np.nonzero(m_u[pid] == m)[0]
-        groups.append((members, local_u[pid[members]], _table([distinct[k] for k in group_u])))
-    is_ell = np.array([isinstance(p, Ellipse) for p in patterns], dtype=bool)
-    a = np.array([p.a if isinstance(p, Ellipse) else 1.0 for p in patterns])
-    b = np.array([p.b if isinstance(p, Ellipse) else 1.0 for p in patterns])
-    off = np.array([p.offset if isinstance(p, Ellipse) else (0.0, 0.0) for p in patterns], dtype=float).reshape(-1, 2)
-    chord = np.array([float(_intervals(p).chord.max()) for p in distinct])[pid]
-    tables = _TeamTables(groups, is_ell, np.array([p.kind == "polygon" for p in patterns], dtype=bool),
-                         a, b, off, chord)
-    if len(_TEAM_CACHE) > 8:  # a few teams; each entry can be MBs at n = 1000
-        _TEAM_CACHE.clear()
-    _TEAM_CACHE[key] = (list(patterns), tables)
-    return tables
-
-
-def _batch_gradients(region: "Region", placed: PlacedPatterns, density: Density) -> tuple[np.ndarray, np.ndarray]:
+def _batch_gradients(region: "Region", placed: PlacedPatterns, density: Density,
+                     reach: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """All agents' (∂H/∂q_i, ∂H/∂θ_i) at once; the same arithmetic as _boundary_gradient.
 
     Agents are grouped by their number of boundary intervals m so each group's boundaries
@@ -792,8 +849,8 @@ def _batch_gradients(region: "Region", placed: PlacedPatterns, density: Density)
     if n == 0:
         return grad_q, grad_theta
     normals, offsets = region.halfplanes
-    team = _team(placed.patterns)
-    reach_all = _reaches_boundary(region, placed)
+    team = placed.team
+    reach_all = _reaches_boundary(region, placed) if reach is None else reach
     if len(placed.pairs):
         own = np.concatenate([placed.pairs[:, 0], placed.pairs[:, 1]])
         oth = np.concatenate([placed.pairs[:, 1], placed.pairs[:, 0]])
@@ -803,18 +860,25 @@ def _batch_gradients(region: "Region", placed: PlacedPatterns, density: Density)
         own = oth = np.zeros(0, dtype=int)
     uniform_value = getattr(density, "value", None) if density.is_uniform else None
     px, py = placed.positions[:, 0], placed.positions[:, 1]
-    for members, lp, tab in team.groups:
+    for members, lp, tab, ends, w_nrm, w_cross in team.groups:
         g = len(members)
         m = tab.t0.shape[1]
         c, s = placed.cos[members, None], placed.sin[members, None]
-        ends = tab.ends[lp]
         ex, ey = _floor_xy(ends[..., 0], ends[..., 1], px[members, None], py[members, None], c, s)   # (g, m)
-        slot = np.full(n, -1)
-        slot[members] = np.arange(g)
-        sel = slot[own] >= 0 if g < n else slice(None)
-        po, pj = slot[own[sel]], oth[sel]                 # rows sorted by owner
-        f_nb = np.empty((len(po), m))
-        if len(po):
+        if g < n:
+            slot = np.full(n, -1)
+            slot[members] = np.arange(g)
+            sel = slot[own] >= 0
+            po, pj = slot[own[sel]], oth[sel]             # rows sorted by owner
+        else:
+            po, pj = own, oth
+        # Ω: only patterns that reach ∂Ω need the test; the rest are free of it everywhere.
+        rr = np.nonzero(reach_all[members])[0]
+        # one array of rows: the neighbours' (sorted by owner), then Ω's
+        npo = len(po)
+        f_all = np.empty((npo + len(rr), m))
+        f_nb = f_all[:npo]
+        if npo:
             e = team.is_ell[pj]
             if e.all():
                 _ellipse_levels(f_nb, ex, ey, po, pj, placed, team)
@@ -826,50 +890,53 @@ def _batch_gradients(region: "Region", placed: PlacedPatterns, density: Density)
                     f_nb[ie] = out
                 for r in np.nonzero(~e)[0]:
                     f_nb[r] = _level_of(placed, pj[r], ex[po[r]], ey[po[r]])
-        # Ω: only patterns that reach ∂Ω need the test; the rest are free of it everywhere.
-        rr = np.nonzero(reach_all[members])[0]
-        f_reg = _region_level(ex[rr], ey[rr], normals, offsets) if len(rr) else np.zeros((0, m))
-        state = np.zeros((g, m), dtype=np.int8)
-        code_nb = _codes(f_nb)
-        if len(po):
-            first = np.r_[True, po[1:] != po[:-1]]
-            state[po[first]] = np.maximum.reduceat(code_nb, np.nonzero(first)[0], axis=0)
-        code_reg = _codes(f_reg)
         if len(rr):
-            state[rr] = np.maximum(state[rr], code_reg)
+            f_all[npo:] = _region_levels_near(ex[rr], ey[rr], normals, offsets, placed.positions[members[rr]],
+                                              team.radii[members[rr]])
+        state = np.zeros((g, m), dtype=np.int8)
+        code = _codes(f_all)
+        if npo:
+            first = np.empty(npo, dtype=bool)
+            first[0] = True
+            np.not_equal(po[1:], po[:-1], out=first[1:])
+            state[po[first]] = np.maximum.reduceat(code[:npo], np.nonzero(first)[0], axis=0)
+        if len(rr):
+            state[rr] = np.maximum(state[rr], code[npo:])
         full = state == 0
         part = state == 1
         lo = hi = None
         if part.any():
             lo = np.zeros((g, m))
             hi = np.ones((g, m))
-            for rows, owner_of, code in ((f_nb, po, code_nb), (f_reg, rr, code_reg)):
-                r, k = np.nonzero(code == 1)
-                o = owner_of[r]
-                keep = part[o, k]
-                r, k, o = r[keep], k[keep], o[keep]
-                f0 = rows[r, k]
-                f1 = rows[r, (k + 1) % m]
-                sc = np.clip(f0 / (f0 - f1), 0.0, 1.0)
-                start_free = f0 > 0.0
-                flat = o * m + k
-                np.maximum.at(lo.reshape(-1), flat[~start_free], sc[~start_free])
-                np.minimum.at(hi.reshape(-1), flat[start_free], sc[start_free])
+            r, k = np.nonzero(code == 1)
+            o = np.concatenate((po, rr))[r]
+            keep = part[o, k]
+            r, k, o = r[keep], k[keep], o[keep]
+            f0 = f_all[r, k]
+            f1 = f_all[r, (k + 1) % m]
+            sc = np.clip(f0 / (f0 - f1), 0.0, 1.0)
+            start_free = f0 > 0.0
+            flat = o * m + k
+            np.maximum.at(lo.reshape(-1), flat[~start_free], sc[~start_free])
+            np.minimum.at(hi.reshape(-1), flat[start_free], sc[start_free])
         # whole intervals: tabulated sums
         if uniform_value is not None:
             wf = full.astype(float)
-            body = np.einsum("gm,gmk->gk", wf, tab.w_nrm[lp]) * uniform_value
-            theta = np.einsum("gm,gm->g", wf, tab.w_cross[lp]) * uniform_value
+            body = np.einsum("gm,gmk->gk", wf, w_nrm) * uniform_value
+            theta = np.einsum("gm,gm->g", wf, w_cross) * uniform_value
         else:
             gi, ki = np.nonzero(full)
             body, theta = _nonuniform_whole(placed, members, lp, tab, gi, ki, density)
         if lo is not None:
-            frac = np.clip(hi - lo, 0.0, None)
-            gi, ki = np.nonzero(part & (frac > 0.0))
+            gi, ki = np.nonzero(part)          # the few partly free intervals only
+            lo_p, hi_p = lo[gi, ki], hi[gi, ki]
+            frac = np.clip(hi_p - lo_p, 0.0, None)
+            use = frac > 0.0
+            gi, ki, lo_p, hi_p, frac = gi[use], ki[use], lo_p[use], hi_p[use], frac[use]
             if len(gi):
-                t = tab.t0[lp[gi], ki] + tab.dt[lp[gi], ki] * (lo[gi, ki] + hi[gi, ki]) / 2
+                t = tab.t0[lp[gi], ki] + tab.dt[lp[gi], ki] * (lo_p + hi_p) / 2
                 pts_b, nrm_b, spd = _boundary_at(placed, team, members, gi, t)
-                wphi = spd * tab.dt[lp[gi], ki] * frac[gi, ki]
+                wphi = spd * tab.dt[lp[gi], ki] * frac
                 if uniform_value is not None:
                     wphi = wphi * uniform_value
                 else:
@@ -889,13 +956,16 @@ def _batch_gradients(region: "Region", placed: PlacedPatterns, density: Density)
 def _codes(f: np.ndarray) -> np.ndarray:
     """Per row and interval: blocked at the start + blocked at the end (0, 1 or 2), int8."""
     blocked = (f <= 0.0).view(np.int8)
-    return blocked + np.roll(blocked, -1, axis=1)
+    out = np.empty_like(blocked)
+    np.add(blocked[:, :-1], blocked[:, 1:], out=out[:, :-1])
+    np.add(blocked[:, -1], blocked[:, 0], out=out[:, -1])
+    return out
 
 
 _BLOCK_ELEMENTS = 16384   # rows per block of the level pass: its temporaries stay in cache
 
 
-def _ellipse_levels(out, ex, ey, rows, js, placed: PlacedPatterns, team: _TeamTables) -> None:
+def _ellipse_levels(out, ex, ey, rows, js, placed: PlacedPatterns, team: TeamTable) -> None:
     """out[r] = level of ellipse js[r] at floor points (ex[rows[r]], ey[rows[r]]) minus the margin,
     in _level_of's order of operations (R_j^T (p − q_j), then Ellipse.level): the same rounding.
     In blocks of rows with in-place arithmetic: one pass per operation over cached memory."""
@@ -911,7 +981,7 @@ def _ellipse_levels(out, ex, ey, rows, js, placed: PlacedPatterns, team: _TeamTa
         dx -= qx[sl]
         dy = ey[rows[sl]]
         dy -= qy[sl]
-        u = c[sl] * dx
+        u = np.multiply(c[sl], dx, out=out[sl])   # built in place in the output rows
         t = s[sl] * dy
         u += t
         v = np.multiply(c[sl], dy, out=dy)
@@ -925,15 +995,26 @@ def _ellipse_levels(out, ex, ey, rows, js, placed: PlacedPatterns, team: _TeamTa
         v *= v
         u += v
         u -= 1.0
-        np.subtract(u, _BLOCK_EPS, out=out[sl])
+        u -= _BLOCK_EPS
 
 
-def _boundary_at(placed: PlacedPatterns, team: _TeamTables, members, gi, t):
+def _boundary_at(placed: PlacedPatterns, team: TeamTable, members, gi, t):
     """Exact boundary points, normals and speeds of agents members[gi] at parameters t (body frame)."""
     ag = members[gi]
     e = team.is_ell[ag]
     pts = np.empty((len(t), 2))
     nrm = np.empty((len(t), 2))
+    if e.all():   # the same arithmetic as below, without the masks
+        a, b, off = team.a[ag], team.b[ag], team.off[ag]
+        ang = 2 * math.pi * t
+        cs, sn = np.cos(ang), np.sin(ang)
+        gx, gy = b * cs, a * sn
+        gnorm = np.hypot(gx, gy)
+        pts[:, 0] = off[:, 0] + a * cs
+        pts[:, 1] = off[:, 1] + b * sn
+        nrm[:, 0] = gx / gnorm
+        nrm[:, 1] = gy / gnorm
+        return pts, nrm, 2 * math.pi * gnorm
     spd = np.empty(len(t))
     if e.any():
         a, b, off = team.a[ag[e]], team.b[ag[e]], team.off[ag[e]]
