@@ -263,6 +263,20 @@ def test_a_target_without_heading_drives_exactly_as_before(ctl):
 FAR = 10**15  # ns: the issue's rogue stamps, 11.6 days ahead
 
 
+def test_an_engage_stops_whatever_its_stamp_says_and_an_honest_release_still_releases(ctl):
+    """An operator machine whose clock runs far ahead must still stop the fleet: the engage is
+    honoured and its bad stamp only counted; the stamp orders nothing (the latch keeps the
+    arrival by this clock), so a release made afterwards by an honest clock releases."""
+    now = T0
+    assert ctl.on_estop(EStop(stamp=now + FAR, engaged=True, source="fast"), receive_ns=now)
+    assert ctl.latch.engaged and ctl.decide(now).reason == "estop"
+    assert ctl.rejected["estop_engage_stamp_future"] == 1 and ctl.rejected["estop_stamp_future"] == 0
+    assert ctl.verdicts["fast"].refused is None and ctl.verdicts["fast"].latched
+    # the same source's release, stamped by a clock put right: taken
+    assert ctl.on_estop(EStop(stamp=now + 10**8, engaged=False, source="fast"), receive_ns=now + 2 * 10**8)
+    assert not ctl.latch.engaged
+
+
 def test_future_and_out_of_range_stamps_are_refused_and_counted(ctl):
     now = T0
     assert not ctl.on_target(target(now + FAR), receive_ns=now)
@@ -375,10 +389,12 @@ def test_each_estop_gets_a_verdict_the_operator_reads_per_robot(ctl):
     ok, words = estop_answer("r2", v, engaged=False, wait=1.0)
     assert not ok and words == ("release refused: stamped 7.2 s before r2's clock (future_tolerance "
                                 f"{tol:g} s); check the operator machine's clock"), words
-    # an engage stamped beyond the tolerance ahead is refused too, and said so
-    assert not ctl.on_estop(EStop(stamp=late + 6 * S, engaged=True, source="ahead"), receive_ns=late)
+    # an engage stamped beyond the tolerance ahead is honoured (a stop is always safe), and the
+    # operator is told the clock is off
+    assert not ctl.on_estop(EStop(stamp=late + 6 * S, engaged=True, source="ahead"), receive_ns=late)  # held already
+    assert ctl.verdicts["ahead"].refused is None and ctl.verdicts["ahead"].latched
     ok, words = estop_answer("r2", ctl.verdicts["ahead"], engaged=True, wait=1.0)
-    assert not ok and words.startswith("engage refused: stamped 6.0 s after r2's clock"), words
+    assert ok and words.startswith("engaged (stamped 6.0 s after r2's clock"), words
     # an honest release releases; the answer for the same source is replaced, newest last
     assert ctl.on_estop(EStop(stamp=late, engaged=False, source="cli@op"), receive_ns=late + 1000)
     assert list(ctl.verdicts) == ["ahead", "cli@op"]

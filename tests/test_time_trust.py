@@ -249,7 +249,10 @@ def test_future_stamps_are_refused_counted_and_estop_still_works(lab):
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stdout + done.stderr
     for r in ids(lab):
-        wait_until(lambda r=r: watch.first_cmd(r, t_rel, NORMAL), 3.0, f"{r} released")
+        # released = no longer held by the e-stop (the collision guard may hold it next, rightly:
+        # run alone, this test finds the lab's start poses, robots closer than their margins)
+        wait_until(lambda r=r: any(c.reason != "estop" for _, c in watch.cmds_since(r, t_rel)), 3.0,
+                   f"{r} released (its reasons since: {sorted({c.reason for _, c in watch.cmds_since(r, t_rel)})})")
     print(f"  estop engage/release by the CLI worked; counters: "
           f"{ {k: v for k, v in status(lab, 'bridge', 'r1').items() if k.startswith('rejected_estop')} }")
 

@@ -125,7 +125,11 @@ def estop_answer(robot: str, verdict: EStopVerdict | None, *, engaged: bool, wai
                        f"{verdict.behind:.1f} s before it); send it again, and if it is refused again check the "
                        f"operator machine's clock")
     if engaged:
-        return (True, "engaged") if verdict.latched else (False, "engage not taken: the robot is not held")
+        if not verdict.latched:
+            return False, "engage not taken: the robot is not held"
+        if -verdict.behind > verdict.future_tolerance:  # honoured all the same: a stop is always safe
+            return True, f"engaged (stamped {-verdict.behind:.1f} s after {clock})"
+        return True, "engaged"
     if verdict.latched:  # refused for no reason above: still held
         return False, "release not taken: the robot is still held"
     return True, "released" if why is None else "released (it was not engaged)"

@@ -90,6 +90,7 @@ class BridgeController:
                          "pose_stamp_future": 0, "pose_stamp_out_of_range": 0,
                          "target_stamp_future": 0, "target_stamp_out_of_range": 0,
                          "estop_stamp_future": 0, "estop_stamp_out_of_range": 0,
+                         "estop_engage_stamp_future": 0, "estop_engage_stamp_out_of_range": 0,
                          "estop_release_not_engaged": 0, "estop_release_not_newer": 0, "estop_release_too_old": 0, "target_bad_heading": 0}
         self._at_point: tuple[float, float] | None = None  # pose target whose point was reached (x, y)
 
@@ -158,11 +159,16 @@ class BridgeController:
         while len(self.estop_channels) > 32:  # a flood of invented sources costs no memory
             self.estop_channels.pop(next(iter(self.estop_channels)))
         why = ch.accept(estop.stamp, receive)
+        if estop.engaged:
+            # a stop is safe to act on whatever its stamp says: an operator machine whose clock
+            # runs ahead must still stop the fleet. The latch keeps this clock's receive time, so
+            # the stamp orders nothing; a bad one is only counted (estop_engage_<why>)
+            self.latch.on_engage(receive)
+            if why is not None:
+                self.rejected[f"estop_engage_{why}"] += 1
+            return None
         if why is not None:
             return why
-        if estop.engaged:
-            self.latch.on_engage(receive)
-            return None
         if receive - estop.stamp > self.settings.future_tolerance * 1e9:
             # older by this clock than any clock may differ from it (the same bound as a future
             # stamp's): a replay, which the offset estimate would otherwise come to take as
