@@ -245,8 +245,14 @@ class TypedSubscriber(Generic[M]):
     def __init__(self, session: zenoh.Session, key: str, model: type[M] | None,
                  callback: Callable[[M, str], None], *, logger: logging.Logger | None = None,
                  max_bytes: int = MAX_PAYLOAD_BYTES, admit: Callable[[str], bool] | None = None,
-                 admit_payload: Callable[[str, bytes], bool] | None = None) -> None:
+                 admit_payload: Callable[[str, bytes], bool] | None = None,
+                 skip_keys: Iterable[str] = ()) -> None:
         self.key = key
+        # skip_keys: keys under `key` whose samples another subscriber of this session takes (a
+        # bridge's own pose under its guard's robot/*/pose): left alone before anything is
+        # decoded, and not counted; Zenoh runs a session's matching callbacks in no fixed order,
+        # so the second decode would otherwise delay the command half of the time
+        self._skip = frozenset(skip_keys)
         # admit(key): False drops a sample before it is even decoded (counted as `rate`): a flood
         # on the key then costs its receiver next to nothing, and Zenoh's thread never backs up.
         # admit_payload(key, payload): the same, judged from the payload's bytes (the e-stop key:
@@ -266,6 +272,8 @@ class TypedSubscriber(Generic[M]):
         key = "?"
         try:
             key = str(sample.key_expr)
+            if key in self._skip:
+                return
             if self._admit is not None and not self._admit(key):
                 self.drops.drop("rate", key, "more than this subscriber takes per second")
                 return

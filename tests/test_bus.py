@@ -193,6 +193,26 @@ def test_malformed_payloads_are_counted_and_dropped_while_good_ones_arrive(two_b
     assert len(drop_lines) == len(expected)
 
 
+def test_skipped_keys_go_to_the_other_subscriber_only_and_are_never_decoded(two_buses):
+    # a bridge's guard listens to robot/*/pose but leaves its own robot's pose to on_pose
+    a, b = two_buses
+    own: list[int] = []
+    others: list[tuple[str, int]] = []
+    b.subscribe(pose_key(a.lab, "r1"), RobotPose, lambda m, k: own.append(m.seq))
+    guard = b.subscribe(all_robots_key(a.lab, "pose"), RobotPose, lambda m, k: others.append((m.robot, m.seq)),
+                        skip_keys=[pose_key(a.lab, "r1")], admit=lambda key: True)
+    p1, p2 = a.publisher(pose_key(a.lab, "r1"), RobotPose), a.publisher(pose_key(a.lab, "r2"), RobotPose)
+    assert wait_until(lambda: p1.matching and p2.matching)
+    for i in range(5):
+        p1.put(pose(i))
+        p1.put_raw(b"{not json")  # not even decoded on the skipped key: not counted there
+        p2.put(pose(i, robot="r2"))
+    assert wait_until(lambda: len(own) == 5 and len(others) == 5)
+    time.sleep(0.1)
+    assert own == list(range(5)) and others == [("r2", i) for i in range(5)]
+    assert guard.received == 5 and guard.drops.total == 0
+
+
 def test_a_failing_handler_never_stops_the_subscriber(two_buses):
     a, b = two_buses
     seen: list[int] = []

@@ -96,12 +96,12 @@ class Bridge:
         with self.lock:
             kept = self.controller.on_pose(pose, receive_ns, time.monotonic())
         if kept:
+            self.act()  # the command first; the bookkeeping below is off the path to the robot
+            self.times.add("received_to_written", time.perf_counter() - received)
             # capture -> here, by this clock (the sender's offset estimated, common/trust/clock.py)
             origin = self.controller.poses.origin(self.robot.id, receive_ns)
             self.times.add("capture_to_received", max(0.0, (receive_ns - origin) / 1e9))
             self.counters["poses"] += 1
-            self.act()
-            self.times.add("received_to_written", time.perf_counter() - received)
         else:
             self._log_new_rejections()
 
@@ -301,7 +301,8 @@ def run(args) -> int:
                 neighbour_gate = KeyedRateGate(0.1 / lab.tracker.fps, burst=64,
                                                keys=[pose_key(lab.name, r.id) for r in lab.robots])
                 sub = svc.bus.subscribe(all_robots_key(lab.name, "pose"), RobotPose, bridge.guard.on_pose,
-                                        admit=lambda key: neighbour_gate.admit(key, time.monotonic()))
+                                        admit=lambda key: neighbour_gate.admit(key, time.monotonic()),
+                                        skip_keys=[pose_key(lab.name, robot.id)])  # ours: on_pose has it
                 svc.add_counters(lambda: {f"neighbour_pose_{k}": v for k, v in sub.counters().items()})
             svc.run_periodic(lab.bridge.period, lambda _k: bridge.tick())
         finally:
