@@ -23,6 +23,7 @@ import zenoh  # noqa: E402
 
 KEY = "bench/latency/ping"
 TYPED_KEY = "covfleet/bench/robot/r1/pose"
+FRAME_KEY = "covfleet/bench/camera/frame"  # a camera-frame-sized message on the same link (--frame-bytes)
 WARMUP = 100
 
 
@@ -71,8 +72,9 @@ def run_subscriber(args: argparse.Namespace) -> None:
         from common.wire.messages import RobotPose
         with Bus(open_session(conf), "bench") as bus:
             bus.subscribe(TYPED_KEY, RobotPose, on_pose)
+            bus.subscribe_raw(FRAME_KEY, lambda _s: None)  # a view/recorder: the frames reach this link too
             print("ready", flush=True)
-            done.wait(120)
+            done.wait(args.wait)
     else:
         with zenoh.open(conf) as session:
             session.declare_subscriber(KEY, on_sample)
@@ -81,28 +83,51 @@ def run_subscriber(args: argparse.Namespace) -> None:
     print(json.dumps(latencies[WARMUP:]), flush=True)
 
 
-def measure_typed(n: int, router_endpoint: str) -> list[float]:
-    """covfleet's own path: TypedPublisher.put(RobotPose) -> router -> TypedSubscriber callback."""
+def measure_typed(n: int, router_endpoint: str, *, qos: dict | None = None, frame_bytes: int = 0,
+                  burst: int = 1) -> list[float]:
+    """covfleet's own path: TypedPublisher.put(RobotPose) -> router -> TypedSubscriber callback, both
+    sessions configured as covfleet's (common.bus.zenoh_config). qos: the pose publisher's
+    express/priority/congestion_control (None: the bus's default for RobotPose). frame_bytes: a
+    message that size (a camera frame) put on the same session just before each pose, at the bus's
+    default QoS for data. burst: poses put back to back each time (only the first is timed, all are
+    counted: the list's length says how many of n * burst arrived)."""
     from common.bus import Bus, open_session
     from common.wire.messages import RobotPose
 
+    total = (n + WARMUP) * burst
     child = subprocess.Popen([sys.executable, __file__, "--role", "sub", "--mode", "client", "--endpoint",
-                              router_endpoint, "--n", str(n), "--typed"], stdout=subprocess.PIPE, text=True)
+                              router_endpoint, "--n", str(total - WARMUP), "--typed", "--wait", "20" if burst > 1 else "120"],
+                             stdout=subprocess.PIPE, text=True)
     assert child.stdout is not None
     assert child.stdout.readline().strip() == "ready"
-    with Bus(open_session(config("client", connect=[router_endpoint])), "bench") as bus:
-        pub = bus.publisher(TYPED_KEY, RobotPose)
+    with Bus(open_session(bus_config("client", router_endpoint)), "bench") as bus:
+        pub = bus.publisher(TYPED_KEY, RobotPose, **(qos or {}))
+        frame = bus.session.declare_publisher(FRAME_KEY) if frame_bytes else None
+        blob = b"x" * frame_bytes
         deadline = time.monotonic() + 10
         while not pub.matching and time.monotonic() < deadline:
             time.sleep(0.01)
         time.sleep(0.2)
         for _ in range(n + WARMUP):
-            pub.put(RobotPose(stamp=time.time_ns(), seq=time.monotonic_ns(), robot="r1", x=1.0, y=2.0, theta=0.5,
-                              uncertainty=0.032, marker=1))
-            time.sleep(0.001)
+            if frame is not None:
+                frame.put(blob)
+            for _ in range(burst):
+                pub.put(RobotPose(stamp=time.time_ns(), seq=time.monotonic_ns(), robot="r1", x=1.0, y=2.0, theta=0.5,
+                                  uncertainty=0.032, marker=1))
+            time.sleep(0.001 if burst == 1 and not frame_bytes else 0.01)
         out = child.stdout.readline()
-    child.wait(timeout=30)
-    return json.loads(out)
+    child.wait(timeout=60)
+    return json.loads(out) if burst == 1 else [0.0] * (len(json.loads(out)) + WARMUP)
+
+
+def bus_config(mode: str, endpoint: str) -> zenoh.Config:
+    """A session configured as covfleet's services are (common.bus.zenoh_config), on loopback."""
+    from common.bus import zenoh_config
+    from common.files.lab import NetworkSection
+
+    if mode == "router":
+        return zenoh_config(NetworkSection(router_listen=[endpoint]), mode="router")
+    return zenoh_config(NetworkSection(connect=[endpoint]), mode="client")
 
 
 def measure(mode: str, express: bool, n: int, size: int, router_endpoint: str | None) -> list[float]:
@@ -145,6 +170,10 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=1000)
     ap.add_argument("--size", type=int, default=64)
     ap.add_argument("--typed", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--wait", type=float, default=120.0, help=argparse.SUPPRESS)
+    ap.add_argument("--frame-bytes", type=int, default=60_000,
+                    help="size of the camera-frame-sized message put before each pose in the head-of-line rows")
+    ap.add_argument("--burst", type=int, default=8, help="poses put back to back in the burst rows (a frame of 8 robots)")
     args = ap.parse_args()
     if args.role == "sub":
         run_subscriber(args)
@@ -161,16 +190,37 @@ def main() -> None:
         for express in (True, False):
             rows.append((f"client -> router -> client, {'express' if express else 'batched'}",
                          measure("client", express, args.n, args.size, f"tcp/127.0.0.1:{port}")))
-        rows.append(("covfleet bus: RobotPose typed, via router", measure_typed(args.n, f"tcp/127.0.0.1:{port}")))
+    finally:
+        router.close()
+    # covfleet's own sessions (common.bus.zenoh_config) through a router configured as `covfleet router`
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    router = zenoh.open(bus_config("router", endpoint))
+    data = {"express": False, "priority": zenoh.Priority.DATA}  # what every pose had before issue 16's QoS
+    batched = {"express": False}  # the pose's priority lane, batched
+    bursts = []
+    try:
+        ways = (("bus default", None), ("its lane, express=False", batched), ("DATA, express=False (before)", data))
+        for label, qos in ways:
+            rows.append((f"covfleet bus: RobotPose, {label}", measure_typed(args.n, endpoint, qos=qos)))
+        for label, qos in ways:
+            rows.append((f"  after a {args.frame_bytes // 1000} kB frame, {label}",
+                         measure_typed(args.n // 2, endpoint, qos=qos, frame_bytes=args.frame_bytes)))
+        for label, qos in ways:
+            got = measure_typed(args.n // 5, endpoint, qos=qos, burst=args.burst)
+            bursts.append((label, len(got), (args.n // 5 + WARMUP) * args.burst))
     finally:
         router.close()
 
     print(f"eclipse-zenoh {_version()} put -> callback, two processes, {args.size}-byte payload, "
           f"n={args.n}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
-    print(f"| {'path':<42} | {'median us':>9} | {'p90 us':>7} | {'p99 us':>7} | {'max us':>8} |")
-    print(f"|{'-' * 44}|{'-' * 11}|{'-' * 9}|{'-' * 9}|{'-' * 10}|")
+    print(f"| {'path':<50} | {'median us':>9} | {'p90 us':>7} | {'p99 us':>7} | {'max us':>8} |")
+    print(f"|{'-' * 52}|{'-' * 11}|{'-' * 9}|{'-' * 9}|{'-' * 10}|")
     for name, lat in rows:
-        print(f"| {name:<42} | {pct(lat, .5):9.0f} | {pct(lat, .9):7.0f} | {pct(lat, .99):7.0f} | {max(lat):8.0f} |")
+        print(f"| {name:<50} | {pct(lat, .5):9.0f} | {pct(lat, .9):7.0f} | {pct(lat, .99):7.0f} | {max(lat):8.0f} |")
+    print()
+    for label, got, sent in bursts:
+        print(f"bursts of {args.burst} RobotPose back to back, {label}: {got} of {sent} arrived")
 
 
 if __name__ == "__main__":

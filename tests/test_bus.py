@@ -15,7 +15,8 @@ import zenoh
 
 from bus_helpers import Proc, free_port, start_router, wait_until, write_lab
 from common.bus import BusError, TypedSubscriber, endpoints, open_bus, zenoh_config
-from common.wire.keys import alive_all, alive_key, all_robots_key, estop_key, pose_key, status_key
+from common.wire.keys import (alive_all, alive_key, all_robots_key, estop_key, pose_key, state_key, status_key,
+                              target_key)
 from common.files.lab import LabConfigError, load_lab, parse_lab
 from common.wire.messages import EStop, RobotPose, Target, encode, encoding_of, now_ns
 from services.service import PeriodicLoop, Service
@@ -211,6 +212,43 @@ def test_skipped_keys_go_to_the_other_subscriber_only_and_are_never_decoded(two_
     time.sleep(0.1)
     assert own == list(range(5)) and others == [("r2", i) for i in range(5)]
     assert guard.received == 5 and guard.drops.total == 0
+
+
+def test_the_control_path_travels_in_its_own_priority_lanes_through_the_router(two_buses):
+    # e-stop alone on top and never dropped; poses and targets above the data, express; the rest DATA, batched
+    from common.wire.messages import RobotState
+
+    a, b = two_buses
+    seen: dict[str, zenoh.Sample] = {}
+    b.subscribe_raw(f"covfleet/{a.lab}/**", lambda sample: seen.setdefault(str(sample.key_expr).rsplit("/", 1)[-1], sample))
+    time.sleep(0.1)
+    t = now_ns()
+    sends = {"pose": (pose_key(a.lab, "r1"), pose(0)),
+             "target": (target_key(a.lab, "r1"), Target(stamp=t, seq=1, robot="r1", x=0, y=0, valid_until=t)),
+             "state": (state_key(a.lab, "r1"), RobotState(stamp=t, robot="r1", link="up")),
+             "estop": (estop_key(a.lab), EStop(stamp=t, engaged=False, reason="test", source="pytest"))}
+    pubs = {name: a.publisher(key, type(msg)) for name, (key, msg) in sends.items()}
+    assert wait_until(lambda: all(p.matching for p in pubs.values()))
+    for name, (key, msg) in sends.items():
+        pubs[name].put(msg)
+    assert wait_until(lambda: set(sends) <= set(seen))
+    qos = {name: (seen[name].priority, seen[name].congestion_control, seen[name].express) for name in sends}
+    P, C = zenoh.Priority, zenoh.CongestionControl
+    assert qos == {"estop": (P.REAL_TIME, C.BLOCK, True), "pose": (P.INTERACTIVE_HIGH, C.DROP, True),
+                   "target": (P.INTERACTIVE_HIGH, C.DROP, True), "state": (P.DATA, C.DROP, False)}, qos
+    later: list[zenoh.Sample] = []  # Bus.put's one-off e-stop too
+    b.subscribe_raw(estop_key(a.lab), later.append)
+    time.sleep(0.1)
+    a.put(estop_key(a.lab), EStop(stamp=now_ns(), engaged=False, reason="one-off", source="pytest"))
+    assert wait_until(lambda: later)
+    assert (later[0].priority, later[0].congestion_control, later[0].express) == (P.REAL_TIME, C.BLOCK, True)
+
+
+def test_the_control_lanes_queue_a_frame_of_poses(lab):
+    conf = zenoh_config(lab.network)
+    for lane in ("real_time", "interactive_high"):
+        assert _get(conf, f"transport/link/tx/queue/size/{lane}") == 16
+    assert _get(zenoh_config(lab.network, mode="router"), "transport/link/tx/queue/size/interactive_high") == 16
 
 
 def test_a_failing_handler_never_stops_the_subscriber(two_buses):
