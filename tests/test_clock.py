@@ -44,28 +44,6 @@ def test_offset_spread_shows_a_clock_step_and_the_window_forgets_it():
     assert est.estimate(T0 + 100 * S).offset is None  # nothing in the window
 
 
-def test_a_repeated_estimate_is_the_same_as_a_fresh_one_until_a_sample_comes_or_a_window_expires():
-    # the bridge asks several times per pose; the cached answer must be what a fresh estimator says
-    import random
-
-    rng = random.Random(1)
-    est = OffsetEstimator(window=5.0, buckets=10)
-    samples: list[tuple[int, int]] = []
-    now = T0
-    for k in range(400):
-        now += rng.randrange(1, S // 4)
-        if rng.random() < 0.6:
-            r = now - rng.randrange(0, S // 10)
-            samples.append((r, r - rng.randrange(5_000_000, 40_000_000)))
-            est.add(*samples[-1])
-        fresh = OffsetEstimator(window=5.0, buckets=10)
-        for r, stamp in samples:
-            fresh.add(r, stamp)
-        for _ in range(2):  # the second answer comes from the cache
-            assert est.estimate(now) == fresh.estimate(now), k
-    assert est.estimate(now + 100 * S).offset is None  # the whole window expired
-
-
 def test_origin_never_after_receipt_and_age_grows_from_arrival():
     assert origin_ns(T0 + 10 * S, T0, -S) == T0      # future stamp: aged from its arrival
     assert origin_ns(T0 - S, T0, S // 2) == T0 - S // 2

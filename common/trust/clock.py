@@ -84,17 +84,11 @@ class OffsetEstimator:
         self.bucket_ns = max(1, int(window * NS_PER_S / buckets))
         self.buckets = buckets
         self._b: deque[list[int]] = deque()  # [bucket index, min delta, count], oldest first
-        # the last estimate and the (sample count, expiry bucket) it was made at: a bridge asks
-        # several times per pose, and until a sample is added or a sub-window expires the answer
-        # is the same (sorting the minima each time was ~10 % of its CPU per pose)
-        self._added = 0
-        self._cached: tuple[int, int, OffsetEstimate] | None = None
 
     def add(self, receive_ns: int, stamp: int) -> None:
         """One message of this sender received at receive_ns (receiver ns) with `stamp` (sender ns)."""
         delta = receive_ns - stamp
         idx = receive_ns // self.bucket_ns
-        self._added += 1
         b = self._b
         if b and b[-1][0] == idx:
             last = b[-1]
@@ -113,22 +107,15 @@ class OffsetEstimator:
             self._b.popleft()
 
     def estimate(self, now_ns: int) -> OffsetEstimate:
-        idx = now_ns // self.bucket_ns
-        cached = self._cached
-        if cached is not None and cached[0] == self._added and cached[1] == idx:
-            return cached[2]
-        self._expire(idx)
+        self._expire(now_ns // self.bucket_ns)
         if not self._b:
-            est = OffsetEstimate(None, None, 0)
-        else:
-            mins = sorted(m for _, m, _ in self._b)
-            # how far the envelope sits below the typical sub-window's: a sender whose clock stepped
-            # (or a stream someone fed a forged stamp) shows here until most of the window agrees;
-            # a few congested sub-windows (higher minima) do not
-            spread = mins[(len(mins) - 1) // 2] - mins[0]
-            est = OffsetEstimate(mins[0], spread, sum(c for _, _, c in self._b))
-        self._cached = (self._added, idx, est)
-        return est
+            return OffsetEstimate(None, None, 0)
+        mins = sorted(m for _, m, _ in self._b)
+        # how far the envelope sits below the typical sub-window's: a sender whose clock stepped
+        # (or a stream someone fed a forged stamp) shows here until most of the window agrees;
+        # a few congested sub-windows (higher minima) do not
+        spread = mins[(len(mins) - 1) // 2] - mins[0]
+        return OffsetEstimate(mins[0], spread, sum(c for _, _, c in self._b))
 
 
 def origin_ns(stamp: int, receive_ns: int, offset: int | None) -> int:

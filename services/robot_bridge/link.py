@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import atexit
 import math
-import os
 import threading
 import time
 from dataclasses import replace
@@ -316,15 +315,7 @@ class AmigoLink:
             return False
         with self._write_lock:
             try:
-                # one write(2) on the port's descriptor: pyserial's write() follows every complete
-                # write with a select() for writability (its write_timeout), ~0.08 ms of CPU per
-                # command; only what the kernel did not take goes through it, with that timeout
-                try:
-                    n = os.write(ser.fd, data)
-                except BlockingIOError:
-                    n = 0
-                if n < len(data):
-                    ser.write(data[n:])
+                ser.write(data)
             except Exception as exc:   # port gone or stuck: the reader notices and reconnects
                 self._log(f"{self.port}: write failed: {exc}")
                 return False

@@ -87,7 +87,6 @@ class BridgeController:
                          "estop_stamp_future": 0, "estop_stamp_out_of_range": 0,
                          "estop_release_not_engaged": 0, "estop_release_not_newer": 0, "estop_release_too_old": 0, "target_bad_heading": 0}
         self._at_point: tuple[float, float] | None = None  # pose target whose point was reached (x, y)
-        self._inside: tuple[Target, bool] | None = None  # the last target judged by _target_inside
 
     @property
     def pose(self) -> RobotPose | None:
@@ -190,7 +189,7 @@ class BridgeController:
         valid_until = target.valid_until + (t_est.offset or 0)  # the planner's clock -> this one
         if age_s(now_ns, t_origin) > self.settings.target_timeout or now_ns > valid_until:
             return stop("stale_target")
-        if self.target_area is not None and not self._target_inside(target):
+        if self.target_area is not None and not self.target_area.covers(shapely.Point(target.x, target.y)):
             self.rejected["target_outside_region"] += 1
             return stop("region")
         x, y, theta = predict_pose(pose, now_ns, velocity, self.settings.pose_timeout, origin=origin)
@@ -218,14 +217,6 @@ class BridgeController:
             if next_margin < 0 and next_margin < now_margin:
                 return DriveDecision(0.0, omega, "region", pose_stamp, target_seq)
         return DriveDecision(v, omega, reason, pose_stamp, target_seq)
-
-    def _target_inside(self, target: Target) -> bool:
-        """Whether the target lies in Ω ⊖ disk(r), judged once per target (a target is a frozen
-        message, kept for many commands; the shapely test was ~10 % of a command's CPU)."""
-        held = self._inside
-        if held is None or held[0] is not target:
-            held = self._inside = (target, bool(self.target_area.covers(shapely.Point(target.x, target.y))))
-        return held[1]
 
     def _pose_target(self, target: Target, pose: tuple[float, float, float]) -> tuple[float, float, str]:
         """(v, ω, reason "drive" | "turn" | "arrived") towards a pose target (feedback.pose_target_law),

@@ -1,0 +1,126 @@
+"""A bridge's own share of the control path, in this thread's CPU time: from a pose's payload to
+its command written to the serial port (decode as the subscriber does, then Bridge.on_pose:
+the trust checks, the safety rules and the feedback law, the collision guard, the ARCOS
+encoding and write, the cmd record published) and each part of it. Prints a table.
+
+    .venv/bin/python bench/bridge_path.py [--poses 400]
+
+Real parts: a Bridge of a 3-robot lab on an emulated AmigoBot's pty (AmigoLink connected), the
+two other robots' poses fed to its collision guard before each of its own, a target inside the
+region, a real publisher for the cmd record on a Zenoh session without subscribers. CPU time
+(time.thread_time), so the number holds on a loaded machine better than wall time; the first
+20 poses are left out (warm-up).
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import zenoh  # noqa: E402
+
+WARMUP = 20
+
+
+def run(poses: int, period: float) -> tuple[list[float], dict[str, list[float]], dict[str, int]]:
+    from common.bus import Bus, open_session
+    from common.files.lab import parse_lab
+    from common.wire.keys import cmd_key, pose_key
+    from common.wire.messages import RobotPose, Target, WheelCommand, decode, encode, encoding_of, now_ns
+    from services.robot_bridge.emulator import EmulatedRobot
+    from services.robot_bridge.link import AmigoLink
+    from services.robot_bridge.service import Bridge
+    from services.tracker.synthetic import NOTES_REGION
+
+    lab = parse_lab({"region": {"vertices": [list(p) for p in NOTES_REGION]}, "name": "bench",
+                     "robots": [{"id": f"r{i}", "marker": 10 + i, "port": "/dev/null"} for i in range(3)]})
+    conf = zenoh.Config()
+    for k, v in (("mode", '"peer"'), ("listen/endpoints", "[]"), ("connect/endpoints", "[]"),
+                 ("scouting/multicast/enabled", "false"), ("scouting/gossip/enabled", "false")):
+        conf.insert_json5(k, v)
+    emu = EmulatedRobot("robot0", initial_pose=(-0.7, 0.0, 0.0)).start()
+    link = AmigoLink(emu.pty_path, baud=9600, motion=lab.bridge.motion, v_max=lab.bridge.v_max,
+                     omega_max=lab.bridge.omega_max, keepalive=lab.bridge.keepalive,
+                     switch_baud=lab.bridge.switch_baud)
+    parts: dict[str, list[float]] = {}
+    total: list[float] = []
+    try:
+        with Bus(open_session(conf), "bench") as bus:
+            pub = bus.publisher(cmd_key("bench", "r0"), WheelCommand)
+            bridge = Bridge(lab, "r0", link, pub.put, lambda _m: None, logging.getLogger("bench"))
+            link.connect()
+            bridge.link_status = "up"
+            time.sleep(0.3)  # a SIP or two: the prediction uses the robot's measured speed
+
+            def timed(obj, name: str, label: str) -> None:
+                fn = getattr(obj, name)
+
+                def wrapper(*a, **kw):
+                    t0 = time.thread_time()
+                    try:
+                        return fn(*a, **kw)
+                    finally:
+                        parts.setdefault(label, []).append(time.thread_time() - t0)
+                setattr(obj, name, wrapper)
+
+            for obj, name, label in ((bridge.controller, "on_pose", "trust checks (controller.on_pose)"),
+                                     (bridge.controller, "decide", "safety rules + feedback law (decide)"),
+                                     (bridge.health, "apply", "robot health (health.apply)"),
+                                     (bridge.guard, "apply", "collision guard (guard.apply)"),
+                                     (link, "set_velocity", "ARCOS encoding + serial write (set_velocity)"),
+                                     (bridge, "_publish", "cmd record published (after the write)")):
+                timed(obj, name, label)
+            encoding = encoding_of(RobotPose)
+
+            def payload(robot: str, x: float, y: float, seq: int) -> bytes:
+                t = now_ns()
+                return encode(RobotPose(stamp=t - 30_000_000, sent=t, seq=seq, robot=robot, x=x, y=y, theta=0.3,
+                                        uncertainty=0.03, marker=10))
+
+            for k in range(poses + WARMUP):
+                step = 0.001 * (k % 100)  # slow motion, kept inside the region and apart
+                t = now_ns()
+                bridge.on_target(Target(stamp=t, robot="r0", seq=k, x=0.7, y=0.1, valid_until=t + 2_000_000_000), "")
+                for robot, x, y in (("r1", 0.5, 0.4), ("r2", -0.2, -0.4)):
+                    bridge.guard.on_pose(decode(encoding, payload(robot, x, y + step, k), RobotPose),
+                                         pose_key("bench", robot))
+                own = payload("r0", -0.7 + step, 0.0, k)
+                t0 = time.thread_time()
+                bridge.on_pose(decode(encoding, own, RobotPose), pose_key("bench", "r0"))
+                if k >= WARMUP:
+                    total.append(time.thread_time() - t0)
+                time.sleep(period)
+            reasons = dict(bridge.reasons)
+    finally:
+        link.close()
+        emu.stop()
+    return total, {k: v[WARMUP:] for k, v in parts.items()}, reasons
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--poses", type=int, default=400)
+    ap.add_argument("--period", type=float, default=1 / 15, help="s between poses (the camera's frame period)")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.WARNING)
+    total, parts, reasons = run(args.poses, args.period)
+    ms = lambda v, q=0.5: 1e3 * sorted(v)[min(len(v) - 1, int(q * len(v)))]  # noqa: E731
+    print(f"bridge per pose, this thread's CPU time, {len(total)} poses (commands: {reasons}); "
+          f"load average {', '.join(f'{v:.2f}' for v in os.getloadavg())}")
+    print()
+    print("| part | median ms | p90 ms |")
+    print("|---|---|---|")
+    print(f"| **payload -> decode -> command written and recorded (whole)** | **{ms(total):.3f}** | {ms(total, .9):.3f} |")
+    for label, v in parts.items():
+        print(f"| {label} | {ms(v):.3f} | {ms(v, .9):.3f} |")
+    print(f"(median of the whole {statistics.median(total) * 1e3:.3f} ms)")
+
+
+if __name__ == "__main__":
+    main()
