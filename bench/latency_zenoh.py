@@ -197,10 +197,10 @@ def main() -> None:
     endpoint = f"tcp/127.0.0.1:{port}"
     router = zenoh.open(bus_config("router", endpoint))
     data = {"express": False, "priority": zenoh.Priority.DATA}  # what every pose had before issue 16's QoS
-    batched = {"express": False}  # the pose's priority lane, batched
+    express = {"express": True}  # the pose's priority lane, express (one batch per message)
     bursts = []
     try:
-        ways = (("bus default", None), ("its lane, express=False", batched), ("DATA, express=False (before)", data))
+        ways = (("bus default (its lane)", None), ("its lane, express", express), ("DATA (before)", data))
         for label, qos in ways:
             rows.append((f"covfleet bus: RobotPose, {label}", measure_typed(args.n, endpoint, qos=qos)))
         for label, qos in ways:

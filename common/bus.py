@@ -146,12 +146,6 @@ def zenoh_config(network: NetworkSection, *, mode: str | None = None,
     # Lab messages are small JSON; shared memory only adds watchdog threads that log
     # "timer overrun" errors on a busy machine.
     put("transport/shared_memory/enabled", False)
-    # The control lanes (_CONTROL_QOS) are express, one batch per message, and Zenoh queues 2
-    # batches per priority: a frame of 8 poses put back to back lost some on a busy machine
-    # (bench/latency_zenoh.py's burst rows: 59 of 1600). 16 batches (Zenoh's maximum), on the
-    # router's links too; a batch is allocated only when used.
-    for lane in ("real_time", "interactive_high"):
-        put(f"transport/link/tx/queue/size/{lane}", CONTROL_QUEUE_BATCHES)
     if mode != "router":
         # Fail fast instead of hanging when the router is down; open_bus retries.
         put("connect/exit_on_failure", True)
@@ -197,27 +191,26 @@ class DropCounter:
 # or forwarded never holds a pose, a target or an e-stop behind it. The e-stop is alone above
 # the poses and targets (REAL_TIME), and BLOCK: a full queue waits, it never drops an e-stop.
 # Poses and targets DROP rather than stall their sender: a late one is replaced by the next,
-# and one that never comes turns into a stop by the stale rules. All three are express: each
-# message leaves at once instead of waiting for the batch around it (measured in
-# bench/latency_zenoh.py, with the burst rows checking a frame of 8 poses arrives whole).
-CONTROL_QUEUE_BATCHES = 16  # per link, in each of the control path's priority lanes (zenoh_config)
-_CONTROL_QOS: dict[type[Message], tuple[zenoh.Priority, zenoh.CongestionControl, bool]] = {
-    EStop: (zenoh.Priority.REAL_TIME, zenoh.CongestionControl.BLOCK, True),
-    RobotPose: (zenoh.Priority.INTERACTIVE_HIGH, zenoh.CongestionControl.DROP, True),
-    Target: (zenoh.Priority.INTERACTIVE_HIGH, zenoh.CongestionControl.DROP, True),
+# and one that never comes turns into a stop by the stale rules. None is express: in the
+# loopback lab express poses (each its own batch, so a frame's poses wake every receiver once
+# each) made pose put -> command slower than batched in 3 of 3 paired runs, and lost poses in
+# bursts with Zenoh's 2 batches per lane (docs/benchmarks.md, "Control-path latency").
+_CONTROL_QOS: dict[type[Message], tuple[zenoh.Priority, zenoh.CongestionControl]] = {
+    EStop: (zenoh.Priority.REAL_TIME, zenoh.CongestionControl.BLOCK),
+    RobotPose: (zenoh.Priority.INTERACTIVE_HIGH, zenoh.CongestionControl.DROP),
+    Target: (zenoh.Priority.INTERACTIVE_HIGH, zenoh.CongestionControl.DROP),
 }
 
 
 def _qos(model: type[Message], priority: zenoh.Priority | None,
-         congestion_control: zenoh.CongestionControl | None, express: bool | None = None) -> dict[str, Any]:
+         congestion_control: zenoh.CongestionControl | None) -> dict[str, Any]:
     """The put options of `model`'s messages: what the caller gives, else _CONTROL_QOS's, else
-    Zenoh's defaults (DATA, DROP) and batched."""
+    Zenoh's defaults (DATA, DROP)."""
     control = _CONTROL_QOS.get(model)
     if control is not None:
         priority = priority or control[0]
         congestion_control = congestion_control or control[1]
-        express = control[2] if express is None else express
-    out: dict[str, Any] = {"express": bool(express)}
+    out: dict[str, Any] = {}
     if priority is not None:
         out["priority"] = priority
     if congestion_control is not None:
@@ -228,19 +221,20 @@ def _qos(model: type[Message], priority: zenoh.Priority | None,
 class TypedPublisher(Generic[M]):
     """Publishes one model on one key; put(msg) sends its JSON with the model's encoding.
 
-    The control path's models (EStop, RobotPose, Target) default to their own priority and
-    express (_CONTROL_QOS); every other model to Zenoh's DATA priority, DROP, batched: with
-    express every message is its own batch and a burst of many overflows Zenoh's small
-    per-priority queues (measured: 36 of 100 dropped through a router).
+    express=False by default: with express every message is its own batch and a burst
+    overflows Zenoh's small per-priority queues (measured: 36 of 100 dropped through a
+    router); batching costs about 8 us. The control path's models (EStop, RobotPose, Target)
+    default to their own priority lanes (_CONTROL_QOS), every other model to Zenoh's DATA, DROP.
     """
 
-    def __init__(self, session: zenoh.Session, key: str, model: type[M], *, express: bool | None = None,
+    def __init__(self, session: zenoh.Session, key: str, model: type[M], *, express: bool = False,
                  priority: zenoh.Priority | None = None,
                  congestion_control: zenoh.CongestionControl | None = None) -> None:
         self.key = key
         self.model = model
         self.encoding = zenoh.Encoding(encoding_of(model))
-        kwargs: dict[str, Any] = {"encoding": self.encoding, **_qos(model, priority, congestion_control, express)}
+        kwargs: dict[str, Any] = {"encoding": self.encoding, "express": express,
+                                  **_qos(model, priority, congestion_control)}
         self._pub = session.declare_publisher(key, **kwargs)
         self.sent = 0
 

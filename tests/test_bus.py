@@ -215,7 +215,7 @@ def test_skipped_keys_go_to_the_other_subscriber_only_and_are_never_decoded(two_
 
 
 def test_the_control_path_travels_in_its_own_priority_lanes_through_the_router(two_buses):
-    # e-stop alone on top and never dropped; poses and targets above the data, express; the rest DATA, batched
+    # e-stop alone on top and never dropped; poses and targets above the data; the rest DATA; none express
     from common.wire.messages import RobotState
 
     a, b = two_buses
@@ -234,21 +234,14 @@ def test_the_control_path_travels_in_its_own_priority_lanes_through_the_router(t
     assert wait_until(lambda: set(sends) <= set(seen))
     qos = {name: (seen[name].priority, seen[name].congestion_control, seen[name].express) for name in sends}
     P, C = zenoh.Priority, zenoh.CongestionControl
-    assert qos == {"estop": (P.REAL_TIME, C.BLOCK, True), "pose": (P.INTERACTIVE_HIGH, C.DROP, True),
-                   "target": (P.INTERACTIVE_HIGH, C.DROP, True), "state": (P.DATA, C.DROP, False)}, qos
+    assert qos == {"estop": (P.REAL_TIME, C.BLOCK, False), "pose": (P.INTERACTIVE_HIGH, C.DROP, False),
+                   "target": (P.INTERACTIVE_HIGH, C.DROP, False), "state": (P.DATA, C.DROP, False)}, qos
     later: list[zenoh.Sample] = []  # Bus.put's one-off e-stop too
     b.subscribe_raw(estop_key(a.lab), later.append)
     time.sleep(0.1)
     a.put(estop_key(a.lab), EStop(stamp=now_ns(), engaged=False, reason="one-off", source="pytest"))
     assert wait_until(lambda: later)
-    assert (later[0].priority, later[0].congestion_control, later[0].express) == (P.REAL_TIME, C.BLOCK, True)
-
-
-def test_the_control_lanes_queue_a_frame_of_poses(lab):
-    conf = zenoh_config(lab.network)
-    for lane in ("real_time", "interactive_high"):
-        assert _get(conf, f"transport/link/tx/queue/size/{lane}") == 16
-    assert _get(zenoh_config(lab.network, mode="router"), "transport/link/tx/queue/size/interactive_high") == 16
+    assert (later[0].priority, later[0].congestion_control) == (P.REAL_TIME, C.BLOCK)
 
 
 def test_a_failing_handler_never_stops_the_subscriber(two_buses):
