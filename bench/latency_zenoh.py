@@ -2,7 +2,12 @@
 every covfleet message). One-way times on CLOCK_MONOTONIC (shared by processes on one host),
 one message in flight at a time, warm-up discarded. Prints a table.
 
-    .venv/bin/python bench/latency_zenoh.py [--n 1000] [--size 64]
+    .venv/bin/python bench/latency_zenoh.py [--n 1000] [--size 64] [--frame-bytes 60000] [--burst 8]
+
+The covfleet rows use sessions configured as the services' (common.bus.zenoh_config) through a
+router configured as `covfleet router`: a typed RobotPose in the bus's default lane, express,
+and in DATA (as before issue 16's lanes); the same just after a camera-frame-sized message put
+on the same session (what a priority lane is for); and bursts of poses back to back, counted.
 """
 from __future__ import annotations
 
