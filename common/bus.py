@@ -31,8 +31,8 @@ from common.errors import CovfleetError
 from common.wire.keys import KeyFormatError, parse_key
 from common.files.lab import LabConfig, NetworkSection, check_endpoint
 from common.trust.clock import SampleGate
-from common.wire.messages import (MAX_PAYLOAD_BYTES, DecodeError, EStop, Message, ServiceStatus, decode,
-                             encode, encoding_of)
+from common.wire.messages import (MAX_PAYLOAD_BYTES, DecodeError, EStop, Message, RobotPose, ServiceStatus,
+                                  Target, decode, encode, encoding_of)
 
 log = logging.getLogger("covfleet.bus")
 M = TypeVar("M", bound=Message)
@@ -187,12 +187,30 @@ class DropCounter:
         return sum(self.counts.values())
 
 
+# The control path's messages get their own Zenoh priority lanes, above everything else on a
+# link (camera frames, cells, states and command records are DATA): a camera frame being sent
+# or forwarded never holds a pose, a target or an e-stop behind it. The e-stop is alone above
+# the poses and targets (REAL_TIME), and BLOCK: a full queue waits, it never drops an e-stop.
+# Poses and targets DROP rather than stall their sender: a late one is replaced by the next,
+# and one that never comes turns into a stop by the stale rules. None is express: in the
+# loopback lab express poses (each its own batch, so a frame's poses wake every receiver once
+# each) made pose put -> command slower than batched in 3 of 3 paired runs, and lost poses in
+# bursts with Zenoh's 2 batches per lane (docs/benchmarks.md, "Control-path latency").
+_CONTROL_QOS: dict[type[Message], tuple[zenoh.Priority, zenoh.CongestionControl]] = {
+    EStop: (zenoh.Priority.REAL_TIME, zenoh.CongestionControl.BLOCK),
+    RobotPose: (zenoh.Priority.INTERACTIVE_HIGH, zenoh.CongestionControl.DROP),
+    Target: (zenoh.Priority.INTERACTIVE_HIGH, zenoh.CongestionControl.DROP),
+}
+
+
 def _qos(model: type[Message], priority: zenoh.Priority | None,
          congestion_control: zenoh.CongestionControl | None) -> dict[str, Any]:
-    # An e-stop must never be dropped by a full queue nor wait behind data traffic.
-    if model is EStop:
-        priority = priority or zenoh.Priority.REAL_TIME
-        congestion_control = congestion_control or zenoh.CongestionControl.BLOCK
+    """The put options of `model`'s messages: what the caller gives, else _CONTROL_QOS's, else
+    Zenoh's defaults (DATA, DROP)."""
+    control = _CONTROL_QOS.get(model)
+    if control is not None:
+        priority = priority or control[0]
+        congestion_control = congestion_control or control[1]
     out: dict[str, Any] = {}
     if priority is not None:
         out["priority"] = priority
@@ -206,8 +224,8 @@ class TypedPublisher(Generic[M]):
 
     express=False by default: with express every message is its own batch and a burst
     overflows Zenoh's small per-priority queues (measured: 36 of 100 dropped through a
-    router); batching costs about 8 us. EStop publishers default to REAL_TIME priority and
-    BLOCK congestion control.
+    router); batching costs about 8 us. The control path's models (EStop, RobotPose, Target)
+    default to their own priority lanes (_CONTROL_QOS), every other model to Zenoh's DATA, DROP.
     """
 
     def __init__(self, session: zenoh.Session, key: str, model: type[M], *, express: bool = False,
@@ -245,8 +263,14 @@ class TypedSubscriber(Generic[M]):
 
     def __init__(self, session: zenoh.Session, key: str, model: type[M] | None,
                  callback: Callable[[M, str], None], *, logger: logging.Logger | None = None,
-                 max_bytes: int = MAX_PAYLOAD_BYTES, gate: SampleGate | None = None) -> None:
+                 max_bytes: int = MAX_PAYLOAD_BYTES, gate: SampleGate | None = None,
+                 skip_keys: Iterable[str] = ()) -> None:
         self.key = key
+        # skip_keys: keys under `key` whose samples another subscriber of this session takes (a
+        # bridge's own pose under its guard's robot/*/pose): left alone before anything is
+        # decoded, and not counted; Zenoh runs a session's matching callbacks in no fixed order,
+        # so the second decode would otherwise delay the command half of the time
+        self._skip = frozenset(skip_keys)
         # gate.admit_sample(key, payload, monotonic s): the one admission hook, before decoding;
         # False drops the sample (counted as `rate`): a flood on the key then costs its receiver
         # next to nothing, and Zenoh's thread never backs up (common.trust.clock: RateGate,
@@ -265,6 +289,8 @@ class TypedSubscriber(Generic[M]):
         key = "?"
         try:
             key = str(sample.key_expr)
+            if key in self._skip:
+                return
             payload = sample.payload.to_bytes()
             if self._gate is not None and not self._gate.admit_sample(key, payload, time.monotonic()):
                 self.drops.drop("rate", key, "more than this subscriber takes per second")

@@ -15,7 +15,8 @@ import zenoh
 
 from bus_helpers import Proc, free_port, start_router, wait_until, write_lab
 from common.bus import BusError, TypedSubscriber, endpoints, open_bus, zenoh_config
-from common.wire.keys import alive_all, alive_key, all_robots_key, estop_key, pose_key, status_key
+from common.wire.keys import (alive_all, alive_key, all_robots_key, estop_key, pose_key, state_key, status_key,
+                              target_key)
 from common.files.lab import LabConfigError, load_lab, parse_lab
 from common.wire.messages import EStop, RobotPose, Target, encode, encoding_of, now_ns
 from services.service import PeriodicLoop, Service
@@ -191,6 +192,56 @@ def test_malformed_payloads_are_counted_and_dropped_while_good_ones_arrive(two_b
     # logged once per kind, not once per message
     drop_lines = [r for r in caplog.records if "dropped" in r.getMessage()]
     assert len(drop_lines) == len(expected)
+
+
+def test_skipped_keys_go_to_the_other_subscriber_only_and_are_never_decoded(two_buses):
+    # a bridge's guard listens to robot/*/pose but leaves its own robot's pose to on_pose
+    a, b = two_buses
+    own: list[int] = []
+    others: list[tuple[str, int]] = []
+    b.subscribe(pose_key(a.lab, "r1"), RobotPose, lambda m, k: own.append(m.seq))
+    guard = b.subscribe(all_robots_key(a.lab, "pose"), RobotPose, lambda m, k: others.append((m.robot, m.seq)),
+                        skip_keys=[pose_key(a.lab, "r1")])
+    p1, p2 = a.publisher(pose_key(a.lab, "r1"), RobotPose), a.publisher(pose_key(a.lab, "r2"), RobotPose)
+    assert wait_until(lambda: p1.matching and p2.matching)
+    for i in range(5):
+        p1.put(pose(i))
+        p1.put_raw(b"{not json")  # not even decoded on the skipped key: not counted there
+        p2.put(pose(i, robot="r2"))
+    assert wait_until(lambda: len(own) == 5 and len(others) == 5)
+    time.sleep(0.1)
+    assert own == list(range(5)) and others == [("r2", i) for i in range(5)]
+    assert guard.received == 5 and guard.drops.total == 0
+
+
+def test_the_control_path_travels_in_its_own_priority_lanes_through_the_router(two_buses):
+    # e-stop alone on top and never dropped; poses and targets above the data; the rest DATA; none express
+    from common.wire.messages import RobotState
+
+    a, b = two_buses
+    seen: dict[str, zenoh.Sample] = {}
+    b.subscribe_raw(f"covfleet/{a.lab}/**", lambda sample: seen.setdefault(str(sample.key_expr).rsplit("/", 1)[-1], sample))
+    time.sleep(0.1)
+    t = now_ns()
+    sends = {"pose": (pose_key(a.lab, "r1"), pose(0)),
+             "target": (target_key(a.lab, "r1"), Target(stamp=t, seq=1, robot="r1", x=0, y=0, valid_until=t)),
+             "state": (state_key(a.lab, "r1"), RobotState(stamp=t, robot="r1", link="up")),
+             "estop": (estop_key(a.lab), EStop(stamp=t, engaged=False, reason="test", source="pytest"))}
+    pubs = {name: a.publisher(key, type(msg)) for name, (key, msg) in sends.items()}
+    assert wait_until(lambda: all(p.matching for p in pubs.values()))
+    for name, (key, msg) in sends.items():
+        pubs[name].put(msg)
+    assert wait_until(lambda: set(sends) <= set(seen))
+    qos = {name: (seen[name].priority, seen[name].congestion_control, seen[name].express) for name in sends}
+    P, C = zenoh.Priority, zenoh.CongestionControl
+    assert qos == {"estop": (P.REAL_TIME, C.BLOCK, False), "pose": (P.INTERACTIVE_HIGH, C.DROP, False),
+                   "target": (P.INTERACTIVE_HIGH, C.DROP, False), "state": (P.DATA, C.DROP, False)}, qos
+    later: list[zenoh.Sample] = []  # Bus.put's one-off e-stop too
+    b.subscribe_raw(estop_key(a.lab), later.append)
+    time.sleep(0.1)
+    a.put(estop_key(a.lab), EStop(stamp=now_ns(), engaged=False, reason="one-off", source="pytest"))
+    assert wait_until(lambda: later)
+    assert (later[0].priority, later[0].congestion_control) == (P.REAL_TIME, C.BLOCK)
 
 
 def test_a_failing_handler_never_stops_the_subscriber(two_buses):
