@@ -133,8 +133,11 @@ def test_planner_starts_idle_no_robot_moves(lab):
     for r in ids(lab):
         cmds = lab.watch.cmds_since(r, t0)
         assert cmds, f"{r}: no command from its bridge"
-        assert {c.reason for _, c in cmds} <= {"no_target", "no_pose", "keepalive", "connect"}, \
-            f"{r}: reasons while idle {sorted({c.reason for _, c in cmds})}"
+        # no target ever: only the stops before the target rules (a pose gone stale for a moment
+        # on a loaded machine is one of them), and every command zero
+        assert {c.reason for _, c in cmds} <= {"no_target", "no_pose", "stale_pose", "clock_offset", "keepalive",
+                                               "connect"}, f"{r}: reasons while idle {sorted({c.reason for _, c in cmds})}"
+        assert all(c.v == 0 and c.omega == 0 for _, c in cmds), f"{r}: a non-zero command while idle"
         speeds = lab.watch.true_speeds(r, t0)
         assert speeds and max(v for _, v, _ in speeds) < STOP_V, f"{r} moved while the planner was idle"
     reply = run_cli("trial", "state", "--config", cfg(lab))
