@@ -60,9 +60,9 @@ def constrain_step(region: Region, agents: Sequence[Agent], u: np.ndarray, dt: f
     normals, offsets = region.halfplanes
     limit = offsets - r[:, None]                     # Ω_i^s = {n_m·x ≤ c_m − r_i} (convex Ω)
     room = limit - q @ normals.T                     # (n, m) distance to each shrunk edge line
-    outside = np.flatnonzero((room < -1e-12).any(axis=1))
     start, stuck = q, None
-    if len(outside):  # rare: project onto Ω_i^s first
+    if np.minimum.reduce(room, axis=None, initial=0.0) < -1e-12:  # rare: project onto Ω_i^s first
+        outside = np.flatnonzero((room < -1e-12).any(axis=1))
         start = q.copy()
         stuck = np.zeros(len(q), bool)
         for k in outside.tolist():
@@ -76,8 +76,9 @@ def constrain_step(region: Region, agents: Sequence[Agent], u: np.ndarray, dt: f
     # the fraction of the step to each edge it would cross within the step (room < 0 is
     # rounding: 0); only those (rate > room, so room / rate < 1: no overflow) can shorten it
     room = np.maximum(room, 0.0)
-    frac = np.divide(room, rate, out=np.full(rate.shape, np.inf), where=rate > room)
-    tau = frac.min(axis=1, initial=1.0)
+    # (the other edges' entries are NaN, which fmin skips: no errstate, no masked divide)
+    frac = room / np.where(rate > room, rate, np.nan)
+    tau = np.fmin.reduce(frac, axis=1, initial=1.0)
     out = start + tau[:, None] * step
     if stuck is not None:
         out[stuck] = q[stuck]

@@ -503,13 +503,16 @@ def _branch_frame(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray):
     cache = getattr(pieces, "_frames", None)
     if cache is None or cache[0] is not origins:
         every = np.flatnonzero(pieces.constraints.kind[pieces.hi] == HYPERBOLA)
-        slot = np.full(len(pieces.owner), -1, np.int64)
-        slot[every] = np.arange(len(every))
-        cache = (origins, slot, _branch_frame_uncached(pieces, origins, every), every)
+        cache = (origins, None, _branch_frame_uncached(pieces, origins, every), every)
         pieces._frames = cache  # type: ignore[attr-defined]
     every = cache[3]
     if len(idx) == len(every) and (idx == every).all():
         return cache[2]  # all the hyperbola pieces, in order (the usual call): no gathers
+    if cache[1] is None:  # the frames' index per piece (-1: not a branch), made on first need
+        slot = np.full(len(pieces.owner), -1, np.int64)
+        slot[every] = np.arange(len(every))
+        cache = (cache[0], slot, cache[2], every)
+        pieces._frames = cache  # type: ignore[attr-defined]
     slot = cache[1][idx]
     return tuple(part[slot] for part in cache[2])
 
@@ -607,7 +610,20 @@ def piece_areas(pieces: PolarPieces, origins: np.ndarray) -> np.ndarray:
 def _sinh_minus_x(x: np.ndarray) -> np.ndarray:
     """sinh x − x without cancellation for small |x|."""
     x2 = x * x
-    series = x * x2 / 6.0 * (1.0 + x2 / 20.0 * (1.0 + x2 / 42.0 * (1.0 + x2 / 72.0)))
+    # x³/6 (1 + x²/20 (1 + x²/42 (1 + x²/72))), evaluated in place in that order
+    series = x2 / 72.0
+    series += 1.0
+    inner = x2 / 42.0
+    series *= inner
+    series += 1.0
+    inner = np.divide(x2, 20.0, out=inner)
+    series *= inner
+    series += 1.0
+    cube = np.multiply(x, x2, out=x2)
+    cube /= 6.0
+    series *= cube
+    if np.maximum.reduce(np.abs(x), initial=0.0) < 0.5:  # (the usual case: short pieces)
+        return series
     return np.where(np.abs(x) < 0.5, series, np.sinh(x) - x)
 
 
@@ -674,9 +690,7 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
         frame, c = _frames_from_ends(pieces, origins, hyp, cs[:, hyp], sn[:, hyp], w[:, hyp])
         _, ex, _, a, b, tau0, tau1, _ = frame
         if getattr(pieces, "_frames", None) is None or pieces._frames[0] is not origins:  # type: ignore[attr-defined]
-            slot = np.full(P, -1, np.int64)
-            slot[hyp] = np.arange(len(hyp))
-            pieces._frames = (origins, slot, frame, hyp)  # type: ignore[attr-defined]
+            pieces._frames = (origins, None, frame, hyp)  # type: ignore[attr-defined]  (slot: on demand)
         sinh0, sinh1 = np.sinh(tau0), np.sinh(tau1)
         area[hyp] = 0.5 * b * np.abs(a * (tau1 - tau0) - c * (sinh1 - sinh0))
         if uncertainty is not None:
@@ -850,9 +864,8 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     np.multiply(t, cos_p, out=rel[:, 0])
     np.multiply(t, sin_p, out=rel[:, 1])
     if any_hyp:
-        slot = pieces._frames[1]  # type: ignore[attr-defined]  (set by _branch_frame above)
         on = hyp[which].nonzero()[0]
-        f = slot[which[on]]
+        f = np.repeat(np.arange(len(hyp_idx)), samples[hyp_idx])  # the frame of each (pieces in order)
         # complex numbers x + iy, ey = i ex: B(τ) = (centre − q_i) + (a cosh τ + i b sinh τ) ex,
         # per piece first, then gathered per vertex
         E = np.ascontiguousarray(ex).view(complex)[:, 0]
@@ -871,9 +884,13 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
             T0, T1 = dZ[inner], dZ[nxt]
             Zi, Zn = Z[inner], Z[nxt]
             den = (T0.conj() * T1).imag                  # T0 × T1
-            with np.errstate(divide="ignore", invalid="ignore"):
-                s = ((Zn - Zi).conj() * T1).imag / den   # (Zn − Zi) × T1 / (T0 × T1)
-            X = np.where((np.abs(den) > 1e-300) & np.isfinite(s), Zi + s * T0, 0.5 * (Zi + Zn))
+            num = ((Zn - Zi).conj() * T1).imag           # (Zn − Zi) × T1
+            # s = num / den where that is finite, |s| < 1e300 (tested before dividing, so no
+            # np.errstate: its context costs more than the rest of this block), else the midpoint
+            abs_den = np.abs(den)
+            ok = (abs_den > 1e-300) & (np.abs(num) * 1e-300 < abs_den)
+            s = num / np.where(ok, den, 1.0)
+            X = np.where(ok, Zi + s * T0, 0.5 * (Zi + Zn))
             rel[on[nxt]] = X.view(float).reshape(-1, 2)
     own = pieces.owner
     verts = origins[own[which]] + rel
