@@ -870,28 +870,23 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
         # per piece first, then gathered per vertex
         E = np.ascontiguousarray(ex).view(complex)[:, 0]
         A, Bi = a * E, 1j * b * E
-        dt = t1 - t0
-        tau = t0[f] + dt[f] * frac[on]
+        fr = frac[on]
+        meet = concave[which[on]]
+        meet &= k[on] > 0
+        if meet.any():
+            # on concave pieces vertex k ≥ 1 is the meeting point of the tangents at τ_(k−1)
+            # and τ_k: the tangents x cosh τ / a − y sinh τ / b = 1 at m ∓ h meet at
+            # (a cosh m, b sinh m) / cosh h, m their mid τ, h = Δτ / (2 splits) (exact, no
+            # intersection to solve, never parallel)
+            half = np.where(meet, 0.5 / splits[which[on]], 0.0)
+            fr = fr - half
+            scale = 1.0 / np.cosh(dtau[f] * half)
+        else:
+            scale = 1.0
+        tau = t0[f] + dtau[f] * fr
         ch, sh = np.cosh(tau), np.sinh(tau)
-        Z = np.ascontiguousarray(centre - qi).view(complex)[:, 0][f] + A[f] * ch + Bi[f] * sh
+        Z = np.ascontiguousarray(centre - qi).view(complex)[:, 0][f] + (A[f] * ch + Bi[f] * sh) * scale
         rel[on] = Z.view(float).reshape(-1, 2)
-        cav = concave[which[on]]
-        if cav.any():
-            # on concave pieces vertex k (k ≥ 1) is the meeting point of the tangents at k−1 and k
-            dZ = (A[f] * sh + Bi[f] * ch) * dt[f]
-            inner = (cav & (k[on] < splits[which[on]])).nonzero()[0]  # sample k with a successor in its piece
-            nxt = inner + 1
-            T0, T1 = dZ[inner], dZ[nxt]
-            Zi, Zn = Z[inner], Z[nxt]
-            den = (T0.conj() * T1).imag                  # T0 × T1
-            num = ((Zn - Zi).conj() * T1).imag           # (Zn − Zi) × T1
-            # s = num / den where that is finite, |s| < 1e300 (tested before dividing, so no
-            # np.errstate: its context costs more than the rest of this block), else the midpoint
-            abs_den = np.abs(den)
-            ok = (abs_den > 1e-300) & (np.abs(num) * 1e-300 < abs_den)
-            s = num / np.where(ok, den, 1.0)
-            X = np.where(ok, Zi + s * T0, 0.5 * (Zi + Zn))
-            rel[on[nxt]] = X.view(float).reshape(-1, 2)
     own = pieces.owner
     verts = origins[own[which]] + rel
     change = own[1:] != own[:-1]
