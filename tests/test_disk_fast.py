@@ -140,3 +140,116 @@ def test_one_pass_uniform_integrals_equal_the_per_piece_references(agents, schem
     assert np.allclose(disk_law(cells, UNIFORM), ref, rtol=0, atol=1e-12)
     quadrature = disk_law(disk_cells(scheme, REGION, agents), from_callable(lambda pts: np.ones(len(pts))))
     assert np.allclose(flux, quadrature, rtol=0, atol=1e-9), np.abs(flux - quadrature).max()
+
+
+def _check_branch_vertices(agents) -> int:
+    """The AWGV cells' upper-chain vertices on hyperbola pieces against the true branches,
+    recomputed here from the agents alone (not from envelope's frames or formulas): the pair's
+    branch ‖x − q_j‖ − ‖x − q_i‖ = 2a_ij, a_ij = (r_i + r_j − R_i^g + R_j^g)/2, is
+    x = a cosh τ, y = b sinh τ about the centre (q_i + q_j)/2 (x towards q_i, b² = c² − a²).
+    The piece's τ span comes from where its end rays (ψ0, ψ1 from q_i) meet the branch, and
+    its vertices at τ_k = τ0 + k Δτ/s (s splits, Δτ/s ≤ 0.08) must be: on convex pieces
+    (a > 0) the branch points P(τ_k), k < s; on concave ones (a < 0) P(τ0), then for k ≥ 1 the
+    meeting point of the tangents at τ_(k−1) and τ_k, found by a plain 2x2 solve.  Every
+    vertex must also lie on the cell's side of the branch (never inside the neighbour's cell),
+    and the star rings pieces_to_rings publishes must be exactly these vertices.
+    Returns the number of concave pieces checked."""
+    from common.coverage.disk import envelope as geo
+    from common.coverage.disk.cells import disk_cells
+
+    cells = disk_cells("awgv", REGION, agents)
+    p, q = cells.pieces, cells.positions
+    R = np.array([a.sensing_radius for a in agents])
+    r = np.array([a.uncertainty for a in agents])
+    Rg = R - r
+    assert np.array_equal(q, np.array([a.position for a in agents]))
+    which, verts, _, samples = geo._upper_vertices(p, q, geo.TWO_PI / 64)[:4]
+    for i, ring in enumerate(geo.pieces_to_rings(p, q, len(agents))):
+        if isinstance(ring, tuple):  # a published star ring: the vertices checked below, as they are
+            assert np.array_equal(ring[0], verts[p.owner[which] == i]), i
+    start = np.cumsum(samples) - samples
+    kind = p.constraints.kind[p.hi]
+    concave_count = 0
+    for piece in np.flatnonzero(kind == geo.HYPERBOLA):
+        i, j = int(p.owner[piece]), int(p.constraints.other[p.hi[piece]])
+        a = 0.5 * (r[i] + r[j] - Rg[i] + Rg[j])
+        d = q[i] - q[j]
+        c = 0.5 * np.hypot(*d)
+        b = np.sqrt(c * c - a * a)
+        centre, ex = 0.5 * (q[i] + q[j]), d / (2 * c)
+        ey = np.array([-ex[1], ex[0]])
+
+        def point(tau):
+            return centre + np.multiply.outer(a * np.cosh(tau), ex) + np.multiply.outer(b * np.sinh(tau), ey)
+
+        def tangent(tau):
+            return np.multiply.outer(a * np.sinh(tau), ex) + np.multiply.outer(b * np.cosh(tau), ey)
+
+        def excess(v):  # ‖v − q_j‖ − ‖v − q_i‖ − 2a: ≥ 0 on i's side
+            return np.hypot(*(v - q[j]).T) - np.hypot(*(v - q[i]).T) - 2 * a
+
+        taus = []
+        for psi in (p.psi0[piece], p.psi1[piece]):
+            u = np.array([np.cos(psi), np.sin(psi)])
+            t = 2 * b * b / (2 * a - d @ u)  # ‖d + t u‖ = t + 2a solved for t
+            end = q[i] + t * u
+            assert t > 0 and abs(excess(end[None])[0]) <= 1e-9, (piece, t)
+            taus.append(np.arcsinh((end - centre) @ ey / b))
+        tau0, tau1 = taus
+        concave = a < 0
+        v = verts[start[piece]:start[piece] + samples[piece]]
+        assert (which[start[piece]:start[piece] + samples[piece]] == piece).all()
+        s = len(v) - 1 if concave else len(v)
+        assert s >= 1 and abs(tau1 - tau0) / s <= 0.08 * (1 + 1e-9), (piece, tau0, tau1, s)
+        grid = tau0 + (tau1 - tau0) * np.arange(s + 1) / s
+        assert np.abs(v[0] - point(grid[0])).max() <= 1e-9, piece
+        assert (excess(v) >= -1e-9).all(), (piece, excess(v).min())
+        if not concave:
+            assert np.abs(v - point(grid[:-1])).max() <= 1e-9, piece
+            continue
+        concave_count += 1
+        P0, P1, T0, T1 = point(grid[:-1]), point(grid[1:]), tangent(grid[:-1]), tangent(grid[1:])
+        M = np.stack([T0, -T1], axis=-1)               # P0 + u T0 = P1 + w T1
+        uw = np.linalg.solve(M, (P1 - P0)[..., None])[..., 0]
+        meet = P0 + uw[:, :1] * T0
+        # nearly parallel tangents (tiny pieces) cost the plain solve ~eps/Δτ of precision
+        step = abs(tau1 - tau0) / s
+        err = np.abs(v[1:] - meet).max()
+        assert err <= 1e-9 + 1e-15 / max(step, 1e-300), (piece, err, step)
+    return concave_count
+
+
+@SETTINGS
+@given(disk_team(min_n=2, max_n=10), st.sampled_from([0.0, 1.0, 4.0]))
+def test_branch_ring_vertices_are_the_true_branchs_chords_and_tangent_meets(agents, grow):
+    """Every published ring / polygon vertex on an AWGV branch piece, checked against the true
+    hyperbola independently of envelope's closed forms (see _check_branch_vertices): the
+    rings and polygons both come from _upper_vertices, so the fast-path tests above cannot see
+    a wrong vertex.  A piece of i's cell on j's branch is concave when a_ij < 0, i.e.
+    R_i > R_j + 2 r_i: `grow` scales the uncertainties (capped at R/2) from 0 (every pair
+    has a concave side) to large (mostly convex); `target` steers hypothesis towards teams
+    with many concave pieces."""
+    from hypothesis import event, target
+
+    agents = [Agent(a.id, a.position, sensing_radius=a.sensing_radius,
+                    uncertainty=min(grow * a.uncertainty, 0.5 * a.sensing_radius)) for a in agents]
+    concave = _check_branch_vertices(agents)
+    event("concave branch pieces" if concave else "no concave branch piece")
+    target(float(concave), label="concave branch pieces")
+
+
+def test_branch_ring_vertices_on_seeded_awgv_teams_include_concave_pieces():
+    """_check_branch_vertices on fixed random AWGV teams (n = 3..20, r_i up to R_i/4: concave
+    pieces need R_i > R_j + 2 r_i), asserting that concave pieces do occur, so the
+    tangent-meet check is never vacuous."""
+    rng = np.random.default_rng(20261217)
+    concave = 0
+    for n in (3, 3, 3, 3, 5, 5, 8, 8, 12, 20):
+        pos = rng.uniform(-0.45, 0.45, (n, 2))
+        R = rng.uniform(0.08, 0.35, n)
+        r = R * rng.uniform(0.0, 0.25, n)
+        agents = [Agent(f"a{k}", (float(x), float(y)), sensing_radius=float(R[k]), uncertainty=float(r[k]))
+                  for k, (x, y) in enumerate(pos)]
+        agents = [a for a in agents if REGION.signed_distance(a.position) > 0.01]  # inside Ω
+        concave += _check_branch_vertices(agents)
+    assert concave >= 20, concave
