@@ -546,3 +546,41 @@ def test_a_flood_on_a_key_is_thinned_in_the_view_channels_not_in_the_raw_ones(tm
     view = {t: n for t, n in per_topic.items() if t.startswith("/")}
     assert view and max(view.values()) <= 101, view
     assert counters["view_skipped"] >= 899 and counters["view_written"] == sum(view.values()), counters
+
+
+def test_a_writer_behind_the_bus_records_every_raw_message_and_no_stale_view(tmp_path):
+    """A message the writer reaches more than VIEW_MAX_LAG_NS after it arrived (a starved
+    machine; the backlog SIGTERM finds) gets its raw channel only, counted as view_lagged, so the
+    writer catches up and finishes its file within the supervisor's stop time; a message reached
+    in time still gets its view channels."""
+    from services.recorder.recorder import VIEW_MAX_LAG_NS
+    from services.view.record import describe_recording
+
+    lab_file = tmp_path / "lab.toml"
+    lab_file.write_text('name = "sim"\n' + REGION_AND_ROBOT)
+    lab = load_lab(lab_file)
+    rec = Recorder(RecorderSettings(out_dir=tmp_path, name="behind"), lab="sim", key_expr="covfleet/sim/**")
+    assert describe_recording(rec, lab, str(lab_file)) == "on"
+    rec.start()
+    arrived = now_ns() - 3 * VIEW_MAX_LAG_NS   # a backlog: arrived 3 s .. 2 s ago
+    for seq in range(500):
+        m = pose(seq)
+        assert rec.enqueue(pose_key("sim", "r1"), encoding_of(m), encode(m), arrived + seq * 2_000_000)
+    fresh = now_ns()
+    for seq in range(5):
+        m = pose(seq, "r2")
+        assert rec.enqueue(pose_key("sim", "r2"), encoding_of(m), encode(m), fresh + seq * 20_000_000)
+    files = rec.stop()
+    counters = rec.counters()
+    raw: dict[str, int] = {}
+    view_times = []
+    with open(files[0], "rb") as f:
+        for _s, ch, msg in make_reader(f).iter_messages():
+            if ch.topic.startswith("/"):
+                view_times.append(msg.log_time)
+            else:
+                raw[ch.topic] = raw.get(ch.topic, 0) + 1
+    assert raw[pose_key("sim", "r1")] == 500 and raw[pose_key("sim", "r2")] == 5, raw
+    assert counters["view_lagged"] == 500, counters
+    assert view_times and min(view_times) >= fresh, "a stale message was drawn in the view channels"
+    assert counters["view_written"] == len(view_times) and counters["dropped"] == 0, counters

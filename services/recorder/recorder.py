@@ -26,6 +26,13 @@ message payload or `rotate_seconds` of age, or on SIGHUP (logrotate). Chunks (zs
 
 Zenoh's callback thread only appends to a bounded deque; one writer thread owns the files.
 When the queue is full, messages are dropped and counted, never blocking Zenoh.
+
+The view channels (services/view/record.py) are derived only from messages the writer reaches
+within VIEW_MAX_LAG_NS of their arrival; older ones get their raw channel only (counted as
+`view_lagged`). Deriving is most of the writer's work (a lab of eight robots: ~11 s of CPU per
+74 s recorded, the raw channels 0.4 s), so on a starved machine the writer fell ~9 s behind the
+bus: a crash lost that backlog, not `flush_seconds`, and on SIGTERM draining it outlasted the
+supervisor's 10 s stop time, so the file was killed as NAME.mcap.part.
 """
 from __future__ import annotations
 
@@ -57,6 +64,9 @@ LIBRARY = "covfleet-recorder"
 _STAMP = re.compile(rb'^\{\s*"stamp"\s*:\s*(-?\d+)\s*[,}]')
 _PUT = zenoh.SampleKind.PUT
 _NAME = re.compile(r"^[A-Za-z0-9_.+-]{1,128}$")
+# ns: a message the writer reaches later than this after its arrival gets no view channels
+# (raw only, so the writer catches up; see the module docstring)
+VIEW_MAX_LAG_NS = 1_000_000_000
 
 
 class RecorderError(CovfleetError, RuntimeError):
@@ -217,6 +227,7 @@ class Recorder:
         self.write_errors = 0
         self.bad_stamps = 0   # recorded, but with publish_time = log_time: stamp outside the window
         self.refused = 0      # not recorded: the sample could not be written (counted, logged)
+        self.view_lagged = 0  # recorded raw, but reached too late for the view channels (VIEW_MAX_LAG_NS)
         self.queue_high_water = 0
         self._base_metadata = {"lab": lab, "key_expr": key_expr, "started_ns": str(time.time_ns()),
                                **settings.metadata}
@@ -327,7 +338,10 @@ class Recorder:
         self.messages += 1
         self.bytes += len(payload)
         if self.derive is not None:
-            self.derive(seg.writer, topic, encoding, payload, log_time)
+            if time.time_ns() - log_time <= VIEW_MAX_LAG_NS:
+                self.derive(seg.writer, topic, encoding, payload, log_time)
+            else:  # the writer is behind the bus: catch up on the raw channels first
+                self.view_lagged += 1
         for record in self.trials.feed(topic, encoding, payload):
             seg.run.add_metadata(TRIAL_METADATA, record)
 
@@ -407,7 +421,8 @@ class Recorder:
             "write_errors": self.write_errors, "bad_stamps": self.bad_stamps, "refused": self.refused,
             "segments": self._segment_index,
             # the view channels (services/view/record.py): written, and skipped by its per-topic rate
-            **({"view_written": d.written, "view_skipped": d.skipped, "view_errors": d.errors}
+            **({"view_written": d.written, "view_skipped": d.skipped, "view_errors": d.errors,
+                "view_lagged": self.view_lagged}
                if (d := self.derive) is not None and hasattr(d, "skipped") else {}),
             "channels": len(seg.run.channels) if seg is not None else 0,
             "segment_messages": seg.messages if seg is not None else 0,
