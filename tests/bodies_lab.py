@@ -89,6 +89,16 @@ class BodiesLab:
             self.loop.monitor = None
         self.loop.exit_codes = self.loop.fleet.stop()
 
+    def recording(self) -> Path:
+        """run.mcap, once the lab has stopped: the recorder must have finished it itself (exit 0;
+        killed at the supervisor's stop time it leaves run.mcap.part), said with its log if not."""
+        path = self.loop.out_dir / "run.mcap"
+        proc = self.loop.fleet.get("recorder")
+        assert self.loop.exit_codes.get("recorder") == 0 and path.exists(), (
+            f"the recorder exited with {self.loop.exit_codes.get('recorder')} and run.mcap "
+            f"{'exists' if path.exists() else 'is missing'}; its log ends:\n{proc.log_tail()}")
+        return path
+
     # -- feeding -------------------------------------------------------------------
     def _on_truth(self, msg: TruePoses, _key: str) -> None:
         poses = {p.robot: (p.x, p.y, p.theta) for p in msg.poses}
@@ -175,7 +185,8 @@ class BodiesLab:
         """Ask the simulator's fault queryable (robot=..;hide=.. etc., services/sim/service.py)."""
         key = status_key(self.lab.name, "sim", "main").rsplit("/", 1)[0] + "/fault"
         selector = key + "?" + ";".join(f"{k}={v}" for k, v in params.items())
-        replies = list(self.loop.monitor.bus.session.get(selector, timeout=3.0))
+        # one query, not retried (a fault is an action); its time is not what is tested: 10 s under load
+        replies = list(self.loop.monitor.bus.session.get(selector, timeout=10.0))
         assert replies, f"no reply from {key}"
         r = replies[0]
         if r.ok is None:
@@ -194,10 +205,18 @@ class BodiesLab:
             pa, pb = self.last[a], self.last[b]
         return body_gap(self.bodies[a], pa, self.bodies[b], pb)
 
-    def status(self, service: str, instance: str = "main"):
-        got = self.loop.monitor.bus.query_status(status_key(self.lab.name, service, instance), timeout=3.0)
-        assert got, f"no status from {service}/{instance}"
-        return got[0]
+    def status(self, service: str, instance: str = "main", *, attempts: int = 4, timeout: float = 5.0):
+        """The service's status. Asked again when no reply came within `timeout` s: under load
+        (2 cores at load 9-13) the simulator's eight emulator threads and its truth loop hold the
+        GIL and its reply once took over 3 s; what a test asserts is the counters, not how soon
+        they come."""
+        key = status_key(self.lab.name, service, instance)
+        for _ in range(attempts):
+            got = self.loop.monitor.bus.query_status(key, timeout=timeout)
+            if got:
+                return got[0]
+            self.check()   # a service that died is said as such, not as a missing reply
+        raise AssertionError(f"no status from {service}/{instance} in {attempts} queries of {timeout:.0f} s")
 
     def contact_count(self) -> int:
         """Contacts the simulator counted (its status), which every Contact message also carries."""

@@ -587,7 +587,7 @@ def test_without_the_guard_the_swap_ends_in_recorded_contacts(tmp_path):
         assert states.get("reason_drive", 0) > 0
     from common.runs import load_run  # recorded: the contact is in the run's MCAP
     from mcap.reader import make_reader
-    with open(tmp_path / "run.mcap", "rb") as f:
+    with open(lab.recording(), "rb") as f:
         topics = {ch.topic for _s, ch, _m in make_reader(f).iter_messages()}
     assert "covfleet/swapoff/sim/contact" in topics
     from services.recorder.analyze import analyze_run
@@ -721,10 +721,15 @@ def test_eight_robots_from_a_bunched_start_under_awgv_never_touch(tmp_path):
         converged = lab.loop.monitor.converged_for() >= 2.0
         contacts = lab.contact_count()
         reasons = {rid: {c.reason for c in cs} for rid, cs in lab.cmds.items()}
-    _report(lab, f"eight robots, {duration:.0f} s of AWGV (converged {converged}), reasons {reasons}", contacts)
+        planner = lab.status("planner").counters
+    # not converging within 60 s is expected: eight bodies keep AWGV's targets apart from the first
+    # round (targets_limited_by_bodies) and the rounds crawl (H_a ~70 -> ~78 % in 11 rounds); what is
+    # asserted is the spreading from the bunched start, where bodies could meet, and none did
+    _report(lab, f"eight robots, {duration:.0f} s of AWGV (converged {converged}, rounds {planner.get('rounds')}, "
+                 f"limited by bodies {planner.get('targets_limited_by_bodies')}), reasons {reasons}", contacts)
     assert contacts == 0 and not lab.contacts
     assert lab.closest > 0
-    report, *_ = analyze_run(tmp_path / "run.mcap", config=str(tmp_path / "lab.toml"))
+    report, *_ = analyze_run(lab.recording(), config=str(tmp_path / "lab.toml"))
     b = report["bodies"]
     print(f"  covfleet analyze: closest approach {b['closest_approach_m']} m ({b['closest_pair']}), contacts {b['contacts']}")
     assert b["contacts"] == 0 and b["poses"] == "true poses" and len(b["closest_by_pair_m"]) == 28
