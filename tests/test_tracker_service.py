@@ -159,3 +159,51 @@ def test_pose_publisher_puts_each_pose_as_the_wire_encodes_it_and_drops_out_of_r
     sent = json.loads(got[0])["sent"]
     assert got[0] == encode(RobotPose(stamp=stamp, seq=7, robot="r0", x=0.25, y=-0.5, theta=1.0, uncertainty=0.032,
                                       marker=3, quality=1.0, predicted=False, sent=sent))
+
+
+def test_a_stalled_simulator_truth_stops_the_synthetic_camera_instead_of_freezing_the_robots(tmp_path):
+    """The synthetic camera draws the simulator's truth. When that truth stops arriving (the
+    sim starved on a loaded machine), drawing the last poses as if they were now would tell every
+    bridge its robot stands still while it drives on, blind. Instead the camera gives no frame
+    (a stalled camera: no pose at all, so the bridges stop on stale poses), counts it, and
+    draws again once the truth is back."""
+    from services.tracker.service import TRUTH_MAX_AGE
+
+    lab = synthetic_lab(tmp_path, n_robots=1, width=640, height=480, marker_size=0.15)
+    port = free_port()
+    lab_file = write_lab(tmp_path, "trk3", port, extra=_tracker_lab_toml(lab, "synthetic"))
+    router = start_router(lab_file)
+    poses: list[RobotPose] = []
+    bus = open_bus(load_lab(lab_file))
+    tracker = None
+    try:
+        bus.subscribe(pose_key("trk3", "r0"), RobotPose, lambda msg, _k: poses.append(msg))
+        truth_pub = bus.publisher(truth_key("trk3"), TruePoses)
+        tracker = Proc(covfleet("tracker", "--config", str(lab_file), "--log-level", "INFO"))
+
+        def put_truth() -> None:
+            truth_pub.put(TruePoses(stamp=time.time_ns(), poses=[TruePose(robot="r0", x=0.2, y=-0.1, theta=0.5)]))
+
+        def publish_and_see_pose() -> bool:
+            put_truth()
+            return any(not p.predicted for p in poses)
+
+        assert wait_until(publish_and_see_pose, timeout=30, interval=0.02), "".join(tracker.stderr)[-2000:]
+        for _ in range(25):  # 0.5 s of truth at 50 Hz, as the sim sends it
+            put_truth()
+            time.sleep(0.02)
+        last_truth_ns = time.time_ns()
+        time.sleep(1.5)  # no truth: the camera must stall within TRUTH_MAX_AGE (and a frame)
+        late = [p for p in poses if p.stamp > last_truth_ns + int((TRUTH_MAX_AGE + 0.15) * 1e9)]
+        assert not late, f"{len(late)} poses drawn from truth {(late[-1].stamp - last_truth_ns) / 1e9:.2f} s old"
+        status = bus.query_status(status_key("trk3", "tracker", "main"))
+        assert status and status[0].counters["frames_truth_stale"] >= 1
+        assert tracker.popen.poll() is None, "".join(tracker.stderr)[-2000:]
+        t_back = time.time_ns()
+        assert wait_until(lambda: put_truth() or any(p.stamp > t_back and not p.predicted for p in poses),
+                          timeout=10, interval=0.02), "no pose once the truth was back"
+    finally:
+        if tracker is not None:
+            tracker.terminate()
+        bus.close()
+        router.terminate()

@@ -16,6 +16,9 @@ from common.wire.messages import RobotPose, TruePoses
 from services.stage_times import StageTimes
 
 
+TRUTH_MAX_AGE = 0.2  # s: ten of the simulator's truth periods; older truth draws no frame
+
+
 def wall_clock_of(source_kind: str):
     """Maps a source's capture time (s) to wall-clock seconds (the pose stamp's clock).
 
@@ -123,6 +126,7 @@ def run(args) -> int:
         tracker.detector = tap.watch(tracker.detector)  # low-rate JPEG + detections for the view
         svc.add_counters(lambda: dict(tap.counters))
         truth: dict[str, tuple[float, float, float]] = {}
+        truth_at: list[float | None] = [None]  # time.monotonic() the newest truth arrived
         truth_lock = threading.Lock()
 
         out = PosePublisher(pubs, svc.counters, svc.log)
@@ -143,6 +147,7 @@ def run(args) -> int:
             with truth_lock:
                 truth.clear()
                 truth.update(poses)
+                truth_at[0] = time.monotonic()
 
         def synthetic():
             from services.tracker.synthetic import SyntheticCamera
@@ -152,8 +157,15 @@ def run(args) -> int:
             sub = svc.bus.subscribe(truth_key(lab.name), TruePoses, on_truth)
             svc.add_counters(lambda: {f"truth_{k}": v for k, v in sub.counters().items()})
 
-            def poses(_t: float):
+            def poses(t: float):
+                # a camera shows the world as it is: with the simulator's truth older than
+                # TRUTH_MAX_AGE (the sim stalled or its messages are starved) there is nothing true
+                # to draw, so no frame (a stalled camera), never the last poses passed off as now
+                # (a robot would drive on them blind); before the first truth, an empty floor
                 with truth_lock:
+                    if truth_at[0] is not None and t - truth_at[0] > TRUTH_MAX_AGE:
+                        svc.counters["frames_truth_stale"] += 1
+                        return None
                     return dict(truth)
             return SyntheticSource(camera, poses, fps=lab.tracker.fps, realtime=True, grey=True)
 

@@ -283,12 +283,12 @@ def read_image(path: str | Path, *, strict: bool = True) -> np.ndarray | None:
 
 class SyntheticSource(_Base):
     """Frames from a SyntheticCamera. poses(t) gives the robots' true poses at time t
-    (id → (x, y, θ)); fps paces real time when realtime is True (the loopback lab), else
+    (id → (x, y, θ)), or None when they are not known (read then gives no frame); fps paces real time when realtime is True (the loopback lab), else
     frames come as fast as they render with t advancing by 1/fps (tests, benchmarks).
     frames: stop after this many (None: never). grey: one-channel frames (the synthetic camera
     is a grey one; BGR copies of it only cost the tracker a conversion back)."""
 
-    def __init__(self, camera, poses: Callable[[float], Mapping[str, Sequence[float]]], *, fps: float = 30.0,
+    def __init__(self, camera, poses: Callable[[float], Mapping[str, Sequence[float]] | None], *, fps: float = 30.0,
                  realtime: bool = True, frames: int | None = None, clock: Callable[[], float] = time.monotonic,
                  grey: bool = False) -> None:
         self.camera, self.poses, self.fps, self.realtime = camera, poses, fps, realtime
@@ -310,7 +310,10 @@ class SyntheticSource(_Base):
             t = self._clock()
         else:
             t = self._t0 + self._seq / self.fps
-        img = self.camera.render(self.poses(t), grey=True) if self.grey else self.camera.render(self.poses(t))
+        seen = self.poses(t)
+        if seen is None:  # the world at t is not known: no frame, as from a camera that stalled
+            return None
+        img = self.camera.render(seen, grey=True) if self.grey else self.camera.render(seen)
         f = Frame(img, t, self._seq)
         self._seq += 1
         return f
