@@ -163,6 +163,9 @@ def _check_branch_vertices(agents) -> int:
     r = np.array([a.uncertainty for a in agents])
     Rg = R - r
     assert np.array_equal(q, np.array([a.position for a in agents]))
+    if len(p.owner) == 0:  # every cell empty (e.g. coincident agents): no vertex (the callers' rule too)
+        assert all(ring == [] for ring in geo.pieces_to_rings(p, q, len(agents)))
+        return 0
     which, verts, _, samples = geo._upper_vertices(p, q, geo.TWO_PI / 64)[:4]
     for i, ring in enumerate(geo.pieces_to_rings(p, q, len(agents))):
         if isinstance(ring, tuple):  # a published star ring: the vertices checked below, as they are
