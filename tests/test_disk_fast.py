@@ -94,7 +94,7 @@ def test_small_team_rows_give_the_general_paths_cells(agents, scheme, crowd):
         assert np.array_equal(getattr(fast.pieces.constraints, f), getattr(ref.pieces.constraints, f)), f
     for f in ("alpha", "beta", "gamma"):
         a, b = getattr(fast.pieces.constraints, f), getattr(ref.pieces.constraints, f)
-        assert np.allclose(a, b, rtol=1e-12, atol=0), f
+        assert np.allclose(a, b, rtol=1e-12, atol=1e-15), f  # (denormal coordinates round apart)
     for f in ("owner", "hi", "lo"):
         assert np.array_equal(getattr(fast.pieces, f), getattr(ref.pieces, f)), f
     assert np.abs(fast.pieces.psi0 - ref.pieces.psi0).max(initial=0) <= 1e-12
@@ -232,8 +232,13 @@ def test_branch_ring_vertices_are_the_true_branchs_chords_and_tangent_meets(agen
     R_i > R_j + 2 r_i: `grow` scales the uncertainties (capped at R/2) from 0 (every pair
     has a concave side) to large (mostly convex); `target` steers hypothesis towards teams
     with many concave pieces."""
-    from hypothesis import event, target
+    from hypothesis import assume, event, target
 
+    # the branch of two coincident foci is no hyperbola (the engine's coincident-agent rules
+    # have their own tests): distinct agents only, at least 1 mm apart
+    pts = np.array([a.position for a in agents])
+    assume(np.min(np.hypot(*(pts[:, None, :] - pts[None, :, :]).transpose(2, 0, 1))
+                  + np.eye(len(agents))) > 1e-3)
     agents = [Agent(a.id, a.position, sensing_radius=a.sensing_radius,
                     uncertainty=min(grow * a.uncertainty, 0.5 * a.sensing_radius)) for a in agents]
     concave = _check_branch_vertices(agents)
