@@ -49,7 +49,7 @@ HOSTS = {"hub": 1, "cam": 2, "r1": 11, "r2": 12, "r3": 13}
 PORT = 7447  # fixed: the router's namespace is this run's own, so parallel runs cannot clash
 
 OBSERVER = r"""
-import json, sys, time
+import json, sys, threading, time
 from common.bus import open_bus
 from common.wire.keys import all_robots_key, alive_all, cells_key, truth_key
 from common.files.lab import load_lab
@@ -57,19 +57,26 @@ from common.wire.messages import CoverageSnapshot, RobotState, TruePoses, WheelC
 
 lab = load_lab(sys.argv[1])
 bus = open_bus(lab, retry_for=20.0)
+# Zenoh calls back on several threads; unlocked, two long lines (a snapshot is about 4 KB) were
+# spliced into one unparseable line
+lock = threading.Lock()
+def line(text):
+    with lock:
+        sys.stdout.write(text)
 def out(kind):
     def cb(msg, key):
-        sys.stdout.write(f"{kind}\t{time.monotonic()!r}\t{msg.model_dump_json()}\n")
+        line(f"{kind}\t{time.monotonic()!r}\t{msg.model_dump_json()}\n")
     return cb
 bus.subscribe(all_robots_key(lab.name, "cmd"), WheelCommand, out("cmd"))
 bus.subscribe(all_robots_key(lab.name, "state"), RobotState, out("state"))
 bus.subscribe(truth_key(lab.name), TruePoses, out("truth"))
 bus.subscribe(cells_key(lab.name), CoverageSnapshot, out("snap"))
-bus.subscribe_alive(alive_all(lab.name), lambda key, alive: sys.stdout.write(
+bus.subscribe_alive(alive_all(lab.name), lambda key, alive: line(
     f"alive\t{time.monotonic()!r}\t{json.dumps([key, alive])}\n"))
-sys.stdout.write("ready\t0\t{}\n")
+line("ready\t0\t{}\n")
 while True:
-    sys.stdout.flush()
+    with lock:
+        sys.stdout.flush()
     time.sleep(0.05)
 """
 
@@ -226,27 +233,36 @@ def netns_lab(tmp_path_factory):
         cli("router", "hub", "router")
         observer = start("observer", "hub", "-c", OBSERVER, str(lab_path), stdout=subprocess.PIPE)
 
+        unreadable: list[str] = []
+
         def read_observer() -> None:
             for line in observer.popen.stdout:
-                kind, t, body = line.decode().rstrip("\n").split("\t", 2)
-                t = float(t)
-                watch.read_until = max(getattr(watch, "read_until", 0.0), t)
-                if kind == "cmd":
-                    watch.on_cmd(WheelCommand.model_validate_json(body), t=t)
-                elif kind == "state":
-                    watch.on_state(RobotState.model_validate_json(body), t=t)
-                elif kind == "truth":
-                    watch.on_truth(TruePoses.model_validate_json(body), t=t)
-                elif kind == "snap":
-                    watch.on_snapshot(CoverageSnapshot.model_validate_json(body), t=t)
-                elif kind == "alive":
-                    key, up = json.loads(body)
-                    watch.on_alive(key, up, t=t)
-                    token = "/".join(key.split("/")[-2:])
-                    (alive.add if up else alive.discard)(token)
+                try:
+                    read_line(line.decode().rstrip("\n"))
+                except Exception as exc:  # a verdict must not rest on a reader that died quietly
+                    unreadable.append(f"{exc!r} in {line[:120]!r}")
+
+        def read_line(line: str) -> None:
+            kind, t, body = line.split("\t", 2)
+            t = float(t)
+            if kind == "cmd":
+                watch.on_cmd(WheelCommand.model_validate_json(body), t=t)
+            elif kind == "state":
+                watch.on_state(RobotState.model_validate_json(body), t=t)
+            elif kind == "truth":
+                watch.on_truth(TruePoses.model_validate_json(body), t=t)
+            elif kind == "snap":
+                watch.on_snapshot(CoverageSnapshot.model_validate_json(body), t=t)
+            elif kind == "alive":
+                key, up = json.loads(body)
+                watch.on_alive(key, up, t=t)
+                token = "/".join(key.split("/")[-2:])
+                (alive.add if up else alive.discard)(token)
+            watch.read_until = max(getattr(watch, "read_until", 0.0), t)  # after it was taken in
         threading.Thread(target=read_observer, daemon=True).start()
 
         def check() -> None:
+            assert not unreadable, f"the observer's stream had unreadable lines: {unreadable[:3]}"
             for p in procs:
                 if p.popen.poll() is not None:
                     raise AssertionError(f"{p.name} exited with {p.popen.returncode}:\n{p.tail()}")
@@ -270,15 +286,22 @@ def netns_lab(tmp_path_factory):
         assert f"cf{net.tag}" not in left, f"namespaces left behind: {left}"
 
 
-def read_up_to(watch, t: float, timeout: float = 15.0) -> None:
+def read_up_to(watch, check, t: float, timeout: float = 15.0) -> None:
     """Wait until the observer's lines stamped up to `t` are parsed: on a loaded machine its
     stream runs seconds behind, and a verdict on what had not been read yet is no verdict."""
-    wait_until(lambda: getattr(watch, "read_until", 0.0) >= t, timeout, "the observer's stream read up to now")
+    wait_until(lambda: check() or getattr(watch, "read_until", 0.0) >= t, timeout, "the observer's stream read up to now")
+    check()
 
 
 def healthy(watch, check, robots, timeout):
-    wait_until(lambda: check() or all((c := watch.last_cmd(r)) is not None and c.reason in NORMAL
-                                      for r in robots), timeout, "every robot under normal control")
+    """Every robot under normal control and in the planner's newest round (none held): a test
+    after a restore starts from a lab that has truly taken the restored host back."""
+    def ok() -> bool:
+        with watch.lock:
+            snaps = watch.snaps[-1:]
+        return (all((c := watch.last_cmd(r)) is not None and c.reason in NORMAL for r in robots)
+                and bool(snaps) and {c.robot for c in snaps[0][1].robots if not c.held} >= set(robots))
+    wait_until(lambda: check() or ok(), timeout, "every robot under normal control and planned")
 
 
 def test_cut_robot_host_stops_that_robot_and_restore_resumes(netns_lab):
@@ -301,7 +324,7 @@ def cut_robot_host(net, watch, check, ids, victim, others, v0, t_cut):
     lease = LEASE_MS / 1000
     time.sleep(lease + 2.0)
     t_end = time.monotonic()
-    read_up_to(watch, t_end)
+    read_up_to(watch, check, t_end)
 
     stop = watch.stopped_since(victim, t_cut, t_end)
     assert stop is not None, f"{victim} still moving {t_end - t_cut:.1f} s after its host was cut off"
@@ -315,7 +338,8 @@ def cut_robot_host(net, watch, check, ids, victim, others, v0, t_cut):
     held_at = next((t for t, s in snaps if any(c.robot == victim and c.held for c in s.robots)), None)
     assert gone is not None and held_at is not None, (
         f"the planner never left {victim} out: token gone after "
-        f"{'never' if gone is None else f'{gone - t_cut:.2f} s'}, {len(snaps)} snapshots in the {t_end - t_cut:.1f} s")
+        f"{'never' if gone is None else f'{gone - t_cut:.2f} s'}, {len(snaps)} snapshots in the {t_end - t_cut:.1f} s "
+        f"(received at {[round(t - t_cut, 2) for t, _ in snaps]} s after the cut)")
     print(f"  token gone after {gone - t_cut:.2f} s (lease {lease:g} s), planner held it after {held_at - t_cut:.2f} s")
     assert held_at - t_cut <= lease + 1.5
     for o in others:
@@ -351,7 +375,7 @@ def test_cut_camera_host_stops_every_robot_and_restore_resumes(netns_lab):
 def cut_camera_host(net, watch, check, ids, t_cut):
     time.sleep(LEASE_MS / 1000 + 1.0)
     t_end = time.monotonic()
-    read_up_to(watch, t_end)
+    read_up_to(watch, check, t_end)
     first = {r: watch.first_cmd(r, t_cut, {"stale_pose"}) for r in ids}
     assert all(first.values()), (f"a bridge never saw its pose go stale: {first}; last reasons "
                                  f"{ {r: [c.reason for _, c in watch.cmds_since(r, t_cut, t_end)][-3:] for r in ids} }")
