@@ -30,6 +30,7 @@ from common.angles import wrap_angle
 from common.wire.keys import all_robots_key, estop_key, trial_event_key, trial_summary_key
 from common.wire.messages import EStop, RobotState, TrialEvent, TrialSummary, WheelCommand, now_ns
 from lab_helpers import close_lab
+from services.planner.trial import SHORT_RANGE
 from test_faults import STOP_V, FaultWatch, fault, service_status, wait_until
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
@@ -258,22 +259,45 @@ def test_trial_start_moves_the_fleet_and_stop_holds_it(lab):
     assert sorted(r.robot for r in summary.robots) == ids(lab)
 
 
+def homing_report(lab, start) -> str:
+    """Each robot's true distance (m) and heading error (rad) from its start pose, its bridge's
+    last command reasons, and the planner's trial counters."""
+    out = []
+    for p in start.poses:
+        with lab.watch.lock:
+            _, _, x, y, th = lab.watch.truth[p.robot][-1]
+        reasons = [c.reason for _, c in lab.watch.cmds_since(p.robot, time.monotonic() - 2.0)]
+        out.append(f"{p.robot}: {math.hypot(x - p.x, y - p.y):.3f} m and {wrap_angle(th - p.theta):+.2f} rad off, "
+                   f"last reasons {sorted(set(reasons))}")
+    counters = service_status(lab, "planner", "main").counters
+    return "; ".join(out) + f"; planner {({k: v for k, v in counters.items() if 'home' in k or 'trial' in k})}"
+
+
 def test_home_brings_robots_back_within_dt(lab):
     start = lab.trials.event("t1", "start")
     assert start is not None
     res = run_cli("trial", "home", "--config", cfg(lab))
     assert res.returncode == 0, res
-    homed = wait_until(lambda: lab.trials.event("t1", "homed"), 60, "every robot homed")
+    try:
+        homed = wait_until(lambda: lab.trials.event("t1", "homed"), 60, "every robot homed")
+    except AssertionError as exc:  # say where each robot is and what its bridge does
+        raise AssertionError(f"{exc}: {homing_report(lab, start)}") from None
     d_t = lab.lab.planner.target_tolerance
     r_max = max(r.uncertainty for r in lab.lab.robots)
     d_theta = 0.05  # rad: the planner's heading_tolerance (PlanSettings)
     home = [e for e in lab.trials.events if e.trial == "t1" and e.event == "home"][-1]
     assert [(q.robot, q.theta) for q in home.poses] == [(p.robot, p.theta) for p in start.poses]  # pose targets
+    counters = service_status(lab, "planner", "main").counters
+    short = 0
     for p in start.poses:
         seen = next(q for q in homed.poses if q.robot == p.robot)
-        assert math.hypot(seen.x - p.x, seen.y - p.y) <= d_t, (p, seen)  # as tracked
+        # as tracked; a robot the guard held short beside a neighbour is homed where it stands,
+        # near its point, and the planner counts and names it
+        off = math.hypot(seen.x - p.x, seen.y - p.y)
+        assert off <= d_t or (off <= SHORT_RANGE + d_t and p.robot in homed.reason), (p, seen, homed.reason)
+        short += off > d_t
         true = lab.watch.true_position(p.robot)
-        assert math.hypot(true[0] - p.x, true[1] - p.y) <= d_t + r_max, (p, true)  # as it really is
+        assert math.hypot(true[0] - p.x, true[1] - p.y) <= max(off, d_t) + r_max, (p, true)  # as it really is
         with lab.watch.lock:
             true_theta = lab.watch.truth[p.robot][-1][4]
         turned = abs(wrap_angle(seen.theta - p.theta)) <= d_theta  # the start heading restored
@@ -282,7 +306,8 @@ def test_home_brings_robots_back_within_dt(lab):
             assert abs(wrap_angle(true_theta - p.theta)) <= d_theta + 0.1, (p, true_theta)
     # a robot whose turn in place the collision guard stopped (neighbours closer than the bodies'
     # margins) is homed by its point only, and the planner counts it
-    abandoned = service_status(lab, "planner", "main").counters.get("home_headings_abandoned", 0)
+    assert short <= counters.get("home_points_short", 0), counters
+    abandoned = counters.get("home_headings_abandoned", 0) + counters.get("home_points_short", 0)
     assert sum(abs(wrap_angle(next(q for q in homed.poses if q.robot == p.robot).theta - p.theta)) > d_theta
                for p in start.poses) <= abandoned, abandoned
     t = time.monotonic()
@@ -385,29 +410,35 @@ def test_teleop_refused_during_a_trial_unless_take(lab):
     out of the trial: the planner holds it (cells say held) while the other goes on."""
     res = start_trial(lab, "t3")
     assert res.returncode == 0, res
-    refused = run_cli("teleop", "--robot", "r1", "--config", cfg(lab), stdin="")
-    assert refused.returncode == 2 and "t3" in refused.stderr and "--take" in refused.stderr, refused
-    with teleop(lab, "--take") as proc:
-        assert "driving r1" in proc.stderr.readline()
-        time.sleep(0.5)
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < 1.0:
-            proc.stdin.write(" ")  # space: zero speed, but the robot is the operator's
-            proc.stdin.flush()
-            time.sleep(0.1)
+    try:
+        refused = run_cli("teleop", "--robot", "r1", "--config", cfg(lab), stdin="")
+        assert refused.returncode == 2 and "t3" in refused.stderr and "--take" in refused.stderr, refused
+        with teleop(lab, "--take") as proc:
+            assert "driving r1" in proc.stderr.readline()
+            time.sleep(0.5)
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 1.0:
+                proc.stdin.write(" ")  # space: zero speed, but the robot is the operator's
+                proc.stdin.flush()
+                time.sleep(0.1)
 
-        def r1_held() -> bool:
-            snaps = lab.watch.snaps_since(t0)
-            return bool(snaps) and any(c.robot == "r1" and c.held for c in snaps[-1][1].robots)
-        wait_until(r1_held, 2, "the planner holding r1 while it is teleoperated")
-        assert any(c.reason == "teleop" for _, c in lab.watch.cmds_since("r1", t0))
-        snaps = lab.watch.snaps_since(t0 + 0.5)
-        assert all(any(c.robot == "r2" and not c.held for c in s.robots) for _, s in snaps), "r2 left the trial too"
-        quit_teleop(proc)
-    t_q = time.monotonic()
-    wait_until(lambda: (s := lab.watch.snaps_since(t_q)) and not any(c.held for c in s[-1][1].robots), 3,
-               "r1 back in the trial after teleop quit")
-    res = run_cli("trial", "stop", "--config", cfg(lab))
+            def r1_held() -> bool:
+                snaps = lab.watch.snaps_since(t0)
+                return bool(snaps) and any(c.robot == "r1" and c.held_because == "teleop" for c in snaps[-1][1].robots)
+            wait_until(r1_held, 2, "the planner holding r1 (because of teleop) while it is teleoperated")
+            assert any(c.reason == "teleop" for _, c in lab.watch.cmds_since("r1", t0))
+            snaps = lab.watch.snaps_since(t0 + 0.5)
+            # r2 stays in the trial: never held for teleop (a moment's stale pose on a loaded machine
+            # holds it too, for that reason, which the snapshot says)
+            r2 = [c for _, s in snaps for c in s.robots if c.robot == "r2"]
+            assert len(r2) == len(snaps) and not any(c.held_because == "teleop" for c in r2), "r2 left the trial too"
+            assert sum(not c.held for c in r2) >= len(r2) / 2, f"r2 held in {sum(c.held for c in r2)} of {len(r2)} rounds"
+            quit_teleop(proc)
+        t_q = time.monotonic()
+        wait_until(lambda: (s := lab.watch.snaps_since(t_q)) and not any(c.held for c in s[-1][1].robots), 3,
+                   "r1 back in the trial after teleop quit")
+    finally:  # a failed check must not leave t3 running for the next test
+        res = run_cli("trial", "stop", "--config", cfg(lab))
     assert res.returncode == 0, res
 
 

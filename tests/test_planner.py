@@ -191,6 +191,21 @@ def test_a_future_stamped_pose_is_refused_and_a_near_future_one_ages_from_its_ar
     p.on_bridge_alive("covfleet/sim/alive/bridge/r1", True)
     active, held = p.active_and_held(now)
     assert "r1" in held and not active
+    assert p.hold_reasons(now)["r1"][1] == "stale_pose"
+
+
+def test_held_robots_say_why_in_the_snapshot():
+    """A stale pose, a bridge without liveliness: each robot's RobotCell says which."""
+    p = Planner(lab())
+    now = now_ns()
+    for rid, age_ns in (("r1", 0), ("r2", 0), ("r3", 10**9)):
+        p.on_pose(RobotPose(stamp=now - age_ns, seq=1, robot=rid, x=START[rid][0], y=START[rid][1], theta=0.0,
+                            uncertainty=0.032, marker=11), "k", receive_ns=now - age_ns)
+    p.on_bridge_alive("covfleet/sim/alive/bridge/r1", True)
+    p.on_bridge_alive("covfleet/sim/alive/bridge/r3", True)
+    _targets, snap = p.step()
+    assert {c.robot: (c.held, c.held_because) for c in snap.robots} == {
+        "r1": (False, None), "r2": (True, "no_bridge"), "r3": (True, "stale_pose")}
 
 
 def test_targets_are_kept_apart_by_the_rule_simulate_applies_unless_the_lab_file_turns_it_off():

@@ -212,6 +212,7 @@ def test_teleop_takes_a_robot_out_of_the_trial():
     feed(planner, {"r1": (-0.2, 0.0), "r2": (0.2, 0.0)})
     _out, snap = period(planner, mgr)
     assert {c.robot: c.held for c in snap.robots} == {"r1": True, "r2": False}
+    assert {c.robot: c.held_because for c in snap.robots} == {"r1": "teleop", "r2": None}
     assert mgr.handle(req("state")).teleop == ["r1"]
     mgr.on_teleop(TeleopCommand(stamp=now_ns(), robot="r1", release=True))
     period(planner, mgr)
@@ -242,3 +243,38 @@ def test_a_robot_whose_turn_makes_no_progress_is_homed_by_its_point(monkeypatch)
     out, _ = period(planner, mgr)
     assert mgr.handle(req("state")).state == "homed" and mgr.status()["home_headings_abandoned"] == 1
     assert out["r2"].heading is None and out["r1"].heading == pytest.approx(0.7)
+
+
+def test_a_robot_held_short_of_its_point_is_homed_where_it_stands(monkeypatch):
+    """The collision guard may hold a homing robot short of its start point (its body, at the
+    heading it has, does not fit beside a neighbour already home). Within SHORT_RANGE and no
+    POINT_PROGRESS nearer for POINT_STALL s, it is homed where it stands and the homed event
+    names it; one farther away waits on (a jam it is still in is no shortfall), and one that
+    keeps coming nearer is waited for."""
+    import services.planner.trial as trial
+
+    clock = [1000.0]
+    monkeypatch.setattr(trial.time, "monotonic", lambda: clock[0])
+    _lab, planner, mgr, events, _ = make()
+    feed(planner, {"r1": (-0.5, 0.0, 0.0), "r2": (0.5, 0.0, 0.0)})
+    assert mgr.handle(req("start", name="short")).ok
+    period(planner, mgr)
+    assert mgr.handle(req("stop")).ok and mgr.handle(req("home")).ok
+
+    def wait(r2_x: float, seconds: float) -> str:
+        feed(planner, {"r1": (-0.5, 0.0, 0.0), "r2": (r2_x, 0.0, 0.0)})
+        arrived(mgr, "r1")
+        mgr.on_cmd(WheelCommand(stamp=now_ns(), robot="r2", v=0, omega=0, left=0, right=0, reason="drive"))
+        period(planner, mgr)
+        clock[0] += seconds
+        period(planner, mgr)
+        return mgr.handle(req("state")).state
+
+    assert wait(0.5 - 0.3, trial.POINT_STALL + 1) == "homing"        # far off: no shortfall
+    assert wait(0.5 - 0.06, trial.POINT_STALL - 1) == "homing"       # nearer: the clock starts again
+    assert wait(0.5 - 0.05, trial.POINT_STALL - 1) == "homing"       # still coming nearer
+    assert mgr.status()["home_points_short"] == 0
+    assert wait(0.5 - 0.048, trial.POINT_STALL + 0.5) == "homed"     # 2 mm in 5.5 s: held there
+    homed = [e for e in events if e.event == "homed"][-1]
+    assert "r2 0.048 m" in homed.reason and "r1" not in homed.reason
+    assert mgr.status()["home_points_short"] == 1

@@ -243,7 +243,9 @@ class RobotCell(Message):
     x: Coord                          # position used for this step (m)
     y: Coord
     guaranteed_radius: Radius         # radius of the guaranteed sensing disk (m)
-    held: bool = False                # left out of this step (stale pose, no liveliness)
+    held: bool = False                # left out of this step
+    # why it is held: its pose is stale, its bridge has no liveliness token, or teleop took it
+    held_because: Literal["stale_pose", "no_bridge", "teleop"] | None = None
 
 
 class CoverageSnapshot(Message):

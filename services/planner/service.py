@@ -96,19 +96,33 @@ class Planner:
             (self.bridges_alive.add if alive else self.bridges_alive.discard)(robot)
 
     # -- one period --------------------------------------------------------------
-    def active_and_held(self, now_wall_ns: int) -> tuple[dict[str, RobotPose], dict[str, RobotPose]]:
-        """(active, held) newest poses by robot: active ones are younger than planner.pose_timeout
-        (capture time by this clock, wall-clock ns) and, unless require_bridges is off, have a live bridge."""
+    def hold_reasons(self, now_wall_ns: int) -> dict[str, tuple[RobotPose, str | None]]:
+        """Every robot with a pose: its newest pose and why it is held this step (None: it takes
+        part): "stale_pose" (older than planner.pose_timeout, capture time by this clock,
+        wall-clock ns), "no_bridge" (no live bridge, unless require_bridges is off) or "teleop"
+        (taken out of the trial by teleop --take)."""
         with self.lock:
             latest = {r: (h.pose, self.intake.origin(r, now_wall_ns)) for r, h in self.intake.held.items()}
             alive = set(self.bridges_alive)
-        active, held = {}, {}
+        out: dict[str, tuple[RobotPose, str | None]] = {}
         for rid, (pose, origin) in latest.items():
             # aged by this clock from when it was captured (common/trust/clock.py), never by its stamp alone
-            fresh = age_s(now_wall_ns, origin) <= self.lab.planner.pose_timeout
-            ok = fresh and (rid in alive or not self.require_bridges) and rid not in self.excluded
-            (active if ok else held)[rid] = pose
-        return active, held
+            if age_s(now_wall_ns, origin) > self.lab.planner.pose_timeout:
+                why = "stale_pose"
+            elif self.require_bridges and rid not in alive:
+                why = "no_bridge"
+            elif rid in self.excluded:
+                why = "teleop"
+            else:
+                why = None
+            out[rid] = (pose, why)
+        return out
+
+    def active_and_held(self, now_wall_ns: int) -> tuple[dict[str, RobotPose], dict[str, RobotPose]]:
+        """(active, held) newest poses by robot (hold_reasons without the reasons)."""
+        robots = self.hold_reasons(now_wall_ns)
+        return ({r: p for r, (p, why) in robots.items() if why is None},
+                {r: p for r, (p, why) in robots.items() if why is not None})
 
     def _apart(self, targets: dict[str, tuple[float, float]], held: dict[str, RobotPose],
                headings: dict[str, float]) -> dict[str, tuple[float, float]]:
@@ -133,7 +147,9 @@ class Planner:
         coverage snapshot (cells, H, H_r, H_a) from the latest poses."""
         t0 = time.perf_counter()
         now = now_ns()
-        active, held = self.active_and_held(now)
+        robots = self.hold_reasons(now)
+        active = {r: p for r, (p, why) in robots.items() if why is None}
+        held = {r: p for r, (p, why) in robots.items() if why is not None}
         self.counters["steps"] += 1
         self.counters["held_robot_steps"] += len(held)
         ids = sorted(active)
@@ -180,7 +196,7 @@ class Planner:
             # a held robot is told to stay where it was last seen, never to chase an old target
             # (its round target is kept: back within hold_grace, it is sent that one again)
             targets[i] = (pose.x, pose.y)
-            snapshot_cells.append(RobotCell(robot=i, x=pose.x, y=pose.y, held=True,
+            snapshot_cells.append(RobotCell(robot=i, x=pose.x, y=pose.y, held=True, held_because=robots[i][1],
                                             guaranteed_radius=self.agents[i].guaranteed_radius))
         self.seq += 1
         valid_until = now + int(self.lab.bridge.target_timeout * 1e9)

@@ -9,7 +9,9 @@ States of the fleet (the planner computes and publishes cells in every state):
              like any target: its start point, then, once its bridge has stopped there
              ("arrived", within d_t), a pose target (the point and the start heading) so it
              turns in place; -> homed when all are within d_t of their points and d_θ of their
-             headings
+             headings. A robot the collision guard keeps from its turn (TURN_STALL) is homed by
+             its point; one it keeps short of its point (within SHORT_RANGE, POINT_STALL) where it
+             stands, which the homed event says (a neighbour's body is in the way)
     homed    holding at the start poses
 
 `covfleet trial start|stop|home` ask the planner through its queryable
@@ -52,6 +54,13 @@ RESUME_FACTOR = 3.0
 # up by the collision guard (a turn in place it filters to nothing): homed by its point only
 TURN_STALL = 5.0
 TURN_PROGRESS = 0.05
+# s: a homing robot within SHORT_RANGE m of its start point that has come no POINT_PROGRESS m
+# nearer for this long is held short by the collision guard (its body, at the heading it has,
+# does not fit beside a neighbour already home: seen on a loaded machine, where the neighbours'
+# pose ages inflate them): homed where it stands, its shortfall said in the homed event
+POINT_STALL = 5.0
+POINT_PROGRESS = 0.005
+SHORT_RANGE = 0.1
 STATES = ("idle", "running", "holding", "homing", "homed")  # the status counter trial_state is the index
 # Reasons of a bridge command that mean "this robot was made to stop" (a trial's stops).
 STOP_REASONS = frozenset({"stale_target", "stale_pose", "no_pose", "estop", "link_lost", "battery_low",
@@ -92,6 +101,8 @@ class TrialManager:
         self.hold_headings: dict[str, float] = {}
         self.turning: set[str] = set()
         self.turn_progress: dict[str, tuple[float, float]] = {}  # robot -> (smallest |heading error|, monotonic s)
+        self.point_progress: dict[str, tuple[float, float]] = {}  # robot -> (smallest distance m, monotonic s)
+        self.short: dict[str, float] = {}     # robot -> how far (m) short of its start point it was homed
         self.started_ns = 0
         self.who = ""
         self.marker_sent = False
@@ -103,7 +114,8 @@ class TrialManager:
         self.estop: EStop | None = None
         self.last_reason: dict[str, str] = {}   # newest bridge command reason per robot
         self.teleop_seen: dict[str, tuple[float, bool]] = {}  # robot -> (monotonic s, released)
-        self.counters = {"trials_started": 0, "trials_refused": 0, "trial_requests": 0, "home_headings_abandoned": 0}
+        self.counters = {"trials_started": 0, "trials_refused": 0, "trial_requests": 0, "home_headings_abandoned": 0,
+                         "home_points_short": 0}
         if lab.trial.autostart:
             self._open(lab.trial.name, who="planner (trial.autostart)", robots=[r.id for r in lab.robots],
                        poses={})
@@ -279,7 +291,7 @@ class TrialManager:
             raise _Refused("none of the robots that can move has a start pose")
         self.hold = targets
         self.hold_headings = {r: wrap_angle(float(home[r][2])) for r in targets if len(home[r]) > 2}
-        self.turning, self.turn_progress = set(), {}
+        self.turning, self.turn_progress, self.point_progress, self.short = set(), {}, {}, {}
         self.state = "homing"
         self.publish_event(TrialEvent(stamp=now_ns(), trial=self.trial or "lab-file", event="home",
                                       who=req.who[:256], lab=self.lab.name, robots=sorted(targets),
@@ -336,7 +348,16 @@ class TrialManager:
                 # unsafe (its corners swing towards a neighbour closer than the bodies' margins, as
                 # the bunched start poses of the loopback lab are): home it by its point only
                 self._abandon_heading(r, f"pushed {d:.3f} m off its start point while turning")
+            if r in self.short:
+                return True
             if d > tol:
+                if d <= SHORT_RANGE:
+                    best, since = self.point_progress.get(r, (math.inf, now))
+                    if d < best - POINT_PROGRESS:
+                        self.point_progress[r] = (d, now)
+                    elif now - since > POINT_STALL:
+                        self._home_short(r, d)
+                        return True
                 return False
             h = self.hold_headings.get(r)
             if h is None:
@@ -354,11 +375,21 @@ class TrialManager:
         now = time.monotonic()
         if all([home(r, x, y) for r, (x, y) in self.hold.items()]):  # a list: every robot's turn is updated
             self.state = "homed"
+            short = ", ".join(f"{r} {d:.3f} m" for r, d in sorted(self.short.items()))
             self.publish_event(TrialEvent(stamp=now_ns(), trial=self.trial or "lab-file", event="homed",
+                                          reason=f"short of the start point (the collision guard): {short}" if short else "",
                                           lab=self.lab.name, robots=sorted(self.hold),
                                           poses=[TruePose(robot=r, x=latest[r].x, y=latest[r].y, theta=latest[r].theta)
                                                  for r in sorted(self.hold)]))
             log.info("every robot is back within d_t = %.3f m and d_θ = %.3f rad of its start pose", tol, tol_heading)
+
+    def _home_short(self, r: str, d: float) -> None:
+        self.short[r] = d
+        self.turning.discard(r)
+        self.hold_headings.pop(r, None)
+        self.counters["home_points_short"] += 1
+        log.warning("%s: %.3f m from its start point and no nearer for %.0f s (the collision guard holds it "
+                    "beside a neighbour): homed where it stands", r, d, POINT_STALL)
 
     def _abandon_heading(self, r: str, why: str) -> None:
         self.turning.discard(r)

@@ -324,7 +324,7 @@ class SceneBuilder:
                                                   for k in range(n)]))
         label = rid
         if cell is not None and cell.held:
-            label += " (held)"
+            label += f" (held: {cell.held_because})" if cell.held_because else " (held)"
         if r.reason in STOP_REASONS:
             label += f" stopped: {r.reason}"
         texts.append(fg.TextPrimitive(pose=_pose(cx, cy + 0.2, 0.2), billboard=True, font_size=14,
