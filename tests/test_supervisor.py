@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from services.lab.supervisor import Fleet, Proc, _groups_by_kind
+from services.lab.supervisor import Fleet, Proc, _groups_by_role
 
 # each process notes when SIGTERM reached it, takes 1 s to finish, then notes its exit
 CHILD = r"""
@@ -24,11 +24,25 @@ while True: time.sleep(0.05)
 """
 
 
-def test_groups_keep_the_order_and_join_only_neighbours_of_one_kind():
-    assert _groups_by_kind(["planner", "bridge-r3", "bridge-r2", "bridge-r1", "tracker", "sim", "router"]) == [
+def _proc(name: str) -> Proc:
+    """A Proc as Fleet.start makes it: its role is the first of its args (the bridges' id too)."""
+    role, _, robot = name.partition("-")
+    return Proc(name, None, Path(f"{name}.log"), (role, "--robot", robot) if robot else (role,))
+
+
+def groups(names: list[str]) -> list[list[str]]:
+    return [[p.name for p in g] for g in _groups_by_role([_proc(n) for n in names])]
+
+
+def test_groups_keep_the_order_and_join_only_neighbouring_bridges():
+    assert groups(["planner", "bridge-r3", "bridge-r2", "bridge-r1", "tracker", "sim", "router"]) == [
         ["planner"], ["bridge-r3", "bridge-r2", "bridge-r1"], ["tracker"], ["sim"], ["router"]]
-    assert _groups_by_kind(["bridge-r1", "tracker", "bridge-r2"]) == [["bridge-r1"], ["tracker"], ["bridge-r2"]]
-    assert _groups_by_kind(["sim", "router"]) == [["sim"], ["router"]]
+    assert groups(["bridge-r1", "tracker", "bridge-r2"]) == [["bridge-r1"], ["tracker"], ["bridge-r2"]]
+    assert groups(["sim", "router"]) == [["sim"], ["router"]]
+    # by role, not by name: a service named like a bridge is not one
+    odd = [Proc("bridge-r1", None, Path("a.log"), ("bridge", "--robot", "r1")),
+           Proc("bridge-cam", None, Path("b.log"), ("tracker",))]
+    assert [[p.name for p in g] for g in _groups_by_role(odd)] == [["bridge-r1"], ["bridge-cam"]]
 
 
 def test_stop_takes_the_planner_first_the_bridges_together_and_the_world_last(tmp_path: Path):
@@ -36,7 +50,8 @@ def test_stop_takes_the_planner_first_the_bridges_together_and_the_world_last(tm
     out = tmp_path / "events"
     for name in ["sim", "bridge-r1", "bridge-r2", "planner"]:  # start order
         popen = subprocess.Popen([sys.executable, "-c", CHILD, name, str(out)])
-        fleet.procs.append(Proc(name, popen, tmp_path / f"{name}.log"))
+        role, _, robot = name.partition("-")
+        fleet.procs.append(Proc(name, popen, tmp_path / f"{name}.log", (role, "--robot", robot) if robot else (role,)))
     deadline = time.monotonic() + 20
     while not all(Path(f"{out}.{n}").exists() for n in ["sim", "bridge-r1", "bridge-r2", "planner"]):
         assert time.monotonic() < deadline, "the children did not start"

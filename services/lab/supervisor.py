@@ -96,8 +96,7 @@ class Fleet:
             order.remove("planner")
             order.insert(0, "planner")
         codes: dict[str, int | None] = {}
-        for group in _groups_by_kind(order):
-            procs = [self.get(name) for name in group]
+        for procs in _groups_by_role([self.get(name) for name in order]):
             running = [p for p in procs if p.popen.poll() is None]
             for p in running:
                 p.popen.send_signal(signal.SIGTERM)
@@ -113,16 +112,17 @@ class Fleet:
         return codes
 
 
-def _groups_by_kind(order: list[str]) -> list[list[str]]:
-    """`order` cut into runs of neighbours of one kind ("bridge-r1", "bridge-r2" -> "bridge");
-    services of other kinds stay one per group, in order."""
-    groups: list[list[str]] = []
-    for name in order:
-        kind = name.split("-", 1)[0] if "-" in name else None
-        if groups and kind is not None and groups[-1][0].split("-", 1)[0] == kind and "-" in groups[-1][0]:
-            groups[-1].append(name)
+def _groups_by_role(procs: list[Proc]) -> list[list[Proc]]:
+    """`procs` cut into runs of neighbours of one role (the `covfleet` subcommand each runs:
+    bridge, bridge -> one group); the other services stay one per group, in order. Only the
+    bridges are many of one role (one per robot)."""
+    groups: list[list[Proc]] = []
+    for p in procs:
+        role = p.args[0] if p.args else None
+        if groups and role == "bridge" and groups[-1][0].args[:1] == ("bridge",):
+            groups[-1].append(p)
         else:
-            groups.append([name])
+            groups.append([p])
     return groups
 
 
