@@ -2,6 +2,7 @@
 poses on the bus at the recording's own pace, stamped as a camera would stamp them."""
 from __future__ import annotations
 
+import contextlib
 import statistics
 import threading
 import time
@@ -80,22 +81,33 @@ def test_a_recorded_video_is_replayed_at_its_own_pace(tmp_path):
         assert abs(p.x - truth_x[seq]) < 0.005 and abs(p.y - 0.1) < 0.005, (seq, p.x, p.y)
 
 
-def test_sim_truth_with_a_robot_the_lab_does_not_list_is_not_fatal(tmp_path):
-    """The synthetic source draws the simulator's truth; a robot in it that the lab file does
-    not list (a sim started with another lab file) is dropped and counted, and the tracker
-    keeps publishing the robots it knows."""
+@contextlib.contextmanager
+def synthetic_tracker(tmp_path, name: str):
+    """A router, a bus and `covfleet tracker` on the synthetic source of a one-robot lab `name`:
+    (bus, the sim-truth publisher, the tracker's Proc, r0's poses as they arrive)."""
     lab = synthetic_lab(tmp_path, n_robots=1, width=640, height=480, marker_size=0.15)
-    port = free_port()
-    lab_file = write_lab(tmp_path, "trk2", port, extra=_tracker_lab_toml(lab, "synthetic"))
+    lab_file = write_lab(tmp_path, name, free_port(), extra=_tracker_lab_toml(lab, "synthetic"))
     router = start_router(lab_file)
     poses: list[RobotPose] = []
     bus = open_bus(load_lab(lab_file))
     tracker = None
     try:
-        bus.subscribe(pose_key("trk2", "r0"), RobotPose, lambda msg, _k: poses.append(msg))
-        truth_pub = bus.publisher(truth_key("trk2"), TruePoses)
+        bus.subscribe(pose_key(name, "r0"), RobotPose, lambda msg, _k: poses.append(msg))
+        truth_pub = bus.publisher(truth_key(name), TruePoses)
         tracker = Proc(covfleet("tracker", "--config", str(lab_file), "--log-level", "INFO"))
+        yield bus, truth_pub, tracker, poses
+    finally:
+        if tracker is not None:
+            tracker.terminate()
+        bus.close()
+        router.terminate()
 
+
+def test_sim_truth_with_a_robot_the_lab_does_not_list_is_not_fatal(tmp_path):
+    """The synthetic source draws the simulator's truth; a robot in it that the lab file does
+    not list (a sim started with another lab file) is dropped and counted, and the tracker
+    keeps publishing the robots it knows."""
+    with synthetic_tracker(tmp_path, "trk2") as (bus, truth_pub, tracker, poses):
         def publish_and_see_pose() -> bool:
             truth_pub.put(TruePoses(stamp=time.time_ns(), poses=[
                 TruePose(robot="r0", x=0.2, y=-0.1, theta=0.5), TruePose(robot="ghost", x=0.0, y=0.0, theta=0.0)]))
@@ -113,11 +125,6 @@ def test_sim_truth_with_a_robot_the_lab_does_not_list_is_not_fatal(tmp_path):
         assert 0 <= c["ours_to_sent_us_p50"] <= c["capture_to_sent_us_p50"] <= c["capture_to_sent_us_p99"]
         assert c["render_us_p50"] + c["detect_us_p50"] <= c["capture_to_sent_us_p99"]
         assert "'ghost'" in "".join(tracker.stderr)
-    finally:
-        if tracker is not None:
-            tracker.terminate()
-        bus.close()
-        router.terminate()
     seen = [p for p in poses if not p.predicted]
     assert abs(seen[-1].x - 0.2) < 0.005 and abs(seen[-1].y + 0.1) < 0.005
     assert all(p.sent is not None and p.sent >= p.stamp for p in poses)  # put after the frame's capture
@@ -169,18 +176,7 @@ def test_a_stalled_simulator_truth_stops_the_synthetic_camera_instead_of_freezin
     draws again once the truth is back."""
     from services.tracker.service import TRUTH_MAX_AGE
 
-    lab = synthetic_lab(tmp_path, n_robots=1, width=640, height=480, marker_size=0.15)
-    port = free_port()
-    lab_file = write_lab(tmp_path, "trk3", port, extra=_tracker_lab_toml(lab, "synthetic"))
-    router = start_router(lab_file)
-    poses: list[RobotPose] = []
-    bus = open_bus(load_lab(lab_file))
-    tracker = None
-    try:
-        bus.subscribe(pose_key("trk3", "r0"), RobotPose, lambda msg, _k: poses.append(msg))
-        truth_pub = bus.publisher(truth_key("trk3"), TruePoses)
-        tracker = Proc(covfleet("tracker", "--config", str(lab_file), "--log-level", "INFO"))
-
+    with synthetic_tracker(tmp_path, "trk3") as (bus, truth_pub, tracker, poses):
         def put_truth() -> None:
             truth_pub.put(TruePoses(stamp=time.time_ns(), poses=[TruePose(robot="r0", x=0.2, y=-0.1, theta=0.5)]))
 
@@ -202,8 +198,3 @@ def test_a_stalled_simulator_truth_stops_the_synthetic_camera_instead_of_freezin
         t_back = time.time_ns()
         assert wait_until(lambda: put_truth() or any(p.stamp > t_back and not p.predicted for p in poses),
                           timeout=10, interval=0.02), "no pose once the truth was back"
-    finally:
-        if tracker is not None:
-            tracker.terminate()
-        bus.close()
-        router.terminate()
