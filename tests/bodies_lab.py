@@ -49,6 +49,7 @@ class BodiesLab:
         self.closest_pair: tuple[str, str] | None = None
         self.wall_closest = math.inf     # m: smallest clearance of a true body from the wall
         self._stop = threading.Event()
+        self._publisher: threading.Thread | None = None
         self.killed: set[str] = set()
 
     # -- life cycle ------------------------------------------------------------
@@ -76,7 +77,8 @@ class BodiesLab:
             loop.wait_alive({"recorder/main", "sim/main", "tracker/main", *(f"bridge/{r}" for r in self.ids)})
             if self.planner:
                 loop.start_service("planner")
-            threading.Thread(target=self._publish_targets, daemon=True).start()
+            self._publisher = threading.Thread(target=self._publish_targets, daemon=True)
+            self._publisher.start()
         except BaseException:
             self.__exit__(None, None, None)
             raise
@@ -84,6 +86,8 @@ class BodiesLab:
 
     def __exit__(self, *exc) -> None:
         self._stop.set()
+        if self._publisher is not None:  # done with its publishers before the bus closes them
+            self._publisher.join(5.0)
         if self.loop.monitor is not None:
             self.loop.monitor.close()
             self.loop.monitor = None
