@@ -56,6 +56,31 @@ def test_dense_envelope_gives_the_flat_reference_pieces(agents, scheme):
     """polar_envelope's dense small-n path (every crossing cuts, (n, K) tables) and the flat
     reference path (pruned crossings, segment bookkeeping) find the same pieces: same owners
     and rows, corners within 1e-12 rad, so the masses and laws agree to rounding."""
+    _check_dense_against_flat(agents, scheme)
+
+
+def _team(x0: float, y0: float, radii) -> list[Agent]:
+    """a0 at (x0, y0), a1..a4 and a6.. at the origin, a5 at (0.25, 0): hypothesis' shrunk teams."""
+    pos = [(x0, y0)] + [(0.0, 0.0)] * 4 + [(0.25, 0.0)] + [(0.0, 0.0)] * (len(radii) - 6)
+    return [Agent(f"a{k}", p, sensing_radius=R) for k, (p, R) in enumerate(zip(pos, radii))]
+
+
+def test_dense_envelope_gives_the_flat_pieces_where_its_extra_cuts_cluster():
+    """Teams found by hypothesis (seed 12): a0 1.9e-13 m off the line of a5 and four agents
+    coincident at the origin.  a0's power lines against them are near-parallel with w ≈ 0 near
+    ψ = ±π/2 (they cross far outside its disk), so the dense path's unpruned crossings fall
+    within a few 1e-12 rad of each other and of the even angle π/2; dropping each sub-1e-12
+    sliver once left a 1.2e-12 rad gap that split a piece (owners differed) or moved a piece's
+    end by 1.05e-12 / 1.5e-12 rad.  Such runs of slivers send the dense path to the flat one."""
+    y = 1.93118743232078e-13
+    for team in (_team(0.0625, -y, [0.25, 0.25, 0.25, 0.25, 0.234375, 0.25, 0.25, 0.25, 0.25, 0.21875]),
+                 _team(0.0625, y, [0.25, 0.25, 0.25, 0.25, 0.234375, 0.125]),
+                 _team(0.125, y, [0.25, 0.25, 0.25, 0.25, 0.1875, 0.1875])):
+        _check_dense_against_flat(team, "power")
+
+
+def _check_dense_against_flat(agents, scheme):
+    """The dense and the flat envelope of the agents' cells: the same pieces, masses and laws."""
     from common.coverage.density import UNIFORM
     from common.coverage.disk import envelope as geo
     from common.coverage.disk.cells import DiskCells, disk_cells

@@ -206,6 +206,14 @@ def polar_envelope(cons: PolarConstraints, n: int, samples: int = 8, dense: bool
         rows_max = int(row_count.max())
         if rows_max <= _DENSE_ROWS:
             return _dense_envelope(cons, n, samples, row_count, row_start, rows_max)
+    return _flat_envelope(cons, n, samples, row_count, row_start)
+
+
+def _flat_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.ndarray,
+                   row_start: np.ndarray) -> PolarPieces:
+    """polar_envelope's flat reference path, on owner-sorted rows (row_count / row_start per owner)."""
+    owner = cons.owner
+    C = len(owner)
     # All pairs of rows of the same owner: a < b.
     later = (row_start[owner] + row_count[owner] - np.arange(C) - 1) if C else np.zeros(0, np.int64)
     ra, k = _segments(later)
@@ -295,7 +303,9 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     calls whatever the row counts.  Differences from the flat path, none in the result: every
     pair's two crossing angles cut (no pruning of crossings that cannot be on the envelope, and
     pairs with no crossing or with a padding row give harmless extra cuts), since extra cuts
-    only split pieces that the merge below joins again (same rows, same even-angle bin).
+    only split pieces that the merge below joins again (same rows, same even-angle bin) — unless
+    they cluster into a run of slivers wider than 1e-12 rad (degenerate teams, see below): the
+    flat path then.
     rows: optionally cons' (α, β, γ) as one (C, 3) table (the caller's, saves two scatters)."""
     owner = cons.owner
     col = np.arange(len(owner)) - row_start[owner]
@@ -328,6 +338,22 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     np.mod(cut, TWO_PI, out=cut)
     ang.sort(axis=1)
     p0, p1 = ang[:, :-1], ang[:, 1:]
+    width = p1 - p0
+    wide = width > 1e-12
+    # Pieces of at most 1e-12 rad are dropped, as in the flat path.  In degenerate teams the extra
+    # cuts cluster (an agent 1e-13 m off the line of four coincident ones: near-parallel lines
+    # crossing far outside the disk, seven cuts within 1.2e-12 rad): a run of such slivers wider
+    # than 1e-12 rad in all leaves a gap that splits a piece, or moves a piece's end off the flat
+    # path's cut.  Where a run spans more (each cut minus the start of its run, the last cut
+    # after a wide piece, or the even angle 0 that starts every row): the flat path.  Only
+    # looked for when some sliver exceeds 4e-15 rad (a few ulps of 2π, which usual teams have):
+    # at most 2·120 + 1 cuts (16 rows) of such rounding slivers span < 1e-12.
+    if np.count_nonzero(width > 4e-15) != np.count_nonzero(wide):
+        run = np.where(wide, p1, 0.0)
+        np.maximum.accumulate(run, axis=1, out=run)
+        np.subtract(p1, run, out=run)
+        if np.maximum.reduce(run, axis=None) > 1e-12:
+            return _flat_envelope(cons, n, samples, row_count, row_start)
     mid = p0 + p1
     mid *= 0.5
     # w as (n, K, pieces): the reductions over an owner's rows then run along long contiguous
@@ -350,7 +376,7 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
         feasible = w_hi > 0
         hi_col = w.argmax(axis=1)
         lo_col = None
-    feasible &= p1 - p0 > 1e-12
+    feasible &= wide
     # Merge neighbouring feasible pieces with the same rows inside one even-angle bin (as
     # _merge_pieces, on one integer key per piece: owner, bin, lo, hi).
     base_key, bin_factor = _piece_keys(n, K, samples, ang.shape[1])
