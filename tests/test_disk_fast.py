@@ -240,10 +240,17 @@ def _check_branch_vertices(agents) -> int:
         M = np.stack([T0, -T1], axis=-1)               # P0 + u T0 = P1 + w T1
         uw = np.linalg.solve(M, (P1 - P0)[..., None])[..., 0]
         meet = P0 + uw[:, :1] * T0
-        # nearly parallel tangents (tiny pieces) cost the plain solve ~eps/Δτ of precision
-        step = abs(tau1 - tau0) / s
-        err = np.abs(v[1:] - meet).max()
-        assert err <= 1e-9 + 1e-15 / max(step, 1e-300), (piece, err, step)
+        # The plain solve of nearly parallel tangents is ill-conditioned: rounding of ~1e-16 m in
+        # where each line lies (P0, P1 are within 1 m of the origin) moves their meet by about
+        # 1e-16 / sin θ along them, θ the angle between the two tangents.  θ is not Δτ: on a
+        # nearly straight branch (|a| ≪ b) the tangent turns by ~(|a|/b) Δτ (seed 36: a = −2 mm,
+        # b = 0.16 m, Δτ = 6.4e-9, sin θ = 8e-11, the solve 3.9e-7 m off the vertex, which is the
+        # tangents' meet (a cosh m, b sinh m)/cosh h to 1e-16 m in float64 and in long double).
+        # So 1e-9 m plus 10x that rounding: still ~1e-9 m where the tangents turn by 1e-3 or more.
+        sin_theta = np.abs(T0[:, 0] * T1[:, 1] - T0[:, 1] * T1[:, 0]) / (np.hypot(*T0.T) * np.hypot(*T1.T))
+        err = np.abs(v[1:] - meet).max(axis=1)
+        bound = 1e-9 + 1e-15 / np.maximum(sin_theta, 1e-300)
+        assert (err <= bound).all(), (piece, err.max(), sin_theta[np.argmax(err / bound)])
     return concave_count
 
 
@@ -286,3 +293,15 @@ def test_branch_ring_vertices_on_seeded_awgv_teams_include_concave_pieces():
         agents = [a for a in agents if REGION.signed_distance(a.position) > 0.01]  # inside Ω
         concave += _check_branch_vertices(agents)
     assert concave >= 20, concave
+
+
+def test_branch_ring_vertices_on_a_nearly_straight_concave_branch():
+    """The team hypothesis found (seed 36): a3's concave piece on a0's branch (a = −2 mm,
+    b = 0.16 m: nearly straight) spans Δτ = 6.4e-9, so its two tangents differ by 8e-11 rad
+    and the reference's plain 2x2 solve lands 3.9e-7 m off their meet; the vertex is the meet
+    (to 1e-16 m, against the closed form in long double) and passes the bound scaled by 1/sin θ."""
+    agents = [Agent("a0", (-0.40258814110093183, 0.2974764740427531), sensing_radius=0.33203125),
+              Agent("a1", (0.0, 0.0), sensing_radius=0.25),
+              Agent("a2", (0.002411858899068201, 0.3987264740427531), sensing_radius=0.25),
+              Agent("a3", (-0.5, 0.0), sensing_radius=0.3359375)]
+    assert _check_branch_vertices(agents) >= 1
