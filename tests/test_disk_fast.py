@@ -175,7 +175,8 @@ def _check_branch_vertices(agents) -> int:
     The piece's τ span comes from where its end rays (ψ0, ψ1 from q_i) meet the branch, and
     its vertices at τ_k = τ0 + k Δτ/s (s splits, Δτ/s ≤ 0.08) must be: on convex pieces
     (a > 0) the branch points P(τ_k), k < s; on concave ones (a < 0) P(τ0), then for k ≥ 1 the
-    meeting point of the tangents at τ_(k−1) and τ_k, found by a plain 2x2 solve.  Every
+    meeting point of the tangents at τ_(k−1) and τ_k, P(τ_(k−1)) + tanh(h) T(τ_(k−1)) (Cramer's
+    rule in closed form), and by a plain 2x2 solve where the tangents turn enough.  Every
     vertex must also lie on the cell's side of the branch (never inside the neighbour's cell),
     and the star rings pieces_to_rings publishes must be exactly these vertices.
     Returns the number of concave pieces checked."""
@@ -237,20 +238,30 @@ def _check_branch_vertices(agents) -> int:
             continue
         concave_count += 1
         P0, P1, T0, T1 = point(grid[:-1]), point(grid[1:]), tangent(grid[:-1]), tangent(grid[1:])
-        M = np.stack([T0, -T1], axis=-1)               # P0 + u T0 = P1 + w T1
-        uw = np.linalg.solve(M, (P1 - P0)[..., None])[..., 0]
-        meet = P0 + uw[:, :1] * T0
-        # The plain solve of nearly parallel tangents is ill-conditioned: rounding of ~1e-16 m in
-        # where each line lies (P0, P1 are within 1 m of the origin) moves their meet by about
-        # 1e-16 / sin θ along them, θ the angle between the two tangents.  θ is not Δτ: on a
-        # nearly straight branch (|a| ≪ b) the tangent turns by ~(|a|/b) Δτ (seed 36: a = −2 mm,
-        # b = 0.16 m, Δτ = 6.4e-9, sin θ = 8e-11, the solve 3.9e-7 m off the vertex, which is the
-        # tangents' meet (a cosh m, b sinh m)/cosh h to 1e-16 m in float64 and in long double).
-        # So 1e-9 m plus 10x that rounding: still ~1e-9 m where the tangents turn by 1e-3 or more.
+        # Cramer's rule for P0 + u T0 = P1 + w T1 with its cross products in closed form (the
+        # branch's identities: (P1 − P0) × T1 = −2ab sinh² h, T0 × T1 = −ab sinh 2h, h = Δτ/2s)
+        # gives u = tanh h: the meet P0 + tanh(h) T0, well conditioned however flat the branch.
+        h = 0.5 * (grid[1:] - grid[:-1])
+        err = np.abs(v[1:] - (P0 + np.tanh(h)[:, None] * T0)).max()
+        assert err <= 1e-9, (piece, err)
+        # And the plain 2x2 solve, where it means something.  It is ill-conditioned for nearly
+        # parallel tangents: rounding of ~1e-16 m in where each line lies (P0, P1 within 1 m of
+        # the origin) moves their meet by ~1e-16 / sin θ along them, θ the angle between them.
+        # θ is not Δτ: on a nearly straight branch (|a| ≪ b) the tangent turns by ~(|a|/b) Δτ
+        # (seed 36: a = −2 mm, b = 0.16 m, Δτ = 6.4e-9, sin θ = 8e-11, the solve 3.9e-7 m off
+        # the vertex, which is the meet to 1e-16 m in float64 and in long double; seed 5: a of
+        # 1e-17 m, parallel tangents in floating point, a singular matrix).  So 1e-9 m plus 10x
+        # that rounding, ~1e-9 m where the tangents turn by 1e-3 or more, and only where
+        # sin θ ≥ 1e-9 (the bound there ≤ 2e-6 m; below it the closed form above checks alone).
         sin_theta = np.abs(T0[:, 0] * T1[:, 1] - T0[:, 1] * T1[:, 0]) / (np.hypot(*T0.T) * np.hypot(*T1.T))
-        err = np.abs(v[1:] - meet).max(axis=1)
-        bound = 1e-9 + 1e-15 / np.maximum(sin_theta, 1e-300)
-        assert (err <= bound).all(), (piece, err.max(), sin_theta[np.argmax(err / bound)])
+        turns = sin_theta >= 1e-9
+        if turns.any():
+            M = np.stack([T0[turns], -T1[turns]], axis=-1)               # P0 + u T0 = P1 + w T1
+            uw = np.linalg.solve(M, (P1[turns] - P0[turns])[..., None])[..., 0]
+            meet = P0[turns] + uw[:, :1] * T0[turns]
+            err = np.abs(v[1:][turns] - meet).max(axis=1)
+            bound = 1e-9 + 1e-15 / sin_theta[turns]
+            assert (err <= bound).all(), (piece, err.max(), sin_theta[turns][np.argmax(err / bound)])
     return concave_count
 
 
@@ -304,4 +315,16 @@ def test_branch_ring_vertices_on_a_nearly_straight_concave_branch():
               Agent("a1", (0.0, 0.0), sensing_radius=0.25),
               Agent("a2", (0.002411858899068201, 0.3987264740427531), sensing_radius=0.25),
               Agent("a3", (-0.5, 0.0), sensing_radius=0.3359375)]
+    assert _check_branch_vertices(agents) >= 1
+
+
+def test_branch_ring_vertices_where_the_tangents_are_parallel_in_floating_point():
+    """The team hypothesis found (seed 5): a0 and a3's radii differ by one ulp, so their branch
+    has a ≈ 1e-17 m (a straight line in all but name) and a concave side whose consecutive
+    tangents are parallel in floating point: the plain 2x2 solve raised LinAlgError (singular
+    matrix).  The vertices are checked against the closed-form meet (and the cell's side)."""
+    agents = [Agent("a0", (0.125, 0.0), sensing_radius=0.08),
+              Agent("a1", (0.0, 0.0), sensing_radius=0.09375),
+              Agent("a2", (0.002411858899068201, 0.3987264740427531), sensing_radius=0.25),
+              Agent("a3", (0.0, 0.0625), sensing_radius=0.08000000000000002)]
     assert _check_branch_vertices(agents) >= 1
