@@ -71,11 +71,17 @@ def test_dense_envelope_gives_the_flat_pieces_where_its_extra_cuts_cluster():
     ψ = ±π/2 (they cross far outside its disk), so the dense path's unpruned crossings fall
     within a few 1e-12 rad of each other and of the even angle π/2; dropping each sub-1e-12
     sliver once left a 1.2e-12 rad gap that split a piece (owners differed) or moved a piece's
-    end by 1.05e-12 / 1.5e-12 rad.  Such runs of slivers send the dense path to the flat one."""
+    end by 1.05e-12 / 1.5e-12 rad.  The last team (seed 102, 400 examples): a1 1e-12 m off the
+    line of a0 and seven coincident agents, slivers spanning 8.9e-13 rad before ψ = π, so two
+    pieces' ends within 1e-12 rad but a8's mass 1.06e-13 m² short.  Slivers above a few ulps
+    send the dense path to the flat one."""
     y = 1.93118743232078e-13
+    last = [Agent("a0", (0.0, -0.125), sensing_radius=0.3359375), Agent("a1", (1e-12, 0.25), sensing_radius=0.1875)]
+    last += [Agent(f"a{k}", (0.0, 0.0), sensing_radius=0.25) for k in range(2, 8)]
+    last += [Agent("a8", (0.0, 0.0), sensing_radius=0.34375)]
     for team in (_team(0.0625, -y, [0.25, 0.25, 0.25, 0.25, 0.234375, 0.25, 0.25, 0.25, 0.25, 0.21875]),
                  _team(0.0625, y, [0.25, 0.25, 0.25, 0.25, 0.234375, 0.125]),
-                 _team(0.125, y, [0.25, 0.25, 0.25, 0.25, 0.1875, 0.1875])):
+                 _team(0.125, y, [0.25, 0.25, 0.25, 0.25, 0.1875, 0.1875]), last):
         _check_dense_against_flat(team, "power")
 
 

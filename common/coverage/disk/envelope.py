@@ -304,8 +304,7 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     pair's two crossing angles cut (no pruning of crossings that cannot be on the envelope, and
     pairs with no crossing or with a padding row give harmless extra cuts), since extra cuts
     only split pieces that the merge below joins again (same rows, same even-angle bin) — unless
-    they cluster into a run of slivers wider than 1e-12 rad (degenerate teams, see below): the
-    flat path then.
+    they cut slivers of 4e-15 to 1e-12 rad (degenerate teams, see below): the flat path then.
     rows: optionally cons' (α, β, γ) as one (C, 3) table (the caller's, saves two scatters)."""
     owner = cons.owner
     col = np.arange(len(owner)) - row_start[owner]
@@ -342,18 +341,12 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     wide = width > 1e-12
     # Pieces of at most 1e-12 rad are dropped, as in the flat path.  In degenerate teams the extra
     # cuts cluster (an agent 1e-13 m off the line of four coincident ones: near-parallel lines
-    # crossing far outside the disk, seven cuts within 1.2e-12 rad): a run of such slivers wider
-    # than 1e-12 rad in all leaves a gap that splits a piece, or moves a piece's end off the flat
-    # path's cut.  Where a run spans more (each cut minus the start of its run, the last cut
-    # after a wide piece, or the even angle 0 that starts every row): the flat path.  Only
-    # looked for when some sliver exceeds 4e-15 rad (a few ulps of 2π, which usual teams have):
-    # at most 2·120 + 1 cuts (16 rows) of such rounding slivers span < 1e-12.
+    # crossing far outside the disk, seven cuts within 1.2e-12 rad): dropping those slivers
+    # leaves a gap that splits a piece, or moves a piece's end off the flat path's cut (by up to
+    # 9e-13 rad seen, 1e-13 m² of a cell's mass).  Any sliver above 4e-15 rad (a few ulps of 2π,
+    # the rounding slivers usual teams have; 241 cuts of them span < 1e-12): the flat path.
     if np.count_nonzero(width > 4e-15) != np.count_nonzero(wide):
-        run = np.where(wide, p1, 0.0)
-        np.maximum.accumulate(run, axis=1, out=run)
-        np.subtract(p1, run, out=run)
-        if np.maximum.reduce(run, axis=None) > 1e-12:
-            return _flat_envelope(cons, n, samples, row_count, row_start)
+        return _flat_envelope(cons, n, samples, row_count, row_start)
     mid = p0 + p1
     mid *= 0.5
     # w as (n, K, pieces): the reductions over an owner's rows then run along long contiguous
