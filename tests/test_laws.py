@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 import shapely
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from common.coverage.types import Agent
@@ -162,15 +162,35 @@ def _hook_signs(agents):
     return np.array(out)
 
 
+def _tangency_signs(agents, scheme):
+    """sign(dist(q_i, ∂Ω) − ρ_i) per agent and sign(d_ij − (ρ_i + ρ_j)), sign(d_ij − |ρ_i − ρ_j|)
+    per pair, ρ the disk that limits the cells (R, or R − r for AWGV): where a disk starts or
+    stops crossing ∂Ω, or two disks start or stop overlapping or nesting."""
+    q, R, r = arrays(agents)
+    rho = R - r if scheme == "awgv" else R
+    edge = [np.sign(REGION.signed_distance((float(x), float(y))) - k) for (x, y), k in zip(q, rho)]
+    d = np.hypot(*(q[:, None, :] - q[None, :, :]).transpose(2, 0, 1))
+    i, j = np.triu_indices(len(agents), 1)
+    return np.concatenate([edge, np.sign(d[i, j] - (rho[i] + rho[j])), np.sign(d[i, j] - np.abs(rho[i] - rho[j]))])
+
+
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
 @given(disk_team(min_n=3, max_n=6), st.sampled_from(["power", "awgv"]))
+@example([Agent("a0", (0.0, 0.15234375), sensing_radius=0.23380179706865645),  # seed 1: a0 leaves an edge
+          Agent("a1", (0.0, 0.25), sensing_radius=0.125), Agent("a2", (0.21875, 0.0), sensing_radius=0.140625)],
+         "power")
 def test_H_never_decreases_along_a_trajectory(agents, scheme):
     """Gradient ascent with the region constraint: H is non-decreasing for small steps
     (capped at 2 mm).  Starts are generic: at coincident agents with a_ij = 0 < a_ji the
     AWGV objective itself jumps.  An AWGV run is cut where some pair crosses c_ij = |a_ij|:
     there the neighbour's neutral hole appears with unbounded slope (its width grows like
     sqrt(c − |a|)), so H is not Lipschitz and any finite step across it loses a little H
-    (in continuous time the law stops the agent on that boundary instead)."""
+    (in continuous time the law stops the agent on that boundary instead).  Any run is cut
+    likewise where a disk starts or stops crossing ∂Ω, overlapping or nesting in another
+    (_tangency_signs): the cap or lens there has area ~ε^(3/2), so H's gradient changes like
+    sqrt(ε) and a 2 mm step across loses a little H though the gradient is right (seed 1:
+    a0's disk 9e-5 m across an edge, its chord term 0.013 gone 0.13 mm into a 0.65 mm step,
+    H 3.9e-6 m² down; the directional derivative matched u·Δq to 0.2 % at 1e-3 of the step)."""
     # start inside Ω_i^s: projecting an agent in is a jump, not a small step
     start = constrain_step(REGION, agents, np.zeros((len(agents), 2)), 0.0)
     agents = [Agent(a.id, (float(p[0]), float(p[1])), sensing_radius=a.sensing_radius, uncertainty=a.uncertainty)
@@ -178,8 +198,11 @@ def test_H_never_decreases_along_a_trajectory(agents, scheme):
     assume_generic(agents, scheme)
     H = []
     signs = _hook_signs(agents)
+    tangency = _tangency_signs(agents, scheme)
     for _ in range(30):
         if scheme == "awgv" and (_hook_signs(agents) != signs).any():
+            break
+        if (_tangency_signs(agents, scheme) != tangency).any():
             break
         state = coverage_step(scheme, REGION, agents, full_cells=False)
         H.append(state.H)
