@@ -56,6 +56,37 @@ def test_dense_envelope_gives_the_flat_reference_pieces(agents, scheme):
     """polar_envelope's dense small-n path (every crossing cuts, (n, K) tables) and the flat
     reference path (pruned crossings, segment bookkeeping) find the same pieces: same owners
     and rows, corners within 1e-12 rad, so the masses and laws agree to rounding."""
+    _check_dense_against_flat(agents, scheme)
+
+
+def _team(x0: float, y0: float, radii) -> list[Agent]:
+    """a0 at (x0, y0), a1..a4 and a6.. at the origin, a5 at (0.25, 0): hypothesis' shrunk teams."""
+    pos = [(x0, y0)] + [(0.0, 0.0)] * 4 + [(0.25, 0.0)] + [(0.0, 0.0)] * (len(radii) - 6)
+    return [Agent(f"a{k}", p, sensing_radius=R) for k, (p, R) in enumerate(zip(pos, radii))]
+
+
+def test_dense_envelope_gives_the_flat_pieces_where_its_extra_cuts_cluster():
+    """Teams found by hypothesis (seed 12): a0 1.9e-13 m off the line of a5 and four agents
+    coincident at the origin.  a0's power lines against them are near-parallel with w ≈ 0 near
+    ψ = ±π/2 (they cross far outside its disk), so the dense path's unpruned crossings fall
+    within a few 1e-12 rad of each other and of the even angle π/2; dropping each sub-1e-12
+    sliver once left a 1.2e-12 rad gap that split a piece (owners differed) or moved a piece's
+    end by 1.05e-12 / 1.5e-12 rad.  The last team (seed 102, 400 examples): a1 1e-12 m off the
+    line of a0 and seven coincident agents, slivers spanning 8.9e-13 rad before ψ = π, so two
+    pieces' ends within 1e-12 rad but a8's mass 1.06e-13 m² short.  Slivers above a few ulps
+    send the dense path to the flat one."""
+    y = 1.93118743232078e-13
+    last = [Agent("a0", (0.0, -0.125), sensing_radius=0.3359375), Agent("a1", (1e-12, 0.25), sensing_radius=0.1875)]
+    last += [Agent(f"a{k}", (0.0, 0.0), sensing_radius=0.25) for k in range(2, 8)]
+    last += [Agent("a8", (0.0, 0.0), sensing_radius=0.34375)]
+    for team in (_team(0.0625, -y, [0.25, 0.25, 0.25, 0.25, 0.234375, 0.25, 0.25, 0.25, 0.25, 0.21875]),
+                 _team(0.0625, y, [0.25, 0.25, 0.25, 0.25, 0.234375, 0.125]),
+                 _team(0.125, y, [0.25, 0.25, 0.25, 0.25, 0.1875, 0.1875]), last):
+        _check_dense_against_flat(team, "power")
+
+
+def _check_dense_against_flat(agents, scheme):
+    """The dense and the flat envelope of the agents' cells: the same pieces, masses and laws."""
     from common.coverage.density import UNIFORM
     from common.coverage.disk import envelope as geo
     from common.coverage.disk.cells import DiskCells, disk_cells
@@ -150,7 +181,8 @@ def _check_branch_vertices(agents) -> int:
     The piece's τ span comes from where its end rays (ψ0, ψ1 from q_i) meet the branch, and
     its vertices at τ_k = τ0 + k Δτ/s (s splits, Δτ/s ≤ 0.08) must be: on convex pieces
     (a > 0) the branch points P(τ_k), k < s; on concave ones (a < 0) P(τ0), then for k ≥ 1 the
-    meeting point of the tangents at τ_(k−1) and τ_k, found by a plain 2x2 solve.  Every
+    meeting point of the tangents at τ_(k−1) and τ_k, P(τ_(k−1)) + tanh(h) T(τ_(k−1)) (Cramer's
+    rule in closed form), and by a plain 2x2 solve where the tangents turn enough.  Every
     vertex must also lie on the cell's side of the branch (never inside the neighbour's cell),
     and the star rings pieces_to_rings publishes must be exactly these vertices.
     Returns the number of concave pieces checked."""
@@ -212,13 +244,30 @@ def _check_branch_vertices(agents) -> int:
             continue
         concave_count += 1
         P0, P1, T0, T1 = point(grid[:-1]), point(grid[1:]), tangent(grid[:-1]), tangent(grid[1:])
-        M = np.stack([T0, -T1], axis=-1)               # P0 + u T0 = P1 + w T1
-        uw = np.linalg.solve(M, (P1 - P0)[..., None])[..., 0]
-        meet = P0 + uw[:, :1] * T0
-        # nearly parallel tangents (tiny pieces) cost the plain solve ~eps/Δτ of precision
-        step = abs(tau1 - tau0) / s
-        err = np.abs(v[1:] - meet).max()
-        assert err <= 1e-9 + 1e-15 / max(step, 1e-300), (piece, err, step)
+        # Cramer's rule for P0 + u T0 = P1 + w T1 with its cross products in closed form (the
+        # branch's identities: (P1 − P0) × T1 = −2ab sinh² h, T0 × T1 = −ab sinh 2h, h = Δτ/2s)
+        # gives u = tanh h: the meet P0 + tanh(h) T0, well conditioned however flat the branch.
+        h = 0.5 * (grid[1:] - grid[:-1])
+        err = np.abs(v[1:] - (P0 + np.tanh(h)[:, None] * T0)).max()
+        assert err <= 1e-9, (piece, err)
+        # And the plain 2x2 solve, where it means something.  It is ill-conditioned for nearly
+        # parallel tangents: rounding of ~1e-16 m in where each line lies (P0, P1 within 1 m of
+        # the origin) moves their meet by ~1e-16 / sin θ along them, θ the angle between them.
+        # θ is not Δτ: on a nearly straight branch (|a| ≪ b) the tangent turns by ~(|a|/b) Δτ
+        # (seed 36: a = −2 mm, b = 0.16 m, Δτ = 6.4e-9, sin θ = 8e-11, the solve 3.9e-7 m off
+        # the vertex, which is the meet to 1e-16 m in float64 and in long double; seed 5: a of
+        # 1e-17 m, parallel tangents in floating point, a singular matrix).  So 1e-9 m plus 10x
+        # that rounding, ~1e-9 m where the tangents turn by 1e-3 or more, and only where
+        # sin θ ≥ 1e-9 (the bound there ≤ 2e-6 m; below it the closed form above checks alone).
+        sin_theta = np.abs(T0[:, 0] * T1[:, 1] - T0[:, 1] * T1[:, 0]) / (np.hypot(*T0.T) * np.hypot(*T1.T))
+        turns = sin_theta >= 1e-9
+        if turns.any():
+            M = np.stack([T0[turns], -T1[turns]], axis=-1)               # P0 + u T0 = P1 + w T1
+            uw = np.linalg.solve(M, (P1[turns] - P0[turns])[..., None])[..., 0]
+            meet = P0[turns] + uw[:, :1] * T0[turns]
+            err = np.abs(v[1:][turns] - meet).max(axis=1)
+            bound = 1e-9 + 1e-15 / sin_theta[turns]
+            assert (err <= bound).all(), (piece, err.max(), sin_theta[turns][np.argmax(err / bound)])
     return concave_count
 
 
@@ -261,3 +310,27 @@ def test_branch_ring_vertices_on_seeded_awgv_teams_include_concave_pieces():
         agents = [a for a in agents if REGION.signed_distance(a.position) > 0.01]  # inside Ω
         concave += _check_branch_vertices(agents)
     assert concave >= 20, concave
+
+
+def test_branch_ring_vertices_on_a_nearly_straight_concave_branch():
+    """The team hypothesis found (seed 36): a3's concave piece on a0's branch (a = −2 mm,
+    b = 0.16 m: nearly straight) spans Δτ = 6.4e-9, so its two tangents differ by 8e-11 rad
+    and the reference's plain 2x2 solve lands 3.9e-7 m off their meet; the vertex is the meet
+    (to 1e-16 m, against the closed form in long double) and passes the bound scaled by 1/sin θ."""
+    agents = [Agent("a0", (-0.40258814110093183, 0.2974764740427531), sensing_radius=0.33203125),
+              Agent("a1", (0.0, 0.0), sensing_radius=0.25),
+              Agent("a2", (0.002411858899068201, 0.3987264740427531), sensing_radius=0.25),
+              Agent("a3", (-0.5, 0.0), sensing_radius=0.3359375)]
+    assert _check_branch_vertices(agents) >= 1
+
+
+def test_branch_ring_vertices_where_the_tangents_are_parallel_in_floating_point():
+    """The team hypothesis found (seed 5): a0 and a3's radii differ by one ulp, so their branch
+    has a ≈ 1e-17 m (a straight line in all but name) and a concave side whose consecutive
+    tangents are parallel in floating point: the plain 2x2 solve raised LinAlgError (singular
+    matrix).  The vertices are checked against the closed-form meet (and the cell's side)."""
+    agents = [Agent("a0", (0.125, 0.0), sensing_radius=0.08),
+              Agent("a1", (0.0, 0.0), sensing_radius=0.09375),
+              Agent("a2", (0.002411858899068201, 0.3987264740427531), sensing_radius=0.25),
+              Agent("a3", (0.0, 0.0625), sensing_radius=0.08000000000000002)]
+    assert _check_branch_vertices(agents) >= 1
