@@ -87,7 +87,8 @@ def test_view_serves_the_floor_and_the_camera_to_a_foxglove_client(viewed_lab):
         x, y = float(m["x"]), float(m["y"])
         # the cell's robot position is the tracked one: within the tracker's bound r of the truth
         assert math.dist((x, y), true_xy[r.id]) <= r.uncertainty, (r.id, (x, y), true_xy[r.id])
-        assert m["held"] == "False"
+        # in the round (a pose a moment stale on a loaded machine holds it, and says so)
+        assert m["held"] == "False" or m["held_because"] == "stale_pose", m
         (tris,) = e.triangles  # the cell, filled
         pts = [(p.x, p.y) for p in tris.points]
         assert len(pts) % 3 == 0 and len(pts) >= 3

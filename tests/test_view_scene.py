@@ -40,7 +40,7 @@ def snapshot(held_r2: bool = False) -> CoverageSnapshot:
     return CoverageSnapshot(stamp=T0 + 2_000_000_000, seq=3, scheme="awgv", H=0.5, Hr=40.0, Ha=90.0, step_duration=0.01,
                             plan_round=4, robots=[RobotCell(robot="r1", cell=CELL1, x=-0.5, y=0.0, guaranteed_radius=0.27),
                                                   RobotCell(robot="r2", cell=CELL2, x=0.5, y=0.5, guaranteed_radius=0.27,
-                                                            held=held_r2)])
+                                                            held=held_r2, held_because="stale_pose" if held_r2 else None)])
 
 
 def test_a_planner_step_becomes_the_floor_scene_and_the_coverage_row():
@@ -62,7 +62,8 @@ def test_a_planner_step_becomes_the_floor_scene_and_the_coverage_row():
         assert area == pytest.approx(truth.area, rel=1e-9)  # the fill is the cell, hole left out
         assert all(truth.buffer(1e-9).covers(Point(pts[k])) for k in range(len(pts)))
     assert r2.triangles[0].color.a < 0.5 and r2.triangles[0].color.r == pytest.approx(0.6)  # held: grey
-    assert "held" in r2.texts[0].text and "stopped: stale_pose" in r2.texts[0].text
+    assert "(held: stale_pose)" in r2.texts[0].text and "stopped: stale_pose" in r2.texts[0].text
+    assert {m.key: m.value for m in r2.metadata}["held_because"] == "stale_pose"
     assert r1.texts[0].text == "r1"
     trail = [l for l in r1.lines if len(l.colors) == 5]
     assert trail and trail[0].colors[0].a < trail[0].colors[-1].a  # fading: oldest faint

@@ -335,7 +335,9 @@ class SceneBuilder:
                               metadata=[fg.KeyValuePair(key="reason", value=r.reason),
                                         fg.KeyValuePair(key="x", value=f"{cx:.4f}"),
                                         fg.KeyValuePair(key="y", value=f"{cy:.4f}"),
-                                        fg.KeyValuePair(key="held", value=str(bool(cell is not None and cell.held)))])
+                                        fg.KeyValuePair(key="held", value=str(bool(cell is not None and cell.held))),
+                                        fg.KeyValuePair(key="held_because",
+                                                        value=(cell.held_because or "") if cell is not None else "")])
 
     def _body_entity(self, rid: str, r: _Robot, ts: fg.Timestamp) -> fg.SceneEntity:
         """The robot's body and heading arrow in its own frame, so it moves with /tf at pose rate."""
