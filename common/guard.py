@@ -545,6 +545,9 @@ KEEP_RIGHT = False        # the in-QP veer (superseded by detour_point; kept swi
 HELD_V = 0.02              # m/s: slower than this, a robot that wants to travel is held
 YIELD_COOLDOWN = 8.0       # s before it makes way for the same robot again (a parked one is gone round)
 STUCK_AFTER = 1.5          # s the guard has held a robot that wants to move before it counts as stuck
+# s without coming DETOUR_PROGRESS m nearer its target before a robot that is not held (it shuttles
+# to and fro between detours round different neighbours, at full speed) counts as stuck too
+STALLED_AFTER = 3.0
 YIELD_FOR = 2.0            # s a stuck robot backs away from the higher-priority robots near it
 WALL = "wall"              # yield_from entry: backing off from the wall
 WALL_NEAR = 0.1            # m of body clearance from the wall within which a held robot backs off it
@@ -571,6 +574,7 @@ class CollisionGuard:
         # progress towards the current target while detouring (_detour_allowed)
         self.progress_target: tuple[float, float] | None = None
         self.nearest = math.inf          # m: the nearest it has been to that target
+        self.progress_at = -math.inf     # s: when it last came DETOUR_PROGRESS m nearer (or got that target)
         # (neighbour, the robot's bearing from it, rad swept round it since the last progress)
         self.orbit: tuple[str, float, float] | None = None
         self.detour_given_up = False
@@ -583,6 +587,8 @@ class CollisionGuard:
         """The guarded command for now. With `target` and `law` (the feedback law, pose and
         point -> (v, ω)) a neighbour in the way is passed through detour_point."""
         nominal = (float(nominal[0]), float(nominal[1]))
+        if target is not None:
+            self._track_progress(now, pose, target)
         if target is not None and law is not None and USE_DETOUR and self._detour_allowed(now, pose, target, neighbours):
             w = detour_point(pose, target, self.body.reach, neighbours, self.region, self.limits.margin,
                              self.half_width)
@@ -624,7 +630,11 @@ class CollisionGuard:
             self.held_since = None
         elif self.held_since is None:
             self.held_since = now
-        elif now - self.held_since >= STUCK_AFTER and now >= self.yield_until:
+        # stuck: held for STUCK_AFTER s, or driving without getting nearer for STALLED_AFTER s (a
+        # four-way jam shuttles: every robot backs and fills between detours, none is ever held)
+        stalled = (target is not None and abs(nominal[0]) > 10 * STOPPED_V
+                   and now - self.progress_at >= STALLED_AFTER)
+        if ((self.held_since is not None and now - self.held_since >= STUCK_AFTER) or stalled) and now >= self.yield_until:
             # never for the neighbour that holds the target: backing off to come back changes
             # nothing (it made r2 dance in and out by r1 for a minute); it waits, blocked
             ahead = tuple(i for i in self._priority_near(pose, neighbours, moving=False)
@@ -639,6 +649,7 @@ class CollisionGuard:
                 self.yield_from = ahead
                 self.yield_until = now + YIELD_FOR
                 self.held_since = None
+                self.progress_at = self.yield_until   # its stall clock restarts once it has made way
                 self.counters["guard_yields"] += 1
         if res.status not in ("free", "blocked"):  # blocked: counted above
             self.counters[f"guard_{res.status}"] += 1
@@ -654,14 +665,7 @@ class CollisionGuard:
         0.45 m disc). It then goes straight, as near as the barrier allows, until the target
         changes or no disc holds it (counted guard_detours_given_up). Robots passing each
         other, or jammed far from their targets, keep their detours."""
-        key = (float(target[0]), float(target[1]))
-        dist = math.hypot(key[0] - float(pose[0]), key[1] - float(pose[1]))
         blocker = self._blocker(target, neighbours)
-        if key != self.progress_target:
-            self.progress_target, self.nearest, self.detour_given_up = key, dist, False
-            self.orbit = None
-        if dist < self.nearest - DETOUR_PROGRESS:
-            self.nearest, self.orbit = dist, None
         if blocker is None:
             self.orbit = None
             return True
@@ -677,6 +681,20 @@ class CollisionGuard:
             self.detour_given_up = True
             self.counters["guard_detours_given_up"] += 1
         return not self.detour_given_up
+
+    def _track_progress(self, now: float, pose: Sequence[float], target: Sequence[float]) -> None:
+        """The nearest the robot has come to `target` (floor frame, m) and when (s) it last came
+        DETOUR_PROGRESS m nearer; a new target starts afresh (and ends an orbit and a given-up
+        detour, _detour_allowed)."""
+        key = (float(target[0]), float(target[1]))
+        dist = math.hypot(key[0] - float(pose[0]), key[1] - float(pose[1]))
+        if key != self.progress_target:
+            self.progress_target, self.nearest, self.detour_given_up = key, dist, False
+            self.orbit = None
+            self.progress_at = now
+        if dist < self.nearest - DETOUR_PROGRESS:
+            self.nearest, self.orbit = dist, None
+            self.progress_at = now
 
     def _blocker(self, target: Sequence[float], neighbours: Sequence[Neighbour]) -> str | None:
         """The nearest neighbour whose clearance disc (the one detour_point goes round: this
