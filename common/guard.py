@@ -557,8 +557,10 @@ YIELD_SPEED = 0.15         # m/s of that retreat
 class CollisionGuard:
     """One robot's guard across commands: filter_command plus the deadlock rule that needs
     memory. A robot the guard has kept from moving for STUCK_AFTER s (a gridlock of three or
-    more, which the keep-right turn alone does not resolve) yields for YIELD_FOR s: it backs
-    away from every stuck-close neighbour that has priority over it (smaller id), so the
+    more, which the keep-right turn alone does not resolve), or that has driven for
+    STALLED_AFTER s without coming DETOUR_PROGRESS m nearer its target (a livelock: it shuttles
+    between detours round different neighbours and is never held), yields for YIELD_FOR s: it
+    backs away from every stuck-close neighbour that has priority over it (smaller id), so the
     highest-priority robot of a jam always gets through first. Times in seconds, caller's clock."""
 
     def __init__(self, robot_id: str, body: Body, region: Region | None, limits: GuardLimits) -> None:
