@@ -33,9 +33,11 @@ D_T = 0.02         # m: the target tolerance
 STEP = 0.01        # s: integration step
 
 
-def cross(delay: float, seconds: float) -> tuple[dict[str, float | None], float, float, dict[str, dict]]:
-    """The crossing for up to `seconds` s with neighbour poses `delay` s old; (robot -> s until
-    within D_T of its target or None, smallest body gap m, smallest wall clearance m, counters)."""
+def cross(delay: float, seconds: float, neighbour_v_max: float = V_MAX
+          ) -> tuple[dict[str, float | None], float, float, dict[str, dict]]:
+    """The crossing for up to `seconds` s with neighbour poses `delay` s old, each neighbour
+    assumed able to reach neighbour_v_max m/s; (robot -> s until within D_T of its target or
+    None, smallest body gap m, smallest wall clearance m, counters)."""
     ids = sorted(CROSS)
     limits = GuardLimits(v_max=CAP, omega_max=math.radians(100), period=PERIOD, decel=DECEL)
     guards = {r: CollisionGuard(r, AMIGO, REGION, limits) for r in ids}
@@ -73,7 +75,7 @@ def cross(delay: float, seconds: float) -> tuple[dict[str, float | None], float,
                     stamp, p = seen(j, now - delay)
                     older, p0 = seen(j, stamp - SPEED_BASELINE)
                     speed = min(V_MAX, math.dist(p[:2], p0[:2]) / (stamp - older)) if stamp > older else V_MAX
-                    travel = neighbour_travel(now - stamp, speed, V_MAX, POSE_TIMEOUT, DECEL)
+                    travel = neighbour_travel(now - stamp, speed, neighbour_v_max, POSE_TIMEOUT, DECEL)
                     neighbours.append(Neighbour(j, AMIGO, p, UNCERTAINTY + travel, speed))
             res = guards[r].command(now, poses[r], UNCERTAINTY, law(poses[r], CROSS_TARGETS[r]), neighbours,
                                     CROSS_TARGETS[r], law)
@@ -110,3 +112,44 @@ def test_a_four_way_crossing_dissolves_and_every_robot_arrives_without_contact(d
     assert gap > 0.02 and wall > 0, (gap, wall)
     assert all(t is not None for t in arrived.values()), (arrived, counters)
     assert sum(c["guard_yields"] for c in counters.values()) > 0, counters
+
+
+def test_a_late_crossing_dissolves_when_the_neighbours_are_bounded_by_the_fleets_speed_cap():
+    """Poses 0.4 s late (the loopback lab under load): a neighbour that may reach v_max = 1 m/s
+    is inflated by 0.12 m where the fleet's cap of 0.1 m/s bounds it at 0.04 m. Bounded so, the
+    crossing dissolves as at no delay; assumed able to reach v_max, it takes more than twice as
+    long (82-86 s here) or never dissolves (0.5 s: inside 120 s, none arrived)."""
+    arrived, gap, wall, counters = cross(0.4, ARRIVAL_BOUND, neighbour_v_max=CAP)
+    print(f"\n0.4 s late, neighbours at most {CAP} m/s: arrived after {arrived} s, gap {gap:.3f} m")
+    assert gap > 0.02 and wall > 0, (gap, wall)
+    assert all(t is not None and t < 50.0 for t in arrived.values()), (arrived, counters)
+
+
+def test_the_bridge_guard_bounds_a_neighbour_by_the_fleets_speed_cap_when_the_lab_sets_decel():
+    """With bridge.decel in the lab file every bridge caps its guarded commands at the same
+    decel · stop_margin, and a neighbour's reach grows at most that fast; without it (each robot
+    brakes at its own TRANSDECEL) only v_max bounds it, as before."""
+    import time
+
+    from common.files.lab import parse_lab, stop_margin
+    from common.wire.messages import RobotPose
+    from services.robot_bridge.guard import BridgeGuard
+
+    robots = [{"id": "r1", "marker": 1}, {"id": "r2", "marker": 2}]
+    now = time.time_ns()
+    got = {}
+    for decel in (None, 0.5):
+        lab = parse_lab({"region": {"vertices": EXPERIMENT_REGION_VERTICES}, "robots": robots,
+                         **({"bridge": {"decel": decel}} if decel else {})})
+        guard = BridgeGuard(lab, "r1")
+        for k in (3, 0):   # at rest
+            guard.on_pose(RobotPose(stamp=now - k * 100_000_000, seq=1, robot="r2", x=0.4, y=0.6, theta=0.0,
+                                    uncertainty=0.032, marker=2))
+        (nb,) = guard.neighbours(now + 3_000_000_000)
+        got[decel] = nb.inflation - 0.032, stop_margin(lab)
+    travel, _ = got[None]
+    assert travel == pytest.approx(0.125 + 0.25)       # 1 m/s² for 0.5 s, then braking at 0.5 m/s² from 0.5 m/s
+    travel, margin = got[0.5]
+    cap = 0.5 * margin                                 # 0.1 m/s
+    assert cap == pytest.approx(0.1)
+    assert travel == pytest.approx(cap * 0.5 + cap * cap / (2 * 0.5))   # at the cap for 0.5 s, then braking

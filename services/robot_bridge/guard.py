@@ -3,9 +3,10 @@ filtered by common/guard.py before it reaches the robot.
 
 Neighbours come from the tracker's poses of every robot (robot/*/pose). Each is inflated by its
 uncertainty bound r_j and by how far it can have moved since its capture stamp: from its speed
-over its recent poses, accelerating at most at NEIGHBOUR_ACCEL and never faster than v_max,
-until its own bridge finds that pose stale (bridge.pose_timeout, the stale-pose rule) and brakes
-it at the AmigoBot's deceleration (neighbour_travel). A robot of the lab never seen at all could
+over its recent poses, accelerating at most at NEIGHBOUR_ACCEL and never faster than the
+fastest its bridge drives it (neighbour_v_max), until its own bridge finds that pose stale
+(bridge.pose_timeout, the stale-pose rule) and brakes it at the AmigoBot's deceleration
+(neighbour_travel). A robot of the lab never seen at all could
 be anywhere: the guard then lets nothing drive ("collision_guard").
 Times are wall-clock ns, as the message stamps.
 """
@@ -18,7 +19,7 @@ from dataclasses import replace
 
 from common.bodies import Body
 from common.guard import CollisionGuard, GuardLimits, Neighbour
-from common.files.lab import LabConfig
+from common.files.lab import LabConfig, stop_margin
 from common.wire.messages import RobotPose
 from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error
 from services.robot_bridge.safety import BridgeController, DriveDecision, predict_pose
@@ -46,6 +47,20 @@ def neighbour_travel(age: float, speed: float, v_max: float, pose_timeout: float
     return reach
 
 
+def neighbour_v_max(lab: LabConfig) -> float:
+    """The fastest (m/s) any bridge of the lab drives its robot forward or back. Every bridge caps
+    its guarded commands (drive, turn, teleop, the guard's own retreats) at decel · stop_margin,
+    the dead-planner cap (BridgeGuard.apply); with the lab's bridge.decel that is one number for
+    the whole fleet. Without it each bridge brakes at its own robot's TRANSDECEL, unknown here:
+    then only v_max bounds a neighbour. Under load poses arrive late, and a neighbour driving at
+    0.1 m/s that may reach v_max = 1 m/s is inflated by 0.12 m at 0.4 s where the cap of 0.1 m/s
+    bounds it at 0.04 m: enough to hold a four-way crossing jammed (tests/test_guard_crossing.py)."""
+    b = lab.bridge
+    if b.decel:
+        return min(b.v_max, b.decel * stop_margin(lab))
+    return b.v_max
+
+
 class BridgeGuard:
     """One bridge's view of the other robots and its guard (see the module docstring)."""
 
@@ -55,6 +70,7 @@ class BridgeGuard:
         self.uncertainty = me.uncertainty
         self.v_max = lab.bridge.v_max
         self.settings = lab.bridge
+        self.neighbour_v_max = neighbour_v_max(lab)
         # one Body object per footprint (the guard's tables are made once per body, and a fleet
         # of one footprint is one batch)
         shared: dict[tuple, Body] = {}
@@ -116,7 +132,7 @@ class BridgeGuard:
         if len(newest) < len(self.others):   # its keys are robots of self.others
             return None
         out = []
-        v_max, timeout, decel = self.v_max, self.settings.pose_timeout, self.neighbour_decel
+        v_max, timeout, decel = self.neighbour_v_max, self.settings.pose_timeout, self.neighbour_decel
         for rid in self.others:              # the lab's order
             stamp, body, pose, unc, speed = newest[rid]
             age = max(0.0, (now_ns - stamp - offset_ns) / 1e9)
