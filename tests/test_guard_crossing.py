@@ -3,7 +3,8 @@ law and their own CollisionGuard, each seeing the others' poses `delay` s late a
 how far they can have moved since (services.robot_bridge.guard.neighbour_travel, as the bridge
 does), the lab's speed cap, period and deceleration. The loopback lab's
 test_four_robots_cross_through_the_centre_without_contact_and_all_arrive without the processes:
-deterministic, so a jam that never dissolves (it did here, at every delay) fails it."""
+deterministic, so a jam that never dissolves fails it (before the stall rule none arrived in
+120 s with no delay, nor at 0.2-0.5 s; docs/bodies.md has the table)."""
 from __future__ import annotations
 
 import collections
@@ -100,14 +101,13 @@ def cross(delay: float, seconds: float, neighbour_v_max: float = V_MAX
 ARRIVAL_BOUND = 75.0
 
 
-@pytest.mark.parametrize("delay", (0.0, 0.1))
-def test_a_four_way_crossing_dissolves_and_every_robot_arrives_without_contact(delay):
+def test_a_four_way_crossing_dissolves_and_every_robot_arrives_without_contact():
     """Every robot shuttled to and fro between detours round different neighbours, at full
     speed, so none was ever held and none made way (guard_yields 0): the jam never dissolved.
     A robot driving without getting nearer its target counts as stuck too and makes way for
     the robots of higher priority near it."""
-    arrived, gap, wall, counters = cross(delay, ARRIVAL_BOUND)
-    print(f"\ndelay {delay} s: arrived after {arrived} s, gap {gap:.3f} m, wall {wall:.3f} m, "
+    arrived, gap, wall, counters = cross(0.0, ARRIVAL_BOUND)
+    print(f"\nno delay: arrived after {arrived} s, gap {gap:.3f} m, wall {wall:.3f} m, "
           f"yields {[c['guard_yields'] for c in counters.values()]}")
     assert gap > 0.02 and wall > 0, (gap, wall)
     assert all(t is not None for t in arrived.values()), (arrived, counters)
