@@ -107,6 +107,40 @@ def test_small_team_rows_give_the_general_paths_cells(agents, scheme, crowd):
 
 
 @SETTINGS
+@given(disk_team(min_n=1, max_n=8), st.sampled_from(["power", "awgv"]), st.sampled_from([1.0, 0.2, 0.02]),
+       st.booleans())
+def test_python_rows_equal_the_numpy_row_tables(agents, scheme, squeeze, twin):
+    """_solve_small's plain-Python rows (very small teams) and its (n, m + n) numpy tables give
+    bit-identical rows, pieces, pairs and empty cells, and both give up (None) on the same teams.
+    squeeze 0.02 empties AWGV cells (|a| ≥ c) and puts agents behind power lines; twin makes
+    the first two agents coincide (both must defer to the general path)."""
+    from common.coverage.disk.cells import _arrays, _solve_small
+
+    agents = [Agent(a.id, (squeeze * a.position[0], squeeze * a.position[1]), sensing_radius=a.sensing_radius,
+                    uncertainty=a.uncertainty) for a in agents]
+    if twin and len(agents) > 1:
+        agents[1] = Agent(agents[1].id, agents[0].position, sensing_radius=agents[1].sensing_radius,
+                          uncertainty=agents[1].uncertainty)
+    q, R, r = _arrays(agents)
+    Rg = R - r if scheme == "awgv" else R
+    by_python = _solve_small(scheme, REGION, q, R, r, Rg, Rg.copy(), 8, python=True)
+    by_tables = _solve_small(scheme, REGION, q, R, r, Rg, Rg.copy(), 8, python=False)
+    assert (by_python is None) == (by_tables is None)
+    if twin and len(agents) > 1:
+        assert by_python is None
+    if by_python is None:
+        return
+    for f in ("owner", "lower", "alpha", "beta", "gamma", "kind", "other"):
+        a, b = getattr(by_python.pieces.constraints, f), getattr(by_tables.pieces.constraints, f)
+        assert a.dtype == b.dtype and np.array_equal(a, b), f
+    for f in ("owner", "psi0", "psi1", "hi", "lo"):
+        assert np.array_equal(getattr(by_python.pieces, f), getattr(by_tables.pieces, f)), f
+    for k in (0, 1):
+        assert np.array_equal(by_python.pairs[k], by_tables.pairs[k])
+    assert np.array_equal(by_python.empty, by_tables.empty)
+
+
+@SETTINGS
 @given(disk_team(min_n=1, max_n=10), st.sampled_from(["power", "awgv"]))
 def test_one_pass_uniform_integrals_equal_the_per_piece_references(agents, scheme):
     """envelope.uniform_integrals (areas, arc and branch fluxes from one evaluation of the

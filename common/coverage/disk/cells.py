@@ -309,13 +309,104 @@ def _small_layout(n: int, m: int, pair_kind: int):
     return partner, kind, other, upper, owner, template
 
 
-def _solve_small(scheme, region, q, R, r, Rg, radius, samples) -> DiskCells | None:
+_PYTHON_ROWS = 96  # candidate rows n (m + n) up to which _solve_small builds them in plain Python (n ≤ 6 in a 9-gon: measured faster)
+
+
+def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q: np.ndarray, R: np.ndarray,
+                 r: np.ndarray, Rg: np.ndarray, radius: np.ndarray):
+    """_solve_small's rows for a very small team, one candidate at a time in Python floats:
+    the same rows in the same order with bit-identical values (the same IEEE operations in the
+    same order; the two numpy reductions whose rounding Python's math would not reproduce, the
+    edge slacks q @ n and the pair distances hypot, stay in numpy).  At n = 3 (36 candidates)
+    this is ~50 µs against ~130 µs for the ~45 numpy calls of the tables.
+
+    Returns (constraints, rows (C, 3) α β γ in 1/m, row count per owner (n,), pairs i < j of
+    neighbours, empty (n,) bool), or None for coincident agents (the general path's rules)."""
+    n = len(q)
+    slack_rows = (offsets[None, :] - q @ normals.T).tolist()   # (n, m) m, + inside
+    nx, ny = normals[:, 0].tolist(), normals[:, 1].tolist()
+    qx, qy = q[:, 0].tolist(), q[:, 1].tolist()
+    # every ordered pair (i, j ≠ i) in _small_layout's partner order: j > i ascending, then j < i
+    order = [(i, (i + t) % n) for i in range(n) for t in range(1, n)]
+    dxs = [qx[j] - qx[i] for i, j in order]
+    dys = [qy[j] - qy[i] for i, j in order]
+    dist = np.hypot(dxs, dys).tolist() if order else []
+    if dist and min(dist) < _EPS_COINCIDENT:
+        return None
+    Rl, rl, Rgl, rad = R.tolist(), r.tolist(), Rg.tolist(), radius.tolist()
+    R2 = [x * x for x in Rl]
+    power = scheme == "power"
+    pair_kind = geo.POWER if power else geo.HYPERBOLA
+    own: list[int] = []
+    low: list[bool] = []
+    abc: list[tuple[float, float, float]] = []
+    kind: list[int] = []
+    oth: list[int] = []
+    count: list[int] = []
+    pi: list[int] = []
+    pj: list[int] = []
+    empty = [x <= 0 for x in rad]
+    at = 0  # index into order / dist
+    for i in range(n):
+        start = len(own)
+        rad_i = rad[i]
+        for k, s in enumerate(slack_rows[i]):   # region edges n·x ≤ slack (as _solve_small)
+            if s < rad_i:
+                if abs(s) < _EPS_SLACK:
+                    s = _EPS_SLACK
+                own.append(i), low.append(s < 0.0), abc.append((0.0, nx[k] / s, ny[k] / s))
+                kind.append(geo.EDGE), oth.append(k)
+        for _ in range(n - 1):
+            j = order[at][1]
+            dx, dy, d = dxs[at], dys[at], dist[at]
+            at += 1
+            close = d < Rl[i] + Rl[j]
+            if close and j > i:
+                pi.append(i), pj.append(j)
+            if power:
+                ps = (d * d + R2[i] - R2[j]) / (2.0 * d)
+                if abs(ps) < _EPS_SLACK:
+                    ps = _EPS_SLACK
+                if close and ps < rad_i:
+                    scale = d * ps
+                    own.append(i), low.append(ps < 0.0), abc.append((0.0, dx / scale, dy / scale))
+                    kind.append(pair_kind), oth.append(j)
+                continue
+            c = 0.5 * d
+            a = 0.5 * (rl[i] + rl[j] - Rgl[i] + Rgl[j])   # awgv_semi_axis, same order
+            p = c * c - a * a
+            if abs(a) >= c or p <= 1e-14 * max(c * c, 1e-300):
+                if a > 0 and close:
+                    empty[i] = True   # H_ij empty, hence G_i
+                continue
+            if close and c - a < rad_i:
+                scale = 0.5 / p
+                own.append(i), low.append(False), abc.append((a * (2.0 * scale), dx * scale, dy * scale))
+                kind.append(pair_kind), oth.append(j)
+        if empty[i]:   # (an empty cell has no rows, not even its disk)
+            del own[start:], low[start:], abc[start:], kind[start:], oth[start:]
+        else:
+            own.append(i), low.append(False), abc.append((1.0 / rad_i, 0.0, 0.0))
+            kind.append(geo.DISK), oth.append(-1)
+        count.append(len(own) - start)
+    rows = np.array(abc, float).reshape(-1, 3)
+    fields = rows.T.copy()   # (contiguous fields for the laws' gathers)
+    cons = geo.PolarConstraints(np.array(own, np.int64), np.array(low, bool), fields[0], fields[1], fields[2],
+                                np.array(kind, np.int64), np.array(oth, np.int64))
+    return (cons, rows, np.array(count, np.int64), (np.array(pi, np.int64), np.array(pj, np.int64)),
+            np.array(empty, bool))
+
+
+def _solve_small(scheme, region, q, R, r, Rg, radius, samples, python: bool | None = None) -> DiskCells | None:
     """The r-limited cells of a few agents from (n, m + n) tables: every edge and every other
     agent is a column of each owner's row table (masked where it cannot bind), so the rows
     cost a fixed few dozen numpy calls instead of _solve's pair lists, concatenations and sort.
     The same rows in the same order as _solve with neighbour_pairs (the test compares them).
     None where the general path is needed: coincident agents (their special rules), or more
-    rows per agent than the dense envelope takes."""
+    rows per agent than the dense envelope takes.
+
+    python: None builds the rows in plain Python (_python_rows) for at most _PYTHON_ROWS
+    candidates, True always, False never (the tables below, which the test compares it with)."""
     n = len(q)
     normals, offsets = region.halfplanes
     m = len(offsets)
@@ -325,6 +416,19 @@ def _solve_small(scheme, region, q, R, r, Rg, radius, samples) -> DiskCells | No
         pair_kind = geo.HYPERBOLA
     else:
         raise ValueError(f"scheme must be 'power' or 'awgv', got {scheme!r}")
+    if python or (python is None and n * (m + n) <= _PYTHON_ROWS):
+        built = _python_rows(scheme, normals, offsets, q, R, r, Rg, radius)
+        if built is None:
+            return None
+        cons, rows, row_count, pairs, empty = built
+        K = int(max(row_count.tolist()))
+        if K > geo._DENSE_ROWS:
+            return None
+        if len(rows):
+            pieces = geo._dense_envelope(cons, n, samples, row_count, row_count.cumsum() - row_count, K, rows)
+        else:
+            pieces = geo.polar_envelope(cons, n, samples)
+        return DiskCells(scheme, True, q, radius, pieces, pairs, empty, r)
     partner, kind_col, other_tab, upper, owner_tab, template = _small_layout(n, m, pair_kind)
     qx, qy = q[:, 0], q[:, 1]
     dx = qx[partner] - qx[:, None]            # (n, n − 1): q_j − q_i, partner j of owner i
