@@ -336,7 +336,7 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     w = A + Bc * np.cos(mid)[:, None, :]   # summed in the flat path's order
     w += Gc * np.sin(mid)[:, None, :]
     lower = cons.lower
-    if lower.any():
+    if np.count_nonzero(lower):  # (count_nonzero: no Python-level wrapper, unlike .any())
         low = np.zeros((n, K, 1), bool)
         low[owner, col, 0] = lower
         w_up = np.where(low, -np.inf, w)
@@ -376,7 +376,11 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     last[-1] = True
     p_owner = feasible.nonzero()[0][first]
     hi = row_start[p_owner] + hi_col[feasible][first]
-    lo = np.full(len(p_owner), -1, np.int64) if lo_col is None else lo_col[feasible][first]
+    if lo_col is None:
+        lo = np.empty(len(p_owner), np.int64)  # (empty + fill: np.full is a Python wrapper)
+        lo.fill(-1)
+    else:
+        lo = lo_col[feasible][first]
     if lo_col is not None:
         lo = np.where(lo >= 0, row_start[p_owner] + lo, -1)
     return PolarPieces(p_owner, f0[first], f1[last], hi, lo, cons)
@@ -696,8 +700,8 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
         if uncertainty is not None:
             other = cons.other[hi[hyp]]
             on = uncertainty[owner[hyp]] + uncertainty[other] >= _PAIR_TIE
-            if not on.all():
-                on = np.flatnonzero(on)
+            if np.count_nonzero(on) < len(on):
+                on = on.nonzero()[0]
                 hyp, other, ex, a, b, c, tau0, tau1, sinh0, sinh1 = (
                     x[on] for x in (hyp, other, ex, a, b, c, tau0, tau1, sinh0, sinh1))
             if len(hyp):
@@ -852,8 +856,9 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     else:
         samples = splits
     # (_segments inline) which piece each vertex is on, and its place k in the piece
-    which = np.repeat(np.arange(P), samples)
-    k = np.arange(len(which)) - (np.cumsum(samples) - samples)[which]
+    # (the methods, not np.repeat / np.cumsum: those add a Python-level wrapper per call)
+    which = np.arange(P).repeat(samples)
+    k = np.arange(len(which)) - (samples.cumsum() - samples)[which]
     frac = k / splits[which]
     # every vertex first as a ray point t = 1/w(ψ) (exact for arcs and edges)
     psi = pieces.psi0[which] + dpsi[which] * frac
@@ -865,7 +870,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     np.multiply(t, sin_p, out=rel[:, 1])
     if any_hyp:
         on = hyp[which].nonzero()[0]
-        f = np.repeat(np.arange(len(hyp_idx)), samples[hyp_idx])  # the frame of each (pieces in order)
+        f = np.arange(len(hyp_idx)).repeat(samples[hyp_idx])  # the frame of each (pieces in order)
         # complex numbers x + iy, ey = i ex: B(τ) = (centre − q_i) + (a cosh τ + i b sinh τ) ex,
         # per piece first, then gathered per vertex
         E = np.ascontiguousarray(ex).view(complex)[:, 0]
@@ -873,7 +878,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
         fr = frac[on]
         meet = concave[which[on]]
         meet &= k[on] > 0
-        if meet.any():
+        if np.count_nonzero(meet):
             # on concave pieces vertex k ≥ 1 is the meeting point of the tangents at τ_(k−1)
             # and τ_k: the tangents x cosh τ / a − y sinh τ / b = 1 at m ∓ h meet at
             # (a cosh m, b sinh m) / cosh h, m their mid τ, h = Δτ / (2 splits) (exact, no
@@ -896,7 +901,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     gaps = np.add.reduceat(gap_after.astype(np.int64), first) - 1  # internal gaps per owner
     simple = (gaps == 0) & (pieces.psi0[first] <= 1e-12) & (pieces.psi1[stop - 1] >= TWO_PI - 1e-12)
     has_lo = pieces.lo >= 0
-    if has_lo.any():
+    if np.count_nonzero(has_lo):
         simple &= np.add.reduceat(has_lo.astype(np.int64), first) == 0
     vcount = np.add.reduceat(samples, first)
     simple &= vcount >= 3  # fewer vertices: no area
@@ -1007,7 +1012,7 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
         return out
     which, verts, rel, samples, first, stop, change, simple, vcount = _upper_vertices(pieces, origins, max_step)
     owners = pieces.owner[first]
-    if not simple.all():
+    if np.count_nonzero(simple) < len(simple):
         vstart = vcount.cumsum() - vcount
         for k in (~simple).nonzero()[0].tolist():
             out[int(owners[k])] = _lower_chain_ring(pieces, origins, which, verts, rel, int(first[k]), int(stop[k]),
@@ -1016,7 +1021,7 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
             return out
         take = np.repeat(simple, vcount)
         verts, rel, vcount, owners = verts[take], rel[take], vcount[simple], owners[simple]
-    vfirst = np.cumsum(vcount) - vcount
+    vfirst = vcount.cumsum() - vcount
     nxt = np.arange(1, len(rel) + 1)
     nxt[vfirst + vcount - 1] = vfirst  # each ring closes on its first vertex
     x, y = rel[:, 0], rel[:, 1]
