@@ -129,6 +129,27 @@ def test_constrain_step_never_leaves_the_shrunk_region(agents, dt, scheme, raw_u
             assert abs(along) < 1e-9
 
 
+@SETTINGS
+@given(disk_team(min_n=1, max_n=5), st.floats(0.001, 0.5),
+       st.lists(st.tuples(st.floats(-5, 5), st.floats(-5, 5)), min_size=5, max_size=5))
+def test_constrain_step_for_a_few_agents_equals_the_tables(agents, dt, raw_u):
+    """constrain_step's Python path for a few agents gives the (n, m) tables' positions bit for
+    bit, and defers to them (None) only when an agent is outside its shrunk region (agents within r_i of Ω's edge, which the team often has)."""
+    from common.coverage.laws import _constrain_few, _constrain_tables
+
+    u = np.array(raw_u[: len(agents)], float)
+    normals, offsets = REGION.halfplanes
+    few = _constrain_few(normals, offsets, agents, u, dt)
+    tables = _constrain_tables(REGION, agents, u, dt)
+    outside = [not REGION.shrunk(a.uncertainty).covers(shapely.Point(a.position)) for a in agents]
+    if few is None:
+        assert any(outside)
+    else:
+        assert np.array_equal(few, tables)
+        assert not any(REGION.shrunk(a.uncertainty).distance(shapely.Point(a.position)) > 1e-9 for a in agents)
+    assert np.array_equal(constrain_step(REGION, agents, u, dt), tables if few is None else few)
+
+
 def test_constrain_step_projects_an_outside_agent_in():
     agents = [Agent("out", (0.9, 0.0), sensing_radius=0.3, uncertainty=0.05)]
     new = constrain_step(REGION, agents, np.zeros((1, 2)), 0.1)

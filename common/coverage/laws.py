@@ -7,6 +7,7 @@ both return the CoverageState of common.coverage.types.
 """
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -37,12 +38,63 @@ def coverage_step(scheme: Scheme, region: Region, agents: Sequence[Agent], densi
 # ---------------------------------------------------------------------------------------
 # Region constraint (17)
 # ---------------------------------------------------------------------------------------
+_FEW_ROOMS = 48  # agents × edges up to which constrain_step runs in Python floats (n ≤ 5 in a 9-gon: measured faster)
+
+
+def _constrain_few(normals: np.ndarray, offsets: np.ndarray, agents: Sequence[Agent], u, dt: float) -> np.ndarray | None:
+    """constrain_step for a few agents inside their Ω_i^s: the (n, m) tables' two edge products
+    (q @ n and step @ n, numpy, so the same rounding) and then one (agent, edge) at a time in
+    Python floats, bit-identical to _constrain_tables (at n = 3 in a 9-gon ~16 µs against ~27 µs
+    for its ~20 numpy calls).  The same errors for a bad u; None where the tables are needed:
+    no agents, an agent that is not a plain (x, y, r) row, or one outside its Ω_i^s (the
+    projection)."""
+    try:  # the tables' own (x, y, r) table, so q @ n is computed on the same array
+        table = np.array([(*a.position, a.uncertainty) for a in agents], float)
+    except (TypeError, ValueError):
+        return None
+    n = len(agents)
+    if n == 0 or table.shape != (n, 3):
+        return None
+    q = table[:, :2]
+    step = dt * np.asarray(u, float).reshape(-1, 2)
+    if step.shape != q.shape:
+        raise ValueError(f"u: expected shape {q.shape}, got {np.asarray(u).shape}")
+    out = []
+    along = (q @ normals.T).tolist()        # (n, m) n_m·q_i
+    rates = (step @ normals.T).tolist()     # (n, m) outward speed per edge
+    for (x, y, r), (sx, sy), dots, speeds in zip(table.tolist(), step.tolist(), along, rates):
+        if not (math.isfinite(sx) and math.isfinite(sy)):
+            raise ValueError("u: contains non-finite values")
+        r = max(r, 0.0)
+        tau = 1.0
+        for c, dot, rate in zip(offsets.tolist(), dots, speeds):
+            room = (c - r) - dot                     # distance to the shrunk edge line (m)
+            if room < -1e-12:
+                return None                          # outside Ω_i^s: projected by the tables
+            if room < 0.0:
+                room = 0.0
+            if rate > room and room / rate < tau:    # crosses the line within the step
+                tau = room / rate
+        out.append((x + tau * sx, y + tau * sy))
+    return np.array(out)
+
+
 def constrain_step(region: Region, agents: Sequence[Agent], u: np.ndarray, dt: float) -> np.ndarray:
     """(17): new positions (n, 2) = q_i + dt·u_i kept inside Ω_i^s = Ω ⊖ disk(r_i) (metres).
 
     An agent inside Ω_i^s moves along its step and stops where it would cross ∂Ω_i^s; an
     agent already outside is first projected onto Ω_i^s (nearest point).  If Ω_i^s is
     empty (r_i larger than Ω's inradius) the agent stays where it is."""
+    normals, offsets = region.halfplanes
+    if len(agents) * len(offsets) <= _FEW_ROOMS:
+        few = _constrain_few(normals, offsets, agents, u, dt)
+        if few is not None:
+            return few
+    return _constrain_tables(region, agents, u, dt)
+
+
+def _constrain_tables(region: Region, agents: Sequence[Agent], u: np.ndarray, dt: float) -> np.ndarray:
+    """constrain_step from (n, m) tables of every agent and edge (any team; the projection)."""
     try:  # one (x, y, r) table for the usual team; anything odd is read field by field below
         table = np.array([(*a.position, a.uncertainty) for a in agents], float)
     except (TypeError, ValueError):
