@@ -312,6 +312,13 @@ def _small_layout(n: int, m: int, pair_kind: int):
 _PYTHON_ROWS = 96  # candidate rows n (m + n) up to which _solve_small builds them in plain Python (n ≤ 6 in a 9-gon: measured faster)
 
 
+@lru_cache(maxsize=64)
+def _pair_order(n: int) -> tuple[tuple[int, int], ...]:
+    """Every ordered pair (i, j ≠ i) in _small_layout's partner order: for each owner i the
+    agents j > i ascending, then j < i ascending (cached)."""
+    return tuple((i, (i + t) % n) for i in range(n) for t in range(1, n))
+
+
 def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q: np.ndarray, R: np.ndarray,
                  r: np.ndarray, Rg: np.ndarray, radius: np.ndarray):
     """_solve_small's rows for a very small team, one candidate at a time in Python floats:
@@ -326,8 +333,7 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     slack_rows = (offsets[None, :] - q @ normals.T).tolist()   # (n, m) m, + inside
     nx, ny = normals[:, 0].tolist(), normals[:, 1].tolist()
     qx, qy = q[:, 0].tolist(), q[:, 1].tolist()
-    # every ordered pair (i, j ≠ i) in _small_layout's partner order: j > i ascending, then j < i
-    order = [(i, (i + t) % n) for i in range(n) for t in range(1, n)]
+    order = _pair_order(n)
     dxs = [qx[j] - qx[i] for i, j in order]
     dys = [qy[j] - qy[i] for i, j in order]
     dist = np.hypot(dxs, dys).tolist() if order else []
