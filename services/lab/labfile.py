@@ -124,7 +124,6 @@ def write_sim_lab(out_dir: str | Path, *, robots: int = 3, name: str = "sim", sc
     Everything listens and connects on 127.0.0.1 only (the router on `router_port`, default a
     free one), with scouting off; the robots' serial ports are pty symlinks in out_dir/tty
     that `covfleet sim` creates."""
-    from services.robot_bridge.emulator import FlashSettings
     from services.tracker.synthetic import default_sim_tracker_setup
 
     if robots < 1:
@@ -146,10 +145,7 @@ def write_sim_lab(out_dir: str | Path, *, robots: int = 3, name: str = "sim", sc
         "name": name,
         "region": {"vertices": EXPERIMENT_REGION_VERTICES},
         "planner": {"scheme": scheme, "mode": mode},
-        # the emulated robots' braking (FLASH TRANSDECEL, 500 mm/s²), as their CONFIGpac says it,
-        # set for the fleet: every bridge then caps its speed at one known number, which bounds
-        # how far a neighbour can have driven since its (late) pose (neighbour_v_max)
-        "bridge": {"decel": FlashSettings().transdecel / 1000.0},
+        "bridge": {},
         "tracker": tracker,
         "network": {"mode": "client", "connect": [endpoint], "router_listen": [endpoint],
                     "multicast_scouting": False, "lease_ms": 3000},
