@@ -601,10 +601,12 @@ CROSS_TARGETS = {"r1": (0.45, 0.0), "r2": (-0.45, 0.0), "r3": (0.0, 0.40), "r4":
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(400)
 def test_four_robots_cross_through_the_centre_without_contact_and_all_arrive(tmp_path):
+    # liveness, not speed: 25-55 s here at load 4-11, but on a loaded CI machine most commands
+    # are stale-pose stops (docs/bodies.md), so the wait is generous
     with BodiesLab(tmp_path, CROSS, name="cross") as lab:
-        arrived = _drive_until_arrived(lab, CROSS_TARGETS, 120.0, "four-way crossing")
+        arrived = _drive_until_arrived(lab, CROSS_TARGETS, 240.0, "four-way crossing")
         assert lab.contact_count() == 0 and not lab.contacts
         assert lab.closest > 0
         assert all(t is not None for t in arrived.values()), f"not every robot arrived: {arrived}"
