@@ -278,3 +278,29 @@ def test_a_robot_held_short_of_its_point_is_homed_where_it_stands(monkeypatch):
     homed = [e for e in events if e.event == "homed"][-1]
     assert "r2 0.048 m" in homed.reason and "r1" not in homed.reason
     assert mgr.status()["home_points_short"] == 1
+
+
+def test_a_robot_within_dt_whose_bridge_never_says_arrived_still_turns_home(monkeypatch):
+    """Beside a neighbour the guard may let a robot creep at its point for ever, its bridge
+    saying "drive", never "arrived": within d_t for POINT_STALL s, it gets its pose target and
+    turns (seen in a full test run: 9 mm off, 2.2 rad to turn, homing for 60 s)."""
+    import services.planner.trial as trial
+
+    clock = [1000.0]
+    monkeypatch.setattr(trial.time, "monotonic", lambda: clock[0])
+    _lab, planner, mgr, events, _ = make()
+    feed(planner, {"r1": (-0.5, 0.0, 0.0), "r2": (0.5, 0.0, 0.0)})
+    assert mgr.handle(req("start", name="creep")).ok
+    period(planner, mgr)
+    assert mgr.handle(req("stop")).ok and mgr.handle(req("home")).ok
+    feed(planner, {"r1": (-0.5, 0.0, 0.0), "r2": (0.509, 0.0, 2.2)})
+    arrived(mgr, "r1")
+    mgr.on_cmd(WheelCommand(stamp=now_ns(), robot="r2", v=0.002, omega=0, left=1, right=1, reason="drive"))
+    out, _ = period(planner, mgr)
+    assert out["r2"].heading is None  # on its way, as far as its bridge says
+    clock[0] += trial.POINT_STALL + 0.5
+    out, _ = period(planner, mgr)
+    assert out["r2"].heading == pytest.approx(0.0) and mgr.handle(req("state")).state == "homing"
+    feed(planner, {"r1": (-0.5, 0.0, 0.0), "r2": (0.509, 0.0, 0.01)})  # turned
+    period(planner, mgr)
+    assert mgr.handle(req("state")).state == "homed" and mgr.status()["home_headings_abandoned"] == 0

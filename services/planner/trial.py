@@ -103,6 +103,7 @@ class TrialManager:
         self.turn_progress: dict[str, tuple[float, float]] = {}  # robot -> (smallest |heading error|, monotonic s)
         self.point_progress: dict[str, tuple[float, float]] = {}  # robot -> (smallest distance m, monotonic s)
         self.short: dict[str, float] = {}     # robot -> how far (m) short of its start point it was homed
+        self.at_point_since: dict[str, float] = {}  # robot -> monotonic s since it has been within d_t
         self.started_ns = 0
         self.who = ""
         self.marker_sent = False
@@ -292,6 +293,7 @@ class TrialManager:
         self.hold = targets
         self.hold_headings = {r: wrap_angle(float(home[r][2])) for r in targets if len(home[r]) > 2}
         self.turning, self.turn_progress, self.point_progress, self.short = set(), {}, {}, {}
+        self.at_point_since = {}
         self.state = "homing"
         self.publish_event(TrialEvent(stamp=now_ns(), trial=self.trial or "lab-file", event="home",
                                       who=req.who[:256], lab=self.lab.name, robots=sorted(targets),
@@ -338,10 +340,16 @@ class TrialManager:
 
         def home(r: str, x: float, y: float) -> bool:
             d = math.hypot(latest[r].x - x, latest[r].y - y) if r in latest else math.inf
-            if d <= tol and self.last_reason.get(r) == "arrived":
+            if d > tol:
+                self.at_point_since.pop(r, None)
+            else:
+                self.at_point_since.setdefault(r, now)
+            if d <= tol and (self.last_reason.get(r) == "arrived" or now - self.at_point_since[r] > POINT_STALL):
                 # its bridge stopped at the point: from now on the pose target, to turn in place there
                 # (sent while the robot is still on its way, the pose target law's last centimetres
-                # under tracker noise alternate facing the point and driving: seen in the loopback lab)
+                # under tracker noise alternate facing the point and driving: seen in the loopback lab).
+                # Or it has been within d_t for POINT_STALL s while its bridge still says "drive" (the
+                # guard lets it creep beside a neighbour, never to a stop): it turns there too
                 self.turning.add(r)
             elif d > RESUME_FACTOR * tol and r in self.turning:
                 # pushed off its point while turning: the collision guard found the turn in place
