@@ -45,16 +45,52 @@ def median(values):
     return statistics.median(values) if len(values) else float("nan")
 
 
-def lab_path_latency(seconds: float, robots: int) -> dict:
+def process_usage(pid: int) -> tuple[float, int]:
+    """(CPU s, wake-ups) of a process so far, over all its threads (Linux /proc): user + system
+    time, and voluntary context switches (each a sleep that something woke)."""
+    cpu, wakeups = 0.0, 0
+    tick = os.sysconf("SC_CLK_TCK")
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+            cpu += (int(fields[11]) + int(fields[12])) / tick  # utime, stime (fields 14, 15 of stat)
+            for line in (task / "status").read_text().splitlines():
+                if line.startswith("voluntary_ctxt_switches:"):
+                    wakeups += int(line.split()[1])
+        except (OSError, IndexError, ValueError):
+            continue  # a thread that ended meanwhile
+    return cpu, wakeups
+
+
+def renice_threads(pid: int, increment: int) -> None:
+    """Every thread of a process `increment` nicer than it is (Linux nice is per thread), so that
+    it waits behind the others for a core: an experiment on who the control path waits for."""
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            tid = int(task.name)
+            os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + increment))
+        except (OSError, ValueError):
+            continue
+
+
+def lab_path_latency(seconds: float, robots: int, renice: dict[str, int] | None = None) -> dict:
     """One loopback-lab run: per-message latencies (ms lists) from the recording, the tracker's and a
-    bridge's status counters, and the lab's camera."""
+    bridge's status counters, the lab's camera, and each service's CPU time and wake-ups over the run."""
     from common.wire.keys import status_key
     from common.runs import load_run
     from services.lab.up import LoopbackLab
 
     out = Path(tempfile.mkdtemp(prefix="covfleet-latency-"))
     with LoopbackLab(out, robots=robots, lab_name="latency", mode="continuous") as lab:
+        tracker_key = status_key("latency", "tracker", "main")
+        procs = {p.name: p.popen.pid for p in lab.fleet.procs}
+        procs["monitor (this process)"] = os.getpid()
+        frames0 = _frames(lab.monitor.bus.query_status(tracker_key))
+        for name, increment in (renice or {}).items():
+            renice_threads(procs[name], increment)
+        before = {name: process_usage(pid) for name, pid in procs.items()}
         lab.run(seconds, settle=1e9)  # continuous mode keeps the robots moving: no early stop
+        usage = {name: tuple(a - b for a, b in zip(process_usage(pid), before[name])) for name, pid in procs.items()}
         status = lab.monitor.bus.query_status(status_key("latency", "tracker", "main"))
         bridge = lab.monitor.bus.query_status(status_key("latency", "bridge", lab.lab.robots[0].id))
     run = load_run(out / "run.mcap")
@@ -75,7 +111,12 @@ def lab_path_latency(seconds: float, robots: int) -> dict:
     counters = {**(status[0].counters if status else {}),
                 **{f"bridge_{k}": v for k, v in (bridge[0].counters if bridge else {}).items()}}
     return {"whole": whole, "sent_to_written": sent_to_written, "sent_to_recorder": sent_to_recorder,
-            "capture_to_sent_rec": capture_to_sent, "counters": counters, "camera": lab.lab.tracker}
+            "capture_to_sent_rec": capture_to_sent, "counters": counters, "camera": lab.lab.tracker,
+            "usage": usage, "frames": _frames(status) - frames0}
+
+
+def _frames(status) -> int:
+    return status[0].counters.get("frames", 0) if status else 0
 
 
 ROWS = [  # key, label
@@ -91,6 +132,7 @@ ROWS = [  # key, label
     ("sent_to_recorder", "pose put -> received by the recorder (one hop through the router, per pose)"),
     ("sent_to_written", "pose put -> command bytes written (hop + bridge, per command)"),
     ("bridge", "bridge: pose received -> command bytes written"),
+    ("bridge_cpu", "bridge: its CPU time over the row above (the rest: waiting for a core)"),
     ("hop", "Zenoh hop tracker -> router -> bridge (the row above less the bridge's)"),
     ("ours", "**ours: tracker beyond render + detection, then hop + bridge (sum of the two medians)**"),
     ("whole_less", "whole path - render - detection (difference of medians, for comparison)"),
@@ -106,6 +148,7 @@ def summarise(r: dict) -> dict[str, tuple[float, float]]:
               "unaccounted"):
         out[k] = (ms(f"{k}_us_p50"), ms(f"{k}_us_p99"))
     out["bridge"] = (ms("bridge_received_to_written_us_p50"), ms("bridge_received_to_written_us_p99"))
+    out["bridge_cpu"] = (ms("bridge_received_to_written_cpu_us_p50"), ms("bridge_received_to_written_cpu_us_p99"))
     nan = float("nan")
     out["hop"] = (out["sent_to_written"][0] - out["bridge"][0], nan)
     ours_tracker = out["ours_to_sent"][0]
@@ -217,7 +260,10 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=1, help="lab runs; the table gives the median of the runs' medians")
     ap.add_argument("--cpu-frames", type=int, default=0,
                     help="instead of the lab: the tracker's share in CPU time over this many frames, before and now")
+    ap.add_argument("--renice", action="append", default=[], metavar="SERVICE=N",
+                    help="an experiment: that service's threads N nicer once started (e.g. recorder=9)")
     args = ap.parse_args()
+    renice = {k: int(v) for k, v in (item.split("=", 1) for item in args.renice)}
     if args.cpu_frames:
         rows = tracker_share_cpu(args.cpu_frames, args.robots)
         print(f"the tracker's share beyond detection, this thread's CPU time, {args.robots} robots, 1280x720, "
@@ -228,11 +274,13 @@ def main() -> None:
         for way, med, p90, last in rows:
             print(f"| {way} | {med:.3f} | {p90:.3f} | {last:.3f} |")
         return
-    runs, loads = [], []
+    runs, loads, usages, frames = [], [], [], []
     for k in range(args.repeat):
         loads.append(os.getloadavg())
-        r = lab_path_latency(args.seconds, args.robots)
+        r = lab_path_latency(args.seconds, args.robots, renice)
         runs.append(summarise(r))
+        usages.append(r["usage"])
+        frames.append(r["frames"])
         s = runs[-1]
         print(f"run {k + 1}/{args.repeat} ({time.strftime('%H:%M:%S', time.gmtime())} UTC, load average "
               f"{loads[-1][0]:.2f} at its start): {len(r['whole'])} pose-driven commands, whole {s['whole'][0]:.2f} ms, "
@@ -253,6 +301,22 @@ def main() -> None:
         row = f"| {label} | {_cell(median(meds))} | {_cell(median(p99s))} |"
         if many:
             row += " " + ", ".join(_cell(v) for v in meds) + " |"
+        print(row)
+    print()
+    print("each process over the run, per frame the tracker processed: CPU ms (user + system, all threads) and "
+          "wake-ups (voluntary context switches), median over the runs")
+    print()
+    print("| process | CPU ms per frame | wake-ups per frame |" + (" runs' CPU ms |" if many else ""))
+    print("|---|---|---|" + ("---|" if many else ""))
+    names = list(usages[0])
+    for name in names + ["all"]:
+        cpu = [(sum(u[n][0] for n in names) if name == "all" else u[name][0]) * 1e3 / max(1, f)
+               for u, f in zip(usages, frames)]
+        wake = [(sum(u[n][1] for n in names) if name == "all" else u[name][1]) / max(1, f)
+                for u, f in zip(usages, frames)]
+        row = f"| {name} | {median(cpu):.2f} | {median(wake):.1f} |"
+        if many:
+            row += " " + ", ".join(f"{v:.2f}" for v in cpu) + " |"
         print(row)
     print()
     print("bare Zenoh put -> callback between two processes: run bench/latency_zenoh.py")

@@ -91,13 +91,14 @@ class Bridge:
 
     # -- inputs ------------------------------------------------------------------
     def on_pose(self, pose: RobotPose, key: str) -> None:
-        received = time.perf_counter()
+        received, cpu = time.perf_counter(), time.thread_time()
         receive_ns = now_ns()
         with self.lock:
             kept = self.controller.on_pose(pose, receive_ns, time.monotonic())
         if kept:
             self.act()  # the command first; the bookkeeping below is off the path to the robot
             self.times.add("received_to_written", time.perf_counter() - received)
+            self.times.add("received_to_written_cpu", time.thread_time() - cpu)  # the rest: waiting for a core
             # capture -> here, by this clock (the sender's offset estimated, common/trust/clock.py)
             origin = self.controller.poses.origin(self.robot.id, receive_ns)
             self.times.add("capture_to_received", max(0.0, (receive_ns - origin) / 1e9))
