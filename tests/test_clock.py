@@ -44,6 +44,28 @@ def test_offset_spread_shows_a_clock_step_and_the_window_forgets_it():
     assert est.estimate(T0 + 100 * S).offset is None  # nothing in the window
 
 
+def test_offset_estimate_asked_again_is_what_a_fresh_estimator_computes():
+    # the estimate is remembered per sub-window until the next sample (a bridge asks ~7 times
+    # per pose): every answer must be the one computed from the samples there and then
+    import random
+    rng = random.Random(4)
+    est = OffsetEstimator(window=1.0, buckets=5)
+    samples: list[tuple[int, int]] = []
+    t = T0
+    for _ in range(600):
+        t += rng.choice((0, 1_000, 20_000_000, 150_000_000, 700_000_000))
+        if rng.random() < 0.4:
+            if rng.random() < 0.01:
+                t -= 3 * S  # the receiver's clock goes back: the window starts again
+            stamp = t - rng.randrange(0, 5_000_000)
+            est.add(t, stamp)
+            samples.append((t, stamp))
+        fresh = OffsetEstimator(window=1.0, buckets=5)
+        for rec, stamp in samples:
+            fresh.add(rec, stamp)
+        assert est.estimate(t) == est.estimate(t) == fresh.estimate(t)
+
+
 def test_origin_never_after_receipt_and_age_grows_from_arrival():
     assert origin_ns(T0 + 10 * S, T0, -S) == T0      # future stamp: aged from its arrival
     assert origin_ns(T0 - S, T0, S // 2) == T0 - S // 2

@@ -86,12 +86,16 @@ class OffsetEstimator:
         self.bucket_ns = max(1, int(window * NS_PER_S / buckets))
         self.buckets = buckets
         self._b: deque[list[int]] = deque()  # [bucket index, min delta, count], oldest first
+        # (sub-window index, estimate): the estimate changes only with a sample or when a
+        # sub-window expires, and a bridge asks for it ~7 times per pose (cleared by add)
+        self._memo: tuple[int, OffsetEstimate] | None = None
 
     def add(self, receive_ns: int, stamp: int) -> None:
         """One message of this sender received at receive_ns (receiver ns) with `stamp` (sender ns)."""
         delta = receive_ns - stamp
         idx = receive_ns // self.bucket_ns
         b = self._b
+        self._memo = None
         if b and b[-1][0] == idx:
             last = b[-1]
             if delta < last[1]:
@@ -109,15 +113,22 @@ class OffsetEstimator:
             self._b.popleft()
 
     def estimate(self, now_ns: int) -> OffsetEstimate:
-        self._expire(now_ns // self.bucket_ns)
+        idx = now_ns // self.bucket_ns
+        memo = self._memo
+        if memo is not None and memo[0] == idx:
+            return memo[1]   # no sample since, and the same sub-windows alive at idx
+        self._expire(idx)
         if not self._b:
-            return OffsetEstimate(None, None, 0)
-        mins = sorted(m for _, m, _ in self._b)
-        # how far the envelope sits below the typical sub-window's: a sender whose clock stepped
-        # (or a stream someone fed a forged stamp) shows here until most of the window agrees;
-        # a few congested sub-windows (higher minima) do not
-        spread = mins[(len(mins) - 1) // 2] - mins[0]
-        return OffsetEstimate(mins[0], spread, sum(c for _, _, c in self._b))
+            est = OffsetEstimate(None, None, 0)
+        else:
+            mins = sorted([m for _, m, _ in self._b])
+            # how far the envelope sits below the typical sub-window's: a sender whose clock stepped
+            # (or a stream someone fed a forged stamp) shows here until most of the window agrees;
+            # a few congested sub-windows (higher minima) do not
+            spread = mins[(len(mins) - 1) // 2] - mins[0]
+            est = OffsetEstimate(mins[0], spread, sum([c for _, _, c in self._b]))
+        self._memo = (idx, est)
+        return est
 
 
 def origin_ns(stamp: int, receive_ns: int, offset: int | None) -> int:

@@ -93,6 +93,9 @@ class BridgeController:
                          "estop_engage_stamp_future": 0, "estop_engage_stamp_out_of_range": 0,
                          "estop_release_not_engaged": 0, "estop_release_not_newer": 0, "estop_release_too_old": 0, "target_bad_heading": 0}
         self._at_point: tuple[float, float] | None = None  # pose target whose point was reached (x, y)
+        # (target, whether its point lies in target_area): a target is immutable and every pose
+        # of its period asks the same question (a shapely Point and covers() per command)
+        self._target_in_area: tuple[Target, bool] | None = None
 
     @property
     def pose(self) -> RobotPose | None:
@@ -208,7 +211,7 @@ class BridgeController:
         valid_until = target.valid_until + (t_est.offset or 0)  # the planner's clock -> this one
         if age_s(now_ns, t_origin) > self.settings.target_timeout or now_ns > valid_until:
             return stop("stale_target")
-        if self.target_area is not None and not self.target_area.covers(shapely.Point(target.x, target.y)):
+        if self.target_area is not None and not self._in_target_area(target):
             self.rejected["target_outside_region"] += 1
             return stop("region")
         x, y, theta = predict_pose(pose, now_ns, velocity, self.settings.pose_timeout, origin=origin)
@@ -236,6 +239,12 @@ class BridgeController:
             if next_margin < 0 and next_margin < now_margin:
                 return DriveDecision(0.0, omega, "region", pose_stamp, target_seq)
         return DriveDecision(v, omega, reason, pose_stamp, target_seq)
+
+    def _in_target_area(self, target: Target) -> bool:
+        known = self._target_in_area
+        if known is None or known[0] is not target:
+            known = self._target_in_area = (target, bool(self.target_area.covers(shapely.Point(target.x, target.y))))
+        return known[1]
 
     def _pose_target(self, target: Target, pose: tuple[float, float, float]) -> tuple[float, float, str]:
         """(v, ω, reason "drive" | "turn" | "arrived") towards a pose target (feedback.pose_target_law),
