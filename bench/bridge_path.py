@@ -4,6 +4,7 @@ the trust checks, the safety rules and the feedback law, the collision guard, th
 encoding and write, the cmd record published) and each part of it. Prints a table.
 
     .venv/bin/python bench/bridge_path.py [--poses 400]
+    .venv/bin/python bench/bridge_path.py --rules 2000    # the trust checks and safety rules alone
 
 Real parts: a Bridge of a 3-robot lab on an emulated AmigoBot's pty (AmigoLink connected), the
 two other robots' poses fed to its collision guard before each of its own, a target inside the
@@ -103,12 +104,52 @@ def run(poses: int, period: float) -> tuple[list[float], dict[str, list[float]],
     return total, {k: v[WARMUP:] for k, v in parts.items()}, reasons
 
 
+def rules_cpu(poses: int) -> float:
+    """The trust checks and safety rules alone, in a loop without I/O: median CPU µs per pose of
+    BridgeController.on_pose + decide + one more origin (what guard.apply asks), a new target
+    every planner period (0.1 s: two targets per three poses at 15 fps); steadier than the whole path, for side-by-side runs of two trees."""
+    from common.files.lab import parse_lab
+    from common.wire.messages import RobotPose, Target, now_ns
+    from services.robot_bridge.safety import BridgeController
+    from services.tracker.synthetic import NOTES_REGION
+
+    lab = parse_lab({"region": {"vertices": [list(p) for p in NOTES_REGION]}, "name": "bench",
+                     "robots": [{"id": f"r{i}", "marker": 10 + i, "port": "/dev/null"} for i in range(3)]})
+    ctl = BridgeController("r0", lab.region_polygon(), lab.robot("r0").uncertainty, lab.bridge, frame_period=1 / 15)
+    ctl.decel, ctl.rot_decel = 0.5, 5.0
+    t0, period = now_ns(), 66_666_667
+    ctl.on_target(Target(stamp=t0, robot="r0", seq=0, x=0.7, y=0.1, valid_until=t0 + 10**12), t0)
+    times = []
+    for k in range(poses + WARMUP):
+        sent = t0 + k * period
+        pose = RobotPose(stamp=sent - 30_000_000, sent=sent, seq=k, robot="r0", x=-0.7 + 0.0005 * (k % 100), y=0.0,
+                         theta=0.3, uncertainty=0.03, marker=10)
+        received = sent + 300_000
+        c = time.thread_time()
+        ctl.on_pose(pose, received, received / 1e9)
+        d = ctl.decide(received + 200_000, (0.2, 0.1))
+        ctl.poses.origin("r0", received + 200_000)
+        times.append(time.thread_time() - c)
+        if d.reason != "drive":
+            raise RuntimeError(f"pose {k}: {d.reason}, not drive: the loop no longer measures the rules' full path")
+        if (2 * k) // 3 != (2 * k + 2) // 3:  # the next pose falls in a new planner period
+            ctl.on_target(Target(stamp=received, robot="r0", seq=k, x=0.7, y=0.1, valid_until=received + 10**12),
+                          received)
+    return 1e6 * statistics.median(times[WARMUP:])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--poses", type=int, default=400)
     ap.add_argument("--period", type=float, default=1 / 15, help="s between poses (the camera's frame period)")
+    ap.add_argument("--rules", type=int, default=0,
+                    help="instead: the trust checks and safety rules alone over this many poses (CPU µs per pose)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
+    if args.rules:
+        print(f"trust checks + safety rules per pose: {rules_cpu(args.rules):.1f} us CPU (median of {args.rules}); "
+              f"load average {', '.join(f'{v:.2f}' for v in os.getloadavg())}")
+        return
     total, parts, reasons = run(args.poses, args.period)
     ms = lambda v, q=0.5: 1e3 * sorted(v)[min(len(v) - 1, int(q * len(v)))]  # noqa: E731
     print(f"bridge per pose, this thread's CPU time, {len(total)} poses (commands: {reasons}); "
