@@ -312,15 +312,22 @@ def test_cut_robot_host_stops_that_robot_and_restore_resumes(netns_lab):
     others = [r for r in ids if r != victim]
     v0 = watch.true_speed_now(victim)
 
-    t_cut = time.monotonic()
+    t_cut, t_cut_ns = time.monotonic(), time.time_ns()
     net.cut(victim)
     try:
-        cut_robot_host(net, watch, check, ids, victim, others, v0, t_cut)
+        cut_robot_host(net, watch, check, ids, victim, others, v0, t_cut, t_cut_ns)
     finally:  # a failed verdict must not leave the host cut for the next test
         net.restore(victim)
 
 
-def cut_robot_host(net, watch, check, ids, victim, others, v0, t_cut):
+# s without any snapshot reaching the observer: the router stalled. Zenoh's router closes a
+# silently dead peer's TCP link at lease expiry with SO_LINGER (10 s, zenoh-link-tcp), and that
+# close can stall its forwarding for everyone (eclipse-zenoh/zenoh#2718, #1101): seen here once
+# in a few runs, snapshots stopped 1.93 s after the cut, as the lease ran out
+ROUTER_STALL = 1.0
+
+
+def cut_robot_host(net, watch, check, ids, victim, others, v0, t_cut, t_cut_ns):
     lease = LEASE_MS / 1000
     time.sleep(lease + 2.0)
     t_end = time.monotonic()
@@ -334,18 +341,33 @@ def cut_robot_host(net, watch, check, ids, victim, others, v0, t_cut):
 
     gone = next((t for t, key, up in watch.alive if t >= t_cut and not up and key.endswith(f"bridge/{victim}")),
                 None)
+
+    def first_held():
+        return next(((t, s) for t, s in watch.snaps_since(t_cut) if any(c.robot == victim and c.held for c in s.robots)),
+                    None)
+    # the planner's verdict by its own stamp: a router stall may deliver it late (up to its 10 s linger)
+    held = wait_until(lambda: check() or first_held(), 15, f"a snapshot holding {victim}")
     snaps = watch.snaps_since(t_cut, t_end)
-    held_at = next((t for t, s in snaps if any(c.robot == victim and c.held for c in s.robots)), None)
-    assert gone is not None and held_at is not None, (
-        f"the planner never left {victim} out: token gone after "
-        f"{'never' if gone is None else f'{gone - t_cut:.2f} s'}, {len(snaps)} snapshots in the {t_end - t_cut:.1f} s "
+    received = [t_cut] + [t for t, _ in watch.snaps_since(t_cut, held[0] + 0.01)]
+    stall = max(b - a for a, b in zip(received, received[1:]))
+    assert gone is not None, (
+        f"{victim}'s token never went: {len(snaps)} snapshots in the {t_end - t_cut:.1f} s "
         f"(received at {[round(t - t_cut, 2) for t, _ in snaps]} s after the cut)")
-    print(f"  token gone after {gone - t_cut:.2f} s (lease {lease:g} s), planner held it after {held_at - t_cut:.2f} s")
-    assert held_at - t_cut <= lease + 1.5
+    held_by_stamp = (held[1].stamp - t_cut_ns) / 1e9
+    print(f"  token gone after {gone - t_cut:.2f} s (lease {lease:g} s), planner held it after {held_by_stamp:.2f} s "
+          f"(received after {held[0] - t_cut:.2f} s; longest wait for a snapshot {stall:.2f} s)")
+    assert held_by_stamp <= lease + 1.5
+    router_stalled = stall > ROUTER_STALL
+    # the others go on undisturbed; while the router stalls nothing reaches anyone, and they stop
+    # on stale poses (safe, and the planner holds them for it) until it forwards again
+    allowed = NORMAL | ({"stale_pose"} if router_stalled else set())
+    if router_stalled:
+        print(f"  the router stalled {stall:.2f} s after the cut (zenoh#2718): the others stopped on stale poses")
     for o in others:
         reasons = {c.reason for _, c in watch.cmds_since(o, t_cut, t_end)}
-        assert reasons <= NORMAL, f"{o} was disturbed by {victim}'s cut: {reasons}"
-    assert all(not c.held for _, s in snaps for c in s.robots if c.robot in others)
+        assert reasons <= allowed, f"{o} was disturbed by {victim}'s cut: {reasons}"
+    assert all(not c.held or (router_stalled and c.held_because == "stale_pose")
+               for _, s in snaps for c in s.robots if c.robot in others)
 
     t_restore = time.monotonic()
     net.restore(victim)
