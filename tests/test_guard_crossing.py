@@ -34,16 +34,17 @@ D_T = 0.02         # m: the target tolerance
 STEP = 0.01        # s: integration step
 
 
-def cross(delay: float, seconds: float, neighbour_v_max: float = V_MAX
-          ) -> tuple[dict[str, float | None], float, float, dict[str, dict]]:
-    """The crossing for up to `seconds` s with neighbour poses `delay` s old, each neighbour
-    assumed able to reach neighbour_v_max m/s; (robot -> s until within D_T of its target or
-    None, smallest body gap m, smallest wall clearance m, counters)."""
-    ids = sorted(CROSS)
+def cross(delay: float, seconds: float, neighbour_v_max: float = V_MAX, starts: dict | None = None,
+          targets: dict | None = None) -> tuple[dict[str, float | None], float, float, dict[str, dict]]:
+    """The crossing (or `starts` -> `targets`) for up to `seconds` s with neighbour poses `delay`
+    s old, each neighbour assumed able to reach neighbour_v_max m/s; (robot -> s until within D_T
+    of its target or None, smallest body gap m, smallest wall clearance m, counters)."""
+    starts, targets = starts or CROSS, targets or CROSS_TARGETS
+    ids = sorted(starts)
     limits = GuardLimits(v_max=CAP, omega_max=math.radians(100), period=PERIOD, decel=DECEL)
     guards = {r: CollisionGuard(r, AMIGO, REGION, limits) for r in ids}
-    poses = {r: list(CROSS[r]) for r in ids}
-    history = {r: collections.deque([(0.0, tuple(CROSS[r]))]) for r in ids}   # (capture s, pose)
+    poses = {r: list(starts[r]) for r in ids}
+    history = {r: collections.deque([(0.0, tuple(starts[r]))]) for r in ids}   # (capture s, pose)
     arrived: dict[str, float | None] = {r: None for r in ids}
     gap = wall = math.inf
     cmds = {r: (0.0, 0.0) for r in ids}
@@ -64,7 +65,7 @@ def cross(delay: float, seconds: float, neighbour_v_max: float = V_MAX
     while k * PERIOD < seconds and any(a is None for a in arrived.values()):
         now = k * PERIOD
         for r in ids:
-            d = math.dist(poses[r][:2], CROSS_TARGETS[r])
+            d = math.dist(poses[r][:2], targets[r])
             if d <= D_T and arrived[r] is None:
                 arrived[r] = now
             if d <= 0.005:   # the bridge's arrived
@@ -78,8 +79,8 @@ def cross(delay: float, seconds: float, neighbour_v_max: float = V_MAX
                     speed = min(V_MAX, math.dist(p[:2], p0[:2]) / (stamp - older)) if stamp > older else V_MAX
                     travel = neighbour_travel(now - stamp, speed, neighbour_v_max, POSE_TIMEOUT, DECEL)
                     neighbours.append(Neighbour(j, AMIGO, p, UNCERTAINTY + travel, speed))
-            res = guards[r].command(now, poses[r], UNCERTAINTY, law(poses[r], CROSS_TARGETS[r]), neighbours,
-                                    CROSS_TARGETS[r], law)
+            res = guards[r].command(now, poses[r], UNCERTAINTY, law(poses[r], targets[r]), neighbours,
+                                    targets[r], law)
             cmds[r] = (0.0, 0.0) if res.status == "infeasible" else (res.v, res.omega)
         for _ in range(round(PERIOD / STEP)):
             for r in ids:
