@@ -23,17 +23,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np  # noqa: E402
 
 import planner_step as ps  # noqa: E402
+from profile_step import fastest  # noqa: E402
 from common.coverage.disk import cells as disk_cells_module, envelope as geo, law  # noqa: E402
 from common.coverage.laws import constrain_step, coverage_step  # noqa: E402
 
 
 def _best(stage, repeats: int = 400) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.thread_time()
-        stage()
-        best = min(best, time.thread_time() - t0)
-    return best * 1e6
+    """The stage's fastest CPU time (µs)."""
+    return fastest(stage, repeats, clock=time.thread_time) * 1e3
 
 
 def main(argv=None) -> int:

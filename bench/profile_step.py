@@ -28,15 +28,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import planner_step as ps  # noqa: E402
 
 
-def fastest(fn, repeats: int = 300) -> float:
-    """Fastest of `repeats` calls (ms), after 10 warm-up calls."""
+def fastest(fn, repeats: int = 300, clock=time.perf_counter) -> float:
+    """Fastest of `repeats` calls (ms) by `clock` (wall by default; time.thread_time for CPU
+    time on a loaded machine), after 10 warm-up calls."""
     for _ in range(10):
         fn()
     best = float("inf")
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, clock() - t0)
     return best * 1e3
 
 

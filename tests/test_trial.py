@@ -8,7 +8,7 @@ import pytest
 from common.files.lab import parse_lab
 from common.wire.messages import EStop, RobotPose, RobotState, TeleopCommand, TrialRequest, WheelCommand, now_ns
 from services.planner.service import Planner
-from services.planner.trial import TrialManager
+from services.planner.trial import POINT_STALL, TrialManager
 
 LAB = {"name": "t", "region": {"vertices": [[-1, -1], [1, -1], [1, 1], [-1, 1]]},
        "robots": [{"id": "r1", "marker": 1}, {"id": "r2", "marker": 2}],
@@ -245,21 +245,28 @@ def test_a_robot_whose_turn_makes_no_progress_is_homed_by_its_point(monkeypatch)
     assert out["r2"].heading is None and out["r1"].heading == pytest.approx(0.7)
 
 
-def test_a_robot_held_short_of_its_point_is_homed_where_it_stands(monkeypatch):
-    """The collision guard may hold a homing robot short of its start point (its body, at the
-    heading it has, does not fit beside a neighbour already home). Within SHORT_RANGE and no
-    POINT_PROGRESS nearer for POINT_STALL s, it is homed where it stands and the homed event
-    names it; one farther away waits on (a jam it is still in is no shortfall), and one that
-    keeps coming nearer is waited for."""
+def homing_at_the_lab_files_poses(monkeypatch, name: str):
+    """A trial `name` run and stopped at the lab file's start poses, then homing, on a clock the
+    test moves: (clock [monotonic s], planner, manager, events)."""
     import services.planner.trial as trial
 
     clock = [1000.0]
     monkeypatch.setattr(trial.time, "monotonic", lambda: clock[0])
     _lab, planner, mgr, events, _ = make()
     feed(planner, {"r1": (-0.5, 0.0, 0.0), "r2": (0.5, 0.0, 0.0)})
-    assert mgr.handle(req("start", name="short")).ok
+    assert mgr.handle(req("start", name=name)).ok
     period(planner, mgr)
     assert mgr.handle(req("stop")).ok and mgr.handle(req("home")).ok
+    return clock, planner, mgr, events
+
+
+def test_a_robot_held_short_of_its_point_is_homed_where_it_stands(monkeypatch):
+    """The collision guard may hold a homing robot short of its start point (its body, at the
+    heading it has, does not fit beside a neighbour already home). Within SHORT_RANGE and no
+    POINT_PROGRESS nearer for POINT_STALL s, it is homed where it stands and the homed event
+    names it; one farther away waits on (a jam it is still in is no shortfall), and one that
+    keeps coming nearer is waited for."""
+    clock, planner, mgr, events = homing_at_the_lab_files_poses(monkeypatch, "short")
 
     def wait(r2_x: float, seconds: float) -> str:
         feed(planner, {"r1": (-0.5, 0.0, 0.0), "r2": (r2_x, 0.0, 0.0)})
@@ -270,11 +277,11 @@ def test_a_robot_held_short_of_its_point_is_homed_where_it_stands(monkeypatch):
         period(planner, mgr)
         return mgr.handle(req("state")).state
 
-    assert wait(0.5 - 0.3, trial.POINT_STALL + 1) == "homing"        # far off: no shortfall
-    assert wait(0.5 - 0.06, trial.POINT_STALL - 1) == "homing"       # nearer: the clock starts again
-    assert wait(0.5 - 0.05, trial.POINT_STALL - 1) == "homing"       # still coming nearer
+    assert wait(0.5 - 0.3, POINT_STALL + 1) == "homing"        # far off: no shortfall
+    assert wait(0.5 - 0.06, POINT_STALL - 1) == "homing"       # nearer: the clock starts again
+    assert wait(0.5 - 0.05, POINT_STALL - 1) == "homing"       # still coming nearer
     assert mgr.status()["home_points_short"] == 0
-    assert wait(0.5 - 0.048, trial.POINT_STALL + 0.5) == "homed"     # 2 mm in 5.5 s: held there
+    assert wait(0.5 - 0.048, POINT_STALL + 0.5) == "homed"     # 2 mm in 5.5 s: held there
     homed = [e for e in events if e.event == "homed"][-1]
     assert "r2 0.048 m" in homed.reason and "r1" not in homed.reason
     assert mgr.status()["home_points_short"] == 1
@@ -284,21 +291,13 @@ def test_a_robot_within_dt_whose_bridge_never_says_arrived_still_turns_home(monk
     """Beside a neighbour the guard may let a robot creep at its point for ever, its bridge
     saying "drive", never "arrived": within d_t for POINT_STALL s, it gets its pose target and
     turns (seen in a full test run: 9 mm off, 2.2 rad to turn, homing for 60 s)."""
-    import services.planner.trial as trial
-
-    clock = [1000.0]
-    monkeypatch.setattr(trial.time, "monotonic", lambda: clock[0])
-    _lab, planner, mgr, events, _ = make()
-    feed(planner, {"r1": (-0.5, 0.0, 0.0), "r2": (0.5, 0.0, 0.0)})
-    assert mgr.handle(req("start", name="creep")).ok
-    period(planner, mgr)
-    assert mgr.handle(req("stop")).ok and mgr.handle(req("home")).ok
+    clock, planner, mgr, events = homing_at_the_lab_files_poses(monkeypatch, "creep")
     feed(planner, {"r1": (-0.5, 0.0, 0.0), "r2": (0.509, 0.0, 2.2)})
     arrived(mgr, "r1")
     mgr.on_cmd(WheelCommand(stamp=now_ns(), robot="r2", v=0.002, omega=0, left=1, right=1, reason="drive"))
     out, _ = period(planner, mgr)
     assert out["r2"].heading is None  # on its way, as far as its bridge says
-    clock[0] += trial.POINT_STALL + 0.5
+    clock[0] += POINT_STALL + 0.5
     out, _ = period(planner, mgr)
     assert out["r2"].heading == pytest.approx(0.0) and mgr.handle(req("state")).state == "homing"
     feed(planner, {"r1": (-0.5, 0.0, 0.0), "r2": (0.509, 0.0, 0.01)})  # turned
