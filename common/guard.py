@@ -548,6 +548,7 @@ STUCK_AFTER = 1.5          # s the guard has held a robot that wants to move bef
 # s without coming DETOUR_PROGRESS m nearer its target before a robot that is not held (it shuttles
 # to and fro between detours round different neighbours, at full speed) counts as stuck too
 STALLED_AFTER = 3.0
+STALL_NEAR = 0.25          # m: within this of its target a robot that makes no progress waits (it is beside a parked one)
 YIELD_FOR = 2.0            # s a stuck robot backs away from the higher-priority robots near it
 WALL = "wall"              # yield_from entry: backing off from the wall
 WALL_NEAR = 0.1            # m of body clearance from the wall within which a held robot backs off it
@@ -635,7 +636,7 @@ class CollisionGuard:
         # stuck: held for STUCK_AFTER s, or driving without getting nearer for STALLED_AFTER s (a
         # four-way jam shuttles: every robot backs and fills between detours, none is ever held)
         stalled = (target is not None and abs(nominal[0]) > 10 * STOPPED_V
-                   and now - self.progress_at >= STALLED_AFTER)
+                   and now - self.progress_at >= STALLED_AFTER and self.nearest > STALL_NEAR)
         if ((self.held_since is not None and now - self.held_since >= STUCK_AFTER) or stalled) and now >= self.yield_until:
             # never for the neighbour that holds the target: backing off to come back changes
             # nothing (it made r2 dance in and out by r1 for a minute); it waits, blocked
