@@ -559,7 +559,8 @@ class CollisionGuard:
     """One robot's guard across commands: filter_command plus the deadlock rule that needs
     memory. A robot the guard has kept from moving for STUCK_AFTER s (a gridlock of three or
     more, which the keep-right turn alone does not resolve), or that has driven for
-    STALLED_AFTER s without coming DETOUR_PROGRESS m nearer its target (a livelock: it shuttles
+    STALLED_AFTER s without coming DETOUR_PROGRESS m nearer its target while farther than
+    STALL_NEAR from it (a livelock: it shuttles
     between detours round different neighbours and is never held), yields for YIELD_FOR s: it
     backs away from every stuck-close neighbour that has priority over it (smaller id), so the
     highest-priority robot of a jam always gets through first. Times in seconds, caller's clock."""
