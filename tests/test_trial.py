@@ -303,3 +303,15 @@ def test_a_robot_within_dt_whose_bridge_never_says_arrived_still_turns_home(monk
     feed(planner, {"r1": (-0.5, 0.0, 0.0), "r2": (0.509, 0.0, 0.01)})  # turned
     period(planner, mgr)
     assert mgr.handle(req("state")).state == "homed" and mgr.status()["home_headings_abandoned"] == 0
+
+
+def test_the_homed_reason_fits_its_field_however_many_robots_are_short():
+    """TrialEvent.reason holds 256 characters: forty short robots still make a valid event."""
+    from common.wire.messages import TrialEvent
+    from services.planner.trial import short_reason
+
+    assert short_reason({}) == ""
+    assert short_reason({"r2": 0.0481}) == "short of the start point (the collision guard): r2 0.048 m"
+    many = short_reason({f"r{k}": 0.05 for k in range(40)})
+    assert len(many) <= 256 and many.endswith("more") and "r0 0.050 m" in many
+    TrialEvent(stamp=now_ns(), trial="t", event="homed", reason=many)  # validates

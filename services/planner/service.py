@@ -120,9 +120,7 @@ class Planner:
 
     def active_and_held(self, now_wall_ns: int) -> tuple[dict[str, RobotPose], dict[str, RobotPose]]:
         """(active, held) newest poses by robot (hold_reasons without the reasons)."""
-        robots = self.hold_reasons(now_wall_ns)
-        return ({r: p for r, (p, why) in robots.items() if why is None},
-                {r: p for r, (p, why) in robots.items() if why is not None})
+        return _split(self.hold_reasons(now_wall_ns))
 
     def _apart(self, targets: dict[str, tuple[float, float]], held: dict[str, RobotPose],
                headings: dict[str, float]) -> dict[str, tuple[float, float]]:
@@ -148,8 +146,7 @@ class Planner:
         t0 = time.perf_counter()
         now = now_ns()
         robots = self.hold_reasons(now)
-        active = {r: p for r, (p, why) in robots.items() if why is None}
-        held = {r: p for r, (p, why) in robots.items() if why is not None}
+        active, held = _split(robots)
         self.counters["steps"] += 1
         self.counters["held_robot_steps"] += len(held)
         ids = sorted(active)
@@ -208,6 +205,12 @@ class Planner:
                                     H=H, Hr=Hr, Ha=Ha, step_duration=time.perf_counter() - t0,
                                     plan_round=self.protocol.rounds, converged=self.converged and bool(ids))
         return out, snapshot
+
+
+def _split(robots: dict[str, tuple[RobotPose, str | None]]) -> tuple[dict[str, RobotPose], dict[str, RobotPose]]:
+    """hold_reasons' robots as (active, held) poses."""
+    return ({r: p for r, (p, why) in robots.items() if why is None},
+            {r: p for r, (p, why) in robots.items() if why is not None})
 
 
 def run(args) -> int:

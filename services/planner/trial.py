@@ -383,9 +383,8 @@ class TrialManager:
         now = time.monotonic()
         if all([home(r, x, y) for r, (x, y) in self.hold.items()]):  # a list: every robot's turn is updated
             self.state = "homed"
-            short = ", ".join(f"{r} {d:.3f} m" for r, d in sorted(self.short.items()))
             self.publish_event(TrialEvent(stamp=now_ns(), trial=self.trial or "lab-file", event="homed",
-                                          reason=f"short of the start point (the collision guard): {short}" if short else "",
+                                          reason=short_reason(self.short),
                                           lab=self.lab.name, robots=sorted(self.hold),
                                           poses=[TruePose(robot=r, x=latest[r].x, y=latest[r].y, theta=latest[r].theta)
                                                  for r in sorted(self.hold)]))
@@ -415,6 +414,21 @@ class TrialManager:
     def status(self) -> dict[str, int]:
         with self.lock:
             return {**self.counters, "trial_state": STATES.index(self.state)}
+
+
+def short_reason(short: dict[str, float]) -> str:
+    """The homed event's reason for the robots homed short of their start points (robot -> m),
+    within TrialEvent.reason's 256 characters however many there are ("" for none)."""
+    if not short:
+        return ""
+    head = "short of the start point (the collision guard): "
+    parts = [f"{r} {d:.3f} m" for r, d in sorted(short.items())]
+    for k in range(len(parts), 0, -1):
+        more = f" and {len(parts) - k} more" if k < len(parts) else ""
+        text = head + ", ".join(parts[:k]) + more
+        if len(text) <= 256:
+            return text
+    return f"{len(parts)} robots short of their start points (the collision guard)"
 
 
 class _Refused(Exception):
