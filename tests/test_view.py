@@ -72,8 +72,18 @@ def test_view_serves_the_floor_and_the_camera_to_a_foxglove_client(viewed_lab):
         assert got["channels"][f"/robots/{r.id}/pose"]["schemaName"] == "foxglove.PoseInFrame"
         assert got["channels"][f"covfleet/{LAB_NAME}/robot/{r.id}/pose"]["encoding"] == "json"  # raw, as on the bus
 
-    floor = got["messages"]["/floor"][-1]
-    entities = {e.id: e for e in floor.entities}
+    # the newest frame with every robot in the round: a robot held for a moment's stale pose (a
+    # loaded machine) has no cell in that frame, and any frame with a held robot says why
+    robot_ids = [f"robot/{r.id}" for r in lab.lab.robots]
+    in_round = []
+    for frame in got["messages"]["/floor"]:
+        metas = {e.id: _meta(e) for e in frame.entities if e.id in robot_ids}
+        assert set(metas) == set(robot_ids), sorted(metas)
+        assert all(m["held"] == "False" or m["held_because"] == "stale_pose" for m in metas.values()), metas
+        if all(m["held"] == "False" for m in metas.values()):
+            in_round.append(frame)
+    assert in_round, f"none of {len(got['messages']['/floor'])} /floor frames had every robot in the round"
+    entities = {e.id: e for e in in_round[-1].entities}
     region = [tuple(v) for v in lab.lab.region.vertices]
     outline = [(p.x, p.y) for p in entities["region"].lines[0].points]
     assert len(outline) == len(region) and Polygon(outline).symmetric_difference(Polygon(region)).area < 1e-12
@@ -87,8 +97,7 @@ def test_view_serves_the_floor_and_the_camera_to_a_foxglove_client(viewed_lab):
         x, y = float(m["x"]), float(m["y"])
         # the cell's robot position is the tracked one: within the tracker's bound r of the truth
         assert math.dist((x, y), true_xy[r.id]) <= r.uncertainty, (r.id, (x, y), true_xy[r.id])
-        # in the round (a pose a moment stale on a loaded machine holds it, and says so)
-        assert m["held"] == "False" or m["held_because"] == "stale_pose", m
+        assert m["held"] == "False", m
         (tris,) = e.triangles  # the cell, filled
         pts = [(p.x, p.y) for p in tris.points]
         assert len(pts) % 3 == 0 and len(pts) >= 3
