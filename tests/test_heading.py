@@ -157,38 +157,43 @@ def test_the_lab_file_and_the_scenario_are_the_same_anisotropic_run(run):
     assert rule is not None and rule.clearance == BODY_CLEARANCE
 
 
-def _first_round(lab, record) -> tuple[dict, dict, dict]:
-    """The first planning round in which every robot was active: the poses the planner planned it
-    from (each robot's recorded pose whose x, y are the ones in that round's first coverage
-    snapshot), the heading each robot had last been sent before it, and its targets."""
+def _rounds(lab, record) -> list[tuple[dict, dict, dict]]:
+    """Every planning round in which every robot was active, in order: the poses the planner
+    planned it from (each robot's recorded pose whose x, y are the ones in that round's first
+    coverage snapshot), the heading each robot had last been sent before it, and its targets."""
     ids = [r.id for r in lab.robots]
-    previous, start = 0, None
+    previous, starts = 0, {}
     for snap in record.snapshots:
         if snap.plan_round != previous:
             previous = snap.plan_round
             if {c.robot for c in snap.robots if not c.held} == set(ids):
-                start = snap
-                break
-    assert start is not None, "no round had every robot active"
-    cells = {c.robot: c for c in start.robots}
-    poses = {}
-    for i in ids:
-        same = [p for p in record.poses[i] if p.x == cells[i].x and p.y == cells[i].y]
-        assert same, f"{i}: no recorded pose at the snapshot's ({cells[i].x}, {cells[i].y})"
-        poses[i] = ([p for p in same if p.stamp <= start.stamp] or same)[-1]
+                starts[snap.plan_round] = snap
+    assert starts, "no round had every robot active"
     round_of = {s.seq: s.plan_round for s in record.snapshots}
+    sent_before: dict[int, dict[str, float]] = {}
     sent: dict[str, float] = {}
-    targets: dict[str, Target] = {}
+    targets: dict[int, dict[str, Target]] = {}
     for _rec, m in record.other:
         if not isinstance(m, Target) or m.heading is None or m.seq == CONTROL_SEQ:
             continue
         r = round_of.get(m.seq)
-        if r is not None and r < start.plan_round:
-            sent[m.robot] = m.heading
-        elif r == start.plan_round:
-            targets.setdefault(m.robot, m)
-    assert set(targets) == set(ids), (start.plan_round, targets)
-    return poses, sent, targets
+        if r is None:
+            continue
+        if r not in targets:
+            sent_before[r] = dict(sent)
+        targets.setdefault(r, {}).setdefault(m.robot, m)
+        sent[m.robot] = m.heading
+    out = []
+    for r, start in sorted(starts.items()):
+        cells = {c.robot: c for c in start.robots}
+        poses = {}
+        for i in ids:
+            same = [p for p in record.poses[i] if p.x == cells[i].x and p.y == cells[i].y]
+            assert same, f"round {r}, {i}: no recorded pose at the snapshot's ({cells[i].x}, {cells[i].y})"
+            poses[i] = ([p for p in same if p.stamp <= start.stamp] or same)[-1]
+        assert set(targets.get(r, {})) == set(ids), (r, targets.get(r))
+        out.append((poses, sent_before[r], targets[r]))
+    return out
 
 
 def test_coverage_rises_and_every_robot_turns_the_way_its_rotation_law_says(run, simulated):
@@ -212,15 +217,19 @@ def test_coverage_rises_and_every_robot_turns_the_way_its_rotation_law_says(run,
     # heading it was sent is planned from that one, `reference_headings`), and its point the law's
     # step (26) moved apart by the bodies' rule, the one `covfleet simulate` applies: the
     # documented step rules, recomputed here from the recorded poses
-    poses, sent, first_target = _first_round(lab, record)
-    measured = {i: poses[i].theta for i in ids}
-    ref = reference_headings(measured, sent, settings.heading_tolerance)
+    rounds = _rounds(lab, record)
+    poses, sent, first_target = rounds[0]
 
-    def laws_at(headings):
+    def laws_at(poses, headings):
         return coverage_step("anisotropic", region, [build_agent(lab.robot(i), "anisotropic", (poses[i].x, poses[i].y),
                                                                  headings[i]) for i in ids])
-    u, omega = laws_at(measured).u, laws_at(ref).omega
-    law = heading_targets(np.array([ref[i] for i in ids]), omega, settings)
+
+    def heading_law(poses, sent):
+        ref = reference_headings({i: poses[i].theta for i in ids}, sent, settings.heading_tolerance)
+        omega = laws_at(poses, ref).omega
+        return omega, heading_targets(np.array([ref[i] for i in ids]), omega, settings)
+    u = laws_at(poses, {i: poses[i].theta for i in ids}).u
+    omega, law = heading_law(poses, sent)
     points = law_targets(region, np.array([(poses[i].x, poses[i].y) for i in ids]), u,
                          np.array([lab.robot(i).uncertainty for i in ids]), settings)
     rule = BodyRule({r.id: r.body.body() for r in lab.robots}, {r.id: r.uncertainty for r in lab.robots})
@@ -229,15 +238,24 @@ def test_coverage_rises_and_every_robot_turns_the_way_its_rotation_law_says(run,
         assert abs(w) > 0.5, f"{i}: ω = {w:.3f} rad/s at the start; the start headings should matter"
         assert abs(wrap_angle(first_target[i].heading - h)) < math.radians(2), (i, first_target[i], h)
         assert math.dist((first_target[i].x, first_target[i].y), apart[i]) < 1e-6, (i, first_target[i], apart[i])
-    # over the run: every robot turns, the way the ideal laws (covfleet simulate) turn it
+    # every later round too: each target heading is the rotation law's turn from the poses the
+    # planner planned that round from (the round after a robot's turn ends is planned from where
+    # the turn left it, so the run's path, and the direction of a whole run's turn, can differ
+    # from the ideal simulation's on a loaded machine; the law may not)
+    assert len(rounds) >= 3, len(rounds)
+    for k, (poses_k, sent_k, targets_k) in enumerate(rounds):
+        _omega, law_k = heading_law(poses_k, sent_k)
+        for i, h in zip(ids, law_k):
+            assert abs(wrap_angle(targets_k[i].heading - h)) < math.radians(2), (k, i, targets_k[i], h)
+    # over the run: every robot turns, and the fleet ends as well placed as the ideal laws
+    # (covfleet simulate) place it
     truths = _truths(record)
     start, end = {p.robot: p for p in truths[0].poses}, _true_at(truths, run["t_bad"])
-    sim = load_run(simulated).poses
     for i in ids:
         turned = math.degrees(wrap_angle(end[i].theta - start[i].theta))
-        sim_turned = math.degrees(wrap_angle(sim[i][-1].theta - sim[i][0].theta))
-        assert abs(turned) >= 5.0 and math.copysign(1, turned) == math.copysign(1, sim_turned), \
-            f"{i} turned {turned:+.1f}°, the simulation {sim_turned:+.1f}°"
+        assert abs(turned) >= 5.0, f"{i} turned {turned:+.1f}°"
+    sim_final = load_run(simulated).snapshots[-1]
+    assert s["Hr_final"] >= sim_final.Hr - 0.5, (s["Hr_final"], sim_final.Hr)
     # the summary and the figure show it
     for i in ids:
         h = s["headings_deg"][i]

@@ -23,9 +23,8 @@ def summarise(out_dir: Path, lab, *, duration: float, converged: bool, exit_code
     if not snaps:
         raise LabStartError(f"{mcap_path}: no coverage snapshot with every robot tracked was recorded")
     first, last = snaps[0], snaps[-1]
-    # each robot's heading at the last snapshot: its newest pose captured by then
-    headings = {rid: next((p.theta for p in reversed(poses) if p.stamp <= last.stamp), poses[0].theta)
-                for rid, poses in run.poses.items() if poses}
+    headings = {c.robot: planned_pose(run, c.robot, c.x, c.y, last.stamp).theta
+                for c in last.robots if run.poses.get(c.robot)}
     inside = guaranteed_disks_inside_cells(lab, last, headings)
     summary = {
         "Ha_initial": round(first.Ha, 3), "Ha_final": round(last.Ha, 3), "Hr_final": round(last.Hr, 3),
@@ -57,6 +56,17 @@ def pose_at(run, robot: str, stamp: int):
         return None
     k = bisect.bisect_right([p.stamp for p in poses], stamp) - 1
     return poses[max(k, 0)]
+
+
+def planned_pose(run, robot: str, x: float, y: float, stamp: int):
+    """The recorded pose a snapshot's cell was computed from: the robot's pose with exactly the
+    cell's x, y (m, floor frame), newest captured at or before `stamp` (ns); else `pose_at`.
+    The newest pose captured by `stamp` is not always it: on a loaded machine a pose can reach
+    the planner after a newer snapshot, and a turning robot's heading then differs by degrees."""
+    same = [p for p in run.poses.get(robot) or [] if p.x == x and p.y == y]
+    if same:
+        return ([p for p in same if p.stamp <= stamp] or same)[-1]
+    return pose_at(run, robot, stamp)
 
 
 def heading_summary(run, first, last) -> dict[str, dict[str, float | None]]:
@@ -122,7 +132,8 @@ def _configuration(lab, snap, run=None):
         # the patterns placed at the tracked headings, with arrows: what the rotation law turns
         from common.files.agents import build_agent
 
-        headings = np.array([getattr(pose_at(run, c.robot, snap.stamp), "theta", 0.0) for c in snap.robots])
+        headings = np.array([getattr(planned_pose(run, c.robot, c.x, c.y, snap.stamp), "theta", 0.0)
+                             for c in snap.robots])
         agents = [build_agent(robots[c.robot], snap.scheme, (c.x, c.y), h) for c, h in zip(snap.robots, headings)]
         return Configuration(positions=np.array([[c.x, c.y] for c in snap.robots]),
                              cells=[rings_polygon(c.cell) for c in snap.robots],
