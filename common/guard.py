@@ -34,12 +34,13 @@ from __future__ import annotations
 import math
 import weakref
 from dataclasses import dataclass, field
-from typing import Callable, NamedTuple, Sequence
+from typing import Callable, Mapping, NamedTuple, Sequence
 
 import daqp
 import numpy as np
+import shapely
 
-from common.bodies import Body
+from common.bodies import Body, body_gap
 from common.coverage.region import Region
 
 DEEP_INSIDE = 0.12         # m: h below −this is beyond every margin (0.1 m here): only a neighbour's unknown travel explains it
@@ -554,6 +555,55 @@ WALL = "wall"              # yield_from entry: backing off from the wall
 WALL_NEAR = 0.1            # m of body clearance from the wall within which a held robot backs off it
 YIELD_SPEED = 0.15         # m/s of that retreat
 
+# Making way from a parked robot (CollisionGuard.make_way). A robot at its target commands zero
+# and runs no guard, so a neighbour pinned against it (its margins the parked body's, and no
+# command of its own frees it) stayed pinned: in the four-way crossing r4, sandwiched between r1
+# and the parked r2, could not back out of r1's margins, and r1 could not turn: neither moved
+# for 200 s. A neighbour is pinned when its own bridge has commanded it (almost) still although
+# its law wants it to move (HeldClocks, from its published commands) for PINNED_AFTER s.
+# a command that wants motion (or has no safe one); not "make_way": a robot standing aside is not pinned
+HELD_REASONS = frozenset({"drive", "turn", "collision_guard"})
+HELD_OMEGA = 0.1           # rad/s: slower turning than this (and |v| < HELD_V) is standing
+HELD_FRESH = 1.0           # s: a held robot whose last command is older than this is not known to be held
+PINNED_AFTER = 3.0         # s a neighbour must have been held before a parked robot makes way for it
+MAKE_WAY_RANGE = 0.03      # m of body gap beyond the guard's margins (own uncertainty, its inflation, GUARD_MARGIN)
+MAKE_WAY_CLEAR = 0.15      # m of that gap it keeps backing off to, once it makes way for a neighbour still held
+MAKE_WAY_FOR = 3.0         # s it stays aside after the last time a neighbour it makes way for was pinned
+MAKE_WAY_DISTANCE = 0.3    # m from its target it may go, at most
+MAKE_WAY_MAX = 20.0        # s at most per making way (a neighbour held for another reason does not keep it away)
+MAKE_WAY_COOLDOWN = 10.0   # s after it last made way for a neighbour before it makes way for that one again
+ARRIVED_NEAR = 0.01        # m: back at its target (a bridge calls 5 mm arrived)
+MAKE_WAY_SPEED = 0.05      # m/s of the backing off (below the fleet's cap; slow, it only has to open a margin)
+
+
+class HeldClocks:
+    """Since when each robot has been held, from the commands its bridge publishes
+    (robot/<id>/cmd, WheelCommand): held while a command's reason wants motion (HELD_REASONS)
+    and its |v| < HELD_V m/s and |ω| < HELD_OMEGA rad/s. Times in seconds of the caller's clock
+    (the receiving bridge's, not the stamps: another machine's clock). Pure, no I/O."""
+
+    def __init__(self) -> None:
+        self.since: dict[str, float] = {}     # robot -> when its current run of held commands began
+        self.last: dict[str, float] = {}      # robot -> its newest held command
+
+    def on_command(self, robot: str, now: float, v: float, omega: float, reason: str) -> None:
+        if reason in HELD_REASONS and abs(v) < HELD_V and abs(omega) < HELD_OMEGA:
+            self.since.setdefault(robot, now)
+            self.last[robot] = now
+        else:
+            self.since.pop(robot, None)
+            self.last.pop(robot, None)
+
+    def held_for(self, robot: str, now: float) -> float:
+        """s the robot has been held until now; 0 when it is not (or its commands stopped coming)."""
+        since = self.since.get(robot)
+        if since is None or now - self.last[robot] > HELD_FRESH:
+            return 0.0
+        return max(0.0, now - since)
+
+    def all_held(self, now: float) -> dict[str, float]:
+        return {r: self.held_for(r, now) for r in self.since}
+
 
 class CollisionGuard:
     """One robot's guard across commands: filter_command plus the deadlock rule that needs
@@ -582,14 +632,26 @@ class CollisionGuard:
         # (neighbour, the robot's bearing from it, rad swept round it since the last progress)
         self.orbit: tuple[str, float, float] | None = None
         self.detour_given_up = False
+        # making way from a parked robot (make_way): for whom, until when, since when, for which target
+        self.yield_pinned: str | None = None     # the pinned neighbour holding its target it makes way for
+        self.make_way_from: tuple[str, ...] = ()
+        self.make_way_until = -math.inf
+        self.make_way_since = -math.inf
+        self.make_way_target: tuple[float, float] | None = None
+        self.made_way_for: dict[str, float] = {}   # neighbour -> when it was last made way for
         self.counters = {"guard_filtered": 0, "guard_stopped": 0, "guard_infeasible": 0, "guard_yields": 0,
-                         "guard_yield_commands": 0, "guard_detours": 0, "guard_target_blocked": 0, "guard_detours_given_up": 0}
+                         "guard_yield_commands": 0, "guard_detours": 0, "guard_target_blocked": 0, "guard_detours_given_up": 0,
+                         "guard_make_way": 0, "guard_make_way_commands": 0}
 
     def command(self, now: float, pose: Sequence[float], uncertainty: float, nominal: tuple[float, float],
                 neighbours: Sequence[Neighbour], target: Sequence[float] | None = None,
-                law: Callable[[Sequence[float], Sequence[float]], tuple[float, float]] | None = None) -> GuardResult:
+                law: Callable[[Sequence[float], Sequence[float]], tuple[float, float]] | None = None,
+                held_for: Mapping[str, float] | None = None) -> GuardResult:
         """The guarded command for now. With `target` and `law` (the feedback law, pose and
-        point -> (v, ω)) a neighbour in the way is passed through detour_point."""
+        point -> (v, ω)) a neighbour in the way is passed through detour_point. `held_for`: per
+        neighbour, s its bridge has held it (HeldClocks; None: not known, as 0): a robot held
+        short of a target within a neighbour's clearance makes way for that neighbour all the
+        same when it is pinned too (held PINNED_AFTER s), as a parked one is not."""
         nominal = (float(nominal[0]), float(nominal[1]))
         if target is not None:
             self._track_progress(now, pose, target)
@@ -599,6 +661,15 @@ class CollisionGuard:
             if w is not None:
                 nominal = law(pose, w)
                 self.counters["guard_detours"] += 1
+        if self.yield_pinned is not None:
+            # making way for a pinned neighbour that holds its target: until that one is free
+            # (no longer held) or this body is out of its turning disc, however long that takes
+            nb = next((n for n in neighbours if n.id == self.yield_pinned), None)
+            if (nb is not None and held_for is not None and held_for.get(nb.id, 0.0) > 0.0
+                    and self._in_turning_disc(pose, uncertainty, nb)):
+                self.yield_until = max(self.yield_until, now + self.limits.period)
+            else:
+                self.yield_pinned = None
         if now >= self.yield_until:
             # make way for a moving robot of higher priority before a jam forms
             self.yield_from = self._priority_near(pose, neighbours, moving=True) if YIELD_RANGE > 0 else ()
@@ -610,8 +681,13 @@ class CollisionGuard:
             if retreat is not None:
                 res = filter_command(self.body, pose, uncertainty, retreat, neighbours, self.region, self.limits,
                                      keep_right=False, table=table)
-                if abs(res.v) < 0.2 * abs(retreat[0]) and abs(res.omega) < 0.2 * abs(retreat[1]):  # no room: carry on
-                    res = None
+                if abs(res.v) < 0.2 * abs(retreat[0]) and abs(res.omega) < 0.2 * abs(retreat[1]):  # no room
+                    if self.yield_pinned is not None:
+                        # stands rather than creeping back beside it (a robot of the lab parked
+                        # behind makes way, make_way)
+                        self.counters["guard_yield_commands"] += 1
+                        return GuardResult(0.0, 0.0, "filtered", res.active, res.closest, "making way")
+                    res = None          # carry on
                     self.yield_until = now
                     self.yield_from = ()
                 else:
@@ -639,16 +715,23 @@ class CollisionGuard:
         stalled = (target is not None and abs(nominal[0]) > 10 * STOPPED_V
                    and now - self.progress_at >= STALLED_AFTER and self.nearest > STALL_NEAR)
         if ((self.held_since is not None and now - self.held_since >= STUCK_AFTER) or stalled) and now >= self.yield_until:
-            # never for the neighbour that holds the target: backing off to come back changes
-            # nothing (it made r2 dance in and out by r1 for a minute); it waits, blocked
+            # never for a parked neighbour that holds the target: backing off to come back changes
+            # nothing (it made r2 dance in and out by r1 for a minute); it waits, blocked. But a
+            # neighbour that holds the target and is pinned itself (wants to move, held) leaves
+            # once it can: in the four-way crossing r1, side by side with r4 and inside its
+            # margins, could not turn to its target, and r4, waiting for r1, never made way
+            def held_long(i: str) -> bool:
+                return held_for is not None and held_for.get(i, 0.0) >= PINNED_AFTER
             ahead = tuple(i for i in self._priority_near(pose, neighbours, moving=False)
-                          if now >= self.yielded_to.get(i, -math.inf) + YIELD_COOLDOWN and i != blocker)
+                          if now >= self.yielded_to.get(i, -math.inf) + YIELD_COOLDOWN
+                          and (i != blocker or held_long(i)))
             wedged = self._near_wall(pose) and any(
                 math.dist(nb.pose[:2], pose[:2]) - self.body.reach - nb.body.reach - nb.inflation < KEEP_RIGHT_RANGE
                 for nb in neighbours)
             if not ahead and wedged and blocker is None and now >= self.yielded_to.get(WALL, -math.inf) + YIELD_COOLDOWN:
                 ahead = (WALL,)  # wedged between the wall and a robot (no turn is free): back off both
             if ahead:
+                self.yield_pinned = blocker if blocker in ahead else None
                 self.yielded_to.update({i: now for i in ahead})
                 self.yield_from = ahead
                 self.yield_until = now + YIELD_FOR
@@ -658,6 +741,108 @@ class CollisionGuard:
         if res.status not in ("free", "blocked"):  # blocked: counted above
             self.counters[f"guard_{res.status}"] += 1
         return res
+
+    def away_for(self, target: Sequence[float]) -> bool:
+        """True while this robot has left `target` (floor frame, m) to make way and is not back:
+        its bridge then asks make_way before it drives back."""
+        return self.make_way_target == (float(target[0]), float(target[1]))
+
+    def make_way(self, now: float, pose: Sequence[float], uncertainty: float, target: Sequence[float],
+                 neighbours: Sequence[Neighbour], held_for: Mapping[str, float]) -> GuardResult | None:
+        """The command of a robot parked at `target` (or away from it making way): None to keep
+        its own (zero when parked: nothing is pinned against it, it does not move), else a
+        guarded command. `held_for`: per neighbour, s its bridge has held it (HeldClocks). Floor
+        frame, m, rad; now in s.
+
+        A neighbour is pinned against this robot when it has been held PINNED_AFTER s and its
+        body is within MAKE_WAY_RANGE of this body's margins (the gap its guard keeps from this
+        one: own uncertainty + its inflation + the margin). This robot then makes way: it backs
+        away from the pinned neighbours (forwards or backwards, whichever needs the smaller turn)
+        at MAKE_WAY_SPEED, every command through filter_command (never into a body or out of
+        Ω), while one is still pinned and until it is MAKE_WAY_DISTANCE from its target; it stays
+        aside until none of them has been pinned for MAKE_WAY_FOR s (at most MAKE_WAY_MAX s),
+        then its own law drives it back (its ordinary guarded drive). For each neighbour once
+        per MAKE_WAY_COOLDOWN s: two robots whose targets cannot both be stood on would
+        otherwise take turns for ever (the planner keeps targets further apart than the guard's
+        margins, so in a lab they can). A new target ends it."""
+        key = (float(target[0]), float(target[1]))
+        if self.make_way_target is not None and self.make_way_target != key:
+            self.make_way_from, self.make_way_until, self.make_way_target = (), -math.inf, None
+        pinned = tuple(nb.id for nb in neighbours
+                       if held_for.get(nb.id, 0.0) >= PINNED_AFTER and self._within_margins(pose, uncertainty, nb))
+        if now >= self.make_way_until:
+            fresh = tuple(i for i in pinned if now >= self.made_way_for.get(i, -math.inf) + MAKE_WAY_COOLDOWN)
+            if not fresh:
+                self.make_way_from = ()
+                if math.hypot(key[0] - float(pose[0]), key[1] - float(pose[1])) <= ARRIVED_NEAR:
+                    self.make_way_target = None       # back (or never left)
+                return None
+            self.make_way_from, self.make_way_since, self.make_way_target = fresh, now, key
+            self.counters["guard_make_way"] += 1
+        # once making way, a neighbour still held, or moving (on its way out), counts until it
+        # is MAKE_WAY_CLEAR off the margins: a few cm do not free a pinned robot
+        still = tuple(nb.id for nb in neighbours if nb.id in self.make_way_from
+                      and (held_for.get(nb.id, 0.0) > 0.0 or nb.speed > MOVING)
+                      and self._within_margins(pose, uncertainty, nb, MAKE_WAY_CLEAR))
+        if still and now - self.make_way_since < MAKE_WAY_MAX:
+            self.make_way_until = now + MAKE_WAY_FOR
+            self.made_way_for.update({i: now for i in still})
+        self.counters["guard_make_way_commands"] += 1
+        stand = GuardResult(0.0, 0.0, "filtered", 0, math.inf, "making way")
+        if not still or math.hypot(key[0] - float(pose[0]), key[1] - float(pose[1])) >= MAKE_WAY_DISTANCE:
+            return stand
+        speed = min(MAKE_WAY_SPEED, self.limits.v_max)
+        away = self._away(pose, [nb for nb in neighbours if nb.id in still], speed)
+        if away is None:
+            return stand
+        res = filter_command(self.body, pose, uncertainty, away, neighbours, self.region, self.limits, keep_right=False)
+        if res.status == "infeasible":
+            return stand
+        return res
+
+    def _within_margins(self, pose: Sequence[float], uncertainty: float, nb: Neighbour,
+                        beyond: float = MAKE_WAY_RANGE) -> bool:
+        """nb's body within `beyond` m of the margin the guards keep from this body (m)."""
+        keep = uncertainty + nb.inflation + self.limits.margin + beyond
+        if math.dist(nb.pose[:2], pose[:2]) - self.body.reach - nb.body.reach > keep:
+            return False          # their reach discs are further apart: no need for the polygons
+        return body_gap(self.body, pose, nb.body, nb.pose) < keep
+
+    def _in_turning_disc(self, pose: Sequence[float], uncertainty: float, nb: Neighbour) -> bool:
+        """This body within the disc nb's body sweeps turning in place about its robot point,
+        grown by the margins the guards keep (its inflation, own uncertainty, GUARD_MARGIN)."""
+        keep = nb.body.reach + nb.inflation + uncertainty + self.limits.margin
+        return shapely.distance(self.body.polygon(pose), shapely.Point(nb.pose[0], nb.pose[1])) < keep
+
+    def _away(self, pose: Sequence[float], from_: Sequence[Neighbour], speed: float) -> tuple[float, float] | None:
+        """(v, ω) off the lines the neighbours `from_` can drive along: a unicycle moves only along
+        its heading, so a pinned one is freed by the floor ahead of and behind it (in the
+        crossing r2 backed straight away from r4 and so along r4's way out, and stood in it again).
+        Per neighbour the unit vector from its axis to this robot (its right-hand normal when
+        this robot is on the axis); their sum, forwards or backwards, whichever needs the smaller
+        turn. Floor frame, m, rad; speed m/s."""
+        ax = ay = 0.0
+        qx, qy = float(pose[0]), float(pose[1])
+        for nb in from_:
+            ex, ey = math.cos(nb.pose[2]), math.sin(nb.pose[2])
+            dx, dy = qx - nb.pose[0], qy - nb.pose[1]
+            along = dx * ex + dy * ey
+            px, py = dx - along * ex, dy - along * ey      # off its axis
+            d = math.hypot(px, py)
+            if d < 1e-6:
+                px, py, d = ey, -ex, 1.0                     # on its axis: to its right
+            ax, ay = ax + px / d, ay + py / d
+        if math.hypot(ax, ay) < 1e-9:
+            return None
+        phi = math.atan2(ay, ax) - float(pose[2])
+        phi = math.atan2(math.sin(phi), math.cos(phi))
+        sign = 1.0
+        if abs(phi) > math.pi / 2:  # backwards is closer
+            sign = -1.0
+            phi = math.atan2(math.sin(phi + math.pi), math.cos(phi + math.pi))
+        v = sign * speed * max(0.0, math.cos(phi))
+        w = max(-self.limits.omega_max, min(self.limits.omega_max, phi / self.limits.period))
+        return v, w
 
     def _detour_allowed(self, now: float, pose: Sequence[float], target: Sequence[float],
                         neighbours: Sequence[Neighbour]) -> bool:

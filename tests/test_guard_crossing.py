@@ -14,7 +14,7 @@ import pytest
 
 from common.bodies import AMIGO_FOOTPRINT, Body, body_gap, wall_depth
 from common.coverage.region import make_region
-from common.guard import CollisionGuard, GuardLimits, Neighbour
+from common.guard import CollisionGuard, GuardLimits, HeldClocks, Neighbour
 from services.lab.labfile import EXPERIMENT_REGION_VERTICES
 from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error
 from services.robot_bridge.guard import SPEED_BASELINE, neighbour_travel
@@ -35,10 +35,15 @@ STEP = 0.01        # s: integration step
 
 
 def cross(delay: float, seconds: float, neighbour_v_max: float = V_MAX, starts: dict | None = None,
-          targets: dict | None = None) -> tuple[dict[str, float | None], float, float, dict[str, dict]]:
+          targets: dict | None = None, make_way: bool = True
+          ) -> tuple[dict[str, float | None], float, float, dict[str, dict]]:
     """The crossing (or `starts` -> `targets`) for up to `seconds` s with neighbour poses `delay`
     s old, each neighbour assumed able to reach neighbour_v_max m/s; (robot -> s until within D_T
-    of its target or None, smallest body gap m, smallest wall clearance m, counters)."""
+    of its target or None, smallest body gap m, smallest wall clearance m, counters). As the
+    bridge does, a robot parked at its target (or away from it making way) asks
+    CollisionGuard.make_way, from the others' commands of the period before (HeldClocks, as
+    the bridge hears them on robot/*/cmd); make_way=False: parked robots stand (zero), as before
+    that rule."""
     starts, targets = starts or CROSS, targets or CROSS_TARGETS
     ids = sorted(starts)
     limits = GuardLimits(v_max=CAP, omega_max=math.radians(100), period=PERIOD, decel=DECEL)
@@ -48,6 +53,8 @@ def cross(delay: float, seconds: float, neighbour_v_max: float = V_MAX, starts: 
     arrived: dict[str, float | None] = {r: None for r in ids}
     gap = wall = math.inf
     cmds = {r: (0.0, 0.0) for r in ids}
+    reasons = {r: "drive" for r in ids}
+    holds = HeldClocks()
 
     def law(p, t):
         v, w = feedback_law(p, t, period=PERIOD, v_max=CAP, omega_max=math.radians(100))
@@ -68,8 +75,9 @@ def cross(delay: float, seconds: float, neighbour_v_max: float = V_MAX, starts: 
             d = math.dist(poses[r][:2], targets[r])
             if d <= D_T and arrived[r] is None:
                 arrived[r] = now
-            if d <= 0.005:   # the bridge's arrived
-                cmds[r] = (0.0, 0.0)
+            parked = d <= 0.005   # the bridge's arrived
+            if parked and not make_way:
+                cmds[r], reasons[r] = (0.0, 0.0), "arrived"
                 continue
             neighbours = []
             for j in ids:
@@ -79,9 +87,20 @@ def cross(delay: float, seconds: float, neighbour_v_max: float = V_MAX, starts: 
                     speed = min(V_MAX, math.dist(p[:2], p0[:2]) / (stamp - older)) if stamp > older else V_MAX
                     travel = neighbour_travel(now - stamp, speed, neighbour_v_max, POSE_TIMEOUT, DECEL)
                     neighbours.append(Neighbour(j, AMIGO, p, UNCERTAINTY + travel, speed))
+            if make_way and (parked or guards[r].away_for(targets[r])):
+                res = guards[r].make_way(now, poses[r], UNCERTAINTY, targets[r], neighbours, holds.all_held(now))
+                if res is not None:
+                    cmds[r], reasons[r] = (res.v, res.omega), "make_way"
+                    continue
+                if parked:
+                    cmds[r], reasons[r] = (0.0, 0.0), "arrived"
+                    continue
             res = guards[r].command(now, poses[r], UNCERTAINTY, law(poses[r], targets[r]), neighbours,
-                                    targets[r], law)
+                                    targets[r], law, holds.all_held(now) if make_way else None)
             cmds[r] = (0.0, 0.0) if res.status == "infeasible" else (res.v, res.omega)
+            reasons[r] = "collision_guard" if res.status == "infeasible" else "drive"
+        for r in ids:
+            holds.on_command(r, now, *cmds[r], reasons[r])
         for _ in range(round(PERIOD / STEP)):
             for r in ids:
                 v, w = cmds[r]
@@ -154,3 +173,136 @@ def test_the_bridge_guard_bounds_a_neighbour_by_the_fleets_speed_cap_when_the_la
     cap = 0.5 * margin                                 # 0.1 m/s
     assert cap == pytest.approx(0.1)
     assert travel == pytest.approx(cap * 0.5 + cap * cap / (2 * 0.5))   # at the cap for 0.5 s, then braking
+
+
+# the deadlock of a full test run (docs/status.md): late in the loopback crossing, r2 and r3 parked at
+# their targets, r1 side by side with r4 and inside its margins, r4 against the wall ahead and
+# r2 behind; r1 could not turn to its target without swinging a corner into r4, r4's target lay
+# within r1's clearance, and neither moved for 200 s
+LATE_JAM = {"r1": (-0.0485, -0.3378, -0.9746), "r2": (-0.4525, 0.0040, -2.0174), "r3": (-0.0025, 0.4001, 2.0072),
+            "r4": (-0.3407, -0.5067, -0.9700)}
+LATE_JAM_BOUND = 45.0   # s: 29 s measured (r1 and r4; without the make-way rules neither arrives in 120 s)
+
+
+def test_the_late_crossing_jam_dissolves_when_the_parked_robot_makes_way():
+    """From the recorded jam with poses 0.1 s late every robot arrives: r4, held short of a target
+    within the pinned r1's clearance, backs away from r1 until r1 can turn, and the parked r2,
+    with r4 pinned against it, steps off r4's way out (CollisionGuard.make_way) and then returns
+    to its target."""
+    arrived, gap, wall, counters = cross(0.1, LATE_JAM_BOUND, starts=LATE_JAM)
+    print(f"\nlate jam, 0.1 s late: arrived after {arrived} s, gap {gap:.3f} m, wall {wall:.3f} m, "
+          f"make way {[c['guard_make_way'] for c in counters.values()]}")
+    assert gap > 0.02 and wall > 0, (gap, wall)
+    assert all(t is not None for t in arrived.values()), (arrived, counters)
+    assert counters["r2"]["guard_make_way"] > 0, counters   # the parked r2 did make way
+
+
+def _parked_guard() -> CollisionGuard:
+    return CollisionGuard("r2", AMIGO, REGION, GuardLimits(v_max=CAP, omega_max=math.radians(100), period=PERIOD,
+                                                           decel=DECEL))
+
+
+def test_a_parked_robot_keeps_still_unless_a_neighbour_is_pinned_against_it():
+    """No held neighbour, a held one far off, or one held for less than PINNED_AFTER: zero
+    command (make_way None). A neighbour held for PINNED_AFTER s within the margins: a command
+    that opens the gap, never out of Ω; and once it is free the robot drives back."""
+    from common.guard import PINNED_AFTER
+
+    guard = _parked_guard()
+    me, target = (-0.45, 0.0, math.pi / 2), (-0.45, 0.0)
+    near = Neighbour("r4", AMIGO, (-0.45, -0.33 - 0.09, math.pi / 2), UNCERTAINTY)   # behind it, facing it, 9 cm of floor
+    far = Neighbour("r4", AMIGO, (0.3, 0.0, math.pi / 2), UNCERTAINTY)
+    assert guard.make_way(0.0, me, UNCERTAINTY, target, [near], {}) is None
+    assert guard.make_way(0.0, me, UNCERTAINTY, target, [far], {"r4": 10.0}) is None
+    assert guard.make_way(0.0, me, UNCERTAINTY, target, [near], {"r4": PINNED_AFTER - 0.5}) is None
+    assert not guard.away_for(target)
+    res = guard.make_way(1.0, me, UNCERTAINTY, target, [near], {"r4": PINNED_AFTER + 0.1})
+    assert res is not None and guard.counters["guard_make_way"] == 1
+    # it may only turn first (the way off r4's axis is sideways), and must never close on r4
+    pose = list(me)
+    for k in range(40):
+        res = guard.make_way(1.0 + k * PERIOD, pose, UNCERTAINTY, target, [near], {"r4": PINNED_AFTER + 0.1 + k * PERIOD})
+        assert res is not None
+        for _ in range(10):
+            pose[0] += res.v * math.cos(pose[2]) * STEP
+            pose[1] += res.v * math.sin(pose[2]) * STEP
+            pose[2] += res.omega * STEP
+        assert -wall_depth(AMIGO, pose, REGION) > 0
+    gap0 = body_gap(AMIGO, me, AMIGO, near.pose)
+    assert body_gap(AMIGO, pose, AMIGO, near.pose) > gap0 + 0.03, (pose, gap0)
+    assert guard.away_for(target)
+    # r4 no longer held: it stays aside MAKE_WAY_FOR s, then make_way hands back to the law
+    t = 1.0 + 40 * PERIOD
+    assert guard.make_way(t, pose, UNCERTAINTY, target, [near], {}) is not None
+    assert guard.make_way(t + 10.0, pose, UNCERTAINTY, target, [near], {}) is None
+
+
+def test_held_clocks_count_a_held_robot_from_its_commands():
+    """Held: a reason that wants motion and (almost) no motion; reset by any motion or another
+    reason; 0 once its commands stop coming."""
+    from common.guard import HELD_FRESH
+
+    clocks = HeldClocks()
+    clocks.on_command("r1", 0.0, 0.0, 0.0, "drive")
+    clocks.on_command("r1", 2.0, 0.005, 0.01, "drive")
+    assert clocks.held_for("r1", 2.5) == pytest.approx(2.5)
+    clocks.on_command("r1", 3.0, 0.0, 0.5, "drive")          # turning: not held
+    assert clocks.held_for("r1", 3.0) == 0.0
+    for reason in ("arrived", "make_way", "stale_pose", "estop"):
+        clocks.on_command("r2", 0.0, 0.0, 0.0, reason)
+        assert clocks.held_for("r2", 5.0) == 0.0
+    clocks.on_command("r3", 0.0, 0.0, 0.0, "collision_guard")
+    assert clocks.held_for("r3", HELD_FRESH) == pytest.approx(HELD_FRESH)
+    assert clocks.held_for("r3", HELD_FRESH + 0.5) == 0.0        # its bridge went quiet
+
+
+def test_the_bridge_makes_way_from_an_arrived_robot_only_for_a_neighbour_its_bridge_holds(monkeypatch):
+    """BridgeGuard: an arrived robot's zero command passes unchanged while its neighbour's bridge
+    drives it, or says arrived; once that bridge has held it (reason drive, zero) for
+    PINNED_AFTER s, by this bridge's clock as the commands arrive, the arrived robot's command is
+    a make_way one, guarded."""
+    import time
+
+    from common.files.lab import parse_lab
+    from common.guard import PINNED_AFTER
+    from common.wire.messages import RobotPose, Target, WheelCommand
+    from services.robot_bridge import guard as bridge_guard
+    from services.robot_bridge.guard import BridgeGuard
+    from services.robot_bridge.safety import BridgeController
+
+    lab = parse_lab({"region": {"vertices": EXPERIMENT_REGION_VERTICES},
+                     "robots": [{"id": "r2", "marker": 2}, {"id": "r4", "marker": 4}]})
+    ctl = BridgeController("r2", lab.region_polygon(), 0.032, lab.bridge)
+    guard = BridgeGuard(lab, "r2")
+    now = time.time_ns()
+    ctl.on_pose(RobotPose(stamp=now, seq=1, robot="r2", x=-0.45, y=0.0, theta=math.pi / 2, uncertainty=0.032, marker=2))
+    ctl.on_target(Target(stamp=now, seq=1, robot="r2", x=-0.45, y=0.0, valid_until=now + 900_000_000))
+    for k in (3, 0):   # r4 behind r2, facing it, 9 cm of floor, at rest
+        guard.on_pose(RobotPose(stamp=now - k * 100_000_000, seq=1, robot="r4", x=-0.45, y=-0.42, theta=math.pi / 2,
+                                uncertainty=0.032, marker=4))
+    parked = ctl.decide(now)
+    assert parked.reason == "arrived"
+    clock = [now]
+    monkeypatch.setattr(bridge_guard, "wall_clock_ns", lambda: clock[0])   # the receipt times of r4's commands
+
+    def r4_says(at: int, v: float, reason: str) -> None:
+        clock[0] = at
+        guard.on_command(WheelCommand(stamp=at, robot="r4", v=v, omega=0.0, left=v, right=v, reason=reason))
+
+    r4_says(now, 0.1, "drive")
+    assert guard.apply(parked, ctl, now, None) == parked                 # driving: not pinned
+    for k in range(int(PINNED_AFTER * 10) + 2):
+        r4_says(now + k * 100_000_000, 0.0, "arrived")
+    later = now + int((PINNED_AFTER + 0.2) * 1e9)
+    assert guard.apply(parked, ctl, later, None) == parked               # arrived too: not pinned
+    for k in range(int(PINNED_AFTER * 10) + 2):
+        r4_says(later + k * 100_000_000, 0.0, "drive")                   # held by its guard
+    at = later + int((PINNED_AFTER + 0.2) * 1e9)
+    ctl.on_pose(RobotPose(stamp=at, seq=2, robot="r2", x=-0.45, y=0.0, theta=math.pi / 2, uncertainty=0.032, marker=2))
+    ctl.on_target(Target(stamp=at, seq=2, robot="r2", x=-0.45, y=0.0, valid_until=at + 900_000_000))
+    guard.on_pose(RobotPose(stamp=at, seq=2, robot="r4", x=-0.45, y=-0.42, theta=math.pi / 2, uncertainty=0.032, marker=4))
+    d = ctl.decide(at)
+    assert d.reason == "arrived"
+    out = guard.apply(d, ctl, at, None)
+    assert out.reason == "make_way" and (out.v, out.omega) != (0.0, 0.0), out
+    assert guard.status_counters()["guard_make_way"] == 1

@@ -143,6 +143,7 @@ CommandReason = Literal[
     "estop",          # fleet e-stop engaged
     "region",         # command would leave the region
     "collision_guard",  # no command is known to keep the body off the other robots and the wall: stopped
+    "make_way",       # parked at (or held short of) its target, it backs off for a neighbour pinned against it (common/guard.py)
     "link_lost",      # serial link to the robot lost
     "connect",        # zero velocity sent first on (re)connect
     "keepalive",      # repeat of the last command to feed the robot's watchdog

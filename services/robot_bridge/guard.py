@@ -18,9 +18,9 @@ import math
 from dataclasses import replace
 
 from common.bodies import Body
-from common.guard import CollisionGuard, GuardLimits, Neighbour
+from common.guard import CollisionGuard, GuardLimits, HeldClocks, Neighbour
 from common.files.lab import LabConfig, stop_margin
-from common.wire.messages import RobotPose
+from common.wire.messages import RobotPose, WheelCommand, now_ns as wall_clock_ns
 from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error
 from services.robot_bridge.safety import BridgeController, DriveDecision, predict_pose
 
@@ -93,6 +93,8 @@ class BridgeGuard:
         self.neighbour_decel = decel
         self.core = CollisionGuard(robot_id, own_body, lab.region_polygon(),
                                    GuardLimits(lab.bridge.v_max, lab.bridge.omega_max, lab.bridge.period, decel))
+        # since when each neighbour's bridge has held it (its published commands, by this clock)
+        self.holds = HeldClocks()
         self.counters = {"guard_absent_neighbour": 0, "guard_neighbour_poses": 0}
         self.closest = math.inf  # m: smallest margin the guard has seen (status, in mm)
 
@@ -113,6 +115,12 @@ class BridgeGuard:
         self.newest[pose.robot] = (pose.stamp, body, (pose.x, pose.y, pose.theta), max(unc, pose.uncertainty),
                                    self._speed(h, stamps))
         self.counters["guard_neighbour_poses"] += 1
+
+    def on_command(self, cmd: WheelCommand, _key: str = "") -> None:
+        """A neighbour's bridge's command (robot/<id>/cmd): whether it is held, timed by this
+        machine's clock at receipt (another bridge's stamps are its own clock's)."""
+        if cmd.robot in self.others:
+            self.holds.on_command(cmd.robot, wall_clock_ns() / 1e9, cmd.v, cmd.omega, cmd.reason)
 
     def _speed(self, h: collections.deque[RobotPose], stamps: collections.deque[int]) -> float:
         newest = h[-1]
@@ -144,14 +152,19 @@ class BridgeGuard:
         """The decision with its (v, ω) filtered; a stop with reason collision_guard when no
         command is known to be safe (QP infeasible, a neighbour never seen, or this body inside
         a neighbour's worst-case reach). Stops of the safety rules pass unchanged."""
-        if decision.reason not in GUARDED_REASONS or (decision.v == 0.0 and decision.omega == 0.0):
-            return decision
         pose, target = controller.pose, controller.target
+        # parked at its target, or away from it making way: a neighbour pinned against it?
+        parked = decision.reason == "arrived" or (decision.reason == "drive" and target is not None
+                                                  and self.core.away_for((target.x, target.y)))
+        if not parked and (decision.reason not in GUARDED_REASONS or (decision.v == 0.0 and decision.omega == 0.0)):
+            return decision
         if pose is None or target is None:
             return decision
         origin = controller.poses.origin(controller.robot_id, now_ns)  # capture time by this clock
         neighbours = self.neighbours(now_ns, origin - pose.stamp)
         if neighbours is None:
+            if decision.reason == "arrived":
+                return decision
             self.counters["guard_absent_neighbour"] += 1
             return DriveDecision(0.0, 0.0, "collision_guard", decision.pose_stamp, decision.target_seq)
         q = predict_pose(pose, now_ns, velocity, self.settings.pose_timeout, origin=origin)
@@ -162,6 +175,15 @@ class BridgeGuard:
             cap = min(cap, controller.decel * controller.stop_margin)
         if cap != self.core.limits.v_max:
             self.core.limits = replace(self.core.limits, v_max=cap)
+        uncertainty = max(self.uncertainty, pose.uncertainty)
+        held_for = self.holds.all_held(now_ns / 1e9)
+        if parked:
+            res = self.core.make_way(now_ns / 1e9, q, uncertainty, (target.x, target.y), neighbours, held_for)
+            if res is not None:
+                self.closest = min(self.closest, res.closest)
+                return DriveDecision(res.v, res.omega, "make_way", decision.pose_stamp, decision.target_seq)
+            if decision.reason == "arrived":
+                return decision
 
         def law(p, t):
             v, w = feedback_law(p, t, period=s.period, v_max=cap, omega_max=s.omega_max)
@@ -171,9 +193,8 @@ class BridgeGuard:
 
         # a detour only replaces driving to a point; a turn in place (heading) or a region cut is only filtered
         driving = decision.reason == "drive"
-        res = self.core.command(now_ns / 1e9, q, max(self.uncertainty, pose.uncertainty),
-                                (decision.v, decision.omega), neighbours,
-                                (target.x, target.y) if driving else None, law if driving else None)
+        res = self.core.command(now_ns / 1e9, q, uncertainty, (decision.v, decision.omega), neighbours,
+                                (target.x, target.y) if driving else None, law if driving else None, held_for)
         self.closest = min(self.closest, res.closest)
         if res.status == "infeasible":
             return DriveDecision(0.0, 0.0, "collision_guard", decision.pose_stamp, decision.target_seq)

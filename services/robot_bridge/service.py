@@ -303,6 +303,12 @@ def run(args) -> int:
                                         gate=neighbour_gate,
                                         skip_keys=[pose_key(lab.name, robot.id)])  # ours: on_pose has it
                 svc.add_counters(lambda: {f"neighbour_pose_{k}": v for k, v in sub.counters().items()})
+                # the other bridges' commands: which neighbours are held (a parked robot makes way
+                # for one pinned against it, BridgeGuard.apply), gated per robot as the poses
+                cmd_gate = KeyedRateGate(0.1 / lab.tracker.fps, burst=64, keys=[cmd_key(lab.name, r.id) for r in lab.robots])
+                cmd_sub = svc.bus.subscribe(all_robots_key(lab.name, "cmd"), WheelCommand, bridge.guard.on_command,
+                                            gate=cmd_gate, skip_keys=[cmd_key(lab.name, robot.id)])
+                svc.add_counters(lambda: {f"neighbour_cmd_{k}": v for k, v in cmd_sub.counters().items()})
             svc.run_periodic(lab.bridge.period, lambda _k: bridge.tick())
         finally:
             bridge._publish(DriveDecision(0.0, 0.0, "shutdown"), 0.0, 0.0)
