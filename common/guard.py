@@ -668,7 +668,16 @@ class CollisionGuard:
         test_lab_session's `trial home`, its home 7 cm away and 0.44 m from r1's, inside the
         0.45 m disc). It then goes straight, as near as the barrier allows, until the target
         changes or no disc holds it (counted guard_detours_given_up). Robots passing each
-        other, or jammed far from their targets, keep their detours."""
+        other, or jammed far from their targets, keep their detours.
+
+        Also False while the robot is nearer its target than any point of that neighbour's body
+        can be (‖q − t‖ < ‖c − t‖ − its reach): every point of the straight way is then nearer
+        the target than the body, so the body is not in it, and the tangent (the right-hand
+        one, wherever the target is) only leads round the neighbour's far side. `trial home`
+        in test_lab_session: r2, 4-7 cm from its home and facing away from it, was pushed 3 cm
+        further by the barrier while it turned, then detoured round r1 (its home 0.43 m from
+        r1, inside the 0.44 m disc) until the quarter turn gave up, 0.65 m off and wedged by
+        the wall, where it stood for the rest of the test (tests/test_guard_homing.py)."""
         blocker = self._blocker(target, neighbours)
         if blocker is None:
             self.orbit = None
@@ -684,7 +693,10 @@ class CollisionGuard:
         if abs(self.orbit[2]) >= ORBIT_SWEEP and not self.detour_given_up:
             self.detour_given_up = True
             self.counters["guard_detours_given_up"] += 1
-        return not self.detour_given_up
+        tx, ty = float(target[0]), float(target[1])
+        on_its_side = (math.hypot(tx - float(pose[0]), ty - float(pose[1]))
+                       < math.hypot(tx - nb.pose[0], ty - nb.pose[1]) - nb.body.reach)
+        return not (self.detour_given_up or on_its_side)
 
     def _track_progress(self, now: float, pose: Sequence[float], target: Sequence[float]) -> None:
         """The nearest the robot has come to `target` (floor frame, m) and when (s) it last came
