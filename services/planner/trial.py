@@ -68,6 +68,43 @@ STOP_REASONS = frozenset({"stale_target", "stale_pose", "no_pose", "estop", "lin
 
 
 @dataclass
+class _Homing:
+    """One robot's way back to its start pose while homing: since when (monotonic s) it has been
+    within d_t of its point, and the best it has done so far with when it last did better (the
+    stall rules POINT_STALL and TURN_STALL): its distance (m) while within SHORT_RANGE of the
+    point, its heading error (rad) while turning there. A robot gets a fresh one at `trial home`."""
+
+    at_point_since: float | None = None
+    nearest: float = math.inf
+    nearer_at: float = -math.inf
+    smallest_error: float = math.inf
+    turned_at: float = -math.inf
+
+    def at_point(self, within: bool, now: float) -> float:
+        """s it has been within d_t of its point (0 when it is not)."""
+        if not within:
+            self.at_point_since = None
+            return 0.0
+        if self.at_point_since is None:
+            self.at_point_since = now
+        return now - self.at_point_since
+
+    def point_stalled(self, d: float, now: float) -> bool:
+        """True when it has come no POINT_PROGRESS m nearer than `d` (m) for POINT_STALL s."""
+        if d < self.nearest - POINT_PROGRESS:
+            self.nearest, self.nearer_at = d, now
+            return False
+        return now - self.nearer_at > POINT_STALL
+
+    def turn_stalled(self, error: float, now: float) -> bool:
+        """True when its heading error (rad) has not shrunk by TURN_PROGRESS for TURN_STALL s."""
+        if error < self.smallest_error - TURN_PROGRESS:
+            self.smallest_error, self.turned_at = error, now
+            return False
+        return now - self.turned_at > TURN_STALL
+
+
+@dataclass
 class _Stats:
     stops: dict[str, int] = field(default_factory=dict)
     contacts: int = 0
@@ -100,10 +137,8 @@ class TrialManager:
         # way it drives to the point as to any point target
         self.hold_headings: dict[str, float] = {}
         self.turning: set[str] = set()
-        self.turn_progress: dict[str, tuple[float, float]] = {}  # robot -> (smallest |heading error|, monotonic s)
-        self.point_progress: dict[str, tuple[float, float]] = {}  # robot -> (smallest distance m, monotonic s)
+        self.homing: dict[str, _Homing] = {}  # robot -> its way back (timers of the stall rules)
         self.short: dict[str, float] = {}     # robot -> how far (m) short of its start point it was homed
-        self.at_point_since: dict[str, float] = {}  # robot -> monotonic s since it has been within d_t
         self.started_ns = 0
         self.who = ""
         self.marker_sent = False
@@ -292,8 +327,8 @@ class TrialManager:
             raise _Refused("none of the robots that can move has a start pose")
         self.hold = targets
         self.hold_headings = {r: wrap_angle(float(home[r][2])) for r in targets if len(home[r]) > 2}
-        self.turning, self.turn_progress, self.point_progress, self.short = set(), {}, {}, {}
-        self.at_point_since = {}
+        self.turning, self.short = set(), {}
+        self.homing = {r: _Homing() for r in targets}
         self.state = "homing"
         self.publish_event(TrialEvent(stamp=now_ns(), trial=self.trial or "lab-file", event="home",
                                       who=req.who[:256], lab=self.lab.name, robots=sorted(targets),
@@ -340,11 +375,9 @@ class TrialManager:
 
         def home(r: str, x: float, y: float) -> bool:
             d = math.hypot(latest[r].x - x, latest[r].y - y) if r in latest else math.inf
-            if d > tol:
-                self.at_point_since.pop(r, None)
-            else:
-                self.at_point_since.setdefault(r, now)
-            if d <= tol and (self.last_reason.get(r) == "arrived" or now - self.at_point_since[r] > POINT_STALL):
+            way = self.homing.setdefault(r, _Homing())
+            there_for = way.at_point(d <= tol, now)
+            if d <= tol and (self.last_reason.get(r) == "arrived" or there_for > POINT_STALL):
                 # its bridge stopped at the point: from now on the pose target, to turn in place there
                 # (sent while the robot is still on its way, the pose target law's last centimetres
                 # under tracker noise alternate facing the point and driving: seen in the loopback lab).
@@ -359,26 +392,19 @@ class TrialManager:
             if r in self.short:
                 return True
             if d > tol:
-                if d <= SHORT_RANGE:
-                    best, since = self.point_progress.get(r, (math.inf, now))
-                    if d < best - POINT_PROGRESS:
-                        self.point_progress[r] = (d, now)
-                    elif now - since > POINT_STALL:
-                        self._home_short(r, d)
-                        return True
+                if d <= SHORT_RANGE and way.point_stalled(d, now):
+                    self._home_short(r, d)
+                    return True
                 return False
             h = self.hold_headings.get(r)
             if h is None:
                 return True
             error = abs(wrap_angle(latest[r].theta - h))
-            if r in self.turning and error > tol_heading:
-                best, since = self.turn_progress.get(r, (math.inf, now))
-                if error < best - TURN_PROGRESS:
-                    self.turn_progress[r] = (error, now)
-                elif now - since > TURN_STALL:  # the guard filters its turn to nothing
-                    self._abandon_heading(r, f"no turn towards its start heading for {TURN_STALL:.0f} s "
-                                             f"({error:.2f} rad off)")
-                    return True
+            if r in self.turning and error > tol_heading and way.turn_stalled(error, now):
+                # the guard filters its turn to nothing
+                self._abandon_heading(r, f"no turn towards its start heading for {TURN_STALL:.0f} s "
+                                         f"({error:.2f} rad off)")
+                return True
             return error <= tol_heading
         now = time.monotonic()
         if all([home(r, x, y) for r, (x, y) in self.hold.items()]):  # a list: every robot's turn is updated
