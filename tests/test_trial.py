@@ -285,6 +285,11 @@ def test_a_robot_held_short_of_its_point_is_homed_where_it_stands(monkeypatch):
     homed = [e for e in events if e.event == "homed"][-1]
     assert "r2 0.048 m" in homed.reason and "r1" not in homed.reason
     assert mgr.status()["home_points_short"] == 1
+    # held where it stands, so that its bridge arrives and stops (on its start point the guard
+    # kept it creeping at the barrier); r1 on its start pose
+    out, _ = period(planner, mgr)
+    assert (out["r2"].x, out["r2"].y) == pytest.approx((0.452, 0.0)) and out["r2"].heading is None
+    assert (out["r1"].x, out["r1"].y, out["r1"].heading) == pytest.approx((-0.5, 0.0, 0.0))
 
 
 def test_a_robot_within_dt_whose_bridge_never_says_arrived_still_turns_home(monkeypatch):

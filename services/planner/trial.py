@@ -12,7 +12,7 @@ States of the fleet (the planner computes and publishes cells in every state):
              headings. A robot the collision guard keeps from its turn (TURN_STALL) is homed by
              its point; one it keeps short of its point (within SHORT_RANGE, POINT_STALL) where it
              stands, which the homed event says (a neighbour's body is in the way)
-    homed    holding at the start poses
+    homed    holding at the start poses (a robot homed short: where it was homed)
 
 `covfleet trial start|stop|home` ask the planner through its queryable
 covfleet/<lab>/trial/control (TrialRequest -> TrialReply). Arming is refused, with the reason,
@@ -393,7 +393,7 @@ class TrialManager:
                 return True
             if d > tol:
                 if d <= SHORT_RANGE and way.point_stalled(d, now):
-                    self._home_short(r, d)
+                    self._home_short(r, d, (latest[r].x, latest[r].y))
                     return True
                 return False
             h = self.hold_headings.get(r)
@@ -416,10 +416,17 @@ class TrialManager:
                                                  for r in sorted(self.hold)]))
             log.info("every robot is back within d_t = %.3f m and d_θ = %.3f rad of its start pose", tol, tol_heading)
 
-    def _home_short(self, r: str, d: float) -> None:
+    def _home_short(self, r: str, d: float, where: tuple[float, float]) -> None:
+        """Home r `d` m short of its start point, at `where` (x, y m, floor frame), which becomes
+        its hold target: its bridge then arrives and stops there. Left on the start point, the
+        guard kept it creeping to and fro at the barrier as its neighbour's pose age (and so
+        inflation) changed, and under load it had not stopped 10 s after homed
+        (test_lab_session)."""
         self.short[r] = d
         self.turning.discard(r)
         self.hold_headings.pop(r, None)
+        pt = project_into(self.planner.region, where, self.planner.robots[r].uncertainty)  # Ω ⊖ r, as at home
+        self.hold[r] = (float(pt[0]), float(pt[1]))
         self.counters["home_points_short"] += 1
         log.warning("%s: %.3f m from its start point and no nearer for %.0f s (the collision guard holds it "
                     "beside a neighbour): homed where it stands", r, d, POINT_STALL)
