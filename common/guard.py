@@ -673,8 +673,8 @@ class CollisionGuard:
         Also False while the robot is nearer its target than any point of that neighbour's body
         can be (‖q − t‖ < ‖c − t‖ − its reach): every point of the straight way is then nearer
         the target than the body, so the body is not in it, and the tangent (the right-hand
-        one, wherever the target is) only leads round the neighbour's far side. `trial home`
-        in test_lab_session: r2, 4-7 cm from its home and facing away from it, was pushed 3 cm
+        one, wherever the target is) only leads round the neighbour, away from the target.
+        `trial home` in test_lab_session: r2, 6 cm from its home and facing away, was pushed 3 cm
         further by the barrier while it turned, then detoured round r1 (its home 0.43 m from
         r1, inside the 0.44 m disc) until the quarter turn gave up, 0.65 m off and wedged by
         the wall, where it stood for the rest of the test (tests/test_guard_homing.py)."""

@@ -4,7 +4,7 @@ to its start point past the other, as tests/test_guard_crossing.py drives its cr
 
 There r2 stood 6 cm east of its home facing away from it; r1's home lies 0.43 m from r2's,
 inside the 0.44 m clearance disc the detour goes round. Turning to reverse, r2 was pushed 3 cm
-further by the barrier; the detour then took it round r1's far side, 0.65 m off, where the wall
+further by the barrier; the detour then took it a quarter of the way round r1, 0.65 m off, where the wall
 wedged it and it stood, its bridge saying `drive`, until the test timed out. The same happens
 here at every pose delay up to 0.3 s without the rule that a robot nearer its target than any
 point of the neighbour's body is not detoured round it (CollisionGuard._detour_allowed)."""
