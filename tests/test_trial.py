@@ -292,6 +292,24 @@ def test_a_robot_held_short_of_its_point_is_homed_where_it_stands(monkeypatch):
     assert (out["r1"].x, out["r1"].y, out["r1"].heading) == pytest.approx((-0.5, 0.0, 0.0))
 
 
+def test_a_robot_homed_short_stays_homed_while_the_others_still_home(monkeypatch):
+    """Homed short while r1 is still on its way: r2 is done. Arrived at its new hold target and
+    then pushed off it, it is neither sent a heading nor counted as a heading abandoned."""
+    clock, planner, mgr, events = homing_at_the_lab_files_poses(monkeypatch, "short2")
+    for seconds in (0.0, POINT_STALL + 0.5):
+        feed(planner, {"r1": (-0.3, 0.0, 0.0), "r2": (0.45, 0.0, 0.0)})   # r1 0.2 m off, on its way
+        mgr.on_cmd(WheelCommand(stamp=now_ns(), robot="r2", v=0, omega=0, left=0, right=0, reason="drive"))
+        clock[0] += seconds
+        period(planner, mgr)
+    assert mgr.handle(req("state")).state == "homing" and mgr.status()["home_points_short"] == 1
+    for x in (0.45, 0.35):   # at its hold target, its bridge stopped; then pushed 10 cm off
+        feed(planner, {"r1": (-0.3, 0.0, 0.0), "r2": (x, 0.0, 0.0)})
+        arrived(mgr, "r2")
+        out, _ = period(planner, mgr)
+        assert (out["r2"].x, out["r2"].heading) == (pytest.approx(0.45), None)
+    assert mgr.status()["home_headings_abandoned"] == 0 and mgr.handle(req("state")).state == "homing"
+
+
 def test_a_robot_within_dt_whose_bridge_never_says_arrived_still_turns_home(monkeypatch):
     """Beside a neighbour the guard may let a robot creep at its point for ever, its bridge
     saying "drive", never "arrived": within d_t for POINT_STALL s, it gets its pose target and

@@ -374,6 +374,8 @@ class TrialManager:
         tol, tol_heading = self.planner.settings.tolerance, self.planner.settings.heading_tolerance
 
         def home(r: str, x: float, y: float) -> bool:
+            if r in self.short:  # homed where it stood (its hold target now): done, nothing to turn
+                return True
             d = math.hypot(latest[r].x - x, latest[r].y - y) if r in latest else math.inf
             way = self.homing.setdefault(r, _Homing())
             there_for = way.at_point(d <= tol, now)
@@ -389,8 +391,6 @@ class TrialManager:
                 # unsafe (its corners swing towards a neighbour closer than the bodies' margins, as
                 # the bunched start poses of the loopback lab are): home it by its point only
                 self._abandon_heading(r, f"pushed {d:.3f} m off its start point while turning")
-            if r in self.short:
-                return True
             if d > tol:
                 if d <= SHORT_RANGE and way.point_stalled(d, now):
                     self._home_short(r, d, (latest[r].x, latest[r].y))
