@@ -684,7 +684,8 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
     Same closed forms as piece_areas and branch_flux, from one evaluation of the pieces' end
     points (cos, sin and 1/t at ψ0 and ψ1), and one bincount for all three sums: at small n
     a step's cost is its number of numpy calls.  Cached on `pieces` (per origins and
-    uncertainty), and so are the branch frames (_branch_frame) it computes."""
+    uncertainty), and so is the branch data (_branch_data) it computes, which the ring
+    vertices use too."""
     cache = getattr(pieces, "_uniform", None)
     if cache is not None and cache[0] is origins and cache[1] is uncertainty:
         return cache[2]
@@ -710,27 +711,27 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
     hyp = (kind == HYPERBOLA).nonzero()[0]
     to_other = None
     if len(hyp):
-        frame, c = _frames_from_ends(pieces, origins, hyp, cs[:, hyp], sn[:, hyp], w[:, hyp])
-        _, ex, _, a, b, tau0, tau1, _ = frame
-        if getattr(pieces, "_frames", None) is None or pieces._frames[0] is not origins:  # type: ignore[attr-defined]
-            pieces._frames = (origins, None, frame, hyp)  # type: ignore[attr-defined]  (slot: on demand)
-        sinh0, sinh1 = np.sinh(tau0), np.sinh(tau1)
+        _, ex, a, b, c, tau, sinh_tau = _branch_data(pieces, origins, hyp, e, w)
+        tau0, tau1 = tau
+        sinh0, sinh1 = sinh_tau
         area[hyp] = 0.5 * b * np.abs(a * (tau1 - tau0) - c * (sinh1 - sinh0))
         if uncertainty is not None:
             other = cons.other[hi[hyp]]
-            on = uncertainty[owner[hyp]] + uncertainty[other] >= _PAIR_TIE
-            if np.count_nonzero(on) < len(on):
-                on = on.nonzero()[0]
-                hyp, other, ex, a, b, c, tau0, tau1, sinh0, sinh1 = (
-                    x[on] for x in (hyp, other, ex, a, b, c, tau0, tau1, sinh0, sinh1))
+            # (r_i + r_j ≥ 2 min r: one reduction decides for every pair in the usual team)
+            if 2.0 * np.minimum.reduce(uncertainty) < _PAIR_TIE:
+                on = uncertainty[owner[hyp]] + uncertainty[other] >= _PAIR_TIE
+                if np.count_nonzero(on) < len(on):
+                    on = on.nonzero()[0]
+                    hyp, other, ex, a, b, c, tau0, tau1, sinh0, sinh1 = (
+                        x[on] for x in (hyp, other, ex, a, b, c, tau0, tau1, sinh0, sinh1))
             if len(hyp):
-                ti, tj = _branch_flux_terms(ex.view(complex)[:, 0], a, b, c, tau0, tau1, sinh0, sinh1)
+                ti, tj = _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1)
                 flux[hyp] = ti
                 to_other = (other, -tj)
     low = (lo >= 0).nonzero()[0]
     if len(low):  # minus the triangle under the lower (straight) boundary
         rl = lo[low]
-        el = e[:, low]
+        el = e.take(low, axis=1)
         wl = cons.alpha[rl] + cons.beta[rl] * el.real + cons.gamma[rl] * el.imag
         area[low] -= 0.5 * np.abs((el[1] * el[0].conj()).imag) / (wl[0] * wl[1])
     if to_other is not None:
@@ -767,6 +768,51 @@ def _frames_from_ends(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray,
     ey = ex[:, ::-1] * _TURN
     tau = np.arcsinh((ex[:, 0] * sn - ex[:, 1] * cs) / (w * b))  # (2, k): t (u·ey) / b
     return (0.5 * (qi + qj), ex, ey, a, b, tau[0], tau[1], qi), c
+
+
+def _branch_data(pieces: PolarPieces, origins: np.ndarray, hyp: np.ndarray | None = None,
+                 e: np.ndarray | None = None, w: np.ndarray | None = None):
+    """What the constant-φ integrals and the ring vertices need of every hyperbola piece (in
+    piece order): (their piece index (H,), ex as complex numbers (H,) (unit, q_j towards q_i),
+    signed semi-axis a, b = sqrt(c² − a²), c = ‖q_i − q_j‖/2 (H,) m, τ of the ends (2, H) and
+    sinh τ there (2, H)), the pair's frame as _branch_frame's.  e, w: exp(iψ) and 1/t_hi of
+    every piece's ends (2, P), if the caller has them.  Cached on `pieces` (per origins).
+
+    The per-row a, b, c, ex come from the rows' own table when the row builder left one
+    (cells._python_rows: `_branch_rows` on the constraints, the values it computed the rows
+    from), else from the rows and positions as _frames_from_ends (the reference; the test
+    compares the two)."""
+    cache = getattr(pieces, "_branch", None)
+    if cache is not None and cache[0] is origins:
+        return cache[1]
+    cons = pieces.constraints
+    if hyp is None:
+        hyp = (cons.kind[pieces.hi] == HYPERBOLA).nonzero()[0]
+    r = pieces.hi[hyp]
+    if e is None:
+        e = np.exp(1j * np.concatenate((pieces.psi0[hyp], pieces.psi1[hyp])).reshape(2, len(hyp)))
+        w = cons.alpha[r] + cons.beta[r] * e.real + cons.gamma[r] * e.imag
+    else:
+        e, w = e.take(hyp, axis=1), w.take(hyp, axis=1)  # (take: ~5x cheaper than e[:, hyp] here)
+    table = getattr(cons, "_branch_rows", None)
+    if table is not None:   # (C, 5): ex (x, y), c, a, b per row
+        F = table.take(r, axis=0)
+        ex = F[:, :2].view(complex)[:, 0]
+        c, a, b = F[:, 2], F[:, 3], F[:, 4]
+    else:
+        d = origins.take(pieces.owner[hyp], axis=0) - origins.take(cons.other[r], axis=0)
+        dist = np.hypot(d[:, 0], d[:, 1])
+        c = 0.5 * dist
+        p = c / np.hypot(cons.beta[r], cons.gamma[r])  # p = c² − a² = b²
+        a = cons.alpha[r] * p
+        b = np.sqrt(p)
+        ex = (d / dist[:, None]).view(complex)[:, 0]
+    # τ = arcsinh(t (u·ey) / b), ey = i ex: u·ey = Im(conj(ex) u) (see _frames_from_ends)
+    sinh_tau = (ex.conj() * e).imag
+    sinh_tau /= w * b
+    out = (hyp, ex, a, b, c, np.arcsinh(sinh_tau), sinh_tau)
+    pieces._branch = (origins, out)  # type: ignore[attr-defined]
+    return out
 
 
 def _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1):
@@ -863,7 +909,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     # vertices per piece: arcs every max_step rad, edges one, branches every Δτ ≤ 0.08
     span = np.where(kind == DISK, dpsi * (1.0 / max_step) - 1e-9, 1.0)
     if any_hyp:
-        centre, ex, ey, a, b, t0, t1, qi = _branch_frame(pieces, origins, hyp_idx)
+        _, E, a, b, c, (t0, t1), _ = _branch_data(pieces, origins, hyp_idx)
         dtau = t1 - t0
         span[hyp_idx] = np.abs(dtau) * (1.0 / _POLY_TAU_STEP)
     np.ceil(span, out=span)
@@ -892,8 +938,12 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
         f = np.arange(len(hyp_idx)).repeat(samples[hyp_idx])  # the frame of each (pieces in order)
         # complex numbers x + iy, ey = i ex: B(τ) = (centre − q_i) + (a cosh τ + i b sinh τ) ex,
         # per piece first, then gathered per vertex
-        E = np.ascontiguousarray(ex).view(complex)[:, 0]
-        A, Bi = a * E, 1j * b * E
+        # the per-piece coefficients (centre − q_i = −c ex, a ex, i b ex) as one table: one gather
+        coef = np.empty((3, len(E)), complex)
+        np.multiply(E, -c, out=coef[0])
+        np.multiply(E, a, out=coef[1])
+        np.multiply(E, b, out=coef[2])
+        coef[2] *= 1j
         fr = frac[on]
         meet = concave[which[on]]
         meet &= k[on] > 0
@@ -909,10 +959,15 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
             scale = 1.0
         tau = t0[f] + dtau[f] * fr
         ch, sh = np.cosh(tau), np.sinh(tau)
-        Z = np.ascontiguousarray(centre - qi).view(complex)[:, 0][f] + (A[f] * ch + Bi[f] * sh) * scale
-        rel[on] = Z.view(float).reshape(-1, 2)
+        C0, A, Bi = coef.take(f, axis=1)
+        Z = A * ch
+        Z += Bi * sh
+        Z *= scale
+        Z += C0
+        rel.view(complex)[:, 0][on] = Z   # (a 1-D complex store: rel[on] = ... costs ~4x more)
     own = pieces.owner
-    verts = origins[own[which]] + rel
+    verts = origins.take(own[which], axis=0)
+    verts += rel
     change = own[1:] != own[:-1]
     bounds = np.concatenate(([True], change, [True])).nonzero()[0]
     first, stop = bounds[:-1], bounds[1:]
@@ -1044,7 +1099,7 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     nxt = np.arange(1, len(rel) + 1)
     nxt[vfirst + vcount - 1] = vfirst  # each ring closes on its first vertex
     x, y = rel[:, 0], rel[:, 1]
-    rn = rel[nxt]
+    rn = rel.take(nxt, axis=0)
     xn, yn = rn[:, 0], rn[:, 1]
     cross = x * yn - y * xn
     step = np.arctan2(cross, x * xn + y * yn)
