@@ -905,7 +905,8 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     hyp = kind == HYPERBOLA
     hyp_idx = hyp.nonzero()[0]
     any_hyp = len(hyp_idx) > 0
-    dpsi = pieces.psi1 - pieces.psi0
+    psi0 = pieces.psi0
+    dpsi = pieces.psi1 - psi0
     # vertices per piece: arcs every max_step rad, edges one, branches every Δτ ≤ 0.08
     span = np.where(kind == DISK, dpsi * (1.0 / max_step) - 1e-9, 1.0)
     if any_hyp:
@@ -915,65 +916,79 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     np.ceil(span, out=span)
     np.maximum(span, 1.0, out=span)
     splits = span.astype(np.int64)
+    # Every vertex is start + k step in its piece's own parameter (k < its count): ψ on arcs and
+    # edges, τ on branches.  Vertex 0 of every piece is the ray point at ψ0 (on a branch piece
+    # that is P(τ0)).  A concave branch piece (a < 0) has one vertex more: for k ≥ 1 the meet of
+    # the tangents at τ_(k−1) and τ_k, i.e. (a cosh m, b sinh m)/cosh h about the centre, m their
+    # mid τ (k − ½ steps on), h half a step (exact, never parallel); a convex one the branch
+    # points P(τ_k).
+    start = psi0.copy()
+    step = dpsi / splits
     if any_hyp:
-        concave = hyp & (cons.alpha[hi] < 0)
-        samples = splits + concave
+        concave = a < 0
+        samples = splits.copy()
+        samples[hyp_idx] += concave
+        step_h = dtau / splits.take(hyp_idx)
+        step[hyp_idx] = step_h
+        half = np.where(concave, 0.5, 0.0)
+        start[hyp_idx] = t0 - step_h * half
+        scale_h = 1.0 / np.cosh(step_h * half)   # 1 on convex pieces (cosh 0 = 1 exactly)
     else:
         samples = splits
-    # (_segments inline) which piece each vertex is on, and its place k in the piece
     # (the methods, not np.repeat / np.cumsum: those add a Python-level wrapper per call)
     which = np.arange(P).repeat(samples)
-    k = np.arange(len(which)) - (samples.cumsum() - samples)[which]
-    frac = k / splits[which]
-    # every vertex first as a ray point t = 1/w(ψ) (exact for arcs and edges)
-    psi = pieces.psi0[which] + dpsi[which] * frac
-    cos_p, sin_p = np.cos(psi), np.sin(psi)
-    row = hi[which]
-    t = 1.0 / (cons.alpha[row] + cons.beta[row] * cos_p + cons.gamma[row] * sin_p)
+    vstart = samples.cumsum() - samples
+    k = np.arange(len(which)) - vstart.take(which)
+    param = step.take(which)
+    param *= k
+    param += start.take(which)
+    if any_hyp:  # a branch piece's vertex 0 is a ray point: its parameter is ψ0, not τ
+        param[vstart.take(hyp_idx)] = psi0.take(hyp_idx)
     rel = np.empty((len(which), 2))
-    np.multiply(t, cos_p, out=rel[:, 0])
-    np.multiply(t, sin_p, out=rel[:, 1])
+    relc = rel.view(complex)[:, 0]   # (1-D complex stores: rel[idx] = ... costs ~4x more)
     if any_hyp:
-        on = hyp[which].nonzero()[0]
-        f = np.arange(len(hyp_idx)).repeat(samples[hyp_idx])  # the frame of each (pieces in order)
-        # complex numbers x + iy, ey = i ex: B(τ) = (centre − q_i) + (a cosh τ + i b sinh τ) ex,
-        # per piece first, then gathered per vertex
-        # the per-piece coefficients (centre − q_i = −c ex, a ex, i b ex) as one table: one gather
+        on_branch = hyp.take(which)
+        on_branch &= k > 0
+        ray = (~on_branch).nonzero()[0]
+        on = on_branch.nonzero()[0]
+    else:
+        ray = None
+    # ray points t = 1/w(ψ), t e^{iψ} (exact for arcs and edges; P(τ0) for branch pieces' first)
+    psi = param if ray is None else param.take(ray)
+    row = hi.take(which if ray is None else which.take(ray))
+    u = np.exp(1j * psi)
+    t = 1.0 / (cons.alpha.take(row) + cons.beta.take(row) * u.real + cons.gamma.take(row) * u.imag)
+    u *= t
+    if ray is None:
+        relc[:] = u
+    else:
+        relc[ray] = u
+        # branch vertices as complex numbers x + iy, ey = i ex: B(τ) = (centre − q_i) + s (a cosh τ
+        # + i b sinh τ) ex with centre − q_i = −c ex and s the concave pieces' 1/cosh h; the
+        # per-piece coefficients as one table, one gather
+        slot = np.empty(P, np.int64)
+        slot[hyp_idx] = np.arange(len(hyp_idx))
+        f = slot.take(which.take(on))
         coef = np.empty((3, len(E)), complex)
         np.multiply(E, -c, out=coef[0])
-        np.multiply(E, a, out=coef[1])
-        np.multiply(E, b, out=coef[2])
+        np.multiply(E, a * scale_h, out=coef[1])
+        np.multiply(E, b * scale_h, out=coef[2])
         coef[2] *= 1j
-        fr = frac[on]
-        meet = concave[which[on]]
-        meet &= k[on] > 0
-        if np.count_nonzero(meet):
-            # on concave pieces vertex k ≥ 1 is the meeting point of the tangents at τ_(k−1)
-            # and τ_k: the tangents x cosh τ / a − y sinh τ / b = 1 at m ∓ h meet at
-            # (a cosh m, b sinh m) / cosh h, m their mid τ, h = Δτ / (2 splits) (exact, no
-            # intersection to solve, never parallel)
-            half = np.where(meet, 0.5 / splits[which[on]], 0.0)
-            fr = fr - half
-            scale = 1.0 / np.cosh(dtau[f] * half)
-        else:
-            scale = 1.0
-        tau = t0[f] + dtau[f] * fr
-        ch, sh = np.cosh(tau), np.sinh(tau)
         C0, A, Bi = coef.take(f, axis=1)
-        Z = A * ch
-        Z += Bi * sh
-        Z *= scale
+        tau = param.take(on)
+        Z = A * np.cosh(tau)
+        Z += Bi * np.sinh(tau)
         Z += C0
-        rel.view(complex)[:, 0][on] = Z   # (a 1-D complex store: rel[on] = ... costs ~4x more)
+        relc[on] = Z
     own = pieces.owner
-    verts = origins.take(own[which], axis=0)
+    verts = origins.take(own.take(which), axis=0)
     verts += rel
     change = own[1:] != own[:-1]
     bounds = np.concatenate(([True], change, [True])).nonzero()[0]
     first, stop = bounds[:-1], bounds[1:]
-    gap_after = np.concatenate(((pieces.psi0[1:] - pieces.psi1[:-1] > 1e-9) | change, [True]))
-    gaps = np.add.reduceat(gap_after.astype(np.int64), first) - 1  # internal gaps per owner
-    simple = (gaps == 0) & (pieces.psi0[first] <= 1e-12) & (pieces.psi1[stop - 1] >= TWO_PI - 1e-12)
+    # one star ring: the owner's pieces cover the whole turn (their widths sum to 2π: no gap,
+    # none at ψ = 0; pieces never overlap), no lower chain, ≥ 3 vertices
+    simple = np.add.reduceat(dpsi, first) >= TWO_PI - 1e-12
     has_lo = pieces.lo >= 0
     if np.count_nonzero(has_lo):
         simple &= np.add.reduceat(has_lo.astype(np.int64), first) == 0
