@@ -393,14 +393,16 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     last = np.empty(L, bool)
     last[:-1] = first[1:]
     last[-1] = True
-    p_owner = feasible.nonzero()[0][first]
-    hi = row_start[p_owner] + hi_col[feasible][first]
+    # owner, lo and hi of the kept pieces read back from their keys (cheaper than the 2-D
+    # masks of the tables): key = owner·K(K+1)·samples + bin·K(K+1) + (lo + 1)·K + hi
+    kept = key[first]
+    p_owner = kept // int(bin_factor * samples)
+    hi = row_start[p_owner] + kept % K
     if lo_col is None:
         lo = np.empty(len(p_owner), np.int64)  # (empty + fill: np.full is a Python wrapper)
         lo.fill(-1)
     else:
-        lo = lo_col[feasible][first]
-    if lo_col is not None:
+        lo = kept // K % (K + 1) - 1
         lo = np.where(lo >= 0, row_start[p_owner] + lo, -1)
     return PolarPieces(p_owner, f0[first], f1[last], hi, lo, cons)
 
@@ -1119,8 +1121,12 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     cross = x * yn - y * xn
     step = np.arctan2(cross, x * xn + y * yn)
     turn = np.add.reduceat(step, vfirst)
-    ok = np.minimum.reduceat(np.minimum(step - _STAR_MIN_TURN, np.hypot(x, y) - _STAR_MIN_RADIUS), vfirst) > 0
-    ok &= np.abs(turn - TWO_PI) < 1e-6
+    radius = np.hypot(x, y)
+    if np.minimum.reduce(step) > _STAR_MIN_TURN and np.minimum.reduce(radius) > _STAR_MIN_RADIUS:
+        ok = np.abs(turn - TWO_PI) < 1e-6   # (every ring's steps and radii pass: the usual case)
+    else:
+        ok = np.minimum.reduceat(np.minimum(step - _STAR_MIN_TURN, radius - _STAR_MIN_RADIUS), vfirst) > 0
+        ok &= np.abs(turn - TWO_PI) < 1e-6
     area = 0.5 * np.add.reduceat(cross, vfirst)  # shoelace about q_i (translation-free)
     for i, good, s, c, a in zip(owners.tolist(), ok.tolist(), vfirst.tolist(), vcount.tolist(), area.tolist()):
         out[i] = (verts[s:s + c], a) if good else None
