@@ -393,14 +393,16 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     last = np.empty(L, bool)
     last[:-1] = first[1:]
     last[-1] = True
-    p_owner = feasible.nonzero()[0][first]
-    hi = row_start[p_owner] + hi_col[feasible][first]
+    # owner, lo and hi of the kept pieces read back from their keys (cheaper than the 2-D
+    # masks of the tables): key = owner·K(K+1)·samples + bin·K(K+1) + (lo + 1)·K + hi
+    kept = key[first]
+    p_owner = kept // int(bin_factor * samples)
+    hi = row_start[p_owner] + kept % K
     if lo_col is None:
         lo = np.empty(len(p_owner), np.int64)  # (empty + fill: np.full is a Python wrapper)
         lo.fill(-1)
     else:
-        lo = lo_col[feasible][first]
-    if lo_col is not None:
+        lo = kept // K % (K + 1) - 1
         lo = np.where(lo >= 0, row_start[p_owner] + lo, -1)
     return PolarPieces(p_owner, f0[first], f1[last], hi, lo, cons)
 
@@ -684,7 +686,8 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
     Same closed forms as piece_areas and branch_flux, from one evaluation of the pieces' end
     points (cos, sin and 1/t at ψ0 and ψ1), and one bincount for all three sums: at small n
     a step's cost is its number of numpy calls.  Cached on `pieces` (per origins and
-    uncertainty), and so are the branch frames (_branch_frame) it computes."""
+    uncertainty), and so is the branch data (_branch_data) it computes, which the ring
+    vertices use too."""
     cache = getattr(pieces, "_uniform", None)
     if cache is not None and cache[0] is origins and cache[1] is uncertainty:
         return cache[2]
@@ -710,27 +713,27 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
     hyp = (kind == HYPERBOLA).nonzero()[0]
     to_other = None
     if len(hyp):
-        frame, c = _frames_from_ends(pieces, origins, hyp, cs[:, hyp], sn[:, hyp], w[:, hyp])
-        _, ex, _, a, b, tau0, tau1, _ = frame
-        if getattr(pieces, "_frames", None) is None or pieces._frames[0] is not origins:  # type: ignore[attr-defined]
-            pieces._frames = (origins, None, frame, hyp)  # type: ignore[attr-defined]  (slot: on demand)
-        sinh0, sinh1 = np.sinh(tau0), np.sinh(tau1)
+        _, ex, a, b, c, tau, sinh_tau = _branch_data(pieces, origins, hyp, e, w)
+        tau0, tau1 = tau
+        sinh0, sinh1 = sinh_tau
         area[hyp] = 0.5 * b * np.abs(a * (tau1 - tau0) - c * (sinh1 - sinh0))
         if uncertainty is not None:
             other = cons.other[hi[hyp]]
-            on = uncertainty[owner[hyp]] + uncertainty[other] >= _PAIR_TIE
-            if np.count_nonzero(on) < len(on):
-                on = on.nonzero()[0]
-                hyp, other, ex, a, b, c, tau0, tau1, sinh0, sinh1 = (
-                    x[on] for x in (hyp, other, ex, a, b, c, tau0, tau1, sinh0, sinh1))
+            # (r_i + r_j ≥ 2 min r: one reduction decides for every pair in the usual team)
+            if 2.0 * np.minimum.reduce(uncertainty) < _PAIR_TIE:
+                on = uncertainty[owner[hyp]] + uncertainty[other] >= _PAIR_TIE
+                if np.count_nonzero(on) < len(on):
+                    on = on.nonzero()[0]
+                    hyp, other, ex, a, b, c, tau0, tau1, sinh0, sinh1 = (
+                        x[on] for x in (hyp, other, ex, a, b, c, tau0, tau1, sinh0, sinh1))
             if len(hyp):
-                ti, tj = _branch_flux_terms(ex.view(complex)[:, 0], a, b, c, tau0, tau1, sinh0, sinh1)
+                ti, tj = _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1)
                 flux[hyp] = ti
                 to_other = (other, -tj)
     low = (lo >= 0).nonzero()[0]
     if len(low):  # minus the triangle under the lower (straight) boundary
         rl = lo[low]
-        el = e[:, low]
+        el = e.take(low, axis=1)
         wl = cons.alpha[rl] + cons.beta[rl] * el.real + cons.gamma[rl] * el.imag
         area[low] -= 0.5 * np.abs((el[1] * el[0].conj()).imag) / (wl[0] * wl[1])
     if to_other is not None:
@@ -767,6 +770,51 @@ def _frames_from_ends(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray,
     ey = ex[:, ::-1] * _TURN
     tau = np.arcsinh((ex[:, 0] * sn - ex[:, 1] * cs) / (w * b))  # (2, k): t (u·ey) / b
     return (0.5 * (qi + qj), ex, ey, a, b, tau[0], tau[1], qi), c
+
+
+def _branch_data(pieces: PolarPieces, origins: np.ndarray, hyp: np.ndarray | None = None,
+                 e: np.ndarray | None = None, w: np.ndarray | None = None):
+    """What the constant-φ integrals and the ring vertices need of every hyperbola piece (in
+    piece order): (their piece index (H,), ex as complex numbers (H,) (unit, q_j towards q_i),
+    signed semi-axis a, b = sqrt(c² − a²), c = ‖q_i − q_j‖/2 (H,) m, τ of the ends (2, H) and
+    sinh τ there (2, H)), the pair's frame as _branch_frame's.  e, w: exp(iψ) and 1/t_hi of
+    every piece's ends (2, P), if the caller has them.  Cached on `pieces` (per origins).
+
+    The per-row a, b, c, ex come from the rows' own table when the row builder left one
+    (cells._python_rows: `_branch_rows` on the constraints, the values it computed the rows
+    from), else from the rows and positions as _frames_from_ends (the reference; the test
+    compares the two)."""
+    cache = getattr(pieces, "_branch", None)
+    if cache is not None and cache[0] is origins:
+        return cache[1]
+    cons = pieces.constraints
+    if hyp is None:
+        hyp = (cons.kind[pieces.hi] == HYPERBOLA).nonzero()[0]
+    r = pieces.hi[hyp]
+    if e is None:
+        e = np.exp(1j * np.concatenate((pieces.psi0[hyp], pieces.psi1[hyp])).reshape(2, len(hyp)))
+        w = cons.alpha[r] + cons.beta[r] * e.real + cons.gamma[r] * e.imag
+    else:
+        e, w = e.take(hyp, axis=1), w.take(hyp, axis=1)  # (take: ~5x cheaper than e[:, hyp] here)
+    table = getattr(cons, "_branch_rows", None)
+    if table is not None:   # (C, 5): ex (x, y), c, a, b per row
+        F = table.take(r, axis=0)
+        ex = F[:, :2].view(complex)[:, 0]
+        c, a, b = F[:, 2], F[:, 3], F[:, 4]
+    else:
+        d = origins.take(pieces.owner[hyp], axis=0) - origins.take(cons.other[r], axis=0)
+        dist = np.hypot(d[:, 0], d[:, 1])
+        c = 0.5 * dist
+        p = c / np.hypot(cons.beta[r], cons.gamma[r])  # p = c² − a² = b²
+        a = cons.alpha[r] * p
+        b = np.sqrt(p)
+        ex = (d / dist[:, None]).view(complex)[:, 0]
+    # τ = arcsinh(t (u·ey) / b), ey = i ex: u·ey = Im(conj(ex) u) (see _frames_from_ends)
+    sinh_tau = (ex.conj() * e).imag
+    sinh_tau /= w * b
+    out = (hyp, ex, a, b, c, np.arcsinh(sinh_tau), sinh_tau)
+    pieces._branch = (origins, out)  # type: ignore[attr-defined]
+    return out
 
 
 def _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1):
@@ -859,66 +907,90 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     hyp = kind == HYPERBOLA
     hyp_idx = hyp.nonzero()[0]
     any_hyp = len(hyp_idx) > 0
-    dpsi = pieces.psi1 - pieces.psi0
+    psi0 = pieces.psi0
+    dpsi = pieces.psi1 - psi0
     # vertices per piece: arcs every max_step rad, edges one, branches every Δτ ≤ 0.08
     span = np.where(kind == DISK, dpsi * (1.0 / max_step) - 1e-9, 1.0)
     if any_hyp:
-        centre, ex, ey, a, b, t0, t1, qi = _branch_frame(pieces, origins, hyp_idx)
+        _, E, a, b, c, (t0, t1), _ = _branch_data(pieces, origins, hyp_idx)
         dtau = t1 - t0
         span[hyp_idx] = np.abs(dtau) * (1.0 / _POLY_TAU_STEP)
     np.ceil(span, out=span)
     np.maximum(span, 1.0, out=span)
     splits = span.astype(np.int64)
+    # Every vertex is start + k step in its piece's own parameter (k < its count): ψ on arcs and
+    # edges, τ on branches.  Vertex 0 of every piece is the ray point at ψ0 (on a branch piece
+    # that is P(τ0)).  A concave branch piece (a < 0) has one vertex more: for k ≥ 1 the meet of
+    # the tangents at τ_(k−1) and τ_k, i.e. (a cosh m, b sinh m)/cosh h about the centre, m their
+    # mid τ (k − ½ steps on), h half a step (exact, never parallel); a convex one the branch
+    # points P(τ_k).
+    start = psi0.copy()
+    step = dpsi / splits
     if any_hyp:
-        concave = hyp & (cons.alpha[hi] < 0)
-        samples = splits + concave
+        concave = a < 0
+        samples = splits.copy()
+        samples[hyp_idx] += concave
+        step_h = dtau / splits.take(hyp_idx)
+        step[hyp_idx] = step_h
+        half = np.where(concave, 0.5, 0.0)
+        start[hyp_idx] = t0 - step_h * half
+        scale_h = 1.0 / np.cosh(step_h * half)   # 1 on convex pieces (cosh 0 = 1 exactly)
     else:
         samples = splits
-    # (_segments inline) which piece each vertex is on, and its place k in the piece
     # (the methods, not np.repeat / np.cumsum: those add a Python-level wrapper per call)
     which = np.arange(P).repeat(samples)
-    k = np.arange(len(which)) - (samples.cumsum() - samples)[which]
-    frac = k / splits[which]
-    # every vertex first as a ray point t = 1/w(ψ) (exact for arcs and edges)
-    psi = pieces.psi0[which] + dpsi[which] * frac
-    cos_p, sin_p = np.cos(psi), np.sin(psi)
-    row = hi[which]
-    t = 1.0 / (cons.alpha[row] + cons.beta[row] * cos_p + cons.gamma[row] * sin_p)
+    vstart = samples.cumsum() - samples
+    k = np.arange(len(which)) - vstart.take(which)
+    param = step.take(which)
+    param *= k
+    param += start.take(which)
+    if any_hyp:  # a branch piece's vertex 0 is a ray point: its parameter is ψ0, not τ
+        param[vstart.take(hyp_idx)] = psi0.take(hyp_idx)
     rel = np.empty((len(which), 2))
-    np.multiply(t, cos_p, out=rel[:, 0])
-    np.multiply(t, sin_p, out=rel[:, 1])
+    relc = rel.view(complex)[:, 0]   # (1-D complex stores: rel[idx] = ... costs ~4x more)
     if any_hyp:
-        on = hyp[which].nonzero()[0]
-        f = np.arange(len(hyp_idx)).repeat(samples[hyp_idx])  # the frame of each (pieces in order)
-        # complex numbers x + iy, ey = i ex: B(τ) = (centre − q_i) + (a cosh τ + i b sinh τ) ex,
-        # per piece first, then gathered per vertex
-        E = np.ascontiguousarray(ex).view(complex)[:, 0]
-        A, Bi = a * E, 1j * b * E
-        fr = frac[on]
-        meet = concave[which[on]]
-        meet &= k[on] > 0
-        if np.count_nonzero(meet):
-            # on concave pieces vertex k ≥ 1 is the meeting point of the tangents at τ_(k−1)
-            # and τ_k: the tangents x cosh τ / a − y sinh τ / b = 1 at m ∓ h meet at
-            # (a cosh m, b sinh m) / cosh h, m their mid τ, h = Δτ / (2 splits) (exact, no
-            # intersection to solve, never parallel)
-            half = np.where(meet, 0.5 / splits[which[on]], 0.0)
-            fr = fr - half
-            scale = 1.0 / np.cosh(dtau[f] * half)
-        else:
-            scale = 1.0
-        tau = t0[f] + dtau[f] * fr
-        ch, sh = np.cosh(tau), np.sinh(tau)
-        Z = np.ascontiguousarray(centre - qi).view(complex)[:, 0][f] + (A[f] * ch + Bi[f] * sh) * scale
-        rel[on] = Z.view(float).reshape(-1, 2)
+        on_branch = hyp.take(which)
+        on_branch &= k > 0
+        ray = (~on_branch).nonzero()[0]
+        on = on_branch.nonzero()[0]
+    else:
+        ray = None
+    # ray points t = 1/w(ψ), t e^{iψ} (exact for arcs and edges; P(τ0) for branch pieces' first)
+    psi = param if ray is None else param.take(ray)
+    row = hi.take(which if ray is None else which.take(ray))
+    u = np.exp(1j * psi)
+    t = 1.0 / (cons.alpha.take(row) + cons.beta.take(row) * u.real + cons.gamma.take(row) * u.imag)
+    u *= t
+    if ray is None:
+        relc[:] = u
+    else:
+        relc[ray] = u
+        # branch vertices as complex numbers x + iy, ey = i ex: B(τ) = (centre − q_i) + s (a cosh τ
+        # + i b sinh τ) ex with centre − q_i = −c ex and s the concave pieces' 1/cosh h; the
+        # per-piece coefficients as one table, one gather
+        slot = np.empty(P, np.int64)
+        slot[hyp_idx] = np.arange(len(hyp_idx))
+        f = slot.take(which.take(on))
+        coef = np.empty((3, len(E)), complex)
+        np.multiply(E, -c, out=coef[0])
+        np.multiply(E, a * scale_h, out=coef[1])
+        np.multiply(E, b * scale_h, out=coef[2])
+        coef[2] *= 1j
+        C0, A, Bi = coef.take(f, axis=1)
+        tau = param.take(on)
+        Z = A * np.cosh(tau)
+        Z += Bi * np.sinh(tau)
+        Z += C0
+        relc[on] = Z
     own = pieces.owner
-    verts = origins[own[which]] + rel
+    verts = origins.take(own.take(which), axis=0)
+    verts += rel
     change = own[1:] != own[:-1]
     bounds = np.concatenate(([True], change, [True])).nonzero()[0]
     first, stop = bounds[:-1], bounds[1:]
-    gap_after = np.concatenate(((pieces.psi0[1:] - pieces.psi1[:-1] > 1e-9) | change, [True]))
-    gaps = np.add.reduceat(gap_after.astype(np.int64), first) - 1  # internal gaps per owner
-    simple = (gaps == 0) & (pieces.psi0[first] <= 1e-12) & (pieces.psi1[stop - 1] >= TWO_PI - 1e-12)
+    # one star ring: the owner's pieces cover the whole turn (their widths sum to 2π: no gap,
+    # none at ψ = 0; pieces never overlap), no lower chain, ≥ 3 vertices
+    simple = np.add.reduceat(dpsi, first) >= TWO_PI - 1e-12
     has_lo = pieces.lo >= 0
     if np.count_nonzero(has_lo):
         simple &= np.add.reduceat(has_lo.astype(np.int64), first) == 0
@@ -1044,13 +1116,17 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     nxt = np.arange(1, len(rel) + 1)
     nxt[vfirst + vcount - 1] = vfirst  # each ring closes on its first vertex
     x, y = rel[:, 0], rel[:, 1]
-    rn = rel[nxt]
+    rn = rel.take(nxt, axis=0)
     xn, yn = rn[:, 0], rn[:, 1]
     cross = x * yn - y * xn
     step = np.arctan2(cross, x * xn + y * yn)
     turn = np.add.reduceat(step, vfirst)
-    ok = np.minimum.reduceat(np.minimum(step - _STAR_MIN_TURN, np.hypot(x, y) - _STAR_MIN_RADIUS), vfirst) > 0
-    ok &= np.abs(turn - TWO_PI) < 1e-6
+    radius = np.hypot(x, y)
+    if np.minimum.reduce(step) > _STAR_MIN_TURN and np.minimum.reduce(radius) > _STAR_MIN_RADIUS:
+        ok = np.abs(turn - TWO_PI) < 1e-6   # (every ring's steps and radii pass: the usual case)
+    else:
+        ok = np.minimum.reduceat(np.minimum(step - _STAR_MIN_TURN, radius - _STAR_MIN_RADIUS), vfirst) > 0
+        ok &= np.abs(turn - TWO_PI) < 1e-6
     area = 0.5 * np.add.reduceat(cross, vfirst)  # shoelace about q_i (translation-free)
     for i, good, s, c, a in zip(owners.tolist(), ok.tolist(), vfirst.tolist(), vcount.tolist(), area.tolist()):
         out[i] = (verts[s:s + c], a) if good else None
