@@ -834,15 +834,7 @@ class CollisionGuard:
             ax, ay = ax + px / d, ay + py / d
         if math.hypot(ax, ay) < 1e-9:
             return None
-        phi = math.atan2(ay, ax) - float(pose[2])
-        phi = math.atan2(math.sin(phi), math.cos(phi))
-        sign = 1.0
-        if abs(phi) > math.pi / 2:  # backwards is closer
-            sign = -1.0
-            phi = math.atan2(math.sin(phi + math.pi), math.cos(phi + math.pi))
-        v = sign * speed * max(0.0, math.cos(phi))
-        w = max(-self.limits.omega_max, min(self.limits.omega_max, phi / self.limits.period))
-        return v, w
+        return self._along(math.atan2(ay, ax), float(pose[2]), speed)
 
     def _detour_allowed(self, now: float, pose: Sequence[float], target: Sequence[float],
                         neighbours: Sequence[Neighbour]) -> bool:
@@ -944,12 +936,17 @@ class CollisionGuard:
         if not away.any():
             return None
         side = YIELD_SIDESTEP if WALL not in self.yield_from else 0.0
-        phi = math.atan2(away[1], away[0]) - side - float(pose[2])
-        phi = math.atan2(math.sin(phi), math.cos(phi))
+        return self._along(math.atan2(away[1], away[0]) - side, float(pose[2]), YIELD_SPEED)
+
+    def _along(self, direction: float, heading: float, speed: float) -> tuple[float, float]:
+        """(v, ω) that drive a unicycle at `heading` along `direction` (floor frame, rad) at up
+        to `speed` m/s, forwards or backwards, whichever needs the smaller turn; slower the
+        further it must turn (cos of the heading error), ω capped at omega_max."""
+        phi = math.atan2(math.sin(direction - heading), math.cos(direction - heading))
         sign = 1.0
         if abs(phi) > math.pi / 2:  # backwards is closer
             sign = -1.0
             phi = math.atan2(math.sin(phi + math.pi), math.cos(phi + math.pi))
-        v = sign * YIELD_SPEED * max(0.0, math.cos(phi))
+        v = sign * speed * max(0.0, math.cos(phi))
         w = max(-self.limits.omega_max, min(self.limits.omega_max, phi / self.limits.period))
         return v, w
