@@ -42,13 +42,14 @@ def wait_for(predicate, timeout: float, what: str):
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
-def start_up(out: Path, seconds: float) -> tuple[subprocess.Popen, Path]:
+def start_up(out: Path, seconds: float, robots: int = 3) -> tuple[subprocess.Popen, Path]:
     """`covfleet up --sim` with its stderr (progress) in a file the test can read while it runs."""
     out.mkdir(parents=True)
     err = out.parent / "up.stderr"
     with open(err, "wb") as f:
         up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--sim", "--seconds", str(seconds),
-                               "--out", str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=f, text=True)
+                               "--robots", str(robots), "--out", str(out)], cwd=ROOT, stdout=subprocess.PIPE,
+                              stderr=f, text=True)
     return up, err
 
 
@@ -57,21 +58,48 @@ def running(err: Path) -> bool:
     return " H_a " in err.read_text(errors="replace")
 
 
+# the restarted planner's snapshots (10 per s) the test waits to see before it ends the run with
+# Ctrl-C: four times what the recording must hold, so the recorder (stopped last) has them all
+SEEN_AFTER_RESTART = 20
+
+
 def test_a_killed_planner_is_restarted_and_the_run_goes_on(tmp_path):
+    from common.bus import open_bus
+    from common.files.lab import load_lab
+    from common.wire.keys import cells_key
+    from common.wire.messages import CoverageSnapshot
+
     out = tmp_path / "up"
     up, err = start_up(out, seconds=40)
+    bus = None
     try:
         wait_for(lambda: running(err), 120, "the lab to start")
         first = children(up.pid, "planner")[0]
         assert up.poll() is None, up.communicate()
+        # the test's own view of the planner's snapshots: the run ends once the restarted planner
+        # has published for a while, not after all 40 s (still at 40 s at the latest, as before)
+        lab = load_lab(out / "lab.toml")
+        bus = open_bus(lab, retry_for=10.0)
+        seen: list[int] = []
+        bus.subscribe(cells_key(lab.name), CoverageSnapshot, lambda s, _k: seen.append(s.stamp))
         killed_ns = time.time_ns()
         os.kill(first, signal.SIGKILL)
         second = wait_for(lambda: [p for p in children(up.pid, "planner") if p != first], 10,
                           "the planner to be restarted")[0]
         assert second != first
+        deadline = time.monotonic() + 120
+        while up.poll() is None and time.monotonic() < deadline:
+            if sum(s > killed_ns + 1_000_000_000 for s in list(seen)) >= SEEN_AFTER_RESTART:
+                up.send_signal(signal.SIGINT)  # Ctrl-C: `up` stops the lab and writes its summary, exit 0
+                break
+            time.sleep(0.1)
+        bus.close()  # before the lab's router goes
+        bus = None
         stdout, _ = up.communicate(timeout=120)
         stderr = err.read_text()
     finally:
+        if bus is not None:
+            bus.close()
         if up.poll() is None:
             up.send_signal(signal.SIGINT)
             up.communicate(timeout=60)
@@ -96,7 +124,9 @@ def test_a_service_that_keeps_failing_ends_the_run(tmp_path):
     from services.lab.up import RESTART_BURST
 
     out = tmp_path / "up"
-    up, err = start_up(out, seconds=90)
+    # one robot: what is tested is the supervision of the tracker, and two more bridges to start
+    # (a few CPU seconds on a loaded machine) would add nothing to it
+    up, err = start_up(out, seconds=90, robots=1)
     killed: set[int] = set()
     try:  # (a death while the lab starts ends it at once, with the log: wait for the running lab)
         wait_for(lambda: running(err), 120, "the lab to start")
