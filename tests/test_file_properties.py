@@ -4,29 +4,25 @@ commands, ends in exit 0 with a sane result or in exit 2 with a message naming a
 a traceback or a hang. Bounded: a few dozen examples.
 
 Each command is the `covfleet` entry point itself (services.cli.main, what the installed script
-and `python -m services.cli` call) run in this process with its own stdout and stderr, not a new
-interpreter per example: a fresh interpreter's imports were nearly all of an example's time,
-and they are not what is tested (tests/test_file_bounds.py runs check and simulate as processes,
-on the bounds these mutations probe)."""
+and `python -m services.cli` call) run in this process with its own stdout and stderr
+(tests/cli_helpers.py), not a new interpreter per example: a fresh interpreter's imports were
+nearly all of an example's time, and they are not what is tested (tests/test_file_bounds.py runs
+check and simulate as processes, on the bounds these mutations probe)."""
 from __future__ import annotations
 
-import contextlib
-import io
 import json
-import logging
 import math
 import re
 import subprocess
 import tempfile
-import threading
 import tomllib
-import traceback
 from pathlib import Path
 
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from services.lab.labfile import dumps_toml
+from tests.cli_helpers import covfleet_in_process
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = sorted((ROOT / "scenarios").glob("*.json"))
@@ -86,41 +82,7 @@ def mutation(draw, doc: dict):
 
 
 def run(*args: str) -> subprocess.CompletedProcess:
-    """`covfleet ARGS` as the process would end: its exit status, stdout and stderr. An exception
-    that escapes main() is what the interpreter would print (a traceback on stderr, exit 1);
-    a warning logged with no handler set up goes to stderr as Python's last-resort handler puts
-    it there; a command still running after TIMEOUT s is a hang (the test fails)."""
-    from services.cli import main
-
-    out, err = io.StringIO(), io.StringIO()
-    ended: dict[str, int] = {}
-
-    def call() -> None:
-        try:
-            ended["code"] = main(list(args))
-        except SystemExit as exc:  # argparse's usage errors (exit 2), sys.exit in a handler
-            code = exc.code
-            if code is not None and not isinstance(code, int):
-                print(code, file=err)
-                code = 1
-            ended["code"] = code or 0
-        except BaseException:
-            traceback.print_exc(file=err)
-            ended["code"] = 1
-
-    stderr_log = logging.StreamHandler(err)  # the interpreter's logging.lastResort: WARNING and up
-    stderr_log.setLevel(logging.WARNING)
-    root = logging.getLogger()
-    root.addHandler(stderr_log)
-    try:
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-            worker = threading.Thread(target=call, name="covfleet " + " ".join(args[:1]), daemon=True)
-            worker.start()
-            worker.join(TIMEOUT)
-    finally:
-        root.removeHandler(stderr_log)
-    assert not worker.is_alive(), f"covfleet {' '.join(args)} still running after {TIMEOUT} s (a hang)"
-    return subprocess.CompletedProcess(["covfleet", *args], ended["code"], out.getvalue(), err.getvalue())
+    return covfleet_in_process(*args, timeout=TIMEOUT)
 
 
 def assert_clean_refusal(res: subprocess.CompletedProcess, source: Path, fields: set[str]) -> None:

@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 from common.files.lab import LabConfigError, load_lab, parse_lab
+from tests.cli_helpers import covfleet_in_process
 
 ROOT = Path(__file__).resolve().parents[1]
 SQUARE = [[0, 0], [1, 0], [1, 1], [0, 1]]
@@ -49,26 +50,35 @@ def test_shipped_deploy_lab_file_is_valid():
 
 
 def run_cli(*args, timeout=30):
+    """`covfleet ARGS` as a process: the exit status systemd sees (RestartPreventExitStatus=2)."""
     return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True,
                           timeout=timeout, cwd=ROOT)
+
+
+def run_main(*args, timeout=30):
+    """`covfleet ARGS` in this process (tests/cli_helpers.py): the same main(), its status and
+    output, without a fresh interpreter's imports for each refusal."""
+    return covfleet_in_process(*args, timeout=timeout)
 
 
 def test_services_refuse_a_bad_file_at_start(tmp_path):
     bad = tmp_path / "lab.toml"
     bad.write_text('[region]\nvertices = [[0, 0], [1, 0], [0.5, 0.2], [1, 1], [0, 1]]\n')
-    for service in (["planner"], ["bridge", "--robot", "r1"], ["recorder"], ["sim"]):
-        res = run_cli(*service, "--config", str(bad))
+    # the planner as systemd starts it (a process), the others through the same main()
+    for run, service in ((run_cli, ["planner"]), (run_main, ["bridge", "--robot", "r1"]), (run_main, ["recorder"]),
+                         (run_main, ["sim"])):
+        res = run(*service, "--config", str(bad))
         assert res.returncode == 2, (service, res.stderr)
         assert "region.vertices" in res.stderr and "not convex" in res.stderr, res.stderr
         assert "Traceback" not in res.stderr
 
 
 def test_unreadable_and_non_toml_files(tmp_path):
-    res = run_cli("planner", "--config", str(tmp_path / "missing.toml"))
+    res = run_main("planner", "--config", str(tmp_path / "missing.toml"))
     assert res.returncode == 2 and "cannot read the lab file" in res.stderr
     junk = tmp_path / "junk.toml"
     junk.write_text("this is [not toml")
-    res = run_cli("planner", "--config", str(junk))
+    res = run_main("planner", "--config", str(junk))
     assert res.returncode == 2 and "not valid TOML" in res.stderr
 
 
@@ -76,10 +86,10 @@ def test_bridge_refuses_a_missing_serial_port(tmp_path):
     lab = tmp_path / "lab.toml"
     lab.write_text('[region]\nvertices = [[0, 0], [1, 0], [1, 1], [0, 1]]\n'
                    '[[robots]]\nid = "r1"\nmarker = 10\nport = "/dev/ttyUSB-covfleet-missing"\n')
-    res = run_cli("bridge", "--robot", "r1", "--config", str(lab))
+    res = run_cli("bridge", "--robot", "r1", "--config", str(lab))  # as systemd starts it
     assert res.returncode == 2, res.stderr
     assert "robots[r1].port" in res.stderr and "no such serial port" in res.stderr
-    res = run_cli("bridge", "--robot", "r9", "--config", str(lab))
+    res = run_main("bridge", "--robot", "r9", "--config", str(lab))
     assert res.returncode == 2 and "no robot with id 'r9'" in res.stderr
 
 
@@ -98,7 +108,7 @@ def test_up_refuses_bad_arguments_before_starting_anything(tmp_path, args, says)
     a_file = tmp_path / "a-file"
     a_file.write_text("not a folder")
     args = [a.format(file=a_file) for a in args]
-    res = run_cli(*args, *(() if "--out" in args else ("--out", str(out))))
+    res = run_main(*args, *(() if "--out" in args else ("--out", str(out))))
     assert res.returncode == 2, res.stderr
     assert says in res.stderr and "Traceback" not in res.stderr, res.stderr
     assert not out.exists() and a_file.read_text() == "not a folder"  # no lab was written or started
