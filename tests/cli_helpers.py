@@ -40,6 +40,7 @@ def covfleet_in_process(*args: str, timeout: float = 60.0) -> subprocess.Complet
     stderr_log = logging.StreamHandler(err)  # the interpreter's logging.lastResort: WARNING and up
     stderr_log.setLevel(logging.WARNING)
     root = logging.getLogger()
+    level = root.level  # a service's setup_logging sets it: not for the tests after this one
     root.addHandler(stderr_log)
     try:
         with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
@@ -48,5 +49,6 @@ def covfleet_in_process(*args: str, timeout: float = 60.0) -> subprocess.Complet
             worker.join(timeout)
     finally:
         root.removeHandler(stderr_log)
+        root.setLevel(level)
     assert not worker.is_alive(), f"covfleet {' '.join(args)} still running after {timeout} s (a hang)"
     return subprocess.CompletedProcess(["covfleet", *args], ended["code"], out.getvalue(), err.getvalue())

@@ -13,14 +13,24 @@ from pathlib import Path
 import pytest
 
 from services.lab.labfile import dumps_toml, write_sim_lab
+from tests.cli_helpers import covfleet_in_process
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
 
 
 def covfleet(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    """The command as a process, as an operator or systemd starts it."""
     return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True,
                           timeout=timeout, cwd=ROOT)
+
+
+def covfleet_main(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    """The same main() in this process (tests/cli_helpers.py): for the many cases below, whose
+    fresh interpreters' imports were nearly all of this module's time; the cases that run
+    `covfleet` as a process (the good lab, the lab without region, tracker detect, simulate's
+    output) show that the process ends as main() does."""
+    return covfleet_in_process(*args, timeout=timeout)
 
 
 @pytest.fixture(scope="module")
@@ -89,9 +99,9 @@ def test_bad_lab_values_are_refused_by_check_and_the_services(loopback_doc, tmp_
     doc = copy.deepcopy(loopback_doc)
     _set(doc, field, value)
     path = write_doc(tmp_path, doc)
-    assert_refused(covfleet("check", "--config", str(path)), *needles)
+    assert_refused(covfleet_main("check", "--config", str(path)), *needles)
     if field.startswith(("bridge", "planner", "region")):  # what the services themselves say at start
-        assert_refused(covfleet("planner", "--config", str(path)), *needles)
+        assert_refused(covfleet_main("planner", "--config", str(path)), *needles)
 
 
 def test_more_robots_than_a_snapshot_carries_are_refused(loopback_doc, tmp_path):
@@ -99,7 +109,7 @@ def test_more_robots_than_a_snapshot_carries_are_refused(loopback_doc, tmp_path)
     doc["tracker"]["dictionary"] = "DICT_4X4_1000"
     doc["robots"] = [{"id": f"r{k}", "marker": 10 + k} for k in range(257)]
     doc.pop("sim", None)
-    assert_refused(covfleet("check", "--config", str(write_doc(tmp_path, doc))), "robots", "at most 256")
+    assert_refused(covfleet_main("check", "--config", str(write_doc(tmp_path, doc))), "robots", "at most 256")
 
 
 def test_a_lab_without_region_stops_the_planner_with_exit_2(loopback_doc, tmp_path):
@@ -147,9 +157,9 @@ def test_bad_scenarios_are_refused_by_evaluate_and_simulate(tmp_path, name, muta
     mutate(doc)
     path = tmp_path / "bad.json"
     path.write_text(json.dumps(doc))
-    assert_refused(covfleet("evaluate", str(path)), *needles)
+    assert_refused(covfleet_main("evaluate", str(path)), *needles)
     out = tmp_path / "out"
-    assert_refused(covfleet("simulate", str(path), "--out", str(out), "--steps", "2", "--no-figure"), *needles)
+    assert_refused(covfleet_main("simulate", str(path), "--out", str(out), "--steps", "2", "--no-figure"), *needles)
     assert not (out / "run.mcap").exists() and not (out / "run.mcap.part").exists()
 
 
