@@ -43,7 +43,9 @@ class Proc:
     """A subprocess whose stdout lines are collected by a thread (so it never blocks on a full pipe)."""
 
     def __init__(self, args: list[str], *, cwd: Path = REPO) -> None:
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        # PYTHONFAULTHANDLER: a process that does not stop is sent SIGABRT, which makes it print
+        # every thread's Python stack to stderr first (see terminate)
+        env = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONFAULTHANDLER="1")
         self.popen = subprocess.Popen(args, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                       text=True, env=env)
         self.lines: queue.Queue[str] = queue.Queue()
@@ -79,9 +81,16 @@ class Proc:
         try:
             return self.popen.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
-            self.popen.kill()
-            self.popen.wait()
-            raise AssertionError(f"{self.popen.args} did not stop within {timeout} s of SIGTERM")
+            # where it waits: SIGABRT makes faulthandler dump every Python thread's stack on stderr
+            self.popen.send_signal(signal.SIGABRT)
+            try:
+                self.popen.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.popen.kill()
+                self.popen.wait()
+            time.sleep(0.2)  # the pump threads read the last of stderr
+            raise AssertionError(f"{self.popen.args} did not stop within {timeout} s of SIGTERM; its stderr "
+                                 f"(with the stacks at SIGABRT) ends:\n{''.join(self.stderr)[-6000:]}") from None
 
     def kill(self) -> None:
         if self.popen.poll() is None:
