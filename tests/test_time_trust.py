@@ -136,61 +136,67 @@ def test_shifted_clocks_no_false_stop_and_no_driving_on_a_pose_truly_older_than_
     t_healthy = next(t for t, c in watch.cmds_since("r1", t0) if c.reason in NORMAL)
     time.sleep(1.5)
     t_kill = kill9(lab, "tracker")  # the camera freezes while the robots travel
-    shift_ns = int(SHIFT * 1e9)
-    print()
-    for r in ids(lab):
-        cmds = watch.cmds_since(r, t_healthy + 0.5, t_kill)
-        reasons = {c.reason for _, c in cmds}
-        # a stop is false unless its pose was truly older than the pose rule allows (a loaded
-        # machine's tracker does fall behind now and then): judged by the true clock
-        stops = [(c.stamp - (c.pose_stamp - shift_ns)) / 1e9 for _, c in cmds
-                 if c.reason == "stale_pose" and c.pose_stamp is not None]
-        false = [c.reason for _, c in cmds if c.reason not in NORMAL and c.reason != "stale_pose"]
-        print(f"  {r}: {len(cmds)} cmds under shifted clocks, reasons {sorted(reasons)}"
-              + (f"; stale_pose with true pose ages {min(stops):.3f}..{max(stops):.3f} s" if stops else ""))
-        assert not false, f"{r}: false stops with shifted clocks: {false}"
-        assert all(a >= 0.45 - 0.01 for a in stops), f"{r}: stale_pose on a pose truly only {min(stops):.3f} s old"
-    drives = [c for r in ids(lab) for _, c in watch.cmds_since(r, t_kill - 1.0) if c.reason == "drive"]
-    assert drives, "no robot was driving when the camera froze (nothing to judge)"
-    wait_until(lambda: all(watch.first_cmd(r, t_kill, {"stale_pose"}) for r in ids(lab)), 3.0, "stale_pose everywhere")
-    time.sleep(0.5)
-    worst = 0.0
-    for r in ids(lab):
-        for _, c in watch.cmds_since(r, t_healthy):
-            if c.reason == "drive" and c.pose_stamp is not None:
-                true_age = (c.stamp - (c.pose_stamp - shift_ns)) / 1e9  # bridges run on true time
-                worst = max(worst, true_age)
-                assert true_age <= 0.5, f"{r} drove on a pose truly {true_age:.3f} s old"
-        first = watch.first_cmd(r, t_kill, {"stale_pose"})
-        print(f"  {r}: stale_pose {first - t_kill:.2f} s after the camera froze")
-    print(f"  oldest pose (true age) of any drive command: {worst:.3f} s ({len(drives)} drive commands in the "
-          f"last second before the freeze)")
+    try:
+        shift_ns = int(SHIFT * 1e9)
+        print()
+        for r in ids(lab):
+            cmds = watch.cmds_since(r, t_healthy + 0.5, t_kill)
+            reasons = {c.reason for _, c in cmds}
+            # a stop is false unless its pose was truly older than the pose rule allows (a loaded
+            # machine's tracker does fall behind now and then): judged by the true clock
+            stops = [(c.stamp - (c.pose_stamp - shift_ns)) / 1e9 for _, c in cmds
+                     if c.reason == "stale_pose" and c.pose_stamp is not None]
+            false = [c.reason for _, c in cmds if c.reason not in NORMAL and c.reason != "stale_pose"]
+            print(f"  {r}: {len(cmds)} cmds under shifted clocks, reasons {sorted(reasons)}"
+                  + (f"; stale_pose with true pose ages {min(stops):.3f}..{max(stops):.3f} s" if stops else ""))
+            assert not false, f"{r}: false stops with shifted clocks: {false}"
+            assert all(a >= 0.45 - 0.01 for a in stops), f"{r}: stale_pose on a pose truly only {min(stops):.3f} s old"
+        drives = [c for r in ids(lab) for _, c in watch.cmds_since(r, t_kill - 1.0) if c.reason == "drive"]
+        assert drives, "no robot was driving when the camera froze (nothing to judge)"
+        wait_until(lambda: all(watch.first_cmd(r, t_kill, {"stale_pose"}) for r in ids(lab)), 3.0, "stale_pose everywhere")
+        time.sleep(0.5)
+        worst = 0.0
+        for r in ids(lab):
+            for _, c in watch.cmds_since(r, t_healthy):
+                if c.reason == "drive" and c.pose_stamp is not None:
+                    true_age = (c.stamp - (c.pose_stamp - shift_ns)) / 1e9  # bridges run on true time
+                    worst = max(worst, true_age)
+                    assert true_age <= 0.5, f"{r} drove on a pose truly {true_age:.3f} s old"
+            first = watch.first_cmd(r, t_kill, {"stale_pose"})
+            print(f"  {r}: stale_pose {first - t_kill:.2f} s after the camera froze")
+        print(f"  oldest pose (true age) of any drive command: {worst:.3f} s ({len(drives)} drive commands in the "
+              f"last second before the freeze)")
 
-    restart(lab, "tracker", +SHIFT)
-    healthy(lab)
-    # each service's offset, as `covfleet status` sees it, and its warning
-    res = subprocess.run([sys.executable, "-m", "services.cli", "status", "--config", str(lab.lab_path), "--json",
-                          "--timeout", "2"], capture_output=True, text=True, timeout=60)
-    assert res.returncode == 0, res.stderr
-    doc = json.loads(res.stdout)
-    offs = {(s["service"], s["instance"]): (s.get("clock_offset_s"), s.get("clock_offset_bound_s"))
-            for s in doc["status"]}
-    print("  covfleet status offsets: " + ", ".join(f"{k[0]}/{k[1]} {v[0]:+.3f} ± {v[1]:.3f} s"
-                                                    for k, v in sorted(offs.items())))
-    assert offs[("tracker", "main")][0] == pytest.approx(SHIFT, abs=0.2)
-    assert offs[("planner", "main")][0] == pytest.approx(-SHIFT, abs=0.2)
-    assert offs[("bridge", "r1")][0] == pytest.approx(0.0, abs=0.2)
-    assert any(w.startswith("tracker/main") for w in doc["warnings"]) and \
-        any(w.startswith("planner/main") for w in doc["warnings"])
-    human = subprocess.run([sys.executable, "-m", "services.cli", "status", "--config", str(lab.lab_path),
-                            "--timeout", "2"], capture_output=True, text=True, timeout=60).stdout
-    assert "WARNING tracker/main: clock +2.0" in human or "WARNING tracker/main: clock +1.9" in human, human
-    # each bridge's own estimate of its senders' clocks (bridge - sender, µs)
-    b = status(lab, "bridge", "r1")
-    print(f"  bridge r1 sees: pose sender {b['clock_offset_pose_us'] / 1e6:+.4f} s "
-          f"(spread {b['clock_spread_pose_us'] / 1e3:.1f} ms), target sender {b['clock_offset_target_us'] / 1e6:+.4f} s")
-    assert b["clock_offset_pose_us"] == pytest.approx(-SHIFT * 1e6, abs=0.05e6)
-    assert b["clock_offset_target_us"] == pytest.approx(SHIFT * 1e6, abs=0.2e6)
+        restart(lab, "tracker", +SHIFT)
+        healthy(lab)
+        # each service's offset, as `covfleet status` sees it, and its warning
+        res = subprocess.run([sys.executable, "-m", "services.cli", "status", "--config", str(lab.lab_path), "--json",
+                              "--timeout", "2"], capture_output=True, text=True, timeout=60)
+        assert res.returncode == 0, res.stderr
+        doc = json.loads(res.stdout)
+        offs = {(s["service"], s["instance"]): (s.get("clock_offset_s"), s.get("clock_offset_bound_s"))
+                for s in doc["status"]}
+        print("  covfleet status offsets: " + ", ".join(f"{k[0]}/{k[1]} {v[0]:+.3f} ± {v[1]:.3f} s"
+                                                        for k, v in sorted(offs.items())))
+        assert offs[("tracker", "main")][0] == pytest.approx(SHIFT, abs=0.2)
+        assert offs[("planner", "main")][0] == pytest.approx(-SHIFT, abs=0.2)
+        assert offs[("bridge", "r1")][0] == pytest.approx(0.0, abs=0.2)
+        assert any(w.startswith("tracker/main") for w in doc["warnings"]) and \
+            any(w.startswith("planner/main") for w in doc["warnings"])
+        human = subprocess.run([sys.executable, "-m", "services.cli", "status", "--config", str(lab.lab_path),
+                                "--timeout", "2"], capture_output=True, text=True, timeout=60).stdout
+        assert "WARNING tracker/main: clock +2.0" in human or "WARNING tracker/main: clock +1.9" in human, human
+        # each bridge's own estimate of its senders' clocks (bridge - sender, µs)
+        b = status(lab, "bridge", "r1")
+        print(f"  bridge r1 sees: pose sender {b['clock_offset_pose_us'] / 1e6:+.4f} s "
+              f"(spread {b['clock_spread_pose_us'] / 1e3:.1f} ms), target sender {b['clock_offset_target_us'] / 1e6:+.4f} s")
+        assert b["clock_offset_pose_us"] == pytest.approx(-SHIFT * 1e6, abs=0.05e6)
+        assert b["clock_offset_target_us"] == pytest.approx(SHIFT * 1e6, abs=0.2e6)
+    except BaseException:
+        # the module's later tests need the camera this test killed: a failure here stays one
+        restart(lab, "tracker")
+        restart(lab, "planner")
+        raise
     restart(lab, "tracker")
     restart(lab, "planner")
     healthy(lab)
@@ -222,39 +228,43 @@ def test_future_stamps_are_refused_counted_and_estop_still_works(lab):
     t0 = time.monotonic()
     wait_until(lambda: watch.first_cmd("r1", t0, {"drive", "arrived"}), 3.0, "r1 still under the planner")
     # an engage by the operator's CLI wins over the rogue's release
-    t_e, ns_e = time.monotonic(), now_ns()
-    done = subprocess.run([sys.executable, "-m", "services.cli", "estop", "--config", str(lab.lab_path)],
-                          capture_output=True, text=True, timeout=60)
-    assert done.returncode == 0, done.stdout + done.stderr
-    for r in ids(lab):
-        wait_until(lambda r=r: watch.first_cmd(r, t_e, {"estop"}), 3.0, f"{r} estop")
-    time.sleep(1.0)
-    for r in ids(lab):
-        stop = watch.stopped_since(r, t_e, time.monotonic(), hold=0.5)
-        assert stop is not None, f"{r} still moving after the CLI's e-stop"
-    # a release made before the engage (by a clock the bridges know), delivered after it: not
-    # newer by the receiver's clock, refused
-    t_r = time.monotonic()
-    n_before = status(lab, "bridge", "r1").get("rejected_estop_release_not_newer", 0)
-    # (the source's clock is known from its engage just now: engaged already, it changes nothing)
-    put(lab, estop_key(lab.lab.name), EStop(stamp=now_ns(), engaged=True, source="late"))
-    time.sleep(0.1)
-    put(lab, estop_key(lab.lab.name), EStop(stamp=ns_e - 10**9 // 2, engaged=False, source="late"))
-    time.sleep(0.5)
-    for r in ids(lab):
-        assert all(c.reason == "estop" for _, c in watch.cmds_since(r, t_r)), f"{r} released by an older release"
-    assert status(lab, "bridge", "r1").get("rejected_estop_release_not_newer", 0) == n_before + 1
-    t_rel = time.monotonic()
-    done = subprocess.run([sys.executable, "-m", "services.cli", "estop", "--release", "--config", str(lab.lab_path)],
-                          capture_output=True, text=True, timeout=60)
-    assert done.returncode == 0, done.stdout + done.stderr
-    for r in ids(lab):
-        # released = no longer held by the e-stop (the collision guard may hold it next, rightly:
-        # run alone, this test finds the lab's start poses, robots closer than their margins)
-        wait_until(lambda r=r: any(c.reason != "estop" for _, c in watch.cmds_since(r, t_rel)), 3.0,
-                   f"{r} released (its reasons since: {sorted({c.reason for _, c in watch.cmds_since(r, t_rel)})})")
-    print(f"  estop engage/release by the CLI worked; counters: "
-          f"{ {k: v for k, v in status(lab, 'bridge', 'r1').items() if k.startswith('rejected_estop')} }")
+    try:  # the module's later tests need a released lab, also when a check here failed
+        t_e, ns_e = time.monotonic(), now_ns()
+        done = subprocess.run([sys.executable, "-m", "services.cli", "estop", "--config", str(lab.lab_path)],
+                              capture_output=True, text=True, timeout=60)
+        assert done.returncode == 0, done.stdout + done.stderr
+        for r in ids(lab):
+            wait_until(lambda r=r: watch.first_cmd(r, t_e, {"estop"}), 3.0, f"{r} estop")
+        time.sleep(1.0)
+        for r in ids(lab):
+            stop = watch.stopped_since(r, t_e, time.monotonic(), hold=0.5)
+            assert stop is not None, f"{r} still moving after the CLI's e-stop"
+        # a release made before the engage (by a clock the bridges know), delivered after it: not
+        # newer by the receiver's clock, refused
+        t_r = time.monotonic()
+        n_before = status(lab, "bridge", "r1").get("rejected_estop_release_not_newer", 0)
+        # (the source's clock is known from its engage just now: engaged already, it changes nothing)
+        put(lab, estop_key(lab.lab.name), EStop(stamp=now_ns(), engaged=True, source="late"))
+        time.sleep(0.1)
+        put(lab, estop_key(lab.lab.name), EStop(stamp=ns_e - 10**9 // 2, engaged=False, source="late"))
+        time.sleep(0.5)
+        for r in ids(lab):
+            assert all(c.reason == "estop" for _, c in watch.cmds_since(r, t_r)), f"{r} released by an older release"
+        assert status(lab, "bridge", "r1").get("rejected_estop_release_not_newer", 0) == n_before + 1
+        t_rel = time.monotonic()
+        done = subprocess.run([sys.executable, "-m", "services.cli", "estop", "--release", "--config", str(lab.lab_path)],
+                              capture_output=True, text=True, timeout=60)
+        assert done.returncode == 0, done.stdout + done.stderr
+        for r in ids(lab):
+            # released = no longer held by the e-stop (the collision guard may hold it next, rightly:
+            # run alone, this test finds the lab's start poses, robots closer than their margins)
+            wait_until(lambda r=r: any(c.reason != "estop" for _, c in watch.cmds_since(r, t_rel)), 3.0,
+                       f"{r} released (its reasons since: {sorted({c.reason for _, c in watch.cmds_since(r, t_rel)})})")
+        print(f"  estop engage/release by the CLI worked; counters: "
+              f"{ {k: v for k, v in status(lab, 'bridge', 'r1').items() if k.startswith('rejected_estop')} }")
+    except BaseException:
+        release_estop(lab, "future stamps test failed")
+        raise
 
 
 def test_covfleet_estop_says_per_robot_which_bridge_refused_the_release_and_which_gave_no_answer(lab):
