@@ -38,6 +38,7 @@ import zenoh
 from common.bus import Bus, BusError, open_session, zenoh_config
 from common.files.lab import NetworkSection, TlsSection, load_lab
 from services.lab.labfile import free_port
+from tests.cli_helpers import covfleet_in_process
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -64,10 +65,12 @@ def cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
 
 
 def generate(lab_path: Path, certs: Path, acl: Path) -> None:
-    """`covfleet certs` and `covfleet acl` (with the loopback lab's sim role) from a lab file."""
-    res = cli("certs", "--config", str(lab_path), "--out", str(certs), "--sim")
+    """`covfleet certs` and `covfleet acl` (with the loopback lab's sim role) from a lab file,
+    through services.cli.main in this process (tests/cli_helpers.py): what they write is what
+    is tested, not a fresh interpreter's start."""
+    res = covfleet_in_process("certs", "--config", str(lab_path), "--out", str(certs), "--sim")
     assert res.returncode == 0, res.stderr
-    res = cli("acl", "--config", str(lab_path), "--sim", "--out", str(acl))
+    res = covfleet_in_process("acl", "--config", str(lab_path), "--sim", "--out", str(acl))
     assert res.returncode == 0, res.stderr
 
 
@@ -577,9 +580,11 @@ def test_a_missing_certificate_file_is_refused_naming_the_field(tmp_path, field)
     path.write_text(f'name = "{LAB}"\n[network]\nrouter_listen = ["tls/127.0.0.1:{port}"]\n'
                     f'connect = ["tls/127.0.0.1:{port}"]\n[network.tls]\n'
                     + "".join(f'{k} = "{v}"\n' for k, v in tls.items()))
-    for command in (["router"], ["status", "--timeout", "0.5"]):
-        res = subprocess.run([sys.executable, "-m", "services.cli", *command, "--config", str(path)],
-                             capture_output=True, text=True, timeout=60, env={**os.environ, "RUST_LOG": "error"})
+    router = subprocess.run([sys.executable, "-m", "services.cli", "router", "--config", str(path)],
+                            capture_output=True, text=True, timeout=60, env={**os.environ, "RUST_LOG": "error"})
+    # the router as a process (its unit's exit status), the operator's command through the same main()
+    for command, res in ((["router"], router),
+                         (["status"], covfleet_in_process("status", "--timeout", "0.5", "--config", str(path)))):
         assert res.returncode == 2, (command, res.stderr)
         assert f"network.tls.{field}" in res.stderr and "certs/missing.pem" in res.stderr, res.stderr
 
