@@ -40,7 +40,9 @@ def covfleet_in_process(*args: str, timeout: float = 60.0) -> subprocess.Complet
     stderr_log = logging.StreamHandler(err)  # the interpreter's logging.lastResort: WARNING and up
     stderr_log.setLevel(logging.WARNING)
     root = logging.getLogger()
-    level = root.level  # a service's setup_logging sets it: not for the tests after this one
+    # a service's setup_logging sets the level (and adds a handler on this call's stderr when
+    # the root logger has none): neither may outlive the call
+    level, handlers = root.level, list(root.handlers)
     root.addHandler(stderr_log)
     try:
         with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
@@ -48,7 +50,8 @@ def covfleet_in_process(*args: str, timeout: float = 60.0) -> subprocess.Complet
             worker.start()
             worker.join(timeout)
     finally:
-        root.removeHandler(stderr_log)
+        for handler in [h for h in root.handlers if h not in handlers]:
+            root.removeHandler(handler)
         root.setLevel(level)
     assert not worker.is_alive(), f"covfleet {' '.join(args)} still running after {timeout} s (a hang)"
     return subprocess.CompletedProcess(["covfleet", *args], ended["code"], out.getvalue(), err.getvalue())

@@ -122,6 +122,9 @@ def test_bad_patterns_are_refused_with_the_field_and_value():
         disk(0.0)
     with pytest.raises(PatternError, match=r"offset \[0.2, 0.0\] puts the agent outside"):
         ellipse(0.1, 0.1, (0.2, 0.0))
+    # found by test_file_properties: a semi-axis of 1e-300 under an offset was an OverflowError
+    with pytest.raises(PatternError, match=r"offset \[0.3, 0.0\] puts the agent outside"):
+        ellipse(1e-300, 0.18, (0.3, 0.0))
     with pytest.raises(PatternError, match="agent \\(body origin\\) must lie strictly inside"):
         polygon([[1, 1], [2, 1], [2, 2]])
     with pytest.raises(PatternError, match="do not form a simple polygon"):

@@ -128,7 +128,7 @@ class Ellipse(SensingPattern):
                  resolution: int = DEFAULT_RESOLUTION, samples: int = DEFAULT_SAMPLES) -> None:
         a, b = _positive("a", a), _positive("b", b)
         dx, dy = _point("offset", offset)
-        if (dx / a) ** 2 + (dy / b) ** 2 >= 1.0:
+        if math.hypot(dx / a, dy / b) >= 1.0:  # (dx/a)² overflows (an OverflowError) for a = 1e-300
             raise PatternError(f"ellipse: offset {[dx, dy]} puts the agent outside its own ellipse (a={a}, b={b})")
         self.a, self.b, self.offset = a, b, (dx, dy)
         self.resolution = _count("resolution", resolution, 8)
