@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 
 from services.lab.labfile import free_port
+from tests.cli_helpers import covfleet_in_process
 
 pytestmark = pytest.mark.timeout(180)
 REPO = Path(__file__).resolve().parents[1]
@@ -29,8 +30,12 @@ def cli(*args: str, timeout: float = 90) -> subprocess.CompletedProcess:
                           timeout=timeout, cwd=REPO, env=ENV)
 
 
-def doctor(lab: Path, role: str, *extra: str) -> subprocess.CompletedProcess:
-    res = cli("doctor", "--config", str(lab), "--role", role, "--timeout", "2", *extra)
+def doctor(lab: Path, role: str, *extra: str, process: bool = False) -> subprocess.CompletedProcess:
+    """`covfleet doctor` through services.cli.main in this process (tests/cli_helpers.py: the same
+    checks, output and exit status without a fresh interpreter's imports); process=True runs it
+    as the operator does, a process of its own."""
+    args = ("doctor", "--config", str(lab), "--role", role, "--timeout", "2", *extra)
+    res = cli(*args) if process else covfleet_in_process(*args, timeout=90)
     print(res.stdout, res.stderr)
     return res
 
@@ -130,7 +135,7 @@ def test_doctor_names_a_bad_lab_file(tmp_path, text, says):
 
 
 def test_doctor_names_a_missing_lab_file(tmp_path):
-    res = doctor(tmp_path / "none.toml", "router")
+    res = doctor(tmp_path / "none.toml", "router", process=True)
     assert res.returncode == 1
     line_of(res.stdout, "FAIL", "lab file", "cannot read the lab file")
 
@@ -140,7 +145,7 @@ def start_tls_router(tmp_path: Path, env: dict[str, str] = ENV):
     lab = lab_file(tmp_path / "lab.toml", port=port, tls=True)
     for args in (("certs", "--config", str(lab), "--out", str(tmp_path / "certs")),
                  ("acl", "--config", str(lab), "--out", str(tmp_path / "router.json5"))):
-        res = cli(*args)
+        res = covfleet_in_process(*args)
         assert res.returncode == 0, res.stderr
     log = open(tmp_path / "router.log", "wb")
     router = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--config", str(lab)], stdout=log,
