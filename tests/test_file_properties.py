@@ -1,14 +1,19 @@
 """Issue 10 point 6, as a property: any mutation of the shipped lab file (its loopback copy: the
 same document with the endpoints on 127.0.0.1) or of a shipped scenario, fed to the real
 commands, ends in exit 0 with a sane result or in exit 2 with a message naming a field, never
-a traceback or a hang. Bounded: a few dozen examples (each is a subprocess)."""
+a traceback or a hang. Bounded: a few dozen examples.
+
+Each command is the `covfleet` entry point itself (services.cli.main, what the installed script
+and `python -m services.cli` call) run in this process with its own stdout and stderr
+(tests/cli_helpers.py), not a new interpreter per example: a fresh interpreter's imports were
+nearly all of an example's time, and they are not what is tested (tests/test_file_bounds.py runs
+check and simulate as processes, on the bounds these mutations probe)."""
 from __future__ import annotations
 
 import json
 import math
 import re
 import subprocess
-import sys
 import tempfile
 import tomllib
 from pathlib import Path
@@ -17,6 +22,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from services.lab.labfile import dumps_toml
+from tests.cli_helpers import covfleet_in_process
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = sorted((ROOT / "scenarios").glob("*.json"))
@@ -76,8 +82,7 @@ def mutation(draw, doc: dict):
 
 
 def run(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True,
-                          timeout=TIMEOUT, cwd=ROOT)
+    return covfleet_in_process(*args, timeout=TIMEOUT)
 
 
 def assert_clean_refusal(res: subprocess.CompletedProcess, source: Path, fields: set[str]) -> None:
