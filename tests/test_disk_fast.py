@@ -368,3 +368,42 @@ def test_branch_ring_vertices_where_the_tangents_are_parallel_in_floating_point(
               Agent("a2", (0.002411858899068201, 0.3987264740427531), sensing_radius=0.25),
               Agent("a3", (0.0, 0.0625), sensing_radius=0.08000000000000002)]
     assert _check_branch_vertices(agents) >= 1
+
+
+def _exact_sinh_minus_x(x: float) -> float:
+    """sinh x − x of the float x to ~40 digits (decimal Taylor sum, exact in x)."""
+    from decimal import Decimal, localcontext
+
+    with localcontext() as ctx:
+        ctx.prec = 60
+        X = Decimal(x)
+        term, total, k = X * X * X / 6, Decimal(0), 3
+        while abs(term) > Decimal(10) ** -50 * abs(total) or total == 0:
+            total += term
+            term = term * X * X / ((k + 1) * (k + 2))
+            k += 2
+        return float(total)
+
+
+def test_sinh_minus_x_is_within_its_error_bound_of_the_exact_value():
+    """envelope._sinh_minus_x (the branch flux's ∫sinh²) against sinh x − x summed exactly:
+    within 6e-16 relative (rounding: a few ulps) where it takes the series (|x| < 0.5, through the sizes the branch
+    pieces have, and at the switch, where the old series through x⁹ was off by 5.8e-10) and
+    within 1e-14 on the direct form above (the cancellation bound, ~24 ulps); odd in x; the
+    caller's sinh x gives the same values."""
+    from common.coverage.disk import envelope as geo
+
+    rng = np.random.default_rng(3)
+    x = np.concatenate((np.geomspace(1e-8, 0.4999999, 400), [0.4999999999999999, 0.5, 0.5000000000000001],
+                        rng.uniform(0.0, 0.5, 400), rng.uniform(0.5, 4.0, 200)))
+    x = np.concatenate((x, -x))
+    got = geo._sinh_minus_x(x)
+    assert np.array_equal(geo._sinh_minus_x(x, np.sinh(x)), got)
+    exact = np.array([_exact_sinh_minus_x(float(v)) for v in x])
+    rel = np.abs(got - exact) / np.abs(exact)
+    small = np.abs(x) < 0.5
+    assert rel[small].max() <= 6e-16, rel[small].max()
+    assert rel[~small].max() <= 1e-14, rel[~small].max()
+    short = geo._sinh_minus_x(x[small])  # the all-short path (no direct form)
+    assert np.array_equal(short, got[small])
+    assert np.array_equal(geo._sinh_minus_x(-x), -got)

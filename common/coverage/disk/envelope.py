@@ -23,6 +23,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
+import math
 
 import numpy as np
 import shapely
@@ -632,24 +633,30 @@ def piece_areas(pieces: PolarPieces, origins: np.ndarray) -> np.ndarray:
     return area
 
 
-def _sinh_minus_x(x: np.ndarray) -> np.ndarray:
-    """sinh x − x without cancellation for small |x|."""
+def _sinh_minus_x(x: np.ndarray, sinh_x: np.ndarray | None = None) -> np.ndarray:
+    """sinh x − x without cancellation for small |x| (a new array).  sinh_x: sinh x, if the
+    caller has it (saves the call where some |x| ≥ 0.5).
+
+    |x| < 0.5: the Taylor series x³/3! + x⁵/5! + … + x¹⁵/15! (Horner in x²), whose first
+    omitted term x¹⁷/17! is below 1.1e-18 of the sum there (through x⁹/9! only, as before,
+    it was 5.8e-10 at |x| = 0.5); elsewhere sinh x − x directly (the cancellation there loses
+    at most a factor 0.5/(sinh 0.5 − 0.5) ≈ 24: ~5e-15 relative).
+    tests/test_disk_fast.py checks both against the exact value."""
     x2 = x * x
-    # x³/6 (1 + x²/20 (1 + x²/42 (1 + x²/72))), evaluated in place in that order
-    series = x2 / 72.0
-    series += 1.0
-    inner = x2 / 42.0
-    series *= inner
-    series += 1.0
-    inner = np.divide(x2, 20.0, out=inner)
-    series *= inner
-    series += 1.0
-    cube = np.multiply(x, x2, out=x2)
-    cube /= 6.0
-    series *= cube
-    if np.maximum.reduce(np.abs(x), initial=0.0) < 0.5:  # (the usual case: short pieces)
+    series = x2 * _SINH_SERIES[0]
+    for coef in _SINH_SERIES[1:]:
+        series += coef
+        series *= x2
+    series *= x
+    far = np.abs(x)
+    if np.maximum.reduce(far, initial=0.0) < 0.5:  # (the usual case: short pieces)
         return series
-    return np.where(np.abs(x) < 0.5, series, np.sinh(x) - x)
+    np.subtract(np.sinh(x) if sinh_x is None else sinh_x, x, out=series, where=far >= 0.5)
+    return series
+
+
+# 1/15!, 1/13!, ..., 1/3!: _sinh_minus_x's series, highest term first
+_SINH_SERIES = tuple(1.0 / math.factorial(k) for k in range(15, 2, -2))
 
 
 def branch_flux(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -819,18 +826,44 @@ def _branch_data(pieces: PolarPieces, origins: np.ndarray, hyp: np.ndarray | Non
 
 def _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1):
     """branch_flux's closed forms (see there) from the frame (ex as complex numbers) and sinh
-    of the τ ends: (∫ e_i/‖e_j − e_i‖ ds, ∫ e_j/‖e_j − e_i‖ ds) as complex numbers x + iy (m)."""
-    half, mean = 0.5 * np.abs(tau1 - tau0), 0.5 * (tau0 + tau1)  # over τ in increasing order
-    sh_half = np.sinh(half)
-    d_sinh = 2.0 * np.cosh(mean) * sh_half                 # sinh hi − sinh lo
-    sh_mean = np.sinh(mean)
-    d_cosh = 2.0 * sh_mean * sh_half                       # cosh hi − cosh lo
-    two_h = 2.0 * half
-    d_sq = 0.5 * (_sinh_minus_x(two_h) + 2.0 * np.sinh(two_h) * sh_mean ** 2)
-    # in the frame (ex, ey = i ex): common part ac ∫sinh²/(2b) + i c Δ(sinh²)/4, ± (b Δsinh/2 − i a Δcosh/2)
-    common = (a * c * d_sq / (2.0 * b) + 0.25j * c * d_sinh * (sinh0 + sinh1)) * ex
-    pm = (0.5 * b * d_sinh - 0.5j * a * d_cosh) * ex
-    return common - pm, common + pm
+    of the τ ends: (∫ e_i/‖e_j − e_i‖ ds, ∫ e_j/‖e_j − e_i‖ ds) as complex numbers x + iy (m).
+
+    Over τ in increasing order, with h the half width and m the mid τ of the piece:
+    Δsinh = 2 cosh m sinh h, Δcosh = 2 sinh m sinh h, ∫sinh² = ½(sinh 2h − 2h) + sinh 2h sinh² m
+    (no cancellation).  In the frame (ex, ey = i ex) the two integrals are common ∓ pm, common
+    = a c ∫sinh²/(2b) + i c Δsinh (sinh τ0 + sinh τ1)/4 and pm = b Δsinh/2 − i a Δcosh/2, summed
+    before the one product with ex (each numpy call here is ~5k instructions at small n)."""
+    half = np.abs(tau1 - tau0)
+    half *= 0.5
+    mean = tau0 + tau1
+    mean *= 0.5
+    sh_half, sh_mean, ch_mean = np.sinh(half), np.sinh(mean), np.cosh(mean)
+    two_h = half + half
+    sh_two = np.sinh(two_h)
+    d_sq = _sinh_minus_x(two_h, sh_two)  # then ∫sinh² over the piece
+    d_sq *= 0.5
+    sm2 = sh_mean * sh_mean
+    sm2 *= sh_two
+    d_sq += sm2
+    cs = ch_mean * sh_half            # Δsinh / 2
+    re = a * c                        # Re common = a c ∫sinh² / (2b)
+    re *= d_sq
+    re /= b
+    re *= 0.5
+    im = c * cs                       # Im common = c (Δsinh/2)(sinh τ0 + sinh τ1)/2
+    im *= sinh0 + sinh1
+    im *= 0.5
+    pr = b * cs                       # Re pm = b Δsinh/2
+    pi = a * sh_mean                  # −Im pm = a Δcosh/2
+    pi *= sh_half
+    out = np.empty((2, len(re)), complex)
+    z_re, z_im = out.real, out.imag
+    np.subtract(re, pr, out=z_re[0])
+    np.add(re, pr, out=z_re[1])
+    np.add(im, pi, out=z_im[0])
+    np.subtract(im, pi, out=z_im[1])
+    out *= ex
+    return out[0], out[1]
 
 
 def _chord_ends(cons: PolarConstraints, rows: np.ndarray, psi0: np.ndarray, psi1: np.ndarray):
