@@ -1148,13 +1148,14 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     vfirst = vcount.cumsum() - vcount
     nxt = np.arange(1, len(rel) + 1)
     nxt[vfirst + vcount - 1] = vfirst  # each ring closes on its first vertex
-    x, y = rel[:, 0], rel[:, 1]
-    rn = rel.take(nxt, axis=0)
-    xn, yn = rn[:, 0], rn[:, 1]
-    cross = x * yn - y * xn
-    step = np.arctan2(cross, x * xn + y * yn)
+    # as complex numbers z: z_next conj(z) = (x x' + y y') + i (x y' − y x'), the dot and cross
+    relc = np.ascontiguousarray(rel).view(complex)[:, 0]
+    turns = relc.take(nxt)
+    turns *= relc.conj()
+    cross = turns.imag
+    step = np.arctan2(cross, turns.real)
     turn = np.add.reduceat(step, vfirst)
-    radius = np.hypot(x, y)
+    radius = np.abs(relc)   # (hypot of the parts, as np.hypot)
     if np.minimum.reduce(step) > _STAR_MIN_TURN and np.minimum.reduce(radius) > _STAR_MIN_RADIUS:
         ok = np.abs(turn - TWO_PI) < 1e-6   # (every ring's steps and radii pass: the usual case)
     else:
