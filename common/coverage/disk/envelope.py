@@ -41,6 +41,21 @@ POWER = 2       # a power-diagram half-plane against agent `other`
 HYPERBOLA = 3   # an AWGV branch ∂H_ij against agent `other`
 
 
+def _scalar(value) -> np.ndarray:
+    """value as a read-only 0-d array, for the hot paths' ufunc operands: a Python number costs
+    each call its conversion (x * 0.5 on 24 floats ~6.1k instructions, x * _scalar(0.5) ~4.4k,
+    callgrind), with the same IEEE result on float64, complex128 and int64 arrays."""
+    out = np.array(value)
+    out.setflags(write=False)
+    return out
+
+
+_S_ZERO, _S_HALF, _S_ONE, _S_NEG_ONE = _scalar(0.0), _scalar(0.5), _scalar(1.0), _scalar(-1.0)
+_S_J, _S_NEG_J = _scalar(1j), _scalar(-1j)
+_S_TWO_PI = _scalar(TWO_PI)
+_S_INT_ZERO, _S_DISK, _S_HYPERBOLA = _scalar(0), _scalar(DISK), _scalar(HYPERBOLA)
+
+
 # ---------------------------------------------------------------------------------------
 # Small shapes
 # ---------------------------------------------------------------------------------------
@@ -261,6 +276,11 @@ def _flat_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.n
     return _merge_pieces(p_owner[feasible], p0[feasible], p1[feasible], hi[feasible], lo[feasible], cons, samples)
 
 
+_S_TINY_AMP = _scalar(1e-250)       # the dense envelope's crossing amplitudes' floor
+_S_SLIVER = _scalar(1e-12)          # rad: pieces this narrow are dropped; ends this close meet
+_S_ROUNDING_SLIVER = _scalar(4e-15)  # rad: slivers above this send the dense envelope to the flat path
+
+
 @lru_cache(maxsize=64)
 def _row_pairs(k: int) -> tuple[np.ndarray, np.ndarray]:
     """All column pairs a < b of k columns (cached, read-only)."""
@@ -288,13 +308,14 @@ def _pad_table(n: int, K: int) -> np.ndarray:
 
 
 @lru_cache(maxsize=64)
-def _piece_keys(n: int, K: int, samples: int, cuts: int) -> tuple[np.ndarray, float]:
-    """Per (owner, piece column) the owner's part of _dense_envelope's merge key, and the
-    factor of the even-angle bin (cached, read-only): key = owner·K(K+1)·samples + bin·K(K+1)
-    + (lo + 1)·K + hi, so equal keys mean the same owner, rows and bin."""
+def _piece_keys(n: int, K: int, samples: int, cuts: int):
+    """Per (owner, piece column) the owner's part of _dense_envelope's merge key, and (as 0-d
+    arrays) the bins per radian, the bin's factor K(K+1), the owner's K(K+1)·samples and K
+    (cached, read-only): key = owner·K(K+1)·samples + bin·K(K+1) + (lo + 1)·K + hi, so equal
+    keys mean the same owner, rows and bin."""
     out = np.broadcast_to((np.arange(n) * (K * (K + 1) * samples))[:, None], (n, cuts - 1)).copy()
     out.setflags(write=False)
-    return out, float(K * (K + 1))
+    return out, _scalar(samples / TWO_PI), _scalar(K * (K + 1)), _scalar(K * (K + 1) * samples), _scalar(K)
 
 
 def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.ndarray, row_start: np.ndarray,
@@ -321,11 +342,11 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     D = T.take(ia, axis=2) - T.take(ib, axis=2)   # (n, 3, pairs): Δα, Δβ, Δγ
     db, dg = D[:, 1], D[:, 2]
     amp = np.hypot(db, dg)
-    np.maximum(amp, 1e-250, out=amp)  # (no overflow for |Δα| < 1e58)
+    np.maximum(amp, _S_TINY_AMP, out=amp)  # (no overflow for |Δα| < 1e58)
     ratio = np.divide(D[:, 0], amp, out=amp)
     np.negative(ratio, out=ratio)
-    np.maximum(ratio, -1.0, out=ratio)
-    np.minimum(ratio, 1.0, out=ratio)
+    np.maximum(ratio, _S_NEG_ONE, out=ratio)
+    np.minimum(ratio, _S_ONE, out=ratio)
     delta = np.arccos(ratio, out=ratio)
     base = np.arctan2(dg, db)
     P = len(ia)
@@ -335,21 +356,21 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     cut = ang[:, S:]
     np.add(base, delta, out=cut[:, :P])
     np.subtract(base, delta, out=cut[:, P:])
-    np.mod(cut, TWO_PI, out=cut)
+    np.mod(cut, _S_TWO_PI, out=cut)
     ang.sort(axis=1)
     p0, p1 = ang[:, :-1], ang[:, 1:]
     width = p1 - p0
-    wide = width > 1e-12
+    wide = width > _S_SLIVER
     # Pieces of at most 1e-12 rad are dropped, as in the flat path.  In degenerate teams the extra
     # cuts cluster (an agent 1e-13 m off the line of four coincident ones: near-parallel lines
     # crossing far outside the disk, seven cuts within 1.2e-12 rad): dropping those slivers
     # leaves a gap that splits a piece, or moves a piece's end off the flat path's cut (by up to
     # 9e-13 rad seen, 1e-13 m² of a cell's mass).  Any sliver above 4e-15 rad (a few ulps of 2π,
     # the rounding slivers usual teams have; 241 cuts of them span < 1e-12): the flat path.
-    if np.count_nonzero(width > 4e-15) != np.count_nonzero(wide):
+    if np.count_nonzero(width > _S_ROUNDING_SLIVER) != np.count_nonzero(wide):
         return _flat_envelope(cons, n, samples, row_count, row_start)
     mid = p0 + p1
-    mid *= 0.5
+    mid *= _S_HALF
     # w as (n, K, pieces): the reductions over an owner's rows then run along long contiguous
     # rows of pieces (over a short last axis numpy pays per element of the other two)
     A, Bc, Gc = T[:, 0, :, None], T[:, 1, :, None], T[:, 2, :, None]
@@ -362,21 +383,21 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
         w_up = np.where(low, -np.inf, w)
         w_dn = np.where(low, w, np.inf)
         w_hi, w_lo = np.maximum.reduce(w_up, axis=1), np.minimum.reduce(w_dn, axis=1)
-        feasible = (w_hi > 0) & (w_lo > w_hi)
+        feasible = (w_hi > _S_ZERO) & (w_lo > w_hi)
         hi_col = w_up.argmax(axis=1)   # first maximum: the lowest row, as the flat path
         lo_col = np.where(w_lo < np.inf, w_dn.argmin(axis=1), -1)
     else:  # no lower rows (the usual case): t_lo = 0 on every piece
         w_hi = np.maximum.reduce(w, axis=1)
-        feasible = w_hi > 0
+        feasible = w_hi > _S_ZERO
         hi_col = w.argmax(axis=1)
         lo_col = None
     feasible &= wide
     # Merge neighbouring feasible pieces with the same rows inside one even-angle bin (as
     # _merge_pieces, on one integer key per piece: owner, bin, lo, hi).
-    base_key, bin_factor = _piece_keys(n, K, samples, ang.shape[1])
-    key = mid * (samples / TWO_PI)   # the bin (mid ≥ 0: truncation is the floor)
+    base_key, per_rad, bin_factor, owner_factor, K_ = _piece_keys(n, K, samples, ang.shape[1])
+    key = mid * per_rad   # the bin (mid ≥ 0: truncation is the floor)
     key = key.astype(np.int64)
-    key *= int(bin_factor)
+    key *= bin_factor
     key += hi_col
     if lo_col is not None:
         key += (lo_col + 1) * K
@@ -390,15 +411,15 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     first = np.empty(L, bool)
     first[0] = True
     np.not_equal(key[1:], key[:-1], out=first[1:])
-    first[1:] |= np.abs(f0[1:] - f1[:-1]) > 1e-12
+    first[1:] |= np.abs(f0[1:] - f1[:-1]) > _S_SLIVER
     last = np.empty(L, bool)
     last[:-1] = first[1:]
     last[-1] = True
     # owner, lo and hi of the kept pieces read back from their keys (cheaper than the 2-D
     # masks of the tables): key = owner·K(K+1)·samples + bin·K(K+1) + (lo + 1)·K + hi
     kept = key[first]
-    p_owner = kept // int(bin_factor * samples)
-    hi = row_start[p_owner] + kept % K
+    p_owner = kept // owner_factor
+    hi = row_start[p_owner] + kept % K_
     if lo_col is None:
         lo = np.empty(len(p_owner), np.int64)  # (empty + fill: np.full is a Python wrapper)
         lo.fill(-1)
@@ -651,12 +672,12 @@ def _sinh_minus_x(x: np.ndarray, sinh_x: np.ndarray | None = None) -> np.ndarray
     far = np.abs(x)
     if np.maximum.reduce(far, initial=0.0) < 0.5:  # (the usual case: short pieces)
         return series
-    np.subtract(np.sinh(x) if sinh_x is None else sinh_x, x, out=series, where=far >= 0.5)
+    np.subtract(np.sinh(x) if sinh_x is None else sinh_x, x, out=series, where=far >= _S_HALF)
     return series
 
 
 # 1/15!, 1/13!, ..., 1/3!: _sinh_minus_x's series, highest term first
-_SINH_SERIES = tuple(1.0 / math.factorial(k) for k in range(15, 2, -2))
+_SINH_SERIES = tuple(_scalar(1.0 / math.factorial(k)) for k in range(15, 2, -2))
 
 
 def branch_flux(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -707,23 +728,23 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
     hi, lo, owner = pieces.hi, pieces.lo, pieces.owner
     kind = cons.kind[hi]
     # end points as complex numbers: e = exp(iψ) at ψ0 (row 0) and ψ1 (row 1)
-    e = np.exp(1j * np.concatenate((pieces.psi0, pieces.psi1)).reshape(2, P))
+    e = np.exp(_S_J * np.concatenate((pieces.psi0, pieces.psi1)).reshape(2, P))
     cs, sn = e.real, e.imag
     w = cons.alpha[hi] + cons.beta[hi] * cs + cons.gamma[hi] * sn   # (2, P) 1/t_hi at ψ0, ψ1
-    disk = kind == DISK
+    disk = kind == _S_DISK
     # sectors under the upper boundary: a disk arc ½R²Δψ (w0 = w1 = 1/R), a straight edge
     # ½ t0 t1 sin Δψ (Im(e1 ē0) = sin Δψ); hyperbola pieces are replaced below
     sin_d = (e[1] * e[0].conj()).imag
-    area = 0.5 * np.where(disk, pieces.psi1 - pieces.psi0, sin_d) / (w[0] * w[1])
+    area = _S_HALF * np.where(disk, pieces.psi1 - pieces.psi0, sin_d) / (w[0] * w[1])
     # arc term ∫ n ds = R (sin ψ1 − sin ψ0, cos ψ0 − cos ψ1) = −iR (e1 − e0) on disk pieces
-    flux = (e[1] - e[0]) * np.where(disk, -1j / w[0], 0.0)
-    hyp = (kind == HYPERBOLA).nonzero()[0]
+    flux = (e[1] - e[0]) * np.where(disk, _S_NEG_J / w[0], _S_ZERO)
+    hyp = (kind == _S_HYPERBOLA).nonzero()[0]
     to_other = None
     if len(hyp):
         _, ex, a, b, c, tau, sinh_tau = _branch_data(pieces, origins, hyp, e, w)
         tau0, tau1 = tau
         sinh0, sinh1 = sinh_tau
-        area[hyp] = 0.5 * b * np.abs(a * (tau1 - tau0) - c * (sinh1 - sinh0))
+        area[hyp] = _S_HALF * b * np.abs(a * (tau1 - tau0) - c * (sinh1 - sinh0))
         if uncertainty is not None:
             other = cons.other[hi[hyp]]
             # (r_i + r_j ≥ 2 min r: one reduction decides for every pair in the usual team)
@@ -737,12 +758,12 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
                 ti, tj = _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1)
                 flux[hyp] = ti
                 to_other = (other, -tj)
-    low = (lo >= 0).nonzero()[0]
+    low = (lo >= _S_INT_ZERO).nonzero()[0]
     if len(low):  # minus the triangle under the lower (straight) boundary
         rl = lo[low]
         el = e.take(low, axis=1)
         wl = cons.alpha[rl] + cons.beta[rl] * el.real + cons.gamma[rl] * el.imag
-        area[low] -= 0.5 * np.abs((el[1] * el[0].conj()).imag) / (wl[0] * wl[1])
+        area[low] -= _S_HALF * np.abs((el[1] * el[0].conj()).imag) / (wl[0] * wl[1])
     if to_other is not None:
         target, flux = np.concatenate((owner, to_other[0])), np.concatenate((flux, to_other[1]))
     else:
@@ -834,14 +855,14 @@ def _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1):
     = a c ∫sinh²/(2b) + i c Δsinh (sinh τ0 + sinh τ1)/4 and pm = b Δsinh/2 − i a Δcosh/2, summed
     before the one product with ex (each numpy call here is ~5k instructions at small n)."""
     half = np.abs(tau1 - tau0)
-    half *= 0.5
+    half *= _S_HALF
     mean = tau0 + tau1
-    mean *= 0.5
+    mean *= _S_HALF
     sh_half, sh_mean, ch_mean = np.sinh(half), np.sinh(mean), np.cosh(mean)
     two_h = half + half
     sh_two = np.sinh(two_h)
     d_sq = _sinh_minus_x(two_h, sh_two)  # then ∫sinh² over the piece
-    d_sq *= 0.5
+    d_sq *= _S_HALF
     sm2 = sh_mean * sh_mean
     sm2 *= sh_two
     d_sq += sm2
@@ -849,10 +870,10 @@ def _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1):
     re = a * c                        # Re common = a c ∫sinh² / (2b)
     re *= d_sq
     re /= b
-    re *= 0.5
+    re *= _S_HALF
     im = c * cs                       # Im common = c (Δsinh/2)(sinh τ0 + sinh τ1)/2
     im *= sinh0 + sinh1
-    im *= 0.5
+    im *= _S_HALF
     pr = b * cs                       # Re pm = b Δsinh/2
     pi = a * sh_mean                  # −Im pm = a Δcosh/2
     pi *= sh_half
@@ -907,6 +928,9 @@ def piece_masses(pieces: PolarPieces, origins: np.ndarray, n: int, density, node
 
 _POLY_TAU_STEP = 0.08  # hyperbola pieces: polygon vertices at most this Δτ apart
 _RING_MERGE = 1e-12    # m: ring vertices closer than this to the next one are one vertex
+_S_PER_TAU_STEP = _scalar(1.0 / _POLY_TAU_STEP)
+_S_SPAN_SLACK = _scalar(1e-9)             # an arc of k max steps (to rounding) has k vertices, not k + 1
+_S_FULL_TURN = _scalar(TWO_PI - 1e-12)   # the owner's pieces' widths summing to a full turn
 
 
 def _upper_vertices(pieces: PolarPieces, origins: np.ndarray, max_step: float):
@@ -943,13 +967,13 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     psi0 = pieces.psi0
     dpsi = pieces.psi1 - psi0
     # vertices per piece: arcs every max_step rad, edges one, branches every Δτ ≤ 0.08
-    span = np.where(kind == DISK, dpsi * (1.0 / max_step) - 1e-9, 1.0)
+    span = np.where(kind == _S_DISK, dpsi * (1.0 / max_step) - _S_SPAN_SLACK, _S_ONE)
     if any_hyp:
         _, E, a, b, c, (t0, t1), _ = _branch_data(pieces, origins, hyp_idx)
         dtau = t1 - t0
-        span[hyp_idx] = np.abs(dtau) * (1.0 / _POLY_TAU_STEP)
+        span[hyp_idx] = np.abs(dtau) * _S_PER_TAU_STEP
     np.ceil(span, out=span)
-    np.maximum(span, 1.0, out=span)
+    np.maximum(span, _S_ONE, out=span)
     splits = span.astype(np.int64)
     # Every vertex is start + k step in its piece's own parameter (k < its count): ψ on arcs and
     # edges, τ on branches.  Vertex 0 of every piece is the ray point at ψ0 (on a branch piece
@@ -960,14 +984,14 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     start = psi0.copy()
     step = dpsi / splits
     if any_hyp:
-        concave = a < 0
+        concave = a < _S_ZERO
         samples = splits.copy()
         samples[hyp_idx] += concave
         step_h = dtau / splits.take(hyp_idx)
         step[hyp_idx] = step_h
-        half = np.where(concave, 0.5, 0.0)
+        half = np.where(concave, _S_HALF, _S_ZERO)
         start[hyp_idx] = t0 - step_h * half
-        scale_h = 1.0 / np.cosh(step_h * half)   # 1 on convex pieces (cosh 0 = 1 exactly)
+        scale_h = _S_ONE / np.cosh(step_h * half)   # 1 on convex pieces (cosh 0 = 1 exactly)
     else:
         samples = splits
     # (the methods, not np.repeat / np.cumsum: those add a Python-level wrapper per call)
@@ -983,7 +1007,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     relc = rel.view(complex)[:, 0]   # (1-D complex stores: rel[idx] = ... costs ~4x more)
     if any_hyp:
         on_branch = hyp.take(which)
-        on_branch &= k > 0
+        on_branch &= k > _S_INT_ZERO
         ray = (~on_branch).nonzero()[0]
         on = on_branch.nonzero()[0]
     else:
@@ -991,8 +1015,8 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     # ray points t = 1/w(ψ), t e^{iψ} (exact for arcs and edges; P(τ0) for branch pieces' first)
     psi = param if ray is None else param.take(ray)
     row = hi.take(which if ray is None else which.take(ray))
-    u = np.exp(1j * psi)
-    t = 1.0 / (cons.alpha.take(row) + cons.beta.take(row) * u.real + cons.gamma.take(row) * u.imag)
+    u = np.exp(_S_J * psi)
+    t = _S_ONE / (cons.alpha.take(row) + cons.beta.take(row) * u.real + cons.gamma.take(row) * u.imag)
     u *= t
     if ray is None:
         relc[:] = u
@@ -1008,7 +1032,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
         np.multiply(E, -c, out=coef[0])
         np.multiply(E, a * scale_h, out=coef[1])
         np.multiply(E, b * scale_h, out=coef[2])
-        coef[2] *= 1j
+        coef[2] *= _S_J
         C0, A, Bi = coef.take(f, axis=1)
         tau = param.take(on)
         Z = A * np.cosh(tau)
@@ -1023,8 +1047,8 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     first, stop = bounds[:-1], bounds[1:]
     # one star ring: the owner's pieces cover the whole turn (their widths sum to 2π: no gap,
     # none at ψ = 0; pieces never overlap), no lower chain, ≥ 3 vertices
-    simple = np.add.reduceat(dpsi, first) >= TWO_PI - 1e-12
-    has_lo = pieces.lo >= 0
+    simple = np.add.reduceat(dpsi, first) >= _S_FULL_TURN
+    has_lo = pieces.lo >= _S_INT_ZERO
     if np.count_nonzero(has_lo):
         simple &= np.add.reduceat(has_lo.astype(np.int64), first) == 0
     vcount = np.add.reduceat(samples, first)
@@ -1115,6 +1139,7 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     return cells
 
 
+_S_TURN_TOL = _scalar(1e-6)  # rad: a star ring's turns sum to 2π within this
 _STAR_MIN_TURN = 1e-7    # rad: consecutive ring vertices at least this far apart in angle about q_i
 _STAR_MIN_RADIUS = 1e-6  # m: and at least this far from q_i, for a ring to be taken as simple unchecked
 
@@ -1157,11 +1182,11 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     turn = np.add.reduceat(step, vfirst)
     radius = np.abs(relc)   # (hypot of the parts, as np.hypot)
     if np.minimum.reduce(step) > _STAR_MIN_TURN and np.minimum.reduce(radius) > _STAR_MIN_RADIUS:
-        ok = np.abs(turn - TWO_PI) < 1e-6   # (every ring's steps and radii pass: the usual case)
+        ok = np.abs(turn - _S_TWO_PI) < _S_TURN_TOL   # (every ring's steps and radii pass: the usual case)
     else:
         ok = np.minimum.reduceat(np.minimum(step - _STAR_MIN_TURN, radius - _STAR_MIN_RADIUS), vfirst) > 0
-        ok &= np.abs(turn - TWO_PI) < 1e-6
-    area = 0.5 * np.add.reduceat(cross, vfirst)  # shoelace about q_i (translation-free)
+        ok &= np.abs(turn - _S_TWO_PI) < _S_TURN_TOL
+    area = _S_HALF * np.add.reduceat(cross, vfirst)  # shoelace about q_i (translation-free)
     for i, good, s, c, a in zip(owners.tolist(), ok.tolist(), vfirst.tolist(), vcount.tolist(), area.tolist()):
         out[i] = (verts[s:s + c], a) if good else None
     return out
