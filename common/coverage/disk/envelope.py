@@ -742,8 +742,8 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
     to_other = None
     if len(hyp):
         _, ex, a, b, c, tau, sinh_tau = _branch_data(pieces, origins, hyp, e, w)
-        tau0, tau1 = tau
-        sinh0, sinh1 = sinh_tau
+        tau0, tau1 = tau[0], tau[1]   # (indexing: unpacking an array's rows costs ~3x more)
+        sinh0, sinh1 = sinh_tau[0], sinh_tau[1]
         area[hyp] = _S_HALF * b * np.abs(a * (tau1 - tau0) - c * (sinh1 - sinh0))
         if uncertainty is not None:
             other = cons.other[hi[hyp]]
@@ -969,7 +969,8 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     # vertices per piece: arcs every max_step rad, edges one, branches every Δτ ≤ 0.08
     span = np.where(kind == _S_DISK, dpsi * (1.0 / max_step) - _S_SPAN_SLACK, _S_ONE)
     if any_hyp:
-        _, E, a, b, c, (t0, t1), _ = _branch_data(pieces, origins, hyp_idx)
+        _, E, a, b, c, tau, _ = _branch_data(pieces, origins, hyp_idx)
+        t0, t1 = tau[0], tau[1]
         dtau = t1 - t0
         span[hyp_idx] = np.abs(dtau) * _S_PER_TAU_STEP
     np.ceil(span, out=span)
@@ -1033,7 +1034,8 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
         np.multiply(E, a * scale_h, out=coef[1])
         np.multiply(E, b * scale_h, out=coef[2])
         coef[2] *= _S_J
-        C0, A, Bi = coef.take(f, axis=1)
+        per_vertex = coef.take(f, axis=1)
+        C0, A, Bi = per_vertex[0], per_vertex[1], per_vertex[2]
         tau = param.take(on)
         Z = A * np.cosh(tau)
         Z += Bi * np.sinh(tau)
