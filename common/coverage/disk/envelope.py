@@ -53,7 +53,7 @@ def _scalar(value) -> np.ndarray:
 _S_ZERO, _S_HALF, _S_ONE, _S_NEG_ONE = _scalar(0.0), _scalar(0.5), _scalar(1.0), _scalar(-1.0)
 _S_J, _S_NEG_J = _scalar(1j), _scalar(-1j)
 _S_TWO_PI = _scalar(TWO_PI)
-_S_INT_ZERO, _S_DISK, _S_HYPERBOLA = _scalar(0), _scalar(DISK), _scalar(HYPERBOLA)
+_S_INT_ZERO, _S_INT_THREE, _S_DISK, _S_HYPERBOLA = _scalar(0), _scalar(3), _scalar(DISK), _scalar(HYPERBOLA)
 
 
 # ---------------------------------------------------------------------------------------
@@ -734,10 +734,11 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
     disk = kind == _S_DISK
     # sectors under the upper boundary: a disk arc ½R²Δψ (w0 = w1 = 1/R), a straight edge
     # ½ t0 t1 sin Δψ (Im(e1 ē0) = sin Δψ); hyperbola pieces are replaced below
-    sin_d = (e[1] * e[0].conj()).imag
-    area = _S_HALF * np.where(disk, pieces.psi1 - pieces.psi0, sin_d) / (w[0] * w[1])
+    e0, e1, w0 = e[0], e[1], w[0]
+    sin_d = (e1 * e0.conj()).imag
+    area = _S_HALF * np.where(disk, pieces.psi1 - pieces.psi0, sin_d) / (w0 * w[1])
     # arc term ∫ n ds = R (sin ψ1 − sin ψ0, cos ψ0 − cos ψ1) = −iR (e1 − e0) on disk pieces
-    flux = (e[1] - e[0]) * np.where(disk, _S_NEG_J / w[0], _S_ZERO)
+    flux = (e1 - e0) * np.where(disk, _S_NEG_J / w0, _S_ZERO)
     hyp = (kind == _S_HYPERBOLA).nonzero()[0]
     to_other = None
     if len(hyp):
@@ -929,6 +930,8 @@ def piece_masses(pieces: PolarPieces, origins: np.ndarray, n: int, density, node
 _POLY_TAU_STEP = 0.08  # hyperbola pieces: polygon vertices at most this Δτ apart
 _RING_MERGE = 1e-12    # m: ring vertices closer than this to the next one are one vertex
 _S_PER_TAU_STEP = _scalar(1.0 / _POLY_TAU_STEP)
+_ONE_TRUE = np.ones(1, bool)
+_ONE_TRUE.setflags(write=False)
 _S_SPAN_SLACK = _scalar(1e-9)             # an arc of k max steps (to rounding) has k vertices, not k + 1
 _S_FULL_TURN = _scalar(TWO_PI - 1e-12)   # the owner's pieces' widths summing to a full turn
 
@@ -1045,7 +1048,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     verts = origins.take(own.take(which), axis=0)
     verts += rel
     change = own[1:] != own[:-1]
-    bounds = np.concatenate(([True], change, [True])).nonzero()[0]
+    bounds = np.concatenate((_ONE_TRUE, change, _ONE_TRUE)).nonzero()[0]
     first, stop = bounds[:-1], bounds[1:]
     # one star ring: the owner's pieces cover the whole turn (their widths sum to 2π: no gap,
     # none at ψ = 0; pieces never overlap), no lower chain, ≥ 3 vertices
@@ -1054,7 +1057,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     if np.count_nonzero(has_lo):
         simple &= np.add.reduceat(has_lo.astype(np.int64), first) == 0
     vcount = np.add.reduceat(samples, first)
-    simple &= vcount >= 3  # fewer vertices: no area
+    simple &= vcount >= _S_INT_THREE  # fewer vertices: no area
     return which, verts, rel, samples, first, stop, change, simple, vcount
 
 
