@@ -23,6 +23,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
+import math
 
 import numpy as np
 import shapely
@@ -38,6 +39,21 @@ DISK = 0        # sensing (or guaranteed) circle of the agent: moves rigidly wit
 EDGE = 1        # an edge of the region Ω: fixed
 POWER = 2       # a power-diagram half-plane against agent `other`
 HYPERBOLA = 3   # an AWGV branch ∂H_ij against agent `other`
+
+
+def _scalar(value) -> np.ndarray:
+    """value as a read-only 0-d array, for the hot paths' ufunc operands: a Python number costs
+    each call its conversion (x * 0.5 on 24 floats ~6.1k instructions, x * _scalar(0.5) ~4.4k,
+    callgrind), with the same IEEE result on float64, complex128 and int64 arrays."""
+    out = np.array(value)
+    out.setflags(write=False)
+    return out
+
+
+_S_ZERO, _S_HALF, _S_ONE, _S_NEG_ONE = _scalar(0.0), _scalar(0.5), _scalar(1.0), _scalar(-1.0)
+_S_J, _S_NEG_J = _scalar(1j), _scalar(-1j)
+_S_TWO_PI = _scalar(TWO_PI)
+_S_INT_ZERO, _S_INT_THREE, _S_DISK, _S_HYPERBOLA = _scalar(0), _scalar(3), _scalar(DISK), _scalar(HYPERBOLA)
 
 
 # ---------------------------------------------------------------------------------------
@@ -260,6 +276,11 @@ def _flat_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.n
     return _merge_pieces(p_owner[feasible], p0[feasible], p1[feasible], hi[feasible], lo[feasible], cons, samples)
 
 
+_S_TINY_AMP = _scalar(1e-250)       # the dense envelope's crossing amplitudes' floor
+_S_SLIVER = _scalar(1e-12)          # rad: pieces this narrow are dropped; ends this close meet
+_S_ROUNDING_SLIVER = _scalar(4e-15)  # rad: slivers above this send the dense envelope to the flat path
+
+
 @lru_cache(maxsize=64)
 def _row_pairs(k: int) -> tuple[np.ndarray, np.ndarray]:
     """All column pairs a < b of k columns (cached, read-only)."""
@@ -287,13 +308,14 @@ def _pad_table(n: int, K: int) -> np.ndarray:
 
 
 @lru_cache(maxsize=64)
-def _piece_keys(n: int, K: int, samples: int, cuts: int) -> tuple[np.ndarray, float]:
-    """Per (owner, piece column) the owner's part of _dense_envelope's merge key, and the
-    factor of the even-angle bin (cached, read-only): key = owner·K(K+1)·samples + bin·K(K+1)
-    + (lo + 1)·K + hi, so equal keys mean the same owner, rows and bin."""
+def _piece_keys(n: int, K: int, samples: int, cuts: int):
+    """Per (owner, piece column) the owner's part of _dense_envelope's merge key, and (as 0-d
+    arrays) the bins per radian, the bin's factor K(K+1), the owner's K(K+1)·samples and K
+    (cached, read-only): key = owner·K(K+1)·samples + bin·K(K+1) + (lo + 1)·K + hi, so equal
+    keys mean the same owner, rows and bin."""
     out = np.broadcast_to((np.arange(n) * (K * (K + 1) * samples))[:, None], (n, cuts - 1)).copy()
     out.setflags(write=False)
-    return out, float(K * (K + 1))
+    return out, _scalar(samples / TWO_PI), _scalar(K * (K + 1)), _scalar(K * (K + 1) * samples), _scalar(K)
 
 
 def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.ndarray, row_start: np.ndarray,
@@ -320,11 +342,11 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     D = T.take(ia, axis=2) - T.take(ib, axis=2)   # (n, 3, pairs): Δα, Δβ, Δγ
     db, dg = D[:, 1], D[:, 2]
     amp = np.hypot(db, dg)
-    np.maximum(amp, 1e-250, out=amp)  # (no overflow for |Δα| < 1e58)
+    np.maximum(amp, _S_TINY_AMP, out=amp)  # (no overflow for |Δα| < 1e58)
     ratio = np.divide(D[:, 0], amp, out=amp)
     np.negative(ratio, out=ratio)
-    np.maximum(ratio, -1.0, out=ratio)
-    np.minimum(ratio, 1.0, out=ratio)
+    np.maximum(ratio, _S_NEG_ONE, out=ratio)
+    np.minimum(ratio, _S_ONE, out=ratio)
     delta = np.arccos(ratio, out=ratio)
     base = np.arctan2(dg, db)
     P = len(ia)
@@ -334,21 +356,21 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     cut = ang[:, S:]
     np.add(base, delta, out=cut[:, :P])
     np.subtract(base, delta, out=cut[:, P:])
-    np.mod(cut, TWO_PI, out=cut)
+    np.mod(cut, _S_TWO_PI, out=cut)
     ang.sort(axis=1)
     p0, p1 = ang[:, :-1], ang[:, 1:]
     width = p1 - p0
-    wide = width > 1e-12
+    wide = width > _S_SLIVER
     # Pieces of at most 1e-12 rad are dropped, as in the flat path.  In degenerate teams the extra
     # cuts cluster (an agent 1e-13 m off the line of four coincident ones: near-parallel lines
     # crossing far outside the disk, seven cuts within 1.2e-12 rad): dropping those slivers
     # leaves a gap that splits a piece, or moves a piece's end off the flat path's cut (by up to
     # 9e-13 rad seen, 1e-13 m² of a cell's mass).  Any sliver above 4e-15 rad (a few ulps of 2π,
     # the rounding slivers usual teams have; 241 cuts of them span < 1e-12): the flat path.
-    if np.count_nonzero(width > 4e-15) != np.count_nonzero(wide):
+    if np.count_nonzero(width > _S_ROUNDING_SLIVER) != np.count_nonzero(wide):
         return _flat_envelope(cons, n, samples, row_count, row_start)
     mid = p0 + p1
-    mid *= 0.5
+    mid *= _S_HALF
     # w as (n, K, pieces): the reductions over an owner's rows then run along long contiguous
     # rows of pieces (over a short last axis numpy pays per element of the other two)
     A, Bc, Gc = T[:, 0, :, None], T[:, 1, :, None], T[:, 2, :, None]
@@ -361,21 +383,21 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
         w_up = np.where(low, -np.inf, w)
         w_dn = np.where(low, w, np.inf)
         w_hi, w_lo = np.maximum.reduce(w_up, axis=1), np.minimum.reduce(w_dn, axis=1)
-        feasible = (w_hi > 0) & (w_lo > w_hi)
+        feasible = (w_hi > _S_ZERO) & (w_lo > w_hi)
         hi_col = w_up.argmax(axis=1)   # first maximum: the lowest row, as the flat path
         lo_col = np.where(w_lo < np.inf, w_dn.argmin(axis=1), -1)
     else:  # no lower rows (the usual case): t_lo = 0 on every piece
         w_hi = np.maximum.reduce(w, axis=1)
-        feasible = w_hi > 0
+        feasible = w_hi > _S_ZERO
         hi_col = w.argmax(axis=1)
         lo_col = None
     feasible &= wide
     # Merge neighbouring feasible pieces with the same rows inside one even-angle bin (as
     # _merge_pieces, on one integer key per piece: owner, bin, lo, hi).
-    base_key, bin_factor = _piece_keys(n, K, samples, ang.shape[1])
-    key = mid * (samples / TWO_PI)   # the bin (mid ≥ 0: truncation is the floor)
+    base_key, per_rad, bin_factor, owner_factor, K_ = _piece_keys(n, K, samples, ang.shape[1])
+    key = mid * per_rad   # the bin (mid ≥ 0: truncation is the floor)
     key = key.astype(np.int64)
-    key *= int(bin_factor)
+    key *= bin_factor
     key += hi_col
     if lo_col is not None:
         key += (lo_col + 1) * K
@@ -389,15 +411,15 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     first = np.empty(L, bool)
     first[0] = True
     np.not_equal(key[1:], key[:-1], out=first[1:])
-    first[1:] |= np.abs(f0[1:] - f1[:-1]) > 1e-12
+    first[1:] |= np.abs(f0[1:] - f1[:-1]) > _S_SLIVER
     last = np.empty(L, bool)
     last[:-1] = first[1:]
     last[-1] = True
     # owner, lo and hi of the kept pieces read back from their keys (cheaper than the 2-D
     # masks of the tables): key = owner·K(K+1)·samples + bin·K(K+1) + (lo + 1)·K + hi
     kept = key[first]
-    p_owner = kept // int(bin_factor * samples)
-    hi = row_start[p_owner] + kept % K
+    p_owner = kept // owner_factor
+    hi = row_start[p_owner] + kept % K_
     if lo_col is None:
         lo = np.empty(len(p_owner), np.int64)  # (empty + fill: np.full is a Python wrapper)
         lo.fill(-1)
@@ -632,24 +654,30 @@ def piece_areas(pieces: PolarPieces, origins: np.ndarray) -> np.ndarray:
     return area
 
 
-def _sinh_minus_x(x: np.ndarray) -> np.ndarray:
-    """sinh x − x without cancellation for small |x|."""
+def _sinh_minus_x(x: np.ndarray, sinh_x: np.ndarray | None = None) -> np.ndarray:
+    """sinh x − x without cancellation for small |x| (a new array).  sinh_x: sinh x, if the
+    caller has it (saves the call where some |x| ≥ 0.5).
+
+    |x| < 0.5: the Taylor series x³/3! + x⁵/5! + … + x¹⁵/15! (Horner in x²), whose first
+    omitted term x¹⁷/17! is below 1.1e-18 of the sum there (through x⁹/9! only, as before,
+    it was 5.8e-10 at |x| = 0.5); elsewhere sinh x − x directly (the cancellation there loses
+    at most a factor 0.5/(sinh 0.5 − 0.5) ≈ 24: ~5e-15 relative).
+    tests/test_disk_fast.py checks both against the exact value."""
     x2 = x * x
-    # x³/6 (1 + x²/20 (1 + x²/42 (1 + x²/72))), evaluated in place in that order
-    series = x2 / 72.0
-    series += 1.0
-    inner = x2 / 42.0
-    series *= inner
-    series += 1.0
-    inner = np.divide(x2, 20.0, out=inner)
-    series *= inner
-    series += 1.0
-    cube = np.multiply(x, x2, out=x2)
-    cube /= 6.0
-    series *= cube
-    if np.maximum.reduce(np.abs(x), initial=0.0) < 0.5:  # (the usual case: short pieces)
+    series = x2 * _SINH_SERIES[0]
+    for coef in _SINH_SERIES[1:]:
+        series += coef
+        series *= x2
+    series *= x
+    far = np.abs(x)
+    if np.maximum.reduce(far, initial=0.0) < 0.5:  # (the usual case: short pieces)
         return series
-    return np.where(np.abs(x) < 0.5, series, np.sinh(x) - x)
+    np.subtract(np.sinh(x) if sinh_x is None else sinh_x, x, out=series, where=far >= _S_HALF)
+    return series
+
+
+# 1/15!, 1/13!, ..., 1/3!: _sinh_minus_x's series, highest term first
+_SINH_SERIES = tuple(_scalar(1.0 / math.factorial(k)) for k in range(15, 2, -2))
 
 
 def branch_flux(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -700,23 +728,24 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
     hi, lo, owner = pieces.hi, pieces.lo, pieces.owner
     kind = cons.kind[hi]
     # end points as complex numbers: e = exp(iψ) at ψ0 (row 0) and ψ1 (row 1)
-    e = np.exp(1j * np.concatenate((pieces.psi0, pieces.psi1)).reshape(2, P))
+    e = np.exp(_S_J * np.concatenate((pieces.psi0, pieces.psi1)).reshape(2, P))
     cs, sn = e.real, e.imag
     w = cons.alpha[hi] + cons.beta[hi] * cs + cons.gamma[hi] * sn   # (2, P) 1/t_hi at ψ0, ψ1
-    disk = kind == DISK
+    disk = kind == _S_DISK
     # sectors under the upper boundary: a disk arc ½R²Δψ (w0 = w1 = 1/R), a straight edge
     # ½ t0 t1 sin Δψ (Im(e1 ē0) = sin Δψ); hyperbola pieces are replaced below
-    sin_d = (e[1] * e[0].conj()).imag
-    area = 0.5 * np.where(disk, pieces.psi1 - pieces.psi0, sin_d) / (w[0] * w[1])
+    e0, e1, w0 = e[0], e[1], w[0]
+    sin_d = (e1 * e0.conj()).imag
+    area = _S_HALF * np.where(disk, pieces.psi1 - pieces.psi0, sin_d) / (w0 * w[1])
     # arc term ∫ n ds = R (sin ψ1 − sin ψ0, cos ψ0 − cos ψ1) = −iR (e1 − e0) on disk pieces
-    flux = (e[1] - e[0]) * np.where(disk, -1j / w[0], 0.0)
-    hyp = (kind == HYPERBOLA).nonzero()[0]
+    flux = (e1 - e0) * np.where(disk, _S_NEG_J / w0, _S_ZERO)
+    hyp = (kind == _S_HYPERBOLA).nonzero()[0]
     to_other = None
     if len(hyp):
         _, ex, a, b, c, tau, sinh_tau = _branch_data(pieces, origins, hyp, e, w)
-        tau0, tau1 = tau
-        sinh0, sinh1 = sinh_tau
-        area[hyp] = 0.5 * b * np.abs(a * (tau1 - tau0) - c * (sinh1 - sinh0))
+        tau0, tau1 = tau[0], tau[1]   # (indexing: unpacking an array's rows costs ~3x more)
+        sinh0, sinh1 = sinh_tau[0], sinh_tau[1]
+        area[hyp] = _S_HALF * b * np.abs(a * (tau1 - tau0) - c * (sinh1 - sinh0))
         if uncertainty is not None:
             other = cons.other[hi[hyp]]
             # (r_i + r_j ≥ 2 min r: one reduction decides for every pair in the usual team)
@@ -730,12 +759,12 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
                 ti, tj = _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1)
                 flux[hyp] = ti
                 to_other = (other, -tj)
-    low = (lo >= 0).nonzero()[0]
+    low = (lo >= _S_INT_ZERO).nonzero()[0]
     if len(low):  # minus the triangle under the lower (straight) boundary
         rl = lo[low]
         el = e.take(low, axis=1)
         wl = cons.alpha[rl] + cons.beta[rl] * el.real + cons.gamma[rl] * el.imag
-        area[low] -= 0.5 * np.abs((el[1] * el[0].conj()).imag) / (wl[0] * wl[1])
+        area[low] -= _S_HALF * np.abs((el[1] * el[0].conj()).imag) / (wl[0] * wl[1])
     if to_other is not None:
         target, flux = np.concatenate((owner, to_other[0])), np.concatenate((flux, to_other[1]))
     else:
@@ -819,18 +848,44 @@ def _branch_data(pieces: PolarPieces, origins: np.ndarray, hyp: np.ndarray | Non
 
 def _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1):
     """branch_flux's closed forms (see there) from the frame (ex as complex numbers) and sinh
-    of the τ ends: (∫ e_i/‖e_j − e_i‖ ds, ∫ e_j/‖e_j − e_i‖ ds) as complex numbers x + iy (m)."""
-    half, mean = 0.5 * np.abs(tau1 - tau0), 0.5 * (tau0 + tau1)  # over τ in increasing order
-    sh_half = np.sinh(half)
-    d_sinh = 2.0 * np.cosh(mean) * sh_half                 # sinh hi − sinh lo
-    sh_mean = np.sinh(mean)
-    d_cosh = 2.0 * sh_mean * sh_half                       # cosh hi − cosh lo
-    two_h = 2.0 * half
-    d_sq = 0.5 * (_sinh_minus_x(two_h) + 2.0 * np.sinh(two_h) * sh_mean ** 2)
-    # in the frame (ex, ey = i ex): common part ac ∫sinh²/(2b) + i c Δ(sinh²)/4, ± (b Δsinh/2 − i a Δcosh/2)
-    common = (a * c * d_sq / (2.0 * b) + 0.25j * c * d_sinh * (sinh0 + sinh1)) * ex
-    pm = (0.5 * b * d_sinh - 0.5j * a * d_cosh) * ex
-    return common - pm, common + pm
+    of the τ ends: (∫ e_i/‖e_j − e_i‖ ds, ∫ e_j/‖e_j − e_i‖ ds) as complex numbers x + iy (m).
+
+    Over τ in increasing order, with h the half width and m the mid τ of the piece:
+    Δsinh = 2 cosh m sinh h, Δcosh = 2 sinh m sinh h, ∫sinh² = ½(sinh 2h − 2h) + sinh 2h sinh² m
+    (no cancellation).  In the frame (ex, ey = i ex) the two integrals are common ∓ pm, common
+    = a c ∫sinh²/(2b) + i c Δsinh (sinh τ0 + sinh τ1)/4 and pm = b Δsinh/2 − i a Δcosh/2, summed
+    before the one product with ex (each numpy call here is ~5k instructions at small n)."""
+    half = np.abs(tau1 - tau0)
+    half *= _S_HALF
+    mean = tau0 + tau1
+    mean *= _S_HALF
+    sh_half, sh_mean, ch_mean = np.sinh(half), np.sinh(mean), np.cosh(mean)
+    two_h = half + half
+    sh_two = np.sinh(two_h)
+    d_sq = _sinh_minus_x(two_h, sh_two)  # then ∫sinh² over the piece
+    d_sq *= _S_HALF
+    sm2 = sh_mean * sh_mean
+    sm2 *= sh_two
+    d_sq += sm2
+    cs = ch_mean * sh_half            # Δsinh / 2
+    re = a * c                        # Re common = a c ∫sinh² / (2b)
+    re *= d_sq
+    re /= b
+    re *= _S_HALF
+    im = c * cs                       # Im common = c (Δsinh/2)(sinh τ0 + sinh τ1)/2
+    im *= sinh0 + sinh1
+    im *= _S_HALF
+    pr = b * cs                       # Re pm = b Δsinh/2
+    pi = a * sh_mean                  # −Im pm = a Δcosh/2
+    pi *= sh_half
+    out = np.empty((2, len(re)), complex)
+    z_re, z_im = out.real, out.imag
+    np.subtract(re, pr, out=z_re[0])
+    np.add(re, pr, out=z_re[1])
+    np.add(im, pi, out=z_im[0])
+    np.subtract(im, pi, out=z_im[1])
+    out *= ex
+    return out[0], out[1]
 
 
 def _chord_ends(cons: PolarConstraints, rows: np.ndarray, psi0: np.ndarray, psi1: np.ndarray):
@@ -874,6 +929,11 @@ def piece_masses(pieces: PolarPieces, origins: np.ndarray, n: int, density, node
 
 _POLY_TAU_STEP = 0.08  # hyperbola pieces: polygon vertices at most this Δτ apart
 _RING_MERGE = 1e-12    # m: ring vertices closer than this to the next one are one vertex
+_S_PER_TAU_STEP = _scalar(1.0 / _POLY_TAU_STEP)
+_ONE_TRUE = np.ones(1, bool)
+_ONE_TRUE.setflags(write=False)
+_S_SPAN_SLACK = _scalar(1e-9)             # an arc of k max steps (to rounding) has k vertices, not k + 1
+_S_FULL_TURN = _scalar(TWO_PI - 1e-12)   # the owner's pieces' widths summing to a full turn
 
 
 def _upper_vertices(pieces: PolarPieces, origins: np.ndarray, max_step: float):
@@ -910,13 +970,14 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     psi0 = pieces.psi0
     dpsi = pieces.psi1 - psi0
     # vertices per piece: arcs every max_step rad, edges one, branches every Δτ ≤ 0.08
-    span = np.where(kind == DISK, dpsi * (1.0 / max_step) - 1e-9, 1.0)
+    span = np.where(kind == _S_DISK, dpsi * (1.0 / max_step) - _S_SPAN_SLACK, _S_ONE)
     if any_hyp:
-        _, E, a, b, c, (t0, t1), _ = _branch_data(pieces, origins, hyp_idx)
+        _, E, a, b, c, tau, _ = _branch_data(pieces, origins, hyp_idx)
+        t0, t1 = tau[0], tau[1]
         dtau = t1 - t0
-        span[hyp_idx] = np.abs(dtau) * (1.0 / _POLY_TAU_STEP)
+        span[hyp_idx] = np.abs(dtau) * _S_PER_TAU_STEP
     np.ceil(span, out=span)
-    np.maximum(span, 1.0, out=span)
+    np.maximum(span, _S_ONE, out=span)
     splits = span.astype(np.int64)
     # Every vertex is start + k step in its piece's own parameter (k < its count): ψ on arcs and
     # edges, τ on branches.  Vertex 0 of every piece is the ray point at ψ0 (on a branch piece
@@ -927,14 +988,14 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     start = psi0.copy()
     step = dpsi / splits
     if any_hyp:
-        concave = a < 0
+        concave = a < _S_ZERO
         samples = splits.copy()
         samples[hyp_idx] += concave
         step_h = dtau / splits.take(hyp_idx)
         step[hyp_idx] = step_h
-        half = np.where(concave, 0.5, 0.0)
+        half = np.where(concave, _S_HALF, _S_ZERO)
         start[hyp_idx] = t0 - step_h * half
-        scale_h = 1.0 / np.cosh(step_h * half)   # 1 on convex pieces (cosh 0 = 1 exactly)
+        scale_h = _S_ONE / np.cosh(step_h * half)   # 1 on convex pieces (cosh 0 = 1 exactly)
     else:
         samples = splits
     # (the methods, not np.repeat / np.cumsum: those add a Python-level wrapper per call)
@@ -950,7 +1011,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     relc = rel.view(complex)[:, 0]   # (1-D complex stores: rel[idx] = ... costs ~4x more)
     if any_hyp:
         on_branch = hyp.take(which)
-        on_branch &= k > 0
+        on_branch &= k > _S_INT_ZERO
         ray = (~on_branch).nonzero()[0]
         on = on_branch.nonzero()[0]
     else:
@@ -958,8 +1019,8 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     # ray points t = 1/w(ψ), t e^{iψ} (exact for arcs and edges; P(τ0) for branch pieces' first)
     psi = param if ray is None else param.take(ray)
     row = hi.take(which if ray is None else which.take(ray))
-    u = np.exp(1j * psi)
-    t = 1.0 / (cons.alpha.take(row) + cons.beta.take(row) * u.real + cons.gamma.take(row) * u.imag)
+    u = np.exp(_S_J * psi)
+    t = _S_ONE / (cons.alpha.take(row) + cons.beta.take(row) * u.real + cons.gamma.take(row) * u.imag)
     u *= t
     if ray is None:
         relc[:] = u
@@ -975,8 +1036,9 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
         np.multiply(E, -c, out=coef[0])
         np.multiply(E, a * scale_h, out=coef[1])
         np.multiply(E, b * scale_h, out=coef[2])
-        coef[2] *= 1j
-        C0, A, Bi = coef.take(f, axis=1)
+        coef[2] *= _S_J
+        per_vertex = coef.take(f, axis=1)
+        C0, A, Bi = per_vertex[0], per_vertex[1], per_vertex[2]
         tau = param.take(on)
         Z = A * np.cosh(tau)
         Z += Bi * np.sinh(tau)
@@ -986,16 +1048,16 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     verts = origins.take(own.take(which), axis=0)
     verts += rel
     change = own[1:] != own[:-1]
-    bounds = np.concatenate(([True], change, [True])).nonzero()[0]
+    bounds = np.concatenate((_ONE_TRUE, change, _ONE_TRUE)).nonzero()[0]
     first, stop = bounds[:-1], bounds[1:]
     # one star ring: the owner's pieces cover the whole turn (their widths sum to 2π: no gap,
     # none at ψ = 0; pieces never overlap), no lower chain, ≥ 3 vertices
-    simple = np.add.reduceat(dpsi, first) >= TWO_PI - 1e-12
-    has_lo = pieces.lo >= 0
+    simple = np.add.reduceat(dpsi, first) >= _S_FULL_TURN
+    has_lo = pieces.lo >= _S_INT_ZERO
     if np.count_nonzero(has_lo):
         simple &= np.add.reduceat(has_lo.astype(np.int64), first) == 0
     vcount = np.add.reduceat(samples, first)
-    simple &= vcount >= 3  # fewer vertices: no area
+    simple &= vcount >= _S_INT_THREE  # fewer vertices: no area
     return which, verts, rel, samples, first, stop, change, simple, vcount
 
 
@@ -1082,6 +1144,7 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     return cells
 
 
+_S_TURN_TOL = _scalar(1e-6)  # rad: a star ring's turns sum to 2π within this
 _STAR_MIN_TURN = 1e-7    # rad: consecutive ring vertices at least this far apart in angle about q_i
 _STAR_MIN_RADIUS = 1e-6  # m: and at least this far from q_i, for a ring to be taken as simple unchecked
 
@@ -1115,19 +1178,20 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     vfirst = vcount.cumsum() - vcount
     nxt = np.arange(1, len(rel) + 1)
     nxt[vfirst + vcount - 1] = vfirst  # each ring closes on its first vertex
-    x, y = rel[:, 0], rel[:, 1]
-    rn = rel.take(nxt, axis=0)
-    xn, yn = rn[:, 0], rn[:, 1]
-    cross = x * yn - y * xn
-    step = np.arctan2(cross, x * xn + y * yn)
+    # as complex numbers z: z_next conj(z) = (x x' + y y') + i (x y' − y x'), the dot and cross
+    relc = np.ascontiguousarray(rel).view(complex)[:, 0]
+    turns = relc.take(nxt)
+    turns *= relc.conj()
+    cross = turns.imag
+    step = np.arctan2(cross, turns.real)
     turn = np.add.reduceat(step, vfirst)
-    radius = np.hypot(x, y)
+    radius = np.abs(relc)   # (hypot of the parts, as np.hypot)
     if np.minimum.reduce(step) > _STAR_MIN_TURN and np.minimum.reduce(radius) > _STAR_MIN_RADIUS:
-        ok = np.abs(turn - TWO_PI) < 1e-6   # (every ring's steps and radii pass: the usual case)
+        ok = np.abs(turn - _S_TWO_PI) < _S_TURN_TOL   # (every ring's steps and radii pass: the usual case)
     else:
         ok = np.minimum.reduceat(np.minimum(step - _STAR_MIN_TURN, radius - _STAR_MIN_RADIUS), vfirst) > 0
-        ok &= np.abs(turn - TWO_PI) < 1e-6
-    area = 0.5 * np.add.reduceat(cross, vfirst)  # shoelace about q_i (translation-free)
+        ok &= np.abs(turn - _S_TWO_PI) < _S_TURN_TOL
+    area = _S_HALF * np.add.reduceat(cross, vfirst)  # shoelace about q_i (translation-free)
     for i, good, s, c, a in zip(owners.tolist(), ok.tolist(), vfirst.tolist(), vcount.tolist(), area.tolist()):
         out[i] = (verts[s:s + c], a) if good else None
     return out
