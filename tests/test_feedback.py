@@ -4,7 +4,7 @@ from __future__ import annotations
 import math
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from services.robot_bridge.feedback import feedback_law, heading_error
@@ -170,6 +170,13 @@ def test_pose_target_faces_the_point_first_and_backs_up_to_a_point_behind():
     kw = dict(position_tolerance=0.005, heading_tolerance=0.03)
     v, w, phase = pose_target_law((0, 0, 0), (0.0, 0.05), 0.0, **kw)      # abeam: turn to face it
     assert (v, phase) == (0.0, "align") and w > 0
+    # abeam within RESUME_FACTOR times the tolerance: reached, it turns to its heading
+    v, w, phase = pose_target_law((0, 0, 0.5), (0.0, 0.012), 0.0, **kw)
+    assert (v, phase) == (0.0, "turn") and w < 0
+    assert pose_target_law((0, 0, 0), (0.0, 0.012), 0.0, **kw)[2] == "arrived"
+    # ... but not when it lies nearly along the axis (it drives the last centimetre) or further
+    assert pose_target_law((0, 0, 0), (0.012, 0.002), 0.0, **kw)[2] == "drive"
+    assert pose_target_law((0, 0, 0), (0.0, 0.016), 0.0, **kw)[2] == "align"
     v, w, phase = pose_target_law((0, 0, 0), (-0.05, 0.001), 0.0, **kw)   # behind: reverse to it
     assert phase == "drive" and v < 0
     v, w, phase = pose_target_law((0, 0, 0), (-0.05, -0.03), 0.0, **kw)   # behind, 31° off the rear axis
@@ -195,6 +202,9 @@ def _ramp(current: float, wanted: float, acc: float, dt: float) -> float:
 
 @settings(max_examples=60, deadline=None)
 @given(coord, coord, angle, coord, coord, angle)
+# found in a full run: it reversed 0.25 m, stopped 6.7 mm abeam of its point and turned ~100°
+# to face it and ~110° back (4.0 s); a point abeam that near counts as reached (ABEAM_ANGLE)
+@example(0.25, 0.0, 0.25, 0.0, 0.0, 0.0)
 def test_closed_loop_reaches_point_and_heading_on_a_ramping_robot_seen_late(x, y, th, tx, ty, heading):
     """A unicycle that ramps to its commands at the AmigoBot's 0.5 m/s², 300 deg/s² (as the
     emulator and the real robot do), commanded every T_s = 0.1 s from a pose 0.1 s old

@@ -100,6 +100,12 @@ def braking_limit(v: float, omega: float, distance: float, d_theta: float, *,
 # back to drive, which would turn it away from its heading again).
 RESUME_FACTOR = 3.0
 ALIGN_ANGLE = math.radians(15)
+# a point this far off the robot's axis (front or rear) and within RESUME_FACTOR times the
+# position tolerance counts as reached: a unicycle moves a few mm sideways only by a quarter
+# turn, a drive and a quarter turn back (a reverse that stopped 6.7 mm abeam of its point took
+# 2.6 s more for it: tests/test_feedback.py), and a robot at its point is left there until it
+# is that far off anyway
+ABEAM_ANGLE = math.radians(45)
 
 PosePhase = str  # "align" | "drive" | "turn" | "arrived"
 
@@ -148,6 +154,8 @@ def pose_target_law(pose: tuple[float, float, float], target: tuple[float, float
     phase "align": |dθ| > ALIGN_ANGLE: v = 0, turn_law to face the point (front or rear);
     phase "drive": feedback_law capped by braking_limit, as for a point target, and v by
     period_braking_cap (in reverse: the law for the robot's rear, v negated).
+    A point within RESUME_FACTOR times position_tolerance and more than ABEAM_ANGLE off both
+    ends of the robot's axis counts as reached (only two quarter turns would bring it nearer).
     At the point: phase "turn" while more than heading_tolerance (rad) off the heading: v = 0
     and turn_law to it; phase "arrived" within it: (0, 0). decel, rot_decel: the robot's
     decelerations (m/s², rad/s²; None = no cap)."""
@@ -164,12 +172,15 @@ def pose_target_law(pose: tuple[float, float, float], target: tuple[float, float
         reverse = abs(bearing) > math.pi / 2
         front = wrap_angle(theta + math.pi) if reverse else theta  # the end of the robot that leads
         off = wrap_angle(bearing - math.pi) if reverse else bearing
-        if abs(off) > ALIGN_ANGLE:
-            return 0.0, turn_law(front, front + off, period=period, omega_max=omega_max, rot_decel=rot_decel), "align"
-        v, omega = feedback_law((x, y, front), (tx, ty), period=period, v_max=v_max, omega_max=omega_max)
-        v, omega = braking_limit(v, omega, distance, off, decel=decel, rot_decel=rot_decel)
-        v = math.copysign(min(abs(v), period_braking_cap(distance, decel, period)), v)
-        return (-v if reverse else v), omega, "drive"
+        abeam = abs(off) > ABEAM_ANGLE and distance <= position_tolerance * RESUME_FACTOR
+        if not abeam:
+            if abs(off) > ALIGN_ANGLE:
+                return 0.0, turn_law(front, front + off, period=period, omega_max=omega_max,
+                                     rot_decel=rot_decel), "align"
+            v, omega = feedback_law((x, y, front), (tx, ty), period=period, v_max=v_max, omega_max=omega_max)
+            v, omega = braking_limit(v, omega, distance, off, decel=decel, rot_decel=rot_decel)
+            v = math.copysign(min(abs(v), period_braking_cap(distance, decel, period)), v)
+            return (-v if reverse else v), omega, "drive"
     e = turn_error(theta, heading)
     if abs(e) <= heading_tolerance:
         return 0.0, 0.0, "arrived"
