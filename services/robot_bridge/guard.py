@@ -18,7 +18,7 @@ import math
 from dataclasses import replace
 
 from common.bodies import Body
-from common.guard import CollisionGuard, GuardLimits, HeldClocks, Neighbour
+from common.guard import PINNED_AFTER, CollisionGuard, GuardLimits, HeldClocks, Neighbour
 from common.files.lab import LabConfig, stop_margin
 from common.wire.messages import RobotPose, WheelCommand, now_ns as wall_clock_ns
 from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error
@@ -160,6 +160,10 @@ class BridgeGuard:
             return decision
         if pose is None or target is None:
             return decision
+        held_for = self.holds.all_held(now_ns / 1e9)
+        if decision.reason == "arrived" and not self.core.away_for((target.x, target.y)) \
+                and max(held_for.values(), default=0.0) < PINNED_AFTER:
+            return decision  # parked, nobody pinned long enough to make way for: no guard work per pose
         origin = controller.poses.origin(controller.robot_id, now_ns)  # capture time by this clock
         neighbours = self.neighbours(now_ns, origin - pose.stamp)
         if neighbours is None:
@@ -176,7 +180,6 @@ class BridgeGuard:
         if cap != self.core.limits.v_max:
             self.core.limits = replace(self.core.limits, v_max=cap)
         uncertainty = max(self.uncertainty, pose.uncertainty)
-        held_for = self.holds.all_held(now_ns / 1e9)
         if parked:
             res = self.core.make_way(now_ns / 1e9, q, uncertainty, (target.x, target.y), neighbours, held_for)
             if res is not None:
