@@ -2,6 +2,7 @@
 both from the recorded run.mcap, not from the live monitor."""
 from __future__ import annotations
 
+import bisect
 import json
 from pathlib import Path
 
@@ -23,7 +24,8 @@ def summarise(out_dir: Path, lab, *, duration: float, converged: bool, exit_code
     if not snaps:
         raise LabStartError(f"{mcap_path}: no coverage snapshot with every robot tracked was recorded")
     first, last = snaps[0], snaps[-1]
-    headings = {c.robot: planned_pose(run, c.robot, c.x, c.y, last.stamp).theta
+    index = PoseIndex(run)
+    headings = {c.robot: index.planned(c.robot, c.x, c.y, last.stamp).theta
                 for c in last.robots if run.poses.get(c.robot)}
     inside = guaranteed_disks_inside_cells(lab, last, headings)
     summary = {
@@ -41,48 +43,64 @@ def summarise(out_dir: Path, lab, *, duration: float, converged: bool, exit_code
     if first.scheme == "anisotropic":  # the robots turn: where they pointed, and where they were told to
         summary["scheme"] = first.scheme
         summary["Hr_initial"] = round(first.Hr, 3)
-        summary["headings_deg"] = heading_summary(run, first, last)
+        summary["headings_deg"] = heading_summary(run, first, last, index)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    lab_figure(out_dir / "figure.png", lab, run, first, last)
+    lab_figure(out_dir / "figure.png", lab, run, first, last, index)
     return summary
 
 
-def pose_at(run, robot: str, stamp: int):
-    """The robot's newest recorded pose captured at or before `stamp` (ns), else its first."""
-    import bisect
+class PoseIndex:
+    """A run's recorded poses per robot sorted by capture stamp (ns), and per robot and exact
+    (x, y) (m, floor frame), for `at` and `planned` by bisection: the summary asks once per
+    robot and snapshot it shows, and a long run records tens of thousands of poses per robot.
+    Poses with equal stamps keep their recorded (receipt) order."""
 
-    poses = run.poses.get(robot) or []
-    if not poses:
-        return None
-    k = bisect.bisect_right([p.stamp for p in poses], stamp) - 1
-    return poses[max(k, 0)]
+    def __init__(self, run) -> None:
+        self._by_robot: dict[str, tuple[list[int], list]] = {}
+        self._by_point: dict[tuple[str, float, float], tuple[list[int], list]] = {}
+        for robot, poses in run.poses.items():
+            ordered = sorted(poses, key=lambda p: p.stamp)  # stable: receipt order within a stamp
+            self._by_robot[robot] = ([p.stamp for p in ordered], ordered)
+            for p in ordered:
+                stamps, same = self._by_point.setdefault((robot, p.x, p.y), ([], []))
+                stamps.append(p.stamp)
+                same.append(p)
+
+    def at(self, robot: str, stamp: int):
+        """The robot's newest pose captured at or before `stamp` (ns), else its first; None: no pose."""
+        stamps, poses = self._by_robot.get(robot, ([], []))
+        if not poses:
+            return None
+        return poses[max(bisect.bisect_right(stamps, stamp) - 1, 0)]
+
+    def planned(self, robot: str, x: float, y: float, stamp: int):
+        """The recorded pose a snapshot's cell was computed from: the robot's pose with exactly the
+        cell's x, y (m, floor frame), newest captured at or before `stamp` (ns), else the newest
+        such (the planner's clock may run behind the tracker's); with none, `at`. The newest
+        pose captured by `stamp` is not always it: on a loaded machine a pose can reach the
+        planner after a newer snapshot, and a turning robot's heading then differs by degrees."""
+        stamps, same = self._by_point.get((robot, x, y), ([], []))
+        if same:
+            k = bisect.bisect_right(stamps, stamp) - 1
+            return same[k] if k >= 0 else same[-1]
+        return self.at(robot, stamp)
 
 
-def planned_pose(run, robot: str, x: float, y: float, stamp: int):
-    """The recorded pose a snapshot's cell was computed from: the robot's pose with exactly the
-    cell's x, y (m, floor frame), newest captured at or before `stamp` (ns); else `pose_at`.
-    The newest pose captured by `stamp` is not always it: on a loaded machine a pose can reach
-    the planner after a newer snapshot, and a turning robot's heading then differs by degrees."""
-    same = [p for p in run.poses.get(robot) or [] if p.x == x and p.y == y]
-    if same:
-        return ([p for p in same if p.stamp <= stamp] or same)[-1]
-    return pose_at(run, robot, stamp)
-
-
-def heading_summary(run, first, last) -> dict[str, dict[str, float | None]]:
+def heading_summary(run, first, last, index: PoseIndex | None = None) -> dict[str, dict[str, float | None]]:
     """Per robot, degrees in the floor frame: tracked heading at the first and last snapshot,
     and the heading of the planner's last target (None for a point target)."""
     import math
 
     from common.wire.messages import Target
 
+    index = index or PoseIndex(run)
     targets = {}
     for _rec, msg in run.other:
         if isinstance(msg, Target):
             targets[msg.robot] = msg
     out = {}
     for c in last.robots:
-        start, end = pose_at(run, c.robot, first.stamp), pose_at(run, c.robot, last.stamp)
+        start, end = index.at(c.robot, first.stamp), index.at(c.robot, last.stamp)
         t = targets.get(c.robot)
         deg = lambda a: None if a is None else round(math.degrees(a), 2)  # noqa: E731
         out[c.robot] = {"start": deg(start.theta if start else None), "end": deg(end.theta if end else None),
@@ -120,7 +138,7 @@ def guaranteed_disks_inside_cells(lab, snapshot, headings: dict[str, float] | No
     return out
 
 
-def _configuration(lab, snap, run=None):
+def _configuration(lab, snap, index: PoseIndex | None = None):
     import numpy as np
     from shapely import Point
 
@@ -128,11 +146,11 @@ def _configuration(lab, snap, run=None):
     from services.figures import Configuration
 
     robots = {r.id: r for r in lab.robots}
-    if snap.scheme == "anisotropic" and run is not None:
+    if snap.scheme == "anisotropic" and index is not None:
         # the patterns placed at the tracked headings, with arrows: what the rotation law turns
         from common.files.agents import build_agent
 
-        headings = np.array([getattr(planned_pose(run, c.robot, c.x, c.y, snap.stamp), "theta", 0.0)
+        headings = np.array([getattr(index.planned(c.robot, c.x, c.y, snap.stamp), "theta", 0.0)
                              for c in snap.robots])
         agents = [build_agent(robots[c.robot], snap.scheme, (c.x, c.y), h) for c, h in zip(snap.robots, headings)]
         return Configuration(positions=np.array([[c.x, c.y] for c in snap.robots]),
@@ -148,12 +166,13 @@ def _configuration(lab, snap, run=None):
     )
 
 
-def lab_figure(path: Path, lab, run, first, last) -> Path:
+def lab_figure(path: Path, lab, run, first, last, index: PoseIndex | None = None) -> Path:
     """The chapter's four panels for a lab run: start, trajectories (tracked poses), end, H_a/H_r."""
     import numpy as np
 
     from services.figures import coverage_figure
 
+    index = index or PoseIndex(run)
     ids = [c.robot for c in first.robots]
     t0 = first.stamp
     # trajectories sampled on the snapshots' clock from each snapshot's robot positions
@@ -167,6 +186,6 @@ def lab_figure(path: Path, lab, run, first, last) -> Path:
         times.append((s.stamp - t0) / 1e9)
         ha.append(s.Ha)
         hr.append(s.Hr)
-    return coverage_figure(path, lab.region_polygon(), np.array(traj), _configuration(lab, first, run),
-                           _configuration(lab, last, run), np.array(times), np.array(ha), np.array(hr),
+    return coverage_figure(path, lab.region_polygon(), np.array(traj), _configuration(lab, first, index),
+                           _configuration(lab, last, index), np.array(times), np.array(ha), np.array(hr),
                            title=f"covfleet loopback lab: {len(ids)} robots, {first.scheme}")
