@@ -9,6 +9,7 @@ bridges' commands and status, and at the end from the recording read back with t
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 import threading
@@ -178,14 +179,22 @@ def test_shifted_clocks_no_false_stop_and_no_driving_on_a_pose_truly_older_than_
                 for s in doc["status"]}
         print("  covfleet status offsets: " + ", ".join(f"{k[0]}/{k[1]} {v[0]:+.3f} ± {v[1]:.3f} s"
                                                         for k, v in sorted(offs.items())))
-        assert offs[("tracker", "main")][0] == pytest.approx(SHIFT, abs=0.2)
-        assert offs[("planner", "main")][0] == pytest.approx(-SHIFT, abs=0.2)
-        assert offs[("bridge", "r1")][0] == pytest.approx(0.0, abs=0.2)
+        # `covfleet status` states each offset with its bound (half the query's round trip: the
+        # service stamped its reply between the query and the answer), and that is its promise:
+        # the true offset (exactly the shift here) lies within it. A fixed ±0.2 s is not: under
+        # load the round trip grows (2.205 s and -2.215 s, each ± 0.22-0.24 s, in three runs here)
+        for key, shift in ((("tracker", "main"), SHIFT), (("planner", "main"), -SHIFT), (("bridge", "r1"), 0.0)):
+            off, bound = offs[key]
+            assert abs(off - shift) <= bound + 2e-6, f"{key}: {off:+.6f} s ± {bound:.6f} s, truly {shift:+.1f} s"
+        # and it tells the shifted clocks from this one: each surely more than 50 ms off, warned
         assert any(w.startswith("tracker/main") for w in doc["warnings"]) and \
             any(w.startswith("planner/main") for w in doc["warnings"])
         human = subprocess.run([sys.executable, "-m", "services.cli", "status", "--config", str(lab.lab_path),
                                 "--timeout", "2"], capture_output=True, text=True, timeout=60).stdout
-        assert "WARNING tracker/main: clock +2.0" in human or "WARNING tracker/main: clock +1.9" in human, human
+        # the text says the same: offset (ms digits) and its bound (whole ms), within each other
+        said = re.search(r"WARNING tracker/main: clock ([+-]\d+\.\d{3}) s \(±(\d+) ms\)", human)
+        assert said, human
+        assert abs(float(said[1]) - SHIFT) <= int(said[2]) / 1e3 + 0.001, human
         # each bridge's own estimate of its senders' clocks (bridge - sender, µs)
         b = status(lab, "bridge", "r1")
         print(f"  bridge r1 sees: pose sender {b['clock_offset_pose_us'] / 1e6:+.4f} s "
@@ -552,28 +561,39 @@ def test_analyze_uses_only_what_the_services_accepted(lab):
     from services.recorder.analyze import analyze_run
 
     healthy(lab)
-    x, y, _ = true_pose(lab, "r1")
+    # the rogue's poses here are r3's: the flood test above sent r1 valid poses (stamped now,
+    # where r1 stood), which the bridges took and so does the analysis; their tracked path is
+    # not r1's true one (below). r2's and r3's poses only ever came from the tracker
+    rogue_robot = "r3"
     corners = [(-0.4, -0.4), (0.4, 0.4)]
     n_future = 100
     for k in range(n_future):  # refused by every service: far in the future, and far apart
         cx, cy = corners[k % 2]
-        put(lab, pose_key(lab.lab.name, "r1"), rogue_pose(lab, "r1", now_ns() + FAR, cx, cy))
+        put(lab, pose_key(lab.lab.name, rogue_robot), rogue_pose(lab, rogue_robot, now_ns() + FAR, cx, cy))
         time.sleep(0.002)
     for k in range(20):  # outside Ω
-        put(lab, pose_key(lab.lab.name, "r1"), rogue_pose(lab, "r1", now_ns(), 50.0, -3.0))
+        put(lab, pose_key(lab.lab.name, rogue_robot), rogue_pose(lab, rogue_robot, now_ns(), 50.0, -3.0))
     time.sleep(1.0)
     codes = lab.fleet.stop(["recorder"])
     assert codes == {"recorder": 0}, codes
     report, *_ = analyze_run(lab.out_dir / "run.mcap", config=str(lab.lab_path))
-    r1 = report["robots"]["r1"]
+    robots = report["robots"]
     print(f"\nanalyze: dropped {report['poses_dropped']} of {report['poses_recorded']} recorded poses; "
-          f"r1 travelled {r1['distance_m']:.3f} m by the accepted poses, {r1['true_distance_m']:.3f} m truly; "
-          f"warnings {report['warnings']}")
+          + "; ".join(f"{r} travelled {v['distance_m']:.3f} m by the accepted poses, {v['true_distance_m']:.3f} m truly"
+                      for r, v in sorted(robots.items()))
+          + f"; warnings {report['warnings']}")
     assert report["poses_dropped"].get("stamp_future", 0) >= n_future
     assert report["poses_dropped"].get("outside_region", 0) >= 20
     # the rogue poses alternate between corners 1.13 m apart: counting them would add about
-    # 100 x 1.13 m (the issue saw 23.3 m against 0.33 m). The tracked path is longer than the
-    # true one by the tracker's jitter and this module's tracker restarts on shifted clocks
-    # (0.22 m over 1.0 m once in a full run here), so the bound leaves room for that, not more
-    assert abs(r1["distance_m"] - r1["true_distance_m"]) <= 0.25 * r1["true_distance_m"] + 0.25, r1
+    # 100 x 1.13 m to r3's path (the issue saw 23.3 m against 0.33 m). The tracked path is longer
+    # than the true one by the tracker's jitter while a robot stands (up to 0.075 m over 0.90 m
+    # for r2 and r3 in five full runs' recordings), so the bound leaves room for that, not more.
+    # r1 is not held to it: a pose of r1 from the tracker taken in the middle of the flood test's
+    # (it passes the frame-rate gate now and then: 2 of about 50 in one full run) makes r1's path
+    # jump to where r1 truly was and back to the flood's point (the 18:22 UTC full run: two such, 0.563 m tracked in the 3.3 s flood
+    # against 0.112 m truly; outside it 0.777 m against 0.756 m): the analysis rightly counts what
+    # the bridges took, and nothing tells those valid poses from the tracker's
+    for r in ("r2", rogue_robot):
+        v = robots[r]
+        assert abs(v["distance_m"] - v["true_distance_m"]) <= 0.25 * v["true_distance_m"] + 0.25, (r, v)
     assert report["warnings"] == [], report["warnings"]
