@@ -8,7 +8,11 @@ Both runs are analysed (services.recorder.analyze: coverage recomputed from the 
   its simulation). Robots are matched by id; runs with different ids are matched by start
   position (nearest first) and the pairing is reported;
 - for schemes that turn the robots (anisotropic), the final-heading error beside it: per robot
-  |θ_i^A − θ_i^B| wrapped to [0°, 180°] from each run's last recorded pose, and the mean and max.
+  |θ_i^A − θ_i^B| wrapped to [0°, 180°] from each run's last recorded pose, and the mean and max;
+- the final H_a and H_r of both (percent, recomputed from each run's poses): where the two end on
+  other headings or positions, whether they end as well placed. The anisotropic laws can end on
+  a plateau of equal H_r where the headings differ (docs/anisotropic-lab.md): the errors are
+  measured, not bounded, and H_r says whether both reached the same optimum.
 """
 from __future__ import annotations
 
@@ -111,6 +115,7 @@ def compare_runs(path_a: str | Path, path_b: str | Path, *, config_a: str | None
         "final_heading_error": heading_error,
         "Ha_final": {"a": rep_a["coverage"]["Ha_final"], "b": rep_b["coverage"]["Ha_final"]},
         "Ha_initial": {"a": rep_a["coverage"]["Ha_initial"], "b": rep_b["coverage"]["Ha_initial"]},
+        "Hr_final": {"a": rep_a["coverage"]["Hr_final"], "b": rep_b["coverage"]["Hr_final"]},
         "duration_s": {"a": rep_a["duration_s"], "b": rep_b["duration_s"]},
         "complete": {"a": rep_a["complete"], "b": rep_b["complete"]},
     }
@@ -210,7 +215,9 @@ def compare_command(args) -> int:
         for k, v in err["per_robot_m"].items():
             print(f"    {k:<10}{v:.4f} m" + (f"  {herr['per_robot_deg'][k]:7.2f}°" if herr is not None else ""))
         ha_f, ha_i = comparison["Ha_final"], comparison["Ha_initial"]
-        print(f"  H_a: A {ha_i['a']} -> {ha_f['a']} %, B {ha_i['b']} -> {ha_f['b']} %")
+        hr_f = comparison["Hr_final"]
+        print(f"  H_a: A {ha_i['a']} -> {ha_f['a']} %, B {ha_i['b']} -> {ha_f['b']} %; final H_r: A {hr_f['a']} %, "
+              f"B {hr_f['b']} %")
         if not comparison["same_region"]:
             print("  note: the two runs were on different regions; positions compared in A's frame")
         if args.out:
