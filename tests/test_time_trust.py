@@ -115,6 +115,16 @@ def put(lab, key: str, msg) -> None:
     lab.rogue.session.put(key, encode(msg), encoding=encoding_of(msg))
 
 
+def cli_engage_stamp(lab, robot: str, t0: float) -> int | None:
+    """The stamp (its sender's clock, ns) of the engage that latched `robot`'s e-stop, from its
+    bridge's state since t0 (monotonic s); None until the bridge has reported one."""
+    for _, st in reversed(lab.watch.states_since(robot, t0)):
+        for v in st.estops:
+            if v.engaged and v.refused is None and v.source.startswith("cli"):
+                return v.estop_stamp
+    return None
+
+
 def true_pose(lab, robot: str) -> tuple[float, float, float]:
     with lab.watch.lock:
         _, _, x, y, th = lab.watch.truth[robot][-1]
@@ -238,28 +248,32 @@ def test_future_stamps_are_refused_counted_and_estop_still_works(lab):
     wait_until(lambda: watch.first_cmd("r1", t0, {"drive", "arrived"}), 3.0, "r1 still under the planner")
     # an engage by the operator's CLI wins over the rogue's release
     try:  # the module's later tests need a released lab, also when a check here failed
-        t_e, ns_e = time.monotonic(), now_ns()
+        t_e = time.monotonic()
         done = subprocess.run([sys.executable, "-m", "services.cli", "estop", "--config", str(lab.lab_path)],
                               capture_output=True, text=True, timeout=60)
         assert done.returncode == 0, done.stdout + done.stderr
         for r in ids(lab):
             wait_until(lambda r=r: watch.first_cmd(r, t_e, {"estop"}), 3.0, f"{r} estop")
-        time.sleep(1.0)
-        for r in ids(lab):
-            stop = watch.stopped_since(r, t_e, time.monotonic(), hold=0.5)
-            assert stop is not None, f"{r} still moving after the CLI's e-stop"
         # a release made before the engage (by a clock the bridges know), delivered after it: not
-        # newer by the receiver's clock, refused
+        # newer by the receiver's clock, refused. Stamped 0.5 s before the engage's own stamp (as
+        # r1's bridge reports it), and sent at once: a stamp taken before the CLI started was 6.4 s
+        # old on delivery at load 18 (the CLI's start-up), refused as too old (> future_tolerance)
+        engage = wait_until(lambda: cli_engage_stamp(lab, "r1", t_e), 3.0, "r1 reporting the CLI's engage")
         t_r = time.monotonic()
         n_before = status(lab, "bridge", "r1").get("rejected_estop_release_not_newer", 0)
         # (the source's clock is known from its engage just now: engaged already, it changes nothing)
         put(lab, estop_key(lab.lab.name), EStop(stamp=now_ns(), engaged=True, source="late"))
         time.sleep(0.1)
-        put(lab, estop_key(lab.lab.name), EStop(stamp=ns_e - 10**9 // 2, engaged=False, source="late"))
+        put(lab, estop_key(lab.lab.name), EStop(stamp=engage - 10**9 // 2, engaged=False, source="late"))
         time.sleep(0.5)
         for r in ids(lab):
             assert all(c.reason == "estop" for _, c in watch.cmds_since(r, t_r)), f"{r} released by an older release"
-        assert status(lab, "bridge", "r1").get("rejected_estop_release_not_newer", 0) == n_before + 1
+        assert status(lab, "bridge", "r1").get("rejected_estop_release_not_newer", 0) == n_before + 1, \
+            [v for _, st in watch.states_since("r1", t_r) for v in st.estops if v.source == "late"][-1:]
+        time.sleep(0.5)
+        for r in ids(lab):
+            stop = watch.stopped_since(r, t_e, time.monotonic(), hold=0.5)
+            assert stop is not None, f"{r} still moving after the CLI's e-stop"
         t_rel = time.monotonic()
         done = subprocess.run([sys.executable, "-m", "services.cli", "estop", "--release", "--config", str(lab.lab_path)],
                               capture_output=True, text=True, timeout=60)
