@@ -9,6 +9,7 @@ bridges' commands and status, and at the end from the recording read back with t
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 import threading
@@ -114,6 +115,16 @@ def put(lab, key: str, msg) -> None:
     lab.rogue.session.put(key, encode(msg), encoding=encoding_of(msg))
 
 
+def cli_engage_stamp(lab, robot: str, t0: float) -> int | None:
+    """The stamp (its sender's clock, ns) of the engage that latched `robot`'s e-stop, from its
+    bridge's state since t0 (monotonic s); None until the bridge has reported one."""
+    for _, st in reversed(lab.watch.states_since(robot, t0)):
+        for v in st.estops:
+            if v.engaged and v.refused is None and v.source.startswith("cli"):
+                return v.estop_stamp
+    return None
+
+
 def true_pose(lab, robot: str) -> tuple[float, float, float]:
     with lab.watch.lock:
         _, _, x, y, th = lab.watch.truth[robot][-1]
@@ -178,14 +189,22 @@ def test_shifted_clocks_no_false_stop_and_no_driving_on_a_pose_truly_older_than_
                 for s in doc["status"]}
         print("  covfleet status offsets: " + ", ".join(f"{k[0]}/{k[1]} {v[0]:+.3f} ± {v[1]:.3f} s"
                                                         for k, v in sorted(offs.items())))
-        assert offs[("tracker", "main")][0] == pytest.approx(SHIFT, abs=0.2)
-        assert offs[("planner", "main")][0] == pytest.approx(-SHIFT, abs=0.2)
-        assert offs[("bridge", "r1")][0] == pytest.approx(0.0, abs=0.2)
+        # `covfleet status` states each offset with its bound (half the query's round trip: the
+        # service stamped its reply between the query and the answer), and that is its promise:
+        # the true offset (exactly the shift here) lies within it. A fixed ±0.2 s is not: under
+        # load the round trip grows (2.205 s and -2.215 s, each ± 0.22-0.24 s, in three runs here)
+        for key, shift in ((("tracker", "main"), SHIFT), (("planner", "main"), -SHIFT), (("bridge", "r1"), 0.0)):
+            off, bound = offs[key]
+            assert abs(off - shift) <= bound + 2e-6, f"{key}: {off:+.6f} s ± {bound:.6f} s, truly {shift:+.1f} s"
+        # and it tells the shifted clocks from this one: each surely more than 50 ms off, warned
         assert any(w.startswith("tracker/main") for w in doc["warnings"]) and \
             any(w.startswith("planner/main") for w in doc["warnings"])
         human = subprocess.run([sys.executable, "-m", "services.cli", "status", "--config", str(lab.lab_path),
                                 "--timeout", "2"], capture_output=True, text=True, timeout=60).stdout
-        assert "WARNING tracker/main: clock +2.0" in human or "WARNING tracker/main: clock +1.9" in human, human
+        # the text says the same: offset (ms digits) and its bound (whole ms), within each other
+        said = re.search(r"WARNING tracker/main: clock ([+-]\d+\.\d{3}) s \(±(\d+) ms\)", human)
+        assert said, human
+        assert abs(float(said[1]) - SHIFT) <= int(said[2]) / 1e3 + 0.001, human
         # each bridge's own estimate of its senders' clocks (bridge - sender, µs)
         b = status(lab, "bridge", "r1")
         print(f"  bridge r1 sees: pose sender {b['clock_offset_pose_us'] / 1e6:+.4f} s "
@@ -229,28 +248,32 @@ def test_future_stamps_are_refused_counted_and_estop_still_works(lab):
     wait_until(lambda: watch.first_cmd("r1", t0, {"drive", "arrived"}), 3.0, "r1 still under the planner")
     # an engage by the operator's CLI wins over the rogue's release
     try:  # the module's later tests need a released lab, also when a check here failed
-        t_e, ns_e = time.monotonic(), now_ns()
+        t_e = time.monotonic()
         done = subprocess.run([sys.executable, "-m", "services.cli", "estop", "--config", str(lab.lab_path)],
                               capture_output=True, text=True, timeout=60)
         assert done.returncode == 0, done.stdout + done.stderr
         for r in ids(lab):
             wait_until(lambda r=r: watch.first_cmd(r, t_e, {"estop"}), 3.0, f"{r} estop")
-        time.sleep(1.0)
-        for r in ids(lab):
-            stop = watch.stopped_since(r, t_e, time.monotonic(), hold=0.5)
-            assert stop is not None, f"{r} still moving after the CLI's e-stop"
         # a release made before the engage (by a clock the bridges know), delivered after it: not
-        # newer by the receiver's clock, refused
+        # newer by the receiver's clock, refused. Stamped 0.5 s before the engage's own stamp (as
+        # r1's bridge reports it), and sent at once: a stamp taken before the CLI started was 6.4 s
+        # old on delivery at load 18 (the CLI's start-up), refused as too old (> future_tolerance)
+        engage = wait_until(lambda: cli_engage_stamp(lab, "r1", t_e), 3.0, "r1 reporting the CLI's engage")
         t_r = time.monotonic()
         n_before = status(lab, "bridge", "r1").get("rejected_estop_release_not_newer", 0)
         # (the source's clock is known from its engage just now: engaged already, it changes nothing)
         put(lab, estop_key(lab.lab.name), EStop(stamp=now_ns(), engaged=True, source="late"))
         time.sleep(0.1)
-        put(lab, estop_key(lab.lab.name), EStop(stamp=ns_e - 10**9 // 2, engaged=False, source="late"))
+        put(lab, estop_key(lab.lab.name), EStop(stamp=engage - 10**9 // 2, engaged=False, source="late"))
         time.sleep(0.5)
         for r in ids(lab):
             assert all(c.reason == "estop" for _, c in watch.cmds_since(r, t_r)), f"{r} released by an older release"
-        assert status(lab, "bridge", "r1").get("rejected_estop_release_not_newer", 0) == n_before + 1
+        assert status(lab, "bridge", "r1").get("rejected_estop_release_not_newer", 0) == n_before + 1, \
+            [v for _, st in watch.states_since("r1", t_r) for v in st.estops if v.source == "late"][-1:]
+        time.sleep(0.5)
+        for r in ids(lab):
+            stop = watch.stopped_since(r, t_e, time.monotonic(), hold=0.5)
+            assert stop is not None, f"{r} still moving after the CLI's e-stop"
         t_rel = time.monotonic()
         done = subprocess.run([sys.executable, "-m", "services.cli", "estop", "--release", "--config", str(lab.lab_path)],
                               capture_output=True, text=True, timeout=60)
@@ -552,28 +575,39 @@ def test_analyze_uses_only_what_the_services_accepted(lab):
     from services.recorder.analyze import analyze_run
 
     healthy(lab)
-    x, y, _ = true_pose(lab, "r1")
+    # the rogue's poses here are r3's: the flood test above sent r1 valid poses (stamped now,
+    # where r1 stood), which the bridges took and so does the analysis; their tracked path is
+    # not r1's true one (below). r2's and r3's poses only ever came from the tracker
+    rogue_robot = "r3"
     corners = [(-0.4, -0.4), (0.4, 0.4)]
     n_future = 100
     for k in range(n_future):  # refused by every service: far in the future, and far apart
         cx, cy = corners[k % 2]
-        put(lab, pose_key(lab.lab.name, "r1"), rogue_pose(lab, "r1", now_ns() + FAR, cx, cy))
+        put(lab, pose_key(lab.lab.name, rogue_robot), rogue_pose(lab, rogue_robot, now_ns() + FAR, cx, cy))
         time.sleep(0.002)
     for k in range(20):  # outside Ω
-        put(lab, pose_key(lab.lab.name, "r1"), rogue_pose(lab, "r1", now_ns(), 50.0, -3.0))
+        put(lab, pose_key(lab.lab.name, rogue_robot), rogue_pose(lab, rogue_robot, now_ns(), 50.0, -3.0))
     time.sleep(1.0)
     codes = lab.fleet.stop(["recorder"])
     assert codes == {"recorder": 0}, codes
     report, *_ = analyze_run(lab.out_dir / "run.mcap", config=str(lab.lab_path))
-    r1 = report["robots"]["r1"]
+    robots = report["robots"]
     print(f"\nanalyze: dropped {report['poses_dropped']} of {report['poses_recorded']} recorded poses; "
-          f"r1 travelled {r1['distance_m']:.3f} m by the accepted poses, {r1['true_distance_m']:.3f} m truly; "
-          f"warnings {report['warnings']}")
+          + "; ".join(f"{r} travelled {v['distance_m']:.3f} m by the accepted poses, {v['true_distance_m']:.3f} m truly"
+                      for r, v in sorted(robots.items()))
+          + f"; warnings {report['warnings']}")
     assert report["poses_dropped"].get("stamp_future", 0) >= n_future
     assert report["poses_dropped"].get("outside_region", 0) >= 20
     # the rogue poses alternate between corners 1.13 m apart: counting them would add about
-    # 100 x 1.13 m (the issue saw 23.3 m against 0.33 m). The tracked path is longer than the
-    # true one by the tracker's jitter and this module's tracker restarts on shifted clocks
-    # (0.22 m over 1.0 m once in a full run here), so the bound leaves room for that, not more
-    assert abs(r1["distance_m"] - r1["true_distance_m"]) <= 0.25 * r1["true_distance_m"] + 0.25, r1
+    # 100 x 1.13 m to r3's path (the issue saw 23.3 m against 0.33 m). The tracked path is longer
+    # than the true one by the tracker's jitter while a robot stands (up to 0.075 m over 0.90 m
+    # for r2 and r3 in five full runs' recordings), so the bound leaves room for that, not more.
+    # r1 is not held to it: a pose of r1 from the tracker taken in the middle of the flood test's
+    # (it passes the frame-rate gate now and then: 2 of about 50 in one full run) makes r1's path
+    # jump to where r1 truly was and back to the flood's point (the 18:22 UTC full run: two such, 0.563 m tracked in the 3.3 s flood
+    # against 0.112 m truly; outside it 0.777 m against 0.756 m): the analysis rightly counts what
+    # the bridges took, and nothing tells those valid poses from the tracker's
+    for r in ("r2", rogue_robot):
+        v = robots[r]
+        assert abs(v["distance_m"] - v["true_distance_m"]) <= 0.25 * v["true_distance_m"] + 0.25, (r, v)
     assert report["warnings"] == [], report["warnings"]
