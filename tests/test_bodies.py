@@ -19,6 +19,7 @@ from common.files.lab import LabConfigError, parse_lab
 from common.coverage.region import make_region
 from services.lab.labfile import EXPERIMENT_REGION_VERTICES, EXPERIMENT_START, start_poses
 from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error
+from tests.guard_sim import approach
 
 REGION = make_region(EXPERIMENT_REGION_VERTICES)
 AMIGO = Body(AMIGO_FOOTPRINT)
@@ -308,28 +309,13 @@ def test_a_target_beyond_the_wall_for_the_body_stops_the_body_inside():
 
 
 def _approach(start, target, parked, inflation: float = 0.04, steps: int = 600):
-    """One unicycle under the law and the guard towards `target` past a PARKED neighbour r1 (10 ms
-    steps, 0.1 s commands, the law capped at the dead-planner 0.1 m/s of the lab); returns
-    (arrival time or None, path length m, the last GuardResult, the guard, smallest body gap m)."""
+    """One unicycle under the law and the guard towards `target` past a PARKED neighbour r1
+    (tests/guard_sim.py: 10 ms steps, 0.1 s commands, the law capped at the dead-planner 0.1 m/s
+    of the lab); returns (arrival time or None, path length m, the last GuardResult, the guard,
+    smallest body gap m)."""
     guard = CollisionGuard("r2", AMIGO, REGION, LIMITS)
-    p, path, gap, res = list(start), 0.0, math.inf, None
-
-    def law(q, t):
-        v, w = feedback_law(q, t, period=0.1, v_max=0.1, omega_max=math.radians(100))
-        return braking_limit(v, w, math.dist(q[:2], t), heading_error(q, t), decel=0.5, rot_decel=math.radians(300))
-
-    for k in range(steps):
-        if math.dist(p[:2], target) <= D_T:
-            return k * 0.1, path, res, guard, gap
-        res = guard.command(k * 0.1, p, 0.032, law(p, target), [Neighbour("r1", AMIGO, parked, inflation, 0.0)],
-                            target, law)
-        for _ in range(10):
-            p[0] += res.v * math.cos(p[2]) * 0.01
-            p[1] += res.v * math.sin(p[2]) * 0.01
-            p[2] += res.omega * 0.01
-            path += abs(res.v) * 0.01
-        gap = min(gap, body_gap(AMIGO, p, AMIGO, parked))
-    return None, path, res, guard, gap
+    run = approach(guard, start, target, parked, v_max=0.1, inflation=inflation, steps=steps)
+    return run.arrived, run.path, run.result, guard, run.gap
 
 
 # bearings (deg) from r2's home of starts 7 cm off it whose body is at least 8 cm from r1's (the

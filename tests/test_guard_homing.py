@@ -14,11 +14,10 @@ import math
 
 import pytest
 
-from common.bodies import body_gap
-from common.guard import CollisionGuard, GuardLimits, Neighbour
+from common.guard import CollisionGuard, GuardLimits
 from services.lab.labfile import EXPERIMENT_START
-from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error
 from test_guard_crossing import AMIGO, CAP, D_T, DECEL, PERIOD, REGION, cross
+from tests.guard_sim import approach
 
 # the failed run's poses at `trial stop` (x m, y m, θ rad) and its homes (the start points)
 STOPPED = {"r1": (-0.375, -0.112, -0.37), "r2": (0.212, -0.270, 0.16)}
@@ -45,24 +44,11 @@ def test_a_robot_beside_its_home_facing_away_and_a_parked_neighbour(inflation):
     parked = EXPERIMENT_START[0]
     guard = CollisionGuard("r2", AMIGO, REGION, GuardLimits(v_max=CAP, omega_max=math.radians(100), period=PERIOD,
                                                             decel=DECEL))   # the bridge caps the guard too
-    p, home, farthest = list(STOPPED["r2"]), HOMES["r2"], 0.0
-
-    def law(q, t):
-        v, w = feedback_law(q, t, period=0.1, v_max=CAP, omega_max=math.radians(100))
-        return braking_limit(v, w, math.dist(q[:2], t), heading_error(q, t), decel=0.5, rot_decel=math.radians(300))
-
-    for k in range(400):
-        if math.dist(p[:2], home) <= D_T:
-            break
-        res = guard.command(k * 0.1, p, 0.032, law(p, home), [Neighbour("r1", AMIGO, parked, inflation, 0.0)],
-                            home, law)
-        for _ in range(10):
-            p[0] += res.v * math.cos(p[2]) * 0.01
-            p[1] += res.v * math.sin(p[2]) * 0.01
-            p[2] += res.omega * 0.01
-        farthest = max(farthest, math.dist(p[:2], home))
-        assert body_gap(AMIGO, p, AMIGO, parked) > 0.05
-    off = math.dist(p[:2], home)
-    print(f"\ninflation {inflation}: {off:.3f} m off after {k / 10:.1f} s, farthest {farthest:.3f} m, {guard.counters}")
-    assert farthest < 0.2, (farthest, guard.counters)
+    home = HOMES["r2"]
+    run = approach(guard, STOPPED["r2"], home, parked, v_max=CAP, inflation=inflation, steps=400)
+    res, off = run.result, math.dist(run.pose[:2], home)
+    print(f"\ninflation {inflation}: {off:.3f} m off after {run.periods * PERIOD:.1f} s, farthest {run.farthest:.3f} m, "
+          f"{guard.counters}")
+    assert run.gap > 0.05, run.gap   # no body touching, after any period
+    assert run.farthest < 0.2, (run.farthest, guard.counters)
     assert off <= D_T or (off < 0.1 and res.status == "blocked"), (off, res)
