@@ -17,7 +17,8 @@ def lab_recording(tmp_path_factory) -> Path:
         from services.lab.up import LoopbackLab
 
         out = tmp_path_factory.mktemp("labrun")
-        with LoopbackLab(out, robots=3, lab_name=LAB_NAME) as lab:
+        # no figure.png: these tests read run.mcap; test_loopback_lab checks the figure
+        with LoopbackLab(out, robots=3, lab_name=LAB_NAME, figure=False) as lab:
             # keep recording 3 s past convergence: the analysis tests need >= 50 planner steps, and
             # the lab now converges in 4-6 s (it ended 0.1 s x 41..53 steps in with settle=1.0)
             lab.run(LAB_SECONDS, settle=3.0)

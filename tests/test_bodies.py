@@ -689,7 +689,8 @@ def test_the_chapters_experiment_with_bodies_converges_without_contact(tmp_path)
         converged = lab.loop.monitor.converged_for() >= 2.0
         contacts = lab.contact_count()
         limited = lab.status("planner").counters.get("targets_limited_by_bodies")
-    summary = summarise(tmp_path, lab.lab, duration=duration, converged=converged, exit_codes=lab.loop.exit_codes)
+    summary = summarise(tmp_path, lab.lab, duration=duration, converged=converged, exit_codes=lab.loop.exit_codes,
+                        figure=False)  # the summary is what is asserted
     _report(lab, f"the chapter's experiment: {summary['Ha_initial']} -> {summary['Ha_final']} % in {duration:.0f} s, "
                  f"converged {converged}, rounds limited by bodies {limited}", contacts)
     assert contacts == 0 and not lab.contacts

@@ -316,7 +316,7 @@ def test_each_role_runs_the_lab_with_only_its_extras(tmp_path):
             self.env = blocking_env(tmp_path, NOT_ON_THE_ROLE.get(role, set()))  # sim: the loopback world
             return super().start(name, *args)
 
-    lab = LoopbackLab(tmp_path / "lab", robots=2, lab_name="roles")
+    lab = LoopbackLab(tmp_path / "lab", robots=2, lab_name="roles", figure=False)  # summary.json is what is checked
     lab.fleet = RoleFleet(lab.lab_path, lab.out_dir)
     with lab:
         lab.run(15.0, settle=0.5)

@@ -19,7 +19,8 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def two_labs(tmp_path_factory):
     alpha = LoopbackLab(tmp_path_factory.mktemp("alpha"), robots=3, lab_name="alpha")
-    beta = LoopbackLab(tmp_path_factory.mktemp("beta"), robots=2, lab_name="beta")
+    # alpha's figure.png is checked; beta's would cost a few CPU s of matplotlib for nothing
+    beta = LoopbackLab(tmp_path_factory.mktemp("beta"), robots=2, lab_name="beta", figure=False)
     with alpha, beta:
         done = {}
         t = threading.Thread(target=lambda: done.setdefault("beta", beta.run(90)))

@@ -462,7 +462,7 @@ def test_the_loopback_lab_runs_under_mtls_and_the_acl(tmp_path):
     recorder records them all."""
     from services.lab.up import Fleet, LoopbackLab
 
-    lab = LoopbackLab(tmp_path, robots=3, lab_name="tlslab")
+    lab = LoopbackLab(tmp_path, robots=3, lab_name="tlslab", figure=False)  # summary.json is what is checked
     path = tls_lab_file(lab.lab_path)
     generate(path, path.parent / "certs", path.parent / "router.json5")
     lab.fleet = Fleet(path, lab.out_dir)

@@ -48,7 +48,9 @@ def start_up(out: Path, seconds: float, robots: int = 3) -> tuple[subprocess.Pop
     err = out.parent / "up.stderr"
     with open(err, "wb") as f:
         up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--sim", "--seconds", str(seconds),
-                               "--robots", str(robots), "--out", str(out)], cwd=ROOT, stdout=subprocess.PIPE,
+                               "--robots", str(robots), "--out", str(out),
+                               "--no-figure"],  # summary.json is what is checked (figure: test_loopback_lab)
+                              cwd=ROOT, stdout=subprocess.PIPE,
                               stderr=f, text=True)
     return up, err
 
@@ -110,6 +112,7 @@ def test_a_killed_planner_is_restarted_and_the_run_goes_on(tmp_path):
     assert summary["restarts"] == {"planner": 1}
     assert [(e["service"], e["status"]) for e in summary["restart_events"]] == [("planner", -9)]
     assert summary["exit_codes"]["planner"] == 0  # the restarted planner, stopped by SIGTERM at the end
+    assert not (out / "figure.png").exists()  # --no-figure: summary.json only
     # the run went on: the restarted planner's snapshots are in the recording, read back with mcap
     with open(out / "run.mcap", "rb") as f:
         stamps = [json.loads(m.data)["stamp"] for _, c, m in make_reader(f).iter_messages()

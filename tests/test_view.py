@@ -47,7 +47,8 @@ def viewed_lab(tmp_path_factory):
     from services.lab.up import LoopbackLab
 
     out = tmp_path_factory.mktemp("viewlab")
-    lab = LoopbackLab(out, robots=3, lab_name=LAB_NAME, view_port=0, view={"camera_width": CAMERA_WIDTH})
+    lab = LoopbackLab(out, robots=3, lab_name=LAB_NAME, view_port=0, view={"camera_width": CAMERA_WIDTH},
+                      figure=False)  # what is checked is the view and the recording (figure: test_loopback_lab)
     with lab:
         converged = lab.run(90, settle=1.0)
         truth_topic = f"covfleet/{LAB_NAME}/sim/truth"

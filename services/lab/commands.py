@@ -166,6 +166,8 @@ def _register_up(sub) -> None:
     p.add_argument("--view", nargs="?", type=int, const=8765, default=None, metavar="PORT", dest="view_port",
                    help="also start `covfleet view` (Foxglove WebSocket on 127.0.0.1:PORT, default 8765); the lab then "
                         "runs until --seconds or Ctrl-C, not only until convergence")
+    p.add_argument("--no-figure", action="store_false", dest="figure",
+                   help="write summary.json but not figure.png (drawing it costs a few CPU seconds of matplotlib)")
     p.set_defaults(func=_up)
     d = sub.add_parser("demo", help="the main job: the chapter's experiment in the loopback lab")
     d.add_argument("--out", metavar="DIR", default="runs/demo", help="output folder (default runs/demo)")
@@ -198,7 +200,7 @@ def _up(args) -> int:
 def _demo(args) -> int:
     _check_seconds(args.seconds)
     return _up_command(argparse.Namespace(sim=True, robots=3, seconds=args.seconds, out=args.out, lab="sim",
-                                         scheme="awgv", mode="experiment"))
+                                         scheme="awgv", mode="experiment", figure=True))
 
 
 def _up_command(args) -> int:
@@ -242,7 +244,7 @@ def _up_command(args) -> int:
         print(f"covfleet up: loopback lab with {args.robots} robots in {out} (Ctrl-C stops it)", file=sys.stderr)
         summary = run_lab(out, robots=args.robots, seconds=args.seconds, lab_name=args.lab, scheme=args.scheme,
                           mode=args.mode, progress=progress, notice=notice, stop_event=stop,
-                          view_port=getattr(args, "view_port", None))
+                          view_port=getattr(args, "view_port", None), figure=args.figure)
     except LabStartError as exc:
         if tty:
             sys.stderr.write("\n")
@@ -254,5 +256,6 @@ def _up_command(args) -> int:
     if tty:
         sys.stderr.write("\n")
     print(json.dumps(summary, indent=2))
-    print(f"covfleet up: wrote {out / 'run.mcap'}, {out / 'summary.json'}, {out / 'figure.png'}", file=sys.stderr)
+    wrote = [out / "run.mcap", out / "summary.json"] + ([out / "figure.png"] if args.figure else [])
+    print(f"covfleet up: wrote {', '.join(map(str, wrote))}", file=sys.stderr)
     return 0

@@ -11,8 +11,11 @@ from services.recorder.contacts import bodies_report
 
 def summarise(out_dir: Path, lab, *, duration: float, converged: bool, exit_codes: dict,
               restarts: dict[str, int] | None = None, restart_events: list[dict] | None = None,
-              recordings: list[str] | None = None) -> dict:
-    """summary.json and figure.png from the recorded run (not from the live monitor)."""
+              recordings: list[str] | None = None, figure: bool = True) -> dict:
+    """summary.json and figure.png from the recorded run (not from the live monitor).
+    figure=False: no figure.png (a stale one is removed, so it cannot pass for this run's);
+    drawing it costs some 3.4 CPU s (matplotlib's import and the drawing), which a test that
+    checks only the summary need not pay."""
     from common.runs import load_run
 
     mcap_path = out_dir / "run.mcap"
@@ -43,7 +46,10 @@ def summarise(out_dir: Path, lab, *, duration: float, converged: bool, exit_code
         summary["Hr_initial"] = round(first.Hr, 3)
         summary["headings_deg"] = heading_summary(run, first, last)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    lab_figure(out_dir / "figure.png", lab, run, first, last)
+    if figure:
+        lab_figure(out_dir / "figure.png", lab, run, first, last)
+    else:
+        (out_dir / "figure.png").unlink(missing_ok=True)
     return summary
 
 

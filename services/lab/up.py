@@ -41,9 +41,11 @@ class LoopbackLab:
     """
 
     def __init__(self, out_dir: str | Path, *, robots: int = 3, lab_name: str = "sim", scheme: str = "awgv",
-                 mode: str = "experiment", view_port: int | None = None, **lab_options) -> None:
+                 mode: str = "experiment", view_port: int | None = None, figure: bool = True,
+                 **lab_options) -> None:
         from services.lab.labfile import free_port, write_sim_lab
 
+        self.figure = figure  # stop() draws figure.png; False: summary.json only (see summarise)
         # view_port: None = no `covfleet view`, 0 = a free port; in the lab file, so a restart keeps it
         self.view_port = None if view_port is None else (view_port or free_port())
         if self.view_port is not None:
@@ -186,7 +188,7 @@ class LoopbackLab:
         self.summary = summarise(self.out_dir, self.lab, duration=duration, converged=self.converged,
                                  exit_codes=self.exit_codes, restarts=dict(self.restarts),
                                  restart_events=list(self.restart_events),
-                                 recordings=recordings)
+                                 recordings=recordings, figure=self.figure)
         return self.summary
 
     def __enter__(self) -> "LoopbackLab":
@@ -210,10 +212,12 @@ class LoopbackLab:
 
 def run_lab(out_dir: Path, *, robots: int = 3, seconds: float = 60.0, lab_name: str = "sim", scheme: str = "awgv",
             mode: str = "experiment", settle: float = 1.5, progress=None, notice=None,
-            stop_event: threading.Event | None = None, view_port: int | None = None) -> dict:
+            stop_event: threading.Event | None = None, view_port: int | None = None, figure: bool = True) -> dict:
     """Run the loopback lab until `seconds` pass or the planner has reported convergence for
-    `settle` s; returns the summary (also written to out_dir/summary.json)."""
-    lab = LoopbackLab(out_dir, robots=robots, lab_name=lab_name, scheme=scheme, mode=mode, view_port=view_port)
+    `settle` s; returns the summary (also written to out_dir/summary.json; figure.png unless
+    figure=False)."""
+    lab = LoopbackLab(out_dir, robots=robots, lab_name=lab_name, scheme=scheme, mode=mode, view_port=view_port,
+                      figure=figure)
     if stop_event is not None:
         lab.fleet.interrupted = stop_event  # Ctrl-C during start-up stops the waits too
     with lab:
