@@ -54,35 +54,21 @@ class BodiesLab:
 
     # -- life cycle ------------------------------------------------------------
     def __enter__(self) -> "BodiesLab":
-        loop, lab = self.loop, self.lab
-        fleet = loop.fleet
-        from services.lab.up import START_TIMEOUT, Monitor, port_open, wait_for
-
-        endpoint = lab.network.router_listen[0]
-        try:
-            fleet.start("router", "router")
-            wait_for(lambda: port_open(endpoint), START_TIMEOUT, f"the router on {endpoint}", fleet)
-            loop.monitor = Monitor(lab)
-            bus = loop.monitor.bus
-            bus.subscribe(truth_key(lab.name), TruePoses, self._on_truth)
-            bus.subscribe(contact_key(lab.name), Contact, self._on_contact)
-            bus.subscribe(all_robots_key(lab.name, "cmd"), WheelCommand, self._on_cmd)
-            self.pubs = {rid: bus.publisher(target_key(lab.name, rid), Target) for rid in self.ids}
-            fleet.start("recorder", "recorder", "--out", str(loop.out_dir), "--name", "run")
-            fleet.start("sim", "sim")
-            wait_for(lambda: all(Path(r.port).exists() for r in lab.robots), START_TIMEOUT, "the ptys", fleet)
-            fleet.start("tracker", "tracker")
-            for rid in self.ids:
-                loop.start_service(f"bridge-{rid}", wait=False)
-            loop.wait_alive({"recorder/main", "sim/main", "tracker/main", *(f"bridge/{r}" for r in self.ids)})
-            if self.planner:
-                loop.start_service("planner")
+        try:  # LoopbackLab's start, the planner only if asked, the test's subscriptions first
+            self.loop.start(planner=self.planner, on_bus=self._subscribe)
             self._publisher = threading.Thread(target=self._publish_targets, daemon=True)
             self._publisher.start()
         except BaseException:
             self.__exit__(None, None, None)
             raise
         return self
+
+    def _subscribe(self, bus) -> None:
+        name = self.lab.name
+        bus.subscribe(truth_key(name), TruePoses, self._on_truth)
+        bus.subscribe(contact_key(name), Contact, self._on_contact)
+        bus.subscribe(all_robots_key(name, "cmd"), WheelCommand, self._on_cmd)
+        self.pubs = {rid: bus.publisher(target_key(name, rid), Target) for rid in self.ids}
 
     def __exit__(self, *exc) -> None:
         self._stop.set()

@@ -67,12 +67,17 @@ class LoopbackLab:
         self._restart_times: dict[str, list[float]] = {}
 
     # -- life cycle ------------------------------------------------------------
-    def start(self) -> "LoopbackLab":
+    def start(self, *, planner: bool = True, on_bus=None) -> "LoopbackLab":
+        """Start every service; planner=False: all but the planner (a test drives the robots).
+        on_bus(bus): called with the monitor's bus before the recorder starts (a test's own
+        subscriptions, so they see all that is recorded)."""
         lab, fleet = self.lab, self.fleet
         endpoint = lab.network.router_listen[0]
         fleet.start("router", "router")
         wait_for(lambda: port_open(endpoint), START_TIMEOUT, f"the router on {endpoint}", fleet)
         self.monitor = Monitor(lab)
+        if on_bus is not None:
+            on_bus(self.monitor.bus)
         fleet.start("recorder", "recorder", "--out", str(self.out_dir), "--name", "run")
         fleet.start("sim", "sim")
         wait_for(lambda: all(Path(r.port).exists() for r in lab.robots), START_TIMEOUT,
@@ -85,7 +90,8 @@ class LoopbackLab:
             fleet.start("view", "view")  # host and port from the lab file's [view]
             needed.add("view/main")
         self.wait_alive(needed)
-        self.start_service("planner")
+        if planner:
+            self.start_service("planner")
         self.t_start = time.monotonic()
         return self
 
