@@ -173,10 +173,9 @@ def test_the_contact_channel_is_in_the_key_layout():
 
 
 def test_up_refuses_more_robots_than_the_floor_holds():
-    import subprocess
-    import sys
-    out = subprocess.run([sys.executable, "-m", "services.cli", "up", "--robots", "12", "--seconds", "1"],
-                         capture_output=True, text=True, timeout=60)
+    from tests.cli_helpers import covfleet_in_process  # the refusal comes before anything starts
+
+    out = covfleet_in_process("up", "--robots", "12", "--seconds", "1")
     assert out.returncode == 2 and "--robots 12" in out.stderr and "holds only 8 of 12" in out.stderr
 
 

@@ -22,6 +22,7 @@ from mcap_protobuf.decoder import DecoderFactory
 from shapely.geometry import Point, Polygon
 
 from chromium_helpers import inspect_page
+from cli_helpers import covfleet_in_process
 from foxglove_helpers import collect
 
 REPO = Path(__file__).resolve().parents[1]
@@ -301,7 +302,7 @@ def test_view_on_a_port_in_use_says_so_and_exits_2(tmp_path):
         s.bind(("127.0.0.1", 0))
         s.listen(1)
         port = s.getsockname()[1]
-        res = covfleet("view", "--port", str(port), timeout=60)
+        res = covfleet_in_process("view", "--port", str(port))  # refused before anything is served
     assert res.returncode == 2, res.stderr
     assert f"127.0.0.1:{port}" in res.stderr and "in use" in res.stderr and "Traceback" not in res.stderr
 
@@ -309,7 +310,8 @@ def test_view_on_a_port_in_use_says_so_and_exits_2(tmp_path):
 def test_replay_of_a_file_that_is_not_mcap_exits_2(tmp_path):
     bad = tmp_path / "notes.mcap"
     bad.write_text("not a recording\n")
-    res = covfleet("replay", str(bad), "--view", "0", timeout=60)
+    # refusals before anything starts: in this process (tests/cli_helpers.py), not two fresh interpreters
+    res = covfleet_in_process("replay", str(bad), "--view", "0")
     assert res.returncode == 2 and "not an MCAP file" in res.stderr and "Traceback" not in res.stderr
-    res = covfleet("tracker", "check", "--source", str(bad), timeout=60)
+    res = covfleet_in_process("tracker", "check", "--source", str(bad))
     assert res.returncode == 2 and "not an MCAP file" in res.stderr, res.stderr
