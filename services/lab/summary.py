@@ -14,7 +14,7 @@ def summarise(out_dir: Path, lab, *, duration: float, converged: bool, exit_code
               recordings: list[str] | None = None, figure: bool = True) -> dict:
     """summary.json and figure.png from the recorded run (not from the live monitor).
     figure=False: no figure.png (a stale one is removed, so it cannot pass for this run's);
-    drawing it costs some 3.4 CPU s (matplotlib's import and the drawing), which a test that
+    drawing it costs 2-3.4 CPU s (matplotlib's import and the drawing), which a test that
     checks only the summary need not pay."""
     from common.runs import load_run
 

@@ -21,11 +21,16 @@ from __future__ import annotations
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from services.lab.monitor import Monitor
 from services.lab.summary import summarise
 from services.lab.supervisor import START_TIMEOUT, Fleet, LabStartError, Proc, port_open, wait_for  # noqa: F401
+
+if TYPE_CHECKING:
+    from common.bus import Bus
 
 RESTART_BURST = 5       # restarts of one service ...
 RESTART_INTERVAL = 30.0  # ... within this many s: it keeps failing, the run ends
@@ -67,7 +72,7 @@ class LoopbackLab:
         self._restart_times: dict[str, list[float]] = {}
 
     # -- life cycle ------------------------------------------------------------
-    def start(self, *, planner: bool = True, on_bus=None) -> "LoopbackLab":
+    def start(self, *, planner: bool = True, on_bus: Callable[[Bus], None] | None = None) -> "LoopbackLab":
         """Start every service; planner=False: all but the planner (a test drives the robots).
         on_bus(bus): called with the monitor's bus before the recorder starts (a test's own
         subscriptions, so they see all that is recorded)."""
