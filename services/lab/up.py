@@ -21,11 +21,16 @@ from __future__ import annotations
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from services.lab.monitor import Monitor
 from services.lab.summary import summarise
 from services.lab.supervisor import START_TIMEOUT, Fleet, LabStartError, Proc, port_open, wait_for  # noqa: F401
+
+if TYPE_CHECKING:
+    from common.bus import Bus
 
 RESTART_BURST = 5       # restarts of one service ...
 RESTART_INTERVAL = 30.0  # ... within this many s: it keeps failing, the run ends
@@ -41,9 +46,11 @@ class LoopbackLab:
     """
 
     def __init__(self, out_dir: str | Path, *, robots: int = 3, lab_name: str = "sim", scheme: str = "awgv",
-                 mode: str = "experiment", view_port: int | None = None, **lab_options) -> None:
+                 mode: str = "experiment", view_port: int | None = None, figure: bool = True,
+                 **lab_options) -> None:
         from services.lab.labfile import free_port, write_sim_lab
 
+        self.figure = figure  # stop() draws figure.png; False: summary.json only (see summarise)
         # view_port: None = no `covfleet view`, 0 = a free port; in the lab file, so a restart keeps it
         self.view_port = None if view_port is None else (view_port or free_port())
         if self.view_port is not None:
@@ -65,12 +72,17 @@ class LoopbackLab:
         self._restart_times: dict[str, list[float]] = {}
 
     # -- life cycle ------------------------------------------------------------
-    def start(self) -> "LoopbackLab":
+    def start(self, *, planner: bool = True, on_bus: Callable[[Bus], None] | None = None) -> "LoopbackLab":
+        """Start every service; planner=False: all but the planner (a test drives the robots).
+        on_bus(bus): called with the monitor's bus before the recorder starts (a test's own
+        subscriptions, so they see all that is recorded)."""
         lab, fleet = self.lab, self.fleet
         endpoint = lab.network.router_listen[0]
         fleet.start("router", "router")
         wait_for(lambda: port_open(endpoint), START_TIMEOUT, f"the router on {endpoint}", fleet)
         self.monitor = Monitor(lab)
+        if on_bus is not None:
+            on_bus(self.monitor.bus)
         fleet.start("recorder", "recorder", "--out", str(self.out_dir), "--name", "run")
         fleet.start("sim", "sim")
         wait_for(lambda: all(Path(r.port).exists() for r in lab.robots), START_TIMEOUT,
@@ -83,7 +95,8 @@ class LoopbackLab:
             fleet.start("view", "view")  # host and port from the lab file's [view]
             needed.add("view/main")
         self.wait_alive(needed)
-        self.start_service("planner")
+        if planner:
+            self.start_service("planner")
         self.t_start = time.monotonic()
         return self
 
@@ -186,7 +199,7 @@ class LoopbackLab:
         self.summary = summarise(self.out_dir, self.lab, duration=duration, converged=self.converged,
                                  exit_codes=self.exit_codes, restarts=dict(self.restarts),
                                  restart_events=list(self.restart_events),
-                                 recordings=recordings)
+                                 recordings=recordings, figure=self.figure)
         return self.summary
 
     def __enter__(self) -> "LoopbackLab":
@@ -210,10 +223,12 @@ class LoopbackLab:
 
 def run_lab(out_dir: Path, *, robots: int = 3, seconds: float = 60.0, lab_name: str = "sim", scheme: str = "awgv",
             mode: str = "experiment", settle: float = 1.5, progress=None, notice=None,
-            stop_event: threading.Event | None = None, view_port: int | None = None) -> dict:
+            stop_event: threading.Event | None = None, view_port: int | None = None, figure: bool = True) -> dict:
     """Run the loopback lab until `seconds` pass or the planner has reported convergence for
-    `settle` s; returns the summary (also written to out_dir/summary.json)."""
-    lab = LoopbackLab(out_dir, robots=robots, lab_name=lab_name, scheme=scheme, mode=mode, view_port=view_port)
+    `settle` s; returns the summary (also written to out_dir/summary.json; figure.png unless
+    figure=False)."""
+    lab = LoopbackLab(out_dir, robots=robots, lab_name=lab_name, scheme=scheme, mode=mode, view_port=view_port,
+                      figure=figure)
     if stop_event is not None:
         lab.fleet.interrupted = stop_event  # Ctrl-C during start-up stops the waits too
     with lab:
