@@ -554,6 +554,7 @@ YIELD_FOR = 2.0            # s a stuck robot backs away from the higher-priority
 WALL = "wall"              # yield_from entry: backing off from the wall
 WALL_NEAR = 0.1            # m of body clearance from the wall within which a held robot backs off it
 YIELD_SPEED = 0.15         # m/s of that retreat
+CLEAR_TURN_ROOM = 0.01     # m/s: slower than this along its axis, a robot making way for a pinned one has no room
 
 # Making way from a parked robot (CollisionGuard.make_way). A robot at its target commands zero
 # and runs no guard, so a neighbour pinned against it (its margins the parked body's, and no
@@ -676,17 +677,16 @@ class CollisionGuard:
         res = None
         # the neighbours as arrays once for both filters below
         table = _table(neighbours, self.body.reach, uncertainty, self.limits.margin) if neighbours else None
+        if self.yield_from and self.yield_pinned is not None:
+            # making way for a pinned neighbour that holds its target: along its own axis
+            self.counters["guard_yield_commands"] += 1
+            return self._clear_turn(pose, uncertainty, neighbours, table)
         if self.yield_from:
             retreat = self._retreat(pose, neighbours)
             if retreat is not None:
                 res = filter_command(self.body, pose, uncertainty, retreat, neighbours, self.region, self.limits,
                                      keep_right=False, table=table)
                 if abs(res.v) < 0.2 * abs(retreat[0]) and abs(res.omega) < 0.2 * abs(retreat[1]):  # no room
-                    if self.yield_pinned is not None:
-                        # stands rather than creeping back beside it (a robot of the lab parked
-                        # behind makes way, make_way)
-                        self.counters["guard_yield_commands"] += 1
-                        return GuardResult(0.0, 0.0, "filtered", res.active, res.closest, "making way")
                     res = None          # carry on
                     self.yield_until = now
                     self.yield_from = ()
@@ -915,6 +915,33 @@ class CollisionGuard:
             return False
         from common.bodies import wall_depth
         return -wall_depth(self.body, pose, self.region) < WALL_NEAR
+
+    def _clear_turn(self, pose: Sequence[float], uncertainty: float, neighbours: Sequence[Neighbour],
+                    table: _Table | None) -> GuardResult:
+        """The command of a robot making way for the pinned neighbour yield_pinned (rule 3's
+        exception): straight along its own axis, no turn, at up to YIELD_SPEED, first the way
+        that takes it further from that neighbour along its axis (forwards if it is ahead of
+        it), else the other way; standing (zero, reason "making way") when neither gives it
+        CLEAR_TURN_ROOM m/s. Every command through filter_command. Floor frame, m, rad, m/s.
+
+        Why along the axis: a pinned neighbour is one that cannot turn, and a robot beside it
+        frees it by the floor ahead of or behind itself (a unicycle moves only along its heading;
+        _away says the same of a parked one). The rule before backed away from it turned
+        YIELD_SIDESTEP to the right (_retreat), a turn the margins forbid beside it: in the late
+        four-way jam with poses 0.2 s late r4 was allowed 2.7 cm/s straight back, below a fifth
+        of that turning retreat, counted that as no room and stood, while r1 beside it followed
+        it back a few mm/s (its QP buying a sliver of turn with a little reverse) and nobody got
+        out (tests/test_guard_crossing.py, docs/bodies.md rule 3)."""
+        nb = next(n for n in neighbours if n.id == self.yield_pinned)
+        th = float(pose[2])
+        along = (float(pose[0]) - nb.pose[0]) * math.cos(th) + (float(pose[1]) - nb.pose[1]) * math.sin(th)
+        speed = min(YIELD_SPEED, self.limits.v_max)
+        for sign in ((1.0, -1.0) if along >= 0.0 else (-1.0, 1.0)):
+            res = filter_command(self.body, pose, uncertainty, (sign * speed, 0.0), neighbours, self.region,
+                                 self.limits, keep_right=False, table=table)
+            if res.status != "infeasible" and res.v * sign >= CLEAR_TURN_ROOM:
+                return res
+        return GuardResult(0.0, 0.0, "filtered", 0, math.inf, "making way")
 
     def _retreat(self, pose: Sequence[float], neighbours: Sequence[Neighbour]) -> tuple[float, float] | None:
         """(v, ω) backing away from the neighbours yielded to: along the away direction, forwards

@@ -197,6 +197,24 @@ def test_the_late_crossing_jam_dissolves_when_the_parked_robot_makes_way():
     assert counters["r2"]["guard_make_way"] > 0, counters   # the parked r2 did make way
 
 
+LATE_JAM_LATER_BOUND = 70.0   # s: 52-56 s measured (v_max), 42-44 s (the cap); before the axis rule never in 120 s
+
+
+@pytest.mark.parametrize("neighbour_v_max", [V_MAX, CAP], ids=["v_max", "cap"])
+def test_the_late_crossing_jam_dissolves_with_poses_two_tenths_late(neighbour_v_max):
+    """The same jam with poses 0.2 s late: r4, making way for the pinned r1 beside it, was allowed
+    2.7 cm/s straight back but backed away turned 60° right (a turn the margins forbid beside
+    r1), counted what it got as no room and stood, while r1 followed it back a few mm/s; neither
+    arrived in 120 s. Making way along its own axis (CollisionGuard._clear_turn) r4 backs out
+    of r1's turning disc and all arrive, without contact and inside Ω."""
+    arrived, gap, wall, counters = cross(0.2, LATE_JAM_LATER_BOUND, neighbour_v_max=neighbour_v_max, starts=LATE_JAM)
+    print(f"\nlate jam, 0.2 s late, neighbours up to {neighbour_v_max} m/s: arrived after {arrived} s, "
+          f"gap {gap:.3f} m, wall {wall:.3f} m")
+    assert gap > 0.02 and wall > 0, (gap, wall)
+    assert all(t is not None for t in arrived.values()), (arrived, counters)
+    assert counters["r4"]["guard_yield_commands"] > 0, counters   # r4 did make way for r1
+
+
 def _parked_guard() -> CollisionGuard:
     return CollisionGuard("r2", AMIGO, REGION, GuardLimits(v_max=CAP, omega_max=math.radians(100), period=PERIOD,
                                                            decel=DECEL))
