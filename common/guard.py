@@ -677,16 +677,17 @@ class CollisionGuard:
         res = None
         # the neighbours as arrays once for both filters below
         table = _table(neighbours, self.body.reach, uncertainty, self.limits.margin) if neighbours else None
-        if self.yield_from and self.yield_pinned is not None:
-            # making way for a pinned neighbour that holds its target: along its own axis
-            self.counters["guard_yield_commands"] += 1
-            return self._clear_turn(pose, uncertainty, neighbours, table)
         if self.yield_from:
             retreat = self._retreat(pose, neighbours)
             if retreat is not None:
                 res = filter_command(self.body, pose, uncertainty, retreat, neighbours, self.region, self.limits,
                                      keep_right=False, table=table)
                 if abs(res.v) < 0.2 * abs(retreat[0]) and abs(res.omega) < 0.2 * abs(retreat[1]):  # no room
+                    if self.yield_pinned is not None:
+                        # making way for a pinned neighbour that holds its target: along its own
+                        # axis, or standing (a robot of the lab parked behind makes way, make_way)
+                        self.counters["guard_yield_commands"] += 1
+                        return self._clear_turn(pose, uncertainty, neighbours, table)
                     res = None          # carry on
                     self.yield_until = now
                     self.yield_from = ()
@@ -919,19 +920,21 @@ class CollisionGuard:
     def _clear_turn(self, pose: Sequence[float], uncertainty: float, neighbours: Sequence[Neighbour],
                     table: _Table | None) -> GuardResult:
         """The command of a robot making way for the pinned neighbour yield_pinned (rule 3's
-        exception): straight along its own axis, no turn, at up to YIELD_SPEED, first the way
-        that takes it further from that neighbour along its axis (forwards if it is ahead of
-        it), else the other way; standing (zero, reason "making way") when neither gives it
+        exception) whose retreat (_retreat: away from it turned YIELD_SIDESTEP right) has no
+        room: straight along its own axis, no turn, at up to YIELD_SPEED, first the way that
+        takes it further from that neighbour along its axis (forwards if it is ahead of it),
+        else the other way; standing (zero, reason "making way") when neither gives it
         CLEAR_TURN_ROOM m/s. Every command through filter_command. Floor frame, m, rad, m/s.
 
         Why along the axis: a pinned neighbour is one that cannot turn, and a robot beside it
         frees it by the floor ahead of or behind itself (a unicycle moves only along its heading;
-        _away says the same of a parked one). The rule before backed away from it turned
-        YIELD_SIDESTEP to the right (_retreat), a turn the margins forbid beside it: in the late
-        four-way jam with poses 0.2 s late r4 was allowed 2.7 cm/s straight back, below a fifth
-        of that turning retreat, counted that as no room and stood, while r1 beside it followed
-        it back a few mm/s (its QP buying a sliver of turn with a little reverse) and nobody got
-        out (tests/test_guard_crossing.py, docs/bodies.md rule 3)."""
+        _away says the same of a parked one), while the retreat asks for a turn the margins
+        forbid beside it. In the late four-way jam with poses 0.2 s late r4 was allowed 2.7 cm/s
+        straight back, below a fifth of its turning retreat, counted that as no room and stood,
+        while r1 beside it followed it back a few mm/s (its QP buying a sliver of turn with a
+        little reverse): neither arrived in 120 s (tests/test_guard_crossing.py, docs/bodies.md
+        rule 3). Only where the retreat has no room: the pure crossing's arrival times are the
+        same as before at every pose delay 0-0.5 s."""
         nb = next(n for n in neighbours if n.id == self.yield_pinned)
         th = float(pose[2])
         along = (float(pose[0]) - nb.pose[0]) * math.cos(th) + (float(pose[1]) - nb.pose[1]) * math.sin(th)

@@ -197,7 +197,7 @@ def test_the_late_crossing_jam_dissolves_when_the_parked_robot_makes_way():
     assert counters["r2"]["guard_make_way"] > 0, counters   # the parked r2 did make way
 
 
-LATE_JAM_LATER_BOUND = 70.0   # s: 52-56 s measured (v_max), 42-44 s (the cap); before the axis rule never in 120 s
+LATE_JAM_LATER_BOUND = 70.0   # s: 52-56 s measured (v_max), 42-44 s (the cap); before the axis rule neither r1 nor r4 in 120 s
 
 
 @pytest.mark.parametrize("neighbour_v_max", [V_MAX, CAP], ids=["v_max", "cap"])
@@ -205,8 +205,9 @@ def test_the_late_crossing_jam_dissolves_with_poses_two_tenths_late(neighbour_v_
     """The same jam with poses 0.2 s late: r4, making way for the pinned r1 beside it, was allowed
     2.7 cm/s straight back but backed away turned 60° right (a turn the margins forbid beside
     r1), counted what it got as no room and stood, while r1 followed it back a few mm/s; neither
-    arrived in 120 s. Making way along its own axis (CollisionGuard._clear_turn) r4 backs out
-    of r1's turning disc and all arrive, without contact and inside Ω."""
+    arrived in 120 s. Making way along its own axis where that retreat has no room
+    (CollisionGuard._clear_turn) r4 backs out of r1's turning disc and all arrive, without
+    contact and inside Ω."""
     arrived, gap, wall, counters = cross(0.2, LATE_JAM_LATER_BOUND, neighbour_v_max=neighbour_v_max, starts=LATE_JAM)
     print(f"\nlate jam, 0.2 s late, neighbours up to {neighbour_v_max} m/s: arrived after {arrived} s, "
           f"gap {gap:.3f} m, wall {wall:.3f} m")
