@@ -5,10 +5,14 @@ encoding and write, the cmd record published) and each part of it. Prints a tabl
 
     .venv/bin/python bench/bridge_path.py [--poses 400]
     .venv/bin/python bench/bridge_path.py --rules 2000    # the trust checks and safety rules alone
+    .venv/bin/python bench/bridge_path.py --arrived       # the robot parked at its target (no guard work)
 
 Real parts: a Bridge of a 3-robot lab on an emulated AmigoBot's pty (AmigoLink connected), the
 two other robots' poses fed to its collision guard before each of its own, a target inside the
-region, a real publisher for the cmd record on a Zenoh session without subscribers. CPU time
+region (or, --arrived, at the robot: a parked robot, the reason of most of the loopback lab's
+commands once its robots have reached the optimum), the braking and speed cap a bridge takes
+from the robot's CONFIGpac, a real publisher for the cmd record on a Zenoh session without
+subscribers. CPU time
 (time.thread_time), so the number holds on a loaded machine better than wall time; the first
 20 poses are left out (warm-up).
 """
@@ -29,7 +33,7 @@ import zenoh  # noqa: E402
 WARMUP = 20
 
 
-def run(poses: int, period: float) -> tuple[list[float], dict[str, list[float]], dict[str, int]]:
+def run(poses: int, period: float, arrived: bool = False) -> tuple[list[float], dict[str, list[float]], dict[str, int]]:
     from common.bus import Bus, open_session
     from common.files.lab import parse_lab
     from common.wire.keys import cmd_key, pose_key
@@ -55,7 +59,8 @@ def run(poses: int, period: float) -> tuple[list[float], dict[str, list[float]],
         with Bus(open_session(conf), "bench") as bus:
             pub = bus.publisher(cmd_key("bench", "r0"), WheelCommand)
             bridge = Bridge(lab, "r0", link, pub.put, lambda _m: None, logging.getLogger("bench"))
-            link.connect()
+            ident = link.connect()
+            bridge.set_braking(ident.config)   # as the service does: the lab's speed cap follows from it
             bridge.link_status = "up"
             time.sleep(0.3)  # a SIP or two: the prediction uses the robot's measured speed
 
@@ -87,7 +92,8 @@ def run(poses: int, period: float) -> tuple[list[float], dict[str, list[float]],
             for k in range(poses + WARMUP):
                 step = 0.001 * (k % 100)  # slow motion, kept inside the region and apart
                 t = now_ns()
-                bridge.on_target(Target(stamp=t, robot="r0", seq=k, x=0.7, y=0.1, valid_until=t + 2_000_000_000), "")
+                tx, ty = (-0.7 + step, 0.0) if arrived else (0.7, 0.1)
+                bridge.on_target(Target(stamp=t, robot="r0", seq=k, x=tx, y=ty, valid_until=t + 2_000_000_000), "")
                 for robot, x, y in (("r1", 0.5, 0.4), ("r2", -0.2, -0.4)):
                     bridge.guard.on_pose(decode(encoding, payload(robot, x, y + step, k), RobotPose),
                                          pose_key("bench", robot))
@@ -142,6 +148,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--poses", type=int, default=400)
     ap.add_argument("--period", type=float, default=1 / 15, help="s between poses (the camera's frame period)")
+    ap.add_argument("--arrived", action="store_true", help="the target at the robot: every command 'arrived'")
     ap.add_argument("--rules", type=int, default=0,
                     help="instead: the trust checks and safety rules alone over this many poses (CPU µs per pose)")
     args = ap.parse_args()
@@ -150,7 +157,7 @@ def main() -> None:
         print(f"trust checks + safety rules per pose: {rules_cpu(args.rules):.1f} us CPU (median of {args.rules}); "
               f"load average {', '.join(f'{v:.2f}' for v in os.getloadavg())}")
         return
-    total, parts, reasons = run(args.poses, args.period)
+    total, parts, reasons = run(args.poses, args.period, args.arrived)
     ms = lambda v, q=0.5: 1e3 * sorted(v)[min(len(v) - 1, int(q * len(v)))]  # noqa: E731
     print(f"bridge per pose, this thread's CPU time, {len(total)} poses (commands: {reasons}); "
           f"load average {', '.join(f'{v:.2f}' for v in os.getloadavg())}")
