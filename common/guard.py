@@ -340,8 +340,14 @@ def filter_command(body: Body, pose: Sequence[float], uncertainty: float, nomina
     nearest point is a clamp). The row r·u ≥ −σ of a material point a along a unit normal n
     (both in the body frame) is r = (n_x, a_x·n_y − a_y·n_x): n·ẇ = v·n·e_θ + ω·n·J(w − q).
     Neighbours and walls out of reach (a gap of at least reachable_gap) are skipped first, from
-    their centres alone. The same commands as the floor-frame implementation it replaced
-    (tests/guard_reference.py, compared in tests/test_bodies.py); docs/bodies.md, Benchmark."""
+    their centres alone. So is the neighbours' geometry when their centres alone show that the
+    nominal command keeps every row of theirs (no point of the body moves faster than
+    |v| + |ω|·reach, and every margin is at least the reach discs' gap) and the wall rows hold
+    too: the command is then "free" as the full computation finds it, with the same `active`
+    count (the rows are counted, not built), but `closest` is the centre bound, a lower bound
+    of the true margin (exact whenever it is below 2·reachable_gap of the nominal's speed).
+    The same commands as the floor-frame implementation it replaced (tests/guard_reference.py,
+    compared in tests/test_bodies.py); docs/bodies.md, Benchmark."""
     x, y, th = float(pose[0]), float(pose[1]), float(pose[2])
     v_d, w_d = float(nominal[0]), float(nominal[1])
     T, dec, margin = limits.period + limits.latency, limits.decel, limits.margin
@@ -356,6 +362,11 @@ def filter_command(body: Body, pose: Sequence[float], uncertainty: float, nomina
     lower: list[np.ndarray] = []
     closest = math.inf
     veer = 0.0
+    v_c = max(-v_max, min(v_max, v_d))
+    # the neighbours' rows cannot bind the nominal command when every margin of theirs is above
+    # this (m; see the docstring); not with the in-QP keep-right turn, which needs their margins
+    clear_above = None if keep_right and v_d != 0.0 else \
+        max(0.0, 2.0 * reachable_gap(abs(v_c) + abs(max(-w_max, min(w_max, w_d))) * reach, T, dec)) + 1e-9
 
     if region is not None:
         nc, offsets, centre, inradius = _region_table(region)
@@ -401,6 +412,15 @@ def filter_command(body: Body, pose: Sequence[float], uncertainty: float, nomina
             m = len(sel)
             k_nb = len(shared.vertices) if shared is not None else max(len(nb.body.vertices) for nb in sel)
             k = max(len(own_v), k_nb)
+            h_sel = float(np.minimum.reduce(h_lb if m == len(neighbours) else h_lb[idx])) if clear_above is not None else 0.0
+            if clear_above is not None and h_sel > clear_above:
+                # the nominal command keeps every neighbour row: "free" unless a wall row binds it
+                w_c = max(-w_max, min(w_max, w_d))
+                walls = rows[0] if rows else None
+                if walls is None or not len(walls) or \
+                        float(np.minimum.reduce((walls * complex(v_c, -w_c)).real - lower[0])) >= -1e-12:
+                    return GuardResult(v_c, w_c, "free", (0 if walls is None else len(walls)) + 2 * m * k,
+                                       min(closest, h_sel))
             mk = m * k
             z = zj * back                                     # e^{i(θ_j − θ)}
             zr = z.repeat(k)                                  # per point of each neighbour: flat (m·k,)
@@ -500,7 +520,6 @@ def filter_command(body: Body, pose: Sequence[float], uncertainty: float, nomina
                     if h_ahead < KEEP_RIGHT_RANGE:
                         veer = min(1.0, 1.0 - h_ahead / KEEP_RIGHT_RANGE)
 
-    v_c = max(-v_max, min(v_max, v_d))
     # the law's turn fades out as the neighbour ahead comes close, the right turn fades in: the
     # law pulling back towards the target must not balance the veer (a deadlock of its own)
     w_k = (1.0 - veer) * w_d - veer * KEEP_RIGHT_GAIN * w_max

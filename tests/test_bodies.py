@@ -424,6 +424,28 @@ def _on_a_knife_edge(body, pose, neighbours, tol: float = 1e-9) -> bool:
     return False
 
 
+def _clear_bound(body, nominal, limits) -> float:
+    """2·reachable_gap of the nominal command's fastest body point (m): above it a neighbour's
+    rows cannot bind that command (filter_command skips their geometry)."""
+    from common.guard import reachable_gap
+
+    v = max(-limits.v_max, min(limits.v_max, nominal[0]))
+    w = max(-limits.omega_max, min(limits.omega_max, nominal[1]))
+    return 2.0 * reachable_gap(abs(v) + abs(w) * body.reach, limits.period + limits.latency, limits.decel)
+
+
+def _assert_closest(got, want, body, nominal, limits) -> None:
+    """The guard's `closest` against the reference's: equal while it is at most the clear bound
+    (every margin that could bind the nominal command); above it, where filter_command may
+    report its centre bound instead of building the rows, a lower bound that is still above
+    the clear bound (never a margin larger than the true one)."""
+    bound = _clear_bound(body, nominal, limits)
+    if want.closest <= bound + 1e-6:
+        assert got.closest == pytest.approx(want.closest, abs=1e-9), (got, want, bound)
+    else:
+        assert bound - 1e-9 <= got.closest <= want.closest + 1e-9, (got, want, bound)
+
+
 @settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 @given(_scenes(), st.booleans())
 def test_the_batched_guard_gives_the_same_commands_as_the_reference(scene, keep_right):
@@ -438,11 +460,51 @@ def test_the_batched_guard_gives_the_same_commands_as_the_reference(scene, keep_
                 filter_command(body, pose, unc, nominal, neighbours, region, limits, keep_right=keep_right, table=table)):
         assert (got.status, got.reason, got.active) == (want.status, want.reason, want.active), (got, want)
         assert got.v == pytest.approx(want.v, abs=1e-9) and got.omega == pytest.approx(want.omega, abs=1e-9), (got, want)
-        assert got.closest == pytest.approx(want.closest, abs=1e-9)
+        _assert_closest(got, want, body, nominal, limits)
     target = (pose[0] + nominal[0], pose[1] + nominal[1])
     got = detour_point(pose, target, body.reach, neighbours, region, limits.margin, 0.1395)
     want = reference.detour_point(pose, target, body.reach, neighbours, region, limits.margin, 0.1395)
     assert (got is None) == (want is None) and (got is None or got == pytest.approx(want, abs=1e-12)), (got, want)
+
+
+def test_a_neighbour_whose_centre_bound_clears_the_nominal_command_is_not_built_and_the_command_is_the_same():
+    """filter_command's shortcut (docs/benchmarks.md, Control-path latency, fifth round): a
+    neighbour within reach of the fastest command but whose reach discs' gap already lets the
+    nominal command through gives the reference's command, status and row count, with `closest`
+    the centre bound (below the true margin); a faster turn, a wall row that binds, or the
+    in-QP keep-right turn take the full computation, exact as before."""
+    import tests.guard_reference as reference
+    from common.guard import _table
+
+    lab_limits = GuardLimits(v_max=0.1, omega_max=math.radians(100), period=0.1, decel=0.5)  # the loopback lab's cap
+    nb = Neighbour("r2", AMIGO, (0.75, 0.0, math.pi / 2), 0.03)
+    pose, unc = (0.0, 0.0, 0.0), 0.032
+    tab = _table([nb], AMIGO.reach, unc, lab_limits.margin)
+    h_lb = float(abs(tab.centres[0]) - tab.clear[0])   # the reach discs' gap less the margins
+    assert _clear_bound(AMIGO, (0.1, 0.1), lab_limits) < h_lb < 2 * 0.33   # within reach of the fastest command
+    cases = [((0.1, 0.1), None, False, True),       # slow: shortcut
+             ((0.1, 1.7), None, False, False),      # turning fast: its corners may reach the neighbour's margins
+             ((0.1, 0.1), None, True, False),       # keep-right needs the neighbour's margins
+             ((-0.1, 0.0), REGION, False, True)]    # walls far behind it: shortcut
+    for nominal, region, keep_right, skipped in cases:
+        want = reference.filter_command(AMIGO, pose, unc, nominal, [nb], region, lab_limits, keep_right=keep_right)
+        got = filter_command(AMIGO, pose, unc, nominal, [nb], region, lab_limits, keep_right=keep_right)
+        assert (got.status, got.active, got.reason) == (want.status, want.active, want.reason), (nominal, got, want)
+        assert (got.v, got.omega) == pytest.approx((want.v, want.omega), abs=1e-12), (nominal, got, want)
+        if skipped:
+            assert got.status == "free" and got.closest == pytest.approx(h_lb, abs=1e-12), (nominal, got)
+            assert got.closest < want.closest - 0.05, (got, want)
+        else:
+            assert got.closest == pytest.approx(want.closest, abs=1e-9)
+    # a wall row that binds the nominal command: the whole QP, the neighbour's rows included
+    near_wall = (-0.62, 0.0, math.pi)   # facing the wall x = -0.8, its rear corners 0.01 m inside the margin band
+    nb_far = Neighbour("r2", AMIGO, (0.2, 0.0, math.pi / 2), 0.03)
+    for nominal in ((0.1, 0.0), (0.1, 0.05)):
+        want = reference.filter_command(AMIGO, near_wall, unc, nominal, [nb_far], REGION, lab_limits, keep_right=False)
+        got = filter_command(AMIGO, near_wall, unc, nominal, [nb_far], REGION, lab_limits, keep_right=False)
+        assert want.status in ("filtered", "stopped"), want
+        assert (got.status, got.active) == (want.status, want.active) and got.closest == pytest.approx(want.closest, abs=1e-9)
+        assert (got.v, got.omega) == pytest.approx((want.v, want.omega), abs=1e-9)
 
 
 @settings(max_examples=100, deadline=None)
