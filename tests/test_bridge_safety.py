@@ -440,3 +440,29 @@ def test_speed_is_capped_so_a_dead_planner_leaves_the_robot_still_in_time():
     assert ctl.decide(T0 + 1).v == pytest.approx(0.5 * margin)
     with pytest.raises(Exception, match="stop_bound"):
         parse_lab({"bridge": {"stop_bound": 0.7}})
+
+
+def test_the_target_area_test_from_the_edge_lines_answers_as_shapely_does(ctl):
+    """BridgeController._covers (the region's edge lines, shapely only within µm of an edge)
+    against target_area.covers for points everywhere, on the edges and µm either side of them."""
+    import random
+
+    import shapely
+
+    rnd = random.Random(16)
+    region = ctl.region
+    xmin, ymin, xmax, ymax = region.bounds
+    points = [(rnd.uniform(xmin - 0.1, xmax + 0.1), rnd.uniform(ymin - 0.1, ymax + 0.1)) for _ in range(2000)]
+    area = region.shrunk(0.032)
+    ring = list(area.exterior.coords)
+    for (ax, ay), (bx, by) in zip(ring, ring[1:]):
+        nx, ny = by - ay, ax - bx
+        norm = math.hypot(nx, ny)
+        for _ in range(50):   # on each edge of Ω ⊖ disk(r), and 0.5, 1, 1.5, 3 µm off it either way
+            t = rnd.random()
+            for off in (0.0, 5e-7, -5e-7, 1e-6, -1e-6, 1.5e-6, -1.5e-6, 3e-6, -3e-6):
+                points.append((ax + t * (bx - ax) + off * nx / norm, ay + t * (by - ay) + off * ny / norm))
+    got = [ctl._covers(x, y) for x, y in points]
+    want = [bool(ctl.target_area.covers(shapely.Point(x, y))) for x, y in points]
+    assert got == want
+    assert 0 < sum(got) < len(got)

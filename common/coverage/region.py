@@ -90,13 +90,19 @@ class Region:
         """True when the point lies in Ω (boundary included, within tolerance metres)."""
         return self.signed_distance(point) >= -tolerance
 
+    @cached_property
+    def edge_lines(self) -> tuple[tuple[float, float, float], ...]:
+        """halfplanes as plain floats (n_x, n_y, c_k): one point against a handful of edges is
+        cheaper in Python than as arrays (a bridge asks per pose)."""
+        normals, offsets = self.halfplanes
+        return tuple((float(n[0]), float(n[1]), float(c)) for n, c in zip(normals, offsets))
+
     def signed_distance(self, point: Sequence[float]) -> float:
         """Distance from the point to ∂Ω, positive inside, negative outside (m)."""
         x, y = float(point[0]), float(point[1])
-        normals, offsets = self.halfplanes
-        inside_margin = offsets - normals @ np.array([x, y])
-        if (inside_margin >= 0).all():
-            return float(inside_margin.min())
+        inside_margin = min([c - (nx * x + ny * y) for nx, ny, c in self.edge_lines])
+        if inside_margin >= 0:
+            return inside_margin
         return -float(self.polygon.exterior.distance(shapely.Point(x, y)))
 
     @cached_property

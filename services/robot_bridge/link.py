@@ -23,7 +23,9 @@ close() on a normal interpreter exit.
 from __future__ import annotations
 
 import atexit
+import fcntl
 import math
+import os
 import threading
 import time
 from dataclasses import replace
@@ -97,6 +99,7 @@ class AmigoLink:
         self._log = log or (lambda msg: None)
 
         self._ser = None                 # serial.Serial while a port is open
+        self._nonblocking = False        # its descriptor is O_NONBLOCK: writes go straight to os.write
         self._baud = baud
         self._write_lock = threading.RLock()   # also guards _setpoint_packets
         self._state_lock = threading.Lock()
@@ -149,10 +152,10 @@ class AmigoLink:
         for name, value in (("v", v), ("omega", omega)):
             if not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"{name}: {value!r} is not a finite number")
-        cmd = self._encode(float(v), float(omega))
-        if not self._up:
-            return replace(cmd, sent=False)
-        return replace(cmd, sent=self._send_setpoint(cmd.packets))
+        cmd = self._encode(float(v), float(omega))   # sent=True
+        if self._up and self._send_setpoint(cmd.packets):
+            return cmd
+        return replace(cmd, sent=False)
 
     def stop(self) -> None:
         """Zero velocity with the robot's normal deceleration (as ARIA's stop(): VEL 0, RVEL 0)."""
@@ -279,6 +282,7 @@ class AmigoLink:
         except (serial.SerialException, OSError, ValueError) as exc:
             raise LinkError(f"{self.port}: cannot open the port ({exc})") from exc
         self._ser = ser
+        self._nonblocking = bool(fcntl.fcntl(ser.fd, fcntl.F_GETFL) & os.O_NONBLOCK)
         self._baud = self.start_baud
         try:
             ser.reset_input_buffer()   # bytes queued before we opened belong to an older session
@@ -315,7 +319,18 @@ class AmigoLink:
             return False
         with self._write_lock:
             try:
-                ser.write(data)
+                # the port is non-blocking (pyserial opens it so): one os.write takes a command
+                # whole into the kernel's buffer; pyserial's write adds a select() and its timeout
+                # objects per call, and is only needed for what a full buffer leaves
+                n = os.write(ser.fd, data) if self._nonblocking else 0
+                if n < len(data):
+                    ser.write(data[n:])
+            except BlockingIOError:    # the buffer is full: pyserial waits up to its write_timeout
+                try:
+                    ser.write(data)
+                except Exception as exc:
+                    self._log(f"{self.port}: write failed: {exc}")
+                    return False
             except Exception as exc:   # port gone or stuck: the reader notices and reconnects
                 self._log(f"{self.port}: write failed: {exc}")
                 return False

@@ -66,6 +66,8 @@ class BridgeController:
         self.target_area = region.shrunk(uncertainty).buffer(1e-6) if region is not None else None
         if self.target_area is not None:
             shapely.prepare(self.target_area)  # one covers() per command
+        r = max(0.0, uncertainty)
+        self._area_lines = None if region is None else tuple((nx, ny, c - r) for nx, ny, c in region.edge_lines)
         self.settings = settings
         self.arrival_tolerance = arrival_tolerance
         # the robot's decelerations (m/s², rad/s²): the law's speed is capped so it can stop on
@@ -243,8 +245,21 @@ class BridgeController:
     def _in_target_area(self, target: Target) -> bool:
         known = self._target_in_area
         if known is None or known[0] is not target:
-            known = self._target_in_area = (target, bool(self.target_area.covers(shapely.Point(target.x, target.y))))
+            known = self._target_in_area = (target, self._covers(target.x, target.y))
         return known[1]
+
+    def _covers(self, x: float, y: float) -> bool:
+        """target_area.covers((x, y)): Ω ⊖ disk(r) is the intersection of Ω's edge half-planes
+        moved in by r (Region.shrunk), grown by 1e-6 m; a point well inside or well outside
+        all of them is answered from the lines, only one within a few µm of an edge by shapely
+        (a shapely Point and covers() cost some 10 µs, a new target comes every planner period)."""
+        if self._area_lines is not None:
+            slack = min([c - (nx * x + ny * y) for nx, ny, c in self._area_lines])
+            if slack > 1e-9:
+                return True
+            if slack < -2e-6:
+                return False
+        return bool(self.target_area.covers(shapely.Point(x, y)))
 
     def _pose_target(self, target: Target, pose: tuple[float, float, float]) -> tuple[float, float, str]:
         """(v, ω, reason "drive" | "turn" | "arrived") towards a pose target (feedback.pose_target_law),
