@@ -155,18 +155,34 @@ def _lower(h: np.ndarray, half: bool, period: float, decel: float, h_min: float)
 _HALFPLANES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
-def _region_table(region: Region) -> tuple[np.ndarray, np.ndarray, complex, float]:
-    """Once per region: Ω's outward unit normals as complex numbers (m,), their offsets (m,),
-    a point c inside (the vertices' mean) and its distance from the nearest edge line (m), so
-    that every point q has every edge at least that − |q − c| away."""
+def _region_table(region: Region) -> tuple[tuple[tuple[complex, float], ...], complex, float]:
+    """Once per region: Ω's edges as (outward unit normal as a complex number, offset m), a
+    point c inside (the vertices' mean) and its distance from the nearest edge line (m), so
+    that every point q has every edge at least that − |q − c| away. Plain Python numbers: a
+    handful of edges and corners cost less so than as arrays, most of all on a bridge's
+    path between frames, where numpy's dispatch runs on cold caches."""
     t = _HALFPLANES.get(region)
     if t is None:
         normals, offsets = region.halfplanes
         nc = normals[:, 0] + 1j * normals[:, 1]
-        nc.setflags(write=False)
         cx, cy = (float(v) for v in region.vertices.mean(axis=0))
-        t = _HALFPLANES[region] = (nc, offsets, complex(cx, cy), float((offsets - normals @ (cx, cy)).min()))
+        t = _HALFPLANES[region] = (tuple(zip(nc.tolist(), offsets.tolist())), complex(cx, cy),
+                                   float((offsets - normals @ (cx, cy)).min()))
     return t
+
+
+def _lower_one(h: float, half: bool, period: float, decel: float) -> float:
+    """_lower for one float h: the same operations in the same order (tests/test_bodies.py
+    compares the guard with its reference)."""
+    td = period * decel
+    s = (h if h > 0.0 else 0.0) * (decel if half else 2.0 * decel)
+    s = td - math.sqrt(s + td * td)
+    s = s if s < -CREEP else -CREEP
+    if h < 0:
+        x = h * 0.5 + CREEP_BAND if half else h + CREEP_BAND
+        ramp, deep = x * (-CREEP / CREEP_BAND), x / (-2.0 * period)
+        s = max(ramp, deep) if CREEP / CREEP_BAND <= 1.0 / (2.0 * period) else min(ramp, deep)
+    return s
 
 
 def _padded(body: Body, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -250,6 +266,19 @@ def _table(neighbours: Sequence[Neighbour], reach: float, uncertainty: float, ma
     return _Table(c[:, 0], c[:, 1], t[:, 4], t[:, 5], t[:, 6], b0 if same else None)
 
 
+_CONJUGATES: dict[int, tuple[Body, tuple[complex, ...]]] = {}
+
+
+def _corner_conjugates(body: Body) -> tuple[complex, ...]:
+    """body.outline's conjugated vertices as Python complex numbers, once per body."""
+    hit = _CONJUGATES.get(id(body))
+    if hit is None or hit[0] is not body:
+        if len(_CONJUGATES) > 256:
+            _CONJUGATES.clear()
+        hit = _CONJUGATES[id(body)] = (body, tuple(body.outline[1].tolist()))
+    return hit[1]
+
+
 # per body and batch size: arrays repeated once per row of a batch, so that numpy's operations on
 # them run over one flat array (over a short row at a time, a broadcast costs twice as much)
 _TILES: dict[tuple[int, str, int, int], tuple[Body, object]] = {}
@@ -263,8 +292,6 @@ def _tiled(body: Body, kind: str, k: int, rows: int):
             _TILES.clear()
         if kind == "vertices":      # the footprint padded to k vertices, once per row: (rows·k,) complex
             t = np.tile(_padded(body, k)[0], rows)
-        elif kind == "conjugates":  # their conjugates
-            t = np.tile(_padded(body, k)[1], rows)
         else:                       # a rectangle's (x_min, y_min), (x_max, y_max) per corner: (rows, 2k) floats
             x0, x1, y0, y1 = body.box
             t = (np.tile([x0, y0], (rows, k)), np.tile([x1, y1], (rows, k)))
@@ -369,26 +396,36 @@ def filter_command(body: Body, pose: Sequence[float], uncertainty: float, nomina
         max(0.0, 2.0 * reachable_gap(abs(v_c) + abs(max(-w_max, min(w_max, w_d))) * reach, T, dec)) + 1e-9
 
     if region is not None:
-        nc, offsets, centre, inradius = _region_table(region)
-        # every corner is at most `reach` nearer to an edge than the robot point: first without
-        # arrays (far from every wall, the usual case in a large room), then edge by edge
-        if inradius - abs(q - centre) - (uncertainty + margin) - reach < h_far:
-            gap = offsets - (nc * q.conjugate()).real - (uncertainty + margin)   # per edge, at the robot point
-            if float(np.minimum.reduce(gap)) - reach < h_far:
-                k_own = len(own_v)
-                nbr = (nc * back).repeat(k_own)              # edge normals in the body frame, once per corner
-                w = nbr * _tiled(body, "conjugates", k_own, len(nc))   # (edges·corners,): Re = n·c, Im = r_ω
-                h = gap.repeat(k_own) - w.real
-                h_min = float(np.minimum.reduce(h))
+        edges, centre, inradius = _region_table(region)
+        # every corner is at most `reach` nearer to an edge than the robot point: first from the
+        # centre alone (far from every wall, the usual case in a large room), then edge by edge,
+        # in plain Python (a few edges times a few corners)
+        um = uncertainty + margin
+        if inradius - abs(q - centre) - um - reach < h_far:
+            qc = q.conjugate()
+            gaps = [(n, off - (n * qc).real - um) for n, off in edges]   # per edge, at the robot point
+            if min([g for _n, g in gaps]) - reach < h_far:
+                corners = _corner_conjugates(body)
+                hs: list[float] = []
+                rs: list[complex] = []
+                for n, g in gaps:
+                    nb_ = n * back                           # the edge normal in the body frame
+                    for cc in corners:
+                        w_ = nb_ * cc                        # Re = n·c, Im = r_ω
+                        hs.append(g - w_.real)
+                        rs.append(complex(-nb_.real, -w_.imag))   # n·ċ ≤ σ  ⇔  −n·ċ ≥ −σ
+                h_min = min(hs)
                 if h_min < h_far:                            # some corner is within reach of a wall
-                    lo = _lower(h, False, T, dec, h_min)
-                    r = np.empty(h.shape, dtype=complex)     # n·ċ ≤ σ  ⇔  −n·ċ ≥ −σ
-                    r.real = -nbr.real
-                    r.imag = -w.imag
-                    # a row binds only if some command in the box could break it
-                    binds = np.abs(r.real) * v_max + np.abs(r.imag) * w_max + lo > 0
-                    rows.append(r[binds])
-                    lower.append(lo[binds])
+                    keep_r: list[complex] = []
+                    keep_lo: list[float] = []
+                    for h_, r_ in zip(hs, rs):
+                        lo_ = _lower_one(h_, False, T, dec)
+                        # a row binds only if some command in the box could break it
+                        if abs(r_.real) * v_max + abs(r_.imag) * w_max + lo_ > 0:
+                            keep_r.append(r_)
+                            keep_lo.append(lo_)
+                    rows.append(np.array(keep_r, dtype=complex))
+                    lower.append(np.array(keep_lo, dtype=float))
                     closest = h_min
 
     if neighbours:
