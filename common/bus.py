@@ -264,7 +264,7 @@ class TypedSubscriber(Generic[M]):
     def __init__(self, session: zenoh.Session, key: str, model: type[M] | None,
                  callback: Callable[[M, str], None], *, logger: logging.Logger | None = None,
                  max_bytes: int = MAX_PAYLOAD_BYTES, gate: SampleGate | None = None,
-                 skip_keys: Iterable[str] = (), direct: bool = False) -> None:
+                 skip_keys: Iterable[str] = ()) -> None:
         self.key = key
         # skip_keys: keys under `key` whose samples another subscriber of this session takes (a
         # bridge's own pose under its guard's robot/*/pose): left alone before anything is
@@ -282,12 +282,7 @@ class TypedSubscriber(Generic[M]):
         self.drops = DropCounter(logger or log, f"subscriber {key}")
         self._callback = callback
         self._max_bytes = max_bytes
-        # direct: the callback runs on Zenoh's network thread that received the sample, not on
-        # a Python thread of its own that Zenoh wakes for every sample (zenoh-python's default):
-        # one wake-up, and one wait for a core, fewer per message. Only for short callbacks
-        # that never block (a bridge's pose path); the thread delivers nothing else meanwhile
-        handler = zenoh.handlers.Callback(self._on_sample, indirect=False) if direct else self._on_sample
-        self._sub = session.declare_subscriber(key, handler)
+        self._sub = session.declare_subscriber(key, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # Runs on Zenoh's callback thread: nothing may escape from here.

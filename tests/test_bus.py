@@ -9,7 +9,6 @@ import signal
 import sys
 import threading
 import time
-from pathlib import Path
 
 import pytest
 import zenoh
@@ -213,31 +212,6 @@ def test_skipped_keys_go_to_the_other_subscriber_only_and_are_never_decoded(two_
     time.sleep(0.1)
     assert own == list(range(5)) and others == [("r2", i) for i in range(5)]
     assert guard.received == 5 and guard.drops.total == 0
-
-
-def test_a_direct_subscriber_runs_on_zenohs_network_thread_and_the_others_on_their_own(two_buses):
-    # a bridge's pose path: no Python thread of its own to wake per sample (docs/benchmarks.md,
-    # Control-path latency, fifth round); every other subscriber keeps zenoh-python's default
-    a, b = two_buses
-    threads: dict[str, list[str]] = {"direct": [], "default": []}
-
-    def on(kind):
-        def cb(m, k):
-            threads[kind].append(Path(f"/proc/self/task/{threading.get_native_id()}/comm").read_text().strip())
-        return cb
-    direct = b.subscribe(pose_key(a.lab, "r1"), RobotPose, on("direct"), direct=True)
-    b.subscribe(pose_key(a.lab, "r2"), RobotPose, on("default"))
-    p1, p2 = a.publisher(pose_key(a.lab, "r1"), RobotPose), a.publisher(pose_key(a.lab, "r2"), RobotPose)
-    assert wait_until(lambda: p1.matching and p2.matching)
-    for i in range(5):
-        p1.put(pose(i))
-        p1.put_raw(b"{not json")     # still judged and counted as ever
-        p2.put(pose(i, robot="r2"))
-    assert wait_until(lambda: len(threads["direct"]) == 5 and len(threads["default"]) == 5)
-    assert direct.received == 5 and direct.drops.counts["not_json"] == 5
-    # Zenoh's receiving threads are named rx-<n>; zenoh-python's callback threads are Python's
-    assert all(t.startswith("rx-") for t in threads["direct"]), threads
-    assert not any(t.startswith("rx-") for t in threads["default"]), threads
 
 
 def test_the_control_path_travels_in_its_own_priority_lanes_through_the_router(two_buses):

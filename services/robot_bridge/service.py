@@ -292,7 +292,7 @@ def run(args) -> int:
                                          ("teleop", teleop_key(lab.name, robot.id), TeleopCommand, bridge.on_teleop)):
                 # the e-stop on its own session: never queued behind a pose or target flood
                 bus = svc.safety_bus() if name == "estop" else svc.bus
-                sub = bus.subscribe(key, model, cb, gate=gates[name], direct=name == "pose")
+                sub = bus.subscribe(key, model, cb, gate=gates[name])
                 svc.add_counters(lambda s=sub, n=name: {f"{n}_{k}": v for k, v in s.counters().items()})
             if bridge.guard is not None:
                 # the other robots' poses, for the collision guard, gated per robot as our own
@@ -301,14 +301,13 @@ def run(args) -> int:
                                                keys=[pose_key(lab.name, r.id) for r in lab.robots])
                 sub = svc.bus.subscribe(all_robots_key(lab.name, "pose"), RobotPose, bridge.guard.on_pose,
                                         gate=neighbour_gate,
-                                        skip_keys=[pose_key(lab.name, robot.id)],  # ours: on_pose has it
-                                        direct=True)
+                                        skip_keys=[pose_key(lab.name, robot.id)])  # ours: on_pose has it
                 svc.add_counters(lambda: {f"neighbour_pose_{k}": v for k, v in sub.counters().items()})
                 # the other bridges' commands: which neighbours are held (a parked robot makes way
                 # for one pinned against it, BridgeGuard.apply), gated per robot as the poses
                 cmd_gate = KeyedRateGate(0.1 / lab.tracker.fps, burst=64, keys=[cmd_key(lab.name, r.id) for r in lab.robots])
                 cmd_sub = svc.bus.subscribe(all_robots_key(lab.name, "cmd"), WheelCommand, bridge.guard.on_command,
-                                            gate=cmd_gate, skip_keys=[cmd_key(lab.name, robot.id)], direct=True)
+                                            gate=cmd_gate, skip_keys=[cmd_key(lab.name, robot.id)])
                 svc.add_counters(lambda: {f"neighbour_cmd_{k}": v for k, v in cmd_sub.counters().items()})
             svc.run_periodic(lab.bridge.period, lambda _k: bridge.tick())
         finally:
