@@ -407,3 +407,40 @@ def test_robot_drive_stops_and_closes_on_sigterm(emulate_process):
     res = subprocess.run([COVFLEET, "robot", "info", "--port", port, "-v"], capture_output=True, text=True,
                          timeout=30)
     assert res.returncode == 0 and "still open" not in res.stderr    # it had sent CLOSE
+
+
+def test_a_bridges_cmd_records_are_in_the_order_its_robot_got_the_commands(robot, link):
+    """Two threads act at once (the pose callback and the e-stop or tick): the record of the one
+    that wrote first must not be put after the other's. Here the first command's record is slow
+    to go out (a loaded machine) while an e-stop arrives: the last record must say `estop`, as
+    the last bytes the robot got were the e-stop's."""
+    import logging
+
+    from common.files.lab import parse_lab
+    from common.coverage.region import CHAPTER_REGION_VERTICES
+    from common.wire.messages import EStop
+    from services.robot_bridge.service import Bridge
+
+    lab = parse_lab({"region": {"vertices": CHAPTER_REGION_VERTICES}, "bridge": {"collision_guard": False},
+                     "robots": [{"id": "r1", "marker": 10}]})
+    link.connect()
+    records: list[str] = []
+    engage = threading.Thread(target=lambda: bridge.on_estop(
+        EStop(stamp=time.time_ns(), engaged=True, reason="test", source="test"), ""))
+
+    def publish_cmd(cmd) -> None:
+        if not records and not engage.is_alive() and cmd.reason != "estop":
+            engage.start()       # the e-stop comes while this record is on its way
+            time.sleep(0.3)
+        records.append(cmd.reason)
+
+    bridge = Bridge(lab, "r1", link=link, publish_cmd=publish_cmd, publish_state=lambda s: None,
+                    log=logging.getLogger("test"))
+    t0 = time.monotonic()
+    bridge.act()                 # no pose yet: a zero command, "no_pose"
+    engage.join(5)
+    assert records == ["no_pose", "estop"], records
+    # the robot got the first command's zero before the e-stop (the emulator reads the pty on its own)
+    assert wait_until(lambda: Cmd.E_STOP in [cmd for _, cmd, _ in robot.commands_since(t0)], 3.0)
+    got = [cmd for _, cmd, _ in robot.commands_since(t0) if cmd in MOTION_CMDS + (Cmd.E_STOP,)]
+    assert got.index(Cmd.VEL) < got.index(Cmd.E_STOP), got

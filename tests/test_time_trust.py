@@ -518,7 +518,10 @@ def test_estop_engage_under_a_flood_of_releases_on_the_estop_key(lab):
         assert max(delays.values()) <= 0.3, delays
         time.sleep(0.3)  # the last of the flood delivered and counted
         for r in ids(lab):
-            released = [c.reason for _, c in watch.cmds_since(r, first[r], t_end) if c.reason != "estop"]
+            # a release is a command decided without the e-stop winning; a zero record of the
+            # serial link's loss or reconnect (the flood starves the machine) is none
+            released = [(c.reason, c.v, c.omega) for _, c in watch.cmds_since(r, first[r], t_end)
+                        if c.reason not in ("estop", "link_lost", "connect") or c.v or c.omega]
             assert not released, f"{r} released by the replayed flood: {released[:5]}"
             after = status(lab, "bridge", r)
             d = {k: after.get(k, 0) - before[r].get(k, 0)

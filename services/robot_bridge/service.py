@@ -179,15 +179,18 @@ class Bridge:
             self.budget.spend(mono, self.cmd_bytes)
             self.last_sent_moving = moving and sent.sent
             self.last_act = mono
-        if not sent.sent:
-            # nothing reached the robot (link down): report that, never a motion that was not sent
-            self.counters["commands_not_sent"] += 1
-            decision = DriveDecision(0.0, 0.0, "link_lost", decision.pose_stamp, decision.target_seq)
-            sent = replace(sent, v=0.0, omega=0.0, left=0.0, right=0.0)
-        else:
-            self.counters["commands"] += 1
-        self.reasons[decision.reason] = self.reasons.get(decision.reason, 0) + 1
-        self._publish(decision, sent.left, sent.right, v=sent.v, omega=sent.omega)
+            if not sent.sent:
+                # nothing reached the robot (link down): report that, never a motion that was not sent
+                self.counters["commands_not_sent"] += 1
+                decision = DriveDecision(0.0, 0.0, "link_lost", decision.pose_stamp, decision.target_seq)
+                sent = replace(sent, v=0.0, omega=0.0, left=0.0, right=0.0)
+            else:
+                self.counters["commands"] += 1
+            self.reasons[decision.reason] = self.reasons.get(decision.reason, 0) + 1
+            # under the lock: the pose callback's act and the tick's act race, and a record put
+            # after the lock was released could follow a later command's (a "drive" record after
+            # the "estop" the robot got last); the cmd stream is in the order the robot got them
+            self._publish(decision, sent.left, sent.right, v=sent.v, omega=sent.omega)
 
     def _publish(self, d: DriveDecision, left: float, right: float, *, v: float | None = None,
                  omega: float | None = None) -> None:
