@@ -143,8 +143,11 @@ def test_interrupted_command_resumes_where_it_stopped(tmp_path):
     if not finished_early:
         proc.send_signal(signal.SIGINT)
     proc.communicate(timeout=120)
-    assert finished_early or proc.returncode == 130  # Ctrl-C: the CLI's interrupted status, no traceback
     before = read_table(table)
+    # on a loaded machine the other rows and the exit can beat the signal (seen in a full run:
+    # status 0); that is a finished run, judged as one below
+    finished_early = finished_early or (proc.returncode == 0 and len(before) == 6)
+    assert finished_early or proc.returncode == 130  # Ctrl-C: the CLI's interrupted status, no traceback
     assert 1 <= len(before) <= 6
     done = subprocess.run(cmd + ["--no-figure"], cwd=ROOT, capture_output=True, text=True, timeout=180)
     assert done.returncode == 0, done.stderr
