@@ -207,6 +207,34 @@ def test_one_pass_uniform_integrals_equal_the_per_piece_references(agents, schem
     assert np.allclose(flux, quadrature, rtol=0, atol=1e-9), np.abs(flux - quadrature).max()
 
 
+@SETTINGS
+@given(disk_team(min_n=2, max_n=6))
+def test_branch_data_from_the_rows_frames_equals_the_recovered_one(agents):
+    """_python_rows leaves each AWGV branch row's frame (ex, c, a, b) on the constraints, and
+    _branch_data reads it: the same pieces, ex and c, and a, b, τ, sinh τ within rounding of
+    what it recovers from the rows' α, β, γ and the positions without that table."""
+    from dataclasses import replace
+
+    from common.coverage.disk import envelope as geo
+    from common.coverage.disk.cells import _arrays, _solve_small
+
+    q, R, r = _arrays(agents)
+    cells = _solve_small("awgv", REGION, q, R, r, R - r, R - r, 8, python=True)
+    if cells is None:  # coincident agents: the general path's rules, no Python rows
+        d = np.hypot(*(q[:, None] - q[None, :]).transpose(2, 0, 1)) + np.eye(len(q))
+        assert d.min() < 1e-9
+        return
+    p = cells.pieces
+    assert getattr(p.constraints, "_branch_rows", None) is not None
+    bare = geo.PolarPieces(p.owner, p.psi0, p.psi1, p.hi, p.lo, replace(p.constraints))  # (no table)
+    assert getattr(bare.constraints, "_branch_rows", None) is None
+    fast, ref = geo._branch_data(p, q), geo._branch_data(bare, q)
+    assert np.array_equal(fast[0], ref[0])
+    for x, y in zip(fast[1:], ref[1:]):
+        assert np.allclose(x, y, rtol=1e-12, atol=1e-15)
+    assert np.array_equal(fast[1], ref[1]) and np.array_equal(fast[4], ref[4])  # ex, c: the same operations
+
+
 def _check_branch_vertices(agents) -> int:
     """The AWGV cells' upper-chain vertices on hyperbola pieces against the true branches,
     recomputed here from the agents alone (not from envelope's frames or formulas): the pair's

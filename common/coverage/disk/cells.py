@@ -30,6 +30,7 @@ them (DiskCells.masses and common.coverage.laws integrate on the exact curves).
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import Sequence
@@ -161,16 +162,24 @@ class DiskCells:
 def _arrays(agents: Sequence[Agent]):
     """Positions (n, 2), radii and uncertainties (n,), validated: a bad agent raises
     ValueError naming the agent, the field and the value."""
-    try:  # one table for the usual, valid team; anything odd is checked field by field below
-        table = np.array([(*a.position, a.sensing_radius, a.uncertainty) for a in agents], float)
-    except (TypeError, ValueError):
+    n = len(agents)
+    try:  # one buffer for the usual, valid team (views of it); anything odd is checked field by field below
+        flat: list = []
+        for a in agents:
+            x, y = a.position
+            flat += (x, y)
+        flat += [a.sensing_radius for a in agents]
+        flat += [a.uncertainty for a in agents]
+        # (struct packs a flat list of numbers ~4x cheaper than np.array converts a list of tuples)
+        table = np.frombuffer(bytearray(struct.pack(f"{4 * n}d", *flat)), float)
+    except (TypeError, ValueError, struct.error):
         table = None
-    # (a sum is finite only if every entry is: one reduction instead of isfinite + all; an
-    # overflowing sum of finite values just takes the field-by-field path, which accepts it)
-    if (table is not None and table.shape == (len(agents), 4) and len(agents)
-            and math.isfinite(np.add.reduce(table, axis=None))
-            and np.minimum.reduce(table[:, 2]) > 0 and np.minimum.reduce(table[:, 3]) >= 0):
-        return table[:, :2].copy(), table[:, 2].copy(), table[:, 3].copy()
+    if table is not None and n:
+        values = table.tolist()
+        # (a sum is finite only if every entry is; an overflowing sum of finite values just takes
+        # the field-by-field path, which accepts it)
+        if math.isfinite(sum(values)) and min(values[2 * n:3 * n]) > 0 and min(values[3 * n:]) >= 0:
+            return table[:2 * n].reshape(n, 2), table[2 * n:3 * n], table[3 * n:]
     try:
         q = np.array([a.position for a in agents], float).reshape(-1, 2)
         R = np.array([a.sensing_radius for a in agents], float)
@@ -328,7 +337,10 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     this is ~50 µs against ~130 µs for the ~45 numpy calls of the tables.
 
     Returns (constraints, rows (C, 3) α β γ in 1/m, row count per owner (n,), pairs i < j of
-    neighbours, empty (n,) bool), or None for coincident agents (the general path's rules)."""
+    neighbours, empty (n,) bool), or None for coincident agents (the general path's rules).
+    The constraints carry `_branch_rows` (C, 5): per AWGV branch row the pair's frame it was
+    computed from, ex (unit, q_j towards q_i), c = ‖q_i − q_j‖/2, a, b = √(c² − a²) (m; zeros on
+    other rows), which envelope._branch_data reads instead of recovering them from α, β, γ."""
     n = len(q)
     slack_rows = (offsets[None, :] - q @ normals.T).tolist()   # (n, m) m, + inside
     nx, ny = normals[:, 0].tolist(), normals[:, 1].tolist()
@@ -345,7 +357,9 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     pair_kind = geo.POWER if power else geo.HYPERBOLA
     own: list[int] = []
     low: list[bool] = []
-    abc: list[tuple[float, float, float]] = []
+    # per row α, β, γ, then the branch frame (ex x, ex y, c, a, b), flat: one conversion for
+    # all (numpy converts a list of tuples ~4x slower than struct packs a flat list)
+    abc: list[float] = []
     kind: list[int] = []
     oth: list[int] = []
     count: list[int] = []
@@ -360,8 +374,8 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
             if s < rad_i:
                 if abs(s) < _EPS_SLACK:
                     s = _EPS_SLACK
-                own.append(i), low.append(s < 0.0), abc.append((0.0, nx[k] / s, ny[k] / s))
-                kind.append(geo.EDGE), oth.append(k)
+                own.append(i), low.append(s < 0.0), kind.append(geo.EDGE), oth.append(k)
+                abc += (0.0, nx[k] / s, ny[k] / s, 0.0, 0.0, 0.0, 0.0, 0.0)
         for _ in range(n - 1):
             j = order[at][1]
             dx, dy, d = dxs[at], dys[at], dist[at]
@@ -375,8 +389,8 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
                     ps = _EPS_SLACK
                 if close and ps < rad_i:
                     scale = d * ps
-                    own.append(i), low.append(ps < 0.0), abc.append((0.0, dx / scale, dy / scale))
-                    kind.append(pair_kind), oth.append(j)
+                    own.append(i), low.append(ps < 0.0), kind.append(pair_kind), oth.append(j)
+                    abc += (0.0, dx / scale, dy / scale, 0.0, 0.0, 0.0, 0.0, 0.0)
                 continue
             c = 0.5 * d
             a = 0.5 * (rl[i] + rl[j] - Rgl[i] + Rgl[j])   # awgv_semi_axis, same order
@@ -387,19 +401,28 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
                 continue
             if close and c - a < rad_i:
                 scale = 0.5 / p
-                own.append(i), low.append(False), abc.append((a * (2.0 * scale), dx * scale, dy * scale))
-                kind.append(pair_kind), oth.append(j)
+                own.append(i), low.append(False), kind.append(pair_kind), oth.append(j)
+                # (ex = (q_i − q_j)/‖q_i − q_j‖: the negations are exact, so these equal the
+                # reference's (q_i − q_j)/hypot; a and b are the exact ones, not α/β-recovered)
+                abc += (a * (2.0 * scale), dx * scale, dy * scale, -dx / d, -dy / d, c, a, math.sqrt(p))
         if empty[i]:   # (an empty cell has no rows, not even its disk)
-            del own[start:], low[start:], abc[start:], kind[start:], oth[start:]
+            del own[start:], low[start:], abc[8 * start:], kind[start:], oth[start:]
         else:
-            own.append(i), low.append(False), abc.append((1.0 / rad_i, 0.0, 0.0))
-            kind.append(geo.DISK), oth.append(-1)
+            own.append(i), low.append(False), kind.append(geo.DISK), oth.append(-1)
+            abc += (1.0 / rad_i, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         count.append(len(own) - start)
-    rows = np.array(abc, float).reshape(-1, 3)
+    C = len(own)
+    table = np.frombuffer(bytearray(struct.pack(f"{8 * C}d", *abc)), float).reshape(C, 8)
+    rows = table[:, :3]
     fields = rows.T.copy()   # (contiguous fields for the laws' gathers)
-    cons = geo.PolarConstraints(np.array(own, np.int64), np.array(low, bool), fields[0], fields[1], fields[2],
-                                np.array(kind, np.int64), np.array(oth, np.int64))
-    return (cons, rows, np.array(count, np.int64), (np.array(pi, np.int64), np.array(pj, np.int64)),
+    ints = np.frombuffer(bytearray(struct.pack(f"{3 * C + n + 2 * len(pi)}q", *own, *kind, *oth, *count, *pi, *pj)),
+                         np.int64)
+    cons = geo.PolarConstraints(ints[:C], np.frombuffer(bytearray(bytes(low)), bool), fields[0], fields[1],
+                                fields[2], ints[C:2 * C], ints[2 * C:3 * C])
+    if not power:
+        cons._branch_rows = table[:, 3:]  # type: ignore[attr-defined]
+    counts = ints[3 * C:3 * C + n]
+    return (cons, rows, counts, (ints[3 * C + n:3 * C + n + len(pi)], ints[3 * C + n + len(pi):]),
             np.array(empty, bool))
 
 
