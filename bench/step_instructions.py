@@ -19,6 +19,7 @@ prints numbers, not a test.
 from __future__ import annotations
 
 import glob
+import inspect
 import os
 import shutil
 import subprocess
@@ -68,6 +69,9 @@ def _child_stages(root: str, scheme: str, n: int, steps: int) -> None:
     pieces, unc = cells.pieces, (cells.uncertainty if scheme == "awgv" else None)
     u = np.asarray(law.disk_state(scheme, region, agents).u)
 
+    # (as _solve_small calls it, where the tree's envelope knows every owner has its disk row)
+    floored = {"floored": True} if "floored" in inspect.signature(geo._dense_envelope).parameters else {}
+
     def integrals():
         for name in ("_uniform", "_frames", "_branch"):
             pieces.__dict__.pop(name, None)
@@ -79,7 +83,7 @@ def _child_stages(root: str, scheme: str, n: int, steps: int) -> None:
 
     calls = [lambda: C._arrays(agents),
              lambda: C._python_rows(scheme, normals, offsets, qq, RR, rr, Rg, Rg.copy()),
-             lambda: geo._dense_envelope(cons, n, 8, count, start, K, rows),
+             lambda: geo._dense_envelope(cons, n, 8, count, start, K, rows, **floored),
              lambda: C.disk_cells(scheme, region, agents, limited=True, samples=8),
              integrals, vertices, lambda: geo.pieces_to_rings(pieces, cells.positions, n),
              lambda: constrain_step(region, agents, u, 0.05), lambda: law.disk_state(scheme, region, agents),

@@ -454,7 +454,7 @@ def _solve_small(scheme, region, q, R, r, Rg, radius, samples, python: bool | No
         if K > geo._DENSE_ROWS:
             return None
         if len(rows):
-            pieces = geo._dense_envelope(cons, n, samples, row_count, row_count.cumsum() - row_count, K, rows)
+            pieces = geo._dense_envelope(cons, n, samples, row_count, row_count.cumsum() - row_count, K, rows, True)
         else:
             pieces = geo.polar_envelope(cons, n, samples)
         return DiskCells(scheme, True, q, radius, pieces, pairs, empty, r)
@@ -523,7 +523,7 @@ def _solve_small(scheme, region, q, R, r, Rg, radius, samples, python: bool | No
     cons = geo.PolarConstraints(ii, lower[ii, jj], abc[0], abc[1], abc[2], kind_col[jj], other_tab[ii, jj])
     row_start = row_count.cumsum() - row_count
     if len(ii):
-        pieces = geo._dense_envelope(cons, n, samples, row_count, row_start, K, rows)
+        pieces = geo._dense_envelope(cons, n, samples, row_count, row_start, K, rows, True)
     else:
         pieces = geo.polar_envelope(cons, n, samples)
     up = close & upper

@@ -319,7 +319,7 @@ def _piece_keys(n: int, K: int, samples: int, cuts: int):
 
 
 def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.ndarray, row_start: np.ndarray,
-                    K: int, rows: np.ndarray | None = None) -> PolarPieces:
+                    K: int, rows: np.ndarray | None = None, floored: bool = False) -> PolarPieces:
     """polar_envelope for a few agents with few rows: the same pieces from (n, K) tables (rows
     padded per agent) instead of flat segment bookkeeping, so a step costs a fixed few dozen numpy
     calls whatever the row counts.  Differences from the flat path, none in the result: every
@@ -327,7 +327,9 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     pairs with no crossing or with a padding row give harmless extra cuts), since extra cuts
     only split pieces that the merge below joins again (same rows, same even-angle bin) — unless
     they cut slivers of 4e-15 to 1e-12 rad (degenerate teams, see below): the flat path then.
-    rows: optionally cons' (α, β, γ) as one (C, 3) table (the caller's, saves two scatters)."""
+    rows: optionally cons' (α, β, γ) as one (C, 3) table (the caller's, saves two scatters).
+    floored: the caller knows every owner with rows has its disk row (α = 1/R > 0, β = γ = 0),
+    so without lower rows every ray of such an owner is feasible (w_hi ≥ 1/R > 0): no max."""
     owner = cons.owner
     col = np.arange(len(owner)) - row_start[owner]
     # padding rows: upper, w ≡ −1 < 1/R of the disk row every agent with rows has, so never active
@@ -386,12 +388,17 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
         feasible = (w_hi > _S_ZERO) & (w_lo > w_hi)
         hi_col = w_up.argmax(axis=1)   # first maximum: the lowest row, as the flat path
         lo_col = np.where(w_lo < np.inf, w_dn.argmin(axis=1), -1)
+        feasible &= wide
     else:  # no lower rows (the usual case): t_lo = 0 on every piece
-        w_hi = np.maximum.reduce(w, axis=1)
-        feasible = w_hi > _S_ZERO
         hi_col = w.argmax(axis=1)
         lo_col = None
-    feasible &= wide
+        if not floored:
+            feasible = np.maximum.reduce(w, axis=1) > _S_ZERO
+            feasible &= wide
+        elif np.minimum.reduce(row_count) > 0:
+            feasible = wide   # (every owner has rows, so its disk)
+        else:
+            feasible = wide & (row_count > 0)[:, None]
     # Merge neighbouring feasible pieces with the same rows inside one even-angle bin (as
     # _merge_pieces, on one integer key per piece: owner, bin, lo, hi).
     base_key, per_rad, bin_factor, owner_factor, K_ = _piece_keys(n, K, samples, ang.shape[1])
@@ -905,7 +912,8 @@ def piece_masses(pieces: PolarPieces, origins: np.ndarray, n: int, density, node
     if getattr(density, "is_uniform", False):
         cache = getattr(pieces, "_uniform", None)  # the laws' pass has the areas too
         area = cache[2][0] if cache is not None and cache[0] is origins else uniform_integrals(pieces, origins, n)[0]
-        return uniform_value(density) * area
+        value = uniform_value(density)
+        return area.copy() if value == 1.0 else value * area   # (the integrals are cached: a copy)
     x, wq = gauss_legendre(nodes)
     piece, v, wv, B, dB = upper_nodes(pieces, origins, nodes)
     if not getattr(density, "is_uniform", False):
@@ -1144,8 +1152,8 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     return cells
 
 
-_S_TURN_TOL = _scalar(1e-6)  # rad: a star ring's turns sum to 2π within this
 _STAR_MIN_TURN = 1e-7    # rad: consecutive ring vertices at least this far apart in angle about q_i
+_S_MIN_TURN = _scalar(_STAR_MIN_TURN)
 _STAR_MIN_RADIUS = 1e-6  # m: and at least this far from q_i, for a ring to be taken as simple unchecked
 
 
@@ -1158,8 +1166,9 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
 
     The vertices are pieces_to_cells' (so the coordinates equal its polygons' exactly).  The
     ring is known simple when, seen from q_i, every vertex is ≥ 1 µm away and the polar angle
-    strictly increases from vertex to vertex (by ≥ 1e-7 rad, far above the rounding of the
-    coordinates) through exactly one turn: each edge then lies inside its own wedge, so no
+    strictly increases from vertex to vertex (by 1e-7 to π − 1e-7 rad, far above the rounding
+    of the coordinates: the sine of each step, from the cross product) through exactly one turn
+    (the ring crosses the +x axis upwards once): each edge then lies inside its own wedge, so no
     two edges can meet except at a shared vertex (a valid polygon, of positive area)."""
     out: list = [[] for _ in range(n)]
     if len(pieces.owner) == 0:
@@ -1180,20 +1189,32 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     nxt[vfirst + vcount - 1] = vfirst  # each ring closes on its first vertex
     # as complex numbers z: z_next conj(z) = (x x' + y y') + i (x y' − y x'), the dot and cross
     relc = np.ascontiguousarray(rel).view(complex)[:, 0]
-    turns = relc.take(nxt)
-    turns *= relc.conj()
+    after = relc.take(nxt)
+    turns = after * relc.conj()
     cross = turns.imag
-    step = np.arctan2(cross, turns.real)
-    turn = np.add.reduceat(step, vfirst)
+    # a step turns by an angle in (1e-7, π − 1e-7) iff its sine cross / (|z| |z'|) is above 1e-7
+    # (sin 1e-7 = 1e-7 to 2e-22), no arctan2 (~180 instructions a vertex)
+    margin = cross - _S_MIN_TURN * np.abs(turns)
     radius = np.abs(relc)   # (hypot of the parts, as np.hypot)
-    if np.minimum.reduce(step) > _STAR_MIN_TURN and np.minimum.reduce(radius) > _STAR_MIN_RADIUS:
-        ok = np.abs(turn - _S_TWO_PI) < _S_TURN_TOL   # (every ring's steps and radii pass: the usual case)
+    # and with every step in (0, π) a ring turns once iff it crosses the +x axis upwards once
+    # (from y < 0 to y ≥ 0; the signs are exact): one crossing per ring in all (≥ 1 each)
+    up = relc.imag < _S_ZERO
+    up &= after.imag >= _S_ZERO
+    if (np.minimum.reduce(margin) > _S_ZERO and np.minimum.reduce(radius) > _STAR_MIN_RADIUS
+            and np.count_nonzero(up) == len(vfirst)):
+        ok = None   # (every ring passes: the usual case)
     else:
-        ok = np.minimum.reduceat(np.minimum(step - _STAR_MIN_TURN, radius - _STAR_MIN_RADIUS), vfirst) > 0
-        ok &= np.abs(turn - _S_TWO_PI) < _S_TURN_TOL
+        ok = np.minimum.reduceat(margin, vfirst) > 0
+        ok &= np.minimum.reduceat(radius, vfirst) > _STAR_MIN_RADIUS
+        ok &= np.add.reduceat(up, vfirst, dtype=np.int64) == 1
+        ok = ok.tolist()
     area = _S_HALF * np.add.reduceat(cross, vfirst)  # shoelace about q_i (translation-free)
-    for i, good, s, c, a in zip(owners.tolist(), ok.tolist(), vfirst.tolist(), vcount.tolist(), area.tolist()):
-        out[i] = (verts[s:s + c], a) if good else None
+    if ok is None:
+        for i, s, c, a in zip(owners.tolist(), vfirst.tolist(), vcount.tolist(), area.tolist()):
+            out[i] = (verts[s:s + c], a)
+    else:
+        for i, good, s, c, a in zip(owners.tolist(), ok, vfirst.tolist(), vcount.tolist(), area.tolist()):
+            out[i] = (verts[s:s + c], a) if good else None
     return out
 
 

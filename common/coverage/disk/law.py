@@ -118,7 +118,8 @@ def disk_law(cells: DiskCells, density: Density = UNIFORM, nodes: int = 5) -> np
         # constant φ: closed forms (arcs: R (sin ψ1 − sin ψ0, cos ψ0 − cos ψ1); branches:
         # envelope.branch_flux), with the masses' areas in the same pass
         r = cells.uncertainty if cells.scheme == "awgv" else None
-        return geo.uniform_value(density) * geo.uniform_integrals(p, q0, n, r)[1]
+        value, flux = geo.uniform_value(density), geo.uniform_integrals(p, q0, n, r)[1]
+        return flux.copy() if value == 1.0 else value * flux   # (the integrals are cached: a copy)
     kind = p.constraints.kind[p.hi]
     # Arc term: the sensing circle translates with q_i, so its normal speed is n·δ.
     idx, q, nds, _ = geo.boundary_nodes(p, q0, kind == geo.DISK, nodes)
@@ -158,15 +159,15 @@ def angular_samples(density: Density, agents: Sequence[Agent], base: int = 8) ->
     return int(min(256, max(2 * base, math.ceil(2 * math.pi * R / scale))))
 
 
-def _gains(agents: Sequence[Agent]) -> np.ndarray:
-    """α_i (n,) of the agents; a non-finite gain raises ValueError naming the agent."""
-    gains = np.array([a.gain for a in agents], float).reshape(-1)
-    if math.isfinite(gains.sum()):  # (one reduce: a NaN or inf anywhere makes the sum non-finite)
+def _gains(agents: Sequence[Agent]) -> list[float]:
+    """α_i of the agents as floats (a list: at small n cheaper than an array); a non-finite
+    gain raises ValueError naming the agent."""
+    gains = [float(a.gain) for a in agents]
+    if math.isfinite(sum(gains)):  # (a NaN or inf anywhere makes the sum non-finite)
         return gains
-    bad = ~np.isfinite(gains)
-    if bad.any():
-        k = int(np.argmax(bad))
-        raise ValueError(f"agent {agents[k].id!r}: gain must be finite, got {agents[k].gain!r}")
+    for a, g in zip(agents, gains):
+        if not math.isfinite(g):
+            raise ValueError(f"agent {a.id!r}: gain must be finite, got {a.gain!r}")
     return gains
 
 
@@ -182,7 +183,11 @@ def disk_state(scheme: DiskScheme, region: Region, agents: Sequence[Agent], dens
     limited = disk_cells(scheme, region, agents, limited=True, samples=samples)
     grad = disk_law(limited, density)
     mass = limited.masses(density)  # (constant φ: the areas from the laws' pass)
-    H = float(mass.sum())
+    H = float(np.add.reduce(mass))  # (mass.sum() is this, through a Python-level wrapper)
+    gains = _gains(agents)
+    # unit gains (the usual team): u is the law itself (x · 1.0 = x), no multiply; disk_law's
+    # array is its own (never cached)
+    u = grad if all(g == 1.0 for g in gains) else grad * np.array(gains)[:, None]
     full = LazyCells(lambda: disk_cells(scheme, region, agents, limited=False, samples=samples).polygons()) \
         if full_cells else None
     return CoverageState(
@@ -191,7 +196,7 @@ def disk_state(scheme: DiskScheme, region: Region, agents: Sequence[Agent], dens
         full_cells=full,
         common_region=None,
         cell_mass=mass,
-        u=grad * _gains(agents)[:, None] if n else np.zeros((0, 2)),
+        u=u if n else np.zeros((0, 2)),
         omega=np.zeros(n),
         H=H,
         Hr=coverage_ratio(H, region, density),
