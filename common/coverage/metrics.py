@@ -36,3 +36,11 @@ def area_efficiency(H: float, agents: Sequence[Agent], scheme: str) -> float:
     """H_a = 100 H / Σ_i |S_i^g| (percent; |S_i| when there is no uncertainty). 0 with no agents."""
     total = sum(sensed_area(a, scheme) for a in agents)
     return 100.0 * H / total if total > 0 else 0.0
+
+
+def disk_area_efficiency(H: float, radii: Sequence[float]) -> float:
+    """area_efficiency of a disk scheme from the sensed disks' radii ρ_i (m: R_i for power,
+    R_i − r_i for AWGV): 100 H / Σ_i π max(ρ_i, 0)², the same sum in the same order, without
+    reading the agents again."""
+    total = sum(math.pi * max(x, 0.0) ** 2 for x in radii)
+    return 100.0 * H / total if total > 0 else 0.0

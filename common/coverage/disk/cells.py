@@ -338,9 +338,10 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
 
     Returns (constraints, rows (C, 3) α β γ in 1/m, row count per owner (n,), pairs i < j of
     neighbours, empty (n,) bool), or None for coincident agents (the general path's rules).
-    The constraints carry `_branch_rows` (C, 5): per AWGV branch row the pair's frame it was
-    computed from, ex (unit, q_j towards q_i), c = ‖q_i − q_j‖/2, a, b = √(c² − a²) (m; zeros on
-    other rows), which envelope._branch_data reads instead of recovering them from α, β, γ."""
+    The constraints carry `_wave` (C,) β − iγ (1/m, a complex view: w = α + Re(wave e^{iψ}) in
+    two calls) and `_branch_rows` (C, 5): per AWGV branch row the pair's frame it was computed
+    from, ex (unit, q_j towards q_i), c = ‖q_i − q_j‖/2, a, b = √(c² − a²) (m; zeros on other
+    rows), which envelope._branch_data reads instead of recovering them from α, β, γ."""
     n = len(q)
     slack_rows = (offsets[None, :] - q @ normals.T).tolist()   # (n, m) m, + inside
     nx, ny = normals[:, 0].tolist(), normals[:, 1].tolist()
@@ -355,27 +356,26 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     R2 = [x * x for x in Rl]
     power = scheme == "power"
     pair_kind = geo.POWER if power else geo.HYPERBOLA
-    own: list[int] = []
-    low: list[bool] = []
-    # per row α, β, γ, then the branch frame (ex x, ex y, c, a, b), flat: one conversion for
-    # all (numpy converts a list of tuples ~4x slower than struct packs a flat list)
+    # per row owner, lower (0 / 1), kind, other, and α, β, γ, β, −γ, then the branch frame (ex x,
+    # ex y, c, a, b), flat: one conversion each (numpy converts a list of tuples ~4x slower than
+    # struct packs a flat list), one extend per row
+    ints: list[int] = []
     abc: list[float] = []
-    kind: list[int] = []
-    oth: list[int] = []
     count: list[int] = []
     pi: list[int] = []
     pj: list[int] = []
     empty = [x <= 0 for x in rad]
     at = 0  # index into order / dist
     for i in range(n):
-        start = len(own)
+        start = len(ints)
         rad_i = rad[i]
         for k, s in enumerate(slack_rows[i]):   # region edges n·x ≤ slack (as _solve_small)
             if s < rad_i:
                 if abs(s) < _EPS_SLACK:
                     s = _EPS_SLACK
-                own.append(i), low.append(s < 0.0), kind.append(geo.EDGE), oth.append(k)
-                abc += (0.0, nx[k] / s, ny[k] / s, 0.0, 0.0, 0.0, 0.0, 0.0)
+                ints += (i, s < 0.0, geo.EDGE, k)
+                bx, by = nx[k] / s, ny[k] / s
+                abc += (0.0, bx, by, bx, -by, 0.0, 0.0, 0.0, 0.0, 0.0)
         for _ in range(n - 1):
             j = order[at][1]
             dx, dy, d = dxs[at], dys[at], dist[at]
@@ -389,8 +389,9 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
                     ps = _EPS_SLACK
                 if close and ps < rad_i:
                     scale = d * ps
-                    own.append(i), low.append(ps < 0.0), kind.append(pair_kind), oth.append(j)
-                    abc += (0.0, dx / scale, dy / scale, 0.0, 0.0, 0.0, 0.0, 0.0)
+                    ints += (i, ps < 0.0, pair_kind, j)
+                    bx, by = dx / scale, dy / scale
+                    abc += (0.0, bx, by, bx, -by, 0.0, 0.0, 0.0, 0.0, 0.0)
                 continue
             c = 0.5 * d
             a = 0.5 * (rl[i] + rl[j] - Rgl[i] + Rgl[j])   # awgv_semi_axis, same order
@@ -401,29 +402,30 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
                 continue
             if close and c - a < rad_i:
                 scale = 0.5 / p
-                own.append(i), low.append(False), kind.append(pair_kind), oth.append(j)
+                ints += (i, False, pair_kind, j)
                 # (ex = (q_i − q_j)/‖q_i − q_j‖: the negations are exact, so these equal the
                 # reference's (q_i − q_j)/hypot; a and b are the exact ones, not α/β-recovered)
-                abc += (a * (2.0 * scale), dx * scale, dy * scale, -dx / d, -dy / d, c, a, math.sqrt(p))
+                bx, by = dx * scale, dy * scale
+                abc += (a * (2.0 * scale), bx, by, bx, -by, -dx / d, -dy / d, c, a, math.sqrt(p))
         if empty[i]:   # (an empty cell has no rows, not even its disk)
-            del own[start:], low[start:], abc[8 * start:], kind[start:], oth[start:]
+            del ints[start:], abc[start * 10 // 4:]
         else:
-            own.append(i), low.append(False), kind.append(geo.DISK), oth.append(-1)
-            abc += (1.0 / rad_i, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-        count.append(len(own) - start)
-    C = len(own)
-    table = np.frombuffer(bytearray(struct.pack(f"{8 * C}d", *abc)), float).reshape(C, 8)
+            ints += (i, False, geo.DISK, -1)
+            abc += (1.0 / rad_i, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        count.append((len(ints) - start) // 4)
+    C = len(ints) // 4
+    table = np.frombuffer(bytearray(struct.pack(f"{10 * C}d", *abc)), float).reshape(C, 10)
     rows = table[:, :3]
     fields = rows.T.copy()   # (contiguous fields for the laws' gathers)
-    ints = np.frombuffer(bytearray(struct.pack(f"{3 * C + n + 2 * len(pi)}q", *own, *kind, *oth, *count, *pi, *pj)),
-                         np.int64)
-    cons = geo.PolarConstraints(ints[:C], np.frombuffer(bytearray(bytes(low)), bool), fields[0], fields[1],
-                                fields[2], ints[C:2 * C], ints[2 * C:3 * C])
+    packed = np.frombuffer(bytearray(struct.pack(f"{4 * C + n + 2 * len(pi)}q", *ints, *count, *pi, *pj)), np.int64)
+    per_row = packed[:4 * C].reshape(C, 4).T.copy()   # (contiguous fields)
+    cons = geo.PolarConstraints(per_row[0], per_row[1].astype(bool), fields[0], fields[1], fields[2], per_row[2],
+                                per_row[3])
+    cons._wave = table[:, 3:5].view(complex)[:, 0]  # type: ignore[attr-defined]
     if not power:
-        cons._branch_rows = table[:, 3:]  # type: ignore[attr-defined]
-    counts = ints[3 * C:3 * C + n]
-    return (cons, rows, counts, (ints[3 * C + n:3 * C + n + len(pi)], ints[3 * C + n + len(pi):]),
-            np.array(empty, bool))
+        cons._branch_rows = table[:, 5:]  # type: ignore[attr-defined]
+    at = 4 * C + n
+    return (cons, rows, packed[4 * C:at], (packed[at:at + len(pi)], packed[at + len(pi):]), np.array(empty, bool))
 
 
 def _solve_small(scheme, region, q, R, r, Rg, radius, samples, python: bool | None = None) -> DiskCells | None:

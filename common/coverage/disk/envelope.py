@@ -373,27 +373,33 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
         return _flat_envelope(cons, n, samples, row_count, row_start)
     mid = p0 + p1
     mid *= _S_HALF
-    # w as (n, K, pieces): the reductions over an owner's rows then run along long contiguous
-    # rows of pieces (over a short last axis numpy pays per element of the other two)
-    A, Bc, Gc = T[:, 0, :, None], T[:, 1, :, None], T[:, 2, :, None]
-    w = A + Bc * np.cos(mid)[:, None, :]   # summed in the flat path's order
-    w += Gc * np.sin(mid)[:, None, :]
+    # w as (n, pieces, K) = [1, cos, sin] at each midpoint times the (3, K) row table: one batched
+    # matmul (the broadcast products and sums were 4 calls of ~25k instructions at n = 3), and
+    # the reductions over an owner's rows then run along the contiguous last axis (argmax over
+    # a middle one copies the table first).  (α + β cos + γ sin, summed as BLAS does: the rounding
+    # can differ from the flat path's order, which only matters where two rows tie to 1e-16 at
+    # a piece's midpoint, i.e. on a sliver of ~1e-16 rad, which the merge drops or the flat path takes.)
+    trig = np.empty(mid.shape + (3,))
+    trig[..., 0] = _S_ONE
+    np.cos(mid, out=trig[..., 1])
+    np.sin(mid, out=trig[..., 2])
+    w = np.matmul(trig, T)
     lower = cons.lower
     if np.count_nonzero(lower):  # (count_nonzero: no Python-level wrapper, unlike .any())
-        low = np.zeros((n, K, 1), bool)
-        low[owner, col, 0] = lower
+        low = np.zeros((n, 1, K), bool)
+        low[owner, 0, col] = lower
         w_up = np.where(low, -np.inf, w)
         w_dn = np.where(low, w, np.inf)
-        w_hi, w_lo = np.maximum.reduce(w_up, axis=1), np.minimum.reduce(w_dn, axis=1)
+        w_hi, w_lo = np.maximum.reduce(w_up, axis=2), np.minimum.reduce(w_dn, axis=2)
         feasible = (w_hi > _S_ZERO) & (w_lo > w_hi)
-        hi_col = w_up.argmax(axis=1)   # first maximum: the lowest row, as the flat path
-        lo_col = np.where(w_lo < np.inf, w_dn.argmin(axis=1), -1)
+        hi_col = w_up.argmax(axis=2)   # first maximum: the lowest row, as the flat path
+        lo_col = np.where(w_lo < np.inf, w_dn.argmin(axis=2), -1)
         feasible &= wide
     else:  # no lower rows (the usual case): t_lo = 0 on every piece
-        hi_col = w.argmax(axis=1)
+        hi_col = w.argmax(axis=2)
         lo_col = None
         if not floored:
-            feasible = np.maximum.reduce(w, axis=1) > _S_ZERO
+            feasible = np.maximum.reduce(w, axis=2) > _S_ZERO
             feasible &= wide
         elif np.minimum.reduce(row_count) > 0:
             feasible = wide   # (every owner has rows, so its disk)
@@ -737,7 +743,7 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
     # end points as complex numbers: e = exp(iψ) at ψ0 (row 0) and ψ1 (row 1)
     e = np.exp(_S_J * np.concatenate((pieces.psi0, pieces.psi1)).reshape(2, P))
     cs, sn = e.real, e.imag
-    w = cons.alpha[hi] + cons.beta[hi] * cs + cons.gamma[hi] * sn   # (2, P) 1/t_hi at ψ0, ψ1
+    w = _inverse_radius(cons, hi, e)   # (2, P) 1/t_hi at ψ0, ψ1
     disk = kind == _S_DISK
     # sectors under the upper boundary: a disk arc ½R²Δψ (w0 = w1 = 1/R), a straight edge
     # ½ t0 t1 sin Δψ (Im(e1 ē0) = sin Δψ); hyperbola pieces are replaced below
@@ -782,6 +788,18 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
     out = (np.bincount(owner, weights=area, minlength=n), grad)
     pieces._uniform = (origins, uncertainty, out)  # type: ignore[attr-defined]
     return out
+
+
+def _inverse_radius(cons: PolarConstraints, rows: np.ndarray, e: np.ndarray) -> np.ndarray:
+    """w = α + β cos ψ + γ sin ψ (1/m) of `rows` at e = exp(iψ) (rows broadcast against e's
+    last axis): from the rows' β − iγ when the row builder left it (`_wave`, two calls fewer:
+    α + Re((β − iγ) e), rounded in that order), else term by term."""
+    wave = getattr(cons, "_wave", None)
+    if wave is None:
+        return cons.alpha.take(rows) + cons.beta.take(rows) * e.real + cons.gamma.take(rows) * e.imag
+    z = wave.take(rows)
+    z = z * e
+    return cons.alpha.take(rows) + z.real
 
 
 def _frames_from_ends(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray, cs: np.ndarray, sn: np.ndarray,
@@ -1028,7 +1046,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     psi = param if ray is None else param.take(ray)
     row = hi.take(which if ray is None else which.take(ray))
     u = np.exp(_S_J * psi)
-    t = _S_ONE / (cons.alpha.take(row) + cons.beta.take(row) * u.real + cons.gamma.take(row) * u.imag)
+    t = _S_ONE / _inverse_radius(cons, row, u)
     u *= t
     if ray is None:
         relc[:] = u

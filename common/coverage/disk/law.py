@@ -27,7 +27,7 @@ from shapely.geometry.base import BaseGeometry
 from common.coverage.density import UNIFORM, Density
 from common.coverage.disk import envelope as geo
 from common.coverage.disk.cells import DiskCells, disk_cells
-from common.coverage.metrics import area_efficiency, coverage_ratio
+from common.coverage.metrics import coverage_ratio, disk_area_efficiency
 from common.coverage.neighbours import neighbours_of
 from common.coverage.region import Region
 from common.coverage.types import Agent, CoverageState, DiskScheme
@@ -200,7 +200,7 @@ def disk_state(scheme: DiskScheme, region: Region, agents: Sequence[Agent], dens
         omega=np.zeros(n),
         H=H,
         Hr=coverage_ratio(H, region, density),
-        Ha=area_efficiency(H, agents, scheme),
+        Ha=disk_area_efficiency(H, limited.radii.tolist()),   # (the cells' radii: R_i − r_i, or R_i)
         neighbours=neighbours_of(n, limited.pairs),
     )
 
