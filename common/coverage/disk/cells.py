@@ -338,8 +338,7 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
 
     Returns (constraints, rows (C, 3) α β γ in 1/m, row count per owner (n,), pairs i < j of
     neighbours, empty (n,) bool), or None for coincident agents (the general path's rules).
-    The constraints carry `_wave` (C,) β − iγ (1/m, a complex view: w = α + Re(wave e^{iψ}) in
-    two calls) and `_branch_rows` (C, 5): per AWGV branch row the pair's frame it was computed
+    The constraints carry `_wave` (C,) β − iγ (1/m: w = α + Re(wave e^{iψ}) in two calls) and `_branch_rows` (C, 5): per AWGV branch row the pair's frame it was computed
     from, ex (unit, q_j towards q_i), c = ‖q_i − q_j‖/2, a, b = √(c² − a²) (m; zeros on other
     rows), which envelope._branch_data reads instead of recovering them from α, β, γ."""
     n = len(q)
@@ -356,7 +355,7 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     R2 = [x * x for x in Rl]
     power = scheme == "power"
     pair_kind = geo.POWER if power else geo.HYPERBOLA
-    # per row owner, lower (0 / 1), kind, other, and α, β, γ, β, −γ, then the branch frame (ex x,
+    # per row owner, lower (0 / 1), kind, other, and α, β, γ, then the branch frame (ex x,
     # ex y, c, a, b), flat: one conversion each (numpy converts a list of tuples ~4x slower than
     # struct packs a flat list), one extend per row
     ints: list[int] = []
@@ -374,8 +373,7 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
                 if abs(s) < _EPS_SLACK:
                     s = _EPS_SLACK
                 ints += (i, s < 0.0, geo.EDGE, k)
-                bx, by = nx[k] / s, ny[k] / s
-                abc += (0.0, bx, by, bx, -by, 0.0, 0.0, 0.0, 0.0, 0.0)
+                abc += (0.0, nx[k] / s, ny[k] / s, 0.0, 0.0, 0.0, 0.0, 0.0)
         for _ in range(n - 1):
             j = order[at][1]
             dx, dy, d = dxs[at], dys[at], dist[at]
@@ -390,8 +388,7 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
                 if close and ps < rad_i:
                     scale = d * ps
                     ints += (i, ps < 0.0, pair_kind, j)
-                    bx, by = dx / scale, dy / scale
-                    abc += (0.0, bx, by, bx, -by, 0.0, 0.0, 0.0, 0.0, 0.0)
+                    abc += (0.0, dx / scale, dy / scale, 0.0, 0.0, 0.0, 0.0, 0.0)
                 continue
             c = 0.5 * d
             a = 0.5 * (rl[i] + rl[j] - Rgl[i] + Rgl[j])   # awgv_semi_axis, same order
@@ -405,25 +402,24 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
                 ints += (i, False, pair_kind, j)
                 # (ex = (q_i − q_j)/‖q_i − q_j‖: the negations are exact, so these equal the
                 # reference's (q_i − q_j)/hypot; a and b are the exact ones, not α/β-recovered)
-                bx, by = dx * scale, dy * scale
-                abc += (a * (2.0 * scale), bx, by, bx, -by, -dx / d, -dy / d, c, a, math.sqrt(p))
+                abc += (a * (2.0 * scale), dx * scale, dy * scale, -dx / d, -dy / d, c, a, math.sqrt(p))
         if empty[i]:   # (an empty cell has no rows, not even its disk)
-            del ints[start:], abc[start * 10 // 4:]
+            del ints[start:], abc[2 * start:]
         else:
             ints += (i, False, geo.DISK, -1)
-            abc += (1.0 / rad_i, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+            abc += (1.0 / rad_i, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         count.append((len(ints) - start) // 4)
     C = len(ints) // 4
-    table = np.frombuffer(bytearray(struct.pack(f"{10 * C}d", *abc)), float).reshape(C, 10)
+    table = np.frombuffer(bytearray(struct.pack(f"{8 * C}d", *abc)), float).reshape(C, 8)
     rows = table[:, :3]
     fields = rows.T.copy()   # (contiguous fields for the laws' gathers)
     packed = np.frombuffer(bytearray(struct.pack(f"{4 * C + n + 2 * len(pi)}q", *ints, *count, *pi, *pj)), np.int64)
     per_row = packed[:4 * C].reshape(C, 4).T.copy()   # (contiguous fields)
     cons = geo.PolarConstraints(per_row[0], per_row[1].astype(bool), fields[0], fields[1], fields[2], per_row[2],
                                 per_row[3])
-    cons._wave = table[:, 3:5].view(complex)[:, 0]  # type: ignore[attr-defined]
+    cons._wave = np.conjugate(table[:, 1:3].view(complex)[:, 0])  # type: ignore[attr-defined]  (β − iγ)
     if not power:
-        cons._branch_rows = table[:, 5:]  # type: ignore[attr-defined]
+        cons._branch_rows = table[:, 3:]  # type: ignore[attr-defined]
     at = 4 * C + n
     return (cons, rows, packed[4 * C:at], (packed[at:at + len(pi)], packed[at + len(pi):]), np.array(empty, bool))
 

@@ -358,7 +358,9 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     cut = ang[:, S:]
     np.add(base, delta, out=cut[:, :P])
     np.subtract(base, delta, out=cut[:, P:])
-    np.mod(cut, _S_TWO_PI, out=cut)
+    # into [0, 2π): the cuts are in [−2π, 2π] (arctan2 ± arccos), where np.mod gives x + 2π below
+    # 0 and x above (2π itself stays, a duplicate of the last even angle): the same values, ~2x cheaper
+    cut += (cut < _S_ZERO) * _S_TWO_PI
     ang.sort(axis=1)
     p0, p1 = ang[:, :-1], ang[:, 1:]
     width = p1 - p0
@@ -385,6 +387,7 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     np.sin(mid, out=trig[..., 2])
     w = np.matmul(trig, T)
     lower = cons.lower
+    no_gaps = False
     if np.count_nonzero(lower):  # (count_nonzero: no Python-level wrapper, unlike .any())
         low = np.zeros((n, 1, K), bool)
         low[owner, 0, col] = lower
@@ -403,6 +406,9 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
             feasible &= wide
         elif np.minimum.reduce(row_count) > 0:
             feasible = wide   # (every owner has rows, so its disk)
+            # then only slivers lie between kept pieces, each ≤ 4e-15 rad (else the flat path
+            # above), so at most 241 cuts per owner leave gaps < 1e-12: no gap test below
+            no_gaps = ang.shape[1] <= 241
         else:
             feasible = wide & (row_count > 0)[:, None]
     # Merge neighbouring feasible pieces with the same rows inside one even-angle bin (as
@@ -424,7 +430,8 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     first = np.empty(L, bool)
     first[0] = True
     np.not_equal(key[1:], key[:-1], out=first[1:])
-    first[1:] |= np.abs(f0[1:] - f1[:-1]) > _S_SLIVER
+    if not no_gaps:   # (sorted: f0[k + 1] ≥ f1[k])
+        first[1:] |= np.abs(f0[1:] - f1[:-1]) > _S_SLIVER
     last = np.empty(L, bool)
     last[:-1] = first[1:]
     last[-1] = True
@@ -705,12 +712,13 @@ def branch_flux(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray) -> tu
       e_j ds/‖·‖ = ((ac sinh²τ + b² cosh τ) / (2b),  (c sinh τ cosh τ − a sinh τ) / 2) dτ,
     integrated over τ in increasing order (ds > 0), with differences written without cancellation."""
     _, ex, _, a, b, tau0, tau1, _ = _branch_frame(pieces, origins, idx)
-    ti, tj = _branch_flux_terms(np.ascontiguousarray(ex).view(complex)[:, 0], a, b, np.sqrt(a * a + b * b), tau0, tau1,
-                                np.sinh(tau0), np.sinh(tau1))
+    ti, tj, _ = _branch_flux_terms(np.ascontiguousarray(ex).view(complex)[:, 0], a, b, np.sqrt(a * a + b * b), tau0,
+                                   tau1, np.sinh(tau0), np.sinh(tau1))
     return ti.view(float).reshape(-1, 2), tj.view(float).reshape(-1, 2)
 
 
 _PAIR_TIE = 1e-15  # m: r_i + r_j below this: the pair's two branch terms cancel (skipped)
+_HALF_PAIR_TIE = 0.5 * _PAIR_TIE  # (2 min r < 1e-15 ⇔ min r < 5e-16: halving is exact)
 
 
 def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
@@ -758,20 +766,25 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
         _, ex, a, b, c, tau, sinh_tau = _branch_data(pieces, origins, hyp, e, w)
         tau0, tau1 = tau[0], tau[1]   # (indexing: unpacking an array's rows costs ~3x more)
         sinh0, sinh1 = sinh_tau[0], sinh_tau[1]
-        area[hyp] = _S_HALF * b * np.abs(a * (tau1 - tau0) - c * (sinh1 - sinh0))
+        # (r_i + r_j ≥ 2 min r: one reduction decides for every pair in the usual team)
+        if uncertainty is None or np.minimum.reduce(uncertainty) < _HALF_PAIR_TIE:
+            area[hyp] = _S_HALF * b * np.abs(a * (tau1 - tau0) - c * (sinh1 - sinh0))
         if uncertainty is not None:
             other = cons.other[hi[hyp]]
-            # (r_i + r_j ≥ 2 min r: one reduction decides for every pair in the usual team)
-            if 2.0 * np.minimum.reduce(uncertainty) < _PAIR_TIE:
+            every = True
+            if np.minimum.reduce(uncertainty) < _HALF_PAIR_TIE:
                 on = uncertainty[owner[hyp]] + uncertainty[other] >= _PAIR_TIE
                 if np.count_nonzero(on) < len(on):
+                    every = False
                     on = on.nonzero()[0]
                     hyp, other, ex, a, b, c, tau0, tau1, sinh0, sinh1 = (
                         x[on] for x in (hyp, other, ex, a, b, c, tau0, tau1, sinh0, sinh1))
             if len(hyp):
-                ti, tj = _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1)
+                ti, tj, sector = _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1)
                 flux[hyp] = ti
                 to_other = (other, -tj)
+                if every:   # (else the sectors were summed above, for every branch piece)
+                    area[hyp] = sector
     low = (lo >= _S_INT_ZERO).nonzero()[0]
     if len(low):  # minus the triangle under the lower (straight) boundary
         rl = lo[low]
@@ -873,7 +886,8 @@ def _branch_data(pieces: PolarPieces, origins: np.ndarray, hyp: np.ndarray | Non
 
 def _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1):
     """branch_flux's closed forms (see there) from the frame (ex as complex numbers) and sinh
-    of the τ ends: (∫ e_i/‖e_j − e_i‖ ds, ∫ e_j/‖e_j − e_i‖ ds) as complex numbers x + iy (m).
+    of the τ ends: (∫ e_i/‖e_j − e_i‖ ds, ∫ e_j/‖e_j − e_i‖ ds) as complex numbers x + iy (m),
+    and the sector under each piece seen from q_i (m², piece_areas' closed form).
 
     Over τ in increasing order, with h the half width and m the mid τ of the piece:
     Δsinh = 2 cosh m sinh h, Δcosh = 2 sinh m sinh h, ∫sinh² = ½(sinh 2h − 2h) + sinh 2h sinh² m
@@ -893,6 +907,11 @@ def _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1):
     sm2 *= sh_two
     d_sq += sm2
     cs = ch_mean * sh_half            # Δsinh / 2
+    # the sector under the branch ½ b |a Δτ − c Δsinh| (piece_areas) = b |a h − c |Δsinh|/2|
+    sector = a * half
+    sector -= c * cs
+    np.abs(sector, out=sector)
+    sector *= b
     re = a * c                        # Re common = a c ∫sinh² / (2b)
     re *= d_sq
     re /= b
@@ -910,7 +929,7 @@ def _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1):
     np.add(im, pi, out=z_im[0])
     np.subtract(im, pi, out=z_im[1])
     out *= ex
-    return out[0], out[1]
+    return out[0], out[1], sector
 
 
 def _chord_ends(cons: PolarConstraints, rows: np.ndarray, psi0: np.ndarray, psi1: np.ndarray):
@@ -962,6 +981,12 @@ _S_SPAN_SLACK = _scalar(1e-9)             # an arc of k max steps (to rounding) 
 _S_FULL_TURN = _scalar(TWO_PI - 1e-12)   # the owner's pieces' widths summing to a full turn
 
 
+@lru_cache(maxsize=8)
+def _per_step(max_step: float) -> np.ndarray:
+    """1 / max_step as a read-only 0-d array (rad⁻¹; cached: a Python operand costs each call)."""
+    return _scalar(1.0 / max_step)
+
+
 def _upper_vertices(pieces: PolarPieces, origins: np.ndarray, max_step: float):
     """The cells' upper-chain vertices (floor frame, m) and how they group, shared by
     pieces_to_cells and pieces_to_rings: (which piece each vertex is on, the vertices (V, 2),
@@ -996,7 +1021,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     psi0 = pieces.psi0
     dpsi = pieces.psi1 - psi0
     # vertices per piece: arcs every max_step rad, edges one, branches every Δτ ≤ 0.08
-    span = np.where(kind == _S_DISK, dpsi * (1.0 / max_step) - _S_SPAN_SLACK, _S_ONE)
+    span = np.where(kind == _S_DISK, dpsi * _per_step(max_step) - _S_SPAN_SLACK, _S_ONE)
     if any_hyp:
         _, E, a, b, c, tau, _ = _branch_data(pieces, origins, hyp_idx)
         t0, t1 = tau[0], tau[1]
