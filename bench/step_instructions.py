@@ -64,7 +64,7 @@ def _child_stages(root: str, scheme: str, n: int, steps: int) -> None:
     qq, RR, rr = C._arrays(agents)
     Rg = RR - rr if scheme == "awgv" else RR
     normals, offsets = region.halfplanes
-    cons, rows, count, _, _ = C._python_rows(scheme, normals, offsets, qq, RR, rr, Rg, Rg.copy())
+    cons, rows, count = C._python_rows(scheme, normals, offsets, qq, RR, rr, Rg, Rg.copy())[:3]
     K, start = int(count.max()), count.cumsum() - count
     pieces, unc = cells.pieces, (cells.uncertainty if scheme == "awgv" else None)
     u = np.asarray(law.disk_state(scheme, region, agents).u)

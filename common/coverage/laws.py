@@ -8,6 +8,7 @@ both return the CoverageState of common.coverage.types.
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Sequence
 
 import numpy as np
@@ -48,12 +49,17 @@ def _constrain_few(normals: np.ndarray, offsets: np.ndarray, agents: Sequence[Ag
     for its ~20 numpy calls).  The same errors for a bad u; None where the tables are needed:
     no agents, an agent that is not a plain (x, y, r) row, or one outside its Ω_i^s (the
     projection)."""
-    try:  # the tables' own (x, y, r) table, so q @ n is computed on the same array
-        table = np.array([(*a.position, a.uncertainty) for a in agents], float)
-    except (TypeError, ValueError):
-        return None
     n = len(agents)
-    if n == 0 or table.shape != (n, 3):
+    try:  # the tables' own (x, y, r) table layout, so q @ n is computed on the same (n, 3) strides
+        flat: list = []
+        for a in agents:
+            x, y = a.position
+            flat += (x, y, a.uncertainty)
+        # (struct packs a flat list ~4x cheaper than np.array converts a list of tuples)
+        table = np.frombuffer(bytearray(struct.pack(f"{3 * n}d", *flat)), float).reshape(n, 3)
+    except (TypeError, ValueError, struct.error):
+        return None
+    if n == 0:
         return None
     q = table[:, :2]
     step = dt * np.asarray(u, float).reshape(-1, 2)
@@ -75,8 +81,8 @@ def _constrain_few(normals: np.ndarray, offsets: np.ndarray, agents: Sequence[Ag
                 room = 0.0
             if rate > room and room / rate < tau:    # crosses the line within the step
                 tau = room / rate
-        out.append((x + tau * sx, y + tau * sy))
-    return np.array(out)
+        out += (x + tau * sx, y + tau * sy)
+    return np.frombuffer(bytearray(struct.pack(f"{2 * n}d", *out)), float).reshape(n, 2)
 
 
 def constrain_step(region: Region, agents: Sequence[Agent], u: np.ndarray, dt: float) -> np.ndarray:

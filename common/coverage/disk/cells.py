@@ -337,8 +337,9 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     this is ~50 µs against ~130 µs for the ~45 numpy calls of the tables.
 
     Returns (constraints, rows (C, 3) α β γ in 1/m, row count per owner (n,), pairs i < j of
-    neighbours, empty (n,) bool), or None for coincident agents (the general path's rules).
-    The constraints carry `_wave` (C,) β − iγ (1/m: w = α + Re(wave e^{iψ}) in two calls) and `_branch_rows` (C, 5): per AWGV branch row the pair's frame it was computed
+    neighbours, empty (n,) bool, each owner's first row (n,), the largest row count (int)), or
+    None for coincident agents (the general path's rules).
+    The constraints carry `_branch_rows` (C, 5): per AWGV branch row the pair's frame it was computed
     from, ex (unit, q_j towards q_i), c = ‖q_i − q_j‖/2, a, b = √(c² − a²) (m; zeros on other
     rows), which envelope._branch_data reads instead of recovering them from α, β, γ."""
     n = len(q)
@@ -361,6 +362,7 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     ints: list[int] = []
     abc: list[float] = []
     count: list[int] = []
+    first: list[int] = []   # each owner's first row
     pi: list[int] = []
     pj: list[int] = []
     empty = [x <= 0 for x in rad]
@@ -409,19 +411,22 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
             ints += (i, False, geo.DISK, -1)
             abc += (1.0 / rad_i, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         count.append((len(ints) - start) // 4)
+        first.append(start // 4)
     C = len(ints) // 4
     table = np.frombuffer(bytearray(struct.pack(f"{8 * C}d", *abc)), float).reshape(C, 8)
     rows = table[:, :3]
     fields = rows.T.copy()   # (contiguous fields for the laws' gathers)
-    packed = np.frombuffer(bytearray(struct.pack(f"{4 * C + n + 2 * len(pi)}q", *ints, *count, *pi, *pj)), np.int64)
+    packed = np.frombuffer(bytearray(struct.pack(f"{4 * C + 2 * n + 2 * len(pi)}q", *ints, *count, *first, *pi, *pj)),
+                           np.int64)
     per_row = packed[:4 * C].reshape(C, 4).T.copy()   # (contiguous fields)
     cons = geo.PolarConstraints(per_row[0], per_row[1].astype(bool), fields[0], fields[1], fields[2], per_row[2],
                                 per_row[3])
-    cons._wave = np.conjugate(table[:, 1:3].view(complex)[:, 0])  # type: ignore[attr-defined]  (β − iγ)
     if not power:
         cons._branch_rows = table[:, 3:]  # type: ignore[attr-defined]
-    at = 4 * C + n
-    return (cons, rows, packed[4 * C:at], (packed[at:at + len(pi)], packed[at + len(pi):]), np.array(empty, bool))
+    at = 4 * C + 2 * n
+    return (cons, rows, packed[4 * C:4 * C + n], (packed[at:at + len(pi)], packed[at + len(pi):]),
+            np.frombuffer(bytearray(bytes(empty)), bool),
+            packed[4 * C + n:at], max(count, default=0))
 
 
 def _solve_small(scheme, region, q, R, r, Rg, radius, samples, python: bool | None = None) -> DiskCells | None:
@@ -447,12 +452,11 @@ def _solve_small(scheme, region, q, R, r, Rg, radius, samples, python: bool | No
         built = _python_rows(scheme, normals, offsets, q, R, r, Rg, radius)
         if built is None:
             return None
-        cons, rows, row_count, pairs, empty = built
-        K = int(max(row_count.tolist()))
+        cons, rows, row_count, pairs, empty, row_start, K = built
         if K > geo._DENSE_ROWS:
             return None
         if len(rows):
-            pieces = geo._dense_envelope(cons, n, samples, row_count, row_count.cumsum() - row_count, K, rows, True)
+            pieces = geo._dense_envelope(cons, n, samples, row_count, row_start, K, rows, True)
         else:
             pieces = geo.polar_envelope(cons, n, samples)
         return DiskCells(scheme, True, q, radius, pieces, pairs, empty, r)

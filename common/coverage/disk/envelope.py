@@ -54,6 +54,9 @@ _S_ZERO, _S_HALF, _S_ONE, _S_NEG_ONE = _scalar(0.0), _scalar(0.5), _scalar(1.0),
 _S_J, _S_NEG_J = _scalar(1j), _scalar(-1j)
 _S_TWO_PI = _scalar(TWO_PI)
 _S_INT_ZERO, _S_INT_THREE, _S_DISK, _S_HYPERBOLA = _scalar(0), _scalar(3), _scalar(DISK), _scalar(HYPERBOLA)
+_S_INT_TWO = _scalar(2)
+_X_Y = np.arange(2)   # (the x and y slots of an agent's bins)
+_X_Y.setflags(write=False)
 
 
 # ---------------------------------------------------------------------------------------
@@ -690,9 +693,11 @@ def _sinh_minus_x(x: np.ndarray, sinh_x: np.ndarray | None = None) -> np.ndarray
         series *= x2
     series *= x
     far = np.abs(x)
-    if np.maximum.reduce(far, initial=0.0) < 0.5:  # (the usual case: short pieces)
+    if not far.size or np.maximum.reduce(far, axis=None) < 0.5:  # (the usual case: short pieces)
         return series
-    np.subtract(np.sinh(x) if sinh_x is None else sinh_x, x, out=series, where=far >= _S_HALF)
+    far = far >= _S_HALF
+    # (putmask takes direct[i] for series[i]: cheaper than a ufunc's where=)
+    np.putmask(series, far, np.subtract(np.sinh(x) if sinh_x is None else sinh_x, x))
     return series
 
 
@@ -767,12 +772,13 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
         tau0, tau1 = tau[0], tau[1]   # (indexing: unpacking an array's rows costs ~3x more)
         sinh0, sinh1 = sinh_tau[0], sinh_tau[1]
         # (r_i + r_j ≥ 2 min r: one reduction decides for every pair in the usual team)
-        if uncertainty is None or np.minimum.reduce(uncertainty) < _HALF_PAIR_TIE:
+        some_tie = uncertainty is not None and np.minimum.reduce(uncertainty) < _HALF_PAIR_TIE
+        if uncertainty is None or some_tie:
             area[hyp] = _S_HALF * b * np.abs(a * (tau1 - tau0) - c * (sinh1 - sinh0))
         if uncertainty is not None:
             other = cons.other[hi[hyp]]
             every = True
-            if np.minimum.reduce(uncertainty) < _HALF_PAIR_TIE:
+            if some_tie:
                 on = uncertainty[owner[hyp]] + uncertainty[other] >= _PAIR_TIE
                 if np.count_nonzero(on) < len(on):
                     every = False
@@ -795,9 +801,10 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
         target, flux = np.concatenate((owner, to_other[0])), np.concatenate((flux, to_other[1]))
     else:
         target = owner
-    grad = np.empty((n, 2))
-    grad[:, 0] = np.bincount(target, weights=flux.real, minlength=n)
-    grad[:, 1] = np.bincount(target, weights=flux.imag, minlength=n)
+    # both components in one bincount: x of agent i in bin 2i, y in 2i + 1 (flux viewed as x, y pairs)
+    slots = target * _S_INT_TWO
+    slots = (slots[:, None] + _X_Y).reshape(-1)
+    grad = np.bincount(slots, weights=np.ascontiguousarray(flux).view(float), minlength=2 * n).reshape(n, 2)
     out = (np.bincount(owner, weights=area, minlength=n), grad)
     pieces._uniform = (origins, uncertainty, out)  # type: ignore[attr-defined]
     return out
@@ -805,14 +812,10 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
 
 def _inverse_radius(cons: PolarConstraints, rows: np.ndarray, e: np.ndarray) -> np.ndarray:
     """w = α + β cos ψ + γ sin ψ (1/m) of `rows` at e = exp(iψ) (rows broadcast against e's
-    last axis): from the rows' β − iγ when the row builder left it (`_wave`, two calls fewer:
-    α + Re((β − iγ) e), rounded in that order), else term by term."""
-    wave = getattr(cons, "_wave", None)
-    if wave is None:
-        return cons.alpha.take(rows) + cons.beta.take(rows) * e.real + cons.gamma.take(rows) * e.imag
-    z = wave.take(rows)
-    z = z * e
-    return cons.alpha.take(rows) + z.real
+    last axis), term by term in real arithmetic: each value is then the same whatever else the
+    arrays hold (numpy's complex products are not: its vector and scalar loops round apart, so
+    a cell's vertices would differ by 1e-17 m between the whole team's pass and one cell's)."""
+    return cons.alpha.take(rows) + cons.beta.take(rows) * e.real + cons.gamma.take(rows) * e.imag
 
 
 def _frames_from_ends(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray, cs: np.ndarray, sn: np.ndarray,
