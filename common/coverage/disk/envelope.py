@@ -378,30 +378,35 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
         return _flat_envelope(cons, n, samples, row_count, row_start)
     mid = p0 + p1
     mid *= _S_HALF
-    # w as (n, pieces, K) = [1, cos, sin] at each midpoint times the (3, K) row table: one batched
-    # matmul (the broadcast products and sums were 4 calls of ~25k instructions at n = 3), and
-    # the reductions over an owner's rows then run along the contiguous last axis (argmax over
-    # a middle one copies the table first).  (α + β cos + γ sin, summed as BLAS does: the rounding
-    # can differ from the flat path's order, which only matters where two rows tie to 1e-16 at
-    # a piece's midpoint, i.e. on a sliver of ~1e-16 rad, which the merge drops or the flat path takes.)
-    trig = np.empty(mid.shape + (3,))
-    trig[..., 0] = _S_ONE
-    np.cos(mid, out=trig[..., 1])
-    np.sin(mid, out=trig[..., 2])
-    w = np.matmul(trig, T)
     lower = cons.lower
     no_gaps = False
     if np.count_nonzero(lower):  # (count_nonzero: no Python-level wrapper, unlike .any())
-        low = np.zeros((n, 1, K), bool)
-        low[owner, 0, col] = lower
+        # w as (n, K, pieces): the masks and reductions over an owner's rows then run along long
+        # contiguous rows of pieces (over a short last axis numpy pays per element of the other two)
+        A, Bc, Gc = T[:, 0, :, None], T[:, 1, :, None], T[:, 2, :, None]
+        w = A + Bc * np.cos(mid)[:, None, :]   # summed in the flat path's order
+        w += Gc * np.sin(mid)[:, None, :]
+        low = np.zeros((n, K, 1), bool)
+        low[owner, col, 0] = lower
         w_up = np.where(low, -np.inf, w)
         w_dn = np.where(low, w, np.inf)
-        w_hi, w_lo = np.maximum.reduce(w_up, axis=2), np.minimum.reduce(w_dn, axis=2)
+        w_hi, w_lo = np.maximum.reduce(w_up, axis=1), np.minimum.reduce(w_dn, axis=1)
         feasible = (w_hi > _S_ZERO) & (w_lo > w_hi)
-        hi_col = w_up.argmax(axis=2)   # first maximum: the lowest row, as the flat path
-        lo_col = np.where(w_lo < np.inf, w_dn.argmin(axis=2), -1)
+        hi_col = w_up.argmax(axis=1)   # first maximum: the lowest row, as the flat path
+        lo_col = np.where(w_lo < np.inf, w_dn.argmin(axis=1), -1)
         feasible &= wide
     else:  # no lower rows (the usual case): t_lo = 0 on every piece
+        # w as (n, pieces, K) = [1, cos, sin] at each midpoint times the (3, K) row table: one
+        # batched matmul (the broadcast products and sums were 4 calls of ~25k instructions at
+        # n = 3), whose argmax over an owner's rows runs along the contiguous last axis (over a
+        # middle one numpy copies the table first).  (α + β cos + γ sin summed as BLAS does: the
+        # rounding can differ from the flat path's order, which only matters where two rows tie
+        # to 1e-16 at a piece's midpoint, i.e. on a sliver the merge drops or the flat path takes.)
+        trig = np.empty(mid.shape + (3,))
+        trig[..., 0] = _S_ONE
+        np.cos(mid, out=trig[..., 1])
+        np.sin(mid, out=trig[..., 2])
+        w = np.matmul(trig, T)
         hi_col = w.argmax(axis=2)
         lo_col = None
         if not floored:
