@@ -19,6 +19,7 @@ prints numbers, not a test.
 from __future__ import annotations
 
 import glob
+import inspect
 import os
 import shutil
 import subprocess
@@ -63,10 +64,13 @@ def _child_stages(root: str, scheme: str, n: int, steps: int) -> None:
     qq, RR, rr = C._arrays(agents)
     Rg = RR - rr if scheme == "awgv" else RR
     normals, offsets = region.halfplanes
-    cons, rows, count, _, _ = C._python_rows(scheme, normals, offsets, qq, RR, rr, Rg, Rg.copy())
+    cons, rows, count = C._python_rows(scheme, normals, offsets, qq, RR, rr, Rg, Rg.copy())[:3]
     K, start = int(count.max()), count.cumsum() - count
     pieces, unc = cells.pieces, (cells.uncertainty if scheme == "awgv" else None)
     u = np.asarray(law.disk_state(scheme, region, agents).u)
+
+    # (as _solve_small calls it, where the tree's envelope knows every owner has its disk row)
+    floored = {"floored": True} if "floored" in inspect.signature(geo._dense_envelope).parameters else {}
 
     def integrals():
         for name in ("_uniform", "_frames", "_branch"):
@@ -79,7 +83,7 @@ def _child_stages(root: str, scheme: str, n: int, steps: int) -> None:
 
     calls = [lambda: C._arrays(agents),
              lambda: C._python_rows(scheme, normals, offsets, qq, RR, rr, Rg, Rg.copy()),
-             lambda: geo._dense_envelope(cons, n, 8, count, start, K, rows),
+             lambda: geo._dense_envelope(cons, n, 8, count, start, K, rows, **floored),
              lambda: C.disk_cells(scheme, region, agents, limited=True, samples=8),
              integrals, vertices, lambda: geo.pieces_to_rings(pieces, cells.positions, n),
              lambda: constrain_step(region, agents, u, 0.05), lambda: law.disk_state(scheme, region, agents),

@@ -54,6 +54,9 @@ _S_ZERO, _S_HALF, _S_ONE, _S_NEG_ONE = _scalar(0.0), _scalar(0.5), _scalar(1.0),
 _S_J, _S_NEG_J = _scalar(1j), _scalar(-1j)
 _S_TWO_PI = _scalar(TWO_PI)
 _S_INT_ZERO, _S_INT_THREE, _S_DISK, _S_HYPERBOLA = _scalar(0), _scalar(3), _scalar(DISK), _scalar(HYPERBOLA)
+_S_INT_TWO = _scalar(2)
+_X_Y = np.arange(2)   # (the x and y slots of an agent's bins)
+_X_Y.setflags(write=False)
 
 
 # ---------------------------------------------------------------------------------------
@@ -319,7 +322,7 @@ def _piece_keys(n: int, K: int, samples: int, cuts: int):
 
 
 def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.ndarray, row_start: np.ndarray,
-                    K: int, rows: np.ndarray | None = None) -> PolarPieces:
+                    K: int, rows: np.ndarray | None = None, floored: bool = False) -> PolarPieces:
     """polar_envelope for a few agents with few rows: the same pieces from (n, K) tables (rows
     padded per agent) instead of flat segment bookkeeping, so a step costs a fixed few dozen numpy
     calls whatever the row counts.  Differences from the flat path, none in the result: every
@@ -327,7 +330,9 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     pairs with no crossing or with a padding row give harmless extra cuts), since extra cuts
     only split pieces that the merge below joins again (same rows, same even-angle bin) — unless
     they cut slivers of 4e-15 to 1e-12 rad (degenerate teams, see below): the flat path then.
-    rows: optionally cons' (α, β, γ) as one (C, 3) table (the caller's, saves two scatters)."""
+    rows: optionally cons' (α, β, γ) as one (C, 3) table (the caller's, saves two scatters).
+    floored: the caller knows every owner with rows has its disk row (α = 1/R > 0, β = γ = 0),
+    so without lower rows every ray of such an owner is feasible (w_hi ≥ 1/R > 0): no max."""
     owner = cons.owner
     col = np.arange(len(owner)) - row_start[owner]
     # padding rows: upper, w ≡ −1 < 1/R of the disk row every agent with rows has, so never active
@@ -356,7 +361,9 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     cut = ang[:, S:]
     np.add(base, delta, out=cut[:, :P])
     np.subtract(base, delta, out=cut[:, P:])
-    np.mod(cut, _S_TWO_PI, out=cut)
+    # into [0, 2π): the cuts are in [−2π, 2π] (arctan2 ± arccos), where np.mod gives x + 2π below
+    # 0 and x above (2π itself stays, a duplicate of the last even angle): the same values, ~2x cheaper
+    cut += (cut < _S_ZERO) * _S_TWO_PI
     ang.sort(axis=1)
     p0, p1 = ang[:, :-1], ang[:, 1:]
     width = p1 - p0
@@ -371,13 +378,14 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
         return _flat_envelope(cons, n, samples, row_count, row_start)
     mid = p0 + p1
     mid *= _S_HALF
-    # w as (n, K, pieces): the reductions over an owner's rows then run along long contiguous
-    # rows of pieces (over a short last axis numpy pays per element of the other two)
-    A, Bc, Gc = T[:, 0, :, None], T[:, 1, :, None], T[:, 2, :, None]
-    w = A + Bc * np.cos(mid)[:, None, :]   # summed in the flat path's order
-    w += Gc * np.sin(mid)[:, None, :]
     lower = cons.lower
+    no_gaps = False
     if np.count_nonzero(lower):  # (count_nonzero: no Python-level wrapper, unlike .any())
+        # w as (n, K, pieces): the masks and reductions over an owner's rows then run along long
+        # contiguous rows of pieces (over a short last axis numpy pays per element of the other two)
+        A, Bc, Gc = T[:, 0, :, None], T[:, 1, :, None], T[:, 2, :, None]
+        w = A + Bc * np.cos(mid)[:, None, :]   # summed in the flat path's order
+        w += Gc * np.sin(mid)[:, None, :]
         low = np.zeros((n, K, 1), bool)
         low[owner, col, 0] = lower
         w_up = np.where(low, -np.inf, w)
@@ -386,12 +394,31 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
         feasible = (w_hi > _S_ZERO) & (w_lo > w_hi)
         hi_col = w_up.argmax(axis=1)   # first maximum: the lowest row, as the flat path
         lo_col = np.where(w_lo < np.inf, w_dn.argmin(axis=1), -1)
+        feasible &= wide
     else:  # no lower rows (the usual case): t_lo = 0 on every piece
-        w_hi = np.maximum.reduce(w, axis=1)
-        feasible = w_hi > _S_ZERO
-        hi_col = w.argmax(axis=1)
+        # w as (n, pieces, K) = [1, cos, sin] at each midpoint times the (3, K) row table: one
+        # batched matmul (the broadcast products and sums were 4 calls of ~25k instructions at
+        # n = 3), whose argmax over an owner's rows runs along the contiguous last axis (over a
+        # middle one numpy copies the table first).  (α + β cos + γ sin summed as BLAS does: the
+        # rounding can differ from the flat path's order, which only matters where two rows tie
+        # to 1e-16 at a piece's midpoint, i.e. on a sliver the merge drops or the flat path takes.)
+        trig = np.empty(mid.shape + (3,))
+        trig[..., 0] = _S_ONE
+        np.cos(mid, out=trig[..., 1])
+        np.sin(mid, out=trig[..., 2])
+        w = np.matmul(trig, T)
+        hi_col = w.argmax(axis=2)
         lo_col = None
-    feasible &= wide
+        if not floored:
+            feasible = np.maximum.reduce(w, axis=2) > _S_ZERO
+            feasible &= wide
+        elif np.minimum.reduce(row_count) > 0:
+            feasible = wide   # (every owner has rows, so its disk)
+            # then only slivers lie between kept pieces, each ≤ 4e-15 rad (else the flat path
+            # above), so at most 241 cuts per owner leave gaps < 1e-12: no gap test below
+            no_gaps = ang.shape[1] <= 241
+        else:
+            feasible = wide & (row_count > 0)[:, None]
     # Merge neighbouring feasible pieces with the same rows inside one even-angle bin (as
     # _merge_pieces, on one integer key per piece: owner, bin, lo, hi).
     base_key, per_rad, bin_factor, owner_factor, K_ = _piece_keys(n, K, samples, ang.shape[1])
@@ -411,7 +438,8 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     first = np.empty(L, bool)
     first[0] = True
     np.not_equal(key[1:], key[:-1], out=first[1:])
-    first[1:] |= np.abs(f0[1:] - f1[:-1]) > _S_SLIVER
+    if not no_gaps:   # (sorted: f0[k + 1] ≥ f1[k])
+        first[1:] |= np.abs(f0[1:] - f1[:-1]) > _S_SLIVER
     last = np.empty(L, bool)
     last[:-1] = first[1:]
     last[-1] = True
@@ -670,9 +698,11 @@ def _sinh_minus_x(x: np.ndarray, sinh_x: np.ndarray | None = None) -> np.ndarray
         series *= x2
     series *= x
     far = np.abs(x)
-    if np.maximum.reduce(far, initial=0.0) < 0.5:  # (the usual case: short pieces)
+    if not far.size or np.maximum.reduce(far, axis=None) < 0.5:  # (the usual case: short pieces)
         return series
-    np.subtract(np.sinh(x) if sinh_x is None else sinh_x, x, out=series, where=far >= _S_HALF)
+    far = far >= _S_HALF
+    # (putmask takes direct[i] for series[i]: cheaper than a ufunc's where=)
+    np.putmask(series, far, np.subtract(np.sinh(x) if sinh_x is None else sinh_x, x))
     return series
 
 
@@ -692,12 +722,13 @@ def branch_flux(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray) -> tu
       e_j ds/‖·‖ = ((ac sinh²τ + b² cosh τ) / (2b),  (c sinh τ cosh τ − a sinh τ) / 2) dτ,
     integrated over τ in increasing order (ds > 0), with differences written without cancellation."""
     _, ex, _, a, b, tau0, tau1, _ = _branch_frame(pieces, origins, idx)
-    ti, tj = _branch_flux_terms(np.ascontiguousarray(ex).view(complex)[:, 0], a, b, np.sqrt(a * a + b * b), tau0, tau1,
-                                np.sinh(tau0), np.sinh(tau1))
+    ti, tj, _ = _branch_flux_terms(np.ascontiguousarray(ex).view(complex)[:, 0], a, b, np.sqrt(a * a + b * b), tau0,
+                                   tau1, np.sinh(tau0), np.sinh(tau1))
     return ti.view(float).reshape(-1, 2), tj.view(float).reshape(-1, 2)
 
 
 _PAIR_TIE = 1e-15  # m: r_i + r_j below this: the pair's two branch terms cancel (skipped)
+_HALF_PAIR_TIE = 0.5 * _PAIR_TIE  # (2 min r < 1e-15 ⇔ min r < 5e-16: halving is exact)
 
 
 def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
@@ -730,7 +761,7 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
     # end points as complex numbers: e = exp(iψ) at ψ0 (row 0) and ψ1 (row 1)
     e = np.exp(_S_J * np.concatenate((pieces.psi0, pieces.psi1)).reshape(2, P))
     cs, sn = e.real, e.imag
-    w = cons.alpha[hi] + cons.beta[hi] * cs + cons.gamma[hi] * sn   # (2, P) 1/t_hi at ψ0, ψ1
+    w = _inverse_radius(cons, hi, e)   # (2, P) 1/t_hi at ψ0, ψ1
     disk = kind == _S_DISK
     # sectors under the upper boundary: a disk arc ½R²Δψ (w0 = w1 = 1/R), a straight edge
     # ½ t0 t1 sin Δψ (Im(e1 ē0) = sin Δψ); hyperbola pieces are replaced below
@@ -745,20 +776,26 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
         _, ex, a, b, c, tau, sinh_tau = _branch_data(pieces, origins, hyp, e, w)
         tau0, tau1 = tau[0], tau[1]   # (indexing: unpacking an array's rows costs ~3x more)
         sinh0, sinh1 = sinh_tau[0], sinh_tau[1]
-        area[hyp] = _S_HALF * b * np.abs(a * (tau1 - tau0) - c * (sinh1 - sinh0))
+        # (r_i + r_j ≥ 2 min r: one reduction decides for every pair in the usual team)
+        some_tie = uncertainty is not None and np.minimum.reduce(uncertainty) < _HALF_PAIR_TIE
+        if uncertainty is None or some_tie:
+            area[hyp] = _S_HALF * b * np.abs(a * (tau1 - tau0) - c * (sinh1 - sinh0))
         if uncertainty is not None:
             other = cons.other[hi[hyp]]
-            # (r_i + r_j ≥ 2 min r: one reduction decides for every pair in the usual team)
-            if 2.0 * np.minimum.reduce(uncertainty) < _PAIR_TIE:
+            every = True
+            if some_tie:
                 on = uncertainty[owner[hyp]] + uncertainty[other] >= _PAIR_TIE
                 if np.count_nonzero(on) < len(on):
+                    every = False
                     on = on.nonzero()[0]
                     hyp, other, ex, a, b, c, tau0, tau1, sinh0, sinh1 = (
                         x[on] for x in (hyp, other, ex, a, b, c, tau0, tau1, sinh0, sinh1))
             if len(hyp):
-                ti, tj = _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1)
+                ti, tj, sector = _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1)
                 flux[hyp] = ti
                 to_other = (other, -tj)
+                if every:   # (else the sectors were summed above, for every branch piece)
+                    area[hyp] = sector
     low = (lo >= _S_INT_ZERO).nonzero()[0]
     if len(low):  # minus the triangle under the lower (straight) boundary
         rl = lo[low]
@@ -769,12 +806,21 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
         target, flux = np.concatenate((owner, to_other[0])), np.concatenate((flux, to_other[1]))
     else:
         target = owner
-    grad = np.empty((n, 2))
-    grad[:, 0] = np.bincount(target, weights=flux.real, minlength=n)
-    grad[:, 1] = np.bincount(target, weights=flux.imag, minlength=n)
+    # both components in one bincount: x of agent i in bin 2i, y in 2i + 1 (flux viewed as x, y pairs)
+    slots = target * _S_INT_TWO
+    slots = (slots[:, None] + _X_Y).reshape(-1)
+    grad = np.bincount(slots, weights=np.ascontiguousarray(flux).view(float), minlength=2 * n).reshape(n, 2)
     out = (np.bincount(owner, weights=area, minlength=n), grad)
     pieces._uniform = (origins, uncertainty, out)  # type: ignore[attr-defined]
     return out
+
+
+def _inverse_radius(cons: PolarConstraints, rows: np.ndarray, e: np.ndarray) -> np.ndarray:
+    """w = α + β cos ψ + γ sin ψ (1/m) of `rows` at e = exp(iψ) (rows broadcast against e's
+    last axis), term by term in real arithmetic: each value is then the same whatever else the
+    arrays hold (numpy's complex products are not: its vector and scalar loops round apart, so
+    a cell's vertices would differ by 1e-17 m between the whole team's pass and one cell's)."""
+    return cons.alpha.take(rows) + cons.beta.take(rows) * e.real + cons.gamma.take(rows) * e.imag
 
 
 def _frames_from_ends(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray, cs: np.ndarray, sn: np.ndarray,
@@ -848,7 +894,8 @@ def _branch_data(pieces: PolarPieces, origins: np.ndarray, hyp: np.ndarray | Non
 
 def _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1):
     """branch_flux's closed forms (see there) from the frame (ex as complex numbers) and sinh
-    of the τ ends: (∫ e_i/‖e_j − e_i‖ ds, ∫ e_j/‖e_j − e_i‖ ds) as complex numbers x + iy (m).
+    of the τ ends: (∫ e_i/‖e_j − e_i‖ ds, ∫ e_j/‖e_j − e_i‖ ds) as complex numbers x + iy (m),
+    and the sector under each piece seen from q_i (m², piece_areas' closed form).
 
     Over τ in increasing order, with h the half width and m the mid τ of the piece:
     Δsinh = 2 cosh m sinh h, Δcosh = 2 sinh m sinh h, ∫sinh² = ½(sinh 2h − 2h) + sinh 2h sinh² m
@@ -868,6 +915,11 @@ def _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1):
     sm2 *= sh_two
     d_sq += sm2
     cs = ch_mean * sh_half            # Δsinh / 2
+    # the sector under the branch ½ b |a Δτ − c Δsinh| (piece_areas) = b |a h − c |Δsinh|/2|
+    sector = a * half
+    sector -= c * cs
+    np.abs(sector, out=sector)
+    sector *= b
     re = a * c                        # Re common = a c ∫sinh² / (2b)
     re *= d_sq
     re /= b
@@ -885,7 +937,7 @@ def _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1):
     np.add(im, pi, out=z_im[0])
     np.subtract(im, pi, out=z_im[1])
     out *= ex
-    return out[0], out[1]
+    return out[0], out[1], sector
 
 
 def _chord_ends(cons: PolarConstraints, rows: np.ndarray, psi0: np.ndarray, psi1: np.ndarray):
@@ -905,7 +957,8 @@ def piece_masses(pieces: PolarPieces, origins: np.ndarray, n: int, density, node
     if getattr(density, "is_uniform", False):
         cache = getattr(pieces, "_uniform", None)  # the laws' pass has the areas too
         area = cache[2][0] if cache is not None and cache[0] is origins else uniform_integrals(pieces, origins, n)[0]
-        return uniform_value(density) * area
+        value = uniform_value(density)
+        return area.copy() if value == 1.0 else value * area   # (the integrals are cached: a copy)
     x, wq = gauss_legendre(nodes)
     piece, v, wv, B, dB = upper_nodes(pieces, origins, nodes)
     if not getattr(density, "is_uniform", False):
@@ -934,6 +987,12 @@ _ONE_TRUE = np.ones(1, bool)
 _ONE_TRUE.setflags(write=False)
 _S_SPAN_SLACK = _scalar(1e-9)             # an arc of k max steps (to rounding) has k vertices, not k + 1
 _S_FULL_TURN = _scalar(TWO_PI - 1e-12)   # the owner's pieces' widths summing to a full turn
+
+
+@lru_cache(maxsize=8)
+def _per_step(max_step: float) -> np.ndarray:
+    """1 / max_step as a read-only 0-d array (rad⁻¹; cached: a Python operand costs each call)."""
+    return _scalar(1.0 / max_step)
 
 
 def _upper_vertices(pieces: PolarPieces, origins: np.ndarray, max_step: float):
@@ -970,7 +1029,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     psi0 = pieces.psi0
     dpsi = pieces.psi1 - psi0
     # vertices per piece: arcs every max_step rad, edges one, branches every Δτ ≤ 0.08
-    span = np.where(kind == _S_DISK, dpsi * (1.0 / max_step) - _S_SPAN_SLACK, _S_ONE)
+    span = np.where(kind == _S_DISK, dpsi * _per_step(max_step) - _S_SPAN_SLACK, _S_ONE)
     if any_hyp:
         _, E, a, b, c, tau, _ = _branch_data(pieces, origins, hyp_idx)
         t0, t1 = tau[0], tau[1]
@@ -1020,7 +1079,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     psi = param if ray is None else param.take(ray)
     row = hi.take(which if ray is None else which.take(ray))
     u = np.exp(_S_J * psi)
-    t = _S_ONE / (cons.alpha.take(row) + cons.beta.take(row) * u.real + cons.gamma.take(row) * u.imag)
+    t = _S_ONE / _inverse_radius(cons, row, u)
     u *= t
     if ray is None:
         relc[:] = u
@@ -1144,8 +1203,8 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     return cells
 
 
-_S_TURN_TOL = _scalar(1e-6)  # rad: a star ring's turns sum to 2π within this
 _STAR_MIN_TURN = 1e-7    # rad: consecutive ring vertices at least this far apart in angle about q_i
+_S_MIN_TURN = _scalar(_STAR_MIN_TURN)
 _STAR_MIN_RADIUS = 1e-6  # m: and at least this far from q_i, for a ring to be taken as simple unchecked
 
 
@@ -1158,8 +1217,9 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
 
     The vertices are pieces_to_cells' (so the coordinates equal its polygons' exactly).  The
     ring is known simple when, seen from q_i, every vertex is ≥ 1 µm away and the polar angle
-    strictly increases from vertex to vertex (by ≥ 1e-7 rad, far above the rounding of the
-    coordinates) through exactly one turn: each edge then lies inside its own wedge, so no
+    strictly increases from vertex to vertex (by 1e-7 to π − 1e-7 rad, far above the rounding
+    of the coordinates: the sine of each step, from the cross product) through exactly one turn
+    (the ring crosses the +x axis upwards once): each edge then lies inside its own wedge, so no
     two edges can meet except at a shared vertex (a valid polygon, of positive area)."""
     out: list = [[] for _ in range(n)]
     if len(pieces.owner) == 0:
@@ -1180,20 +1240,32 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     nxt[vfirst + vcount - 1] = vfirst  # each ring closes on its first vertex
     # as complex numbers z: z_next conj(z) = (x x' + y y') + i (x y' − y x'), the dot and cross
     relc = np.ascontiguousarray(rel).view(complex)[:, 0]
-    turns = relc.take(nxt)
-    turns *= relc.conj()
+    after = relc.take(nxt)
+    turns = after * relc.conj()
     cross = turns.imag
-    step = np.arctan2(cross, turns.real)
-    turn = np.add.reduceat(step, vfirst)
+    # a step turns by an angle in (1e-7, π − 1e-7) iff its sine cross / (|z| |z'|) is above 1e-7
+    # (sin 1e-7 = 1e-7 to 2e-22), no arctan2 (~180 instructions a vertex)
+    margin = cross - _S_MIN_TURN * np.abs(turns)
     radius = np.abs(relc)   # (hypot of the parts, as np.hypot)
-    if np.minimum.reduce(step) > _STAR_MIN_TURN and np.minimum.reduce(radius) > _STAR_MIN_RADIUS:
-        ok = np.abs(turn - _S_TWO_PI) < _S_TURN_TOL   # (every ring's steps and radii pass: the usual case)
+    # and with every step in (0, π) a ring turns once iff it crosses the +x axis upwards once
+    # (from y < 0 to y ≥ 0; the signs are exact): one crossing per ring in all (≥ 1 each)
+    up = relc.imag < _S_ZERO
+    up &= after.imag >= _S_ZERO
+    if (np.minimum.reduce(margin) > _S_ZERO and np.minimum.reduce(radius) > _STAR_MIN_RADIUS
+            and np.count_nonzero(up) == len(vfirst)):
+        ok = None   # (every ring passes: the usual case)
     else:
-        ok = np.minimum.reduceat(np.minimum(step - _STAR_MIN_TURN, radius - _STAR_MIN_RADIUS), vfirst) > 0
-        ok &= np.abs(turn - _S_TWO_PI) < _S_TURN_TOL
+        ok = np.minimum.reduceat(margin, vfirst) > 0
+        ok &= np.minimum.reduceat(radius, vfirst) > _STAR_MIN_RADIUS
+        ok &= np.add.reduceat(up, vfirst, dtype=np.int64) == 1
+        ok = ok.tolist()
     area = _S_HALF * np.add.reduceat(cross, vfirst)  # shoelace about q_i (translation-free)
-    for i, good, s, c, a in zip(owners.tolist(), ok.tolist(), vfirst.tolist(), vcount.tolist(), area.tolist()):
-        out[i] = (verts[s:s + c], a) if good else None
+    if ok is None:
+        for i, s, c, a in zip(owners.tolist(), vfirst.tolist(), vcount.tolist(), area.tolist()):
+            out[i] = (verts[s:s + c], a)
+    else:
+        for i, good, s, c, a in zip(owners.tolist(), ok, vfirst.tolist(), vcount.tolist(), area.tolist()):
+            out[i] = (verts[s:s + c], a) if good else None
     return out
 
 
