@@ -23,6 +23,7 @@ recordings carry (region vertices, robots' radii, scheme: services.view.labinfo)
 from __future__ import annotations
 
 import collections
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -125,14 +126,20 @@ def _pose(x: float, y: float, z: float = 0.0, theta: float = 0.0) -> fg.Pose:
 
 
 def _loop(points, c: fg.Color, thickness: float = 0.008, z: float = 0.0) -> fg.LinePrimitive:
+    z, point = float(z), fg.Point3  # what _p3 makes, without a call of it per point (most of a floor update)
     return fg.LinePrimitive(type=fg.LinePrimitiveLineType.LineLoop, pose=_pose(0, 0), thickness=thickness,
-                            scale_invariant=False, points=[_p3(x, y, z) for x, y in points], color=c)
+                            scale_invariant=False, points=[point(x=float(x), y=float(y), z=z) for x, y in points],
+                            color=c)
+
+
+@functools.lru_cache(maxsize=8)
+def _unit_circle(n: int) -> tuple[tuple[float, float], ...]:
+    return tuple((math.cos(2 * math.pi * k / n), math.sin(2 * math.pi * k / n)) for k in range(n))
 
 
 def circle(cx: float, cy: float, radius: float, n: int = CIRCLE_POINTS) -> list[tuple[float, float]]:
     """n points on the circle (m), counter-clockwise from +x."""
-    return [(cx + radius * math.cos(2 * math.pi * k / n), cy + radius * math.sin(2 * math.pi * k / n))
-            for k in range(n)]
+    return [(cx + radius * c, cy + radius * s) for c, s in _unit_circle(n)]
 
 
 def triangles(pieces: list[PolygonRings]) -> list[tuple[float, float]]:
@@ -144,9 +151,10 @@ def triangles(pieces: list[PolygonRings]) -> list[tuple[float, float]]:
             poly = shapely.make_valid(poly)
         if poly.is_empty or poly.area <= 0:
             continue
-        for tri in shapely.get_parts(shapely.constrained_delaunay_triangles(poly)):
-            xy = list(tri.exterior.coords)[:3]
-            out.extend((float(x), float(y)) for x, y in xy)
+        # one array for all triangles (each a closed 4-point ring: the first 3 are its vertices),
+        # in get_parts' order; iterating each triangle's coords in Python was most of a floor update
+        coords = shapely.get_coordinates(shapely.constrained_delaunay_triangles(poly))
+        out.extend(map(tuple, coords.reshape(-1, 4, 2)[:, :3].reshape(-1, 2).tolist()))
     return out
 
 
@@ -294,7 +302,7 @@ class SceneBuilder:
             if cell.cell:
                 points = triangles(cell.cell)
                 if points:
-                    tris.append(fg.TriangleListPrimitive(pose=_pose(0, 0, -0.002), points=[_p3(x, y) for x, y in points],
+                    tris.append(fg.TriangleListPrimitive(pose=_pose(0, 0, -0.002), points=[fg.Point3(x=x, y=y, z=0.0) for x, y in points],
                                                          color=_rgba(0.6, 0.6, 0.6, 0.3) if cell.held else c_fill))
                 for piece in cell.cell:
                     lines.append(_loop(piece.exterior, _rgba(0, 0, 0), 0.006))
