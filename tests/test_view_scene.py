@@ -18,7 +18,7 @@ from common.wire.messages import (MAX_FRAME_JPEG_BYTES, CameraFrame, CoverageSna
 from foxglove_helpers import collect, protobuf_class
 from services.tracker.frames import FrameTap, encode_jpeg, scaled_intrinsics
 from services.view.codec import encode_view, schema_of
-from services.view.scene import SceneBuilder, camera_messages
+from services.view.scene import SceneBuilder, camera_messages, circle, triangles
 
 T0 = 1_797_000_000_000_000_000  # ns, 2026-12: stamps must lie in the wire's window (common.wire.messages)
 INFO = {"region": [[-1, -1], [1, -1], [1, 1], [-1, 1]], "scheme": "awgv",
@@ -26,6 +26,28 @@ INFO = {"region": [[-1, -1], [1, -1], [1, 1], [-1, 1]], "scheme": "awgv",
                    {"id": "r2", "sensing_radius": 0.3, "uncertainty": 0.03}]}
 CELL1 = [PolygonRings(exterior=[(-1, -1), (0, -1), (0, 1), (-1, 1)])]
 CELL2 = [PolygonRings(exterior=[(0, -1), (1, -1), (1, 1), (0, 1)], holes=[[(0.4, -0.1), (0.6, -0.1), (0.6, 0.1)]])]
+
+
+def test_triangles_and_circle_are_the_per_point_construction():
+    """The recorder's /floor is derived per coverage snapshot, so triangles() and circle() take
+    the fast paths (one get_coordinates call, a cached unit circle); they must give the very
+    floats, in the same order, that shapely's per-triangle coords and cos/sin per point give."""
+    import math
+
+    import shapely
+
+    pieces = CELL2 + [PolygonRings(exterior=[(-0.9, 0.2), (-0.3, 0.25), (-0.35, 0.8), (-0.7, 0.9), (-0.95, 0.6)])]
+    want = []
+    for piece in pieces:
+        poly = Polygon(piece.exterior, piece.holes)
+        for tri in shapely.get_parts(shapely.constrained_delaunay_triangles(poly)):
+            want.extend((float(x), float(y)) for x, y in list(tri.exterior.coords)[:3])
+    got = triangles(pieces)
+    assert len(want) > 12 and got == want
+    assert all(type(v) is float for xy in got for v in xy)
+    for n in (24, 72):
+        assert circle(0.3, -0.7, 0.45, n) == [(0.3 + 0.45 * math.cos(2 * math.pi * k / n),
+                                              -0.7 + 0.45 * math.sin(2 * math.pi * k / n)) for k in range(n)]
 
 
 def decoded(message):

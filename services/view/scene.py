@@ -28,6 +28,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import shapely
 from foxglove import messages as fg
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
@@ -146,7 +147,8 @@ def triangles(pieces: list[PolygonRings]) -> list[tuple[float, float]]:
     """The cell's area as a flat list of triangle vertices (constrained Delaunay, holes respected)."""
     out: list[tuple[float, float]] = []
     for piece in pieces:
-        poly = Polygon(piece.exterior, piece.holes)
+        # arrays, not lists of tuples: Polygon converts a list point by point in Python
+        poly = Polygon(np.asarray(piece.exterior, dtype=float), [np.asarray(h, dtype=float) for h in piece.holes])
         if not poly.is_valid:
             poly = shapely.make_valid(poly)
         if poly.is_empty or poly.area <= 0:
