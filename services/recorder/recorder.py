@@ -67,6 +67,11 @@ _NAME = re.compile(r"^[A-Za-z0-9_.+-]{1,128}$")
 # ns: a message the writer reaches later than this after its arrival gets no view channels
 # (raw only, so the writer catches up; see the module docstring)
 VIEW_MAX_LAG_NS = 1_000_000_000
+# s the writer sleeps when the queue is empty. Latency does not matter here (log_time is the
+# receive time, the Zenoh thread never waits); each poll is a wake-up of a Python thread on a
+# machine the control path shares: at 5 ms that was ~13 of the recorder's ~50 wake-ups per
+# camera frame in bench/latency.py. A backlog is written without sleeping in between.
+IDLE_POLL_SECONDS = 0.02
 
 
 class RecorderError(CovfleetError, RuntimeError):
@@ -381,7 +386,7 @@ class Recorder:
             if stopping and not queue:
                 return
             if not queue:
-                time.sleep(0.005)  # idle poll; latency does not matter here, the Zenoh thread never waits
+                time.sleep(IDLE_POLL_SECONDS)
 
     def request_rotation(self) -> None:
         """Finish the current segment and start the next one soon (SIGHUP, for logrotate)."""
