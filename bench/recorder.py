@@ -9,6 +9,13 @@ Rows:
   published message was recorded and the recorder counted no drop.
 
     .venv/bin/python bench/recorder.py [--n 100000] [--seconds 3] [--rates 5000,10000,20000,40000]
+    .venv/bin/python bench/recorder.py --replay RUN.mcap [--repeat 5]
+
+--replay: the writer thread's own CPU per message instead (time.thread_time), with the view
+channels on as the service has them: a recording's raw messages (e.g. the run.mcap that
+bench/latency.py leaves in /tmp/covfleet-latency-*/) go through Recorder's write path on this
+thread, log times shifted to now so none counts as lagged; the least of --repeat replays, and
+per message kind (the key's last part).
 """
 from __future__ import annotations
 
@@ -91,6 +98,56 @@ def bench_core(messages, directory: Path) -> tuple[float, int]:
         rec.enqueue(key, enc, payload, time.time_ns())
     rec.stop()
     return len(messages) / (time.perf_counter() - t0), rec.dropped
+
+
+def bench_replay(path: Path, repeat: int) -> None:
+    """Print the writer's CPU per message over a recording's raw messages (see the docstring)."""
+    import collections
+    import json
+
+    from mcap.reader import make_reader
+
+    from services.recorder.recorder import Recorder, RecorderSettings
+    from services.view.record import VIEW_MIN_INTERVAL_NS, view_deriver
+
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        info = next((json.loads(m.metadata["json"]) for m in reader.iter_metadata() if m.name == "covfleet.lab"), None)
+        raw = [(ch.topic, ch.metadata["zenoh_encoding"], bytes(m.data), m.log_time)
+               for _, ch, m in reader.iter_messages(log_time_order=True)
+               if not ch.topic.startswith("/") and "zenoh_encoding" in ch.metadata]
+    if not raw or info is None:
+        raise SystemExit(f"{path}: no raw covfleet channels or no covfleet.lab metadata to replay")
+    seconds = (raw[-1][3] - raw[0][3]) / 1e9
+    best, best_kinds = float("inf"), {}
+    for _ in range(repeat):
+        with tempfile.TemporaryDirectory(prefix="covfleet-bench-") as tmp:
+            rec = Recorder(RecorderSettings(out_dir=Path(tmp), name="replay"), lab="replay", key_expr="covfleet/**")
+            rec.derive = view_deriver(info, extra="recorder", min_interval_ns=VIEW_MIN_INTERVAL_NS)
+            rec.check()
+            rec._open_next()  # the segment, written on this thread (no writer thread)
+            shift = time.time_ns() + 10**9 - raw[0][3]
+            kinds: dict[str, list[float]] = collections.defaultdict(lambda: [0, 0.0])
+            total = 0.0
+            for topic, enc, payload, log_time in raw:
+                t0 = time.thread_time()
+                rec._write((topic, enc, payload, log_time + shift, None))
+                dt = time.thread_time() - t0
+                total += dt
+                k = kinds[topic.rsplit("/", 1)[-1]]
+                k[0] += 1
+                k[1] += dt
+            rec.stop()
+        if total < best:
+            best, best_kinds = total, kinds
+    print(f"recorder writer, {path.name}: {len(raw)} raw messages over {seconds:.1f} s recorded, view channels on; "
+          f"least of {repeat} replays; load average {', '.join(f'{v:.2f}' for v in os.getloadavg())}")
+    print(f"CPU {best * 1e3:.0f} ms: {best / len(raw) * 1e6:.1f} us per message, "
+          f"{best / seconds * 1e3:.1f} ms per recorded second")
+    print("| kind | messages | CPU ms | us per message |")
+    print("|---|---|---|---|")
+    for kind, (n, cpu) in sorted(best_kinds.items(), key=lambda kv: -kv[1][1]):
+        print(f"| {kind} | {n} | {cpu * 1e3:.1f} | {cpu / n * 1e6:.1f} |")
 
 
 def covfleet_cmd(*args: str) -> list[str]:
@@ -196,7 +253,12 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=100_000, help="messages for the in-process rows")
     ap.add_argument("--seconds", type=float, default=3.0, help="seconds per offered rate end to end")
     ap.add_argument("--rates", default="5000,10000,20000,40000", help="offered rates (msg/s), comma separated")
+    ap.add_argument("--replay", type=Path, help="a recording: the writer's CPU per message over its messages instead")
+    ap.add_argument("--repeat", type=int, default=5, help="replays with --replay (the least is printed)")
     args = ap.parse_args()
+    if args.replay is not None:
+        bench_replay(args.replay, args.repeat)
+        return
     rates = [int(r) for r in args.rates.split(",") if r]
     messages = workload(max(args.n, int(max(rates) * args.seconds)))
     size = sum(len(p) for _, _, p in messages[: args.n]) / args.n
