@@ -460,17 +460,31 @@ class Bus:
 
     def query_status(self, selector: str, timeout: float = 2.0) -> list[ServiceStatus]:
         """Ask every status queryable matching selector; malformed replies are logged and skipped."""
-        out = []
-        for reply in self.session.get(selector, timeout=timeout):
+        return [status for status, _arrived in self.status_replies(selector, timeout)]
+
+    def status_replies(self, selector: str, timeout: float = 2.0) -> list[tuple[ServiceStatus, int]]:
+        """(status, its arrival time by this clock, ns) of every status queryable matching
+        selector, each reply taken as it comes: Zenoh's default consolidation holds every reply
+        of a wildcard query until the last, so the slowest service's round trip would be every
+        reply's arrival (an offset's bound, `covfleet status`). A second reply of one key (two
+        routes) is dropped; malformed replies are logged and skipped."""
+        out: list[tuple[ServiceStatus, int]] = []
+        seen: set[str] = set()
+        for reply in self.session.get(selector, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE):
+            arrived = time.time_ns()
             if reply.ok is None:
                 self.log.warning("status query %s: error reply %s", selector, reply.err.payload.to_string())
+                continue
+            key = str(reply.ok.key_expr)
+            if key in seen:
                 continue
             try:
                 msg = decode(str(reply.ok.encoding), reply.ok.payload.to_bytes(), ServiceStatus)
             except DecodeError as exc:
-                self.log.warning("status query %s: bad reply from %s: %s", selector, reply.ok.key_expr, exc)
+                self.log.warning("status query %s: bad reply from %s: %s", selector, key, exc)
                 continue
-            out.append(msg)  # type: ignore[arg-type]
+            seen.add(key)
+            out.append((msg, arrived))  # type: ignore[arg-type]
         return out
 
     # -- lifecycle -------------------------------------------------------------

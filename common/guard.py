@@ -610,7 +610,7 @@ YIELD_FOR = 2.0            # s a stuck robot backs away from the higher-priority
 WALL = "wall"              # yield_from entry: backing off from the wall
 WALL_NEAR = 0.1            # m of body clearance from the wall within which a held robot backs off it
 YIELD_SPEED = 0.15         # m/s of that retreat
-CLEAR_TURN_ROOM = 0.01     # m/s: slower than this along its axis, a robot making way for a pinned one has no room
+ALONG_AXIS_ROOM = 0.01     # m/s: slower than this along its axis, a robot making way for a pinned one has no room
 
 # Making way from a parked robot (CollisionGuard.make_way). A robot at its target commands zero
 # and runs no guard, so a neighbour pinned against it (its margins the parked body's, and no
@@ -743,7 +743,7 @@ class CollisionGuard:
                         # making way for a pinned neighbour that holds its target: along its own
                         # axis, or standing (a robot of the lab parked behind makes way, make_way)
                         self.counters["guard_yield_commands"] += 1
-                        return self._clear_turn(pose, uncertainty, neighbours, table)
+                        return self._along_own_axis(pose, uncertainty, neighbours, table)
                     res = None          # carry on
                     self.yield_until = now
                     self.yield_from = ()
@@ -973,14 +973,14 @@ class CollisionGuard:
         from common.bodies import wall_depth
         return -wall_depth(self.body, pose, self.region) < WALL_NEAR
 
-    def _clear_turn(self, pose: Sequence[float], uncertainty: float, neighbours: Sequence[Neighbour],
+    def _along_own_axis(self, pose: Sequence[float], uncertainty: float, neighbours: Sequence[Neighbour],
                     table: _Table | None) -> GuardResult:
         """The command of a robot making way for the pinned neighbour yield_pinned (rule 3's
         exception) whose retreat (_retreat: away from it turned YIELD_SIDESTEP right) has no
         room: straight along its own axis, no turn, at up to YIELD_SPEED, first the way that
         takes it further from that neighbour along its axis (forwards if it is ahead of it),
         else the other way; standing (zero, reason "making way") when neither gives it
-        CLEAR_TURN_ROOM m/s. Every command through filter_command. Floor frame, m, rad, m/s.
+        ALONG_AXIS_ROOM m/s. Every command through filter_command. Floor frame, m, rad, m/s.
 
         Why along the axis: a pinned neighbour is one that cannot turn, and a robot beside it
         frees it by the floor ahead of or behind itself (a unicycle moves only along its heading;
@@ -998,7 +998,7 @@ class CollisionGuard:
         for sign in ((1.0, -1.0) if along >= 0.0 else (-1.0, 1.0)):
             res = filter_command(self.body, pose, uncertainty, (sign * speed, 0.0), neighbours, self.region,
                                  self.limits, keep_right=False, table=table)
-            if res.status != "infeasible" and res.v * sign >= CLEAR_TURN_ROOM:
+            if res.status != "infeasible" and res.v * sign >= ALONG_AXIS_ROOM:
                 return res
         return GuardResult(0.0, 0.0, "filtered", 0, math.inf, "making way")
 

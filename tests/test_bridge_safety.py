@@ -442,8 +442,8 @@ def test_speed_is_capped_so_a_dead_planner_leaves_the_robot_still_in_time():
         parse_lab({"bridge": {"stop_bound": 0.7}})
 
 
-def test_the_target_area_test_from_the_edge_lines_answers_as_shapely_does(ctl):
-    """BridgeController._covers (the region's edge lines, shapely only within µm of an edge)
+def test_the_target_area_test_from_the_signed_distance_answers_as_shapely_does(ctl):
+    """BridgeController._covers (the region's signed distance, shapely only within µm of an edge)
     against target_area.covers for points everywhere, on the edges and µm either side of them."""
     import random
 

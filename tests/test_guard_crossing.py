@@ -206,7 +206,7 @@ def test_the_late_crossing_jam_dissolves_with_poses_two_tenths_late(neighbour_v_
     2.7 cm/s straight back but backed away turned 60° right (a turn the margins forbid beside
     r1), counted what it got as no room and stood, while r1 followed it back a few mm/s; neither
     arrived in 120 s. Making way along its own axis where that retreat has no room
-    (CollisionGuard._clear_turn) r4 backs out of r1's turning disc and all arrive, without
+    (CollisionGuard._along_own_axis) r4 backs out of r1's turning disc and all arrive, without
     contact and inside Ω."""
     arrived, gap, wall, counters = cross(0.2, LATE_JAM_LATER_BOUND, neighbour_v_max=neighbour_v_max, starts=LATE_JAM)
     print(f"\nlate jam, 0.2 s late, neighbours up to {neighbour_v_max} m/s: arrived after {arrived} s, "

@@ -92,8 +92,9 @@ class Region:
 
     @cached_property
     def edge_lines(self) -> tuple[tuple[float, float, float], ...]:
-        """halfplanes as plain floats (n_x, n_y, c_k): one point against a handful of edges is
-        cheaper in Python than as arrays (a bridge asks per pose)."""
+        """halfplanes as plain floats (n_x, n_y, c_k), a point q inside edge k when
+        n_x·q_x + n_y·q_y ≤ c_k: one point against a handful of edges is cheaper in Python than
+        as arrays (a bridge asks per pose, the tracker per marker)."""
         normals, offsets = self.halfplanes
         return tuple((float(n[0]), float(n[1]), float(c)) for n, c in zip(normals, offsets))
 

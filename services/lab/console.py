@@ -10,7 +10,7 @@ from common.bus import open_bus
 from common.wire.keys import alive_all, all_robots_key, estop_key, parse_key, status_all
 from common.files.lab import LabConfig
 from common.errors import CovfleetError
-from common.wire.messages import DecodeError, EStop, EStopVerdict, RobotState, ServiceStatus, decode, now_ns
+from common.wire.messages import EStop, EStopVerdict, RobotState, ServiceStatus, now_ns
 
 # Counters worth a glance; the full set is in --json.
 _HEADLINE = ("published", "received", "dropped", "loop_overruns", "messages", "bytes", "step_errors",
@@ -31,31 +31,16 @@ def lab_status(lab: LabConfig, *, timeout: float = 1.0,
                ) -> tuple[list[str], list[ServiceStatus]]:
     """(alive token keys, status replies) of every service of the lab. When `offsets` is given it
     is filled with each service's clock offset from this machine's, (offset s, ± bound s): the
-    reply's stamp against the query's round trip (service clock - this clock). Each reply is
-    timed as it comes (no consolidation: Zenoh's default holds every reply of a wildcard query
-    until the last, and the slowest service's round trip then bounded every offset)."""
-    import zenoh
-
+    reply's stamp against the query's round trip (service clock - this clock), each reply timed
+    as it comes (Bus.status_replies)."""
     with open_bus(lab, retry_for=2.0) as bus:
         alive = bus.alive_keys(alive_all(lab.name), timeout=timeout)
-        if offsets is None:
-            return alive, bus.query_status(status_all(lab.name), timeout=timeout)
-        statuses = []
         sent = time.time_ns()
-        for reply in bus.session.get(status_all(lab.name), timeout=timeout,
-                                     consolidation=zenoh.ConsolidationMode.NONE):
-            arrived = time.time_ns()
-            if reply.ok is None:
-                continue
-            try:
-                st = decode(str(reply.ok.encoding), reply.ok.payload.to_bytes(), ServiceStatus)
-            except DecodeError:
-                continue
-            if (st.service, st.instance) in offsets:  # a second reply of one service (two routes): the first's round trip
-                continue
-            statuses.append(st)
+        replies = bus.status_replies(status_all(lab.name), timeout=timeout)
+    if offsets is not None:
+        for st, arrived in replies:
             offsets[(st.service, st.instance)] = ((st.stamp - (sent + arrived) / 2) / 1e9, (arrived - sent) / 2e9)
-    return alive, statuses
+    return alive, [st for st, _arrived in replies]
 
 
 def clock_warnings(offsets: dict[tuple[str, str], tuple[float, float]], limit: float = CLOCK_WARN) -> list[str]:

@@ -66,8 +66,7 @@ class BridgeController:
         self.target_area = region.shrunk(uncertainty).buffer(1e-6) if region is not None else None
         if self.target_area is not None:
             shapely.prepare(self.target_area)  # one covers() per command
-        r = max(0.0, uncertainty)
-        self._area_lines = None if region is None else tuple((nx, ny, c - r) for nx, ny, c in region.edge_lines)
+        self._area_depth = max(0.0, uncertainty)   # m: how far inside Ω the target area begins
         self.settings = settings
         self.arrival_tolerance = arrival_tolerance
         # the robot's decelerations (m/s², rad/s²): the law's speed is capped so it can stop on
@@ -249,12 +248,13 @@ class BridgeController:
         return known[1]
 
     def _covers(self, x: float, y: float) -> bool:
-        """target_area.covers((x, y)): Ω ⊖ disk(r) is the intersection of Ω's edge half-planes
-        moved in by r (Region.shrunk), grown by 1e-6 m; a point well inside or well outside
-        all of them is answered from the lines, only one within a few µm of an edge by shapely
-        (a shapely Point and covers() cost some 10 µs, a new target comes every planner period)."""
-        if self._area_lines is not None:
-            slack = min([c - (nx * x + ny * y) for nx, ny, c in self._area_lines])
+        """target_area.covers((x, y)): Ω ⊖ disk(r) of the convex Ω is where Ω's signed distance
+        is at least r (Region.shrunk), grown by 1e-6 m; a point clearly inside or outside it is
+        answered from Region.signed_distance (plain Python inside Ω), only one within a few µm
+        of its edge by shapely (a shapely Point and covers() cost some 10 µs, a new target
+        comes every planner period)."""
+        if self.region is not None:
+            slack = self.region.signed_distance((x, y)) - self._area_depth
             if slack > 1e-9:
                 return True
             if slack < -2e-6:

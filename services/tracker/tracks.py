@@ -25,20 +25,6 @@ from common.coverage.region import Region
 from common.angles import wrap_angle
 
 
-def _edge_lines(vertices) -> list[tuple[float, float, float]]:
-    """Outward unit normals (nx, ny) and offsets c of a counter-clockwise convex polygon's
-    edges: a point p is inside edge k when nx·px + ny·py <= c."""
-    lines = []
-    n = len(vertices)
-    for k in range(n):
-        (x0, y0), (x1, y1) = (float(v) for v in vertices[k]), (float(v) for v in vertices[(k + 1) % n])
-        nx, ny = y1 - y0, -(x1 - x0)
-        length = math.hypot(nx, ny)
-        nx, ny = nx / length, ny / length
-        lines.append((nx, ny, nx * x0 + ny * y0))
-    return lines
-
-
 def _outside_by(lines, x: float, y: float) -> float:
     """How far (m) the point is beyond the farthest edge line; <= 0 inside. For a convex
     polygon this never exceeds the true distance, so gating with it never over-rejects."""
@@ -118,7 +104,7 @@ class RobotTracks:
         self.region, self.jump_margin, self.outside_margin = region, jump_margin, outside_margin
         self.alpha, self.max_omega = velocity_smoothing, max_omega
         # the region's edges as plain floats: gating runs for every robot in every frame
-        self._edges = [] if region is None else _edge_lines(region.vertices)
+        self._edges = () if region is None else region.edge_lines
         self._tracks: dict[str, _Track] = {}
         self.last_rejected: dict[str, str] = {}   # robot id → why, for the last update
         self._seen: set[str] = set()
