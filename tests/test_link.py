@@ -444,3 +444,43 @@ def test_a_bridges_cmd_records_are_in_the_order_its_robot_got_the_commands(robot
     assert wait_until(lambda: Cmd.E_STOP in [cmd for _, cmd, _ in robot.commands_since(t0)], 3.0)
     got = [cmd for _, cmd, _ in robot.commands_since(t0) if cmd in MOTION_CMDS + (Cmd.E_STOP,)]
     assert got.index(Cmd.VEL) < got.index(Cmd.E_STOP), got
+
+
+def test_a_link_lost_record_follows_the_record_of_a_command_the_robot_got_before(robot):
+    """The link's reader thread reports the loss (Bridge.on_link) while act's record of the
+    command the robot got just before is still on its way (a loaded machine): link_lost must be
+    recorded after it, as it came after it. The port really disappears; on_link is called by
+    the link's own reader thread."""
+    import logging
+
+    from common.files.lab import parse_lab
+    from common.coverage.region import CHAPTER_REGION_VERTICES
+    from services.robot_bridge.service import Bridge
+
+    lab = parse_lab({"region": {"vertices": CHAPTER_REGION_VERTICES}, "bridge": {"collision_guard": False},
+                     "robots": [{"id": "r1", "marker": 10}]})
+    holder: dict[str, Bridge] = {}
+    link = AmigoLink(robot.pty_path, on_link=lambda up, why: holder["b"].on_link(up, why) if "b" in holder else None)
+    records: list[str] = []
+    slowed = []
+
+    def publish_cmd(cmd) -> None:
+        if cmd.reason == "no_pose" and not slowed:
+            slowed.append(True)
+            robot.disappear()                          # the link is lost while this record is on its way
+            wait_until(lambda: not link.link_up, 3.0)
+            time.sleep(0.3)
+        records.append(cmd.reason)
+
+    try:
+        link.connect()
+        bridge = holder["b"] = Bridge(lab, "r1", link=link, publish_cmd=publish_cmd, publish_state=lambda s: None,
+                                      log=logging.getLogger("test"))
+        bridge.link_status = "up"                      # as run() has it after connect
+        bridge.act()                                   # no pose yet: a zero command, "no_pose", sent
+        assert slowed and not link.link_up
+        assert wait_until(lambda: len(records) >= 2, 3.0), records
+        assert records[:2] == ["no_pose", "link_lost"], records
+    finally:
+        robot.reappear()
+        link.close()

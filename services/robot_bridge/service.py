@@ -125,6 +125,13 @@ class Bridge:
         self.health.on_teleop(cmd, time.monotonic(), now_ns())
 
     def on_link(self, up: bool, reason: str) -> None:
+        """The link's reader thread says the link went down or came back. Its record goes out
+        under self.lock, as act's do: a command the robot got before the loss, whose record act
+        is still putting, must not be recorded after this link_lost. No deadlock: the reader
+        thread holds none of the link's locks when it calls this (AmigoLink._set_up), and act,
+        which holds self.lock while it writes, waits only for the link's write lock; the order
+        is always status_lock, then self.lock (act takes status_lock, in _note_reconnect, before
+        self.lock, never inside it)."""
         if self.closing:
             self.link_status = "closed"
             return
@@ -132,7 +139,8 @@ class Bridge:
             with self.status_lock:
                 self.link_status = "lost"
             self.log.warning("link to %s lost: %s", self.robot.port, reason)
-            self._publish(DriveDecision(0.0, 0.0, "link_lost"), 0.0, 0.0)
+            with self.lock:
+                self._publish(DriveDecision(0.0, 0.0, "link_lost"), 0.0, 0.0)
         else:
             self._note_reconnect()
 
@@ -144,7 +152,8 @@ class Bridge:
             if self.link_status == "up":
                 return
             self.link_status = "up"
-            self._publish(DriveDecision(0.0, 0.0, "connect"), 0.0, 0.0)
+            with self.lock:      # in the order of act's records too (on_link's docstring)
+                self._publish(DriveDecision(0.0, 0.0, "connect"), 0.0, 0.0)
 
     # -- output ------------------------------------------------------------------
     def act(self) -> None:
