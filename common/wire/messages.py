@@ -169,6 +169,9 @@ class WheelCommand(Message):
     reason: CommandReason
     pose_stamp: Stamp | None = None   # capture stamp of the pose this command was computed from
     target_seq: Seq | None = None     # plan seq of the target this command drives to
+    # this bridge's record count, one more per record: a gap shows a record lost on the bus (the
+    # other bridges bound a neighbour's reach from its records only while there is none, common.guard.HeldClocks)
+    seq: Seq | None = None
 
 
 LinkStatus = Literal["connecting", "up", "lost", "closed"]

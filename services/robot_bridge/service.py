@@ -60,6 +60,8 @@ class Bridge:
         self.link_status = "connecting"
         self.closing = False  # set before the link's clean close, whose "down" is not a loss
         self.status_lock = threading.Lock()  # link_status and its connect record change together
+        self.record_lock = threading.Lock()  # a cmd record's seq and its put (_publish)
+        self.record_seq = 0
         # link losses and reconnects are the link's own counters (link_* in the status)
         self.counters = {"commands": 0, "commands_not_sent": 0, "commands_throttled": 0, "poses": 0, "targets": 0,
                          "estops": 0}
@@ -203,9 +205,14 @@ class Bridge:
 
     def _publish(self, d: DriveDecision, left: float, right: float, *, v: float | None = None,
                  omega: float | None = None) -> None:
-        self.publish_cmd(WheelCommand(stamp=now_ns(), robot=self.robot.id, v=d.v if v is None else v,
-                                      omega=d.omega if omega is None else omega, left=left, right=right,
-                                      reason=d.reason, pose_stamp=d.pose_stamp, target_seq=d.target_seq))
+        # seq and put together (innermost lock, taken nowhere else): the records' seq in the
+        # order they are put, so the other bridges see a lost record as a gap (HeldClocks)
+        with self.record_lock:
+            self.record_seq += 1
+            self.publish_cmd(WheelCommand(stamp=now_ns(), robot=self.robot.id, v=d.v if v is None else v,
+                                          omega=d.omega if omega is None else omega, left=left, right=right,
+                                          reason=d.reason, pose_stamp=d.pose_stamp, target_seq=d.target_seq,
+                                          seq=self.record_seq))
 
     def tick(self) -> None:
         """Safety tick: act if nothing was sent for a period; publish the robot's state."""
