@@ -633,23 +633,121 @@ ARRIVED_NEAR = 0.01        # m: back at its target (a bridge calls 5 mm arrived)
 MAKE_WAY_SPEED = 0.05      # m/s of the backing off (below the fleet's cap; slow, it only has to open a margin)
 
 
+# A neighbour whose bridge is known to hold it still (held_travel): its records must come at least this
+# often (s, by the receiving clock; a bridge sends a command at every pose and at least every
+# bridge.period), each the next of its sender's sequence (WheelCommand.seq), or its stream is
+# not known and its reach is the full worst case
+HELD_RECORD_GAP = 0.25
+# s: the fastest delivery of a cmd record, which its origin by the receiver's clock may hide
+# (common/trust/clock.py: origin = stamp + the envelope of receive − stamp, that envelope the
+# sender's offset plus the fastest delivery). A record is stamped as it is made, so that is the
+# bus alone: well under a millisecond on loopback (docs/time-and-trust.md); ten times that here
+RECORD_FLOOR = 0.01
+# the records whose command reached the robot (a record is made as the command is sent): not
+# link_lost (nothing was sent; the robot keeps its last command until its watchdog) nor shutdown
+# (the bridge is going; the link's close stops the robot after it)
+SENT_REASONS = frozenset({"drive", "turn", "arrived", "stale_target", "stale_pose", "clock_offset", "no_target",
+                          "no_pose", "estop", "region", "collision_guard", "make_way", "connect", "keepalive",
+                          "battery_low", "stalled", "motors_disabled", "teleop", "teleop_deadman"})
+
+
+def held_travel(age: float, held: float, record_age: float, reach: float, *, v_max: float, accel: float,
+                rot_accel: float, settle: float, floor: float, v_held: float = HELD_V,
+                omega_held: float = HELD_OMEGA) -> float | None:
+    """How far (m) any point of a neighbour's body can be from where its pose put it, `age` s
+    after the pose's capture, when its bridge is known to hold it still; None when it is not
+    known to (then only the full worst case, services.robot_bridge.guard.neighbour_travel,
+    bounds it). Times in s of the receiving bridge's clock; distances in the floor frame.
+
+    Known from its bridge's records (robot/<id>/cmd, HeldClocks.steady): every command it sent
+    for the last `held` s stood (|v| ≤ v_held m/s, |ω| ≤ omega_held rad/s, the run's largest,
+    each below HELD_V and HELD_OMEGA; whatever its reason: held by its guard, parked, stopped;
+    SENT_REASONS, the records of commands sent), the records without a gap (each the next of
+    its sequence, none more than HELD_RECORD_GAP s after the one before), the newest made
+    `record_age` s ago (its origin by this clock, common/trust/clock.py: that may be up to
+    `floor` s, the fastest delivery, after it was truly made).
+
+    Derivation. A bridge records a command as it sends it, in the order its robot gets them
+    (services/robot_bridge/service.py, under its lock), and the serial link keeps that order:
+    (1) the first still command was made before its record arrived, `held` s ago; it reached
+        the robot, and the robot had slowed to it, within `settle` s after (the serial delay
+        and cycle, then braking from any speed: latency + v_max/decel + ω_max/rot_decel). Every
+        command after it up to the newest record stood too (no record missing). So the robot
+        has stood since held − settle s ago at the latest;
+    (2) no other command can have reached the robot before the newest record was made, at most
+        record_age + floor s ago: every later command is made after it.
+    So if held ≥ age + settle, from the capture until tail = min(age, record_age + floor) s ago
+    the robot drove at most v_held and turned at most omega_held: a point of its body (at most
+    `reach` m from its robot point) moved at most v_held + omega_held·reach m/s. In the last
+    `tail` s it may have started anything: its speed up from v_held at `accel` m/s² (at most
+    v_max m/s), its turn up from omega_held at `rot_accel` rad/s², which moves a point at most
+    `reach` times the angle. Summed:
+        (v_held + omega_held·reach)·(age − tail)
+        + min(v_max·tail, v_held·tail + accel·tail²/2) + reach·(omega_held·tail + rot_accel·tail²/2).
+    Its pose's own uncertainty is not in it (the caller adds it, as to the full bound).
+    Assumed, as the full bound assumes them: the neighbour's bridge runs these rules and
+    records every command it sends (a bridge that died keeps no such stream: its records stop,
+    and HeldClocks.steady says nothing after HELD_RECORD_GAP s)."""
+    if held < age + settle:
+        return None
+    tail = min(age, max(0.0, record_age) + floor)
+    still = (v_held + omega_held * reach) * (age - tail)
+    drive = min(v_max * tail, v_held * tail + 0.5 * accel * tail * tail)
+    turn = reach * (omega_held * tail + 0.5 * rot_accel * tail * tail)
+    return still + drive + turn
+
+
 class HeldClocks:
     """Since when each robot has been held, from the commands its bridge publishes
     (robot/<id>/cmd, WheelCommand): held while a command's reason wants motion (HELD_REASONS)
     and its |v| < HELD_V m/s and |ω| < HELD_OMEGA rad/s. Times in seconds of the caller's clock
-    (the receiving bridge's, not the stamps: another machine's clock). Pure, no I/O."""
+    (the receiving bridge's, not the stamps: another machine's clock). Pure, no I/O.
+
+    Besides (steady): since when its records have been still ones (a command that stands,
+    whatever its reason, SENT_REASONS) without a gap, for held_travel: each record's `seq` the next of the one before (a record lost on the bus, or a
+    bridge that restarted, breaks the run), none more than HELD_RECORD_GAP s after the one
+    before by receipt, and when the newest was made (`made`: its origin by the caller's clock,
+    common/trust/clock.py; default its receipt)."""
 
     def __init__(self) -> None:
         self.since: dict[str, float] = {}     # robot -> when its current run of held commands began
         self.last: dict[str, float] = {}      # robot -> its newest held command
+        self.steady_since: dict[str, float] = {}   # robot -> receipt of the first record of its gapless still run
+        self.made: dict[str, float] = {}      # robot -> when the newest record of that run was made
+        self.seq: dict[str, int | None] = {}  # robot -> its newest record's seq (any record)
+        self.received: dict[str, float] = {}  # robot -> receipt of its newest record (any)
+        self.peak: dict[str, tuple[float, float]] = {}  # robot -> largest |v| m/s, |ω| rad/s of that run
 
-    def on_command(self, robot: str, now: float, v: float, omega: float, reason: str) -> None:
-        if reason in HELD_REASONS and abs(v) < HELD_V and abs(omega) < HELD_OMEGA:
+    def on_command(self, robot: str, now: float, v: float, omega: float, reason: str, *,
+                   seq: int | None = None, made: float | None = None) -> None:
+        held = reason in HELD_REASONS and abs(v) < HELD_V and abs(omega) < HELD_OMEGA
+        if held:
             self.since.setdefault(robot, now)
             self.last[robot] = now
         else:
             self.since.pop(robot, None)
             self.last.pop(robot, None)
+        # still (held_travel): any command the robot got that (almost) stands, whatever its reason
+        still = reason in SENT_REASONS and abs(v) < HELD_V and abs(omega) < HELD_OMEGA
+        prev_seq, prev_at = self.seq.get(robot), self.received.get(robot)
+        gapless = (seq is not None and prev_seq is not None and seq == prev_seq + 1
+                   and prev_at is not None and now - prev_at <= HELD_RECORD_GAP)
+        # another thread may read steady() between these writes (a bridge's Zenoh thread writes,
+        # its act reads): each is one dict operation, ordered so that what it reads is a whole run
+        # or an older, more cautious view of it (an older `made`, a run that has not begun)
+        self.seq[robot], self.received[robot] = seq, now
+        at = now if made is None else min(now, made)
+        if still and seq is not None and gapless and robot in self.steady_since:
+            pv, pw = self.peak[robot]
+            self.peak[robot] = (max(pv, abs(v)), max(pw, abs(omega)))
+            self.made[robot] = at
+        elif still and seq is not None:             # a run starts (again) with this record
+            self.steady_since.pop(robot, None)
+            self.peak[robot] = (abs(v), abs(omega))
+            self.made[robot] = at
+            self.steady_since[robot] = now
+        else:                                       # moving, or not known to follow the one before
+            self.steady_since.pop(robot, None)
 
     def held_for(self, robot: str, now: float) -> float:
         """s the robot has been held until now; 0 when it is not (or its commands stopped coming)."""
@@ -660,6 +758,16 @@ class HeldClocks:
 
     def all_held(self, now: float) -> dict[str, float]:
         return {r: self.held_for(r, now) for r in self.since}
+
+    def steady(self, robot: str, now: float) -> tuple[float, float, float, float] | None:
+        """(s its gapless run of still records has lasted since the first one arrived, s since the
+        newest was made, the run's largest |v| m/s and |ω| rad/s) for held_travel; None when
+        there is no such run or its newest record arrived more than HELD_RECORD_GAP s ago (a
+        stream that stopped: nothing is known)."""
+        since = self.steady_since.get(robot)
+        if since is None or now - self.received.get(robot, -math.inf) > HELD_RECORD_GAP:
+            return None
+        return (now - since, now - self.made[robot], *self.peak[robot])
 
 
 class CollisionGuard:
@@ -798,6 +906,13 @@ class CollisionGuard:
         if res.status not in ("free", "blocked"):  # blocked: counted above
             self.counters[f"guard_{res.status}"] += 1
         return res
+
+    def jammed(self, still: float, still_for: float) -> bool:
+        """In a jam: its own commands have stood `still` ≥ `still_for` s (the caller's count), or
+        it is making way for a pinned neighbour (rule 3's exception) or from a parked spot (rule 4).
+        Then a neighbour that stands may be bounded by its bridge's records
+        (services.robot_bridge.guard.known_travel)."""
+        return still >= still_for or self.yield_pinned is not None or bool(self.make_way_from)
 
     def away_for(self, target: Sequence[float]) -> bool:
         """True while this robot has left `target` (floor frame, m) to make way and is not back:

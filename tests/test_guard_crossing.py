@@ -14,10 +14,10 @@ import pytest
 
 from common.bodies import AMIGO_FOOTPRINT, Body, body_gap, wall_depth
 from common.coverage.region import make_region
-from common.guard import CollisionGuard, GuardLimits, HeldClocks, Neighbour
+from common.guard import RECORD_FLOOR, CollisionGuard, GuardLimits, HeldClocks, Neighbour
 from services.lab.labfile import EXPERIMENT_REGION_VERTICES
 from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error
-from services.robot_bridge.guard import SPEED_BASELINE, neighbour_travel
+from services.robot_bridge.guard import ROT_DECEL, SPEED_BASELINE, STILL_FOR, known_travel, neighbour_travel
 
 REGION = make_region(EXPERIMENT_REGION_VERTICES)
 AMIGO = Body(AMIGO_FOOTPRINT)
@@ -35,7 +35,7 @@ STEP = 0.01        # s: integration step
 
 
 def cross(delay: float, seconds: float, neighbour_v_max: float = V_MAX, starts: dict | None = None,
-          targets: dict | None = None, make_way: bool = True
+          targets: dict | None = None, make_way: bool = True, held_reach: bool = True
           ) -> tuple[dict[str, float | None], float, float, dict[str, dict]]:
     """The crossing (or `starts` -> `targets`) for up to `seconds` s with neighbour poses `delay`
     s old, each neighbour assumed able to reach neighbour_v_max m/s; (robot -> s until within D_T
@@ -43,7 +43,11 @@ def cross(delay: float, seconds: float, neighbour_v_max: float = V_MAX, starts: 
     bridge does, a robot parked at its target (or away from it making way) asks
     CollisionGuard.make_way, from the others' commands of the period before (HeldClocks, as
     the bridge hears them on robot/*/cmd); make_way=False: parked robots stand (zero), as before
-    that rule."""
+    that rule. held_reach: a robot in a jam (CollisionGuard.jammed) bounds a neighbour whose
+    records (HeldClocks.steady: one per period, each the next of its sequence, made as it is
+    sent and delivered at once, so a robot deciding after another in a period has its record
+    of now) say it has stood STILL_FOR s by known_travel, as the bridge does; False: the full
+    worst case for every neighbour, as before that bound."""
     starts, targets = starts or CROSS, targets or CROSS_TARGETS
     ids = sorted(starts)
     limits = GuardLimits(v_max=CAP, omega_max=math.radians(100), period=PERIOD, decel=DECEL)
@@ -55,6 +59,10 @@ def cross(delay: float, seconds: float, neighbour_v_max: float = V_MAX, starts: 
     cmds = {r: (0.0, 0.0) for r in ids}
     reasons = {r: "drive" for r in ids}
     holds = HeldClocks()
+    # the newest record of each robot, for the reach of a still one (known_travel): delivered at
+    # once, so a robot deciding after another in the same period has that one's record of now
+    # (the rules' held clocks above keep the period before's, as they were tuned)
+    records = HeldClocks()
 
     def law(p, t):
         v, w = feedback_law(p, t, period=PERIOD, v_max=CAP, omega_max=math.radians(100))
@@ -68,39 +76,47 @@ def cross(delay: float, seconds: float, neighbour_v_max: float = V_MAX, starts: 
                 return stamp, p
         return history[r][0]
 
+    def decide(r, now):
+        """r's command and reason now, as its bridge decides them."""
+        d = math.dist(poses[r][:2], targets[r])
+        if d <= D_T and arrived[r] is None:
+            arrived[r] = now
+        parked = d <= 0.005   # the bridge's arrived
+        if parked and not make_way:
+            return (0.0, 0.0), "arrived"
+        own = records.steady(r, now)          # its own commands, as its bridge counts them
+        jammed = held_reach and guards[r].jammed(0.0 if own is None else own[0], STILL_FOR)
+        neighbours = []
+        for j in ids:
+            if j != r:
+                stamp, p = seen(j, now - delay)
+                older, p0 = seen(j, stamp - SPEED_BASELINE)
+                speed = min(V_MAX, math.dist(p[:2], p0[:2]) / (stamp - older)) if stamp > older else V_MAX
+                steady = records.steady(j, now) if jammed else None
+                travel = known_travel(now - stamp, speed, neighbour_v_max, POSE_TIMEOUT, DECEL, steady=steady,
+                                      jammed=jammed, reach=AMIGO.reach, omega_max=math.radians(100),
+                                      rot_decel=ROT_DECEL, floor=RECORD_FLOOR)
+                neighbours.append(Neighbour(j, AMIGO, p, UNCERTAINTY + travel, speed))
+        if make_way and (parked or guards[r].away_for(targets[r])):
+            res = guards[r].make_way(now, poses[r], UNCERTAINTY, targets[r], neighbours, holds.all_held(now))
+            if res is not None:
+                return (res.v, res.omega), "make_way"
+            if parked:
+                return (0.0, 0.0), "arrived"
+        res = guards[r].command(now, poses[r], UNCERTAINTY, law(poses[r], targets[r]), neighbours,
+                                targets[r], law, holds.all_held(now) if make_way else None)
+        if res.status == "infeasible":
+            return (0.0, 0.0), "collision_guard"
+        return (res.v, res.omega), "drive"
+
     k = 0
     while k * PERIOD < seconds and any(a is None for a in arrived.values()):
         now = k * PERIOD
         for r in ids:
-            d = math.dist(poses[r][:2], targets[r])
-            if d <= D_T and arrived[r] is None:
-                arrived[r] = now
-            parked = d <= 0.005   # the bridge's arrived
-            if parked and not make_way:
-                cmds[r], reasons[r] = (0.0, 0.0), "arrived"
-                continue
-            neighbours = []
-            for j in ids:
-                if j != r:
-                    stamp, p = seen(j, now - delay)
-                    older, p0 = seen(j, stamp - SPEED_BASELINE)
-                    speed = min(V_MAX, math.dist(p[:2], p0[:2]) / (stamp - older)) if stamp > older else V_MAX
-                    travel = neighbour_travel(now - stamp, speed, neighbour_v_max, POSE_TIMEOUT, DECEL)
-                    neighbours.append(Neighbour(j, AMIGO, p, UNCERTAINTY + travel, speed))
-            if make_way and (parked or guards[r].away_for(targets[r])):
-                res = guards[r].make_way(now, poses[r], UNCERTAINTY, targets[r], neighbours, holds.all_held(now))
-                if res is not None:
-                    cmds[r], reasons[r] = (res.v, res.omega), "make_way"
-                    continue
-                if parked:
-                    cmds[r], reasons[r] = (0.0, 0.0), "arrived"
-                    continue
-            res = guards[r].command(now, poses[r], UNCERTAINTY, law(poses[r], targets[r]), neighbours,
-                                    targets[r], law, holds.all_held(now) if make_way else None)
-            cmds[r] = (0.0, 0.0) if res.status == "infeasible" else (res.v, res.omega)
-            reasons[r] = "collision_guard" if res.status == "infeasible" else "drive"
+            cmds[r], reasons[r] = decide(r, now)
+            records.on_command(r, now, *cmds[r], reasons[r], seq=k)
         for r in ids:
-            holds.on_command(r, now, *cmds[r], reasons[r])
+            holds.on_command(r, now, *cmds[r], reasons[r], seq=k)   # one record per period, none lost
         for _ in range(round(PERIOD / STEP)):
             for r in ids:
                 v, w = cmds[r]
@@ -216,6 +232,24 @@ def test_the_late_crossing_jam_dissolves_with_poses_two_tenths_late(neighbour_v_
     assert counters["r4"]["guard_yield_commands"] > 0, counters   # r4 did make way for r1
 
 
+LATE_JAM_THREE_TENTHS_BOUND = 110.0   # s: 97-100 s measured (v_max); without the records' bound never in 120 s
+
+
+def test_the_late_crossing_jam_dissolves_with_poses_three_tenths_late_by_the_neighbours_records():
+    """The same jam with poses 0.3 s late (neighbours up to v_max): inflated by their full worst
+    case (0.077 m), the parked r2 made way for r1 first, into r4's way back, and r4 stood; none
+    of r1 and r4 arrived in 120 s. Bounded by what their bridges' records say (held_travel: a
+    neighbour that has stood STILL_FOR s, while this robot is in a jam), all arrive, without
+    contact and inside Ω; the full worst case alone still leaves them standing."""
+    arrived, gap, wall, counters = cross(0.3, LATE_JAM_THREE_TENTHS_BOUND, starts=LATE_JAM)
+    print(f"\nlate jam, 0.3 s late: arrived after {arrived} s, gap {gap:.3f} m, wall {wall:.3f} m")
+    assert gap > 0.02 and wall > 0, (gap, wall)
+    assert all(t is not None for t in arrived.values()), (arrived, counters)
+    before, gap0, wall0, _ = cross(0.3, LATE_JAM_THREE_TENTHS_BOUND, starts=LATE_JAM, held_reach=False)
+    assert gap0 > 0.02 and wall0 > 0, (gap0, wall0)
+    assert before["r1"] is None and before["r4"] is None, before
+
+
 def _parked_guard() -> CollisionGuard:
     return CollisionGuard("r2", AMIGO, REGION, GuardLimits(v_max=CAP, omega_max=math.radians(100), period=PERIOD,
                                                            decel=DECEL))
@@ -325,3 +359,132 @@ def test_the_bridge_makes_way_from_an_arrived_robot_only_for_a_neighbour_its_bri
     out = guard.apply(d, ctl, at, None)
     assert out.reason == "make_way" and (out.v, out.omega) != (0.0, 0.0), out
     assert guard.status_counters()["guard_make_way"] == 1
+
+
+def test_held_travel_is_known_only_after_the_robot_has_settled_and_grows_with_the_records_age():
+    """held_travel: None until the still run covers the pose's age plus the settle time; then the
+    bound of its docstring, below the full worst case, and larger the older the newest record."""
+    from common.guard import HELD_OMEGA, HELD_V, held_travel
+
+    kw = dict(v_max=V_MAX, accel=1.0, rot_accel=math.radians(600), settle=2.5, floor=RECORD_FLOOR)
+    assert held_travel(0.5, 2.9, 0.05, AMIGO.reach, **kw) is None            # 2.9 < 0.5 + 2.5
+    got = held_travel(0.5, 3.1, 0.05, AMIGO.reach, **kw)
+    tail = 0.05 + RECORD_FLOOR
+    u = HELD_V + HELD_OMEGA * AMIGO.reach
+    want = (u * (0.5 - tail) + HELD_V * tail + 0.5 * tail ** 2
+            + AMIGO.reach * (HELD_OMEGA * tail + 0.5 * math.radians(600) * tail ** 2))
+    assert got == pytest.approx(want)
+    full = neighbour_travel(0.5, 0.0, V_MAX, POSE_TIMEOUT, DECEL)
+    assert got < full / 3, (got, full)                                        # 0.125 m for 0.5 s at 1 m/s²
+    assert held_travel(0.5, 3.1, 0.2, AMIGO.reach, **kw) > got
+    # commands that stood exactly (peaks 0): only the tail's start from rest
+    zero = held_travel(0.5, 3.1, 0.05, AMIGO.reach, **kw, v_held=0.0, omega_held=0.0)
+    assert zero == pytest.approx(0.5 * tail ** 2 + AMIGO.reach * 0.5 * math.radians(600) * tail ** 2)
+    # never more than the tail's all-out start allows, however the robot moves meanwhile
+    assert held_travel(0.05, 3.1, 0.5, AMIGO.reach, **kw) == pytest.approx(
+        min(V_MAX * 0.05, HELD_V * 0.05 + 0.5 * 0.05 ** 2) + AMIGO.reach * (HELD_OMEGA * 0.05 + 0.5 * math.radians(600) * 0.05 ** 2))
+
+
+def test_held_travel_bounds_every_corner_of_a_robot_that_obeys_its_records_then_starts_all_out():
+    """The derivation checked by integration: a robot at its held peaks (v, ω) until the tail
+    starts, then speeding up and turning at the assumed accelerations (the fastest it can leave
+    its pose), never has a corner farther from where its pose put it than held_travel says."""
+    import random
+
+    from common.guard import held_travel
+
+    rnd = random.Random(7)
+    accel, rot_accel = 1.0, math.radians(600)
+    for _ in range(200):
+        age, record_age = rnd.uniform(0.0, 0.8), rnd.uniform(0.0, 0.25)
+        v_held, w_held = rnd.uniform(0.0, 0.02), rnd.uniform(0.0, 0.1)
+        bound = held_travel(age, 10.0, record_age, AMIGO.reach, v_max=V_MAX, accel=accel, rot_accel=rot_accel,
+                            settle=2.5, floor=RECORD_FLOOR, v_held=v_held, omega_held=w_held)
+        tail = min(age, record_age + RECORD_FLOOR)
+        sv, sw = rnd.choice((-1, 1)), rnd.choice((-1, 1))
+        pose, t, dt = [0.0, 0.0, rnd.uniform(-math.pi, math.pi)], 0.0, 1e-3
+        start = AMIGO.corners(pose)
+        while t < age - 1e-12:
+            late = max(0.0, t - (age - tail))
+            v = min(V_MAX, v_held + accel * late) * sv
+            w = (w_held + rot_accel * late) * sw
+            pose[0] += v * math.cos(pose[2]) * dt
+            pose[1] += v * math.sin(pose[2]) * dt
+            pose[2] += w * dt
+            t += dt
+        moved = max(math.dist(a, b) for a, b in zip(start, AMIGO.corners(pose)))
+        assert moved <= bound + 1e-3 * (V_MAX + AMIGO.reach * 10), (moved, bound, age, record_age)
+
+
+def test_held_clocks_know_a_still_stream_only_while_it_is_gapless_and_fresh():
+    """HeldClocks.steady: a run of still records (any reason whose command reached the robot),
+    each the next seq and within HELD_RECORD_GAP s of the one before; a lost record (a seq
+    skipped), a pause, a moving command, a link_lost record or one without seq start it again
+    or end it; None once the records stop coming."""
+    from common.guard import HELD_RECORD_GAP
+
+    c = HeldClocks()
+    for k in range(10):
+        c.on_command("r1", k * 0.1, 0.0, 0.0, "arrived", seq=k)
+    held, age, v, w = c.steady("r1", 0.95)
+    assert held == pytest.approx(0.95) and age == pytest.approx(0.05) and (v, w) == (0.0, 0.0)
+    assert c.steady("r1", 0.9 + HELD_RECORD_GAP + 0.01) is None               # stopped coming
+    c.on_command("r1", 1.0, 0.01, 0.05, "collision_guard", seq=10)
+    assert c.steady("r1", 1.0)[2:] == (0.01, 0.05)                             # the run's peaks
+    c.on_command("r1", 1.1, 0.0, 0.0, "drive", seq=12)                         # seq 11 lost
+    assert c.steady("r1", 1.1)[0] == pytest.approx(0.0)
+    c.on_command("r1", 1.1 + HELD_RECORD_GAP + 0.05, 0.0, 0.0, "drive", seq=13)   # a pause
+    assert c.steady("r1", 1.1 + HELD_RECORD_GAP + 0.05)[0] == pytest.approx(0.0)
+    for reason, v in (("drive", 0.05), ("link_lost", 0.0), ("shutdown", 0.0)):
+        c.on_command("r2", 0.0, 0.0, 0.0, "arrived", seq=0)
+        c.on_command("r2", 0.1, v, 0.0, reason, seq=1)
+        assert c.steady("r2", 0.1) is None, reason
+    c.on_command("r3", 0.0, 0.0, 0.0, "arrived")                               # no seq: not known
+    assert c.steady("r3", 0.0) is None
+
+
+def test_the_bridge_bounds_a_neighbour_its_records_say_stands_only_in_a_jam():
+    """BridgeGuard.neighbours: a neighbour at rest whose bridge's records have stood for
+    STILL_FOR s, gapless, is inflated by held_travel when this robot has stood STILL_FOR s
+    too; with a record lost, once its records stop, or when this robot is not in a jam, by the
+    full worst case (0.157 m at 0.5 s here, as before)."""
+    import time
+
+    from common.files.lab import parse_lab
+    from common.guard import HELD_RECORD_GAP
+    from common.wire.messages import RobotPose, WheelCommand
+    from services.robot_bridge import guard as bridge_guard
+    from services.robot_bridge.guard import BridgeGuard
+
+    lab = parse_lab({"region": {"vertices": EXPERIMENT_REGION_VERTICES},
+                     "robots": [{"id": "r1", "marker": 1}, {"id": "r4", "marker": 4}]})
+    guard = BridgeGuard(lab, "r1")
+    t0 = time.time_ns()
+    clock = [t0]
+    orig = bridge_guard.wall_clock_ns
+    bridge_guard.wall_clock_ns = lambda: clock[0]
+    try:
+        n = int((STILL_FOR + 3.0) / 0.05)
+        for k in range(n):                                   # r4's bridge: zero, every 50 ms
+            clock[0] = t0 + k * 50_000_000
+            guard.on_command(WheelCommand(stamp=clock[0], robot="r4", v=0.0, omega=0.0, left=0.0, right=0.0,
+                                          reason="collision_guard", seq=k + 1))
+        now = clock[0] + 10_000_000
+        for stamp in (now - 800_000_000, now - 500_000_000):  # r4 at rest, its newest pose 0.5 s old
+            guard.on_pose(RobotPose(stamp=stamp, seq=1, robot="r4", x=0.3, y=0.0, theta=0.0, uncertainty=0.032,
+                                    marker=4))
+        full = 0.032 + neighbour_travel(0.5, 0.0, V_MAX, POSE_TIMEOUT, DECEL)
+        (nb,) = guard.neighbours(now)
+        assert nb.inflation == pytest.approx(full)            # r1 itself not in a jam
+        guard.own_still_since = now / 1e9 - STILL_FOR - 0.1   # r1 has stood that long
+        (nb,) = guard.neighbours(now)
+        assert 0.032 < nb.inflation < 0.032 + 0.03 < full, (nb.inflation, full)
+        clock[0] = now + 20_000_000
+        guard.on_command(WheelCommand(stamp=clock[0], robot="r4", v=0.0, omega=0.0, left=0.0, right=0.0,
+                                      reason="collision_guard", seq=n + 2))   # seq n + 1 was lost
+        (nb,) = guard.neighbours(clock[0] + 10_000_000)
+        assert nb.inflation > 0.15, nb.inflation
+        (nb,) = guard.neighbours(clock[0] + int((HELD_RECORD_GAP + 0.05) * 1e9))   # and nothing came since
+        assert nb.inflation > 0.15, nb.inflation
+    finally:
+        bridge_guard.wall_clock_ns = orig

@@ -6,7 +6,9 @@ uncertainty bound r_j and by how far it can have moved since its capture stamp: 
 over its recent poses, accelerating at most at NEIGHBOUR_ACCEL and never faster than the
 fastest its bridge drives it (neighbour_v_max), until its own bridge finds that pose stale
 (bridge.pose_timeout, the stale-pose rule) and brakes it at the AmigoBot's deceleration
-(neighbour_travel). A robot of the lab never seen at all could
+(neighbour_travel). A neighbour whose bridge's records (robot/*/cmd) say it has stood for
+STILL_FOR s, while this robot is in a jam, is bounded tighter by what those records rule out
+(known_travel, common.guard.held_travel). A robot of the lab never seen at all could
 be anywhere: the guard then lets nothing drive ("collision_guard").
 Times are wall-clock ns, as the message stamps.
 """
@@ -18,7 +20,9 @@ import math
 from dataclasses import replace
 
 from common.bodies import Body
-from common.guard import PINNED_AFTER, CollisionGuard, GuardLimits, HeldClocks, Neighbour
+from common.guard import (HELD_OMEGA, HELD_V, PINNED_AFTER, RECORD_FLOOR, CollisionGuard, GuardLimits, HeldClocks,
+                          Neighbour, held_travel)
+from common.trust.clock import StampChannel
 from common.files.lab import LabConfig, stop_margin
 from common.wire.messages import RobotPose, WheelCommand, now_ns as wall_clock_ns
 from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error
@@ -27,6 +31,10 @@ from services.robot_bridge.safety import BridgeController, DriveDecision, predic
 # m/s²: how fast a neighbour may speed up beyond its measured speed. The AmigoBot's FLASH
 # TRANSACC is 500 mm/s² (the bridges never raise it); twice that, for margin.
 NEIGHBOUR_ACCEL = 1.0
+# rad/s²: how fast a neighbour held still by its bridge may start turning (held_travel): twice the
+# AmigoBot's FLASH ROTACC of 300 °/s² (as NEIGHBOUR_ACCEL is twice TRANSACC), its ROTACCTOP
+NEIGHBOUR_ROT_ACCEL = math.radians(600)
+ROT_DECEL = math.radians(300)   # rad/s²: the AmigoBot's FLASH ROTDECEL, a neighbour's without bridge.rot_decel
 SPEED_BASELINE = 0.2      # s of poses a neighbour's speed is measured over (tracker noise averages out)
 HISTORY = 16              # poses kept per neighbour
 GUARDED_REASONS = ("drive", "turn", "region", "teleop")  # every command that moves the robot (a turn swings its corners)
@@ -45,6 +53,37 @@ def neighbour_travel(age: float, speed: float, v_max: float, pose_timeout: float
         braking = age - pose_timeout
         reach += min(v_end * v_end / (2.0 * decel), v_end * braking)
     return reach
+
+
+# s a neighbour's records must have said it stands, and this robot must have stood (or be making
+# way, rules 3-4), before the tighter bound is used: a jam, not the ordinary traffic of a
+# crossing, which keeps the full bound it was tuned with. Measured in the pure crossing
+# (tests/test_guard_crossing.py): with the bound for every neighbour from its first still record
+# the arrival times changed at 0.2-0.4 s (one robot 73 s instead of 41 s at 0.4 s with the cap),
+# for neighbours still 6 s still at 0.2 s (v_max) and 0.3 s (the cap); only in a jam so, they are
+# the same as without the bound at every delay 0-0.5 s (docs/bodies.md)
+STILL_FOR = 6.0
+
+
+def known_travel(age: float, speed: float, v_max: float, pose_timeout: float, decel: float, *,
+                 steady: tuple[float, float, float, float] | None, jammed: bool, reach: float,
+                 omega_max: float, rot_decel: float, floor: float, latency: float = 0.1) -> float:
+    """neighbour_travel (m), or common.guard.held_travel's tighter bound where the neighbour's
+    bridge is known to hold it still: `steady` = HeldClocks.steady (s its gapless run of still
+    records has lasted, s since the newest was made, the run's largest |v| m/s and |ω| rad/s;
+    None: not known, the full worst case), `reach` its body's (m), omega_max (rad/s) and
+    rot_decel (rad/s²) its turn's limits, floor (s) the fastest delivery a record's origin may
+    hide (common.guard.RECORD_FLOOR), latency (s) the serial delay and the robot's cycle.
+    Only in a jam: this robot `jammed` (CollisionGuard.jammed) and the neighbour still for
+    STILL_FOR s; elsewhere the full bound, as before. The smaller of two bounds that each hold
+    is one that holds."""
+    full = neighbour_travel(age, speed, v_max, pose_timeout, decel)
+    if steady is None or not jammed or steady[0] < STILL_FOR:
+        return full
+    held = held_travel(age, steady[0], steady[1], reach, v_max=v_max, accel=NEIGHBOUR_ACCEL,
+                       rot_accel=NEIGHBOUR_ROT_ACCEL, settle=latency + v_max / decel + omega_max / rot_decel,
+                       floor=floor, v_held=steady[2], omega_held=steady[3])
+    return full if held is None else min(full, held)
 
 
 def neighbour_v_max(lab: LabConfig) -> float:
@@ -95,6 +134,11 @@ class BridgeGuard:
                                    GuardLimits(lab.bridge.v_max, lab.bridge.omega_max, lab.bridge.period, decel))
         # since when each neighbour's bridge has held it (its published commands, by this clock)
         self.holds = HeldClocks()
+        # per neighbour its records' clock (stamp checks, offset envelope), as the own pose's
+        self.cmd_channels = {rid: StampChannel(lab.bridge.future_tolerance, lab.bridge.clock_window)
+                             for rid in self.others}
+        self.rot_decel = lab.bridge.rot_decel or ROT_DECEL
+        self.own_still_since: float | None = None   # s (wall clock): since when its own commands stand
         self.counters = {"guard_absent_neighbour": 0, "guard_neighbour_poses": 0}
         self.closest = math.inf  # m: smallest margin the guard has seen (status, in mm)
 
@@ -118,9 +162,18 @@ class BridgeGuard:
 
     def on_command(self, cmd: WheelCommand, _key: str = "") -> None:
         """A neighbour's bridge's command (robot/<id>/cmd): whether it is held, timed by this
-        machine's clock at receipt (another bridge's stamps are its own clock's)."""
-        if cmd.robot in self.others:
-            self.holds.on_command(cmd.robot, wall_clock_ns() / 1e9, cmd.v, cmd.omega, cmd.reason)
+        machine's clock at receipt (another bridge's stamps are its own clock's), and when it was
+        made by this clock (its origin, common/trust/clock.py), for the reach of a neighbour that
+        stands (known_travel). A record whose stamp is refused, or without a seq, is not known
+        to follow the one before (HeldClocks.steady then starts again)."""
+        channel = self.cmd_channels.get(cmd.robot)
+        if channel is None:
+            return
+        receive = wall_clock_ns()
+        ok = channel.accept(cmd.stamp, receive) is None
+        made = channel.origin(cmd.stamp, receive, receive) / 1e9 if ok else None
+        self.holds.on_command(cmd.robot, receive / 1e9, cmd.v, cmd.omega, cmd.reason,
+                              seq=cmd.seq if ok else None, made=made)
 
     def _speed(self, h: collections.deque[RobotPose], stamps: collections.deque[int]) -> float:
         newest = h[-1]
@@ -135,23 +188,41 @@ class BridgeGuard:
     def neighbours(self, now_ns: int, offset_ns: int = 0) -> list[Neighbour] | None:
         """The other robots as the guard must assume them now; None when one was never seen.
         offset_ns: the camera clock -> this clock (the own pose's, common.trust.clock): every
-        pose comes from the same tracker."""
+        pose comes from the same tracker. A neighbour that stands, by its bridge's records, while
+        this robot is in a jam, by the tighter bound of known_travel."""
         newest = self.newest
         if len(newest) < len(self.others):   # its keys are robots of self.others
             return None
         out = []
         v_max, timeout, decel = self.neighbour_v_max, self.settings.pose_timeout, self.neighbour_decel
+        now_s, holds, w_max, rot_decel = now_ns / 1e9, self.holds, self.settings.omega_max, self.rot_decel
+        jammed = self.core.jammed(0.0 if self.own_still_since is None else now_s - self.own_still_since, STILL_FOR)
         for rid in self.others:              # the lab's order
             stamp, body, pose, unc, speed = newest[rid]
             age = max(0.0, (now_ns - stamp - offset_ns) / 1e9)
-            out.append(Neighbour(rid, body, pose, unc + neighbour_travel(age, speed, v_max, timeout, decel), speed))
+            steady = holds.steady(rid, now_s) if jammed else None
+            travel = (neighbour_travel(age, speed, v_max, timeout, decel) if steady is None else
+                      known_travel(age, speed, v_max, timeout, decel, steady=steady, jammed=jammed,
+                                   reach=body.reach, omega_max=w_max, rot_decel=rot_decel, floor=RECORD_FLOOR))
+            out.append(Neighbour(rid, body, pose, unc + travel, speed))
         return out
 
     def apply(self, decision: DriveDecision, controller: BridgeController, now_ns: int,
               velocity: tuple[float, float] | None) -> DriveDecision:
         """The decision with its (v, ω) filtered; a stop with reason collision_guard when no
         command is known to be safe (QP infeasible, a neighbour never seen, or this body inside
-        a neighbour's worst-case reach). Stops of the safety rules pass unchanged."""
+        a neighbour's worst-case reach). Stops of the safety rules pass unchanged. Notes since
+        when the commands stand (CollisionGuard.jammed)."""
+        out = self._apply(decision, controller, now_ns, velocity)
+        if abs(out.v) < HELD_V and abs(out.omega) < HELD_OMEGA:
+            if self.own_still_since is None:
+                self.own_still_since = now_ns / 1e9
+        else:
+            self.own_still_since = None
+        return out
+
+    def _apply(self, decision: DriveDecision, controller: BridgeController, now_ns: int,
+               velocity: tuple[float, float] | None) -> DriveDecision:
         pose, target = controller.pose, controller.target
         # parked at its target, or away from it making way: a neighbour pinned against it?
         parked = decision.reason == "arrived" or (decision.reason == "drive" and target is not None
@@ -165,13 +236,14 @@ class BridgeGuard:
                 and max(held_for.values(), default=0.0) < PINNED_AFTER:
             return decision  # parked, nobody pinned long enough to make way for: no guard work per pose
         origin = controller.poses.origin(controller.robot_id, now_ns)  # capture time by this clock
+        q = predict_pose(pose, now_ns, velocity, self.settings.pose_timeout, origin=origin)
+        uncertainty = max(self.uncertainty, pose.uncertainty)
         neighbours = self.neighbours(now_ns, origin - pose.stamp)
         if neighbours is None:
             if decision.reason == "arrived":
                 return decision
             self.counters["guard_absent_neighbour"] += 1
             return DriveDecision(0.0, 0.0, "collision_guard", decision.pose_stamp, decision.target_seq)
-        q = predict_pose(pose, now_ns, velocity, self.settings.pose_timeout, origin=origin)
         s = self.settings
         # the dead-planner speed cap of the safety rules holds for the guarded command too
         cap = s.v_max
@@ -179,7 +251,6 @@ class BridgeGuard:
             cap = min(cap, controller.decel * controller.stop_margin)
         if cap != self.core.limits.v_max:
             self.core.limits = replace(self.core.limits, v_max=cap)
-        uncertainty = max(self.uncertainty, pose.uncertainty)
         if parked:
             res = self.core.make_way(now_ns / 1e9, q, uncertainty, (target.x, target.y), neighbours, held_for)
             if res is not None:
