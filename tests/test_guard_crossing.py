@@ -197,7 +197,7 @@ def test_the_bridge_guard_bounds_a_neighbour_by_the_fleets_speed_cap_when_the_la
 # within r1's clearance, and neither moved for 200 s
 LATE_JAM = {"r1": (-0.0485, -0.3378, -0.9746), "r2": (-0.4525, 0.0040, -2.0174), "r3": (-0.0025, 0.4001, 2.0072),
             "r4": (-0.3407, -0.5067, -0.9700)}
-LATE_JAM_BOUND = 45.0   # s: 29 s measured (r1 and r4; without the make-way rules neither arrives in 120 s)
+LATE_JAM_BOUND = 45.0   # s: 27-28 s measured (30-33 s without the records' bound; without the make-way rules neither arrives in 120 s)
 
 
 def test_the_late_crossing_jam_dissolves_when_the_parked_robot_makes_way():
@@ -213,7 +213,7 @@ def test_the_late_crossing_jam_dissolves_when_the_parked_robot_makes_way():
     assert counters["r2"]["guard_make_way"] > 0, counters   # the parked r2 did make way
 
 
-LATE_JAM_LATER_BOUND = 70.0   # s: 52-56 s measured (v_max), 42-44 s (the cap); before the axis rule neither r1 nor r4 in 120 s
+LATE_JAM_LATER_BOUND = 70.0   # s: 35 s measured (v_max), 57 s (the cap); without the records' bound 52-56 s and 42-44 s; before the axis rule neither r1 nor r4 in 120 s
 
 
 @pytest.mark.parametrize("neighbour_v_max", [V_MAX, CAP], ids=["v_max", "cap"])
