@@ -405,7 +405,8 @@ def test_held_travel_bounds_every_corner_of_a_robot_that_obeys_its_records_then_
         pose, t, dt = [0.0, 0.0, rnd.uniform(-math.pi, math.pi)], 0.0, 1e-3
         start = AMIGO.corners(pose)
         while t < age - 1e-12:
-            late = max(0.0, t - (age - tail))
+            dt = min(1e-3, age - t)
+            late = max(0.0, t + dt / 2 - (age - tail))   # the step's mean speeds (exact for the ramps)
             v = min(V_MAX, v_held + accel * late) * sv
             w = (w_held + rot_accel * late) * sw
             pose[0] += v * math.cos(pose[2]) * dt
@@ -413,7 +414,7 @@ def test_held_travel_bounds_every_corner_of_a_robot_that_obeys_its_records_then_
             pose[2] += w * dt
             t += dt
         moved = max(math.dist(a, b) for a, b in zip(start, AMIGO.corners(pose)))
-        assert moved <= bound + 1e-3 * (V_MAX + AMIGO.reach * 10), (moved, bound, age, record_age)
+        assert moved <= bound + 1e-6, (moved, bound, age, record_age)   # 1 µm: the integration's error
 
 
 def test_held_clocks_know_a_still_stream_only_while_it_is_gapless_and_fresh():
@@ -443,7 +444,7 @@ def test_held_clocks_know_a_still_stream_only_while_it_is_gapless_and_fresh():
     assert c.steady("r3", 0.0) is None
 
 
-def test_the_bridge_bounds_a_neighbour_its_records_say_stands_only_in_a_jam():
+def test_the_bridge_bounds_a_neighbour_its_records_say_stands_only_in_a_jam(monkeypatch):
     """BridgeGuard.neighbours: a neighbour at rest whose bridge's records have stood for
     STILL_FOR s, gapless, is inflated by held_travel when this robot has stood STILL_FOR s
     too; with a record lost, once its records stop, or when this robot is not in a jam, by the
@@ -461,30 +462,26 @@ def test_the_bridge_bounds_a_neighbour_its_records_say_stands_only_in_a_jam():
     guard = BridgeGuard(lab, "r1")
     t0 = time.time_ns()
     clock = [t0]
-    orig = bridge_guard.wall_clock_ns
-    bridge_guard.wall_clock_ns = lambda: clock[0]
-    try:
-        n = int((STILL_FOR + 3.0) / 0.05)
-        for k in range(n):                                   # r4's bridge: zero, every 50 ms
-            clock[0] = t0 + k * 50_000_000
-            guard.on_command(WheelCommand(stamp=clock[0], robot="r4", v=0.0, omega=0.0, left=0.0, right=0.0,
-                                          reason="collision_guard", seq=k + 1))
-        now = clock[0] + 10_000_000
-        for stamp in (now - 800_000_000, now - 500_000_000):  # r4 at rest, its newest pose 0.5 s old
-            guard.on_pose(RobotPose(stamp=stamp, seq=1, robot="r4", x=0.3, y=0.0, theta=0.0, uncertainty=0.032,
-                                    marker=4))
-        full = 0.032 + neighbour_travel(0.5, 0.0, V_MAX, POSE_TIMEOUT, DECEL)
-        (nb,) = guard.neighbours(now)
-        assert nb.inflation == pytest.approx(full)            # r1 itself not in a jam
-        guard.own_still_since = now / 1e9 - STILL_FOR - 0.1   # r1 has stood that long
-        (nb,) = guard.neighbours(now)
-        assert 0.032 < nb.inflation < 0.032 + 0.03 < full, (nb.inflation, full)
-        clock[0] = now + 20_000_000
+    monkeypatch.setattr(bridge_guard, "wall_clock_ns", lambda: clock[0])   # the records' receipt times
+    n = int((STILL_FOR + 3.0) / 0.05)
+    for k in range(n):                                   # r4's bridge: zero, every 50 ms
+        clock[0] = t0 + k * 50_000_000
         guard.on_command(WheelCommand(stamp=clock[0], robot="r4", v=0.0, omega=0.0, left=0.0, right=0.0,
-                                      reason="collision_guard", seq=n + 2))   # seq n + 1 was lost
-        (nb,) = guard.neighbours(clock[0] + 10_000_000)
-        assert nb.inflation > 0.15, nb.inflation
-        (nb,) = guard.neighbours(clock[0] + int((HELD_RECORD_GAP + 0.05) * 1e9))   # and nothing came since
-        assert nb.inflation > 0.15, nb.inflation
-    finally:
-        bridge_guard.wall_clock_ns = orig
+                                      reason="collision_guard", seq=k + 1))
+    now = clock[0] + 10_000_000
+    for stamp in (now - 800_000_000, now - 500_000_000):  # r4 at rest, its newest pose 0.5 s old
+        guard.on_pose(RobotPose(stamp=stamp, seq=1, robot="r4", x=0.3, y=0.0, theta=0.0, uncertainty=0.032,
+                                marker=4))
+    full = 0.032 + neighbour_travel(0.5, 0.0, V_MAX, POSE_TIMEOUT, DECEL)
+    (nb,) = guard.neighbours(now)
+    assert nb.inflation == pytest.approx(full)            # r1 itself not in a jam
+    guard.own_still_since = now / 1e9 - STILL_FOR - 0.1   # r1 has stood that long
+    (nb,) = guard.neighbours(now)
+    assert 0.032 < nb.inflation < 0.032 + 0.03 < full, (nb.inflation, full)
+    clock[0] = now + 20_000_000
+    guard.on_command(WheelCommand(stamp=clock[0], robot="r4", v=0.0, omega=0.0, left=0.0, right=0.0,
+                                  reason="collision_guard", seq=n + 2))   # seq n + 1 was lost
+    (nb,) = guard.neighbours(clock[0] + 10_000_000)
+    assert nb.inflation > 0.15, nb.inflation
+    (nb,) = guard.neighbours(clock[0] + int((HELD_RECORD_GAP + 0.05) * 1e9))   # and nothing came since
+    assert nb.inflation > 0.15, nb.inflation
