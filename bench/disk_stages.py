@@ -49,11 +49,11 @@ def main(argv=None) -> int:
             pieces.__dict__.pop(name, None)
 
     def integrals():
-        clear("_uniform", "_frames")
+        clear("_uniform", "_frames", "_kinds")
         geo.uniform_integrals(pieces, cells.positions, n, unc)
 
     def vertices():
-        clear("_upper")
+        clear("_upper", "_kinds")
         geo._upper_vertices(pieces, cells.positions, geo.TWO_PI / 64)
 
     stages = {

@@ -73,12 +73,12 @@ def _child_stages(root: str, scheme: str, n: int, steps: int) -> None:
     floored = {"floored": True} if "floored" in inspect.signature(geo._dense_envelope).parameters else {}
 
     def integrals():
-        for name in ("_uniform", "_frames", "_branch"):
+        for name in ("_uniform", "_frames", "_branch", "_kinds"):
             pieces.__dict__.pop(name, None)
         geo.uniform_integrals(pieces, cells.positions, n, unc)
 
     def vertices():
-        pieces.__dict__.pop("_upper", None)
+        pieces.__dict__.pop("_upper", None), pieces.__dict__.pop("_kinds", None)
         geo._upper_vertices(pieces, cells.positions, geo.TWO_PI / 64)
 
     calls = [lambda: C._arrays(agents),

@@ -337,7 +337,8 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     this is ~50 µs against ~130 µs for the ~45 numpy calls of the tables.
 
     Returns (constraints, rows (C, 3) α β γ in 1/m, row count per owner (n,), pairs i < j of
-    neighbours, empty (n,) bool, each owner's first row (n,), the largest row count (int)), or
+    neighbours, empty (n,) bool, each owner's first row (n,), the largest row count K (int),
+    envelope._dense_envelope's padded (n, 3, K) α β γ table, whether every owner has rows), or
     None for coincident agents (the general path's rules).
     The constraints carry `_branch_rows` (C, 5): per AWGV branch row the pair's frame it was computed
     from, ex (unit, q_j towards q_i), c = ‖q_i − q_j‖/2, a, b = √(c² − a²) (m; zeros on other
@@ -413,7 +414,16 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
         count.append((len(ints) - start) // 4)
         first.append(start // 4)
     C = len(ints) // 4
-    table = np.frombuffer(bytearray(struct.pack(f"{8 * C}d", *abc)), float).reshape(C, 8)
+    K = max(count, default=0)
+    # _dense_envelope's padded (n, 3, K) table, owner by owner: α, β, γ of its rows, then padding
+    # rows α = −1, β = γ = 0 (never active), in the same buffer (no scatter there)
+    padded = ([-1.0] * K + [0.0] * (2 * K)) * n
+    for i in range(n):
+        f, k, at = 8 * first[i], count[i], 3 * K * i
+        for field in range(3):
+            padded[at + field * K:at + field * K + k] = abc[f + field:f + 8 * k:8]
+    floats = np.frombuffer(bytearray(struct.pack(f"{8 * C + 3 * n * K}d", *abc, *padded)), float)
+    table = floats[:8 * C].reshape(C, 8)
     rows = table[:, :3]
     fields = rows.T.copy()   # (contiguous fields for the laws' gathers)
     packed = np.frombuffer(bytearray(struct.pack(f"{4 * C + 2 * n + 2 * len(pi)}q", *ints, *count, *first, *pi, *pj)),
@@ -426,7 +436,7 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     at = 4 * C + 2 * n
     return (cons, rows, packed[4 * C:4 * C + n], (packed[at:at + len(pi)], packed[at + len(pi):]),
             np.frombuffer(bytearray(bytes(empty)), bool),
-            packed[4 * C + n:at], max(count, default=0))
+            packed[4 * C + n:at], K, floats[8 * C:].reshape(n, 3, K), min(count, default=0) > 0)
 
 
 def _solve_small(scheme, region, q, R, r, Rg, radius, samples, python: bool | None = None) -> DiskCells | None:
@@ -452,11 +462,11 @@ def _solve_small(scheme, region, q, R, r, Rg, radius, samples, python: bool | No
         built = _python_rows(scheme, normals, offsets, q, R, r, Rg, radius)
         if built is None:
             return None
-        cons, rows, row_count, pairs, empty, row_start, K = built
+        cons, rows, row_count, pairs, empty, row_start, K, table, every_owner = built
         if K > geo._DENSE_ROWS:
             return None
         if len(rows):
-            pieces = geo._dense_envelope(cons, n, samples, row_count, row_start, K, rows, True)
+            pieces = geo._dense_envelope(cons, n, samples, row_count, row_start, K, rows, True, table, every_owner)
         else:
             pieces = geo.polar_envelope(cons, n, samples)
         return DiskCells(scheme, True, q, radius, pieces, pairs, empty, r)

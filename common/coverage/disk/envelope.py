@@ -322,7 +322,8 @@ def _piece_keys(n: int, K: int, samples: int, cuts: int):
 
 
 def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.ndarray, row_start: np.ndarray,
-                    K: int, rows: np.ndarray | None = None, floored: bool = False) -> PolarPieces:
+                    K: int, rows: np.ndarray | None = None, floored: bool = False, table: np.ndarray | None = None,
+                    every_owner: bool | None = None) -> PolarPieces:
     """polar_envelope for a few agents with few rows: the same pieces from (n, K) tables (rows
     padded per agent) instead of flat segment bookkeeping, so a step costs a fixed few dozen numpy
     calls whatever the row counts.  Differences from the flat path, none in the result: every
@@ -332,17 +333,23 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     they cut slivers of 4e-15 to 1e-12 rad (degenerate teams, see below): the flat path then.
     rows: optionally cons' (α, β, γ) as one (C, 3) table (the caller's, saves two scatters).
     floored: the caller knows every owner with rows has its disk row (α = 1/R > 0, β = γ = 0),
-    so without lower rows every ray of such an owner is feasible (w_hi ≥ 1/R > 0): no max."""
+    so without lower rows every ray of such an owner is feasible (w_hi ≥ 1/R > 0): no max.
+    table: optionally the padded (n, 3, K) table itself (the caller's, built with its rows: no
+    scatter); every_owner: whether every owner has rows, if the caller knows (None: counted)."""
     owner = cons.owner
-    col = np.arange(len(owner)) - row_start[owner]
-    # padding rows: upper, w ≡ −1 < 1/R of the disk row every agent with rows has, so never active
-    T = _pad_table(n, K).copy()   # (n, 3, K): α, β, γ of each owner's rows
-    if rows is not None:
-        T[owner, :, col] = rows
+    col = None
+    if table is not None:
+        T = table
     else:
-        T[owner, 0, col] = cons.alpha
-        T[owner, 1, col] = cons.beta
-        T[owner, 2, col] = cons.gamma
+        col = np.arange(len(owner)) - row_start[owner]
+        # padding rows: upper, w ≡ −1 < 1/R of the disk row every agent with rows has, so never active
+        T = _pad_table(n, K).copy()   # (n, 3, K): α, β, γ of each owner's rows
+        if rows is not None:
+            T[owner, :, col] = rows
+        else:
+            T[owner, 0, col] = cons.alpha
+            T[owner, 1, col] = cons.beta
+            T[owner, 2, col] = cons.gamma
     ia, ib = _row_pairs(K)
     D = T.take(ia, axis=2) - T.take(ib, axis=2)   # (n, 3, pairs): Δα, Δβ, Δγ
     db, dg = D[:, 1], D[:, 2]
@@ -363,7 +370,7 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     np.subtract(base, delta, out=cut[:, P:])
     # into [0, 2π): the cuts are in [−2π, 2π] (arctan2 ± arccos), where np.mod gives x + 2π below
     # 0 and x above (2π itself stays, a duplicate of the last even angle): the same values, ~2x cheaper
-    cut += (cut < _S_ZERO) * _S_TWO_PI
+    np.add(cut, _S_TWO_PI, out=cut, where=cut < _S_ZERO)
     ang.sort(axis=1)
     p0, p1 = ang[:, :-1], ang[:, 1:]
     width = p1 - p0
@@ -386,6 +393,8 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
         A, Bc, Gc = T[:, 0, :, None], T[:, 1, :, None], T[:, 2, :, None]
         w = A + Bc * np.cos(mid)[:, None, :]   # summed in the flat path's order
         w += Gc * np.sin(mid)[:, None, :]
+        if col is None:
+            col = np.arange(len(owner)) - row_start[owner]
         low = np.zeros((n, K, 1), bool)
         low[owner, col, 0] = lower
         w_up = np.where(low, -np.inf, w)
@@ -412,7 +421,7 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
         if not floored:
             feasible = np.maximum.reduce(w, axis=2) > _S_ZERO
             feasible &= wide
-        elif np.minimum.reduce(row_count) > 0:
+        elif every_owner if every_owner is not None else np.minimum.reduce(row_count) > 0:
             feasible = wide   # (every owner has rows, so its disk)
             # then only slivers lie between kept pieces, each ≤ 4e-15 rad (else the flat path
             # above), so at most 241 cuts per owner leave gaps < 1e-12: no gap test below
@@ -731,6 +740,19 @@ _PAIR_TIE = 1e-15  # m: r_i + r_j below this: the pair's two branch terms cancel
 _HALF_PAIR_TIE = 0.5 * _PAIR_TIE  # (2 min r < 1e-15 ⇔ min r < 5e-16: halving is exact)
 
 
+def _piece_kinds(pieces: PolarPieces):
+    """Per piece its upper row's kind (P,), whether that is a disk arc and a hyperbola branch
+    (P,) bool, the branch pieces' indices (H,) and the pieces' widths ψ1 − ψ0 (P,) rad: what
+    uniform_integrals and the ring vertices both read first (cached on `pieces`: computed once)."""
+    cache = getattr(pieces, "_kinds", None)
+    if cache is None:
+        kind = pieces.constraints.kind.take(pieces.hi)
+        hyp = kind == _S_HYPERBOLA
+        cache = (kind, kind == _S_DISK, hyp, hyp.nonzero()[0], pieces.psi1 - pieces.psi0)
+        pieces._kinds = cache  # type: ignore[attr-defined]
+    return cache
+
+
 def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
                       uncertainty: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The constant-φ (φ ≡ 1) integrals of every cell in one pass over the pieces:
@@ -757,20 +779,18 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
         return out
     cons = pieces.constraints
     hi, lo, owner = pieces.hi, pieces.lo, pieces.owner
-    kind = cons.kind[hi]
+    _, disk, _, hyp, dpsi = _piece_kinds(pieces)
     # end points as complex numbers: e = exp(iψ) at ψ0 (row 0) and ψ1 (row 1)
     e = np.exp(_S_J * np.concatenate((pieces.psi0, pieces.psi1)).reshape(2, P))
     cs, sn = e.real, e.imag
     w = _inverse_radius(cons, hi, e)   # (2, P) 1/t_hi at ψ0, ψ1
-    disk = kind == _S_DISK
     # sectors under the upper boundary: a disk arc ½R²Δψ (w0 = w1 = 1/R), a straight edge
     # ½ t0 t1 sin Δψ (Im(e1 ē0) = sin Δψ); hyperbola pieces are replaced below
     e0, e1, w0 = e[0], e[1], w[0]
     sin_d = (e1 * e0.conj()).imag
-    area = _S_HALF * np.where(disk, pieces.psi1 - pieces.psi0, sin_d) / (w0 * w[1])
+    area = _S_HALF * np.where(disk, dpsi, sin_d) / (w0 * w[1])
     # arc term ∫ n ds = R (sin ψ1 − sin ψ0, cos ψ0 − cos ψ1) = −iR (e1 − e0) on disk pieces
     flux = (e1 - e0) * np.where(disk, _S_NEG_J / w0, _S_ZERO)
-    hyp = (kind == _S_HYPERBOLA).nonzero()[0]
     to_other = None
     if len(hyp):
         _, ex, a, b, c, tau, sinh_tau = _branch_data(pieces, origins, hyp, e, w)
@@ -1022,14 +1042,11 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     P = len(pieces.owner)
     cons = pieces.constraints
     hi = pieces.hi
-    kind = cons.kind[hi]
-    hyp = kind == HYPERBOLA
-    hyp_idx = hyp.nonzero()[0]
+    _, disk, hyp, hyp_idx, dpsi = _piece_kinds(pieces)
     any_hyp = len(hyp_idx) > 0
     psi0 = pieces.psi0
-    dpsi = pieces.psi1 - psi0
     # vertices per piece: arcs every max_step rad, edges one, branches every Δτ ≤ 0.08
-    span = np.where(kind == _S_DISK, dpsi * _per_step(max_step) - _S_SPAN_SLACK, _S_ONE)
+    span = np.where(disk, dpsi * _per_step(max_step) - _S_SPAN_SLACK, _S_ONE)
     if any_hyp:
         _, E, a, b, c, tau, _ = _branch_data(pieces, origins, hyp_idx)
         t0, t1 = tau[0], tau[1]
