@@ -55,6 +55,7 @@ _S_J, _S_NEG_J = _scalar(1j), _scalar(-1j)
 _S_TWO_PI = _scalar(TWO_PI)
 _S_INT_ZERO, _S_INT_THREE, _S_DISK, _S_HYPERBOLA = _scalar(0), _scalar(3), _scalar(DISK), _scalar(HYPERBOLA)
 _S_INT_TWO = _scalar(2)
+_S_INT_ONE = _scalar(1)
 _X_Y = np.arange(2)   # (the x and y slots of an agent's bins)
 _X_Y.setflags(write=False)
 
@@ -463,7 +464,10 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     else:
         lo = kept // K % (K + 1) - 1
         lo = np.where(lo >= 0, row_start[p_owner] + lo, -1)
-    return PolarPieces(p_owner, f0[first], f1[last], hi, lo, cons)
+    out = PolarPieces(p_owner, f0[first], f1[last], hi, lo, cons)
+    if lo_col is None:
+        out._no_lower = True  # type: ignore[attr-defined]  (lo ≡ −1: the integrals and rings skip the test)
+    return out
 
 
 def _merge_pieces(p_owner, p0, p1, hi, lo, cons: PolarConstraints, samples: int) -> PolarPieces:
@@ -816,8 +820,8 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
                 to_other = (other, -tj)
                 if every:   # (else the sectors were summed above, for every branch piece)
                     area[hyp] = sector
-    low = (lo >= _S_INT_ZERO).nonzero()[0]
-    if len(low):  # minus the triangle under the lower (straight) boundary
+    low = None if getattr(pieces, "_no_lower", False) else (lo >= _S_INT_ZERO).nonzero()[0]
+    if low is not None and len(low):  # minus the triangle under the lower (straight) boundary
         rl = lo[low]
         el = e.take(low, axis=1)
         wl = cons.alpha[rl] + cons.beta[rl] * el.real + cons.gamma[rl] * el.imag
@@ -1129,9 +1133,10 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     # one star ring: the owner's pieces cover the whole turn (their widths sum to 2π: no gap,
     # none at ψ = 0; pieces never overlap), no lower chain, ≥ 3 vertices
     simple = np.add.reduceat(dpsi, first) >= _S_FULL_TURN
-    has_lo = pieces.lo >= _S_INT_ZERO
-    if np.count_nonzero(has_lo):
-        simple &= np.add.reduceat(has_lo.astype(np.int64), first) == 0
+    if not getattr(pieces, "_no_lower", False):   # (the dense envelope's pieces without lower rows: lo ≡ −1)
+        has_lo = pieces.lo >= _S_INT_ZERO
+        if np.count_nonzero(has_lo):
+            simple &= np.add.reduceat(has_lo.astype(np.int64), first) == 0
     vcount = np.add.reduceat(samples, first)
     simple &= vcount >= _S_INT_THREE  # fewer vertices: no area
     return which, verts, rel, samples, first, stop, change, simple, vcount
@@ -1252,11 +1257,14 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
             return out
         take = np.repeat(simple, vcount)
         verts, rel, vcount, owners = verts[take], rel[take], vcount[simple], owners[simple]
-    vfirst = vcount.cumsum() - vcount
+    vend = vcount.cumsum()
+    vfirst = vend - vcount
     nxt = np.arange(1, len(rel) + 1)
-    nxt[vfirst + vcount - 1] = vfirst  # each ring closes on its first vertex
+    vend -= _S_INT_ONE
+    nxt[vend] = vfirst  # each ring closes on its first vertex
     # as complex numbers z: z_next conj(z) = (x x' + y y') + i (x y' − y x'), the dot and cross
-    relc = np.ascontiguousarray(rel).view(complex)[:, 0]
+    # (rel is C-contiguous: _upper_vertices' own array, or a fancy-indexed copy of it)
+    relc = rel.view(complex)[:, 0]
     after = relc.take(nxt)
     turns = after * relc.conj()
     cross = turns.imag
@@ -1268,7 +1276,7 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     # (from y < 0 to y ≥ 0; the signs are exact): one crossing per ring in all (≥ 1 each)
     up = relc.imag < _S_ZERO
     up &= after.imag >= _S_ZERO
-    if (np.minimum.reduce(margin) > _S_ZERO and np.minimum.reduce(radius) > _STAR_MIN_RADIUS
+    if (np.minimum.reduce(margin) > 0.0 and np.minimum.reduce(radius) > _STAR_MIN_RADIUS
             and np.count_nonzero(up) == len(vfirst)):
         ok = None   # (every ring passes: the usual case)
     else:
@@ -1276,13 +1284,13 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
         ok &= np.minimum.reduceat(radius, vfirst) > _STAR_MIN_RADIUS
         ok &= np.add.reduceat(up, vfirst, dtype=np.int64) == 1
         ok = ok.tolist()
-    area = _S_HALF * np.add.reduceat(cross, vfirst)  # shoelace about q_i (translation-free)
+    twice = np.add.reduceat(cross, vfirst).tolist()  # twice the shoelace area about q_i (translation-free)
     if ok is None:
-        for i, s, c, a in zip(owners.tolist(), vfirst.tolist(), vcount.tolist(), area.tolist()):
-            out[i] = (verts[s:s + c], a)
+        for i, s, c, a in zip(owners.tolist(), vfirst.tolist(), vcount.tolist(), twice):
+            out[i] = (verts[s:s + c], 0.5 * a)
     else:
-        for i, good, s, c, a in zip(owners.tolist(), ok, vfirst.tolist(), vcount.tolist(), area.tolist()):
-            out[i] = (verts[s:s + c], a) if good else None
+        for i, good, s, c, a in zip(owners.tolist(), ok, vfirst.tolist(), vcount.tolist(), twice):
+            out[i] = (verts[s:s + c], 0.5 * a) if good else None
     return out
 
 
