@@ -805,7 +805,7 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
         if uncertainty is None or some_tie:
             area[hyp] = _S_HALF * b * np.abs(a * (tau1 - tau0) - c * (sinh1 - sinh0))
         if uncertainty is not None:
-            other = cons.other[hi[hyp]]
+            other = cons.other.take(hi.take(hyp))
             every = True
             if some_tie:
                 on = uncertainty[owner[hyp]] + uncertainty[other] >= _PAIR_TIE
@@ -889,7 +889,7 @@ def _branch_data(pieces: PolarPieces, origins: np.ndarray, hyp: np.ndarray | Non
     cons = pieces.constraints
     if hyp is None:
         hyp = (cons.kind[pieces.hi] == HYPERBOLA).nonzero()[0]
-    r = pieces.hi[hyp]
+    r = pieces.hi.take(hyp)
     if e is None:
         e = np.exp(1j * np.concatenate((pieces.psi0[hyp], pieces.psi1[hyp])).reshape(2, len(hyp)))
         w = cons.alpha[r] + cons.beta[r] * e.real + cons.gamma[r] * e.imag
@@ -926,13 +926,16 @@ def _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1):
     (no cancellation).  In the frame (ex, ey = i ex) the two integrals are common ∓ pm, common
     = a c ∫sinh²/(2b) + i c Δsinh (sinh τ0 + sinh τ1)/4 and pm = b Δsinh/2 − i a Δcosh/2, summed
     before the one product with ex (each numpy call here is ~5k instructions at small n)."""
-    half = np.abs(tau1 - tau0)
-    half *= _S_HALF
-    mean = tau0 + tau1
-    mean *= _S_HALF
-    sh_half, sh_mean, ch_mean = np.sinh(half), np.sinh(mean), np.cosh(mean)
-    two_h = half + half
-    sh_two = np.sinh(two_h)
+    # half, mean and 2·half as the rows of one table: one sinh for the three (the same values)
+    hm = np.empty((3, len(tau0)))
+    half, mean, two_h = hm[0], hm[1], hm[2]
+    np.subtract(tau1, tau0, out=half)
+    np.abs(half, out=half)
+    np.add(tau0, tau1, out=mean)
+    hm[:2] *= _S_HALF
+    np.add(half, half, out=two_h)
+    sh_half, sh_mean, sh_two = np.sinh(hm)
+    ch_mean = np.cosh(mean)
     d_sq = _sinh_minus_x(two_h, sh_two)  # then ∫sinh² over the piece
     d_sq *= _S_HALF
     sm2 = sh_mean * sh_mean

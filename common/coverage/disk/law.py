@@ -183,7 +183,12 @@ def disk_state(scheme: DiskScheme, region: Region, agents: Sequence[Agent], dens
     limited = disk_cells(scheme, region, agents, limited=True, samples=samples)
     grad = disk_law(limited, density)
     mass = limited.masses(density)  # (constant φ: the areas from the laws' pass)
-    H = float(np.add.reduce(mass))  # (mass.sum() is this, through a Python-level wrapper)
+    if n < 8:   # (np.add.reduce adds fewer than 8 values in order: the same sum in Python floats)
+        H = 0.0
+        for m in mass.tolist():
+            H += m
+    else:
+        H = float(np.add.reduce(mass))  # (mass.sum() is this, through a Python-level wrapper)
     gains = _gains(agents)
     # unit gains (the usual team): u is the law itself (x · 1.0 = x), no multiply; disk_law's
     # array is its own (never cached)
