@@ -56,8 +56,6 @@ _S_TWO_PI = _scalar(TWO_PI)
 _S_INT_ZERO, _S_INT_THREE, _S_DISK, _S_HYPERBOLA = _scalar(0), _scalar(3), _scalar(DISK), _scalar(HYPERBOLA)
 _S_INT_TWO = _scalar(2)
 _S_INT_ONE = _scalar(1)
-_X_Y = np.arange(2)   # (the x and y slots of an agent's bins)
-_X_Y.setflags(write=False)
 
 
 # ---------------------------------------------------------------------------------------
@@ -464,7 +462,11 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     else:
         lo = kept // K % (K + 1) - 1
         lo = np.where(lo >= 0, row_start[p_owner] + lo, -1)
-    out = PolarPieces(p_owner, f0[first], f1[last], hi, lo, cons)
+    ends = np.empty((2, len(kept)))   # ψ0, ψ1 as the rows of one table (the integrals read both at once)
+    f0.compress(first, out=ends[0])
+    f1.compress(last, out=ends[1])
+    out = PolarPieces(p_owner, ends[0], ends[1], hi, lo, cons)
+    out._ends = ends  # type: ignore[attr-defined]
     if lo_col is None:
         out._no_lower = True  # type: ignore[attr-defined]  (lo ≡ −1: the integrals and rings skip the test)
     return out
@@ -785,7 +787,10 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
     hi, lo, owner = pieces.hi, pieces.lo, pieces.owner
     _, disk, _, hyp, dpsi = _piece_kinds(pieces)
     # end points as complex numbers: e = exp(iψ) at ψ0 (row 0) and ψ1 (row 1)
-    e = np.exp(_S_J * np.concatenate((pieces.psi0, pieces.psi1)).reshape(2, P))
+    ends = getattr(pieces, "_ends", None)   # (the dense envelope's (2, P) table of ψ0, ψ1)
+    if ends is None:
+        ends = np.concatenate((pieces.psi0, pieces.psi1)).reshape(2, P)
+    e = np.exp(_S_J * ends)
     cs, sn = e.real, e.imag
     w = _inverse_radius(cons, hi, e)   # (2, P) 1/t_hi at ψ0, ψ1
     # sectors under the upper boundary: a disk arc ½R²Δψ (w0 = w1 = 1/R), a straight edge
@@ -830,10 +835,11 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
         target, flux = np.concatenate((owner, to_other[0])), np.concatenate((flux, to_other[1]))
     else:
         target = owner
-    # both components in one bincount: x of agent i in bin 2i, y in 2i + 1 (flux viewed as x, y pairs)
-    slots = target * _S_INT_TWO
-    slots = (slots[:, None] + _X_Y).reshape(-1)
-    grad = np.bincount(slots, weights=np.ascontiguousarray(flux).view(float), minlength=2 * n).reshape(n, 2)
+    # one bincount per component (each bin sums its pieces in order, as one interleaved bincount
+    # did, but without building the (2 × pieces) slot table)
+    grad = np.empty((n, 2))
+    grad[:, 0] = np.bincount(target, weights=flux.real, minlength=n)
+    grad[:, 1] = np.bincount(target, weights=flux.imag, minlength=n)
     out = (np.bincount(owner, weights=area, minlength=n), grad)
     pieces._uniform = (origins, uncertainty, out)  # type: ignore[attr-defined]
     return out
