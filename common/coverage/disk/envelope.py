@@ -1022,6 +1022,14 @@ _S_SPAN_SLACK = _scalar(1e-9)             # an arc of k max steps (to rounding) 
 _S_FULL_TURN = _scalar(TWO_PI - 1e-12)   # the owner's pieces' widths summing to a full turn
 
 
+@lru_cache(maxsize=64)
+def _count(n: int) -> np.ndarray:
+    """np.arange(n) as int64 (cached, read-only: the ring vertices' indices, whose sizes repeat)."""
+    out = np.arange(n, dtype=np.int64)
+    out.setflags(write=False)
+    return out
+
+
 @lru_cache(maxsize=8)
 def _per_step(max_step: float) -> np.ndarray:
     """1 / max_step as a read-only 0-d array (rad⁻¹; cached: a Python operand costs each call)."""
@@ -1059,7 +1067,9 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     any_hyp = len(hyp_idx) > 0
     psi0 = pieces.psi0
     # vertices per piece: arcs every max_step rad, edges one, branches every Δτ ≤ 0.08
-    span = np.where(disk, dpsi * _per_step(max_step) - _S_SPAN_SLACK, _S_ONE)
+    span = dpsi * _per_step(max_step)
+    span -= _S_SPAN_SLACK
+    np.putmask(span, ~disk, _S_ONE)   # (putmask: cheaper than np.where's three-way select here)
     if any_hyp:
         _, E, a, b, c, tau, _ = _branch_data(pieces, origins, hyp_idx)
         t0, t1 = tau[0], tau[1]
@@ -1088,9 +1098,9 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     else:
         samples = splits
     # (the methods, not np.repeat / np.cumsum: those add a Python-level wrapper per call)
-    which = np.arange(P).repeat(samples)
+    which = _count(P).repeat(samples)
     vstart = samples.cumsum() - samples
-    k = np.arange(len(which)) - vstart.take(which)
+    k = _count(len(which)) - vstart.take(which)
     param = step.take(which)
     param *= k
     param += start.take(which)
