@@ -771,8 +771,8 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
     Without `uncertainty` flux is the arc term only.
 
     Same closed forms as piece_areas and branch_flux, from one evaluation of the pieces' end
-    points (cos, sin and 1/t at ψ0 and ψ1), and one bincount for all three sums: at small n
-    a step's cost is its number of numpy calls.  Cached on `pieces` (per origins and
+    points (cos, sin and 1/t at ψ0 and ψ1), and one bincount per sum (area, flux x, flux y): at
+    small n a step's cost is its number of numpy calls.  Cached on `pieces` (per origins and
     uncertainty), and so is the branch data (_branch_data) it computes, which the ring
     vertices use too."""
     cache = getattr(pieces, "_uniform", None)
