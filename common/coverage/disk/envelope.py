@@ -55,8 +55,7 @@ _S_J, _S_NEG_J = _scalar(1j), _scalar(-1j)
 _S_TWO_PI = _scalar(TWO_PI)
 _S_INT_ZERO, _S_INT_THREE, _S_DISK, _S_HYPERBOLA = _scalar(0), _scalar(3), _scalar(DISK), _scalar(HYPERBOLA)
 _S_INT_TWO = _scalar(2)
-_X_Y = np.arange(2)   # (the x and y slots of an agent's bins)
-_X_Y.setflags(write=False)
+_S_INT_ONE = _scalar(1)
 
 
 # ---------------------------------------------------------------------------------------
@@ -322,7 +321,8 @@ def _piece_keys(n: int, K: int, samples: int, cuts: int):
 
 
 def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.ndarray, row_start: np.ndarray,
-                    K: int, rows: np.ndarray | None = None, floored: bool = False) -> PolarPieces:
+                    K: int, rows: np.ndarray | None = None, floored: bool = False, table: np.ndarray | None = None,
+                    every_owner: bool | None = None) -> PolarPieces:
     """polar_envelope for a few agents with few rows: the same pieces from (n, K) tables (rows
     padded per agent) instead of flat segment bookkeeping, so a step costs a fixed few dozen numpy
     calls whatever the row counts.  Differences from the flat path, none in the result: every
@@ -332,17 +332,23 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     they cut slivers of 4e-15 to 1e-12 rad (degenerate teams, see below): the flat path then.
     rows: optionally cons' (α, β, γ) as one (C, 3) table (the caller's, saves two scatters).
     floored: the caller knows every owner with rows has its disk row (α = 1/R > 0, β = γ = 0),
-    so without lower rows every ray of such an owner is feasible (w_hi ≥ 1/R > 0): no max."""
+    so without lower rows every ray of such an owner is feasible (w_hi ≥ 1/R > 0): no max.
+    table: optionally the padded (n, 3, K) table itself (the caller's, built with its rows: no
+    scatter); every_owner: whether every owner has rows, if the caller knows (None: counted)."""
     owner = cons.owner
-    col = np.arange(len(owner)) - row_start[owner]
-    # padding rows: upper, w ≡ −1 < 1/R of the disk row every agent with rows has, so never active
-    T = _pad_table(n, K).copy()   # (n, 3, K): α, β, γ of each owner's rows
-    if rows is not None:
-        T[owner, :, col] = rows
+    col = None
+    if table is not None:
+        T = table
     else:
-        T[owner, 0, col] = cons.alpha
-        T[owner, 1, col] = cons.beta
-        T[owner, 2, col] = cons.gamma
+        col = np.arange(len(owner)) - row_start[owner]
+        # padding rows: upper, w ≡ −1 < 1/R of the disk row every agent with rows has, so never active
+        T = _pad_table(n, K).copy()   # (n, 3, K): α, β, γ of each owner's rows
+        if rows is not None:
+            T[owner, :, col] = rows
+        else:
+            T[owner, 0, col] = cons.alpha
+            T[owner, 1, col] = cons.beta
+            T[owner, 2, col] = cons.gamma
     ia, ib = _row_pairs(K)
     D = T.take(ia, axis=2) - T.take(ib, axis=2)   # (n, 3, pairs): Δα, Δβ, Δγ
     db, dg = D[:, 1], D[:, 2]
@@ -363,7 +369,7 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     np.subtract(base, delta, out=cut[:, P:])
     # into [0, 2π): the cuts are in [−2π, 2π] (arctan2 ± arccos), where np.mod gives x + 2π below
     # 0 and x above (2π itself stays, a duplicate of the last even angle): the same values, ~2x cheaper
-    cut += (cut < _S_ZERO) * _S_TWO_PI
+    np.add(cut, _S_TWO_PI, out=cut, where=cut < _S_ZERO)
     ang.sort(axis=1)
     p0, p1 = ang[:, :-1], ang[:, 1:]
     width = p1 - p0
@@ -386,6 +392,8 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
         A, Bc, Gc = T[:, 0, :, None], T[:, 1, :, None], T[:, 2, :, None]
         w = A + Bc * np.cos(mid)[:, None, :]   # summed in the flat path's order
         w += Gc * np.sin(mid)[:, None, :]
+        if col is None:
+            col = np.arange(len(owner)) - row_start[owner]
         low = np.zeros((n, K, 1), bool)
         low[owner, col, 0] = lower
         w_up = np.where(low, -np.inf, w)
@@ -412,7 +420,7 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
         if not floored:
             feasible = np.maximum.reduce(w, axis=2) > _S_ZERO
             feasible &= wide
-        elif np.minimum.reduce(row_count) > 0:
+        elif every_owner if every_owner is not None else np.minimum.reduce(row_count) > 0:
             feasible = wide   # (every owner has rows, so its disk)
             # then only slivers lie between kept pieces, each ≤ 4e-15 rad (else the flat path
             # above), so at most 241 cuts per owner leave gaps < 1e-12: no gap test below
@@ -454,7 +462,14 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     else:
         lo = kept // K % (K + 1) - 1
         lo = np.where(lo >= 0, row_start[p_owner] + lo, -1)
-    return PolarPieces(p_owner, f0[first], f1[last], hi, lo, cons)
+    ends = np.empty((2, len(kept)))   # ψ0, ψ1 as the rows of one table (the integrals read both at once)
+    f0.compress(first, out=ends[0])
+    f1.compress(last, out=ends[1])
+    out = PolarPieces(p_owner, ends[0], ends[1], hi, lo, cons)
+    out._ends = ends  # type: ignore[attr-defined]
+    if lo_col is None:
+        out._no_lower = True  # type: ignore[attr-defined]  (lo ≡ −1: the integrals and rings skip the test)
+    return out
 
 
 def _merge_pieces(p_owner, p0, p1, hi, lo, cons: PolarConstraints, samples: int) -> PolarPieces:
@@ -731,6 +746,19 @@ _PAIR_TIE = 1e-15  # m: r_i + r_j below this: the pair's two branch terms cancel
 _HALF_PAIR_TIE = 0.5 * _PAIR_TIE  # (2 min r < 1e-15 ⇔ min r < 5e-16: halving is exact)
 
 
+def _piece_kinds(pieces: PolarPieces):
+    """Per piece its upper row's kind (P,), whether that is a disk arc and a hyperbola branch
+    (P,) bool, the branch pieces' indices (H,) and the pieces' widths ψ1 − ψ0 (P,) rad: what
+    uniform_integrals and the ring vertices both read first (cached on `pieces`: computed once)."""
+    cache = getattr(pieces, "_kinds", None)
+    if cache is None:
+        kind = pieces.constraints.kind.take(pieces.hi)
+        hyp = kind == _S_HYPERBOLA
+        cache = (kind, kind == _S_DISK, hyp, hyp.nonzero()[0], pieces.psi1 - pieces.psi0)
+        pieces._kinds = cache  # type: ignore[attr-defined]
+    return cache
+
+
 def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
                       uncertainty: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The constant-φ (φ ≡ 1) integrals of every cell in one pass over the pieces:
@@ -743,8 +771,8 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
     Without `uncertainty` flux is the arc term only.
 
     Same closed forms as piece_areas and branch_flux, from one evaluation of the pieces' end
-    points (cos, sin and 1/t at ψ0 and ψ1), and one bincount for all three sums: at small n
-    a step's cost is its number of numpy calls.  Cached on `pieces` (per origins and
+    points (cos, sin and 1/t at ψ0 and ψ1), and one bincount per sum (area, flux x, flux y): at
+    small n a step's cost is its number of numpy calls.  Cached on `pieces` (per origins and
     uncertainty), and so is the branch data (_branch_data) it computes, which the ring
     vertices use too."""
     cache = getattr(pieces, "_uniform", None)
@@ -757,20 +785,21 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
         return out
     cons = pieces.constraints
     hi, lo, owner = pieces.hi, pieces.lo, pieces.owner
-    kind = cons.kind[hi]
+    _, disk, _, hyp, dpsi = _piece_kinds(pieces)
     # end points as complex numbers: e = exp(iψ) at ψ0 (row 0) and ψ1 (row 1)
-    e = np.exp(_S_J * np.concatenate((pieces.psi0, pieces.psi1)).reshape(2, P))
+    ends = getattr(pieces, "_ends", None)   # (the dense envelope's (2, P) table of ψ0, ψ1)
+    if ends is None:
+        ends = np.concatenate((pieces.psi0, pieces.psi1)).reshape(2, P)
+    e = np.exp(_S_J * ends)
     cs, sn = e.real, e.imag
     w = _inverse_radius(cons, hi, e)   # (2, P) 1/t_hi at ψ0, ψ1
-    disk = kind == _S_DISK
     # sectors under the upper boundary: a disk arc ½R²Δψ (w0 = w1 = 1/R), a straight edge
     # ½ t0 t1 sin Δψ (Im(e1 ē0) = sin Δψ); hyperbola pieces are replaced below
     e0, e1, w0 = e[0], e[1], w[0]
     sin_d = (e1 * e0.conj()).imag
-    area = _S_HALF * np.where(disk, pieces.psi1 - pieces.psi0, sin_d) / (w0 * w[1])
+    area = _S_HALF * np.where(disk, dpsi, sin_d) / (w0 * w[1])
     # arc term ∫ n ds = R (sin ψ1 − sin ψ0, cos ψ0 − cos ψ1) = −iR (e1 − e0) on disk pieces
     flux = (e1 - e0) * np.where(disk, _S_NEG_J / w0, _S_ZERO)
-    hyp = (kind == _S_HYPERBOLA).nonzero()[0]
     to_other = None
     if len(hyp):
         _, ex, a, b, c, tau, sinh_tau = _branch_data(pieces, origins, hyp, e, w)
@@ -781,7 +810,7 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
         if uncertainty is None or some_tie:
             area[hyp] = _S_HALF * b * np.abs(a * (tau1 - tau0) - c * (sinh1 - sinh0))
         if uncertainty is not None:
-            other = cons.other[hi[hyp]]
+            other = cons.other.take(hi.take(hyp))
             every = True
             if some_tie:
                 on = uncertainty[owner[hyp]] + uncertainty[other] >= _PAIR_TIE
@@ -796,8 +825,8 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
                 to_other = (other, -tj)
                 if every:   # (else the sectors were summed above, for every branch piece)
                     area[hyp] = sector
-    low = (lo >= _S_INT_ZERO).nonzero()[0]
-    if len(low):  # minus the triangle under the lower (straight) boundary
+    low = None if getattr(pieces, "_no_lower", False) else (lo >= _S_INT_ZERO).nonzero()[0]
+    if low is not None and len(low):  # minus the triangle under the lower (straight) boundary
         rl = lo[low]
         el = e.take(low, axis=1)
         wl = cons.alpha[rl] + cons.beta[rl] * el.real + cons.gamma[rl] * el.imag
@@ -806,10 +835,11 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
         target, flux = np.concatenate((owner, to_other[0])), np.concatenate((flux, to_other[1]))
     else:
         target = owner
-    # both components in one bincount: x of agent i in bin 2i, y in 2i + 1 (flux viewed as x, y pairs)
-    slots = target * _S_INT_TWO
-    slots = (slots[:, None] + _X_Y).reshape(-1)
-    grad = np.bincount(slots, weights=np.ascontiguousarray(flux).view(float), minlength=2 * n).reshape(n, 2)
+    # one bincount per component (each bin sums its pieces in order, as one interleaved bincount
+    # did, but without building the (2 × pieces) slot table)
+    grad = np.empty((n, 2))
+    grad[:, 0] = np.bincount(target, weights=flux.real, minlength=n)
+    grad[:, 1] = np.bincount(target, weights=flux.imag, minlength=n)
     out = (np.bincount(owner, weights=area, minlength=n), grad)
     pieces._uniform = (origins, uncertainty, out)  # type: ignore[attr-defined]
     return out
@@ -865,7 +895,7 @@ def _branch_data(pieces: PolarPieces, origins: np.ndarray, hyp: np.ndarray | Non
     cons = pieces.constraints
     if hyp is None:
         hyp = (cons.kind[pieces.hi] == HYPERBOLA).nonzero()[0]
-    r = pieces.hi[hyp]
+    r = pieces.hi.take(hyp)
     if e is None:
         e = np.exp(1j * np.concatenate((pieces.psi0[hyp], pieces.psi1[hyp])).reshape(2, len(hyp)))
         w = cons.alpha[r] + cons.beta[r] * e.real + cons.gamma[r] * e.imag
@@ -902,13 +932,16 @@ def _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1):
     (no cancellation).  In the frame (ex, ey = i ex) the two integrals are common ∓ pm, common
     = a c ∫sinh²/(2b) + i c Δsinh (sinh τ0 + sinh τ1)/4 and pm = b Δsinh/2 − i a Δcosh/2, summed
     before the one product with ex (each numpy call here is ~5k instructions at small n)."""
-    half = np.abs(tau1 - tau0)
-    half *= _S_HALF
-    mean = tau0 + tau1
-    mean *= _S_HALF
-    sh_half, sh_mean, ch_mean = np.sinh(half), np.sinh(mean), np.cosh(mean)
-    two_h = half + half
-    sh_two = np.sinh(two_h)
+    # half, mean and 2·half as the rows of one table: one sinh for the three (the same values)
+    hm = np.empty((3, len(tau0)))
+    half, mean, two_h = hm[0], hm[1], hm[2]
+    np.subtract(tau1, tau0, out=half)
+    np.abs(half, out=half)
+    np.add(tau0, tau1, out=mean)
+    hm[:2] *= _S_HALF
+    np.add(half, half, out=two_h)
+    sh_half, sh_mean, sh_two = np.sinh(hm)
+    ch_mean = np.cosh(mean)
     d_sq = _sinh_minus_x(two_h, sh_two)  # then ∫sinh² over the piece
     d_sq *= _S_HALF
     sm2 = sh_mean * sh_mean
@@ -989,6 +1022,14 @@ _S_SPAN_SLACK = _scalar(1e-9)             # an arc of k max steps (to rounding) 
 _S_FULL_TURN = _scalar(TWO_PI - 1e-12)   # the owner's pieces' widths summing to a full turn
 
 
+@lru_cache(maxsize=64)
+def _count(n: int) -> np.ndarray:
+    """np.arange(n) as int64 (cached, read-only: the ring vertices' indices, whose sizes repeat)."""
+    out = np.arange(n, dtype=np.int64)
+    out.setflags(write=False)
+    return out
+
+
 @lru_cache(maxsize=8)
 def _per_step(max_step: float) -> np.ndarray:
     """1 / max_step as a read-only 0-d array (rad⁻¹; cached: a Python operand costs each call)."""
@@ -1022,14 +1063,13 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     P = len(pieces.owner)
     cons = pieces.constraints
     hi = pieces.hi
-    kind = cons.kind[hi]
-    hyp = kind == HYPERBOLA
-    hyp_idx = hyp.nonzero()[0]
+    _, disk, hyp, hyp_idx, dpsi = _piece_kinds(pieces)
     any_hyp = len(hyp_idx) > 0
     psi0 = pieces.psi0
-    dpsi = pieces.psi1 - psi0
     # vertices per piece: arcs every max_step rad, edges one, branches every Δτ ≤ 0.08
-    span = np.where(kind == _S_DISK, dpsi * _per_step(max_step) - _S_SPAN_SLACK, _S_ONE)
+    span = dpsi * _per_step(max_step)
+    span -= _S_SPAN_SLACK
+    np.putmask(span, ~disk, _S_ONE)   # (putmask: cheaper than np.where's three-way select here)
     if any_hyp:
         _, E, a, b, c, tau, _ = _branch_data(pieces, origins, hyp_idx)
         t0, t1 = tau[0], tau[1]
@@ -1058,9 +1098,9 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     else:
         samples = splits
     # (the methods, not np.repeat / np.cumsum: those add a Python-level wrapper per call)
-    which = np.arange(P).repeat(samples)
+    which = _count(P).repeat(samples)
     vstart = samples.cumsum() - samples
-    k = np.arange(len(which)) - vstart.take(which)
+    k = _count(len(which)) - vstart.take(which)
     param = step.take(which)
     param *= k
     param += start.take(which)
@@ -1112,9 +1152,10 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     # one star ring: the owner's pieces cover the whole turn (their widths sum to 2π: no gap,
     # none at ψ = 0; pieces never overlap), no lower chain, ≥ 3 vertices
     simple = np.add.reduceat(dpsi, first) >= _S_FULL_TURN
-    has_lo = pieces.lo >= _S_INT_ZERO
-    if np.count_nonzero(has_lo):
-        simple &= np.add.reduceat(has_lo.astype(np.int64), first) == 0
+    if not getattr(pieces, "_no_lower", False):   # (the dense envelope's pieces without lower rows: lo ≡ −1)
+        has_lo = pieces.lo >= _S_INT_ZERO
+        if np.count_nonzero(has_lo):
+            simple &= np.add.reduceat(has_lo.astype(np.int64), first) == 0
     vcount = np.add.reduceat(samples, first)
     simple &= vcount >= _S_INT_THREE  # fewer vertices: no area
     return which, verts, rel, samples, first, stop, change, simple, vcount
@@ -1235,11 +1276,14 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
             return out
         take = np.repeat(simple, vcount)
         verts, rel, vcount, owners = verts[take], rel[take], vcount[simple], owners[simple]
-    vfirst = vcount.cumsum() - vcount
+    vend = vcount.cumsum()
+    vfirst = vend - vcount
     nxt = np.arange(1, len(rel) + 1)
-    nxt[vfirst + vcount - 1] = vfirst  # each ring closes on its first vertex
+    vend -= _S_INT_ONE
+    nxt[vend] = vfirst  # each ring closes on its first vertex
     # as complex numbers z: z_next conj(z) = (x x' + y y') + i (x y' − y x'), the dot and cross
-    relc = np.ascontiguousarray(rel).view(complex)[:, 0]
+    # (rel is C-contiguous: _upper_vertices' own array, or a fancy-indexed copy of it)
+    relc = rel.view(complex)[:, 0]
     after = relc.take(nxt)
     turns = after * relc.conj()
     cross = turns.imag
@@ -1251,7 +1295,7 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     # (from y < 0 to y ≥ 0; the signs are exact): one crossing per ring in all (≥ 1 each)
     up = relc.imag < _S_ZERO
     up &= after.imag >= _S_ZERO
-    if (np.minimum.reduce(margin) > _S_ZERO and np.minimum.reduce(radius) > _STAR_MIN_RADIUS
+    if (np.minimum.reduce(margin) > 0.0 and np.minimum.reduce(radius) > _STAR_MIN_RADIUS
             and np.count_nonzero(up) == len(vfirst)):
         ok = None   # (every ring passes: the usual case)
     else:
@@ -1259,13 +1303,13 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
         ok &= np.minimum.reduceat(radius, vfirst) > _STAR_MIN_RADIUS
         ok &= np.add.reduceat(up, vfirst, dtype=np.int64) == 1
         ok = ok.tolist()
-    area = _S_HALF * np.add.reduceat(cross, vfirst)  # shoelace about q_i (translation-free)
+    twice = np.add.reduceat(cross, vfirst).tolist()  # twice the shoelace area about q_i (translation-free)
     if ok is None:
-        for i, s, c, a in zip(owners.tolist(), vfirst.tolist(), vcount.tolist(), area.tolist()):
-            out[i] = (verts[s:s + c], a)
+        for i, s, c, a in zip(owners.tolist(), vfirst.tolist(), vcount.tolist(), twice):
+            out[i] = (verts[s:s + c], 0.5 * a)
     else:
-        for i, good, s, c, a in zip(owners.tolist(), ok, vfirst.tolist(), vcount.tolist(), area.tolist()):
-            out[i] = (verts[s:s + c], a) if good else None
+        for i, good, s, c, a in zip(owners.tolist(), ok, vfirst.tolist(), vcount.tolist(), twice):
+            out[i] = (verts[s:s + c], 0.5 * a) if good else None
     return out
 
 
