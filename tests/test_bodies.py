@@ -638,7 +638,8 @@ def test_without_the_guard_the_swap_ends_in_recorded_contacts(tmp_path):
         topics = {ch.topic for _s, ch, _m in make_reader(f).iter_messages()}
     assert "covfleet/swapoff/sim/contact" in topics
     from services.recorder.analyze import analyze_run
-    report, *_ = analyze_run(tmp_path / "run.mcap", config=str(tmp_path / "lab.toml"))
+    # the bodies' part of the report is what is asserted: one coverage instant, not every step
+    report, *_ = analyze_run(tmp_path / "run.mcap", config=str(tmp_path / "lab.toml"), every=10**6)
     assert report["bodies"]["contacts"] >= 1 and report["bodies"]["poses"] == "true poses"
     assert report["bodies"]["closest_approach_m"] <= 1e-3 and report["bodies"]["closest_pair"] == "r1-r2"
 
@@ -759,27 +760,51 @@ def test_the_chapters_experiment_with_bodies_converges_without_contact(tmp_path)
     assert all(summary["guaranteed_disks_inside_cells"].values()), summary["guaranteed_disks_inside_cells"]
 
 
+# planner rounds the eight-robot run watches at least: the start's and five more (each robot
+# given new AWGV targets, moved apart by the bodies rule, and driven past its neighbours for them)
+EIGHT_ROUNDS = 6
+
+
+def _gaps_now(lab: BodiesLab) -> float:
+    """The smallest floor (m) between two true bodies at their newest true poses."""
+    ids = sorted(lab.last)
+    return min((lab.gap(a, b) for k, a in enumerate(ids) for b in ids[k + 1:]), default=math.inf)
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(400)
 def test_eight_robots_from_a_bunched_start_under_awgv_never_touch(tmp_path):
+    from common.bodies import BODY_CLEARANCE
     from services.recorder.analyze import analyze_run
 
     with BodiesLab(tmp_path, {}, robots=8, name="eight", planner=True) as lab:
         # up to 60 s, ended once the planner has reported convergence for 2 s (the robots hold
-        # their targets: the spreading from the bunched start, where bodies could meet, is over)
-        duration = _run_planner(lab, 60, until=lambda: lab.loop.monitor.converged_for() >= 2.0, poll=0.2)
+        # their targets), or once the bunch has spread: EIGHT_ROUNDS rounds of targets driven and
+        # every pair of bodies further apart than the planner's clearance (the start has pairs
+        # 0.051 m apart, inside the guard's margins). In a 60 s run (22:28 UTC, load 4-8) the
+        # closest approach was the start's and every pair was past the clearance by 3 s; the rest
+        # was the rounds crawling (one per 5 s replan timeout) at that clearance. Without the
+        # guard the first contact came 0.9 s in.
+        def spread() -> bool:
+            snap = lab.loop.monitor.snapshot
+            return snap is not None and snap.plan_round >= EIGHT_ROUNDS and _gaps_now(lab) > BODY_CLEARANCE
+
+        duration = _run_planner(lab, 60, until=lambda: lab.loop.monitor.converged_for() >= 2.0 or spread(), poll=0.2)
         converged = lab.loop.monitor.converged_for() >= 2.0
+        rounds = lab.loop.monitor.snapshot.plan_round if lab.loop.monitor.snapshot else 0
         contacts = lab.contact_count()
         reasons = {rid: {c.reason for c in cs} for rid, cs in lab.cmds.items()}
         planner = lab.status("planner").counters
-    # not converging within 60 s is expected: eight bodies keep AWGV's targets apart from the first
-    # round (targets_limited_by_bodies) and the rounds crawl (H_a ~70 -> ~78 % in 11 rounds); what is
+    # not converging is expected: eight bodies keep AWGV's targets apart from the first round
+    # (targets_limited_by_bodies) and the rounds crawl (H_a ~70 -> ~78 % in 11 rounds); what is
     # asserted is the spreading from the bunched start, where bodies could meet, and none did
     _report(lab, f"eight robots, {duration:.0f} s of AWGV (converged {converged}, rounds {planner.get('rounds')}, "
                  f"limited by bodies {planner.get('targets_limited_by_bodies')}), reasons {reasons}", contacts)
     assert contacts == 0 and not lab.contacts
     assert lab.closest > 0
-    report, *_ = analyze_run(lab.recording(), config=str(tmp_path / "lab.toml"))
+    assert converged or rounds >= EIGHT_ROUNDS, f"only {rounds} planner rounds in {duration:.0f} s"
+    # the bodies' part of the report is what is asserted: one coverage instant, not every step
+    report, *_ = analyze_run(lab.recording(), config=str(tmp_path / "lab.toml"), every=10**6)
     b = report["bodies"]
     print(f"  covfleet analyze: closest approach {b['closest_approach_m']} m ({b['closest_pair']}), contacts {b['contacts']}")
     assert b["contacts"] == 0 and b["poses"] == "true poses" and len(b["closest_by_pair_m"]) == 28
