@@ -521,9 +521,13 @@ def test_recording_has_markers_metadata_and_summaries(lab):
                                   ["hz", "planner/cells", "--seconds", "1"], ["trial", "start"],
                                   ["teleop", "--robot", "r1"]])
 def test_no_router_is_a_clear_error_exit_2(tmp_path, args):
+    from tests.cli_helpers import covfleet_in_process
+
     port = free_port()
     lab_file = write_lab(tmp_path, "norouter", port, extra='[[robots]]\nid = "r1"\nmarker = 1\n')
-    res = run_cli(*args, "--config", str(lab_file), timeout=30)
+    # in this process (no interpreter start-up per case), but teleop as a process: it owns the terminal
+    run = run_cli if args[0] == "teleop" else covfleet_in_process
+    res = run(*args, "--config", str(lab_file), timeout=30)
     assert res.returncode == 2, res
     assert f"127.0.0.1:{port}" in res.stderr and "Traceback" not in res.stderr, res.stderr
 
