@@ -741,23 +741,8 @@ def _still_window(lab: BodiesLab, rid: str, window: float) -> tuple[float, float
     return xs[0], xs[-1], max(xs) - min(xs)
 
 
-@pytest.mark.slow
-@pytest.mark.timeout(400)
-def test_the_chapters_experiment_with_bodies_converges_without_contact(tmp_path):
-    from services.lab.up import summarise
-
-    with BodiesLab(tmp_path, {}, robots=3, name="demo", planner=True) as lab:
-        duration = _run_planner(lab, 120, until=lambda: lab.loop.monitor.converged_for() >= 2.0, poll=0.2)
-        converged = lab.loop.monitor.converged_for() >= 2.0
-        contacts = lab.contact_count()
-        limited = lab.status("planner").counters.get("targets_limited_by_bodies")
-    summary = summarise(tmp_path, lab.lab, duration=duration, converged=converged, exit_codes=lab.loop.exit_codes,
-                        figure=False)  # the summary is what is asserted
-    _report(lab, f"the chapter's experiment: {summary['Ha_initial']} -> {summary['Ha_final']} % in {duration:.0f} s, "
-                 f"converged {converged}, rounds limited by bodies {limited}", contacts)
-    assert contacts == 0 and not lab.contacts
-    assert summary["Ha_final"] >= 95.0
-    assert all(summary["guaranteed_disks_inside_cells"].values()), summary["guaranteed_disks_inside_cells"]
+# the chapter's experiment with bodies (3 robots, AWGV, the guard on) is the loopback lab's own
+# run: tests/test_loopback_lab.py asserts it converges without contact on alpha's recording
 
 
 # planner rounds the eight-robot run watches at least: the start's and five more (each robot

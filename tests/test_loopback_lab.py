@@ -49,6 +49,20 @@ def test_chapter_experiment_converges_to_the_global_optimum(two_labs):
     assert (alpha.out_dir / "figure.png").stat().st_size > 10_000
 
 
+
+def test_the_chapters_experiment_with_bodies_converges_without_contact(two_labs):
+    """Issue 12 on the chapter's experiment (once a run of its own in test_bodies.py, the same
+    lab as alpha's: 3 AmigoBot bodies from the generated starts, AWGV, the collision guard on):
+    it converges (test above) and no two bodies touch, judged from the recorded run, the
+    simulator's Contact messages and its true poses (summary: services/recorder/contacts.py)."""
+    for lab in two_labs:
+        s = lab.summary
+        assert lab.lab.bridge.collision_guard and lab.lab.planner.separate_bodies
+        assert s["contacts"] == 0, s
+        assert s["closest_approach_m"] is not None and s["closest_approach_m"] > 0, s
+    s = two_labs[0].summary
+    assert s["Ha_final"] >= 95.0 and all(s["guaranteed_disks_inside_cells"].values()), s
+
 def test_no_robot_ever_leaves_the_region(two_labs):
     for lab in two_labs:
         region = lab.lab.region_polygon().polygon
