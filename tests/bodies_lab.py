@@ -100,7 +100,11 @@ class BodiesLab:
                 w = -wall_depth(self.bodies[a], poses[a], self.region)
                 self.wall_closest = min(self.wall_closest, w)
                 for b in ids[k + 1:]:
-                    if math.dist(poses[a][:2], poses[b][:2]) > self.bodies[a].reach + self.bodies[b].reach + 0.5:
+                    # each body lies within its reach of its robot point, so the gap is at least
+                    # the centres' distance less both reaches: a pair that cannot beat the
+                    # closest so far is not measured (at 50 Hz, 28 shapely gaps for eight robots)
+                    apart = math.dist(poses[a][:2], poses[b][:2]) - self.bodies[a].reach - self.bodies[b].reach
+                    if apart > 0.5 or apart >= self.closest:
                         continue
                     g = body_gap(self.bodies[a], poses[a], self.bodies[b], poses[b])
                     if g < self.closest:
