@@ -23,8 +23,8 @@ import numpy as np
 import pytest
 
 from common.angles import wrap_angle
-from common.wire.keys import pose_key, status_key, target_key
-from common.wire.messages import RobotPose, Target, TruePoses, encoding_of, now_ns
+from common.wire.keys import cmd_key, pose_key, status_key, target_key
+from common.wire.messages import RobotPose, Target, TruePoses, WheelCommand, encoding_of, now_ns
 from common.bodies import BODY_CLEARANCE, BodySpec
 from common.files.scenario import parse_scenario
 from services.lab.labfile import ANISOTROPIC_PATTERN, ANISOTROPIC_ROTATION_GAIN, ANISOTROPIC_START
@@ -63,6 +63,13 @@ def bridge_status(bus, robot: str) -> dict[str, int]:
     return dict(answers[0].counters)
 
 
+def _at_most(seconds: float, done) -> None:
+    """Wait until done() holds or `seconds` s have passed (then the test's own checks judge)."""
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline and not done():
+        time.sleep(0.05)
+
+
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     from services.lab.up import LoopbackLab
@@ -72,9 +79,14 @@ def run(tmp_path_factory):
     with LoopbackLab(out, robots=3, lab_name=LAB, scheme="anisotropic") as lab:
         result["converged"] = lab.run(150, settle=1.5)
         result["lab"] = lab.lab
-        lab.fleet.stop(["planner"])
-        time.sleep(1.5)  # the last target goes stale (0.9 s): from here nothing valid drives r1
         bus = lab.monitor.bus
+        cmds: list[WheelCommand] = []  # r1's bridge's commands, as they come
+        bus.subscribe(cmd_key(LAB, "r1"), WheelCommand, lambda m, _k: cmds.append(m))
+        lab.fleet.stop(["planner"])
+        # the last target goes stale (0.9 s): from here nothing valid drives r1. Each wait below
+        # ends at its old fixed time at the latest, sooner once what it waits for is seen
+        t_stopped = now_ns()
+        _at_most(1.5, lambda: any(c.stamp > t_stopped and c.reason == "stale_target" for c in cmds[-5:]))
         before = bridge_status(bus, "r1")
         seen: list[RobotPose] = []  # r1 as the tracker sees it: what its bridge acts on
         bus.subscribe(pose_key(LAB, "r1"), RobotPose, lambda m, _k: seen.append(m))
@@ -89,14 +101,24 @@ def run(tmp_path_factory):
             for _label, payload in sent:
                 pub.put_raw(payload, encoding_of(Target))
                 time.sleep(0.01)
-        time.sleep(1.0)
         result["bad_sent"] = 2 * len(sent)
         result["t_bad"] = t_bad
+        # every bad one dropped (an accepted one never counts: then the full second), and a
+        # command since the last of them
+        t_sent = now_ns()
+        def all_dropped() -> bool:  # no reply in time is "not yet", not a failure: the wait just goes on
+            got = bus.query_status(status_key(LAB, "bridge", "r1"), timeout=0.5)
+            return bool(got) and got[0].counters.get("target_dropped_schema", 0) - before.get(
+                "target_dropped_schema", 0) >= result["bad_sent"]
+        _at_most(1.0, lambda: any(c.stamp > t_sent for c in cmds[-3:]) and all_dropped())
         # the control: the same pose target with a good heading is taken, at the robot's own pose
         t_good = now_ns()
         pub.put(Target(stamp=t_good, seq=CONTROL_SEQ, robot="r1", x=r1.x, y=r1.y, valid_until=t_good + 3 * 10**9,
                        heading=wrap_angle(r1.theta), heading_tolerance=0.2))
-        time.sleep(1.0)
+        # "arrived" for it, and past the window the test judges (0.9 target_timeout)
+        window = 0.9 * lab.lab.bridge.target_timeout
+        _at_most(1.0, lambda: now_ns() > t_good + window * 1e9 and any(
+            c.target_seq == CONTROL_SEQ and c.reason == "arrived" for c in cmds[-10:]))
         result["t_good"] = t_good
         result["status_before"], result["status_after"] = before, bridge_status(bus, "r1")
         result["bridge_log"] = (out / "logs" / "bridge-r1.log").read_text(errors="replace")
