@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -28,6 +26,7 @@ from common.wire.messages import RobotPose, Target, TruePoses, WheelCommand, enc
 from common.bodies import BODY_CLEARANCE, BodySpec
 from common.files.scenario import parse_scenario
 from services.lab.labfile import ANISOTROPIC_PATTERN, ANISOTROPIC_ROTATION_GAIN, ANISOTROPIC_START
+from tests.cli_helpers import covfleet_in_process
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 
@@ -134,8 +133,10 @@ def simulated(tmp_path_factory) -> Path:
     """`covfleet simulate scenarios/lab_anisotropic.json`: the same run under the ideal laws, with
     the same robot bodies kept apart by the planner's own rule (BodyRule); its run.mcap."""
     out = tmp_path_factory.mktemp("heading-sim")
-    res = subprocess.run([sys.executable, "-m", "services.cli", "simulate", str(REPO / "scenarios" / "lab_anisotropic.json"),
-                          "--out", str(out), "--no-figure"], capture_output=True, text=True, timeout=120)
+    # in this process (tests/cli_helpers): the same main() as the installed command, without an
+    # interpreter's start-up and imports per call
+    res = covfleet_in_process("simulate", str(REPO / "scenarios" / "lab_anisotropic.json"), "--out", str(out),
+                              "--no-figure", timeout=120)
     assert res.returncode == 0, res.stderr
     return out / "run.mcap"
 
@@ -318,9 +319,8 @@ def test_final_true_headings_are_within_10_degrees_of_the_planners_last_targets(
 
 
 def test_covfleet_compare_with_covfleet_simulate_reports_heading_and_position_error(run, simulated):
-    cli = [sys.executable, "-m", "services.cli"]
-    res = subprocess.run([*cli, "compare", str(run["out"] / "run.mcap"), str(simulated), "--json",
-                          "--every", "4"], capture_output=True, text=True, timeout=300)
+    res = covfleet_in_process("compare", str(run["out"] / "run.mcap"), str(simulated), "--json", "--every", "4",
+                              timeout=300)
     assert res.returncode == 0, res.stderr
     doc = json.loads(res.stdout)
     heading, position = doc["final_heading_error"], doc["final_position_error"]
@@ -344,8 +344,7 @@ def test_covfleet_compare_with_covfleet_simulate_reports_heading_and_position_er
     assert doc["Hr_final"]["a"] >= doc["Hr_final"]["b"] - 0.5, doc["Hr_final"]
     assert position["mean_percent_of_diameter"] <= 9.27, position   # the chapter's experiment vs simulation
     # the text report says it too
-    res = subprocess.run([*cli, "compare", str(run["out"] / "run.mcap"), str(simulated), "--every", "8"],
-                         capture_output=True, text=True, timeout=300)
+    res = covfleet_in_process("compare", str(run["out"] / "run.mcap"), str(simulated), "--every", "8", timeout=300)
     assert res.returncode == 0 and "final-heading error: mean" in res.stdout, res.stdout + res.stderr
     assert "final H_r: A " in res.stdout, res.stdout
 
