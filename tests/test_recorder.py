@@ -395,9 +395,10 @@ def test_sighup_starts_a_new_segment(router_lab, tmp_path):
     (["--out", "/proc/covfleet-cannot-exist"], "--out /proc/covfleet-cannot-exist: cannot create"),
 ])
 def test_recorder_refuses_bad_settings_with_the_field(router_lab, tmp_path, args, message):
+    from tests.cli_helpers import covfleet_in_process  # a refusal: no interpreter start-up per case
+
     lab_file, _ = router_lab
-    cmd = covfleet("recorder", "--config", str(lab_file), "--name", "x", "--out", str(tmp_path), *args)
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    out = covfleet_in_process("recorder", "--config", str(lab_file), "--name", "x", "--out", str(tmp_path), *args)
     assert out.returncode == 2, out.stderr
     assert message in out.stderr
 
