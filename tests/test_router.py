@@ -2,7 +2,6 @@
 its status, stops cleanly on SIGTERM and refuses bad input."""
 from __future__ import annotations
 
-import subprocess
 import sys
 
 import pytest
@@ -13,6 +12,7 @@ from common.wire.keys import alive_all, alive_key, pose_key, status_key
 from common.files.lab import load_lab
 from common.wire.messages import RobotPose, now_ns
 from services.cli import build_parser
+from tests.cli_helpers import covfleet_in_process  # refusals and console commands: no interpreter start-up each
 
 PUBLISHER = """
 import sys, time
@@ -76,8 +76,7 @@ def test_sessions_of_two_routers_do_not_meet(tmp_path):
 
 
 def test_router_refuses_a_bad_endpoint_with_status_2():
-    out = subprocess.run(covfleet("router", "--listen", "127.0.0.1:7447"), capture_output=True, text=True,
-                         timeout=60)
+    out = covfleet_in_process("router", "--listen", "127.0.0.1:7447")
     assert out.returncode == 2
     assert "endpoint '127.0.0.1:7447'" in out.stderr and "proto/host:port" in out.stderr
 
@@ -97,7 +96,7 @@ def test_a_misspelt_log_level_is_refused_with_status_2(capsys):
 def test_router_refuses_a_bad_lab_file_with_the_field(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('[network]\nmode = "mesh"\n')
-    out = subprocess.run(covfleet("router", "--config", str(bad)), capture_output=True, text=True, timeout=60)
+    out = covfleet_in_process("router", "--config", str(bad))
     assert out.returncode == 2
     assert "network.mode" in out.stderr and "'mesh'" in out.stderr
 
@@ -106,8 +105,7 @@ def test_router_refuses_a_port_in_use(tmp_path):
     lab_file = write_lab(tmp_path, "busy", free_port())
     first = start_router(lab_file)
     try:
-        out = subprocess.run(covfleet("router", "--config", str(lab_file)), capture_output=True, text=True,
-                             timeout=60)
+        out = covfleet_in_process("router", "--config", str(lab_file))
         assert out.returncode == 2
         assert "cannot open the Zenoh session" in out.stderr
     finally:
@@ -122,8 +120,7 @@ def test_status_lists_the_running_services_and_estop_reaches_subscribers(tmp_pat
     lab = load_lab(lab_file)
     router = start_router(lab_file)
     try:
-        out = subprocess.run(covfleet("status", "--config", str(lab_file)), capture_output=True, text=True,
-                             timeout=60)
+        out = covfleet_in_process("status", "--config", str(lab_file))
         assert out.returncode == 0, out.stderr
         assert "lab console: 1 service(s) alive" in out.stdout
         assert f"router/main: pid {router.popen.pid}" in out.stdout
@@ -131,21 +128,18 @@ def test_status_lists_the_running_services_and_estop_reaches_subscribers(tmp_pat
         got: list[EStop] = []
         with open_bus(lab) as bus:
             bus.subscribe(estop_key(lab.name), EStop, lambda m, k: got.append(m))
-            out = subprocess.run(covfleet("estop", "--config", str(lab_file), "--reason", "hands up"),
-                                 capture_output=True, text=True, timeout=60)
+            out = covfleet_in_process("estop", "--config", str(lab_file), "--reason", "hands up")
             assert out.returncode == 0, out.stderr
             assert "e-stop ENGAGED" in out.stdout
-            out = subprocess.run(covfleet("estop", "--config", str(lab_file), "--release"),
-                                 capture_output=True, text=True, timeout=60)
+            out = covfleet_in_process("estop", "--config", str(lab_file), "--release")
             assert out.returncode == 0, out.stderr
             assert wait_until(lambda: len(got) == 2)
         assert [(m.engaged, m.reason) for m in got] == [(True, "hands up"), (False, "operator")]
         assert got[0].source.startswith("cli@")
         # nobody listening: the operator is told
-        out = subprocess.run(covfleet("estop", "--config", str(lab_file)), capture_output=True, text=True,
-                             timeout=60)
+        out = covfleet_in_process("estop", "--config", str(lab_file))
         assert out.returncode == 1 and "no subscriber matched" in out.stderr
     finally:
         assert router.terminate() == 0
-    out = subprocess.run(covfleet("status", "--config", str(lab_file)), capture_output=True, text=True, timeout=60)
+    out = covfleet_in_process("status", "--config", str(lab_file))
     assert out.returncode == 2 and "cannot open the Zenoh session" in out.stderr
