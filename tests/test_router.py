@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from bus_helpers import Proc, covfleet, free_port, start_router, wait_until, write_lab
+from bus_helpers import Proc, free_port, start_router, wait_until, write_lab
 from common.bus import open_bus
 from common.wire.keys import alive_all, alive_key, pose_key, status_key
 from common.files.lab import load_lab
