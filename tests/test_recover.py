@@ -5,7 +5,6 @@ expected messages are found independently by walking the finished file's chunks.
 from __future__ import annotations
 
 import random
-import subprocess
 from pathlib import Path
 
 import pytest
@@ -18,6 +17,7 @@ from common.wire.messages import RobotPose
 from common.runs import NotMcapError, RunFile, load_run
 from services.recorder.recover import RecoverError, recover
 from tests.bus_helpers import covfleet
+from tests.cli_helpers import covfleet_in_process  # commands judged by status and output: no interpreter start-up each
 
 pytestmark = pytest.mark.slow
 
@@ -139,8 +139,7 @@ def test_recover_command_and_its_refusals(recording, tmp_path, capsys):
     assert "already exists" in capsys.readouterr().err
     not_mcap = tmp_path / "notes.mcap"
     not_mcap.write_text("this is a text file\n")
-    bad = subprocess.run(covfleet("recover", str(not_mcap), str(tmp_path / "x.mcap")), capture_output=True,
-                         text=True, timeout=60)
+    bad = covfleet_in_process("recover", str(not_mcap), str(tmp_path / "x.mcap"))
     assert bad.returncode == 2
     assert str(not_mcap) in bad.stderr and "not an MCAP file" in bad.stderr and "Traceback" not in bad.stderr
     with pytest.raises(NotMcapError, match="no such file"):
@@ -188,8 +187,7 @@ def test_recorder_killed_mid_run_is_recovered_and_readable(tmp_path):
     with pytest.raises(Exception):
         with open(part, "rb") as f:
             list(make_reader(f).iter_messages())
-    res = subprocess.run(covfleet("recover", str(part), str(tmp_path / "fixed.mcap")), capture_output=True,
-                         text=True, timeout=60)
+    res = covfleet_in_process("recover", str(part), str(tmp_path / "fixed.mcap"))
     assert res.returncode == 0, res.stderr
     got = [d for topic, _, d in read_back(tmp_path / "fixed.mcap") if topic.endswith("/robot/r1/pose")]
     assert got == sent

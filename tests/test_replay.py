@@ -15,6 +15,7 @@ from common.runs import RunFile
 from services.recorder.replay import is_liveliness_channel, matches, plan_replay, rename_lab
 from tests.bus_helpers import covfleet, free_port, start_router, write_lab
 from tests.run_helpers import LAB_NAME
+from tests.cli_helpers import covfleet_in_process  # commands judged by status and output: no interpreter start-up each
 
 pytestmark = pytest.mark.slow
 
@@ -178,8 +179,7 @@ def test_replay_without_a_router_says_so(recording, capsys):
 def test_replay_of_a_file_that_is_not_mcap(tmp_path):
     bogus = tmp_path / "run.mcap"
     bogus.write_bytes(b"PK\x03\x04 a zip file, not a recording")
-    res = subprocess.run(covfleet("replay", str(bogus), "--connect", "tcp/127.0.0.1:9"), capture_output=True,
-                         text=True, timeout=60)
+    res = covfleet_in_process("replay", str(bogus), "--connect", "tcp/127.0.0.1:9")
     assert res.returncode == 2
     assert str(bogus) in res.stderr and "not an MCAP file" in res.stderr and "Traceback" not in res.stderr
 
