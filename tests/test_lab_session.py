@@ -39,7 +39,17 @@ REPO = Path(__file__).resolve().parents[1]
 MOVING_V = 0.02
 
 
+# commands that ask and print from their own thread run in this process (tests/cli_helpers: the
+# same main(), exit status and output, without an interpreter's start-up and imports each); the
+# ones that print from subscriber callbacks (topics, echo, hz) or own a terminal stay processes
+IN_PROCESS = {"trial", "status", "replay", "analyze"}
+
+
 def run_cli(*args: str, timeout: float = 60.0, stdin: str | None = None) -> subprocess.CompletedProcess:
+    if args and args[0] in IN_PROCESS and stdin is None:
+        from tests.cli_helpers import covfleet_in_process
+
+        return covfleet_in_process(*args, timeout=timeout)
     return subprocess.run(covfleet(*args), cwd=REPO, capture_output=True, text=True, timeout=timeout, input=stdin,
                           env={**os.environ, "PYTHONUNBUFFERED": "1"})
 
