@@ -40,6 +40,7 @@ import zenoh
 from common.wire.keys import all_robots_key, cells_key, estop_key, pose_key, status_key, target_key, truth_key
 from common.wire.messages import (MAX_PAYLOAD_BYTES, CoverageSnapshot, EStop, RobotPose, RobotState, Target,
                              TruePoses, WheelCommand, encoding_of, now_ns)
+from tests.cli_helpers import covfleet_in_process  # status: judged by exit status and output, no interpreter start-up each
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 
@@ -433,9 +434,6 @@ def test_bogus_liveliness_tokens_and_queries_crash_nothing(lab):
 def test_covfleet_status_survives_garbage_status_replies(lab):
     """`covfleet status` (the operator's view) with bogus tokens alive and queryables answering
     garbage, an error, a NaN counter and another model: it still lists the real services."""
-    import subprocess
-    import sys
-
     from common.wire.messages import ServiceStatus
 
     def replier(payload: bytes | None, encoding: str):
@@ -456,16 +454,14 @@ def test_covfleet_status_survives_garbage_status_replies(lab):
                   for name, (payload, enc) in replies.items()]
     try:
         time.sleep(0.5)
-        res = subprocess.run([sys.executable, "-m", "services.cli", "status", "--config", str(lab.lab.lab_path),
-                              "--json", "--timeout", "2"], capture_output=True, text=True, timeout=60)
+        res = covfleet_in_process("status", "--config", str(lab.lab.lab_path), "--json", "--timeout", "2")
         assert res.returncode == 0, res.stderr
         out = json.loads(res.stdout)
         listed = {(s["service"], s["instance"]) for s in out["status"]}
         assert {("bridge", "r1"), ("bridge", "r2"), ("tracker", "main"), ("recorder", "main")} <= listed
         assert not [s for s in listed if s[0] == "evil"], listed
         # the human-readable listing copes with the bogus tokens too
-        res = subprocess.run([sys.executable, "-m", "services.cli", "status", "--config", str(lab.lab.lab_path),
-                              "--timeout", "2"], capture_output=True, text=True, timeout=60)
+        res = covfleet_in_process("status", "--config", str(lab.lab.lab_path), "--timeout", "2")
         assert res.returncode == 0, res.stderr
         assert "bridge/r1: pid" in res.stdout and "a/b/c/d" in res.stdout, res.stdout
     finally:

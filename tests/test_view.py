@@ -172,8 +172,8 @@ def moved(viewed_lab, tmp_path_factory):
 
 
 def test_analyze_and_compare_on_a_moved_copy_give_the_same_answer(viewed_lab, moved):
-    beside = covfleet("analyze", str(viewed_lab["out"] / "run.mcap"), "--config", str(viewed_lab["out"] / "lab.toml"),
-                      "--json")
+    beside = covfleet_in_process("analyze", str(viewed_lab["out"] / "run.mcap"), "--config",
+                                 str(viewed_lab["out"] / "lab.toml"), "--json")
     alone = covfleet("analyze", str(moved), "--json", cwd=moved.parent)
     assert beside.returncode == 0, beside.stderr
     assert alone.returncode == 0, alone.stderr
@@ -208,7 +208,7 @@ def test_tracker_check_redetects_the_recorded_frames(viewed_lab, moved):
 
 def test_report_html_renders_in_headless_chromium(viewed_lab, moved, tmp_path):
     out = tmp_path / "report"
-    res = covfleet("analyze", str(moved), "--out", str(out))
+    res = covfleet_in_process("analyze", str(moved), "--out", str(out))
     assert res.returncode == 0, res.stderr
     page = out / "report.html"
     html = page.read_text()
