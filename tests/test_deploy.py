@@ -397,8 +397,9 @@ def test_covfleet_certs_one_per_role_of_the_lab_file_no_sim_unless_asked(tmp_pat
     robots = '[[robots]]\nid = "a"\nmarker = 10\n[[robots]]\nid = "b"\nmarker = 11\n'
     lab.write_text(f'name = "c"\n{robots}[network]\nconnect = ["tls/localhost:7447", "tls/127.0.0.2:7447"]\n')
     out = tmp_path / "certs"
-    cmd = [sys.executable, "-m", "services.cli", "certs", "--config", str(lab), "--out", str(out)]
-    run = lambda *a: subprocess.run([*cmd, *a], capture_output=True, text=True, timeout=120, cwd=REPO)  # noqa: E731
+    from tests.cli_helpers import covfleet_in_process  # six runs of one command: no interpreter start-up each
+
+    run = lambda *a: covfleet_in_process("certs", "--config", str(lab), "--out", str(out), *a, timeout=120)  # noqa: E731
     res = run("--name", "planner.lab")
     assert res.returncode == 0, res.stderr
     roles = ["router", "planner", "tracker", "recorder", "operator", "bridge-a", "bridge-b"]
@@ -426,6 +427,5 @@ def test_covfleet_certs_one_per_role_of_the_lab_file_no_sim_unless_asked(tmp_pat
     # a lab file with no tls/ endpoint: the router's certificate would name nobody
     plain = tmp_path / "plain.toml"
     plain.write_text('[network]\nconnect = ["tcp/127.0.0.1:7447"]\n')
-    res = subprocess.run([sys.executable, "-m", "services.cli", "certs", "--config", str(plain), "--out",
-                          str(tmp_path / "x")], capture_output=True, text=True, timeout=60, cwd=REPO)
+    res = covfleet_in_process("certs", "--config", str(plain), "--out", str(tmp_path / "x"))
     assert res.returncode == 2 and "tls/HOST:PORT" in res.stderr, res.stderr
