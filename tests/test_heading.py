@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -23,11 +21,12 @@ import numpy as np
 import pytest
 
 from common.angles import wrap_angle
-from common.wire.keys import pose_key, status_key, target_key
-from common.wire.messages import RobotPose, Target, TruePoses, encoding_of, now_ns
+from common.wire.keys import cmd_key, pose_key, status_key, target_key
+from common.wire.messages import RobotPose, Target, TruePoses, WheelCommand, encoding_of, now_ns
 from common.bodies import BODY_CLEARANCE, BodySpec
 from common.files.scenario import parse_scenario
 from services.lab.labfile import ANISOTROPIC_PATTERN, ANISOTROPIC_ROTATION_GAIN, ANISOTROPIC_START
+from tests.cli_helpers import covfleet_in_process
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 
@@ -63,6 +62,13 @@ def bridge_status(bus, robot: str) -> dict[str, int]:
     return dict(answers[0].counters)
 
 
+def _at_most(seconds: float, done) -> None:
+    """Wait until done() holds or `seconds` s have passed (then the test's own checks judge)."""
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline and not done():
+        time.sleep(0.05)
+
+
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     from services.lab.up import LoopbackLab
@@ -72,9 +78,14 @@ def run(tmp_path_factory):
     with LoopbackLab(out, robots=3, lab_name=LAB, scheme="anisotropic") as lab:
         result["converged"] = lab.run(150, settle=1.5)
         result["lab"] = lab.lab
-        lab.fleet.stop(["planner"])
-        time.sleep(1.5)  # the last target goes stale (0.9 s): from here nothing valid drives r1
         bus = lab.monitor.bus
+        cmds: list[WheelCommand] = []  # r1's bridge's commands, as they come
+        bus.subscribe(cmd_key(LAB, "r1"), WheelCommand, lambda m, _k: cmds.append(m))
+        lab.fleet.stop(["planner"])
+        # the last target goes stale (0.9 s): from here nothing valid drives r1. Each wait below
+        # ends at its old fixed time at the latest, sooner once what it waits for is seen
+        t_stopped = now_ns()
+        _at_most(1.5, lambda: any(c.stamp > t_stopped and c.reason == "stale_target" for c in cmds[-5:]))
         before = bridge_status(bus, "r1")
         seen: list[RobotPose] = []  # r1 as the tracker sees it: what its bridge acts on
         bus.subscribe(pose_key(LAB, "r1"), RobotPose, lambda m, _k: seen.append(m))
@@ -89,14 +100,24 @@ def run(tmp_path_factory):
             for _label, payload in sent:
                 pub.put_raw(payload, encoding_of(Target))
                 time.sleep(0.01)
-        time.sleep(1.0)
         result["bad_sent"] = 2 * len(sent)
         result["t_bad"] = t_bad
+        # every bad one dropped (an accepted one never counts: then the full second), and a
+        # command since the last of them
+        t_sent = now_ns()
+        def all_dropped() -> bool:  # no reply in time is "not yet", not a failure: the wait just goes on
+            got = bus.query_status(status_key(LAB, "bridge", "r1"), timeout=0.5)
+            return bool(got) and got[0].counters.get("target_dropped_schema", 0) - before.get(
+                "target_dropped_schema", 0) >= result["bad_sent"]
+        _at_most(1.0, lambda: any(c.stamp > t_sent for c in cmds[-3:]) and all_dropped())
         # the control: the same pose target with a good heading is taken, at the robot's own pose
         t_good = now_ns()
         pub.put(Target(stamp=t_good, seq=CONTROL_SEQ, robot="r1", x=r1.x, y=r1.y, valid_until=t_good + 3 * 10**9,
                        heading=wrap_angle(r1.theta), heading_tolerance=0.2))
-        time.sleep(1.0)
+        # "arrived" for it, and past the window the test judges (0.9 target_timeout)
+        window = 0.9 * lab.lab.bridge.target_timeout
+        _at_most(1.0, lambda: now_ns() > t_good + window * 1e9 and any(
+            c.target_seq == CONTROL_SEQ and c.reason == "arrived" for c in cmds[-10:]))
         result["t_good"] = t_good
         result["status_before"], result["status_after"] = before, bridge_status(bus, "r1")
         result["bridge_log"] = (out / "logs" / "bridge-r1.log").read_text(errors="replace")
@@ -112,8 +133,10 @@ def simulated(tmp_path_factory) -> Path:
     """`covfleet simulate scenarios/lab_anisotropic.json`: the same run under the ideal laws, with
     the same robot bodies kept apart by the planner's own rule (BodyRule); its run.mcap."""
     out = tmp_path_factory.mktemp("heading-sim")
-    res = subprocess.run([sys.executable, "-m", "services.cli", "simulate", str(REPO / "scenarios" / "lab_anisotropic.json"),
-                          "--out", str(out), "--no-figure"], capture_output=True, text=True, timeout=120)
+    # in this process (tests/cli_helpers): the same main() as the installed command, without an
+    # interpreter's start-up and imports per call
+    res = covfleet_in_process("simulate", str(REPO / "scenarios" / "lab_anisotropic.json"), "--out", str(out),
+                              "--no-figure", timeout=120)
     assert res.returncode == 0, res.stderr
     return out / "run.mcap"
 
@@ -296,9 +319,8 @@ def test_final_true_headings_are_within_10_degrees_of_the_planners_last_targets(
 
 
 def test_covfleet_compare_with_covfleet_simulate_reports_heading_and_position_error(run, simulated):
-    cli = [sys.executable, "-m", "services.cli"]
-    res = subprocess.run([*cli, "compare", str(run["out"] / "run.mcap"), str(simulated), "--json",
-                          "--every", "4"], capture_output=True, text=True, timeout=300)
+    res = covfleet_in_process("compare", str(run["out"] / "run.mcap"), str(simulated), "--json", "--every", "4",
+                              timeout=300)
     assert res.returncode == 0, res.stderr
     doc = json.loads(res.stdout)
     heading, position = doc["final_heading_error"], doc["final_position_error"]
@@ -322,8 +344,7 @@ def test_covfleet_compare_with_covfleet_simulate_reports_heading_and_position_er
     assert doc["Hr_final"]["a"] >= doc["Hr_final"]["b"] - 0.5, doc["Hr_final"]
     assert position["mean_percent_of_diameter"] <= 9.27, position   # the chapter's experiment vs simulation
     # the text report says it too
-    res = subprocess.run([*cli, "compare", str(run["out"] / "run.mcap"), str(simulated), "--every", "8"],
-                         capture_output=True, text=True, timeout=300)
+    res = covfleet_in_process("compare", str(run["out"] / "run.mcap"), str(simulated), "--every", "8", timeout=300)
     assert res.returncode == 0 and "final-heading error: mean" in res.stdout, res.stdout + res.stderr
     assert "final H_r: A " in res.stdout, res.stdout
 
