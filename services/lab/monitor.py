@@ -14,7 +14,7 @@ class Monitor:
     def __init__(self, lab) -> None:
         from common.bus import open_bus
         from common.wire.keys import alive_all, all_robots_key, cells_key, contact_key
-        from common.wire.messages import Contact, CoverageSnapshot, WheelCommand
+        from common.wire.messages import Contact, CoverageSnapshot, RobotState, WheelCommand
 
         self.bus = open_bus(lab, retry_for=10.0)
         self.lock = threading.Lock()
@@ -28,12 +28,11 @@ class Monitor:
         self.bus.subscribe_alive(alive_all(lab.name), self._on_alive)
         self.contacts = 0  # bodies that touched, as the simulator counts them
         self.bus.subscribe(contact_key(lab.name), Contact, self._on_contact)
+        self.bus.subscribe(all_robots_key(lab.name, "state"), RobotState, self._on_state)
 
     def _on_contact(self, msg, _key) -> None:
         with self.lock:
             self.contacts = max(self.contacts, msg.count)
-        from common.wire.messages import RobotState
-        self.bus.subscribe(all_robots_key(lab.name, "state"), RobotState, self._on_state)
 
     def _on_state(self, st, _key) -> None:
         with self.lock:

@@ -1,0 +1,41 @@
+"""`covfleet up`'s own view of the lab (services/lab/monitor.py), fed through a real router:
+each subscription it makes must deliver, not only its handlers called directly."""
+from __future__ import annotations
+
+import pytest
+
+from bus_helpers import free_port, start_router, wait_until, write_lab
+from common.bus import open_bus
+from common.files.lab import load_lab
+from common.wire.keys import contact_key, state_key
+from common.wire.messages import Contact, RobotState, now_ns
+from services.lab.monitor import Monitor
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory):
+    path = write_lab(tmp_path_factory.mktemp("monitor"), "montest", free_port())
+    router = start_router(path)
+    yield load_lab(path)
+    assert router.terminate() == 0
+
+
+def test_the_progress_line_shows_a_robots_bad_health_and_the_contacts_from_the_bus(lab):
+    monitor = Monitor(lab)
+    bus = open_bus(lab)
+    try:
+        low = RobotState(stamp=now_ns(), robot="r2", battery=11.2, health="battery_low")
+        # a subscription is declared asynchronously: put until the monitor has it
+        assert wait_until(lambda: bus.put(state_key(lab.name, "r2"), low) or "r2" in monitor.health, 5.0)
+        assert monitor.health["r2"] == "battery_low 11.2 V"
+        assert wait_until(lambda: bus.put(contact_key(lab.name), Contact(stamp=now_ns(), a="r1", b="r2", x=1.0, y=1.0, depth=0.0,
+                                                                  duration=0.0, started=now_ns(), count=2))
+                          or monitor.contacts == 2, 5.0)
+        monitor.reasons["r2"] = "battery_low"
+        line = monitor.line(3.0)
+        assert "[battery_low 11.2 V]" in line and "contacts 2" in line
+        ok = RobotState(stamp=now_ns(), robot="r2", battery=12.6, health="ok")
+        assert wait_until(lambda: bus.put(state_key(lab.name, "r2"), ok) or "r2" not in monitor.health, 5.0)
+    finally:
+        bus.close()
+        monitor.close()
