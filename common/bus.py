@@ -6,7 +6,8 @@
 - Bus.publisher(key, Model).put(msg): model -> JSON with encoding `application/json;<Model>`.
 - Bus.subscribe(key, Model, callback): callback(message, key) gets validated models only;
   malformed payloads are counted per kind, logged once per kind, and dropped. Nothing is
-  ever raised into Zenoh's callback thread.
+  ever raised into Zenoh's callback thread. With channel=N the samples wait in Zenoh until
+  the service calls drain() (drained delivery, SampleChannel): no Python runs per message.
 - Liveliness tokens and subscribers, a status queryable and a status query.
 
 This module is the I/O shell around common/wire/messages.py and common/wire/keys.py.
@@ -258,13 +259,66 @@ class TypedPublisher(Generic[M]):
         self._pub.undeclare()
 
 
+class SampleChannel:
+    """Samples Zenoh holds for one subscriber until its service takes them (drained delivery).
+
+    A subscriber declared with a callback wakes a Python thread of zenoh-python's for every
+    sample (Zenoh's receiving thread hands it over through a channel of 256, which blocks when
+    full); in the loopback lab a camera frame's burst of poses then wakes every receiver's
+    Python at once, and the bridges, whose command is the control path, wait for a core behind
+    them. Declared with a FifoChannel instead, Zenoh queues the samples in Rust without the GIL
+    and the service takes them in its own loop (take), when it needs them. Nothing is dropped
+    here: a full channel makes Zenoh's receiving thread wait, like the callback's channel does,
+    so `capacity` must hold what arrives between two takes at the worst rate the service's
+    gates admit (a take that finds it full is counted, `channel_full`, and logged)."""
+
+    def __init__(self, sub: zenoh.Subscriber, capacity: int, what: str, logger: logging.Logger) -> None:
+        # the Handler outlives undeclare(): what was queued before can still be taken
+        self._handler = sub.handler
+        self.capacity = capacity
+        self.high_water = 0  # most samples one take found
+        self.full = 0        # takes that found `capacity` samples: Zenoh's thread may have waited
+        self._what = what
+        self._logger = logger
+
+    def take(self, handle: Callable[[zenoh.Sample], None]) -> int:
+        """handle(sample) for each queued sample, oldest first, at most `capacity` of them (a
+        flood cannot keep the caller here); returns how many. handle must not raise."""
+        recv = self._handler.try_recv
+        n = 0
+        while n < self.capacity:
+            try:
+                sample = recv()
+            except Exception:  # undeclared and empty: Zenoh's side of the channel is gone
+                break
+            if sample is None:
+                break
+            handle(sample)
+            n += 1
+        if n > self.high_water:
+            self.high_water = n
+        if n >= self.capacity:
+            self.full += 1
+            if self.full == 1 or self.full % 1000 == 0:
+                self._logger.warning("%s: %d samples queued at one take (its channel's capacity, #%d): "
+                                     "Zenoh's receiving thread may have waited", self._what, n, self.full)
+        return n
+
+    def counters(self) -> dict[str, int]:
+        return {"queued_max": self.high_water, "channel_full": self.full}
+
+
 class TypedSubscriber(Generic[M]):
-    """Delivers validated models to callback(message, key); counts what it received and dropped."""
+    """Delivers validated models to callback(message, key); counts what it received and dropped.
+
+    channel=None: callback runs on zenoh-python's callback thread as each sample arrives.
+    channel=N: drained delivery (SampleChannel): Zenoh queues up to N samples and callback runs
+    for each on the thread that calls drain(), through the same gate and decoding."""
 
     def __init__(self, session: zenoh.Session, key: str, model: type[M] | None,
                  callback: Callable[[M, str], None], *, logger: logging.Logger | None = None,
                  max_bytes: int = MAX_PAYLOAD_BYTES, gate: SampleGate | None = None,
-                 skip_keys: Iterable[str] = ()) -> None:
+                 skip_keys: Iterable[str] = (), channel: int | None = None) -> None:
         self.key = key
         # skip_keys: keys under `key` whose samples another subscriber of this session takes (a
         # bridge's own pose under its guard's robot/*/pose): left alone before anything is
@@ -282,10 +336,24 @@ class TypedSubscriber(Generic[M]):
         self.drops = DropCounter(logger or log, f"subscriber {key}")
         self._callback = callback
         self._max_bytes = max_bytes
-        self._sub = session.declare_subscriber(key, self._on_sample)
+        self.channel: SampleChannel | None = None
+        if channel is None:
+            self._sub = session.declare_subscriber(key, self._on_sample)
+        else:
+            if not channel > 0:
+                raise ValueError(f"subscriber {key}: channel capacity {channel!r} must be > 0")
+            self._sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(channel))
+            self.channel = SampleChannel(self._sub, channel, f"subscriber {key}", logger or log)
+
+    def drain(self) -> int:
+        """Drained delivery: the callback for every sample queued now (see SampleChannel.take);
+        returns how many samples were taken (admitted or dropped)."""
+        if self.channel is None:
+            raise TypeError(f"subscriber {self.key} delivers by callback: it has nothing to drain")
+        return self.channel.take(self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        # Runs on Zenoh's callback thread: nothing may escape from here.
+        # Runs on Zenoh's callback thread (or drain()'s caller): nothing may escape from here.
         key = "?"
         try:
             key = str(sample.key_expr)
@@ -318,10 +386,32 @@ class TypedSubscriber(Generic[M]):
     def counters(self) -> dict[str, int]:
         out = {"received": self.received, "handler_errors": self.handler_errors}
         out.update({f"dropped_{k}": v for k, v in self.drops.counts.items()})
+        if self.channel is not None:
+            out.update(self.channel.counters())
         return out
 
     def undeclare(self) -> None:
         self._sub.undeclare()
+
+
+class RawDrain:
+    """A plain subscriber whose samples wait in a SampleChannel until drain() (Bus.subscribe_drained)."""
+
+    def __init__(self, session: zenoh.Session, key: str, handle: Callable[[zenoh.Sample], None],
+                 capacity: int, logger: logging.Logger) -> None:
+        if not capacity > 0:
+            raise ValueError(f"subscriber {key}: channel capacity {capacity!r} must be > 0")
+        self.key = key
+        self._handle = handle
+        self._sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
+        self.channel = SampleChannel(self._sub, capacity, f"subscriber {key}", logger)
+
+    def drain(self) -> int:
+        """handle(sample) for every sample queued now; how many (SampleChannel.take)."""
+        return self.channel.take(self._handle)
+
+    def undeclare(self) -> None:
+        self._sub.undeclare()  # what was queued before stays drainable
 
 
 @functools.lru_cache(maxsize=1024)
@@ -367,16 +457,25 @@ class Bus:
 
     def subscribe_raw(self, key: str, callback: Callable[[zenoh.Sample], None]) -> zenoh.Subscriber:
         """A plain Zenoh subscriber (the recorder); exceptions in callback are logged, never raised."""
+        sub = self.session.declare_subscriber(key, self._raw_handler(key, callback))
+        self._declared.append(sub)
+        return sub
 
+    def _raw_handler(self, key: str, callback: Callable[[zenoh.Sample], None]) -> Callable[[zenoh.Sample], None]:
         def on_sample(sample: zenoh.Sample) -> None:
             try:
                 callback(sample)
             except Exception:
                 self.log.exception("raw subscriber %s failed on %s", key, sample.key_expr)
+        return on_sample
 
-        sub = self.session.declare_subscriber(key, on_sample)
-        self._declared.append(sub)
-        return sub
+    def subscribe_drained(self, key: str, callback: Callable[[zenoh.Sample], None], capacity: int) -> "RawDrain":
+        """A plain Zenoh subscriber with drained delivery (SampleChannel): callback(sample) runs
+        for each queued sample when the service calls drain() (the recorder's writer); exceptions
+        in callback are logged, never raised."""
+        drained = RawDrain(self.session, key, self._raw_handler(key, callback), capacity, self.log)
+        self._declared.append(drained)
+        return drained
 
     def put(self, key: str, message: Message) -> None:
         """One-off publication (use publisher() for a key written repeatedly)."""

@@ -313,6 +313,87 @@ def test_one_gate_hook_judges_key_and_bytes_before_decoding(two_buses):
     assert sub.counters()["dropped_rate"] == 3
 
 
+def test_drained_delivery_runs_nothing_until_drain_then_the_same_gate_and_decoding(two_buses):
+    """A subscriber with a channel (drained delivery) runs no callback as samples arrive: they
+    wait in Zenoh until drain(), which delivers them in order on the caller's thread through
+    the same gate, decoding and counters as a callback subscriber; a take is capped at the
+    channel's capacity and one that finds it full is counted (channel_full)."""
+    import threading
+
+    from common.trust.clock import KeyedRateGate
+
+    a, b = two_buses
+    got: list[tuple[str, int, str]] = []
+    gate = KeyedRateGate(1000.0, burst=3, keys=[pose_key(a.lab, "r7")])
+    sub = b.subscribe(all_robots_key(a.lab, "pose"), RobotPose,
+                      lambda m, k: got.append((m.robot, m.seq, threading.current_thread().name)),
+                      gate=gate, channel=8)
+    pubs = {r: a.publisher(pose_key(a.lab, r), RobotPose) for r in ("r7", "r8")}
+    assert wait_until(lambda: all(p.matching for p in pubs.values()))
+    for i in range(5):
+        pubs["r7"].put(pose(i, robot="r7"))  # 3 admitted, 2 cut by the gate
+    pubs["r8"].put(pose(100, robot="r8"))
+    pubs["r8"].put_raw(b"{not json")
+    time.sleep(0.3)
+    assert got == [] and sub.received == 0  # nothing ran on arrival
+    taken = 0
+    deadline = time.monotonic() + 5
+    while taken < 7 and time.monotonic() < deadline:
+        taken += sub.drain()
+        time.sleep(0.02)
+    assert taken == 7
+    me = threading.current_thread().name
+    assert got == [("r7", 0, me), ("r7", 1, me), ("r7", 2, me), ("r8", 100, me)]
+    counters = sub.counters()
+    assert counters["received"] == 4 and counters["dropped_rate"] == 2 and counters["dropped_not_json"] == 1
+    assert counters["channel_full"] == 0 and 1 <= counters["queued_max"] <= 7
+    assert sub.drain() == 0
+
+    flood: list[int] = []
+    full = b.subscribe(pose_key(a.lab, "r8"), RobotPose, lambda m, k: flood.append(m.seq), channel=8)
+    time.sleep(0.2)  # let the subscription reach the router
+    for i in range(20):  # more than the channel holds: Zenoh's thread waits, nothing is lost
+        pubs["r8"].put(pose(200 + i, robot="r8"))
+    time.sleep(0.3)
+    assert full.drain() == 8 and full.counters()["channel_full"] == 1
+    deadline = time.monotonic() + 5
+    while len(flood) < 20 and time.monotonic() < deadline:
+        # the wildcard subscriber's channel filled too: until it is drained as well, the
+        # session's receiving thread waits on it and nothing reaches `full` either
+        full.drain()
+        sub.drain()
+        time.sleep(0.02)
+    assert flood == list(range(200, 220)) and full.received == 20
+    with pytest.raises(TypeError, match="nothing to drain"):
+        b.subscribe(pose_key(a.lab, "r9"), RobotPose, lambda m, k: None).drain()
+
+
+def test_a_drained_raw_subscriber_keeps_what_was_queued_past_undeclare(two_buses):
+    """The recorder's drained subscription: samples queued before undeclare (the bus closing at
+    the end of a recording) are still taken by the next drain, and a failing handler is logged,
+    never raised."""
+    a, b = two_buses
+    seen: list[bytes] = []
+
+    def handle(sample) -> None:
+        payload = sample.payload.to_bytes()
+        if payload == b"boom":
+            raise ValueError("boom")
+        seen.append(payload)
+
+    raw = b.subscribe_drained(f"covfleet/{a.lab}/raw/**", handle, capacity=64)
+    pub = a.publisher(f"covfleet/{a.lab}/raw/x", RobotPose)
+    assert wait_until(lambda: pub.matching)
+    for payload in (b"one", b"boom", b"two"):
+        pub.put_raw(payload)
+    time.sleep(0.3)
+    assert seen == []
+    raw.undeclare()
+    assert raw.drain() == 3
+    assert seen == [b"one", b"two"]
+    assert raw.drain() == 0  # gone and empty: no error
+
+
 # -- liveliness and status across processes -------------------------------------------
 
 def test_liveliness_token_goes_when_its_process_is_killed(lab_file, lab, two_buses):

@@ -32,6 +32,10 @@ from common.wire.messages import CoverageSnapshot, RobotCell, RobotPose, Target,
 from common.wire.rings import cells_rings
 
 
+# poses the planner's Zenoh channel holds between two periods (drained delivery, run())
+POSE_CHANNEL = 4096
+
+
 class Planner:
     """The planner's state and one step; the Zenoh wiring is in run()."""
 
@@ -228,8 +232,14 @@ def run(args) -> int:
         # each robot's poses at most 10x the camera's rate, cut before decoding: a flood on one
         # robot's pose key neither starves the others nor the 0.1 s step
         gate = KeyedRateGate(0.1 / lab.tracker.fps, burst=64, keys=[pose_key(lab.name, r) for r in planner.robots])
+        # drained at each period, just before the step (common/bus.py, SampleChannel): the step
+        # needs only each robot's newest pose, and a camera frame's burst of poses then wakes no
+        # Python of the planner's while the bridges compute their commands. A pose's receive
+        # time is when it is drained (at most one period after its arrival); the clock-offset
+        # estimate is the lower envelope over seconds of them, so the drain nearest an arrival
+        # sets it. The channel holds POSE_CHANNEL poses: a 10 000/s flood over 0.4 s
         poses = bus.subscribe(all_robots_key(lab.name, "pose"), RobotPose, planner.on_pose,
-                              gate=gate)
+                              gate=gate, channel=POSE_CHANNEL)
         bus.subscribe_alive(alive_all(lab.name, "bridge"), planner.on_bridge_alive)
         svc.add_counters(lambda: dict(planner.counters))
         svc.add_counters(poses.counters)
@@ -248,6 +258,7 @@ def run(args) -> int:
         svc.add_counters(clock_counters)
 
         def period(_k: int) -> None:
+            poses.drain()
             targets, snapshot = planner.step()
             for rid, tgt in trials.gate(targets, snapshot).items():
                 pubs[rid].put(tgt)

@@ -24,8 +24,13 @@ Rotation starts NAME-2.mcap, NAME-3.mcap, ... when a segment reaches `rotate_byt
 message payload or `rotate_seconds` of age, or on SIGHUP (logrotate). Chunks (zstd) are flushed at least every
 `flush_seconds`, so a crash loses at most that window (see `covfleet recover`).
 
-Zenoh's callback thread only appends to a bounded deque; one writer thread owns the files.
-When the queue is full, messages are dropped and counted, never blocking Zenoh.
+The samples wait in Zenoh's channel for the recorder's subscription (drained delivery,
+common/bus.py SampleChannel: no Python runs as they arrive, so a camera frame's burst of poses
+wakes no recorder thread while the bridges compute their commands); the writer thread takes
+them every IDLE_POLL_SECONDS and between every WRITE_BATCH writes of a backlog into a bounded
+deque, and it alone owns the files. When the deque is full, messages are dropped and counted.
+log_time is when the writer took the sample from the channel: at most IDLE_POLL_SECONDS after
+it arrived when the writer is idle, later behind a backlog (VIEW_MAX_LAG_NS still applies).
 
 The view channels (services/view/record.py) are derived only from messages the writer reaches
 within VIEW_MAX_LAG_NS of their arrival; older ones get their raw channel only (counted as
@@ -72,6 +77,12 @@ VIEW_MAX_LAG_NS = 1_000_000_000
 # machine the control path shares: at 5 ms that was ~13 of the recorder's ~50 wake-ups per
 # camera frame in bench/latency.py. A backlog is written without sleeping in between.
 IDLE_POLL_SECONDS = 0.02
+# writes of a backlog between two takes from Zenoh's channel (~100-200 µs each: a few ms)
+WRITE_BATCH = 32
+# samples Zenoh's channel holds for the recorder between two takes: a full channel makes the
+# session's receiving thread wait (nothing lost, but the recorder's status then stalls too);
+# 20 000 is 2 s of a 10 000/s pose flood, far above the writer's longest step
+SAMPLE_CHANNEL = 20_000
 
 
 class RecorderError(CovfleetError, RuntimeError):
@@ -241,10 +252,14 @@ class Recorder:
         self.derive: Callable[[Any, str, str, bytes, int], None] | None = None
         # one `covfleet.trial` metadata record per trial (services/recorder/trial_meta.py)
         self.trials = TrialRecords(lab)
+        # take() -> samples taken from the bus subscription's channel (drained delivery, each
+        # through on_sample); None: samples come by callback (on_sample from Zenoh's thread)
+        self.take: Callable[[], int] | None = None
 
     # -- producer side (Zenoh threads) -----------------------------------------
     def on_sample(self, sample: Any) -> None:
-        """Zenoh subscriber callback: enqueue the payload bytes as received."""
+        """One sample taken from the bus (the writer's take, or a Zenoh callback): enqueue its
+        payload bytes as received, log_time now."""
         log_time = time.time_ns()
         try:
             if sample.kind != _PUT:  # DELETEs carry no message
@@ -272,7 +287,8 @@ class Recorder:
                 extra: dict[str, str] | None = None) -> bool:
         self.received += 1
         depth = len(self._queue)
-        if depth >= self.settings.queue_max or self._stop.is_set():
+        # after stop() only the writer's own takes still enqueue: it writes them before it ends
+        if depth >= self.settings.queue_max or (self._stop.is_set() and threading.current_thread() is not self._thread):
             self.dropped += 1
             return False
         if depth > self.queue_high_water:
@@ -350,6 +366,16 @@ class Recorder:
         for record in self.trials.feed(topic, encoding, payload):
             seg.run.add_metadata(TRIAL_METADATA, record)
 
+    def _take(self) -> None:
+        take = self.take
+        if take is not None:
+            try:
+                take()
+            except Exception:  # never leave the writer thread: counted like a write error
+                self.write_errors += 1
+                if self.write_errors in (1, 10, 100) or self.write_errors % 1000 == 0:
+                    log.exception("taking samples from the bus failed (#%d)", self.write_errors)
+
     def _run(self) -> None:
         s = self.settings
         queue = self._queue
@@ -357,10 +383,13 @@ class Recorder:
         while True:
             stopping = self._stop.is_set()
             try:
+                self._take()
                 n = 0
                 while queue and n < 4096:
                     self._write(queue.popleft())
                     n += 1
+                    if n % WRITE_BATCH == 0:
+                        self._take()  # a backlog never keeps the channel waiting long
                 seg = self._segment
                 assert seg is not None
                 now = time.monotonic()
@@ -384,7 +413,10 @@ class Recorder:
                 if self._segment is None:
                     return
             if stopping and not queue:
-                return
+                self._take()  # what the channel still held when the bus closed
+                if not queue:
+                    return
+                continue
             if not queue:
                 time.sleep(IDLE_POLL_SECONDS)
 
@@ -455,7 +487,9 @@ def record(lab: LabConfig, settings: RecorderSettings, *, instance: str = "main"
             signal.signal(signal.SIGHUP, lambda *_: recorder.request_rotation())
         part = recorder.start()
         try:
-            svc.bus.subscribe_raw(key_expr, recorder.on_sample)
+            samples = svc.bus.subscribe_drained(key_expr, recorder.on_sample, SAMPLE_CHANNEL)
+            recorder.take = samples.drain
+            svc.add_counters(lambda: {f"bus_{k}": v for k, v in samples.channel.counters().items()})
             svc.bus.subscribe_alive(alive_all(lab.name), recorder.on_alive, history=True)
             print(f"covfleet recorder: recording {key_expr} to {part}", flush=True)
             svc.wait(duration)
