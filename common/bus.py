@@ -280,21 +280,25 @@ class SampleChannel:
         self.full = 0        # takes that found `capacity` samples: Zenoh's thread may have waited
         self._what = what
         self._logger = logger
+        # two threads may take (a bridge: its pose thread and its tick); one at a time keeps
+        # the samples in order and the subscriber's counters exact
+        self._lock = threading.Lock()
 
     def take(self, handle: Callable[[zenoh.Sample], None]) -> int:
         """handle(sample) for each queued sample, oldest first, at most `capacity` of them (a
         flood cannot keep the caller here); returns how many. handle must not raise."""
         recv = self._handler.try_recv
         n = 0
-        while n < self.capacity:
-            try:
-                sample = recv()
-            except Exception:  # undeclared and empty: Zenoh's side of the channel is gone
-                break
-            if sample is None:
-                break
-            handle(sample)
-            n += 1
+        with self._lock:
+            while n < self.capacity:
+                try:
+                    sample = recv()
+                except Exception:  # undeclared and empty: Zenoh's side of the channel is gone
+                    break
+                if sample is None:
+                    break
+                handle(sample)
+                n += 1
         if n > self.high_water:
             self.high_water = n
         if n >= self.capacity:

@@ -15,6 +15,7 @@ import math
 import os
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import replace
 
 from common.files.lab import LabConfig, stop_margin
@@ -35,6 +36,7 @@ DEFAULT_ROT_DECEL_DEG_S2 = 300  # AmigoBot FLASH ROTDECEL
 # VEL + RVEL, or one VEL2; and of E_STOP (no argument)
 CMD_BYTES = {"vel_rvel": 18, "vel2": 9}
 ESTOP_BYTES = 6
+NEIGHBOUR_CHANNEL = 4096  # neighbour pose samples Zenoh holds between two takes (run())
 SIP_SPEED_FRESH = 0.5  # s: a SIP older than this says nothing about the robot's speed now (no prediction)
 
 
@@ -69,6 +71,9 @@ class Bridge:
         self.health = RobotGuard(self.robot.id, lab.bridge)  # battery, stall, motors, teleop
         # bodies: every driving command kept off the other robots and the wall
         self.guard = BridgeGuard(lab, robot_id) if lab.bridge.collision_guard else None
+        # the neighbours' poses for the guard, queued in Zenoh and taken here (drained delivery,
+        # run()): before each own pose's command and at each tick; None: they come by callback
+        self.take_neighbours: Callable[[], int] | None = None
 
     def _log_new_rejections(self) -> None:
         # a well-formed message the safety rules refuse is counted by the controller; say so once per kind
@@ -93,6 +98,10 @@ class Bridge:
     def on_pose(self, pose: RobotPose, key: str) -> None:
         received, cpu = time.perf_counter(), time.thread_time()
         receive_ns = now_ns()
+        if self.take_neighbours is not None:
+            # every neighbour pose that has arrived, for this command's guard (a frame's poses
+            # come together; a callback thread of their own raced this one for the GIL)
+            self.take_neighbours()
         with self.lock:
             kept = self.controller.on_pose(pose, receive_ns, time.monotonic())
         if kept:
@@ -200,6 +209,8 @@ class Bridge:
 
     def tick(self) -> None:
         """Safety tick: act if nothing was sent for a period; publish the robot's state."""
+        if self.take_neighbours is not None:
+            self.take_neighbours()  # no own pose for a while: the neighbours' still must not wait
         if time.monotonic() - self.last_act >= self.lab.bridge.period * 0.9:
             self.act()
         self.publish_state(self.state_message().model_copy(update=self.health.health_fields()))
@@ -302,9 +313,14 @@ def run(args) -> int:
                 # pose: a flood on any robot's pose key is cut before decoding in every bridge
                 neighbour_gate = KeyedRateGate(0.1 / lab.tracker.fps, burst=64,
                                                keys=[pose_key(lab.name, r.id) for r in lab.robots])
+                # Drained (common/bus.py SampleChannel), not a callback: a frame's neighbour poses
+                # and our own copy of it woke a Python thread of their own that raced on_pose for
+                # the GIL. The channel holds NEIGHBOUR_CHANNEL samples, taken at every own pose
+                # and tick: a 10 000/s flood on any pose key for 0.4 s with no own pose at all
                 sub = svc.bus.subscribe(all_robots_key(lab.name, "pose"), RobotPose, bridge.guard.on_pose,
-                                        gate=neighbour_gate,
+                                        gate=neighbour_gate, channel=NEIGHBOUR_CHANNEL,
                                         skip_keys=[pose_key(lab.name, robot.id)])  # ours: on_pose has it
+                bridge.take_neighbours = sub.drain
                 svc.add_counters(lambda: {f"neighbour_pose_{k}": v for k, v in sub.counters().items()})
                 # the other bridges' commands: which neighbours are held (a parked robot makes way
                 # for one pinned against it, BridgeGuard.apply), gated per robot as the poses
