@@ -11,7 +11,8 @@ render (synthetic camera) + ArUco detection + floor mapping + Zenoh pose hop + b
 (prediction, feedback law, encoding, write). Each pose carries when the tracker put it on the
 bus (`sent`, the same wall clock on one machine), so the recording also gives, per message,
 pose put -> command written (the hop through the router and the bridge) and pose put ->
-received by the recorder (a bare hop to another subscriber). The tracker times its render,
+taken by the recorder (its log_time: the recorder drains its Zenoh channel every 20 ms, so this
+is a hop plus up to 20 ms, no longer a bare hop; bench/latency_zenoh.py gives that). The tracker times its render,
 detectMarkers, the rest of its pipeline, its publishing, and for each pose capture -> put less
 that frame's render and detection; a bridge times each pose from reception to the command bytes
 written; all in the same run (their status queryables report the percentiles). "ours" is what
@@ -129,7 +130,7 @@ ROWS = [  # key, label
     ("ours_to_sent", "tracker: capture -> each pose put, less that frame's render and detection"),
     ("capture_to_published", "tracker: capture stamp -> last pose of the frame put"),
     ("unaccounted", "tracker: per frame, outside render, processing, publishing (source, CPU waits)"),
-    ("sent_to_recorder", "pose put -> received by the recorder (one hop through the router, per pose)"),
+    ("sent_to_recorder", "pose put -> taken by the recorder (its log_time; drained every 20 ms, per pose)"),
     ("sent_to_written", "pose put -> command bytes written (hop + bridge, per command)"),
     ("bridge", "bridge: pose received -> command bytes written"),
     ("bridge_cpu", "bridge: its CPU time over the row above (the rest: waiting for a core)"),
