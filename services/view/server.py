@@ -1,7 +1,8 @@
 """`covfleet view`: a Foxglove WebSocket server (foxglove-sdk, subprotocol foxglove.sdk.v1) fed
 by the lab's bus, or by a replay (`covfleet replay RUN.mcap --view`).
 
-LiveView takes raw samples (key, encoding, payload, log time) from any thread, queues them
+LiveView takes raw samples (key, encoding, payload, log time) from any thread (the service:
+drained from its Zenoh channel on the worker every TAKE_SECONDS), queues them
 (bounded: the oldest are dropped when a client or the machine is slow, never blocking Zenoh),
 and one worker thread logs them: every covfleet key as its JSON channel (the bytes as they were
 on the bus, with the model's JSON schema), and what services.view.scene derives from them as
@@ -13,6 +14,7 @@ import collections
 import logging
 import threading
 import time
+from collections.abc import Callable
 
 import foxglove
 
@@ -24,6 +26,12 @@ from services.view.codec import encode_view, schema_of_type
 log = logging.getLogger("covfleet.view")
 
 QUEUE_MAX = 20_000
+# `covfleet view`: the bus's samples wait in Zenoh's channel (drained delivery, common/bus.py
+# SampleChannel) and the worker takes them every TAKE_SECONDS (a view refreshed at 20 Hz), so
+# no Python of the view's runs as a camera frame's poses arrive, when the bridges compute their
+# commands. SAMPLE_CHANNEL: 2 s of a 10 000/s flood between two takes.
+TAKE_SECONDS = 0.05
+SAMPLE_CHANNEL = 20_000
 
 
 class ViewError(CovfleetError, RuntimeError):
@@ -63,6 +71,9 @@ class LiveView:
         self._wake = threading.Event()
         self._stop = threading.Event()
         self.counters = {"received": 0, "logged": 0, "derived": 0, "undecodable": 0, "errors": 0}
+        # take() -> samples taken from the bus subscription (each through on_sample), on the
+        # worker every TAKE_SECONDS; None: fed by feed() from any thread (a replay)
+        self.take: Callable[[], int] | None = None
         self._thread = threading.Thread(target=self._run, name="view-worker", daemon=True)
         self._thread.start()
 
@@ -104,8 +115,14 @@ class LiveView:
     # -- worker --------------------------------------------------------------------------------
     def _run(self) -> None:
         while not self._stop.is_set():
-            self._wake.wait(0.5)
+            take = self.take
+            self._wake.wait(0.5 if take is None else TAKE_SECONDS)
             self._wake.clear()
+            if take is not None:
+                try:
+                    take()
+                except Exception:
+                    self.counters["errors"] += 1
             while self._queue and not self._stop.is_set():
                 try:
                     self._process(*self._queue.popleft())
@@ -155,7 +172,9 @@ def serve(lab, *, lab_path: str | None, host: str, port: int, duration: float | 
     try:
         with Service("view", "main", lab, config={"host": host, "port": view.port}) as svc:
             svc.add_counters(lambda: dict(view.counters))
-            svc.bus.subscribe_raw(lab_all(lab.name), view.on_sample)
+            samples = svc.bus.subscribe_drained(lab_all(lab.name), view.on_sample, SAMPLE_CHANNEL)
+            view.take = samples.drain
+            svc.add_counters(lambda: {f"bus_{k}": v for k, v in samples.channel.counters().items()})
             print(f"covfleet view: Foxglove WebSocket at {view.url} (in Foxglove: Open connection -> "
                   f"Foxglove WebSocket -> {view.url}; layout deploy/foxglove/covfleet-layout.json)", flush=True)
             svc.wait(duration)
