@@ -351,10 +351,13 @@ def test_drained_delivery_runs_nothing_until_drain_then_the_same_gate_and_decodi
 
     flood: list[int] = []
     full = b.subscribe(pose_key(a.lab, "r8"), RobotPose, lambda m, k: flood.append(m.seq), channel=8)
-    time.sleep(0.2)  # let the subscription reach the router
+    # a callback subscriber on the same session: what it saw, Zenoh's thread has queued for `full` too
+    witness: list[int] = []
+    b.subscribe(pose_key(a.lab, "r8"), RobotPose, lambda m, k: witness.append(m.seq))
+    time.sleep(0.2)  # let the subscriptions reach the router
     for i in range(20):  # more than the channel holds: Zenoh's thread waits, nothing is lost
         pubs["r8"].put(pose(200 + i, robot="r8"))
-    time.sleep(0.3)
+    assert wait_until(lambda: len(witness) >= 8)
     assert full.drain() == 8 and full.counters()["channel_full"] == 1
     deadline = time.monotonic() + 5
     while len(flood) < 20 and time.monotonic() < deadline:
@@ -382,11 +385,14 @@ def test_a_drained_raw_subscriber_keeps_what_was_queued_past_undeclare(two_buses
         seen.append(payload)
 
     raw = b.subscribe_drained(f"covfleet/{a.lab}/raw/**", handle, capacity=64)
+    witness: list[bytes] = []  # a callback subscriber on the same session (see above)
+    b.subscribe_raw(f"covfleet/{a.lab}/raw/**", lambda sample: witness.append(sample.payload.to_bytes()))
     pub = a.publisher(f"covfleet/{a.lab}/raw/x", RobotPose)
     assert wait_until(lambda: pub.matching)
+    time.sleep(0.2)  # both subscriptions at the router
     for payload in (b"one", b"boom", b"two"):
         pub.put_raw(payload)
-    time.sleep(0.3)
+    assert wait_until(lambda: len(witness) == 3)
     assert seen == []
     raw.undeclare()
     assert raw.drain() == 3
