@@ -11,7 +11,7 @@ import tomllib
 from collections import defaultdict
 from pathlib import Path
 
-from common.bodies import Body, body_gap, wall_depth
+from common.bodies import body_gap, wall_depth
 from common.wire.keys import all_robots_key, contact_key, status_key, target_key, truth_key
 from common.wire.messages import Contact, Target, TruePoses, WheelCommand, now_ns
 

@@ -13,7 +13,7 @@ import shapely
 from hypothesis import HealthCheck, assume, given, settings, strategies as st
 
 from common.bodies import (AMIGO_FOOTPRINT, Body, BodySpec, body_gap, penetration_depth, pose_problems,
-                           separate_targets, spread_start_poses, wall_depth)
+                           separate_targets, wall_depth)
 from common.guard import CollisionGuard, GuardLimits, Neighbour, detour_point, filter_command, sigma
 from common.files.lab import LabConfigError, parse_lab
 from common.coverage.region import make_region
@@ -632,7 +632,6 @@ def test_without_the_guard_the_swap_ends_in_recorded_contacts(tmp_path):
         # pushing: the wheels stall, as the motor current would say
         states = lab.status("bridge", "r1").counters
         assert states.get("reason_drive", 0) > 0
-    from common.runs import load_run  # recorded: the contact is in the run's MCAP
     from mcap.reader import make_reader
     with open(lab.recording(), "rb") as f:
         topics = {ch.topic for _s, ch, _m in make_reader(f).iter_messages()}

@@ -4,7 +4,6 @@ the status queryable, the service base's signals and its periodic loop."""
 from __future__ import annotations
 
 import json
-import os
 import signal
 import sys
 import threading
@@ -493,7 +492,7 @@ def test_run_periodic_stops_on_the_event_and_counts(lab):
             if k == 5:
                 svc.stop.set()
 
-        loop = svc.run_periodic(0.01, step)
+        svc.run_periodic(0.01, step)
         assert calls == [0, 1, 2, 3, 4, 5]
         assert svc.counters["step_errors"] == 1
         assert svc.status().counters["loop_iterations"] == 6

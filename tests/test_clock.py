@@ -154,7 +154,7 @@ def test_an_engage_is_never_taken_for_surely_not_an_engage():
 
 def test_estop_gate_cuts_a_release_flood_and_never_an_engage():
     gate = EStopGate(period=0.01, burst=64)
-    release, engage = _estop_json(False), _estop_json(True)
+    release = _estop_json(False)
     admitted = [gate.admit(release, 0.0) for _ in range(10_000)]
     assert sum(admitted) == 64  # the burst, then the flood is cut before decoding
     assert all(gate.admit(p, 0.0) for p in ENGAGES)  # whatever may be an engage goes through

@@ -308,7 +308,7 @@ def test_estop_stops_every_robot_within_0_2_s_until_released(lab):
                                                       source="test_faults"))
     first = {r: wait_until(lambda r=r: watch.first_cmd(r, t0, {"estop"}), 2.0, f"{r} estop cmd") for r in ids}
     delays = {r: first[r] - t0 for r in ids}
-    print(f"\ne-stop -> estop cmd: " + ", ".join(f"{r} {d * 1e3:.0f} ms" for r, d in delays.items()))
+    print("\ne-stop -> estop cmd: " + ", ".join(f"{r} {d * 1e3:.0f} ms" for r, d in delays.items()))
     assert max(delays.values()) <= 0.2, delays
 
     time.sleep(2.5)

@@ -27,8 +27,8 @@ import pytest
 
 from bus_helpers import covfleet, free_port, write_lab
 from common.angles import wrap_angle
-from common.wire.keys import all_robots_key, estop_key, trial_event_key, trial_summary_key
-from common.wire.messages import EStop, RobotState, TrialEvent, TrialSummary, WheelCommand, now_ns
+from common.wire.keys import estop_key, trial_event_key, trial_summary_key
+from common.wire.messages import EStop, RobotState, TrialEvent, TrialSummary, now_ns
 from lab_helpers import close_lab
 from services.planner.trial import SHORT_RANGE
 from test_faults import STOP_V, FaultWatch, fault, service_status, wait_until

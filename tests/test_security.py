@@ -495,7 +495,7 @@ def test_the_loopback_lab_runs_under_mtls_and_the_acl(tmp_path):
         snap = lab.monitor.snapshot
         assert snap is not None, "no coverage snapshot reached the operator"
         assert sorted(c.robot for c in snap.robots if not c.held) == ["r1", "r2", "r3"], snap.robots
-        statuses = {(s.service, s.instance): s for s in lab.monitor.bus.query_status(f"covfleet/tlslab/svc/*/*/status")}
+        statuses = {(s.service, s.instance): s for s in lab.monitor.bus.query_status("covfleet/tlslab/svc/*/*/status")}
         assert set(statuses) >= wanted
         for rid in ("r1", "r2", "r3"):
             bridge = statuses[("bridge", rid)].counters

@@ -7,7 +7,6 @@ runs until SIGTERM/SIGINT. When it is ready it prints one line to stdout:
 """
 from __future__ import annotations
 
-import sys
 
 from common.files.lab import LabConfig
 from services.service import Service

@@ -2,7 +2,6 @@
 (RunContext), from --config, the file's `covfleet.lab` metadata, or the lab.toml beside it."""
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any

@@ -42,7 +42,6 @@ supervisor's 10 s stop time, so the file was killed as NAME.mcap.part.
 from __future__ import annotations
 
 import collections
-import json
 import logging
 import os
 import re

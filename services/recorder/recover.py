@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from common.errors import CovfleetError
-from common.runs import NotMcapError, Salvage, check_mcap, salvage_records
+from common.runs import Salvage, check_mcap, salvage_records
 
 
 class RecoverError(CovfleetError, RuntimeError):

@@ -74,7 +74,7 @@ def register(subparsers) -> None:
 # -- helpers ---------------------------------------------------------------------------------
 
 def _lab(path: str):
-    from common.files.lab import LabConfigError, load_lab
+    from common.files.lab import load_lab
     return load_lab(path)
 
 
@@ -87,7 +87,6 @@ def _positive(args, *options: str) -> None:
 
 
 def _tracker(lab):
-    from common.files.lab import LabConfigError
     from services.tracker.detect import FloorTracker
     return FloorTracker(lab)
 
@@ -115,7 +114,7 @@ def _floor_problem(ft, lab) -> str:
 # -- detect ----------------------------------------------------------------------------------
 
 def _detect(args) -> int:
-    from services.tracker.sources import SourceError, read_image
+    from services.tracker.sources import read_image
 
     lab = _lab(args.config)
     ft = _tracker(lab)
@@ -210,7 +209,7 @@ def _calibrate(args) -> int:
 # -- check -----------------------------------------------------------------------------------
 
 def _check(args) -> int:
-    from services.tracker.sources import SourceError, SyntheticSource, open_source
+    from services.tracker.sources import SyntheticSource, open_source
 
     _positive(args, "frames", "duration", "every")
     given = getattr(args, "source", None)
