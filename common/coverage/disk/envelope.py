@@ -1125,24 +1125,28 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
         relc[:] = u
     else:
         relc[ray] = u
-        # branch vertices as complex numbers x + iy, ey = i ex: B(τ) = (centre − q_i) + s (a cosh τ
-        # + i b sinh τ) ex with centre − q_i = −c ex and s the concave pieces' 1/cosh h; the
-        # per-piece coefficients as one table, one gather
+        # branch vertices as complex numbers, ey = i ex: B(τ) = (centre − q_i) + s (a cosh τ + i b
+        # sinh τ) ex with centre − q_i = −c ex and s the concave pieces' 1/cosh h, i.e. ex times
+        # (s a cosh τ − c) + i (s b sinh τ): the per-piece coefficients as one real table, one
+        # gather, and a single complex product
         slot = np.empty(P, np.int64)
-        slot[hyp_idx] = np.arange(len(hyp_idx))
+        slot[hyp_idx] = _count(len(hyp_idx))
         f = slot.take(which.take(on))
-        coef = np.empty((3, len(E)), complex)
-        np.multiply(E, -c, out=coef[0])
-        np.multiply(E, a * scale_h, out=coef[1])
-        np.multiply(E, b * scale_h, out=coef[2])
-        coef[2] *= _S_J
+        coef = np.empty((3, len(E)))
+        np.multiply(a, scale_h, out=coef[0])
+        np.multiply(b, scale_h, out=coef[1])
+        coef[2] = c
         per_vertex = coef.take(f, axis=1)
-        C0, A, Bi = per_vertex[0], per_vertex[1], per_vertex[2]
         tau = param.take(on)
-        Z = A * np.cosh(tau)
-        Z += Bi * np.sinh(tau)
-        Z += C0
-        relc[on] = Z
+        z = np.empty(len(on), complex)
+        x, y = z.real, z.imag
+        np.cosh(tau, out=x)
+        x *= per_vertex[0]
+        x -= per_vertex[2]
+        np.sinh(tau, out=y)
+        y *= per_vertex[1]
+        z *= E.take(f)
+        relc[on] = z
     own = pieces.owner
     verts = origins.take(own.take(which), axis=0)
     verts += rel
