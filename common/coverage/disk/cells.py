@@ -431,6 +431,7 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     per_row = packed[:4 * C].reshape(C, 4).T.copy()   # (contiguous fields)
     cons = geo.PolarConstraints(per_row[0], per_row[1].astype(bool), fields[0], fields[1], fields[2], per_row[2],
                                 per_row[3])
+    cons._abg = fields  # type: ignore[attr-defined]  # (α, β, γ as one table: one gather for w(ψ))
     if not power:
         cons._branch_rows = table[:, 3:]  # type: ignore[attr-defined]
     at = 4 * C + 2 * n

@@ -849,8 +849,18 @@ def _inverse_radius(cons: PolarConstraints, rows: np.ndarray, e: np.ndarray) -> 
     """w = α + β cos ψ + γ sin ψ (1/m) of `rows` at e = exp(iψ) (rows broadcast against e's
     last axis), term by term in real arithmetic: each value is then the same whatever else the
     arrays hold (numpy's complex products are not: its vector and scalar loops round apart, so
-    a cell's vertices would differ by 1e-17 m between the whole team's pass and one cell's)."""
-    return cons.alpha.take(rows) + cons.beta.take(rows) * e.real + cons.gamma.take(rows) * e.imag
+    a cell's vertices would differ by 1e-17 m between the whole team's pass and one cell's).
+
+    With the rows' (3, C) table of α, β, γ at hand (`_abg`, cells._python_rows: the fields'
+    own buffer) one gather serves the three (the same sums: x + α rounds as α + x)."""
+    table = getattr(cons, "_abg", None)
+    if table is None:
+        return cons.alpha.take(rows) + cons.beta.take(rows) * e.real + cons.gamma.take(rows) * e.imag
+    abg = table.take(rows, axis=1)
+    out = abg[1] * e.real
+    out += abg[0]
+    out += abg[2] * e.imag
+    return out
 
 
 def _frames_from_ends(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray, cs: np.ndarray, sn: np.ndarray,
@@ -1093,8 +1103,9 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
         step_h = dtau / splits.take(hyp_idx)
         step[hyp_idx] = step_h
         half = np.where(concave, _S_HALF, _S_ZERO)
-        start[hyp_idx] = t0 - step_h * half
-        scale_h = _S_ONE / np.cosh(step_h * half)   # 1 on convex pieces (cosh 0 = 1 exactly)
+        half *= step_h
+        start[hyp_idx] = t0 - half
+        scale_h = _S_ONE / np.cosh(half)   # 1 on convex pieces (cosh 0 = 1 exactly)
     else:
         samples = splits
     # (the methods, not np.repeat / np.cumsum: those add a Python-level wrapper per call)
