@@ -1026,8 +1026,6 @@ def piece_masses(pieces: PolarPieces, origins: np.ndarray, n: int, density, node
 _POLY_TAU_STEP = 0.08  # hyperbola pieces: polygon vertices at most this Δτ apart
 _RING_MERGE = 1e-12    # m: ring vertices closer than this to the next one are one vertex
 _S_PER_TAU_STEP = _scalar(1.0 / _POLY_TAU_STEP)
-_ONE_TRUE = np.ones(1, bool)
-_ONE_TRUE.setflags(write=False)
 _S_SPAN_SLACK = _scalar(1e-9)             # an arc of k max steps (to rounding) has k vertices, not k + 1
 _S_FULL_TURN = _scalar(TWO_PI - 1e-12)   # the owner's pieces' widths summing to a full turn
 
@@ -1161,8 +1159,11 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     own = pieces.owner
     verts = origins.take(own.take(which), axis=0)
     verts += rel
-    change = own[1:] != own[:-1]
-    bounds = np.concatenate((_ONE_TRUE, change, _ONE_TRUE)).nonzero()[0]
+    edge = np.empty(P + 1, bool)   # True where an owner's run starts or ends (no concatenate)
+    edge[0] = edge[P] = True
+    change = edge[1:P]
+    np.not_equal(own[1:], own[:-1], out=change)
+    bounds = edge.nonzero()[0]
     first, stop = bounds[:-1], bounds[1:]
     # one star ring: the owner's pieces cover the whole turn (their widths sum to 2π: no gap,
     # none at ψ = 0; pieces never overlap), no lower chain, ≥ 3 vertices
