@@ -68,12 +68,13 @@ def _constrain_few(normals: np.ndarray, offsets: np.ndarray, agents: Sequence[Ag
     out = []
     along = (q @ normals.T).tolist()        # (n, m) n_m·q_i
     rates = (step @ normals.T).tolist()     # (n, m) outward speed per edge
+    edges = offsets.tolist()                # (once, not per agent)
     for (x, y, r), (sx, sy), dots, speeds in zip(table.tolist(), step.tolist(), along, rates):
         if not (math.isfinite(sx) and math.isfinite(sy)):
             raise ValueError("u: contains non-finite values")
         r = max(r, 0.0)
         tau = 1.0
-        for c, dot, rate in zip(offsets.tolist(), dots, speeds):
+        for c, dot, rate in zip(edges, dots, speeds):
             room = (c - r) - dot                     # distance to the shrunk edge line (m)
             if room < -1e-12:
                 return None                          # outside Ω_i^s: projected by the tables
