@@ -218,7 +218,7 @@ def disk_cells(scheme: DiskScheme, region: Region, agents: Sequence[Agent], *, l
                          (np.zeros(0, int), np.zeros(0, int)), np.zeros(0, bool), r)
     Rg = R - r if scheme == "awgv" else R
     if limited:
-        radius = Rg.copy()
+        radius = Rg   # (read, never written, by both paths: no copy)
         if small is not False and n <= _SMALL_TEAM:
             cells = _solve_small(scheme, region, q, R, r, Rg, radius, samples)
             if cells is not None:
