@@ -218,7 +218,7 @@ def disk_cells(scheme: DiskScheme, region: Region, agents: Sequence[Agent], *, l
                          (np.zeros(0, int), np.zeros(0, int)), np.zeros(0, bool), r)
     Rg = R - r if scheme == "awgv" else R
     if limited:
-        radius = Rg.copy()
+        radius = Rg   # (read, never written, by both paths: no copy)
         if small is not False and n <= _SMALL_TEAM:
             cells = _solve_small(scheme, region, q, R, r, Rg, radius, samples)
             if cells is not None:
@@ -431,6 +431,7 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     per_row = packed[:4 * C].reshape(C, 4).T.copy()   # (contiguous fields)
     cons = geo.PolarConstraints(per_row[0], per_row[1].astype(bool), fields[0], fields[1], fields[2], per_row[2],
                                 per_row[3])
+    cons._abg = fields  # type: ignore[attr-defined]  # (α, β, γ as one table: one gather for w(ψ))
     if not power:
         cons._branch_rows = table[:, 3:]  # type: ignore[attr-defined]
     at = 4 * C + 2 * n

@@ -849,8 +849,18 @@ def _inverse_radius(cons: PolarConstraints, rows: np.ndarray, e: np.ndarray) -> 
     """w = α + β cos ψ + γ sin ψ (1/m) of `rows` at e = exp(iψ) (rows broadcast against e's
     last axis), term by term in real arithmetic: each value is then the same whatever else the
     arrays hold (numpy's complex products are not: its vector and scalar loops round apart, so
-    a cell's vertices would differ by 1e-17 m between the whole team's pass and one cell's)."""
-    return cons.alpha.take(rows) + cons.beta.take(rows) * e.real + cons.gamma.take(rows) * e.imag
+    a cell's vertices would differ by 1e-17 m between the whole team's pass and one cell's).
+
+    With the rows' (3, C) table of α, β, γ at hand (`_abg`, cells._python_rows: the fields'
+    own buffer) one gather serves the three (the same sums: x + α rounds as α + x)."""
+    table = getattr(cons, "_abg", None)
+    if table is None:
+        return cons.alpha.take(rows) + cons.beta.take(rows) * e.real + cons.gamma.take(rows) * e.imag
+    abg = table.take(rows, axis=1)
+    out = abg[1] * e.real
+    out += abg[0]
+    out += abg[2] * e.imag
+    return out
 
 
 def _frames_from_ends(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray, cs: np.ndarray, sn: np.ndarray,
@@ -1016,8 +1026,6 @@ def piece_masses(pieces: PolarPieces, origins: np.ndarray, n: int, density, node
 _POLY_TAU_STEP = 0.08  # hyperbola pieces: polygon vertices at most this Δτ apart
 _RING_MERGE = 1e-12    # m: ring vertices closer than this to the next one are one vertex
 _S_PER_TAU_STEP = _scalar(1.0 / _POLY_TAU_STEP)
-_ONE_TRUE = np.ones(1, bool)
-_ONE_TRUE.setflags(write=False)
 _S_SPAN_SLACK = _scalar(1e-9)             # an arc of k max steps (to rounding) has k vertices, not k + 1
 _S_FULL_TURN = _scalar(TWO_PI - 1e-12)   # the owner's pieces' widths summing to a full turn
 
@@ -1093,8 +1101,9 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
         step_h = dtau / splits.take(hyp_idx)
         step[hyp_idx] = step_h
         half = np.where(concave, _S_HALF, _S_ZERO)
-        start[hyp_idx] = t0 - step_h * half
-        scale_h = _S_ONE / np.cosh(step_h * half)   # 1 on convex pieces (cosh 0 = 1 exactly)
+        half *= step_h
+        start[hyp_idx] = t0 - half
+        scale_h = _S_ONE / np.cosh(half)   # 1 on convex pieces (cosh 0 = 1 exactly)
     else:
         samples = splits
     # (the methods, not np.repeat / np.cumsum: those add a Python-level wrapper per call)
@@ -1125,29 +1134,36 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
         relc[:] = u
     else:
         relc[ray] = u
-        # branch vertices as complex numbers x + iy, ey = i ex: B(τ) = (centre − q_i) + s (a cosh τ
-        # + i b sinh τ) ex with centre − q_i = −c ex and s the concave pieces' 1/cosh h; the
-        # per-piece coefficients as one table, one gather
+        # branch vertices as complex numbers, ey = i ex: B(τ) = (centre − q_i) + s (a cosh τ + i b
+        # sinh τ) ex with centre − q_i = −c ex and s the concave pieces' 1/cosh h, i.e. ex times
+        # (s a cosh τ − c) + i (s b sinh τ): the per-piece coefficients as one real table, one
+        # gather, and a single complex product
         slot = np.empty(P, np.int64)
-        slot[hyp_idx] = np.arange(len(hyp_idx))
+        slot[hyp_idx] = _count(len(hyp_idx))
         f = slot.take(which.take(on))
-        coef = np.empty((3, len(E)), complex)
-        np.multiply(E, -c, out=coef[0])
-        np.multiply(E, a * scale_h, out=coef[1])
-        np.multiply(E, b * scale_h, out=coef[2])
-        coef[2] *= _S_J
+        coef = np.empty((3, len(E)))
+        np.multiply(a, scale_h, out=coef[0])
+        np.multiply(b, scale_h, out=coef[1])
+        coef[2] = c
         per_vertex = coef.take(f, axis=1)
-        C0, A, Bi = per_vertex[0], per_vertex[1], per_vertex[2]
         tau = param.take(on)
-        Z = A * np.cosh(tau)
-        Z += Bi * np.sinh(tau)
-        Z += C0
-        relc[on] = Z
+        z = np.empty(len(on), complex)
+        x, y = z.real, z.imag
+        np.cosh(tau, out=x)
+        x *= per_vertex[0]
+        x -= per_vertex[2]
+        np.sinh(tau, out=y)
+        y *= per_vertex[1]
+        z *= E.take(f)
+        relc[on] = z
     own = pieces.owner
     verts = origins.take(own.take(which), axis=0)
     verts += rel
-    change = own[1:] != own[:-1]
-    bounds = np.concatenate((_ONE_TRUE, change, _ONE_TRUE)).nonzero()[0]
+    edge = np.empty(P + 1, bool)   # True where an owner's run starts or ends (no concatenate)
+    edge[0] = edge[P] = True
+    change = edge[1:P]
+    np.not_equal(own[1:], own[:-1], out=change)
+    bounds = edge.nonzero()[0]
     first, stop = bounds[:-1], bounds[1:]
     # one star ring: the owner's pieces cover the whole turn (their widths sum to 2π: no gap,
     # none at ψ = 0; pieces never overlap), no lower chain, ≥ 3 vertices
