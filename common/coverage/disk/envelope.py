@@ -20,7 +20,6 @@ constraints), and boundary integrals / masses are Gauss–Legendre sums over the
 """
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 import math
@@ -791,7 +790,6 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
     if ends is None:
         ends = np.concatenate((pieces.psi0, pieces.psi1)).reshape(2, P)
     e = np.exp(_S_J * ends)
-    cs, sn = e.real, e.imag
     w = _inverse_radius(cons, hi, e)   # (2, P) 1/t_hi at ψ0, ψ1
     # sectors under the upper boundary: a disk arc ½R²Δψ (w0 = w1 = 1/R), a straight edge
     # ½ t0 t1 sin Δψ (Im(e1 ē0) = sin Δψ); hyperbola pieces are replaced below

@@ -212,7 +212,7 @@ def disk_state(scheme: DiskScheme, region: Region, agents: Sequence[Agent], dens
 
 
 
-def objective(scheme: Scheme, region: Region, agents: Sequence[Agent], density: Density = UNIFORM) -> float:
+def objective(scheme: DiskScheme, region: Region, agents: Sequence[Agent], density: Density = UNIFORM) -> float:
     """H of the disk schemes (6)/(14): Σ_i ∫ φ over the r-limited cells (φ units · m²)."""
     cells = disk_cells(scheme, region, agents, limited=True, samples=angular_samples(density, agents))  # type: ignore[arg-type]
     return float(cells.masses(density).sum())
