@@ -112,6 +112,10 @@ def test_monte_carlo_agrees_with_exact_H(agents, scheme, density):
 @SETTINGS
 @given(disk_team(min_n=1, max_n=6), st.floats(0.001, 0.5), st.sampled_from(["power", "awgv"]),
        st.lists(st.tuples(st.floats(-5, 5), st.floats(-5, 5)), min_size=6, max_size=6))
+# found by hypothesis in a full run: an agent on the edge x = -0.5 with an outward drift of
+# 1e-45 m/s (below the position's rounding) lost its whole step along the edge (τ = 0)
+@example([Agent("a0", (-0.5, 0.0), sensing_radius=0.25)], 0.125, "power",
+         [(-1.401298464324817e-45, 1.0)] + [(0.0, 0.0)] * 5)
 def test_constrain_step_never_leaves_the_shrunk_region(agents, dt, scheme, raw_u):
     u = np.array(raw_u[: len(agents)], float)
     new = constrain_step(REGION, agents, u, dt)

@@ -39,6 +39,11 @@ def coverage_step(scheme: Scheme, region: Region, agents: Sequence[Agent], densi
 # ---------------------------------------------------------------------------------------
 # Region constraint (17)
 # ---------------------------------------------------------------------------------------
+# m: a step whose end lies less than this beyond an edge line of Ω_i^s does not cross it. An
+# outward component below the position's rounding (a 1e-45 m/s drift of an agent on an edge)
+# would otherwise make τ = 0 and drop the whole step, its motion along the edge included,
+# though its end point rounds to a point inside
+CROSSING_TOLERANCE = 1e-13
 _FEW_ROOMS = 48  # agents × edges up to which constrain_step runs in Python floats (n ≤ 5 in a 9-gon: measured faster)
 
 
@@ -80,7 +85,7 @@ def _constrain_few(normals: np.ndarray, offsets: np.ndarray, agents: Sequence[Ag
                 return None                          # outside Ω_i^s: projected by the tables
             if room < 0.0:
                 room = 0.0
-            if rate > room and room / rate < tau:    # crosses the line within the step
+            if rate > room + CROSSING_TOLERANCE and room / rate < tau:   # crosses the line within the step
                 tau = room / rate
         out += (x + tau * sx, y + tau * sy)
     return np.frombuffer(bytearray(struct.pack(f"{2 * n}d", *out)), float).reshape(n, 2)
@@ -133,10 +138,11 @@ def _constrain_tables(region: Region, agents: Sequence[Agent], u: np.ndarray, dt
         room = limit - start @ normals.T
     rate = step @ normals.T                          # (n, m) outward speed per edge
     # the fraction of the step to each edge it would cross within the step (room < 0 is
-    # rounding: 0); only those (rate > room, so room / rate < 1: no overflow) can shorten it
+    # rounding: 0); only those (rate > room + CROSSING_TOLERANCE, so room / rate < 1: no
+    # overflow) can shorten it
     room = np.maximum(room, 0.0)
     # (the other edges' entries are NaN, which fmin skips: no errstate, no masked divide)
-    frac = room / np.where(rate > room, rate, np.nan)
+    frac = room / np.where(rate > room + CROSSING_TOLERANCE, rate, np.nan)
     tau = np.fmin.reduce(frac, axis=1, initial=1.0)
     out = start + tau[:, None] * step
     if stuck is not None:
