@@ -793,3 +793,32 @@ def test_eight_robots_from_a_bunched_start_under_awgv_never_touch(tmp_path):
     print(f"  covfleet analyze: closest approach {b['closest_approach_m']} m ({b['closest_pair']}), contacts {b['contacts']}")
     assert b["contacts"] == 0 and b["poses"] == "true poses" and len(b["closest_by_pair_m"]) == 28
     assert b["closest_approach_m"] == pytest.approx(lab.closest, abs=0.02)
+
+
+def test_a_neighbour_pose_from_the_far_future_is_refused_and_does_not_freeze_that_neighbour():
+    """A rogue's (or a broken clock's) pose of r2 stamped 11.6 days ahead, 0.3 m off: taken, it
+    stood as r2's newest pose, of age 0, and every true pose after it, stamped earlier, was
+    ignored, so r1's guard held r2 where the rogue put it (tests/test_time_trust.py's future
+    stamps left a bridge at collision_guard for the rest of the module). Refused and counted,
+    as the own pose's intake refuses it; the true poses go on updating r2."""
+    from common.files.lab import parse_lab
+    from common.wire.messages import RobotPose
+    from services.robot_bridge.guard import BridgeGuard
+
+    lab = parse_lab({"region": {"vertices": EXPERIMENT_REGION_VERTICES},
+                     "robots": [{"id": "r1", "marker": 1}, {"id": "r2", "marker": 2}]})
+    guard = BridgeGuard(lab, "r1")
+    now = time.time_ns()
+
+    def pose(stamp, x):
+        return RobotPose(stamp=stamp, seq=1, robot="r2", x=x, y=0.6, theta=0.0, uncertainty=0.032, marker=2)
+
+    guard.on_pose(pose(now - 100_000_000, 0.4), receive_ns=now)
+    guard.on_pose(pose(now + 10**15, 0.7), receive_ns=now + 1_000_000)
+    assert guard.counters["guard_neighbour_pose_refused"] == 1
+    guard.on_pose(pose(now + 50_000_000, 0.1), receive_ns=now + 60_000_000)
+    (nb,) = guard.neighbours(now + 60_000_000)
+    assert nb.pose[0] == pytest.approx(0.1)   # the true pose, not the rogue's 0.7
+    # within the tolerance (bridge.future_tolerance, 5 s) a stamp ahead is a clock offset, taken
+    guard.on_pose(pose(now + 2_000_000_000, 0.2), receive_ns=now + 100_000_000)
+    assert guard.neighbours(now + 100_000_000)[0].pose[0] == pytest.approx(0.2)

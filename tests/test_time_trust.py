@@ -75,7 +75,11 @@ def healthy(lab, timeout: float = 30.0) -> None:
     def ok() -> bool:
         lab.fleet.check()
         return all((c := lab.watch.last_cmd(r)) is not None and c.reason in NORMAL for r in ids(lab))
-    wait_until(ok, timeout, "every robot under normal control")
+    try:
+        wait_until(ok, timeout, "every robot under normal control")
+    except AssertionError as exc:   # say which robot was not, and why
+        last = {r: getattr(lab.watch.last_cmd(r), "reason", None) for r in ids(lab)}
+        raise AssertionError(f"{exc}; their last command reasons: {last}") from None
 
 
 def restart(lab, name: str, shift: float = 0.0) -> None:

@@ -22,7 +22,7 @@ from dataclasses import replace
 from common.bodies import Body
 from common.guard import (HELD_OMEGA, HELD_V, PINNED_AFTER, RECORD_FLOOR, CollisionGuard, GuardLimits, HeldClocks,
                           Neighbour, held_travel)
-from common.trust.clock import StampChannel
+from common.trust.clock import StampChannel, check_stamp
 from common.files.lab import LabConfig, stop_margin
 from common.wire.messages import RobotPose, WheelCommand, now_ns as wall_clock_ns
 from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error
@@ -139,17 +139,26 @@ class BridgeGuard:
                              for rid in self.others}
         self.rot_decel = lab.bridge.rot_decel or ROT_DECEL
         self.own_still_since: float | None = None   # s (wall clock): since when its own commands stand
-        self.counters = {"guard_absent_neighbour": 0, "guard_neighbour_poses": 0}
+        self.counters = {"guard_absent_neighbour": 0, "guard_neighbour_poses": 0, "guard_neighbour_pose_refused": 0}
         self.closest = math.inf  # m: smallest margin the guard has seen (status, in mm)
 
     def set_decel(self, decel: float | None) -> None:
         if decel:
             self.core.limits = replace(self.core.limits, decel=decel)
 
-    def on_pose(self, pose: RobotPose, _key: str = "") -> None:
+    def on_pose(self, pose: RobotPose, _key: str = "", receive_ns: int | None = None) -> None:
+        """A neighbour's pose (robot/<id>/pose), received at receive_ns (this clock, ns; default
+        now). A stamp further ahead of this clock than bridge.future_tolerance is refused, as the
+        own pose's intake refuses it (common.trust.clock.check_stamp): taken, it would stand as
+        that neighbour's newest pose, of age 0, and every true pose after it, stamped earlier,
+        would be ignored: the neighbour frozen where a rogue or a broken clock put it."""
         h = self.history.get(pose.robot)
         if h is None:
             return  # our own pose (the controller has it) or a robot the lab does not have
+        receive = wall_clock_ns() if receive_ns is None else receive_ns
+        if check_stamp(pose.stamp, receive, self.settings.future_tolerance) is not None:
+            self.counters["guard_neighbour_pose_refused"] += 1
+            return
         if h and pose.stamp <= h[-1].stamp:
             return
         h.append(pose)
