@@ -509,7 +509,7 @@ def test_a_neighbours_speed_is_measured_over_the_newest_poses_at_least_the_basel
     for k, step in enumerate(steps):
         stamp += step
         guard.on_pose(RobotPose(stamp=stamp, seq=k, robot="r2", x=0.01 * k * k, y=-0.02 * k, theta=0.0,
-                                uncertainty=0.032, marker=2))
+                                uncertainty=0.032, marker=2), receive_ns=stamp)   # (a stamp of 2027: received then)
         h = guard.history["r2"]
         newest = h[-1]
         older = next((p for p in reversed(h) if newest.stamp - p.stamp >= SPEED_BASELINE * 1e9), h[0])
