@@ -312,6 +312,16 @@ class SampleChannel:
         return {"queued_max": self.high_water, "channel_full": self.full}
 
 
+def _drained_subscriber(session: zenoh.Session, key: str, capacity: int,
+                        logger: logging.Logger) -> tuple[zenoh.Subscriber, SampleChannel]:
+    """A subscriber on a Zenoh FifoChannel of `capacity` samples and its SampleChannel (the one
+    construction of drained delivery, typed or raw)."""
+    if not capacity > 0:
+        raise ValueError(f"subscriber {key}: channel capacity {capacity!r} must be > 0")
+    sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
+    return sub, SampleChannel(sub, capacity, f"subscriber {key}", logger)
+
+
 class TypedSubscriber(Generic[M]):
     """Delivers validated models to callback(message, key); counts what it received and dropped.
 
@@ -344,10 +354,7 @@ class TypedSubscriber(Generic[M]):
         if channel is None:
             self._sub = session.declare_subscriber(key, self._on_sample)
         else:
-            if not channel > 0:
-                raise ValueError(f"subscriber {key}: channel capacity {channel!r} must be > 0")
-            self._sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(channel))
-            self.channel = SampleChannel(self._sub, channel, f"subscriber {key}", logger or log)
+            self._sub, self.channel = _drained_subscriber(session, key, channel, logger or log)
 
     def drain(self) -> int:
         """Drained delivery: the callback for every sample queued now (see SampleChannel.take);
@@ -403,12 +410,9 @@ class RawDrain:
 
     def __init__(self, session: zenoh.Session, key: str, handle: Callable[[zenoh.Sample], None],
                  capacity: int, logger: logging.Logger) -> None:
-        if not capacity > 0:
-            raise ValueError(f"subscriber {key}: channel capacity {capacity!r} must be > 0")
         self.key = key
         self._handle = handle
-        self._sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
-        self.channel = SampleChannel(self._sub, capacity, f"subscriber {key}", logger)
+        self._sub, self.channel = _drained_subscriber(session, key, capacity, logger)
 
     def drain(self) -> int:
         """handle(sample) for every sample queued now; how many (SampleChannel.take)."""

@@ -71,8 +71,8 @@ _NAME = re.compile(r"^[A-Za-z0-9_.+-]{1,128}$")
 # ns: a message the writer reaches later than this after its arrival gets no view channels
 # (raw only, so the writer catches up; see the module docstring)
 VIEW_MAX_LAG_NS = 1_000_000_000
-# s the writer sleeps when the queue is empty. Latency does not matter here (log_time is the
-# receive time, the Zenoh thread never waits); each poll is a wake-up of a Python thread on a
+# s the writer sleeps when the queue is empty, and so at most how long a sample waits in Zenoh's
+# channel before it is taken (its log_time). Each poll is a wake-up of a Python thread on a
 # machine the control path shares: at 5 ms that was ~13 of the recorder's ~50 wake-ups per
 # camera frame in bench/latency.py. A backlog is written without sleeping in between.
 IDLE_POLL_SECONDS = 0.02
