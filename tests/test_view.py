@@ -315,3 +315,34 @@ def test_replay_of_a_file_that_is_not_mcap_exits_2(tmp_path):
     assert res.returncode == 2 and "not an MCAP file" in res.stderr and "Traceback" not in res.stderr
     res = covfleet_in_process("tracker", "check", "--source", str(bad))
     assert res.returncode == 2 and "not an MCAP file" in res.stderr, res.stderr
+
+
+def test_a_failed_take_of_the_bus_samples_is_counted_and_logged_rate_limited(caplog):
+    """LiveView's worker takes the bus's samples every TAKE_SECONDS; a take that raises was
+    counted in `errors` and said nowhere. Now it is logged with its traceback, the first and
+    every 1000th (as common/bus.py logs a full take), and the worker goes on taking."""
+    import logging
+
+    from services.view.server import LiveView
+
+    failures = []
+
+    def take() -> int:
+        failures.append(time.monotonic())
+        raise RuntimeError("the subscriber's channel is gone")
+
+    view = LiveView({"robots": []}, port=0)
+    try:
+        with caplog.at_level(logging.WARNING, logger="covfleet.view"):
+            view.take = take
+            deadline = time.monotonic() + 10
+            while len(failures) < 5 and time.monotonic() < deadline:
+                time.sleep(0.02)
+            view.take = None
+    finally:
+        view.close()
+    assert len(failures) >= 5, failures                      # the worker kept taking
+    assert view.take_failures == view.counters["errors"] == len(failures)
+    logged = [r for r in caplog.records if "taking the bus's samples failed" in r.getMessage()]
+    assert len(logged) == 1, [r.getMessage() for r in logged]
+    assert "#1" in logged[0].getMessage() and "the subscriber's channel is gone" in logged[0].exc_text

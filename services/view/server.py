@@ -1,12 +1,17 @@
 """`covfleet view`: a Foxglove WebSocket server (foxglove-sdk, subprotocol foxglove.sdk.v1) fed
 by the lab's bus, or by a replay (`covfleet replay RUN.mcap --view`).
 
-LiveView takes raw samples (key, encoding, payload, log time) from any thread (the service:
-drained from its Zenoh channel on the worker every TAKE_SECONDS), queues them
-(bounded: the oldest are dropped when a client or the machine is slow, never blocking Zenoh),
-and one worker thread logs them: every covfleet key as its JSON channel (the bytes as they were
-on the bus, with the model's JSON schema), and what services.view.scene derives from them as
-Foxglove well-known channels. It binds to 127.0.0.1 unless told otherwise.
+LiveView takes raw samples (key, encoding, payload, log time) from any thread, queues them
+(bounded: the oldest are dropped when a client or the machine is slow), and one worker thread
+logs them: every covfleet key as its JSON channel (the bytes as they were on the bus, with the
+model's JSON schema), and what services.view.scene derives from them as Foxglove well-known
+channels. It binds to 127.0.0.1 unless told otherwise.
+
+The service's samples wait in Zenoh's channel (drained delivery, common/bus.py SampleChannel)
+until the worker takes them, every TAKE_SECONDS; their log time is when they were taken. That
+channel drops nothing: when it is full (SAMPLE_CHANNEL samples between two takes) Zenoh's
+receiving thread of the view's own session waits until the worker takes them (counted
+`bus_channel_full` and logged). A replay feeds the queue directly (feed).
 """
 from __future__ import annotations
 
@@ -74,6 +79,7 @@ class LiveView:
         # take() -> samples taken from the bus subscription (each through on_sample), on the
         # worker every TAKE_SECONDS; None: fed by feed() from any thread (a replay)
         self.take: Callable[[], int] | None = None
+        self.take_failures = 0   # takes that raised (each also one of `errors`)
         self._thread = threading.Thread(target=self._run, name="view-worker", daemon=True)
         self._thread.start()
 
@@ -123,6 +129,11 @@ class LiveView:
                     take()
                 except Exception:
                     self.counters["errors"] += 1
+                    self.take_failures += 1
+                    # every TAKE_SECONDS while it lasts: the first and every 1000th, as common/bus.py logs
+                    if self.take_failures == 1 or self.take_failures % 1000 == 0:
+                        log.exception("view: taking the bus's samples failed (#%d; counted in errors)",
+                                      self.take_failures)
             while self._queue and not self._stop.is_set():
                 try:
                     self._process(*self._queue.popleft())
