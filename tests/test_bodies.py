@@ -822,3 +822,68 @@ def test_a_neighbour_pose_from_the_far_future_is_refused_and_does_not_freeze_tha
     # within the tolerance (bridge.future_tolerance, 5 s) a stamp ahead is a clock offset, taken
     guard.on_pose(pose(now + 2_000_000_000, 0.2), receive_ns=now + 100_000_000)
     assert guard.neighbours(now + 100_000_000)[0].pose[0] == pytest.approx(0.2)
+
+
+def test_a_rogue_neighbour_pose_stamped_ahead_within_the_tolerance_does_not_hide_its_true_later_poses():
+    """A pose of r2 stamped 3 s ahead of the tracker's clock, 0.3 m off (a rogue on the bus, a
+    broken tracker clock): within bridge.future_tolerance (5 s), so not refused. Taken as r2's
+    newest by its stamp it stood, of age 0, and every true pose after it, stamped earlier, was
+    ignored until its stamp had passed: 3 s in which r1's guard did not see r2 move. Judged by
+    its origin on r1's clock (its receipt: the tracker's clock, as r1's own poses measure it,
+    says it cannot have been made later), the first true pose captured after it arrived is
+    newer: the guard sees r2 where the true poses put it, aged from their capture. The tracker
+    runs 2 s ahead of r1's clock, a legitimate offset between two machines, which must still
+    work: before the rogue, and after, r2 is seen at its newest true pose, 100 ms old."""
+    from common.files.lab import parse_lab
+    from common.wire.messages import RobotPose, Target
+    from services.robot_bridge.guard import BridgeGuard, neighbour_travel, neighbour_v_max
+    from services.robot_bridge.safety import BridgeController
+
+    lab = parse_lab({"region": {"vertices": EXPERIMENT_REGION_VERTICES},
+                     "robots": [{"id": "r1", "marker": 1}, {"id": "r2", "marker": 2}]})
+    ctl = BridgeController("r1", lab.region_polygon(), 0.032, lab.bridge)
+    guard = BridgeGuard(lab, "r1")
+    ahead, lag, frame = 2_000_000_000, 100_000_000, 50_000_000   # ns: tracker clock − r1's; capture → r1; 20 fps
+    start = time.time_ns()
+
+    def r2_x(k: int) -> float:      # r2 drives along y = 0.6 at 0.1 m/s
+        return -0.5 + 0.1 * k * frame / 1e9
+
+    def frame_at(k: int, rogue: bool = False) -> int:
+        """Frame k, captured at start + k·frame by r1's clock, received lag later; returns then."""
+        capture = start + k * frame
+        stamp, receive = capture + ahead, capture + lag
+        ctl.on_pose(RobotPose(stamp=stamp, sent=stamp + lag - 1_000_000, seq=k, robot="r1", x=-0.4, y=-0.5,
+                              theta=0.0, uncertainty=0.032, marker=1), receive, receive / 1e9)
+        guard.on_pose(RobotPose(stamp=stamp, sent=stamp + lag - 1_000_000, seq=k, robot="r2", x=r2_x(k), y=0.6,
+                                theta=0.0, uncertainty=0.032, marker=2), receive_ns=receive)
+        if rogue:   # the rogue's pose arrives just after this frame's, 3 s ahead of it
+            guard.on_pose(RobotPose(stamp=stamp + 3_000_000_000, seq=k, robot="r2", x=r2_x(k) + 0.3, y=0.6,
+                                    theta=0.0, uncertainty=0.032, marker=2), receive_ns=receive + 1_000_000)
+        ctl.on_target(Target(stamp=receive, seq=k, robot="r1", x=0.4, y=-0.5, valid_until=receive + 900_000_000))
+        d = ctl.decide(receive)
+        assert d.reason == "drive", d
+        assert guard.apply(d, ctl, receive, None).reason == "drive"   # r2 far away: not in the way
+        return receive
+
+    def seen(now: int):
+        (nb,) = guard.neighbours(now, ctl.poses.origin("r1", now) - ctl.pose.stamp)
+        return nb
+
+    def travel(age: float, speed: float) -> float:
+        return neighbour_travel(age, speed, neighbour_v_max(lab), lab.bridge.pose_timeout, 0.5)
+
+    for k in range(10):
+        now = frame_at(k)
+    nb = seen(now)
+    assert nb.pose[0] == pytest.approx(r2_x(9)) and nb.speed == pytest.approx(0.1)
+    assert nb.inflation == pytest.approx(0.032 + travel(0.099, 0.1), abs=1e-6)   # 100 ms old, less the bus's 1 ms
+    now = frame_at(10, rogue=True)
+    assert guard.counters["guard_neighbour_pose_refused"] == 0   # within the tolerance: taken
+    for k in range(11, 20):        # 0.45 s more of r2's true poses, 2.55 s before the rogue's stamp has passed
+        now = frame_at(k)
+        if k >= 13:   # the first captured after the rogue arrived (at frame 12's capture + 1 ms) and since
+            nb = seen(now)
+            assert nb.pose[0] == pytest.approx(r2_x(k)), (k, nb.pose)
+            assert nb.inflation == pytest.approx(0.032 + travel(0.099, nb.speed), abs=1e-6)
+    assert nb.speed == pytest.approx(0.1)   # measured over the true poses, not the rogue's

@@ -10,7 +10,18 @@ fastest its bridge drives it (neighbour_v_max), until its own bridge finds that 
 STILL_FOR s, while this robot is in a jam, is bounded tighter by what those records rule out
 (known_travel, common.guard.held_travel). A robot of the lab never seen at all could
 be anywhere: the guard then lets nothing drive ("collision_guard").
-Times are wall-clock ns, as the message stamps.
+Times are wall-clock ns: stamps the tracker's clock, receipts and now this machine's.
+
+A neighbour's pose is judged by its origin on this clock (common.trust.clock.origin_ns): its
+stamp turned into this clock by the tracker's offset, never later than its receipt. Every pose
+comes from the one tracker, so that offset is the one the own pose stream measures (the own
+pose's origin − stamp, BridgeGuard.pose_offset), which a pose on another robot's key cannot
+move. Its newest pose is the one made last by this clock, and its age is measured from then:
+a pose stamped ahead of the tracker's clock (a rogue, a broken clock) ages from its receipt,
+and the first true pose captured after it arrived replaces it. An envelope of the neighbour's
+own stream (a StampChannel per neighbour) would not do: the rogue's stamp drags it down by its
+lead, every true pose after it then looks that much older than the rogue, and the rogue stands
+as newest until its stamp has passed, as it did when poses were ordered by stamp.
 """
 from __future__ import annotations
 
@@ -22,7 +33,7 @@ from dataclasses import replace
 from common.bodies import Body
 from common.guard import (HELD_OMEGA, HELD_V, PINNED_AFTER, RECORD_FLOOR, CollisionGuard, GuardLimits, HeldClocks,
                           Neighbour, held_travel)
-from common.trust.clock import StampChannel, check_stamp
+from common.trust.clock import StampChannel, check_stamp, origin_ns
 from common.files.lab import LabConfig, stop_margin
 from common.wire.messages import RobotPose, WheelCommand, now_ns as wall_clock_ns
 from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error
@@ -100,6 +111,17 @@ def neighbour_v_max(lab: LabConfig) -> float:
     return b.v_max
 
 
+def tracker_offset(controller: BridgeController, now_ns: int) -> int | None:
+    """ns, the tracker's clock -> this clock, as the own pose stream measures it: the held own
+    pose's origin − its stamp, i.e. the offset estimate δ̂ (common.trust.clock), or less when
+    that pose says the tracker is slower (its receipt − stamp, for an old pose or no estimate):
+    origins then earlier, ages longer. None: no own pose held."""
+    pose = controller.pose
+    if pose is None:
+        return None
+    return controller.poses.origin(controller.robot_id, now_ns) - pose.stamp
+
+
 class BridgeGuard:
     """One bridge's view of the other robots and its guard (see the module docstring)."""
 
@@ -125,9 +147,14 @@ class BridgeGuard:
         self.stamps: dict[str, collections.deque[int]] = {rid: collections.deque(maxlen=HISTORY)
                                                           for rid in self.others}   # the history's stamps
         # per robot, updated as each of its poses comes in (not on every command, which reads one
-        # tuple per robot): its newest pose's stamp, its body, that pose (x, y, θ), its
-        # uncertainty bound (the lab's or the pose's, the larger) and its speed over its history
-        self.newest: dict[str, tuple[int, Body, tuple[float, float, float], float, float]] = {}
+        # tuple per robot): its newest pose's stamp and receipt (this clock), its body, that pose
+        # (x, y, θ), its uncertainty bound (the lab's or the pose's, the larger) and its speed
+        # over its history
+        self.newest: dict[str, tuple[int, int, Body, tuple[float, float, float], float, float]] = {}
+        # ns, the tracker's clock -> this clock, as the own pose stream measures it (set by apply,
+        # under the bridge's lock, read by on_pose on the thread that drains the neighbours'
+        # poses: one int); None until the own pose is known: a pose's origin is then its receipt
+        self.pose_offset: int | None = None
         decel = lab.bridge.decel or 0.5
         self.neighbour_decel = decel
         self.core = CollisionGuard(robot_id, own_body, lab.region_polygon(),
@@ -149,9 +176,11 @@ class BridgeGuard:
     def on_pose(self, pose: RobotPose, _key: str = "", receive_ns: int | None = None) -> None:
         """A neighbour's pose (robot/<id>/pose), received at receive_ns (this clock, ns; default
         now). A stamp further ahead of this clock than bridge.future_tolerance is refused, as the
-        own pose's intake refuses it (common.trust.clock.check_stamp): taken, it would stand as
-        that neighbour's newest pose, of age 0, and every true pose after it, stamped earlier,
-        would be ignored: the neighbour frozen where a rogue or a broken clock put it."""
+        own pose's intake refuses it (common.trust.clock.check_stamp). The pose is taken when it
+        was made (its origin on this clock, pose_offset) after the one held; one that was, whose
+        stamp is not later than the history's, shows that theirs were ahead of the tracker's clock
+        (made, by their stamps, after a pose captured once they had arrived): they leave the
+        history, so the neighbour's speed is measured over the true poses."""
         h = self.history.get(pose.robot)
         if h is None:
             return  # our own pose (the controller has it) or a robot the lab does not have
@@ -159,14 +188,21 @@ class BridgeGuard:
         if check_stamp(pose.stamp, receive, self.settings.future_tolerance) is not None:
             self.counters["guard_neighbour_pose_refused"] += 1
             return
-        if h and pose.stamp <= h[-1].stamp:
-            return
-        h.append(pose)
+        offset = self.pose_offset
+        held = self.newest.get(pose.robot)
+        if held is not None:
+            made, held_made = origin_ns(pose.stamp, receive, offset), origin_ns(held[0], held[1], offset)
+            if made < held_made or (made == held_made and pose.stamp <= held[0]):
+                return   # made no later (an equal origin: two receipts at one ns, or no offset yet)
         stamps = self.stamps[pose.robot]
+        while stamps and stamps[-1] >= pose.stamp:
+            stamps.pop()
+            h.pop()
+        h.append(pose)
         stamps.append(pose.stamp)
         body, unc = self.others[pose.robot]
-        self.newest[pose.robot] = (pose.stamp, body, (pose.x, pose.y, pose.theta), max(unc, pose.uncertainty),
-                                   self._speed(h, stamps))
+        self.newest[pose.robot] = (pose.stamp, receive, body, (pose.x, pose.y, pose.theta),
+                                   max(unc, pose.uncertainty), self._speed(h, stamps))
         self.counters["guard_neighbour_poses"] += 1
 
     def on_command(self, cmd: WheelCommand, _key: str = "") -> None:
@@ -194,11 +230,12 @@ class BridgeGuard:
             return self.v_max  # one pose: nothing says it is slow
         return min(self.v_max, math.hypot(newest.x - older.x, newest.y - older.y) / dt)
 
-    def neighbours(self, now_ns: int, offset_ns: int = 0) -> list[Neighbour] | None:
+    def neighbours(self, now_ns: int, offset_ns: int | None = 0) -> list[Neighbour] | None:
         """The other robots as the guard must assume them now; None when one was never seen.
-        offset_ns: the camera clock -> this clock (the own pose's, common.trust.clock): every
-        pose comes from the same tracker. A neighbour that stands, by its bridge's records, while
-        this robot is in a jam, by the tighter bound of known_travel."""
+        Each is aged from its newest pose's origin on this clock: its stamp + offset_ns (the
+        tracker's clock -> this clock, pose_offset), never later than its receipt (None: its
+        receipt; common.trust.clock.origin_ns). A neighbour that stands, by its bridge's records,
+        while this robot is in a jam, by the tighter bound of known_travel."""
         newest = self.newest
         if len(newest) < len(self.others):   # its keys are robots of self.others
             return None
@@ -207,8 +244,10 @@ class BridgeGuard:
         now_s, holds, w_max, rot_decel = now_ns / 1e9, self.holds, self.settings.omega_max, self.rot_decel
         jammed = self.core.jammed(0.0 if self.own_still_since is None else now_s - self.own_still_since, STILL_FOR)
         for rid in self.others:              # the lab's order
-            stamp, body, pose, unc, speed = newest[rid]
-            age = max(0.0, (now_ns - stamp - offset_ns) / 1e9)
+            stamp, receive, body, pose, unc, speed = newest[rid]
+            # origin_ns inline (one call fewer per neighbour and command)
+            origin = receive if offset_ns is None or stamp + offset_ns > receive else stamp + offset_ns
+            age = max(0.0, (now_ns - origin) / 1e9)
             steady = holds.steady(rid, now_s) if jammed else None
             travel = (neighbour_travel(age, speed, v_max, timeout, decel) if steady is None else
                       known_travel(age, speed, v_max, timeout, decel, steady=steady, jammed=jammed,
@@ -222,7 +261,10 @@ class BridgeGuard:
         command is known to be safe (QP infeasible, a neighbour never seen, or this body inside
         a neighbour's worst-case reach). Stops of the safety rules pass unchanged. Notes since
         when the commands stand (CollisionGuard.jammed)."""
-        out = self._apply(decision, controller, now_ns, velocity)
+        offset = tracker_offset(controller, now_ns)
+        if offset is not None:
+            self.pose_offset = offset   # for the neighbours' poses that come before the next command
+        out = self._apply(decision, controller, now_ns, velocity, offset)
         if abs(out.v) < HELD_V and abs(out.omega) < HELD_OMEGA:
             if self.own_still_since is None:
                 self.own_still_since = now_ns / 1e9
@@ -231,23 +273,23 @@ class BridgeGuard:
         return out
 
     def _apply(self, decision: DriveDecision, controller: BridgeController, now_ns: int,
-               velocity: tuple[float, float] | None) -> DriveDecision:
+               velocity: tuple[float, float] | None, offset: int | None) -> DriveDecision:
         pose, target = controller.pose, controller.target
         # parked at its target, or away from it making way: a neighbour pinned against it?
         parked = decision.reason == "arrived" or (decision.reason == "drive" and target is not None
                                                   and self.core.away_for((target.x, target.y)))
         if not parked and (decision.reason not in GUARDED_REASONS or (decision.v == 0.0 and decision.omega == 0.0)):
             return decision
-        if pose is None or target is None:
+        if pose is None or target is None or offset is None:   # offset: None only without a pose
             return decision
         held_for = self.holds.all_held(now_ns / 1e9)
         if decision.reason == "arrived" and not self.core.away_for((target.x, target.y)) \
                 and max(held_for.values(), default=0.0) < PINNED_AFTER:
             return decision  # parked, nobody pinned long enough to make way for: no guard work per pose
-        origin = controller.poses.origin(controller.robot_id, now_ns)  # capture time by this clock
+        origin = pose.stamp + offset  # capture time by this clock (tracker_offset)
         q = predict_pose(pose, now_ns, velocity, self.settings.pose_timeout, origin=origin)
         uncertainty = max(self.uncertainty, pose.uncertainty)
-        neighbours = self.neighbours(now_ns, origin - pose.stamp)
+        neighbours = self.neighbours(now_ns, offset)
         if neighbours is None:
             if decision.reason == "arrived":
                 return decision
