@@ -484,3 +484,90 @@ def test_a_link_lost_record_follows_the_record_of_a_command_the_robot_got_before
     finally:
         robot.reappear()
         link.close()
+
+
+def _bridge_on(link, publish_cmd):
+    import logging
+
+    from common.files.lab import parse_lab
+    from common.coverage.region import CHAPTER_REGION_VERTICES
+    from services.robot_bridge.service import Bridge
+
+    lab = parse_lab({"region": {"vertices": CHAPTER_REGION_VERTICES}, "bridge": {"collision_guard": False},
+                     "robots": [{"id": "r1", "marker": 10}]})
+    return Bridge(lab, "r1", link=link, publish_cmd=publish_cmd, publish_state=lambda s: None,
+                  log=logging.getLogger("test.bridge"))
+
+
+def test_the_shutdown_record_follows_the_record_of_the_command_being_written_and_is_the_last(robot, link):
+    """run() put its shutdown record outside the bridge's lock, where every other record is put
+    in the order the robot got the commands: a command being written to the port as the bridge
+    stopped had its record put after `shutdown` (and a pose or tick after it was still
+    commanded and recorded). Bridge.shutdown waits for it, and nothing is commanded or recorded
+    after. The write is slow here because the link's write lock is held for 0.4 s, as a
+    keep-alive write ahead of it holds it."""
+    link.connect()
+    records: list[str] = []
+    answers: list[bool] = []
+    bridge = _bridge_on(link, lambda cmd: records.append(cmd.reason))
+    act = threading.Thread(target=bridge.act)            # no pose yet: a zero command, "no_pose"
+    stop = threading.Thread(target=lambda: answers.append(bridge.shutdown()))
+    with link._write_lock:
+        act.start()
+        time.sleep(0.2)          # act holds the bridge's lock, writing
+        stop.start()             # the service stops meanwhile
+        time.sleep(0.2)
+    act.join(5)
+    stop.join(5)
+    assert records == ["no_pose", "shutdown"] and answers == [True], (records, answers)
+    bridge.act()                 # a pose or tick after it: nothing sent, nothing recorded
+    assert records == ["no_pose", "shutdown"] and bridge.counters["commands"] == 1
+
+
+def test_a_stuck_write_does_not_hang_the_bridges_shutdown(robot, link, caplog):
+    """The shutdown record waits for the command being written at most `wait` s. A command whose
+    record's put hangs (a congested session) holds both of the bridge's locks: the shutdown
+    gives up on its record and says so. One stuck on the port (the link's write lock held, as
+    a keep-alive write waiting out pyserial's write_timeout holds it) holds the bridge's lock:
+    the record then goes out without it, and that is said too. Neither hangs the shutdown."""
+    import logging
+
+    link.connect()
+    records: list[str] = []
+    in_put, release = threading.Event(), threading.Event()
+
+    def publish_cmd(cmd) -> None:
+        if cmd.reason == "no_pose" and not in_put.is_set():
+            in_put.set()
+            release.wait(10)     # the put hangs
+        records.append(cmd.reason)
+
+    bridge = _bridge_on(link, publish_cmd)
+    act = threading.Thread(target=bridge.act)
+    with caplog.at_level(logging.WARNING, logger="test.bridge"):
+        act.start()
+        assert in_put.wait(5)
+        t0 = time.monotonic()
+        assert bridge.shutdown(wait=0.5) is False
+        took = time.monotonic() - t0
+        release.set()
+        act.join(5)
+    assert 0.45 < took < 1.5, took
+    assert records == ["no_pose"], records              # never put: the session's put was what hung
+    assert any("shutdown record not put" in r.getMessage() for r in caplog.records)
+
+    caplog.clear()
+    records.clear()
+    bridge = _bridge_on(link, publish_cmd)
+    act = threading.Thread(target=bridge.act)
+    with caplog.at_level(logging.WARNING, logger="test.bridge"):
+        with link._write_lock:   # the port's write is stuck (as the keep-alive's would hold it)
+            act.start()
+            time.sleep(0.2)      # act holds the bridge's lock, waiting for the port
+            t0 = time.monotonic()
+            assert bridge.shutdown(wait=0.5) is False
+            took = time.monotonic() - t0
+        act.join(5)
+    assert 0.45 < took < 1.5, took
+    assert records == ["shutdown", "no_pose"], records  # put, out of order, and said so
+    assert any("shutdown record put out of order" in r.getMessage() for r in caplog.records)

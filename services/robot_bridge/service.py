@@ -38,6 +38,9 @@ CMD_BYTES = {"vel_rvel": 18, "vel2": 9}
 ESTOP_BYTES = 6
 NEIGHBOUR_CHANNEL = 4096  # neighbour pose samples Zenoh holds between two takes (run())
 SIP_SPEED_FRESH = 0.5  # s: a SIP older than this says nothing about the robot's speed now (no prediction)
+# s the shutdown record waits for a command being written (Bridge.shutdown): two serial writes
+# at pyserial's write_timeout (1 s, link.py), act's behind the keep-alive's
+SHUTDOWN_WAIT = 2.0
 
 
 class Bridge:
@@ -60,7 +63,9 @@ class Bridge:
         self.last_act = 0.0
         self.estopped = False
         self.link_status = "connecting"
-        self.closing = False  # set before the link's clean close, whose "down" is not a loss
+        # set by shutdown, before the link's clean close, whose "down" is not a loss; from then
+        # on nothing is commanded or recorded (the shutdown record is the last)
+        self.closing = False
         self.status_lock = threading.Lock()  # link_status and its connect record change together
         self.record_lock = threading.Lock()  # a cmd record's seq and its put (_publish)
         self.record_seq = 0
@@ -164,7 +169,8 @@ class Bridge:
                 return
             self.link_status = "up"
             with self.lock:      # in the order of act's records too (on_link's docstring)
-                self._publish(DriveDecision(0.0, 0.0, "connect"), 0.0, 0.0)
+                if not self.closing:
+                    self._publish(DriveDecision(0.0, 0.0, "connect"), 0.0, 0.0)
 
     # -- output ------------------------------------------------------------------
     def act(self) -> None:
@@ -174,6 +180,8 @@ class Bridge:
         st = self.link.state
         fresh = st is not None and self.link.link_up and time.monotonic() - st.received_at < SIP_SPEED_FRESH
         with self.lock:
+            if self.closing:
+                return   # shut down: its record was the last (shutdown)
             now, velocity = now_ns(), ((st.v, st.omega) if fresh else None)
             # health and teleop first, so a teleop command goes through the collision guard too
             decision = self.health.apply(self.controller.decide(now, velocity), self.controller,
@@ -213,15 +221,44 @@ class Bridge:
             self._publish(decision, sent.left, sent.right, v=sent.v, omega=sent.omega)
 
     def _publish(self, d: DriveDecision, left: float, right: float, *, v: float | None = None,
-                 omega: float | None = None) -> None:
+                 omega: float | None = None, wait: float = -1) -> bool:
+        """Put one cmd record; False when a put in progress held it longer than `wait` s (-1: no bound)."""
         # seq and put together (innermost lock, taken nowhere else): the records' seq in the
         # order they are put, so the other bridges see a lost record as a gap (HeldClocks)
-        with self.record_lock:
+        if not self.record_lock.acquire(timeout=wait):
+            return False
+        try:
             self.record_seq += 1
             self.publish_cmd(WheelCommand(stamp=now_ns(), robot=self.robot.id, v=d.v if v is None else v,
                                           omega=d.omega if omega is None else omega, left=left, right=right,
                                           reason=d.reason, pose_stamp=d.pose_stamp, target_seq=d.target_seq,
                                           seq=self.record_seq))
+        finally:
+            self.record_lock.release()
+        return True
+
+    def shutdown(self, wait: float = SHUTDOWN_WAIT) -> bool:
+        """The bridge's last record, `shutdown`, before the link's clean close. Under self.lock,
+        as every other record, so it follows the record of the command the robot got last; no
+        command is sent or recorded after it (closing). A command whose write (the serial port,
+        or its record's put) does not end within `wait` s cannot hold the shutdown: the record
+        then goes out without the lock (before that command's record, which may still follow),
+        or not at all when the put itself is what is stuck; either is logged. True: in order."""
+        deadline = time.monotonic() + wait
+        locked = self.lock.acquire(timeout=wait)
+        try:
+            self.closing = True
+            put = self._publish(DriveDecision(0.0, 0.0, "shutdown"), 0.0, 0.0,
+                                wait=max(0.0, deadline - time.monotonic()))
+        finally:
+            if locked:
+                self.lock.release()
+        if not put:
+            self.log.warning("shutdown record not put: a cmd record's put has not ended in %.1f s", wait)
+        elif not locked:
+            self.log.warning("shutdown record put out of order: a command being written held the bridge "
+                             "for more than %.1f s (its record may follow)", wait)
+        return locked and put
 
     def tick(self) -> None:
         """Safety tick: act if nothing was sent for a period; publish the robot's state."""
@@ -346,7 +383,6 @@ def run(args) -> int:
                 svc.add_counters(lambda: {f"neighbour_cmd_{k}": v for k, v in cmd_sub.counters().items()})
             svc.run_periodic(lab.bridge.period, lambda _k: bridge.tick())
         finally:
-            bridge._publish(DriveDecision(0.0, 0.0, "shutdown"), 0.0, 0.0)
-            bridge.closing = True
+            bridge.shutdown()
             link.close()
     return 0
