@@ -33,7 +33,7 @@ from dataclasses import replace
 from common.bodies import Body
 from common.guard import (HELD_OMEGA, HELD_V, PINNED_AFTER, RECORD_FLOOR, CollisionGuard, GuardLimits, HeldClocks,
                           Neighbour, held_travel)
-from common.trust.clock import StampChannel, check_stamp, origin_ns
+from common.trust.clock import StampChannel, check_stamp
 from common.files.lab import LabConfig, stop_margin
 from common.wire.messages import RobotPose, WheelCommand, now_ns as wall_clock_ns
 from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error
@@ -191,7 +191,15 @@ class BridgeGuard:
         offset = self.pose_offset
         held = self.newest.get(pose.robot)
         if held is not None:
-            made, held_made = origin_ns(pose.stamp, receive, offset), origin_ns(held[0], held[1], offset)
+            # origin_ns of both, inline (this runs for every neighbour pose before the own command)
+            if offset is None:
+                made, held_made = receive, held[1]
+            else:
+                made, held_made = pose.stamp + offset, held[0] + offset
+                if made > receive:
+                    made = receive
+                if held_made > held[1]:
+                    held_made = held[1]
             if made < held_made or (made == held_made and pose.stamp <= held[0]):
                 return   # made no later (an equal origin: two receipts at one ns, or no offset yet)
         stamps = self.stamps[pose.robot]
