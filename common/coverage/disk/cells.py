@@ -414,30 +414,44 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
         count.append((len(ints) - start) // 4)
         first.append(start // 4)
     C = len(ints) // 4
-    K = max(count, default=0)
-    # _dense_envelope's padded (n, 3, K) table, owner by owner: α, β, γ of its rows, then padding
-    # rows α = −1, β = γ = 0 (never active), in the same buffer (no scatter there)
-    padded = ([-1.0] * K + [0.0] * (2 * K)) * n
-    for i in range(n):
-        f, k, at = 8 * first[i], count[i], 3 * K * i
-        for field in range(3):
-            padded[at + field * K:at + field * K + k] = abc[f + field:f + 8 * k:8]
-    floats = np.frombuffer(bytearray(struct.pack(f"{8 * C + 3 * n * K}d", *abc, *padded)), float)
-    table = floats[:8 * C].reshape(C, 8)
-    rows = table[:, :3]
-    fields = rows.T.copy()   # (contiguous fields for the laws' gathers)
+    # and one padding row α = −1, β = γ = 0 (never active) for _dense_envelope's padded table
+    abc += (-1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    table = np.frombuffer(bytearray(struct.pack(f"{8 * C + 8}d", *abc)), float).reshape(C + 1, 8)
+    rows = table[:C, :3]
+    fields = table[:, :3].T.copy()   # (3, C + 1): contiguous fields for the laws' gathers, the padding row last
     packed = np.frombuffer(bytearray(struct.pack(f"{4 * C + 2 * n + 2 * len(pi)}q", *ints, *count, *first, *pi, *pj)),
                            np.int64)
     per_row = packed[:4 * C].reshape(C, 4).T.copy()   # (contiguous fields)
-    cons = geo.PolarConstraints(per_row[0], per_row[1].astype(bool), fields[0], fields[1], fields[2], per_row[2],
-                                per_row[3])
-    cons._abg = fields  # type: ignore[attr-defined]  # (α, β, γ as one table: one gather for w(ψ))
+    abg = fields[:, :C]
+    cons = geo.PolarConstraints(per_row[0], per_row[1].astype(bool), abg[0], abg[1], abg[2], per_row[2], per_row[3])
+    cons._abg = abg  # type: ignore[attr-defined]  # (α, β, γ as one table: one gather for w(ψ))
     if not power:
-        cons._branch_rows = table[:, 3:]  # type: ignore[attr-defined]
+        cons._branch_rows = table[:C, 3:]  # type: ignore[attr-defined]
     at = 4 * C + 2 * n
+    # _dense_envelope's padded (n, 3, K) table, owner by owner: α, β, γ of its rows, then the
+    # padding row, by one gather whose index depends on the row counts only (cached)
+    index, K = _padded_index(tuple(count), C)
     return (cons, rows, packed[4 * C:4 * C + n], (packed[at:at + len(pi)], packed[at + len(pi):]),
             np.frombuffer(bytearray(bytes(empty)), bool),
-            packed[4 * C + n:at], K, floats[8 * C:].reshape(n, 3, K), min(count, default=0) > 0)
+            packed[4 * C + n:at], K, fields.reshape(-1).take(index), min(count, default=0) > 0)
+
+
+@lru_cache(maxsize=256)
+def _padded_index(count: tuple[int, ...], C: int) -> tuple[np.ndarray, int]:
+    """The gather that makes _dense_envelope's padded (n, 3, K) table from _python_rows' (3, C + 1)
+    field table (its C rows owner by owner, `count` each, then one padding row), flattened: per
+    owner and field its rows' entries, then the padding row's up to K = max(count) (cached,
+    read-only: the counts change only when a row comes or goes).  Returns (index, K)."""
+    n, K = len(count), max(count, default=0)
+    field = np.arange(3)[:, None] * (C + 1)
+    index = np.empty((n, 3, K), np.int64)
+    index[...] = field + C   # the padding row
+    start = 0
+    for i, k in enumerate(count):
+        index[i, :, :k] = field + start + np.arange(k)
+        start += k
+    index.setflags(write=False)
+    return index, K
 
 
 def _solve_small(scheme, region, q, R, r, Rg, radius, samples, python: bool | None = None) -> DiskCells | None:

@@ -152,7 +152,13 @@ class PolarConstraints:
 class PolarPieces:
     """The cells as angular pieces: on [psi0, psi1] of agent `owner` the cell is the ray segment
     t ∈ [1/w_lo, 1/w_hi] with w_hi from row `hi` and w_lo from row `lo` (−1: t_lo = 0).
-    Only feasible pieces (non-empty ray segments) are kept; sorted by (owner, psi0)."""
+    Only feasible pieces (non-empty ray segments) are kept; sorted by (owner, psi0).
+
+    Two optional fields let a builder that knows more hand it on (the dense envelope does):
+    `ends`, ψ0 and ψ1 as the rows of one (2, P) table (rad; psi0 and psi1 are then its rows),
+    which the integrals read at once; `no_lower`, True when no piece has a lower row (lo ≡ −1),
+    so the integrals and the ring vertices skip their lower-row tests.  The defaults (None,
+    False) mean "not known": the readers then build the table or test lo themselves."""
 
     owner: np.ndarray
     psi0: np.ndarray
@@ -160,6 +166,8 @@ class PolarPieces:
     hi: np.ndarray
     lo: np.ndarray
     constraints: PolarConstraints
+    ends: np.ndarray | None = None   # (2, P) rad: rows ψ0, ψ1 (the same values as psi0, psi1), or None
+    no_lower: bool = False           # True: lo is −1 on every piece (False: not known)
 
 
 def _pair_roots(cons: PolarConstraints, ra: np.ndarray, rb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -367,8 +375,9 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     np.add(base, delta, out=cut[:, :P])
     np.subtract(base, delta, out=cut[:, P:])
     # into [0, 2π): the cuts are in [−2π, 2π] (arctan2 ± arccos), where np.mod gives x + 2π below
-    # 0 and x above (2π itself stays, a duplicate of the last even angle): the same values, ~2x cheaper
-    np.add(cut, _S_TWO_PI, out=cut, where=cut < _S_ZERO)
+    # 0 and x above (2π itself stays, a duplicate of the last even angle): the same values, ~3x
+    # cheaper (putmask: ~20 % cheaper again than a masked add, whose inner loop runs per run of True)
+    np.putmask(cut, cut < _S_ZERO, cut + _S_TWO_PI)
     ang.sort(axis=1)
     p0, p1 = ang[:, :-1], ang[:, 1:]
     width = p1 - p0
@@ -464,11 +473,8 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     ends = np.empty((2, len(kept)))   # ψ0, ψ1 as the rows of one table (the integrals read both at once)
     f0.compress(first, out=ends[0])
     f1.compress(last, out=ends[1])
-    out = PolarPieces(p_owner, ends[0], ends[1], hi, lo, cons)
-    out._ends = ends  # type: ignore[attr-defined]
-    if lo_col is None:
-        out._no_lower = True  # type: ignore[attr-defined]  (lo ≡ −1: the integrals and rings skip the test)
-    return out
+    # (no lower rows: lo ≡ −1, so the integrals and the ring vertices skip their lower-row tests)
+    return PolarPieces(p_owner, ends[0], ends[1], hi, lo, cons, ends, lo_col is None)
 
 
 def _merge_pieces(p_owner, p0, p1, hi, lo, cons: PolarConstraints, samples: int) -> PolarPieces:
@@ -747,13 +753,22 @@ _HALF_PAIR_TIE = 0.5 * _PAIR_TIE  # (2 min r < 1e-15 ⇔ min r < 5e-16: halving 
 
 def _piece_kinds(pieces: PolarPieces):
     """Per piece its upper row's kind (P,), whether that is a disk arc and a hyperbola branch
-    (P,) bool, the branch pieces' indices (H,) and the pieces' widths ψ1 − ψ0 (P,) rad: what
-    uniform_integrals and the ring vertices both read first (cached on `pieces`: computed once)."""
+    (P,) bool, the branch pieces' indices (H,), the pieces' widths ψ1 − ψ0 (P,) rad, and the
+    end points: e = exp(iψ) at ψ0 (row 0) and ψ1 (row 1) (2, P) and 1/t_hi there (2, P) 1/m:
+    what uniform_integrals and the ring vertices both read first (cached on `pieces`: computed
+    once; the ring vertices' ray points are t = 1/w at ψ0 of their piece, see there)."""
     cache = getattr(pieces, "_kinds", None)
     if cache is None:
-        kind = pieces.constraints.kind.take(pieces.hi)
+        hi = pieces.hi
+        cons = pieces.constraints
+        kind = cons.kind.take(hi)
         hyp = kind == _S_HYPERBOLA
-        cache = (kind, kind == _S_DISK, hyp, hyp.nonzero()[0], pieces.psi1 - pieces.psi0)
+        ends = pieces.ends   # (the dense envelope's (2, P) table of ψ0, ψ1)
+        if ends is None:
+            ends = np.concatenate((pieces.psi0, pieces.psi1)).reshape(2, len(hi))
+        e = np.exp(_S_J * ends)
+        cache = (kind, kind == _S_DISK, hyp, hyp.nonzero()[0], pieces.psi1 - pieces.psi0, e,
+                 _inverse_radius(cons, hi, e))
         pieces._kinds = cache  # type: ignore[attr-defined]
     return cache
 
@@ -784,13 +799,8 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
         return out
     cons = pieces.constraints
     hi, lo, owner = pieces.hi, pieces.lo, pieces.owner
-    _, disk, _, hyp, dpsi = _piece_kinds(pieces)
-    # end points as complex numbers: e = exp(iψ) at ψ0 (row 0) and ψ1 (row 1)
-    ends = getattr(pieces, "_ends", None)   # (the dense envelope's (2, P) table of ψ0, ψ1)
-    if ends is None:
-        ends = np.concatenate((pieces.psi0, pieces.psi1)).reshape(2, P)
-    e = np.exp(_S_J * ends)
-    w = _inverse_radius(cons, hi, e)   # (2, P) 1/t_hi at ψ0, ψ1
+    # end points as complex numbers: e = exp(iψ) at ψ0 (row 0) and ψ1 (row 1), w (2, P) 1/t_hi there
+    _, disk, _, hyp, dpsi, e, w = _piece_kinds(pieces)
     # sectors under the upper boundary: a disk arc ½R²Δψ (w0 = w1 = 1/R), a straight edge
     # ½ t0 t1 sin Δψ (Im(e1 ē0) = sin Δψ); hyperbola pieces are replaced below
     e0, e1, w0 = e[0], e[1], w[0]
@@ -823,7 +833,7 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
                 to_other = (other, -tj)
                 if every:   # (else the sectors were summed above, for every branch piece)
                     area[hyp] = sector
-    low = None if getattr(pieces, "_no_lower", False) else (lo >= _S_INT_ZERO).nonzero()[0]
+    low = None if pieces.no_lower else (lo >= _S_INT_ZERO).nonzero()[0]
     if low is not None and len(low):  # minus the triangle under the lower (straight) boundary
         rl = lo[low]
         el = e.take(low, axis=1)
@@ -1067,9 +1077,7 @@ def _upper_vertices(pieces: PolarPieces, origins: np.ndarray, max_step: float):
 
 def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step: float):
     P = len(pieces.owner)
-    cons = pieces.constraints
-    hi = pieces.hi
-    _, disk, hyp, hyp_idx, dpsi = _piece_kinds(pieces)
+    _, disk, hyp, hyp_idx, dpsi, e_ends, w_ends = _piece_kinds(pieces)
     any_hyp = len(hyp_idx) > 0
     psi0 = pieces.psi0
     # vertices per piece: arcs every max_step rad, edges one, branches every Δτ ≤ 0.08
@@ -1077,7 +1085,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     span -= _S_SPAN_SLACK
     np.putmask(span, ~disk, _S_ONE)   # (putmask: cheaper than np.where's three-way select here)
     if any_hyp:
-        _, E, a, b, c, tau, _ = _branch_data(pieces, origins, hyp_idx)
+        _, E, a, b, c, tau, _ = _branch_data(pieces, origins, hyp_idx, e_ends, w_ends)
         t0, t1 = tau[0], tau[1]
         dtau = t1 - t0
         span[hyp_idx] = np.abs(dtau) * _S_PER_TAU_STEP
@@ -1122,12 +1130,12 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
         on = on_branch.nonzero()[0]
     else:
         ray = None
-    # ray points t = 1/w(ψ), t e^{iψ} (exact for arcs and edges; P(τ0) for branch pieces' first)
+    # ray points t = 1/w(ψ), t e^{iψ} (exact for arcs and edges; P(τ0) for branch pieces' first).
+    # Every one is vertex 0 (ψ0) of its piece or on a disk arc, where w ≡ α (β = γ = 0: α + 0 cos ψ
+    # + 0 sin ψ rounds to α), so t is 1/w at its piece's ψ0, the integrals' end point: the same bits
     psi = param if ray is None else param.take(ray)
-    row = hi.take(which if ray is None else which.take(ray))
     u = np.exp(_S_J * psi)
-    t = _S_ONE / _inverse_radius(cons, row, u)
-    u *= t
+    u *= (_S_ONE / w_ends[0]).take(which if ray is None else which.take(ray))
     if ray is None:
         relc[:] = u
     else:
@@ -1166,7 +1174,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     # one star ring: the owner's pieces cover the whole turn (their widths sum to 2π: no gap,
     # none at ψ = 0; pieces never overlap), no lower chain, ≥ 3 vertices
     simple = np.add.reduceat(dpsi, first) >= _S_FULL_TURN
-    if not getattr(pieces, "_no_lower", False):   # (the dense envelope's pieces without lower rows: lo ≡ −1)
+    if not pieces.no_lower:   # (the dense envelope's pieces without lower rows: lo ≡ −1)
         has_lo = pieces.lo >= _S_INT_ZERO
         if np.count_nonzero(has_lo):
             simple &= np.add.reduceat(has_lo.astype(np.int64), first) == 0
