@@ -702,9 +702,10 @@ def piece_areas(pieces: PolarPieces, origins: np.ndarray) -> np.ndarray:
     return area
 
 
-def _sinh_minus_x(x: np.ndarray, sinh_x: np.ndarray | None = None) -> np.ndarray:
+def _sinh_minus_x(x: np.ndarray, sinh_x: np.ndarray | None = None, nonnegative: bool = False) -> np.ndarray:
     """sinh x − x without cancellation for small |x| (a new array).  sinh_x: sinh x, if the
-    caller has it (saves the call where some |x| ≥ 0.5).
+    caller has it (saves the call where some |x| ≥ 0.5); nonnegative: the caller knows x ≥ 0
+    (saves the |x|).
 
     |x| < 0.5: the Taylor series x³/3! + x⁵/5! + … + x¹⁵/15! (Horner in x²), whose first
     omitted term x¹⁷/17! is below 1.1e-18 of the sum there (through x⁹/9! only, as before,
@@ -717,7 +718,7 @@ def _sinh_minus_x(x: np.ndarray, sinh_x: np.ndarray | None = None) -> np.ndarray
         series += coef
         series *= x2
     series *= x
-    far = np.abs(x)
+    far = x if nonnegative else np.abs(x)
     if not far.size or np.maximum.reduce(far, axis=None) < 0.5:  # (the usual case: short pieces)
         return series
     far = far >= _S_HALF
@@ -814,7 +815,8 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
         tau0, tau1 = tau[0], tau[1]   # (indexing: unpacking an array's rows costs ~3x more)
         sinh0, sinh1 = sinh_tau[0], sinh_tau[1]
         # (r_i + r_j ≥ 2 min r: one reduction decides for every pair in the usual team)
-        some_tie = uncertainty is not None and np.minimum.reduce(uncertainty) < _HALF_PAIR_TIE
+        # (in Python floats: a numpy reduction and comparison on a few values cost more)
+        some_tie = uncertainty is not None and min(uncertainty.tolist(), default=1.0) < _HALF_PAIR_TIE
         if uncertainty is None or some_tie:
             area[hyp] = _S_HALF * b * np.abs(a * (tau1 - tau0) - c * (sinh1 - sinh0))
         if uncertainty is not None:
@@ -951,42 +953,48 @@ def _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1):
     = a c ∫sinh²/(2b) + i c Δsinh (sinh τ0 + sinh τ1)/4 and pm = b Δsinh/2 − i a Δcosh/2, summed
     before the one product with ex (each numpy call here is ~5k instructions at small n)."""
     # half, mean and 2·half as the rows of one table: one sinh for the three (the same values)
+    # (2·half is |τ1 − τ0| itself: halving and doubling are exact)
     hm = np.empty((3, len(tau0)))
     half, mean, two_h = hm[0], hm[1], hm[2]
-    np.subtract(tau1, tau0, out=half)
-    np.abs(half, out=half)
+    np.subtract(tau1, tau0, out=two_h)
+    np.abs(two_h, out=two_h)
+    np.multiply(two_h, _S_HALF, out=half)
     np.add(tau0, tau1, out=mean)
-    hm[:2] *= _S_HALF
-    np.add(half, half, out=two_h)
+    mean *= _S_HALF
     sh_half, sh_mean, sh_two = np.sinh(hm)
     ch_mean = np.cosh(mean)
-    d_sq = _sinh_minus_x(two_h, sh_two)  # then ∫sinh² over the piece
+    d_sq = _sinh_minus_x(two_h, sh_two, nonnegative=True)  # then ∫sinh² over the piece
     d_sq *= _S_HALF
     sm2 = sh_mean * sh_mean
     sm2 *= sh_two
     d_sq += sm2
     cs = ch_mean * sh_half            # Δsinh / 2
     # the sector under the branch ½ b |a Δτ − c Δsinh| (piece_areas) = b |a h − c |Δsinh|/2|
+    c_cs = c * cs                     # (shared by the sector and Im common)
     sector = a * half
-    sector -= c * cs
+    sector -= c_cs
     np.abs(sector, out=sector)
     sector *= b
-    re = a * c                        # Re common = a c ∫sinh² / (2b)
+    # common = re + i im and d = pr − i pi as complex numbers, written part by part: then the two
+    # integrals are (common ∓ d) ex, two complex sums instead of four real ones (the same values)
+    H = len(half)
+    common, d = np.empty(H, complex), np.empty(H, complex)
+    re = common.real                  # Re common = a c ∫sinh² / (2b)
+    np.multiply(a, c, out=re)
     re *= d_sq
     re /= b
     re *= _S_HALF
-    im = c * cs                       # Im common = c (Δsinh/2)(sinh τ0 + sinh τ1)/2
-    im *= sinh0 + sinh1
+    im = common.imag                  # Im common = c (Δsinh/2)(sinh τ0 + sinh τ1)/2
+    np.multiply(c_cs, sinh0 + sinh1, out=im)
     im *= _S_HALF
-    pr = b * cs                       # Re pm = b Δsinh/2
-    pi = a * sh_mean                  # −Im pm = a Δcosh/2
+    np.multiply(b, cs, out=d.real)    # Re pm = b Δsinh/2
+    pi = d.imag                       # −Im pm = a Δcosh/2, negated (exact)
+    np.multiply(a, sh_mean, out=pi)
     pi *= sh_half
-    out = np.empty((2, len(re)), complex)
-    z_re, z_im = out.real, out.imag
-    np.subtract(re, pr, out=z_re[0])
-    np.add(re, pr, out=z_re[1])
-    np.add(im, pi, out=z_im[0])
-    np.subtract(im, pi, out=z_im[1])
+    np.negative(pi, out=pi)
+    out = np.empty((2, H), complex)
+    np.subtract(common, d, out=out[0])
+    np.add(common, d, out=out[1])
     out *= ex
     return out[0], out[1], sector
 
@@ -1106,7 +1114,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
         samples[hyp_idx] += concave
         step_h = dtau / splits.take(hyp_idx)
         step[hyp_idx] = step_h
-        half = np.where(concave, _S_HALF, _S_ZERO)
+        half = concave * _S_HALF   # (½ or 0: exact)
         half *= step_h
         start[hyp_idx] = t0 - half
         scale_h = _S_ONE / np.cosh(half)   # 1 on convex pieces (cosh 0 = 1 exactly)
@@ -1300,7 +1308,7 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
         verts, rel, vcount, owners = verts[take], rel[take], vcount[simple], owners[simple]
     vend = vcount.cumsum()
     vfirst = vend - vcount
-    nxt = np.arange(1, len(rel) + 1)
+    nxt = _count(len(rel) + 1)[1:].copy()   # (the cached arange, written below)
     vend -= _S_INT_ONE
     nxt[vend] = vfirst  # each ring closes on its first vertex
     # as complex numbers z: z_next conj(z) = (x x' + y y') + i (x y' − y x'), the dot and cross
