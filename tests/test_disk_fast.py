@@ -146,6 +146,7 @@ def test_python_rows_equal_the_numpy_row_tables(agents, scheme, squeeze, twin):
     squeeze 0.02 empties AWGV cells (|a| ≥ c) and puts agents behind power lines; twin makes
     the first two agents coincide (both must defer to the general path)."""
     from common.coverage.disk.cells import _arrays, _solve_small
+    from common.coverage.neighbours import neighbours_of
 
     agents = [Agent(a.id, (squeeze * a.position[0], squeeze * a.position[1]), sensing_radius=a.sensing_radius,
                     uncertainty=a.uncertainty) for a in agents]
@@ -169,6 +170,8 @@ def test_python_rows_equal_the_numpy_row_tables(agents, scheme, squeeze, twin):
     for k in (0, 1):
         assert np.array_equal(by_python.pairs[k], by_tables.pairs[k])
     assert np.array_equal(by_python.empty, by_tables.empty)
+    # the neighbour lists _python_rows builds on the way are the pairs' adjacency, sorted
+    assert by_python.neighbour_lists == neighbours_of(len(agents), by_tables.pairs)
 
 
 @SETTINGS

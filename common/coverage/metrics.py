@@ -42,5 +42,7 @@ def disk_area_efficiency(H: float, radii: Sequence[float]) -> float:
     """area_efficiency of a disk scheme from the sensed disks' radii ρ_i (m: R_i for power,
     R_i − r_i for AWGV): 100 H / Σ_i π max(ρ_i, 0)², the same sum in the same order, without
     reading the agents again."""
-    total = sum(math.pi * max(x, 0.0) ** 2 for x in radii)
+    total = 0   # (sum()'s start and order; a loop: no generator to resume per radius)
+    for x in radii:
+        total += math.pi * max(x, 0.0) ** 2
     return 100.0 * H / total if total > 0 else 0.0

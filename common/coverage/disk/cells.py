@@ -134,6 +134,9 @@ class DiskCells:
     pairs: tuple[np.ndarray, np.ndarray]
     empty: np.ndarray             # (n,) bool: cells known empty from degenerate pairs
     uncertainty: np.ndarray       # (n,) r_i (m)
+    # each agent's neighbours, ascending: neighbours_of(n, pairs), when the builder made them on
+    # the way (_python_rows does, in Python, cheaper than from the arrays); None: not made
+    neighbour_lists: list[list[int]] | None = None
 
     @property
     def n(self) -> int:
@@ -338,8 +341,9 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
 
     Returns (constraints, rows (C, 3) α β γ in 1/m, row count per owner (n,), pairs i < j of
     neighbours, empty (n,) bool, each owner's first row (n,), the largest row count K (int),
-    envelope._dense_envelope's padded (n, 3, K) α β γ table, whether every owner has rows), or
-    None for coincident agents (the general path's rules).
+    envelope._dense_envelope's padded (n, 3, K) α β γ table, whether every owner has rows, each
+    agent's neighbours ascending (neighbours_of of the pairs)), or None for coincident agents
+    (the general path's rules).
     The constraints carry `_branch_rows` (C, 5): per AWGV branch row the pair's frame it was computed
     from, ex (unit, q_j towards q_i), c = ‖q_i − q_j‖/2, a, b = √(c² − a²) (m; zeros on other
     rows), which envelope._branch_data reads instead of recovering them from α, β, γ."""
@@ -366,6 +370,8 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     first: list[int] = []   # each owner's first row
     pi: list[int] = []
     pj: list[int] = []
+    # (the pairs come in order, i ascending, then j > i ascending, so each list is sorted)
+    adjacent: list[list[int]] = [[] for _ in range(n)]
     empty = [x <= 0 for x in rad]
     at = 0  # index into order / dist
     for i in range(n):
@@ -384,6 +390,7 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
             close = d < Rl[i] + Rl[j]
             if close and j > i:
                 pi.append(i), pj.append(j)
+                adjacent[i].append(j), adjacent[j].append(i)
             if power:
                 ps = (d * d + R2[i] - R2[j]) / (2.0 * d)
                 if abs(ps) < _EPS_SLACK:
@@ -433,7 +440,7 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     index, K = _padded_index(tuple(count), C)
     return (cons, rows, packed[4 * C:4 * C + n], (packed[at:at + len(pi)], packed[at + len(pi):]),
             np.frombuffer(bytearray(bytes(empty)), bool),
-            packed[4 * C + n:at], K, fields.reshape(-1).take(index), min(count, default=0) > 0)
+            packed[4 * C + n:at], K, fields.reshape(-1).take(index), min(count, default=0) > 0, adjacent)
 
 
 @lru_cache(maxsize=256)
@@ -477,14 +484,14 @@ def _solve_small(scheme, region, q, R, r, Rg, radius, samples, python: bool | No
         built = _python_rows(scheme, normals, offsets, q, R, r, Rg, radius)
         if built is None:
             return None
-        cons, rows, row_count, pairs, empty, row_start, K, table, every_owner = built
+        cons, rows, row_count, pairs, empty, row_start, K, table, every_owner, adjacent = built
         if K > geo._DENSE_ROWS:
             return None
         if len(rows):
             pieces = geo._dense_envelope(cons, n, samples, row_count, row_start, K, rows, True, table, every_owner)
         else:
             pieces = geo.polar_envelope(cons, n, samples)
-        return DiskCells(scheme, True, q, radius, pieces, pairs, empty, r)
+        return DiskCells(scheme, True, q, radius, pieces, pairs, empty, r, adjacent)
     partner, kind_col, other_tab, upper, owner_tab, template = _small_layout(n, m, pair_kind)
     qx, qy = q[:, 0], q[:, 1]
     dx = qx[partner] - qx[:, None]            # (n, n − 1): q_j − q_i, partner j of owner i

@@ -192,7 +192,7 @@ def disk_state(scheme: DiskScheme, region: Region, agents: Sequence[Agent], dens
     gains = _gains(agents)
     # unit gains (the usual team): u is the law itself (x · 1.0 = x), no multiply; disk_law's
     # array is its own (never cached)
-    u = grad if all(g == 1.0 for g in gains) else grad * np.array(gains)[:, None]
+    u = grad if gains.count(1.0) == n else grad * np.array(gains)[:, None]
     full = LazyCells(lambda: disk_cells(scheme, region, agents, limited=False, samples=samples).polygons()) \
         if full_cells else None
     return CoverageState(
@@ -206,7 +206,7 @@ def disk_state(scheme: DiskScheme, region: Region, agents: Sequence[Agent], dens
         H=H,
         Hr=coverage_ratio(H, region, density),
         Ha=disk_area_efficiency(H, limited.radii.tolist()),   # (the cells' radii: R_i − r_i, or R_i)
-        neighbours=neighbours_of(n, limited.pairs),
+        neighbours=limited.neighbour_lists if limited.neighbour_lists is not None else neighbours_of(n, limited.pairs),
     )
 
 
