@@ -74,10 +74,12 @@ def _constrain_few(normals: np.ndarray, offsets: np.ndarray, agents: Sequence[Ag
     along = (q @ normals.T).tolist()        # (n, m) n_m·q_i
     rates = (step @ normals.T).tolist()     # (n, m) outward speed per edge
     edges = offsets.tolist()                # (once, not per agent)
+    tolerance = CROSSING_TOLERANCE          # (a local: read per edge)
     for (x, y, r), (sx, sy), dots, speeds in zip(table.tolist(), step.tolist(), along, rates):
         if not (math.isfinite(sx) and math.isfinite(sy)):
             raise ValueError("u: contains non-finite values")
-        r = max(r, 0.0)
+        if r < 0.0:                                  # max(r, 0.0), without the call
+            r = 0.0
         tau = 1.0
         for c, dot, rate in zip(edges, dots, speeds):
             room = (c - r) - dot                     # distance to the shrunk edge line (m)
@@ -85,7 +87,7 @@ def _constrain_few(normals: np.ndarray, offsets: np.ndarray, agents: Sequence[Ag
                 return None                          # outside Ω_i^s: projected by the tables
             if room < 0.0:
                 room = 0.0
-            if rate > room + CROSSING_TOLERANCE and room / rate < tau:   # crosses the line within the step
+            if rate > room + tolerance and room / rate < tau:   # crosses the line within the step
                 tau = room / rate
         out += (x + tau * sx, y + tau * sy)
     return np.frombuffer(bytearray(struct.pack(f"{2 * n}d", *out)), float).reshape(n, 2)

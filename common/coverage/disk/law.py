@@ -110,9 +110,8 @@ def disk_law(cells: DiskCells, density: Density = UNIFORM, nodes: int = 5) -> np
     """∂H/∂q_i (n, 2) for the power (7) or AWGV (15) scheme, without gains (φ·m)."""
     p = cells.pieces
     n = cells.n
-    grad = np.zeros((n, 2))
     if len(p.owner) == 0:
-        return grad
+        return np.zeros((n, 2))
     q0 = cells.positions
     if getattr(density, "is_uniform", False):
         # constant φ: closed forms (arcs: R (sin ψ1 − sin ψ0, cos ψ0 − cos ψ1); branches:
@@ -120,6 +119,7 @@ def disk_law(cells: DiskCells, density: Density = UNIFORM, nodes: int = 5) -> np
         r = cells.uncertainty if cells.scheme == "awgv" else None
         value, flux = geo.uniform_value(density), geo.uniform_integrals(p, q0, n, r)[1]
         return flux.copy() if value == 1.0 else value * flux   # (the integrals are cached: a copy)
+    grad = np.zeros((n, 2))
     kind = p.constraints.kind[p.hi]
     # Arc term: the sensing circle translates with q_i, so its normal speed is n·δ.
     idx, q, nds, _ = geo.boundary_nodes(p, q0, kind == geo.DISK, nodes)
