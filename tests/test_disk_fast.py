@@ -100,6 +100,15 @@ def _check_dense_against_flat(agents, scheme):
         assert np.array_equal(getattr(dense, f), getattr(flat, f)), f
     assert np.abs(dense.psi0 - flat.psi0).max(initial=0) <= 1e-12
     assert np.abs(dense.psi1 - flat.psi1).max(initial=0) <= 1e-12
+    # what the dense envelope hands on: its (2, P) end table holds psi0 and psi1, and no_lower
+    # is said only of pieces without a lower row
+    for p in (dense, cells.pieces):
+        if p.ends is not None:
+            assert p.ends.shape == (2, len(p.owner))
+            assert np.array_equal(p.ends[0], p.psi0) and np.array_equal(p.ends[1], p.psi1)
+        if p.no_lower:
+            assert not (p.lo >= 0).any()
+    assert flat.ends is None and not flat.no_lower
     ref = DiskCells(scheme, True, cells.positions, cells.radii, flat, cells.pairs, cells.empty, cells.uncertainty)
     assert np.allclose(cells.masses(UNIFORM), ref.masses(UNIFORM), rtol=0, atol=1e-13)
     assert np.allclose(disk_law(cells, UNIFORM), disk_law(ref, UNIFORM), rtol=0, atol=1e-11)
