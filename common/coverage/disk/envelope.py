@@ -1110,9 +1110,11 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     step = dpsi / splits
     if any_hyp:
         concave = a < _S_ZERO
+        splits_h = splits.take(hyp_idx)
+        samples_h = splits_h + concave   # (the branch pieces' vertices: one more where concave)
         samples = splits.copy()
-        samples[hyp_idx] += concave
-        step_h = dtau / splits.take(hyp_idx)
+        samples[hyp_idx] = samples_h
+        step_h = dtau / splits_h
         step[hyp_idx] = step_h
         half = concave * _S_HALF   # (½ or 0: exact)
         half *= step_h
@@ -1152,9 +1154,8 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
         # sinh τ) ex with centre − q_i = −c ex and s the concave pieces' 1/cosh h, i.e. ex times
         # (s a cosh τ − c) + i (s b sinh τ): the per-piece coefficients as one real table, one
         # gather, and a single complex product
-        slot = np.empty(P, np.int64)
-        slot[hyp_idx] = _count(len(hyp_idx))
-        f = slot.take(which.take(on))
+        # (each branch piece's slot once per vertex after its first, in vertex order: `on`'s pieces)
+        f = _count(len(hyp_idx)).repeat(samples_h - _S_INT_ONE)
         coef = np.empty((3, len(E)))
         np.multiply(a, scale_h, out=coef[0])
         np.multiply(b, scale_h, out=coef[1])
