@@ -349,8 +349,8 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     rows), which envelope._branch_data reads instead of recovering them from α, β, γ."""
     n = len(q)
     slack_rows = (offsets[None, :] - q @ normals.T).tolist()   # (n, m) m, + inside
-    nx, ny = normals[:, 0].tolist(), normals[:, 1].tolist()
-    qx, qy = q[:, 0].tolist(), q[:, 1].tolist()
+    nx, ny = normals.T.tolist()   # (one conversion each)
+    qx, qy = q.T.tolist()
     order = _pair_order(n)
     dxs = [qx[j] - qx[i] for i, j in order]
     dys = [qy[j] - qy[i] for i, j in order]
