@@ -357,7 +357,8 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     dist = np.hypot(dxs, dys).tolist() if order else []
     if dist and min(dist) < _EPS_COINCIDENT:
         return None
-    Rl, rl, Rgl, rad = R.tolist(), r.tolist(), Rg.tolist(), radius.tolist()
+    Rl, rl, Rgl = R.tolist(), r.tolist(), Rg.tolist()
+    rad = Rgl if radius is Rg else radius.tolist()   # (the r-limited disk is R^g itself: read only)
     R2 = [x * x for x in Rl]
     power = scheme == "power"
     pair_kind = geo.POWER if power else geo.HYPERBOLA

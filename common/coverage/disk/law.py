@@ -65,7 +65,8 @@ class LazyCells(Sequence):
             if fast is None:
                 self._rings = [geometry_rings(c) for c in self._get()]
             else:
-                rest = [k for k, ring in enumerate(fast) if ring is None]
+                # (`None in fast`: a C-level scan; the list of the others only when there are some)
+                rest = [k for k, ring in enumerate(fast) if ring is None] if None in fast else None
                 polys = (self._some(rest) if self._some is not None else self._get()) if rest else None
                 self._rings = [[(ring[0], [], ring[1])] if ring else (geometry_rings(polys[k]) if ring is None else [])
                                for k, ring in enumerate(fast)]
