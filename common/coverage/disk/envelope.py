@@ -808,7 +808,12 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
     sin_d = (e1 * e0.conj()).imag
     area = _S_HALF * np.where(disk, dpsi, sin_d) / (w0 * w[1])
     # arc term ∫ n ds = R (sin ψ1 − sin ψ0, cos ψ0 − cos ψ1) = −iR (e1 − e0) on disk pieces
-    flux = (e1 - e0) * np.where(disk, _S_NEG_J / w0, _S_ZERO)
+    # (with the branch terms, flux and the −∫e_j/‖·‖ of every branch piece to its other agent share
+    # one buffer: no concatenate below)
+    H = len(hyp) if uncertainty is not None else 0
+    both = np.empty(P + H, complex)
+    flux = both[:P] if H else both
+    np.multiply(e1 - e0, np.where(disk, _S_NEG_J / w0, _S_ZERO), out=flux)
     to_other = None
     if len(hyp):
         _, ex, a, b, c, tau, sinh_tau = _branch_data(pieces, origins, hyp, e, w)
@@ -832,7 +837,11 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
             if len(hyp):
                 ti, tj, sector = _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1)
                 flux[hyp] = ti
-                to_other = (other, -tj)
+                if len(hyp) == H:
+                    np.negative(tj, out=both[P:])
+                    to_other = (other, both)
+                else:
+                    to_other = (other, np.concatenate((flux, -tj)))
                 if every:   # (else the sectors were summed above, for every branch piece)
                     area[hyp] = sector
     low = None if pieces.no_lower else (lo >= _S_INT_ZERO).nonzero()[0]
@@ -842,7 +851,7 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
         wl = cons.alpha[rl] + cons.beta[rl] * el.real + cons.gamma[rl] * el.imag
         area[low] -= _S_HALF * np.abs((el[1] * el[0].conj()).imag) / (wl[0] * wl[1])
     if to_other is not None:
-        target, flux = np.concatenate((owner, to_other[0])), np.concatenate((flux, to_other[1]))
+        target, flux = np.concatenate((owner, to_other[0])), to_other[1]
     else:
         target = owner
     # one bincount per component (each bin sums its pieces in order, as one interleaved bincount
