@@ -134,6 +134,9 @@ class DiskCells:
     pairs: tuple[np.ndarray, np.ndarray]
     empty: np.ndarray             # (n,) bool: cells known empty from degenerate pairs
     uncertainty: np.ndarray       # (n,) r_i (m)
+    # each agent's neighbours, ascending: neighbours_of(n, pairs), when the builder made them on
+    # the way (_python_rows does, in Python, cheaper than from the arrays); None: not made
+    neighbour_lists: list[list[int]] | None = None
 
     @property
     def n(self) -> int:
@@ -338,22 +341,24 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
 
     Returns (constraints, rows (C, 3) α β γ in 1/m, row count per owner (n,), pairs i < j of
     neighbours, empty (n,) bool, each owner's first row (n,), the largest row count K (int),
-    envelope._dense_envelope's padded (n, 3, K) α β γ table, whether every owner has rows), or
-    None for coincident agents (the general path's rules).
+    envelope._dense_envelope's padded (n, 3, K) α β γ table, whether every owner has rows, each
+    agent's neighbours ascending (neighbours_of of the pairs)), or None for coincident agents
+    (the general path's rules).
     The constraints carry `_branch_rows` (C, 5): per AWGV branch row the pair's frame it was computed
     from, ex (unit, q_j towards q_i), c = ‖q_i − q_j‖/2, a, b = √(c² − a²) (m; zeros on other
     rows), which envelope._branch_data reads instead of recovering them from α, β, γ."""
     n = len(q)
     slack_rows = (offsets[None, :] - q @ normals.T).tolist()   # (n, m) m, + inside
-    nx, ny = normals[:, 0].tolist(), normals[:, 1].tolist()
-    qx, qy = q[:, 0].tolist(), q[:, 1].tolist()
+    nx, ny = normals.T.tolist()   # (one conversion each)
+    qx, qy = q.T.tolist()
     order = _pair_order(n)
     dxs = [qx[j] - qx[i] for i, j in order]
     dys = [qy[j] - qy[i] for i, j in order]
     dist = np.hypot(dxs, dys).tolist() if order else []
     if dist and min(dist) < _EPS_COINCIDENT:
         return None
-    Rl, rl, Rgl, rad = R.tolist(), r.tolist(), Rg.tolist(), radius.tolist()
+    Rl, rl, Rgl = R.tolist(), r.tolist(), Rg.tolist()
+    rad = Rgl if radius is Rg else radius.tolist()   # (the r-limited disk is R^g itself: read only)
     R2 = [x * x for x in Rl]
     power = scheme == "power"
     pair_kind = geo.POWER if power else geo.HYPERBOLA
@@ -366,6 +371,8 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     first: list[int] = []   # each owner's first row
     pi: list[int] = []
     pj: list[int] = []
+    # (the pairs come in order, i ascending, then j > i ascending, so each list is sorted)
+    adjacent: list[list[int]] = [[] for _ in range(n)]
     empty = [x <= 0 for x in rad]
     at = 0  # index into order / dist
     for i in range(n):
@@ -384,6 +391,7 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
             close = d < Rl[i] + Rl[j]
             if close and j > i:
                 pi.append(i), pj.append(j)
+                adjacent[i].append(j), adjacent[j].append(i)
             if power:
                 ps = (d * d + R2[i] - R2[j]) / (2.0 * d)
                 if abs(ps) < _EPS_SLACK:
@@ -414,30 +422,44 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
         count.append((len(ints) - start) // 4)
         first.append(start // 4)
     C = len(ints) // 4
-    K = max(count, default=0)
-    # _dense_envelope's padded (n, 3, K) table, owner by owner: α, β, γ of its rows, then padding
-    # rows α = −1, β = γ = 0 (never active), in the same buffer (no scatter there)
-    padded = ([-1.0] * K + [0.0] * (2 * K)) * n
-    for i in range(n):
-        f, k, at = 8 * first[i], count[i], 3 * K * i
-        for field in range(3):
-            padded[at + field * K:at + field * K + k] = abc[f + field:f + 8 * k:8]
-    floats = np.frombuffer(bytearray(struct.pack(f"{8 * C + 3 * n * K}d", *abc, *padded)), float)
-    table = floats[:8 * C].reshape(C, 8)
-    rows = table[:, :3]
-    fields = rows.T.copy()   # (contiguous fields for the laws' gathers)
+    # and one padding row α = −1, β = γ = 0 (never active) for _dense_envelope's padded table
+    abc += (-1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    table = np.frombuffer(bytearray(struct.pack(f"{8 * C + 8}d", *abc)), float).reshape(C + 1, 8)
+    rows = table[:C, :3]
+    fields = table[:, :3].T.copy()   # (3, C + 1): contiguous fields for the laws' gathers, the padding row last
     packed = np.frombuffer(bytearray(struct.pack(f"{4 * C + 2 * n + 2 * len(pi)}q", *ints, *count, *first, *pi, *pj)),
                            np.int64)
     per_row = packed[:4 * C].reshape(C, 4).T.copy()   # (contiguous fields)
-    cons = geo.PolarConstraints(per_row[0], per_row[1].astype(bool), fields[0], fields[1], fields[2], per_row[2],
-                                per_row[3])
-    cons._abg = fields  # type: ignore[attr-defined]  # (α, β, γ as one table: one gather for w(ψ))
+    abg = fields[:, :C]
+    cons = geo.PolarConstraints(per_row[0], per_row[1].astype(bool), abg[0], abg[1], abg[2], per_row[2], per_row[3])
+    cons._abg = abg  # type: ignore[attr-defined]  # (α, β, γ as one table: one gather for w(ψ))
     if not power:
-        cons._branch_rows = table[:, 3:]  # type: ignore[attr-defined]
+        cons._branch_rows = table[:C, 3:]  # type: ignore[attr-defined]
     at = 4 * C + 2 * n
+    # _dense_envelope's padded (n, 3, K) table, owner by owner: α, β, γ of its rows, then the
+    # padding row, by one gather whose index depends on the row counts only (cached)
+    index, K = _padded_index(tuple(count), C)
     return (cons, rows, packed[4 * C:4 * C + n], (packed[at:at + len(pi)], packed[at + len(pi):]),
             np.frombuffer(bytearray(bytes(empty)), bool),
-            packed[4 * C + n:at], K, floats[8 * C:].reshape(n, 3, K), min(count, default=0) > 0)
+            packed[4 * C + n:at], K, fields.reshape(-1).take(index), min(count, default=0) > 0, adjacent)
+
+
+@lru_cache(maxsize=256)
+def _padded_index(count: tuple[int, ...], C: int) -> tuple[np.ndarray, int]:
+    """The gather that makes _dense_envelope's padded (n, 3, K) table from _python_rows' (3, C + 1)
+    field table (its C rows owner by owner, `count` each, then one padding row), flattened: per
+    owner and field its rows' entries, then the padding row's up to K = max(count) (cached,
+    read-only: the counts change only when a row comes or goes).  Returns (index, K)."""
+    n, K = len(count), max(count, default=0)
+    field = np.arange(3)[:, None] * (C + 1)
+    index = np.empty((n, 3, K), np.int64)
+    index[...] = field + C   # the padding row
+    start = 0
+    for i, k in enumerate(count):
+        index[i, :, :k] = field + start + np.arange(k)
+        start += k
+    index.setflags(write=False)
+    return index, K
 
 
 def _solve_small(scheme, region, q, R, r, Rg, radius, samples, python: bool | None = None) -> DiskCells | None:
@@ -463,14 +485,14 @@ def _solve_small(scheme, region, q, R, r, Rg, radius, samples, python: bool | No
         built = _python_rows(scheme, normals, offsets, q, R, r, Rg, radius)
         if built is None:
             return None
-        cons, rows, row_count, pairs, empty, row_start, K, table, every_owner = built
+        cons, rows, row_count, pairs, empty, row_start, K, table, every_owner, adjacent = built
         if K > geo._DENSE_ROWS:
             return None
         if len(rows):
             pieces = geo._dense_envelope(cons, n, samples, row_count, row_start, K, rows, True, table, every_owner)
         else:
             pieces = geo.polar_envelope(cons, n, samples)
-        return DiskCells(scheme, True, q, radius, pieces, pairs, empty, r)
+        return DiskCells(scheme, True, q, radius, pieces, pairs, empty, r, adjacent)
     partner, kind_col, other_tab, upper, owner_tab, template = _small_layout(n, m, pair_kind)
     qx, qy = q[:, 0], q[:, 1]
     dx = qx[partner] - qx[:, None]            # (n, n − 1): q_j − q_i, partner j of owner i

@@ -152,7 +152,13 @@ class PolarConstraints:
 class PolarPieces:
     """The cells as angular pieces: on [psi0, psi1] of agent `owner` the cell is the ray segment
     t ∈ [1/w_lo, 1/w_hi] with w_hi from row `hi` and w_lo from row `lo` (−1: t_lo = 0).
-    Only feasible pieces (non-empty ray segments) are kept; sorted by (owner, psi0)."""
+    Only feasible pieces (non-empty ray segments) are kept; sorted by (owner, psi0).
+
+    Two optional fields let a builder that knows more hand it on (the dense envelope does):
+    `ends`, ψ0 and ψ1 as the rows of one (2, P) table (rad; psi0 and psi1 are then its rows),
+    which the integrals read at once; `no_lower`, True when no piece has a lower row (lo ≡ −1),
+    so the integrals and the ring vertices skip their lower-row tests.  The defaults (None,
+    False) mean "not known": the readers then build the table or test lo themselves."""
 
     owner: np.ndarray
     psi0: np.ndarray
@@ -160,6 +166,8 @@ class PolarPieces:
     hi: np.ndarray
     lo: np.ndarray
     constraints: PolarConstraints
+    ends: np.ndarray | None = None   # (2, P) rad: rows ψ0, ψ1 (the same values as psi0, psi1), or None
+    no_lower: bool = False           # True: lo is −1 on every piece (False: not known)
 
 
 def _pair_roots(cons: PolarConstraints, ra: np.ndarray, rb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -367,8 +375,9 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     np.add(base, delta, out=cut[:, :P])
     np.subtract(base, delta, out=cut[:, P:])
     # into [0, 2π): the cuts are in [−2π, 2π] (arctan2 ± arccos), where np.mod gives x + 2π below
-    # 0 and x above (2π itself stays, a duplicate of the last even angle): the same values, ~2x cheaper
-    np.add(cut, _S_TWO_PI, out=cut, where=cut < _S_ZERO)
+    # 0 and x above (2π itself stays, a duplicate of the last even angle): the same values, ~3x
+    # cheaper (putmask: ~20 % cheaper again than a masked add, whose inner loop runs per run of True)
+    np.putmask(cut, cut < _S_ZERO, cut + _S_TWO_PI)
     ang.sort(axis=1)
     p0, p1 = ang[:, :-1], ang[:, 1:]
     width = p1 - p0
@@ -464,11 +473,8 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     ends = np.empty((2, len(kept)))   # ψ0, ψ1 as the rows of one table (the integrals read both at once)
     f0.compress(first, out=ends[0])
     f1.compress(last, out=ends[1])
-    out = PolarPieces(p_owner, ends[0], ends[1], hi, lo, cons)
-    out._ends = ends  # type: ignore[attr-defined]
-    if lo_col is None:
-        out._no_lower = True  # type: ignore[attr-defined]  (lo ≡ −1: the integrals and rings skip the test)
-    return out
+    # (no lower rows: lo ≡ −1, so the integrals and the ring vertices skip their lower-row tests)
+    return PolarPieces(p_owner, ends[0], ends[1], hi, lo, cons, ends, lo_col is None)
 
 
 def _merge_pieces(p_owner, p0, p1, hi, lo, cons: PolarConstraints, samples: int) -> PolarPieces:
@@ -696,9 +702,10 @@ def piece_areas(pieces: PolarPieces, origins: np.ndarray) -> np.ndarray:
     return area
 
 
-def _sinh_minus_x(x: np.ndarray, sinh_x: np.ndarray | None = None) -> np.ndarray:
+def _sinh_minus_x(x: np.ndarray, sinh_x: np.ndarray | None = None, nonnegative: bool = False) -> np.ndarray:
     """sinh x − x without cancellation for small |x| (a new array).  sinh_x: sinh x, if the
-    caller has it (saves the call where some |x| ≥ 0.5).
+    caller has it (saves the call where some |x| ≥ 0.5); nonnegative: the caller knows x ≥ 0
+    (saves the |x|).
 
     |x| < 0.5: the Taylor series x³/3! + x⁵/5! + … + x¹⁵/15! (Horner in x²), whose first
     omitted term x¹⁷/17! is below 1.1e-18 of the sum there (through x⁹/9! only, as before,
@@ -711,7 +718,7 @@ def _sinh_minus_x(x: np.ndarray, sinh_x: np.ndarray | None = None) -> np.ndarray
         series += coef
         series *= x2
     series *= x
-    far = np.abs(x)
+    far = x if nonnegative else np.abs(x)
     if not far.size or np.maximum.reduce(far, axis=None) < 0.5:  # (the usual case: short pieces)
         return series
     far = far >= _S_HALF
@@ -747,13 +754,22 @@ _HALF_PAIR_TIE = 0.5 * _PAIR_TIE  # (2 min r < 1e-15 ⇔ min r < 5e-16: halving 
 
 def _piece_kinds(pieces: PolarPieces):
     """Per piece its upper row's kind (P,), whether that is a disk arc and a hyperbola branch
-    (P,) bool, the branch pieces' indices (H,) and the pieces' widths ψ1 − ψ0 (P,) rad: what
-    uniform_integrals and the ring vertices both read first (cached on `pieces`: computed once)."""
+    (P,) bool, the branch pieces' indices (H,), the pieces' widths ψ1 − ψ0 (P,) rad, and the
+    end points: e = exp(iψ) at ψ0 (row 0) and ψ1 (row 1) (2, P) and 1/t_hi there (2, P) 1/m:
+    what uniform_integrals and the ring vertices both read first (cached on `pieces`: computed
+    once; the ring vertices' ray points are t = 1/w at ψ0 of their piece, see there)."""
     cache = getattr(pieces, "_kinds", None)
     if cache is None:
-        kind = pieces.constraints.kind.take(pieces.hi)
+        hi = pieces.hi
+        cons = pieces.constraints
+        kind = cons.kind.take(hi)
         hyp = kind == _S_HYPERBOLA
-        cache = (kind, kind == _S_DISK, hyp, hyp.nonzero()[0], pieces.psi1 - pieces.psi0)
+        ends = pieces.ends   # (the dense envelope's (2, P) table of ψ0, ψ1)
+        if ends is None:
+            ends = np.concatenate((pieces.psi0, pieces.psi1)).reshape(2, len(hi))
+        e = np.exp(_S_J * ends)
+        cache = (kind, kind == _S_DISK, hyp, hyp.nonzero()[0], pieces.psi1 - pieces.psi0, e,
+                 _inverse_radius(cons, hi, e))
         pieces._kinds = cache  # type: ignore[attr-defined]
     return cache
 
@@ -784,27 +800,28 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
         return out
     cons = pieces.constraints
     hi, lo, owner = pieces.hi, pieces.lo, pieces.owner
-    _, disk, _, hyp, dpsi = _piece_kinds(pieces)
-    # end points as complex numbers: e = exp(iψ) at ψ0 (row 0) and ψ1 (row 1)
-    ends = getattr(pieces, "_ends", None)   # (the dense envelope's (2, P) table of ψ0, ψ1)
-    if ends is None:
-        ends = np.concatenate((pieces.psi0, pieces.psi1)).reshape(2, P)
-    e = np.exp(_S_J * ends)
-    w = _inverse_radius(cons, hi, e)   # (2, P) 1/t_hi at ψ0, ψ1
+    # end points as complex numbers: e = exp(iψ) at ψ0 (row 0) and ψ1 (row 1), w (2, P) 1/t_hi there
+    _, disk, _, hyp, dpsi, e, w = _piece_kinds(pieces)
     # sectors under the upper boundary: a disk arc ½R²Δψ (w0 = w1 = 1/R), a straight edge
     # ½ t0 t1 sin Δψ (Im(e1 ē0) = sin Δψ); hyperbola pieces are replaced below
     e0, e1, w0 = e[0], e[1], w[0]
     sin_d = (e1 * e0.conj()).imag
     area = _S_HALF * np.where(disk, dpsi, sin_d) / (w0 * w[1])
     # arc term ∫ n ds = R (sin ψ1 − sin ψ0, cos ψ0 − cos ψ1) = −iR (e1 − e0) on disk pieces
-    flux = (e1 - e0) * np.where(disk, _S_NEG_J / w0, _S_ZERO)
+    # (with the branch terms, flux and the −∫e_j/‖·‖ of every branch piece to its other agent share
+    # one buffer: no concatenate below)
+    H = len(hyp) if uncertainty is not None else 0
+    both = np.empty(P + H, complex)
+    flux = both[:P] if H else both
+    np.multiply(e1 - e0, np.where(disk, _S_NEG_J / w0, _S_ZERO), out=flux)
     to_other = None
     if len(hyp):
         _, ex, a, b, c, tau, sinh_tau = _branch_data(pieces, origins, hyp, e, w)
         tau0, tau1 = tau[0], tau[1]   # (indexing: unpacking an array's rows costs ~3x more)
         sinh0, sinh1 = sinh_tau[0], sinh_tau[1]
         # (r_i + r_j ≥ 2 min r: one reduction decides for every pair in the usual team)
-        some_tie = uncertainty is not None and np.minimum.reduce(uncertainty) < _HALF_PAIR_TIE
+        # (in Python floats: a numpy reduction and comparison on a few values cost more)
+        some_tie = uncertainty is not None and min(uncertainty.tolist(), default=1.0) < _HALF_PAIR_TIE
         if uncertainty is None or some_tie:
             area[hyp] = _S_HALF * b * np.abs(a * (tau1 - tau0) - c * (sinh1 - sinh0))
         if uncertainty is not None:
@@ -820,17 +837,21 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
             if len(hyp):
                 ti, tj, sector = _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1)
                 flux[hyp] = ti
-                to_other = (other, -tj)
+                if len(hyp) == H:
+                    np.negative(tj, out=both[P:])
+                    to_other = (other, both)
+                else:
+                    to_other = (other, np.concatenate((flux, -tj)))
                 if every:   # (else the sectors were summed above, for every branch piece)
                     area[hyp] = sector
-    low = None if getattr(pieces, "_no_lower", False) else (lo >= _S_INT_ZERO).nonzero()[0]
+    low = None if pieces.no_lower else (lo >= _S_INT_ZERO).nonzero()[0]
     if low is not None and len(low):  # minus the triangle under the lower (straight) boundary
         rl = lo[low]
         el = e.take(low, axis=1)
         wl = cons.alpha[rl] + cons.beta[rl] * el.real + cons.gamma[rl] * el.imag
         area[low] -= _S_HALF * np.abs((el[1] * el[0].conj()).imag) / (wl[0] * wl[1])
     if to_other is not None:
-        target, flux = np.concatenate((owner, to_other[0])), np.concatenate((flux, to_other[1]))
+        target, flux = np.concatenate((owner, to_other[0])), to_other[1]
     else:
         target = owner
     # one bincount per component (each bin sums its pieces in order, as one interleaved bincount
@@ -941,42 +962,48 @@ def _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1):
     = a c ∫sinh²/(2b) + i c Δsinh (sinh τ0 + sinh τ1)/4 and pm = b Δsinh/2 − i a Δcosh/2, summed
     before the one product with ex (each numpy call here is ~5k instructions at small n)."""
     # half, mean and 2·half as the rows of one table: one sinh for the three (the same values)
+    # (2·half is |τ1 − τ0| itself: halving and doubling are exact)
     hm = np.empty((3, len(tau0)))
     half, mean, two_h = hm[0], hm[1], hm[2]
-    np.subtract(tau1, tau0, out=half)
-    np.abs(half, out=half)
+    np.subtract(tau1, tau0, out=two_h)
+    np.abs(two_h, out=two_h)
+    np.multiply(two_h, _S_HALF, out=half)
     np.add(tau0, tau1, out=mean)
-    hm[:2] *= _S_HALF
-    np.add(half, half, out=two_h)
+    mean *= _S_HALF
     sh_half, sh_mean, sh_two = np.sinh(hm)
     ch_mean = np.cosh(mean)
-    d_sq = _sinh_minus_x(two_h, sh_two)  # then ∫sinh² over the piece
+    d_sq = _sinh_minus_x(two_h, sh_two, nonnegative=True)  # then ∫sinh² over the piece
     d_sq *= _S_HALF
     sm2 = sh_mean * sh_mean
     sm2 *= sh_two
     d_sq += sm2
     cs = ch_mean * sh_half            # Δsinh / 2
     # the sector under the branch ½ b |a Δτ − c Δsinh| (piece_areas) = b |a h − c |Δsinh|/2|
+    c_cs = c * cs                     # (shared by the sector and Im common)
     sector = a * half
-    sector -= c * cs
+    sector -= c_cs
     np.abs(sector, out=sector)
     sector *= b
-    re = a * c                        # Re common = a c ∫sinh² / (2b)
+    # common = re + i im and d = pr − i pi as complex numbers, written part by part: then the two
+    # integrals are (common ∓ d) ex, two complex sums instead of four real ones (the same values)
+    H = len(half)
+    common, d = np.empty(H, complex), np.empty(H, complex)
+    re = common.real                  # Re common = a c ∫sinh² / (2b)
+    np.multiply(a, c, out=re)
     re *= d_sq
     re /= b
     re *= _S_HALF
-    im = c * cs                       # Im common = c (Δsinh/2)(sinh τ0 + sinh τ1)/2
-    im *= sinh0 + sinh1
+    im = common.imag                  # Im common = c (Δsinh/2)(sinh τ0 + sinh τ1)/2
+    np.multiply(c_cs, sinh0 + sinh1, out=im)
     im *= _S_HALF
-    pr = b * cs                       # Re pm = b Δsinh/2
-    pi = a * sh_mean                  # −Im pm = a Δcosh/2
+    np.multiply(b, cs, out=d.real)    # Re pm = b Δsinh/2
+    pi = d.imag                       # −Im pm = a Δcosh/2, negated (exact)
+    np.multiply(a, sh_mean, out=pi)
     pi *= sh_half
-    out = np.empty((2, len(re)), complex)
-    z_re, z_im = out.real, out.imag
-    np.subtract(re, pr, out=z_re[0])
-    np.add(re, pr, out=z_re[1])
-    np.add(im, pi, out=z_im[0])
-    np.subtract(im, pi, out=z_im[1])
+    np.negative(pi, out=pi)
+    out = np.empty((2, H), complex)
+    np.subtract(common, d, out=out[0])
+    np.add(common, d, out=out[1])
     out *= ex
     return out[0], out[1], sector
 
@@ -1067,9 +1094,7 @@ def _upper_vertices(pieces: PolarPieces, origins: np.ndarray, max_step: float):
 
 def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step: float):
     P = len(pieces.owner)
-    cons = pieces.constraints
-    hi = pieces.hi
-    _, disk, hyp, hyp_idx, dpsi = _piece_kinds(pieces)
+    _, disk, hyp, hyp_idx, dpsi, e_ends, w_ends = _piece_kinds(pieces)
     any_hyp = len(hyp_idx) > 0
     psi0 = pieces.psi0
     # vertices per piece: arcs every max_step rad, edges one, branches every Δτ ≤ 0.08
@@ -1077,7 +1102,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     span -= _S_SPAN_SLACK
     np.putmask(span, ~disk, _S_ONE)   # (putmask: cheaper than np.where's three-way select here)
     if any_hyp:
-        _, E, a, b, c, tau, _ = _branch_data(pieces, origins, hyp_idx)
+        _, E, a, b, c, tau, _ = _branch_data(pieces, origins, hyp_idx, e_ends, w_ends)
         t0, t1 = tau[0], tau[1]
         dtau = t1 - t0
         span[hyp_idx] = np.abs(dtau) * _S_PER_TAU_STEP
@@ -1094,11 +1119,13 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     step = dpsi / splits
     if any_hyp:
         concave = a < _S_ZERO
+        splits_h = splits.take(hyp_idx)
+        samples_h = splits_h + concave   # (the branch pieces' vertices: one more where concave)
         samples = splits.copy()
-        samples[hyp_idx] += concave
-        step_h = dtau / splits.take(hyp_idx)
+        samples[hyp_idx] = samples_h
+        step_h = dtau / splits_h
         step[hyp_idx] = step_h
-        half = np.where(concave, _S_HALF, _S_ZERO)
+        half = concave * _S_HALF   # (½ or 0: exact)
         half *= step_h
         start[hyp_idx] = t0 - half
         scale_h = _S_ONE / np.cosh(half)   # 1 on convex pieces (cosh 0 = 1 exactly)
@@ -1122,12 +1149,12 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
         on = on_branch.nonzero()[0]
     else:
         ray = None
-    # ray points t = 1/w(ψ), t e^{iψ} (exact for arcs and edges; P(τ0) for branch pieces' first)
+    # ray points t = 1/w(ψ), t e^{iψ} (exact for arcs and edges; P(τ0) for branch pieces' first).
+    # Every one is vertex 0 (ψ0) of its piece or on a disk arc, where w ≡ α (β = γ = 0: α + 0 cos ψ
+    # + 0 sin ψ rounds to α), so t is 1/w at its piece's ψ0, the integrals' end point: the same bits
     psi = param if ray is None else param.take(ray)
-    row = hi.take(which if ray is None else which.take(ray))
     u = np.exp(_S_J * psi)
-    t = _S_ONE / _inverse_radius(cons, row, u)
-    u *= t
+    u *= (_S_ONE / w_ends[0]).take(which if ray is None else which.take(ray))
     if ray is None:
         relc[:] = u
     else:
@@ -1136,9 +1163,8 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
         # sinh τ) ex with centre − q_i = −c ex and s the concave pieces' 1/cosh h, i.e. ex times
         # (s a cosh τ − c) + i (s b sinh τ): the per-piece coefficients as one real table, one
         # gather, and a single complex product
-        slot = np.empty(P, np.int64)
-        slot[hyp_idx] = _count(len(hyp_idx))
-        f = slot.take(which.take(on))
+        # (each branch piece's slot once per vertex after its first, in vertex order: `on`'s pieces)
+        f = _count(len(hyp_idx)).repeat(samples_h - _S_INT_ONE)
         coef = np.empty((3, len(E)))
         np.multiply(a, scale_h, out=coef[0])
         np.multiply(b, scale_h, out=coef[1])
@@ -1166,7 +1192,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     # one star ring: the owner's pieces cover the whole turn (their widths sum to 2π: no gap,
     # none at ψ = 0; pieces never overlap), no lower chain, ≥ 3 vertices
     simple = np.add.reduceat(dpsi, first) >= _S_FULL_TURN
-    if not getattr(pieces, "_no_lower", False):   # (the dense envelope's pieces without lower rows: lo ≡ −1)
+    if not pieces.no_lower:   # (the dense envelope's pieces without lower rows: lo ≡ −1)
         has_lo = pieces.lo >= _S_INT_ZERO
         if np.count_nonzero(has_lo):
             simple &= np.add.reduceat(has_lo.astype(np.int64), first) == 0
@@ -1292,7 +1318,7 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
         verts, rel, vcount, owners = verts[take], rel[take], vcount[simple], owners[simple]
     vend = vcount.cumsum()
     vfirst = vend - vcount
-    nxt = np.arange(1, len(rel) + 1)
+    nxt = _count(len(rel) + 1)[1:].copy()   # (the cached arange, written below)
     vend -= _S_INT_ONE
     nxt[vend] = vfirst  # each ring closes on its first vertex
     # as complex numbers z: z_next conj(z) = (x x' + y y') + i (x y' − y x'), the dot and cross

@@ -65,7 +65,8 @@ class LazyCells(Sequence):
             if fast is None:
                 self._rings = [geometry_rings(c) for c in self._get()]
             else:
-                rest = [k for k, ring in enumerate(fast) if ring is None]
+                # (`None in fast`: a C-level scan; the list of the others only when there are some)
+                rest = [k for k, ring in enumerate(fast) if ring is None] if None in fast else None
                 polys = (self._some(rest) if self._some is not None else self._get()) if rest else None
                 self._rings = [[(ring[0], [], ring[1])] if ring else (geometry_rings(polys[k]) if ring is None else [])
                                for k, ring in enumerate(fast)]
@@ -110,9 +111,8 @@ def disk_law(cells: DiskCells, density: Density = UNIFORM, nodes: int = 5) -> np
     """∂H/∂q_i (n, 2) for the power (7) or AWGV (15) scheme, without gains (φ·m)."""
     p = cells.pieces
     n = cells.n
-    grad = np.zeros((n, 2))
     if len(p.owner) == 0:
-        return grad
+        return np.zeros((n, 2))
     q0 = cells.positions
     if getattr(density, "is_uniform", False):
         # constant φ: closed forms (arcs: R (sin ψ1 − sin ψ0, cos ψ0 − cos ψ1); branches:
@@ -120,6 +120,7 @@ def disk_law(cells: DiskCells, density: Density = UNIFORM, nodes: int = 5) -> np
         r = cells.uncertainty if cells.scheme == "awgv" else None
         value, flux = geo.uniform_value(density), geo.uniform_integrals(p, q0, n, r)[1]
         return flux.copy() if value == 1.0 else value * flux   # (the integrals are cached: a copy)
+    grad = np.zeros((n, 2))
     kind = p.constraints.kind[p.hi]
     # Arc term: the sensing circle translates with q_i, so its normal speed is n·δ.
     idx, q, nds, _ = geo.boundary_nodes(p, q0, kind == geo.DISK, nodes)
@@ -192,7 +193,7 @@ def disk_state(scheme: DiskScheme, region: Region, agents: Sequence[Agent], dens
     gains = _gains(agents)
     # unit gains (the usual team): u is the law itself (x · 1.0 = x), no multiply; disk_law's
     # array is its own (never cached)
-    u = grad if all(g == 1.0 for g in gains) else grad * np.array(gains)[:, None]
+    u = grad if gains.count(1.0) == n else grad * np.array(gains)[:, None]
     full = LazyCells(lambda: disk_cells(scheme, region, agents, limited=False, samples=samples).polygons()) \
         if full_cells else None
     return CoverageState(
@@ -206,7 +207,7 @@ def disk_state(scheme: DiskScheme, region: Region, agents: Sequence[Agent], dens
         H=H,
         Hr=coverage_ratio(H, region, density),
         Ha=disk_area_efficiency(H, limited.radii.tolist()),   # (the cells' radii: R_i − r_i, or R_i)
-        neighbours=neighbours_of(n, limited.pairs),
+        neighbours=limited.neighbour_lists if limited.neighbour_lists is not None else neighbours_of(n, limited.pairs),
     )
 
 
