@@ -7,9 +7,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from collections.abc import Sequence
+
 from common.bodies import AMIGO_FOOTPRINT, Body, body_gap
 from common.guard import CollisionGuard, GuardResult, Neighbour
 from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error
+from services.robot_bridge.guard import SPEED_BASELINE
 
 AMIGO = Body(AMIGO_FOOTPRINT)
 PERIOD = 0.1        # s: the bridge period (one command each)
@@ -25,6 +28,33 @@ def braked_law(v_max: float):
         v, w = feedback_law(q, t, period=PERIOD, v_max=v_max, omega_max=math.radians(100))
         return braking_limit(v, w, math.dist(q[:2], t), heading_error(q, t), decel=0.5, rot_decel=math.radians(300))
     return law
+
+
+def seen(history: Sequence[tuple[float, tuple[float, float, float]]], t: float) -> tuple[int, float, tuple]:
+    """(index, capture s, pose) of the newest pose of `history` ((capture s, (x, y, θ)), oldest
+    first) captured at or before t s, else the oldest."""
+    for i in range(len(history) - 1, -1, -1):
+        if history[i][0] <= t + 1e-9:
+            return i, history[i][0], history[i][1]
+    return 0, history[0][0], history[0][1]
+
+
+def measured_motion(history: Sequence[tuple[float, tuple[float, float, float]]], t: float, v_max: float,
+                    omega_max: float) -> tuple[float, tuple[float, float, float], float, float]:
+    """A neighbour as its pose history shows it at t s, measured as BridgeGuard._speed does:
+    (capture s, pose, speed m/s, |turn rate| rad/s) from the newest pose at least SPEED_BASELINE
+    older than the newest one seen (else the oldest) to it, the headings unwrapped pose by pose;
+    a single pose says v_max and omega_max."""
+    i, stamp, p = seen(history, t)
+    k, older, p0 = seen(history, stamp - SPEED_BASELINE)
+    if stamp <= older:
+        return stamp, p, v_max, omega_max
+    turned, before = 0.0, p0[2]
+    for _, q in list(history)[k + 1:i + 1]:
+        turned += math.remainder(q[2] - before, math.tau)
+        before = q[2]
+    dt = stamp - older
+    return stamp, p, min(v_max, math.dist(p[:2], p0[:2]) / dt), min(omega_max, abs(turned) / dt)
 
 
 @dataclass

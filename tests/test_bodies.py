@@ -231,9 +231,13 @@ def test_the_bridge_guard_assumes_the_worst_of_absent_and_stale_neighbours():
     fresh = guard.apply(d, ctl, now, None)
     assert fresh.reason == "drive" and fresh.v > 0
     # the same pose 3 s later (marker hidden): r2, at rest, may have sped up at 1 m/s² for the
-    # 0.5 s until its bridge found its pose stale, then braked at 0.5 m/s²: 0.125 + 0.25 m
+    # 0.5 s until its bridge found its pose stale, then braked at 0.5 m/s²: 0.125 + 0.25 m; and
+    # turned at 600 °/s² up to 100 °/s, then braked at 300 °/s²: 0.727 + 0.291 rad, its corners
+    # (0.22 m reach) swung by the chord of that
     (nb,) = guard.neighbours(now + 3_000_000_000)
-    assert nb.inflation == pytest.approx(0.032 + 0.125 + 0.25)
+    w, acc, dec = math.radians(100), math.radians(600), math.radians(300)
+    angle = w * 0.5 - w * w / (2 * acc) + w * w / (2 * dec)
+    assert nb.inflation == pytest.approx(0.032 + 0.125 + 0.25 + 2 * nb.body.reach * math.sin(angle / 2))
     assert guard.neighbours(now + 30_000_000_000)[0].inflation == pytest.approx(nb.inflation)  # bounded
     guard.on_pose(RobotPose(stamp=now + 1, seq=2, robot="r2", x=-0.1, y=0.3, theta=0.0, uncertainty=0.032, marker=2))
     late = now + 3_000_000_000
@@ -515,7 +519,8 @@ def test_a_neighbours_speed_is_measured_over_the_newest_poses_at_least_the_basel
         older = next((p for p in reversed(h) if newest.stamp - p.stamp >= SPEED_BASELINE * 1e9), h[0])
         dt = (newest.stamp - older.stamp) / 1e9
         want = guard.v_max if dt <= 0 else min(guard.v_max, math.hypot(newest.x - older.x, newest.y - older.y) / dt)
-        assert guard.newest["r2"][-1] == want
+        assert guard.newest["r2"][4] == want
+        assert guard.newest["r2"][5] == (guard.settings.omega_max if dt <= 0 else 0.0)   # it never turned
 
 
 def _unicycle_at(pose, u, t):

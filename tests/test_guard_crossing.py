@@ -17,7 +17,8 @@ from common.coverage.region import make_region
 from common.guard import RECORD_FLOOR, CollisionGuard, GuardLimits, HeldClocks, Neighbour
 from services.lab.labfile import EXPERIMENT_REGION_VERTICES
 from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error
-from services.robot_bridge.guard import ROT_DECEL, SPEED_BASELINE, STILL_FOR, known_travel, neighbour_travel
+from services.robot_bridge.guard import ROT_DECEL, STILL_FOR, known_travel, neighbour_travel
+from tests.guard_sim import measured_motion
 
 REGION = make_region(EXPERIMENT_REGION_VERTICES)
 AMIGO = Body(AMIGO_FOOTPRINT)
@@ -32,6 +33,7 @@ POSE_TIMEOUT = 0.5  # s
 UNCERTAINTY = 0.032  # m: the lab's r
 D_T = 0.02         # m: the target tolerance
 STEP = 0.01        # s: integration step
+OMEGA_MAX = math.radians(100)   # rad/s: the lab's bridge.omega_max
 
 
 def cross(delay: float, seconds: float, neighbour_v_max: float = V_MAX, starts: dict | None = None,
@@ -69,13 +71,6 @@ def cross(delay: float, seconds: float, neighbour_v_max: float = V_MAX, starts: 
         v, w = braking_limit(v, w, math.dist(p[:2], t), heading_error(p, t), decel=DECEL, rot_decel=math.radians(300))
         return max(-CAP, min(CAP, v)), w
 
-    def seen(r, t):
-        """The newest pose of r captured at or before t."""
-        for stamp, p in reversed(history[r]):
-            if stamp <= t + 1e-9:
-                return stamp, p
-        return history[r][0]
-
     def decide(r, now):
         """r's command and reason now, as its bridge decides them."""
         d = math.dist(poses[r][:2], targets[r])
@@ -89,11 +84,9 @@ def cross(delay: float, seconds: float, neighbour_v_max: float = V_MAX, starts: 
         neighbours = []
         for j in ids:
             if j != r:
-                stamp, p = seen(j, now - delay)
-                older, p0 = seen(j, stamp - SPEED_BASELINE)
-                speed = min(V_MAX, math.dist(p[:2], p0[:2]) / (stamp - older)) if stamp > older else V_MAX
+                stamp, p, speed, omega = measured_motion(history[j], now - delay, V_MAX, OMEGA_MAX)
                 steady = records.steady(j, now) if jammed else None
-                travel = known_travel(now - stamp, speed, neighbour_v_max, POSE_TIMEOUT, DECEL, steady=steady,
+                travel = known_travel(now - stamp, speed, neighbour_v_max, POSE_TIMEOUT, DECEL, omega=omega, steady=steady,
                                       jammed=jammed, reach=AMIGO.reach, omega_max=math.radians(100),
                                       rot_decel=ROT_DECEL, floor=RECORD_FLOOR)
                 neighbours.append(Neighbour(j, AMIGO, p, UNCERTAINTY + travel, speed))
@@ -183,12 +176,24 @@ def test_the_bridge_guard_bounds_a_neighbour_by_the_fleets_speed_cap_when_the_la
                                     uncertainty=0.032, marker=2))
         (nb,) = guard.neighbours(now + 3_000_000_000)
         got[decel] = nb.inflation - 0.032, stop_margin(lab)
+    # the turn of a neighbour at rest (the same with either): 600 °/s² up to 100 °/s, braking at 300 °/s²
+    swing = 2 * AMIGO.reach * math.sin(0.5 * _rest_turn(0.5, 3.0))
     travel, _ = got[None]
-    assert travel == pytest.approx(0.125 + 0.25)       # 1 m/s² for 0.5 s, then braking at 0.5 m/s² from 0.5 m/s
+    assert travel == pytest.approx(0.125 + 0.25 + swing)       # 1 m/s² for 0.5 s, then braking at 0.5 m/s² from 0.5 m/s
     travel, margin = got[0.5]
     cap = 0.5 * margin                                 # 0.1 m/s
     assert cap == pytest.approx(0.1)
-    assert travel == pytest.approx(cap * 0.5 + cap * cap / (2 * 0.5))   # at the cap for 0.5 s, then braking
+    assert travel == pytest.approx(cap * 0.5 + cap * cap / (2 * 0.5) + swing)   # at the cap for 0.5 s, then braking
+
+
+def _rest_turn(moving: float, age: float) -> float:
+    """rad a neighbour at rest can turn in `age` s, written out: 600 °/s² to 100 °/s, then held
+    until `moving` s (its pose stale), then braking at 300 °/s² (or stopped by `age`)."""
+    acc, w, dec = math.radians(600), OMEGA_MAX, ROT_DECEL
+    ramp = w / acc
+    angle = 0.5 * acc * moving ** 2 if moving <= ramp else w * moving - 0.5 * acc * ramp ** 2
+    w_end = min(w, acc * moving)
+    return angle + min(w_end ** 2 / (2 * dec), w_end * max(0.0, age - moving))
 
 
 # the deadlock of a full test run (docs/status.md): late in the loopback crossing, r2 and r3 parked at
@@ -374,7 +379,8 @@ def test_held_travel_is_known_only_after_the_robot_has_settled_and_grows_with_th
     want = (u * (0.5 - tail) + HELD_V * tail + 0.5 * tail ** 2
             + AMIGO.reach * (HELD_OMEGA * tail + 0.5 * math.radians(600) * tail ** 2))
     assert got == pytest.approx(want)
-    full = neighbour_travel(0.5, 0.0, V_MAX, POSE_TIMEOUT, DECEL)
+    full = neighbour_travel(0.5, 0.0, V_MAX, POSE_TIMEOUT, DECEL, omega=0.0, omega_max=OMEGA_MAX, reach=AMIGO.reach,
+                            rot_decel=ROT_DECEL)
     assert got < full / 3, (got, full)                                        # 0.125 m for 0.5 s at 1 m/s²
     assert held_travel(0.5, 3.1, 0.2, AMIGO.reach, **kw) > got
     # commands that stood exactly (peaks 0): only the tail's start from rest
@@ -472,7 +478,8 @@ def test_the_bridge_bounds_a_neighbour_its_records_say_stands_only_in_a_jam(monk
     for stamp in (now - 800_000_000, now - 500_000_000):  # r4 at rest, its newest pose 0.5 s old
         guard.on_pose(RobotPose(stamp=stamp, seq=1, robot="r4", x=0.3, y=0.0, theta=0.0, uncertainty=0.032,
                                 marker=4))
-    full = 0.032 + neighbour_travel(0.5, 0.0, V_MAX, POSE_TIMEOUT, DECEL)
+    full = 0.032 + neighbour_travel(0.5, 0.0, V_MAX, POSE_TIMEOUT, DECEL, omega=0.0, omega_max=OMEGA_MAX,
+                                    reach=AMIGO.reach, rot_decel=ROT_DECEL)
     (nb,) = guard.neighbours(now)
     assert nb.inflation == pytest.approx(full)            # r1 itself not in a jam
     guard.own_still_since = now / 1e9 - STILL_FOR - 0.1   # r1 has stood that long

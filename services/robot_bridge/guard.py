@@ -5,8 +5,10 @@ Neighbours come from the tracker's poses of every robot (robot/*/pose). Each is 
 uncertainty bound r_j and by how far it can have moved since its capture stamp: from its speed
 over its recent poses, accelerating at most at NEIGHBOUR_ACCEL and never faster than the
 fastest its bridge drives it (neighbour_v_max), until its own bridge finds that pose stale
-(bridge.pose_timeout, the stale-pose rule) and brakes it at the AmigoBot's deceleration
-(neighbour_travel). A neighbour whose bridge's records (robot/*/cmd) say it has stood for
+(bridge.pose_timeout, the stale-pose rule) and brakes it at the AmigoBot's deceleration; and
+its corners by how far it can have turned, from its turn rate over those poses, speeding up
+at NEIGHBOUR_ROT_ACCEL up to bridge.omega_max, braking at the AmigoBot's ROTDECEL after
+pose_timeout (neighbour_travel, neighbour_turn). A neighbour whose bridge's records (robot/*/cmd) say it has stood for
 STILL_FOR s, while this robot is in a jam, is bounded tighter by what those records rule out
 (known_travel, common.guard.held_travel). A robot of the lab never seen at all could
 be anywhere: the guard then lets nothing drive ("collision_guard").
@@ -31,8 +33,9 @@ from services.robot_bridge.safety import BridgeController, DriveDecision, predic
 # m/s²: how fast a neighbour may speed up beyond its measured speed. The AmigoBot's FLASH
 # TRANSACC is 500 mm/s² (the bridges never raise it); twice that, for margin.
 NEIGHBOUR_ACCEL = 1.0
-# rad/s²: how fast a neighbour held still by its bridge may start turning (held_travel): twice the
-# AmigoBot's FLASH ROTACC of 300 °/s² (as NEIGHBOUR_ACCEL is twice TRANSACC), its ROTACCTOP
+# rad/s²: how fast a neighbour's turn may speed up beyond its measured turn rate (neighbour_turn)
+# or, held still by its bridge, start (held_travel): twice the AmigoBot's FLASH ROTACC of
+# 300 °/s² (the emulator's default; as NEIGHBOUR_ACCEL is twice TRANSACC), its ROTACCTOP
 NEIGHBOUR_ROT_ACCEL = math.radians(600)
 ROT_DECEL = math.radians(300)   # rad/s²: the AmigoBot's FLASH ROTDECEL, a neighbour's without bridge.rot_decel
 SPEED_BASELINE = 0.2      # s of poses a neighbour's speed is measured over (tracker noise averages out)
@@ -42,17 +45,47 @@ GUARDED_REASONS = ("drive", "turn", "region", "teleop")  # every command that mo
 _BASELINE_NS = math.ceil(SPEED_BASELINE * 1e9)
 
 
-def neighbour_travel(age: float, speed: float, v_max: float, pose_timeout: float, decel: float) -> float:
-    """How far (m) a neighbour can be from its pose `age` s after its capture: it speeds up from
-    `speed` at NEIGHBOUR_ACCEL up to v_max until its own bridge finds that pose stale
-    (pose_timeout, the stale-pose rule every bridge applies) and then brakes at `decel` m/s²."""
+def neighbour_turn(age: float, omega: float, omega_max: float, pose_timeout: float, rot_decel: float) -> float:
+    """How far (rad) a neighbour's heading can have turned `age` s after its pose's capture: its
+    turn rate speeds up from |omega| (rad/s, measured over its recent poses) at
+    NEIGHBOUR_ROT_ACCEL rad/s² up to omega_max (the fastest its bridge turns it) until its own
+    bridge finds that pose stale (pose_timeout s) and then brakes at rot_decel rad/s². The
+    fastest-growing profile is the exact bound: accelerate to omega_max, then hold it."""
+    w0 = min(abs(omega), omega_max)
+    moving = min(age, pose_timeout)
+    ramp = (omega_max - w0) / NEIGHBOUR_ROT_ACCEL    # s until omega_max
+    if moving <= ramp:
+        w_end = w0 + NEIGHBOUR_ROT_ACCEL * moving
+        angle = w0 * moving + 0.5 * NEIGHBOUR_ROT_ACCEL * moving * moving
+    else:
+        w_end = omega_max
+        angle = omega_max * moving - 0.5 * NEIGHBOUR_ROT_ACCEL * ramp * ramp
+    if age > pose_timeout:
+        angle += min(w_end * w_end / (2.0 * rot_decel), w_end * (age - pose_timeout))
+    return angle
+
+
+def neighbour_travel(age: float, speed: float, v_max: float, pose_timeout: float, decel: float, *,
+                     omega: float, omega_max: float, reach: float, rot_decel: float) -> float:
+    """How far (m, floor frame) any point of a neighbour's body can be from where its pose (at
+    that pose's heading) put it, `age` s after its capture. The translation: its robot point
+    speeds up from `speed` (m/s, measured) at NEIGHBOUR_ACCEL up to v_max until its own bridge
+    finds that pose stale (pose_timeout, the stale-pose rule every bridge applies) and then
+    brakes at `decel` m/s². The turn: a body point b (|b| ≤ `reach` m from the robot point, in
+    the body frame) is at q + R(θ)·b, so it moves by Δq + (R(θ + Δθ) − R(θ))·b, whose second
+    term has length 2·|b|·sin(|Δθ|/2) ≤ reach·|Δθ| (the chord, never more than the arc), with
+    |Δθ| ≤ neighbour_turn(age, omega, omega_max, pose_timeout, rot_decel) (rad; omega its
+    measured turn rate, rad/s). Summed (triangle inequality): translation + the chord of the
+    turn (at most 2·reach, half a turn). Assumed as for the translation: its bridge applies the
+    stale-pose rule at pose_timeout (the robot's own latency is in neither term)."""
     moving = min(age, pose_timeout)
     v_end = min(v_max, speed + NEIGHBOUR_ACCEL * moving)
-    reach = min(v_max * moving, speed * moving + 0.5 * NEIGHBOUR_ACCEL * moving * moving)
+    travel = min(v_max * moving, speed * moving + 0.5 * NEIGHBOUR_ACCEL * moving * moving)
     if age > pose_timeout:
         braking = age - pose_timeout
-        reach += min(v_end * v_end / (2.0 * decel), v_end * braking)
-    return reach
+        travel += min(v_end * v_end / (2.0 * decel), v_end * braking)
+    angle = min(math.pi, neighbour_turn(age, omega, omega_max, pose_timeout, rot_decel))
+    return travel + 2.0 * reach * math.sin(0.5 * angle)
 
 
 # s a neighbour's records must have said it stands, and this robot must have stood (or be making
@@ -66,9 +99,9 @@ STILL_FOR = 6.0
 
 
 def known_travel(age: float, speed: float, v_max: float, pose_timeout: float, decel: float, *,
-                 steady: tuple[float, float, float, float] | None, jammed: bool, reach: float,
+                 omega: float, steady: tuple[float, float, float, float] | None, jammed: bool, reach: float,
                  omega_max: float, rot_decel: float, floor: float, latency: float = 0.1) -> float:
-    """neighbour_travel (m), or common.guard.held_travel's tighter bound where the neighbour's
+    """neighbour_travel (m; `omega` its measured turn rate, rad/s), or common.guard.held_travel's tighter bound where the neighbour's
     bridge is known to hold it still: `steady` = HeldClocks.steady (s its gapless run of still
     records has lasted, s since the newest was made, the run's largest |v| m/s and |ω| rad/s;
     None: not known, the full worst case), `reach` its body's (m), omega_max (rad/s) and
@@ -77,7 +110,8 @@ def known_travel(age: float, speed: float, v_max: float, pose_timeout: float, de
     Only in a jam: this robot `jammed` (CollisionGuard.jammed) and the neighbour still for
     STILL_FOR s; elsewhere the full bound, as before. The smaller of two bounds that each hold
     is one that holds."""
-    full = neighbour_travel(age, speed, v_max, pose_timeout, decel)
+    full = neighbour_travel(age, speed, v_max, pose_timeout, decel, omega=omega, omega_max=omega_max, reach=reach,
+                            rot_decel=rot_decel)
     if steady is None or not jammed or steady[0] < STILL_FOR:
         return full
     held = held_travel(age, steady[0], steady[1], reach, v_max=v_max, accel=NEIGHBOUR_ACCEL,
@@ -126,8 +160,8 @@ class BridgeGuard:
                                                           for rid in self.others}   # the history's stamps
         # per robot, updated as each of its poses comes in (not on every command, which reads one
         # tuple per robot): its newest pose's stamp, its body, that pose (x, y, θ), its
-        # uncertainty bound (the lab's or the pose's, the larger) and its speed over its history
-        self.newest: dict[str, tuple[int, Body, tuple[float, float, float], float, float]] = {}
+        # uncertainty bound (the lab's or the pose's, the larger) and its speed and turn rate over its history
+        self.newest: dict[str, tuple[int, Body, tuple[float, float, float], float, float, float]] = {}
         decel = lab.bridge.decel or 0.5
         self.neighbour_decel = decel
         self.core = CollisionGuard(robot_id, own_body, lab.region_polygon(),
@@ -166,7 +200,7 @@ class BridgeGuard:
         stamps.append(pose.stamp)
         body, unc = self.others[pose.robot]
         self.newest[pose.robot] = (pose.stamp, body, (pose.x, pose.y, pose.theta), max(unc, pose.uncertainty),
-                                   self._speed(h, stamps))
+                                   *self._speed(h, stamps))
         self.counters["guard_neighbour_poses"] += 1
 
     def on_command(self, cmd: WheelCommand, _key: str = "") -> None:
@@ -184,15 +218,25 @@ class BridgeGuard:
         self.holds.on_command(cmd.robot, receive / 1e9, cmd.v, cmd.omega, cmd.reason,
                               seq=cmd.seq if ok else None, made=made)
 
-    def _speed(self, h: collections.deque[RobotPose], stamps: collections.deque[int]) -> float:
+    def _speed(self, h: collections.deque[RobotPose], stamps: collections.deque[int]) -> tuple[float, float]:
+        """(m/s, rad/s): the neighbour's speed and |turn rate| from the newest pose at least
+        SPEED_BASELINE older to the newest, the headings unwrapped pose by pose (each step's
+        change taken in (−π, π]: a tracker's 10-30 Hz poses of a robot turning at most ω_max)."""
         newest = h[-1]
         # the newest pose at least SPEED_BASELINE older (stamps increase along the history), else the oldest
         i = bisect.bisect_right(stamps, newest.stamp - _BASELINE_NS) - 1
-        older = h[i] if i >= 0 else h[0]
+        i = max(i, 0)
+        older = h[i]
         dt = (newest.stamp - older.stamp) / 1e9
         if dt <= 0:
-            return self.v_max  # one pose: nothing says it is slow
-        return min(self.v_max, math.hypot(newest.x - older.x, newest.y - older.y) / dt)
+            return self.v_max, self.settings.omega_max  # one pose: nothing says it is slow
+        turned, before = 0.0, older.theta
+        for k in range(i + 1, len(h)):
+            theta = h[k].theta
+            turned += math.remainder(theta - before, math.tau)
+            before = theta
+        return (min(self.v_max, math.hypot(newest.x - older.x, newest.y - older.y) / dt),
+                min(self.settings.omega_max, abs(turned) / dt))
 
     def neighbours(self, now_ns: int, offset_ns: int = 0) -> list[Neighbour] | None:
         """The other robots as the guard must assume them now; None when one was never seen.
@@ -207,11 +251,12 @@ class BridgeGuard:
         now_s, holds, w_max, rot_decel = now_ns / 1e9, self.holds, self.settings.omega_max, self.rot_decel
         jammed = self.core.jammed(0.0 if self.own_still_since is None else now_s - self.own_still_since, STILL_FOR)
         for rid in self.others:              # the lab's order
-            stamp, body, pose, unc, speed = newest[rid]
+            stamp, body, pose, unc, speed, omega = newest[rid]
             age = max(0.0, (now_ns - stamp - offset_ns) / 1e9)
             steady = holds.steady(rid, now_s) if jammed else None
-            travel = (neighbour_travel(age, speed, v_max, timeout, decel) if steady is None else
-                      known_travel(age, speed, v_max, timeout, decel, steady=steady, jammed=jammed,
+            travel = (neighbour_travel(age, speed, v_max, timeout, decel, omega=omega, omega_max=w_max,
+                                       reach=body.reach, rot_decel=rot_decel) if steady is None else
+                      known_travel(age, speed, v_max, timeout, decel, omega=omega, steady=steady, jammed=jammed,
                                    reach=body.reach, omega_max=w_max, rot_decel=rot_decel, floor=RECORD_FLOOR))
             out.append(Neighbour(rid, body, pose, unc + travel, speed))
         return out
