@@ -492,3 +492,49 @@ def test_the_bridge_bounds_a_neighbour_its_records_say_stands_only_in_a_jam(monk
     assert nb.inflation > 0.15, nb.inflation
     (nb,) = guard.neighbours(clock[0] + int((HELD_RECORD_GAP + 0.05) * 1e9))   # and nothing came since
     assert nb.inflation > 0.15, nb.inflation
+
+
+def test_a_neighbour_turning_in_place_swings_its_corners_inside_the_new_bound_and_outside_the_old():
+    """BridgeGuard.neighbours: r2 turning in place at omega_max (its poses at 30 Hz say so), its
+    newest pose 0.1 s old. By then its front corner has swung 10° (3.8 cm of chord, at the
+    AmigoBot's 0.22 m reach), farther outside its body at that pose than the translation-only
+    bound (the bound before, with reach 0) and GUARD_MARGIN together allow; the new bound, with
+    the turn, covers every corner (no uncertainty in either: the poses are exact here)."""
+    import time
+
+    from shapely.geometry import Point, Polygon
+
+    from common.files.lab import parse_lab
+    from common.guard import GUARD_MARGIN
+    from common.wire.messages import RobotPose
+    from services.robot_bridge.guard import BridgeGuard
+
+    lab = parse_lab({"region": {"vertices": EXPERIMENT_REGION_VERTICES},
+                     "robots": [{"id": "r1", "marker": 1}, {"id": "r2", "marker": 2}]})
+    guard = BridgeGuard(lab, "r1")
+    w = lab.bridge.omega_max
+    assert w == pytest.approx(OMEGA_MAX)
+    t0, dt = time.time_ns(), 1 / 30
+    theta = lambda k: 3.0 + w * k * dt   # noqa: E731 -- through ±π: the headings must be unwrapped
+    for k in range(10):
+        guard.on_pose(RobotPose(stamp=t0 + round(k * dt * 1e9), seq=k, robot="r2", x=0.3, y=0.2,
+                                theta=math.remainder(theta(k), math.tau), uncertainty=0.0, marker=2))
+    assert guard.newest["r2"][5] == pytest.approx(w, rel=1e-6)
+    age = 0.1
+    newest = t0 + round(9 * dt * 1e9)
+    (nb,) = guard.neighbours(newest + round(age * 1e9))
+    unc = nb.inflation - neighbour_travel(age, nb.speed, guard.neighbour_v_max, POSE_TIMEOUT, DECEL, omega=w,
+                                          omega_max=w, reach=AMIGO.reach, rot_decel=ROT_DECEL)
+    assert unc == pytest.approx(lab.robot("r2").uncertainty)        # the lab's r, the rest is the bound
+    old = neighbour_travel(age, nb.speed, guard.neighbour_v_max, POSE_TIMEOUT, DECEL, omega=w, omega_max=w,
+                           reach=0.0, rot_decel=ROT_DECEL)          # the translation alone, as before
+    new = nb.inflation - unc
+    at_pose = Polygon(AMIGO.corners(nb.pose))
+    now_corners = AMIGO.corners((0.3, 0.2, theta(9) + w * age))    # it kept turning at omega_max
+    outside = max(at_pose.exterior.distance(Point(c)) for c in now_corners if not at_pose.contains(Point(c)))
+    print(f"\nturning at omega_max, pose {age} s old: a corner {outside * 100:.1f} cm outside, "
+          f"old bound {old * 100:.1f} cm, new {new * 100:.1f} cm")
+    assert outside > old + GUARD_MARGIN, (outside, old)
+    assert outside <= new, (outside, new)
+    # and every corner is within the new bound of where the pose put it (the chord, plus nothing moved)
+    assert max(math.dist(a, b) for a, b in zip(AMIGO.corners(nb.pose), now_corners)) <= new + 1e-9
