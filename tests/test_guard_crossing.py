@@ -538,3 +538,48 @@ def test_a_neighbour_turning_in_place_swings_its_corners_inside_the_new_bound_an
     assert outside <= new, (outside, new)
     # and every corner is within the new bound of where the pose put it (the chord, plus nothing moved)
     assert max(math.dist(a, b) for a, b in zip(AMIGO.corners(nb.pose), now_corners)) <= new + 1e-9
+
+
+def test_the_full_bound_covers_every_corner_of_a_neighbour_that_drives_and_turns_within_its_limits():
+    """neighbour_travel's derivation checked by integration: a neighbour whose speed and turn rate
+    start at the measured ones and change at most at NEIGHBOUR_ACCEL / NEIGHBOUR_ROT_ACCEL (at
+    most v_max, omega_max) until pose_timeout, then brake at decel / rot_decel (the stale-pose
+    rule), never has a corner farther from where its pose put it than the bound; one that turns
+    all out from its measured rate turns by neighbour_turn's angle (that term is exact)."""
+    import random
+
+    from services.robot_bridge.guard import NEIGHBOUR_ACCEL, NEIGHBOUR_ROT_ACCEL, neighbour_turn
+
+    rnd = random.Random(11)
+    checked = 0
+    for n in range(200):
+        age, speed, omega = rnd.uniform(0.0, 1.2), rnd.uniform(0.0, CAP), rnd.uniform(0.0, OMEGA_MAX)
+        all_out = n % 4 == 0
+        bound = neighbour_travel(age, speed, CAP, POSE_TIMEOUT, DECEL, omega=omega, omega_max=OMEGA_MAX,
+                                 reach=AMIGO.reach, rot_decel=ROT_DECEL)
+        pose = [0.0, 0.0, rnd.uniform(-math.pi, math.pi)]
+        theta0, start = pose[2], AMIGO.corners(pose)
+        v, w, sw, t, dt = speed, omega * rnd.choice((-1, 1)), rnd.choice((-1, 1)), 0.0, 1e-3
+        while t < age - 1e-12:
+            h = min(dt, age - t)
+            if t < POSE_TIMEOUT:
+                a = NEIGHBOUR_ACCEL if all_out else rnd.uniform(-1, 1) * NEIGHBOUR_ACCEL
+                b = (math.copysign(NEIGHBOUR_ROT_ACCEL, w) if all_out and w else
+                     sw * NEIGHBOUR_ROT_ACCEL if all_out else rnd.uniform(-1, 1) * NEIGHBOUR_ROT_ACCEL)
+                v2 = max(-CAP, min(CAP, v + a * h))
+                w2 = max(-OMEGA_MAX, min(OMEGA_MAX, w + b * h))
+            else:
+                v2 = math.copysign(max(0.0, abs(v) - DECEL * h), v)
+                w2 = math.copysign(max(0.0, abs(w) - ROT_DECEL * h), w)
+            vm, wm = 0.5 * (v + v2), 0.5 * (w + w2)
+            pose[0] += vm * math.cos(pose[2]) * h
+            pose[1] += vm * math.sin(pose[2]) * h
+            pose[2] += wm * h
+            v, w, t = v2, w2, t + h
+        moved = max(math.dist(a, b) for a, b in zip(start, AMIGO.corners(pose)))
+        assert moved <= bound + 1e-5, (moved, bound, age, speed, omega)   # 10 µm: the integration's error
+        if all_out:   # the turn's bound is the angle this profile turns (the exact bound, not a loose one)
+            turned = abs(pose[2] - theta0)
+            assert turned == pytest.approx(neighbour_turn(age, omega, OMEGA_MAX, POSE_TIMEOUT, ROT_DECEL), abs=1e-3)
+            checked += 1
+    assert checked == 50

@@ -49,8 +49,9 @@ def neighbour_turn(age: float, omega: float, omega_max: float, pose_timeout: flo
     """How far (rad) a neighbour's heading can have turned `age` s after its pose's capture: its
     turn rate speeds up from |omega| (rad/s, measured over its recent poses) at
     NEIGHBOUR_ROT_ACCEL rad/s² up to omega_max (the fastest its bridge turns it) until its own
-    bridge finds that pose stale (pose_timeout s) and then brakes at rot_decel rad/s². The
-    fastest-growing profile is the exact bound: accelerate to omega_max, then hold it."""
+    bridge finds that pose stale (pose_timeout s) and then brakes at rot_decel rad/s² until it
+    stands. The angle of the fastest profile (accelerate to omega_max, hold it, brake), exactly:
+    no turn within those limits turns farther."""
     w0 = min(abs(omega), omega_max)
     moving = min(age, pose_timeout)
     ramp = (omega_max - w0) / NEIGHBOUR_ROT_ACCEL    # s until omega_max
@@ -61,7 +62,8 @@ def neighbour_turn(age: float, omega: float, omega_max: float, pose_timeout: flo
         w_end = omega_max
         angle = omega_max * moving - 0.5 * NEIGHBOUR_ROT_ACCEL * ramp * ramp
     if age > pose_timeout:
-        angle += min(w_end * w_end / (2.0 * rot_decel), w_end * (age - pose_timeout))
+        braking = min(age - pose_timeout, w_end / rot_decel)   # s braking, until it stands
+        angle += w_end * braking - 0.5 * rot_decel * braking * braking
     return angle
 
 
