@@ -31,6 +31,7 @@ respects the robot's braking distance over one command period, and the swap dead
 """
 from __future__ import annotations
 
+import collections
 import math
 import weakref
 from dataclasses import dataclass, field
@@ -697,6 +698,142 @@ def held_travel(age: float, held: float, record_age: float, reach: float, *, v_m
     return still + drive + turn
 
 
+# records of a neighbour's gapless run kept for commanded_reach (HeldClocks.trail): a bridge
+# records a command at each pose (10-30 Hz) and at least every period, so 4-12 s of them, more
+# than the 2 s its speed bound takes to fall from v_max = 1 m/s at 0.5 m/s²; a pose older than
+# that is bounded from the oldest kept (the bound only loosens)
+TRAIL = 128
+
+
+def _follow(u: float, c: float, rise: float, fall: float, span: float) -> tuple[float, float]:
+    """(rate at the end, its integral) of an envelope at `u` that moves toward `c` for `span` s,
+    rising at `rise` or falling at `fall` (per s) and then holding `c`."""
+    if u < c:
+        t = (c - u) / rise
+        if span <= t:
+            return u + rise * span, (u + 0.5 * rise * span) * span
+        return c, 0.5 * (u + c) * t + c * (span - t)
+    if u > c:
+        t = (u - c) / fall
+        if span <= t:
+            return u - fall * span, (u - 0.5 * fall * span) * span
+        return c, 0.5 * (u + c) * t + c * (span - t)
+    return u, u * span
+
+
+class CommandedReach(NamedTuple):
+    """What a neighbour's commands bound of its motion from its pose's capture until now
+    (commanded_reach): its robot point drove at most `distance` m (path length), at most
+    `forward` m forward and `back` m backward (signed along its heading as it went), and its
+    heading turned within [−cw, ccw] rad (counter-clockwise positive)."""
+
+    distance: float
+    forward: float
+    back: float
+    ccw: float
+    cw: float
+
+
+def commanded_reach(now: float, capture: float, trail: Sequence[tuple[float, float, float]], *, v_max: float,
+                    omega_max: float, accel: float, rot_accel: float, decel: float, rot_decel: float,
+                    pose_timeout: float, floor: float, latency: float) -> CommandedReach:
+    """How far a neighbour can have driven and turned from its pose's capture (`capture` s) until
+    `now` s (CommandedReach: m, rad), bounded by the commands its bridge sent it: `trail` =
+    HeldClocks.trail, its records of a gapless run, oldest first, each (made s, v m/s, ω rad/s,
+    signed: forward, counter-clockwise positive); `made` its origin by this clock, at most
+    `floor` s after it was truly made (common/trust/clock.py). Times in s of the receiving
+    bridge's clock. An empty trail knows nothing: v_max and omega_max times (now − capture).
+
+    Derivation (the counter-clockwise turn; the clockwise one is the same with −ω, the forward
+    and backward drive with ±v, v_max, accel, decel, the path length with |v|). A bridge records
+    every command as it sends it, in the order its robot gets them (held_travel), and a command
+    reaches the robot at most `latency` s after it was made (the serial delay and the robot's
+    cycle). So at time t the command acting on the robot is
+    (a) one of the trail's records i whose window [made_i − floor, made_{i+1} + latency] holds t
+        (it was made by t at the earliest, and i+1, made by made_{i+1}, has reached the robot
+        by made_{i+1} + latency; the newest record's window has no end), or
+    (b) one made before the trail's first record, only while t < made_1 + latency, or
+    (c) one made after the newest record, only from t ≥ made_n − floor: anything up to
+        omega_max until its bridge finds that pose stale (capture + pose_timeout, the
+        stale-pose rule the full bound assumes) and its stop has reached the robot (+ latency),
+        zero after.
+    Let c(t) ≥ 0 be the largest counter-clockwise rate max(ω_c, 0) of these (omega_max for (b)
+    and (c)). The robot's rate moves toward its command: away from zero at most at `rot_accel`
+    rad/s² (twice the AmigoBot's ROTACC), toward zero at least at `rot_decel` (its ROTDECEL,
+    which the full bound's braking assumes too), never beyond omega_max. So its
+    counter-clockwise part ω⁺ = max(ω, 0) moves toward max(ω_c, 0) ≤ c(t), rising at most at
+    rot_accel and, above it, falling at least at rot_decel; hence ω⁺(t) ≤ u(t), the envelope
+    that starts at omega_max (true of any robot) at
+    s0 = min(capture, max(made_1 + latency, capture − max(v_max/decel, omega_max/rot_decel)))
+    (before (a) covers t it stands at omega_max; any start is sound, an earlier one can only
+    lower it, and from omega_max it falls to the commands in omega_max/rot_decel s, so earlier
+    would buy little for the work) and moves toward c(t), rising at rot_accel, falling at
+    rot_decel: ω⁺ cannot cross u from below while u ≥ c (it only grows while below its
+    command), nor outrun u's rise while u < c. So Δθ = ∫ω dt ≤ ∫ω⁺ dt ≤ ∫_capture^now u dt =
+    ccw: c is piecewise constant between the windows' ends, and u is integrated exactly on each
+    piece (a ramp, then holding c). No rule here assumes how fast the robot speeds up, only at
+    most how fast: a robot that lags its commands (or is blocked) is inside the bounds.
+    Assumed, as held_travel and the full bound assume them: the neighbour's bridge runs these
+    rules and records every command it sends; a bridge whose records stop leaves (c) from its
+    newest record on."""
+    span = now - capture
+    n = len(trail)
+    if n == 0 or span <= 0.0:
+        span = max(0.0, span)
+        return CommandedReach(v_max * span, v_max * span, v_max * span, omega_max * span, omega_max * span)
+    first = trail[0][0] + latency          # from here the robot acts on the trail's commands
+    after = trail[-1][0] - floor           # from here a command made after the newest may act
+    stale = capture + pose_timeout + latency   # from here an unknown command is a stop
+    start = min(capture, max(first, capture - max(v_max / decel, omega_max / rot_decel)))
+    lo = n - 1                            # the first record whose window reaches past start
+    while lo > 0 and trail[lo][0] + latency > start:
+        lo -= 1
+    cuts = {start, capture, now, first, after, stale}
+    for i in range(lo, n):
+        made = trail[i][0]
+        cuts.add(made - floor)
+        if i > lo:
+            cuts.add(made + latency)      # record i-1's window ends
+    ts = sorted(t for t in cuts if start <= t <= now)
+    # envelopes of |v|, v⁺, v⁻, ω⁺, ω⁻ and their integrals since the capture
+    u_a, u_f, u_b, u_l, u_r = v_max, v_max, v_max, omega_max, omega_max
+    dist = fwd = back = ccw = cw = 0.0
+    for a, b in zip(ts, ts[1:]):
+        m = 0.5 * (a + b)
+        if m < first or (after <= m < stale):
+            cf = cb = v_max
+            cl = cr = omega_max
+        else:
+            while lo < n - 1 and trail[lo + 1][0] + latency <= m:   # record lo's window ended
+                lo += 1
+            cf = cb = cl = cr = 0.0
+            i = lo
+            while i < n and trail[i][0] - floor <= m:
+                _, v, w = trail[i]
+                if v > cf:
+                    cf = v
+                elif -v > cb:
+                    cb = -v
+                if w > cl:
+                    cl = w
+                elif -w > cr:
+                    cr = -w
+                i += 1
+        h = b - a
+        u_a, da = _follow(u_a, max(cf, cb), accel, decel, h)
+        u_f, df = _follow(u_f, cf, accel, decel, h)
+        u_b, db = _follow(u_b, cb, accel, decel, h)
+        u_l, dl = _follow(u_l, cl, rot_accel, rot_decel, h)
+        u_r, dr = _follow(u_r, cr, rot_accel, rot_decel, h)
+        if a >= capture:
+            dist += da
+            fwd += df
+            back += db
+            ccw += dl
+            cw += dr
+    return CommandedReach(dist, fwd, back, ccw, cw)
+
+
 class HeldClocks:
     """Since when each robot has been held, from the commands its bridge publishes
     (robot/<id>/cmd, WheelCommand): held while a command's reason wants motion (HELD_REASONS)
@@ -707,7 +844,8 @@ class HeldClocks:
     whatever its reason, SENT_REASONS) without a gap, for held_travel: each record's `seq` the next of the one before (a record lost on the bus, or a
     bridge that restarted, breaks the run), none more than HELD_RECORD_GAP s after the one
     before by receipt, and when the newest was made (`made`: its origin by the caller's clock,
-    common/trust/clock.py; default its receipt)."""
+    common/trust/clock.py; default its receipt). And (trail) the newest records of its gapless
+    run of sent commands, moving or not, for commanded_reach."""
 
     def __init__(self) -> None:
         self.since: dict[str, float] = {}     # robot -> when its current run of held commands began
@@ -717,6 +855,8 @@ class HeldClocks:
         self.seq: dict[str, int | None] = {}  # robot -> its newest record's seq (any record)
         self.received: dict[str, float] = {}  # robot -> receipt of its newest record (any)
         self.peak: dict[str, tuple[float, float]] = {}  # robot -> largest |v| m/s, |ω| rad/s of that run
+        # robot -> its newest records of a gapless run of sent ones (made s, v, ω), for commanded_reach
+        self.trails: dict[str, collections.deque[tuple[float, float, float]]] = {}
 
     def on_command(self, robot: str, now: float, v: float, omega: float, reason: str, *,
                    seq: int | None = None, made: float | None = None) -> None:
@@ -748,6 +888,25 @@ class HeldClocks:
             self.steady_since[robot] = now
         else:                                       # moving, or not known to follow the one before
             self.steady_since.pop(robot, None)
+        # the trail (commanded_reach): every sent record of the run, moving or not. Its `made`
+        # never before the one before: the records were made in order, so that only moves a
+        # record's known bounds (made − floor, made) to ones that still hold
+        trail = self.trails.get(robot)
+        if reason in SENT_REASONS and seq is not None and gapless and trail is not None:
+            trail.append((max(at, trail[-1][0]), v, omega))
+        elif reason in SENT_REASONS and seq is not None:
+            self.trails[robot] = collections.deque([(at, v, omega)], maxlen=TRAIL)
+        else:                                       # not sent, or not known to follow: nothing known
+            self.trails.pop(robot, None)
+
+    def trail(self, robot: str) -> Sequence[tuple[float, float, float]]:
+        """The robot's newest records of a gapless run of sent commands, oldest first, each (made
+        s by the caller's clock, v m/s, ω rad/s), for commanded_reach; empty when none is
+        known. A stream that stopped needs no check here: commanded_reach takes anything as
+        possible from the newest record on. A copy (one C call: whole, though another thread
+        appends to the run)."""
+        trail = self.trails.get(robot)
+        return () if trail is None else tuple(trail)
 
     def held_for(self, robot: str, now: float) -> float:
         """s the robot has been held until now; 0 when it is not (or its commands stopped coming)."""
