@@ -17,7 +17,7 @@ from common.coverage.region import make_region
 from common.guard import RECORD_FLOOR, CollisionGuard, GuardLimits, HeldClocks, Neighbour
 from services.lab.labfile import EXPERIMENT_REGION_VERTICES
 from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error
-from services.robot_bridge.guard import ROT_DECEL, STILL_FOR, known_travel, neighbour_travel
+from services.robot_bridge.guard import ROT_DECEL, STILL_FOR, known_travel, neighbour_travel, place_neighbour
 from tests.guard_sim import measured_motion
 
 REGION = make_region(EXPERIMENT_REGION_VERTICES)
@@ -86,10 +86,11 @@ def cross(delay: float, seconds: float, neighbour_v_max: float = V_MAX, starts: 
             if j != r:
                 stamp, p, speed, omega = measured_motion(history[j], now - delay, V_MAX, OMEGA_MAX)
                 steady = records.steady(j, now) if jammed else None
-                travel = known_travel(now - stamp, speed, neighbour_v_max, POSE_TIMEOUT, DECEL, omega=omega, steady=steady,
-                                      jammed=jammed, reach=AMIGO.reach, omega_max=math.radians(100),
-                                      rot_decel=ROT_DECEL, floor=RECORD_FLOOR)
-                neighbours.append(Neighbour(j, AMIGO, p, UNCERTAINTY + travel, speed))
+                travel, ahead, turn = known_travel(now - stamp, speed, neighbour_v_max, POSE_TIMEOUT, DECEL,
+                                                   omega=omega, steady=steady, jammed=jammed, reach=AMIGO.reach,
+                                                   omega_max=OMEGA_MAX, rot_decel=ROT_DECEL, floor=RECORD_FLOOR,
+                                                   trail=records.trail(j) if held_reach else (), now=now)
+                neighbours.append(Neighbour(j, AMIGO, place_neighbour(p, ahead, turn), UNCERTAINTY + travel, speed))
         if make_way and (parked or guards[r].away_for(targets[r])):
             res = guards[r].make_way(now, poses[r], UNCERTAINTY, targets[r], neighbours, holds.all_held(now))
             if res is not None:
@@ -450,11 +451,12 @@ def test_held_clocks_know_a_still_stream_only_while_it_is_gapless_and_fresh():
     assert c.steady("r3", 0.0) is None
 
 
-def test_the_bridge_bounds_a_neighbour_its_records_say_stands_only_in_a_jam(monkeypatch):
+def test_the_bridge_bounds_a_neighbour_its_records_say_stands_by_those_records(monkeypatch):
     """BridgeGuard.neighbours: a neighbour at rest whose bridge's records have stood for
-    STILL_FOR s, gapless, is inflated by held_travel when this robot has stood STILL_FOR s
-    too; with a record lost, once its records stop, or when this robot is not in a jam, by the
-    full worst case (0.157 m at 0.5 s here, as before)."""
+    STILL_FOR s, gapless, is inflated by what those records bound (commanded_reach, in or out of
+    a jam), and by held_travel too when this robot has stood STILL_FOR s; with a record lost or
+    once its records stop, by the full worst case (0.157 m at 0.5 s here without the turn, as
+    before)."""
     import time
 
     from common.files.lab import parse_lab
@@ -481,7 +483,14 @@ def test_the_bridge_bounds_a_neighbour_its_records_say_stands_only_in_a_jam(monk
     full = 0.032 + neighbour_travel(0.5, 0.0, V_MAX, POSE_TIMEOUT, DECEL, omega=0.0, omega_max=OMEGA_MAX,
                                     reach=AMIGO.reach, rot_decel=ROT_DECEL)
     (nb,) = guard.neighbours(now)
-    assert nb.inflation == pytest.approx(full)            # r1 itself not in a jam
+    # r1 itself not in a jam: the records' bound (commanded_reach), 20 ms of anything since the
+    # newest record (its floor and age) after 9 s of zero commands
+    travel, ahead, turn = known_travel(0.5, 0.0, V_MAX, POSE_TIMEOUT, DECEL, omega=0.0, steady=None, jammed=False,
+                                       reach=AMIGO.reach, omega_max=OMEGA_MAX, rot_decel=ROT_DECEL,
+                                       floor=RECORD_FLOOR, trail=guard.holds.trail("r4"), now=now / 1e9)
+    assert nb.inflation == pytest.approx(0.032 + travel)
+    assert nb.pose == pytest.approx((0.3 + ahead, 0.0, turn), abs=1e-12)
+    assert 0.032 < nb.inflation < 0.032 + 0.003 < full, (nb.inflation, full)
     guard.own_still_since = now / 1e9 - STILL_FOR - 0.1   # r1 has stood that long
     (nb,) = guard.neighbours(now)
     assert 0.032 < nb.inflation < 0.032 + 0.03 < full, (nb.inflation, full)
@@ -540,6 +549,59 @@ def test_a_neighbour_turning_in_place_swings_its_corners_inside_the_new_bound_an
     assert max(math.dist(a, b) for a, b in zip(AMIGO.corners(nb.pose), now_corners)) <= new + 1e-9
 
 
+def test_a_neighbour_whose_records_say_it_turns_is_placed_round_that_turn_and_its_corners_covered(monkeypatch):
+    """BridgeGuard.neighbours: r2 turning in place at omega_max as above, and now its bridge's
+    records (robot/r2/cmd, every 1/30 s for 4 s, gapless) say so, the newest made 10 ms before now; its
+    newest pose 0.3 s old. The full bound (its measured rate up to omega_max) swings its
+    corners by the chord of 30°; its records place it halfway round the turn they allow and
+    bound it by the chord of half of it, so its true corners (it kept turning) are within the
+    smaller inflation of where the guard places it."""
+    import time
+
+    from common.files.lab import parse_lab
+    from common.wire.messages import RobotPose, WheelCommand
+    from services.robot_bridge import guard as bridge_guard
+    from services.robot_bridge.guard import BridgeGuard
+
+    lab = parse_lab({"region": {"vertices": EXPERIMENT_REGION_VERTICES},
+                     "robots": [{"id": "r1", "marker": 1}, {"id": "r2", "marker": 2}]})
+    guard = BridgeGuard(lab, "r1")
+    w, dt = lab.bridge.omega_max, 1 / 30
+    t0 = time.time_ns()
+    clock = [t0]
+    monkeypatch.setattr(bridge_guard, "wall_clock_ns", lambda: clock[0])
+    theta = lambda t: 3.0 + w * t   # noqa: E731 -- s since t0 -> heading (through ±π)
+    for k in range(120):        # 4 s of records and poses (its speed bound falls from v_max at 0.5 m/s² in 2 s)
+        clock[0] = t0 + round(k * dt * 1e9)
+        guard.on_command(WheelCommand(stamp=clock[0], robot="r2", v=0.0, omega=w, left=0.0, right=0.0,
+                                      reason="turn", seq=k + 1))
+        guard.on_pose(RobotPose(stamp=clock[0], seq=k, robot="r2", x=0.3, y=0.2,
+                                theta=math.remainder(theta(k * dt), math.tau), uncertainty=0.0, marker=2))
+    newest_record = clock[0]
+    now = newest_record + 10_000_000
+    age = 0.3
+    capture = now - round(age * 1e9)
+    for h in guard.history["r2"]:                         # the poses after the capture never came
+        assert h.stamp <= newest_record
+    guard.history["r2"].clear(), guard.stamps["r2"].clear()
+    for k in (-6, 0):                                      # its newest pose 0.3 s old, 0.2 s of them
+        stamp = capture + round(k * dt * 1e9)
+        guard.on_pose(RobotPose(stamp=stamp, seq=100 + k, robot="r2", x=0.3, y=0.2,
+                                theta=math.remainder(theta((stamp - t0) / 1e9), math.tau), uncertainty=0.0,
+                                marker=2))
+    (nb,) = guard.neighbours(now)
+    full = neighbour_travel(age, nb.speed, guard.neighbour_v_max, POSE_TIMEOUT, DECEL, omega=w, omega_max=w,
+                            reach=AMIGO.reach, rot_decel=ROT_DECEL)
+    unc = lab.robot("r2").uncertainty
+    at_capture = theta((capture - t0) / 1e9)
+    assert nb.pose[2] == pytest.approx(math.remainder(at_capture, math.tau) + 0.5 * w * age, abs=0.01)
+    print(f"\nturning at omega_max with its records, pose {age} s old: bound {(nb.inflation - unc) * 100:.1f} cm "
+          f"placed {math.degrees(nb.pose[2] - math.remainder(at_capture, math.tau)):.0f}° round, full {full * 100:.1f} cm")
+    assert nb.inflation - unc < 0.6 * full, (nb.inflation - unc, full)
+    true_corners = AMIGO.corners((0.3, 0.2, at_capture + w * age))   # it kept turning
+    assert max(math.dist(a, b) for a, b in zip(AMIGO.corners(nb.pose), true_corners)) <= nb.inflation - unc
+
+
 def test_the_full_bound_covers_every_corner_of_a_neighbour_that_drives_and_turns_within_its_limits():
     """neighbour_travel's derivation checked by integration: a neighbour whose speed and turn rate
     start at the measured ones and change at most at NEIGHBOUR_ACCEL / NEIGHBOUR_ROT_ACCEL (at
@@ -583,3 +645,122 @@ def test_the_full_bound_covers_every_corner_of_a_neighbour_that_drives_and_turns
             assert turned == pytest.approx(neighbour_turn(age, omega, OMEGA_MAX, POSE_TIMEOUT, ROT_DECEL), abs=1e-3)
             checked += 1
     assert checked == 50
+
+
+def _toward(x: float, c: float, up: float, down: float, h: float) -> float:
+    """A robot's speed or turn rate `x` one step of `h` s toward its command `c`: away from zero
+    at rate `up`, toward zero at rate `down` (through zero it stops there for the step)."""
+    if x * c < 0.0:                                   # the other way: first down to zero
+        return math.copysign(max(0.0, abs(x) - down * h), x)
+    if abs(c) > abs(x):
+        return math.copysign(min(abs(c), abs(x) + up * h), c)
+    return math.copysign(max(abs(c), abs(x) - down * h), x) if x else 0.0
+
+
+def test_the_records_bound_covers_every_corner_of_a_neighbour_driven_by_random_commands():
+    """commanded_reach and known_travel's placements checked by integration: a neighbour's bridge
+    sends random commands (every 20-100 ms, |v| ≤ CAP, |ω| ≤ omega_max; some runs all one way,
+    some holding a command for long), each reaching the robot 0-0.1 s after it was made (in
+    order, the serial link's), the robot speeding up toward each at a random rate up to the
+    AmigoBot's limits (NEIGHBOUR_ACCEL, NEIGHBOUR_ROT_ACCEL) and slowing at DECEL / ROT_DECEL
+    or faster; its records known to the guard from a random one on (a gap before it), made
+    0-RECORD_FLOOR s before their origin, up to the newest delivered by `now`; the commands
+    after that stop once the pose is stale (the stale-pose rule). The robot point drives at
+    most `distance`, its heading turns within [−cw, ccw], and every corner is within
+    known_travel's bound of where it places the body. And the bound is a gain: on average
+    under half the full bound's where the commands are held a while, and exact for a robot
+    long turning at a steady command."""
+    import random
+
+    from common.guard import commanded_reach
+    from services.robot_bridge.guard import NEIGHBOUR_ACCEL, NEIGHBOUR_ROT_ACCEL
+
+    rnd = random.Random(5)
+    latency, dt = 0.1, 1e-3
+    ratios = []
+    for n in range(150):
+        style = n % 3          # 0: anything, 1: turning one way, 2: commands held 0.5-1 s
+        made, arrive, cmds, t = [], [], [], 0.0
+        while t < 2.5:
+            t += rnd.uniform(0.02, 0.1)
+            if style == 2 and cmds and rnd.random() < 0.9:
+                c = cmds[-1]
+            else:
+                w = rnd.uniform(0.0 if style == 1 else -OMEGA_MAX, OMEGA_MAX)
+                c = (rnd.uniform(-CAP, CAP), w)
+            made.append(t)
+            arrive.append(max(arrive[-1] if arrive else 0.0, t + rnd.uniform(0.0, latency)))
+            cmds.append(c)
+        capture = rnd.uniform(1.0, 1.6)
+        age = rnd.uniform(0.0, 0.9)
+        now = capture + age
+        known = max(i for i in range(len(made)) if made[i] + rnd.uniform(0.0, 0.02) <= now or made[i] < 0.5)
+        first = rnd.randrange(0, known + 1)
+        cmds = [(0.0, 0.0) if i > known and made[i] >= capture + POSE_TIMEOUT else c for i, c in enumerate(cmds)]
+        trail, last = [], -math.inf
+        for i in range(first, known + 1):
+            last = max(last, made[i] + rnd.uniform(0.0, RECORD_FLOOR))   # its origin, monotone as HeldClocks keeps it
+            trail.append((last, *cmds[i]))
+        up_v, up_w = rnd.uniform(0.2, 1.0) * NEIGHBOUR_ACCEL, rnd.uniform(0.2, 1.0) * NEIGHBOUR_ROT_ACCEL
+        down_v, down_w = rnd.uniform(1.0, 2.0) * DECEL, rnd.uniform(1.0, 2.0) * ROT_DECEL
+        # before the first command arrives it acts on one unknown (and its state is any)
+        pose, v, w = [0.0, 0.0, rnd.uniform(-math.pi, math.pi)], rnd.uniform(-CAP, CAP), rnd.uniform(-OMEGA_MAX, OMEGA_MAX)
+        before = (rnd.uniform(-CAP, CAP), rnd.uniform(-OMEGA_MAX, OMEGA_MAX))
+        k, t, at_capture, path = -1, 0.0, None, 0.0
+        while t < now - 1e-12:
+            if at_capture is None and t >= capture - 1e-12:
+                at_capture = (tuple(pose), path)
+            h = min(dt, now - t, capture - t) if t < capture - 1e-12 else min(dt, now - t)
+            while k + 1 < len(arrive) and arrive[k + 1] <= t:
+                k += 1
+            cv, cw_ = cmds[k] if k >= 0 else before
+            v2, w2 = _toward(v, cv, up_v, down_v, h), _toward(w, cw_, up_w, down_w, h)
+            vm, wm = 0.5 * (v + v2), 0.5 * (w + w2)
+            pose[0] += vm * math.cos(pose[2] + 0.5 * wm * h) * h
+            pose[1] += vm * math.sin(pose[2] + 0.5 * wm * h) * h
+            pose[2] += wm * h
+            path += abs(vm) * h
+            v, w, t = v2, w2, t + h
+        if at_capture is None:
+            at_capture = (tuple(pose), path)
+        p0, path0 = at_capture
+        r = commanded_reach(now, capture, trail, v_max=CAP, omega_max=OMEGA_MAX, accel=NEIGHBOUR_ACCEL,
+                            rot_accel=NEIGHBOUR_ROT_ACCEL, decel=DECEL, rot_decel=ROT_DECEL,
+                            pose_timeout=POSE_TIMEOUT, floor=RECORD_FLOOR, latency=latency)
+        eps = 1e-6   # the integration's error
+        turned = pose[2] - p0[2]
+        assert path - path0 <= r.distance + eps, (n, path - path0, r)
+        assert -r.cw - eps <= turned <= r.ccw + eps, (n, turned, r)
+        travel, ahead, turn = known_travel(age, CAP, CAP, POSE_TIMEOUT, DECEL, omega=OMEGA_MAX, steady=None,
+                                           jammed=False, reach=AMIGO.reach, omega_max=OMEGA_MAX,
+                                           rot_decel=ROT_DECEL, floor=RECORD_FLOOR, latency=latency,
+                                           trail=trail, now=now)
+        placed = AMIGO.corners(place_neighbour(p0, ahead, turn))
+        moved = max(math.dist(a, b) for a, b in zip(placed, AMIGO.corners(pose)))
+        assert moved <= travel + eps, (n, moved, travel, ahead, turn)
+        full = neighbour_travel(age, CAP, CAP, POSE_TIMEOUT, DECEL, omega=OMEGA_MAX, omega_max=OMEGA_MAX,
+                                reach=AMIGO.reach, rot_decel=ROT_DECEL)
+        assert travel <= full + 1e-12
+        if age > 0.1 and style == 2 and first <= known - 10:   # held commands, records well before the pose
+            ratios.append(travel / full)
+    print(f"\nheld commands, the records' bound over the full one: mean {sum(ratios) / len(ratios):.2f} "
+          f"over {len(ratios)}, max {max(ratios):.2f}")
+    assert len(ratios) > 20 and sum(ratios) / len(ratios) < 0.5, ratios
+    # long turning at a steady 60 °/s, records at 30 Hz up to now: ccw is that turn but for the
+    # newest record's floor (10 ms in which a newer command may have started: a ramp either way);
+    # a robot may lag its command (nothing bounds how slowly it speeds up), so the body is
+    # placed halfway round that turn, bounded by the chord of half of it
+    w = math.radians(60)
+    trail = [(k / 30, 0.0, w) for k in range(60)]
+    now = 59 / 30
+    r = commanded_reach(now, now - 0.3, trail, v_max=CAP, omega_max=OMEGA_MAX, accel=NEIGHBOUR_ACCEL,
+                        rot_accel=NEIGHBOUR_ROT_ACCEL, decel=DECEL, rot_decel=ROT_DECEL, pose_timeout=POSE_TIMEOUT,
+                        floor=RECORD_FLOOR, latency=latency)
+    ramp = 0.5 * NEIGHBOUR_ROT_ACCEL * RECORD_FLOOR ** 2
+    assert r.ccw == pytest.approx(w * 0.3 + ramp, abs=1e-9), r
+    assert r.cw == pytest.approx(ramp, abs=1e-9), r
+    travel, ahead, turn = known_travel(0.3, 0.0, CAP, POSE_TIMEOUT, DECEL, omega=w, steady=None, jammed=False,
+                                       reach=AMIGO.reach, omega_max=OMEGA_MAX, rot_decel=ROT_DECEL,
+                                       floor=RECORD_FLOOR, latency=latency, trail=trail, now=now)
+    assert turn == pytest.approx(0.5 * w * 0.3) and travel < 0.3 * neighbour_travel(
+        0.3, 0.0, CAP, POSE_TIMEOUT, DECEL, omega=w, omega_max=OMEGA_MAX, reach=AMIGO.reach, rot_decel=ROT_DECEL)

@@ -19,11 +19,12 @@ from __future__ import annotations
 import bisect
 import collections
 import math
+from collections.abc import Sequence
 from dataclasses import replace
 
 from common.bodies import Body
 from common.guard import (HELD_OMEGA, HELD_V, PINNED_AFTER, RECORD_FLOOR, CollisionGuard, GuardLimits, HeldClocks,
-                          Neighbour, held_travel)
+                          Neighbour, commanded_reach, held_travel)
 from common.trust.clock import StampChannel, check_stamp
 from common.files.lab import LabConfig, stop_margin
 from common.wire.messages import RobotPose, WheelCommand, now_ns as wall_clock_ns
@@ -80,14 +81,26 @@ def neighbour_travel(age: float, speed: float, v_max: float, pose_timeout: float
     measured turn rate, rad/s). Summed (triangle inequality): translation + the chord of the
     turn (at most 2·reach, half a turn). Assumed as for the translation: its bridge applies the
     stale-pose rule at pose_timeout (the robot's own latency is in neither term)."""
+    return (neighbour_drive(age, speed, v_max, pose_timeout, decel)
+            + swing(reach, neighbour_turn(age, omega, omega_max, pose_timeout, rot_decel)))
+
+
+def neighbour_drive(age: float, speed: float, v_max: float, pose_timeout: float, decel: float) -> float:
+    """neighbour_travel's translation (m): from `speed` (m/s, measured) up at NEIGHBOUR_ACCEL to
+    v_max until pose_timeout, then braking at `decel` m/s²."""
     moving = min(age, pose_timeout)
     v_end = min(v_max, speed + NEIGHBOUR_ACCEL * moving)
     travel = min(v_max * moving, speed * moving + 0.5 * NEIGHBOUR_ACCEL * moving * moving)
     if age > pose_timeout:
         braking = age - pose_timeout
         travel += min(v_end * v_end / (2.0 * decel), v_end * braking)
-    angle = min(math.pi, neighbour_turn(age, omega, omega_max, pose_timeout, rot_decel))
-    return travel + 2.0 * reach * math.sin(0.5 * angle)
+    return travel
+
+
+def swing(reach: float, angle: float) -> float:
+    """m: how far a turn by `angle` rad moves a body point `reach` m from the robot point (the
+    chord 2·reach·sin(angle/2), at most 2·reach: half a turn)."""
+    return 2.0 * reach * math.sin(0.5 * min(math.pi, angle))
 
 
 # s a neighbour's records must have said it stands, and this robot must have stood (or be making
@@ -102,24 +115,68 @@ STILL_FOR = 6.0
 
 def known_travel(age: float, speed: float, v_max: float, pose_timeout: float, decel: float, *,
                  omega: float, steady: tuple[float, float, float, float] | None, jammed: bool, reach: float,
-                 omega_max: float, rot_decel: float, floor: float, latency: float = 0.1) -> float:
-    """neighbour_travel (m; `omega` its measured turn rate, rad/s), or common.guard.held_travel's tighter bound where the neighbour's
-    bridge is known to hold it still: `steady` = HeldClocks.steady (s its gapless run of still
-    records has lasted, s since the newest was made, the run's largest |v| m/s and |ω| rad/s;
-    None: not known, the full worst case), `reach` its body's (m), omega_max (rad/s) and
-    rot_decel (rad/s²) its turn's limits, floor (s) the fastest delivery a record's origin may
-    hide (common.guard.RECORD_FLOOR), latency (s) the serial delay and the robot's cycle.
-    Only in a jam: this robot `jammed` (CollisionGuard.jammed) and the neighbour still for
-    STILL_FOR s; elsewhere the full bound, as before. The smaller of two bounds that each hold
-    is one that holds."""
-    full = neighbour_travel(age, speed, v_max, pose_timeout, decel, omega=omega, omega_max=omega_max, reach=reach,
-                            rot_decel=rot_decel)
+                 omega_max: float, rot_decel: float, floor: float, latency: float = 0.1,
+                 trail: Sequence[tuple[float, float, float]] = (), now: float = 0.0) -> tuple[float, float, float]:
+    """(m, m, rad): how far any point of a neighbour's body can be from where it is placed, `age` s
+    after its pose's capture, by what is known of it, and that placement: `ahead` m along, and
+    `turn` rad (counter-clockwise) beyond, the pose's heading θ (place_neighbour); (travel, 0, 0)
+    is at the pose.
+
+    neighbour_travel's drive and turn (`omega` its measured turn rate, rad/s), each the smaller
+    of itself and what the neighbour's bridge's records bound (common.guard.commanded_reach:
+    `trail` = HeldClocks.trail, its gapless run of sent commands, `now` s by the clock of the
+    trail's `made`; empty: nothing known): path length d, at most F forward and B back, the
+    turn Δθ ∈ [−cw, ccw]; the smaller of two bounds that each hold is one that holds. With
+    ch(x) = 2·sin(min(π, x)/2) (the chord per unit radius), a body point b (|b| ≤ reach, body
+    frame) is at q + R(θ)·b; where it is placed, the largest distance:
+    - at the pose: |Δq| + |R(θ + Δθ)·b − R(θ)·b| ≤ d + reach·ch(|Δθ|), |Δθ| ≤ min(full,
+      max(ccw, cw));
+    - turned to φ = θ + (ccw − cw)/2, the middle of the turns the records allow (every heading
+      since the capture within ±h of it, h = (ccw + cw)/2): d + reach·ch(h);
+    - and moved on to q + a·e_φ, a = (F − B)/2: Δq − a·e_φ = ∫v·(e_θ(t) − e_φ)dt + (∫v dt − a)·e_φ,
+      |e_θ(t) − e_φ| ≤ ch(h) and ∫v dt ∈ [−B, F], so (F + B)/2 + (d + reach)·ch(h).
+    The smallest is taken: a neighbour driving and turning as commanded is placed about where it
+    is, bounded by how much its commands leave open, not by the whole of its motion. Then, where
+    the neighbour's bridge is known to hold it still, common.guard.held_travel's bound (at the
+    pose) if tighter: `steady` = HeldClocks.steady (s its gapless run of still records has
+    lasted, s since the newest was made, the run's largest |v| m/s and |ω| rad/s; None: not
+    known), only in a jam (this robot `jammed`, CollisionGuard.jammed, and the neighbour still
+    for STILL_FOR s). `reach` its body's (m), omega_max (rad/s) and rot_decel (rad/s²) its
+    turn's limits, floor (s) the fastest delivery a record's origin may hide
+    (common.guard.RECORD_FLOOR), latency (s) the serial delay and the robot's cycle."""
+    drive = neighbour_drive(age, speed, v_max, pose_timeout, decel)
+    angle = neighbour_turn(age, omega, omega_max, pose_timeout, rot_decel)
+    ahead = turn = 0.0
+    if trail:
+        r = commanded_reach(now, now - age, trail, v_max=v_max, omega_max=omega_max, accel=NEIGHBOUR_ACCEL,
+                            rot_accel=NEIGHBOUR_ROT_ACCEL, decel=decel, rot_decel=rot_decel,
+                            pose_timeout=pose_timeout, floor=floor, latency=latency)
+        drive = min(drive, r.distance, r.forward + r.back)
+        full = drive + swing(reach, min(angle, max(r.ccw, r.cw)))
+        half = 0.5 * (r.ccw + r.cw)
+        turned = drive + swing(reach, half)
+        moved = 0.5 * (r.forward + r.back) + swing(drive + reach, half)
+        if moved < full and moved <= turned:
+            full, ahead, turn = moved, 0.5 * (r.forward - r.back), 0.5 * (r.ccw - r.cw)
+        elif turned < full:
+            full, turn = turned, 0.5 * (r.ccw - r.cw)
+    else:
+        full = drive + swing(reach, angle)
     if steady is None or not jammed or steady[0] < STILL_FOR:
-        return full
+        return full, ahead, turn
     held = held_travel(age, steady[0], steady[1], reach, v_max=v_max, accel=NEIGHBOUR_ACCEL,
                        rot_accel=NEIGHBOUR_ROT_ACCEL, settle=latency + v_max / decel + omega_max / rot_decel,
                        floor=floor, v_held=steady[2], omega_held=steady[3])
-    return full if held is None else min(full, held)
+    return (held, 0.0, 0.0) if held is not None and held < full else (full, ahead, turn)
+
+
+def place_neighbour(pose: tuple[float, float, float], ahead: float, turn: float) -> tuple[float, float, float]:
+    """The pose (x m, y m, θ rad; floor frame) turned by `turn` rad and moved `ahead` m along the
+    new heading: where known_travel places a neighbour's body."""
+    if not ahead and not turn:
+        return pose
+    heading = pose[2] + turn
+    return (pose[0] + ahead * math.cos(heading), pose[1] + ahead * math.sin(heading), heading)
 
 
 def neighbour_v_max(lab: LabConfig) -> float:
@@ -256,11 +313,11 @@ class BridgeGuard:
             stamp, body, pose, unc, speed, omega = newest[rid]
             age = max(0.0, (now_ns - stamp - offset_ns) / 1e9)
             steady = holds.steady(rid, now_s) if jammed else None
-            travel = (neighbour_travel(age, speed, v_max, timeout, decel, omega=omega, omega_max=w_max,
-                                       reach=body.reach, rot_decel=rot_decel) if steady is None else
-                      known_travel(age, speed, v_max, timeout, decel, omega=omega, steady=steady, jammed=jammed,
-                                   reach=body.reach, omega_max=w_max, rot_decel=rot_decel, floor=RECORD_FLOOR))
-            out.append(Neighbour(rid, body, pose, unc + travel, speed))
+            travel, ahead, turn = known_travel(age, speed, v_max, timeout, decel, omega=omega, steady=steady,
+                                               jammed=jammed, reach=body.reach, omega_max=w_max, rot_decel=rot_decel,
+                                               floor=RECORD_FLOOR, trail=holds.trail(rid), now=now_s)
+            # placed where its commands leave it (known_travel): the bound is about that pose
+            out.append(Neighbour(rid, body, place_neighbour(pose, ahead, turn), unc + travel, speed))
         return out
 
     def apply(self, decision: DriveDecision, controller: BridgeController, now_ns: int,
