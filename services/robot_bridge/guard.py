@@ -8,9 +8,11 @@ fastest its bridge drives it (neighbour_v_max), until its own bridge finds that 
 (bridge.pose_timeout, the stale-pose rule) and brakes it at the AmigoBot's deceleration; and
 its corners by how far it can have turned, from its turn rate over those poses, speeding up
 at NEIGHBOUR_ROT_ACCEL up to bridge.omega_max, braking at the AmigoBot's ROTDECEL after
-pose_timeout (neighbour_travel, neighbour_turn). A neighbour whose bridge's records (robot/*/cmd) say it has stood for
-STILL_FOR s, while this robot is in a jam, is bounded tighter by what those records rule out
-(known_travel, common.guard.held_travel). A robot of the lab never seen at all could
+pose_timeout (neighbour_travel, neighbour_turn). Where a neighbour's bridge's records
+(robot/*/cmd) since before its pose are known without a gap, its drive and turn are bounded
+tighter by the commands they say it was sent (common.guard.commanded_reach), and its body is
+placed where they leave it (known_travel, place_neighbour); one whose records say it has stood
+for STILL_FOR s, while this robot is in a jam, by common.guard.held_travel too. A robot of the lab never seen at all could
 be anywhere: the guard then lets nothing drive ("collision_guard").
 Times are wall-clock ns, as the message stamps.
 """
