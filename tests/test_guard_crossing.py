@@ -48,8 +48,12 @@ def cross(delay: float, seconds: float, neighbour_v_max: float = V_MAX, starts: 
     that rule. held_reach: a robot in a jam (CollisionGuard.jammed) bounds a neighbour whose
     records (HeldClocks.steady: one per period, each the next of its sequence, made as it is
     sent and delivered at once, so a robot deciding after another in a period has its record
-    of now) say it has stood STILL_FOR s by known_travel, as the bridge does; False: the full
-    worst case for every neighbour, as before that bound."""
+    of now) say it has stood STILL_FOR s by known_travel, as the bridge does, and every robot
+    bounds and places every neighbour by its records (their trail, commanded_reach); False: the
+    full worst case for every neighbour, as before those bounds. The robots here follow their
+    commands at once (no ramp, no delay), faster than the AmigoBot's limits the records' bound
+    assumes: its soundness is checked against robots within them (the random-commands test),
+    the crossing's gaps against these."""
     starts, targets = starts or CROSS, targets or CROSS_TARGETS
     ids = sorted(starts)
     limits = GuardLimits(v_max=CAP, omega_max=math.radians(100), period=PERIOD, decel=DECEL)
