@@ -529,10 +529,11 @@ def test_a_neighbour_turning_in_place_swings_its_corners_inside_the_new_bound_an
     assert w == pytest.approx(OMEGA_MAX)
     t0, dt = time.time_ns(), 1 / 30
     theta = lambda k: 3.0 + w * k * dt   # noqa: E731 -- through ±π: the headings must be unwrapped
-    for k in range(10):
-        guard.on_pose(RobotPose(stamp=t0 + round(k * dt * 1e9), seq=k, robot="r2", x=0.3, y=0.2,
-                                theta=math.remainder(theta(k), math.tau), uncertainty=0.0, marker=2))
-    assert guard.newest["r2"][5] == pytest.approx(w, rel=1e-6)
+    for k in range(10):          # received as captured: each ages from its stamp
+        stamp = t0 + round(k * dt * 1e9)
+        guard.on_pose(RobotPose(stamp=stamp, seq=k, robot="r2", x=0.3, y=0.2,
+                                theta=math.remainder(theta(k), math.tau), uncertainty=0.0, marker=2), receive_ns=stamp)
+    assert guard.newest["r2"][6] == pytest.approx(w, rel=1e-6)
     age = 0.1
     newest = t0 + round(9 * dt * 1e9)
     (nb,) = guard.neighbours(newest + round(age * 1e9))
@@ -588,6 +589,7 @@ def test_a_neighbour_whose_records_say_it_turns_is_placed_round_that_turn_and_it
     for h in guard.history["r2"]:                         # the poses after the capture never came
         assert h.stamp <= newest_record
     guard.history["r2"].clear(), guard.stamps["r2"].clear()
+    del guard.newest["r2"]    # (else the later poses, made after these, stand as its newest)
     for k in (-6, 0):                                      # its newest pose 0.3 s old, 0.2 s of them
         stamp = capture + round(k * dt * 1e9)
         guard.on_pose(RobotPose(stamp=stamp, seq=100 + k, robot="r2", x=0.3, y=0.2,
