@@ -31,6 +31,7 @@ respects the robot's braking distance over one command period, and the swap dead
 """
 from __future__ import annotations
 
+import bisect
 import collections
 import math
 import weakref
@@ -705,22 +706,6 @@ def held_travel(age: float, held: float, record_age: float, reach: float, *, v_m
 TRAIL = 128
 
 
-def _follow(u: float, c: float, rise: float, fall: float, span: float) -> tuple[float, float]:
-    """(rate at the end, its integral) of an envelope at `u` that moves toward `c` for `span` s,
-    rising at `rise` or falling at `fall` (per s) and then holding `c`."""
-    if u < c:
-        t = (c - u) / rise
-        if span <= t:
-            return u + rise * span, (u + 0.5 * rise * span) * span
-        return c, 0.5 * (u + c) * t + c * (span - t)
-    if u > c:
-        t = (u - c) / fall
-        if span <= t:
-            return u - fall * span, (u - 0.5 * fall * span) * span
-        return c, 0.5 * (u + c) * t + c * (span - t)
-    return u, u * span
-
-
 class CommandedReach(NamedTuple):
     """What a neighbour's commands bound of its motion from its pose's capture until now
     (commanded_reach): its robot point drove at most `distance` m (path length), at most
@@ -781,35 +766,41 @@ def commanded_reach(now: float, capture: float, trail: Sequence[tuple[float, flo
     if n == 0 or span <= 0.0:
         span = max(0.0, span)
         return CommandedReach(v_max * span, v_max * span, v_max * span, omega_max * span, omega_max * span)
+    # per piece each envelope moves toward its command: a ramp at its rise or fall, then holding
+    # it. Inlined (this runs per neighbour and command), the same arithmetic as the reference's
+    # _follow per envelope and piece (tests/reach_reference.py; compared exactly in
+    # tests/test_guard_crossing.py)
     first = trail[0][0] + latency          # from here the robot acts on the trail's commands
     after = trail[-1][0] - floor           # from here a command made after the newest may act
     stale = capture + pose_timeout + latency   # from here an unknown command is a stop
     start = min(capture, max(first, capture - max(v_max / decel, omega_max / rot_decel)))
-    lo = n - 1                            # the first record whose window reaches past start
-    while lo > 0 and trail[lo][0] + latency > start:
-        lo -= 1
-    cuts = {start, capture, now, first, after, stale}
-    for i in range(lo, n):
-        made = trail[i][0]
-        cuts.add(made - floor)
-        if i > lo:
-            cuts.add(made + latency)      # record i-1's window ends
+    # the first record whose window reaches past start (made + latency rises along the trail)
+    lo = max(0, bisect.bisect_right(trail, start, key=lambda r: r[0] + latency) - 1)
+    rec = trail[lo:] if lo else trail
+    begins = [r[0] - floor for r in rec]  # when each may act at the earliest
+    ends = [r[0] + latency for r in rec]  # when each has reached the robot (the window before ends)
+    cuts = {start, capture, now, first, after, stale, *begins, *ends[1:]}
     ts = sorted(t for t in cuts if start <= t <= now)
+    last = len(rec) - 1
+    lo = 0
     # envelopes of |v|, v⁺, v⁻, ω⁺, ω⁻ and their integrals since the capture
-    u_a, u_f, u_b, u_l, u_r = v_max, v_max, v_max, omega_max, omega_max
+    u_a = u_f = u_b = v_max
+    u_l = u_r = omega_max
     dist = fwd = back = ccw = cw = 0.0
-    for a, b in zip(ts, ts[1:]):
+    cap = ts.index(capture)   # the pieces before it only move the envelopes: no integrals there
+    a = ts[0]
+    for b in ts[1:cap + 1]:
         m = 0.5 * (a + b)
         if m < first or (after <= m < stale):
             cf = cb = v_max
             cl = cr = omega_max
         else:
-            while lo < n - 1 and trail[lo + 1][0] + latency <= m:   # record lo's window ended
+            while lo < last and ends[lo + 1] <= m:   # record lo's window ended
                 lo += 1
             cf = cb = cl = cr = 0.0
             i = lo
-            while i < n and trail[i][0] - floor <= m:
-                _, v, w = trail[i]
+            while i <= last and begins[i] <= m:
+                _, v, w = rec[i]
                 if v > cf:
                     cf = v
                 elif -v > cb:
@@ -819,18 +810,198 @@ def commanded_reach(now: float, capture: float, trail: Sequence[tuple[float, flo
                 elif -w > cr:
                     cr = -w
                 i += 1
+        ca = cf if cf >= cb else cb
         h = b - a
-        u_a, da = _follow(u_a, max(cf, cb), accel, decel, h)
-        u_f, df = _follow(u_f, cf, accel, decel, h)
-        u_b, db = _follow(u_b, cb, accel, decel, h)
-        u_l, dl = _follow(u_l, cl, rot_accel, rot_decel, h)
-        u_r, dr = _follow(u_r, cr, rot_accel, rot_decel, h)
-        if a >= capture:
-            dist += da
-            fwd += df
-            back += db
-            ccw += dl
-            cw += dr
+        if u_a < ca:
+            t = (ca - u_a) / accel
+            if h <= t:
+                u_a = u_a + accel * h
+            else:
+                u_a = ca
+        elif u_a > ca:
+            t = (u_a - ca) / decel
+            if h <= t:
+                u_a = u_a - decel * h
+            else:
+                u_a = ca
+        else:
+            pass
+        if u_f < cf:
+            t = (cf - u_f) / accel
+            if h <= t:
+                u_f = u_f + accel * h
+            else:
+                u_f = cf
+        elif u_f > cf:
+            t = (u_f - cf) / decel
+            if h <= t:
+                u_f = u_f - decel * h
+            else:
+                u_f = cf
+        else:
+            pass
+        if u_b < cb:
+            t = (cb - u_b) / accel
+            if h <= t:
+                u_b = u_b + accel * h
+            else:
+                u_b = cb
+        elif u_b > cb:
+            t = (u_b - cb) / decel
+            if h <= t:
+                u_b = u_b - decel * h
+            else:
+                u_b = cb
+        else:
+            pass
+        if u_l < cl:
+            t = (cl - u_l) / rot_accel
+            if h <= t:
+                u_l = u_l + rot_accel * h
+            else:
+                u_l = cl
+        elif u_l > cl:
+            t = (u_l - cl) / rot_decel
+            if h <= t:
+                u_l = u_l - rot_decel * h
+            else:
+                u_l = cl
+        else:
+            pass
+        if u_r < cr:
+            t = (cr - u_r) / rot_accel
+            if h <= t:
+                u_r = u_r + rot_accel * h
+            else:
+                u_r = cr
+        elif u_r > cr:
+            t = (u_r - cr) / rot_decel
+            if h <= t:
+                u_r = u_r - rot_decel * h
+            else:
+                u_r = cr
+        else:
+            pass
+        a = b
+    for b in ts[cap + 1:]:
+        m = 0.5 * (a + b)
+        if m < first or (after <= m < stale):
+            cf = cb = v_max
+            cl = cr = omega_max
+        else:
+            while lo < last and ends[lo + 1] <= m:   # record lo's window ended
+                lo += 1
+            cf = cb = cl = cr = 0.0
+            i = lo
+            while i <= last and begins[i] <= m:
+                _, v, w = rec[i]
+                if v > cf:
+                    cf = v
+                elif -v > cb:
+                    cb = -v
+                if w > cl:
+                    cl = w
+                elif -w > cr:
+                    cr = -w
+                i += 1
+        ca = cf if cf >= cb else cb
+        h = b - a
+        if u_a < ca:
+            t = (ca - u_a) / accel
+            if h <= t:
+                da = (u_a + 0.5 * accel * h) * h
+                u_a = u_a + accel * h
+            else:
+                da = 0.5 * (u_a + ca) * t + ca * (h - t)
+                u_a = ca
+        elif u_a > ca:
+            t = (u_a - ca) / decel
+            if h <= t:
+                da = (u_a - 0.5 * decel * h) * h
+                u_a = u_a - decel * h
+            else:
+                da = 0.5 * (u_a + ca) * t + ca * (h - t)
+                u_a = ca
+        else:
+            da = u_a * h
+        if u_f < cf:
+            t = (cf - u_f) / accel
+            if h <= t:
+                df = (u_f + 0.5 * accel * h) * h
+                u_f = u_f + accel * h
+            else:
+                df = 0.5 * (u_f + cf) * t + cf * (h - t)
+                u_f = cf
+        elif u_f > cf:
+            t = (u_f - cf) / decel
+            if h <= t:
+                df = (u_f - 0.5 * decel * h) * h
+                u_f = u_f - decel * h
+            else:
+                df = 0.5 * (u_f + cf) * t + cf * (h - t)
+                u_f = cf
+        else:
+            df = u_f * h
+        if u_b < cb:
+            t = (cb - u_b) / accel
+            if h <= t:
+                db = (u_b + 0.5 * accel * h) * h
+                u_b = u_b + accel * h
+            else:
+                db = 0.5 * (u_b + cb) * t + cb * (h - t)
+                u_b = cb
+        elif u_b > cb:
+            t = (u_b - cb) / decel
+            if h <= t:
+                db = (u_b - 0.5 * decel * h) * h
+                u_b = u_b - decel * h
+            else:
+                db = 0.5 * (u_b + cb) * t + cb * (h - t)
+                u_b = cb
+        else:
+            db = u_b * h
+        if u_l < cl:
+            t = (cl - u_l) / rot_accel
+            if h <= t:
+                dl = (u_l + 0.5 * rot_accel * h) * h
+                u_l = u_l + rot_accel * h
+            else:
+                dl = 0.5 * (u_l + cl) * t + cl * (h - t)
+                u_l = cl
+        elif u_l > cl:
+            t = (u_l - cl) / rot_decel
+            if h <= t:
+                dl = (u_l - 0.5 * rot_decel * h) * h
+                u_l = u_l - rot_decel * h
+            else:
+                dl = 0.5 * (u_l + cl) * t + cl * (h - t)
+                u_l = cl
+        else:
+            dl = u_l * h
+        if u_r < cr:
+            t = (cr - u_r) / rot_accel
+            if h <= t:
+                dr = (u_r + 0.5 * rot_accel * h) * h
+                u_r = u_r + rot_accel * h
+            else:
+                dr = 0.5 * (u_r + cr) * t + cr * (h - t)
+                u_r = cr
+        elif u_r > cr:
+            t = (u_r - cr) / rot_decel
+            if h <= t:
+                dr = (u_r - 0.5 * rot_decel * h) * h
+                u_r = u_r - rot_decel * h
+            else:
+                dr = 0.5 * (u_r + cr) * t + cr * (h - t)
+                u_r = cr
+        else:
+            dr = u_r * h
+        dist += da
+        fwd += df
+        back += db
+        ccw += dl
+        cw += dr
+        a = b
     return CommandedReach(dist, fwd, back, ccw, cw)
 
 

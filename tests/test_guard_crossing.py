@@ -770,3 +770,31 @@ def test_the_records_bound_covers_every_corner_of_a_neighbour_driven_by_random_c
                                        floor=RECORD_FLOOR, latency=latency, trail=trail, now=now)
     assert turn == pytest.approx(0.5 * w * 0.3) and travel < 0.3 * neighbour_travel(
         0.3, 0.0, CAP, POSE_TIMEOUT, DECEL, omega=w, omega_max=OMEGA_MAX, reach=AMIGO.reach, rot_decel=ROT_DECEL)
+
+
+def test_the_records_bound_is_exactly_the_reference_piece_by_piece_integration():
+    """common.guard.commanded_reach, inlined for speed (it runs per neighbour and command), gives
+    bit for bit the bound of the piece-by-piece integration it replaced (tests/reach_reference.py):
+    random trails of 0-128 records (30 Hz, 15 Hz, bursts, gaps; still, capped and v_max drives,
+    turns either way), poses from now to 3 s old, neighbours up to the cap and up to v_max."""
+    import random
+
+    from common.guard import commanded_reach
+    from services.robot_bridge.guard import NEIGHBOUR_ACCEL, NEIGHBOUR_ROT_ACCEL
+    from tests.reach_reference import commanded_reach_reference
+
+    rnd = random.Random(11)
+    for _ in range(1500):
+        now = 1000.0 + rnd.random()
+        t = now - 0.05 * rnd.random()
+        trail = []
+        for _k in range(rnd.randint(0, 128)):
+            trail.append((t, rnd.uniform(-1.0, 1.0) * rnd.choice((0.0, CAP, V_MAX)),
+                          rnd.uniform(-OMEGA_MAX, OMEGA_MAX) * rnd.choice((0.0, 1.0))))
+            t -= rnd.choice((1 / 30, 1 / 15, 0.1, 0.0, 0.2))
+        trail.reverse()
+        capture = now - rnd.choice((0.0, 0.01, 0.05, 0.3, 0.6, 1.0, 3.0, rnd.random()))
+        kw = dict(v_max=rnd.choice((CAP, V_MAX)), omega_max=OMEGA_MAX, accel=NEIGHBOUR_ACCEL,
+                  rot_accel=NEIGHBOUR_ROT_ACCEL, decel=DECEL, rot_decel=ROT_DECEL, pose_timeout=POSE_TIMEOUT,
+                  floor=RECORD_FLOOR, latency=0.1)
+        assert commanded_reach(now, capture, trail, **kw) == commanded_reach_reference(now, capture, trail, **kw)
