@@ -1249,6 +1249,44 @@ class CollisionGuard:
         its bridge then asks make_way before it drives back."""
         return self.make_way_target == (float(target[0]), float(target[1]))
 
+    def ignores(self, rid: str, pose: Sequence[float], uncertainty: float, target: Sequence[float] | None,
+                centre: Sequence[float], radius: float) -> bool:
+        """True when neighbour `rid`, known to lie within `radius` m of `centre` (floor frame, m:
+        every point of its body grown by its inflation, wherever its Neighbour places it),
+        changes nothing of this guard's next command at `pose` with `uncertainty` (m) toward
+        `target` (floor frame, m; None: none) and nothing of its state: every rule here reads a
+        neighbour only inside a range of its body grown by its inflation, and this one is beyond
+        all of them. So two Neighbours of it that both lie in that disc (the full bound at its
+        pose and the records' tighter one placed elsewhere, services.robot_bridge.guard.
+        known_travel) give the same commands (tests/test_guard_crossing.py compares every
+        command of the crossing). With d the centre's distance − radius, a lower bound of its
+        grown body's distance from the robot point, the ranges (m):
+        - filter_command: a margin lower bound of d − reach − uncertainty − margin at least
+          2·reachable_gap of the limits' fastest point (then its rows are not built);
+        - detour_point: d beyond DETOUR_RANGE + the half width + margin + DETOUR_CLEARANCE;
+        - _priority_near, the wedged test, _retreat: d − reach at least KEEP_RIGHT_RANGE
+          (YIELD_RANGE if larger); _within_margins (make_way): d − reach beyond uncertainty +
+          margin + MAKE_WAY_CLEAR; _in_turning_disc: d − reach at least uncertainty + margin;
+        - _blocker (and _detour_allowed by it): the centre's distance from the target − radius
+          at least the half width + margin + DETOUR_CLEARANCE;
+        and never a neighbour the guard's state names (made way for, yielding to, orbiting):
+        _retreat and _along_own_axis read those wherever they are. The limits are the ones the
+        command will run with (the caller sets its speed cap first)."""
+        if rid in self.yield_from or rid == self.yield_pinned or rid in self.make_way_from or \
+                (self.orbit is not None and self.orbit[0] == rid):
+            return False
+        lim, reach, eps = self.limits, self.body.reach, 1e-6   # eps: the sums' rounding
+        d = math.hypot(centre[0] - pose[0], centre[1] - pose[1]) - radius
+        h_far = reachable_gap(lim.v_max + lim.omega_max * reach, lim.period + lim.latency, lim.decel)
+        near = max(reach + uncertainty + lim.margin + 2.0 * h_far,
+                   DETOUR_RANGE + self.half_width + lim.margin + DETOUR_CLEARANCE,
+                   reach + max(KEEP_RIGHT_RANGE, YIELD_RANGE),
+                   reach + uncertainty + lim.margin + max(MAKE_WAY_RANGE, MAKE_WAY_CLEAR))
+        if d <= near + eps:
+            return False
+        return target is None or (math.hypot(centre[0] - target[0], centre[1] - target[1]) - radius
+                                  > self.half_width + lim.margin + DETOUR_CLEARANCE + eps)
+
     def make_way(self, now: float, pose: Sequence[float], uncertainty: float, target: Sequence[float],
                  neighbours: Sequence[Neighbour], held_for: Mapping[str, float]) -> GuardResult | None:
         """The command of a robot parked at `target` (or away from it making way): None to keep

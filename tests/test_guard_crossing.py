@@ -37,8 +37,8 @@ OMEGA_MAX = math.radians(100)   # rad/s: the lab's bridge.omega_max
 
 
 def cross(delay: float, seconds: float, neighbour_v_max: float = V_MAX, starts: dict | None = None,
-          targets: dict | None = None, make_way: bool = True, held_reach: bool = True
-          ) -> tuple[dict[str, float | None], float, float, dict[str, dict]]:
+          targets: dict | None = None, make_way: bool = True, held_reach: bool = True, gate: bool = True,
+          log: list | None = None) -> tuple[dict[str, float | None], float, float, dict[str, dict]]:
     """The crossing (or `starts` -> `targets`) for up to `seconds` s with neighbour poses `delay`
     s old, each neighbour assumed able to reach neighbour_v_max m/s; (robot -> s until within D_T
     of its target or None, smallest body gap m, smallest wall clearance m, counters). As the
@@ -53,7 +53,11 @@ def cross(delay: float, seconds: float, neighbour_v_max: float = V_MAX, starts: 
     full worst case for every neighbour, as before those bounds. The robots here follow their
     commands at once (no ramp, no delay), faster than the AmigoBot's limits the records' bound
     assumes: its soundness is checked against robots within them (the random-commands test),
-    the crossing's gaps against these."""
+    the crossing's gaps against these. gate: as the bridge, a neighbour beyond every range of
+    the deciding robot's rules keeps its full bound (CollisionGuard.ignores, known_travel's
+    `needed`); False: the records' bound for every neighbour. `log`: every command appended
+    as (period, robot, (v, ω), reason), and (period, robot, neighbour, "full") for each
+    neighbour the gate left at its full bound."""
     starts, targets = starts or CROSS, targets or CROSS_TARGETS
     ids = sorted(starts)
     limits = GuardLimits(v_max=CAP, omega_max=math.radians(100), period=PERIOD, decel=DECEL)
@@ -90,10 +94,18 @@ def cross(delay: float, seconds: float, neighbour_v_max: float = V_MAX, starts: 
             if j != r:
                 stamp, p, speed, omega = measured_motion(history[j], now - delay, V_MAX, OMEGA_MAX)
                 steady = records.steady(j, now) if jammed else None
+
+                def needed(spread, j=j, p=p):
+                    if guards[r].ignores(j, poses[r], UNCERTAINTY, targets[r], p, AMIGO.reach + UNCERTAINTY + spread):
+                        if log is not None:
+                            log.append((round(now / PERIOD), r, j, "full"))
+                        return False
+                    return True
                 travel, ahead, turn = known_travel(now - stamp, speed, neighbour_v_max, POSE_TIMEOUT, DECEL,
                                                    omega=omega, steady=steady, jammed=jammed, reach=AMIGO.reach,
                                                    omega_max=OMEGA_MAX, rot_decel=ROT_DECEL, floor=RECORD_FLOOR,
-                                                   trail=records.trail(j) if held_reach else (), now=now)
+                                                   trail=records.trail(j) if held_reach else (), now=now,
+                                                   needed=needed if gate else None)
                 neighbours.append(Neighbour(j, AMIGO, place_neighbour(p, ahead, turn), UNCERTAINTY + travel, speed))
         if make_way and (parked or guards[r].away_for(targets[r])):
             res = guards[r].make_way(now, poses[r], UNCERTAINTY, targets[r], neighbours, holds.all_held(now))
@@ -113,6 +125,8 @@ def cross(delay: float, seconds: float, neighbour_v_max: float = V_MAX, starts: 
         for r in ids:
             cmds[r], reasons[r] = decide(r, now)
             records.on_command(r, now, *cmds[r], reasons[r], seq=k)
+            if log is not None:
+                log.append((k, r, cmds[r], reasons[r]))
         for r in ids:
             holds.on_command(r, now, *cmds[r], reasons[r], seq=k)   # one record per period, none lost
         for _ in range(round(PERIOD / STEP)):
@@ -798,3 +812,26 @@ def test_the_records_bound_is_exactly_the_reference_piece_by_piece_integration()
                   rot_accel=NEIGHBOUR_ROT_ACCEL, decel=DECEL, rot_decel=ROT_DECEL, pose_timeout=POSE_TIMEOUT,
                   floor=RECORD_FLOOR, latency=0.1)
         assert commanded_reach(now, capture, trail, **kw) == commanded_reach_reference(now, capture, trail, **kw)
+
+
+# four robots from the corners to the opposite ones: 1.7 m apart at first, beyond the guard's
+# ranges, then through the centre
+CORNERS = {"r1": (-0.6, -0.6, math.pi / 4), "r2": (0.6, 0.6, -3 * math.pi / 4), "r3": (0.6, -0.6, 3 * math.pi / 4),
+           "r4": (-0.6, 0.6, -math.pi / 4)}
+CORNER_TARGETS = {"r1": (0.6, 0.6), "r2": (-0.6, -0.6), "r3": (-0.6, 0.6), "r4": (0.6, -0.6)}
+
+
+@pytest.mark.parametrize("neighbour_v_max", [V_MAX, CAP], ids=["v_max", "cap"])
+def test_a_neighbour_the_rules_cannot_see_keeps_its_full_bound_and_every_command_is_the_same(neighbour_v_max):
+    """CollisionGuard.ignores (known_travel's `needed`, as the bridge asks it): a neighbour whose
+    full bound, doubled, keeps it beyond every range of the deciding robot's rules is left at
+    that bound and its records' bound is not worked out (tens to hundreds of µs per neighbour and
+    command). Every command of every robot over 30 s is exactly the one it gets with the records'
+    bound for every neighbour, and the gate did leave some neighbours at the full bound."""
+    gated, plain = [], []
+    cross(0.0, 30.0, neighbour_v_max=neighbour_v_max, starts=CORNERS, targets=CORNER_TARGETS, log=gated)
+    cross(0.0, 30.0, neighbour_v_max=neighbour_v_max, starts=CORNERS, targets=CORNER_TARGETS, gate=False, log=plain)
+    left = sum(1 for e in gated if e[3] == "full")
+    print(f"\nneighbours left at the full bound: {left} of {3 * len(plain)}")
+    assert left > 50, left
+    assert [e for e in gated if e[3] != "full"] == plain

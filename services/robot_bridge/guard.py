@@ -32,7 +32,7 @@ from __future__ import annotations
 import bisect
 import collections
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 
 from common.bodies import Body
@@ -129,7 +129,8 @@ STILL_FOR = 6.0
 def known_travel(age: float, speed: float, v_max: float, pose_timeout: float, decel: float, *,
                  omega: float, steady: tuple[float, float, float, float] | None, jammed: bool, reach: float,
                  omega_max: float, rot_decel: float, floor: float, latency: float = 0.1,
-                 trail: Sequence[tuple[float, float, float]] = (), now: float = 0.0) -> tuple[float, float, float]:
+                 trail: Sequence[tuple[float, float, float]] = (), now: float = 0.0,
+                 needed: Callable[[float], bool] | None = None) -> tuple[float, float, float]:
     """(m, m, rad): how far any point of a neighbour's body can be from where it is placed, `age` s
     after its pose's capture, by what is known of it, and that placement: `ahead` m along, and
     `turn` rad (counter-clockwise) beyond, the pose's heading θ (place_neighbour); (travel, 0, 0)
@@ -156,10 +157,21 @@ def known_travel(age: float, speed: float, v_max: float, pose_timeout: float, de
     known), only in a jam (this robot `jammed`, CollisionGuard.jammed, and the neighbour still
     for STILL_FOR s). `reach` its body's (m), omega_max (rad/s) and rot_decel (rad/s²) its
     turn's limits, floor (s) the fastest delivery a record's origin may hide
-    (common.guard.RECORD_FLOOR), latency (s) the serial delay and the robot's cycle."""
+    (common.guard.RECORD_FLOOR), latency (s) the serial delay and the robot's cycle.
+
+    `needed(spread)`, when given, is asked before the records' bound is worked out (tens to
+    hundreds of µs against the full bound's 2), with spread = twice the full bound (m): the
+    bound returned is never more than the full one, and a placement `ahead` never further than
+    it (|ahead| = |F − B|/2 is taken only below it), so wherever the records place the
+    neighbour its body so inflated lies within its body at the pose grown by spread (the turn
+    is about its robot point). False: the caller's use of it cannot tell the two
+    (common.guard.CollisionGuard.ignores), and the full bound is returned at the pose, as with
+    an empty trail; sound either way."""
     drive = neighbour_drive(age, speed, v_max, pose_timeout, decel)
     angle = neighbour_turn(age, omega, omega_max, pose_timeout, rot_decel)
     ahead = turn = 0.0
+    if trail and needed is not None and not needed(2.0 * (drive + swing(reach, angle))):
+        trail = ()
     if trail:
         r = commanded_reach(now, now - age, trail, v_max=v_max, omega_max=omega_max, accel=NEIGHBOUR_ACCEL,
                             rot_accel=NEIGHBOUR_ROT_ACCEL, decel=decel, rot_decel=rot_decel,
@@ -343,12 +355,18 @@ class BridgeGuard:
         return (min(self.v_max, math.hypot(newest.x - older.x, newest.y - older.y) / dt),
                 min(self.settings.omega_max, abs(turned) / dt))
 
-    def neighbours(self, now_ns: int, offset_ns: int | None = 0) -> list[Neighbour] | None:
+    def neighbours(self, now_ns: int, offset_ns: int | None = 0,
+                   own: tuple[tuple[float, float, float], float, tuple[float, float] | None] | None = None
+                   ) -> list[Neighbour] | None:
         """The other robots as the guard must assume them now; None when one was never seen.
         Each is aged from its newest pose's origin on this clock: its stamp + offset_ns (the
         tracker's clock -> this clock, pose_offset), never later than its receipt (None: its
         receipt; common.trust.clock.origin_ns). A neighbour that stands, by its bridge's records,
-        while this robot is in a jam, by the tighter bound of known_travel."""
+        while this robot is in a jam, by the tighter bound of known_travel. `own`: (pose,
+        uncertainty, target) of the command they are for; a neighbour beyond every range of the
+        guard's rules there, by its full bound (CollisionGuard.ignores), keeps that bound at its
+        pose, the records' bound not worked out (known_travel's `needed`): the same command,
+        for a few µs instead of tens to hundreds. None: the records' bound for every neighbour."""
         newest = self.newest
         if len(newest) < len(self.others):   # its keys are robots of self.others
             return None
@@ -362,12 +380,19 @@ class BridgeGuard:
             origin = receive if offset_ns is None or stamp + offset_ns > receive else stamp + offset_ns
             age = max(0.0, (now_ns - origin) / 1e9)
             steady = holds.steady(rid, now_s) if jammed else None
+            needed = None if own is None else self._needed(rid, own, pose, body.reach + unc)
             travel, ahead, turn = known_travel(age, speed, v_max, timeout, decel, omega=omega, steady=steady,
                                                jammed=jammed, reach=body.reach, omega_max=w_max, rot_decel=rot_decel,
-                                               floor=RECORD_FLOOR, trail=holds.trail(rid), now=now_s)
+                                               floor=RECORD_FLOOR, trail=holds.trail(rid), now=now_s, needed=needed)
             # placed where its commands leave it (known_travel): the bound is about that pose
             out.append(Neighbour(rid, body, place_neighbour(pose, ahead, turn), unc + travel, speed))
         return out
+
+    def _needed(self, rid: str, own: tuple, pose: tuple[float, float, float], grown: float) -> Callable[[float], bool]:
+        """known_travel's `needed` for neighbour rid at `pose` (its body's reach + uncertainty
+        `grown` m): whether its records' bound can change the guard's command `own` is for."""
+        q, uncertainty, target = own
+        return lambda spread: not self.core.ignores(rid, q, uncertainty, target, pose, grown + spread)
 
     def apply(self, decision: DriveDecision, controller: BridgeController, now_ns: int,
               velocity: tuple[float, float] | None) -> DriveDecision:
@@ -403,19 +428,20 @@ class BridgeGuard:
         origin = pose.stamp + offset  # capture time by this clock (tracker_offset)
         q = predict_pose(pose, now_ns, velocity, self.settings.pose_timeout, origin=origin)
         uncertainty = max(self.uncertainty, pose.uncertainty)
-        neighbours = self.neighbours(now_ns, offset)
-        if neighbours is None:
-            if decision.reason == "arrived":
-                return decision
-            self.counters["guard_absent_neighbour"] += 1
-            return DriveDecision(0.0, 0.0, "collision_guard", decision.pose_stamp, decision.target_seq)
         s = self.settings
-        # the dead-planner speed cap of the safety rules holds for the guarded command too
+        # the dead-planner speed cap of the safety rules holds for the guarded command too (set
+        # first: which neighbours the rules can see depends on it, CollisionGuard.ignores)
         cap = s.v_max
         if controller.stop_margin is not None and controller.decel:
             cap = min(cap, controller.decel * controller.stop_margin)
         if cap != self.core.limits.v_max:
             self.core.limits = replace(self.core.limits, v_max=cap)
+        neighbours = self.neighbours(now_ns, offset, (q, uncertainty, (target.x, target.y)))
+        if neighbours is None:
+            if decision.reason == "arrived":
+                return decision
+            self.counters["guard_absent_neighbour"] += 1
+            return DriveDecision(0.0, 0.0, "collision_guard", decision.pose_stamp, decision.target_seq)
         if parked:
             res = self.core.make_way(now_ns / 1e9, q, uncertainty, (target.x, target.y), neighbours, held_for)
             if res is not None:
