@@ -779,10 +779,12 @@ def commanded_reach(now: float, capture: float, trail: Sequence[tuple[float, flo
     rec = trail[lo:] if lo else trail
     begins = [r[0] - floor for r in rec]  # when each may act at the earliest
     ends = [r[0] + latency for r in rec]  # when each has reached the robot (the window before ends)
-    cuts = {start, capture, now, first, after, stale, *begins, *ends[1:]}
-    ts = sorted(t for t in cuts if start <= t <= now)
+    # the cuts from start to now, in order; one twice makes a piece of 0 s, which changes nothing
+    ts = [start, capture, now, first, after, stale, *begins, *ends[1:]]
+    ts.sort()
+    ts = ts[bisect.bisect_left(ts, start):bisect.bisect_right(ts, now)]
     last = len(rec) - 1
-    lo = 0
+    lo = hi = 0                           # the records that may act in a piece: rec[lo:hi]
     # envelopes of |v|, v⁺, v⁻, ω⁺, ω⁻ and their integrals since the capture
     u_a = u_f = u_b = v_max
     u_l = u_r = omega_max
@@ -797,10 +799,10 @@ def commanded_reach(now: float, capture: float, trail: Sequence[tuple[float, flo
         else:
             while lo < last and ends[lo + 1] <= m:   # record lo's window ended
                 lo += 1
+            while hi <= last and begins[hi] <= m:     # record hi's has begun
+                hi += 1
             cf = cb = cl = cr = 0.0
-            i = lo
-            while i <= last and begins[i] <= m:
-                _, v, w = rec[i]
+            for _, v, w in rec[lo:hi]:
                 if v > cf:
                     cf = v
                 elif -v > cb:
@@ -809,7 +811,6 @@ def commanded_reach(now: float, capture: float, trail: Sequence[tuple[float, flo
                     cl = w
                 elif -w > cr:
                     cr = -w
-                i += 1
         ca = cf if cf >= cb else cb
         h = b - a
         if u_a < ca:
@@ -891,10 +892,10 @@ def commanded_reach(now: float, capture: float, trail: Sequence[tuple[float, flo
         else:
             while lo < last and ends[lo + 1] <= m:   # record lo's window ended
                 lo += 1
+            while hi <= last and begins[hi] <= m:     # record hi's has begun
+                hi += 1
             cf = cb = cl = cr = 0.0
-            i = lo
-            while i <= last and begins[i] <= m:
-                _, v, w = rec[i]
+            for _, v, w in rec[lo:hi]:
                 if v > cf:
                     cf = v
                 elif -v > cb:
@@ -903,7 +904,6 @@ def commanded_reach(now: float, capture: float, trail: Sequence[tuple[float, flo
                     cl = w
                 elif -w > cr:
                     cr = -w
-                i += 1
         ca = cf if cf >= cb else cb
         h = b - a
         if u_a < ca:
