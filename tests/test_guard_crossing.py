@@ -620,6 +620,17 @@ def test_a_neighbour_whose_records_say_it_turns_is_placed_round_that_turn_and_it
     assert nb.inflation - unc < 0.6 * full, (nb.inflation - unc, full)
     true_corners = AMIGO.corners((0.3, 0.2, at_capture + w * age))   # it kept turning
     assert max(math.dist(a, b) for a, b in zip(AMIGO.corners(nb.pose), true_corners)) <= nb.inflation - unc
+    # for a command of r1 it can change (r1 0.5 m from it) the same; for one 1.9 m away, beyond
+    # every range of r1's rules at the fleet's cap (CollisionGuard.ignores: 0.93 m beyond r2's
+    # body grown by twice its full bound, 16 cm), the full bound at its pose, the records' bound
+    # not worked out
+    from dataclasses import replace
+    guard.core.limits = replace(guard.core.limits, v_max=CAP)
+    (near,) = guard.neighbours(now, 0, ((-0.2, 0.2, 0.0), unc, (-0.2, 0.5)))
+    assert near == nb
+    (far,) = guard.neighbours(now, 0, ((-1.2, -1.0, 0.0), unc, (-1.1, -1.0)))
+    assert far.pose == (0.3, 0.2, pytest.approx(math.remainder(at_capture, math.tau), abs=1e-6))
+    assert far.inflation == pytest.approx(unc + full)
 
 
 def test_the_full_bound_covers_every_corner_of_a_neighbour_that_drives_and_turns_within_its_limits():
