@@ -1257,9 +1257,9 @@ class CollisionGuard:
         `target` (floor frame, m; None: none) and nothing of its state: every rule here reads a
         neighbour only inside a range of its body grown by its inflation, and this one is beyond
         all of them. So two Neighbours of it that both lie in that disc (the full bound at its
-        pose and the records' tighter one placed elsewhere, services.robot_bridge.guard.
-        known_travel) give the same commands (tests/test_guard_crossing.py compares every
-        command of the crossing). With d the centre's distance − radius, a lower bound of its
+        pose and the records' tighter one placed elsewhere: the bridge's known_travel) give the
+        same commands (tests/test_guard_crossing.py compares every command of four robots
+        driving corner to corner). With d the centre's distance − radius, a lower bound of its
         grown body's distance from the robot point, the ranges (m):
         - filter_command: a margin lower bound of d − reach − uncertainty − margin at least
           2·reachable_gap of the limits' fastest point (then its rows are not built);
