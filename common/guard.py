@@ -31,6 +31,8 @@ respects the robot's braking distance over one command period, and the swap dead
 """
 from __future__ import annotations
 
+import bisect
+import collections
 import math
 import weakref
 from dataclasses import dataclass, field
@@ -697,6 +699,312 @@ def held_travel(age: float, held: float, record_age: float, reach: float, *, v_m
     return still + drive + turn
 
 
+# records of a neighbour's gapless run kept for commanded_reach (HeldClocks.trail): a bridge
+# records a command at each pose (10-30 Hz) and at least every period, so 4-12 s of them, more
+# than the 2 s its speed bound takes to fall from v_max = 1 m/s at 0.5 m/s²; a pose older than
+# that is bounded from the oldest kept (the bound only loosens)
+TRAIL = 128
+
+
+class CommandedReach(NamedTuple):
+    """What a neighbour's commands bound of its motion from its pose's capture until now
+    (commanded_reach): its robot point drove at most `distance` m (path length), at most
+    `forward` m forward and `back` m backward (signed along its heading as it went), and its
+    heading turned within [−cw, ccw] rad (counter-clockwise positive)."""
+
+    distance: float
+    forward: float
+    back: float
+    ccw: float
+    cw: float
+
+
+def commanded_reach(now: float, capture: float, trail: Sequence[tuple[float, float, float]], *, v_max: float,
+                    omega_max: float, accel: float, rot_accel: float, decel: float, rot_decel: float,
+                    pose_timeout: float, floor: float, latency: float) -> CommandedReach:
+    """How far a neighbour can have driven and turned from its pose's capture (`capture` s) until
+    `now` s (CommandedReach: m, rad), bounded by the commands its bridge sent it: `trail` =
+    HeldClocks.trail, its records of a gapless run, oldest first, each (made s, v m/s, ω rad/s,
+    signed: forward, counter-clockwise positive); `made` its origin by this clock, at most
+    `floor` s after it was truly made (common/trust/clock.py). Times in s of the receiving
+    bridge's clock. An empty trail knows nothing: v_max and omega_max times (now − capture).
+
+    Derivation (the counter-clockwise turn; the clockwise one is the same with −ω, the forward
+    and backward drive with ±v, v_max, accel, decel, the path length with |v|). A bridge records
+    every command as it sends it, in the order its robot gets them (held_travel), and a command
+    reaches the robot at most `latency` s after it was made (the serial delay and the robot's
+    cycle). So at time t the command acting on the robot is
+    (a) one of the trail's records i whose window [made_i − floor, made_{i+1} + latency] holds t
+        (it was made by t at the earliest, and i+1, made by made_{i+1}, has reached the robot
+        by made_{i+1} + latency; the newest record's window has no end), or
+    (b) one made before the trail's first record, only while t < made_1 + latency, or
+    (c) one made after the newest record, only from t ≥ made_n − floor: anything up to
+        omega_max until its bridge finds that pose stale (capture + pose_timeout, the
+        stale-pose rule the full bound assumes) and its stop has reached the robot (+ latency),
+        zero after.
+    Let c(t) ≥ 0 be the largest counter-clockwise rate max(ω_c, 0) of these (omega_max for (b)
+    and (c)). The robot's rate moves toward its command: away from zero at most at `rot_accel`
+    rad/s² (twice the AmigoBot's ROTACC), toward zero at least at `rot_decel` (its ROTDECEL,
+    which the full bound's braking assumes too), never beyond omega_max. So its
+    counter-clockwise part ω⁺ = max(ω, 0) moves toward max(ω_c, 0) ≤ c(t), rising at most at
+    rot_accel and, above it, falling at least at rot_decel; hence ω⁺(t) ≤ u(t), the envelope
+    that starts at omega_max (true of any robot) at
+    s0 = min(capture, max(made_1 + latency, capture − max(v_max/decel, omega_max/rot_decel)))
+    (before (a) covers t it stands at omega_max; any start is sound, an earlier one can only
+    lower it, and from omega_max it falls to the commands in omega_max/rot_decel s, so earlier
+    would buy little for the work) and moves toward c(t), rising at rot_accel, falling at
+    rot_decel: ω⁺ cannot cross u from below while u ≥ c (it only grows while below its
+    command), nor outrun u's rise while u < c. So Δθ = ∫ω dt ≤ ∫ω⁺ dt ≤ ∫_capture^now u dt =
+    ccw: c is piecewise constant between the windows' ends, and u is integrated exactly on each
+    piece (a ramp, then holding c). No rule here assumes how fast the robot speeds up, only at
+    most how fast: a robot that lags its commands (or is blocked) is inside the bounds.
+    Assumed, as held_travel and the full bound assume them: the neighbour's bridge runs these
+    rules and records every command it sends; a bridge whose records stop leaves (c) from its
+    newest record on."""
+    span = now - capture
+    n = len(trail)
+    if n == 0 or span <= 0.0:
+        span = max(0.0, span)
+        return CommandedReach(v_max * span, v_max * span, v_max * span, omega_max * span, omega_max * span)
+    # per piece each envelope moves toward its command: a ramp at its rise or fall, then holding
+    # it. Inlined (this runs per neighbour and command), the same arithmetic as the reference's
+    # _follow per envelope and piece (tests/reach_reference.py; compared exactly in
+    # tests/test_guard_crossing.py)
+    first = trail[0][0] + latency          # from here the robot acts on the trail's commands
+    after = trail[-1][0] - floor           # from here a command made after the newest may act
+    stale = capture + pose_timeout + latency   # from here an unknown command is a stop
+    start = min(capture, max(first, capture - max(v_max / decel, omega_max / rot_decel)))
+    # the first record whose window reaches past start (made + latency rises along the trail)
+    lo = max(0, bisect.bisect_right(trail, start, key=lambda r: r[0] + latency) - 1)
+    rec = trail[lo:] if lo else trail
+    begins = [r[0] - floor for r in rec]  # when each may act at the earliest
+    ends = [r[0] + latency for r in rec]  # when each has reached the robot (the window before ends)
+    # the cuts from start to now, in order; one twice makes a piece of 0 s, which changes nothing
+    ts = [start, capture, now, first, after, stale, *begins, *ends[1:]]
+    ts.sort()
+    ts = ts[bisect.bisect_left(ts, start):bisect.bisect_right(ts, now)]
+    last = len(rec) - 1
+    lo = hi = 0                           # the records that may act in a piece: rec[lo:hi]
+    # envelopes of |v|, v⁺, v⁻, ω⁺, ω⁻ and their integrals since the capture
+    u_a = u_f = u_b = v_max
+    u_l = u_r = omega_max
+    dist = fwd = back = ccw = cw = 0.0
+    cap = ts.index(capture)   # the pieces before it only move the envelopes: no integrals there
+    a = ts[0]
+    for b in ts[1:cap + 1]:
+        m = 0.5 * (a + b)
+        if m < first or (after <= m < stale):
+            cf = cb = v_max
+            cl = cr = omega_max
+        else:
+            while lo < last and ends[lo + 1] <= m:   # record lo's window ended
+                lo += 1
+            while hi <= last and begins[hi] <= m:     # record hi's has begun
+                hi += 1
+            cf = cb = cl = cr = 0.0
+            for _, v, w in rec[lo:hi]:
+                if v > cf:
+                    cf = v
+                elif -v > cb:
+                    cb = -v
+                if w > cl:
+                    cl = w
+                elif -w > cr:
+                    cr = -w
+        ca = cf if cf >= cb else cb
+        h = b - a
+        if u_a < ca:
+            t = (ca - u_a) / accel
+            if h <= t:
+                u_a = u_a + accel * h
+            else:
+                u_a = ca
+        elif u_a > ca:
+            t = (u_a - ca) / decel
+            if h <= t:
+                u_a = u_a - decel * h
+            else:
+                u_a = ca
+        else:
+            pass
+        if u_f < cf:
+            t = (cf - u_f) / accel
+            if h <= t:
+                u_f = u_f + accel * h
+            else:
+                u_f = cf
+        elif u_f > cf:
+            t = (u_f - cf) / decel
+            if h <= t:
+                u_f = u_f - decel * h
+            else:
+                u_f = cf
+        else:
+            pass
+        if u_b < cb:
+            t = (cb - u_b) / accel
+            if h <= t:
+                u_b = u_b + accel * h
+            else:
+                u_b = cb
+        elif u_b > cb:
+            t = (u_b - cb) / decel
+            if h <= t:
+                u_b = u_b - decel * h
+            else:
+                u_b = cb
+        else:
+            pass
+        if u_l < cl:
+            t = (cl - u_l) / rot_accel
+            if h <= t:
+                u_l = u_l + rot_accel * h
+            else:
+                u_l = cl
+        elif u_l > cl:
+            t = (u_l - cl) / rot_decel
+            if h <= t:
+                u_l = u_l - rot_decel * h
+            else:
+                u_l = cl
+        else:
+            pass
+        if u_r < cr:
+            t = (cr - u_r) / rot_accel
+            if h <= t:
+                u_r = u_r + rot_accel * h
+            else:
+                u_r = cr
+        elif u_r > cr:
+            t = (u_r - cr) / rot_decel
+            if h <= t:
+                u_r = u_r - rot_decel * h
+            else:
+                u_r = cr
+        else:
+            pass
+        a = b
+    for b in ts[cap + 1:]:
+        m = 0.5 * (a + b)
+        if m < first or (after <= m < stale):
+            cf = cb = v_max
+            cl = cr = omega_max
+        else:
+            while lo < last and ends[lo + 1] <= m:   # record lo's window ended
+                lo += 1
+            while hi <= last and begins[hi] <= m:     # record hi's has begun
+                hi += 1
+            cf = cb = cl = cr = 0.0
+            for _, v, w in rec[lo:hi]:
+                if v > cf:
+                    cf = v
+                elif -v > cb:
+                    cb = -v
+                if w > cl:
+                    cl = w
+                elif -w > cr:
+                    cr = -w
+        ca = cf if cf >= cb else cb
+        h = b - a
+        if u_a < ca:
+            t = (ca - u_a) / accel
+            if h <= t:
+                da = (u_a + 0.5 * accel * h) * h
+                u_a = u_a + accel * h
+            else:
+                da = 0.5 * (u_a + ca) * t + ca * (h - t)
+                u_a = ca
+        elif u_a > ca:
+            t = (u_a - ca) / decel
+            if h <= t:
+                da = (u_a - 0.5 * decel * h) * h
+                u_a = u_a - decel * h
+            else:
+                da = 0.5 * (u_a + ca) * t + ca * (h - t)
+                u_a = ca
+        else:
+            da = u_a * h
+        if u_f < cf:
+            t = (cf - u_f) / accel
+            if h <= t:
+                df = (u_f + 0.5 * accel * h) * h
+                u_f = u_f + accel * h
+            else:
+                df = 0.5 * (u_f + cf) * t + cf * (h - t)
+                u_f = cf
+        elif u_f > cf:
+            t = (u_f - cf) / decel
+            if h <= t:
+                df = (u_f - 0.5 * decel * h) * h
+                u_f = u_f - decel * h
+            else:
+                df = 0.5 * (u_f + cf) * t + cf * (h - t)
+                u_f = cf
+        else:
+            df = u_f * h
+        if u_b < cb:
+            t = (cb - u_b) / accel
+            if h <= t:
+                db = (u_b + 0.5 * accel * h) * h
+                u_b = u_b + accel * h
+            else:
+                db = 0.5 * (u_b + cb) * t + cb * (h - t)
+                u_b = cb
+        elif u_b > cb:
+            t = (u_b - cb) / decel
+            if h <= t:
+                db = (u_b - 0.5 * decel * h) * h
+                u_b = u_b - decel * h
+            else:
+                db = 0.5 * (u_b + cb) * t + cb * (h - t)
+                u_b = cb
+        else:
+            db = u_b * h
+        if u_l < cl:
+            t = (cl - u_l) / rot_accel
+            if h <= t:
+                dl = (u_l + 0.5 * rot_accel * h) * h
+                u_l = u_l + rot_accel * h
+            else:
+                dl = 0.5 * (u_l + cl) * t + cl * (h - t)
+                u_l = cl
+        elif u_l > cl:
+            t = (u_l - cl) / rot_decel
+            if h <= t:
+                dl = (u_l - 0.5 * rot_decel * h) * h
+                u_l = u_l - rot_decel * h
+            else:
+                dl = 0.5 * (u_l + cl) * t + cl * (h - t)
+                u_l = cl
+        else:
+            dl = u_l * h
+        if u_r < cr:
+            t = (cr - u_r) / rot_accel
+            if h <= t:
+                dr = (u_r + 0.5 * rot_accel * h) * h
+                u_r = u_r + rot_accel * h
+            else:
+                dr = 0.5 * (u_r + cr) * t + cr * (h - t)
+                u_r = cr
+        elif u_r > cr:
+            t = (u_r - cr) / rot_decel
+            if h <= t:
+                dr = (u_r - 0.5 * rot_decel * h) * h
+                u_r = u_r - rot_decel * h
+            else:
+                dr = 0.5 * (u_r + cr) * t + cr * (h - t)
+                u_r = cr
+        else:
+            dr = u_r * h
+        dist += da
+        fwd += df
+        back += db
+        ccw += dl
+        cw += dr
+        a = b
+    return CommandedReach(dist, fwd, back, ccw, cw)
+
+
 class HeldClocks:
     """Since when each robot has been held, from the commands its bridge publishes
     (robot/<id>/cmd, WheelCommand): held while a command's reason wants motion (HELD_REASONS)
@@ -707,7 +1015,8 @@ class HeldClocks:
     whatever its reason, SENT_REASONS) without a gap, for held_travel: each record's `seq` the next of the one before (a record lost on the bus, or a
     bridge that restarted, breaks the run), none more than HELD_RECORD_GAP s after the one
     before by receipt, and when the newest was made (`made`: its origin by the caller's clock,
-    common/trust/clock.py; default its receipt)."""
+    common/trust/clock.py; default its receipt). And (trail) the newest records of its gapless
+    run of sent commands, moving or not, for commanded_reach."""
 
     def __init__(self) -> None:
         self.since: dict[str, float] = {}     # robot -> when its current run of held commands began
@@ -717,6 +1026,8 @@ class HeldClocks:
         self.seq: dict[str, int | None] = {}  # robot -> its newest record's seq (any record)
         self.received: dict[str, float] = {}  # robot -> receipt of its newest record (any)
         self.peak: dict[str, tuple[float, float]] = {}  # robot -> largest |v| m/s, |ω| rad/s of that run
+        # robot -> its newest records of a gapless run of sent ones (made s, v, ω), for commanded_reach
+        self.trails: dict[str, collections.deque[tuple[float, float, float]]] = {}
 
     def on_command(self, robot: str, now: float, v: float, omega: float, reason: str, *,
                    seq: int | None = None, made: float | None = None) -> None:
@@ -748,6 +1059,25 @@ class HeldClocks:
             self.steady_since[robot] = now
         else:                                       # moving, or not known to follow the one before
             self.steady_since.pop(robot, None)
+        # the trail (commanded_reach): every sent record of the run, moving or not. Its `made`
+        # never before the one before: the records were made in order, so that only moves a
+        # record's known bounds (made − floor, made) to ones that still hold
+        trail = self.trails.get(robot)
+        if reason in SENT_REASONS and seq is not None and gapless and trail is not None:
+            trail.append((max(at, trail[-1][0]), v, omega))
+        elif reason in SENT_REASONS and seq is not None:
+            self.trails[robot] = collections.deque([(at, v, omega)], maxlen=TRAIL)
+        else:                                       # not sent, or not known to follow: nothing known
+            self.trails.pop(robot, None)
+
+    def trail(self, robot: str) -> Sequence[tuple[float, float, float]]:
+        """The robot's newest records of a gapless run of sent commands, oldest first, each (made
+        s by the caller's clock, v m/s, ω rad/s), for commanded_reach; empty when none is
+        known. A stream that stopped needs no check here: commanded_reach takes anything as
+        possible from the newest record on. A copy (one C call: whole, though another thread
+        appends to the run)."""
+        trail = self.trails.get(robot)
+        return () if trail is None else tuple(trail)
 
     def held_for(self, robot: str, now: float) -> float:
         """s the robot has been held until now; 0 when it is not (or its commands stopped coming)."""
@@ -918,6 +1248,44 @@ class CollisionGuard:
         """True while this robot has left `target` (floor frame, m) to make way and is not back:
         its bridge then asks make_way before it drives back."""
         return self.make_way_target == (float(target[0]), float(target[1]))
+
+    def ignores(self, rid: str, pose: Sequence[float], uncertainty: float, target: Sequence[float] | None,
+                centre: Sequence[float], radius: float) -> bool:
+        """True when neighbour `rid`, known to lie within `radius` m of `centre` (floor frame, m:
+        every point of its body grown by its inflation, wherever its Neighbour places it),
+        changes nothing of this guard's next command at `pose` with `uncertainty` (m) toward
+        `target` (floor frame, m; None: none) and nothing of its state: every rule here reads a
+        neighbour only inside a range of its body grown by its inflation, and this one is beyond
+        all of them. So two Neighbours of it that both lie in that disc (the full bound at its
+        pose and the records' tighter one placed elsewhere: the bridge's known_travel) give the
+        same commands (tests/test_guard_crossing.py compares every command of four robots
+        driving corner to corner). With d the centre's distance − radius, a lower bound of its
+        grown body's distance from the robot point, the ranges (m):
+        - filter_command: a margin lower bound of d − reach − uncertainty − margin at least
+          2·reachable_gap of the limits' fastest point (then its rows are not built);
+        - detour_point: d beyond DETOUR_RANGE + the half width + margin + DETOUR_CLEARANCE;
+        - _priority_near, the wedged test, _retreat: d − reach at least KEEP_RIGHT_RANGE
+          (YIELD_RANGE if larger); _within_margins (make_way): d − reach beyond uncertainty +
+          margin + MAKE_WAY_CLEAR; _in_turning_disc: d − reach at least uncertainty + margin;
+        - _blocker (and _detour_allowed by it): the centre's distance from the target − radius
+          at least the half width + margin + DETOUR_CLEARANCE;
+        and never a neighbour the guard's state names (made way for, yielding to, orbiting):
+        _retreat and _along_own_axis read those wherever they are. The limits are the ones the
+        command will run with (the caller sets its speed cap first)."""
+        if rid in self.yield_from or rid == self.yield_pinned or rid in self.make_way_from or \
+                (self.orbit is not None and self.orbit[0] == rid):
+            return False
+        lim, reach, eps = self.limits, self.body.reach, 1e-6   # eps: the sums' rounding
+        d = math.hypot(centre[0] - pose[0], centre[1] - pose[1]) - radius
+        h_far = reachable_gap(lim.v_max + lim.omega_max * reach, lim.period + lim.latency, lim.decel)
+        near = max(reach + uncertainty + lim.margin + 2.0 * h_far,
+                   DETOUR_RANGE + self.half_width + lim.margin + DETOUR_CLEARANCE,
+                   reach + max(KEEP_RIGHT_RANGE, YIELD_RANGE),
+                   reach + uncertainty + lim.margin + max(MAKE_WAY_RANGE, MAKE_WAY_CLEAR))
+        if d <= near + eps:
+            return False
+        return target is None or (math.hypot(centre[0] - target[0], centre[1] - target[1]) - radius
+                                  > self.half_width + lim.margin + DETOUR_CLEARANCE + eps)
 
     def make_way(self, now: float, pose: Sequence[float], uncertainty: float, target: Sequence[float],
                  neighbours: Sequence[Neighbour], held_for: Mapping[str, float]) -> GuardResult | None:

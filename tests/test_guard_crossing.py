@@ -17,7 +17,8 @@ from common.coverage.region import make_region
 from common.guard import RECORD_FLOOR, CollisionGuard, GuardLimits, HeldClocks, Neighbour
 from services.lab.labfile import EXPERIMENT_REGION_VERTICES
 from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error
-from services.robot_bridge.guard import ROT_DECEL, SPEED_BASELINE, STILL_FOR, known_travel, neighbour_travel
+from services.robot_bridge.guard import ROT_DECEL, STILL_FOR, known_travel, neighbour_travel, place_neighbour
+from tests.guard_sim import measured_motion
 
 REGION = make_region(EXPERIMENT_REGION_VERTICES)
 AMIGO = Body(AMIGO_FOOTPRINT)
@@ -32,11 +33,12 @@ POSE_TIMEOUT = 0.5  # s
 UNCERTAINTY = 0.032  # m: the lab's r
 D_T = 0.02         # m: the target tolerance
 STEP = 0.01        # s: integration step
+OMEGA_MAX = math.radians(100)   # rad/s: the lab's bridge.omega_max
 
 
 def cross(delay: float, seconds: float, neighbour_v_max: float = V_MAX, starts: dict | None = None,
-          targets: dict | None = None, make_way: bool = True, held_reach: bool = True
-          ) -> tuple[dict[str, float | None], float, float, dict[str, dict]]:
+          targets: dict | None = None, make_way: bool = True, held_reach: bool = True, gate: bool = True,
+          log: list | None = None) -> tuple[dict[str, float | None], float, float, dict[str, dict]]:
     """The crossing (or `starts` -> `targets`) for up to `seconds` s with neighbour poses `delay`
     s old, each neighbour assumed able to reach neighbour_v_max m/s; (robot -> s until within D_T
     of its target or None, smallest body gap m, smallest wall clearance m, counters). As the
@@ -46,8 +48,16 @@ def cross(delay: float, seconds: float, neighbour_v_max: float = V_MAX, starts: 
     that rule. held_reach: a robot in a jam (CollisionGuard.jammed) bounds a neighbour whose
     records (HeldClocks.steady: one per period, each the next of its sequence, made as it is
     sent and delivered at once, so a robot deciding after another in a period has its record
-    of now) say it has stood STILL_FOR s by known_travel, as the bridge does; False: the full
-    worst case for every neighbour, as before that bound."""
+    of now) say it has stood STILL_FOR s by known_travel, as the bridge does, and every robot
+    bounds and places every neighbour by its records (their trail, commanded_reach); False: the
+    full worst case for every neighbour, as before those bounds. The robots here follow their
+    commands at once (no ramp, no delay), faster than the AmigoBot's limits the records' bound
+    assumes: its soundness is checked against robots within them (the random-commands test),
+    the crossing's gaps against these. gate: as the bridge, a neighbour beyond every range of
+    the deciding robot's rules keeps its full bound (CollisionGuard.ignores, known_travel's
+    `needed`); False: the records' bound for every neighbour. `log`: every command appended
+    as (period, robot, (v, ω), reason), and (period, robot, neighbour, "full") for each
+    neighbour the gate left at its full bound."""
     starts, targets = starts or CROSS, targets or CROSS_TARGETS
     ids = sorted(starts)
     limits = GuardLimits(v_max=CAP, omega_max=math.radians(100), period=PERIOD, decel=DECEL)
@@ -69,13 +79,6 @@ def cross(delay: float, seconds: float, neighbour_v_max: float = V_MAX, starts: 
         v, w = braking_limit(v, w, math.dist(p[:2], t), heading_error(p, t), decel=DECEL, rot_decel=math.radians(300))
         return max(-CAP, min(CAP, v)), w
 
-    def seen(r, t):
-        """The newest pose of r captured at or before t."""
-        for stamp, p in reversed(history[r]):
-            if stamp <= t + 1e-9:
-                return stamp, p
-        return history[r][0]
-
     def decide(r, now):
         """r's command and reason now, as its bridge decides them."""
         d = math.dist(poses[r][:2], targets[r])
@@ -89,14 +92,21 @@ def cross(delay: float, seconds: float, neighbour_v_max: float = V_MAX, starts: 
         neighbours = []
         for j in ids:
             if j != r:
-                stamp, p = seen(j, now - delay)
-                older, p0 = seen(j, stamp - SPEED_BASELINE)
-                speed = min(V_MAX, math.dist(p[:2], p0[:2]) / (stamp - older)) if stamp > older else V_MAX
+                stamp, p, speed, omega = measured_motion(history[j], now - delay, V_MAX, OMEGA_MAX)
                 steady = records.steady(j, now) if jammed else None
-                travel = known_travel(now - stamp, speed, neighbour_v_max, POSE_TIMEOUT, DECEL, steady=steady,
-                                      jammed=jammed, reach=AMIGO.reach, omega_max=math.radians(100),
-                                      rot_decel=ROT_DECEL, floor=RECORD_FLOOR)
-                neighbours.append(Neighbour(j, AMIGO, p, UNCERTAINTY + travel, speed))
+
+                def needed(spread, j=j, p=p):
+                    if guards[r].ignores(j, poses[r], UNCERTAINTY, targets[r], p, AMIGO.reach + UNCERTAINTY + spread):
+                        if log is not None:
+                            log.append((round(now / PERIOD), r, j, "full"))
+                        return False
+                    return True
+                travel, ahead, turn = known_travel(now - stamp, speed, neighbour_v_max, POSE_TIMEOUT, DECEL,
+                                                   omega=omega, steady=steady, jammed=jammed, reach=AMIGO.reach,
+                                                   omega_max=OMEGA_MAX, rot_decel=ROT_DECEL, floor=RECORD_FLOOR,
+                                                   trail=records.trail(j) if held_reach else (), now=now,
+                                                   needed=needed if gate else None)
+                neighbours.append(Neighbour(j, AMIGO, place_neighbour(p, ahead, turn), UNCERTAINTY + travel, speed))
         if make_way and (parked or guards[r].away_for(targets[r])):
             res = guards[r].make_way(now, poses[r], UNCERTAINTY, targets[r], neighbours, holds.all_held(now))
             if res is not None:
@@ -115,6 +125,8 @@ def cross(delay: float, seconds: float, neighbour_v_max: float = V_MAX, starts: 
         for r in ids:
             cmds[r], reasons[r] = decide(r, now)
             records.on_command(r, now, *cmds[r], reasons[r], seq=k)
+            if log is not None:
+                log.append((k, r, cmds[r], reasons[r]))
         for r in ids:
             holds.on_command(r, now, *cmds[r], reasons[r], seq=k)   # one record per period, none lost
         for _ in range(round(PERIOD / STEP)):
@@ -183,12 +195,24 @@ def test_the_bridge_guard_bounds_a_neighbour_by_the_fleets_speed_cap_when_the_la
                                     uncertainty=0.032, marker=2))
         (nb,) = guard.neighbours(now + 3_000_000_000)
         got[decel] = nb.inflation - 0.032, stop_margin(lab)
+    # the turn of a neighbour at rest (the same with either): 600 °/s² up to 100 °/s, braking at 300 °/s²
+    swing = 2 * AMIGO.reach * math.sin(0.5 * _rest_turn(0.5, 3.0))
     travel, _ = got[None]
-    assert travel == pytest.approx(0.125 + 0.25)       # 1 m/s² for 0.5 s, then braking at 0.5 m/s² from 0.5 m/s
+    assert travel == pytest.approx(0.125 + 0.25 + swing)       # 1 m/s² for 0.5 s, then braking at 0.5 m/s² from 0.5 m/s
     travel, margin = got[0.5]
     cap = 0.5 * margin                                 # 0.1 m/s
     assert cap == pytest.approx(0.1)
-    assert travel == pytest.approx(cap * 0.5 + cap * cap / (2 * 0.5))   # at the cap for 0.5 s, then braking
+    assert travel == pytest.approx(cap * 0.5 + cap * cap / (2 * 0.5) + swing)   # at the cap for 0.5 s, then braking
+
+
+def _rest_turn(moving: float, age: float) -> float:
+    """rad a neighbour at rest can turn in `age` s, written out: 600 °/s² to 100 °/s, then held
+    until `moving` s (its pose stale), then braking at 300 °/s² (or stopped by `age`)."""
+    acc, w, dec = math.radians(600), OMEGA_MAX, ROT_DECEL
+    ramp = w / acc
+    angle = 0.5 * acc * moving ** 2 if moving <= ramp else w * moving - 0.5 * acc * ramp ** 2
+    w_end = min(w, acc * moving)
+    return angle + min(w_end ** 2 / (2 * dec), w_end * max(0.0, age - moving))
 
 
 # the deadlock of a full test run (docs/status.md): late in the loopback crossing, r2 and r3 parked at
@@ -374,7 +398,8 @@ def test_held_travel_is_known_only_after_the_robot_has_settled_and_grows_with_th
     want = (u * (0.5 - tail) + HELD_V * tail + 0.5 * tail ** 2
             + AMIGO.reach * (HELD_OMEGA * tail + 0.5 * math.radians(600) * tail ** 2))
     assert got == pytest.approx(want)
-    full = neighbour_travel(0.5, 0.0, V_MAX, POSE_TIMEOUT, DECEL)
+    full = neighbour_travel(0.5, 0.0, V_MAX, POSE_TIMEOUT, DECEL, omega=0.0, omega_max=OMEGA_MAX, reach=AMIGO.reach,
+                            rot_decel=ROT_DECEL)
     assert got < full / 3, (got, full)                                        # 0.125 m for 0.5 s at 1 m/s²
     assert held_travel(0.5, 3.1, 0.2, AMIGO.reach, **kw) > got
     # commands that stood exactly (peaks 0): only the tail's start from rest
@@ -444,11 +469,12 @@ def test_held_clocks_know_a_still_stream_only_while_it_is_gapless_and_fresh():
     assert c.steady("r3", 0.0) is None
 
 
-def test_the_bridge_bounds_a_neighbour_its_records_say_stands_only_in_a_jam(monkeypatch):
+def test_the_bridge_bounds_a_neighbour_its_records_say_stands_by_those_records(monkeypatch):
     """BridgeGuard.neighbours: a neighbour at rest whose bridge's records have stood for
-    STILL_FOR s, gapless, is inflated by held_travel when this robot has stood STILL_FOR s
-    too; with a record lost, once its records stop, or when this robot is not in a jam, by the
-    full worst case (0.157 m at 0.5 s here, as before)."""
+    STILL_FOR s, gapless, is inflated by what those records bound (commanded_reach, in or out of
+    a jam), and by held_travel too when this robot has stood STILL_FOR s; with a record lost or
+    once its records stop, by the full worst case (0.157 m at 0.5 s here without the turn, as
+    before)."""
     import time
 
     from common.files.lab import parse_lab
@@ -472,9 +498,17 @@ def test_the_bridge_bounds_a_neighbour_its_records_say_stands_only_in_a_jam(monk
     for stamp in (now - 800_000_000, now - 500_000_000):  # r4 at rest, its newest pose 0.5 s old
         guard.on_pose(RobotPose(stamp=stamp, seq=1, robot="r4", x=0.3, y=0.0, theta=0.0, uncertainty=0.032,
                                 marker=4))
-    full = 0.032 + neighbour_travel(0.5, 0.0, V_MAX, POSE_TIMEOUT, DECEL)
+    full = 0.032 + neighbour_travel(0.5, 0.0, V_MAX, POSE_TIMEOUT, DECEL, omega=0.0, omega_max=OMEGA_MAX,
+                                    reach=AMIGO.reach, rot_decel=ROT_DECEL)
     (nb,) = guard.neighbours(now)
-    assert nb.inflation == pytest.approx(full)            # r1 itself not in a jam
+    # r1 itself not in a jam: the records' bound (commanded_reach), 20 ms of anything since the
+    # newest record (its floor and age) after 9 s of zero commands
+    travel, ahead, turn = known_travel(0.5, 0.0, V_MAX, POSE_TIMEOUT, DECEL, omega=0.0, steady=None, jammed=False,
+                                       reach=AMIGO.reach, omega_max=OMEGA_MAX, rot_decel=ROT_DECEL,
+                                       floor=RECORD_FLOOR, trail=guard.holds.trail("r4"), now=now / 1e9)
+    assert nb.inflation == pytest.approx(0.032 + travel)
+    assert nb.pose == pytest.approx((0.3 + ahead, 0.0, turn), abs=1e-12)
+    assert 0.032 < nb.inflation < 0.032 + 0.003 < full, (nb.inflation, full)
     guard.own_still_since = now / 1e9 - STILL_FOR - 0.1   # r1 has stood that long
     (nb,) = guard.neighbours(now)
     assert 0.032 < nb.inflation < 0.032 + 0.03 < full, (nb.inflation, full)
@@ -485,3 +519,330 @@ def test_the_bridge_bounds_a_neighbour_its_records_say_stands_only_in_a_jam(monk
     assert nb.inflation > 0.15, nb.inflation
     (nb,) = guard.neighbours(clock[0] + int((HELD_RECORD_GAP + 0.05) * 1e9))   # and nothing came since
     assert nb.inflation > 0.15, nb.inflation
+
+
+def test_a_neighbour_turning_in_place_swings_its_corners_inside_the_new_bound_and_outside_the_old():
+    """BridgeGuard.neighbours: r2 turning in place at omega_max (its poses at 30 Hz say so), its
+    newest pose 0.1 s old. By then its front corner has swung 10° (3.8 cm of chord, at the
+    AmigoBot's 0.22 m reach), farther outside its body at that pose than the translation-only
+    bound (the bound before, with reach 0) and GUARD_MARGIN together allow; the new bound, with
+    the turn, covers every corner (no uncertainty in either: the poses are exact here)."""
+    import time
+
+    from shapely.geometry import Point, Polygon
+
+    from common.files.lab import parse_lab
+    from common.guard import GUARD_MARGIN
+    from common.wire.messages import RobotPose
+    from services.robot_bridge.guard import BridgeGuard
+
+    lab = parse_lab({"region": {"vertices": EXPERIMENT_REGION_VERTICES},
+                     "robots": [{"id": "r1", "marker": 1}, {"id": "r2", "marker": 2}]})
+    guard = BridgeGuard(lab, "r1")
+    w = lab.bridge.omega_max
+    assert w == pytest.approx(OMEGA_MAX)
+    t0, dt = time.time_ns(), 1 / 30
+    theta = lambda k: 3.0 + w * k * dt   # noqa: E731 -- through ±π: the headings must be unwrapped
+    for k in range(10):          # received as captured: each ages from its stamp
+        stamp = t0 + round(k * dt * 1e9)
+        guard.on_pose(RobotPose(stamp=stamp, seq=k, robot="r2", x=0.3, y=0.2,
+                                theta=math.remainder(theta(k), math.tau), uncertainty=0.0, marker=2), receive_ns=stamp)
+    assert guard.newest["r2"][6] == pytest.approx(w, rel=1e-6)
+    age = 0.1
+    newest = t0 + round(9 * dt * 1e9)
+    (nb,) = guard.neighbours(newest + round(age * 1e9))
+    unc = nb.inflation - neighbour_travel(age, nb.speed, guard.neighbour_v_max, POSE_TIMEOUT, DECEL, omega=w,
+                                          omega_max=w, reach=AMIGO.reach, rot_decel=ROT_DECEL)
+    assert unc == pytest.approx(lab.robot("r2").uncertainty)        # the lab's r, the rest is the bound
+    old = neighbour_travel(age, nb.speed, guard.neighbour_v_max, POSE_TIMEOUT, DECEL, omega=w, omega_max=w,
+                           reach=0.0, rot_decel=ROT_DECEL)          # the translation alone, as before
+    new = nb.inflation - unc
+    at_pose = Polygon(AMIGO.corners(nb.pose))
+    now_corners = AMIGO.corners((0.3, 0.2, theta(9) + w * age))    # it kept turning at omega_max
+    outside = max(at_pose.exterior.distance(Point(c)) for c in now_corners if not at_pose.contains(Point(c)))
+    print(f"\nturning at omega_max, pose {age} s old: a corner {outside * 100:.1f} cm outside, "
+          f"old bound {old * 100:.1f} cm, new {new * 100:.1f} cm")
+    assert outside > old + GUARD_MARGIN, (outside, old)
+    assert outside <= new, (outside, new)
+    # and every corner is within the new bound of where the pose put it (the chord, plus nothing moved)
+    assert max(math.dist(a, b) for a, b in zip(AMIGO.corners(nb.pose), now_corners)) <= new + 1e-9
+
+
+def test_a_neighbour_whose_records_say_it_turns_is_placed_round_that_turn_and_its_corners_covered(monkeypatch):
+    """BridgeGuard.neighbours: r2 turning in place at omega_max as above, and now its bridge's
+    records (robot/r2/cmd, every 1/30 s for 4 s, gapless) say so, the newest made 10 ms before now; its
+    newest pose 0.3 s old. The full bound (its measured rate up to omega_max) swings its
+    corners by the chord of 30°; its records place it halfway round the turn they allow and
+    bound it by the chord of half of it, so its true corners (it kept turning) are within the
+    smaller inflation of where the guard places it."""
+    import time
+
+    from common.files.lab import parse_lab
+    from common.wire.messages import RobotPose, WheelCommand
+    from services.robot_bridge import guard as bridge_guard
+    from services.robot_bridge.guard import BridgeGuard
+
+    lab = parse_lab({"region": {"vertices": EXPERIMENT_REGION_VERTICES},
+                     "robots": [{"id": "r1", "marker": 1}, {"id": "r2", "marker": 2}]})
+    guard = BridgeGuard(lab, "r1")
+    w, dt = lab.bridge.omega_max, 1 / 30
+    t0 = time.time_ns()
+    clock = [t0]
+    monkeypatch.setattr(bridge_guard, "wall_clock_ns", lambda: clock[0])
+    theta = lambda t: 3.0 + w * t   # noqa: E731 -- s since t0 -> heading (through ±π)
+    for k in range(120):        # 4 s of records and poses (its speed bound falls from v_max at 0.5 m/s² in 2 s)
+        clock[0] = t0 + round(k * dt * 1e9)
+        guard.on_command(WheelCommand(stamp=clock[0], robot="r2", v=0.0, omega=w, left=0.0, right=0.0,
+                                      reason="turn", seq=k + 1))
+        guard.on_pose(RobotPose(stamp=clock[0], seq=k, robot="r2", x=0.3, y=0.2,
+                                theta=math.remainder(theta(k * dt), math.tau), uncertainty=0.0, marker=2))
+    newest_record = clock[0]
+    now = newest_record + 10_000_000
+    age = 0.3
+    capture = now - round(age * 1e9)
+    for h in guard.history["r2"]:                         # the poses after the capture never came
+        assert h.stamp <= newest_record
+    guard.history["r2"].clear(), guard.stamps["r2"].clear()
+    del guard.newest["r2"]    # (else the later poses, made after these, stand as its newest)
+    for k in (-6, 0):                                      # its newest pose 0.3 s old, 0.2 s of them
+        stamp = capture + round(k * dt * 1e9)
+        guard.on_pose(RobotPose(stamp=stamp, seq=100 + k, robot="r2", x=0.3, y=0.2,
+                                theta=math.remainder(theta((stamp - t0) / 1e9), math.tau), uncertainty=0.0,
+                                marker=2))
+    (nb,) = guard.neighbours(now)
+    full = neighbour_travel(age, nb.speed, guard.neighbour_v_max, POSE_TIMEOUT, DECEL, omega=w, omega_max=w,
+                            reach=AMIGO.reach, rot_decel=ROT_DECEL)
+    unc = lab.robot("r2").uncertainty
+    at_capture = theta((capture - t0) / 1e9)
+    assert nb.pose[2] == pytest.approx(math.remainder(at_capture, math.tau) + 0.5 * w * age, abs=0.01)
+    print(f"\nturning at omega_max with its records, pose {age} s old: bound {(nb.inflation - unc) * 100:.1f} cm "
+          f"placed {math.degrees(nb.pose[2] - math.remainder(at_capture, math.tau)):.0f}° round, full {full * 100:.1f} cm")
+    assert nb.inflation - unc < 0.6 * full, (nb.inflation - unc, full)
+    true_corners = AMIGO.corners((0.3, 0.2, at_capture + w * age))   # it kept turning
+    assert max(math.dist(a, b) for a, b in zip(AMIGO.corners(nb.pose), true_corners)) <= nb.inflation - unc
+    # for a command of r1 it can change (r1 0.5 m from it) the same; for one 1.9 m away, beyond
+    # every range of r1's rules at the fleet's cap (CollisionGuard.ignores: 0.93 m beyond r2's
+    # body grown by twice its full bound, 16 cm), the full bound at its pose, the records' bound
+    # not worked out
+    from dataclasses import replace
+    guard.core.limits = replace(guard.core.limits, v_max=CAP)
+    (near,) = guard.neighbours(now, 0, ((-0.2, 0.2, 0.0), unc, (-0.2, 0.5)))
+    assert near == nb
+    (far,) = guard.neighbours(now, 0, ((-1.2, -1.0, 0.0), unc, (-1.1, -1.0)))
+    assert far.pose == (0.3, 0.2, pytest.approx(math.remainder(at_capture, math.tau), abs=1e-6))
+    assert far.inflation == pytest.approx(unc + full)
+
+
+def test_the_full_bound_covers_every_corner_of_a_neighbour_that_drives_and_turns_within_its_limits():
+    """neighbour_travel's derivation checked by integration: a neighbour whose speed and turn rate
+    start at the measured ones and change at most at NEIGHBOUR_ACCEL / NEIGHBOUR_ROT_ACCEL (at
+    most v_max, omega_max) until pose_timeout, then brake at decel / rot_decel (the stale-pose
+    rule), never has a corner farther from where its pose put it than the bound; one that turns
+    all out from its measured rate turns by neighbour_turn's angle (that term is exact)."""
+    import random
+
+    from services.robot_bridge.guard import NEIGHBOUR_ACCEL, NEIGHBOUR_ROT_ACCEL, neighbour_turn
+
+    rnd = random.Random(11)
+    checked = 0
+    for n in range(200):
+        age, speed, omega = rnd.uniform(0.0, 1.2), rnd.uniform(0.0, CAP), rnd.uniform(0.0, OMEGA_MAX)
+        all_out = n % 4 == 0
+        bound = neighbour_travel(age, speed, CAP, POSE_TIMEOUT, DECEL, omega=omega, omega_max=OMEGA_MAX,
+                                 reach=AMIGO.reach, rot_decel=ROT_DECEL)
+        pose = [0.0, 0.0, rnd.uniform(-math.pi, math.pi)]
+        theta0, start = pose[2], AMIGO.corners(pose)
+        v, w, sw, t, dt = speed, omega * rnd.choice((-1, 1)), rnd.choice((-1, 1)), 0.0, 1e-3
+        while t < age - 1e-12:
+            h = min(dt, age - t)
+            if t < POSE_TIMEOUT:
+                a = NEIGHBOUR_ACCEL if all_out else rnd.uniform(-1, 1) * NEIGHBOUR_ACCEL
+                b = (math.copysign(NEIGHBOUR_ROT_ACCEL, w) if all_out and w else
+                     sw * NEIGHBOUR_ROT_ACCEL if all_out else rnd.uniform(-1, 1) * NEIGHBOUR_ROT_ACCEL)
+                v2 = max(-CAP, min(CAP, v + a * h))
+                w2 = max(-OMEGA_MAX, min(OMEGA_MAX, w + b * h))
+            else:
+                v2 = math.copysign(max(0.0, abs(v) - DECEL * h), v)
+                w2 = math.copysign(max(0.0, abs(w) - ROT_DECEL * h), w)
+            vm, wm = 0.5 * (v + v2), 0.5 * (w + w2)
+            pose[0] += vm * math.cos(pose[2]) * h
+            pose[1] += vm * math.sin(pose[2]) * h
+            pose[2] += wm * h
+            v, w, t = v2, w2, t + h
+        moved = max(math.dist(a, b) for a, b in zip(start, AMIGO.corners(pose)))
+        assert moved <= bound + 1e-5, (moved, bound, age, speed, omega)   # 10 µm: the integration's error
+        if all_out:   # the turn's bound is the angle this profile turns (the exact bound, not a loose one)
+            turned = abs(pose[2] - theta0)
+            assert turned == pytest.approx(neighbour_turn(age, omega, OMEGA_MAX, POSE_TIMEOUT, ROT_DECEL), abs=1e-3)
+            checked += 1
+    assert checked == 50
+
+
+def _toward(x: float, c: float, up: float, down: float, h: float) -> float:
+    """A robot's speed or turn rate `x` one step of `h` s toward its command `c`: away from zero
+    at rate `up`, toward zero at rate `down` (through zero it stops there for the step)."""
+    if x * c < 0.0:                                   # the other way: first down to zero
+        return math.copysign(max(0.0, abs(x) - down * h), x)
+    if abs(c) > abs(x):
+        return math.copysign(min(abs(c), abs(x) + up * h), c)
+    return math.copysign(max(abs(c), abs(x) - down * h), x) if x else 0.0
+
+
+def test_the_records_bound_covers_every_corner_of_a_neighbour_driven_by_random_commands():
+    """commanded_reach and known_travel's placements checked by integration: a neighbour's bridge
+    sends random commands (every 20-100 ms, |v| ≤ CAP, |ω| ≤ omega_max; some runs all one way,
+    some holding a command for long), each reaching the robot 0-0.1 s after it was made (in
+    order, the serial link's), the robot speeding up toward each at a random rate up to the
+    AmigoBot's limits (NEIGHBOUR_ACCEL, NEIGHBOUR_ROT_ACCEL) and slowing at DECEL / ROT_DECEL
+    or faster; its records known to the guard from a random one on (a gap before it), made
+    0-RECORD_FLOOR s before their origin, up to the newest delivered by `now`; the commands
+    after that stop once the pose is stale (the stale-pose rule). The robot point drives at
+    most `distance`, its heading turns within [−cw, ccw], and every corner is within
+    known_travel's bound of where it places the body. And the bound is a gain: on average
+    under half the full bound's where the commands are held a while, and exact for a robot
+    long turning at a steady command."""
+    import random
+
+    from common.guard import commanded_reach
+    from services.robot_bridge.guard import NEIGHBOUR_ACCEL, NEIGHBOUR_ROT_ACCEL
+
+    rnd = random.Random(5)
+    latency, dt = 0.1, 1e-3
+    ratios = []
+    for n in range(150):
+        style = n % 3          # 0: anything, 1: turning one way, 2: commands held 0.5-1 s
+        made, arrive, cmds, t = [], [], [], 0.0
+        while t < 2.5:
+            t += rnd.uniform(0.02, 0.1)
+            if style == 2 and cmds and rnd.random() < 0.9:
+                c = cmds[-1]
+            else:
+                w = rnd.uniform(0.0 if style == 1 else -OMEGA_MAX, OMEGA_MAX)
+                c = (rnd.uniform(-CAP, CAP), w)
+            made.append(t)
+            arrive.append(max(arrive[-1] if arrive else 0.0, t + rnd.uniform(0.0, latency)))
+            cmds.append(c)
+        capture = rnd.uniform(1.0, 1.6)
+        age = rnd.uniform(0.0, 0.9)
+        now = capture + age
+        known = max(i for i in range(len(made)) if made[i] + rnd.uniform(0.0, 0.02) <= now or made[i] < 0.5)
+        first = rnd.randrange(0, known + 1)
+        cmds = [(0.0, 0.0) if i > known and made[i] >= capture + POSE_TIMEOUT else c for i, c in enumerate(cmds)]
+        trail, last = [], -math.inf
+        for i in range(first, known + 1):
+            last = max(last, made[i] + rnd.uniform(0.0, RECORD_FLOOR))   # its origin, monotone as HeldClocks keeps it
+            trail.append((last, *cmds[i]))
+        up_v, up_w = rnd.uniform(0.2, 1.0) * NEIGHBOUR_ACCEL, rnd.uniform(0.2, 1.0) * NEIGHBOUR_ROT_ACCEL
+        down_v, down_w = rnd.uniform(1.0, 2.0) * DECEL, rnd.uniform(1.0, 2.0) * ROT_DECEL
+        # before the first command arrives it acts on one unknown (and its state is any)
+        pose, v, w = [0.0, 0.0, rnd.uniform(-math.pi, math.pi)], rnd.uniform(-CAP, CAP), rnd.uniform(-OMEGA_MAX, OMEGA_MAX)
+        before = (rnd.uniform(-CAP, CAP), rnd.uniform(-OMEGA_MAX, OMEGA_MAX))
+        k, t, at_capture, path = -1, 0.0, None, 0.0
+        while t < now - 1e-12:
+            if at_capture is None and t >= capture - 1e-12:
+                at_capture = (tuple(pose), path)
+            h = min(dt, now - t, capture - t) if t < capture - 1e-12 else min(dt, now - t)
+            while k + 1 < len(arrive) and arrive[k + 1] <= t:
+                k += 1
+            cv, cw_ = cmds[k] if k >= 0 else before
+            v2, w2 = _toward(v, cv, up_v, down_v, h), _toward(w, cw_, up_w, down_w, h)
+            vm, wm = 0.5 * (v + v2), 0.5 * (w + w2)
+            pose[0] += vm * math.cos(pose[2] + 0.5 * wm * h) * h
+            pose[1] += vm * math.sin(pose[2] + 0.5 * wm * h) * h
+            pose[2] += wm * h
+            path += abs(vm) * h
+            v, w, t = v2, w2, t + h
+        if at_capture is None:
+            at_capture = (tuple(pose), path)
+        p0, path0 = at_capture
+        r = commanded_reach(now, capture, trail, v_max=CAP, omega_max=OMEGA_MAX, accel=NEIGHBOUR_ACCEL,
+                            rot_accel=NEIGHBOUR_ROT_ACCEL, decel=DECEL, rot_decel=ROT_DECEL,
+                            pose_timeout=POSE_TIMEOUT, floor=RECORD_FLOOR, latency=latency)
+        eps = 1e-6   # the integration's error
+        turned = pose[2] - p0[2]
+        assert path - path0 <= r.distance + eps, (n, path - path0, r)
+        assert -r.cw - eps <= turned <= r.ccw + eps, (n, turned, r)
+        travel, ahead, turn = known_travel(age, CAP, CAP, POSE_TIMEOUT, DECEL, omega=OMEGA_MAX, steady=None,
+                                           jammed=False, reach=AMIGO.reach, omega_max=OMEGA_MAX,
+                                           rot_decel=ROT_DECEL, floor=RECORD_FLOOR, latency=latency,
+                                           trail=trail, now=now)
+        placed = AMIGO.corners(place_neighbour(p0, ahead, turn))
+        moved = max(math.dist(a, b) for a, b in zip(placed, AMIGO.corners(pose)))
+        assert moved <= travel + eps, (n, moved, travel, ahead, turn)
+        full = neighbour_travel(age, CAP, CAP, POSE_TIMEOUT, DECEL, omega=OMEGA_MAX, omega_max=OMEGA_MAX,
+                                reach=AMIGO.reach, rot_decel=ROT_DECEL)
+        assert travel <= full + 1e-12
+        if age > 0.1 and style == 2 and first <= known - 10:   # held commands, records well before the pose
+            ratios.append(travel / full)
+    print(f"\nheld commands, the records' bound over the full one: mean {sum(ratios) / len(ratios):.2f} "
+          f"over {len(ratios)}, max {max(ratios):.2f}")
+    assert len(ratios) > 20 and sum(ratios) / len(ratios) < 0.5, ratios
+    # long turning at a steady 60 °/s, records at 30 Hz up to now: ccw is that turn but for the
+    # newest record's floor (10 ms in which a newer command may have started: a ramp either way);
+    # a robot may lag its command (nothing bounds how slowly it speeds up), so the body is
+    # placed halfway round that turn, bounded by the chord of half of it
+    w = math.radians(60)
+    trail = [(k / 30, 0.0, w) for k in range(60)]
+    now = 59 / 30
+    r = commanded_reach(now, now - 0.3, trail, v_max=CAP, omega_max=OMEGA_MAX, accel=NEIGHBOUR_ACCEL,
+                        rot_accel=NEIGHBOUR_ROT_ACCEL, decel=DECEL, rot_decel=ROT_DECEL, pose_timeout=POSE_TIMEOUT,
+                        floor=RECORD_FLOOR, latency=latency)
+    ramp = 0.5 * NEIGHBOUR_ROT_ACCEL * RECORD_FLOOR ** 2
+    assert r.ccw == pytest.approx(w * 0.3 + ramp, abs=1e-9), r
+    assert r.cw == pytest.approx(ramp, abs=1e-9), r
+    travel, ahead, turn = known_travel(0.3, 0.0, CAP, POSE_TIMEOUT, DECEL, omega=w, steady=None, jammed=False,
+                                       reach=AMIGO.reach, omega_max=OMEGA_MAX, rot_decel=ROT_DECEL,
+                                       floor=RECORD_FLOOR, latency=latency, trail=trail, now=now)
+    assert turn == pytest.approx(0.5 * w * 0.3) and travel < 0.3 * neighbour_travel(
+        0.3, 0.0, CAP, POSE_TIMEOUT, DECEL, omega=w, omega_max=OMEGA_MAX, reach=AMIGO.reach, rot_decel=ROT_DECEL)
+
+
+def test_the_records_bound_is_exactly_the_reference_piece_by_piece_integration():
+    """common.guard.commanded_reach, inlined for speed (it runs per neighbour and command), gives
+    bit for bit the bound of the piece-by-piece integration it replaced (tests/reach_reference.py):
+    random trails of 0-128 records (30 Hz, 15 Hz, bursts, gaps; still, capped and v_max drives,
+    turns either way), poses from now to 3 s old, neighbours up to the cap and up to v_max."""
+    import random
+
+    from common.guard import commanded_reach
+    from services.robot_bridge.guard import NEIGHBOUR_ACCEL, NEIGHBOUR_ROT_ACCEL
+    from tests.reach_reference import commanded_reach_reference
+
+    rnd = random.Random(11)
+    for _ in range(1500):
+        now = 1000.0 + rnd.random()
+        t = now - 0.05 * rnd.random()
+        trail = []
+        for _k in range(rnd.randint(0, 128)):
+            trail.append((t, rnd.uniform(-1.0, 1.0) * rnd.choice((0.0, CAP, V_MAX)),
+                          rnd.uniform(-OMEGA_MAX, OMEGA_MAX) * rnd.choice((0.0, 1.0))))
+            t -= rnd.choice((1 / 30, 1 / 15, 0.1, 0.0, 0.2))
+        trail.reverse()
+        capture = now - rnd.choice((0.0, 0.01, 0.05, 0.3, 0.6, 1.0, 3.0, rnd.random()))
+        kw = dict(v_max=rnd.choice((CAP, V_MAX)), omega_max=OMEGA_MAX, accel=NEIGHBOUR_ACCEL,
+                  rot_accel=NEIGHBOUR_ROT_ACCEL, decel=DECEL, rot_decel=ROT_DECEL, pose_timeout=POSE_TIMEOUT,
+                  floor=RECORD_FLOOR, latency=0.1)
+        assert commanded_reach(now, capture, trail, **kw) == commanded_reach_reference(now, capture, trail, **kw)
+
+
+# four robots from the corners to the opposite ones: 1.7 m apart at first, beyond the guard's
+# ranges, then through the centre
+CORNERS = {"r1": (-0.6, -0.6, math.pi / 4), "r2": (0.6, 0.6, -3 * math.pi / 4), "r3": (0.6, -0.6, 3 * math.pi / 4),
+           "r4": (-0.6, 0.6, -math.pi / 4)}
+CORNER_TARGETS = {"r1": (0.6, 0.6), "r2": (-0.6, -0.6), "r3": (-0.6, 0.6), "r4": (0.6, -0.6)}
+
+
+@pytest.mark.parametrize("neighbour_v_max", [V_MAX, CAP], ids=["v_max", "cap"])
+def test_a_neighbour_the_rules_cannot_see_keeps_its_full_bound_and_every_command_is_the_same(neighbour_v_max):
+    """CollisionGuard.ignores (known_travel's `needed`, as the bridge asks it): a neighbour whose
+    full bound, doubled, keeps it beyond every range of the deciding robot's rules is left at
+    that bound and its records' bound is not worked out (tens to hundreds of µs per neighbour and
+    command). Every command of every robot over 30 s is exactly the one it gets with the records'
+    bound for every neighbour, and the gate did leave some neighbours at the full bound."""
+    gated, plain = [], []
+    cross(0.0, 30.0, neighbour_v_max=neighbour_v_max, starts=CORNERS, targets=CORNER_TARGETS, log=gated)
+    cross(0.0, 30.0, neighbour_v_max=neighbour_v_max, starts=CORNERS, targets=CORNER_TARGETS, gate=False, log=plain)
+    left = sum(1 for e in gated if e[3] == "full")
+    print(f"\nneighbours left at the full bound: {left} of {3 * len(plain)}")
+    assert left > 50, left
+    assert [e for e in gated if e[3] != "full"] == plain

@@ -5,10 +5,14 @@ Neighbours come from the tracker's poses of every robot (robot/*/pose). Each is 
 uncertainty bound r_j and by how far it can have moved since its capture stamp: from its speed
 over its recent poses, accelerating at most at NEIGHBOUR_ACCEL and never faster than the
 fastest its bridge drives it (neighbour_v_max), until its own bridge finds that pose stale
-(bridge.pose_timeout, the stale-pose rule) and brakes it at the AmigoBot's deceleration
-(neighbour_travel). A neighbour whose bridge's records (robot/*/cmd) say it has stood for
-STILL_FOR s, while this robot is in a jam, is bounded tighter by what those records rule out
-(known_travel, common.guard.held_travel). A robot of the lab never seen at all could
+(bridge.pose_timeout, the stale-pose rule) and brakes it at the AmigoBot's deceleration; and
+its corners by how far it can have turned, from its turn rate over those poses, speeding up
+at NEIGHBOUR_ROT_ACCEL up to bridge.omega_max, braking at the AmigoBot's ROTDECEL after
+pose_timeout (neighbour_travel, neighbour_turn). Where a neighbour's bridge's records
+(robot/*/cmd) since before its pose are known without a gap, its drive and turn are bounded
+tighter by the commands they say it was sent (common.guard.commanded_reach), and its body is
+placed where they leave it (known_travel, place_neighbour); one whose records say it has stood
+for STILL_FOR s, while this robot is in a jam, by common.guard.held_travel too. A robot of the lab never seen at all could
 be anywhere: the guard then lets nothing drive ("collision_guard").
 Times are wall-clock ns: stamps the tracker's clock, receipts and now this machine's.
 
@@ -28,11 +32,12 @@ from __future__ import annotations
 import bisect
 import collections
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 
 from common.bodies import Body
 from common.guard import (HELD_OMEGA, HELD_V, PINNED_AFTER, RECORD_FLOOR, CollisionGuard, GuardLimits, HeldClocks,
-                          Neighbour, held_travel)
+                          Neighbour, commanded_reach, held_travel)
 from common.trust.clock import StampChannel, check_stamp
 from common.files.lab import LabConfig, stop_margin
 from common.wire.messages import RobotPose, WheelCommand, now_ns as wall_clock_ns
@@ -42,8 +47,9 @@ from services.robot_bridge.safety import BridgeController, DriveDecision, predic
 # m/s²: how fast a neighbour may speed up beyond its measured speed. The AmigoBot's FLASH
 # TRANSACC is 500 mm/s² (the bridges never raise it); twice that, for margin.
 NEIGHBOUR_ACCEL = 1.0
-# rad/s²: how fast a neighbour held still by its bridge may start turning (held_travel): twice the
-# AmigoBot's FLASH ROTACC of 300 °/s² (as NEIGHBOUR_ACCEL is twice TRANSACC), its ROTACCTOP
+# rad/s²: how fast a neighbour's turn may speed up beyond its measured turn rate (neighbour_turn)
+# or, held still by its bridge, start (held_travel): twice the AmigoBot's FLASH ROTACC of
+# 300 °/s² (the emulator's default; as NEIGHBOUR_ACCEL is twice TRANSACC), its ROTACCTOP
 NEIGHBOUR_ROT_ACCEL = math.radians(600)
 ROT_DECEL = math.radians(300)   # rad/s²: the AmigoBot's FLASH ROTDECEL, a neighbour's without bridge.rot_decel
 SPEED_BASELINE = 0.2      # s of poses a neighbour's speed is measured over (tracker noise averages out)
@@ -53,17 +59,61 @@ GUARDED_REASONS = ("drive", "turn", "region", "teleop")  # every command that mo
 _BASELINE_NS = math.ceil(SPEED_BASELINE * 1e9)
 
 
-def neighbour_travel(age: float, speed: float, v_max: float, pose_timeout: float, decel: float) -> float:
-    """How far (m) a neighbour can be from its pose `age` s after its capture: it speeds up from
-    `speed` at NEIGHBOUR_ACCEL up to v_max until its own bridge finds that pose stale
-    (pose_timeout, the stale-pose rule every bridge applies) and then brakes at `decel` m/s²."""
+def neighbour_turn(age: float, omega: float, omega_max: float, pose_timeout: float, rot_decel: float) -> float:
+    """How far (rad) a neighbour's heading can have turned `age` s after its pose's capture: its
+    turn rate speeds up from |omega| (rad/s, measured over its recent poses) at
+    NEIGHBOUR_ROT_ACCEL rad/s² up to omega_max (the fastest its bridge turns it) until its own
+    bridge finds that pose stale (pose_timeout s) and then brakes at rot_decel rad/s² until it
+    stands. The angle of the fastest profile (accelerate to omega_max, hold it, brake), exactly:
+    no turn within those limits turns farther."""
+    w0 = min(abs(omega), omega_max)
+    moving = min(age, pose_timeout)
+    ramp = (omega_max - w0) / NEIGHBOUR_ROT_ACCEL    # s until omega_max
+    if moving <= ramp:
+        w_end = w0 + NEIGHBOUR_ROT_ACCEL * moving
+        angle = w0 * moving + 0.5 * NEIGHBOUR_ROT_ACCEL * moving * moving
+    else:
+        w_end = omega_max
+        angle = omega_max * moving - 0.5 * NEIGHBOUR_ROT_ACCEL * ramp * ramp
+    if age > pose_timeout:
+        braking = min(age - pose_timeout, w_end / rot_decel)   # s braking, until it stands
+        angle += w_end * braking - 0.5 * rot_decel * braking * braking
+    return angle
+
+
+def neighbour_travel(age: float, speed: float, v_max: float, pose_timeout: float, decel: float, *,
+                     omega: float, omega_max: float, reach: float, rot_decel: float) -> float:
+    """How far (m, floor frame) any point of a neighbour's body can be from where its pose (at
+    that pose's heading) put it, `age` s after its capture. The translation: its robot point
+    speeds up from `speed` (m/s, measured) at NEIGHBOUR_ACCEL up to v_max until its own bridge
+    finds that pose stale (pose_timeout, the stale-pose rule every bridge applies) and then
+    brakes at `decel` m/s². The turn: a body point b (|b| ≤ `reach` m from the robot point, in
+    the body frame) is at q + R(θ)·b, so it moves by Δq + (R(θ + Δθ) − R(θ))·b, whose second
+    term has length 2·|b|·sin(|Δθ|/2) ≤ reach·|Δθ| (the chord, never more than the arc), with
+    |Δθ| ≤ neighbour_turn(age, omega, omega_max, pose_timeout, rot_decel) (rad; omega its
+    measured turn rate, rad/s). Summed (triangle inequality): translation + the chord of the
+    turn (at most 2·reach, half a turn). Assumed as for the translation: its bridge applies the
+    stale-pose rule at pose_timeout (the robot's own latency is in neither term)."""
+    return (neighbour_drive(age, speed, v_max, pose_timeout, decel)
+            + swing(reach, neighbour_turn(age, omega, omega_max, pose_timeout, rot_decel)))
+
+
+def neighbour_drive(age: float, speed: float, v_max: float, pose_timeout: float, decel: float) -> float:
+    """neighbour_travel's translation (m): from `speed` (m/s, measured) up at NEIGHBOUR_ACCEL to
+    v_max until pose_timeout, then braking at `decel` m/s²."""
     moving = min(age, pose_timeout)
     v_end = min(v_max, speed + NEIGHBOUR_ACCEL * moving)
-    reach = min(v_max * moving, speed * moving + 0.5 * NEIGHBOUR_ACCEL * moving * moving)
+    travel = min(v_max * moving, speed * moving + 0.5 * NEIGHBOUR_ACCEL * moving * moving)
     if age > pose_timeout:
         braking = age - pose_timeout
-        reach += min(v_end * v_end / (2.0 * decel), v_end * braking)
-    return reach
+        travel += min(v_end * v_end / (2.0 * decel), v_end * braking)
+    return travel
+
+
+def swing(reach: float, angle: float) -> float:
+    """m: how far a turn by `angle` rad moves a body point `reach` m from the robot point (the
+    chord 2·reach·sin(angle/2), at most 2·reach: half a turn)."""
+    return 2.0 * reach * math.sin(0.5 * min(math.pi, angle))
 
 
 # s a neighbour's records must have said it stands, and this robot must have stood (or be making
@@ -77,24 +127,81 @@ STILL_FOR = 6.0
 
 
 def known_travel(age: float, speed: float, v_max: float, pose_timeout: float, decel: float, *,
-                 steady: tuple[float, float, float, float] | None, jammed: bool, reach: float,
-                 omega_max: float, rot_decel: float, floor: float, latency: float = 0.1) -> float:
-    """neighbour_travel (m), or common.guard.held_travel's tighter bound where the neighbour's
-    bridge is known to hold it still: `steady` = HeldClocks.steady (s its gapless run of still
-    records has lasted, s since the newest was made, the run's largest |v| m/s and |ω| rad/s;
-    None: not known, the full worst case), `reach` its body's (m), omega_max (rad/s) and
-    rot_decel (rad/s²) its turn's limits, floor (s) the fastest delivery a record's origin may
-    hide (common.guard.RECORD_FLOOR), latency (s) the serial delay and the robot's cycle.
-    Only in a jam: this robot `jammed` (CollisionGuard.jammed) and the neighbour still for
-    STILL_FOR s; elsewhere the full bound, as before. The smaller of two bounds that each hold
-    is one that holds."""
-    full = neighbour_travel(age, speed, v_max, pose_timeout, decel)
+                 omega: float, steady: tuple[float, float, float, float] | None, jammed: bool, reach: float,
+                 omega_max: float, rot_decel: float, floor: float, latency: float = 0.1,
+                 trail: Sequence[tuple[float, float, float]] = (), now: float = 0.0,
+                 needed: Callable[[float], bool] | None = None) -> tuple[float, float, float]:
+    """(m, m, rad): how far any point of a neighbour's body can be from where it is placed, `age` s
+    after its pose's capture, by what is known of it, and that placement: `ahead` m along, and
+    `turn` rad (counter-clockwise) beyond, the pose's heading θ (place_neighbour); (travel, 0, 0)
+    is at the pose.
+
+    neighbour_travel's drive and turn (`omega` its measured turn rate, rad/s), each the smaller
+    of itself and what the neighbour's bridge's records bound (common.guard.commanded_reach:
+    `trail` = HeldClocks.trail, its gapless run of sent commands, `now` s by the clock of the
+    trail's `made`; empty: nothing known): path length d, at most F forward and B back, the
+    turn Δθ ∈ [−cw, ccw]; the smaller of two bounds that each hold is one that holds. With
+    ch(x) = 2·sin(min(π, x)/2) (the chord per unit radius), a body point b (|b| ≤ reach, body
+    frame) is at q + R(θ)·b; where it is placed, the largest distance:
+    - at the pose: |Δq| + |R(θ + Δθ)·b − R(θ)·b| ≤ d + reach·ch(|Δθ|), |Δθ| ≤ min(full,
+      max(ccw, cw));
+    - turned to φ = θ + (ccw − cw)/2, the middle of the turns the records allow (every heading
+      since the capture within ±h of it, h = (ccw + cw)/2): d + reach·ch(h);
+    - and moved on to q + a·e_φ, a = (F − B)/2: Δq − a·e_φ = ∫v·(e_θ(t) − e_φ)dt + (∫v dt − a)·e_φ,
+      |e_θ(t) − e_φ| ≤ ch(h) and ∫v dt ∈ [−B, F], so (F + B)/2 + (d + reach)·ch(h).
+    The smallest is taken: a neighbour driving and turning as commanded is placed about where it
+    is, bounded by how much its commands leave open, not by the whole of its motion. Then, where
+    the neighbour's bridge is known to hold it still, common.guard.held_travel's bound (at the
+    pose) if tighter: `steady` = HeldClocks.steady (s its gapless run of still records has
+    lasted, s since the newest was made, the run's largest |v| m/s and |ω| rad/s; None: not
+    known), only in a jam (this robot `jammed`, CollisionGuard.jammed, and the neighbour still
+    for STILL_FOR s). `reach` its body's (m), omega_max (rad/s) and rot_decel (rad/s²) its
+    turn's limits, floor (s) the fastest delivery a record's origin may hide
+    (common.guard.RECORD_FLOOR), latency (s) the serial delay and the robot's cycle.
+
+    `needed(spread)`, when given, is asked before the records' bound is worked out (tens to
+    hundreds of µs against the full bound's 2), with spread = twice the full bound (m): the
+    bound returned is never more than the full one, and a placement `ahead` never further than
+    it (|ahead| = |F − B|/2 is taken only below it), so wherever the records place the
+    neighbour its body so inflated lies within its body at the pose grown by spread (the turn
+    is about its robot point). False: the caller's use of it cannot tell the two
+    (common.guard.CollisionGuard.ignores), and the full bound is returned at the pose, as with
+    an empty trail; sound either way."""
+    drive = neighbour_drive(age, speed, v_max, pose_timeout, decel)
+    angle = neighbour_turn(age, omega, omega_max, pose_timeout, rot_decel)
+    ahead = turn = 0.0
+    if trail and needed is not None and not needed(2.0 * (drive + swing(reach, angle))):
+        trail = ()
+    if trail:
+        r = commanded_reach(now, now - age, trail, v_max=v_max, omega_max=omega_max, accel=NEIGHBOUR_ACCEL,
+                            rot_accel=NEIGHBOUR_ROT_ACCEL, decel=decel, rot_decel=rot_decel,
+                            pose_timeout=pose_timeout, floor=floor, latency=latency)
+        drive = min(drive, r.distance, r.forward + r.back)
+        full = drive + swing(reach, min(angle, max(r.ccw, r.cw)))
+        half = 0.5 * (r.ccw + r.cw)
+        turned = drive + swing(reach, half)
+        moved = 0.5 * (r.forward + r.back) + swing(drive + reach, half)
+        if moved < full and moved <= turned:
+            full, ahead, turn = moved, 0.5 * (r.forward - r.back), 0.5 * (r.ccw - r.cw)
+        elif turned < full:
+            full, turn = turned, 0.5 * (r.ccw - r.cw)
+    else:
+        full = drive + swing(reach, angle)
     if steady is None or not jammed or steady[0] < STILL_FOR:
-        return full
+        return full, ahead, turn
     held = held_travel(age, steady[0], steady[1], reach, v_max=v_max, accel=NEIGHBOUR_ACCEL,
                        rot_accel=NEIGHBOUR_ROT_ACCEL, settle=latency + v_max / decel + omega_max / rot_decel,
                        floor=floor, v_held=steady[2], omega_held=steady[3])
-    return full if held is None else min(full, held)
+    return (held, 0.0, 0.0) if held is not None and held < full else (full, ahead, turn)
+
+
+def place_neighbour(pose: tuple[float, float, float], ahead: float, turn: float) -> tuple[float, float, float]:
+    """The pose (x m, y m, θ rad; floor frame) turned by `turn` rad and moved `ahead` m along the
+    new heading: where known_travel places a neighbour's body."""
+    if not ahead and not turn:
+        return pose
+    heading = pose[2] + turn
+    return (pose[0] + ahead * math.cos(heading), pose[1] + ahead * math.sin(heading), heading)
 
 
 def neighbour_v_max(lab: LabConfig) -> float:
@@ -148,9 +255,9 @@ class BridgeGuard:
                                                           for rid in self.others}   # the history's stamps
         # per robot, updated as each of its poses comes in (not on every command, which reads one
         # tuple per robot): its newest pose's stamp and receipt (this clock), its body, that pose
-        # (x, y, θ), its uncertainty bound (the lab's or the pose's, the larger) and its speed
-        # over its history
-        self.newest: dict[str, tuple[int, int, Body, tuple[float, float, float], float, float]] = {}
+        # (x, y, θ), its uncertainty bound (the lab's or the pose's, the larger) and its speed and
+        # turn rate over its history
+        self.newest: dict[str, tuple[int, int, Body, tuple[float, float, float], float, float, float]] = {}
         # ns, the tracker's clock -> this clock, as the own pose stream measures it (set by apply,
         # under the bridge's lock, read by on_pose on the thread that drains the neighbours'
         # poses: one int); None until the own pose is known: a pose's origin is then its receipt
@@ -210,7 +317,7 @@ class BridgeGuard:
         stamps.append(pose.stamp)
         body, unc = self.others[pose.robot]
         self.newest[pose.robot] = (pose.stamp, receive, body, (pose.x, pose.y, pose.theta),
-                                   max(unc, pose.uncertainty), self._speed(h, stamps))
+                                   max(unc, pose.uncertainty), *self._speed(h, stamps))
         self.counters["guard_neighbour_poses"] += 1
 
     def on_command(self, cmd: WheelCommand, _key: str = "") -> None:
@@ -228,22 +335,38 @@ class BridgeGuard:
         self.holds.on_command(cmd.robot, receive / 1e9, cmd.v, cmd.omega, cmd.reason,
                               seq=cmd.seq if ok else None, made=made)
 
-    def _speed(self, h: collections.deque[RobotPose], stamps: collections.deque[int]) -> float:
+    def _speed(self, h: collections.deque[RobotPose], stamps: collections.deque[int]) -> tuple[float, float]:
+        """(m/s, rad/s): the neighbour's speed and |turn rate| from the newest pose at least
+        SPEED_BASELINE older to the newest, the headings unwrapped pose by pose (each step's
+        change taken in (−π, π]: a tracker's 10-30 Hz poses of a robot turning at most ω_max)."""
         newest = h[-1]
         # the newest pose at least SPEED_BASELINE older (stamps increase along the history), else the oldest
         i = bisect.bisect_right(stamps, newest.stamp - _BASELINE_NS) - 1
-        older = h[i] if i >= 0 else h[0]
+        i = max(i, 0)
+        older = h[i]
         dt = (newest.stamp - older.stamp) / 1e9
         if dt <= 0:
-            return self.v_max  # one pose: nothing says it is slow
-        return min(self.v_max, math.hypot(newest.x - older.x, newest.y - older.y) / dt)
+            return self.v_max, self.settings.omega_max  # one pose: nothing says it is slow
+        turned, before = 0.0, older.theta
+        for k in range(i + 1, len(h)):
+            theta = h[k].theta
+            turned += math.remainder(theta - before, math.tau)
+            before = theta
+        return (min(self.v_max, math.hypot(newest.x - older.x, newest.y - older.y) / dt),
+                min(self.settings.omega_max, abs(turned) / dt))
 
-    def neighbours(self, now_ns: int, offset_ns: int | None = 0) -> list[Neighbour] | None:
+    def neighbours(self, now_ns: int, offset_ns: int | None = 0,
+                   own: tuple[tuple[float, float, float], float, tuple[float, float] | None] | None = None
+                   ) -> list[Neighbour] | None:
         """The other robots as the guard must assume them now; None when one was never seen.
         Each is aged from its newest pose's origin on this clock: its stamp + offset_ns (the
         tracker's clock -> this clock, pose_offset), never later than its receipt (None: its
         receipt; common.trust.clock.origin_ns). A neighbour that stands, by its bridge's records,
-        while this robot is in a jam, by the tighter bound of known_travel."""
+        while this robot is in a jam, by the tighter bound of known_travel. `own`: (pose,
+        uncertainty, target) of the command they are for; a neighbour beyond every range of the
+        guard's rules there, by its full bound (CollisionGuard.ignores), keeps that bound at its
+        pose, the records' bound not worked out (known_travel's `needed`): the same command,
+        for a few µs instead of tens to hundreds. None: the records' bound for every neighbour."""
         newest = self.newest
         if len(newest) < len(self.others):   # its keys are robots of self.others
             return None
@@ -252,16 +375,24 @@ class BridgeGuard:
         now_s, holds, w_max, rot_decel = now_ns / 1e9, self.holds, self.settings.omega_max, self.rot_decel
         jammed = self.core.jammed(0.0 if self.own_still_since is None else now_s - self.own_still_since, STILL_FOR)
         for rid in self.others:              # the lab's order
-            stamp, receive, body, pose, unc, speed = newest[rid]
+            stamp, receive, body, pose, unc, speed, omega = newest[rid]
             # origin_ns inline (one call fewer per neighbour and command)
             origin = receive if offset_ns is None or stamp + offset_ns > receive else stamp + offset_ns
             age = max(0.0, (now_ns - origin) / 1e9)
             steady = holds.steady(rid, now_s) if jammed else None
-            travel = (neighbour_travel(age, speed, v_max, timeout, decel) if steady is None else
-                      known_travel(age, speed, v_max, timeout, decel, steady=steady, jammed=jammed,
-                                   reach=body.reach, omega_max=w_max, rot_decel=rot_decel, floor=RECORD_FLOOR))
-            out.append(Neighbour(rid, body, pose, unc + travel, speed))
+            needed = None if own is None else self._needed(rid, own, pose, body.reach + unc)
+            travel, ahead, turn = known_travel(age, speed, v_max, timeout, decel, omega=omega, steady=steady,
+                                               jammed=jammed, reach=body.reach, omega_max=w_max, rot_decel=rot_decel,
+                                               floor=RECORD_FLOOR, trail=holds.trail(rid), now=now_s, needed=needed)
+            # placed where its commands leave it (known_travel): the bound is about that pose
+            out.append(Neighbour(rid, body, place_neighbour(pose, ahead, turn), unc + travel, speed))
         return out
+
+    def _needed(self, rid: str, own: tuple, pose: tuple[float, float, float], grown: float) -> Callable[[float], bool]:
+        """known_travel's `needed` for neighbour rid at `pose` (its body's reach + uncertainty
+        `grown` m): whether its records' bound can change the guard's command `own` is for."""
+        q, uncertainty, target = own
+        return lambda spread: not self.core.ignores(rid, q, uncertainty, target, pose, grown + spread)
 
     def apply(self, decision: DriveDecision, controller: BridgeController, now_ns: int,
               velocity: tuple[float, float] | None) -> DriveDecision:
@@ -297,19 +428,20 @@ class BridgeGuard:
         origin = pose.stamp + offset  # capture time by this clock (tracker_offset)
         q = predict_pose(pose, now_ns, velocity, self.settings.pose_timeout, origin=origin)
         uncertainty = max(self.uncertainty, pose.uncertainty)
-        neighbours = self.neighbours(now_ns, offset)
-        if neighbours is None:
-            if decision.reason == "arrived":
-                return decision
-            self.counters["guard_absent_neighbour"] += 1
-            return DriveDecision(0.0, 0.0, "collision_guard", decision.pose_stamp, decision.target_seq)
         s = self.settings
-        # the dead-planner speed cap of the safety rules holds for the guarded command too
+        # the dead-planner speed cap of the safety rules holds for the guarded command too (set
+        # first: which neighbours the rules can see depends on it, CollisionGuard.ignores)
         cap = s.v_max
         if controller.stop_margin is not None and controller.decel:
             cap = min(cap, controller.decel * controller.stop_margin)
         if cap != self.core.limits.v_max:
             self.core.limits = replace(self.core.limits, v_max=cap)
+        neighbours = self.neighbours(now_ns, offset, (q, uncertainty, (target.x, target.y)))
+        if neighbours is None:
+            if decision.reason == "arrived":
+                return decision
+            self.counters["guard_absent_neighbour"] += 1
+            return DriveDecision(0.0, 0.0, "collision_guard", decision.pose_stamp, decision.target_seq)
         if parked:
             res = self.core.make_way(now_ns / 1e9, q, uncertainty, (target.x, target.y), neighbours, held_for)
             if res is not None:
