@@ -97,6 +97,23 @@ def test_drive_2_s_at_0_2_m_s_moves_about_0_4_m(robot, link):
     assert math.hypot(odo.x - odo_start.x, odo.y - odo_start.y) == pytest.approx(d, abs=0.005)
 
 
+def test_a_repeated_command_is_encoded_once_and_a_new_limit_is_not_missed(robot, link):
+    """The one-entry encoding cache (a parked robot is sent (0, 0) at every pose): the same request
+    gives the same result, counted bytes and written bytes still per command; a limit or the
+    request changed gives a fresh encoding, never the cached one."""
+    link.connect()
+    before = link.counters.bytes_out
+    a, b = link.set_velocity(0.05, 0.1), link.set_velocity(0.05, 0.1)
+    assert a is b and a.packets == arcos.command(Cmd.VEL, 50) + arcos.command(Cmd.RVEL, 6)
+    assert link.counters.bytes_out - before == 2 * len(a.packets)
+    assert link.set_velocity(0.06, 0.1).packets == arcos.command(Cmd.VEL, 60) + arcos.command(Cmd.RVEL, 6)
+    full = link.set_velocity(0.9, 0.0)
+    link._v_limit = 0.3   # as a CONFIGpac's lower top speed sets it at connect
+    capped = link.set_velocity(0.9, 0.0)
+    assert (full.v, capped.v, capped.clamped) == (0.9, 0.3, True)
+    assert capped.packets == arcos.command(Cmd.VEL, 300) + arcos.command(Cmd.RVEL, 0)
+
+
 def test_keepalive_keeps_the_robot_driving_past_the_watchdog(robot, link):
     link.connect()
     link.set_velocity(0.1, 0.0)

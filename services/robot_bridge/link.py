@@ -117,6 +117,12 @@ class AmigoLink:
         self._last_send = 0.0
         self._last_sip = 0.0
         self._counters = LinkCounters()
+        # bytes written, outside _counters: a frozen dataclass rebuilt per command cost more than the
+        # write's other bookkeeping (folded in by the counters property)
+        self._bytes_out = 0
+        # the last _encode's request and result: a parked robot is sent the same (v, ω) = (0, 0) at
+        # every pose (most of the lab's commands), whose encoding is then a tuple compare
+        self._encoded: tuple[tuple, SentCommand] | None = None
         self._closing = threading.Event()
         self._thread: threading.Thread | None = None
         self._last_reconnect_error = ""
@@ -245,11 +251,23 @@ class AmigoLink:
         """Snapshot of traffic and health counters (bad checksums include every parser's)."""
         with self._state_lock:
             return replace(self._counters, bad_checksums=self._counters.bad_checksums + self._parser.bad_checksums,
-                           garbage_bytes=self._counters.garbage_bytes + self._parser.garbage_bytes)
+                           garbage_bytes=self._counters.garbage_bytes + self._parser.garbage_bytes,
+                           bytes_out=self._counters.bytes_out + self._bytes_out)
 
     # ------------------------------------------------------------ encoding
 
     def _encode(self, v: float, omega: float) -> SentCommand:
+        # everything the result depends on: the request, the limits and the robot's parameters
+        # (both change at connect), the motion commands
+        key = (v, omega, self._v_limit, self._omega_limit, self._params, self.motion)
+        last = self._encoded
+        if last is not None and last[0] == key:
+            return last[1]
+        cmd = self._encode_new(v, omega)
+        self._encoded = (key, cmd)
+        return cmd
+
+    def _encode_new(self, v: float, omega: float) -> SentCommand:
         track = self._params.track_m
         cv, cw = clamp_unicycle(v, omega, self._v_limit, self._omega_limit)
         clamped = (cv, cw) != (v, omega)
@@ -336,7 +354,7 @@ class AmigoLink:
                 return False
             self._last_send = time.monotonic()
             with self._state_lock:
-                self._counters = replace(self._counters, bytes_out=self._counters.bytes_out + len(data))
+                self._bytes_out += len(data)
         return True
 
     def _drain_output(self) -> None:
