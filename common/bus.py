@@ -312,13 +312,19 @@ class SampleChannel:
         return {"queued_max": self.high_water, "channel_full": self.full}
 
 
+def _origin(remote_only: bool) -> dict[str, Any]:
+    # Zenoh delivers a session's own puts to its own matching subscribers too, on the caller's
+    # thread into the subscriber's channel (a callback's Python thread then wakes for it)
+    return {"allowed_origin": zenoh.Locality.REMOTE} if remote_only else {}
+
+
 def _drained_subscriber(session: zenoh.Session, key: str, capacity: int,
-                        logger: logging.Logger) -> tuple[zenoh.Subscriber, SampleChannel]:
+                        logger: logging.Logger, remote_only: bool = False) -> tuple[zenoh.Subscriber, SampleChannel]:
     """A subscriber on a Zenoh FifoChannel of `capacity` samples and its SampleChannel (the one
     construction of drained delivery, typed or raw)."""
     if not capacity > 0:
         raise ValueError(f"subscriber {key}: channel capacity {capacity!r} must be > 0")
-    sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
+    sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity), **_origin(remote_only))
     return sub, SampleChannel(sub, capacity, f"subscriber {key}", logger)
 
 
@@ -327,12 +333,14 @@ class TypedSubscriber(Generic[M]):
 
     channel=None: callback runs on zenoh-python's callback thread as each sample arrives.
     channel=N: drained delivery (SampleChannel): Zenoh queues up to N samples and callback runs
-    for each on the thread that calls drain(), through the same gate and decoding."""
+    for each on the thread that calls drain(), through the same gate and decoding.
+    remote_only=True: not the samples this subscriber's own session puts (Zenoh's
+    Locality.REMOTE): a bridge's wildcard on the robots' commands never wakes for its own."""
 
     def __init__(self, session: zenoh.Session, key: str, model: type[M] | None,
                  callback: Callable[[M, str], None], *, logger: logging.Logger | None = None,
                  max_bytes: int = MAX_PAYLOAD_BYTES, gate: SampleGate | None = None,
-                 skip_keys: Iterable[str] = (), channel: int | None = None) -> None:
+                 skip_keys: Iterable[str] = (), channel: int | None = None, remote_only: bool = False) -> None:
         self.key = key
         # skip_keys: keys under `key` whose samples another subscriber of this session takes (a
         # bridge's own pose under its guard's robot/*/pose): left alone before anything is
@@ -352,9 +360,9 @@ class TypedSubscriber(Generic[M]):
         self._max_bytes = max_bytes
         self.channel: SampleChannel | None = None
         if channel is None:
-            self._sub = session.declare_subscriber(key, self._on_sample)
+            self._sub = session.declare_subscriber(key, self._on_sample, **_origin(remote_only))
         else:
-            self._sub, self.channel = _drained_subscriber(session, key, channel, logger or log)
+            self._sub, self.channel = _drained_subscriber(session, key, channel, logger or log, remote_only)
 
     def drain(self) -> int:
         """Drained delivery: the callback for every sample queued now (see SampleChannel.take);

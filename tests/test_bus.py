@@ -213,6 +213,30 @@ def test_skipped_keys_go_to_the_other_subscriber_only_and_are_never_decoded(two_
     assert guard.received == 5 and guard.drops.total == 0
 
 
+@pytest.mark.parametrize("drained", [False, True])
+def test_a_remote_only_subscriber_never_sees_its_own_sessions_puts(two_buses, drained):
+    # a bridge puts its command records on the session its robot/*/cmd subscriber is on: Zenoh
+    # delivers them to it locally unless the subscriber takes remote samples only
+    a, b = two_buses
+    mine: list[tuple[str, int]] = []
+    everything: list[tuple[str, int]] = []
+    kw = {"channel": 64} if drained else {}
+    remote = b.subscribe(all_robots_key(a.lab, "pose"), RobotPose, lambda m, k: mine.append((m.robot, m.seq)),
+                         remote_only=True, **kw)
+    b.subscribe(all_robots_key(a.lab, "pose"), RobotPose, lambda m, k: everything.append((m.robot, m.seq)))
+    theirs, own = a.publisher(pose_key(a.lab, "r2"), RobotPose), b.publisher(pose_key(a.lab, "r1"), RobotPose)
+    assert wait_until(lambda: theirs.matching)
+    for i in range(5):
+        own.put(pose(i, robot="r1"))
+        theirs.put(pose(i, robot="r2"))
+    assert wait_until(lambda: len(everything) == 10)
+    time.sleep(0.1)
+    if drained:
+        remote.drain()
+    assert sorted(everything) == sorted([("r1", i) for i in range(5)] + [("r2", i) for i in range(5)])
+    assert mine == [("r2", i) for i in range(5)] and remote.received == 5
+
+
 def test_the_control_path_travels_in_its_own_priority_lanes_through_the_router(two_buses):
     # e-stop alone on top and never dropped; poses and targets above the data; the rest DATA; none express
     from common.wire.messages import RobotState

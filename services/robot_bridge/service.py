@@ -341,8 +341,10 @@ def run(args) -> int:
                 # the other bridges' commands: which neighbours are held (a parked robot makes way
                 # for one pinned against it, BridgeGuard.apply), gated per robot as the poses
                 cmd_gate = KeyedRateGate(0.1 / lab.tracker.fps, burst=64, keys=[cmd_key(lab.name, r.id) for r in lab.robots])
+                # remote_only: our own records, put on this session, would otherwise wake this
+                # subscriber's Python thread right after every command, only to be skipped
                 cmd_sub = svc.bus.subscribe(all_robots_key(lab.name, "cmd"), WheelCommand, bridge.guard.on_command,
-                                            gate=cmd_gate, skip_keys=[cmd_key(lab.name, robot.id)])
+                                            gate=cmd_gate, skip_keys=[cmd_key(lab.name, robot.id)], remote_only=True)
                 svc.add_counters(lambda: {f"neighbour_cmd_{k}": v for k, v in cmd_sub.counters().items()})
             svc.run_periodic(lab.bridge.period, lambda _k: bridge.tick())
         finally:
