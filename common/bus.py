@@ -278,10 +278,12 @@ class SampleChannel:
     so `capacity` must hold what arrives between two takes at the worst rate the service's
     gates admit (a take that finds it full is counted, `channel_full`, and logged)."""
 
-    def __init__(self, sub: zenoh.Subscriber, capacity: int, what: str, logger: logging.Logger) -> None:
+    def __init__(self, sub: zenoh.Subscriber, capacity: int, what: str, logger: logging.Logger,
+                 newest: bool = False) -> None:
         # the Handler outlives undeclare(): what was queued before can still be taken
         self._handler = sub.handler
         self.capacity = capacity
+        self.newest = newest  # a RingChannel: full means the oldest were dropped, nobody waited
         self.high_water = 0  # most samples one take found
         self.full = 0        # takes that found `capacity` samples: Zenoh's thread may have waited
         self._what = what
@@ -309,7 +311,8 @@ class SampleChannel:
             self.high_water = n
         if n >= self.capacity:
             self.full += 1
-            if self.full == 1 or self.full % 1000 == 0:
+            # a ring that was full dropped its oldest, what it is for; a FIFO made Zenoh wait
+            if not self.newest and (self.full == 1 or self.full % 1000 == 0):
                 self._logger.warning("%s: %d samples queued at one take (its channel's capacity, #%d): "
                                      "Zenoh's receiving thread may have waited", self._what, n, self.full)
         return n
@@ -324,14 +327,17 @@ def _origin(remote_only: bool) -> dict[str, Any]:
     return {"allowed_origin": zenoh.Locality.REMOTE} if remote_only else {}
 
 
-def _drained_subscriber(session: zenoh.Session, key: str, capacity: int,
-                        logger: logging.Logger, remote_only: bool = False) -> tuple[zenoh.Subscriber, SampleChannel]:
+def _drained_subscriber(session: zenoh.Session, key: str, capacity: int, logger: logging.Logger,
+                        remote_only: bool = False, newest: bool = False) -> tuple[zenoh.Subscriber, SampleChannel]:
     """A subscriber on a Zenoh FifoChannel of `capacity` samples and its SampleChannel (the one
-    construction of drained delivery, typed or raw)."""
+    construction of drained delivery, typed or raw). newest=True: a RingChannel instead, which
+    never makes Zenoh's thread wait but drops the oldest sample when full (for a reader that
+    wants only the newest few, e.g. a progress display)."""
     if not capacity > 0:
         raise ValueError(f"subscriber {key}: channel capacity {capacity!r} must be > 0")
-    sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity), **_origin(remote_only))
-    return sub, SampleChannel(sub, capacity, f"subscriber {key}", logger)
+    handler = (zenoh.handlers.RingChannel if newest else zenoh.handlers.FifoChannel)(capacity)
+    sub = session.declare_subscriber(key, handler, **_origin(remote_only))
+    return sub, SampleChannel(sub, capacity, f"subscriber {key}", logger, newest)
 
 
 class TypedSubscriber(Generic[M]):
@@ -339,14 +345,16 @@ class TypedSubscriber(Generic[M]):
 
     channel=None: callback runs on zenoh-python's callback thread as each sample arrives.
     channel=N: drained delivery (SampleChannel): Zenoh queues up to N samples and callback runs
-    for each on the thread that calls drain(), through the same gate and decoding.
+    for each on the thread that calls drain(), through the same gate and decoding; newest=True:
+    only the newest N wait (a RingChannel drops the oldest, Zenoh's thread never waits).
     remote_only=True: not the samples this subscriber's own session puts (Zenoh's
     Locality.REMOTE): a bridge's wildcard on the robots' commands never wakes for its own."""
 
     def __init__(self, session: zenoh.Session, key: str, model: type[M] | None,
                  callback: Callable[[M, str], None], *, logger: logging.Logger | None = None,
                  max_bytes: int = MAX_PAYLOAD_BYTES, gate: SampleGate | None = None,
-                 skip_keys: Iterable[str] = (), channel: int | None = None, remote_only: bool = False) -> None:
+                 skip_keys: Iterable[str] = (), channel: int | None = None, remote_only: bool = False,
+                 newest: bool = False) -> None:
         self.key = key
         # skip_keys: keys under `key` whose samples another subscriber of this session takes (a
         # bridge's own pose under its guard's robot/*/pose): left alone before anything is
@@ -368,7 +376,7 @@ class TypedSubscriber(Generic[M]):
         if channel is None:
             self._sub = session.declare_subscriber(key, self._on_sample, **_origin(remote_only))
         else:
-            self._sub, self.channel = _drained_subscriber(session, key, channel, logger or log, remote_only)
+            self._sub, self.channel = _drained_subscriber(session, key, channel, logger or log, remote_only, newest)
 
     def drain(self) -> int:
         """Drained delivery: the callback for every sample queued now (see SampleChannel.take);

@@ -384,6 +384,7 @@ def test_garbage_cells_and_commands_are_dropped_by_their_consumers(lab):
         lab.send(all_robots_key(LAB, "cmd").replace("*", robot), garbage("cmd", robot, other),
                  counted_as=all_robots_key(LAB, "cmd"))
     time.sleep(1.0)
+    monitor.take()  # the monitor decodes what waits in Zenoh when it is read (drained delivery)
     counters = monitor.bus.counters()
     prefix = f"covfleet/{LAB}/"
     for key in (cells_key(LAB), all_robots_key(LAB, "cmd")):

@@ -394,6 +394,26 @@ def test_drained_delivery_runs_nothing_until_drain_then_the_same_gate_and_decodi
         b.subscribe(pose_key(a.lab, "r9"), RobotPose, lambda m, k: None).drain()
 
 
+def test_a_newest_only_channel_keeps_the_newest_and_never_holds_the_session_back(two_buses):
+    """newest=True (a RingChannel, the progress monitor's): with nobody draining, a burst larger
+    than the channel neither waits nor blocks the session (a callback subscriber on it gets
+    every message at once); the drain then finds the newest `capacity` in order."""
+    a, b = two_buses
+    kept: list[int] = []
+    meanwhile: list[int] = []
+    ring = b.subscribe(pose_key(a.lab, "r5"), RobotPose, lambda m, k: kept.append(m.seq), channel=4, newest=True)
+    b.subscribe(pose_key(a.lab, "r6"), RobotPose, lambda m, k: meanwhile.append(m.seq))
+    p5, p6 = a.publisher(pose_key(a.lab, "r5"), RobotPose), a.publisher(pose_key(a.lab, "r6"), RobotPose)
+    assert wait_until(lambda: p5.matching and p6.matching)
+    for i in range(50):
+        p5.put(pose(i, robot="r5"))
+        p6.put(pose(i, robot="r6"))
+    assert wait_until(lambda: len(meanwhile) == 50), "the session waited behind the undrained channel"
+    time.sleep(0.1)
+    assert ring.drain() == 4 and kept == [46, 47, 48, 49]
+    assert ring.counters()["channel_full"] == 1 and ring.drain() == 0
+
+
 def test_a_drained_raw_subscriber_keeps_what_was_queued_past_undeclare(two_buses):
     """The recorder's drained subscription: samples queued before undeclare (the bus closing at
     the end of a recording) are still taken by the next drain, and a failing handler is logged,

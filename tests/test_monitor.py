@@ -7,9 +7,9 @@ import pytest
 from bus_helpers import free_port, start_router, wait_until, write_lab
 from common.bus import open_bus
 from common.files.lab import load_lab
-from common.wire.keys import contact_key, state_key
-from common.wire.messages import Contact, RobotState, now_ns
-from services.lab.monitor import Monitor
+from common.wire.keys import cmd_key, contact_key, state_key
+from common.wire.messages import Contact, RobotState, WheelCommand, now_ns
+from services.lab.monitor import KEEP_COMMANDS, Monitor
 
 
 @pytest.fixture(scope="module")
@@ -36,6 +36,14 @@ def test_the_progress_line_shows_a_robots_bad_health_and_the_contacts_from_the_b
         assert "[battery_low 11.2 V]" in line and "contacts 2" in line
         ok = RobotState(stamp=now_ns(), robot="r2", battery=12.6, health="ok")
         assert wait_until(lambda: bus.put(state_key(lab.name, "r2"), ok) or "r2" not in monitor.health, 5.0)
+        # the commands wait in Zenoh until the monitor is read: a burst beyond what it keeps
+        # leaves each robot's newest reason, and never holds its session back
+        for k in range(2 * KEEP_COMMANDS):
+            for robot in ("r1", "r3"):
+                bus.put(cmd_key(lab.name, robot), WheelCommand(stamp=now_ns(), robot=robot, v=0.0, omega=0.0, left=0.0,
+                                                               right=0.0, reason="drive" if k % 2 else "arrived"))
+        assert wait_until(lambda: monitor.reasons.get("r3") == "drive" and monitor.reasons.get("r1") == "drive", 5.0)
+        assert "r1 drive" in monitor.line(4.0)
     finally:
         bus.close()
         monitor.close()
