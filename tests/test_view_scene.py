@@ -168,6 +168,27 @@ def test_frame_tap_is_bounded_and_drops_instead_of_waiting():
     assert published and published[0].width == 320 and published[0].height == 240
 
 
+def test_the_tracker_s_tap_encodes_a_frame_only_after_its_delay():
+    """The tracker's tap (tap_for: TAP_DELAY) waits before it encodes the frame offered the moment
+    its poses went out, so the JPEG's CPU does not compete with the bridges' commands; the offer
+    itself still returns at once."""
+    from services.tracker.frames import TAP_DELAY
+
+    assert TAP_DELAY > 0
+    published: list[float] = []
+    tap = FrameTap(lambda f: published.append(time.monotonic()), rate=1000, width=320, quality=70, delay=0.08)
+    try:
+        t0 = time.monotonic()
+        tap.offer(np.zeros((240, 320), np.uint8), T0, 1, None)
+        assert time.monotonic() - t0 < 0.02
+        deadline = time.monotonic() + 5
+        while not published and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert published and published[0] - t0 >= 0.08
+    finally:
+        tap.close()
+
+
 def test_live_view_survives_garbage_and_still_serves(tmp_path):
     from services.lab.labfile import free_port
     from services.view.server import LiveView, ViewError

@@ -86,12 +86,14 @@ class FrameTap:
     """publish(CameraFrame) at most `rate` Hz from a thread of its own.
 
     roles: marker id -> ("robot", robot id) or ("reference", None); intrinsics: (K, D) of the
-    camera's full image or None; width: output width (0: the frame's own)."""
+    camera's full image or None; width: output width (0: the frame's own); delay: s the encoder
+    waits after a frame is offered before it scales and encodes it."""
 
     def __init__(self, publish: Callable[[CameraFrame], None], *, rate: float, width: int = 0, quality: int = 80,
                  roles: dict[int, tuple[str, str | None]] | None = None,
-                 intrinsics: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+                 intrinsics: tuple[np.ndarray, np.ndarray] | None = None, delay: float = 0.0) -> None:
         self.publish = publish
+        self.delay = float(delay)
         self.period = 1.0 / rate if rate > 0 else float("inf")
         self.width, self.quality = int(width), int(quality)
         self.roles = roles or {}
@@ -135,6 +137,8 @@ class FrameTap:
                 if self._stop:
                     return
                 item = self._slot
+            if self.delay > 0:
+                time.sleep(self.delay)
             try:
                 frame = self.frame(*item)
                 if frame is not None:
@@ -186,12 +190,19 @@ class FrameTap:
             self._thread.join(timeout=2.0)
 
 
+# s the tracker's encoder waits before a frame's JPEG: the frame is offered the moment its poses
+# are on the bus, when the router and every bridge wake for them; the encoding's several ms of CPU
+# then competed with the control path on 2 cores (in the loopback lab the pose -> command time
+# of frames with a JPEG was 0.2-0.5 ms longer in median). The view waits 10 ms more for its frame.
+TAP_DELAY = 0.010
+
+
 def tap_for(lab, tracker, publish: Callable[[CameraFrame], None]) -> FrameTap:
     """The FrameTap the tracker service uses: the lab's [view] rate, width and quality, its markers'
-    roles, the tracker's intrinsics."""
+    roles, the tracker's intrinsics, TAP_DELAY."""
     roles: dict[int, tuple[str, str | None]] = {r.marker: ("robot", r.id) for r in lab.robots}
     roles.update({ref.id: ("reference", None) for ref in lab.tracker.reference})
     intr = getattr(tracker, "intr", None)
     v = lab.view
     return FrameTap(publish, rate=v.camera_rate, width=v.camera_width, quality=v.jpeg_quality, roles=roles,
-                    intrinsics=(intr.K, intr.dist) if intr is not None else None)
+                    intrinsics=(intr.K, intr.dist) if intr is not None else None, delay=TAP_DELAY)
