@@ -113,7 +113,7 @@ def lab_path_latency(seconds: float, robots: int, renice: dict[str, int] | None 
                 **{f"bridge_{k}": v for k, v in (bridge[0].counters if bridge else {}).items()}}
     return {"whole": whole, "sent_to_written": sent_to_written, "sent_to_recorder": sent_to_recorder,
             "capture_to_sent_rec": capture_to_sent, "counters": counters, "camera": lab.lab.tracker,
-            "usage": usage, "frames": _frames(status) - frames0}
+            "usage": usage, "frames": _frames(status) - frames0, "recording": out / "run.mcap"}
 
 
 def _frames(status) -> int:
@@ -287,7 +287,8 @@ def main() -> None:
         print(f"run {k + 1}/{args.repeat} ({time.strftime('%H:%M:%S', time.gmtime())} UTC, load average "
               f"{loads[-1][0]:.2f} at its start): {len(r['whole'])} pose-driven commands, whole {s['whole'][0]:.2f} ms, "
               f"ours {s['ours'][0]:.2f} ms (tracker {s['ours'][0] - s['sent_to_written'][0]:.2f}, hop + bridge "
-              f"{s['sent_to_written'][0]:.2f}), whole - render - detection {s['whole_less'][0]:.2f} ms", flush=True)
+              f"{s['sent_to_written'][0]:.2f}), whole - render - detection {s['whole_less'][0]:.2f} ms; "
+              f"{r['recording']} (bench/latency_split.py splits it)", flush=True)
     w = r["camera"]
     print()
     print(f"loopback lab, {args.robots} robots, {w.width}x{w.height} synthetic camera at {w.fps:g} fps, "
