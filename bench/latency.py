@@ -239,7 +239,8 @@ def tracker_share_cpu(frames: int, robots: int) -> list[tuple[str, float, float,
                         out.flush()
                         puts.append(clock())
                 else:
-                    tr.process(images[w], t, k, emit, out.flush)  # the frame's poses together, as the service
+                    tr.process(images[w], t, k, emit)
+                    out.flush()  # the frame's poses together, as the service puts them
                     puts += [clock()] * len(out.sent)
                 if k == 0 or not puts:
                     continue  # the first frame fixes the floor

@@ -205,12 +205,3 @@ def test_emit_runs_before_the_frames_bookkeeping():
               lambda p: seen.append((p.robot_id, tr._tracks["a"].t, tr.counters.accepted)))
     assert seen == [("a", 0.0, 2), ("b", 0.0, 2)]
     assert tr._tracks["a"].t == 0.1 and tr.counters.accepted == 4
-    # emitted() once after the frame's last pose, still before the bookkeeping (the tracker puts
-    # the frame's poses there), and for a frame without poses too
-    seen.clear()
-    tr.update(0.2, 2, [Measurement("a", 0.1, 0.0, 0.0)], lambda p: seen.append(p.robot_id),
-              lambda: seen.append(("emitted", tr._tracks["a"].t, tr.counters.accepted)))
-    assert seen == ["a", "b", ("emitted", 0.1, 4)] and tr.counters.accepted == 5
-    seen.clear()
-    RobotTracks(ROBOTS).update(0.0, 0, [], seen.append, lambda: seen.append("emitted"))
-    assert seen == ["emitted"]

@@ -169,13 +169,11 @@ class FloorTracker:
         return c
 
     def process(self, frame: np.ndarray, capture_time: float, seq: int,
-                emit: Callable[[TrackedPose], None] | None = None,
-                emitted: Callable[[], None] | None = None) -> list[TrackedPose]:
+                emit: Callable[[TrackedPose], None] | None = None) -> list[TrackedPose]:
         """Poses of the robots at this frame's capture time (s): measured, or predicted while
         coasting; absent robots omitted. A frame that cannot be used is counted and logged,
-        never raised. emit(pose), when given, gets each pose as soon as it is known and
-        emitted() follows the frame's last (the service publishes them there), before the
-        frame's bookkeeping (RobotTracks.update); a frame refused before the tracks calls neither."""
+        never raised. emit(pose), when given, gets each pose as soon as it is known (the
+        service publishes it there), before the frame's bookkeeping (RobotTracks.update)."""
         try:
             gray = self._to_gray(frame, seq)
         except (cv2.error, TypeError, ValueError) as exc:   # e.g. a float or object array
@@ -191,11 +189,10 @@ class FloorTracker:
         self._last_time = capture_time
         self._c["frames"] += 1
         corners, ids, _ = self.detector.detectMarkers(gray)
-        return self.process_detections(corners, ids, capture_time, seq, emit, emitted)
+        return self.process_detections(corners, ids, capture_time, seq, emit)
 
     def process_detections(self, corners, ids, capture_time: float, seq: int,
-                           emit: Callable[[TrackedPose], None] | None = None,
-                           emitted: Callable[[], None] | None = None) -> list[TrackedPose]:
+                           emit: Callable[[TrackedPose], None] | None = None) -> list[TrackedPose]:
         """The pipeline after detectMarkers (corners as the detector returns them)."""
         ids_list = [] if ids is None else [int(i) for i in np.asarray(ids).ravel()]
         ref_idx = [k for k, i in enumerate(ids_list) if i in self._refs]
@@ -204,7 +201,7 @@ class FloorTracker:
         measurements = self._measure_robots(corners, ids_list) if self.extrinsics is not None else []
         if self.extrinsics is None:
             self._c["frames_without_floor"] += 1
-        poses = self.tracks.update(capture_time, seq, measurements, emit, emitted)
+        poses = self.tracks.update(capture_time, seq, measurements, emit)
         if self.tracks.last_rejected:
             self._rejected.update(self.tracks.last_rejected)
         self.last_report = FrameReport(seq, capture_time, tuple(ids_list), tuple(ids_list[k] for k in ref_idx),

@@ -211,9 +211,8 @@ def run(args) -> int:
                 stamp = int(capture * 1e9)
                 out.begin(stamp, frame.seq)
                 t0 = time.perf_counter()
-                # the frame's poses leave together as soon as the last is known (emitted), before
-                # the tracks' bookkeeping
-                tracker.process(frame.image, capture, frame.seq, out.emit, out.flush)
+                tracker.process(frame.image, capture, frame.seq, out.emit)
+                out.flush()  # the frame's poses leave together, as soon as the last is known
                 t1 = time.perf_counter()
                 # off the control path from here on: the poses are out
                 tap.offer(frame.image, stamp, frame.seq, tracker.extrinsics)

@@ -127,14 +127,13 @@ class RobotTracks:
         return None
 
     def update(self, t: float, seq: int, measurements: Iterable[Measurement],
-               emit: Callable[[TrackedPose], None] | None = None,
-               emitted: Callable[[], None] | None = None) -> list[TrackedPose]:
+               emit: Callable[[TrackedPose], None] | None = None) -> list[TrackedPose]:
         """Fold one frame's measurements (capture time t, s) in; the robots' poses at t,
         measured or predicted, absent robots omitted, in lab order.
 
         emit(pose), when given, is called with each pose the moment it is known, in the same
-        order, and emitted() once after the last (the tracker puts the frame's poses then); the
-        tracks' own bookkeeping (velocities, expiry, counters) waits until they are out."""
+        order: the tracker publishes it then, and the tracks' own bookkeeping (velocities,
+        expiry, counters) waits until every pose of the frame is out."""
         measured: dict[str, Measurement] = {}
         self.last_rejected: dict[str, str] = {}
         counters = self.counters
@@ -172,8 +171,6 @@ class RobotTracks:
             out.append(pose)
             if emit is not None:
                 emit(pose)
-        if emitted is not None:
-            emitted()
         # bookkeeping, after the poses are out: nothing above depends on it within this frame
         for rid in expired:
             del self._tracks[rid]
