@@ -176,7 +176,7 @@ def tracker_share_cpu(frames: int, robots: int) -> list[tuple[str, float, float,
 
     Two ways on the same rendered 1280x720 frames, interleaved frame by frame: as the tracker did
     before issue 16 (the camera's BGR frame, every pose built and put after the whole frame) and as
-    it does now (a grey frame, the frame's poses built and put together the moment the last is known). One OpenCV thread,
+    it does now (a grey frame, each pose put from emit as soon as it is known). One OpenCV thread,
     so detection's CPU is this thread's. The publisher is a real TypedPublisher on a Zenoh session
     with no subscriber: the put's own cost, not the hop. Returns (way, median ms per pose, p90,
     median ms to the frame's last pose)."""
@@ -207,7 +207,7 @@ def tracker_share_cpu(frames: int, robots: int) -> list[tuple[str, float, float,
     ids = [r.id for r in lab.robots]
     bounds = (NOTES_REGION[0][0], NOTES_REGION[0][1], NOTES_REGION[2][0], NOTES_REGION[2][1])
     scene = random_robot_poses(ids, bounds, rng)
-    ways = ("before: BGR frame, the frame's poses put after it", "now: grey frame, the frame's poses put together once known")
+    ways = ("before: BGR frame, the frame's poses put after it", "now: grey frame, each pose put as it is known")
     per_pose = {w: [] for w in ways}
     last = {w: [] for w in ways}
     with Bus(open_session(conf), "share") as bus:
@@ -236,12 +236,12 @@ def tracker_share_cpu(frames: int, robots: int) -> list[tuple[str, float, float,
                 if w == ways[0]:
                     for p in tr.process(images[w], t, k):
                         emit(p)
-                        out.flush()
                         puts.append(clock())
                 else:
-                    tr.process(images[w], t, k, emit)
-                    out.flush()  # the frame's poses together, as the service puts them
-                    puts += [clock()] * len(out.sent)
+                    def emit_timed(p):
+                        emit(p)
+                        puts.append(clock())
+                    tr.process(images[w], t, k, emit_timed)
                 if k == 0 or not puts:
                     continue  # the first frame fixes the floor
                 detect = times.latest("detect")

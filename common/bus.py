@@ -246,12 +246,6 @@ class TypedPublisher(Generic[M]):
         self._pub.put(encode(message))
         self.sent += 1
 
-    def put_encoded(self, payload: bytes) -> None:
-        """Send encode(message) of this publisher's model, encoded by the caller beforehand (the
-        tracker encodes a frame's poses first, then puts them back to back: one Zenoh batch)."""
-        self._pub.put(payload)
-        self.sent += 1
-
     def put_raw(self, payload: bytes, encoding: str | None = None) -> None:
         """Send bytes as they are (tests of bad input, replay)."""
         self._pub.put(payload, encoding=encoding if encoding is not None else self.encoding)

@@ -131,9 +131,8 @@ def test_sim_truth_with_a_robot_the_lab_does_not_list_is_not_fatal(tmp_path):
 
 
 def test_pose_publisher_puts_each_pose_as_the_wire_encodes_it_and_drops_out_of_range_ones():
-    """PosePublisher (the frame loop's emit and flush) on a real Zenoh session: the bytes on the bus
-    are encode(RobotPose(...)) of each pose, in order and with the frame's one `sent`, put at the
-    flush only; a pose outside the wire's bounds is counted, not sent."""
+    """PosePublisher (the frame loop's emit) on a real Zenoh session: the bytes on the bus are
+    encode(RobotPose(...)) of the pose, and a pose outside the wire's bounds is counted, not sent."""
     import json
     from collections import Counter
     import logging
@@ -160,17 +159,13 @@ def test_pose_publisher_puts_each_pose_as_the_wire_encodes_it_and_drops_out_of_r
         good = TrackedPose("r0", 3, 0.25, -0.5, 1.0, stamp / 1e9, 7, 0.032, 1.2, False)
         out.emit(good)
         out.emit(good._replace(x=2 * COORD_LIMIT))
-        out.emit(good._replace(y=0.5))
+        assert wait_until(lambda: len(got) >= 1, timeout=5)
         time.sleep(0.1)
-        assert got == [] and out.sent == []  # nothing leaves before the frame's last pose (flush)
-        out.flush()
-        assert wait_until(lambda: len(got) >= 2, timeout=5)
-        time.sleep(0.1)
-    assert counters["poses_published"] == 2 and counters["poses_out_of_range"] == 1
-    assert len(got) == 2 and len(out.sent) == 2 and out.publishing > 0
+    assert counters["poses_published"] == 1 and counters["poses_out_of_range"] == 1
+    assert len(got) == 1 and len(out.sent) == 1 and out.publishing > 0
     sent = json.loads(got[0])["sent"]
-    assert got == [encode(RobotPose(stamp=stamp, seq=7, robot="r0", x=0.25, y=y, theta=1.0, uncertainty=0.032,
-                                    marker=3, quality=1.0, predicted=False, sent=sent)) for y in (-0.5, 0.5)]
+    assert got[0] == encode(RobotPose(stamp=stamp, seq=7, robot="r0", x=0.25, y=-0.5, theta=1.0, uncertainty=0.032,
+                                      marker=3, quality=1.0, predicted=False, sent=sent))
 
 
 def test_a_stalled_simulator_truth_stops_the_synthetic_camera_instead_of_freezing_the_robots(tmp_path):

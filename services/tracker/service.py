@@ -12,7 +12,7 @@ import time
 
 from common.wire.keys import pose_key, truth_key
 from common.files.lab import LabConfig
-from common.wire.messages import RobotPose, TruePoses, encode
+from common.wire.messages import RobotPose, TruePoses
 from services.stage_times import StageTimes
 
 
@@ -68,17 +68,11 @@ class _TimedDetector:
 
 
 class PosePublisher:
-    """The frame loop's emit(pose) and flush(): the frame's TrackedPoses as RobotPoses on their
-    robots' keys, put together the moment the frame's last pose is known (flush).
+    """The frame loop's emit(pose): each TrackedPose as a RobotPose on its robot's key, at once.
 
-    Together, not one by one: the three puts of a frame then leave in one Zenoh batch, so the
-    router and every receiver of the poses (each bridge's own and neighbours' subscribers, the
-    planner, the recorder) wake once per frame instead of once per pose, and no receiver woken
-    by the first pose competes with the tracker still building the next. Every pose of a frame
-    carries the same `sent`, taken when the first is built. Per frame (begin) it keeps when each
-    pose was put (wall clock, s) and the time spent building, encoding and putting them (s), for
-    the stage times. A pose outside the wire's bounds (e.g. at the horizon) is dropped and
-    counted (poses_out_of_range)."""
+    Per frame (begin) it keeps when each pose was put (wall clock, s) and the time spent
+    building, encoding and putting them (s), for the stage times. A pose outside the wire's
+    bounds (e.g. at the horizon) is dropped and counted (poses_out_of_range)."""
 
     def __init__(self, pubs: dict, counters, log) -> None:
         self.pubs, self.counters, self.log = pubs, counters, log
@@ -86,41 +80,27 @@ class PosePublisher:
 
     def begin(self, stamp: int, seq: int) -> None:
         self.stamp, self.seq = stamp, seq
-        self.pending: list = []
         self.sent: list[float] = []
         self.last: float | None = None
         self.publishing = 0.0
 
     def emit(self, p) -> None:
-        self.pending.append(p)
-
-    def flush(self) -> None:
-        """Build, encode and put every pose emitted since begin (or the last flush)."""
-        if not self.pending:
-            return
         t0 = time.perf_counter()
-        sent = time.time_ns()
-        ready = []
-        for p in self.pending:
-            try:
-                # validated: about 8 us, cheaper than RobotPose.model_construct on pydantic 2.14 (16 us),
-                # and the check that keeps an out-of-range pose off the wire
-                pose = RobotPose(stamp=self.stamp, seq=self.seq, robot=p.robot_id, x=p.x, y=p.y, theta=p.theta,
-                                 uncertainty=p.uncertainty, marker=p.marker, quality=min(1.0, max(0.0, p.quality)),
-                                 predicted=p.predicted, sent=sent)
-            except ValueError as exc:  # outside the wire's bounds (a pose at the horizon): drop, count
-                self.counters["poses_out_of_range"] += 1
-                self.log.debug("pose of %s dropped: %s", p.robot_id, exc)
-            else:
-                ready.append((self.pubs[p.robot_id], encode(pose)))
-        self.pending = []
-        for pub, payload in ready:  # back to back: one batch
-            pub.put_encoded(payload)
-        done = time.time()  # the frame's poses are on the bus
-        self.counters["poses_published"] += len(ready)
-        self.sent.extend([done] * len(ready))
-        if ready:
-            self.last = done
+        try:
+            sent = time.time_ns()
+            # validated: about 8 us, cheaper than RobotPose.model_construct on pydantic 2.14 (16 us), and
+            # the check that keeps an out-of-range pose off the wire
+            pose = RobotPose(stamp=self.stamp, seq=self.seq, robot=p.robot_id, x=p.x, y=p.y, theta=p.theta,
+                             uncertainty=p.uncertainty, marker=p.marker, quality=min(1.0, max(0.0, p.quality)),
+                             predicted=p.predicted, sent=sent)
+        except ValueError as exc:  # outside the wire's bounds (a pose at the horizon): drop, count
+            self.counters["poses_out_of_range"] += 1
+            self.log.debug("pose of %s dropped: %s", p.robot_id, exc)
+        else:
+            self.pubs[p.robot_id].put(pose)
+            self.counters["poses_published"] += 1
+            self.last = time.time()  # this pose is on the bus
+            self.sent.append(self.last)
         self.publishing += time.perf_counter() - t0
 
 
@@ -211,8 +191,7 @@ def run(args) -> int:
                 stamp = int(capture * 1e9)
                 out.begin(stamp, frame.seq)
                 t0 = time.perf_counter()
-                tracker.process(frame.image, capture, frame.seq, out.emit)
-                out.flush()  # the frame's poses leave together, as soon as the last is known
+                tracker.process(frame.image, capture, frame.seq, out.emit)  # each pose leaves as it is known
                 t1 = time.perf_counter()
                 # off the control path from here on: the poses are out
                 tap.offer(frame.image, stamp, frame.seq, tracker.extrinsics)
