@@ -76,7 +76,11 @@ def awgv_membership(pts, agents, limited: bool) -> np.ndarray:
                 if i > j:
                     member[:, i] = False
                 continue
-            member[:, i] &= dist[:, j] - dist[:, i] >= 2 * a
+            # ‖x−q_j‖ − ‖x−q_i‖ as (q_i − q_j)·(2x − q_i − q_j) / (‖x−q_i‖ + ‖x−q_j‖): the same
+            # number without the cancellation that rounds it to 0 for agents, say, 1e-179 m apart
+            total = dist[:, i] + dist[:, j]
+            gap = ((2 * pts - q[i] - q[j]) @ (q[i] - q[j])) / np.where(total > 0, total, 1.0)
+            member[:, i] &= gap >= 2 * a
         if limited:
             member[:, i] &= dist[:, i] <= Rg[i]
     return member

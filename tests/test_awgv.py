@@ -52,11 +52,16 @@ def test_cells_are_pairwise_disjoint(agents):
 # whole region as when coincident agents were all treated as one point.
 COINCIDENT_BISECTOR = [Agent("a0", (0.0, 0.0), sensing_radius=0.25, uncertainty=0.0),
                        Agent("a1", (1e-13, 0.0), sensing_radius=0.25, uncertainty=0.03125)]
+# The same 1.6e-179 m apart (a full run's hypothesis example): the reference's distance
+# difference must not round to 0 there, which gave G_0 the whole region.
+COINCIDENT_BISECTOR_TINY = [Agent("a0", (0.0, 1.6220331765596632e-179), sensing_radius=0.25, uncertainty=0.0),
+                            Agent("a1", (0.0, 0.0), sensing_radius=0.25, uncertainty=0.03125)]
 
 
 @SETTINGS
 @given(st.one_of(disk_team(min_n=2, max_n=7), strongly_heterogeneous()))
 @example(COINCIDENT_BISECTOR)
+@example(COINCIDENT_BISECTOR_TINY)
 def test_cells_agree_with_brute_force_grid(agents):
     pts = grid_points(REGION, 0.02)
     full = awgv_membership(pts, agents, limited=False)

@@ -556,8 +556,8 @@ def test_up_monitor_shows_a_robot_that_is_not_healthy():
     from services.lab.monitor import Monitor
 
     m = Monitor.__new__(Monitor)  # its state without a bus: the line is what is tested
-    m.lock, m.snapshot, m.converged_since, m.alive, m.contacts = _threading.Lock(), None, None, set(), 0
-    m.reasons, m.health = {"r1": "battery_low", "r2": "drive"}, {}
+    m.lock, m._snapshot, m.converged_since, m.alive, m._contacts = _threading.Lock(), None, None, set(), 0
+    m._reasons, m._health, m._drained = {"r1": "battery_low", "r2": "drive"}, {}, []
     m._on_state(RobotState(stamp=now_ns(), robot="r1", battery=9.5, health="battery_low"), "")
     m._on_state(RobotState(stamp=now_ns(), robot="r2", battery=12.5, health="ok"), "")
     line = m.line(3.0)
