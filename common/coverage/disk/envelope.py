@@ -1074,8 +1074,9 @@ def _upper_vertices(pieces: PolarPieces, origins: np.ndarray, max_step: float):
     pieces_to_cells and pieces_to_rings: (which piece each vertex is on, the vertices (V, 2),
     the vertices minus their agent's position, vertices per piece, the first / end piece of
     each owner, whether consecutive owners change, which owners' cells are one star-shaped
-    ring about the agent: no gap, no lower chain, the full turn, ≥ 3 vertices, and the
-    vertices per owner).
+    ring about the agent: no gap, no lower chain, the full turn, ≥ 3 vertices, the
+    vertices per owner, and the vertices minus their agent's position as complex numbers x + iy
+    (V,), a view of the same memory: the star check's).
 
     Arcs and straight edges: vertices on the rays ψ = ψ0 + k Δψ/m (k < m; straight pieces
     m = 1, their start), at t = 1/w_hi(ψ).  Branches: every Δτ ≤ 0.08 in the hyperbolic
@@ -1198,7 +1199,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
             simple &= np.add.reduceat(has_lo.astype(np.int64), first) == 0
     vcount = np.add.reduceat(samples, first)
     simple &= vcount >= _S_INT_THREE  # fewer vertices: no area
-    return which, verts, rel, samples, first, stop, change, simple, vcount
+    return which, verts, rel, samples, first, stop, change, simple, vcount, relc
 
 
 def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: float = TWO_PI / 64) -> list[BaseGeometry]:
@@ -1211,7 +1212,7 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     P = len(pieces.owner)
     if P == 0:
         return cells
-    which, verts, _, samples, first, stop, change, simple, _ = _upper_vertices(pieces, origins, max_step)
+    which, verts, _, samples, first, stop, change, simple, _, _ = _upper_vertices(pieces, origins, max_step)
     vstart = np.cumsum(samples) - samples
     own = pieces.owner
     # Star-shaped cells around their agent (the usual case): one ring each, built vectorised.
@@ -1305,7 +1306,7 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     out: list = [[] for _ in range(n)]
     if len(pieces.owner) == 0:
         return out
-    which, verts, rel, samples, first, stop, change, simple, vcount = _upper_vertices(pieces, origins, max_step)
+    which, verts, rel, samples, first, stop, change, simple, vcount, relc = _upper_vertices(pieces, origins, max_step)
     owners = pieces.owner[first]
     if np.count_nonzero(simple) < len(simple):
         vstart = vcount.cumsum() - vcount
@@ -1315,15 +1316,14 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
         if not simple.any():
             return out
         take = np.repeat(simple, vcount)
-        verts, rel, vcount, owners = verts[take], rel[take], vcount[simple], owners[simple]
+        verts, relc, vcount, owners = verts[take], relc[take], vcount[simple], owners[simple]
     vend = vcount.cumsum()
     vfirst = vend - vcount
-    nxt = _count(len(rel) + 1)[1:].copy()   # (the cached arange, written below)
+    nxt = _count(len(relc) + 1)[1:].copy()   # (the cached arange, written below)
     vend -= _S_INT_ONE
     nxt[vend] = vfirst  # each ring closes on its first vertex
     # as complex numbers z: z_next conj(z) = (x x' + y y') + i (x y' − y x'), the dot and cross
-    # (rel is C-contiguous: _upper_vertices' own array, or a fancy-indexed copy of it)
-    relc = rel.view(complex)[:, 0]
+    # (relc: _upper_vertices' complex view of rel, or a fancy-indexed copy of it)
     after = relc.take(nxt)
     turns = after * relc.conj()
     cross = turns.imag
