@@ -344,9 +344,10 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     envelope._dense_envelope's padded (n, 3, K) α β γ table, whether every owner has rows, each
     agent's neighbours ascending (neighbours_of of the pairs)), or None for coincident agents
     (the general path's rules).
-    The constraints carry `_branch_rows` (C, 5): per AWGV branch row the pair's frame it was computed
-    from, ex (unit, q_j towards q_i), c = ‖q_i − q_j‖/2, a, b = √(c² − a²) (m; zeros on other
-    rows), which envelope._branch_data reads instead of recovering them from α, β, γ."""
+    The constraints carry `_branch_rows` (C + 1, 8): per row α, β, γ, then per AWGV branch row
+    the pair's frame it was computed from, ex (unit, q_j towards q_i), c = ‖q_i − q_j‖/2, a,
+    b = √(c² − a²) (m; zeros on other rows), and the padding row last, which
+    envelope._branch_data reads instead of recovering the frame from α, β, γ."""
     n = len(q)
     slack_rows = (offsets[None, :] - q @ normals.T).tolist()   # (n, m) m, + inside
     nx, ny = normals.T.tolist()   # (one conversion each)
@@ -434,7 +435,9 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     cons = geo.PolarConstraints(per_row[0], per_row[1].astype(bool), abg[0], abg[1], abg[2], per_row[2], per_row[3])
     cons._abg = abg  # type: ignore[attr-defined]  # (α, β, γ as one table: one gather for w(ψ))
     if not power:
-        cons._branch_rows = table[:C, 3:]  # type: ignore[attr-defined]
+        # (the whole contiguous table, not its frame columns' view: np.take copies a strided
+        # source first; _branch_data reads columns 3-7 of the rows it gathers)
+        cons._branch_rows = table  # type: ignore[attr-defined]
     at = 4 * C + 2 * n
     # _dense_envelope's padded (n, 3, K) table, owner by owner: α, β, γ of its rows, then the
     # padding row, by one gather whose index depends on the row counts only (cached)
