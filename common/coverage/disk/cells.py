@@ -344,9 +344,9 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     envelope._dense_envelope's padded (n, 3, K) α β γ table, whether every owner has rows, each
     agent's neighbours ascending (neighbours_of of the pairs)), or None for coincident agents
     (the general path's rules).
-    The constraints carry `_branch_rows` (C + 1, 8): per row α, β, γ, then per AWGV branch row
-    the pair's frame it was computed from, ex (unit, q_j towards q_i), c = ‖q_i − q_j‖/2, a,
-    b = √(c² − a²) (m; zeros on other rows), and the padding row last, which
+    The constraints carry `_branch_rows` (C + 1, 8): per row ex (unit, q_j towards q_i), α, β,
+    γ, c = ‖q_i − q_j‖/2, a, b = √(c² − a²) (ex, c, a, b: per AWGV branch row the pair's frame it
+    was computed from, m; zeros on other rows), and the padding row last, which
     envelope._branch_data reads instead of recovering the frame from α, β, γ."""
     n = len(q)
     slack_rows = (offsets[None, :] - q @ normals.T).tolist()   # (n, m) m, + inside
@@ -363,8 +363,8 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     R2 = [x * x for x in Rl]
     power = scheme == "power"
     pair_kind = geo.POWER if power else geo.HYPERBOLA
-    # per row owner, lower (0 / 1), kind, other, and α, β, γ, then the branch frame (ex x,
-    # ex y, c, a, b), flat: one conversion each (numpy converts a list of tuples ~4x slower than
+    # per row owner, lower (0 / 1), kind, other, and the branch frame's ex (x, y), α, β, γ, then
+    # the frame's c, a, b (ex first: a complex column of the table for _branch_data), flat: one conversion each (numpy converts a list of tuples ~4x slower than
     # struct packs a flat list), one extend per row
     ints: list[int] = []
     abc: list[float] = []
@@ -384,7 +384,7 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
                 if abs(s) < _EPS_SLACK:
                     s = _EPS_SLACK
                 ints += (i, s < 0.0, geo.EDGE, k)
-                abc += (0.0, nx[k] / s, ny[k] / s, 0.0, 0.0, 0.0, 0.0, 0.0)
+                abc += (0.0, 0.0, 0.0, nx[k] / s, ny[k] / s, 0.0, 0.0, 0.0)
         for _ in range(n - 1):
             j = order[at][1]
             dx, dy, d = dxs[at], dys[at], dist[at]
@@ -400,7 +400,7 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
                 if close and ps < rad_i:
                     scale = d * ps
                     ints += (i, ps < 0.0, pair_kind, j)
-                    abc += (0.0, dx / scale, dy / scale, 0.0, 0.0, 0.0, 0.0, 0.0)
+                    abc += (0.0, 0.0, 0.0, dx / scale, dy / scale, 0.0, 0.0, 0.0)
                 continue
             c = 0.5 * d
             a = 0.5 * (rl[i] + rl[j] - Rgl[i] + Rgl[j])   # awgv_semi_axis, same order
@@ -414,20 +414,20 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
                 ints += (i, False, pair_kind, j)
                 # (ex = (q_i − q_j)/‖q_i − q_j‖: the negations are exact, so these equal the
                 # reference's (q_i − q_j)/hypot; a and b are the exact ones, not α/β-recovered)
-                abc += (a * (2.0 * scale), dx * scale, dy * scale, -dx / d, -dy / d, c, a, math.sqrt(p))
+                abc += (-dx / d, -dy / d, a * (2.0 * scale), dx * scale, dy * scale, c, a, math.sqrt(p))
         if empty[i]:   # (an empty cell has no rows, not even its disk)
             del ints[start:], abc[2 * start:]
         else:
             ints += (i, False, geo.DISK, -1)
-            abc += (1.0 / rad_i, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+            abc += (0.0, 0.0, 1.0 / rad_i, 0.0, 0.0, 0.0, 0.0, 0.0)
         count.append((len(ints) - start) // 4)
         first.append(start // 4)
     C = len(ints) // 4
     # and one padding row α = −1, β = γ = 0 (never active) for _dense_envelope's padded table
-    abc += (-1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    abc += (0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     table = np.frombuffer(bytearray(struct.pack(f"{8 * C + 8}d", *abc)), float).reshape(C + 1, 8)
-    rows = table[:C, :3]
-    fields = table[:, :3].T.copy()   # (3, C + 1): contiguous fields for the laws' gathers, the padding row last
+    rows = table[:C, 2:5]
+    fields = table[:, 2:5].T.copy()   # (3, C + 1): contiguous fields for the laws' gathers, the padding row last
     packed = np.frombuffer(bytearray(struct.pack(f"{4 * C + 2 * n + 2 * len(pi)}q", *ints, *count, *first, *pi, *pj)),
                            np.int64)
     per_row = packed[:4 * C].reshape(C, 4).T.copy()   # (contiguous fields)
@@ -436,7 +436,7 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     cons._abg = abg  # type: ignore[attr-defined]  # (α, β, γ as one table: one gather for w(ψ))
     if not power:
         # (the whole contiguous table, not its frame columns' view: np.take copies a strided
-        # source first; _branch_data reads columns 3-7 of the rows it gathers)
+        # source first; _branch_data reads ex, c, a, b of the rows it gathers)
         cons._branch_rows = table  # type: ignore[attr-defined]
     at = 4 * C + 2 * n
     # _dense_envelope's padded (n, 3, K) table, owner by owner: α, β, γ of its rows, then the

@@ -931,9 +931,9 @@ def _branch_data(pieces: PolarPieces, origins: np.ndarray, hyp: np.ndarray | Non
     else:
         e, w = e.take(hyp, axis=1), w.take(hyp, axis=1)  # (take: ~5x cheaper than e[:, hyp] here)
     table = getattr(cons, "_branch_rows", None)
-    if table is not None:   # (C + 1, 8): α, β, γ, then ex (x, y), c, a, b per row
+    if table is not None:   # (C + 1, 8): ex (x, y) first (a complex column), α, β, γ, c, a, b per row
         F = table.take(r, axis=0)
-        ex = F[:, 3:5].view(complex)[:, 0]
+        ex = F.view(complex)[:, 0]
         c, a, b = F[:, 5], F[:, 6], F[:, 7]
     else:
         d = origins.take(pieces.owner[hyp], axis=0) - origins.take(cons.other[r], axis=0)
