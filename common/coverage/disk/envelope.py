@@ -753,9 +753,10 @@ _HALF_PAIR_TIE = 0.5 * _PAIR_TIE  # (2 min r < 1e-15 ⇔ min r < 5e-16: halving 
 
 
 def _piece_kinds(pieces: PolarPieces):
-    """Per piece its upper row's kind (P,), whether that is a disk arc and a hyperbola branch
-    (P,) bool, the branch pieces' indices (H,), the pieces' widths ψ1 − ψ0 (P,) rad, and the
-    end points: e = exp(iψ) at ψ0 (row 0) and ψ1 (row 1) (2, P) and 1/t_hi there (2, P) 1/m:
+    """Per piece its upper row's kind (P,), whether that is not a disk arc (a straight edge or a
+    branch: what the ring vertices and the integrals select on, no negation per step) and a
+    hyperbola branch (P,) bool, the branch pieces' indices (H,), the pieces' widths ψ1 − ψ0 (P,)
+    rad, and the end points: e = exp(iψ) at ψ0 (row 0) and ψ1 (row 1) (2, P) and 1/t_hi there (2, P) 1/m:
     what uniform_integrals and the ring vertices both read first (cached on `pieces`: computed
     once; the ring vertices' ray points are t = 1/w at ψ0 of their piece, see there)."""
     cache = getattr(pieces, "_kinds", None)
@@ -768,7 +769,7 @@ def _piece_kinds(pieces: PolarPieces):
         if ends is None:
             ends = np.concatenate((pieces.psi0, pieces.psi1)).reshape(2, len(hi))
         e = np.exp(_S_J * ends)
-        cache = (kind, kind == _S_DISK, hyp, hyp.nonzero()[0], pieces.psi1 - pieces.psi0, e,
+        cache = (kind, kind != _S_DISK, hyp, hyp.nonzero()[0], pieces.psi1 - pieces.psi0, e,
                  _inverse_radius(cons, hi, e))
         pieces._kinds = cache  # type: ignore[attr-defined]
     return cache
@@ -801,19 +802,19 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
     cons = pieces.constraints
     hi, lo, owner = pieces.hi, pieces.lo, pieces.owner
     # end points as complex numbers: e = exp(iψ) at ψ0 (row 0) and ψ1 (row 1), w (2, P) 1/t_hi there
-    _, disk, _, hyp, dpsi, e, w = _piece_kinds(pieces)
+    _, not_disk, _, hyp, dpsi, e, w = _piece_kinds(pieces)
     # sectors under the upper boundary: a disk arc ½R²Δψ (w0 = w1 = 1/R), a straight edge
     # ½ t0 t1 sin Δψ (Im(e1 ē0) = sin Δψ); hyperbola pieces are replaced below
     e0, e1, w0 = e[0], e[1], w[0]
     sin_d = (e1 * e0.conj()).imag
-    area = _S_HALF * np.where(disk, dpsi, sin_d) / (w0 * w[1])
+    area = _S_HALF * np.where(not_disk, sin_d, dpsi) / (w0 * w[1])
     # arc term ∫ n ds = R (sin ψ1 − sin ψ0, cos ψ0 − cos ψ1) = −iR (e1 − e0) on disk pieces
     # (with the branch terms, flux and the −∫e_j/‖·‖ of every branch piece to its other agent share
     # one buffer: no concatenate below)
     H = len(hyp) if uncertainty is not None else 0
     both = np.empty(P + H, complex)
     flux = both[:P] if H else both
-    np.multiply(e1 - e0, np.where(disk, _S_NEG_J / w0, _S_ZERO), out=flux)
+    np.multiply(e1 - e0, np.where(not_disk, _S_ZERO, _S_NEG_J / w0), out=flux)
     to_other = None
     if len(hyp):
         _, ex, a, b, c, tau, sinh_tau = _branch_data(pieces, origins, hyp, e, w)
@@ -1063,6 +1064,15 @@ def _count(n: int) -> np.ndarray:
     return out
 
 
+@lru_cache(maxsize=64)
+def _successor(n: int) -> np.ndarray:
+    """np.arange(1, n + 1) as int64 (cached, read-only: each ring vertex's next, before the
+    rings close; a slice of _count would cost a view per call)."""
+    out = np.arange(1, n + 1, dtype=np.int64)
+    out.setflags(write=False)
+    return out
+
+
 @lru_cache(maxsize=8)
 def _per_step(max_step: float) -> np.ndarray:
     """1 / max_step as a read-only 0-d array (rad⁻¹; cached: a Python operand costs each call)."""
@@ -1095,13 +1105,13 @@ def _upper_vertices(pieces: PolarPieces, origins: np.ndarray, max_step: float):
 
 def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step: float):
     P = len(pieces.owner)
-    _, disk, hyp, hyp_idx, dpsi, e_ends, w_ends = _piece_kinds(pieces)
+    _, not_disk, hyp, hyp_idx, dpsi, e_ends, w_ends = _piece_kinds(pieces)
     any_hyp = len(hyp_idx) > 0
     psi0 = pieces.psi0
     # vertices per piece: arcs every max_step rad, edges one, branches every Δτ ≤ 0.08
     span = dpsi * _per_step(max_step)
     span -= _S_SPAN_SLACK
-    np.putmask(span, ~disk, _S_ONE)   # (putmask: cheaper than np.where's three-way select here)
+    np.putmask(span, not_disk, _S_ONE)   # (putmask: cheaper than np.where's three-way select here)
     if any_hyp:
         _, E, a, b, c, tau, _ = _branch_data(pieces, origins, hyp_idx, e_ends, w_ends)
         t0, t1 = tau[0], tau[1]
@@ -1319,7 +1329,7 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
         verts, relc, vcount, owners = verts[take], relc[take], vcount[simple], owners[simple]
     vend = vcount.cumsum()
     vfirst = vend - vcount
-    nxt = _count(len(relc) + 1)[1:].copy()   # (the cached arange, written below)
+    nxt = _successor(len(relc)).copy()   # (the cached index, written below)
     vend -= _S_INT_ONE
     nxt[vend] = vfirst  # each ring closes on its first vertex
     # as complex numbers z: z_next conj(z) = (x x' + y y') + i (x y' − y x'), the dot and cross
