@@ -769,7 +769,9 @@ def commanded_reach(now: float, capture: float, trail: Sequence[tuple[float, flo
     # per piece each envelope moves toward its command: a ramp at its rise or fall, then holding
     # it. Inlined (this runs per neighbour and command), the same arithmetic as the reference's
     # _follow per envelope and piece (tests/reach_reference.py; compared exactly in
-    # tests/test_guard_crossing.py)
+    # tests/test_guard_crossing.py). Measured: a _follow call per envelope and piece made two
+    # near neighbours' bounds 300 -> 440 µs per command at v_max, one loop for the pieces before
+    # and after the capture 300 -> 350 (`bench/bridge_path.py --bounds 1000 --neighbours near`)
     first = trail[0][0] + latency          # from here the robot acts on the trail's commands
     after = trail[-1][0] - floor           # from here a command made after the newest may act
     stale = capture + pose_timeout + latency   # from here an unknown command is a stop
