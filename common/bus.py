@@ -342,13 +342,16 @@ class TypedSubscriber(Generic[M]):
     for each on the thread that calls drain(), through the same gate and decoding; newest=True:
     only the newest N wait (a RingChannel drops the oldest, Zenoh's thread never waits).
     remote_only=True: not the samples this subscriber's own session puts (Zenoh's
-    Locality.REMOTE): a bridge's wildcard on the robots' commands never wakes for its own."""
+    Locality.REMOTE): a bridge's wildcard on the robots' commands never wakes for its own.
+    direct=True: callback runs on Zenoh's receiving thread itself (zenoh-python's
+    Callback(indirect=False)): no Python thread to wake per sample, but while it runs nothing
+    else received on that thread is handled, so it must be short and never wait on the bus."""
 
     def __init__(self, session: zenoh.Session, key: str, model: type[M] | None,
                  callback: Callable[[M, str], None], *, logger: logging.Logger | None = None,
                  max_bytes: int = MAX_PAYLOAD_BYTES, gate: SampleGate | None = None,
                  skip_keys: Iterable[str] = (), channel: int | None = None, remote_only: bool = False,
-                 newest: bool = False) -> None:
+                 newest: bool = False, direct: bool = False) -> None:
         self.key = key
         # skip_keys: keys under `key` whose samples another subscriber of this session takes (a
         # bridge's own pose under its guard's robot/*/pose): left alone before anything is
@@ -368,7 +371,10 @@ class TypedSubscriber(Generic[M]):
         self._max_bytes = max_bytes
         self.channel: SampleChannel | None = None
         if channel is None:
-            self._sub = session.declare_subscriber(key, self._on_sample, **_origin(remote_only))
+            # direct: on Zenoh's receiving thread itself (zenoh-python's Callback(indirect=False)),
+            # not on a Python thread of zenoh-python's woken for every sample
+            handler = zenoh.handlers.Callback(self._on_sample, indirect=False) if direct else self._on_sample
+            self._sub = session.declare_subscriber(key, handler, **_origin(remote_only))
         else:
             self._sub, self.channel = _drained_subscriber(session, key, channel, logger or log, remote_only, newest)
 

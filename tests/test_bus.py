@@ -285,6 +285,32 @@ def test_a_failing_handler_never_stops_the_subscriber(two_buses):
     assert sub.handler_errors == 3 and sub.received == 6
 
 
+def test_a_direct_subscriber_runs_on_zenohs_receiving_thread(two_buses):
+    """direct=True (a bridge's own pose): the callback runs on Zenoh's own receiving thread
+    (named rx-N by Zenoh's runtime), not on a Python thread of zenoh-python's woken per sample;
+    the gate, decoding and counters are the same either way."""
+    a, b = two_buses
+    threads: dict[str, set[str]] = {"direct": set(), "default": set()}
+
+    def on(kind: str):
+        def handler(m: RobotPose, key: str) -> None:
+            with open(f"/proc/self/task/{threading.get_native_id()}/comm") as f:
+                threads[kind].add(f.read().strip())
+        return handler
+
+    direct = b.subscribe(pose_key(a.lab, "r6"), RobotPose, on("direct"), direct=True)
+    default = b.subscribe(pose_key(a.lab, "r6"), RobotPose, on("default"))
+    pub = a.publisher(pose_key(a.lab, "r6"), RobotPose)
+    assert wait_until(lambda: pub.matching)
+    for i in range(5):
+        pub.put(pose(i, robot="r6"))
+    pub.put_raw(b"{not json")
+    assert wait_until(lambda: direct.received == 5 and default.received == 5)
+    assert wait_until(lambda: direct.counters().get("dropped_not_json") == 1)
+    assert threads["direct"] and all(name.startswith("rx-") for name in threads["direct"]), threads
+    assert threads["default"] and not any(name.startswith("rx-") for name in threads["default"]), threads
+
+
 def test_estop_one_off_put_arrives(two_buses):
     a, b = two_buses
     got: list[EStop] = []

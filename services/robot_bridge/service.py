@@ -359,7 +359,11 @@ def run(args) -> int:
                                          ("teleop", teleop_key(lab.name, robot.id), TeleopCommand, bridge.on_teleop)):
                 # the e-stop on its own session: never queued behind a pose or target flood
                 bus = svc.safety_bus() if name == "estop" else svc.bus
-                sub = bus.subscribe(key, model, cb, gate=gates[name])
+                # the own pose on Zenoh's receiving thread (direct): no Python thread of its own
+                # to wake and wait for a core per pose. A flood costs that thread the gate's few
+                # µs per sample (tests/test_time_trust.py); what could block it here is only a
+                # full serial buffer (pyserial's write_timeout), never the e-stop's own session
+                sub = bus.subscribe(key, model, cb, gate=gates[name], direct=name == "pose")
                 svc.add_counters(lambda s=sub, n=name: {f"{n}_{k}": v for k, v in s.counters().items()})
             if bridge.guard is not None:
                 # the other robots' poses, for the collision guard, gated per robot as our own
