@@ -40,12 +40,37 @@ M = TypeVar("M", bound=Message)
 
 _zenoh_log_initialised = False
 
+# Zenoh's threads per process ($ZENOH_RUNTIME, read once, when the process opens its first
+# session; one set in the environment wins). Zenoh's default is six runtime threads (rx-0, rx-1,
+# tx, app, acc, net), and in the loopback lab each message woke several of them in turn: the
+# router ~47 wake-ups per camera frame on acc, rx-0, rx-1 and tx, a bridge ~10 on rx, tx and app.
+# Here every runtime but rx is handed over to rx: a router is one thread (it runs no Python and
+# never waits), every other process keeps rx's two workers, so that a task that waits there (a
+# full FifoChannel, a direct callback, SampleChannel) never holds up the other session's receive
+# task (a bridge's e-stop session). docs/benchmarks.md, "Ninth round".
+ZENOH_RUNTIME = {"router": "(rx: (worker_threads: 1), tx: (handover: rx), app: (handover: rx), "
+                           "acc: (handover: rx), net: (handover: rx))",
+                 "other": "(tx: (handover: rx), app: (handover: rx), acc: (handover: rx), net: (handover: rx))"}
+
 
 def _init_zenoh_log() -> None:
     global _zenoh_log_initialised
     if not _zenoh_log_initialised:
         zenoh.init_log_from_env_or("error")  # RUST_LOG overrides
         _zenoh_log_initialised = True
+
+
+def _open_with_runtime(conf: zenoh.Config, mode: str) -> zenoh.Session:
+    """zenoh.open(conf) with ZENOH_RUNTIME[mode] in the environment while it opens (Zenoh reads it
+    at its first use in the process, later opens ignore it), then taken out again: a process
+    this one starts (a lab's services) picks its own."""
+    if "ZENOH_RUNTIME" in os.environ:
+        return zenoh.open(conf)
+    os.environ["ZENOH_RUNTIME"] = ZENOH_RUNTIME["router" if mode == "router" else "other"]
+    try:
+        return zenoh.open(conf)
+    finally:
+        os.environ.pop("ZENOH_RUNTIME", None)
 
 
 _CONFIG_PATH_KEYS = (
@@ -642,13 +667,17 @@ class Bus:
 
 def open_session(conf: zenoh.Config, *, retry_for: float = 5.0, what: str = "") -> zenoh.Session:
     """zenoh.open with retries for `retry_for` s (a client fails at once while its router is down)."""
+    try:
+        mode = json.loads(conf.get_json("mode"))
+    except Exception:
+        mode = "peer"  # Zenoh's default
     _init_zenoh_log()
     deadline = time.monotonic() + retry_for
     attempt = 0
     while True:
         attempt += 1
         try:
-            return zenoh.open(conf)
+            return _open_with_runtime(conf, mode)
         except Exception as exc:
             if time.monotonic() >= deadline:
                 raise BusError(f"cannot open the Zenoh session{what}: {_zenoh_reason(exc)}") from None
