@@ -45,9 +45,9 @@ _zenoh_log_initialised = False
 # tx, app, acc, net), and in the loopback lab each message woke several of them in turn: the
 # router ~47 wake-ups per camera frame on acc, rx-0, rx-1 and tx, a bridge ~10 on rx, tx and app.
 # Here every runtime but rx is handed over to rx: a router is one thread (it runs no Python and
-# never waits), every other process keeps rx's two workers, so that a task that waits there (a
-# full FifoChannel, a direct callback, SampleChannel) never holds up the other session's receive
-# task (a bridge's e-stop session). docs/benchmarks.md, "Ninth round".
+# never waits), every other process keeps rx's two workers, so that a receive task that waits
+# (on a full FifoChannel, or in a direct callback) never holds up another session's (a bridge's
+# e-stop session). The first session a process opens decides. docs/benchmarks.md, "Ninth round".
 ZENOH_RUNTIME = {"router": "(rx: (worker_threads: 1), tx: (handover: rx), app: (handover: rx), "
                            "acc: (handover: rx), net: (handover: rx))",
                  "other": "(tx: (handover: rx), app: (handover: rx), acc: (handover: rx), net: (handover: rx))"}
