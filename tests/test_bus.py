@@ -317,7 +317,7 @@ THREADS_PROBE = """
 import os, sys
 from common.bus import open_bus
 from common.files.lab import load_lab
-with open_bus(load_lab(sys.argv[1])):
+with open_bus(load_lab(sys.argv[1]), own_runtime=sys.argv[2] == "own"):
     print(" ".join(open(f"/proc/self/task/{t}/comm").read().strip() for t in os.listdir("/proc/self/task")))
     print("ZENOH_RUNTIME" in os.environ)
 """
@@ -330,7 +330,7 @@ def zenoh_threads(names: list[str]) -> set[str]:
 def test_zenohs_runtimes_are_handed_over_to_rx_a_router_on_one_thread(tmp_path, monkeypatch):
     """Every Zenoh runtime of a covfleet process runs on rx's threads (tx, app, acc, net handed
     over: fewer threads to wake per message); a router's rx is one thread, a client's keeps two
-    workers. ZENOH_RUNTIME is not left in the environment for the processes this one starts."""
+    workers; a bridge's (own_runtime) keeps Zenoh's default threads. ZENOH_RUNTIME is not left in the environment for the processes this one starts."""
     monkeypatch.delenv("ZENOH_RUNTIME", raising=False)  # an operator's own would win (tested here: ours)
     path = write_lab(tmp_path, "threads", free_port())
     router = Proc(covfleet("router", "--config", str(path), "--log-level", "WARNING"))
@@ -339,11 +339,18 @@ def test_zenohs_runtimes_are_handed_over_to_rx_a_router_on_one_thread(tmp_path, 
         names = [open(f"/proc/{router.popen.pid}/task/{t}/comm").read().strip()
                  for t in os.listdir(f"/proc/{router.popen.pid}/task")]
         assert zenoh_threads(names) == {"rx"} and names.count("rx-0") == 1 and "rx-1" not in names, names
-        out = subprocess.run([sys.executable, "-c", THREADS_PROBE, str(path)], cwd=REPO,
-                             capture_output=True, text=True, timeout=30)
-        assert out.returncode == 0, out.stderr
-        client, leaked = out.stdout.splitlines()
+        probe = {}
+        for runtime in ("shared", "own"):
+            out = subprocess.run([sys.executable, "-c", THREADS_PROBE, str(path), runtime], cwd=REPO,
+                                 capture_output=True, text=True, timeout=30)
+            assert out.returncode == 0, out.stderr
+            probe[runtime] = out.stdout.splitlines()
+        client, leaked = probe["shared"]
         assert zenoh_threads(client.split()) == {"rx"} and {"rx-0", "rx-1"} <= set(client.split()), client
+        assert leaked == "False"
+        # a bridge's (own_runtime): Zenoh's default threads, its e-stop session's tasks not behind its data's
+        bridge, leaked = probe["own"]
+        assert {"rx", "tx"} <= zenoh_threads(bridge.split()), bridge
         assert leaked == "False"
     finally:
         router.terminate()
