@@ -175,12 +175,75 @@ def test_bad_checksum_is_counted_and_the_next_packet_still_found():
 
 
 def test_stale_partial_packet_is_abandoned_after_a_quiet_gap():
-    """A false header with a huge COUNT must not hold a real packet hostage forever."""
+    """A false header with a huge COUNT must not hold a real packet hostage forever. Without the
+    early resync (the emulator's receiver) the quiet gap is what frees it; the link's parser
+    frees it at once (test_every_packet_behind_a_long_false_header_comes_out_of_its_own_read)."""
     good = arcos.command(Cmd.PULSE)
-    parser = PacketParser(stale_after=0.1)
+    parser = PacketParser(stale_after=0.1, resync_inside=False)
     assert parser.feed(b"\xfa\xfb\xff" + good, now=10.0) == []
     assert parser.feed(b"", now=10.05) == []            # not stale yet
     assert parser.feed(b"", now=10.2) == [good[3:-2]]   # quiet for > 0.1 s: rescan behind it
+
+
+def _emulator_like_sip(k: int) -> bytes:
+    """The 33-byte SIP the emulator sends (COUNT 0x1E), odometry x = k mm."""
+    return arcos.encode_sip(SipRaw(moving=True, x=k, y=0, th=0, left_vel=200, right_vel=200, battery=126,
+                                   stall_bumpers=0, control=0, flags=1, compass=0, grip_state=0, anport=1,
+                                   analog=0, digin=0, digout=0, battery_x10=126, charge_state=0))
+
+
+@pytest.mark.parametrize("bad_count", [0x1F, 0x80, 0xFF])
+def test_a_sip_with_a_corrupted_count_does_not_hold_back_the_sips_behind_it(bad_count):
+    """The test_link flake: one SIP's COUNT byte hit by noise (0x1E -> up to 0xFF) in a stream at
+    100 ms with no quiet gap. Every valid SIP behind it must come out of the read that brought
+    it, not after the false candidate's 258 bytes (eight SIPs, 0.8 s: past the link's 1 s SIP
+    timeout with a lost SIP or two before it)."""
+    sips = [_emulator_like_sip(k) for k in range(12)]
+    assert {len(w) for w in sips} == {33} and sips[0][2] == 0x1E
+    hit = bytearray(sips[3])
+    hit[2] = bad_count
+    stream = sips[:3] + [bytes(hit)] + sips[4:]
+    parser = PacketParser(stale_after=0.1)
+    for k, wire in enumerate(stream):
+        now = 100.0 + 0.099 * k                           # a regular stream: never stale
+        out = parser.feed(wire[:1], now) + parser.feed(wire[1:], now + 1e-4)   # as pyserial reads a SIP
+        assert out == ([] if k == 3 else [wire[3:-2]]), (k, out)
+    assert parser.resyncs == (1 if bad_count > 0x21 else 0)   # 0x1F..0x21 complete inside the next SIP
+    assert parser.bad_checksums == (1 if bad_count <= 0x21 else 0)
+    assert parser.garbage_bytes == 33 and parser.pending == 0
+
+
+def test_a_false_header_before_a_packet_split_in_two_reads_waits_for_the_rest():
+    """Resync only on a *complete* valid packet: a real packet still arriving is not a reason
+    to give up the candidate in front of it, and comes out once it is whole."""
+    good = _emulator_like_sip(7)
+    parser = PacketParser()
+    assert parser.feed(b"\xfa\xfb\xff" + good[:20]) == [] and parser.resyncs == 0
+    assert parser.feed(good[20:]) == [good[3:-2]] and parser.resyncs == 1
+
+
+def test_a_genuine_long_packet_arriving_in_pieces_is_not_resynced_away():
+    config = arcos.encode_config(RobotConfig(robot_class="Pioneer", subclass="amigo-sh", name="x" * 40,
+                                             watchdog_ms=2000, firmware="f"))
+    assert len(config) > 100
+    parser = PacketParser()
+    out = []
+    for i in range(0, len(config), 7):
+        out += parser.feed(config[i:i + 7])
+    assert out == [config[3:-2]] and parser.resyncs == 0 and parser.bad_checksums == 0
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(payloads, st.booleans()), min_size=1, max_size=8), st.data())
+def test_every_packet_behind_a_long_false_header_comes_out_of_its_own_read(packets, data):
+    """One read per packet, some preceded by noise FA FB COUNT whose candidate cannot complete
+    inside that packet: each packet is returned by the read that delivered it."""
+    parser = PacketParser()
+    for payload, noisy in packets:
+        wire = arcos.frame(payload)
+        noise = b"\xfa\xfb" + bytes([data.draw(st.integers(len(wire) + 1, 255))]) if noisy else b""
+        assert parser.feed(noise + wire) == [payload], (noise, wire)
+    assert parser.resyncs == sum(noisy for _, noisy in packets) and parser.pending == 0
 
 
 # ------------------------------------------------------------------ SYNC2, CONFIGpac

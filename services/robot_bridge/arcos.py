@@ -173,15 +173,25 @@ class PacketParser:
     A partial candidate that never completes (e.g. garbage ``FA FB FF`` followed by silence)
     is abandoned by `flush()`, or automatically when `feed(..., now=t)` sees that more than
     `stale_after` seconds passed since the previous data (ARIA drops a packet after 100 ms).
+
+    With `resync_inside` (the default), a partial candidate is also abandoned as soon as a
+    complete, checksum-valid packet lies inside the bytes it is waiting for: its header was
+    false (line noise, or a SIP whose COUNT byte was hit). Waiting for its COUNT bytes would
+    hold every packet behind it hostage, up to 258 bytes: nearly eight 33-byte SIPs, 0.8 s, in
+    a stream with no quiet gap. The price is a genuine packet that carries a whole valid packet
+    in its data and arrives in pieces (an FA FB in the data and a 16-bit checksum that matches
+    by chance); the rescan after a bad checksum already takes that risk. `resyncs` counts these.
     """
 
-    def __init__(self, stale_after: float = 0.1) -> None:
+    def __init__(self, stale_after: float = 0.1, resync_inside: bool = True) -> None:
         self.stale_after = stale_after
+        self.resync_inside = resync_inside
         self._buf = bytearray()
         self._last_data: float | None = None
         self.packets = 0          # valid packets returned
         self.bad_checksums = 0    # complete candidates whose checksum failed
         self.garbage_bytes = 0    # bytes skipped while hunting for a header
+        self.resyncs = 0          # partial candidates dropped for a valid packet inside them
 
     def feed(self, data: bytes, now: float | None = None) -> list[bytes]:
         """Add received bytes; return the payloads of all packets completed by them, in order."""
@@ -239,6 +249,11 @@ class PacketParser:
                 if final:            # this candidate can never complete: rescan behind it
                     self._skip(1)
                     continue
+                inside = self._valid_packet_inside(buf) if self.resync_inside else -1
+                if inside > 0:       # a false header: resume at the packet it would swallow
+                    self.resyncs += 1
+                    self._skip(inside)
+                    continue
                 break
             payload = bytes(buf[3:total - 2])
             if checksum(payload) == ((buf[total - 2] << 8) | buf[total - 1]):
@@ -249,6 +264,21 @@ class PacketParser:
                 self.bad_checksums += 1
                 self._skip(1)
         return out
+
+    @staticmethod
+    def _valid_packet_inside(buf: bytearray) -> int:
+        """Offset of the first complete, checksum-valid packet that starts after buf[0], or -1."""
+        pos = 1
+        n = len(buf)
+        while True:
+            pos = buf.find(HEADER, pos)
+            if pos < 0 or pos + 3 > n:
+                return -1
+            end = pos + 3 + buf[pos + 2]
+            if buf[pos + 2] >= MIN_COUNT and end <= n \
+                    and checksum(bytes(buf[pos + 3:end - 2])) == ((buf[end - 2] << 8) | buf[end - 1]):
+                return pos
+            pos += 1
 
 
 # ------------------------------------------------------------------ robot parameters

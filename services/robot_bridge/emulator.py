@@ -148,7 +148,7 @@ class EmulatedRobot:
         self._master: int | None = None
         self._slave: int | None = None
         self.device_path: str | None = None
-        self._parser = arcos.PacketParser()
+        self._parser = self._new_parser()
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
         self._requests: collections.deque[tuple[str, threading.Event]] = collections.deque()
@@ -272,8 +272,16 @@ class EmulatedRobot:
             pass
         os.symlink(self.device_path, tmp)
         os.replace(tmp, self.pty_path)
-        self._parser = arcos.PacketParser()
+        self._parser = self._new_parser()
         self._log(f"{self.label}: pty {self.device_path} at {self.pty_path}")
+
+    @staticmethod
+    def _new_parser() -> arcos.PacketParser:
+        # The spec describes no firmware receiver (only ARIA's, the client's: wait for COUNT
+        # bytes, drop after 100 ms quiet). The robot keeps the receiver it had, without the
+        # link's early resync: a corrupted command costs it what it cost before, and the
+        # watchdog tests do not get easier.
+        return arcos.PacketParser(resync_inside=False)
 
     def _close_pty(self) -> None:
         try:

@@ -252,6 +252,7 @@ class AmigoLink:
         with self._state_lock:
             return replace(self._counters, bad_checksums=self._counters.bad_checksums + self._parser.bad_checksums,
                            garbage_bytes=self._counters.garbage_bytes + self._parser.garbage_bytes,
+                           resyncs=self._counters.resyncs + self._parser.resyncs,
                            bytes_out=self._counters.bytes_out + self._bytes_out)
 
     # ------------------------------------------------------------ encoding
@@ -322,7 +323,8 @@ class AmigoLink:
         """Move the current parser's counts into the totals before replacing it."""
         self._counters = replace(self._counters,
                                  bad_checksums=self._counters.bad_checksums + self._parser.bad_checksums,
-                                 garbage_bytes=self._counters.garbage_bytes + self._parser.garbage_bytes)
+                                 garbage_bytes=self._counters.garbage_bytes + self._parser.garbage_bytes,
+                                 resyncs=self._counters.resyncs + self._parser.resyncs)
 
     def _send_setpoint(self, packets: bytes) -> bool:
         """Make `packets` the active setpoint and send it, atomically with respect to the

@@ -88,6 +88,7 @@ class LinkCounters:
     sips: int = 0
     bad_checksums: int = 0
     garbage_bytes: int = 0
+    resyncs: int = 0          # false headers the parser left early for a valid packet inside them
     link_losses: int = 0
     reconnects: int = 0
 
