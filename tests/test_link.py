@@ -42,6 +42,7 @@ class Events:
     def __init__(self):
         self.link: list[tuple[float, bool, str]] = []
         self.states = 0
+        self.state_times: list[float] = []
         self.lock = threading.Lock()
 
     def on_link(self, up, reason):
@@ -51,6 +52,13 @@ class Events:
     def on_state(self, status):
         with self.lock:
             self.states += 1
+            self.state_times.append(time.monotonic())
+
+    def longest_sip_gap(self, since: float) -> tuple[float, float]:
+        """(longest gap s between two SIPs after `since`, its start s after `since`)."""
+        with self.lock:
+            times = [t for t in self.state_times if t >= since]
+        return max(((b - a, a - since) for a, b in zip(times, times[1:])), default=(0.0, 0.0))
 
 
 @pytest.fixture
@@ -270,9 +278,15 @@ def test_one_percent_corrupted_bytes_do_not_stop_the_driver(robot, link, events)
     robot.corrupt_fraction = 0.0
     moved, elapsed = travelled(robot, start), time.monotonic() - t0
     c = link.counters
-    assert link.link_up and c.link_losses == 0
-    assert c.bad_checksums > 0 and c.sips >= 15          # ~30 % of 33-byte SIPs carry a bad byte
-    assert moved == pytest.approx(0.2 * elapsed, abs=0.02)           # never stopped by the watchdog
+    gap, gap_at = events.longest_sip_gap(t0)
+    why = (f"link_up {link.link_up}, last down reason {link.down_reason!r}; longest SIP gap {gap:.3f} s "
+           f"at +{gap_at:.2f} s; link events since t0 "
+           f"{[(round(t - t0, 3), up, r) for t, up, r in events.link if t >= t0]}; {c}")
+    assert link.link_up and c.link_losses == 0, why
+    assert c.bad_checksums > 0 and c.sips >= 15, why     # ~30 % of 33-byte SIPs carry a bad byte
+    assert moved == pytest.approx(0.2 * elapsed, abs=0.02), (  # never stopped by the watchdog
+        f"moved {moved:.3f} m in {elapsed:.2f} s; robot watchdog tripped at {robot.watchdog_tripped_at} "
+        f"(t0 {t0}); {why}")
     link.stop()
     assert wait_until(lambda: robot.velocity() == (0.0, 0.0), 2.5)
 
