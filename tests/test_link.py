@@ -17,7 +17,7 @@ import pytest
 from bus_helpers import wait_until
 from services.robot_bridge import arcos
 from services.robot_bridge.arcos import Cmd
-from services.robot_bridge.emulator import EmulatedRobot
+from services.robot_bridge.emulator import EmulatedRobot, FlashSettings
 from services.robot_bridge.link import AmigoLink, LinkError
 
 pytestmark = pytest.mark.timeout(90)
@@ -289,6 +289,34 @@ def test_one_percent_corrupted_bytes_do_not_stop_the_driver(robot, link, events)
         f"(t0 {t0}); {why}")
     link.stop()
     assert wait_until(lambda: robot.velocity() == (0.0, 0.0), 2.5)
+
+
+def test_sips_behind_a_corrupted_count_byte_keep_the_link_up():
+    """The flake of the 1 % test above, made deterministic: six SIPs spoiled by a bad byte, then
+    one whose COUNT reads 0xFF. The old parser waited for that candidate's 258 bytes, the next
+    seven SIPs: 14 SIP periods without a SIP, 1.12 s, past the 1 s SIP timeout, link down. The
+    SIPs behind the false COUNT are good and count at once: 8 periods, 0.64 s (the seven lost).
+    An 80 ms SIP cycle (a FLASH setting) leaves the stream no 100 ms quiet gap, which could
+    free the candidate early on the old parser by luck of timing."""
+    robot = EmulatedRobot("robot0", flash=FlashSettings(sip_cycle_ms=80)).start()
+    events = Events()
+    link = AmigoLink(robot.pty_path, on_link=events.on_link, on_state=events.on_state)
+    try:
+        link.connect()
+        assert wait_until(lambda: events.states >= 3, 1.0)
+        t0 = time.monotonic()
+        robot.corrupt_next_sips(*[{10: 0x01}] * 6, {2: 0x1E ^ 0xFF})
+        time.sleep(1.8)
+        c = link.counters
+        gap, gap_at = events.longest_sip_gap(t0 - 0.1)
+        why = (f"link_up {link.link_up}, last down reason {link.down_reason!r}; longest SIP gap {gap:.3f} s "
+               f"at +{gap_at:.2f} s; {c}")
+        assert link.link_up and c.link_losses == 0, why
+        assert c.bad_checksums == 6, why
+        assert 0.55 < gap < 1.0, why         # the seven lost (0.64 s); held back too, 1.12 s
+    finally:
+        link.close()
+        robot.stop()
 
 
 def test_switch_baud_when_the_robot_offers_autobaud(robot):

@@ -17,8 +17,8 @@ Frames: the TRUE pose (x, y, θ) is in the floor frame (m, rad) from the given i
 the SIP reports odometry in the robot's own frame (origin at power-up or the last SETO).
 
 Fault switches for tests: drop_fraction / corrupt_fraction (per byte, both directions),
-silent_for(seconds), disappear() / reappear() (the pty goes away and comes back at the same
-path, as an unplugged USB adapter does).
+corrupt_next_sips(...) (chosen bytes of the next SIPs), silent_for(seconds), disappear() /
+reappear() (the pty goes away and comes back at the same path, as an unplugged USB adapter does).
 """
 from __future__ import annotations
 
@@ -122,6 +122,7 @@ class EmulatedRobot:
         self.drop_fraction = 0.0
         self.corrupt_fraction = 0.0
         self._silent_until = 0.0
+        self._sip_edits: collections.deque[dict[int, int]] = collections.deque()
 
         self._lock = threading.RLock()
         x, y, th = (float(v) for v in initial_pose)
@@ -233,6 +234,19 @@ class EmulatedRobot:
         return [c for c in list(self.commands) if c[0] > t]
 
     # ------------------------------------------------------------ faults
+
+    def corrupt_next_sips(self, *edits: dict[int, int]) -> None:
+        """Damage the next len(edits) SIPs on the wire, one edit each, in order: {offset from the
+        0xFA: XOR mask} (an empty edit sends that SIP intact). E.g. {2: 0xE1} turns a 33-byte
+        SIP's COUNT 0x1E into 0xFF; {10: 1} spoils its checksum."""
+        for edit in edits:
+            for offset, mask in edit.items():
+                if not (isinstance(offset, int) and offset >= 0):
+                    raise ValueError(f"corrupt_next_sips: offset {offset!r} is not a byte offset >= 0")
+                if not (isinstance(mask, int) and 0 <= mask <= 255):
+                    raise ValueError(f"corrupt_next_sips: mask {mask!r} at offset {offset} is not 0..255")
+        with self._lock:
+            self._sip_edits.extend(dict(e) for e in edits)
 
     def silent_for(self, seconds: float) -> None:
         """Stop answering (send nothing, discard everything received) for `seconds`."""
@@ -614,7 +628,15 @@ class EmulatedRobot:
                 sonar=self._sonar_ranges() if self._sonar else (),
                 grip_state=0, anport=1, analog=0, digin=0, digout=0, battery_x10=battery,
                 charge_state=0)
-        self._send(arcos.encode_sip(sip))
+            edit = self._sip_edits.popleft() if self._sip_edits else None
+        packet = arcos.encode_sip(sip)
+        if edit:
+            wire = bytearray(packet)
+            for offset, mask in edit.items():
+                if offset < len(wire):
+                    wire[offset] ^= mask
+            packet = bytes(wire)
+        self._send(packet)
         self.sips_sent += 1
 
 
