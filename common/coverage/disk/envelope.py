@@ -318,11 +318,12 @@ def _pad_table(n: int, K: int) -> np.ndarray:
 
 @lru_cache(maxsize=64)
 def _piece_keys(n: int, K: int, samples: int, cuts: int):
-    """Per (owner, piece column) the owner's part of _dense_envelope's merge key, and (as 0-d
-    arrays) the bins per radian, the bin's factor K(K+1), the owner's K(K+1)·samples and K
-    (cached, read-only): key = owner·K(K+1)·samples + bin·K(K+1) + (lo + 1)·K + hi, so equal
-    keys mean the same owner, rows and bin."""
-    out = np.broadcast_to((np.arange(n) * (K * (K + 1) * samples))[:, None], (n, cuts - 1)).copy()
+    """Per (owner, piece column) the owner's part of _dense_envelope's merge key, flat (n · cuts,),
+    and (as 0-d arrays) the bins per radian, the bin's factor K(K+1), the owner's K(K+1)·samples
+    and K (cached, read-only): key = owner·K(K+1)·samples + bin·K(K+1) + (lo + 1)·K + hi, so
+    equal keys mean the same owner, rows and bin.  (cuts columns per owner: the dense envelope's
+    last piece of a row is the junk one that joins it to the next owner's first cut.)"""
+    out = np.broadcast_to((np.arange(n) * (K * (K + 1) * samples))[:, None], (n, cuts)).reshape(-1).copy()
     out.setflags(write=False)
     return out, _scalar(samples / TWO_PI), _scalar(K * (K + 1)), _scalar(K * (K + 1) * samples), _scalar(K)
 
@@ -367,19 +368,28 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     np.minimum(ratio, _S_ONE, out=ratio)
     delta = np.arccos(ratio, out=ratio)
     base = np.arctan2(dg, db)
-    P = len(ia)
-    S = samples + 1
-    ang = np.empty((n, S + 2 * P))
-    ang[:, :S] = _even_grid(samples, n)
-    cut = ang[:, S:]
-    np.add(base, delta, out=cut[:, :P])
-    np.subtract(base, delta, out=cut[:, P:])
+    # the two cuts of every pair in one contiguous (2, n, pairs) buffer, each owner's even angles
+    # and cuts then joined into its row of `ang` (ufuncs on a strided (n, 2·pairs) part of `ang`
+    # cost ~2x: the wrap below 30k -> 15k instructions at n = 3; the order of a row's entries
+    # before its sort does not matter)
+    cuts = np.empty((2,) + base.shape)
+    np.add(base, delta, out=cuts[0])
+    np.subtract(base, delta, out=cuts[1])
     # into [0, 2π): the cuts are in [−2π, 2π] (arctan2 ± arccos), where np.mod gives x + 2π below
     # 0 and x above (2π itself stays, a duplicate of the last even angle): the same values, ~3x
     # cheaper (putmask: ~20 % cheaper again than a masked add, whose inner loop runs per run of True)
-    np.putmask(cut, cut < _S_ZERO, cut + _S_TWO_PI)
+    np.putmask(cuts, cuts < _S_ZERO, cuts + _S_TWO_PI)
+    per_owner = samples + 1 + 2 * cuts.shape[2]   # cuts per owner
+    # the rows of `ang` are one flat buffer with one entry past the end: piece j of the flat
+    # sequence is (flat[j], flat[j + 1]), contiguous 1-D views (no strided (n, A − 1) ones); the
+    # last piece of each row joins its 2π to the next row's 0 (or to the trailing 0): negative
+    # width, never kept — a junk column per owner (its w is computed, never read)
+    flat = np.empty(n * per_owner + 1)
+    flat[-1] = 0.0
+    ang = flat[:-1].reshape(n, per_owner)
+    np.concatenate((_even_grid(samples, n), cuts[0], cuts[1]), axis=1, out=ang)
     ang.sort(axis=1)
-    p0, p1 = ang[:, :-1], ang[:, 1:]
+    p0, p1 = flat[:-1], flat[1:]
     width = p1 - p0
     wide = width > _S_SLIVER
     # Pieces of at most 1e-12 rad are dropped, as in the flat path.  In degenerate teams the extra
@@ -390,8 +400,9 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     # the rounding slivers usual teams have; 241 cuts of them span < 1e-12): the flat path.
     if np.count_nonzero(width > _S_ROUNDING_SLIVER) != np.count_nonzero(wide):
         return _flat_envelope(cons, n, samples, row_count, row_start)
-    mid = p0 + p1
-    mid *= _S_HALF
+    flat_mid = p0 + p1
+    flat_mid *= _S_HALF
+    mid = flat_mid.reshape(n, per_owner)   # (owner, piece): the last column the junk piece
     lower = cons.lower
     no_gaps = False
     if np.count_nonzero(lower):  # (count_nonzero: no Python-level wrapper, unlike .any())
@@ -410,7 +421,7 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
         feasible = (w_hi > _S_ZERO) & (w_lo > w_hi)
         hi_col = w_up.argmax(axis=1)   # first maximum: the lowest row, as the flat path
         lo_col = np.where(w_lo < np.inf, w_dn.argmin(axis=1), -1)
-        feasible &= wide
+        feasible &= wide.reshape(n, per_owner)
     else:  # no lower rows (the usual case): t_lo = 0 on every piece
         # w as (n, pieces, K) = [1, cos, sin] at each midpoint times the (3, K) row table: one
         # batched matmul (the broadcast products and sums were 4 calls of ~25k instructions at
@@ -427,24 +438,26 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
         lo_col = None
         if not floored:
             feasible = np.maximum.reduce(w, axis=2) > _S_ZERO
-            feasible &= wide
+            feasible &= wide.reshape(n, per_owner)
         elif every_owner if every_owner is not None else np.minimum.reduce(row_count) > 0:
-            feasible = wide   # (every owner has rows, so its disk)
+            feasible = wide   # (every owner has rows, so its disk; flat, as below)
             # then only slivers lie between kept pieces, each ≤ 4e-15 rad (else the flat path
             # above), so at most 241 cuts per owner leave gaps < 1e-12: no gap test below
             no_gaps = ang.shape[1] <= 241
         else:
-            feasible = wide & (row_count > 0)[:, None]
+            feasible = wide.reshape(n, per_owner) & (row_count > 0)[:, None]
     # Merge neighbouring feasible pieces with the same rows inside one even-angle bin (as
     # _merge_pieces, on one integer key per piece: owner, bin, lo, hi).
-    base_key, per_rad, bin_factor, owner_factor, K_ = _piece_keys(n, K, samples, ang.shape[1])
-    key = mid * per_rad   # the bin (mid ≥ 0: truncation is the floor)
+    base_key, per_rad, bin_factor, owner_factor, K_ = _piece_keys(n, K, samples, per_owner)
+    key = flat_mid * per_rad   # the bin (mid ≥ 0: truncation is the floor)
     key = key.astype(np.int64)
     key *= bin_factor
-    key += hi_col
+    key += hi_col.reshape(-1)
     if lo_col is not None:
-        key += (lo_col + 1) * K
+        key += ((lo_col + 1) * K).reshape(-1)
     key += base_key
+    if feasible.ndim == 2:
+        feasible = feasible.reshape(-1)
     key = key[feasible]
     L = len(key)
     if L == 0:
