@@ -291,9 +291,14 @@ _S_ROUNDING_SLIVER = _scalar(4e-15)  # rad: slivers above this send the dense en
 
 
 @lru_cache(maxsize=64)
-def _row_pairs(k: int) -> tuple[np.ndarray, np.ndarray]:
-    """All column pairs a < b of k columns (cached, read-only)."""
+def _row_pairs(n: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """All column pairs a < b of k columns, as flat indices into an (n, 3, k) table, laid out
+    (3, n, pairs): field, owner, pair (cached, read-only; `T.take(a)` then gives each field's
+    (n, pairs) block contiguous, where `T.take(cols, axis=2)` gave (n, 3, pairs), whose field
+    views are strided and cost their ufuncs ~2x at this size)."""
     a, b = np.triu_indices(k, 1)
+    at = (np.arange(n)[None, :, None] * 3 + np.arange(3)[:, None, None]) * k
+    a, b = at + a, at + b
     a.setflags(write=False)
     b.setflags(write=False)
     return a, b
@@ -357,12 +362,12 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
             T[owner, 0, col] = cons.alpha
             T[owner, 1, col] = cons.beta
             T[owner, 2, col] = cons.gamma
-    ia, ib = _row_pairs(K)
-    D = T.take(ia, axis=2) - T.take(ib, axis=2)   # (n, 3, pairs): Δα, Δβ, Δγ
-    db, dg = D[:, 1], D[:, 2]
+    ia, ib = _row_pairs(n, K)
+    D = T.take(ia) - T.take(ib)   # (3, n, pairs): Δα, Δβ, Δγ
+    db, dg = D[1], D[2]
     amp = np.hypot(db, dg)
     np.maximum(amp, _S_TINY_AMP, out=amp)  # (no overflow for |Δα| < 1e58)
-    ratio = np.divide(D[:, 0], amp, out=amp)
+    ratio = np.divide(D[0], amp, out=amp)
     np.negative(ratio, out=ratio)
     np.maximum(ratio, _S_NEG_ONE, out=ratio)
     np.minimum(ratio, _S_ONE, out=ratio)
