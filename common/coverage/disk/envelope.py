@@ -434,11 +434,13 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
         # middle one numpy copies the table first).  (α + β cos + γ sin summed as BLAS does: the
         # rounding can differ from the flat path's order, which only matters where two rows tie
         # to 1e-16 at a piece's midpoint, i.e. on a sliver the merge drops or the flat path takes.)
-        trig = np.empty(mid.shape + (3,))
-        trig[..., 0] = _S_ONE
-        np.cos(mid, out=trig[..., 1])
-        np.sin(mid, out=trig[..., 2])
-        w = np.matmul(trig, T)
+        # (the table's columns written as 1-D views of its flat (pieces, 3) form: numpy's fast
+        # path, where (n, pieces) column views are strided 2-D ones and take its general iterator)
+        trig = np.empty((len(flat_mid), 3))
+        trig[:, 0] = _S_ONE
+        np.cos(flat_mid, out=trig[:, 1])
+        np.sin(flat_mid, out=trig[:, 2])
+        w = np.matmul(trig.reshape(n, per_owner, 3), T)
         hi_col = w.argmax(axis=2)
         lo_col = None
         if not floored:
@@ -489,8 +491,8 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
         lo = kept // K % (K + 1) - 1
         lo = np.where(lo >= 0, row_start[p_owner] + lo, -1)
     ends = np.empty((2, len(kept)))   # ψ0, ψ1 as the rows of one table (the integrals read both at once)
-    f0.compress(first, out=ends[0])
-    f1.compress(last, out=ends[1])
+    ends[0] = f0[first]   # (a boolean index and a copy: ~25 % cheaper than compress(..., out=))
+    ends[1] = f1[last]
     # (no lower rows: lo ≡ −1, so the integrals and the ring vertices skip their lower-row tests)
     return PolarPieces(p_owner, ends[0], ends[1], hi, lo, cons, ends, lo_col is None)
 
