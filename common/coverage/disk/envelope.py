@@ -50,6 +50,7 @@ def _scalar(value) -> np.ndarray:
 
 
 _S_ZERO, _S_HALF, _S_ONE, _S_NEG_ONE = _scalar(0.0), _scalar(0.5), _scalar(1.0), _scalar(-1.0)
+_S_NEG_HALF = _scalar(-0.5)
 _S_J, _S_NEG_J = _scalar(1j), _scalar(-1j)
 _S_TWO_PI = _scalar(TWO_PI)
 _S_INT_ZERO, _S_INT_THREE, _S_DISK, _S_HYPERBOLA = _scalar(0), _scalar(3), _scalar(DISK), _scalar(HYPERBOLA)
@@ -739,9 +740,9 @@ def _sinh_minus_x(x: np.ndarray, sinh_x: np.ndarray | None = None, nonnegative: 
         series *= x2
     series *= x
     far = x if nonnegative else np.abs(x)
-    if not far.size or np.maximum.reduce(far, axis=None) < 0.5:  # (the usual case: short pieces)
-        return series
     far = far >= _S_HALF
+    if not np.count_nonzero(far):  # (the usual case: short pieces; a count: cheaper than a max)
+        return series
     # (putmask takes direct[i] for series[i]: cheaper than a ufunc's where=)
     np.putmask(series, far, np.subtract(np.sinh(x) if sinh_x is None else sinh_x, x))
     return series
@@ -982,17 +983,19 @@ def _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1):
     (no cancellation).  In the frame (ex, ey = i ex) the two integrals are common ∓ pm, common
     = a c ∫sinh²/(2b) + i c Δsinh (sinh τ0 + sinh τ1)/4 and pm = b Δsinh/2 − i a Δcosh/2, summed
     before the one product with ex (each numpy call here is ~5k instructions at small n)."""
-    # half, mean and 2·half as the rows of one table: one sinh for the three (the same values)
-    # (2·half is |τ1 − τ0| itself: halving and doubling are exact)
+    # half, minus the mean and 2·half as the rows of one table: one sinh for the three (the same
+    # values) (2·half is |τ1 − τ0| itself: halving and doubling are exact; the mean is negated
+    # (exact), so sinh gives −sinh m (sinh is odd, cosh even, bit for bit): pm's −a Δcosh/2 then
+    # needs no negation)
     hm = np.empty((3, len(tau0)))
-    half, mean, two_h = hm[0], hm[1], hm[2]
+    half, neg_mean, two_h = hm[0], hm[1], hm[2]
     np.subtract(tau1, tau0, out=two_h)
     np.abs(two_h, out=two_h)
     np.multiply(two_h, _S_HALF, out=half)
-    np.add(tau0, tau1, out=mean)
-    mean *= _S_HALF
-    sh_half, sh_mean, sh_two = np.sinh(hm)
-    ch_mean = np.cosh(mean)
+    np.add(tau0, tau1, out=neg_mean)
+    neg_mean *= _S_NEG_HALF
+    sh_half, sh_mean, sh_two = np.sinh(hm)   # (sh_mean: −sinh m)
+    ch_mean = np.cosh(neg_mean)
     d_sq = _sinh_minus_x(two_h, sh_two, nonnegative=True)  # then ∫sinh² over the piece
     d_sq *= _S_HALF
     sm2 = sh_mean * sh_mean
@@ -1013,15 +1016,13 @@ def _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1):
     np.multiply(a, c, out=re)
     re *= d_sq
     re /= b
-    re *= _S_HALF
     im = common.imag                  # Im common = c (Δsinh/2)(sinh τ0 + sinh τ1)/2
     np.multiply(c_cs, sinh0 + sinh1, out=im)
-    im *= _S_HALF
+    common *= _S_HALF                 # (both parts' halving at once: exact, the same values)
     np.multiply(b, cs, out=d.real)    # Re pm = b Δsinh/2
-    pi = d.imag                       # −Im pm = a Δcosh/2, negated (exact)
+    pi = d.imag                       # −Im pm = −a Δcosh/2 = a (−sinh m) sinh h
     np.multiply(a, sh_mean, out=pi)
     pi *= sh_half
-    np.negative(pi, out=pi)
     out = np.empty((2, H), complex)
     np.subtract(common, d, out=out[0])
     np.add(common, d, out=out[1])
