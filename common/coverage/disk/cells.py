@@ -349,7 +349,8 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     was computed from, m; zeros on other rows), and the padding row last, which
     envelope._branch_data reads instead of recovering the frame from α, β, γ."""
     n = len(q)
-    slack_rows = (offsets[None, :] - q @ normals.T).tolist()   # (n, m) m, + inside
+    along = (q @ normals.T).tolist()   # (n, m) n_k·q_i (numpy's product: the tables' rounding)
+    off = offsets.tolist()
     nx, ny = normals.T.tolist()   # (one conversion each)
     qx, qy = q.T.tolist()
     order = _pair_order(n)
@@ -379,7 +380,8 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     for i in range(n):
         start = len(ints)
         rad_i = rad[i]
-        for k, s in enumerate(slack_rows[i]):   # region edges n·x ≤ slack (as _solve_small)
+        for k, dot in enumerate(along[i]):   # region edges n·x ≤ slack (as _solve_small)
+            s = off[k] - dot   # the slack (m, + inside): the tables' subtraction, in Python floats
             if s < rad_i:
                 if abs(s) < _EPS_SLACK:
                     s = _EPS_SLACK
