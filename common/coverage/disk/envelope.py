@@ -789,7 +789,11 @@ def _piece_kinds(pieces: PolarPieces):
         ends = pieces.ends   # (the dense envelope's (2, P) table of ψ0, ψ1)
         if ends is None:
             ends = np.concatenate((pieces.psi0, pieces.psi1)).reshape(2, len(hi))
-        e = np.exp(_S_J * ends)
+        # exp(iψ) from iψ written into a complex array's parts (0 + iψ: the product i·ψ's values
+        # for ψ ≥ 0), not i·ψ, whose real-to-complex cast costs ~5k instructions more here
+        e = np.zeros(ends.shape, complex)
+        e.imag = ends
+        np.exp(e, out=e)
         cache = (kind, kind != _S_DISK, hyp, hyp.nonzero()[0], pieces.psi1 - pieces.psi0, e,
                  _inverse_radius(cons, hi, e))
         pieces._kinds = cache  # type: ignore[attr-defined]
@@ -1184,8 +1188,9 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     # ray points t = 1/w(ψ), t e^{iψ} (exact for arcs and edges; P(τ0) for branch pieces' first).
     # Every one is vertex 0 (ψ0) of its piece or on a disk arc, where w ≡ α (β = γ = 0: α + 0 cos ψ
     # + 0 sin ψ rounds to α), so t is 1/w at its piece's ψ0, the integrals' end point: the same bits
-    psi = param if ray is None else param.take(ray)
-    u = np.exp(_S_J * psi)
+    u = np.zeros(len(param) if ray is None else len(ray), complex)   # iψ, then exp(iψ) (as _piece_kinds)
+    u.imag = param if ray is None else param.take(ray)
+    np.exp(u, out=u)
     u *= (_S_ONE / w_ends[0]).take(which if ray is None else which.take(ray))
     if ray is None:
         relc[:] = u
