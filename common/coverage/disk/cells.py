@@ -339,7 +339,7 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     edge slacks q @ n and the pair distances hypot, stay in numpy).  At n = 3 (36 candidates)
     this is ~50 µs against ~130 µs for the ~45 numpy calls of the tables.
 
-    Returns (constraints, rows (C, 3) α β γ in 1/m, row count per owner (n,), pairs i < j of
+    Returns (constraints (α, β, γ in 1/m), row count per owner (n,), pairs i < j of
     neighbours, empty (n,) bool, each owner's first row (n,), the largest row count K (int),
     envelope._dense_envelope's padded (n, 3, K) α β γ table, whether every owner has rows, each
     agent's neighbours ascending (neighbours_of of the pairs)), or None for coincident agents
@@ -428,7 +428,6 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     # and one padding row α = −1, β = γ = 0 (never active) for _dense_envelope's padded table
     abc += (0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     table = np.frombuffer(bytearray(struct.pack(f"{8 * C + 8}d", *abc)), float).reshape(C + 1, 8)
-    rows = table[:C, 2:5]
     fields = table[:, 2:5].T.copy()   # (3, C + 1): contiguous fields for the laws' gathers, the padding row last
     packed = np.frombuffer(bytearray(struct.pack(f"{4 * C + 2 * n + 2 * len(pi)}q", *ints, *count, *first, *pi, *pj)),
                            np.int64)
@@ -444,7 +443,7 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     # _dense_envelope's padded (n, 3, K) table, owner by owner: α, β, γ of its rows, then the
     # padding row, by one gather whose index depends on the row counts only (cached)
     index, K = _padded_index(tuple(count), C)
-    return (cons, rows, packed[4 * C:4 * C + n], (packed[at:at + len(pi)], packed[at + len(pi):]),
+    return (cons, packed[4 * C:4 * C + n], (packed[at:at + len(pi)], packed[at + len(pi):]),
             np.frombuffer(bytearray(bytes(empty)), bool),
             packed[4 * C + n:at], K, fields.reshape(-1).take(index), min(count, default=0) > 0, adjacent)
 
@@ -490,11 +489,11 @@ def _solve_small(scheme, region, q, R, r, Rg, radius, samples, python: bool | No
         built = _python_rows(scheme, normals, offsets, q, R, r, Rg, radius)
         if built is None:
             return None
-        cons, rows, row_count, pairs, empty, row_start, K, table, every_owner, adjacent = built
+        cons, row_count, pairs, empty, row_start, K, table, every_owner, adjacent = built
         if K > geo._DENSE_ROWS:
             return None
-        if len(rows):
-            pieces = geo._dense_envelope(cons, n, samples, row_count, row_start, K, rows, True, table, every_owner)
+        if len(cons.owner):   # (the dense table given: its (C, 3) rows are not read)
+            pieces = geo._dense_envelope(cons, n, samples, row_count, row_start, K, None, True, table, every_owner)
         else:
             pieces = geo.polar_envelope(cons, n, samples)
         return DiskCells(scheme, True, q, radius, pieces, pairs, empty, r, adjacent)

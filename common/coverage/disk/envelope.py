@@ -486,8 +486,7 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     p_owner = kept // owner_factor
     hi = row_start[p_owner] + kept % K_
     if lo_col is None:
-        lo = np.empty(len(p_owner), np.int64)  # (empty + fill: np.full is a Python wrapper)
-        lo.fill(-1)
+        lo = _no_rows(len(p_owner))   # (cached −1s: pieces are read, never written)
     else:
         lo = kept // K % (K + 1) - 1
         lo = np.where(lo >= 0, row_start[p_owner] + lo, -1)
@@ -842,7 +841,7 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
     np.multiply(e1 - e0, np.where(not_disk, _S_ZERO, _S_NEG_J / w0), out=flux)
     to_other = None
     if len(hyp):
-        _, ex, a, b, c, tau, sinh_tau = _branch_data(pieces, origins, hyp, e, w)
+        _, ex, a, b, c, tau, sinh_tau, rows_hyp = _branch_data(pieces, origins, hyp, e, w)
         tau0, tau1 = tau[0], tau[1]   # (indexing: unpacking an array's rows costs ~3x more)
         sinh0, sinh1 = sinh_tau[0], sinh_tau[1]
         # (r_i + r_j ≥ 2 min r: one reduction decides for every pair in the usual team)
@@ -851,7 +850,7 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
         if uncertainty is None or some_tie:
             area[hyp] = _S_HALF * b * np.abs(a * (tau1 - tau0) - c * (sinh1 - sinh0))
         if uncertainty is not None:
-            other = cons.other.take(hi.take(hyp))
+            other = cons.other.take(rows_hyp)
             every = True
             if some_tie:
                 on = uncertainty[owner[hyp]] + uncertainty[other] >= _PAIR_TIE
@@ -937,7 +936,7 @@ def _branch_data(pieces: PolarPieces, origins: np.ndarray, hyp: np.ndarray | Non
     """What the constant-φ integrals and the ring vertices need of every hyperbola piece (in
     piece order): (their piece index (H,), ex as complex numbers (H,) (unit, q_j towards q_i),
     signed semi-axis a, b = sqrt(c² − a²), c = ‖q_i − q_j‖/2 (H,) m, τ of the ends (2, H) and
-    sinh τ there (2, H)), the pair's frame as _branch_frame's.  e, w: exp(iψ) and 1/t_hi of
+    sinh τ there (2, H), and their upper rows (H,)), the pair's frame as _branch_frame's.  e, w: exp(iψ) and 1/t_hi of
     every piece's ends (2, P), if the caller has them.  Cached on `pieces` (per origins).
 
     The per-row a, b, c, ex come from the rows' own table when the row builder left one
@@ -972,7 +971,7 @@ def _branch_data(pieces: PolarPieces, origins: np.ndarray, hyp: np.ndarray | Non
     # τ = arcsinh(t (u·ey) / b), ey = i ex: u·ey = Im(conj(ex) u) (see _frames_from_ends)
     sinh_tau = (ex.conj() * e).imag
     sinh_tau /= w * b
-    out = (hyp, ex, a, b, c, np.arcsinh(sinh_tau), sinh_tau)
+    out = (hyp, ex, a, b, c, np.arcsinh(sinh_tau), sinh_tau, r)
     pieces._branch = (origins, out)  # type: ignore[attr-defined]
     return out
 
@@ -1090,6 +1089,15 @@ def _count(n: int) -> np.ndarray:
 
 
 @lru_cache(maxsize=64)
+def _no_rows(n: int) -> np.ndarray:
+    """n row indices −1 (int64; cached, read-only): the dense envelope's lo where no piece has a
+    lower row."""
+    out = np.full(n, -1, np.int64)
+    out.setflags(write=False)
+    return out
+
+
+@lru_cache(maxsize=64)
 def _successor(n: int) -> np.ndarray:
     """np.arange(1, n + 1) as int64 (cached, read-only: each ring vertex's next, before the
     rings close; a slice of _count would cost a view per call)."""
@@ -1138,7 +1146,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     span -= _S_SPAN_SLACK
     np.putmask(span, not_disk, _S_ONE)   # (putmask: cheaper than np.where's three-way select here)
     if any_hyp:
-        _, E, a, b, c, tau, _ = _branch_data(pieces, origins, hyp_idx, e_ends, w_ends)
+        _, E, a, b, c, tau, _, _ = _branch_data(pieces, origins, hyp_idx, e_ends, w_ends)
         t0, t1 = tau[0], tau[1]
         dtau = t1 - t0
         span[hyp_idx] = np.abs(dtau) * _S_PER_TAU_STEP
