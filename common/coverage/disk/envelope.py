@@ -838,7 +838,13 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
     H = len(hyp) if uncertainty is not None else 0
     both = np.empty(P + H, complex)
     flux = both[:P] if H else both
-    np.multiply(e1 - e0, np.where(not_disk, _S_ZERO, _S_NEG_J / w0), out=flux)
+    # −i/w0 on the disk pieces, 0 on the others: −1/w0 written into a zero complex array's
+    # imaginary part (the complex division's values and no real-to-complex casts; its real part
+    # was −0, now +0: a zero's sign, which the products and the bincounts' sums from +0 drop)
+    arc = np.zeros(P, complex)
+    np.divide(_S_NEG_ONE, w0, out=arc.imag)
+    np.putmask(arc, not_disk, _S_ZERO)
+    np.multiply(e1 - e0, arc, out=flux)
     to_other = None
     if len(hyp):
         _, ex, a, b, c, tau, sinh_tau, rows_hyp = _branch_data(pieces, origins, hyp, e, w)
