@@ -43,6 +43,7 @@ def disk_area_efficiency(H: float, radii: Sequence[float]) -> float:
     R_i − r_i for AWGV): 100 H / Σ_i π max(ρ_i, 0)², the same sum in the same order, without
     reading the agents again."""
     total = 0   # (sum()'s start and order; a loop: no generator to resume per radius)
-    for x in radii:
-        total += math.pi * max(x, 0.0) ** 2
+    pi = math.pi
+    for x in radii:   # (max(x, 0.0) as a test: the same values for the finite radii; no call)
+        total += pi * (x ** 2 if x > 0.0 else 0.0)
     return 100.0 * H / total if total > 0 else 0.0
