@@ -71,8 +71,9 @@ def _constrain_few(normals: np.ndarray, offsets: np.ndarray, agents: Sequence[Ag
     if step.shape != q.shape:
         raise ValueError(f"u: expected shape {q.shape}, got {np.asarray(u).shape}")
     out = []
-    along = (q @ normals.T).tolist()        # (n, m) n_m·q_i
-    rates = (step @ normals.T).tolist()     # (n, m) outward speed per edge
+    across = normals.T                      # (one view for both products)
+    along = (q @ across).tolist()           # (n, m) n_m·q_i
+    rates = (step @ across).tolist()        # (n, m) outward speed per edge
     edges = offsets.tolist()                # (once, not per agent)
     tolerance = CROSSING_TOLERANCE          # (a local: read per edge)
     for (x, y, r), (sx, sy), dots, speeds in zip(table.tolist(), step.tolist(), along, rates):

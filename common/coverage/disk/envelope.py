@@ -831,7 +831,9 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
     # ½ t0 t1 sin Δψ (Im(e1 ē0) = sin Δψ); hyperbola pieces are replaced below
     e0, e1, w0 = e[0], e[1], w[0]
     sin_d = (e1 * e0.conj()).imag
-    area = _S_HALF * np.where(not_disk, sin_d, dpsi) / (w0 * w[1])
+    area = np.where(not_disk, sin_d, dpsi)
+    area *= _S_HALF   # (in place: the same operations, no temporaries)
+    area /= w0 * w[1]
     # arc term ∫ n ds = R (sin ψ1 − sin ψ0, cos ψ0 − cos ψ1) = −iR (e1 − e0) on disk pieces
     # (with the branch terms, flux and the −∫e_j/‖·‖ of every branch piece to its other agent share
     # one buffer: no concatenate below)
