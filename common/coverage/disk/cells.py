@@ -445,7 +445,7 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     index, K = _padded_index(tuple(count), C)
     return (cons, packed[4 * C:4 * C + n], (packed[at:at + len(pi)], packed[at + len(pi):]),
             np.frombuffer(bytearray(bytes(empty)), bool),
-            packed[4 * C + n:at], K, fields.reshape(-1).take(index), min(count, default=0) > 0, adjacent)
+            packed[4 * C + n:at], K, fields.reshape(-1)[index], min(count, default=0) > 0, adjacent)
 
 
 @lru_cache(maxsize=256)

@@ -364,7 +364,8 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
             T[owner, 1, col] = cons.beta
             T[owner, 2, col] = cons.gamma
     ia, ib = _row_pairs(n, K)
-    D = T.take(ia) - T.take(ib)   # (3, n, pairs): Δα, Δβ, Δγ
+    flat_T = T.reshape(-1)
+    D = flat_T[ia] - flat_T[ib]   # (3, n, pairs): Δα, Δβ, Δγ (an index, not take: ~40 % cheaper for a 3-D index)
     db, dg = D[1], D[2]
     amp = np.hypot(db, dg)
     np.maximum(amp, _S_TINY_AMP, out=amp)  # (no overflow for |Δα| < 1e58)
@@ -783,7 +784,7 @@ def _piece_kinds(pieces: PolarPieces):
     if cache is None:
         hi = pieces.hi
         cons = pieces.constraints
-        kind = cons.kind.take(hi)
+        kind = cons.kind[hi]
         hyp = kind == _S_HYPERBOLA
         ends = pieces.ends   # (the dense envelope's (2, P) table of ψ0, ψ1)
         if ends is None:
@@ -858,7 +859,7 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
         if uncertainty is None or some_tie:
             area[hyp] = _S_HALF * b * np.abs(a * (tau1 - tau0) - c * (sinh1 - sinh0))
         if uncertainty is not None:
-            other = cons.other.take(rows_hyp)
+            other = cons.other[rows_hyp]
             every = True
             if some_tie:
                 on = uncertainty[owner[hyp]] + uncertainty[other] >= _PAIR_TIE
@@ -957,7 +958,7 @@ def _branch_data(pieces: PolarPieces, origins: np.ndarray, hyp: np.ndarray | Non
     cons = pieces.constraints
     if hyp is None:
         hyp = (cons.kind[pieces.hi] == HYPERBOLA).nonzero()[0]
-    r = pieces.hi.take(hyp)
+    r = pieces.hi[hyp]
     if e is None:
         e = np.exp(1j * np.concatenate((pieces.psi0[hyp], pieces.psi1[hyp])).reshape(2, len(hyp)))
         w = cons.alpha[r] + cons.beta[r] * e.real + cons.gamma[r] * e.imag
@@ -1171,7 +1172,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     step = dpsi / splits
     if any_hyp:
         concave = a < _S_ZERO
-        splits_h = splits.take(hyp_idx)
+        splits_h = splits[hyp_idx]
         samples_h = splits_h + concave   # (the branch pieces' vertices: one more where concave)
         samples = splits.copy()
         samples[hyp_idx] = samples_h
@@ -1183,19 +1184,20 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
         scale_h = _S_ONE / np.cosh(half)   # 1 on convex pieces (cosh 0 = 1 exactly)
     else:
         samples = splits
-    # (the methods, not np.repeat / np.cumsum: those add a Python-level wrapper per call)
+    # (the methods, not np.repeat / np.cumsum: those add a Python-level wrapper per call; 1-D
+    # gathers by an index array, x[idx], not x.take(idx): ~1k instructions cheaper each here)
     which = _count(P).repeat(samples)
     vstart = samples.cumsum() - samples
-    k = _count(len(which)) - vstart.take(which)
-    param = step.take(which)
+    k = _count(len(which)) - vstart[which]
+    param = step[which]
     param *= k
-    param += start.take(which)
+    param += start[which]
     if any_hyp:  # a branch piece's vertex 0 is a ray point: its parameter is ψ0, not τ
-        param[vstart.take(hyp_idx)] = psi0.take(hyp_idx)
+        param[vstart[hyp_idx]] = psi0[hyp_idx]
     rel = np.empty((len(which), 2))
     relc = rel.view(complex)[:, 0]   # (1-D complex stores: rel[idx] = ... costs ~4x more)
     if any_hyp:
-        on_branch = hyp.take(which)
+        on_branch = hyp[which]
         on_branch &= k > _S_INT_ZERO
         ray = (~on_branch).nonzero()[0]
         on = on_branch.nonzero()[0]
@@ -1205,9 +1207,9 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     # Every one is vertex 0 (ψ0) of its piece or on a disk arc, where w ≡ α (β = γ = 0: α + 0 cos ψ
     # + 0 sin ψ rounds to α), so t is 1/w at its piece's ψ0, the integrals' end point: the same bits
     u = np.zeros(len(param) if ray is None else len(ray), complex)   # iψ, then exp(iψ) (as _piece_kinds)
-    u.imag = param if ray is None else param.take(ray)
+    u.imag = param if ray is None else param[ray]
     np.exp(u, out=u)
-    u *= (_S_ONE / w_ends[0]).take(which if ray is None else which.take(ray))
+    u *= (_S_ONE / w_ends[0])[which if ray is None else which[ray]]
     if ray is None:
         relc[:] = u
     else:
@@ -1223,7 +1225,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
         np.multiply(b, scale_h, out=coef[1])
         coef[2] = c
         per_vertex = coef.take(f, axis=1)
-        tau = param.take(on)
+        tau = param[on]
         z = np.empty(len(on), complex)
         x, y = z.real, z.imag
         np.cosh(tau, out=x)
@@ -1231,10 +1233,10 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
         x -= per_vertex[2]
         np.sinh(tau, out=y)
         y *= per_vertex[1]
-        z *= E.take(f)
+        z *= E[f]
         relc[on] = z
     own = pieces.owner
-    verts = origins.take(own.take(which), axis=0)
+    verts = origins.take(own[which], axis=0)
     verts += rel
     edge = np.empty(P + 1, bool)   # True where an owner's run starts or ends (no concatenate)
     edge[0] = edge[P] = True
@@ -1376,7 +1378,7 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     nxt[vend] = vfirst  # each ring closes on its first vertex
     # as complex numbers z: z_next conj(z) = (x x' + y y') + i (x y' − y x'), the dot and cross
     # (relc: _upper_vertices' complex view of rel, or a fancy-indexed copy of it)
-    after = relc.take(nxt)
+    after = relc[nxt]
     turns = after * relc.conj()
     cross = turns.imag
     # a step turns by an angle in (1e-7, π − 1e-7) iff its sine cross / (|z| |z'|) is above 1e-7
