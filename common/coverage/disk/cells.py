@@ -434,7 +434,9 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     per_row = packed[:4 * C].reshape(C, 4).T.copy()   # (contiguous fields)
     abg = fields[:, :C]
     cons = geo.PolarConstraints(per_row[0], per_row[1].astype(bool), abg[0], abg[1], abg[2], per_row[2], per_row[3])
-    cons._abg = abg  # type: ignore[attr-defined]  # (α, β, γ as one table: one gather for w(ψ))
+    # (α, β, γ as one table: one gather for w(ψ); the contiguous field table itself, whose last
+    # column, the padding row, no piece has: gathers from a strided (3, C) view copy it first)
+    cons._abg = fields  # type: ignore[attr-defined]
     if not power:
         # (the whole contiguous table, not its frame columns' view: np.take copies a strided
         # source first; _branch_data reads ex, c, a, b of the rows it gathers)

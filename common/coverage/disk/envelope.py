@@ -904,7 +904,7 @@ def _inverse_radius(cons: PolarConstraints, rows: np.ndarray, e: np.ndarray) -> 
     arrays hold (numpy's complex products are not: its vector and scalar loops round apart, so
     a cell's vertices would differ by 1e-17 m between the whole team's pass and one cell's).
 
-    With the rows' (3, C) table of α, β, γ at hand (`_abg`, cells._python_rows: the fields'
+    With the rows' (3, C + 1) table of α, β, γ at hand (`_abg`, cells._python_rows: the fields'
     own buffer) one gather serves the three (the same sums: x + α rounds as α + x)."""
     table = getattr(cons, "_abg", None)
     if table is None:
