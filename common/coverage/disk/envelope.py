@@ -825,7 +825,7 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
         pieces._uniform = (origins, uncertainty, out)  # type: ignore[attr-defined]
         return out
     cons = pieces.constraints
-    hi, lo, owner = pieces.hi, pieces.lo, pieces.owner
+    lo, owner = pieces.lo, pieces.owner
     # end points as complex numbers: e = exp(iψ) at ψ0 (row 0) and ψ1 (row 1), w (2, P) 1/t_hi there
     _, not_disk, _, hyp, dpsi, e, w = _piece_kinds(pieces)
     # sectors under the upper boundary: a disk arc ½R²Δψ (w0 = w1 = 1/R), a straight edge
