@@ -978,8 +978,9 @@ def _branch_data(pieces: PolarPieces, origins: np.ndarray, hyp: np.ndarray | Non
         b = np.sqrt(p)
         ex = (d / dist[:, None]).view(complex)[:, 0]
     # τ = arcsinh(t (u·ey) / b), ey = i ex: u·ey = Im(conj(ex) u) (see _frames_from_ends)
-    sinh_tau = (ex.conj() * e).imag
-    sinh_tau /= w * b
+    # (into a new contiguous (2, H) array: divided in place, the strided .imag view and then
+    # arcsinh of it went through numpy's general iterator, ~4.6k instructions more)
+    sinh_tau = np.divide((ex.conj() * e).imag, w * b)
     out = (hyp, ex, a, b, c, np.arcsinh(sinh_tau), sinh_tau, r)
     pieces._branch = (origins, out)  # type: ignore[attr-defined]
     return out
