@@ -1007,7 +1007,8 @@ def _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1):
     np.multiply(two_h, _S_HALF, out=half)
     np.add(tau0, tau1, out=neg_mean)
     neg_mean *= _S_NEG_HALF
-    sh_half, sh_mean, sh_two = np.sinh(hm)   # (sh_mean: −sinh m)
+    sh = np.sinh(hm)   # (rows indexed: unpacking an array iterates it, ~2x the cost)
+    sh_half, sh_mean, sh_two = sh[0], sh[1], sh[2]   # (sh_mean: −sinh m)
     ch_mean = np.cosh(neg_mean)
     d_sq = _sinh_minus_x(two_h, sh_two, nonnegative=True)  # then ∫sinh² over the piece
     d_sq *= _S_HALF
