@@ -4,7 +4,7 @@ shapely cells, coordinate for coordinate."""
 from __future__ import annotations
 
 import numpy as np
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from common.coverage.laws import coverage_step
@@ -114,8 +114,25 @@ def _check_dense_against_flat(agents, scheme):
     assert np.allclose(disk_law(cells, UNIFORM), disk_law(ref, UNIFORM), rtol=0, atol=1e-11)
 
 
+_NEAR_TWINS = [Agent("a0", (0.0, 1.192092896e-07), sensing_radius=0.25), Agent("a1", (0.0, 0.0), sensing_radius=0.25),
+               Agent("a2", (0.0, 0.25), sensing_radius=0.25),
+               Agent("a3", (0.002411858899068201, 0.3987264740427531), sensing_radius=0.25),
+               Agent("a4", (0.25, 0.0), sensing_radius=0.080078125)]
+
+
+def _end_tolerance(agents) -> float:
+    """How far the two paths' piece ends (rad) may round apart: 1e-12, or more when two distinct
+    agents are close.  Their bisector passes d/2 from each, so a row's last-ulp difference moves
+    its crossings with the other lines by about eps / (d/2) rad (masses and laws do not feel it)."""
+    p = np.array([a.position for a in agents], dtype=float)
+    d = np.hypot(*(p[:, None, :] - p[None, :, :]).transpose(2, 0, 1))
+    d = d[d > 0]
+    return max(1e-12, 1e-15 / d.min()) if d.size else 1e-12
+
+
 @SETTINGS
 @given(disk_team(min_n=1, max_n=16), st.sampled_from(["power", "awgv"]), st.booleans())
+@example(_NEAR_TWINS, "power", False)  # a0 1.2e-7 m from a1: ends 3.8e-10 rad apart, masses 7e-18 m²
 def test_small_team_rows_give_the_general_paths_cells(agents, scheme, crowd):
     """disk_cells' small-team path ((n, m + n) row tables) and the general path (pair lists from
     neighbour_pairs, concatenated and sorted rows) give the same rows in the same order, the
@@ -137,8 +154,9 @@ def test_small_team_rows_give_the_general_paths_cells(agents, scheme, crowd):
         assert np.allclose(a, b, rtol=1e-12, atol=1e-15), f  # (denormal coordinates round apart)
     for f in ("owner", "hi", "lo"):
         assert np.array_equal(getattr(fast.pieces, f), getattr(ref.pieces, f)), f
-    assert np.abs(fast.pieces.psi0 - ref.pieces.psi0).max(initial=0) <= 1e-12
-    assert np.abs(fast.pieces.psi1 - ref.pieces.psi1).max(initial=0) <= 1e-12
+    tol = _end_tolerance(agents)
+    assert np.abs(fast.pieces.psi0 - ref.pieces.psi0).max(initial=0) <= tol
+    assert np.abs(fast.pieces.psi1 - ref.pieces.psi1).max(initial=0) <= tol
     for k in (0, 1):
         assert np.array_equal(fast.pairs[k], ref.pairs[k])
     assert np.array_equal(fast.empty, ref.empty)
