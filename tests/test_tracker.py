@@ -430,3 +430,32 @@ def test_synthetic_source_grey_frames():
 
     assert SyntheticSource(Camera(), lambda t: {}, realtime=False, grey=True).read().image.shape == (3, 4)
     assert SyntheticSource(Camera(), lambda t: {}, realtime=False).read().image.shape == (3, 4, 3)
+
+
+def test_a_robots_marker_is_mapped_only_when_its_pose_is_due(scene720):
+    """process_detections makes each robot's measurement from its corners when the tracks come to
+    that robot: r0's pose is handed to emit before r1's wrong-size duplicate is even looked at.
+    The duplicates (r0's at 1.1x its size: accepted, lower quality; r1's at 1.5x: rejected) change
+    no pose."""
+    lab, cam = scene720
+    frame = cam.render({"r0": (-0.4, 0.1, 0.3), "r1": (0.5, -0.2, -2.0)})
+    plain, perturbed = FloorTracker(lab), FloorTracker(lab)
+    corners, ids, _ = plain.detector.detectMarkers(frame)
+    expected = plain.process_detections(corners, ids, 0.0, 0)
+    assert [p.robot_id for p in expected] == ["r0", "r1"]
+    marker = {r.id: r.marker for r in lab.robots}
+    ids_list = np.asarray(ids).ravel().tolist()
+    c0, c1 = corners[ids_list.index(marker["r0"])], corners[ids_list.index(marker["r1"])]
+    def scaled(c, s):
+        mid = c.mean(axis=1, keepdims=True)
+        return (mid + s * (c - mid)).astype(np.float32)
+    corners2 = tuple(corners) + (scaled(c0, 1.1), scaled(c1, 1.5))
+    ids2 = np.array(ids_list + [marker["r0"], marker["r1"]], np.int32).reshape(-1, 1)
+    at_emit = []
+    got = perturbed.process_detections(corners2, ids2, 0.0, 0,
+                                       lambda p: at_emit.append((p.robot_id, perturbed.counters["rejected_size"])))
+    assert at_emit == [("r0", 0), ("r1", 1)]
+    assert got == expected  # bit for bit: the better of r0's kept, r1's wrong size dropped
+    c = perturbed.counters
+    assert c["duplicate_markers"] == 2 and c["rejected_size"] == 1 and c["detections"] == 4
+    assert perturbed.last_report.rejected == {"r1": "size"}

@@ -205,3 +205,33 @@ def test_emit_runs_before_the_frames_bookkeeping():
               lambda p: seen.append((p.robot_id, tr._tracks["a"].t, tr.counters.accepted)))
     assert seen == [("a", 0.0, 2), ("b", 0.0, 2)]
     assert tr._tracks["a"].t == 0.1 and tr.counters.accepted == 4
+
+
+def test_update_each_asks_for_each_robots_measurements_after_the_previous_pose_left():
+    """update_each calls measurements_of once per robot in lab order, the next robot only after the
+    previous one's pose went to emit, and ends with the same poses, rejections, counters and tracks
+    as update given every measurement at once, in any order."""
+    region = make_region([[-1, -1], [1, -1], [1, 1], [-1, 1]])
+    eager, lazy = (RobotTracks(ROBOTS, region=region, coast_time=0.3, max_speed=1.0) for _ in range(2))
+    rng = np.random.default_rng(16)
+    for k, (t, ms) in enumerate(_scripted_frames()):
+        ms = ms + [m._replace(x=m.x + 0.001, quality=0.5) for m in ms[:1]]  # a worse duplicate of one
+        shuffled = [ms[i] for i in rng.permutation(len(ms))]
+        expected = eager.update(t, k, shuffled)
+        events = []
+
+        def measurements_of(rid):
+            events.append(("asked", rid))
+            return [m for m in ms if m.robot_id == rid]
+        got = lazy.update_each(t, k, measurements_of, lambda p: events.append(("pose", p.robot_id)))
+        assert got == expected
+        order = [r.id for r in ROBOTS]
+        assert [rid for what, rid in events if what == "asked"] == order
+        for what, rid in events:  # nothing of a later robot is asked for before an earlier one's pose
+            if what == "pose":
+                assert events.index(("asked", rid)) < events.index(("pose", rid))
+                later = order[order.index(rid) + 1:]
+                assert all(events.index(("asked", r)) > events.index(("pose", rid)) for r in later)
+        assert lazy.last_rejected == eager.last_rejected
+        assert lazy.counters_dict() == eager.counters_dict()
+        assert {r: vars(tk) for r, tk in lazy._tracks.items()} == {r: vars(tk) for r, tk in eager._tracks.items()}

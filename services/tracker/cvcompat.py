@@ -153,10 +153,15 @@ class CharucoFinder:
         return obj.reshape(-1, 1, 3), np.asarray(corners, np.float32).reshape(-1, 1, 2)
 
 
+# <= 4.x: the criteria overload has its own name; chosen once (a failed hasattr on cv2 per call
+# cost the tracker's per-frame marker mapping about a microsecond)
+_UNDISTORT_POINTS_ITER = getattr(cv2, "undistortPointsIter", None)
+
+
 def undistort_points(points: np.ndarray, K: np.ndarray, dist: np.ndarray, R: np.ndarray | None,
                      P: np.ndarray | None, criteria: tuple) -> np.ndarray:
     """cv2.undistortPoints iterated to `criteria`: (N, 1, 2) distorted px → (N, 1, 2) points
     of the rectified camera P·R·(normalized ray); R, P None for normalized coordinates."""
-    if hasattr(cv2, "undistortPointsIter"):   # <= 4.x: the criteria overload has its own name
-        return cv2.undistortPointsIter(points, K, dist, R, P, criteria)
+    if _UNDISTORT_POINTS_ITER is not None:
+        return _UNDISTORT_POINTS_ITER(points, K, dist, R, P, criteria)
     return cv2.undistortPoints(points, K, dist, None, R, P, criteria)

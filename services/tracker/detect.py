@@ -132,6 +132,7 @@ class FloorTracker:
         n = len(self._refs)
         self.min_references = min_references if min_references is not None else (n if n < 3 else max(3, (n + 1) // 2))
         self.robots_by_marker = {r.marker: r for r in lab.robots}
+        self.robots_by_id = {r.id: r for r in lab.robots}
         region = lab.region_polygon() if lab.region is not None else None
         self.tracks = RobotTracks(lab.robots, coast_time=tr.coast_time, max_speed=tr.max_speed, region=region)
         self.max_residual_px, self.moved_threshold_px = max_residual_px, moved_threshold_px
@@ -194,14 +195,18 @@ class FloorTracker:
     def process_detections(self, corners, ids, capture_time: float, seq: int,
                            emit: Callable[[TrackedPose], None] | None = None) -> list[TrackedPose]:
         """The pipeline after detectMarkers (corners as the detector returns them)."""
-        ids_list = [] if ids is None else [int(i) for i in np.asarray(ids).ravel()]
+        ids_list = [] if ids is None else np.asarray(ids).ravel().tolist()  # Python ints
         ref_idx = [k for k, i in enumerate(ids_list) if i in self._refs]
         self._update_floor(corners, ids_list, ref_idx, seq)
         self._rejected = {}
-        measurements = self._measure_robots(corners, ids_list) if self.extrinsics is not None else []
-        if self.extrinsics is None:
+        if self.extrinsics is not None:
+            measurements_of = self._robot_measurements(corners, ids_list)
+        else:
             self._c["frames_without_floor"] += 1
-        poses = self.tracks.update(capture_time, seq, measurements, emit)
+            measurements_of = _no_measurements
+        # each robot's marker is turned into its pose only when the tracks come to that robot, right
+        # after the previous robot's pose went out: the frame's first pose does not wait for the others
+        poses = self.tracks.update_each(capture_time, seq, measurements_of, emit)
         if self.tracks.last_rejected:
             self._rejected.update(self.tracks.last_rejected)
         self.last_report = FrameReport(seq, capture_time, tuple(ids_list), tuple(ids_list[k] for k in ref_idx),
@@ -332,34 +337,55 @@ class FloorTracker:
         proj, _ = cv2.projectPoints(obj, self._rvec, ext.t, self.intr.K, self.intr.dist)
         return float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img) ** 2, axis=1))))
 
-    def _measure_robots(self, corners, ids_list: list[int]) -> list[Measurement]:
+    def _robot_measurements(self, corners, ids_list: list[int]) -> Callable[[str], list[Measurement] | None]:
+        """This frame's robot markers, their corners mapped onto the marker plane in one OpenCV
+        call; returns measurements_of(robot id) for RobotTracks.update_each, which makes that
+        robot's measurements from its corners when asked (a marker of the wrong size is rejected
+        there: "size")."""
+        robots_by_marker = self.robots_by_marker
+        at: dict[str, list[int]] = {}  # robot id -> its markers' places among the robot markers
+        n = 0
         robot_idx = []
         for k, i in enumerate(ids_list):
-            if i in self.robots_by_marker:
+            robot = robots_by_marker.get(i)
+            if robot is not None:
                 robot_idx.append(k)
+                if robot.id in at:
+                    self._c["duplicate_markers"] += 1
+                    at[robot.id].append(n)
+                else:
+                    at[robot.id] = [n]
+                n += 1
             elif i not in self._refs:
                 self._c["unknown_markers"] += 1
         if not robot_idx:
-            return []
-        self._c["detections"] += len(robot_idx)
-        px = np.concatenate([corners[k] for k in robot_idx], axis=None).reshape(-1, 2)
+            return _no_measurements
+        self._c["detections"] += n
+        # as float64 in one step (float32 -> float64 is exact), in undistortPoints' (N, 1, 2) layout
+        px = np.concatenate([corners[k] for k in robot_idx], axis=None, dtype=np.float64).reshape(-1, 1, 2)
         # corners on the plane at marker height: one OpenCV call for all markers
         flat = pixels_to_plane(px, self.intr, self._H_inv).ravel().tolist()
-        out: list[Measurement] = []
-        seen_markers: set[int] = set()
         size, tol = self.marker_size, self.size_tolerance
-        for n, k in enumerate(robot_idx):
-            marker = ids_list[k]
-            if marker in seen_markers:
-                self._c["duplicate_markers"] += 1
-            seen_markers.add(marker)
-            cx, cy, theta, side = marker_pose_from_plane_corners(flat[8 * n:8 * n + 8])
-            size_error = abs(side / size - 1.0)
-            if size_error > tol:  # wrong height, wrong id, or a misdetection
-                self._c["rejected_size"] += 1
-                self._rejected[self.robots_by_marker[marker].id] = "size"
-                continue
-            robot = self.robots_by_marker[marker]
-            x, y, th = robot_pose_from_marker(cx, cy, theta, robot.offset, robot.yaw)
-            out.append(Measurement(robot.id, x, y, th, max(0.0, 1.0 - size_error / tol)))
-        return out
+
+        def measurements_of(rid: str) -> list[Measurement] | None:
+            places = at.get(rid)
+            if places is None:
+                return None
+            out: list[Measurement] = []
+            for n in places:
+                cx, cy, theta, side = marker_pose_from_plane_corners(flat[8 * n:8 * n + 8])
+                size_error = abs(side / size - 1.0)
+                if size_error > tol:  # wrong height, wrong id, or a misdetection
+                    self._c["rejected_size"] += 1
+                    self._rejected[rid] = "size"
+                    continue
+                robot = self.robots_by_id[rid]
+                x, y, th = robot_pose_from_marker(cx, cy, theta, robot.offset, robot.yaw)
+                out.append(Measurement(rid, x, y, th, max(0.0, 1.0 - size_error / tol)))
+            return out
+        return measurements_of
+
+
+def _no_measurements(rid: str) -> None:
+    """measurements_of for a frame without robot markers (or without the floor)."""
+    return None

@@ -168,8 +168,11 @@ def undistort_normalized(pixels: np.ndarray, intr: CameraIntrinsics) -> np.ndarr
 def pixels_to_plane(pixels: np.ndarray, intr: CameraIntrinsics, H_inv_normalized: np.ndarray) -> np.ndarray:
     """(N, 2) detected pixels → (N, 2) floor (x, y) m on the plane of H_inv_normalized (from
     normalized_plane_homography_inv). One OpenCV call: undistortPoints applies its R argument
-    projectively, so undistortion and the plane mapping happen together."""
-    pts = np.ascontiguousarray(pixels, dtype=np.float64).reshape(-1, 1, 2)
+    projectively, so undistortion and the plane mapping happen together. (float64 pixels in
+    the (N, 1, 2) layout are used as they are.)"""
+    pts = pixels
+    if pts.dtype != np.float64 or pts.ndim != 3 or not pts.flags.c_contiguous:
+        pts = np.ascontiguousarray(pixels, dtype=np.float64).reshape(-1, 1, 2)
     return undistort_points(pts, intr.K, intr.dist, H_inv_normalized, None, UNDISTORT_CRITERIA).reshape(-1, 2)
 
 

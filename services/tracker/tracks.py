@@ -134,29 +134,43 @@ class RobotTracks:
         emit(pose), when given, is called with each pose the moment it is known, in the same
         order: the tracker publishes it then, and the tracks' own bookkeeping (velocities,
         expiry, counters) waits until every pose of the frame is out."""
+        by_robot: dict[str, list[Measurement]] = {}
+        for m in measurements:
+            if m.robot_id in self.robots:  # another lab's robot: not ours to track
+                by_robot.setdefault(m.robot_id, []).append(m)
+        return self.update_each(t, seq, by_robot.get, emit)
+
+    def update_each(self, t: float, seq: int, measurements_of: Callable[[str], Sequence[Measurement] | None],
+                    emit: Callable[[TrackedPose], None] | None = None) -> list[TrackedPose]:
+        """update, with each robot's measurements asked for just before its pose is made:
+        measurements_of(robot id) gives that robot's measurements of this frame (None or empty:
+        none), called once per robot in lab order, each after the previous robot's pose went to
+        emit. FloorTracker maps a robot's marker only then, so the frame's first pose is on the
+        bus before the next robot's marker is looked at (a robot's pose depends on its own
+        measurements and track alone)."""
         measured: dict[str, Measurement] = {}
         self.last_rejected: dict[str, str] = {}
         counters = self.counters
-        for m in measurements:
-            if m.robot_id not in self.robots:
-                continue
-            counters.measurements += 1
-            why = self.gate(m, t)
-            if why is not None:
-                self.last_rejected[m.robot_id] = why
-            if why == "outside":
-                counters.rejected_outside += 1
-            elif why == "jump":
-                counters.rejected_jump += 1
-            elif m.robot_id not in measured or m.quality > measured[m.robot_id].quality:
-                measured[m.robot_id] = m
         out: list[TrackedPose] = []
         expired: list[str] = []
         for rid, robot in self.robots.items():
-            m = measured.get(rid)
-            if m is not None:
-                pose = TrackedPose(rid, robot.marker, m.x, m.y, wrap_angle(m.theta), t, seq,
-                                   robot.uncertainty, m.quality, False)
+            best = None
+            for m in measurements_of(rid) or ():
+                counters.measurements += 1
+                why = self.gate(m, t)
+                if why is None:
+                    if best is None or m.quality > best.quality:
+                        best = m
+                    continue
+                self.last_rejected[rid] = why
+                if why == "outside":
+                    counters.rejected_outside += 1
+                else:
+                    counters.rejected_jump += 1
+            if best is not None:
+                measured[rid] = best
+                pose = TrackedPose(rid, robot.marker, best.x, best.y, wrap_angle(best.theta), t, seq,
+                                   robot.uncertainty, best.quality, False)
             else:
                 track = self._tracks.get(rid)
                 if track is None:
