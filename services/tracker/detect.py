@@ -362,7 +362,7 @@ class FloorTracker:
             return _no_measurements
         self._c["detections"] += n
         # as float64 in one step (float32 -> float64 is exact), in undistortPoints' (N, 1, 2) layout
-        px = np.concatenate([corners[k] for k in robot_idx], axis=None, dtype=np.float64).reshape(-1, 1, 2)
+        px = np.array([corners[k] for k in robot_idx], dtype=np.float64).reshape(-1, 1, 2)
         # corners on the plane at marker height: one OpenCV call for all markers
         flat = pixels_to_plane(px, self.intr, self._H_inv).ravel().tolist()
         size, tol = self.marker_size, self.size_tolerance

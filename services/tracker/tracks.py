@@ -25,10 +25,15 @@ from common.coverage.region import Region
 from common.angles import wrap_angle
 
 
-def _outside_by(lines, x: float, y: float) -> float:
-    """How far (m) the point is beyond the farthest edge line; <= 0 inside. For a convex
-    polygon this never exceeds the true distance, so gating with it never over-rejects."""
-    return max(nx * x + ny * y - c for nx, ny, c in lines)
+def _outside_more_than(lines, x: float, y: float, margin: float) -> bool:
+    """Whether the point is more than margin (m) beyond its farthest edge line (the lines'
+    max(n·q − c) > margin, answered at the first line beyond it). For a convex polygon that
+    distance never exceeds the true one, so gating with it never over-rejects. A loop, not a
+    generator: the gate runs for every robot marker of every frame."""
+    for nx, ny, c in lines:
+        if nx * x + ny * y - c > margin:
+            return True
+    return False
 
 
 class TrackedPose(NamedTuple):
@@ -116,7 +121,7 @@ class RobotTracks:
     def gate(self, m: Measurement, t: float) -> str | None:
         """Why the measurement is rejected ("outside", "jump"), or None if it is acceptable."""
         robot = self.robots[m.robot_id]
-        if self._edges and _outside_by(self._edges, m.x, m.y) > robot.uncertainty + self.outside_margin:
+        if self._edges and _outside_more_than(self._edges, m.x, m.y, robot.uncertainty + self.outside_margin):
             return "outside"
         track = self._tracks.get(m.robot_id)
         if track is not None and not self._expired(track, t):
