@@ -179,7 +179,7 @@ def tracker_share_cpu(frames: int, robots: int) -> list[tuple[str, float, float,
     it does now (a grey frame, each pose put from emit as soon as it is known). One OpenCV thread,
     so detection's CPU is this thread's. The publisher is a real TypedPublisher on a Zenoh session
     with no subscriber: the put's own cost, not the hop. Returns (way, median ms per pose, p90,
-    median ms to the frame's last pose)."""
+    median ms to the frame's last pose, median ms to its first)."""
     import logging
     from collections import Counter
 
@@ -210,6 +210,7 @@ def tracker_share_cpu(frames: int, robots: int) -> list[tuple[str, float, float,
     ways = ("before: BGR frame, the frame's poses put after it", "now: grey frame, each pose put as it is known")
     per_pose = {w: [] for w in ways}
     last = {w: [] for w in ways}
+    first = {w: [] for w in ways}
     with Bus(open_session(conf), "share") as bus:
         pubs = {r.id: bus.publisher(pose_key("share", r.id), RobotPose) for r in lab.robots}
         out = PosePublisher(pubs, Counter(), logging.getLogger("bench"))
@@ -247,7 +248,8 @@ def tracker_share_cpu(frames: int, robots: int) -> list[tuple[str, float, float,
                 detect = times.latest("detect")
                 per_pose[w] += [1e3 * (t_put - t0 - detect) for t_put in puts]
                 last[w].append(1e3 * (puts[-1] - t0 - detect))
-    return [(w, median(per_pose[w]), percentile(per_pose[w], 90), median(last[w])) for w in ways]
+                first[w].append(1e3 * (puts[0] - t0 - detect))
+    return [(w, median(per_pose[w]), percentile(per_pose[w], 90), median(last[w]), median(first[w])) for w in ways]
 
 
 def _cell(v: float) -> str:
@@ -270,10 +272,10 @@ def main() -> None:
         print(f"the tracker's share beyond detection, this thread's CPU time, {args.robots} robots, 1280x720, "
               f"{args.cpu_frames} frames; load average {', '.join(f'{v:.2f}' for v in os.getloadavg())}")
         print()
-        print("| way | per pose, median ms | per pose, p90 ms | frame's last pose, median ms |")
-        print("|---|---|---|---|")
-        for way, med, p90, last in rows:
-            print(f"| {way} | {med:.3f} | {p90:.3f} | {last:.3f} |")
+        print("| way | per pose, median ms | per pose, p90 ms | frame's last pose, median ms | frame's first pose, median ms |")
+        print("|---|---|---|---|---|")
+        for way, med, p90, last, first in rows:
+            print(f"| {way} | {med:.3f} | {p90:.3f} | {last:.3f} | {first:.3f} |")
         return
     runs, loads, usages, frames = [], [], [], []
     for k in range(args.repeat):
