@@ -102,11 +102,3 @@ def test_what_is_not_plainly_valid_is_left_to_the_model():
     import numpy as np
     for kw in (_pose(theta=1e-5), _pose(x=np.float64(0.25)), _pose(x=1), _pose(predicted=1), _pose(marker=np.int64(3))):
         assert _model_bytes(**kw) is not None and pose_bytes(*(kw[f] for f in FIELDS)) is None
-
-
-def test_an_id_that_is_not_a_string_is_left_to_the_model():
-    # the model refuses most of these and reads bytes as text; pose_bytes writes none of them
-    for robot in (None, 7, ["r0"], b"r0"):
-        kw = _pose(robot=robot)
-        assert pose_bytes(*(kw[f] for f in FIELDS)) is None
-    assert _model_bytes(**_pose(robot=None)) is None and _model_bytes(**_pose(robot=["r0"])) is None

@@ -34,25 +34,19 @@ if tuple(RobotPose.model_fields) != FIELDS:  # pragma: no cover - fails at impor
                       "update services/tracker/posebytes.py")
 
 _ROBOT_JSON: dict[str, str] = {}  # robot id -> its JSON string, once the model accepted it
-_ROBOT_JSON_MAX = 4096              # ids remembered (a lab has a handful); beyond: the model each time
 
 
-def _robot_json(robot) -> str | None:
+def _robot_json(robot: str) -> str | None:
     """The id's JSON string as the model writes it, or None when the model refuses the id."""
-    if type(robot) is not str:
-        return None
-    text = _ROBOT_JSON.get(robot)
-    if text is None:
+    if robot not in _ROBOT_JSON:
         try:
             pose = RobotPose(stamp=STAMP_MIN, seq=0, robot=robot, x=0.0, y=0.0, theta=0.0, uncertainty=0.0, marker=0)
-        except ValidationError:
-            return None
-        if len(_ROBOT_JSON) >= _ROBOT_JSON_MAX:
+        except (ValidationError, TypeError):
             return None
         # the model's own bytes for the id: the text between "robot": and ,"x":
-        full = encode(pose).decode()
-        text = _ROBOT_JSON[robot] = full[full.index('"robot":') + 8:full.index(',"x":')]
-    return text
+        text = encode(pose).decode()
+        _ROBOT_JSON[robot] = text[text.index('"robot":') + 8:text.index(',"x":')]
+    return _ROBOT_JSON[robot]
 
 
 def _plain(v, limit: float, low: float) -> str | None:
@@ -70,7 +64,7 @@ def pose_bytes(stamp: int, seq: int, robot: str, x: float, y: float, theta: floa
     """encode(RobotPose(stamp=stamp, ..., sent=sent)) when every value is plainly valid (Python
     floats and ints, inside the model's bounds, sent not before stamp), else None: then build the
     model (its validation says what is wrong)."""
-    r = _robot_json(robot)
+    r = _ROBOT_JSON.get(robot) or _robot_json(robot)
     sx = _plain(x, COORD_LIMIT, -COORD_LIMIT)
     sy = _plain(y, COORD_LIMIT, -COORD_LIMIT)
     st = _plain(theta, ANGLE_LIMIT, -ANGLE_LIMIT)
