@@ -168,48 +168,6 @@ def test_pose_publisher_puts_each_pose_as_the_wire_encodes_it_and_drops_out_of_r
                                       marker=3, quality=1.0, predicted=False, sent=sent))
 
 
-def test_pose_publisher_sends_the_models_bytes_both_ways_and_counts_them_as_published():
-    """A pose pose_bytes writes and one it leaves to the model (a heading of 1e-5 rad, written
-    0.00001 by pydantic) are both on the bus as encode(RobotPose(...)), in order, and both count in
-    the bus's published total."""
-    import json
-    from collections import Counter
-    import logging
-
-    import zenoh
-
-    from common.bus import Bus, open_session
-    from common.wire.messages import encode
-    from services.tracker.posebytes import FIELDS, pose_bytes
-    from services.tracker.service import PosePublisher
-    from services.tracker.tracks import TrackedPose
-
-    conf = zenoh.Config()
-    for k, v in (("mode", "peer"), ("listen/endpoints", []), ("connect/endpoints", []),
-                 ("scouting/multicast/enabled", False), ("scouting/gossip/enabled", False)):
-        conf.insert_json5(k, json.dumps(v))
-    got: list[bytes] = []
-    with Bus(open_session(conf), "t") as bus:
-        key = pose_key("t", "r0")
-        bus.session.declare_subscriber(key, lambda sample: got.append(sample.payload.to_bytes()))
-        counters: Counter = Counter()
-        pub = bus.publisher(key, RobotPose)
-        out = PosePublisher({"r0": pub}, counters, logging.getLogger("test"))
-        stamp = time.time_ns()
-        out.begin(stamp, 9)
-        written = TrackedPose("r0", 3, 0.25, -0.5, 1.0, stamp / 1e9, 9, 0.032, 0.75, True)
-        tiny = written._replace(theta=1e-5)
-        out.emit(written)
-        out.emit(tiny)
-        assert wait_until(lambda: len(got) >= 2, timeout=5)
-        assert pub.sent == 2 and counters["poses_published"] == 2 and len(out.sent) == 2
-    for p, data in zip((written, tiny), got):
-        kw = dict(stamp=stamp, seq=9, robot="r0", x=p.x, y=p.y, theta=p.theta, uncertainty=0.032, marker=3,
-                  quality=0.75, predicted=True, sent=json.loads(data)["sent"])
-        assert data == encode(RobotPose(**kw))
-        assert (pose_bytes(*(kw[f] for f in FIELDS)) is None) == (p is tiny)  # one each way
-
-
 def test_a_stalled_simulator_truth_stops_the_synthetic_camera_instead_of_freezing_the_robots(tmp_path):
     """The synthetic camera draws the simulator's truth. When that truth stops arriving (the
     sim starved on a loaded machine), drawing the last poses as if they were now would tell every

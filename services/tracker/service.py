@@ -12,9 +12,8 @@ import time
 
 from common.wire.keys import pose_key, truth_key
 from common.files.lab import LabConfig
-from common.wire.messages import RobotPose, TruePoses, encode
+from common.wire.messages import RobotPose, TruePoses
 from services.stage_times import StageTimes
-from services.tracker.posebytes import pose_bytes
 
 
 TRUTH_MAX_AGE = 0.2  # s: ten of the simulator's truth periods; older truth draws no frame
@@ -87,29 +86,21 @@ class PosePublisher:
 
     def emit(self, p) -> None:
         t0 = time.perf_counter()
-        sent = time.time_ns()
-        quality = min(1.0, max(0.0, p.quality))
-        # the model's bytes written directly (services/tracker/posebytes.py: about 60 µs less for a
-        # frame's first pose, caches cold after detection); anything not plainly valid goes through
-        # the validated model, which drops a pose outside the wire's bounds
-        payload = pose_bytes(self.stamp, self.seq, p.robot_id, p.x, p.y, p.theta, p.uncertainty, p.marker,
-                             quality, p.predicted, sent)
-        if payload is None:
-            try:
-                payload = encode(RobotPose(stamp=self.stamp, seq=self.seq, robot=p.robot_id, x=p.x, y=p.y,
-                                           theta=p.theta, uncertainty=p.uncertainty, marker=p.marker,
-                                           quality=quality, predicted=p.predicted, sent=sent))
-            except ValueError as exc:  # outside the wire's bounds (a pose at the horizon): drop, count
-                self.counters["poses_out_of_range"] += 1
-                self.log.debug("pose of %s dropped: %s", p.robot_id, exc)
-                self.publishing += time.perf_counter() - t0
-                return
-        pub = self.pubs[p.robot_id]
-        pub.put_raw(payload)  # the publisher's RobotPose encoding
-        pub.sent += 1
-        self.counters["poses_published"] += 1
-        self.last = time.time()  # this pose is on the bus
-        self.sent.append(self.last)
+        try:
+            sent = time.time_ns()
+            # validated: about 8 us, cheaper than RobotPose.model_construct on pydantic 2.14 (16 us), and
+            # the check that keeps an out-of-range pose off the wire
+            pose = RobotPose(stamp=self.stamp, seq=self.seq, robot=p.robot_id, x=p.x, y=p.y, theta=p.theta,
+                             uncertainty=p.uncertainty, marker=p.marker, quality=min(1.0, max(0.0, p.quality)),
+                             predicted=p.predicted, sent=sent)
+        except ValueError as exc:  # outside the wire's bounds (a pose at the horizon): drop, count
+            self.counters["poses_out_of_range"] += 1
+            self.log.debug("pose of %s dropped: %s", p.robot_id, exc)
+        else:
+            self.pubs[p.robot_id].put(pose)
+            self.counters["poses_published"] += 1
+            self.last = time.time()  # this pose is on the bus
+            self.sent.append(self.last)
         self.publishing += time.perf_counter() - t0
 
 
