@@ -17,8 +17,8 @@ Frames: the TRUE pose (x, y, θ) is in the floor frame (m, rad) from the given i
 the SIP reports odometry in the robot's own frame (origin at power-up or the last SETO).
 
 Fault switches for tests: drop_fraction / corrupt_fraction (per byte, both directions),
-silent_for(seconds), disappear() / reappear() (the pty goes away and comes back at the same
-path, as an unplugged USB adapter does).
+corrupt_next_sips(...) (chosen bytes of the next SIPs), silent_for(seconds), disappear() /
+reappear() (the pty goes away and comes back at the same path, as an unplugged USB adapter does).
 """
 from __future__ import annotations
 
@@ -122,6 +122,7 @@ class EmulatedRobot:
         self.drop_fraction = 0.0
         self.corrupt_fraction = 0.0
         self._silent_until = 0.0
+        self._sip_edits: collections.deque[dict[int, int]] = collections.deque()
 
         self._lock = threading.RLock()
         x, y, th = (float(v) for v in initial_pose)
@@ -148,7 +149,7 @@ class EmulatedRobot:
         self._master: int | None = None
         self._slave: int | None = None
         self.device_path: str | None = None
-        self._parser = arcos.PacketParser()
+        self._parser = self._new_parser()
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
         self._requests: collections.deque[tuple[str, threading.Event]] = collections.deque()
@@ -234,6 +235,19 @@ class EmulatedRobot:
 
     # ------------------------------------------------------------ faults
 
+    def corrupt_next_sips(self, *edits: dict[int, int]) -> None:
+        """Damage the next len(edits) SIPs on the wire, one edit each, in order: {offset from the
+        0xFA: XOR mask} (an empty edit sends that SIP intact). E.g. {2: 0xE1} turns a 33-byte
+        SIP's COUNT 0x1E into 0xFF; {10: 1} spoils its checksum."""
+        for edit in edits:
+            for offset, mask in edit.items():
+                if not (isinstance(offset, int) and offset >= 0):
+                    raise ValueError(f"corrupt_next_sips: offset {offset!r} is not a byte offset >= 0")
+                if not (isinstance(mask, int) and 0 <= mask <= 255):
+                    raise ValueError(f"corrupt_next_sips: mask {mask!r} at offset {offset} is not 0..255")
+        with self._lock:
+            self._sip_edits.extend(dict(e) for e in edits)
+
     def silent_for(self, seconds: float) -> None:
         """Stop answering (send nothing, discard everything received) for `seconds`."""
         self._silent_until = time.monotonic() + float(seconds)
@@ -272,8 +286,16 @@ class EmulatedRobot:
             pass
         os.symlink(self.device_path, tmp)
         os.replace(tmp, self.pty_path)
-        self._parser = arcos.PacketParser()
+        self._parser = self._new_parser()
         self._log(f"{self.label}: pty {self.device_path} at {self.pty_path}")
+
+    @staticmethod
+    def _new_parser() -> arcos.PacketParser:
+        # The spec describes no firmware receiver (only ARIA's, the client's: wait for COUNT
+        # bytes, drop after 100 ms quiet). The robot keeps the receiver it had, without the
+        # link's early resync: a corrupted command costs it what it cost before, and the
+        # watchdog tests do not get easier.
+        return arcos.PacketParser(resync_inside=False)
 
     def _close_pty(self) -> None:
         try:
@@ -606,7 +628,15 @@ class EmulatedRobot:
                 sonar=self._sonar_ranges() if self._sonar else (),
                 grip_state=0, anport=1, analog=0, digin=0, digout=0, battery_x10=battery,
                 charge_state=0)
-        self._send(arcos.encode_sip(sip))
+            edit = self._sip_edits.popleft() if self._sip_edits else None
+        packet = arcos.encode_sip(sip)
+        if edit:
+            wire = bytearray(packet)
+            for offset, mask in edit.items():
+                if offset < len(wire):
+                    wire[offset] ^= mask
+            packet = bytes(wire)
+        self._send(packet)
         self.sips_sent += 1
 
 

@@ -25,10 +25,15 @@ from common.coverage.region import Region
 from common.angles import wrap_angle
 
 
-def _outside_by(lines, x: float, y: float) -> float:
-    """How far (m) the point is beyond the farthest edge line; <= 0 inside. For a convex
-    polygon this never exceeds the true distance, so gating with it never over-rejects."""
-    return max(nx * x + ny * y - c for nx, ny, c in lines)
+def _outside_more_than(lines, x: float, y: float, margin: float) -> bool:
+    """Whether the point is more than margin (m) beyond its farthest edge line (the lines'
+    max(n·q − c) > margin, answered at the first line beyond it). For a convex polygon that
+    distance never exceeds the true one, so gating with it never over-rejects. A loop, not a
+    generator: the gate runs for every robot marker of every frame."""
+    for nx, ny, c in lines:
+        if nx * x + ny * y - c > margin:
+            return True
+    return False
 
 
 class TrackedPose(NamedTuple):
@@ -116,7 +121,7 @@ class RobotTracks:
     def gate(self, m: Measurement, t: float) -> str | None:
         """Why the measurement is rejected ("outside", "jump"), or None if it is acceptable."""
         robot = self.robots[m.robot_id]
-        if self._edges and _outside_by(self._edges, m.x, m.y) > robot.uncertainty + self.outside_margin:
+        if self._edges and _outside_more_than(self._edges, m.x, m.y, robot.uncertainty + self.outside_margin):
             return "outside"
         track = self._tracks.get(m.robot_id)
         if track is not None and not self._expired(track, t):
@@ -134,29 +139,43 @@ class RobotTracks:
         emit(pose), when given, is called with each pose the moment it is known, in the same
         order: the tracker publishes it then, and the tracks' own bookkeeping (velocities,
         expiry, counters) waits until every pose of the frame is out."""
+        by_robot: dict[str, list[Measurement]] = {}
+        for m in measurements:
+            if m.robot_id in self.robots:  # another lab's robot: not ours to track
+                by_robot.setdefault(m.robot_id, []).append(m)
+        return self.update_each(t, seq, by_robot.get, emit)
+
+    def update_each(self, t: float, seq: int, measurements_of: Callable[[str], Sequence[Measurement] | None],
+                    emit: Callable[[TrackedPose], None] | None = None) -> list[TrackedPose]:
+        """update, with each robot's measurements asked for just before its pose is made:
+        measurements_of(robot id) gives that robot's measurements of this frame (None or empty:
+        none), called once per robot in lab order, each after the previous robot's pose went to
+        emit. FloorTracker maps a robot's marker only then, so the frame's first pose is on the
+        bus before the next robot's marker is looked at (a robot's pose depends on its own
+        measurements and track alone)."""
         measured: dict[str, Measurement] = {}
         self.last_rejected: dict[str, str] = {}
         counters = self.counters
-        for m in measurements:
-            if m.robot_id not in self.robots:
-                continue
-            counters.measurements += 1
-            why = self.gate(m, t)
-            if why is not None:
-                self.last_rejected[m.robot_id] = why
-            if why == "outside":
-                counters.rejected_outside += 1
-            elif why == "jump":
-                counters.rejected_jump += 1
-            elif m.robot_id not in measured or m.quality > measured[m.robot_id].quality:
-                measured[m.robot_id] = m
         out: list[TrackedPose] = []
         expired: list[str] = []
         for rid, robot in self.robots.items():
-            m = measured.get(rid)
-            if m is not None:
-                pose = TrackedPose(rid, robot.marker, m.x, m.y, wrap_angle(m.theta), t, seq,
-                                   robot.uncertainty, m.quality, False)
+            best = None
+            for m in measurements_of(rid) or ():
+                counters.measurements += 1
+                why = self.gate(m, t)
+                if why is None:
+                    if best is None or m.quality > best.quality:
+                        best = m
+                    continue
+                self.last_rejected[rid] = why
+                if why == "outside":
+                    counters.rejected_outside += 1
+                else:
+                    counters.rejected_jump += 1
+            if best is not None:
+                measured[rid] = best
+                pose = TrackedPose(rid, robot.marker, best.x, best.y, wrap_angle(best.theta), t, seq,
+                                   robot.uncertainty, best.quality, False)
             else:
                 track = self._tracks.get(rid)
                 if track is None:

@@ -339,7 +339,7 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     edge slacks q @ n and the pair distances hypot, stay in numpy).  At n = 3 (36 candidates)
     this is ~50 µs against ~130 µs for the ~45 numpy calls of the tables.
 
-    Returns (constraints, rows (C, 3) α β γ in 1/m, row count per owner (n,), pairs i < j of
+    Returns (constraints (α, β, γ in 1/m), row count per owner (n,), pairs i < j of
     neighbours, empty (n,) bool, each owner's first row (n,), the largest row count K (int),
     envelope._dense_envelope's padded (n, 3, K) α β γ table, whether every owner has rows, each
     agent's neighbours ascending (neighbours_of of the pairs)), or None for coincident agents
@@ -349,7 +349,8 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     was computed from, m; zeros on other rows), and the padding row last, which
     envelope._branch_data reads instead of recovering the frame from α, β, γ."""
     n = len(q)
-    slack_rows = (offsets[None, :] - q @ normals.T).tolist()   # (n, m) m, + inside
+    along = (q @ normals.T).tolist()   # (n, m) n_k·q_i (numpy's product: the tables' rounding)
+    off = offsets.tolist()
     nx, ny = normals.T.tolist()   # (one conversion each)
     qx, qy = q.T.tolist()
     order = _pair_order(n)
@@ -379,7 +380,8 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     for i in range(n):
         start = len(ints)
         rad_i = rad[i]
-        for k, s in enumerate(slack_rows[i]):   # region edges n·x ≤ slack (as _solve_small)
+        for k, dot in enumerate(along[i]):   # region edges n·x ≤ slack (as _solve_small)
+            s = off[k] - dot   # the slack (m, + inside): the tables' subtraction, in Python floats
             if s < rad_i:
                 if abs(s) < _EPS_SLACK:
                     s = _EPS_SLACK
@@ -426,14 +428,15 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     # and one padding row α = −1, β = γ = 0 (never active) for _dense_envelope's padded table
     abc += (0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     table = np.frombuffer(bytearray(struct.pack(f"{8 * C + 8}d", *abc)), float).reshape(C + 1, 8)
-    rows = table[:C, 2:5]
     fields = table[:, 2:5].T.copy()   # (3, C + 1): contiguous fields for the laws' gathers, the padding row last
     packed = np.frombuffer(bytearray(struct.pack(f"{4 * C + 2 * n + 2 * len(pi)}q", *ints, *count, *first, *pi, *pj)),
                            np.int64)
     per_row = packed[:4 * C].reshape(C, 4).T.copy()   # (contiguous fields)
     abg = fields[:, :C]
     cons = geo.PolarConstraints(per_row[0], per_row[1].astype(bool), abg[0], abg[1], abg[2], per_row[2], per_row[3])
-    cons._abg = abg  # type: ignore[attr-defined]  # (α, β, γ as one table: one gather for w(ψ))
+    # (α, β, γ as one table: one gather for w(ψ); the contiguous field table itself, whose last
+    # column, the padding row, no piece has: gathers from a strided (3, C) view copy it first)
+    cons._abg = fields  # type: ignore[attr-defined]
     if not power:
         # (the whole contiguous table, not its frame columns' view: np.take copies a strided
         # source first; _branch_data reads ex, c, a, b of the rows it gathers)
@@ -442,9 +445,9 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     # _dense_envelope's padded (n, 3, K) table, owner by owner: α, β, γ of its rows, then the
     # padding row, by one gather whose index depends on the row counts only (cached)
     index, K = _padded_index(tuple(count), C)
-    return (cons, rows, packed[4 * C:4 * C + n], (packed[at:at + len(pi)], packed[at + len(pi):]),
+    return (cons, packed[4 * C:4 * C + n], (packed[at:at + len(pi)], packed[at + len(pi):]),
             np.frombuffer(bytearray(bytes(empty)), bool),
-            packed[4 * C + n:at], K, fields.reshape(-1).take(index), min(count, default=0) > 0, adjacent)
+            packed[4 * C + n:at], K, fields.reshape(-1)[index], min(count, default=0) > 0, adjacent)
 
 
 @lru_cache(maxsize=256)
@@ -488,11 +491,11 @@ def _solve_small(scheme, region, q, R, r, Rg, radius, samples, python: bool | No
         built = _python_rows(scheme, normals, offsets, q, R, r, Rg, radius)
         if built is None:
             return None
-        cons, rows, row_count, pairs, empty, row_start, K, table, every_owner, adjacent = built
+        cons, row_count, pairs, empty, row_start, K, table, every_owner, adjacent = built
         if K > geo._DENSE_ROWS:
             return None
-        if len(rows):
-            pieces = geo._dense_envelope(cons, n, samples, row_count, row_start, K, rows, True, table, every_owner)
+        if len(cons.owner):   # (the dense table given: its (C, 3) rows are not read)
+            pieces = geo._dense_envelope(cons, n, samples, row_count, row_start, K, None, True, table, every_owner)
         else:
             pieces = geo.polar_envelope(cons, n, samples)
         return DiskCells(scheme, True, q, radius, pieces, pairs, empty, r, adjacent)

@@ -50,6 +50,7 @@ def _scalar(value) -> np.ndarray:
 
 
 _S_ZERO, _S_HALF, _S_ONE, _S_NEG_ONE = _scalar(0.0), _scalar(0.5), _scalar(1.0), _scalar(-1.0)
+_S_NEG_HALF = _scalar(-0.5)
 _S_J, _S_NEG_J = _scalar(1j), _scalar(-1j)
 _S_TWO_PI = _scalar(TWO_PI)
 _S_INT_ZERO, _S_INT_THREE, _S_DISK, _S_HYPERBOLA = _scalar(0), _scalar(3), _scalar(DISK), _scalar(HYPERBOLA)
@@ -291,9 +292,14 @@ _S_ROUNDING_SLIVER = _scalar(4e-15)  # rad: slivers above this send the dense en
 
 
 @lru_cache(maxsize=64)
-def _row_pairs(k: int) -> tuple[np.ndarray, np.ndarray]:
-    """All column pairs a < b of k columns (cached, read-only)."""
+def _row_pairs(n: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """All column pairs a < b of k columns, as flat indices into an (n, 3, k) table, laid out
+    (3, n, pairs): field, owner, pair (cached, read-only; `T.take(a)` then gives each field's
+    (n, pairs) block contiguous, where `T.take(cols, axis=2)` gave (n, 3, pairs), whose field
+    views are strided and cost their ufuncs ~2x at this size)."""
     a, b = np.triu_indices(k, 1)
+    at = (np.arange(n)[None, :, None] * 3 + np.arange(3)[:, None, None]) * k
+    a, b = at + a, at + b
     a.setflags(write=False)
     b.setflags(write=False)
     return a, b
@@ -318,11 +324,12 @@ def _pad_table(n: int, K: int) -> np.ndarray:
 
 @lru_cache(maxsize=64)
 def _piece_keys(n: int, K: int, samples: int, cuts: int):
-    """Per (owner, piece column) the owner's part of _dense_envelope's merge key, and (as 0-d
-    arrays) the bins per radian, the bin's factor K(K+1), the owner's K(K+1)·samples and K
-    (cached, read-only): key = owner·K(K+1)·samples + bin·K(K+1) + (lo + 1)·K + hi, so equal
-    keys mean the same owner, rows and bin."""
-    out = np.broadcast_to((np.arange(n) * (K * (K + 1) * samples))[:, None], (n, cuts - 1)).copy()
+    """Per (owner, piece column) the owner's part of _dense_envelope's merge key, flat (n · cuts,),
+    and (as 0-d arrays) the bins per radian, the bin's factor K(K+1), the owner's K(K+1)·samples
+    and K (cached, read-only): key = owner·K(K+1)·samples + bin·K(K+1) + (lo + 1)·K + hi, so
+    equal keys mean the same owner, rows and bin.  (cuts columns per owner: the dense envelope's
+    last piece of a row is the junk one that joins it to the next owner's first cut.)"""
+    out = np.broadcast_to((np.arange(n) * (K * (K + 1) * samples))[:, None], (n, cuts)).reshape(-1).copy()
     out.setflags(write=False)
     return out, _scalar(samples / TWO_PI), _scalar(K * (K + 1)), _scalar(K * (K + 1) * samples), _scalar(K)
 
@@ -356,30 +363,40 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
             T[owner, 0, col] = cons.alpha
             T[owner, 1, col] = cons.beta
             T[owner, 2, col] = cons.gamma
-    ia, ib = _row_pairs(K)
-    D = T.take(ia, axis=2) - T.take(ib, axis=2)   # (n, 3, pairs): Δα, Δβ, Δγ
-    db, dg = D[:, 1], D[:, 2]
+    ia, ib = _row_pairs(n, K)
+    flat_T = T.reshape(-1)
+    D = flat_T[ia] - flat_T[ib]   # (3, n, pairs): Δα, Δβ, Δγ (an index, not take: ~40 % cheaper for a 3-D index)
+    db, dg = D[1], D[2]
     amp = np.hypot(db, dg)
     np.maximum(amp, _S_TINY_AMP, out=amp)  # (no overflow for |Δα| < 1e58)
-    ratio = np.divide(D[:, 0], amp, out=amp)
+    ratio = np.divide(D[0], amp, out=amp)
     np.negative(ratio, out=ratio)
     np.maximum(ratio, _S_NEG_ONE, out=ratio)
     np.minimum(ratio, _S_ONE, out=ratio)
     delta = np.arccos(ratio, out=ratio)
     base = np.arctan2(dg, db)
-    P = len(ia)
-    S = samples + 1
-    ang = np.empty((n, S + 2 * P))
-    ang[:, :S] = _even_grid(samples, n)
-    cut = ang[:, S:]
-    np.add(base, delta, out=cut[:, :P])
-    np.subtract(base, delta, out=cut[:, P:])
+    # the two cuts of every pair in one contiguous (2, n, pairs) buffer, each owner's even angles
+    # and cuts then joined into its row of `ang` (ufuncs on a strided (n, 2·pairs) part of `ang`
+    # cost ~2x: the wrap below 30k -> 15k instructions at n = 3; the order of a row's entries
+    # before its sort does not matter)
+    cuts = np.empty((2,) + base.shape)
+    np.add(base, delta, out=cuts[0])
+    np.subtract(base, delta, out=cuts[1])
     # into [0, 2π): the cuts are in [−2π, 2π] (arctan2 ± arccos), where np.mod gives x + 2π below
     # 0 and x above (2π itself stays, a duplicate of the last even angle): the same values, ~3x
     # cheaper (putmask: ~20 % cheaper again than a masked add, whose inner loop runs per run of True)
-    np.putmask(cut, cut < _S_ZERO, cut + _S_TWO_PI)
+    np.putmask(cuts, cuts < _S_ZERO, cuts + _S_TWO_PI)
+    per_owner = samples + 1 + 2 * cuts.shape[2]   # cuts per owner
+    # the rows of `ang` are one flat buffer with one entry past the end: piece j of the flat
+    # sequence is (flat[j], flat[j + 1]), contiguous 1-D views (no strided (n, A − 1) ones); the
+    # last piece of each row joins its 2π to the next row's 0 (or to the trailing 0): negative
+    # width, never kept — a junk column per owner (its w is computed, never read)
+    flat = np.empty(n * per_owner + 1)
+    flat[-1] = 0.0
+    ang = flat[:-1].reshape(n, per_owner)
+    np.concatenate((_even_grid(samples, n), cuts[0], cuts[1]), axis=1, out=ang)
     ang.sort(axis=1)
-    p0, p1 = ang[:, :-1], ang[:, 1:]
+    p0, p1 = flat[:-1], flat[1:]
     width = p1 - p0
     wide = width > _S_SLIVER
     # Pieces of at most 1e-12 rad are dropped, as in the flat path.  In degenerate teams the extra
@@ -390,8 +407,9 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     # the rounding slivers usual teams have; 241 cuts of them span < 1e-12): the flat path.
     if np.count_nonzero(width > _S_ROUNDING_SLIVER) != np.count_nonzero(wide):
         return _flat_envelope(cons, n, samples, row_count, row_start)
-    mid = p0 + p1
-    mid *= _S_HALF
+    flat_mid = p0 + p1
+    flat_mid *= _S_HALF
+    mid = flat_mid.reshape(n, per_owner)   # (owner, piece): the last column the junk piece
     lower = cons.lower
     no_gaps = False
     if np.count_nonzero(lower):  # (count_nonzero: no Python-level wrapper, unlike .any())
@@ -410,7 +428,7 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
         feasible = (w_hi > _S_ZERO) & (w_lo > w_hi)
         hi_col = w_up.argmax(axis=1)   # first maximum: the lowest row, as the flat path
         lo_col = np.where(w_lo < np.inf, w_dn.argmin(axis=1), -1)
-        feasible &= wide
+        feasible &= wide.reshape(n, per_owner)
     else:  # no lower rows (the usual case): t_lo = 0 on every piece
         # w as (n, pieces, K) = [1, cos, sin] at each midpoint times the (3, K) row table: one
         # batched matmul (the broadcast products and sums were 4 calls of ~25k instructions at
@@ -418,33 +436,37 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
         # middle one numpy copies the table first).  (α + β cos + γ sin summed as BLAS does: the
         # rounding can differ from the flat path's order, which only matters where two rows tie
         # to 1e-16 at a piece's midpoint, i.e. on a sliver the merge drops or the flat path takes.)
-        trig = np.empty(mid.shape + (3,))
-        trig[..., 0] = _S_ONE
-        np.cos(mid, out=trig[..., 1])
-        np.sin(mid, out=trig[..., 2])
-        w = np.matmul(trig, T)
+        # (the table's columns written as 1-D views of its flat (pieces, 3) form: numpy's fast
+        # path, where (n, pieces) column views are strided 2-D ones and take its general iterator)
+        trig = np.empty((len(flat_mid), 3))
+        trig[:, 0] = _S_ONE
+        np.cos(flat_mid, out=trig[:, 1])
+        np.sin(flat_mid, out=trig[:, 2])
+        w = np.matmul(trig.reshape(n, per_owner, 3), T)
         hi_col = w.argmax(axis=2)
         lo_col = None
         if not floored:
             feasible = np.maximum.reduce(w, axis=2) > _S_ZERO
-            feasible &= wide
+            feasible &= wide.reshape(n, per_owner)
         elif every_owner if every_owner is not None else np.minimum.reduce(row_count) > 0:
-            feasible = wide   # (every owner has rows, so its disk)
+            feasible = wide   # (every owner has rows, so its disk; flat, as below)
             # then only slivers lie between kept pieces, each ≤ 4e-15 rad (else the flat path
             # above), so at most 241 cuts per owner leave gaps < 1e-12: no gap test below
             no_gaps = ang.shape[1] <= 241
         else:
-            feasible = wide & (row_count > 0)[:, None]
+            feasible = wide.reshape(n, per_owner) & (row_count > 0)[:, None]
     # Merge neighbouring feasible pieces with the same rows inside one even-angle bin (as
     # _merge_pieces, on one integer key per piece: owner, bin, lo, hi).
-    base_key, per_rad, bin_factor, owner_factor, K_ = _piece_keys(n, K, samples, ang.shape[1])
-    key = mid * per_rad   # the bin (mid ≥ 0: truncation is the floor)
+    base_key, per_rad, bin_factor, owner_factor, K_ = _piece_keys(n, K, samples, per_owner)
+    key = flat_mid * per_rad   # the bin (mid ≥ 0: truncation is the floor)
     key = key.astype(np.int64)
     key *= bin_factor
-    key += hi_col
+    key += hi_col.reshape(-1)
     if lo_col is not None:
-        key += (lo_col + 1) * K
+        key += ((lo_col + 1) * K).reshape(-1)
     key += base_key
+    if feasible.ndim == 2:
+        feasible = feasible.reshape(-1)
     key = key[feasible]
     L = len(key)
     if L == 0:
@@ -465,14 +487,13 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     p_owner = kept // owner_factor
     hi = row_start[p_owner] + kept % K_
     if lo_col is None:
-        lo = np.empty(len(p_owner), np.int64)  # (empty + fill: np.full is a Python wrapper)
-        lo.fill(-1)
+        lo = _no_rows(len(p_owner))   # (cached −1s: pieces are read, never written)
     else:
         lo = kept // K % (K + 1) - 1
         lo = np.where(lo >= 0, row_start[p_owner] + lo, -1)
     ends = np.empty((2, len(kept)))   # ψ0, ψ1 as the rows of one table (the integrals read both at once)
-    f0.compress(first, out=ends[0])
-    f1.compress(last, out=ends[1])
+    ends[0] = f0[first]   # (a boolean index and a copy: ~25 % cheaper than compress(..., out=))
+    ends[1] = f1[last]
     # (no lower rows: lo ≡ −1, so the integrals and the ring vertices skip their lower-row tests)
     return PolarPieces(p_owner, ends[0], ends[1], hi, lo, cons, ends, lo_col is None)
 
@@ -719,9 +740,9 @@ def _sinh_minus_x(x: np.ndarray, sinh_x: np.ndarray | None = None, nonnegative: 
         series *= x2
     series *= x
     far = x if nonnegative else np.abs(x)
-    if not far.size or np.maximum.reduce(far, axis=None) < 0.5:  # (the usual case: short pieces)
-        return series
     far = far >= _S_HALF
+    if not np.count_nonzero(far):  # (the usual case: short pieces; a count: cheaper than a max)
+        return series
     # (putmask takes direct[i] for series[i]: cheaper than a ufunc's where=)
     np.putmask(series, far, np.subtract(np.sinh(x) if sinh_x is None else sinh_x, x))
     return series
@@ -763,12 +784,16 @@ def _piece_kinds(pieces: PolarPieces):
     if cache is None:
         hi = pieces.hi
         cons = pieces.constraints
-        kind = cons.kind.take(hi)
+        kind = cons.kind[hi]
         hyp = kind == _S_HYPERBOLA
         ends = pieces.ends   # (the dense envelope's (2, P) table of ψ0, ψ1)
         if ends is None:
             ends = np.concatenate((pieces.psi0, pieces.psi1)).reshape(2, len(hi))
-        e = np.exp(_S_J * ends)
+        # exp(iψ) from iψ written into a complex array's parts (0 + iψ: the product i·ψ's values
+        # for ψ ≥ 0), not i·ψ, whose real-to-complex cast costs ~5k instructions more here
+        e = np.zeros(ends.shape, complex)
+        e.imag = ends
+        np.exp(e, out=e)
         cache = (kind, kind != _S_DISK, hyp, hyp.nonzero()[0], pieces.psi1 - pieces.psi0, e,
                  _inverse_radius(cons, hi, e))
         pieces._kinds = cache  # type: ignore[attr-defined]
@@ -800,24 +825,32 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
         pieces._uniform = (origins, uncertainty, out)  # type: ignore[attr-defined]
         return out
     cons = pieces.constraints
-    hi, lo, owner = pieces.hi, pieces.lo, pieces.owner
+    lo, owner = pieces.lo, pieces.owner
     # end points as complex numbers: e = exp(iψ) at ψ0 (row 0) and ψ1 (row 1), w (2, P) 1/t_hi there
     _, not_disk, _, hyp, dpsi, e, w = _piece_kinds(pieces)
     # sectors under the upper boundary: a disk arc ½R²Δψ (w0 = w1 = 1/R), a straight edge
     # ½ t0 t1 sin Δψ (Im(e1 ē0) = sin Δψ); hyperbola pieces are replaced below
     e0, e1, w0 = e[0], e[1], w[0]
     sin_d = (e1 * e0.conj()).imag
-    area = _S_HALF * np.where(not_disk, sin_d, dpsi) / (w0 * w[1])
+    area = np.where(not_disk, sin_d, dpsi)
+    area *= _S_HALF   # (in place: the same operations, no temporaries)
+    area /= w0 * w[1]
     # arc term ∫ n ds = R (sin ψ1 − sin ψ0, cos ψ0 − cos ψ1) = −iR (e1 − e0) on disk pieces
     # (with the branch terms, flux and the −∫e_j/‖·‖ of every branch piece to its other agent share
     # one buffer: no concatenate below)
     H = len(hyp) if uncertainty is not None else 0
     both = np.empty(P + H, complex)
     flux = both[:P] if H else both
-    np.multiply(e1 - e0, np.where(not_disk, _S_ZERO, _S_NEG_J / w0), out=flux)
+    # −i/w0 on the disk pieces, 0 on the others: −1/w0 written into a zero complex array's
+    # imaginary part (the complex division's values and no real-to-complex casts; its real part
+    # was −0, now +0: a zero's sign, which the products and the bincounts' sums from +0 drop)
+    arc = np.zeros(P, complex)
+    np.divide(_S_NEG_ONE, w0, out=arc.imag)
+    np.putmask(arc, not_disk, _S_ZERO)
+    np.multiply(e1 - e0, arc, out=flux)
     to_other = None
     if len(hyp):
-        _, ex, a, b, c, tau, sinh_tau = _branch_data(pieces, origins, hyp, e, w)
+        _, ex, a, b, c, tau, sinh_tau, rows_hyp = _branch_data(pieces, origins, hyp, e, w)
         tau0, tau1 = tau[0], tau[1]   # (indexing: unpacking an array's rows costs ~3x more)
         sinh0, sinh1 = sinh_tau[0], sinh_tau[1]
         # (r_i + r_j ≥ 2 min r: one reduction decides for every pair in the usual team)
@@ -826,7 +859,7 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
         if uncertainty is None or some_tie:
             area[hyp] = _S_HALF * b * np.abs(a * (tau1 - tau0) - c * (sinh1 - sinh0))
         if uncertainty is not None:
-            other = cons.other.take(hi.take(hyp))
+            other = cons.other[rows_hyp]
             every = True
             if some_tie:
                 on = uncertainty[owner[hyp]] + uncertainty[other] >= _PAIR_TIE
@@ -871,7 +904,7 @@ def _inverse_radius(cons: PolarConstraints, rows: np.ndarray, e: np.ndarray) -> 
     arrays hold (numpy's complex products are not: its vector and scalar loops round apart, so
     a cell's vertices would differ by 1e-17 m between the whole team's pass and one cell's).
 
-    With the rows' (3, C) table of α, β, γ at hand (`_abg`, cells._python_rows: the fields'
+    With the rows' (3, C + 1) table of α, β, γ at hand (`_abg`, cells._python_rows: the fields'
     own buffer) one gather serves the three (the same sums: x + α rounds as α + x)."""
     table = getattr(cons, "_abg", None)
     if table is None:
@@ -912,7 +945,7 @@ def _branch_data(pieces: PolarPieces, origins: np.ndarray, hyp: np.ndarray | Non
     """What the constant-φ integrals and the ring vertices need of every hyperbola piece (in
     piece order): (their piece index (H,), ex as complex numbers (H,) (unit, q_j towards q_i),
     signed semi-axis a, b = sqrt(c² − a²), c = ‖q_i − q_j‖/2 (H,) m, τ of the ends (2, H) and
-    sinh τ there (2, H)), the pair's frame as _branch_frame's.  e, w: exp(iψ) and 1/t_hi of
+    sinh τ there (2, H), and their upper rows (H,)), the pair's frame as _branch_frame's.  e, w: exp(iψ) and 1/t_hi of
     every piece's ends (2, P), if the caller has them.  Cached on `pieces` (per origins).
 
     The per-row a, b, c, ex come from the rows' own table when the row builder left one
@@ -925,7 +958,7 @@ def _branch_data(pieces: PolarPieces, origins: np.ndarray, hyp: np.ndarray | Non
     cons = pieces.constraints
     if hyp is None:
         hyp = (cons.kind[pieces.hi] == HYPERBOLA).nonzero()[0]
-    r = pieces.hi.take(hyp)
+    r = pieces.hi[hyp]
     if e is None:
         e = np.exp(1j * np.concatenate((pieces.psi0[hyp], pieces.psi1[hyp])).reshape(2, len(hyp)))
         w = cons.alpha[r] + cons.beta[r] * e.real + cons.gamma[r] * e.imag
@@ -945,9 +978,10 @@ def _branch_data(pieces: PolarPieces, origins: np.ndarray, hyp: np.ndarray | Non
         b = np.sqrt(p)
         ex = (d / dist[:, None]).view(complex)[:, 0]
     # τ = arcsinh(t (u·ey) / b), ey = i ex: u·ey = Im(conj(ex) u) (see _frames_from_ends)
-    sinh_tau = (ex.conj() * e).imag
-    sinh_tau /= w * b
-    out = (hyp, ex, a, b, c, np.arcsinh(sinh_tau), sinh_tau)
+    # (into a new contiguous (2, H) array: divided in place, the strided .imag view and then
+    # arcsinh of it went through numpy's general iterator, ~4.6k instructions more)
+    sinh_tau = np.divide((ex.conj() * e).imag, w * b)
+    out = (hyp, ex, a, b, c, np.arcsinh(sinh_tau), sinh_tau, r)
     pieces._branch = (origins, out)  # type: ignore[attr-defined]
     return out
 
@@ -962,17 +996,20 @@ def _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1):
     (no cancellation).  In the frame (ex, ey = i ex) the two integrals are common ∓ pm, common
     = a c ∫sinh²/(2b) + i c Δsinh (sinh τ0 + sinh τ1)/4 and pm = b Δsinh/2 − i a Δcosh/2, summed
     before the one product with ex (each numpy call here is ~5k instructions at small n)."""
-    # half, mean and 2·half as the rows of one table: one sinh for the three (the same values)
-    # (2·half is |τ1 − τ0| itself: halving and doubling are exact)
+    # half, minus the mean and 2·half as the rows of one table: one sinh for the three (the same
+    # values) (2·half is |τ1 − τ0| itself: halving and doubling are exact; the mean is negated
+    # (exact), so sinh gives −sinh m (sinh is odd, cosh even, bit for bit): pm's −a Δcosh/2 then
+    # needs no negation)
     hm = np.empty((3, len(tau0)))
-    half, mean, two_h = hm[0], hm[1], hm[2]
+    half, neg_mean, two_h = hm[0], hm[1], hm[2]
     np.subtract(tau1, tau0, out=two_h)
     np.abs(two_h, out=two_h)
     np.multiply(two_h, _S_HALF, out=half)
-    np.add(tau0, tau1, out=mean)
-    mean *= _S_HALF
-    sh_half, sh_mean, sh_two = np.sinh(hm)
-    ch_mean = np.cosh(mean)
+    np.add(tau0, tau1, out=neg_mean)
+    neg_mean *= _S_NEG_HALF
+    sh = np.sinh(hm)   # (rows indexed: unpacking an array iterates it, ~2x the cost)
+    sh_half, sh_mean, sh_two = sh[0], sh[1], sh[2]   # (sh_mean: −sinh m)
+    ch_mean = np.cosh(neg_mean)
     d_sq = _sinh_minus_x(two_h, sh_two, nonnegative=True)  # then ∫sinh² over the piece
     d_sq *= _S_HALF
     sm2 = sh_mean * sh_mean
@@ -993,15 +1030,13 @@ def _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1):
     np.multiply(a, c, out=re)
     re *= d_sq
     re /= b
-    re *= _S_HALF
     im = common.imag                  # Im common = c (Δsinh/2)(sinh τ0 + sinh τ1)/2
     np.multiply(c_cs, sinh0 + sinh1, out=im)
-    im *= _S_HALF
+    common *= _S_HALF                 # (both parts' halving at once: exact, the same values)
     np.multiply(b, cs, out=d.real)    # Re pm = b Δsinh/2
-    pi = d.imag                       # −Im pm = a Δcosh/2, negated (exact)
+    pi = d.imag                       # −Im pm = −a Δcosh/2 = a (−sinh m) sinh h
     np.multiply(a, sh_mean, out=pi)
     pi *= sh_half
-    np.negative(pi, out=pi)
     out = np.empty((2, H), complex)
     np.subtract(common, d, out=out[0])
     np.add(common, d, out=out[1])
@@ -1065,6 +1100,15 @@ def _count(n: int) -> np.ndarray:
 
 
 @lru_cache(maxsize=64)
+def _no_rows(n: int) -> np.ndarray:
+    """n row indices −1 (int64; cached, read-only): the dense envelope's lo where no piece has a
+    lower row."""
+    out = np.full(n, -1, np.int64)
+    out.setflags(write=False)
+    return out
+
+
+@lru_cache(maxsize=64)
 def _successor(n: int) -> np.ndarray:
     """np.arange(1, n + 1) as int64 (cached, read-only: each ring vertex's next, before the
     rings close; a slice of _count would cost a view per call)."""
@@ -1113,7 +1157,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     span -= _S_SPAN_SLACK
     np.putmask(span, not_disk, _S_ONE)   # (putmask: cheaper than np.where's three-way select here)
     if any_hyp:
-        _, E, a, b, c, tau, _ = _branch_data(pieces, origins, hyp_idx, e_ends, w_ends)
+        _, E, a, b, c, tau, _, _ = _branch_data(pieces, origins, hyp_idx, e_ends, w_ends)
         t0, t1 = tau[0], tau[1]
         dtau = t1 - t0
         span[hyp_idx] = np.abs(dtau) * _S_PER_TAU_STEP
@@ -1130,7 +1174,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     step = dpsi / splits
     if any_hyp:
         concave = a < _S_ZERO
-        splits_h = splits.take(hyp_idx)
+        splits_h = splits[hyp_idx]
         samples_h = splits_h + concave   # (the branch pieces' vertices: one more where concave)
         samples = splits.copy()
         samples[hyp_idx] = samples_h
@@ -1142,19 +1186,20 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
         scale_h = _S_ONE / np.cosh(half)   # 1 on convex pieces (cosh 0 = 1 exactly)
     else:
         samples = splits
-    # (the methods, not np.repeat / np.cumsum: those add a Python-level wrapper per call)
+    # (the methods, not np.repeat / np.cumsum: those add a Python-level wrapper per call; 1-D
+    # gathers by an index array, x[idx], not x.take(idx): ~1k instructions cheaper each here)
     which = _count(P).repeat(samples)
     vstart = samples.cumsum() - samples
-    k = _count(len(which)) - vstart.take(which)
-    param = step.take(which)
+    k = _count(len(which)) - vstart[which]
+    param = step[which]
     param *= k
-    param += start.take(which)
+    param += start[which]
     if any_hyp:  # a branch piece's vertex 0 is a ray point: its parameter is ψ0, not τ
-        param[vstart.take(hyp_idx)] = psi0.take(hyp_idx)
+        param[vstart[hyp_idx]] = psi0[hyp_idx]
     rel = np.empty((len(which), 2))
     relc = rel.view(complex)[:, 0]   # (1-D complex stores: rel[idx] = ... costs ~4x more)
     if any_hyp:
-        on_branch = hyp.take(which)
+        on_branch = hyp[which]
         on_branch &= k > _S_INT_ZERO
         ray = (~on_branch).nonzero()[0]
         on = on_branch.nonzero()[0]
@@ -1163,9 +1208,10 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     # ray points t = 1/w(ψ), t e^{iψ} (exact for arcs and edges; P(τ0) for branch pieces' first).
     # Every one is vertex 0 (ψ0) of its piece or on a disk arc, where w ≡ α (β = γ = 0: α + 0 cos ψ
     # + 0 sin ψ rounds to α), so t is 1/w at its piece's ψ0, the integrals' end point: the same bits
-    psi = param if ray is None else param.take(ray)
-    u = np.exp(_S_J * psi)
-    u *= (_S_ONE / w_ends[0]).take(which if ray is None else which.take(ray))
+    u = np.zeros(len(param) if ray is None else len(ray), complex)   # iψ, then exp(iψ) (as _piece_kinds)
+    u.imag = param if ray is None else param[ray]
+    np.exp(u, out=u)
+    u *= (_S_ONE / w_ends[0])[which if ray is None else which[ray]]
     if ray is None:
         relc[:] = u
     else:
@@ -1181,7 +1227,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
         np.multiply(b, scale_h, out=coef[1])
         coef[2] = c
         per_vertex = coef.take(f, axis=1)
-        tau = param.take(on)
+        tau = param[on]
         z = np.empty(len(on), complex)
         x, y = z.real, z.imag
         np.cosh(tau, out=x)
@@ -1189,10 +1235,10 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
         x -= per_vertex[2]
         np.sinh(tau, out=y)
         y *= per_vertex[1]
-        z *= E.take(f)
+        z *= E[f]
         relc[on] = z
     own = pieces.owner
-    verts = origins.take(own.take(which), axis=0)
+    verts = origins.take(own[which], axis=0)
     verts += rel
     edge = np.empty(P + 1, bool)   # True where an owner's run starts or ends (no concatenate)
     edge[0] = edge[P] = True
@@ -1334,7 +1380,7 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     nxt[vend] = vfirst  # each ring closes on its first vertex
     # as complex numbers z: z_next conj(z) = (x x' + y y') + i (x y' − y x'), the dot and cross
     # (relc: _upper_vertices' complex view of rel, or a fancy-indexed copy of it)
-    after = relc.take(nxt)
+    after = relc[nxt]
     turns = after * relc.conj()
     cross = turns.imag
     # a step turns by an angle in (1e-7, π − 1e-7) iff its sine cross / (|z| |z'|) is above 1e-7
