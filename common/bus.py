@@ -40,41 +40,12 @@ M = TypeVar("M", bound=Message)
 
 _zenoh_log_initialised = False
 
-# Zenoh's threads per process ($ZENOH_RUNTIME, read once, when the process opens its first
-# session; one set in the environment wins). Zenoh's default is six runtime threads (rx-0, rx-1,
-# tx, app, acc, net), and in the loopback lab each message woke several of them in turn: the
-# router ~47 wake-ups per camera frame on acc, rx-0, rx-1 and tx, a bridge ~10 on rx, tx and app.
-# Here every runtime but rx is handed over to rx: a router is one thread (it runs no Python and
-# never waits), every other process keeps rx's two workers, so that a receive task that waits
-# (on a full FifoChannel, or in a direct callback) never holds up another session's (a bridge's
-# e-stop session). The first session a process opens decides. A robot's bridge keeps Zenoh's
-# default (runtime "own"): its e-stop session's tasks then never queue behind its data session's
-# on shared workers (with the hand-over the slowest bridge's e-stop under the 10 000/s pose flood
-# took 4-90 ms, against 3-21 without). docs/benchmarks.md, "Ninth round".
-ZENOH_RUNTIME = {"router": "(rx: (worker_threads: 1), tx: (handover: rx), app: (handover: rx), "
-                           "acc: (handover: rx), net: (handover: rx))",
-                 "other": "(tx: (handover: rx), app: (handover: rx), acc: (handover: rx), net: (handover: rx))",
-                 "own": None}
-
 
 def _init_zenoh_log() -> None:
     global _zenoh_log_initialised
     if not _zenoh_log_initialised:
         zenoh.init_log_from_env_or("error")  # RUST_LOG overrides
         _zenoh_log_initialised = True
-
-
-def _open_with_runtime(conf: zenoh.Config, runtime: str) -> zenoh.Session:
-    """zenoh.open(conf) with ZENOH_RUNTIME[runtime] in the environment while it opens (Zenoh reads
-    it at its first use in the process, later opens ignore it), then taken out again: a process
-    this one starts (a lab's services) picks its own."""
-    if "ZENOH_RUNTIME" in os.environ or ZENOH_RUNTIME[runtime] is None:
-        return zenoh.open(conf)
-    os.environ["ZENOH_RUNTIME"] = ZENOH_RUNTIME[runtime]
-    try:
-        return zenoh.open(conf)
-    finally:
-        os.environ.pop("ZENOH_RUNTIME", None)
 
 
 _CONFIG_PATH_KEYS = (
@@ -669,22 +640,15 @@ class Bus:
         self.close()
 
 
-def open_session(conf: zenoh.Config, *, retry_for: float = 5.0, what: str = "",
-                 own_runtime: bool = False) -> zenoh.Session:
-    """zenoh.open with retries for `retry_for` s (a client fails at once while its router is down).
-    own_runtime: keep Zenoh's default runtime threads in this process (ZENOH_RUNTIME above)."""
-    try:
-        mode = json.loads(conf.get_json("mode"))
-    except Exception:
-        mode = "peer"  # Zenoh's default
-    runtime = "own" if own_runtime else "router" if mode == "router" else "other"
+def open_session(conf: zenoh.Config, *, retry_for: float = 5.0, what: str = "") -> zenoh.Session:
+    """zenoh.open with retries for `retry_for` s (a client fails at once while its router is down)."""
     _init_zenoh_log()
     deadline = time.monotonic() + retry_for
     attempt = 0
     while True:
         attempt += 1
         try:
-            return _open_with_runtime(conf, runtime)
+            return zenoh.open(conf)
         except Exception as exc:
             if time.monotonic() >= deadline:
                 raise BusError(f"cannot open the Zenoh session{what}: {_zenoh_reason(exc)}") from None
@@ -716,10 +680,9 @@ def check_tls_files(network: NetworkSection, *, mode: str, endpoints: list[str],
 
 def open_bus(lab: LabConfig, *, mode: str | None = None, connect: list[str] | None = None,
              listen: list[str] | None = None, retry_for: float = 5.0,
-             logger: logging.Logger | None = None, role: str | None = None, own_runtime: bool = False) -> Bus:
+             logger: logging.Logger | None = None, role: str | None = None) -> Bus:
     """Open the lab's bus as configured in its [network] section (overrides as in zenoh_config);
-    `role` is this process's certificate role for `{role}` in the TLS paths (tls_role);
-    own_runtime as in open_session."""
+    `role` is this process's certificate role for `{role}` in the TLS paths (tls_role)."""
     mode = mode or lab.network.mode
     if mode == "router":
         where = list(listen if listen is not None else lab.network.router_listen)  # it listens there
@@ -728,8 +691,7 @@ def open_bus(lab: LabConfig, *, mode: str | None = None, connect: list[str] | No
         where = used = list(connect if connect is not None else lab.network.connect)
     check_tls_files(lab.network, mode=mode, endpoints=used, base_dir=lab.base_dir, role=role)
     conf = zenoh_config(lab.network, mode=mode, connect=connect, listen=listen, base_dir=lab.base_dir, role=role)
-    session = open_session(conf, retry_for=retry_for, what=f" ({mode} -> {', '.join(where) or 'none'})",
-                           own_runtime=own_runtime)
+    session = open_session(conf, retry_for=retry_for, what=f" ({mode} -> {', '.join(where) or 'none'})")
     return Bus(session, lab.name, logger=logger)
 
 

@@ -159,10 +159,8 @@ class Service:
         if handle_signals:
             self._install_signal_handlers()
         # certificate role for {role} in the lab file's TLS paths
-        # a bridge keeps Zenoh's own runtime threads, not shared with its e-stop session's (common/bus.py)
         self._bus_args = dict(mode=mode, connect=connect, listen=listen, retry_for=open_retry, logger=self.log,
-                              role=f"bridge-{self.instance}" if self.name == "bridge" else self.name,
-                              own_runtime=self.name == "bridge")
+                              role=f"bridge-{self.instance}" if self.name == "bridge" else self.name)
         self._safety_bus: Bus | None = None
         try:
             self.bus: Bus = open_bus(lab, **self._bus_args)

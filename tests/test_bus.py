@@ -4,9 +4,7 @@ the status queryable, the service base's signals and its periodic loop."""
 from __future__ import annotations
 
 import json
-import os
 import signal
-import subprocess
 import sys
 import threading
 import time
@@ -14,7 +12,7 @@ import time
 import pytest
 import zenoh
 
-from bus_helpers import REPO, Proc, covfleet, free_port, start_router, wait_until, write_lab
+from bus_helpers import Proc, free_port, start_router, wait_until, write_lab
 from common.bus import BusError, TypedSubscriber, endpoints, open_bus, zenoh_config
 from common.wire.keys import (alive_all, alive_key, all_robots_key, estop_key, pose_key, state_key, status_key,
                               target_key)
@@ -311,49 +309,6 @@ def test_a_direct_subscriber_runs_on_zenohs_receiving_thread(two_buses):
     assert wait_until(lambda: direct.counters().get("dropped_not_json") == 1)
     assert threads["direct"] and all(name.startswith("rx-") for name in threads["direct"]), threads
     assert threads["default"] and not any(name.startswith("rx-") for name in threads["default"]), threads
-
-
-THREADS_PROBE = """
-import os, sys
-from common.bus import open_bus
-from common.files.lab import load_lab
-with open_bus(load_lab(sys.argv[1]), own_runtime=sys.argv[2] == "own"):
-    print(" ".join(open(f"/proc/self/task/{t}/comm").read().strip() for t in os.listdir("/proc/self/task")))
-    print("ZENOH_RUNTIME" in os.environ)
-"""
-
-
-def zenoh_threads(names: list[str]) -> set[str]:
-    return {n.split("-")[0] for n in names if n.split("-")[0] in ("rx", "tx", "app", "acc", "net")}
-
-
-def test_zenohs_runtimes_are_handed_over_to_rx_a_router_on_one_thread(tmp_path, monkeypatch):
-    """Every Zenoh runtime of a covfleet process runs on rx's threads (tx, app, acc, net handed
-    over: fewer threads to wake per message); a router's rx is one thread, a client's keeps two
-    workers; a bridge's (own_runtime) keeps Zenoh's default threads. ZENOH_RUNTIME is not left in the environment for the processes this one starts."""
-    monkeypatch.delenv("ZENOH_RUNTIME", raising=False)  # an operator's own would win (tested here: ours)
-    path = write_lab(tmp_path, "threads", free_port())
-    router = Proc(covfleet("router", "--config", str(path), "--log-level", "WARNING"))
-    try:
-        router.wait_line("covfleet router: listening on")
-        names = [open(f"/proc/{router.popen.pid}/task/{t}/comm").read().strip()
-                 for t in os.listdir(f"/proc/{router.popen.pid}/task")]
-        assert zenoh_threads(names) == {"rx"} and names.count("rx-0") == 1 and "rx-1" not in names, names
-        probe = {}
-        for runtime in ("shared", "own"):
-            out = subprocess.run([sys.executable, "-c", THREADS_PROBE, str(path), runtime], cwd=REPO,
-                                 capture_output=True, text=True, timeout=30)
-            assert out.returncode == 0, out.stderr
-            probe[runtime] = out.stdout.splitlines()
-        client, leaked = probe["shared"]
-        assert zenoh_threads(client.split()) == {"rx"} and {"rx-0", "rx-1"} <= set(client.split()), client
-        assert leaked == "False"
-        # a bridge's (own_runtime): Zenoh's default threads, its e-stop session's tasks not behind its data's
-        bridge, leaked = probe["own"]
-        assert zenoh_threads(bridge.split()) - {"rx"}, bridge  # tx, app, net of their own (rx starts lazily)
-        assert leaked == "False"
-    finally:
-        router.terminate()
 
 
 def test_estop_one_off_put_arrives(two_buses):
