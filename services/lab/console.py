@@ -50,8 +50,9 @@ def clock_warnings(offsets: dict[tuple[str, str], tuple[float, float]], limit: f
             for (svc, inst), (off, bound) in sorted(offsets.items()) if abs(off) - bound > limit]
 
 
-def print_status(lab: LabConfig, alive: list[str], statuses: list[ServiceStatus], out=sys.stdout,
+def print_status(lab: LabConfig, alive: list[str], statuses: list[ServiceStatus], out=None,
                  offsets: dict[tuple[str, str], tuple[float, float]] | None = None) -> None:
+    out = out if out is not None else sys.stdout  # the stream of the call, not of the import
     by_id = {(s.service, s.instance): s for s in statuses}
     print(f"lab {lab.name}: {len(alive)} service(s) alive", file=out)
     for key in alive:

@@ -128,7 +128,8 @@ def topics(lab, *, seconds: float = 2.0) -> list[dict]:
     return rows
 
 
-def print_topics(rows: list[dict], seconds: float, out=sys.stdout) -> None:
+def print_topics(rows: list[dict], seconds: float, out=None) -> None:
+    out = out if out is not None else sys.stdout  # the stream of the call, not of the import
     if not rows:
         print(f"no message in {seconds:g} s and no liveliness token (is anything running on this lab?)", file=out)
         return
@@ -157,10 +158,12 @@ def describe(key: str, encoding: str, payload: bytes) -> dict:
 
 
 def echo(lab, key_expr: str, *, once: bool = False, as_json: bool = False, seconds: float | None = None,
-         count: int | None = None, out=sys.stdout) -> int:
+         count: int | None = None, out=None) -> int:
     """Print messages on key_expr as they arrive. once: the first one as JSON, then return.
     Returns how many were printed (stops after `seconds` or `count`, or on Ctrl-C)."""
     import queue as _queue
+
+    out = out if out is not None else sys.stdout  # the stream of the call, not of the import
 
     q: _queue.Queue = _queue.Queue(maxsize=10000)
 
@@ -216,9 +219,10 @@ def hz_rows(stats: dict[str, KeyStats], seconds: float) -> list[dict]:
 
 
 def hz(lab, key_expr: str, *, seconds: float | None = None, every: float = 1.0, as_json: bool = False,
-       out=sys.stdout) -> list[dict]:
+       out=None) -> list[dict]:
     """Print the rate of every key under key_expr each `every` s (as ros2 topic hz), until
     `seconds` pass (or Ctrl-C); returns the last rows."""
+    out = out if out is not None else sys.stdout  # the stream of the call, not of the import
     stats: dict[str, KeyStats] = {}
     lock = threading.Lock()
     t0 = time.monotonic()

@@ -120,8 +120,10 @@ def _read_keys(fd: int, timeout: float) -> list[str] | None:
     return keys
 
 
-def run_teleop(lab, robot: str, *, keys_from=None, out=sys.stderr) -> int:
-    """The interactive loop on the controlling terminal (or `keys_from`, a file descriptor)."""
+def run_teleop(lab, robot: str, *, keys_from=None, out=None) -> int:
+    """The interactive loop on the controlling terminal (or `keys_from`, a file descriptor);
+    out: where it prints, sys.stderr at the call when None."""
+    out = out if out is not None else sys.stderr
     import termios
     import tty
 
