@@ -3,7 +3,10 @@ poses on the bus at the recording's own pace, stamped as a camera would stamp th
 from __future__ import annotations
 
 import contextlib
+import os
 import statistics
+import subprocess
+import sys
 import threading
 import time
 
@@ -198,3 +201,41 @@ def test_a_stalled_simulator_truth_stops_the_synthetic_camera_instead_of_freezin
         t_back = time.time_ns()
         assert wait_until(lambda: put_truth() or any(p.stamp > t_back and not p.predicted for p in poses),
                           timeout=10, interval=0.02), "no pose once the truth was back"
+
+
+_POOL_PROBE = """
+import time
+import services.tracker.detect  # the tracker's own import path: the package comes first
+import cv2
+import numpy as np
+frame = (np.random.default_rng(0).random((720, 1280)) * 255).astype(np.uint8)
+detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50),
+                                   cv2.aruco.DetectorParameters())
+idle = []
+for _ in range(10):
+    detector.detectMarkers(frame)
+    process, thread = time.process_time(), time.thread_time()
+    time.sleep(0.05)
+    idle.append((time.process_time() - process) - (time.thread_time() - thread))
+print(cv2.getNumThreads(), sorted(idle)[5])
+"""
+
+
+def test_opencvs_workers_sleep_after_a_detection_instead_of_spinning():
+    """After detectMarkers the frame's poses go out; OpenCV's pool workers must not hold a core
+    meanwhile (by default each spins about 1 ms after its share, ~0.97 ms measured here)."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("OPENCV_")}
+    env["OPENCV_FOR_THREADS_NUM"] = "2"  # a worker thread even on a one-core runner
+    out = subprocess.run([sys.executable, "-c", _POOL_PROBE], env=env, capture_output=True, text=True,
+                         timeout=120, check=True).stdout.split()
+    threads, workers_idle_cpu = int(out[0]), float(out[1])
+    assert threads == 2
+    assert workers_idle_cpu < 0.3e-3, f"OpenCV's workers used {workers_idle_cpu * 1e3:.3f} ms in 50 ms of idle"
+
+
+def test_an_operators_opencv_pool_setting_wins():
+    env = {**os.environ, "OPENCV_THREAD_POOL_ACTIVE_WAIT_WORKER": "500"}
+    out = subprocess.run([sys.executable, "-c", "import os, services.tracker; "
+                          "print(os.environ['OPENCV_THREAD_POOL_ACTIVE_WAIT_WORKER'])"],
+                         env=env, capture_output=True, text=True, timeout=60, check=True).stdout
+    assert out.strip() == "500"
