@@ -3,6 +3,8 @@ idle publishes no target, arming is refused with the reason (e-stop, stale pose,
 missing bridge), stop holds, home drives to the start poses and reports homed, a closed
 trial's summary counts stops by reason, and teleop takes a robot out."""
 
+import time
+
 import pytest
 
 from common.files.lab import parse_lab
@@ -338,3 +340,60 @@ def test_the_homed_reason_fits_its_field_however_many_robots_are_short():
     many = short_reason({f"r{k}": 0.05 for k in range(40)})
     assert len(many) <= 256 and many.endswith("more") and "r0 0.050 m" in many
     TrialEvent(stamp=now_ns(), trial="t", event="homed", reason=many)  # validates
+
+
+def test_commands_and_states_from_the_bus_are_folded_in_order_when_the_planner_reads_them(tmp_path):
+    """attach(): the bridges' commands and states wait in Zenoh (drained delivery) until the
+    period's gate() or a request takes them, in order, each in the state it arrived in: stops
+    counted once per change of reason, a contact per stall, the lowest battery; what arrived
+    before `trial stop` still counts in the closed trial's summary."""
+    from bus_helpers import free_port, start_router, wait_until, write_lab
+    from common.bus import open_bus
+    from common.files.lab import load_lab
+    from common.wire.keys import cmd_key, state_key
+    from services.planner.trial import attach
+
+    base = write_lab(tmp_path, "t", free_port())
+    text = base.read_text()
+    net = text.index("[network]")
+    lab_toml = tmp_path / "lab.toml"
+    lab_toml.write_text(text[:net] + "\n".join([
+        "[region]", "vertices = [[-1, -1], [1, -1], [1, 1], [-1, 1]]",
+        "[[robots]]", 'id = "r1"', "marker = 1", "[[robots]]", 'id = "r2"', "marker = 2", ""]) + text[net:])
+    router = start_router(lab_toml)
+    lab = load_lab(lab_toml)
+    ours, bridges = open_bus(lab), open_bus(lab)
+    try:
+        planner = Planner(lab)
+        mgr = attach(ours, lab, planner, lab_file="/x/lab.toml")
+        feed(planner, {"r1": (-0.2, 0.0), "r2": (0.2, 0.0)})
+        assert mgr.handle(req("start", name="bus")).ok
+        cmds = {r: bridges.publisher(cmd_key("t", r), WheelCommand) for r in ("r1", "r2")}
+        states = bridges.publisher(state_key("t", "r2"), RobotState)
+
+        def cmd(robot, reason):
+            cmds[robot].put(WheelCommand(stamp=now_ns(), robot=robot, v=0, omega=0, left=0, right=0, reason=reason))
+
+        for reason in ("drive", "battery_low", "battery_low", "drive", "battery_low"):
+            cmd("r1", reason)
+        cmd("r2", "arrived")
+        for stalled, volts in ((True, 11.9), (True, 11.8), (False, 12.0), (True, 12.1)):
+            states.put(RobotState(stamp=now_ns(), robot="r2", left_stalled=stalled, battery=volts))
+        time.sleep(0.3)  # arrived by now (a loopback hop takes ~1 ms), but not taken: they wait in Zenoh
+        assert mgr.last_reason == {} and mgr.stats["r2"].min_battery is None
+        assert wait_until(lambda: (mgr.take(), mgr.last_reason.get("r2") == "arrived"
+                                   and mgr.stats["r2"].min_battery == 11.8)[1], timeout=5)
+        assert mgr.last_reason["r1"] == "battery_low"
+        assert mgr.stats["r1"].stops == {"battery_low": 2} and mgr.stats["r2"].contacts == 2
+        cmd("r1", "stalled")  # arrives before the stop, taken by it: counted in the running trial
+        time.sleep(0.3)
+        assert mgr.handle(req("stop")).state == "holding"
+        assert mgr.stats["r1"].stops == {"battery_low": 2, "stalled": 1}
+        cmd("r2", "stalled")  # after the stop: not the closed trial's
+        assert wait_until(lambda: (mgr.take(), mgr.last_reason.get("r2") == "stalled")[1], timeout=5)
+        assert mgr.stats["r2"].stops == {}
+        assert [s.received for s in mgr.inputs] == [8, 4]
+    finally:
+        ours.close()
+        bridges.close()
+        assert router.terminate() == 0

@@ -29,6 +29,11 @@ With the lab file's trial.autostart (the generated loopback lab), the planner op
 by itself at once; its start marker goes out when every robot has a pose.
 
 Thread-safety: inputs arrive on Zenoh threads, gate() runs on the planner's loop; one lock.
+The bridges' commands and states (every robot's, ~75 a second in the loopback lab) wait in
+Zenoh (drained delivery, common/bus.py) and are folded in, in order, by take(): at each
+period's gate() and before a request or close() changes the state, so each is counted in the
+state it arrived in. As callbacks they woke one of zenoh-python's threads each, beside the
+bridges computing their commands on the same cores.
 """
 from __future__ import annotations
 
@@ -61,6 +66,10 @@ TURN_PROGRESS = 0.05
 POINT_STALL = 5.0
 POINT_PROGRESS = 0.005
 SHORT_RANGE = 0.1
+# commands and states Zenoh holds for the planner between two takes (a period, 0.1 s): a full
+# channel makes the session's receiving thread wait (the poses too), so it holds a 10 000/s
+# flood for 0.4 s, as the pose channel does (services/planner/service.py POSE_CHANNEL)
+INPUT_CHANNEL = 4096
 STATES = ("idle", "running", "holding", "homing", "homed")  # the status counter trial_state is the index
 # Reasons of a bridge command that mean "this robot was made to stop" (a trial's stops).
 STOP_REASONS = frozenset({"stale_target", "stale_pose", "no_pose", "estop", "link_lost", "battery_low",
@@ -150,13 +159,21 @@ class TrialManager:
         self.estop: EStop | None = None
         self.last_reason: dict[str, str] = {}   # newest bridge command reason per robot
         self.teleop_seen: dict[str, tuple[float, bool]] = {}  # robot -> (monotonic s, released)
+        # drained subscriptions whose samples take() folds in (attach(): the commands and states)
+        self.inputs: list = []
         self.counters = {"trials_started": 0, "trials_refused": 0, "trial_requests": 0, "home_headings_abandoned": 0,
                          "home_points_short": 0}
         if lab.trial.autostart:
             self._open(lab.trial.name, who="planner (trial.autostart)", robots=[r.id for r in lab.robots],
                        poses={})
 
-    # -- inputs (Zenoh threads) ------------------------------------------------------
+    # -- inputs (Zenoh threads, or take()) -------------------------------------------
+    def take(self) -> None:
+        """Fold in the commands and states that have arrived (never under self.lock: their
+        handlers take it)."""
+        for sub in self.inputs:
+            sub.drain()
+
     def on_estop(self, msg: EStop, _key: str = "") -> None:
         with self.lock:
             if self.estop is None or msg.stamp >= self.estop.stamp:
@@ -193,6 +210,7 @@ class TrialManager:
 
     # -- requests (the queryable) ----------------------------------------------------
     def handle(self, req: TrialRequest) -> TrialReply:
+        self.take()  # what arrived before the request counts in the state it arrived in
         with self.lock:
             self.counters["trial_requests"] += 1
             try:
@@ -339,6 +357,7 @@ class TrialManager:
     # -- the planner's period ------------------------------------------------------------
     def gate(self, targets: dict[str, Target], snapshot: CoverageSnapshot) -> dict[str, Target]:
         """The targets to publish this period (see the states in the module docstring)."""
+        self.take()
         with self.lock:
             self.rounds_now = snapshot.plan_round
             self.planner.excluded = self.taken(time.monotonic())  # from the next step on
@@ -439,6 +458,7 @@ class TrialManager:
 
     def close(self, why: str = "planner stopped") -> None:
         """The planner is stopping: close a running trial so its summary is recorded."""
+        self.take()
         with self.lock:
             if self.state == "running":
                 self._close(why)
@@ -486,8 +506,10 @@ def attach(bus, lab: LabConfig, planner, *, lab_file: str = "") -> TrialManager:
     summaries = bus.publisher(trial_summary_key(lab.name), TrialSummary)
     manager = TrialManager(lab, planner, lab_file=lab_file, publish_event=events.put, publish_summary=summaries.put)
     bus.subscribe(estop_key(lab.name), EStop, manager.on_estop)
-    bus.subscribe(all_robots_key(lab.name, "cmd"), WheelCommand, manager.on_cmd)
-    bus.subscribe(all_robots_key(lab.name, "state"), RobotState, manager.on_state)
+    manager.inputs = [bus.subscribe(all_robots_key(lab.name, "cmd"), WheelCommand, manager.on_cmd,
+                                    channel=INPUT_CHANNEL),
+                      bus.subscribe(all_robots_key(lab.name, "state"), RobotState, manager.on_state,
+                                    channel=INPUT_CHANNEL)]
     bus.subscribe(all_robots_key(lab.name, "teleop"), TeleopCommand, manager.on_teleop)
     key = trial_control_key(lab.name)
 
