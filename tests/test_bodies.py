@@ -894,3 +894,22 @@ def test_a_rogue_neighbour_pose_stamped_ahead_within_the_tolerance_does_not_hide
             assert nb.pose[0] == pytest.approx(r2_x(k)), (k, nb.pose)
             assert nb.inflation == pytest.approx(0.032 + travel(0.099, nb.speed), abs=1e-6)
     assert nb.speed == pytest.approx(0.1)   # measured over the true poses, not the rogue's
+
+
+@settings(max_examples=400, deadline=None)
+@given(x=st.floats(-0.5, 3.5), y=st.floats(-0.5, 3.5), th=st.floats(-math.pi, math.pi))
+def test_the_contact_models_wall_quick_reject_only_skips_poses_clear_of_the_wall(x, y, th):
+    """services/sim/contact.py skips wall_depth when the robot point alone shows the body clear
+    of the wall: only ever where wall_depth is below -CONTACT_GAP (nothing to note or refuse),
+    a step there notes a wall contact exactly when the body is within CONTACT_GAP of the wall,
+    and the poses far inside Ω are skipped."""
+    from services.sim.contact import CONTACT_GAP, ContactModel
+
+    model = ContactModel({"a": AMIGO}, {"a": "r1"}, REGION)
+    depth = wall_depth(AMIGO, (x, y, th), REGION)
+    if model._clear_of_wall(AMIGO, (x, y, th)):
+        assert depth < -CONTACT_GAP
+    if depth < -2 * AMIGO.reach - 0.001:  # every corner that far inside: so is the robot point
+        assert model._clear_of_wall(AMIGO, (x, y, th))
+    assert not model.blocked("a", (x - 0.001, y, th), (x, y, th), 0.0) or depth > -CONTACT_GAP
+    assert model.count == (1 if depth > -CONTACT_GAP else 0)

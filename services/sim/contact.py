@@ -53,6 +53,9 @@ class ContactModel:
     refused_steps: int = 0
 
     def __post_init__(self) -> None:
+        # Ω's edge lines as floats (outward unit normal, offset), for the wall's quick reject
+        self._edges: tuple[tuple[float, float, float], ...] = () if self.region is None else tuple(
+            (float(n[0]), float(n[1]), float(c)) for n, c in zip(*self.region.halfplanes))
         self._lock = threading.Lock()
         self._open: dict[tuple[str, str], _Event] = {}
         self._ended: list[_Event] = []
@@ -78,7 +81,7 @@ class ContactModel:
             closer = gap_new < gap_old - 1e-12
             self._note(self.ids[label], self.ids[other], body, new, ob, pose, max(0.0, -gap_new), t)
             refuse |= closer
-        if self.region is not None:
+        if self.region is not None and not self._clear_of_wall(body, new):
             d_new = wall_depth(body, new, self.region)
             if d_new > -CONTACT_GAP:
                 d_old = wall_depth(body, old, self.region)
@@ -88,6 +91,17 @@ class ContactModel:
             with self._lock:
                 self.refused_steps += 1
         return refuse
+
+    def _clear_of_wall(self, body: Body, pose: Sequence[float]) -> bool:
+        """True when no part of the body at `pose` comes within CONTACT_GAP of the wall, from
+        its robot point alone: every corner is within body.reach of it, so a point more than
+        reach + CONTACT_GAP inside every edge line (unit normals) puts the body's wall_depth
+        below -CONTACT_GAP, where blocked() neither notes nor refuses anything. Most steps are
+        far from the wall, and this skips wall_depth's footprint arrays (numpy, ~10 µs a step,
+        ~5 steps a camera frame per robot in the loopback lab)."""
+        x, y = float(pose[0]), float(pose[1])
+        margin = -(body.reach + CONTACT_GAP + 1e-9)  # 1e-9 m: float rounding of the two sums
+        return all(nx * x + ny * y - c < margin for nx, ny, c in self._edges)
 
     def _note(self, a: str, b: str, body: Body, pose: Sequence[float], ob: Body, opose: Sequence[float],
               depth: float, t: float) -> None:
