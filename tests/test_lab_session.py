@@ -267,6 +267,9 @@ def test_trial_start_moves_the_fleet_and_stop_holds_it(lab):
     assert summary.duration > 5.0 and summary.Ha_start is not None and summary.Ha_end is not None
     assert summary.Ha_end > summary.Ha_start, summary
     assert sorted(r.robot for r in summary.robots) == ids(lab)
+    counters = service_status(lab, "planner", "main").counters  # the trial's inputs, drained at each period
+    assert counters["cmd_received"] > 0 and counters["state_received"] > 0, counters
+    assert counters["cmd_channel_full"] == 0 and counters["state_channel_full"] == 0, counters
 
 
 def homing_report(lab, start) -> str:

@@ -246,6 +246,8 @@ def run(args) -> int:
         # idle until `covfleet trial start` (or trial.autostart): services/planner/trial.py
         trials = attach_trials(bus, lab, planner, lab_file=str(args.config or ""))
         svc.add_counters(trials.status)
+        for what, sub in zip(("cmd", "state"), trials.inputs):  # drained at each period (trial.py)
+            svc.add_counters(lambda what=what, sub=sub: {f"{what}_{k}": v for k, v in sub.counters().items()})
 
         def clock_counters() -> dict[str, int]:
             now = now_ns()
