@@ -26,6 +26,7 @@ import atexit
 import fcntl
 import math
 import os
+import select
 import threading
 import time
 from dataclasses import replace
@@ -38,7 +39,10 @@ from services.robot_bridge.robot import (LinkCounters, RobotIdentity, SentComman
                                          unicycle_to_wheels, wheels_to_unicycle)
 
 MOTION_MODES = ("vel_rvel", "vel2")
-READ_TIMEOUT = 0.05            # s, one blocking read (select inside pyserial)
+READ_TIMEOUT = 0.05            # s, one blocking read while connecting (select inside pyserial)
+# s, the longest the connected link's reader sleeps without bytes: it wakes for the next SIP,
+# the keep-alive or the SIP timeout, whichever is first, and close() wakes it at once
+IDLE_WAIT = 1.0
 SYNC_REPLY_TIMEOUT = 0.5       # s to wait for each handshake echo
 CONFIG_TIMEOUT = 1.0           # s to wait for the CONFIGpac
 OTHER_BAUDS = (9600, 38400, 115200, 19200, 57600)   # where a CLOSE may reach a robot left at another baud
@@ -117,9 +121,15 @@ class AmigoLink:
         self._last_send = 0.0
         self._last_sip = 0.0
         self._counters = LinkCounters()
-        # bytes written, outside _counters: a frozen dataclass rebuilt per command cost more than the
-        # write's other bookkeeping (folded in by the counters property)
+        # bytes written, and read, packets and SIPs, outside _counters: a frozen dataclass rebuilt per
+        # command or read cost more than the rest of its bookkeeping (folded in by the counters property)
         self._bytes_out = 0
+        self._bytes_in = 0
+        self._packets_in = 0
+        self._sips = 0
+        # close() writes a byte here so that the reader, asleep until its next SIP, keep-alive or
+        # SIP timeout (IDLE_WAIT at most), stops at once (created by connect, closed by close)
+        self._wake: tuple[int, int] | None = None
         # the last _encode's request and result: a parked robot is sent the same (v, ω) = (0, 0) at
         # every pose (most of the lab's commands), whose encoding is then a tuple compare
         self._encoded: tuple[tuple, SentCommand] | None = None
@@ -141,6 +151,10 @@ class AmigoLink:
             raise LinkError(f"{self.port}: already connected")
         self._closing.clear()
         identity = self._establish(time.monotonic() + self.connect_timeout)
+        if self._wake is None:
+            self._wake = os.pipe()
+            for fd in self._wake:
+                os.set_blocking(fd, False)
         self._set_up(True, f"connected to {identity.name} ({identity.subclass}) at {identity.baud} baud")
         self._thread = threading.Thread(target=self._run, name=f"amigolink-{self.port}", daemon=True)
         self._thread.start()
@@ -184,8 +198,18 @@ class AmigoLink:
         """Clean disconnect: zero velocity, ENABLE 0, CLOSE, close the port. Idempotent."""
         self._closing.set()
         thread, self._thread = self._thread, None
+        wake = self._wake
+        if wake is not None:
+            try:
+                os.write(wake[1], b"x")
+            except OSError:   # full (woken already) or closed
+                pass
         if thread is not None and thread is not threading.current_thread():
             thread.join(timeout=self.connect_timeout + 2.0)
+        if wake is not None and (thread is None or not thread.is_alive()):
+            self._wake = None
+            for fd in wake:
+                os.close(fd)
         try:
             atexit.unregister(self.close)
         except Exception:
@@ -253,7 +277,10 @@ class AmigoLink:
             return replace(self._counters, bad_checksums=self._counters.bad_checksums + self._parser.bad_checksums,
                            garbage_bytes=self._counters.garbage_bytes + self._parser.garbage_bytes,
                            resyncs=self._counters.resyncs + self._parser.resyncs,
-                           bytes_out=self._counters.bytes_out + self._bytes_out)
+                           bytes_out=self._counters.bytes_out + self._bytes_out,
+                           bytes_in=self._counters.bytes_in + self._bytes_in,
+                           packets_in=self._counters.packets_in + self._packets_in,
+                           sips=self._counters.sips + self._sips)
 
     # ------------------------------------------------------------ encoding
 
@@ -367,18 +394,18 @@ class AmigoLink:
             except Exception:
                 pass
 
-    def _read_packets(self) -> list[bytes]:
-        """Read whatever arrives within READ_TIMEOUT s; return complete packet payloads.
+    def _read_packets(self, timeout: float = READ_TIMEOUT) -> list[bytes]:
+        """Read whatever arrives within `timeout` s; return complete packet payloads.
         SIPs and CONFIGpacs are processed here. Raises OSError/SerialException if the port died."""
         ser = self._ser
         if ser is None:
             raise OSError("port closed")
-        data = ser.read(max(1, ser.in_waiting))
+        data = self._read(ser, timeout)
         now = time.monotonic()
         with self._state_lock:
             payloads = self._parser.feed(data, now)
-            self._counters = replace(self._counters, bytes_in=self._counters.bytes_in + len(data),
-                                     packets_in=self._counters.packets_in + len(payloads))
+            self._bytes_in += len(data)
+            self._packets_in += len(payloads)
         for payload in payloads:
             if payload[0] in arcos.SIP_TYPES:
                 self._handle_sip(payload, now)
@@ -388,6 +415,34 @@ class AmigoLink:
                 except arcos.ArcosError as exc:
                     self._log(f"{self.port}: dropped a bad CONFIGpac: {exc}")
         return payloads
+
+    def _read(self, ser, timeout: float) -> bytes:
+        """The bytes that arrive within `timeout` s, every one there once the first is: one wake-up
+        per burst. pyserial's read(max(1, in_waiting)) took a SIP that arrived while it waited as
+        one byte, then the rest in a second call, each with its ioctl, select and timeout objects,
+        and its timeout was the connected link's only clock (a third wake-up per SIP at 10 Hz).
+        On the non-blocking descriptor pyserial opens: one select (the port, and close()'s wake)
+        and one os.read; the port gone reads as the error pyserial raises for it."""
+        if not self._nonblocking or self._wake is None:
+            return ser.read(max(1, ser.in_waiting))   # pyserial's READ_TIMEOUT
+        fd, wake = ser.fd, self._wake[0]
+        ready = select.select([fd, wake], [], [], max(0.0, timeout))[0]
+        if wake in ready:
+            try:
+                os.read(wake, 64)
+            except OSError:
+                pass
+        if fd not in ready:
+            return b""
+        try:
+            data = os.read(fd, 4096)
+        except BlockingIOError:    # readiness without bytes that a select may report: none yet
+            return b""
+        if not data:
+            # what pyserial raises here: a device that is readable and gives nothing is gone
+            raise OSError("device reports readiness to read but returned no data "
+                          "(device disconnected or multiple access on port?)")
+        return data
 
     def _handle_sip(self, payload: bytes, now: float) -> None:
         try:
@@ -399,7 +454,7 @@ class AmigoLink:
         self._state = status
         self._last_sip = now
         with self._state_lock:
-            self._counters = replace(self._counters, sips=self._counters.sips + 1)
+            self._sips += 1
         if self._on_state is not None and self._identity is not None:
             try:
                 self._on_state(status)
@@ -469,7 +524,7 @@ class AmigoLink:
         sent = 0
         closes_for_open_robot = 0
         furthest = -1                    # highest SYNC echo seen
-        bytes_before = self._counters.bytes_in
+        bytes_before = self.counters.bytes_in
         while time.monotonic() < deadline:
             if self._closing.is_set():
                 raise LinkError(f"{self.port}: closed while connecting")
@@ -602,8 +657,12 @@ class AmigoLink:
                 self._try_reconnect()
 
     def _service_link(self) -> None:
+        # asleep until bytes come, the keep-alive is due or the SIPs are late (_last_send only moves
+        # on, so a command sent meanwhile makes this wait no shorter than needed, never too long)
+        now = time.monotonic()
+        due = min(self._last_send + self._keepalive_now(), self._last_sip + self.sip_timeout) - now
         try:
-            self._read_packets()
+            self._read_packets(min(IDLE_WAIT, max(0.0, due) + 0.001))
         except Exception as exc:
             self._lose(f"port error: {exc}")
             return
