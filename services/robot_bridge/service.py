@@ -359,11 +359,14 @@ def run(args) -> int:
                                          ("teleop", teleop_key(lab.name, robot.id), TeleopCommand, bridge.on_teleop)):
                 # the e-stop on its own session: never queued behind a pose or target flood
                 bus = svc.safety_bus() if name == "estop" else svc.bus
-                # the own pose on Zenoh's receiving thread (direct): no Python thread of its own
-                # to wake and wait for a core per pose. A flood costs that thread the gate's few
-                # µs per sample (tests/test_time_trust.py); what could block it here is only a
-                # full serial buffer (pyserial's write_timeout), never the e-stop's own session
-                sub = bus.subscribe(key, model, cb, gate=gates[name], direct=name == "pose")
+                # the own pose and the target on Zenoh's receiving thread (direct): no Python
+                # thread of its own to wake and wait for a core per pose (15 Hz) and target (10 Hz).
+                # A flood costs that thread the gate's few µs per sample (tests/test_time_trust.py);
+                # what could block it here is only a full serial buffer (pyserial's write_timeout,
+                # the target waiting for the lock a command holds), never the e-stop's own session.
+                # (A callback's Python thread is no shelter: its channel of 256 makes Zenoh's
+                # thread wait as well once it is full)
+                sub = bus.subscribe(key, model, cb, gate=gates[name], direct=name in ("pose", "target"))
                 svc.add_counters(lambda s=sub, n=name: {f"{n}_{k}": v for k, v in s.counters().items()})
             if bridge.guard is not None:
                 # the other robots' poses, for the collision guard, gated per robot as our own
@@ -382,10 +385,14 @@ def run(args) -> int:
                 # the other bridges' commands: which neighbours are held (a parked robot makes way
                 # for one pinned against it, BridgeGuard.apply), gated per robot as the poses
                 cmd_gate = KeyedRateGate(0.1 / lab.tracker.fps, burst=64, keys=[cmd_key(lab.name, r.id) for r in lab.robots])
-                # remote_only: our own records, put on this session, would otherwise wake this
-                # subscriber's Python thread right after every command, only to be skipped
+                # remote_only: our own records, put on this session, would otherwise reach this
+                # subscriber right after every command, only to be skipped. Direct (on Zenoh's
+                # receiving thread): the hold clocks time each record at its receipt, as they
+                # must, without a Python thread woken for each of the two per frame (each woke
+                # and waited for a core in the window where the frame's other bridges compute)
                 cmd_sub = svc.bus.subscribe(all_robots_key(lab.name, "cmd"), WheelCommand, bridge.guard.on_command,
-                                            gate=cmd_gate, skip_keys=[cmd_key(lab.name, robot.id)], remote_only=True)
+                                            gate=cmd_gate, skip_keys=[cmd_key(lab.name, robot.id)], remote_only=True,
+                                            direct=True)
                 svc.add_counters(lambda: {f"neighbour_cmd_{k}": v for k, v in cmd_sub.counters().items()})
             svc.run_periodic(lab.bridge.period, lambda _k: bridge.tick())
         finally:
