@@ -894,3 +894,57 @@ def test_a_rogue_neighbour_pose_stamped_ahead_within_the_tolerance_does_not_hide
             assert nb.pose[0] == pytest.approx(r2_x(k)), (k, nb.pose)
             assert nb.inflation == pytest.approx(0.032 + travel(0.099, nb.speed), abs=1e-6)
     assert nb.speed == pytest.approx(0.1)   # measured over the true poses, not the rogue's
+
+
+def test_queued_neighbour_poses_are_taken_when_a_command_reads_one_and_after_every_other():
+    """With the bridge's drained subscriber (BridgeGuard.take_poses), a parked robot's command
+    reads no neighbour, so the poses queued meanwhile wait until it is written (settle); a
+    driving command takes them before it reads one, and is the command a guard given them
+    before it computes. Either way each is judged by the tracker offset of the command before,
+    and the offset of this one holds only from settle on."""
+    from common.files.lab import parse_lab
+    from common.wire.messages import RobotPose, Target
+    from services.robot_bridge.guard import BridgeGuard, tracker_offset
+    from services.robot_bridge.safety import BridgeController
+
+    lab = parse_lab({"region": {"vertices": EXPERIMENT_REGION_VERTICES},
+                     "robots": [{"id": "r1", "marker": 1}, {"id": "r2", "marker": 2}]})
+    ctl = BridgeController("r1", lab.region_polygon(), 0.032, lab.bridge)
+    lazy, eager = BridgeGuard(lab, "r1"), BridgeGuard(lab, "r1")
+    queue: list[tuple[RobotPose, int]] = []
+    taken = []
+
+    def take() -> int:
+        taken.append(len(queue))
+        for pose, receive in queue:
+            lazy.on_pose(pose, receive_ns=receive)
+        n, queue[:] = len(queue), []
+        return n
+
+    lazy.take_poses = take
+    start, frame = time.time_ns(), 50_000_000
+    for k in range(6):
+        capture = start + k * frame
+        receive = capture + 20_000_000
+        ctl.on_pose(RobotPose(stamp=capture, sent=capture + 10_000_000, seq=k, robot="r1", x=-0.4, y=-0.5,
+                              theta=0.0, uncertainty=0.032, marker=1), receive, receive / 1e9)
+        r2 = RobotPose(stamp=capture, sent=capture + 10_000_000, seq=k, robot="r2", x=-0.1, y=-0.5 + 0.01 * k,
+                       theta=math.pi, uncertainty=0.032, marker=2)
+        queue.append((r2, receive + 1_000_000))
+        eager.on_pose(r2, receive_ns=receive + 1_000_000)
+        parked = k % 2 == 0
+        tx, ty = (-0.4, -0.5) if parked else (0.4, -0.5)
+        ctl.on_target(Target(stamp=receive, seq=k, robot="r1", x=tx, y=ty, valid_until=receive + 900_000_000))
+        now = receive + 2_000_000
+        d = ctl.decide(now)
+        assert d.reason == ("arrived" if parked else "drive"), d
+        before = lazy.pose_offset
+        out = lazy.apply(d, ctl, now, None)
+        assert out == eager.apply(d, ctl, now, None)   # the same command as with every pose taken first
+        assert taken[-1:] == ([] if parked and k == 0 else [0] if parked else [1]), (k, taken)
+        if not parked:   # the driving command read r2's newest pose: the one queued for it
+            assert lazy.newest["r2"][0] == capture and not queue
+        assert lazy.pose_offset == before          # this command's offset only from settle on
+        lazy.settle()
+        assert not queue and lazy.newest["r2"] == eager.newest["r2"]
+        assert lazy.pose_offset == tracker_offset(ctl, now) == eager.pose_offset

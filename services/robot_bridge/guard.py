@@ -262,6 +262,14 @@ class BridgeGuard:
         # under the bridge's lock, read by on_pose on the thread that drains the neighbours'
         # poses: one int); None until the own pose is known: a pose's origin is then its receipt
         self.pose_offset: int | None = None
+        # the neighbours' poses queued in Zenoh (the bridge's drained subscriber; None: they come
+        # by on_pose alone). With it, a command takes them when it first reads a neighbour, and
+        # settle() takes the rest once it is written: a parked robot's command, which reads none
+        # (most of the lab's), no longer decodes a frame's other poses before its bytes go out.
+        # Either way each is judged by the offset of the command before (apply leaves it to
+        # settle), as when every one was taken before the command
+        self.take_poses: Callable[[], int] | None = None
+        self._next_offset: int | None = None
         decel = lab.bridge.decel or 0.5
         self.neighbour_decel = decel
         self.core = CollisionGuard(robot_id, own_body, lab.region_polygon(),
@@ -402,7 +410,12 @@ class BridgeGuard:
         when the commands stand (CollisionGuard.jammed)."""
         offset = tracker_offset(controller, now_ns)
         if offset is not None:
-            self.pose_offset = offset   # for the neighbours' poses that come before the next command
+            # for the neighbours' poses that come before the next command (with take_poses: those
+            # queued now are this command's or settle's first, by the offset they found)
+            if self.take_poses is None:
+                self.pose_offset = offset
+            else:
+                self._next_offset = offset
         out = self._apply(decision, controller, now_ns, velocity, offset)
         if abs(out.v) < HELD_V and abs(out.omega) < HELD_OMEGA:
             if self.own_still_since is None:
@@ -410,6 +423,15 @@ class BridgeGuard:
         else:
             self.own_still_since = None
         return out
+
+    def settle(self) -> None:
+        """After a command is written: the neighbours' poses queued meanwhile (take_poses), judged
+        by the offset before that command, then its offset for those that come after."""
+        if self.take_poses is not None:
+            self.take_poses()
+        offset, self._next_offset = self._next_offset, None
+        if offset is not None:
+            self.pose_offset = offset
 
     def _apply(self, decision: DriveDecision, controller: BridgeController, now_ns: int,
                velocity: tuple[float, float] | None, offset: int | None) -> DriveDecision:
@@ -436,6 +458,8 @@ class BridgeGuard:
             cap = min(cap, controller.decel * controller.stop_margin)
         if cap != self.core.limits.v_max:
             self.core.limits = replace(self.core.limits, v_max=cap)
+        if self.take_poses is not None:
+            self.take_poses()   # every neighbour pose that has arrived, before one is read
         neighbours = self.neighbours(now_ns, offset, (q, uncertainty, (target.x, target.y)))
         if neighbours is None:
             if decision.reason == "arrived":

@@ -79,7 +79,8 @@ class Bridge:
         # bodies: every driving command kept off the other robots and the wall
         self.guard = BridgeGuard(lab, robot_id) if lab.bridge.collision_guard else None
         # the neighbours' poses for the guard, queued in Zenoh and taken here (drained delivery,
-        # run()): before each own pose's command and at each tick; None: they come by callback
+        # run()): by the guard when a command reads them (BridgeGuard.take_poses), after each
+        # command (BridgeGuard.settle) and at each tick; None: they come by callback
         self.take_neighbours: Callable[[], int] | None = None
 
     def _log_new_rejections(self) -> None:
@@ -105,14 +106,13 @@ class Bridge:
     def on_pose(self, pose: RobotPose, key: str) -> None:
         received, cpu = time.perf_counter(), time.thread_time()
         receive_ns = now_ns()
-        if self.take_neighbours is not None:
-            # every neighbour pose that has arrived, for this command's guard (a frame's poses
-            # come together; a callback thread of their own raced this one for the GIL)
-            self.take_neighbours()
+        # the neighbours' poses queued meanwhile: taken by the guard if this command reads one,
+        # else after the command (BridgeGuard.settle, last), so a parked robot's bytes do not wait
+        # for a frame's other poses to be decoded
         with self.lock:
             kept = self.controller.on_pose(pose, receive_ns, time.monotonic())
         if kept:
-            self.act()  # the command first; the bookkeeping below is off the path to the robot
+            self._act()  # the command first; the bookkeeping below is off the path to the robot
             self.times.add("received_to_written", time.perf_counter() - received)
             self.times.add("received_to_written_cpu", time.thread_time() - cpu)  # the rest: waiting for a core
             # capture -> here, by this clock (the sender's offset estimated, common/trust/clock.py)
@@ -121,6 +121,8 @@ class Bridge:
             self.counters["poses"] += 1
         else:
             self._log_new_rejections()
+        if self.guard is not None:
+            self.guard.settle()
 
     def on_target(self, target: Target, key: str) -> None:
         with self.lock:
@@ -174,7 +176,14 @@ class Bridge:
 
     # -- output ------------------------------------------------------------------
     def act(self) -> None:
-        """Decide and send one command now."""
+        """Decide and send one command now; then the neighbours' poses its guard did not take."""
+        try:
+            self._act()
+        finally:
+            if self.guard is not None:
+                self.guard.settle()
+
+    def _act(self) -> None:
         if self.link.link_up and self.link_status == "lost":
             self._note_reconnect()
         st = self.link.state
@@ -380,7 +389,7 @@ def run(args) -> int:
                 sub = svc.bus.subscribe(all_robots_key(lab.name, "pose"), RobotPose, bridge.guard.on_pose,
                                         gate=neighbour_gate, channel=NEIGHBOUR_CHANNEL,
                                         skip_keys=[pose_key(lab.name, robot.id)])  # ours: on_pose has it
-                bridge.take_neighbours = sub.drain
+                bridge.take_neighbours = bridge.guard.take_poses = sub.drain
                 svc.add_counters(lambda: {f"neighbour_pose_{k}": v for k, v in sub.counters().items()})
                 # the other bridges' commands: which neighbours are held (a parked robot makes way
                 # for one pinned against it, BridgeGuard.apply), gated per robot as the poses
