@@ -13,7 +13,7 @@ from __future__ import annotations
 from collections.abc import Collection
 from dataclasses import dataclass
 
-from common.trust.clock import RateGate, StampChannel
+from common.trust.clock import RateGate, StampChannel, origin_ns
 from common.wire.messages import RobotPose
 from common.coverage.planning import POSE_OUTSIDE_TOLERANCE
 
@@ -61,9 +61,11 @@ class PoseIntake:
         if gate is not None and not gate.admit(mono_s):
             return "rate"
         held = self.held.get(pose.robot)
-        if held is not None and (channel.origin(pose.stamp, receive_ns, receive_ns)
-                                 < channel.origin(held.pose.stamp, held.receive_ns, receive_ns)):
-            return "old"
+        if held is not None:
+            # both origins by the one estimate at receive_ns (StampChannel.origin asks it each time)
+            offset = channel.estimate(receive_ns).offset
+            if origin_ns(pose.stamp, receive_ns, offset) < origin_ns(held.pose.stamp, held.receive_ns, offset):
+                return "old"
         self.held[pose.robot] = HeldPose(pose, receive_ns)
         return None
 

@@ -95,11 +95,17 @@ class OffsetEstimator:
         delta = receive_ns - stamp
         idx = receive_ns // self.bucket_ns
         b = self._b
-        self._memo = None
+        memo, self._memo = self._memo, None
         if b and b[-1][0] == idx:
             last = b[-1]
             if delta < last[1]:
                 last[1] = delta
+            elif memo is not None and memo[0] == idx:
+                # no minimum moved and the same sub-windows are alive: the estimate is the memo's
+                # with one sample more (what estimate(idx) would compute; most samples of a stream
+                # are no new minimum, and the receiver asks for the estimate right after)
+                est = memo[1]
+                self._memo = (idx, OffsetEstimate(est.offset, est.spread, est.samples + 1))
             last[2] += 1
         elif not b or idx > b[-1][0]:
             b.append([idx, delta, 1])

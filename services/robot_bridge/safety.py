@@ -199,11 +199,15 @@ class BridgeController:
             return stop("estop")
         if pose is None:
             return stop("no_pose")
-        origin = self.poses.origin(self.robot_id, now_ns)
+        # the pose's origin and the clock rule from one estimate at now_ns (poses.origin and
+        # pose_offset each ask it)
+        held = self.poses.held[self.robot_id]
+        est = self.poses.channels[self.robot_id].estimate(now_ns)
+        origin = origin_ns(held.pose.stamp, held.receive_ns, est.offset)
         # the age by this clock can be short of the true one by the fastest delivery: leave it
         if age_s(now_ns, origin) > self.settings.pose_timeout - self.settings.latency_floor:
             return stop("stale_pose")
-        if not self.pose_offset(now_ns).bounded(self.settings.clock_bound, 1):
+        if not est.bounded(self.settings.clock_bound, 1):
             return stop("clock_offset")
         if target is None:
             return stop("no_target")
