@@ -273,14 +273,15 @@ class AmigoLink:
     @property
     def counters(self) -> LinkCounters:
         """Snapshot of traffic and health counters (bad checksums include every parser's)."""
+        # every field by name (the bridge reads this at each 10 Hz state; dataclasses.replace
+        # walks the fields generically and cost several times as much)
         with self._state_lock:
-            return replace(self._counters, bad_checksums=self._counters.bad_checksums + self._parser.bad_checksums,
-                           garbage_bytes=self._counters.garbage_bytes + self._parser.garbage_bytes,
-                           resyncs=self._counters.resyncs + self._parser.resyncs,
-                           bytes_out=self._counters.bytes_out + self._bytes_out,
-                           bytes_in=self._counters.bytes_in + self._bytes_in,
-                           packets_in=self._counters.packets_in + self._packets_in,
-                           sips=self._counters.sips + self._sips)
+            c, p = self._counters, self._parser
+            return LinkCounters(bytes_in=c.bytes_in + self._bytes_in, bytes_out=c.bytes_out + self._bytes_out,
+                                packets_in=c.packets_in + self._packets_in, sips=c.sips + self._sips,
+                                bad_checksums=c.bad_checksums + p.bad_checksums,
+                                garbage_bytes=c.garbage_bytes + p.garbage_bytes, resyncs=c.resyncs + p.resyncs,
+                                link_losses=c.link_losses, reconnects=c.reconnects)
 
     # ------------------------------------------------------------ encoding
 
