@@ -139,6 +139,15 @@ class Bridge:
         else:
             self._log_new_rejections()
 
+    def on_neighbour_command(self, cmd: WheelCommand, key: str) -> None:
+        """A neighbour's cmd record (on Zenoh's receiving thread): timed at its receipt by the
+        guard's hold clocks, then the neighbours' poses queued by now, the pose that record was
+        computed from among them: taken on this thread, warm and awake, instead of by the next
+        tick's (asleep until then) or the next own pose's, and nearer their arrival."""
+        self.guard.on_command(cmd, key)
+        if self.take_neighbours is not None:
+            self.take_neighbours()
+
     def on_teleop(self, cmd: TeleopCommand, key: str) -> None:
         self.health.on_teleop(cmd, time.monotonic(), now_ns())
 
@@ -399,7 +408,7 @@ def run(args) -> int:
                 # receiving thread): the hold clocks time each record at its receipt, as they
                 # must, without a Python thread woken for each of the two per frame (each woke
                 # and waited for a core in the window where the frame's other bridges compute)
-                cmd_sub = svc.bus.subscribe(all_robots_key(lab.name, "cmd"), WheelCommand, bridge.guard.on_command,
+                cmd_sub = svc.bus.subscribe(all_robots_key(lab.name, "cmd"), WheelCommand, bridge.on_neighbour_command,
                                             gate=cmd_gate, skip_keys=[cmd_key(lab.name, robot.id)], remote_only=True,
                                             direct=True)
                 svc.add_counters(lambda: {f"neighbour_cmd_{k}": v for k, v in cmd_sub.counters().items()})
