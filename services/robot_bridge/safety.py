@@ -126,11 +126,11 @@ class BridgeController:
         if why is not None:
             self.rejected[f"target_{why}"] += 1
             return False
-        ch = self.target_channel
-        if self.target is not None and (ch.origin(target.stamp, receive, receive)
-                                        < ch.origin(self.target.stamp, self.target_received, receive)):
-            self.rejected["target_old"] += 1
-            return False
+        if self.target is not None:
+            offset = self.target_channel.estimate(receive).offset   # one estimate for both origins
+            if origin_ns(target.stamp, receive, offset) < origin_ns(self.target.stamp, self.target_received, offset):
+                self.rejected["target_old"] += 1
+                return False
         self.target, self.target_received = target, receive
         return True
 
