@@ -466,3 +466,28 @@ def test_the_target_area_test_from_the_signed_distance_answers_as_shapely_does(c
     want = [bool(ctl.target_area.covers(shapely.Point(x, y))) for x, y in points]
     assert got == want
     assert 0 < sum(got) < len(got)
+
+
+@pytest.mark.parametrize("bridge_section, warn", [({}, 11.0), ({"battery_stop": 100.0}, 100.5)])
+def test_the_tick_publishes_the_state_with_its_health_fields_as_one_model(bridge_section, warn):
+    """The state is built once with its health fields, the values as when they were copied in
+    after it; a threshold the model refuses (battery_stop 100 V puts warn at 100.5) is published
+    as it always was, unvalidated, not lost to a failed tick."""
+    import logging
+    import time
+
+    from common.files.lab import parse_lab
+    from services.robot_bridge.link import AmigoLink
+    from services.robot_bridge.service import Bridge
+
+    lab = parse_lab({"region": {"vertices": CHAPTER_REGION_VERTICES}, "bridge": bridge_section,
+                     "robots": [{"id": "r1", "marker": 10}]})
+    published = []
+    bridge = Bridge(lab, "r1", link=AmigoLink("/dev/null"), publish_cmd=None, publish_state=published.append,
+                    log=logging.getLogger("test"))
+    bridge.last_act = time.monotonic() + 60   # no command due: the tick publishes the state only
+    bridge.tick()
+    (state,) = published
+    assert state.battery_warn == warn and state.health == "unknown" and state.link == "connecting"
+    before = bridge.state_message().model_copy(update=bridge.health.health_fields())
+    assert state.model_dump(exclude={"stamp"}) == before.model_dump(exclude={"stamp"})

@@ -18,6 +18,8 @@ import time
 from collections.abc import Callable
 from dataclasses import replace
 
+from pydantic import ValidationError
+
 from common.files.lab import LabConfig, stop_margin
 from common.trust.clock import ByteBudget, EStopGate, KeyedRateGate, RateGate, link_bytes_per_s
 from common.wire.keys import all_robots_key, cmd_key, estop_key, pose_key, state_key, target_key, teleop_key
@@ -284,7 +286,14 @@ class Bridge:
             self.take_neighbours()  # no own pose for a while: the neighbours' still must not wait
         if time.monotonic() - self.last_act >= self.lab.bridge.period * 0.9:
             self.act()
-        self.publish_state(self.state_message().model_copy(update=self.health.health_fields()))
+        health = self.health.health_fields()
+        try:
+            state = self.state_message(health)   # one model, not built and then copied with these
+        except ValidationError:
+            # what the model refuses of them (battery_stop 100 V in the lab file puts warn at 100.5)
+            # is published as it always was, unvalidated: receivers count it as a schema error
+            state = self.state_message().model_copy(update=health)
+        self.publish_state(state)
 
     def clock_counters(self) -> dict[str, int]:
         """The pose and target senders' clock offsets as seen here (µs; common/trust/clock.py)."""
@@ -297,7 +306,8 @@ class Bridge:
                 out[f"clock_spread_{name}_us"] = (est.spread or 0) // 1000
         return out
 
-    def state_message(self) -> RobotState:
+    def state_message(self, health: dict | None = None) -> RobotState:
+        """The robot's state now; `health`: RobotState's health fields (RobotGuard.health_fields)."""
         st = self.link.state
         c = self.link.counters
         link = "up" if self.link.link_up else ("connecting" if self.link_status == "connecting" else "lost")
@@ -305,7 +315,7 @@ class Bridge:
             verdicts = list(self.controller.verdicts.values())
         common = dict(stamp=now_ns(), robot=self.robot.id, link=link, sip_count=c.sips, bad_packets=c.bad_checksums,
                       reconnects=c.reconnects, commands_sent=self.counters["commands"],
-                      estops=verdicts)
+                      estops=verdicts, **(health or {}))
         if st is None:
             return RobotState(**common)
         sonar = [max(0.0, st.sonar[k]) for k in sorted(st.sonar)][:32]
