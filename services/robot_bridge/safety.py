@@ -126,11 +126,11 @@ class BridgeController:
         if why is not None:
             self.rejected[f"target_{why}"] += 1
             return False
-        ch = self.target_channel
-        if self.target is not None and (ch.origin(target.stamp, receive, receive)
-                                        < ch.origin(self.target.stamp, self.target_received, receive)):
-            self.rejected["target_old"] += 1
-            return False
+        if self.target is not None:
+            offset = self.target_channel.estimate(receive).offset   # one estimate for both origins
+            if origin_ns(target.stamp, receive, offset) < origin_ns(self.target.stamp, self.target_received, offset):
+                self.rejected["target_old"] += 1
+                return False
         self.target, self.target_received = target, receive
         return True
 
@@ -199,11 +199,15 @@ class BridgeController:
             return stop("estop")
         if pose is None:
             return stop("no_pose")
-        origin = self.poses.origin(self.robot_id, now_ns)
+        # the pose's origin and the clock rule from one estimate at now_ns (poses.origin and
+        # pose_offset each ask it)
+        held = self.poses.held[self.robot_id]
+        est = self.poses.channels[self.robot_id].estimate(now_ns)
+        origin = origin_ns(held.pose.stamp, held.receive_ns, est.offset)
         # the age by this clock can be short of the true one by the fastest delivery: leave it
         if age_s(now_ns, origin) > self.settings.pose_timeout - self.settings.latency_floor:
             return stop("stale_pose")
-        if not self.pose_offset(now_ns).bounded(self.settings.clock_bound, 1):
+        if not est.bounded(self.settings.clock_bound, 1):
             return stop("clock_offset")
         if target is None:
             return stop("no_target")

@@ -18,6 +18,8 @@ import time
 from collections.abc import Callable
 from dataclasses import replace
 
+from pydantic import ValidationError
+
 from common.files.lab import LabConfig, stop_margin
 from common.trust.clock import ByteBudget, EStopGate, KeyedRateGate, RateGate, link_bytes_per_s
 from common.wire.keys import all_robots_key, cmd_key, estop_key, pose_key, state_key, target_key, teleop_key
@@ -79,7 +81,8 @@ class Bridge:
         # bodies: every driving command kept off the other robots and the wall
         self.guard = BridgeGuard(lab, robot_id) if lab.bridge.collision_guard else None
         # the neighbours' poses for the guard, queued in Zenoh and taken here (drained delivery,
-        # run()): before each own pose's command and at each tick; None: they come by callback
+        # run()): by the guard when a command reads them (BridgeGuard.take_poses), after each
+        # command (BridgeGuard.settle) and at each tick; None: they come by callback
         self.take_neighbours: Callable[[], int] | None = None
 
     def _log_new_rejections(self) -> None:
@@ -105,14 +108,13 @@ class Bridge:
     def on_pose(self, pose: RobotPose, key: str) -> None:
         received, cpu = time.perf_counter(), time.thread_time()
         receive_ns = now_ns()
-        if self.take_neighbours is not None:
-            # every neighbour pose that has arrived, for this command's guard (a frame's poses
-            # come together; a callback thread of their own raced this one for the GIL)
-            self.take_neighbours()
+        # the neighbours' poses queued meanwhile: taken by the guard if this command reads one,
+        # else after the command (BridgeGuard.settle, last), so a parked robot's bytes do not wait
+        # for a frame's other poses to be decoded
         with self.lock:
             kept = self.controller.on_pose(pose, receive_ns, time.monotonic())
         if kept:
-            self.act()  # the command first; the bookkeeping below is off the path to the robot
+            self._act()  # the command first; the bookkeeping below is off the path to the robot
             self.times.add("received_to_written", time.perf_counter() - received)
             self.times.add("received_to_written_cpu", time.thread_time() - cpu)  # the rest: waiting for a core
             # capture -> here, by this clock (the sender's offset estimated, common/trust/clock.py)
@@ -121,6 +123,8 @@ class Bridge:
             self.counters["poses"] += 1
         else:
             self._log_new_rejections()
+        if self.guard is not None:
+            self.guard.settle()
 
     def on_target(self, target: Target, key: str) -> None:
         with self.lock:
@@ -136,6 +140,15 @@ class Bridge:
             self.act()
         else:
             self._log_new_rejections()
+
+    def on_neighbour_command(self, cmd: WheelCommand, key: str) -> None:
+        """A neighbour's cmd record (on Zenoh's receiving thread): timed at its receipt by the
+        guard's hold clocks, then the neighbours' poses queued by now, the pose that record was
+        computed from among them: taken on this thread, warm and awake, instead of by the next
+        tick's (asleep until then) or the next own pose's, and nearer their arrival."""
+        self.guard.on_command(cmd, key)
+        if self.take_neighbours is not None:
+            self.take_neighbours()
 
     def on_teleop(self, cmd: TeleopCommand, key: str) -> None:
         self.health.on_teleop(cmd, time.monotonic(), now_ns())
@@ -174,7 +187,14 @@ class Bridge:
 
     # -- output ------------------------------------------------------------------
     def act(self) -> None:
-        """Decide and send one command now."""
+        """Decide and send one command now; then the neighbours' poses its guard did not take."""
+        try:
+            self._act()
+        finally:
+            if self.guard is not None:
+                self.guard.settle()
+
+    def _act(self) -> None:
         if self.link.link_up and self.link_status == "lost":
             self._note_reconnect()
         st = self.link.state
@@ -266,7 +286,14 @@ class Bridge:
             self.take_neighbours()  # no own pose for a while: the neighbours' still must not wait
         if time.monotonic() - self.last_act >= self.lab.bridge.period * 0.9:
             self.act()
-        self.publish_state(self.state_message().model_copy(update=self.health.health_fields()))
+        health = self.health.health_fields()
+        try:
+            state = self.state_message(health)   # one model, not built and then copied with these
+        except ValidationError:
+            # what the model refuses of them (battery_stop 100 V in the lab file puts warn at 100.5)
+            # is published as it always was, unvalidated: receivers count it as a schema error
+            state = self.state_message().model_copy(update=health)
+        self.publish_state(state)
 
     def clock_counters(self) -> dict[str, int]:
         """The pose and target senders' clock offsets as seen here (µs; common/trust/clock.py)."""
@@ -279,7 +306,8 @@ class Bridge:
                 out[f"clock_spread_{name}_us"] = (est.spread or 0) // 1000
         return out
 
-    def state_message(self) -> RobotState:
+    def state_message(self, health: dict | None = None) -> RobotState:
+        """The robot's state now; `health`: RobotState's health fields (RobotGuard.health_fields)."""
         st = self.link.state
         c = self.link.counters
         link = "up" if self.link.link_up else ("connecting" if self.link_status == "connecting" else "lost")
@@ -287,7 +315,7 @@ class Bridge:
             verdicts = list(self.controller.verdicts.values())
         common = dict(stamp=now_ns(), robot=self.robot.id, link=link, sip_count=c.sips, bad_packets=c.bad_checksums,
                       reconnects=c.reconnects, commands_sent=self.counters["commands"],
-                      estops=verdicts)
+                      estops=verdicts, **(health or {}))
         if st is None:
             return RobotState(**common)
         sonar = [max(0.0, st.sonar[k]) for k in sorted(st.sonar)][:32]
@@ -359,11 +387,14 @@ def run(args) -> int:
                                          ("teleop", teleop_key(lab.name, robot.id), TeleopCommand, bridge.on_teleop)):
                 # the e-stop on its own session: never queued behind a pose or target flood
                 bus = svc.safety_bus() if name == "estop" else svc.bus
-                # the own pose on Zenoh's receiving thread (direct): no Python thread of its own
-                # to wake and wait for a core per pose. A flood costs that thread the gate's few
-                # µs per sample (tests/test_time_trust.py); what could block it here is only a
-                # full serial buffer (pyserial's write_timeout), never the e-stop's own session
-                sub = bus.subscribe(key, model, cb, gate=gates[name], direct=name == "pose")
+                # the own pose and the target on Zenoh's receiving thread (direct): no Python
+                # thread of its own to wake and wait for a core per pose (15 Hz) and target (10 Hz).
+                # A flood costs that thread the gate's few µs per sample (tests/test_time_trust.py);
+                # what could block it here is only a full serial buffer (pyserial's write_timeout,
+                # the target waiting for the lock a command holds), never the e-stop's own session.
+                # (A callback's Python thread is no shelter: its channel of 256 makes Zenoh's
+                # thread wait as well once it is full)
+                sub = bus.subscribe(key, model, cb, gate=gates[name], direct=name in ("pose", "target"))
                 svc.add_counters(lambda s=sub, n=name: {f"{n}_{k}": v for k, v in s.counters().items()})
             if bridge.guard is not None:
                 # the other robots' poses, for the collision guard, gated per robot as our own
@@ -377,15 +408,19 @@ def run(args) -> int:
                 sub = svc.bus.subscribe(all_robots_key(lab.name, "pose"), RobotPose, bridge.guard.on_pose,
                                         gate=neighbour_gate, channel=NEIGHBOUR_CHANNEL,
                                         skip_keys=[pose_key(lab.name, robot.id)])  # ours: on_pose has it
-                bridge.take_neighbours = sub.drain
+                bridge.take_neighbours = bridge.guard.take_poses = sub.drain
                 svc.add_counters(lambda: {f"neighbour_pose_{k}": v for k, v in sub.counters().items()})
                 # the other bridges' commands: which neighbours are held (a parked robot makes way
                 # for one pinned against it, BridgeGuard.apply), gated per robot as the poses
                 cmd_gate = KeyedRateGate(0.1 / lab.tracker.fps, burst=64, keys=[cmd_key(lab.name, r.id) for r in lab.robots])
-                # remote_only: our own records, put on this session, would otherwise wake this
-                # subscriber's Python thread right after every command, only to be skipped
-                cmd_sub = svc.bus.subscribe(all_robots_key(lab.name, "cmd"), WheelCommand, bridge.guard.on_command,
-                                            gate=cmd_gate, skip_keys=[cmd_key(lab.name, robot.id)], remote_only=True)
+                # remote_only: our own records, put on this session, would otherwise reach this
+                # subscriber right after every command, only to be skipped. Direct (on Zenoh's
+                # receiving thread): the hold clocks time each record at its receipt, as they
+                # must, without a Python thread woken for each of the two per frame (each woke
+                # and waited for a core in the window where the frame's other bridges compute)
+                cmd_sub = svc.bus.subscribe(all_robots_key(lab.name, "cmd"), WheelCommand, bridge.on_neighbour_command,
+                                            gate=cmd_gate, skip_keys=[cmd_key(lab.name, robot.id)], remote_only=True,
+                                            direct=True)
                 svc.add_counters(lambda: {f"neighbour_cmd_{k}": v for k, v in cmd_sub.counters().items()})
             svc.run_periodic(lab.bridge.period, lambda _k: bridge.tick())
         finally:
