@@ -48,6 +48,42 @@ def _init_zenoh_log() -> None:
         _zenoh_log_initialised = True
 
 
+# Zenoh's runtime threads in a router process ($ZENOH_RUNTIME, RON; Zenoh reads it once, when
+# the process opens its first session; one set in the environment by an operator wins). Zenoh's
+# default is six (rx-0, rx-1, tx, app, acc, net) and in the loopback lab the router woke ~47 times
+# per camera frame on acc (the reactor of the sockets it accepted), rx-0, rx-1 and tx. Here rx is
+# one worker and acc, app and net are handed over to it, so a socket's readiness wakes the thread
+# that reads it. tx keeps its own thread: the routing that runs on rx pushes each message into the
+# outgoing link's transmission pipeline and, when the pipeline has no free batch (a 1 MiB message
+# is 17 batches of 64 KiB, the queue holds 2), waits on that thread (a blocking wait, not an
+# await) until the tx task has written one out; with tx handed over to rx that wait cannot end
+# (on two rx workers neither: the tx task it wakes goes to the waiting worker's LIFO slot, which
+# tokio never lets another worker steal), and after `wait_before_close` (5 s) Zenoh closes the
+# link of a CongestionControl.BLOCK message (io/zenoh-transport: pipeline.rs
+# push_network_message, unicast/universal/tx.rs handle_push_result). Every other
+# process keeps Zenoh's default (a bridge's e-stop session must not share workers with its data
+# session). docs/benchmarks.md, "Tenth round".
+ROUTER_RUNTIME = "(rx: (worker_threads: 1), app: (handover: rx), acc: (handover: rx), net: (handover: rx))"
+_runtime_chosen = False  # this process's first session has been opened (Zenoh has read its runtime)
+
+
+def _open_with_runtime(conf: zenoh.Config, runtime: str | None) -> zenoh.Session:
+    """zenoh.open(conf), with ZENOH_RUNTIME=`runtime` in the environment while the process's first
+    session opens (later opens cannot change it) and taken out again, so that a process this one
+    starts picks its own; an operator's ZENOH_RUNTIME is left as it is and wins."""
+    global _runtime_chosen
+    if _runtime_chosen or runtime is None or "ZENOH_RUNTIME" in os.environ:
+        session = zenoh.open(conf)
+    else:
+        os.environ["ZENOH_RUNTIME"] = runtime
+        try:
+            session = zenoh.open(conf)
+        finally:
+            os.environ.pop("ZENOH_RUNTIME", None)
+    _runtime_chosen = True
+    return session
+
+
 _CONFIG_PATH_KEYS = (
     "transport/auth/usrpwd/dictionary_file",
     "transport/link/tls/root_ca_certificate",
@@ -641,14 +677,20 @@ class Bus:
 
 
 def open_session(conf: zenoh.Config, *, retry_for: float = 5.0, what: str = "") -> zenoh.Session:
-    """zenoh.open with retries for `retry_for` s (a client fails at once while its router is down)."""
+    """zenoh.open with retries for `retry_for` s (a client fails at once while its router is down);
+    a router's first session chooses its process's runtime threads (ROUTER_RUNTIME)."""
+    try:
+        mode = json.loads(conf.get_json("mode"))
+    except Exception:
+        mode = "peer"  # Zenoh's default
+    runtime = ROUTER_RUNTIME if mode == "router" else None
     _init_zenoh_log()
     deadline = time.monotonic() + retry_for
     attempt = 0
     while True:
         attempt += 1
         try:
-            return zenoh.open(conf)
+            return _open_with_runtime(conf, runtime)
         except Exception as exc:
             if time.monotonic() >= deadline:
                 raise BusError(f"cannot open the Zenoh session{what}: {_zenoh_reason(exc)}") from None

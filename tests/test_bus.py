@@ -4,7 +4,9 @@ the status queryable, the service base's signals and its periodic loop."""
 from __future__ import annotations
 
 import json
+import os
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -12,7 +14,7 @@ import time
 import pytest
 import zenoh
 
-from bus_helpers import Proc, free_port, start_router, wait_until, write_lab
+from bus_helpers import REPO, Proc, free_port, start_router, wait_until, write_lab
 from common.bus import BusError, TypedSubscriber, endpoints, open_bus, zenoh_config
 from common.wire.keys import (alive_all, alive_key, all_robots_key, estop_key, pose_key, state_key, status_key,
                               target_key)
@@ -309,6 +311,66 @@ def test_a_direct_subscriber_runs_on_zenohs_receiving_thread(two_buses):
     assert wait_until(lambda: direct.counters().get("dropped_not_json") == 1)
     assert threads["direct"] and all(name.startswith("rx-") for name in threads["direct"]), threads
     assert threads["default"] and not any(name.startswith("rx-") for name in threads["default"]), threads
+
+
+RUNTIME_PROBE = """
+import os, sys, time
+from common.bus import open_bus
+from common.files.lab import load_lab
+lab = load_lab(sys.argv[1])
+def threads():
+    return " ".join(open(f"/proc/self/task/{t}/comm").read().strip() for t in os.listdir("/proc/self/task"))
+with open_bus(lab, mode=sys.argv[2]) as first:
+    print(threads())
+    # a client of this same process on the router: its link starts the router's tx task
+    peer = open_bus(lab, mode="client") if sys.argv[2] == "router" else None
+    time.sleep(0.3)
+    print(threads())
+    print(os.environ.get("ZENOH_RUNTIME", "-"))
+    if peer is not None:
+        peer.close()
+"""
+
+
+def runtime_probe(lab_file, mode: str, env: dict[str, str]) -> tuple[list[str], list[str], str]:
+    """(Zenoh's threads by name once the process's first session, a `mode` bus, is open; the same
+    once a client of it has connected; ZENOH_RUNTIME after the opens)."""
+    out = subprocess.run([sys.executable, "-c", RUNTIME_PROBE, str(lab_file), mode], cwd=REPO, env=env,
+                         capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0, out.stderr
+    opened, connected, runtime = out.stdout.splitlines()
+    return ([t for t in sorted(names.split()) if t.split("-")[0] in ("rx", "tx", "app", "acc", "net")]
+            for names in (opened, connected)), runtime
+
+
+def kinds(threads: list[str]) -> set[str]:
+    return {t.split("-")[0] for t in threads}
+
+
+def test_a_routers_runtimes_are_rx_on_one_worker_and_tx_its_own_thread(tmp_path):
+    """A router's first session hands acc, app and net over to rx, which runs on one worker, and
+    keeps tx on a thread of its own (common/bus.py ROUTER_RUNTIME: the routing waits on rx for
+    batches only tx frees); a client keeps Zenoh's default threads. ZENOH_RUNTIME is not left in
+    the environment of what the process starts, and an operator's own wins."""
+    path = write_lab(tmp_path, "runtimes", free_port())
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    (opened, connected), runtime = runtime_probe(path, "router", env)
+    assert opened == ["rx-0"], opened  # one worker, Zenoh's other runtimes on it; tx starts with a link
+    # (more rx-<n> are the worker's stand-ins while it blocks in place: Zenoh's net tasks do)
+    assert kinds(connected) == {"rx", "tx"} and connected.count("tx-0") == 1, connected
+    assert runtime == "-"
+    router = start_router(path)
+    try:
+        (opened, connected), runtime = runtime_probe(path, "client", env)  # Zenoh's default
+    finally:
+        router.terminate()
+    assert kinds(connected) >= {"rx", "tx", "app", "net"}, connected
+    assert runtime == "-"
+    operator = "(rx: (worker_threads: 3))"
+    (opened, connected), runtime = runtime_probe(path, "router", {**env, "ZENOH_RUNTIME": operator})
+    assert {"acc-0", "app-0", "net-0"} <= set(opened), opened  # not handed over
+    assert {"rx-0", "rx-1", "rx-2", "tx-0"} <= set(connected), connected  # rx starts with a link
+    assert runtime == operator
 
 
 def test_estop_one_off_put_arrives(two_buses):

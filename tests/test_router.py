@@ -3,14 +3,16 @@ its status, stops cleanly on SIGTERM and refuses bad input."""
 from __future__ import annotations
 
 import sys
+import time
 
 import pytest
+import zenoh
 
 from bus_helpers import Proc, free_port, start_router, wait_until, write_lab
 from common.bus import open_bus
-from common.wire.keys import alive_all, alive_key, pose_key, status_key
+from common.wire.keys import alive_all, alive_key, pose_key, status_key, target_key
 from common.files.lab import load_lab
-from common.wire.messages import RobotPose, now_ns
+from common.wire.messages import MAX_PAYLOAD_BYTES, RobotPose, ServiceStatus, now_ns
 from services.cli import build_parser
 from tests.cli_helpers import covfleet_in_process  # refusals and console commands: no interpreter start-up each
 
@@ -55,6 +57,47 @@ def test_router_routes_between_processes_and_stops_on_sigterm(tmp_path):
     finally:
         rc = router.terminate()
     assert rc == 0
+
+
+def test_a_1_mib_message_through_the_router_holds_up_no_query(tmp_path):
+    """A message of 1 MiB (17 of Zenoh's 64 KiB batches; a link's queue holds 2), sent with
+    CongestionControl.BLOCK as tests/test_bad_input.py sends its garbage, through the router to a
+    subscriber, then a status query through the router: answered within its 2 s, and the message
+    arrived whole, twice. With the router's tx runtime handed over to its one rx worker
+    (common/bus.py ROUTER_RUNTIME) the routing waited on that worker for a batch only tx could
+    free: 5 s (Zenoh's wait_before_close) per message, the query's reply Timeout, then Zenoh
+    closed the subscriber's link."""
+    lab_file = write_lab(tmp_path, "large", free_port())
+    lab = load_lab(lab_file)
+    router = start_router(lab_file)
+    try:
+        with open_bus(lab) as sub_bus, open_bus(lab) as pub_bus:  # two clients, met only through the router
+            key = target_key(lab.name, "r1")
+            sizes: list[int] = []
+            sub_bus.subscribe_raw(key, lambda sample: sizes.append(len(sample.payload.to_bytes())))
+            status = ServiceStatus(stamp=now_ns(), service="probe", instance="main", version="0",
+                                   started=now_ns(), lab=lab.name)
+            sub_bus.declare_status(status_key(lab.name, "probe", "main"), lambda: status)
+            deadline = time.monotonic() + 5
+            while not sizes and time.monotonic() < deadline:  # until the route is up
+                pub_bus.session.put(key, b"{}", congestion_control=zenoh.CongestionControl.BLOCK)
+                time.sleep(0.05)
+            assert sizes, "no route through the router"
+            large = b" " * (MAX_PAYLOAD_BYTES + 128)
+            for _ in range(2):
+                pub_bus.session.put(key, large, congestion_control=zenoh.CongestionControl.BLOCK)
+            t0 = time.monotonic()
+            replies = pub_bus.query_status(status_key(lab.name, "probe", "main"), timeout=2.0)
+            asked = time.monotonic() - t0
+            assert [r.service for r in replies] == ["probe"], f"no status reply in {asked:.2f} s after 1 MiB"
+            assert wait_until(lambda: sizes.count(len(large)) == 2), sizes
+            (own,) = pub_bus.query_status(status_key(lab.name, "router", "main"))
+            assert own.pid == router.popen.pid
+    finally:
+        rc = router.terminate()
+    assert rc == 0
+    logged = "".join(router.stdout + router.stderr)
+    assert "Unable to push" not in logged and "Closing transport" not in logged, logged[-2000:]
 
 
 def test_sessions_of_two_routers_do_not_meet(tmp_path):
