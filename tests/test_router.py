@@ -2,6 +2,7 @@
 its status, stops cleanly on SIGTERM and refuses bad input."""
 from __future__ import annotations
 
+import signal
 import sys
 import time
 
@@ -94,6 +95,65 @@ def test_a_1_mib_message_through_the_router_holds_up_no_query(tmp_path):
             (own,) = pub_bus.query_status(status_key(lab.name, "router", "main"))
             assert own.pid == router.popen.pid
     finally:
+        rc = router.terminate()
+    assert rc == 0
+    logged = "".join(router.stdout + router.stderr)
+    assert "Unable to push" not in logged and "Closing transport" not in logged, logged[-2000:]
+
+
+SLOW_SUBSCRIBER = """
+import sys, time
+from common.bus import open_bus
+from common.files.lab import load_lab
+lab = load_lab(sys.argv[1])
+with open_bus(lab) as bus:
+    got = []
+    bus.subscribe_raw(sys.argv[2], lambda sample: got.append(len(sample.payload.to_bytes())))
+    print("ready", flush=True)
+    while not got or got[-1] != 7:  # the BLOCK message's length
+        time.sleep(0.01)
+print("got the block message", flush=True)
+"""
+
+
+def test_a_block_message_to_a_paused_subscriber_holds_the_router_only_while_it_pauses(tmp_path):
+    """A subscriber that stops reading (SIGSTOP: a process descheduled, paused) fills its socket
+    and then its link's queue in the router; a CongestionControl.BLOCK message to it (as an
+    e-stop is) then waits in the router's routing for a free batch. Once the subscriber reads
+    again (SIGCONT 0.2 s later, well inside the lab's 2 s lease) the router must go on at once:
+    a status query through it is answered within 2 s and the subscriber gets the message. With
+    the sockets' readiness told by the thread that waits (Zenoh's acc runtime handed over to rx:
+    a socket belongs to the reactor of the runtime that accepted it) nothing wakes the tx task
+    when the socket drains: the router stalled for Zenoh's wait_before_close (5 s), the query got
+    no reply, and Zenoh closed the subscriber's link. Zenoh's default runtimes pass."""
+    lab_file = write_lab(tmp_path, "paused", free_port())
+    lab = load_lab(lab_file)
+    router = start_router(lab_file)
+    key = target_key(lab.name, "r1")
+    slow = Proc([sys.executable, "-c", SLOW_SUBSCRIBER, str(lab_file), key])
+    try:
+        slow.wait_line("ready")
+        with open_bus(lab) as pub_bus, open_bus(lab) as status_bus:
+            status = ServiceStatus(stamp=now_ns(), service="probe", instance="main", version="0",
+                                   started=now_ns(), lab=lab.name)
+            status_bus.declare_status(status_key(lab.name, "probe", "main"), lambda: status)
+            time.sleep(0.3)  # the subscriber's and the queryable's declarations reach the router
+            slow.popen.send_signal(signal.SIGSTOP)
+            chunk = b" " * 60_000
+            t_end = time.monotonic() + 0.5
+            while time.monotonic() < t_end:  # DROP: fills the socket, then the router's queue drops
+                pub_bus.session.put(key, chunk, congestion_control=zenoh.CongestionControl.DROP)
+            pub_bus.session.put(key, b"blocked", congestion_control=zenoh.CongestionControl.BLOCK)
+            time.sleep(0.2)
+            slow.popen.send_signal(signal.SIGCONT)
+            t0 = time.monotonic()
+            replies = pub_bus.query_status(status_key(lab.name, "probe", "main"), timeout=2.0)
+            asked = time.monotonic() - t0
+            assert [r.service for r in replies] == ["probe"], f"no status reply in {asked:.2f} s"
+            slow.wait_line("got the block message", timeout=10)
+    finally:
+        slow.popen.send_signal(signal.SIGCONT)
+        slow.kill()
         rc = router.terminate()
     assert rc == 0
     logged = "".join(router.stdout + router.stderr)
