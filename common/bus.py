@@ -50,23 +50,24 @@ def _init_zenoh_log() -> None:
 
 # Zenoh's runtime threads in a router process ($ZENOH_RUNTIME, RON; Zenoh reads it once, when
 # the process opens its first session; one set in the environment by an operator wins). Zenoh's
-# default is six (rx-0, rx-1, tx, app, acc, net), and in the loopback lab the router woke ~47
+# default is six (rx-0, rx-1, tx, app, acc, net), and in the loopback lab the router woke ~49
 # times per camera frame on acc, rx-0, rx-1 and tx: acc is the reactor of every socket the router
 # accepted (tokio registers a socket with the runtime that creates it), so each read woke acc,
-# which woke rx. Here acc is handed over to tx and rx runs on one worker: ~37 wake-ups per frame;
-# app and net keep their threads (they do not wake per message, and their tasks push too).
-# What must not share a thread, from Zenoh's source (io/zenoh-transport: common/pipeline.rs
+# which woke rx. Here acc is handed over to tx, the other thread that never waits: ~40 wake-ups.
+# What must not go onto rx, from Zenoh's source (io/zenoh-transport: common/pipeline.rs
 # push_network_message, unicast/universal/tx.rs handle_push_result): the routing runs on rx and
 # pushes each message into the outgoing link's transmission pipeline; when the pipeline has no
-# free batch (a 1 MiB message is 17 batches of 64 KiB, a lane holds 2, or the receiver is slow)
+# free batch (a 1 MiB message is 17 batches of 64 KiB, a lane holds 2; or the receiver is slow)
 # it waits on that thread (a blocking wait, not an await) until the tx task has written one out,
 # and for a CongestionControl.BLOCK message (e-stops, queries, replies) after wait_before_close
 # (5 s) Zenoh closes the link. So neither tx (which frees the batch; on two rx workers neither:
 # the tx task that a waiting worker wakes sits in that worker's LIFO slot, which tokio lets no
-# other worker steal) nor the sockets' reactor (which tells tx the socket drained) may be on rx.
-# Every other process keeps Zenoh's default (a bridge's e-stop session must not share workers
-# with its data session). docs/benchmarks.md, "Tenth round: router runtimes".
-ROUTER_RUNTIME = "(rx: (worker_threads: 1), acc: (handover: tx))"
+# other worker steal) nor the reactor (which tells tx that the socket drained) may be on rx, and
+# rx keeps two workers: on one, a receiver that stops reading held every link's routing. app
+# and net keep their threads (they do not wake per message, and their tasks push too). Every
+# other process keeps Zenoh's default (a bridge's e-stop session must not share workers with its
+# data session). docs/benchmarks.md, "Tenth round: router runtimes".
+ROUTER_RUNTIME = "(acc: (handover: tx))"
 _runtime_chosen = False  # this process's first session has been opened (Zenoh has read its runtime)
 
 

@@ -347,18 +347,18 @@ def kinds(threads: list[str]) -> set[str]:
     return {t.split("-")[0] for t in threads}
 
 
-def test_a_routers_runtimes_are_rx_on_one_worker_and_acc_on_tx(tmp_path):
-    """A router's first session hands acc (its sockets' reactor) over to tx and runs rx on one
-    worker; tx, app and net keep threads of their own (common/bus.py ROUTER_RUNTIME: the routing
-    on rx waits for batches that only tx frees and only the reactor says it can write); a client
-    keeps Zenoh's default threads. ZENOH_RUNTIME is not left in the environment of what the
-    process starts, and an operator's own wins."""
+def test_a_routers_acc_runtime_is_handed_over_to_tx(tmp_path):
+    """A router's first session hands acc (the reactor of the sockets it accepts) over to tx;
+    rx keeps its two workers, app and net their threads (common/bus.py ROUTER_RUNTIME: the
+    routing on rx waits for batches that only tx frees and only the reactor says it can write);
+    a client keeps Zenoh's default threads. ZENOH_RUNTIME is not left in the environment of what
+    the process starts, and an operator's own wins."""
     path = write_lab(tmp_path, "runtimes", free_port())
     env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
     (opened, connected), runtime = runtime_probe(path, "router", env)
     assert kinds(opened) == {"tx", "app", "net"}, opened  # the listener's acc task on tx; rx starts with a link
     # (a tx-<n> beside tx-0 is a stand-in while an acc task blocks in place on tx's worker)
-    assert kinds(connected) == {"rx", "tx", "app", "net"} and "rx-1" not in connected, connected
+    assert kinds(connected) == {"rx", "tx", "app", "net"} and {"rx-0", "rx-1"} <= set(connected), connected
     assert runtime == "-"
     router = start_router(path)
     try:

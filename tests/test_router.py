@@ -116,16 +116,18 @@ print("got the block message", flush=True)
 """
 
 
-def test_a_block_message_to_a_paused_subscriber_holds_the_router_only_while_it_pauses(tmp_path):
+def test_a_block_message_to_a_paused_subscriber_holds_up_only_its_own_link(tmp_path):
     """A subscriber that stops reading (SIGSTOP: a process descheduled, paused) fills its socket
     and then its link's queue in the router; a CongestionControl.BLOCK message to it (as an
-    e-stop is) then waits in the router's routing for a free batch. Once the subscriber reads
-    again (SIGCONT 0.2 s later, well inside the lab's 2 s lease) the router must go on at once:
-    a status query through it is answered within 2 s and the subscriber gets the message. With
-    the sockets' readiness told by the thread that waits (Zenoh's acc runtime handed over to rx:
-    a socket belongs to the reactor of the runtime that accepted it) nothing wakes the tx task
-    when the socket drains: the router stalled for Zenoh's wait_before_close (5 s), the query got
-    no reply, and Zenoh closed the subscriber's link. Zenoh's default runtimes pass."""
+    e-stop is) then waits in the router's routing for a free batch, on the receive task of the
+    sender's link. Meanwhile a status query from another client (another link) is answered
+    within 0.6 s: with rx on one worker the whole router waited (no answer). Once the subscriber
+    reads again (SIGCONT, well inside the lab's 2 s lease) the router goes on at once: a query on
+    the sender's link is answered within 2 s and the subscriber gets the message. With the
+    sockets' readiness told by a thread that waits (Zenoh's acc runtime handed over to rx: a
+    socket belongs to the reactor of the runtime that accepted it) nothing woke the tx task when
+    the socket drained: the router stalled for Zenoh's wait_before_close (5 s), the query got no
+    reply, and Zenoh closed the subscriber's link. Zenoh's default runtimes pass."""
     lab_file = write_lab(tmp_path, "paused", free_port())
     lab = load_lab(lab_file)
     router = start_router(lab_file)
@@ -133,7 +135,7 @@ def test_a_block_message_to_a_paused_subscriber_holds_the_router_only_while_it_p
     slow = Proc([sys.executable, "-c", SLOW_SUBSCRIBER, str(lab_file), key])
     try:
         slow.wait_line("ready")
-        with open_bus(lab) as pub_bus, open_bus(lab) as status_bus:
+        with open_bus(lab) as pub_bus, open_bus(lab) as status_bus, open_bus(lab) as other_bus:
             status = ServiceStatus(stamp=now_ns(), service="probe", instance="main", version="0",
                                    started=now_ns(), lab=lab.name)
             status_bus.declare_status(status_key(lab.name, "probe", "main"), lambda: status)
@@ -144,8 +146,12 @@ def test_a_block_message_to_a_paused_subscriber_holds_the_router_only_while_it_p
             while time.monotonic() < t_end:  # DROP: fills the socket, then the router's queue drops
                 pub_bus.session.put(key, chunk, congestion_control=zenoh.CongestionControl.DROP)
             pub_bus.session.put(key, b"blocked", congestion_control=zenoh.CongestionControl.BLOCK)
-            time.sleep(0.2)
+            time.sleep(0.05)
+            t0 = time.monotonic()
+            during = other_bus.query_status(status_key(lab.name, "probe", "main"), timeout=0.6)
+            asked = time.monotonic() - t0
             slow.popen.send_signal(signal.SIGCONT)
+            assert [r.service for r in during] == ["probe"], f"no status reply in {asked:.2f} s during the pause"
             t0 = time.monotonic()
             replies = pub_bus.query_status(status_key(lab.name, "probe", "main"), timeout=2.0)
             asked = time.monotonic() - t0

@@ -2,8 +2,9 @@
 
 It listens on the lab's `network.router_listen` endpoints (or --listen), multicast scouting
 and gossip off, declares its liveliness token and status queryable like every service, and
-runs until SIGTERM/SIGINT. When it is ready it prints one line to stdout:
-`covfleet router: listening on <endpoints>` (scripts and tests wait for it).
+runs until SIGTERM/SIGINT. Its Zenoh runtime threads are a router's own (common/bus.py
+ROUTER_RUNTIME: the sockets' reactor on tx's thread). When it is ready it prints one
+line to stdout: `covfleet router: listening on <endpoints>` (scripts and tests wait for it).
 """
 from __future__ import annotations
 
