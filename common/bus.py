@@ -50,10 +50,10 @@ def _init_zenoh_log() -> None:
 
 # Zenoh's runtime threads in a router process ($ZENOH_RUNTIME, RON; Zenoh reads it once, when
 # the process opens its first session; one set in the environment by an operator wins). Zenoh's
-# default is six (rx-0, rx-1, tx, app, acc, net), and in the loopback lab the router woke ~49
+# default is six (rx-0, rx-1, tx, app, acc, net), and in the loopback lab the router woke ~50
 # times per camera frame on acc, rx-0, rx-1 and tx: acc is the reactor of every socket the router
 # accepted (tokio registers a socket with the runtime that creates it), so each read woke acc,
-# which woke rx. Here acc is handed over to tx, the other thread that never waits: ~40 wake-ups.
+# which woke rx. Here acc is handed over to tx, the other thread that never waits: ~38 wake-ups.
 # What must not go onto rx, from Zenoh's source (io/zenoh-transport: common/pipeline.rs
 # push_network_message, unicast/universal/tx.rs handle_push_result): the routing runs on rx and
 # pushes each message into the outgoing link's transmission pipeline; when the pipeline has no
