@@ -48,6 +48,46 @@ def _init_zenoh_log() -> None:
         _zenoh_log_initialised = True
 
 
+# Zenoh's runtime threads in a router process ($ZENOH_RUNTIME, RON; Zenoh reads it once, when
+# the process opens its first session; one set in the environment by an operator wins). Zenoh's
+# default is six (rx-0, rx-1, tx, app, acc, net), and in the loopback lab the router woke ~50
+# times per camera frame on acc, rx-0, rx-1 and tx: acc is the reactor of every socket the router
+# accepted (tokio registers a socket with the runtime that creates it), so each read woke acc,
+# which woke rx. Here acc is handed over to tx, the other thread that never waits: ~38 wake-ups.
+# What must not go onto rx, from Zenoh's source (io/zenoh-transport: common/pipeline.rs
+# push_network_message, unicast/universal/tx.rs handle_push_result): the routing runs on rx and
+# pushes each message into the outgoing link's transmission pipeline; when the pipeline has no
+# free batch (a 1 MiB message is 17 batches of 64 KiB, a lane holds 2; or the receiver is slow)
+# it waits on that thread (a blocking wait, not an await) until the tx task has written one out,
+# and for a CongestionControl.BLOCK message (e-stops, queries, replies) after wait_before_close
+# (5 s) Zenoh closes the link. So neither tx (which frees the batch; on two rx workers neither:
+# the tx task that a waiting worker wakes sits in that worker's LIFO slot, which tokio lets no
+# other worker steal) nor the reactor (which tells tx that the socket drained) may be on rx, and
+# rx keeps two workers: on one, a receiver that stops reading held every link's routing. app
+# and net keep their threads (they do not wake per message, and their tasks push too). Every
+# other process keeps Zenoh's default (a bridge's e-stop session must not share workers with its
+# data session). docs/benchmarks.md, "Tenth round: router runtimes".
+ROUTER_RUNTIME = "(acc: (handover: tx))"
+_runtime_chosen = False  # this process's first session has been opened (Zenoh has read its runtime)
+
+
+def _open_with_runtime(conf: zenoh.Config, runtime: str | None) -> zenoh.Session:
+    """zenoh.open(conf), with ZENOH_RUNTIME=`runtime` in the environment while the process's first
+    session opens (later opens cannot change it) and taken out again, so that a process this one
+    starts picks its own; an operator's ZENOH_RUNTIME is left as it is and wins."""
+    global _runtime_chosen
+    if _runtime_chosen or runtime is None or "ZENOH_RUNTIME" in os.environ:
+        session = zenoh.open(conf)
+    else:
+        os.environ["ZENOH_RUNTIME"] = runtime
+        try:
+            session = zenoh.open(conf)
+        finally:
+            os.environ.pop("ZENOH_RUNTIME", None)
+    _runtime_chosen = True
+    return session
+
+
 _CONFIG_PATH_KEYS = (
     "transport/auth/usrpwd/dictionary_file",
     "transport/link/tls/root_ca_certificate",
@@ -641,14 +681,20 @@ class Bus:
 
 
 def open_session(conf: zenoh.Config, *, retry_for: float = 5.0, what: str = "") -> zenoh.Session:
-    """zenoh.open with retries for `retry_for` s (a client fails at once while its router is down)."""
+    """zenoh.open with retries for `retry_for` s (a client fails at once while its router is down);
+    a router's first session chooses its process's runtime threads (ROUTER_RUNTIME)."""
+    try:
+        mode = json.loads(conf.get_json("mode"))
+    except Exception:
+        mode = "peer"  # Zenoh's default
+    runtime = ROUTER_RUNTIME if mode == "router" else None
     _init_zenoh_log()
     deadline = time.monotonic() + retry_for
     attempt = 0
     while True:
         attempt += 1
         try:
-            return zenoh.open(conf)
+            return _open_with_runtime(conf, runtime)
         except Exception as exc:
             if time.monotonic() >= deadline:
                 raise BusError(f"cannot open the Zenoh session{what}: {_zenoh_reason(exc)}") from None

@@ -2,15 +2,18 @@
 its status, stops cleanly on SIGTERM and refuses bad input."""
 from __future__ import annotations
 
+import signal
 import sys
+import time
 
 import pytest
+import zenoh
 
 from bus_helpers import Proc, free_port, start_router, wait_until, write_lab
 from common.bus import open_bus
-from common.wire.keys import alive_all, alive_key, pose_key, status_key
+from common.wire.keys import alive_all, alive_key, pose_key, status_key, target_key
 from common.files.lab import load_lab
-from common.wire.messages import RobotPose, now_ns
+from common.wire.messages import MAX_PAYLOAD_BYTES, RobotPose, ServiceStatus, now_ns
 from services.cli import build_parser
 from tests.cli_helpers import covfleet_in_process  # refusals and console commands: no interpreter start-up each
 
@@ -55,6 +58,112 @@ def test_router_routes_between_processes_and_stops_on_sigterm(tmp_path):
     finally:
         rc = router.terminate()
     assert rc == 0
+
+
+def test_a_1_mib_message_through_the_router_holds_up_no_query(tmp_path):
+    """A message of 1 MiB (17 of Zenoh's 64 KiB batches; a link's queue holds 2), sent with
+    CongestionControl.BLOCK as tests/test_bad_input.py sends its garbage, through the router to a
+    subscriber, then a status query through the router: answered within its 2 s, and the message
+    arrived whole, twice. With the router's tx runtime handed over to its one rx worker
+    (common/bus.py ROUTER_RUNTIME) the routing waited on that worker for a batch only tx could
+    free: 5 s (Zenoh's wait_before_close) per message, the query's reply Timeout, then Zenoh
+    closed the subscriber's link."""
+    lab_file = write_lab(tmp_path, "large", free_port())
+    lab = load_lab(lab_file)
+    router = start_router(lab_file)
+    try:
+        with open_bus(lab) as sub_bus, open_bus(lab) as pub_bus:  # two clients, met only through the router
+            key = target_key(lab.name, "r1")
+            sizes: list[int] = []
+            sub_bus.subscribe_raw(key, lambda sample: sizes.append(len(sample.payload.to_bytes())))
+            status = ServiceStatus(stamp=now_ns(), service="probe", instance="main", version="0",
+                                   started=now_ns(), lab=lab.name)
+            sub_bus.declare_status(status_key(lab.name, "probe", "main"), lambda: status)
+            deadline = time.monotonic() + 5
+            while not sizes and time.monotonic() < deadline:  # until the route is up
+                pub_bus.session.put(key, b"{}", congestion_control=zenoh.CongestionControl.BLOCK)
+                time.sleep(0.05)
+            assert sizes, "no route through the router"
+            large = b" " * (MAX_PAYLOAD_BYTES + 128)
+            for _ in range(2):
+                pub_bus.session.put(key, large, congestion_control=zenoh.CongestionControl.BLOCK)
+            t0 = time.monotonic()
+            replies = pub_bus.query_status(status_key(lab.name, "probe", "main"), timeout=2.0)
+            asked = time.monotonic() - t0
+            assert [r.service for r in replies] == ["probe"], f"no status reply in {asked:.2f} s after 1 MiB"
+            assert wait_until(lambda: sizes.count(len(large)) == 2), sizes
+            (own,) = pub_bus.query_status(status_key(lab.name, "router", "main"))
+            assert own.pid == router.popen.pid
+    finally:
+        rc = router.terminate()
+    assert rc == 0
+    logged = "".join(router.stdout + router.stderr)
+    assert "Unable to push" not in logged and "Closing transport" not in logged, logged[-2000:]
+
+
+SLOW_SUBSCRIBER = """
+import sys, time
+from common.bus import open_bus
+from common.files.lab import load_lab
+lab = load_lab(sys.argv[1])
+with open_bus(lab) as bus:
+    got = []
+    bus.subscribe_raw(sys.argv[2], lambda sample: got.append(len(sample.payload.to_bytes())))
+    print("ready", flush=True)
+    while not got or got[-1] != 7:  # the BLOCK message's length
+        time.sleep(0.01)
+print("got the block message", flush=True)
+"""
+
+
+def test_a_block_message_to_a_paused_subscriber_holds_up_only_its_own_link(tmp_path):
+    """A subscriber that stops reading (SIGSTOP: a process descheduled, paused) fills its socket
+    and then its link's queue in the router; a CongestionControl.BLOCK message to it (as an
+    e-stop is) then waits in the router's routing for a free batch, on the receive task of the
+    sender's link. Meanwhile a status query from another client (another link) is answered
+    within 0.6 s: with rx on one worker the whole router waited (no answer). Once the subscriber
+    reads again (SIGCONT, well inside the lab's 2 s lease) the router goes on at once: a query on
+    the sender's link is answered within 2 s and the subscriber gets the message. With the
+    sockets' readiness told by a thread that waits (Zenoh's acc runtime handed over to rx: a
+    socket belongs to the reactor of the runtime that accepted it) nothing woke the tx task when
+    the socket drained: the router stalled for Zenoh's wait_before_close (5 s), the query got no
+    reply, and Zenoh closed the subscriber's link. Zenoh's default runtimes pass."""
+    lab_file = write_lab(tmp_path, "paused", free_port())
+    lab = load_lab(lab_file)
+    router = start_router(lab_file)
+    key = target_key(lab.name, "r1")
+    slow = Proc([sys.executable, "-c", SLOW_SUBSCRIBER, str(lab_file), key])
+    try:
+        slow.wait_line("ready")
+        with open_bus(lab) as pub_bus, open_bus(lab) as status_bus, open_bus(lab) as other_bus:
+            status = ServiceStatus(stamp=now_ns(), service="probe", instance="main", version="0",
+                                   started=now_ns(), lab=lab.name)
+            status_bus.declare_status(status_key(lab.name, "probe", "main"), lambda: status)
+            time.sleep(0.3)  # the subscriber's and the queryable's declarations reach the router
+            slow.popen.send_signal(signal.SIGSTOP)
+            chunk = b" " * 60_000
+            t_end = time.monotonic() + 0.5
+            while time.monotonic() < t_end:  # DROP: fills the socket, then the router's queue drops
+                pub_bus.session.put(key, chunk, congestion_control=zenoh.CongestionControl.DROP)
+            pub_bus.session.put(key, b"blocked", congestion_control=zenoh.CongestionControl.BLOCK)
+            time.sleep(0.05)
+            t0 = time.monotonic()
+            during = other_bus.query_status(status_key(lab.name, "probe", "main"), timeout=0.6)
+            asked = time.monotonic() - t0
+            slow.popen.send_signal(signal.SIGCONT)
+            assert [r.service for r in during] == ["probe"], f"no status reply in {asked:.2f} s during the pause"
+            t0 = time.monotonic()
+            replies = pub_bus.query_status(status_key(lab.name, "probe", "main"), timeout=2.0)
+            asked = time.monotonic() - t0
+            assert [r.service for r in replies] == ["probe"], f"no status reply in {asked:.2f} s"
+            slow.wait_line("got the block message", timeout=10)
+    finally:
+        slow.popen.send_signal(signal.SIGCONT)
+        slow.kill()
+        rc = router.terminate()
+    assert rc == 0
+    logged = "".join(router.stdout + router.stderr)
+    assert "Unable to push" not in logged and "Closing transport" not in logged, logged[-2000:]
 
 
 def test_sessions_of_two_routers_do_not_meet(tmp_path):
