@@ -50,6 +50,8 @@ def test_every_model_round_trips_through_its_encoding(message):
     assert decode(encoding, payload, type(message)) == message
     # `stamp` leads the JSON so the recorder can read publish_time without parsing
     assert payload.startswith(b'{"stamp":')
+    # encode() calls the model's serializer directly: the very bytes of its model_dump_json()
+    assert payload == message.model_dump_json().encode()
 
 
 def test_registry_names_encodings_and_schemas():

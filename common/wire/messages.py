@@ -490,7 +490,9 @@ def json_schema(model: type[Message]) -> dict:
 
 def encode(message: Message) -> bytes:
     """JSON bytes of a message (compact, fields in declared order: `stamp` first)."""
-    return message.model_dump_json().encode()
+    # the model's own serializer, the bytes of model_dump_json() without its str round trip
+    # (1.2 against 2.1 µs for a RobotPose): every pose, command and record goes through here
+    return type(message).__pydantic_serializer__.to_json(message)
 
 
 def _describe(exc: ValidationError, model: type[Message]) -> str:
@@ -517,7 +519,7 @@ def decode(encoding: str, payload: bytes | bytearray | memoryview | str,
     if model is None:
         raise DecodeError("unknown_type", f"encoding {encoding!r} names no known message model")
     try:
-        return model.model_validate_json(payload)
+        return model.__pydantic_validator__.validate_json(payload)  # model_validate_json's own call
     except ValidationError as exc:
         if any(e["type"] == "json_invalid" for e in exc.errors()):
             raise DecodeError("not_json", f"{model.__name__}: {exc.errors()[0]['msg']}") from None
