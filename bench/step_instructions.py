@@ -19,7 +19,6 @@ prints numbers, not a test.
 from __future__ import annotations
 
 import glob
-import inspect
 import os
 import shutil
 import subprocess
@@ -64,13 +63,11 @@ def _child_stages(root: str, scheme: str, n: int, steps: int) -> None:
     qq, RR, rr = C._arrays(agents)
     Rg = RR - rr if scheme == "awgv" else RR
     normals, offsets = region.halfplanes
-    cons, rows, count = C._python_rows(scheme, normals, offsets, qq, RR, rr, Rg, Rg.copy())[:3]
-    K, start = int(count.max()), count.cumsum() - count
+    # (as _solve_small calls the dense envelope with _python_rows' padded table)
+    cons, count, _, _, start, K, table, every_owner, _ = C._python_rows(scheme, normals, offsets, qq, RR, rr, Rg,
+                                                                        Rg.copy())
     pieces, unc = cells.pieces, (cells.uncertainty if scheme == "awgv" else None)
     u = np.asarray(law.disk_state(scheme, region, agents).u)
-
-    # (as _solve_small calls it, where the tree's envelope knows every owner has its disk row)
-    floored = {"floored": True} if "floored" in inspect.signature(geo._dense_envelope).parameters else {}
 
     def integrals():
         for name in ("_uniform", "_frames", "_branch", "_kinds"):
@@ -83,7 +80,7 @@ def _child_stages(root: str, scheme: str, n: int, steps: int) -> None:
 
     calls = [lambda: C._arrays(agents),
              lambda: C._python_rows(scheme, normals, offsets, qq, RR, rr, Rg, Rg.copy()),
-             lambda: geo._dense_envelope(cons, n, 8, count, start, K, rows, **floored),
+             lambda: geo._dense_envelope(cons, n, 8, count, start, K, None, True, table, every_owner),
              lambda: C.disk_cells(scheme, region, agents, limited=True, samples=8),
              integrals, vertices, lambda: geo.pieces_to_rings(pieces, cells.positions, n),
              lambda: constrain_step(region, agents, u, 0.05), lambda: law.disk_state(scheme, region, agents),
