@@ -57,6 +57,10 @@ _S_INT_ZERO, _S_INT_THREE, _S_DISK, _S_HYPERBOLA = _scalar(0), _scalar(3), _scal
 _S_INT_TWO = _scalar(2)
 _S_INT_ONE = _scalar(1)
 
+# np.clip's ufunc (numpy's own: np.clip calls it through a Python wrapper): one call for
+# maximum-then-minimum, the same values for every non-NaN input (NaN stays NaN in both)
+_CLIP = (np._core.umath if hasattr(np, "_core") else np.core.umath).clip
+
 
 # ---------------------------------------------------------------------------------------
 # Small shapes
@@ -296,10 +300,13 @@ def _row_pairs(n: int, k: int) -> tuple[np.ndarray, np.ndarray]:
     """All column pairs a < b of k columns, as flat indices into an (n, 3, k) table, laid out
     (3, n, pairs): field, owner, pair (cached, read-only; `T.take(a)` then gives each field's
     (n, pairs) block contiguous, where `T.take(cols, axis=2)` gave (n, 3, pairs), whose field
-    views are strided and cost their ufuncs ~2x at this size)."""
+    views are strided and cost their ufuncs ~2x at this size).  Field 0 (α) with a and b
+    swapped: T[ia] − T[ib] there is α_b − α_a = −Δα, the negated difference _dense_envelope's
+    ratio needs (b − a is exactly −(a − b), a zero's sign apart, which arccos does not see)."""
     a, b = np.triu_indices(k, 1)
     at = (np.arange(n)[None, :, None] * 3 + np.arange(3)[:, None, None]) * k
     a, b = at + a, at + b
+    a[0], b[0] = b[0].copy(), a[0].copy()
     a.setflags(write=False)
     b.setflags(write=False)
     return a, b
@@ -309,6 +316,16 @@ def _row_pairs(n: int, k: int) -> tuple[np.ndarray, np.ndarray]:
 def _even_grid(samples: int, agents: int) -> np.ndarray:
     """The even angles 0, 2π/samples, ..., 2π as an (agents, samples + 1) table (cached, read-only)."""
     out = np.tile(np.linspace(0.0, TWO_PI, samples + 1), (agents, 1))
+    out.setflags(write=False)
+    return out
+
+
+@lru_cache(maxsize=64)
+def _trig_template(L: int) -> np.ndarray:
+    """(L, 3) with column 0 all ones (cached, read-only; copied, then cos and sin written):
+    one copy instead of an empty table and a strided fill per step."""
+    out = np.zeros((L, 3))
+    out[:, 0] = 1.0
     out.setflags(write=False)
     return out
 
@@ -365,14 +382,12 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
             T[owner, 2, col] = cons.gamma
     ia, ib = _row_pairs(n, K)
     flat_T = T.reshape(-1)
-    D = flat_T[ia] - flat_T[ib]   # (3, n, pairs): Δα, Δβ, Δγ (an index, not take: ~40 % cheaper for a 3-D index)
+    D = flat_T[ia] - flat_T[ib]   # (3, n, pairs): −Δα, Δβ, Δγ (an index, not take: ~40 % cheaper for a 3-D index)
     db, dg = D[1], D[2]
     amp = np.hypot(db, dg)
     np.maximum(amp, _S_TINY_AMP, out=amp)  # (no overflow for |Δα| < 1e58)
-    ratio = np.divide(D[0], amp, out=amp)
-    np.negative(ratio, out=ratio)
-    np.maximum(ratio, _S_NEG_ONE, out=ratio)
-    np.minimum(ratio, _S_ONE, out=ratio)
+    ratio = np.divide(D[0], amp, out=amp)   # −Δα / amp (see _row_pairs: no negation)
+    _CLIP(ratio, _S_NEG_ONE, _S_ONE, out=ratio)
     delta = np.arccos(ratio, out=ratio)
     base = np.arctan2(dg, db)
     # the two cuts of every pair in one contiguous (2, n, pairs) buffer, each owner's even angles
@@ -405,14 +420,18 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     # leaves a gap that splits a piece, or moves a piece's end off the flat path's cut (by up to
     # 9e-13 rad seen, 1e-13 m² of a cell's mass).  Any sliver above 4e-15 rad (a few ulps of 2π,
     # the rounding slivers usual teams have; 241 cuts of them span < 1e-12): the flat path.
-    if np.count_nonzero(width > _S_ROUNDING_SLIVER) != np.count_nonzero(wide):
-        return _flat_envelope(cons, n, samples, row_count, row_start)
+    # (the count of pieces above 4e-15 rad is compared with that of the wide ones; where every
+    # wide piece is kept (no lower rows, every owner floored) with the kept count below instead)
+    rounding = np.count_nonzero(width > _S_ROUNDING_SLIVER)
     flat_mid = p0 + p1
     flat_mid *= _S_HALF
     mid = flat_mid.reshape(n, per_owner)   # (owner, piece): the last column the junk piece
     lower = cons.lower
     no_gaps = False
+    kept_all = False   # feasible is `wide` itself: the sliver test on the kept count
     if np.count_nonzero(lower):  # (count_nonzero: no Python-level wrapper, unlike .any())
+        if rounding != np.count_nonzero(wide):
+            return _flat_envelope(cons, n, samples, row_count, row_start)
         # w as (n, K, pieces): the masks and reductions over an owner's rows then run along long
         # contiguous rows of pieces (over a short last axis numpy pays per element of the other two)
         A, Bc, Gc = T[:, 0, :, None], T[:, 1, :, None], T[:, 2, :, None]
@@ -438,22 +457,26 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
         # to 1e-16 at a piece's midpoint, i.e. on a sliver the merge drops or the flat path takes.)
         # (the table's columns written as 1-D views of its flat (pieces, 3) form: numpy's fast
         # path, where (n, pieces) column views are strided 2-D ones and take its general iterator)
-        trig = np.empty((len(flat_mid), 3))
-        trig[:, 0] = _S_ONE
+        trig = _trig_template(len(flat_mid)).copy()   # (column 0 the ones)
         np.cos(flat_mid, out=trig[:, 1])
         np.sin(flat_mid, out=trig[:, 2])
         w = np.matmul(trig.reshape(n, per_owner, 3), T)
         hi_col = w.argmax(axis=2)
         lo_col = None
         if not floored:
+            if rounding != np.count_nonzero(wide):
+                return _flat_envelope(cons, n, samples, row_count, row_start)
             feasible = np.maximum.reduce(w, axis=2) > _S_ZERO
             feasible &= wide.reshape(n, per_owner)
         elif every_owner if every_owner is not None else np.minimum.reduce(row_count) > 0:
             feasible = wide   # (every owner has rows, so its disk; flat, as below)
+            kept_all = True
             # then only slivers lie between kept pieces, each ≤ 4e-15 rad (else the flat path
             # above), so at most 241 cuts per owner leave gaps < 1e-12: no gap test below
             no_gaps = ang.shape[1] <= 241
         else:
+            if rounding != np.count_nonzero(wide):
+                return _flat_envelope(cons, n, samples, row_count, row_start)
             feasible = wide.reshape(n, per_owner) & (row_count > 0)[:, None]
     # Merge neighbouring feasible pieces with the same rows inside one even-angle bin (as
     # _merge_pieces, on one integer key per piece: owner, bin, lo, hi).
@@ -469,18 +492,20 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
         feasible = feasible.reshape(-1)
     key = key[feasible]
     L = len(key)
+    if kept_all and L != rounding:   # (a sliver of 4e-15 to 1e-12 rad: see above)
+        return _flat_envelope(cons, n, samples, row_count, row_start)
     if L == 0:
         empty = np.zeros(0, np.int64)
         return PolarPieces(empty, np.zeros(0), np.zeros(0), empty, empty, cons)
     f0, f1 = p0[feasible], p1[feasible]
-    first = np.empty(L, bool)
-    first[0] = True
-    np.not_equal(key[1:], key[:-1], out=first[1:])
+    # first (a merged piece starts) and last (one ends) as two views of one buffer: last[k] is
+    # first[k + 1], and both ends True
+    edge = np.empty(L + 1, bool)
+    edge[0] = edge[L] = True
+    first, last = edge[:L], edge[1:]
+    np.not_equal(key[1:], key[:-1], out=edge[1:L])
     if not no_gaps:   # (sorted: f0[k + 1] ≥ f1[k])
-        first[1:] |= np.abs(f0[1:] - f1[:-1]) > _S_SLIVER
-    last = np.empty(L, bool)
-    last[:-1] = first[1:]
-    last[-1] = True
+        edge[1:L] |= np.abs(f0[1:] - f1[:-1]) > _S_SLIVER
     # owner, lo and hi of the kept pieces read back from their keys (cheaper than the 2-D
     # masks of the tables): key = owner·K(K+1)·samples + bin·K(K+1) + (lo + 1)·K + hi
     kept = key[first]
@@ -850,7 +875,7 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
     np.multiply(e1 - e0, arc, out=flux)
     to_other = None
     if len(hyp):
-        _, ex, a, b, c, tau, sinh_tau, rows_hyp = _branch_data(pieces, origins, hyp, e, w)
+        _, ex, a, b, c, tau, sinh_tau, rows_hyp, _, hm = _branch_data(pieces, origins, hyp, e, w)
         tau0, tau1 = tau[0], tau[1]   # (indexing: unpacking an array's rows costs ~3x more)
         sinh0, sinh1 = sinh_tau[0], sinh_tau[1]
         # (r_i + r_j ≥ 2 min r: one reduction decides for every pair in the usual team)
@@ -865,11 +890,12 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
                 on = uncertainty[owner[hyp]] + uncertainty[other] >= _PAIR_TIE
                 if np.count_nonzero(on) < len(on):
                     every = False
+                    hm = None   # (the subset's own, computed there)
                     on = on.nonzero()[0]
                     hyp, other, ex, a, b, c, tau0, tau1, sinh0, sinh1 = (
                         x[on] for x in (hyp, other, ex, a, b, c, tau0, tau1, sinh0, sinh1))
             if len(hyp):
-                ti, tj, sector = _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1)
+                ti, tj, sector = _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1, hm)
                 flux[hyp] = ti
                 if len(hyp) == H:
                     np.negative(tj, out=both[P:])
@@ -945,8 +971,10 @@ def _branch_data(pieces: PolarPieces, origins: np.ndarray, hyp: np.ndarray | Non
     """What the constant-φ integrals and the ring vertices need of every hyperbola piece (in
     piece order): (their piece index (H,), ex as complex numbers (H,) (unit, q_j towards q_i),
     signed semi-axis a, b = sqrt(c² − a²), c = ‖q_i − q_j‖/2 (H,) m, τ of the ends (2, H) and
-    sinh τ there (2, H), and their upper rows (H,)), the pair's frame as _branch_frame's.  e, w: exp(iψ) and 1/t_hi of
-    every piece's ends (2, P), if the caller has them.  Cached on `pieces` (per origins).
+    sinh τ there (2, H), their upper rows (H,), Δτ = τ1 − τ0 (H,) and _half_widths (3, H)), the
+    pair's frame as _branch_frame's (Δτ and |Δτ| shared by the flux terms and the ring vertices).
+    e, w: exp(iψ) and 1/t_hi of every piece's ends (2, P), if the caller has them.  Cached on
+    `pieces` (per origins).
 
     The per-row a, b, c, ex come from the rows' own table when the row builder left one
     (cells._python_rows: `_branch_rows` on the constraints, the values it computed the rows
@@ -981,12 +1009,29 @@ def _branch_data(pieces: PolarPieces, origins: np.ndarray, hyp: np.ndarray | Non
     # (into a new contiguous (2, H) array: divided in place, the strided .imag view and then
     # arcsinh of it went through numpy's general iterator, ~4.6k instructions more)
     sinh_tau = np.divide((ex.conj() * e).imag, w * b)
-    out = (hyp, ex, a, b, c, np.arcsinh(sinh_tau), sinh_tau, r)
+    tau = np.arcsinh(sinh_tau)
+    tau0, tau1 = tau[0], tau[1]
+    dtau = tau1 - tau0
+    hm = _half_widths(dtau, tau0, tau1)
+    out = (hyp, ex, a, b, c, tau, sinh_tau, r, dtau, hm)
     pieces._branch = (origins, out)  # type: ignore[attr-defined]
     return out
 
 
-def _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1):
+def _half_widths(dtau: np.ndarray, tau0: np.ndarray, tau1: np.ndarray) -> np.ndarray:
+    """(3, H): per branch piece h = |τ1 − τ0|/2, −m = −(τ0 + τ1)/2 and 2h = |τ1 − τ0| (its mid
+    τ negated, see _branch_flux_terms), from dtau = τ1 − τ0: one table for the flux terms'
+    single sinh, whose last row the ring vertices read too (a new array)."""
+    hm = np.empty((3, len(dtau)))
+    half, neg_mean, two_h = hm[0], hm[1], hm[2]
+    np.abs(dtau, out=two_h)
+    np.multiply(two_h, _S_HALF, out=half)
+    np.add(tau0, tau1, out=neg_mean)
+    neg_mean *= _S_NEG_HALF
+    return hm
+
+
+def _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1, hm=None):
     """branch_flux's closed forms (see there) from the frame (ex as complex numbers) and sinh
     of the τ ends: (∫ e_i/‖e_j − e_i‖ ds, ∫ e_j/‖e_j − e_i‖ ds) as complex numbers x + iy (m),
     and the sector under each piece seen from q_i (m², piece_areas' closed form).
@@ -995,18 +1040,15 @@ def _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1):
     Δsinh = 2 cosh m sinh h, Δcosh = 2 sinh m sinh h, ∫sinh² = ½(sinh 2h − 2h) + sinh 2h sinh² m
     (no cancellation).  In the frame (ex, ey = i ex) the two integrals are common ∓ pm, common
     = a c ∫sinh²/(2b) + i c Δsinh (sinh τ0 + sinh τ1)/4 and pm = b Δsinh/2 − i a Δcosh/2, summed
-    before the one product with ex (each numpy call here is ~5k instructions at small n)."""
+    before the one product with ex (each numpy call here is ~5k instructions at small n).
+    hm: _half_widths of these pieces, if the caller has it (_branch_data's), else computed."""
     # half, minus the mean and 2·half as the rows of one table: one sinh for the three (the same
     # values) (2·half is |τ1 − τ0| itself: halving and doubling are exact; the mean is negated
     # (exact), so sinh gives −sinh m (sinh is odd, cosh even, bit for bit): pm's −a Δcosh/2 then
     # needs no negation)
-    hm = np.empty((3, len(tau0)))
+    if hm is None:
+        hm = _half_widths(tau1 - tau0, tau0, tau1)
     half, neg_mean, two_h = hm[0], hm[1], hm[2]
-    np.subtract(tau1, tau0, out=two_h)
-    np.abs(two_h, out=two_h)
-    np.multiply(two_h, _S_HALF, out=half)
-    np.add(tau0, tau1, out=neg_mean)
-    neg_mean *= _S_NEG_HALF
     sh = np.sinh(hm)   # (rows indexed: unpacking an array iterates it, ~2x the cost)
     sh_half, sh_mean, sh_two = sh[0], sh[1], sh[2]   # (sh_mean: −sinh m)
     ch_mean = np.cosh(neg_mean)
@@ -1157,10 +1199,9 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     span -= _S_SPAN_SLACK
     np.putmask(span, not_disk, _S_ONE)   # (putmask: cheaper than np.where's three-way select here)
     if any_hyp:
-        _, E, a, b, c, tau, _, _ = _branch_data(pieces, origins, hyp_idx, e_ends, w_ends)
-        t0, t1 = tau[0], tau[1]
-        dtau = t1 - t0
-        span[hyp_idx] = np.abs(dtau) * _S_PER_TAU_STEP
+        _, E, a, b, c, tau, _, _, dtau, hm = _branch_data(pieces, origins, hyp_idx, e_ends, w_ends)
+        t0 = tau[0]
+        span[hyp_idx] = hm[2] * _S_PER_TAU_STEP   # (hm[2]: |Δτ|)
     np.ceil(span, out=span)
     np.maximum(span, _S_ONE, out=span)
     splits = span.astype(np.int64)
