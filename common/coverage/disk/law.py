@@ -182,18 +182,28 @@ def disk_state(scheme: DiskScheme, region: Region, agents: Sequence[Agent], dens
     n = len(agents)
     samples = samples or angular_samples(density, agents)
     limited = disk_cells(scheme, region, agents, limited=True, samples=samples)
-    grad = disk_law(limited, density)
-    mass = limited.masses(density)  # (constant φ: the areas from the laws' pass)
+    pieces = limited.pieces
+    if len(pieces.owner) and getattr(density, "is_uniform", False):
+        # constant φ: the laws (disk_law) and the masses (DiskCells.masses) from one call of the
+        # closed forms, which give both (the same arrays those two return, without their checks)
+        value = geo.uniform_value(density)
+        area, flux = geo.uniform_integrals(pieces, limited.positions, n,
+                                           limited.uncertainty if scheme == "awgv" else None)
+        # (the integrals are cached on the pieces: copies)
+        grad, mass = (flux.copy(), area.copy()) if value == 1.0 else (value * flux, value * area)
+    else:
+        grad = disk_law(limited, density)
+        mass = limited.masses(density)  # (constant φ: the areas from the laws' pass)
     if n < 8:   # (np.add.reduce adds fewer than 8 values in order: the same sum in Python floats)
         H = 0.0
         for m in mass.tolist():
             H += m
     else:
         H = float(np.add.reduce(mass))  # (mass.sum() is this, through a Python-level wrapper)
-    gains = _gains(agents)
     # unit gains (the usual team): u is the law itself (x · 1.0 = x), no multiply; disk_law's
-    # array is its own (never cached)
-    u = grad if gains.count(1.0) == n else grad * np.array(gains)[:, None]
+    # array is its own (never cached).  (Gains equal to 1.0 are finite: _gains' checks only for
+    # the others)
+    u = grad if [a.gain for a in agents].count(1.0) == n else grad * np.array(_gains(agents))[:, None]
     full = LazyCells(lambda: disk_cells(scheme, region, agents, limited=False, samples=samples).polygons()) \
         if full_cells else None
     return CoverageState(
