@@ -1171,8 +1171,9 @@ def _upper_vertices(pieces: PolarPieces, origins: np.ndarray, max_step: float):
     the vertices minus their agent's position, vertices per piece, the first / end piece of
     each owner, whether consecutive owners change, which owners' cells are one star-shaped
     ring about the agent: no gap, no lower chain, the full turn, ≥ 3 vertices, the
-    vertices per owner, and the vertices minus their agent's position as complex numbers x + iy
-    (V,), a view of the same memory: the star check's).
+    vertices per owner, the vertices minus their agent's position as complex numbers x + iy
+    (V,), a view of the same memory: the star check's, and each owner's first vertex and the
+    end of its vertices (vfirst + vcount)).
 
     Arcs and straight edges: vertices on the rays ψ = ψ0 + k Δψ/m (k < m; straight pieces
     m = 1, their start), at t = 1/w_hi(ψ).  Branches: every Δτ ≤ 0.08 in the hyperbolic
@@ -1205,6 +1206,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     np.ceil(span, out=span)
     np.maximum(span, _S_ONE, out=span)
     splits = span.astype(np.int64)
+    # (span holds the same whole numbers as floats: dividing by it rounds as by splits, no cast)
     # Every vertex is start + k step in its piece's own parameter (k < its count): ψ on arcs and
     # edges, τ on branches.  Vertex 0 of every piece is the ray point at ψ0 (on a branch piece
     # that is P(τ0)).  A concave branch piece (a < 0) has one vertex more: for k ≥ 1 the meet of
@@ -1212,7 +1214,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     # mid τ (k − ½ steps on), h half a step (exact, never parallel); a convex one the branch
     # points P(τ_k).
     start = psi0.copy()
-    step = dpsi / splits
+    step = dpsi / span
     if any_hyp:
         concave = a < _S_ZERO
         splits_h = splits[hyp_idx]
@@ -1230,7 +1232,12 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     # (the methods, not np.repeat / np.cumsum: those add a Python-level wrapper per call; 1-D
     # gathers by an index array, x[idx], not x.take(idx): ~1k instructions cheaper each here)
     which = _count(P).repeat(samples)
-    vstart = samples.cumsum() - samples
+    # each piece's first vertex, and the vertex count after the last piece (one buffer: the
+    # owners' first vertices and ends are then one gather at the run bounds below)
+    vs = np.empty(P + 1, np.int64)
+    vs[0] = 0
+    samples.cumsum(out=vs[1:])
+    vstart = vs[:P]
     k = _count(len(which)) - vstart[which]
     param = step[which]
     param *= k
@@ -1294,9 +1301,11 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
         has_lo = pieces.lo >= _S_INT_ZERO
         if np.count_nonzero(has_lo):
             simple &= np.add.reduceat(has_lo.astype(np.int64), first) == 0
-    vcount = np.add.reduceat(samples, first)
+    vbounds = vs[bounds]   # each owner's first vertex, then the next owner's
+    vfirst, vend = vbounds[:-1], vbounds[1:]
+    vcount = vend - vfirst
     simple &= vcount >= _S_INT_THREE  # fewer vertices: no area
-    return which, verts, rel, samples, first, stop, change, simple, vcount, relc
+    return which, verts, rel, samples, first, stop, change, simple, vcount, relc, vfirst, vend
 
 
 def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: float = TWO_PI / 64) -> list[BaseGeometry]:
@@ -1309,7 +1318,7 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     P = len(pieces.owner)
     if P == 0:
         return cells
-    which, verts, _, samples, first, stop, change, simple, _, _ = _upper_vertices(pieces, origins, max_step)
+    which, verts, _, samples, first, stop, change, simple = _upper_vertices(pieces, origins, max_step)[:8]
     vstart = np.cumsum(samples) - samples
     own = pieces.owner
     # Star-shaped cells around their agent (the usual case): one ring each, built vectorised.
@@ -1403,22 +1412,21 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     out: list = [[] for _ in range(n)]
     if len(pieces.owner) == 0:
         return out
-    which, verts, rel, samples, first, stop, change, simple, vcount, relc = _upper_vertices(pieces, origins, max_step)
+    which, verts, rel, samples, first, stop, change, simple, vcount, relc, vfirst, vend = _upper_vertices(
+        pieces, origins, max_step)
     owners = pieces.owner[first]
     if np.count_nonzero(simple) < len(simple):
-        vstart = vcount.cumsum() - vcount
         for k in (~simple).nonzero()[0].tolist():
             out[int(owners[k])] = _lower_chain_ring(pieces, origins, which, verts, rel, int(first[k]), int(stop[k]),
-                                                    int(vstart[k]), int(vcount[k]))
+                                                    int(vfirst[k]), int(vcount[k]))
         if not simple.any():
             return out
         take = np.repeat(simple, vcount)
         verts, relc, vcount, owners = verts[take], relc[take], vcount[simple], owners[simple]
-    vend = vcount.cumsum()
-    vfirst = vend - vcount
+        vend = vcount.cumsum()
+        vfirst = vend - vcount
     nxt = _successor(len(relc)).copy()   # (the cached index, written below)
-    vend -= _S_INT_ONE
-    nxt[vend] = vfirst  # each ring closes on its first vertex
+    nxt[vend - _S_INT_ONE] = vfirst  # each ring closes on its first vertex
     # as complex numbers z: z_next conj(z) = (x x' + y y') + i (x y' − y x'), the dot and cross
     # (relc: _upper_vertices' complex view of rel, or a fancy-indexed copy of it)
     after = relc[nxt]
