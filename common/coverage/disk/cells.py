@@ -332,7 +332,7 @@ def _pair_order(n: int) -> tuple[tuple[int, int], ...]:
 
 
 def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q: np.ndarray, R: np.ndarray,
-                 r: np.ndarray, Rg: np.ndarray, radius: np.ndarray):
+                 r: np.ndarray, Rg: np.ndarray, radius: np.ndarray, edges: tuple | None = None):
     """_solve_small's rows for a very small team, one candidate at a time in Python floats:
     the same rows in the same order with bit-identical values (the same IEEE operations in the
     same order; the two numpy reductions whose rounding Python's math would not reproduce, the
@@ -343,15 +343,19 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     neighbours, empty (n,) bool, each owner's first row (n,), the largest row count K (int),
     envelope._dense_envelope's padded (n, 3, K) α β γ table, whether every owner has rows, each
     agent's neighbours ascending (neighbours_of of the pairs)), or None for coincident agents
-    (the general path's rules).
+    (the general path's rules).  edges: the region's edge_lines (n_x, n_y, c per edge, the
+    same floats as normals and offsets), if the caller has them (else converted here).
     The constraints carry `_branch_rows` (C + 1, 8): per row ex (unit, q_j towards q_i), α, β,
     γ, c = ‖q_i − q_j‖/2, a, b = √(c² − a²) (ex, c, a, b: per AWGV branch row the pair's frame it
     was computed from, m; zeros on other rows), and the padding row last, which
     envelope._branch_data reads instead of recovering the frame from α, β, γ."""
     n = len(q)
     along = (q @ normals.T).tolist()   # (n, m) n_k·q_i (numpy's product: the tables' rounding)
-    off = offsets.tolist()
-    nx, ny = normals.T.tolist()   # (one conversion each)
+    if edges is None:
+        off = offsets.tolist()
+        nx, ny = normals.T.tolist()   # (one conversion each)
+    else:
+        nx, ny, off = zip(*edges)
     qx, qy = q.T.tolist()
     order = _pair_order(n)
     dxs = [qx[j] - qx[i] for i, j in order]
@@ -365,8 +369,9 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     power = scheme == "power"
     pair_kind = geo.POWER if power else geo.HYPERBOLA
     # per row owner, lower (0 / 1), kind, other, and the branch frame's ex (x, y), α, β, γ, then
-    # the frame's c, a, b (ex first: a complex column of the table for _branch_data), flat: one conversion each (numpy converts a list of tuples ~4x slower than
-    # struct packs a flat list), one extend per row
+    # the frame's c, a, b (ex first: a complex column of the table for _branch_data), flat: one
+    # conversion each (numpy converts a list of tuples ~4x slower than struct packs a flat
+    # list), one extend per row
     ints: list[int] = []
     abc: list[float] = []
     count: list[int] = []
@@ -406,8 +411,11 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
                 continue
             c = 0.5 * d
             a = 0.5 * (rl[i] + rl[j] - Rgl[i] + Rgl[j])   # awgv_semi_axis, same order
-            p = c * c - a * a
-            if abs(a) >= c or p <= 1e-14 * max(c * c, 1e-300):
+            cc = c * c
+            p = cc - a * a
+            # |a| ≥ c and max(c², 1e-300) without the calls (c ≥ 0: -a ≥ c only for a < 0;
+            # NaN fails every test, as there)
+            if a >= c or -a >= c or p <= 1e-14 * (1e-300 if 1e-300 > cc else cc):
                 if a > 0 and close:
                     empty[i] = True   # H_ij empty, hence G_i
                 continue
@@ -488,7 +496,7 @@ def _solve_small(scheme, region, q, R, r, Rg, radius, samples, python: bool | No
     else:
         raise ValueError(f"scheme must be 'power' or 'awgv', got {scheme!r}")
     if python or (python is None and n * (m + n) <= _PYTHON_ROWS):
-        built = _python_rows(scheme, normals, offsets, q, R, r, Rg, radius)
+        built = _python_rows(scheme, normals, offsets, q, R, r, Rg, radius, region.edge_lines)
         if built is None:
             return None
         cons, row_count, pairs, empty, row_start, K, table, every_owner, adjacent = built
