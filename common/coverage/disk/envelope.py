@@ -510,7 +510,13 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     # masks of the tables): key = owner·K(K+1)·samples + bin·K(K+1) + (lo + 1)·K + hi
     kept = key[first]
     p_owner = kept // owner_factor
-    hi = row_start[p_owner] + kept % K_
+    # hi written twice into one (2 P,) buffer (pieces.hi its first half): _piece_kinds reads the
+    # rows at both ends of every piece at once, on 1-D arrays (see there)
+    P_kept = len(kept)
+    hi_twice = np.empty(2 * P_kept, np.int64)
+    hi = hi_twice[:P_kept]
+    np.add(row_start[p_owner], kept % K_, out=hi)
+    hi_twice[P_kept:] = hi
     if lo_col is None:
         lo = _no_rows(len(p_owner))   # (cached −1s: pieces are read, never written)
     else:
@@ -520,7 +526,9 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     ends[0] = f0[first]   # (a boolean index and a copy: ~25 % cheaper than compress(..., out=))
     ends[1] = f1[last]
     # (no lower rows: lo ≡ −1, so the integrals and the ring vertices skip their lower-row tests)
-    return PolarPieces(p_owner, ends[0], ends[1], hi, lo, cons, ends, lo_col is None)
+    pieces = PolarPieces(p_owner, ends[0], ends[1], hi, lo, cons, ends, lo_col is None)
+    pieces._hi_twice = hi_twice  # type: ignore[attr-defined]
+    return pieces
 
 
 def _merge_pieces(p_owner, p0, p1, hi, lo, cons: PolarConstraints, samples: int) -> PolarPieces:
@@ -802,25 +810,39 @@ def _piece_kinds(pieces: PolarPieces):
     """Per piece its upper row's kind (P,), whether that is not a disk arc (a straight edge or a
     branch: what the ring vertices and the integrals select on, no negation per step) and a
     hyperbola branch (P,) bool, the branch pieces' indices (H,), the pieces' widths ψ1 − ψ0 (P,)
-    rad, and the end points: e = exp(iψ) at ψ0 (row 0) and ψ1 (row 1) (2, P) and 1/t_hi there (2, P) 1/m:
-    what uniform_integrals and the ring vertices both read first (cached on `pieces`: computed
-    once; the ring vertices' ray points are t = 1/w at ψ0 of their piece, see there)."""
+    rad, and the end points, flat: e = exp(iψ) at ψ0 (the first P) and ψ1 (the last P) (2 P,)
+    and 1/t_hi there (2 P,) 1/m: what uniform_integrals and the ring vertices both read first;
+    then, for _branch_data, the branch pieces' indices into those (2 H,: the ψ0 ends, then the
+    ψ1 ends) and the upper rows at both ends (2 P,: hi twice) (cached on `pieces`: computed
+    once; the ring vertices' ray points are t = 1/w at ψ0 of their piece, see there).
+
+    The rows are taken twice (the dense envelope's `_hi_twice`, else a concatenate), so the
+    row-by-end products run on 1-D arrays: against the (2, P) tables a (P,) row broadcasts,
+    which costs a numpy call about twice as much at this size."""
     cache = getattr(pieces, "_kinds", None)
     if cache is None:
         hi = pieces.hi
+        P = len(hi)
         cons = pieces.constraints
-        kind = cons.kind[hi]
-        hyp = kind == _S_HYPERBOLA
+        twice = getattr(pieces, "_hi_twice", None)
+        if twice is None:
+            twice = np.concatenate((hi, hi))
+        kind_twice = cons.kind[twice]
+        kind = kind_twice[:P]
+        hyp_twice = kind_twice == _S_HYPERBOLA
+        hyp = hyp_twice[:P]
+        hyp_ends = hyp_twice.nonzero()[0]   # (2 H,): each branch piece's index, then P + it
         ends = pieces.ends   # (the dense envelope's (2, P) table of ψ0, ψ1)
         if ends is None:
-            ends = np.concatenate((pieces.psi0, pieces.psi1)).reshape(2, len(hi))
+            ends = np.concatenate((pieces.psi0, pieces.psi1)).reshape(2, P)
         # exp(iψ) from iψ written into a complex array's parts (0 + iψ: the product i·ψ's values
         # for ψ ≥ 0), not i·ψ, whose real-to-complex cast costs ~5k instructions more here
-        e = np.zeros(ends.shape, complex)
-        e.imag = ends
-        np.exp(e, out=e)
-        cache = (kind, kind != _S_DISK, hyp, hyp.nonzero()[0], pieces.psi1 - pieces.psi0, e,
-                 _inverse_radius(cons, hi, e))
+        e_flat = np.zeros(2 * P, complex)
+        e_flat.imag = ends.reshape(-1)
+        np.exp(e_flat, out=e_flat)
+        w_flat = _inverse_radius(cons, twice, e_flat)
+        cache = (kind, kind != _S_DISK, hyp, hyp_ends[:len(hyp_ends) // 2], pieces.psi1 - pieces.psi0,
+                 e_flat, w_flat, hyp_ends, twice)
         pieces._kinds = cache  # type: ignore[attr-defined]
     return cache
 
@@ -851,15 +873,16 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
         return out
     cons = pieces.constraints
     lo, owner = pieces.lo, pieces.owner
-    # end points as complex numbers: e = exp(iψ) at ψ0 (row 0) and ψ1 (row 1), w (2, P) 1/t_hi there
-    _, not_disk, _, hyp, dpsi, e, w = _piece_kinds(pieces)
+    # end points as complex numbers: e = exp(iψ) at ψ0 (the first P) and ψ1 (the last P), w (2 P,)
+    # 1/t_hi there
+    _, not_disk, _, hyp, dpsi, e, w = _piece_kinds(pieces)[:7]
     # sectors under the upper boundary: a disk arc ½R²Δψ (w0 = w1 = 1/R), a straight edge
     # ½ t0 t1 sin Δψ (Im(e1 ē0) = sin Δψ); hyperbola pieces are replaced below
-    e0, e1, w0 = e[0], e[1], w[0]
+    e0, e1, w0 = e[:P], e[P:], w[:P]
     sin_d = (e1 * e0.conj()).imag
     area = np.where(not_disk, sin_d, dpsi)
     area *= _S_HALF   # (in place: the same operations, no temporaries)
-    area /= w0 * w[1]
+    area /= w0 * w[P:]
     # arc term ∫ n ds = R (sin ψ1 − sin ψ0, cos ψ0 − cos ψ1) = −iR (e1 − e0) on disk pieces
     # (with the branch terms, flux and the −∫e_j/‖·‖ of every branch piece to its other agent share
     # one buffer: no concatenate below)
@@ -875,7 +898,7 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
     np.multiply(e1 - e0, arc, out=flux)
     to_other = None
     if len(hyp):
-        _, ex, a, b, c, tau, sinh_tau, rows_hyp, _, hm = _branch_data(pieces, origins, hyp, e, w)
+        _, ex, a, b, c, tau, sinh_tau, rows_hyp, _, hm = _branch_data(pieces, origins)
         tau0, tau1 = tau[0], tau[1]   # (indexing: unpacking an array's rows costs ~3x more)
         sinh0, sinh1 = sinh_tau[0], sinh_tau[1]
         # (r_i + r_j ≥ 2 min r: one reduction decides for every pair in the usual team)
@@ -907,7 +930,7 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
     low = None if pieces.no_lower else (lo >= _S_INT_ZERO).nonzero()[0]
     if low is not None and len(low):  # minus the triangle under the lower (straight) boundary
         rl = lo[low]
-        el = e.take(low, axis=1)
+        el = e.reshape(2, P).take(low, axis=1)
         wl = cons.alpha[rl] + cons.beta[rl] * el.real + cons.gamma[rl] * el.imag
         area[low] -= _S_HALF * np.abs((el[1] * el[0].conj()).imag) / (wl[0] * wl[1])
     if to_other is not None:
@@ -926,8 +949,8 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
 
 def _inverse_radius(cons: PolarConstraints, rows: np.ndarray, e: np.ndarray) -> np.ndarray:
     """w = α + β cos ψ + γ sin ψ (1/m) of `rows` at e = exp(iψ) (rows broadcast against e's
-    last axis), term by term in real arithmetic: each value is then the same whatever else the
-    arrays hold (numpy's complex products are not: its vector and scalar loops round apart, so
+    last axis; _piece_kinds passes both flat, of one shape), term by term in real arithmetic:
+    each value is then the same whatever else the arrays hold (numpy's complex products are not: its vector and scalar loops round apart, so
     a cell's vertices would differ by 1e-17 m between the whole team's pass and one cell's).
 
     With the rows' (3, C + 1) table of α, β, γ at hand (`_abg`, cells._python_rows: the fields'
@@ -966,36 +989,36 @@ def _frames_from_ends(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray,
     return (0.5 * (qi + qj), ex, ey, a, b, tau[0], tau[1], qi), c
 
 
-def _branch_data(pieces: PolarPieces, origins: np.ndarray, hyp: np.ndarray | None = None,
-                 e: np.ndarray | None = None, w: np.ndarray | None = None):
+def _branch_data(pieces: PolarPieces, origins: np.ndarray):
     """What the constant-φ integrals and the ring vertices need of every hyperbola piece (in
     piece order): (their piece index (H,), ex as complex numbers (H,) (unit, q_j towards q_i),
     signed semi-axis a, b = sqrt(c² − a²), c = ‖q_i − q_j‖/2 (H,) m, τ of the ends (2, H) and
     sinh τ there (2, H), their upper rows (H,), Δτ = τ1 − τ0 (H,) and _half_widths (3, H)), the
-    pair's frame as _branch_frame's (Δτ and |Δτ| shared by the flux terms and the ring vertices).
-    e, w: exp(iψ) and 1/t_hi of every piece's ends (2, P), if the caller has them.  Cached on
-    `pieces` (per origins).
+    pair's frame as _branch_frame's (Δτ and |Δτ| shared by the flux terms and the ring vertices),
+    from _piece_kinds' end points.  Cached on `pieces` (per origins).
 
     The per-row a, b, c, ex come from the rows' own table when the row builder left one
     (cells._python_rows: `_branch_rows` on the constraints, the values it computed the rows
     from), else from the rows and positions as _frames_from_ends (the reference; the test
-    compares the two)."""
+    compares the two).  Both ends' values are gathered as one (2 H,) run (rows twice), so the
+    products with the ends run on 1-D arrays, not (H,) against (2, H) (see _piece_kinds)."""
     cache = getattr(pieces, "_branch", None)
     if cache is not None and cache[0] is origins:
         return cache[1]
     cons = pieces.constraints
-    if hyp is None:
-        hyp = (cons.kind[pieces.hi] == HYPERBOLA).nonzero()[0]
-    r = pieces.hi[hyp]
-    if e is None:
-        e = np.exp(1j * np.concatenate((pieces.psi0[hyp], pieces.psi1[hyp])).reshape(2, len(hyp)))
-        w = cons.alpha[r] + cons.beta[r] * e.real + cons.gamma[r] * e.imag
-    else:
-        e, w = e.take(hyp, axis=1), w.take(hyp, axis=1)  # (take: ~5x cheaper than e[:, hyp] here)
+    kinds = _piece_kinds(pieces)
+    hyp, e_flat, w_flat, hyp_ends, twice = kinds[3], kinds[5], kinds[6], kinds[7], kinds[8]
+    H = len(hyp)
+    r_ends = twice[hyp_ends]   # (2 H,): the branch rows, twice
+    r = r_ends[:H]
+    e, w = e_flat[hyp_ends], w_flat[hyp_ends]   # (2 H,): at ψ0, then at ψ1
     table = getattr(cons, "_branch_rows", None)
     if table is not None:   # (C + 1, 8): ex (x, y) first (a complex column), α, β, γ, c, a, b per row
-        F = table.take(r, axis=0)
-        ex = F.view(complex)[:, 0]
+        F_ends = table.take(r_ends, axis=0)
+        ex_ends = F_ends.view(complex)[:, 0]
+        b_ends = F_ends[:, 7]
+        F = F_ends[:H]
+        ex = ex_ends[:H]
         c, a, b = F[:, 5], F[:, 6], F[:, 7]
     else:
         d = origins.take(pieces.owner[hyp], axis=0) - origins.take(cons.other[r], axis=0)
@@ -1005,10 +1028,11 @@ def _branch_data(pieces: PolarPieces, origins: np.ndarray, hyp: np.ndarray | Non
         a = cons.alpha[r] * p
         b = np.sqrt(p)
         ex = (d / dist[:, None]).view(complex)[:, 0]
+        ex_ends, b_ends = np.concatenate((ex, ex)), np.concatenate((b, b))
     # τ = arcsinh(t (u·ey) / b), ey = i ex: u·ey = Im(conj(ex) u) (see _frames_from_ends)
-    # (into a new contiguous (2, H) array: divided in place, the strided .imag view and then
+    # (into a new contiguous array: divided in place, the strided .imag view and then
     # arcsinh of it went through numpy's general iterator, ~4.6k instructions more)
-    sinh_tau = np.divide((ex.conj() * e).imag, w * b)
+    sinh_tau = np.divide((ex_ends.conj() * e).imag, w * b_ends).reshape(2, H)
     tau = np.arcsinh(sinh_tau)
     tau0, tau1 = tau[0], tau[1]
     dtau = tau1 - tau0
@@ -1192,7 +1216,7 @@ def _upper_vertices(pieces: PolarPieces, origins: np.ndarray, max_step: float):
 
 def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step: float):
     P = len(pieces.owner)
-    _, not_disk, hyp, hyp_idx, dpsi, e_ends, w_ends = _piece_kinds(pieces)
+    _, not_disk, hyp, hyp_idx, dpsi, _, w_ends = _piece_kinds(pieces)[:7]
     any_hyp = len(hyp_idx) > 0
     psi0 = pieces.psi0
     # vertices per piece: arcs every max_step rad, edges one, branches every Δτ ≤ 0.08
@@ -1200,7 +1224,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     span -= _S_SPAN_SLACK
     np.putmask(span, not_disk, _S_ONE)   # (putmask: cheaper than np.where's three-way select here)
     if any_hyp:
-        _, E, a, b, c, tau, _, _, dtau, hm = _branch_data(pieces, origins, hyp_idx, e_ends, w_ends)
+        _, E, a, b, c, tau, _, _, dtau, hm = _branch_data(pieces, origins)
         t0 = tau[0]
         span[hyp_idx] = hm[2] * _S_PER_TAU_STEP   # (hm[2]: |Δτ|)
     np.ceil(span, out=span)
@@ -1259,7 +1283,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     u = np.zeros(len(param) if ray is None else len(ray), complex)   # iψ, then exp(iψ) (as _piece_kinds)
     u.imag = param if ray is None else param[ray]
     np.exp(u, out=u)
-    u *= (_S_ONE / w_ends[0])[which if ray is None else which[ray]]
+    u *= (_S_ONE / w_ends[:P])[which if ray is None else which[ray]]
     if ray is None:
         relc[:] = u
     else:
