@@ -91,7 +91,9 @@ def _constrain_few(normals: np.ndarray, offsets: np.ndarray, agents: Sequence[Ag
             if rate > room + tolerance and room / rate < tau:   # crosses the line within the step
                 tau = room / rate
         out += (x + tau * sx, y + tau * sy)
-    return np.frombuffer(bytearray(struct.pack(f"{2 * n}d", *out)), float).reshape(n, 2)
+    # (a few Python floats: np.array converts them cheaper than struct packs them, ~4k against
+    # ~8k instructions at n = 3; above ~20 values struct is the cheaper)
+    return np.array(out).reshape(n, 2)
 
 
 def constrain_step(region: Region, agents: Sequence[Agent], u: np.ndarray, dt: float) -> np.ndarray:

@@ -454,7 +454,7 @@ def _python_rows(scheme: DiskScheme, normals: np.ndarray, offsets: np.ndarray, q
     # padding row, by one gather whose index depends on the row counts only (cached)
     index, K = _padded_index(tuple(count), C)
     return (cons, packed[4 * C:4 * C + n], (packed[at:at + len(pi)], packed[at + len(pi):]),
-            np.frombuffer(bytearray(bytes(empty)), bool),
+            np.array(empty, bool),   # (a few bools: cheaper than through bytes and a buffer)
             packed[4 * C + n:at], K, fields.reshape(-1)[index], min(count, default=0) > 0, adjacent)
 
 
