@@ -1310,14 +1310,19 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
         z *= E[f]
         relc[on] = z
     own = pieces.owner
-    verts = origins.take(own[which], axis=0)
-    verts += rel
     edge = np.empty(P + 1, bool)   # True where an owner's run starts or ends (no concatenate)
     edge[0] = edge[P] = True
     change = edge[1:P]
     np.not_equal(own[1:], own[:-1], out=change)
     bounds = edge.nonzero()[0]
     first, stop = bounds[:-1], bounds[1:]
+    vbounds = vs[bounds]   # each owner's first vertex, then the next owner's
+    vfirst, vend = vbounds[:-1], vbounds[1:]
+    vcount = vend - vfirst
+    # every agent with pieces (the usual team: one run per agent, in order): each origin repeated
+    # over its vertices, one call instead of the vertices' owners and a gather by them
+    verts = origins.repeat(vcount, axis=0) if len(first) == len(origins) else origins.take(own[which], axis=0)
+    verts += rel
     # one star ring: the owner's pieces cover the whole turn (their widths sum to 2π: no gap,
     # none at ψ = 0; pieces never overlap), no lower chain, ≥ 3 vertices
     simple = np.add.reduceat(dpsi, first) >= _S_FULL_TURN
@@ -1325,9 +1330,6 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
         has_lo = pieces.lo >= _S_INT_ZERO
         if np.count_nonzero(has_lo):
             simple &= np.add.reduceat(has_lo.astype(np.int64), first) == 0
-    vbounds = vs[bounds]   # each owner's first vertex, then the next owner's
-    vfirst, vend = vbounds[:-1], vbounds[1:]
-    vcount = vend - vfirst
     simple &= vcount >= _S_INT_THREE  # fewer vertices: no area
     return which, verts, rel, samples, first, stop, change, simple, vcount, relc, vfirst, vend
 
