@@ -1291,14 +1291,15 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
         # branch vertices as complex numbers, ey = i ex: B(τ) = (centre − q_i) + s (a cosh τ + i b
         # sinh τ) ex with centre − q_i = −c ex and s the concave pieces' 1/cosh h, i.e. ex times
         # (s a cosh τ − c) + i (s b sinh τ): the per-piece coefficients as one real table, one
-        # gather, and a single complex product
-        # (each branch piece's slot once per vertex after its first, in vertex order: `on`'s pieces)
-        f = _count(len(hyp_idx)).repeat(samples_h - _S_INT_ONE)
+        # repeat, and a single complex product
+        # (each branch piece's values once per vertex after its first, in vertex order: `on`'s
+        # pieces; repeated, not gathered by a repeated index: one call fewer)
+        after_first = samples_h - _S_INT_ONE
         coef = np.empty((3, len(E)))
         np.multiply(a, scale_h, out=coef[0])
         np.multiply(b, scale_h, out=coef[1])
         coef[2] = c
-        per_vertex = coef.take(f, axis=1)
+        per_vertex = coef.repeat(after_first, axis=1)
         tau = param[on]
         z = np.empty(len(on), complex)
         x, y = z.real, z.imag
@@ -1307,7 +1308,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
         x -= per_vertex[2]
         np.sinh(tau, out=y)
         y *= per_vertex[1]
-        z *= E[f]
+        z *= E.repeat(after_first)
         relc[on] = z
     own = pieces.owner
     edge = np.empty(P + 1, bool)   # True where an owner's run starts or ends (no concatenate)
