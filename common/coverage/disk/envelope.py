@@ -490,14 +490,14 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     key += base_key
     if feasible.ndim == 2:
         feasible = feasible.reshape(-1)
-    key = key[feasible]
+    sel = feasible.nonzero()[0]   # the feasible pieces' flat indices
+    key = key[sel]
     L = len(key)
     if kept_all and L != rounding:   # (a sliver of 4e-15 to 1e-12 rad: see above)
         return _flat_envelope(cons, n, samples, row_count, row_start)
     if L == 0:
         empty = np.zeros(0, np.int64)
         return PolarPieces(empty, np.zeros(0), np.zeros(0), empty, empty, cons)
-    f0, f1 = p0[feasible], p1[feasible]
     # first (a merged piece starts) and last (one ends) as two views of one buffer: last[k] is
     # first[k + 1], and both ends True
     edge = np.empty(L + 1, bool)
@@ -505,6 +505,7 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     first, last = edge[:L], edge[1:]
     np.not_equal(key[1:], key[:-1], out=edge[1:L])
     if not no_gaps:   # (sorted: f0[k + 1] ≥ f1[k])
+        f0, f1 = p0[sel], p1[sel]
         edge[1:L] |= np.abs(f0[1:] - f1[:-1]) > _S_SLIVER
     # owner, lo and hi of the kept pieces read back from their keys (cheaper than the 2-D
     # masks of the tables): key = owner·K(K+1)·samples + bin·K(K+1) + (lo + 1)·K + hi
@@ -523,10 +524,13 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
         lo = kept // K % (K + 1) - 1
         lo = np.where(lo >= 0, row_start[p_owner] + lo, -1)
     ends = np.empty((2, len(kept)))   # ψ0, ψ1 as the rows of one table (the integrals read both at once)
-    ends[0] = f0[first]   # (a boolean index and a copy: ~25 % cheaper than compress(..., out=))
-    ends[1] = f1[last]
+    psi0, psi1 = ends[0], ends[1]
+    # (the merged pieces' ends taken straight from the cut angles by their flat indices, into
+    # the table: one call each, not a gather of the feasible pieces and then of the merged)
+    p0.take(sel[first], out=psi0, mode="clip")   # (clip: indices in range; "raise" buffers out)
+    p1.take(sel[last], out=psi1, mode="clip")
     # (no lower rows: lo ≡ −1, so the integrals and the ring vertices skip their lower-row tests)
-    pieces = PolarPieces(p_owner, ends[0], ends[1], hi, lo, cons, ends, lo_col is None)
+    pieces = PolarPieces(p_owner, psi0, psi1, hi, lo, cons, ends, lo_col is None)
     pieces._hi_twice = hi_twice  # type: ignore[attr-defined]
     return pieces
 
