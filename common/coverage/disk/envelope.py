@@ -59,7 +59,10 @@ _S_INT_ONE = _scalar(1)
 
 # np.clip's ufunc (numpy's own: np.clip calls it through a Python wrapper): one call for
 # maximum-then-minimum, the same values for every non-NaN input (NaN stays NaN in both)
-_CLIP = (np._core.umath if hasattr(np, "_core") else np.core.umath).clip
+try:
+    _CLIP = np._core.umath.clip   # numpy 2
+except AttributeError:   # numpy 1.17–1.26 (no np._core.umath)
+    _CLIP = np.core.umath.clip
 
 
 # ---------------------------------------------------------------------------------------
