@@ -57,6 +57,13 @@ _S_INT_ZERO, _S_INT_THREE, _S_DISK, _S_HYPERBOLA = _scalar(0), _scalar(3), _scal
 _S_INT_TWO = _scalar(2)
 _S_INT_ONE = _scalar(1)
 
+# np.clip's ufunc (numpy's own: np.clip calls it through a Python wrapper): one call for
+# maximum-then-minimum, the same values for every non-NaN input (NaN stays NaN in both)
+try:
+    _CLIP = np._core.umath.clip   # numpy 2
+except AttributeError:   # numpy 1.17–1.26 (no np._core.umath)
+    _CLIP = np.core.umath.clip
+
 
 # ---------------------------------------------------------------------------------------
 # Small shapes
@@ -296,10 +303,13 @@ def _row_pairs(n: int, k: int) -> tuple[np.ndarray, np.ndarray]:
     """All column pairs a < b of k columns, as flat indices into an (n, 3, k) table, laid out
     (3, n, pairs): field, owner, pair (cached, read-only; `T.take(a)` then gives each field's
     (n, pairs) block contiguous, where `T.take(cols, axis=2)` gave (n, 3, pairs), whose field
-    views are strided and cost their ufuncs ~2x at this size)."""
+    views are strided and cost their ufuncs ~2x at this size).  Field 0 (α) with a and b
+    swapped: T[ia] − T[ib] there is α_b − α_a = −Δα, the negated difference _dense_envelope's
+    ratio needs (b − a is exactly −(a − b), a zero's sign apart, which arccos does not see)."""
     a, b = np.triu_indices(k, 1)
     at = (np.arange(n)[None, :, None] * 3 + np.arange(3)[:, None, None]) * k
     a, b = at + a, at + b
+    a[0], b[0] = b[0].copy(), a[0].copy()
     a.setflags(write=False)
     b.setflags(write=False)
     return a, b
@@ -309,6 +319,16 @@ def _row_pairs(n: int, k: int) -> tuple[np.ndarray, np.ndarray]:
 def _even_grid(samples: int, agents: int) -> np.ndarray:
     """The even angles 0, 2π/samples, ..., 2π as an (agents, samples + 1) table (cached, read-only)."""
     out = np.tile(np.linspace(0.0, TWO_PI, samples + 1), (agents, 1))
+    out.setflags(write=False)
+    return out
+
+
+@lru_cache(maxsize=64)
+def _trig_template(L: int) -> np.ndarray:
+    """(L, 3) with column 0 all ones (cached, read-only; copied, then cos and sin written):
+    one copy instead of an empty table and a strided fill per step."""
+    out = np.zeros((L, 3))
+    out[:, 0] = 1.0
     out.setflags(write=False)
     return out
 
@@ -365,14 +385,12 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
             T[owner, 2, col] = cons.gamma
     ia, ib = _row_pairs(n, K)
     flat_T = T.reshape(-1)
-    D = flat_T[ia] - flat_T[ib]   # (3, n, pairs): Δα, Δβ, Δγ (an index, not take: ~40 % cheaper for a 3-D index)
+    D = flat_T[ia] - flat_T[ib]   # (3, n, pairs): −Δα, Δβ, Δγ (an index, not take: ~40 % cheaper for a 3-D index)
     db, dg = D[1], D[2]
     amp = np.hypot(db, dg)
     np.maximum(amp, _S_TINY_AMP, out=amp)  # (no overflow for |Δα| < 1e58)
-    ratio = np.divide(D[0], amp, out=amp)
-    np.negative(ratio, out=ratio)
-    np.maximum(ratio, _S_NEG_ONE, out=ratio)
-    np.minimum(ratio, _S_ONE, out=ratio)
+    ratio = np.divide(D[0], amp, out=amp)   # −Δα / amp (see _row_pairs: no negation)
+    _CLIP(ratio, _S_NEG_ONE, _S_ONE, out=ratio)
     delta = np.arccos(ratio, out=ratio)
     base = np.arctan2(dg, db)
     # the two cuts of every pair in one contiguous (2, n, pairs) buffer, each owner's even angles
@@ -405,14 +423,18 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     # leaves a gap that splits a piece, or moves a piece's end off the flat path's cut (by up to
     # 9e-13 rad seen, 1e-13 m² of a cell's mass).  Any sliver above 4e-15 rad (a few ulps of 2π,
     # the rounding slivers usual teams have; 241 cuts of them span < 1e-12): the flat path.
-    if np.count_nonzero(width > _S_ROUNDING_SLIVER) != np.count_nonzero(wide):
-        return _flat_envelope(cons, n, samples, row_count, row_start)
+    # (the count of pieces above 4e-15 rad is compared with that of the wide ones; where every
+    # wide piece is kept (no lower rows, every owner floored) with the kept count below instead)
+    rounding = np.count_nonzero(width > _S_ROUNDING_SLIVER)
     flat_mid = p0 + p1
     flat_mid *= _S_HALF
     mid = flat_mid.reshape(n, per_owner)   # (owner, piece): the last column the junk piece
     lower = cons.lower
     no_gaps = False
+    kept_all = False   # feasible is `wide` itself: the sliver test on the kept count
     if np.count_nonzero(lower):  # (count_nonzero: no Python-level wrapper, unlike .any())
+        if rounding != np.count_nonzero(wide):
+            return _flat_envelope(cons, n, samples, row_count, row_start)
         # w as (n, K, pieces): the masks and reductions over an owner's rows then run along long
         # contiguous rows of pieces (over a short last axis numpy pays per element of the other two)
         A, Bc, Gc = T[:, 0, :, None], T[:, 1, :, None], T[:, 2, :, None]
@@ -438,22 +460,26 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
         # to 1e-16 at a piece's midpoint, i.e. on a sliver the merge drops or the flat path takes.)
         # (the table's columns written as 1-D views of its flat (pieces, 3) form: numpy's fast
         # path, where (n, pieces) column views are strided 2-D ones and take its general iterator)
-        trig = np.empty((len(flat_mid), 3))
-        trig[:, 0] = _S_ONE
+        trig = _trig_template(len(flat_mid)).copy()   # (column 0 the ones)
         np.cos(flat_mid, out=trig[:, 1])
         np.sin(flat_mid, out=trig[:, 2])
         w = np.matmul(trig.reshape(n, per_owner, 3), T)
         hi_col = w.argmax(axis=2)
         lo_col = None
         if not floored:
+            if rounding != np.count_nonzero(wide):
+                return _flat_envelope(cons, n, samples, row_count, row_start)
             feasible = np.maximum.reduce(w, axis=2) > _S_ZERO
             feasible &= wide.reshape(n, per_owner)
         elif every_owner if every_owner is not None else np.minimum.reduce(row_count) > 0:
             feasible = wide   # (every owner has rows, so its disk; flat, as below)
+            kept_all = True
             # then only slivers lie between kept pieces, each ≤ 4e-15 rad (else the flat path
             # above), so at most 241 cuts per owner leave gaps < 1e-12: no gap test below
             no_gaps = ang.shape[1] <= 241
         else:
+            if rounding != np.count_nonzero(wide):
+                return _flat_envelope(cons, n, samples, row_count, row_start)
             feasible = wide.reshape(n, per_owner) & (row_count > 0)[:, None]
     # Merge neighbouring feasible pieces with the same rows inside one even-angle bin (as
     # _merge_pieces, on one integer key per piece: owner, bin, lo, hi).
@@ -467,35 +493,49 @@ def _dense_envelope(cons: PolarConstraints, n: int, samples: int, row_count: np.
     key += base_key
     if feasible.ndim == 2:
         feasible = feasible.reshape(-1)
-    key = key[feasible]
+    sel = feasible.nonzero()[0]   # the feasible pieces' flat indices
+    key = key[sel]
     L = len(key)
+    if kept_all and L != rounding:   # (a sliver of 4e-15 to 1e-12 rad: see above)
+        return _flat_envelope(cons, n, samples, row_count, row_start)
     if L == 0:
         empty = np.zeros(0, np.int64)
         return PolarPieces(empty, np.zeros(0), np.zeros(0), empty, empty, cons)
-    f0, f1 = p0[feasible], p1[feasible]
-    first = np.empty(L, bool)
-    first[0] = True
-    np.not_equal(key[1:], key[:-1], out=first[1:])
+    # first (a merged piece starts) and last (one ends) as two views of one buffer: last[k] is
+    # first[k + 1], and both ends True
+    edge = np.empty(L + 1, bool)
+    edge[0] = edge[L] = True
+    first, last = edge[:L], edge[1:]
+    np.not_equal(key[1:], key[:-1], out=edge[1:L])
     if not no_gaps:   # (sorted: f0[k + 1] ≥ f1[k])
-        first[1:] |= np.abs(f0[1:] - f1[:-1]) > _S_SLIVER
-    last = np.empty(L, bool)
-    last[:-1] = first[1:]
-    last[-1] = True
+        f0, f1 = p0[sel], p1[sel]
+        edge[1:L] |= np.abs(f0[1:] - f1[:-1]) > _S_SLIVER
     # owner, lo and hi of the kept pieces read back from their keys (cheaper than the 2-D
     # masks of the tables): key = owner·K(K+1)·samples + bin·K(K+1) + (lo + 1)·K + hi
     kept = key[first]
     p_owner = kept // owner_factor
-    hi = row_start[p_owner] + kept % K_
+    # hi written twice into one (2 P,) buffer (pieces.hi its first half): _piece_kinds reads the
+    # rows at both ends of every piece at once, on 1-D arrays (see there)
+    P_kept = len(kept)
+    hi_twice = np.empty(2 * P_kept, np.int64)
+    hi = hi_twice[:P_kept]
+    np.add(row_start[p_owner], kept % K_, out=hi)
+    hi_twice[P_kept:] = hi
     if lo_col is None:
         lo = _no_rows(len(p_owner))   # (cached −1s: pieces are read, never written)
     else:
         lo = kept // K % (K + 1) - 1
         lo = np.where(lo >= 0, row_start[p_owner] + lo, -1)
     ends = np.empty((2, len(kept)))   # ψ0, ψ1 as the rows of one table (the integrals read both at once)
-    ends[0] = f0[first]   # (a boolean index and a copy: ~25 % cheaper than compress(..., out=))
-    ends[1] = f1[last]
+    psi0, psi1 = ends[0], ends[1]
+    # (the merged pieces' ends taken straight from the cut angles by their flat indices, into
+    # the table: one call each, not a gather of the feasible pieces and then of the merged)
+    p0.take(sel[first], out=psi0, mode="clip")   # (clip: indices in range; "raise" buffers out)
+    p1.take(sel[last], out=psi1, mode="clip")
     # (no lower rows: lo ≡ −1, so the integrals and the ring vertices skip their lower-row tests)
-    return PolarPieces(p_owner, ends[0], ends[1], hi, lo, cons, ends, lo_col is None)
+    pieces = PolarPieces(p_owner, psi0, psi1, hi, lo, cons, ends, lo_col is None)
+    pieces._hi_twice = hi_twice  # type: ignore[attr-defined]
+    return pieces
 
 
 def _merge_pieces(p_owner, p0, p1, hi, lo, cons: PolarConstraints, samples: int) -> PolarPieces:
@@ -777,25 +817,39 @@ def _piece_kinds(pieces: PolarPieces):
     """Per piece its upper row's kind (P,), whether that is not a disk arc (a straight edge or a
     branch: what the ring vertices and the integrals select on, no negation per step) and a
     hyperbola branch (P,) bool, the branch pieces' indices (H,), the pieces' widths ψ1 − ψ0 (P,)
-    rad, and the end points: e = exp(iψ) at ψ0 (row 0) and ψ1 (row 1) (2, P) and 1/t_hi there (2, P) 1/m:
-    what uniform_integrals and the ring vertices both read first (cached on `pieces`: computed
-    once; the ring vertices' ray points are t = 1/w at ψ0 of their piece, see there)."""
+    rad, and the end points, flat: e = exp(iψ) at ψ0 (the first P) and ψ1 (the last P) (2 P,)
+    and 1/t_hi there (2 P,) 1/m: what uniform_integrals and the ring vertices both read first;
+    then, for _branch_data, the branch pieces' indices into those (2 H,: the ψ0 ends, then the
+    ψ1 ends) and the upper rows at both ends (2 P,: hi twice) (cached on `pieces`: computed
+    once; the ring vertices' ray points are t = 1/w at ψ0 of their piece, see there).
+
+    The rows are taken twice (the dense envelope's `_hi_twice`, else a concatenate), so the
+    row-by-end products run on 1-D arrays: against the (2, P) tables a (P,) row broadcasts,
+    which costs a numpy call about twice as much at this size."""
     cache = getattr(pieces, "_kinds", None)
     if cache is None:
         hi = pieces.hi
+        P = len(hi)
         cons = pieces.constraints
-        kind = cons.kind[hi]
-        hyp = kind == _S_HYPERBOLA
+        twice = getattr(pieces, "_hi_twice", None)
+        if twice is None:
+            twice = np.concatenate((hi, hi))
+        kind_twice = cons.kind[twice]
+        kind = kind_twice[:P]
+        hyp_twice = kind_twice == _S_HYPERBOLA
+        hyp = hyp_twice[:P]
+        hyp_ends = hyp_twice.nonzero()[0]   # (2 H,): each branch piece's index, then P + it
         ends = pieces.ends   # (the dense envelope's (2, P) table of ψ0, ψ1)
         if ends is None:
-            ends = np.concatenate((pieces.psi0, pieces.psi1)).reshape(2, len(hi))
+            ends = np.concatenate((pieces.psi0, pieces.psi1)).reshape(2, P)
         # exp(iψ) from iψ written into a complex array's parts (0 + iψ: the product i·ψ's values
         # for ψ ≥ 0), not i·ψ, whose real-to-complex cast costs ~5k instructions more here
-        e = np.zeros(ends.shape, complex)
-        e.imag = ends
-        np.exp(e, out=e)
-        cache = (kind, kind != _S_DISK, hyp, hyp.nonzero()[0], pieces.psi1 - pieces.psi0, e,
-                 _inverse_radius(cons, hi, e))
+        e_flat = np.zeros(2 * P, complex)
+        e_flat.imag = ends.reshape(-1)
+        np.exp(e_flat, out=e_flat)
+        w_flat = _inverse_radius(cons, twice, e_flat)
+        cache = (kind, kind != _S_DISK, hyp, hyp_ends[:len(hyp_ends) // 2], pieces.psi1 - pieces.psi0,
+                 e_flat, w_flat, hyp_ends, twice)
         pieces._kinds = cache  # type: ignore[attr-defined]
     return cache
 
@@ -826,15 +880,16 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
         return out
     cons = pieces.constraints
     lo, owner = pieces.lo, pieces.owner
-    # end points as complex numbers: e = exp(iψ) at ψ0 (row 0) and ψ1 (row 1), w (2, P) 1/t_hi there
-    _, not_disk, _, hyp, dpsi, e, w = _piece_kinds(pieces)
+    # end points as complex numbers: e = exp(iψ) at ψ0 (the first P) and ψ1 (the last P), w (2 P,)
+    # 1/t_hi there
+    _, not_disk, _, hyp, dpsi, e, w = _piece_kinds(pieces)[:7]
     # sectors under the upper boundary: a disk arc ½R²Δψ (w0 = w1 = 1/R), a straight edge
     # ½ t0 t1 sin Δψ (Im(e1 ē0) = sin Δψ); hyperbola pieces are replaced below
-    e0, e1, w0 = e[0], e[1], w[0]
+    e0, e1, w0 = e[:P], e[P:], w[:P]
     sin_d = (e1 * e0.conj()).imag
     area = np.where(not_disk, sin_d, dpsi)
     area *= _S_HALF   # (in place: the same operations, no temporaries)
-    area /= w0 * w[1]
+    area /= w0 * w[P:]
     # arc term ∫ n ds = R (sin ψ1 − sin ψ0, cos ψ0 − cos ψ1) = −iR (e1 − e0) on disk pieces
     # (with the branch terms, flux and the −∫e_j/‖·‖ of every branch piece to its other agent share
     # one buffer: no concatenate below)
@@ -850,7 +905,7 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
     np.multiply(e1 - e0, arc, out=flux)
     to_other = None
     if len(hyp):
-        _, ex, a, b, c, tau, sinh_tau, rows_hyp = _branch_data(pieces, origins, hyp, e, w)
+        _, ex, a, b, c, tau, sinh_tau, rows_hyp, _, hm = _branch_data(pieces, origins)
         tau0, tau1 = tau[0], tau[1]   # (indexing: unpacking an array's rows costs ~3x more)
         sinh0, sinh1 = sinh_tau[0], sinh_tau[1]
         # (r_i + r_j ≥ 2 min r: one reduction decides for every pair in the usual team)
@@ -865,11 +920,12 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
                 on = uncertainty[owner[hyp]] + uncertainty[other] >= _PAIR_TIE
                 if np.count_nonzero(on) < len(on):
                     every = False
+                    hm = None   # (the subset's own, computed there)
                     on = on.nonzero()[0]
                     hyp, other, ex, a, b, c, tau0, tau1, sinh0, sinh1 = (
                         x[on] for x in (hyp, other, ex, a, b, c, tau0, tau1, sinh0, sinh1))
             if len(hyp):
-                ti, tj, sector = _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1)
+                ti, tj, sector = _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1, hm)
                 flux[hyp] = ti
                 if len(hyp) == H:
                     np.negative(tj, out=both[P:])
@@ -881,7 +937,7 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
     low = None if pieces.no_lower else (lo >= _S_INT_ZERO).nonzero()[0]
     if low is not None and len(low):  # minus the triangle under the lower (straight) boundary
         rl = lo[low]
-        el = e.take(low, axis=1)
+        el = e.reshape(2, P).take(low, axis=1)
         wl = cons.alpha[rl] + cons.beta[rl] * el.real + cons.gamma[rl] * el.imag
         area[low] -= _S_HALF * np.abs((el[1] * el[0].conj()).imag) / (wl[0] * wl[1])
     if to_other is not None:
@@ -900,8 +956,8 @@ def uniform_integrals(pieces: PolarPieces, origins: np.ndarray, n: int,
 
 def _inverse_radius(cons: PolarConstraints, rows: np.ndarray, e: np.ndarray) -> np.ndarray:
     """w = α + β cos ψ + γ sin ψ (1/m) of `rows` at e = exp(iψ) (rows broadcast against e's
-    last axis), term by term in real arithmetic: each value is then the same whatever else the
-    arrays hold (numpy's complex products are not: its vector and scalar loops round apart, so
+    last axis; _piece_kinds passes both flat, of one shape), term by term in real arithmetic:
+    each value is then the same whatever else the arrays hold (numpy's complex products are not: its vector and scalar loops round apart, so
     a cell's vertices would differ by 1e-17 m between the whole team's pass and one cell's).
 
     With the rows' (3, C + 1) table of α, β, γ at hand (`_abg`, cells._python_rows: the fields'
@@ -940,34 +996,36 @@ def _frames_from_ends(pieces: PolarPieces, origins: np.ndarray, idx: np.ndarray,
     return (0.5 * (qi + qj), ex, ey, a, b, tau[0], tau[1], qi), c
 
 
-def _branch_data(pieces: PolarPieces, origins: np.ndarray, hyp: np.ndarray | None = None,
-                 e: np.ndarray | None = None, w: np.ndarray | None = None):
+def _branch_data(pieces: PolarPieces, origins: np.ndarray):
     """What the constant-φ integrals and the ring vertices need of every hyperbola piece (in
     piece order): (their piece index (H,), ex as complex numbers (H,) (unit, q_j towards q_i),
     signed semi-axis a, b = sqrt(c² − a²), c = ‖q_i − q_j‖/2 (H,) m, τ of the ends (2, H) and
-    sinh τ there (2, H), and their upper rows (H,)), the pair's frame as _branch_frame's.  e, w: exp(iψ) and 1/t_hi of
-    every piece's ends (2, P), if the caller has them.  Cached on `pieces` (per origins).
+    sinh τ there (2, H), their upper rows (H,), Δτ = τ1 − τ0 (H,) and _half_widths (3, H)), the
+    pair's frame as _branch_frame's (Δτ and |Δτ| shared by the flux terms and the ring vertices),
+    from _piece_kinds' end points.  Cached on `pieces` (per origins).
 
     The per-row a, b, c, ex come from the rows' own table when the row builder left one
     (cells._python_rows: `_branch_rows` on the constraints, the values it computed the rows
     from), else from the rows and positions as _frames_from_ends (the reference; the test
-    compares the two)."""
+    compares the two).  Both ends' values are gathered as one (2 H,) run (rows twice), so the
+    products with the ends run on 1-D arrays, not (H,) against (2, H) (see _piece_kinds)."""
     cache = getattr(pieces, "_branch", None)
     if cache is not None and cache[0] is origins:
         return cache[1]
     cons = pieces.constraints
-    if hyp is None:
-        hyp = (cons.kind[pieces.hi] == HYPERBOLA).nonzero()[0]
-    r = pieces.hi[hyp]
-    if e is None:
-        e = np.exp(1j * np.concatenate((pieces.psi0[hyp], pieces.psi1[hyp])).reshape(2, len(hyp)))
-        w = cons.alpha[r] + cons.beta[r] * e.real + cons.gamma[r] * e.imag
-    else:
-        e, w = e.take(hyp, axis=1), w.take(hyp, axis=1)  # (take: ~5x cheaper than e[:, hyp] here)
+    kinds = _piece_kinds(pieces)
+    hyp, e_flat, w_flat, hyp_ends, twice = kinds[3], kinds[5], kinds[6], kinds[7], kinds[8]
+    H = len(hyp)
+    r_ends = twice[hyp_ends]   # (2 H,): the branch rows, twice
+    r = r_ends[:H]
+    e, w = e_flat[hyp_ends], w_flat[hyp_ends]   # (2 H,): at ψ0, then at ψ1
     table = getattr(cons, "_branch_rows", None)
     if table is not None:   # (C + 1, 8): ex (x, y) first (a complex column), α, β, γ, c, a, b per row
-        F = table.take(r, axis=0)
-        ex = F.view(complex)[:, 0]
+        F_ends = table.take(r_ends, axis=0)
+        ex_ends = F_ends.view(complex)[:, 0]
+        b_ends = F_ends[:, 7]
+        F = F_ends[:H]
+        ex = ex_ends[:H]
         c, a, b = F[:, 5], F[:, 6], F[:, 7]
     else:
         d = origins.take(pieces.owner[hyp], axis=0) - origins.take(cons.other[r], axis=0)
@@ -977,16 +1035,34 @@ def _branch_data(pieces: PolarPieces, origins: np.ndarray, hyp: np.ndarray | Non
         a = cons.alpha[r] * p
         b = np.sqrt(p)
         ex = (d / dist[:, None]).view(complex)[:, 0]
+        ex_ends, b_ends = np.concatenate((ex, ex)), np.concatenate((b, b))
     # τ = arcsinh(t (u·ey) / b), ey = i ex: u·ey = Im(conj(ex) u) (see _frames_from_ends)
-    # (into a new contiguous (2, H) array: divided in place, the strided .imag view and then
+    # (into a new contiguous array: divided in place, the strided .imag view and then
     # arcsinh of it went through numpy's general iterator, ~4.6k instructions more)
-    sinh_tau = np.divide((ex.conj() * e).imag, w * b)
-    out = (hyp, ex, a, b, c, np.arcsinh(sinh_tau), sinh_tau, r)
+    sinh_tau = np.divide((ex_ends.conj() * e).imag, w * b_ends).reshape(2, H)
+    tau = np.arcsinh(sinh_tau)
+    tau0, tau1 = tau[0], tau[1]
+    dtau = tau1 - tau0
+    hm = _half_widths(dtau, tau0, tau1)
+    out = (hyp, ex, a, b, c, tau, sinh_tau, r, dtau, hm)
     pieces._branch = (origins, out)  # type: ignore[attr-defined]
     return out
 
 
-def _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1):
+def _half_widths(dtau: np.ndarray, tau0: np.ndarray, tau1: np.ndarray) -> np.ndarray:
+    """(3, H): per branch piece h = |τ1 − τ0|/2, −m = −(τ0 + τ1)/2 and 2h = |τ1 − τ0| (its mid
+    τ negated, see _branch_flux_terms), from dtau = τ1 − τ0: one table for the flux terms'
+    single sinh, whose last row the ring vertices read too (a new array)."""
+    hm = np.empty((3, len(dtau)))
+    half, neg_mean, two_h = hm[0], hm[1], hm[2]
+    np.abs(dtau, out=two_h)
+    np.multiply(two_h, _S_HALF, out=half)
+    np.add(tau0, tau1, out=neg_mean)
+    neg_mean *= _S_NEG_HALF
+    return hm
+
+
+def _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1, hm=None):
     """branch_flux's closed forms (see there) from the frame (ex as complex numbers) and sinh
     of the τ ends: (∫ e_i/‖e_j − e_i‖ ds, ∫ e_j/‖e_j − e_i‖ ds) as complex numbers x + iy (m),
     and the sector under each piece seen from q_i (m², piece_areas' closed form).
@@ -995,18 +1071,15 @@ def _branch_flux_terms(ex, a, b, c, tau0, tau1, sinh0, sinh1):
     Δsinh = 2 cosh m sinh h, Δcosh = 2 sinh m sinh h, ∫sinh² = ½(sinh 2h − 2h) + sinh 2h sinh² m
     (no cancellation).  In the frame (ex, ey = i ex) the two integrals are common ∓ pm, common
     = a c ∫sinh²/(2b) + i c Δsinh (sinh τ0 + sinh τ1)/4 and pm = b Δsinh/2 − i a Δcosh/2, summed
-    before the one product with ex (each numpy call here is ~5k instructions at small n)."""
+    before the one product with ex (each numpy call here is ~5k instructions at small n).
+    hm: _half_widths of these pieces, if the caller has it (_branch_data's), else computed."""
     # half, minus the mean and 2·half as the rows of one table: one sinh for the three (the same
     # values) (2·half is |τ1 − τ0| itself: halving and doubling are exact; the mean is negated
     # (exact), so sinh gives −sinh m (sinh is odd, cosh even, bit for bit): pm's −a Δcosh/2 then
     # needs no negation)
-    hm = np.empty((3, len(tau0)))
+    if hm is None:
+        hm = _half_widths(tau1 - tau0, tau0, tau1)
     half, neg_mean, two_h = hm[0], hm[1], hm[2]
-    np.subtract(tau1, tau0, out=two_h)
-    np.abs(two_h, out=two_h)
-    np.multiply(two_h, _S_HALF, out=half)
-    np.add(tau0, tau1, out=neg_mean)
-    neg_mean *= _S_NEG_HALF
     sh = np.sinh(hm)   # (rows indexed: unpacking an array iterates it, ~2x the cost)
     sh_half, sh_mean, sh_two = sh[0], sh[1], sh[2]   # (sh_mean: −sinh m)
     ch_mean = np.cosh(neg_mean)
@@ -1129,8 +1202,9 @@ def _upper_vertices(pieces: PolarPieces, origins: np.ndarray, max_step: float):
     the vertices minus their agent's position, vertices per piece, the first / end piece of
     each owner, whether consecutive owners change, which owners' cells are one star-shaped
     ring about the agent: no gap, no lower chain, the full turn, ≥ 3 vertices, the
-    vertices per owner, and the vertices minus their agent's position as complex numbers x + iy
-    (V,), a view of the same memory: the star check's).
+    vertices per owner, the vertices minus their agent's position as complex numbers x + iy
+    (V,), a view of the same memory: the star check's, and each owner's first vertex and the
+    end of its vertices (vfirst + vcount)).
 
     Arcs and straight edges: vertices on the rays ψ = ψ0 + k Δψ/m (k < m; straight pieces
     m = 1, their start), at t = 1/w_hi(ψ).  Branches: every Δτ ≤ 0.08 in the hyperbolic
@@ -1149,7 +1223,7 @@ def _upper_vertices(pieces: PolarPieces, origins: np.ndarray, max_step: float):
 
 def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step: float):
     P = len(pieces.owner)
-    _, not_disk, hyp, hyp_idx, dpsi, e_ends, w_ends = _piece_kinds(pieces)
+    _, not_disk, hyp, hyp_idx, dpsi, _, w_ends = _piece_kinds(pieces)[:7]
     any_hyp = len(hyp_idx) > 0
     psi0 = pieces.psi0
     # vertices per piece: arcs every max_step rad, edges one, branches every Δτ ≤ 0.08
@@ -1157,13 +1231,13 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     span -= _S_SPAN_SLACK
     np.putmask(span, not_disk, _S_ONE)   # (putmask: cheaper than np.where's three-way select here)
     if any_hyp:
-        _, E, a, b, c, tau, _, _ = _branch_data(pieces, origins, hyp_idx, e_ends, w_ends)
-        t0, t1 = tau[0], tau[1]
-        dtau = t1 - t0
-        span[hyp_idx] = np.abs(dtau) * _S_PER_TAU_STEP
+        _, E, a, b, c, tau, _, _, dtau, hm = _branch_data(pieces, origins)
+        t0 = tau[0]
+        span[hyp_idx] = hm[2] * _S_PER_TAU_STEP   # (hm[2]: |Δτ|)
     np.ceil(span, out=span)
     np.maximum(span, _S_ONE, out=span)
     splits = span.astype(np.int64)
+    # (span holds the same whole numbers as floats: dividing by it rounds as by splits, no cast)
     # Every vertex is start + k step in its piece's own parameter (k < its count): ψ on arcs and
     # edges, τ on branches.  Vertex 0 of every piece is the ray point at ψ0 (on a branch piece
     # that is P(τ0)).  A concave branch piece (a < 0) has one vertex more: for k ≥ 1 the meet of
@@ -1171,7 +1245,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     # mid τ (k − ½ steps on), h half a step (exact, never parallel); a convex one the branch
     # points P(τ_k).
     start = psi0.copy()
-    step = dpsi / splits
+    step = dpsi / span
     if any_hyp:
         concave = a < _S_ZERO
         splits_h = splits[hyp_idx]
@@ -1189,7 +1263,12 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     # (the methods, not np.repeat / np.cumsum: those add a Python-level wrapper per call; 1-D
     # gathers by an index array, x[idx], not x.take(idx): ~1k instructions cheaper each here)
     which = _count(P).repeat(samples)
-    vstart = samples.cumsum() - samples
+    # each piece's first vertex, and the vertex count after the last piece (one buffer: the
+    # owners' first vertices and ends are then one gather at the run bounds below)
+    vs = np.empty(P + 1, np.int64)
+    vs[0] = 0
+    samples.cumsum(out=vs[1:])
+    vstart = vs[:P]
     k = _count(len(which)) - vstart[which]
     param = step[which]
     param *= k
@@ -1211,7 +1290,7 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
     u = np.zeros(len(param) if ray is None else len(ray), complex)   # iψ, then exp(iψ) (as _piece_kinds)
     u.imag = param if ray is None else param[ray]
     np.exp(u, out=u)
-    u *= (_S_ONE / w_ends[0])[which if ray is None else which[ray]]
+    u *= (_S_ONE / w_ends[:P])[which if ray is None else which[ray]]
     if ray is None:
         relc[:] = u
     else:
@@ -1219,14 +1298,15 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
         # branch vertices as complex numbers, ey = i ex: B(τ) = (centre − q_i) + s (a cosh τ + i b
         # sinh τ) ex with centre − q_i = −c ex and s the concave pieces' 1/cosh h, i.e. ex times
         # (s a cosh τ − c) + i (s b sinh τ): the per-piece coefficients as one real table, one
-        # gather, and a single complex product
-        # (each branch piece's slot once per vertex after its first, in vertex order: `on`'s pieces)
-        f = _count(len(hyp_idx)).repeat(samples_h - _S_INT_ONE)
+        # repeat, and a single complex product
+        # (each branch piece's values once per vertex after its first, in vertex order: `on`'s
+        # pieces; repeated, not gathered by a repeated index: one call fewer)
+        after_first = samples_h - _S_INT_ONE
         coef = np.empty((3, len(E)))
         np.multiply(a, scale_h, out=coef[0])
         np.multiply(b, scale_h, out=coef[1])
         coef[2] = c
-        per_vertex = coef.take(f, axis=1)
+        per_vertex = coef.repeat(after_first, axis=1)
         tau = param[on]
         z = np.empty(len(on), complex)
         x, y = z.real, z.imag
@@ -1235,17 +1315,22 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
         x -= per_vertex[2]
         np.sinh(tau, out=y)
         y *= per_vertex[1]
-        z *= E[f]
+        z *= E.repeat(after_first)
         relc[on] = z
     own = pieces.owner
-    verts = origins.take(own[which], axis=0)
-    verts += rel
     edge = np.empty(P + 1, bool)   # True where an owner's run starts or ends (no concatenate)
     edge[0] = edge[P] = True
     change = edge[1:P]
     np.not_equal(own[1:], own[:-1], out=change)
     bounds = edge.nonzero()[0]
     first, stop = bounds[:-1], bounds[1:]
+    vbounds = vs[bounds]   # each owner's first vertex, then the next owner's
+    vfirst, vend = vbounds[:-1], vbounds[1:]
+    vcount = vend - vfirst
+    # every agent with pieces (the usual team: one run per agent, in order): each origin repeated
+    # over its vertices, one call instead of the vertices' owners and a gather by them
+    verts = origins.repeat(vcount, axis=0) if len(first) == len(origins) else origins.take(own[which], axis=0)
+    verts += rel
     # one star ring: the owner's pieces cover the whole turn (their widths sum to 2π: no gap,
     # none at ψ = 0; pieces never overlap), no lower chain, ≥ 3 vertices
     simple = np.add.reduceat(dpsi, first) >= _S_FULL_TURN
@@ -1253,9 +1338,8 @@ def _upper_vertices_uncached(pieces: PolarPieces, origins: np.ndarray, max_step:
         has_lo = pieces.lo >= _S_INT_ZERO
         if np.count_nonzero(has_lo):
             simple &= np.add.reduceat(has_lo.astype(np.int64), first) == 0
-    vcount = np.add.reduceat(samples, first)
     simple &= vcount >= _S_INT_THREE  # fewer vertices: no area
-    return which, verts, rel, samples, first, stop, change, simple, vcount, relc
+    return which, verts, rel, samples, first, stop, change, simple, vcount, relc, vfirst, vend
 
 
 def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: float = TWO_PI / 64) -> list[BaseGeometry]:
@@ -1268,7 +1352,7 @@ def pieces_to_cells(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     P = len(pieces.owner)
     if P == 0:
         return cells
-    which, verts, _, samples, first, stop, change, simple, _, _ = _upper_vertices(pieces, origins, max_step)
+    which, verts, _, samples, first, stop, change, simple = _upper_vertices(pieces, origins, max_step)[:8]
     vstart = np.cumsum(samples) - samples
     own = pieces.owner
     # Star-shaped cells around their agent (the usual case): one ring each, built vectorised.
@@ -1362,22 +1446,21 @@ def pieces_to_rings(pieces: PolarPieces, origins: np.ndarray, n: int, max_step: 
     out: list = [[] for _ in range(n)]
     if len(pieces.owner) == 0:
         return out
-    which, verts, rel, samples, first, stop, change, simple, vcount, relc = _upper_vertices(pieces, origins, max_step)
+    which, verts, rel, samples, first, stop, change, simple, vcount, relc, vfirst, vend = _upper_vertices(
+        pieces, origins, max_step)
     owners = pieces.owner[first]
     if np.count_nonzero(simple) < len(simple):
-        vstart = vcount.cumsum() - vcount
         for k in (~simple).nonzero()[0].tolist():
             out[int(owners[k])] = _lower_chain_ring(pieces, origins, which, verts, rel, int(first[k]), int(stop[k]),
-                                                    int(vstart[k]), int(vcount[k]))
+                                                    int(vfirst[k]), int(vcount[k]))
         if not simple.any():
             return out
         take = np.repeat(simple, vcount)
         verts, relc, vcount, owners = verts[take], relc[take], vcount[simple], owners[simple]
-    vend = vcount.cumsum()
-    vfirst = vend - vcount
+        vend = vcount.cumsum()
+        vfirst = vend - vcount
     nxt = _successor(len(relc)).copy()   # (the cached index, written below)
-    vend -= _S_INT_ONE
-    nxt[vend] = vfirst  # each ring closes on its first vertex
+    nxt[vend - _S_INT_ONE] = vfirst  # each ring closes on its first vertex
     # as complex numbers z: z_next conj(z) = (x x' + y y') + i (x y' − y x'), the dot and cross
     # (relc: _upper_vertices' complex view of rel, or a fancy-indexed copy of it)
     after = relc[nxt]
