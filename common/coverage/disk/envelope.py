@@ -58,11 +58,14 @@ _S_INT_TWO = _scalar(2)
 _S_INT_ONE = _scalar(1)
 
 # np.clip's ufunc (numpy's own: np.clip calls it through a Python wrapper): one call for
-# maximum-then-minimum, the same values for every non-NaN input (NaN stays NaN in both)
-try:
-    _CLIP = np._core.umath.clip   # numpy 2
-except AttributeError:   # numpy 1.17–1.26 (no np._core.umath)
-    _CLIP = np.core.umath.clip
+# maximum-then-minimum, the same values for every non-NaN input (NaN stays NaN in both). It is
+# not public API, so a numpy without it gets np.clip itself (the same values, a call slower)
+_CLIP = getattr(getattr(getattr(np, "_core", None), "umath", None), "clip", None)  # numpy 2
+if _CLIP is None:
+    try:
+        _CLIP = np.core.umath.clip   # numpy 1.17–1.26
+    except AttributeError:
+        _CLIP = np.clip
 
 
 # ---------------------------------------------------------------------------------------
