@@ -223,7 +223,8 @@ print(cv2.getNumThreads(), sorted(idle)[5])
 
 def test_opencvs_workers_sleep_after_a_detection_instead_of_spinning():
     """After detectMarkers the frame's poses go out; OpenCV's pool workers must not hold a core
-    meanwhile (by default each spins about 1 ms after its share, ~0.97 ms measured here)."""
+    meanwhile (by default each spins about 1 ms after its share, ~0.97 ms measured here; with
+    the tracker's setting ~0.09 ms)."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("OPENCV_")}
     env["OPENCV_FOR_THREADS_NUM"] = "2"  # a worker thread even on a one-core runner
     out = subprocess.run([sys.executable, "-c", _POOL_PROBE], env=env, capture_output=True, text=True,
