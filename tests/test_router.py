@@ -166,6 +166,63 @@ def test_a_block_message_to_a_paused_subscriber_holds_up_only_its_own_link(tmp_p
     assert "Unable to push" not in logged and "Closing transport" not in logged, logged[-2000:]
 
 
+ESTOP_SUBSCRIBER = """
+import sys, time
+from common.bus import open_bus
+from common.files.lab import load_lab
+from common.wire.messages import EStop
+lab = load_lab(sys.argv[1])
+with open_bus(lab) as bus:
+    got = []
+    bus.subscribe_raw(sys.argv[2], lambda sample: got.append(time.time()) if sample.payload.to_bytes().startswith(b'{"stamp":') else None)
+    print("ready", flush=True)
+    while not got:
+        time.sleep(0.005)
+    print("estop", got[0], flush=True)
+"""
+
+
+def test_an_estop_reaches_the_others_while_one_of_its_receivers_is_paused(tmp_path):
+    """The e-stop's REAL_TIME lane is its own queue on every link: a receiver of the e-stop key
+    that stopped reading (its socket and its DATA lane full behind a paused process) holds no
+    other receiver's e-stop, whichever the router routes to first. (A BLOCK message in the lane
+    the paused receiver filled would wait there, for up to Zenoh's 5 s, before the receivers
+    routed after it: docs/status.md, known limits.)"""
+    from common.wire.keys import estop_key
+    from common.wire.messages import EStop
+
+    lab_file = write_lab(tmp_path, "paused", free_port())
+    lab = load_lab(lab_file)
+    router = start_router(lab_file)
+    key = estop_key(lab.name)
+    procs = []
+    try:
+        # paused first and last: the router's order of routing is not ours to choose
+        for _ in range(3):
+            procs.append(Proc([sys.executable, "-c", ESTOP_SUBSCRIBER, str(lab_file), key]))
+            procs[-1].wait_line("ready")
+        paused, bridge, paused2 = procs
+        with open_bus(lab) as bus:
+            time.sleep(0.3)  # the subscribers' declarations reach the router
+            for p in (paused, paused2):
+                p.popen.send_signal(signal.SIGSTOP)
+            chunk = b" " * 60_000
+            t_end = time.monotonic() + 0.5
+            while time.monotonic() < t_end:  # the DATA lane: fills the paused ones' sockets and queues
+                bus.session.put(key, chunk, congestion_control=zenoh.CongestionControl.DROP)
+            time.sleep(0.3)  # the running one has taken the chunks
+            sent = time.time()
+            bus.publisher(key, EStop).put(EStop(stamp=now_ns(), engaged=True, reason="test", source="test"))
+            line = bridge.wait_line("estop", timeout=5)
+            assert float(line.split()[1]) - sent < 0.5, line
+    finally:
+        for p in procs:
+            p.popen.send_signal(signal.SIGCONT)
+            p.kill()
+        rc = router.terminate()
+    assert rc == 0
+
+
 def test_sessions_of_two_routers_do_not_meet(tmp_path):
     """Scouting is off: a session connected to one router never hears another router's traffic."""
     lab_a = write_lab(tmp_path, "iso", free_port(), filename="a.toml")
