@@ -101,18 +101,19 @@ def test_a_1_mib_message_through_the_router_holds_up_no_query(tmp_path):
     assert "Unable to push" not in logged and "Closing transport" not in logged, logged[-2000:]
 
 
-SLOW_SUBSCRIBER = """
+SUBSCRIBER = """
 import sys, time
 from common.bus import open_bus
 from common.files.lab import load_lab
 lab = load_lab(sys.argv[1])
 with open_bus(lab) as bus:
     got = []
-    bus.subscribe_raw(sys.argv[2], lambda sample: got.append(len(sample.payload.to_bytes())))
+    # the tests' filler chunks are spaces: the first other payload is the one a test waits for
+    bus.subscribe_raw(sys.argv[2], lambda sample: got.append(time.time()) if sample.payload.to_bytes().strip() else None)
     print("ready", flush=True)
-    while not got or got[-1] != 7:  # the BLOCK message's length
-        time.sleep(0.01)
-print("got the block message", flush=True)
+    while not got:
+        time.sleep(0.005)
+    print("got it", got[0], flush=True)
 """
 
 
@@ -132,7 +133,7 @@ def test_a_block_message_to_a_paused_subscriber_holds_up_only_its_own_link(tmp_p
     lab = load_lab(lab_file)
     router = start_router(lab_file)
     key = target_key(lab.name, "r1")
-    slow = Proc([sys.executable, "-c", SLOW_SUBSCRIBER, str(lab_file), key])
+    slow = Proc([sys.executable, "-c", SUBSCRIBER, str(lab_file), key])
     try:
         slow.wait_line("ready")
         with open_bus(lab) as pub_bus, open_bus(lab) as status_bus, open_bus(lab) as other_bus:
@@ -156,7 +157,7 @@ def test_a_block_message_to_a_paused_subscriber_holds_up_only_its_own_link(tmp_p
             replies = pub_bus.query_status(status_key(lab.name, "probe", "main"), timeout=2.0)
             asked = time.monotonic() - t0
             assert [r.service for r in replies] == ["probe"], f"no status reply in {asked:.2f} s"
-            slow.wait_line("got the block message", timeout=10)
+            slow.wait_line("got it", timeout=10)
     finally:
         slow.popen.send_signal(signal.SIGCONT)
         slow.kill()
@@ -166,20 +167,6 @@ def test_a_block_message_to_a_paused_subscriber_holds_up_only_its_own_link(tmp_p
     assert "Unable to push" not in logged and "Closing transport" not in logged, logged[-2000:]
 
 
-ESTOP_SUBSCRIBER = """
-import sys, time
-from common.bus import open_bus
-from common.files.lab import load_lab
-from common.wire.messages import EStop
-lab = load_lab(sys.argv[1])
-with open_bus(lab) as bus:
-    got = []
-    bus.subscribe_raw(sys.argv[2], lambda sample: got.append(time.time()) if sample.payload.to_bytes().startswith(b'{"stamp":') else None)
-    print("ready", flush=True)
-    while not got:
-        time.sleep(0.005)
-    print("estop", got[0], flush=True)
-"""
 
 
 def test_an_estop_reaches_the_others_while_one_of_its_receivers_is_paused(tmp_path):
@@ -199,7 +186,7 @@ def test_an_estop_reaches_the_others_while_one_of_its_receivers_is_paused(tmp_pa
     try:
         # paused first and last: the router's order of routing is not ours to choose
         for _ in range(3):
-            procs.append(Proc([sys.executable, "-c", ESTOP_SUBSCRIBER, str(lab_file), key]))
+            procs.append(Proc([sys.executable, "-c", SUBSCRIBER, str(lab_file), key]))
             procs[-1].wait_line("ready")
         paused, bridge, paused2 = procs
         with open_bus(lab) as bus:
@@ -213,8 +200,8 @@ def test_an_estop_reaches_the_others_while_one_of_its_receivers_is_paused(tmp_pa
             time.sleep(0.3)  # the running one has taken the chunks
             sent = time.time()
             bus.publisher(key, EStop).put(EStop(stamp=now_ns(), engaged=True, reason="test", source="test"))
-            line = bridge.wait_line("estop", timeout=5)
-            assert float(line.split()[1]) - sent < 0.5, line
+            line = bridge.wait_line("got it", timeout=5)
+            assert float(line.split()[2]) - sent < 0.5, line
     finally:
         for p in procs:
             p.popen.send_signal(signal.SIGCONT)
