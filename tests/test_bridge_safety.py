@@ -2,10 +2,12 @@
 import math
 
 import pytest
+from pydantic import ValidationError
 
 from common.files.lab import BridgeSection
-from common.wire.messages import EStop, RobotPose, Target
+from common.wire.messages import EStop, RobotPose, RobotState, Target
 from common.coverage.region import CHAPTER_REGION_VERTICES, make_region
+from services.robot_bridge.health import Thresholds
 from services.robot_bridge.safety import BridgeController
 
 S = 1_000_000_000
@@ -468,11 +470,14 @@ def test_the_target_area_test_from_the_signed_distance_answers_as_shapely_does(c
     assert 0 < sum(got) < len(got)
 
 
-@pytest.mark.parametrize("bridge_section, warn", [({}, 11.0), ({"battery_stop": 100.0}, 100.5)])
-def test_the_tick_publishes_the_state_with_its_health_fields_as_one_model(bridge_section, warn):
+@pytest.mark.parametrize("bridge_section, warn, refused", [({}, 11.0, None), ({"battery_stop": 99.5}, 100.0, None),
+                                                            ({"battery_warn": 5.0}, 10.5, None),
+                                                            ({}, 101.0, Thresholds(101.0, 100.0, "test"))])
+def test_the_tick_publishes_the_state_with_its_health_fields_as_one_model(bridge_section, warn, refused):
     """The state is built once with its health fields, the values as when they were copied in
-    after it; a threshold the model refuses (battery_stop 100 V puts warn at 100.5) is published
-    as it always was, unvalidated, not lost to a failed tick."""
+    after it: a stop threshold at the lab file's top leaves its derived warn within the model's
+    range, so the state validates. A threshold the model refuses (only a bridge's own bug could
+    make one now) is published as it always was, unvalidated, not lost to a failed tick."""
     import logging
     import time
 
@@ -485,9 +490,16 @@ def test_the_tick_publishes_the_state_with_its_health_fields_as_one_model(bridge
     published = []
     bridge = Bridge(lab, "r1", link=AmigoLink("/dev/null"), publish_cmd=None, publish_state=published.append,
                     log=logging.getLogger("test"))
+    if refused is not None:
+        bridge.health.health.thresholds = refused
     bridge.last_act = time.monotonic() + 60   # no command due: the tick publishes the state only
     bridge.tick()
     (state,) = published
     assert state.battery_warn == warn and state.health == "unknown" and state.link == "connecting"
+    if refused is None:
+        assert RobotState.model_validate(state.model_dump()) == state
+    else:
+        with pytest.raises(ValidationError, match="battery_warn"):
+            RobotState.model_validate(state.model_dump())
     before = bridge.state_message().model_copy(update=bridge.health.health_fields())
     assert state.model_dump(exclude={"stamp"}) == before.model_dump(exclude={"stamp"})

@@ -46,6 +46,14 @@ def test_battery_threshold_sources():
     # 0 in the CONFIGpac means "not reported": the defaults
     th = battery_thresholds(BridgeSection(), RobotConfig(lowbattery=0, shutdownvolts=0))
     assert (th.warn, th.stop) == (DEFAULT_BATTERY_WARN, DEFAULT_BATTERY_STOP)
+    # a CONFIGpac value no battery has (its u16 reads up to 6553.5 V) is not reported either, so
+    # the thresholds stay within what a RobotState carries; at the top, warn goes just above stop
+    th = battery_thresholds(BridgeSection(), RobotConfig(lowbattery=1001, shutdownvolts=65535))
+    assert (th.warn, th.stop, th.source) == (DEFAULT_BATTERY_WARN, DEFAULT_BATTERY_STOP, "default")
+    th = battery_thresholds(BridgeSection(), RobotConfig(lowbattery=1000, shutdownvolts=996))
+    assert (th.warn, th.stop, th.source) == (100.0, DEFAULT_BATTERY_STOP, "CONFIGpac")
+    th = battery_thresholds(BridgeSection(), RobotConfig(lowbattery=100, shutdownvolts=995))
+    assert (th.warn, th.stop) == (100.0, 99.5)
 
 
 def test_lab_file_refuses_stop_above_warn():
@@ -53,6 +61,11 @@ def test_lab_file_refuses_stop_above_warn():
         parse_lab({"bridge": {"battery_warn": 11.0, "battery_stop": 11.5}})
     with pytest.raises(LabConfigError, match="bridge.battery_stop"):
         parse_lab({"bridge": {"battery_stop": -1}})
+    # a stop whose derived warn (0.5 V above it) would leave what a RobotState carries (100 V)
+    with pytest.raises(LabConfigError, match=r"bridge: battery_stop 100.0 V without battery_warn must be at most 99.5 V"):
+        parse_lab({"bridge": {"battery_stop": 100}})
+    lab = parse_lab({"bridge": {"battery_stop": 99.9, "battery_warn": 100}})  # a warn of its own: no margin needed
+    assert (lab.bridge.battery_stop, lab.bridge.battery_warn) == (99.9, 100)
 
 
 def test_battery_below_stop_stops_until_back_above_warn(setup):

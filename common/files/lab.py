@@ -27,6 +27,7 @@ from common.coverage.region import Region, make_region
 from common.coverage.types import Scheme
 from common.files.specs import (MAX_AGENTS, MAX_VERTICES, UNION_TAGS, Angle, DiskPattern, Int, Point, Real,
                                 SensingPatternSpec, file_region, read_file_text)
+from common.wire.messages import BATTERY_RANGE_V, BATTERY_WARN_MARGIN_V
 
 # The chapter's experiment (§2.5): common sensing radius and the measured ArUco error bound.
 EXPERIMENT_SENSING_RADIUS = 0.3
@@ -190,13 +191,20 @@ class BridgeSection(_Section):
     # battery thresholds (V): below warn the status and `up` say so; below stop the bridge
     # commands zero ("battery_low") until the battery is back above warn. Unset: the robot's
     # CONFIGpac LOWBATTERY / SHUTDOWNVOLTS, else services/robot_bridge/health.py's defaults
-    battery_warn: Real | None = Field(default=None, gt=0, le=100)
-    battery_stop: Real | None = Field(default=None, gt=0, le=100)
+    battery_warn: Real | None = Field(default=None, gt=0, le=BATTERY_RANGE_V)
+    battery_stop: Real | None = Field(default=None, gt=0, le=BATTERY_RANGE_V)
 
     @model_validator(mode="after")
     def _battery_order(self) -> "BridgeSection":
         if self.battery_warn is not None and self.battery_stop is not None and self.battery_stop >= self.battery_warn:
             raise ValueError(f"battery_stop {self.battery_stop} V must be below battery_warn {self.battery_warn} V")
+        # with no warn of its own, warn may be put BATTERY_WARN_MARGIN_V above stop (health.py):
+        # that must stay within what a RobotState carries (common/wire/messages.py)
+        top = BATTERY_RANGE_V - BATTERY_WARN_MARGIN_V
+        if self.battery_warn is None and self.battery_stop is not None and self.battery_stop > top:
+            raise ValueError(f"battery_stop {self.battery_stop} V without battery_warn must be at most {top} V "
+                             f"(warn may be put {BATTERY_WARN_MARGIN_V} V above it, and a robot's state carries "
+                             f"at most {BATTERY_RANGE_V:g} V)")
         return self
 
 

@@ -202,6 +202,10 @@ class EStopVerdict(Message):
     future_tolerance: float = Field(ge=0, le=DURATION_LIMIT, description="s")
 
 
+BATTERY_RANGE_V = 100.0   # V: what RobotState carries of a battery reading and its thresholds
+BATTERY_WARN_MARGIN_V = 0.5   # V: a warn threshold not above the stop one is put this far above it
+
+
 class RobotState(Message):
     """A robot's own report (ARCOS SIP) in SI units, plus the bridge's link status and counters."""
 
@@ -214,7 +218,7 @@ class RobotState(Message):
     # report is still published (and recorded) rather than failing the bridge's state tick
     left_speed: float = Field(default=0.0, ge=-SIP_SPEED_LIMIT, le=SIP_SPEED_LIMIT)
     right_speed: float = Field(default=0.0, ge=-SIP_SPEED_LIMIT, le=SIP_SPEED_LIMIT)
-    battery: float = Field(default=0.0, ge=0, le=100)  # volts (a SIP's byte of 0.1 V: at most 25.5)
+    battery: float = Field(default=0.0, ge=0, le=BATTERY_RANGE_V)  # volts (a SIP's byte of 0.1 V: at most 25.5)
     left_stalled: bool = False
     right_stalled: bool = False
     motors_enabled: bool = False
@@ -226,8 +230,8 @@ class RobotState(Message):
     commands_sent: Count = 0
     # the bridge's reading of the robot's health (services/robot_bridge/health.py) and its battery thresholds (V)
     health: Literal["unknown", "ok", "battery_warn", "battery_low", "stalled", "motors_disabled"] = "unknown"
-    battery_warn: float | None = Field(default=None, ge=0, le=100)
-    battery_stop: float | None = Field(default=None, ge=0, le=100)
+    battery_warn: float | None = Field(default=None, ge=0, le=BATTERY_RANGE_V)
+    battery_stop: float | None = Field(default=None, ge=0, le=BATTERY_RANGE_V)
     # the bridge's answer to the newest e-stop of each of its last few sources, newest last
     estops: list[EStopVerdict] = Field(default_factory=list, max_length=8)
 

@@ -20,7 +20,8 @@ the feedback law), then RobotGuard.apply() may replace it:
 6. otherwise the controller's command.
 
 Thresholds (V): the lab file's bridge.battery_warn / battery_stop, else the robot's CONFIGpac
-LOWBATTERY / SHUTDOWNVOLTS (0.1 V units; 0 = not reported), else DEFAULT_BATTERY_*.
+LOWBATTERY / SHUTDOWNVOLTS (0.1 V units; 0 = not reported, a value beyond what RobotState carries
+is ignored), else DEFAULT_BATTERY_*. A warn not above stop is put BATTERY_WARN_MARGIN_V above it.
 Times: SIP times are the link's monotonic receive times (s); stamps are wall-clock ns.
 """
 from __future__ import annotations
@@ -31,7 +32,8 @@ from dataclasses import dataclass, replace
 
 from common.trust.clock import StampChannel, age_s
 from common.files.lab import BridgeSection
-from common.wire.messages import TELEOP_DEADMAN, TELEOP_HOLD, TeleopCommand
+from common.wire.messages import (BATTERY_RANGE_V, BATTERY_WARN_MARGIN_V, TELEOP_DEADMAN, TELEOP_HOLD,
+                                  TeleopCommand)
 from services.robot_bridge.robot import clamp_unicycle
 from services.robot_bridge.safety import BridgeController, DriveDecision, predict_pose
 
@@ -60,8 +62,9 @@ class Thresholds:
 def battery_thresholds(settings: BridgeSection, config=None) -> Thresholds:
     """(warn, stop) volts: the lab file's, else the CONFIGpac's (LOWBATTERY, SHUTDOWNVOLTS in
     0.1 V), else the defaults. Each value is taken from the first source that has it."""
-    cfg_warn = (config.lowbattery or 0) / 10.0 if config is not None and config.lowbattery else None
-    cfg_stop = (config.shutdownvolts or 0) / 10.0 if config is not None and config.shutdownvolts else None
+    cfg_warn = configpac_volts(config.lowbattery if config is not None else None, BATTERY_RANGE_V)
+    cfg_stop = configpac_volts(config.shutdownvolts if config is not None else None,
+                               BATTERY_RANGE_V - BATTERY_WARN_MARGIN_V)
     warn = settings.battery_warn or cfg_warn or DEFAULT_BATTERY_WARN
     stop = settings.battery_stop or cfg_stop or DEFAULT_BATTERY_STOP
     if settings.battery_warn is not None or settings.battery_stop is not None:
@@ -71,8 +74,16 @@ def battery_thresholds(settings: BridgeSection, config=None) -> Thresholds:
     else:
         source = "default"
     if stop >= warn:  # a robot reporting odd values: keep stop, warn a little above it
-        warn = stop + 0.5
+        warn = stop + BATTERY_WARN_MARGIN_V
     return Thresholds(warn, stop, source)
+
+
+def configpac_volts(tenths: int | None, limit: float) -> float | None:
+    """A CONFIGpac threshold in V from its 0.1 V units; None for 0 ("not reported") and for a
+    value beyond `limit` (V), which no battery of the robot has and RobotState cannot carry."""
+    if not tenths or tenths / 10.0 > limit:
+        return None
+    return tenths / 10.0
 
 
 class HealthGuard:

@@ -290,8 +290,8 @@ class Bridge:
         try:
             state = self.state_message(health)   # one model, not built and then copied with these
         except ValidationError:
-            # what the model refuses of them (battery_stop 100 V in the lab file puts warn at 100.5)
-            # is published as it always was, unvalidated: receivers count it as a schema error
+            # a value the model refuses (the thresholds are kept within its range, health.py) is
+            # published as it always was, unvalidated: receivers count it as a schema error
             state = self.state_message().model_copy(update=health)
         self.publish_state(state)
 
