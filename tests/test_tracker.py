@@ -459,3 +459,43 @@ def test_a_robots_marker_is_mapped_only_when_its_pose_is_due(scene720):
     c = perturbed.counters
     assert c["duplicate_markers"] == 2 and c["rejected_size"] == 1 and c["detections"] == 4
     assert perturbed.last_report.rejected == {"r1": "size"}
+
+
+def test_a_reference_look_that_cannot_move_the_floor_waits_for_the_poses_and_changes_nothing(scene720):
+    """The references are looked at after the frame's poses are out when the look cannot
+    replace the floor (no re-calibration or refresh due); a look that may replace it comes
+    first. On rendered frames of moving robots, with references hidden now and then, a camera
+    bump (re-calibration) and refreshes, every pose, frame report, counter and floor is the same,
+    to the bit, as with every look before the poses (the order before this change)."""
+    lab, cam = scene720
+    R, t = camera_pose_looking_at((0.03, 0.0), 2.3, pitch=math.radians(12), roll=math.radians(3),
+                                  yaw=math.radians(4))
+    bumped = SyntheticCamera(lab, seed=9, camera_pose=(R, t))
+
+    class LooksFirst(FloorTracker):
+        def _floor_fixed_this_frame(self) -> bool:
+            return False
+
+    now, before = FloorTracker(lab), LooksFirst(lab)
+    start = {"r0": (-0.6, -0.3, 0.2), "r1": (0.1, 0.25, -1.0), "r2": (0.7, -0.1, 2.5)}
+    looked_after_first_pose = 0
+    for k in range(48):
+        truth = {r: (x + 0.004 * k, y - 0.002 * k, th + 0.01 * k) for r, (x, y, th) in start.items()}
+        camera = cam if k < 24 else bumped
+        hidden = {0} if k % 11 == 3 else set()
+        corners, ids, _ = before.detector.detectMarkers(camera.render(truth, hidden_references=hidden))
+        looks = now._ref_frames
+        at_first_emit = []
+        got = now.process_detections(corners, ids, 0.1 * k, k,
+                                     lambda p: at_first_emit.append(now._ref_frames) if not at_first_emit else None)
+        expected = before.process_detections(corners, ids, 0.1 * k, k)
+        assert got == expected and len(got) == 3, k
+        assert now.last_report == before.last_report, k
+        assert now.counters == before.counters, k
+        assert now.extrinsics.R.tobytes() == before.extrinsics.R.tobytes(), k
+        assert now.extrinsics.t.tobytes() == before.extrinsics.t.tobytes(), k
+        if at_first_emit and at_first_emit[0] == looks and now._ref_frames == looks + 1:
+            looked_after_first_pose += 1
+    c = now.counters
+    assert c["camera_moved"] == 1 and c["floor_estimates"] >= 3, c
+    assert looked_after_first_pose >= 35  # most frames' references waited for the poses

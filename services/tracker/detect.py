@@ -174,7 +174,8 @@ class FloorTracker:
         """Poses of the robots at this frame's capture time (s): measured, or predicted while
         coasting; absent robots omitted. A frame that cannot be used is counted and logged,
         never raised. emit(pose), when given, gets each pose as soon as it is known (the
-        service publishes it there), before the frame's bookkeeping (RobotTracks.update)."""
+        service publishes it there), before the frame's bookkeeping (RobotTracks.update) and, when
+        it cannot change the floor, the frame's look at the reference markers."""
         try:
             gray = self._to_gray(frame, seq)
         except (cv2.error, TypeError, ValueError) as exc:   # e.g. a float or object array
@@ -197,7 +198,12 @@ class FloorTracker:
         """The pipeline after detectMarkers (corners as the detector returns them)."""
         ids_list = [] if ids is None else np.asarray(ids).ravel().tolist()  # Python ints
         ref_idx = [k for k, i in enumerate(ids_list) if i in self._refs]
-        self._update_floor(corners, ids_list, ref_idx, seq)
+        # a look at the references (reprojection, corner averages: ~0.1-0.2 ms every few frames)
+        # that cannot change the floor this frame's robots are mapped with waits until their poses
+        # are out; one that may (first estimate, re-calibration, refresh) comes first, as it must
+        floor_after = bool(ref_idx) and self._floor_fixed_this_frame()
+        if not floor_after:
+            self._update_floor(corners, ids_list, ref_idx, seq)
         self._rejected = {}
         if self.extrinsics is not None:
             measurements_of = self._robot_measurements(corners, ids_list)
@@ -207,6 +213,8 @@ class FloorTracker:
         # each robot's marker is turned into its pose only when the tracks come to that robot, right
         # after the previous robot's pose went out: the frame's first pose does not wait for the others
         poses = self.tracks.update_each(capture_time, seq, measurements_of, emit)
+        if floor_after:
+            self._update_floor(corners, ids_list, ref_idx, seq)
         if self.tracks.last_rejected:
             self._rejected.update(self.tracks.last_rejected)
         self.last_report = FrameReport(seq, capture_time, tuple(ids_list), tuple(ids_list[k] for k in ref_idx),
@@ -245,6 +253,14 @@ class FloorTracker:
         if self._gray is None or self._gray.shape != (h, w):
             self._gray = np.empty((h, w), np.uint8)
         return cv2.cvtColor(frame, code, dst=self._gray)
+
+    def _floor_fixed_this_frame(self) -> bool:
+        """Whether _update_floor cannot replace the extrinsics in this frame, whatever the
+        references show: the floor is known, a residual above the threshold would not yet make
+        the run of moved frames long enough to re-calibrate, and a residual below it would not
+        yet make the refresh due. (The only calls of _try_estimate are behind those three.)"""
+        return (self.extrinsics is not None and self._moved_run + 1 < self.moved_frames
+                and self._since_refresh + 1 < self.refresh_frames)
 
     def _update_floor(self, corners, ids_list: list[int], ref_idx: list[int], seq: int) -> None:
         if not ref_idx:
