@@ -171,6 +171,74 @@ def test_pose_publisher_puts_each_pose_as_the_wire_encodes_it_and_drops_out_of_r
                                       marker=3, quality=1.0, predicted=False, sent=sent))
 
 
+def test_pose_publisher_sends_and_drops_what_the_models_constructor_would():
+    """PosePublisher validates a pose by the model's validator, not RobotPose(**fields): over random
+    poses of every magnitude (inside, at and beyond the wire's bounds, NaN, infinities, qualities
+    to clamp) the bytes on the bus are encode(RobotPose(...)) of the same fields, in the same order,
+    and exactly the poses whose RobotPose(...) raises are dropped and counted."""
+    import json
+    import logging
+    import math
+    import random
+    from collections import Counter
+
+    import zenoh
+
+    from common.bus import Bus, open_session
+    from common.wire.messages import ANGLE_LIMIT, COORD_LIMIT, RADIUS_LIMIT, encode
+    from services.tracker.service import PosePublisher
+    from services.tracker.tracks import TrackedPose
+
+    rng = random.Random(16)
+    edges = (0.0, -0.0, 1e-300, COORD_LIMIT, -COORD_LIMIT, math.nextafter(COORD_LIMIT, math.inf), ANGLE_LIMIT,
+             math.nextafter(ANGLE_LIMIT, math.inf), -ANGLE_LIMIT, RADIUS_LIMIT, math.nan, math.inf, -math.inf)
+
+    def number(limit):
+        k = rng.random()
+        if k < 0.15:
+            return rng.choice(edges)
+        return rng.uniform(-1.2, 1.2) * limit * 10 ** rng.randint(-12, 0)
+
+    conf = zenoh.Config()
+    for k, v in (("mode", "peer"), ("listen/endpoints", []), ("connect/endpoints", []),
+                 ("scouting/multicast/enabled", False), ("scouting/gossip/enabled", False)):
+        conf.insert_json5(k, json.dumps(v))
+    got: list[bytes] = []
+    expected: list[dict] = []
+    dropped = 0
+    with Bus(open_session(conf), "t") as bus:
+        key = pose_key("t", "r0")
+        bus.session.declare_subscriber(key, lambda sample: got.append(sample.payload.to_bytes()))
+        counters: Counter = Counter()
+        out = PosePublisher({"r0": bus.publisher(key, RobotPose)}, counters, logging.getLogger("test"))
+        stamp = time.time_ns()
+        for seq in range(400):
+            out.begin(stamp + seq, seq)
+            pose = TrackedPose("r0", rng.choice((0, 3, 999, 1000, -1)), number(COORD_LIMIT), number(COORD_LIMIT),
+                               number(ANGLE_LIMIT), stamp / 1e9, seq, abs(number(RADIUS_LIMIT)),
+                               rng.choice((1.2, -0.1, 0.5, 1.0, math.nan, number(1.0))), rng.random() < 0.5)
+            before = len(out.sent)
+            out.emit(pose)
+            fields = dict(stamp=stamp + seq, seq=seq, robot="r0", x=pose.x, y=pose.y, theta=pose.theta,
+                          uncertainty=pose.uncertainty, marker=pose.marker,
+                          quality=min(1.0, max(0.0, pose.quality)), predicted=pose.predicted)
+            try:
+                RobotPose(**fields, sent=stamp + seq)
+            except ValueError:
+                dropped += 1
+                assert len(out.sent) == before, pose
+            else:
+                assert len(out.sent) == before + 1, pose
+                expected.append(fields)
+        assert wait_until(lambda: len(got) >= len(expected), timeout=5)
+        time.sleep(0.1)
+    assert 50 < dropped < 350 and counters["poses_out_of_range"] == dropped
+    assert counters["poses_published"] == len(expected) == len(got)
+    for fields, payload in zip(expected, got):
+        sent = json.loads(payload)["sent"]
+        assert payload == encode(RobotPose(**fields, sent=sent))
+
+
 def test_a_stalled_simulator_truth_stops_the_synthetic_camera_instead_of_freezing_the_robots(tmp_path):
     """The synthetic camera draws the simulator's truth. When that truth stops arriving (the
     sim starved on a loaded machine), drawing the last poses as if they were now would tell every

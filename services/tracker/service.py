@@ -67,6 +67,9 @@ class _TimedDetector:
         return getattr(self._detector, name)
 
 
+_validate_pose = RobotPose.__pydantic_validator__.validate_python  # a RobotPose from its fields, validated
+
+
 class PosePublisher:
     """The frame loop's emit(pose): each TrackedPose as a RobotPose on its robot's key, at once.
 
@@ -88,11 +91,13 @@ class PosePublisher:
         t0 = time.perf_counter()
         try:
             sent = time.time_ns()
-            # validated: about 8 us, cheaper than RobotPose.model_construct on pydantic 2.14 (16 us), and
-            # the check that keeps an out-of-range pose off the wire
-            pose = RobotPose(stamp=self.stamp, seq=self.seq, robot=p.robot_id, x=p.x, y=p.y, theta=p.theta,
-                             uncertainty=p.uncertainty, marker=p.marker, quality=min(1.0, max(0.0, p.quality)),
-                             predicted=p.predicted, sent=sent)
+            # validated, the check that keeps an out-of-range pose off the wire: by the model's own
+            # validator, what RobotPose(**fields) calls, without __init__'s frame and keywords (2.6-2.9
+            # against 3.8-4.2 us warm; model_construct is slower still on pydantic 2.14)
+            pose = _validate_pose({"stamp": self.stamp, "seq": self.seq, "robot": p.robot_id, "x": p.x, "y": p.y,
+                                   "theta": p.theta, "uncertainty": p.uncertainty, "marker": p.marker,
+                                   "quality": min(1.0, max(0.0, p.quality)), "predicted": p.predicted,
+                                   "sent": sent})
         except ValueError as exc:  # outside the wire's bounds (a pose at the horizon): drop, count
             self.counters["poses_out_of_range"] += 1
             self.log.debug("pose of %s dropped: %s", p.robot_id, exc)
