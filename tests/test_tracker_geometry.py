@@ -138,6 +138,27 @@ def test_jump_gate_scales_with_time_and_speed():
     assert tr.gate(Measurement("a", 0.5, 0.0, 0.0), 0.5) is None         # track expired: re-acquire
 
 
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(st.floats(-0.05, 0.4), coords, coords, angles), min_size=2, max_size=8))
+def test_jump_gate_is_the_tracks_prediction_against_max_speed_times_dt(steps):
+    """The gate's jump rule, against the track's own prediction (_Track.predict) computed aside:
+    rejected when the measurement is farther from it than max_speed · max(dt, 0) + jump_margin,
+    unless the track has expired (coast_time). Each step's time is the last plus dt (m, rad)."""
+    tr = RobotTracks(ROBOTS, max_speed=1.0, jump_margin=0.05, coast_time=0.3)
+    t = 0.0
+    for k, (dt, x, y, th) in enumerate(steps):
+        t += dt
+        m = Measurement("a", x, y, th)
+        track = tr._tracks.get("a")
+        expected = None
+        if track is not None and not t - track.t > tr.coast_time:
+            px, py, _ = track.predict(t)
+            if math.hypot(x - px, y - py) > tr.max_speed * max(t - track.t, 0.0) + tr.jump_margin:
+                expected = "jump"
+        assert tr.gate(m, t) == expected
+        tr.update(t, k, [m])
+
+
 def test_outside_margin_uses_the_robots_uncertainty():
     region = make_region([[0, 0], [1, 0], [1, 1], [0, 1]])
     tr = RobotTracks(ROBOTS, region=region, outside_margin=0.02)

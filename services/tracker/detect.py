@@ -197,12 +197,12 @@ class FloorTracker:
                            emit: Callable[[TrackedPose], None] | None = None) -> list[TrackedPose]:
         """The pipeline after detectMarkers (corners as the detector returns them)."""
         ids_list = [] if ids is None else np.asarray(ids).ravel().tolist()  # Python ints
-        ref_idx = [k for k, i in enumerate(ids_list) if i in self._refs]
         # a look at the references (reprojection, corner averages: ~0.1-0.2 ms every few frames)
         # that cannot change the floor this frame's robots are mapped with waits until their poses
         # are out; one that may (first estimate, re-calibration, refresh) comes first, as it must
-        floor_after = bool(ref_idx) and self._floor_fixed_this_frame()
+        floor_after = self._floor_fixed_this_frame()
         if not floor_after:
+            ref_idx = [k for k, i in enumerate(ids_list) if i in self._refs]
             self._update_floor(corners, ids_list, ref_idx, seq)
         self._rejected = {}
         if self.extrinsics is not None:
@@ -214,6 +214,7 @@ class FloorTracker:
         # after the previous robot's pose went out: the frame's first pose does not wait for the others
         poses = self.tracks.update_each(capture_time, seq, measurements_of, emit)
         if floor_after:
+            ref_idx = [k for k, i in enumerate(ids_list) if i in self._refs]
             self._update_floor(corners, ids_list, ref_idx, seq)
         if self.tracks.last_rejected:
             self._rejected.update(self.tracks.last_rejected)

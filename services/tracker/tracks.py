@@ -124,11 +124,12 @@ class RobotTracks:
         if self._edges and _outside_more_than(self._edges, m.x, m.y, robot.uncertainty + self.outside_margin):
             return "outside"
         track = self._tracks.get(m.robot_id)
-        if track is not None and not self._expired(track, t):
-            px, py, _ = track.predict(t)
-            dt = max(t - track.t, 0.0)
-            if math.hypot(m.x - px, m.y - py) > self.max_speed * dt + self.jump_margin:
-                return "jump"
+        if track is not None:
+            dt = t - track.t
+            if not dt > self.coast_time:  # not expired: _Track.predict's position, inline (no heading)
+                px, py = track.x + track.vx * dt, track.y + track.vy * dt
+                if math.hypot(m.x - px, m.y - py) > self.max_speed * max(dt, 0.0) + self.jump_margin:
+                    return "jump"
         return None
 
     def update(self, t: float, seq: int, measurements: Iterable[Measurement],
