@@ -170,6 +170,18 @@ def _cpu_timed(times, stage: str, fn, clock):
     return wrapper
 
 
+class _CpuTimedDetector:
+    """The tracker's detector with detectMarkers timed on `clock` as stage "detect" (the service
+    itself has no wrapper: FloorTracker times detection in wall time; this share needs its CPU)."""
+
+    def __init__(self, detector, times, clock) -> None:
+        self._detector = detector
+        self.detectMarkers = _cpu_timed(times, "detect", detector.detectMarkers, clock)
+
+    def __getattr__(self, name):
+        return getattr(self._detector, name)
+
+
 def tracker_share_cpu(frames: int, robots: int) -> list[tuple[str, float, float, float]]:
     """The tracker's share of the path in this thread's CPU time (ms), robust to other jobs: per pose,
     from the frame reaching FloorTracker.process to that pose put on the bus, less detectMarkers.
@@ -190,7 +202,7 @@ def tracker_share_cpu(frames: int, robots: int) -> list[tuple[str, float, float,
     from common.wire.keys import pose_key
     from common.wire.messages import RobotPose
     from services.tracker.detect import FloorTracker
-    from services.tracker.service import PosePublisher, _TimedDetector
+    from services.tracker.service import PosePublisher
     from services.stage_times import StageTimes
     from services.tracker.synthetic import NOTES_REGION, SyntheticCamera, random_robot_poses, synthetic_lab
 
@@ -218,8 +230,7 @@ def tracker_share_cpu(frames: int, robots: int) -> list[tuple[str, float, float,
         for w in ways:
             tr = FloorTracker(lab)
             times = StageTimes()
-            times.timed = lambda stage, fn, times=times: _cpu_timed(times, stage, fn, clock)
-            tr.detector = _TimedDetector(tr.detector, times)
+            tr.detector = _CpuTimedDetector(tr.detector, times, clock)
             trackers[w] = (tr, times)
         for k in range(frames + 1):
             # robots moving slowly, as in the lab, so the tracks accept every measurement

@@ -499,3 +499,20 @@ def test_a_reference_look_that_cannot_move_the_floor_waits_for_the_poses_and_cha
     c = now.counters
     assert c["camera_moved"] == 1 and c["floor_estimates"] >= 3, c
     assert looked_after_first_pose >= 35  # most frames' references waited for the poses
+
+
+def test_the_tracker_keeps_its_last_detection_and_its_time_for_the_service(scene720):
+    """FloorTracker times detectMarkers itself and keeps what it found (the service's stage time
+    and camera frames, with no wrapper around the detector): a frame without detection has no time."""
+    lab, cam = scene720
+    tracker = FloorTracker(lab)
+    frame = cam.render({"r0": (0.2, 0.1, 0.5)}, grey=True)
+    corners, ids, _ = make_detector(lab.tracker.dictionary, lab.tracker.corner_refinement).detectMarkers(frame)
+    assert tracker.detect_seconds is None and tracker.last_detection is None
+    tracker.process(frame, 0.0, 0)
+    assert 0 < tracker.detect_seconds < 5.0
+    got_corners, got_ids = tracker.last_detection
+    assert sorted(np.asarray(got_ids).ravel().tolist()) == sorted(np.asarray(ids).ravel().tolist())
+    assert len(got_corners) == len(corners) == 5   # r0 and the four references
+    tracker.process(np.zeros((4, 4), np.uint8), 0.1, 1)   # the wrong size: dropped before detection
+    assert tracker.detect_seconds is None and tracker.last_detection[1] is got_ids

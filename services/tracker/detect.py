@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -148,6 +149,11 @@ class FloorTracker:
         self._moved_run = 0
         self._last_time = -math.inf
         self.last_report: FrameReport | None = None
+        # the last detectMarkers: its wall time (s; None while the frame in hand has none) and what it
+        # found (corners, ids), for the service's stage times and camera frames, so that no wrapper
+        # of the detector's sits between detection and the frame's first pose
+        self.detect_seconds: float | None = None
+        self.last_detection: tuple | None = None
         self._c = {"frames": 0, "bad_frames": 0, "stale_frames": 0, "frames_without_floor": 0,
                    "detections": 0, "unknown_markers": 0, "rejected_size": 0, "duplicate_markers": 0,
                    "floor_estimates": 0, "floor_rejected": 0, "camera_moved": 0}
@@ -176,6 +182,7 @@ class FloorTracker:
         never raised. emit(pose), when given, gets each pose as soon as it is known (the
         service publishes it there), before the frame's bookkeeping (RobotTracks.update) and, when
         it cannot change the floor, the frame's look at the reference markers."""
+        self.detect_seconds = None
         try:
             gray = self._to_gray(frame, seq)
         except (cv2.error, TypeError, ValueError) as exc:   # e.g. a float or object array
@@ -190,7 +197,10 @@ class FloorTracker:
             return []
         self._last_time = capture_time
         self._c["frames"] += 1
+        t0 = time.perf_counter()
         corners, ids, _ = self.detector.detectMarkers(gray)
+        self.detect_seconds = time.perf_counter() - t0
+        self.last_detection = (corners, ids)
         return self.process_detections(corners, ids, capture_time, seq, emit)
 
     def process_detections(self, corners, ids, capture_time: float, seq: int,

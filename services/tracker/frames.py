@@ -113,14 +113,17 @@ class FrameTap:
     def watch(self, detector):
         return _WatchedDetector(detector, self)
 
-    def offer(self, image: np.ndarray, stamp_ns: int, seq: int, extrinsics=None) -> None:
-        """From the frame loop, after detection: cheap (a reference under a lock), never waits."""
+    def offer(self, image: np.ndarray, stamp_ns: int, seq: int, extrinsics=None, detection=None) -> None:
+        """From the frame loop, after detection: cheap (a reference under a lock), never waits.
+        detection: the frame's (corners, ids) as detectMarkers gave them (FloorTracker.last_detection);
+        None: what the watched detector (watch) last found."""
         if self._thread is None:
             return
         now = time.monotonic()
         if now < self._next_due:
             return
-        detection = self._last_detection
+        if detection is None:
+            detection = self._last_detection
         with self._cond:
             if self._slot is not None:  # the encoder has not taken the previous frame yet
                 self.counters["frames_dropped_busy"] += 1

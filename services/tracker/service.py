@@ -55,18 +55,6 @@ def status_counters(counters: dict) -> dict[str, int]:
     return out
 
 
-class _TimedDetector:
-    """The tracker's marker detector (either OpenCV API) with detectMarkers timed (bare detection vs
-    the pipeline); everything else, e.g. get/setDetectorParameters, goes to the detector."""
-
-    def __init__(self, detector, times: StageTimes) -> None:
-        self._detector = detector
-        self.detectMarkers = times.timed("detect", detector.detectMarkers)
-
-    def __getattr__(self, name):
-        return getattr(self._detector, name)
-
-
 _validate_pose = RobotPose.__pydantic_validator__.validate_python  # a RobotPose from its fields, validated
 
 
@@ -122,13 +110,12 @@ def run(args) -> int:
                                                  "width": lab.tracker.width, "height": lab.tracker.height}) as svc:
         pubs = {r.id: svc.bus.publisher(pose_key(lab.name, r.id), RobotPose) for r in lab.robots}
         times = StageTimes()
-        tracker.detector = _TimedDetector(tracker.detector, times)
         svc.add_counters(times.counters)
         from common.wire.keys import camera_frame_key
         from common.wire.messages import CameraFrame
         from services.tracker.frames import tap_for
+        # low-rate JPEG + detections for the view
         tap = tap_for(lab, tracker, svc.bus.publisher(camera_frame_key(lab.name), CameraFrame).put)
-        tracker.detector = tap.watch(tracker.detector)  # low-rate JPEG + detections for the view
         svc.add_counters(lambda: dict(tap.counters))
         truth: dict[str, tuple[float, float, float]] = {}
         truth_at: list[float | None] = [None]  # time.monotonic() the newest truth arrived
@@ -199,7 +186,9 @@ def run(args) -> int:
                 tracker.process(frame.image, capture, frame.seq, out.emit)  # each pose leaves as it is known
                 t1 = time.perf_counter()
                 # off the control path from here on: the poses are out
-                tap.offer(frame.image, stamp, frame.seq, tracker.extrinsics)
+                tap.offer(frame.image, stamp, frame.seq, tracker.extrinsics, tracker.last_detection)
+                if tracker.detect_seconds is not None:  # the bare detectMarkers (FloorTracker times it)
+                    times.add("detect", tracker.detect_seconds)
                 times.add("process", t1 - t0 - out.publishing)  # detection, floor mapping, tracks
                 times.add("publish", out.publishing)            # building, encoding and putting the poses
                 render = times.latest("render") if kind == "synthetic" else 0.0
