@@ -3,11 +3,11 @@
     .venv/bin/python bench/tracker_stages.py [--frames 300] [--robots 3] [--threads N]
 
 The service's loop on rendered 1280x720 grey frames (robots moving slowly, as in the lab):
-FloorTracker.process and a real PosePublisher on a Zenoh
-session (no subscriber), OpenCV's pool as the service has it (services.tracker's worker wait)
-unless --threads. Every stage boundary is marked with time.thread_time_ns() through wrappers
-of the tracker's own methods (a mark costs about a microsecond, shown as "mark"), so the
-stages run after a real detectMarkers, on the caches it left. Prints, per stage, the median
+FloorTracker.process and a real PosePublisher on a Zenoh session (no subscriber), OpenCV's pool
+as the service has it (services.tracker's worker wait) unless --threads. Every stage boundary is
+marked with time.thread_time_ns() through wrappers of the tracker's own methods (a mark costs 1-3
+µs on this machine, printed; each stage carries about one), so the stages run after a real
+detectMarkers, on the caches it left. Prints, per stage, the median
 and p90 µs per frame (per robot for the per-robot stages), and the share before the frame's
 first pose, between poses and after the last. A profile for choosing what to change, not an
 A/B measure (bench/latency.py --cpu-frames is one).
