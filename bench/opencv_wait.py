@@ -14,8 +14,10 @@ it, while the poses travel), and the process's CPU (all threads, ms). Medians ov
 from __future__ import annotations
 
 import argparse
+import atexit
 import json
 import os
+import shutil
 import statistics
 import subprocess
 import sys
@@ -35,7 +37,9 @@ def child(frames: int) -> dict:
     from services.tracker.detect import FloorTracker
     from services.tracker.synthetic import NOTES_REGION, SyntheticCamera, random_robot_poses, synthetic_lab
 
-    lab = synthetic_lab(tempfile.mkdtemp(prefix="covfleet-cvwait-"), n_robots=3, width=1280, height=720,
+    tmp = tempfile.mkdtemp(prefix="covfleet-cvwait-")
+    atexit.register(shutil.rmtree, tmp, True)
+    lab = synthetic_lab(tmp, n_robots=3, width=1280, height=720,
                         marker_size=0.10)
     cam = SyntheticCamera(lab, seed=0)
     bounds = (NOTES_REGION[0][0], NOTES_REGION[0][1], NOTES_REGION[2][0], NOTES_REGION[2][1])

@@ -18,6 +18,7 @@ show. About 2-4 min per tree (start-up under valgrind). A script that prints num
 """
 from __future__ import annotations
 
+import atexit
 import glob
 import os
 import shutil
@@ -51,7 +52,9 @@ def _child(root: str, frames: int) -> None:
     from services.tracker.synthetic import NOTES_REGION, SyntheticCamera, random_robot_poses, synthetic_lab
 
     cv2.setNumThreads(1)
-    lab = synthetic_lab(tempfile.mkdtemp(prefix="covfleet-ir-"), n_robots=3, width=1280, height=720,
+    tmp = tempfile.mkdtemp(prefix="covfleet-ir-")
+    atexit.register(shutil.rmtree, tmp, True)
+    lab = synthetic_lab(tmp, n_robots=3, width=1280, height=720,
                         marker_size=0.10)
     cam = SyntheticCamera(lab, seed=0)
     bounds = (NOTES_REGION[0][0], NOTES_REGION[0][1], NOTES_REGION[2][0], NOTES_REGION[2][1])

@@ -15,8 +15,10 @@ A/B measure (bench/latency.py --cpu-frames is one).
 from __future__ import annotations
 
 import argparse
+import atexit
 import logging
 import os
+import shutil
 import statistics
 import sys
 import tempfile
@@ -58,6 +60,7 @@ def main() -> None:
                  ("scouting/multicast/enabled", "false"), ("scouting/gossip/enabled", "false")):
         conf.insert_json5(k, v)
     tmp = tempfile.mkdtemp(prefix="covfleet-stages-")
+    atexit.register(shutil.rmtree, tmp, True)
     lab = synthetic_lab(tmp, n_robots=args.robots, width=1280, height=720, marker_size=0.10)
     cam = SyntheticCamera(lab, seed=0)
     ids = [r.id for r in lab.robots]
