@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -148,6 +149,11 @@ class FloorTracker:
         self._moved_run = 0
         self._last_time = -math.inf
         self.last_report: FrameReport | None = None
+        # the last detectMarkers: its wall time (s; None while the frame in hand has none) and what it
+        # found (corners, ids), for the service's stage times and camera frames, so that no wrapper
+        # of the detector's sits between detection and the frame's first pose
+        self.detect_seconds: float | None = None
+        self.last_detection: tuple | None = None
         self._c = {"frames": 0, "bad_frames": 0, "stale_frames": 0, "frames_without_floor": 0,
                    "detections": 0, "unknown_markers": 0, "rejected_size": 0, "duplicate_markers": 0,
                    "floor_estimates": 0, "floor_rejected": 0, "camera_moved": 0}
@@ -174,7 +180,9 @@ class FloorTracker:
         """Poses of the robots at this frame's capture time (s): measured, or predicted while
         coasting; absent robots omitted. A frame that cannot be used is counted and logged,
         never raised. emit(pose), when given, gets each pose as soon as it is known (the
-        service publishes it there), before the frame's bookkeeping (RobotTracks.update)."""
+        service publishes it there), before the frame's bookkeeping (RobotTracks.update) and, when
+        it cannot change the floor, the frame's look at the reference markers."""
+        self.detect_seconds = None
         try:
             gray = self._to_gray(frame, seq)
         except (cv2.error, TypeError, ValueError) as exc:   # e.g. a float or object array
@@ -189,15 +197,23 @@ class FloorTracker:
             return []
         self._last_time = capture_time
         self._c["frames"] += 1
+        t0 = time.perf_counter()
         corners, ids, _ = self.detector.detectMarkers(gray)
+        self.detect_seconds = time.perf_counter() - t0
+        self.last_detection = (corners, ids)
         return self.process_detections(corners, ids, capture_time, seq, emit)
 
     def process_detections(self, corners, ids, capture_time: float, seq: int,
                            emit: Callable[[TrackedPose], None] | None = None) -> list[TrackedPose]:
         """The pipeline after detectMarkers (corners as the detector returns them)."""
         ids_list = [] if ids is None else np.asarray(ids).ravel().tolist()  # Python ints
-        ref_idx = [k for k, i in enumerate(ids_list) if i in self._refs]
-        self._update_floor(corners, ids_list, ref_idx, seq)
+        # a look at the references (reprojection, corner averages: ~0.1-0.2 ms every few frames)
+        # that cannot change the floor this frame's robots are mapped with waits until their poses
+        # are out; one that may (first estimate, re-calibration, refresh) comes first, as it must
+        floor_after = self._floor_fixed_this_frame()
+        if not floor_after:
+            ref_idx = [k for k, i in enumerate(ids_list) if i in self._refs]
+            self._update_floor(corners, ids_list, ref_idx, seq)
         self._rejected = {}
         if self.extrinsics is not None:
             measurements_of = self._robot_measurements(corners, ids_list)
@@ -207,6 +223,9 @@ class FloorTracker:
         # each robot's marker is turned into its pose only when the tracks come to that robot, right
         # after the previous robot's pose went out: the frame's first pose does not wait for the others
         poses = self.tracks.update_each(capture_time, seq, measurements_of, emit)
+        if floor_after:
+            ref_idx = [k for k, i in enumerate(ids_list) if i in self._refs]
+            self._update_floor(corners, ids_list, ref_idx, seq)
         if self.tracks.last_rejected:
             self._rejected.update(self.tracks.last_rejected)
         self.last_report = FrameReport(seq, capture_time, tuple(ids_list), tuple(ids_list[k] for k in ref_idx),
@@ -245,6 +264,14 @@ class FloorTracker:
         if self._gray is None or self._gray.shape != (h, w):
             self._gray = np.empty((h, w), np.uint8)
         return cv2.cvtColor(frame, code, dst=self._gray)
+
+    def _floor_fixed_this_frame(self) -> bool:
+        """Whether _update_floor cannot replace the extrinsics in this frame, whatever the
+        references show: the floor is known, a residual above the threshold would not yet make
+        the run of moved frames long enough to re-calibrate, and a residual below it would not
+        yet make the refresh due. (The only calls of _try_estimate are behind those three.)"""
+        return (self.extrinsics is not None and self._moved_run + 1 < self.moved_frames
+                and self._since_refresh + 1 < self.refresh_frames)
 
     def _update_floor(self, corners, ids_list: list[int], ref_idx: list[int], seq: int) -> None:
         if not ref_idx:

@@ -55,16 +55,7 @@ def status_counters(counters: dict) -> dict[str, int]:
     return out
 
 
-class _TimedDetector:
-    """The tracker's marker detector (either OpenCV API) with detectMarkers timed (bare detection vs
-    the pipeline); everything else, e.g. get/setDetectorParameters, goes to the detector."""
-
-    def __init__(self, detector, times: StageTimes) -> None:
-        self._detector = detector
-        self.detectMarkers = times.timed("detect", detector.detectMarkers)
-
-    def __getattr__(self, name):
-        return getattr(self._detector, name)
+_validate_pose = RobotPose.__pydantic_validator__.validate_python  # a RobotPose from its fields, validated
 
 
 class PosePublisher:
@@ -88,11 +79,13 @@ class PosePublisher:
         t0 = time.perf_counter()
         try:
             sent = time.time_ns()
-            # validated: about 8 us, cheaper than RobotPose.model_construct on pydantic 2.14 (16 us), and
-            # the check that keeps an out-of-range pose off the wire
-            pose = RobotPose(stamp=self.stamp, seq=self.seq, robot=p.robot_id, x=p.x, y=p.y, theta=p.theta,
-                             uncertainty=p.uncertainty, marker=p.marker, quality=min(1.0, max(0.0, p.quality)),
-                             predicted=p.predicted, sent=sent)
+            # validated, the check that keeps an out-of-range pose off the wire: by the model's own
+            # validator, what RobotPose(**fields) calls, without __init__'s frame and keywords (2.6-2.9
+            # against 3.8-4.2 us warm; model_construct is slower still on pydantic 2.14)
+            pose = _validate_pose({"stamp": self.stamp, "seq": self.seq, "robot": p.robot_id, "x": p.x, "y": p.y,
+                                   "theta": p.theta, "uncertainty": p.uncertainty, "marker": p.marker,
+                                   "quality": min(1.0, max(0.0, p.quality)), "predicted": p.predicted,
+                                   "sent": sent})
         except ValueError as exc:  # outside the wire's bounds (a pose at the horizon): drop, count
             self.counters["poses_out_of_range"] += 1
             self.log.debug("pose of %s dropped: %s", p.robot_id, exc)
@@ -117,13 +110,12 @@ def run(args) -> int:
                                                  "width": lab.tracker.width, "height": lab.tracker.height}) as svc:
         pubs = {r.id: svc.bus.publisher(pose_key(lab.name, r.id), RobotPose) for r in lab.robots}
         times = StageTimes()
-        tracker.detector = _TimedDetector(tracker.detector, times)
         svc.add_counters(times.counters)
         from common.wire.keys import camera_frame_key
         from common.wire.messages import CameraFrame
         from services.tracker.frames import tap_for
+        # low-rate JPEG + detections for the view
         tap = tap_for(lab, tracker, svc.bus.publisher(camera_frame_key(lab.name), CameraFrame).put)
-        tracker.detector = tap.watch(tracker.detector)  # low-rate JPEG + detections for the view
         svc.add_counters(lambda: dict(tap.counters))
         truth: dict[str, tuple[float, float, float]] = {}
         truth_at: list[float | None] = [None]  # time.monotonic() the newest truth arrived
@@ -194,7 +186,9 @@ def run(args) -> int:
                 tracker.process(frame.image, capture, frame.seq, out.emit)  # each pose leaves as it is known
                 t1 = time.perf_counter()
                 # off the control path from here on: the poses are out
-                tap.offer(frame.image, stamp, frame.seq, tracker.extrinsics)
+                tap.offer(frame.image, stamp, frame.seq, tracker.extrinsics, tracker.last_detection)
+                if tracker.detect_seconds is not None:  # the bare detectMarkers (FloorTracker times it)
+                    times.add("detect", tracker.detect_seconds)
                 times.add("process", t1 - t0 - out.publishing)  # detection, floor mapping, tracks
                 times.add("publish", out.publishing)            # building, encoding and putting the poses
                 render = times.latest("render") if kind == "synthetic" else 0.0
