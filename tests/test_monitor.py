@@ -47,3 +47,28 @@ def test_the_progress_line_shows_a_robots_bad_health_and_the_contacts_from_the_b
     finally:
         bus.close()
         monitor.close()
+
+
+def test_the_convergence_check_leaves_the_commands_waiting_until_they_are_shown(lab):
+    """LoopbackLab.run asks converged_for() every 50 ms: it folds in the snapshots only, so the
+    robots' commands are decoded when the progress line or `reasons` shows them, the newest kept."""
+    import time
+
+    monitor = Monitor(lab)
+    bus = open_bus(lab)
+    try:
+        def put(reason: str) -> None:
+            bus.put(cmd_key(lab.name, "r1"), WheelCommand(stamp=now_ns(), robot="r1", v=0.0, omega=0.0, left=0.0,
+                                                          right=0.0, reason=reason))
+        assert wait_until(lambda: put("arrived") or monitor.reasons.get("r1") == "arrived", 5.0)
+        decoded = monitor._commands.received
+        for _ in range(20):
+            put("drive")
+        time.sleep(0.5)  # arrived in the monitor's ring by now
+        for _ in range(10):
+            assert monitor.converged_for() == 0.0
+        assert monitor._commands.received == decoded
+        assert monitor.reasons["r1"] == "drive" and monitor._commands.received == decoded + 20
+    finally:
+        bus.close()
+        monitor.close()

@@ -21,8 +21,9 @@ class Monitor:
     """The `up` process's own view of the lab: snapshots, commands and liveliness.
 
     The snapshots, commands, states and contacts wait in Zenoh (drained delivery, the newest
-    few of each: common.bus, newest=True) until the monitor is read: the progress line, the
-    convergence test of `LoopbackLab.run`'s loop (every 50 ms) or an attribute below. As
+    few of each: common.bus, newest=True) until the monitor is read, each read taking what it
+    shows: the progress line (all), the convergence test of `LoopbackLab.run`'s loop (every
+    50 ms: the snapshots) or an attribute below. As
     callbacks, each robot's command record woke this process's Python right after its bridge
     wrote it, while the other bridges still computed theirs on the same cores. What it shows is
     as of the read; convergence is timed from the read that first saw the converged snapshot
@@ -41,15 +42,15 @@ class Monitor:
         self.alive: set[str] = set()  # "service/instance" of every live token
         self._health: dict[str, str] = {}  # robot -> RobotState.health when not ok
         self._contacts = 0  # bodies that touched, as the simulator counts them
-        self._drained = [
-            self.bus.subscribe(cells_key(lab.name), CoverageSnapshot, self._on_snapshot, channel=KEEP_SNAPSHOTS,
-                               newest=True),
-            self.bus.subscribe(all_robots_key(lab.name, "cmd"), WheelCommand, self._on_cmd, channel=KEEP_COMMANDS,
-                               newest=True),
-            self.bus.subscribe(contact_key(lab.name), Contact, self._on_contact, channel=KEEP_CONTACTS, newest=True),
-            self.bus.subscribe(all_robots_key(lab.name, "state"), RobotState, self._on_state, channel=KEEP_STATES,
-                               newest=True),
-        ]
+        self._snapshots = self.bus.subscribe(cells_key(lab.name), CoverageSnapshot, self._on_snapshot,
+                                             channel=KEEP_SNAPSHOTS, newest=True)
+        self._commands = self.bus.subscribe(all_robots_key(lab.name, "cmd"), WheelCommand, self._on_cmd,
+                                            channel=KEEP_COMMANDS, newest=True)
+        self._contact_sub = self.bus.subscribe(contact_key(lab.name), Contact, self._on_contact,
+                                               channel=KEEP_CONTACTS, newest=True)
+        self._states = self.bus.subscribe(all_robots_key(lab.name, "state"), RobotState, self._on_state,
+                                          channel=KEEP_STATES, newest=True)
+        self._drained = [self._snapshots, self._commands, self._contact_sub, self._states]
         self.bus.subscribe_alive(alive_all(lab.name), self._on_alive)
 
     def take(self) -> None:
@@ -57,24 +58,28 @@ class Monitor:
         for sub in self._drained:
             sub.drain()
 
+    # Each read folds in only what it shows: `LoopbackLab.run` asks converged_for() every 50 ms,
+    # and decoding every robot's commands and states for it (~75 a second in the loopback lab)
+    # was CPU on the cores the control path shares, for nothing when no progress line is shown.
+    # The others wait in their rings (the newest kept) until line() or their property is read.
     @property
     def snapshot(self):
-        self.take()
+        self._snapshots.drain()
         return self._snapshot
 
     @property
     def reasons(self) -> dict[str, str]:
-        self.take()
+        self._commands.drain()
         return self._reasons
 
     @property
     def health(self) -> dict[str, str]:
-        self.take()
+        self._states.drain()
         return self._health
 
     @property
     def contacts(self) -> int:
-        self.take()
+        self._contact_sub.drain()
         return self._contacts
 
     def _on_contact(self, msg, _key) -> None:
@@ -107,7 +112,7 @@ class Monitor:
             (self.alive.add if alive else self.alive.discard)(name)
 
     def converged_for(self) -> float:
-        self.take()
+        self._snapshots.drain()
         with self.lock:
             return 0.0 if self.converged_since is None else time.monotonic() - self.converged_since
 
