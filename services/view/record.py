@@ -57,6 +57,9 @@ class ViewDeriver:
         self.errors = 0
         self.skipped = 0  # messages of a topic sooner than VIEW_MIN_INTERVAL_NS after its last one
         self._last: dict[str, int] = {}
+        # (key, encoding) -> drawn or not: parsing the key and looking up the model once per
+        # channel, not per message (the writer sees the same few dozen keys all run long)
+        self._drawn: dict[tuple[str, str], bool] = {}
         self.min_interval_ns = min_interval_ns  # the recorder's VIEW_MIN_INTERVAL_NS; a simulated run's steps all count
 
     def _channel(self, writer, topic: str, message) -> int:
@@ -75,7 +78,12 @@ class ViewDeriver:
 
     def __call__(self, writer, topic: str, encoding: str, payload: bytes, log_time: int) -> None:
         try:
-            if not self._view_key(topic) or model_for_encoding(encoding) is None:
+            drawn = self._drawn.get((topic, encoding))
+            if drawn is None:
+                if len(self._drawn) >= 4096:  # a rogue's endless new keys: bounded, still right
+                    self._drawn.clear()
+                drawn = self._drawn[(topic, encoding)] = self._view_key(topic) and model_for_encoding(encoding) is not None
+            if not drawn:
                 return
             last = self._last.get(topic)
             if last is not None and 0 <= log_time - last < self.min_interval_ns:
