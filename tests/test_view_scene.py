@@ -322,3 +322,108 @@ def test_an_anisotropic_pattern_is_drawn_in_the_robots_frame_at_its_heading():
     assert xs.min() == pytest.approx(-0.15, abs=1e-3) and xs.max() == pytest.approx(0.75, abs=1e-3)
     assert ys.max() == pytest.approx(0.18, abs=1e-3) and ys.min() == pytest.approx(-0.18, abs=1e-3)
     assert not bodies["body/r2"].lines  # a disk robot's circle is the floor entity's sensing circle
+
+
+def lab_stream(lab: str = "t") -> list[tuple[str, object, int]]:
+    """A lab's view traffic as the recorder's writer gets it (key, message, log time ns): three
+    robots driving (poses at 15 Hz, a few predicted), the planner's AWGV cells at 10 Hz (one
+    robot held for a while, one step with a holed cell), targets, commands whose reasons stop a
+    robot and free it again, an e-stop engaged and released, and a robot the lab file does not
+    list."""
+    from common.coverage.disk.cells import awgv_cells
+    from common.coverage.region import make_region
+    from common.coverage.types import Agent
+    from common.wire.keys import cells_key, cmd_key, estop_key, pose_key, target_key
+    from common.wire.messages import EStop
+    from common.wire.rings import polygon_rings
+
+    region = make_region(INFO["region"])
+    out = []
+    t = T0
+    for step in range(60):
+        xy = {"r1": (-0.5 + 0.01 * step, -0.3 + 0.005 * step), "r2": (0.4, 0.5 - 0.012 * step),
+              "r3": (0.2 * np.cos(step / 9), -0.6 + 0.1 * np.sin(step / 7))}
+        for k in range(3):  # a camera frame every 1/15 s: a pose per robot
+            t += 66_666_667
+            for i, (rid, (x, y)) in enumerate(xy.items()):
+                out.append((pose_key(lab, rid), RobotPose(stamp=t - 30_000_000, seq=3 * step + k, robot=rid,
+                                                          x=x + 0.002 * k, y=y, theta=0.1 * step, uncertainty=0.03,
+                                                          marker=10 + i, predicted=step % 11 == 5), t))
+                reason = "stale_pose" if rid == "r2" and 20 <= step < 30 else "drive"
+                out.append((cmd_key(lab, rid), WheelCommand(stamp=t, robot=rid, v=0.1, omega=0, left=10, right=10,
+                                                            reason=reason), t + 1000))
+            if step % 4 == 0 and k == 0:
+                out.append((target_key(lab, "r1"), Target(stamp=t, seq=step, robot="r1", x=xy["r1"][0] + 0.2,
+                                                          y=xy["r1"][1], valid_until=t + 10**9), t + 2000))
+            if step == 50 and k == 0:
+                out.append((pose_key(lab, "r9"), RobotPose(stamp=t, seq=1, robot="r9", x=0.0, y=0.0, theta=0.0,
+                                                           uncertainty=0.0, marker=19), t + 3000))
+        if step in (33, 40):
+            out.append((estop_key(lab), EStop(stamp=t, engaged=step == 33, reason="test"), t + 4000))
+        agents = [Agent(id=rid, position=np.array(p), sensing_radius=0.3, uncertainty=0.03) for rid, p in xy.items()]
+        cells = [polygon_rings(c) for c in awgv_cells(region, agents)]
+        if step == 45:
+            cells[1] = CELL2
+        robots = [RobotCell(robot=a.id, cell=c, x=a.position[0], y=a.position[1], guaranteed_radius=a.guaranteed_radius,
+                            held=a.id == "r3" and 10 <= step < 15, held_because="teleop" if a.id == "r3" else None)
+                  for a, c in zip(agents, cells)]
+        if step == 47:
+            robots[0] = robots[0].model_copy(update={"cell": []})  # an empty cell
+        out.append((cells_key(lab), CoverageSnapshot(stamp=t, seq=step, scheme="awgv", H=0.5, Hr=40.0, Ha=90.0,
+                                                     step_duration=0.01, plan_round=step, robots=robots), t + 5000))
+    return out
+
+
+def test_the_floor_scene_is_the_per_object_builders_byte_for_byte():
+    """floor() builds the scene from parts it keeps between scenes (the region, the bodies, the
+    trail's points and colours, a snapshot's cells triangulated at once); every message it gives
+    on a lab's traffic must be the bytes the old builder's scene encodes to
+    (tests/scene_reference.py), the disk robots' info and an anisotropic robot's both."""
+    from scene_reference import ReferenceSceneBuilder
+
+    aniso = {**INFO, "robots": INFO["robots"] + [
+        {"id": "r3", "sensing_radius": 0.5, "uncertainty": 0.0,
+         "pattern": {"kind": "ellipse", "a": 0.45, "b": 0.18, "offset": [0.3, 0.0]}}]}
+    for info, trail in ((INFO, 30.0), (aniso, 5.0)):  # 5 s: the 12 s stream's trails lose their oldest points
+        fast, old = SceneBuilder(info, trail_seconds=trail), ReferenceSceneBuilder(info, trail_seconds=trail)
+        floors = 0
+        for key, message, log_time in lab_stream():
+            got, want = fast.feed(key, message, log_time), old.feed(key, message, log_time)
+            assert [t for t, _ in got] == [t for t, _ in want]
+            for (topic, g), (_, w) in zip(got, want):
+                assert schema_of(g) == schema_of(w)
+                assert encode_view(g) == encode_view(w), (topic, key, log_time)
+                floors += topic == "/floor"
+        assert floors > 60
+
+
+def test_a_recorded_floor_reads_back_as_the_per_object_builders_scene(tmp_path):
+    """The recorder's view channels through a real MCAP file: each /floor read back with the mcap
+    library is the old builder's scene for the same messages, byte for byte and decoded."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+    from mcap_protobuf.decoder import DecoderFactory
+    from scene_reference import ReferenceSceneBuilder
+
+    from services.view.record import ViewDeriver
+
+    stream = lab_stream()
+    path = tmp_path / "view.mcap"
+    with open(path, "wb") as f:
+        writer = Writer(f)
+        writer.start()
+        derive = ViewDeriver(INFO)
+        for key, message, log_time in stream:
+            derive(writer, key, encoding_of(type(message)), encode(message), log_time)
+        writer.finish()
+    assert derive.errors == 0
+    old = ReferenceSceneBuilder(INFO)
+    want = [(log_time, encode_view(m)) for key, message, log_time in stream
+            for topic, m in old.feed(key, message, log_time) if topic == "/floor"]
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        got = [(m.log_time, bytes(m.data), d) for _, ch, m, d in reader.iter_decoded_messages(topics=["/floor"])]
+    assert len(got) == len(want) > 60
+    assert [(t, data) for t, data, _ in got] == want
+    ids = {e.id for e in got[-1][2].entities}
+    assert ids == {"region", "robot/r1", "robot/r2", "robot/r3", "robot/r9", "body/r1", "body/r2", "body/r3", "body/r9"}

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import collections
 import functools
+import itertools
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -32,7 +33,6 @@ import numpy as np
 import shapely
 from foxglove import messages as fg
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
-from shapely.geometry import Polygon
 
 from common.coverage.patterns import pattern_from_spec
 from common.files.specs import SensingPatternSpec
@@ -143,21 +143,43 @@ def circle(cx: float, cy: float, radius: float, n: int = CIRCLE_POINTS) -> list[
     return [(cx + radius * c, cy + radius * s) for c, s in _unit_circle(n)]
 
 
+_chain = itertools.chain.from_iterable
+
+
+def cells_triangle_coords(cells: list[list[PolygonRings]]) -> list[np.ndarray]:
+    """Each cell's area as triangle vertices, an (n, 2) array (m; every 3 rows a triangle):
+    constrained Delaunay of each piece, holes respected, in shapely's order of the triangles and
+    the pieces' order. One shapely call per step for all the cells of a snapshot: shapely's
+    per-call cost was as much as the triangulation itself."""
+    rings, ring_piece, piece_cell = [], [], []
+    for k, pieces in enumerate(cells):
+        for piece in pieces:
+            ring_piece.extend([len(piece_cell)] * (1 + len(piece.holes)))
+            piece_cell.append(k)
+            rings.append(piece.exterior)
+            rings.extend(piece.holes)
+    if not rings:
+        return [np.empty((0, 2)) for _ in cells]
+    counts = [len(ring) for ring in rings]
+    # one array of all the rings' points (fromiter: no list of tuples), each ring closed as
+    # Polygon(exterior, holes) closes it; a piece is its first ring, its holes the others
+    points = np.fromiter(_chain(_chain(rings)), dtype=float, count=2 * sum(counts)).reshape(-1, 2)
+    linear = shapely.linearrings(points, indices=np.repeat(np.arange(len(rings)), counts))
+    polys = shapely.polygons(linear) if len(rings) == len(piece_cell) else shapely.polygons(linear, indices=ring_piece)
+    invalid = ~shapely.is_valid(polys)
+    if invalid.any():
+        polys[invalid] = shapely.make_valid(polys[invalid])
+    drawn = ~shapely.is_empty(polys) & (shapely.area(polys) > 0)
+    # each triangle a closed 4-point ring: the first 3 are its vertices
+    coords, piece = shapely.get_coordinates(shapely.constrained_delaunay_triangles(polys[drawn]), return_index=True)
+    owner = np.asarray(piece_cell)[drawn][piece[::4]].repeat(3)
+    coords = coords.reshape(-1, 4, 2)[:, :3].reshape(-1, 2)
+    return [coords[owner == k] for k in range(len(cells))]
+
+
 def triangles(pieces: list[PolygonRings]) -> list[tuple[float, float]]:
     """The cell's area as a flat list of triangle vertices (constrained Delaunay, holes respected)."""
-    out: list[tuple[float, float]] = []
-    for piece in pieces:
-        # arrays, not lists of tuples: Polygon converts a list point by point in Python
-        poly = Polygon(np.asarray(piece.exterior, dtype=float), [np.asarray(h, dtype=float) for h in piece.holes])
-        if not poly.is_valid:
-            poly = shapely.make_valid(poly)
-        if poly.is_empty or poly.area <= 0:
-            continue
-        # one array for all triangles (each a closed 4-point ring: the first 3 are its vertices),
-        # in get_parts' order; iterating each triangle's coords in Python was most of a floor update
-        coords = shapely.get_coordinates(shapely.constrained_delaunay_triangles(poly))
-        out.extend(map(tuple, coords.reshape(-1, 4, 2)[:, :3].reshape(-1, 2).tolist()))
-    return out
+    return list(map(tuple, cells_triangle_coords([pieces])[0].tolist()))
 
 
 def pattern_outline(spec: dict | None, n: int = CIRCLE_POINTS) -> list[tuple[float, float]] | None:
@@ -183,6 +205,9 @@ class _Robot:
     target: Target | None = None
     reason: str = ""
     trail: collections.deque = field(default_factory=collections.deque)  # (stamp ns, x, y)
+    # the trail's points as drawn (foxglove.Point3, z 3 mm), made once when a point is added:
+    # a trail holds up to 30 s of points and each scene draws them all
+    trail_points: collections.deque = field(default_factory=collections.deque)
     pattern_outline: list[tuple[float, float]] | None = None  # body frame (m): a non-disk sensing pattern
 
 
@@ -204,6 +229,16 @@ class SceneBuilder:
         self.snapshot: CoverageSnapshot | None = None
         self.estop = False
         self._last_floor = -math.inf
+        # the floor scene's parts that do not change from one scene to the next, made once
+        # (foxglove objects: a scene built from them copies them in Rust, with no Python object
+        # per point): the region's outline, each robot's body, trail colours, and the cells of
+        # the newest snapshot (drawn again by the scenes poses and commands make)
+        self._region_parts: dict[bool, tuple[list, list]] = {}
+        self._bodies: dict[tuple[str, bool, bool], dict[str, list]] = {}
+        self._fades: dict[tuple[int, int], list[fg.Color]] = {}
+        self._cells_of: CoverageSnapshot | None = None
+        self._cell_coords: dict[str, np.ndarray] = {}
+        self._cell_parts: dict[str, tuple[int, list, list]] = {}
 
     def _robot(self, rid: str) -> _Robot:
         r = self.robots.get(rid)
@@ -241,8 +276,10 @@ class SceneBuilder:
             trail = r.trail
             if not trail or math.hypot(pose.x - trail[-1][1], pose.y - trail[-1][2]) >= TRAIL_STEP:
                 trail.append((pose.stamp, pose.x, pose.y))
+                r.trail_points.append(_p3(pose.x, pose.y, 0.003))
             while trail and pose.stamp - trail[0][0] > self.trail_ns:
                 trail.popleft()
+                r.trail_points.popleft()
         tf = fg.FrameTransform(timestamp=timestamp(pose.stamp), parent_frame_id=FLOOR,
                                child_frame_id=robot_frame(pose.robot),
                                translation=fg.Vector3(x=pose.x, y=pose.y, z=0.0), rotation=_yaw(pose.theta))
@@ -282,32 +319,68 @@ class SceneBuilder:
         ts = timestamp(stamp)
         entities = []
         if self.region:
-            texts = []
-            if self.estop:
-                cx = sum(x for x, _ in self.region) / len(self.region)
-                cy = max(y for _, y in self.region)
-                texts.append(fg.TextPrimitive(pose=_pose(cx, cy + 0.1, 0.05), billboard=True, font_size=18,
-                                              scale_invariant=True, color=_rgba(0.9, 0, 0), text="E-STOP"))
-            entities.append(fg.SceneEntity(timestamp=ts, frame_id=FLOOR, id="region",
-                                           lines=[_loop(self.region, _rgba(0, 0, 0), 0.015)], texts=texts))
+            lines, texts = self._region()
+            entities.append(fg.SceneEntity(timestamp=ts, frame_id=FLOOR, id="region", lines=lines, texts=texts))
         cells = {c.robot: c for c in self.snapshot.robots} if self.snapshot else {}
         for rid, r in self.robots.items():
             entities.append(self._robot_entity(rid, r, cells.get(rid), ts))
             entities.append(self._body_entity(rid, r, ts))
         return fg.SceneUpdate(entities=entities)
 
+    def _region(self) -> tuple[list, list]:
+        """The region entity's lines and texts: its outline, and E-STOP while engaged (made once each)."""
+        parts = self._region_parts.get(self.estop)
+        if parts is None:
+            texts = []
+            if self.estop:
+                cx = sum(x for x, _ in self.region) / len(self.region)
+                cy = max(y for _, y in self.region)
+                texts.append(fg.TextPrimitive(pose=_pose(cx, cy + 0.1, 0.05), billboard=True, font_size=18,
+                                              scale_invariant=True, color=_rgba(0.9, 0, 0), text="E-STOP"))
+            parts = self._region_parts[self.estop] = ([_loop(self.region, _rgba(0, 0, 0), 0.015)], texts)
+        return parts
+
+    def _cell(self, rid: str, r: _Robot, cell) -> tuple[list, list]:
+        """([TriangleListPrimitive], [outline LinePrimitive]) of a robot's cell in the newest
+        snapshot: the fill (constrained Delaunay, grey while held) and each piece's exterior.
+        A new snapshot's cells are triangulated at once, each robot's primitives made once."""
+        if self.snapshot is not self._cells_of:
+            self._cells_of, self._cell_parts = self.snapshot, {}
+            with_area = {c.robot: c for c in self.snapshot.robots if c.cell}
+            self._cell_coords = dict(zip(with_area, cells_triangle_coords([c.cell for c in with_area.values()])))
+        parts = self._cell_parts.get(rid)
+        if parts is None or parts[0] != r.index:
+            xy = self._cell_coords[rid]
+            tris = []
+            if len(xy):
+                point = fg.Point3
+                tris.append(fg.TriangleListPrimitive(
+                    pose=_pose(0, 0, -0.002), points=[point(x=x, y=y, z=0.0) for x, y in xy.tolist()],
+                    color=_rgba(0.6, 0.6, 0.6, 0.3) if cell.held else colour(r.index, 0.35)))
+            parts = self._cell_parts[rid] = (r.index, tris, [_loop(piece.exterior, _rgba(0, 0, 0), 0.006)
+                                                             for piece in cell.cell])
+        return parts[1], parts[2]
+
+    def _fade(self, index: int, n: int) -> list[fg.Color]:
+        """A trail's colours for n points: the robot's colour, oldest faint (one list per length)."""
+        key = (index % len(PALETTE), n)
+        colours = self._fades.get(key)
+        if colours is None:
+            if len(self._fades) >= 4096:  # trails of every length seen: start again, still right
+                self._fades.clear()
+            base = PALETTE[key[0]]
+            colours = self._fades[key] = [fg.Color(r=base[0], g=base[1], b=base[2], a=0.1 + 0.9 * k / (n - 1))
+                                          for k in range(n)]
+        return colours
+
     def _robot_entity(self, rid: str, r: _Robot, cell, ts: fg.Timestamp) -> fg.SceneEntity:
-        c_line, c_fill = colour(r.index), colour(r.index, 0.35)
+        c_line = colour(r.index)
         lines, tris, spheres, texts = [], [], [], []
         if cell is not None:
             cx, cy, g = cell.x, cell.y, cell.guaranteed_radius
             if cell.cell:
-                points = triangles(cell.cell)
-                if points:
-                    tris.append(fg.TriangleListPrimitive(pose=_pose(0, 0, -0.002), points=[fg.Point3(x=x, y=y, z=0.0) for x, y in points],
-                                                         color=_rgba(0.6, 0.6, 0.6, 0.3) if cell.held else c_fill))
-                for piece in cell.cell:
-                    lines.append(_loop(piece.exterior, _rgba(0, 0, 0), 0.006))
+                tris, outlines = self._cell(rid, r, cell)
+                lines.extend(outlines)
         elif r.pose is not None:
             cx, cy = r.pose.x, r.pose.y
             g = max(0.0, r.sensing_radius - (r.uncertainty if self.scheme == "awgv" else 0.0))
@@ -326,12 +399,8 @@ class SceneBuilder:
             lines.append(fg.LinePrimitive(type=fg.LinePrimitiveLineType.LineStrip, pose=_pose(0, 0), thickness=0.004,
                                           points=[_p3(cx, cy, 0.004), _p3(t.x, t.y, 0.004)], color=c_line))
         if len(r.trail) >= 2:
-            n = len(r.trail)
-            base = PALETTE[r.index % len(PALETTE)]
             lines.append(fg.LinePrimitive(type=fg.LinePrimitiveLineType.LineStrip, pose=_pose(0, 0), thickness=0.008,
-                                          points=[_p3(x, y, 0.003) for _, x, y in r.trail],
-                                          colors=[fg.Color(r=base[0], g=base[1], b=base[2], a=0.1 + 0.9 * k / (n - 1))
-                                                  for k in range(n)]))
+                                          points=list(r.trail_points), colors=self._fade(r.index, len(r.trail))))
         label = rid
         if cell is not None and cell.held:
             label += f" (held: {cell.held_because})" if cell.held_because else " (held)"
@@ -350,20 +419,23 @@ class SceneBuilder:
                                                         value=(cell.held_because or "") if cell is not None else "")])
 
     def _body_entity(self, rid: str, r: _Robot, ts: fg.Timestamp) -> fg.SceneEntity:
-        """The robot's body and heading arrow in its own frame, so it moves with /tf at pose rate."""
+        """The robot's body and heading arrow in its own frame, so it moves with /tf at pose rate
+        (its primitives made once per robot and state: stopped or not)."""
         if r.pose is None:
             return fg.SceneEntity(timestamp=ts, frame_id=robot_frame(rid), id=f"body/{rid}", frame_locked=True)
         stopped = r.reason in STOP_REASONS
-        body = _rgba(0.85, 0.1, 0.1, 0.9) if stopped else colour(r.index, 0.9)
-        # an anisotropic pattern turns with the robot: drawn in its frame, at its heading
-        lines = [] if r.pattern_outline is None else [_loop(r.pattern_outline, colour(r.index), 0.006, 0.004)]
-        return fg.SceneEntity(
-            timestamp=ts, frame_id=robot_frame(rid), id=f"body/{rid}", frame_locked=True, lines=lines,
-            cylinders=[fg.CylinderPrimitive(pose=_pose(0, 0, 0.05),
-                                            size=fg.Vector3(x=2 * ROBOT_RADIUS, y=2 * ROBOT_RADIUS, z=0.1),
-                                            bottom_scale=1.0, top_scale=1.0, color=body)],
-            arrows=[fg.ArrowPrimitive(pose=_pose(0, 0, 0.11), shaft_length=ROBOT_RADIUS, shaft_diameter=0.02,
-                                      head_length=0.06, head_diameter=0.05, color=_rgba(0, 0, 0))])
+        parts = self._bodies.get((rid, stopped, r.pattern_outline is None))
+        if parts is None:
+            body = _rgba(0.85, 0.1, 0.1, 0.9) if stopped else colour(r.index, 0.9)
+            # an anisotropic pattern turns with the robot: drawn in its frame, at its heading
+            parts = self._bodies[(rid, stopped, r.pattern_outline is None)] = dict(
+                lines=[] if r.pattern_outline is None else [_loop(r.pattern_outline, colour(r.index), 0.006, 0.004)],
+                cylinders=[fg.CylinderPrimitive(pose=_pose(0, 0, 0.05),
+                                                size=fg.Vector3(x=2 * ROBOT_RADIUS, y=2 * ROBOT_RADIUS, z=0.1),
+                                                bottom_scale=1.0, top_scale=1.0, color=body)],
+                arrows=[fg.ArrowPrimitive(pose=_pose(0, 0, 0.11), shaft_length=ROBOT_RADIUS, shaft_diameter=0.02,
+                                          head_length=0.06, head_diameter=0.05, color=_rgba(0, 0, 0))])
+        return fg.SceneEntity(timestamp=ts, frame_id=robot_frame(rid), id=f"body/{rid}", frame_locked=True, **parts)
 
 
 # -- camera ------------------------------------------------------------------------------------
