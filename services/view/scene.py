@@ -143,6 +143,17 @@ def circle(cx: float, cy: float, radius: float, n: int = CIRCLE_POINTS) -> list[
     return [(cx + radius * c, cy + radius * s) for c, s in _unit_circle(n)]
 
 
+def _circle_loop(cx: float, cy: float, radius: float, c: fg.Color, thickness: float, z: float,
+                 n: int = CIRCLE_POINTS) -> fg.LinePrimitive:
+    """_loop(circle(cx, cy, radius, n), ...) with the points made straight from the unit
+    circle: no list of tuples and no float() per coordinate (the same floats)."""
+    cx, cy, radius, z, point = float(cx), float(cy), float(radius), float(z), fg.Point3
+    return fg.LinePrimitive(type=fg.LinePrimitiveLineType.LineLoop, pose=_pose(0, 0), thickness=thickness,
+                            scale_invariant=False,
+                            points=[point(x=cx + radius * u, y=cy + radius * v, z=z) for u, v in _unit_circle(n)],
+                            color=c)
+
+
 _chain = itertools.chain.from_iterable
 
 
@@ -387,11 +398,11 @@ class SceneBuilder:
         else:
             return fg.SceneEntity(timestamp=ts, frame_id=FLOOR, id=f"robot/{rid}")
         if r.sensing_radius > 0:
-            lines.append(_loop(circle(cx, cy, r.sensing_radius), c_line, 0.004, 0.001))
+            lines.append(_circle_loop(cx, cy, r.sensing_radius, c_line, 0.004, 0.001))
         if g > 0:
-            lines.append(_loop(circle(cx, cy, g), c_line, 0.012, 0.002))
+            lines.append(_circle_loop(cx, cy, g, c_line, 0.012, 0.002))
         if r.uncertainty > 0:
-            lines.append(_loop(circle(cx, cy, r.uncertainty, 24), _rgba(0, 0, 0), 0.003, 0.003))
+            lines.append(_circle_loop(cx, cy, r.uncertainty, _rgba(0, 0, 0), 0.003, 0.003, 24))
         if r.target is not None:
             t = r.target
             spheres.append(fg.SpherePrimitive(pose=_pose(t.x, t.y, 0.01), size=fg.Vector3(x=0.04, y=0.04, z=0.01),
