@@ -66,8 +66,19 @@ def _init_zenoh_log() -> None:
 # rx keeps two workers: on one, a receiver that stops reading held every link's routing. app
 # and net keep their threads (they do not wake per message, and their tasks push too). Every
 # other process keeps Zenoh's default (a bridge's e-stop session must not share workers with its
-# data session). docs/benchmarks.md, "Tenth round: router runtimes".
+# data session; but see CLIENT_RUNTIME). docs/benchmarks.md, "Tenth round: router runtimes".
 ROUTER_RUNTIME = "(acc: (handover: tx))"
+# In a client process app is handed over to rx. A client's link to its router is opened inside
+# zenoh.open, which runs on app (ZRuntime::Application.block_in_place), so app's reactor owns the
+# socket; by default every batch the router wrote woke app-0, which woke an rx worker (from outside
+# the rx runtime, so tokio woke the second rx worker too, to search): three wake-ups per message
+# in every receiver, in series on the hop to a bridge (bench/hop_timeline.py). With app on rx the
+# rx worker parked in the reactor reads the batch itself: one wake-up. What the source says cannot
+# stall a router (above) does not apply here: a client's rx pushes nothing BLOCK (its direct
+# callbacks put DROP messages, which wait 1 ms at most; queries' replies and the e-stop are put
+# from Python threads), and a FifoChannel that makes rx wait is freed by a Python thread, not
+# by the reactor. docs/benchmarks.md, "Eleventh round: hop".
+CLIENT_RUNTIME = "(app: (handover: rx))"
 _runtime_chosen = False  # this process's first session has been opened (Zenoh has read its runtime)
 
 
@@ -682,12 +693,13 @@ class Bus:
 
 def open_session(conf: zenoh.Config, *, retry_for: float = 5.0, what: str = "") -> zenoh.Session:
     """zenoh.open with retries for `retry_for` s (a client fails at once while its router is down);
-    a router's first session chooses its process's runtime threads (ROUTER_RUNTIME)."""
+    a router's or a client's first session chooses its process's runtime threads (ROUTER_RUNTIME,
+    CLIENT_RUNTIME; a peer keeps Zenoh's default)."""
     try:
         mode = json.loads(conf.get_json("mode"))
     except Exception:
         mode = "peer"  # Zenoh's default
-    runtime = ROUTER_RUNTIME if mode == "router" else None
+    runtime = {"router": ROUTER_RUNTIME, "client": CLIENT_RUNTIME}.get(mode)
     _init_zenoh_log()
     deadline = time.monotonic() + retry_for
     attempt = 0

@@ -351,8 +351,9 @@ def test_a_routers_acc_runtime_is_handed_over_to_tx(tmp_path):
     """A router's first session hands acc (the reactor of the sockets it accepts) over to tx;
     rx keeps its two workers, app and net their threads (common/bus.py ROUTER_RUNTIME: the
     routing on rx waits for batches that only tx frees and only the reactor says it can write);
-    a client keeps Zenoh's default threads. ZENOH_RUNTIME is not left in the environment of what
-    the process starts, and an operator's own wins."""
+    a client's hands app (the reactor of its link) over to rx (CLIENT_RUNTIME: the rx worker in
+    the reactor reads a batch itself, not woken by app). ZENOH_RUNTIME is not left in the
+    environment of what the process starts, and an operator's own wins."""
     path = write_lab(tmp_path, "runtimes", free_port())
     env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
     (opened, connected), runtime = runtime_probe(path, "router", env)
@@ -362,10 +363,11 @@ def test_a_routers_acc_runtime_is_handed_over_to_tx(tmp_path):
     assert runtime == "-"
     router = start_router(path)
     try:
-        (opened, connected), runtime = runtime_probe(path, "client", env)  # Zenoh's default
+        (opened, connected), runtime = runtime_probe(path, "client", env)
     finally:
         router.terminate()
-    assert kinds(connected) >= {"rx", "tx", "app", "net"}, connected
+    # a client's app (whose reactor owns its link's socket) on rx: no app thread, rx's two workers
+    assert kinds(connected) == {"rx", "tx", "net"} and {"rx-0", "rx-1"} <= set(connected), connected
     assert runtime == "-"
     operator = "(rx: (worker_threads: 3))"
     (opened, connected), runtime = runtime_probe(path, "router", {**env, "ZENOH_RUNTIME": operator})
