@@ -10,6 +10,7 @@ from __future__ import annotations
 
 
 from common.files.lab import LabConfig
+from common.wire.keys import all_robots_key, pose_key
 from services.service import Service
 
 
@@ -20,6 +21,23 @@ def run_router(lab: LabConfig, *, listen: list[str] | None = None, connect: list
     config = {"listen": endpoints, "connect": list(connect or []), "lease_ms": lab.network.lease_ms}
     with Service("router", instance, lab, mode="router", listen=endpoints, connect=connect,
                  config=config, open_retry=0.0) as svc:
+        order = declare_pose_route_order(svc.bus.session, lab)
         print(f"covfleet router: listening on {' '.join(endpoints)} (lab {lab.name})", flush=True)
         svc.wait(duration)
+        del order
     return 0
+
+
+def declare_pose_route_order(session, lab: LabConfig) -> list:
+    """Declare each robot's pose key, then the wildcard over them, in the router's own tables before
+    any client connects (returns the key expressions: keep them while routing).
+
+    Zenoh routes a sample to the subscribers of the resources matching its key in the order of that
+    resource's match list, face by face within each (dispatcher/resource.rs get_matches, then
+    match_resource: the resources that exist when it is made, by address, then each later one
+    appended). A pose key made first is its own match list's head, and a resource declared after it
+    goes behind: robot/<id>/pose (the robot's own bridge), robot/*/pose (the other bridges, the
+    planner), then the recorder's covfleet/<lab>/** and any later subscriber. Without this the
+    recorder, which starts first, was written each pose before any bridge."""
+    return [session.declare_keyexpr(key) for key in
+            [pose_key(lab.name, r.id) for r in lab.robots] + [all_robots_key(lab.name, "pose")]]
