@@ -465,11 +465,13 @@ def report(snap: dict, text: str, poses, load0) -> None:
           ", ".join(f"{k} {v / n / 1e3:.0f}" for k, v in sorted(st.items())) +
           " (sleeping: waiting for the GIL or a lock; runnable: for a core)")
     # each service's threads over the whole trace, per camera frame
-    sents = sorted(r["sent"] for r in rows)  # a frame's poses are put within a few ms, frames 67 ms apart
+    # the frames the tracker put in the trace (a frame's poses within a few ms, frames 67 ms apart)
+    t_first, t_last = a["switches"][0][0], a["switches"][-1][0]
+    sents = sorted(p[1] for p in poses if t_first <= p[1] <= t_last)
     frames = 1 + sum(1 for x, y in zip(sents, sents[1:]) if y - x > 20_000_000)
     run_ns, wakes = thread_totals(a)
     print()
-    print(f"each service's threads over the trace, per camera frame ({frames} frames followed): CPU µs and "
+    print(f"each service's threads over the trace, per camera frame ({frames} frames put): CPU µs and "
           "wake-ups (switches out to sleep)")
     print()
     print("| process | thread | CPU µs per frame | wake-ups per frame |")
