@@ -3,15 +3,21 @@
 It listens on the lab's `network.router_listen` endpoints (or --listen), multicast scouting
 and gossip off, declares its liveliness token and status queryable like every service, and
 runs until SIGTERM/SIGINT. Its Zenoh runtime threads are a router's own (common/bus.py
-ROUTER_RUNTIME: the sockets' reactor on tx's thread). When it is ready it prints one
+ROUTER_RUNTIME: the sockets' reactor on tx's thread). Before any client connects it declares
+each robot's pose key, so that a pose goes to the robot's own bridge first and to the recorder
+last (declare_pose_route_order). When it is ready it prints one
 line to stdout: `covfleet router: listening on <endpoints>` (scripts and tests wait for it).
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
 
 from common.files.lab import LabConfig
 from common.wire.keys import all_robots_key, pose_key
 from services.service import Service
+
+if TYPE_CHECKING:
+    import zenoh
 
 
 def run_router(lab: LabConfig, *, listen: list[str] | None = None, connect: list[str] | None = None,
@@ -28,7 +34,7 @@ def run_router(lab: LabConfig, *, listen: list[str] | None = None, connect: list
     return 0
 
 
-def declare_pose_route_order(session, lab: LabConfig) -> list:
+def declare_pose_route_order(session: zenoh.Session, lab: LabConfig) -> list[zenoh.KeyExpr]:
     """Declare each robot's pose key, then the wildcard over them, in the router's own tables before
     any client connects (returns the key expressions: keep them while routing).
 
