@@ -66,25 +66,8 @@ def _init_zenoh_log() -> None:
 # rx keeps two workers: on one, a receiver that stops reading held every link's routing. app
 # and net keep their threads (they do not wake per message, and their tasks push too). Every
 # other process keeps Zenoh's default (a bridge's e-stop session must not share workers with its
-# data session; but see CLIENT_RUNTIME). docs/benchmarks.md, "Tenth round: router runtimes".
+# data session). docs/benchmarks.md, "Tenth round: router runtimes".
 ROUTER_RUNTIME = "(acc: (handover: tx))"
-# In a client process app is handed over to rx. A client's link to its router is opened inside
-# zenoh.open, which runs on app (ZRuntime::Application.block_in_place), so app's reactor owns the
-# socket; by default every batch the router wrote woke app-0, which woke an rx worker (from outside
-# the rx runtime, so tokio woke the second rx worker too, to search): three wake-ups per message
-# in every receiver (bench/hop_timeline.py). With app on rx the rx worker parked in the reactor
-# reads the batch itself: one wake-up. What the source says cannot stall a router (above) does not
-# apply here: a client's rx pushes nothing BLOCK (its direct callbacks put DROP messages, which
-# wait 1 ms at most; queries' replies and the e-stop are put from Python threads), and a
-# FifoChannel that makes rx wait is freed by a Python thread, not by the reactor. But the reactor
-# is then polled only by a parked rx worker: while one worker runs a callback on Zenoh's thread
-# (direct=True) the other sleeps off the reactor, and no other session of the process receives
-# until the callback returns (a 0.5 s callback held another session's sample 450 ms; on Zenoh's
-# default 0.5 ms). So a process with direct callbacks and a session that must not wait for them
-# (a bridge: its pose callback can wait up to pyserial's 1 s write_timeout, its e-stop has a
-# session of its own) keeps Zenoh's default runtimes (open_bus(default_runtime=True)).
-# docs/benchmarks.md, "Eleventh round: hop".
-CLIENT_RUNTIME = "(app: (handover: rx))"
 _runtime_chosen = False  # this process's first session has been opened (Zenoh has read its runtime)
 
 
@@ -697,16 +680,14 @@ class Bus:
         self.close()
 
 
-def open_session(conf: zenoh.Config, *, retry_for: float = 5.0, what: str = "",
-                 default_runtime: bool = False) -> zenoh.Session:
+def open_session(conf: zenoh.Config, *, retry_for: float = 5.0, what: str = "") -> zenoh.Session:
     """zenoh.open with retries for `retry_for` s (a client fails at once while its router is down);
-    a router's or a client's first session chooses its process's runtime threads (ROUTER_RUNTIME,
-    CLIENT_RUNTIME; a peer, and a client with default_runtime=True, keep Zenoh's default)."""
+    a router's first session chooses its process's runtime threads (ROUTER_RUNTIME)."""
     try:
         mode = json.loads(conf.get_json("mode"))
     except Exception:
         mode = "peer"  # Zenoh's default
-    runtime = {"router": ROUTER_RUNTIME, "client": None if default_runtime else CLIENT_RUNTIME}.get(mode)
+    runtime = ROUTER_RUNTIME if mode == "router" else None
     _init_zenoh_log()
     deadline = time.monotonic() + retry_for
     attempt = 0
@@ -745,12 +726,9 @@ def check_tls_files(network: NetworkSection, *, mode: str, endpoints: list[str],
 
 def open_bus(lab: LabConfig, *, mode: str | None = None, connect: list[str] | None = None,
              listen: list[str] | None = None, retry_for: float = 5.0,
-             logger: logging.Logger | None = None, role: str | None = None,
-             default_runtime: bool = False) -> Bus:
+             logger: logging.Logger | None = None, role: str | None = None) -> Bus:
     """Open the lab's bus as configured in its [network] section (overrides as in zenoh_config);
-    `role` is this process's certificate role for `{role}` in the TLS paths (tls_role);
-    default_runtime=True: a client process's first bus keeps Zenoh's default runtime threads
-    (CLIENT_RUNTIME says when that is needed)."""
+    `role` is this process's certificate role for `{role}` in the TLS paths (tls_role)."""
     mode = mode or lab.network.mode
     if mode == "router":
         where = list(listen if listen is not None else lab.network.router_listen)  # it listens there
@@ -759,8 +737,7 @@ def open_bus(lab: LabConfig, *, mode: str | None = None, connect: list[str] | No
         where = used = list(connect if connect is not None else lab.network.connect)
     check_tls_files(lab.network, mode=mode, endpoints=used, base_dir=lab.base_dir, role=role)
     conf = zenoh_config(lab.network, mode=mode, connect=connect, listen=listen, base_dir=lab.base_dir, role=role)
-    session = open_session(conf, retry_for=retry_for, what=f" ({mode} -> {', '.join(where) or 'none'})",
-                           default_runtime=default_runtime)
+    session = open_session(conf, retry_for=retry_for, what=f" ({mode} -> {', '.join(where) or 'none'})")
     return Bus(session, lab.name, logger=logger)
 
 

@@ -160,11 +160,7 @@ class Service:
             self._install_signal_handlers()
         # certificate role for {role} in the lab file's TLS paths
         self._bus_args = dict(mode=mode, connect=connect, listen=listen, retry_for=open_retry, logger=self.log,
-                              role=f"bridge-{self.instance}" if self.name == "bridge" else self.name,
-                              # a bridge's pose runs on Zenoh's thread and its e-stop has a session of
-                              # its own, which must receive meanwhile: Zenoh's default runtimes there
-                              # (common/bus.py CLIENT_RUNTIME)
-                              default_runtime=self.name == "bridge")
+                              role=f"bridge-{self.instance}" if self.name == "bridge" else self.name)
         self._safety_bus: Bus | None = None
         try:
             self.bus: Bus = open_bus(lab, **self._bus_args)

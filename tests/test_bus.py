@@ -351,9 +351,8 @@ def test_a_routers_acc_runtime_is_handed_over_to_tx(tmp_path):
     """A router's first session hands acc (the reactor of the sockets it accepts) over to tx;
     rx keeps its two workers, app and net their threads (common/bus.py ROUTER_RUNTIME: the
     routing on rx waits for batches that only tx frees and only the reactor says it can write);
-    a client's hands app (the reactor of its link) over to rx (CLIENT_RUNTIME: the rx worker in
-    the reactor reads a batch itself, not woken by app). ZENOH_RUNTIME is not left in the
-    environment of what the process starts, and an operator's own wins."""
+    a client keeps Zenoh's default threads. ZENOH_RUNTIME is not left in the environment of what
+    the process starts, and an operator's own wins."""
     path = write_lab(tmp_path, "runtimes", free_port())
     env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
     (opened, connected), runtime = runtime_probe(path, "router", env)
@@ -363,78 +362,16 @@ def test_a_routers_acc_runtime_is_handed_over_to_tx(tmp_path):
     assert runtime == "-"
     router = start_router(path)
     try:
-        (opened, connected), runtime = runtime_probe(path, "client", env)
+        (opened, connected), runtime = runtime_probe(path, "client", env)  # Zenoh's default
     finally:
         router.terminate()
-    # a client's app (whose reactor owns its link's socket) on rx: no app thread, rx's two workers
-    assert kinds(connected) == {"rx", "tx", "net"} and {"rx-0", "rx-1"} <= set(connected), connected
+    assert kinds(connected) >= {"rx", "tx", "app", "net"}, connected
     assert runtime == "-"
     operator = "(rx: (worker_threads: 3))"
     (opened, connected), runtime = runtime_probe(path, "router", {**env, "ZENOH_RUNTIME": operator})
     assert {"acc-0", "app-0", "net-0"} <= set(opened), opened  # not handed over
     assert {"rx-0", "rx-1", "rx-2", "tx-0"} <= set(connected), connected  # rx starts with a link
     assert runtime == operator
-
-
-TWO_SESSIONS_PROBE = """
-import sys, time
-import zenoh
-from common.bus import open_bus
-from common.files.lab import load_lab
-lab = load_lab(sys.argv[1])
-default = sys.argv[2] == "default"
-busy = open_bus(lab, default_runtime=default)   # the process's first bus chooses its runtimes
-other = open_bus(lab, default_runtime=default)  # a second session (a bridge's e-stop's)
-got = {}
-def slow(sample):  # a callback on Zenoh's thread that waits (a bridge's pose at a full serial port)
-    got.setdefault("busy", time.monotonic())
-    time.sleep(0.5)
-busy.session.declare_subscriber(f"{lab.name}/busy", zenoh.handlers.Callback(slow, indirect=False))
-other.session.declare_subscriber(f"{lab.name}/other", lambda s: got.setdefault("other", time.monotonic()))
-print("ready", flush=True)
-sys.stdin.readline()
-t = time.monotonic()
-sys.stdin.readline()
-time.sleep(0.8)
-print("other after", got.get("other", float("inf")) - t if "busy" in got else "busy-not-received", flush=True)
-"""
-
-
-def test_a_second_session_receives_while_a_direct_callback_waits_only_on_zenohs_default_runtime(tmp_path):
-    """A bridge's e-stop has a session of its own, and its pose callback runs on Zenoh's thread
-    and may wait (pyserial's write_timeout): so a bridge keeps Zenoh's default runtimes
-    (open_bus(default_runtime=True), Service for `bridge`), where the reactor has a thread of
-    its own (app) and wakes the free rx worker for the other session's sample at once. With a
-    client's app on rx (CLIENT_RUNTIME) the reactor is polled only by a parked rx worker, and the
-    other session's sample waited for the callback (why the bridge does not take it)."""
-    path = write_lab(tmp_path, "twosess", free_port())
-    lab = load_lab(path)
-    router = start_router(path)
-    try:
-        waited = {}
-        with open_bus(lab) as pub:
-            for runtime in ("default", "client"):
-                probe = subprocess.Popen([sys.executable, "-c", TWO_SESSIONS_PROBE, str(path), runtime], cwd=REPO,
-                                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-                try:
-                    assert probe.stdout.readline().strip() == "ready"
-                    time.sleep(0.5)  # the declarations reach the router
-                    pub.session.put(f"{lab.name}/busy", b"x")
-                    time.sleep(0.05)  # the busy callback runs
-                    probe.stdin.write("\n")
-                    probe.stdin.flush()
-                    pub.session.put(f"{lab.name}/other", b"y")
-                    probe.stdin.write("\n")
-                    probe.stdin.flush()
-                    line = probe.stdout.readline().split()
-                    waited[runtime] = float(line[-1])
-                finally:
-                    probe.kill()
-                    probe.wait()
-    finally:
-        router.terminate()
-    assert waited["default"] < 0.25, waited   # the e-stop's session is not held by the pose callback
-    assert waited["client"] > 0.3, waited     # it was with the reactor on rx
 
 
 def test_estop_one_off_put_arrives(two_buses):
