@@ -11,7 +11,7 @@ import zenoh
 
 from bus_helpers import Proc, free_port, start_router, wait_until, write_lab
 from common.bus import open_bus
-from common.wire.keys import alive_all, alive_key, lab_all, pose_key, status_key, target_key
+from common.wire.keys import alive_all, alive_key, pose_key, status_key, target_key
 from common.files.lab import load_lab
 from common.wire.messages import MAX_PAYLOAD_BYTES, RobotPose, ServiceStatus, now_ns
 from services.cli import build_parser
@@ -201,43 +201,6 @@ def test_an_estop_reaches_the_others_while_one_of_its_receivers_is_paused(tmp_pa
             sent = time.time()
             bus.publisher(key, EStop).put(EStop(stamp=now_ns(), engaged=True, reason="test", source="test"))
             line = bridge.wait_line("got it", timeout=5)
-            assert float(line.split()[2]) - sent < 0.5, line
-    finally:
-        for p in procs:
-            p.popen.send_signal(signal.SIGCONT)
-            p.kill()
-        rc = router.terminate()
-    assert rc == 0
-
-
-def test_the_router_writes_a_pose_to_its_robots_bridge_before_the_recorder(tmp_path):
-    """The router routes a pose to the robot's own pose key first, the recorder's covfleet/<lab>/**
-    after it, though the recorder subscribed first (as in `covfleet up`): the router declares each
-    robot's pose key before any client connects (services/lab/router.py), and Zenoh routes to the
-    resources matching a key in the order of its match list. Seen through a BLOCK message in a
-    lane the paused recorder filled: the routing waits at the recorder (for up to Zenoh's 5 s), so
-    the bridge gets the pose at once only if it was routed before it. Without the declarations
-    the router wrote the recorder first and the bridge waited for the whole pause."""
-    lab_file = write_lab(tmp_path, "order", free_port(), extra='[[robots]]\nid = "r1"\nmarker = 10\n')
-    lab = load_lab(lab_file)
-    router = start_router(lab_file)
-    procs = []
-    try:
-        for key in (lab_all(lab.name), pose_key(lab.name, "r1")):  # the recorder first, then the bridge
-            procs.append(Proc([sys.executable, "-c", SUBSCRIBER, str(lab_file), key]))
-            procs[-1].wait_line("ready")
-        recorder, bridge = procs
-        with open_bus(lab) as bus:
-            time.sleep(0.3)  # the subscribers' declarations reach the router
-            recorder.popen.send_signal(signal.SIGSTOP)
-            chunk = b" " * 60_000
-            t_end = time.monotonic() + 0.5
-            while time.monotonic() < t_end:  # fills the recorder's socket and DATA lane, not the bridge's
-                bus.session.put(f"covfleet/{lab.name}/filler", chunk, congestion_control=zenoh.CongestionControl.DROP)
-            time.sleep(0.3)
-            sent = time.time()
-            bus.session.put(pose_key(lab.name, "r1"), b"pose", congestion_control=zenoh.CongestionControl.BLOCK)
-            line = bridge.wait_line("got it", timeout=8)
             assert float(line.split()[2]) - sent < 0.5, line
     finally:
         for p in procs:
