@@ -223,10 +223,15 @@ def tracker_offset(controller: BridgeController, now_ns: int) -> int | None:
     pose's origin − its stamp, i.e. the offset estimate δ̂ (common.trust.clock), or less when
     that pose says the tracker is slower (its receipt − stamp, for an old pose or no estimate):
     origins then earlier, ages longer. None: no own pose held."""
-    pose = controller.pose
-    if pose is None:
+    held = controller.poses.held.get(controller.robot_id)
+    if held is None:
         return None
-    return controller.poses.origin(controller.robot_id, now_ns) - pose.stamp
+    # PoseIntake.origin inline (every guarded command asks it): origin_ns by the estimate at now_ns
+    offset = controller.poses.channels[controller.robot_id].estimator.estimate(now_ns).offset
+    stamp = held.pose.stamp
+    if offset is None or stamp + offset > held.receive_ns:
+        return held.receive_ns - stamp
+    return offset
 
 
 class BridgeGuard:

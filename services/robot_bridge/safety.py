@@ -33,7 +33,7 @@ from common.coverage.planning import ARRIVAL_TOLERANCE
 from common.coverage.region import Region
 from common.files.lab import BridgeSection
 from common.trust.acceptance import PoseIntake
-from common.trust.clock import EStopLatch, OffsetEstimate, StampChannel, age_s, check_stamp, origin_ns
+from common.trust.clock import NS_PER_S, EStopLatch, OffsetEstimate, StampChannel, check_stamp, origin_ns
 from common.wire.messages import CLOCK_GAP_LIMIT, EStop, EStopVerdict, RobotPose, Target
 from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error, pose_target_law
 
@@ -188,46 +188,49 @@ class BridgeController:
         """The command for now (this machine's wall clock, ns). velocity: the robot's measured
         (v m/s, ω rad/s), used to predict the pose from its capture time to now (None: use the
         pose as it is)."""
-        pose, target = self.pose, self.target
+        # every pose's command comes here: origin_ns and age_s inline, each estimate asked of its
+        # estimator directly (the same numbers; fewer calls on the caches a frame has cooled)
+        held, target = self.poses.held.get(self.robot_id), self.target
+        pose = held.pose if held is not None else None
         pose_stamp = pose.stamp if pose else None
         target_seq = target.seq if target else None
-
-        def stop(reason: str) -> DriveDecision:
-            return DriveDecision(0.0, 0.0, reason, pose_stamp, target_seq)
-
         if self.latch.engaged:
-            return stop("estop")
+            return DriveDecision(0.0, 0.0, "estop", pose_stamp, target_seq)
         if pose is None:
-            return stop("no_pose")
+            return DriveDecision(0.0, 0.0, "no_pose", pose_stamp, target_seq)
+        settings = self.settings
         # the pose's origin and the clock rule from one estimate at now_ns (poses.origin and
         # pose_offset each ask it)
-        held = self.poses.held[self.robot_id]
-        est = self.poses.channels[self.robot_id].estimate(now_ns)
-        origin = origin_ns(held.pose.stamp, held.receive_ns, est.offset)
-        # the age by this clock can be short of the true one by the fastest delivery: leave it
-        if age_s(now_ns, origin) > self.settings.pose_timeout - self.settings.latency_floor:
-            return stop("stale_pose")
-        if not est.bounded(self.settings.clock_bound, 1):
-            return stop("clock_offset")
+        est = self.poses.channels[self.robot_id].estimator.estimate(now_ns)
+        origin = held.receive_ns   # origin_ns(pose.stamp, held.receive_ns, est.offset)
+        if est.offset is not None and pose.stamp + est.offset < origin:
+            origin = pose.stamp + est.offset
+        # the age by this clock (age_s) can be short of the true one by the fastest delivery: leave it
+        if (now_ns - origin if now_ns > origin else 0) / NS_PER_S > settings.pose_timeout - settings.latency_floor:
+            return DriveDecision(0.0, 0.0, "stale_pose", pose_stamp, target_seq)
+        if not est.bounded(settings.clock_bound, 1):
+            return DriveDecision(0.0, 0.0, "clock_offset", pose_stamp, target_seq)
         if target is None:
-            return stop("no_target")
-        t_est = self.target_channel.estimate(now_ns)
-        t_origin = origin_ns(target.stamp, self.target_received, t_est.offset)
-        valid_until = target.valid_until + (t_est.offset or 0)  # the planner's clock -> this one
-        if age_s(now_ns, t_origin) > self.settings.target_timeout or now_ns > valid_until:
-            return stop("stale_target")
+            return DriveDecision(0.0, 0.0, "no_target", pose_stamp, target_seq)
+        t_offset = self.target_channel.estimator.estimate(now_ns).offset
+        t_origin = self.target_received    # origin_ns(target.stamp, self.target_received, t_offset)
+        if t_offset is not None and target.stamp + t_offset < t_origin:
+            t_origin = target.stamp + t_offset
+        valid_until = target.valid_until + (t_offset or 0)  # the planner's clock -> this one
+        if (now_ns - t_origin if now_ns > t_origin else 0) / NS_PER_S > settings.target_timeout or now_ns > valid_until:
+            return DriveDecision(0.0, 0.0, "stale_target", pose_stamp, target_seq)
         if self.target_area is not None and not self._in_target_area(target):
             self.rejected["target_outside_region"] += 1
-            return stop("region")
-        x, y, theta = predict_pose(pose, now_ns, velocity, self.settings.pose_timeout, origin=origin)
+            return DriveDecision(0.0, 0.0, "region", pose_stamp, target_seq)
+        x, y, theta = predict_pose(pose, now_ns, velocity, settings.pose_timeout, origin=origin)
         reason = "drive"
         if target.heading is not None:
             v, omega, reason = self._pose_target(target, (x, y, theta))
             if reason == "arrived":
-                return stop("arrived")
+                return DriveDecision(0.0, 0.0, "arrived", pose_stamp, target_seq)
         else:  # a point target: the chapter's law, exactly as before headings existed
             if math.hypot(target.x - x, target.y - y) <= self.arrival_tolerance:
-                return stop("arrived")
+                return DriveDecision(0.0, 0.0, "arrived", pose_stamp, target_seq)
             v, omega = feedback_law((x, y, theta), (target.x, target.y),
                                     period=self.settings.period, v_max=self.settings.v_max,
                                     omega_max=self.settings.omega_max)
