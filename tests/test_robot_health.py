@@ -165,3 +165,18 @@ def test_teleop_cannot_drive_out_of_the_region(setup):
     guard.on_teleop(teleop(now + 1, v=-0.3, seq=2), 10.06, now + 1)
     assert decide(ctl, guard, 10.07, now=now).reason == "teleop"
     assert math.isfinite(d.omega)
+
+
+def test_a_status_fed_again_changes_nothing_but_new_thresholds_are_applied_to_it(setup):
+    """Every command feeds the newest SIP's status, which a command at 15 Hz often finds again
+    (SIPs at 10 Hz): one stall is one episode however often its status is fed, and a status fed
+    again after configure() (new thresholds at a reconnect) is judged by the new thresholds."""
+    ctl, guard = setup
+    guard.health.thresholds = battery_thresholds(BridgeSection(battery_warn=12.0, battery_stop=11.0))
+    st = status(1.0, battery=10.8, stalled=True)
+    for _ in range(3):
+        assert decide(ctl, guard, 1.0, st).reason == "battery_low"    # 10.8 V: below the stop of 11 V
+    assert guard.health.stall_episodes == 1
+    guard.health.configure(RobotConfig(lowbattery=105, shutdownvolts=100))   # warn 10.5, stop 10.0
+    assert decide(ctl, guard, 1.0, st).reason == "stalled"           # no longer low: above the new warn
+    assert guard.health.stall_episodes == 1

@@ -87,6 +87,9 @@ class HealthGuard:
         self.motors_off_since: float | None = None
         self.stall_episodes = 0
         self._was_stalled = False
+        # the status and thresholds last fed: every command feeds the newest SIP's status, SIPs
+        # come at 10 Hz and commands at the camera's 15 Hz, and one status fed again changes nothing
+        self._fed: tuple[object, Thresholds] | None = None
 
     def configure(self, config) -> Thresholds:
         """Thresholds from the robot's CONFIGpac (after the handshake)."""
@@ -95,6 +98,10 @@ class HealthGuard:
 
     def update(self, status) -> None:
         """Feed the newest fresh RobotStatus (battery V, stall bits, motors flag, received_at s)."""
+        fed = self._fed
+        if fed is not None and fed[0] is status and fed[1] is self.thresholds:
+            return   # the same status (frozen) by the same thresholds again: the same state as after it
+        self._fed = (status, self.thresholds)
         t = status.received_at
         if status.battery > 0:  # 0: the robot does not report its battery
             self.battery = status.battery
