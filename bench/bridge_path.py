@@ -102,7 +102,7 @@ def run(poses: int, period: float, arrived: bool = False, neighbours: str = "sti
                                      (bridge.guard, "apply", "collision guard (guard.apply)"),
                                      (bridge.guard, "neighbours", "  of it: the neighbours' bounds (guard.neighbours)"),
                                      (link, "set_velocity", "ARCOS encoding + serial write (set_velocity)"),
-                                     (bridge, "_publish", "cmd record published (after the write)")):
+                                     (bridge, "_put_record", "cmd record published (after the write)")):
                 timed(obj, name, label)
             encoding = encoding_of(RobotPose)
 

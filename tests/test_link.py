@@ -505,6 +505,43 @@ def test_a_bridges_cmd_records_are_in_the_order_its_robot_got_the_commands(robot
     assert got.index(Cmd.VEL) < got.index(Cmd.E_STOP), got
 
 
+def test_an_e_stop_reaches_the_robot_while_the_record_before_it_is_still_being_put(robot, link):
+    """A command's record is put after its write, and the e-stop that comes meanwhile must not
+    wait for that put to reach the robot: the bridge's lock is handed over to the record's lock
+    before the put, so the e-stop's act writes E_STOP at once, and only its own record waits
+    (the records stay in the robot's order). The put is slow here (a loaded machine): held
+    until the robot has the E_STOP, at most 3 s; with the put under the bridge's lock the
+    e-stop waited for it."""
+    import logging
+
+    from common.files.lab import parse_lab
+    from common.coverage.region import CHAPTER_REGION_VERTICES
+    from common.wire.messages import EStop
+    from services.robot_bridge.service import Bridge
+
+    lab = parse_lab({"region": {"vertices": CHAPTER_REGION_VERTICES}, "bridge": {"collision_guard": False},
+                     "robots": [{"id": "r1", "marker": 10}]})
+    link.connect()
+    records: list[str] = []
+    during_put: list[bool] = []
+    t0 = time.monotonic()
+    engage = threading.Thread(target=lambda: bridge.on_estop(
+        EStop(stamp=time.time_ns(), engaged=True, reason="test", source="test"), ""))
+
+    def publish_cmd(cmd) -> None:
+        if not records and cmd.reason != "estop":
+            engage.start()       # the e-stop comes while this record is on its way
+            during_put.append(wait_until(lambda: Cmd.E_STOP in [c for _, c, _ in robot.commands_since(t0)], 3.0))
+        records.append(cmd.reason)
+
+    bridge = Bridge(lab, "r1", link=link, publish_cmd=publish_cmd, publish_state=lambda s: None,
+                    log=logging.getLogger("test"))
+    bridge.act()                 # no pose yet: a zero command, "no_pose"
+    engage.join(5)
+    assert during_put == [True], "the e-stop's bytes waited for the record before it"
+    assert records == ["no_pose", "estop"], records
+
+
 def test_a_link_lost_record_follows_the_record_of_a_command_the_robot_got_before(robot):
     """The link's reader thread reports the loss (Bridge.on_link) while act's record of the
     command the robot got just before is still on its way (a loaded machine): link_lost must be

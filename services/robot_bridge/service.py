@@ -155,11 +155,13 @@ class Bridge:
 
     def on_link(self, up: bool, reason: str) -> None:
         """The link's reader thread says the link went down or came back. Its record goes out
-        under self.lock, as act's do: a command the robot got before the loss, whose record act
-        is still putting, must not be recorded after this link_lost. No deadlock: the reader
-        thread holds none of the link's locks when it calls this (AmigoLink._set_up), and act,
-        which holds self.lock while it writes, waits only for the link's write lock; the order
-        is always status_lock, then self.lock (act takes status_lock, in _note_reconnect, before
+        under self.lock, then record_lock, as act's are ordered (act takes record_lock before it
+        lets self.lock go): a command the robot got before the loss, whose record act is still
+        putting, must not be recorded after this link_lost. No deadlock: the reader thread holds
+        none of the link's locks when it calls this (AmigoLink._set_up), and act, which holds
+        self.lock while it writes, waits only for the link's write lock and then record_lock,
+        whose holder waits for nothing but its put; the order is always status_lock, then
+        self.lock, then record_lock (act takes status_lock, in _note_reconnect, before
         self.lock, never inside it)."""
         if self.closing:
             self.link_status = "closed"
@@ -235,31 +237,43 @@ class Bridge:
             else:
                 self.counters["commands"] += 1
             self.reasons[decision.reason] = self.reasons.get(decision.reason, 0) + 1
-            # under the lock: the pose callback's act and the tick's act race, and a record put
-            # after the lock was released could follow a later command's (a "drive" record after
-            # the "estop" the robot got last); the cmd stream is in the order the robot got them
-            self._publish(decision, sent.left, sent.right, v=sent.v, omega=sent.omega)
+            # the pose callback's act and the tick's act race, and a record put after the lock
+            # was released could follow a later command's (a "drive" record after the "estop"
+            # the robot got last): the record's own lock is taken before this one is let go, so
+            # the records go out in the order the robot got the commands, while the next
+            # command (an e-stop's, a tick's) or a target need not wait for this record's put
+            self.record_lock.acquire()
+        try:
+            self._put_record(decision, sent.left, sent.right, sent.v, sent.omega)
+        finally:
+            self.record_lock.release()
 
     def _publish(self, d: DriveDecision, left: float, right: float, *, v: float | None = None,
                  omega: float | None = None, wait: float = -1) -> bool:
         """Put one cmd record; False when a put in progress held it longer than `wait` s (-1: no bound)."""
-        # seq and put together (innermost lock, taken nowhere else): the records' seq in the
-        # order they are put, so the other bridges see a lost record as a gap (HeldClocks)
+        # seq and put together (innermost lock, taken nowhere else but where act hands it over
+        # from self.lock): the records' seq in the order they are put, so the other bridges see
+        # a lost record as a gap (HeldClocks)
         if not self.record_lock.acquire(timeout=wait):
             return False
         try:
-            self.record_seq += 1
-            self.publish_cmd(WheelCommand(stamp=now_ns(), robot=self.robot.id, v=d.v if v is None else v,
-                                          omega=d.omega if omega is None else omega, left=left, right=right,
-                                          reason=d.reason, pose_stamp=d.pose_stamp, target_seq=d.target_seq,
-                                          seq=self.record_seq))
+            self._put_record(d, left, right, d.v if v is None else v, d.omega if omega is None else omega)
         finally:
             self.record_lock.release()
         return True
 
+    def _put_record(self, d: DriveDecision, left: float, right: float, v: float, omega: float) -> None:
+        """The next cmd record, put; the caller holds record_lock."""
+        self.record_seq += 1
+        self.publish_cmd(WheelCommand(stamp=now_ns(), robot=self.robot.id, v=v, omega=omega, left=left, right=right,
+                                      reason=d.reason, pose_stamp=d.pose_stamp, target_seq=d.target_seq,
+                                      seq=self.record_seq))
+
     def shutdown(self, wait: float = SHUTDOWN_WAIT) -> bool:
-        """The bridge's last record, `shutdown`, before the link's clean close. Under self.lock,
-        as every other record, so it follows the record of the command the robot got last; no
+        """The bridge's last record, `shutdown`, before the link's clean close. Under self.lock
+        and record_lock, as every other record is ordered, so it follows the record of the
+        command the robot got last (act holds record_lock from before it lets self.lock go
+        until its record is put); no
         command is sent or recorded after it (closing). A command whose write (the serial port,
         or its record's put) does not end within `wait` s cannot hold the shutdown: the record
         then goes out without the lock (before that command's record, which may still follow),
