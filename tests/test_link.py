@@ -523,7 +523,9 @@ def test_an_e_stop_reaches_the_robot_while_the_record_before_it_is_still_being_p
                      "robots": [{"id": "r1", "marker": 10}]})
     link.connect()
     records: list[str] = []
+    stamps: list[int] = []
     during_put: list[bool] = []
+    put_ended: list[int] = []
     t0 = time.monotonic()
     engage = threading.Thread(target=lambda: bridge.on_estop(
         EStop(stamp=time.time_ns(), engaged=True, reason="test", source="test"), ""))
@@ -532,7 +534,10 @@ def test_an_e_stop_reaches_the_robot_while_the_record_before_it_is_still_being_p
         if not records and cmd.reason != "estop":
             engage.start()       # the e-stop comes while this record is on its way
             during_put.append(wait_until(lambda: Cmd.E_STOP in [c for _, c, _ in robot.commands_since(t0)], 3.0))
+            time.sleep(0.05)
+            put_ended.append(time.time_ns())
         records.append(cmd.reason)
+        stamps.append(cmd.stamp)
 
     bridge = Bridge(lab, "r1", link=link, publish_cmd=publish_cmd, publish_state=lambda s: None,
                     log=logging.getLogger("test"))
@@ -540,6 +545,8 @@ def test_an_e_stop_reaches_the_robot_while_the_record_before_it_is_still_being_p
     engage.join(5)
     assert during_put == [True], "the e-stop's bytes waited for the record before it"
     assert records == ["no_pose", "estop"], records
+    # each record stamped when its bytes were written, not when its put had its turn
+    assert stamps[0] < stamps[1] < put_ended[0], (stamps, put_ended)
 
 
 def test_a_link_lost_record_follows_the_record_of_a_command_the_robot_got_before(robot):

@@ -226,6 +226,7 @@ class Bridge:
                 return
             self.estopped = engaged
             sent = self.link.set_velocity(decision.v, decision.omega)
+            written = now_ns()   # the record's stamp: when the bytes were written, not when its put had its turn
             self.budget.spend(mono, self.cmd_bytes)
             self.last_sent_moving = moving and sent.sent
             self.last_act = mono
@@ -244,7 +245,7 @@ class Bridge:
             # command (an e-stop's, a tick's) or a target need not wait for this record's put
             self.record_lock.acquire()
         try:
-            self._put_record(decision, sent.left, sent.right, sent.v, sent.omega)
+            self._put_record(written, decision, sent.left, sent.right, sent.v, sent.omega)
         finally:
             self.record_lock.release()
 
@@ -257,15 +258,15 @@ class Bridge:
         if not self.record_lock.acquire(timeout=wait):
             return False
         try:
-            self._put_record(d, left, right, d.v if v is None else v, d.omega if omega is None else omega)
+            self._put_record(now_ns(), d, left, right, d.v if v is None else v, d.omega if omega is None else omega)
         finally:
             self.record_lock.release()
         return True
 
-    def _put_record(self, d: DriveDecision, left: float, right: float, v: float, omega: float) -> None:
-        """The next cmd record, put; the caller holds record_lock."""
+    def _put_record(self, stamp: int, d: DriveDecision, left: float, right: float, v: float, omega: float) -> None:
+        """The next cmd record, stamped `stamp` (ns, this clock), put; the caller holds record_lock."""
         self.record_seq += 1
-        self.publish_cmd(WheelCommand(stamp=now_ns(), robot=self.robot.id, v=v, omega=omega, left=left, right=right,
+        self.publish_cmd(WheelCommand(stamp=stamp, robot=self.robot.id, v=v, omega=omega, left=left, right=right,
                                       reason=d.reason, pose_stamp=d.pose_stamp, target_seq=d.target_seq,
                                       seq=self.record_seq))
 
