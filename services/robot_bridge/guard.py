@@ -343,8 +343,13 @@ class BridgeGuard:
         if channel is None:
             return
         receive = wall_clock_ns()
-        ok = channel.accept(cmd.stamp, receive) is None
-        made = channel.origin(cmd.stamp, receive, receive) / 1e9 if ok else None
+        made = None
+        if channel.accept(cmd.stamp, receive) is None:
+            # channel.origin inline (two records per frame, on Zenoh's thread while the frame's
+            # other bridges compute): origin_ns by the estimate at receipt
+            offset = channel.estimator.estimate(receive).offset
+            made = (receive if offset is None or cmd.stamp + offset > receive else cmd.stamp + offset) / 1e9
+        ok = made is not None
         self.holds.on_command(cmd.robot, receive / 1e9, cmd.v, cmd.omega, cmd.reason,
                               seq=cmd.seq if ok else None, made=made)
 
