@@ -8,7 +8,7 @@ busy machine (as bench/step_instructions.py does for the planner's step).
 
 Runs, in the tree at ROOT, what bench/bridge_path.py times: a Bridge of a 3-robot lab on an
 emulated AmigoBot's pty (AmigoLink connected, in this process), its cmd records put on a Zenoh
-session without subscribers as that tree's run() puts them, the two neighbours' poses fed to its
+session without subscribers, the two neighbours' poses fed to its
 guard first, then the own pose's payload decoded and Bridge.on_pose: the trust checks, rules,
 guard, the write and the record. Under `valgrind --tool=callgrind --separate-threads=yes`,
 CALLS commands between two time.sleep(0) calls (--dump-before=time_sleep cuts the count there),
@@ -21,7 +21,6 @@ cache misses, the cost of a lab's commands on cold caches, do not show. A few mi
 from __future__ import annotations
 
 import glob
-import inspect
 import logging
 import os
 import shutil
@@ -61,13 +60,7 @@ def _child(root: str, mode: str) -> None:
     try:
         with Bus(open_session(conf), "bench") as bus:
             pub = bus.publisher(cmd_key("bench", "r0"), WheelCommand)
-            kwargs = {}
-            if "put_cmd_json" in inspect.signature(Bridge).parameters:   # as that tree's run() puts records
-                def put_cmd_json(payload: bytes) -> None:
-                    pub.put_raw(payload)
-                    pub.sent += 1
-                kwargs["put_cmd_json"] = put_cmd_json
-            bridge = Bridge(lab, "r0", link, pub.put, lambda _m: None, logging.getLogger("bench"), **kwargs)
+            bridge = Bridge(lab, "r0", link, pub.put, lambda _m: None, logging.getLogger("bench"))
             bridge.set_braking(link.connect().config)
             bridge.link_status = "up"
             encoding = encoding_of(RobotPose)
