@@ -223,10 +223,15 @@ def tracker_offset(controller: BridgeController, now_ns: int) -> int | None:
     pose's origin − its stamp, i.e. the offset estimate δ̂ (common.trust.clock), or less when
     that pose says the tracker is slower (its receipt − stamp, for an old pose or no estimate):
     origins then earlier, ages longer. None: no own pose held."""
-    pose = controller.pose
-    if pose is None:
+    held = controller.poses.held.get(controller.robot_id)
+    if held is None:
         return None
-    return controller.poses.origin(controller.robot_id, now_ns) - pose.stamp
+    # PoseIntake.origin inline (every guarded command asks it): origin_ns by the estimate at now_ns
+    offset = controller.poses.channels[controller.robot_id].estimator.estimate(now_ns).offset
+    stamp = held.pose.stamp
+    if offset is None or stamp + offset > held.receive_ns:
+        return held.receive_ns - stamp
+    return offset
 
 
 class BridgeGuard:
@@ -338,8 +343,13 @@ class BridgeGuard:
         if channel is None:
             return
         receive = wall_clock_ns()
-        ok = channel.accept(cmd.stamp, receive) is None
-        made = channel.origin(cmd.stamp, receive, receive) / 1e9 if ok else None
+        made = None
+        if channel.accept(cmd.stamp, receive) is None:
+            # channel.origin inline (two records per frame, on Zenoh's thread while the frame's
+            # other bridges compute): origin_ns by the estimate at receipt
+            offset = channel.estimator.estimate(receive).offset
+            made = (receive if offset is None or cmd.stamp + offset > receive else cmd.stamp + offset) / 1e9
+        ok = made is not None
         self.holds.on_command(cmd.robot, receive / 1e9, cmd.v, cmd.omega, cmd.reason,
                               seq=cmd.seq if ok else None, made=made)
 
