@@ -133,30 +133,40 @@ def test_sim_truth_with_a_robot_the_lab_does_not_list_is_not_fatal(tmp_path):
     assert all(p.sent is not None and p.sent >= p.stamp for p in poses)  # put after the frame's capture
 
 
-def test_pose_publisher_puts_each_pose_as_the_wire_encodes_it_and_drops_out_of_range_ones():
-    """PosePublisher (the frame loop's emit) on a real Zenoh session: the bytes on the bus are
-    encode(RobotPose(...)) of the pose, and a pose outside the wire's bounds is counted, not sent."""
+@contextlib.contextmanager
+def pose_publisher_on_a_bus(got: list, counters):
+    """A PosePublisher for robot r0 on a real Zenoh session alone in this process (no listen,
+    connect or scouting), its poses' payloads appended to `got` by a subscriber of their key."""
     import json
-    from collections import Counter
     import logging
 
     import zenoh
 
     from common.bus import Bus, open_session
-    from common.wire.messages import COORD_LIMIT, encode
     from services.tracker.service import PosePublisher
-    from services.tracker.tracks import TrackedPose
 
     conf = zenoh.Config()
     for k, v in (("mode", "peer"), ("listen/endpoints", []), ("connect/endpoints", []),
                  ("scouting/multicast/enabled", False), ("scouting/gossip/enabled", False)):
         conf.insert_json5(k, json.dumps(v))
-    got: list[bytes] = []
     with Bus(open_session(conf), "t") as bus:
         key = pose_key("t", "r0")
         bus.session.declare_subscriber(key, lambda sample: got.append(sample.payload.to_bytes()))
-        counters: Counter = Counter()
-        out = PosePublisher({"r0": bus.publisher(key, RobotPose)}, counters, logging.getLogger("test"))
+        yield PosePublisher({"r0": bus.publisher(key, RobotPose)}, counters, logging.getLogger("test"))
+
+
+def test_pose_publisher_puts_each_pose_as_the_wire_encodes_it_and_drops_out_of_range_ones():
+    """PosePublisher (the frame loop's emit) on a real Zenoh session: the bytes on the bus are
+    encode(RobotPose(...)) of the pose, and a pose outside the wire's bounds is counted, not sent."""
+    import json
+    from collections import Counter
+
+    from common.wire.messages import COORD_LIMIT, encode
+    from services.tracker.tracks import TrackedPose
+
+    got: list[bytes] = []
+    counters: Counter = Counter()
+    with pose_publisher_on_a_bus(got, counters) as out:
         stamp = time.time_ns()
         out.begin(stamp, 7)
         good = TrackedPose("r0", 3, 0.25, -0.5, 1.0, stamp / 1e9, 7, 0.032, 1.2, False)
@@ -177,16 +187,11 @@ def test_pose_publisher_sends_and_drops_what_the_models_constructor_would():
     to clamp) the bytes on the bus are encode(RobotPose(...)) of the same fields, in the same order,
     and exactly the poses whose RobotPose(...) raises are dropped and counted."""
     import json
-    import logging
     import math
     import random
     from collections import Counter
 
-    import zenoh
-
-    from common.bus import Bus, open_session
     from common.wire.messages import ANGLE_LIMIT, COORD_LIMIT, RADIUS_LIMIT, encode
-    from services.tracker.service import PosePublisher
     from services.tracker.tracks import TrackedPose
 
     rng = random.Random(16)
@@ -199,18 +204,11 @@ def test_pose_publisher_sends_and_drops_what_the_models_constructor_would():
             return rng.choice(edges)
         return rng.uniform(-1.2, 1.2) * limit * 10 ** rng.randint(-12, 0)
 
-    conf = zenoh.Config()
-    for k, v in (("mode", "peer"), ("listen/endpoints", []), ("connect/endpoints", []),
-                 ("scouting/multicast/enabled", False), ("scouting/gossip/enabled", False)):
-        conf.insert_json5(k, json.dumps(v))
     got: list[bytes] = []
     expected: list[dict] = []
     dropped = 0
-    with Bus(open_session(conf), "t") as bus:
-        key = pose_key("t", "r0")
-        bus.session.declare_subscriber(key, lambda sample: got.append(sample.payload.to_bytes()))
-        counters: Counter = Counter()
-        out = PosePublisher({"r0": bus.publisher(key, RobotPose)}, counters, logging.getLogger("test"))
+    counters: Counter = Counter()
+    with pose_publisher_on_a_bus(got, counters) as out:
         stamp = time.time_ns()
         for seq in range(400):
             out.begin(stamp + seq, seq)
