@@ -100,15 +100,13 @@ def bench_core(messages, directory: Path) -> tuple[float, int]:
     return len(messages) / (time.perf_counter() - t0), rec.dropped
 
 
-def bench_replay(path: Path, repeat: int) -> None:
-    """Print the writer's CPU per message over a recording's raw messages (see the docstring)."""
-    import collections
+def recorded_traffic(path) -> tuple[dict | None, list[tuple[str, str, bytes, int]]]:
+    """A recording's covfleet.lab metadata (None: absent) and its raw covfleet messages as
+    (key, Zenoh encoding, payload, log_time ns), in log-time order (the derived /view channels
+    left out): what a recorder's writer was given. Also bench/writer_instructions.py's input."""
     import json
 
     from mcap.reader import make_reader
-
-    from services.recorder.recorder import Recorder, RecorderSettings
-    from services.view.record import VIEW_MIN_INTERVAL_NS, view_deriver
 
     with open(path, "rb") as f:
         reader = make_reader(f)
@@ -116,6 +114,17 @@ def bench_replay(path: Path, repeat: int) -> None:
         raw = [(ch.topic, ch.metadata["zenoh_encoding"], bytes(m.data), m.log_time)
                for _, ch, m in reader.iter_messages(log_time_order=True)
                if not ch.topic.startswith("/") and "zenoh_encoding" in ch.metadata]
+    return info, raw
+
+
+def bench_replay(path: Path, repeat: int) -> None:
+    """Print the writer's CPU per message over a recording's raw messages (see the docstring)."""
+    import collections
+
+    from services.recorder.recorder import Recorder, RecorderSettings
+    from services.view.record import VIEW_MIN_INTERVAL_NS, view_deriver
+
+    info, raw = recorded_traffic(path)
     if not raw or info is None:
         raise SystemExit(f"{path}: no raw covfleet channels or no covfleet.lab metadata to replay")
     seconds = (raw[-1][3] - raw[0][3]) / 1e9

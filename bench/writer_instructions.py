@@ -19,7 +19,6 @@ interpreter, zstd, GEOS, numpy, ...: callgrind's self cost). About 2-4 min per t
 from __future__ import annotations
 
 import glob
-import json
 import os
 import shutil
 import subprocess
@@ -28,19 +27,9 @@ import tempfile
 import time
 from pathlib import Path
 
+from recorder import recorded_traffic  # bench/recorder.py, beside this script
+
 WARM = 300
-
-
-def _load(path: str):
-    from mcap.reader import make_reader
-
-    with open(path, "rb") as f:
-        reader = make_reader(f)
-        info = next((json.loads(m.metadata["json"]) for m in reader.iter_metadata() if m.name == "covfleet.lab"), None)
-        raw = [(ch.topic, ch.metadata["zenoh_encoding"], bytes(m.data), m.log_time)
-               for _, ch, m in reader.iter_messages(log_time_order=True)
-               if not ch.topic.startswith("/") and "zenoh_encoding" in ch.metadata]
-    return info, raw
 
 
 def _child(root: str, path: str, kinds: str) -> None:
@@ -53,7 +42,7 @@ def _child(root: str, path: str, kinds: str) -> None:
     # lagged (raw only), or the count would depend on the slowdown
     recorder_module.VIEW_MAX_LAG_NS = 1 << 62
 
-    info, raw = _load(path)
+    info, raw = recorded_traffic(path)
     with tempfile.TemporaryDirectory(prefix="covfleet-bench-") as tmp:
         rec = Recorder(RecorderSettings(out_dir=Path(tmp), name="replay"), lab="replay", key_expr="covfleet/**")
         rec.derive = view_deriver(info, extra="recorder", min_interval_ns=VIEW_MIN_INTERVAL_NS)
@@ -139,7 +128,7 @@ def main() -> int:
         print(__doc__)
         return 2
     path, root = args[0], (args[1] if len(args) > 1 and not args[1].startswith("--") else ".")
-    _info, raw = _load(path)
+    _info, raw = recorded_traffic(path)
     counted = raw[WARM:]
     seconds = (counted[-1][3] - counted[0][3]) / 1e9
     robots = len({t for t, *_ in counted if t.endswith("/pose")})
