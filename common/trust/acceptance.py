@@ -13,7 +13,7 @@ from __future__ import annotations
 from collections.abc import Collection
 from dataclasses import dataclass
 
-from common.trust.clock import RateGate, StampChannel
+from common.trust.clock import RateGate, StampChannel, origin_ns
 from common.wire.messages import RobotPose
 from common.coverage.planning import POSE_OUTSIDE_TOLERANCE
 
@@ -62,20 +62,10 @@ class PoseIntake:
             return "rate"
         held = self.held.get(pose.robot)
         if held is not None:
-            # both origins by the one estimate at receive_ns (StampChannel.origin asks it each
-            # time), origin_ns inline: min(receipt, stamp + offset), the receipt without an offset
+            # both origins by the one estimate at receive_ns (StampChannel.origin asks it each time)
             offset = channel.estimator.estimate(receive_ns).offset
-            if offset is None:
-                if receive_ns < held.receive_ns:
-                    return "old"
-            else:
-                made, held_made = pose.stamp + offset, held.pose.stamp + offset
-                if made > receive_ns:
-                    made = receive_ns
-                if held_made > held.receive_ns:
-                    held_made = held.receive_ns
-                if made < held_made:
-                    return "old"
+            if origin_ns(pose.stamp, receive_ns, offset) < origin_ns(held.pose.stamp, held.receive_ns, offset):
+                return "old"
         self.held[pose.robot] = HeldPose(pose, receive_ns)
         return None
 

@@ -38,7 +38,7 @@ from dataclasses import replace
 from common.bodies import Body
 from common.guard import (HELD_OMEGA, HELD_V, PINNED_AFTER, RECORD_FLOOR, CollisionGuard, GuardLimits, HeldClocks,
                           Neighbour, commanded_reach, held_travel)
-from common.trust.clock import StampChannel, check_stamp
+from common.trust.clock import StampChannel, check_stamp, origin_ns
 from common.files.lab import LabConfig, stop_margin
 from common.wire.messages import RobotPose, WheelCommand, now_ns as wall_clock_ns
 from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error
@@ -226,12 +226,9 @@ def tracker_offset(controller: BridgeController, now_ns: int) -> int | None:
     held = controller.poses.held.get(controller.robot_id)
     if held is None:
         return None
-    # PoseIntake.origin inline (every guarded command asks it): origin_ns by the estimate at now_ns
+    # PoseIntake.origin's rule, the estimate asked of its estimator (every guarded command asks it)
     offset = controller.poses.channels[controller.robot_id].estimator.estimate(now_ns).offset
-    stamp = held.pose.stamp
-    if offset is None or stamp + offset > held.receive_ns:
-        return held.receive_ns - stamp
-    return offset
+    return origin_ns(held.pose.stamp, held.receive_ns, offset) - held.pose.stamp
 
 
 class BridgeGuard:
@@ -345,10 +342,9 @@ class BridgeGuard:
         receive = wall_clock_ns()
         made = None
         if channel.accept(cmd.stamp, receive) is None:
-            # channel.origin inline (two records per frame, on Zenoh's thread while the frame's
-            # other bridges compute): origin_ns by the estimate at receipt
-            offset = channel.estimator.estimate(receive).offset
-            made = (receive if offset is None or cmd.stamp + offset > receive else cmd.stamp + offset) / 1e9
+            # channel.origin's rule, the estimate asked of its estimator (two records per frame,
+            # on Zenoh's thread while the frame's other bridges compute)
+            made = origin_ns(cmd.stamp, receive, channel.estimator.estimate(receive).offset) / 1e9
         ok = made is not None
         self.holds.on_command(cmd.robot, receive / 1e9, cmd.v, cmd.omega, cmd.reason,
                               seq=cmd.seq if ok else None, made=made)

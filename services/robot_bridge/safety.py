@@ -33,7 +33,7 @@ from common.coverage.planning import ARRIVAL_TOLERANCE
 from common.coverage.region import Region
 from common.files.lab import BridgeSection
 from common.trust.acceptance import PoseIntake
-from common.trust.clock import NS_PER_S, EStopLatch, OffsetEstimate, StampChannel, check_stamp, origin_ns
+from common.trust.clock import EStopLatch, OffsetEstimate, StampChannel, age_s, check_stamp, origin_ns
 from common.wire.messages import CLOCK_GAP_LIMIT, EStop, EStopVerdict, RobotPose, Target
 from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error, pose_target_law
 
@@ -188,8 +188,8 @@ class BridgeController:
         """The command for now (this machine's wall clock, ns). velocity: the robot's measured
         (v m/s, ω rad/s), used to predict the pose from its capture time to now (None: use the
         pose as it is)."""
-        # every pose's command comes here: origin_ns and age_s inline, each estimate asked of its
-        # estimator directly (the same numbers; fewer calls on the caches a frame has cooled)
+        # every pose's command comes here: each estimate asked of its estimator directly (the
+        # same numbers; fewer calls on the caches a frame has cooled), the ages by the one rule
         held, target = self.poses.held.get(self.robot_id), self.target
         pose = held.pose if held is not None else None
         pose_stamp = pose.stamp if pose else None
@@ -202,22 +202,18 @@ class BridgeController:
         # the pose's origin and the clock rule from one estimate at now_ns (poses.origin and
         # pose_offset each ask it)
         est = self.poses.channels[self.robot_id].estimator.estimate(now_ns)
-        origin = held.receive_ns   # origin_ns(pose.stamp, held.receive_ns, est.offset)
-        if est.offset is not None and pose.stamp + est.offset < origin:
-            origin = pose.stamp + est.offset
-        # the age by this clock (age_s) can be short of the true one by the fastest delivery: leave it
-        if (now_ns - origin if now_ns > origin else 0) / NS_PER_S > settings.pose_timeout - settings.latency_floor:
+        origin = origin_ns(pose.stamp, held.receive_ns, est.offset)
+        # the age by this clock can be short of the true one by the fastest delivery: leave it
+        if age_s(now_ns, origin) > settings.pose_timeout - settings.latency_floor:
             return DriveDecision(0.0, 0.0, "stale_pose", pose_stamp, target_seq)
         if not est.bounded(settings.clock_bound, 1):
             return DriveDecision(0.0, 0.0, "clock_offset", pose_stamp, target_seq)
         if target is None:
             return DriveDecision(0.0, 0.0, "no_target", pose_stamp, target_seq)
         t_offset = self.target_channel.estimator.estimate(now_ns).offset
-        t_origin = self.target_received    # origin_ns(target.stamp, self.target_received, t_offset)
-        if t_offset is not None and target.stamp + t_offset < t_origin:
-            t_origin = target.stamp + t_offset
+        t_origin = origin_ns(target.stamp, self.target_received, t_offset)
         valid_until = target.valid_until + (t_offset or 0)  # the planner's clock -> this one
-        if (now_ns - t_origin if now_ns > t_origin else 0) / NS_PER_S > settings.target_timeout or now_ns > valid_until:
+        if age_s(now_ns, t_origin) > settings.target_timeout or now_ns > valid_until:
             return DriveDecision(0.0, 0.0, "stale_target", pose_stamp, target_seq)
         if self.target_area is not None and not self._in_target_area(target):
             self.rejected["target_outside_region"] += 1
