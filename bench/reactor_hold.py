@@ -1,14 +1,16 @@
 """Whether one session's callback on Zenoh's receiving thread holds another session of the same
 process (a bridge: its own pose's callback and its e-stop's session), on the runtime threads
-$ZENOH_RUNTIME gives (Zenoh's default when unset). Prints the delay of each sample to the second
-session, put 50 ms into a 0.5 s callback of the first's. The router runs on Zenoh's default.
+$ZENOH_RUNTIME gives (covfleet's CLIENT_RUNTIME when unset, common/bus.py). Prints the delay of
+each sample to the second session, put 50 ms into a 0.5 s callback of the first's. The router
+runs on its own (ROUTER_RUNTIME).
 
-    .venv/bin/python bench/reactor_hold.py                                   # Zenoh's default: ~0.5 ms
-    ZENOH_RUNTIME='(app: (handover: rx))' .venv/bin/python bench/reactor_hold.py   # the reactor on rx: ~450 ms
+    .venv/bin/python bench/reactor_hold.py                            # CLIENT_RUNTIME, app on rx: ~450 ms
+    ZENOH_RUNTIME='()' .venv/bin/python bench/reactor_hold.py         # Zenoh's default: ~0.5 ms
 
 With app (whose reactor owns a client's sockets: zenoh.open runs there) handed over to rx, the
 reactor is polled only by a parked rx worker; while one worker runs the callback the other sleeps
-off the reactor, and nothing else the process receives is read until the callback returns.
+off the reactor, and nothing else the process receives is read until the callback returns. Why a
+bridge can take that anyway: tests/test_bus.py, test_an_estop_held_behind_a_waiting_direct_callback_...
 """
 from __future__ import annotations
 
@@ -31,7 +33,7 @@ from common.files.lab import load_lab  # noqa: E402
 def main() -> None:
     lab_file = write_lab(Path(tempfile.mkdtemp(prefix="covfleet-hold-")), "hold", free_port())
     lab = load_lab(lab_file)
-    runtime = os.environ.pop("ZENOH_RUNTIME", None)  # the router on Zenoh's default
+    runtime = os.environ.pop("ZENOH_RUNTIME", None)  # the router on its own (ROUTER_RUNTIME)
     router = start_router(lab_file)
     if runtime is not None:
         os.environ["ZENOH_RUNTIME"] = runtime  # this process's first session reads it

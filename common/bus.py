@@ -64,10 +64,25 @@ def _init_zenoh_log() -> None:
 # the tx task that a waiting worker wakes sits in that worker's LIFO slot, which tokio lets no
 # other worker steal) nor the reactor (which tells tx that the socket drained) may be on rx, and
 # rx keeps two workers: on one, a receiver that stops reading held every link's routing. app
-# and net keep their threads (they do not wake per message, and their tasks push too). Every
-# other process keeps Zenoh's default (a bridge's e-stop session must not share workers with its
-# data session). docs/benchmarks.md, "Tenth round: router runtimes".
+# and net keep their threads (they do not wake per message, and their tasks push too).
+# docs/benchmarks.md, "Tenth round: router runtimes".
 ROUTER_RUNTIME = "(acc: (handover: tx))"
+# Every other process (a client, a peer) hands app over to rx. A client's link socket belongs to
+# app's reactor (zenoh.open runs there), so on Zenoh's default each message woke app-0, which woke
+# an rx worker, which woke its sibling (tokio wakes another to search when work comes from outside
+# the runtime): three wake-ups in series before the read, the longest part of a pose's hop to its
+# bridge after the router. On rx the worker parked in the reactor reads it itself (a bridge ~14 ->
+# ~7 wake-ups per camera frame, all processes ~188 -> ~123; the lab's "ours" lower in 4 of 4
+# pairs, by ~0.2 ms: docs/benchmarks.md, "Twelfth round: the clients' reactor on rx"). The
+# cost: only a parked rx worker polls the reactor, so while a callback on Zenoh's thread
+# (TypedSubscriber direct=True) or a push into a full FifoChannel waits, no session of the
+# process reads anything (bench/reactor_hold.py). The only direct callbacks are a bridge's own
+# pose, target and neighbours' cmd records, and each waits only for what its e-stop waits for
+# too before it can engage (the bridge's locks, the serial port's write, the GIL): the e-stop,
+# read later, engages no later than it could have (tests/test_bus.py). Its own session still
+# keeps a flood on the data keys out of its way (its own socket). A drained channel sized for the
+# worst flood between two drains (a 10 000/s flood for 0.4 s) never makes Zenoh's thread wait.
+CLIENT_RUNTIME = "(app: (handover: rx))"
 _runtime_chosen = False  # this process's first session has been opened (Zenoh has read its runtime)
 
 
@@ -682,12 +697,13 @@ class Bus:
 
 def open_session(conf: zenoh.Config, *, retry_for: float = 5.0, what: str = "") -> zenoh.Session:
     """zenoh.open with retries for `retry_for` s (a client fails at once while its router is down);
-    a router's first session chooses its process's runtime threads (ROUTER_RUNTIME)."""
+    the process's first session chooses its runtime threads (ROUTER_RUNTIME for a router, else
+    CLIENT_RUNTIME)."""
     try:
         mode = json.loads(conf.get_json("mode"))
     except Exception:
         mode = "peer"  # Zenoh's default
-    runtime = ROUTER_RUNTIME if mode == "router" else None
+    runtime = ROUTER_RUNTIME if mode == "router" else CLIENT_RUNTIME
     _init_zenoh_log()
     deadline = time.monotonic() + retry_for
     attempt = 0

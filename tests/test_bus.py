@@ -347,12 +347,13 @@ def kinds(threads: list[str]) -> set[str]:
     return {t.split("-")[0] for t in threads}
 
 
-def test_a_routers_acc_runtime_is_handed_over_to_tx(tmp_path):
+def test_a_routers_acc_runtime_is_handed_over_to_tx_and_a_clients_app_to_rx(tmp_path):
     """A router's first session hands acc (the reactor of the sockets it accepts) over to tx;
     rx keeps its two workers, app and net their threads (common/bus.py ROUTER_RUNTIME: the
     routing on rx waits for batches that only tx frees and only the reactor says it can write);
-    a client keeps Zenoh's default threads. ZENOH_RUNTIME is not left in the environment of what
-    the process starts, and an operator's own wins."""
+    a client hands app (its link socket's reactor) over to rx (CLIENT_RUNTIME: one wake-up per
+    message, not three). ZENOH_RUNTIME is not left in the environment of what the process
+    starts, and an operator's own wins."""
     path = write_lab(tmp_path, "runtimes", free_port())
     env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
     (opened, connected), runtime = runtime_probe(path, "router", env)
@@ -362,16 +363,74 @@ def test_a_routers_acc_runtime_is_handed_over_to_tx(tmp_path):
     assert runtime == "-"
     router = start_router(path)
     try:
-        (opened, connected), runtime = runtime_probe(path, "client", env)  # Zenoh's default
+        (opened, connected), runtime = runtime_probe(path, "client", env)
+        (_, default), _ = runtime_probe(path, "client", {**env, "ZENOH_RUNTIME": "()"})  # Zenoh's default
     finally:
         router.terminate()
-    assert kinds(connected) >= {"rx", "tx", "app", "net"}, connected
+    assert kinds(connected) == {"rx", "tx", "net"} and {"rx-0", "rx-1"} <= set(connected), connected
+    assert kinds(default) == {"rx", "tx", "app", "net"}, default
     assert runtime == "-"
     operator = "(rx: (worker_threads: 3))"
     (opened, connected), runtime = runtime_probe(path, "router", {**env, "ZENOH_RUNTIME": operator})
     assert {"acc-0", "app-0", "net-0"} <= set(opened), opened  # not handed over
     assert {"rx-0", "rx-1", "rx-2", "tx-0"} <= set(connected), connected  # rx starts with a link
     assert runtime == operator
+
+
+HELD_ESTOP = """
+import sys, threading, time
+import zenoh
+from common.bus import open_bus
+from common.files.lab import load_lab
+lab = load_lab(sys.argv[1])
+data, safety, sender = open_bus(lab), open_bus(lab), open_bus(lab)
+bridge_lock = threading.Lock()   # a bridge's lock: its pose callback and its e-stop's engage take it
+t = {}
+def on_pose(sample):             # on Zenoh's thread (direct), waiting for the lock a command holds
+    t["pose"] = time.monotonic()
+    with bridge_lock:
+        pass
+def on_estop(sample):            # on the e-stop's own session and callback thread, as a bridge's
+    t["estop_read"] = time.monotonic()
+    with bridge_lock:
+        t["engaged"] = time.monotonic()
+data.session.declare_subscriber("held/pose", zenoh.handlers.Callback(on_pose, indirect=False))
+safety.session.declare_subscriber("held/estop", on_estop)
+time.sleep(0.5)
+bridge_lock.acquire()            # a command being written, its serial port slow
+sender.session.put("held/pose", b"p")
+time.sleep(0.05)
+sender.session.put("held/estop", b"e")
+time.sleep(0.4)
+t["released"] = time.monotonic()
+bridge_lock.release()
+time.sleep(0.5)
+print(" ".join(f"{k}={v - t['released']:.4f}" for k, v in sorted(t.items())))
+for b in (data, safety, sender):
+    b.close()
+"""
+
+
+def test_an_estop_held_behind_a_waiting_direct_callback_engages_when_it_could_anyway(tmp_path):
+    """CLIENT_RUNTIME's cost and why a bridge can take it: while a callback on Zenoh's thread
+    waits, no session of the process reads (the e-stop's sample is read only when the pose
+    callback's wait is over); but that callback waits only for what the e-stop's engage waits for
+    as well (here the lock a command holds), so the engage comes right when the lock is free,
+    as it would with the e-stop read at once. Fails if the client's reactor leaves rx (the
+    sample then read during the wait) or if the e-stop is held past the lock."""
+    path = write_lab(tmp_path, "held", free_port())
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    router = start_router(path)
+    try:
+        out = subprocess.run([sys.executable, "-c", HELD_ESTOP, str(path)], cwd=REPO, env=env,
+                             capture_output=True, text=True, timeout=30)
+    finally:
+        router.terminate()
+    assert out.returncode == 0, out.stderr
+    t = {k: float(v) for k, v in (item.split("=") for item in out.stdout.split())}  # s after the release
+    assert t["pose"] < -0.3, t                 # the pose callback waited for the whole hold
+    assert t["estop_read"] >= 0.0, t           # the e-stop was read only when it stopped waiting
+    assert 0.0 <= t["engaged"] <= 0.05, t      # and engaged at once, when the lock was free
 
 
 def test_estop_one_off_put_arrives(two_buses):

@@ -405,8 +405,10 @@ def run(args) -> int:
                 # the own pose and the target on Zenoh's receiving thread (direct): no Python
                 # thread of its own to wake and wait for a core per pose (15 Hz) and target (10 Hz).
                 # A flood costs that thread the gate's few µs per sample (tests/test_time_trust.py);
-                # what could block it here is only a full serial buffer (pyserial's write_timeout,
-                # the target waiting for the lock a command holds), never the e-stop's own session.
+                # what could make it wait here is only a full serial buffer (pyserial's
+                # write_timeout) or the lock a command holds. While it waits no session of this
+                # process reads (common/bus.py CLIENT_RUNTIME), the e-stop's neither, but the
+                # e-stop waits for that same lock and port to engage (tests/test_bus.py).
                 # (A callback's Python thread is no shelter: its channel of 256 makes Zenoh's
                 # thread wait as well once it is full)
                 sub = bus.subscribe(key, model, cb, gate=gates[name], direct=name in ("pose", "target"))
