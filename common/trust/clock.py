@@ -49,7 +49,11 @@ FUTURE = "stamp_future"
 def check_stamp(stamp: int, receive_ns: int, future_tolerance: float) -> str | None:
     """None if `stamp` (sender ns) is usable at `receive_ns` (receiver ns), else why not:
     OUT_OF_RANGE (outside int64 ns) or FUTURE (more than `future_tolerance` s ahead)."""
-    if not isinstance(stamp, int) or isinstance(stamp, bool) or not INT64_MIN <= stamp <= INT64_MAX:
+    # a plain int first, the usual case (every pose, target and record of a bridge comes here,
+    # on cold caches): one type test instead of two isinstance calls
+    if type(stamp) is not int and (not isinstance(stamp, int) or isinstance(stamp, bool)):
+        return OUT_OF_RANGE
+    if not INT64_MIN <= stamp <= INT64_MAX:
         return OUT_OF_RANGE
     if stamp - receive_ns > future_tolerance * NS_PER_S:
         return FUTURE
@@ -302,23 +306,12 @@ class StampChannel:
 
     def __init__(self, future_tolerance: float = 1.0, window: float = 5.0, buckets: int = 10) -> None:
         self.future_tolerance = float(future_tolerance)
-        self._ahead = self.future_tolerance * NS_PER_S   # check_stamp's bound, as it computes it
         self.estimator = OffsetEstimator(window, buckets)
 
     def accept(self, stamp: int, receive_ns: int, sent: int | None = None) -> str | None:
         """Refusal kind or None. sent: when the sender says it sent the message (its clock; None:
         the stamp is the send time), checked too and used for the offset: its delivery floor is
         the transport alone, not whatever happened between the stamp and the sending."""
-        # check_stamp's tests inline for plain ints that pass them (every pose, target and record
-        # of a bridge comes here, on cold caches); anything else is judged by check_stamp itself
-        ahead = self._ahead
-        if type(stamp) is int and INT64_MIN <= stamp <= INT64_MAX and stamp - receive_ns <= ahead:
-            if sent is None:
-                self.estimator.add(receive_ns, stamp)
-                return None
-            if type(sent) is int and INT64_MIN <= sent <= INT64_MAX and sent - receive_ns <= ahead:
-                self.estimator.add(receive_ns, sent)
-                return None
         why = check_stamp(stamp, receive_ns, self.future_tolerance)
         if why is None and sent is not None:
             why = check_stamp(sent, receive_ns, self.future_tolerance)

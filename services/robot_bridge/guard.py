@@ -38,7 +38,7 @@ from dataclasses import replace
 from common.bodies import Body
 from common.guard import (HELD_OMEGA, HELD_V, PINNED_AFTER, RECORD_FLOOR, CollisionGuard, GuardLimits, HeldClocks,
                           Neighbour, commanded_reach, held_travel)
-from common.trust.clock import StampChannel, check_stamp, origin_ns
+from common.trust.clock import StampChannel, age_s, check_stamp, origin_ns
 from common.files.lab import LabConfig, stop_margin
 from common.wire.messages import RobotPose, WheelCommand, now_ns as wall_clock_ns
 from services.robot_bridge.feedback import braking_limit, feedback_law, heading_error
@@ -308,15 +308,7 @@ class BridgeGuard:
         offset = self.pose_offset
         held = self.newest.get(pose.robot)
         if held is not None:
-            # origin_ns of both, inline (this runs for every neighbour pose before the own command)
-            if offset is None:
-                made, held_made = receive, held[1]
-            else:
-                made, held_made = pose.stamp + offset, held[0] + offset
-                if made > receive:
-                    made = receive
-                if held_made > held[1]:
-                    held_made = held[1]
+            made, held_made = origin_ns(pose.stamp, receive, offset), origin_ns(held[0], held[1], offset)
             if made < held_made or (made == held_made and pose.stamp <= held[0]):
                 return   # made no later (an equal origin: two receipts at one ns, or no offset yet)
         stamps = self.stamps[pose.robot]
@@ -390,9 +382,7 @@ class BridgeGuard:
         jammed = self.core.jammed(0.0 if self.own_still_since is None else now_s - self.own_still_since, STILL_FOR)
         for rid in self.others:              # the lab's order
             stamp, receive, body, pose, unc, speed, omega = newest[rid]
-            # origin_ns inline (one call fewer per neighbour and command)
-            origin = receive if offset_ns is None or stamp + offset_ns > receive else stamp + offset_ns
-            age = max(0.0, (now_ns - origin) / 1e9)
+            age = age_s(now_ns, origin_ns(stamp, receive, offset_ns))
             steady = holds.steady(rid, now_s) if jammed else None
             needed = None if own is None else self._needed(rid, own, pose, body.reach + unc)
             travel, ahead, turn = known_travel(age, speed, v_max, timeout, decel, omega=omega, steady=steady,
