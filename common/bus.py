@@ -72,16 +72,17 @@ ROUTER_RUNTIME = "(acc: (handover: tx))"
 # an rx worker, which woke its sibling (tokio wakes another to search when work comes from outside
 # the runtime): three wake-ups in series before the read, the longest part of a pose's hop to its
 # bridge after the router. On rx the worker parked in the reactor reads it itself (a bridge ~14 ->
-# ~7 wake-ups per camera frame, all processes ~188 -> ~123; the lab's "ours" lower in 4 of 4
-# pairs, by ~0.2 ms: docs/benchmarks.md, "Twelfth round: the clients' reactor on rx"). The
+# ~7 wake-ups per camera frame, all processes ~188 -> ~120; the lab's "ours" lower in 9 of 12
+# pairs, by ~0.1 ms: docs/benchmarks.md, "Twelfth round: the clients' reactor on rx"). The
 # cost: only a parked rx worker polls the reactor, so while a callback on Zenoh's thread
 # (TypedSubscriber direct=True) or a push into a full FifoChannel waits, no session of the
 # process reads anything (bench/reactor_hold.py). The only direct callbacks are a bridge's own
 # pose, target and neighbours' cmd records, and each waits only for what its e-stop waits for
 # too before it can engage (the bridge's locks, the serial port's write, the GIL): the e-stop,
 # read later, engages no later than it could have (tests/test_bus.py). Its own session still
-# keeps a flood on the data keys out of its way (its own socket). A drained channel sized for the
-# worst flood between two drains (a 10 000/s flood for 0.4 s) never makes Zenoh's thread wait.
+# keeps a flood on the data keys out of its way (its own socket). A drained channel is sized for
+# the worst flood between two drains (10 000/s for 0.4 s); a flood beyond it makes Zenoh's thread
+# wait for the next drain (a bridge's tick, 0.1 s at most: docs/status.md, Known limits).
 CLIENT_RUNTIME = "(app: (handover: rx))"
 _runtime_chosen = False  # this process's first session has been opened (Zenoh has read its runtime)
 
