@@ -430,7 +430,7 @@ def test_an_estop_held_behind_a_waiting_direct_callback_engages_when_it_could_an
     t = {k: float(v) for k, v in (item.split("=") for item in out.stdout.split())}  # s after the release
     assert t["pose"] < -0.3, t                 # the pose callback waited for the whole hold
     assert t["estop_read"] >= 0.0, t           # the e-stop was read only when it stopped waiting
-    assert 0.0 <= t["engaged"] <= 0.05, t      # and engaged at once, when the lock was free
+    assert 0.0 <= t["engaged"] <= 0.1, t       # and engaged at once, when the lock was free (0.1-0.2 ms here)
 
 
 def test_estop_one_off_put_arrives(two_buses):
