@@ -63,7 +63,7 @@ class PoseIntake:
         held = self.held.get(pose.robot)
         if held is not None:
             # both origins by the one estimate at receive_ns (StampChannel.origin asks it each time)
-            offset = channel.estimator.estimate(receive_ns).offset
+            offset = channel.estimate(receive_ns).offset
             if origin_ns(pose.stamp, receive_ns, offset) < origin_ns(held.pose.stamp, held.receive_ns, offset):
                 return "old"
         self.held[pose.robot] = HeldPose(pose, receive_ns)

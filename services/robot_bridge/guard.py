@@ -226,9 +226,7 @@ def tracker_offset(controller: BridgeController, now_ns: int) -> int | None:
     held = controller.poses.held.get(controller.robot_id)
     if held is None:
         return None
-    # PoseIntake.origin's rule, the estimate asked of its estimator (every guarded command asks it)
-    offset = controller.poses.channels[controller.robot_id].estimator.estimate(now_ns).offset
-    return origin_ns(held.pose.stamp, held.receive_ns, offset) - held.pose.stamp
+    return controller.poses.origin(controller.robot_id, now_ns) - held.pose.stamp
 
 
 class BridgeGuard:
@@ -332,12 +330,8 @@ class BridgeGuard:
         if channel is None:
             return
         receive = wall_clock_ns()
-        made = None
-        if channel.accept(cmd.stamp, receive) is None:
-            # channel.origin's rule, the estimate asked of its estimator (two records per frame,
-            # on Zenoh's thread while the frame's other bridges compute)
-            made = origin_ns(cmd.stamp, receive, channel.estimator.estimate(receive).offset) / 1e9
-        ok = made is not None
+        ok = channel.accept(cmd.stamp, receive) is None
+        made = channel.origin(cmd.stamp, receive, receive) / 1e9 if ok else None
         self.holds.on_command(cmd.robot, receive / 1e9, cmd.v, cmd.omega, cmd.reason,
                               seq=cmd.seq if ok else None, made=made)
 

@@ -188,45 +188,47 @@ class BridgeController:
         """The command for now (this machine's wall clock, ns). velocity: the robot's measured
         (v m/s, ω rad/s), used to predict the pose from its capture time to now (None: use the
         pose as it is)."""
-        # every pose's command comes here: each estimate asked of its estimator directly (the
-        # same numbers; fewer calls on the caches a frame has cooled), the ages by the one rule
         held, target = self.poses.held.get(self.robot_id), self.target
         pose = held.pose if held is not None else None
         pose_stamp = pose.stamp if pose else None
         target_seq = target.seq if target else None
+
+        def stop(reason: str) -> DriveDecision:
+            return DriveDecision(0.0, 0.0, reason, pose_stamp, target_seq)
+
         if self.latch.engaged:
-            return DriveDecision(0.0, 0.0, "estop", pose_stamp, target_seq)
+            return stop("estop")
         if pose is None:
-            return DriveDecision(0.0, 0.0, "no_pose", pose_stamp, target_seq)
+            return stop("no_pose")
         settings = self.settings
         # the pose's origin and the clock rule from one estimate at now_ns (poses.origin and
         # pose_offset each ask it)
-        est = self.poses.channels[self.robot_id].estimator.estimate(now_ns)
+        est = self.poses.channels[self.robot_id].estimate(now_ns)
         origin = origin_ns(pose.stamp, held.receive_ns, est.offset)
         # the age by this clock can be short of the true one by the fastest delivery: leave it
         if age_s(now_ns, origin) > settings.pose_timeout - settings.latency_floor:
-            return DriveDecision(0.0, 0.0, "stale_pose", pose_stamp, target_seq)
+            return stop("stale_pose")
         if not est.bounded(settings.clock_bound, 1):
-            return DriveDecision(0.0, 0.0, "clock_offset", pose_stamp, target_seq)
+            return stop("clock_offset")
         if target is None:
-            return DriveDecision(0.0, 0.0, "no_target", pose_stamp, target_seq)
-        t_offset = self.target_channel.estimator.estimate(now_ns).offset
+            return stop("no_target")
+        t_offset = self.target_channel.estimate(now_ns).offset
         t_origin = origin_ns(target.stamp, self.target_received, t_offset)
         valid_until = target.valid_until + (t_offset or 0)  # the planner's clock -> this one
         if age_s(now_ns, t_origin) > settings.target_timeout or now_ns > valid_until:
-            return DriveDecision(0.0, 0.0, "stale_target", pose_stamp, target_seq)
+            return stop("stale_target")
         if self.target_area is not None and not self._in_target_area(target):
             self.rejected["target_outside_region"] += 1
-            return DriveDecision(0.0, 0.0, "region", pose_stamp, target_seq)
+            return stop("region")
         x, y, theta = predict_pose(pose, now_ns, velocity, settings.pose_timeout, origin=origin)
         reason = "drive"
         if target.heading is not None:
             v, omega, reason = self._pose_target(target, (x, y, theta))
             if reason == "arrived":
-                return DriveDecision(0.0, 0.0, "arrived", pose_stamp, target_seq)
+                return stop("arrived")
         else:  # a point target: the chapter's law, exactly as before headings existed
             if math.hypot(target.x - x, target.y - y) <= self.arrival_tolerance:
-                return DriveDecision(0.0, 0.0, "arrived", pose_stamp, target_seq)
+                return stop("arrived")
             v, omega = feedback_law((x, y, theta), (target.x, target.y),
                                     period=self.settings.period, v_max=self.settings.v_max,
                                     omega_max=self.settings.omega_max)
