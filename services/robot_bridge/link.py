@@ -169,10 +169,9 @@ class AmigoLink:
         it every `keepalive` s until the next command. Returns what was sent; with the link
         down nothing is sent (sent=False) and the setpoint is not remembered.
         """
-        if not (type(v) is float and type(omega) is float and math.isfinite(v) and math.isfinite(omega)):
-            for name, value in (("v", v), ("omega", omega)):   # a bridge's floats pass the line above
-                if not isinstance(value, (int, float)) or not math.isfinite(value):
-                    raise ValueError(f"{name}: {value!r} is not a finite number")
+        for name, value in (("v", v), ("omega", omega)):
+            if not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"{name}: {value!r} is not a finite number")
         cmd = self._encode(float(v), float(omega))   # sent=True
         if self._up and self._send_setpoint(cmd.packets):
             return cmd
