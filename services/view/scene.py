@@ -245,7 +245,7 @@ class SceneBuilder:
         # per point): the region's outline, each robot's body, trail colours, and the cells of
         # the newest snapshot (drawn again by the scenes poses and commands make)
         self._region_parts: dict[bool, tuple[list, list]] = {}
-        self._bodies: dict[tuple[str, bool, bool], dict[str, list]] = {}
+        self._bodies: dict[tuple[str, bool], dict[str, list]] = {}
         self._fades: dict[tuple[int, int], list[fg.Color]] = {}
         self._cells_of: CoverageSnapshot | None = None
         self._cell_coords: dict[str, np.ndarray] = {}
@@ -435,11 +435,11 @@ class SceneBuilder:
         if r.pose is None:
             return fg.SceneEntity(timestamp=ts, frame_id=robot_frame(rid), id=f"body/{rid}", frame_locked=True)
         stopped = r.reason in STOP_REASONS
-        parts = self._bodies.get((rid, stopped, r.pattern_outline is None))
+        parts = self._bodies.get((rid, stopped))
         if parts is None:
             body = _rgba(0.85, 0.1, 0.1, 0.9) if stopped else colour(r.index, 0.9)
             # an anisotropic pattern turns with the robot: drawn in its frame, at its heading
-            parts = self._bodies[(rid, stopped, r.pattern_outline is None)] = dict(
+            parts = self._bodies[(rid, stopped)] = dict(
                 lines=[] if r.pattern_outline is None else [_loop(r.pattern_outline, colour(r.index), 0.006, 0.004)],
                 cylinders=[fg.CylinderPrimitive(pose=_pose(0, 0, 0.05),
                                                 size=fg.Vector3(x=2 * ROBOT_RADIUS, y=2 * ROBOT_RADIUS, z=0.1),
