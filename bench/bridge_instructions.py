@@ -36,27 +36,20 @@ WARMUP = 10
 
 def _child(root: str, mode: str) -> None:
     sys.path.insert(0, root)
-    import zenoh
 
     from common.bus import Bus, open_session
     from common.files.lab import parse_lab
     from common.wire.keys import cmd_key, pose_key
     from common.wire.messages import RobotPose, Target, WheelCommand, decode, encode, encoding_of, now_ns
-    from services.robot_bridge.emulator import EmulatedRobot
-    from services.robot_bridge.link import AmigoLink
     from services.robot_bridge.service import Bridge
     from services.tracker.synthetic import NOTES_REGION
 
+    from emulated_bridge import emulated_robot_and_link, isolated_config   # this tree's bench/
+
     lab = parse_lab({"region": {"vertices": [list(p) for p in NOTES_REGION]}, "name": "bench",
                      "robots": [{"id": f"r{i}", "marker": 10 + i, "port": "/dev/null"} for i in range(3)]})
-    conf = zenoh.Config()
-    for k, v in (("mode", '"peer"'), ("listen/endpoints", "[]"), ("connect/endpoints", "[]"),
-                 ("scouting/multicast/enabled", "false"), ("scouting/gossip/enabled", "false")):
-        conf.insert_json5(k, v)
-    emu = EmulatedRobot("robot0", initial_pose=(-0.7, 0.0, 0.0)).start()
-    link = AmigoLink(emu.pty_path, baud=9600, motion=lab.bridge.motion, v_max=lab.bridge.v_max,
-                     omega_max=lab.bridge.omega_max, keepalive=lab.bridge.keepalive,
-                     switch_baud=lab.bridge.switch_baud, connect_timeout=60.0, sip_timeout=30.0)
+    conf = isolated_config()
+    emu, link = emulated_robot_and_link(lab, connect_timeout=60.0, sip_timeout=30.0)   # valgrind's pace
     try:
         with Bus(open_session(conf), "bench") as bus:
             pub = bus.publisher(cmd_key("bench", "r0"), WheelCommand)

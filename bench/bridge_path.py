@@ -35,7 +35,6 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import zenoh  # noqa: E402
 
 WARMUP = 20
 
@@ -54,10 +53,10 @@ def run(poses: int, period: float, arrived: bool = False, neighbours: str = "sti
     from common.files.lab import parse_lab
     from common.wire.keys import cmd_key, pose_key
     from common.wire.messages import RobotPose, Target, WheelCommand, decode, encode, encoding_of, now_ns
-    from services.robot_bridge.emulator import EmulatedRobot
-    from services.robot_bridge.link import AmigoLink
     from services.robot_bridge.service import Bridge
     from services.tracker.synthetic import NOTES_REGION
+
+    from emulated_bridge import emulated_robot_and_link, isolated_config   # this tree's bench/
 
     doc = {"region": {"vertices": [list(p) for p in NOTES_REGION]}, "name": "bench",
            "robots": [{"id": f"r{i}", "marker": 10 + i, "port": "/dev/null"} for i in range(3)]}
@@ -66,14 +65,8 @@ def run(poses: int, period: float, arrived: bool = False, neighbours: str = "sti
     lab = parse_lab(doc)
     (n1, n2), goal = SCENES[neighbours]
     moving = neighbours != "still"
-    conf = zenoh.Config()
-    for k, v in (("mode", '"peer"'), ("listen/endpoints", "[]"), ("connect/endpoints", "[]"),
-                 ("scouting/multicast/enabled", "false"), ("scouting/gossip/enabled", "false")):
-        conf.insert_json5(k, v)
-    emu = EmulatedRobot("robot0", initial_pose=(-0.7, 0.0, 0.0)).start()
-    link = AmigoLink(emu.pty_path, baud=9600, motion=lab.bridge.motion, v_max=lab.bridge.v_max,
-                     omega_max=lab.bridge.omega_max, keepalive=lab.bridge.keepalive,
-                     switch_baud=lab.bridge.switch_baud)
+    conf = isolated_config()
+    emu, link = emulated_robot_and_link(lab)
     parts: dict[str, list[float]] = {}
     total: list[float] = []
     try:
